@@ -1,0 +1,17 @@
+"""motorsim-ppl: motor simulation as sequential Monte Carlo over coupled internal models.
+
+Declare a dynamic Bayesian network, compile it into a vectorised torch SMC
+sampler, compare with exact inference, and read out which internal model
+(action, goal, intention) explains what is observed (Dindo, Zambuto & Pezzulo,
+IJCAI 2011).
+"""
+from . import cpd, inference
+from .compile import CompiledSMC, compile
+from .errors import InferenceError, ModelError
+from .exact import exact
+from .graph import DBN, Discrete, Real
+
+__version__ = "0.1.0"
+
+__all__ = ["DBN", "CompiledSMC", "Discrete", "InferenceError", "ModelError", "Real", "compile", "cpd", "exact",
+           "inference", "__version__"]

@@ -1,0 +1,190 @@
+"""Compile a declared DBN into an SMC sampler (and the inputs of exact engines).
+
+``compile(net, particles=500, seed=0)`` validates the declaration, decides how
+each slice is run and returns a ``CompiledSMC`` with ``run`` (whole sequences)
+and ``init`` / ``step`` (online). The choice of method follows the graph:
+
+* ``"bootstrap"``: every latent is drawn from its CPD, the observations weight
+  (the paper's filter).
+* ``"optimal"``: when the real nodes of a slice form a linear-Gaussian block
+  given the sampled discrete nodes (reaching: ``u_t, x_t, z_t`` given
+  ``x_{t-1}, i``), the block's latents are drawn from ``p(u_t, x_t | x_{t-1}, i, z_t)``
+  and weighted by the predictive likelihood ``p(z_t | x_{t-1}, i)``.
+* ``"rao_blackwell"``: when moreover no discrete node depends on a real node, the
+  block is integrated out: each particle carries a Kalman mean and covariance and
+  only the discrete nodes are sampled (Doucet et al. 2000).
+
+Left unset, the method is the best the model admits (Rao-Blackwellised, then
+optimal, then bootstrap).
+"""
+from __future__ import annotations
+
+import torch
+
+from .errors import ModelError
+from .graph.cpd import CPD, RealCPD
+from .graph.dbn import DBN
+from .graph.spaces import Discrete, Real
+from .inference.smc import SMCEngine
+from .observations import ObservationChecker
+from .programs import SlicePlan, SlicePrograms
+
+METHODS = ("bootstrap", "optimal", "rao_blackwell")
+
+
+def _slice_cpds(net: DBN, names, first: bool, dtype) -> dict:
+    return {n: (net.nodes[n].slice0_cpd() if first else net.nodes[n].step_cpd()).cast(dtype) for n in names}
+
+
+def linear_gaussian_block(net: DBN, names, cpds: dict) -> tuple[tuple[str, ...], str | None]:
+    """The real nodes of a slice if they form a linear-Gaussian block, else the reason why not.
+
+    Requirements: every real node has a linear-Gaussian CPD family (not ``Fn``), and
+    no discrete node has a real parent in the same slice (discrete nodes are
+    sampled before the block).
+    """
+    block = tuple(n for n in names if isinstance(net.nodes[n].space, Real))
+    for name in block:
+        if not isinstance(cpds[name], RealCPD):
+            return block, (f"node {name!r} has a {cpds[name].family} CPD, which is not linear-Gaussian; "
+                           f"use Gaussian/LinearGaussian/Attractor/Kinematic or proposal='bootstrap'")
+    for name in names:
+        if isinstance(net.nodes[name].space, Discrete):
+            for ref in cpds[name].parents:
+                if ref.lag == 0 and ref.name in block:
+                    return block, (f"discrete node {name!r} depends on real node {ref.name!r} in the same slice, "
+                                   f"so the real block cannot be proposed jointly")
+    return block, None
+
+
+def rao_blackwell_reason(net: DBN, structure) -> str | None:
+    """Why the real nodes cannot be integrated out (``None`` when they can)."""
+    for name in structure.step_order:
+        node = net.nodes[name]
+        for cpd in (node.slice0_cpd(), node.step_cpd()):
+            if cpd is None:
+                continue
+            for ref in cpd.parents:
+                parent = net.nodes[ref.name]
+                if isinstance(node.space, Discrete) and isinstance(parent.space, Real):
+                    return (f"discrete node {name!r} depends on real node {ref.name!r}; Rao-Blackwellisation "
+                            f"needs discrete nodes that do not depend on real ones")
+                if ref.lag and isinstance(parent.space, Real) and parent.observed:
+                    return f"node {name!r} depends on observed real node {ref.name}[t-1]"
+    return None
+
+
+def plan_slices(net: DBN, method: str, dtype=torch.float32, enumerate_configs=None) -> SlicePrograms:
+    """Turn a validated DBN into ``SlicePrograms`` for ``method`` (one of ``METHODS``)."""
+    structure = net.validate()
+    spaces = {n: node.space for n, node in net.nodes.items()}
+    observed = set(structure.observed)
+    plans = []
+    for first, order in ((True, structure.slice0), (False, structure.step_order)):
+        cpds = _slice_cpds(net, order, first, dtype)
+        block: tuple[str, ...] = ()
+        if method != "bootstrap":
+            block, reason = linear_gaussian_block(net, order, cpds)
+            if reason is None and method == "rao_blackwell":
+                reason = rao_blackwell_reason(net, structure)
+            if reason is not None:
+                raise ModelError(f"cannot use {method!r} on DBN {net.name!r}: {reason}")
+        plans.append(SlicePlan.build(order, cpds, observed & set(order), spaces, block))
+    checker = ObservationChecker({n: spaces[n] for n in structure.observed}, dtype=dtype)
+    return SlicePrograms(plans[0], plans[1], spaces, checker, mode=method, dtype=dtype,
+                         enumerate_configs=enumerate_configs)
+
+
+def best_method(net: DBN) -> str:
+    """The most accurate method the declaration admits."""
+    structure = net.validate()
+    if not any(isinstance(net.nodes[n].space, Real) for n in structure.latent):
+        return "bootstrap"
+    for method in ("rao_blackwell", "optimal"):
+        try:
+            plan_slices(net, method)
+            return method
+        except ModelError:
+            continue
+    return "bootstrap"
+
+
+class CompiledSMC:
+    """A DBN compiled to a particle filter. ``run`` for sequences, ``init``/``step`` online."""
+
+    def __init__(self, net: DBN, engine: SMCEngine, method: str):
+        self.net, self.engine, self.method = net, engine, method
+
+    @property
+    def num_particles(self) -> int:
+        return self.engine.num_particles
+
+    @property
+    def program(self) -> SlicePrograms:
+        return self.engine.program
+
+    def init(self, streams: int | None = None, seed: int | None = None):
+        """The state before frame 0 (``streams`` inferred from the first frame when ``None``)."""
+        return self.engine.init(streams, seed)
+
+    def step(self, state, frame: dict):
+        """Filter one frame ``{name: value}``; returns the new state."""
+        return self.engine.step(state, frame)
+
+    def run(self, observations: dict, progress: bool = False):
+        """Filter whole sequences: ``{name: (T, ...) or (B, T, ...)}`` -> ``FilterResult``."""
+        return self.engine.run(observations, progress=progress)
+
+    def __repr__(self) -> str:
+        return f"CompiledSMC({self.net.name!r}, method={self.method!r}, particles={self.num_particles})"
+
+
+def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None = None,
+            resampling="systematic", ess_threshold: float = 0.5, novelty=None,
+            rao_blackwellize: bool | None = None, on_collapse: str = "raise", dtype=torch.float32) -> CompiledSMC:
+    """Compile ``net`` into a vectorised SMC sampler.
+
+    Parameters
+    ----------
+    particles : number of particles ``P`` per stream.
+    seed : seed of the filter's own ``torch.Generator`` (same seed, same bits).
+    proposal : ``"bootstrap"``, ``"optimal"``, or ``None`` for the best the model admits.
+    resampling : ``"systematic"`` (default), ``"stratified"``, ``"multinomial"``, ``"residual"`` or a callable.
+    ess_threshold : resample a stream when its ESS falls below ``ess_threshold * particles``.
+    novelty : a novelty detector with rejuvenation (``msp.inference.KLNovelty()``), or ``None``.
+    rao_blackwellize : integrate the linear-Gaussian block out (``None``: when admissible and
+        ``proposal`` is unset).
+    on_collapse : ``"raise"`` (``InferenceError`` naming the frame) or ``"continue"`` (``-inf`` evidence).
+    """
+    if not isinstance(net, DBN):
+        raise ModelError(f"compile() needs an msp.DBN, got {type(net).__name__}")
+    if not isinstance(particles, int) or isinstance(particles, bool) or particles < 1:
+        raise ModelError(f"particles must be a positive integer, got {particles!r}")
+    if not 0.0 <= float(ess_threshold) <= 1.0:
+        raise ModelError(f"ess_threshold must lie in [0, 1], got {ess_threshold!r}")
+    if on_collapse not in ("raise", "continue"):
+        raise ModelError(f"on_collapse must be 'raise' or 'continue', got {on_collapse!r}")
+    net.validate()
+    if rao_blackwellize:
+        method = "rao_blackwell"
+    elif proposal is None:
+        method = best_method(net) if rao_blackwellize is None else best_method_without_rb(net)
+    elif proposal in ("bootstrap", "optimal"):
+        method = proposal
+    else:
+        raise ModelError(f"unknown proposal {proposal!r}; choose 'bootstrap' or 'optimal'")
+    program = plan_slices(net, method, dtype=dtype)
+    engine = SMCEngine(program, particles, resampling=resampling, ess_threshold=float(ess_threshold),
+                       on_collapse=on_collapse, novelty=novelty, seed=seed)
+    return CompiledSMC(net, engine, method)
+
+
+def best_method_without_rb(net: DBN) -> str:
+    try:
+        plan_slices(net, "optimal")
+        return "optimal"
+    except ModelError:
+        return "bootstrap"
+
+
+__all__ = ["CPD", "CompiledSMC", "METHODS", "best_method", "compile", "plan_slices"]

@@ -1,0 +1,701 @@
+"""Conditional probability distributions (CPDs) of a DBN node.
+
+Every family takes ``given=[...]``: the parents in order, each a node name of the
+same slice (``"x"``) or of the previous slice (``"x[t-1]"``). A CPD is bound to
+its node when the node is declared (``DBN.node``), which checks its shapes
+against the node's space and resolves implicit parents (``Persist``, ``Sticky``).
+
+Shapes
+------
+Parent values arrive batched over any leading dims ``S`` (``(B, P)`` inside the
+SMC engine): discrete ``S`` (int64), real ``S + (D,)``. ``sample`` returns the
+child's values ``S + E`` and ``log_prob`` returns ``S``.
+
+Real families are linear-Gaussian given their discrete parents: ``linear_form``
+returns the weights, bias and noise scale so that exact engines, the optimal
+proposal and Rao-Blackwellisation can be derived from the declaration.
+"""
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+
+import torch
+
+from ..errors import ModelError
+from .spaces import Discrete, Real
+
+_PARENT = re.compile(r"^\s*([A-Za-z_][A-Za-z0-9_.]*)\s*(\[\s*t\s*-\s*(\d+)\s*\])?\s*$")
+
+
+@dataclass(frozen=True)
+class ParentRef:
+    """A parent reference: node ``name`` at lag 0 (same slice) or 1 (previous slice)."""
+
+    name: str
+    lag: int = 0
+
+    def __str__(self) -> str:
+        return f"{self.name}[t-1]" if self.lag else self.name
+
+
+def parse_parent(text, child: str = "?") -> ParentRef:
+    if isinstance(text, ParentRef):
+        return text
+    match = _PARENT.match(str(text))
+    if not match:
+        raise ModelError(f"node {child!r}: cannot parse parent {text!r}; write 'name' or 'name[t-1]'")
+    lag = int(match.group(3) or 0)
+    if lag > 1:
+        raise ModelError(
+            f"node {child!r}: parent {text!r} reaches back {lag} slices; a two-slice DBN allows lag 0 or 1 "
+            f"(add an explicit copy node that persists the older value)")
+    return ParentRef(match.group(1), lag)
+
+
+def _tensor(value, name: str, node: str) -> torch.Tensor:
+    if isinstance(value, torch.Tensor):
+        return value if value.is_floating_point() else value.double()
+    try:
+        return torch.as_tensor(value, dtype=torch.float64)
+    except (TypeError, ValueError) as error:
+        raise ModelError(f"node {node!r}: {name} must be numeric, got {value!r} ({error})") from None
+
+
+def _check_scale(scale: torch.Tensor, node: str, family: str) -> None:
+    if not bool(torch.isfinite(scale).all()) or bool((scale <= 0).any()):
+        raise ModelError(
+            f"node {node!r}: {family} scale must be finite and > 0, got {scale.tolist()}; "
+            f"give the noise standard deviation as a positive number")
+
+
+def sample_categorical(probs: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+    """Inverse-CDF draw from ``probs`` ``S + (K,)``; zero-probability values are never drawn.
+
+    ``torch.distributions.Categorical`` clamps probabilities to ``eps``; this
+    does not: a category of zero width in the CDF cannot be selected.
+    """
+    cdf = probs.double().cumsum(-1)
+    u = torch.rand(probs.shape[:-1], dtype=torch.float64, generator=generator, device=probs.device)
+    index = torch.searchsorted(cdf, (u * cdf[..., -1]).unsqueeze(-1), right=True).squeeze(-1)
+    # Round-off can push u * total onto total: fall back to the last value with mass.
+    arange = torch.arange(probs.shape[-1], device=probs.device)
+    last_positive = ((probs > 0).long() * arange).amax(-1)
+    return torch.where(index >= probs.shape[-1], last_positive, index)
+
+
+def gaussian_log_prob(value, mean, scale) -> torch.Tensor:
+    """Diagonal Gaussian log-density summed over the last dim: ``S + (D,) -> S``."""
+    z = (value - mean) / scale
+    return (-0.5 * z * z - torch.log(scale) - 0.5 * math.log(2 * math.pi)).sum(-1)
+
+
+class CPD:
+    """Base class. Subclasses set ``family`` and implement the methods below."""
+
+    family = "CPD"
+    child_space: type = object
+
+    def __init__(self, given=()):
+        if isinstance(given, str):
+            given = [given]
+        self._given_raw = tuple(given)
+        self.parents: tuple[ParentRef, ...] = ()
+        self.node: str | None = None
+
+    # -- declaration ---------------------------------------------------------------
+    def bind(self, node: str, space, init: CPD | None = None) -> CPD:
+        """Attach to ``node``: parse parents, check the child's space. Returns self."""
+        if self.node is not None and self.node != node:
+            raise ModelError(f"node {node!r}: this {self.family} CPD already belongs to node {self.node!r}; "
+                             f"create a new CPD object per node")
+        self.node = node
+        if not isinstance(space, self.child_space):
+            raise ModelError(f"node {node!r}: a {self.family} CPD needs a {self.child_space.__name__} node, "
+                             f"not {space}")
+        self.parents = tuple(parse_parent(p, node) for p in self._given_raw)
+        self.space = space
+        return self
+
+    def check_parents(self, parent_spaces: list) -> None:
+        """Validate shapes against the parents' spaces (called once all nodes exist)."""
+
+    # -- numerics ------------------------------------------------------------------
+    def sample(self, parents: list, generator: torch.Generator | None, shape=()) -> torch.Tensor:
+        """Draw the child given its parents; ``shape`` is the batch shape ``S`` to expand to."""
+        raise NotImplementedError
+
+    def log_prob(self, value: torch.Tensor, parents: list) -> torch.Tensor:
+        raise NotImplementedError
+
+    def distribution(self, parents: list) -> torch.distributions.Distribution:
+        """A torch distribution with the same law (for Pyro and ``Fn`` interop)."""
+        raise NotImplementedError
+
+    def cast(self, dtype: torch.dtype, device=None) -> CPD:
+        """A copy whose real parameters live in ``dtype`` on ``device`` (tables stay float64)."""
+        return self
+
+    def to_spec(self) -> dict:
+        return {"family": self.family, "given": [str(p) for p in self._given_raw]}
+
+    def __repr__(self) -> str:
+        return f"{self.family}(given={[str(p) for p in self._given_raw]})"
+
+
+def _copy_with(cpd: CPD, **tensors) -> CPD:
+    clone = object.__new__(type(cpd))
+    clone.__dict__.update(cpd.__dict__)
+    clone.__dict__.update(tensors)
+    return clone
+
+
+# ---------------------------------------------------------------------------------
+# Discrete families
+# ---------------------------------------------------------------------------------
+class DiscreteCPD(CPD):
+    child_space = Discrete
+
+    def full_table(self, parent_cards: list[int]) -> torch.Tensor:
+        """Probabilities ``(*parent_cards, card)`` for exact engines (float64)."""
+        raise NotImplementedError
+
+    def probs(self, parents: list) -> torch.Tensor:
+        """Probabilities of the child, ``S + (card,)``."""
+        raise NotImplementedError
+
+    def sample(self, parents, generator, shape=()):
+        probs = self.probs(parents)
+        return sample_categorical(probs.expand(*shape, probs.shape[-1]) if shape else probs, generator)
+
+    def log_prob(self, value, parents):
+        probs = self.probs(parents)
+        probs = probs.expand(*torch.broadcast_shapes(probs.shape[:-1], value.shape), probs.shape[-1])
+        index = value.long().clamp(0, probs.shape[-1] - 1).expand(probs.shape[:-1]).unsqueeze(-1)
+        # log(0) = -inf exactly: zero probabilities stay zero.
+        return torch.log(torch.gather(probs, -1, index).squeeze(-1))
+
+    def distribution(self, parents):
+        return torch.distributions.Categorical(probs=self.probs(parents))
+
+
+class Table(DiscreteCPD):
+    """Conditional probability table; ``probs`` has shape ``(*parent_cards, card)``.
+
+    Rows (the last axis) must sum to 1 within 1e-6; all parents must be discrete.
+    """
+
+    family = "Table"
+
+    def __init__(self, probs, given=()):
+        super().__init__(given)
+        self.table = probs
+
+    def bind(self, node, space, init=None):
+        super().bind(node, space, init)
+        table = _tensor(self.table, "Table probs", node)
+        if table.dim() < 1 or table.shape[-1] != space.card:
+            raise ModelError(f"node {node!r}: Table probs have shape {tuple(table.shape)}, but the last axis must "
+                             f"be the node's {space.card} values: expected shape (*parent_cards, {space.card})")
+        if table.dim() - 1 != len(self.parents):
+            raise ModelError(f"node {node!r}: Table probs have {table.dim() - 1} parent axes, shape "
+                             f"{tuple(table.shape)}, but given={[str(p) for p in self.parents]} names "
+                             f"{len(self.parents)} parents: expected shape (*parent_cards, {space.card})")
+        if not bool(torch.isfinite(table).all()) or bool((table < 0).any()):
+            raise ModelError(f"node {node!r}: Table probs must be finite and non-negative")
+        sums = table.sum(-1)
+        bad = (sums - 1).abs() > 1e-6
+        if bool(bad.any()):
+            where = tuple(int(i) for i in bad.nonzero()[0]) if table.dim() > 1 else ()
+            raise ModelError(f"node {node!r}: Table row {list(where)} sums to {float(sums[where]):.6g}, not 1 "
+                             f"(within 1e-6); normalise each row over the last axis")
+        self.table = table / sums.unsqueeze(-1)
+        return self
+
+    def check_parents(self, parent_spaces):
+        for ref, space in zip(self.parents, parent_spaces):
+            if not isinstance(space, Discrete):
+                raise ModelError(f"node {self.node!r}: Table parent {str(ref)!r} is {space}; a Table can only "
+                                 f"condition on Discrete parents (use Fn for a real-valued parent)")
+        expected = tuple(s.card for s in parent_spaces) + (self.space.card,)
+        if tuple(self.table.shape) != expected:
+            raise ModelError(f"node {self.node!r}: Table probs have shape {tuple(self.table.shape)}, expected "
+                             f"{expected} for parents {[str(p) for p in self.parents]} and {self.space.card} values")
+
+    def probs(self, parents):
+        table = self.table
+        if not parents:
+            return table
+        return table[tuple(p.long() for p in parents)]
+
+    def full_table(self, parent_cards):
+        return self.table
+
+    def cast(self, dtype, device=None):
+        return _copy_with(self, table=self.table.to(device=device))
+
+    def to_spec(self):
+        return {**super().to_spec(), "probs": self.table.tolist()}
+
+
+class Persist(CPD):
+    """The node keeps its previous value: ``x_t = x_{t-1}`` (parent ``self[t-1]`` implicit)."""
+
+    family = "Persist"
+
+    def bind(self, node, space, init=None):
+        if self._given_raw:
+            raise ModelError(f"node {node!r}: Persist takes no parents (its parent is {node}[t-1])")
+        self._given_raw = (f"{node}[t-1]",)
+        self.node = None
+        self.child_space = type(space)
+        super().bind(node, space, init)
+        self._given_raw = ()
+        return self
+
+    def sample(self, parents, generator, shape=()):
+        return parents[0].clone()
+
+    def log_prob(self, value, parents):
+        same = value == parents[0]
+        if isinstance(self.space, Real):
+            same = same.all(-1)
+        zero = torch.zeros(same.shape, dtype=torch.float64, device=value.device)
+        return torch.where(same, zero, torch.full_like(zero, -math.inf))
+
+    def full_table(self, parent_cards):
+        return torch.eye(self.space.card, dtype=torch.float64)
+
+    def probs(self, parents):
+        return torch.nn.functional.one_hot(parents[0].long(), self.space.card).double()
+
+    def distribution(self, parents):
+        if isinstance(self.space, Discrete):
+            return torch.distributions.Categorical(probs=self.probs(parents))
+        import pyro.distributions
+
+        return pyro.distributions.Delta(parents[0], event_dim=1)
+
+
+class Sticky(DiscreteCPD):
+    """Keeps its value with probability ``stay``, else redraws.
+
+    The redraw uses the node's ``init`` CPD given its (current-slice) parents, or
+    the uniform distribution when the node has no ``init``. Parents: ``self[t-1]``
+    followed by the init CPD's parents.
+    """
+
+    family = "Sticky"
+
+    def __init__(self, stay, given=()):
+        super().__init__(given)
+        self.stay = stay
+
+    def bind(self, node, space, init=None):
+        if self._given_raw:
+            raise ModelError(f"node {node!r}: Sticky takes no given=; its parents are {node}[t-1] and the "
+                             f"parents of the node's init CPD")
+        stay = float(self.stay)
+        if not (0.0 <= stay <= 1.0):
+            raise ModelError(f"node {node!r}: Sticky stay must be a probability in [0, 1], got {self.stay!r}")
+        self.stay = stay
+        if init is not None and not isinstance(init, DiscreteCPD):
+            raise ModelError(f"node {node!r}: Sticky redraws from the init CPD, which must be discrete")
+        self.redraw = init
+        extra = [str(p) for p in init.parents] if init is not None else []
+        if any(p.lag for p in (init.parents if init is not None else ())):
+            raise ModelError(f"node {node!r}: the init CPD of a Sticky node cannot have [t-1] parents")
+        self._given_raw = (f"{node}[t-1]", *extra)
+        super().bind(node, space, init)
+        self._given_raw = ()
+        return self
+
+    def _redraw_probs(self, parents, like):
+        if self.redraw is None:
+            card = self.space.card
+            return torch.full((*like.shape, card), 1.0 / card, dtype=torch.float64, device=like.device)
+        return self.redraw.probs(parents[1:]).expand(*like.shape, self.space.card)
+
+    def probs(self, parents):
+        previous = parents[0].long()
+        keep = torch.nn.functional.one_hot(previous, self.space.card).double()
+        return self.stay * keep + (1 - self.stay) * self._redraw_probs(parents, previous)
+
+    def full_table(self, parent_cards):
+        card = self.space.card
+        keep = torch.eye(card, dtype=torch.float64).reshape(card, *([1] * (len(parent_cards) - 1)), card)
+        if self.redraw is None:
+            redraw = torch.full((card,), 1.0 / card, dtype=torch.float64)
+        else:
+            redraw = self.redraw.full_table(parent_cards[1:])
+        return self.stay * keep + (1 - self.stay) * redraw.unsqueeze(0)
+
+    def cast(self, dtype, device=None):
+        redraw = self.redraw.cast(dtype, device) if self.redraw is not None else None
+        return _copy_with(self, redraw=redraw)
+
+    def to_spec(self):
+        return {"family": self.family, "given": [], "stay": self.stay}
+
+
+# ---------------------------------------------------------------------------------
+# Real (linear-Gaussian) families
+# ---------------------------------------------------------------------------------
+@dataclass
+class LinearForm:
+    """``child = sum_p weights[p] @ parent_p + bias + scale * eps``.
+
+    ``weights`` maps the index of a real parent in ``given`` to a matrix
+    ``S + (D, D_p)`` (broadcastable); ``bias`` and ``scale`` are ``S + (D,)``.
+    """
+
+    weights: dict
+    bias: torch.Tensor
+    scale: torch.Tensor
+
+
+class RealCPD(CPD):
+    child_space = Real
+
+    def mean_scale(self, parents) -> tuple[torch.Tensor, torch.Tensor]:
+        raise NotImplementedError
+
+    def linear_form(self, parents) -> LinearForm:
+        raise NotImplementedError
+
+    def sample(self, parents, generator, shape=()):
+        mean, scale = self.mean_scale(parents)
+        if shape:
+            mean = mean.expand(*shape, mean.shape[-1])
+        noise = torch.randn(mean.shape, generator=generator, dtype=mean.dtype, device=mean.device)
+        return mean + scale * noise
+
+    def log_prob(self, value, parents):
+        mean, scale = self.mean_scale(parents)
+        return gaussian_log_prob(value, mean, scale)
+
+    def distribution(self, parents):
+        mean, scale = self.mean_scale(parents)
+        return torch.distributions.Independent(torch.distributions.Normal(mean, scale.expand_as(mean)), 1)
+
+    def _check_real_parent(self, ref, space, dim=None):
+        if not isinstance(space, Real):
+            raise ModelError(f"node {self.node!r}: {self.family} parent {str(ref)!r} must be Real, got {space}")
+        if dim is not None and space.dim != dim:
+            raise ModelError(f"node {self.node!r}: {self.family} parent {str(ref)!r} has dim {space.dim}, "
+                             f"expected {dim}")
+
+    def _floats(self, dtype, device, names):
+        return {n: getattr(self, n).to(dtype=dtype, device=device) for n in names}
+
+
+class Gaussian(RealCPD):
+    """``N(parent, scale^2)``: mean is the single real parent (same dim)."""
+
+    family = "Gaussian"
+
+    def __init__(self, scale, given=()):
+        super().__init__(given)
+        self.scale = scale
+
+    def bind(self, node, space, init=None):
+        super().bind(node, space, init)
+        if len(self.parents) != 1:
+            raise ModelError(f"node {node!r}: Gaussian needs exactly one real parent (its mean), got "
+                             f"{[str(p) for p in self.parents]}; use LinearGaussian for several")
+        self.scale = _tensor(self.scale, "Gaussian scale", node)
+        _check_scale(self.scale, node, "Gaussian")
+        if self.scale.dim() > 1 or (self.scale.dim() == 1 and self.scale.shape[0] not in (1, space.dim)):
+            raise ModelError(f"node {node!r}: Gaussian scale has shape {tuple(self.scale.shape)}; "
+                             f"expected a scalar or shape ({space.dim},)")
+        return self
+
+    def check_parents(self, parent_spaces):
+        self._check_real_parent(self.parents[0], parent_spaces[0], self.space.dim)
+
+    def mean_scale(self, parents):
+        return parents[0], self.scale.expand(self.space.dim)
+
+    def linear_form(self, parents):
+        eye = torch.eye(self.space.dim, dtype=self.scale.dtype, device=self.scale.device)
+        zeros = torch.zeros(self.space.dim, dtype=self.scale.dtype, device=self.scale.device)
+        return LinearForm({0: eye}, zeros, self.scale.expand(self.space.dim))
+
+    def cast(self, dtype, device=None):
+        return _copy_with(self, **self._floats(dtype, device, ["scale"]))
+
+    def to_spec(self):
+        return {**super().to_spec(), "scale": self.scale.tolist()}
+
+
+class LinearGaussian(RealCPD):
+    """``N(sum_p W_p parent_p + bias, scale^2)``.
+
+    ``weights``: one entry per *real* parent in ``given`` order, each a scalar, a
+    ``(D,)`` diagonal or a ``(D, D_p)`` matrix. ``bias`` is ``(D,)`` or, with
+    discrete parents, ``(*discrete_cards, D)``; ``scale`` is a scalar, ``(D,)``,
+    ``(*discrete_cards,)`` or ``(*discrete_cards, D)``.
+    """
+
+    family = "LinearGaussian"
+
+    def __init__(self, weights=(), bias=0.0, scale=1.0, given=()):
+        super().__init__(given)
+        self.weights, self.bias, self.scale = weights, bias, scale
+
+    def bind(self, node, space, init=None):
+        super().bind(node, space, init)
+        self.weights = [_tensor(w, "LinearGaussian weight", node) for w in self.weights]
+        self.bias = _tensor(self.bias, "LinearGaussian bias", node)
+        self.scale = _tensor(self.scale, "LinearGaussian scale", node)
+        _check_scale(self.scale, node, "LinearGaussian")
+        if not bool(torch.isfinite(self.bias).all()) or not all(bool(torch.isfinite(w).all()) for w in self.weights):
+            raise ModelError(f"node {node!r}: LinearGaussian weights and bias must be finite")
+        return self
+
+    def check_parents(self, parent_spaces):
+        real = [(r, s) for r, s in zip(self.parents, parent_spaces) if isinstance(s, Real)]
+        discrete = [s.card for s in parent_spaces if isinstance(s, Discrete)]
+        node, dim = self.node, self.space.dim
+        if len(real) != len(self.weights):
+            raise ModelError(f"node {node!r}: LinearGaussian has {len(self.weights)} weights but "
+                             f"{len(real)} real parents {[str(r) for r, _ in real]}; give one weight per real parent")
+        matrices = []
+        for (ref, space), w in zip(real, self.weights):
+            if w.dim() == 0:
+                if space.dim != dim:
+                    raise ModelError(f"node {node!r}: scalar weight for parent {str(ref)!r} needs dim {dim}, "
+                                     f"parent has {space.dim}; give a ({dim}, {space.dim}) matrix")
+                w = w * torch.eye(dim, dtype=w.dtype)
+            elif w.dim() == 1:
+                if w.shape[0] != dim or space.dim != dim:
+                    raise ModelError(f"node {node!r}: diagonal weight for parent {str(ref)!r} has shape "
+                                     f"{tuple(w.shape)}; expected ({dim},) with a parent of dim {dim}")
+                w = torch.diag(w)
+            elif tuple(w.shape) != (dim, space.dim):
+                raise ModelError(f"node {node!r}: weight for parent {str(ref)!r} has shape {tuple(w.shape)}, "
+                                 f"expected ({dim}, {space.dim})")
+            matrices.append(w)
+        self.weights = matrices
+        cards = tuple(discrete)
+        if tuple(self.bias.shape) not in ((), (dim,), (*cards, dim)):
+            raise ModelError(f"node {node!r}: LinearGaussian bias has shape {tuple(self.bias.shape)}, expected "
+                             f"({dim},) or {(*cards, dim)} (indexed by discrete parents)")
+        if tuple(self.scale.shape) not in ((), (dim,), cards, (*cards, dim)):
+            raise ModelError(f"node {node!r}: LinearGaussian scale has shape {tuple(self.scale.shape)}, expected "
+                             f"(), ({dim},), {cards} or {(*cards, dim)}")
+        self._real_index = [i for i, s in enumerate(parent_spaces) if isinstance(s, Real)]
+        self._discrete_index = [i for i, s in enumerate(parent_spaces) if isinstance(s, Discrete)]
+        # Normalise to (*cards, D) so indexing by the discrete parents is uniform.
+        self._spec_bias, self._spec_scale = self.bias, self.scale
+        self.bias = self.bias.expand(*cards, dim).clone() if self.bias.dim() <= 1 else self.bias
+        scale = self.scale
+        if cards and tuple(scale.shape) == cards:
+            scale = scale.unsqueeze(-1)
+        self.scale = scale.expand(*cards, dim).clone()
+
+    def _indexed(self, table, parents):
+        if not self._discrete_index:
+            return table
+        return table[tuple(parents[i].long() for i in self._discrete_index)]
+
+    def linear_form(self, parents):
+        bias = self._indexed(self.bias, parents)
+        scale = self._indexed(self.scale, parents)
+        return LinearForm(dict(zip(self._real_index, self.weights)), bias, scale)
+
+    def mean_scale(self, parents):
+        form = self.linear_form(parents)
+        mean = form.bias
+        for i, w in form.weights.items():
+            mean = mean + (w @ parents[i].unsqueeze(-1)).squeeze(-1)
+        return mean, form.scale
+
+    def cast(self, dtype, device=None):
+        return _copy_with(self, weights=[w.to(dtype=dtype, device=device) for w in self.weights],
+                          **self._floats(dtype, device, ["bias", "scale"]))
+
+    def to_spec(self):
+        bias = getattr(self, "_spec_bias", self.bias)
+        scale = getattr(self, "_spec_scale", self.scale)
+        return {**super().to_spec(), "weights": [w.tolist() for w in self.weights], "bias": bias.tolist(),
+                "scale": scale.tolist()}
+
+
+class Attractor(RealCPD):
+    """Inverse model of a potential field: ``u ~ N(gain_i (targets[i] - x), scale_i^2)``.
+
+    ``given=[x[t-1], i]``; ``targets`` ``(K, D)``; ``gain`` scalar or ``(K,)``;
+    ``scale`` scalar, ``(K,)`` or ``(K, D)`` (the paper's sigma_i, eq. of §3).
+    """
+
+    family = "Attractor"
+
+    def __init__(self, targets, gain=1.0, scale=1.0, given=()):
+        super().__init__(given)
+        self.targets, self.gain, self.scale = targets, gain, scale
+
+    def bind(self, node, space, init=None):
+        super().bind(node, space, init)
+        if len(self.parents) != 2:
+            raise ModelError(f"node {node!r}: Attractor needs given=[state, action] (e.g. ['x[t-1]', 'i']), "
+                             f"got {[str(p) for p in self.parents]}")
+        self.targets = _tensor(self.targets, "Attractor targets", node)
+        if self.targets.dim() != 2 or self.targets.shape[1] != space.dim:
+            raise ModelError(f"node {node!r}: Attractor targets have shape {tuple(self.targets.shape)}, "
+                             f"expected (num_targets, {space.dim})")
+        if not bool(torch.isfinite(self.targets).all()):
+            raise ModelError(f"node {node!r}: Attractor targets must be finite")
+        k = self.targets.shape[0]
+        self.gain = _tensor(self.gain, "Attractor gain", node)
+        self.scale = _tensor(self.scale, "Attractor scale", node)
+        _check_scale(self.scale, node, "Attractor")
+        if not bool(torch.isfinite(self.gain).all()):
+            raise ModelError(f"node {node!r}: Attractor gain must be finite")
+        if tuple(self.gain.shape) not in ((), (k,)):
+            raise ModelError(f"node {node!r}: Attractor gain has shape {tuple(self.gain.shape)}, "
+                             f"expected () or ({k},)")
+        if tuple(self.scale.shape) not in ((), (k,), (k, space.dim)):
+            raise ModelError(f"node {node!r}: Attractor scale has shape {tuple(self.scale.shape)}, "
+                             f"expected (), ({k},) or ({k}, {space.dim})")
+        return self
+
+    def check_parents(self, parent_spaces):
+        self._check_real_parent(self.parents[0], parent_spaces[0], self.space.dim)
+        action = parent_spaces[1]
+        if not isinstance(action, Discrete) or action.card != self.targets.shape[0]:
+            raise ModelError(f"node {self.node!r}: Attractor action parent {str(self.parents[1])!r} must be "
+                             f"Discrete({self.targets.shape[0]}) (one value per target), got {action}")
+
+    def _per_action(self, action):
+        gain = self.gain[action].unsqueeze(-1) if self.gain.dim() else self.gain
+        scale = self.scale
+        if scale.dim() == 1:
+            scale = scale[action].unsqueeze(-1)
+        elif scale.dim() == 2:
+            scale = scale[action]
+        return gain, scale
+
+    def mean_scale(self, parents):
+        state, action = parents[0], parents[1].long()
+        gain, scale = self._per_action(action)
+        mean = gain * (self.targets[action] - state)
+        return mean, scale.expand_as(mean) if scale.dim() else scale.expand(mean.shape)
+
+    def linear_form(self, parents):
+        action = parents[1].long()
+        gain, scale = self._per_action(action)
+        dim = self.space.dim
+        eye = torch.eye(dim, dtype=self.targets.dtype, device=self.targets.device)
+        gain_full = gain.expand(*action.shape, 1) if gain.dim() else gain.expand(*action.shape, 1)
+        weight = -gain_full.unsqueeze(-1) * eye
+        bias = gain_full * self.targets[action]
+        return LinearForm({0: weight}, bias, scale.expand(*action.shape, dim))
+
+    def cast(self, dtype, device=None):
+        return _copy_with(self, **self._floats(dtype, device, ["targets", "gain", "scale"]))
+
+    def to_spec(self):
+        return {**super().to_spec(), "targets": self.targets.tolist(), "gain": self.gain.tolist(),
+                "scale": self.scale.tolist()}
+
+
+class Kinematic(RealCPD):
+    """Forward model: ``x_t ~ N(x_{t-1} + dt * u_t, scale^2)``; ``given=[x[t-1], u]``."""
+
+    family = "Kinematic"
+
+    def __init__(self, dt, scale, given=()):
+        super().__init__(given)
+        self.dt, self.scale = dt, scale
+
+    def bind(self, node, space, init=None):
+        super().bind(node, space, init)
+        if len(self.parents) != 2:
+            raise ModelError(f"node {node!r}: Kinematic needs given=[state, control] (e.g. ['x[t-1]', 'u']), "
+                             f"got {[str(p) for p in self.parents]}")
+        self.dt = float(self.dt)
+        if not math.isfinite(self.dt) or self.dt <= 0:
+            raise ModelError(f"node {node!r}: Kinematic dt must be a positive number of seconds, got {self.dt!r}")
+        self.scale = _tensor(self.scale, "Kinematic scale", node)
+        _check_scale(self.scale, node, "Kinematic")
+        if tuple(self.scale.shape) not in ((), (space.dim,)):
+            raise ModelError(f"node {node!r}: Kinematic scale has shape {tuple(self.scale.shape)}, "
+                             f"expected () or ({space.dim},)")
+        return self
+
+    def check_parents(self, parent_spaces):
+        for ref, space in zip(self.parents, parent_spaces):
+            self._check_real_parent(ref, space, self.space.dim)
+
+    def mean_scale(self, parents):
+        mean = parents[0] + self.dt * parents[1]
+        return mean, self.scale.expand(mean.shape)
+
+    def linear_form(self, parents):
+        dim = self.space.dim
+        eye = torch.eye(dim, dtype=self.scale.dtype, device=self.scale.device)
+        zeros = torch.zeros(dim, dtype=self.scale.dtype, device=self.scale.device)
+        return LinearForm({0: eye, 1: self.dt * eye}, zeros, self.scale.expand(dim))
+
+    def cast(self, dtype, device=None):
+        return _copy_with(self, **self._floats(dtype, device, ["scale"]))
+
+    def to_spec(self):
+        return {**super().to_spec(), "dt": self.dt, "scale": self.scale.tolist()}
+
+
+class Fn(CPD):
+    """Any callable of the parents' values returning a torch/Pyro distribution.
+
+    The distribution must be batched over the particle dims (``batch_shape == S``)
+    with the child's event shape. SMC only: exact engines refuse ``Fn`` by name.
+    """
+
+    family = "Fn"
+
+    def __init__(self, fn, given=()):
+        super().__init__(given)
+        if not callable(fn):
+            raise ModelError(f"Fn needs a callable, got {fn!r}")
+        self.fn = fn
+
+    def bind(self, node, space, init=None):
+        self.child_space = type(space)
+        return super().bind(node, space, init)
+
+    def distribution(self, parents):
+        return self.fn(*parents)
+
+    def sample(self, parents, generator, shape=()):
+        dist = self.fn(*parents)
+        if shape and tuple(dist.batch_shape) != tuple(shape):
+            dist = dist.expand(shape)
+        # torch distributions draw from the global RNG: seed it from our generator so
+        # runs stay reproducible and resumable.
+        seed = int(torch.randint(0, 2**62, (), generator=generator))
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            value = dist.sample()
+        return value.long() if isinstance(self.space, Discrete) else value
+
+    def log_prob(self, value, parents):
+        return self.fn(*parents).log_prob(value)
+
+    def to_spec(self):
+        raise ModelError(f"node {self.node!r}: an Fn CPD wraps Python code and has no file form; "
+                         f"replace it with a built-in family to save the spec")
+
+
+FAMILIES = {cls.family: cls for cls in (Table, Persist, Sticky, Gaussian, LinearGaussian, Attractor, Kinematic)}
+
+
+def cpd_from_spec(spec: dict) -> CPD:
+    family = spec.get("family")
+    if family not in FAMILIES:
+        raise ModelError(f"unknown CPD family {family!r} in spec; expected one of {sorted(FAMILIES)}")
+    args = {k: v for k, v in spec.items() if k != "family"}
+    if family in ("Persist", "Sticky"):
+        args.pop("given", None)
+    return FAMILIES[family](**args)

@@ -1,0 +1,81 @@
+"""Resampling schemes: normalised log-weights ``(B, P)`` -> ancestor indices ``(B, P)``.
+
+Every scheme shares the signature ``scheme(log_weights, generator) -> ancestors``
+and is unbiased: the expected number of offspring of particle ``p`` is ``P * w_p``
+(Chopin & Papaspiliopoulos 2020, ch. 9). Systematic and stratified resampling
+have lower variance than multinomial; residual keeps ``floor(P w_p)`` copies
+deterministically and draws the rest multinomially.
+"""
+from __future__ import annotations
+
+import torch
+
+
+def _inverse_cdf(log_weights: torch.Tensor, uniforms: torch.Tensor) -> torch.Tensor:
+    """Ancestors for sorted ``uniforms`` ``(B, M)`` in ``[0, 1)`` against the weights' CDF."""
+    weights = torch.softmax(log_weights.double(), dim=-1)
+    cdf = weights.cumsum(-1)
+    # Round-off can leave cdf[-1] slightly below 1: scale the uniforms onto [0, cdf[-1]).
+    ancestors = torch.searchsorted(cdf, (uniforms * cdf[..., -1:]).contiguous(), right=True)
+    last_positive = ((weights > 0).long() * torch.arange(weights.shape[-1], device=weights.device)).amax(-1)
+    return torch.minimum(ancestors, last_positive.unsqueeze(-1))
+
+
+def multinomial(log_weights: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+    """Independent draws: ``P`` sorted uniforms (via sorted exponential spacings)."""
+    batch, num = log_weights.shape
+    uniforms = torch.rand(batch, num, dtype=torch.float64, generator=generator, device=log_weights.device)
+    return _inverse_cdf(log_weights, uniforms.sort(-1).values)
+
+
+def stratified(log_weights: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+    """One uniform per stratum ``[p/P, (p+1)/P)``."""
+    batch, num = log_weights.shape
+    offsets = torch.rand(batch, num, dtype=torch.float64, generator=generator, device=log_weights.device)
+    grid = torch.arange(num, dtype=torch.float64, device=log_weights.device)
+    return _inverse_cdf(log_weights, (grid + offsets) / num)
+
+
+def systematic(log_weights: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+    """A single uniform shared by all strata (the default)."""
+    batch, num = log_weights.shape
+    offset = torch.rand(batch, 1, dtype=torch.float64, generator=generator, device=log_weights.device)
+    grid = torch.arange(num, dtype=torch.float64, device=log_weights.device)
+    return _inverse_cdf(log_weights, (grid + offset) / num)
+
+
+def residual(log_weights: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+    """``floor(P w)`` deterministic copies, the remainder by multinomial draws on the residuals."""
+    batch, num = log_weights.shape
+    weights = torch.softmax(log_weights.double(), dim=-1)
+    copies = torch.floor(weights * num).long()
+    remainder = num - copies.sum(-1, keepdim=True)
+    residuals = weights * num - copies
+    # Streams whose weights are exact multiples of 1/P have no remainder; keep their residuals proper.
+    residuals = torch.where(remainder > 0, residuals, torch.ones_like(residuals))
+    uniforms = torch.rand(batch, num, dtype=torch.float64, generator=generator, device=weights.device)
+    extra = _inverse_cdf(torch.log(residuals), uniforms)  # unsorted: any prefix is an i.i.d. sample
+    keep = torch.arange(num, device=weights.device).unsqueeze(0) < remainder
+    counts = copies + torch.zeros_like(copies).scatter_add_(1, extra, keep.long())
+    return torch.repeat_interleave(torch.arange(num, device=weights.device).repeat(batch),
+                                   counts.flatten()).reshape(batch, num)
+
+
+SCHEMES = {"multinomial": multinomial, "stratified": stratified, "systematic": systematic, "residual": residual}
+
+
+def get_scheme(scheme):
+    """A scheme by name, or a user callable with the same signature."""
+    if callable(scheme):
+        return scheme
+    if scheme not in SCHEMES:
+        from ..errors import ModelError
+
+        raise ModelError(f"unknown resampling scheme {scheme!r}; choose one of {sorted(SCHEMES)} or pass a callable")
+    return SCHEMES[scheme]
+
+
+def effective_sample_size(log_weights: torch.Tensor) -> torch.Tensor:
+    """``1 / sum w^2`` of the normalised weights, ``(B, P) -> (B,)``."""
+    weights = torch.softmax(log_weights.double(), dim=-1)
+    return 1.0 / (weights * weights).sum(-1)

@@ -1,0 +1,101 @@
+"""One result type for every engine (SMC, Kalman bank, discrete forward, IMM).
+
+Fields are spelled out and shared, so a comparison of methods is field by field:
+``marginal(name)`` ``(T, K)``, ``mean(name)`` ``(T, D)``, ``cov(name)`` ``(T, D, D)``,
+``log_evidence`` scalar, ``log_evidence_increments`` ``(T,)``, ``ess`` ``(T,)``,
+``resampled`` ``(T,)``, ``active_models(name)`` ``(T,)``; with ``B`` streams every
+shape gains a leading ``B`` (a single stream is squeezed). A node that does not
+exist in slice 0 (e.g. a control ``u`` whose CPD needs ``x[t-1]``) reads ``NaN``
+at frame 0: it is undefined there, not unknown.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+
+from ..errors import ModelError
+
+
+@dataclass
+class FilterResult:
+    marginals: dict[str, torch.Tensor]       # (B, T, K)
+    means: dict[str, torch.Tensor]           # (B, T, D)
+    covs: dict[str, torch.Tensor]            # (B, T, D, D)
+    active: dict[str, torch.Tensor]          # (B, T) number of values holding a particle
+    log_evidence_increments: torch.Tensor    # (B, T) float64
+    ess_trace: torch.Tensor                  # (B, T)
+    resampled_trace: torch.Tensor            # (B, T) bool
+    squeeze: bool = True
+    method: str = "smc"
+    injections: list = field(default_factory=list)
+    extras: dict = field(default_factory=dict)
+
+    # -- construction ---------------------------------------------------------------
+    @classmethod
+    def from_history(cls, history: list, squeeze: bool, method: str) -> FilterResult:
+        def stack(kind):
+            names = {n for state in history for n in state.summary.get(kind, {})}
+            out = {}
+            for name in names:
+                template = next(s.summary[kind][name] for s in history if name in s.summary.get(kind, {}))
+                filler = torch.full_like(template, math.nan if template.is_floating_point() else 0)
+                out[name] = torch.stack([s.summary[kind].get(name, filler) for s in history], dim=1)
+            return out
+
+        def info(key, default):
+            return torch.stack([s.info.get(key, default(s)) for s in history], dim=1)
+
+        injections = []
+        for state in history:
+            for record in state.info.get("injections", []):
+                injections.append(record)
+        return cls(marginals=stack("marginal"), means=stack("mean"), covs=stack("cov"), active=stack("active"),
+                   log_evidence_increments=info("log_increment", lambda s: torch.zeros(s.streams)),
+                   ess_trace=info("ess", lambda s: torch.full((s.streams,), float(s.num_particles))),
+                   resampled_trace=info("resampled", lambda s: torch.zeros(s.streams, dtype=torch.bool)),
+                   squeeze=squeeze, method=method, injections=injections)
+
+    # -- access -------------------------------------------------------------------
+    def _get(self, table: dict, name: str, what: str):
+        if name not in table:
+            raise ModelError(f"no {what} for node {name!r} in this result; available: {sorted(table)}")
+        value = table[name]
+        return value[0] if self.squeeze else value
+
+    def _squeeze(self, value):
+        return value[0] if self.squeeze else value
+
+    def marginal(self, name: str) -> torch.Tensor:
+        """Filtering marginal ``p(name_t | obs_0:t)`` of a discrete node: ``(T, K)``."""
+        return self._get(self.marginals, name, "marginal (discrete nodes only)")
+
+    def mean(self, name: str) -> torch.Tensor:
+        """Filtering mean of a real node: ``(T, D)``."""
+        return self._get(self.means, name, "mean (real nodes only)")
+
+    def cov(self, name: str) -> torch.Tensor:
+        """Filtering covariance of a real node: ``(T, D, D)``."""
+        return self._get(self.covs, name, "covariance (real nodes only)")
+
+    def active_models(self, name: str) -> torch.Tensor:
+        """How many values of a discrete node hold at least one particle: ``(T,)``."""
+        return self._get(self.active, name, "active-model count (discrete nodes only)")
+
+    @property
+    def log_evidence(self) -> torch.Tensor:
+        """``log p(obs_0:T-1)`` (estimate for SMC): scalar or ``(B,)``, float64."""
+        return self._squeeze(self.log_evidence_increments.sum(-1))
+
+    @property
+    def ess(self) -> torch.Tensor:
+        return self._squeeze(self.ess_trace)
+
+    @property
+    def resampled(self) -> torch.Tensor:
+        return self._squeeze(self.resampled_trace)
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.log_evidence_increments.shape[1])

@@ -1,0 +1,238 @@
+"""The sequential Monte Carlo engine: propagate, reweight, summarise, resample.
+
+The engine knows nothing about graphs. It drives a *program* (built by
+``motorsim_ppl.compile``) that proposes the latents of one slice and returns the
+incremental log-weights ``log p(...)/q(...)``; everything else -- weights, the
+float64 log-evidence, ESS, resampling, collapse handling, novelty hooks and
+summaries -- lives here, vectorised over ``B`` streams and ``P`` particles.
+
+Shapes: values ``(B, P, *E)``, log-weights ``(B, P)`` float64 (normalised so that
+``logsumexp = 0`` per stream), log-evidence ``(B,)`` float64.
+
+One step at frame ``t`` (Chopin & Papaspiliopoulos 2020, Alg. 10.1)::
+
+    particles  = propagate(particles, obs_t)          # sample from the proposal
+    log_w     += log_increment                         # reweight
+    log Z     += logsumexp(log_w)                      # evidence, then normalise
+    summary    = summarise(particles, log_w)           # filtering marginals at t
+    particles  = resample(particles) if ESS < tau * P  # per stream
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from typing import Any, Protocol
+
+import torch
+
+from ..errors import InferenceError
+from .resampling import effective_sample_size, get_scheme
+
+
+class Program(Protocol):
+    """What the engine needs from a compiled model (see ``compile.SlicePrograms``)."""
+
+    discrete_cards: dict[str, int]
+    real_dims: dict[str, int]
+
+    def propagate(self, state: "FilterState", frame: dict, generator: torch.Generator) -> "Propagation": ...
+
+    def summarise(self, particles: "Particles", log_weights: torch.Tensor) -> dict: ...
+
+
+@dataclass
+class Particles:
+    """Particle values ``{name: (B, P, *E)}`` plus an optional carried Gaussian.
+
+    ``gaussian`` is ``(mean (B, P, N), cov (B, P, N, N))`` over the latent real
+    nodes that Rao-Blackwellisation integrates out (``None`` otherwise).
+    """
+
+    values: dict[str, torch.Tensor]
+    gaussian: tuple[torch.Tensor, torch.Tensor] | None = None
+    layout: dict | None = None      # node name -> slice of the carried Gaussian's vector
+
+    def gather(self, ancestors: torch.Tensor) -> "Particles":
+        def take(x):
+            index = ancestors.reshape(*ancestors.shape, *([1] * (x.dim() - 2))).expand(*ancestors.shape, *x.shape[2:])
+            return torch.gather(x, 1, index)
+
+        gaussian = None if self.gaussian is None else tuple(take(g) for g in self.gaussian)
+        return Particles({k: take(v) for k, v in self.values.items()}, gaussian, self.layout)
+
+    def where(self, keep: torch.Tensor, other: "Particles") -> "Particles":
+        """Streams with ``keep`` (``(B,)`` bool) take ``other``'s particles."""
+        def pick(new, old):
+            return torch.where(keep.reshape(-1, *([1] * (new.dim() - 1))), old, new)
+
+        gaussian = None
+        if self.gaussian is not None:
+            gaussian = tuple(pick(n, o) for n, o in zip(self.gaussian, other.gaussian))
+        return Particles({k: pick(v, other.values[k]) for k, v in self.values.items()}, gaussian, self.layout)
+
+
+@dataclass
+class Propagation:
+    particles: Particles
+    log_increment: torch.Tensor          # (B, P) float64
+    observed_any: torch.Tensor           # (B,) bool: did this frame carry evidence for the stream?
+
+
+@dataclass
+class FilterState:
+    """The online filter's whole state; it pickles and resumes bit-identically.
+
+    The random-number state travels as bytes (``generator_state``), so a step is
+    a pure function of the state: stepping twice from one state gives the same
+    answer, and a pickled state resumes exactly where it left off.
+    """
+
+    t: int
+    streams: int
+    num_particles: int
+    particles: Particles | None
+    log_weights: torch.Tensor | None
+    log_evidence: torch.Tensor
+    generator_state: torch.Tensor
+    squeeze: bool = True
+    summary: dict = field(default_factory=dict)
+    info: dict = field(default_factory=dict)
+    extras: dict = field(default_factory=dict)
+
+    def _squeezed(self, x):
+        return x[0] if self.squeeze and x is not None else x
+
+    def marginal(self, name: str) -> torch.Tensor:
+        """Filtering marginal ``p(name_t | obs_0:t)``: ``(K,)`` or ``(B, K)``."""
+        return self._squeezed(self.summary["marginal"][name])
+
+    def mean(self, name: str) -> torch.Tensor:
+        return self._squeezed(self.summary["mean"][name])
+
+    def cov(self, name: str) -> torch.Tensor:
+        return self._squeezed(self.summary["cov"][name])
+
+    @property
+    def values(self) -> dict:
+        return self.particles.values if self.particles is not None else {}
+
+
+def generator_from(state_bytes: torch.Tensor, device="cpu") -> torch.Generator:
+    generator = torch.Generator(device=device)
+    generator.set_state(state_bytes)
+    return generator
+
+
+def normalise(log_weights: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(log_w - logsumexp, logsumexp)``; a stream with all ``-inf`` keeps ``-inf`` evidence, no NaN."""
+    total = torch.logsumexp(log_weights, dim=-1)
+    safe = torch.where(torch.isfinite(total), total, torch.zeros_like(total))
+    return log_weights - safe.unsqueeze(-1), total
+
+
+@dataclass
+class SMCEngine:
+    """Runs a ``Program`` as a particle filter.
+
+    Parameters
+    ----------
+    program : the compiled slice programs.
+    num_particles : ``P``.
+    resampling : scheme name or callable ``(log_weights, generator) -> ancestors``.
+    ess_threshold : resample a stream when ``ESS < ess_threshold * P`` (1.0: every step).
+    on_collapse : ``"raise"`` an ``InferenceError`` naming the frame when no particle
+        explains a stream's evidence, or ``"continue"``: the frame then counts as
+        missing for that stream and its log-evidence becomes ``-inf``.
+    novelty : optional detector/rejuvenator with ``apply(engine, state, propagation, frame, generator)``.
+    """
+
+    program: Any
+    num_particles: int
+    resampling: Any = "systematic"
+    ess_threshold: float = 0.5
+    on_collapse: str = "raise"
+    novelty: Any = None
+    seed: int = 0
+    device: Any = "cpu"
+    initial_log_weight: float | None = None   # None: -log P (particles drawn from the prior)
+
+    def __post_init__(self):
+        self.resample_fn = get_scheme(self.resampling)
+
+    def init(self, streams: int | None = None, seed: int | None = None) -> FilterState:
+        """An empty state before frame 0; ``streams`` is inferred from the first frame when ``None``."""
+        generator = torch.Generator(device="cpu")
+        generator.manual_seed(self.seed if seed is None else seed)
+        return FilterState(t=0, streams=streams or 0, num_particles=self.num_particles, particles=None,
+                           log_weights=None, log_evidence=torch.zeros(streams or 0, dtype=torch.float64),
+                           generator_state=generator.get_state(), squeeze=streams is None)
+
+    def step(self, state: FilterState, frame: dict) -> FilterState:
+        """Filter one frame; returns a new state (the input state is not modified)."""
+        generator = generator_from(state.generator_state)
+        if state.t == 0 and state.log_weights is None:
+            streams = self.program.frame_streams(frame) if not state.streams else state.streams
+            state = replace(state, streams=streams, log_evidence=torch.zeros(streams, dtype=torch.float64),
+                            log_weights=torch.full((streams, self.num_particles), self._initial_log_weight(),
+                                                   dtype=torch.float64))
+        propagation = self.program.propagate(state, frame, generator)
+        log_increment = torch.nan_to_num(propagation.log_increment.double(), nan=-math.inf)
+        log_weights, log_normaliser = normalise(state.log_weights + log_increment)
+        collapsed = ~torch.isfinite(log_normaliser)
+        log_evidence = state.log_evidence + log_normaliser
+        if bool(collapsed.any()):
+            log_weights, log_evidence = self._collapse(state, collapsed, log_weights, log_evidence)
+        particles = propagation.particles
+        info = {"collapsed": collapsed, "log_increment": torch.where(collapsed, 0.0, log_normaliser)}
+        if self.novelty is not None:
+            particles, log_weights, novelty_info = self.novelty.apply(
+                self.program, particles, log_weights, frame, generator, state)
+            info.update(novelty_info)
+        summary = self.program.summarise(particles, log_weights)
+        ess = effective_sample_size(log_weights)
+        resample = ess < self.ess_threshold * self.num_particles
+        if bool(resample.any()):
+            ancestors = self.resample_fn(log_weights, generator)
+            keep = torch.arange(self.num_particles).expand_as(ancestors)
+            ancestors = torch.where(resample.unsqueeze(-1), ancestors, keep)
+            particles = particles.gather(ancestors)
+            uniform = torch.full_like(log_weights, -math.log(self.num_particles))
+            log_weights = torch.where(resample.unsqueeze(-1), uniform, log_weights)
+        info.update(ess=ess, resampled=resample)
+        return replace(state, t=state.t + 1, particles=particles, log_weights=log_weights,
+                       log_evidence=log_evidence, generator_state=generator.get_state(), summary=summary,
+                       info=info)
+
+    def _initial_log_weight(self) -> float:
+        if self.initial_log_weight is not None:
+            return self.initial_log_weight
+        return -math.log(self.num_particles)
+
+    def _collapse(self, state, collapsed, log_weights, log_evidence):
+        stream = int(collapsed.nonzero()[0])
+        if self.on_collapse == "raise":
+            raise InferenceError(
+                f"frame {state.t}: no particle can explain the evidence of stream {stream} (every weight is "
+                f"zero); check the observation at frame {state.t}, widen the observation noise, or compile "
+                f"with on_collapse='continue' to get -inf log-evidence instead")
+        # Treat the frame as missing for the collapsed streams: keep the previous weights.
+        log_weights = torch.where(collapsed.unsqueeze(-1), state.log_weights, log_weights)
+        log_evidence = torch.where(collapsed, torch.full_like(log_evidence, -math.inf), log_evidence)
+        return log_weights, log_evidence
+
+    def run(self, observations: dict, progress: bool = False):
+        """Filter a whole sequence; returns a ``FilterResult`` (``B = 1`` squeezed)."""
+        from .results import FilterResult
+
+        frames, streams, squeeze, num_frames = self.program.split_frames(observations)
+        state = self.init(streams)
+        steps = range(num_frames)
+        if progress:
+            from tqdm.auto import tqdm
+
+            steps = tqdm(steps, desc="smc", unit="frame")
+        history = []
+        for t in steps:
+            state = self.step(state, frames(t))
+            history.append(state)
+        return FilterResult.from_history(history, squeeze=squeeze, method="smc")

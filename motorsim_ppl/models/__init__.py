@@ -1,0 +1,1 @@
+"""Ready models: the paper's reaching task, its demonstrators, intention hierarchies, toys."""

@@ -1,0 +1,143 @@
+"""Checking and slicing observations against a declaration.
+
+Observations align with slices: ``obs[name][t]`` is frame ``t``, slice 0 first.
+Discrete nodes take integer arrays ``(T,)`` or ``(B, T)`` with ``-1`` for a
+missing frame; real nodes take ``(T, D)`` or ``(B, T, D)`` with ``NaN`` for a
+missing frame (a frame with any ``NaN`` component counts as missing). Anything
+else raises ``ModelError`` naming the node and the expected shape.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from .errors import ModelError
+from .graph.spaces import Discrete
+
+
+@dataclass(frozen=True)
+class ObservedNode:
+    name: str
+    space: object
+
+    @property
+    def discrete(self) -> bool:
+        return isinstance(self.space, Discrete)
+
+    def expected(self, online: bool) -> str:
+        if self.discrete:
+            return "() or (B,) integers" if online else "(T,) or (B, T) integers"
+        d = self.space.dim
+        return f"({d},) or (B, {d})" if online else f"(T, {d}) or (B, T, {d})"
+
+
+def _as_tensor(value, node: ObservedNode, online: bool) -> torch.Tensor:
+    try:
+        tensor = torch.as_tensor(value)
+    except (TypeError, ValueError, RuntimeError) as error:
+        raise ModelError(f"observations of node {node.name!r} are not numeric ({error}); expected shape "
+                         f"{node.expected(online)}") from None
+    if tensor.dtype == torch.bool or tensor.is_complex():
+        raise ModelError(f"observations of node {node.name!r} have dtype {tensor.dtype}; expected "
+                         f"{'integers' if node.discrete else 'floats'} of shape {node.expected(online)}")
+    return tensor
+
+
+def check_discrete(tensor: torch.Tensor, node: ObservedNode) -> tuple[torch.Tensor, torch.Tensor]:
+    """Values and presence mask of a discrete observation (any shape)."""
+    if tensor.is_floating_point():
+        bad = torch.isfinite(tensor) & (tensor != torch.round(tensor))
+        if bool(bad.any()) or not bool(torch.isfinite(tensor).all()):
+            raise ModelError(f"observations of discrete node {node.name!r} must be integers in "
+                             f"0..{node.space.card - 1} (or -1 for missing); got non-integer values")
+    tensor = tensor.long()
+    bad = (tensor < -1) | (tensor >= node.space.card)
+    if bool(bad.any()):
+        where = tuple(int(i) for i in bad.nonzero()[0])
+        raise ModelError(f"observation of discrete node {node.name!r} at index {where} is {int(tensor[where])}, "
+                         f"outside 0..{node.space.card - 1} (use -1 for a missing frame)")
+    present = tensor >= 0
+    return tensor.clamp_min(0), present
+
+
+def check_real(tensor: torch.Tensor, node: ObservedNode, dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    tensor = tensor.to(dtype)
+    if bool(torch.isinf(tensor).any()):
+        where = tuple(int(i) for i in torch.isinf(tensor).nonzero()[0])
+        raise ModelError(f"observation of node {node.name!r} at index {where} is infinite; "
+                         f"use NaN for a missing frame")
+    present = ~torch.isnan(tensor).any(-1)
+    return torch.nan_to_num(tensor, nan=0.0), present
+
+
+class ObservationChecker:
+    """Validates observation dicts for a fixed set of observed nodes."""
+
+    def __init__(self, observed: dict, dtype=torch.float32):
+        self.nodes = {name: ObservedNode(name, space) for name, space in observed.items()}
+        self.dtype = dtype
+
+    def _keys(self, observations: dict) -> None:
+        if not isinstance(observations, dict):
+            raise ModelError(f"observations must be a dict {{node name: values}}, got {type(observations).__name__}")
+        unknown = sorted(set(observations) - set(self.nodes))
+        if unknown:
+            raise ModelError(f"observations given for {unknown}, which {'is' if len(unknown) == 1 else 'are'} not "
+                             f"an observed node; observed nodes: {sorted(self.nodes)}")
+        missing = sorted(set(self.nodes) - set(observations))
+        if missing:
+            raise ModelError(f"no observations for observed node(s) {missing}; pass an array for each "
+                             f"(NaN / -1 marks a missing frame)")
+
+    def sequence(self, observations: dict):
+        """Check a whole sequence; returns ``(values, present, streams, squeeze, T)``.
+
+        ``values[name]`` is ``(B, T, *E)``, ``present[name]`` ``(B, T)`` bool.
+        """
+        self._keys(observations)
+        values, present, shapes = {}, {}, {}
+        for name, node in self.nodes.items():
+            tensor = _as_tensor(observations[name], node, online=False)
+            event = 0 if node.discrete else 1
+            if tensor.dim() not in (1 + event, 2 + event) or (event and tensor.shape[-1] != node.space.dim):
+                raise ModelError(f"observations of node {name!r} have shape {tuple(tensor.shape)}; expected "
+                                 f"{node.expected(online=False)}")
+            batched = tensor.dim() == 2 + event
+            tensor = tensor if batched else tensor.unsqueeze(0)
+            if node.discrete:
+                values[name], present[name] = check_discrete(tensor, node)
+            else:
+                values[name], present[name] = check_real(tensor, node, self.dtype)
+            shapes[name] = (tuple(tensor.shape[:2]), batched)
+        distinct = {shape for shape, _ in shapes.values()}
+        if len(distinct) != 1:
+            raise ModelError(f"observed nodes disagree on (streams, frames): "
+                             f"{ {n: s for n, (s, _) in shapes.items()} }; give every node the same B and T")
+        (streams, frames), = distinct
+        if frames == 0:
+            raise ModelError("observations have zero frames; give at least one frame")
+        squeeze = not any(b for _, b in shapes.values())
+        return values, present, streams, squeeze, frames
+
+    def frame(self, frame: dict, streams: int | None):
+        """Check one online frame; returns ``({name: (values (B, *E), present (B,))}, B, squeeze)``."""
+        self._keys(frame)
+        out, batch, squeeze = {}, set(), True
+        for name, node in self.nodes.items():
+            tensor = _as_tensor(frame[name], node, online=True)
+            event = 0 if node.discrete else 1
+            if tensor.dim() not in (event, event + 1) or (event and tensor.shape[-1] != node.space.dim):
+                raise ModelError(f"observation frame of node {name!r} has shape {tuple(tensor.shape)}; expected "
+                                 f"{node.expected(online=True)}")
+            if tensor.dim() == event + 1:
+                squeeze = False
+            else:
+                tensor = tensor.unsqueeze(0)
+            checked = check_discrete(tensor, node) if node.discrete else check_real(tensor, node, self.dtype)
+            out[name] = checked
+            batch.add(tensor.shape[0])
+        if len(batch) != 1 or (streams and batch != {streams} and batch != {1}):
+            raise ModelError(f"observation frame has stream counts {sorted(batch)}, but the filter runs "
+                             f"{streams} streams; give every node (B, ...) with the same B")
+        return out, batch.pop(), squeeze

@@ -1,0 +1,239 @@
+"""Slice programs: a validated DBN turned into the tensor code of one SMC step.
+
+``compile.py`` decides *what* to run (which nodes are sampled from their CPDs,
+which real nodes are handled as one linear-Gaussian block, whether that block is
+sampled from its locally optimal proposal or integrated out by
+Rao-Blackwellisation); this module runs it for ``B`` streams x ``P`` particles
+at once. The SMC engine (``inference/smc.py``) calls ``propagate`` and
+``summarise`` and knows nothing else about the model.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+from .inference.gaussian import block_moments, condition, sample_gaussian
+from .inference.smc import Particles, Propagation
+from .observations import ObservationChecker
+
+
+class CheckedFrame(dict):
+    """A frame already validated: ``{name: (values (B, *E), present (B,))}``."""
+
+
+@dataclass
+class SlicePlan:
+    """Everything one slice needs, in topological order.
+
+    ``block`` lists the real nodes handled jointly (empty for bootstrap);
+    ``layout`` maps each block node to its slice of the block vector.
+    """
+
+    order: tuple[str, ...]
+    cpds: dict
+    observed: frozenset
+    block: tuple[str, ...] = ()
+    layout: dict = field(default_factory=dict)
+    latent_layout: dict = field(default_factory=dict)   # layout of the carried (latent) part
+    latent_index: list = field(default_factory=list)
+    observed_index: list = field(default_factory=list)
+
+    @classmethod
+    def build(cls, order, cpds, observed, spaces, block=()):
+        layout, latent_layout, latent_index, observed_index, start, latent_start = {}, {}, [], [], 0, 0
+        for name in block:
+            dim = spaces[name].dim
+            layout[name] = slice(start, start + dim)
+            if name in observed:
+                observed_index += list(range(start, start + dim))
+            else:
+                latent_index += list(range(start, start + dim))
+                latent_layout[name] = slice(latent_start, latent_start + dim)
+                latent_start += dim
+            start += dim
+        return cls(tuple(order), cpds, frozenset(observed), tuple(block), layout, latent_layout, latent_index,
+                   observed_index)
+
+    @property
+    def block_dim(self) -> int:
+        return sum(s.stop - s.start for s in self.layout.values())
+
+
+class SlicePrograms:
+    """The compiled step: bootstrap, optimal-proposal or Rao-Blackwellised.
+
+    ``mode``: ``"bootstrap"`` samples every latent from its CPD; ``"optimal"``
+    samples the block from ``p(block latents | sampled parents, obs_t)``;
+    ``"rao_blackwell"`` carries the block's Gaussian per particle. With
+    ``enumerate`` set (exact Kalman bank), the static discrete latents take every
+    joint configuration once instead of being sampled.
+    """
+
+    def __init__(self, first: SlicePlan, step: SlicePlan, spaces: dict, checker: ObservationChecker,
+                 mode: str = "bootstrap", dtype=torch.float32, enumerate_configs: dict | None = None):
+        self.first, self.step_plan, self.spaces, self.checker = first, step, spaces, checker
+        self.mode, self.dtype, self.enumerate_configs = mode, dtype, enumerate_configs
+        latent = [n for n in step.order if n not in step.observed]
+        self.discrete_cards = {n: spaces[n].card for n in latent if hasattr(spaces[n], "card")}
+        self.real_dims = {n: spaces[n].dim for n in latent if hasattr(spaces[n], "dim")}
+
+    # -- observations ---------------------------------------------------------------
+    def split_frames(self, observations):
+        values, present, streams, squeeze, num_frames = self.checker.sequence(observations)
+
+        def frame(t):
+            return CheckedFrame({n: (values[n][:, t], present[n][:, t]) for n in values})
+
+        return frame, streams, squeeze, num_frames
+
+    def frame_streams(self, frame) -> int:
+        return frame_streams(self.checker, frame)
+
+    def _checked(self, frame, streams) -> CheckedFrame:
+        if isinstance(frame, CheckedFrame):
+            return frame
+        checked, batch, _ = self.checker.frame(frame, streams)
+        if batch == 1 and streams > 1:
+            checked = {n: (v.expand(streams, *v.shape[1:]), p.expand(streams)) for n, (v, p) in checked.items()}
+        return CheckedFrame(checked)
+
+    # -- one step ---------------------------------------------------------------------
+    def propagate(self, state, frame, generator) -> Propagation:
+        batch, num = state.streams, state.num_particles
+        frame = self._checked(frame, batch)
+        first = state.particles is None
+        plan = self.first if first else self.step_plan
+        previous = Particles({}) if first else state.particles
+        values: dict = {}
+        log_increment = torch.zeros(batch, num, dtype=torch.float64)
+        block = set(plan.block)
+        for name in plan.order:
+            if name not in block:
+                values[name], increment = self._node(plan, name, values, previous.values, frame, (batch, num),
+                                                     generator, first)
+                log_increment = log_increment + increment
+        gaussian = None
+        if plan.block:
+            gaussian, increment = self._block(plan, values, previous, frame, (batch, num), generator)
+            log_increment = log_increment + increment
+        observed_any = torch.zeros(batch, dtype=torch.bool)
+        for name in plan.observed:
+            observed_any = observed_any | frame[name][1]
+        layout = plan.latent_layout if gaussian is not None else None
+        return Propagation(Particles(values, gaussian, layout), log_increment, observed_any)
+
+    def _parents(self, cpd, values, previous):
+        return [values.get(ref.name) if ref.lag == 0 else previous.get(ref.name) for ref in cpd.parents]
+
+    def _node(self, plan, name, values, previous, frame, shape, generator, first):
+        cpd = plan.cpds[name]
+        parents = self._parents(cpd, values, previous)
+        zero = torch.zeros(shape, dtype=torch.float64)
+        if name in plan.observed:
+            observation, present = frame[name]
+            value = observation.unsqueeze(1).expand(*shape, *observation.shape[1:])
+            log_prob = cpd.log_prob(value, parents).double().expand(shape)
+            increment = torch.where(present.unsqueeze(-1), log_prob, zero)
+            if not bool(present.all()):
+                sampled = cpd.sample(parents, generator, shape)
+                mask = present.reshape(-1, *([1] * (value.dim() - 1)))
+                value = torch.where(mask, value.to(sampled.dtype), sampled)
+            return value, increment
+        if self.enumerate_configs is not None and name in self.enumerate_configs:
+            value = self.enumerate_configs[name].expand(shape)
+            return value, (cpd.log_prob(value, parents).double().expand(shape) if first else zero)
+        value = cpd.sample(parents, generator, shape)
+        if value.is_floating_point():
+            value = value.to(self.dtype)
+        return value, zero
+
+    def _block(self, plan, values, previous, frame, shape, generator):
+        """Assemble ``y = M y + C y_prev + c + e`` for the block and condition on its observations."""
+        num = plan.block_dim
+        rao_blackwell = self.mode == "rao_blackwell"
+        carried = previous.gaussian if rao_blackwell else None
+        num_prev = carried[0].shape[-1] if carried is not None else 0
+        M = torch.zeros(*shape, num, num, dtype=torch.float64)
+        C = torch.zeros(*shape, num, num_prev, dtype=torch.float64)
+        c = torch.zeros(*shape, num, dtype=torch.float64)
+        noise = torch.zeros(*shape, num, dtype=torch.float64)
+        for name in plan.block:
+            cpd, rows = plan.cpds[name], plan.layout[name]
+            form = cpd.linear_form(self._parents(cpd, values, previous.values))
+            c[..., rows] += form.bias.double()
+            noise[..., rows] = form.scale.double() ** 2
+            for index, weight in form.weights.items():
+                ref = cpd.parents[index]
+                if ref.lag == 0:
+                    M[..., rows, plan.layout[ref.name]] = weight.double()
+                elif rao_blackwell:
+                    C[..., rows, previous.layout[ref.name]] = weight.double()
+                else:
+                    parent = previous.values[ref.name].double().unsqueeze(-1)
+                    c[..., rows] += (weight.double() @ parent).squeeze(-1)
+        mean, cov = block_moments(M, C, c, noise, *(carried if carried is not None else (None, None)))
+        observed = [n for n in plan.block if n in plan.observed]
+        obs_value = torch.cat([frame[n][0] for n in observed], -1).unsqueeze(1) if observed else None
+        obs_present = torch.cat([frame[n][1].unsqueeze(-1).expand(-1, self.spaces[n].dim) for n in observed],
+                                -1).unsqueeze(1) if observed else None
+        posterior = condition(mean, cov, plan.latent_index, plan.observed_index, obs_value, obs_present)
+        if rao_blackwell:
+            for name in observed:
+                values[name] = frame[name][0].unsqueeze(1).expand(*shape, -1)
+            return (posterior.mean, posterior.cov), posterior.log_likelihood
+        draw = sample_gaussian(posterior.mean, posterior.cov, generator).to(self.dtype)
+        for name, part in plan.latent_layout.items():
+            values[name] = draw[..., part]
+        for name in observed:
+            self._fill_observed(plan, name, values, previous.values, frame, shape, generator)
+        return None, posterior.log_likelihood
+
+    def _fill_observed(self, plan, name, values, previous, frame, shape, generator):
+        observation, present = frame[name]
+        value = observation.unsqueeze(1).expand(*shape, -1)
+        if not bool(present.all()):
+            cpd = plan.cpds[name]
+            sampled = cpd.sample(self._parents(cpd, values, previous), generator, shape)
+            value = torch.where(present.reshape(-1, 1, 1), value, sampled.to(value.dtype))
+        values[name] = value
+
+    # -- summaries --------------------------------------------------------------------
+    def summarise(self, particles: Particles, log_weights: torch.Tensor) -> dict:
+        weights = torch.exp(log_weights)
+        batch, num = weights.shape
+        out = {"marginal": {}, "mean": {}, "cov": {}, "active": {}}
+        for name, card in self.discrete_cards.items():
+            if name not in particles.values:
+                continue
+            index = particles.values[name].long()
+            marginal = torch.zeros(batch, card, dtype=torch.float64).scatter_add_(1, index, weights)
+            out["marginal"][name] = marginal
+            counts = torch.zeros(batch, card, dtype=torch.int64).scatter_add_(1, index, torch.ones_like(index))
+            out["active"][name] = (counts > 0).sum(-1)
+        layout = particles.layout
+        for name in self.real_dims:
+            if name in particles.values:
+                value = particles.values[name].double()
+                mean = (weights.unsqueeze(-1) * value).sum(1)
+                centred = value - mean.unsqueeze(1)
+                cov = torch.einsum("bp,bpi,bpj->bij", weights, centred, centred)
+            elif layout is not None and name in layout:
+                part = layout[name]
+                node_mean = particles.gaussian[0][..., part]
+                node_cov = particles.gaussian[1][..., part, part]
+                mean = (weights.unsqueeze(-1) * node_mean).sum(1)
+                centred = node_mean - mean.unsqueeze(1)
+                cov = torch.einsum("bp,bpij->bij", weights, node_cov) + torch.einsum(
+                    "bp,bpi,bpj->bij", weights, centred, centred)
+            else:
+                continue
+            out["mean"][name], out["cov"][name] = mean, cov
+        return out
+
+
+def frame_streams(checker: ObservationChecker, frame) -> int:
+    if isinstance(frame, CheckedFrame):
+        return next(iter(frame.values()))[0].shape[0]
+    _, batch, _ = checker.frame(frame, None)
+    return batch
