@@ -10,8 +10,9 @@ from .compile import CompiledSMC, compile
 from .errors import InferenceError, ModelError
 from .exact import exact
 from .graph import DBN, Discrete, Real
+from .simulate import simulate
 
 __version__ = "0.1.0"
 
 __all__ = ["DBN", "CompiledSMC", "Discrete", "InferenceError", "ModelError", "Real", "compile", "cpd", "exact",
-           "inference", "__version__"]
+           "inference", "simulate", "__version__"]

@@ -75,8 +75,8 @@ class DBN:
         self._structure: Structure | None = None
 
     # -- declaration -------------------------------------------------------------------
-    def node(self, name: str, space, *, cpd=None, init=None, observed: bool = False) -> DBN:
-        """Declare a node; returns the DBN so declarations can chain."""
+    def node(self, name: str, space, *, cpd=None, init=None, observed: bool = False) -> None:
+        """Declare a node (checks its CPDs against its space at once; the graph at ``validate``)."""
         if not isinstance(name, str) or not name.replace("_", "a").replace(".", "a").isalnum() or name[0].isdigit():
             raise ModelError(f"node name {name!r} must be an identifier (letters, digits, '_', '.')")
         if name in self.nodes:
@@ -102,7 +102,6 @@ class DBN:
         self.nodes[name] = node
         self.graph.add_node(name, space=space, observed=node.observed)
         self._structure = None
-        return self
 
     def __getitem__(self, name: str) -> Node:
         if name not in self.nodes:

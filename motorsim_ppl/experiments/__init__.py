@@ -1,0 +1,1 @@
+"""Experiments on top of the library: the demo, exact-vs-SMC comparisons, the paper reproduction, sweeps."""

@@ -1,0 +1,57 @@
+"""Ancestral sampling of a declared DBN: the model's own generative process.
+
+>>> import numpy as np, motorsim_ppl as msp
+>>> from motorsim_ppl.models import reaching
+>>> sample = msp.simulate(reaching.build(np.array([[0.3, 0.3], [-0.3, 0.3]])), frames=5, seed=0, clamp={"i": 1})
+>>> tuple(sample["z"].shape), int(sample["i"][0])
+((5, 2), 1)
+"""
+from __future__ import annotations
+
+import torch
+
+from .errors import ModelError
+from .graph.dbn import DBN
+
+
+def simulate(net: DBN, frames: int, streams: int | None = None, seed: int = 0, clamp: dict | None = None,
+             dtype=torch.float32) -> dict:
+    """Sample every node for ``frames`` slices.
+
+    ``clamp`` fixes nodes to given values in every slice (e.g. ``{"i": 2}`` for a
+    goal). Returns ``{name: (T, *E)}`` (or ``(B, T, *E)`` with ``streams``); a node
+    absent from slice 0 reads NaN (real) or -1 (discrete) there.
+    """
+    structure = net.validate()
+    clamp = dict(clamp or {})
+    unknown = sorted(set(clamp) - set(net.nodes))
+    if unknown:
+        raise ModelError(f"simulate: clamp names unknown node(s) {unknown}; nodes: {sorted(net.nodes)}")
+    generator = torch.Generator().manual_seed(seed)
+    batch = streams or 1
+    shape = (batch, 1)
+    history: dict[str, list] = {n: [] for n in net.nodes}
+    previous: dict = {}
+    for t in range(frames):
+        order = structure.slice0 if t == 0 else structure.step_order
+        values: dict = {}
+        for name in order:
+            node = net.nodes[name]
+            cpd = (node.slice0_cpd() if t == 0 else node.step_cpd()).cast(dtype)
+            if name in clamp:
+                fill = torch.as_tensor(clamp[name])
+                value = fill.expand(*shape, *fill.shape[len(fill.shape) - len(node.space.event_shape):])
+                values[name] = value.long() if not node.space.event_shape else value.to(dtype)
+                continue
+            parents = [values[r.name] if r.lag == 0 else previous[r.name] for r in cpd.parents]
+            value = cpd.sample(parents, generator, shape)
+            values[name] = value.to(dtype) if value.is_floating_point() else value
+        for name, node in net.nodes.items():
+            if name in values:
+                history[name].append(values[name][:, 0])
+            else:
+                filler = torch.full((batch, *node.space.event_shape), -1 if not node.space.event_shape else float("nan"))
+                history[name].append(filler.to(torch.long if not node.space.event_shape else dtype))
+        previous = values
+    out = {n: torch.stack(v, 1) for n, v in history.items()}
+    return out if streams else {n: v[0] for n, v in out.items()}
