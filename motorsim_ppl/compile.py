@@ -19,6 +19,8 @@ optimal, then bootstrap).
 """
 from __future__ import annotations
 
+import math
+
 import torch
 
 from .errors import ModelError
@@ -27,7 +29,7 @@ from .graph.dbn import DBN
 from .graph.spaces import Discrete, Real
 from .inference.smc import SMCEngine
 from .observations import ObservationChecker
-from .programs import SlicePlan, SlicePrograms
+from .programs import Allocation, SlicePlan, SlicePrograms
 
 METHODS = ("bootstrap", "optimal", "rao_blackwell")
 
@@ -74,7 +76,40 @@ def rao_blackwell_reason(net: DBN, structure) -> str | None:
     return None
 
 
-def plan_slices(net: DBN, method: str, dtype=torch.float32, enumerate_configs=None) -> SlicePrograms:
+def stratified_allocation(net: DBN, num_particles: int, max_configs: int | None = None) -> Allocation | None:
+    """Spread ``num_particles`` over the joint values of the slice-0 discrete latents.
+
+    Covers the discrete latents whose slice-0 parents are themselves covered (a
+    discrete node below a real or observed node is sampled as usual). Returns
+    ``None`` when there is nothing to allocate or more configurations than
+    particles (then some hypotheses would get none and sampling is as good).
+    """
+    structure = net.validate()
+    covered: list[str] = []
+    for name in structure.slice0:
+        node = net.nodes[name]
+        if node.observed or not isinstance(node.space, Discrete):
+            continue
+        if all(ref.name in covered for ref in node.slice0_cpd().parents):
+            covered.append(name)
+    if not covered:
+        return None
+    cards = [net.nodes[n].space.card for n in covered]
+    num_configs = math.prod(cards)
+    if num_configs > min(num_particles, max_configs or num_particles):
+        return None
+    # Contiguous blocks, not p mod K: a periodic layout aliases with the periodic
+    # grid of systematic resampling and can wipe out whole hypotheses.
+    config = torch.arange(num_particles) * num_configs // num_particles
+    values, stride = {}, num_configs
+    for name, card in zip(covered, cards):
+        stride //= card
+        values[name] = (config // stride) % card
+    counts = torch.bincount(config, minlength=num_configs).double()
+    return Allocation(values, torch.log(counts[config] / num_particles))
+
+
+def plan_slices(net: DBN, method: str, dtype=torch.float32, allocation=None) -> SlicePrograms:
     """Turn a validated DBN into ``SlicePrograms`` for ``method`` (one of ``METHODS``)."""
     structure = net.validate()
     spaces = {n: node.space for n, node in net.nodes.items()}
@@ -92,7 +127,7 @@ def plan_slices(net: DBN, method: str, dtype=torch.float32, enumerate_configs=No
         plans.append(SlicePlan.build(order, cpds, observed & set(order), spaces, block))
     checker = ObservationChecker({n: spaces[n] for n in structure.observed}, dtype=dtype)
     return SlicePrograms(plans[0], plans[1], spaces, checker, mode=method, dtype=dtype,
-                         enumerate_configs=enumerate_configs)
+                         allocation=allocation)
 
 
 def best_method(net: DBN) -> str:
@@ -141,7 +176,8 @@ class CompiledSMC:
 
 def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None = None,
             resampling="systematic", ess_threshold: float = 0.5, novelty=None,
-            rao_blackwellize: bool | None = None, on_collapse: str = "raise", dtype=torch.float32) -> CompiledSMC:
+            rao_blackwellize: bool | None = None, on_collapse: str = "raise", allocation: str = "stratified",
+            dtype=torch.float32) -> CompiledSMC:
     """Compile ``net`` into a vectorised SMC sampler.
 
     Parameters
@@ -155,6 +191,9 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
     rao_blackwellize : integrate the linear-Gaussian block out (``None``: when admissible and
         ``proposal`` is unset).
     on_collapse : ``"raise"`` (``InferenceError`` naming the frame) or ``"continue"`` (``-inf`` evidence).
+    allocation : ``"stratified"`` spreads the slice-0 particles evenly over the joint values of the
+        discrete latents (weighted by their prior; see ``programs.Allocation``) when there are at least
+        as many particles as values; ``"prior"`` samples them from the prior (the paper's filter).
     """
     if not isinstance(net, DBN):
         raise ModelError(f"compile() needs an msp.DBN, got {type(net).__name__}")
@@ -173,7 +212,10 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
         method = proposal
     else:
         raise ModelError(f"unknown proposal {proposal!r}; choose 'bootstrap' or 'optimal'")
-    program = plan_slices(net, method, dtype=dtype)
+    if allocation not in ("stratified", "prior"):
+        raise ModelError(f"allocation must be 'stratified' or 'prior', got {allocation!r}")
+    spread = stratified_allocation(net, particles) if allocation == "stratified" else None
+    program = plan_slices(net, method, dtype=dtype, allocation=spread)
     engine = SMCEngine(program, particles, resampling=resampling, ess_threshold=float(ess_threshold),
                        on_collapse=on_collapse, novelty=novelty, seed=seed)
     return CompiledSMC(net, engine, method)

@@ -10,11 +10,11 @@
 """
 from __future__ import annotations
 
-import itertools
+import math
 
 import torch
 
-from .compile import plan_slices, rao_blackwell_reason
+from .compile import plan_slices, rao_blackwell_reason, stratified_allocation
 from .errors import ModelError
 from .graph.cpd import Fn
 from .graph.dbn import DBN
@@ -48,17 +48,19 @@ class KalmanBank(ExactEngine):
         if missing:
             raise ModelError(f"node {missing[0]!r} has no slice-0 value; the Kalman bank needs every discrete "
                              f"latent in slice 0")
-        cards = [net.nodes[n].space.card for n in discrete]
-        grid = list(itertools.product(*[range(c) for c in cards])) if discrete else [()]
-        if len(grid) > 200_000:
-            raise ModelError(f"the Kalman bank would need {len(grid)} filters (discrete latents {discrete}); "
+        num_configs = math.prod(net.nodes[n].space.card for n in discrete)
+        if num_configs > 200_000:
+            raise ModelError(f"the Kalman bank would need {num_configs} filters (discrete latents {discrete}); "
                              f"use SMC instead")
-        configs = {n: torch.tensor([g[k] for g in grid], dtype=torch.long).unsqueeze(0)
-                   for k, n in enumerate(discrete)}
-        program = plan_slices(net, "rao_blackwell", dtype=dtype, enumerate_configs=configs)
-        self.net, self.num_configs = net, len(grid)
-        self.engine = SMCEngine(program, len(grid), ess_threshold=0.0, on_collapse="continue",
-                                initial_log_weight=0.0)
+        allocation = stratified_allocation(net, num_configs)
+        uncovered = sorted(set(discrete) - set(allocation.values if allocation else ()))
+        if uncovered:
+            raise ModelError(f"node {uncovered[0]!r} depends on an observed node in slice 0, so the Kalman bank "
+                             f"cannot enumerate it; use SMC")
+        program = plan_slices(net, "rao_blackwell", dtype=dtype, allocation=allocation)
+        self.net, self.num_configs = net, num_configs
+        # One particle per configuration, never resampled: the weights are exact.
+        self.engine = SMCEngine(program, num_configs, ess_threshold=0.0, on_collapse="continue")
 
     def run(self, observations: dict, progress: bool = False):
         result = self.engine.run(observations, progress=progress)

@@ -60,6 +60,22 @@ class SlicePlan:
         return sum(s.stop - s.start for s in self.layout.values())
 
 
+@dataclass
+class Allocation:
+    """Slice-0 particles spread over the joint values of discrete latents instead of sampled.
+
+    Particles take the configurations in contiguous blocks; with ``n_k`` particles on
+    configuration ``k`` the proposal is ``q(k) = n_k / P`` and the weight
+    ``p(k) / q(k)`` keeps the estimate proper: at frame 0 the marginal of every
+    allocated node is exactly its prior, and no hypothesis starts without
+    particles (the paper's "resources" are spread before evidence arrives).
+    ``values[name]`` is ``(P,)``; ``log_proposal`` is ``log q`` per particle ``(P,)``.
+    """
+
+    values: dict
+    log_proposal: torch.Tensor
+
+
 class SlicePrograms:
     """The compiled step: bootstrap, optimal-proposal or Rao-Blackwellised.
 
@@ -71,9 +87,9 @@ class SlicePrograms:
     """
 
     def __init__(self, first: SlicePlan, step: SlicePlan, spaces: dict, checker: ObservationChecker,
-                 mode: str = "bootstrap", dtype=torch.float32, enumerate_configs: dict | None = None):
+                 mode: str = "bootstrap", dtype=torch.float32, allocation: Allocation | None = None):
         self.first, self.step_plan, self.spaces, self.checker = first, step, spaces, checker
-        self.mode, self.dtype, self.enumerate_configs = mode, dtype, enumerate_configs
+        self.mode, self.dtype, self.allocation = mode, dtype, allocation
         latent = [n for n in step.order if n not in step.observed]
         self.discrete_cards = {n: spaces[n].card for n in latent if hasattr(spaces[n], "card")}
         self.real_dims = {n: spaces[n].dim for n in latent if hasattr(spaces[n], "dim")}
@@ -108,6 +124,8 @@ class SlicePrograms:
         values: dict = {}
         log_increment = torch.zeros(batch, num, dtype=torch.float64)
         block = set(plan.block)
+        if first and self.allocation is not None:
+            log_increment = log_increment - self.allocation.log_proposal
         for name in plan.order:
             if name not in block:
                 values[name], increment = self._node(plan, name, values, previous.values, frame, (batch, num),
@@ -140,9 +158,9 @@ class SlicePrograms:
                 mask = present.reshape(-1, *([1] * (value.dim() - 1)))
                 value = torch.where(mask, value.to(sampled.dtype), sampled)
             return value, increment
-        if self.enumerate_configs is not None and name in self.enumerate_configs:
-            value = self.enumerate_configs[name].expand(shape)
-            return value, (cpd.log_prob(value, parents).double().expand(shape) if first else zero)
+        if first and self.allocation is not None and name in self.allocation.values:
+            value = self.allocation.values[name].expand(shape)
+            return value, cpd.log_prob(value, parents).double().expand(shape)
         value = cpd.sample(parents, generator, shape)
         if value.is_floating_point():
             value = value.to(self.dtype)
