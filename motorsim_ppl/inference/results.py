@@ -31,6 +31,7 @@ class FilterResult:
     method: str = "smc"
     injections: list = field(default_factory=list)
     extras: dict = field(default_factory=dict)
+    log_evidence_total: torch.Tensor | None = None   # (B,) as accumulated online (same bits as the state's)
 
     # -- construction ---------------------------------------------------------------
     @classmethod
@@ -55,7 +56,8 @@ class FilterResult:
                    log_evidence_increments=info("log_increment", lambda s: torch.zeros(s.streams)),
                    ess_trace=info("ess", lambda s: torch.full((s.streams,), float(s.num_particles))),
                    resampled_trace=info("resampled", lambda s: torch.zeros(s.streams, dtype=torch.bool)),
-                   squeeze=squeeze, method=method, injections=injections)
+                   squeeze=squeeze, method=method, injections=injections,
+                   log_evidence_total=history[-1].log_evidence.clone())
 
     # -- access -------------------------------------------------------------------
     def _get(self, table: dict, name: str, what: str):
@@ -86,7 +88,8 @@ class FilterResult:
     @property
     def log_evidence(self) -> torch.Tensor:
         """``log p(obs_0:T-1)`` (estimate for SMC): scalar or ``(B,)``, float64."""
-        return self._squeeze(self.log_evidence_increments.sum(-1))
+        total = self.log_evidence_total
+        return self._squeeze(self.log_evidence_increments.sum(-1) if total is None else total)
 
     @property
     def ess(self) -> torch.Tensor:

@@ -176,7 +176,10 @@ class SMCEngine:
                             log_weights=torch.full((streams, self.num_particles), self._initial_log_weight(),
                                                    dtype=torch.float64))
         propagation = self.program.propagate(state, frame, generator)
-        log_increment = torch.nan_to_num(propagation.log_increment.double(), nan=-math.inf)
+        log_increment = propagation.log_increment.double()
+        # A NaN density (e.g. inf - inf) means "cannot explain": -inf, never NaN. (nan_to_num
+        # would also turn -inf into a finite number and hide a collapse.)
+        log_increment = torch.where(torch.isnan(log_increment), -math.inf, log_increment)
         log_weights, log_normaliser = normalise(state.log_weights + log_increment)
         collapsed = ~torch.isfinite(log_normaliser)
         log_evidence = state.log_evidence + log_normaliser

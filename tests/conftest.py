@@ -1,0 +1,29 @@
+import os
+
+import matplotlib
+import numpy as np
+import pytest
+
+matplotlib.use("Agg")
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+import motorsim_ppl as msp  # noqa: E402
+from motorsim_ppl import cpd  # noqa: E402
+
+
+@pytest.fixture
+def hmm():
+    """A 3-state HMM with a binary observation (the contract's toy)."""
+    net = msp.DBN("toy")
+    net.node("h", msp.Discrete(3), init=cpd.Table(np.full(3, 1 / 3)),
+             cpd=cpd.Table(np.full((3, 3), 0.1) + 0.7 * np.eye(3), given=["h[t-1]"]))
+    net.node("o", msp.Discrete(2), cpd=cpd.Table(np.array([[0.9, 0.1], [0.5, 0.5], [0.1, 0.9]]), given=["h"]),
+             observed=True)
+    return net
+
+
+@pytest.fixture
+def targets():
+    from motorsim_ppl.models import demonstrators
+
+    return demonstrators.layout(5)
