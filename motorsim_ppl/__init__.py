@@ -10,10 +10,11 @@ from .compile import CompiledSMC, compile
 from .errors import InferenceError, ModelError
 from .exact import exact
 from .graph import DBN, Discrete, Real
+from .pyro_bridge import to_pyro
 from .recognition import Recognition, recognize
 from .simulate import simulate
 
 __version__ = "0.1.0"
 
 __all__ = ["DBN", "CompiledSMC", "Discrete", "InferenceError", "ModelError", "Real", "compile", "cpd", "exact",
-           "inference", "Recognition", "recognize", "simulate", "__version__"]
+           "inference", "Recognition", "recognize", "simulate", "to_pyro", "__version__"]
