@@ -124,10 +124,19 @@ def generator_from(state_bytes: torch.Tensor, device="cpu") -> torch.Generator:
 
 
 def normalise(log_weights: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(log_w - logsumexp, logsumexp)``; a stream with all ``-inf`` keeps ``-inf`` evidence, no NaN."""
-    total = torch.logsumexp(log_weights, dim=-1)
-    safe = torch.where(torch.isfinite(total), total, torch.zeros_like(total))
-    return log_weights - safe.unsqueeze(-1), total
+    """``(log_w - logsumexp, logsumexp)``; a stream with all ``-inf`` keeps ``-inf`` evidence, no NaN.
+
+    Two passes: with log-weights near -1e11 one subtraction leaves a relative
+    error of ~1e-5 in the normalised weights; the second pass removes it.
+    """
+    total = torch.zeros(log_weights.shape[:-1], dtype=log_weights.dtype, device=log_weights.device)
+    for _ in range(2):
+        step = torch.logsumexp(log_weights, dim=-1)
+        step = torch.where(torch.isfinite(step), step, torch.zeros_like(step))
+        log_weights = log_weights - step.unsqueeze(-1)
+        total = total + step
+    finite = torch.isfinite(log_weights).any(-1)
+    return log_weights, torch.where(finite, total, torch.full_like(total, -math.inf))
 
 
 @dataclass
