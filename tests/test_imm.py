@@ -1,0 +1,119 @@
+"""The IMM filter (approximate) for switching linear-Gaussian models."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import motorsim_ppl as msp
+from motorsim_ppl.exact import configuration_transition
+from motorsim_ppl.inference.imm import IMMApproximate, mix_modes
+from motorsim_ppl.models import demonstrators, reaching
+
+
+def _switching_reach(targets, frames=30, seed=0, missing=0.2):
+    clip = demonstrators.human_reach(targets, 0, frames=frames, seed=seed, switch_to=len(targets) - 1,
+                                     switch_at=0.4, duration=0.9)
+    z = clip.z.double().clone()
+    z[torch.tensor(np.random.default_rng(seed).random(frames) < missing)] = math.nan
+    return z
+
+
+def test_exact_refuses_sticky_and_points_to_the_imm_filter():
+    net = reaching.build(demonstrators.layout(3), stay=0.95)
+    with pytest.raises(msp.ModelError, match="'i'.*Sticky.*approximate=True"):
+        msp.exact(net)
+    engine = msp.exact(net, approximate=True)
+    assert isinstance(engine, IMMApproximate) and engine.method == "imm_approximate" and engine.approximate
+
+
+def test_models_with_an_exact_engine_keep_it_when_approximation_is_allowed():
+    assert msp.exact(reaching.build(demonstrators.layout(2)), approximate=True).method == "kalman_bank"
+
+
+def test_stay_one_equals_the_kalman_bank():
+    targets = demonstrators.layout(4)
+    z = _switching_reach(targets, frames=40)
+    bank = msp.exact(reaching.build(targets)).run({"z": z})
+    imm = msp.exact(reaching.build(targets, stay=1.0), approximate=True).run({"z": z})
+    torch.testing.assert_close(imm.marginal("i"), bank.marginal("i"), rtol=0, atol=1e-10)
+    torch.testing.assert_close(imm.mean("x"), bank.mean("x"), rtol=0, atol=1e-10)
+    assert abs(float(imm.log_evidence - bank.log_evidence)) < 1e-8
+
+
+def test_transition_over_configurations_is_stochastic():
+    net = reaching.build(demonstrators.layout(3), stay=0.9, context_prior=[0.5, 0.5],
+                         action_prior=[[0.6, 0.3, 0.1], [0.1, 0.3, 0.6]])
+    engine = msp.exact(net, approximate=True)
+    transition = engine.log_transition.exp()
+    assert transition.shape == (6, 6)
+    torch.testing.assert_close(transition.sum(-1), torch.ones(6, dtype=torch.float64))
+    values = engine.program.allocation.values
+    # The context persists: no mass between configurations of different contexts.
+    different = values["c"].unsqueeze(1) != values["c"].unsqueeze(0)
+    assert float(transition[different].abs().max()) == 0.0
+    assert torch.equal(configuration_transition(net, ["c", "i"], values), engine.log_transition)
+
+
+def test_mixing_preserves_moments_and_keeps_covariances_symmetric():
+    generator = torch.Generator().manual_seed(0)
+    log_weights = torch.log_softmax(torch.randn(2, 3, dtype=torch.float64, generator=generator), -1)
+    mean = torch.randn(2, 3, 4, dtype=torch.float64, generator=generator)
+    root = torch.randn(2, 3, 4, 4, dtype=torch.float64, generator=generator)
+    cov = root @ root.transpose(-1, -2) + 0.1 * torch.eye(4, dtype=torch.float64)
+    log_transition = torch.log_softmax(torch.randn(3, 3, dtype=torch.float64, generator=generator), -1)
+    log_predicted, mixed_mean, mixed_cov = mix_modes(log_weights, mean, cov, log_transition)
+    # The predicted mixture over modes has the same overall mean as the input mixture.
+    weights, predicted = log_weights.exp(), log_predicted.exp()
+    torch.testing.assert_close((predicted.unsqueeze(-1) * mixed_mean).sum(1), (weights.unsqueeze(-1) * mean).sum(1))
+    assert torch.equal(mixed_cov, mixed_cov.transpose(-1, -2))
+    assert bool((torch.linalg.eigvalsh(mixed_cov) > 0).all())
+
+
+def _imm_versus_smc(stay_of_imm: float, particles: int, frames: int, replicates: int = 4):
+    """Mean TV of the IMM to SMC replicate streams, the replicates' own spread, and log-evidence figures.
+
+    If the IMM were exact, E TV(IMM, SMC) would be about E TV(SMC_r, SMC_s) / sqrt(2):
+    the replicate spread is the Monte Carlo floor the comparison is measured against.
+    """
+    targets = demonstrators.layout(3)
+    net = reaching.build(targets, stay=0.95)
+    z = _switching_reach(targets, frames=frames)
+    smc = msp.compile(net, particles=particles, rao_blackwellize=True, dtype=torch.float64, seed=3).run(
+        {"z": z.expand(replicates, -1, -1)})
+    imm = msp.exact(reaching.build(targets, stay=stay_of_imm), approximate=True).run({"z": z})
+    replicate = smc.marginal("i")                                                   # (R, T, K)
+    to_imm = 0.5 * (replicate - imm.marginal("i")).abs().sum(-1).mean()
+    pairs = 0.5 * (replicate.unsqueeze(0) - replicate.unsqueeze(1)).abs().sum(-1).mean(-1)
+    between = pairs.sum() / (replicates * (replicates - 1))
+    log_error = float(imm.log_evidence - smc.log_evidence.mean())
+    log_standard_error = float(smc.log_evidence.std() / math.sqrt(replicates))
+    return float(to_imm), float(between), log_error, log_standard_error
+
+
+# The IMM's merge error is allowed 0.01 of TV on top of twice the Monte Carlo floor,
+# and 0.05 nats of log-evidence on top of 4 standard errors of the SMC mean.
+MERGE_ALLOWANCE, LOG_ALLOWANCE = 0.01, 0.05
+
+
+@pytest.mark.stat
+def test_imm_is_close_to_smc():
+    to_imm, between, log_error, log_standard_error = _imm_versus_smc(0.95, particles=400, frames=25)
+    assert to_imm < 2 * between + MERGE_ALLOWANCE
+    assert abs(log_error) < 4 * log_standard_error + LOG_ALLOWANCE
+
+
+@pytest.mark.stat
+def test_the_imm_check_catches_a_wrong_switching_rate():
+    to_imm, between, _, _ = _imm_versus_smc(0.5, particles=400, frames=25)
+    assert to_imm > 2 * between + MERGE_ALLOWANCE
+
+
+@pytest.mark.slow
+@pytest.mark.stat
+def test_imm_is_close_to_smc_with_many_particles():
+    to_imm, between, log_error, log_standard_error = _imm_versus_smc(0.95, particles=10000, frames=50)
+    assert to_imm < 2 * between + MERGE_ALLOWANCE
+    assert abs(log_error) < 4 * log_standard_error + LOG_ALLOWANCE
