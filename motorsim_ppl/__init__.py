@@ -9,6 +9,7 @@ from . import cpd, inference
 from .compile import CompiledSMC, compile
 from .errors import InferenceError, ModelError
 from .exact import exact
+from .experiments.compare import compare
 from .graph import DBN, Discrete, Real
 from .pyro_bridge import to_pyro
 from .recognition import Recognition, recognize
@@ -17,4 +18,4 @@ from .simulate import simulate
 __version__ = "0.1.0"
 
 __all__ = ["DBN", "CompiledSMC", "Discrete", "InferenceError", "ModelError", "Real", "compile", "cpd", "exact",
-           "inference", "Recognition", "recognize", "simulate", "to_pyro", "__version__"]
+           "compare", "inference", "Recognition", "recognize", "simulate", "to_pyro", "__version__"]

@@ -1,0 +1,423 @@
+"""``msp.compare`` and ``motorsim compare``: SMC methods measured against the exact answer.
+
+For every discrete latent node, every SMC method, particle count and seed, the
+comparison records the per-frame total-variation distance and the KL divergence
+of the filtering marginal to the exact one, the log-evidence error and the wall
+time of the run; it prints a table, saves CSV and JSON, and plots error against
+particles and against time (the figure a paper comparing inference methods needs).
+
+>>> import numpy as np, motorsim_ppl as msp
+>>> from motorsim_ppl import cpd
+>>> net = msp.DBN("toy")
+>>> net.node("h", msp.Discrete(2), init=cpd.Table([0.5, 0.5]),
+...          cpd=cpd.Table([[0.9, 0.1], [0.2, 0.8]], given=["h[t-1]"]))
+>>> net.node("o", msp.Discrete(2), cpd=cpd.Table([[0.8, 0.2], [0.3, 0.7]], given=["h"]), observed=True)
+>>> result = msp.compare(net, {"o": np.array([0, 1, -1, 1])}, methods=["bootstrap"], particles=[50], seeds=2)
+>>> [(row["method"], row["particles"], row["seed"]) for row in result.runs]
+[('bootstrap', 50, 0), ('bootstrap', 50, 1)]
+
+Definitions (per frame ``t``, node ``n`` with exact marginal ``p`` and SMC marginal ``q``):
+``TV = 0.5 sum_k |p_k - q_k|``; ``KL(p || q) = sum_k p_k log(p_k / max(q_k, kl_floor))``
+(a particle approximation puts exactly zero mass on values no particle holds, so
+``q`` is floored to keep the KL finite; the floor is recorded); log-evidence
+error ``log Z_smc - log Z_exact``. With ``B`` streams every figure is averaged
+over streams. Frames where a node does not exist (``NaN``) are skipped.
+Shapes: marginals ``(B, T, K)``; per-frame traces ``(T,)``.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..compile import compile as compile_smc
+from ..errors import ModelError
+from ..exact import exact as exact_engine
+from ..graph.dbn import DBN
+from ..graph.spaces import Discrete
+
+METHODS = ("bootstrap", "optimal", "rao_blackwell")
+COLUMNS = ("method", "particles", "seed", "node", "mean_tv", "max_tv", "mean_kl", "log_evidence_error",
+           "wall_time_s")
+
+
+def method_options(method: str) -> dict:
+    """``msp.compile`` options of a method name."""
+    if method == "rao_blackwell":
+        return {"rao_blackwellize": True}
+    if method in ("bootstrap", "optimal"):
+        return {"proposal": method, "rao_blackwellize": False}
+    raise ModelError(f"unknown method {method!r}; choose from {list(METHODS)}")
+
+
+def _batched(marginal: torch.Tensor) -> np.ndarray:
+    value = marginal.detach().double().cpu().numpy()
+    return value if value.ndim == 3 else value[None]
+
+
+def frame_errors(exact: torch.Tensor, estimate: torch.Tensor, kl_floor: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per-frame TV and KL(exact || estimate), averaged over streams: ``(T,)`` each (NaN where undefined)."""
+    p, q = _batched(exact), _batched(estimate)
+    tv = 0.5 * np.abs(p - q).sum(-1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        terms = np.where(p > 0, p * (np.log(p) - np.log(np.maximum(q, kl_floor))), 0.0)
+    kl = np.where(np.isnan(p).any(-1), np.nan, np.maximum(terms.sum(-1), 0.0))   # >= 0 up to round-off
+    tv = np.where(np.isnan(p).any(-1), np.nan, tv)
+    return tv.mean(0), kl.mean(0)
+
+
+def _nan_stat(values: np.ndarray, how) -> float:
+    finite = values[~np.isnan(values)]
+    return float(how(finite)) if finite.size else math.nan
+
+
+@dataclass
+class Comparison:
+    """Everything ``compare`` measured; ``runs`` has one row per (method, particles, seed, node)."""
+
+    net_name: str
+    exact_method: str
+    exact_log_evidence: float
+    exact_wall_time_s: float
+    kl_floor: float
+    runs: list = field(default_factory=list)
+    traces: list = field(default_factory=list)        # per-frame tv / kl per run and node
+    skipped: dict = field(default_factory=dict)       # method -> why it cannot run on this net
+
+    def summary(self) -> list[dict]:
+        """Rows aggregated over seeds: means (and the seeds' standard deviation of the mean TV)."""
+        groups: dict = {}
+        for row in self.runs:
+            groups.setdefault((row["method"], row["particles"], row["node"]), []).append(row)
+        out = []
+        for (method, particles, node), rows in groups.items():
+            tv = np.array([r["mean_tv"] for r in rows])
+            out.append({"method": method, "particles": particles, "node": node, "seeds": len(rows),
+                        "mean_tv": float(tv.mean()), "sd_tv": float(tv.std(ddof=1)) if len(rows) > 1 else 0.0,
+                        "mean_kl": float(np.mean([r["mean_kl"] for r in rows])),
+                        "abs_log_evidence_error": float(np.mean([abs(r["log_evidence_error"]) for r in rows])),
+                        "wall_time_s": float(np.mean([r["wall_time_s"] for r in rows]))})
+        return out
+
+    def table(self) -> str:
+        """The summary as an aligned text table."""
+        header = f"{'method':<14}{'particles':>10}{'node':>8}{'seeds':>6}{'mean TV':>11}{'sd TV':>9}" \
+                 f"{'mean KL':>11}{'|dlogZ|':>10}{'time s':>9}"
+        lines = [f"exact: {self.exact_method}, log-evidence {self.exact_log_evidence:.6g}, "
+                 f"{self.exact_wall_time_s:.3f} s", header, "-" * len(header)]
+        for row in self.summary():
+            lines.append(f"{row['method']:<14}{row['particles']:>10}{row['node']:>8}{row['seeds']:>6}"
+                         f"{row['mean_tv']:>11.4g}{row['sd_tv']:>9.2g}{row['mean_kl']:>11.4g}"
+                         f"{row['abs_log_evidence_error']:>10.4g}{row['wall_time_s']:>9.3f}")
+        for method, reason in self.skipped.items():
+            lines.append(f"skipped {method}: {reason}")
+        return "\n".join(lines)
+
+    def to_csv(self, path) -> Path:
+        path = Path(path)
+        with path.open("w", newline="") as handle:
+            writer = csv.DictWriter(handle, fieldnames=COLUMNS)
+            writer.writeheader()
+            writer.writerows(self.runs)
+        return path
+
+    def to_json(self, path) -> Path:
+        path = Path(path)
+        record = {"net": self.net_name, "exact": {"method": self.exact_method, "log_evidence": self.exact_log_evidence,
+                                                 "wall_time_s": self.exact_wall_time_s},
+                  "kl_floor": self.kl_floor, "runs": self.runs, "summary": self.summary(),
+                  "traces": self.traces, "skipped": self.skipped}
+        path.write_text(json.dumps(record, indent=1, default=_json_value))
+        return path
+
+    def plot(self, path) -> Path:
+        """Error vs particles and error vs wall time (log axes), TV on top, |log-evidence error| below."""
+        from .plots import new_figure
+
+        figure = new_figure(figsize=(10.0, 7.0))
+        axes = figure.subplots(2, 2)
+        by_method: dict = {}
+        for row in self.summary():
+            by_method.setdefault(row["method"], []).append(row)
+        for method, rows in by_method.items():
+            rows = _averaged_over_nodes(rows)
+            particles = [r["particles"] for r in rows]
+            times = [r["wall_time_s"] for r in rows]
+            for top, key in ((0, "mean_tv"), (1, "abs_log_evidence_error")):
+                values = [max(r[key], 1e-12) for r in rows]
+                axes[top][0].plot(particles, values, "o-", label=method)
+                axes[top][1].plot(times, values, "o-", label=method)
+        for top, label in ((0, "mean TV to exact"), (1, "|log-evidence error|")):
+            for column, xlabel in ((0, "particles"), (1, "wall time per run (s)")):
+                ax = axes[top][column]
+                ax.set_xscale("log")
+                ax.set_yscale("log")
+                ax.set_xlabel(xlabel)
+                ax.set_ylabel(label)
+                ax.grid(True, which="both", alpha=0.3)
+        axes[0][0].legend()
+        figure.suptitle(f"{self.net_name}: SMC vs exact ({self.exact_method}), mean over seeds")
+        figure.savefig(path, dpi=110)
+        return Path(path)
+
+    def save(self, folder, plot: bool = True) -> dict:
+        """Write ``compare.csv``, ``compare.json`` and (with ``plot``) ``compare.png`` into ``folder``."""
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        paths = {"csv": self.to_csv(folder / "compare.csv"), "json": self.to_json(folder / "compare.json")}
+        if plot:
+            paths["png"] = self.plot(folder / "compare.png")
+        return paths
+
+
+def _averaged_over_nodes(rows: list) -> list:
+    merged: dict = {}
+    for row in rows:
+        merged.setdefault(row["particles"], []).append(row)
+    return [{"particles": p, **{k: float(np.mean([r[k] for r in group]))
+                                for k in ("mean_tv", "abs_log_evidence_error", "wall_time_s")}}
+            for p, group in sorted(merged.items())]
+
+
+def _json_value(value):
+    if isinstance(value, np.ndarray):
+        return [None if not np.isfinite(v) else float(v) for v in value]
+    if isinstance(value, (np.floating, np.integer)):
+        return value.item()
+    raise TypeError(f"cannot write {type(value).__name__} as JSON")
+
+
+def _seeds(seeds) -> list[int]:
+    if isinstance(seeds, int) and not isinstance(seeds, bool):
+        if seeds < 1:
+            raise ModelError(f"seeds must be a positive count or a list of seeds, got {seeds!r}")
+        return list(range(seeds))
+    values = [int(s) for s in seeds]
+    if not values:
+        raise ModelError("seeds is empty; give a count (e.g. 3) or a list of seeds")
+    return values
+
+
+def _check_arguments(net, methods, particles) -> tuple[list, list]:
+    if not isinstance(net, DBN):
+        raise ModelError(f"compare() needs an msp.DBN, got {type(net).__name__}")
+    methods = [methods] if isinstance(methods, str) else list(methods)
+    for method in methods:
+        method_options(method)
+    particles = [particles] if isinstance(particles, int) else list(particles)
+    bad = [p for p in particles if not isinstance(p, int) or isinstance(p, bool) or p < 1]
+    if bad or not particles:
+        raise ModelError(f"particles must be a list of positive integers, got {particles!r}")
+    return methods, particles
+
+
+def _one_run(net, observations, method, num_particles, seed, reference, nodes, kl_floor, dtype, progress):
+    smc = compile_smc(net, particles=num_particles, seed=seed, dtype=dtype, **method_options(method))
+    started = time.perf_counter()
+    result = smc.run(observations, progress=progress)
+    wall = time.perf_counter() - started
+    log_error = float((result.log_evidence.double() - reference.log_evidence.double()).mean())
+    rows, traces = [], []
+    for node in nodes:
+        tv, kl = frame_errors(reference.marginal(node), result.marginal(node), kl_floor)
+        key = {"method": method, "particles": num_particles, "seed": seed, "node": node}
+        rows.append({**key, "mean_tv": _nan_stat(tv, np.mean), "max_tv": _nan_stat(tv, np.max),
+                     "mean_kl": _nan_stat(kl, np.mean), "log_evidence_error": log_error, "wall_time_s": wall})
+        traces.append({**key, "tv": tv, "kl": kl})
+    return rows, traces
+
+
+def compare(net: DBN, observations: dict, methods=METHODS, particles=(100, 1000), seeds=3, dtype=torch.float32,
+            kl_floor: float = 1e-10, progress: bool = False) -> Comparison:
+    """Run every SMC method at every particle count and seed against ``msp.exact(net)``.
+
+    Parameters
+    ----------
+    methods : names among ``"bootstrap"``, ``"optimal"``, ``"rao_blackwell"``; a method
+        the declaration does not admit is skipped and its reason recorded.
+    particles : particle counts ``P``; seeds : a count (seeds ``0..n-1``) or a list.
+    dtype : the SMC filters' float type (the exact engine runs in float64).
+
+    Returns a ``Comparison`` (``table()``, ``to_csv``, ``to_json``, ``plot``, ``save``).
+    Raises ``ModelError`` when ``net`` has no exact engine (naming the node in the way).
+    """
+    methods, particles = _check_arguments(net, methods, particles)
+    seeds = _seeds(seeds)
+    engine = exact_engine(net)
+    started = time.perf_counter()
+    reference = engine.run(observations)
+    exact_wall = time.perf_counter() - started
+    # A node with one value (e.g. a single context) has nothing to get wrong.
+    nodes = [n for n in net.validate().latent
+             if isinstance(net.nodes[n].space, Discrete) and net.nodes[n].space.card > 1]
+    if not nodes:
+        raise ModelError(f"DBN {net.name!r} has no discrete latent node to compare marginals of")
+    comparison = Comparison(net.name, engine.method, float(reference.log_evidence.double().mean()), exact_wall,
+                            kl_floor)
+    real_latents = any(not isinstance(net.nodes[n].space, Discrete) for n in net.validate().latent)
+    for method in methods:
+        if method != "bootstrap" and not real_latents:
+            comparison.skipped[method] = "no real latent nodes, so the method is the bootstrap filter"
+            continue
+        try:
+            compile_smc(net, particles=1, **method_options(method))
+        except ModelError as error:
+            comparison.skipped[method] = str(error)
+            continue
+        for num_particles in particles:
+            for seed in seeds:
+                rows, traces = _one_run(net, observations, method, num_particles, seed, reference, nodes, kl_floor,
+                                        dtype, progress)
+                comparison.runs += rows
+                comparison.traces += traces
+    if not comparison.runs:
+        raise ModelError(f"no method could run on DBN {net.name!r}: {comparison.skipped}")
+    return comparison
+
+
+# ---------------------------------------------------------------------------------
+# The command line
+# ---------------------------------------------------------------------------------
+def _csv_list(kind):
+    def parse(text: str) -> list:
+        try:
+            values = [kind(v) for v in text.split(",") if v.strip()]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a comma-separated list, got {text!r}") from None
+        if not values:
+            raise argparse.ArgumentTypeError("the list is empty")
+        return values
+    return parse
+
+
+def _positive_counts(text: str) -> list:
+    values = _csv_list(int)(text)
+    if any(v < 1 for v in values):
+        raise argparse.ArgumentTypeError(f"particle counts must be positive, got {text!r}")
+    return values
+
+
+def _methods(text: str) -> list:
+    values = _csv_list(str)(text)
+    unknown = [v for v in values if v not in METHODS]
+    if unknown:
+        raise argparse.ArgumentTypeError(f"unknown method(s) {unknown}; choose from {','.join(METHODS)}")
+    return values
+
+
+def add_parser(subparsers):
+    parser = subparsers.add_parser(
+        "compare", help="SMC methods vs exact inference: TV, KL, log-evidence error, time (table, CSV, JSON, plot)",
+        description="Run SMC methods at several particle counts and seeds against the exact engine of the same "
+                    "DBN, print a table and write compare.csv, compare.json and compare.png to --out.\n"
+                    "Exit codes: 0 done, 1 model or inference error (e.g. no exact engine), 2 bad arguments.",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--model", choices=("reaching", "hmm"), default="reaching",
+                        help="built-in model: the paper's reaching task (Kalman bank) or a discrete "
+                             "intention -> action HMM (discrete forward); ignored with --spec")
+    parser.add_argument("--spec", default=None, help="a DBN spec saved with DBN.save (JSON) instead of --model")
+    parser.add_argument("--observations", default=None,
+                        help="a .npz or .json file {observed node: array}; default: simulated from the model "
+                             "(reaching: a human-like reach)")
+    parser.add_argument("--targets", type=int, default=3, help="reaching: number of targets (default: 3)")
+    parser.add_argument("--frames", type=int, default=38, help="frames to simulate (default: 38)")
+    parser.add_argument("--missing", type=float, default=0.2, help="fraction of frames made missing (default: 0.2)")
+    parser.add_argument("--methods", type=_methods, default=list(METHODS),
+                        help=f"comma-separated, from {','.join(METHODS)} (default: all)")
+    parser.add_argument("--particles", type=_positive_counts, default=[100, 300, 1000],
+                        help="comma-separated particle counts (default: 100,300,1000)")
+    parser.add_argument("--seeds", type=int, default=3, help="filter seeds per setting (default: 3)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the simulated observations (default: 0)")
+    parser.add_argument("--out", default="compare-out", help="output folder (default: compare-out)")
+    parser.add_argument("--plot", action=argparse.BooleanOptionalAction, default=True, help="write compare.png")
+    parser.set_defaults(func=run)
+    return parser
+
+
+def run(args) -> int:
+    for name, value, low in (("--frames", args.frames, 1), ("--seeds", args.seeds, 1), ("--targets", args.targets, 1)):
+        if value < low:
+            raise ModelError(f"{name} must be at least {low}, got {value}")
+    if not 0.0 <= args.missing < 1.0:
+        raise ModelError(f"--missing must lie in [0, 1), got {args.missing}")
+    net, observations = load_problem(args)
+    comparison = compare(net, observations, methods=args.methods, particles=args.particles, seeds=args.seeds)
+    print(comparison.table())
+    try:
+        paths = comparison.save(args.out, plot=args.plot)
+    except OSError as error:
+        raise ModelError(f"cannot write to --out {args.out}: {error}") from None
+    print("wrote " + ", ".join(str(p) for p in paths.values()))
+    return 0
+
+
+def load_problem(args) -> tuple[DBN, dict]:
+    """The DBN and observations the command line asks for."""
+    from ..models import demonstrators, reaching
+
+    if args.spec is not None:
+        if not Path(args.spec).is_file():
+            raise ModelError(f"--spec: no such file {args.spec!r}")
+        net = DBN.load(args.spec)
+    elif args.model == "reaching":
+        targets = demonstrators.layout(args.targets)
+        net = reaching.build(targets)
+        if args.observations is None:
+            clip = demonstrators.human_reach(targets, args.seed % args.targets, frames=args.frames, seed=args.seed)
+            return net, {"z": _with_missing(clip.z.double(), args.missing, args.seed)}
+    else:
+        net = intention_hmm()
+    if args.observations is not None:
+        return net, read_observations(args.observations)
+    return net, simulated_observations(net, args.frames, args.missing, args.seed)
+
+
+def intention_hmm() -> DBN:
+    """A small discrete hierarchy: a persistent intention (2) selects a switching action (3) seen noisily (4)."""
+    from .. import cpd
+
+    net = DBN("intention-hmm")
+    net.node("j", Discrete(2), init=cpd.Table([0.5, 0.5]))
+    net.node("a", Discrete(3), init=cpd.Table([[0.6, 0.3, 0.1], [0.1, 0.3, 0.6]], given=["j"]),
+             cpd=cpd.Table([[[0.8, 0.15, 0.05], [0.1, 0.8, 0.1], [0.1, 0.1, 0.8]],
+                            [[0.8, 0.1, 0.1], [0.1, 0.8, 0.1], [0.05, 0.15, 0.8]]], given=["j", "a[t-1]"]))
+    net.node("o", Discrete(4), cpd=cpd.Table([[0.7, 0.2, 0.05, 0.05], [0.1, 0.4, 0.4, 0.1],
+                                              [0.05, 0.05, 0.2, 0.7]], given=["a"]), observed=True)
+    return net
+
+
+def _with_missing(values: torch.Tensor, fraction: float, seed: int) -> torch.Tensor:
+    missing = torch.tensor(np.random.default_rng(seed + 1).random(values.shape[0]) < fraction)
+    values = values.clone()
+    values[missing] = math.nan if values.is_floating_point() else -1
+    return values
+
+
+def simulated_observations(net: DBN, frames: int, missing: float, seed: int) -> dict:
+    """Observed nodes of one ancestral sample of ``net``, a fraction ``missing`` of frames blanked."""
+    from ..simulate import simulate
+
+    sample = simulate(net, frames, seed=seed, dtype=torch.float64)
+    return {n: _with_missing(sample[n], missing, seed) for n in net.validate().observed}
+
+
+def read_observations(path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise ModelError(f"--observations: no such file {str(path)!r}")
+    if path.suffix == ".npz":
+        with np.load(path) as data:
+            return {k: torch.as_tensor(data[k]) for k in data.files}
+    if path.suffix == ".json":
+        return {k: torch.as_tensor(v) for k, v in json.loads(path.read_text()).items()}
+    raise ModelError(f"--observations: expected a .npz or .json file, got {str(path)!r}")
+
+
+__all__ = ["Comparison", "compare", "frame_errors", "intention_hmm", "method_options"]

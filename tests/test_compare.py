@@ -1,0 +1,141 @@
+"""msp.compare and `motorsim compare`: exact-vs-SMC figures, files and exit codes."""
+from __future__ import annotations
+
+import csv
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import motorsim_ppl as msp
+from motorsim_ppl import cpd
+from motorsim_ppl.cli import main
+from motorsim_ppl.experiments.compare import frame_errors, intention_hmm
+from motorsim_ppl.models import demonstrators, reaching
+
+
+@pytest.fixture(scope="module")
+def hmm_problem():
+    net = intention_hmm()
+    sample = msp.simulate(net, 20, seed=3)
+    observations = sample["o"].clone()
+    observations[::5] = -1
+    return net, {"o": observations}
+
+
+def test_frame_errors_on_known_marginals():
+    exact = torch.tensor([[math.nan, math.nan], [0.5, 0.5], [1.0, 0.0]], dtype=torch.float64)
+    estimate = torch.tensor([[0.3, 0.7], [0.5, 0.5], [0.75, 0.25]], dtype=torch.float64)
+    tv, kl = frame_errors(exact, estimate, kl_floor=1e-10)
+    assert math.isnan(tv[0]) and math.isnan(kl[0])
+    np.testing.assert_allclose(tv[1:], [0.0, 0.25])
+    np.testing.assert_allclose(kl[1:], [0.0, -math.log(0.75)])
+    # No particle on a value the exact answer gives mass: KL is finite through the floor.
+    _, kl = frame_errors(torch.tensor([[0.5, 0.5]]), torch.tensor([[1.0, 0.0]]), kl_floor=1e-10)
+    np.testing.assert_allclose(kl, [0.5 * math.log(0.5) + 0.5 * math.log(0.5 / 1e-10)])
+
+
+def test_compare_rows_table_and_files(hmm_problem, tmp_path):
+    net, observations = hmm_problem
+    result = msp.compare(net, observations, methods=["bootstrap", "optimal"], particles=[20, 200], seeds=[0, 1])
+    assert result.exact_method == "discrete_forward"
+    assert len(result.runs) == 2 * 2 * 2          # particles x seeds x nodes (j, a); optimal skipped
+    assert "optimal" in result.skipped
+    for row in result.runs:
+        assert 0.0 <= row["mean_tv"] <= row["max_tv"] <= 1.0 and row["mean_kl"] >= 0.0 and row["wall_time_s"] > 0
+    table = result.table()
+    assert "bootstrap" in table and "skipped optimal" in table and "discrete_forward" in table
+    paths = result.save(tmp_path)
+    with paths["csv"].open() as handle:
+        rows = list(csv.DictReader(handle))
+    assert len(rows) == len(result.runs) and set(rows[0]) >= {"method", "particles", "mean_tv", "mean_kl",
+                                                               "log_evidence_error", "wall_time_s"}
+    record = json.loads(paths["json"].read_text())
+    assert len(record["traces"]) == len(result.runs) and len(record["traces"][0]["tv"]) == 20
+    assert paths["png"].stat().st_size > 10_000
+
+
+@pytest.mark.stat
+def test_errors_shrink_with_particles(hmm_problem):
+    """Mean TV falls like P^-1/2: 100x the particles must at least halve it (expected: /10)."""
+    net, observations = hmm_problem
+    summary = msp.compare(net, observations, methods=["bootstrap"], particles=[20, 2000], seeds=4).summary()
+    by_particles = {}
+    for row in summary:
+        by_particles.setdefault(row["particles"], []).append(row["mean_tv"])
+    assert np.mean(by_particles[2000]) < 0.5 * np.mean(by_particles[20])
+
+
+def test_compare_on_the_reaching_model_uses_the_kalman_bank():
+    targets = demonstrators.layout(2)
+    clip = demonstrators.human_reach(targets, 1, frames=12, seed=0)
+    result = msp.compare(reaching.build(targets), clip.observations, methods=["rao_blackwell"], particles=[8],
+                         seeds=1)
+    assert result.exact_method == "kalman_bank"
+    assert [row["node"] for row in result.runs] == ["i"]        # the one-valued context is left out
+    assert result.runs[0]["mean_tv"] < 0.05
+
+
+def test_compare_refuses_models_without_an_exact_engine():
+    net = msp.DBN("fn")
+    net.node("h", msp.Discrete(2), init=cpd.Table([0.5, 0.5]),
+             cpd=cpd.Fn(lambda h: torch.distributions.Categorical(probs=torch.full((*h.shape, 2), 0.5)),
+                        given=["h[t-1]"]))
+    net.node("o", msp.Discrete(2), cpd=cpd.Table([[0.9, 0.1], [0.2, 0.8]], given=["h"]), observed=True)
+    with pytest.raises(msp.ModelError, match="'h'"):
+        msp.compare(net, {"o": np.array([0, 1])})
+
+
+@pytest.mark.parametrize("options, fragment", [(dict(methods=["greedy"]), "unknown method"),
+                                                (dict(particles=[0]), "positive integers"),
+                                                (dict(seeds=0), "seeds")])
+def test_compare_rejects_bad_arguments(hmm_problem, options, fragment):
+    net, observations = hmm_problem
+    with pytest.raises(msp.ModelError, match=fragment):
+        msp.compare(net, observations, **options)
+
+
+def test_cli_help_lists_the_options(capsys):
+    with pytest.raises(SystemExit) as stop:
+        main(["compare", "--help"])
+    assert stop.value.code == 0
+    text = capsys.readouterr().out
+    for option in ("--out", "--methods", "--particles", "--seeds", "--spec", "Exit codes"):
+        assert option in text
+
+
+def test_cli_writes_table_and_files(tmp_path, capsys):
+    code = main(["compare", "--model", "hmm", "--frames", "12", "--particles", "10,40", "--seeds", "2",
+                 "--out", str(tmp_path / "out")])
+    assert code == 0
+    out = capsys.readouterr().out
+    assert "mean TV" in out and "bootstrap" in out
+    assert {p.name for p in (tmp_path / "out").iterdir()} == {"compare.csv", "compare.json", "compare.png"}
+
+
+def test_cli_with_a_saved_spec_and_observations(tmp_path, capsys):
+    net = intention_hmm()
+    spec = net.save(tmp_path / "net.json")
+    np.savez(tmp_path / "obs.npz", o=np.array([0, 3, -1, 2, 1]))
+    code = main(["compare", "--spec", str(spec), "--observations", str(tmp_path / "obs.npz"), "--particles", "10",
+                 "--seeds", "1", "--no-plot", "--out", str(tmp_path / "out")])
+    assert code == 0
+    assert not (tmp_path / "out" / "compare.png").exists()
+    assert "intention-hmm" in json.loads((tmp_path / "out" / "compare.json").read_text())["net"]
+
+
+@pytest.mark.parametrize("arguments, code", [(["--particles", "0"], 2), (["--methods", "greedy"], 2),
+                                             (["--spec", "no-such-file.json"], 1), (["--frames", "0"], 1),
+                                             (["--observations", "x.txt", "--model", "hmm"], 1)])
+def test_cli_exit_codes(tmp_path, capsys, arguments, code):
+    argv = ["compare", *arguments, "--out", str(tmp_path / "out"), "--seeds", "1", "--particles", "5"]
+    if "--particles" in arguments:
+        argv = ["compare", *arguments, "--out", str(tmp_path / "out"), "--seeds", "1"]
+    try:
+        result = main(argv)
+    except SystemExit as stop:
+        result = stop.code
+    assert result == code
+    assert "error" in capsys.readouterr().err
