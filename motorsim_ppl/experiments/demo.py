@@ -15,9 +15,11 @@ covariance of ``x`` instead of a position, one draw from each particle's
 Gaussian. Clouds are resampled by weight for display, so density is posterior
 mass.
 
-With ``--switch`` the filter gets ``novelty=msp.inference.KLNovelty()`` once that
-detector exists (paper §2.3); until then it runs without one, and only the exact
-posterior can follow the switch.
+With ``--switch`` the filter gets ``novelty=msp.inference.KLNovelty()`` (paper
+§2.3: re-inject particles when the observations leave the particle cloud) when
+``msp.inference`` provides it, else none. The exact posterior is the Kalman bank
+of the paper's static-goal model: it follows a switch only as far as a single
+goal can explain the whole path.
 
 Shapes: observations ``z`` ``(T, 2)``, posterior ``(T, K)``, clouds ``(P, 2)``.
 """
@@ -58,7 +60,8 @@ def _count(low: int, high: int | None = None):
 
 def add_parser(subparsers):
     parser = subparsers.add_parser("demo", help="recognise a simulated human reach (writes a figure)",
-                                   description=__doc__.split("\n\n")[1], formatter_class=argparse.RawTextHelpFormatter)
+                                   description=__doc__.split("\n\n")[1], epilog="\n\n".join(__doc__.split("\n\n")[2:4]),
+                                   formatter_class=argparse.RawTextHelpFormatter)
     parser.add_argument("--out", default="demo-out", help="output folder (default: demo-out)")
     parser.add_argument("--targets", type=_count(2, 10), default=5, help="number of targets, 2-10 (default: 5)")
     parser.add_argument("--switch", action=argparse.BooleanOptionalAction, default=False,
