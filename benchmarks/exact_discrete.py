@@ -1,0 +1,268 @@
+"""Exact discrete filtering per slice: ``msp.exact`` (DiscreteForward) vs pgmpy's ``DBNInference`` (issue 3).
+
+    python benchmarks/exact_discrete.py [--frames 20] [--repeats 3] [--markdown BENCHMARKS.md] [--threads N]
+
+The DBN: a three-level hierarchy intention(4) -> action(8) -> state(40) ->
+observation(20), every hidden node persisting through its own ``[t-1]`` parent
+(1,280 joint hidden states), random Dirichlet tables, 20% missing frames.
+Both engines compute every filtering marginal ``p(n_t | o_0:t)`` of ``i, a, s``
+for every frame from the same tables and evidence, in the same process; the
+script reports the wall time per slice (median of ``--repeats`` interleaved
+runs), the speed-up, and how far the marginals are apart. pgmpy is a
+benchmark-only dependency: ``pip install -e ".[bench]"``.
+
+pgmpy 1.1.2's ``DBNInference.forward_inference`` is wrong from frame 2 on, even
+for a two-state HMM: ``BeliefPropagation.calibrate`` multiplies the junction
+tree's own factor objects in place (``clique_beliefs[c] *= ...``), and
+``_get_factor`` then multiplies those calibrated beliefs into the next
+interface message, counting the separators twice. ``PatchedDBNInference`` keeps
+a copy of the potentials before calibrating (two overridden methods, same
+algorithm, same cost); its marginals are the ones checked against ours, and
+both pgmpy variants are timed. A third, independent check: the forward
+recursion over the explicit 1,280-state joint in numpy.
+
+Shapes: observations ``(T,)`` ints with ``-1`` for a missing frame; marginals ``(T, K)``.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import motorsim_ppl as msp
+from motorsim_ppl import cpd
+
+CARDS = {"i": 4, "a": 8, "s": 40, "o": 20}
+BEGIN, END = "<!-- benchmarks/exact_discrete.py: begin -->", "<!-- benchmarks/exact_discrete.py: end -->"
+
+
+def random_tables(seed: int) -> dict:
+    """CPD tables ``(*parent_cards, card)``: slice-0 (``*_0``) and transition tables."""
+    rng = np.random.default_rng(seed)
+
+    def table(*shape, stay=0.0):
+        probs = rng.dirichlet(np.full(shape[-1], 0.5), size=shape[:-1])
+        if stay:
+            # Mostly persist: intentions and actions change rarely, states drift.
+            eye = np.eye(shape[-1]).reshape((shape[0],) + (1,) * (len(shape) - 2) + (shape[-1],))
+            probs = stay * eye + (1 - stay) * probs
+        return probs
+
+    return {"i_0": table(4), "i": table(4, 4, stay=0.9), "a_0": table(4, 8), "a": table(8, 4, 8, stay=0.7),
+            "s_0": table(8, 40), "s": table(40, 8, 40, stay=0.3), "o": table(40, 20)}
+
+
+def build_net(tables: dict) -> msp.DBN:
+    net = msp.DBN("intention-action-state")
+    net.node("i", msp.Discrete(4), init=cpd.Table(tables["i_0"]), cpd=cpd.Table(tables["i"], given=["i[t-1]"]))
+    net.node("a", msp.Discrete(8), init=cpd.Table(tables["a_0"], given=["i"]),
+             cpd=cpd.Table(tables["a"], given=["a[t-1]", "i"]))
+    net.node("s", msp.Discrete(40), init=cpd.Table(tables["s_0"], given=["a"]),
+             cpd=cpd.Table(tables["s"], given=["s[t-1]", "a"]))
+    net.node("o", msp.Discrete(20), cpd=cpd.Table(tables["o"], given=["s"]), observed=True)
+    return net
+
+
+def _quiet_pgmpy() -> None:
+    # pgmpy 1.1 warns about its own deprecated modules on import.
+    warnings.filterwarnings("ignore", category=FutureWarning, module="pgmpy")
+
+
+def build_pgmpy(tables: dict, patched: bool = False):
+    """The same DBN in pgmpy: slice-0 CPDs and transition CPDs, columns ordered like ``TabularCPD`` wants."""
+    _quiet_pgmpy()
+    from pgmpy.factors.discrete import TabularCPD
+    from pgmpy.inference import DBNInference
+    from pgmpy.models import DynamicBayesianNetwork
+
+    net = DynamicBayesianNetwork()
+    net.add_edges_from([(("i", 0), ("a", 0)), (("a", 0), ("s", 0)), (("s", 0), ("o", 0)),
+                        (("i", 0), ("i", 1)), (("a", 0), ("a", 1)), (("s", 0), ("s", 1))])
+
+    def tabular(node, table, parents):
+        card = table.shape[-1]
+        values = table.reshape(-1, card).T       # rows: child value; columns: parents, last fastest
+        return TabularCPD(node, card, values, evidence=parents or None,
+                          evidence_card=[CARDS[p[0]] for p in parents] or None)
+
+    net.add_cpds(tabular(("i", 0), tables["i_0"], []), tabular(("a", 0), tables["a_0"], [("i", 0)]),
+                 tabular(("s", 0), tables["s_0"], [("a", 0)]), tabular(("o", 0), tables["o"], [("s", 0)]),
+                 tabular(("i", 1), tables["i"], [("i", 0)]), tabular(("a", 1), tables["a"], [("a", 0), ("i", 1)]),
+                 tabular(("s", 1), tables["s"], [("s", 0), ("a", 1)]))
+    net.initialize_initial_state()
+    return (_patched_class() if patched else DBNInference)(net)
+
+
+def _patched_class():
+    _quiet_pgmpy()
+    from pgmpy.factors import factor_product
+    from pgmpy.inference import DBNInference
+
+    class PatchedDBNInference(DBNInference):
+        """``DBNInference`` with the interface message built from uncalibrated potentials."""
+
+        def _update_belief(self, belief_prop, clique, clique_potential, message=None):
+            old = belief_prop.junction_tree.get_factors(clique)
+            belief_prop.junction_tree.remove_factors(old)
+            belief_prop.junction_tree.add_factors(old * clique_potential)
+            belief_prop.potentials = [f.copy() for f in belief_prop.junction_tree.get_factors()]
+            belief_prop.calibrate()
+
+        def _get_factor(self, belief_prop, evidence):
+            factors = getattr(belief_prop, "potentials", None) or belief_prop.junction_tree.get_factors()
+            final = factor_product(*factors)
+            for var in evidence or {}:
+                if var in final.scope():
+                    final.reduce([(var, evidence[var])])
+            return final
+
+    return PatchedDBNInference
+
+
+def joint_forward(tables: dict, obs: np.ndarray) -> np.ndarray:
+    """Filtering ``p(i_t | o_0:t)`` over the explicit joint (i, a, s): the brute-force reference, ``(T, 4)``."""
+    prior = np.einsum("i,ia,as->ias", tables["i_0"], tables["a_0"], tables["s_0"])
+    transition = np.einsum("ij,ajc,sct->iasjct", tables["i"], tables["a"], tables["s"])
+    alpha, out = None, []
+    for t, value in enumerate(obs):
+        predicted = prior if t == 0 else np.einsum("ias,iasjct->jct", alpha, transition)
+        likelihood = tables["o"][:, value] if value >= 0 else np.ones(40)
+        alpha = predicted * likelihood
+        alpha = alpha / alpha.sum()
+        out.append(alpha.sum((1, 2)))
+    return np.array(out)
+
+
+def observations(tables: dict, frames: int, seed: int) -> np.ndarray:
+    sample = msp.simulate(build_net(tables), frames, seed=seed)["o"].numpy().astype(np.int64)
+    sample[np.random.default_rng(seed).random(frames) < 0.2] = -1
+    return sample
+
+
+def run_ours(engine, obs: np.ndarray) -> tuple[dict, float]:
+    """Time ``run`` alone: like pgmpy's junction trees, the engine is built once, outside the clock."""
+    started = time.perf_counter()
+    result = engine.run({"o": torch.tensor(obs)})
+    elapsed = time.perf_counter() - started
+    return {n: result.marginal(n).numpy() for n in ("i", "a", "s")}, elapsed
+
+
+def run_pgmpy(inference, obs: np.ndarray) -> tuple[dict, float]:
+    frames = len(obs)
+    variables = [(n, t) for t in range(frames) for n in ("i", "a", "s")]
+    evidence = {("o", t): int(v) for t, v in enumerate(obs) if v >= 0}
+    started = time.perf_counter()
+    factors = inference.forward_inference(variables, evidence)
+    elapsed = time.perf_counter() - started
+    return {n: np.stack([factors[(n, t)].values for t in range(frames)]) for n in ("i", "a", "s")}, elapsed
+
+
+def measure(frames: int, repeats: int, seed: int) -> dict:
+    tables = random_tables(seed)
+    net = build_net(tables)
+    obs = observations(tables, frames, seed)
+    engine = msp.exact(net)
+    run_ours(engine, obs)             # warm-up: torch's first einsum calls and the cached elimination plans
+    times: dict = {"ours": [], "pgmpy": [], "pgmpy_patched": []}
+    for _ in range(repeats):          # interleaved, so all see the same machine load
+        marginals, seconds = run_ours(engine, obs)
+        times["ours"].append(seconds)
+        for name, patched in (("pgmpy", False), ("pgmpy_patched", True)):
+            reference, seconds = run_pgmpy(build_pgmpy(tables, patched), obs)
+            times[name].append(seconds)
+            if patched:
+                patched_marginals = reference
+            else:
+                shipped_marginals = reference
+    per_slice = {k: statistics.median(v) / frames for k, v in times.items()}
+
+    def gap(other, frame_range=slice(None)):
+        return max(float(np.abs(marginals[n][frame_range] - other[n][frame_range]).max()) for n in marginals)
+
+    first_wrong = next((t for t in range(frames) if gap(shipped_marginals, slice(t, t + 1)) > 1e-8), None)
+    return {"frames": frames, "repeats": repeats, "missing_frames": int((obs < 0).sum()),
+            "ours_ms_per_slice": 1e3 * per_slice["ours"], "pgmpy_ms_per_slice": 1e3 * per_slice["pgmpy"],
+            "pgmpy_patched_ms_per_slice": 1e3 * per_slice["pgmpy_patched"],
+            "speedup": per_slice["pgmpy"] / per_slice["ours"],
+            "speedup_patched": per_slice["pgmpy_patched"] / per_slice["ours"],
+            "difference_to_patched_pgmpy": gap(patched_marginals),
+            "difference_to_joint_forward": float(np.abs(marginals["i"] - joint_forward(tables, obs)).max()),
+            "difference_to_shipped_pgmpy_frames_0_1": gap(shipped_marginals, slice(0, 2)),
+            "difference_to_shipped_pgmpy": gap(shipped_marginals), "shipped_pgmpy_first_wrong_frame": first_wrong,
+            "threads": torch.get_num_threads(), "load_average": os.getloadavg()[0],
+            "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, torch {torch.__version__}"}
+
+
+def markdown_section(result: dict) -> str:
+    _quiet_pgmpy()
+    import pgmpy
+
+    return "\n".join([
+        BEGIN, "## Exact discrete filtering vs pgmpy (`benchmarks/exact_discrete.py`, issue 3)", "",
+        "intention(4) -> action(8) -> state(40) -> observation(20), each hidden node also reading its own "
+        "`[t-1]` value (1,280 joint hidden states), random tables, "
+        f"{result['frames']} frames with {result['missing_frames']} missing; every filtering marginal of "
+        "`i`, `a`, `s` at every frame. Median of "
+        f"{result['repeats']} interleaved runs in one process.", "",
+        "| engine | ms per slice | speed-up of `msp.exact` | largest marginal difference to `msp.exact` |",
+        "|---|---|---|---|",
+        f"| `msp.exact` (DiscreteForward, variable elimination) | {result['ours_ms_per_slice']:.2f} | | |",
+        f"| pgmpy {pgmpy.__version__} `DBNInference.forward_inference` | {result['pgmpy_ms_per_slice']:.1f} | "
+        f"**{result['speedup']:.0f}x** | {result['difference_to_shipped_pgmpy_frames_0_1']:.1e} at frames 0-1, "
+        f"{result['difference_to_shipped_pgmpy']:.2f} from frame {result['shipped_pgmpy_first_wrong_frame']} "
+        f"(pgmpy bug, below) |",
+        f"| same, calibration bug worked around (`PatchedDBNInference`) | {result['pgmpy_patched_ms_per_slice']:.1f} | "
+        f"**{result['speedup_patched']:.0f}x** | {result['difference_to_patched_pgmpy']:.1e} |", "",
+        f"Target: >= 10x. Independent check: the forward recursion over the explicit 1,280-state joint in numpy "
+        f"agrees with `msp.exact` to {result['difference_to_joint_forward']:.1e}. pgmpy's shipped "
+        "`DBNInference` is wrong from frame 2 on (even for a two-state HMM): `BeliefPropagation.calibrate` "
+        "multiplies the junction tree's factor objects in place, and the next interface message is then built "
+        "from calibrated beliefs, counting separators twice; the patched subclass keeps the potentials. "
+        f"Machine: {result['machine']}, {result['threads']} torch thread(s), load average "
+        f"{result['load_average']:.1f}.", "", END])
+
+
+def update_markdown(path: Path, section: str) -> None:
+    """Replace this script's section of ``path`` (between its markers), or append it; other sections stay."""
+    text = path.read_text() if path.exists() else "# Benchmarks\n"
+    if BEGIN in text and END in text:
+        head, rest = text.split(BEGIN, 1)
+        text = head + section + rest.split(END, 1)[1]
+    else:
+        text = text.rstrip("\n") + "\n\n" + section + "\n"
+    path.write_text(text)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--frames", type=int, default=20)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch threads (default: 1, like pgmpy's numpy; more threads on a busy small "
+                             "machine only contend)")
+    parser.add_argument("--markdown", type=Path, default=None, help="update this file's section (BENCHMARKS.md)")
+    args = parser.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    result = measure(args.frames, args.repeats, args.seed)
+    for key, value in result.items():
+        print(f"{key:>26}: {value:.4g}" if isinstance(value, float) else f"{key:>26}: {value}")
+    if max(result["difference_to_patched_pgmpy"], result["difference_to_joint_forward"]) > 1e-8:
+        print("marginals disagree with the references")
+        return 1
+    if args.markdown:
+        update_markdown(args.markdown, markdown_section(result))
+        print(f"updated {args.markdown}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
