@@ -62,13 +62,14 @@ class Decision:
         return 1000.0 * self.frame / self.fps
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Recognition:
     """The outcome of ``recognize`` on one stream.
 
     ``winner`` and ``frame`` are the *first* decision (``None`` when the rule is
     never met); ``decisions`` the full trace in time order, ``last`` the final
-    one; ``leaders`` ``(T,)`` the leader per frame (``-1``: none).
+    one; ``leaders`` ``(T,)`` the leader per frame (``-1``: none). Compare
+    results by their fields (``eq=False``: ``leaders`` is an array).
     """
 
     winner: int | None
