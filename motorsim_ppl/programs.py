@@ -235,15 +235,16 @@ class SlicePrograms:
                 value = particles.values[name].double()
                 mean = (weights.unsqueeze(-1) * value).sum(1)
                 centred = value - mean.unsqueeze(1)
-                cov = torch.einsum("bp,bpi,bpj->bij", weights, centred, centred)
+                # bmm, not a 3-operand einsum: same kernel and bits, without einsum's per-call path search.
+                cov = torch.bmm((weights.unsqueeze(-1) * centred).transpose(1, 2), centred)
             elif layout is not None and name in layout:
                 part = layout[name]
                 node_mean = particles.gaussian[0][..., part]
                 node_cov = particles.gaussian[1][..., part, part]
                 mean = (weights.unsqueeze(-1) * node_mean).sum(1)
                 centred = node_mean - mean.unsqueeze(1)
-                cov = torch.einsum("bp,bpij->bij", weights, node_cov) + torch.einsum(
-                    "bp,bpi,bpj->bij", weights, centred, centred)
+                cov = torch.einsum("bp,bpij->bij", weights, node_cov) + torch.bmm(
+                    (weights.unsqueeze(-1) * centred).transpose(1, 2), centred)
             else:
                 continue
             out["mean"][name], out["cov"][name] = mean, cov

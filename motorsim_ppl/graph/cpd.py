@@ -85,6 +85,15 @@ def sample_categorical(probs: torch.Tensor, generator: torch.Generator | None) -
     return torch.where(index >= probs.shape[-1], last_positive, index)
 
 
+def take_rows(table: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """``table[index]`` (rows ``(K, *F)`` picked by ``index`` ``S`` -> ``S + F``) via ``index_select``.
+
+    Same values as advanced indexing; it skips the generic indexing machinery,
+    which costs more than the copy at the engine's sizes (one call per step).
+    """
+    return torch.index_select(table, 0, index.reshape(-1)).reshape(*index.shape, *table.shape[1:])
+
+
 def gaussian_log_prob(value, mean, scale) -> torch.Tensor:
     """Diagonal Gaussian log-density summed over the last dim: ``S + (D,) -> S``."""
     z = (value - mean) / scale
@@ -569,18 +578,18 @@ class Attractor(RealCPD):
                              f"Discrete({self.targets.shape[0]}) (one value per target), got {action}")
 
     def _per_action(self, action):
-        gain = self.gain[action].unsqueeze(-1) if self.gain.dim() else self.gain
+        gain = take_rows(self.gain, action).unsqueeze(-1) if self.gain.dim() else self.gain
         scale = self.scale
         if scale.dim() == 1:
-            scale = scale[action].unsqueeze(-1)
+            scale = take_rows(scale, action).unsqueeze(-1)
         elif scale.dim() == 2:
-            scale = scale[action]
+            scale = take_rows(scale, action)
         return gain, scale
 
     def mean_scale(self, parents):
         state, action = parents[0], parents[1].long()
         gain, scale = self._per_action(action)
-        mean = gain * (self.targets[action] - state)
+        mean = gain * (take_rows(self.targets, action) - state)
         return mean, scale.expand_as(mean) if scale.dim() else scale.expand(mean.shape)
 
     def linear_form(self, parents):
@@ -590,7 +599,7 @@ class Attractor(RealCPD):
         eye = torch.eye(dim, dtype=self.targets.dtype, device=self.targets.device)
         gain_full = gain.expand(*action.shape, 1) if gain.dim() else gain.expand(*action.shape, 1)
         weight = -gain_full.unsqueeze(-1) * eye
-        bias = gain_full * self.targets[action]
+        bias = gain_full * take_rows(self.targets, action)
         return LinearForm({0: weight}, bias, scale.expand(*action.shape, dim))
 
     def cast(self, dtype, device=None):

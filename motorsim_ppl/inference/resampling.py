@@ -17,6 +17,10 @@ def _inverse_cdf(log_weights: torch.Tensor, uniforms: torch.Tensor) -> torch.Ten
     cdf = weights.cumsum(-1)
     # Round-off can leave cdf[-1] slightly below 1: scale the uniforms onto [0, cdf[-1]).
     ancestors = torch.searchsorted(cdf, (uniforms * cdf[..., -1:]).contiguous(), right=True)
+    # Below P an ancestor already has positive weight (its CDF step is > 0); only an index
+    # past the end needs the clamp, so the clamp's four tensor ops run only when one occurs.
+    if not bool((ancestors >= weights.shape[-1]).any()):
+        return ancestors
     last_positive = ((weights > 0).long() * torch.arange(weights.shape[-1], device=weights.device)).amax(-1)
     return torch.minimum(ancestors, last_positive.unsqueeze(-1))
 
