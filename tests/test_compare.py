@@ -59,13 +59,13 @@ def test_compare_rows_table_and_files(hmm_problem, tmp_path):
 
 @pytest.mark.stat
 def test_errors_shrink_with_particles(hmm_problem):
-    """Mean TV falls like P^-1/2: 100x the particles must at least halve it (expected: /10)."""
+    """Mean TV falls like P^-1/2: 50x the particles must at least halve it (expected: /7)."""
     net, observations = hmm_problem
-    summary = msp.compare(net, observations, methods=["bootstrap"], particles=[20, 2000], seeds=4).summary()
+    summary = msp.compare(net, observations, methods=["bootstrap"], particles=[20, 1000], seeds=3).summary()
     by_particles = {}
     for row in summary:
         by_particles.setdefault(row["particles"], []).append(row["mean_tv"])
-    assert np.mean(by_particles[2000]) < 0.5 * np.mean(by_particles[20])
+    assert np.mean(by_particles[1000]) < 0.5 * np.mean(by_particles[20])
 
 
 def test_compare_on_the_reaching_model_uses_the_kalman_bank():

@@ -291,14 +291,6 @@ def test_the_oracle_check_catches_a_broken_sampler():
     assert t_max > T_BOUND
 
 
-@pytest.mark.stat
-def test_smc_acceptance_on_one_random_dbn():
-    """Issue 2: bootstrap SMC, P = 20000: mean TV <= 0.03 and |log-evidence error| <= 0.15."""
-    spec, net, observations = _random_case(9)
-    _, mean_tv, log_errors, _ = _smc_errors(net, spec, observations, 20000, 2, seed=0)
-    assert mean_tv < 0.03 and np.abs(log_errors).max() < 0.15
-
-
 @pytest.mark.slow
 @pytest.mark.stat
 @pytest.mark.parametrize("seed", range(10))

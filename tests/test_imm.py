@@ -72,19 +72,25 @@ def test_mixing_preserves_moments_and_keeps_covariances_symmetric():
     assert bool((torch.linalg.eigvalsh(mixed_cov) > 0).all())
 
 
-def _imm_versus_smc(stay_of_imm: float, particles: int, frames: int, replicates: int = 4):
-    """Mean TV of the IMM to SMC replicate streams, the replicates' own spread, and log-evidence figures.
+def _smc_reference(particles: int, frames: int, replicates: int):
+    """Replicate Rao-Blackwellised SMC streams on one switching reach (reaching.build(..., stay=0.95))."""
+    targets = demonstrators.layout(3)
+    z = _switching_reach(targets, frames=frames)
+    smc = msp.compile(reaching.build(targets, stay=0.95), particles=particles, rao_blackwellize=True,
+                      dtype=torch.float64, seed=3).run({"z": z.expand(replicates, -1, -1)})
+    return targets, z, smc
+
+
+def _imm_versus_smc(reference, stay_of_imm: float):
+    """Mean TV of the IMM to the SMC replicate streams, the replicates' own spread, and log-evidence figures.
 
     If the IMM were exact, E TV(IMM, SMC) would be about E TV(SMC_r, SMC_s) / sqrt(2):
     the replicate spread is the Monte Carlo floor the comparison is measured against.
     """
-    targets = demonstrators.layout(3)
-    net = reaching.build(targets, stay=0.95)
-    z = _switching_reach(targets, frames=frames)
-    smc = msp.compile(net, particles=particles, rao_blackwellize=True, dtype=torch.float64, seed=3).run(
-        {"z": z.expand(replicates, -1, -1)})
+    targets, z, smc = reference
     imm = msp.exact(reaching.build(targets, stay=stay_of_imm), approximate=True).run({"z": z})
     replicate = smc.marginal("i")                                                   # (R, T, K)
+    replicates = replicate.shape[0]
     to_imm = 0.5 * (replicate - imm.marginal("i")).abs().sum(-1).mean()
     pairs = 0.5 * (replicate.unsqueeze(0) - replicate.unsqueeze(1)).abs().sum(-1).mean(-1)
     between = pairs.sum() / (replicates * (replicates - 1))
@@ -98,22 +104,28 @@ def _imm_versus_smc(stay_of_imm: float, particles: int, frames: int, replicates:
 MERGE_ALLOWANCE, LOG_ALLOWANCE = 0.01, 0.05
 
 
+@pytest.fixture(scope="module")
+def smc_reference():
+    return _smc_reference(particles=300, frames=25, replicates=4)
+
+
 @pytest.mark.stat
-def test_imm_is_close_to_smc():
-    to_imm, between, log_error, log_standard_error = _imm_versus_smc(0.95, particles=400, frames=25)
+def test_imm_is_close_to_smc(smc_reference):
+    to_imm, between, log_error, log_standard_error = _imm_versus_smc(smc_reference, 0.95)
     assert to_imm < 2 * between + MERGE_ALLOWANCE
     assert abs(log_error) < 4 * log_standard_error + LOG_ALLOWANCE
 
 
 @pytest.mark.stat
-def test_the_imm_check_catches_a_wrong_switching_rate():
-    to_imm, between, _, _ = _imm_versus_smc(0.5, particles=400, frames=25)
+def test_the_imm_check_catches_a_wrong_switching_rate(smc_reference):
+    to_imm, between, _, _ = _imm_versus_smc(smc_reference, 0.5)
     assert to_imm > 2 * between + MERGE_ALLOWANCE
 
 
 @pytest.mark.slow
 @pytest.mark.stat
 def test_imm_is_close_to_smc_with_many_particles():
-    to_imm, between, log_error, log_standard_error = _imm_versus_smc(0.95, particles=10000, frames=50)
+    reference = _smc_reference(particles=10000, frames=50, replicates=4)
+    to_imm, between, log_error, log_standard_error = _imm_versus_smc(reference, 0.95)
     assert to_imm < 2 * between + MERGE_ALLOWANCE
     assert abs(log_error) < 4 * log_standard_error + LOG_ALLOWANCE

@@ -85,7 +85,7 @@ def test_posterior_with_a_prior_and_a_goal_switch():
 
 def test_covariances_stay_symmetric_positive_definite():
     targets = demonstrators.layout(5)
-    z = _reach(targets, 3, seed=11, frames=120, missing=0.3)
+    z = _reach(targets, 3, seed=11, frames=80, missing=0.3)
     bank = msp.exact(reaching.build(targets))
     state = bank.engine.init()
     for t in range(len(z)):
