@@ -84,7 +84,8 @@ class Scope:
     """Where one layer declares its nodes: local names in, qualified names in the network.
 
     ``context`` is the qualified name of the upper layer's interface node
-    (``None`` for the top layer) and ``context_space`` its space.
+    (``None`` for the top layer), ``context_space`` its space and
+    ``context_static`` whether it never changes after slice 0.
     """
 
     def __init__(self, net: DBN, layer: Layer, namespace: str, context: str | None):
@@ -94,6 +95,11 @@ class Scope:
     @property
     def context_space(self):
         return None if self.context is None else self.net.nodes[self.context].space
+
+    @property
+    def context_static(self) -> bool:
+        """Whether the context keeps its slice-0 value (a static context induces a persistent prior)."""
+        return self.context is not None and self.net.nodes[self.context].static
 
     def qualify(self, local: str) -> str:
         """The network name of a local node name (``"x"`` -> ``"reach.x"``)."""
@@ -106,9 +112,9 @@ class Scope:
             return local
         return f"{self.namespace}.{local}"
 
-    def resolve(self, parent) -> str:
+    def resolve(self, parent, child: str = "?") -> str:
         """A parent reference (``"x"``, ``"x[t-1]"``, ``"context"``) in network names."""
-        ref = parse_parent(parent, f"{self.namespace or self.layer.name}.?")
+        ref = parse_parent(parent, child)
         name = self.qualify(ref.name)
         return str(ParentRef(name, ref.lag))
 
@@ -141,7 +147,7 @@ class Scope:
             raise ModelError(f"node {node!r}: this {cpd.family} CPD already belongs to node {cpd.node!r}; "
                              f"create a new CPD object per node")
         # Rewritten before binding, so the CPD binds (and validates) in network names.
-        cpd._given_raw = tuple(self.resolve(parent) for parent in cpd._given_raw)
+        cpd._given_raw = tuple(self.resolve(parent, node) for parent in cpd._given_raw)
 
 
 class Hierarchy(DBN):

@@ -64,8 +64,10 @@ class ReachingLayer(Layer):
     As the top layer it declares ``c, i, u, x, z`` exactly as ``reaching.build``.
     Below a context it takes the context as its action when
     ``action_given_context`` is ``None`` (the context must be ``Discrete(K)``),
-    or declares ``i_t ~ action_given_context[context_t]`` (shape ``(C, K)``) in
-    every slice.
+    or declares ``i ~ action_given_context[context]`` (shape ``(C, K)``): drawn
+    once and persisting (``Sticky(stay)`` with ``stay``) below a static context,
+    as ``c -> i`` in ``reaching.build``, and redrawn in every slice below a
+    changing one.
     """
 
     interface = "x"
@@ -110,8 +112,12 @@ class ReachingLayer(Layer):
                                  f"Discrete({num_targets}) (one value per target)")
             return "context"
         table = np.asarray(self.action_given_context, dtype=np.float64)
-        scope.node("i", Discrete(num_targets), init=cpd.Table(table, given=["context"]),
-                   cpd=cpd.Table(table, given=["context"]))
+        if scope.context_static:
+            # A static context is the paper's c: the induced action persists (or is Sticky).
+            step = cpd.Persist() if self.stay is None else cpd.Sticky(self.stay)
+        else:
+            step = cpd.Table(table, given=["context"])
+        scope.node("i", Discrete(num_targets), init=cpd.Table(table, given=["context"]), cpd=step)
         return "i"
 
 
@@ -307,8 +313,9 @@ def build(targets, sequences: dict, *, prior=None, progress: str = "duration", s
     if unknown:
         raise ModelError(f"intentions.build: unknown parameter(s) {unknown}; reaching parameters are "
                          f"{sorted(DEFAULTS)}")
-    params = {**DEFAULTS, **reaching_params}
     targets = np.asarray(targets, dtype=np.float64)
+    # The start defaults to the origin in the targets' dimension (reaching.build's (0, 0) is 2-D).
+    params = {**DEFAULTS, "x0": np.zeros(targets.shape[-1]), **reaching_params}
     lower = ReachingLayer(targets, **params)
     hand = "reach.x" if namespaced else "x"
     upper = IntentionLayer(sequences, lower.targets.shape[0], prior=prior, progress=progress,
