@@ -1,0 +1,510 @@
+"""Speed and scale of the compiled SMC engine (issue 7), measured against its bounds in one run.
+
+    python benchmarks/run.py [--quick] [--out BENCHMARKS.json] [--markdown BENCHMARKS.md] [--threads N]
+
+Every figure is measured in the same process and the same minute as the
+figures it is compared with, so the ratios hold on a loaded or a quiet machine
+(the absolute numbers do not: they are printed with the load average).
+
+(a) one stream, 5 targets, 500 particles, 38 frames: ``msp.compile(...).run``
+    vs ``pyro.infer.SMCFilter`` on ``msp.to_pyro`` of the same DBN vs a naive
+    hand-written torch loop of the same bootstrap filter vs the RNG bound
+    (the time torch takes to draw the 4 normals per particle-step: u and x
+    noise in 2-D); medians of interleaved repeats.
+(b) 1,000 streams x 500 particles in one batched run: particle-steps per
+    second as a fraction of the RNG bound's rate.
+(c) repertoire size: 5 -> 1,000 (-> 10,000) targets at 500 particles.
+(d) scaling in particles (100 -> 100,000) and streams (1 -> 2,000), each in a
+    fresh subprocess so its peak resident memory (``VmHWM``) is its own;
+    the optimal and Rao-Blackwellised methods for reference.
+
+Shapes: observations ``(B, T, 2)``; a particle-step is one particle advanced
+by one frame; ``B`` streams x ``P`` particles x ``T`` frames per run.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import motorsim_ppl as msp
+from motorsim_ppl.models import demonstrators, reaching
+
+FRAMES = 38
+PARAMS = dict(reaching.DEFAULTS)
+BEGIN, END = "<!-- benchmarks/run.py: begin -->", "<!-- benchmarks/run.py: end -->"
+
+
+# -- inputs ---------------------------------------------------------------------------
+def clips(targets: np.ndarray, streams: int, seed: int = 0) -> torch.Tensor:
+    """Human-like reaches toward random targets: ``(B, T, 2)`` float32."""
+    rng = np.random.default_rng(seed)
+    goals = rng.integers(0, min(len(targets), 5), streams)
+    return torch.stack([demonstrators.human_reach(targets, int(g), frames=FRAMES, seed=rng).z for g in goals])
+
+
+def observations(z: torch.Tensor) -> dict:
+    return {"z": z[0] if z.shape[0] == 1 else z}
+
+
+# -- the contenders -------------------------------------------------------------------
+def ours_fn(targets, z, particles, method="bootstrap"):
+    """A full ``run`` (marginals, means and covariances per frame included); compiled once, outside the timing."""
+    kwargs = {"rao_blackwellize": True} if method == "rao_blackwell" else {"proposal": method}
+    smc = msp.compile(reaching.build(targets, **PARAMS), particles=particles, seed=0, **kwargs)
+    obs = observations(z)
+    return lambda: smc.run(obs)
+
+
+def pyro_fn(targets, z, particles):
+    """``SMCFilter`` over ``msp.to_pyro`` of the same DBN: ``init`` then ``step`` per frame, no summaries."""
+    import pyro
+    from pyro.infer import SMCFilter
+
+    model, guide = msp.to_pyro(reaching.build(targets, **PARAMS))
+    frames = [{"z": z[0, t]} for t in range(z.shape[1])]
+
+    def run():
+        pyro.set_rng_seed(0)
+        smc = SMCFilter(model, guide, num_particles=particles, max_plate_nesting=0)
+        smc.init(frames[0])
+        for frame in frames[1:]:
+            smc.step(frame)
+        return smc
+
+    return run
+
+
+class NativePyroReaching:
+    """The reaching model written directly in Pyro (model and bootstrap guide in one), for reference.
+
+    It shows what ``msp.to_pyro``'s generic wrapping costs on top of Pyro's own tracing.
+    """
+
+    def __init__(self, targets, observe: bool):
+        self.targets, self.observe, p = torch.as_tensor(targets, dtype=torch.float32), observe, PARAMS
+        self.x0 = torch.tensor(p["x0"], dtype=torch.float32)
+
+    def init(self, state, frame):
+        import pyro
+        import pyro.distributions as dist
+
+        p = PARAMS
+        i = pyro.sample("i", dist.Categorical(torch.full((len(self.targets),), 1.0 / len(self.targets))))
+        x = pyro.sample("x", dist.Normal(self.x0, p["sigma_0"]).to_event(1))
+        if self.observe:
+            pyro.sample("z", dist.Normal(x, p["sigma_o"]).to_event(1), obs=frame["z"])
+            state["i"], state["x"] = i, x
+
+    def step(self, state, frame):
+        import pyro
+        import pyro.distributions as dist
+
+        p, i, x = PARAMS, state["i"], state["x"]
+        u = pyro.sample("u", dist.Normal(p["gain"] * (self.targets[i] - x), p["sigma_i"]).to_event(1))
+        x = pyro.sample("x", dist.Normal(x + p["dt"] * u, p["sigma_f"]).to_event(1))
+        if self.observe:
+            pyro.sample("z", dist.Normal(x, p["sigma_o"]).to_event(1), obs=frame["z"])
+            state["x"], state["u"] = x, u
+
+
+def pyro_native_fn(targets, z, particles):
+    """``SMCFilter`` on the hand-written Pyro model: Pyro at its best on this task."""
+    import pyro
+    from pyro.infer import SMCFilter
+
+    model, guide = NativePyroReaching(targets, True), NativePyroReaching(targets, False)
+    frames = [{"z": z[0, t]} for t in range(z.shape[1])]
+
+    def run():
+        pyro.set_rng_seed(0)
+        smc = SMCFilter(model, guide, num_particles=particles, max_plate_nesting=0)
+        smc.init(frames[0])
+        for frame in frames[1:]:
+            smc.step(frame)
+        return smc
+
+    return run
+
+
+def naive_fn(targets, z, particles):
+    """The same bootstrap filter written by hand in torch: the goal marginal per frame, systematic resampling."""
+    g = torch.as_tensor(targets, dtype=torch.float32)
+    p = PARAMS
+    batch, frames, dim = z.shape
+    log_norm = -dim * (math.log(p["sigma_o"]) + 0.5 * math.log(2 * math.pi))
+
+    def log_lik(zt, x):
+        return log_norm - 0.5 * (((zt.unsqueeze(1) - x) / p["sigma_o"]) ** 2).sum(-1)
+
+    def run():
+        gen = torch.Generator().manual_seed(0)
+        i = torch.randint(len(g), (batch, particles), generator=gen)
+        x = torch.tensor(p["x0"], dtype=torch.float32) + p["sigma_0"] * torch.randn(batch, particles, dim,
+                                                                                    generator=gen)
+        log_w, posterior = log_lik(z[:, 0], x), []
+        grid = torch.arange(particles, dtype=torch.float32)
+        for t in range(frames):
+            if t:
+                u = p["gain"] * (g[i] - x) + p["sigma_i"] * torch.randn(x.shape, generator=gen)
+                x = x + p["dt"] * u + p["sigma_f"] * torch.randn(x.shape, generator=gen)
+                log_w = log_w + log_lik(z[:, t], x)
+            log_w = log_w - torch.logsumexp(log_w, -1, keepdim=True)
+            w = log_w.exp()
+            posterior.append(torch.zeros(batch, len(g)).scatter_add_(1, i, w))
+            resample = (1.0 / (w * w).sum(-1) < 0.5 * particles).unsqueeze(-1)
+            u_grid = (grid + torch.rand(batch, 1, generator=gen)) / particles
+            ancestors = torch.searchsorted(w.cumsum(-1), u_grid).clamp_max(particles - 1)
+            ancestors = torch.where(resample, ancestors, torch.arange(particles))
+            i, x = i.gather(1, ancestors), x.gather(1, ancestors.unsqueeze(-1).expand_as(x))
+            log_w = torch.where(resample, -math.log(particles), log_w)
+        return torch.stack(posterior, 1)
+
+    return run
+
+
+def rng_rate(numel: int = 4_000_000, repeats: int = 9) -> float:
+    """The RNG bound in particle-steps per second: float32 ``normal_`` on a large buffer / 4 normals each."""
+    buffer, gen = torch.empty(numel), torch.Generator().manual_seed(0)
+    buffer.normal_(generator=gen)
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        buffer.normal_(generator=gen)
+        times.append(time.perf_counter() - start)
+    return numel / 4 / statistics.median(times)
+
+
+def rng_at_call_size_fn(streams, particles, frames=FRAMES):
+    """The normals of one run drawn at the engine's call sizes (two ``(B, P, 2)`` draws per frame)."""
+    gen = torch.Generator().manual_seed(0)
+
+    def run():
+        for _ in range(frames):
+            torch.randn(streams, particles, 2, generator=gen)
+            torch.randn(streams, particles, 2, generator=gen)
+
+    return run
+
+
+# -- timing ---------------------------------------------------------------------------
+def interleaved(fns: dict, repeats: int) -> dict:
+    """Median seconds per call of each function, the calls interleaved round-robin after one warm-up each."""
+    for fn in fns.values():
+        fn()
+    times: dict = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            start = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - start)
+    return {name: statistics.median(ts) for name, ts in times.items()}
+
+
+def single_stream(repeats: int) -> dict:
+    """(a): ours vs Pyro vs naive vs RNG, one stream, 5 targets, 500 particles, 38 frames."""
+    targets, particles = demonstrators.layout(5), 500
+    z = clips(targets, 1)
+    fns = {"ours": ours_fn(targets, z, particles), "pyro": pyro_fn(targets, z, particles),
+           "pyro_native": pyro_native_fn(targets, z, particles), "naive_torch": naive_fn(targets, z, particles), "rng_call_size": rng_at_call_size_fn(1, particles)}
+    seconds = interleaved(fns, repeats)
+    rate = rng_rate()
+    seconds["rng_bound"] = particles * FRAMES / rate
+    out = {"seconds": seconds, "ms_per_frame": {k: 1e3 * v / FRAMES for k, v in seconds.items()},
+           "speedup_vs_pyro": seconds["pyro"] / seconds["ours"],
+           "speedup_vs_pyro_native": seconds["pyro_native"] / seconds["ours"],
+           "ours_over_naive": seconds["ours"] / seconds["naive_torch"],
+           "ours_over_rng_bound": seconds["ours"] / seconds["rng_bound"],
+           "ours_over_rng_call_size": seconds["ours"] / seconds["rng_call_size"]}
+    return out
+
+
+def threads(repeats: int) -> dict:
+    """The single-stream run under 1 thread and under the default count, interleaved."""
+    targets, default = demonstrators.layout(5), torch.get_num_threads()
+    run = ours_fn(targets, clips(targets, 1), 500)
+
+    def under(count):
+        def timed():
+            torch.set_num_threads(count)
+            try:
+                run()
+            finally:
+                torch.set_num_threads(default)
+        return timed
+
+    counts = sorted({1, default})
+    seconds = interleaved({f"threads_{c}": under(c) for c in counts}, repeats)
+    return {"seconds": seconds, "default_threads": default}
+
+
+def batched(streams: int, repeats: int) -> dict:
+    """(b): ``streams`` x 500 particles in one run; particle-steps per second over the RNG bound's rate."""
+    targets, particles = demonstrators.layout(5), 500
+    z = clips(targets, streams, seed=1)
+    fns = {"ours": ours_fn(targets, z, particles), "naive_torch": naive_fn(targets, z, particles),
+           "rng_call_size": rng_at_call_size_fn(streams, particles)}
+    seconds = interleaved(fns, repeats)
+    rate, steps = rng_rate(), streams * particles * FRAMES
+    rates = {k: steps / v for k, v in seconds.items()}
+    return {"streams": streams, "particles": particles, "seconds": seconds, "particle_steps_per_s": rates,
+            "rng_bound_particle_steps_per_s": rate, "ours_fraction_of_rng_bound": rates["ours"] / rate,
+            "naive_fraction_of_rng_bound": rates["naive_torch"] / rate}
+
+
+def repertoire(sizes: list, repeats: int) -> dict:
+    """(c): time per single-stream run with ``K`` targets at 500 particles, relative to ``K = 5``."""
+    z = clips(demonstrators.layout(5), 1, seed=2)
+    fns = {f"K={k}": ours_fn(demonstrators.layout(k), z, 500) for k in sizes}
+    seconds = interleaved(fns, repeats)
+    base = seconds[f"K={sizes[0]}"]
+    return {"seconds": seconds, "ratio_to_smallest": {k: v / base for k, v in seconds.items()}}
+
+
+def methods(repeats: int) -> dict:
+    """Bootstrap, optimal and Rao-Blackwellised runs, one stream, 5 targets, 500 particles."""
+    targets = demonstrators.layout(5)
+    z = clips(targets, 1)
+    fns = {m: ours_fn(targets, z, 500, m) for m in ("bootstrap", "optimal", "rao_blackwell")}
+    seconds = interleaved(fns, repeats)
+    return {"seconds": seconds, "ratio_to_bootstrap": {k: v / seconds["bootstrap"] for k, v in seconds.items()}}
+
+
+def breakdown(streams: int, repeats: int) -> dict:
+    """Where a bootstrap run's time goes: the program's propagate and summarise, the resampling scheme, the rest.
+
+    "engine rest" is the SMC engine's own work (normalisation, ESS, gathering the
+    resampled particles, the generator state, the state records) and the result's assembly.
+    """
+    targets = demonstrators.layout(5)
+    smc = msp.compile(reaching.build(targets, **PARAMS), particles=500, seed=0, proposal="bootstrap")
+    obs, spent = observations(clips(targets, streams, seed=4)), {}
+
+    def timed(label, fn):
+        def wrapped(*args, **kwargs):
+            start = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                spent[label] = spent.get(label, 0.0) + time.perf_counter() - start
+        return wrapped
+
+    program = smc.engine.program
+    program.propagate = timed("propagate", program.propagate)
+    program.summarise = timed("summarise", program.summarise)
+    smc.engine.resample_fn = timed("resampling scheme", smc.engine.resample_fn)
+    smc.run(obs)
+    spent.clear()
+    start = time.perf_counter()
+    for _ in range(repeats):
+        smc.run(obs)
+    total = (time.perf_counter() - start) / repeats
+    parts = {k: v / repeats for k, v in spent.items()}
+    parts["engine rest"] = total - sum(parts.values())
+    return {"streams": streams, "seconds_per_run": total,
+            "us_per_frame": {k: 1e6 * v / FRAMES for k, v in parts.items()},
+            "share": {k: v / total for k, v in parts.items()}}
+
+
+# -- scaling in subprocesses (peak memory) --------------------------------------------
+def peak_resident_mib() -> float:
+    """This process's peak resident memory in MiB.
+
+    ``VmHWM`` (Linux) belongs to the address space, so a fresh subprocess starts
+    from zero; ``ru_maxrss`` would inherit the parent's peak across ``exec``.
+    """
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def worker(config: dict) -> dict:
+    """One configuration in this (fresh) process: seconds per run and peak resident memory."""
+    targets = demonstrators.layout(config.get("targets", 5))
+    z = clips(targets, config["streams"], seed=3)
+    before = peak_resident_mib()
+    run = ours_fn(targets, z, config["particles"], config.get("method", "bootstrap"))
+    times = []
+    for _ in range(config.get("repeats", 1)):
+        start = time.perf_counter()
+        run()
+        times.append(time.perf_counter() - start)
+    peak = peak_resident_mib()
+    steps = config["streams"] * config["particles"] * FRAMES
+    seconds = min(times)
+    return {**config, "seconds": seconds, "particle_steps_per_s": steps / seconds, "peak_rss_mib": peak,
+            "run_rss_increase_mib": peak - before}
+
+
+def in_subprocess(config: dict, threads_count: int) -> dict:
+    command = [sys.executable, __file__, "--worker", json.dumps(config), "--threads", str(threads_count)]
+    done = subprocess.run(command, capture_output=True, text=True, check=True)
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def scaling(quick: bool, threads_count: int) -> dict:
+    """(d): particles 100 -> 100,000 (one stream) and streams 1 -> 2,000 (500 particles)."""
+    particle_counts = [100, 10_000, 100_000] if quick else [100, 1_000, 10_000, 100_000]
+    stream_counts = [1, 100, 2_000] if quick else [1, 10, 100, 1_000, 2_000]
+    repeats = 1 if quick else 3
+    rows = {"particles": [], "streams": []}
+    for count in particle_counts:
+        rows["particles"].append(in_subprocess({"streams": 1, "particles": count, "repeats": repeats},
+                                               threads_count))
+    for count in stream_counts:
+        rows["streams"].append(in_subprocess({"streams": count, "particles": 500,
+                                              "repeats": 1 if count >= 1000 else repeats}, threads_count))
+    return rows
+
+
+# -- report ---------------------------------------------------------------------------
+def machine() -> dict:
+    model = "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"cpu": model, "cores": os.cpu_count(), "torch": torch.__version__, "threads": torch.get_num_threads(),
+            "python": platform.python_version(), "load_average_1min": os.getloadavg()[0]}
+
+
+def _ms(seconds: float) -> str:
+    return f"{1e3 * seconds:.1f} ms"
+
+
+def markdown_section(results: dict) -> str:
+    """The benchmark section of ``BENCHMARKS.md``: ratios first, absolute times with the machine."""
+    m, a, b = results["machine"], results["single_stream"], results["batched"]
+    lines = [BEGIN, "## Speed and scale (`benchmarks/run.py`, issue 7)", "",
+             f"Machine: {m['cpu']}, {m['cores']} cores, torch {m['torch']}, {m['threads']} threads, Python "
+             f"{m['python']}; load average {m['load_average_1min']:.1f} at start, "
+             f"{m['load_average_1min_end']:.1f} at end (a shared machine: compare ratios, not times).", "",
+             "### (a) One stream, 5 targets, 500 particles, 38 frames (median of interleaved repeats)", "",
+             "| contender | per run | per frame |", "|---|---|---|"]
+    for name, seconds in a["seconds"].items():
+        lines.append(f"| {name} | {_ms(seconds)} | {1e3 * a['ms_per_frame'][name]:.1f} us |")
+    lines += ["", f"**ours vs Pyro SMCFilter on `msp.to_pyro`: {a['speedup_vs_pyro']:.1f}x faster** (target >= 15x, "
+              f"aim 30x); vs SMCFilter on the same model hand-written in Pyro: {a['speedup_vs_pyro_native']:.1f}x; "
+              f"ours / naive torch loop: {a['ours_over_naive']:.2f}; ours / RNG bound: "
+              f"{a['ours_over_rng_bound']:.0f}x; ours / RNG at call size: {a['ours_over_rng_call_size']:.1f}x.", ""]
+    t = results["threads"]["seconds"]
+    lines += ["Threads, same run: " + ", ".join(f"{k}: {_ms(v)}" for k, v in t.items()), "",
+              f"### (b) {b['streams']} streams x {b['particles']} particles, one batched run", "",
+              "| contender | per run | particle-steps/s | fraction of RNG bound |", "|---|---|---|---|"]
+    for name, seconds in b["seconds"].items():
+        rate = b["particle_steps_per_s"][name]
+        lines.append(f"| {name} | {_ms(seconds)} | {rate:.3g} | {rate / b['rng_bound_particle_steps_per_s']:.2f} |")
+    lines += ["", f"RNG bound: {b['rng_bound_particle_steps_per_s']:.3g} particle-steps/s. **ours: "
+              f"{b['ours_fraction_of_rng_bound']:.2f} of the bound** (target >= 0.30, aim 0.5).", "",
+              "### (c) Repertoire size, one stream, 500 particles", "", "| targets | per run | ratio to 5 |",
+              "|---|---|---|"]
+    c = results["repertoire"]
+    lines += [f"| {k[2:]} | {_ms(v)} | {c['ratio_to_smallest'][k]:.2f} |" for k, v in c["seconds"].items()]
+    lines += ["", "Target: 1,000 targets at most 1.5x the time of 5 (aim 1.2x).", "",
+              "### (d) Scaling (each row a fresh process; peak RSS includes torch itself)", "",
+              "| streams | particles | per run | particle-steps/s | peak RSS | RSS increase in run |",
+              "|---|---|---|---|---|---|"]
+    for row in results["scaling"]["particles"] + results["scaling"]["streams"]:
+        lines.append(f"| {row['streams']} | {row['particles']} | {_ms(row['seconds'])} | "
+                     f"{row['particle_steps_per_s']:.3g} | {row['peak_rss_mib']:.0f} MiB | "
+                     f"{row['run_rss_increase_mib']:.0f} MiB |")
+    if "breakdown" in results:
+        lines += ["", "### Where the time goes (bootstrap run, 500 particles)", "",
+                  "| part | 1 stream: us/frame | share | 1,000 streams: us/frame | share |", "|---|---|---|---|---|"]
+        one, many = results["breakdown"]["single"], results["breakdown"]["batched"]
+        for part in one["us_per_frame"]:
+            lines.append(f"| {part} | {one['us_per_frame'][part]:.0f} | {one['share'][part]:.0%} | "
+                         f"{many['us_per_frame'].get(part, 0):.0f} | {many['share'].get(part, 0):.0%} |")
+    d = results["methods"]
+    lines += ["", "Methods (one stream, 500 particles): " + ", ".join(
+        f"{k}: {_ms(v)} ({d['ratio_to_bootstrap'][k]:.1f}x)" for k, v in d["seconds"].items()), "", END]
+    return "\n".join(lines) + "\n"
+
+
+def update_markdown(path: Path, section: str, begin: str = BEGIN, end: str = END) -> None:
+    """Replace this script's section of ``path`` (between the markers), leaving other sections alone."""
+    text = path.read_text() if path.exists() else "# Benchmarks\n\n"
+    if begin in text and end in text:
+        head, rest = text.split(begin, 1)
+        text = head + section.rstrip("\n") + rest.split(end, 1)[1]
+    else:
+        text = text.rstrip("\n") + "\n\n" + section
+    path.write_text(text)
+
+
+def print_summary(results: dict) -> None:
+    a, b, c = results["single_stream"], results["batched"], results["repertoire"]["ratio_to_smallest"]
+    print(f"(a) ours {_ms(a['seconds']['ours'])}, pyro {_ms(a['seconds']['pyro'])}, naive "
+          f"{_ms(a['seconds']['naive_torch'])}, rng bound {_ms(a['seconds']['rng_bound'])}: "
+          f"{a['speedup_vs_pyro']:.1f}x faster than Pyro, {a['ours_over_naive']:.2f}x the naive loop")
+    print(f"(b) {b['streams']} streams: ours {b['particle_steps_per_s']['ours']:.3g} particle-steps/s = "
+          f"{b['ours_fraction_of_rng_bound']:.2f} of the RNG bound ({b['rng_bound_particle_steps_per_s']:.3g})")
+    print("(c) repertoire " + ", ".join(f"{k}: {v:.2f}x" for k, v in c.items()))
+    for row in results["scaling"]["particles"] + results["scaling"]["streams"]:
+        print(f"(d) B={row['streams']} P={row['particles']}: {_ms(row['seconds'])}, "
+              f"{row['particle_steps_per_s']:.3g}/s, peak {row['peak_rss_mib']:.0f} MiB")
+    print("methods " + ", ".join(f"{k}: {_ms(v)}" for k, v in results["methods"]["seconds"].items()))
+    print("threads " + ", ".join(f"{k}: {_ms(v)}" for k, v in results["threads"]["seconds"].items()))
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer repeats and sizes (a couple of minutes)")
+    parser.add_argument("--out", type=Path, default=None, help="write the figures as JSON")
+    parser.add_argument("--markdown", type=Path, default=None,
+                        help="update this file's benchmark section (default: BENCHMARKS.md unless --quick)")
+    parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
+    parser.add_argument("--only", default=None, help="comma-separated stages to run (default: all)")
+    parser.add_argument("--worker", default=None, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if args.worker:
+        print(json.dumps(worker(json.loads(args.worker))))
+        return 0
+    repeats = 5 if args.quick else 15
+    results = {"machine": machine(), "quick": args.quick}
+    stages = [("single_stream", lambda: single_stream(repeats)), ("threads", lambda: threads(repeats)),
+              ("batched", lambda: batched(1000, 2 if args.quick else 5)),
+              ("breakdown", lambda: {"single": breakdown(1, repeats), "batched": breakdown(1000, 1)}),
+              ("repertoire", lambda: repertoire([5, 1000] if args.quick else [5, 100, 1000, 10_000], repeats)),
+              ("methods", lambda: methods(3 if args.quick else repeats)),
+              ("scaling", lambda: scaling(args.quick, torch.get_num_threads()))]
+    chosen = set(args.only.split(",")) if args.only else {name for name, _ in stages}
+    for name, stage in stages:
+        if name not in chosen:
+            continue
+        start = time.perf_counter()
+        results[name] = stage()
+        print(f"[{name}: {time.perf_counter() - start:.1f} s]", file=sys.stderr, flush=True)
+    results["machine"]["load_average_1min_end"] = os.getloadavg()[0]
+    if not args.only:
+        print_summary(results)
+    if args.out:
+        args.out.write_text(json.dumps(results, indent=2) + "\n")
+    markdown = args.markdown or (None if args.quick or args.only else Path("BENCHMARKS.md"))
+    if markdown:
+        update_markdown(markdown, markdown_section(results), BEGIN, END)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
