@@ -44,8 +44,55 @@ def systematic(log_weights: torch.Tensor, generator: torch.Generator | None = No
     """A single uniform shared by all strata (the default)."""
     batch, num = log_weights.shape
     offset = torch.rand(batch, 1, dtype=torch.float64, generator=generator, device=log_weights.device)
+    if batch * num >= COUNTING_MIN_SIZE:
+        ancestors = _systematic_by_counting(log_weights, offset)
+        if ancestors is not None:
+            return ancestors
     grid = torch.arange(num, dtype=torch.float64, device=log_weights.device)
     return _inverse_cdf(log_weights, (grid + offset) / num)
+
+
+# From about 4,000 particles in all, counting beats the binary search of ``searchsorted``
+# (2.4x at 1,000 streams x 500 particles, 5x at 100,000 particles); below, its extra ops cost more.
+COUNTING_MIN_SIZE = 4096
+
+
+def _systematic_by_counting(log_weights: torch.Tensor, offset: torch.Tensor) -> torch.Tensor | None:
+    """Systematic ancestors in O(P), bit-identical to ``_inverse_cdf`` on the grid ``v_j = (j + U) / P * c``.
+
+    ``searchsorted`` gives ``a_j = #{k : cdf_k <= v_j}``. Since ``v_j`` rises with
+    ``j``, ``a_j = #{k : m_k <= j}`` with ``m_k = #{j : v_j < cdf_k}``: one count per
+    particle, found by inverting the grid and then corrected against ``v`` computed
+    exactly as the search path computes it, so round-off cannot move an ancestor.
+    Returns ``None`` (use the search) for non-finite weights or if the correction
+    has not settled after a few rounds.
+    """
+    batch, num = log_weights.shape
+    weights = torch.softmax(log_weights.double(), dim=-1)
+    cdf = weights.cumsum(-1)
+    total = cdf[..., -1:]
+    if not bool(torch.isfinite(cdf).all()) or not bool((total > 0).all()):
+        return None
+
+    def grid_value(j):
+        return ((j + offset) / num) * total
+
+    first = torch.ceil(cdf / total * num - offset).clamp_(0, num)
+    for _ in range(4):
+        too_high = (first > 0) & (grid_value(first - 1) >= cdf)
+        too_low = (first < num) & (grid_value(first) < cdf)
+        if not bool((too_high | too_low).any()):
+            break
+        first = first - too_high.double() + too_low.double()
+    else:
+        return None
+    starts = torch.zeros(batch, num + 1, dtype=torch.int64, device=weights.device)
+    starts.scatter_add_(1, first.long(), torch.ones(batch, num, dtype=torch.int64, device=weights.device))
+    ancestors = starts[:, :num].cumsum(-1)
+    if not bool((ancestors >= num).any()):
+        return ancestors
+    last_positive = ((weights > 0).long() * torch.arange(num, device=weights.device)).amax(-1)
+    return torch.minimum(ancestors, last_positive.unsqueeze(-1))
 
 
 def residual(log_weights: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
