@@ -105,6 +105,7 @@ def test_observed_parent_is_kept_as_evidence_variable():
     result = msp.exact(net).run(observations)
     assert _max_error(result, reference["filter"]) < TOLERANCE
     assert abs(float(result.log_evidence) - reference["log_evidence"]) < TOLERANCE
+    assert _max_error(msp.exact(net).smooth(observations), reference["smooth"]) < TOLERANCE
 
 
 def test_batched_streams_equal_single_runs():
