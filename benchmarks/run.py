@@ -174,15 +174,19 @@ def naive_fn(targets, z, particles):
     return run
 
 
-def rng_rate(numel: int = 4_000_000, repeats: int = 9) -> float:
-    """The RNG bound in particle-steps per second: float32 ``normal_`` on a large buffer / 4 normals each."""
+def rng_rate(numel: int = 4_000_000, repeats: int = 9, cpu: bool = False) -> float:
+    """The RNG bound in particle-steps per second: float32 ``normal_`` on a large buffer / 4 normals each.
+
+    ``cpu``: per second of this process's CPU time instead of wall time.
+    """
     buffer, gen = torch.empty(numel), torch.Generator().manual_seed(0)
     buffer.normal_(generator=gen)
+    clock = time.process_time if cpu else time.perf_counter
     times = []
     for _ in range(repeats):
-        start = time.perf_counter()
+        start = clock()
         buffer.normal_(generator=gen)
-        times.append(time.perf_counter() - start)
+        times.append(clock() - start)
     return numel / 4 / statistics.median(times)
 
 
@@ -199,16 +203,24 @@ def rng_at_call_size_fn(streams, particles, frames=FRAMES):
 
 
 # -- timing ---------------------------------------------------------------------------
-def interleaved(fns: dict, repeats: int) -> dict:
-    """Median seconds per call of each function, the calls interleaved round-robin after one warm-up each."""
+def interleaved(fns: dict, repeats: int, cpu: dict | None = None) -> dict:
+    """Median wall seconds per call of each function, the calls interleaved round-robin after one warm-up each.
+
+    ``cpu``, when given, receives the median CPU seconds of this process per call: on a
+    machine shared with other jobs, wall time also counts the time spent descheduled.
+    """
     for fn in fns.values():
         fn()
     times: dict = {name: [] for name in fns}
+    cpu_times: dict = {name: [] for name in fns}
     for _ in range(repeats):
         for name, fn in fns.items():
-            start = time.perf_counter()
+            start, start_cpu = time.perf_counter(), time.process_time()
             fn()
             times[name].append(time.perf_counter() - start)
+            cpu_times[name].append(time.process_time() - start_cpu)
+    if cpu is not None:
+        cpu.update({name: statistics.median(ts) for name, ts in cpu_times.items()})
     return {name: statistics.median(ts) for name, ts in times.items()}
 
 
@@ -217,11 +229,16 @@ def single_stream(repeats: int) -> dict:
     targets, particles = demonstrators.layout(5), 500
     z = clips(targets, 1)
     fns = {"ours": ours_fn(targets, z, particles), "pyro": pyro_fn(targets, z, particles),
-           "pyro_native": pyro_native_fn(targets, z, particles), "naive_torch": naive_fn(targets, z, particles), "rng_call_size": rng_at_call_size_fn(1, particles)}
-    seconds = interleaved(fns, repeats)
-    rate = rng_rate()
-    seconds["rng_bound"] = particles * FRAMES / rate
-    out = {"seconds": seconds, "ms_per_frame": {k: 1e3 * v / FRAMES for k, v in seconds.items()},
+           "pyro_native": pyro_native_fn(targets, z, particles), "naive_torch": naive_fn(targets, z, particles),
+           "rng_call_size": rng_at_call_size_fn(1, particles)}
+    cpu: dict = {}
+    seconds = interleaved(fns, repeats, cpu)
+    seconds["rng_bound"] = particles * FRAMES / rng_rate()
+    cpu["rng_bound"] = particles * FRAMES / rng_rate(cpu=True)
+    out = {"seconds": seconds, "cpu_seconds": cpu, "ms_per_frame": {k: 1e3 * v / FRAMES for k, v in seconds.items()},
+           "cpu_speedup_vs_pyro": cpu["pyro"] / cpu["ours"],
+           "cpu_speedup_vs_pyro_native": cpu["pyro_native"] / cpu["ours"],
+           "cpu_ours_over_naive": cpu["ours"] / cpu["naive_torch"],
            "speedup_vs_pyro": seconds["pyro"] / seconds["ours"],
            "speedup_vs_pyro_native": seconds["pyro_native"] / seconds["ours"],
            "ours_over_naive": seconds["ours"] / seconds["naive_torch"],
@@ -244,9 +261,10 @@ def threads(repeats: int) -> dict:
                 torch.set_num_threads(default)
         return timed
 
-    counts = sorted({1, default})
-    seconds = interleaved({f"threads_{c}": under(c) for c in counts}, repeats)
-    return {"seconds": seconds, "default_threads": default}
+    counts = sorted({1, os.cpu_count() or 1, default})
+    cpu: dict = {}
+    seconds = interleaved({f"threads_{c}": under(c) for c in counts}, repeats, cpu)
+    return {"seconds": seconds, "cpu_seconds": cpu, "default_threads": default}
 
 
 def batched(streams: int, repeats: int) -> dict:
@@ -255,21 +273,28 @@ def batched(streams: int, repeats: int) -> dict:
     z = clips(targets, streams, seed=1)
     fns = {"ours": ours_fn(targets, z, particles), "naive_torch": naive_fn(targets, z, particles),
            "rng_call_size": rng_at_call_size_fn(streams, particles)}
-    seconds = interleaved(fns, repeats)
-    rate, steps = rng_rate(), streams * particles * FRAMES
+    cpu: dict = {}
+    seconds = interleaved(fns, repeats, cpu)
+    rate, cpu_rate, steps = rng_rate(), rng_rate(cpu=True), streams * particles * FRAMES
     rates = {k: steps / v for k, v in seconds.items()}
-    return {"streams": streams, "particles": particles, "seconds": seconds, "particle_steps_per_s": rates,
-            "rng_bound_particle_steps_per_s": rate, "ours_fraction_of_rng_bound": rates["ours"] / rate,
-            "naive_fraction_of_rng_bound": rates["naive_torch"] / rate}
+    return {"streams": streams, "particles": particles, "seconds": seconds, "cpu_seconds": cpu,
+            "particle_steps_per_s": rates, "rng_bound_particle_steps_per_s": rate,
+            "ours_fraction_of_rng_bound": rates["ours"] / rate,
+            "naive_fraction_of_rng_bound": rates["naive_torch"] / rate,
+            "cpu_rng_bound_particle_steps_per_s": cpu_rate,
+            "cpu_ours_fraction_of_rng_bound": steps / cpu["ours"] / cpu_rate,
+            "cpu_naive_fraction_of_rng_bound": steps / cpu["naive_torch"] / cpu_rate}
 
 
 def repertoire(sizes: list, repeats: int) -> dict:
     """(c): time per single-stream run with ``K`` targets at 500 particles, relative to ``K = 5``."""
     z = clips(demonstrators.layout(5), 1, seed=2)
     fns = {f"K={k}": ours_fn(demonstrators.layout(k), z, 500) for k in sizes}
-    seconds = interleaved(fns, repeats)
-    base = seconds[f"K={sizes[0]}"]
-    return {"seconds": seconds, "ratio_to_smallest": {k: v / base for k, v in seconds.items()}}
+    cpu: dict = {}
+    seconds = interleaved(fns, repeats, cpu)
+    base, cpu_base = seconds[f"K={sizes[0]}"], cpu[f"K={sizes[0]}"]
+    return {"seconds": seconds, "ratio_to_smallest": {k: v / base for k, v in seconds.items()},
+            "cpu_seconds": cpu, "cpu_ratio_to_smallest": {k: v / cpu_base for k, v in cpu.items()}}
 
 
 def methods(repeats: int) -> dict:
@@ -277,8 +302,10 @@ def methods(repeats: int) -> dict:
     targets = demonstrators.layout(5)
     z = clips(targets, 1)
     fns = {m: ours_fn(targets, z, 500, m) for m in ("bootstrap", "optimal", "rao_blackwell")}
-    seconds = interleaved(fns, repeats)
-    return {"seconds": seconds, "ratio_to_bootstrap": {k: v / seconds["bootstrap"] for k, v in seconds.items()}}
+    cpu: dict = {}
+    seconds = interleaved(fns, repeats, cpu)
+    return {"seconds": seconds, "ratio_to_bootstrap": {k: v / seconds["bootstrap"] for k, v in seconds.items()},
+            "cpu_seconds": cpu}
 
 
 def breakdown(streams: int, repeats: int) -> dict:
@@ -336,19 +363,21 @@ def peak_resident_mib() -> float:
 def worker(config: dict) -> dict:
     """One configuration in this (fresh) process: seconds per run and peak resident memory."""
     targets = demonstrators.layout(config.get("targets", 5))
+    ours_fn(targets, clips(targets, 1, seed=3), 100, config.get("method", "bootstrap"))()   # one-time costs
     z = clips(targets, config["streams"], seed=3)
     before = peak_resident_mib()
     run = ours_fn(targets, z, config["particles"], config.get("method", "bootstrap"))
-    times = []
+    times, cpu_times = [], []
     for _ in range(config.get("repeats", 1)):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         run()
         times.append(time.perf_counter() - start)
+        cpu_times.append(time.process_time() - start_cpu)
     peak = peak_resident_mib()
     steps = config["streams"] * config["particles"] * FRAMES
     seconds = min(times)
-    return {**config, "seconds": seconds, "particle_steps_per_s": steps / seconds, "peak_rss_mib": peak,
-            "run_rss_increase_mib": peak - before}
+    return {**config, "seconds": seconds, "cpu_seconds": min(cpu_times), "particle_steps_per_s": steps / seconds,
+            "peak_rss_mib": peak, "run_rss_increase_mib": peak - before}
 
 
 def in_subprocess(config: dict, threads_count: int) -> dict:
@@ -382,7 +411,14 @@ def machine() -> dict:
                 break
     except OSError:
         pass
+    try:
+        root = Path(__file__).resolve().parent.parent
+        commit = subprocess.run(["git", "describe", "--always", "--dirty"], cwd=root, capture_output=True,
+                                text=True, timeout=10).stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        commit = "unknown"
     return {"cpu": model, "cores": os.cpu_count(), "torch": torch.__version__, "threads": torch.get_num_threads(),
+            "commit": commit,
             "python": platform.python_version(), "load_average_1min": os.getloadavg()[0]}
 
 
@@ -390,53 +426,85 @@ def _ms(seconds: float) -> str:
     return f"{1e3 * seconds:.1f} ms"
 
 
-def markdown_section(results: dict) -> str:
-    """The benchmark section of ``BENCHMARKS.md``: ratios first, absolute times with the machine."""
-    m, a, b = results["machine"], results["single_stream"], results["batched"]
-    lines = [BEGIN, "## Speed and scale (`benchmarks/run.py`, issue 7)", "",
-             f"Machine: {m['cpu']}, {m['cores']} cores, torch {m['torch']}, {m['threads']} threads, Python "
-             f"{m['python']}; load average {m['load_average_1min']:.1f} at start, "
-             f"{m['load_average_1min_end']:.1f} at end (a shared machine: compare ratios, not times).", "",
-             "### (a) One stream, 5 targets, 500 particles, 38 frames (median of interleaved repeats)", "",
-             "| contender | per run | per frame |", "|---|---|---|"]
+def _md_single(a: dict, threads_stage: dict) -> list:
+    lines = ["### (a) One stream, 5 targets, 500 particles, 38 frames (median of interleaved repeats)", "",
+             "| contender | wall per run | wall per frame | CPU per run |", "|---|---|---|---|"]
     for name, seconds in a["seconds"].items():
-        lines.append(f"| {name} | {_ms(seconds)} | {1e3 * a['ms_per_frame'][name]:.1f} us |")
-    lines += ["", f"**ours vs Pyro SMCFilter on `msp.to_pyro`: {a['speedup_vs_pyro']:.1f}x faster** (target >= 15x, "
-              f"aim 30x); vs SMCFilter on the same model hand-written in Pyro: {a['speedup_vs_pyro_native']:.1f}x; "
-              f"ours / naive torch loop: {a['ours_over_naive']:.2f}; ours / RNG bound: "
-              f"{a['ours_over_rng_bound']:.0f}x; ours / RNG at call size: {a['ours_over_rng_call_size']:.1f}x.", ""]
-    t = results["threads"]["seconds"]
-    lines += ["Threads, same run: " + ", ".join(f"{k}: {_ms(v)}" for k, v in t.items()), "",
-              f"### (b) {b['streams']} streams x {b['particles']} particles, one batched run", "",
-              "| contender | per run | particle-steps/s | fraction of RNG bound |", "|---|---|---|---|"]
+        lines.append(f"| {name} | {_ms(seconds)} | {1e3 * a['ms_per_frame'][name]:.0f} us | "
+                     f"{_ms(a['cpu_seconds'][name])} |")
+    lines += ["", f"**ours vs Pyro SMCFilter on `msp.to_pyro`: {a['speedup_vs_pyro']:.1f}x faster in wall time, "
+              f"{a['cpu_speedup_vs_pyro']:.1f}x in CPU time** (target >= 15x, aim 30x). Against SMCFilter on the "
+              f"same model hand-written in Pyro: {a['speedup_vs_pyro_native']:.1f}x wall, "
+              f"{a['cpu_speedup_vs_pyro_native']:.1f}x CPU. Ours / naive torch loop: {a['ours_over_naive']:.2f} "
+              f"wall, {a['cpu_ours_over_naive']:.2f} CPU. Ours / RNG bound: {a['ours_over_rng_bound']:.0f}x.", "",
+              "Threads, same run: " + ", ".join(
+                  f"{k}: {_ms(v)} wall, {_ms(threads_stage['cpu_seconds'][k])} CPU"
+                  for k, v in threads_stage["seconds"].items()), ""]
+    return lines
+
+
+def _md_batched(b: dict) -> list:
+    lines = [f"### (b) {b['streams']} streams x {b['particles']} particles, one batched run", "",
+             "| contender | wall per run | particle-steps/s (wall) | fraction of RNG bound (wall) | CPU per run | "
+             "fraction of RNG bound (CPU) |", "|---|---|---|---|---|---|"]
+    steps = b["streams"] * b["particles"] * FRAMES
     for name, seconds in b["seconds"].items():
-        rate = b["particle_steps_per_s"][name]
-        lines.append(f"| {name} | {_ms(seconds)} | {rate:.3g} | {rate / b['rng_bound_particle_steps_per_s']:.2f} |")
-    lines += ["", f"RNG bound: {b['rng_bound_particle_steps_per_s']:.3g} particle-steps/s. **ours: "
-              f"{b['ours_fraction_of_rng_bound']:.2f} of the bound** (target >= 0.30, aim 0.5).", "",
-              "### (c) Repertoire size, one stream, 500 particles", "", "| targets | per run | ratio to 5 |",
-              "|---|---|---|"]
-    c = results["repertoire"]
-    lines += [f"| {k[2:]} | {_ms(v)} | {c['ratio_to_smallest'][k]:.2f} |" for k, v in c["seconds"].items()]
-    lines += ["", "Target: 1,000 targets at most 1.5x the time of 5 (aim 1.2x).", "",
-              "### (d) Scaling (each row a fresh process; peak RSS includes torch itself)", "",
-              "| streams | particles | per run | particle-steps/s | peak RSS | RSS increase in run |",
-              "|---|---|---|---|---|---|"]
-    for row in results["scaling"]["particles"] + results["scaling"]["streams"]:
-        lines.append(f"| {row['streams']} | {row['particles']} | {_ms(row['seconds'])} | "
+        rate, cpu = b["particle_steps_per_s"][name], b["cpu_seconds"][name]
+        lines.append(f"| {name} | {_ms(seconds)} | {rate:.3g} | {rate / b['rng_bound_particle_steps_per_s']:.2f} | "
+                     f"{_ms(cpu)} | {steps / cpu / b['cpu_rng_bound_particle_steps_per_s']:.2f} |")
+    lines += ["", f"RNG bound: {b['rng_bound_particle_steps_per_s']:.3g} particle-steps/s wall, "
+              f"{b['cpu_rng_bound_particle_steps_per_s']:.3g} per CPU second. **ours: "
+              f"{b['ours_fraction_of_rng_bound']:.2f} of the bound (wall), {b['cpu_ours_fraction_of_rng_bound']:.2f} "
+              f"(CPU)** (target >= 0.30, aim 0.5).", ""]
+    return lines
+
+
+def _md_repertoire(c: dict) -> list:
+    lines = ["### (c) Repertoire size, one stream, 500 particles", "",
+             "| targets | wall per run | ratio to 5 | CPU per run | CPU ratio to 5 |", "|---|---|---|---|---|"]
+    lines += [f"| {k[2:]} | {_ms(v)} | {c['ratio_to_smallest'][k]:.2f} | {_ms(c['cpu_seconds'][k])} | "
+              f"{c['cpu_ratio_to_smallest'][k]:.2f} |" for k, v in c["seconds"].items()]
+    return lines + ["", "Target: 1,000 targets at most 1.5x the time of 5 (aim 1.2x).", ""]
+
+
+def _md_scaling(rows: dict, methods_stage: dict) -> list:
+    lines = ["### (d) Scaling (each row a fresh process; best of its repeats; peak RSS includes torch itself)", "",
+             "| streams | particles | wall per run | CPU per run | particle-steps/s (wall) | peak RSS | "
+             "RSS increase in run |", "|---|---|---|---|---|---|---|"]
+    for row in rows["particles"] + rows["streams"]:
+        lines.append(f"| {row['streams']} | {row['particles']} | {_ms(row['seconds'])} | {_ms(row['cpu_seconds'])} | "
                      f"{row['particle_steps_per_s']:.3g} | {row['peak_rss_mib']:.0f} MiB | "
                      f"{row['run_rss_increase_mib']:.0f} MiB |")
-    if "breakdown" in results:
-        lines += ["", "### Where the time goes (bootstrap run, 500 particles)", "",
-                  "| part | 1 stream: us/frame | share | 1,000 streams: us/frame | share |", "|---|---|---|---|---|"]
-        one, many = results["breakdown"]["single"], results["breakdown"]["batched"]
-        for part in one["us_per_frame"]:
-            lines.append(f"| {part} | {one['us_per_frame'][part]:.0f} | {one['share'][part]:.0%} | "
-                         f"{many['us_per_frame'].get(part, 0):.0f} | {many['share'].get(part, 0):.0%} |")
-    d = results["methods"]
     lines += ["", "Methods (one stream, 500 particles): " + ", ".join(
-        f"{k}: {_ms(v)} ({d['ratio_to_bootstrap'][k]:.1f}x)" for k, v in d["seconds"].items()), "", END]
-    return "\n".join(lines) + "\n"
+        f"{k}: {_ms(v)} wall, {_ms(methods_stage['cpu_seconds'][k])} CPU "
+        f"({methods_stage['ratio_to_bootstrap'][k]:.1f}x bootstrap)" for k, v in methods_stage["seconds"].items()), ""]
+    return lines
+
+
+def _md_breakdown(stage: dict) -> list:
+    one, many = stage["single"], stage["batched"]
+    lines = ["### Where a bootstrap run's wall time goes (500 particles)", "",
+             "| part | 1 stream: us/frame | share | 1,000 streams: ms/frame | share |", "|---|---|---|---|---|"]
+    for part in one["us_per_frame"]:
+        lines.append(f"| {part} | {one['us_per_frame'][part]:.0f} | {one['share'][part]:.0%} | "
+                     f"{many['us_per_frame'].get(part, 0) / 1e3:.1f} | {many['share'].get(part, 0):.0%} |")
+    return lines + [""]
+
+
+def markdown_section(results: dict) -> str:
+    """The benchmark section of ``BENCHMARKS.md``: ratios first, absolute times with the machine."""
+    m = results["machine"]
+    lines = [BEGIN, "## Speed and scale (`benchmarks/run.py`, issue 7)", "",
+             f"Commit {m['commit']}. Machine: {m['cpu']}, {m['cores']} cores, torch {m['torch']}, "
+             f"{m['threads']} torch thread(s), "
+             f"Python {m['python']}; load average {m['load_average_1min']:.1f} at start, "
+             f"{m['load_average_1min_end']:.1f} at end. The machine is shared: compare ratios, not times; CPU "
+             f"time (this process's) is the fairer figure when the load exceeds the cores.", ""]
+    lines += _md_single(results["single_stream"], results["threads"]) + _md_batched(results["batched"])
+    lines += _md_repertoire(results["repertoire"]) + _md_scaling(results["scaling"], results["methods"])
+    if "breakdown" in results:
+        lines += _md_breakdown(results["breakdown"])
+    return "\n".join(lines + [END]) + "\n"
 
 
 def update_markdown(path: Path, section: str, begin: str = BEGIN, end: str = END) -> None:
@@ -482,7 +550,7 @@ def main(argv=None) -> int:
         return 0
     repeats = 5 if args.quick else 15
     results = {"machine": machine(), "quick": args.quick}
-    stages = [("single_stream", lambda: single_stream(repeats)), ("threads", lambda: threads(repeats)),
+    stages = [("single_stream", lambda: single_stream(repeats)), ("threads", lambda: threads(3 if args.quick else 7)),
               ("batched", lambda: batched(1000, 2 if args.quick else 5)),
               ("breakdown", lambda: {"single": breakdown(1, repeats), "batched": breakdown(1000, 1)}),
               ("repertoire", lambda: repertoire([5, 1000] if args.quick else [5, 100, 1000, 10_000], repeats)),
