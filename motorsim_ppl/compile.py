@@ -177,7 +177,7 @@ class CompiledSMC:
 def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None = None,
             resampling="systematic", ess_threshold: float = 0.5, novelty=None,
             rao_blackwellize: bool | None = None, on_collapse: str = "raise", allocation: str = "stratified",
-            dtype=torch.float32) -> CompiledSMC:
+            preserve: str | None = None, preserve_threshold: float = 1e-4, dtype=torch.float32) -> CompiledSMC:
     """Compile ``net`` into a vectorised SMC sampler.
 
     Parameters
@@ -194,6 +194,9 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
     allocation : ``"stratified"`` spreads the slice-0 particles evenly over the joint values of the
         discrete latents (weighted by their prior; see ``programs.Allocation``) when there are at least
         as many particles as values; ``"prior"`` samples them from the prior (the paper's filter).
+    preserve : name of a discrete latent (e.g. ``"i"``) whose values keep at least one particle through
+        resampling while their posterior mass exceeds ``preserve_threshold``
+        (``inference.resampling.preserving``); ``None`` resamples with ``resampling`` alone.
     """
     if not isinstance(net, DBN):
         raise ModelError(f"compile() needs an msp.DBN, got {type(net).__name__}")
@@ -216,8 +219,12 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
         raise ModelError(f"allocation must be 'stratified' or 'prior', got {allocation!r}")
     spread = stratified_allocation(net, particles) if allocation == "stratified" else None
     program = plan_slices(net, method, dtype=dtype, allocation=spread)
+    if preserve is not None and preserve not in program.discrete_cards:
+        raise ModelError(f"preserve={preserve!r} must name a discrete latent node; discrete latents: "
+                         f"{sorted(program.discrete_cards)}")
     engine = SMCEngine(program, particles, resampling=resampling, ess_threshold=float(ess_threshold),
-                       on_collapse=on_collapse, novelty=novelty, seed=seed)
+                       on_collapse=on_collapse, novelty=novelty, seed=seed, preserve=preserve,
+                       preserve_threshold=float(preserve_threshold))
     return CompiledSMC(net, engine, method)
 
 

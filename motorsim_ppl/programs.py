@@ -139,7 +139,8 @@ class SlicePrograms:
         for name in plan.observed:
             observed_any = observed_any | frame[name][1]
         layout = plan.latent_layout if gaussian is not None else None
-        return Propagation(Particles(values, gaussian, layout), log_increment, observed_any)
+        pending = values.pop("__missing__", None)
+        return Propagation(Particles(values, gaussian, layout, pending), log_increment, observed_any)
 
     def _parents(self, cpd, values, previous):
         return [values.get(ref.name) if ref.lag == 0 else previous.get(ref.name) for ref in cpd.parents]
@@ -196,25 +197,32 @@ class SlicePrograms:
         obs_present = torch.cat([frame[n][1].unsqueeze(-1).expand(-1, self.spaces[n].dim) for n in observed],
                                 -1).unsqueeze(1) if observed else None
         posterior = condition(mean, cov, plan.latent_index, plan.observed_index, obs_value, obs_present)
-        if rao_blackwell:
-            for name in observed:
-                values[name] = frame[name][0].unsqueeze(1).expand(*shape, -1)
-            return (posterior.mean, posterior.cov), posterior.log_likelihood
-        draw = sample_gaussian(posterior.mean, posterior.cov, generator).to(self.dtype)
-        for name, part in plan.latent_layout.items():
-            values[name] = draw[..., part]
         for name in observed:
-            self._fill_observed(plan, name, values, previous.values, frame, shape, generator)
-        return None, posterior.log_likelihood
+            values[name] = frame[name][0].unsqueeze(1).expand(*shape, -1)
+        if not rao_blackwell:
+            # Fully adapted: the block is drawn in ``finalize``, after resampling, so
+            # resampled copies of a particle draw distinct u_t, x_t (Pitt & Shephard 1999).
+            missing = {n: frame[n][1] for n in observed if not bool(frame[n][1].all())}
+            values["__missing__"] = missing
+        return (posterior.mean, posterior.cov), posterior.log_likelihood
 
-    def _fill_observed(self, plan, name, values, previous, frame, shape, generator):
-        observation, present = frame[name]
-        value = observation.unsqueeze(1).expand(*shape, -1)
-        if not bool(present.all()):
+    def finalize(self, particles: Particles, generator) -> Particles:
+        """Draw the block latents of the optimal proposal from their Gaussians (after resampling).
+
+        Observed block nodes missing in this frame are then drawn from their CPDs.
+        """
+        if self.mode != "optimal" or particles.gaussian is None:
+            return particles
+        plan = self.step_plan if set(particles.layout) == set(self.step_plan.latent_layout) else self.first
+        draw = sample_gaussian(*particles.gaussian, generator).to(self.dtype)
+        values = {n: v for n, v in particles.values.items()}
+        for name, part in particles.layout.items():
+            values[name] = draw[..., part]
+        for name, present in (particles.pending or {}).items():
             cpd = plan.cpds[name]
-            sampled = cpd.sample(self._parents(cpd, values, previous), generator, shape)
-            value = torch.where(present.reshape(-1, 1, 1), value, sampled.to(value.dtype))
-        values[name] = value
+            sampled = cpd.sample(self._parents(cpd, values, {}), generator, draw.shape[:2])
+            values[name] = torch.where(present.reshape(-1, 1, 1), values[name], sampled.to(values[name].dtype))
+        return Particles(values)
 
     # -- summaries --------------------------------------------------------------------
     def summarise(self, particles: Particles, log_weights: torch.Tensor) -> dict:

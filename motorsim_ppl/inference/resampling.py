@@ -130,3 +130,55 @@ def effective_sample_size(log_weights: torch.Tensor) -> torch.Tensor:
     """``1 / sum w^2`` of the normalised weights, ``(B, P) -> (B,)``."""
     weights = torch.softmax(log_weights.double(), dim=-1)
     return 1.0 / (weights * weights).sum(-1)
+
+
+def preserving(log_weights: torch.Tensor, labels: torch.Tensor, num_labels: int, threshold: float = 1e-4,
+               generator: torch.Generator | None = None, power: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Resampling that keeps every hypothesis with non-negligible mass alive.
+
+    The paper reallocates particles to the more accurate internal models; plain
+    resampling also drops a hypothesis whose mass is below ``1/P`` even when it is
+    far from negligible. Here each label ``k`` (e.g. the action ``i``) with mass
+    ``m_k > threshold`` gets ``c_k = max(1, floor(P m_k))`` offspring plus the
+    largest remainders, drawn systematically within the label in proportion to
+    the weights; offspring carry weight ``m_k / c_k``, so the particle system stays
+    a proper weighted sample (resampling from ``q`` with weights ``p / q``).
+    Streams where the alive labels outnumber the particles fall back to
+    systematic resampling.
+
+    Shapes: ``log_weights`` and ``labels`` ``(B, P)``; returns ancestors ``(B, P)``
+    and normalised log-weights ``(B, P)``.
+    """
+    batch, num = log_weights.shape
+    weights = torch.softmax(log_weights.double(), dim=-1)
+    labels = labels.long()
+    true_mass = torch.zeros(batch, num_labels, dtype=torch.float64, device=weights.device).scatter_add_(
+        1, labels, weights)
+    alive = true_mass > threshold
+    # Particle shares follow mass**power: 1 is proportional, 0 equal shares for every live label.
+    share = torch.where(alive, true_mass, torch.zeros_like(true_mass)) ** power
+    share = torch.where(true_mass > 0, share, torch.zeros_like(share))
+    mass = share / share.sum(-1, keepdim=True)
+    floor = torch.floor(mass * num)
+    counts = torch.where(alive, floor.clamp_min(1.0), floor)
+    remainder = num - counts.sum(-1, keepdim=True)
+    fraction = torch.where(alive, mass * num - floor, torch.full_like(mass, -1.0))
+    fraction = torch.where(counts > floor, torch.full_like(mass, -1.0), fraction)  # already topped up to 1
+    rank = torch.argsort(torch.argsort(fraction, dim=-1, descending=True), dim=-1)
+    counts = counts + (rank < remainder).double() * (fraction >= 0)
+    feasible = (remainder >= 0).squeeze(-1) & (counts.sum(-1) == num)
+    counts = torch.where(feasible.unsqueeze(-1), counts, mass * num)
+    # Sort by label so the systematic grid gives every label exactly its count.
+    order = torch.argsort(labels * num + torch.arange(num, device=labels.device), dim=-1)
+    sorted_labels = torch.gather(labels, 1, order)
+    sorted_weights = torch.gather(weights, 1, order)
+    label_mass = torch.gather(true_mass, 1, sorted_labels)
+    target = sorted_weights / label_mass.clamp_min(1e-300) * torch.gather(counts, 1, sorted_labels) / num
+    picked = systematic(torch.log(target), generator)
+    ancestors = torch.gather(order, 1, picked)
+    offspring_labels = torch.gather(labels, 1, ancestors)
+    log_new = torch.log(torch.gather(true_mass, 1, offspring_labels)) - torch.log(
+        torch.gather(counts, 1, offspring_labels).clamp_min(1e-300))
+    log_new = log_new - torch.logsumexp(log_new, -1, keepdim=True)
+    uniform = torch.full_like(log_new, -torch.log(torch.tensor(float(num))).item())
+    return ancestors, torch.where(feasible.unsqueeze(-1), log_new, uniform)

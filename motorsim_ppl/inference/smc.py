@@ -26,7 +26,7 @@ from typing import Any, Protocol
 import torch
 
 from ..errors import InferenceError
-from .resampling import effective_sample_size, get_scheme
+from .resampling import effective_sample_size, get_scheme, preserving
 
 
 class Program(Protocol):
@@ -51,6 +51,7 @@ class Particles:
     values: dict[str, torch.Tensor]
     gaussian: tuple[torch.Tensor, torch.Tensor] | None = None
     layout: dict | None = None      # node name -> slice of the carried Gaussian's vector
+    pending: dict | None = None     # per-stream masks the program's ``finalize`` still needs
 
     def gather(self, ancestors: torch.Tensor) -> "Particles":
         def take(x):
@@ -58,7 +59,7 @@ class Particles:
             return torch.gather(x, 1, index)
 
         gaussian = None if self.gaussian is None else tuple(take(g) for g in self.gaussian)
-        return Particles({k: take(v) for k, v in self.values.items()}, gaussian, self.layout)
+        return Particles({k: take(v) for k, v in self.values.items()}, gaussian, self.layout, self.pending)
 
     def where(self, keep: torch.Tensor, other: "Particles") -> "Particles":
         """Streams with ``keep`` (``(B,)`` bool) take ``other``'s particles."""
@@ -68,7 +69,8 @@ class Particles:
         gaussian = None
         if self.gaussian is not None:
             gaussian = tuple(pick(n, o) for n, o in zip(self.gaussian, other.gaussian))
-        return Particles({k: pick(v, other.values[k]) for k, v in self.values.items()}, gaussian, self.layout)
+        return Particles({k: pick(v, other.values[k]) for k, v in self.values.items()}, gaussian, self.layout,
+                         self.pending)
 
 
 @dataclass
@@ -152,7 +154,9 @@ class SMCEngine:
     on_collapse : ``"raise"`` an ``InferenceError`` naming the frame when no particle
         explains a stream's evidence, or ``"continue"``: the frame then counts as
         missing for that stream and its log-evidence becomes ``-inf``.
-    novelty : optional detector/rejuvenator with ``apply(engine, state, propagation, frame, generator)``.
+    novelty : optional detector/rejuvenator with ``apply(program, particles, log_weights, frame, generator,
+        state, log_increment=...)`` returning ``(particles, log_weights, info)``; ``state`` is the state
+        before this frame, ``log_increment`` ``(B,)`` this frame's log-evidence increment.
     """
 
     program: Any
@@ -164,6 +168,9 @@ class SMCEngine:
     seed: int = 0
     device: Any = "cpu"
     initial_log_weight: float | None = None   # None: -log P (particles drawn from the prior)
+    preserve: str | None = None               # discrete node whose non-negligible values keep particles
+    preserve_threshold: float = 1e-4
+    preserve_power: float = 1.0
 
     def __post_init__(self):
         self.resample_fn = get_scheme(self.resampling)
@@ -198,22 +205,35 @@ class SMCEngine:
         info = {"collapsed": collapsed, "log_increment": torch.where(collapsed, 0.0, log_normaliser)}
         if self.novelty is not None:
             particles, log_weights, novelty_info = self.novelty.apply(
-                self.program, particles, log_weights, frame, generator, state)
+                self.program, particles, log_weights, frame, generator, state, log_increment=info["log_increment"])
             info.update(novelty_info)
         summary = self.program.summarise(particles, log_weights)
         ess = effective_sample_size(log_weights)
         resample = ess < self.ess_threshold * self.num_particles
         if bool(resample.any()):
-            ancestors = self.resample_fn(log_weights, generator)
-            keep = torch.arange(self.num_particles).expand_as(ancestors)
-            ancestors = torch.where(resample.unsqueeze(-1), ancestors, keep)
-            particles = particles.gather(ancestors)
-            uniform = torch.full_like(log_weights, -math.log(self.num_particles))
-            log_weights = torch.where(resample.unsqueeze(-1), uniform, log_weights)
+            particles, log_weights = self._resample(particles, log_weights, resample, generator)
+        finalize = getattr(self.program, "finalize", None)
+        if finalize is not None:
+            particles = finalize(particles, generator)
         info.update(ess=ess, resampled=resample)
         return replace(state, t=state.t + 1, particles=particles, log_weights=log_weights,
                        log_evidence=log_evidence, generator_state=generator.get_state(), summary=summary,
                        info=info)
+
+    def _resample(self, particles, log_weights, resample, generator):
+        """Resample the streams flagged in ``resample`` (``(B,)`` bool)."""
+        if self.preserve is not None:
+            labels = particles.values[self.preserve]
+            card = self.program.discrete_cards[self.preserve]
+            ancestors, new_log_weights = preserving(log_weights, labels, card, self.preserve_threshold, generator,
+                                                        self.preserve_power)
+        else:
+            ancestors = self.resample_fn(log_weights, generator)
+            new_log_weights = torch.full_like(log_weights, -math.log(self.num_particles))
+        keep = torch.arange(self.num_particles).expand_as(ancestors)
+        ancestors = torch.where(resample.unsqueeze(-1), ancestors, keep)
+        log_weights = torch.where(resample.unsqueeze(-1), new_log_weights, log_weights)
+        return particles.gather(ancestors), log_weights
 
     def _initial_log_weight(self) -> float:
         if self.initial_log_weight is not None:
