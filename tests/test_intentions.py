@@ -203,3 +203,21 @@ def test_the_example_runs_with_tiny_arguments(capsys):
     assert example.main(["--particles", "32", "--intention", "give", "--situation"]) == 0
     printed = capsys.readouterr().out
     assert "decisions" in printed and "p(situation | z)" in printed and "'scene.c'" in printed
+
+
+@pytest.mark.slow
+@pytest.mark.stat
+def test_acceptance_on_a_fresh_sample_of_demonstrations():
+    """Issue 6's acceptance rules on 5 new demonstrations per intention (2000 particles).
+
+    Measured on 100 clips (seed 0): 98% last decisions right, 98% of unique-first
+    intentions decided before the first reach ends. Bounds here are loose for
+    20 and 10 clips: at a true rate of 0.95, P(<= 15 of 20) ~ 3e-4 and
+    P(<= 6 of 10) ~ 1e-4, so a pass/fail flip means a real regression.
+    """
+    from motorsim_ppl.experiments import intentions_demo
+
+    report = intentions_demo.evaluate(particles=2000, clips_per_intention=5, seed=1, batch=10)
+    assert report["method"] == "rao_blackwell"
+    assert report["smc"]["last_correct"] >= 0.8
+    assert report["smc"]["early_correct"] >= 0.7
