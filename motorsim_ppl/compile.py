@@ -27,6 +27,7 @@ from .errors import ModelError
 from .graph.cpd import CPD, RealCPD
 from .graph.dbn import DBN
 from .graph.spaces import Discrete, Real
+from .inference.proposals import PyroGuide
 from .inference.smc import SMCEngine
 from .observations import ObservationChecker
 from .programs import Allocation, SlicePlan, SlicePrograms
@@ -109,7 +110,7 @@ def stratified_allocation(net: DBN, num_particles: int, max_configs: int | None 
     return Allocation(values, torch.log(counts[config] / num_particles))
 
 
-def plan_slices(net: DBN, method: str, dtype=torch.float32, allocation=None) -> SlicePrograms:
+def plan_slices(net: DBN, method: str, dtype=torch.float32, allocation=None, proposal=None) -> SlicePrograms:
     """Turn a validated DBN into ``SlicePrograms`` for ``method`` (one of ``METHODS``)."""
     structure = net.validate()
     spaces = {n: node.space for n, node in net.nodes.items()}
@@ -127,7 +128,7 @@ def plan_slices(net: DBN, method: str, dtype=torch.float32, allocation=None) -> 
         plans.append(SlicePlan.build(order, cpds, observed & set(order), spaces, block))
     checker = ObservationChecker({n: spaces[n] for n in structure.observed}, dtype=dtype)
     return SlicePrograms(plans[0], plans[1], spaces, checker, mode=method, dtype=dtype,
-                         allocation=allocation)
+                         allocation=allocation, proposal=proposal)
 
 
 def best_method(net: DBN) -> str:
@@ -184,7 +185,9 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
     ----------
     particles : number of particles ``P`` per stream.
     seed : seed of the filter's own ``torch.Generator`` (same seed, same bits).
-    proposal : ``"bootstrap"``, ``"optimal"``, or ``None`` for the best the model admits.
+    proposal : ``"bootstrap"``, ``"optimal"``, ``None`` for the best the model admits, a callable
+        ``(t, previous, frame, generator) -> {name: (value, log_q)}`` or a Pyro guide with
+        ``init``/``step`` (``inference/proposals.py``); the engine weights by ``p / q``.
     resampling : ``"systematic"`` (default), ``"stratified"``, ``"multinomial"``, ``"residual"`` or a callable.
     ess_threshold : resample a stream when its ESS falls below ``ess_threshold * particles``.
     novelty : a novelty detector with rejuvenation (``msp.inference.KLNovelty()``), or ``None``.
@@ -213,12 +216,20 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
         method = best_method(net) if rao_blackwellize is None else best_method_without_rb(net)
     elif proposal in ("bootstrap", "optimal"):
         method = proposal
+    elif callable(proposal) or (hasattr(proposal, "init") and hasattr(proposal, "step")):
+        method = "bootstrap"
     else:
-        raise ModelError(f"unknown proposal {proposal!r}; choose 'bootstrap' or 'optimal'")
+        raise ModelError(f"unknown proposal {proposal!r}; choose 'bootstrap', 'optimal', a callable "
+                         f"(see inference/proposals.py) or a Pyro guide with init/step")
     if allocation not in ("stratified", "prior"):
         raise ModelError(f"allocation must be 'stratified' or 'prior', got {allocation!r}")
     spread = stratified_allocation(net, particles) if allocation == "stratified" else None
-    program = plan_slices(net, method, dtype=dtype, allocation=spread)
+    user_proposal = None
+    if proposal is not None and not isinstance(proposal, str):
+        user_proposal = proposal if not hasattr(proposal, "step") else PyroGuide(proposal)
+        if isinstance(user_proposal, PyroGuide):
+            user_proposal.num_particles = particles
+    program = plan_slices(net, method, dtype=dtype, allocation=spread, proposal=user_proposal)
     if preserve is not None and preserve not in program.discrete_cards:
         raise ModelError(f"preserve={preserve!r} must name a discrete latent node; discrete latents: "
                          f"{sorted(program.discrete_cards)}")

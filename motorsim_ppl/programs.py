@@ -87,9 +87,10 @@ class SlicePrograms:
     """
 
     def __init__(self, first: SlicePlan, step: SlicePlan, spaces: dict, checker: ObservationChecker,
-                 mode: str = "bootstrap", dtype=torch.float32, allocation: Allocation | None = None):
+                 mode: str = "bootstrap", dtype=torch.float32, allocation: Allocation | None = None,
+                 proposal=None):
         self.first, self.step_plan, self.spaces, self.checker = first, step, spaces, checker
-        self.mode, self.dtype, self.allocation = mode, dtype, allocation
+        self.mode, self.dtype, self.allocation, self.proposal = mode, dtype, allocation, proposal
         latent = [n for n in step.order if n not in step.observed]
         self.discrete_cards = {n: spaces[n].card for n in latent if hasattr(spaces[n], "card")}
         self.real_dims = {n: spaces[n].dim for n in latent if hasattr(spaces[n], "dim")}
@@ -126,10 +127,11 @@ class SlicePrograms:
         block = set(plan.block)
         if first and self.allocation is not None:
             log_increment = log_increment - self.allocation.log_proposal
+        proposed = {} if self.proposal is None else self.proposal(state.t, previous.values, frame, generator)
         for name in plan.order:
             if name not in block:
                 values[name], increment = self._node(plan, name, values, previous.values, frame, (batch, num),
-                                                     generator, first)
+                                                     generator, first, proposed.get(name))
                 log_increment = log_increment + increment
         gaussian = None
         if plan.block:
@@ -145,7 +147,7 @@ class SlicePrograms:
     def _parents(self, cpd, values, previous):
         return [values.get(ref.name) if ref.lag == 0 else previous.get(ref.name) for ref in cpd.parents]
 
-    def _node(self, plan, name, values, previous, frame, shape, generator, first):
+    def _node(self, plan, name, values, previous, frame, shape, generator, first, proposed=None):
         cpd = plan.cpds[name]
         parents = self._parents(cpd, values, previous)
         zero = torch.zeros(shape, dtype=torch.float64)
@@ -159,6 +161,10 @@ class SlicePrograms:
                 mask = present.reshape(-1, *([1] * (value.dim() - 1)))
                 value = torch.where(mask, value.to(sampled.dtype), sampled)
             return value, increment
+        if proposed is not None:
+            value, log_q = proposed
+            log_p = cpd.log_prob(value, parents).double().expand(shape)
+            return (value.to(self.dtype) if value.is_floating_point() else value), log_p - log_q.expand(shape)
         if first and self.allocation is not None and name in self.allocation.values:
             value = self.allocation.values[name].expand(shape)
             return value, cpd.log_prob(value, parents).double().expand(shape)
