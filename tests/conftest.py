@@ -7,7 +7,13 @@ import pytest
 matplotlib.use("Agg")
 os.environ.setdefault("MPLBACKEND", "Agg")
 
+import torch  # noqa: E402
+
 import motorsim_ppl as msp  # noqa: E402
+
+# Small tensors gain nothing from intra-op threads, and on a busy 2-core machine
+# thread contention slows torch by orders of magnitude.
+torch.set_num_threads(1)
 from motorsim_ppl import cpd  # noqa: E402
 
 
