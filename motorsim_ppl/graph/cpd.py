@@ -85,6 +85,25 @@ def sample_categorical(probs: torch.Tensor, generator: torch.Generator | None) -
     return torch.where(index >= probs.shape[-1], last_positive, index)
 
 
+def sample_categorical_rows(rows: torch.Tensor, row: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+    """``sample_categorical(rows[row])`` without building the ``S + (K,)`` probabilities: same draws, same bits.
+
+    ``rows`` ``(C, K)`` holds one distribution per parent configuration and ``row``
+    ``S`` picks one per draw. The CDF is summed once per row instead of once per
+    draw and searched as a 1-D sequence, so the cost is ``C`` searches of ``S``
+    values instead of ``O(S K)`` work (it matters for large repertoires).
+    """
+    cdf = rows.double().cumsum(-1)
+    u = torch.rand(row.shape, dtype=torch.float64, generator=generator, device=rows.device)
+    scaled = u * cdf[:, -1][row]
+    index = torch.searchsorted(cdf[0], scaled, right=True)
+    for config in range(1, rows.shape[0]):
+        index = torch.where(row == config, torch.searchsorted(cdf[config], scaled, right=True), index)
+    arange = torch.arange(rows.shape[-1], device=rows.device)
+    last_positive = ((rows > 0).long() * arange).amax(-1)
+    return torch.where(index >= rows.shape[-1], last_positive[row], index)
+
+
 def take_rows(table: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     """``table[index]`` (rows ``(K, *F)`` picked by ``index`` ``S`` -> ``S + F``) via ``index_select``.
 
@@ -237,6 +256,18 @@ class Table(DiscreteCPD):
         if not parents:
             return table
         return table[tuple(p.long() for p in parents)]
+
+    def sample(self, parents, generator, shape=()):
+        card = self.space.card
+        configs = self.table.numel() // card
+        # Row-wise search pays when the parent configurations are few next to the values.
+        if configs > 1 and 2 * configs > card:
+            return super().sample(parents, generator, shape)
+        row = torch.zeros((), dtype=torch.long, device=self.table.device)
+        for parent, parent_card in zip(parents, self.table.shape[:-1]):
+            row = row * parent_card + parent.long()
+        row = row.expand(*shape) if shape else row
+        return sample_categorical_rows(self.table.reshape(configs, card), row, generator)
 
     def full_table(self, parent_cards):
         return self.table
