@@ -43,6 +43,7 @@ from motorsim_ppl.models import demonstrators, reaching
 
 FRAMES = 38
 PARAMS = dict(reaching.DEFAULTS)
+ROOT = Path(__file__).resolve().parent.parent
 BEGIN, END = "<!-- benchmarks/run.py: begin -->", "<!-- benchmarks/run.py: end -->"
 
 
@@ -412,8 +413,7 @@ def machine() -> dict:
     except OSError:
         pass
     try:
-        root = Path(__file__).resolve().parent.parent
-        commit = subprocess.run(["git", "describe", "--always", "--dirty"], cwd=root, capture_output=True,
+        commit = subprocess.run(["git", "describe", "--always", "--dirty"], cwd=ROOT, capture_output=True,
                                 text=True, timeout=10).stdout.strip() or "unknown"
     except (OSError, subprocess.SubprocessError):
         commit = "unknown"
@@ -518,21 +518,6 @@ def update_markdown(path: Path, section: str, begin: str = BEGIN, end: str = END
     path.write_text(text)
 
 
-def print_summary(results: dict) -> None:
-    a, b, c = results["single_stream"], results["batched"], results["repertoire"]["ratio_to_smallest"]
-    print(f"(a) ours {_ms(a['seconds']['ours'])}, pyro {_ms(a['seconds']['pyro'])}, naive "
-          f"{_ms(a['seconds']['naive_torch'])}, rng bound {_ms(a['seconds']['rng_bound'])}: "
-          f"{a['speedup_vs_pyro']:.1f}x faster than Pyro, {a['ours_over_naive']:.2f}x the naive loop")
-    print(f"(b) {b['streams']} streams: ours {b['particle_steps_per_s']['ours']:.3g} particle-steps/s = "
-          f"{b['ours_fraction_of_rng_bound']:.2f} of the RNG bound ({b['rng_bound_particle_steps_per_s']:.3g})")
-    print("(c) repertoire " + ", ".join(f"{k}: {v:.2f}x" for k, v in c.items()))
-    for row in results["scaling"]["particles"] + results["scaling"]["streams"]:
-        print(f"(d) B={row['streams']} P={row['particles']}: {_ms(row['seconds'])}, "
-              f"{row['particle_steps_per_s']:.3g}/s, peak {row['peak_rss_mib']:.0f} MiB")
-    print("methods " + ", ".join(f"{k}: {_ms(v)}" for k, v in results["methods"]["seconds"].items()))
-    print("threads " + ", ".join(f"{k}: {_ms(v)}" for k, v in results["threads"]["seconds"].items()))
-
-
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer repeats and sizes (a couple of minutes)")
@@ -565,10 +550,10 @@ def main(argv=None) -> int:
         print(f"[{name}: {time.perf_counter() - start:.1f} s]", file=sys.stderr, flush=True)
     results["machine"]["load_average_1min_end"] = os.getloadavg()[0]
     if not args.only:
-        print_summary(results)
+        print(markdown_section(results))
     if args.out:
         args.out.write_text(json.dumps(results, indent=2) + "\n")
-    markdown = args.markdown or (None if args.quick or args.only else Path("BENCHMARKS.md"))
+    markdown = args.markdown or (None if args.quick or args.only else ROOT / "BENCHMARKS.md")
     if markdown:
         update_markdown(markdown, markdown_section(results), BEGIN, END)
     return 0
