@@ -136,6 +136,8 @@ BAD_OBSERVATIONS = [
     ({"z": torch.zeros(2, 5, 2, 1)}, ["'z'", "(B, T, 2)"]),
     ({"z": torch.tensor([[0.0, math.inf]] * 3)}, ["'z'", "infinite"]),
     ({"z": "hello"}, ["'z'", "not numeric"]),
+    ({"z": torch.zeros(5, 2, dtype=torch.bool)}, ["'z'", "dtype torch.bool"]),
+    ({"z": torch.zeros(5, 2, dtype=torch.complex64)}, ["'z'", "dtype torch.complex64"]),
 ]
 
 
