@@ -52,11 +52,16 @@ class FilterResult:
         for state in history:
             for record in state.info.get("injections", []):
                 injections.append(record)
+        # Per-frame novelty traces (B, T), when a novelty detector ran (inference/novelty.py).
+        extras = {}
+        for key, fill in (("novelty_score", math.nan), ("novelty_fired", False)):
+            if any(key in s.info for s in history):
+                extras[key] = info(key, lambda s, fill=fill: torch.full((s.streams,), fill))
         return cls(marginals=stack("marginal"), means=stack("mean"), covs=stack("cov"), active=stack("active"),
                    log_evidence_increments=info("log_increment", lambda s: torch.zeros(s.streams)),
                    ess_trace=info("ess", lambda s: torch.full((s.streams,), float(s.num_particles))),
                    resampled_trace=info("resampled", lambda s: torch.zeros(s.streams, dtype=torch.bool)),
-                   squeeze=squeeze, method=method, injections=injections,
+                   squeeze=squeeze, method=method, injections=injections, extras=extras,
                    log_evidence_total=history[-1].log_evidence.clone())
 
     # -- access -------------------------------------------------------------------

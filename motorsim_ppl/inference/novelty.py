@@ -1,0 +1,562 @@
+"""Novelty detection and particle rejuvenation (Dindo, Zambuto & Pezzulo 2011, §2.3).
+
+Once resampling has put every particle on one internal model, a demonstrator
+who changes goal mid-reach leaves no particle able to follow. A *detector*
+scores each frame from the reweighted particles and the observation; when the
+score crosses its threshold, *rejuvenation* injects a preset fraction of
+particles whose action is redrawn from ``p(i | c_t)`` and whose state is drawn
+from the belief ``N_x`` (the paper's remedy, cheaper than a switching
+transition at every step).
+
+Detectors (one interface: ``score`` is a pure function of the frame's
+``Belief`` and the detector's carried ``memory``; ``apply`` is the engine hook)
+
+* ``KLNovelty``: eqs. 4-6. ``N_x`` is the weighted particle Gaussian (eq. 4,
+  between-particle spread divided by ``1 - sum w^2``), pushed through the
+  observation model ``z = H x + b + N(0, R)`` into the observation's space;
+  ``N_z`` is centred on the observation with the particles' spread about it
+  (eq. 5, ``1/P`` sum so the scale does not grow with ``P``); the score is
+  ``KL(N_x || N_z)`` in closed form (eq. 6).
+* ``ParticleKLNovelty``: footnote 1, no Gaussian on the belief side:
+  ``KL(N_z || p_x)`` with ``p_x = sum_k w_k N(z_hat_k, S_k)`` the particle
+  mixture in observation space, by the unscented transform of ``N_z``. A
+  mixture is small between its modes, so an observation that falls where no
+  hypothesis has particles scores high even when a Gaussian fit would cover it.
+* ``SurpriseNovelty``: predictive surprise. The frame's log-evidence increment
+  ``log p(z_t | z_0:t-1)`` is standardised by its running mean and variance and
+  accumulated by a one-sided CUSUM (Page 1954); it fires on a run of badly
+  predicted frames rather than on one.
+* ``ESSNovelty``: weight degeneracy, ``1 - ESS / P`` after reweighting.
+
+Rejuvenation, and why log-evidence stays meaningful
+----------------------------------------------------
+With ``M`` injected particles and mass ``a``, the new weighted system targets
+the defensive mixture ``pi'_t = (1 - a) pi_t + a p(i | c_t) N_x(x)``: ``P - M``
+survivors are thinned from ``pi_t`` by systematic resampling and weigh
+``(1 - a) / (P - M)`` each; the ``M`` injected particles are exact draws from
+the second component and weigh ``a / M``. It is a proper importance-sampling
+estimate of ``pi'_t``, a data-adapted switching kernel applied at the frames
+the detector picks, so the engine's log-evidence is the evidence of that
+model; no increment is added at an injection (both components are normalised).
+Only the named discrete nodes and state nodes are redrawn, in topological
+order, each discrete node from its slice-0 CPD given the host particle's
+values; everything else comes from the host. Rao-Blackwellised particles get
+``N_x`` itself as their carried Gaussian over the state nodes.
+
+>>> import numpy as np, motorsim_ppl as msp
+>>> from motorsim_ppl.models import reaching
+>>> net = reaching.build(np.array([[0.3, 0.3], [-0.3, 0.3]]))
+>>> smc = msp.compile(net, particles=200, novelty=msp.inference.KLNovelty())
+>>> result = smc.run({"z": torch.zeros(10, 2)})
+>>> isinstance(result.injections, list)
+True
+
+Shapes: ``B`` streams, ``P`` particles, ``D`` state dims, ``O`` observation dims;
+log-weights ``(B, P)``, scores and decisions ``(B,)``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import ClassVar, NamedTuple
+
+import torch
+
+from ..errors import ModelError
+from .gaussian import sample_gaussian
+from .resampling import effective_sample_size
+
+
+class Belief(NamedTuple):
+    """Everything a detector may look at for one frame (float64)."""
+
+    log_weights: torch.Tensor          # (B, P) after reweighting, normalised
+    previous_log_weights: torch.Tensor  # (B, P) before reweighting
+    predicted_mean: torch.Tensor       # (B, P, O) per-particle E[z_t | particle]
+    predicted_cov: torch.Tensor        # (B, P, O, O) per-particle Cov[z_t | particle], noise included
+    observation: torch.Tensor          # (B, O)
+    present: torch.Tensor              # (B,) bool: every observed component present
+    log_increment: torch.Tensor        # (B,) log p(z_t | z_0:t-1), NaN when the engine does not pass it
+
+
+@dataclass(frozen=True)
+class Binding:
+    """What detection and rejuvenation read from a compiled program (see ``bind``)."""
+
+    actions: tuple[str, ...]
+    action_cpds: dict        # name -> slice-0 CPD (``None``: uniform redraw)
+    cards: dict
+    states: tuple[str, ...]
+    observations: tuple      # ((name, cpd), ...): observed real nodes driven by the states
+
+
+def bind(program, actions=("i",), states=("x",)) -> Binding:
+    """Read the re-diversified nodes, the state nodes and the observation model from ``program``.
+
+    The action's redraw ``p(i | c_t)`` is its slice-0 CPD (``program.first``),
+    evaluated on the host particle's current parents; the observation model is
+    every observed real node whose step CPD has a state node as parent.
+    """
+    actions, states = tuple(actions), tuple(states)
+    for name in actions:
+        if name not in program.discrete_cards:
+            raise ModelError(f"novelty: {name!r} is not a latent discrete node of this model (have "
+                             f"{sorted(program.discrete_cards)}); pass actions=[...] naming the node to re-diversify")
+    for name in states:
+        if name not in program.real_dims:
+            raise ModelError(f"novelty: {name!r} is not a latent real node of this model (have "
+                             f"{sorted(program.real_dims)}); pass states=[...] naming the state to draw around")
+    action_cpds = {}
+    for name in actions:
+        cpd = program.first.cpds.get(name)
+        usable = cpd is not None and all(ref.lag == 0 and ref.name in program.discrete_cards for ref in cpd.parents)
+        action_cpds[name] = cpd if usable else None
+    observations = []
+    for name in program.step_plan.order:
+        cpd = program.step_plan.cpds[name]
+        real = hasattr(program.spaces[name], "dim")
+        if name in program.step_plan.observed and real and any(ref.name in states for ref in cpd.parents):
+            if not hasattr(cpd, "linear_form") and not hasattr(cpd, "distribution"):
+                raise ModelError(f"novelty: observed node {name!r} has no usable observation model")
+            observations.append((name, cpd))
+    if not observations:
+        raise ModelError(f"novelty: no observed node depends on the state nodes {list(states)}; name the state "
+                         f"nodes the observations measure (states=[...])")
+    order = [n for n in program.first.order if n in actions] + [n for n in actions if n not in program.first.order]
+    return Binding(tuple(order), action_cpds, {n: program.discrete_cards[n] for n in actions}, states,
+                   tuple(observations))
+
+
+# -- per-particle moments --------------------------------------------------------------
+def state_moments(particles, states) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-particle mean ``(B, P, D)`` and covariance ``(B, P, D, D)`` of the state nodes.
+
+    Sampled particles carry points (zero covariance); Rao-Blackwellised ones a Gaussian.
+    """
+    if all(name in particles.values for name in states):
+        mean = torch.cat([particles.values[n].double() for n in states], -1)
+        return mean, torch.zeros(*mean.shape, mean.shape[-1], dtype=torch.float64)
+    layout = particles.layout or {}
+    if particles.gaussian is None or not all(name in layout for name in states):
+        raise ModelError(f"novelty: the state nodes {list(states)} must all be sampled or all be carried by the "
+                         f"Rao-Blackwellised Gaussian; name states of one kind")
+    index = _layout_index(layout, states)
+    mean, cov = particles.gaussian
+    return mean[..., index].double(), cov[..., index, :][..., :, index].double()
+
+
+def _layout_index(layout, names) -> list[int]:
+    return [i for n in names for i in range(layout[n].start, layout[n].stop)]
+
+
+def predicted_observations(binding: Binding, particles, mean, cov) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-particle moments of the observations given each particle's state: ``(B, P, O)``, ``(B, P, O, O)``.
+
+    Linear-Gaussian observation models map exactly (``H m + b``, ``H V H^T + R``);
+    others (``Fn``) use their distribution's mean and variance at the particle.
+    """
+    offsets, start = {}, 0
+    for name in binding.states:
+        part = particles.layout[name] if name not in particles.values else slice(0, particles.values[name].shape[-1])
+        offsets[name] = slice(start, start + part.stop - part.start)
+        start = offsets[name].stop
+    means, covs = [], []
+    for _, cpd in binding.observations:
+        parents = [_parent_value(ref, particles, mean, offsets) for ref in cpd.parents]
+        if hasattr(cpd, "linear_form"):
+            observed_mean, observed_cov = _linear_observation(cpd, parents, offsets, mean, cov)
+        else:
+            distribution = cpd.distribution(parents)
+            observed_mean, observed_cov = distribution.mean.double(), torch.diag_embed(distribution.variance.double())
+        means.append(observed_mean)
+        covs.append(observed_cov)
+    return torch.cat(means, -1), _block_diag(covs)
+
+
+def _linear_observation(cpd, parents, offsets, mean, cov):
+    """``z = H x + b + N(0, R)`` read off the CPD's linear form; real parents outside the states join ``b``."""
+    form = cpd.linear_form(parents)
+    H = torch.zeros(*mean.shape[:-1], form.bias.shape[-1], mean.shape[-1], dtype=torch.float64)
+    bias = form.bias.double().expand(*mean.shape[:-1], -1)
+    for index, weight in form.weights.items():
+        ref = cpd.parents[index]
+        if ref.name in offsets:
+            H[..., offsets[ref.name]] = weight.double()
+        else:
+            bias = bias + (weight.double() @ parents[index].double().unsqueeze(-1)).squeeze(-1)
+    noise = torch.diag_embed(form.scale.double().expand_as(bias) ** 2)
+    return bias + (H @ mean.unsqueeze(-1)).squeeze(-1), H @ cov @ H.transpose(-1, -2) + noise
+
+
+def _parent_value(ref, particles, mean, offsets):
+    if ref.name in offsets:
+        return mean[..., offsets[ref.name]]
+    if ref.name in particles.values:
+        return particles.values[ref.name]
+    raise ModelError(f"novelty: the observation model needs {ref.name!r}, which is neither a state node nor a "
+                     f"sampled value; add it to states=[...]")
+
+
+def _block_diag(covs: list[torch.Tensor]) -> torch.Tensor:
+    if len(covs) == 1:
+        return covs[0]
+    size = sum(c.shape[-1] for c in covs)
+    out = torch.zeros(*covs[0].shape[:-2], size, size, dtype=torch.float64)
+    start = 0
+    for c in covs:
+        stop = start + c.shape[-1]
+        out[..., start:stop, start:stop] = c
+        start = stop
+    return out
+
+
+# -- the paper's Gaussians and their KL --------------------------------------------------
+def weighted_gaussian(log_weights, mean, cov) -> tuple[torch.Tensor, torch.Tensor]:
+    """Eq. 4: ``mu = sum w m``, ``Sigma = sum w (m - mu)(m - mu)^T / (1 - sum w^2) + sum w V``.
+
+    The normaliser makes the spread unbiased for the effective sample; as one
+    weight tends to 1 spread and normaliser vanish together (their ratio stays
+    finite), and a single surviving particle contributes only its own covariance.
+    """
+    weights = torch.exp(log_weights.double())
+    mu = torch.einsum("bp,bpd->bd", weights, mean)
+    centred = mean - mu.unsqueeze(1)
+    normaliser = (1.0 - (weights * weights).sum(-1)).clamp_min(1e-12)
+    spread = torch.einsum("bp,bpi,bpj->bij", weights, centred, centred) / normaliser[:, None, None]
+    return mu, spread + torch.einsum("bp,bpij->bij", weights, cov)
+
+
+def observation_gaussian(belief: Belief) -> tuple[torch.Tensor, torch.Tensor]:
+    """Eq. 5: ``N_z`` centred on the observation, covariance the particles' mean spread about it."""
+    residual = belief.predicted_mean - belief.observation.unsqueeze(1)
+    num = residual.shape[1]
+    cov = torch.einsum("bpi,bpj->bij", residual, residual) / num + belief.predicted_cov.mean(1)
+    return belief.observation, cov
+
+
+def gaussian_kl(mean_p, cov_p, mean_q, cov_q) -> torch.Tensor:
+    """Eq. 6: ``KL(N(mean_p, cov_p) || N(mean_q, cov_q))`` in closed form, batched ``(..., D)``."""
+    chol_q = _cholesky(cov_q)
+    chol_p = _cholesky(cov_p)
+    dim = mean_p.shape[-1]
+    solved = torch.cholesky_solve(cov_p, chol_q)
+    residual = (mean_q - mean_p).unsqueeze(-1)
+    quadratic = (residual * torch.cholesky_solve(residual, chol_q)).sum((-1, -2))
+    log_det = 2 * (torch.log(chol_q.diagonal(dim1=-2, dim2=-1)) - torch.log(chol_p.diagonal(dim1=-2, dim2=-1)))
+    return 0.5 * (log_det.sum(-1) + solved.diagonal(dim1=-2, dim2=-1).sum(-1) + quadratic - dim)
+
+
+def _cholesky(cov: torch.Tensor) -> torch.Tensor:
+    chol, info = torch.linalg.cholesky_ex(cov)
+    if bool((info > 0).any()):
+        # A covariance at the PD edge (one surviving point, no noise): a relative jitter rescues it.
+        eye = torch.eye(cov.shape[-1], dtype=cov.dtype)
+        scale = cov.diagonal(dim1=-2, dim2=-1).mean(-1).clamp_min(1e-30)[..., None, None]
+        chol = torch.linalg.cholesky(cov + 1e-9 * scale * eye)
+    return chol
+
+
+def mixture_log_density(points, log_weights, mean, cov) -> torch.Tensor:
+    """``log sum_k w_k N(point; mean_k, cov_k)`` for points ``(B, S, O)`` -> ``(B, S)``."""
+    chol = _cholesky(cov)                                                       # (B, P, O, O)
+    residual = points.unsqueeze(2) - mean.unsqueeze(1)                          # (B, S, P, O)
+    solved = torch.linalg.solve_triangular(chol.unsqueeze(1), residual.unsqueeze(-1), upper=False).squeeze(-1)
+    log_det = torch.log(chol.diagonal(dim1=-2, dim2=-1)).sum(-1)                # (B, P)
+    log_normal = -0.5 * (solved * solved).sum(-1) - log_det.unsqueeze(1) - 0.5 * mean.shape[-1] * math.log(
+        2 * math.pi)
+    return torch.logsumexp(log_weights.double().unsqueeze(1) + log_normal, -1)
+
+
+def sigma_points(mean, cov) -> tuple[torch.Tensor, torch.Tensor]:
+    """Unscented sigma points of ``N(mean, cov)`` (``kappa = 1``): points ``(B, 2D+1, D)`` and weights."""
+    dim = mean.shape[-1]
+    root = _cholesky((dim + 1.0) * cov)
+    offsets = torch.cat([root.transpose(-1, -2), -root.transpose(-1, -2)], 1)    # (B, 2D, D)
+    points = torch.cat([mean.unsqueeze(1), mean.unsqueeze(1) + offsets], 1)
+    weights = torch.cat([torch.tensor([1.0 / (dim + 1)]), torch.full((2 * dim,), 0.5 / (dim + 1))]).double()
+    return points, weights
+
+
+# -- rejuvenation --------------------------------------------------------------------------
+def thin(log_weights: torch.Tensor, num: int, generator: torch.Generator) -> torch.Tensor:
+    """``num`` ancestors ``(B, num)`` by systematic resampling: particle ``p`` gets ``num w_p`` offspring on average."""
+    weights = torch.softmax(log_weights.double(), -1)
+    cdf = weights.cumsum(-1)
+    offset = torch.rand(weights.shape[0], 1, dtype=torch.float64, generator=generator)
+    grid = (torch.arange(num, dtype=torch.float64) + offset) / num
+    index = torch.searchsorted(cdf, (grid * cdf[:, -1:]).contiguous(), right=True)
+    return index.clamp_max(weights.shape[-1] - 1)
+
+
+def rejuvenate(binding: Binding, particles, log_weights, fire, count: int, mass: float, state_mean, state_cov,
+               generator: torch.Generator):
+    """Replace ``count`` particles of the streams in ``fire`` by draws from ``p(i | c_t) N_x``.
+
+    Returns particles and log-weights targeting ``(1 - mass) pi_t + mass p(i | c_t) N_x``
+    (see the module docstring); streams not in ``fire`` are returned unchanged.
+
+    Shapes: ``log_weights`` ``(B, P)``, ``fire`` ``(B,)``, ``state_mean`` ``(B, D)``, ``state_cov`` ``(B, D, D)``.
+    """
+    batch, num = log_weights.shape
+    kept = num - count
+    ancestors = torch.cat([thin(log_weights, kept, generator), thin(log_weights, count, generator)], 1)
+    new = particles.gather(ancestors)
+    values = _redraw_actions(binding, dict(new.values), kept, generator)
+    values, gaussian = _place_states(binding, values, new, kept, state_mean, state_cov, generator)
+    injected = replace(new, values=values, gaussian=gaussian)
+    log_new = torch.cat([torch.full((batch, kept), math.log((1 - mass) / kept), dtype=torch.float64),
+                         torch.full((batch, count), math.log(mass / count), dtype=torch.float64)], 1)
+    return particles.where(fire, injected), torch.where(fire.unsqueeze(-1), log_new, log_weights)
+
+
+def _redraw_actions(binding, values, kept, generator):
+    """Particles ``kept:`` take each action from its slice-0 CPD given their (host's) parents, in order."""
+    for name in binding.actions:
+        old = values[name]
+        shape = (old.shape[0], old.shape[1] - kept)
+        cpd = binding.action_cpds[name]
+        if cpd is None:
+            draw = torch.randint(binding.cards[name], shape, generator=generator)
+        else:
+            draw = cpd.sample([values[ref.name][:, kept:] for ref in cpd.parents], generator, shape)
+        values[name] = torch.cat([old[:, :kept], draw.to(old.dtype)], 1)
+    return values
+
+
+def _place_states(binding, values, new, kept, state_mean, state_cov, generator):
+    """Sampled states of particles ``kept:`` are drawn from ``N_x``; carried Gaussians become ``N_x``."""
+    if all(name in values for name in binding.states):
+        batch, count, dim = state_mean.shape[0], next(iter(values.values())).shape[1] - kept, state_mean.shape[-1]
+        draw = sample_gaussian(state_mean.unsqueeze(1).expand(batch, count, dim),
+                               state_cov.unsqueeze(1).expand(batch, count, dim, dim), generator)
+        start = 0
+        for name in binding.states:
+            stop = start + values[name].shape[-1]
+            values[name] = torch.cat([values[name][:, :kept], draw[..., start:stop].to(values[name].dtype)], 1)
+            start = stop
+        return values, new.gaussian
+    mean, cov = (g.clone() for g in new.gaussian)
+    index = torch.tensor(_layout_index(new.layout, binding.states))
+    # Uncorrelated with the rest of the carried vector (e.g. the control u), which the host keeps.
+    mean[:, kept:, index] = state_mean.unsqueeze(1).to(mean.dtype)
+    cov[:, kept:, index, :] = 0.0
+    cov[:, kept:, :, index] = 0.0
+    cov[:, kept:, index.unsqueeze(-1), index] = state_cov.unsqueeze(1).to(cov.dtype)
+    return values, (mean, cov)
+
+
+# -- detectors -------------------------------------------------------------------------------
+@dataclass
+class NoveltyDetector:
+    """Base class: a detector scores each frame; ``apply`` (the engine hook) rejuvenates when it fires.
+
+    Parameters
+    ----------
+    threshold : the score above which the detector fires.
+    fraction : share of the ``P`` particles injected when it fires.
+    mass : posterior mass given to the injected component (default: ``fraction``, so
+        every particle weighs ``1 / P`` after an injection).
+    actions : discrete node(s) to re-diversify, redrawn from their slice-0 CPD ``p(i | c_t)``.
+    states : real node(s) whose belief ``N_x`` the injected particles are drawn from.
+    refractory : frames after an injection during which the detector stays silent (the
+        injected hypotheses need a few frames of evidence before a new verdict).
+    """
+
+    threshold: float | None = None
+    fraction: float = 0.2
+    mass: float | None = None
+    actions: tuple = ("i",)
+    states: tuple = ("x",)
+    refractory: int = 0
+    name = "novelty"
+    calibrated: ClassVar[dict] = {"bootstrap": 1.0}   # compile method -> default threshold (docs/novelty.md)
+
+    def __post_init__(self):
+        if not (0.0 < float(self.fraction) < 1.0):
+            raise ModelError(f"{type(self).__name__}: fraction must lie in (0, 1), got {self.fraction!r}")
+        if self.mass is not None and not (0.0 < float(self.mass) < 1.0):
+            raise ModelError(f"{type(self).__name__}: mass must lie in (0, 1), got {self.mass!r}")
+        if self.threshold is not None and math.isnan(float(self.threshold)):
+            raise ModelError(f"{type(self).__name__}: threshold must be a number (inf: score only, never fire) or "
+                             f"None (the calibrated default), got {self.threshold!r}")
+        if isinstance(self.actions, str):
+            self.actions = (self.actions,)
+        if isinstance(self.states, str):
+            self.states = (self.states,)
+        self._bound = None
+
+    # -- the pure part ----------------------------------------------------------------------
+    def score(self, belief: Belief, memory: dict | None) -> tuple[torch.Tensor, dict]:
+        """``(score (B,), memory)``: the frame's novelty and what to carry to the next frame."""
+        raise NotImplementedError
+
+    def reset(self, memory: dict, fired: torch.Tensor) -> dict:
+        """The memory after an injection in the streams ``fired`` (default: unchanged)."""
+        return memory
+
+    # -- the engine hook -------------------------------------------------------------------------
+    def threshold_for(self, program) -> float:
+        """The threshold in force: the given one, else the default calibrated for the program's method."""
+        if self.threshold is not None:
+            return float(self.threshold)
+        return float(self.calibrated.get(getattr(program, "mode", "bootstrap"), self.calibrated["bootstrap"]))
+
+    def binding(self, program) -> Binding:
+        if self._bound is None or self._bound[0] is not program:
+            self._bound = (program, bind(program, self.actions, self.states))
+        return self._bound[1]
+
+    def apply(self, program, particles, log_weights, frame, generator, state, log_increment=None):
+        """Score the frame, inject where the detector fires; ``(particles, log_weights, info)``.
+
+        ``info`` holds ``novelty_score`` and ``novelty_fired`` ``(B,)``, the carried
+        ``novelty_memory`` and ``injections``: one record per stream and injection.
+        """
+        binding = self.binding(program)
+        belief, state_mean, state_cov = self.belief(program, binding, particles, log_weights, frame, state,
+                                                    log_increment)
+        memory = state.info.get("novelty_memory")
+        score, memory = self.score(belief, memory)
+        score = torch.where(belief.present, score, torch.full_like(score, math.nan))   # no evidence, no verdict
+        since = memory.get("since") if memory.get("since") is not None else torch.full_like(score, math.inf)
+        fire = (score > self.threshold_for(program)) & belief.present & (since >= self.refractory) & (state.t > 0)
+        count = min(max(1, round(self.fraction * log_weights.shape[1])), log_weights.shape[1] - 1)
+        records = []
+        if bool(fire.any()):
+            mass = float(self.fraction if self.mass is None else self.mass)
+            particles, log_weights = rejuvenate(binding, particles, log_weights, fire, count, mass, state_mean,
+                                                state_cov, generator)
+            memory = self.reset(memory, fire)
+            records = [{"frame": int(state.t), "stream": int(b), "score": float(score[b]), "particles": count,
+                        "detector": self.name} for b in fire.nonzero().flatten().tolist()]
+        memory["since"] = torch.where(fire, torch.zeros_like(score), since + 1)
+        info = {"novelty_score": score, "novelty_fired": fire, "novelty_memory": memory, "injections": records}
+        return particles, log_weights, info
+
+    def belief(self, program, binding, particles, log_weights, frame, state, log_increment):
+        """The frame's ``Belief`` plus ``N_x`` in state space ``(B, D)``, ``(B, D, D)`` for injection."""
+        frame = program._checked(frame, log_weights.shape[0])
+        mean, cov = state_moments(particles, binding.states)
+        predicted_mean, predicted_cov = predicted_observations(binding, particles, mean, cov)
+        observation = torch.cat([frame[n][0].double() for n, _ in binding.observations], -1)
+        present = torch.stack([frame[n][1] for n, _ in binding.observations], -1).all(-1)
+        observation = torch.where(present.unsqueeze(-1), observation, predicted_mean[:, 0])
+        increment = log_increment if log_increment is not None else torch.full(present.shape, math.nan)
+        previous = state.log_weights if state.log_weights is not None else log_weights
+        belief = Belief(log_weights.double(), previous.double(), predicted_mean, predicted_cov, observation,
+                        present, increment.double())
+        state_mean, state_cov = weighted_gaussian(log_weights, mean, cov)
+        return belief, state_mean, state_cov
+
+
+@dataclass
+class KLNovelty(NoveltyDetector):
+    """The paper's detector (§2.3, eqs. 4-6): fires when ``KL(N_x || N_z) > threshold``.
+
+    ``N_x`` is the weighted particle Gaussian in observation space, ``N_z`` the
+    Gaussian centred on the observation (see the module docstring). The defaults
+    are calibrated on human-like reaches (``docs/novelty.md``).
+
+    Shapes: score ``(B,)`` in nats.
+    """
+
+    name = "kl"
+    calibrated = {"rao_blackwell": 0.43, "optimal": 0.44, "bootstrap": 1.14}
+
+    def score(self, belief, memory):
+        mean_x, cov_x = weighted_gaussian(belief.log_weights, belief.predicted_mean, belief.predicted_cov)
+        mean_z, cov_z = observation_gaussian(belief)
+        return gaussian_kl(mean_x, cov_x, mean_z, cov_z), dict(memory or {})
+
+
+@dataclass
+class ParticleKLNovelty(NoveltyDetector):
+    """Footnote 1: ``KL(N_z || p_x)`` with ``p_x`` the particle mixture in observation space.
+
+    No Gaussian is fitted to the belief, so a multimodal belief keeps its gap:
+    an observation between two clusters of hypotheses scores high. The
+    expectation under ``N_z`` uses its ``2 O + 1`` unscented sigma points.
+
+    Shapes: score ``(B,)`` in nats.
+    """
+
+    name = "particle_kl"
+    calibrated = {"rao_blackwell": 0.99, "optimal": 1.13, "bootstrap": 10.2}
+
+    def score(self, belief, memory):
+        mean_z, cov_z = observation_gaussian(belief)
+        points, weights = sigma_points(mean_z, cov_z)
+        log_density = mixture_log_density(points, belief.log_weights, belief.predicted_mean, belief.predicted_cov)
+        dim = mean_z.shape[-1]
+        entropy = 0.5 * (torch.logdet(cov_z) + dim * math.log(2 * math.pi * math.e))
+        return -entropy - (log_density * weights).sum(-1), dict(memory or {})
+
+
+@dataclass
+class SurpriseNovelty(NoveltyDetector):
+    """Predictive surprise: a CUSUM of the standardised drop of ``log p(z_t | z_0:t-1)``.
+
+    ``s_t = (m_{t-1} - l_t) / sd_{t-1}`` with ``m, sd`` exponentially weighted
+    (factor ``forget``) running moments of the increment ``l_t``; the score is
+    ``C_t = max(0, C_{t-1} + s_t - drift)``, reset after an injection. It needs
+    the engine to pass ``log_increment``.
+
+    Shapes: score ``(B,)`` in standard deviations.
+    """
+
+    calibrated = {"rao_blackwell": 6.6, "optimal": 6.7, "bootstrap": 7.2}
+    drift: float = 0.5
+    forget: float = 0.1
+    warmup: int = 3
+    name = "surprise"
+
+    def score(self, belief, memory):
+        increment = belief.log_increment
+        if bool(torch.isnan(increment[belief.present]).any()):
+            raise ModelError("SurpriseNovelty needs the frame's log-evidence increment; use it with the SMC engine, "
+                             "which passes log_increment to apply()")
+        memory = dict(memory or {})
+        mean = memory.get("mean", increment.clone())
+        var = memory.get("var", torch.ones_like(increment))
+        cusum = memory.get("cusum", torch.zeros_like(increment))
+        seen = memory.get("seen", torch.zeros_like(increment))
+        sd = var.clamp_min(1e-2).sqrt()
+        standard = torch.where(seen >= self.warmup, (mean - increment) / sd, torch.zeros_like(increment))
+        new_cusum = (cusum + standard - self.drift).clamp_min(0.0)
+        # Winsorise the update so one outlier does not inflate the spread that judges the next frames.
+        clipped = torch.minimum(torch.maximum(increment, mean - 3 * sd), mean + 3 * sd)
+        new_mean = mean + self.forget * (clipped - mean)
+        new_var = (1 - self.forget) * (var + self.forget * (clipped - mean) ** 2)
+        keep = belief.present
+        memory.update(mean=torch.where(keep, new_mean, mean), var=torch.where(keep, new_var, var),
+                      cusum=torch.where(keep, new_cusum, cusum), seen=seen + keep.double())
+        return torch.where(keep, new_cusum, torch.full_like(cusum, math.nan)), memory
+
+    def reset(self, memory, fired):
+        memory["cusum"] = torch.where(fired, torch.zeros_like(memory["cusum"]), memory["cusum"])
+        return memory
+
+
+@dataclass
+class ESSNovelty(NoveltyDetector):
+    """Weight degeneracy: the share of the effective sample size this frame's evidence destroyed.
+
+    ``score = 1 - ESS_t / ESS_{t-1}`` (reweighted against the weights it started from).
+
+    Shapes: score ``(B,)`` in ``[0, 1)``.
+    """
+
+    name = "ess"
+    calibrated = {"rao_blackwell": 0.36, "optimal": 0.76, "bootstrap": 0.976}
+
+    def score(self, belief, memory):
+        before = effective_sample_size(belief.previous_log_weights)
+        after = effective_sample_size(belief.log_weights)
+        return 1.0 - after / before, dict(memory or {})
+
+
+DETECTORS = {"kl": KLNovelty, "particle_kl": ParticleKLNovelty, "surprise": SurpriseNovelty, "ess": ESSNovelty}
+
+__all__ = ["Belief", "Binding", "DETECTORS", "ESSNovelty", "KLNovelty", "NoveltyDetector", "ParticleKLNovelty",
+           "SurpriseNovelty", "bind", "gaussian_kl", "observation_gaussian", "predicted_observations", "rejuvenate",
+           "state_moments", "thin", "weighted_gaussian"]
