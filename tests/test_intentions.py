@@ -113,6 +113,25 @@ def test_smc_matches_the_exact_switch_time_bank():
     assert not _within_bound(result.marginal("s").numpy(), wrong.marginal("s").numpy())
 
 
+def test_switch_time_bank_agrees_with_the_independent_imm_filter():
+    """Against msp.exact(approximate=True), the IMM filter over the joint modes (j, s, i) of the hazard model.
+
+    The IMM is approximate (it merges the Gaussians entering each mode); on this
+    model its merge error measured under 1e-3, so 0.01 separates it from a real
+    discrepancy: the bank of a model with twice-longer segments is off by 0.25.
+    """
+    net = intentions.build(LINE, LINE_SEQUENCES, progress="hazard", **FAST)
+    clip = msp.simulate(net, 22, seed=1, clamp={"j": 1})
+    imm = msp.exact(net, approximate=True).run({"z": clip["z"]})
+    bank = intentions.SwitchTimeBank(net, 22).run({"z": clip["z"]})
+    for name in ("j", "s", "i"):
+        assert (imm.marginal(name) - bank.marginal(name)).abs().max() < 0.01, name
+    assert abs(float(imm.log_evidence - bank.log_evidence)) < 0.01
+    slower = intentions.build(LINE, LINE_SEQUENCES, progress="hazard", segment_duration=0.8, duration_cv=0.3)
+    wrong = intentions.SwitchTimeBank(slower, 22).run({"z": clip["z"]})
+    assert (imm.marginal("s") - wrong.marginal("s")).abs().max() > 0.05
+
+
 def test_exact_refuses_the_changing_progress_and_says_why(four):
     with pytest.raises(msp.ModelError, match="'s' changes over time"):
         msp.exact(intentions.build(four, SEQUENCES))

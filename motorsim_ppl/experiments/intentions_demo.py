@@ -13,7 +13,14 @@ dotted). ``DIR/intentions.json`` holds the decisions.
 ``evaluate`` measures the issue's acceptance figures over many clips: how
 often the last decision on ``marginal("j")`` is the true intention, and how
 often an intention whose first reach is unique is decided, correctly, before
-that first reach ends.
+that first reach ends::
+
+    python -c "from motorsim_ppl.experiments.intentions_demo import evaluate; \
+               r = evaluate(clips_per_intention=25, exact=True); r.pop('scores'); print(r)"
+
+(100 clips, 2000 particles, seed 0: 98% and 98% for SMC, 98% and 96% for the
+exact switch-time bank, SMC within 0.08 of exact everywhere; ``progress="reached"``:
+99% and 100%; ``progress="hazard"``, 40 clips: 97.5% and 40%.)
 
 Shapes: clips ``z`` ``(T, 2)``; posteriors ``(T, J)`` and ``(T, K)``; batches of
 ``B`` clips are run as ``B`` streams ``(B, T, 2)``.
