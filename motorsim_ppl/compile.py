@@ -77,13 +77,13 @@ def rao_blackwell_reason(net: DBN, structure) -> str | None:
     return None
 
 
-def stratified_allocation(net: DBN, num_particles: int, max_configs: int | None = None) -> Allocation | None:
-    """Spread ``num_particles`` over the joint values of the slice-0 discrete latents.
+def slice0_configurations(net: DBN, limit: int = 1_000_000, positive_only: bool = True):
+    """Joint values of the slice-0 discrete latents that have positive prior probability.
 
     Covers the discrete latents whose slice-0 parents are themselves covered (a
     discrete node below a real or observed node is sampled as usual). Returns
-    ``None`` when there is nothing to allocate or more configurations than
-    particles (then some hypotheses would get none and sampling is as good).
+    ``{name: (K,) long}`` (empty when nothing is covered or the grid exceeds ``limit``);
+    ``positive_only=False`` keeps the whole grid (modes a switching model can reach later).
     """
     structure = net.validate()
     covered: list[str] = []
@@ -93,21 +93,48 @@ def stratified_allocation(net: DBN, num_particles: int, max_configs: int | None 
             continue
         if all(ref.name in covered for ref in node.slice0_cpd().parents):
             covered.append(name)
-    if not covered:
-        return None
     cards = [net.nodes[n].space.card for n in covered]
-    num_configs = math.prod(cards)
-    if num_configs > min(num_particles, max_configs or num_particles):
+    if not covered or math.prod(cards) > limit:
+        return {}
+    if not positive_only:
+        return _grid(covered, cards)
+    values = _grid(covered, cards)
+    log_prior = torch.zeros(math.prod(cards), dtype=torch.float64)
+    for name in covered:
+        cpd = net.nodes[name].slice0_cpd()
+        log_prior = log_prior + cpd.log_prob(values[name], [values[r.name] for r in cpd.parents]).double()
+    # Configurations the prior rules out (e.g. a progress counter fixed at 0) get no particles.
+    keep = torch.isfinite(log_prior)
+    return {name: value[keep] for name, value in values.items()}
+
+
+def _grid(names, cards) -> dict:
+    grid = torch.arange(math.prod(cards))
+    values, stride = {}, math.prod(cards)
+    for name, card in zip(names, cards):
+        stride //= card
+        values[name] = (grid // stride) % card
+    return values
+
+
+def stratified_allocation(net: DBN, num_particles: int, positive_only: bool = True) -> Allocation | None:
+    """Spread ``num_particles`` over the positive-prior joint values of the slice-0 discrete latents.
+
+    Returns ``None`` when there is nothing to allocate or more configurations than
+    particles (then some hypotheses would get none and sampling is as good).
+    """
+    configs = slice0_configurations(net, positive_only=positive_only)
+    if not configs:
+        return None
+    num_configs = next(iter(configs.values())).shape[0]
+    if num_configs > num_particles:
         return None
     # Contiguous blocks, not p mod K: a periodic layout aliases with the periodic
     # grid of systematic resampling and can wipe out whole hypotheses.
     config = torch.arange(num_particles) * num_configs // num_particles
-    values, stride = {}, num_configs
-    for name, card in zip(covered, cards):
-        stride //= card
-        values[name] = (config // stride) % card
     counts = torch.bincount(config, minlength=num_configs).double()
-    return Allocation(values, torch.log(counts[config] / num_particles))
+    return Allocation({name: value[config] for name, value in configs.items()},
+                      torch.log(counts[config] / num_particles))
 
 
 def plan_slices(net: DBN, method: str, dtype=torch.float32, allocation=None, proposal=None) -> SlicePrograms:

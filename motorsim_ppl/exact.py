@@ -18,7 +18,7 @@ import math
 
 import torch
 
-from .compile import plan_slices, rao_blackwell_reason, stratified_allocation
+from .compile import plan_slices, rao_blackwell_reason, slice0_configurations, stratified_allocation
 from .errors import ModelError
 from .graph.cpd import Fn, Persist
 from .graph.dbn import DBN
@@ -52,15 +52,16 @@ class KalmanBank(ExactEngine):
         if missing:
             raise ModelError(f"node {missing[0]!r} has no slice-0 value; the Kalman bank needs every discrete "
                              f"latent in slice 0")
-        num_configs = math.prod(net.nodes[n].space.card for n in discrete)
-        if num_configs > 200_000:
-            raise ModelError(f"the Kalman bank would need {num_configs} filters (discrete latents {discrete}); "
-                             f"use SMC instead")
-        allocation = stratified_allocation(net, num_configs)
-        uncovered = sorted(set(discrete) - set(allocation.values if allocation else ()))
+        if math.prod(net.nodes[n].space.card for n in discrete) > 200_000:
+            raise ModelError(f"the Kalman bank would need more than 200,000 filters (discrete latents "
+                             f"{discrete}); use SMC instead")
+        configs = slice0_configurations(net)
+        uncovered = sorted(set(discrete) - set(configs))
         if uncovered:
             raise ModelError(f"node {uncovered[0]!r} depends on an observed node in slice 0, so the Kalman bank "
                              f"cannot enumerate it; use SMC")
+        num_configs = next(iter(configs.values())).shape[0] if configs else 1
+        allocation = stratified_allocation(net, num_configs)
         program = plan_slices(net, "rao_blackwell", dtype=dtype, allocation=allocation)
         self.net, self.num_configs = net, num_configs
         # One particle per configuration, never resampled: the weights are exact.
@@ -155,7 +156,7 @@ def imm_approximate(net: DBN, dtype=torch.float64):
         raise ModelError(f"node {missing[0]!r} has no slice-0 value; the IMM filter needs every discrete latent "
                          f"in slice 0 (give it an init= CPD)")
     num_modes = math.prod(net.nodes[n].space.card for n in discrete)
-    allocation = stratified_allocation(net, num_modes)
+    allocation = stratified_allocation(net, num_modes, positive_only=False)
     uncovered = sorted(set(discrete) - set(allocation.values if allocation else ()))
     if uncovered:
         raise ModelError(f"node {uncovered[0]!r} depends on an observed node in slice 0, so the IMM filter "
