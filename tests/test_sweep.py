@@ -118,3 +118,21 @@ def test_dask_cluster_gives_the_process_pool_numbers():
         by_address = sweep.sweep(**{**TINY, "seeds": [1]}, scheduler=cluster.scheduler_address, progress=False)
     assert numbers(on_client) == numbers(local)
     assert numbers(by_address) == numbers([r for r in local if r["seed"] == 1])
+
+
+def test_difference_pairs_the_clips_where_both_responded():
+    first = {"response_frames": {"0.7": [10, None, 12, 8]}}
+    second = {"response_frames": {"0.7": [9, 5, None, 6]}}
+    diff = sweep.difference(first, second)["0.7"]
+    assert diff["paired_clips"] == 2 and diff["mean_frames"] == 1.5 and diff["mean_ms"] == 60.0
+    assert diff["sem_ms"] == pytest.approx(20.0)       # sd of (40, 80) ms is 28.28, over sqrt(2)
+    assert math.isnan(sweep.difference({"response_frames": {"0.7": [None]}},
+                                       {"response_frames": {"0.7": [3]}})["0.7"]["mean_ms"])
+
+
+def test_correct_rate_follows_the_goal_of_each_frame():
+    # One clip: goal 0 for 6 frames, then goal 1; the posterior decides 0 at frame 4 and 1 at frame 10.
+    posterior = np.array([[0.9, 0.1]] * 6 + [[0.1, 0.9]] * 6)[None]
+    goals = [np.array([0] * 6 + [1] * 6)]
+    rate = sweep.correct_rate(posterior, goals, 0.7)
+    assert rate == [0.0] * 4 + [1.0] * 2 + [0.0] * 4 + [1.0] * 2

@@ -115,50 +115,12 @@ def method_record(result: dict) -> dict:
         record["active_fraction_p10_p90"] = np.quantile(fraction, [0.1, 0.9], axis=0).tolist()
         if fraction.shape[1] > ACTIVE_FRAME:
             record["active_fraction_at_20"] = float(fraction[:, ACTIVE_FRAME].mean())
+        below = np.flatnonzero(fraction.mean(0) <= 0.05)
+        record["first_frame_at_most_5_percent"] = int(below[0]) if below.size else None
+        record["injections_per_clip"] = result["injections"] / fraction.shape[0]
     if result["posterior"] is not None:
-        record["third_of_reach_correct"] = third_of_reach(result)
+        record["third_of_reach_correct"] = sweep.third_of_reach(result)
     return record
-
-
-def third_of_reach(result: dict) -> float | None:
-    """Share of clips whose posterior argmax is the goal one third into the movement (no-switch clips).
-
-    Humans name the target correctly in >= 70% of reaches within the first third
-    (Pérez-D'Arpino & Shah 2015); this is the filter's analogue, without the
-    decision rule's 200 ms hold.
-    """
-    if any(c["switch_frame"] is not None for c in result["clips"]):
-        return None
-    posterior, hits = result["posterior"], []
-    for b, clip in enumerate(result["clips"]):
-        frame = min(posterior.shape[1] - 1, int(round((clip["onset"] + clip["duration"] / 3) * FPS)))
-        hits.append(int(posterior[b, frame].argmax()) == clip["goal"])
-    return float(np.mean(hits))
-
-
-def difference(first: dict, second: dict) -> dict:
-    """Paired ``first - second`` response times per threshold, over clips where both responded."""
-    out = {}
-    for key, responses in first["response_frames"].items():
-        pairs = [(a, b) for a, b in zip(responses, second["response_frames"][key]) if a is not None and b is not None]
-        frames = np.array([a - b for a, b in pairs], dtype=np.float64)
-        ms = frames * 1000.0 / FPS
-        out[key] = {"mean_frames": float(frames.mean()) if pairs else math.nan,
-                    "mean_ms": float(ms.mean()) if pairs else math.nan,
-                    "sem_ms": float(ms.std(ddof=1) / math.sqrt(len(ms))) if len(ms) > 1 else math.nan,
-                    "paired_clips": len(pairs)}
-    return out
-
-
-def correct_rate(posterior: np.ndarray, clips: list[dict], goals: list[np.ndarray], threshold: float) -> list:
-    """Per frame, the share of clips whose decision in force is the goal of that frame (Fig. 2's green curve)."""
-    hits = np.zeros(posterior.shape[:2])
-    for b in range(len(clips)):
-        recognition = recognize(posterior[b], threshold, HOLD, FPS)
-        for t in range(posterior.shape[1]):
-            decision = recognition.decision_at(t)
-            hits[b, t] = decision is not None and decision.action == goals[b][t]
-    return hits.mean(0).tolist()
 
 
 def aggregate(tasks: list[Task], results: list[dict]) -> dict:
@@ -174,7 +136,7 @@ def aggregate(tasks: list[Task], results: list[dict]) -> dict:
         methods = entry["methods"]
         for method in ("smc", "bootstrap"):
             if method in methods and "ideal" in methods:
-                entry[f"{method}_minus_ideal"] = difference(methods[method], methods["ideal"])
+                entry[f"{method}_minus_ideal"] = sweep.difference(methods[method], methods["ideal"])
     return conditions
 
 
@@ -189,7 +151,7 @@ def figure_data(tasks: list[Task], results: list[dict], threshold: float = 0.7) 
     return {"condition": FIGURE_CONDITION, "clip": index, "rule": "first clip whose SMC decision at the end is right",
             "threshold": threshold, "smc_posterior": smc["posterior"][index].tolist(),
             "ideal_posterior": ideal["posterior"][index].tolist(),
-            "correct_rate": {m: correct_rate(r["posterior"], r["clips"], goals, threshold)
+            "correct_rate": {m: sweep.correct_rate(r["posterior"], goals, threshold)
                              for m, r in (("smc", smc), ("ideal", ideal))}}
 
 
@@ -214,13 +176,18 @@ def parameters(settings: Settings) -> dict:
             "accuracy_rule": "the decision in force at the last frame is the final goal"}
 
 
-def provenance() -> dict:
+def _git(*args) -> str | None:
     try:
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10,
-                                cwd=Path(__file__).parent).stdout.strip() or None
+        return subprocess.run(["git", *args], capture_output=True, text=True, timeout=10,
+                              cwd=Path(__file__).parent).stdout.strip()
     except (OSError, subprocess.SubprocessError):
-        commit = None
-    return {"command": sys.argv, "motorsim_ppl": __version__, "commit": commit, "python": platform.python_version(),
+        return None
+
+
+def provenance() -> dict:
+    status = _git("status", "--porcelain", "--untracked-files=no")
+    return {"command": sys.argv, "motorsim_ppl": __version__, "commit": _git("rev-parse", "HEAD") or None,
+            "uncommitted_changes": None if status is None else bool(status), "python": platform.python_version(),
             "torch": torch.__version__, "numpy": np.__version__, "machine": platform.machine()}
 
 
@@ -273,7 +240,7 @@ def draw_response_times(path: Path, conditions: dict, thresholds):
     left.legend(fontsize=6, ncol=2, frameon=False)
     right.axhline(0.0, color="0.5", lw=0.8)
     right.set(xlabel="recognition threshold", ylabel="filter - ideal observer (ms, paired, ± s.e.m.)",
-              title="SMC (solid) and bootstrap (dotted) - ideal (paper's Fig. 3: system - humans)")
+              title="SMC (solid), bootstrap (dotted) - ideal\n(the paper's Fig. 3 plots system - humans)")
     right.legend(fontsize=6, ncol=2, frameon=False)
     figure.savefig(path, dpi=110)
 
@@ -347,6 +314,7 @@ def threshold_table(conditions: dict, thresholds) -> list[str]:
 
 
 def active_table(conditions: dict) -> list[str]:
+    """Markdown: active share at frame 20 (models), first frame the mean share is <= 5%, injections per clip."""
     methods = ("bootstrap", "bootstrap-plain", "smc")
     lines = [f"| condition (goals) | {' | '.join(methods)} |", "|---|" + "---|" * len(methods)]
     for name in (*REPERTOIRE, *PAPER_CONDITIONS):
@@ -355,7 +323,12 @@ def active_table(conditions: dict) -> list[str]:
         for method in methods:
             record = entry["methods"].get(method)
             value = None if record is None else record["active_fraction_at_20"]
-            cells.append("–" if value is None else f"{100 * value:.1f}% ({value * entry['num_targets']:.1f})")
+            if value is None:
+                cells.append("–")
+                continue
+            first = record["first_frame_at_most_5_percent"]
+            cells.append(f"{100 * value:.1f}% ({value * entry['num_targets']:.1f} models); ≤ 5% from frame "
+                         f"{'–' if first is None else first}; {record['injections_per_clip']:.1f} injections/clip")
         lines.append(f"| {name} ({entry['num_targets']}) | " + " | ".join(cells) + " |")
     return lines
 
@@ -395,7 +368,8 @@ def report(results: dict) -> str:
         "# Reproduction: Dindo, Zambuto & Pezzulo (2011), §3", "",
         f"`{' '.join(['motorsim', *run['command'][1:]]) if run['command'] else 'motorsim reproduce'}` — "
         f"{'quick run, ' if settings.quick else ''}{settings.clips} clips per condition, {settings.particles} "
-        f"particles, seed {settings.seed}, {run['wall_time_s']:.0f} s wall time (commit {run['commit'] or '?'}). "
+        f"particles, seed {settings.seed}, {run['wall_time_s']:.0f} s wall time (commit {run['commit'] or '?'}"
+        f"{' with uncommitted changes' if run.get('uncommitted_changes') else ''}). "
         "Every number below is in `results.json`, with the seeds and parameters that regenerate it.", "",
         "## Set-up, and what differs from the paper", "",
         "* **Clips**: synthetic human-like reaches (`demonstrators.human_reach`: minimum-jerk, lateral wobble, tremor, "

@@ -300,6 +300,50 @@ def summarise(result: dict, threshold: float) -> dict:
             "engine": result["engine"], "wall_time_s": round(result["wall_time_s"], 3)}
 
 
+def third_of_reach(result: dict) -> float | None:
+    """Share of clips whose posterior argmax is the goal one third into the movement (no-switch clips).
+
+    Humans name the target correctly in >= 70% of reaches within the first third
+    (Pérez-D'Arpino & Shah 2015); this is the filter's analogue, without the
+    decision rule's 200 ms hold.
+    """
+    if any(c["switch_frame"] is not None for c in result["clips"]):
+        return None
+    posterior, hits = result["posterior"], []
+    for b, clip in enumerate(result["clips"]):
+        frame = min(posterior.shape[1] - 1, int(round((clip["onset"] + clip["duration"] / 3) * FPS)))
+        hits.append(int(posterior[b, frame].argmax()) == clip["goal"])
+    return float(np.mean(hits))
+
+
+def difference(first: dict, second: dict) -> dict:
+    """Paired ``first - second`` response times per threshold, over clips where both responded."""
+    out = {}
+    for key, responses in first["response_frames"].items():
+        pairs = [(a, b) for a, b in zip(responses, second["response_frames"][key]) if a is not None and b is not None]
+        frames = np.array([a - b for a, b in pairs], dtype=np.float64)
+        ms = frames * 1000.0 / FPS
+        out[key] = {"mean_frames": float(frames.mean()) if pairs else math.nan,
+                    "mean_ms": float(ms.mean()) if pairs else math.nan,
+                    "sem_ms": float(ms.std(ddof=1) / math.sqrt(len(ms))) if len(ms) > 1 else math.nan,
+                    "paired_clips": len(pairs)}
+    return out
+
+
+def correct_rate(posterior: np.ndarray, goals: list[np.ndarray], threshold: float) -> list:
+    """Per frame, the share of clips whose decision in force is the goal of that frame (Fig. 2's green curve).
+
+    Shapes: posterior ``(B, T, K)``, ``goals`` ``B`` arrays ``(T,)`` (``clip.goal``); returns ``T`` floats.
+    """
+    hits = np.zeros(posterior.shape[:2])
+    for b in range(posterior.shape[0]):
+        recognition = recognize(posterior[b], threshold, HOLD, FPS)
+        for t in range(posterior.shape[1]):
+            decision = recognition.decision_at(t)
+            hits[b, t] = decision is not None and decision.action == goals[b][t]
+    return hits.mean(0).tolist()
+
+
 @contextlib.contextmanager
 def open_executor(scheduler=None, workers: int | None = None):
     """A ``concurrent.futures.Executor``: Dask's (``scheduler`` given), a process pool, or ``None`` (``workers=0``).
@@ -420,6 +464,6 @@ def run(args) -> int:
     return 0
 
 
-__all__ = ["CONDITIONS", "Condition", "METHODS", "Task", "build_tasks", "ideal_observer", "make_clips",
-           "open_executor", "response_frame", "run_task", "run_tasks", "score_clips", "summarise", "sweep",
-           "write_table"]
+__all__ = ["CONDITIONS", "Condition", "METHODS", "Task", "build_tasks", "correct_rate", "difference", "ideal_observer",
+           "make_clips", "open_executor", "response_frame", "run_task", "run_tasks", "score_clips", "summarise",
+           "sweep", "third_of_reach", "write_table"]
