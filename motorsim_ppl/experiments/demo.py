@@ -72,6 +72,10 @@ def add_parser(subparsers):
                         help="SMC method; auto = the best the model admits (Rao-Blackwellised)")
     parser.add_argument("--frames", type=_count(2), default=None,
                         help="clip length in frames at 25 fps (default: 38, or 50 with --switch)")
+    parser.add_argument("--intentions", action="store_true",
+                        help="the intention hierarchy instead: one two-reach demonstration per intention,\n"
+                             "intention posterior above the action posterior (intentions.png; use\n"
+                             "--particles 2000 for the issue's setting)")
     parser.set_defaults(func=run)
     return parser
 
@@ -165,6 +169,10 @@ def draw(path: Path, targets, clip, posterior, exact, recognition, exact_recogni
 
 
 def run(args) -> int:
+    if args.intentions:
+        from .intentions_demo import run_intentions_demo
+
+        return run_intentions_demo(args)
     started = time.perf_counter()
     out = Path(args.out)
     try:
