@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from .inference.gaussian import block_moments, condition, sample_gaussian
+from .inference.gaussian import block_moments, condition, sample_gaussian, shared
 from .inference.smc import Particles, Propagation
 from .observations import ObservationChecker
 
@@ -178,14 +178,19 @@ class SlicePrograms:
         num = plan.block_dim
         rao_blackwell = self.mode == "rao_blackwell"
         carried = previous.gaussian if rao_blackwell else None
+        forms = {name: plan.cpds[name].linear_form(self._parents(plan.cpds[name], values, previous.values))
+                 for name in plan.block}
+        # Matrices only get the leading dims their weights have: shared ones are factored once.
+        lead = [w.shape[:-2] for f in forms.values() for w in f.weights.values()] + [
+            f.scale.shape[:-1] for f in forms.values()]
+        matrix_shape = torch.broadcast_shapes(*lead) if lead else ()
         num_prev = carried[0].shape[-1] if carried is not None else 0
-        M = torch.zeros(*shape, num, num, dtype=torch.float64)
-        C = torch.zeros(*shape, num, num_prev, dtype=torch.float64)
+        M = torch.zeros(*matrix_shape, num, num, dtype=torch.float64)
+        C = torch.zeros(*matrix_shape, num, num_prev, dtype=torch.float64)
         c = torch.zeros(*shape, num, dtype=torch.float64)
-        noise = torch.zeros(*shape, num, dtype=torch.float64)
-        for name in plan.block:
+        noise = torch.zeros(*matrix_shape, num, dtype=torch.float64)
+        for name, form in forms.items():
             cpd, rows = plan.cpds[name], plan.layout[name]
-            form = cpd.linear_form(self._parents(cpd, values, previous.values))
             c[..., rows] += form.bias.double()
             noise[..., rows] = form.scale.double() ** 2
             for index, weight in form.weights.items():
@@ -197,6 +202,8 @@ class SlicePrograms:
                 else:
                     parent = previous.values[ref.name].double().unsqueeze(-1)
                     c[..., rows] += (weight.double() @ parent).squeeze(-1)
+        if carried is not None:
+            carried = (carried[0], shared(carried[1], 2))
         mean, cov = block_moments(M, C, c, noise, *(carried if carried is not None else (None, None)))
         observed = [n for n in plan.block if n in plan.observed]
         obs_value = torch.cat([frame[n][0] for n in observed], -1).unsqueeze(1) if observed else None
@@ -210,7 +217,8 @@ class SlicePrograms:
             # resampled copies of a particle draw distinct u_t, x_t (Pitt & Shephard 1999).
             missing = {n: frame[n][1] for n in observed if not bool(frame[n][1].all())}
             values["__missing__"] = missing
-        return (posterior.mean, posterior.cov), posterior.log_likelihood
+        post_cov = posterior.cov.expand(*posterior.mean.shape, posterior.mean.shape[-1])
+        return (posterior.mean, post_cov), posterior.log_likelihood
 
     def finalize(self, particles: Particles, generator) -> Particles:
         """Draw the block latents of the optimal proposal from their Gaussians (after resampling).

@@ -628,10 +628,12 @@ class Attractor(RealCPD):
         gain, scale = self._per_action(action)
         dim = self.space.dim
         eye = torch.eye(dim, dtype=self.targets.dtype, device=self.targets.device)
-        gain_full = gain.expand(*action.shape, 1) if gain.dim() else gain.expand(*action.shape, 1)
-        weight = -gain_full.unsqueeze(-1) * eye
-        bias = gain_full * take_rows(self.targets, action)
-        return LinearForm({0: weight}, bias, scale.expand(*action.shape, dim))
+        # A shared gain and scale give weights without particle dims: the Gaussian
+        # kernels then factor once for all particles instead of once per particle.
+        weight = -gain.unsqueeze(-1) * eye
+        bias = gain * take_rows(self.targets, action)
+        return LinearForm({0: weight}, bias, scale.expand(*scale.shape[:-1], dim) if scale.dim() else
+                          scale.expand(dim))
 
     def cast(self, dtype, device=None):
         return _copy_with(self, **self._floats(dtype, device, ["targets", "gain", "scale"]))

@@ -32,25 +32,35 @@ class BlockPosterior(NamedTuple):
 
 
 def block_moments(M, C, c, noise_var, prev_mean=None, prev_cov=None):
-    """Joint mean ``S + (N,)`` and covariance ``S + (N, N)`` of the block.
+    """Joint mean ``S + (N,)`` and covariance ``S' + (N, N)`` of the block.
 
     ``y = (I - M)^{-1} (C y_prev + c + e)``; ``I - M`` is unit lower-triangular.
+    Every input may lack leading dims (broadcasting): the covariance keeps only
+    the dims of ``M``, ``C``, ``noise_var`` and ``prev_cov`` -- a covariance shared by
+    all particles is factored once, not ``P`` times.
     """
     c = c.double()
     num = c.shape[-1]
     eye = torch.eye(num, dtype=torch.float64, device=c.device)
-    shape = torch.broadcast_shapes(M.shape[:-2], c.shape[:-1])
-    lower = (eye - M.double()).expand(*shape, num, num)
-    drive_mean = c.expand(*shape, num)
-    drive_cov = torch.diag_embed(noise_var.double().expand(*shape, num))
+    lower = eye - M.double()
+    inverse = torch.linalg.solve_triangular(lower, eye.expand_as(lower), upper=False, unitriangular=True)
+    drive_mean = c
+    drive_cov = torch.diag_embed(noise_var.double())
     if prev_mean is not None:
         C = C.double()
         drive_mean = drive_mean + (C @ prev_mean.double().unsqueeze(-1)).squeeze(-1)
         drive_cov = drive_cov + C @ prev_cov.double() @ C.transpose(-1, -2)
-    inverse = torch.linalg.solve_triangular(lower, eye.expand(*shape, num, num), upper=False, unitriangular=True)
-    mean = (inverse @ drive_mean.unsqueeze(-1)).squeeze(-1)
+    mean = (inverse @ drive_mean.unsqueeze(-1)).squeeze(-1) if inverse.dim() > 2 else drive_mean @ inverse.T
     cov = inverse @ drive_cov @ inverse.transpose(-1, -2)
     return mean, 0.5 * (cov + cov.transpose(-1, -2))
+
+
+def shared(tensor: torch.Tensor, event_dims: int) -> torch.Tensor:
+    """Collapse leading dims along which ``tensor`` is an expanded view (stride 0) back to size 1."""
+    index = []
+    for dim in range(tensor.dim() - event_dims):
+        index.append(slice(0, 1) if tensor.stride(dim) == 0 and tensor.shape[dim] > 1 else slice(None))
+    return tensor[tuple(index)]
 
 
 def condition(mean, cov, latent_index, observed_index, value, present):
@@ -64,6 +74,8 @@ def condition(mean, cov, latent_index, observed_index, value, present):
     if not observed_index:
         zero = torch.zeros(mean.shape[:-1], dtype=torch.float64, device=mean.device)
         return BlockPosterior(latent, cov[..., latent_index, :][..., :, latent_index], zero)
+    # The covariance part may be shared across leading dims (see block_moments):
+    # solve once per covariance, apply per mean.
     present = present.to(torch.bool)
     value = torch.where(present, value.double(), torch.zeros((), dtype=torch.float64))
     pair = present.unsqueeze(-1) & present.unsqueeze(-2)
@@ -75,8 +87,9 @@ def condition(mean, cov, latent_index, observed_index, value, present):
     chol, info = torch.linalg.cholesky_ex(s_oo)
     if bool((info > 0).any()):
         chol = torch.linalg.cholesky(s_oo + 1e-12 * eye)
-    solved = torch.cholesky_solve(residual.unsqueeze(-1), chol)
-    gain_t = torch.cholesky_solve(s_ao.transpose(-1, -2), chol)          # S_oo^{-1} S_oa
+    precision = torch.cholesky_inverse(chol)                              # shared where S_oo is
+    solved = precision @ residual.unsqueeze(-1)
+    gain_t = precision @ s_ao.transpose(-1, -2)                           # S_oo^{-1} S_oa
     post_mean = latent + (s_ao @ solved).squeeze(-1)
     post_cov = cov[..., latent_index, :][..., :, latent_index] - s_ao @ gain_t
     post_cov = 0.5 * (post_cov + post_cov.transpose(-1, -2))
@@ -89,6 +102,7 @@ def condition(mean, cov, latent_index, observed_index, value, present):
 def sample_gaussian(mean, cov, generator):
     """Draw from ``N(mean, cov)``; a tiny jitter rescues covariances at the PD edge."""
     eye = torch.eye(mean.shape[-1], dtype=torch.float64, device=mean.device)
+    cov = shared(cov, 2)
     chol, info = torch.linalg.cholesky_ex(cov)
     if bool((info > 0).any()):
         scale = cov.diagonal(dim1=-2, dim2=-1).mean(-1).clamp_min(1e-30)[..., None, None]

@@ -55,6 +55,8 @@ class Particles:
 
     def gather(self, ancestors: torch.Tensor) -> "Particles":
         def take(x):
+            if x.dim() > 1 and x.stride(1) == 0:  # shared by every particle: nothing to gather
+                return x
             index = ancestors.reshape(*ancestors.shape, *([1] * (x.dim() - 2))).expand(*ancestors.shape, *x.shape[2:])
             return torch.gather(x, 1, index)
 
