@@ -203,6 +203,8 @@ def draw_posterior(path: Path, data: dict, settings: Settings):
     top, middle, bottom = figure.subplots(3, 1, height_ratios=[1.0, 0.6, 1.1])
     plot_posterior(top, smc, exact=ideal, threshold=data["threshold"], recognition=recognize(smc),
                    exact_recognition=recognize(ideal), switch_frame=clip.switch_frame, colors=colors)
+    for text in top.get_legend().get_texts():   # plot_posterior calls its dashed reference "exact"
+        text.set_text(text.get_text().replace("exact", "ideal observer"))
     top.set_title(f"{cond.name} clip {data['clip']}: goal {int(clip.goal[0])} -> {clip.final_goal}; "
                   f"SMC ({settings.particles} particles) solid, ideal observer dashed", fontsize=9)
     frames = np.arange(len(data["correct_rate"]["smc"]))
@@ -399,6 +401,16 @@ def report(results: dict) -> str:
         f"## Active models after {ACTIVE_FRAME} frames (share of models holding a particle, mean over clips)", "",
         *active_table(conditions), "",
         "## The paper's claims beside ours", "", *claims_table(conditions, settings), "",
+        "## Reading the numbers", "",
+        "* The ideal observer is exact for *its* model (potential-field reaches, one switch at most), not for the "
+        "clips (minimum-jerk reaches with wobble), so a filter can respond faster or more accurately than it; the "
+        "paired differences say how far the SMC recognizer is from the exact answer of the same generative model.",
+        "* With no more goals than particles, stratified allocation plus Rao-Blackwellisation makes the default SMC "
+        "a Kalman bank until resampling and novelty injections act: hence differences of 0 ± 0 without a switch.",
+        "* A novelty injection redraws a fifth of the particles' goals from the prior, so every injection "
+        "re-activates many models for a few frames; the injections/clip column counts them (no-switch clips "
+        "included: those are false alarms). The resampling-only count is the bootstrap-plain column.",
+        "* Response times are means over the clips with a response; the accuracy column gives the misses.", "",
         "## Figures", "",
         "* `fig2_posterior.png`: one complex/switch clip, SMC (solid) and ideal observer (dashed) posteriors with "
         "their decisions; below, over all complex/switch clips, the share whose decision in force is right (the "
