@@ -136,3 +136,21 @@ def test_correct_rate_follows_the_goal_of_each_frame():
     goals = [np.array([0] * 6 + [1] * 6)]
     rate = sweep.correct_rate(posterior, goals, 0.7)
     assert rate == [0.0] * 4 + [1.0] * 2 + [0.0] * 4 + [1.0] * 2
+
+
+def test_sweep_command_writes_the_table(tmp_path, capsys):
+    from motorsim_ppl.cli import main
+
+    argv = ["sweep", "--conditions", "simple/no-switch", "--particles", "30", "--seeds", "0", "--clips", "1",
+            "--thresholds", "0.7", "--workers", "0", "--out", str(tmp_path)]
+    assert main(argv) == 0
+    table = json.loads((tmp_path / "sweep.json").read_text())
+    assert [row["method"] for row in table["rows"]] == ["smc", "ideal"] and table["meta"]["seeds"] == [0]
+    assert (tmp_path / "sweep.csv").read_text().startswith("condition,particles,threshold,method,seed")
+    assert "2 rows" in capsys.readouterr().out
+
+
+def test_module_doctest():
+    import doctest
+
+    assert doctest.testmod(sweep, raise_on_error=False).failed == 0

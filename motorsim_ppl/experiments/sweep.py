@@ -22,8 +22,8 @@ method, seed)``, written as CSV and JSON by ``write_table``.
 >>> from motorsim_ppl.experiments import sweep
 >>> rows = sweep.sweep(["simple/no-switch"], particles=[50], thresholds=[0.7], methods=["smc"], seeds=[0],
 ...                    clips=2, workers=0, progress=False)
->>> sorted(rows[0])[:4]
-['accuracy', 'before_end_fraction', 'clips', 'condition']
+>>> [(row["condition"], row["method"], row["particles"], row["threshold"], row["accuracy"]) for row in rows]
+[('simple/no-switch', 'smc', 50, 0.7, 1.0)]
 
 Conditions (the paper's 2 x 2 design, §3, plus a large repertoire for counting
 active models): ``simple`` = 2 targets, ``complex`` = 5 targets on an arc
