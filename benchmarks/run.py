@@ -276,7 +276,11 @@ def batched(streams: int, repeats: int) -> dict:
            "rng_call_size": rng_at_call_size_fn(streams, particles)}
     cpu: dict = {}
     seconds = interleaved(fns, repeats, cpu)
-    rate, cpu_rate, steps = rng_rate(), rng_rate(cpu=True), streams * particles * FRAMES
+    steps = streams * particles * FRAMES
+    # ``rng_call_size`` draws the run's 4 normals per particle-step interleaved with the contenders: the
+    # bound is the faster of it and the large-buffer rate, so a quiet moment cannot flatter the ratio.
+    rate = max(rng_rate(), steps / seconds["rng_call_size"])
+    cpu_rate = max(rng_rate(cpu=True), steps / cpu["rng_call_size"])
     rates = {k: steps / v for k, v in seconds.items()}
     return {"streams": streams, "particles": particles, "seconds": seconds, "cpu_seconds": cpu,
             "particle_steps_per_s": rates, "rng_bound_particle_steps_per_s": rate,
