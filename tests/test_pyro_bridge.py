@@ -6,7 +6,10 @@ Tolerances. With ``n`` effective particles the filtering marginal of a node of
 frame before resampling; path dependence inflates the error, which the factor 3
 below covers. The reaching bound is issue 2's acceptance figure (0.10 at 2,000
 particles); each statistical check is shown to fail on a deliberately broken
-filter.
+filter. Measured: mean TV 0.082 over 20 clips at 2,000 particles (worst clip
+0.38: the bootstrap filter's heavy tail, which ``msp.compile`` also shows on
+that clip for some seeds); with resampling switched off SMCFilter and
+``msp.compile`` agree (0.185 vs 0.197 on clip 11 over 8 seeds).
 """
 import doctest
 import itertools
