@@ -7,8 +7,8 @@ frame before resampling; path dependence inflates the error, which the factor 3
 below covers. The reaching bound is issue 2's acceptance figure (0.10 at 2,000
 particles); each statistical check is shown to fail on a deliberately broken
 filter. Measured: mean TV 0.082 over 20 clips at 2,000 particles (worst clip
-0.38: the bootstrap filter's heavy tail, which ``msp.compile`` also shows on
-that clip for some seeds); with resampling switched off SMCFilter and
+0.38: single bootstrap runs have a heavy tail; ``msp.compile`` gave 0.55 on
+clip 6 for one seed); with resampling switched off SMCFilter and
 ``msp.compile`` agree (0.185 vs 0.197 on clip 11 over 8 seeds).
 """
 import doctest
