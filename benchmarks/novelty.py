@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import statistics
 import sys
@@ -100,6 +101,26 @@ def evaluate(targets, feints, statics, method: str, name: str, seed: int = 0) ->
             "ms_per_step": step_time(targets, method, name, feints[0])}
 
 
+def reference(num_targets: int, frames: int, clips: int, seed: int = 0) -> list:
+    """Rows for the exact static-goal posterior and the IMM filter on a Sticky goal, on the benchmark's clips."""
+    targets, feints = clip_set(num_targets, clips, True, seed, frames)
+    _, statics = clip_set(num_targets, clips, False, seed + 1000, frames)
+    rows = []
+    for method, net in (("exact", reaching.build(targets)), ("imm", reaching.build(targets, stay=STAY))):
+        engine = msp.exact(net, approximate=method == "imm")
+        feint, static = (engine.run({"z": torch.stack([c.z for c in cc])}) for cc in (feints, statics))
+        decided = last_decisions(feint.marginal("i"))
+        hits = [d is not None and d[0] == c.final_goal for d, c in zip(decided, feints)]
+        latency = [d[1] - c.switch_frame for d, c, h in zip(decided, feints, hits) if h]
+        static_decided = last_decisions(static.marginal("i"))
+        correct = [d is not None and d[0] == c.final_goal for d, c in zip(static_decided, statics)]
+        rows.append({"targets": num_targets, "frames": frames, "method": method, "detector": "-", "clips": clips,
+                     "recovery": float(np.mean(hits)), "latency_median": float(np.median(latency)) if latency else None,
+                     "static_accuracy": float(np.mean(correct)), "false_alarm_rate": 0.0,
+                     "injections_per_feint": 0.0, "ms_per_step": float("nan")})
+    return rows
+
+
 def step_time(targets, method: str, name: str, clip, repeats: int = 3) -> float:
     """Milliseconds per frame for one stream (median of ``repeats`` runs)."""
     times = []
@@ -114,11 +135,10 @@ def step_time(targets, method: str, name: str, clip, repeats: int = 3) -> float:
 def interleaved_times(rows: list, repeats: int = 5) -> None:
     """Re-time every row's (method, detector) on one 5-target feint, interleaved so all share the load."""
     targets, clips = clip_set(5, 1, True, 99, 55)
-    samples: dict = {}
+    samples: dict = {(row["method"], row["detector"]): [] for row in rows}
     for _ in range(repeats):
-        for row in rows:
-            key = (row["method"], row["detector"])
-            samples.setdefault(key, []).append(step_time(targets, key[0], key[1], clips[0], repeats=1))
+        for method, name in samples:
+            samples[(method, name)].append(step_time(targets, method, name, clips[0], repeats=1))
     for row in rows:
         row["ms_per_step"] = statistics.median(samples[(row["method"], row["detector"])])
 
@@ -160,10 +180,11 @@ def table(rows: list) -> str:
     lines = []
     for r in rows:
         latency = "-" if r["latency_median"] is None else f"{r['latency_median']:.0f}"
+        timing = "-" if math.isnan(r["ms_per_step"]) else f"{r['ms_per_step']:.1f}"
         lines.append(f"| {r['targets']} | {r.get('frames', 55)} | {r['method']} | {r['detector']} | "
                      f"{r['recovery']:.2f} | {latency} | "
                      f"{r['static_accuracy']:.2f} | {r['false_alarm_rate']:.3f} | {r['injections_per_feint']:.1f} | "
-                     f"{r['ms_per_step']:.1f} |")
+                     f"{timing} |")
     return head + "\n".join(lines) + "\n"
 
 
@@ -199,7 +220,12 @@ def main(argv=None) -> int:
         rows = [row for path in args.render for row in json.loads(path.read_text())]
         if args.retime:
             interleaved_times(rows)
-        return report(rows, args, header=f"{rows[0]['clips']} feints and as many reaches without a change per row")
+        keys = sorted({(r["targets"], r.get("frames", 55)) for r in rows})
+        rows += [row for targets, frames in keys for row in reference(targets, frames, rows[0]["clips"])]
+        header = f"{rows[0]['clips']} feints and as many reaches without a change per row"
+        if args.retime:
+            header += "; ms / step re-timed on one 5-target feint, all rows interleaved"
+        return report(rows, args, header=header)
     if args.calibrate:
         names = [n for n in args.detectors if n not in ("none", "sticky")]
         rows = calibrate(args.methods, names, frames=args.frames)
@@ -223,7 +249,15 @@ def main(argv=None) -> int:
 def report(rows: list, args, header: str) -> int:
     text = (f"### Novelty detection on human-like feints (`benchmarks/novelty.py`)\n\n{header}, {PARTICLES} "
             f"particles, Sticky stay={STAY}; timed with load average {os.getloadavg()[0]:.1f} and "
-            f"{torch.get_num_threads()} torch thread(s).\n\n{table(rows)}")
+            f"{torch.get_num_threads()} torch thread(s).\n\n"
+            "Recovery: feints whose last 0.7-for-5-frames decision is the new goal; latency: frames from the "
+            "switch to it (negative: decided before the switch); static accuracy: reaches without a change "
+            "whose last decision is the goal; false alarms: detector firings per frame on those. Detectors "
+            "run with their calibrated defaults (`docs/novelty.md`); `none` is the paper's static-goal filter, "
+            "`sticky` the switching transition `cpd.Sticky` it rejects. Reference rows, no particles: `exact` "
+            "is the exact static-goal posterior (Kalman bank), `imm` the IMM filter on the Sticky goal.\n\n")
+    for frames in sorted({r.get("frames", 55) for r in rows}, key=lambda f: (f != 55, f)):
+        text += f"#### {frames}-frame clips\n\n{table([r for r in rows if r.get('frames', 55) == frames])}\n"
     print(text)
     if args.markdown:
         write_markdown(args.markdown, text)

@@ -296,23 +296,35 @@ def test_default_kl_novelty_recovers_two_target_feints_that_a_plain_filter_misse
     assert len(rescued.injections) >= 8
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("method", METHODS)
-@pytest.mark.parametrize("num_targets", [2, 5])
-def test_acceptance_figures(method, num_targets):
-    """Issue 5 acceptance with KLNovelty(): recovery, static accuracy, false alarms on 60 + 60 clips.
-
-    Bounds are the figures of BENCHMARKS.md (100 clips, other seeds) less ~2 binomial
-    standard errors at 60 clips: 2 targets must meet the issue's 0.90 / 0.85 / 5%.
-    """
-    targets, feints = _feints(num_targets, 60, seed=21)
-    _, statics = _feints(num_targets, 60, seed=22, switch=False)
+def _acceptance(num_targets, method, frames, count=60):
+    targets, feints = _feints(num_targets, count, seed=21, frames=frames)
+    _, statics = _feints(num_targets, count, seed=22, frames=frames, switch=False)
     make = lambda seed: _compile(reaching.build(targets), method, particles=500, seed=seed,   # noqa: E731
                                  novelty=novelty.KLNovelty())
     feint = make(0).run({"z": torch.stack([c.z for c in feints])})
     static = make(1).run({"z": torch.stack([c.z for c in statics])})
-    recovery = np.mean(_last_correct(feint, feints))
-    accuracy = np.mean(_last_correct(static, statics))
     false_alarms = float(static.extras["novelty_fired"][:, 1:].double().mean())
-    floor = {2: 0.9, 5: 0.7}[num_targets] if method != "bootstrap" else {2: 0.85, 5: 0.5}[num_targets]
+    return np.mean(_last_correct(feint, feints)), np.mean(_last_correct(static, statics)), false_alarms
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("num_targets", [2, 5])
+def test_acceptance_figures(method, num_targets):
+    """Issue 5 with KLNovelty() on 60 + 60 clips of 55 frames (seeds apart from the benchmark's).
+
+    Two targets must meet the issue's 0.90 recovery; five targets are held to the
+    benchmark's figure (100 clips: 0.77 RB, 0.71 optimal, 0.54 bootstrap) less ~2
+    binomial standard errors at 60 clips -- the static-goal recognizer's own limit
+    there (docs/novelty.md). Every setting: static accuracy >= 0.85, < 5% false alarms.
+    """
+    recovery, accuracy, false_alarms = _acceptance(num_targets, method, frames=55)
+    floor = 0.9 if num_targets == 2 else {"bootstrap": 0.4, "optimal": 0.58, "rao_blackwell": 0.64}[method]
     assert recovery >= floor and accuracy >= 0.85 and false_alarms < 0.05, (recovery, accuracy, false_alarms)
+
+
+@pytest.mark.slow
+def test_five_target_feints_are_recovered_once_the_rest_at_the_new_goal_is_seen():
+    """75 frames (about 1 s of rest after the correction): the benchmark's 0.92 less ~2 standard errors."""
+    recovery, accuracy, false_alarms = _acceptance(5, "rao_blackwell", frames=75)
+    assert recovery >= 0.85 and accuracy >= 0.85 and false_alarms < 0.05, (recovery, accuracy, false_alarms)

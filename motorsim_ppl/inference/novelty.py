@@ -8,25 +8,14 @@ particles whose action is redrawn from ``p(i | c_t)`` and whose state is drawn
 from the belief ``N_x`` (the paper's remedy, cheaper than a switching
 transition at every step).
 
-Detectors (one interface: ``score`` is a pure function of the frame's
-``Belief`` and the detector's carried ``memory``; ``apply`` is the engine hook)
-
-* ``KLNovelty``: eqs. 4-6. ``N_x`` is the weighted particle Gaussian (eq. 4,
-  between-particle spread divided by ``1 - sum w^2``), pushed through the
-  observation model ``z = H x + b + N(0, R)`` into the observation's space;
-  ``N_z`` is centred on the observation with the particles' spread about it
-  (eq. 5, ``1/P`` sum so the scale does not grow with ``P``); the score is
-  ``KL(N_x || N_z)`` in closed form (eq. 6).
-* ``ParticleKLNovelty``: footnote 1, no Gaussian on the belief side:
-  ``KL(N_z || p_x)`` with ``p_x = sum_k w_k N(z_hat_k, S_k)`` the particle
-  mixture in observation space, by the unscented transform of ``N_z``. A
-  mixture is small between its modes, so an observation that falls where no
-  hypothesis has particles scores high even when a Gaussian fit would cover it.
-* ``SurpriseNovelty``: predictive surprise. The frame's log-evidence increment
-  ``log p(z_t | z_0:t-1)`` is standardised by its running mean and variance and
-  accumulated by a one-sided CUSUM (Page 1954); it fires on a run of badly
-  predicted frames rather than on one.
-* ``ESSNovelty``: weight degeneracy, ``1 - ESS / P`` after reweighting.
+Detectors share one interface (``score`` is a pure function of the frame's
+``Belief`` and a small carried ``memory``; ``apply`` is the engine hook), all in
+the observation's space through the observation model ``z = H x + b + N(0, R)``:
+``KLNovelty`` (eqs. 4-6), ``ParticleKLNovelty`` (footnote 1: the belief as a
+particle mixture, no Gaussian fit), ``SurpriseNovelty`` (a CUSUM of the
+standardised drop of the log-evidence increment) and ``ESSNovelty`` (weight
+degeneracy). ``docs/novelty.md`` compares them and says how the defaults were
+calibrated.
 
 Rejuvenation, and why log-evidence stays meaningful
 ----------------------------------------------------
@@ -64,7 +53,7 @@ import torch
 
 from ..errors import ModelError
 from .gaussian import sample_gaussian
-from .resampling import effective_sample_size
+from .resampling import _inverse_cdf, effective_sample_size
 
 
 class Belief(NamedTuple):
@@ -280,12 +269,8 @@ def sigma_points(mean, cov) -> tuple[torch.Tensor, torch.Tensor]:
 # -- rejuvenation --------------------------------------------------------------------------
 def thin(log_weights: torch.Tensor, num: int, generator: torch.Generator) -> torch.Tensor:
     """``num`` ancestors ``(B, num)`` by systematic resampling: particle ``p`` gets ``num w_p`` offspring on average."""
-    weights = torch.softmax(log_weights.double(), -1)
-    cdf = weights.cumsum(-1)
-    offset = torch.rand(weights.shape[0], 1, dtype=torch.float64, generator=generator)
-    grid = (torch.arange(num, dtype=torch.float64) + offset) / num
-    index = torch.searchsorted(cdf, (grid * cdf[:, -1:]).contiguous(), right=True)
-    return index.clamp_max(weights.shape[-1] - 1)
+    offset = torch.rand(log_weights.shape[0], 1, dtype=torch.float64, generator=generator)
+    return _inverse_cdf(log_weights, (torch.arange(num, dtype=torch.float64) + offset) / num)
 
 
 def rejuvenate(binding: Binding, particles, log_weights, fire, count: int, mass: float, state_mean, state_cov,
