@@ -208,18 +208,19 @@ def weighted_gaussian(log_weights, mean, cov) -> tuple[torch.Tensor, torch.Tenso
     finite), and a single surviving particle contributes only its own covariance.
     """
     weights = torch.exp(log_weights.double())
-    mu = torch.einsum("bp,bpd->bd", weights, mean)
+    mu = (weights.unsqueeze(-1) * mean).sum(1)
     centred = mean - mu.unsqueeze(1)
     normaliser = (1.0 - (weights * weights).sum(-1)).clamp_min(1e-12)
-    spread = torch.einsum("bp,bpi,bpj->bij", weights, centred, centred) / normaliser[:, None, None]
-    return mu, spread + torch.einsum("bp,bpij->bij", weights, cov)
+    # Plain batched products: a three-operand einsum pays a contraction-path search on every call.
+    spread = (weights.unsqueeze(-1) * centred).transpose(1, 2) @ centred / normaliser[:, None, None]
+    return mu, spread + (weights[..., None, None] * cov).sum(1)
 
 
 def observation_gaussian(belief: Belief) -> tuple[torch.Tensor, torch.Tensor]:
     """Eq. 5: ``N_z`` centred on the observation, covariance the particles' mean spread about it."""
     residual = belief.predicted_mean - belief.observation.unsqueeze(1)
     num = residual.shape[1]
-    cov = torch.einsum("bpi,bpj->bij", residual, residual) / num + belief.predicted_cov.mean(1)
+    cov = residual.transpose(1, 2) @ residual / num + belief.predicted_cov.mean(1)
     return belief.observation, cov
 
 
