@@ -132,7 +132,8 @@ class SlicePrograms:
             if name not in block:
                 values[name], increment = self._node(plan, name, values, previous.values, frame, (batch, num),
                                                      generator, first, proposed.get(name))
-                log_increment = log_increment + increment
+                if increment is not None:
+                    log_increment = log_increment + increment
         gaussian = None
         if plan.block:
             gaussian, increment = self._block(plan, values, previous, frame, (batch, num), generator)
@@ -150,13 +151,12 @@ class SlicePrograms:
     def _node(self, plan, name, values, previous, frame, shape, generator, first, proposed=None):
         cpd = plan.cpds[name]
         parents = self._parents(cpd, values, previous)
-        zero = torch.zeros(shape, dtype=torch.float64)
         if name in plan.observed:
             observation, present = frame[name]
             value = observation.unsqueeze(1).expand(*shape, *observation.shape[1:])
-            log_prob = cpd.log_prob(value, parents).double().expand(shape)
-            increment = torch.where(present.unsqueeze(-1), log_prob, zero)
+            increment = cpd.log_prob(value, parents).double().expand(shape)
             if not bool(present.all()):
+                increment = torch.where(present.unsqueeze(-1), increment, torch.zeros((), dtype=torch.float64))
                 sampled = cpd.sample(parents, generator, shape)
                 mask = present.reshape(-1, *([1] * (value.dim() - 1)))
                 value = torch.where(mask, value.to(sampled.dtype), sampled)
@@ -171,7 +171,7 @@ class SlicePrograms:
         value = cpd.sample(parents, generator, shape)
         if value.is_floating_point():
             value = value.to(self.dtype)
-        return value, zero
+        return value, None
 
     def _block(self, plan, values, previous, frame, shape, generator):
         """Assemble ``y = M y + C y_prev + c + e`` for the block and condition on its observations."""

@@ -57,3 +57,18 @@ def test_cumulative_sum_round_off_is_safe():
 def test_effective_sample_size():
     log_weights = torch.log(torch.tensor([[0.25, 0.25, 0.25, 0.25], [1.0, 0.0, 0.0, 0.0]], dtype=torch.float64))
     assert torch.allclose(resampling.effective_sample_size(log_weights), torch.tensor([4.0, 1.0], dtype=torch.float64))
+
+
+def test_counting_systematic_equals_the_search_path():
+    """The O(P) counting path must give exactly the ancestors of the CDF search."""
+    generator = torch.Generator().manual_seed(5)
+    for trial in range(30):
+        batch, num = 8, 600
+        logits = torch.randn(batch, num, generator=generator, dtype=torch.float64) * (trial % 5)
+        logits[:, ::7] = -math.inf          # zeros
+        logits[:, 10:20] = logits[:, 10:11]  # ties
+        offset = torch.rand(batch, 1, generator=generator, dtype=torch.float64)
+        counted = resampling._systematic_by_counting(logits, offset)
+        grid = (torch.arange(num, dtype=torch.float64) + offset) / num
+        searched = resampling._inverse_cdf(logits, grid)
+        assert counted is None or torch.equal(counted, searched)

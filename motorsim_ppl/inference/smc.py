@@ -232,6 +232,8 @@ class SMCEngine:
         else:
             ancestors = self.resample_fn(log_weights, generator)
             new_log_weights = torch.full_like(log_weights, -math.log(self.num_particles))
+        if bool(resample.all()):
+            return particles.gather(ancestors), new_log_weights
         keep = torch.arange(self.num_particles).expand_as(ancestors)
         ancestors = torch.where(resample.unsqueeze(-1), ancestors, keep)
         log_weights = torch.where(resample.unsqueeze(-1), new_log_weights, log_weights)
@@ -268,5 +270,5 @@ class SMCEngine:
         history = []
         for t in steps:
             state = self.step(state, frames(t))
-            history.append(state)
+            history.append(replace(state, particles=None))  # summaries only: particles would pile up
         return FilterResult.from_history(history, squeeze=squeeze, method="smc")
