@@ -71,4 +71,4 @@ def test_counting_systematic_equals_the_search_path():
         counted = resampling._systematic_by_counting(logits, offset)
         grid = (torch.arange(num, dtype=torch.float64) + offset) / num
         searched = resampling._inverse_cdf(logits, grid)
-        assert counted is None or torch.equal(counted, searched)
+        assert counted is not None and torch.equal(counted, searched)
