@@ -50,7 +50,8 @@ def simulate(net: DBN, frames: int, streams: int | None = None, seed: int = 0, c
             if name in values:
                 history[name].append(values[name][:, 0])
             else:
-                filler = torch.full((batch, *node.space.event_shape), -1 if not node.space.event_shape else float("nan"))
+                missing = -1 if not node.space.event_shape else float("nan")
+                filler = torch.full((batch, *node.space.event_shape), missing)
                 history[name].append(filler.to(torch.long if not node.space.event_shape else dtype))
         previous = values
     out = {n: torch.stack(v, 1) for n, v in history.items()}

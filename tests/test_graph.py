@@ -17,7 +17,9 @@ def declare(*nodes):
     return net
 
 
-H = (("h", msp.Discrete(2)), dict(init=cpd.Table([0.5, 0.5]), cpd=cpd.Table([[0.9, 0.1], [0.2, 0.8]], given=["h[t-1]"])))
+H = (("h", msp.Discrete(2)), dict(init=cpd.Table([0.5, 0.5]),
+                                  cpd=cpd.Table([[0.9, 0.1], [0.2, 0.8]], given=["h[t-1]"])))
+FLAT = [[0.5, 0.5], [0.5, 0.5]]
 X = (("x", msp.Real(2)), dict(init=cpd.LinearGaussian([], bias=[0.0, 0.0], scale=1.0),
                               cpd=cpd.Gaussian(0.1, given=["x[t-1]"])))
 
@@ -40,11 +42,11 @@ BAD = [
     ("observed without cpd", lambda: declare((("o", msp.Discrete(2)), dict(init=cpd.Table([0.5, 0.5]),
                                                                           observed=True))), ["'o'", "no cpd="]),
     ("intra-slice cycle", lambda: declare(
-        (("a", msp.Discrete(2)), dict(init=cpd.Table([0.5, 0.5]), cpd=cpd.Table([[0.5, 0.5], [0.5, 0.5]], given=["b"]))),
-        (("b", msp.Discrete(2)), dict(init=cpd.Table([0.5, 0.5]), cpd=cpd.Table([[0.5, 0.5], [0.5, 0.5]], given=["a"])))),
+        (("a", msp.Discrete(2)), dict(init=cpd.Table([0.5, 0.5]), cpd=cpd.Table(FLAT, given=["b"]))),
+        (("b", msp.Discrete(2)), dict(init=cpd.Table([0.5, 0.5]), cpd=cpd.Table(FLAT, given=["a"])))),
      ["cycle", "a -> b -> a"]),
     ("lag beyond one slice", lambda: declare((("a", msp.Discrete(2)), dict(
-        init=cpd.Table([0.5, 0.5]), cpd=cpd.Table([[0.5, 0.5], [0.5, 0.5]], given=["a[t-2]"])))), ["'a'", "lag 0 or 1"]),
+        init=cpd.Table([0.5, 0.5]), cpd=cpd.Table(FLAT, given=["a[t-2]"])))), ["'a'", "lag 0 or 1"]),
     ("slice-0 parent missing from slice 0", lambda: declare(
         (("u", msp.Real(1)), dict(cpd=cpd.Gaussian(1.0, given=["y[t-1]"]))),
         (("y", msp.Real(1)), dict(init=cpd.Gaussian(1.0, given=["u"]), cpd=cpd.Gaussian(1.0, given=["u"])))),

@@ -23,7 +23,7 @@ def accuracy(num_clips, particles, fraction=0.3, num_targets=5, seed=0):
     exact = msp.exact(net)
     hits = {"smc": 0, "exact": 0}
     worst_tv = 0.0
-    for k in range(num_clips):
+    for _ in range(num_clips):
         goal = int(rng.integers(num_targets))
         clip = demonstrators.human_reach(targets, goal, seed=rng)
         z = occlude(clip.z, fraction, rng)

@@ -58,8 +58,9 @@ def test_batched_streams_match_lone_streams_in_distribution(targets):
     repeats = 64
     batch = msp.compile(net, particles=100, proposal="bootstrap", seed=0).run(
         {"z": clip.z.expand(repeats, -1, -1)})
-    lone = torch.stack([msp.compile(net, particles=100, proposal="bootstrap", seed=s).run(clip.observations).log_evidence
-                        for s in range(1, repeats + 1)])
+    lone = torch.stack([
+        msp.compile(net, particles=100, proposal="bootstrap", seed=s).run(clip.observations).log_evidence
+        for s in range(1, repeats + 1)])
     # Two-sample z-test on the log-evidence estimates (independent runs either way).
     a, b = batch.log_evidence, lone
     z = (a.mean() - b.mean()) / torch.sqrt(a.var() / repeats + b.var() / repeats)
@@ -150,7 +151,8 @@ def test_bad_observations_name_the_node(targets, observations, fragments):
         assert fragment in str(info.value)
 
 
-@pytest.mark.parametrize("value, fragment", [(torch.tensor([0, 3]), "outside 0..1"), (torch.tensor([0.5, 1.0]), "integers")])
+@pytest.mark.parametrize("value, fragment",
+                         [(torch.tensor([0, 3]), "outside 0..1"), (torch.tensor([0.5, 1.0]), "integers")])
 def test_bad_discrete_observations(hmm, value, fragment):
     with pytest.raises(msp.ModelError, match=fragment):
         msp.compile(hmm, particles=10, seed=0).run({"o": value})

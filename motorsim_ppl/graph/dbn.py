@@ -124,7 +124,7 @@ class DBN:
         self._rebuild_graph()
         slice0 = self._slice0_members()
         for node in self.nodes.values():
-            for label, cpd in (("init", node.init), ("cpd", node.cpd)):
+            for cpd in (node.init, node.cpd):
                 if cpd is not None:
                     cpd.check_parents([self.nodes[p.name].space for p in cpd.parents])
             self._check_slice_references(node, slice0)

@@ -35,9 +35,9 @@ class Program(Protocol):
     discrete_cards: dict[str, int]
     real_dims: dict[str, int]
 
-    def propagate(self, state: "FilterState", frame: dict, generator: torch.Generator) -> "Propagation": ...
+    def propagate(self, state: FilterState, frame: dict, generator: torch.Generator) -> Propagation: ...
 
-    def summarise(self, particles: "Particles", log_weights: torch.Tensor) -> dict: ...
+    def summarise(self, particles: Particles, log_weights: torch.Tensor) -> dict: ...
 
 
 @dataclass
@@ -53,7 +53,7 @@ class Particles:
     layout: dict | None = None      # node name -> slice of the carried Gaussian's vector
     pending: dict | None = None     # per-stream masks the program's ``finalize`` still needs
 
-    def gather(self, ancestors: torch.Tensor) -> "Particles":
+    def gather(self, ancestors: torch.Tensor) -> Particles:
         def take(x):
             if x.dim() > 1 and x.stride(1) == 0:  # shared by every particle: nothing to gather
                 return x
@@ -63,7 +63,7 @@ class Particles:
         gaussian = None if self.gaussian is None else tuple(take(g) for g in self.gaussian)
         return Particles({k: take(v) for k, v in self.values.items()}, gaussian, self.layout, self.pending)
 
-    def where(self, keep: torch.Tensor, other: "Particles") -> "Particles":
+    def where(self, keep: torch.Tensor, other: Particles) -> Particles:
         """Streams with ``keep`` (``(B,)`` bool) take ``other``'s particles."""
         def pick(new, old):
             return torch.where(keep.reshape(-1, *([1] * (new.dim() - 1))), old, new)
