@@ -205,7 +205,8 @@ class CompiledSMC:
 def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None = None,
             resampling="systematic", ess_threshold: float = 0.5, novelty=None,
             rao_blackwellize: bool | None = None, on_collapse: str = "raise", allocation: str = "stratified",
-            preserve: str | None = None, preserve_threshold: float = 1e-4, dtype=torch.float32) -> CompiledSMC:
+            preserve: str | None = None, preserve_threshold: float = 1e-4, dtype=torch.float32,
+            backend: str = "generic") -> CompiledSMC:
     """Compile ``net`` into a vectorised SMC sampler.
 
     Parameters
@@ -227,6 +228,9 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
     preserve : name of a discrete latent (e.g. ``"i"``) whose values keep at least one particle through
         resampling while their posterior mass exceeds ``preserve_threshold``
         (``inference.resampling.preserving``); ``None`` resamples with ``resampling`` alone.
+    backend : ``"generic"`` (default) or ``"fused"``: the bootstrap filter on precomputed kernels
+        (``fused_plan.py``, ``inference/fused.py``), ``run`` only, several times faster; it refuses
+        options and CPD families it does not support with ``ModelError``.
     """
     if not isinstance(net, DBN):
         raise ModelError(f"compile() needs an msp.DBN, got {type(net).__name__}")
@@ -237,6 +241,15 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
     if on_collapse not in ("raise", "continue"):
         raise ModelError(f"on_collapse must be 'raise' or 'continue', got {on_collapse!r}")
     net.validate()
+    if backend not in ("generic", "fused"):
+        raise ModelError(f"backend must be 'generic' or 'fused', got {backend!r}")
+    if allocation not in ("stratified", "prior"):
+        raise ModelError(f"allocation must be 'stratified' or 'prior', got {allocation!r}")
+    if backend == "fused":
+        from .fused_plan import compile_fused
+
+        return compile_fused(net, particles, seed, proposal, resampling, float(ess_threshold), novelty,
+                             rao_blackwellize, on_collapse, allocation, preserve, dtype)
     if rao_blackwellize:
         method = "rao_blackwell"
     elif proposal is None:

@@ -1,0 +1,337 @@
+"""Build the fused bootstrap backend's kernels from a declared DBN (``msp.compile(..., backend="fused")``).
+
+Each node becomes one small closure with its constants precomputed here, once:
+discrete CPDs as one flat, row-offset CDF (a single ``searchsorted`` samples every
+parent configuration) and a flat log-table, ``Attractor`` as ``gain * targets``
+rows, noise scales as floats where they are shared. The engine
+(``inference/fused.py``) only runs them. Supported families: Table, Persist,
+Sticky, Gaussian, LinearGaussian, Attractor, Kinematic; anything else raises
+``ModelError`` naming the node.
+
+Shapes: values component-major, real ``(D, B, P)``, discrete ``(B, P)``; an
+observed real value ``(D, B, 1)``, a discrete one ``(B, 1)``.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+
+from .errors import ModelError
+from .graph import cpd as cpds
+from .graph.dbn import DBN
+from .graph.spaces import Discrete, Real
+from .inference.fused import FusedBootstrap, FusedProgram, FusedSlice
+from .observations import ObservationChecker
+
+SUPPORTED = (cpds.Table, cpds.Persist, cpds.Sticky, cpds.Gaussian, cpds.LinearGaussian, cpds.Attractor,
+             cpds.Kinematic)
+MAX_TABLE = 1 << 22   # flat CDF entries (parent configurations x values) a discrete node may use
+
+
+def _lookup(ref):
+    """``fn(current, previous) -> value`` of a parent reference."""
+    name = ref.name
+    if ref.lag:
+        return lambda current, previous: previous[name]
+    return lambda current, previous: current[name]
+
+
+def _rows(cpd, refs, spaces, constants):
+    """Row index of the discrete parents ``refs`` (constant nodes dropped): ``(fn, cards kept, keep mask)``."""
+    kept = [(ref, spaces[ref.name].card) for ref in refs if ref.name not in constants]
+    lookups = [(_lookup(ref), card) for ref, card in kept]
+    strides = [math.prod(card for _, card in kept[i + 1:]) for i in range(len(kept))]
+
+    def row(current, previous):
+        value = None
+        for (fn, _), stride in zip(lookups, strides):
+            part = fn(current, previous)
+            value = part * stride if value is None and stride != 1 else (
+                part if value is None else torch.add(value, part, alpha=stride))
+        return value
+
+    keep = [ref.name not in constants for ref in refs]
+    return (row if kept else None), math.prod(card for _, card in kept), keep
+
+
+def _reduce(table, keep):
+    """Drop the axes of constant (cardinality-1) parents from ``(*parent_cards, ...)``."""
+    index = tuple(slice(None) if k else 0 for k in keep)
+    return table[index] if index else table
+
+
+def _discrete_table(node, cpd, spaces):
+    """``(*parent_cards, K)`` float64 probabilities of a discrete CPD over its declared parents."""
+    cards = [spaces[ref.name].card for ref in cpd.parents]
+    return cpd.full_table(cards).double().expand(*cards, spaces[node].card)
+
+
+def discrete_kernels(node, cpd, spaces, constants):
+    """``(sample_fn, log_prob_fn)`` of a Table/Sticky node via a flat CDF and a flat log-table."""
+    card = spaces[node].card
+    row, configs, keep = _rows(cpd, cpd.parents, spaces, constants)
+    probs = _reduce(_discrete_table(node, cpd, spaces), keep).reshape(configs, card)
+    if configs * card > MAX_TABLE:
+        raise ModelError(f"node {node!r}: the fused backend tabulates {configs} x {card} probabilities, over "
+                         f"its limit of {MAX_TABLE}; compile with backend='generic'")
+    cdf = probs.cumsum(-1) / probs.sum(-1, keepdim=True)
+    # From the last value with mass on, every entry is 1.5: round-off in u + 2 r can
+    # then neither pass the row's end nor select a trailing zero-probability value.
+    last = (probs > 0).long().mul(torch.arange(card)).amax(-1, keepdim=True)
+    cdf = torch.where(torch.arange(card) >= last, 1.5, cdf)
+    # Row r spans [2 r, 2 r + 1.5]: one sorted sequence for every parent configuration.
+    flat = (cdf + 2.0 * torch.arange(configs, dtype=torch.float64).unsqueeze(-1)).reshape(-1).contiguous()
+    log_flat = torch.log(probs).reshape(-1).contiguous()
+
+    def sample(current, previous, noise):
+        out = current[node]
+        if row is None:
+            torch.searchsorted(flat, noise[node], right=True, out=out)
+            return
+        rows = row(current, previous)
+        torch.searchsorted(flat, torch.add(noise[node], rows, alpha=2.0), right=True, out=out)
+        out.sub_(rows, alpha=card)
+
+    def log_prob(current, previous, value):
+        index = value if row is None else torch.add(value, row(current, previous), alpha=card)
+        return torch.take(log_flat, index), 1.0
+
+    return sample, log_prob
+
+
+def _scale_spec(node, cpd, spaces, constants):
+    """The noise scale: a float, a ``(D, 1, 1)`` tensor, or ``(row_fn, (D, C) table)`` per discrete row."""
+    dim = spaces[node].dim
+    if isinstance(cpd, cpds.Attractor):
+        scale = cpd.scale.double()
+        table = scale.reshape(1, 1).expand(1, dim) if scale.dim() == 0 else (
+            scale.unsqueeze(-1).expand(-1, dim) if scale.dim() == 1 else scale)
+        refs = [cpd.parents[1]] if table.shape[0] > 1 else []
+    elif isinstance(cpd, cpds.LinearGaussian):
+        refs = [cpd.parents[i] for i in cpd._discrete_index]
+        row, configs, keep = _rows(cpd, refs, spaces, constants)
+        table = _reduce(cpd.scale.double(), keep + [True]).reshape(configs, dim)
+    else:
+        table, refs = cpd.scale.double().expand(dim).reshape(1, dim), []
+    if table.shape[0] == 1 or bool((table == table[:1]).all()):
+        first = table[0]
+        return float(first[0]) if bool((first == first[0]).all()) else first.reshape(dim, 1, 1).float()
+    row, _, _ = _rows(cpd, refs, spaces, constants)
+    return row, table.t().contiguous().float()
+
+
+def _flat(ref, current, previous):
+    """A discrete parent's values as ``(B P,)`` (the buffers hold flat views under ``(name, "flat")``)."""
+    return (previous if ref.lag else current)[ref.name, "flat"]
+
+
+def _gathered(table, rows, out=None):
+    """``table[:, rows]`` for a ``(D, C)`` table and ``(B, P)`` rows: ``(D, B, P)`` (into ``out`` if given)."""
+    if out is not None:
+        torch.index_select(table, 1, rows.view(-1), out=out.view(table.shape[0], -1))
+        return out
+    return torch.index_select(table, 1, rows.reshape(-1)).reshape(table.shape[0], *rows.shape)
+
+
+def mean_kernel(node, cpd, spaces, constants):
+    """``fn(current, previous, out) -> mean`` (into ``out`` when given) of a real CPD's Gaussian."""
+    if isinstance(cpd, cpds.Gaussian):
+        parent = _lookup(cpd.parents[0])
+        return lambda current, previous, out: out.copy_(parent(current, previous)) if out is not None else \
+            parent(current, previous)
+    if isinstance(cpd, cpds.Kinematic):
+        state, control, dt = _lookup(cpd.parents[0]), _lookup(cpd.parents[1]), cpd.dt
+        return lambda current, previous, out: torch.add(state(current, previous), control(current, previous),
+                                                        alpha=dt, **({} if out is None else {"out": out}))
+    if isinstance(cpd, cpds.Attractor):
+        return _attractor_mean(node, cpd)
+    if isinstance(cpd, cpds.Persist):
+        parent = _lookup(cpd.parents[0])
+        return lambda current, previous, out: out.copy_(parent(current, previous))
+    return _linear_mean(node, cpd, spaces, constants)
+
+
+def _attractor_mean(node, cpd):
+    """``gain_i (targets_i - x)``; a shared gain is folded into the target rows."""
+    state, action = _lookup(cpd.parents[0]), _lookup(cpd.parents[1])
+    targets = cpd.targets.double()
+    if cpd.gain.dim() == 0:
+        gain = float(cpd.gain)
+        rows = (gain * targets).t().contiguous().float()
+
+        def shared(current, previous, out):
+            if out is None:
+                mean = _gathered(rows, action(current, previous))
+            else:
+                mean = out
+                torch.index_select(rows, 1, _flat(cpd.parents[1], current, previous), out=current[node, "flat"])
+            return mean.add_(state(current, previous), alpha=-gain)
+
+        return shared
+    rows, gains = targets.t().contiguous().float(), cpd.gain.float()
+
+    def per_action(current, previous, out):
+        index = action(current, previous)
+        mean = _gathered(rows, index).sub_(state(current, previous))
+        mean = mean.mul_(torch.index_select(gains, 0, index.reshape(-1)).reshape(index.shape))
+        return out.copy_(mean) if out is not None else mean
+
+    return per_action
+
+
+def _linear_mean(node, cpd, spaces, constants):
+    """``sum_p W_p parent_p + bias[discrete parents]`` as ``mm`` / ``addmm`` over ``(D, B P)``."""
+    dim = spaces[node].dim
+    weights = [(w.float().contiguous(), _lookup(cpd.parents[i])) for w, i in zip(cpd.weights, cpd._real_index)]
+    refs = [cpd.parents[i] for i in cpd._discrete_index]
+    row, configs, keep = _rows(cpd, refs, spaces, constants)
+    bias = _reduce(cpd.bias.double(), keep + [True]).reshape(configs, dim).t().contiguous().float()
+
+    def mean(current, previous, out):
+        first = next(iter(current.values()))
+        shape = first.shape[-2:]
+        if row is not None:
+            value = _gathered(bias, row(current, previous))
+        else:
+            value = bias.reshape(dim, 1, 1).expand(dim, *shape).clone()
+        flat = value.reshape(dim, -1)
+        for weight, parent in weights:
+            flat.addmm_(weight, parent(current, previous).reshape(weight.shape[1], -1))
+        return out.copy_(value) if out is not None else value
+
+    return mean
+
+
+def real_kernels(node, cpd, spaces, constants):
+    """``(sample_fn, log_prob_fn, constant)`` of a real node: mean plus scaled noise, diagonal Gaussian density."""
+    mean = mean_kernel(node, cpd, spaces, constants)
+    scale = _scale_spec(node, cpd, spaces, constants)
+    dim = spaces[node].dim
+    half_log_two_pi = 0.5 * math.log(2 * math.pi)
+
+    def sample(current, previous, noise):
+        out = mean(current, previous, current[node])
+        if isinstance(scale, float):
+            out.add_(noise[node], alpha=scale)
+        elif isinstance(scale, torch.Tensor):
+            out.addcmul_(scale, noise[node])
+        else:
+            out.addcmul_(_gathered(scale[1], scale[0](current, previous)), noise[node])
+
+    if isinstance(scale, float):
+        constant = -dim * (math.log(scale) + half_log_two_pi)
+
+        def log_prob(current, previous, value):
+            difference = mean(current, previous, None) - value
+            return torch.linalg.vecdot(difference, difference, dim=0), -0.5 / scale ** 2
+    else:
+        constant = -dim * half_log_two_pi
+
+        def log_prob(current, previous, value):
+            scales = scale if isinstance(scale, torch.Tensor) else _gathered(scale[1], scale[0](current, previous))
+            z = (mean(current, previous, None) - value).div_(scales)
+            return -0.5 * z.square_().sum(0) - torch.log(scales).expand_as(z).sum(0), 1.0
+
+    return sample, log_prob, constant
+
+
+def build_slice(net, order, first, spaces, constants, allocated) -> FusedSlice:
+    """The kernels of slice 0 (``first``) or of slices ``t >= 1``."""
+    kernels, observations, noise_rows, uniform_rows = [], [], {}, {}
+    kinds = {"real": False, "discrete": False}
+    pending_persist = []
+    for name in order:
+        node = net.nodes[name]
+        cpd = (node.slice0_cpd() if first else node.step_cpd()).cast(torch.float32)
+        if not isinstance(cpd, SUPPORTED):
+            raise ModelError(f"node {name!r} has a {cpd.family} CPD, which the fused backend does not support "
+                             f"(it runs Table, Persist, Sticky, Gaussian, LinearGaussian, Attractor, Kinematic); "
+                             f"compile with backend='generic'")
+        discrete = isinstance(node.space, Discrete)
+        if node.observed:
+            if discrete:
+                fn, constant = discrete_kernels(name, cpd, spaces, constants)[1], 0.0
+            else:
+                _, fn, constant = real_kernels(name, cpd, spaces, constants)
+            observations.append((name, fn, constant))
+        elif name in constants:
+            continue
+        elif name in allocated:
+            values = allocated[name]
+            kernels.append(lambda current, previous, noise, name=name, values=values: current[name].copy_(values))
+        elif isinstance(cpd, cpds.Persist):
+            pending_persist.append((name, discrete, _lookup(cpd.parents[0])))
+        elif discrete:
+            kernels.append(discrete_kernels(name, cpd, spaces, constants)[0])
+            uniform_rows[name], kinds["discrete"] = len(uniform_rows), True
+        else:
+            kernels.append(real_kernels(name, cpd, spaces, constants)[0])
+            start = max((stop for _, stop in noise_rows.values()), default=0)
+            noise_rows[name], kinds["real"] = (start, start + node.space.dim), True
+    # A kind whose buffer is not swapped keeps its Persist values where they are: no copy.
+    for name, discrete, parent in pending_persist:
+        if kinds["discrete" if discrete else "real"]:
+            kernels.insert(0, lambda current, previous, noise, name=name, parent=parent:
+                           current[name].copy_(parent(current, previous)))
+    return FusedSlice(kernels, observations, noise_rows, uniform_rows, kinds["real"], kinds["discrete"])
+
+
+def _check_observed_parents(net: DBN, structure) -> None:
+    observed = set(structure.observed)
+    for name, node in net.nodes.items():
+        for cpd in (node.init, node.cpd):
+            for ref in (cpd.parents if cpd is not None else ()):
+                if ref.name in observed:
+                    raise ModelError(f"node {name!r} depends on observed node {str(ref)!r}; the fused backend "
+                                     f"needs observed nodes without children: compile with backend='generic'")
+
+
+def build_program(net: DBN, num_particles: int, allocation=None, dtype=torch.float32) -> FusedProgram:
+    """The ``FusedProgram`` of ``net`` for ``num_particles`` (``allocation``: ``programs.Allocation`` or None)."""
+    structure = net.validate()
+    _check_observed_parents(net, structure)
+    spaces = {n: node.space for n, node in net.nodes.items()}
+    latent = [n for n in structure.step_order if not net.nodes[n].observed]
+    constants = tuple(n for n in latent if isinstance(spaces[n], Discrete) and spaces[n].card == 1)
+    discrete = [n for n in latent if isinstance(spaces[n], Discrete) and n not in constants]
+    real_slots, start = {}, 0
+    for name in latent:
+        if isinstance(spaces[name], Real):
+            real_slots[name], start = (start, start + spaces[name].dim), start + spaces[name].dim
+    allocated, log_weights = {}, torch.full((num_particles,), -math.log(num_particles), dtype=torch.float64)
+    if allocation is not None:
+        for name, values in allocation.values.items():
+            cpd = net.nodes[name].slice0_cpd()
+            parents = [allocation.values[r.name] for r in cpd.parents]
+            log_weights = log_weights + cpd.log_prob(values, parents).double()
+            if name not in constants:
+                allocated[name] = values
+        log_weights = log_weights - allocation.log_proposal
+    checker = ObservationChecker({n: spaces[n] for n in structure.observed}, dtype=dtype)
+    return FusedProgram(
+        real_slots=real_slots, discrete_slots={n: j for j, n in enumerate(discrete)}, constants=constants,
+        discrete_cards={n: spaces[n].card for n in latent if isinstance(spaces[n], Discrete)},
+        real_dims={n: spaces[n].dim for n in real_slots}, slice0_nodes=frozenset(structure.slice0),
+        observed_real={n: isinstance(spaces[n], Real) for n in structure.observed},
+        first=build_slice(net, structure.slice0, True, spaces, constants, allocated),
+        step=build_slice(net, structure.step_order, False, spaces, constants, {}),
+        sequence_fn=checker.sequence, initial_log_weights=log_weights, dtype=dtype)
+
+
+def compile_fused(net: DBN, particles: int, seed: int, proposal, resampling, ess_threshold: float, novelty,
+                  rao_blackwellize, on_collapse: str, allocation: str, preserve, dtype):
+    """``msp.compile(..., backend="fused")``: refuse what the fused backend does not do, naming the option."""
+    from .compile import CompiledSMC, stratified_allocation
+
+    refused = {"novelty": novelty is not None, "proposal": proposal not in (None, "bootstrap"),
+               "rao_blackwellize": bool(rao_blackwellize), "preserve": preserve is not None,
+               "resampling": resampling != "systematic", "on_collapse": on_collapse != "raise",
+               "dtype": dtype != torch.float32}
+    bad = [k for k, v in refused.items() if v]
+    if bad:
+        raise ModelError(f"backend='fused' runs the bootstrap filter with systematic resampling, float32 values "
+                         f"and on_collapse='raise' only; {bad} given: drop them or use backend='generic'")
+    spread = stratified_allocation(net, particles) if allocation == "stratified" else None
+    program = build_program(net, particles, spread, dtype)
+    return CompiledSMC(net, FusedBootstrap(program, particles, ess_threshold, seed), "bootstrap")

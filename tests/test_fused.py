@@ -1,0 +1,177 @@
+"""The fused bootstrap backend (``msp.compile(..., backend="fused")``) against exact filters and the generic engine.
+
+Accuracy is judged relative to the generic bootstrap at the same particle count:
+both are run over the same clips with the same seed numbers (different random
+streams), and the fused backend's mean total-variation distance to the exact
+marginals must not exceed the generic one's by more than k sigma, sigma the
+standard error of the mean paired difference (pairing by clip cancels how hard
+each clip is). A deliberately broken variant (the goal not resampled with the
+positions) fails the same check.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import motorsim_ppl as msp
+from motorsim_ppl import cpd
+from motorsim_ppl.inference.fused import FusedBootstrap
+from motorsim_ppl.models import demonstrators, reaching
+
+K_SIGMA = 4.0   # one-sided, on the mean of 12 paired differences
+SEEDS = range(2)
+
+
+def reaching_case(frames=20, clips=6):
+    targets = demonstrators.layout(5)
+    net = reaching.build(targets)
+    observations = []
+    for clip in range(clips):
+        z = demonstrators.human_reach(targets, clip % 5, frames=frames, seed=clip).z.clone()
+        z[[4, 9]] = math.nan   # missing frames: predict without reweighting
+        observations.append({"z": z})
+    return net, observations, "i"
+
+
+def hmm_net(impossible: bool = False):
+    net = msp.DBN("hmm")
+    net.node("h", msp.Discrete(3), init=cpd.Table([0.5, 0.3, 0.2]),
+             cpd=cpd.Table([[0.8, 0.1, 0.1], [0.15, 0.7, 0.15], [0.1, 0.2, 0.7]], given=["h[t-1]"]))
+    emission = [[0.7, 0.2, 0.1, 0.0], [0.1, 0.6, 0.3, 0.0], [0.2, 0.1, 0.7, 0.0]] if impossible else \
+        [[0.6, 0.2, 0.1, 0.1], [0.1, 0.5, 0.3, 0.1], [0.1, 0.1, 0.2, 0.6]]
+    net.node("o", msp.Discrete(4), cpd=cpd.Table(emission, given=["h"]), observed=True)
+    return net
+
+
+def hmm_case(frames=15, clips=6):
+    net = hmm_net()
+    observations = []
+    for clip in range(clips):
+        o = msp.simulate(net, frames, seed=clip)["o"].clone()
+        o[3] = -1
+        observations.append({"o": o})
+    return net, observations, "h"
+
+
+def mean_tv(net, observations, node, particles, **options):
+    """Mean TV of the filtering marginals to the exact ones, per (clip, seed): a list."""
+    engine = msp.exact(net)
+    values = []
+    for obs in observations:
+        exact = engine.run(obs).marginal(node)
+        for seed in SEEDS:
+            smc = msp.compile(net, particles=particles, seed=seed, proposal="bootstrap", **options)
+            values.append(float(0.5 * (smc.run(obs).marginal(node) - exact).abs().sum(-1).mean()))
+    return values
+
+
+def within_bound(fused, generic) -> tuple[bool, str]:
+    difference = np.asarray(fused) - np.asarray(generic)
+    bound = K_SIGMA * difference.std(ddof=1) / math.sqrt(difference.size)
+    return difference.mean() <= bound, (f"fused {np.mean(fused):.4f}, generic {np.mean(generic):.4f}, mean "
+                                        f"difference {difference.mean():.4f}, bound {bound:.4f}")
+
+
+@pytest.mark.parametrize("case, particles", [(reaching_case, 2000), (hmm_case, 300)])
+def test_accuracy_matches_generic_bootstrap(case, particles):
+    net, observations, node = case()
+    fused = mean_tv(net, observations, node, particles, backend="fused")
+    generic = mean_tv(net, observations, node, particles)
+    ok, message = within_bound(fused, generic)
+    assert ok, message
+
+
+class ForgetsTheGoal(FusedBootstrap):
+    """Broken on purpose: resampling moves the positions but leaves the goals where they were."""
+
+    def _resample(self, buffers, index, log_weights, weights, resample, every, t):
+        new_index = super()._resample(buffers, index, log_weights, weights, resample, every, t)
+        return [new_index[0], index[1]]
+
+
+def test_broken_variant_fails_the_same_check(monkeypatch):
+    net, observations, node = reaching_case()
+    generic = mean_tv(net, observations, node, 2000)
+    monkeypatch.setattr("motorsim_ppl.fused_plan.FusedBootstrap", ForgetsTheGoal)
+    broken = mean_tv(net, observations, node, 2000, backend="fused")
+    ok, message = within_bound(broken, generic)
+    assert not ok, message
+
+
+def test_same_seed_same_bits_and_seeds_differ():
+    net, observations, _ = reaching_case(clips=1)
+    runs = [msp.compile(net, particles=200, seed=s, backend="fused").run(observations[0]) for s in (3, 3, 4)]
+    for field in ("marginals", "means", "covs", "active"):
+        for name, value in getattr(runs[0], field).items():
+            assert torch.equal(value.nan_to_num(), getattr(runs[1], field)[name].nan_to_num()), (field, name)
+    assert torch.equal(runs[0].log_evidence, runs[1].log_evidence)
+    assert not torch.equal(runs[0].marginal("i"), runs[2].marginal("i"))
+
+
+def test_result_fields_and_missing_frames():
+    net, observations, _ = reaching_case(clips=1)
+    obs = observations[0]
+    fused = msp.compile(net, particles=300, backend="fused").run(obs)
+    generic = msp.compile(net, particles=300, proposal="bootstrap").run(obs)
+    for name in ("marginal", "mean", "cov", "active_models"):
+        for node in (("c", "i") if name in ("marginal", "active_models") else ("u", "x")):
+            assert getattr(fused, name)(node).shape == getattr(generic, name)(node).shape, (name, node)
+    assert fused.ess.shape == fused.resampled.shape == (20,)
+    assert torch.isnan(fused.mean("u")[0]).all() and torch.isfinite(fused.mean("u")[1:]).all()
+    assert torch.equal(fused.marginal("c"), torch.ones(20, 1, dtype=torch.float64))
+    # A missing frame adds nothing to the evidence (the weights were normalised before it).
+    assert fused.log_evidence_increments[0, [4, 9]].abs().max() < 1e-12
+    assert torch.allclose(fused.marginal("i").sum(-1), torch.ones(20, dtype=torch.float64), atol=1e-9)
+    assert ((fused.active_models("i") >= 1) & (fused.active_models("i") <= 5)).all()
+    # Means agree with the generic engine's to within Monte Carlo error (posterior sd ~ 5 mm).
+    assert (fused.mean("x")[1:] - generic.mean("x")[1:]).abs().max() < 0.02
+    assert torch.isclose(fused.log_evidence, generic.log_evidence, atol=5.0)
+
+
+def test_batched_streams_match_single_runs_in_shape():
+    net, observations, _ = reaching_case(clips=2)
+    z = torch.stack([o["z"] for o in observations])
+    result = msp.compile(net, particles=100, backend="fused").run({"z": z})
+    assert result.marginal("i").shape == (2, 20, 5) and result.cov("x").shape == (2, 20, 2, 2)
+    assert result.log_evidence.shape == (2,)
+    big = msp.compile(net, particles=3000, backend="fused").run({"z": z})   # counting resampler (B P >= 4096)
+    assert torch.allclose(big.marginal("i").sum(-1), torch.ones(2, 20, dtype=torch.float64), atol=1e-9)
+
+
+def test_bad_observations_and_unsupported_options_raise():
+    net, observations, _ = reaching_case(clips=1)
+    smc = msp.compile(net, particles=50, backend="fused")
+    with pytest.raises(msp.ModelError, match="'z'"):
+        smc.run({"z": torch.zeros(10, 3)})
+    with pytest.raises(msp.ModelError, match="infinite"):
+        smc.run({"z": torch.full((10, 2), math.inf)})
+    with pytest.raises(msp.ModelError, match="not an observed node"):
+        smc.run({"z": observations[0]["z"], "x": observations[0]["z"]})
+    with pytest.raises(msp.ModelError, match="run"):
+        smc.init()
+    with pytest.raises(msp.ModelError, match="novelty"):
+        msp.compile(net, backend="fused", novelty=msp.inference.KLNovelty())
+    with pytest.raises(msp.ModelError, match="proposal"):
+        msp.compile(net, backend="fused", proposal="optimal")
+    with pytest.raises(msp.ModelError, match="backend"):
+        msp.compile(net, backend="turbo")
+
+
+def test_fn_cpd_is_refused_by_name():
+    net = msp.DBN("fn")
+    net.node("x", msp.Real(1), init=cpd.LinearGaussian([], 0.0, 1.0),
+             cpd=cpd.Fn(lambda x: torch.distributions.Independent(torch.distributions.Normal(x, 1.0), 1),
+                        given=["x[t-1]"]))
+    net.node("y", msp.Real(1), cpd=cpd.Gaussian(0.5, given=["x"]), observed=True)
+    with pytest.raises(msp.ModelError, match="node 'x' has a Fn CPD"):
+        msp.compile(net, backend="fused")
+
+
+def test_collapse_raises_naming_the_frame():
+    net = hmm_net(impossible=True)
+    o = torch.tensor([0, 1, 2, 3, 0])   # no state emits 3
+    with pytest.raises(msp.InferenceError, match="frame 3"):
+        msp.compile(net, particles=100, backend="fused").run({"o": o})
