@@ -56,6 +56,22 @@ def hmm_case(frames=15, clips=6):
     return net, observations, "h"
 
 
+def switching_case(frames=15, clips=6):
+    """A static mode selecting the drift and noise of a linear-Gaussian state (LinearGaussian with a discrete
+    parent, per-mode scales): exact by the Kalman bank."""
+    net = msp.DBN("modes")
+    net.node("m", msp.Discrete(2), init=cpd.Table([0.5, 0.5]))
+    net.node("x", msp.Real(1), init=cpd.LinearGaussian([], 0.0, 1.0),
+             cpd=cpd.LinearGaussian([0.9], bias=[[0.3], [-0.3]], scale=[0.3, 0.6], given=["x[t-1]", "m"]))
+    net.node("y", msp.Real(1), cpd=cpd.Gaussian(0.5, given=["x"]), observed=True)
+    observations = []
+    for clip in range(clips):
+        y = msp.simulate(net, frames, seed=clip)["y"].clone()
+        y[5] = math.nan
+        observations.append({"y": y})
+    return net, observations, "m"
+
+
 def mean_tv(net, observations, node, particles, **options):
     """Mean TV of the filtering marginals to the exact ones, per (clip, seed): a list."""
     engine = msp.exact(net)
@@ -75,7 +91,8 @@ def within_bound(fused, generic) -> tuple[bool, str]:
                                         f"difference {difference.mean():.4f}, bound {bound:.4f}")
 
 
-@pytest.mark.parametrize("case, particles", [(reaching_case, 2000), (hmm_case, 300)])
+@pytest.mark.parametrize("case, particles", [(reaching_case, 2000), (hmm_case, 300),
+                                                    (switching_case, 300)])
 def test_accuracy_matches_generic_bootstrap(case, particles):
     net, observations, node = case()
     fused = mean_tv(net, observations, node, particles, backend="fused")
@@ -137,6 +154,10 @@ def test_batched_streams_match_single_runs_in_shape():
     result = msp.compile(net, particles=100, backend="fused").run({"z": z})
     assert result.marginal("i").shape == (2, 20, 5) and result.cov("x").shape == (2, 20, 2, 2)
     assert result.log_evidence.shape == (2,)
+    z[0, 7] = math.nan   # missing in one stream only: that stream predicts, the other reweights
+    partial = msp.compile(net, particles=100, backend="fused").run({"z": z})
+    assert abs(float(partial.log_evidence_increments[0, 7])) < 1e-12
+    assert float(partial.log_evidence_increments[1, 7]) != 0.0
     big = msp.compile(net, particles=3000, backend="fused").run({"z": z})   # counting resampler (B P >= 4096)
     assert torch.allclose(big.marginal("i").sum(-1), torch.ones(2, 20, dtype=torch.float64), atol=1e-9)
 
@@ -158,6 +179,16 @@ def test_bad_observations_and_unsupported_options_raise():
         msp.compile(net, backend="fused", proposal="optimal")
     with pytest.raises(msp.ModelError, match="backend"):
         msp.compile(net, backend="turbo")
+
+
+def test_sticky_goal_agrees_with_generic_bootstrap():
+    """Sticky (switching goal) has no exact engine; at 4,000 particles both filters sit within ~0.05 TV of it."""
+    targets = demonstrators.layout(3)
+    net = reaching.build(targets, stay=0.9)
+    clip = demonstrators.human_reach(targets, 0, frames=15, seed=2, switch_to=2)
+    fused = msp.compile(net, particles=4000, backend="fused").run({"z": clip.z}).marginal("i")
+    generic = msp.compile(net, particles=4000, proposal="bootstrap").run({"z": clip.z}).marginal("i")
+    assert float(0.5 * (fused - generic).abs().sum(-1).mean()) < 0.1
 
 
 def test_fn_cpd_is_refused_by_name():

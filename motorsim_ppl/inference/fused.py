@@ -26,8 +26,8 @@ log-weights ``(B, P)`` float64; the result is a ``FilterResult``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
 from collections.abc import Callable
+from dataclasses import dataclass, field
 
 import torch
 
