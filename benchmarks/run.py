@@ -60,10 +60,13 @@ def observations(z: torch.Tensor) -> dict:
 
 
 # -- the contenders -------------------------------------------------------------------
-def ours_fn(targets, z, particles, method="bootstrap"):
-    """A full ``run`` (marginals, means and covariances per frame included); compiled once, outside the timing."""
+def ours_fn(targets, z, particles, method="bootstrap", backend="generic"):
+    """A full ``run`` (marginals, means and covariances per frame included); compiled once, outside the timing.
+
+    ``backend="fused"``: the fused bootstrap backend (``inference/fused.py``), same model and outputs.
+    """
     kwargs = {"rao_blackwellize": True} if method == "rao_blackwell" else {"proposal": method}
-    smc = msp.compile(reaching.build(targets, **PARAMS), particles=particles, seed=0, **kwargs)
+    smc = msp.compile(reaching.build(targets, **PARAMS), particles=particles, seed=0, backend=backend, **kwargs)
     obs = observations(z)
     return lambda: smc.run(obs)
 
@@ -229,7 +232,8 @@ def single_stream(repeats: int) -> dict:
     """(a): ours vs Pyro vs naive vs RNG, one stream, 5 targets, 500 particles, 38 frames."""
     targets, particles = demonstrators.layout(5), 500
     z = clips(targets, 1)
-    fns = {"ours": ours_fn(targets, z, particles), "pyro": pyro_fn(targets, z, particles),
+    fns = {"ours": ours_fn(targets, z, particles), "fused": ours_fn(targets, z, particles, backend="fused"),
+           "pyro": pyro_fn(targets, z, particles),
            "pyro_native": pyro_native_fn(targets, z, particles), "naive_torch": naive_fn(targets, z, particles),
            "rng_call_size": rng_at_call_size_fn(1, particles)}
     cpu: dict = {}
@@ -240,6 +244,9 @@ def single_stream(repeats: int) -> dict:
            "cpu_speedup_vs_pyro": cpu["pyro"] / cpu["ours"],
            "cpu_speedup_vs_pyro_native": cpu["pyro_native"] / cpu["ours"],
            "cpu_ours_over_naive": cpu["ours"] / cpu["naive_torch"],
+           "fused_speedup_vs_pyro": seconds["pyro"] / seconds["fused"],
+           "cpu_fused_speedup_vs_pyro": cpu["pyro"] / cpu["fused"],
+           "fused_over_naive": seconds["fused"] / seconds["naive_torch"],
            "speedup_vs_pyro": seconds["pyro"] / seconds["ours"],
            "speedup_vs_pyro_native": seconds["pyro_native"] / seconds["ours"],
            "ours_over_naive": seconds["ours"] / seconds["naive_torch"],
@@ -272,8 +279,8 @@ def batched(streams: int, repeats: int) -> dict:
     """(b): ``streams`` x 500 particles in one run; particle-steps per second over the RNG bound's rate."""
     targets, particles = demonstrators.layout(5), 500
     z = clips(targets, streams, seed=1)
-    fns = {"ours": ours_fn(targets, z, particles), "naive_torch": naive_fn(targets, z, particles),
-           "rng_call_size": rng_at_call_size_fn(streams, particles)}
+    fns = {"ours": ours_fn(targets, z, particles), "fused": ours_fn(targets, z, particles, backend="fused"),
+           "naive_torch": naive_fn(targets, z, particles), "rng_call_size": rng_at_call_size_fn(streams, particles)}
     cpu: dict = {}
     seconds = interleaved(fns, repeats, cpu)
     steps = streams * particles * FRAMES
@@ -286,6 +293,8 @@ def batched(streams: int, repeats: int) -> dict:
             "particle_steps_per_s": rates, "rng_bound_particle_steps_per_s": rate,
             "ours_fraction_of_rng_bound": rates["ours"] / rate,
             "naive_fraction_of_rng_bound": rates["naive_torch"] / rate,
+            "fused_fraction_of_rng_bound": rates["fused"] / rate,
+            "cpu_fused_fraction_of_rng_bound": steps / cpu["fused"] / cpu_rate,
             "cpu_rng_bound_particle_steps_per_s": cpu_rate,
             "cpu_ours_fraction_of_rng_bound": steps / cpu["ours"] / cpu_rate,
             "cpu_naive_fraction_of_rng_bound": steps / cpu["naive_torch"] / cpu_rate}
@@ -441,6 +450,9 @@ def _md_single(a: dict, threads_stage: dict) -> list:
               f"same model hand-written in Pyro: {a['speedup_vs_pyro_native']:.1f}x wall, "
               f"{a['cpu_speedup_vs_pyro_native']:.1f}x CPU. Ours / naive torch loop: {a['ours_over_naive']:.2f} "
               f"wall, {a['cpu_ours_over_naive']:.2f} CPU. Ours / RNG bound: {a['ours_over_rng_bound']:.0f}x.", "",
+              f"**fused backend (`backend=\"fused\"`) vs Pyro SMCFilter on `msp.to_pyro`: "
+              f"{a['fused_speedup_vs_pyro']:.1f}x wall, {a['cpu_fused_speedup_vs_pyro']:.1f}x CPU**; fused / naive "
+              f"torch loop: {a['fused_over_naive']:.2f} wall.", "",
               "Threads, same run: " + ", ".join(
                   f"{k}: {_ms(v)} wall, {_ms(threads_stage['cpu_seconds'][k])} CPU"
                   for k, v in threads_stage["seconds"].items()), ""]
@@ -459,7 +471,8 @@ def _md_batched(b: dict) -> list:
     lines += ["", f"RNG bound: {b['rng_bound_particle_steps_per_s']:.3g} particle-steps/s wall, "
               f"{b['cpu_rng_bound_particle_steps_per_s']:.3g} per CPU second. **ours: "
               f"{b['ours_fraction_of_rng_bound']:.2f} of the bound (wall), {b['cpu_ours_fraction_of_rng_bound']:.2f} "
-              f"(CPU)** (target >= 0.30, aim 0.5).", ""]
+              f"(CPU)** (target >= 0.30, aim 0.5). **fused backend: {b['fused_fraction_of_rng_bound']:.2f} "
+              f"(wall), {b['cpu_fused_fraction_of_rng_bound']:.2f} (CPU)**.", ""]
     return lines
 
 
