@@ -294,11 +294,16 @@ def build_program(net: DBN, num_particles: int, allocation=None, dtype=torch.flo
     spaces = {n: node.space for n, node in net.nodes.items()}
     latent = [n for n in structure.step_order if not net.nodes[n].observed]
     constants = tuple(n for n in latent if isinstance(spaces[n], Discrete) and spaces[n].card == 1)
+    # Values read as [t-1] come first: resampling gathers only those rows (reaching: x and i, not u).
+    carried = {ref.name for n in structure.step_order for ref in net.nodes[n].step_cpd().parents if ref.lag}
+    latent.sort(key=lambda n: n not in carried)
     discrete = [n for n in latent if isinstance(spaces[n], Discrete) and n not in constants]
     real_slots, start = {}, 0
     for name in latent:
         if isinstance(spaces[name], Real):
             real_slots[name], start = (start, start + spaces[name].dim), start + spaces[name].dim
+    carried_rows = (max((real_slots[n][1] for n in real_slots if n in carried), default=0),
+                    sum(n in carried for n in discrete))
     allocated, log_weights = {}, torch.full((num_particles,), -math.log(num_particles), dtype=torch.float64)
     if allocation is not None:
         for name, values in allocation.values.items():
@@ -316,7 +321,7 @@ def build_program(net: DBN, num_particles: int, allocation=None, dtype=torch.flo
         observed_real={n: isinstance(spaces[n], Real) for n in structure.observed},
         first=build_slice(net, structure.slice0, True, spaces, constants, allocated),
         step=build_slice(net, structure.step_order, False, spaces, constants, {}),
-        sequence_fn=checker.sequence, initial_log_weights=log_weights, dtype=dtype)
+        sequence_fn=checker.sequence, initial_log_weights=log_weights, carried_rows=carried_rows, dtype=dtype)
 
 
 def compile_fused(net: DBN, particles: int, seed: int, proposal, resampling, ess_threshold: float, novelty,

@@ -72,7 +72,6 @@ class FusedProgram:
     ``observed_real``: observed node -> True for real, False for discrete.
     ``sequence_fn``: ``ObservationChecker.sequence``. ``initial_log_weights``: ``(P,)``
     float64 (``-log P`` plus, with a stratified allocation, ``log p - log q``).
-    ``allocated``: slice-0 node -> fixed values ``(P,)``.
     """
 
     real_slots: dict
@@ -86,6 +85,7 @@ class FusedProgram:
     step: FusedSlice
     sequence_fn: Callable
     initial_log_weights: torch.Tensor
+    carried_rows: tuple = (0, 0)   # leading real / discrete rows read as [t-1]: the ones resampling gathers
     dtype: torch.dtype = torch.float32
 
     @property
@@ -105,16 +105,18 @@ class Buffers:
         self.real_views, self.discrete_views = [self.real[0], self.real[1]], [self.discrete[0], self.discrete[1]]
         # Ancestors are written into one buffer whose expansions over the rows are made once.
         self.ancestors = torch.empty(shape, dtype=torch.long)
-        self.ancestors_real = self.ancestors.expand(self.real.shape[1] - 1, *shape)   # the ones row stays
-        self.values_real = [self.real[0, :-1], self.real[1, :-1]]
-        self.offspring = torch.empty(streams, num_particles + 1, dtype=torch.long)
+        real_rows, discrete_rows = program.carried_rows
+        self.ancestors_real = self.ancestors.expand(real_rows, *shape)
+        self.ancestors_discrete = self.ancestors.expand(discrete_rows, *shape)
+        self.carried_real = [self.real[0, :real_rows], self.real[1, :real_rows]]
+        self.carried_discrete = [self.discrete[0, :discrete_rows], self.discrete[1, :discrete_rows]]
+        self.offspring = torch.empty(streams, num_particles + 2, dtype=torch.long)
         self.ones = torch.ones(shape, dtype=torch.long)
         self.weights_plus_two = torch.empty(shape, dtype=torch.float64)
         self.cdf = torch.empty(shape, dtype=torch.float64)
         # One stream: the first P - 1 CDF steps as a contiguous view (see FusedBootstrap._ancestors).
         self.cdf_head = self.cdf[:, :-1] if streams == 1 else self.cdf
 
-        self.ancestors_discrete = self.ancestors.expand(self.discrete.shape[1], *shape)
         # Summaries: weights x values into one buffer, then (B, E + 1, P) @ (B, P, E + 1) with no copies.
         self.weighted = torch.empty_like(self.real[0])
         self.weighted_by_stream = self.weighted.transpose(0, 1)
@@ -145,7 +147,7 @@ class Buffers:
         """The systematic-resampling uniforms of every frame, drawn once; the grids too at small sizes."""
         streams, num = self.ones.shape
         offsets = torch.rand(frames, streams, 1, dtype=torch.float64, generator=generator)
-        self.offsets = offsets.unbind(0)
+        self.negative_offsets = (-offsets).unbind(0)
         self.grids = None
         if streams * num < COUNTING_MIN_SIZE:
             grid = torch.arange(num, dtype=torch.float64) / num
@@ -292,7 +294,9 @@ class FusedBootstrap:
         if buffers.grids is not None:
             ancestors = torch.searchsorted(buffers.cdf_head, buffers.grids[t], right=True, out=buffers.ancestors)
             return ancestors if streams == 1 else ancestors.clamp_max_(num - 1)
-        first = cdf.mul_(num).sub_(buffers.offsets[t]).ceil_().clamp_(0, num).long()
+        # P cdf - U >= -U > -1, so m_k >= 0; round-off can give P + 1 at the top, which the
+        # histogram's spare last bin absorbs (only bins 0..P-1 are summed).
+        first = torch.add(buffers.negative_offsets[t], cdf, alpha=num, out=cdf).ceil_().long()
         offspring = buffers.offspring.zero_().scatter_add_(1, first, buffers.ones)
         return torch.cumsum(offspring[:, :num], 1, out=buffers.ancestors).clamp_max_(num - 1)
 
@@ -302,7 +306,7 @@ class FusedBootstrap:
         if not every:
             keep = torch.arange(self.num_particles).expand_as(ancestors)
             torch.where(resample.unsqueeze(-1), ancestors, keep, out=ancestors)
-        real, discrete = buffers.values_real, buffers.discrete_views
+        real, discrete = buffers.carried_real, buffers.carried_discrete
         rows = real[0].shape[0], discrete[0].shape[0]
         if rows[0]:
             torch.gather(real[index[0]], 2, buffers.ancestors_real, out=real[1 - index[0]])
@@ -312,7 +316,7 @@ class FusedBootstrap:
             log_weights.fill_(-math.log(self.num_particles))
         else:
             log_weights.masked_fill_(resample.unsqueeze(-1), -math.log(self.num_particles))
-        return [1 - index[0], 1 - index[1] if rows[1] else index[1]]
+        return [1 - index[0] if rows[0] else index[0], 1 - index[1] if rows[1] else index[1]]
 
     # -- the result ---------------------------------------------------------------------
     @staticmethod
