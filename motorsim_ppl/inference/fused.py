@@ -18,7 +18,8 @@ such as log-tables, ``gain * targets`` and noise scales precomputed) and
 * observations are checked once for the whole sequence; log-weights and the
   evidence stay float64, normalised in one pass (the increments are relative to
   normalised weights, so no second pass is needed for precision);
-* resampling is ``resampling.systematic`` per stream when ``ESS < tau P``.
+* systematic resampling per stream when ``ESS < tau P``, on the weights already at hand
+  (``FusedBootstrap._ancestors``), gathering only the values read as ``[t-1]``.
 
 Shapes: ``B`` streams, ``P`` particles, ``T`` frames, ``E`` real latent dims;
 log-weights ``(B, P)`` float64; the result is a ``FilterResult``.
