@@ -243,8 +243,6 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
     net.validate()
     if backend not in ("generic", "fused"):
         raise ModelError(f"backend must be 'generic' or 'fused', got {backend!r}")
-    if allocation not in ("stratified", "prior"):
-        raise ModelError(f"allocation must be 'stratified' or 'prior', got {allocation!r}")
     if backend == "fused":
         from .fused_plan import compile_fused
 

@@ -333,6 +333,8 @@ def compile_fused(net: DBN, particles: int, seed: int, proposal, resampling, ess
                "rao_blackwellize": bool(rao_blackwellize), "preserve": preserve is not None,
                "resampling": resampling != "systematic", "on_collapse": on_collapse != "raise",
                "dtype": dtype != torch.float32}
+    if allocation not in ("stratified", "prior"):
+        raise ModelError(f"allocation must be 'stratified' or 'prior', got {allocation!r}")
     bad = [k for k, v in refused.items() if v]
     if bad:
         raise ModelError(f"backend='fused' runs the bootstrap filter with systematic resampling, float32 values "

@@ -180,7 +180,7 @@ class FusedBootstrap:
         """Filter whole sequences ``{name: (T, ...) or (B, T, ...)}``; returns a ``FilterResult``."""
         program, num = self.program, self.num_particles
         values, present, streams, squeeze, frames = program.sequence_fn(observations)
-        frame_values, counts = self._frames(values, present)
+        frame_values, counts, self._absent = self._frames(values, present)
         buffers = Buffers(program, streams, num)
         generator = torch.Generator().manual_seed(self.seed)
         buffers.draw_offsets(frames, generator)
@@ -219,7 +219,7 @@ class FusedBootstrap:
 
     # -- the steps ----------------------------------------------------------------------
     def _frames(self, values, present):
-        """Per-node frame views (real ``(T, D, B, 1)``, discrete ``(T, B, 1)``) and per-frame presence counts."""
+        """Per-frame values (real ``(D, B, 1)``, discrete ``(B, 1)``), presence counts and absence masks ``(B, T)``."""
         frame_values, counts = {}, {}
         for name, value in values.items():
             if self.program.observed_real[name]:
@@ -227,8 +227,7 @@ class FusedBootstrap:
             else:
                 frame_values[name] = value.t().unsqueeze(-1).contiguous().unbind(0)
             counts[name] = present[name].sum(0).tolist()
-        self._absent = {n: ~p for n, p in present.items()}
-        return frame_values, counts
+        return frame_values, counts, {n: ~p for n, p in present.items()}
 
     @staticmethod
     def _draw(buffers, key, generator):
