@@ -206,3 +206,10 @@ def test_collapse_raises_naming_the_frame():
     o = torch.tensor([0, 1, 2, 3, 0])   # no state emits 3
     with pytest.raises(msp.InferenceError, match="frame 3"):
         msp.compile(net, particles=100, backend="fused").run({"o": o})
+
+
+def test_collapse_of_one_stream_among_many_raises_naming_the_frame():
+    net = hmm_net(impossible=True)
+    o = torch.tensor([[0, 1, 2, 0, 0, 1], [0, 1, 2, 3, 0, 1]])   # stream 1 collapses at frame 3
+    with pytest.raises(msp.InferenceError, match="frame 3: .* stream 1"):
+        msp.compile(net, particles=3000, backend="fused").run({"o": o})   # B P >= 4096: counting resampler

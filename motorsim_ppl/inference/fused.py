@@ -214,6 +214,9 @@ class FusedBootstrap:
             record["square_sum"].append(square_sum)
             record["resampled"].append(resample)
             if resampled:
+                if streams * num >= COUNTING_MIN_SIZE and not bool(torch.isfinite(log_normaliser).all()):
+                    # The counting resampler cannot take a collapsed stream's NaN weights: judge now.
+                    self._check_collapse(torch.cat(record["log_normaliser"], 1))
                 index = self._resample(buffers, index, log_weights, weights, resample, resampled == streams, t)
         return self._result(record, present, streams, squeeze, frames)
 
@@ -326,9 +329,13 @@ class FusedBootstrap:
             return torch.stack(values, 1)
         return torch.tensor(values, dtype=dtype).unsqueeze(0)
 
-    def _result(self, record, present, streams, squeeze, frames) -> FilterResult:
-        program = self.program
-        log_normaliser = torch.cat(record["log_normaliser"], 1)
+    @staticmethod
+    def _check_collapse(log_normaliser) -> None:
+        """``InferenceError`` naming the first frame at which a stream's every weight is zero (as in ``SMCEngine``).
+
+        A collapsed stream's weights turn NaN and it stops resampling, so the run can finish and be judged
+        at the end (or earlier, before the counting resampler sees the NaN).
+        """
         collapsed = ~torch.isfinite(log_normaliser)
         if bool(collapsed.any()):
             frame = int(collapsed.any(0).nonzero()[0])
@@ -337,6 +344,11 @@ class FusedBootstrap:
                 f"frame {frame}: no particle can explain the evidence of stream {stream} (every weight is "
                 f"zero); check the observation at frame {frame}, widen the observation noise, or compile "
                 f"with backend='generic' and on_collapse='continue' to get -inf log-evidence instead")
+
+    def _result(self, record, present, streams, squeeze, frames) -> FilterResult:
+        program = self.program
+        log_normaliser = torch.cat(record["log_normaliser"], 1)
+        self._check_collapse(log_normaliser)
         increments = log_normaliser.clone()
         for part, frame in ((program.first, slice(0, 1)), (program.step, slice(1, None))):
             for name, _, constant in part.observations:
