@@ -46,14 +46,7 @@ STAY = 0.95
 # -- inputs ---------------------------------------------------------------------------
 def clip_set(num_targets: int, count: int, switch: bool, seed: int, frames: int = 55):
     """``count`` human-like reaches among ``num_targets`` targets: ``(targets, clips)``."""
-    rng = np.random.default_rng(seed)
-    targets = demonstrators.layout(num_targets)
-    clips = []
-    for _ in range(count):
-        goal = int(rng.integers(num_targets))
-        other = int(rng.choice([k for k in range(num_targets) if k != goal])) if switch else None
-        clips.append(demonstrators.human_reach(targets, goal, switch_to=other, frames=frames, seed=rng))
-    return targets, clips
+    return demonstrators.clip_set(num_targets, count, switch, seed, frames)
 
 
 def detector(name: str):

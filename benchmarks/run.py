@@ -71,12 +71,11 @@ def ours_fn(targets, z, particles, method="bootstrap", backend="generic"):
     return lambda: smc.run(obs)
 
 
-def pyro_fn(targets, z, particles):
-    """``SMCFilter`` over ``msp.to_pyro`` of the same DBN: ``init`` then ``step`` per frame, no summaries."""
+def smcfilter_runner(model, guide, z, particles):
+    """A closure running Pyro's ``SMCFilter`` over stream 0 of ``z``: ``init`` then ``step`` per frame."""
     import pyro
     from pyro.infer import SMCFilter
 
-    model, guide = msp.to_pyro(reaching.build(targets, **PARAMS))
     frames = [{"z": z[0, t]} for t in range(z.shape[1])]
 
     def run():
@@ -88,6 +87,12 @@ def pyro_fn(targets, z, particles):
         return smc
 
     return run
+
+
+def pyro_fn(targets, z, particles):
+    """``SMCFilter`` over ``msp.to_pyro`` of the same DBN: ``init`` then ``step`` per frame, no summaries."""
+    model, guide = msp.to_pyro(reaching.build(targets, **PARAMS))
+    return smcfilter_runner(model, guide, z, particles)
 
 
 class NativePyroReaching:
@@ -125,21 +130,9 @@ class NativePyroReaching:
 
 def pyro_native_fn(targets, z, particles):
     """``SMCFilter`` on the hand-written Pyro model: Pyro at its best on this task."""
-    import pyro
-    from pyro.infer import SMCFilter
 
     model, guide = NativePyroReaching(targets, True), NativePyroReaching(targets, False)
-    frames = [{"z": z[0, t]} for t in range(z.shape[1])]
-
-    def run():
-        pyro.set_rng_seed(0)
-        smc = SMCFilter(model, guide, num_particles=particles, max_plate_nesting=0)
-        smc.init(frames[0])
-        for frame in frames[1:]:
-            smc.step(frame)
-        return smc
-
-    return run
+    return smcfilter_runner(model, guide, z, particles)
 
 
 def naive_fn(targets, z, particles):

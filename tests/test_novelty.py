@@ -268,14 +268,7 @@ def test_inference_package_does_not_import_graph():
 
 # -- recovery -------------------------------------------------------------------------------------
 def _feints(num_targets, count, seed, frames=55, switch=True):
-    rng = np.random.default_rng(seed)
-    targets = demonstrators.layout(num_targets)
-    clips = []
-    for _ in range(count):
-        goal = int(rng.integers(num_targets))
-        other = int(rng.choice([k for k in range(num_targets) if k != goal])) if switch else None
-        clips.append(demonstrators.human_reach(targets, goal, switch_to=other, frames=frames, seed=rng))
-    return targets, clips
+    return demonstrators.clip_set(num_targets, count, switch, seed, frames)
 
 
 def _last_correct(result, clips):

@@ -155,6 +155,21 @@ def sequence_reach(targets, goals, *, start=(0.0, 0.0), dwell: float = 0.2, fram
                 end_frame=ends[-1], info={"durations": durations, "segment_ends": ends, "goals": list(goals)})
 
 
+def clip_set(num_targets: int, count: int, switch: bool, seed, frames: int = 55):
+    """``count`` human-like reaches among ``layout(num_targets)``, feints when ``switch``: ``(targets, clips)``.
+
+    Goals are uniform; a feint's new goal is uniform over the other targets.
+    """
+    rng = np.random.default_rng(seed)
+    targets = layout(num_targets)
+    clips = []
+    for _ in range(count):
+        goal = int(rng.integers(num_targets))
+        other = int(rng.choice([k for k in range(num_targets) if k != goal])) if switch else None
+        clips.append(human_reach(targets, goal, switch_to=other, frames=frames, seed=rng))
+    return targets, clips
+
+
 def model_reach(net, goal: int, frames: int = 38, seed=None) -> Clip:
     """A clip sampled from the reaching DBN itself with the goal clamped to ``goal``."""
     from ..simulate import simulate
