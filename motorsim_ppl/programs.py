@@ -134,15 +134,14 @@ class SlicePrograms:
                                                      generator, first, proposed.get(name))
                 if increment is not None:
                     log_increment = log_increment + increment
-        gaussian = None
+        gaussian, pending = None, None
         if plan.block:
-            gaussian, increment = self._block(plan, values, previous, frame, (batch, num), generator)
+            gaussian, increment, pending = self._block(plan, values, previous, frame, (batch, num), generator)
             log_increment = log_increment + increment
         observed_any = torch.zeros(batch, dtype=torch.bool)
         for name in plan.observed:
             observed_any = observed_any | frame[name][1]
         layout = plan.latent_layout if gaussian is not None else None
-        pending = values.pop("__missing__", None)
         return Propagation(Particles(values, gaussian, layout, pending), log_increment, observed_any)
 
     def _parents(self, cpd, values, previous):
@@ -212,13 +211,13 @@ class SlicePrograms:
         posterior = condition(mean, cov, plan.latent_index, plan.observed_index, obs_value, obs_present)
         for name in observed:
             values[name] = frame[name][0].unsqueeze(1).expand(*shape, -1)
-        if not rao_blackwell:
-            # Fully adapted: the block is drawn in ``finalize``, after resampling, so
-            # resampled copies of a particle draw distinct u_t, x_t (Pitt & Shephard 1999).
-            missing = {n: frame[n][1] for n in observed if not bool(frame[n][1].all())}
-            values["__missing__"] = missing
+        # Fully adapted (optimal mode): the block is drawn in ``finalize``, after resampling, so
+        # resampled copies of a particle draw distinct u_t, x_t (Pitt & Shephard 1999); observed
+        # block nodes missing in this frame are drawn there too, from their CPDs.
+        pending = None if rao_blackwell else {
+            n: (frame[n][1], plan.cpds[n]) for n in observed if not bool(frame[n][1].all())}
         post_cov = posterior.cov.expand(*posterior.mean.shape, posterior.mean.shape[-1])
-        return (posterior.mean, post_cov), posterior.log_likelihood
+        return (posterior.mean, post_cov), posterior.log_likelihood, pending
 
     def finalize(self, particles: Particles, generator) -> Particles:
         """Draw the block latents of the optimal proposal from their Gaussians (after resampling).
@@ -227,13 +226,11 @@ class SlicePrograms:
         """
         if self.mode != "optimal" or particles.gaussian is None:
             return particles
-        plan = self.step_plan if set(particles.layout) == set(self.step_plan.latent_layout) else self.first
         draw = sample_gaussian(*particles.gaussian, generator).to(self.dtype)
         values = {n: v for n, v in particles.values.items()}
         for name, part in particles.layout.items():
             values[name] = draw[..., part]
-        for name, present in (particles.pending or {}).items():
-            cpd = plan.cpds[name]
+        for name, (present, cpd) in (particles.pending or {}).items():
             sampled = cpd.sample(self._parents(cpd, values, {}), generator, draw.shape[:2])
             values[name] = torch.where(present.reshape(-1, 1, 1), values[name], sampled.to(values[name].dtype))
         return Particles(values)

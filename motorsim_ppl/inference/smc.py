@@ -51,7 +51,7 @@ class Particles:
     values: dict[str, torch.Tensor]
     gaussian: tuple[torch.Tensor, torch.Tensor] | None = None
     layout: dict | None = None      # node name -> slice of the carried Gaussian's vector
-    pending: dict | None = None     # per-stream masks the program's ``finalize`` still needs
+    pending: dict | None = None     # what the program's ``finalize`` still needs (per-stream, not per-particle)
 
     def gather(self, ancestors: torch.Tensor) -> Particles:
         def take(x):
