@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from pathlib import Path
 
@@ -38,6 +37,7 @@ import motorsim_ppl as msp
 
 from ..models import demonstrators, reaching
 from ..recognition import recognize
+from . import output_folder
 from .plots import goal_colors, new_figure, plot_posterior, plot_reach
 
 PROPOSALS = ("auto", "rao_blackwell", "optimal", "bootstrap")
@@ -174,11 +174,8 @@ def run(args) -> int:
 
         return run_intentions_demo(args)
     started = time.perf_counter()
-    out = Path(args.out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as error:
-        print(f"motorsim demo: error: cannot create output folder {out}: {error}", file=sys.stderr)
+    out = output_folder(args.out, "demo")
+    if out is None:
         return 1
     targets, clip = make_clip(args.targets, args.switch, args.seed, args.frames)
     net = reaching.build(targets)

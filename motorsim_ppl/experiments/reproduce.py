@@ -47,7 +47,7 @@ import torch
 from .. import __version__
 from ..models import reaching
 from ..recognition import recognize
-from . import sweep
+from . import output_folder, sweep
 from .plots import goal_colors, new_figure, plot_posterior, plot_reach
 from .sweep import ACTIVE_FRAME, FPS, HOLD, PAPER_CONDITIONS, THRESHOLDS, Task
 
@@ -481,11 +481,8 @@ def add_parser(subparsers):
 
 def run(args) -> int:
     settings = settings_from(args)
-    out = Path(args.out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as error:
-        print(f"motorsim reproduce: error: cannot create output folder {out}: {error}", file=sys.stderr)
+    out = output_folder(args.out, "reproduce")
+    if out is None:
         return 1
     record = reproduce(settings, out, scheduler=args.scheduler, workers=args.workers)
     print("\n".join(response_table(record["conditions"])))
