@@ -16,6 +16,10 @@ and ``init`` / ``step`` (online). The choice of method follows the graph:
 
 Left unset, the method is the best the model admits (Rao-Blackwellised, then
 optimal, then bootstrap).
+
+The optimal proposal runs as sequential quasi-Monte Carlo by default
+(``qmc=None``; ``inference/qmc.py``): its resampling and its Gaussian draw share one
+randomised Sobol point set per stream, and it resamples every step.
 """
 from __future__ import annotations
 
@@ -203,10 +207,10 @@ class CompiledSMC:
 
 
 def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None = None,
-            resampling="systematic", ess_threshold: float = 0.5, novelty=None,
+            resampling=None, ess_threshold: float | None = None, novelty=None,
             rao_blackwellize: bool | None = None, on_collapse: str = "raise", allocation: str = "stratified",
             preserve: str | None = None, preserve_threshold: float = 1e-4, dtype=torch.float32,
-            backend: str = "generic") -> CompiledSMC:
+            backend: str = "generic", qmc: bool | None = None) -> CompiledSMC:
     """Compile ``net`` into a vectorised SMC sampler.
 
     Parameters
@@ -216,8 +220,10 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
     proposal : ``"bootstrap"``, ``"optimal"``, ``None`` for the best the model admits, a callable
         ``(t, previous, frame, generator) -> {name: (value, log_q)}`` or a Pyro guide with
         ``init``/``step`` (``inference/proposals.py``); the engine weights by ``p / q``.
-    resampling : ``"systematic"`` (default), ``"stratified"``, ``"multinomial"``, ``"residual"`` or a callable.
-    ess_threshold : resample a stream when its ESS falls below ``ess_threshold * particles``.
+    resampling : ``"systematic"`` (``None``: the default), ``"stratified"``, ``"multinomial"``, ``"residual"``
+        or a callable.
+    ess_threshold : resample a stream when its ESS falls below ``ess_threshold * particles``
+        (``None``: 0.5, or 1.0 -- every step, as SQMC does -- when ``qmc`` is on).
     novelty : a novelty detector with rejuvenation (``msp.inference.KLNovelty()``), or ``None``.
     rao_blackwellize : integrate the linear-Gaussian block out (``None``: when admissible and
         ``proposal`` is unset).
@@ -228,6 +234,10 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
     preserve : name of a discrete latent (e.g. ``"i"``) whose values keep at least one particle through
         resampling while their posterior mass exceeds ``preserve_threshold``
         (``inference.resampling.preserving``); ``None`` resamples with ``resampling`` alone.
+    qmc : sequential quasi-Monte Carlo (Gerber & Chopin 2015; ``inference/qmc.py``): particles in
+        Hilbert order, resampled and (optimal proposal) moved with one randomised Sobol point set
+        per stream. ``None``: on for the optimal proposal when ``resampling`` and ``preserve`` are
+        unset, off otherwise; ``True`` with an explicit ``resampling`` or ``preserve`` is an error.
     backend : ``"generic"`` (default) or ``"fused"``: the bootstrap filter on precomputed kernels
         (``fused_plan.py``, ``inference/fused.py``), ``run`` only, several times faster; it refuses
         options and CPD families it does not support with ``ModelError``.
@@ -236,8 +246,6 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
         raise ModelError(f"compile() needs an msp.DBN, got {type(net).__name__}")
     if not isinstance(particles, int) or isinstance(particles, bool) or particles < 1:
         raise ModelError(f"particles must be a positive integer, got {particles!r}")
-    if not 0.0 <= float(ess_threshold) <= 1.0:
-        raise ModelError(f"ess_threshold must lie in [0, 1], got {ess_threshold!r}")
     if on_collapse not in ("raise", "continue"):
         raise ModelError(f"on_collapse must be 'raise' or 'continue', got {on_collapse!r}")
     net.validate()
@@ -246,8 +254,11 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
     if backend == "fused":
         from .fused_plan import compile_fused
 
-        return compile_fused(net, particles, seed, proposal, resampling, float(ess_threshold), novelty,
-                             rao_blackwellize, on_collapse, allocation, preserve, dtype)
+        if qmc:
+            raise ModelError("backend='fused' has no SQMC (qmc=True); use backend='generic'")
+        return compile_fused(net, particles, seed, proposal, resampling or "systematic",
+                             _ess_threshold(ess_threshold, False), novelty, rao_blackwellize, on_collapse,
+                             allocation, preserve, dtype)
     if rao_blackwellize:
         method = "rao_blackwell"
     elif proposal is None:
@@ -271,10 +282,32 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
     if preserve is not None and preserve not in program.discrete_cards:
         raise ModelError(f"preserve={preserve!r} must name a discrete latent node; discrete latents: "
                          f"{sorted(program.discrete_cards)}")
-    engine = SMCEngine(program, particles, resampling=resampling, ess_threshold=float(ess_threshold),
-                       on_collapse=on_collapse, novelty=novelty, seed=seed, preserve=preserve,
-                       preserve_threshold=float(preserve_threshold))
+    qmc = _use_qmc(qmc, method, resampling, preserve)
+    engine = SMCEngine(program, particles, resampling=resampling or "systematic",
+                       ess_threshold=_ess_threshold(ess_threshold, qmc), on_collapse=on_collapse, novelty=novelty,
+                       seed=seed, preserve=preserve, preserve_threshold=float(preserve_threshold), qmc=qmc)
     return CompiledSMC(net, engine, method)
+
+
+def _ess_threshold(ess_threshold, qmc: bool) -> float:
+    if ess_threshold is None:
+        return 1.0 if qmc else 0.5
+    if not 0.0 <= float(ess_threshold) <= 1.0:
+        raise ModelError(f"ess_threshold must lie in [0, 1], got {ess_threshold!r}")
+    return float(ess_threshold)
+
+
+def _use_qmc(qmc, method: str, resampling, preserve) -> bool:
+    """Resolve ``compile(qmc=...)``: ``None`` means on for the optimal proposal with default resampling."""
+    if qmc is None:
+        return method == "optimal" and resampling is None and preserve is None
+    if qmc and resampling is not None:
+        raise ModelError(f"qmc=True draws its own resampling points; leave resampling unset (got {resampling!r}) "
+                         f"or pass qmc=False")
+    if qmc and preserve is not None:
+        raise ModelError(f"qmc=True cannot be combined with preserve={preserve!r}: pass qmc=False to keep "
+                         f"hypotheses alive with inference.resampling.preserving")
+    return bool(qmc)
 
 
 def best_method_without_rb(net: DBN) -> str:

@@ -94,6 +94,8 @@ class SlicePrograms:
         latent = [n for n in step.order if n not in step.observed]
         self.discrete_cards = {n: spaces[n].card for n in latent if hasattr(spaces[n], "card")}
         self.real_dims = {n: spaces[n].dim for n in latent if hasattr(spaces[n], "dim")}
+        read_back = {ref.name for cpd in step.cpds.values() for ref in cpd.parents if ref.lag == 1}
+        self.carried_reals = tuple(n for n in self.real_dims if n in read_back)
 
     # -- observations ---------------------------------------------------------------
     def split_frames(self, observations):
@@ -219,14 +221,18 @@ class SlicePrograms:
         post_cov = posterior.cov.expand(*posterior.mean.shape, posterior.mean.shape[-1])
         return (posterior.mean, post_cov), posterior.log_likelihood, pending
 
-    def finalize(self, particles: Particles, generator) -> Particles:
+    def finalize(self, particles: Particles, generator, uniforms=None) -> Particles:
         """Draw the block latents of the optimal proposal from their Gaussians (after resampling).
 
-        Observed block nodes missing in this frame are then drawn from their CPDs.
+        ``uniforms`` ``(B, P, move_dim)`` in ``(0, 1)``: SQMC's points for the draw
+        (``inference/qmc.py``), turned into normals by ``Phi^-1``; ``None`` draws
+        fresh normals. Observed block nodes missing in this frame are then drawn from
+        their CPDs.
         """
         if self.mode != "optimal" or particles.gaussian is None:
             return particles
-        draw = sample_gaussian(*particles.gaussian, generator).to(self.dtype)
+        noise = None if uniforms is None else torch.special.ndtri(uniforms.double())
+        draw = sample_gaussian(*particles.gaussian, generator, noise=noise).to(self.dtype)
         values = {n: v for n, v in particles.values.items()}
         for name, part in particles.layout.items():
             values[name] = draw[..., part]
@@ -234,6 +240,33 @@ class SlicePrograms:
             sampled = cpd.sample(self._parents(cpd, values, {}), generator, draw.shape[:2])
             values[name] = torch.where(present.reshape(-1, 1, 1), values[name], sampled.to(values[name].dtype))
         return Particles(values)
+
+    # -- SQMC hooks (inference/qmc.py) ---------------------------------------------------
+    def move_dim(self, particles: Particles) -> int:
+        """How many quasi-random coordinates ``finalize`` turns into the move (0: it draws nothing)."""
+        if self.mode == "optimal" and particles.gaussian is not None:
+            return particles.gaussian[0].shape[-1]
+        return 0
+
+    def sort_keys(self, particles: Particles):
+        """``(labels (B, P) | None, coords (B, P, d) | None)`` that order particles for SQMC resampling.
+
+        Labels are the joint value of the discrete latents (mixed radix); coords the
+        real latents the next slice reads at ``[t-1]`` (sampled values, or the Gaussian
+        means of the block: its draw, or its Kalman filter, is centred there).
+        """
+        labels = None
+        for name, card in self.discrete_cards.items():
+            if name in particles.values:
+                value = particles.values[name].long()
+                labels = value if labels is None else labels * card + value
+        parts = []
+        for name in self.carried_reals:
+            if name in particles.values:
+                parts.append(particles.values[name].double().reshape(*particles.values[name].shape[:2], -1))
+            elif particles.layout is not None and name in particles.layout:
+                parts.append(particles.gaussian[0][..., particles.layout[name]].double())
+        return labels, (torch.cat(parts, -1) if parts else None)
 
     # -- summaries --------------------------------------------------------------------
     def summarise(self, particles: Particles, log_weights: torch.Tensor) -> dict:

@@ -99,13 +99,18 @@ def condition(mean, cov, latent_index, observed_index, value, present):
     return BlockPosterior(post_mean, post_cov, -0.5 * (quad + log_det + count * math.log(2 * math.pi)))
 
 
-def sample_gaussian(mean, cov, generator):
-    """Draw from ``N(mean, cov)``; a tiny jitter rescues covariances at the PD edge."""
+def sample_gaussian(mean, cov, generator, noise=None):
+    """Draw from ``N(mean, cov)``; a tiny jitter rescues covariances at the PD edge.
+
+    ``noise``: standard-normal draws ``mean.shape`` to use instead of fresh ones
+    (SQMC passes ``Phi^-1`` of its quasi-random points, ``inference/qmc.py``).
+    """
     eye = torch.eye(mean.shape[-1], dtype=torch.float64, device=mean.device)
     cov = shared(cov, 2)
     chol, info = torch.linalg.cholesky_ex(cov)
     if bool((info > 0).any()):
         scale = cov.diagonal(dim1=-2, dim2=-1).mean(-1).clamp_min(1e-30)[..., None, None]
         chol = torch.linalg.cholesky(cov + 1e-10 * scale * eye)
-    noise = torch.randn(mean.shape, dtype=torch.float64, generator=generator, device=mean.device)
+    if noise is None:
+        noise = torch.randn(mean.shape, dtype=torch.float64, generator=generator, device=mean.device)
     return mean + (chol @ noise.unsqueeze(-1)).squeeze(-1)

@@ -26,7 +26,8 @@ from typing import Any, Protocol
 import torch
 
 from ..errors import InferenceError
-from .resampling import effective_sample_size, get_scheme, preserving
+from . import qmc
+from .resampling import _inverse_cdf, effective_sample_size, get_scheme, preserving
 
 
 class Program(Protocol):
@@ -156,6 +157,9 @@ class SMCEngine:
     on_collapse : ``"raise"`` an ``InferenceError`` naming the frame when no particle
         explains a stream's evidence, or ``"continue"``: the frame then counts as
         missing for that stream and its log-evidence becomes ``-inf``.
+    qmc : sequential quasi-Monte Carlo (``inference/qmc.py``): the program must provide
+        ``move_dim``, ``sort_keys`` and ``finalize(..., uniforms=)``; ``resampling`` and
+        ``preserve`` are then unused.
     novelty : optional detector/rejuvenator with ``apply(program, particles, log_weights, frame, generator,
         state, log_increment=...)`` returning ``(particles, log_weights, info)``; ``state`` is the state
         before this frame, ``log_increment`` ``(B,)`` this frame's log-evidence increment.
@@ -173,6 +177,7 @@ class SMCEngine:
     preserve: str | None = None               # discrete node whose non-negligible values keep particles
     preserve_threshold: float = 1e-4
     preserve_power: float = 1.0
+    qmc: bool = False                         # SQMC: resampling and moves from quasi-random points (qmc.py)
 
     def __post_init__(self):
         self.resample_fn = get_scheme(self.resampling)
@@ -211,12 +216,17 @@ class SMCEngine:
             info.update(novelty_info)
         summary = self.program.summarise(particles, log_weights)
         ess = effective_sample_size(log_weights)
-        resample = ess < self.ess_threshold * self.num_particles
-        if bool(resample.any()):
-            particles, log_weights = self._resample(particles, log_weights, resample, generator)
-        finalize = getattr(self.program, "finalize", None)
-        if finalize is not None:
-            particles = finalize(particles, generator)
+        # A frame without evidence for a stream leaves its weights as they were (missing frames):
+        # resampling it would only add noise, so only streams that saw evidence resample.
+        resample = (ess < self.ess_threshold * self.num_particles) & propagation.observed_any
+        if self.qmc:
+            particles, log_weights = self._sqmc(particles, log_weights, resample, generator)
+        else:
+            if bool(resample.any()):
+                particles, log_weights = self._resample(particles, log_weights, resample, generator)
+            finalize = getattr(self.program, "finalize", None)
+            if finalize is not None:
+                particles = finalize(particles, generator)
         info.update(ess=ess, resampled=resample)
         return replace(state, t=state.t + 1, particles=particles, log_weights=log_weights,
                        log_evidence=log_evidence, generator_state=generator.get_state(), summary=summary,
@@ -238,6 +248,29 @@ class SMCEngine:
         ancestors = torch.where(resample.unsqueeze(-1), ancestors, keep)
         log_weights = torch.where(resample.unsqueeze(-1), new_log_weights, log_weights)
         return particles.gather(ancestors), log_weights
+
+    def _sqmc(self, particles, log_weights, resample, generator):
+        """Resample and move from one quasi-random point set per stream (``inference/qmc.py``).
+
+        Particles are put in Hilbert order (labels first); offspring ``n`` takes the
+        ancestor at the sorted first coordinate of its point and moves with the rest.
+        Streams not flagged in ``resample`` keep their particles and weights (in
+        Hilbert order, so the move points still pair with nearby states).
+        """
+        batch, num = log_weights.shape
+        move_dim = self.program.move_dim(particles)
+        points = qmc.sorted_points(batch, num, 1 + move_dim, generator)
+        order = qmc.hilbert_order(*self.program.sort_keys(particles), batch, num)
+        sorted_log_weights = torch.gather(log_weights, 1, order)
+        ancestors = torch.gather(order, 1, _inverse_cdf(sorted_log_weights, points[..., 0].contiguous()))
+        flag = resample.unsqueeze(-1)
+        ancestors = torch.where(flag, ancestors, order)
+        log_weights = torch.where(flag, torch.full_like(log_weights, -math.log(num)), sorted_log_weights)
+        particles = particles.gather(ancestors)
+        finalize = getattr(self.program, "finalize", None)
+        if finalize is not None:
+            particles = finalize(particles, generator, uniforms=points[..., 1:] if move_dim else None)
+        return particles, log_weights
 
     def _initial_log_weight(self) -> float:
         if self.initial_log_weight is not None:

@@ -1,0 +1,125 @@
+"""Sequential quasi-Monte Carlo (SQMC; Gerber & Chopin 2015, JRSS-B 77(3)).
+
+A particle filter spends its randomness in two places each step: the resampling
+uniforms (which ancestor) and the move noise (where the offspring lands). SQMC
+draws both from one randomised quasi-Monte Carlo point set ``U`` of dimension
+``1 + D`` per stream, so that (ancestor, noise) pairs cover their joint space far
+more evenly than independent draws:
+
+1. the particles are put in a 1-d order that keeps nearby states together
+   (discrete labels first, then the Hilbert index of their real state);
+2. ``U`` is sorted by its first coordinate, and offspring ``n`` takes the ancestor
+   at ``U[n, 0]`` of the weights' CDF in that order;
+3. offspring ``n`` moves with the noise ``Phi^-1(U[n, 1:])``.
+
+Every point of ``U`` is uniform on ``[0, 1)^(1+D)`` on its own (a random digital
+shift of a Sobol set, drawn from the filter's generator, one per stream), so each
+offspring has the distribution it has under ordinary resampling and moving; the
+error falls faster than ``1/sqrt(P)`` on smooth, low-dimensional models. In the
+reaching model the optimal proposal's TV error at 500 particles drops 2.5-fold
+(``BENCHMARKS.md``). Estimates are consistent; unlike i.i.d. SMC, unbiasedness of
+the evidence estimate is not claimed.
+
+Shapes: ``labels`` ``(B, P)`` int64, ``coords`` ``(B, P, d)``, points ``(B, P, 1 + D)``.
+"""
+from __future__ import annotations
+
+import functools
+import math
+
+import torch
+
+SOBOL_BITS = 30   # torch's SobolEngine works with 30-bit integers (its MAXBIT)
+
+
+@functools.lru_cache(maxsize=32)
+def _sobol_integers(num: int, dim: int) -> torch.Tensor:
+    """The first ``num`` points of the unscrambled ``dim``-d Sobol sequence as 30-bit integers ``(num, dim)``."""
+    points = torch.quasirandom.SobolEngine(dim, scramble=False).draw(num, dtype=torch.float64)
+    return torch.round(points * 2.0 ** SOBOL_BITS).long()
+
+
+def rqmc_uniforms(streams: int, num: int, dim: int, generator: torch.Generator | None = None) -> torch.Tensor:
+    """``(streams, num, dim)`` points in ``(0, 1)``: a Sobol set under an independent random digital shift per stream.
+
+    The shift XORs every point with one uniform 30-bit integer per (stream, coordinate):
+    each point is then uniform on the grid ``(k + 1/2) / 2^30`` and the set keeps the
+    Sobol net structure (a digital shift maps nets onto nets).
+    """
+    base = _sobol_integers(num, dim)
+    shift = torch.randint(0, 2 ** SOBOL_BITS, (streams, 1, dim), generator=generator, dtype=torch.int64)
+    return ((base ^ shift).double() + 0.5) / 2.0 ** SOBOL_BITS
+
+
+def hilbert_index(coords: torch.Tensor, bits: int | None = None) -> torch.Tensor:
+    """Position along the Hilbert curve of each point, ``(B, P, d) -> (B, P)`` int64.
+
+    Coordinates are scaled per stream onto a ``2^bits`` grid (min to max over the
+    particles); Skilling's transpose algorithm ("Programming the Hilbert curve",
+    AIP Conf. Proc. 707, 2004) then maps grid cells to curve positions, so cells
+    next to each other on the curve are neighbours on the grid. ``bits`` defaults to
+    four more than ``log2(P) / d`` (about 16^d grid cells per particle, so ties are
+    rare), within the 62 bits of an int64 index.
+    """
+    dim, num = coords.shape[-1], coords.shape[-2]
+    bits = bits or max(1, min(62 // dim, math.ceil(math.log2(max(num, 2)) / dim) + 4))
+    coords = coords.double()
+    low, high = coords.amin(-2, keepdim=True), coords.amax(-2, keepdim=True)
+    span = torch.where(high > low, high - low, torch.ones_like(high))
+    scaled = ((coords - low) / span * ((1 << bits) - 1)).round().long()
+    scaled = torch.where(torch.isfinite(coords), scaled, torch.zeros_like(scaled))
+    return _hilbert_from_grid(scaled, bits)
+
+
+def _hilbert_from_grid(cells: torch.Tensor, bits: int) -> torch.Tensor:
+    """Curve positions of integer grid cells ``(..., d)`` in ``[0, 2^bits)``; see ``hilbert_index``."""
+    x = list(cells.unbind(-1))
+    dim = len(x)
+    q = 1 << (bits - 1)
+    while q > 1:                      # inverse undo excess work
+        p = q - 1
+        x[0] = torch.where((x[0] & q) != 0, x[0] ^ p, x[0])
+        for i in range(1, dim):
+            high = (x[i] & q) != 0
+            swap = torch.where(high, torch.zeros_like(x[i]), (x[0] ^ x[i]) & p)
+            x[0], x[i] = torch.where(high, x[0] ^ p, x[0] ^ swap), x[i] ^ swap
+        q >>= 1
+    for i in range(1, dim):           # Gray encode
+        x[i] = x[i] ^ x[i - 1]
+    flips = torch.zeros_like(x[0])
+    q = 1 << (bits - 1)
+    while q > 1:
+        flips = torch.where((x[dim - 1] & q) != 0, flips ^ (q - 1), flips)
+        q >>= 1
+    x = [xi ^ flips for xi in x]
+    index = torch.zeros_like(x[0])
+    for bit in range(bits - 1, -1, -1):   # interleave: the transpose form's bits, most significant first
+        for i in range(dim):
+            index = (index << 1) | ((x[i] >> bit) & 1)
+    return index
+
+
+def hilbert_order(labels: torch.Tensor | None, coords: torch.Tensor | None, streams: int, num: int) -> torch.Tensor:
+    """A permutation ``(B, P)`` that sorts particles by label, then along the Hilbert curve of ``coords``.
+
+    With neither, the particles keep their order; with a 1-d state the Hilbert
+    index is the state's own order.
+    """
+    order = torch.arange(num).expand(streams, num)
+    if coords is not None and coords.shape[-1] > 0:
+        key = coords[..., 0].double() if coords.shape[-1] == 1 else hilbert_index(coords)
+        order = torch.argsort(key, dim=-1, stable=True)
+    if labels is not None:
+        by_label = torch.argsort(torch.gather(labels, 1, order), dim=-1, stable=True)
+        order = torch.gather(order, 1, by_label)
+    return order
+
+
+def sorted_points(streams: int, num: int, dim: int, generator: torch.Generator | None = None) -> torch.Tensor:
+    """``rqmc_uniforms`` with each stream's points sorted by their first coordinate (SQMC's step 2)."""
+    points = rqmc_uniforms(streams, num, dim, generator)
+    rank = torch.argsort(points[..., 0], dim=-1)
+    return torch.gather(points, 1, rank.unsqueeze(-1).expand_as(points))
+
+
+__all__ = ["hilbert_index", "hilbert_order", "rqmc_uniforms", "sorted_points"]
