@@ -22,7 +22,9 @@ import motorsim_ppl as msp
 from motorsim_ppl.models import demonstrators, reaching
 
 METHODS = {"bootstrap": dict(proposal="bootstrap"), "optimal": dict(proposal="optimal"),
-           "rao_blackwell": dict(rao_blackwellize=True)}
+           "optimal_iid": dict(proposal="optimal", qmc=False), "rao_blackwell": dict(rao_blackwellize=True)}
+LABELS = {"bootstrap": "bootstrap", "optimal": "optimal (SQMC, the default)",
+          "optimal_iid": "optimal, i.i.d. (`qmc=False`)", "rao_blackwell": "Rao-Blackwellised"}
 
 
 def clips(num_targets, num_clips, seed):
@@ -81,12 +83,16 @@ def markdown(all_rows, particles):
         for method in METHODS:
             mine = [r for r in rows if r["method"] == method]
             cells = [f"{r['tv']:.4f} ({1000 * r['seconds']:.0f} ms)" for r in mine]
-            lines.append(f"| {method} | " + " | ".join(cells) + f" | {slope(mine):+.2f} |")
+            lines.append(f"| {LABELS[method]} | " + " | ".join(cells) + f" | {slope(mine):+.2f} |")
         budget = np.median([r["seconds"] for r in rows if r["method"] == "bootstrap"][-1:])
         lines += ["", f"At equal wall time ({1000 * budget:.0f} ms per clip, bootstrap's largest run): " + ", ".join(
-            f"{m} TV {at_time([r for r in rows if r['method'] == m], budget):.4f}" for m in METHODS), ""]
+            f"{LABELS[m]} TV {at_time([r for r in rows if r['method'] == m], budget):.4f}" for m in METHODS), ""]
     lines += ["Slopes near -0.5 are Monte Carlo error shrinking as 1/sqrt(P); a slope near 0 with a small error "
-              "is a method already at the exact answer (Rao-Blackwellisation with the goal static), not bias.",
+              "is a method already at the exact answer (Rao-Blackwellisation with the goal static), not bias. "
+              "`proposal=\"optimal\"` runs as sequential quasi-Monte Carlo by default (`inference/qmc.py`: "
+              "Hilbert-ordered resampling and the Gaussian draw from one randomised Sobol set per stream, "
+              "resampling every step); its slope steeper than -0.5 is the quasi-Monte Carlo gain. The i.i.d. row "
+              "is the same proposal with `qmc=False` (independent draws, systematic resampling at ESS < P/2).",
               "<!-- accuracy:end -->"]
     return "\n".join(lines) + "\n"
 

@@ -5,8 +5,9 @@ of the model, so the filter meets a demonstrator it was not built from. Every
 clip set runs as ``B`` independent streams in one batched program.
 
 Tolerances. The acceptance figures (issue 2: bootstrap at 2,000 particles,
-mean TV <= 0.08 and >= 80% recognized; issue 4: optimal <= 0.03 at 500 and
-<= 0.015 at 2,000, Rao-Blackwellised at 500 no worse than optimal at 2,000)
+mean TV <= 0.08 and >= 80% recognized; issue 4: optimal -- run as SQMC, its
+default -- <= 0.03 at 500 and <= 0.015 at 2,000, Rao-Blackwellised at 500 no worse
+than optimal at 2,000)
 are checked as stated on 40 clips per layout in the slow tests. The fast tests
 use 10 clips per layout; a mean over 10 clips has a standard error of
 ``sd / sqrt(10)`` around the 40-clip figure, so they assert the bound plus three
@@ -129,26 +130,27 @@ def test_bootstrap_acceptance(num_targets):
     assert hits.mean() >= 0.8 and hits_exact.mean() >= 0.8
 
 
-OPTIMAL_MISSES = pytest.mark.xfail(
-    strict=True, reason="known miss (issue 4): on the 5-target layout the optimal proposal measures "
-    "TV 0.034 at 500 and 0.020 at 2,000 particles against targets 0.03 / 0.015; the filter stays "
-    "consistent (error falls ~1/sqrt(P)), and the Rao-Blackwellised default meets both")
-
-
-def optimal_case(num_targets, particles, target):
-    marks = [OPTIMAL_MISSES] if num_targets == 5 else []
-    return pytest.param(num_targets, particles, target, marks=marks, id=f"{num_targets}-{particles}")
-
-
 @pytest.mark.slow
 @pytest.mark.stat
 @pytest.mark.parametrize("num_targets, particles, target",
-                         [optimal_case(k, p, t) for k in LAYOUTS for p, t in ((500, 0.03), (2000, 0.015))])
+                         [(k, p, t) for k in LAYOUTS for p, t in ((500, 0.03), (2000, 0.015))])
 def test_optimal_acceptance(num_targets, particles, target):
     per_clip = total_variation(smc_posterior(num_targets, FULL_CLIPS, particles, proposal="optimal"),
                                exact_posterior(num_targets, FULL_CLIPS))
     report(f"optimal {particles}, {num_targets} targets", per_clip)
     assert float(per_clip.mean()) <= target
+
+
+@pytest.mark.slow
+@pytest.mark.stat
+def test_iid_optimal_proposal_converges():
+    """``qmc=False``: the i.i.d. optimal proposal's error falls with particles (~1/sqrt(P): halves at 4x)."""
+    exact = exact_posterior(5, FULL_CLIPS)
+    small, large = (total_variation(smc_posterior(5, FULL_CLIPS, p, proposal="optimal", qmc=False), exact)
+                    for p in (500, 2000))
+    report("optimal i.i.d. 500, 5 targets", small)
+    report("optimal i.i.d. 2000, 5 targets", large)
+    assert float(large.mean()) < 0.75 * float(small.mean())
 
 
 @pytest.mark.slow

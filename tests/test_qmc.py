@@ -1,0 +1,170 @@
+"""Sequential quasi-Monte Carlo (``inference/qmc.py``): its pieces, its answers, and a test that can fail.
+
+The point-set and curve tests are exact properties (nets, bijections, adjacency).
+The filter tests compare with exact answers under the same Monte Carlo bounds as
+the i.i.d. filter's tests; their power is shown by an off-by-one that moves
+particles with the resampling coordinate.
+"""
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import motorsim_ppl as msp
+from motorsim_ppl.errors import ModelError
+from motorsim_ppl.inference import qmc, smc
+from motorsim_ppl.models import demonstrators, reaching
+
+try:
+    from .test_exact_discrete import REPLICATES, T_BOUND, _random_case, _smc_errors
+    from .test_reaching import FAST_CLIPS, clip_set, exact_posterior, three_sigma_bound, total_variation
+except ImportError:   # tests/ is not a package
+    from test_exact_discrete import REPLICATES, T_BOUND, _random_case, _smc_errors
+    from test_reaching import FAST_CLIPS, clip_set, exact_posterior, three_sigma_bound, total_variation
+
+
+# -- the Hilbert curve ------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("dim, bits", [(1, 5), (2, 3), (2, 6), (3, 3), (4, 2)])
+def test_hilbert_curve_is_a_bijection_through_neighbouring_cells(dim, bits):
+    cells = torch.tensor(list(itertools.product(range(2 ** bits), repeat=dim)))
+    index = qmc._hilbert_from_grid(cells, bits)
+    assert sorted(index.tolist()) == list(range(2 ** (dim * bits)))
+    path = cells[torch.argsort(index)]
+    assert int((path[1:] - path[:-1]).abs().sum(-1).max()) == 1   # every step moves to an adjacent cell
+
+
+def test_hilbert_index_is_per_stream_and_scale_free():
+    generator = torch.Generator().manual_seed(0)
+    coords = torch.randn(3, 64, 2, generator=generator, dtype=torch.float64)
+    moved = coords * torch.tensor([[[2.0, 0.5]], [[1e-6, 1e-6]], [[1e3, 7.0]]]) + 5.0
+    assert torch.equal(qmc.hilbert_index(coords), qmc.hilbert_index(moved))
+    constant = torch.zeros(1, 8, 2, dtype=torch.float64)   # no spread: every particle in one cell
+    assert torch.equal(qmc.hilbert_index(constant), torch.zeros(1, 8, dtype=torch.int64))
+
+
+def test_hilbert_order_sorts_labels_first_then_along_the_curve():
+    generator = torch.Generator().manual_seed(1)
+    labels = torch.randint(0, 4, (2, 50), generator=generator)
+    coords = torch.rand(2, 50, 2, generator=generator, dtype=torch.float64)
+    order = qmc.hilbert_order(labels, coords, 2, 50)
+    sorted_labels = torch.gather(labels, 1, order)
+    assert bool((sorted_labels[:, 1:] >= sorted_labels[:, :-1]).all())
+    curve = torch.gather(qmc.hilbert_index(coords), 1, order)
+    same = sorted_labels[:, 1:] == sorted_labels[:, :-1]
+    assert bool((curve[:, 1:] >= curve[:, :-1])[same].all())
+    assert torch.equal(qmc.hilbert_order(None, None, 2, 5), torch.arange(5).expand(2, 5))
+
+
+# -- the randomised point sets ----------------------------------------------------------------------
+
+def test_shifted_sobol_points_keep_the_net_property():
+    """Every elementary box of volume 1/64 holds exactly one of 64 points, in the first two coordinates."""
+    points = qmc.rqmc_uniforms(5, 64, 3, torch.Generator().manual_seed(2))
+    assert bool(((points > 0) & (points < 1)).all())
+    for a in range(7):
+        cells = torch.floor(points[..., 0] * 2 ** a) * 2 ** (6 - a) + torch.floor(points[..., 1] * 2 ** (6 - a))
+        counts = torch.stack([torch.bincount(c.long(), minlength=64) for c in cells])
+        assert bool((counts == 1).all()), a
+
+
+def test_each_point_is_uniform_and_streams_are_independent():
+    points = qmc.rqmc_uniforms(4000, 8, 2, torch.Generator().manual_seed(3))
+    # one point across 4,000 independent shifts: mean 1/2, sd sqrt(1/12/4000) = 0.0046
+    assert float((points[:, 5].mean(0) - 0.5).abs().max()) < 4 * math.sqrt(1 / 12 / 4000)
+    assert not torch.equal(points[0], points[1])
+    sorted_first = qmc.sorted_points(3, 100, 2, torch.Generator().manual_seed(4))[..., 0]
+    assert bool((sorted_first[:, 1:] >= sorted_first[:, :-1]).all())
+
+
+# -- the filter ---------------------------------------------------------------------------------------
+
+@pytest.mark.stat
+def test_sqmc_is_unbiased_against_the_oracle():
+    """Random discrete DBNs: every filtering cell within 6 Monte Carlo standard errors of brute force."""
+    spec, net, observations = _random_case(4, frames=6)
+    t_max, mean_tv, log_errors, log_t = _smc_errors(net, spec, observations, 2000, REPLICATES, seed=1, qmc=True)
+    assert t_max < T_BOUND and log_t < T_BOUND
+    assert mean_tv < 0.03 and np.abs(log_errors).max() < 0.15
+
+
+def optimal_tv(num_targets: int, particles: int, **options) -> torch.Tensor:
+    targets, z, _ = clip_set(num_targets, FAST_CLIPS)
+    smc_filter = msp.compile(reaching.build(targets), particles=particles, seed=0, proposal="optimal", **options)
+    return total_variation(smc_filter.run({"z": z}).marginal("i"), exact_posterior(num_targets, FAST_CLIPS))
+
+
+@pytest.mark.stat
+def test_optimal_proposal_runs_as_sqmc_and_meets_issue_4_at_500():
+    per_clip = optimal_tv(5, 500)
+    print(f"optimal (SQMC) 500, 5 targets: mean TV {float(per_clip.mean()):.4f}")
+    assert float(per_clip.mean()) <= three_sigma_bound(0.03, per_clip)
+
+
+def _off_by_one(sorted_points):
+    """The bug ``points[..., :-1]`` for ``points[..., 1:]``: the move reuses the resampling coordinate."""
+    def broken(streams, num, dim, generator=None):
+        points = sorted_points(streams, num, dim, generator).clone()
+        points[..., 1] = points[..., 0]
+        return points
+    return broken
+
+
+@pytest.mark.stat
+def test_the_reaching_check_catches_a_move_tied_to_the_ancestor(monkeypatch):
+    monkeypatch.setattr(smc.qmc, "sorted_points", _off_by_one(qmc.sorted_points))
+    per_clip = optimal_tv(5, 500)
+    assert float(per_clip.mean()) > three_sigma_bound(0.03, per_clip)
+
+
+def test_sqmc_is_reproducible_and_resumes_from_a_pickled_state():
+    import pickle
+
+    targets = demonstrators.layout(5)
+    z = demonstrators.human_reach(targets, 2, seed=5).z
+    smc_filter = msp.compile(reaching.build(targets), particles=200, seed=7, proposal="optimal")
+    assert smc_filter.engine.qmc
+    whole = smc_filter.run({"z": z}).marginal("i")
+    assert torch.equal(whole, smc_filter.run({"z": z}).marginal("i"))
+    state = smc_filter.init()
+    for t in range(10):
+        state = smc_filter.step(state, {"z": z[t]})
+    state = pickle.loads(pickle.dumps(state))
+    for t in range(10, z.shape[0]):
+        state = smc_filter.step(state, {"z": z[t]})
+    assert torch.equal(state.marginal("i"), whole[-1])
+    other = msp.compile(reaching.build(targets), particles=200, seed=8, proposal="optimal").run({"z": z})
+    assert not torch.equal(other.marginal("i"), whole)
+
+
+def test_sqmc_survives_missing_frames_without_nan():
+    targets = demonstrators.layout(5)
+    z = demonstrators.human_reach(targets, 1, seed=6).z.clone()
+    z[5:15] = float("nan")
+    z[-3:] = float("nan")
+    result = msp.compile(reaching.build(targets), particles=300, proposal="optimal").run({"z": z})
+    marginal = result.marginal("i")
+    assert not bool(torch.isnan(marginal).any())
+    assert torch.allclose(marginal.sum(-1), torch.ones(z.shape[0], dtype=marginal.dtype))
+    assert torch.equal(marginal[5], marginal[14])   # no evidence, no resampling: the answer stands still
+
+
+def test_qmc_defaults_and_refusals():
+    net = reaching.build(demonstrators.layout(2))
+    assert msp.compile(net, proposal="optimal").engine.qmc
+    assert msp.compile(net, proposal="optimal").engine.ess_threshold == 1.0
+    assert not msp.compile(net, proposal="optimal", qmc=False).engine.qmc
+    assert msp.compile(net, proposal="optimal", qmc=False).engine.ess_threshold == 0.5
+    assert not msp.compile(net, proposal="optimal", resampling="stratified").engine.qmc
+    assert not msp.compile(net).engine.qmc            # Rao-Blackwellised default: resamples rarely, no QMC
+    assert msp.compile(net, qmc=True).engine.qmc
+    with pytest.raises(ModelError, match="resampling"):
+        msp.compile(net, proposal="optimal", qmc=True, resampling="multinomial")
+    with pytest.raises(ModelError, match="preserve"):
+        msp.compile(net, proposal="optimal", qmc=True, preserve="i")
+    with pytest.raises(ModelError, match="fused"):
+        msp.compile(net, proposal="bootstrap", backend="fused", qmc=True)
