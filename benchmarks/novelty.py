@@ -1,6 +1,6 @@
 """Novelty detection on human-like feints (issue 5): every detector against the Sticky baseline.
 
-    python benchmarks/novelty.py [--clips 100] [--targets 2 5] [--methods rao_blackwell bootstrap optimal]
+    python benchmarks/novelty.py [--clips 100] [--targets 2 5] [--methods rao_blackwell bootstrap optimal optimal_iid]
                                  [--detectors none sticky kl particle_kl surprise ess] [--frames 55]
                                  [--markdown BENCHMARKS.md] [--json novelty.json]
 
@@ -67,9 +67,16 @@ def last_decisions(posterior) -> list:
 # -- one condition ------------------------------------------------------------------------
 def compile_for(targets, method: str, name: str, seed: int = 0):
     net = reaching.build(targets, stay=STAY if name == "sticky" else None)
-    options = {"rao_blackwellize": True} if method == "rao_blackwell" else {"proposal": method,
-                                                                           "rao_blackwellize": False}
-    return msp.compile(net, particles=PARTICLES, seed=seed, novelty=detector(name), **options)
+    return msp.compile(net, particles=PARTICLES, seed=seed, novelty=detector(name), **method_options(method))
+
+
+def method_options(method: str) -> dict:
+    """``compile`` options of a method name: ``optimal`` runs as SQMC (the default), ``optimal_iid`` without."""
+    if method == "rao_blackwell":
+        return {"rao_blackwellize": True}
+    if method == "optimal_iid":
+        return {"proposal": "optimal", "qmc": False, "rao_blackwellize": False}
+    return {"proposal": method, "rao_blackwellize": False}
 
 
 def evaluate(targets, feints, statics, method: str, name: str, seed: int = 0) -> dict:
@@ -154,8 +161,7 @@ def calibrate(methods, names, clips: int = 50, frames: int = 55, seed: int = 7, 
             for targets, statics in sets:
                 probe = novelty.DETECTORS[name](threshold=float("inf"))
                 net = reaching.build(targets)
-                options = {"rao_blackwellize": True} if method == "rao_blackwell" else {"proposal": method}
-                smc = msp.compile(net, particles=PARTICLES, seed=seed, novelty=probe, **options)
+                smc = msp.compile(net, particles=PARTICLES, seed=seed, novelty=probe, **method_options(method))
                 trace = smc.run({"z": torch.stack([c.z for c in statics])}).extras["novelty_score"][:, 1:]
                 scores.append(trace[torch.isfinite(trace)])
             pooled = torch.cat(scores).numpy()

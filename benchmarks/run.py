@@ -66,6 +66,8 @@ def ours_fn(targets, z, particles, method="bootstrap", backend="generic"):
     ``backend="fused"``: the fused bootstrap backend (``inference/fused.py``), same model and outputs.
     """
     kwargs = {"rao_blackwellize": True} if method == "rao_blackwell" else {"proposal": method}
+    if method == "optimal_iid":   # the optimal proposal without SQMC (qmc=False)
+        kwargs = {"proposal": "optimal", "qmc": False}
     smc = msp.compile(reaching.build(targets, **PARAMS), particles=particles, seed=0, backend=backend, **kwargs)
     obs = observations(z)
     return lambda: smc.run(obs)
@@ -305,10 +307,10 @@ def repertoire(sizes: list, repeats: int) -> dict:
 
 
 def methods(repeats: int) -> dict:
-    """Bootstrap, optimal and Rao-Blackwellised runs, one stream, 5 targets, 500 particles."""
+    """Bootstrap, optimal (SQMC and i.i.d.) and Rao-Blackwellised runs, one stream, 5 targets, 500 particles."""
     targets = demonstrators.layout(5)
     z = clips(targets, 1)
-    fns = {m: ours_fn(targets, z, 500, m) for m in ("bootstrap", "optimal", "rao_blackwell")}
+    fns = {m: ours_fn(targets, z, 500, m) for m in ("bootstrap", "optimal", "optimal_iid", "rao_blackwell")}
     cpu: dict = {}
     seconds = interleaved(fns, repeats, cpu)
     return {"seconds": seconds, "ratio_to_bootstrap": {k: v / seconds["bootstrap"] for k, v in seconds.items()},

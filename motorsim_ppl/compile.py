@@ -203,7 +203,8 @@ class CompiledSMC:
         return self.engine.run(observations, progress=progress)
 
     def __repr__(self) -> str:
-        return f"CompiledSMC({self.net.name!r}, method={self.method!r}, particles={self.num_particles})"
+        qmc = ", qmc=True" if getattr(self.engine, "qmc", False) else ""
+        return f"CompiledSMC({self.net.name!r}, method={self.method!r}, particles={self.num_particles}{qmc})"
 
 
 def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None = None,

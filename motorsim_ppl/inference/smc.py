@@ -40,6 +40,9 @@ class Program(Protocol):
 
     def summarise(self, particles: Particles, log_weights: torch.Tensor) -> dict: ...
 
+    # Optional: ``finalize(particles, generator, uniforms=None)`` after resampling; with ``qmc`` also
+    # ``move_dim(particles) -> int`` and ``sort_keys(particles) -> (labels, coords)`` (see ``qmc.py``).
+
 
 @dataclass
 class Particles:
