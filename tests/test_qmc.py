@@ -38,6 +38,20 @@ def test_hilbert_curve_is_a_bijection_through_neighbouring_cells(dim, bits):
     assert int((path[1:] - path[:-1]).abs().sum(-1).max()) == 1   # every step moves to an adjacent cell
 
 
+@pytest.mark.parametrize("dim, bits", [(2, 9), (3, 6), (2, 12)])
+def test_tabulated_curve_equals_the_direct_algorithm(dim, bits):
+    cells = torch.randint(0, 2 ** bits, (3, 200, dim), generator=torch.Generator().manual_seed(dim))
+    number = torch.zeros_like(cells[..., 0])
+    for i in range(dim):
+        number = (number << bits) | cells[..., i]
+    if dim * bits <= qmc.TABLE_BITS:
+        assert torch.equal(qmc._hilbert_table(dim, bits)[number], qmc._hilbert_from_grid(cells, bits))
+    coords = cells.double()
+    coords[:, 0], coords[:, 1] = 0.0, 2 ** bits - 1.0      # span the grid so the scaling is the identity
+    expected = qmc._hilbert_from_grid(coords.long(), bits)
+    assert torch.equal(qmc.hilbert_index(coords, bits), expected)
+
+
 def test_hilbert_index_is_per_stream_and_scale_free():
     generator = torch.Generator().manual_seed(0)
     coords = torch.randn(3, 64, 2, generator=generator, dtype=torch.float64)
@@ -168,3 +182,21 @@ def test_qmc_defaults_and_refusals():
         msp.compile(net, proposal="optimal", qmc=True, preserve="i")
     with pytest.raises(ModelError, match="fused"):
         msp.compile(net, proposal="bootstrap", backend="fused", qmc=True)
+
+
+@pytest.mark.stat
+@pytest.mark.parametrize("dim", [1, 3])
+def test_sqmc_in_other_dimensions(dim):
+    """The Hilbert order in 1 and 3 dims: reaching on a line and in space, issue 4's bound at 1,000 particles."""
+    targets = np.random.default_rng(dim).normal(size=(4, dim)) * 0.3
+    net = reaching.build(targets)
+    z = torch.as_tensor(msp.simulate(net, 30, seed=dim)["z"])
+    exact = msp.exact(net).run({"z": z}).marginal("i")
+    result = msp.compile(net, particles=1000, proposal="optimal").run({"z": z})
+    assert float(0.5 * (result.marginal("i") - exact).abs().sum(-1).mean()) < 0.015
+
+
+def test_reaching_start_must_match_the_targets_dimension():
+    assert reaching.build(np.zeros((2, 3))).nodes["x"] is not None          # default start: the 3-d origin
+    with pytest.raises(ModelError, match=r"x0 has shape \(2,\) but the targets are 3-d"):
+        reaching.build(np.zeros((2, 3)), x0=(1.0, 2.0))

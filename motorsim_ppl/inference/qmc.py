@@ -68,7 +68,23 @@ def hilbert_index(coords: torch.Tensor, bits: int | None = None) -> torch.Tensor
     span = torch.where(high > low, high - low, torch.ones_like(high))
     scaled = ((coords - low) / span * ((1 << bits) - 1)).round().long()
     scaled = torch.where(torch.isfinite(coords), scaled, torch.zeros_like(scaled))
+    if dim * bits <= TABLE_BITS:   # small grids: one lookup in the whole curve, computed once
+        cell = torch.zeros_like(scaled[..., 0])
+        for i in range(dim):
+            cell = (cell << bits) | scaled[..., i]
+        return _hilbert_table(dim, bits)[cell]
     return _hilbert_from_grid(scaled, bits)
+
+
+TABLE_BITS = 20   # grids of up to 2^20 cells (8 MiB of int64) are tabulated
+
+
+@functools.lru_cache(maxsize=8)
+def _hilbert_table(dim: int, bits: int) -> torch.Tensor:
+    """Curve position of every cell of the ``(2^bits)^dim`` grid, indexed by the cell's row-major number."""
+    side = torch.arange(1 << bits)
+    cells = torch.stack(torch.meshgrid(*([side] * dim), indexing="ij"), -1).reshape(-1, dim)
+    return _hilbert_from_grid(cells, bits)
 
 
 def _hilbert_from_grid(cells: torch.Tensor, bits: int) -> torch.Tensor:

@@ -29,7 +29,7 @@ from ..graph import DBN, Discrete, Real
 DEFAULTS = dict(gain=1.0, sigma_i=0.3, sigma_f=0.005, sigma_o=0.01, x0=(0.0, 0.0), sigma_0=0.02, dt=0.04)
 
 
-def build(targets, gain=1.0, sigma_i=0.3, sigma_f=0.005, sigma_o=0.01, x0=(0.0, 0.0), sigma_0=0.02, dt=0.04,
+def build(targets, gain=1.0, sigma_i=0.3, sigma_f=0.005, sigma_o=0.01, x0=None, sigma_0=0.02, dt=0.04,
           context_prior=None, action_prior=None, stay=None, name: str = "reaching") -> DBN:
     """The reaching DBN with nodes ``c, i, u, x, z``.
 
@@ -38,6 +38,7 @@ def build(targets, gain=1.0, sigma_i=0.3, sigma_f=0.005, sigma_o=0.01, x0=(0.0, 
     targets : ``(K, D)`` goal positions, one inverse-forward pair each.
     context_prior : ``p(c)``, shape ``(C,)``; default a single context.
     action_prior : ``p(i | c)``, shape ``(C, K)`` or ``(K,)``; default uniform.
+    x0 : where the hand starts, shape ``(D,)`` or a scalar; ``None``: the origin.
     stay : ``None`` (the goal persists, as in the paper) or a probability: the goal
         then follows ``cpd.Sticky(stay)``, the explicit switching transition that
         §2.3 rejects as too costly (the baseline for novelty detection).
@@ -53,7 +54,12 @@ def build(targets, gain=1.0, sigma_i=0.3, sigma_f=0.005, sigma_o=0.01, x0=(0.0, 
     action_prior = np.asarray(action_prior, dtype=np.float64)
     if action_prior.ndim == 1:
         action_prior = np.broadcast_to(action_prior, (num_contexts, num_targets)).copy()
-    x0 = np.broadcast_to(np.asarray(x0, dtype=np.float64), (dim,)).copy()
+    x0 = np.zeros(dim) if x0 is None else np.asarray(x0, dtype=np.float64)
+    try:
+        x0 = np.broadcast_to(x0, (dim,)).copy()
+    except ValueError:
+        raise ModelError(f"reaching.build: x0 has shape {x0.shape} but the targets are {dim}-d; pass x0 with "
+                         f"shape ({dim},) or a scalar") from None
     net = DBN(name)
     net.node("c", Discrete(num_contexts), init=cpd.Table(context_prior))
     net.node("i", Discrete(num_targets), init=cpd.Table(action_prior, given=["c"]),
