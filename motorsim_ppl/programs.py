@@ -18,6 +18,9 @@ from .inference.smc import Particles, Propagation
 from .observations import ObservationChecker
 
 
+PREVIOUS = "[t-1]"   # suffix of the previous-slice values a pending draw needs (never a node name)
+
+
 class CheckedFrame(dict):
     """A frame already validated: ``{name: (values (B, *E), present (B,))}``."""
 
@@ -218,6 +221,10 @@ class SlicePrograms:
         # block nodes missing in this frame are drawn there too, from their CPDs.
         pending = None if rao_blackwell else {
             n: (frame[n][1], plan.cpds[n]) for n in observed if not bool(frame[n][1].all())}
+        for name in pending or {}:   # their [t-1] parents ride along as values, so resampling gathers them
+            for ref in plan.cpds[name].parents:
+                if ref.lag == 1:
+                    values[ref.name + PREVIOUS] = previous.values[ref.name]
         post_cov = posterior.cov.expand(*posterior.mean.shape, posterior.mean.shape[-1])
         return (posterior.mean, post_cov), posterior.log_likelihood, pending
 
@@ -233,11 +240,12 @@ class SlicePrograms:
             return particles
         noise = None if uniforms is None else torch.special.ndtri(uniforms.double())
         draw = sample_gaussian(*particles.gaussian, generator, noise=noise).to(self.dtype)
-        values = {n: v for n, v in particles.values.items()}
+        values = {n: v for n, v in particles.values.items() if not n.endswith(PREVIOUS)}
+        previous = {n[:-len(PREVIOUS)]: v for n, v in particles.values.items() if n.endswith(PREVIOUS)}
         for name, part in particles.layout.items():
             values[name] = draw[..., part]
         for name, (present, cpd) in (particles.pending or {}).items():
-            sampled = cpd.sample(self._parents(cpd, values, {}), generator, draw.shape[:2])
+            sampled = cpd.sample(self._parents(cpd, values, previous), generator, draw.shape[:2])
             values[name] = torch.where(present.reshape(-1, 1, 1), values[name], sampled.to(values[name].dtype))
         return Particles(values)
 
