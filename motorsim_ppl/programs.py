@@ -17,7 +17,6 @@ from .inference.gaussian import block_moments, condition, sample_gaussian, share
 from .inference.smc import Particles, Propagation
 from .observations import ObservationChecker
 
-
 PREVIOUS = "[t-1]"   # suffix of the previous-slice values a pending draw needs (never a node name)
 
 
