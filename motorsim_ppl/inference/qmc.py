@@ -12,10 +12,14 @@ more evenly than independent draws:
    at ``U[n, 0]`` of the weights' CDF in that order;
 3. offspring ``n`` moves with the noise ``Phi^-1(U[n, 1:])``.
 
-Every point of ``U`` is uniform on ``[0, 1)^(1+D)`` on its own (a random digital
-shift of a Sobol set, drawn from the filter's generator, one per stream), so each
-offspring has the distribution it has under ordinary resampling and moving; the
-error falls faster than ``1/sqrt(P)`` on smooth, low-dimensional models. In the
+``U`` is a Sobol set under a random digital shift (drawn from the filter's
+generator, one per stream and coordinate). Every point is uniform on
+``[0, 1)^(1+D)``; the sort by the first coordinate depends on its shift alone,
+so each offspring's move noise is exactly standard normal and independent of
+the ancestor it took, and an offspring picked at random has an ancestor
+distributed as the weights -- what ordinary resampling and moving give. Only the
+joint spread changes: the error falls faster than ``1/sqrt(P)`` on smooth,
+low-dimensional models. In the
 reaching model the optimal proposal's TV error at 500 particles drops 2.5-fold
 (``BENCHMARKS.md``). Estimates are consistent; unlike i.i.d. SMC, unbiasedness of
 the evidence estimate is not claimed.
