@@ -95,6 +95,19 @@ def test_each_point_is_uniform_and_streams_are_independent():
     assert bool((sorted_first[:, 1:] >= sorted_first[:, :-1]).all())
 
 
+def test_after_sorting_each_offsprings_move_coordinates_stay_uniform_and_apart_from_its_ancestor():
+    """Rank ``n`` after the sort: its move coordinates are uniform and uncorrelated with its resampling coordinate."""
+    streams = 4000
+    points = qmc.sorted_points(streams, 50, 3, torch.Generator().manual_seed(5))
+    sd_mean, sd_corr = math.sqrt(1 / 12 / streams), 1 / math.sqrt(streams)
+    for rank in (0, 17, 49):
+        row = points[:, rank]
+        assert float((row[:, 1:].mean(0) - 0.5).abs().max()) < 4 * sd_mean
+        assert float((row[:, 1:].var(0) - 1 / 12).abs().max()) < 4 * math.sqrt((1 / 80 - 1 / 144) / streams)
+        corr = torch.corrcoef(row.T)[0, 1:]
+        assert float(corr.abs().max()) < 4 * sd_corr
+
+
 # -- the filter ---------------------------------------------------------------------------------------
 
 @pytest.mark.stat
