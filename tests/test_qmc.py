@@ -213,3 +213,34 @@ def test_reaching_start_must_match_the_targets_dimension():
     assert reaching.build(np.zeros((2, 3))).nodes["x"] is not None          # default start: the 3-d origin
     with pytest.raises(ModelError, match=r"x0 has shape \(2,\) but the targets are 3-d"):
         reaching.build(np.zeros((2, 3)), x0=(1.0, 2.0))
+
+
+def seed_averaging(seeds: int = 16, particles: int = 500):
+    """``(mean single-run TV, TV of the seed-averaged posterior)`` of the optimal proposal, 5 targets, 10 clips."""
+    targets, z, _ = clip_set(5, FAST_CLIPS)
+    exact = exact_posterior(5, FAST_CLIPS)
+    net = reaching.build(targets)
+    runs = torch.stack([msp.compile(net, particles=particles, seed=seed, proposal="optimal").run({"z": z})
+                        .marginal("i") for seed in range(seeds)])
+    single = float(total_variation(runs, exact).mean())
+    averaged = float(total_variation(runs.mean(0), exact).mean())
+    return single, averaged
+
+
+@pytest.mark.stat
+def test_sqmc_error_is_noise_not_bias():
+    """Averaging 16 independent runs shrinks pure Monte Carlo error about 4-fold; a bias would stay.
+
+    Measured: single runs 0.0136, the 16-run average 0.0033 (0.0034 expected of noise alone).
+    Asserting a 2-fold shrink leaves room for the noise in both figures.
+    """
+    single, averaged = seed_averaging()
+    print(f"SQMC: single-run TV {single:.4f}, 16-seed average {averaged:.4f}")
+    assert averaged < 0.5 * single
+
+
+@pytest.mark.stat
+def test_the_bias_check_catches_a_move_tied_to_the_ancestor(monkeypatch):
+    monkeypatch.setattr(smc.qmc, "sorted_points", _off_by_one(qmc.sorted_points))
+    single, averaged = seed_averaging(seeds=4)
+    assert averaged > 0.5 * single
