@@ -36,6 +36,7 @@ import numpy as np
 import torch
 
 import motorsim_ppl as msp
+from motorsim_ppl.experiments.compare import method_options
 from motorsim_ppl.models import demonstrators, reaching
 
 BEGIN, END = "<!-- benchmarks/novelty.py: begin -->", "<!-- benchmarks/novelty.py: end -->"
@@ -68,15 +69,6 @@ def last_decisions(posterior) -> list:
 def compile_for(targets, method: str, name: str, seed: int = 0):
     net = reaching.build(targets, stay=STAY if name == "sticky" else None)
     return msp.compile(net, particles=PARTICLES, seed=seed, novelty=detector(name), **method_options(method))
-
-
-def method_options(method: str) -> dict:
-    """``compile`` options of a method name: ``optimal`` runs as SQMC (the default), ``optimal_iid`` without."""
-    if method == "rao_blackwell":
-        return {"rao_blackwellize": True}
-    if method == "optimal_iid":
-        return {"proposal": "optimal", "qmc": False, "rao_blackwellize": False}
-    return {"proposal": method, "rao_blackwellize": False}
 
 
 def evaluate(targets, feints, statics, method: str, name: str, seed: int = 0) -> dict:

@@ -78,6 +78,15 @@ def test_compare_on_the_reaching_model_uses_the_kalman_bank():
     assert result.runs[0]["mean_tv"] < 0.05
 
 
+def test_compare_runs_the_optimal_proposal_with_and_without_sqmc():
+    targets = demonstrators.layout(5)
+    clip = demonstrators.human_reach(targets, 3, seed=2)
+    result = msp.compare(reaching.build(targets), clip.observations, methods=["optimal", "optimal_iid"],
+                         particles=[500], seeds=2)
+    tv = {m: np.mean([r["mean_tv"] for r in result.runs if r["method"] == m]) for m in ("optimal", "optimal_iid")}
+    assert set(tv) == {"optimal", "optimal_iid"} and tv["optimal"] < tv["optimal_iid"] < 0.1
+
+
 def test_compare_refuses_models_without_an_exact_engine():
     net = msp.DBN("fn")
     net.node("h", msp.Discrete(2), init=cpd.Table([0.5, 0.5]),

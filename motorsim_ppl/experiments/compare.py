@@ -44,6 +44,7 @@ from ..graph.dbn import DBN
 from ..graph.spaces import Discrete
 
 METHODS = ("bootstrap", "optimal", "rao_blackwell")
+KNOWN_METHODS = METHODS + ("optimal_iid",)   # optimal_iid: the optimal proposal without SQMC (qmc=False)
 COLUMNS = ("method", "particles", "seed", "node", "mean_tv", "max_tv", "mean_kl", "log_evidence_error",
            "wall_time_s")
 
@@ -54,7 +55,9 @@ def method_options(method: str) -> dict:
         return {"rao_blackwellize": True}
     if method in ("bootstrap", "optimal"):
         return {"proposal": method, "rao_blackwellize": False}
-    raise ModelError(f"unknown method {method!r}; choose from {list(METHODS)}")
+    if method == "optimal_iid":
+        return {"proposal": "optimal", "rao_blackwellize": False, "qmc": False}
+    raise ModelError(f"unknown method {method!r}; choose from {list(KNOWN_METHODS)}")
 
 
 def _batched(marginal: torch.Tensor) -> np.ndarray:
@@ -240,8 +243,8 @@ def compare(net: DBN, observations: dict, methods=METHODS, particles=(100, 1000)
 
     Parameters
     ----------
-    methods : names among ``"bootstrap"``, ``"optimal"``, ``"rao_blackwell"``; a method
-        the declaration does not admit is skipped and its reason recorded.
+    methods : names among ``"bootstrap"``, ``"optimal"`` (SQMC), ``"optimal_iid"`` (``qmc=False``),
+        ``"rao_blackwell"``; a method the declaration does not admit is skipped and its reason recorded.
     particles : particle counts ``P``; seeds : a count (seeds ``0..n-1``) or a list.
     dtype : the SMC filters' float type (the exact engine runs in float64).
 
@@ -306,9 +309,9 @@ def _positive_counts(text: str) -> list:
 
 def _methods(text: str) -> list:
     values = _csv_list(str)(text)
-    unknown = [v for v in values if v not in METHODS]
+    unknown = [v for v in values if v not in KNOWN_METHODS]
     if unknown:
-        raise argparse.ArgumentTypeError(f"unknown method(s) {unknown}; choose from {','.join(METHODS)}")
+        raise argparse.ArgumentTypeError(f"unknown method(s) {unknown}; choose from {','.join(KNOWN_METHODS)}")
     return values
 
 
@@ -330,7 +333,7 @@ def add_parser(subparsers):
     parser.add_argument("--frames", type=int, default=38, help="frames to simulate (default: 38)")
     parser.add_argument("--missing", type=float, default=0.2, help="fraction of frames made missing (default: 0.2)")
     parser.add_argument("--methods", type=_methods, default=list(METHODS),
-                        help=f"comma-separated, from {','.join(METHODS)} (default: all)")
+                        help=f"comma-separated, from {','.join(KNOWN_METHODS)} (default: {','.join(METHODS)})")
     parser.add_argument("--particles", type=_positive_counts, default=[100, 300, 1000],
                         help="comma-separated particle counts (default: 100,300,1000)")
     parser.add_argument("--seeds", type=int, default=3, help="filter seeds per setting (default: 3)")
