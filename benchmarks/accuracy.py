@@ -19,10 +19,10 @@ import numpy as np
 import torch
 
 import motorsim_ppl as msp
+from motorsim_ppl.experiments.compare import method_options
 from motorsim_ppl.models import demonstrators, reaching
 
-METHODS = {"bootstrap": dict(proposal="bootstrap"), "optimal": dict(proposal="optimal"),
-           "optimal_iid": dict(proposal="optimal", qmc=False), "rao_blackwell": dict(rao_blackwellize=True)}
+METHODS = ("bootstrap", "optimal", "optimal_iid", "rao_blackwell")   # compile options: compare.method_options
 LABELS = {"bootstrap": "bootstrap", "optimal": "optimal (SQMC, the default)",
           "optimal_iid": "optimal, i.i.d. (`qmc=False`)", "rao_blackwell": "Rao-Blackwellised"}
 
@@ -40,7 +40,8 @@ def measure(num_targets, particles, num_clips, seeds):
     net = reaching.build(targets)
     exact = msp.exact(net).run(observations).marginal("i")
     rows = []
-    for method, options in METHODS.items():
+    for method in METHODS:
+        options = method_options(method)
         for num in particles:
             errors, times = [], []
             for seed in range(seeds):

@@ -39,6 +39,7 @@ import numpy as np
 import torch
 
 import motorsim_ppl as msp
+from motorsim_ppl.experiments.compare import method_options
 from motorsim_ppl.models import demonstrators, reaching
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -67,10 +68,8 @@ def ours_fn(targets, z, particles, method="bootstrap", backend="generic"):
 
     ``backend="fused"``: the fused bootstrap backend (``inference/fused.py``), same model and outputs.
     """
-    kwargs = {"rao_blackwellize": True} if method == "rao_blackwell" else {"proposal": method}
-    if method == "optimal_iid":   # the optimal proposal without SQMC (qmc=False)
-        kwargs = {"proposal": "optimal", "qmc": False}
-    smc = msp.compile(reaching.build(targets, **PARAMS), particles=particles, seed=0, backend=backend, **kwargs)
+    smc = msp.compile(reaching.build(targets, **PARAMS), particles=particles, seed=0, backend=backend,
+                      **method_options(method))
     obs = observations(z)
     return lambda: smc.run(obs)
 
