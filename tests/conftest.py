@@ -29,6 +29,17 @@ def hmm():
 
 
 @pytest.fixture
+def fn_chain():
+    """A binary chain whose transition is an ``Fn`` CPD: no exact engine can take it."""
+    net = msp.DBN("fn")
+    net.node("h", msp.Discrete(2), init=cpd.Table([0.5, 0.5]),
+             cpd=cpd.Fn(lambda h: torch.distributions.Categorical(probs=torch.full((*h.shape, 2), 0.5)),
+                        given=["h[t-1]"]))
+    net.node("o", msp.Discrete(2), cpd=cpd.Table([[0.9, 0.1], [0.2, 0.8]], given=["h"]), observed=True)
+    return net
+
+
+@pytest.fixture
 def targets():
     from motorsim_ppl.models import demonstrators
 

@@ -10,7 +10,6 @@ import pytest
 import torch
 
 import motorsim_ppl as msp
-from motorsim_ppl import cpd
 from motorsim_ppl.cli import main
 from motorsim_ppl.experiments.compare import frame_errors, intention_hmm
 from motorsim_ppl.models import demonstrators, reaching
@@ -87,12 +86,8 @@ def test_compare_runs_the_optimal_proposal_with_and_without_sqmc():
     assert set(tv) == {"optimal", "optimal_iid"} and tv["optimal"] < tv["optimal_iid"] < 0.1
 
 
-def test_compare_refuses_models_without_an_exact_engine():
-    net = msp.DBN("fn")
-    net.node("h", msp.Discrete(2), init=cpd.Table([0.5, 0.5]),
-             cpd=cpd.Fn(lambda h: torch.distributions.Categorical(probs=torch.full((*h.shape, 2), 0.5)),
-                        given=["h[t-1]"]))
-    net.node("o", msp.Discrete(2), cpd=cpd.Table([[0.9, 0.1], [0.2, 0.8]], given=["h"]), observed=True)
+def test_compare_refuses_models_without_an_exact_engine(fn_chain):
+    net = fn_chain
     with pytest.raises(msp.ModelError, match="'h'"):
         msp.compare(net, {"o": np.array([0, 1])})
 

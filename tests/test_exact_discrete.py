@@ -196,12 +196,8 @@ def test_gradient_through_a_declared_table():
         assert abs(float((gradient * direction).sum()) - numeric) < 1e-7
 
 
-def test_fn_cpd_is_refused_by_name():
-    net = msp.DBN("fn")
-    net.node("h", msp.Discrete(2), init=cpd.Table([0.5, 0.5]),
-             cpd=cpd.Fn(lambda h: torch.distributions.Categorical(probs=torch.full((*h.shape, 2), 0.5)),
-                        given=["h[t-1]"]))
-    net.node("o", msp.Discrete(2), cpd=cpd.Table([[0.9, 0.1], [0.2, 0.8]], given=["h"]), observed=True)
+def test_fn_cpd_is_refused_by_name(fn_chain):
+    net = fn_chain
     with pytest.raises(msp.ModelError, match="node 'h' has an Fn cpd CPD"):
         msp.exact(net)
 

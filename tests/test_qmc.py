@@ -120,6 +120,7 @@ def test_sqmc_is_unbiased_against_the_oracle():
 
 
 def optimal_tv(num_targets: int, particles: int, **options) -> torch.Tensor:
+    """Per-clip TV of a fresh run (not ``test_reaching.smc_posterior``'s cache: a monkeypatched engine must run)."""
     targets, z, _ = clip_set(num_targets, FAST_CLIPS)
     smc_filter = msp.compile(reaching.build(targets), particles=particles, seed=0, proposal="optimal", **options)
     return total_variation(smc_filter.run({"z": z}).marginal("i"), exact_posterior(num_targets, FAST_CLIPS))
