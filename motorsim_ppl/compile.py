@@ -50,7 +50,8 @@ def linear_gaussian_block(net: DBN, names, cpds: dict) -> tuple[tuple[str, ...],
     no discrete node has a real parent in the same slice (discrete nodes are
     sampled before the block).
     """
-    block = tuple(n for n in names if isinstance(net.nodes[n].space, Real))
+    # Input nodes are given, like sampled parents: they enter the block's offset, never its vector.
+    block = tuple(n for n in names if isinstance(net.nodes[n].space, Real) and not net.nodes[n].input)
     for name in block:
         if not isinstance(cpds[name], RealCPD):
             return block, (f"node {name!r} has a {cpds[name].family} CPD, which is not linear-Gaussian; "
@@ -93,7 +94,7 @@ def slice0_configurations(net: DBN, limit: int = 1_000_000, positive_only: bool 
     covered: list[str] = []
     for name in structure.slice0:
         node = net.nodes[name]
-        if node.observed or not isinstance(node.space, Discrete):
+        if node.observed or node.input or not isinstance(node.space, Discrete):
             continue
         if all(ref.name in covered for ref in node.slice0_cpd().parents):
             covered.append(name)
@@ -145,7 +146,8 @@ def plan_slices(net: DBN, method: str, dtype=torch.float32, allocation=None, pro
     """Turn a validated DBN into ``SlicePrograms`` for ``method`` (one of ``METHODS``)."""
     structure = net.validate()
     spaces = {n: node.space for n, node in net.nodes.items()}
-    observed = set(structure.observed)
+    # An input is read from the frame like an observation; its Input CPD adds no likelihood.
+    observed = set(structure.observed) | set(structure.inputs)
     plans = []
     for first, order in ((True, structure.slice0), (False, structure.step_order)):
         cpds = _slice_cpds(net, order, first, dtype)
@@ -157,7 +159,8 @@ def plan_slices(net: DBN, method: str, dtype=torch.float32, allocation=None, pro
             if reason is not None:
                 raise ModelError(f"cannot use {method!r} on DBN {net.name!r}: {reason}")
         plans.append(SlicePlan.build(order, cpds, observed & set(order), spaces, block))
-    checker = ObservationChecker({n: spaces[n] for n in structure.observed}, dtype=dtype)
+    checker = ObservationChecker({n: spaces[n] for n in structure.observed}, dtype=dtype,
+                                 inputs={n: spaces[n] for n in structure.inputs})
     return SlicePrograms(plans[0], plans[1], spaces, checker, mode=method, dtype=dtype,
                          allocation=allocation, proposal=proposal)
 
@@ -257,6 +260,7 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
 
         if qmc:
             raise ModelError("backend='fused' has no SQMC (qmc=True); use backend='generic'")
+        _refuse_for_fused(net)
         return compile_fused(net, particles, seed, proposal, resampling or "systematic",
                              _ess_threshold(ess_threshold, False), novelty, rao_blackwellize, on_collapse,
                              allocation, preserve, dtype)
@@ -288,6 +292,21 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
                        ess_threshold=_ess_threshold(ess_threshold, qmc), on_collapse=on_collapse, novelty=novelty,
                        seed=seed, preserve=preserve, preserve_threshold=float(preserve_threshold), qmc=qmc)
     return CompiledSMC(net, engine, method)
+
+
+def _refuse_for_fused(net: DBN) -> None:
+    """The fused kernels know diagonal, positive noise and unindexed weights only: name what they lack."""
+    for name, node in net.nodes.items():
+        if node.input:
+            raise ModelError(f"backend='fused' does not take input nodes ({name!r}); use backend='generic'")
+        for cpd in (node.init, node.cpd):
+            if not isinstance(cpd, RealCPD):
+                continue
+            if cpd.noise_factor is not None or bool((cpd.scale == 0).any()) or any(
+                    getattr(cpd, "_weight_indexed", ())):
+                raise ModelError(f"backend='fused' needs positive independent noise and unindexed weights; node "
+                                 f"{name!r} has a full covariance, zero noise or mode-indexed weights: use "
+                                 f"backend='generic'")
 
 
 def _ess_threshold(ess_threshold, qmc: bool) -> float:

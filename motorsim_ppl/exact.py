@@ -102,7 +102,8 @@ def discrete_template(net: DBN, dtype=torch.float64):
 
     first = tuple(factor(n, net.nodes[n].slice0_cpd(), True) for n in structure.slice0)
     step = tuple(factor(n, net.nodes[n].step_cpd(), False) for n in structure.step_order)
-    return TwoSlice(cards, first, step, tuple(structure.observed))
+    # Inputs are evidence with an all-ones factor: their value is known and adds no likelihood.
+    return TwoSlice(cards, first, step, tuple(structure.observed) + tuple(structure.inputs))
 
 
 def discrete_forward(net: DBN, dtype=torch.float64, on_collapse: str = "raise"):
@@ -111,7 +112,8 @@ def discrete_forward(net: DBN, dtype=torch.float64, on_collapse: str = "raise"):
     from .observations import ObservationChecker
 
     structure = net.validate()
-    checker = ObservationChecker({n: net.nodes[n].space for n in structure.observed}, dtype=dtype)
+    checker = ObservationChecker({n: net.nodes[n].space for n in structure.observed}, dtype=dtype,
+                                 inputs={n: net.nodes[n].space for n in structure.inputs})
     return DiscreteForward(discrete_template(net, dtype), checker.sequence, on_collapse=on_collapse, dtype=dtype)
 
 

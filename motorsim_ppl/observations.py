@@ -5,6 +5,10 @@ Discrete nodes take integer arrays ``(T,)`` or ``(B, T)`` with ``-1`` for a
 missing frame; real nodes take ``(T, D)`` or ``(B, T, D)`` with ``NaN`` for a
 missing frame (a frame with any ``NaN`` component counts as missing). Anything
 else raises ``ModelError`` naming the node and the expected shape.
+
+Input nodes (``net.node(name, space, input=True)``) are supplied in the same dict
+and the same shapes, in every frame: they carry no likelihood, so a missing input
+(``NaN`` / ``-1``) cannot be skipped and raises ``ModelError`` naming the frame.
 """
 from __future__ import annotations
 
@@ -20,6 +24,7 @@ from .graph.spaces import Discrete
 class ObservedNode:
     name: str
     space: object
+    input: bool = False
 
     @property
     def discrete(self) -> bool:
@@ -72,10 +77,11 @@ def check_real(tensor: torch.Tensor, node: ObservedNode, dtype) -> tuple[torch.T
 
 
 class ObservationChecker:
-    """Validates observation dicts for a fixed set of observed nodes."""
+    """Validates observation dicts for a fixed set of observed nodes (and input nodes, ``inputs``)."""
 
-    def __init__(self, observed: dict, dtype=torch.float32):
+    def __init__(self, observed: dict, dtype=torch.float32, inputs: dict | None = None):
         self.nodes = {name: ObservedNode(name, space) for name, space in observed.items()}
+        self.nodes.update({name: ObservedNode(name, space, True) for name, space in (inputs or {}).items()})
         self.dtype = dtype
 
     def _keys(self, observations: dict) -> None:
@@ -84,8 +90,12 @@ class ObservationChecker:
         unknown = sorted(set(observations) - set(self.nodes))
         if unknown:
             raise ModelError(f"observations given for {unknown}, which {'is' if len(unknown) == 1 else 'are'} not "
-                             f"an observed node; observed nodes: {sorted(self.nodes)}")
+                             f"an observed node (nor an input node); observed and input nodes: {sorted(self.nodes)}")
         missing = sorted(set(self.nodes) - set(observations))
+        inputs = [n for n in missing if self.nodes[n].input]
+        if inputs:
+            raise ModelError(f"no values for input node(s) {inputs}; an input is supplied with the observations "
+                             f"in every frame (same shapes as an observation)")
         if missing:
             raise ModelError(f"no observations for observed node(s) {missing}; pass an array for each "
                              f"(NaN / -1 marks a missing frame)")
@@ -96,6 +106,10 @@ class ObservationChecker:
         ``values[name]`` is ``(B, T, *E)``, ``present[name]`` ``(B, T)`` bool.
         """
         self._keys(observations)
+        if not self.nodes:
+            raise ModelError("this DBN has no observed node and no input node, so an observation dict cannot say "
+                             "how many frames to run; declare a node observed=True (or an input=True node to "
+                             "filter the prior given inputs), or use msp.simulate(net, frames=T) for the prior")
         values, present, shapes = {}, {}, {}
         for name, node in self.nodes.items():
             tensor = _as_tensor(observations[name], node, online=False)
@@ -110,6 +124,8 @@ class ObservationChecker:
             else:
                 values[name], present[name] = check_real(tensor, node, self.dtype)
             shapes[name] = (tuple(tensor.shape[:2]), batched)
+            if node.input:
+                _check_input_present(present[name], name)
         distinct = {shape for shape, _ in shapes.values()}
         if len(distinct) != 1:
             raise ModelError(f"observed nodes disagree on (streams, frames): "
@@ -135,9 +151,20 @@ class ObservationChecker:
             else:
                 tensor = tensor.unsqueeze(0)
             checked = check_discrete(tensor, node) if node.discrete else check_real(tensor, node, self.dtype)
+            if node.input and not bool(checked[1].all()):
+                raise ModelError(f"input node {name!r} is missing (NaN / -1) in this frame; an input has no "
+                                 f"distribution to fall back on, so give its value in every frame")
             out[name] = checked
             batch.add(tensor.shape[0])
         if len(batch) != 1 or (streams and batch != {streams} and batch != {1}):
             raise ModelError(f"observation frame has stream counts {sorted(batch)}, but the filter runs "
                              f"{streams} streams; give every node (B, ...) with the same B")
         return out, batch.pop(), squeeze
+
+
+def _check_input_present(present: torch.Tensor, name: str) -> None:
+    """An input has no distribution to predict it from: a missing frame is an error naming it."""
+    if not bool(present.all()):
+        stream, frame = (int(i) for i in (~present).nonzero()[0])
+        raise ModelError(f"input node {name!r} is missing (NaN / -1) at frame {frame} (stream {stream}); an input "
+                         f"has no distribution to fall back on, so give its value in every frame")

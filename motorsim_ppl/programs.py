@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from .inference.gaussian import block_moments, condition, sample_gaussian, shared
+from .inference.gaussian import block_factor, block_mean, condition_factor, psd_factor, sample_gaussian, shared
 from .inference.smc import Particles, Propagation
 from .observations import ObservationChecker
 
@@ -144,7 +144,8 @@ class SlicePrograms:
             log_increment = log_increment + increment
         observed_any = torch.zeros(batch, dtype=torch.bool)
         for name in plan.observed:
-            observed_any = observed_any | frame[name][1]
+            if plan.cpds[name].family != "Input":   # an input alone is no evidence: nothing to resample on
+                observed_any = observed_any | frame[name][1]
         layout = plan.latent_layout if gaussian is not None else None
         return Propagation(Particles(values, gaussian, layout, pending), log_increment, observed_any)
 
@@ -176,43 +177,56 @@ class SlicePrograms:
             value = value.to(self.dtype)
         return value, None
 
-    def _block(self, plan, values, previous, frame, shape, generator):
-        """Assemble ``y = M y + C y_prev + c + e`` for the block and condition on its observations."""
+    def _block_system(self, plan, values, previous, shape):
+        """``(M, C, c, G)`` of ``y = M y + C y_prev + c + e``, ``e ~ N(0, G G^T)`` (``inference/gaussian.py``).
+
+        Real parents outside the block (inputs, sampled values, ``[t-1]`` values
+        outside the carried Gaussian) are known: they enter the offset ``c``.
+        """
         num = plan.block_dim
-        rao_blackwell = self.mode == "rao_blackwell"
-        carried = previous.gaussian if rao_blackwell else None
+        carried = previous.gaussian if self.mode == "rao_blackwell" else None
         forms = {name: plan.cpds[name].linear_form(self._parents(plan.cpds[name], values, previous.values))
                  for name in plan.block}
         # Matrices only get the leading dims their weights have: shared ones are factored once.
         lead = [w.shape[:-2] for f in forms.values() for w in f.weights.values()] + [
-            f.scale.shape[:-1] for f in forms.values()]
+            f.scale.shape[:-1] if f.noise_factor is None else f.noise_factor.shape[:-2] for f in forms.values()]
         matrix_shape = torch.broadcast_shapes(*lead) if lead else ()
         num_prev = carried[0].shape[-1] if carried is not None else 0
         M = torch.zeros(*matrix_shape, num, num, dtype=torch.float64)
         C = torch.zeros(*matrix_shape, num, num_prev, dtype=torch.float64)
         c = torch.zeros(*shape, num, dtype=torch.float64)
-        noise = torch.zeros(*matrix_shape, num, dtype=torch.float64)
+        G = torch.zeros(*matrix_shape, num, num, dtype=torch.float64)
         for name, form in forms.items():
             cpd, rows = plan.cpds[name], plan.layout[name]
             c[..., rows] += form.bias.double()
-            noise[..., rows] = form.scale.double() ** 2
+            G[..., rows, rows] = (torch.diag_embed(form.scale.double()) if form.noise_factor is None
+                                  else form.noise_factor.double())
             for index, weight in form.weights.items():
                 ref = cpd.parents[index]
-                if ref.lag == 0:
+                if ref.lag == 0 and ref.name in plan.layout:
                     M[..., rows, plan.layout[ref.name]] = weight.double()
-                elif rao_blackwell:
+                elif ref.lag == 1 and carried is not None and ref.name in previous.layout:
                     C[..., rows, previous.layout[ref.name]] = weight.double()
                 else:
-                    parent = previous.values[ref.name].double().unsqueeze(-1)
-                    c[..., rows] += (weight.double() @ parent).squeeze(-1)
+                    known = (values if ref.lag == 0 else previous.values)[ref.name].double().unsqueeze(-1)
+                    c[..., rows] += (weight.double() @ known).squeeze(-1)
+        return M, C, c, G
+
+    def _block(self, plan, values, previous, frame, shape, generator):
+        """Assemble the block (``_block_system``) and condition it on its observations, in factor form."""
+        rao_blackwell = self.mode == "rao_blackwell"
+        M, C, c, G = self._block_system(plan, values, previous, shape)
+        carried = previous.gaussian if rao_blackwell else None
         if carried is not None:
-            carried = (carried[0], shared(carried[1], 2))
-        mean, cov = block_moments(M, C, c, noise, *(carried if carried is not None else (None, None)))
+            mean = block_mean(M, C, c, carried[0])
+            factor = block_factor(M, C, G, psd_factor(shared(carried[1], 2)))
+        else:
+            mean, factor = block_mean(M, C, c), block_factor(M, C, G)
         observed = [n for n in plan.block if n in plan.observed]
         obs_value = torch.cat([frame[n][0] for n in observed], -1).unsqueeze(1) if observed else None
         obs_present = torch.cat([frame[n][1].unsqueeze(-1).expand(-1, self.spaces[n].dim) for n in observed],
                                 -1).unsqueeze(1) if observed else None
-        posterior = condition(mean, cov, plan.latent_index, plan.observed_index, obs_value, obs_present)
+        posterior = condition_factor(mean, factor, plan.latent_index, plan.observed_index, obs_value, obs_present)
         for name in observed:
             values[name] = frame[name][0].unsqueeze(1).expand(*shape, -1)
         # Fully adapted (optimal mode): the block is drawn in ``finalize``, after resampling, so

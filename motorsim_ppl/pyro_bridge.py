@@ -57,6 +57,7 @@ class PyroSlices:
         structure = net.validate()
         self.net, self.dtype = net, dtype
         self.observed = frozenset(structure.observed)
+        self.inputs = frozenset(structure.inputs)   # read from obs like an observation, never sampled
         self.spaces = {n: node.space for n, node in net.nodes.items()}
         self.orders = {True: structure.slice0, False: structure.step_order}
         self.cpds = {True: {n: net.nodes[n].slice0_cpd().cast(dtype) for n in structure.slice0},
@@ -82,6 +83,16 @@ class PyroSlices:
         value = value.to(self.dtype)
         return None if bool(torch.isnan(value).any()) else value
 
+    def _input(self, name: str, obs: dict):
+        """An input's value this frame: given, never sampled, no likelihood term."""
+        if name not in obs:
+            raise ModelError(f"to_pyro: no value for input node {name!r} in this frame; pass {{{name!r}: value}}")
+        value = self.observation(name, obs)
+        if value is None:
+            raise ModelError(f"to_pyro: input node {name!r} is missing (NaN / -1) in this frame; an input has no "
+                             f"distribution to fall back on, so give its value in every frame")
+        return value
+
     def run_slice(self, state, obs: dict, first: bool, record: bool) -> None:
         """``pyro.sample`` every node of one slice in topological order.
 
@@ -95,6 +106,9 @@ class PyroSlices:
         for name in self.orders[first]:
             cpd = self.cpds[first][name]
             parents = [values[ref.name] if ref.lag == 0 else state[ref.name] for ref in cpd.parents]
+            if name in self.inputs:
+                values[name] = self._input(name, obs)
+                continue
             observed = self.observation(name, obs) if name in self.observed else None
             if observed is not None and not record:
                 values[name] = observed

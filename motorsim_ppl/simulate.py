@@ -15,15 +15,18 @@ from .graph.dbn import DBN
 
 
 def simulate(net: DBN, frames: int, streams: int | None = None, seed: int = 0, clamp: dict | None = None,
-             dtype=torch.float32) -> dict:
+             dtype=torch.float32, inputs: dict | None = None) -> dict:
     """Sample every node for ``frames`` slices.
 
     ``clamp`` fixes nodes to given values in every slice (e.g. ``{"i": 2}`` for a
-    goal). Returns ``{name: (T, *E)}`` (or ``(B, T, *E)`` with ``streams``); a node
-    absent from slice 0 reads NaN (real) or -1 (discrete) there.
+    goal). ``inputs`` gives every input node's values per frame, ``(T, *E)`` (or
+    ``(B, T, *E)``): inputs are taken as given, never sampled. Returns
+    ``{name: (T, *E)}`` (or ``(B, T, *E)`` with ``streams``); a node absent from
+    slice 0 reads NaN (real) or -1 (discrete) there.
     """
     structure = net.validate()
     clamp = dict(clamp or {})
+    clamp.update(_input_frames(net, structure, inputs or {}, frames, streams))
     unknown = sorted(set(clamp) - set(net.nodes))
     if unknown:
         raise ModelError(f"simulate: clamp names unknown node(s) {unknown}; nodes: {sorted(net.nodes)}")
@@ -40,6 +43,8 @@ def simulate(net: DBN, frames: int, streams: int | None = None, seed: int = 0, c
             cpd = (node.slice0_cpd() if t == 0 else node.step_cpd()).cast(dtype)
             if name in clamp:
                 fill = torch.as_tensor(clamp[name])
+                if name in structure.inputs:
+                    fill = fill[:, t] if fill.dim() > 1 + len(node.space.event_shape) else fill[t]
                 value = fill.expand(*shape, *fill.shape[len(fill.shape) - len(node.space.event_shape):])
                 values[name] = value.long() if not node.space.event_shape else value.to(dtype)
                 continue
@@ -56,3 +61,30 @@ def simulate(net: DBN, frames: int, streams: int | None = None, seed: int = 0, c
         previous = values
     out = {n: torch.stack(v, 1) for n, v in history.items()}
     return out if streams else {n: v[0] for n, v in out.items()}
+
+
+def _input_frames(net: DBN, structure, inputs: dict, frames: int, streams) -> dict:
+    """Check ``inputs``: every input node, ``frames`` frames, no other node."""
+    extra = sorted(set(inputs) - set(structure.inputs))
+    if extra:
+        raise ModelError(f"simulate: inputs= names {extra}, which {'is' if len(extra) == 1 else 'are'} not an input "
+                         f"node; input nodes: {list(structure.inputs)}")
+    missing = [n for n in structure.inputs if n not in inputs]
+    if missing:
+        raise ModelError(f"simulate: input node(s) {missing} need values: pass inputs={{name: (T, ...) values}}")
+    out = {}
+    for name, value in inputs.items():
+        tensor = torch.as_tensor(value)
+        event = net.nodes[name].space.event_shape
+        batched = tensor.dim() == 2 + len(event)
+        if tensor.dim() not in (1 + len(event), 2 + len(event)) or tensor.shape[int(batched)] < frames or (
+                event and tuple(tensor.shape[-len(event):]) != tuple(event)):
+            raise ModelError(f"simulate: inputs of node {name!r} have shape {tuple(tensor.shape)}; expected "
+                             f"({frames}, {', '.join(map(str, event))}) or (B, {frames}, ...) for {frames} frames")
+        if batched:
+            if tensor.shape[0] != (streams or 1):
+                raise ModelError(f"simulate: inputs of node {name!r} have {tensor.shape[0]} streams, but "
+                                 f"streams={streams}; pass streams=B with (B, T, ...) inputs")
+            tensor = tensor.unsqueeze(2)
+        out[name] = tensor
+    return out

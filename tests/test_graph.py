@@ -36,7 +36,7 @@ BAD = [
     ("table wrong parent shape", lambda: declare(H, (("o", msp.Discrete(2)), dict(
         cpd=cpd.Table(np.full((3, 2), 0.5), given=["h"]), observed=True))), ["'o'", "expected (2, 2)"]),
     ("negative scale", lambda: declare(H, (("z", msp.Real(1)), dict(cpd=cpd.LinearGaussian(
-        [], bias=[0.0], scale=-1.0, given=["h"]), observed=True))), ["'z'", "scale", "> 0"]),
+        [], bias=[0.0], scale=-1.0, given=["h"]), observed=True))), ["'z'", "scale", ">= 0"]),
     ("NaN scale", lambda: declare(X, (("z", msp.Real(2)), dict(cpd=cpd.Gaussian(float("nan"), given=["x"]),
                                                                    observed=True))), ["'z'", "scale"]),
     ("observed without cpd", lambda: declare((("o", msp.Discrete(2)), dict(init=cpd.Table([0.5, 0.5]),

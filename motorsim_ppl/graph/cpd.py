@@ -318,6 +318,36 @@ class Persist(CPD):
         return pyro.distributions.Delta(parents[0], event_dim=1)
 
 
+class Input(CPD):
+    """An exogenous input (``net.node(name, space, input=True)``): given each frame, never inferred.
+
+    Its value arrives with the observations (a control, a time-varying index) and
+    adds no likelihood term: ``log_prob`` is zero and, as a discrete factor, its
+    table is all ones. It has no parents and cannot be sampled: a missing input
+    is an error (``observations.py`` names the frame).
+    """
+
+    family = "Input"
+
+    def bind(self, node, space, init=None):
+        self.child_space = type(space)
+        return super().bind(node, space, init)
+
+    def sample(self, parents, generator, shape=()):
+        raise ModelError(f"input node {self.node!r} has no distribution to sample from; supply its value in "
+                         f"every frame with the observations (e.g. {{{self.node!r}: values}})")
+
+    def log_prob(self, value, parents):
+        shape = value.shape if isinstance(self.space, Discrete) else value.shape[:-1]
+        return torch.zeros(shape, dtype=torch.float64, device=value.device)
+
+    def full_table(self, parent_cards):
+        return torch.ones(self.space.card, dtype=torch.float64)
+
+    def to_spec(self):
+        return {"family": self.family, "given": []}
+
+
 class Sticky(DiscreteCPD):
     """Keeps its value with probability ``stay``, else redraws.
 

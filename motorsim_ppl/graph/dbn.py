@@ -38,6 +38,7 @@ class Node:
     cpd: cpds.CPD | None
     init: cpds.CPD | None
     observed: bool
+    input: bool = False           # an exogenous input: supplied with the observations, no likelihood
 
     def slice0_cpd(self) -> cpds.CPD | None:
         return self.init if self.init is not None else self.cpd
@@ -63,6 +64,7 @@ class Structure:
     step_order: tuple[str, ...]   # all nodes of a slice t >= 1, in topological order
     observed: tuple[str, ...]
     latent: tuple[str, ...]
+    inputs: tuple[str, ...] = ()  # exogenous inputs (neither observed nor latent), in step order
 
 
 class DBN:
@@ -75,14 +77,24 @@ class DBN:
         self._structure: Structure | None = None
 
     # -- declaration -------------------------------------------------------------------
-    def node(self, name: str, space, *, cpd=None, init=None, observed: bool = False) -> None:
-        """Declare a node (checks its CPDs against its space at once; the graph at ``validate``)."""
+    def node(self, name: str, space, *, cpd=None, init=None, observed: bool = False, input: bool = False) -> None:
+        """Declare a node (checks its CPDs against its space at once; the graph at ``validate``).
+
+        ``input=True`` declares an exogenous input (a control ``u_t``, a time-varying
+        index): it takes no CPD, its value is supplied with the observations in every
+        frame (slice 0 included) and it adds no likelihood term.
+        """
         if not isinstance(name, str) or not name.replace("_", "a").replace(".", "a").isalnum() or name[0].isdigit():
             raise ModelError(f"node name {name!r} must be an identifier (letters, digits, '_', '.')")
         if name in self.nodes:
             raise ModelError(f"node {name!r} is declared twice; give each node a unique name")
         if not isinstance(space, (Discrete, Real)):
             raise ModelError(f"node {name!r}: space must be msp.Discrete(card) or msp.Real(dim), got {space!r}")
+        if input:
+            if cpd is not None or init is not None or observed:
+                raise ModelError(f"input node {name!r} takes no cpd=, init= or observed=: its value is supplied "
+                                 f"with the observations in every frame and has no distribution")
+            cpd, init = cpds.Input(), cpds.Input()
         if cpd is None and init is None:
             raise ModelError(f"node {name!r} has neither cpd= nor init=; give it at least one CPD")
         if observed and cpd is None:
@@ -98,9 +110,9 @@ class DBN:
                                  f"{[str(p) for p in init.parents if p.lag]}; slice 0 has no previous slice")
         if cpd is not None:
             cpd.bind(name, space, init)
-        node = Node(name, space, cpd, init, bool(observed))
+        node = Node(name, space, cpd, init, bool(observed), bool(input))
         self.nodes[name] = node
-        self.graph.add_node(name, space=space, observed=node.observed)
+        self.graph.add_node(name, space=space, observed=node.observed, input=node.input)
         self._structure = None
 
     def __getitem__(self, name: str) -> Node:
@@ -131,8 +143,9 @@ class DBN:
         step_order = self._topological(lambda n: self.nodes[n].step_cpd(), self.nodes, "slice t>=1")
         order0 = self._topological(lambda n: self.nodes[n].slice0_cpd(), slice0, "slice 0")
         observed = tuple(n for n in step_order if self.nodes[n].observed)
-        latent = tuple(n for n in step_order if not self.nodes[n].observed)
-        self._structure = Structure(order0, step_order, observed, latent)
+        inputs = tuple(n for n in step_order if self.nodes[n].input)
+        latent = tuple(n for n in step_order if not self.nodes[n].observed and not self.nodes[n].input)
+        self._structure = Structure(order0, step_order, observed, latent, inputs)
         return self._structure
 
     def _rebuild_graph(self) -> None:
@@ -212,6 +225,9 @@ class DBN:
         nodes = []
         for node in self.nodes.values():
             entry = {"name": node.name, "space": node.space.to_spec(), "observed": node.observed}
+            if node.input:
+                nodes.append({**entry, "input": True})
+                continue
             if node.cpd is not None:
                 entry["cpd"] = node.cpd.to_spec()
             if node.init is not None:
@@ -228,7 +244,7 @@ class DBN:
             net.node(entry["name"], space_from_spec(entry["space"]),
                      cpd=cpds.cpd_from_spec(entry["cpd"]) if "cpd" in entry else None,
                      init=cpds.cpd_from_spec(entry["init"]) if "init" in entry else None,
-                     observed=entry.get("observed", False))
+                     observed=entry.get("observed", False), input=entry.get("input", False))
         return net
 
     def save(self, path) -> Path:

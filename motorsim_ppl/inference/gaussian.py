@@ -1,21 +1,41 @@
-"""Linear-Gaussian block kernels shared by the Kalman bank, the optimal proposal
-and Rao-Blackwellised SMC.
+"""Linear-Gaussian block kernels shared by the Kalman bank, the IMM filter, the
+optimal proposal and Rao-Blackwellised SMC, in square-root (factor) form.
 
 A *block* stacks the real nodes of one slice into a vector ``y`` of size ``N``:
 
-    y = M y + C y_prev + c + e,      e ~ N(0, diag(noise_var))
+    y = M y + C y_prev + c + e,      e ~ N(0, G G^T),   y_prev ~ N(m, R R^T)
 
 with ``M`` strictly lower-triangular (the block is in topological order), ``C``
-mapping the previous slice's carried Gaussian ``y_prev ~ N(m, V)`` and ``c`` the
-contribution of everything already sampled (discrete parents, sampled real
-parents). Conditioning on the observed components gives the predictive
-log-likelihood (the incremental weight of the optimal proposal, Doucet et al.
-2000) and the posterior of the latent components.
+mapping the previous slice's carried Gaussian, ``c`` the contribution of
+everything already known (discrete parents, sampled real parents, inputs) and
+``G`` the noise factor (block-diagonal, one block per node; any square root of
+the noise covariance, singular allowed: a zero block is a deterministic node).
+With ``L = I - M`` (unit lower-triangular)::
+
+    mean(y)  = L^{-1} (C m + c)                                  ``block_mean``
+    cov(y)   = F F^T,   F = L^{-1} [C R, G]                      ``block_factor``
+
+Conditioning on the observed components ``o`` (latent ``a``) never forms a
+covariance difference or an inverse: with the rows of ``F`` put observed first,
+an LQ factorisation ``P F = T Q`` (``T`` lower-triangular, ``Q`` orthonormal
+rows, computed as the QR of ``(P F)^T``) gives
+
+    T = [[T_oo, 0], [T_ao, T_aa]],   cov(o) = T_oo T_oo^T,  cov(a, o) = T_ao T_oo^T,
+    w = T_oo^{-1} (value - mean_o)                               whitened residual (triangular solve)
+    mean(a | o) = mean_a + T_ao w,   cov(a | o) = T_aa T_aa^T    (PSD by construction)
+    log p(o) = -1/2 (|w|^2 + 2 sum log|diag T_oo| + n_o log 2 pi)
+
+(Kaminski, Bryson & Schmidt 1971; the array square-root filter of Kailath,
+Sayed & Hassibi 2000, ch. 12). Rounding then acts on factors, whose condition
+number is the square root of the covariance's: a prior sd of 1e6 seen by
+sensors of sd 0.1 keeps a relative error near machine precision, where the
+covariance form ``S_aa - S_ao S_oo^{-1} S_oa`` cancels catastrophically.
 
 Shapes: leading dims ``S`` (``(B, P)`` in SMC, ``(B, K)`` in a Kalman bank);
-``M`` ``S + (N, N)``, ``C`` ``S + (N, N_prev)``, ``c`` ``S + (N,)``. All kernels
-compute in float64: the matrices are small and positive-definiteness over long
-streams matters more than speed here.
+``M`` ``S' + (N, N)``, ``C`` ``S' + (N, N_prev)``, ``c`` ``S + (N,)``, factors
+``S' + (N, K)``. The covariance part may lack the particle dims (``S'``
+broadcastable to ``S``): a covariance shared by all particles is factored once,
+and only the means run per particle. Everything computes in float64.
 """
 from __future__ import annotations
 
@@ -24,35 +44,179 @@ from typing import NamedTuple
 
 import torch
 
+DOUBLE = torch.float64
+# Floor on |diag T_oo|: an observed component with zero variance (a noiseless
+# sensor of a deterministic quantity) gets a finite, vanishing likelihood width
+# instead of a division by zero.
+_DIAGONAL_FLOOR = 1e-150
+
 
 class BlockPosterior(NamedTuple):
     mean: torch.Tensor            # S + (N_latent,)
-    cov: torch.Tensor             # S + (N_latent, N_latent)
+    cov: torch.Tensor             # S' + (N_latent, N_latent)
     log_likelihood: torch.Tensor  # S, log p(observed components | everything before)
+    factor: torch.Tensor | None = None   # S' + (N_latent, N_latent), cov = factor factor^T
 
 
-def block_moments(M, C, c, noise_var, prev_mean=None, prev_cov=None):
-    """Joint mean ``S + (N,)`` and covariance ``S' + (N, N)`` of the block.
+def psd_factor(cov: torch.Tensor) -> torch.Tensor:
+    """A square root ``R`` with ``R R^T = cov`` for a symmetric PSD ``cov`` ``S + (N, N)``.
 
-    ``y = (I - M)^{-1} (C y_prev + c + e)``; ``I - M`` is unit lower-triangular.
-    Every input may lack leading dims (broadcasting): the covariance keeps only
-    the dims of ``M``, ``C``, ``noise_var`` and ``prev_cov`` -- a covariance shared by
-    all particles is factored once, not ``P`` times.
+    Cholesky where it succeeds (``R`` lower-triangular); a singular matrix (rank-
+    deficient noise, a deterministic node) falls back to the eigen-factor
+    ``U sqrt(max(lambda, 0))``, which is exact for PSD input, not a jittered guess.
     """
-    c = c.double()
-    num = c.shape[-1]
-    eye = torch.eye(num, dtype=torch.float64, device=c.device)
-    lower = eye - M.double()
-    inverse = torch.linalg.solve_triangular(lower, eye.expand_as(lower), upper=False, unitriangular=True)
-    drive_mean = c
-    drive_cov = torch.diag_embed(noise_var.double())
+    cov = cov.to(DOUBLE)
+    chol, info = torch.linalg.cholesky_ex(cov)
+    if not bool((info > 0).any()):
+        return chol
+    values, vectors = torch.linalg.eigh(0.5 * (cov + cov.transpose(-1, -2)))
+    eigen = vectors * values.clamp_min(0.0).sqrt().unsqueeze(-2)
+    return torch.where((info > 0)[..., None, None], eigen, chol)
+
+
+def solve_lower(lower: torch.Tensor, rhs: torch.Tensor, unitriangular: bool = False) -> torch.Tensor:
+    """``lower^{-1} rhs`` for vectors ``rhs`` ``S + (n,)`` and a triangular ``lower`` ``S' + (n, n)``.
+
+    Where ``lower`` is shared along a dim of ``S`` (size 1 in ``S'``), those
+    right-hand sides become columns of one solve instead of copies of the matrix.
+    """
+    num = lower.shape[-1]
+    lead = torch.broadcast_shapes(lower.shape[:-2], rhs.shape[:-1])
+    matrix_lead = (1,) * (len(lead) - (lower.dim() - 2)) + tuple(lower.shape[:-2])
+    shared_dims = [d for d in range(len(lead)) if matrix_lead[d] == 1 and lead[d] > 1]
+    if not shared_dims:
+        solved = torch.linalg.solve_triangular(lower, rhs.unsqueeze(-1), upper=False, unitriangular=unitriangular)
+        return solved.squeeze(-1).expand(*lead, num)
+    keep = [d for d in range(len(lead)) if d not in shared_dims]
+    columns = rhs.expand(*lead, num).permute(*keep, len(lead), *shared_dims)
+    columns = columns.reshape(*[lead[d] for d in keep], num, -1)
+    matrix = lower.reshape(*matrix_lead, num, num).reshape(*[matrix_lead[d] for d in keep], num, num)
+    solved = torch.linalg.solve_triangular(matrix, columns, upper=False, unitriangular=unitriangular)
+    solved = solved.reshape(*[lead[d] for d in keep], num, *[lead[d] for d in shared_dims])
+    # solved is (*kept dims, n, *shared dims): put every dim back in place, n last.
+    order = [keep.index(d) if d in keep else len(keep) + 1 + shared_dims.index(d) for d in range(len(lead))]
+    return solved.permute(*order, len(keep))
+
+
+def block_mean(M, C, c, prev_mean=None) -> torch.Tensor:
+    """``L^{-1} (C m + c)``: the block's mean ``S + (N,)`` (``L = I - M`` unit lower-triangular)."""
+    drive = c.to(DOUBLE)
     if prev_mean is not None:
-        C = C.double()
-        drive_mean = drive_mean + (C @ prev_mean.double().unsqueeze(-1)).squeeze(-1)
-        drive_cov = drive_cov + C @ prev_cov.double() @ C.transpose(-1, -2)
-    mean = (inverse @ drive_mean.unsqueeze(-1)).squeeze(-1) if inverse.dim() > 2 else drive_mean @ inverse.T
-    cov = inverse @ drive_cov @ inverse.transpose(-1, -2)
-    return mean, 0.5 * (cov + cov.transpose(-1, -2))
+        drive = drive + (C.to(DOUBLE) @ prev_mean.to(DOUBLE).unsqueeze(-1)).squeeze(-1)
+    num = drive.shape[-1]
+    if not bool(M.any()):
+        return drive
+    lower = torch.eye(num, dtype=DOUBLE, device=drive.device) - M.to(DOUBLE)
+    return solve_lower(lower, drive, unitriangular=True)
+
+
+def block_factor(M, C, noise_factor, prev_factor=None) -> torch.Tensor:
+    """``F = L^{-1} [C R, G]`` ``S' + (N, N_prev + N)`` (or ``L^{-1} G`` without a carried Gaussian).
+
+    ``noise_factor`` ``G`` ``S' + (N, N)``: any square root of the noise covariance
+    (zero rows for deterministic nodes); ``prev_factor`` ``R`` ``S' + (N_prev, N_prev)``.
+    """
+    noise_factor = noise_factor.to(DOUBLE)
+    drive = noise_factor
+    if prev_factor is not None:
+        carried = C.to(DOUBLE) @ prev_factor.to(DOUBLE)
+        lead = torch.broadcast_shapes(carried.shape[:-2], noise_factor.shape[:-2])
+        drive = torch.cat([carried.expand(*lead, *carried.shape[-2:]),
+                           noise_factor.expand(*lead, *noise_factor.shape[-2:])], -1)
+    num = drive.shape[-2]
+    if not bool(M.any()):
+        return drive
+    lower = torch.eye(num, dtype=DOUBLE, device=drive.device) - M.to(DOUBLE)
+    lead = torch.broadcast_shapes(lower.shape[:-2], drive.shape[:-2])
+    return torch.linalg.solve_triangular(lower.expand(*lead, num, num), drive.expand(*lead, *drive.shape[-2:]),
+                                         upper=False, unitriangular=True)
+
+
+def lower_factor(factor: torch.Tensor) -> torch.Tensor:
+    """The lower-triangular ``T`` ``S + (N, N)`` of the LQ factorisation ``factor = T Q`` (``factor`` ``S + (N, K)``).
+
+    ``T T^T = factor factor^T`` without forming the product: ``T = R^T`` for the QR
+    ``factor^T = Q^T R``. Needs ``K >= N`` (pad with zero columns otherwise).
+    """
+    num, width = factor.shape[-2:]
+    if width < num:
+        factor = torch.cat([factor, factor.new_zeros(*factor.shape[:-1], num - width)], -1)
+    # Q is never used; computing it is needed only for gradients (learning through the filter).
+    mode = "reduced" if factor.requires_grad else "r"
+    return torch.linalg.qr(factor.transpose(-1, -2), mode=mode).R.transpose(-1, -2)
+
+
+def condition_factor(mean, factor, latent_index, observed_index, value, present) -> BlockPosterior:
+    """Condition ``N(mean, factor factor^T)`` on its observed components (square-root form).
+
+    ``mean`` ``S + (N,)``; ``factor`` ``S' + (N, K)``; ``value`` and ``present``
+    ``S'' + (N_obs,)`` (broadcast against ``S``), ``present`` bool: a missing
+    component (``False``) is left unconditioned and adds exactly zero to the
+    log-likelihood. Returns the posterior of the latent components and
+    ``log p(observed)``; see the module docstring for the math.
+    """
+    latent_mean = mean[..., latent_index].to(DOUBLE)
+    factor = factor.to(DOUBLE)
+    if not observed_index:
+        posterior_factor = lower_factor(factor[..., latent_index, :])
+        zero = torch.zeros(mean.shape[:-1], dtype=DOUBLE, device=mean.device)
+        return BlockPosterior(latent_mean, _outer(posterior_factor), zero, posterior_factor)
+    num_obs = len(observed_index)
+    present = present.to(torch.bool)
+    rows = factor[..., observed_index + latent_index, :]
+    if not bool(present.all()):
+        rows = _drop_missing(rows, present, num_obs)
+    triangle = lower_factor(rows)
+    t_oo, t_ao, t_aa = triangle[..., :num_obs, :num_obs], triangle[..., num_obs:, :num_obs], \
+        triangle[..., num_obs:, num_obs:]
+    diagonal = torch.diagonal(t_oo, dim1=-2, dim2=-1)
+    safe = torch.where(diagonal.abs() < _DIAGONAL_FLOOR, torch.full_like(diagonal, _DIAGONAL_FLOOR), diagonal)
+    t_oo = t_oo - torch.diag_embed(diagonal) + torch.diag_embed(safe)
+    residual = torch.where(present, value.to(DOUBLE) - mean[..., observed_index].to(DOUBLE),
+                           torch.zeros((), dtype=DOUBLE, device=mean.device))
+    whitened = solve_lower(t_oo, residual)
+    post_mean = latent_mean + (t_ao @ whitened.unsqueeze(-1)).squeeze(-1)
+    log_det = 2 * torch.log(safe.abs()).sum(-1)
+    count = present.to(DOUBLE).sum(-1)
+    log_likelihood = -0.5 * ((whitened * whitened).sum(-1) + log_det + count * math.log(2 * math.pi))
+    return BlockPosterior(post_mean, _outer(t_aa), log_likelihood, t_aa)
+
+
+def _drop_missing(rows, present, num_obs):
+    """Missing observed rows become private unit rows: they decouple and whiten to zero."""
+    lead = torch.broadcast_shapes(rows.shape[:-2], present.shape[:-1])
+    rows = rows.expand(*lead, *rows.shape[-2:])
+    present = present.expand(*lead, num_obs)
+    mask = torch.cat([present, torch.ones(*lead, rows.shape[-2] - num_obs, dtype=torch.bool,
+                                           device=rows.device)], -1)
+    rows = rows * mask.unsqueeze(-1)
+    private = torch.zeros(*lead, rows.shape[-2], num_obs, dtype=DOUBLE, device=rows.device)
+    private[..., :num_obs, :] = torch.diag_embed((~present).to(DOUBLE))
+    return torch.cat([rows, private], -1)
+
+
+def _outer(factor):
+    """``factor factor^T``, symmetrised (PSD by construction, symmetric to the last bit)."""
+    product = factor @ factor.transpose(-1, -2)
+    return 0.5 * (product + product.transpose(-1, -2))
+
+
+def diagonal_factor(noise_var: torch.Tensor) -> torch.Tensor:
+    """The factor ``diag(sqrt(noise_var))`` ``S + (N, N)`` of independent noise variances ``S + (N,)``."""
+    return torch.diag_embed(noise_var.to(DOUBLE).clamp_min(0.0).sqrt())
+
+
+def block_moments(M, C, c, noise_var, prev_mean=None, prev_cov=None, noise_factor=None):
+    """Joint mean ``S + (N,)`` and covariance ``S' + (N, N)`` of the block (covariance form).
+
+    Kept for callers that want moments; the engines use ``block_mean`` /
+    ``block_factor`` / ``condition_factor``. ``noise_factor`` replaces the
+    diagonal ``noise_var`` when given.
+    """
+    noise = diagonal_factor(noise_var) if noise_factor is None else noise_factor
+    prev_factor = None if prev_cov is None else psd_factor(prev_cov)
+    mean = block_mean(M, C, c, prev_mean)
+    return mean, _outer(block_factor(M, C, noise, prev_factor))
 
 
 def shared(tensor: torch.Tensor, event_dims: int) -> torch.Tensor:
@@ -63,54 +227,23 @@ def shared(tensor: torch.Tensor, event_dims: int) -> torch.Tensor:
     return tensor[tuple(index)]
 
 
-def condition(mean, cov, latent_index, observed_index, value, present):
-    """Condition a joint Gaussian on its observed components.
+def condition(mean, cov, latent_index, observed_index, value, present) -> BlockPosterior:
+    """``condition_factor`` for a joint Gaussian given by its covariance ``S' + (N, N)``.
 
-    ``value`` ``S' + (N_obs,)`` (broadcast against ``S``), ``present`` the same
-    shape, bool: missing components (``False``) are left unconditioned and add
-    exactly zero to the log-likelihood.
+    The covariance is factored once (``psd_factor``); callers that build the
+    block themselves should pass the factor to ``condition_factor`` directly and
+    keep the precision that forming ``cov`` loses.
     """
-    latent = mean[..., latent_index]
-    if not observed_index:
-        zero = torch.zeros(mean.shape[:-1], dtype=torch.float64, device=mean.device)
-        return BlockPosterior(latent, cov[..., latent_index, :][..., :, latent_index], zero)
-    # The covariance part may be shared across leading dims (see block_moments):
-    # solve once per covariance, apply per mean.
-    present = present.to(torch.bool)
-    value = torch.where(present, value.double(), torch.zeros((), dtype=torch.float64))
-    pair = present.unsqueeze(-1) & present.unsqueeze(-2)
-    eye = torch.eye(len(observed_index), dtype=torch.float64, device=mean.device)
-    # Missing components get unit variance and no correlation: they drop out of the solve.
-    s_oo = torch.where(pair, cov[..., observed_index, :][..., :, observed_index], eye)
-    s_ao = cov[..., latent_index, :][..., :, observed_index] * present.unsqueeze(-2)
-    residual = (value - mean[..., observed_index]) * present
-    chol, info = torch.linalg.cholesky_ex(s_oo)
-    if bool((info > 0).any()):
-        chol = torch.linalg.cholesky(s_oo + 1e-12 * eye)
-    precision = torch.cholesky_inverse(chol)                              # shared where S_oo is
-    solved = precision @ residual.unsqueeze(-1)
-    gain_t = precision @ s_ao.transpose(-1, -2)                           # S_oo^{-1} S_oa
-    post_mean = latent + (s_ao @ solved).squeeze(-1)
-    post_cov = cov[..., latent_index, :][..., :, latent_index] - s_ao @ gain_t
-    post_cov = 0.5 * (post_cov + post_cov.transpose(-1, -2))
-    log_det = 2 * torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)
-    quad = (residual.unsqueeze(-1) * solved).sum((-1, -2))
-    count = present.double().sum(-1)
-    return BlockPosterior(post_mean, post_cov, -0.5 * (quad + log_det + count * math.log(2 * math.pi)))
+    return condition_factor(mean, psd_factor(shared(cov, 2)), latent_index, observed_index, value, present)
 
 
 def sample_gaussian(mean, cov, generator, noise=None):
-    """Draw from ``N(mean, cov)``; a tiny jitter rescues covariances at the PD edge.
+    """Draw from ``N(mean, cov)``; a singular (PSD) ``cov`` draws on its support exactly.
 
     ``noise``: standard-normal draws ``mean.shape`` to use instead of fresh ones
     (SQMC passes ``Phi^-1`` of its quasi-random points, ``inference/qmc.py``).
     """
-    eye = torch.eye(mean.shape[-1], dtype=torch.float64, device=mean.device)
-    cov = shared(cov, 2)
-    chol, info = torch.linalg.cholesky_ex(cov)
-    if bool((info > 0).any()):
-        scale = cov.diagonal(dim1=-2, dim2=-1).mean(-1).clamp_min(1e-30)[..., None, None]
-        chol = torch.linalg.cholesky(cov + 1e-10 * scale * eye)
+    factor = psd_factor(shared(cov, 2))
     if noise is None:
-        noise = torch.randn(mean.shape, dtype=torch.float64, generator=generator, device=mean.device)
-    return mean + (chol @ noise.unsqueeze(-1)).squeeze(-1)
+        noise = torch.randn(mean.shape, dtype=DOUBLE, generator=generator, device=mean.device)
+    return mean + (factor @ noise.unsqueeze(-1)).squeeze(-1)
