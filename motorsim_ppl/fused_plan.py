@@ -204,7 +204,11 @@ def _linear_mean(node, cpd, spaces, constants):
 
 
 def real_kernels(node, cpd, spaces, constants):
-    """``(sample_fn, log_prob_fn, constant)`` of a real node: mean plus scaled noise, diagonal Gaussian density."""
+    """``(sample_fn, log_prob_fn, constant)`` of a real node: mean plus scaled noise, diagonal Gaussian density.
+
+    ``log_prob_fn(current, previous, value, mask=None)``: ``mask`` ``(D, B, 1)`` (1 observed, 0 missing)
+    restricts the density to the observed coordinates; ``constant`` is that of all ``D`` coordinates.
+    """
     mean = mean_kernel(node, cpd, spaces, constants)
     scale = _scale_spec(node, cpd, spaces, constants)
     dim = spaces[node].dim
@@ -222,16 +226,22 @@ def real_kernels(node, cpd, spaces, constants):
     if isinstance(scale, float):
         constant = -dim * (math.log(scale) + half_log_two_pi)
 
-        def log_prob(current, previous, value):
+        def log_prob(current, previous, value, mask=None):
             difference = mean(current, previous, None) - value
+            if mask is not None:   # (D, B, 1): 1 where the coordinate was observed (per-dimension missing data)
+                difference.mul_(mask)
             return torch.linalg.vecdot(difference, difference, dim=0), -0.5 / scale ** 2
     else:
         constant = -dim * half_log_two_pi
 
-        def log_prob(current, previous, value):
+        def log_prob(current, previous, value, mask=None):
             scales = scale if isinstance(scale, torch.Tensor) else _gathered(scale[1], scale[0](current, previous))
             z = (mean(current, previous, None) - value).div_(scales)
-            return -0.5 * z.square_().sum(0) - torch.log(scales).expand_as(z).sum(0), 1.0
+            log_scales = torch.log(scales).expand_as(z)
+            if mask is not None:
+                z.mul_(mask)
+                log_scales = log_scales * mask
+            return -0.5 * z.square_().sum(0) - log_scales.sum(0), 1.0
 
     return sample, log_prob, constant
 

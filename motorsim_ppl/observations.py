@@ -3,11 +3,23 @@
 Observations align with slices: ``obs[name][t]`` is frame ``t``, slice 0 first.
 Discrete nodes take integer arrays ``(T,)`` or ``(B, T)`` with ``-1`` for a
 missing frame; real nodes take ``(T, D)`` or ``(B, T, D)`` with ``NaN`` for a
-missing frame (a frame with any ``NaN`` component counts as missing). Anything
-else raises ``ModelError`` naming the node and the expected shape.
+missing coordinate. Missing data are per dimension: a frame ``[1.0, nan]``
+conditions on its first coordinate and leaves the second unobserved, so the
+presence mask of a real node is per component (``(B, T, D)``, one frame
+``(B, D)``) and that of a discrete node per frame (``(B, T)``). Anything else
+raises ``ModelError`` naming the node and the expected shape.
+
+``masked_log_prob`` is the density of the present coordinates only: the
+marginal of the observation model on the rows that were seen,
+
+    log p(z_t[o] | parents) = log N(z_t[o]; mu[o], Sigma[o, o]),   o = present coordinates,
+
+exact for diagonal and full covariances (a missing row is replaced by a unit
+variance with zero residual, which adds exactly ``-log(2 pi) / 2``, removed again).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -67,8 +79,41 @@ def check_real(tensor: torch.Tensor, node: ObservedNode, dtype) -> tuple[torch.T
         where = tuple(int(i) for i in torch.isinf(tensor).nonzero()[0])
         raise ModelError(f"observation of node {node.name!r} at index {where} is infinite; "
                          f"use NaN for a missing frame")
-    present = ~torch.isnan(tensor).any(-1)
+    present = ~torch.isnan(tensor)
     return torch.nan_to_num(tensor, nan=0.0), present
+
+
+def frame_present(present: torch.Tensor, discrete: bool) -> torch.Tensor:
+    """``(B,)`` bool: did the frame carry any evidence for the node (any coordinate present)?"""
+    return present if discrete else present.any(-1)
+
+
+def masked_log_prob(distribution, value: torch.Tensor, present: torch.Tensor, node: str = "?") -> torch.Tensor:
+    """Log-density of the present coordinates of ``value`` under ``distribution`` (the marginal on them).
+
+    Shapes: ``value`` ``S + (D,)``, ``present`` broadcastable to it (bool); returns ``S``.
+    ``distribution``: ``Independent(Normal)`` / ``Normal`` (per-coordinate terms summed over
+    the present ones) or ``MultivariateNormal`` (the missing rows and columns swapped for
+    the identity, residual zero: its Cholesky factor is the marginal's, padded). A coordinate
+    that is missing adds exactly zero, as a wholly missing frame does.
+    """
+    present = present.to(torch.bool).expand(value.shape)
+    base = distribution
+    while isinstance(base, torch.distributions.Independent):
+        base = base.base_dist
+    if isinstance(base, torch.distributions.Normal):
+        terms = base.log_prob(value)
+        return torch.where(present, terms, torch.zeros((), dtype=terms.dtype, device=terms.device)).sum(-1)
+    if isinstance(base, torch.distributions.MultivariateNormal):
+        cov, mean = base.covariance_matrix.double(), base.mean.double()
+        pair = present.unsqueeze(-1) & present.unsqueeze(-2)
+        eye = torch.eye(value.shape[-1], dtype=torch.float64, device=value.device)
+        marginal = torch.distributions.MultivariateNormal(torch.where(present, mean, 0.0), torch.where(pair, cov, eye))
+        missing = (~present).double().sum(-1)
+        return marginal.log_prob(torch.where(present, value.double(), 0.0)) + 0.5 * missing * math.log(2 * math.pi)
+    raise ModelError(f"node {node!r}: a frame has some coordinates missing (NaN) and others present, but its CPD's "
+                     f"distribution {type(distribution).__name__} cannot be marginalised per coordinate (Normal, "
+                     f"Independent(Normal) and MultivariateNormal can); mark the whole frame NaN instead")
 
 
 class ObservationChecker:
@@ -93,7 +138,8 @@ class ObservationChecker:
     def sequence(self, observations: dict):
         """Check a whole sequence; returns ``(values, present, streams, squeeze, T)``.
 
-        ``values[name]`` is ``(B, T, *E)``, ``present[name]`` ``(B, T)`` bool.
+        ``values[name]`` is ``(B, T, *E)``; ``present[name]`` is bool ``(B, T, D)`` for a real
+        node (per coordinate) and ``(B, T)`` for a discrete one.
         """
         self._keys(observations)
         values, present, shapes = {}, {}, {}
@@ -121,7 +167,10 @@ class ObservationChecker:
         return values, present, streams, squeeze, frames
 
     def frame(self, frame: dict, streams: int | None):
-        """Check one online frame; returns ``({name: (values (B, *E), present (B,))}, B, squeeze)``."""
+        """Check one online frame; returns ``({name: (values (B, *E), present)}, B, squeeze)``.
+
+        ``present`` is ``(B, D)`` for a real node, ``(B,)`` for a discrete one.
+        """
         self._keys(frame)
         out, batch, squeeze = {}, set(), True
         for name, node in self.nodes.items():

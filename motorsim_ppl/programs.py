@@ -15,13 +15,17 @@ import torch
 
 from .inference.gaussian import block_moments, condition, sample_gaussian, shared
 from .inference.smc import Particles, Propagation
-from .observations import ObservationChecker
+from .observations import ObservationChecker, frame_present, masked_log_prob
 
 PREVIOUS = "[t-1]"   # suffix of the previous-slice values a pending draw needs (never a node name)
 
 
 class CheckedFrame(dict):
-    """A frame already validated: ``{name: (values (B, *E), present (B,))}``."""
+    """A frame already validated: ``{name: (values (B, *E), present)}``.
+
+    ``present`` is per coordinate for a real node ``(B, D)`` and per frame for a discrete one ``(B,)``
+    (``observations.py``).
+    """
 
 
 @dataclass
@@ -96,6 +100,7 @@ class SlicePrograms:
         latent = [n for n in step.order if n not in step.observed]
         self.discrete_cards = {n: spaces[n].card for n in latent if hasattr(spaces[n], "card")}
         self.real_dims = {n: spaces[n].dim for n in latent if hasattr(spaces[n], "dim")}
+        self.discrete_observed = frozenset(n for n in first.observed | step.observed if hasattr(spaces[n], "card"))
         read_back = {ref.name for cpd in step.cpds.values() for ref in cpd.parents if ref.lag == 1}
         self.carried_reals = tuple(n for n in self.real_dims if n in read_back)
 
@@ -116,7 +121,8 @@ class SlicePrograms:
             return frame
         checked, batch, _ = self.checker.frame(frame, streams)
         if batch == 1 and streams > 1:
-            checked = {n: (v.expand(streams, *v.shape[1:]), p.expand(streams)) for n, (v, p) in checked.items()}
+            checked = {n: (v.expand(streams, *v.shape[1:]), p.expand(streams, *p.shape[1:]))
+                       for n, (v, p) in checked.items()}
         return CheckedFrame(checked)
 
     # -- one step ---------------------------------------------------------------------
@@ -144,7 +150,7 @@ class SlicePrograms:
             log_increment = log_increment + increment
         observed_any = torch.zeros(batch, dtype=torch.bool)
         for name in plan.observed:
-            observed_any = observed_any | frame[name][1]
+            observed_any = observed_any | frame_present(frame[name][1], name in self.discrete_observed)
         layout = plan.latent_layout if gaussian is not None else None
         return Propagation(Particles(values, gaussian, layout, pending), log_increment, observed_any)
 
@@ -155,15 +161,7 @@ class SlicePrograms:
         cpd = plan.cpds[name]
         parents = self._parents(cpd, values, previous)
         if name in plan.observed:
-            observation, present = frame[name]
-            value = observation.unsqueeze(1).expand(*shape, *observation.shape[1:])
-            increment = cpd.log_prob(value, parents).double().expand(shape)
-            if not bool(present.all()):
-                increment = torch.where(present.unsqueeze(-1), increment, torch.zeros((), dtype=torch.float64))
-                sampled = cpd.sample(parents, generator, shape)
-                mask = present.reshape(-1, *([1] * (value.dim() - 1)))
-                value = torch.where(mask, value.to(sampled.dtype), sampled)
-            return value, increment
+            return self._observed(cpd, name, parents, frame[name], shape, generator)
         if proposed is not None:
             value, log_q = proposed
             log_p = cpd.log_prob(value, parents).double().expand(shape)
@@ -175,6 +173,26 @@ class SlicePrograms:
         if value.is_floating_point():
             value = value.to(self.dtype)
         return value, None
+
+    def _observed(self, cpd, name, parents, frame_entry, shape, generator):
+        """An observed node outside the block: its value and ``log p(present coordinates | parents)``.
+
+        Missing coordinates (or a missing discrete frame) add nothing to the weight and are drawn
+        from the CPD, so children of the node still see a full value.
+        """
+        observation, present = frame_entry
+        value = observation.unsqueeze(1).expand(*shape, *observation.shape[1:])
+        if bool(present.all()):
+            return value, cpd.log_prob(value, parents).double().expand(shape)
+        seen = frame_present(present, name in self.discrete_observed)                      # (B,)
+        if name in self.discrete_observed or bool((present == seen.unsqueeze(-1)).all()):
+            increment = cpd.log_prob(value, parents).double().expand(shape)                 # whole frames missing
+        else:
+            increment = masked_log_prob(cpd.distribution(parents), value, present.unsqueeze(1), name).double()
+        increment = torch.where(seen.unsqueeze(-1), increment.expand(shape), torch.zeros((), dtype=torch.float64))
+        sampled = cpd.sample(parents, generator, shape)
+        mask = present.unsqueeze(1) if present.dim() == 2 else present.reshape(-1, *([1] * (value.dim() - 1)))
+        return torch.where(mask, value.to(sampled.dtype), sampled), increment
 
     def _block(self, plan, values, previous, frame, shape, generator):
         """Assemble ``y = M y + C y_prev + c + e`` for the block and condition on its observations."""
@@ -210,8 +228,7 @@ class SlicePrograms:
         mean, cov = block_moments(M, C, c, noise, *(carried if carried is not None else (None, None)))
         observed = [n for n in plan.block if n in plan.observed]
         obs_value = torch.cat([frame[n][0] for n in observed], -1).unsqueeze(1) if observed else None
-        obs_present = torch.cat([frame[n][1].unsqueeze(-1).expand(-1, self.spaces[n].dim) for n in observed],
-                                -1).unsqueeze(1) if observed else None
+        obs_present = torch.cat([frame[n][1] for n in observed], -1).unsqueeze(1) if observed else None   # per row
         posterior = condition(mean, cov, plan.latent_index, plan.observed_index, obs_value, obs_present)
         for name in observed:
             values[name] = frame[name][0].unsqueeze(1).expand(*shape, -1)
@@ -245,7 +262,7 @@ class SlicePrograms:
             values[name] = draw[..., part]
         for name, (present, cpd) in (particles.pending or {}).items():
             sampled = cpd.sample(self._parents(cpd, values, previous), generator, draw.shape[:2])
-            values[name] = torch.where(present.reshape(-1, 1, 1), values[name], sampled.to(values[name].dtype))
+            values[name] = torch.where(present.unsqueeze(1), values[name], sampled.to(values[name].dtype))
         return Particles(values)
 
     # -- SQMC hooks (inference/qmc.py) ---------------------------------------------------

@@ -80,7 +80,13 @@ class PyroSlices:
             raise ModelError(f"to_pyro: observation of node {name!r} has shape {tuple(value.shape)}; "
                              f"expected ({space.dim},) (one frame of one stream)")
         value = value.to(self.dtype)
-        return None if bool(torch.isnan(value).any()) else value
+        missing = torch.isnan(value)
+        if bool(missing.any()) and not bool(missing.all()):
+            where = missing.nonzero().flatten().tolist()
+            raise ModelError(f"to_pyro: observation of node {name!r} has coordinates {where} "
+                             f"missing (NaN) and others present; the Pyro bridge takes whole frames only (all NaN "
+                             f"for missing): use msp.compile or msp.exact, which condition on the present coordinates")
+        return None if bool(missing.any()) else value
 
     def run_slice(self, state, obs: dict, first: bool, record: bool) -> None:
         """``pyro.sample`` every node of one slice in topological order.

@@ -180,6 +180,7 @@ class FusedBootstrap:
         """Filter whole sequences ``{name: (T, ...) or (B, T, ...)}``; returns a ``FilterResult``."""
         program, num = self.program, self.num_particles
         values, present, streams, squeeze, frames = program.sequence_fn(observations)
+        present, self._masks = self._presence(values, present)
         frame_values, counts, self._absent = self._frames(values, present)
         buffers = Buffers(program, streams, num)
         generator = torch.Generator().manual_seed(self.seed)
@@ -221,6 +222,25 @@ class FusedBootstrap:
         return self._result(record, present, streams, squeeze, frames)
 
     # -- the steps ----------------------------------------------------------------------
+    def _presence(self, values, present):
+        """Per-frame presence ``(B, T)`` and, for real nodes, per-coordinate masks ``{(name, t): (D, B, 1)}``.
+
+        A mask exists only for the frames where some stream has some coordinates but not all
+        (per-dimension missing data); elsewhere the unmasked density is exact. ``self._counts``
+        keeps how many coordinates each stream observed ``(B, T)``, for the density's constant.
+        """
+        frames, masks, self._counts = {}, {}, {}
+        for name, mask in present.items():
+            if not self.program.observed_real[name]:
+                frames[name], self._counts[name] = mask, mask.double()
+                continue
+            frames[name], dim = mask.any(-1), mask.shape[-1]
+            self._counts[name] = mask.double().sum(-1) / dim
+            partial = (mask.any(-1) & ~mask.all(-1)).any(0)
+            for t in partial.nonzero().flatten().tolist():
+                masks[name, t] = mask[:, t].t().unsqueeze(-1).to(values[name].dtype).contiguous()
+        return frames, masks
+
     def _frames(self, values, present):
         """Per-frame values (real ``(D, B, 1)``, discrete ``(B, 1)``), presence counts and absence masks ``(B, T)``."""
         frame_values, counts = {}, {}
@@ -246,7 +266,11 @@ class FusedBootstrap:
             seen = counts[name][t]
             if not seen:
                 continue
-            density, scale = fn(current, previous, frame_values[name][t])
+            mask = self._masks.get((name, t))
+            if mask is None:
+                density, scale = fn(current, previous, frame_values[name][t])
+            else:
+                density, scale = fn(current, previous, frame_values[name][t], mask)
             if seen == streams:
                 log_weights.add_(density, alpha=scale)
             else:
@@ -352,7 +376,7 @@ class FusedBootstrap:
         increments = log_normaliser.clone()
         for part, frame in ((program.first, slice(0, 1)), (program.step, slice(1, None))):
             for name, _, constant in part.observations:
-                increments[:, frame] += constant * present[name][:, frame].double()
+                increments[:, frame] += constant * self._counts[name][:, frame]   # fraction of D observed
         absent0 = {n for n in list(program.discrete_cards) + list(program.real_dims) if n not in program.slice0_nodes}
         marginals, active = {}, {}
         for name in program.discrete_cards:

@@ -228,7 +228,9 @@ class NoveltyDetector:
         mean, cov = state_moments(particles, binding.states)
         predicted_mean, predicted_cov = predicted_observations(binding, particles, mean, cov)
         observation = torch.cat([frame[n][0].double() for n, _ in binding.observations], -1)
-        present = torch.stack([frame[n][1] for n, _ in binding.observations], -1).all(-1)
+        # Detection compares whole observations: a frame with any coordinate missing gives no verdict.
+        present = torch.cat([frame[n][1].reshape(log_weights.shape[0], -1) for n, _ in binding.observations],
+                            -1).all(-1)
         observation = torch.where(present.unsqueeze(-1), observation, predicted_mean[:, 0])
         increment = log_increment if log_increment is not None else torch.full(present.shape, math.nan)
         previous = state.log_weights if state.log_weights is not None else log_weights
