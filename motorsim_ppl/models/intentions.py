@@ -49,10 +49,11 @@ from .. import cpd
 from ..compile import plan_slices
 from ..errors import ModelError
 from ..exact import ExactEngine
-from ..graph import Discrete, Real
+from ..graph import Discrete
 from ..graph.layers import Hierarchy, Layer, stack
 from ..inference.smc import SMCEngine
 from ..programs import Allocation
+from .inverse import Hand, MinimumJerk, inverse_model
 from .reaching import DEFAULTS
 
 PROGRESS = ("duration", "hazard", "reached")
@@ -74,7 +75,7 @@ class ReachingLayer(Layer):
 
     def __init__(self, targets, gain=1.0, sigma_i=0.3, sigma_f=0.005, sigma_o=0.01, x0=(0.0, 0.0), sigma_0=0.02,
                  dt=0.04, context_prior=None, action_prior=None, stay=None, action_given_context=None,
-                 name: str = "reach"):
+                 inverse="potential", name: str = "reach"):
         super().__init__(name)
         self.targets = np.asarray(targets, dtype=np.float64)
         if self.targets.ndim != 2 or self.targets.shape[0] < 1:
@@ -84,15 +85,19 @@ class ReachingLayer(Layer):
         self.sigma_0, self.dt, self.stay = sigma_0, dt, stay
         self.context_prior, self.action_prior, self.action_given_context = context_prior, action_prior, \
             action_given_context
+        self.inverse = inverse_model(inverse, gain=gain, sigma_i=sigma_i)
 
     def declare(self, scope):
-        num_targets, dim = self.targets.shape
+        num_targets = self.targets.shape[0]
         action = self._declare_action(scope, num_targets)
-        scope.node("u", Real(dim), cpd=cpd.Attractor(self.targets, gain=self.gain, scale=self.sigma_i,
-                                                     given=["x[t-1]", action]))
-        scope.node("x", Real(dim), init=cpd.LinearGaussian([], bias=self.x0, scale=self.sigma_0),
-                   cpd=cpd.Kinematic(self.dt, self.sigma_f, given=["x[t-1]", "u"]))
-        scope.node("z", Real(dim), cpd=cpd.Gaussian(self.sigma_o, given=["x"]), observed=True)
+        hand = Hand(self.targets, self.x0, self.sigma_0, self.sigma_f, self.sigma_o, self.dt)
+        if isinstance(self.inverse, MinimumJerk):
+            # The plan restarts when the action changes: the clock counts frames since the last change.
+            frames = self.inverse.clock_frames(self.dt)
+            self.inverse.declare(scope, hand, action, clock_given=["k[t-1]", action, f"{action}[t-1]"],
+                                 clock_table=restart_clock_table(frames, num_targets))
+        else:
+            self.inverse.declare(scope, hand, action)
 
     def _declare_action(self, scope, num_targets: int) -> str:
         if scope.context is None:
@@ -295,9 +300,19 @@ def counter_table(count: int, num_steps: int) -> np.ndarray:
     return table
 
 
+def restart_clock_table(frames: int, num_actions: int) -> np.ndarray:
+    """``p(k_t | k_{t-1}, i_t, i_{t-1})`` ``(N, K, K, N)``: 0 when the action changes, else count up to ``N - 1``."""
+    table = np.zeros((frames, num_actions, num_actions, frames))
+    changed = ~np.eye(num_actions, dtype=bool)
+    table[:, changed, 0] = 1.0
+    for k in range(frames):
+        table[k, ~changed, min(k + 1, frames - 1)] = 1.0
+    return table
+
+
 def build(targets, sequences: dict, *, prior=None, progress: str = "duration", segment_duration: float = 1.3,
           duration_cv: float = 0.3, hazard_floor: float = 0.01, namespaced: bool = False, name: str = "intentions",
-          **reaching_params) -> Hierarchy:
+          inverse="potential", **reaching_params) -> Hierarchy:
     """The intention hierarchy over the reaching task: nodes ``j, s, i`` (and ``d``) above ``u, x, z``.
 
     Parameters
@@ -307,6 +322,9 @@ def build(targets, sequences: dict, *, prior=None, progress: str = "duration", s
     prior : ``p(j)`` ``(J,)``, default uniform.
     progress, segment_duration, duration_cv, hazard_floor : see ``IntentionLayer``.
     namespaced : ``True`` names the nodes ``intent.j, intent.s, intent.i, reach.u, ...``.
+    inverse : the reaching layer's inverse model, as in ``reaching.build`` (``"potential"``,
+        ``"second_order"``, ``"minimum_jerk"`` or an instance); with ``"minimum_jerk"`` the
+        movement clock restarts whenever the action changes.
     reaching_params : ``gain, sigma_i, sigma_f, sigma_o, x0, sigma_0, dt`` as in ``reaching.build``.
     """
     unknown = sorted(set(reaching_params) - set(DEFAULTS))
@@ -316,7 +334,7 @@ def build(targets, sequences: dict, *, prior=None, progress: str = "duration", s
     targets = np.asarray(targets, dtype=np.float64)
     # The start defaults to the origin in the targets' dimension (reaching.build's (0, 0) is 2-D).
     params = {**DEFAULTS, "x0": np.zeros(targets.shape[-1]), **reaching_params}
-    lower = ReachingLayer(targets, **params)
+    lower = ReachingLayer(targets, inverse=inverse, **params)
     hand = "reach.x" if namespaced else "x"
     upper = IntentionLayer(sequences, lower.targets.shape[0], prior=prior, progress=progress,
                            segment_duration=segment_duration, duration_cv=duration_cv, hazard_floor=hazard_floor,
@@ -423,4 +441,4 @@ def intention_names(net: Hierarchy) -> tuple[str, ...]:
 
 
 __all__ = ["IntentionLayer", "PROGRESS", "ReachingLayer", "SwitchTimeBank", "SwitchTimeLayer", "build",
-           "counter_table", "duration_hazards", "intention_names"]
+           "counter_table", "duration_hazards", "intention_names", "restart_clock_table"]
