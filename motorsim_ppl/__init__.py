@@ -10,12 +10,14 @@ from .compile import CompiledSMC, compile
 from .errors import InferenceError, ModelError
 from .exact import exact
 from .experiments.compare import compare
-from .graph import DBN, Discrete, Real
+from .graph import DBN, Discrete, Param, Real
+from .learning import Fit, fit
 from .pyro_bridge import to_pyro
 from .recognition import Recognition, recognize
 from .simulate import simulate
 
 __version__ = "0.1.0"
 
-__all__ = ["DBN", "CompiledSMC", "Discrete", "InferenceError", "ModelError", "Real", "compile", "cpd", "exact",
-           "compare", "inference", "Recognition", "recognize", "simulate", "to_pyro", "__version__"]
+__all__ = ["DBN", "CompiledSMC", "Discrete", "Fit", "InferenceError", "ModelError", "Param",
+           "Real", "compile", "cpd", "exact",
+           "compare", "fit", "inference", "Recognition", "recognize", "simulate", "to_pyro", "__version__"]

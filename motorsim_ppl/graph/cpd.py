@@ -17,6 +17,8 @@ proposal and Rao-Blackwellisation can be derived from the declaration.
 """
 from __future__ import annotations
 
+import functools
+import inspect
 import math
 import re
 from dataclasses import dataclass
@@ -24,6 +26,7 @@ from dataclasses import dataclass
 import torch
 
 from ..errors import ModelError
+from .params import Param, decode
 from .spaces import Discrete, Real
 
 _PARENT = re.compile(r"^\s*([A-Za-z_][A-Za-z0-9_.]*)\s*(\[\s*t\s*-\s*(\d+)\s*\])?\s*$")
@@ -55,6 +58,8 @@ def parse_parent(text, child: str = "?") -> ParentRef:
 
 
 def _tensor(value, name: str, node: str) -> torch.Tensor:
+    if isinstance(value, Param):
+        return value.value
     if isinstance(value, torch.Tensor):
         return value if value.is_floating_point() else value.double()
     try:
@@ -119,11 +124,82 @@ def gaussian_log_prob(value, mean, scale) -> torch.Tensor:
     return (-0.5 * z * z - torch.log(scale) - 0.5 * math.log(2 * math.pi)).sum(-1)
 
 
+def _walk_params(value, path: str):
+    """``(path, Param)`` for every ``Param`` in a constructor argument (lists searched, e.g. ``weights.0``)."""
+    if isinstance(value, Param):
+        yield path, value
+    elif isinstance(value, (list, tuple)):
+        for index, item in enumerate(value):
+            yield from _walk_params(item, f"{path}.{index}")
+
+
+def _replace_params(value, replace):
+    if isinstance(value, Param):
+        return replace(value)
+    if isinstance(value, (list, tuple)) and any(True for _ in _walk_params(value, "")):
+        return type(value)(_replace_params(item, replace) for item in value)
+    return value
+
+
+def _record_arguments(init):
+    """Wrap a family's ``__init__`` so the CPD remembers its arguments (``Param``s included) by name."""
+    signature = inspect.signature(init)
+
+    @functools.wraps(init)
+    def wrapped(self, *args, **kwargs):
+        if "_arguments" not in self.__dict__:  # the outermost constructor names the arguments
+            bound = signature.bind(self, *args, **kwargs)
+            self._arguments = {k: v for k, v in bound.arguments.items() if k != "self"}
+        init(self, *args, **kwargs)
+
+    return wrapped
+
+
+def _spec_with_params(to_spec):
+    """Wrap a family's ``to_spec`` so a ``Param`` argument is written as ``{"param": ...}`` (it stays learnable)."""
+
+    @functools.wraps(to_spec)
+    def wrapped(self):
+        spec = to_spec(self)
+        for name, value in getattr(self, "_arguments", {}).items():
+            if name in spec and any(True for _ in _walk_params(value, name)):
+                spec[name] = _replace_params(value, Param.to_spec)
+        return spec
+
+    return wrapped
+
+
 class CPD:
-    """Base class. Subclasses set ``family`` and implement the methods below."""
+    """Base class. Subclasses set ``family`` and implement the methods below.
+
+    Any numeric argument may be an ``msp.Param`` (learnable): the family sees
+    its constrained value as a tensor, and the CPD keeps its constructor
+    arguments so ``params()`` lists the Params and ``rebuild`` makes the same
+    CPD at other values (``msp.fit``); specs write Params as ``{"param": ...}``.
+    """
 
     family = "CPD"
     child_space: type = object
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        if "__init__" in cls.__dict__:
+            cls.__init__ = _record_arguments(cls.__dict__["__init__"])
+        if "to_spec" in cls.__dict__:
+            cls.to_spec = _spec_with_params(cls.__dict__["to_spec"])
+
+    def params(self) -> list[tuple[str, Param]]:
+        """The learnable arguments, ``[(argument path, Param), ...]`` (e.g. ``("gain", Param)``)."""
+        found = []
+        for name, value in getattr(self, "_arguments", {}).items():
+            if name != "given":
+                found.extend(_walk_params(value, name))
+        return found
+
+    def rebuild(self, replace) -> CPD:
+        """A new, unbound CPD of this family with every ``Param`` ``p`` replaced by ``replace(p)``."""
+        arguments = {k: _replace_params(v, replace) for k, v in self._arguments.items()}
+        return type(self)(**arguments)
 
     def __init__(self, given=()):
         if isinstance(given, str):
@@ -172,6 +248,9 @@ class CPD:
         return f"{self.family}(given={[str(p) for p in self._given_raw]})"
 
 
+CPD.__init__ = _record_arguments(CPD.__init__)   # families without their own __init__ (Persist) too
+
+
 def _copy_with(cpd: CPD, **tensors) -> CPD:
     clone = object.__new__(type(cpd))
     clone.__dict__.update(cpd.__dict__)
@@ -218,6 +297,10 @@ class Table(DiscreteCPD):
 
     def __init__(self, probs, given=()):
         super().__init__(given)
+        if isinstance(probs, Param):
+            # A learnable table stays normalised: softmax over its last axis.
+            probs = probs.as_simplex(f"Table probs (given={list(self._given_raw)})")
+            self._arguments["probs"] = probs
         self.table = probs
 
     def bind(self, node, space, init=None):
@@ -336,10 +419,11 @@ class Sticky(DiscreteCPD):
         if self._given_raw:
             raise ModelError(f"node {node!r}: Sticky takes no given=; its parents are {node}[t-1] and the "
                              f"parents of the node's init CPD")
-        stay = float(self.stay)
-        if not (0.0 <= stay <= 1.0):
+        stay = _tensor(self.stay, "Sticky stay", node)
+        if stay.dim() != 0 or not (0.0 <= float(stay) <= 1.0):
             raise ModelError(f"node {node!r}: Sticky stay must be a probability in [0, 1], got {self.stay!r}")
-        self.stay = stay
+        # A plain number stays a float (as before); a Param stays a tensor so its gradient flows.
+        self.stay = stay if isinstance(self.stay, Param) else float(stay)
         if init is not None and not isinstance(init, DiscreteCPD):
             raise ModelError(f"node {node!r}: Sticky redraws from the init CPD, which must be discrete")
         self.redraw = init
@@ -376,7 +460,7 @@ class Sticky(DiscreteCPD):
         return _copy_with(self, redraw=redraw)
 
     def to_spec(self):
-        return {"family": self.family, "given": [], "stay": self.stay}
+        return {"family": self.family, "given": [], "stay": float(self.stay)}
 
 
 class Fn(CPD):
@@ -432,7 +516,7 @@ def cpd_from_spec(spec: dict) -> CPD:
     family = spec.get("family")
     if family not in FAMILIES:
         raise ModelError(f"unknown CPD family {family!r} in spec; expected one of {sorted(FAMILIES)}")
-    args = {k: v for k, v in spec.items() if k != "family"}
+    args = {k: decode(v) for k, v in spec.items() if k != "family"}
     if family in ("Persist", "Sticky"):
         args.pop("given", None)
     return FAMILIES[family](**args)
