@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import torch
 
 from ..errors import ModelError
+from .params import Param
 
 
 @dataclass
@@ -36,6 +37,8 @@ class Noise:
 
 
 def as_tensor(value, name: str, node: str) -> torch.Tensor:
+    if isinstance(value, Param):   # a learnable argument: its constrained value, gradients kept
+        return value.value
     if isinstance(value, torch.Tensor):
         return value if value.is_floating_point() else value.double()
     try:
