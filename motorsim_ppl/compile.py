@@ -28,7 +28,8 @@ import math
 import torch
 
 from .errors import ModelError
-from .graph.cpd import CPD, RealCPD
+from .graph.cpd import CPD, Persist, RealCPD
+from .graph.cpd_real import static_real
 from .graph.dbn import DBN
 from .graph.spaces import Discrete, Real
 from .inference.proposals import PyroGuide
@@ -39,8 +40,21 @@ from .programs import Allocation, SlicePlan, SlicePrograms
 METHODS = ("bootstrap", "optimal", "rao_blackwell")
 
 
-def _slice_cpds(net: DBN, names, first: bool, dtype) -> dict:
-    return {n: (net.nodes[n].slice0_cpd() if first else net.nodes[n].step_cpd()).cast(dtype) for n in names}
+def _slice_cpds(net: DBN, names, first: bool, dtype, linear_static: bool = False) -> dict:
+    """The slice's CPDs in ``dtype``; ``linear_static`` turns a static real node into its linear form.
+
+    A real ``Persist`` (an unknown offset, a static parameter) is ``x_t = I x_{t-1}``
+    with zero noise: as a noiseless ``LinearGaussian`` it joins the Gaussian block,
+    so the Kalman bank, IMM and Rao-Blackwellisation carry it by state augmentation.
+    """
+    out = {}
+    for name in names:
+        node = net.nodes[name]
+        cpd = node.slice0_cpd() if first else node.step_cpd()
+        if linear_static and isinstance(cpd, Persist) and isinstance(node.space, Real):
+            cpd = static_real(name, node.space)
+        out[name] = cpd.cast(dtype)
+    return out
 
 
 def linear_gaussian_block(net: DBN, names, cpds: dict) -> tuple[tuple[str, ...], str | None]:
@@ -150,7 +164,7 @@ def plan_slices(net: DBN, method: str, dtype=torch.float32, allocation=None, pro
     observed = set(structure.observed) | set(structure.inputs)
     plans = []
     for first, order in ((True, structure.slice0), (False, structure.step_order)):
-        cpds = _slice_cpds(net, order, first, dtype)
+        cpds = _slice_cpds(net, order, first, dtype, linear_static=method != "bootstrap")
         block: tuple[str, ...] = ()
         if method != "bootstrap":
             block, reason = linear_gaussian_block(net, order, cpds)

@@ -228,3 +228,48 @@ def test_deterministic_node_and_full_covariance_match_the_direct_model():
     assert abs(float(via.log_evidence) - float(direct.log_evidence)) < 1e-10
     sample = msp.simulate(build(True), frames=5, seed=0, dtype=torch.float64, inputs={"u": obs["u"][:5]})
     torch.testing.assert_close(sample["d"][1:], sample["x"][1:], rtol=0, atol=0)
+
+
+# ---- static real parameters and nets without observations -------------------------------------
+def offset_net():
+    """An unknown sensor offset b (static: init only) read through z_t = b + N(0, 0.5^2)."""
+    net = msp.DBN("offset")
+    net.node("b", msp.Real(1), init=cpd.LinearGaussian([], np.zeros(1), 2.0))
+    net.node("z", msp.Real(1), cpd=cpd.Gaussian(0.5, given=["b"]), observed=True)
+    return net
+
+
+def test_a_static_real_parameter_is_carried_by_the_exact_bank():
+    z = np.array([0.7, 1.1, 0.4, 0.9, 1.3, 0.8])
+    result = msp.exact(offset_net()).run({"z": torch.tensor(z[:, None])})
+    frames = np.arange(1, len(z) + 1)
+    precision = 1 / 4 + frames / 0.25
+    np.testing.assert_allclose(result.cov("b")[:, 0, 0].numpy(), 1 / precision, rtol=1e-12)
+    np.testing.assert_allclose(result.mean("b")[:, 0].numpy(), np.cumsum(z) / 0.25 / precision, rtol=1e-12)
+    cov = 4.0 * np.ones((6, 6)) + 0.25 * np.eye(6)
+    log_evidence = -0.5 * (z @ np.linalg.solve(cov, z) + np.linalg.slogdet(2 * np.pi * cov)[1])
+    assert abs(float(result.log_evidence) - log_evidence) < 1e-10 * abs(log_evidence)
+    smc = msp.compile(offset_net(), particles=50, seed=0, dtype=torch.float64)   # Rao-Blackwellised: exact too
+    assert smc.method == "rao_blackwell"
+    assert abs(float(smc.run({"z": torch.tensor(z[:, None])}).log_evidence) - log_evidence) < 1e-10
+
+
+def test_a_net_with_inputs_but_no_observed_node_filters_the_prior():
+    net = msp.DBN("open-loop")
+    net.node("u", msp.Real(1), input=True)
+    net.node("x", msp.Real(1), init=cpd.LinearGaussian([], np.zeros(1), 1.0),
+             cpd=cpd.LinearGaussian([1.0, np.ones((1, 1))], np.zeros(1), 0.1, given=["x[t-1]", "u"]))
+    u = torch.ones(4, 1, dtype=torch.float64)
+    result = msp.exact(net).run({"u": u})
+    np.testing.assert_allclose(result.mean("x")[:, 0].numpy(), [0.0, 1.0, 2.0, 3.0], atol=1e-12)
+    np.testing.assert_allclose(result.cov("x")[:, 0, 0].numpy(), 1 + 0.01 * np.arange(4), rtol=1e-12)
+    assert float(result.log_evidence) == 0.0
+
+
+def test_a_net_with_nothing_observed_is_refused_with_a_message_that_says_so():
+    net = msp.DBN("prior-only")
+    net.node("x", msp.Real(1), init=cpd.LinearGaussian([], np.zeros(1), 1.0),
+             cpd=cpd.Gaussian(0.1, given=["x[t-1]"]))
+    for engine in (msp.exact(net), msp.compile(net, particles=10)):
+        with pytest.raises(msp.ModelError, match="no observed node and no input node.*msp.simulate"):
+            engine.run({})

@@ -418,3 +418,13 @@ class Kinematic(RealCPD):
 
     def to_spec(self):
         return {**super().to_spec(), "dt": self.dt, **self._noise_to_spec()}
+
+
+def static_real(node: str, space: Real) -> LinearGaussian:
+    """``x_t = x_{t-1}`` for a real node as a bound, noiseless ``LinearGaussian`` (exact engines' ``Persist``)."""
+    dim = space.dim
+    cpd = LinearGaussian([torch.eye(dim, dtype=torch.float64)], torch.zeros(dim, dtype=torch.float64), 0.0,
+                         given=[f"{node}[t-1]"])
+    cpd.bind(node, space)
+    cpd.check_parents([space])
+    return cpd
