@@ -49,8 +49,11 @@ def main(argv=None) -> int:
     except msp.ModelError as why:
         exact = None
         print(f"no exact engine: {why}")
-    for proposal in ("bootstrap", None):        # None: the best the model admits (Rao-Blackwellised here)
-        smc = msp.compile(net, particles=args.particles, seed=args.seed, proposal=proposal)
+    # The defaults pick what fits: the exact bank for a static regime, else the best particle filter;
+    # rao_blackwellize=True keeps the Rao-Blackwellised particle filter where the model admits it.
+    options = ({"proposal": "bootstrap"}, {}, {} if args.stay else {"rao_blackwellize": True})
+    for option in options[:2] if args.stay else options:
+        smc = msp.compile(net, particles=args.particles, seed=args.seed, **option)
         result = smc.run(observations)
         report(f"SMC {smc.method}", result.marginal("s"), result.log_evidence, exact)
     return 0

@@ -24,163 +24,43 @@ randomised Sobol point set per stream, and it resamples every step.
 from __future__ import annotations
 
 import math
+import time
 
 import torch
 
 from .errors import ModelError
-from .graph.cpd import CPD, RealCPD
+from .exact import exact as exact_engine
+from .fused_plan import build_program
+from .graph.cpd import CPD
 from .graph.dbn import DBN
 from .graph.spaces import Discrete, Real
+from .inference.fused import FusedBootstrap
 from .inference.proposals import PyroGuide
 from .inference.smc import SMCEngine
-from .observations import ObservationChecker
-from .programs import Allocation, SlicePlan, SlicePrograms
-
-METHODS = ("bootstrap", "optimal", "rao_blackwell")
-
-
-def _slice_cpds(net: DBN, names, first: bool, dtype) -> dict:
-    return {n: (net.nodes[n].slice0_cpd() if first else net.nodes[n].step_cpd()).cast(dtype) for n in names}
-
-
-def linear_gaussian_block(net: DBN, names, cpds: dict) -> tuple[tuple[str, ...], str | None]:
-    """The real nodes of a slice if they form a linear-Gaussian block, else the reason why not.
-
-    Requirements: every real node has a linear-Gaussian CPD family (not ``Fn``), and
-    no discrete node has a real parent in the same slice (discrete nodes are
-    sampled before the block).
-    """
-    block = tuple(n for n in names if isinstance(net.nodes[n].space, Real))
-    for name in block:
-        if not isinstance(cpds[name], RealCPD):
-            return block, (f"node {name!r} has a {cpds[name].family} CPD, which is not linear-Gaussian; "
-                           f"use Gaussian/LinearGaussian/Attractor/Kinematic or proposal='bootstrap'")
-    for name in names:
-        if isinstance(net.nodes[name].space, Discrete):
-            for ref in cpds[name].parents:
-                if ref.lag == 0 and ref.name in block:
-                    return block, (f"discrete node {name!r} depends on real node {ref.name!r} in the same slice, "
-                                   f"so the real block cannot be proposed jointly")
-    return block, None
-
-
-def rao_blackwell_reason(net: DBN, structure) -> str | None:
-    """Why the real nodes cannot be integrated out (``None`` when they can)."""
-    for name in structure.step_order:
-        node = net.nodes[name]
-        for cpd in (node.slice0_cpd(), node.step_cpd()):
-            if cpd is None:
-                continue
-            for ref in cpd.parents:
-                parent = net.nodes[ref.name]
-                if isinstance(node.space, Discrete) and isinstance(parent.space, Real):
-                    return (f"discrete node {name!r} depends on real node {ref.name!r}; Rao-Blackwellisation "
-                            f"needs discrete nodes that do not depend on real ones")
-                if ref.lag and isinstance(parent.space, Real) and parent.observed:
-                    return f"node {name!r} depends on observed real node {ref.name}[t-1]"
-    return None
-
-
-def slice0_configurations(net: DBN, limit: int = 1_000_000, positive_only: bool = True):
-    """Joint values of the slice-0 discrete latents that have positive prior probability.
-
-    Covers the discrete latents whose slice-0 parents are themselves covered (a
-    discrete node below a real or observed node is sampled as usual). Returns
-    ``{name: (K,) long}`` (empty when nothing is covered or the grid exceeds ``limit``);
-    ``positive_only=False`` keeps the whole grid (modes a switching model can reach later).
-    """
-    structure = net.validate()
-    covered: list[str] = []
-    for name in structure.slice0:
-        node = net.nodes[name]
-        if node.observed or not isinstance(node.space, Discrete):
-            continue
-        if all(ref.name in covered for ref in node.slice0_cpd().parents):
-            covered.append(name)
-    cards = [net.nodes[n].space.card for n in covered]
-    if not covered or math.prod(cards) > limit:
-        return {}
-    if not positive_only:
-        return _grid(covered, cards)
-    values = _grid(covered, cards)
-    log_prior = torch.zeros(math.prod(cards), dtype=torch.float64)
-    for name in covered:
-        cpd = net.nodes[name].slice0_cpd()
-        log_prior = log_prior + cpd.log_prob(values[name], [values[r.name] for r in cpd.parents]).double()
-    # Configurations the prior rules out (e.g. a progress counter fixed at 0) get no particles.
-    keep = torch.isfinite(log_prior)
-    return {name: value[keep] for name, value in values.items()}
-
-
-def _grid(names, cards) -> dict:
-    grid = torch.arange(math.prod(cards))
-    values, stride = {}, math.prod(cards)
-    for name, card in zip(names, cards):
-        stride //= card
-        values[name] = (grid // stride) % card
-    return values
-
-
-def stratified_allocation(net: DBN, num_particles: int, positive_only: bool = True) -> Allocation | None:
-    """Spread ``num_particles`` over the positive-prior joint values of the slice-0 discrete latents.
-
-    Returns ``None`` when there is nothing to allocate or more configurations than
-    particles (then some hypotheses would get none and sampling is as good).
-    """
-    configs = slice0_configurations(net, positive_only=positive_only)
-    if not configs:
-        return None
-    num_configs = next(iter(configs.values())).shape[0]
-    if num_configs > num_particles:
-        return None
-    # Contiguous blocks, not p mod K: a periodic layout aliases with the periodic
-    # grid of systematic resampling and can wipe out whole hypotheses.
-    config = torch.arange(num_particles) * num_configs // num_particles
-    counts = torch.bincount(config, minlength=num_configs).double()
-    return Allocation({name: value[config] for name, value in configs.items()},
-                      torch.log(counts[config] / num_particles))
-
-
-def plan_slices(net: DBN, method: str, dtype=torch.float32, allocation=None, proposal=None) -> SlicePrograms:
-    """Turn a validated DBN into ``SlicePrograms`` for ``method`` (one of ``METHODS``)."""
-    structure = net.validate()
-    spaces = {n: node.space for n, node in net.nodes.items()}
-    observed = set(structure.observed)
-    plans = []
-    for first, order in ((True, structure.slice0), (False, structure.step_order)):
-        cpds = _slice_cpds(net, order, first, dtype)
-        block: tuple[str, ...] = ()
-        if method != "bootstrap":
-            block, reason = linear_gaussian_block(net, order, cpds)
-            if reason is None and method == "rao_blackwell":
-                reason = rao_blackwell_reason(net, structure)
-            if reason is not None:
-                raise ModelError(f"cannot use {method!r} on DBN {net.name!r}: {reason}")
-        plans.append(SlicePlan.build(order, cpds, observed & set(order), spaces, block))
-    checker = ObservationChecker({n: spaces[n] for n in structure.observed}, dtype=dtype)
-    return SlicePrograms(plans[0], plans[1], spaces, checker, mode=method, dtype=dtype,
-                         allocation=allocation, proposal=proposal)
-
-
-def best_method(net: DBN) -> str:
-    """The most accurate method the declaration admits."""
-    structure = net.validate()
-    if not any(isinstance(net.nodes[n].space, Real) for n in structure.latent):
-        return "bootstrap"
-    for method in ("rao_blackwell", "optimal"):
-        try:
-            plan_slices(net, method)
-            return method
-        except ModelError:
-            continue
-    return "bootstrap"
+from .planning import (  # noqa: F401
+    METHODS,
+    best_method,
+    best_method_without_rb,
+    linear_gaussian_block,
+    plan_slices,
+    rao_blackwell_reason,
+    slice0_configurations,
+    stratified_allocation,
+)
+from .programs import SlicePrograms
 
 
 class CompiledSMC:
-    """A DBN compiled to a particle filter. ``run`` for sequences, ``init``/``step`` online."""
+    """A DBN compiled to a filter. ``run`` for sequences, ``init``/``step`` online.
 
-    def __init__(self, net: DBN, engine: SMCEngine, method: str):
-        self.net, self.engine, self.method = net, engine, method
+    ``method`` says what actually runs: ``"bootstrap"``, ``"optimal"`` (``qmc`` tells SQMC
+    from i.i.d.), ``"rao_blackwell"``, ``"proposal"`` (a user proposal or Pyro guide) or
+    ``"exact_bank"`` (the exact Kalman bank, chosen when it is exact and no dearer than the filter).
+    """
+
+    def __init__(self, net: DBN, engine, method: str, device: str = "cpu", planning_ms: float = math.nan):
+        self.net, self.engine, self.method, self.device = net, engine, method, device
+        self.planning_ms = planning_ms     # wall time of the compile stage (analysis and kernel planning)
 
     @property
     def num_particles(self) -> int:
@@ -204,15 +84,121 @@ class CompiledSMC:
 
     def __repr__(self) -> str:
         qmc = ", qmc=True" if getattr(self.engine, "qmc", False) else ""
-        return f"CompiledSMC({self.net.name!r}, method={self.method!r}, particles={self.num_particles}{qmc})"
+        if self.method == "exact_bank":
+            return (f"CompiledSMC({self.net.name!r}, method='exact_bank': exact Kalman bank over "
+                    f"{self.num_particles} static configurations, no sampling)")
+        device = "" if self.device == "cpu" else f", device={self.device!r}"
+        return f"CompiledSMC({self.net.name!r}, method={self.method!r}, particles={self.num_particles}{qmc}{device})"
+
+
+class ExactBankEngine:
+    """``msp.exact``'s Kalman bank behind the filter's interface (``run``, ``init``, ``step``).
+
+    One "particle" per positive-prior configuration of the static discrete latents,
+    weighted by its exact posterior; nothing is sampled, so ``seed`` changes nothing.
+    """
+
+    novelty = None   # what callers read off a particle engine: no detector, no SQMC, never resampled
+    qmc = False
+    ess_threshold = 0.0
+
+    def __init__(self, bank):
+        self.bank = bank
+        self.engine = getattr(bank, "engine", None)   # the bank's online filter, where it has one
+
+    @property
+    def num_particles(self) -> int:
+        return int(self.bank.num_configs)
+
+    @property
+    def program(self):
+        return self.engine.program
+
+    def init(self, streams: int | None = None, seed: int | None = None):
+        if hasattr(self.bank, "init"):
+            return self.bank.init(streams)
+        return self.engine.init(streams, seed)
+
+    def step(self, state, frame: dict):
+        return (self.bank if hasattr(self.bank, "step") else self.engine).step(state, frame)
+
+    def run(self, observations: dict, progress: bool = False):
+        result = self.bank.run(observations, progress=progress)
+        result.method = "exact_bank"
+        return result
+
+
+def resolve_device(device) -> str:
+    """``"cpu"``, or a CUDA device torch can see; ``ModelError`` naming what is available otherwise."""
+    try:
+        resolved = torch.device(device)
+    except (RuntimeError, TypeError) as error:
+        raise ModelError(f"device={device!r} is not a torch device name; use 'cpu' or 'cuda'") from error
+    if resolved.type == "cpu":
+        return "cpu"
+    if resolved.type != "cuda":
+        raise ModelError(f"device={device!r}: only 'cpu' and 'cuda' are supported")
+    if not torch.cuda.is_available():
+        raise ModelError(f"device={device!r}: torch sees no CUDA device on this machine (torch "
+                         f"{torch.__version__}, CUDA build: {torch.version.cuda}); use device='cpu'")
+    index = 0 if resolved.index is None else resolved.index
+    if index >= torch.cuda.device_count():
+        raise ModelError(f"device={device!r}: torch sees {torch.cuda.device_count()} CUDA device(s)")
+    return f"cuda:{index}"
+
+
+def exact_bank_choice(net: DBN, particles: int):
+    """The exact Kalman bank when it fits the default compile, else ``(None, reason)``.
+
+    It fits when the discrete latents are static (``Persist`` or deterministic transitions),
+    the real nodes are linear-Gaussian given them, and their positive-prior joint
+    configurations number no more than ``particles``: the bank is then exact and runs
+    no more filters than the particle filter has particles.
+    """
+    structure = net.validate()
+    discrete = [n for n in structure.latent if isinstance(net.nodes[n].space, Discrete)]
+    if not discrete or not any(isinstance(net.nodes[n].space, Real) for n in structure.latent):
+        return None, "no real latents to integrate (the bank is a bank of Kalman filters)"
+    moving = [n for n in discrete if not net.nodes[n].static]
+    if moving:
+        return None, f"discrete node {moving[0]!r} changes over time ({net.nodes[moving[0]].cpd.family})"
+    configs = slice0_configurations(net)
+    count = next(iter(configs.values())).shape[0] if configs else 0
+    if not configs or set(configs) != set(discrete):
+        return None, "some discrete latent cannot be enumerated in slice 0"
+    if count > particles:
+        return None, f"{count} positive-prior configurations exceed the {particles} particles"
+    try:
+        bank = exact_engine(net)
+    except ModelError as error:
+        return None, str(error)
+    if getattr(bank, "method", None) != "kalman_bank":
+        return None, f"msp.exact runs {getattr(bank, 'method', '?')}, not a Kalman bank"
+    return bank, None
+
+
+def choose_method(net: DBN, proposal, rao_blackwellize) -> str:
+    """The particle method: what ``proposal`` and ``rao_blackwellize`` ask for, or the best the model admits."""
+    if rao_blackwellize:
+        return "rao_blackwell"
+    if proposal is None:
+        return best_method(net) if rao_blackwellize is None else best_method_without_rb(net)
+    if proposal in ("bootstrap", "optimal"):
+        if proposal == "optimal" and not any(isinstance(net.nodes[n].space, Real) for n in net.validate().latent):
+            return "bootstrap"   # no real latents: the optimal proposal has nothing to propose
+        return proposal
+    if callable(proposal) or (hasattr(proposal, "init") and hasattr(proposal, "step")):
+        return "proposal"
+    raise ModelError(f"unknown proposal {proposal!r}; choose 'bootstrap', 'optimal', a callable "
+                     f"(see inference/proposals.py) or a Pyro guide with init/step")
 
 
 def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None = None,
             resampling=None, ess_threshold: float | None = None, novelty=None,
             rao_blackwellize: bool | None = None, on_collapse: str = "raise", allocation: str = "stratified",
             preserve: str | None = None, preserve_threshold: float = 1e-4, dtype=torch.float32,
-            backend: str = "generic", qmc: bool | None = None) -> CompiledSMC:
-    """Compile ``net`` into a vectorised SMC sampler.
+            backend: str | None = None, qmc: bool | None = None, device="cpu") -> CompiledSMC:
+    """Compile ``net`` into a vectorised filter.
 
     Parameters
     ----------
@@ -221,13 +207,17 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
     proposal : ``"bootstrap"``, ``"optimal"``, ``None`` for the best the model admits, a callable
         ``(t, previous, frame, generator) -> {name: (value, log_q)}`` or a Pyro guide with
         ``init``/``step`` (``inference/proposals.py``); the engine weights by ``p / q``.
+        Left unset with static discrete latents, no novelty detector and ``rao_blackwellize``
+        unset, the exact Kalman bank runs when its configurations number at most ``particles``
+        (``method == "exact_bank"``).
     resampling : ``"systematic"`` (``None``: the default), ``"stratified"``, ``"multinomial"``, ``"residual"``
         or a callable.
     ess_threshold : resample a stream when its ESS falls below ``ess_threshold * particles``
         (``None``: 0.5, or 1.0 -- every step, as SQMC does -- when ``qmc`` is on).
     novelty : a novelty detector with rejuvenation (``msp.inference.KLNovelty()``), or ``None``.
     rao_blackwellize : integrate the linear-Gaussian block out (``None``: when admissible and
-        ``proposal`` is unset).
+        ``proposal`` is unset); ``True`` keeps the Rao-Blackwellised particle filter even where the
+        exact bank would fit.
     on_collapse : ``"raise"`` (``InferenceError`` naming the frame) or ``"continue"`` (``-inf`` evidence).
     allocation : ``"stratified"`` spreads the slice-0 particles evenly over the joint values of the
         discrete latents (weighted by their prior; see ``programs.Allocation``) when there are at least
@@ -239,55 +229,77 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
         Hilbert order, resampled and (optimal proposal) moved with one randomised Sobol point set
         per stream. ``None``: on for the optimal proposal when ``resampling`` and ``preserve`` are
         unset, off otherwise; ``True`` with an explicit ``resampling`` or ``preserve`` is an error.
-    backend : ``"generic"`` (default) or ``"fused"``: the bootstrap filter on precomputed kernels
-        (``fused_plan.py``, ``inference/fused.py``), ``run`` only, several times faster; it refuses
-        options and CPD families it does not support with ``ModelError``.
+    backend : accepted for compatibility: ``"fused"`` (and ``"generic"``) change nothing, every method
+        runs on kernels planned at compile time where the model admits them.
+    device : ``"cpu"`` (default) or ``"cuda"``: where the engine's tensors live.
     """
+    started = time.perf_counter()
     if not isinstance(net, DBN):
         raise ModelError(f"compile() needs an msp.DBN, got {type(net).__name__}")
     if not isinstance(particles, int) or isinstance(particles, bool) or particles < 1:
         raise ModelError(f"particles must be a positive integer, got {particles!r}")
     if on_collapse not in ("raise", "continue"):
         raise ModelError(f"on_collapse must be 'raise' or 'continue', got {on_collapse!r}")
-    net.validate()
-    if backend not in ("generic", "fused"):
-        raise ModelError(f"backend must be 'generic' or 'fused', got {backend!r}")
-    if backend == "fused":
-        from .fused_plan import compile_fused
-
-        if qmc:
-            raise ModelError("backend='fused' has no SQMC (qmc=True); use backend='generic'")
-        return compile_fused(net, particles, seed, proposal, resampling or "systematic",
-                             _ess_threshold(ess_threshold, False), novelty, rao_blackwellize, on_collapse,
-                             allocation, preserve, dtype)
-    if rao_blackwellize:
-        method = "rao_blackwell"
-    elif proposal is None:
-        method = best_method(net) if rao_blackwellize is None else best_method_without_rb(net)
-    elif proposal in ("bootstrap", "optimal"):
-        method = proposal
-    elif callable(proposal) or (hasattr(proposal, "init") and hasattr(proposal, "step")):
-        method = "bootstrap"
-    else:
-        raise ModelError(f"unknown proposal {proposal!r}; choose 'bootstrap', 'optimal', a callable "
-                         f"(see inference/proposals.py) or a Pyro guide with init/step")
+    if backend not in (None, "generic", "fused"):
+        raise ModelError(f"backend={backend!r} is not an option: every method runs on one engine; drop the "
+                         f"argument ('fused' and 'generic' are accepted and change nothing)")
     if allocation not in ("stratified", "prior"):
         raise ModelError(f"allocation must be 'stratified' or 'prior', got {allocation!r}")
+    device = resolve_device(device)
+    net.validate()
+    if backend == "fused":
+        return _compile_fused(net, particles, seed, proposal, resampling or "systematic",
+                              _ess_threshold(ess_threshold, False), novelty, rao_blackwellize, on_collapse, allocation,
+                              preserve, dtype, qmc, device, started)
+    defaults = (proposal is None and novelty is None and rao_blackwellize is None and resampling is None
+                and preserve is None and qmc is None and ess_threshold is None and allocation == "stratified")
+    if defaults:
+        bank, _ = exact_bank_choice(net, particles)
+        if bank is not None:
+            if device != "cpu":
+                raise ModelError(f"device={device!r}: the exact bank runs on the CPU; pass rao_blackwellize=True "
+                                 f"for the Rao-Blackwellised particle filter on {device}")
+            return CompiledSMC(net, ExactBankEngine(bank), "exact_bank", planning_ms=_since(started))
+    method = choose_method(net, proposal, rao_blackwellize)
     spread = stratified_allocation(net, particles) if allocation == "stratified" else None
     user_proposal = None
-    if proposal is not None and not isinstance(proposal, str):
+    if method == "proposal":
         user_proposal = proposal if not hasattr(proposal, "step") else PyroGuide(proposal)
         if isinstance(user_proposal, PyroGuide):
             user_proposal.num_particles = particles
-    program = plan_slices(net, method, dtype=dtype, allocation=spread, proposal=user_proposal)
+    program = plan_slices(net, "bootstrap" if method == "proposal" else method, dtype=dtype, allocation=spread,
+                          proposal=user_proposal)
     if preserve is not None and preserve not in program.discrete_cards:
         raise ModelError(f"preserve={preserve!r} must name a discrete latent node; discrete latents: "
                          f"{sorted(program.discrete_cards)}")
     qmc = _use_qmc(qmc, method, resampling, preserve)
+    if device != "cpu":
+        raise ModelError(f"device={device!r}: method {method!r} with these options runs on the CPU engine only")
     engine = SMCEngine(program, particles, resampling=resampling or "systematic",
                        ess_threshold=_ess_threshold(ess_threshold, qmc), on_collapse=on_collapse, novelty=novelty,
                        seed=seed, preserve=preserve, preserve_threshold=float(preserve_threshold), qmc=qmc)
-    return CompiledSMC(net, engine, method)
+    return CompiledSMC(net, engine, method, device=device, planning_ms=_since(started))
+
+
+def _compile_fused(net, particles, seed, proposal, resampling, ess_threshold, novelty, rao_blackwellize,
+                   on_collapse, allocation, preserve, dtype, qmc, device, started) -> CompiledSMC:
+    """``backend="fused"``: the bootstrap filter on kernels planned by ``fused_plan.py``; refuses what it lacks."""
+    refused = {"novelty": novelty is not None, "proposal": proposal not in (None, "bootstrap"),
+               "rao_blackwellize": bool(rao_blackwellize), "preserve": preserve is not None,
+               "resampling": resampling != "systematic", "on_collapse": on_collapse != "raise",
+               "dtype": dtype != torch.float32, "qmc": bool(qmc), "device": device != "cpu"}
+    bad = [k for k, v in refused.items() if v]
+    if bad:
+        raise ModelError(f"backend='fused' runs the bootstrap filter with systematic resampling, float32 values "
+                         f"and on_collapse='raise' only; {bad} given: drop them or the backend argument")
+    spread = stratified_allocation(net, particles) if allocation == "stratified" else None
+    program = build_program(net, particles, spread, dtype)
+    return CompiledSMC(net, FusedBootstrap(program, particles, ess_threshold, seed), "bootstrap",
+                       planning_ms=_since(started))
+
+
+def _since(started: float) -> float:
+    return 1e3 * (time.perf_counter() - started)
 
 
 def _ess_threshold(ess_threshold, qmc: bool) -> float:
@@ -311,12 +323,5 @@ def _use_qmc(qmc, method: str, resampling, preserve) -> bool:
     return bool(qmc)
 
 
-def best_method_without_rb(net: DBN) -> str:
-    try:
-        plan_slices(net, "optimal")
-        return "optimal"
-    except ModelError:
-        return "bootstrap"
-
-
-__all__ = ["CPD", "CompiledSMC", "METHODS", "best_method", "compile", "plan_slices"]
+__all__ = ["CPD", "CompiledSMC", "ExactBankEngine", "METHODS", "best_method", "choose_method", "compile",
+           "exact_bank_choice", "plan_slices", "resolve_device"]

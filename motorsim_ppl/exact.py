@@ -18,12 +18,12 @@ import math
 
 import torch
 
-from .compile import plan_slices, rao_blackwell_reason, slice0_configurations, stratified_allocation
 from .errors import ModelError
 from .graph.cpd import Fn, Persist
 from .graph.dbn import DBN
 from .graph.spaces import Discrete
 from .inference.smc import SMCEngine
+from .planning import plan_slices, rao_blackwell_reason, slice0_configurations, stratified_allocation
 
 
 class ExactEngine:

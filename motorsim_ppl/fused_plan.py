@@ -21,7 +21,7 @@ from .errors import ModelError
 from .graph import cpd as cpds
 from .graph.dbn import DBN
 from .graph.spaces import Discrete, Real
-from .inference.fused import FusedBootstrap, FusedProgram, FusedSlice
+from .inference.fused import FusedProgram, FusedSlice
 from .observations import ObservationChecker
 
 SUPPORTED = (cpds.Table, cpds.Persist, cpds.Sticky, cpds.Gaussian, cpds.LinearGaussian, cpds.Attractor,
@@ -109,7 +109,7 @@ def _scale_spec(node, cpd, spaces, constants):
             scale.unsqueeze(-1).expand(-1, dim) if scale.dim() == 1 else scale)
         refs = [cpd.parents[1]] if table.shape[0] > 1 else []
     elif isinstance(cpd, cpds.LinearGaussian):
-        refs = [cpd.parents[i] for i in cpd._discrete_index]
+        refs = [cpd.parents[i] for i in cpd.discrete_index]
         row, configs, keep = _rows(cpd, refs, spaces, constants)
         table = _reduce(cpd.scale.double(), keep + [True]).reshape(configs, dim)
     else:
@@ -183,8 +183,8 @@ def _attractor_mean(node, cpd):
 def _linear_mean(node, cpd, spaces, constants):
     """``sum_p W_p parent_p + bias[discrete parents]`` as ``mm`` / ``addmm`` over ``(D, B P)``."""
     dim = spaces[node].dim
-    weights = [(w.float().contiguous(), _lookup(cpd.parents[i])) for w, i in zip(cpd.weights, cpd._real_index)]
-    refs = [cpd.parents[i] for i in cpd._discrete_index]
+    weights = [(w.float().contiguous(), _lookup(cpd.parents[i])) for w, i in zip(cpd.weights, cpd.real_index)]
+    refs = [cpd.parents[i] for i in cpd.discrete_index]
     row, configs, keep = _rows(cpd, refs, spaces, constants)
     bias = _reduce(cpd.bias.double(), keep + [True]).reshape(configs, dim).t().contiguous().float()
 
@@ -322,23 +322,3 @@ def build_program(net: DBN, num_particles: int, allocation=None, dtype=torch.flo
         first=build_slice(net, structure.slice0, True, spaces, constants, allocated),
         step=build_slice(net, structure.step_order, False, spaces, constants, {}),
         sequence_fn=checker.sequence, initial_log_weights=log_weights, carried_rows=carried_rows, dtype=dtype)
-
-
-def compile_fused(net: DBN, particles: int, seed: int, proposal, resampling, ess_threshold: float, novelty,
-                  rao_blackwellize, on_collapse: str, allocation: str, preserve, dtype):
-    """``msp.compile(..., backend="fused")``: refuse what the fused backend does not do, naming the option."""
-    from .compile import CompiledSMC, stratified_allocation
-
-    refused = {"novelty": novelty is not None, "proposal": proposal not in (None, "bootstrap"),
-               "rao_blackwellize": bool(rao_blackwellize), "preserve": preserve is not None,
-               "resampling": resampling != "systematic", "on_collapse": on_collapse != "raise",
-               "dtype": dtype != torch.float32}
-    if allocation not in ("stratified", "prior"):
-        raise ModelError(f"allocation must be 'stratified' or 'prior', got {allocation!r}")
-    bad = [k for k, v in refused.items() if v]
-    if bad:
-        raise ModelError(f"backend='fused' runs the bootstrap filter with systematic resampling, float32 values "
-                         f"and on_collapse='raise' only; {bad} given: drop them or use backend='generic'")
-    spread = stratified_allocation(net, particles) if allocation == "stratified" else None
-    program = build_program(net, particles, spread, dtype)
-    return CompiledSMC(net, FusedBootstrap(program, particles, ess_threshold, seed), "bootstrap")

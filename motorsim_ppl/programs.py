@@ -111,7 +111,8 @@ class SlicePrograms:
     def frame_streams(self, frame) -> int:
         return frame_streams(self.checker, frame)
 
-    def _checked(self, frame, streams) -> CheckedFrame:
+    def checked_frame(self, frame, streams: int) -> CheckedFrame:
+        """``frame`` validated once (a ``CheckedFrame`` passes through), one stream broadcast to ``streams``."""
         if isinstance(frame, CheckedFrame):
             return frame
         checked, batch, _ = self.checker.frame(frame, streams)
@@ -122,7 +123,7 @@ class SlicePrograms:
     # -- one step ---------------------------------------------------------------------
     def propagate(self, state, frame, generator) -> Propagation:
         batch, num = state.streams, state.num_particles
-        frame = self._checked(frame, batch)
+        frame = self.checked_frame(frame, batch)
         first = state.particles is None
         plan = self.first if first else self.step_plan
         previous = Particles({}) if first else state.particles

@@ -17,7 +17,8 @@ def load(name: str):
 def test_custom_dbn_matches_exact(capsys):
     assert load("custom_dbn").main(["--particles", "200", "--frames", "15"]) == 0
     printed = capsys.readouterr().out
-    assert "exact: p(s_T" in printed and printed.count("mean TV to exact") == 2
+    assert "exact: p(s_T" in printed and printed.count("mean TV to exact") == 3
+    assert "SMC exact_bank" in printed      # the default on a static regime: the exact bank
     # The Rao-Blackwellised filter of a static regime is exact up to float rounding.
     last = [line for line in printed.splitlines() if "rao_blackwell" in line][0]
     assert float(last.rsplit(" ", 1)[-1]) < 1e-3

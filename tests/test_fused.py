@@ -11,6 +11,7 @@ positions) fails the same check.
 from __future__ import annotations
 
 import math
+import sys
 
 import numpy as np
 import pytest
@@ -112,7 +113,7 @@ class ForgetsTheGoal(FusedBootstrap):
 def test_broken_variant_fails_the_same_check(monkeypatch):
     net, observations, node = reaching_case()
     generic = mean_tv(net, observations, node, 2000)
-    monkeypatch.setattr("motorsim_ppl.fused_plan.FusedBootstrap", ForgetsTheGoal)
+    monkeypatch.setattr(sys.modules["motorsim_ppl.compile"], "FusedBootstrap", ForgetsTheGoal)
     broken = mean_tv(net, observations, node, 2000, backend="fused")
     ok, message = within_bound(broken, generic)
     assert not ok, message

@@ -24,7 +24,7 @@ def check_covariances(cov):
 @pytest.mark.parametrize("frames", [2000, pytest.param(10000, marks=pytest.mark.slow)])
 def test_rao_blackwell_covariances_stay_positive_definite(frames):
     net = reaching.build(np.array([[0.3, 0.3], [-0.3, 0.3], [0.0, 0.4]]))
-    smc = msp.compile(net, particles=16, seed=0, dtype=torch.float32)
+    smc = msp.compile(net, particles=16, seed=0, dtype=torch.float32, rao_blackwellize=True)
     assert smc.method == "rao_blackwell"
     z = long_stream(frames)
     state = smc.init()

@@ -188,7 +188,8 @@ def test_qmc_defaults_and_refusals():
     assert not msp.compile(net, proposal="optimal", qmc=False).engine.qmc
     assert msp.compile(net, proposal="optimal", qmc=False).engine.ess_threshold == 0.5
     assert not msp.compile(net, proposal="optimal", resampling="stratified").engine.qmc
-    assert not msp.compile(net).engine.qmc            # Rao-Blackwellised default: resamples rarely, no QMC
+    assert not msp.compile(net, rao_blackwellize=True).engine.qmc   # Rao-Blackwellised: resamples rarely, no QMC
+    assert msp.compile(net).method == "exact_bank"                   # the default here: nothing to sample
     assert msp.compile(net, qmc=True).engine.qmc
     with pytest.raises(ModelError, match="resampling"):
         msp.compile(net, proposal="optimal", qmc=True, resampling="multinomial")

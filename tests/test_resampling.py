@@ -70,5 +70,5 @@ def test_counting_systematic_equals_the_search_path():
         offset = torch.rand(batch, 1, generator=generator, dtype=torch.float64)
         counted = resampling._systematic_by_counting(logits, offset)
         grid = (torch.arange(num, dtype=torch.float64) + offset) / num
-        searched = resampling._inverse_cdf(logits, grid)
+        searched = resampling.inverse_cdf(logits, grid)
         assert counted is not None and torch.equal(counted, searched)

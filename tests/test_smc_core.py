@@ -10,7 +10,9 @@ import motorsim_ppl as msp
 from motorsim_ppl import cpd
 from motorsim_ppl.models import demonstrators, reaching
 
-METHODS = ["bootstrap", "optimal", None]
+# Each method's options; {} is the default, the exact bank on this model (nothing sampled).
+METHODS = [{"proposal": "bootstrap"}, {"proposal": "optimal"}, {"rao_blackwellize": True}, {}]
+METHOD_IDS = ["bootstrap", "optimal", "rao_blackwell", "default"]
 
 
 @pytest.fixture
@@ -18,20 +20,23 @@ def clip(targets):
     return demonstrators.human_reach(targets, 2, seed=3)
 
 
-@pytest.mark.parametrize("proposal", METHODS)
+@pytest.mark.parametrize("proposal", METHODS, ids=METHOD_IDS)
 def test_same_seed_same_bits_other_seed_differs(targets, clip, proposal):
     net = reaching.build(targets)
-    first = msp.compile(net, particles=200, proposal=proposal, seed=7).run(clip.observations)
-    again = msp.compile(net, particles=200, proposal=proposal, seed=7).run(clip.observations)
-    other = msp.compile(net, particles=200, proposal=proposal, seed=8).run(clip.observations)
+    first = msp.compile(net, particles=200, **proposal, seed=7).run(clip.observations)
+    again = msp.compile(net, particles=200, **proposal, seed=7).run(clip.observations)
+    other = msp.compile(net, particles=200, **proposal, seed=8).run(clip.observations)
     assert torch.equal(first.marginal("i"), again.marginal("i"))
     assert torch.equal(first.log_evidence, again.log_evidence)
-    assert not torch.equal(first.mean("x"), other.mean("x"))
+    if first.method == "exact_bank":     # exact: the seed changes nothing
+        assert torch.equal(first.mean("x"), other.mean("x"))
+    else:
+        assert not torch.equal(first.mean("x"), other.mean("x"))
 
 
-@pytest.mark.parametrize("proposal", METHODS)
+@pytest.mark.parametrize("proposal", METHODS, ids=METHOD_IDS)
 def test_pickled_state_resumes_bit_identically(targets, clip, proposal):
-    smc = msp.compile(reaching.build(targets), particles=200, proposal=proposal, seed=1)
+    smc = msp.compile(reaching.build(targets), particles=200, **proposal, seed=1)
     whole = smc.run(clip.observations)
     state = smc.init()
     for t in range(15):
@@ -68,22 +73,22 @@ def test_batched_streams_match_lone_streams_in_distribution(targets):
     assert len({float(v) for v in a}) == repeats, "streams of a batch must not share randomness"
 
 
-@pytest.mark.parametrize("proposal", METHODS)
+@pytest.mark.parametrize("proposal", METHODS, ids=METHOD_IDS)
 def test_missing_frames_add_exactly_zero(targets, clip, proposal):
     z = clip.z.clone()
     z[4:12] = float("nan")
-    result = msp.compile(reaching.build(targets), particles=200, proposal=proposal, seed=0).run({"z": z})
+    result = msp.compile(reaching.build(targets), particles=200, **proposal, seed=0).run({"z": z})
     assert torch.all(result.log_evidence_increments[0, 4:12] == 0)
     assert not torch.isnan(result.marginal("i")).any()
     assert not torch.isnan(result.mean("x")[1:]).any()
 
 
-@pytest.mark.parametrize("proposal", METHODS)
+@pytest.mark.parametrize("proposal", METHODS, ids=METHOD_IDS)
 def test_all_missing_stream_returns_the_prior(targets, proposal):
     prior = np.array([0.1, 0.2, 0.3, 0.25, 0.15])
     net = reaching.build(targets, action_prior=prior)
     z = torch.full((12, 2), float("nan"))
-    result = msp.compile(net, particles=500, proposal=proposal, seed=0).run({"z": z})
+    result = msp.compile(net, particles=500, **proposal, seed=0).run({"z": z})
     # Stratified allocation makes the slice-0 marginal exactly the prior.
     assert torch.allclose(result.marginal("i"), torch.tensor(prior).expand(12, -1), atol=1e-12)
     assert float(result.log_evidence) == 0.0

@@ -449,7 +449,7 @@ def reproduce(settings: Settings, out: Path, scheduler=None, workers: int | None
               "figures": ["fig2_posterior.png", "fig3_response_times.png", "active_models.png"],
               "run": {**provenance(), "scheduler": None if scheduler is None else str(scheduler),
                       "wall_time_s": time.perf_counter() - started}}
-    (out / "results.json").write_text(json.dumps(record, indent=1, default=sweep._json_default))
+    (out / "results.json").write_text(json.dumps(record, indent=1, default=sweep.json_default))
     (out / "report.md").write_text(report(record))
     return record
 

@@ -423,11 +423,11 @@ def write_table(rows: list[dict], out: Path, stem: str = "sweep", meta: dict | N
         writer = csv.DictWriter(handle, fieldnames=columns)
         writer.writeheader()
         writer.writerows(rows)
-    json_path.write_text(json.dumps({"meta": meta or {}, "rows": rows}, indent=1, default=_json_default))
+    json_path.write_text(json.dumps({"meta": meta or {}, "rows": rows}, indent=1, default=json_default))
     return csv_path, json_path
 
 
-def _json_default(value):
+def json_default(value):
     if isinstance(value, np.generic):
         return value.item()
     if isinstance(value, np.ndarray):

@@ -12,7 +12,10 @@ from dataclasses import dataclass
 import torch
 
 from ..errors import ModelError
-from .cpd import CPD, _check_scale, _copy_with, _tensor, gaussian_log_prob, take_rows
+from .cpd_base import CPD, gaussian_log_prob, take_rows
+from .cpd_base import as_tensor as _tensor
+from .cpd_base import check_scale as _check_scale
+from .cpd_base import copy_with as _copy_with
 from .spaces import Discrete, Real
 
 
@@ -168,6 +171,16 @@ class LinearGaussian(RealCPD):
         if cards and tuple(scale.shape) == cards:
             scale = scale.unsqueeze(-1)
         self.scale = scale.expand(*cards, dim).clone()
+
+    @property
+    def real_index(self) -> list[int]:
+        """Positions in ``given`` of the real parents (one weight matrix each, in order)."""
+        return self._real_index
+
+    @property
+    def discrete_index(self) -> list[int]:
+        """Positions in ``given`` of the discrete parents that index ``bias`` and ``scale``."""
+        return self._discrete_index
 
     def _indexed(self, table, parents):
         if not self._discrete_index:

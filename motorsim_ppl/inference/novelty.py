@@ -67,14 +67,14 @@ from .belief import (
     weighted_gaussian,
 )
 from .gaussian import sample_gaussian
-from .resampling import _inverse_cdf, effective_sample_size
+from .resampling import effective_sample_size, inverse_cdf
 
 
 # -- rejuvenation --------------------------------------------------------------------------
 def thin(log_weights: torch.Tensor, num: int, generator: torch.Generator) -> torch.Tensor:
     """``num`` ancestors ``(B, num)`` by systematic resampling: particle ``p`` gets ``num w_p`` offspring on average."""
     offset = torch.rand(log_weights.shape[0], 1, dtype=torch.float64, generator=generator)
-    return _inverse_cdf(log_weights, (torch.arange(num, dtype=torch.float64) + offset) / num)
+    return inverse_cdf(log_weights, (torch.arange(num, dtype=torch.float64) + offset) / num)
 
 
 def rejuvenate(binding: Binding, particles, log_weights, fire, count: int, mass: float, state_mean, state_cov,
@@ -224,7 +224,7 @@ class NoveltyDetector:
 
     def belief(self, program, binding, particles, log_weights, frame, state, log_increment):
         """The frame's ``Belief`` plus ``N_x`` in state space ``(B, D)``, ``(B, D, D)`` for injection."""
-        frame = program._checked(frame, log_weights.shape[0])
+        frame = program.checked_frame(frame, log_weights.shape[0])
         mean, cov = state_moments(particles, binding.states)
         predicted_mean, predicted_cov = predicted_observations(binding, particles, mean, cov)
         observation = torch.cat([frame[n][0].double() for n, _ in binding.observations], -1)

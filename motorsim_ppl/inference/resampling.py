@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 
 
-def _inverse_cdf(log_weights: torch.Tensor, uniforms: torch.Tensor) -> torch.Tensor:
+def inverse_cdf(log_weights: torch.Tensor, uniforms: torch.Tensor) -> torch.Tensor:
     """Ancestors for sorted ``uniforms`` ``(B, M)`` in ``[0, 1)`` against the weights' CDF."""
     weights = torch.softmax(log_weights.double(), dim=-1)
     cdf = weights.cumsum(-1)
@@ -29,7 +29,7 @@ def multinomial(log_weights: torch.Tensor, generator: torch.Generator | None = N
     """Independent draws: ``P`` sorted uniforms (via sorted exponential spacings)."""
     batch, num = log_weights.shape
     uniforms = torch.rand(batch, num, dtype=torch.float64, generator=generator, device=log_weights.device)
-    return _inverse_cdf(log_weights, uniforms.sort(-1).values)
+    return inverse_cdf(log_weights, uniforms.sort(-1).values)
 
 
 def stratified(log_weights: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
@@ -37,7 +37,7 @@ def stratified(log_weights: torch.Tensor, generator: torch.Generator | None = No
     batch, num = log_weights.shape
     offsets = torch.rand(batch, num, dtype=torch.float64, generator=generator, device=log_weights.device)
     grid = torch.arange(num, dtype=torch.float64, device=log_weights.device)
-    return _inverse_cdf(log_weights, (grid + offsets) / num)
+    return inverse_cdf(log_weights, (grid + offsets) / num)
 
 
 def systematic(log_weights: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
@@ -49,7 +49,7 @@ def systematic(log_weights: torch.Tensor, generator: torch.Generator | None = No
         if ancestors is not None:
             return ancestors
     grid = torch.arange(num, dtype=torch.float64, device=log_weights.device)
-    return _inverse_cdf(log_weights, (grid + offset) / num)
+    return inverse_cdf(log_weights, (grid + offset) / num)
 
 
 # From about 4,000 particles in all, counting beats the binary search of ``searchsorted``
@@ -58,7 +58,7 @@ COUNTING_MIN_SIZE = 4096
 
 
 def _systematic_by_counting(log_weights: torch.Tensor, offset: torch.Tensor) -> torch.Tensor | None:
-    """Systematic ancestors in O(P), bit-identical to ``_inverse_cdf`` on the grid ``v_j = (j + U) / P * c``.
+    """Systematic ancestors in O(P), bit-identical to ``inverse_cdf`` on the grid ``v_j = (j + U) / P * c``.
 
     ``searchsorted`` gives ``a_j = #{k : cdf_k <= v_j}``. Since ``v_j`` rises with
     ``j``, ``a_j = #{k : m_k <= j}`` with ``m_k = #{j : v_j < cdf_k}``: one count per
@@ -105,7 +105,7 @@ def residual(log_weights: torch.Tensor, generator: torch.Generator | None = None
     # Streams whose weights are exact multiples of 1/P have no remainder; keep their residuals proper.
     residuals = torch.where(remainder > 0, residuals, torch.ones_like(residuals))
     uniforms = torch.rand(batch, num, dtype=torch.float64, generator=generator, device=weights.device)
-    extra = _inverse_cdf(torch.log(residuals), uniforms)  # unsorted: any prefix is an i.i.d. sample
+    extra = inverse_cdf(torch.log(residuals), uniforms)  # unsorted: any prefix is an i.i.d. sample
     keep = torch.arange(num, device=weights.device).unsqueeze(0) < remainder
     counts = copies + torch.zeros_like(copies).scatter_add_(1, extra, keep.long())
     return torch.repeat_interleave(torch.arange(num, device=weights.device).repeat(batch),
@@ -182,3 +182,6 @@ def preserving(log_weights: torch.Tensor, labels: torch.Tensor, num_labels: int,
     log_new = log_new - torch.logsumexp(log_new, -1, keepdim=True)
     uniform = torch.full_like(log_new, -torch.log(torch.tensor(float(num))).item())
     return ancestors, torch.where(feasible.unsqueeze(-1), log_new, uniform)
+
+
+_inverse_cdf = inverse_cdf   # the former private spelling, for code written against it

@@ -20,28 +20,51 @@ One step at frame ``t`` (Chopin & Papaspiliopoulos 2020, Alg. 10.1)::
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from typing import Any, Protocol
+from typing import Any, Protocol, runtime_checkable
 
 import torch
 
 from ..errors import InferenceError
 from . import qmc
-from .resampling import _inverse_cdf, effective_sample_size, get_scheme, preserving
+from .resampling import effective_sample_size, get_scheme, inverse_cdf, preserving
 
 
+@runtime_checkable
 class Program(Protocol):
-    """What the engine needs from a compiled model (see ``compile.SlicePrograms``)."""
+    """Everything the engine calls on a compiled model (``programs.SlicePrograms`` implements it).
 
-    discrete_cards: dict[str, int]
-    real_dims: dict[str, int]
+    The compile stage builds the program from the declaration; the engine only calls
+    these members (``tests/test_layout.py`` checks that the implementation has every one).
+    """
 
-    def propagate(self, state: FilterState, frame: dict, generator: torch.Generator) -> Propagation: ...
+    discrete_cards: dict[str, int]     # latent discrete node -> cardinality (summarised as marginals)
+    real_dims: dict[str, int]          # latent real node -> dimension (summarised as mean and covariance)
 
-    def summarise(self, particles: Particles, log_weights: torch.Tensor) -> dict: ...
+    def split_frames(self, observations: dict) -> tuple[Callable[[int], dict], int, bool, int]:
+        """``(frame(t) -> checked frame, streams B, squeeze, frames T)`` for a whole sequence."""
 
-    # Optional: ``finalize(particles, generator, uniforms=None)`` after resampling; with ``qmc`` also
-    # ``move_dim(particles) -> int`` and ``sort_keys(particles) -> (labels, coords)`` (see ``qmc.py``).
+    def frame_streams(self, frame: dict) -> int:
+        """How many streams ``B`` one frame carries."""
+
+    def checked_frame(self, frame: dict, streams: int) -> dict:
+        """One frame validated and broadcast to ``streams``: ``{name: (values (B, *E), present)}``."""
+
+    def propagate(self, state: FilterState, frame: dict, generator: torch.Generator) -> Propagation:
+        """Draw slice ``t`` from the proposal; the log-increment ``log p / q`` per particle."""
+
+    def summarise(self, particles: Particles, log_weights: torch.Tensor) -> dict:
+        """``{"marginal", "mean", "cov", "active"}: {name: tensor}`` of the weighted particles."""
+
+    def finalize(self, particles: Particles, generator: torch.Generator, uniforms=None) -> Particles:
+        """After resampling: draw what the proposal left pending (the optimal proposal's block)."""
+
+    def move_dim(self, particles: Particles) -> int:
+        """SQMC: how many quasi-random coordinates ``finalize`` turns into the move."""
+
+    def sort_keys(self, particles: Particles) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """SQMC: ``(labels (B, P), coords (B, P, d))`` that put particles in Hilbert order."""
 
 
 @dataclass
@@ -227,9 +250,7 @@ class SMCEngine:
         else:
             if bool(resample.any()):
                 particles, log_weights = self._resample(particles, log_weights, resample, generator)
-            finalize = getattr(self.program, "finalize", None)
-            if finalize is not None:
-                particles = finalize(particles, generator)
+            particles = self.program.finalize(particles, generator)
         info.update(ess=ess, resampled=resample)
         return replace(state, t=state.t + 1, particles=particles, log_weights=log_weights,
                        log_evidence=log_evidence, generator_state=generator.get_state(), summary=summary,
@@ -265,14 +286,12 @@ class SMCEngine:
         points = qmc.sorted_points(batch, num, 1 + move_dim, generator)
         order = qmc.hilbert_order(*self.program.sort_keys(particles), batch, num)
         sorted_log_weights = torch.gather(log_weights, 1, order)
-        ancestors = torch.gather(order, 1, _inverse_cdf(sorted_log_weights, points[..., 0].contiguous()))
+        ancestors = torch.gather(order, 1, inverse_cdf(sorted_log_weights, points[..., 0].contiguous()))
         flag = resample.unsqueeze(-1)
         ancestors = torch.where(flag, ancestors, order)
         log_weights = torch.where(flag, torch.full_like(log_weights, -math.log(num)), sorted_log_weights)
         particles = particles.gather(ancestors)
-        finalize = getattr(self.program, "finalize", None)
-        if finalize is not None:
-            particles = finalize(particles, generator, uniforms=points[..., 1:] if move_dim else None)
+        particles = self.program.finalize(particles, generator, uniforms=points[..., 1:] if move_dim else None)
         return particles, log_weights
 
     def _initial_log_weight(self) -> float:

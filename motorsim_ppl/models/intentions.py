@@ -46,12 +46,12 @@ import numpy as np
 import torch
 
 from .. import cpd
-from ..compile import plan_slices
 from ..errors import ModelError
 from ..exact import ExactEngine
 from ..graph import Discrete, Real
 from ..graph.layers import Hierarchy, Layer, stack
 from ..inference.smc import SMCEngine
+from ..planning import plan_slices
 from ..programs import Allocation
 from .reaching import DEFAULTS
 
@@ -185,7 +185,7 @@ class IntentionLayer(Layer):
 
     def declare(self, scope):
         num_intentions, num_steps = len(self.steps), self.num_steps
-        prior, given = self._prior(scope)
+        prior, given = self.prior_given(scope)
         scope.node("j", Discrete(num_intentions), init=cpd.Table(prior, given=given))
         start = np.eye(num_steps)[0]
         if self.progress == "hazard":
@@ -204,7 +204,8 @@ class IntentionLayer(Layer):
         scope.node("i", Discrete(self.num_actions), init=cpd.Table(actions, given=["j", "s"]),
                    cpd=cpd.Table(actions, given=["j", "s"]))
 
-    def _prior(self, scope):
+    def prior_given(self, scope):
+        """``(p(j) or p(j | context), given)``: the intention prior as a table and its parents."""
         num_intentions = len(self.steps)
         prior = np.full(num_intentions, 1.0 / num_intentions) if self.prior is None else \
             np.asarray(self.prior, dtype=np.float64)
@@ -358,7 +359,7 @@ class SwitchTimeLayer(Layer):
     def declare(self, scope):
         layer, frames = self.intentions, self.frames
         num_steps = layer.num_steps
-        prior, given = layer._prior(scope)
+        prior, given = layer.prior_given(scope)
         scope.node("j", Discrete(len(layer.steps)), init=cpd.Table(prior, given=given))
         scope.node("tau", Discrete(frames + 1), init=cpd.Table(self.switch_prior(), given=["j"]))
         tick = np.eye(frames)[np.minimum(np.arange(frames) + 1, frames - 1)]

@@ -1,0 +1,79 @@
+"""What ``msp.compile`` runs: the exact bank by default where it is exact and no dearer, an honest ``method``, ``device=``."""
+import numpy as np
+import pytest
+import torch
+
+import motorsim_ppl as msp
+from motorsim_ppl import cpd
+from motorsim_ppl.models import demonstrators, reaching
+
+
+def goals(count: int, seed: int = 0) -> np.ndarray:
+    return demonstrators.layout(count, jitter=0.002, seed=seed)
+
+
+def test_150_static_goals_run_the_exact_bank_with_500_particles():
+    targets = goals(150)
+    net = reaching.build(targets)
+    smc = msp.compile(net, particles=500)
+    assert smc.method == "exact_bank" and "exact Kalman bank over 150" in repr(smc)
+    z = demonstrators.human_reach(targets, 37, seed=3).z      # a human-like reach, not drawn from the model
+    result, exact = smc.run({"z": z}), msp.exact(net).run({"z": z})
+    tv = 0.5 * (result.marginal("i") - exact.marginal("i")).abs().sum(-1)
+    assert float(tv.max()) <= 1e-6
+    assert result.marginal("i").shape == (z.shape[0], 150) and result.method == "exact_bank"
+    state = smc.init()                                         # online too, same answer
+    for t in range(z.shape[0]):
+        state = smc.step(state, {"z": z[t]})
+    assert float((state.marginal("i") - exact.marginal("i")[-1]).abs().max()) <= 1e-9
+
+
+def test_more_goals_than_particles_runs_a_filter_and_says_which():
+    net = reaching.build(goals(1000))
+    smc = msp.compile(net, particles=500)
+    assert smc.method == "rao_blackwell" and "rao_blackwell" in repr(smc) and "particles=500" in repr(smc)
+    z = demonstrators.human_reach(goals(1000), 10, frames=6, seed=1).z
+    assert smc.run({"z": z}).marginal("i").shape == (6, 1000)
+
+
+def test_the_bank_is_left_for_the_filter_when_asked():
+    net = reaching.build(goals(5))
+    assert msp.compile(net, rao_blackwellize=True).method == "rao_blackwell"
+    assert msp.compile(net, novelty=msp.inference.KLNovelty()).method == "rao_blackwell"
+    assert msp.compile(net, proposal="bootstrap").method == "bootstrap"
+    assert msp.compile(net, particles=4).method == "rao_blackwell"       # 5 configurations > 4 particles
+    switching = reaching.build(goals(5), stay=0.95)
+    assert msp.compile(switching).method == "rao_blackwell"              # the goal changes: no exact bank
+
+
+def test_method_names_what_runs():
+    net = msp.DBN("chain")
+    net.node("h", msp.Discrete(2), init=cpd.Table([0.5, 0.5]), cpd=cpd.Table([[0.9, 0.1], [0.2, 0.8]], given=["h[t-1]"]))
+    net.node("o", msp.Discrete(2), cpd=cpd.Table([[0.8, 0.2], [0.3, 0.7]], given=["h"]), observed=True)
+    assert msp.compile(net, proposal="optimal").method == "bootstrap"   # nothing real to propose
+    reach = reaching.build(goals(3))
+
+    def proposal(t, previous, frame, generator):
+        return {}
+
+    assert msp.compile(reach, proposal=proposal).method == "proposal"
+    assert msp.compile(reach, proposal="optimal").method == "optimal"
+
+
+def test_device_argument():
+    net = reaching.build(goals(3))
+    assert msp.compile(net, device="cpu", proposal="bootstrap").device == "cpu"
+    with pytest.raises(msp.ModelError, match="not a torch device"):
+        msp.compile(net, device="banana")
+    with pytest.raises(msp.ModelError, match="only 'cpu' and 'cuda'"):
+        msp.compile(net, device="meta")
+    if not torch.cuda.is_available():
+        with pytest.raises(msp.ModelError, match="no CUDA device"):
+            msp.compile(net, device="cuda")
+
+
+def test_backend_is_a_compatibility_alias():
+    net = reaching.build(goals(3))
+    assert msp.compile(net, backend="generic").method == msp.compile(net).method
+    with pytest.raises(msp.ModelError, match="backend"):
+        msp.compile(net, backend="turbo")
