@@ -1,4 +1,4 @@
-"""What ``msp.compile`` runs: the exact bank by default where it is exact and no dearer, an honest ``method``, ``device=``."""
+"""What ``msp.compile`` runs: the exact bank by default where it is exact and no dearer; ``method``; ``device=``."""
 import numpy as np
 import pytest
 import torch
@@ -48,7 +48,8 @@ def test_the_bank_is_left_for_the_filter_when_asked():
 
 def test_method_names_what_runs():
     net = msp.DBN("chain")
-    net.node("h", msp.Discrete(2), init=cpd.Table([0.5, 0.5]), cpd=cpd.Table([[0.9, 0.1], [0.2, 0.8]], given=["h[t-1]"]))
+    net.node("h", msp.Discrete(2), init=cpd.Table([0.5, 0.5]),
+             cpd=cpd.Table([[0.9, 0.1], [0.2, 0.8]], given=["h[t-1]"]))
     net.node("o", msp.Discrete(2), cpd=cpd.Table([[0.8, 0.2], [0.3, 0.7]], given=["h"]), observed=True)
     assert msp.compile(net, proposal="optimal").method == "bootstrap"   # nothing real to propose
     reach = reaching.build(goals(3))
