@@ -34,6 +34,7 @@ from .cpd_base import (  # noqa: F401  (re-exported: motorsim_ppl.graph.cpd is w
 from .cpd_base import as_tensor as _tensor
 from .cpd_base import check_scale as _check_scale  # noqa: F401  (kept for families added here)
 from .cpd_base import copy_with as _copy_with
+from .params import Param, decode
 from .spaces import Discrete, Real
 
 
@@ -76,6 +77,10 @@ class Table(DiscreteCPD):
 
     def __init__(self, probs, given=()):
         super().__init__(given)
+        if isinstance(probs, Param):
+            # A learnable table stays normalised: softmax over its last axis.
+            probs = probs.as_simplex(f"Table probs (given={list(self._given_raw)})")
+            self._arguments["probs"] = probs
         self.table = probs
 
     def bind(self, node, space, init=None):
@@ -194,10 +199,11 @@ class Sticky(DiscreteCPD):
         if self._given_raw:
             raise ModelError(f"node {node!r}: Sticky takes no given=; its parents are {node}[t-1] and the "
                              f"parents of the node's init CPD")
-        stay = float(self.stay)
-        if not (0.0 <= stay <= 1.0):
+        stay = _tensor(self.stay, "Sticky stay", node)
+        if stay.dim() != 0 or not (0.0 <= float(stay) <= 1.0):
             raise ModelError(f"node {node!r}: Sticky stay must be a probability in [0, 1], got {self.stay!r}")
-        self.stay = stay
+        # A plain number stays a float (as before); a Param stays a tensor so its gradient flows.
+        self.stay = stay if isinstance(self.stay, Param) else float(stay)
         if init is not None and not isinstance(init, DiscreteCPD):
             raise ModelError(f"node {node!r}: Sticky redraws from the init CPD, which must be discrete")
         self.redraw = init
@@ -234,7 +240,7 @@ class Sticky(DiscreteCPD):
         return _copy_with(self, redraw=redraw)
 
     def to_spec(self):
-        return {"family": self.family, "given": [], "stay": self.stay}
+        return {"family": self.family, "given": [], "stay": float(self.stay)}
 
 
 class Fn(CPD):
@@ -279,8 +285,8 @@ class Fn(CPD):
                          f"replace it with a built-in family to save the spec")
 
 
-# The real (linear-Gaussian) families live in cpd_real.py (built on cpd_base.py, not on this
-# module); re-exported here so ``motorsim_ppl.graph.cpd`` stays the one place to import CPDs from.
+# The real (linear-Gaussian) families live in cpd_real.py; re-exported here so
+# ``motorsim_ppl.graph.cpd`` stays the one place to import CPDs from.
 from .cpd_real import Attractor, Gaussian, Kinematic, LinearForm, LinearGaussian, RealCPD  # noqa: E402, F401
 
 FAMILIES = {cls.family: cls for cls in (Table, Persist, Sticky, Gaussian, LinearGaussian, Attractor, Kinematic)}
@@ -290,7 +296,7 @@ def cpd_from_spec(spec: dict) -> CPD:
     family = spec.get("family")
     if family not in FAMILIES:
         raise ModelError(f"unknown CPD family {family!r} in spec; expected one of {sorted(FAMILIES)}")
-    args = {k: v for k, v in spec.items() if k != "family"}
+    args = {k: decode(v) for k, v in spec.items() if k != "family"}
     if family in ("Persist", "Sticky"):
         args.pop("given", None)
     return FAMILIES[family](**args)
