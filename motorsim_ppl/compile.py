@@ -31,7 +31,7 @@ import torch
 from .errors import ModelError
 from .exact import exact as exact_engine
 from .fused_plan import build_program
-from .graph.cpd import CPD
+from .graph.cpd import CPD, RealCPD
 from .graph.dbn import DBN
 from .graph.spaces import Discrete, Real
 from .inference.fused import FusedBootstrap
@@ -289,6 +289,7 @@ def _compile_fused(net, particles, seed, proposal, resampling, ess_threshold, no
                "resampling": resampling != "systematic", "on_collapse": on_collapse != "raise",
                "dtype": dtype != torch.float32, "qmc": bool(qmc), "device": device != "cpu"}
     bad = [k for k, v in refused.items() if v]
+    _refuse_for_fused(net)
     if bad:
         raise ModelError(f"backend='fused' runs the bootstrap filter with systematic resampling, float32 values "
                          f"and on_collapse='raise' only; {bad} given: drop them or the backend argument")
@@ -300,6 +301,21 @@ def _compile_fused(net, particles, seed, proposal, resampling, ess_threshold, no
 
 def _since(started: float) -> float:
     return 1e3 * (time.perf_counter() - started)
+
+
+def _refuse_for_fused(net: DBN) -> None:
+    """The fused kernels know diagonal, positive noise and unindexed weights only: name what they lack."""
+    for name, node in net.nodes.items():
+        if node.input:
+            raise ModelError(f"backend='fused' does not take input nodes ({name!r}); use backend='generic'")
+        for cpd in (node.init, node.cpd):
+            if not isinstance(cpd, RealCPD):
+                continue
+            if cpd.noise_factor is not None or bool((cpd.scale == 0).any()) or any(
+                    getattr(cpd, "_weight_indexed", ())):
+                raise ModelError(f"backend='fused' needs positive independent noise and unindexed weights; node "
+                                 f"{name!r} has a full covariance, zero noise or mode-indexed weights: use "
+                                 f"backend='generic'")
 
 
 def _ess_threshold(ess_threshold, qmc: bool) -> float:

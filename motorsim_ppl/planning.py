@@ -31,7 +31,8 @@ def linear_gaussian_block(net: DBN, names, cpds: dict) -> tuple[tuple[str, ...],
     no discrete node has a real parent in the same slice (discrete nodes are
     sampled before the block).
     """
-    block = tuple(n for n in names if isinstance(net.nodes[n].space, Real))
+    # Input nodes are given, like sampled parents: they enter the block's offset, never its vector.
+    block = tuple(n for n in names if isinstance(net.nodes[n].space, Real) and not net.nodes[n].input)
     for name in block:
         if not isinstance(cpds[name], RealCPD):
             return block, (f"node {name!r} has a {cpds[name].family} CPD, which is not linear-Gaussian; "
@@ -74,7 +75,7 @@ def slice0_configurations(net: DBN, limit: int = 1_000_000, positive_only: bool 
     covered: list[str] = []
     for name in structure.slice0:
         node = net.nodes[name]
-        if node.observed or not isinstance(node.space, Discrete):
+        if node.observed or node.input or not isinstance(node.space, Discrete):
             continue
         if all(ref.name in covered for ref in node.slice0_cpd().parents):
             covered.append(name)
@@ -126,7 +127,8 @@ def plan_slices(net: DBN, method: str, dtype=torch.float32, allocation=None, pro
     """Turn a validated DBN into ``SlicePrograms`` for ``method`` (one of ``METHODS``)."""
     structure = net.validate()
     spaces = {n: node.space for n, node in net.nodes.items()}
-    observed = set(structure.observed)
+    # An input is read from the frame like an observation; its Input CPD adds no likelihood.
+    observed = set(structure.observed) | set(structure.inputs)
     plans = []
     for first, order in ((True, structure.slice0), (False, structure.step_order)):
         cpds = _slice_cpds(net, order, first, dtype)
@@ -138,7 +140,8 @@ def plan_slices(net: DBN, method: str, dtype=torch.float32, allocation=None, pro
             if reason is not None:
                 raise ModelError(f"cannot use {method!r} on DBN {net.name!r}: {reason}")
         plans.append(SlicePlan.build(order, cpds, observed & set(order), spaces, block))
-    checker = ObservationChecker({n: spaces[n] for n in structure.observed}, dtype=dtype)
+    checker = ObservationChecker({n: spaces[n] for n in structure.observed}, dtype=dtype,
+                                 inputs={n: spaces[n] for n in structure.inputs})
     return SlicePrograms(plans[0], plans[1], spaces, checker, mode=method, dtype=dtype,
                          allocation=allocation, proposal=proposal)
 
