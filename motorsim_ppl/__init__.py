@@ -5,7 +5,7 @@ sampler, compare with exact inference, and read out which internal model
 (action, goal, intention) explains what is observed (Dindo, Zambuto & Pezzulo,
 IJCAI 2011).
 """
-from . import cpd, inference
+from . import cpd, inference, io
 from .compile import CompiledSMC, compile
 from .errors import InferenceError, ModelError
 from .exact import exact
@@ -18,4 +18,4 @@ from .simulate import simulate
 __version__ = "0.1.0"
 
 __all__ = ["DBN", "CompiledSMC", "Discrete", "InferenceError", "ModelError", "Real", "compile", "cpd", "exact",
-           "compare", "inference", "Recognition", "recognize", "simulate", "to_pyro", "__version__"]
+           "compare", "inference", "io", "Recognition", "recognize", "simulate", "to_pyro", "__version__"]

@@ -2,7 +2,9 @@
 
 Each subcommand lives in its own module under ``motorsim_ppl.experiments`` and
 exposes ``add_parser(subparsers)`` returning a parser whose ``func`` default
-runs it and returns an exit code. ``motorsim --help`` lists them.
+runs it and returns an exit code. ``motorsim --help`` lists them. A subcommand
+may set ``model_error_exit`` (``recognize``: 2, bad input); a ``ModelError`` or
+``InferenceError`` is otherwise exit 1, always one line on stderr.
 """
 from __future__ import annotations
 
@@ -13,7 +15,7 @@ import sys
 from . import __version__
 from .errors import InferenceError, ModelError
 
-SUBCOMMANDS = ("demo", "compare", "reproduce", "sweep")
+SUBCOMMANDS = ("demo", "compare", "reproduce", "sweep", "recognize", "live")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -41,8 +43,9 @@ def main(argv=None) -> int:
     try:
         return int(args.func(args) or 0)
     except (ModelError, InferenceError) as error:
-        print(f"motorsim {args.command}: error: {error}", file=sys.stderr)
-        return 1
+        message = " ".join(str(error).split())   # one line, whatever the message holds
+        print(f"motorsim {args.command}: error: {message}", file=sys.stderr)
+        return getattr(args, "model_error_exit", 1)
 
 
 if __name__ == "__main__":
