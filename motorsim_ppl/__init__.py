@@ -5,7 +5,7 @@ sampler, compare with exact inference, and read out which internal model
 (action, goal, intention) explains what is observed (Dindo, Zambuto & Pezzulo,
 IJCAI 2011).
 """
-from . import cpd, inference
+from . import cpd, inference, io
 from .compile import CompiledSMC, compile
 from .errors import InferenceError, ModelError
 from .exact import exact
@@ -20,4 +20,4 @@ __version__ = "0.1.0"
 
 __all__ = ["DBN", "CompiledSMC", "Discrete", "Fit", "InferenceError", "ModelError", "Param",
            "Real", "compile", "cpd", "exact",
-           "compare", "fit", "inference", "Recognition", "recognize", "simulate", "to_pyro", "__version__"]
+           "compare", "fit", "inference", "io", "Recognition", "recognize", "simulate", "to_pyro", "__version__"]
