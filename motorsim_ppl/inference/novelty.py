@@ -86,6 +86,17 @@ def rejuvenate(binding: Binding, particles, log_weights, fire, count: int, mass:
 
     Shapes: ``log_weights`` ``(B, P)``, ``fire`` ``(B,)``, ``state_mean`` ``(B, D)``, ``state_cov`` ``(B, D, D)``.
     """
+    particles, log_weights, _ = rejuvenate_with_ancestors(binding, particles, log_weights, fire, count, mass,
+                                                          state_mean, state_cov, generator)
+    return particles, log_weights
+
+
+def rejuvenate_with_ancestors(binding: Binding, particles, log_weights, fire, count: int, mass: float, state_mean,
+                              state_cov, generator: torch.Generator):
+    """``rejuvenate`` plus the host index of every returned particle ``(B, P)`` (identity where not fired).
+
+    The genealogy smoother (``inference/smoothing.py``) follows a particle's line through its host.
+    """
     batch, num = log_weights.shape
     kept = num - count
     ancestors = torch.cat([thin(log_weights, kept, generator), thin(log_weights, count, generator)], 1)
@@ -95,7 +106,9 @@ def rejuvenate(binding: Binding, particles, log_weights, fire, count: int, mass:
     injected = replace(new, values=values, gaussian=gaussian)
     log_new = torch.cat([torch.full((batch, kept), math.log((1 - mass) / kept), dtype=torch.float64),
                          torch.full((batch, count), math.log(mass / count), dtype=torch.float64)], 1)
-    return particles.where(fire, injected), torch.where(fire.unsqueeze(-1), log_new, log_weights)
+    identity = torch.arange(num).expand(batch, num)
+    return (particles.where(fire, injected), torch.where(fire.unsqueeze(-1), log_new, log_weights),
+            torch.where(fire.unsqueeze(-1), ancestors, identity))
 
 
 def _redraw_actions(binding, values, kept, generator):
@@ -211,15 +224,17 @@ class NoveltyDetector:
         fire = (score > self.threshold_for(program)) & belief.present & (since >= self.refractory) & (state.t > 0)
         count = min(max(1, round(self.fraction * log_weights.shape[1])), log_weights.shape[1] - 1)
         records = []
+        hosts = torch.arange(log_weights.shape[1]).expand(log_weights.shape[0], -1)
         if bool(fire.any()):
             mass = float(self.fraction if self.mass is None else self.mass)
-            particles, log_weights = rejuvenate(binding, particles, log_weights, fire, count, mass, state_mean,
-                                                state_cov, generator)
+            particles, log_weights, hosts = rejuvenate_with_ancestors(binding, particles, log_weights, fire, count,
+                                                                      mass, state_mean, state_cov, generator)
             memory = self.reset(memory, fire)
             records = [{"frame": int(state.t), "stream": int(b), "score": float(score[b]), "particles": count,
                         "detector": self.name} for b in fire.nonzero().flatten().tolist()]
         memory["since"] = torch.where(fire, torch.zeros_like(score), since + 1)
-        info = {"novelty_score": score, "novelty_fired": fire, "novelty_memory": memory, "injections": records}
+        info = {"novelty_score": score, "novelty_fired": fire, "novelty_memory": memory, "injections": records,
+                "novelty_ancestors": hosts}
         return particles, log_weights, info
 
     def belief(self, program, binding, particles, log_weights, frame, state, log_increment):

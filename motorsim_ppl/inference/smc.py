@@ -222,15 +222,18 @@ class SMCEngine:
         # A frame without evidence for a stream leaves its weights as they were (missing frames):
         # resampling it would only add noise, so only streams that saw evidence resample.
         resample = (ess < self.ess_threshold * self.num_particles) & propagation.observed_any
+        # Public hook for genealogy (particle smoothing, diagnostics): the index, in this frame's
+        # reweighted particles, of each particle the step returns; identity where nothing was resampled.
+        ancestors = torch.arange(self.num_particles).expand(log_weights.shape[0], -1)
         if self.qmc:
-            particles, log_weights = self._sqmc(particles, log_weights, resample, generator)
+            particles, log_weights, ancestors = self._sqmc(particles, log_weights, resample, generator)
         else:
             if bool(resample.any()):
-                particles, log_weights = self._resample(particles, log_weights, resample, generator)
+                particles, log_weights, ancestors = self._resample(particles, log_weights, resample, generator)
             finalize = getattr(self.program, "finalize", None)
             if finalize is not None:
                 particles = finalize(particles, generator)
-        info.update(ess=ess, resampled=resample)
+        info.update(ess=ess, resampled=resample, ancestors=ancestors, observed=propagation.observed_any)
         return replace(state, t=state.t + 1, particles=particles, log_weights=log_weights,
                        log_evidence=log_evidence, generator_state=generator.get_state(), summary=summary,
                        info=info)
@@ -246,11 +249,11 @@ class SMCEngine:
             ancestors = self.resample_fn(log_weights, generator)
             new_log_weights = torch.full_like(log_weights, -math.log(self.num_particles))
         if bool(resample.all()):
-            return particles.gather(ancestors), new_log_weights
+            return particles.gather(ancestors), new_log_weights, ancestors
         keep = torch.arange(self.num_particles).expand_as(ancestors)
         ancestors = torch.where(resample.unsqueeze(-1), ancestors, keep)
         log_weights = torch.where(resample.unsqueeze(-1), new_log_weights, log_weights)
-        return particles.gather(ancestors), log_weights
+        return particles.gather(ancestors), log_weights, ancestors
 
     def _sqmc(self, particles, log_weights, resample, generator):
         """Resample and move from one quasi-random point set per stream (``inference/qmc.py``).
@@ -273,7 +276,7 @@ class SMCEngine:
         finalize = getattr(self.program, "finalize", None)
         if finalize is not None:
             particles = finalize(particles, generator, uniforms=points[..., 1:] if move_dim else None)
-        return particles, log_weights
+        return particles, log_weights, ancestors
 
     def _initial_log_weight(self) -> float:
         if self.initial_log_weight is not None:
