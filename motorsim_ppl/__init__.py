@@ -6,8 +6,9 @@ sampler, compare with exact inference, and read out which internal model
 IJCAI 2011).
 """
 from . import cpd, inference
+from .calibrate import diagnose
 from .compile import CompiledSMC, compile
-from .errors import InferenceError, ModelError
+from .errors import DegeneracyWarning, InferenceError, ModelError
 from .exact import exact
 from .experiments.compare import compare
 from .graph import DBN, Discrete, Real
@@ -17,5 +18,6 @@ from .simulate import simulate
 
 __version__ = "0.1.0"
 
-__all__ = ["DBN", "CompiledSMC", "Discrete", "InferenceError", "ModelError", "Real", "compile", "cpd", "exact",
-           "compare", "inference", "Recognition", "recognize", "simulate", "to_pyro", "__version__"]
+__all__ = ["DBN", "CompiledSMC", "DegeneracyWarning", "Discrete", "InferenceError", "ModelError", "Real", "compile",
+           "cpd", "exact", "compare", "diagnose", "inference", "Recognition", "recognize", "simulate", "to_pyro",
+           "__version__"]

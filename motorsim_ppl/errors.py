@@ -13,3 +13,12 @@ class ModelError(ValueError):
 
 class InferenceError(RuntimeError):
     """Inference failed on valid input (e.g. every particle has zero weight)."""
+
+
+class DegeneracyWarning(UserWarning):
+    """A particle filter degenerated (weights collapsed or evidence far outside the model's predictive).
+
+    Issued by ``CompiledSMC.run`` / ``smooth`` and ``msp.diagnose``; the message names the
+    frames and the remedies (``inference/diagnostics.py``). Silence it with
+    ``warnings.simplefilter("ignore", msp.DegeneracyWarning)`` where degeneracy is expected.
+    """

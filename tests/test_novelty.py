@@ -281,7 +281,8 @@ def test_default_kl_novelty_recovers_two_target_feints_that_a_plain_filter_misse
     """8 bootstrap feints between 2 targets: the plain filter (power) ends on the old goal in most."""
     targets, clips = _feints(2, 8, seed=11, frames=45)
     z = torch.stack([c.z for c in clips])
-    plain = msp.compile(reaching.build(targets), particles=200, proposal="bootstrap", seed=0).run({"z": z})
+    with pytest.warns(msp.DegeneracyWarning, match="stream 0"):   # the plain filter loses the switched goal
+        plain = msp.compile(reaching.build(targets), particles=200, proposal="bootstrap", seed=0).run({"z": z})
     rescued = msp.compile(reaching.build(targets), particles=200, proposal="bootstrap", seed=0,
                           novelty=novelty.KLNovelty()).run({"z": z})
     assert sum(_last_correct(rescued, clips)) >= 7

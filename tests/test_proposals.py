@@ -62,5 +62,6 @@ def test_wrong_density_is_caught():
 
     net = reaching.build(TARGETS)
     clip = demonstrators.human_reach(TARGETS, 1, frames=16, seed=4)
-    tv, _ = tv_to_exact(net, clip, particles=20000, seed=0, proposal=lying)
+    with pytest.warns(msp.DegeneracyWarning, match="ESS below"):   # and the diagnostics say so
+        tv, _ = tv_to_exact(net, clip, particles=20000, seed=0, proposal=lying)
     assert tv > 0.05

@@ -48,15 +48,17 @@ import json
 import math
 import multiprocessing
 import time
+import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from ..errors import ModelError
+from ..errors import DegeneracyWarning, ModelError
 from ..models import demonstrators, intentions, reaching
 from ..recognition import leaders, recognize
+from .compare import add_particles_argument
 
 FPS = demonstrators.FPS
 HOLD = 5
@@ -258,20 +260,25 @@ def run_task(task: Task) -> dict:
     cond = condition(task.condition)
     targets, clips = make_clips(cond, task.clips, task.seed, task.frames)
     z = torch.stack([clip.z for clip in clips])
-    active, injections = None, 0
+    active, injections, degenerate = None, 0, 0
     if task.method == "ideal":
         engine = ideal_observer(cond, targets, z.shape[1])
         result = engine.run({"z": z})
         name = engine.method
     else:
         smc = smc_filter(task.method, targets, task.particles, task.seed)
-        result = smc.run({"z": z})
+        with warnings.catch_warnings():
+            # A sweep measures filters, failing ones included: degeneracy is counted, not raised.
+            warnings.simplefilter("ignore", DegeneracyWarning)
+            result = smc.run({"z": z})
+        degenerate = int(result.diagnostics.flags.sum())
         active = result.active_models("i").numpy().astype(np.int64)
         injections, name = len(result.injections), smc.method
     posterior = result.marginal("i").double().numpy()
     out = {"task": asdict(task), "clips": [clip_record(c, task.seed, cond, k) for k, c in enumerate(clips)],
            **score_clips(posterior, clips, task.thresholds, task.hold), "active": active, "engine": name,
            "num_targets": cond.num_targets, "injections": injections,
+           "degenerate_streams": degenerate,
            "posterior": posterior.astype(np.float32) if task.keep_posteriors else None}
     out["wall_time_s"] = time.perf_counter() - started
     return out
@@ -439,7 +446,7 @@ def add_parser(subparsers):
     parser = subparsers.add_parser("sweep", help="run (condition x particles x threshold x method x seed) sweeps",
                                    description=__doc__.split("\n\n")[0])
     parser.add_argument("--conditions", nargs="+", default=list(PAPER_CONDITIONS), choices=list(CONDITIONS))
-    parser.add_argument("--particles", nargs="+", type=int, default=[100, 500])
+    add_particles_argument(parser, [100, 500])
     parser.add_argument("--thresholds", nargs="+", type=float, default=list(THRESHOLDS))
     parser.add_argument("--methods", nargs="+", default=["smc", "ideal"], choices=list(METHODS))
     parser.add_argument("--seeds", nargs="+", type=int, default=[0])

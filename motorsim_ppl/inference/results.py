@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import torch
 
 from ..errors import ModelError
+from .diagnostics import Diagnostics, diagnose_traces
 
 
 @dataclass
@@ -57,6 +58,7 @@ class FilterResult:
         for key, fill in (("novelty_score", math.nan), ("novelty_fired", False)):
             if any(key in s.info for s in history):
                 extras[key] = info(key, lambda s, fill=fill: torch.full((s.streams,), fill))
+        extras.update(diagnostic_traces(history))
         return cls(marginals=stack("marginal"), means=stack("mean"), covs=stack("cov"), active=stack("active"),
                    log_evidence_increments=info("log_increment", lambda s: torch.zeros(s.streams)),
                    ess_trace=info("ess", lambda s: torch.full((s.streams,), float(s.num_particles))),
@@ -107,3 +109,52 @@ class FilterResult:
     @property
     def num_frames(self) -> int:
         return int(self.log_evidence_increments.shape[1])
+
+    # -- diagnostics (inference/diagnostics.py) ------------------------------------------
+    @property
+    def diagnostics(self) -> Diagnostics:
+        """Per-frame ESS, evidence increments, resampling/injection events, distinct ancestors, degeneracy flag.
+
+        For SMC the degeneracy rules of ``inference/diagnostics.py`` apply (weight collapse; with a
+        calibration from ``msp.diagnose``, evidence outside the model's predictive). Exact engines
+        never degenerate: their flag is always ``False``.
+        """
+        attached = self.extras.get("diagnostics")
+        if attached is not None:
+            return attached
+        streams, frames = self.log_evidence_increments.shape
+        observed = self.extras.get("observed")
+        if observed is None:
+            observed = torch.ones(streams, frames, dtype=torch.bool)
+        injected = self.extras.get("novelty_fired", torch.zeros(streams, frames, dtype=torch.bool))
+        num_particles = int(self.extras.get("num_particles", 0))
+        diagnostics = diagnose_traces(self.ess_trace, self.log_evidence_increments, self.resampled_trace, injected,
+                                      self.extras.get("distinct_ancestors"), observed, num_particles,
+                                      squeeze=self.squeeze)
+        if not self.method.startswith("smc"):
+            diagnostics.flags = torch.zeros(streams, dtype=torch.bool)
+            diagnostics.flagged = [[] for _ in range(streams)]
+            diagnostics.reasons = ["" for _ in range(streams)]
+        self.extras["diagnostics"] = diagnostics
+        return diagnostics
+
+
+def distinct(ancestors: torch.Tensor) -> torch.Tensor:
+    """How many different indices each stream's ancestor vector holds: ``(B, P)`` -> ``(B,)``."""
+    hit = torch.zeros(ancestors.shape, dtype=torch.bool).scatter_(1, ancestors.long(), True)
+    return hit.sum(-1)
+
+
+def diagnostic_traces(history: list) -> dict:
+    """``observed`` ``(B, T)`` bool, ``distinct_ancestors`` ``(B, T)`` and ``num_particles`` from the step infos."""
+    out: dict = {"num_particles": history[0].num_particles}
+    if all("observed" in s.info for s in history):
+        out["observed"] = torch.stack([s.info["observed"] for s in history], 1)
+    if all("ancestors" in s.info for s in history):
+        counts = []
+        for state in history:
+            ancestors = state.info["ancestors"]
+            hosts = state.info.get("novelty_ancestors")
+            counts.append(distinct(ancestors if hosts is None else torch.gather(hosts, 1, ancestors)))
+        out["distinct_ancestors"] = torch.stack(counts, 1)
+    return out
