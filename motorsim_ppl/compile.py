@@ -199,8 +199,27 @@ class CompiledSMC:
         return self.engine.step(state, frame)
 
     def run(self, observations: dict, progress: bool = False):
-        """Filter whole sequences: ``{name: (T, ...) or (B, T, ...)}`` -> ``FilterResult``."""
-        return self.engine.run(observations, progress=progress)
+        """Filter whole sequences: ``{name: (T, ...) or (B, T, ...)}`` -> ``FilterResult``.
+
+        Issues ``msp.DegeneracyWarning`` when the filter degenerated (``result.diagnostics``).
+        """
+        from .inference.diagnostics import warn_if_degenerate
+
+        result = self.engine.run(observations, progress=progress)
+        warn_if_degenerate(result.diagnostics)
+        return result
+
+    def smooth(self, observations: dict, lag: int | None = None, progress: bool = False):
+        """Smoothing marginals ``p(n_t | obs_0:T-1)`` by genealogy tracking (``inference/smoothing.py``).
+
+        ``lag=L`` gives fixed-lag smoothing ``p(n_t | obs_0:t+L)``. Same result type as ``run``.
+        """
+        from .inference.diagnostics import warn_if_degenerate
+        from .inference.smoothing import genealogy_smooth
+
+        result = genealogy_smooth(self.engine, observations, lag=lag, progress=progress)
+        warn_if_degenerate(result.diagnostics)
+        return result
 
     def __repr__(self) -> str:
         qmc = ", qmc=True" if getattr(self.engine, "qmc", False) else ""
