@@ -31,6 +31,7 @@ import csv
 import json
 import math
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -38,15 +39,16 @@ import numpy as np
 import torch
 
 from ..compile import compile as compile_smc
-from ..errors import ModelError
+from ..errors import DegeneracyWarning, ModelError
 from ..exact import exact as exact_engine
 from ..graph.dbn import DBN
 from ..graph.spaces import Discrete
+from . import jsonio
 
 METHODS = ("bootstrap", "optimal", "rao_blackwell")
 KNOWN_METHODS = METHODS + ("optimal_iid",)   # optimal_iid: the optimal proposal without SQMC (qmc=False)
 COLUMNS = ("method", "particles", "seed", "node", "mean_tv", "max_tv", "mean_kl", "log_evidence_error",
-           "wall_time_s")
+           "wall_time_s", "degenerate")
 
 
 def method_options(method: str) -> dict:
@@ -93,32 +95,51 @@ class Comparison:
     runs: list = field(default_factory=list)
     traces: list = field(default_factory=list)        # per-frame tv / kl per run and node
     skipped: dict = field(default_factory=dict)       # method -> why it cannot run on this net
+    reference_kind: str = "exact"                     # "exact" | "imm" | "engine" | "result"
+    reference_description: str = ""
+    smoothed: bool = False                            # smoothing marginals compared instead of filtering ones
+
+    @property
+    def reference_method(self) -> str:
+        return self.exact_method
 
     def summary(self) -> list[dict]:
-        """Rows aggregated over seeds: means (and the seeds' standard deviation of the mean TV)."""
+        """Rows aggregated over seeds: means, and the seeds' standard deviations (the figure's error bars)."""
         groups: dict = {}
         for row in self.runs:
             groups.setdefault((row["method"], row["particles"], row["node"]), []).append(row)
         out = []
         for (method, particles, node), rows in groups.items():
             tv = np.array([r["mean_tv"] for r in rows])
+            log_error = np.array([abs(r["log_evidence_error"]) for r in rows])
+            spread = (lambda v: float(v.std(ddof=1))) if len(rows) > 1 else (lambda v: 0.0)
             out.append({"method": method, "particles": particles, "node": node, "seeds": len(rows),
-                        "mean_tv": float(tv.mean()), "sd_tv": float(tv.std(ddof=1)) if len(rows) > 1 else 0.0,
+                        "mean_tv": float(tv.mean()), "sd_tv": spread(tv), "min_tv": float(tv.min()),
+                        "max_tv_over_seeds": float(tv.max()), "min_abs_log_evidence_error": float(log_error.min()),
+                        "max_abs_log_evidence_error": float(log_error.max()),
                         "mean_kl": float(np.mean([r["mean_kl"] for r in rows])),
-                        "abs_log_evidence_error": float(np.mean([abs(r["log_evidence_error"]) for r in rows])),
-                        "wall_time_s": float(np.mean([r["wall_time_s"] for r in rows]))})
+                        "abs_log_evidence_error": float(log_error.mean()), "sd_abs_log_evidence_error": spread(
+                            log_error),
+                        "wall_time_s": float(np.mean([r["wall_time_s"] for r in rows])),
+                        "degenerate": float(np.mean([r.get("degenerate", 0.0) for r in rows]))})
         return out
 
+    def reference_line(self) -> str:
+        """``reference: <which>, log-evidence <value>, <seconds>`` -- the table's first line."""
+        wall = "" if not math.isfinite(self.exact_wall_time_s) else f", {self.exact_wall_time_s:.3f} s"
+        marginals = "smoothing p(n_t | obs_0:T-1)" if self.smoothed else "filtering p(n_t | obs_0:t)"
+        return (f"reference: {self.reference_description or self.exact_method}, log-evidence "
+                f"{self.exact_log_evidence:.6g}{wall}; marginals compared: {marginals}")
+
     def table(self) -> str:
-        """The summary as an aligned text table."""
+        """The summary as an aligned text table; ``degenerate``: share of seeds whose filter degenerated."""
         header = f"{'method':<14}{'particles':>10}{'node':>8}{'seeds':>6}{'mean TV':>11}{'sd TV':>9}" \
-                 f"{'mean KL':>11}{'|dlogZ|':>10}{'time s':>9}"
-        lines = [f"exact: {self.exact_method}, log-evidence {self.exact_log_evidence:.6g}, "
-                 f"{self.exact_wall_time_s:.3f} s", header, "-" * len(header)]
+                 f"{'mean KL':>11}{'|dlogZ|':>10}{'time s':>9}{'degen.':>8}"
+        lines = [self.reference_line(), header, "-" * len(header)]
         for row in self.summary():
             lines.append(f"{row['method']:<14}{row['particles']:>10}{row['node']:>8}{row['seeds']:>6}"
                          f"{row['mean_tv']:>11.4g}{row['sd_tv']:>9.2g}{row['mean_kl']:>11.4g}"
-                         f"{row['abs_log_evidence_error']:>10.4g}{row['wall_time_s']:>9.3f}")
+                         f"{row['abs_log_evidence_error']:>10.4g}{row['wall_time_s']:>9.3f}{row['degenerate']:>8.2f}")
         for method, reason in self.skipped.items():
             lines.append(f"skipped {method}: {reason}")
         return "\n".join(lines)
@@ -132,43 +153,33 @@ class Comparison:
         return path
 
     def to_json(self, path) -> Path:
-        path = Path(path)
-        record = {"net": self.net_name, "exact": {"method": self.exact_method, "log_evidence": self.exact_log_evidence,
-                                                 "wall_time_s": self.exact_wall_time_s},
+        """Strict JSON (``NaN`` written as ``null``); ``reference`` says what the errors are measured against."""
+        reference = {"kind": self.reference_kind, "description": self.reference_description,
+                     "method": self.exact_method, "log_evidence": self.exact_log_evidence,
+                     "wall_time_s": self.exact_wall_time_s, "smoothed": self.smoothed}
+        record = {"net": self.net_name, "reference": reference, "exact": reference,
                   "kl_floor": self.kl_floor, "runs": self.runs, "summary": self.summary(),
                   "traces": self.traces, "skipped": self.skipped}
-        path.write_text(json.dumps(record, indent=1, default=_json_value))
-        return path
+        return jsonio.write(path, record)
 
     def plot(self, path) -> Path:
-        """Error vs particles and error vs wall time (log axes), TV on top, |log-evidence error| below."""
-        from .plots import new_figure
+        """One panel per node (TV vs particles), then |log-evidence error| vs particles and TV vs wall time.
 
-        figure = new_figure(figsize=(10.0, 7.0))
-        axes = figure.subplots(2, 2)
-        by_method: dict = {}
-        for row in self.summary():
-            by_method.setdefault(row["method"], []).append(row)
-        for method, rows in by_method.items():
-            rows = _averaged_over_nodes(rows)
-            particles = [r["particles"] for r in rows]
-            times = [r["wall_time_s"] for r in rows]
-            for top, key in ((0, "mean_tv"), (1, "abs_log_evidence_error")):
-                values = [max(r[key], 1e-12) for r in rows]
-                axes[top][0].plot(particles, values, "o-", label=method)
-                axes[top][1].plot(times, values, "o-", label=method)
-        for top, label in ((0, "mean TV to exact"), (1, "|log-evidence error|")):
-            for column, xlabel in ((0, "particles"), (1, "wall time per run (s)")):
-                ax = axes[top][column]
-                ax.set_xscale("log")
-                ax.set_yscale("log")
-                ax.set_xlabel(xlabel)
-                ax.set_ylabel(label)
-                ax.grid(True, which="both", alpha=0.3)
-        axes[0][0].legend()
-        figure.suptitle(f"{self.net_name}: SMC vs exact ({self.exact_method}), mean over seeds")
+        Markers are the means over seeds, error bars run from the lowest to the highest seed (a
+        standard deviation bar cannot be drawn below zero on a log axis); the x ticks are the
+        particle counts themselves (no minor labels).
+        """
+        from .plots import comparison_figure
+
+        figure = comparison_figure(self.summary(), self._title())
         figure.savefig(path, dpi=110)
         return Path(path)
+
+    def _title(self) -> str:
+        what = "smoothing" if self.smoothed else "filtering"
+        seeds = max((r["seeds"] for r in self.summary()), default=0)
+        return (f"{self.net_name}: SMC {what} vs {self.reference_description or self.exact_method}\n"
+                f"markers: mean over {seeds} seeds; bars: lowest to highest seed")
 
     def save(self, folder, plot: bool = True) -> dict:
         """Write ``compare.csv``, ``compare.json`` and (with ``plot``) ``compare.png`` into ``folder``."""
@@ -178,23 +189,6 @@ class Comparison:
         if plot:
             paths["png"] = self.plot(folder / "compare.png")
         return paths
-
-
-def _averaged_over_nodes(rows: list) -> list:
-    merged: dict = {}
-    for row in rows:
-        merged.setdefault(row["particles"], []).append(row)
-    return [{"particles": p, **{k: float(np.mean([r[k] for r in group]))
-                                for k in ("mean_tv", "abs_log_evidence_error", "wall_time_s")}}
-            for p, group in sorted(merged.items())]
-
-
-def _json_value(value):
-    if isinstance(value, np.ndarray):
-        return [None if not np.isfinite(v) else float(v) for v in value]
-    if isinstance(value, (np.floating, np.integer)):
-        return value.item()
-    raise TypeError(f"cannot write {type(value).__name__} as JSON")
 
 
 def _seeds(seeds) -> list[int]:
@@ -221,25 +215,68 @@ def _check_arguments(net, methods, particles) -> tuple[list, list]:
     return methods, particles
 
 
-def _one_run(net, observations, method, num_particles, seed, reference, nodes, kl_floor, dtype, progress):
+def _one_run(net, observations, method, num_particles, seed, reference, nodes, kl_floor, dtype, progress,
+             smooth=False):
     smc = compile_smc(net, particles=num_particles, seed=seed, dtype=dtype, **method_options(method))
     started = time.perf_counter()
-    result = smc.run(observations, progress=progress)
+    with warnings.catch_warnings():
+        # A comparison measures filters, failing ones included: degeneracy goes into the table.
+        warnings.simplefilter("ignore", DegeneracyWarning)
+        result = (smc.smooth if smooth else smc.run)(observations, progress=progress)
     wall = time.perf_counter() - started
+    degenerate = float(result.diagnostics.flags.double().mean())
     log_error = float((result.log_evidence.double() - reference.log_evidence.double()).mean())
     rows, traces = [], []
     for node in nodes:
         tv, kl = frame_errors(reference.marginal(node), result.marginal(node), kl_floor)
         key = {"method": method, "particles": num_particles, "seed": seed, "node": node}
         rows.append({**key, "mean_tv": _nan_stat(tv, np.mean), "max_tv": _nan_stat(tv, np.max),
-                     "mean_kl": _nan_stat(kl, np.mean), "log_evidence_error": log_error, "wall_time_s": wall})
+                     "mean_kl": _nan_stat(kl, np.mean), "log_evidence_error": log_error, "wall_time_s": wall,
+                     "degenerate": degenerate})
         traces.append({**key, "tv": tv, "kl": kl})
     return rows, traces
 
 
+def resolve_reference(net: DBN, observations: dict, reference, smooth: bool) -> tuple:
+    """``(result, kind, description, wall seconds)`` of the reference a comparison measures against.
+
+    ``reference``: ``"exact"`` (``msp.exact(net)``), ``"imm"`` (the IMM filter, an approximate baseline for
+    switching models), an engine with ``run`` (and ``smooth`` when ``smooth``) such as a long
+    ``msp.compile(...)`` run or another library wrapped in a class, or a ``FilterResult`` already computed.
+    """
+    from ..exact import imm_approximate
+    from ..inference.results import FilterResult
+
+    if isinstance(reference, FilterResult):
+        return reference, "result", f"a given result (method {reference.method!r})", math.nan
+    if isinstance(reference, str):
+        if reference == "exact":
+            engine, kind = exact_engine(net), "exact"
+        elif reference == "imm":
+            engine, kind = imm_approximate(net), "imm"
+        else:
+            raise ModelError(f"unknown reference {reference!r}; give 'exact', 'imm', an engine with run() or a "
+                             f"FilterResult")
+    elif callable(getattr(reference, "run", None)):
+        engine, kind = reference, "engine"
+    else:
+        raise ModelError(f"reference must be 'exact', 'imm', an engine with run() or a FilterResult, got "
+                         f"{type(reference).__name__}")
+    if smooth and not callable(getattr(engine, "smooth", None)):
+        raise ModelError(f"reference {type(engine).__name__} has no smooth(); compare(smooth=True) needs smoothed "
+                         f"reference marginals (msp.exact(net) has them for discrete models)")
+    started = time.perf_counter()
+    result = engine.smooth(observations) if smooth else engine.run(observations)
+    wall = time.perf_counter() - started
+    name = getattr(engine, "method", None) or getattr(result, "method", "?")
+    description = {"exact": f"exact ({name})", "imm": f"IMM filter ({name}, approximate)"}.get(
+        kind, f"engine {engine!r}")
+    return result, kind, description, wall
+
+
 def compare(net: DBN, observations: dict, methods=METHODS, particles=(100, 1000), seeds=3, dtype=torch.float32,
-            kl_floor: float = 1e-10, progress: bool = False) -> Comparison:
-    """Run every SMC method at every particle count and seed against ``msp.exact(net)``.
+            kl_floor: float = 1e-10, progress: bool = False, reference="exact", smooth: bool = False) -> Comparison:
+    """Run every SMC method at every particle count and seed against a reference.
 
     Parameters
     ----------
@@ -247,23 +284,27 @@ def compare(net: DBN, observations: dict, methods=METHODS, particles=(100, 1000)
         ``"rao_blackwell"``; a method the declaration does not admit is skipped and its reason recorded.
     particles : particle counts ``P``; seeds : a count (seeds ``0..n-1``) or a list.
     dtype : the SMC filters' float type (the exact engine runs in float64).
+    reference : ``"exact"`` (``msp.exact(net)``, the default), ``"imm"`` (the IMM filter, for switching
+        ``Sticky`` models that have no exact engine), an engine with ``run(observations)`` (e.g. a
+        100,000-particle ``msp.compile``), or a ``FilterResult``; the table names it.
+    smooth : compare smoothing marginals ``p(n_t | obs_0:T-1)`` (``CompiledSMC.smooth`` against the
+        reference's ``smooth``) instead of filtering ones.
 
     Returns a ``Comparison`` (``table()``, ``to_csv``, ``to_json``, ``plot``, ``save``).
-    Raises ``ModelError`` when ``net`` has no exact engine (naming the node in the way).
+    Raises ``ModelError`` when the reference cannot be built (e.g. no exact engine, naming the node in the way).
     """
     methods, particles = _check_arguments(net, methods, particles)
     seeds = _seeds(seeds)
-    engine = exact_engine(net)
-    started = time.perf_counter()
-    reference = engine.run(observations)
-    exact_wall = time.perf_counter() - started
+    reference_result, kind, description, reference_wall = resolve_reference(net, observations, reference, smooth)
     # A node with one value (e.g. a single context) has nothing to get wrong.
     nodes = [n for n in net.validate().latent
-             if isinstance(net.nodes[n].space, Discrete) and net.nodes[n].space.card > 1]
+             if isinstance(net.nodes[n].space, Discrete) and net.nodes[n].space.card > 1
+             and n in reference_result.marginals]
     if not nodes:
-        raise ModelError(f"DBN {net.name!r} has no discrete latent node to compare marginals of")
-    comparison = Comparison(net.name, engine.method, float(reference.log_evidence.double().mean()), exact_wall,
-                            kl_floor)
+        raise ModelError(f"DBN {net.name!r} has no discrete latent node with a reference marginal to compare")
+    comparison = Comparison(net.name, getattr(reference_result, "method", kind),
+                            float(reference_result.log_evidence.double().mean()), reference_wall, kl_floor,
+                            reference_kind=kind, reference_description=description, smoothed=smooth)
     real_latents = any(not isinstance(net.nodes[n].space, Discrete) for n in net.validate().latent)
     for method in methods:
         if method != "bootstrap" and not real_latents:
@@ -276,8 +317,8 @@ def compare(net: DBN, observations: dict, methods=METHODS, particles=(100, 1000)
             continue
         for num_particles in particles:
             for seed in seeds:
-                rows, traces = _one_run(net, observations, method, num_particles, seed, reference, nodes, kl_floor,
-                                        dtype, progress)
+                rows, traces = _one_run(net, observations, method, num_particles, seed, reference_result, nodes,
+                                        kl_floor, dtype, progress, smooth)
                 comparison.runs += rows
                 comparison.traces += traces
     if not comparison.runs:
@@ -307,6 +348,26 @@ def _positive_counts(text: str) -> list:
     return values
 
 
+class _Counts(argparse.Action):
+    """``--particles 100,1000`` and ``--particles 100 1000`` (and mixtures) give the same list."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        counts = []
+        for value in values:
+            try:
+                counts += _positive_counts(value)
+            except argparse.ArgumentTypeError as error:
+                parser.error(f"{option_string}: {error}")
+        setattr(namespace, self.dest, counts)
+
+
+def add_particles_argument(parser, default: list):
+    """The ``--particles`` option shared by ``motorsim compare`` and ``motorsim sweep``."""
+    parser.add_argument("--particles", nargs="+", action=_Counts, default=list(default), metavar="P",
+                        help=f"particle counts, space- or comma-separated (default: "
+                             f"{' '.join(str(p) for p in default)})")
+
+
 def _methods(text: str) -> list:
     values = _csv_list(str)(text)
     unknown = [v for v in values if v not in KNOWN_METHODS]
@@ -322,9 +383,10 @@ def add_parser(subparsers):
                     "DBN, print a table and write compare.csv, compare.json and compare.png to --out.\n"
                     "Exit codes: 0 done, 1 model or inference error (e.g. no exact engine), 2 bad arguments.",
         formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--model", choices=("reaching", "hmm"), default="reaching",
-                        help="built-in model: the paper's reaching task (Kalman bank) or a discrete "
-                             "intention -> action HMM (discrete forward); ignored with --spec")
+    parser.add_argument("--model", choices=("reaching", "hmm", "switching"), default="reaching",
+                        help="built-in model: the paper's reaching task (Kalman bank), a discrete intention -> "
+                             "action HMM (discrete forward) or the reaching task with a Sticky goal (switching; "
+                             "compared against the IMM filter); ignored with --spec")
     parser.add_argument("--spec", default=None, help="a DBN spec saved with DBN.save (JSON) instead of --model")
     parser.add_argument("--observations", default=None,
                         help="a .npz or .json file {observed node: array}; default: simulated from the model "
@@ -334,8 +396,13 @@ def add_parser(subparsers):
     parser.add_argument("--missing", type=float, default=0.2, help="fraction of frames made missing (default: 0.2)")
     parser.add_argument("--methods", type=_methods, default=list(METHODS),
                         help=f"comma-separated, from {','.join(KNOWN_METHODS)} (default: {','.join(METHODS)})")
-    parser.add_argument("--particles", type=_positive_counts, default=[100, 300, 1000],
-                        help="comma-separated particle counts (default: 100,300,1000)")
+    add_particles_argument(parser, [100, 300, 1000])
+    parser.add_argument("--reference", choices=("exact", "imm"), default=None,
+                        help="what the errors are measured against: the exact engine, or the IMM filter "
+                             "(approximate; for switching models). Default: exact, or imm for --model switching")
+    parser.add_argument("--smooth", action="store_true",
+                        help="compare smoothing marginals p(n_t | all frames) (particle genealogy vs exact "
+                             "forward-backward) instead of filtering ones")
     parser.add_argument("--seeds", type=int, default=3, help="filter seeds per setting (default: 3)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the simulated observations (default: 0)")
     parser.add_argument("--out", default="compare-out", help="output folder (default: compare-out)")
@@ -351,7 +418,9 @@ def run(args) -> int:
     if not 0.0 <= args.missing < 1.0:
         raise ModelError(f"--missing must lie in [0, 1), got {args.missing}")
     net, observations = load_problem(args)
-    comparison = compare(net, observations, methods=args.methods, particles=args.particles, seeds=args.seeds)
+    reference = args.reference or ("imm" if args.model == "switching" and args.spec is None else "exact")
+    comparison = compare(net, observations, methods=args.methods, particles=args.particles, seeds=args.seeds,
+                         reference=reference, smooth=args.smooth)
     print(comparison.table())
     try:
         paths = comparison.save(args.out, plot=args.plot)
@@ -369,9 +438,9 @@ def load_problem(args) -> tuple[DBN, dict]:
         if not Path(args.spec).is_file():
             raise ModelError(f"--spec: no such file {args.spec!r}")
         net = DBN.load(args.spec)
-    elif args.model == "reaching":
+    elif args.model in ("reaching", "switching"):
         targets = demonstrators.layout(args.targets)
-        net = reaching.build(targets)
+        net = reaching.build(targets, stay=0.98 if args.model == "switching" else None)
         if args.observations is None:
             clip = demonstrators.human_reach(targets, args.seed % args.targets, frames=args.frames, seed=args.seed)
             return net, {"z": _with_missing(clip.z.double(), args.missing, args.seed)}

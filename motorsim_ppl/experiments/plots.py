@@ -121,4 +121,86 @@ def plot_reach(ax, targets, *, path=None, observations=None, clouds=(), goal=Non
     return ax
 
 
-__all__ = ["goal_colors", "new_figure", "plot_posterior", "plot_reach", "to_numpy"]
+def particle_axis(ax, counts):
+    """A log x axis whose ticks are exactly the particle counts (no overlapping minor labels)."""
+    from matplotlib.ticker import FixedLocator, NullFormatter, NullLocator
+
+    ax.set_xscale("log")
+    ax.xaxis.set_major_locator(FixedLocator(sorted(set(counts))))
+    ax.xaxis.set_major_formatter(lambda value, _: f"{value:,.0f}")
+    ax.xaxis.set_minor_locator(NullLocator())
+    ax.xaxis.set_minor_formatter(NullFormatter())
+    ax.set_xlabel("particles")
+
+
+def method_styles(methods) -> dict:
+    """One colour and marker per method, the same in every panel."""
+    markers = "osD^vP*X"
+    colors = goal_colors(max(len(methods), 1))
+    return {m: {"color": colors[k], "marker": markers[k % len(markers)]} for k, m in enumerate(methods)}
+
+
+def comparison_figure(summary: list, title: str):
+    """``msp.compare``'s figure: mean TV vs particles per node, |log-evidence error| vs particles, TV vs time.
+
+    ``summary`` rows carry ``method, particles, node, mean_tv, min_tv, max_tv_over_seeds,
+    abs_log_evidence_error, min_/max_abs_log_evidence_error, wall_time_s``; error bars span the
+    seeds (lowest to highest).
+    """
+    nodes = list(dict.fromkeys(r["node"] for r in summary))
+    methods = list(dict.fromkeys(r["method"] for r in summary))
+    styles = method_styles(methods)
+    columns = max(len(nodes), 2)
+    figure = new_figure(figsize=(3.6 * columns + 1.6, 6.4))
+    grid = figure.add_gridspec(2, columns)
+    counts = [r["particles"] for r in summary]
+    for column, node in enumerate(nodes):
+        ax = figure.add_subplot(grid[0, :] if len(nodes) == 1 else grid[0, column])
+        for method in methods:
+            rows = sorted((r for r in summary if r["node"] == node and r["method"] == method),
+                          key=lambda r: r["particles"])
+            _error_line(ax, [r["particles"] for r in rows], [r["mean_tv"] for r in rows],
+                        [r["min_tv"] for r in rows], [r["max_tv_over_seeds"] for r in rows], styles[method], method)
+        particle_axis(ax, counts)
+        ax.set_yscale("log")
+        ax.set_ylabel("mean TV to reference")
+        ax.set_title(f"node {node}", fontsize=10)
+        ax.grid(True, which="major", alpha=0.3)
+    evidence, timing = figure.add_subplot(grid[1, 0]), figure.add_subplot(grid[1, 1])
+    for method in methods:
+        rows = sorted((r for r in summary if r["method"] == method and r["node"] == nodes[0]),
+                      key=lambda r: r["particles"])
+        _error_line(evidence, [r["particles"] for r in rows], [r["abs_log_evidence_error"] for r in rows],
+                    [r["min_abs_log_evidence_error"] for r in rows], [r["max_abs_log_evidence_error"] for r in rows],
+                    styles[method], method)
+        by_count = [[r for r in summary if r["method"] == method and r["particles"] == p["particles"]] for p in rows]
+        timing.plot([np.mean([r["wall_time_s"] for r in group]) for group in by_count],
+                    [max(np.mean([r["mean_tv"] for r in group]), 1e-12) for group in by_count],
+                    ls="-", label=method, **styles[method])
+    particle_axis(evidence, counts)
+    evidence.set_yscale("log")
+    evidence.set_ylabel("|log-evidence error|")
+    evidence.set_title("evidence (all nodes)", fontsize=10)
+    timing.set_xscale("log")
+    timing.set_yscale("log")
+    timing.set_xlabel("wall time per run (s)")
+    timing.set_ylabel("mean TV, averaged over nodes")
+    timing.set_title("accuracy vs time", fontsize=10)
+    for ax in (evidence, timing):
+        ax.grid(True, which="major", alpha=0.3)
+    handles, labels = evidence.get_legend_handles_labels()
+    figure.legend(handles, labels, loc="outside right upper", frameon=False, title="method")
+    figure.suptitle(title, fontsize=11)
+    return figure
+
+
+def _error_line(ax, x, mean, low, high, style, label, floor=1e-12):
+    """Markers at ``mean``, bars from ``low`` to ``high`` (floored: a log axis has no zero)."""
+    mean = np.maximum(np.asarray(mean, dtype=float), floor)
+    low, high = np.maximum(np.asarray(low, dtype=float), floor), np.maximum(np.asarray(high, dtype=float), floor)
+    ax.errorbar(x, mean, yerr=[np.maximum(mean - low, 0.0), np.maximum(high - mean, 0.0)], capsize=3, lw=1.3, ms=5,
+                label=label, **style)
+
+
+__all__ = ["comparison_figure", "goal_colors", "method_styles", "new_figure", "particle_axis", "plot_posterior",
+           "plot_reach", "to_numpy"]
