@@ -143,3 +143,45 @@ def test_cli_exit_codes(tmp_path, capsys, arguments, code):
         result = stop.code
     assert result == code
     assert "error" in capsys.readouterr().err
+
+
+def test_reference_kinds_are_named_in_the_table(hmm_problem):
+    net, observations = hmm_problem
+    exact = msp.compare(net, observations, methods=["bootstrap"], particles=[50], seeds=1)
+    assert exact.reference_kind == "exact" and exact.table().startswith("reference: exact (discrete_forward)")
+    given = msp.exact(net).run(observations)
+    from_result = msp.compare(net, observations, methods=["bootstrap"], particles=[50], seeds=1, reference=given)
+    assert from_result.reference_kind == "result" and "a given result" in from_result.table()
+    assert from_result.runs[0]["mean_tv"] == pytest.approx(exact.runs[0]["mean_tv"], abs=1e-12)
+    long_run = msp.compile(net, particles=20000, seed=9)
+    engine = msp.compare(net, observations, methods=["bootstrap"], particles=[50], seeds=1, reference=long_run)
+    assert engine.reference_kind == "engine" and "CompiledSMC" in engine.table()
+    # The 20,000-particle reference is itself within Monte Carlo error of exact, so the errors agree.
+    assert engine.runs[0]["mean_tv"] == pytest.approx(exact.runs[0]["mean_tv"], abs=0.03)
+    with pytest.raises(msp.ModelError, match="unknown reference"):
+        msp.compare(net, observations, methods=["bootstrap"], particles=[50], seeds=1, reference="oracle")
+    with pytest.raises(msp.ModelError, match="reference must be"):
+        msp.compare(net, observations, methods=["bootstrap"], particles=[50], seeds=1, reference=3)
+
+
+def test_switching_model_compares_against_the_imm_filter():
+    targets = demonstrators.layout(2)
+    net = reaching.build(targets, stay=0.97)
+    clip = demonstrators.human_reach(targets, 0, frames=20, seed=1, switch_to=1)
+    with pytest.raises(msp.ModelError, match="approximate=True"):
+        msp.compare(net, {"z": clip.z}, methods=["rao_blackwell"], particles=[50], seeds=1)
+    result = msp.compare(net, {"z": clip.z}, methods=["rao_blackwell"], particles=[50], seeds=2, reference="imm")
+    assert result.reference_kind == "imm" and "IMM filter (imm_approximate, approximate)" in result.table()
+    assert result.summary()[0]["mean_tv"] < 0.1
+
+
+def test_smoothed_comparison_against_forward_backward(hmm_problem, tmp_path):
+    net, observations = hmm_problem
+    result = msp.compare(net, observations, methods=["bootstrap"], particles=[100, 2000], seeds=2, smooth=True)
+    assert result.smoothed and "smoothing p(n_t | obs_0:T-1)" in result.table()
+    tv = {row["particles"]: row["mean_tv"] for row in result.summary() if row["node"] == "a"}
+    assert tv[2000] < tv[100]
+    assert main(["compare", "--model", "hmm", "--smooth", "--particles", "50", "100", "--seeds", "1",
+                 "--frames", "10", "--out", str(tmp_path), "--no-plot"]) == 0
+    record = json.loads((tmp_path / "compare.json").read_text())
+    assert record["reference"]["smoothed"] is True and {r["particles"] for r in record["runs"]} == {50, 100}
