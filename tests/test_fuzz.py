@@ -1,6 +1,7 @@
 """Property-based fuzzing: random DBNs and hostile observations give normalised
 posteriors or typed errors only -- never NaN, never an untyped exception."""
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -74,7 +75,9 @@ def test_reaching_under_hostile_observations(values, scale, dtype, proposal):
     z = torch.tensor(values, dtype=dtype)
     FUZZ_LOG["tried"] += 1
     try:
-        result = msp.compile(net, particles=32, proposal=proposal, seed=0, on_collapse="continue").run({"z": z})
+        with warnings.catch_warnings():   # hostile data degenerate the filter by design: judged on NaN-freedom here
+            warnings.simplefilter("ignore", msp.DegeneracyWarning)
+            result = msp.compile(net, particles=32, proposal=proposal, seed=0, on_collapse="continue").run({"z": z})
     except msp.ModelError as error:
         assert "'z'" in str(error)  # only infinite values are refused, naming the node
         return
