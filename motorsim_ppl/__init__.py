@@ -5,7 +5,7 @@ sampler, compare with exact inference, and read out which internal model
 (action, goal, intention) explains what is observed (Dindo, Zambuto & Pezzulo,
 IJCAI 2011).
 """
-from . import cpd, inference
+from . import cpd, inference, io
 from .calibrate import diagnose
 from .compile import CompiledSMC, compile
 from .errors import DegeneracyWarning, InferenceError, ModelError
@@ -20,5 +20,5 @@ from .simulate import simulate
 __version__ = "0.1.0"
 
 __all__ = ["DBN", "CompiledSMC", "DegeneracyWarning", "Discrete", "Fit", "InferenceError", "ModelError", "Param",
-           "Real", "compile", "cpd", "exact", "compare", "diagnose", "fit", "inference", "Recognition", "recognize",
-           "simulate", "to_pyro", "__version__"]
+           "Real", "compile", "cpd", "exact", "compare", "diagnose", "fit", "inference", "io", "Recognition",
+           "recognize", "simulate", "to_pyro", "__version__"]
