@@ -97,7 +97,12 @@ class CompiledSMC:
         from .inference.diagnostics import warn_if_degenerate
         from .inference.smoothing import genealogy_smooth
 
-        result = genealogy_smooth(self.engine, observations, lag=lag, progress=progress)
+        bank = getattr(self.engine, "bank", None)
+        if bank is not None and lag is None and callable(getattr(bank, "smooth", None)):
+            return bank.smooth(observations)   # the exact bank's own (Kalman/RTS) smoother
+        # The exact bank never resamples: following its configurations back is exact for static latents.
+        label = "smc" if bank is None else "exact_bank"
+        result = genealogy_smooth(self.engine, observations, lag=lag, progress=progress, method=label)
         warn_if_degenerate(result.diagnostics)
         return result
 

@@ -76,12 +76,13 @@ def _summaries(values: dict, weights: torch.Tensor, cards: dict, dims: dict) -> 
     return marginals, means, covs
 
 
-def genealogy_smooth(engine, observations: dict, lag: int | None = None, progress: bool = False) -> FilterResult:
+def genealogy_smooth(engine, observations: dict, lag: int | None = None, progress: bool = False,
+                     method: str = "smc") -> FilterResult:
     """Run ``engine`` (an ``SMCEngine``) over ``observations`` and return smoothed marginals by genealogy.
 
     ``lag``: ``None`` for the full genealogy (``p(n_t | obs_0:T-1)``), or ``L >= 0`` for fixed-lag
     smoothing ``p(n_t | obs_0:t+L)`` (``L = 0`` gives back the filter). The result has the filter's
-    log-evidence, ESS and diagnostics; ``method`` ends in ``"_smoothed"``; ``extras["lineages"]``
+    log-evidence, ESS and diagnostics; ``method`` (the filter's name, ``"smc"``) gains ``"_smoothed"``; ``extras["lineages"]``
     ``(B, T)`` counts the distinct frame-``t`` particles the final paths pass through.
     """
     if lag is not None and (not isinstance(lag, int) or isinstance(lag, bool) or lag < 0):
@@ -107,7 +108,7 @@ def genealogy_smooth(engine, observations: dict, lag: int | None = None, progres
         values.append({n: v for n, v in state.particles.values.items() if n in cards or n in dims})
         log_weights.append(state.log_weights)
         history.append(replace(state, particles=None))
-    result = FilterResult.from_history(history, squeeze=squeeze, method="smc")
+    result = FilterResult.from_history(history, squeeze=squeeze, method=method)
     num = engine.num_particles
     per_frame: list = [None] * num_frames
     lineages = torch.zeros(streams, num_frames, dtype=torch.long)
@@ -129,7 +130,7 @@ def genealogy_smooth(engine, observations: dict, lag: int | None = None, progres
     result.means = _stacked([p[1] for p in per_frame], dims, (streams,), lambda d: (d,))
     result.covs = _stacked([p[2] for p in per_frame], dims, (streams,), lambda d: (d, d))
     result.active = {n: (m > 0).sum(-1) for n, m in result.marginals.items()}
-    result.method = "smc_smoothed" if lag is None else f"smc_fixed_lag_{lag}_smoothed"
+    result.method = f"{method}_smoothed" if lag is None else f"{method}_fixed_lag_{lag}_smoothed"
     result.extras["lineages"] = lineages
     return result
 
