@@ -74,6 +74,35 @@ def psd_factor(cov: torch.Tensor) -> torch.Tensor:
     return torch.where((info > 0)[..., None, None], eigen, chol)
 
 
+def _broadcast(*shapes) -> tuple:
+    """``torch.broadcast_shapes`` for plain tuples, without its per-call overhead (it runs every step)."""
+    size = max(len(shape) for shape in shapes)
+    out = [1] * size
+    for shape in shapes:
+        for position, extent in enumerate(shape, size - len(shape)):
+            if extent != 1:
+                out[position] = extent
+    return tuple(out)
+
+
+def _is_shared(matrix: torch.Tensor) -> bool:
+    """True when ``matrix`` ``S' + (n, k)`` has no leading dim above 1 (one matrix for every mean)."""
+    return all(extent == 1 for extent in matrix.shape[:-2])
+
+
+def apply_matrix(matrix: torch.Tensor, vectors: torch.Tensor) -> torch.Tensor:
+    """``matrix @ vectors`` for vectors ``S + (k,)`` and ``matrix`` ``S' + (n, k)`` -> ``S + (n,)`` (broadcast).
+
+    A shared matrix is applied as one ``(…, k) @ (k, n)`` product instead of a batch of
+    matrix-vector products.
+    """
+    if _is_shared(matrix):
+        product = vectors @ matrix.reshape(matrix.shape[-2:]).transpose(-1, -2)
+        lead = _broadcast(matrix.shape[:-2], vectors.shape[:-1])
+        return product.expand(*lead, matrix.shape[-2]) if product.dim() - 1 != len(lead) else product
+    return (matrix @ vectors.unsqueeze(-1)).squeeze(-1)
+
+
 def solve_lower(lower: torch.Tensor, rhs: torch.Tensor, unitriangular: bool = False) -> torch.Tensor:
     """``lower^{-1} rhs`` for vectors ``rhs`` ``S + (n,)`` and a triangular ``lower`` ``S' + (n, n)``.
 
@@ -81,7 +110,13 @@ def solve_lower(lower: torch.Tensor, rhs: torch.Tensor, unitriangular: bool = Fa
     right-hand sides become columns of one solve instead of copies of the matrix.
     """
     num = lower.shape[-1]
-    lead = torch.broadcast_shapes(lower.shape[:-2], rhs.shape[:-1])
+    lead = _broadcast(lower.shape[:-2], rhs.shape[:-1])
+    if _is_shared(lower):
+        # Rows x_i = (L^{-1} b_i)^T solve X L^T = B: one triangular solve for every mean at once.
+        flat = rhs.reshape(-1, num)
+        solved = torch.linalg.solve_triangular(lower.reshape(num, num).transpose(-1, -2), flat, upper=True,
+                                               left=False, unitriangular=unitriangular)
+        return solved.reshape(rhs.shape).expand(*lead, num)
     matrix_lead = (1,) * (len(lead) - (lower.dim() - 2)) + tuple(lower.shape[:-2])
     shared_dims = [d for d in range(len(lead)) if matrix_lead[d] == 1 and lead[d] > 1]
     if not shared_dims:
@@ -102,7 +137,7 @@ def block_mean(M, C, c, prev_mean=None) -> torch.Tensor:
     """``L^{-1} (C m + c)``: the block's mean ``S + (N,)`` (``L = I - M`` unit lower-triangular)."""
     drive = c.to(DOUBLE)
     if prev_mean is not None:
-        drive = drive + (C.to(DOUBLE) @ prev_mean.to(DOUBLE).unsqueeze(-1)).squeeze(-1)
+        drive = drive + apply_matrix(C.to(DOUBLE), prev_mean.to(DOUBLE))
     num = drive.shape[-1]
     if not bool(M.any()):
         return drive
@@ -120,14 +155,14 @@ def block_factor(M, C, noise_factor, prev_factor=None) -> torch.Tensor:
     drive = noise_factor
     if prev_factor is not None:
         carried = C.to(DOUBLE) @ prev_factor.to(DOUBLE)
-        lead = torch.broadcast_shapes(carried.shape[:-2], noise_factor.shape[:-2])
+        lead = _broadcast(carried.shape[:-2], noise_factor.shape[:-2])
         drive = torch.cat([carried.expand(*lead, *carried.shape[-2:]),
                            noise_factor.expand(*lead, *noise_factor.shape[-2:])], -1)
     num = drive.shape[-2]
     if not bool(M.any()):
         return drive
     lower = torch.eye(num, dtype=DOUBLE, device=drive.device) - M.to(DOUBLE)
-    lead = torch.broadcast_shapes(lower.shape[:-2], drive.shape[:-2])
+    lead = _broadcast(lower.shape[:-2], drive.shape[:-2])
     return torch.linalg.solve_triangular(lower.expand(*lead, num, num), drive.expand(*lead, *drive.shape[-2:]),
                                          upper=False, unitriangular=True)
 
@@ -163,28 +198,31 @@ def condition_factor(mean, factor, latent_index, observed_index, value, present)
         return BlockPosterior(latent_mean, _outer(posterior_factor), zero, posterior_factor)
     num_obs = len(observed_index)
     present = present.to(torch.bool)
+    complete = bool(present.all())
     rows = factor[..., observed_index + latent_index, :]
-    if not bool(present.all()):
+    if not complete:
         rows = _drop_missing(rows, present, num_obs)
     triangle = lower_factor(rows)
     t_oo, t_ao, t_aa = triangle[..., :num_obs, :num_obs], triangle[..., num_obs:, :num_obs], \
         triangle[..., num_obs:, num_obs:]
     diagonal = torch.diagonal(t_oo, dim1=-2, dim2=-1)
-    safe = torch.where(diagonal.abs() < _DIAGONAL_FLOOR, torch.full_like(diagonal, _DIAGONAL_FLOOR), diagonal)
-    t_oo = t_oo - torch.diag_embed(diagonal) + torch.diag_embed(safe)
-    residual = torch.where(present, value.to(DOUBLE) - mean[..., observed_index].to(DOUBLE),
-                           torch.zeros((), dtype=DOUBLE, device=mean.device))
+    if bool((diagonal.abs() < _DIAGONAL_FLOOR).any()):
+        floored = torch.where(diagonal.abs() < _DIAGONAL_FLOOR, torch.full_like(diagonal, _DIAGONAL_FLOOR), diagonal)
+        t_oo, diagonal = t_oo - torch.diag_embed(diagonal) + torch.diag_embed(floored), floored
+    residual = value.to(DOUBLE) - mean[..., observed_index].to(DOUBLE)
+    if not complete:
+        residual = torch.where(present, residual, torch.zeros((), dtype=DOUBLE, device=mean.device))
     whitened = solve_lower(t_oo, residual)
-    post_mean = latent_mean + (t_ao @ whitened.unsqueeze(-1)).squeeze(-1)
-    log_det = 2 * torch.log(safe.abs()).sum(-1)
-    count = present.to(DOUBLE).sum(-1)
+    post_mean = latent_mean + apply_matrix(t_ao, whitened)
+    log_det = 2 * torch.log(diagonal.abs()).sum(-1)
+    count = num_obs if complete else present.to(DOUBLE).sum(-1)
     log_likelihood = -0.5 * ((whitened * whitened).sum(-1) + log_det + count * math.log(2 * math.pi))
     return BlockPosterior(post_mean, _outer(t_aa), log_likelihood, t_aa)
 
 
 def _drop_missing(rows, present, num_obs):
     """Missing observed rows become private unit rows: they decouple and whiten to zero."""
-    lead = torch.broadcast_shapes(rows.shape[:-2], present.shape[:-1])
+    lead = _broadcast(rows.shape[:-2], present.shape[:-1])
     rows = rows.expand(*lead, *rows.shape[-2:])
     present = present.expand(*lead, num_obs)
     mask = torch.cat([present, torch.ones(*lead, rows.shape[-2] - num_obs, dtype=torch.bool,
