@@ -17,7 +17,8 @@ from motorsim_ppl import cpd
 
 def dbn_1():
     net = msp.DBN("pgmpy-dbn-1")
-    net.node("Z", msp.Discrete(2), init=cpd.Table([0.8, 0.2]), cpd=cpd.Table([[0.9, 0.1], [0.1, 0.9]], given=["Z[t-1]"]))
+    net.node("Z", msp.Discrete(2), init=cpd.Table([0.8, 0.2]),
+             cpd=cpd.Table([[0.9, 0.1], [0.1, 0.9]], given=["Z[t-1]"]))
     net.node("X", msp.Discrete(2), cpd=cpd.Table([[0.9, 0.1], [0.6, 0.4]], given=["Z"]))
     net.node("Y", msp.Discrete(2), cpd=cpd.Table([[0.7, 0.3], [0.2, 0.8]], given=["Z"]), observed=True)
     return net
@@ -25,7 +26,8 @@ def dbn_1():
 
 def dbn_2():
     net = msp.DBN("pgmpy-dbn-2")
-    net.node("Z", msp.Discrete(2), init=cpd.Table([0.5, 0.5]), cpd=cpd.Table([[0.4, 0.6], [0.7, 0.3]], given=["Z[t-1]"]))
+    net.node("Z", msp.Discrete(2), init=cpd.Table([0.5, 0.5]),
+             cpd=cpd.Table([[0.4, 0.6], [0.7, 0.3]], given=["Z[t-1]"]))
     net.node("X", msp.Discrete(2), cpd=cpd.Table([[0.6, 0.4], [0.9, 0.1]], given=["Z"]))
     net.node("Y", msp.Discrete(2), cpd=cpd.Table([[0.2, 0.8], [0.3, 0.7]], given=["X"]), observed=True)
     return net

@@ -14,7 +14,6 @@ references; both run in float64 here.
 """
 import itertools
 
-import numpy as np
 import pytest
 import torch
 
