@@ -6,12 +6,12 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-all lint bench reproduce clean
+.PHONY: demo test test-all test-browser lint bench reproduce clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q "torch==2.13.0" || $(BIN)/python -m pip install -q torch --index-url https://download.pytorch.org/whl/cpu
+	$(BIN)/python -m pip install -q "torch==2.13.0"   # the CPU build; the machine's pip config says where from
 	$(BIN)/python -m pip install -q -e ".[dev]"
 	touch $(STAMP)
 
@@ -22,7 +22,14 @@ test: $(STAMP)
 	MPLBACKEND=Agg $(BIN)/python -m pytest -q
 
 test-all: $(STAMP)
-	MPLBACKEND=Agg $(BIN)/python -m pytest -q -m ""
+	MPLBACKEND=Agg $(BIN)/python -m pytest -q -m "not browser"
+	$(MAKE) test-browser
+
+# The live page in Debian's chromium (apt-get install -y chromium) driven by Playwright for Python; it never
+# runs `playwright install`. Here a missing browser fails the run; `make test` skips the test with the reason.
+test-browser: $(STAMP)
+	$(BIN)/python -m pip install -q -e ".[browser]"
+	MOTORSIM_REQUIRE_BROWSER=1 MPLBACKEND=Agg $(BIN)/python -m pytest -q -s -m browser tests/test_live_browser.py
 
 lint: $(STAMP)
 	$(BIN)/ruff check motorsim_ppl tests examples benchmarks
@@ -31,4 +38,4 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/run.py --quick
 
 clean:
-	rm -rf $(VENV) demo-out .pytest_cache
+	rm -rf $(VENV) demo-out .pytest_cache browser-artifacts
