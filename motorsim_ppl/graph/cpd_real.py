@@ -14,7 +14,9 @@ from dataclasses import dataclass
 import torch
 
 from ..errors import ModelError
-from .cpd import CPD, _copy_with, _tensor, take_rows
+from .cpd_base import CPD, take_rows
+from .cpd_base import as_tensor as _tensor
+from .cpd_base import copy_with as _copy_with
 from .noise import diagonal_log_prob, factor_log_prob, noise_distribution, parse_noise, sample_noise
 from .spaces import Discrete, Real
 
@@ -242,6 +244,16 @@ class LinearGaussian(RealCPD):
         if cards and tuple(scale.shape) == cards:
             scale = scale.unsqueeze(-1)
         self.scale = scale.expand(*cards, dim).clone()
+
+    @property
+    def real_index(self) -> list[int]:
+        """Positions in ``given`` of the real parents (one weight matrix each, in order)."""
+        return self._real_index
+
+    @property
+    def discrete_index(self) -> list[int]:
+        """Positions in ``given`` of the discrete parents that index ``bias`` and ``scale``."""
+        return self._discrete_index
 
     def _indexed(self, table, parents):
         if not self._discrete_index:
