@@ -19,6 +19,7 @@ from live_support import pointer_path, running_server  # noqa: E402
 
 import motorsim_ppl as msp  # noqa: E402
 from motorsim_ppl.live import Session, reaching_model  # noqa: E402
+from motorsim_ppl.models import demonstrators, reaching  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -131,7 +132,8 @@ def test_motorsim_live_serves_the_page(tmp_path):
                 config = json.loads(urllib.request.urlopen(f"http://127.0.0.1:{port}/config", timeout=5).read())
             except OSError:
                 time.sleep(0.2)
-        assert config is not None and config["particles"] == 100 and config["method"] == "rao_blackwell"
+        expected = msp.compile(reaching.build(demonstrators.layout(5)), particles=100).method   # what compile picks
+        assert config is not None and config["particles"] == 100 and config["method"] == expected
     finally:
         process.terminate()
         output = process.communicate(timeout=30)[0]

@@ -153,7 +153,7 @@ def _replicated(z, streams):
 def test_smc_evidence_within_monte_carlo_error(options):
     """``Z_hat / Z`` is unbiased: its mean over 24 independent streams lies within 4 sigma of 1.
 
-    The marginal of the goal at the last frame lies within 4 sigma (spread across streams) of exact.
+    The goal's marginal at every frame lies within 4 sigma (spread across streams) of exact.
     """
     targets, z = reach_with_missing_coordinates(7)
     net = reaching.build(targets, **PARAMS)
@@ -162,9 +162,10 @@ def test_smc_evidence_within_monte_carlo_error(options):
     result = msp.compile(net, seed=3, **options).run(_replicated(z, streams))
     ratio = np.exp(result.log_evidence.double().numpy() - exact_evidence)
     assert abs(ratio.mean() - 1.0) < 4 * ratio.std(ddof=1) / math.sqrt(streams) + 1e-3
-    final = result.marginal("i")[:, -1].numpy()
-    error = np.abs(final.mean(0) - exact_marginals[-1])
-    assert (error < 4 * final.std(0, ddof=1) / math.sqrt(streams) + 2e-3).all()
+    marginals = result.marginal("i").numpy()                                   # (streams, T, K)
+    error = np.abs(marginals.mean(0) - exact_marginals)
+    # 2e-3 absolute: the spread vanishes where the posterior is certain, not the per-stream bias O(1/P).
+    assert (error < 4 * marginals.std(0, ddof=1) / math.sqrt(streams) + 2e-3).all()
 
 
 def test_smc_online_step_takes_partial_frames():
