@@ -138,3 +138,16 @@ def test_motorsim_live_serves_the_page(tmp_path):
         process.terminate()
         output = process.communicate(timeout=30)[0]
     assert f"http://127.0.0.1:{port}/" in output
+
+
+def test_intention_layer_posterior_is_sent_when_the_model_has_one():
+    from motorsim_ppl.live import intentions_model
+
+    model = intentions_model(particles=300, seed=0)
+    session = Session(model)
+    path = pointer_path(model.targets, 0, seed=3, frames=6)
+    replies = [session.step(list(row)) for row in path]
+    assert model.config()["intentions"] == ["pour", "drink", "stack"]
+    for reply in replies:
+        assert len(reply["intention"]) == 3 and abs(sum(reply["intention"]) - 1) < 1e-6
+        assert len(reply["goal"]) == 5 and abs(sum(reply["goal"]) - 1) < 1e-6
