@@ -1,0 +1,262 @@
+"""Internal models learned from labelled demonstrations (the paper's footnote 2).
+
+>>> import numpy as np, motorsim_ppl as msp
+>>> from motorsim_ppl.models import demos
+>>> rng = np.random.default_rng(0)
+>>> recordings = [np.cumsum(rng.normal(0, 0.01, (20 + k, 1)), 0) for k in range(6)]
+>>> net = demos.build(recordings, ["a", "b"] * 3, dt=1 / 30)
+>>> sorted(net.nodes)
+['c', 'e', 'i', 'k', 'n', 'r', 'u', 'w', 'z']
+
+One internal model per action ``i``: a *template* ``g_i(s)`` of the movement
+over its phase ``s`` in [0, 1] (learned by warped averaging of the action's
+recordings), followed by an inverse model that corrects the hand's deviation
+``e`` from the template, coupled with a forward model::
+
+    w            ~ p(w)                                       time warp (rate, onset shift), static
+    k_t          = min(k_{t-1} + 1, L - 1),  k_0 = 0            the clock (deterministic)
+    s            = clip((k - shift_w) / (rate_w (L_i - 1)), 0, 1)
+    u_t | e, i   ~ N(-gain_i e_{t-1}, sigma_u,i^2)             inverse model (Attractor to zero error)
+    e_t | e, u   ~ N(e_{t-1} + dt u_t, sigma_f^2)              forward model (Kinematic)
+    r            ~ p(r)                                       noise level of the recording, static
+    n_t | r      ~ N(0, sigma_o,r^2)                            sensor noise at the recording's level
+    z_t          ~ N(g_i(s_w(k_t)) + e_t + n_t, floor^2)         observation
+
+so the hand ``x_t = g_i(s) + e_t`` tracks the action's template with a
+first-order feedback gain, and ``z`` is its measurement. The warp lets a
+faster, slower, earlier or later demonstration be explained by the same
+template; the static noise level ``r`` (scales 1, 3, 9 times the base, prior
+0.8, 0.15, 0.05, all learnable) makes the observation noise a scale mixture across recordings, so a
+noisy recording does not sink its action's evidence (heavy-tailed in
+recordings; per-frame outliers need SMC with an ``Fn`` observation).
+
+Every discrete latent is static or deterministic, so the number of
+configurations stays ``K W R`` at every frame (exact engines that accept
+deterministic transitions filter it exactly; SMC everywhere). The gains,
+noise scales and the warp and noise-level priors are ``msp.Param``:
+``msp.fit`` refines them.
+
+Shapes: recordings ``(T_k, D)``; template ``(K, M, D)``; the observation bias ``(K, W, L, D)``.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from .. import cpd
+from ..errors import ModelError
+from ..graph import DBN, Discrete, Param, Real
+
+NOISE_LEVELS = (1.0, 3.0, 9.0)
+NOISE_PRIOR = (0.8, 0.15, 0.05)
+
+
+def check_recordings(trajectories, labels) -> tuple[list, np.ndarray, list]:
+    """Recordings as float64 ``(T_k, D)`` arrays (trailing NaN frames dropped), label indices, sorted classes."""
+    if isinstance(trajectories, np.ndarray) and trajectories.ndim >= 2:
+        trajectories = list(trajectories)
+    if not isinstance(trajectories, (list, tuple)) or not trajectories:
+        raise ModelError("demos.build: trajectories must be a non-empty list of (T_k, D) arrays")
+    recordings, dim = [], None
+    for index, value in enumerate(trajectories):
+        array = np.asarray(value, dtype=np.float64)
+        array = array[:, None] if array.ndim == 1 else array
+        if array.ndim != 2:
+            raise ModelError(f"demos.build: recording {index} has shape {np.shape(value)}; give (T_k, D) arrays")
+        dim = array.shape[1] if dim is None else dim
+        if array.shape[1] != dim:
+            raise ModelError(f"demos.build: recording {index} has dimension {array.shape[1]}, recording 0 has {dim}; "
+                             f"give every recording the same coordinates (T_k, {dim})")
+        present = ~np.isnan(array).any(-1)
+        if present.sum() < 2:
+            raise ModelError(f"demos.build: recording {index} has {int(present.sum())} observed frames (all NaN?); "
+                             f"drop it")
+        last = int(np.nonzero(present)[0][-1]) + 1
+        recordings.append(array[:last])
+    labels = list(labels)
+    if len(labels) != len(recordings):
+        raise ModelError(f"demos.build: {len(labels)} labels for {len(recordings)} recordings; give one label each")
+    classes = sorted(set(labels), key=lambda v: (str(type(v)), v))
+    index = np.array([classes.index(v) for v in labels])
+    if len(classes) < 2:
+        raise ModelError(f"demos.build: every recording has label {classes[0]!r}; recognition needs two actions")
+    return recordings, index, classes
+
+
+def _fill(array: np.ndarray) -> np.ndarray:
+    """Linearly interpolate NaN frames (so a template can be averaged); edges take the nearest value."""
+    out = array.copy()
+    frames = np.arange(len(array))
+    for d in range(array.shape[1]):
+        good = ~np.isnan(array[:, d])
+        out[:, d] = np.interp(frames, frames[good], array[good, d])
+    return out
+
+
+def warp_grid(speeds: int, onsets: int, spread: float, shift: float) -> np.ndarray:
+    """``(W, 2)`` rows ``(rate, shift)``: rates geometric in ``[1/spread, spread]``, shifts a fraction of the length."""
+    rates = np.geomspace(1 / spread, spread, speeds) if speeds > 1 else np.ones(1)
+    shifts = np.linspace(-shift, shift, onsets) if onsets > 1 else np.zeros(1)
+    return np.array([(r, s) for r in rates for s in shifts])
+
+
+def phases(frames: int, length: float, warps: np.ndarray) -> np.ndarray:
+    """Template phase ``s`` ``(W, frames)`` of each frame under each warp, for an action of typical ``length``."""
+    k = np.arange(frames)[None, :]
+    rate, shift = warps[:, :1], warps[:, 1:] * length
+    return np.clip((k - shift) / (rate * max(length - 1, 1.0)), 0.0, 1.0)
+
+
+def _at_phase(template: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Template ``(M, D)`` at phases ``s`` (any shape) by linear interpolation -> ``s.shape + (D,)``."""
+    grid = np.linspace(0.0, 1.0, template.shape[0])
+    return np.stack([np.interp(s, grid, template[:, d]) for d in range(template.shape[1])], -1)
+
+
+def _accumulate(recordings: list, phase_of: list, points: int, dim: int) -> np.ndarray:
+    """Average of the recordings' frames binned by phase (linear weights onto ``points`` bins)."""
+    total, weight = np.zeros((points, dim)), np.zeros(points)
+    for array, s in zip(recordings, phase_of):
+        position = s * (points - 1)
+        low = np.floor(position).astype(int).clip(0, points - 2)
+        upper = position - low
+        for bins, w in ((low, 1 - upper), (low + 1, upper)):
+            np.add.at(total, bins, w[:, None] * array)
+            np.add.at(weight, bins, w)
+    seen = weight > 1e-9
+    grid = np.arange(points)
+    mean = total[seen] / weight[seen, None]
+    return np.stack([np.interp(grid, grid[seen], mean[:, d]) for d in range(dim)], -1)
+
+
+def learn_template(recordings: list, warps: np.ndarray, points: int, iterations: int = 3):
+    """Template ``(M, D)``, typical length, each recording's best warp index and residual std.
+
+    Starts from the uniformly time-normalised average, then alternates: each
+    recording picks the warp whose phases fit it best (least squares), and the
+    template is re-averaged at those phases (a hard-EM alignment).
+    """
+    length = float(np.median([len(r) for r in recordings]))
+    filled = [_fill(r) for r in recordings]
+    phase_of = [np.linspace(0.0, 1.0, len(r)) for r in filled]
+    dim = filled[0].shape[1]
+    template = _accumulate(filled, phase_of, points, dim)
+    best = np.zeros(len(filled), dtype=int)
+    for _ in range(iterations):
+        for b, array in enumerate(filled):
+            s = phases(len(array), length, warps)
+            errors = ((_at_phase(template, s) - array[None]) ** 2).sum((-1, -2))
+            best[b] = int(np.argmin(errors))
+            phase_of[b] = s[best[b]]
+        template = _accumulate(filled, phase_of, points, dim)
+    residual = np.concatenate([(_at_phase(template, p) - a) for a, p in zip(filled, phase_of)])
+    return template, length, best, float(np.sqrt(np.mean(residual**2)))
+
+
+def styles(recordings: list, count: int, points: int) -> np.ndarray:
+    """Cluster an action's recordings into ``count`` styles (k-means on time-normalised copies; farthest-point start)."""
+    count = max(1, min(count, len(recordings)))
+    normalised = np.stack([_resample(_fill(r), points).reshape(-1) for r in recordings])
+    centres = [normalised[0]]
+    for _ in range(1, count):
+        distance = np.min([((normalised - c) ** 2).sum(-1) for c in centres], 0)
+        centres.append(normalised[int(np.argmax(distance))])
+    centres = np.stack(centres)
+    for _ in range(20):
+        assign = ((normalised[:, None] - centres[None]) ** 2).sum(-1).argmin(1)
+        centres = np.stack([normalised[assign == c].mean(0) if (assign == c).any() else centres[c]
+                            for c in range(count)])
+    return assign
+
+
+def _resample(array: np.ndarray, points: int) -> np.ndarray:
+    """A recording uniformly time-normalised to ``points`` frames."""
+    source, target = np.linspace(0, 1, len(array)), np.linspace(0, 1, points)
+    return np.stack([np.interp(target, source, array[:, d]) for d in range(array.shape[1])], -1)
+
+
+def build(trajectories, labels, *, dt: float, inverse: str = "template", points: int = 32, speeds: int = 5,
+          onsets: int = 3, spread: float = 1.25, shift: float = 0.15, horizon: float = 1.5, gain: float | None = None,
+          robust: bool = True, templates: int = 1, name: str = "demos") -> DBN:
+    """One internal model per label, learned from labelled recordings; see the module docstring.
+
+    Parameters
+    ----------
+    trajectories : list of ``(T_k, D)`` arrays (unequal lengths allowed; NaN = missing frame).
+    labels : one label per recording; node ``i`` takes the sorted unique labels (``net.labels``).
+    dt : seconds per frame.
+    points : template resolution ``M`` over the phase.
+    speeds, onsets, spread, shift : the warp grid: ``speeds`` rates in ``[1/spread, spread]`` times
+        ``onsets`` shifts in ``[-shift, shift]`` of the action's typical length.
+    horizon : the clock runs to ``horizon`` times the longest recording, then holds (the template's end).
+    gain : feedback gain of the inverse model (1/s); default ``0.2 / dt`` (a 5-frame time constant).
+    robust : add the static noise-level latent ``r`` (a scale mixture); ``False``: one noise level.
+
+    Returns a ``DBN`` with nodes ``c`` (a single context), ``i``, ``w``, ``k``, ``r``, ``u``, ``e``, ``n``, ``z``;
+    ``net.labels`` lists the actions, ``net.templates`` the templates ``(K, M, D)``.
+    """
+    if inverse != "template":
+        raise ModelError(f"demos.build: inverse={inverse!r}; the learned inverse model is 'template'")
+    if not (isinstance(dt, (int, float)) and dt > 0):
+        raise ModelError(f"demos.build: dt must be a positive number of seconds per frame, got {dt!r}")
+    recordings, index, classes = check_recordings(trajectories, labels)
+    warps = warp_grid(speeds, onsets, spread, shift)
+    fitted, action_of = [], []
+    for c in range(len(classes)):
+        members = [r for r, y in zip(recordings, index) if y == c]
+        style = styles(members, templates, points)
+        for s in np.unique(style):
+            fitted.append(learn_template([r for r, m in zip(members, style) if m == s], warps, points))
+            action_of.append(c)
+    clock = int(np.ceil(horizon * max(len(r) for r in recordings)))
+    levels = NOISE_LEVELS if robust else (1.0,)
+    bias = np.stack([_at_phase(template, phases(clock, length, warps)) for template, length, _, _ in fitted])
+    residual = max(float(np.mean([f[3] for f in fitted])), 1e-6)
+    net = _declare(name, bias, np.array(action_of), levels, residual, dt, gain if gain is not None else 0.2 / dt)
+    net.labels = [v.item() if isinstance(v, np.generic) else v for v in classes]
+    net.templates = np.stack([f[0] for f in fitted])
+    net.warps = warps
+    return net
+
+
+def _declare(name, bias, action_of, levels, residual, dt, gain) -> DBN:
+    """The DBN around the observation bias ``(J, W, L, D)`` of ``J`` templates (``action_of`` ``(J,)``)."""
+    num_templates, num_warps, clock, dim = bias.shape
+    num_actions = int(action_of.max()) + 1
+    decay = 1.0 - dt * gain
+    if not 0.0 < decay < 1.0:
+        raise ModelError(f"demos.build: gain={gain} with dt={dt} is not a stable first-order tracker; give "
+                         f"0 < gain < 1/dt")
+    # Half the residual variance to the tracking error (stationary std), half to the sensor.
+    error_std = residual / np.sqrt(2.0)
+    command_scale = error_std * np.sqrt(1.0 - decay**2) / dt
+    net = DBN(name)
+    # Each action's prior mass is split evenly over its templates, so p(i) stays uniform.
+    per_action = np.bincount(action_of, minlength=num_actions)
+    net.node("j", Discrete(num_templates), init=cpd.Table(Param(1.0 / (num_actions * per_action[action_of]))),
+             cpd=cpd.Persist())
+    net.node("i", Discrete(num_actions), init=cpd.Table(np.eye(num_actions)[action_of], given=["j"]),
+             cpd=cpd.Persist())
+    net.node("w", Discrete(num_warps), init=cpd.Table(Param(np.full(num_warps, 1.0 / num_warps))), cpd=cpd.Persist())
+    shift_table = np.eye(clock)[np.minimum(np.arange(clock) + 1, clock - 1)]
+    net.node("k", Discrete(clock), init=cpd.Table(np.eye(clock)[0]), cpd=cpd.Table(shift_table, given=["k[t-1]"]))
+    prior = np.array(NOISE_PRIOR[: len(levels)]) / sum(NOISE_PRIOR[: len(levels)])
+    net.node("r", Discrete(len(levels)), init=cpd.Table(Param(prior) if len(levels) > 1 else prior), cpd=cpd.Persist())
+    net.node("u", Real(dim), cpd=cpd.Attractor(np.zeros((num_actions, dim)),
+                                                gain=Param(np.full(num_actions, gain), positive=True),
+                                                scale=Param(np.full(num_actions, command_scale), positive=True),
+                                                given=["e[t-1]", "i"]))
+    net.node("e", Real(dim), init=cpd.LinearGaussian([], bias=np.zeros(dim), scale=Param(error_std, positive=True)),
+             cpd=cpd.Kinematic(dt, 0.1 * error_std, given=["e[t-1]", "u"]))
+    # The sensor noise n_t has a learnable scale per noise level: indexed by r alone (a LinearGaussian's
+    # scale is indexed by all its discrete parents, so z itself keeps a small fixed floor).
+    net.node("n", Real(dim), cpd=cpd.LinearGaussian([], bias=np.zeros(dim),
+                                                     scale=Param(error_std * np.asarray(levels), positive=True),
+                                                     given=["r"]))
+    net.node("z", Real(dim), cpd=cpd.LinearGaussian([1.0, 1.0], bias=np.ascontiguousarray(bias),
+                                                     scale=0.05 * error_std, given=["e", "n", "j", "w", "k"]),
+             observed=True)
+    return net
+
+
+__all__ = ["build", "check_recordings", "learn_template", "phases", "warp_grid"]
