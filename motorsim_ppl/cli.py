@@ -13,7 +13,7 @@ import sys
 from . import __version__
 from .errors import InferenceError, ModelError
 
-SUBCOMMANDS = ("demo", "compare", "reproduce", "sweep")
+SUBCOMMANDS = ("demo", "compare", "reproduce", "sweep", "fit")
 
 
 def build_parser() -> argparse.ArgumentParser:

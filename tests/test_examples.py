@@ -38,3 +38,9 @@ def test_reaching_example(tmp_path, capsys, plot):
     printed = capsys.readouterr().out
     assert "exact:" in printed and "mean TV(SMC, exact)" in printed
     assert (tmp_path / "reach.png").exists() == plot
+
+
+def test_learn_from_demos_example(capsys):
+    assert load("learn_from_demos").main(["--targets", "2", "--train", "4", "--test", "1", "--steps", "1",
+                                  "--particles", "16"]) == 0
+    assert "recognised correctly" in capsys.readouterr().out

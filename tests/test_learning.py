@@ -191,3 +191,17 @@ def test_bad_demonstrations_are_model_errors(data, labels, words):
 def test_fit_on_a_model_with_nothing_learnable_names_the_fix():
     with pytest.raises(msp.ModelError, match="nothing learnable; wrap the numbers to learn in msp.Param"):
         msp.fit(reaching.build(TARGETS), {"z": np.zeros((2, 5, 2))}, steps=1)
+
+
+def test_fit_to_human_like_reaches_beats_the_unfitted_model_on_held_out_reaches():
+    layout = demonstrators.layout(3)
+    rng = np.random.default_rng(0)
+    clips = [demonstrators.human_reach(layout, k % 3, frames=30, seed=rng) for k in range(24)]
+    train, test = clips[:12], clips[12:]
+    z_train, z_test = (torch.stack([c.z for c in part]).double() for part in (train, test))
+    learnable = reaching.build(layout, gain=msp.Param(1.0, positive=True), sigma_i=msp.Param(0.3, positive=True),
+                               sigma_o=msp.Param(0.01, positive=True))
+    fit = msp.fit(learnable, {"z": z_train}, labels={"i": [c.final_goal for c in train]}, steps=25)
+    held_out = [float(msp.exact(net).run({"z": z_test}).log_evidence.sum()) / z_test.shape[:2].numel()
+                for net in (reaching.build(layout), fit.net)]
+    assert held_out[1] > held_out[0] + 0.02, held_out

@@ -40,6 +40,9 @@ Shapes: recordings ``(T_k, D)``; template ``(K, M, D)``; the observation bias ``
 """
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 import torch
 
@@ -259,4 +262,29 @@ def _declare(name, bias, action_of, levels, residual, dt, gain) -> DBN:
     return net
 
 
-__all__ = ["build", "check_recordings", "learn_template", "phases", "warp_grid"]
+def with_metadata(net: DBN, source: DBN) -> DBN:
+    """``net`` (e.g. ``msp.fit(...).net``) given ``source``'s labels, templates and warps."""
+    for key in ("labels", "templates", "warps"):
+        if hasattr(source, key):
+            setattr(net, key, getattr(source, key))
+    return net
+
+
+def save(net: DBN, path) -> Path:
+    """Write ``net`` as JSON with its action labels (``DBN.load`` reads the network; ``load`` the labels too)."""
+    spec = net.to_spec()
+    spec["labels"] = list(getattr(net, "labels", []))
+    path = Path(path)
+    path.write_text(json.dumps(spec))
+    return path
+
+
+def load(path) -> DBN:
+    """A network written by ``save`` (or ``motorsim fit``), with ``net.labels``."""
+    spec = json.loads(Path(path).read_text())
+    net = DBN.from_spec(spec)
+    net.labels = spec.get("labels") or list(range(net.nodes["i"].space.card))
+    return net
+
+
+__all__ = ["build", "load", "save", "with_metadata", "check_recordings", "learn_template", "phases", "warp_grid"]
