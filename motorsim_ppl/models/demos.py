@@ -44,7 +44,6 @@ import json
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from .. import cpd
 from ..errors import ModelError
@@ -157,7 +156,7 @@ def learn_template(recordings: list, warps: np.ndarray, points: int, iterations:
 
 
 def styles(recordings: list, count: int, points: int) -> np.ndarray:
-    """Cluster an action's recordings into ``count`` styles (k-means on time-normalised copies; farthest-point start)."""
+    """Cluster an action's recordings into ``count`` styles (k-means on time-normalised copies)."""
     count = max(1, min(count, len(recordings)))
     normalised = np.stack([_resample(_fill(r), points).reshape(-1) for r in recordings])
     centres = [normalised[0]]
