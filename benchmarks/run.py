@@ -66,7 +66,8 @@ def observations(z: torch.Tensor) -> dict:
 def ours_fn(targets, z, particles, method="bootstrap", backend="generic"):
     """A full ``run`` (marginals, means and covariances per frame included); compiled once, outside the timing.
 
-    ``backend="fused"``: the fused bootstrap backend (``inference/fused.py``), same model and outputs.
+    ``backend="generic"``: the per-node reference engine (``inference/smc.py``); ``"fused"``: whatever
+    ``msp.compile`` runs by default for ``method`` (planned kernels where the model admits them).
     """
     smc = msp.compile(reaching.build(targets, **PARAMS), particles=particles, seed=0, backend=backend,
                       **method_options(method))
@@ -225,7 +226,7 @@ def interleaved(fns: dict, repeats: int, cpu: dict | None = None) -> dict:
 
 
 def single_stream(repeats: int) -> dict:
-    """(a): ours vs Pyro vs naive vs RNG, one stream, 5 targets, 500 particles, 38 frames."""
+    """(a): ours (the per-node bootstrap) and fused (bootstrap on planned kernels) vs Pyro vs naive vs RNG."""
     targets, particles = demonstrators.layout(5), 500
     z = clips(targets, 1)
     fns = {"ours": ours_fn(targets, z, particles), "fused": ours_fn(targets, z, particles, backend="fused"),
@@ -249,6 +250,58 @@ def single_stream(repeats: int) -> dict:
            "ours_over_rng_bound": seconds["ours"] / seconds["rng_bound"],
            "ours_over_rng_call_size": seconds["ours"] / seconds["rng_call_size"]}
     return out
+
+
+ACCEPTANCE = ("default", "bootstrap", "optimal", "optimal_iid", "rao_blackwell", "rao_blackwell_novelty")
+
+
+def contender_options(name: str) -> dict:
+    """``msp.compile`` options of an acceptance contender (``default``: none at all)."""
+    if name == "default":
+        return {}
+    if name == "rao_blackwell_novelty":
+        return {"rao_blackwellize": True, "novelty": msp.inference.KLNovelty()}
+    return method_options(name)
+
+
+def planning_ms(targets, particles: int, options: dict, repeats: int = 5) -> float:
+    """Median compile-stage wall time in ms (``smc.planning_ms``: analysis and kernel planning)."""
+    net = reaching.build(targets, **PARAMS)
+    return statistics.median(msp.compile(net, particles=particles, seed=0, **options).planning_ms
+                             for _ in range(repeats))
+
+
+def acceptance(repeats: int) -> dict:
+    """Issue 13's single-stream ratios: every method vs Pyro's SMCFilter on ``msp.to_pyro``, in one run."""
+    targets, particles = demonstrators.layout(5), 500
+    z = clips(targets, 1)
+    net, obs = reaching.build(targets, **PARAMS), observations(z)
+    compiled = {name: msp.compile(net, particles=particles, seed=0, **contender_options(name)) for name in ACCEPTANCE}
+    fns = {name: (lambda smc=smc: smc.run(obs)) for name, smc in compiled.items()}
+    fns["pyro"] = pyro_fn(targets, z, particles)
+    cpu: dict = {}
+    seconds = interleaved(fns, repeats, cpu)
+    return {"seconds": seconds, "cpu_seconds": cpu,
+            "method": {name: smc.method for name, smc in compiled.items()},
+            "engine": {name: type(smc.engine).__name__ for name, smc in compiled.items()},
+            "planning_ms": {name: planning_ms(targets, particles, contender_options(name)) for name in ACCEPTANCE},
+            "speedup_vs_pyro": {name: seconds["pyro"] / seconds[name] for name in ACCEPTANCE},
+            "cpu_speedup_vs_pyro": {name: cpu["pyro"] / cpu[name] for name in ACCEPTANCE},
+            "cold_start": in_subprocess({"cold_start": True}, 1)}
+
+
+def cold_start() -> dict:
+    """In a fresh process (torch and the package imported): ``msp.compile`` of the reaching model plus its first
+    ``run``, the one-time costs included."""
+    targets = demonstrators.layout(5)
+    z = clips(targets, 1, seed=5)
+    start = time.perf_counter()
+    smc = msp.compile(reaching.build(targets, **PARAMS), particles=500, seed=0)
+    compiled = time.perf_counter()
+    smc.run(observations(z))
+    done = time.perf_counter()
+    return {"method": smc.method, "compile_s": compiled - start, "first_run_s": done - compiled,
+            "compile_and_first_run_s": done - start}
 
 
 def threads(repeats: int) -> dict:
@@ -276,6 +329,7 @@ def batched(streams: int, repeats: int) -> dict:
     targets, particles = demonstrators.layout(5), 500
     z = clips(targets, streams, seed=1)
     fns = {"ours": ours_fn(targets, z, particles), "fused": ours_fn(targets, z, particles, backend="fused"),
+           "rao_blackwell": ours_fn(targets, z, particles, "rao_blackwell"),
            "naive_torch": naive_fn(targets, z, particles), "rng_call_size": rng_at_call_size_fn(streams, particles)}
     cpu: dict = {}
     seconds = interleaved(fns, repeats, cpu)
@@ -290,6 +344,8 @@ def batched(streams: int, repeats: int) -> dict:
             "ours_fraction_of_rng_bound": rates["ours"] / rate,
             "naive_fraction_of_rng_bound": rates["naive_torch"] / rate,
             "fused_fraction_of_rng_bound": rates["fused"] / rate,
+            "rao_blackwell_fraction_of_rng_bound": rates["rao_blackwell"] / rate,
+            "cpu_rao_blackwell_fraction_of_rng_bound": steps / cpu["rao_blackwell"] / cpu_rate,
             "cpu_fused_fraction_of_rng_bound": steps / cpu["fused"] / cpu_rate,
             "cpu_rng_bound_particle_steps_per_s": cpu_rate,
             "cpu_ours_fraction_of_rng_bound": steps / cpu["ours"] / cpu_rate,
@@ -325,7 +381,8 @@ def breakdown(streams: int, repeats: int) -> dict:
     resampled particles, the generator state, the state records) and the result's assembly.
     """
     targets = demonstrators.layout(5)
-    smc = msp.compile(reaching.build(targets, **PARAMS), particles=500, seed=0, proposal="bootstrap")
+    smc = msp.compile(reaching.build(targets, **PARAMS), particles=500, seed=0, proposal="bootstrap",
+                      backend="generic")   # the per-node engine: the one with parts to time
     obs, spent = observations(clips(targets, streams, seed=4)), {}
 
     def timed(label, fn):
@@ -444,11 +501,13 @@ def main(argv=None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.worker:
-        print(json.dumps(worker(json.loads(args.worker))))
+        config = json.loads(args.worker)
+        print(json.dumps(cold_start() if config.get("cold_start") else worker(config)))
         return 0
     repeats = 5 if args.quick else 15
     results = {"machine": machine(), "quick": args.quick}
-    stages = [("single_stream", lambda: single_stream(repeats)), ("threads", lambda: threads(3 if args.quick else 7)),
+    stages = [("acceptance", lambda: acceptance(repeats)), ("single_stream", lambda: single_stream(repeats)),
+              ("threads", lambda: threads(3 if args.quick else 7)),
               ("batched", lambda: batched(1000, 2 if args.quick else 5)),
               ("breakdown", lambda: {"single": breakdown(1, repeats), "batched": breakdown(1000, 1)}),
               ("repertoire", lambda: repertoire([5, 1000] if args.quick else [5, 100, 1000, 10_000], repeats)),

@@ -30,6 +30,26 @@ def _md_single(a: dict, threads_stage: dict) -> list:
     return lines
 
 
+def _md_acceptance(a: dict) -> list:
+    lines = ["### Issue 13: every method vs Pyro's SMCFilter, one stream, 5 targets, 500 particles, 38 frames", "",
+             "| contender | what runs (`smc.method`, engine) | wall per run | speed-up vs Pyro (wall) | "
+             "speed-up (CPU) | compile-stage planning |", "|---|---|---|---|---|---|"]
+    for name, seconds in a["seconds"].items():
+        if name == "pyro":
+            lines.append(f"| Pyro SMCFilter on `msp.to_pyro` | | {_ms(seconds)} | 1.0x | 1.0x | |")
+            continue
+        lines.append(f"| {name} | {a['method'][name]}, {a['engine'][name]} | {_ms(seconds)} | "
+                     f"**{a['speedup_vs_pyro'][name]:.1f}x** | {a['cpu_speedup_vs_pyro'][name]:.1f}x | "
+                     f"{a['planning_ms'][name]:.1f} ms |")
+    cold = a["cold_start"]
+    lines += ["", "Targets: default >= 15x, bootstrap >= 20x, optimal >= 10x, Rao-Blackwellised (with and without "
+              "novelty) >= 10x. `default` is `msp.compile(net)`: on this model (5 static goals, 500 particles) the "
+              f"exact bank. Cold start in a fresh process: compile {_ms(cold['compile_s'])} + first run "
+              f"{_ms(cold['first_run_s'])} = **{_ms(cold['compile_and_first_run_s'])}** ({cold['method']}; "
+              "target <= 1 s).", ""]
+    return lines
+
+
 def _md_batched(b: dict) -> list:
     lines = [f"### (b) {b['streams']} streams x {b['particles']} particles, one batched run", "",
              "| contender | wall per run | particle-steps/s (wall) | fraction of RNG bound (wall) | CPU per run | "
@@ -88,6 +108,8 @@ def markdown_section(results: dict) -> str:
              f"Python {m['python']}; load average {m['load_average_1min']:.1f} at start, "
              f"{m['load_average_1min_end']:.1f} at end. The machine is shared: compare ratios, not times; CPU "
              f"time (this process's) is the fairer figure when the load exceeds the cores.", ""]
+    if "acceptance" in results:
+        lines += _md_acceptance(results["acceptance"])
     lines += _md_single(results["single_stream"], results["threads"]) + _md_batched(results["batched"])
     lines += _md_repertoire(results["repertoire"]) + _md_scaling(results["scaling"], results["methods"])
     if "breakdown" in results:

@@ -34,7 +34,7 @@ from .fused_plan import build_program
 from .graph.cpd import CPD, RealCPD
 from .graph.dbn import DBN
 from .graph.spaces import Discrete, Real
-from .inference.fused import FusedBootstrap
+from .inference.fused import FusedEngine
 from .inference.proposals import PyroGuide
 from .inference.smc import SMCEngine
 from .planning import (  # noqa: F401
@@ -247,10 +247,6 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
         raise ModelError(f"allocation must be 'stratified' or 'prior', got {allocation!r}")
     device = resolve_device(device)
     net.validate()
-    if backend == "fused":
-        return _compile_fused(net, particles, seed, proposal, resampling or "systematic",
-                              _ess_threshold(ess_threshold, False), novelty, rao_blackwellize, on_collapse, allocation,
-                              preserve, dtype, qmc, device, started)
     defaults = (proposal is None and novelty is None and rao_blackwellize is None and resampling is None
                 and preserve is None and qmc is None and ess_threshold is None and allocation == "stratified")
     if defaults:
@@ -272,6 +268,14 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
     if preserve is not None and preserve not in program.discrete_cards:
         raise ModelError(f"preserve={preserve!r} must name a discrete latent node; discrete latents: "
                          f"{sorted(program.discrete_cards)}")
+    options = dict(novelty=novelty, preserve=preserve, resampling=resampling, qmc=qmc, on_collapse=on_collapse,
+                   dtype=dtype, device=device)
+    kernels = None
+    if backend != "generic" and kernel_refusal(net, method, options) is None:
+        kernels = planned_kernels(net, particles, spread, dtype, method)
+    if kernels is not None:
+        engine = FusedEngine(kernels, particles, _ess_threshold(ess_threshold, False), seed)
+        return CompiledSMC(net, engine, method, device=device, planning_ms=_since(started))
     qmc = _use_qmc(qmc, method, resampling, preserve)
     if device != "cpu":
         raise ModelError(f"device={device!r}: method {method!r} with these options runs on the CPU engine only")
@@ -281,22 +285,36 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
     return CompiledSMC(net, engine, method, device=device, planning_ms=_since(started))
 
 
-def _compile_fused(net, particles, seed, proposal, resampling, ess_threshold, novelty, rao_blackwellize,
-                   on_collapse, allocation, preserve, dtype, qmc, device, started) -> CompiledSMC:
-    """``backend="fused"``: the bootstrap filter on kernels planned by ``fused_plan.py``; refuses what it lacks."""
-    refused = {"novelty": novelty is not None, "proposal": proposal not in (None, "bootstrap"),
-               "rao_blackwellize": bool(rao_blackwellize), "preserve": preserve is not None,
-               "resampling": resampling != "systematic", "on_collapse": on_collapse != "raise",
-               "dtype": dtype != torch.float32, "qmc": bool(qmc), "device": device != "cpu"}
-    bad = [k for k, v in refused.items() if v]
-    _refuse_for_fused(net)
-    if bad:
-        raise ModelError(f"backend='fused' runs the bootstrap filter with systematic resampling, float32 values "
-                         f"and on_collapse='raise' only; {bad} given: drop them or the backend argument")
-    spread = stratified_allocation(net, particles) if allocation == "stratified" else None
-    program = build_program(net, particles, spread, dtype)
-    return CompiledSMC(net, FusedBootstrap(program, particles, ess_threshold, seed), "bootstrap",
-                       planning_ms=_since(started))
+def kernel_refusal(net: DBN, method: str, options: dict) -> str | None:
+    """Why ``method`` with ``options`` cannot run on planned kernels (``None`` when it can).
+
+    The kernels cover the bootstrap filter over Table/Persist/Sticky/Gaussian/LinearGaussian/
+    Attractor/Kinematic nodes with diagonal positive noise, systematic resampling, float32
+    values and collapse as an error; anything else runs on the per-node engine (``smc.py``).
+    """
+    if method not in ("bootstrap", "optimal", "rao_blackwell"):
+        return f"method {method!r}"
+    asked = {"novelty": options["novelty"] is not None, "preserve": options["preserve"] is not None,
+             "resampling": options["resampling"] not in (None, "systematic"),
+             "qmc": bool(_use_qmc(options["qmc"], method, options["resampling"], options["preserve"])),
+             "on_collapse": options["on_collapse"] != "raise", "dtype": options["dtype"] != torch.float32,
+             "device": options["device"] != "cpu"}
+    named = [k for k, v in asked.items() if v]
+    if named:
+        return f"options {named}"
+    try:
+        _refuse_for_fused(net)
+    except ModelError as error:
+        return str(error)
+    return None
+
+
+def planned_kernels(net: DBN, particles: int, spread, dtype, method: str):
+    """The ``FusedProgram`` of ``net``, or ``None`` when a node's family or wiring has no kernel."""
+    try:
+        return build_program(net, particles, spread, dtype, method=method)
+    except ModelError:
+        return None
 
 
 def _since(started: float) -> float:

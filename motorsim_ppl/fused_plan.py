@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 from .errors import ModelError
@@ -22,6 +23,7 @@ from .graph import cpd as cpds
 from .graph.dbn import DBN
 from .graph.spaces import Discrete, Real
 from .inference.fused import FusedProgram, FusedSlice
+from .inference.fused_block import GaussianBlock
 from .observations import ObservationChecker
 
 SUPPORTED = (cpds.Table, cpds.Persist, cpds.Sticky, cpds.Gaussian, cpds.LinearGaussian, cpds.Attractor,
@@ -246,13 +248,16 @@ def real_kernels(node, cpd, spaces, constants):
     return sample, log_prob, constant
 
 
-def build_slice(net, order, first, spaces, constants, allocated) -> FusedSlice:
-    """The kernels of slice 0 (``first``) or of slices ``t >= 1``."""
+def build_slice(net, order, first, spaces, constants, allocated, block=None) -> FusedSlice:
+    """The kernels of slice 0 (``first``) or of slices ``t >= 1``; with ``block`` (a ``GaussianBlock``) the
+    real nodes are left to it."""
     kernels, observations, noise_rows, uniform_rows = [], [], {}, {}
-    kinds = {"real": False, "discrete": False}
+    kinds = {"real": block is not None and bool(block.latent_rows), "discrete": False}
     pending_persist = []
     for name in order:
         node = net.nodes[name]
+        if block is not None and isinstance(node.space, Real):
+            continue
         cpd = (node.slice0_cpd() if first else node.step_cpd()).cast(torch.float32)
         if not isinstance(cpd, SUPPORTED):
             raise ModelError(f"node {name!r} has a {cpd.family} CPD, which the fused backend does not support "
@@ -284,7 +289,7 @@ def build_slice(net, order, first, spaces, constants, allocated) -> FusedSlice:
         if kinds["discrete" if discrete else "real"]:
             kernels.insert(0, lambda current, previous, noise, name=name, parent=parent:
                            current[name].copy_(parent(current, previous)))
-    return FusedSlice(kernels, observations, noise_rows, uniform_rows, kinds["real"], kinds["discrete"])
+    return FusedSlice(kernels, observations, noise_rows, uniform_rows, kinds["real"], kinds["discrete"], block)
 
 
 def _check_observed_parents(net: DBN, structure) -> None:
@@ -297,8 +302,13 @@ def _check_observed_parents(net: DBN, structure) -> None:
                                      f"needs observed nodes without children: compile with backend='generic'")
 
 
-def build_program(net: DBN, num_particles: int, allocation=None, dtype=torch.float32) -> FusedProgram:
-    """The ``FusedProgram`` of ``net`` for ``num_particles`` (``allocation``: ``programs.Allocation`` or None)."""
+def build_program(net: DBN, num_particles: int, allocation=None, dtype=torch.float32,
+                  method: str = "bootstrap") -> FusedProgram:
+    """The ``FusedProgram`` of ``net`` for ``num_particles`` (``allocation``: ``programs.Allocation`` or None).
+
+    ``method``: ``"bootstrap"`` (every latent drawn from its CPD), ``"optimal"`` or ``"rao_blackwell"`` (the
+    real nodes of each slice as one ``GaussianBlock``; Rao-Blackwellised values are Kalman means, float64).
+    """
     structure = net.validate()
     _check_observed_parents(net, structure)
     spaces = {n: node.space for n, node in net.nodes.items()}
@@ -324,11 +334,101 @@ def build_program(net: DBN, num_particles: int, allocation=None, dtype=torch.flo
                 allocated[name] = values
         log_weights = log_weights - allocation.log_proposal
     checker = ObservationChecker({n: spaces[n] for n in structure.observed}, dtype=dtype)
+    blocks = (None, None)
+    if method != "bootstrap":
+        size = max((stop for _, stop in real_slots.values()), default=0)
+        blocks = tuple(plan_block(net, order, first, spaces, real_slots, constants, size, carried_rows[0])
+                       for order, first in ((structure.slice0, True), (structure.step_order, False)))
+        dtype = torch.float64 if method == "rao_blackwell" else dtype
     return FusedProgram(
         real_slots=real_slots, discrete_slots={n: j for j, n in enumerate(discrete)}, constants=constants,
         discrete_cards={n: spaces[n].card for n in latent if isinstance(spaces[n], Discrete)},
         real_dims={n: spaces[n].dim for n in real_slots}, slice0_nodes=frozenset(structure.slice0),
         observed_real={n: isinstance(spaces[n], Real) for n in structure.observed},
-        first=build_slice(net, structure.slice0, True, spaces, constants, allocated),
-        step=build_slice(net, structure.step_order, False, spaces, constants, {}),
-        sequence_fn=checker.sequence, initial_log_weights=log_weights, carried_rows=carried_rows, dtype=dtype)
+        first=build_slice(net, structure.slice0, True, spaces, constants, allocated, blocks[0]),
+        step=build_slice(net, structure.step_order, False, spaces, constants, {}, blocks[1]),
+        sequence_fn=checker.sequence, initial_log_weights=log_weights, carried_rows=carried_rows, dtype=dtype,
+        frame_fn=checker.frame, method=method)
+
+
+def plan_block(net: DBN, order, first: bool, spaces, real_slots, constants, size: int,
+               carried: int = 0) -> GaussianBlock:
+    """The slice's real nodes as ``y = A x_prev + b[k] + e`` (``GaussianBlock``), or ``ModelError`` naming why not.
+
+    ``y = M y + C x_prev + c[k] + e`` from every node's ``linear_form`` at each configuration ``k``
+    of the block's discrete parents; ``(I - M)`` is unit lower-triangular in topological order, so
+    ``A = (I - M)^-1 C``, ``b = (I - M)^-1 c``, ``Q = (I - M)^-1 diag(noise) (I - M)^-T``. The
+    weights and noise must not depend on ``k`` (then the covariance is shared by every particle).
+    """
+    block = [n for n in order if isinstance(spaces[n], Real)]
+    cpds_ = {n: (net.nodes[n].slice0_cpd() if first else net.nodes[n].step_cpd()).cast(torch.float64) for n in block}
+    layout, start = {}, 0
+    for name in block:
+        layout[name], start = slice(start, start + spaces[name].dim), start + spaces[name].dim
+    refs = []
+    for name in block:
+        for ref in cpds_[name].parents:
+            if isinstance(spaces[ref.name], Discrete) and ref.name not in constants and ref not in refs:
+                refs.append(ref)
+    cards = [spaces[r.name].card for r in refs]
+    count = math.prod(cards)
+    grid = torch.arange(count)
+    values, stride = {}, count
+    for ref, card in zip(refs, cards):
+        stride //= card
+        values[ref] = (grid // stride) % card
+    M, C = torch.zeros(start, start, dtype=torch.float64), torch.zeros(start, size, dtype=torch.float64)
+    offsets, noise = torch.zeros(count, start, dtype=torch.float64), torch.zeros(start, dtype=torch.float64)
+    for name in block:
+        cpd, rows = cpds_[name], layout[name]
+        parents = [values.get(ref, torch.zeros(count, dtype=torch.long)) if isinstance(spaces[ref.name], Discrete)
+                   else torch.zeros(count, spaces[ref.name].dim, dtype=torch.float64) for ref in cpd.parents]
+        form = cpd.linear_form(parents)
+        dim = spaces[name].dim
+        scale = form.scale.expand(count, dim)
+        if form.noise_factor is not None or not bool((scale > 0).all()) or not bool((scale == scale[:1]).all()):
+            raise ModelError(f"node {name!r}: the block kernels need positive independent noise shared by every "
+                             f"configuration")
+        noise[rows] = scale[0] ** 2
+        offsets[:, rows] = form.bias.expand(count, dim)
+        for index, weight in form.weights.items():
+            ref = cpd.parents[index]
+            weight = weight.expand(count, dim, spaces[ref.name].dim)
+            if not bool((weight == weight[:1]).all()):
+                raise ModelError(f"node {name!r}: its weight on {ref!s} depends on a discrete parent")
+            if ref.lag == 0:
+                M[rows, layout[ref.name]] = weight[0]
+            elif ref.name in real_slots:
+                a, b = real_slots[ref.name]
+                C[rows, a:b] = weight[0]
+            else:
+                raise ModelError(f"node {name!r} reads {ref!s}, which is not a latent real node")
+    eye = torch.eye(start, dtype=torch.float64)
+    inverse = torch.linalg.solve_triangular(eye - M, eye, upper=False, unitriangular=True)
+    observed = [n for n in block if net.nodes[n].observed]
+    latent_positions = [i for n in block if n not in observed for i in range(layout[n].start, layout[n].stop)]
+    observed_positions = [i for n in observed for i in range(layout[n].start, layout[n].stop)]
+    latent_rows = [row for n in block if n not in observed for row in range(*real_slots[n])]
+    config = _block_rows(refs, cards)
+    return GaussianBlock(A=(inverse @ C).numpy(), offsets=(inverse @ offsets.T).numpy(),
+                         Q=(inverse @ torch.diag(noise) @ inverse.T).numpy(), latent=np.asarray(latent_positions,
+                         dtype=np.int64), observed=np.asarray(observed_positions, dtype=np.int64),
+                         latent_rows=latent_rows, observations=[(n, spaces[n].dim) for n in observed],
+                         config=config, size=size, carried=carried)
+
+
+def _block_rows(refs, cards):
+    """``fn(current, previous) -> (B, P)`` joint index of the discrete parents ``refs`` (``None`` for none)."""
+    if not refs:
+        return None
+    lookups = [_lookup(ref) for ref in refs]
+    strides = [math.prod(cards[i + 1:]) for i in range(len(refs))]
+
+    def row(current, previous):
+        value = lookups[0](current, previous)
+        value = value * strides[0] if strides[0] != 1 else value
+        for fn, stride in zip(lookups[1:], strides[1:]):
+            value = torch.add(value, fn(current, previous), alpha=stride)
+        return value
+
+    return row

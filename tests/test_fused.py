@@ -1,4 +1,7 @@
-"""The fused bootstrap backend (``msp.compile(..., backend="fused")``) against exact filters and the generic engine.
+"""The bootstrap filter on planned kernels (``inference/fused.py``) against exact filters and the per-node engine.
+
+``proposal="bootstrap"`` runs on kernels planned at compile time; ``backend="generic"`` keeps the
+per-node reference engine (``smc.py``) for these cross-checks.
 
 Accuracy is judged relative to the generic bootstrap at the same particle count:
 both are run over the same clips with the same seed numbers (different random
@@ -11,7 +14,6 @@ positions) fails the same check.
 from __future__ import annotations
 
 import math
-import sys
 
 import numpy as np
 import pytest
@@ -19,7 +21,9 @@ import torch
 
 import motorsim_ppl as msp
 from motorsim_ppl import cpd
-from motorsim_ppl.inference.fused import FusedBootstrap
+from motorsim_ppl.inference import fused_state
+from motorsim_ppl.inference.fused import FusedEngine
+from motorsim_ppl.inference.smc import SMCEngine
 from motorsim_ppl.models import demonstrators, reaching
 
 K_SIGMA = 4.0   # one-sided, on the mean of 12 paired differences
@@ -96,32 +100,36 @@ def within_bound(fused, generic) -> tuple[bool, str]:
                                                     (switching_case, 300)])
 def test_accuracy_matches_generic_bootstrap(case, particles):
     net, observations, node = case()
-    fused = mean_tv(net, observations, node, particles, backend="fused")
-    generic = mean_tv(net, observations, node, particles)
+    fused = mean_tv(net, observations, node, particles)
+    generic = mean_tv(net, observations, node, particles, backend="generic")
     ok, message = within_bound(fused, generic)
     assert ok, message
 
 
-class ForgetsTheGoal(FusedBootstrap):
+def forgets_the_goal(resample):
     """Broken on purpose: resampling moves the positions but leaves the goals where they were."""
 
-    def _resample(self, buffers, index, log_weights, weights, resample, every, t):
-        new_index = super()._resample(buffers, index, log_weights, weights, resample, every, t)
-        return [new_index[0], index[1]]
+    def broken(self, *args):
+        before = list(self.index)
+        ancestors = resample(self, *args)
+        self.index = [self.index[0], before[1]]
+        return ancestors
+
+    return broken
 
 
 def test_broken_variant_fails_the_same_check(monkeypatch):
     net, observations, node = reaching_case()
-    generic = mean_tv(net, observations, node, 2000)
-    monkeypatch.setattr(sys.modules["motorsim_ppl.compile"], "FusedBootstrap", ForgetsTheGoal)
-    broken = mean_tv(net, observations, node, 2000, backend="fused")
+    generic = mean_tv(net, observations, node, 2000, backend="generic")
+    monkeypatch.setattr(fused_state.Buffers, "resample", forgets_the_goal(fused_state.Buffers.resample))
+    broken = mean_tv(net, observations, node, 2000)
     ok, message = within_bound(broken, generic)
     assert not ok, message
 
 
 def test_same_seed_same_bits_and_seeds_differ():
     net, observations, _ = reaching_case(clips=1)
-    runs = [msp.compile(net, particles=200, seed=s, backend="fused").run(observations[0]) for s in (3, 3, 4)]
+    runs = [msp.compile(net, particles=200, seed=s, proposal="bootstrap").run(observations[0]) for s in (3, 3, 4)]
     for field in ("marginals", "means", "covs", "active"):
         for name, value in getattr(runs[0], field).items():
             assert torch.equal(value.nan_to_num(), getattr(runs[1], field)[name].nan_to_num()), (field, name)
@@ -132,8 +140,8 @@ def test_same_seed_same_bits_and_seeds_differ():
 def test_result_fields_and_missing_frames():
     net, observations, _ = reaching_case(clips=1)
     obs = observations[0]
-    fused = msp.compile(net, particles=300, backend="fused").run(obs)
-    generic = msp.compile(net, particles=300, proposal="bootstrap").run(obs)
+    fused = msp.compile(net, particles=300, proposal="bootstrap").run(obs)
+    generic = msp.compile(net, particles=300, proposal="bootstrap", backend="generic").run(obs)
     for name in ("marginal", "mean", "cov", "active_models"):
         for node in (("c", "i") if name in ("marginal", "active_models") else ("u", "x")):
             assert getattr(fused, name)(node).shape == getattr(generic, name)(node).shape, (name, node)
@@ -152,32 +160,32 @@ def test_result_fields_and_missing_frames():
 def test_batched_streams_match_single_runs_in_shape():
     net, observations, _ = reaching_case(clips=2)
     z = torch.stack([o["z"] for o in observations])
-    result = msp.compile(net, particles=100, backend="fused").run({"z": z})
+    result = msp.compile(net, particles=100, proposal="bootstrap").run({"z": z})
     assert result.marginal("i").shape == (2, 20, 5) and result.cov("x").shape == (2, 20, 2, 2)
     assert result.log_evidence.shape == (2,)
     z[0, 7] = math.nan   # missing in one stream only: that stream predicts, the other reweights
-    partial = msp.compile(net, particles=100, backend="fused").run({"z": z})
+    partial = msp.compile(net, particles=100, proposal="bootstrap").run({"z": z})
     assert abs(float(partial.log_evidence_increments[0, 7])) < 1e-12
     assert float(partial.log_evidence_increments[1, 7]) != 0.0
-    big = msp.compile(net, particles=3000, backend="fused").run({"z": z})   # counting resampler (B P >= 4096)
+    big = msp.compile(net, particles=3000, proposal="bootstrap").run({"z": z})   # counting resampler (B P >= 4096)
     assert torch.allclose(big.marginal("i").sum(-1), torch.ones(2, 20, dtype=torch.float64), atol=1e-9)
 
 
 def test_bad_observations_and_unsupported_options_raise():
     net, observations, _ = reaching_case(clips=1)
-    smc = msp.compile(net, particles=50, backend="fused")
+    smc = msp.compile(net, particles=50, proposal="bootstrap")
     with pytest.raises(msp.ModelError, match="'z'"):
         smc.run({"z": torch.zeros(10, 3)})
     with pytest.raises(msp.ModelError, match="infinite"):
         smc.run({"z": torch.full((10, 2), math.inf)})
     with pytest.raises(msp.ModelError, match="not an observed node"):
         smc.run({"z": observations[0]["z"], "x": observations[0]["z"]})
-    with pytest.raises(msp.ModelError, match="run"):
-        smc.init()
-    with pytest.raises(msp.ModelError, match="novelty"):
-        msp.compile(net, backend="fused", novelty=msp.inference.KLNovelty())
-    with pytest.raises(msp.ModelError, match="proposal"):
-        msp.compile(net, backend="fused", proposal="optimal")
+    with pytest.raises(msp.ModelError, match="'z'"):
+        smc.step(smc.init(), {"z": torch.zeros(3)})
+    assert isinstance(smc.engine, FusedEngine)
+    # Options the kernels lack run on the per-node engine, with the same method name.
+    other = msp.compile(net, particles=50, proposal="bootstrap", novelty=msp.inference.KLNovelty())
+    assert isinstance(other.engine, SMCEngine) and other.method == "bootstrap"
     with pytest.raises(msp.ModelError, match="backend"):
         msp.compile(net, backend="turbo")
 
@@ -187,30 +195,107 @@ def test_sticky_goal_agrees_with_generic_bootstrap():
     targets = demonstrators.layout(3)
     net = reaching.build(targets, stay=0.9)
     clip = demonstrators.human_reach(targets, 0, frames=15, seed=2, switch_to=2)
-    fused = msp.compile(net, particles=4000, backend="fused").run({"z": clip.z}).marginal("i")
-    generic = msp.compile(net, particles=4000, proposal="bootstrap").run({"z": clip.z}).marginal("i")
+    fused = msp.compile(net, particles=4000, proposal="bootstrap").run({"z": clip.z}).marginal("i")
+    generic = msp.compile(net, particles=4000, proposal="bootstrap", backend="generic").run({"z": clip.z})
+    generic = generic.marginal("i")
     assert float(0.5 * (fused - generic).abs().sum(-1).mean()) < 0.1
 
 
-def test_fn_cpd_is_refused_by_name():
+def test_fn_cpd_runs_on_the_per_node_engine():
     net = msp.DBN("fn")
     net.node("x", msp.Real(1), init=cpd.LinearGaussian([], 0.0, 1.0),
              cpd=cpd.Fn(lambda x: torch.distributions.Independent(torch.distributions.Normal(x, 1.0), 1),
                         given=["x[t-1]"]))
     net.node("y", msp.Real(1), cpd=cpd.Gaussian(0.5, given=["x"]), observed=True)
-    with pytest.raises(msp.ModelError, match="node 'x' has a Fn CPD"):
-        msp.compile(net, backend="fused")
+    smc = msp.compile(net, particles=50, proposal="bootstrap")
+    assert isinstance(smc.engine, SMCEngine) and smc.method == "bootstrap"
+    assert smc.run({"y": torch.zeros(4, 1)}).mean("x").shape == (4, 1)
 
 
 def test_collapse_raises_naming_the_frame():
     net = hmm_net(impossible=True)
     o = torch.tensor([0, 1, 2, 3, 0])   # no state emits 3
     with pytest.raises(msp.InferenceError, match="frame 3"):
-        msp.compile(net, particles=100, backend="fused").run({"o": o})
+        msp.compile(net, particles=100, proposal="bootstrap").run({"o": o})
 
 
 def test_collapse_of_one_stream_among_many_raises_naming_the_frame():
     net = hmm_net(impossible=True)
     o = torch.tensor([[0, 1, 2, 0, 0, 1], [0, 1, 2, 3, 0, 1]])   # stream 1 collapses at frame 3
     with pytest.raises(msp.InferenceError, match="frame 3: .* stream 1"):
-        msp.compile(net, particles=3000, backend="fused").run({"o": o})   # B P >= 4096: counting resampler
+        msp.compile(net, particles=3000, proposal="bootstrap").run({"o": o})   # B P >= 4096: counting resampler
+
+
+@pytest.mark.parametrize("streams, particles", [(1, 200), (3, 40), (2, 3000)])   # 2 x 3000: the counting resampler
+def test_online_steps_resume_from_pickles_with_the_bits_of_a_run(streams, particles):
+    import pickle
+
+    net, observations, _ = reaching_case(clips=streams)
+    z = torch.stack([o["z"] for o in observations]) if streams > 1 else observations[0]["z"]
+    smc = msp.compile(net, particles=particles, proposal="bootstrap", seed=5)
+    assert isinstance(smc.engine, FusedEngine)
+    whole = smc.run({"z": z})
+    state = smc.init()
+    for t in range(z.shape[-2]):
+        state = pickle.loads(pickle.dumps(smc.step(state, {"z": z[..., t, :]})))
+        assert torch.equal(state.marginal("i"), whole.marginal("i")[..., t, :]), t
+        assert torch.equal(state.mean("x").nan_to_num(), whole.mean("x")[..., t, :].nan_to_num()), t
+    assert torch.equal(state.log_evidence if streams > 1 else state.log_evidence[0], whole.log_evidence)
+    again = smc.step(state, {"z": z[..., 0, :]})
+    assert torch.equal(again.log_weights, smc.step(state, {"z": z[..., 0, :]}).log_weights)   # the input state is kept
+
+
+BLOCK_METHODS = {"rao_blackwell": {"rao_blackwellize": True}, "optimal_iid": {"proposal": "optimal", "qmc": False}}
+
+
+def block_tv(net, observations, node, particles, options, **extra):
+    engine = msp.exact(net)
+    values = []
+    for obs in observations:
+        exact = engine.run(obs).marginal(node)
+        for seed in SEEDS:
+            smc = msp.compile(net, particles=particles, seed=seed, **options, **extra)
+            values.append(float(0.5 * (smc.run(obs).marginal(node) - exact).abs().sum(-1).mean()))
+    return values
+
+
+@pytest.mark.parametrize("method", sorted(BLOCK_METHODS))
+def test_block_kernels_match_the_per_node_engine(method):
+    """The linear-Gaussian block on kernels (``fused_block.py``) is as close to exact as the per-node engine."""
+    net, observations, node = reaching_case()
+    assert isinstance(msp.compile(net, **BLOCK_METHODS[method]).engine, FusedEngine)
+    planned = block_tv(net, observations, node, 300, BLOCK_METHODS[method])
+    per_node = block_tv(net, observations, node, 300, BLOCK_METHODS[method], backend="generic")
+    ok, message = within_bound(planned, per_node)
+    assert ok, message
+
+
+def test_a_block_that_forgets_its_covariance_fails_the_same_check(monkeypatch):
+    """Broken on purpose: the Rao-Blackwellised block drops the carried covariance (treats m as exact)."""
+    from motorsim_ppl.inference.fused_block import GaussianBlock
+
+    net, observations, node = reaching_case()
+    per_node = block_tv(net, observations, node, 300, BLOCK_METHODS["rao_blackwell"], backend="generic")
+    matrices = GaussianBlock.matrices
+    monkeypatch.setattr(GaussianBlock, "matrices", lambda self, cov, present, device: matrices(self, None, present,
+                                                                                                 device))
+    broken = block_tv(net, observations, node, 300, BLOCK_METHODS["rao_blackwell"])
+    ok, message = within_bound(broken, per_node)
+    assert not ok, message
+
+
+@pytest.mark.parametrize("method", sorted(BLOCK_METHODS))
+def test_block_kernels_resume_from_pickles_with_the_bits_of_a_run(method):
+    import pickle
+
+    net, observations, _ = reaching_case(clips=2)
+    z = torch.stack([o["z"] for o in observations])
+    z[1, 3, 0] = math.nan                                   # one coordinate missing in one stream
+    smc = msp.compile(net, particles=64, seed=2, **BLOCK_METHODS[method])
+    whole = smc.run({"z": z})
+    state = smc.init(2)
+    for t in range(z.shape[1]):
+        state = pickle.loads(pickle.dumps(smc.step(state, {"z": z[:, t]})))
+        assert torch.equal(state.marginal("i"), whole.marginal("i")[:, t]), t
+    assert torch.equal(state.log_evidence, whole.log_evidence)
+    assert torch.isfinite(whole.log_evidence).all() and torch.isfinite(whole.cov("x")[:, 1:]).all()

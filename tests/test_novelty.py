@@ -84,7 +84,7 @@ def test_observation_space_goes_through_the_observation_model():
     H, b = torch.tensor([[2.0, -1.0]]), torch.tensor([0.5])
     net.node("z", msp.Real(1), cpd=cpd.LinearGaussian([H], bias=b, scale=0.2, given=["x"]), observed=True)
     for method in ("bootstrap", "rao_blackwell"):
-        smc = _compile(net, method, particles=50, seed=0)
+        smc = _compile(net, method, particles=50, seed=0, backend="generic")   # the binding reads its program
         state = smc.step(smc.step(smc.init(), {"z": torch.tensor([0.3])}), {"z": torch.tensor([0.1])})
         binding = novelty.bind(smc.program)
         mean, cov = novelty.state_moments(state.particles, binding.states)
@@ -169,7 +169,8 @@ def test_a_silent_detector_changes_nothing(method):
     targets = demonstrators.layout(3)
     net = reaching.build(targets)
     clip = demonstrators.human_reach(targets, 1, switch_to=2, seed=5, frames=25)
-    plain = _compile(net, method, particles=64, seed=2).run({"z": clip.z})
+    # Detectors run on the per-node engine: compare with it (the planned kernels draw other bits).
+    plain = _compile(net, method, particles=64, seed=2, backend="generic").run({"z": clip.z})
     for name, detector in novelty.DETECTORS.items():
         silent = _compile(net, method, particles=64, seed=2, novelty=detector(threshold=math.inf)).run({"z": clip.z})
         assert torch.equal(silent.marginal("i"), plain.marginal("i")), name

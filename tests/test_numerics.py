@@ -31,7 +31,12 @@ def test_rao_blackwell_covariances_stay_positive_definite(frames):
     for t in range(frames):
         state = smc.step(state, {"z": z[t]})
         if t % 500 == 499:
-            check_covariances(state.particles.gaussian[1])
+            check_covariances(state.block_cov)    # the block's covariance, one per stream (shared by particles)
+    check_covariances(state.block_cov)
+    per_node = msp.compile(net, particles=16, seed=0, rao_blackwellize=True, backend="generic")
+    state = per_node.init()
+    for t in range(200):
+        state = per_node.step(state, {"z": z[t]})
     check_covariances(state.particles.gaussian[1])
     assert state.log_evidence.dtype == torch.float64
     assert torch.isfinite(state.log_evidence).all()

@@ -195,8 +195,7 @@ def test_qmc_defaults_and_refusals():
         msp.compile(net, proposal="optimal", qmc=True, resampling="multinomial")
     with pytest.raises(ModelError, match="preserve"):
         msp.compile(net, proposal="optimal", qmc=True, preserve="i")
-    with pytest.raises(ModelError, match="fused"):
-        msp.compile(net, proposal="bootstrap", backend="fused", qmc=True)
+    assert msp.compile(net, proposal="bootstrap", backend="fused", qmc=True).engine.qmc   # "fused": a no-op alias
 
 
 @pytest.mark.stat

@@ -1,0 +1,160 @@
+"""A linear-Gaussian block on planned kernels: the optimal proposal and Rao-Blackwellisation with one
+covariance per stream.
+
+The compile stage (``fused_plan.plan_block``) writes a slice's real nodes as one block
+``y = A x_prev + b[k] + e``, ``e ~ N(0, Q)`` (``A``, ``Q`` shared by every discrete
+configuration ``k`` of the block's discrete parents; only the offset ``b`` depends on ``k``).
+Given ``x_prev ~ N(m, P)`` per particle with ``P`` the same for every particle of a stream
+(``P = 0`` for sampled values: the optimal proposal; the carried Kalman covariance:
+Rao-Blackwellisation, where it stays shared because nothing but the mean depends on ``k``):
+
+    Sigma = A P A^T + Q,  S = Sigma_oo,  K = Sigma_lo S^-1,  P' = Sigma_ll - K Sigma_ol     (per stream)
+    m'    = m_l + K (z - m_o),  log p(z | k, m) = -1/2 |W (z - m_o)|^2 - log|L| - n_o/2 log 2 pi
+
+with ``m_. = A_. m + b_.[k]``, ``L = chol(S)``, ``W = L^-1``. The covariance algebra runs once
+per stream per frame in float64 NumPy (a few 6 x 6 matrices); the particles see two batched
+matrix products. Missing observed coordinates get an identity row in ``S`` and zero rows
+elsewhere, so they neither weigh nor update.
+
+Shapes: ``B`` streams, ``P`` particles, ``E`` latent real rows of the value buffer, block
+latent rows ``n_l``, observed rows ``n_o``, ``C`` configurations of the discrete parents.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+
+@dataclass
+class GaussianBlock:
+    """One slice's block: ``A`` ``(n, E)``, ``offsets`` ``(n, C)``, ``Q`` ``(n, n)`` float64 NumPy, in block order.
+
+    ``latent`` / ``observed``: block positions of the latent and the observed coordinates;
+    ``latent_rows``: the value-buffer row of each latent coordinate; ``observations``: ``(name, dim)``
+    of the observed nodes in block order; ``config``: ``fn(current, previous) -> (B, P)`` index of the
+    discrete parents' configuration (``None``: one configuration).
+    """
+
+    A: np.ndarray
+    offsets: np.ndarray
+    Q: np.ndarray
+    latent: np.ndarray
+    observed: np.ndarray
+    latent_rows: list
+    observations: list
+    config: Callable | None
+    size: int                     # E: latent real rows of the buffer
+    carried: int = 0              # rows below this are read as [t-1]: the optimal proposal draws those
+
+    def __post_init__(self):
+        self.rows_tensor = torch.tensor(self.latent_rows, dtype=torch.long)
+        self.carried_rows = [r for r in self.latent_rows if r < self.carried]
+        self.carried_tensor = torch.tensor(self.carried_rows, dtype=torch.long)
+        self.cache = {}
+        self.A_l, self.A_o = self.A[self.latent], self.A[self.observed]
+        self.b_l, self.b_o = self.offsets[self.latent], self.offsets[self.observed]
+
+    def matrices(self, previous_cov: np.ndarray | None, present: np.ndarray, device) -> BlockFrame:
+        """This frame's ``BlockFrame``, memoised on its exact inputs (the carried covariance's bytes and the
+        presence mask): the recursion depends on nothing else, so clips with the same missing pattern
+        share it bit for bit."""
+        key = (None if previous_cov is None else previous_cov.tobytes(), present.tobytes(), present.shape)
+        frame = self.cache.get(key)
+        if frame is None:
+            if len(self.cache) >= CACHE_SIZE:
+                self.cache.clear()
+            frame = self.cache[key] = self.moments(previous_cov, present, device)
+        return frame
+
+    def moments(self, previous_cov: np.ndarray | None, present: np.ndarray, device) -> BlockFrame:
+        """The per-stream matrices of one frame (``present`` ``(B, n_o)`` bool)."""
+        streams = present.shape[0]
+        Sigma = np.broadcast_to(self.Q, (streams, *self.Q.shape))
+        if previous_cov is not None:
+            Sigma = Sigma + self.A @ previous_cov @ self.A.T
+        lat, obs = self.latent, self.observed
+        mask = present.astype(np.float64)                                   # (B, n_o)
+        S = Sigma[:, obs][:, :, obs] * mask[:, :, None] * mask[:, None, :] + np.eye(len(obs)) * (1 - mask)[:, None, :]
+        chol = np.linalg.cholesky(S)
+        W = np.linalg.inv(chol)                                             # lower-triangular, (B, n_o, n_o)
+        cross = Sigma[:, lat][:, :, obs] * mask[:, None, :]                # Sigma_lo, missing columns zeroed
+        gain = np.linalg.solve(S, np.swapaxes(cross, 1, 2)).swapaxes(1, 2)  # K (B, n_l, n_o)
+        posterior = Sigma[:, lat][:, :, lat] - gain @ np.swapaxes(cross, 1, 2)
+        posterior = 0.5 * (posterior + np.swapaxes(posterior, 1, 2))
+        masked_A_o = self.A_o * mask[:, :, None]
+        masked_b_o = self.b_o * mask[:, :, None]
+        G = np.concatenate([self.A_l - gain @ masked_A_o, -(W @ masked_A_o)], 1)
+        H = np.concatenate([self.b_l - gain @ masked_b_o, -(W @ masked_b_o)], 1)
+        gains = np.concatenate([gain * mask[:, None, :], W * mask[:, None, :]], 1)   # missing z rows read as 0
+        full = np.zeros((streams, self.size, self.size))
+        rows = np.asarray(self.latent_rows)
+        full[:, rows[:, None], rows[None, :]] = posterior
+        constant = -np.log(np.diagonal(chol, axis1=1, axis2=2)).sum(-1) - 0.5 * math.log(2 * math.pi) * mask.sum(-1)
+        draw = None
+        if self.carried_rows:
+            carried = full[:, self.carried_rows][:, :, self.carried_rows]
+            try:
+                draw = np.linalg.cholesky(carried)
+            except np.linalg.LinAlgError:   # at the PD edge: a relative jitter, as gaussian.sample_gaussian does
+                jitter = 1e-12 * np.trace(carried, axis1=1, axis2=2)[:, None, None] * np.eye(len(self.carried_rows))
+                draw = np.linalg.cholesky(carried + jitter)
+        def tensor(array):
+            return None if array is None else to_torch(array, torch.float64, device)
+        return BlockFrame(tensor(G), tensor(H), tensor(gains), full, tensor(full), tensor(constant).unsqueeze(-1),
+                          tensor(draw))
+
+
+@dataclass
+class BlockFrame:
+    """One frame's block matrices per stream: ``G`` ``(B, n_l + n_o, E)``, ``H`` ``(B, n_l + n_o, C)``,
+    ``gains`` ``(B, n_l + n_o, n_o)`` (``[K; W]``: the offset is ``gains @ z``), the latent posterior
+    covariance in buffer rows (NumPy and torch ``(B, E, E)``), the log-evidence constant ``(B, 1)`` and
+    the Cholesky factor of the carried rows' covariance (the optimal proposal's draw)."""
+
+    G: torch.Tensor
+    H: torch.Tensor
+    gains: torch.Tensor
+    posterior: np.ndarray
+    posterior_tensor: torch.Tensor
+    constant: torch.Tensor
+    draw_factor: torch.Tensor | None
+
+
+CACHE_SIZE = 4096
+
+
+def observed_block_values(block: GaussianBlock, data) -> tuple[np.ndarray, torch.Tensor]:
+    """``(present (B, n_o) bool NumPy, z (B, n_o, 1) float64)`` of the block's observed nodes in this frame."""
+    if len(block.observations) == 1:
+        name = block.observations[0][0]
+        return data.present[name], data.values[name].permute(1, 0, 2).double()
+    present = np.concatenate([data.present[n] for n, _ in block.observations], 1)
+    z = torch.cat([data.values[n].permute(1, 0, 2) for n, _ in block.observations], 1).double()
+    return present, z
+
+
+def apply_block(block: GaussianBlock, frame: BlockFrame, z, current_real, previous_real, current, previous, dtype):
+    """Write the block's latent means into ``current_real`` and return ``|W (z - m_o)|^2`` ``(B, P)``
+    (``-2 log p(z | particle)`` up to the per-stream constant). ``previous_real`` ``(E, B, P)`` float64
+    (``None`` at frame 0)."""
+    rows = frame.G.shape[1]
+    streams, num = current_real.shape[1:]
+    if block.config is None:
+        out = frame.H.expand(streams, rows, num).clone()
+    else:
+        index = block.config(current, previous)
+        out = torch.gather(frame.H, 2, index.unsqueeze(1).expand(streams, rows, num))
+    out = out.add_(torch.bmm(frame.gains, z))
+    if previous_real is not None:
+        out = out.baddbmm_(frame.G, previous_real.transpose(0, 1))
+    latent = len(block.latent_rows)
+    current_real.index_copy_(0, block.rows_tensor, out[:, :latent].transpose(0, 1).to(dtype))
+    return out[:, latent:].square().sum(1)
+
+
+def to_torch(array: np.ndarray, dtype, device) -> torch.Tensor:
+    return torch.from_numpy(np.ascontiguousarray(array)).to(dtype=dtype, device=device)

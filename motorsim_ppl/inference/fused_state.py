@@ -1,0 +1,325 @@
+"""Buffers, frames, summaries and the typed online state of the planned-kernel engine (``inference/fused.py``).
+
+Shapes: values component-major, real ``(E + 1, B, P)`` (last row ones), discrete
+``(N, B, P)`` int64; an observed real value per frame ``(D, B, 1)``, a discrete one
+``(B, 1)``; log-weights ``(B, P)`` float64.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+
+from .resampling import COUNTING_MIN_SIZE
+
+
+@dataclass
+class StepInfo:
+    """What one step did, per stream: ``ess`` ``(B,)``, ``resampled`` ``(B,)`` bool, ``ancestors`` ``(B, P)``
+    (``None`` when no stream resampled), ``log_increment`` ``(B,)`` float64 (this frame's evidence)."""
+
+    ess: torch.Tensor
+    resampled: torch.Tensor
+    ancestors: torch.Tensor | None
+    log_increment: torch.Tensor
+
+    def get(self, key, default=None):   # the dict spelling of the per-node engine's ``state.info``
+        return getattr(self, key, default)
+
+
+@dataclass
+class FrameData:
+    """One frame's observations in the engine's layout.
+
+    ``values[name]``: real ``(D, B, 1)``, discrete ``(B, 1)``; ``seen[name]``: how many streams
+    observed it; ``absent[name]``: ``(B, 1)`` bool; ``masks[name]``: ``(D, B, 1)`` coordinate mask
+    where some stream observed some coordinates but not all; ``constant``: ``(B,)`` float64, the
+    observation densities' particle-free constants (they enter the evidence only).
+    """
+
+    values: dict
+    seen: dict
+    absent: dict
+    masks: dict
+    constant: torch.Tensor
+    present: dict = field(default_factory=dict)   # real node -> (B, D) bool NumPy: coordinates observed
+
+
+def frame_data(program, values: dict, present: dict) -> list[FrameData]:
+    """Per-frame ``FrameData`` of checked sequences ``values[name]`` ``(B, T, *E)``, ``present`` ``(B, T[, D])``."""
+    frames = next(iter(values.values())).shape[1] if values else 0
+    streams = next(iter(values.values())).shape[0] if values else 0
+    per_frame, seen, absent, masks, fractions, coordinates = {}, {}, {}, {}, {}, {}
+    for name, value in values.items():
+        mask = present[name]
+        if program.observed_real[name]:
+            per_frame[name] = value.permute(1, 2, 0).unsqueeze(-1).contiguous().unbind(0)
+            any_present, dim = mask.any(-1), mask.shape[-1]
+            fractions[name] = mask.double().sum(-1) / dim
+            coordinates[name] = mask.cpu().numpy().transpose(1, 0, 2)           # (T, B, D)
+            partial = (any_present & ~mask.all(-1)).any(0)
+            for t in partial.nonzero().flatten().tolist():
+                masks[name, t] = mask[:, t].t().unsqueeze(-1).to(value.dtype).contiguous()
+        else:
+            per_frame[name] = value.t().unsqueeze(-1).contiguous().unbind(0)
+            any_present = mask
+            fractions[name] = mask.double()
+        seen[name] = any_present.sum(0).tolist()
+        absent[name] = (~any_present).t().unsqueeze(-1).unbind(0)
+    constants = {}
+    for t in range(frames):
+        part = program.first if t == 0 else program.step
+        total = torch.zeros(streams, dtype=torch.float64)
+        for name, _, constant in part.observations:
+            total = total + constant * fractions[name][:, t]
+        constants[t] = total
+    return [FrameData({n: v[t] for n, v in per_frame.items()}, {n: s[t] for n, s in seen.items()},
+                      {n: a[t] for n, a in absent.items()}, {n: m for (n, s), m in masks.items() if s == t},
+                      constants[t], {n: c[t] for n, c in coordinates.items()}) for t in range(frames)]
+
+
+@dataclass
+class Slabs:
+    """Per-frame summaries written in place: ``marginal[name]`` ``(T, B, K)`` float64 holding ``2 n_k + m_k``
+    (``n_k`` particles, mass ``m_k``), ``moments`` ``(T, B, E + 1, E + 1)`` (weighted second moments,
+    the ones row giving the means)."""
+
+    marginal: dict
+    moments: torch.Tensor | None
+    frames: int
+    streams: int
+    start: int = 0      # the frame of row 0 (a node absent from slice 0 reads NaN there)
+    shared_cov: torch.Tensor | None = None   # (T, B, E, E) float64: a block's covariance shared by the particles
+
+    def read(self, program):
+        """``(marginals, active, means, covs)`` as ``{name: (B, T, ...)}`` (float64)."""
+        absent0 = {n for n in list(program.discrete_cards) + list(program.real_dims) if n not in program.slice0_nodes}
+        marginals, active, means, covs = {}, {}, {}, {}
+        for name in program.discrete_cards:
+            if name in program.constants:
+                marginals[name] = torch.ones(self.streams, self.frames, 1, dtype=torch.float64)
+                active[name] = torch.ones(self.streams, self.frames, dtype=torch.long)
+            else:
+                total = self.marginal[name].transpose(0, 1)
+                counts = torch.floor(total / 2)
+                marginals[name] = (total - 2 * counts).clamp_(0.0, 1.0)
+                active[name] = (counts > 0).sum(-1)
+        if program.real_dims:
+            moments = self.moments.transpose(0, 1).double()   # (B, T, E + 1, E + 1)
+            for name, (a, b) in program.real_slots.items():
+                mean = moments[:, :, a:b, -1]
+                covs[name] = moments[:, :, a:b, a:b] - mean.unsqueeze(-1) * mean.unsqueeze(-2)
+                if self.shared_cov is not None:   # within-particle spread: the block's Gaussian
+                    covs[name] = covs[name] + self.shared_cov.transpose(0, 1)[:, :, a:b, a:b]
+                means[name] = mean.clone()
+        if self.start == 0:
+            for name in absent0 & set(marginals):
+                marginals[name][:, 0], active[name][:, 0] = math.nan, 0
+            for name in absent0 & set(means):
+                means[name][:, 0], covs[name][:, 0] = math.nan, math.nan
+        return marginals, active, means, covs
+
+
+def summary_slabs(program, frames: int, streams: int, start: int = 0) -> Slabs:
+    marginal = {name: torch.zeros(frames, streams, card, dtype=torch.float64, device=program.device)
+                for name, card in program.discrete_cards.items() if name not in program.constants}
+    size = program.real_size + 1
+    moments = torch.empty(frames, streams, size, size, dtype=program.dtype, device=program.device) \
+        if program.real_dims else None
+    shared = None
+    if program.method != "bootstrap":
+        shared = torch.zeros(frames, streams, size - 1, size - 1, dtype=torch.float64, device=program.device)
+    return Slabs(marginal, moments, frames, streams, start, shared)
+
+
+@dataclass
+class FusedState:
+    """The planned-kernel engine's online state; it pickles and resumes bit-identically.
+
+    ``real`` ``(E + 1, B, P)`` and ``discrete`` ``(N, B, P)``: the particles after this frame's
+    resampling (only the rows read as ``[t-1]`` are resampled: the others hold this frame's
+    values before it); ``log_weights`` ``(B, P)``; ``summary``: this frame's ``Slabs``;
+    ``info``: this frame's ``StepInfo``; the generator travels as bytes.
+    """
+
+    t: int
+    streams: int
+    num_particles: int
+    squeeze: bool
+    log_evidence: torch.Tensor
+    generator_state: torch.Tensor
+    real: torch.Tensor | None = None
+    discrete: torch.Tensor | None = None
+    log_weights: torch.Tensor | None = None
+    summary: Slabs | None = None
+    info: StepInfo | None = None
+    readout: dict = field(default_factory=dict)   # (kind, name) -> (B, ...) this frame's summaries
+    block_cov: torch.Tensor | None = None   # (B, E, E) float64: the Rao-Blackwellised block covariance per stream
+
+    def _squeezed(self, x):
+        return x[0] if self.squeeze and x is not None else x
+
+    def marginal(self, name: str) -> torch.Tensor:
+        """Filtering marginal ``p(name_t | obs_0:t)``: ``(K,)`` or ``(B, K)``."""
+        return self._squeezed(self.readout["marginal", name])
+
+    def mean(self, name: str) -> torch.Tensor:
+        return self._squeezed(self.readout["mean", name])
+
+    def cov(self, name: str) -> torch.Tensor:
+        return self._squeezed(self.readout["cov", name])
+
+
+class Buffers:
+    """Double buffers of the particle values and their per-node views, for ``B`` streams x ``P`` particles."""
+
+    def __init__(self, program, streams: int, num_particles: int):
+        self.program = program
+        shape, device = (streams, num_particles), program.device
+        self.real = torch.zeros(2, program.real_size + 1, *shape, dtype=program.dtype, device=device)
+        self.real[:, -1] = 1.0     # the ones row: weighted means come out of the second-moment matmul
+        self.discrete = torch.zeros(2, len(program.discrete_slots), *shape, dtype=torch.long, device=device)
+        self.index = [0, 0]        # which real / discrete buffer holds the current values
+        self.cov = self.posterior = None   # a block's covariance (B, E, E) NumPy: carried (RB) / to draw (optimal)
+        self.move_noise = None
+        constant = torch.zeros(shape, dtype=torch.long, device=device)
+        # Ancestors are written into one buffer whose expansions over the rows are made once.
+        self.ancestors = torch.empty(shape, dtype=torch.long, device=device)
+        real_rows, discrete_rows = program.carried_rows
+        self.ancestors_real = self.ancestors.expand(real_rows, *shape)
+        self.ancestors_discrete = self.ancestors.expand(discrete_rows, *shape)
+        self.carried_real = [self.real[0, :real_rows], self.real[1, :real_rows]]
+        self.carried_discrete = [self.discrete[0, :discrete_rows], self.discrete[1, :discrete_rows]]
+        self.offspring = torch.empty(streams, num_particles + 2, dtype=torch.long, device=device)
+        self.ones = torch.ones(shape, dtype=torch.long, device=device)
+        self.weights_plus_two = torch.empty(shape, dtype=torch.float64, device=device)
+        self.cdf = torch.empty(shape, dtype=torch.float64, device=device)
+        # One stream: the first P - 1 CDF steps as a contiguous view (see ``ancestors_of``).
+        self.cdf_head = self.cdf[:, :-1] if streams == 1 else self.cdf
+        self.grid = torch.arange(num_particles, dtype=torch.float64, device=device) / num_particles
+        # Summaries: weights x values into one buffer, then (B, E + 1, P) @ (B, P, E + 1) with no copies.
+        self.weighted = torch.empty_like(self.real[0])
+        self.weighted_by_stream = self.weighted.transpose(0, 1)
+        self.real_by_stream = [self.real[0].permute(1, 2, 0), self.real[1].permute(1, 2, 0)]
+        self.views = {}
+        for r in (0, 1):
+            for d in (0, 1):
+                views = {n: self.real[r, a:b] for n, (a, b) in program.real_slots.items()}
+                # (name, "flat"): the same rows as (D, B P), for kernels that write with index_select.
+                views.update({(n, "flat"): self.real[r, a:b].view(b - a, -1) for n, (a, b) in
+                              program.real_slots.items()})
+                views.update({n: self.discrete[d, j] for n, j in program.discrete_slots.items()})
+                views.update({(n, "flat"): self.discrete[d, j].view(-1) for n, j in program.discrete_slots.items()})
+                views.update({n: constant for n in program.constants})
+                views.update({(n, "flat"): constant.view(-1) for n in program.constants})
+                self.views[r, d] = views
+        self.noise, self.noise_views, self.uniform = {}, {}, {}
+        for key, part in (("first", program.first), ("step", program.step)):
+            rows = max((stop for _, stop in part.noise_rows.values()), default=0)
+            self.noise[key] = torch.empty(rows, *shape, dtype=program.dtype, device=device) if rows else None
+            views = {n: self.noise[key][a:b] for n, (a, b) in part.noise_rows.items()}
+            count = len(part.uniform_rows)
+            self.uniform[key] = torch.empty(count, *shape, dtype=torch.float64, device=device) if count else None
+            views.update({n: self.uniform[key][j] for n, j in part.uniform_rows.items()})
+            self.noise_views[key] = views
+
+    # -- state in and out ---------------------------------------------------------------
+    def load(self, state: FusedState) -> None:
+        """Start from ``state``'s particles (copied into buffer 0)."""
+        self.real[0].copy_(state.real)
+        self.discrete[0].copy_(state.discrete)
+        self.cov = None if state.block_cov is None else state.block_cov.numpy().copy()
+
+    def store(self, state: FusedState, *, summary: Slabs, **changes) -> FusedState:
+        """A new ``FusedState`` holding copies of the current particles and this frame's readout."""
+        real, discrete = self.real[self.index[0]].clone(), self.discrete[self.index[1]].clone()
+        marginals, active, means, covs = summary.read(self.program)
+        readout = {("marginal", n): v[:, 0] for n, v in marginals.items()}
+        readout.update({("active", n): v[:, 0] for n, v in active.items()})
+        readout.update({("mean", n): v[:, 0] for n, v in means.items()})
+        readout.update({("cov", n): v[:, 0] for n, v in covs.items()})
+        return FusedState(t=changes["t"], streams=changes["streams"], num_particles=state.num_particles,
+                          squeeze=changes["squeeze"], log_evidence=changes["log_evidence"],
+                          generator_state=changes["generator_state"], real=real, discrete=discrete,
+                          log_weights=changes["log_weights"], summary=None, info=changes["info"], readout=readout,
+                          block_cov=None if self.cov is None else torch.from_numpy(self.cov.copy()))
+
+    # -- one frame ------------------------------------------------------------------------
+    def current(self) -> dict:
+        return self.views[tuple(self.index)]
+
+    def swap(self, real: bool, discrete: bool) -> None:
+        self.index = [self.index[0] ^ real, self.index[1] ^ discrete]
+
+    def draw(self, key: str, generator) -> dict:
+        if self.noise[key] is not None:
+            self.noise[key].normal_(generator=generator)
+        if self.uniform[key] is not None:
+            self.uniform[key].uniform_(generator=generator)
+        return self.noise_views[key]
+
+    def summarise(self, slabs: Slabs, row: int, current: dict, weights: torch.Tensor) -> None:
+        """Marginals and value counts of discrete latents; weighted first and second moments of real ones."""
+        weights_plus_two = None
+        for name, slab in slabs.marginal.items():
+            # One scatter of w + 2 gives 2 n_k + m_k (n_k particles, mass m_k <= 1): both
+            # are read back exactly enough (n_k = floor(s / 2); m_k to ~1e-13 absolute).
+            if weights_plus_two is None:
+                weights_plus_two = torch.add(weights, 2.0, out=self.weights_plus_two)
+            slab[row].scatter_add_(1, current[name], weights_plus_two)
+        if slabs.moments is not None:
+            torch.mul(self.real[self.index[0]], weights.to(self.program.dtype), out=self.weighted)
+            torch.bmm(self.weighted_by_stream, self.real_by_stream[self.index[0]], out=slabs.moments[row])
+
+    def ancestors_of(self, weights: torch.Tensor, generator) -> torch.Tensor:
+        """Systematic ancestors ``(B, P)`` into ``self.ancestors``: grid ``v_j = (j + U) / P`` on the CDF.
+
+        The scheme of ``resampling.systematic`` on the weights already at hand (they sum to 1
+        within ~1e-15). Below ``COUNTING_MIN_SIZE`` particles in all: ``searchsorted`` over the
+        first ``P - 1`` CDF steps (round-off at the top lands on the last particle). From there,
+        O(P) counting: ``a_j = #{k : m_k <= j}`` with ``m_k = #{j : v_j < cdf_k} = ceil(P cdf_k - U)``.
+        """
+        streams, num = weights.shape
+        offsets = torch.rand(streams, 1, dtype=torch.float64, generator=generator, device=weights.device)
+        cdf = torch.cumsum(weights, 1, out=self.cdf)
+        if streams * num < COUNTING_MIN_SIZE:
+            grid = torch.add(self.grid, offsets, alpha=1.0 / num)
+            ancestors = torch.searchsorted(self.cdf_head, grid, right=True, out=self.ancestors)
+            return ancestors if streams == 1 else ancestors.clamp_max_(num - 1)
+        # P cdf - U >= -U > -1, so m_k >= 0; round-off can give P + 1 at the top, which the
+        # histogram's spare last bin absorbs (only bins 0..P-1 are summed).
+        first = torch.sub(cdf.mul_(num), offsets).ceil_().long()
+        offspring = self.offspring.zero_().scatter_add_(1, first, self.ones)
+        return torch.cumsum(offspring[:, :num], 1, out=self.ancestors).clamp_max_(num - 1)
+
+    def resample(self, log_weights, weights, resample, every: bool, generator) -> torch.Tensor:
+        """Systematic resampling of the flagged streams, gathered into the spare buffers; the ancestors."""
+        num = log_weights.shape[1]
+        ancestors = self.ancestors_of(weights, generator)
+        if not every:
+            keep = torch.arange(num, device=ancestors.device).expand_as(ancestors)
+            torch.where(resample.unsqueeze(-1), ancestors, keep, out=ancestors)
+        real, discrete, index = self.carried_real, self.carried_discrete, self.index
+        rows = real[0].shape[0], discrete[0].shape[0]
+        if rows[0]:
+            torch.gather(real[index[0]], 2, self.ancestors_real, out=real[1 - index[0]])
+        if rows[1]:
+            torch.gather(discrete[index[1]], 2, self.ancestors_discrete, out=discrete[1 - index[1]])
+        if every:
+            log_weights.fill_(-math.log(num))
+        else:
+            log_weights.masked_fill_(resample.unsqueeze(-1), -math.log(num))
+        self.index = [1 - index[0] if rows[0] else index[0], 1 - index[1] if rows[1] else index[1]]
+        return ancestors
+
+    def draw_block(self, block, generator) -> None:
+        """The optimal proposal's draw of the block latents read at ``[t-1]``: mean plus ``chol(P') eps``."""
+        factor = self.posterior.draw_factor
+        if factor is None:
+            return
+        streams, num = self.ones.shape
+        if self.move_noise is None:
+            self.move_noise = torch.empty(streams, factor.shape[-1], num, dtype=torch.float64, device=factor.device)
+        step = torch.bmm(factor, self.move_noise.normal_(generator=generator))
+        self.real[self.index[0]].index_add_(0, block.carried_tensor, step.transpose(0, 1).to(self.real.dtype))
