@@ -61,6 +61,7 @@ class CompiledSMC:
     def __init__(self, net: DBN, engine, method: str, device: str = "cpu", planning_ms: float = math.nan):
         self.net, self.engine, self.method, self.device = net, engine, method, device
         self.planning_ms = planning_ms     # wall time of the compile stage (analysis and kernel planning)
+        self.reference_engine = None       # the per-node engine (``smc.py``) where the kernels run ``engine``
 
     @property
     def num_particles(self) -> int:
@@ -297,16 +298,18 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
     kernels = None
     if backend != "generic" and kernel_refusal(net, method, options) is None:
         kernels = planned_kernels(net, particles, spread, dtype, method)
-    if kernels is not None:
-        engine = FusedEngine(kernels, particles, _ess_threshold(ess_threshold, False), seed)
-        return CompiledSMC(net, engine, method, device=device, planning_ms=_since(started))
     qmc = _use_qmc(qmc, method, resampling, preserve)
-    if device != "cpu":
+    if device != "cpu" and kernels is None:
         raise ModelError(f"device={device!r}: method {method!r} with these options runs on the CPU engine only")
-    engine = SMCEngine(program, particles, resampling=resampling or "systematic",
-                       ess_threshold=_ess_threshold(ess_threshold, qmc), on_collapse=on_collapse, novelty=novelty,
-                       seed=seed, preserve=preserve, preserve_threshold=float(preserve_threshold), qmc=qmc)
-    return CompiledSMC(net, engine, method, device=device, planning_ms=_since(started))
+    reference = SMCEngine(program, particles, resampling=resampling or "systematic",
+                          ess_threshold=_ess_threshold(ess_threshold, qmc), on_collapse=on_collapse, novelty=novelty,
+                          seed=seed, preserve=preserve, preserve_threshold=float(preserve_threshold), qmc=qmc)
+    if kernels is None:
+        return CompiledSMC(net, reference, method, device=device, planning_ms=_since(started))
+    compiled = CompiledSMC(net, FusedEngine(kernels, particles, _ess_threshold(ess_threshold, False), seed), method,
+                           device=device, planning_ms=_since(started))
+    compiled.reference_engine = reference
+    return compiled
 
 
 def kernel_refusal(net: DBN, method: str, options: dict) -> str | None:

@@ -95,6 +95,19 @@ class FusedProgram:
     def real_size(self) -> int:
         return max((stop for _, stop in self.real_slots.values()), default=0)
 
+    def split_frames(self, observations: dict):
+        """``(frame(t) -> {name: (B, *E)} with NaN / -1 where missing, streams, squeeze, frames)``."""
+        values, present, streams, squeeze, frames = self.sequence_fn(observations)
+
+        def frame(t):
+            out = {}
+            for name, value in values.items():
+                missing = ~present[name][:, t]
+                out[name] = value[:, t].masked_fill(missing, math.nan if self.observed_real[name] else -1)
+            return out
+
+        return frame, streams, squeeze, frames
+
 
 class Collapsed(Exception):
     """Raised inside ``advance`` when a stream's every weight is zero and resampling would see NaN."""
@@ -158,10 +171,12 @@ class FusedEngine:
         increment = log_normaliser[:, 0] + data.constant
         if not bool(torch.isfinite(log_normaliser).all()):
             self.check_collapse(log_normaliser, first_frame=state.t)
+        if ancestors is None:
+            ancestors = torch.arange(self.num_particles, device=log_weights.device).expand(streams, -1)
+        observed = data.observed
         info = StepInfo(ess=1.0 / torch.as_tensor(square_sum, dtype=torch.float64).reshape(-1).expand(streams),
                         resampled=torch.as_tensor(resample).reshape(-1).expand(streams),
-                        ancestors=None if ancestors is None else ancestors.clone(),
-                        log_increment=increment)
+                        ancestors=ancestors.clone(), log_increment=increment, observed=observed)
         return buffers.store(state, t=state.t + 1, streams=streams, squeeze=squeeze, log_weights=log_weights,
                              log_evidence=(state.log_evidence if state.real is not None else
                                            torch.zeros(streams, dtype=torch.float64)) + increment,
@@ -180,7 +195,7 @@ class FusedEngine:
         generator = torch.Generator(device=program.device).manual_seed(self.seed)
         log_weights = self.initial_log_weights(streams)
         slabs = summary_slabs(program, frames, streams)
-        record = {"log_normaliser": [], "square_sum": [], "resampled": []}
+        record = {"log_normaliser": [], "square_sum": [], "resampled": [], "distinct": []}
         steps = range(frames)
         if progress:
             from tqdm.auto import tqdm
@@ -188,13 +203,15 @@ class FusedEngine:
             steps = tqdm(steps, desc="smc", unit="frame")
         for t in steps:
             try:
-                log_normaliser, square_sum, resample, _ = self.advance(buffers, t, data[t], log_weights, generator,
-                                                                       slabs, t)
+                log_normaliser, square_sum, resample, ancestors = self.advance(buffers, t, data[t], log_weights,
+                                                                               generator, slabs, t)
             except Collapsed as collapse:
                 self.check_collapse(torch.cat(record["log_normaliser"] + [collapse.log_normaliser], 1))
             record["log_normaliser"].append(log_normaliser)
             record["square_sum"].append(square_sum)
             record["resampled"].append(resample)
+            # How many particles left offspring (diagnostics): only frames that resampled need counting.
+            record["distinct"].append(None if ancestors is None else distinct_parents(ancestors))
         return self.result(record, data, slabs, streams, squeeze)
 
     # -- one frame ------------------------------------------------------------------------
@@ -212,6 +229,7 @@ class FusedEngine:
             buffers.swap(part.swap_real, part.swap_discrete)
         current = buffers.current()
         noise = buffers.draw("first" if t == 0 else "step", generator)
+        buffers.begin_frame()
         for kernel in part.kernels:
             kernel(current, previous, noise)
         block_constant = None
@@ -305,11 +323,20 @@ class FusedEngine:
         for t in range(increments.shape[1]):
             total = total + increments[:, t]
         marginals, active, means, covs = slabs.read(self.program)
-        return FilterResult(marginals=marginals, means=means, covs=covs, active=active,
+        full = torch.full((streams,), self.num_particles, dtype=torch.long)
+        extras = {"num_particles": self.num_particles,
+                  "distinct_ancestors": torch.stack([full if d is None else d for d in record["distinct"]], 1),
+                  "observed": torch.stack([d.observed for d in data], 1)}
+        return FilterResult(extras=extras, marginals=marginals, means=means, covs=covs, active=active,
                             log_evidence_increments=increments,
                             ess_trace=1.0 / self._trace(record["square_sum"], torch.float64),
                             resampled_trace=self._trace(record["resampled"], torch.bool), squeeze=squeeze,
                             method="smc", log_evidence_total=total)
+
+
+def distinct_parents(ancestors: torch.Tensor) -> torch.Tensor:
+    """How many different parents each stream's ancestors ``(B, P)`` name: ``(B,)``."""
+    return torch.zeros(ancestors.shape, dtype=torch.bool, device=ancestors.device).scatter_(1, ancestors, True).sum(-1)
 
 
 FusedBootstrap = FusedEngine   # the former name (bootstrap was all it ran)

@@ -17,15 +17,24 @@ from .resampling import COUNTING_MIN_SIZE
 @dataclass
 class StepInfo:
     """What one step did, per stream: ``ess`` ``(B,)``, ``resampled`` ``(B,)`` bool, ``ancestors`` ``(B, P)``
-    (``None`` when no stream resampled), ``log_increment`` ``(B,)`` float64 (this frame's evidence)."""
+    (each particle's parent; the identity where a stream did not resample), ``log_increment`` ``(B,)``
+    float64 (this frame's evidence), ``observed`` ``(B,)`` bool (the frame carried evidence)."""
 
     ess: torch.Tensor
     resampled: torch.Tensor
-    ancestors: torch.Tensor | None
+    ancestors: torch.Tensor
     log_increment: torch.Tensor
+    observed: torch.Tensor
 
-    def get(self, key, default=None):   # the dict spelling of the per-node engine's ``state.info``
+    # The dict spelling of the per-node engine's ``state.info`` (``info["ess"]``, ``"ancestors" in info``).
+    def get(self, key, default=None):
         return getattr(self, key, default)
+
+    def __getitem__(self, key):
+        return getattr(self, key)
+
+    def __contains__(self, key) -> bool:
+        return getattr(self, key, None) is not None
 
 
 @dataclass
@@ -44,6 +53,7 @@ class FrameData:
     masks: dict
     constant: torch.Tensor
     present: dict = field(default_factory=dict)   # real node -> (B, D) bool NumPy: coordinates observed
+    observed: torch.Tensor | None = None           # (B,) bool: the frame carried evidence for the stream
 
 
 def frame_data(program, values: dict, present: dict) -> list[FrameData]:
@@ -67,6 +77,9 @@ def frame_data(program, values: dict, present: dict) -> list[FrameData]:
             fractions[name] = mask.double()
         seen[name] = any_present.sum(0).tolist()
         absent[name] = (~any_present).t().unsqueeze(-1).unbind(0)
+    any_seen = torch.zeros(streams, frames, dtype=torch.bool)
+    for name, mask in present.items():
+        any_seen |= mask.any(-1) if program.observed_real[name] else mask
     constants = {}
     for t in range(frames):
         part = program.first if t == 0 else program.step
@@ -76,7 +89,8 @@ def frame_data(program, values: dict, present: dict) -> list[FrameData]:
         constants[t] = total
     return [FrameData({n: v[t] for n, v in per_frame.items()}, {n: s[t] for n, s in seen.items()},
                       {n: a[t] for n, a in absent.items()}, {n: m for (n, s), m in masks.items() if s == t},
-                      constants[t], {n: c[t] for n, c in coordinates.items()}) for t in range(frames)]
+                      constants[t], {n: c[t] for n, c in coordinates.items()}, any_seen[:, t])
+            for t in range(frames)]
 
 
 @dataclass
@@ -152,9 +166,9 @@ class FusedState:
     real: torch.Tensor | None = None
     discrete: torch.Tensor | None = None
     log_weights: torch.Tensor | None = None
-    summary: Slabs | None = None
+    summary: dict = field(default_factory=dict)   # {"marginal" | "mean" | "cov" | "active": {name: (B, ...)}}
     info: StepInfo | None = None
-    readout: dict = field(default_factory=dict)   # (kind, name) -> (B, ...) this frame's summaries
+    particles: ParticleView | None = None         # the particles by node, as ``smc.Particles.values``
     block_cov: torch.Tensor | None = None   # (B, E, E) float64: the Rao-Blackwellised block covariance per stream
 
     def _squeezed(self, x):
@@ -162,13 +176,28 @@ class FusedState:
 
     def marginal(self, name: str) -> torch.Tensor:
         """Filtering marginal ``p(name_t | obs_0:t)``: ``(K,)`` or ``(B, K)``."""
-        return self._squeezed(self.readout["marginal", name])
+        return self._squeezed(self.summary["marginal"][name])
 
     def mean(self, name: str) -> torch.Tensor:
-        return self._squeezed(self.readout["mean", name])
+        return self._squeezed(self.summary["mean"][name])
 
     def cov(self, name: str) -> torch.Tensor:
-        return self._squeezed(self.readout["cov", name])
+        return self._squeezed(self.summary["cov"][name])
+
+    @property
+    def values(self) -> dict:
+        return self.particles.values if self.particles is not None else {}
+
+
+@dataclass
+class ParticleView:
+    """The state's particles by node: ``values[name]`` ``(B, P, *E)`` (views of the state's buffers).
+
+    Rao-Blackwellised real nodes are not sampled (the buffer holds their Kalman means), so, as in
+    the per-node engine, only the sampled nodes appear.
+    """
+
+    values: dict
 
 
 class Buffers:
@@ -183,6 +212,7 @@ class Buffers:
         self.index = [0, 0]        # which real / discrete buffer holds the current values
         self.cov = self.posterior = None   # a block's covariance (B, E, E) NumPy: carried (RB) / to draw (optimal)
         self.move_noise = None
+        self.resampled = self.flipped = False   # this frame: some stream resampled / the real buffer swapped
         constant = torch.zeros(shape, dtype=torch.long, device=device)
         # Ancestors are written into one buffer whose expansions over the rows are made once.
         self.ancestors = torch.empty(shape, dtype=torch.long, device=device)
@@ -232,20 +262,37 @@ class Buffers:
         self.cov = None if state.block_cov is None else state.block_cov.numpy().copy()
 
     def store(self, state: FusedState, *, summary: Slabs, **changes) -> FusedState:
-        """A new ``FusedState`` holding copies of the current particles and this frame's readout."""
+        """A new ``FusedState`` holding copies of the current particles and this frame's summaries.
+
+        Resampling gathers only the rows read at ``[t-1]``; the state gets every row resampled (from the
+        frame's values before resampling), so ``state.values`` are this frame's particles.
+        """
         real, discrete = self.real[self.index[0]].clone(), self.discrete[self.index[1]].clone()
+        carried = self.program.carried_rows[0]
+        if self.resampled and carried < real.shape[0] - 1:
+            before = self.real[1 - self.index[0]] if self.flipped else self.real[self.index[0]]
+            full = torch.gather(before, 2, self.ancestors.expand(real.shape[0], *self.ancestors.shape))
+            full[:carried] = real[:carried]
+            real = full
         marginals, active, means, covs = summary.read(self.program)
-        readout = {("marginal", n): v[:, 0] for n, v in marginals.items()}
-        readout.update({("active", n): v[:, 0] for n, v in active.items()})
-        readout.update({("mean", n): v[:, 0] for n, v in means.items()})
-        readout.update({("cov", n): v[:, 0] for n, v in covs.items()})
+        readout = {"marginal": {n: v[:, 0] for n, v in marginals.items()},
+                   "active": {n: v[:, 0] for n, v in active.items()},
+                   "mean": {n: v[:, 0] for n, v in means.items()}, "cov": {n: v[:, 0] for n, v in covs.items()}}
+        values = {n: discrete[j] for n, j in self.program.discrete_slots.items()}
+        values.update({n: torch.zeros_like(real[0], dtype=torch.long) for n in self.program.constants})
+        if self.program.method != "rao_blackwell":
+            values.update({n: real[a:b].permute(1, 2, 0) for n, (a, b) in self.program.real_slots.items()})
         return FusedState(t=changes["t"], streams=changes["streams"], num_particles=state.num_particles,
                           squeeze=changes["squeeze"], log_evidence=changes["log_evidence"],
                           generator_state=changes["generator_state"], real=real, discrete=discrete,
-                          log_weights=changes["log_weights"], summary=None, info=changes["info"], readout=readout,
+                          log_weights=changes["log_weights"], summary=readout, info=changes["info"],
+                          particles=ParticleView(values),
                           block_cov=None if self.cov is None else torch.from_numpy(self.cov.copy()))
 
     # -- one frame ------------------------------------------------------------------------
+    def begin_frame(self) -> None:
+        self.resampled = self.flipped = False
+
     def current(self) -> dict:
         return self.views[tuple(self.index)]
 
@@ -311,6 +358,7 @@ class Buffers:
         else:
             log_weights.masked_fill_(resample.unsqueeze(-1), -math.log(num))
         self.index = [1 - index[0] if rows[0] else index[0], 1 - index[1] if rows[1] else index[1]]
+        self.resampled, self.flipped = True, bool(rows[0])
         return ancestors
 
     def draw_block(self, block, generator) -> None:
