@@ -151,3 +151,10 @@ def test_intention_layer_posterior_is_sent_when_the_model_has_one():
     for reply in replies:
         assert len(reply["intention"]) == 3 and abs(sum(reply["intention"]) - 1) < 1e-6
         assert len(reply["goal"]) == 5 and abs(sum(reply["goal"]) - 1) < 1e-6
+
+
+def test_engine_option_reaches_compile():
+    from motorsim_ppl.live import load_model
+
+    assert load_model("reaching", particles=200, options={"rao_blackwellize": True}).smc.method == "rao_blackwell"
+    assert load_model("reaching", particles=200, options={"proposal": "bootstrap"}).smc.method == "bootstrap"

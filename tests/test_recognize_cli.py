@@ -112,3 +112,13 @@ def test_bad_arguments_exit_2(tmp_path, capsys):
     np.save(tmp_path / "raw.npy", np.zeros((5, 2)))
     assert main(["recognize", str(tmp_path / "raw.npy"), "--targets", str(DATA / "targets.csv"),
                  "--node", "zz", "--out", str(tmp_path)]) == 2
+
+
+def test_recognize_at_another_frame_rate_builds_the_model_at_that_rate(tmp_path, capsys):
+    code = main(["recognize", str(DATA / "reach.csv"), "--targets", str(DATA / "targets.csv"), "--fps", "50",
+                 "--out", str(tmp_path), "--no-plot"])
+    document = json.loads((tmp_path / "posterior.json").read_text())
+    # 38 frames at 25 fps resampled to 75 at 50; the model steps at dt = 20 ms. Its noise scales are per frame
+    # (fitted at 25 fps), so the decision may differ: the default rate is the model's own.
+    assert code in (0, 3) and document["fps"] == 50.0 and document["frames"] == 75
+    assert main(["recognize", str(DATA / "reach.csv"), "--targets", str(DATA / "targets.csv"), "--fps", "0"]) == 2

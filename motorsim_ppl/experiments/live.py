@@ -5,6 +5,8 @@ import argparse
 
 import torch
 
+ENGINES = {"auto": {}, "smc": {"rao_blackwellize": True}, "bootstrap": {"proposal": "bootstrap"}}
+
 
 def add_parser(subparsers):
     parser = subparsers.add_parser(
@@ -19,6 +21,9 @@ def add_parser(subparsers):
                         help="reaching (5 targets, default), intentions, a targets .csv or a DBN spec .json")
     parser.add_argument("--particles", type=int, default=500, help="SMC particles per filter (default: 500)")
     parser.add_argument("--seed", type=int, default=0, help="SMC seed (default: 0)")
+    parser.add_argument("--engine", choices=tuple(ENGINES), default="auto",
+                        help="auto: what msp.compile picks (the exact Kalman bank for the reaching model); smc: "
+                             "the Rao-Blackwellised particle filter; bootstrap: the paper's bootstrap filter")
     parser.set_defaults(func=run, model_error_exit=2)
     return parser
 
@@ -30,7 +35,7 @@ def run(args) -> int:
     if args.particles < 1:
         raise ModelError(f"--particles must be positive, got {args.particles}")
     torch.set_num_threads(1)   # many small filters: threads per step cost more than they give
-    model = load_model(args.model, particles=args.particles, seed=args.seed)
+    model = load_model(args.model, particles=args.particles, seed=args.seed, options=ENGINES[args.engine])
     server = make_server(model, port=args.port, log_level="info")
     print(f"motorsim live: http://{HOST}:{args.port}/  ({model.smc.method}, {args.particles} particles, "
           f"{len(model.labels)} targets; Ctrl-C stops)", flush=True)

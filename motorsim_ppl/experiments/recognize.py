@@ -43,7 +43,8 @@ def add_parser(subparsers):
     parser.add_argument("--columns", default=None, help="comma-separated columns to keep, e.g. hand_x,hand_y")
     parser.add_argument("--units", default=None, help="units of the recording (mm, cm, m, ...), overriding the file")
     parser.add_argument("--fps", type=float, default=None,
-                        help="the model's frame rate (default: 1 / dt of the reaching model, else 25)")
+                        help="the model's frame rate: the recording is resampled to it and the reaching model "
+                             "steps at dt = 1 / fps (default: 25, the rate its noise scales are set for)")
     parser.add_argument("--source-fps", type=float, default=None,
                         help="the recording's rate, for files that do not say (a .npy, a CSV without time)")
     parser.add_argument("--engine", choices=("auto", "exact", "smc"), default="auto",
@@ -70,7 +71,10 @@ def load_model(args):
 
     if args.targets is not None:
         targets, labels = load_targets(args.targets)
-        return reaching.build(targets), labels, args.fps or 1.0 / reaching.DEFAULTS["dt"]
+        fps = args.fps if args.fps is not None else 1.0 / reaching.DEFAULTS["dt"]
+        if not fps > 0:
+            raise ModelError(f"--fps must be positive, got {args.fps}")
+        return reaching.build(targets, dt=1.0 / fps), labels, fps      # the model steps at the rate it is fed
     path = Path(args.model)
     if not path.is_file():
         raise ModelError(f"--model: no such file {str(path)!r}")
@@ -79,6 +83,8 @@ def load_model(args):
     except (json.JSONDecodeError, KeyError, TypeError, UnicodeDecodeError) as error:
         raise ModelError(f"--model {path}: not a DBN spec saved with DBN.save ({type(error).__name__}: "
                          f"{error})") from None
+    if args.fps is not None and not args.fps > 0:
+        raise ModelError(f"--fps must be positive, got {args.fps}")
     return net, None, args.fps or 25.0
 
 

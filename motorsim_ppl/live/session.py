@@ -40,13 +40,14 @@ class LiveModel:
     seed: int = 0
     threshold: float = 0.7
     hold: int = 5
+    options: dict = field(default_factory=dict)   # msp.compile options (e.g. rao_blackwellize=True)
     smc: object = field(default=None, repr=False)
 
     def __post_init__(self):
         import motorsim_ppl as msp
 
         if self.smc is None:
-            self.smc = msp.compile(self.net, particles=self.particles, seed=self.seed)
+            self.smc = msp.compile(self.net, particles=self.particles, seed=self.seed, **self.options)
 
     @property
     def dim(self) -> int:
@@ -65,17 +66,17 @@ class LiveModel:
                 "particles": self.particles}
 
 
-def reaching_model(targets=None, labels=None, particles: int = 500, seed: int = 0) -> LiveModel:
+def reaching_model(targets=None, labels=None, particles: int = 500, seed: int = 0, options=None) -> LiveModel:
     """The paper's reaching model over ``targets`` (default: 5 on an arc, ``demonstrators.layout(5)``)."""
     from ..models import demonstrators, reaching
 
     targets = demonstrators.layout(5) if targets is None else np.asarray(targets, dtype=np.float64)
     labels = labels or [f"goal {k}" for k in range(len(targets))]
     return LiveModel(reaching.build(targets), targets, labels, particles=particles, seed=seed,
-                     fps=1.0 / reaching.DEFAULTS["dt"])
+                     fps=1.0 / reaching.DEFAULTS["dt"], options=dict(options or {}))
 
 
-def intentions_model(targets=None, sequences=None, particles: int = 1000, seed: int = 0) -> LiveModel:
+def intentions_model(targets=None, sequences=None, particles: int = 1000, seed: int = 0, options=None) -> LiveModel:
     """The intention hierarchy (``models/intentions.py``): distal intentions over sequences of reaches."""
     from ..models import demonstrators, intentions
 
@@ -83,27 +84,30 @@ def intentions_model(targets=None, sequences=None, particles: int = 1000, seed: 
     sequences = sequences or {"pour": [0, 2], "drink": [0, 1], "stack": [4, 3]}
     net = intentions.build(targets, sequences=sequences)
     return LiveModel(net, targets, [f"goal {k}" for k in range(len(targets))], intentions=list(sequences),
-                     particles=particles, seed=seed)
+                     particles=particles, seed=seed, options=dict(options or {}))
 
 
-def load_model(source: str | None, particles: int = 500, seed: int = 0) -> LiveModel:
-    """``None`` / ``"reaching"``, ``"intentions"``, a targets ``.csv`` or a saved DBN spec ``.json``."""
+def load_model(source: str | None, particles: int = 500, seed: int = 0, options=None) -> LiveModel:
+    """``None`` / ``"reaching"``, ``"intentions"``, a targets ``.csv`` or a saved DBN spec ``.json``.
+
+    ``options``: passed to ``msp.compile`` (``{}``: the engine it picks, the exact bank where it fits).
+    """
     from ..io import load_targets
 
     if source in (None, "reaching"):
-        return reaching_model(particles=particles, seed=seed)
+        return reaching_model(particles=particles, seed=seed, options=options)
     if source == "intentions":
-        return intentions_model(particles=max(particles, 1000), seed=seed)
+        return intentions_model(particles=max(particles, 1000), seed=seed, options=options)
     path = Path(source)
     if not path.is_file():
         raise ModelError(f"--model {source!r}: not 'reaching', 'intentions', a targets .csv or a DBN spec .json")
     if path.suffix.lower() == ".csv":
         targets, labels = load_targets(path)
-        return reaching_model(targets, labels, particles=particles, seed=seed)
-    return spec_model(path, particles=particles, seed=seed)
+        return reaching_model(targets, labels, particles=particles, seed=seed, options=options)
+    return spec_model(path, particles=particles, seed=seed, options=options)
 
 
-def spec_model(path, particles: int = 500, seed: int = 0) -> LiveModel:
+def spec_model(path, particles: int = 500, seed: int = 0, options=None) -> LiveModel:
     """A saved DBN spec: its targets are read from the ``Attractor`` CPD of its inverse model."""
     from ..graph import DBN
     from ..graph.cpd_real import Attractor
@@ -117,7 +121,7 @@ def spec_model(path, particles: int = 500, seed: int = 0) -> LiveModel:
     if "j" in net.nodes and hasattr(net.nodes["j"].space, "card"):
         intentions = [f"j={k}" for k in range(net.nodes["j"].space.card)]
     return LiveModel(net, targets, [f"goal {k}" for k in range(len(targets))], intentions=intentions,
-                     particles=particles, seed=seed)
+                     particles=particles, seed=seed, options=dict(options or {}))
 
 
 class Session:
