@@ -95,9 +95,11 @@ def baseline_block(self, plan, values, previous, frame, shape, generator):
 # -- timing ---------------------------------------------------------------------------------
 def engines(particles: int):
     net = reaching.build(demonstrators.layout(5), **reaching.DEFAULTS)
+    # backend="generic": the per-node engine (programs.py), which runs these kernels; the planned-kernel
+    # engine that msp.compile picks by default for float32 runs its own block algebra (fused_block.py).
     return {
-        "rao_blackwell": msp.compile(net, particles=particles, seed=0, rao_blackwellize=True),
-        "optimal (SQMC)": msp.compile(net, particles=particles, seed=0, proposal="optimal"),
+        "rao_blackwell": msp.compile(net, particles=particles, seed=0, rao_blackwellize=True, backend="generic"),
+        "optimal (SQMC)": msp.compile(net, particles=particles, seed=0, proposal="optimal", backend="generic"),
         "exact Kalman bank": msp.exact(net),
     }
 
@@ -108,6 +110,14 @@ def observations(streams: int) -> dict:
     z = torch.stack([demonstrators.human_reach(targets, int(g), frames=38, seed=rng).z
                      for g in rng.integers(0, 5, streams)])
     return {"z": z if streams > 1 else z[0]}
+
+
+def check_engines(engines_: dict) -> None:
+    """Every engine timed here must run ``SlicePrograms`` (else the baseline swap would time nothing)."""
+    for label, engine in engines_.items():
+        inner = getattr(engine, "engine", None)
+        if not isinstance(getattr(inner, "program", None), programs.SlicePrograms):
+            raise SystemExit(f"{label}: runs {type(inner).__name__}, not the per-node SlicePrograms")
 
 
 def timed(engine, obs, kernels: str) -> tuple[float, torch.Tensor]:
@@ -123,8 +133,9 @@ def timed(engine, obs, kernels: str) -> tuple[float, torch.Tensor]:
 
 
 def measure(repeats: int, particles: int, streams: int) -> list[dict]:
-    obs, rows = observations(streams), []
-    for label, engine in engines(particles).items():
+    obs, rows, chosen = observations(streams), [], engines(particles)
+    check_engines(chosen)
+    for label, engine in chosen.items():
         times = {"square-root": [], "baseline": []}
         evidence = {}
         for _ in range(repeats):

@@ -330,7 +330,7 @@ def kernel_refusal(net: DBN, method: str, options: dict) -> str | None:
     if named:
         return f"options {named}"
     try:
-        _refuse_for_fused(net)
+        _refuse_for_fused(net, method)
     except ModelError as error:
         return str(error)
     return None
@@ -348,11 +348,18 @@ def _since(started: float) -> float:
     return 1e3 * (time.perf_counter() - started)
 
 
-def _refuse_for_fused(net: DBN) -> None:
-    """The fused kernels know diagonal, positive noise and unindexed weights only: name what they lack."""
+def _refuse_for_fused(net: DBN, method: str = "bootstrap") -> None:
+    """The fused kernels know diagonal, positive noise and unindexed weights only: name what they lack.
+
+    Their Gaussian block (optimal, Rao-Blackwellised) has no static real node either: the
+    per-node engine carries one as a noiseless identity (``planning._slice_cpds``).
+    """
     for name, node in net.nodes.items():
         if node.input:
             raise ModelError(f"backend='fused' does not take input nodes ({name!r}); use backend='generic'")
+        if method != "bootstrap" and isinstance(node.space, Real) and node.static:
+            raise ModelError(f"the planned Gaussian block has no static real node ({name!r}); the per-node engine "
+                             f"carries it")
         for cpd in (node.init, node.cpd):
             if not isinstance(cpd, RealCPD):
                 continue

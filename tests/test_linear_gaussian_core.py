@@ -254,6 +254,15 @@ def test_a_static_real_parameter_is_carried_by_the_exact_bank():
     assert abs(float(smc.run({"z": torch.tensor(z[:, None])}).log_evidence) - log_evidence) < 1e-10
 
 
+def test_a_static_real_parameter_compiles_with_the_default_options():
+    """float32 defaults pick the planned kernels where they can; a static real node goes to the per-node engine."""
+    z = torch.tensor([[0.7], [1.1], [0.4]])
+    exact = float(msp.exact(offset_net()).run({"z": z}).log_evidence)
+    smc = msp.compile(offset_net(), particles=20, seed=0)
+    assert smc.method == "rao_blackwell"
+    assert abs(float(smc.run({"z": z}).log_evidence) - exact) < 1e-5
+
+
 def test_a_net_with_inputs_but_no_observed_node_filters_the_prior():
     net = msp.DBN("open-loop")
     net.node("u", msp.Real(1), input=True)
