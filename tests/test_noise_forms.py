@@ -6,9 +6,9 @@ at 1e-10; SMC against the exact evidence within its own Monte Carlo spread.
 import numpy as np
 import pytest
 import torch
+from linear_oracle import increments
 
 import motorsim_ppl as msp
-from linear_oracle import increments
 from motorsim_ppl import cpd
 
 TARGETS = np.array([[0.3, 0.3], [-0.3, 0.3], [0.0, 0.4]])
