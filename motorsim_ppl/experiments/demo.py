@@ -35,7 +35,7 @@ import torch
 
 import motorsim_ppl as msp
 
-from ..models import demonstrators, reaching
+from ..models import demonstrators, inverse, reaching
 from ..recognition import recognize
 from . import output_folder
 from .plots import goal_colors, new_figure, plot_posterior, plot_reach
@@ -72,6 +72,9 @@ def add_parser(subparsers):
                         help="SMC method; auto = the best the model admits (Rao-Blackwellised)")
     parser.add_argument("--frames", type=_count(2), default=None,
                         help="clip length in frames at 25 fps (default: 38, or 50 with --switch)")
+    parser.add_argument("--inverse", choices=reaching.INVERSE_MODELS, default="potential",
+                        help="the recognizer's inverse model (default: potential, the paper's);\n"
+                             "speed.png shows the demonstrator's speed beside every model's")
     parser.add_argument("--intentions", action="store_true",
                         help="the intention hierarchy instead: one two-reach demonstration per intention,\n"
                              "intention posterior above the action posterior (intentions.png; use\n"
@@ -178,7 +181,7 @@ def run(args) -> int:
     if out is None:
         return 1
     targets, clip = make_clip(args.targets, args.switch, args.seed, args.frames)
-    net = reaching.build(targets)
+    net = reaching.build(targets, inverse=args.inverse)
     smc = compile_filter(net, args)
     frames = clip.z.shape[0]
     cloud_frames = set(np.linspace(1, max(1, min(frames - 1, clip.end_frame)), CLOUD_FRAMES).round().astype(int))
@@ -192,12 +195,58 @@ def run(args) -> int:
     print(f"{args.targets} targets, {truth}; SMC {smc.method} with {args.particles} particles"
           f"{' + novelty' if smc.engine.novelty is not None else ''}")
     print("\n".join(describe(recognition, "smc") + describe(exact_recognition, "exact")))
-    title = f"{args.targets} targets, {truth}; SMC ({smc.method}, {args.particles} particles) solid, exact dashed"
+    title = (f"{args.targets} targets, {truth}; {args.inverse} inverse model; SMC ({smc.method}, "
+             f"{args.particles} particles) solid, exact dashed")
     draw(out / "demo.png", targets, clip, posterior, exact, recognition, exact_recognition, clouds, title)
+    draw_speed(out / "speed.png", targets, clip, args.inverse)
     summary = summary_record(args, smc, clip, recognition, exact_recognition, posterior, exact)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    print(f"wrote {out / 'demo.png'} and {out / 'summary.json'} in {time.perf_counter() - started:.1f} s")
+    print(f"wrote {out / 'demo.png'}, {out / 'speed.png'} and {out / 'summary.json'} in "
+          f"{time.perf_counter() - started:.1f} s")
     return 0
+
+
+def speed_profiles(targets, clip, frames: int | None = None) -> dict:
+    """Speed ``(T - 1,)`` in m/s of the demonstrator's true path and of every inverse model's noise-free path
+    toward the clip's first goal (minimum jerk: the grid's middle duration and onset).
+
+    The true path carries the demonstrator's i.i.d. tremor (2 mm a frame, ~0.07 m/s of speed noise),
+    so it is averaged over 5 frames (edges padded) before differencing.
+    """
+    frames = frames or clip.z.shape[0]
+    hand = inverse.Hand(np.asarray(targets, dtype=np.float64), np.asarray(clip.path[0]), 0.0, 0.0, 0.0,
+                        1 / demonstrators.FPS)
+    padded = np.pad(clip.path[:frames], ((2, 2), (0, 0)), mode="edge")
+    paths = {"demonstrator": np.stack([padded[t:t + 5].mean(0) for t in range(frames)])}
+    for name in reaching.INVERSE_MODELS:
+        paths[name] = inverse.inverse_model(name).mean_path(hand, int(clip.goal[0]), frames)
+    return {name: np.linalg.norm(np.diff(path, axis=0), axis=-1) * demonstrators.FPS for name, path in paths.items()}
+
+
+def draw_speed(path: Path, targets, clip, chosen: str):
+    """The demonstrator's speed profile beside each inverse model's prediction (the chosen one bold)."""
+    speeds = speed_profiles(targets, clip)
+    figure = new_figure(figsize=(7.5, 4.0))
+    axis = figure.subplots()
+    times = (np.arange(1, clip.z.shape[0]) - 0.5) / demonstrators.FPS
+    styles = {"demonstrator": dict(color="black", lw=2.5, label="demonstrator (true path, 5-frame mean)"),
+              "potential": dict(color="tab:red", ls="--", label="potential field (paper)"),
+              "second_order": dict(color="tab:blue", ls="-.", label="second order"),
+              "minimum_jerk": dict(color="tab:green", ls=":", label="minimum jerk (Hoff & Arbib)")}
+    for name, speed in speeds.items():
+        style = dict(styles[name])
+        style["lw"] = style.get("lw", 2.5 if name == chosen else 1.4)
+        if name == chosen:
+            style["label"] += " (recognizer)"
+        axis.plot(times, speed, **style)
+    if clip.switch_frame is not None:
+        axis.axvline(clip.switch_frame / demonstrators.FPS, color="grey", lw=0.8, ls="--", label="goal switch")
+    axis.set_xlabel("time (s)")
+    axis.set_ylabel("hand speed (m/s)")
+    axis.set_title(f"speed toward goal {int(clip.goal[0])}: demonstrator vs each inverse model's noise-free "
+                   f"prediction", fontsize=9)
+    axis.legend(fontsize=8)
+    figure.savefig(path, dpi=110)
 
 
 def summary_record(args, smc, clip, recognition, exact_recognition, posterior, exact) -> dict:
@@ -206,10 +255,11 @@ def summary_record(args, smc, clip, recognition, exact_recognition, posterior, e
 
     total_variation = 0.5 * np.abs(posterior - exact).sum(-1)
     return {"targets": args.targets, "particles": args.particles, "seed": args.seed, "method": smc.method,
+            "inverse": args.inverse,
             "novelty": smc.engine.novelty is not None, "frames": int(clip.z.shape[0]),
             "true_goal": int(clip.goal[0]), "final_goal": clip.final_goal, "switch_frame": clip.switch_frame,
             "smc_decisions": decisions(recognition), "exact_decisions": decisions(exact_recognition),
             "mean_total_variation": float(total_variation.mean())}
 
 
-__all__ = ["add_parser", "make_clip", "particle_cloud", "run"]
+__all__ = ["add_parser", "draw_speed", "make_clip", "particle_cloud", "run", "speed_profiles"]

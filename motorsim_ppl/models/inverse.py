@@ -71,6 +71,13 @@ class Potential:
                                                           given=["x[t-1]", action]))
         hand.declare_forward(scope)
 
+    def mean_path(self, hand: Hand, goal: int, frames: int) -> np.ndarray:
+        """The noise-free hand path toward ``targets[goal]`` ``(frames, D)``: ``x_t = x + dt gain (g - x)``."""
+        path = [hand.x0]
+        for _ in range(1, frames):
+            path.append(path[-1] + hand.dt * self.gain * (hand.targets[goal] - path[-1]))
+        return np.stack(path)
+
 
 @dataclass(frozen=True)
 class SecondOrder:
@@ -91,6 +98,15 @@ class SecondOrder:
                                           bias=dt * self.stiffness * hand.targets, scale=self.sigma_u,
                                           given=["x[t-1]", "u[t-1]", action]))
         hand.declare_forward(scope)
+
+    def mean_path(self, hand: Hand, goal: int, frames: int) -> np.ndarray:
+        """The noise-free hand path from rest toward ``targets[goal]`` ``(frames, D)``."""
+        position, velocity, path = hand.x0, np.zeros(hand.dim), [hand.x0]
+        for _ in range(1, frames):
+            velocity = velocity + hand.dt * (self.stiffness * (hand.targets[goal] - position) - self.damping * velocity)
+            position = position + hand.dt * velocity
+            path.append(position)
+        return np.stack(path)
 
 
 @dataclass(frozen=True)
@@ -134,6 +150,19 @@ class MinimumJerk:
             scope.node(node, Real(dim), init=init,
                        cpd=cpd.LinearGaussian(list(weights[row]), bias=biases[row], scale=scale, given=given))
         hand.declare_forward(scope)
+
+    def mean_path(self, hand: Hand, goal: int, frames: int, duration: int | None = None,
+                  onset: int | None = None) -> np.ndarray:
+        """The noise-free hand path toward ``targets[goal]`` ``(frames, D)`` for grid ``duration``/``onset``
+        (indices; default the middle of each grid): the minimum-jerk path itself."""
+        duration = len(self.durations) // 2 if duration is None else duration
+        onset = len(self.onsets) // 2 if onset is None else onset
+        table = minimum_jerk_table([self.durations[duration]], [self.onsets[onset]], frames, hand.dt)[0, 0]
+        state, path = np.stack([hand.x0, np.zeros(hand.dim), np.zeros(hand.dim)]), [hand.x0]
+        for k in range(1, frames):
+            state = table[k] @ np.concatenate([state, hand.targets[goal][None]])
+            path.append(state[0])
+        return np.stack(path)
 
     def linear_maps(self, hand: Hand):
         """Weights ``[node][parent]`` ``(K, nd, no, N, D, D)`` and biases ``[node]`` ``(K, nd, no, N, D)``.
