@@ -56,10 +56,21 @@ FRACTIONS = (0.2, 1 / 3, 0.5)
 PARTICLES = 500
 
 
+def exact_engine(net):
+    """``msp.exact``, or for the minimum-jerk clock (a deterministic counter ``msp.exact`` may refuse) the
+    Kalman bank directly: one filter per (goal, duration, onset), the clock's value fixed by the frame."""
+    from motorsim_ppl.exact import KalmanBank
+
+    try:
+        return msp.exact(net)
+    except msp.ModelError:
+        return KalmanBank(net)
+
+
 # -- fitting ------------------------------------------------------------------------------------------
 def labelled_log_likelihood(net, z, goals) -> float:
     """``sum_b log p(z_b | i = goals_b)`` by the exact bank."""
-    result = msp.exact(net).run({"z": z})
+    result = exact_engine(net).run({"z": z})
     last = result.marginal("i")[:, -1]
     chosen = last[torch.arange(len(goals)), torch.as_tensor(goals)]
     return float((result.log_evidence + torch.log(chosen) + math.log(last.shape[-1])).sum())
@@ -112,7 +123,7 @@ def recognition(count: int = 150) -> list:
     for name in MODELS:
         net = reaching.build(targets, inverse=name)
         started = time.perf_counter()
-        exact = msp.exact(net).run({"z": z}).marginal("i")
+        exact = exact_engine(net).run({"z": z}).marginal("i")
         exact_seconds = time.perf_counter() - started
         smc = msp.compile(net, particles=PARTICLES, seed=0)
         started = time.perf_counter()

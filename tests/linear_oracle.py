@@ -61,3 +61,56 @@ def second_order(targets, frames, stiffness, damping, sigma_u, sigma_f, sigma_st
     P0 = np.diag(np.r_[np.full(dim, sigma_0**2), np.full(dim, sigma_start**2)])
     return F, b, np.broadcast_to(Q, (num_targets, *Q.shape)).copy(), \
         np.broadcast_to(m0, (num_targets, 2 * dim)).copy(), np.broadcast_to(P0, (num_targets, *P0.shape)).copy()
+
+
+def minimum_jerk(targets, frames, durations, onsets, sigma_u, sigma_v, sigma_a, sigma_f, sigma_start, x0, sigma_0,
+                 dt):
+    """State ``(x, v, a)`` of the minimum-jerk controller; configurations ``(goal, duration, onset)`` in C order.
+
+    Per axis the plan maps ``(p, v, a, g)`` to the next ``(p, v, a)``
+    (``controllers.minimum_jerk_step``, itself checked against the closed-form
+    Flash-Hogan path); the position's noise is the command's ``dt sigma_u`` plus ``sigma_f``.
+    """
+    from motorsim_ppl.models.controllers import minimum_jerk_step
+
+    num_targets, dim = targets.shape
+    eye = np.eye(dim)
+    configs = [(g, d, o) for g in range(num_targets) for d in range(len(durations)) for o in range(len(onsets))]
+    F = np.zeros((len(configs), frames, 3 * dim, 3 * dim))
+    b = np.zeros((len(configs), frames, 3 * dim))
+    for c, (g, d, o) in enumerate(configs):
+        for t in range(1, frames):
+            step = minimum_jerk_step((t - 1) * dt - onsets[o], durations[d], dt)
+            F[c, t] = np.kron(step[:, :3], eye)
+            b[c, t] = np.kron(step[:, 3], targets[g])
+    Q = np.diag(np.r_[np.full(dim, dt**2 * sigma_u**2 + sigma_f**2), np.full(dim, sigma_v**2),
+                      np.full(dim, sigma_a**2)])
+    m0 = np.r_[x0, np.zeros(2 * dim)]
+    P0 = np.diag(np.r_[np.full(dim, sigma_0**2), np.full(2 * dim, sigma_start**2)])
+    count = len(configs)
+    return (F, b, np.broadcast_to(Q, (count, *Q.shape)).copy(), np.broadcast_to(m0, (count, 3 * dim)).copy(),
+            np.broadcast_to(P0, (count, *P0.shape)).copy(), np.array([g for g, _, _ in configs]))
+
+
+def switching_posterior(y, modes, Q, m0, P0, H, R, prior, transition):
+    """Exact filtering ``p(m_t | y_0:t)`` ``(T, M)`` of a switching linear-Gaussian model by enumerating every
+    mode path (``M^T`` Kalman filters); ``modes`` ``(M, n, n)``, step ``t`` uses ``modes[m_t]``.
+
+    Also returns the log-evidence. A path's prior is ``prior[m_0] prod transition[m_{t-1}, m_t]``;
+    the filtering weight at ``t`` multiplies it by the increments up to ``t`` only (future modes sum out).
+    """
+    import itertools
+
+    frames, count = y.shape[0], modes.shape[0]
+    paths = np.array(list(itertools.product(range(count), repeat=frames)))               # (C, T)
+    F = modes[paths]                                                                      # (C, T, n, n)
+    b = np.zeros(F.shape[:-1])
+    num = paths.shape[0]
+    inc = increments(y[None], F, b, np.broadcast_to(Q, (num, *Q.shape)).copy(),
+                     np.broadcast_to(m0, (num, m0.shape[-1])).copy(), np.broadcast_to(P0, (num, *P0.shape)).copy(),
+                     H, R)[0]                                                             # (T, C)
+    log_prior = np.log(prior[paths[:, 0]]) + np.log(transition[paths[:, :-1], paths[:, 1:]]).sum(-1)
+    log_joint = np.cumsum(inc, 0) + log_prior
+    weights = np.exp(log_joint - log_joint.max(-1, keepdims=True))
+    marginal = np.array([[weights[t, paths[:, t] == k].sum() for k in range(count)] for t in range(frames)])
+    return marginal / marginal.sum(-1, keepdims=True), np.logaddexp.reduce(log_joint[-1])

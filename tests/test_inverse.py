@@ -106,3 +106,43 @@ def test_human_like_inverse_recognises_early(name):
     posterior = msp.exact(reaching.build(targets, inverse=name)).run({"z": z}).marginal("i")
     assert right_at(posterior, clips, 1 / 3) >= 0.70
     assert right_at(posterior, clips, 1 / 2) >= 0.97
+
+
+def exact_engine(net):
+    """``msp.exact``; for the frame clock of ``minimum_jerk`` (a deterministic counter) the Kalman bank directly."""
+    from motorsim_ppl.exact import KalmanBank
+
+    try:
+        return msp.exact(net)
+    except msp.ModelError:
+        return KalmanBank(net)
+
+
+def test_minimum_jerk_exact_bank_matches_numpy_kalman_bank():
+    """Goal x duration x onset configurations, the clock past its cap: the bank equals numpy's at 1e-10."""
+    clip = demonstrators.human_reach(TARGETS, 2, frames=40, seed=4)
+    controller = inverse.MinimumJerk(durations=(0.5, 0.9), onsets=(0.0, 0.06), sigma_u=0.03, sigma_v=0.02,
+                                     sigma_a=0.2, sigma_start=0.01)
+    assert controller.clock_frames(PARAMS["dt"]) < 40            # the clock saturates inside the clip
+    net = reaching.build(TARGETS, inverse=controller, **PARAMS)
+    result = exact_engine(net).run({"z": clip.z.double()})
+    F, b, Q, m0, P0, goals = linear_oracle.minimum_jerk(TARGETS, 40, (0.5, 0.9), (0.0, 0.06), 0.03, 0.02, 0.2,
+                                                        PARAMS["sigma_f"], 0.01, np.zeros(2), PARAMS["sigma_0"],
+                                                        PARAMS["dt"])
+    H = np.concatenate([np.eye(2), np.zeros((2, 4))], 1)
+    increments = linear_oracle.increments(clip.z.double().numpy()[None], F, b, Q, m0, P0, H,
+                                          PARAMS["sigma_o"]**2 * np.eye(2))
+    log_prior = np.full(len(goals), -math.log(len(goals)))
+    expected = linear_oracle.posterior(increments, log_prior, goals)[0]
+    assert np.abs(result.marginal("i").numpy() - expected).max() < 1e-10
+    assert abs(float(result.log_evidence) - np.logaddexp.reduce(increments[0].sum(0) + log_prior)) < 1e-8
+
+
+def test_minimum_jerk_clock_saturates_at_rest():
+    """The clock's last value serves every later frame, so its map must be rest for every grid movement."""
+    controller = inverse.MinimumJerk(durations=(0.5, 0.9), onsets=(0.0, 0.06))
+    frames = controller.clock_frames(0.04)
+    last = controllers.minimum_jerk_table(controller.durations, controller.onsets, frames, 0.04)[:, :, -1]
+    rest = np.zeros((3, 4))
+    rest[0, 0] = 1.0
+    assert np.array_equal(last, np.broadcast_to(rest, last.shape))

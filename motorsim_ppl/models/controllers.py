@@ -67,7 +67,8 @@ def minimum_jerk_step(elapsed: float, duration: float, dt: float) -> np.ndarray:
     if elapsed < 0:
         # The movement starts inside this frame from rest: rest until the onset, then plan.
         return _plan(duration, elapsed + dt) @ np.vstack([rest, [0, 0, 0, 1.0]])
-    return _plan(duration - elapsed, dt) if duration - elapsed > 0 else rest
+    # A time to go within rounding of zero means the movement is over (``0.96 - 0.06`` is not ``0.9``).
+    return _plan(duration - elapsed, dt) if duration - elapsed > 1e-9 else rest
 
 
 def _plan(time_to_go: float, step: float) -> np.ndarray:

@@ -123,8 +123,8 @@ class MinimumJerk:
     name = "minimum_jerk"
 
     def clock_frames(self, dt: float) -> int:
-        """Frames the clock counts: every movement of the grid has ended by the last one."""
-        return int(math.ceil((max(self.onsets) + max(self.durations)) / dt)) + 2
+        """Frames the clock counts: the last one's map (from frame ``N - 2``) is rest for every grid movement."""
+        return int(math.ceil((max(self.onsets) + max(self.durations)) / dt - 1e-9)) + 2
 
     def declare(self, scope, hand: Hand, action: str, clock_given=None, clock_table=None):
         """Nodes ``d, o, k, u, v, a, x, z``; ``clock_given``/``clock_table`` replace the plain frame counter
