@@ -99,13 +99,30 @@ def right_at(posterior, clips, fraction: float) -> float:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["second_order"])
+@pytest.mark.parametrize("name", ["second_order", "minimum_jerk"])
 def test_human_like_inverse_recognises_early(name):
-    """Issue 14: right goal at one third of the movement in >= 70% of 150 reaches, at half in >= 97%."""
+    """Issue 14: right goal at one third of the movement in >= 70% of 150 reaches, at half in >= 97%.
+
+    Measured (benchmarks/inverse.py): second order 0.81 / 0.98, minimum jerk 0.83 / 1.00, the paper's
+    potential field 0.73 / 0.97 on the same clips.
+    """
     targets, clips, z = evaluation_clips(150)
-    posterior = msp.exact(reaching.build(targets, inverse=name)).run({"z": z}).marginal("i")
+    posterior = exact_engine(reaching.build(targets, inverse=name)).run({"z": z}).marginal("i")
     assert right_at(posterior, clips, 1 / 3) >= 0.70
     assert right_at(posterior, clips, 1 / 2) >= 0.97
+
+
+def test_minimum_jerk_beats_the_potential_field_early():
+    """On 25 evaluation reaches the minimum-jerk posterior is right one third in at least as often as the
+    paper's model, and more confident in the true goal on average there (the point of a human-like model)."""
+    targets, clips, z = evaluation_clips(25)
+    human = exact_engine(reaching.build(targets, inverse="minimum_jerk")).run({"z": z}).marginal("i")
+    paper = msp.exact(reaching.build(targets)).run({"z": z}).marginal("i")
+    assert right_at(human, clips, 1 / 3) >= right_at(paper, clips, 1 / 3)
+    frames = [min(z.shape[1] - 1, round((c.info["onset"] + c.info["duration"] / 3) * 25)) for c in clips]
+    truth = [c.final_goal for c in clips]
+    confidence = [float(p[b, f, g]) for b, (f, g) in enumerate(zip(frames, truth)) for p in (human, paper)]
+    assert np.mean(confidence[0::2]) > np.mean(confidence[1::2])
 
 
 def exact_engine(net):

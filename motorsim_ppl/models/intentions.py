@@ -94,7 +94,7 @@ class ReachingLayer(Layer):
         if isinstance(self.inverse, MinimumJerk):
             # The plan restarts when the action changes: the clock counts frames since the last change.
             frames = self.inverse.clock_frames(self.dt)
-            self.inverse.declare(scope, hand, action, clock_given=["k[t-1]", action, f"{action}[t-1]"],
+            self.inverse.declare(scope, hand, action, clock_given=["phase[t-1]", action, f"{action}[t-1]"],
                                  clock_table=restart_clock_table(frames, num_targets))
         else:
             self.inverse.declare(scope, hand, action)
@@ -399,7 +399,8 @@ class SwitchTimeBank(ExactEngine):
     one switch per sequence the model is the same as one over the static pair
     ``(j, tau)`` (``SwitchTimeLayer``): ``J (T + 1)`` Kalman filters, weighted by
     their prior and never resampled, give the exact marginals of ``j``, ``s`` and
-    ``i`` for clips of at most ``frames`` frames.
+    ``i`` for clips of at most ``frames`` frames. Static unknowns of the reaching
+    layer (a minimum-jerk duration and onset) multiply the configurations.
 
     Shapes: observations ``z`` ``(T, D)`` or ``(B, T, D)`` with ``T <= frames``.
     """
@@ -415,10 +416,16 @@ class SwitchTimeBank(ExactEngine):
                          name=f"{net.name}-switch-time", namespaces=[upper.namespace, lower.namespace])
         qualify = (lambda n: f"{upper.namespace}.{n}") if upper.namespace else (lambda n: n)
         num_intentions, self.frames = len(upper.layer.steps), int(frames)
-        self.num_configs = num_intentions * (frames + 1)
-        config = torch.arange(self.num_configs)
-        allocation = Allocation({qualify("j"): config // (frames + 1), qualify("tau"): config % (frames + 1)},
-                                torch.full((self.num_configs,), -math.log(self.num_configs), dtype=torch.float64))
+        # The reaching layer's own static unknowns (a minimum-jerk duration and onset) are enumerated too.
+        extra = static_latents(self.net, exclude={qualify("j"), qualify("tau")})
+        cards = [num_intentions, frames + 1] + [self.net.nodes[n].space.card for n in extra]
+        self.num_configs = math.prod(cards)
+        config, values = torch.arange(self.num_configs), {}
+        for name, card, stride in zip([qualify("j"), qualify("tau"), *extra], cards,
+                                      [math.prod(cards[k + 1:]) for k in range(len(cards))]):
+            values[name] = (config // stride) % card
+        allocation = Allocation(values, torch.full((self.num_configs,), -math.log(self.num_configs),
+                                                   dtype=torch.float64))
         program = plan_slices(self.net, "rao_blackwell", dtype=dtype, allocation=allocation)
         self.engine = SMCEngine(program, self.num_configs, ess_threshold=0.0, on_collapse="continue")
 
@@ -430,6 +437,18 @@ class SwitchTimeBank(ExactEngine):
         result = self.engine.run(observations, progress=progress)
         result.method = self.method
         return result
+
+
+def static_latents(net, exclude=()) -> list:
+    """Static discrete latents with a parentless prior (``Persist`` after slice 0), in declaration order."""
+    structure = net.validate()
+    names = []
+    for name in structure.slice0:
+        node = net.nodes[name]
+        if (name not in exclude and isinstance(node.space, Discrete) and not node.observed and node.static
+                and not node.slice0_cpd().parents):
+            names.append(name)
+    return names
 
 
 def intention_names(net: Hierarchy) -> tuple[str, ...]:

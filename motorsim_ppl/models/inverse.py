@@ -11,9 +11,9 @@ controllers is in ``models/controllers.py``.
   spring accelerates, ``u_t ~ N(u_{t-1} + dt (K_p (g_i - x_{t-1}) - K_d u_{t-1}), sigma_u^2)``.
 * ``MinimumJerk(durations, onsets, sigma_u, sigma_v, sigma_a)``: Hoff & Arbib's
   time-to-go law; velocity ``v`` and acceleration ``a`` are state nodes, the
-  movement duration ``d`` and onset ``o`` static latents on small grids, and a
-  clock ``k`` counts frames. Its weights are indexed by ``(i, d, o, k)``
-  (mode-indexed ``LinearGaussian``).
+  movement ``duration`` and ``onset`` static latents on small grids, and a
+  clock ``phase`` counts frames. Its weights are indexed by
+  ``(i, duration, onset, phase)`` (mode-indexed ``LinearGaussian``).
 
 Default parameters were fitted to training clips of ``demonstrators.human_reach``
 (seeds disjoint from every evaluation; ``benchmarks/inverse.py --fit``): the
@@ -113,11 +113,11 @@ class SecondOrder:
 class MinimumJerk:
     """Hoff & Arbib's minimum-jerk controller with latent duration and onset (seconds)."""
 
-    durations: tuple = (0.9, 1.0, 1.1, 1.2)
-    onsets: tuple = (0.0, 0.04, 0.08, 0.12)
-    sigma_u: float = 0.1          # m/s: the velocity command over a frame
-    sigma_v: float = 0.03         # m/s: the planned velocity
-    sigma_a: float = 0.3          # m/s^2: the planned acceleration
+    durations: tuple = (0.949, 1.022, 1.085, 1.154)   # training clips' duration quantiles (s)
+    onsets: tuple = (0.021, 0.04, 0.071, 0.106)       # and onset quantiles (s)
+    sigma_u: float = 0.01         # m/s: the velocity command over a frame
+    sigma_v: float = 0.001        # m/s: the planned velocity
+    sigma_a: float = 0.01         # m/s^2: the planned acceleration
     sigma_start: float = 1e-3     # velocity and acceleration at slice 0 (at rest)
     duration_prior: tuple | None = field(default=None)
     name = "minimum_jerk"
@@ -127,7 +127,7 @@ class MinimumJerk:
         return int(math.ceil((max(self.onsets) + max(self.durations)) / dt - 1e-9)) + 2
 
     def declare(self, scope, hand: Hand, action: str, clock_given=None, clock_table=None):
-        """Nodes ``d, o, k, u, v, a, x, z``; ``clock_given``/``clock_table`` replace the plain frame counter
+        """Nodes ``duration, onset, phase, u, v, a, x, z``; ``clock_given``/``clock_table`` replace the frame counter
         (the intention hierarchy restarts it when the action changes)."""
         _positive("MinimumJerk", sigma_u=self.sigma_u, sigma_v=self.sigma_v, sigma_a=self.sigma_a,
                   sigma_start=self.sigma_start, **{f"durations[{n}]": d for n, d in enumerate(self.durations)})
@@ -137,13 +137,13 @@ class MinimumJerk:
         num_durations, num_onsets = len(self.durations), len(self.onsets)
         prior = np.full(num_durations, 1 / num_durations) if self.duration_prior is None else \
             np.asarray(self.duration_prior, dtype=np.float64)
-        scope.node("d", Discrete(num_durations), init=cpd.Table(prior), cpd=cpd.Persist())
-        scope.node("o", Discrete(num_onsets), init=cpd.Table(np.full(num_onsets, 1 / num_onsets)), cpd=cpd.Persist())
+        scope.node("duration", Discrete(num_durations), init=cpd.Table(prior), cpd=cpd.Persist())
+        scope.node("onset", Discrete(num_onsets), init=cpd.Table(np.full(num_onsets, 1 / num_onsets)), cpd=cpd.Persist())
         tick = np.eye(frames)[np.minimum(np.arange(frames) + 1, frames - 1)]
-        scope.node("k", Discrete(frames), init=cpd.Table(np.eye(frames)[0]),
-                   cpd=cpd.Table(tick if clock_table is None else clock_table, given=clock_given or ["k[t-1]"]))
+        scope.node("phase", Discrete(frames), init=cpd.Table(np.eye(frames)[0]),
+                   cpd=cpd.Table(tick if clock_table is None else clock_table, given=clock_given or ["phase[t-1]"]))
         weights, biases = self.linear_maps(hand)
-        given = ["x[t-1]", "v[t-1]", "a[t-1]", action, "d", "o", "k"]
+        given = ["x[t-1]", "v[t-1]", "a[t-1]", action, "duration", "onset", "phase"]
         rest = np.zeros(dim)
         for row, (node, scale) in enumerate((("u", self.sigma_u), ("v", self.sigma_v), ("a", self.sigma_a))):
             init = None if node == "u" else cpd.LinearGaussian([], bias=rest, scale=self.sigma_start)

@@ -16,7 +16,7 @@ moves fastest at the start; human reaches have bell-shaped speed profiles
 one (``models/inverse.py``): ``"second_order"`` (a damped spring on the
 velocity command, node ``u`` then reads ``u[t-1]``) or ``"minimum_jerk"``
 (Hoff & Arbib's time-to-go controller, with velocity ``v``, acceleration ``a``,
-a latent duration ``d``, onset ``o`` and a frame clock ``k``). All three keep
+a latent ``duration`` and ``onset`` and a frame clock ``phase``). All three keep
 the real nodes linear-Gaussian given the discrete ones, so ``msp.exact`` and
 Rao-Blackwellised SMC apply.
 
