@@ -138,7 +138,8 @@ class MinimumJerk:
         prior = np.full(num_durations, 1 / num_durations) if self.duration_prior is None else \
             np.asarray(self.duration_prior, dtype=np.float64)
         scope.node("duration", Discrete(num_durations), init=cpd.Table(prior), cpd=cpd.Persist())
-        scope.node("onset", Discrete(num_onsets), init=cpd.Table(np.full(num_onsets, 1 / num_onsets)), cpd=cpd.Persist())
+        scope.node("onset", Discrete(num_onsets), init=cpd.Table(np.full(num_onsets, 1 / num_onsets)),
+                   cpd=cpd.Persist())
         tick = np.eye(frames)[np.minimum(np.arange(frames) + 1, frames - 1)]
         scope.node("phase", Discrete(frames), init=cpd.Table(np.eye(frames)[0]),
                    cpd=cpd.Table(tick if clock_table is None else clock_table, given=clock_given or ["phase[t-1]"]))
