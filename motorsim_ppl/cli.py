@@ -15,7 +15,7 @@ import sys
 from . import __version__
 from .errors import InferenceError, ModelError
 
-SUBCOMMANDS = ("demo", "compare", "reproduce", "sweep", "recognize", "live")
+SUBCOMMANDS = ("demo", "compare", "reproduce", "sweep", "recognize", "live", "fit")
 
 
 def build_parser() -> argparse.ArgumentParser:
