@@ -61,13 +61,15 @@ def _reach(page, path_px, start_px, far_px, frame_seconds=0.04):
 
 
 @pytest.mark.browser
-def test_scripted_human_reaches_are_recognised_before_the_path_ends():
+@pytest.mark.parametrize("engine, options", [("auto", {}), ("smc", {"rao_blackwellize": True})],
+                         ids=["default_engine", "rao_blackwell_smc"])
+def test_scripted_human_reaches_are_recognised_before_the_path_ends(engine, options):
     sync_playwright = _browser_parts()
     from live_support import pointer_path, running_server
 
     from motorsim_ppl.live import reaching_model
 
-    model = reaching_model(particles=500, seed=0)
+    model = reaching_model(particles=500, seed=0, options=options)
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     outcomes = []
     with running_server(model) as (server, port), sync_playwright() as playwright:
@@ -98,7 +100,7 @@ def test_scripted_human_reaches_are_recognised_before_the_path_ends():
                              "latency_p95_ms": float(np.percentile(latencies, 95))})
             if goal == 4:
                 time.sleep(0.3)
-                page.screenshot(path=str(ARTIFACTS / "live-browser.png"))
+                page.screenshot(path=str(ARTIFACTS / f"live-browser-{engine}.png"))
         page.evaluate("window.live.state = 'paused'")     # stop sending; let the last replies arrive
         time.sleep(0.5)
         replies, sent_total = page.evaluate("[window.live.replies, window.live.sentTotal]")
@@ -108,6 +110,6 @@ def test_scripted_human_reaches_are_recognised_before_the_path_ends():
     timing = {"targets": outcomes, "server_step_ms_median": statistics.median(step_ms),
               "server_step_ms_p95": float(np.percentile(step_ms, 95)), "replies": replies, "sent": sent_total,
               "method": model.smc.method, "particles": model.particles, "server_stats": stats}
-    (ARTIFACTS / "live-timing.json").write_text(json.dumps(timing, indent=1))
+    (ARTIFACTS / f"live-timing-{engine}.json").write_text(json.dumps(timing, indent=1))
     print("\n" + json.dumps(timing, indent=1))
     assert sent_total == replies and stats["errors"] == 0        # every frame answered, none refused
