@@ -6,9 +6,11 @@ Baseline, measured in the same run: the bare online ``smc.step`` on a human-like
 reach (what the server must at least spend). Then ``live.Session.step`` (the
 step plus the decision rule and the reply) for each engine the page can run,
 and the websocket round trip through the real server (uvicorn on 127.0.0.1)
-with 1 and 20 concurrent connections sending at 25 fps. Ratios: to the
+with 1 and 20 concurrent connections sending at 25 fps: once with the server
+in this process (sharing the clients' GIL) and once as a ``motorsim live``
+process of its own, as it runs for browsers. Ratios: to the
 baseline, and to the 40 ms frame budget (below 1: the page keeps up).
-Single-threaded torch; client and server share this process (and its GIL).
+Single-threaded torch.
 """
 from __future__ import annotations
 
@@ -31,8 +33,9 @@ from motorsim_ppl.live import Session, reaching_model  # noqa: E402
 
 BEGIN, END = "<!-- benchmarks/live.py: begin -->", "<!-- benchmarks/live.py: end -->"
 BUDGET_MS = 40.0
-ENGINES = {"default (compile's choice)": {}, "Rao-Blackwellised SMC, 500": {"rao_blackwellize": True},
-           "bootstrap SMC, 500": {"proposal": "bootstrap"}}
+ENGINES = {"default (compile's choice)": ("auto", {}),
+           "Rao-Blackwellised SMC, 500": ("smc", {"rao_blackwellize": True}),
+           "bootstrap SMC, 500": ("bootstrap", {"proposal": "bootstrap"})}
 
 
 def model_for(options):
@@ -81,12 +84,40 @@ async def _client(port, path):
     return round_trips
 
 
-def round_trips(model, paths, connections: int) -> list:
-    with running_server(model) as (_, port):
-        async def everyone():
-            return await asyncio.gather(*[_client(port, paths[k % len(paths)]) for k in range(connections)])
+async def _everyone(port, paths, connections):
+    return await asyncio.gather(*[_client(port, paths[k % len(paths)]) for k in range(connections)])
 
-        return [x for client in asyncio.run(everyone()) for x in client]
+
+def round_trips(model, paths, connections: int) -> list:
+    """Server in this process (it shares the GIL with the clients): an upper bound on the latency."""
+    with running_server(model) as (_, port):
+        return [x for client in asyncio.run(_everyone(port, paths, connections)) for x in client]
+
+
+def round_trips_subprocess(engine: str, paths, connections: int) -> list:
+    """The deployed case: ``motorsim live`` in its own process, the clients here (as browsers would be)."""
+    import subprocess
+    import urllib.request
+
+    from live_support import free_port
+
+    port = free_port()
+    server = subprocess.Popen([sys.executable, "-m", "motorsim_ppl.cli", "live", "--port", str(port), "--engine",
+                               engine], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 120
+        while True:
+            try:
+                urllib.request.urlopen(f"http://127.0.0.1:{port}/config", timeout=2)
+                break
+            except OSError:
+                if time.monotonic() > deadline or server.poll() is not None:
+                    raise RuntimeError("motorsim live did not start") from None
+                time.sleep(0.2)
+        return [x for client in asyncio.run(_everyone(port, paths, connections)) for x in client]
+    finally:
+        server.terminate()
+        server.wait(30)
 
 
 def summary(times) -> tuple:
@@ -102,7 +133,7 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
     paths = [pointer_path(reaching_model(particles=10).targets, k % 5, seed=k, frames=args.frames) for k in range(5)]
     rows = []
-    for name, options in ENGINES.items():
+    for name, (engine, options) in ENGINES.items():
         model = model_for(options)
         base = summary(bare_steps(model, paths))
         step = summary(session_steps(model, paths))
@@ -110,8 +141,11 @@ def main(argv=None) -> int:
         rows.append((f"{name} [{model.smc.method}]", "`Session.step`", *step, step[0] / base[0]))
         for count in args.connections:
             trip = summary(round_trips(model, paths, count))
-            rows.append((f"{name} [{model.smc.method}]", f"websocket round trip, {count} connection(s)", *trip,
-                         trip[0] / base[0]))
+            rows.append((f"{name} [{model.smc.method}]", f"round trip, {count} connection(s), server in-process",
+                         *trip, trip[0] / base[0]))
+            trip = summary(round_trips_subprocess(engine, paths, count))
+            rows.append((f"{name} [{model.smc.method}]", f"round trip, {count} connection(s), `motorsim live` "
+                         f"process", *trip, trip[0] / base[0]))
     lines = [BEGIN, "## Live page server (`benchmarks/live.py`, issue 16)", "",
              __doc__.split("\n\n", 2)[2].strip().replace("\n", " "), "",
              "| engine | measured | median ms | p95 ms | median / baseline | median / 40 ms frame |",

@@ -14,7 +14,8 @@ connection frees it. The protocol, one JSON object per message:
   ``error`` with a message (the filter keeps its state; a malformed frame changes nothing).
 
 Steps run in a worker thread (``anyio.to_thread``) so that connections interleave
-while torch computes.
+while torch computes (torch releases the GIL in its kernels): with 20 connections
+the round trip is 2-5x shorter than stepping on the event loop (``benchmarks/live.py``).
 """
 from __future__ import annotations
 
