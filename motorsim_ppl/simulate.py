@@ -24,12 +24,20 @@ def simulate(net: DBN, frames: int, streams: int | None = None, seed: int = 0, c
     ``{name: (T, *E)}`` (or ``(B, T, *E)`` with ``streams``); a node absent from
     slice 0 reads NaN (real) or -1 (discrete) there.
     """
+    if not isinstance(net, DBN):
+        raise ModelError(f"simulate() needs an msp.DBN, got {type(net).__name__}")
     structure = net.validate()
+    if not isinstance(frames, int) or isinstance(frames, bool) or frames < 1:
+        raise ModelError(f"simulate: frames must be a positive integer (slice 0 included), got {frames!r}")
+    if streams is not None and (not isinstance(streams, int) or isinstance(streams, bool) or streams < 1):
+        raise ModelError(f"simulate: streams must be a positive integer or None, got {streams!r}")
     clamp = dict(clamp or {})
-    clamp.update(_input_frames(net, structure, inputs or {}, frames, streams))
     unknown = sorted(set(clamp) - set(net.nodes))
     if unknown:
         raise ModelError(f"simulate: clamp names unknown node(s) {unknown}; nodes: {sorted(net.nodes)}")
+    for name, value in clamp.items():
+        _check_clamp(net, name, value)
+    clamp.update(_input_frames(net, structure, inputs or {}, frames, streams))
     generator = torch.Generator().manual_seed(seed)
     batch = streams or 1
     shape = (batch, 1)
@@ -61,6 +69,27 @@ def simulate(net: DBN, frames: int, streams: int | None = None, seed: int = 0, c
         previous = values
     out = {n: torch.stack(v, 1) for n, v in history.items()}
     return out if streams else {n: v[0] for n, v in out.items()}
+
+
+def _check_clamp(net: DBN, name: str, value) -> None:
+    """A clamp value must be a value of the node's space: an integer in ``0..card-1`` or a ``(D,)`` vector."""
+    space = net.nodes[name].space
+    tensor = torch.as_tensor(value)
+    if not space.event_shape:
+        card = space.card
+        if tensor.is_floating_point() and not bool((tensor == tensor.round()).all()):
+            raise ModelError(f"simulate: clamp[{name!r}] = {value!r} is not an integer; node {name!r} is "
+                             f"Discrete({card}), so clamp it to one of 0..{card - 1}")
+        if tensor.numel() == 0 or bool(((tensor < 0) | (tensor >= card)).any()):
+            raise ModelError(f"simulate: clamp[{name!r}] = {value!r} is outside node {name!r}'s values "
+                             f"0..{card - 1} (Discrete({card}))")
+        return
+    dim = space.event_shape[-1]
+    if tensor.dim() == 0 or tensor.shape[-1] != dim:
+        raise ModelError(f"simulate: clamp[{name!r}] has shape {tuple(tensor.shape)}; node {name!r} is Real({dim}), "
+                         f"so give a vector of length {dim}")
+    if not bool(torch.isfinite(tensor.double()).all()):
+        raise ModelError(f"simulate: clamp[{name!r}] = {value!r} has non-finite entries")
 
 
 def _input_frames(net: DBN, structure, inputs: dict, frames: int, streams) -> dict:

@@ -295,10 +295,32 @@ class Fn(CPD):
     def distribution(self, parents):
         return self.fn(*parents)
 
-    def sample(self, parents, generator, shape=()):
-        dist = self.fn(*parents)
+    def _checked(self, dist, shape=()):
+        """``dist`` batched as ``shape`` with the child's event shape, or ``ModelError`` saying what came back."""
+        node = getattr(self, "node", "?")
+        if not isinstance(dist, torch.distributions.Distribution):
+            raise ModelError(f"node {node!r}: its Fn returned {type(dist).__name__}, not a torch/Pyro distribution")
+        event = tuple(getattr(self.space, "event_shape", ())) if getattr(self, "space", None) is not None else None
+        if event is not None and tuple(dist.event_shape) != event:
+            missing = len(event) - len(dist.event_shape)
+            hint = (f"; wrap it as torch.distributions.Independent(dist, {missing}) (Pyro: dist.to_event({missing}))"
+                    if missing > 0 else "")
+            raise ModelError(f"node {node!r}: its Fn returned a distribution with event shape "
+                             f"{tuple(dist.event_shape)}, expected {event} (the node's space){hint}")
         if shape and tuple(dist.batch_shape) != tuple(shape):
-            dist = dist.expand(shape)
+            try:
+                if torch.broadcast_shapes(tuple(dist.batch_shape), tuple(shape)) != tuple(shape):
+                    raise RuntimeError
+                dist = dist.expand(shape)
+            except (RuntimeError, ValueError):
+                raise ModelError(
+                    f"node {node!r}: its Fn returned batch shape {tuple(dist.batch_shape)}, which does not broadcast "
+                    f"to the (streams, particles) shape {tuple(shape)}; build the distribution from the parents' "
+                    f"values (each (streams, particles, *event)) so it is batched over them") from None
+        return dist
+
+    def sample(self, parents, generator, shape=()):
+        dist = self._checked(self.fn(*parents), shape)
         # torch distributions draw from the global RNG: seed it from our generator so
         # runs stay reproducible and resumable.
         seed = int(torch.randint(0, 2**62, (), generator=generator))
@@ -308,7 +330,9 @@ class Fn(CPD):
         return value.long() if isinstance(self.space, Discrete) else value
 
     def log_prob(self, value, parents):
-        return self.fn(*parents).log_prob(value)
+        dist = self.fn(*parents)
+        shape = tuple(value.shape[:value.dim() - len(getattr(self.space, "event_shape", ()))])
+        return self._checked(dist, shape).log_prob(value)
 
     def to_spec(self):
         raise ModelError(f"node {self.node!r}: an Fn CPD wraps Python code and has no file form; "

@@ -239,12 +239,27 @@ class DBN:
     def from_spec(cls, spec: dict) -> DBN:
         if spec.get("format", "motorsim-ppl/dbn") != "motorsim-ppl/dbn":
             raise ModelError(f"not a motorsim-ppl DBN spec (format={spec.get('format')!r})")
+        if not isinstance(spec, dict):
+            raise ModelError(f"a DBN spec is a JSON object with 'nodes', got {type(spec).__name__}")
+        nodes = spec.get("nodes")
+        if not isinstance(nodes, list):
+            raise ModelError("DBN spec: 'nodes' must be a list of node entries "
+                             "({'name': ..., 'space': {...}, 'cpd': {...}}), got " + repr(type(nodes).__name__))
         net = cls(spec.get("name", "dbn"))
-        for entry in spec["nodes"]:
-            net.node(entry["name"], space_from_spec(entry["space"]),
-                     cpd=cpds.cpd_from_spec(entry["cpd"]) if "cpd" in entry else None,
-                     init=cpds.cpd_from_spec(entry["init"]) if "init" in entry else None,
-                     observed=entry.get("observed", False), input=entry.get("input", False))
+        for index, entry in enumerate(nodes):
+            _check_entry(entry, index)
+            where = f"DBN spec, node {entry['name']!r}"
+            try:
+                space = space_from_spec(entry["space"])
+                cpd = cpds.cpd_from_spec(entry["cpd"]) if "cpd" in entry else None
+                init = cpds.cpd_from_spec(entry["init"]) if "init" in entry else None
+            except ModelError as error:
+                raise ModelError(f"{where}: {error}") from None
+            except (KeyError, TypeError, ValueError) as error:
+                raise ModelError(f"{where}: malformed space or CPD entry ({type(error).__name__}: {error}); "
+                                 f"save a working DBN with DBN.save to see the expected form") from None
+            net.node(entry["name"], space, cpd=cpd, init=init, observed=entry.get("observed", False),
+                     input=entry.get("input", False))
         return net
 
     def save(self, path) -> Path:
@@ -255,7 +270,19 @@ class DBN:
 
     @classmethod
     def load(cls, path) -> DBN:
-        return cls.from_spec(json.loads(Path(path).read_text()))
+        """Read a spec written by ``save``; ``ModelError`` naming the file, node and field at fault."""
+        path = Path(path)
+        if not path.is_file():
+            raise ModelError(f"DBN.load: no such file {str(path)!r}")
+        try:
+            spec = json.loads(path.read_text())
+        except json.JSONDecodeError as error:
+            raise ModelError(f"DBN.load: {str(path)!r} is not valid JSON (line {error.lineno}, column "
+                             f"{error.colno}: {error.msg})") from None
+        try:
+            return cls.from_spec(spec)
+        except ModelError as error:
+            raise ModelError(f"DBN.load({str(path)!r}): {error}") from None
 
     # -- rendering ---------------------------------------------------------------------
     def to_dot(self) -> str:
@@ -268,3 +295,21 @@ class DBN:
         from .render import draw
 
         return draw(self, path=path, ax=ax)
+
+
+def _check_entry(entry, index: int) -> None:
+    """A spec's node entry has a name and a space (``{'type': 'Discrete', 'card': K}`` or ``Real`` with ``dim``)."""
+    if not isinstance(entry, dict):
+        raise ModelError(f"DBN spec: node entry {index} must be an object, got {type(entry).__name__}")
+    if "name" not in entry:
+        raise ModelError(f"DBN spec: node entry {index} has no 'name' (keys: {sorted(entry)})")
+    for key in ("space",):
+        if key not in entry:
+            raise ModelError(f"DBN spec, node {entry['name']!r}: no {key!r}; give e.g. \"space\": "
+                             f"{{\"type\": \"Discrete\", \"card\": 3}} or {{\"type\": \"Real\", \"dim\": 2}}")
+    space = entry["space"]
+    if not isinstance(space, dict):
+        raise ModelError(f"DBN spec, node {entry['name']!r}: 'space' must be an object, got {space!r}")
+    needed = {"Discrete": "card", "Real": "dim"}.get(space.get("type"))
+    if needed is not None and needed not in space:
+        raise ModelError(f"DBN spec, node {entry['name']!r}: a {space['type']} space needs {needed!r}, got {space!r}")

@@ -198,10 +198,24 @@ class NoveltyDetector:
 
     # -- the engine hook -------------------------------------------------------------------------
     def threshold_for(self, program) -> float:
-        """The threshold in force: the given one, else the default calibrated for the program's method."""
+        """The threshold in force: the given one, else the default calibrated for the program's method.
+
+        A subclass without its own ``calibrated`` table must be given ``threshold=``: the base
+        class's placeholder is no calibration of a new score, so it is never used silently.
+        """
         if self.threshold is not None:
             return float(self.threshold)
-        return float(self.calibrated.get(getattr(program, "mode", "bootstrap"), self.calibrated["bootstrap"]))
+        name = type(self).__name__
+        calibrated = getattr(type(self), "calibrated", None)
+        if calibrated is None or calibrated is NoveltyDetector.calibrated or not isinstance(calibrated, dict):
+            raise ModelError(f"{name}: no threshold given and no calibrated defaults; pass {name}(threshold=...) or "
+                             f"declare a class attribute calibrated = {{'bootstrap': ..., 'optimal': ..., "
+                             f"'rao_blackwell': ...}} (docs/guides/novelty.md shows how to calibrate one)")
+        mode = getattr(program, "mode", "bootstrap")
+        if mode not in calibrated and "bootstrap" not in calibrated:
+            raise ModelError(f"{name}: calibrated has no threshold for method {mode!r} (keys {sorted(calibrated)}); "
+                             f"pass threshold= or add {mode!r} to calibrated")
+        return float(calibrated.get(mode, calibrated.get("bootstrap")))
 
     def binding(self, program) -> Binding:
         if self._bound is None or self._bound[0] is not program:
@@ -218,7 +232,7 @@ class NoveltyDetector:
         belief, state_mean, state_cov = self.belief(program, binding, particles, log_weights, frame, state,
                                                     log_increment)
         memory = state.info.get("novelty_memory")
-        score, memory = self.score(belief, memory)
+        score, memory = self._checked_score(self.score(belief, memory), log_weights.shape[0])
         score = torch.where(belief.present, score, torch.full_like(score, math.nan))   # no evidence, no verdict
         since = memory.get("since") if memory.get("since") is not None else torch.full_like(score, math.inf)
         fire = (score > self.threshold_for(program)) & belief.present & (since >= self.refractory) & (state.t > 0)
@@ -236,6 +250,22 @@ class NoveltyDetector:
         info = {"novelty_score": score, "novelty_fired": fire, "novelty_memory": memory, "injections": records,
                 "novelty_ancestors": hosts}
         return particles, log_weights, info
+
+    def _checked_score(self, returned, streams: int):
+        """``score()``'s ``(score (B,), memory dict)``, or ``ModelError`` saying which part is wrong."""
+        name = type(self).__name__
+        if not (isinstance(returned, tuple) and len(returned) == 2):
+            raise ModelError(f"{name}.score must return a pair (score (B,) tensor, memory dict), got "
+                             f"{type(returned).__name__}")
+        score, memory = returned
+        if not isinstance(memory, dict):
+            raise ModelError(f"{name}.score returned memory={memory!r}; return a dict (e.g. dict(memory or {{}})): the "
+                             f"engine keeps it between frames and stores the refractory counter in it")
+        if not isinstance(score, torch.Tensor) or tuple(score.shape) != (streams,):
+            shape = tuple(score.shape) if isinstance(score, torch.Tensor) else type(score).__name__
+            raise ModelError(f"{name}.score returned a score of shape {shape}; expected a tensor of shape "
+                             f"({streams},): one score per stream")
+        return score.double(), memory
 
     def belief(self, program, binding, particles, log_weights, frame, state, log_increment):
         """The frame's ``Belief`` plus ``N_x`` in state space ``(B, D)``, ``(B, D, D)`` for injection."""

@@ -109,7 +109,7 @@ class Propagation:
     observed_any: torch.Tensor           # (B,) bool: did this frame carry evidence for the stream?
 
 
-@dataclass
+@dataclass(repr=False)
 class FilterState:
     """The online filter's whole state; it pickles and resumes bit-identically.
 
@@ -146,6 +146,16 @@ class FilterState:
     @property
     def values(self) -> dict:
         return self.particles.values if self.particles is not None else {}
+
+    def __repr__(self) -> str:
+        """One line: frame, streams, particles, log-evidence, ESS and the nodes held (never the particles)."""
+        evidence = ", ".join(f"{float(v):.4g}" for v in self.log_evidence[:4])
+        more = ", ..." if self.log_evidence.numel() > 4 else ""
+        ess = self.info.get("ess")
+        ess_text = "" if ess is None else ", ess=[" + ", ".join(f"{float(v):.1f}" for v in ess[:4]) + more + "]"
+        nodes = sorted(self.values)
+        return (f"FilterState(t={self.t}, streams={self.streams}, particles={self.num_particles}, "
+                f"log_evidence=[{evidence}{more}]{ess_text}, nodes={nodes})")
 
 
 def generator_from(state_bytes: torch.Tensor, device="cpu") -> torch.Generator:

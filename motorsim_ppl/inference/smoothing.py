@@ -82,8 +82,8 @@ def genealogy_smooth(engine, observations: dict, lag: int | None = None, progres
 
     ``lag``: ``None`` for the full genealogy (``p(n_t | obs_0:T-1)``), or ``L >= 0`` for fixed-lag
     smoothing ``p(n_t | obs_0:t+L)`` (``L = 0`` gives back the filter). The result has the filter's
-    log-evidence, ESS and diagnostics; ``method`` (the filter's name, ``"smc"``) gains ``"_smoothed"``; ``extras["lineages"]``
-    ``(B, T)`` counts the distinct frame-``t`` particles the final paths pass through.
+    log-evidence, ESS and diagnostics; ``method`` (the filter's name, ``"smc"``) gains ``"_smoothed"``;
+    ``extras["lineages"]`` ``(B, T)`` counts the distinct frame-``t`` particles the final paths pass through.
     """
     if lag is not None and (not isinstance(lag, int) or isinstance(lag, bool) or lag < 0):
         raise ModelError(f"lag must be None (the whole sequence) or a non-negative integer, got {lag!r}")
