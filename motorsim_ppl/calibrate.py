@@ -1,7 +1,8 @@
 """``msp.diagnose``: a filter run checked against what the model predicts its evidence to be.
 
 ``CompiledSMC.run`` checks weight collapse on every run for free
-(``inference/diagnostics.py``). Whether the evidence increments are *far outside
+(``inference/diagnostics.py``), and calibrates where a stream came close to it
+(ESS below the floor on two frames: ``check_run``). Whether the evidence increments are *far outside
 what the model predicts* needs the model's predictive distribution of those
 increments; ``calibrate`` measures it the direct way: it simulates ``replicates``
 sequences from the declared DBN itself (same frames, same missing-data pattern),
@@ -28,7 +29,14 @@ import math
 import torch
 
 from .errors import ModelError
-from .inference.diagnostics import Calibration, Diagnostics, calibration_from, diagnose_traces, warn_if_degenerate
+from .inference.diagnostics import (
+    Calibration,
+    Diagnostics,
+    calibration_from,
+    diagnose_traces,
+    ess_floor_for,
+    warn_if_degenerate,
+)
 from .simulate import simulate
 
 
@@ -102,4 +110,32 @@ def diagnose(smc, observations: dict, replicates: int = 32, tolerance: float = 1
     return diagnostics
 
 
-__all__ = ["calibrate", "diagnose"]
+def screened(diagnostics: Diagnostics, frames: int = 2) -> torch.Tensor:
+    """Streams worth a calibrated look: not flagged, but ESS below the floor on ``frames`` observed frames.
+
+    Cheap, and rare on well-specified data (the calibration is then seldom paid for).
+    """
+    floor = ess_floor_for(diagnostics.num_particles)
+    low = (diagnostics.ess_trace.double() < floor) & diagnostics.observed_trace
+    return (low.sum(-1) >= frames) & ~diagnostics.flags
+
+
+def check_run(smc, observations: dict, result) -> bool:
+    """What ``CompiledSMC.run`` does after filtering: warn on weight collapse, and where a stream came close
+    (``screened``), also on evidence outside the calibrated predictive; returns whether it warned.
+
+    A model the calibration cannot simulate (e.g. input nodes without their inputs) keeps the
+    weight-collapse verdict.
+    """
+    from .errors import InferenceError
+
+    diagnostics = result.diagnostics
+    if result.method.startswith("smc") and bool(screened(diagnostics).any()):
+        try:
+            diagnostics = diagnose(smc, observations, result=result, warn=False)
+        except (ModelError, InferenceError):
+            pass
+    return warn_if_degenerate(diagnostics, stacklevel=4)
+
+
+__all__ = ["calibrate", "check_run", "diagnose", "screened"]

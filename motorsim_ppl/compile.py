@@ -81,12 +81,13 @@ class CompiledSMC:
     def run(self, observations: dict, progress: bool = False):
         """Filter whole sequences: ``{name: (T, ...) or (B, T, ...)}`` -> ``FilterResult``.
 
-        Issues ``msp.DegeneracyWarning`` when the filter degenerated (``result.diagnostics``).
+        Issues ``msp.DegeneracyWarning`` when the filter degenerated (``result.diagnostics``; see
+        ``calibrate.check_run``).
         """
-        from .inference.diagnostics import warn_if_degenerate
+        from .calibrate import check_run
 
         result = self.engine.run(observations, progress=progress)
-        warn_if_degenerate(result.diagnostics)
+        check_run(self, observations, result)
         return result
 
     def smooth(self, observations: dict, lag: int | None = None, progress: bool = False):
@@ -94,7 +95,7 @@ class CompiledSMC:
 
         ``lag=L`` gives fixed-lag smoothing ``p(n_t | obs_0:t+L)``. Same result type as ``run``.
         """
-        from .inference.diagnostics import warn_if_degenerate
+        from .calibrate import check_run
         from .inference.smoothing import genealogy_smooth
 
         bank = getattr(self.engine, "bank", None)
@@ -103,7 +104,7 @@ class CompiledSMC:
         # The exact bank never resamples: following its configurations back is exact for static latents.
         label = "smc" if bank is None else "exact_bank"
         result = genealogy_smooth(self.engine, observations, lag=lag, progress=progress, method=label)
-        warn_if_degenerate(result.diagnostics)
+        check_run(self, observations, result)
         return result
 
     def __repr__(self) -> str:

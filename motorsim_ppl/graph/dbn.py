@@ -277,8 +277,8 @@ class DBN:
         try:
             spec = json.loads(path.read_text())
         except json.JSONDecodeError as error:
-            raise ModelError(f"DBN.load: {str(path)!r} is not valid JSON (line {error.lineno}, column "
-                             f"{error.colno}: {error.msg})") from None
+            raise ModelError(f"DBN.load: {str(path)!r} is not a DBN spec saved with DBN.save: not valid JSON "
+                             f"(line {error.lineno}, column {error.colno}: {error.msg})") from None
         try:
             return cls.from_spec(spec)
         except ModelError as error:

@@ -27,7 +27,9 @@ Two rules raise the flag; both are tests of the filter's own output and cost not
    frames (anywhere in the run: a lost filter may recover for a while, and the
    lower tail of a well-specified bootstrap filter's increments is heavy enough
    that one or two frames beyond 12 spreads happen in about 1 run in 20). Without
-   a calibration this rule is off; ``msp.diagnose`` supplies one.
+   a calibration this rule is off; ``msp.diagnose`` supplies one, and
+   ``CompiledSMC.run`` asks for one when a stream's ESS fell below the floor on two
+   frames without tripping rule 1 (``calibrate.check_run``).
 
 ``DegeneracyWarning`` (a ``UserWarning``) names the frames and the remedies:
 more particles, ``proposal="optimal"``, Rao-Blackwellisation, a novelty detector.
