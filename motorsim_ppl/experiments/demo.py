@@ -26,7 +26,6 @@ Shapes: observations ``z`` ``(T, 2)``, posterior ``(T, K)``, clouds ``(P, 2)``.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
@@ -37,7 +36,7 @@ import motorsim_ppl as msp
 
 from ..models import demonstrators, reaching
 from ..recognition import recognize
-from . import output_folder
+from . import jsonio, output_folder
 from .plots import goal_colors, new_figure, plot_posterior, plot_reach
 
 PROPOSALS = ("auto", "rao_blackwell", "optimal", "bootstrap")
@@ -195,7 +194,7 @@ def run(args) -> int:
     title = f"{args.targets} targets, {truth}; SMC ({smc.method}, {args.particles} particles) solid, exact dashed"
     draw(out / "demo.png", targets, clip, posterior, exact, recognition, exact_recognition, clouds, title)
     summary = summary_record(args, smc, clip, recognition, exact_recognition, posterior, exact)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    jsonio.write(out / "summary.json", summary, indent=2)   # strict JSON: NaN -> null
     print(f"wrote {out / 'demo.png'} and {out / 'summary.json'} in {time.perf_counter() - started:.1f} s")
     return 0
 

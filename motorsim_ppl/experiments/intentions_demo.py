@@ -27,7 +27,6 @@ Shapes: clips ``z`` ``(T, 2)``; posteriors ``(T, J)`` and ``(T, K)``; batches of
 """
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
@@ -37,6 +36,7 @@ import torch
 import motorsim_ppl as msp
 
 from ..models import demonstrators, intentions
+from . import jsonio
 from .plots import goal_colors, new_figure, plot_posterior, to_numpy
 
 SEQUENCES = {"pour": [0, 2], "drink": [0, 1], "give": [1, 3], "store": [2, 0]}
@@ -190,7 +190,7 @@ def run(out_dir, particles: int = 2000, seed: int = 0, exact: bool = True) -> in
         print(f"{names[j]:>6} {SEQUENCES[names[j]]}: decisions {decisions or 'none'} "
               f"(first reach ends at frame {clip.info['segment_ends'][0]})")
     figure.savefig(out / "intentions.png", dpi=90)
-    (out / "intentions.json").write_text(json.dumps(summary, indent=1))
+    jsonio.write(out / "intentions.json", summary)   # strict JSON: NaN -> null
     print(f"wrote {out / 'intentions.png'} and {out / 'intentions.json'}")
     return 0
 

@@ -32,7 +32,6 @@ Runs on a local process pool, or on a Dask cluster with ``--scheduler``
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import platform
 import subprocess
@@ -47,7 +46,7 @@ import torch
 from .. import __version__
 from ..models import reaching
 from ..recognition import recognize
-from . import output_folder, sweep
+from . import jsonio, output_folder, sweep
 from .plots import goal_colors, new_figure, plot_posterior, plot_reach
 from .sweep import ACTIVE_FRAME, FPS, HOLD, PAPER_CONDITIONS, THRESHOLDS, Task
 
@@ -449,7 +448,7 @@ def reproduce(settings: Settings, out: Path, scheduler=None, workers: int | None
               "figures": ["fig2_posterior.png", "fig3_response_times.png", "active_models.png"],
               "run": {**provenance(), "scheduler": None if scheduler is None else str(scheduler),
                       "wall_time_s": time.perf_counter() - started}}
-    (out / "results.json").write_text(json.dumps(record, indent=1, default=sweep.json_default))
+    jsonio.write(out / "results.json", record)   # strict JSON (RFC 8259): NaN -> null
     (out / "report.md").write_text(report(record))
     return record
 

@@ -44,7 +44,6 @@ from __future__ import annotations
 import concurrent.futures
 import contextlib
 import csv
-import json
 import math
 import multiprocessing
 import time
@@ -58,6 +57,7 @@ import torch
 from ..errors import DegeneracyWarning, ModelError
 from ..models import demonstrators, intentions, reaching
 from ..recognition import leaders, recognize
+from . import jsonio
 from .compare import add_particles_argument
 
 FPS = demonstrators.FPS
@@ -430,7 +430,7 @@ def write_table(rows: list[dict], out: Path, stem: str = "sweep", meta: dict | N
         writer = csv.DictWriter(handle, fieldnames=columns)
         writer.writeheader()
         writer.writerows(rows)
-    json_path.write_text(json.dumps({"meta": meta or {}, "rows": rows}, indent=1, default=json_default))
+    jsonio.write(json_path, {"meta": meta or {}, "rows": rows})   # strict JSON: NaN -> null
     return csv_path, json_path
 
 
