@@ -1,6 +1,7 @@
 """The SMC engine: determinism, resume, batching, missing data, collapse, bad observations."""
 import math
 import pickle
+import warnings
 
 import numpy as np
 import pytest
@@ -61,11 +62,15 @@ def test_batched_streams_match_lone_streams_in_distribution(targets):
     net = reaching.build(targets)
     clip = demonstrators.human_reach(targets, 1, seed=11)
     repeats = 64
-    batch = msp.compile(net, particles=100, proposal="bootstrap", seed=0).run(
-        {"z": clip.z.expand(repeats, -1, -1)})
-    lone = torch.stack([
-        msp.compile(net, particles=100, proposal="bootstrap", seed=s).run(clip.observations).log_evidence
-        for s in range(1, repeats + 1)])
+    with warnings.catch_warnings():
+        # 128 bootstrap filters at 100 particles on a human reach: a few lose the track for some frames
+        # (DegeneracyWarning, rightly); the law of the estimates is compared with those runs included.
+        warnings.simplefilter("ignore", msp.DegeneracyWarning)
+        batch = msp.compile(net, particles=100, proposal="bootstrap", seed=0).run(
+            {"z": clip.z.expand(repeats, -1, -1)})
+        lone = torch.stack([
+            msp.compile(net, particles=100, proposal="bootstrap", seed=s).run(clip.observations).log_evidence
+            for s in range(1, repeats + 1)])
     # Two-sample z-test on the log-evidence estimates (independent runs either way).
     a, b = batch.log_evidence, lone
     z = (a.mean() - b.mean()) / torch.sqrt(a.var() / repeats + b.var() / repeats)
