@@ -172,6 +172,8 @@ def diagnose_traces(ess, increments, resampled, injected, ancestors, observed, n
                     tolerance: float = 12.0, squeeze: bool = True) -> Diagnostics:
     """Apply the two rules of the module docstring to a run's traces (all ``(B, T)``)."""
     floor = ess_floor_for(num_particles) if ess_floor is None else float(ess_floor)
+    # Diagnostics read numbers off a run; a filter whose parameters are being learned carries gradients.
+    ess, increments = ess.detach(), increments.detach()
     collapsed = long_runs(ess.double() < floor, observed, run_length)
     surprising = [[] for _ in collapsed]
     if calibration is not None:
@@ -213,7 +215,8 @@ def calibration_from(increments: torch.Tensor, observed: torch.Tensor, minimum_s
     ``minimum_spread`` nats, so that a model whose increments hardly vary
     (near-deterministic observations) does not turn noise into alarms.
     """
-    values = torch.where(observed, increments.double(), torch.full_like(increments.double(), math.nan))
+    increments = increments.detach().double()
+    values = torch.where(observed, increments, torch.full_like(increments, math.nan))
     values = torch.where(torch.isfinite(values), values, torch.full_like(values, math.nan))
     median = values.nanmedian(0).values
     deviation = (values - median).abs()
