@@ -116,3 +116,24 @@ def test_a_singular_observation_covariance_cannot_weight_a_bootstrap_particle():
     assert bool(torch.isfinite(torch.as_tensor(msp.exact(net).run({"z": z}).log_evidence)))
     with pytest.raises(msp.ModelError, match="'z': its noise covariance is singular"):
         msp.compile(net, particles=10, proposal="bootstrap").run({"z": z})
+
+
+CORRELATED = np.array([[1.0, 0.95], [0.95, 1.0]])
+
+
+def correlated_net():
+    net = msp.DBN("correlated")
+    net.node("x", msp.Real(2), init=cpd.LinearGaussian([], np.zeros(2), cov=CORRELATED),
+             cpd=cpd.LinearGaussian([0.9], np.zeros(2), cov=CORRELATED, given=["x[t-1]"]))
+    net.node("z", msp.Real(2), cpd=cpd.Gaussian(0.3, given=["x"]), observed=True)
+    return net
+
+
+def test_bootstrap_draws_full_covariance_noise_jointly():
+    """A strongly correlated state noise: drawing it per coordinate misses the evidence by ~16 nats."""
+    z = msp.simulate(correlated_net(), frames=10, seed=0, dtype=torch.float64)["z"]
+    exact = float(msp.exact(correlated_net()).run({"z": z}).log_evidence)
+    estimates = [float(msp.compile(correlated_net(), particles=1000, seed=seed, proposal="bootstrap",
+                                   dtype=torch.float64).run({"z": z}).log_evidence) for seed in range(6)]
+    standard_error = np.std(estimates, ddof=1) / np.sqrt(len(estimates))
+    assert abs(np.mean(estimates) - exact) < 4 * standard_error + 0.05, (estimates, exact)
