@@ -2,10 +2,11 @@
 
 * all nodes discrete: forward filtering by variable elimination over the
   two-slice structure (``inference/exact_discrete.py``);
-* real nodes linear-Gaussian given static discrete nodes (the reaching model:
-  the goal persists): a bank of Kalman filters, one per joint configuration of
-  the discrete latents -- the Rao-Blackwellised program run once per
-  configuration with its prior as weight, never resampled;
+* real nodes linear-Gaussian given discrete latents that are static (the
+  reaching model: the goal persists) or deterministic (a clock, a phase counter,
+  a left-to-right progression: one successor per configuration): a bank of
+  Kalman filters, one per slice-0 configuration, run as one batched recursion
+  (``exact_bank.KalmanBank``, ``inference/kalman_bank.py``); ``smooth`` gives RTS;
 * switching linear-Gaussian models (``Sticky`` discrete nodes), where exact
   inference is exponential in T: ``exact(net, approximate=True)`` returns the
   interacting-multiple-model filter ``IMMApproximate`` (``inference/imm.py``),
@@ -18,12 +19,13 @@ import math
 
 import torch
 
-from .compile import plan_slices, rao_blackwell_reason, slice0_configurations, stratified_allocation
+from .bank_plan import deterministic_reason
+from .compile import plan_slices, rao_blackwell_reason, stratified_allocation
 from .errors import ModelError
+from .exact_bank import KalmanBank
 from .graph.cpd import Fn, Persist
 from .graph.dbn import DBN
 from .graph.spaces import Discrete
-from .inference.smc import SMCEngine
 
 
 class ExactEngine:
@@ -33,44 +35,6 @@ class ExactEngine:
 
     def run(self, observations: dict, progress: bool = False):
         raise NotImplementedError
-
-
-class KalmanBank(ExactEngine):
-    """Exact filtering for conditionally linear-Gaussian DBNs with static discrete latents.
-
-    Every joint configuration ``k`` of the discrete latents runs one Kalman
-    filter; its weight is ``p(k) p(obs_0:t | k)``, so ``marginal`` is exact and
-    ``log_evidence = log sum_k p(k) p(obs | k)``.
-    """
-
-    method = "kalman_bank"
-
-    def __init__(self, net: DBN, dtype=torch.float64):
-        structure = net.validate()
-        discrete = [n for n in structure.latent if isinstance(net.nodes[n].space, Discrete)]
-        missing = [n for n in discrete if n not in structure.slice0]
-        if missing:
-            raise ModelError(f"node {missing[0]!r} has no slice-0 value; the Kalman bank needs every discrete "
-                             f"latent in slice 0")
-        if math.prod(net.nodes[n].space.card for n in discrete) > 200_000:
-            raise ModelError(f"the Kalman bank would need more than 200,000 filters (discrete latents "
-                             f"{discrete}); use SMC instead")
-        configs = slice0_configurations(net)
-        uncovered = sorted(set(discrete) - set(configs))
-        if uncovered:
-            raise ModelError(f"node {uncovered[0]!r} depends on an observed node in slice 0, so the Kalman bank "
-                             f"cannot enumerate it; use SMC")
-        num_configs = next(iter(configs.values())).shape[0] if configs else 1
-        allocation = stratified_allocation(net, num_configs)
-        program = plan_slices(net, "rao_blackwell", dtype=dtype, allocation=allocation)
-        self.net, self.num_configs = net, num_configs
-        # One particle per configuration, never resampled: the weights are exact.
-        self.engine = SMCEngine(program, num_configs, ess_threshold=0.0, on_collapse="continue")
-
-    def run(self, observations: dict, progress: bool = False):
-        result = self.engine.run(observations, progress=progress)
-        result.method = self.method
-        return result
 
 
 def exact_reason(net: DBN) -> str | None:
@@ -173,13 +137,15 @@ def imm_approximate(net: DBN, dtype=torch.float64):
     return IMMApproximate(program, configuration_transition(net, discrete, allocation.values))
 
 
-def exact(net: DBN, dtype=torch.float64, approximate: bool = False, on_collapse: str = "raise") -> ExactEngine:
+def exact(net: DBN, dtype=torch.float64, approximate: bool = False, on_collapse: str = "raise",
+          device="cpu") -> ExactEngine:
     """The exact engine that fits ``net``, or ``ModelError`` saying why none does.
 
     ``approximate=True``: where exact inference is exponential (a switching
     linear-Gaussian model with ``Sticky`` discrete nodes) return the approximate
     IMM filter (``method == "imm_approximate"``) instead of raising; models with
-    an exact engine still get the exact one.
+    an exact engine still get the exact one. ``device``: where the engine's tensors
+    live (the Kalman bank; results are identical on the CPU either way).
     """
     reason = exact_reason(net)
     if reason is not None:
@@ -190,17 +156,17 @@ def exact(net: DBN, dtype=torch.float64, approximate: bool = False, on_collapse:
     rb = rao_blackwell_reason(net, structure)
     if rb is not None:
         raise ModelError(f"no exact engine for DBN {net.name!r}: {rb}")
-    for name in structure.latent:
-        node = net.nodes[name]
-        if isinstance(node.space, Discrete) and not node.static:
+    discrete = [n for n in structure.latent if isinstance(net.nodes[n].space, Discrete)]
+    for name in discrete:
+        why = deterministic_reason(net, name, discrete)
+        if why is not None:
             if approximate:
                 return imm_approximate(net, dtype=dtype)
             raise ModelError(
-                f"no exact engine for DBN {net.name!r}: discrete node {name!r} changes over time "
-                f"({node.cpd.family}), so exact inference over the real nodes is exponential in T; "
-                f"use msp.exact(net, approximate=True) for the IMM filter (IMMApproximate, approximate) or "
+                f"no exact engine for DBN {net.name!r}: {why}; use "
+                f"msp.exact(net, approximate=True) for the IMM filter (IMMApproximate, approximate) or "
                 f"msp.compile for SMC")
-    return KalmanBank(net, dtype=dtype)
+    return KalmanBank(net, dtype=dtype, device=device, on_collapse=on_collapse)
 
 
 __all__ = ["ExactEngine", "KalmanBank", "configuration_transition", "discrete_forward", "discrete_template", "exact",

@@ -87,10 +87,8 @@ def test_covariances_stay_symmetric_positive_definite():
     targets = demonstrators.layout(5)
     z = _reach(targets, 3, seed=11, frames=80, missing=0.3)
     bank = msp.exact(reaching.build(targets))
-    state = bank.engine.init()
-    for t in range(len(z)):
-        state = bank.engine.step(state, {"z": torch.tensor(z[t])})
-        cov = state.particles.gaussian[1]                         # (B, K, N, N), every filter of the bank
+    filtered = bank.filter({"z": torch.tensor(z)})[0]
+    for t, cov in enumerate(torch.as_tensor(filtered.cov)[1:], start=1):   # (U, G, n, n): every filter class
         assert torch.equal(cov, cov.transpose(-1, -2)), f"frame {t}: covariance not symmetric"
         assert bool((torch.linalg.eigvalsh(cov) > 0).all()), f"frame {t}: covariance not positive-definite"
     result = bank.run({"z": torch.tensor(z)})

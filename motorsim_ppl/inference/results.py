@@ -11,6 +11,7 @@ at frame 0: it is undefined there, not unknown.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import torch
@@ -32,6 +33,8 @@ class FilterResult:
     injections: list = field(default_factory=list)
     extras: dict = field(default_factory=dict)
     log_evidence_total: torch.Tensor | None = None   # (B,) as accumulated online (same bits as the state's)
+    # Per-hypothesis evidence: {name: (B, T, K)} cumulative log p(obs_0:t | name = v) (exact engines fill it).
+    log_evidence_by_value: Mapping[str, torch.Tensor] = field(default_factory=dict)
 
     # -- construction ---------------------------------------------------------------
     @classmethod
@@ -89,6 +92,17 @@ class FilterResult:
     def active_models(self, name: str) -> torch.Tensor:
         """How many values of a discrete node hold at least one particle: ``(T,)``."""
         return self._get(self.active, name, "active-model count (discrete nodes only)")
+
+    def log_evidence_by(self, name: str) -> torch.Tensor:
+        """Cumulative ``log p(obs_0:t | name = v)``: ``(T, K)`` [or ``(B, T, K)``], float64.
+
+        Exact for the Kalman bank and discrete forward filtering, for a static discrete
+        latent ``name``; the other discrete latents are marginalised under their prior
+        given ``name = v``. A value the prior rules out reads ``-inf``. Bayes factors and
+        leave-one-out need one run: ``log_evidence_by("i")[-1, a] - log_evidence_by("i")[-1, b]``.
+        """
+        return self._get(self.log_evidence_by_value, name, "per-value evidence (static discrete latents of exact "
+                                                           "engines)")
 
     @property
     def log_evidence(self) -> torch.Tensor:

@@ -1,0 +1,236 @@
+"""Plan a Kalman bank from a declaration: per-configuration linear-Gaussian maps, once.
+
+The compile side of ``inference/kalman_bank.py``. For every joint configuration
+``k`` of the discrete latents (those with positive slice-0 prior), the real nodes
+of a slice form the block ``y = M y + C s_prev + c + e`` (``programs.SlicePlan``
+layout); solving the unit lower-triangular system once gives
+
+    y = F s_prev + f + A e,    F = (I - M)^{-1} C,  f = (I - M)^{-1} c,  Q = A diag(noise) A^T,
+
+with the rows reordered observed components first. Slice 0 has no ``s_prev`` and
+its block is embedded in the step's layout (nodes absent from slice 0 get zero
+rows: their frame-0 value is undefined, ``NaN`` in results).
+
+Discrete latents may be static (``Persist``) or *deterministic* (a ``Table`` whose
+rows are one-hot given discrete-latent parents: a clock, a phase counter, a
+left-to-right progression). Each configuration then follows one trajectory, so
+the bank keeps exactly ``K`` filters at every frame; the maps are planned for
+every joint value a trajectory visits (``modes``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .compile import plan_slices, slice0_configurations
+from .errors import ModelError
+from .graph.dbn import DBN
+from .graph.spaces import Discrete
+
+
+@dataclass
+class BlockMaps:
+    """``F`` ``(D, N, n)``, ``f`` ``(D, N)``, ``Q`` ``(D, N, N)`` for ``D`` modes (observed rows first)."""
+
+    transition: torch.Tensor
+    offset: torch.Tensor
+    noise_cov: torch.Tensor
+
+
+def deterministic_reason(net: DBN, name: str, discrete: list) -> str | None:
+    """Why discrete latent ``name`` does not follow one successor per configuration (``None``: it does)."""
+    node = net.nodes[name]
+    if node.static:
+        return None
+    cpd = node.step_cpd()
+    outside = [str(r) for r in cpd.parents if r.name not in discrete]
+    if outside:
+        return (f"discrete node {name!r} reads {outside}, which are not discrete latents, so its path is not "
+                f"fixed by the configuration")
+    cards = [net.nodes[r.name].space.card for r in cpd.parents]
+    table = cpd.full_table(cards).detach().double().expand(*cards, node.space.card)
+    one_hot = bool(((table == 0) | (table == 1)).all()) and bool((table.sum(-1) == 1).all())
+    if not one_hot:
+        return (f"discrete node {name!r} changes over time at random ({cpd.family} with rows that are not "
+                f"one-hot), so the configurations branch every frame and exact inference over the real nodes is "
+                f"exponential in T (a deterministic one-hot table, e.g. a clock, would be exact)")
+    return None
+
+
+def _linear_block(plan, cpds: dict, values: dict, num_modes: int, latent_layout: dict, num_latent: int, dtype,
+                  device):
+    """``M (D, N, N)``, ``C (D, N, n)``, ``c (D, N)``, noise variances ``(D, N)`` of one slice's block."""
+    num = plan.block_dim
+    M = torch.zeros(num_modes, num, num, dtype=dtype, device=device)
+    C = torch.zeros(num_modes, num, num_latent, dtype=dtype, device=device)
+    c = torch.zeros(num_modes, num, dtype=dtype, device=device)
+    noise = torch.zeros(num_modes, num, dtype=dtype, device=device)
+    M, C, c, noise = M.clone(), C.clone(), c.clone(), noise.clone()
+    for name in plan.block:
+        cpd, rows = cpds[name], plan.layout[name]
+        parents = [values.get(ref.name) if ref.name in values else None for ref in cpd.parents]
+        form = cpd.linear_form(parents)
+        c[:, rows] = c[:, rows] + form.bias.to(dtype).expand(num_modes, -1)
+        noise[:, rows] = (form.scale.to(dtype) ** 2).expand(num_modes, -1)
+        for index, weight in form.weights.items():
+            ref = cpd.parents[index]
+            weight = weight.to(dtype).expand(num_modes, *weight.shape[-2:])
+            if ref.lag == 0:
+                M[:, rows, plan.layout[ref.name]] = weight
+            else:
+                C[:, rows, latent_layout[ref.name]] = weight
+    return M, C, c, noise
+
+
+def _solve_block(M, C, c, noise):
+    """``F = (I - M)^{-1} C``, ``f = (I - M)^{-1} c``, ``Q = A diag(noise) A^T`` with ``A = (I - M)^{-1}``."""
+    eye = torch.eye(M.shape[-1], dtype=M.dtype, device=M.device)
+    inverse = torch.linalg.solve_triangular(eye - M, eye.expand_as(M), upper=False, unitriangular=True)
+    F = inverse @ C
+    f = (inverse @ c.unsqueeze(-1)).squeeze(-1)
+    Q = (inverse * noise.unsqueeze(-2)) @ inverse.transpose(-1, -2)
+    return F, f, 0.5 * (Q + Q.transpose(-1, -2))
+
+
+class BankPlan:
+    """Everything ``msp.exact``'s Kalman bank needs, planned once from ``net``.
+
+    Attributes: ``configurations`` ``{name: (K,)}`` slice-0 values, ``log_prior`` ``(K,)``,
+    ``latent_layout`` (node -> slice of the state ``s``), ``observed_layout`` (node -> slice of
+    the observed components), ``first_nodes`` (real latents present in slice 0),
+    ``deterministic`` (discrete latents that change deterministically).
+    """
+
+    def __init__(self, net: DBN, dtype=torch.float64, device="cpu"):
+        self.net, self.dtype, self.device = net, dtype, torch.device(device)
+        structure = net.validate()
+        spaces = {n: node.space for n, node in net.nodes.items()}
+        self.discrete = [n for n in structure.latent if isinstance(spaces[n], Discrete)]
+        for name in self.discrete:
+            reason = deterministic_reason(net, name, self.discrete)
+            if reason is not None:
+                raise ModelError(f"no exact engine for DBN {net.name!r}: {reason}; use "
+                                 f"msp.exact(net, approximate=True) for the IMM filter (approximate) or "
+                                 f"msp.compile for SMC")
+        self.deterministic = [n for n in self.discrete if not net.nodes[n].static]
+        configs = slice0_configurations(net)
+        uncovered = sorted(set(self.discrete) - set(configs))
+        if uncovered:
+            raise ModelError(f"node {uncovered[0]!r} has no slice-0 value or depends on an observed node in "
+                             f"slice 0, so the Kalman bank cannot enumerate it; use SMC")
+        self.num_configs = next(iter(configs.values())).shape[0] if configs else 1
+        self.configurations = {n: v.to(self.device) for n, v in configs.items()}
+        self.observed_discrete = [n for n in structure.observed if isinstance(spaces[n], Discrete)]
+        programs = plan_slices(net, "rao_blackwell", dtype=dtype)
+        self.first_plan, self.step_plan = programs.first, programs.step_plan
+        self._layouts(spaces)
+        self.log_prior = self.prior(structure)
+        self._trajectories: dict[int, tuple] = {}
+
+    # -- layout ---------------------------------------------------------------------
+    def _layouts(self, spaces):
+        step = self.step_plan
+        self.order = list(step.observed_index) + list(step.latent_index)     # block rows, observed first
+        self.num_observed, self.num_latent = len(step.observed_index), len(step.latent_index)
+        self.latent_layout = dict(step.latent_layout)
+        self.observed_layout, start = {}, 0
+        for name in step.block:
+            if name in step.observed:
+                self.observed_layout[name] = slice(start, start + spaces[name].dim)
+                start += spaces[name].dim
+        first = self.first_plan
+        # Rows of the step block that slice 0's block fills: same node, same offset inside the node.
+        embed = torch.zeros(step.block_dim, first.block_dim, dtype=self.dtype, device=self.device)
+        for name in first.block:
+            rows, cols = step.layout[name], first.layout[name]
+            embed[rows, cols] = torch.eye(rows.stop - rows.start, dtype=self.dtype, device=self.device)
+        self.first_embed = embed[self.order]
+        self.first_nodes = tuple(n for n in first.block if n not in first.observed)
+        self.first_absent = np.ones(self.num_latent, dtype=bool)
+        for name in self.first_nodes:
+            self.first_absent[self.latent_layout[name]] = False
+        absent = [n for n in self.observed_layout if n not in first.block]
+        self.first_missing = np.zeros(self.num_observed, dtype=bool)
+        for name in absent:
+            self.first_missing[self.observed_layout[name]] = True
+
+    def _cpds(self, plan, first: bool) -> dict:
+        nodes = self.net.nodes
+        return {n: (nodes[n].slice0_cpd() if first else nodes[n].step_cpd()).cast(self.dtype, self.device)
+                for n in plan.order}
+
+    def prior(self, structure) -> torch.Tensor:
+        """``log p(k)`` ``(K,)`` of each configuration under the slice-0 CPDs (recomputed for gradients)."""
+        values = self.configurations
+        log_prior = torch.zeros(self.num_configs, dtype=self.dtype, device=self.device)
+        for name in structure.slice0:
+            if name in values:
+                cpd = self.net.nodes[name].slice0_cpd().cast(self.dtype, self.device)
+                log_prior = log_prior + cpd.log_prob(values[name], [values[r.name] for r in cpd.parents]).to(
+                    self.dtype)
+        return log_prior
+
+    # -- maps -----------------------------------------------------------------------
+    def first_maps(self) -> BlockMaps:
+        """Slice-0 maps per configuration: ``F = 0``; ``f``, ``Q`` embedded in the step layout."""
+        plan = self.first_plan
+        M, C, c, noise = _linear_block(plan, self._cpds(plan, True), self.configurations, self.num_configs, {}, 0,
+                                       self.dtype, self.device)
+        _, f, Q = _solve_block(M, C, c, noise)
+        E = self.first_embed
+        transition = torch.zeros(self.num_configs, len(self.order), self.num_latent, dtype=self.dtype,
+                                 device=self.device)
+        return BlockMaps(transition, (E @ f.unsqueeze(-1)).squeeze(-1), E @ Q @ E.T)
+
+    def step_maps(self, modes: dict, num_modes: int) -> BlockMaps:
+        """Step maps for ``num_modes`` joint discrete values ``modes[name]`` ``(D,)``."""
+        plan = self.step_plan
+        M, C, c, noise = _linear_block(plan, self._cpds(plan, False), modes, num_modes, self.latent_layout,
+                                       self.num_latent, self.dtype, self.device)
+        F, f, Q = _solve_block(M, C, c, noise)
+        order = self.order
+        return BlockMaps(F[:, order], f[:, order], Q[:, order][:, :, order])
+
+    # -- trajectories ---------------------------------------------------------------
+    def trajectories(self, frames: int) -> tuple[dict, torch.Tensor, dict]:
+        """Each configuration's discrete values per frame: ``({name: (T, K)}, mode (T, K), {name: (D,)})``.
+
+        ``mode[t, k]`` indexes the ``D`` distinct joint values visited, whose values the last
+        dict holds. Static latents keep their slice-0 value; deterministic ones follow their
+        one-hot table (one successor per configuration, so ``K`` filters at every frame).
+        """
+        if frames in self._trajectories:
+            return self._trajectories[frames]
+        values = {n: [v] for n, v in self.configurations.items()}
+        order = self.net.validate().step_order
+        for _ in range(1, frames if self.deterministic else 1):
+            current = {}
+            for name in order:
+                if name not in values:
+                    continue
+                node = self.net.nodes[name]
+                if node.static:
+                    current[name] = values[name][-1]
+                    continue
+                cpd = node.step_cpd()
+                parents = [values[r.name][-1] if r.lag else current[r.name] for r in cpd.parents]
+                current[name] = cpd.probs(parents).argmax(-1)
+            for name, value in current.items():
+                values[name].append(value)
+        if not self.deterministic:
+            stacked = {n: v[0].expand(frames, -1) for n, v in values.items()}
+            mode = torch.arange(self.num_configs, device=self.device).expand(frames, -1)
+            out = (stacked, mode, self.configurations)
+        else:
+            stacked = {n: torch.stack(v) for n, v in values.items()}                # (T, K)
+            joint = torch.stack([stacked[n] for n in self.discrete], -1).reshape(-1, len(self.discrete))
+            unique, inverse = torch.unique(joint, dim=0, return_inverse=True)
+            out = (stacked, inverse.reshape(frames, self.num_configs), {n: unique[:, i] for i, n in
+                                                                         enumerate(self.discrete)})
+        self._trajectories[frames] = out
+        return out
+
+
+__all__ = ["BankPlan", "BlockMaps", "deterministic_reason"]

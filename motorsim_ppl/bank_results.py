@@ -1,0 +1,218 @@
+"""Readouts of the Kalman bank: filtering and RTS-smoothed results in the shared ``FilterResult``.
+
+Filtering: with ``w_tk = p(k | z_0:t)`` (``log_joint`` normalised), a discrete
+latent's marginal is ``sum_k w_tk [n_t(k) = v]`` and a real latent's moments are
+those of the mixture ``sum_k w_tk N(m_tk, P_tk)``.
+
+Smoothing (Rauch, Tung & Striebel 1965), per configuration::
+
+    J_t  = P_t F_s^T Sigma_ss,t+1^{-1}          (F_s, Sigma_ss of frame t + 1)
+    m'_t = m_t + J_t (m'_t+1 - F_s m_t - f_s)
+    P'_t = P_t + J_t (P'_t+1 - Sigma_ss,t+1) J_t^T
+
+then mixed by the *final* posterior ``p(k | z_0:T-1)``: a configuration is a whole
+discrete path (static, or deterministic from its slice-0 value), so its smoothed
+probability is the same at every frame -- for a static goal, ``p(i_t | z_0:T-1)``
+equals the last filtering posterior at every ``t``.
+
+Shapes as in ``inference/kalman_bank.py``; results are ``(B, T, ...)`` torch tensors
+on the bank's device.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+
+import numpy as np
+import torch
+
+from .inference.kalman_bank import apply_classes, logsumexp
+from .inference.results import FilterResult
+
+
+def _tensor(array, bank) -> torch.Tensor:
+    if isinstance(array, np.ndarray):
+        tensor = torch.from_numpy(np.ascontiguousarray(array))
+        return tensor if bank.device.type == "cpu" else tensor.to(bank.device)
+    return array
+
+
+def _one_hot(values: torch.Tensor, card: int, bank):
+    table = torch.nn.functional.one_hot(values.long(), card).to(dtype=bank.dtype)
+    return table.cpu().double().numpy() if bank.backend == "numpy" else table.to(bank.device)
+
+
+def _mixture(bank, weights, mean, cov, stream_class, class_of):
+    """Moments ``(T, B, n)``, ``(T, B, n, n)`` of ``sum_k w_tk N(m_tk, P_t,class(k))``."""
+    total = (weights[..., None, :] @ mean)[..., 0, :]
+    covs = cov[:, stream_class] if cov.shape[1] > 1 else cov                         # (T, B|1, G, n, n)
+    groups = int(class_of.max()) + 1
+    if groups == 1:
+        within = covs[:, :, 0] * weights.sum(-1)[..., None, None]                  # one class: P_t shared
+    else:
+        membership = _one_hot(torch.as_tensor(class_of), groups, bank)              # (K, G)
+        within = ((weights @ membership)[..., None, None] * covs).sum(2)
+    centred = mean - total[:, :, None]
+    spread = (centred * weights[..., None]).swapaxes(-1, -2) @ centred
+    return total, within + spread
+
+
+def _undefined_at_first_frame(array):
+    """A copy with frame 0 (axis 1 of ``(B, T, ...)``) set to NaN: the node has no slice-0 value."""
+    if isinstance(array, np.ndarray):
+        array = array.copy()
+        array[:, 0] = math.nan
+        return array
+    return torch.cat([torch.full_like(array[:, :1], math.nan), array[:, 1:]], 1)
+
+
+class Readouts:
+    """Block-wise accumulation of a run's readouts (frames ``start:stop`` at a time)."""
+
+    def __init__(self, bank, stream_class, class_of, values):
+        self.bank, self.stream_class, self.class_of, self.values = bank, stream_class, class_of, values
+        self.marginals = {name: [] for name in bank.plan.discrete}
+        self.moments: list = []
+        self.weights: list = []
+
+    def add(self, start: int, stop: int, weights, mean, cov):
+        """Frames ``start:stop``: ``weights`` ``(C, B, K)``, ``mean`` ``(C, B, K, n)``, ``cov`` ``(C, U, G, n, n)``."""
+        bank, plan = self.bank, self.bank.plan
+        for name in plan.discrete:
+            card = bank.net.nodes[name].space.card
+            if name in plan.deterministic:
+                table = _one_hot(self.values[name][start:stop], card, bank)
+                self.marginals[name].append(bank.ops.einsum("tbk,tkc->tbc", weights, table))
+            else:
+                self.marginals[name].append(weights @ bank.one_hot(name))
+        if plan.num_latent:
+            self.moments.append(_mixture(bank, weights, mean, cov, self.stream_class, self.class_of))
+        self.weights.append((weights * weights).sum(-1))
+
+    def finish(self):
+        """``(marginals, means, covs, active, sum of squared weights (B, T))`` as ``(B, T, ...)``."""
+        bank, plan = self.bank, self.bank.plan
+        cat = np.concatenate if bank.backend == "numpy" else torch.cat
+        frames = sum(w.shape[0] for w in self.weights)
+        marginals, active = {}, {}
+        for name, parts in self.marginals.items():
+            marginals[name] = _tensor(cat(parts).swapaxes(0, 1), bank)
+            if name in plan.deterministic:
+                count = torch.tensor([len(torch.unique(self.values[name][t])) for t in range(frames)])
+            else:
+                count = torch.full((frames,), bank.value_count(name))
+            active[name] = count.to(bank.device).expand(marginals[name].shape[0], -1)
+        means, covs = {}, {}
+        if self.moments:
+            total = cat([m[0] for m in self.moments]).swapaxes(0, 1)
+            spread = cat([m[1] for m in self.moments]).swapaxes(0, 1)
+            for name, part in plan.latent_layout.items():
+                node_mean, node_cov = total[..., part], spread[..., part, part]
+                if name not in plan.first_nodes:
+                    node_mean, node_cov = _undefined_at_first_frame(node_mean), _undefined_at_first_frame(node_cov)
+                means[name], covs[name] = _tensor(node_mean, bank), _tensor(node_cov, bank)
+        return marginals, means, covs, active, cat(self.weights).swapaxes(0, 1)
+
+
+class EvidenceByValue(Mapping):
+    """``{name: (B, T, card)}`` cumulative ``log p(z_0:t | name = v)`` for static discrete latents, computed
+    when first read (a run over many configurations need not pay for it).
+
+    The other discrete latents are marginalised under their prior given ``name = v``:
+    ``log sum_{k: n(k)=v} p(k) p(z | k) - log p(n = v)``; values the prior rules out read ``-inf``.
+    Each value's configurations are summed with their own max shift (a group far below the
+    best one still gets its finite evidence).
+    """
+
+    def __init__(self, bank, log_joint):
+        self.bank, self.log_joint, self.cache = bank, log_joint, {}
+        self.names = [n for n in bank.plan.discrete if n not in bank.plan.deterministic]
+
+    def __iter__(self):
+        return iter(self.names)
+
+    def __len__(self):
+        return len(self.names)
+
+    def __getitem__(self, name):
+        if name not in self.names:
+            raise KeyError(name)
+        if name not in self.cache:
+            self.cache[name] = self._compute(name)
+        return self.cache[name]
+
+    def _compute(self, name):
+        bank, log_joint = self.bank, self.log_joint
+        log_prior = bank.as_backend(bank.plan.log_prior)
+        groups, index = bank.value_groups(name)
+        if index is not None:                         # one configuration per value: a permutation
+            value = log_joint[..., index] - log_prior[index]
+        else:
+            columns = []
+            for group in groups:
+                if len(group) == 0:
+                    columns.append(log_joint[..., 0] * 0 - math.inf)
+                    continue
+                columns.append(logsumexp(log_joint[..., group], -1, bank.ops) - logsumexp(log_prior[group], 0,
+                                                                                          bank.ops))
+            value = bank.ops.stack(columns, -1)
+        return _tensor(value, bank).transpose(0, 1)
+
+
+def normalise(bank, log_joint):
+    """``(weights (C, B, K), cumulative log-evidence (C, B))``; a frame nothing explains raises or reads ``-inf``."""
+    ops = bank.ops
+    cumulative = logsumexp(log_joint, -1, ops)
+    finite = np.isfinite(cumulative) if bank.backend == "numpy" else torch.isfinite(cumulative)
+    if not bool(finite.all()):
+        if bank.on_collapse == "raise":
+            from .exact_bank import check_collapse
+
+            check_collapse(cumulative)
+        safe = cumulative * finite if bank.backend == "numpy" else torch.where(finite, cumulative, 0 * cumulative)
+    else:
+        safe = cumulative
+    return (np.exp(log_joint - safe[..., None]) if bank.backend == "numpy" else
+            torch.exp(log_joint - safe[..., None])), cumulative
+
+
+def package(bank, readouts: Readouts, log_joint, cumulative, squeeze: bool, method: str) -> FilterResult:
+    """The ``FilterResult`` of a run: ``log_joint`` ``(T, B, K)``, ``cumulative`` log-evidence ``(T, B)``."""
+    marginals, means, covs, active, squares = readouts.finish()
+    cumulative = cumulative.swapaxes(0, 1)                                              # (B, T)
+    increments = cumulative * 1.0
+    increments[:, 1:] = cumulative[:, 1:] - cumulative[:, :-1]
+    ess = 1.0 / squares if method == "kalman_bank" else cumulative * math.nan
+    cumulative, increments, ess = (_tensor(a, bank) for a in (cumulative, increments, ess))
+    return FilterResult(marginals=marginals, means=means, covs=covs, active=active,
+                        log_evidence_increments=increments, ess_trace=ess,
+                        resampled_trace=torch.zeros(cumulative.shape, dtype=torch.bool, device=bank.device),
+                        squeeze=squeeze, method=method, log_evidence_total=cumulative[:, -1].clone(),
+                        log_evidence_by_value=EvidenceByValue(bank, log_joint))
+
+
+def rts(bank, filtered, model):
+    """Smoothed means ``(T, B, K, n)`` and covariances ``(T, U, G, n, n)`` per configuration."""
+    ops, d = bank.ops, model.num_observed
+    mean, cov, predicted = filtered.mean, filtered.cov, filtered.predicted_cov
+    frames = mean.shape[0]
+    if frames == 1:
+        return mean, cov
+    transition = model.transition[1:, None, :, d:, :]                                  # (T-1, 1, G, n, n)
+    solve = np.linalg.solve if bank.backend == "numpy" else torch.linalg.solve
+    # J_t^T = Sigma_ss,t+1^{-1} F_s P_t (Sigma symmetric positive-definite).
+    gain = solve(predicted[1:], transition @ cov[:-1]).swapaxes(-1, -2)             # (T-1, U, G, n, n)
+    stream_class, class_of = filtered.stream_class, model.class_of
+    ahead = apply_classes(transition, mean[:-1], stream_class, class_of) + model.offset[1:, None, :, d:]
+    drive = mean[:-1] - apply_classes(gain, ahead, stream_class, class_of)
+    smoothed_mean, smoothed_cov = [mean[-1]], [cov[-1]]
+    for t in range(frames - 2, -1, -1):
+        later = apply_classes(gain[t:t + 1], smoothed_mean[-1][None], stream_class, class_of)[0]
+        smoothed_mean.append(later + drive[t])
+        change = smoothed_cov[-1] - predicted[t + 1]
+        now_cov = cov[t] + gain[t] @ change @ gain[t].swapaxes(-1, -2)
+        smoothed_cov.append(0.5 * (now_cov + now_cov.swapaxes(-1, -2)))
+    return ops.stack(smoothed_mean[::-1]), ops.stack(smoothed_cov[::-1])
+
+
+__all__ = ["EvidenceByValue", "Readouts", "normalise", "package", "rts"]

@@ -1,0 +1,306 @@
+"""``KalmanBank``: exact filtering (and RTS smoothing) for conditionally linear-Gaussian DBNs.
+
+Every joint configuration ``k`` of the discrete latents runs one Kalman filter;
+its weight is ``p(k) p(obs_0:t | k)``, so ``marginal`` is exact and
+``log_evidence = log sum_k p(k) p(obs | k)``. The configurations and their maps
+are planned once (``bank_plan.BankPlan``); a run is one batched recursion over
+all configurations and streams (``inference/kalman_bank.py``): numpy on the CPU
+when no parameter asks for gradients (the fastest), torch otherwise (autograd, and
+any ``device``).
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from .bank_plan import BankPlan, BlockMaps
+from .bank_results import Readouts, normalise, package, rts
+from .errors import InferenceError, ModelError
+from .graph.dbn import DBN
+from .inference.kalman_bank import (
+    BankModel,
+    backend_ops,
+    bank_blocks,
+    bank_filter,
+    bank_gains,
+    pattern_classes,
+    repeated_maps,
+)
+from .inference.results import FilterResult
+from .observations import ObservationChecker
+
+
+def _requires_grad(maps: BlockMaps, *more) -> bool:
+    tensors = [maps.transition, maps.offset, maps.noise_cov, *more]
+    return any(t.requires_grad for t in tensors)
+
+
+def _class_of(first: BlockMaps, step: BlockMaps, mode: np.ndarray, merge: bool) -> np.ndarray:
+    """Covariance class of each configuration ``(K,)``: same ``Q_0`` and same ``(F_t, Q_t)`` sequence.
+
+    ``merge=False`` (parameters that need gradients): one class per distinct mode
+    sequence, so no configuration borrows another's covariance (equal values may be
+    different parameters).
+    """
+    configs = mode.shape[1]
+    if merge:
+        rows0 = first.noise_cov.detach().cpu().reshape(configs, -1).numpy()
+        step_rows = torch.cat([step.transition.detach().cpu().flatten(1), step.noise_cov.detach().cpu().flatten(1)],
+                              1).numpy()
+        _, step_id = np.unique(step_rows, axis=0, return_inverse=True)
+        _, first_id = np.unique(rows0, axis=0, return_inverse=True)
+        sequence = np.concatenate([first_id.reshape(1, -1), step_id.reshape(-1)[mode[1:]]], 0)
+    else:
+        sequence = np.concatenate([np.arange(configs).reshape(1, -1), mode[1:]], 0)
+    _, class_of = np.unique(sequence.T, axis=0, return_inverse=True)
+    return class_of.reshape(-1)
+
+
+class KalmanBank:
+    """Exact filtering for conditionally linear-Gaussian DBNs with static or deterministic discrete latents.
+
+    Parameters
+    ----------
+    net : the declaration (real nodes linear-Gaussian given the discrete latents).
+    dtype : float64 (default) or float32 for the maps and the recursion.
+    device : where every tensor lives (``"cpu"`` default, ``"cuda"``).
+    backend : ``None`` (numpy on the CPU unless a parameter requires grad, else torch),
+        ``"numpy"`` or ``"torch"``.
+    on_collapse : ``"raise"`` an ``InferenceError`` naming the frame no configuration explains, or
+        ``"continue"`` (``-inf`` log-evidence).
+
+    ``run(obs)`` returns the shared ``FilterResult`` with ``method == "kalman_bank"``;
+    ``smooth(obs)`` the smoothed one (``p(n_t | obs_0:T-1)``).
+    """
+
+    method = "kalman_bank"
+
+    def __init__(self, net: DBN, dtype=torch.float64, device="cpu", backend: str | None = None,
+                 on_collapse: str = "raise"):
+        if on_collapse not in ("raise", "continue"):
+            raise ModelError(f"on_collapse must be 'raise' or 'continue', got {on_collapse!r}")
+        self.net, self.dtype, self.on_collapse = net, dtype, on_collapse
+        self.device = torch.device(device)
+        self.plan = BankPlan(net, dtype=dtype, device=self.device)
+        self.num_configs = self.plan.num_configs
+        self.first = self.plan.first_maps()
+        self.step_cache: dict = {}
+        structure = net.validate()
+        self.checker = ObservationChecker({n: net.nodes[n].space for n in structure.observed}, dtype=dtype)
+        self.static_step = None if self.plan.deterministic else self.plan.step_maps(self.plan.configurations,
+                                                                                    self.num_configs)
+        needs_grad = _requires_grad(self.first, self.plan.log_prior) or (
+            self.static_step is not None and _requires_grad(self.static_step))
+        if backend is None:
+            backend = "numpy" if self.device.type == "cpu" and not needs_grad else "torch"
+        if backend not in ("numpy", "torch"):
+            raise ModelError(f"backend must be 'numpy' or 'torch', got {backend!r}")
+        if backend == "numpy" and (needs_grad or self.device.type != "cpu"):
+            raise ModelError("backend='numpy' runs on the CPU without gradients; use backend='torch' for "
+                             "device='cuda' or parameters that require grad")
+        self.backend, self.ops, self.merge = backend, backend_ops(backend), not needs_grad
+        self._numpy_cache: dict = {}
+        self._models: dict = {}
+
+    # -- per-length plan ---------------------------------------------------------------
+    def as_backend(self, tensor: torch.Tensor):
+        if self.backend == "numpy":
+            key = id(tensor)
+            if key not in self._numpy_cache:
+                self._numpy_cache[key] = (tensor, tensor.detach().cpu().double().numpy())
+            return self._numpy_cache[key][1]
+        return tensor
+
+    def value_groups(self, name: str) -> tuple[list, object]:
+        """For each value ``v`` of static latent ``name``, the configurations holding it (index arrays), and
+        the index of the one configuration per value when each value has exactly one (else ``None``)."""
+        key = ("groups", name)
+        if key not in self._numpy_cache:
+            values = self.plan.configurations[name].cpu().numpy()
+            card = self.net.nodes[name].space.card
+            groups = [np.flatnonzero(values == v) for v in range(card)]
+            index = np.array([g[0] for g in groups]) if all(len(g) == 1 for g in groups) else None
+            if self.backend == "torch":
+                groups = [torch.as_tensor(g, device=self.device) for g in groups]
+                index = None if index is None else torch.as_tensor(index, device=self.device)
+            self._numpy_cache[key] = (groups, index)
+        return self._numpy_cache[key]
+
+    def one_hot(self, name: str):
+        """``(K, card)`` indicator of each configuration's value of static latent ``name``."""
+        key = ("one_hot", name)
+        if key not in self._numpy_cache:
+            card = self.net.nodes[name].space.card
+            table = torch.nn.functional.one_hot(self.plan.configurations[name].long(), card).to(self.dtype)
+            self._numpy_cache[key] = table.cpu().double().numpy() if self.backend == "numpy" else table
+        return self._numpy_cache[key]
+
+    def value_count(self, name: str) -> int:
+        """How many values of static latent ``name`` some configuration holds."""
+        key = ("count", name)
+        if key not in self._numpy_cache:
+            self._numpy_cache[key] = len(torch.unique(self.plan.configurations[name]))
+        return self._numpy_cache[key]
+
+    def model(self, frames: int) -> tuple[BankModel, dict]:
+        """The ``BankModel`` of a ``frames``-long run and each configuration's values ``{name: (T, K)}``.
+
+        Data-independent, so planned once per length (the last few lengths are kept; with
+        gradients it is rebuilt every run, since the parameters may have changed).
+        """
+        if self.merge and frames in self._models:
+            return self._models[frames]
+        out = self._build_model(frames)
+        if self.merge:
+            if len(self._models) >= 8:
+                self._models.pop(next(iter(self._models)))
+            self._models[frames] = out
+        return out
+
+    def _build_model(self, frames: int) -> tuple[BankModel, dict]:
+        if not self.merge:
+            # Parameters that need gradients: plan the maps afresh, so every run has its own
+            # autograd graph (and sees parameters an optimiser has changed since).
+            self.first = self.plan.first_maps()
+            self.plan.log_prior = self.plan.prior(self.net.validate())
+            if not self.plan.deterministic:
+                self.static_step = self.plan.step_maps(self.plan.configurations, self.num_configs)
+            self.step_cache.clear()
+        values, mode, mode_values = self.plan.trajectories(frames)
+        if self.static_step is not None:
+            step = self.static_step
+        elif frames in self.step_cache:
+            step = self.step_cache[frames]
+        else:
+            step = self.step_cache[frames] = self.plan.step_maps(mode_values, next(iter(mode_values.values())).shape[0])
+        mode_np = mode.cpu().numpy()
+        class_of = _class_of(self.first, step, mode_np, self.merge)
+        representative = np.unique(class_of, return_index=True)[1]
+        F, f, Q = self.as_backend(step.transition), self.as_backend(step.offset), self.as_backend(step.noise_cov)
+        f0, Q0 = self.as_backend(self.first.offset), self.as_backend(self.first.noise_cov)
+        rep_mode = mode_np[:, representative]                                        # (T, G)
+        if self.backend == "numpy":
+            transition = np.concatenate([np.zeros((1, len(representative), *F.shape[1:])), F[rep_mode[1:]]], 0)
+            noise = np.concatenate([Q0[representative][None], Q[rep_mode[1:]]], 0)
+            offset = np.concatenate([f0[None], f[mode_np[1:]]], 0)
+        else:
+            rep, rep_mode_t, mode_t = (torch.as_tensor(a, device=self.device) for a in
+                                       (representative, rep_mode, mode_np))
+            transition = torch.cat([torch.zeros(1, len(representative), *F.shape[1:], dtype=F.dtype,
+                                                device=self.device), F[rep_mode_t[1:]]], 0)
+            noise = torch.cat([Q0[rep].unsqueeze(0), Q[rep_mode_t[1:]]], 0)
+            offset = torch.cat([f0.unsqueeze(0), f[mode_t[1:]]], 0)
+        model = BankModel(transition, noise, offset, class_of, self.plan.num_observed,
+                          first_absent=self.plan.first_absent)
+        return model._replace(repeats=repeated_maps(model)), values
+
+    # -- observations -------------------------------------------------------------------
+    def _observations(self, observations: dict):
+        """``(z (T, B, d), present (B, T, d) bool, discrete {name: (values, present)}, B, squeeze, T)``."""
+        values, present, streams, squeeze, frames = self.checker.sequence(observations)
+        parts, masks = [], []
+        for name in self.plan.observed_layout:
+            raw = torch.as_tensor(observations[name])
+            raw = raw if raw.dim() == 3 else raw.unsqueeze(0)
+            parts.append(values[name])
+            masks.append(~torch.isnan(raw.to(self.dtype)))     # per component: a partial frame conditions on the rest
+        z = torch.cat(parts, -1).transpose(0, 1) if parts else torch.zeros(frames, streams, 0, dtype=self.dtype)
+        mask = torch.cat(masks, -1).cpu().numpy() if masks else np.zeros((streams, frames, 0), dtype=bool)
+        if frames and self.plan.first_missing.any():
+            mask[:, 0, self.plan.first_missing] = False
+        z = z.cpu().double().numpy() if self.backend == "numpy" else z.to(device=self.device, dtype=self.dtype)
+        discrete = {n: (values[n], present[n]) for n in self.plan.observed_discrete}
+        return z, mask, discrete, streams, squeeze, frames
+
+    def _discrete_log_likelihood(self, discrete: dict, values: dict, frames: int):
+        """``log p(o_t | configuration)`` ``(T, B, K)`` of observed discrete nodes (``None`` when there are none)."""
+        total = None
+        for name, (observed, present) in discrete.items():
+            node = self.net.nodes[name]
+            terms = []
+            for t in range(frames):
+                cpd = (node.slice0_cpd() if t == 0 else node.step_cpd()).cast(self.dtype, self.device)
+                parents = [values[r.name][t] for r in cpd.parents]
+                log_p = cpd.log_prob(observed[:, t].to(self.device).unsqueeze(-1), [p.unsqueeze(0) for p in parents])
+                terms.append(torch.where(present[:, t].to(self.device).unsqueeze(-1), log_p.to(self.dtype),
+                                         torch.zeros((), dtype=self.dtype, device=self.device)))
+            term = torch.stack(terms)
+            total = term if total is None else total + term
+        if total is not None and self.backend == "numpy":
+            total = total.detach().cpu().double().numpy()
+        return total
+
+    # -- filtering ------------------------------------------------------------------
+    def _prepare(self, observations: dict):
+        """``(model, values, z, patterns, stream_class, extra log-likelihood or None, squeeze)`` of a run."""
+        z, mask, discrete, streams, squeeze, frames = self._observations(observations)
+        model, values = self.model(frames)
+        patterns, stream_class = pattern_classes(mask)
+        extra = self._discrete_log_likelihood(discrete, values, frames)
+        return model, values, z, patterns, stream_class, extra, squeeze
+
+    def _cumulate(self, log_likelihood, running):
+        cumsum = np.cumsum if self.backend == "numpy" else torch.cumsum
+        return running + cumsum(log_likelihood, 0)
+
+    def filter(self, observations: dict):
+        """The raw bank with every frame's means: ``(BankFiltered, log_joint (T, B, K), values, model, squeeze)``."""
+        model, values, z, patterns, stream_class, extra, squeeze = self._prepare(observations)
+        filtered = bank_filter(model, z, patterns, stream_class, backend=self.backend)
+        log_likelihood = filtered.log_likelihood if extra is None else filtered.log_likelihood + extra
+        log_joint = self._cumulate(log_likelihood, self.as_backend(self.plan.log_prior))
+        return filtered, log_joint, values, model, squeeze
+
+    def run(self, observations: dict, progress: bool = False) -> FilterResult:
+        """Filtering marginals ``p(n_t | obs_0:t)``, moments and the exact log-evidence.
+
+        Shapes: ``observations[name]`` ``(T, D)`` or ``(B, T, D)`` (``NaN`` components missing);
+        the result as ``FilterResult``. Runs a block of frames at a time (``bank_blocks``).
+        """
+        model, values, z, patterns, stream_class, extra, squeeze = self._prepare(observations)
+        gains = bank_gains(model, patterns, self.ops)
+        readouts = Readouts(self, stream_class, model.class_of, values)
+        running, joints, cumulatives = self.as_backend(self.plan.log_prior), [], []
+        for block in bank_blocks(model, gains, z, patterns, stream_class, self.ops):
+            log_likelihood = block.log_likelihood
+            if extra is not None:
+                log_likelihood = log_likelihood + extra[block.start:block.stop]
+            log_joint = self._cumulate(log_likelihood, running)
+            running = log_joint[-1]
+            weights, cumulative = normalise(self, log_joint)
+            readouts.add(block.start, block.stop, weights, block.mean, gains.cov[block.start:block.stop])
+            joints.append(log_joint)
+            cumulatives.append(cumulative)
+        cat = np.concatenate if self.backend == "numpy" else torch.cat
+        log_joint = joints[0] if len(joints) == 1 else cat(joints)
+        cumulative = cumulatives[0] if len(cumulatives) == 1 else cat(cumulatives)
+        return package(self, readouts, log_joint, cumulative, squeeze, self.method)
+
+    def smooth(self, observations: dict) -> FilterResult:
+        """Smoothing marginals ``p(n_t | obs_0:T-1)`` and moments (RTS per configuration, mixed by the final
+        posterior ``p(k | obs_0:T-1)``, the same at every frame); the same log-evidence as ``run``."""
+        filtered, log_joint, values, model, squeeze = self.filter(observations)
+        weights, cumulative = normalise(self, log_joint)
+        final = weights[-1:]
+        final = np.broadcast_to(final, weights.shape) if self.backend == "numpy" else final.expand_as(weights)
+        mean, cov = rts(self, filtered, model)
+        readouts = Readouts(self, filtered.stream_class, model.class_of, values)
+        readouts.add(0, weights.shape[0], final, mean, cov)
+        return package(self, readouts, log_joint, cumulative, squeeze, f"{self.method}_smoothed")
+
+    def __repr__(self) -> str:
+        return (f"KalmanBank({self.net.name!r}, configurations={self.num_configs}, backend={self.backend!r}, "
+                f"device={str(self.device)!r})")
+
+
+def check_collapse(log_evidence, frames_first: bool = True):
+    """``InferenceError`` naming the first frame whose evidence no configuration explains."""
+    array = log_evidence.detach().cpu().numpy() if isinstance(log_evidence, torch.Tensor) else log_evidence
+    bad = ~np.isfinite(array)
+    if bad.any():
+        frame, stream = (int(i) for i in np.argwhere(bad)[0])
+        raise InferenceError(f"frame {frame}: no configuration of the Kalman bank explains the observation of "
+                             f"stream {stream}; check the observation at frame {frame}")
+
+
+__all__ = ["KalmanBank", "check_collapse"]

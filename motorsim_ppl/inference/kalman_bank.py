@@ -1,0 +1,490 @@
+"""A bank of Kalman filters run as one batched recursion over configurations and streams.
+
+Every configuration ``k`` of the discrete latents (a goal, a context, a clock
+value ...) makes the real nodes a linear-Gaussian state-space model. Stacking the
+real nodes of one slice into ``y_t`` (observed components first, then the latent
+state ``s_t``)::
+
+    y_t = F_t s_{t-1} + f_t + e_t,     e_t ~ N(0, Q_t),     y_t = (z_t, s_t)
+
+The filter for configuration ``k`` is the textbook recursion in covariance form
+with a Cholesky-factored innovation (Grewal & Andrews 2015, §6; no explicit
+inverse of a covariance)::
+
+    Sigma_t = F_t P_{t-1} F_t^T + Q_t               joint predictive covariance of y_t
+    L_t L_t^T = Sigma_zz                             innovation covariance, Cholesky
+    W_t = L_t^{-1} Sigma_zs                          (triangular solve)
+    P_t = Sigma_ss - W_t^T W_t                       filtered covariance of s_t
+    r_t = z_t - F_z m_{t-1} - f_z,   w_t = L_t^{-1} r_t
+    m_t = F_s m_{t-1} + f_s + W_t^T w_t              filtered mean of s_t
+    log p(z_t | z_0:t-1, k) = -1/2 (|w_t|^2 + 2 log|diag L_t| + d_t log 2 pi)
+
+Why it is fast: the covariance half (``Sigma``, ``L``, ``W``, ``P``) does not
+depend on the data. It is computed once per *class* -- configurations with the
+same ``(F_t, Q_t)`` sequence times streams with the same missing pattern
+(``G x U`` filters; one for the reaching model with a shared gain) -- and stops
+being recomputed once it reaches its fixed point (a time-invariant model with an
+unchanged missing pattern converges geometrically; ``steady_tolerance``). The mean
+half is then linear, ``m_t = A_t m_{t-1} + c_t``, with every ``c_t`` formed for all
+frames at once: each frame costs one batched matrix product over ``(B, K)``.
+
+Missing components (``present`` false) get unit innovation variance and no
+correlation, so they add exactly zero to the log-likelihood and to the update.
+Frame 0 has no previous slice: ``F_0 = 0`` and ``f_0, Q_0`` hold the slice-0 prior.
+
+The same code runs on numpy (``backend="numpy"``: float64 on the CPU, the fastest
+for small problems, no gradients) and on torch (``backend="torch"``: any device,
+differentiable by autograd with respect to every input). Nothing here imports
+``motorsim_ppl.graph``; ``motorsim_ppl.exact`` plans the matrices from a declaration.
+
+Shapes: ``T`` frames, ``B`` streams, ``K`` configurations, ``G`` covariance
+classes of configurations, ``U`` missing-pattern classes of streams, ``N`` block
+dims, ``d`` observed components (the first ``d`` of ``N``), ``n = N - d`` latent
+state dims.
+"""
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+LOG_2PI = math.log(2 * math.pi)
+
+
+class BankModel(NamedTuple):
+    """Per-frame linear-Gaussian maps of a bank (see the module docstring).
+
+    ``transition`` ``(T, G, N, n)`` and ``noise_cov`` ``(T, G, N, N)`` per covariance class;
+    ``offset`` ``(T, K, N)`` per configuration; ``class_of`` ``(K,)`` int, the class of each
+    configuration; ``num_observed`` ``d``.
+    """
+
+    transition: object
+    noise_cov: object
+    offset: object
+    class_of: np.ndarray
+    num_observed: int
+    repeats: np.ndarray | None = None   # (T,) bool: frame t has the same F, Q as t - 1 (None: work it out)
+    first_absent: np.ndarray | None = None   # (n,) bool: latent dims with no slice-0 value
+
+
+class BankFiltered(NamedTuple):
+    """What ``bank_filter`` returns (arrays of the backend used).
+
+    ``log_likelihood`` ``(T, B, K)``: ``log p(z_t | z_0:t-1, k)``; ``mean`` ``(T, B, K, n)``
+    filtered means; ``cov`` ``(T, U, G, n, n)`` filtered covariances; ``predicted_cov``
+    ``(T, U, G, n, n)`` the latent block of ``Sigma_t`` (for smoothing); ``stream_class``
+    ``(B,)`` the missing-pattern class of each stream.
+    """
+
+    log_likelihood: object
+    mean: object
+    cov: object
+    predicted_cov: object
+    stream_class: np.ndarray
+
+
+class _Numpy:
+    """Array operations for the numpy backend (float64, CPU)."""
+
+    stack = staticmethod(np.stack)
+    einsum = staticmethod(np.einsum)
+    log = staticmethod(np.log)
+    abs = staticmethod(np.abs)
+
+    @staticmethod
+    def cholesky(x, strict: bool = False):
+        """Lower Cholesky factor; ``strict``: ``None`` when ``x`` is not positive-definite."""
+        try:
+            return np.linalg.cholesky(x)
+        except np.linalg.LinAlgError:
+            if strict:
+                return None
+            # Singular only when a noise scale is 0 in an observed direction: a jitter of
+            # 1e-12 of the scale keeps the factor finite (as inference.gaussian.condition does).
+            scale = np.abs(np.diagonal(x, axis1=-2, axis2=-1)).max()
+            return np.linalg.cholesky(x + 1e-12 * max(scale, 1e-300) * np.eye(x.shape[-1]))
+
+    @staticmethod
+    def solve_lower(lower, right):
+        return np.linalg.solve(lower, right)
+
+    @staticmethod
+    def diagonal(x):
+        return np.diagonal(x, axis1=-2, axis2=-1)
+
+    @staticmethod
+    def max_abs(x):
+        return float(np.abs(x).max()) if x.size else 0.0
+
+    @staticmethod
+    def zeros(shape, like):
+        return np.zeros(shape)
+
+    @staticmethod
+    def repeat_cat(pieces):
+        """Stack ``[(array, count)]`` along a new leading axis, each array repeated ``count`` times."""
+        if all(count == 1 for _, count in pieces):
+            return np.stack([a for a, _ in pieces])
+        return np.concatenate([np.broadcast_to(a, (count, *a.shape)) for a, count in pieces])
+
+    @staticmethod
+    def asarray(x, like):
+        return np.asarray(x, dtype=np.float64)
+
+
+class _Torch:
+    """Array operations for the torch backend (autograd, any device)."""
+
+    stack = staticmethod(torch.stack)
+    einsum = staticmethod(torch.einsum)
+    log = staticmethod(torch.log)
+    abs = staticmethod(torch.abs)
+
+    @staticmethod
+    def cholesky(x, strict: bool = False):
+        """Lower Cholesky factor; ``strict``: ``None`` when ``x`` is not positive-definite."""
+        lower, info = torch.linalg.cholesky_ex(x)
+        if bool((info > 0).any()):
+            if strict:
+                return None
+            scale = x.diagonal(dim1=-2, dim2=-1).abs().max().clamp_min(1e-300)
+            lower = torch.linalg.cholesky(x + 1e-12 * scale * torch.eye(x.shape[-1], dtype=x.dtype, device=x.device))
+        return lower
+
+    @staticmethod
+    def solve_lower(lower, right):
+        return torch.linalg.solve_triangular(lower, right, upper=False)
+
+    @staticmethod
+    def diagonal(x):
+        return x.diagonal(dim1=-2, dim2=-1)
+
+    @staticmethod
+    def max_abs(x):
+        return float(x.detach().abs().max()) if x.numel() else 0.0
+
+    @staticmethod
+    def zeros(shape, like):
+        return torch.zeros(shape, dtype=like.dtype, device=like.device)
+
+    @staticmethod
+    def repeat_cat(pieces):
+        """Stack ``[(tensor, count)]`` along a new leading axis, each tensor repeated ``count`` times."""
+        return torch.cat([a.unsqueeze(0).expand(count, *a.shape) for a, count in pieces])
+
+    @staticmethod
+    def asarray(x, like):
+        return torch.as_tensor(x, dtype=like.dtype, device=like.device)
+
+
+def backend_ops(name: str):
+    """The operations of backend ``"numpy"`` or ``"torch"``."""
+    return _Numpy if name == "numpy" else _Torch
+
+
+def pattern_classes(present: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Group streams by missing pattern: ``(patterns (U, T, d) bool, stream_class (B,))``."""
+    streams = present.shape[0]
+    flat = present.reshape(streams, -1)
+    if streams == 1 or bool((flat == flat[:1]).all()):
+        return present[:1], np.zeros(streams, dtype=np.int64)
+    patterns, stream_class = np.unique(flat, axis=0, return_inverse=True)
+    return patterns.reshape(-1, *present.shape[1:]), stream_class.reshape(-1)
+
+
+def repeated_maps(model: BankModel) -> np.ndarray:
+    """``(T,)`` bool: frame ``t`` has the same ``F, Q`` as frame ``t - 1`` (frame 0: false)."""
+    frames = model.transition.shape[0]
+    same = np.zeros(frames, dtype=bool)
+    if frames < 2:
+        return same
+    transition = model.transition
+    if isinstance(transition, torch.Tensor):
+        transition, noise = transition.detach(), model.noise_cov.detach()
+        equal_f = (transition[1:] == transition[:-1]).flatten(1).all(1).cpu().numpy()
+        equal_q = (noise[1:] == noise[:-1]).flatten(1).all(1).cpu().numpy()
+    else:
+        noise = model.noise_cov
+        equal_f = (transition[1:] == transition[:-1]).reshape(frames - 1, -1).all(1)
+        equal_q = (noise[1:] == noise[:-1]).reshape(frames - 1, -1).all(1)
+    same[1:] = equal_f & equal_q
+    return same
+
+
+def _same_inputs(model: BankModel, patterns: np.ndarray) -> np.ndarray:
+    """``(T,)`` bool: frame ``t`` has the same ``F, Q`` and missing pattern as frame ``t - 1``."""
+    same = repeated_maps(model) if model.repeats is None else model.repeats.copy()
+    same[1:] &= (patterns[:, 1:] == patterns[:, :-1]).all(axis=(0, 2))
+    return same
+
+
+def covariance_recursion(model: BankModel, patterns: np.ndarray, ops, steady_tolerance: float = 1e-15):
+    """The data-independent half: ``(L, W, P, Sigma_ss)`` per frame, each ``(T, U, G, ...)``.
+
+    Square-root form: with ``P_{t-1} = R R^T``, one Cholesky factor of the joint
+    ``Sigma_t = (F R)(F R)^T + Q_t`` (observed components first) holds the whole update,
+
+        chol(Sigma_t) = [[L_t, 0], [W_t^T, R_t]],    P_t = R_t R_t^T,
+
+    since ``L_t L_t^T = Sigma_zz``, ``W_t^T = Sigma_sz L_t^{-T}`` and ``R_t R_t^T = Sigma_ss - W_t^T W_t``:
+    one factorisation per frame, and ``P_t`` is positive semi-definite by construction.
+    ``patterns`` ``(U, T, d)`` bool. Once ``R`` changes by less than ``steady_tolerance``
+    (relative, max norm) between two frames with the same inputs, the recursion is at
+    its fixed point and the frames that follow with the same inputs reuse it. A singular
+    ``Sigma_t`` (a zero noise scale) falls back to ``covariance_form_recursion``.
+    """
+    frames, d = patterns.shape[1], model.num_observed
+    num_latent = model.transition.shape[-1]
+    full = np.concatenate([patterns, np.ones((*patterns.shape[:2], num_latent), dtype=bool)], -1)
+    present = ops.asarray(full.transpose(1, 0, 2), model.noise_cov)                # (T, U, N)
+    pair = present[..., :, None] * present[..., None, :]
+    missing_eye = (1 - present)[..., None] * ops.asarray(np.eye(d + num_latent), model.noise_cov)
+    any_missing = ~patterns.all(axis=(0, 2))
+    # Latent dims with no slice-0 value get unit variance at frame 0: nothing reads them.
+    if model.first_absent is not None and model.first_absent.any():
+        absent = np.concatenate([np.zeros(d, dtype=bool), model.first_absent])
+        missing_eye[0] = missing_eye[0] + ops.asarray(np.diag(absent.astype(float)), model.noise_cov)
+        any_missing[0] = True
+    same = _same_inputs(model, patterns)
+    factor = ops.zeros((patterns.shape[0], model.transition.shape[1], num_latent, num_latent), model.noise_cov)
+    out, steady, t = [], False, 0
+    changes = np.append(np.flatnonzero(~same), frames)                            # frames with new inputs
+    while t < frames:
+        if steady and same[t]:
+            until = int(changes[np.searchsorted(changes, t)])
+            out[-1][1] += until - t                  # the fixed point serves the whole run of frames
+            t, steady = until, False
+            continue
+        spread = model.transition[t] @ factor                                       # F R (U, G, N, n)
+        joint = spread @ spread.swapaxes(-1, -2) + model.noise_cov[t]
+        if any_missing[t]:
+            # Missing components: unit variance, no correlation -> they drop out exactly.
+            joint = joint * pair[t][:, None] + missing_eye[t][:, None]
+        lower = ops.cholesky(joint, strict=True)
+        if lower is None:
+            return covariance_form_recursion(model, patterns, ops, steady_tolerance)
+        previous, factor = factor, lower[..., d:, d:]
+        out.append([(lower, joint[..., d:, d:]), 1])
+        steady = bool(same[t]) and ops.max_abs(factor - previous) <= steady_tolerance * ops.max_abs(factor)
+        t += 1
+    lower, predicted = (ops.repeat_cat([(o[0][i], o[1]) for o in out]) for i in range(2))
+    factor = lower[..., d:, d:]
+    return lower[..., :d, :d], lower[..., d:, :d].swapaxes(-1, -2), factor @ factor.swapaxes(-1, -2), predicted
+
+
+def covariance_form_recursion(model: BankModel, patterns: np.ndarray, ops, steady_tolerance: float = 1e-15):
+    """``covariance_recursion`` in covariance form: only the innovation covariance is factored.
+
+    The fallback when the joint ``Sigma_t`` is singular (a noise scale of 0 makes a latent
+    direction deterministic); outputs as ``covariance_recursion``.
+
+    ``patterns`` ``(U, T, d)`` bool. Once ``P`` changes by less than ``steady_tolerance``
+    (relative, max norm) between two frames with the same inputs, the recursion is at
+    its fixed point and the frames that follow with the same inputs reuse it.
+    """
+    frames, d = patterns.shape[1], model.num_observed
+    present = ops.asarray(patterns.transpose(1, 0, 2), model.noise_cov)           # (T, U, d)
+    pair = present[..., :, None] * present[..., None, :]
+    missing_eye = (1 - present)[..., None] * ops.asarray(np.eye(d), model.noise_cov)
+    any_missing = ~patterns.all(axis=(0, 2))
+    same = _same_inputs(model, patterns)
+    num_latent = model.transition.shape[-1]
+    cov = ops.zeros((patterns.shape[0], model.transition.shape[1], num_latent, num_latent), model.noise_cov)
+    # out holds (outputs, number of frames they serve): a fixed point serves a whole run of frames.
+    out, steady, t = [], False, 0
+    changes = np.append(np.flatnonzero(~same), frames)                            # frames with new inputs
+    while t < frames:
+        if steady and same[t]:
+            until = int(changes[np.searchsorted(changes, t)])
+            out[-1][1] += until - t
+            t, steady = until, False
+            continue
+        transition = model.transition[t]
+        joint = transition @ cov @ transition.swapaxes(-1, -2) + model.noise_cov[t]   # (U, G, N, N)
+        innovation, cross = joint[..., :d, :d], joint[..., :d, d:]
+        if any_missing[t]:
+            # Missing components: unit variance, no correlation -> they drop out exactly.
+            innovation = innovation * pair[t][:, None] + missing_eye[t][:, None]
+            cross = cross * present[t][:, None, :, None]
+        lower = ops.cholesky(innovation)
+        gain = ops.solve_lower(lower, cross)                                          # W = L^-1 Sigma_zs
+        previous = cov
+        cov = joint[..., d:, d:] - gain.swapaxes(-1, -2) @ gain
+        cov = 0.5 * (cov + cov.swapaxes(-1, -2))
+        out.append([(lower, gain, cov, joint[..., d:, d:]), 1])
+        # The fixed point is only that of the inputs held since the previous frame.
+        steady = bool(same[t]) and ops.max_abs(cov - previous) <= steady_tolerance * ops.max_abs(cov)
+        t += 1
+    lower, gain, cov, predicted = (ops.repeat_cat([(o[0][i], o[1]) for o in out]) for i in range(4))
+    return lower, gain, cov, predicted
+
+
+def _pairs(x, stream_class, class_of, streams: int, configs: int):
+    """Index ``(T, U, G, ...)`` by each stream's and configuration's class -> broadcastable to ``(T, B, K, ...)``."""
+    if x.shape[1] > 1:
+        x = x[:, stream_class]
+    if x.shape[2] > 1:
+        x = x[:, :, class_of]
+    return x
+
+
+def apply_classes(matrix, vectors, stream_class, class_of):
+    """``matrix[t, u(b), g(k)] @ vectors[t, b, k]``: ``(T, U, G, r, c)`` x ``(T, B, K, c)`` -> ``(T, B, K, r)``.
+
+    Shared matrices (one class of each kind) become one ``(B K, c) @ (c, r)`` product per
+    frame, the common case, instead of ``B K`` tiny ones.
+    """
+    frames, streams, configs, width = vectors.shape
+    U, G = matrix.shape[1], matrix.shape[2]
+    if U == 1 and G == 1:
+        return (vectors.reshape(frames, streams * configs, width) @ matrix[:, 0, 0].swapaxes(-1, -2)).reshape(
+            frames, streams, configs, -1)
+    if G == 1:
+        return vectors @ matrix[:, stream_class, 0].swapaxes(-1, -2)               # per (t, b): (K, c) @ (c, r)
+    if U == 1:
+        out = vectors.swapaxes(1, 2) @ matrix[:, 0, class_of].swapaxes(-1, -2)     # per (t, k): (B, c) @ (c, r)
+        return out.swapaxes(1, 2)
+    return (matrix[:, stream_class][:, :, class_of] @ vectors[..., None])[..., 0]
+
+
+class BankGains(NamedTuple):
+    """The data-independent half of a run, each ``(T, U, G, ...)``: ``lower`` ``L_t``, ``cov`` ``P_t``,
+    ``predicted`` the latent block of ``Sigma_t``, ``whiten`` ``L_t^{-1}``, ``kalman`` ``W_t^T L_t^{-1}``
+    ``(n, d)`` and ``mean_map`` ``A_t = F_s - K_t F_z`` ``(n, n)``."""
+
+    lower: object
+    cov: object
+    predicted: object
+    whiten: object
+    kalman: object
+    mean_map: object
+
+
+class BankBlock(NamedTuple):
+    """Frames ``start:stop`` of a run: ``log_likelihood`` ``(C, B, K)``, filtered ``mean`` ``(C, B, K, n)``."""
+
+    start: int
+    stop: int
+    log_likelihood: object
+    mean: object
+
+
+def bank_gains(model: BankModel, patterns: np.ndarray, ops, steady_tolerance: float = 1e-15) -> BankGains:
+    """``covariance_recursion`` plus the gains and mean maps derived from it, for every frame at once."""
+    d = model.num_observed
+    lower, gain, cov, predicted = covariance_recursion(model, patterns, ops, steady_tolerance)
+    eye = ops.asarray(np.eye(d), lower)
+    whiten = ops.solve_lower(lower, eye.expand(lower.shape) if ops is _Torch else eye)
+    kalman = gain.swapaxes(-1, -2) @ whiten
+    transition = model.transition[:, None]                                            # (T, 1, G, N, n)
+    return BankGains(lower, cov, predicted, whiten, kalman, transition[..., d:, :] - kalman @ transition[..., :d, :])
+
+
+def bank_blocks(model: BankModel, gains: BankGains, values, patterns: np.ndarray, stream_class: np.ndarray, ops,
+                block_elements: int = 1 << 16):
+    """The mean half, a block of frames at a time (yields ``BankBlock``).
+
+    Within a block every step but the scan ``m_t = A_t m_{t-1} + c_t`` is one batched
+    operation over its frames; blocks hold about ``block_elements`` numbers per array, so
+    a run over many streams and configurations stays in cache instead of streaming
+    ``(T, B, K, n)`` temporaries through memory.
+    """
+    d, class_of = model.num_observed, model.class_of
+    frames, streams = values.shape[0], values.shape[1]
+    configs, width = model.offset.shape[1], model.transition.shape[-1]
+    present_all = ops.asarray(patterns.transpose(1, 0, 2), values)[:, stream_class][:, :, None]   # (T, B, 1, d)
+    log_det_all = ops.log(ops.abs(ops.diagonal(gains.lower))).sum(-1)                  # (T, U, G); missing: log 1
+    size = max(1, block_elements // max(1, streams * configs * width))
+    last = None
+    for start in range(0, frames, size):
+        stop = min(frames, start + size)
+        frame = slice(start, stop)
+        present = present_all[frame]
+        # z_t - f_z, zero where missing; then c_t = f_s + K_t (z_t - f_z).
+        innovation = (values[frame, :, None, :] - model.offset[frame, None, :, :d]) * present
+        drive = model.offset[frame, None, :, d:] + apply_classes(gains.kalman[frame], innovation, stream_class,
+                                                                 class_of)
+        previous, mean = _mean_scan(gains.mean_map[frame], drive, last, stream_class, class_of, ops)
+        # r_t = z_t - F_z m_{t-1} - f_z, whitened by L_t^-1 (frame 0: F_z = 0, no previous mean).
+        residual = innovation - apply_classes(model.transition[frame, None, :, :d, :], previous, stream_class,
+                                              class_of) * present
+        whitened = apply_classes(gains.whiten[frame], residual, stream_class, class_of)
+        log_det = _pairs(log_det_all[frame, ..., None], stream_class, class_of, 0, 0)[..., 0]
+        log_likelihood = -0.5 * ((whitened * whitened).sum(-1) + 2 * log_det + present.sum(-1) * LOG_2PI)
+        last = mean[-1]
+        yield BankBlock(start, stop, log_likelihood, mean)
+
+
+def bank_filter(model: BankModel, values, patterns: np.ndarray, stream_class: np.ndarray, backend: str = "numpy",
+                steady_tolerance: float = 1e-15, block_elements: int = 1 << 16) -> BankFiltered:
+    """Filter every configuration of every stream (all frames' means kept).
+
+    Parameters
+    ----------
+    model : the per-frame maps (arrays of the backend).
+    values : ``(T, B, d)`` observations, zero where missing (arrays of the backend).
+    patterns, stream_class : from ``pattern_classes`` of the ``(B, T, d)`` presence mask.
+
+    Shapes: see ``BankFiltered``.
+    """
+    ops = backend_ops(backend)
+    gains = bank_gains(model, patterns, ops, steady_tolerance)
+    blocks = list(bank_blocks(model, gains, values, patterns, stream_class, ops, block_elements))
+    cat = np.concatenate if ops is _Numpy else torch.cat
+    log_likelihood = cat([b.log_likelihood for b in blocks]) if len(blocks) > 1 else blocks[0].log_likelihood
+    mean = cat([b.mean for b in blocks]) if len(blocks) > 1 else blocks[0].mean
+    return BankFiltered(log_likelihood, mean, gains.cov, gains.predicted, stream_class)
+
+
+def _mean_scan(mean_map, drive, last, stream_class, class_of, ops):
+    """``m_t = A_t m_{t-1} + c_t`` over a block: ``(previous means, means)``, each ``(C, B, K, n)``.
+
+    ``last`` is the mean before the block (``None`` at frame 0, where ``m_0 = c_0``). numpy
+    writes into one buffer whose shifted views are both results; torch stacks (autograd).
+    """
+    frames, streams, configs, width = drive.shape
+    shared = mean_map.shape[1] == 1 and mean_map.shape[2] == 1
+    if shared:
+        drive = drive.reshape(frames, streams * configs, width)
+        maps = mean_map[:, 0, 0].swapaxes(-1, -2)
+        last = None if last is None else last.reshape(streams * configs, width)
+
+    def step(t, previous):
+        if shared:
+            return previous @ maps[t] + drive[t]
+        return apply_classes(mean_map[t:t + 1], previous[None], stream_class, class_of)[0] + drive[t]
+
+    if ops is _Numpy:
+        buffer = np.empty((frames + 1, *drive.shape[1:]))
+        buffer[0] = 0.0 if last is None else last
+        for t in range(frames):
+            buffer[t + 1] = drive[t] if (t == 0 and last is None) else step(t, buffer[t])
+        previous, mean = buffer[:-1], buffer[1:]
+    else:
+        means = [drive[0] if last is None else step(0, last)]
+        for t in range(1, frames):
+            means.append(step(t, means[-1]))
+        mean = torch.stack(means)
+        first = torch.zeros_like(mean[:1]) if last is None else last.unsqueeze(0)
+        previous = torch.cat([first, mean[:-1]])
+    if shared:
+        previous, mean = (x.reshape(frames, streams, configs, width) for x in (previous, mean))
+    return previous, mean
+
+
+def logsumexp(x, axis: int, ops):
+    """``log sum exp`` along ``axis`` for either backend, ``-inf`` rows kept."""
+    if ops is _Torch:
+        return torch.logsumexp(x, axis)
+    top = np.max(x, axis=axis, keepdims=True)
+    safe = np.where(np.isfinite(top), top, 0.0)
+    with np.errstate(divide="ignore"):
+        return (np.log(np.exp(x - safe).sum(axis, keepdims=True)) + safe).squeeze(axis)
+
+
+__all__ = ["BankBlock", "BankFiltered", "BankGains", "BankModel", "apply_classes", "backend_ops", "bank_blocks",
+           "bank_filter", "bank_gains", "covariance_form_recursion", "covariance_recursion", "logsumexp",
+           "pattern_classes", "repeated_maps"]
