@@ -30,10 +30,10 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 import motorsim_ppl as msp  # noqa: E402
-from motorsim_ppl.compile import plan_slices, stratified_allocation  # noqa: E402
 from motorsim_ppl.exact_bank import KalmanBank  # noqa: E402
 from motorsim_ppl.inference.smc import SMCEngine  # noqa: E402
 from motorsim_ppl.models import demonstrators, reaching  # noqa: E402
+from motorsim_ppl.planning import plan_slices, stratified_allocation  # noqa: E402
 
 BEGIN, END = "<!-- benchmarks/exact_bank.py: begin -->", "<!-- benchmarks/exact_bank.py: end -->"
 PARAMETERS = dict(gain=1.0, sigma_i=0.3, sigma_f=0.005, sigma_o=0.01, x0=(0.0, 0.0), sigma_0=0.02, dt=0.04)

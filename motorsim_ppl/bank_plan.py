@@ -24,19 +24,21 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .compile import plan_slices, slice0_configurations
 from .errors import ModelError
 from .graph.dbn import DBN
 from .graph.spaces import Discrete
+from .planning import plan_slices, slice0_configurations
 
 
 @dataclass
 class BlockMaps:
-    """``F`` ``(D, N, n)``, ``f`` ``(D, N)``, ``Q`` ``(D, N, N)`` for ``D`` modes (observed rows first)."""
+    """``F`` ``(D, N, n)``, ``f`` ``(D, N)``, ``Q`` ``(D, N, N)`` for ``D`` modes (observed rows first), and
+    ``inputs`` ``{(input name, lag): (D, N, D_u)}``: a real input's contribution ``A W_u u``."""
 
     transition: torch.Tensor
     offset: torch.Tensor
     noise_cov: torch.Tensor
+    inputs: dict
 
 
 def deterministic_reason(net: DBN, name: str, discrete: list) -> str | None:
@@ -60,38 +62,56 @@ def deterministic_reason(net: DBN, name: str, discrete: list) -> str | None:
 
 
 def _linear_block(plan, cpds: dict, values: dict, num_modes: int, latent_layout: dict, num_latent: int, dtype,
-                  device):
-    """``M (D, N, N)``, ``C (D, N, n)``, ``c (D, N)``, noise variances ``(D, N)`` of one slice's block."""
+                  device, inputs: dict):
+    """``M (D, N, N)``, ``C (D, N, n)``, ``c (D, N)``, the noise factor ``G (D, N, N)`` and the input weights
+    ``{(name, lag): (D, N, D_u)}`` of one slice's block.
+
+    ``y = M y + C s_prev + c + sum_u W_u u + e`` with ``e ~ N(0, G G^T)``: ``G`` is ``diag(scale)`` per
+    node, or the node's full-covariance factor (``LinearForm.noise_factor``); ``inputs`` maps each real
+    input node to its dim.
+    """
     num = plan.block_dim
     M = torch.zeros(num_modes, num, num, dtype=dtype, device=device)
     C = torch.zeros(num_modes, num, num_latent, dtype=dtype, device=device)
     c = torch.zeros(num_modes, num, dtype=dtype, device=device)
-    noise = torch.zeros(num_modes, num, dtype=dtype, device=device)
-    M, C, c, noise = M.clone(), C.clone(), c.clone(), noise.clone()
+    G = torch.zeros(num_modes, num, num, dtype=dtype, device=device)
+    weights_in: dict = {}
     for name in plan.block:
         cpd, rows = cpds[name], plan.layout[name]
         parents = [values.get(ref.name) if ref.name in values else None for ref in cpd.parents]
         form = cpd.linear_form(parents)
         c[:, rows] = c[:, rows] + form.bias.to(dtype).expand(num_modes, -1)
-        noise[:, rows] = (form.scale.to(dtype) ** 2).expand(num_modes, -1)
+        if form.noise_factor is None:
+            G[:, rows, rows] = torch.diag_embed(form.scale.to(dtype).expand(num_modes, -1))
+        else:
+            G[:, rows, rows] = form.noise_factor.to(dtype).expand(num_modes, *form.noise_factor.shape[-2:])
         for index, weight in form.weights.items():
             ref = cpd.parents[index]
             weight = weight.to(dtype).expand(num_modes, *weight.shape[-2:])
-            if ref.lag == 0:
+            if ref.lag == 0 and ref.name in plan.layout:
                 M[:, rows, plan.layout[ref.name]] = weight
-            else:
+            elif ref.lag == 1 and ref.name in latent_layout:
                 C[:, rows, latent_layout[ref.name]] = weight
-    return M, C, c, noise
+            elif ref.name in inputs:
+                key = (ref.name, ref.lag)
+                if key not in weights_in:
+                    weights_in[key] = torch.zeros(num_modes, num, inputs[ref.name], dtype=dtype, device=device)
+                weights_in[key][:, rows] = weights_in[key][:, rows] + weight
+            else:
+                raise ModelError(f"node {name!r} reads {ref!s}, which is neither in its slice's linear-Gaussian "
+                                 f"block, a carried latent nor a real input; the Kalman bank cannot integrate it "
+                                 f"-- use msp.compile for this model")
+    return M, C, c, G, weights_in
 
 
-def _solve_block(M, C, c, noise):
-    """``F = (I - M)^{-1} C``, ``f = (I - M)^{-1} c``, ``Q = A diag(noise) A^T`` with ``A = (I - M)^{-1}``."""
+def _solve_block(M, C, c, G, weights_in):
+    """``F = A C``, ``f = A c``, ``Q = (A G)(A G)^T`` and ``A W_u``, ``A = (I - M)^{-1}`` (unit lower-triangular)."""
     eye = torch.eye(M.shape[-1], dtype=M.dtype, device=M.device)
     inverse = torch.linalg.solve_triangular(eye - M, eye.expand_as(M), upper=False, unitriangular=True)
     F = inverse @ C
     f = (inverse @ c.unsqueeze(-1)).squeeze(-1)
-    Q = (inverse * noise.unsqueeze(-2)) @ inverse.transpose(-1, -2)
-    return F, f, 0.5 * (Q + Q.transpose(-1, -2))
+    factor = inverse @ G
+    return F, f, factor @ factor.transpose(-1, -2), {k: inverse @ w for k, w in weights_in.items()}
 
 
 class BankPlan:
@@ -123,6 +143,13 @@ class BankPlan:
         self.num_configs = next(iter(configs.values())).shape[0] if configs else 1
         self.configurations = {n: v.to(self.device) for n, v in configs.items()}
         self.observed_discrete = [n for n in structure.observed if isinstance(spaces[n], Discrete)]
+        inputs = getattr(structure, "inputs", ())
+        discrete_inputs = [n for n in inputs if isinstance(spaces[n], Discrete)]
+        if discrete_inputs:
+            raise ModelError(f"input node {discrete_inputs[0]!r} is discrete: it would choose each stream's "
+                             f"linear-Gaussian maps frame by frame, which the Kalman bank does not plan; use "
+                             f"msp.compile (rao_blackwellize=True)")
+        self.inputs = {n: spaces[n].dim for n in inputs}
         programs = plan_slices(net, "rao_blackwell", dtype=dtype)
         self.first_plan, self.step_plan = programs.first, programs.step_plan
         self._layouts(spaces)
@@ -176,22 +203,24 @@ class BankPlan:
     def first_maps(self) -> BlockMaps:
         """Slice-0 maps per configuration: ``F = 0``; ``f``, ``Q`` embedded in the step layout."""
         plan = self.first_plan
-        M, C, c, noise = _linear_block(plan, self._cpds(plan, True), self.configurations, self.num_configs, {}, 0,
-                                       self.dtype, self.device)
-        _, f, Q = _solve_block(M, C, c, noise)
+        M, C, c, G, weights_in = _linear_block(plan, self._cpds(plan, True), self.configurations, self.num_configs,
+                                               {}, 0, self.dtype, self.device, self.inputs)
+        _, f, Q, weights_in = _solve_block(M, C, c, G, weights_in)
         E = self.first_embed
         transition = torch.zeros(self.num_configs, len(self.order), self.num_latent, dtype=self.dtype,
                                  device=self.device)
-        return BlockMaps(transition, (E @ f.unsqueeze(-1)).squeeze(-1), E @ Q @ E.T)
+        return BlockMaps(transition, (E @ f.unsqueeze(-1)).squeeze(-1), E @ Q @ E.T,
+                         {k: E @ w for k, w in weights_in.items()})
 
     def step_maps(self, modes: dict, num_modes: int) -> BlockMaps:
         """Step maps for ``num_modes`` joint discrete values ``modes[name]`` ``(D,)``."""
         plan = self.step_plan
-        M, C, c, noise = _linear_block(plan, self._cpds(plan, False), modes, num_modes, self.latent_layout,
-                                       self.num_latent, self.dtype, self.device)
-        F, f, Q = _solve_block(M, C, c, noise)
+        M, C, c, G, weights_in = _linear_block(plan, self._cpds(plan, False), modes, num_modes, self.latent_layout,
+                                               self.num_latent, self.dtype, self.device, self.inputs)
+        F, f, Q, weights_in = _solve_block(M, C, c, G, weights_in)
         order = self.order
-        return BlockMaps(F[:, order], f[:, order], Q[:, order][:, :, order])
+        return BlockMaps(F[:, order], f[:, order], Q[:, order][:, :, order],
+                         {k: w[:, order] for k, w in weights_in.items()})
 
     # -- trajectories ---------------------------------------------------------------
     def trajectories(self, frames: int) -> tuple[dict, torch.Tensor, dict]:

@@ -26,6 +26,7 @@ from collections.abc import Mapping
 import numpy as np
 import torch
 
+from .errors import InferenceError
 from .inference.kalman_bank import apply_classes, logsumexp
 from .inference.results import FilterResult
 
@@ -89,8 +90,9 @@ class Readouts:
             self.moments.append(_mixture(bank, weights, mean, cov, self.stream_class, self.class_of))
         self.weights.append((weights * weights).sum(-1))
 
-    def finish(self):
-        """``(marginals, means, covs, active, sum of squared weights (B, T))`` as ``(B, T, ...)``."""
+    def finish(self, first_frame: bool = True):
+        """``(marginals, means, covs, active, sum of squared weights (B, T))`` as ``(B, T, ...)``;
+        ``first_frame``: the blocks start at frame 0 (where nodes without a slice-0 value read NaN)."""
         bank, plan = self.bank, self.bank.plan
         cat = np.concatenate if bank.backend == "numpy" else torch.cat
         frames = sum(w.shape[0] for w in self.weights)
@@ -108,7 +110,7 @@ class Readouts:
             spread = cat([m[1] for m in self.moments]).swapaxes(0, 1)
             for name, part in plan.latent_layout.items():
                 node_mean, node_cov = total[..., part], spread[..., part, part]
-                if name not in plan.first_nodes:
+                if first_frame and name not in plan.first_nodes:
                     node_mean, node_cov = _undefined_at_first_frame(node_mean), _undefined_at_first_frame(node_cov)
                 means[name], covs[name] = _tensor(node_mean, bank), _tensor(node_cov, bank)
         return marginals, means, covs, active, cat(self.weights).swapaxes(0, 1)
@@ -159,21 +161,40 @@ class EvidenceByValue(Mapping):
         return _tensor(value, bank).transpose(0, 1)
 
 
+def check_collapse(log_evidence):
+    """``InferenceError`` naming the first frame whose evidence no configuration explains (``(T, B)``)."""
+    array = log_evidence.detach().cpu().numpy() if isinstance(log_evidence, torch.Tensor) else log_evidence
+    bad = ~np.isfinite(array)
+    if bad.any():
+        frame, stream = (int(i) for i in np.argwhere(bad)[0])
+        raise InferenceError(f"frame {frame}: no configuration of the Kalman bank explains the observation of "
+                             f"stream {stream}; check the observation at frame {frame} or use "
+                             f"on_collapse='continue' for -inf log-evidence")
+
+
 def normalise(bank, log_joint):
-    """``(weights (C, B, K), cumulative log-evidence (C, B))``; a frame nothing explains raises or reads ``-inf``."""
-    ops = bank.ops
-    cumulative = logsumexp(log_joint, -1, ops)
-    finite = np.isfinite(cumulative) if bank.backend == "numpy" else torch.isfinite(cumulative)
+    """``(weights (C, B, K), cumulative log-evidence (C, B))``; a frame nothing explains raises or reads ``-inf``.
+
+    The weights are divided by their sum, not ``exp(log_joint - log_evidence)``: with log-densities of
+    ``1e20`` (hostile data at tiny noise) the latter loses every digit of the normaliser.
+    """
+    numpy = bank.backend == "numpy"
+    top = log_joint.max(-1, keepdims=True) if numpy else log_joint.max(-1, keepdim=True).values
+    finite = np.isfinite(top) if numpy else torch.isfinite(top)
     if not bool(finite.all()):
         if bank.on_collapse == "raise":
-            from .exact_bank import check_collapse
-
-            check_collapse(cumulative)
-        safe = cumulative * finite if bank.backend == "numpy" else torch.where(finite, cumulative, 0 * cumulative)
+            check_collapse(top[..., 0])
+        top = np.where(finite, top, 0.0) if numpy else torch.where(finite, top, torch.zeros_like(top))
+    scaled = np.exp(log_joint - top) if numpy else torch.exp(log_joint - top)
+    total = scaled.sum(-1, keepdims=True) if numpy else scaled.sum(-1, keepdim=True)
+    if numpy:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            weights = np.where(total > 0, scaled / total, 1.0 / scaled.shape[-1])
+            cumulative = (np.log(total) + np.where(finite, top, -np.inf))[..., 0]
     else:
-        safe = cumulative
-    return (np.exp(log_joint - safe[..., None]) if bank.backend == "numpy" else
-            torch.exp(log_joint - safe[..., None])), cumulative
+        weights = torch.where(total > 0, scaled / total, torch.full_like(scaled, 1.0 / scaled.shape[-1]))
+        cumulative = (torch.log(total) + torch.where(finite, top, torch.full_like(top, -math.inf)))[..., 0]
+    return weights, cumulative
 
 
 def package(bank, readouts: Readouts, log_joint, cumulative, squeeze: bool, method: str) -> FilterResult:
@@ -199,11 +220,20 @@ def rts(bank, filtered, model):
     if frames == 1:
         return mean, cov
     transition = model.transition[1:, None, :, d:, :]                                  # (T-1, 1, G, n, n)
-    solve = np.linalg.solve if bank.backend == "numpy" else torch.linalg.solve
-    # J_t^T = Sigma_ss,t+1^{-1} F_s P_t (Sigma symmetric positive-definite).
-    gain = solve(predicted[1:], transition @ cov[:-1]).swapaxes(-1, -2)             # (T-1, U, G, n, n)
+    # J_t^T = Sigma_ss,t+1^{-1} F_s P_t; a singular Sigma (a deterministic node) takes the pseudo-inverse.
+    right = transition @ cov[:-1]
+    if bank.backend == "numpy":
+        try:
+            gain = np.linalg.solve(predicted[1:], right).swapaxes(-1, -2)            # (T-1, U, G, n, n)
+        except np.linalg.LinAlgError:
+            gain = (np.linalg.pinv(predicted[1:], hermitian=True) @ right).swapaxes(-1, -2)
+    else:
+        solved, info = torch.linalg.solve_ex(predicted[1:], right)
+        if bool((info > 0).any()):
+            solved = torch.linalg.pinv(predicted[1:], hermitian=True) @ right
+        gain = solved.swapaxes(-1, -2)
     stream_class, class_of = filtered.stream_class, model.class_of
-    ahead = apply_classes(transition, mean[:-1], stream_class, class_of) + model.offset[1:, None, :, d:]
+    ahead = apply_classes(transition, mean[:-1], stream_class, class_of) + model.offset[1:][..., d:]
     drive = mean[:-1] - apply_classes(gain, ahead, stream_class, class_of)
     smoothed_mean, smoothed_cov = [mean[-1]], [cov[-1]]
     for t in range(frames - 2, -1, -1):
@@ -215,4 +245,4 @@ def rts(bank, filtered, model):
     return ops.stack(smoothed_mean[::-1]), ops.stack(smoothed_cov[::-1])
 
 
-__all__ = ["EvidenceByValue", "Readouts", "normalise", "package", "rts"]
+__all__ = ["EvidenceByValue", "Readouts", "check_collapse", "normalise", "package", "rts"]

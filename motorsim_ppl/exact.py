@@ -20,12 +20,12 @@ import math
 import torch
 
 from .bank_plan import deterministic_reason
-from .compile import plan_slices, rao_blackwell_reason, stratified_allocation
 from .errors import ModelError
 from .exact_bank import KalmanBank
 from .graph.cpd import Fn, Persist
 from .graph.dbn import DBN
 from .graph.spaces import Discrete
+from .planning import plan_slices, rao_blackwell_reason, stratified_allocation
 
 
 class ExactEngine:
@@ -66,7 +66,8 @@ def discrete_template(net: DBN, dtype=torch.float64):
 
     first = tuple(factor(n, net.nodes[n].slice0_cpd(), True) for n in structure.slice0)
     step = tuple(factor(n, net.nodes[n].step_cpd(), False) for n in structure.step_order)
-    return TwoSlice(cards, first, step, tuple(structure.observed))
+    # Inputs are evidence with an all-ones factor: their value is known and adds no likelihood.
+    return TwoSlice(cards, first, step, tuple(structure.observed) + tuple(structure.inputs))
 
 
 def discrete_forward(net: DBN, dtype=torch.float64, on_collapse: str = "raise"):
@@ -75,7 +76,8 @@ def discrete_forward(net: DBN, dtype=torch.float64, on_collapse: str = "raise"):
     from .observations import ObservationChecker
 
     structure = net.validate()
-    checker = ObservationChecker({n: net.nodes[n].space for n in structure.observed}, dtype=dtype)
+    checker = ObservationChecker({n: net.nodes[n].space for n in structure.observed}, dtype=dtype,
+                                 inputs={n: net.nodes[n].space for n in structure.inputs})
     return DiscreteForward(discrete_template(net, dtype), checker.sequence, on_collapse=on_collapse, dtype=dtype)
 
 

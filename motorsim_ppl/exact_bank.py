@@ -10,12 +10,14 @@ any ``device``).
 """
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 import torch
 
 from .bank_plan import BankPlan, BlockMaps
 from .bank_results import Readouts, normalise, package, rts
-from .errors import InferenceError, ModelError
+from .errors import ModelError
 from .graph.dbn import DBN
 from .inference.kalman_bank import (
     BankModel,
@@ -25,8 +27,10 @@ from .inference.kalman_bank import (
     bank_gains,
     pattern_classes,
     repeated_maps,
+    with_offset,
 )
 from .inference.results import FilterResult
+from .inference.smc import Particles
 from .observations import ObservationChecker
 
 
@@ -86,7 +90,8 @@ class KalmanBank:
         self.first = self.plan.first_maps()
         self.step_cache: dict = {}
         structure = net.validate()
-        self.checker = ObservationChecker({n: net.nodes[n].space for n in structure.observed}, dtype=dtype)
+        self.checker = ObservationChecker({n: net.nodes[n].space for n in structure.observed}, dtype=dtype,
+                                          inputs={n: net.nodes[n].space for n in structure.inputs})
         self.static_step = None if self.plan.deterministic else self.plan.step_maps(self.plan.configurations,
                                                                                     self.num_configs)
         needs_grad = _requires_grad(self.first, self.plan.log_prior) or (
@@ -157,6 +162,43 @@ class KalmanBank:
             self._models[frames] = out
         return out
 
+    def _step_maps(self, frames: int) -> BlockMaps:
+        """The step maps of every mode a ``frames``-long run visits."""
+        if self.static_step is not None:
+            return self.static_step
+        if frames not in self.step_cache:
+            _, _, mode_values = self.plan.trajectories(frames)
+            count = next(iter(mode_values.values())).shape[0]
+            self.step_cache[frames] = self.plan.step_maps(mode_values, count)
+        return self.step_cache[frames]
+
+    def _input_offset(self, inputs: dict, frames: int, start: int = 0, previous: dict | None = None):
+        """``sum_u A W_u u`` ``(C, B, K, N)`` for frames ``start .. start + C - 1`` (``None``: no inputs).
+
+        ``inputs[name]`` ``(B, C, D_u)`` holds those frames' values; ``previous`` the frame before
+        ``start`` (what a ``[t-1]`` input reads).
+        """
+        if not self.plan.inputs:
+            return None
+        _, mode, _ = self.plan.trajectories(start + frames)
+        mode = mode.cpu().numpy()
+        step = self._step_maps(start + frames)
+        einsum = np.einsum if self.backend == "numpy" else torch.einsum
+        total = 0.0
+        for index in range(frames):
+            t = start + index
+            maps = self.first if t == 0 else step
+            rows = mode[t] if t else slice(None)
+            for (name, lag), weight in maps.inputs.items():
+                if lag == 0:
+                    value = inputs[name][:, index]
+                else:
+                    value = inputs[name][:, index - 1] if index else previous[name]
+                term = einsum("kij,bj->bki", self.as_backend(weight)[rows], value)[None]
+                pad = [term * 0] * index + [term] + [term * 0] * (frames - index - 1)
+                total = total + (np.concatenate(pad) if self.backend == "numpy" else torch.cat(pad))
+        return None if isinstance(total, float) else total
+
     def _build_model(self, frames: int) -> tuple[BankModel, dict]:
         if not self.merge:
             # Parameters that need gradients: plan the maps afresh, so every run has its own
@@ -166,13 +208,8 @@ class KalmanBank:
             if not self.plan.deterministic:
                 self.static_step = self.plan.step_maps(self.plan.configurations, self.num_configs)
             self.step_cache.clear()
-        values, mode, mode_values = self.plan.trajectories(frames)
-        if self.static_step is not None:
-            step = self.static_step
-        elif frames in self.step_cache:
-            step = self.step_cache[frames]
-        else:
-            step = self.step_cache[frames] = self.plan.step_maps(mode_values, next(iter(mode_values.values())).shape[0])
+        values, mode, _ = self.plan.trajectories(frames)
+        step = self._step_maps(frames)
         mode_np = mode.cpu().numpy()
         class_of = _class_of(self.first, step, mode_np, self.merge)
         representative = np.unique(class_of, return_index=True)[1]
@@ -182,44 +219,46 @@ class KalmanBank:
         if self.backend == "numpy":
             transition = np.concatenate([np.zeros((1, len(representative), *F.shape[1:])), F[rep_mode[1:]]], 0)
             noise = np.concatenate([Q0[representative][None], Q[rep_mode[1:]]], 0)
-            offset = np.concatenate([f0[None], f[mode_np[1:]]], 0)
+            offset = np.concatenate([f0[None], f[mode_np[1:]]], 0)[:, None]
         else:
             rep, rep_mode_t, mode_t = (torch.as_tensor(a, device=self.device) for a in
                                        (representative, rep_mode, mode_np))
             transition = torch.cat([torch.zeros(1, len(representative), *F.shape[1:], dtype=F.dtype,
                                                 device=self.device), F[rep_mode_t[1:]]], 0)
             noise = torch.cat([Q0[rep].unsqueeze(0), Q[rep_mode_t[1:]]], 0)
-            offset = torch.cat([f0.unsqueeze(0), f[mode_t[1:]]], 0)
-        model = BankModel(transition, noise, offset, class_of, self.plan.num_observed,
-                          first_absent=self.plan.first_absent)
-        return model._replace(repeats=repeated_maps(model)), values
+            offset = torch.cat([f0.unsqueeze(0), f[mode_t[1:]]], 0).unsqueeze(1)
+        repeats = repeated_maps(BankModel(transition, noise, offset, class_of, self.plan.num_observed))
+        return BankModel(transition, noise, offset, class_of, self.plan.num_observed, repeats=repeats,
+                         first_absent=self.plan.first_absent), values
 
     # -- observations -------------------------------------------------------------------
     def _observations(self, observations: dict):
-        """``(z (T, B, d), present (B, T, d) bool, discrete {name: (values, present)}, B, squeeze, T)``."""
+        """``(z (T, B, d), present (B, T, d) bool, discrete {name: (values, present)}, inputs {name: (B, T, D_u)},
+        B, squeeze, T)``."""
         values, present, streams, squeeze, frames = self.checker.sequence(observations)
         parts, masks = [], []
         for name in self.plan.observed_layout:
-            raw = torch.as_tensor(observations[name])
-            raw = raw if raw.dim() == 3 else raw.unsqueeze(0)
             parts.append(values[name])
-            masks.append(~torch.isnan(raw.to(self.dtype)))     # per component: a partial frame conditions on the rest
+            masks.append(present[name])                     # per component: a partial frame conditions on the rest
         z = torch.cat(parts, -1).transpose(0, 1) if parts else torch.zeros(frames, streams, 0, dtype=self.dtype)
         mask = torch.cat(masks, -1).cpu().numpy() if masks else np.zeros((streams, frames, 0), dtype=bool)
         if frames and self.plan.first_missing.any():
             mask[:, 0, self.plan.first_missing] = False
         z = z.cpu().double().numpy() if self.backend == "numpy" else z.to(device=self.device, dtype=self.dtype)
         discrete = {n: (values[n], present[n]) for n in self.plan.observed_discrete}
-        return z, mask, discrete, streams, squeeze, frames
+        inputs = {n: (values[n].cpu().double().numpy() if self.backend == "numpy" else
+                      values[n].to(device=self.device, dtype=self.dtype)) for n in self.plan.inputs}
+        return z, mask, discrete, inputs, streams, squeeze, frames
 
-    def _discrete_log_likelihood(self, discrete: dict, values: dict, frames: int):
-        """``log p(o_t | configuration)`` ``(T, B, K)`` of observed discrete nodes (``None`` when there are none)."""
+    def _discrete_log_likelihood(self, discrete: dict, values: dict, frames: int, first: bool = True):
+        """``log p(o_t | configuration)`` ``(T, B, K)`` of observed discrete nodes (``None`` when there are none);
+        ``first=False``: the frames are slices ``t >= 1`` (an online step)."""
         total = None
         for name, (observed, present) in discrete.items():
             node = self.net.nodes[name]
             terms = []
             for t in range(frames):
-                cpd = (node.slice0_cpd() if t == 0 else node.step_cpd()).cast(self.dtype, self.device)
+                cpd = (node.slice0_cpd() if t == 0 and first else node.step_cpd()).cast(self.dtype, self.device)
                 parents = [values[r.name][t] for r in cpd.parents]
                 log_p = cpd.log_prob(observed[:, t].to(self.device).unsqueeze(-1), [p.unsqueeze(0) for p in parents])
                 terms.append(torch.where(present[:, t].to(self.device).unsqueeze(-1), log_p.to(self.dtype),
@@ -233,15 +272,22 @@ class KalmanBank:
     # -- filtering ------------------------------------------------------------------
     def _prepare(self, observations: dict):
         """``(model, values, z, patterns, stream_class, extra log-likelihood or None, squeeze)`` of a run."""
-        z, mask, discrete, streams, squeeze, frames = self._observations(observations)
+        z, mask, discrete, inputs, streams, squeeze, frames = self._observations(observations)
         model, values = self.model(frames)
+        extra_offset = self._input_offset(inputs, frames)
+        if extra_offset is not None:
+            model = with_offset(model, model.offset + extra_offset)
         patterns, stream_class = pattern_classes(mask)
         extra = self._discrete_log_likelihood(discrete, values, frames)
         return model, values, z, patterns, stream_class, extra, squeeze
 
     def _cumulate(self, log_likelihood, running):
-        cumsum = np.cumsum if self.backend == "numpy" else torch.cumsum
-        return running + cumsum(log_likelihood, 0)
+        """``log p(k, obs_0:t)`` ``(C, B, K)``: added frame by frame to ``running``, as ``step`` does (same bits)."""
+        if self.backend == "numpy":
+            total = np.concatenate([np.broadcast_to(running, log_likelihood.shape[1:])[None], log_likelihood])
+            return np.cumsum(total, 0)[1:]
+        total = torch.cat([running.expand(log_likelihood.shape[1:]).unsqueeze(0), log_likelihood])
+        return torch.cumsum(total, 0)[1:]
 
     def filter(self, observations: dict):
         """The raw bank with every frame's means: ``(BankFiltered, log_joint (T, B, K), values, model, squeeze)``."""
@@ -288,19 +334,137 @@ class KalmanBank:
         readouts.add(0, weights.shape[0], final, mean, cov)
         return package(self, readouts, log_joint, cumulative, squeeze, f"{self.method}_smoothed")
 
+    # -- online ---------------------------------------------------------------------
+    def init(self, streams: int | None = None, seed: int | None = None) -> BankState:
+        """The state before frame 0 (``streams`` inferred from the first frame when ``None``; ``seed`` unused)."""
+        return BankState(t=0, streams=streams, squeeze=True, means=None, factor=None, log_joint=None,
+                         log_evidence=None, summary={})
+
+    def _frame_model(self, t: int) -> tuple[BankModel, dict]:
+        """The one-frame ``BankModel`` of frame ``t`` and the configurations' values there."""
+        if self.plan.deterministic:
+            model, values = self.model(t + 1)      # the path to frame t (cached per length)
+            index = t
+        else:
+            model, values = self.model(2)
+            index = min(t, 1)
+        part = slice(index, index + 1)
+        one = BankModel(model.transition[part], model.noise_cov[part], model.offset[part], model.class_of,
+                        model.num_observed, first_absent=model.first_absent)
+        return one, {n: v[part] for n, v in values.items()}
+
+    def step(self, state: BankState, frame: dict) -> BankState:
+        """Filter one frame ``{name: value}`` (``(D,)`` or ``(B, D)``); the same numbers as ``run``.
+
+        The state carries each stream's Cholesky factors, so streams with different missing
+        patterns stay exact; it pickles (tensors and numbers only).
+        """
+        checked, streams, squeeze = self.checker.frame(frame, state.streams)
+        t = state.t
+        model, values = self._frame_model(t)
+        parts = [checked[n][0].reshape(streams, -1) for n in self.plan.observed_layout]
+        masks = [checked[n][1].reshape(streams, -1).expand(streams, parts[i].shape[-1])
+                 for i, n in enumerate(self.plan.observed_layout)]
+        z = torch.cat(parts, -1).unsqueeze(0)                                              # (1, B, d)
+        mask = torch.cat(masks, -1).cpu().numpy()[:, None, :]                             # (B, 1, d)
+        if t == 0 and self.plan.first_missing.any():
+            mask[:, 0, self.plan.first_missing] = False
+        z = z.cpu().double().numpy() if self.backend == "numpy" else z.to(device=self.device, dtype=self.dtype)
+        inputs = {n: (checked[n][0].reshape(streams, 1, -1).cpu().double().numpy() if self.backend == "numpy" else
+                      checked[n][0].reshape(streams, 1, -1).to(device=self.device, dtype=self.dtype))
+                  for n in self.plan.inputs}
+        extra_offset = self._input_offset(inputs, 1, start=t, previous=state.previous_inputs)
+        if extra_offset is not None:
+            model = with_offset(model, model.offset + extra_offset)
+        classes = np.arange(streams)
+        steady = state.steady and t >= 2 and bool((mask == state.previous_mask).all()) and (
+            not self.plan.deterministic or bool(model.repeats is not None and model.repeats[0]))
+        if steady:
+            gains = state.gains                        # at the fixed point, as run() reuses it
+        else:
+            gains = bank_gains(model, mask, self.ops, initial=state.factor)
+        factor = gains.factor if gains.factor is not None else self.ops.cholesky(gains.cov[-1])
+        if not steady and state.factor is not None and t >= 2 and bool((mask == state.previous_mask).all()):
+            steady = self.ops.max_abs(factor - state.factor) <= 1e-15 * self.ops.max_abs(factor)
+        block = next(bank_blocks(model, gains, z, mask, classes, self.ops, last=state.means))
+        log_likelihood = block.log_likelihood[0]
+        discrete = {n: (checked[n][0].unsqueeze(1), checked[n][1].unsqueeze(1)) for n in self.plan.observed_discrete}
+        extra = self._discrete_log_likelihood(discrete, values, 1, first=(t == 0))
+        if extra is not None:
+            log_likelihood = log_likelihood + extra[0]
+        before = self.as_backend(self.plan.log_prior) if state.log_joint is None else state.log_joint
+        log_joint = before + log_likelihood
+        weights, cumulative = normalise(self, log_joint[None])
+        readouts = Readouts(self, classes, model.class_of, values)
+        readouts.add(0, 1, weights, block.mean, gains.cov)
+        marginals, means, covs, _, _ = readouts.finish(first_frame=(t == 0))
+        summary = {"marginal": {n: v[:, 0] for n, v in marginals.items()},
+                   "mean": {n: v[:, 0] for n, v in means.items()}, "cov": {n: v[:, 0] for n, v in covs.items()}}
+        evidence = torch.as_tensor(cumulative[0], device=self.device)
+        return BankState(t=t + 1, streams=streams, squeeze=squeeze if state.t == 0 else state.squeeze,
+                         means=block.mean[-1], factor=factor, log_joint=log_joint, log_evidence=evidence,
+                         summary=summary, steady=bool(steady), previous_mask=mask, gains=gains,
+                         previous_inputs={n: v[:, 0] for n, v in inputs.items()},
+                         values={n: v[0] for n, v in values.items()}, layout=self.plan.latent_layout,
+                         class_of=model.class_of)
+
     def __repr__(self) -> str:
         return (f"KalmanBank({self.net.name!r}, configurations={self.num_configs}, backend={self.backend!r}, "
                 f"device={str(self.device)!r})")
 
 
-def check_collapse(log_evidence, frames_first: bool = True):
-    """``InferenceError`` naming the first frame whose evidence no configuration explains."""
-    array = log_evidence.detach().cpu().numpy() if isinstance(log_evidence, torch.Tensor) else log_evidence
-    bad = ~np.isfinite(array)
-    if bad.any():
-        frame, stream = (int(i) for i in np.argwhere(bad)[0])
-        raise InferenceError(f"frame {frame}: no configuration of the Kalman bank explains the observation of "
-                             f"stream {stream}; check the observation at frame {frame}")
+class BankState(NamedTuple):
+    """The online state of a ``KalmanBank`` after ``t`` frames (it pickles).
+
+    ``means`` ``(B, K, n)`` filtered means per configuration, ``factor`` ``(B, G, n, n)`` Cholesky factors of the
+    filtered covariances (one class per stream), ``log_joint`` ``(B, K)`` ``log p(k, obs_0:t-1)``,
+    ``log_evidence`` ``(B,)``, ``summary`` ``{"marginal"|"mean"|"cov": {name: (B, ...)}}`` at frame ``t - 1``.
+    """
+
+    t: int
+    streams: int | None
+    squeeze: bool
+    means: object
+    factor: object
+    log_joint: object
+    log_evidence: object
+    summary: dict
+    steady: bool = False          # the covariance recursion sits at its fixed point (run() reuses it too)
+    previous_mask: object = None  # (B, 1, d) the last frame's presence mask
+    gains: object = None          # that frame's BankGains, reused while steady
+    previous_inputs: dict | None = None   # {input: (B, D_u)} of the last frame (what [t-1] inputs read)
+    values: dict | None = None    # {discrete latent: (K,)} each configuration's value at the last frame
+    layout: dict | None = None    # {real latent: slice of the state vector}
+    class_of: object = None       # (K,) each configuration's covariance class
+
+    @property
+    def log_weights(self) -> torch.Tensor:
+        """``log p(k | obs_0:t)`` ``(B, K)``: the configurations' posterior, as a filter's log-weights."""
+        log_joint = torch.as_tensor(self.log_joint)
+        return log_joint - torch.logsumexp(log_joint, -1, keepdim=True)
+
+    @property
+    def particles(self) -> Particles:
+        """The configurations as never-resampled particles: values ``(B, K)``, Gaussians ``(B, K, n[, n])``."""
+        streams, configs = self.log_joint.shape
+        values = {n: torch.as_tensor(v).expand(streams, configs) for n, v in (self.values or {}).items()}
+        cov = torch.as_tensor(self.gains.cov[-1])[:, torch.as_tensor(self.class_of)]     # (B, K, n, n)
+        return Particles(values, (torch.as_tensor(self.means), cov), self.layout)
+
+    def _squeezed(self, value):
+        return value[0] if self.squeeze else value
+
+    def marginal(self, name: str) -> torch.Tensor:
+        """Filtering marginal ``p(name_t | obs_0:t)``: ``(K,)`` or ``(B, K)``."""
+        return self._squeezed(self.summary["marginal"][name])
+
+    def mean(self, name: str) -> torch.Tensor:
+        """Filtering mean of real node ``name``: ``(D,)`` or ``(B, D)``."""
+        return self._squeezed(self.summary["mean"][name])
+
+    def cov(self, name: str) -> torch.Tensor:
+        """Filtering covariance of real node ``name``: ``(D, D)`` or ``(B, D, D)``."""
+        return self._squeezed(self.summary["cov"][name])
 
 
-__all__ = ["KalmanBank", "check_collapse"]
+__all__ = ["BankState", "KalmanBank"]

@@ -13,15 +13,19 @@ from dataclasses import dataclass, field
 
 import torch
 
-from .inference.gaussian import block_moments, condition, sample_gaussian, shared
+from .inference.gaussian import block_factor, block_mean, condition_factor, psd_factor, sample_gaussian, shared
 from .inference.smc import Particles, Propagation
-from .observations import ObservationChecker
+from .observations import ObservationChecker, frame_present, masked_log_prob
 
 PREVIOUS = "[t-1]"   # suffix of the previous-slice values a pending draw needs (never a node name)
 
 
 class CheckedFrame(dict):
-    """A frame already validated: ``{name: (values (B, *E), present (B,))}``."""
+    """A frame already validated: ``{name: (values (B, *E), present)}``.
+
+    ``present`` is per coordinate for a real node ``(B, D)`` and per frame for a discrete one ``(B,)``
+    (``observations.py``).
+    """
 
 
 @dataclass
@@ -96,6 +100,7 @@ class SlicePrograms:
         latent = [n for n in step.order if n not in step.observed]
         self.discrete_cards = {n: spaces[n].card for n in latent if hasattr(spaces[n], "card")}
         self.real_dims = {n: spaces[n].dim for n in latent if hasattr(spaces[n], "dim")}
+        self.discrete_observed = frozenset(n for n in first.observed | step.observed if hasattr(spaces[n], "card"))
         read_back = {ref.name for cpd in step.cpds.values() for ref in cpd.parents if ref.lag == 1}
         self.carried_reals = tuple(n for n in self.real_dims if n in read_back)
 
@@ -111,18 +116,20 @@ class SlicePrograms:
     def frame_streams(self, frame) -> int:
         return frame_streams(self.checker, frame)
 
-    def _checked(self, frame, streams) -> CheckedFrame:
+    def checked_frame(self, frame, streams: int) -> CheckedFrame:
+        """``frame`` validated once (a ``CheckedFrame`` passes through), one stream broadcast to ``streams``."""
         if isinstance(frame, CheckedFrame):
             return frame
         checked, batch, _ = self.checker.frame(frame, streams)
         if batch == 1 and streams > 1:
-            checked = {n: (v.expand(streams, *v.shape[1:]), p.expand(streams)) for n, (v, p) in checked.items()}
+            checked = {n: (v.expand(streams, *v.shape[1:]), p.expand(streams, *p.shape[1:]))
+                       for n, (v, p) in checked.items()}
         return CheckedFrame(checked)
 
     # -- one step ---------------------------------------------------------------------
     def propagate(self, state, frame, generator) -> Propagation:
         batch, num = state.streams, state.num_particles
-        frame = self._checked(frame, batch)
+        frame = self.checked_frame(frame, batch)
         first = state.particles is None
         plan = self.first if first else self.step_plan
         previous = Particles({}) if first else state.particles
@@ -144,7 +151,8 @@ class SlicePrograms:
             log_increment = log_increment + increment
         observed_any = torch.zeros(batch, dtype=torch.bool)
         for name in plan.observed:
-            observed_any = observed_any | frame[name][1]
+            if plan.cpds[name].family != "Input":   # an input alone is no evidence: nothing to resample on
+                observed_any = observed_any | frame_present(frame[name][1], name in self.discrete_observed)
         layout = plan.latent_layout if gaussian is not None else None
         return Propagation(Particles(values, gaussian, layout, pending), log_increment, observed_any)
 
@@ -155,15 +163,7 @@ class SlicePrograms:
         cpd = plan.cpds[name]
         parents = self._parents(cpd, values, previous)
         if name in plan.observed:
-            observation, present = frame[name]
-            value = observation.unsqueeze(1).expand(*shape, *observation.shape[1:])
-            increment = cpd.log_prob(value, parents).double().expand(shape)
-            if not bool(present.all()):
-                increment = torch.where(present.unsqueeze(-1), increment, torch.zeros((), dtype=torch.float64))
-                sampled = cpd.sample(parents, generator, shape)
-                mask = present.reshape(-1, *([1] * (value.dim() - 1)))
-                value = torch.where(mask, value.to(sampled.dtype), sampled)
-            return value, increment
+            return self._observed(cpd, name, parents, frame[name], shape, generator)
         if proposed is not None:
             value, log_q = proposed
             log_p = cpd.log_prob(value, parents).double().expand(shape)
@@ -176,43 +176,75 @@ class SlicePrograms:
             value = value.to(self.dtype)
         return value, None
 
-    def _block(self, plan, values, previous, frame, shape, generator):
-        """Assemble ``y = M y + C y_prev + c + e`` for the block and condition on its observations."""
+    def _observed(self, cpd, name, parents, frame_entry, shape, generator):
+        """An observed node outside the block: its value and ``log p(present coordinates | parents)``.
+
+        Missing coordinates (or a missing discrete frame) add nothing to the weight and are drawn
+        from the CPD, so children of the node still see a full value.
+        """
+        observation, present = frame_entry
+        value = observation.unsqueeze(1).expand(*shape, *observation.shape[1:])
+        if bool(present.all()):
+            return value, cpd.log_prob(value, parents).double().expand(shape)
+        seen = frame_present(present, name in self.discrete_observed)                      # (B,)
+        if name in self.discrete_observed or bool((present == seen.unsqueeze(-1)).all()):
+            increment = cpd.log_prob(value, parents).double().expand(shape)                 # whole frames missing
+        else:
+            increment = masked_log_prob(cpd.distribution(parents), value, present.unsqueeze(1), name).double()
+        increment = torch.where(seen.unsqueeze(-1), increment.expand(shape), torch.zeros((), dtype=torch.float64))
+        sampled = cpd.sample(parents, generator, shape)
+        mask = present.unsqueeze(1) if present.dim() == 2 else present.reshape(-1, *([1] * (value.dim() - 1)))
+        return torch.where(mask, value.to(sampled.dtype), sampled), increment
+
+    def _block_system(self, plan, values, previous, shape):
+        """``(M, C, c, G)`` of ``y = M y + C y_prev + c + e``, ``e ~ N(0, G G^T)`` (``inference/gaussian.py``).
+
+        Real parents outside the block (inputs, sampled values, ``[t-1]`` values
+        outside the carried Gaussian) are known: they enter the offset ``c``.
+        """
         num = plan.block_dim
-        rao_blackwell = self.mode == "rao_blackwell"
-        carried = previous.gaussian if rao_blackwell else None
+        carried = previous.gaussian if self.mode == "rao_blackwell" else None
         forms = {name: plan.cpds[name].linear_form(self._parents(plan.cpds[name], values, previous.values))
                  for name in plan.block}
         # Matrices only get the leading dims their weights have: shared ones are factored once.
         lead = [w.shape[:-2] for f in forms.values() for w in f.weights.values()] + [
-            f.scale.shape[:-1] for f in forms.values()]
+            f.scale.shape[:-1] if f.noise_factor is None else f.noise_factor.shape[:-2] for f in forms.values()]
         matrix_shape = torch.broadcast_shapes(*lead) if lead else ()
         num_prev = carried[0].shape[-1] if carried is not None else 0
         M = torch.zeros(*matrix_shape, num, num, dtype=torch.float64)
         C = torch.zeros(*matrix_shape, num, num_prev, dtype=torch.float64)
         c = torch.zeros(*shape, num, dtype=torch.float64)
-        noise = torch.zeros(*matrix_shape, num, dtype=torch.float64)
+        G = torch.zeros(*matrix_shape, num, num, dtype=torch.float64)
         for name, form in forms.items():
             cpd, rows = plan.cpds[name], plan.layout[name]
             c[..., rows] += form.bias.double()
-            noise[..., rows] = form.scale.double() ** 2
+            G[..., rows, rows] = (torch.diag_embed(form.scale.double()) if form.noise_factor is None
+                                  else form.noise_factor.double())
             for index, weight in form.weights.items():
                 ref = cpd.parents[index]
-                if ref.lag == 0:
+                if ref.lag == 0 and ref.name in plan.layout:
                     M[..., rows, plan.layout[ref.name]] = weight.double()
-                elif rao_blackwell:
+                elif ref.lag == 1 and carried is not None and ref.name in previous.layout:
                     C[..., rows, previous.layout[ref.name]] = weight.double()
                 else:
-                    parent = previous.values[ref.name].double().unsqueeze(-1)
-                    c[..., rows] += (weight.double() @ parent).squeeze(-1)
+                    known = (values if ref.lag == 0 else previous.values)[ref.name].double().unsqueeze(-1)
+                    c[..., rows] += (weight.double() @ known).squeeze(-1)
+        return M, C, c, G
+
+    def _block(self, plan, values, previous, frame, shape, generator):
+        """Assemble the block (``_block_system``) and condition it on its observations, in factor form."""
+        rao_blackwell = self.mode == "rao_blackwell"
+        M, C, c, G = self._block_system(plan, values, previous, shape)
+        carried = previous.gaussian if rao_blackwell else None
         if carried is not None:
-            carried = (carried[0], shared(carried[1], 2))
-        mean, cov = block_moments(M, C, c, noise, *(carried if carried is not None else (None, None)))
+            mean = block_mean(M, C, c, carried[0])
+            factor = block_factor(M, C, G, psd_factor(shared(carried[1], 2)))
+        else:
+            mean, factor = block_mean(M, C, c), block_factor(M, C, G)
         observed = [n for n in plan.block if n in plan.observed]
         obs_value = torch.cat([frame[n][0] for n in observed], -1).unsqueeze(1) if observed else None
-        obs_present = torch.cat([frame[n][1].unsqueeze(-1).expand(-1, self.spaces[n].dim) for n in observed],
-                                -1).unsqueeze(1) if observed else None
-        posterior = condition(mean, cov, plan.latent_index, plan.observed_index, obs_value, obs_present)
+        obs_present = torch.cat([frame[n][1] for n in observed], -1).unsqueeze(1) if observed else None   # per row
+        posterior = condition_factor(mean, factor, plan.latent_index, plan.observed_index, obs_value, obs_present)
         for name in observed:
             values[name] = frame[name][0].unsqueeze(1).expand(*shape, -1)
         # Fully adapted (optimal mode): the block is drawn in ``finalize``, after resampling, so
@@ -245,7 +277,7 @@ class SlicePrograms:
             values[name] = draw[..., part]
         for name, (present, cpd) in (particles.pending or {}).items():
             sampled = cpd.sample(self._parents(cpd, values, previous), generator, draw.shape[:2])
-            values[name] = torch.where(present.reshape(-1, 1, 1), values[name], sampled.to(values[name].dtype))
+            values[name] = torch.where(present.unsqueeze(1), values[name], sampled.to(values[name].dtype))
         return Particles(values)
 
     # -- SQMC hooks (inference/qmc.py) ---------------------------------------------------

@@ -274,3 +274,21 @@ def test_a_random_transition_is_refused_with_the_reason():
             noisy.node(name, node.space, init=node.init, cpd=node.cpd, observed=node.observed)
     with pytest.raises(msp.ModelError, match="'p' changes over time at random.*exponential in T"):
         msp.exact(noisy)
+
+
+def test_online_steps_give_the_run_and_resume_from_a_pickle():
+    import pickle
+
+    targets = demonstrators.layout(3)
+    z = np.stack([_clip(targets, g, seed=50 + g, frames=15, partial=0.2) for g in (0, 2)])
+    bank = msp.exact(reaching.build(targets))
+    whole = bank.run({"z": torch.tensor(z)})
+    state = bank.init()
+    for t in range(15):
+        if t == 7:
+            state = pickle.loads(pickle.dumps(state))
+        state = bank.step(state, {"z": torch.tensor(z[:, t])})
+        torch.testing.assert_close(state.summary["marginal"]["i"], whole.marginal("i")[:, t], rtol=0, atol=1e-12)
+        if t:
+            torch.testing.assert_close(state.summary["mean"]["x"], whole.mean("x")[:, t], rtol=0, atol=1e-12)
+    torch.testing.assert_close(state.log_evidence, whole.log_evidence, rtol=0, atol=1e-9)

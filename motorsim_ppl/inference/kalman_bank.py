@@ -50,6 +50,8 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
+from ..errors import InferenceError
+
 LOG_2PI = math.log(2 * math.pi)
 
 
@@ -57,8 +59,8 @@ class BankModel(NamedTuple):
     """Per-frame linear-Gaussian maps of a bank (see the module docstring).
 
     ``transition`` ``(T, G, N, n)`` and ``noise_cov`` ``(T, G, N, N)`` per covariance class;
-    ``offset`` ``(T, K, N)`` per configuration; ``class_of`` ``(K,)`` int, the class of each
-    configuration; ``num_observed`` ``d``.
+    ``offset`` ``(T, B|1, K, N)`` per configuration (and stream, with inputs); ``class_of`` ``(K,)`` int,
+    the class of each configuration; ``num_observed`` ``d``.
     """
 
     transition: object
@@ -195,6 +197,12 @@ def pattern_classes(present: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return patterns.reshape(-1, *present.shape[1:]), stream_class.reshape(-1)
 
 
+def with_offset(model: BankModel, offset) -> BankModel:
+    """``model`` with another ``offset`` (a run's inputs add to the planned one)."""
+    return BankModel(model.transition, model.noise_cov, offset, model.class_of, model.num_observed, model.repeats,
+                     model.first_absent)
+
+
 def repeated_maps(model: BankModel) -> np.ndarray:
     """``(T,)`` bool: frame ``t`` has the same ``F, Q`` as frame ``t - 1`` (frame 0: false)."""
     frames = model.transition.shape[0]
@@ -221,8 +229,9 @@ def _same_inputs(model: BankModel, patterns: np.ndarray) -> np.ndarray:
     return same
 
 
-def covariance_recursion(model: BankModel, patterns: np.ndarray, ops, steady_tolerance: float = 1e-15):
-    """The data-independent half: ``(L, W, P, Sigma_ss)`` per frame, each ``(T, U, G, ...)``.
+def covariance_recursion(model: BankModel, patterns: np.ndarray, ops, steady_tolerance: float = 1e-15,
+                         initial=None):
+    """The data-independent half: ``(L, W, P, Sigma_ss)`` per frame, each ``(T, U, G, ...)``, and the last ``R``.
 
     Square-root form: with ``P_{t-1} = R R^T``, one Cholesky factor of the joint
     ``Sigma_t = (F R)(F R)^T + Q_t`` (observed components first) holds the whole update,
@@ -234,7 +243,8 @@ def covariance_recursion(model: BankModel, patterns: np.ndarray, ops, steady_tol
     ``patterns`` ``(U, T, d)`` bool. Once ``R`` changes by less than ``steady_tolerance``
     (relative, max norm) between two frames with the same inputs, the recursion is at
     its fixed point and the frames that follow with the same inputs reuse it. A singular
-    ``Sigma_t`` (a zero noise scale) falls back to ``covariance_form_recursion``.
+    ``Sigma_t`` (a zero noise scale) falls back to ``covariance_form_recursion``. ``initial``: the
+    factor ``R`` before frame 0 of ``model`` ``(U, G, n, n)`` (online steps; ``None``: no previous slice).
     """
     frames, d = patterns.shape[1], model.num_observed
     num_latent = model.transition.shape[-1]
@@ -244,12 +254,13 @@ def covariance_recursion(model: BankModel, patterns: np.ndarray, ops, steady_tol
     missing_eye = (1 - present)[..., None] * ops.asarray(np.eye(d + num_latent), model.noise_cov)
     any_missing = ~patterns.all(axis=(0, 2))
     # Latent dims with no slice-0 value get unit variance at frame 0: nothing reads them.
-    if model.first_absent is not None and model.first_absent.any():
+    if initial is None and model.first_absent is not None and model.first_absent.any():
         absent = np.concatenate([np.zeros(d, dtype=bool), model.first_absent])
         missing_eye[0] = missing_eye[0] + ops.asarray(np.diag(absent.astype(float)), model.noise_cov)
         any_missing[0] = True
     same = _same_inputs(model, patterns)
-    factor = ops.zeros((patterns.shape[0], model.transition.shape[1], num_latent, num_latent), model.noise_cov)
+    factor = initial if initial is not None else ops.zeros(
+        (patterns.shape[0], model.transition.shape[1], num_latent, num_latent), model.noise_cov)
     out, steady, t = [], False, 0
     changes = np.append(np.flatnonzero(~same), frames)                            # frames with new inputs
     while t < frames:
@@ -265,18 +276,22 @@ def covariance_recursion(model: BankModel, patterns: np.ndarray, ops, steady_tol
             joint = joint * pair[t][:, None] + missing_eye[t][:, None]
         lower = ops.cholesky(joint, strict=True)
         if lower is None:
+            if initial is not None:
+                raise InferenceError("the joint covariance of this step is singular (a zero noise scale); the "
+                                     "online Kalman bank needs positive-definite noise -- use run() instead")
             return covariance_form_recursion(model, patterns, ops, steady_tolerance)
         previous, factor = factor, lower[..., d:, d:]
         out.append([(lower, joint[..., d:, d:]), 1])
         steady = bool(same[t]) and ops.max_abs(factor - previous) <= steady_tolerance * ops.max_abs(factor)
         t += 1
     lower, predicted = (ops.repeat_cat([(o[0][i], o[1]) for o in out]) for i in range(2))
+    last = factor
     factor = lower[..., d:, d:]
-    return lower[..., :d, :d], lower[..., d:, :d].swapaxes(-1, -2), factor @ factor.swapaxes(-1, -2), predicted
+    return lower[..., :d, :d], lower[..., d:, :d].swapaxes(-1, -2), factor @ factor.swapaxes(-1, -2), predicted, last
 
 
 def covariance_form_recursion(model: BankModel, patterns: np.ndarray, ops, steady_tolerance: float = 1e-15):
-    """``covariance_recursion`` in covariance form: only the innovation covariance is factored.
+    """``covariance_recursion`` in covariance form: only the innovation covariance is factored (no ``R``).
 
     The fallback when the joint ``Sigma_t`` is singular (a noise scale of 0 makes a latent
     direction deterministic); outputs as ``covariance_recursion``.
@@ -319,7 +334,7 @@ def covariance_form_recursion(model: BankModel, patterns: np.ndarray, ops, stead
         steady = bool(same[t]) and ops.max_abs(cov - previous) <= steady_tolerance * ops.max_abs(cov)
         t += 1
     lower, gain, cov, predicted = (ops.repeat_cat([(o[0][i], o[1]) for o in out]) for i in range(4))
-    return lower, gain, cov, predicted
+    return lower, gain, cov, predicted, None
 
 
 def _pairs(x, stream_class, class_of, streams: int, configs: int):
@@ -361,6 +376,7 @@ class BankGains(NamedTuple):
     whiten: object
     kalman: object
     mean_map: object
+    factor: object = None   # (U, G, n, n) the square-root factor R of the last frame's P (None: covariance form)
 
 
 class BankBlock(NamedTuple):
@@ -372,19 +388,21 @@ class BankBlock(NamedTuple):
     mean: object
 
 
-def bank_gains(model: BankModel, patterns: np.ndarray, ops, steady_tolerance: float = 1e-15) -> BankGains:
+def bank_gains(model: BankModel, patterns: np.ndarray, ops, steady_tolerance: float = 1e-15,
+               initial=None) -> BankGains:
     """``covariance_recursion`` plus the gains and mean maps derived from it, for every frame at once."""
     d = model.num_observed
-    lower, gain, cov, predicted = covariance_recursion(model, patterns, ops, steady_tolerance)
+    lower, gain, cov, predicted, factor = covariance_recursion(model, patterns, ops, steady_tolerance, initial)
     eye = ops.asarray(np.eye(d), lower)
     whiten = ops.solve_lower(lower, eye.expand(lower.shape) if ops is _Torch else eye)
     kalman = gain.swapaxes(-1, -2) @ whiten
     transition = model.transition[:, None]                                            # (T, 1, G, N, n)
-    return BankGains(lower, cov, predicted, whiten, kalman, transition[..., d:, :] - kalman @ transition[..., :d, :])
+    return BankGains(lower, cov, predicted, whiten, kalman, transition[..., d:, :] - kalman @ transition[..., :d, :],
+                     factor)
 
 
 def bank_blocks(model: BankModel, gains: BankGains, values, patterns: np.ndarray, stream_class: np.ndarray, ops,
-                block_elements: int = 1 << 16):
+                block_elements: int = 1 << 16, last=None):
     """The mean half, a block of frames at a time (yields ``BankBlock``).
 
     Within a block every step but the scan ``m_t = A_t m_{t-1} + c_t`` is one batched
@@ -394,18 +412,17 @@ def bank_blocks(model: BankModel, gains: BankGains, values, patterns: np.ndarray
     """
     d, class_of = model.num_observed, model.class_of
     frames, streams = values.shape[0], values.shape[1]
-    configs, width = model.offset.shape[1], model.transition.shape[-1]
+    configs, width = model.offset.shape[2], model.transition.shape[-1]
     present_all = ops.asarray(patterns.transpose(1, 0, 2), values)[:, stream_class][:, :, None]   # (T, B, 1, d)
     log_det_all = ops.log(ops.abs(ops.diagonal(gains.lower))).sum(-1)                  # (T, U, G); missing: log 1
     size = max(1, block_elements // max(1, streams * configs * width))
-    last = None
     for start in range(0, frames, size):
         stop = min(frames, start + size)
         frame = slice(start, stop)
         present = present_all[frame]
         # z_t - f_z, zero where missing; then c_t = f_s + K_t (z_t - f_z).
-        innovation = (values[frame, :, None, :] - model.offset[frame, None, :, :d]) * present
-        drive = model.offset[frame, None, :, d:] + apply_classes(gains.kalman[frame], innovation, stream_class,
+        innovation = (values[frame, :, None, :] - model.offset[frame][..., :d]) * present
+        drive = model.offset[frame][..., d:] + apply_classes(gains.kalman[frame], innovation, stream_class,
                                                                  class_of)
         previous, mean = _mean_scan(gains.mean_map[frame], drive, last, stream_class, class_of, ops)
         # r_t = z_t - F_z m_{t-1} - f_z, whitened by L_t^-1 (frame 0: F_z = 0, no previous mean).
@@ -487,4 +504,4 @@ def logsumexp(x, axis: int, ops):
 
 __all__ = ["BankBlock", "BankFiltered", "BankGains", "BankModel", "apply_classes", "backend_ops", "bank_blocks",
            "bank_filter", "bank_gains", "covariance_form_recursion", "covariance_recursion", "logsumexp",
-           "pattern_classes", "repeated_maps"]
+           "pattern_classes", "repeated_maps", "with_offset"]
