@@ -100,6 +100,7 @@ def _time(function, repeats: int) -> list:
 def measure_workload(num_targets: int, streams: int, frames: int, repeats: int, seed: int, previous: bool) -> dict:
     targets, z = _workload(num_targets, streams, frames, seed)
     net = reaching.build(targets, **PARAMETERS)
+    msp.exact(reaching.build(demonstrators.layout(2))).run({"z": z[0, :3, :]})   # imports, not planning
     start = time.perf_counter()
     bank = msp.exact(net)
     plan_ms = 1e3 * (time.perf_counter() - start)

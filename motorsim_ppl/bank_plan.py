@@ -5,10 +5,10 @@ The compile side of ``inference/kalman_bank.py``. For every joint configuration
 of a slice form the block ``y = M y + C s_prev + c + e`` (``programs.SlicePlan``
 layout); solving the unit lower-triangular system once gives
 
-    y = F s_prev + f + A e,    F = (I - M)^{-1} C,  f = (I - M)^{-1} c,  Q = A diag(noise) A^T,
+    y = F s_prev + f + A e,    F = (I - M)^{-1} C,  f = (I - M)^{-1} c,  Q = (A G)(A G)^T,
 
-with the rows reordered observed components first. Slice 0 has no ``s_prev`` and
-its block is embedded in the step's layout (nodes absent from slice 0 get zero
+with the rows reordered observed components first; the noise is kept as its factor
+``A G``. Slice 0 has no ``s_prev`` and its block is embedded in the step's layout (nodes absent from slice 0 get zero
 rows: their frame-0 value is undefined, ``NaN`` in results).
 
 Discrete latents may be static (``Persist``) or *deterministic* (a ``Table`` whose
@@ -25,19 +25,22 @@ import numpy as np
 import torch
 
 from .errors import ModelError
+from .graph.cpd import Persist
+from .graph.cpd_real import static_real
 from .graph.dbn import DBN
-from .graph.spaces import Discrete
+from .graph.spaces import Discrete, Real
 from .planning import plan_slices, slice0_configurations
 
 
 @dataclass
 class BlockMaps:
-    """``F`` ``(D, N, n)``, ``f`` ``(D, N)``, ``Q`` ``(D, N, N)`` for ``D`` modes (observed rows first), and
+    """``F`` ``(D, N, n)``, ``f`` ``(D, N)``, the noise factor ``(D, N, K)`` (``Q`` = its outer product) for
+    ``D`` modes (observed rows first), and
     ``inputs`` ``{(input name, lag): (D, N, D_u)}``: a real input's contribution ``A W_u u``."""
 
     transition: torch.Tensor
     offset: torch.Tensor
-    noise_cov: torch.Tensor
+    noise_factor: torch.Tensor
     inputs: dict
 
 
@@ -105,13 +108,12 @@ def _linear_block(plan, cpds: dict, values: dict, num_modes: int, latent_layout:
 
 
 def _solve_block(M, C, c, G, weights_in):
-    """``F = A C``, ``f = A c``, ``Q = (A G)(A G)^T`` and ``A W_u``, ``A = (I - M)^{-1}`` (unit lower-triangular)."""
+    """``F = A C``, ``f = A c``, the noise factor ``A G`` (``Q = (A G)(A G)^T``) and ``A W_u``, ``A = (I - M)^{-1}``."""
     eye = torch.eye(M.shape[-1], dtype=M.dtype, device=M.device)
     inverse = torch.linalg.solve_triangular(eye - M, eye.expand_as(M), upper=False, unitriangular=True)
     F = inverse @ C
     f = (inverse @ c.unsqueeze(-1)).squeeze(-1)
-    factor = inverse @ G
-    return F, f, factor @ factor.transpose(-1, -2), {k: inverse @ w for k, w in weights_in.items()}
+    return F, f, inverse @ G, {k: inverse @ w for k, w in weights_in.items()}
 
 
 class BankPlan:
@@ -184,9 +186,17 @@ class BankPlan:
             self.first_missing[self.observed_layout[name]] = True
 
     def _cpds(self, plan, first: bool) -> dict:
-        nodes = self.net.nodes
-        return {n: (nodes[n].slice0_cpd() if first else nodes[n].step_cpd()).cast(self.dtype, self.device)
-                for n in plan.order}
+        """The slice's CPDs on the bank's dtype and device, read afresh from the net (parameters may have
+        changed); a static real node (``Persist``) is its noiseless identity ``LinearGaussian``, as in
+        ``planning.plan_slices``, so the bank carries it by state augmentation."""
+        out = {}
+        for name in plan.order:
+            node = self.net.nodes[name]
+            cpd = node.slice0_cpd() if first else node.step_cpd()
+            if isinstance(cpd, Persist) and isinstance(node.space, Real):
+                cpd = static_real(name, node.space)
+            out[name] = cpd.cast(self.dtype, self.device)
+        return out
 
     def prior(self, structure) -> torch.Tensor:
         """``log p(k)`` ``(K,)`` of each configuration under the slice-0 CPDs (recomputed for gradients)."""
@@ -209,7 +219,9 @@ class BankPlan:
         E = self.first_embed
         transition = torch.zeros(self.num_configs, len(self.order), self.num_latent, dtype=self.dtype,
                                  device=self.device)
-        return BlockMaps(transition, (E @ f.unsqueeze(-1)).squeeze(-1), E @ Q @ E.T,
+        factor = E @ Q                                       # (K, N, N_0): zero columns pad it to the step's width
+        factor = torch.cat([factor, factor.new_zeros(*factor.shape[:-1], E.shape[0] - E.shape[1])], -1)
+        return BlockMaps(transition, (E @ f.unsqueeze(-1)).squeeze(-1), factor,
                          {k: E @ w for k, w in weights_in.items()})
 
     def step_maps(self, modes: dict, num_modes: int) -> BlockMaps:
@@ -219,7 +231,7 @@ class BankPlan:
                                                self.num_latent, self.dtype, self.device, self.inputs)
         F, f, Q, weights_in = _solve_block(M, C, c, G, weights_in)
         order = self.order
-        return BlockMaps(F[:, order], f[:, order], Q[:, order][:, :, order],
+        return BlockMaps(F[:, order], f[:, order], Q[:, order],
                          {k: w[:, order] for k, w in weights_in.items()})
 
     # -- trajectories ---------------------------------------------------------------

@@ -85,7 +85,8 @@ class Readouts:
                 table = _one_hot(self.values[name][start:stop], card, bank)
                 self.marginals[name].append(bank.ops.einsum("tbk,tkc->tbc", weights, table))
             else:
-                self.marginals[name].append(weights @ bank.one_hot(name))
+                table = bank.one_hot(name)
+                self.marginals[name].append(weights if table is None else weights @ table)
         if plan.num_latent:
             self.moments.append(_mixture(bank, weights, mean, cov, self.stream_class, self.class_of))
         self.weights.append((weights * weights).sum(-1))

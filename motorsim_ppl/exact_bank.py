@@ -35,7 +35,7 @@ from .observations import ObservationChecker
 
 
 def _requires_grad(maps: BlockMaps, *more) -> bool:
-    tensors = [maps.transition, maps.offset, maps.noise_cov, *more]
+    tensors = [maps.transition, maps.offset, maps.noise_factor, *more]
     return any(t.requires_grad for t in tensors)
 
 
@@ -48,8 +48,8 @@ def _class_of(first: BlockMaps, step: BlockMaps, mode: np.ndarray, merge: bool) 
     """
     configs = mode.shape[1]
     if merge:
-        rows0 = first.noise_cov.detach().cpu().reshape(configs, -1).numpy()
-        step_rows = torch.cat([step.transition.detach().cpu().flatten(1), step.noise_cov.detach().cpu().flatten(1)],
+        rows0 = first.noise_factor.detach().cpu().reshape(configs, -1).numpy()
+        step_rows = torch.cat([step.transition.detach().cpu().flatten(1), step.noise_factor.detach().cpu().flatten(1)],
                               1).numpy()
         _, step_id = np.unique(step_rows, axis=0, return_inverse=True)
         _, first_id = np.unique(rows0, axis=0, return_inverse=True)
@@ -132,12 +132,16 @@ class KalmanBank:
         return self._numpy_cache[key]
 
     def one_hot(self, name: str):
-        """``(K, card)`` indicator of each configuration's value of static latent ``name``."""
+        """``(K, card)`` indicator of each configuration's value of static latent ``name`` (``None``: the
+        identity, configuration ``k`` holds value ``k``, so the marginal is the weights themselves)."""
         key = ("one_hot", name)
         if key not in self._numpy_cache:
             card = self.net.nodes[name].space.card
-            table = torch.nn.functional.one_hot(self.plan.configurations[name].long(), card).to(self.dtype)
-            self._numpy_cache[key] = table.cpu().double().numpy() if self.backend == "numpy" else table
+            values = self.plan.configurations[name].long()
+            table = torch.nn.functional.one_hot(values, card).to(self.dtype)
+            identity = card == len(values) and bool((values == torch.arange(card, device=values.device)).all())
+            self._numpy_cache[key] = None if identity else (
+                table.cpu().double().numpy() if self.backend == "numpy" else table)
         return self._numpy_cache[key]
 
     def value_count(self, name: str) -> int:
@@ -213,8 +217,8 @@ class KalmanBank:
         mode_np = mode.cpu().numpy()
         class_of = _class_of(self.first, step, mode_np, self.merge)
         representative = np.unique(class_of, return_index=True)[1]
-        F, f, Q = self.as_backend(step.transition), self.as_backend(step.offset), self.as_backend(step.noise_cov)
-        f0, Q0 = self.as_backend(self.first.offset), self.as_backend(self.first.noise_cov)
+        F, f, Q = self.as_backend(step.transition), self.as_backend(step.offset), self.as_backend(step.noise_factor)
+        f0, Q0 = self.as_backend(self.first.offset), self.as_backend(self.first.noise_factor)
         rep_mode = mode_np[:, representative]                                        # (T, G)
         if self.backend == "numpy":
             transition = np.concatenate([np.zeros((1, len(representative), *F.shape[1:])), F[rep_mode[1:]]], 0)
@@ -283,6 +287,8 @@ class KalmanBank:
 
     def _cumulate(self, log_likelihood, running):
         """``log p(k, obs_0:t)`` ``(C, B, K)``: added frame by frame to ``running``, as ``step`` does (same bits)."""
+        if log_likelihood.shape[0] == 1:
+            return running + log_likelihood
         if self.backend == "numpy":
             total = np.concatenate([np.broadcast_to(running, log_likelihood.shape[1:])[None], log_likelihood])
             return np.cumsum(total, 0)[1:]
@@ -349,7 +355,7 @@ class KalmanBank:
             model, values = self.model(2)
             index = min(t, 1)
         part = slice(index, index + 1)
-        one = BankModel(model.transition[part], model.noise_cov[part], model.offset[part], model.class_of,
+        one = BankModel(model.transition[part], model.noise_factor[part], model.offset[part], model.class_of,
                         model.num_observed, first_absent=model.first_absent)
         return one, {n: v[part] for n, v in values.items()}
 

@@ -44,27 +44,28 @@ state dims.
 """
 from __future__ import annotations
 
+import functools
 import math
 from typing import NamedTuple
 
 import numpy as np
 import torch
 
-from ..errors import InferenceError
-
 LOG_2PI = math.log(2 * math.pi)
+# Floor on |diag L_t| (as inference/gaussian.py): a zero-variance observed component gets a vanishing width.
+DIAGONAL_FLOOR = 1e-150
 
 
 class BankModel(NamedTuple):
     """Per-frame linear-Gaussian maps of a bank (see the module docstring).
 
-    ``transition`` ``(T, G, N, n)`` and ``noise_cov`` ``(T, G, N, N)`` per covariance class;
+    ``transition`` ``(T, G, N, n)`` and ``noise_factor`` ``(T, G, N, N)`` per covariance class;
     ``offset`` ``(T, B|1, K, N)`` per configuration (and stream, with inputs); ``class_of`` ``(K,)`` int,
     the class of each configuration; ``num_observed`` ``d``.
     """
 
     transition: object
-    noise_cov: object
+    noise_factor: object
     offset: object
     class_of: np.ndarray
     num_observed: int
@@ -86,6 +87,11 @@ class BankFiltered(NamedTuple):
     cov: object
     predicted_cov: object
     stream_class: np.ndarray
+
+
+@functools.lru_cache(maxsize=32)
+def _lower_mask(num: int) -> np.ndarray:
+    return np.tril(np.ones((num, num)))
 
 
 class _Numpy:
@@ -126,11 +132,33 @@ class _Numpy:
         return np.zeros(shape)
 
     @staticmethod
+    def sum_squares(x):
+        """``sum(x^2)`` over the last axis in one pass."""
+        return np.einsum("...i,...i->...", x, x)
+
+    @staticmethod
+    def lower_factor(pieces):
+        """Lower-triangular ``T`` of the LQ factorisation of ``[pieces...]`` (``T T^T = A A^T``), by QR of ``A^T``.
+
+        ``mode="raw"`` leaves ``R^T`` in the lower triangle of LAPACK's output (the Householder
+        vectors above it): one mask product instead of ``mode="r"``'s ``triu``.
+        """
+        matrix = np.concatenate(pieces, -1)
+        raw, _ = np.linalg.qr(matrix.swapaxes(-1, -2), mode="raw")
+        num = matrix.shape[-2]
+        return raw[..., :num] * _lower_mask(num)
+
+    @staticmethod
+    def diag_embed(x):
+        return x[..., None] * np.eye(x.shape[-1])
+
+    @staticmethod
     def repeat_cat(pieces):
         """Stack ``[(array, count)]`` along a new leading axis, each array repeated ``count`` times."""
+        stacked = np.stack([a for a, _ in pieces])
         if all(count == 1 for _, count in pieces):
-            return np.stack([a for a, _ in pieces])
-        return np.concatenate([np.broadcast_to(a, (count, *a.shape)) for a, count in pieces])
+            return stacked
+        return np.repeat(stacked, [count for _, count in pieces], axis=0)
 
     @staticmethod
     def asarray(x, like):
@@ -173,6 +201,21 @@ class _Torch:
         return torch.zeros(shape, dtype=like.dtype, device=like.device)
 
     @staticmethod
+    def sum_squares(x):
+        """``sum(x^2)`` over the last axis."""
+        return (x * x).sum(-1)
+
+    @staticmethod
+    def lower_factor(pieces):
+        """Lower-triangular ``T`` of the LQ factorisation of ``[pieces...]``; Q only when gradients need it."""
+        matrix = torch.cat(pieces, -1).transpose(-1, -2)
+        return torch.linalg.qr(matrix, mode="reduced" if matrix.requires_grad else "r").R.transpose(-1, -2)
+
+    @staticmethod
+    def diag_embed(x):
+        return torch.diag_embed(x.to(torch.float64))
+
+    @staticmethod
     def repeat_cat(pieces):
         """Stack ``[(tensor, count)]`` along a new leading axis, each tensor repeated ``count`` times."""
         return torch.cat([a.unsqueeze(0).expand(count, *a.shape) for a, count in pieces])
@@ -199,7 +242,7 @@ def pattern_classes(present: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def with_offset(model: BankModel, offset) -> BankModel:
     """``model`` with another ``offset`` (a run's inputs add to the planned one)."""
-    return BankModel(model.transition, model.noise_cov, offset, model.class_of, model.num_observed, model.repeats,
+    return BankModel(model.transition, model.noise_factor, offset, model.class_of, model.num_observed, model.repeats,
                      model.first_absent)
 
 
@@ -211,11 +254,11 @@ def repeated_maps(model: BankModel) -> np.ndarray:
         return same
     transition = model.transition
     if isinstance(transition, torch.Tensor):
-        transition, noise = transition.detach(), model.noise_cov.detach()
+        transition, noise = transition.detach(), model.noise_factor.detach()
         equal_f = (transition[1:] == transition[:-1]).flatten(1).all(1).cpu().numpy()
         equal_q = (noise[1:] == noise[:-1]).flatten(1).all(1).cpu().numpy()
     else:
-        noise = model.noise_cov
+        noise = model.noise_factor
         equal_f = (transition[1:] == transition[:-1]).reshape(frames - 1, -1).all(1)
         equal_q = (noise[1:] == noise[:-1]).reshape(frames - 1, -1).all(1)
     same[1:] = equal_f & equal_q
@@ -233,34 +276,39 @@ def covariance_recursion(model: BankModel, patterns: np.ndarray, ops, steady_tol
                          initial=None):
     """The data-independent half: ``(L, W, P, Sigma_ss)`` per frame, each ``(T, U, G, ...)``, and the last ``R``.
 
-    Square-root form: with ``P_{t-1} = R R^T``, one Cholesky factor of the joint
-    ``Sigma_t = (F R)(F R)^T + Q_t`` (observed components first) holds the whole update,
+    Square-root (array) form, as ``inference/gaussian.py``'s kernels: with ``P_{t-1} = R R^T`` and
+    the noise factor ``H_t`` (``Q_t = H_t H_t^T``), the LQ factorisation of ``[F_t R, H_t]``
+    (observed rows first) is
 
-        chol(Sigma_t) = [[L_t, 0], [W_t^T, R_t]],    P_t = R_t R_t^T,
+        [F_t R, H_t] = [[L_t, 0], [W_t^T, R_t]] Q,     P_t = R_t R_t^T,
 
-    since ``L_t L_t^T = Sigma_zz``, ``W_t^T = Sigma_sz L_t^{-T}`` and ``R_t R_t^T = Sigma_ss - W_t^T W_t``:
-    one factorisation per frame, and ``P_t`` is positive semi-definite by construction.
-    ``patterns`` ``(U, T, d)`` bool. Once ``R`` changes by less than ``steady_tolerance``
-    (relative, max norm) between two frames with the same inputs, the recursion is at
-    its fixed point and the frames that follow with the same inputs reuse it. A singular
-    ``Sigma_t`` (a zero noise scale) falls back to ``covariance_form_recursion``. ``initial``: the
-    factor ``R`` before frame 0 of ``model`` ``(U, G, n, n)`` (online steps; ``None``: no previous slice).
+    so ``L_t L_t^T = Sigma_zz``, ``W_t^T = Sigma_sz L_t^{-T}`` and ``R_t R_t^T = Sigma_ss - W_t^T W_t``
+    without forming a covariance: rounding acts on factors, whose condition number is the
+    square root of the covariance's (a prior sd of 1e6 seen by sensors of sd 0.1 keeps full
+    precision). Missing components become private unit rows (they decouple and whiten to
+    zero). ``patterns`` ``(U, T, d)`` bool. Once ``R`` changes by less than ``steady_tolerance``
+    (relative, max norm) between two frames with the same inputs, the recursion is at its
+    fixed point and the frames that follow with the same inputs reuse it. ``initial``: the
+    factor ``R`` before frame 0 of ``model`` ``(U, G, n, n)`` (online steps; ``None``: none).
     """
     frames, d = patterns.shape[1], model.num_observed
     num_latent = model.transition.shape[-1]
+    like = model.noise_factor
     full = np.concatenate([patterns, np.ones((*patterns.shape[:2], num_latent), dtype=bool)], -1)
-    present = ops.asarray(full.transpose(1, 0, 2), model.noise_cov)                # (T, U, N)
-    pair = present[..., :, None] * present[..., None, :]
-    missing_eye = (1 - present)[..., None] * ops.asarray(np.eye(d + num_latent), model.noise_cov)
+    present = ops.asarray(full.transpose(1, 0, 2), like)                           # (T, U, N)
+    private = (1 - present)[..., None] * ops.asarray(np.eye(d + num_latent), like)  # (T, U, N, N)
     any_missing = ~patterns.all(axis=(0, 2))
-    # Latent dims with no slice-0 value get unit variance at frame 0: nothing reads them.
+    # Latent dims with no slice-0 value get a private unit row at frame 0: nothing reads them,
+    # and the factorisation stays full rank (its gradient is then defined).
     if initial is None and model.first_absent is not None and model.first_absent.any():
         absent = np.concatenate([np.zeros(d, dtype=bool), model.first_absent])
-        missing_eye[0] = missing_eye[0] + ops.asarray(np.diag(absent.astype(float)), model.noise_cov)
+        private[0] = private[0] + ops.asarray(np.diag(absent.astype(float)), like)
+        present[0] = present[0] * ops.asarray((~absent).astype(float), like)
         any_missing[0] = True
     same = _same_inputs(model, patterns)
+    noise_all = model.noise_factor[:, None]                                          # (T, 1, G, N, K)
     factor = initial if initial is not None else ops.zeros(
-        (patterns.shape[0], model.transition.shape[1], num_latent, num_latent), model.noise_cov)
+        (patterns.shape[0], model.transition.shape[1], num_latent, num_latent), like)
     out, steady, t = [], False, 0
     changes = np.append(np.flatnonzero(~same), frames)                            # frames with new inputs
     while t < frames:
@@ -270,71 +318,33 @@ def covariance_recursion(model: BankModel, patterns: np.ndarray, ops, steady_tol
             t, steady = until, False
             continue
         spread = model.transition[t] @ factor                                       # F R (U, G, N, n)
-        joint = spread @ spread.swapaxes(-1, -2) + model.noise_cov[t]
+        noise = noise_all[t]
         if any_missing[t]:
-            # Missing components: unit variance, no correlation -> they drop out exactly.
-            joint = joint * pair[t][:, None] + missing_eye[t][:, None]
-        lower = ops.cholesky(joint, strict=True)
-        if lower is None:
-            if initial is not None:
-                raise InferenceError("the joint covariance of this step is singular (a zero noise scale); the "
-                                     "online Kalman bank needs positive-definite noise -- use run() instead")
-            return covariance_form_recursion(model, patterns, ops, steady_tolerance)
+            rows = present[t][:, None, :, None]
+            shape = (*spread.shape[:-1], private.shape[-1])
+            unit = (private[t][:, None].expand(shape) if ops is _Torch else
+                    np.broadcast_to(private[t][:, None], shape))
+            pieces = [spread * rows, noise * rows, unit]
+        else:
+            if noise.shape[0] != spread.shape[0]:               # several missing-pattern classes
+                noise = (noise.expand(*spread.shape[:-1], noise.shape[-1]) if ops is _Torch else
+                         np.broadcast_to(noise, (*spread.shape[:-1], noise.shape[-1])))
+            pieces = [spread, noise]
+        lower = ops.lower_factor(pieces)
         previous, factor = factor, lower[..., d:, d:]
-        out.append([(lower, joint[..., d:, d:]), 1])
+        out.append([lower, 1])
         steady = bool(same[t]) and ops.max_abs(factor - previous) <= steady_tolerance * ops.max_abs(factor)
         t += 1
-    lower, predicted = (ops.repeat_cat([(o[0][i], o[1]) for o in out]) for i in range(2))
-    last = factor
-    factor = lower[..., d:, d:]
-    return lower[..., :d, :d], lower[..., d:, :d].swapaxes(-1, -2), factor @ factor.swapaxes(-1, -2), predicted, last
-
-
-def covariance_form_recursion(model: BankModel, patterns: np.ndarray, ops, steady_tolerance: float = 1e-15):
-    """``covariance_recursion`` in covariance form: only the innovation covariance is factored (no ``R``).
-
-    The fallback when the joint ``Sigma_t`` is singular (a noise scale of 0 makes a latent
-    direction deterministic); outputs as ``covariance_recursion``.
-
-    ``patterns`` ``(U, T, d)`` bool. Once ``P`` changes by less than ``steady_tolerance``
-    (relative, max norm) between two frames with the same inputs, the recursion is at
-    its fixed point and the frames that follow with the same inputs reuse it.
-    """
-    frames, d = patterns.shape[1], model.num_observed
-    present = ops.asarray(patterns.transpose(1, 0, 2), model.noise_cov)           # (T, U, d)
-    pair = present[..., :, None] * present[..., None, :]
-    missing_eye = (1 - present)[..., None] * ops.asarray(np.eye(d), model.noise_cov)
-    any_missing = ~patterns.all(axis=(0, 2))
-    same = _same_inputs(model, patterns)
-    num_latent = model.transition.shape[-1]
-    cov = ops.zeros((patterns.shape[0], model.transition.shape[1], num_latent, num_latent), model.noise_cov)
-    # out holds (outputs, number of frames they serve): a fixed point serves a whole run of frames.
-    out, steady, t = [], False, 0
-    changes = np.append(np.flatnonzero(~same), frames)                            # frames with new inputs
-    while t < frames:
-        if steady and same[t]:
-            until = int(changes[np.searchsorted(changes, t)])
-            out[-1][1] += until - t
-            t, steady = until, False
-            continue
-        transition = model.transition[t]
-        joint = transition @ cov @ transition.swapaxes(-1, -2) + model.noise_cov[t]   # (U, G, N, N)
-        innovation, cross = joint[..., :d, :d], joint[..., :d, d:]
-        if any_missing[t]:
-            # Missing components: unit variance, no correlation -> they drop out exactly.
-            innovation = innovation * pair[t][:, None] + missing_eye[t][:, None]
-            cross = cross * present[t][:, None, :, None]
-        lower = ops.cholesky(innovation)
-        gain = ops.solve_lower(lower, cross)                                          # W = L^-1 Sigma_zs
-        previous = cov
-        cov = joint[..., d:, d:] - gain.swapaxes(-1, -2) @ gain
-        cov = 0.5 * (cov + cov.swapaxes(-1, -2))
-        out.append([(lower, gain, cov, joint[..., d:, d:]), 1])
-        # The fixed point is only that of the inputs held since the previous frame.
-        steady = bool(same[t]) and ops.max_abs(cov - previous) <= steady_tolerance * ops.max_abs(cov)
-        t += 1
-    lower, gain, cov, predicted = (ops.repeat_cat([(o[0][i], o[1]) for o in out]) for i in range(4))
-    return lower, gain, cov, predicted, None
+    lower = ops.repeat_cat(out)
+    last, factor = factor, lower[..., d:, d:]
+    observed = lower[..., :d, :d]
+    floor = ops.abs(ops.diagonal(observed)) < DIAGONAL_FLOOR
+    if bool(floor.any()):
+        # A noiseless sensor of a deterministic quantity: a finite, vanishing width, not a division by 0.
+        observed = observed + ops.diag_embed(floor * DIAGONAL_FLOOR)
+    cross = lower[..., d:, :d]
+    cov = factor @ factor.swapaxes(-1, -2)
+    return observed, cross.swapaxes(-1, -2), cov, cross @ cross.swapaxes(-1, -2) + cov, last
 
 
 def _pairs(x, stream_class, class_of, streams: int, configs: int):
@@ -414,23 +424,28 @@ def bank_blocks(model: BankModel, gains: BankGains, values, patterns: np.ndarray
     frames, streams = values.shape[0], values.shape[1]
     configs, width = model.offset.shape[2], model.transition.shape[-1]
     present_all = ops.asarray(patterns.transpose(1, 0, 2), values)[:, stream_class][:, :, None]   # (T, B, 1, d)
+    complete = bool(patterns.all())                 # nothing missing: the masks multiply by one, skip them
     log_det_all = ops.log(ops.abs(ops.diagonal(gains.lower))).sum(-1)                  # (T, U, G); missing: log 1
+    # The per-frame constant of the log-likelihood: -(log det L_t + d_t log(2 pi) / 2), (T, B|1, K|1).
+    constant = -(_pairs(log_det_all[..., None], stream_class, class_of, 0, 0)[..., 0]
+                 + 0.5 * LOG_2PI * present_all.sum(-1))
     size = max(1, block_elements // max(1, streams * configs * width))
     for start in range(0, frames, size):
         stop = min(frames, start + size)
         frame = slice(start, stop)
         present = present_all[frame]
         # z_t - f_z, zero where missing; then c_t = f_s + K_t (z_t - f_z).
-        innovation = (values[frame, :, None, :] - model.offset[frame][..., :d]) * present
+        innovation = values[frame, :, None, :] - model.offset[frame][..., :d]
+        if not complete:
+            innovation = innovation * present
         drive = model.offset[frame][..., d:] + apply_classes(gains.kalman[frame], innovation, stream_class,
                                                                  class_of)
         previous, mean = _mean_scan(gains.mean_map[frame], drive, last, stream_class, class_of, ops)
         # r_t = z_t - F_z m_{t-1} - f_z, whitened by L_t^-1 (frame 0: F_z = 0, no previous mean).
-        residual = innovation - apply_classes(model.transition[frame, None, :, :d, :], previous, stream_class,
-                                              class_of) * present
+        predicted = apply_classes(model.transition[frame, None, :, :d, :], previous, stream_class, class_of)
+        residual = innovation - (predicted if complete else predicted * present)
         whitened = apply_classes(gains.whiten[frame], residual, stream_class, class_of)
-        log_det = _pairs(log_det_all[frame, ..., None], stream_class, class_of, 0, 0)[..., 0]
-        log_likelihood = -0.5 * ((whitened * whitened).sum(-1) + 2 * log_det + present.sum(-1) * LOG_2PI)
+        log_likelihood = constant[frame] - 0.5 * ops.sum_squares(whitened)
         last = mean[-1]
         yield BankBlock(start, stop, log_likelihood, mean)
 
@@ -478,7 +493,13 @@ def _mean_scan(mean_map, drive, last, stream_class, class_of, ops):
         buffer = np.empty((frames + 1, *drive.shape[1:]))
         buffer[0] = 0.0 if last is None else last
         for t in range(frames):
-            buffer[t + 1] = drive[t] if (t == 0 and last is None) else step(t, buffer[t])
+            if t == 0 and last is None:
+                buffer[1] = drive[0]
+            elif shared:                                 # in place: no temporaries of (B K, n)
+                np.matmul(buffer[t], maps[t], out=buffer[t + 1])
+                buffer[t + 1] += drive[t]
+            else:
+                buffer[t + 1] = step(t, buffer[t])
         previous, mean = buffer[:-1], buffer[1:]
     else:
         means = [drive[0] if last is None else step(0, last)]
@@ -503,5 +524,5 @@ def logsumexp(x, axis: int, ops):
 
 
 __all__ = ["BankBlock", "BankFiltered", "BankGains", "BankModel", "apply_classes", "backend_ops", "bank_blocks",
-           "bank_filter", "bank_gains", "covariance_form_recursion", "covariance_recursion", "logsumexp",
+           "bank_filter", "bank_gains", "covariance_recursion", "logsumexp",
            "pattern_classes", "repeated_maps", "with_offset"]
