@@ -147,7 +147,7 @@ def test_filter_state_prints_in_one_line():
     state = smc.step(smc.init(), {"o": torch.tensor(1)})
     text = repr(state)
     assert len(text) < 200 and "\n" not in text and "particles=5000" in text and "t=1" in text
-    assert "FilterState(t=0" in str(smc.init())
+    assert "(t=0" in str(smc.init())
 
 
 def test_method_is_honest_for_discrete_optimal_and_user_proposals():

@@ -147,7 +147,7 @@ def summary_slabs(program, frames: int, streams: int, start: int = 0) -> Slabs:
     return Slabs(marginal, moments, frames, streams, start, shared)
 
 
-@dataclass
+@dataclass(repr=False)
 class FusedState:
     """The planned-kernel engine's online state; it pickles and resumes bit-identically.
 
@@ -173,6 +173,15 @@ class FusedState:
 
     def _squeezed(self, x):
         return x[0] if self.squeeze and x is not None else x
+
+    def __repr__(self) -> str:
+        """One line: frame, streams, particles, log-evidence and ESS (never the particles; issue 17)."""
+        more = ", ..." if self.log_evidence.numel() > 4 else ""
+        evidence = ", ".join(f"{float(v):.4g}" for v in self.log_evidence[:4])
+        ess = getattr(self.info, "ess", None) if self.info is not None else None
+        ess_text = "" if ess is None else ", ess=[" + ", ".join(f"{float(v):.1f}" for v in ess[:4]) + more + "]"
+        return (f"FusedState(t={self.t}, streams={self.streams}, particles={self.num_particles}, "
+                f"log_evidence=[{evidence}{more}]{ess_text})")
 
     def marginal(self, name: str) -> torch.Tensor:
         """Filtering marginal ``p(name_t | obs_0:t)``: ``(K,)`` or ``(B, K)``."""
