@@ -9,6 +9,7 @@ import torch
 
 import motorsim_ppl as msp
 from motorsim_ppl import cpd
+from motorsim_ppl.exact import imm_approximate
 
 
 def rotation(angle, shrink=0.97):
@@ -70,7 +71,8 @@ def test_mode_indexed_weights_exact_bank_matches_numpy():
 def test_imm_with_mode_indexed_weights_and_no_switching_equals_the_bank():
     y = mode_data()
     bank = msp.exact(switching_net()).run({"y": y})
-    imm = msp.exact(switching_net(transition=1.0), approximate=True).run({"y": y})
+    # A transition of 1.0 is deterministic, so msp.exact runs its exact bank there; build the IMM explicitly.
+    imm = imm_approximate(switching_net(transition=1.0)).run({"y": y})
     assert imm.method == "imm_approximate"
     torch.testing.assert_close(imm.marginal("m"), bank.marginal("m"), rtol=0, atol=1e-10)
     assert abs(float(imm.log_evidence) - float(bank.log_evidence)) < 1e-9
