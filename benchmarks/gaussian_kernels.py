@@ -8,7 +8,8 @@ subtraction), copied below verbatim and run on the same assembled block
 (``SlicePrograms._block_system``), so the ratio isolates the kernels. Both are
 timed in the same process, interleaved, on the paper's reaching model (5
 targets, human-like minimum-jerk reaches, 38 frames): the Rao-Blackwellised
-filter, the optimal proposal (SQMC) and the exact Kalman bank. Medians of
+filter, the optimal proposal (SQMC) and the IMM filter's per-mode Kalman step
+(all on the per-node engine, ``backend="generic"``). Medians of
 ``--repeats`` runs; ratio = new / baseline (<= 1.1 is the target).
 """
 from __future__ import annotations
@@ -26,6 +27,7 @@ import torch
 
 import motorsim_ppl as msp
 from motorsim_ppl import programs
+from motorsim_ppl.exact import imm_approximate
 from motorsim_ppl.inference.gaussian import BlockPosterior, shared
 from motorsim_ppl.models import demonstrators, reaching
 
@@ -100,7 +102,9 @@ def engines(particles: int):
     return {
         "rao_blackwell": msp.compile(net, particles=particles, seed=0, rao_blackwellize=True, backend="generic"),
         "optimal (SQMC)": msp.compile(net, particles=particles, seed=0, proposal="optimal", backend="generic"),
-        "exact Kalman bank": msp.exact(net),
+        # msp.exact's batched bank (exact_bank.py, issue 13) mirrors this algorithm in its own module and has its
+        # own benchmark (benchmarks/exact_bank.py); the IMM filter's per-mode step runs these kernels.
+        "IMM (per-mode Kalman step)": imm_approximate(net),
     }
 
 
@@ -115,9 +119,9 @@ def observations(streams: int) -> dict:
 def check_engines(engines_: dict) -> None:
     """Every engine timed here must run ``SlicePrograms`` (else the baseline swap would time nothing)."""
     for label, engine in engines_.items():
-        inner = getattr(engine, "engine", None)
-        if not isinstance(getattr(inner, "program", None), programs.SlicePrograms):
-            raise SystemExit(f"{label}: runs {type(inner).__name__}, not the per-node SlicePrograms")
+        program = getattr(getattr(engine, "engine", engine), "program", None)
+        if not isinstance(program, programs.SlicePrograms):
+            raise SystemExit(f"{label}: runs {type(engine).__name__}, not the per-node SlicePrograms")
 
 
 def timed(engine, obs, kernels: str) -> tuple[float, torch.Tensor]:

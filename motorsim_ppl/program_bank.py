@@ -1,0 +1,60 @@
+"""The Kalman bank on slice programs: the Rao-Blackwellised program run once per configuration.
+
+``msp.exact`` runs the batched bank (``exact_bank.py``) wherever it applies; this bank
+covers what that one does not plan: discrete *input* nodes that pick linear-Gaussian maps
+frame by frame (time-varying matrices ``F[k_t]``, a regime given with the data). Every
+joint configuration ``k`` of the static discrete latents runs one Kalman filter in the
+square-root kernels of ``inference/gaussian.py`` with prior weight ``p(k)``, never
+resampled, so ``marginal`` and ``log_evidence = log sum_k p(k) p(obs | k)`` are exact.
+
+Shapes: ``B`` streams, ``K`` configurations (the "particles" of ``SMCEngine``).
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+
+from .errors import ModelError
+from .graph.dbn import DBN
+from .graph.spaces import Discrete
+from .inference.smc import SMCEngine
+from .planning import plan_slices, slice0_configurations, stratified_allocation
+
+
+class ProgramBank:
+    """Exact filtering for conditionally linear-Gaussian DBNs with static discrete latents (see module)."""
+
+    method = "kalman_bank"
+
+    def __init__(self, net: DBN, dtype=torch.float64):
+        structure = net.validate()
+        discrete = [n for n in structure.latent if isinstance(net.nodes[n].space, Discrete)]
+        missing = [n for n in discrete if n not in structure.slice0]
+        if missing:
+            raise ModelError(f"node {missing[0]!r} has no slice-0 value; the Kalman bank needs every discrete "
+                             f"latent in slice 0")
+        if math.prod(net.nodes[n].space.card for n in discrete) > 200_000:
+            raise ModelError(f"the Kalman bank would need more than 200,000 filters (discrete latents "
+                             f"{discrete}); use SMC instead")
+        configs = slice0_configurations(net)
+        uncovered = sorted(set(discrete) - set(configs))
+        if uncovered:
+            raise ModelError(f"node {uncovered[0]!r} depends on an observed node in slice 0, so the Kalman bank "
+                             f"cannot enumerate it; use SMC")
+        num_configs = next(iter(configs.values())).shape[0] if configs else 1
+        program = plan_slices(net, "rao_blackwell", dtype=dtype, allocation=stratified_allocation(net, num_configs))
+        self.net, self.num_configs = net, num_configs
+        # One particle per configuration, never resampled: the weights are exact.
+        self.engine = SMCEngine(program, num_configs, ess_threshold=0.0, on_collapse="continue")
+
+    def run(self, observations: dict, progress: bool = False):
+        result = self.engine.run(observations, progress=progress)
+        result.method = self.method
+        return result
+
+
+def needs_program_bank(net: DBN) -> bool:
+    """True when a discrete input node picks the linear-Gaussian maps (the batched bank does not plan it)."""
+    structure = net.validate()
+    return any(isinstance(net.nodes[n].space, Discrete) for n in structure.inputs)
