@@ -306,8 +306,8 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
                           seed=seed, preserve=preserve, preserve_threshold=float(preserve_threshold), qmc=qmc)
     if kernels is None:
         return CompiledSMC(net, reference, method, device=device, planning_ms=_since(started))
-    compiled = CompiledSMC(net, FusedEngine(kernels, particles, _ess_threshold(ess_threshold, False), seed), method,
-                           device=device, planning_ms=_since(started))
+    engine = FusedEngine(kernels, particles, _ess_threshold(ess_threshold, qmc), seed, qmc=qmc)
+    compiled = CompiledSMC(net, engine, method, device=device, planning_ms=_since(started))
     compiled.reference_engine = reference
     return compiled
 
@@ -323,7 +323,8 @@ def kernel_refusal(net: DBN, method: str, options: dict) -> str | None:
         return f"method {method!r}"
     asked = {"novelty": options["novelty"] is not None, "preserve": options["preserve"] is not None,
              "resampling": options["resampling"] not in (None, "systematic"),
-             "qmc": bool(_use_qmc(options["qmc"], method, options["resampling"], options["preserve"])),
+             "qmc": method != "optimal" and bool(_use_qmc(options["qmc"], method, options["resampling"],
+                                                          options["preserve"])),
              "on_collapse": options["on_collapse"] != "raise", "dtype": options["dtype"] != torch.float32,
              "device": options["device"] != "cpu"}
     named = [k for k, v in asked.items() if v]

@@ -245,7 +245,8 @@ def test_online_steps_resume_from_pickles_with_the_bits_of_a_run(streams, partic
     assert torch.equal(again.log_weights, smc.step(state, {"z": z[..., 0, :]}).log_weights)   # the input state is kept
 
 
-BLOCK_METHODS = {"rao_blackwell": {"rao_blackwellize": True}, "optimal_iid": {"proposal": "optimal", "qmc": False}}
+BLOCK_METHODS = {"rao_blackwell": {"rao_blackwellize": True}, "optimal_iid": {"proposal": "optimal", "qmc": False},
+                 "optimal_sqmc": {"proposal": "optimal"}}
 
 
 def block_tv(net, observations, node, particles, options, **extra):
@@ -299,3 +300,14 @@ def test_block_kernels_resume_from_pickles_with_the_bits_of_a_run(method):
         assert torch.equal(state.marginal("i"), whole.marginal("i")[:, t]), t
     assert torch.equal(state.log_evidence, whole.log_evidence)
     assert torch.isfinite(whole.log_evidence).all() and torch.isfinite(whole.cov("x")[:, 1:]).all()
+
+
+def test_sqmc_optimal_runs_on_kernels_as_accurately_as_the_per_node_engine():
+    """The default optimal proposal (SQMC) on planned kernels: as close to exact as the per-node SQMC."""
+    net, observations, node = reaching_case()
+    smc = msp.compile(net, proposal="optimal")
+    assert isinstance(smc.engine, FusedEngine) and smc.engine.qmc and smc.engine.ess_threshold == 1.0
+    planned = block_tv(net, observations, node, 300, {"proposal": "optimal"})
+    per_node = block_tv(net, observations, node, 300, {"proposal": "optimal"}, backend="generic")
+    ok, message = within_bound(planned, per_node)
+    assert ok, message

@@ -128,12 +128,12 @@ class FusedEngine:
     seed : seed of the filter's ``torch.Generator`` (same seed, same bits).
     """
 
-    qmc = False
     novelty = None
 
-    def __init__(self, program: FusedProgram, num_particles: int, ess_threshold: float = 0.5, seed: int = 0):
+    def __init__(self, program: FusedProgram, num_particles: int, ess_threshold: float = 0.5, seed: int = 0,
+                 qmc: bool = False):
         self.program, self.num_particles = program, num_particles
-        self.ess_threshold, self.seed = ess_threshold, seed
+        self.ess_threshold, self.seed, self.qmc = ess_threshold, seed, qmc
         # 1 / sum w^2 < tau P  <=>  sum w^2 > 1 / (tau P); tau = 0 never resamples.
         self.limit = 1.0 / (ess_threshold * num_particles) if ess_threshold > 0 else math.inf
 
@@ -153,7 +153,7 @@ class FusedEngine:
         squeeze = state.squeeze and unbatched if not state.streams else state.squeeze
         values = {n: v.expand(streams, *v.shape[1:]).unsqueeze(1) for n, (v, _) in checked.items()}
         present = {n: p.expand(streams, *p.shape[1:]).unsqueeze(1) for n, (_, p) in checked.items()}
-        data = frame_data(self.program, values, present)[0]
+        data = frame_data(self.program, values, present, start=state.t)[0]
         buffers = Buffers(self.program, streams, self.num_particles)
         if state.real is not None:
             buffers.load(state)
@@ -195,7 +195,8 @@ class FusedEngine:
         generator = torch.Generator(device=program.device).manual_seed(self.seed)
         log_weights = self.initial_log_weights(streams)
         slabs = summary_slabs(program, frames, streams)
-        record = {"log_normaliser": [], "square_sum": [], "resampled": [], "distinct": []}
+        record = {"log_normaliser": [], "square_sum": [], "resampled": [], "ancestors": {}}
+        lineage = torch.empty(frames, streams, num, dtype=torch.long, device=program.device)
         steps = range(frames)
         if progress:
             from tqdm.auto import tqdm
@@ -210,8 +211,8 @@ class FusedEngine:
             record["log_normaliser"].append(log_normaliser)
             record["square_sum"].append(square_sum)
             record["resampled"].append(resample)
-            # How many particles left offspring (diagnostics): only frames that resampled need counting.
-            record["distinct"].append(None if ancestors is None else distinct_parents(ancestors))
+            if ancestors is not None:   # kept for the diagnostics' count of distinct parents
+                record["ancestors"][t] = lineage[t].copy_(ancestors)
         return self.result(record, data, slabs, streams, squeeze)
 
     # -- one frame ------------------------------------------------------------------------
@@ -242,16 +243,26 @@ class FusedEngine:
         weights = torch.exp(log_weights)
         buffers.summarise(slabs, row, current, weights)
         square_sum = torch.linalg.vecdot(weights, weights)
+        # A frame without evidence leaves the weights as they were: resampling would only add noise.
         if streams == 1:
             square_sum = float(square_sum)
-            resample = resampled = square_sum > self.limit
+            resample = resampled = square_sum > self.limit and data.observed_any
         else:
-            resample = square_sum > self.limit
+            resample = (square_sum > self.limit) & data.observed
             resampled = int(resample.sum())
         ancestors = None
+        if self.qmc and part.block is not None:
+            finite = math.isfinite(square_sum) if streams == 1 else bool(torch.isfinite(log_normaliser).all())
+            if not finite:
+                raise Collapsed(log_normaliser)
+            ancestors = buffers.sqmc_resample(log_weights, weights, resample, part.block, generator)
+            block_constant = block_constant if block_constant is not None else 0.0
+            return log_normaliser + block_constant, square_sum, resample, ancestors
         if resampled:
-            if not bool(torch.isfinite(log_normaliser).all()):
-                raise Collapsed(log_normaliser)   # NaN weights: no resampler can take them; judge now
+            # A collapsed stream's weights are NaN: no resampler can take them, so judge now. (One stream
+            # cannot get here collapsed: a NaN sum of squares never exceeds the limit.)
+            if streams > 1 and not bool(torch.isfinite(log_normaliser).all()):
+                raise Collapsed(log_normaliser)
             ancestors = buffers.resample(log_weights, weights, resample, resampled == streams, generator)
         if part.block is not None and program.method == "optimal":
             buffers.draw_block(part.block, generator)   # after resampling: offspring draw distinct values
@@ -323,9 +334,11 @@ class FusedEngine:
         for t in range(increments.shape[1]):
             total = total + increments[:, t]
         marginals, active, means, covs = slabs.read(self.program)
-        full = torch.full((streams,), self.num_particles, dtype=torch.long)
-        extras = {"num_particles": self.num_particles,
-                  "distinct_ancestors": torch.stack([full if d is None else d for d in record["distinct"]], 1),
+        distinct = torch.full((streams, len(data)), self.num_particles, dtype=torch.long)
+        if record["ancestors"]:
+            frames = list(record["ancestors"])
+            distinct[:, frames] = distinct_parents(torch.stack([record["ancestors"][t] for t in frames], 1))
+        extras = {"num_particles": self.num_particles, "distinct_ancestors": distinct,
                   "observed": torch.stack([d.observed for d in data], 1)}
         return FilterResult(extras=extras, marginals=marginals, means=means, covs=covs, active=active,
                             log_evidence_increments=increments,
@@ -335,8 +348,9 @@ class FusedEngine:
 
 
 def distinct_parents(ancestors: torch.Tensor) -> torch.Tensor:
-    """How many different parents each stream's ancestors ``(B, P)`` name: ``(B,)``."""
-    return torch.zeros(ancestors.shape, dtype=torch.bool, device=ancestors.device).scatter_(1, ancestors, True).sum(-1)
+    """How many different parents each stream's ancestors ``(..., P)`` name: ``(...)``."""
+    return torch.zeros(ancestors.shape, dtype=torch.bool, device=ancestors.device).scatter_(-1, ancestors,
+                                                                                           True).sum(-1)
 
 
 FusedBootstrap = FusedEngine   # the former name (bootstrap was all it ran)

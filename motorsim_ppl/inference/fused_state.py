@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 import torch
 
+from . import qmc
 from .resampling import COUNTING_MIN_SIZE
 
 
@@ -54,10 +55,12 @@ class FrameData:
     constant: torch.Tensor
     present: dict = field(default_factory=dict)   # real node -> (B, D) bool NumPy: coordinates observed
     observed: torch.Tensor | None = None           # (B,) bool: the frame carried evidence for the stream
+    observed_any: bool = True                      # some stream saw evidence (one stream: whether it did)
 
 
-def frame_data(program, values: dict, present: dict) -> list[FrameData]:
-    """Per-frame ``FrameData`` of checked sequences ``values[name]`` ``(B, T, *E)``, ``present`` ``(B, T[, D])``."""
+def frame_data(program, values: dict, present: dict, start: int = 0) -> list[FrameData]:
+    """Per-frame ``FrameData`` of checked sequences ``values[name]`` ``(B, T, *E)``, ``present`` ``(B, T[, D])``
+    whose first frame is frame ``start`` (slice 0 when ``start == 0``)."""
     frames = next(iter(values.values())).shape[1] if values else 0
     streams = next(iter(values.values())).shape[0] if values else 0
     per_frame, seen, absent, masks, fractions, coordinates = {}, {}, {}, {}, {}, {}
@@ -80,17 +83,17 @@ def frame_data(program, values: dict, present: dict) -> list[FrameData]:
     any_seen = torch.zeros(streams, frames, dtype=torch.bool)
     for name, mask in present.items():
         any_seen |= mask.any(-1) if program.observed_real[name] else mask
-    constants = {}
-    for t in range(frames):
-        part = program.first if t == 0 else program.step
-        total = torch.zeros(streams, dtype=torch.float64)
+    # The observation constants of every frame at once: slice 0's, then the step's.
+    constants = torch.zeros(streams, frames, dtype=torch.float64)
+    first = 1 if start == 0 else 0
+    for part, span in ((program.first, slice(0, first)), (program.step, slice(first, None))):
         for name, _, constant in part.observations:
-            total = total + constant * fractions[name][:, t]
-        constants[t] = total
+            constants[:, span] += constant * fractions[name][:, span]
+    constants = constants.t().unbind(0) if frames else ()
     return [FrameData({n: v[t] for n, v in per_frame.items()}, {n: s[t] for n, s in seen.items()},
                       {n: a[t] for n, a in absent.items()}, {n: m for (n, s), m in masks.items() if s == t},
-                      constants[t], {n: c[t] for n, c in coordinates.items()}, any_seen[:, t])
-            for t in range(frames)]
+                      constants[t], {n: c[t] for n, c in coordinates.items()}, any_seen[:, t],
+                      any(s[t] for s in seen.values())) for t in range(frames)]
 
 
 @dataclass
@@ -347,19 +350,23 @@ class Buffers:
         if not every:
             keep = torch.arange(num, device=ancestors.device).expand_as(ancestors)
             torch.where(resample.unsqueeze(-1), ancestors, keep, out=ancestors)
+        self.gather_carried()
+        if every:
+            log_weights.fill_(-math.log(num))
+        else:
+            log_weights.masked_fill_(resample.unsqueeze(-1), -math.log(num))
+        return ancestors
+
+    def gather_carried(self) -> None:
+        """Gather the rows read at ``[t-1]`` by ``self.ancestors`` into the spare buffers and swap to them."""
         real, discrete, index = self.carried_real, self.carried_discrete, self.index
         rows = real[0].shape[0], discrete[0].shape[0]
         if rows[0]:
             torch.gather(real[index[0]], 2, self.ancestors_real, out=real[1 - index[0]])
         if rows[1]:
             torch.gather(discrete[index[1]], 2, self.ancestors_discrete, out=discrete[1 - index[1]])
-        if every:
-            log_weights.fill_(-math.log(num))
-        else:
-            log_weights.masked_fill_(resample.unsqueeze(-1), -math.log(num))
         self.index = [1 - index[0] if rows[0] else index[0], 1 - index[1] if rows[1] else index[1]]
         self.resampled, self.flipped = True, bool(rows[0])
-        return ancestors
 
     def draw_block(self, block, generator) -> None:
         """The optimal proposal's draw of the block latents read at ``[t-1]``: mean plus ``chol(P') eps``."""
@@ -371,3 +378,40 @@ class Buffers:
             self.move_noise = torch.empty(streams, factor.shape[-1], num, dtype=torch.float64, device=factor.device)
         step = torch.bmm(factor, self.move_noise.normal_(generator=generator))
         self.real[self.index[0]].index_add_(0, block.carried_tensor, step.transpose(0, 1).to(self.real.dtype))
+
+    def sqmc_resample(self, log_weights, weights, resample, block, generator) -> torch.Tensor:
+        """SQMC (``inference/qmc.py``): Hilbert-ordered resampling and the block's draw from one randomised
+        Sobol set per stream; streams not flagged keep their particles, in Hilbert order. The ancestors."""
+        program, (streams, num) = self.program, log_weights.shape
+        rows = block.carried_rows
+        points = qmc.sorted_points(streams, num, 1 + len(rows), generator)
+        labels = None
+        for name, card in program.discrete_cards.items():
+            if name in program.discrete_slots:
+                value = self.discrete[self.index[1], program.discrete_slots[name]]
+                labels = value if labels is None else labels * card + value
+        coords = self.real[self.index[0], rows].permute(1, 2, 0).double() if rows else None
+        order = qmc.hilbert_order(labels, coords, streams, num, finite=True)   # Gaussian means: finite
+        # The inverse CDF on the weights at hand (normalised to ~1e-15): the sorted first coordinates
+        # scaled onto [0, cdf[-1]); round-off at the top lands on the last particle.
+        cdf = torch.cumsum(torch.gather(weights, 1, order), 1)
+        picks = torch.searchsorted(cdf, points[..., 0].mul(cdf[:, -1:]), right=True).clamp_max_(num - 1)
+        ancestors = torch.gather(order, 1, picks)
+        if isinstance(resample, torch.Tensor):
+            flag = resample.unsqueeze(-1)
+            ancestors = torch.where(flag, ancestors, order)
+            log_weights.copy_(torch.where(flag, torch.full_like(log_weights, -math.log(num)),
+                                          torch.gather(log_weights, 1, order)))
+        elif resample:
+            log_weights.fill_(-math.log(num))
+        else:
+            ancestors = order
+            log_weights.copy_(torch.gather(log_weights, 1, order))
+        self.ancestors.copy_(ancestors)
+        self.gather_carried()
+        factor = self.posterior.draw_factor if self.posterior is not None else None
+        if factor is not None:
+            noise = torch.special.ndtri(points[..., 1:]).transpose(1, 2)          # (B, d, P)
+            step = torch.bmm(factor, noise)
+            self.real[self.index[0]].index_add_(0, block.carried_tensor, step.transpose(0, 1).to(self.real.dtype))
+        return self.ancestors

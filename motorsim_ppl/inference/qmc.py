@@ -37,6 +37,7 @@ SOBOL_BITS = 30   # torch's SobolEngine works with 30-bit integers (its MAXBIT)
 
 
 @functools.lru_cache(maxsize=32)
+@functools.lru_cache(maxsize=32)
 def _sobol_integers(num: int, dim: int) -> torch.Tensor:
     """The first ``num`` points of the unscrambled ``dim``-d Sobol sequence as 30-bit integers ``(num, dim)``."""
     points = torch.quasirandom.SobolEngine(dim, scramble=False).draw(num, dtype=torch.float64)
@@ -55,7 +56,7 @@ def rqmc_uniforms(streams: int, num: int, dim: int, generator: torch.Generator |
     return ((base ^ shift).double() + 0.5) / 2.0 ** SOBOL_BITS
 
 
-def hilbert_index(coords: torch.Tensor, bits: int | None = None) -> torch.Tensor:
+def hilbert_index(coords: torch.Tensor, bits: int | None = None, finite: bool = False) -> torch.Tensor:
     """Position along the Hilbert curve of each point, ``(B, P, d) -> (B, P)`` int64.
 
     Coordinates are scaled per stream onto a ``2^bits`` grid (min to max over the
@@ -63,18 +64,19 @@ def hilbert_index(coords: torch.Tensor, bits: int | None = None) -> torch.Tensor
     AIP Conf. Proc. 707, 2004) then maps grid cells to curve positions, so cells
     next to each other on the curve are neighbours on the grid. ``bits`` defaults to
     four more than ``log2(P) / d`` (about 16^d grid cells per particle, so ties are
-    rare), within the 62 bits of an int64 index.
+    rare), within the 62 bits of an int64 index. ``finite=True`` promises finite coordinates (no check).
     """
     dim, num = coords.shape[-1], coords.shape[-2]
     bits = bits or max(1, min(62 // dim, math.ceil(math.log2(max(num, 2)) / dim) + 4))
     coords = coords.double()
-    low, high = coords.amin(-2, keepdim=True), coords.amax(-2, keepdim=True)
+    low, high = torch.aminmax(coords, dim=-2, keepdim=True)
     span = torch.where(high > low, high - low, torch.ones_like(high))
     scaled = ((coords - low) / span * ((1 << bits) - 1)).round().long()
-    scaled = torch.where(torch.isfinite(coords), scaled, torch.zeros_like(scaled))
+    if not finite:
+        scaled = torch.where(torch.isfinite(coords), scaled, torch.zeros_like(scaled))
     if dim * bits <= TABLE_BITS:   # small grids: one lookup in the whole curve, computed once
-        cell = torch.zeros_like(scaled[..., 0])
-        for i in range(dim):
+        cell = scaled[..., 0]
+        for i in range(1, dim):
             cell = (cell << bits) | scaled[..., i]
         return _hilbert_table(dim, bits)[cell]
     return _hilbert_from_grid(scaled, bits)
@@ -119,13 +121,22 @@ def _hilbert_from_grid(cells: torch.Tensor, bits: int) -> torch.Tensor:
     return index
 
 
-def hilbert_order(labels: torch.Tensor | None, coords: torch.Tensor | None, streams: int, num: int) -> torch.Tensor:
+def hilbert_order(labels: torch.Tensor | None, coords: torch.Tensor | None, streams: int, num: int,
+                  finite: bool = False) -> torch.Tensor:
     """A permutation ``(B, P)`` that sorts particles by label, then along the Hilbert curve of ``coords``.
 
     With neither, the particles keep their order; with a 1-d state the Hilbert
     index is the state's own order.
     """
     order = torch.arange(num).expand(streams, num)
+    if coords is not None and coords.shape[-1] > 1 and labels is not None:
+        # Label and curve position in one int64 key: one stable sort gives the same permutation as the
+        # two below (by label, then curve position, then index) when both fit in 62 bits.
+        dim = coords.shape[-1]
+        bits = max(1, min(62 // dim, math.ceil(math.log2(max(num, 2)) / dim) + 4))
+        if int(labels.max()) < 1 << (62 - dim * bits):
+            key = (labels.long() << (dim * bits)) | hilbert_index(coords, bits, finite)
+            return torch.argsort(key, dim=-1, stable=True)
     if coords is not None and coords.shape[-1] > 0:
         key = coords[..., 0].double() if coords.shape[-1] == 1 else hilbert_index(coords)
         order = torch.argsort(key, dim=-1, stable=True)
