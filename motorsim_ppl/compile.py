@@ -297,7 +297,7 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
                    dtype=dtype, device=device)
     kernels = None
     if backend != "generic" and kernel_refusal(net, method, options) is None:
-        kernels = planned_kernels(net, particles, spread, dtype, method)
+        kernels = planned_kernels(net, particles, spread, dtype, method, device)
     qmc = _use_qmc(qmc, method, resampling, preserve)
     if device != "cpu" and kernels is None:
         raise ModelError(f"device={device!r}: method {method!r} with these options runs on the CPU engine only")
@@ -325,8 +325,7 @@ def kernel_refusal(net: DBN, method: str, options: dict) -> str | None:
              "resampling": options["resampling"] not in (None, "systematic"),
              "qmc": method != "optimal" and bool(_use_qmc(options["qmc"], method, options["resampling"],
                                                           options["preserve"])),
-             "on_collapse": options["on_collapse"] != "raise", "dtype": options["dtype"] != torch.float32,
-             "device": options["device"] != "cpu"}
+             "on_collapse": options["on_collapse"] != "raise", "dtype": options["dtype"] != torch.float32}
     named = [k for k, v in asked.items() if v]
     if named:
         return f"options {named}"
@@ -337,10 +336,10 @@ def kernel_refusal(net: DBN, method: str, options: dict) -> str | None:
     return None
 
 
-def planned_kernels(net: DBN, particles: int, spread, dtype, method: str):
-    """The ``FusedProgram`` of ``net``, or ``None`` when a node's family or wiring has no kernel."""
+def planned_kernels(net: DBN, particles: int, spread, dtype, method: str, device: str = "cpu"):
+    """The ``FusedProgram`` of ``net`` on ``device``, or ``None`` when a node's family or wiring has no kernel."""
     try:
-        return build_program(net, particles, spread, dtype, method=method)
+        return build_program(net, particles, spread, dtype, method=method, device=device)
     except ModelError:
         return None
 

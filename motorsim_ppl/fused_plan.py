@@ -258,7 +258,7 @@ def build_slice(net, order, first, spaces, constants, allocated, block=None) -> 
         node = net.nodes[name]
         if block is not None and isinstance(node.space, Real):
             continue
-        cpd = (node.slice0_cpd() if first else node.step_cpd()).cast(torch.float32)
+        cpd = (node.slice0_cpd() if first else node.step_cpd()).cast(torch.float32, torch.get_default_device())
         if not isinstance(cpd, SUPPORTED):
             raise ModelError(f"node {name!r} has a {cpd.family} CPD, which the fused backend does not support "
                              f"(it runs Table, Persist, Sticky, Gaussian, LinearGaussian, Attractor, Kinematic); "
@@ -273,7 +273,7 @@ def build_slice(net, order, first, spaces, constants, allocated, block=None) -> 
         elif name in constants:
             continue
         elif name in allocated:
-            values = allocated[name]
+            values = allocated[name].to(torch.get_default_device())
             kernels.append(lambda current, previous, noise, name=name, values=values: current[name].copy_(values))
         elif isinstance(cpd, cpds.Persist):
             pending_persist.append((name, discrete, _lookup(cpd.parents[0])))
@@ -303,7 +303,16 @@ def _check_observed_parents(net: DBN, structure) -> None:
 
 
 def build_program(net: DBN, num_particles: int, allocation=None, dtype=torch.float32,
-                  method: str = "bootstrap") -> FusedProgram:
+                  method: str = "bootstrap", device: str = "cpu") -> FusedProgram:
+    """``plan_program`` with every tensor it makes on ``device`` (tables cast there, factories made there)."""
+    with torch.device(device):
+        program = plan_program(net, num_particles, allocation, dtype, method)
+    program.device = device
+    return program
+
+
+def plan_program(net: DBN, num_particles: int, allocation=None, dtype=torch.float32,
+                 method: str = "bootstrap") -> FusedProgram:
     """The ``FusedProgram`` of ``net`` for ``num_particles`` (``allocation``: ``programs.Allocation`` or None).
 
     ``method``: ``"bootstrap"`` (every latent drawn from its CPD), ``"optimal"`` or ``"rao_blackwell"`` (the
@@ -332,7 +341,7 @@ def build_program(net: DBN, num_particles: int, allocation=None, dtype=torch.flo
             log_weights = log_weights + cpd.log_prob(values, parents).double()
             if name not in constants:
                 allocated[name] = values
-        log_weights = log_weights - allocation.log_proposal
+        log_weights = log_weights - allocation.log_proposal.to(log_weights.device)
     checker = ObservationChecker({n: spaces[n] for n in structure.observed}, dtype=dtype)
     blocks = (None, None)
     if method != "bootstrap":

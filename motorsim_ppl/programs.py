@@ -16,6 +16,7 @@ import torch
 from .inference.gaussian import block_factor, block_mean, condition_factor, psd_factor, sample_gaussian, shared
 from .inference.smc import Particles, Propagation
 from .observations import ObservationChecker, frame_present, masked_log_prob
+from .shapes import broadcast_shapes
 
 PREVIOUS = "[t-1]"   # suffix of the previous-slice values a pending draw needs (never a node name)
 
@@ -209,7 +210,7 @@ class SlicePrograms:
         # Matrices only get the leading dims their weights have: shared ones are factored once.
         lead = [w.shape[:-2] for f in forms.values() for w in f.weights.values()] + [
             f.scale.shape[:-1] if f.noise_factor is None else f.noise_factor.shape[:-2] for f in forms.values()]
-        matrix_shape = torch.broadcast_shapes(*lead) if lead else ()
+        matrix_shape = broadcast_shapes(*lead) if lead else ()
         num_prev = carried[0].shape[-1] if carried is not None else 0
         M = torch.zeros(*matrix_shape, num, num, dtype=torch.float64)
         C = torch.zeros(*matrix_shape, num, num_prev, dtype=torch.float64)

@@ -22,6 +22,7 @@ import math
 import torch
 
 from ..errors import ModelError
+from ..shapes import broadcast_shapes
 from .cpd_base import (  # noqa: F401  (re-exported: motorsim_ppl.graph.cpd is where CPDs are imported from)
     CPD,
     ParentRef,
@@ -58,7 +59,7 @@ class DiscreteCPD(CPD):
 
     def log_prob(self, value, parents):
         probs = self.probs(parents)
-        probs = probs.expand(*torch.broadcast_shapes(probs.shape[:-1], value.shape), probs.shape[-1])
+        probs = probs.expand(*broadcast_shapes(probs.shape[:-1], value.shape), probs.shape[-1])
         index = value.long().clamp(0, probs.shape[-1] - 1).expand(probs.shape[:-1]).unsqueeze(-1)
         # log(0) = -inf exactly: zero probabilities stay zero.
         return torch.log(torch.gather(probs, -1, index).squeeze(-1))

@@ -151,8 +151,9 @@ class FusedEngine:
         checked, batch, unbatched = self.program.frame_fn(frame, state.streams or None)
         streams = state.streams or batch
         squeeze = state.squeeze and unbatched if not state.streams else state.squeeze
-        values = {n: v.expand(streams, *v.shape[1:]).unsqueeze(1) for n, (v, _) in checked.items()}
-        present = {n: p.expand(streams, *p.shape[1:]).unsqueeze(1) for n, (_, p) in checked.items()}
+        device = self.program.device
+        values = {n: v.expand(streams, *v.shape[1:]).unsqueeze(1).to(device) for n, (v, _) in checked.items()}
+        present = {n: p.expand(streams, *p.shape[1:]).unsqueeze(1).to(device) for n, (_, p) in checked.items()}
         data = frame_data(self.program, values, present, start=state.t)[0]
         buffers = Buffers(self.program, streams, self.num_particles)
         if state.real is not None:
@@ -179,7 +180,7 @@ class FusedEngine:
                         ancestors=ancestors.clone(), log_increment=increment, observed=observed)
         return buffers.store(state, t=state.t + 1, streams=streams, squeeze=squeeze, log_weights=log_weights,
                              log_evidence=(state.log_evidence if state.real is not None else
-                                           torch.zeros(streams, dtype=torch.float64)) + increment,
+                                           torch.zeros(streams, dtype=torch.float64, device=device)) + increment,
                              generator_state=generator.get_state(), summary=slabs, info=info)
 
     def initial_log_weights(self, streams: int) -> torch.Tensor:
@@ -190,6 +191,8 @@ class FusedEngine:
         """Filter whole sequences ``{name: (T, ...) or (B, T, ...)}``; returns a ``FilterResult``."""
         program, num = self.program, self.num_particles
         values, present, streams, squeeze, frames = program.sequence_fn(observations)
+        values = {n: v.to(program.device) for n, v in values.items()}
+        present = {n: p.to(program.device) for n, p in present.items()}
         data = frame_data(program, values, present)
         buffers = Buffers(program, streams, num)
         generator = torch.Generator(device=program.device).manual_seed(self.seed)
@@ -330,11 +333,11 @@ class FusedEngine:
         self.check_collapse(log_normaliser)
         increments = log_normaliser + torch.stack([d.constant for d in data], 1)
         # Accumulated frame by frame, as the online state does: the same bits as init/step.
-        total = torch.zeros(streams, dtype=torch.float64)
+        total = torch.zeros(streams, dtype=torch.float64, device=increments.device)
         for t in range(increments.shape[1]):
             total = total + increments[:, t]
         marginals, active, means, covs = slabs.read(self.program)
-        distinct = torch.full((streams, len(data)), self.num_particles, dtype=torch.long)
+        distinct = torch.full((streams, len(data)), self.num_particles, dtype=torch.long, device=increments.device)
         if record["ancestors"]:
             frames = list(record["ancestors"])
             distinct[:, frames] = distinct_parents(torch.stack([record["ancestors"][t] for t in frames], 1))

@@ -131,7 +131,7 @@ def observed_block_values(block: GaussianBlock, data) -> tuple[np.ndarray, torch
     """``(present (B, n_o) bool NumPy, z (B, n_o, 1) float64)`` of the block's observed nodes in this frame."""
     if len(block.observations) == 1:
         name = block.observations[0][0]
-        return data.present[name], data.values[name].permute(1, 0, 2).double()
+        return data.present[name], data.values[name].permute(1, 0, 2).double()   # on the engine's device
     present = np.concatenate([data.present[n] for n, _ in block.observations], 1)
     z = torch.cat([data.values[n].permute(1, 0, 2) for n, _ in block.observations], 1).double()
     return present, z

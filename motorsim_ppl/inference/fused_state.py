@@ -70,7 +70,7 @@ def frame_data(program, values: dict, present: dict, start: int = 0) -> list[Fra
             per_frame[name] = value.permute(1, 2, 0).unsqueeze(-1).contiguous().unbind(0)
             any_present, dim = mask.any(-1), mask.shape[-1]
             fractions[name] = mask.double().sum(-1) / dim
-            coordinates[name] = mask.cpu().numpy().transpose(1, 0, 2)           # (T, B, D)
+            coordinates[name] = mask.cpu().numpy().transpose(1, 0, 2)           # (T, B, D), for the block's NumPy
             partial = (any_present & ~mask.all(-1)).any(0)
             for t in partial.nonzero().flatten().tolist():
                 masks[name, t] = mask[:, t].t().unsqueeze(-1).to(value.dtype).contiguous()
@@ -80,11 +80,12 @@ def frame_data(program, values: dict, present: dict, start: int = 0) -> list[Fra
             fractions[name] = mask.double()
         seen[name] = any_present.sum(0).tolist()
         absent[name] = (~any_present).t().unsqueeze(-1).unbind(0)
-    any_seen = torch.zeros(streams, frames, dtype=torch.bool)
+    device = program.device
+    any_seen = torch.zeros(streams, frames, dtype=torch.bool, device=device)
     for name, mask in present.items():
         any_seen |= mask.any(-1) if program.observed_real[name] else mask
     # The observation constants of every frame at once: slice 0's, then the step's.
-    constants = torch.zeros(streams, frames, dtype=torch.float64)
+    constants = torch.zeros(streams, frames, dtype=torch.float64, device=device)
     first = 1 if start == 0 else 0
     for part, span in ((program.first, slice(0, first)), (program.step, slice(first, None))):
         for name, _, constant in part.observations:
