@@ -130,7 +130,8 @@ def test_slice_programs_implement_the_whole_program_protocol():
                ("discrete_cards", "real_dims")]
     assert not missing, f"SlicePrograms lacks {missing}"
     from motorsim_ppl.models import demonstrators, reaching
-    program = motorsim_ppl.compile(reaching.build(demonstrators.layout(3)), proposal="optimal").program
+    net = reaching.build(demonstrators.layout(3))
+    program = motorsim_ppl.compile(net, proposal="optimal", backend="generic").program
     assert isinstance(program, Program)
     for name in members:
         assert hasattr(program, name), name
