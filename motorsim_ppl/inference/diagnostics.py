@@ -27,7 +27,9 @@ Two rules raise the flag; both are tests of the filter's own output and cost not
    frames (anywhere in the run: a lost filter may recover for a while, and the
    lower tail of a well-specified bootstrap filter's increments is heavy enough
    that one or two frames beyond 12 spreads happen in about 1 run in 20). Without
-   a calibration this rule is off; ``msp.diagnose`` supplies one.
+   a calibration this rule is off; ``msp.diagnose`` supplies one, and
+   ``CompiledSMC.run`` asks for one when a stream's ESS fell below the floor on two
+   frames without tripping rule 1 (``calibrate.check_run``).
 
 ``DegeneracyWarning`` (a ``UserWarning``) names the frames and the remedies:
 more particles, ``proposal="optimal"``, Rao-Blackwellisation, a novelty detector.
@@ -170,6 +172,8 @@ def diagnose_traces(ess, increments, resampled, injected, ancestors, observed, n
                     tolerance: float = 12.0, squeeze: bool = True) -> Diagnostics:
     """Apply the two rules of the module docstring to a run's traces (all ``(B, T)``)."""
     floor = ess_floor_for(num_particles) if ess_floor is None else float(ess_floor)
+    # Diagnostics read numbers off a run; a filter whose parameters are being learned carries gradients.
+    ess, increments = ess.detach(), increments.detach()
     collapsed = long_runs(ess.double() < floor, observed, run_length)
     surprising = [[] for _ in collapsed]
     if calibration is not None:
@@ -211,7 +215,8 @@ def calibration_from(increments: torch.Tensor, observed: torch.Tensor, minimum_s
     ``minimum_spread`` nats, so that a model whose increments hardly vary
     (near-deterministic observations) does not turn noise into alarms.
     """
-    values = torch.where(observed, increments.double(), torch.full_like(increments.double(), math.nan))
+    increments = increments.detach().double()
+    values = torch.where(observed, increments, torch.full_like(increments, math.nan))
     values = torch.where(torch.isfinite(values), values, torch.full_like(values, math.nan))
     median = values.nanmedian(0).values
     deviation = (values - median).abs()
