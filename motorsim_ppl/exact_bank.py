@@ -34,6 +34,19 @@ from .inference.smc import Particles
 from .observations import ObservationChecker
 
 
+def _device(device) -> torch.device:
+    """``device`` as a ``torch.device`` torch can use, or ``ModelError`` saying what is available."""
+    try:
+        resolved = torch.device(device)
+    except (RuntimeError, TypeError) as error:
+        raise ModelError(f"device={device!r} is not a torch device name; use 'cpu' or 'cuda'") from error
+    if resolved.type == "cuda" and not torch.cuda.is_available():
+        raise ModelError(f"device={device!r}: torch sees no CUDA device on this machine; use device='cpu'")
+    if resolved.type not in ("cpu", "cuda"):
+        raise ModelError(f"device={device!r}: only 'cpu' and 'cuda' are supported")
+    return resolved
+
+
 def _requires_grad(maps: BlockMaps, *more) -> bool:
     tensors = [maps.transition, maps.offset, maps.noise_factor, *more]
     return any(t.requires_grad for t in tensors)
@@ -84,7 +97,7 @@ class KalmanBank:
         if on_collapse not in ("raise", "continue"):
             raise ModelError(f"on_collapse must be 'raise' or 'continue', got {on_collapse!r}")
         self.net, self.dtype, self.on_collapse = net, dtype, on_collapse
-        self.device = torch.device(device)
+        self.device = _device(device)
         self.plan = BankPlan(net, dtype=dtype, device=self.device)
         self.num_configs = self.plan.num_configs
         self.first = self.plan.first_maps()

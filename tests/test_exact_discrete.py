@@ -296,3 +296,33 @@ def test_smc_acceptance_on_random_dbns(seed):
     t_max, mean_tv, log_errors, log_t = _smc_errors(net, spec, observations, 20000, 8, seed=seed)
     assert mean_tv < 0.03 and np.abs(log_errors).max() < 0.15
     assert log_t < T_BOUND
+
+
+def test_log_evidence_by_a_static_node_equals_enumeration():
+    """p(o_0:t | c = v) by summing every hidden path, with a context c that also sets h's first value."""
+    rng = np.random.default_rng(5)
+    prior_c = np.array([0.3, 0.7])
+    first_h = rng.dirichlet(np.ones(3), size=2)                 # p(h_0 | c)
+    move = rng.dirichlet(np.ones(3), size=(3, 2))                # p(h_t | h_{t-1}, c)
+    emit = rng.dirichlet(np.ones(2), size=3)                     # p(o | h)
+    net = msp.DBN("context")
+    net.node("c", msp.Discrete(2), init=cpd.Table(prior_c))
+    net.node("h", msp.Discrete(3), init=cpd.Table(first_h, given=["c"]), cpd=cpd.Table(move, given=["h[t-1]", "c"]))
+    net.node("o", msp.Discrete(2), cpd=cpd.Table(emit, given=["h"]), observed=True)
+    o = np.array([1, 0, -1, 1, 1])
+    result = msp.exact(net).run({"o": o})
+    expected = np.zeros((len(o), 2))
+    for c in range(2):
+        for t in range(len(o)):
+            total = 0.0
+            for path in np.ndindex(*([3] * (t + 1))):
+                p = first_h[c, path[0]] * (emit[path[0], o[0]] if o[0] >= 0 else 1.0)
+                for s in range(1, t + 1):
+                    p *= move[path[s - 1], c, path[s]] * (emit[path[s], o[s]] if o[s] >= 0 else 1.0)
+                total += p
+            expected[t, c] = math.log(total)
+    np.testing.assert_allclose(result.log_evidence_by("c").numpy(), expected, rtol=0, atol=1e-12)
+    joint = result.log_evidence_by("c") + torch.log(torch.tensor(prior_c))
+    torch.testing.assert_close(torch.softmax(joint, -1), result.marginal("c"), rtol=0, atol=1e-12)
+    with pytest.raises(msp.ModelError, match="per-value evidence"):
+        result.log_evidence_by("h")                             # h changes over time: no such evidence

@@ -292,3 +292,11 @@ def test_online_steps_give_the_run_and_resume_from_a_pickle():
         if t:
             torch.testing.assert_close(state.summary["mean"]["x"], whole.mean("x")[:, t], rtol=0, atol=1e-12)
     torch.testing.assert_close(state.log_evidence, whole.log_evidence, rtol=0, atol=1e-9)
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message on a machine without CUDA")
+def test_a_device_torch_cannot_see_is_a_model_error():
+    with pytest.raises(msp.ModelError, match="device='cuda'.*no CUDA device"):
+        msp.exact(reaching.build(demonstrators.layout(2)), device="cuda")
+    with pytest.raises(msp.ModelError, match="not a torch device name"):
+        msp.exact(reaching.build(demonstrators.layout(2)), device="gpu please")

@@ -42,6 +42,7 @@ log-evidence increments ``(B, T)``. Everything is differentiable torch code:
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import torch
@@ -307,10 +308,38 @@ class DiscreteForward:
         return alphas, marginals, torch.stack(log_increments, 1)
 
     def run(self, observations: dict, progress: bool = False) -> FilterResult:
-        """Filtering marginals ``p(n_t | obs_0:t)`` and the exact log-evidence."""
+        """Filtering marginals ``p(n_t | obs_0:t)`` and the exact log-evidence.
+
+        ``res.log_evidence_by(name)`` (a static latent) is computed when first read: one
+        forward pass per value with ``name`` clamped (``ClampedEvidence``).
+        """
         values, present, squeeze, frames = self._observations(observations)
         _, marginals, log_increments = self.forward(values, present, frames)
-        return self._result(marginals, log_increments, squeeze)
+        result = self._result(marginals, log_increments, squeeze)
+        result.log_evidence_by_value = ClampedEvidence(self, values, present, frames)
+        return result
+
+    def static_latents(self) -> tuple[str, ...]:
+        """Latent nodes of slice 0 that keep their value (``Persist``: no step table)."""
+        first = {f.child for f in self.template.first}
+        return tuple(f.child for f in self.template.step
+                     if f.table is None and f.child in first and f.child in self.latent)
+
+    def clamped(self, name: str, value: int) -> DiscreteForward:
+        """The same filter with static latent ``name`` held at ``value``: its slice-0 table masked to that value.
+
+        Its log-evidence is then ``log p(obs, name = value)``; it never raises on impossible evidence.
+        """
+        def mask(factor):
+            if factor.child != name:
+                return factor
+            keep = torch.zeros(self.template.cards[name], dtype=self.dtype)
+            keep[value] = 1.0
+            return Factor(factor.child, factor.parents, factor.table * keep)
+
+        template = TwoSlice(dict(self.template.cards), tuple(mask(f) for f in self.template.first),
+                            self.template.step, tuple(self.template.observed))
+        return DiscreteForward(template, self.check_observations, on_collapse="continue", dtype=self.dtype)
 
     def smooth(self, observations: dict) -> FilterResult:
         """Smoothing marginals ``p(n_t | obs_0:T-1)`` by forward-backward; same log-evidence as ``run``."""
@@ -355,4 +384,45 @@ class DiscreteForward:
                             method=method or self.method)
 
 
-__all__ = ["DiscreteForward", "Factor", "TwoSlice", "contract", "interface_of", "plan_elimination"]
+class ClampedEvidence(Mapping):
+    """``{name: (B, T, card)}`` cumulative ``log p(obs_0:t | name = v)`` of static latents, computed when read.
+
+    Per value ``v``: the forward pass with ``name`` clamped gives ``log p(obs_0:t, name = v)``, and
+    the same with every observation missing at frame 0 gives the prior ``log p(name = v)`` (the
+    other latents marginalised under their prior); a value the prior rules out reads ``-inf``.
+    """
+
+    def __init__(self, engine: DiscreteForward, values: dict, present: dict, frames: int):
+        self.engine, self.values, self.present, self.frames = engine, values, present, frames
+        self.names, self.cache = engine.static_latents(), {}
+
+    def __iter__(self):
+        return iter(self.names)
+
+    def __len__(self):
+        return len(self.names)
+
+    def __getitem__(self, name):
+        if name not in self.names:
+            raise KeyError(name)
+        if name not in self.cache:
+            self.cache[name] = self._compute(name)
+        return self.cache[name]
+
+    def _compute(self, name):
+        observed = set(self.engine.template.observed)
+        first = {n: v[:, :1] for n, v in self.values.items()}
+        blank = {n: (torch.zeros_like(p[:, :1]) if n in observed else p[:, :1]) for n, p in self.present.items()}
+        columns = []
+        for value in range(self.engine.template.cards[name]):
+            clamped = self.engine.clamped(name, value)
+            joint = torch.cumsum(clamped.forward(self.values, self.present, self.frames)[2], -1)   # (B, T)
+            prior = clamped.forward(first, blank, 1)[2][:, :1]                                     # (B, 1)
+            impossible = torch.isinf(prior) & (prior < 0)
+            safe = torch.where(impossible, torch.zeros_like(prior), prior)
+            columns.append(torch.where(impossible, torch.full_like(joint, -math.inf), joint - safe))
+        return torch.stack(columns, -1)
+
+
+__all__ = ["ClampedEvidence", "DiscreteForward", "Factor", "TwoSlice", "contract", "interface_of",
+           "plan_elimination"]
