@@ -97,7 +97,8 @@ def gunpoint(args) -> None:
     test, y_test = test[: args.test], y_test[: args.test]
     start = time.perf_counter()
     # The user code: build, refine, recognise (see docs/learning.md).
-    net = demos.build(list(train), y_train, dt=1 / 30, templates=args.templates)
+    net = demos.build(list(train), y_train, dt=1 / 30, templates=args.templates, points=args.points,
+                      gain=args.gain, robust=not args.plain)
     if args.steps:
         learned = msp.fit(net, [{"z": x} for x in train], labels={"i": [net.labels.index(v) for v in y_train]},
                           steps=args.steps, particles=args.particles)
@@ -107,7 +108,8 @@ def gunpoint(args) -> None:
     seconds = time.perf_counter() - start
     truth = np.array([net.labels.index(v) for v in y_test])
     frames = test.shape[1]
-    print(f"engine {engine.method}; {len(test)} test recordings; {seconds:.0f} s\n")
+    print(f"engine {engine.method}; templates={args.templates}, points={args.points}, gain={args.gain}, "
+          f"robust={not args.plain}; {len(test)} test recordings; {seconds:.0f} s\n")
     print("| share of the recording | 10% | 20% | 30% | 50% | 100% |\n|---|---|---|---|---|---|")
     ours, neighbours = [], []
     for share in (0.1, 0.2, 0.3, 0.5, 1.0):
@@ -140,8 +142,11 @@ def main(argv=None) -> None:
     parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--train", type=int, default=40)
     parser.add_argument("--test", type=int, default=150)
-    parser.add_argument("--templates", type=int, default=3)
+    parser.add_argument("--templates", type=int, default=5)
     parser.add_argument("--particles", type=int, default=300)
+    parser.add_argument("--points", type=int, default=75)
+    parser.add_argument("--gain", type=float, default=1.0)
+    parser.add_argument("--plain", action="store_true", help="no noise-level latent (robust=False)")
     args = parser.parse_args(argv)
     {"recovery": recovery, "human": human, "gunpoint": gunpoint}[args.which](args)
 

@@ -6,7 +6,7 @@
 >>> recordings = [np.cumsum(rng.normal(0, 0.01, (20 + k, 1)), 0) for k in range(6)]
 >>> net = demos.build(recordings, ["a", "b"] * 3, dt=1 / 30)
 >>> sorted(net.nodes)
-['c', 'e', 'i', 'k', 'n', 'r', 'u', 'w', 'z']
+['e', 'i', 'j', 'k', 'n', 'r', 'u', 'w', 'z']
 
 One internal model per action ``i``: a *template* ``g_i(s)`` of the movement
 over its phase ``s`` in [0, 1] (learned by warped averaging of the action's
@@ -194,7 +194,7 @@ def build(trajectories, labels, *, dt: float, inverse: str = "template", points:
     gain : feedback gain of the inverse model (1/s); default ``0.2 / dt`` (a 5-frame time constant).
     robust : add the static noise-level latent ``r`` (a scale mixture); ``False``: one noise level.
 
-    Returns a ``DBN`` with nodes ``c`` (a single context), ``i``, ``w``, ``k``, ``r``, ``u``, ``e``, ``n``, ``z``;
+    Returns a ``DBN`` with nodes ``i``, ``j`` (the action's template), ``w``, ``k``, ``r``, ``u``, ``e``, ``n``, ``z``;
     ``net.labels`` lists the actions, ``net.templates`` the templates ``(K, M, D)``.
     """
     if inverse != "template":
@@ -233,11 +233,11 @@ def _declare(name, bias, action_of, levels, residual, dt, gain) -> DBN:
     error_std = residual / np.sqrt(2.0)
     command_scale = error_std * np.sqrt(1.0 - decay**2) / dt
     net = DBN(name)
-    # Each action's prior mass is split evenly over its templates, so p(i) stays uniform.
-    per_action = np.bincount(action_of, minlength=num_actions)
-    net.node("j", Discrete(num_templates), init=cpd.Table(Param(1.0 / (num_actions * per_action[action_of]))),
-             cpd=cpd.Persist())
-    net.node("i", Discrete(num_actions), init=cpd.Table(np.eye(num_actions)[action_of], given=["j"]),
+    # j depends on i (not i on j): clamping i to a label (msp.fit's labels) then restricts j to that
+    # action's templates, and p(i) stays uniform whatever p(j | i) learns.
+    net.node("i", Discrete(num_actions), init=cpd.Table(np.full(num_actions, 1.0 / num_actions)), cpd=cpd.Persist())
+    member = np.eye(num_actions)[action_of].T                       # (K, J): template j belongs to action i
+    net.node("j", Discrete(num_templates), init=cpd.Table(Param(member / member.sum(1, keepdims=True)), given=["i"]),
              cpd=cpd.Persist())
     net.node("w", Discrete(num_warps), init=cpd.Table(Param(np.full(num_warps, 1.0 / num_warps))), cpd=cpd.Persist())
     shift_table = np.eye(clock)[np.minimum(np.arange(clock) + 1, clock - 1)]
