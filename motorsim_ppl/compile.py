@@ -298,7 +298,7 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
                    dtype=dtype, device=device)
     kernels = None
     if backend != "generic" and kernel_refusal(net, method, options) is None:
-        kernels = planned_kernels(net, particles, spread, dtype, method)
+        kernels = planned_kernels(net, particles, spread, dtype, method, device)
     qmc = _use_qmc(qmc, method, resampling, preserve)
     if device != "cpu" and kernels is None:
         raise ModelError(f"device={device!r}: method {method!r} with these options runs on the CPU engine only")
@@ -307,8 +307,8 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
                           seed=seed, preserve=preserve, preserve_threshold=float(preserve_threshold), qmc=qmc)
     if kernels is None:
         return CompiledSMC(net, reference, method, device=device, planning_ms=_since(started))
-    compiled = CompiledSMC(net, FusedEngine(kernels, particles, _ess_threshold(ess_threshold, False), seed), method,
-                           device=device, planning_ms=_since(started))
+    engine = FusedEngine(kernels, particles, _ess_threshold(ess_threshold, qmc), seed, qmc=qmc)
+    compiled = CompiledSMC(net, engine, method, device=device, planning_ms=_since(started))
     compiled.reference_engine = reference
     return compiled
 
@@ -324,9 +324,9 @@ def kernel_refusal(net: DBN, method: str, options: dict) -> str | None:
         return f"method {method!r}"
     asked = {"novelty": options["novelty"] is not None, "preserve": options["preserve"] is not None,
              "resampling": options["resampling"] not in (None, "systematic"),
-             "qmc": bool(_use_qmc(options["qmc"], method, options["resampling"], options["preserve"])),
-             "on_collapse": options["on_collapse"] != "raise", "dtype": options["dtype"] != torch.float32,
-             "device": options["device"] != "cpu"}
+             "qmc": method != "optimal" and bool(_use_qmc(options["qmc"], method, options["resampling"],
+                                                          options["preserve"])),
+             "on_collapse": options["on_collapse"] != "raise", "dtype": options["dtype"] != torch.float32}
     named = [k for k, v in asked.items() if v]
     if named:
         return f"options {named}"
@@ -337,10 +337,10 @@ def kernel_refusal(net: DBN, method: str, options: dict) -> str | None:
     return None
 
 
-def planned_kernels(net: DBN, particles: int, spread, dtype, method: str):
-    """The ``FusedProgram`` of ``net``, or ``None`` when a node's family or wiring has no kernel."""
+def planned_kernels(net: DBN, particles: int, spread, dtype, method: str, device: str = "cpu"):
+    """The ``FusedProgram`` of ``net`` on ``device``, or ``None`` when a node's family or wiring has no kernel."""
     try:
-        return build_program(net, particles, spread, dtype, method=method)
+        return build_program(net, particles, spread, dtype, method=method, device=device)
     except ModelError:
         return None
 
