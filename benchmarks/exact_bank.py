@@ -131,7 +131,25 @@ def measure_workload(num_targets: int, streams: int, frames: int, repeats: int, 
             "ratio": median["exact"] / median["numpy"]}
 
 
-def markdown_section(rows: list, machine: str) -> str:
+def measure_imm(repeats: int, seed: int) -> dict:
+    """The IMM filter on a Sticky 5-target model: batched numpy (IMMBank) against the torch program IMM."""
+    from motorsim_ppl.exact import imm_approximate
+
+    targets, z = _workload(5, 1, 38, seed)
+    net = reaching.build(targets, stay=0.95, **PARAMETERS)
+    fast, slow = imm_approximate(net), imm_approximate(net, batched=False)
+    observations = {"z": z[0]}
+    difference = float((fast.run(observations).marginal("i") - slow.run(observations).marginal("i")).abs().max())
+    times = {"batched": [], "program": []}
+    for repeat in range(repeats):
+        for name, engine in ((("batched", fast), ("program", slow)) if repeat % 2 == 0 else
+                             (("program", slow), ("batched", fast))):
+            times[name] += _time(lambda engine=engine: engine.run(observations), 1)
+    median = {name: 1e3 * float(np.median(values)) for name, values in times.items()}
+    return {"imm_batched_ms": median["batched"], "imm_program_ms": median["program"], "imm_difference": difference}
+
+
+def markdown_section(rows: list, machine: str, imm: dict | None = None) -> str:
     lines = [BEGIN, "## Exact Kalman bank at numpy speed (`benchmarks/exact_bank.py`, issue 13)", "",
              "`msp.exact(net).run(obs)` on the reaching model against a plain numpy Kalman bank written in the "
              "benchmark (batched over goals and streams), measured in the same run; median of alternating repeats, "
@@ -148,7 +166,14 @@ def markdown_section(rows: list, machine: str) -> str:
               "(goals sharing a gain, streams sharing a missing pattern: one filter here) and stops at its fixed "
               "point; the mean half is one batched product per frame. `previous bank` is the bank `msp.exact` "
               f"ran before (the Rao-Blackwellised particle program, one particle per goal). Machine: {machine}.",
-              "", END]
+              ""]
+    if imm is not None:
+        lines += [f"IMM filter (approximate; `msp.exact(net, approximate=True)`, 5 goals with `stay=0.95`, 38 "
+                  f"frames): the batched numpy IMM on the bank's maps takes {imm['imm_batched_ms']:.1f} ms against "
+                  f"{imm['imm_program_ms']:.1f} ms for the previous torch-program IMM "
+                  f"(**{imm['imm_program_ms'] / imm['imm_batched_ms']:.1f}x** faster), same marginals to "
+                  f"{imm['imm_difference']:.1e}.", ""]
+    lines += [END]
     return "\n".join(lines)
 
 
@@ -172,14 +197,15 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
     rows = [measure_workload(5, 1, 38, args.repeats, args.seed, previous=True),
             measure_workload(150, 150, 38, max(3, args.repeats // 6), args.seed, previous=True)]
-    for row in rows:
+    imm = measure_imm(max(5, args.repeats // 4), args.seed)
+    for row in [*rows, imm]:
         print({k: float(f"{v:.4g}") if isinstance(v, float) else v for k, v in row.items()})
     machine = f"{platform.machine()}, {os.cpu_count()} CPUs, torch {torch.__version__}, numpy {np.__version__}"
     if any(row["difference"] > 1e-9 or row["evidence_difference"] > 1e-7 for row in rows):
         print("msp.exact disagrees with the numpy bank")
         return 1
     if args.markdown:
-        update_markdown(args.markdown, markdown_section(rows, machine))
+        update_markdown(args.markdown, markdown_section(rows, machine, imm))
         print(f"updated {args.markdown}")
     return 0
 

@@ -125,19 +125,21 @@ class BankPlan:
     ``deterministic`` (discrete latents that change deterministically).
     """
 
-    def __init__(self, net: DBN, dtype=torch.float64, device="cpu"):
+    def __init__(self, net: DBN, dtype=torch.float64, device="cpu", switching: bool = False):
         self.net, self.dtype, self.device = net, dtype, torch.device(device)
         structure = net.validate()
         spaces = {n: node.space for n, node in net.nodes.items()}
         self.discrete = [n for n in structure.latent if isinstance(spaces[n], Discrete)]
         for name in self.discrete:
-            reason = deterministic_reason(net, name, self.discrete)
+            # switching=True (the IMM filter): every joint value is a mode with its own maps; the
+            # discrete transition is the IMM's mixing, not a path.
+            reason = None if switching else deterministic_reason(net, name, self.discrete)
             if reason is not None:
                 raise ModelError(f"no exact engine for DBN {net.name!r}: {reason}; use "
                                  f"msp.exact(net, approximate=True) for the IMM filter (approximate) or "
                                  f"msp.compile for SMC")
-        self.deterministic = [n for n in self.discrete if not net.nodes[n].static]
-        configs = slice0_configurations(net)
+        self.deterministic = [] if switching else [n for n in self.discrete if not net.nodes[n].static]
+        configs = slice0_configurations(net, positive_only=not switching)
         uncovered = sorted(set(self.discrete) - set(configs))
         if uncovered:
             raise ModelError(f"node {uncovered[0]!r} has no slice-0 value or depends on an observed node in "

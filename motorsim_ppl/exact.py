@@ -25,6 +25,7 @@ from .exact_bank import KalmanBank
 from .graph.cpd import Fn, Persist
 from .graph.dbn import DBN
 from .graph.spaces import Discrete
+from .imm_bank_engine import IMMBank
 from .planning import plan_slices, rao_blackwell_reason, stratified_allocation
 
 
@@ -103,8 +104,12 @@ def configuration_transition(net: DBN, discrete: list, values: dict) -> torch.Te
     return torch.log(probability)
 
 
-def imm_approximate(net: DBN, dtype=torch.float64):
+def imm_approximate(net: DBN, dtype=torch.float64, batched: bool = True):
     """The IMM filter (approximate) for a switching linear-Gaussian ``net``; see ``inference/imm.py``.
+
+    ``batched`` (default): the numpy IMM on the Kalman bank's planned maps (``exact_bank.IMMBank``)
+    where it applies (no observed discrete node, no input, no parameter that needs gradients);
+    otherwise, or with ``batched=False``, the torch program below.
 
     The per-mode Kalman step is the Rao-Blackwellised program with every
     discrete latent held at its configuration (``Persist``); the switching
@@ -133,6 +138,17 @@ def imm_approximate(net: DBN, dtype=torch.float64):
                     and not net.nodes[ref.name].static):
                 raise ModelError(f"node {name!r} reads the switching node {ref!s}; the IMM filter merges the "
                                  f"previous mode away, so real nodes may read switching nodes of the same slice only")
+    observed_discrete = [n for n in structure.observed if isinstance(net.nodes[n].space, Discrete)]
+    if batched and not observed_discrete and not structure.inputs:
+        # The batched numpy IMM on the bank's planned maps (inference/imm_bank.py); parameters that
+        # need gradients keep the torch program below.
+        try:
+            bank = IMMBank(net, torch.zeros(num_modes, num_modes, dtype=torch.float64), dtype=dtype)
+        except ModelError:
+            bank = None
+        if bank is not None:
+            bank.log_transition = configuration_transition(net, discrete, bank.plan.configurations)
+            return bank
     program = plan_slices(net, "rao_blackwell", dtype=dtype, allocation=allocation)
     held = {n: Persist().bind(n, net.nodes[n].space) for n in discrete}
     program.step_plan.cpds = {**program.step_plan.cpds, **held}   # a fresh dict: the net's CPDs are untouched

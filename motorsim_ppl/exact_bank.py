@@ -93,12 +93,12 @@ class KalmanBank:
     method = "kalman_bank"
 
     def __init__(self, net: DBN, dtype=torch.float64, device="cpu", backend: str | None = None,
-                 on_collapse: str = "raise"):
+                 on_collapse: str = "raise", switching: bool = False):
         if on_collapse not in ("raise", "continue"):
             raise ModelError(f"on_collapse must be 'raise' or 'continue', got {on_collapse!r}")
         self.net, self.dtype, self.on_collapse = net, dtype, on_collapse
         self.device = _device(device)
-        self.plan = BankPlan(net, dtype=dtype, device=self.device)
+        self.plan = BankPlan(net, dtype=dtype, device=self.device, switching=switching)
         self.num_configs = self.plan.num_configs
         self.first = self.plan.first_maps()
         self.step_cache: dict = {}
@@ -428,8 +428,8 @@ class KalmanBank:
                          class_of=model.class_of)
 
     def __repr__(self) -> str:
-        return (f"KalmanBank({self.net.name!r}, configurations={self.num_configs}, backend={self.backend!r}, "
-                f"device={str(self.device)!r})")
+        return (f"{type(self).__name__}({self.net.name!r}, configurations={self.num_configs}, "
+                f"backend={self.backend!r}, device={str(self.device)!r})")
 
 
 class BankState(NamedTuple):

@@ -10,6 +10,7 @@ import torch
 
 import motorsim_ppl as msp
 from motorsim_ppl.exact import configuration_transition
+from motorsim_ppl.imm_bank_engine import IMMBank
 from motorsim_ppl.inference.imm import IMMApproximate, mix_modes
 from motorsim_ppl.models import demonstrators, reaching
 
@@ -27,7 +28,7 @@ def test_exact_refuses_sticky_and_points_to_the_imm_filter():
     with pytest.raises(msp.ModelError, match="'i'.*Sticky.*approximate=True"):
         msp.exact(net)
     engine = msp.exact(net, approximate=True)
-    assert isinstance(engine, IMMApproximate) and engine.method == "imm_approximate" and engine.approximate
+    assert isinstance(engine, (IMMApproximate, IMMBank)) and engine.method == "imm_approximate" and engine.approximate
 
 
 def test_models_with_an_exact_engine_keep_it_when_approximation_is_allowed():
@@ -51,7 +52,7 @@ def test_transition_over_configurations_is_stochastic():
     transition = engine.log_transition.exp()
     assert transition.shape == (6, 6)
     torch.testing.assert_close(transition.sum(-1), torch.ones(6, dtype=torch.float64))
-    values = engine.program.allocation.values
+    values = engine.plan.configurations if isinstance(engine, IMMBank) else engine.program.allocation.values
     # The context persists: no mass between configurations of different contexts.
     different = values["c"].unsqueeze(1) != values["c"].unsqueeze(0)
     assert float(transition[different].abs().max()) == 0.0
@@ -178,3 +179,21 @@ def test_imm_is_close_to_smc_with_many_particles():
     to_imm, between, log_error, log_standard_error = _imm_versus_smc(reference, 0.95)
     assert to_imm < 2 * between + MERGE_ALLOWANCE
     assert abs(log_error) < 4 * log_standard_error + LOG_ALLOWANCE_PER_FRAME * 50
+
+
+def test_the_batched_imm_equals_the_program_imm():
+    """The numpy IMM on the bank's maps against the Rao-Blackwellised-program IMM (independent code)."""
+    from motorsim_ppl.exact import imm_approximate
+
+    targets = demonstrators.layout(3)
+    net = reaching.build(targets, stay=0.9, context_prior=[0.5, 0.5],
+                         action_prior=[[0.6, 0.3, 0.1], [0.1, 0.3, 0.6]])
+    z = torch.stack([_switching_reach(targets, frames=30, seed=s, missing=0.1 * s) for s in (1, 2)])
+    fast, slow = imm_approximate(net), imm_approximate(net, batched=False)
+    assert isinstance(fast, IMMBank) and isinstance(slow, IMMApproximate)
+    a, b = fast.run({"z": z}), slow.run({"z": z})
+    for name in ("i", "c"):
+        torch.testing.assert_close(a.marginal(name), b.marginal(name), rtol=0, atol=1e-10)
+    torch.testing.assert_close(a.mean("x"), b.mean("x"), rtol=0, atol=1e-10)
+    torch.testing.assert_close(a.cov("x"), b.cov("x"), rtol=0, atol=1e-12)
+    torch.testing.assert_close(a.log_evidence, b.log_evidence, rtol=0, atol=1e-8)

@@ -225,6 +225,11 @@ class _Torch:
         return torch.as_tensor(x, dtype=like.dtype, device=like.device)
 
 
+def lq_lower(pieces):
+    """Lower-triangular ``T`` with ``T T^T = A A^T`` for ``A = [pieces...]`` (numpy; LQ by QR of ``A^T``)."""
+    return _Numpy.lower_factor(pieces)
+
+
 def backend_ops(name: str):
     """The operations of backend ``"numpy"`` or ``"torch"``."""
     return _Numpy if name == "numpy" else _Torch
@@ -525,4 +530,4 @@ def logsumexp(x, axis: int, ops):
 
 __all__ = ["BankBlock", "BankFiltered", "BankGains", "BankModel", "apply_classes", "backend_ops", "bank_blocks",
            "bank_filter", "bank_gains", "covariance_recursion", "logsumexp",
-           "pattern_classes", "repeated_maps", "with_offset"]
+           "lq_lower", "pattern_classes", "repeated_maps", "with_offset"]

@@ -1,0 +1,60 @@
+"""``IMMBank``: the IMM filter (APPROXIMATE) on the Kalman bank's planned maps, batched in numpy.
+
+``msp.exact(net, approximate=True)`` on a switching linear-Gaussian model (``Sticky``
+goals) returns it where it applies; the recursion is ``inference/imm_bank.py``.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from .bank_results import Readouts
+from .errors import ModelError
+from .exact_bank import KalmanBank
+from .graph.dbn import DBN
+from .inference.results import FilterResult
+
+
+class IMMBank(KalmanBank):
+    """The interacting-multiple-model filter (APPROXIMATE) on the bank's planned maps (``inference/imm_bank.py``).
+
+    Every joint value of the discrete latents is a mode; the discrete transition is the IMM's
+    mixing step. numpy, batched over streams and modes; ``method == "imm_approximate"``.
+    """
+
+    method = "imm_approximate"
+    approximate = True
+
+    def __init__(self, net: DBN, log_transition: torch.Tensor, dtype=torch.float64):
+        super().__init__(net, dtype=dtype, backend="numpy", switching=True)
+        self.log_transition = log_transition.to(torch.float64)
+        self.num_modes = self.num_configs
+
+    def run(self, observations: dict, progress: bool = False) -> FilterResult:
+        """Filter whole sequences ``{name: (T, ...) or (B, T, ...)}``; ``ess`` is NaN (no particles)."""
+        from .inference.imm_bank import imm_filter
+
+        z, mask, _, _, streams, squeeze, frames = self._observations(observations)
+        maps = [tuple(self.as_backend(m) for m in (s.transition, s.offset, s.noise_factor))
+                for s in (self.first, self.static_step)]
+        filtered = imm_filter(maps[0], maps[1], self.as_backend(self.plan.log_prior),
+                              self.log_transition.numpy(), z, mask.transpose(1, 0, 2), self.plan.num_observed,
+                              self.plan.first_absent)
+        weights = np.exp(filtered.log_weights)
+        values = {n: v.expand(frames, -1) for n, v in self.plan.configurations.items()}
+        readouts = Readouts(self, np.arange(streams), np.arange(self.num_modes), values)
+        readouts.add(0, frames, weights, filtered.mean, filtered.cov)     # one covariance class per mode
+        marginals, means, covs, active, _ = readouts.finish()
+        increments = torch.from_numpy(np.ascontiguousarray(filtered.log_increments.T))
+        nan = torch.full(increments.shape, float("nan"), dtype=torch.float64)
+        return FilterResult(marginals=marginals, means=means, covs=covs, active=active,
+                            log_evidence_increments=increments, ess_trace=nan,
+                            resampled_trace=torch.zeros(increments.shape, dtype=torch.bool), squeeze=squeeze,
+                            method=self.method)
+
+    def smooth(self, observations: dict):
+        raise ModelError("the IMM filter has no smoother here; msp.compile(net).smooth(obs) smooths by "
+                         "particles")
+
+
+__all__ = ["IMMBank"]
