@@ -298,7 +298,7 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
                    dtype=dtype, device=device)
     kernels = None
     if backend != "generic" and kernel_refusal(net, method, options) is None:
-        kernels = planned_kernels(net, particles, spread, dtype, method)
+        kernels = planned_kernels(net, particles, spread, dtype, method, device)
     qmc = _use_qmc(qmc, method, resampling, preserve)
     if device != "cpu" and kernels is None:
         raise ModelError(f"device={device!r}: method {method!r} with these options runs on the CPU engine only")
@@ -307,8 +307,8 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
                           seed=seed, preserve=preserve, preserve_threshold=float(preserve_threshold), qmc=qmc)
     if kernels is None:
         return CompiledSMC(net, reference, method, device=device, planning_ms=_since(started))
-    compiled = CompiledSMC(net, FusedEngine(kernels, particles, _ess_threshold(ess_threshold, False), seed), method,
-                           device=device, planning_ms=_since(started))
+    engine = FusedEngine(kernels, particles, _ess_threshold(ess_threshold, qmc), seed, qmc=qmc)
+    compiled = CompiledSMC(net, engine, method, device=device, planning_ms=_since(started))
     compiled.reference_engine = reference
     return compiled
 
@@ -324,23 +324,23 @@ def kernel_refusal(net: DBN, method: str, options: dict) -> str | None:
         return f"method {method!r}"
     asked = {"novelty": options["novelty"] is not None, "preserve": options["preserve"] is not None,
              "resampling": options["resampling"] not in (None, "systematic"),
-             "qmc": bool(_use_qmc(options["qmc"], method, options["resampling"], options["preserve"])),
-             "on_collapse": options["on_collapse"] != "raise", "dtype": options["dtype"] != torch.float32,
-             "device": options["device"] != "cpu"}
+             "qmc": method != "optimal" and bool(_use_qmc(options["qmc"], method, options["resampling"],
+                                                          options["preserve"])),
+             "on_collapse": options["on_collapse"] != "raise", "dtype": options["dtype"] != torch.float32}
     named = [k for k, v in asked.items() if v]
     if named:
         return f"options {named}"
     try:
-        _refuse_for_fused(net)
+        _refuse_for_fused(net, method)
     except ModelError as error:
         return str(error)
     return None
 
 
-def planned_kernels(net: DBN, particles: int, spread, dtype, method: str):
-    """The ``FusedProgram`` of ``net``, or ``None`` when a node's family or wiring has no kernel."""
+def planned_kernels(net: DBN, particles: int, spread, dtype, method: str, device: str = "cpu"):
+    """The ``FusedProgram`` of ``net`` on ``device``, or ``None`` when a node's family or wiring has no kernel."""
     try:
-        return build_program(net, particles, spread, dtype, method=method)
+        return build_program(net, particles, spread, dtype, method=method, device=device)
     except ModelError:
         return None
 
@@ -349,11 +349,18 @@ def _since(started: float) -> float:
     return 1e3 * (time.perf_counter() - started)
 
 
-def _refuse_for_fused(net: DBN) -> None:
-    """The fused kernels know diagonal, positive noise and unindexed weights only: name what they lack."""
+def _refuse_for_fused(net: DBN, method: str = "bootstrap") -> None:
+    """The fused kernels know diagonal, positive noise and unindexed weights only: name what they lack.
+
+    Their Gaussian block (optimal, Rao-Blackwellised) has no static real node either: the
+    per-node engine carries one as a noiseless identity (``planning._slice_cpds``).
+    """
     for name, node in net.nodes.items():
         if node.input:
             raise ModelError(f"backend='fused' does not take input nodes ({name!r}); use backend='generic'")
+        if method != "bootstrap" and isinstance(node.space, Real) and node.static:
+            raise ModelError(f"the planned Gaussian block has no static real node ({name!r}); the per-node engine "
+                             f"carries it")
         for cpd in (node.init, node.cpd):
             if not isinstance(cpd, RealCPD):
                 continue
