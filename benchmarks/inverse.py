@@ -156,13 +156,26 @@ def sequences(clips_per_intention: int = 25) -> list:
 
 # -- feints ------------------------------------------------------------------------------------------
 def switch_aware_observer(targets, name: str, frames: int):
-    """The exact observer of one goal switch: a switch-time bank over every ordered pair of goals (and none)."""
+    """The exact observer of at most one goal switch (``sweep.ideal_observer``'s, with inverse model ``name``):
+    a switch-time bank over sequences ``[a]`` and ``[a, b]``, ``p(switch) = 0.5``, constant hazard (mean 0.6 s)."""
+    from motorsim_ppl.experiments.sweep import SWITCH_MEAN_S, SWITCH_PROBABILITY
+
     num = len(targets)
-    pairs = {f"{a}>{b}": [a, b] for a in range(num) for b in range(num) if a != b}
-    # A constant hazard of one switch per second: the switch time is nearly uniform over the clip.
-    net = intentions.build(targets, {**{f"{a}": [a] for a in range(num)}, **pairs}, progress="hazard",
-                           segment_duration=1.0, inverse=name)
+    sequences = {str(a): [a] for a in range(num)}
+    sequences.update({f"{a}>{b}": [a, b] for a in range(num) for b in range(num) if a != b})
+    prior = np.array([(1 - SWITCH_PROBABILITY) / num] * num + [SWITCH_PROBABILITY / (num * (num - 1))]
+                     * (num * (num - 1)))
+    net = intentions.build(targets, sequences, prior=prior, progress="hazard", segment_duration=SWITCH_MEAN_S,
+                           inverse=name)
     return intentions.SwitchTimeBank(net, frames)
+
+
+def novelty_for(name: str):
+    """``KLNovelty`` re-diversifying the goal -- and, for minimum jerk, restarting the plan: the injected
+    particles redraw duration and onset from their priors and the clock from 0 (a new movement from here)."""
+    if name == "minimum_jerk":
+        return msp.inference.KLNovelty(actions=("i", "duration", "onset", "phase"))
+    return msp.inference.KLNovelty()
 
 
 def last_right(posterior, clips) -> list:
@@ -176,7 +189,7 @@ def feints(count: int = 100, frames: int = 55) -> list:
     rows = []
     for name in MODELS:
         smc = msp.compile(reaching.build(targets, inverse=name), particles=PARTICLES, seed=0,
-                          novelty=msp.inference.KLNovelty())
+                          novelty=novelty_for(name))
         recovered = last_right(smc.run({"z": z}).marginal("i"), clips)
         observer = switch_aware_observer(targets, name, frames)
         reference = last_right(observer.run({"z": z}).marginal("i"), clips)

@@ -80,3 +80,16 @@ def test_bad_arguments_exit_2(argv, capsys):
 def test_quick_and_default_settings():
     assert reproduce.Settings().particles == 500 and reproduce.Settings().clips == 30
     assert reproduce.QUICK.quick and reproduce.QUICK.clips < 30
+
+
+def test_human_like_condition_beside_the_papers(tiny_run):
+    """Issue 14: every paper condition again under the second-order inverse model, SMC and its exact observer."""
+    out, results = tiny_run
+    assert results["parameters"]["settings"]["inverse"] == "second_order"
+    for name in sweep.PAPER_CONDITIONS:
+        entry = results["conditions"][f"{name} (second_order)"]
+        assert entry["inverse"] == "second_order" and set(entry["methods"]) == {"smc", "ideal"}
+        assert entry["methods"]["ideal"]["engine"] in ("kalman_bank", "switch_time_bank")
+    report = (out / "report.md").read_text()
+    assert "## Human-like inverse model (second_order)" in report
+    assert "| complex/no-switch | ideal |" in report

@@ -47,7 +47,7 @@ import torch
 from .. import __version__
 from ..models import reaching
 from ..recognition import recognize
-from . import output_folder, sweep
+from . import human_like, output_folder, sweep
 from .plots import goal_colors, new_figure, plot_posterior, plot_reach
 from .sweep import ACTIVE_FRAME, FPS, HOLD, PAPER_CONDITIONS, THRESHOLDS, Task
 
@@ -80,6 +80,7 @@ class Settings:
     thresholds: tuple = THRESHOLDS
     hold: int = HOLD
     quick: bool = False
+    inverse: str | None = "second_order"    # the human-like condition's inverse model (None: none)
 
 
 QUICK = Settings(clips=10, particles=300, repertoire_clips=10, quick=True)
@@ -96,7 +97,7 @@ def plan(settings: Settings) -> list[Task]:
         for method in methods:
             tasks.append(Task(name, method, 1 if method == "ideal" else settings.particles, settings.seed,
                               settings.repertoire_clips, settings.thresholds, settings.hold))
-    return tasks
+    return tasks + human_like.plan(settings)
 
 
 # -- aggregation ----------------------------------------------------------------------------------------------------
@@ -128,9 +129,9 @@ def aggregate(tasks: list[Task], results: list[dict]) -> dict:
     conditions: dict = {}
     for task, result in zip(tasks, results):
         cond = sweep.condition(task.condition)
-        entry = conditions.setdefault(task.condition, {
+        entry = conditions.setdefault(human_like.condition_key(task.condition, task.inverse), {
             "num_targets": cond.num_targets, "switch": cond.switch, "frames": cond.frames, "layout": cond.layout,
-            "targets": cond.targets().tolist(), "clips": result["clips"], "methods": {}})
+            "targets": cond.targets().tolist(), "clips": result["clips"], "inverse": task.inverse, "methods": {}})
         entry["methods"][task.method] = method_record(result)
     for entry in conditions.values():
         methods = entry["methods"]
@@ -142,7 +143,8 @@ def aggregate(tasks: list[Task], results: list[dict]) -> dict:
 
 def figure_data(tasks: list[Task], results: list[dict], threshold: float = 0.7) -> dict:
     """The Fig. 2 clip (the first whose SMC decision ends right) and the condition's correct-rate curves."""
-    by_method = {t.method: r for t, r in zip(tasks, results) if t.condition == FIGURE_CONDITION}
+    by_method = {t.method: r for t, r in zip(tasks, results) if t.condition == FIGURE_CONDITION
+                 and t.inverse == "potential"}
     smc, ideal = by_method["smc"], by_method["ideal"]
     key = f"{threshold:g}"
     index = next((b for b, ok in enumerate(smc["correct"][key]) if ok), 0)
@@ -401,6 +403,9 @@ def report(results: dict) -> str:
         f"## Active models after {ACTIVE_FRAME} frames (share of models holding a particle, mean over clips)", "",
         *active_table(conditions), "",
         "## The paper's claims beside ours", "", *claims_table(conditions, settings), "",
+        f"## Human-like inverse model ({settings.inverse}) beside the paper's potential field", "",
+        "Same clips; each model's SMC recognizer and the exact ideal observer of that model (`docs/inverse.md`).", "",
+        *human_like.table(conditions, settings.inverse), "",
         "## Reading the numbers", "",
         "* The ideal observer is exact for *its* model (potential-field reaches, one switch at most), not for the "
         "clips (minimum-jerk reaches with wobble), so a filter can respond faster or more accurately than it; the "
@@ -424,7 +429,8 @@ def report(results: dict) -> str:
 # -- the command ----------------------------------------------------------------------------------------------------
 def settings_from(args) -> Settings:
     base = QUICK if args.quick else Settings()
-    changes = {"seed": args.seed}
+    changes = {"seed": args.seed, "inverse": None if getattr(args, "inverse", None) == "none" else
+               getattr(args, "inverse", "second_order")}
     if args.clips is not None:
         changes.update(clips=args.clips, repertoire_clips=args.clips)
     if args.particles is not None:
@@ -475,6 +481,8 @@ def add_parser(subparsers):
     parser.add_argument("--workers", type=int, default=None,
                         help="local worker processes (default: one per core; 0: run in this process)")
     parser.add_argument("--seed", type=int, default=0, help="seed of clips and filters (default: 0)")
+    parser.add_argument("--inverse", choices=["second_order", "minimum_jerk", "none"], default="second_order",
+                        help="the human-like condition's inverse model (default: second_order; none: skip it)")
     parser.set_defaults(func=run)
     return parser
 

@@ -141,7 +141,7 @@ def make_clips(cond: Condition, count: int, seed: int, frames: int | None = None
     return targets, clips
 
 
-def ideal_observer(cond: Condition, targets: np.ndarray, frames: int):
+def ideal_observer(cond: Condition, targets: np.ndarray, frames: int, inverse: str = "potential"):
     """The exact posterior of the goal: the ideal observer we compare SMC with (no human data here).
 
     No switch: ``msp.exact`` on the paper's model (a Kalman bank, one filter per
@@ -152,10 +152,15 @@ def ideal_observer(cond: Condition, targets: np.ndarray, frames: int):
     hazard with mean ``SWITCH_MEAN_S``) filtered by ``intentions.SwitchTimeBank``,
     one Kalman filter per ``(sequence, switch frame)``.
     """
-    from ..exact import exact
+    from ..exact import KalmanBank, exact
 
     if not cond.switch:
-        return exact(reaching.build(targets))
+        net = reaching.build(targets, inverse=inverse)
+        try:
+            return exact(net)
+        except ModelError:
+            # The minimum-jerk clock is deterministic: one Kalman filter per (goal, duration, onset) is exact.
+            return KalmanBank(net)
     num = len(targets)
     filters = num * num * (frames + 1)
     if filters > MAX_BANK_FILTERS:
@@ -165,18 +170,20 @@ def ideal_observer(cond: Condition, targets: np.ndarray, frames: int):
     sequences.update({f"{a}>{b}": [a, b] for a in range(num) for b in range(num) if a != b})
     prior = np.array([(1 - SWITCH_PROBABILITY) / num] * num + [SWITCH_PROBABILITY / (num * (num - 1))]
                      * (num * (num - 1)))
-    net = intentions.build(targets, sequences, prior=prior, progress="hazard", segment_duration=SWITCH_MEAN_S)
+    net = intentions.build(targets, sequences, prior=prior, progress="hazard", segment_duration=SWITCH_MEAN_S,
+                           inverse=inverse)
     return intentions.SwitchTimeBank(net, frames)
 
 
-def smc_filter(method: str, targets: np.ndarray, particles: int, seed: int):
+def smc_filter(method: str, targets: np.ndarray, particles: int, seed: int, inverse: str = "potential"):
     """``msp.compile`` of the reaching model with ``method`` 's options (``METHODS``)."""
     from .. import inference
     from ..compile import compile as compile_smc
 
     spec = METHODS[method]
     novelty = inference.KLNovelty() if spec["novelty"] else None
-    return compile_smc(reaching.build(targets), particles=particles, seed=seed, novelty=novelty, **spec["options"])
+    return compile_smc(reaching.build(targets, inverse=inverse), particles=particles, seed=seed, novelty=novelty,
+                       **spec["options"])
 
 
 @dataclass(frozen=True)
@@ -192,11 +199,14 @@ class Task:
     hold: int = HOLD
     frames: int | None = None
     keep_posteriors: bool = False
+    inverse: str = "potential"        # the recognizer's inverse model (reaching.INVERSE_MODELS)
 
     def check(self) -> Task:
         condition(self.condition)
         if self.method not in METHODS:
             raise ModelError(f"unknown method {self.method!r}; choose from {list(METHODS)}")
+        if self.inverse not in reaching.INVERSE_MODELS:
+            raise ModelError(f"unknown inverse model {self.inverse!r}; choose from {list(reaching.INVERSE_MODELS)}")
         if self.clips < 1 or self.particles < 1:
             raise ModelError(f"task needs clips >= 1 and particles >= 1, got clips={self.clips}, "
                              f"particles={self.particles}")
@@ -262,11 +272,11 @@ def run_task(task: Task) -> dict:
     z = torch.stack([clip.z for clip in clips])
     active, injections, degenerate = None, 0, 0
     if task.method == "ideal":
-        engine = ideal_observer(cond, targets, z.shape[1])
+        engine = ideal_observer(cond, targets, z.shape[1], task.inverse)
         result = engine.run({"z": z})
         name = engine.method
     else:
-        smc = smc_filter(task.method, targets, task.particles, task.seed)
+        smc = smc_filter(task.method, targets, task.particles, task.seed, task.inverse)
         with warnings.catch_warnings():
             # A sweep measures filters, failing ones included: degeneracy is counted, not raised.
             warnings.simplefilter("ignore", DegeneracyWarning)
