@@ -62,7 +62,9 @@ def test_batched_streams_match_lone_streams_in_distribution(targets):
     net = reaching.build(targets)
     clip = demonstrators.human_reach(targets, 1, seed=11)
     repeats = 64
-    with warnings.catch_warnings():   # at 100 particles some streams degenerate (and say so); the law is compared
+    with warnings.catch_warnings():
+        # 128 bootstrap filters at 100 particles on a human reach: a few lose the track for some frames
+        # (DegeneracyWarning, rightly); the law of the estimates is compared with those runs included.
         warnings.simplefilter("ignore", msp.DegeneracyWarning)
         batch = msp.compile(net, particles=100, proposal="bootstrap", seed=0).run(
             {"z": clip.z.expand(repeats, -1, -1)})
