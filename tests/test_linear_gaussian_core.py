@@ -284,3 +284,26 @@ def test_a_net_with_nothing_observed_is_refused_with_a_message_that_says_so():
     for engine in (msp.exact(net), msp.compile(net, particles=10)):
         with pytest.raises(msp.ModelError, match="no observed node and no input node.*msp.simulate"):
             engine.run({})
+
+
+def test_imm_takes_a_control_input_and_mode_indexed_weights():
+    """With no switching (Sticky(1.0)) the IMM filter is exact: it equals the Kalman bank, input included."""
+    from motorsim_ppl.exact import imm_approximate
+
+    def net(stay):
+        net = msp.DBN("imm-input")
+        net.node("u", msp.Real(1), input=True)
+        net.node("m", msp.Discrete(2), init=cpd.Table([0.5, 0.5]), cpd=cpd.Sticky(stay))
+        net.node("x", msp.Real(2), init=cpd.LinearGaussian([], np.zeros(2), 1.0),
+                 cpd=cpd.LinearGaussian([MODE_WEIGHTS[:2], np.ones((2, 1))], np.zeros(2), 0.1,
+                                        given=["x[t-1]", "u", "m"]))
+        net.node("y", msp.Real(2), cpd=cpd.Gaussian(0.2, given=["x"]), observed=True)
+        return net
+
+    rng = np.random.default_rng(5)
+    obs = {"y": torch.tensor(rng.normal(size=(8, 2))), "u": torch.tensor(rng.normal(size=(8, 1)) * 3)}
+    imm, bank = imm_approximate(net(1.0)).run(obs), msp.exact(net(1.0)).run(obs)
+    torch.testing.assert_close(imm.marginal("m"), bank.marginal("m"), rtol=0, atol=1e-10)
+    assert abs(float(imm.log_evidence) - float(bank.log_evidence)) < 1e-9
+    switching = msp.exact(net(0.9), approximate=True).run(obs)
+    assert switching.method == "imm_approximate" and bool(torch.isfinite(torch.as_tensor(switching.log_evidence)))
