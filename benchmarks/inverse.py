@@ -125,14 +125,17 @@ def recognition(count: int = 150) -> list:
         started = time.perf_counter()
         exact = exact_engine(net).run({"z": z}).marginal("i")
         exact_seconds = time.perf_counter() - started
-        smc = msp.compile(net, particles=PARTICLES, seed=0)
+        # The default may be the exact bank itself (static goals); the particle filter is asked for by name.
+        default_method = msp.compile(net, particles=PARTICLES, seed=0).method
+        smc = msp.compile(net, particles=PARTICLES, seed=0, rao_blackwellize=True)
         started = time.perf_counter()
         approximate = smc.run({"z": z}).marginal("i")
         smc_seconds = time.perf_counter() - started
         tv = 0.5 * (approximate.double() - exact.double()).abs().sum(-1).mean(-1)
         rows.append({"inverse": name, "clips": count, **{f"right_at_{f:.2f}": right_at(exact, clips, f)
                                                         for f in FRACTIONS},
-                     "smc_method": smc.method, "smc_mean_tv": float(tv.mean()), "smc_max_tv": float(tv.max()),
+                     "default_method": default_method, "smc_method": smc.method, "smc_mean_tv": float(tv.mean()),
+                     "smc_max_tv": float(tv.max()),
                      "exact_seconds": exact_seconds, "smc_seconds": smc_seconds})
         print(rows[-1], flush=True)
     return rows
@@ -213,11 +216,13 @@ def markdown(results: dict) -> str:
         text += "\n"
     if "recognition" in results:
         text += ("#### Early recognition, 5 targets, exact posterior\n\n| inverse | clips | right at 20% | right at "
-                 "1/3 | right at 1/2 | default SMC (500) | SMC mean TV to exact | max TV | exact s | SMC s |\n"
-                 "|---|---|---|---|---|---|---|---|---|---|\n")
+                 "1/3 | right at 1/2 | compile default (500) | SMC | SMC mean TV to exact | max TV | exact s | "
+                 "SMC s |\n"
+                 "|---|---|---|---|---|---|---|---|---|---|---|\n")
         for r in results["recognition"]:
             text += (f"| {r['inverse']} | {r['clips']} | {r['right_at_0.20']:.3f} | {r['right_at_0.33']:.3f} | "
-                     f"{r['right_at_0.50']:.3f} | {r['smc_method']} | {r['smc_mean_tv']:.4f} | "
+                     f"{r['right_at_0.50']:.3f} | {r.get('default_method', '-')} | {r['smc_method']} | "
+                     f"{r['smc_mean_tv']:.4f} | "
                      f"{r['smc_max_tv']:.3f} | {r['exact_seconds']:.1f} | {r['smc_seconds']:.1f} |\n")
         text += "\n"
     if "sequences" in results:
