@@ -139,7 +139,6 @@ def test_discrete_tables_recovered_from_200_sequences():
     assert fit.log_evidence >= truth   # a maximum-likelihood fit explains its data at least as well as the truth
 
 
-@pytest.mark.slow
 def test_reaching_gain_and_noise_recovered_from_40_clips():
     z, labels = reaching_clips(40, frames=38)
     fit = msp.fit(learnable_reaching(), {"z": z}, labels={"i": labels}, steps=200)
@@ -205,3 +204,15 @@ def test_fit_to_human_like_reaches_beats_the_unfitted_model_on_held_out_reaches(
     held_out = [float(msp.exact(net).run({"z": z_test}).log_evidence.sum()) / z_test.shape[:2].numel()
                 for net in (reaching.build(layout), fit.net)]
     assert held_out[1] > held_out[0] + 0.02, held_out
+
+
+def test_smc_engine_fits_a_model_without_an_exact_engine():
+    z, labels = reaching_clips(4, frames=12)
+    switching = reaching.build(TARGETS, gain=msp.Param(1.0), sigma_i=msp.Param(0.3, positive=True), stay=0.95)
+    with pytest.raises(msp.ModelError):
+        msp.exact(switching)
+    fit = msp.fit(switching, {"z": z}, steps=4, particles=64)
+    assert fit.engine == "smc" and bool(torch.isfinite(fit.history).all())
+    assert float(fit.params["u.gain"]) != 1.0
+    again = msp.fit(switching, {"z": z}, steps=4, particles=64)   # common random numbers: the same path
+    assert torch.equal(fit.history, again.history)
