@@ -358,7 +358,7 @@ def _refuse_for_fused(net: DBN) -> None:
             if not isinstance(cpd, RealCPD):
                 continue
             if cpd.noise_factor is not None or bool((cpd.scale == 0).any()) or any(
-                    getattr(cpd, "_weight_indexed", ())):
+                    getattr(cpd, "weight_indexed", ())):
                 raise ModelError(f"backend='fused' needs positive independent noise and unindexed weights; node "
                                  f"{name!r} has a full covariance, zero noise or mode-indexed weights: use "
                                  f"backend='generic'")

@@ -251,6 +251,11 @@ class LinearGaussian(RealCPD):
         return self._real_index
 
     @property
+    def weight_indexed(self) -> list[bool]:
+        """Per real parent: whether its weight matrix is indexed by the discrete parents."""
+        return self._weight_indexed
+
+    @property
     def discrete_index(self) -> list[int]:
         """Positions in ``given`` of the discrete parents that index ``bias`` and ``scale``."""
         return self._discrete_index

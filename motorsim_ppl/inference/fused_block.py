@@ -62,6 +62,10 @@ class GaussianBlock:
         """This frame's ``BlockFrame``, memoised on its exact inputs (the carried covariance's bytes and the
         presence mask): the recursion depends on nothing else, so clips with the same missing pattern
         share it bit for bit."""
+        # Streams with one presence mask and one carried covariance share one set of matrices (batch 1).
+        if present.shape[0] > 1 and (present == present[:1]).all() and (
+                previous_cov is None or previous_cov.shape[0] == 1 or (previous_cov == previous_cov[:1]).all()):
+            present, previous_cov = present[:1], None if previous_cov is None else previous_cov[:1]
         key = (None if previous_cov is None else previous_cov.tobytes(), present.tobytes(), present.shape)
         frame = self.cache.get(key)
         if frame is None:
@@ -143,6 +147,18 @@ def apply_block(block: GaussianBlock, frame: BlockFrame, z, current_real, previo
     (``None`` at frame 0)."""
     rows = frame.G.shape[1]
     streams, num = current_real.shape[1:]
+    latent = len(block.latent_rows)
+    if frame.G.shape[0] == 1:   # one set of matrices for every stream: component-major, no per-stream products
+        if block.config is None:
+            out = frame.H[0].expand(rows, streams * num).clone()
+        else:
+            out = torch.index_select(frame.H[0], 1, block.config(current, previous).reshape(-1))
+        grid = out.view(rows, streams, num)
+        grid.add_((frame.gains[0] @ z[..., 0].t()).unsqueeze(-1))
+        if previous_real is not None:
+            out.addmm_(frame.G[0], previous_real.reshape(previous_real.shape[0], -1))
+        current_real.index_copy_(0, block.rows_tensor, grid[:latent].to(dtype))
+        return grid[latent:].square().sum(0)
     if block.config is None:
         out = frame.H.expand(streams, rows, num).clone()
     else:
@@ -151,7 +167,6 @@ def apply_block(block: GaussianBlock, frame: BlockFrame, z, current_real, previo
     out = out.add_(torch.bmm(frame.gains, z))
     if previous_real is not None:
         out = out.baddbmm_(frame.G, previous_real.transpose(0, 1))
-    latent = len(block.latent_rows)
     current_real.index_copy_(0, block.rows_tensor, out[:, :latent].transpose(0, 1).to(dtype))
     return out[:, latent:].square().sum(1)
 

@@ -384,10 +384,16 @@ class Buffers:
         if factor is None:
             return
         streams, num = self.ones.shape
-        if self.move_noise is None:
-            self.move_noise = torch.empty(streams, factor.shape[-1], num, dtype=torch.float64, device=factor.device)
-        step = torch.bmm(factor, self.move_noise.normal_(generator=generator))
-        self.real[self.index[0]].index_add_(0, block.carried_tensor, step.transpose(0, 1).to(self.real.dtype))
+        size = factor.shape[-1]
+        shape = (size, streams, num) if factor.shape[0] == 1 else (streams, size, num)
+        if self.move_noise is None or tuple(self.move_noise.shape) != shape:
+            self.move_noise = torch.empty(shape, dtype=torch.float64, device=factor.device)
+        noise = self.move_noise.normal_(generator=generator)
+        if factor.shape[0] == 1:   # shared by the streams: one product over (d, B P)
+            step = (factor[0] @ noise.view(size, -1)).view(shape)
+        else:
+            step = torch.bmm(factor, noise).transpose(0, 1)
+        self.real[self.index[0]].index_add_(0, block.carried_tensor, step.to(self.real.dtype))
 
     def sqmc_resample(self, log_weights, weights, resample, block, generator) -> torch.Tensor:
         """SQMC (``inference/qmc.py``): Hilbert-ordered resampling and the block's draw from one randomised
@@ -421,7 +427,10 @@ class Buffers:
         self.gather_carried()
         factor = self.posterior.draw_factor if self.posterior is not None else None
         if factor is not None:
-            noise = torch.special.ndtri(points[..., 1:]).transpose(1, 2)          # (B, d, P)
-            step = torch.bmm(factor, noise)
-            self.real[self.index[0]].index_add_(0, block.carried_tensor, step.transpose(0, 1).to(self.real.dtype))
+            noise = torch.special.ndtri(points[..., 1:])                           # (B, P, d)
+            if factor.shape[0] == 1:
+                step = (factor[0] @ noise.reshape(-1, noise.shape[-1]).t()).view(-1, streams, num)
+            else:
+                step = torch.bmm(factor, noise.transpose(1, 2)).transpose(0, 1)
+            self.real[self.index[0]].index_add_(0, block.carried_tensor, step.to(self.real.dtype))
         return self.ancestors
