@@ -329,7 +329,7 @@ def batched(streams: int, repeats: int) -> dict:
     targets, particles = demonstrators.layout(5), 500
     z = clips(targets, streams, seed=1)
     fns = {"ours": ours_fn(targets, z, particles), "fused": ours_fn(targets, z, particles, backend="fused"),
-           "rao_blackwell": ours_fn(targets, z, particles, "rao_blackwell"),
+           "rao_blackwell": ours_fn(targets, z, particles, "rao_blackwell", backend="fused"),
            "naive_torch": naive_fn(targets, z, particles), "rng_call_size": rng_at_call_size_fn(streams, particles)}
     cpu: dict = {}
     seconds = interleaved(fns, repeats, cpu)

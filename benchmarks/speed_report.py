@@ -63,7 +63,11 @@ def _md_batched(b: dict) -> list:
               f"{b['cpu_rng_bound_particle_steps_per_s']:.3g} per CPU second. **ours: "
               f"{b['ours_fraction_of_rng_bound']:.2f} of the bound (wall), {b['cpu_ours_fraction_of_rng_bound']:.2f} "
               f"(CPU)** (target >= 0.30, aim 0.5). **fused backend: {b['fused_fraction_of_rng_bound']:.2f} "
-              f"(wall), {b['cpu_fused_fraction_of_rng_bound']:.2f} (CPU)**.", ""]
+              f"(wall), {b['cpu_fused_fraction_of_rng_bound']:.2f} (CPU)**. **Rao-Blackwellised (planned kernels): "
+              f"{b.get('rao_blackwell_fraction_of_rng_bound', float('nan')):.2f} (wall), "
+              f"{b.get('cpu_rao_blackwell_fraction_of_rng_bound', float('nan')):.2f} (CPU)**. Issue 13's targets: "
+              f"bootstrap >= 0.40, Rao-Blackwellised >= 0.30. (`ours` is the per-node engine, `fused` the "
+              f"bootstrap on planned kernels, what `proposal=\"bootstrap\"` runs.)", ""]
     return lines
 
 
