@@ -6,7 +6,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-all test-browser lint bench reproduce clean
+.PHONY: demo test test-all test-browser lint bench reproduce clean docs
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -14,6 +14,17 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install -q "torch==2.13.0"   # the CPU build; the machine's pip config says where from
 	$(BIN)/python -m pip install -q -e ".[dev]"
 	touch $(STAMP)
+
+DOCS_STAMP := $(VENV)/.installed-docs
+
+$(DOCS_STAMP): $(STAMP) pyproject.toml
+	$(BIN)/python -m pip install -q -e ".[docs]"
+	touch $(DOCS_STAMP)
+
+# The documentation site (mkdocs-material + mkdocstrings API reference) into site/; --strict: a broken link or
+# a missing reference fails the build.
+docs: $(DOCS_STAMP)
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict -q -d site
 
 demo: $(STAMP)
 	MPLBACKEND=Agg $(BIN)/motorsim demo --out demo-out
@@ -38,4 +49,4 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/run.py --quick
 
 clean:
-	rm -rf $(VENV) demo-out .pytest_cache browser-artifacts
+	rm -rf $(VENV) demo-out .pytest_cache site browser-artifacts

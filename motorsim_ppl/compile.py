@@ -287,7 +287,8 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
     user_proposal = None
     if method == "proposal":
         user_proposal = proposal if not hasattr(proposal, "step") else PyroGuide(proposal)
-        if isinstance(user_proposal, PyroGuide):
+        if isinstance(user_proposal, PyroGuide) or hasattr(user_proposal, "num_particles"):
+            # At t = 0 ``previous`` is empty, so a proposal learns P from this attribute (issue 17).
             user_proposal.num_particles = particles
     program = plan_slices(net, "bootstrap" if method == "proposal" else method, dtype=dtype, allocation=spread,
                           proposal=user_proposal)

@@ -1,11 +1,15 @@
-"""``msp.compare`` and ``motorsim compare``: SMC methods measured against the exact answer.
+"""``msp.compare`` and ``motorsim compare``: SMC methods measured against a reference.
 
 For every discrete latent node, every SMC method, particle count and seed, the
 comparison records the per-frame total-variation distance and the KL divergence
-of the filtering marginal to the exact one, the log-evidence error and the wall
-time of the run; it prints a table, saves CSV and JSON, and plots error against
-particles and against time (the figure a paper comparing inference methods needs).
+of the filtering (or, with ``smooth``, smoothing) marginal to the reference's --
+the exact engine by default, the IMM filter, any engine or a given result -- the
+log-evidence error and the wall time of the run; it prints a table naming the
+reference, saves CSV and strict JSON, and plots error against particles (one panel
+per node, bars over seeds) and against time.
 
+Examples
+--------
 >>> import numpy as np, motorsim_ppl as msp
 >>> from motorsim_ppl import cpd
 >>> net = msp.DBN("toy")
@@ -269,8 +273,9 @@ def resolve_reference(net: DBN, observations: dict, reference, smooth: bool) -> 
     result = engine.smooth(observations) if smooth else engine.run(observations)
     wall = time.perf_counter() - started
     name = getattr(engine, "method", None) or getattr(result, "method", "?")
+    shown = repr(engine) if type(engine).__repr__ is not object.__repr__ else f"{type(engine).__name__} ({name})"
     description = {"exact": f"exact ({name})", "imm": f"IMM filter ({name}, approximate)"}.get(
-        kind, f"engine {engine!r}")
+        kind, f"engine {shown}")
     return result, kind, description, wall
 
 
@@ -290,8 +295,15 @@ def compare(net: DBN, observations: dict, methods=METHODS, particles=(100, 1000)
     smooth : compare smoothing marginals ``p(n_t | obs_0:T-1)`` (``CompiledSMC.smooth`` against the
         reference's ``smooth``) instead of filtering ones.
 
-    Returns a ``Comparison`` (``table()``, ``to_csv``, ``to_json``, ``plot``, ``save``).
-    Raises ``ModelError`` when the reference cannot be built (e.g. no exact engine, naming the node in the way).
+    Returns
+    -------
+    Comparison
+        with ``table()``, ``to_csv``, ``to_json``, ``plot`` and ``save``.
+
+    Raises
+    ------
+    ModelError
+        when the reference cannot be built (e.g. no exact engine, naming the node in the way).
     """
     methods, particles = _check_arguments(net, methods, particles)
     seeds = _seeds(seeds)

@@ -170,6 +170,23 @@ class Hierarchy(DBN):
         """The network name of layer ``name``'s interface node."""
         return self.layer(name).interface
 
+    def observations(self, layer: str, observations: dict) -> dict:
+        """Observations keyed by layer ``layer``'s local names (``clip.observations``: ``{"z": ...}``),
+        re-keyed by the network's names (``{"reach.z": ...}``), ready for ``run``.
+
+        ``ModelError`` when a local name is not an observed node of that layer.
+        """
+        info = self.layer(layer)
+        out = {}
+        for local, value in observations.items():
+            name = f"{info.namespace}.{local}" if info.namespace else local
+            if name not in info.nodes or not self.nodes[name].observed:
+                observed = [n for n in info.nodes if self.nodes[n].observed]
+                raise ModelError(f"layer {layer!r} has no observed node {local!r} (network name {name!r}); its "
+                                 f"observed nodes: {observed}")
+            out[name] = value
+        return out
+
     def to_spec(self) -> dict:
         spec = super().to_spec()
         spec["layers"] = [{"name": i.name, "namespace": i.namespace, "type": type(i.layer).__name__,

@@ -7,10 +7,14 @@ proposal is a callable::
     proposal(t, previous, frame, generator) -> {name: (value, log_q)}
 
 ``previous`` holds the previous slice's particle values ``{name: (B, P, *E)}``
-(empty at ``t = 0``), ``frame`` the observations ``{name: (value (B, *E), present (B,))}``.
+(empty at ``t = 0``), ``frame`` the observations ``{name: (value (B, *E), present)}`` with
+``present`` ``(B,)`` for a discrete node and ``(B, D)`` for a real one (per-coordinate missing data).
 It returns, for the latent nodes it proposes, values ``(B, P, *E)`` and their
 proposal log-density ``(B, P)``; the engine weights by ``p / q`` and draws the
-nodes it did not propose from their CPDs. ``PyroGuide`` adapts an object with
+nodes it did not propose from their CPDs. At ``t = 0`` ``previous`` is empty, so
+the particle count ``P`` is not in it: give the callable a ``num_particles``
+attribute (an instance of a class with ``__call__``) and ``msp.compile`` sets it
+to ``P`` (``docs/guides/proposal.md``). ``PyroGuide`` adapts an object with
 ``init(state, obs)`` / ``step(state, obs)`` (the guides of ``pyro.infer.SMCFilter``).
 """
 from __future__ import annotations
