@@ -39,6 +39,7 @@ nav:
       - A custom CPD family: guides/cpd_family.md
       - A new exact engine: guides/exact_engine.md
   - Topics:
+      - Exact engines: exact.md
       - Layers and hierarchies: layers.md
       - Novelty detection: novelty.md
       - Diagnostics and smoothing: diagnostics.md
