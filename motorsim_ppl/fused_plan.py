@@ -420,7 +420,8 @@ def plan_block(net: DBN, order, first: bool, spaces, real_slots, constants, size
     latent_rows = [row for n in block if n not in observed for row in range(*real_slots[n])]
     config = _block_rows(refs, cards)
     return GaussianBlock(A=(inverse @ C).numpy(), offsets=(inverse @ offsets.T).numpy(),
-                         Q=(inverse @ torch.diag(noise) @ inverse.T).numpy(), latent=np.asarray(latent_positions,
+                         Q=(inverse @ torch.diag(noise) @ inverse.T).numpy(),
+                         noise_factor=(inverse * noise.sqrt()).numpy(), latent=np.asarray(latent_positions,
                          dtype=np.int64), observed=np.asarray(observed_positions, dtype=np.int64),
                          latent_rows=latent_rows, observations=[(n, spaces[n].dim) for n in observed],
                          config=config, size=size, carried=carried)

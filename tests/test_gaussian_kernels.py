@@ -191,3 +191,23 @@ def test_gradients_flow_through_the_square_root_update():
     variance = scale.detach() ** 2 + 0.01   # d/ds log N(0.5; 0, s^2 + 0.01)
     expected = (-1 / variance + 0.25 / variance**2) * scale.detach()
     assert abs(float(scale.grad) - float(expected)) < 1e-12
+
+
+@pytest.mark.parametrize("prior_sd", [0.02, 1e2, 1e4, 1e6])
+def test_the_planned_kernel_block_keeps_full_precision_under_a_broad_prior(prior_sd):
+    """The default engine's block (``inference/fused_block.py``) conditions in square-root form too: with one
+    goal the Rao-Blackwellised filter is exact, so it must equal the Kalman bank whatever the prior's spread
+    (the covariance-form update was off by 1.4e-8 at sd 1e2, 1.7e-5 at 1e4 and 144% / 0.059 nats at 1e6)."""
+    from motorsim_ppl.inference.fused import FusedEngine
+    from motorsim_ppl.models import demonstrators, reaching
+
+    layout = demonstrators.layout(5)
+    clip = demonstrators.human_reach(layout, goal=0, seed=0)
+    net = reaching.build(layout[:1], sigma_0=prior_sd)
+    exact = msp.exact(net).run(clip.observations)
+    smc = msp.compile(net, particles=4, seed=0, rao_blackwellize=True)
+    assert isinstance(smc.engine, FusedEngine)
+    result = smc.run(clip.observations)
+    cov, reference = result.cov("x").double(), exact.cov("x").double()
+    assert float((cov - reference).abs().max()) <= 1e-9 * float(reference.abs().max())
+    assert abs(float(result.log_evidence - exact.log_evidence)) <= 1e-9 * abs(float(exact.log_evidence))

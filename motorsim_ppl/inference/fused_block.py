@@ -49,8 +49,11 @@ class GaussianBlock:
     config: Callable | None
     size: int                     # E: latent real rows of the buffer
     carried: int = 0              # rows below this are read as [t-1]: the optimal proposal draws those
+    noise_factor: np.ndarray | None = None   # (n, n) with noise_factor @ noise_factor.T = Q (derived when absent)
 
     def __post_init__(self):
+        if self.noise_factor is None:
+            self.noise_factor = psd_factor(self.Q[None])[0]
         self.rows_tensor = torch.tensor(self.latent_rows, dtype=torch.long)
         self.carried_rows = [r for r in self.latent_rows if r < self.carried]
         self.carried_tensor = torch.tensor(self.carried_rows, dtype=torch.long)
@@ -75,19 +78,33 @@ class GaussianBlock:
         return frame
 
     def moments(self, previous_cov: np.ndarray | None, present: np.ndarray, device) -> BlockFrame:
-        """The per-stream matrices of one frame (``present`` ``(B, n_o)`` bool)."""
+        """The per-stream matrices of one frame (``present`` ``(B, n_o)`` bool), in square-root form.
+
+        ``Sigma = A P A^T + Q`` is never formed: its factor ``F = [A P^1/2, Q^1/2]`` (observed rows first) is
+        triangularised, ``F = L U`` with ``U`` orthogonal, so ``L_oo = chol(S)``, ``K = L_lo L_oo^-1`` and the
+        posterior factor is ``L_ll`` -- no subtraction ``Sigma_ll - K Sigma_ol`` to cancel when the prior is
+        broad (the algorithm of ``inference/gaussian.condition_factor``, issue 18).
+        """
         streams = present.shape[0]
-        Sigma = np.broadcast_to(self.Q, (streams, *self.Q.shape))
-        if previous_cov is not None:
-            Sigma = Sigma + self.A @ previous_cov @ self.A.T
         lat, obs = self.latent, self.observed
+        n_obs = len(obs)
         mask = present.astype(np.float64)                                   # (B, n_o)
-        S = Sigma[:, obs][:, :, obs] * mask[:, :, None] * mask[:, None, :] + np.eye(len(obs)) * (1 - mask)[:, None, :]
-        chol = np.linalg.cholesky(S)
-        W = np.linalg.inv(chol)                                             # lower-triangular, (B, n_o, n_o)
-        cross = Sigma[:, lat][:, :, obs] * mask[:, None, :]                # Sigma_lo, missing columns zeroed
-        gain = np.linalg.solve(S, np.swapaxes(cross, 1, 2)).swapaxes(1, 2)  # K (B, n_l, n_o)
-        posterior = Sigma[:, lat][:, :, lat] - gain @ np.swapaxes(cross, 1, 2)
+        parts = [np.broadcast_to(self.noise_factor, (streams, *self.noise_factor.shape))]
+        if previous_cov is not None:
+            carried = self.A @ psd_factor(previous_cov)                     # (B or 1, n, E)
+            parts.append(np.broadcast_to(carried, (streams, *carried.shape[1:])))
+        factor = np.concatenate(parts, -1)[:, np.concatenate([obs, lat])]   # (B, n_o + n_l, K)
+        factor[:, :n_obs] *= mask[:, :, None]
+        # A missing coordinate gets a unit column of its own: unit variance, uncorrelated, so it neither
+        # weighs nor updates.
+        unit = np.zeros((streams, len(obs) + len(lat), n_obs))
+        unit[:, :n_obs] = (1 - mask)[:, :, None] * np.eye(n_obs)
+        lower = lower_triangular(np.concatenate([factor, unit], -1))        # (B, n, n)
+        chol, lower_lo, lower_ll = lower[:, :n_obs, :n_obs], lower[:, n_obs:, :n_obs], lower[:, n_obs:, n_obs:]
+        W = (np.linalg.solve(chol, np.broadcast_to(np.eye(n_obs), chol.shape)) if n_obs   # L_oo^-1, lower
+             else np.zeros_like(chol))
+        gain = lower_lo @ W                                                 # K (B, n_l, n_o)
+        posterior = lower_ll @ np.swapaxes(lower_ll, 1, 2)
         posterior = 0.5 * (posterior + np.swapaxes(posterior, 1, 2))
         masked_A_o = self.A_o * mask[:, :, None]
         masked_b_o = self.b_o * mask[:, :, None]
@@ -169,6 +186,24 @@ def apply_block(block: GaussianBlock, frame: BlockFrame, z, current_real, previo
         out = out.baddbmm_(frame.G, previous_real.transpose(0, 1))
     current_real.index_copy_(0, block.rows_tensor, out[:, :latent].transpose(0, 1).to(dtype))
     return out[:, latent:].square().sum(1)
+
+
+def psd_factor(cov: np.ndarray) -> np.ndarray:
+    """A square root ``F`` of PSD matrices ``(B, n, n)``, ``F F^T = cov``: Cholesky, or an eigen-factor (zero
+    eigenvalues clipped) where the matrix is singular (unused buffer rows, deterministic nodes)."""
+    try:
+        return np.linalg.cholesky(cov)
+    except np.linalg.LinAlgError:
+        values, vectors = np.linalg.eigh(0.5 * (cov + np.swapaxes(cov, 1, 2)))
+        return vectors * np.sqrt(np.clip(values, 0.0, None))[:, None, :]
+
+
+def lower_triangular(factor: np.ndarray) -> np.ndarray:
+    """``L`` ``(B, n, n)`` lower-triangular with a non-negative diagonal and ``L L^T = factor factor^T``, from a
+    QR of ``factor^T`` (``factor`` ``(B, n, K)``, ``K >= n``): backward stable, no normal equations."""
+    upper = np.linalg.qr(np.swapaxes(factor, 1, 2), mode="r")             # (B, n, n)
+    sign = np.where(np.diagonal(upper, axis1=1, axis2=2) < 0, -1.0, 1.0)
+    return np.swapaxes(upper * sign[:, :, None], 1, 2)
 
 
 def to_torch(array: np.ndarray, dtype, device) -> torch.Tensor:
