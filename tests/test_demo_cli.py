@@ -68,3 +68,21 @@ def test_console_entry_point_rejects_bad_arguments():
     done = subprocess.run([sys.executable, "-m", "motorsim_ppl.cli", "demo", "--targets", "0"],
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 2 and "--targets" in done.stderr
+
+
+def test_switch_demo_says_whether_smc_followed_the_final_goal(tmp_path, capsys):
+    from types import SimpleNamespace
+
+    from motorsim_ppl.experiments.demo import final_verdict
+    from motorsim_ppl.models import demonstrators
+
+    assert main(["demo", "--out", str(tmp_path), "--switch", "--targets", "2", "--particles", "200",
+                 "--proposal", "bootstrap"]) == 0
+    out = capsys.readouterr().out
+    assert "SMC followed the switch" in out or "SMC MISSED the final goal" in out or "SMC never decided" in out
+    clip = demonstrators.human_reach(demonstrators.layout(2), 0, switch_to=1, frames=40, seed=1)
+    stuck = SimpleNamespace(decisions=[SimpleNamespace(action=0, frame=12)])
+    assert final_verdict(clip, stuck).startswith("SMC MISSED the final goal 1")
+    assert final_verdict(clip, SimpleNamespace(decisions=[])).startswith("SMC never decided")
+    moved = SimpleNamespace(decisions=[SimpleNamespace(action=0, frame=12), SimpleNamespace(action=1, frame=30)])
+    assert final_verdict(clip, moved).startswith("SMC followed the switch")

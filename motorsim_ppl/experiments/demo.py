@@ -120,15 +120,22 @@ def particle_cloud(state, generator: np.random.Generator):
 
 
 def filter_online(smc, clip, cloud_frames, seed: int):
-    """Run ``smc`` frame by frame; returns the posterior ``(T, K)``, active counts ``(T,)`` and clouds."""
+    """Run ``smc`` frame by frame; returns the posterior ``(T, K)``, active counts ``(T,)`` and clouds.
+
+    The frames where novelty detection injected particles are kept in ``filter_online.injections``.
+    """
     from tqdm.auto import tqdm
 
     frames = clip.z.shape[0]
     generator = np.random.default_rng(seed)
     state, posterior, active, clouds = smc.init(), [], [], []
+    filter_online.injections = []
     steps = tqdm(range(frames), desc="smc", unit="frame", disable=smc.num_particles * frames < LONG_RUN)
     for t in steps:
         state = smc.step(state, {"z": clip.z[t]})
+        info = getattr(state, "info", None) or {}   # the exact bank's state has no step info
+        if info.get("injections"):
+            filter_online.injections.append(t)
         marginal = state.marginal("i").double()
         posterior.append(marginal.numpy())
         active.append(int((marginal > 0).sum()))
@@ -157,12 +164,35 @@ def frame_table(posterior, exact, active) -> list[str]:
     return lines
 
 
-def draw(path: Path, targets, clip, posterior, exact, recognition, exact_recognition, clouds, title: str):
+def final_verdict(clip, recognition) -> str | None:
+    """With a goal switch: whether SMC's last decision named the final goal, in words (``None`` without one)."""
+    if clip.switch_frame is None:
+        return None
+    last = recognition.decisions[-1] if recognition.decisions else None
+    if last is None:
+        return f"SMC never decided; the final goal was {clip.final_goal}"
+    if last.action == clip.final_goal:
+        return f"SMC followed the switch: final decision goal {last.action} at frame {last.frame}"
+    return f"SMC MISSED the final goal {clip.final_goal}: its last decision stayed on goal {last.action}"
+
+
+def draw(path: Path, targets, clip, posterior, exact, recognition, exact_recognition, clouds, title: str,
+         injections=()):
     colors = goal_colors(len(targets))
     figure = new_figure(figsize=(8.5, 9.5))
     top, bottom = figure.subplots(2, 1, height_ratios=[1.0, 1.4])
     plot_posterior(top, posterior, exact=exact, threshold=recognition.threshold, recognition=recognition,
                    exact_recognition=exact_recognition, switch_frame=clip.switch_frame, colors=colors)
+    for n, frame in enumerate(injections):   # novelty detection re-injected particles here
+        top.plot(frame, -0.015, marker="^", color="k", ms=6, ls="none", clip_on=False,
+                 label="novelty injection" if n == 0 else None)
+    if injections:
+        top.legend(loc="center left", fontsize=8, frameon=False, bbox_to_anchor=(1.0, 0.5))
+    verdict = final_verdict(clip, recognition)
+    if verdict is not None:
+        missed = "MISSED" in verdict or "never" in verdict
+        top.text(0.01, 0.97, verdict, transform=top.transAxes, fontsize=9, va="top",
+                 color="firebrick" if missed else "darkgreen", weight="bold" if missed else "normal")
     top.set_title(title, fontsize=10)
     switch_to = clip.final_goal if clip.switch_frame is not None else None
     plot_reach(bottom, targets, path=clip.path, observations=clip.z, clouds=clouds, goal=int(clip.goal[0]),
@@ -194,9 +224,13 @@ def run(args) -> int:
     print(f"{args.targets} targets, {truth}; SMC {smc.method} with {args.particles} particles"
           f"{' + novelty' if smc.engine.novelty is not None else ''}")
     print("\n".join(describe(recognition, "smc") + describe(exact_recognition, "exact")))
-    title = (f"{args.targets} targets, {truth}; {args.inverse} inverse model; SMC ({smc.method}, "
+    title = (f"{args.targets} targets, {truth}; {args.inverse} inverse model\nSMC ({smc.method}, "
              f"{args.particles} particles) solid, exact dashed")
-    draw(out / "demo.png", targets, clip, posterior, exact, recognition, exact_recognition, clouds, title)
+    verdict = final_verdict(clip, recognition)
+    if verdict is not None:
+        print(verdict)
+    draw(out / "demo.png", targets, clip, posterior, exact, recognition, exact_recognition, clouds, title,
+         injections=filter_online.injections)
     draw_speed(out / "speed.png", targets, clip, args.inverse)
     summary = summary_record(args, smc, clip, recognition, exact_recognition, posterior, exact)
     jsonio.write(out / "summary.json", summary, indent=2)   # strict JSON: NaN -> null
