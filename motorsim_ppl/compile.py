@@ -287,7 +287,8 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
     user_proposal = None
     if method == "proposal":
         user_proposal = proposal if not hasattr(proposal, "step") else PyroGuide(proposal)
-        if isinstance(user_proposal, PyroGuide):
+        if isinstance(user_proposal, PyroGuide) or hasattr(user_proposal, "num_particles"):
+            # At t = 0 ``previous`` is empty, so a proposal learns P from this attribute (issue 17).
             user_proposal.num_particles = particles
     program = plan_slices(net, "bootstrap" if method == "proposal" else method, dtype=dtype, allocation=spread,
                           proposal=user_proposal)
@@ -365,7 +366,7 @@ def _refuse_for_fused(net: DBN, method: str = "bootstrap") -> None:
             if not isinstance(cpd, RealCPD):
                 continue
             if cpd.noise_factor is not None or bool((cpd.scale == 0).any()) or any(
-                    getattr(cpd, "_weight_indexed", ())):
+                    getattr(cpd, "weight_indexed", ())):
                 raise ModelError(f"backend='fused' needs positive independent noise and unindexed weights; node "
                                  f"{name!r} has a full covariance, zero noise or mode-indexed weights: use "
                                  f"backend='generic'")
