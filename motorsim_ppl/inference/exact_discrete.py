@@ -385,16 +385,20 @@ class DiscreteForward:
 
 
 class ClampedEvidence(Mapping):
-    """``{name: (B, T, card)}`` cumulative ``log p(obs_0:t | name = v)`` of static latents, computed when read.
+    """``{name: (B, T, card)}`` cumulative ``log p(obs_0:t | name_t = v)`` of discrete latents, computed when read.
 
-    Per value ``v``: the forward pass with ``name`` clamped gives ``log p(obs_0:t, name = v)``, and
-    the same with every observation missing at frame 0 gives the prior ``log p(name = v)`` (the
+    Static latents, per value ``v``: the forward pass with ``name`` clamped gives ``log p(obs_0:t, name = v)``,
+    and the same with every observation missing at frame 0 gives the prior ``log p(name = v)`` (the
     other latents marginalised under their prior); a value the prior rules out reads ``-inf``.
+    Latents that change over time, by Bayes' rule on the frame's own value:
+    ``log p(obs_0:t | name_t = v) = log p(name_t = v | obs_0:t) + log p(obs_0:t) - log p(name_t = v)``, the
+    prior marginal from a forward pass with every observation missing (inputs kept).
     """
 
     def __init__(self, engine: DiscreteForward, values: dict, present: dict, frames: int):
         self.engine, self.values, self.present, self.frames = engine, values, present, frames
-        self.names, self.cache = engine.static_latents(), {}
+        self.static, self.cache = engine.static_latents(), {}
+        self.names = tuple(n for n in engine.latent if n in engine.template.cards)
 
     def __iter__(self):
         return iter(self.names)
@@ -406,8 +410,19 @@ class ClampedEvidence(Mapping):
         if name not in self.names:
             raise KeyError(name)
         if name not in self.cache:
-            self.cache[name] = self._compute(name)
+            self.cache[name] = self._compute(name) if name in self.static else self._by_bayes_rule(name)
         return self.cache[name]
+
+    def _by_bayes_rule(self, name):
+        observed = set(self.engine.template.observed)
+        blank = {n: (torch.zeros_like(p) if n in observed else p) for n, p in self.present.items()}
+        _, prior, _ = self.engine.forward(self.values, blank, self.frames)
+        _, posterior, increments = self.engine.forward(self.values, self.present, self.frames)
+        prior = torch.stack([m[name] for m in prior], 1).double()              # (B, T, K)
+        posterior = torch.stack([m[name] for m in posterior], 1).double()
+        joint = torch.log(posterior) + torch.cumsum(increments.double(), -1).unsqueeze(-1)
+        # A value the prior rules out has no conditional evidence: -inf, as for static latents.
+        return torch.where(prior > 0, joint - torch.log(prior.clamp_min(1e-300)), torch.full_like(joint, -math.inf))
 
     def _compute(self, name):
         observed = set(self.engine.template.observed)
