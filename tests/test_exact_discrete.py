@@ -324,5 +324,5 @@ def test_log_evidence_by_a_static_node_equals_enumeration():
     np.testing.assert_allclose(result.log_evidence_by("c").numpy(), expected, rtol=0, atol=1e-12)
     joint = result.log_evidence_by("c") + torch.log(torch.tensor(prior_c))
     torch.testing.assert_close(torch.softmax(joint, -1), result.marginal("c"), rtol=0, atol=1e-12)
-    with pytest.raises(msp.ModelError, match="per-value evidence"):
-        result.log_evidence_by("h")                             # h changes over time: no such evidence
+    # h changes over time: its evidence is conditional on the frame's own value (tests/test_evidence_by_dynamic.py)
+    assert torch.isfinite(result.log_evidence_by("h")).all()

@@ -100,7 +100,9 @@ class FilterResult:
 
         Exact for the Kalman bank and discrete forward filtering, for a static discrete
         latent ``name``; the other discrete latents are marginalised under their prior
-        given ``name = v``. A value the prior rules out reads ``-inf``. Bayes factors and
+        given ``name = v``. For a discrete latent that changes over time (discrete forward
+        filtering), the evidence is conditional on the frame's own value, ``name_t = v``.
+        A value the prior rules out reads ``-inf``. Bayes factors and
         leave-one-out need one run: ``log_evidence_by("i")[-1, a] - log_evidence_by("i")[-1, b]``.
         """
         return self._get(self.log_evidence_by_value, name, "per-value evidence (static discrete latents of exact "
