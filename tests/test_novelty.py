@@ -303,6 +303,9 @@ def _acceptance(num_targets, method, frames, count=60):
 
 
 @pytest.mark.slow
+# Feints at 60 clips: some bootstrap streams lose the track for a few frames before an injection rescues them
+# (DegeneracyWarning, rightly); the figures are measured with those streams included.
+@pytest.mark.filterwarnings("ignore::motorsim_ppl.errors.DegeneracyWarning")
 @pytest.mark.parametrize("method", METHODS)
 @pytest.mark.parametrize("num_targets", [2, 5])
 def test_acceptance_figures(method, num_targets):
