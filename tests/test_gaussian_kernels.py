@@ -169,7 +169,10 @@ def test_the_kalman_bank_stays_psd_over_10000_frames():
     result = msp.exact(net).run({"z": z})
     assert_psd(result.cov("x"))
     _, covs = run_kernels(z)
-    torch.testing.assert_close(result.cov("x"), covs, rtol=1e-12, atol=0)
+    # The bank is now its own batched numpy implementation of the same square-root algorithm (issue 13), so
+    # the two agree to rounding accumulated over 10,000 frames (measured 2.6e-10), not bit for bit: held to
+    # issue 18's precision bar, 1e-9.
+    torch.testing.assert_close(result.cov("x"), covs, rtol=1e-9, atol=0)
 
 
 def test_psd_factor_of_a_singular_covariance_is_exact():
