@@ -29,6 +29,7 @@ from .inference.kalman_bank import (
     repeated_maps,
     with_offset,
 )
+from .inference.readout import SummaryReadout
 from .inference.results import FilterResult
 from .inference.smc import Particles
 from .observations import ObservationChecker
@@ -456,6 +457,11 @@ class BankState(NamedTuple):
     layout: dict | None = None    # {real latent: slice of the state vector}
     class_of: object = None       # (K,) each configuration's covariance class
 
+    # The readouts every online state shares (inference/readout.py); a NamedTuple cannot take a mixin.
+    _squeezed = SummaryReadout._squeezed
+    marginal = SummaryReadout.marginal
+    mean = SummaryReadout.mean
+    cov = SummaryReadout.cov
     @property
     def log_weights(self) -> torch.Tensor:
         """``log p(k | obs_0:t)`` ``(B, K)``: the configurations' posterior, as a filter's log-weights."""
@@ -470,20 +476,6 @@ class BankState(NamedTuple):
         cov = torch.as_tensor(self.gains.cov[-1])[:, torch.as_tensor(self.class_of)]     # (B, K, n, n)
         return Particles(values, (torch.as_tensor(self.means), cov), self.layout)
 
-    def _squeezed(self, value):
-        return value[0] if self.squeeze else value
-
-    def marginal(self, name: str) -> torch.Tensor:
-        """Filtering marginal ``p(name_t | obs_0:t)``: ``(K,)`` or ``(B, K)``."""
-        return self._squeezed(self.summary["marginal"][name])
-
-    def mean(self, name: str) -> torch.Tensor:
-        """Filtering mean of real node ``name``: ``(D,)`` or ``(B, D)``."""
-        return self._squeezed(self.summary["mean"][name])
-
-    def cov(self, name: str) -> torch.Tensor:
-        """Filtering covariance of real node ``name``: ``(D, D)`` or ``(B, D, D)``."""
-        return self._squeezed(self.summary["cov"][name])
 
 
 __all__ = ["BankState", "KalmanBank"]

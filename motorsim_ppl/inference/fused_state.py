@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 import torch
 
 from . import qmc
+from .readout import SummaryReadout
 from .resampling import COUNTING_MIN_SIZE
 
 
@@ -152,7 +153,7 @@ def summary_slabs(program, frames: int, streams: int, start: int = 0) -> Slabs:
 
 
 @dataclass(repr=False)
-class FusedState:
+class FusedState(SummaryReadout):
     """The planned-kernel engine's online state; it pickles and resumes bit-identically.
 
     ``real`` ``(E + 1, B, P)`` and ``discrete`` ``(N, B, P)``: the particles after this frame's
@@ -175,9 +176,6 @@ class FusedState:
     particles: ParticleView | None = None         # the particles by node, as ``smc.Particles.values``
     block_cov: torch.Tensor | None = None   # (B, E, E) float64: the Rao-Blackwellised block covariance per stream
 
-    def _squeezed(self, x):
-        return x[0] if self.squeeze and x is not None else x
-
     def __repr__(self) -> str:
         """One line: frame, streams, particles, log-evidence and ESS (never the particles; issue 17)."""
         more = ", ..." if self.log_evidence.numel() > 4 else ""
@@ -186,16 +184,6 @@ class FusedState:
         ess_text = "" if ess is None else ", ess=[" + ", ".join(f"{float(v):.1f}" for v in ess[:4]) + more + "]"
         return (f"FusedState(t={self.t}, streams={self.streams}, particles={self.num_particles}, "
                 f"log_evidence=[{evidence}{more}]{ess_text})")
-
-    def marginal(self, name: str) -> torch.Tensor:
-        """Filtering marginal ``p(name_t | obs_0:t)``: ``(K,)`` or ``(B, K)``."""
-        return self._squeezed(self.summary["marginal"][name])
-
-    def mean(self, name: str) -> torch.Tensor:
-        return self._squeezed(self.summary["mean"][name])
-
-    def cov(self, name: str) -> torch.Tensor:
-        return self._squeezed(self.summary["cov"][name])
 
     @property
     def values(self) -> dict:

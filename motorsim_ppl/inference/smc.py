@@ -28,6 +28,7 @@ import torch
 
 from ..errors import InferenceError
 from . import qmc
+from .readout import SummaryReadout
 from .resampling import effective_sample_size, get_scheme, inverse_cdf, preserving
 
 
@@ -110,7 +111,7 @@ class Propagation:
 
 
 @dataclass(repr=False)
-class FilterState:
+class FilterState(SummaryReadout):
     """The online filter's whole state; it pickles and resumes bit-identically.
 
     The random-number state travels as bytes (``generator_state``), so a step is
@@ -129,19 +130,6 @@ class FilterState:
     summary: dict = field(default_factory=dict)
     info: dict = field(default_factory=dict)
     extras: dict = field(default_factory=dict)
-
-    def _squeezed(self, x):
-        return x[0] if self.squeeze and x is not None else x
-
-    def marginal(self, name: str) -> torch.Tensor:
-        """Filtering marginal ``p(name_t | obs_0:t)``: ``(K,)`` or ``(B, K)``."""
-        return self._squeezed(self.summary["marginal"][name])
-
-    def mean(self, name: str) -> torch.Tensor:
-        return self._squeezed(self.summary["mean"][name])
-
-    def cov(self, name: str) -> torch.Tensor:
-        return self._squeezed(self.summary["cov"][name])
 
     @property
     def values(self) -> dict:
