@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import torch
 
 from ..errors import ModelError
+from .noise import as_tensor as _tensor  # one numeric coercion for CPD arguments and noise forms
 from .params import Param
 
 _PARENT = re.compile(r"^\s*([A-Za-z_][A-Za-z0-9_.]*)\s*(\[\s*t\s*-\s*(\d+)\s*\])?\s*$")
@@ -43,17 +44,6 @@ def parse_parent(text, child: str = "?") -> ParentRef:
             f"node {child!r}: parent {text!r} reaches back {lag} slices; a two-slice DBN allows lag 0 or 1 "
             f"(add an explicit copy node that persists the older value)")
     return ParentRef(match.group(1), lag)
-
-
-def _tensor(value, name: str, node: str) -> torch.Tensor:
-    if isinstance(value, Param):
-        return value.value
-    if isinstance(value, torch.Tensor):
-        return value if value.is_floating_point() else value.double()
-    try:
-        return torch.as_tensor(value, dtype=torch.float64)
-    except (TypeError, ValueError) as error:
-        raise ModelError(f"node {node!r}: {name} must be numeric, got {value!r} ({error})") from None
 
 
 def _check_scale(scale: torch.Tensor, node: str, family: str) -> None:
