@@ -28,6 +28,7 @@ for _variable in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from speed_report import update_markdown  # noqa: E402  (one section writer for every benchmark)
 
 import motorsim_ppl as msp  # noqa: E402
 from motorsim_ppl.exact_bank import KalmanBank  # noqa: E402
@@ -177,17 +178,6 @@ def markdown_section(rows: list, machine: str, imm: dict | None = None) -> str:
     return "\n".join(lines)
 
 
-def update_markdown(path: Path, section: str) -> None:
-    """Replace this script's section of ``path`` (between its markers), or append it; other sections stay."""
-    text = path.read_text() if path.exists() else "# Benchmarks\n"
-    if BEGIN in text and END in text:
-        head, rest = text.split(BEGIN, 1)
-        text = head + section + rest.split(END, 1)[1]
-    else:
-        text = text.rstrip("\n") + "\n\n" + section + "\n"
-    path.write_text(text)
-
-
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--repeats", type=int, default=30)
@@ -205,7 +195,7 @@ def main(argv=None) -> int:
         print("msp.exact disagrees with the numpy bank")
         return 1
     if args.markdown:
-        update_markdown(args.markdown, markdown_section(rows, machine, imm))
+        update_markdown(args.markdown, markdown_section(rows, machine, imm), BEGIN, END)
         print(f"updated {args.markdown}")
     return 0
 

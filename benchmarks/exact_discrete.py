@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from speed_report import update_markdown  # noqa: E402  (one section writer for every benchmark)
 
 import motorsim_ppl as msp
 from motorsim_ppl import cpd
@@ -229,17 +230,6 @@ def markdown_section(result: dict) -> str:
         f"{result['load_average']:.1f}.", "", END])
 
 
-def update_markdown(path: Path, section: str) -> None:
-    """Replace this script's section of ``path`` (between its markers), or append it; other sections stay."""
-    text = path.read_text() if path.exists() else "# Benchmarks\n"
-    if BEGIN in text and END in text:
-        head, rest = text.split(BEGIN, 1)
-        text = head + section + rest.split(END, 1)[1]
-    else:
-        text = text.rstrip("\n") + "\n\n" + section + "\n"
-    path.write_text(text)
-
-
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--frames", type=int, default=20)
@@ -259,7 +249,7 @@ def main(argv=None) -> int:
         print("marginals disagree with the references")
         return 1
     if args.markdown:
-        update_markdown(args.markdown, markdown_section(result))
+        update_markdown(args.markdown, markdown_section(result), BEGIN, END)
         print(f"updated {args.markdown}")
     return 0
 

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from speed_report import update_markdown  # noqa: E402  (one section writer for every benchmark)
 
 import motorsim_ppl as msp
 from motorsim_ppl import programs
@@ -166,15 +167,6 @@ def markdown(rows: list[dict], args) -> str:
     return "\n".join(lines + ["", END])
 
 
-def update_markdown(path: Path, section: str) -> None:
-    text = path.read_text() if path.exists() else ""
-    if BEGIN in text and END in text:
-        text = text[:text.index(BEGIN)] + section + text[text.index(END) + len(END):]
-    else:
-        text = text.rstrip() + "\n\n" + section + "\n"
-    path.write_text(text)
-
-
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=7)
@@ -187,7 +179,7 @@ def main(argv=None) -> int:
     section = markdown(rows, args)
     print(section)
     if args.markdown is not None:
-        update_markdown(args.markdown, section)
+        update_markdown(args.markdown, section, BEGIN, END)
     return 0
 
 
