@@ -46,8 +46,12 @@ def exact_posterior(num_targets: int, count: int) -> torch.Tensor:
 
 
 @functools.cache
-def smc_posterior(num_targets: int, count: int, particles: int, seed: int = 0, **options) -> torch.Tensor:
+def smc_posterior(num_targets: int, count: int, particles: int, seed: int = 0, replicates: int = 1,
+                  **options) -> torch.Tensor:
+    """The filter's goal marginals ``(R B, T, K)``: ``replicates`` independent filters of every clip, as streams
+    ``r B + b`` of one batched run."""
     targets, z, _ = clip_set(num_targets, count)
+    z = z.repeat(replicates, 1, 1)
     return msp.compile(reaching.build(targets), particles=particles, seed=seed, **options).run({"z": z}).marginal("i")
 
 
@@ -115,13 +119,28 @@ def test_rao_blackwell_500_fast():
 
 # -- slow: the acceptance figures on 40 clips per layout -----------------------------------------------
 
+# Independent bootstrap filters per clip in the slow acceptance test (see its docstring).
+BOOTSTRAP_REPLICATES = 8
+
+
 @pytest.mark.slow
 @pytest.mark.stat
 @pytest.mark.parametrize("num_targets", LAYOUTS)
 def test_bootstrap_acceptance(num_targets):
-    truth = clip_set(num_targets, FULL_CLIPS)[2]
-    posterior = smc_posterior(num_targets, FULL_CLIPS, 2000, proposal="bootstrap")
-    exact = exact_posterior(num_targets, FULL_CLIPS)
+    """Issue 2's figure: bootstrap at 2,000 particles, mean TV <= 0.08 and >= 80% recognized, on 40 clips.
+
+    The bound is on the filter's expected TV, so the mean is taken over ``BOOTSTRAP_REPLICATES``
+    independent filters of each clip. One filter per clip is not enough: at 2,000 particles a
+    bootstrap filter loses the goal on about 1% of these clips (per-clip TV ~0.6), and each loss
+    moves a 40-clip mean by ~0.015, so over 300 seeds the single-filter mean was 0.068 with
+    sd 0.008 and exceeded 0.08 for 9.7% of seeds on the planned kernels, 6.7% on the per-node
+    engine (the two engines agree: 200 seeds paired by clip differ by 0.0004 +- 0.0010).
+    Eight filters cut the sd to 0.003: a false alarm ~1e-4, while a mean of 0.08 still fails
+    half the time and 0.09 almost always.
+    """
+    truth = np.tile(clip_set(num_targets, FULL_CLIPS)[2], BOOTSTRAP_REPLICATES)
+    posterior = smc_posterior(num_targets, FULL_CLIPS, 2000, proposal="bootstrap", replicates=BOOTSTRAP_REPLICATES)
+    exact = exact_posterior(num_targets, FULL_CLIPS).repeat(BOOTSTRAP_REPLICATES, 1, 1)
     per_clip = total_variation(posterior, exact)
     hits, hits_exact = recognized(posterior, truth), recognized(exact, truth)
     report(f"bootstrap 2000, {num_targets} targets", per_clip, hits)
