@@ -31,10 +31,10 @@ import torch  # noqa: E402
 from speed_report import update_markdown  # noqa: E402  (one section writer for every benchmark)
 
 import motorsim_ppl as msp  # noqa: E402
-from motorsim_ppl.exact_bank import KalmanBank  # noqa: E402
+from motorsim_ppl.compiler.exact_bank import KalmanBank  # noqa: E402
+from motorsim_ppl.compiler.planning import plan_slices, stratified_allocation  # noqa: E402
 from motorsim_ppl.inference.smc import SMCEngine  # noqa: E402
 from motorsim_ppl.models import demonstrators, reaching  # noqa: E402
-from motorsim_ppl.planning import plan_slices, stratified_allocation  # noqa: E402
 
 BEGIN, END = "<!-- benchmarks/exact_bank.py: begin -->", "<!-- benchmarks/exact_bank.py: end -->"
 PARAMETERS = dict(gain=1.0, sigma_i=0.3, sigma_f=0.005, sigma_o=0.01, x0=(0.0, 0.0), sigma_0=0.02, dt=0.04)
@@ -134,7 +134,7 @@ def measure_workload(num_targets: int, streams: int, frames: int, repeats: int, 
 
 def measure_imm(repeats: int, seed: int) -> dict:
     """The IMM filter on a Sticky 5-target model: batched numpy (IMMBank) against the torch program IMM."""
-    from motorsim_ppl.exact import imm_approximate
+    from motorsim_ppl.compiler.exact import imm_approximate
 
     targets, z = _workload(5, 1, 38, seed)
     net = reaching.build(targets, stay=0.95, **PARAMETERS)

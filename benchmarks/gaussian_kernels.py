@@ -27,8 +27,8 @@ import torch
 from speed_report import update_markdown  # noqa: E402  (one section writer for every benchmark)
 
 import motorsim_ppl as msp
-from motorsim_ppl import programs
-from motorsim_ppl.exact import imm_approximate
+from motorsim_ppl.compiler import programs
+from motorsim_ppl.compiler.exact import imm_approximate
 from motorsim_ppl.inference.gaussian import BlockPosterior, shared
 from motorsim_ppl.models import demonstrators, reaching
 

@@ -59,7 +59,7 @@ PARTICLES = 500
 def exact_engine(net):
     """``msp.exact``, or for the minimum-jerk clock (a deterministic counter ``msp.exact`` may refuse) the
     Kalman bank directly: one filter per (goal, duration, onset), the clock's value fixed by the frame."""
-    from motorsim_ppl.exact import KalmanBank
+    from motorsim_ppl.compiler.exact import KalmanBank
 
     try:
         return msp.exact(net)

@@ -61,7 +61,7 @@ def last_decisions(posterior) -> list:
     """The last decision per stream of the 0.7-for-5-frames rule: ``[(action, frame) or None]``."""
     recognize = getattr(msp, "recognize", None)
     if recognize is None:
-        from motorsim_ppl.recognition import recognize
+        from motorsim_ppl.readout.recognition import recognize
     return [None if r.last is None else (r.last.action, r.last.frame) for r in recognize(posterior, 0.7, 5)]
 
 

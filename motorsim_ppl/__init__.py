@@ -6,16 +6,16 @@ sampler, compare with exact inference, and read out which internal model
 IJCAI 2011).
 """
 from . import cpd, inference, io
-from .calibrate import diagnose
-from .compile import CompiledSMC, compile
+from .compiler.calibrate import diagnose
+from .compiler.compile import CompiledSMC, compile
+from .compiler.exact import exact
 from .errors import DegeneracyWarning, InferenceError, ModelError
-from .exact import exact
 from .experiments.compare import compare
 from .graph import DBN, Discrete, Param, Real
+from .graph.simulate import simulate
+from .interop.pyro import to_pyro
 from .learning import Fit, fit
-from .pyro_bridge import to_pyro
-from .recognition import Recognition, recognize
-from .simulate import simulate
+from .readout.recognition import Recognition, recognize
 
 __version__ = "0.1.0"
 

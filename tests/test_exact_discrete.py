@@ -9,7 +9,7 @@ import torch
 
 import motorsim_ppl as msp
 from motorsim_ppl import cpd
-from motorsim_ppl.exact import discrete_template
+from motorsim_ppl.compiler.exact import discrete_template
 from motorsim_ppl.inference.exact_discrete import DiscreteForward, Factor, TwoSlice, plan_elimination
 
 try:

@@ -9,8 +9,8 @@ import pytest
 import torch
 
 import motorsim_ppl as msp
-from motorsim_ppl.exact import configuration_transition
-from motorsim_ppl.imm_bank_engine import IMMBank
+from motorsim_ppl.compiler.exact import configuration_transition
+from motorsim_ppl.compiler.imm_bank_engine import IMMBank
 from motorsim_ppl.inference.imm import IMMApproximate, mix_modes
 from motorsim_ppl.models import demonstrators, reaching
 
@@ -183,7 +183,7 @@ def test_imm_is_close_to_smc_with_many_particles():
 
 def test_the_batched_imm_equals_the_program_imm():
     """The numpy IMM on the bank's maps against the Rao-Blackwellised-program IMM (independent code)."""
-    from motorsim_ppl.exact import imm_approximate
+    from motorsim_ppl.compiler.exact import imm_approximate
 
     targets = demonstrators.layout(3)
     net = reaching.build(targets, stay=0.9, context_prior=[0.5, 0.5],

@@ -127,7 +127,7 @@ def test_minimum_jerk_beats_the_potential_field_early():
 
 def exact_engine(net):
     """``msp.exact``; for the frame clock of ``minimum_jerk`` (a deterministic counter) the Kalman bank directly."""
-    from motorsim_ppl.exact import KalmanBank
+    from motorsim_ppl.compiler.exact import KalmanBank
 
     try:
         return msp.exact(net)

@@ -11,7 +11,7 @@ import torch
 
 import motorsim_ppl as msp
 from motorsim_ppl import cpd
-from motorsim_ppl.exact_bank import KalmanBank
+from motorsim_ppl.compiler.exact_bank import KalmanBank
 from motorsim_ppl.inference.kalman_bank import bank_filter, pattern_classes
 from motorsim_ppl.models import demonstrators, reaching
 

@@ -11,8 +11,8 @@ from pathlib import Path
 import networkx as nx
 
 import motorsim_ppl
+from motorsim_ppl.compiler.programs import SlicePrograms
 from motorsim_ppl.inference.smc import Program
-from motorsim_ppl.programs import SlicePrograms
 
 PACKAGE = Path(motorsim_ppl.__file__).resolve().parent
 
@@ -65,8 +65,8 @@ def test_the_import_graph_has_no_cycle():
 def test_the_walker_sees_a_cycle_when_there_is_one():
     # The check has power: an edge back from a low module to a high one closes a cycle.
     graph = import_graph()
-    assert graph.has_edge("motorsim_ppl.compile", "motorsim_ppl.planning")
-    graph.add_edge("motorsim_ppl.planning", "motorsim_ppl.compile")
+    assert graph.has_edge("motorsim_ppl.compiler.compile", "motorsim_ppl.compiler.planning")
+    graph.add_edge("motorsim_ppl.compiler.planning", "motorsim_ppl.compiler.compile")
     assert list(nx.simple_cycles(graph))
 
 
@@ -75,6 +75,42 @@ def test_inference_never_imports_graph():
     bad = [(a, b) for a, b in graph.edges if a.startswith("motorsim_ppl.inference") and
            b.startswith("motorsim_ppl.graph")]
     assert not bad, bad
+
+
+# The pipeline, declaration -> compiler -> engine -> readouts, as import rules: package -> packages it never imports.
+LAYERS = {
+    "graph": ("compiler", "inference", "readout", "interop", "models", "experiments", "learning", "live"),
+    "inference": ("graph", "compiler", "readout", "interop", "models", "experiments", "learning", "live"),
+    "compiler": ("readout", "models", "experiments", "learning", "live"),
+    "readout": ("graph", "compiler", "inference", "models", "experiments", "learning", "live"),
+}
+# What may sit loose at the package root: the public entry module, the CLI and shared leaves.
+ROOT_MODULES = {"motorsim_ppl", "motorsim_ppl.cli", "motorsim_ppl.cpd", "motorsim_ppl.errors", "motorsim_ppl.shapes"}
+
+
+def layer_violations(graph: nx.DiGraph) -> list:
+    bad = []
+    for source, target in graph.edges:
+        parts, target_parts = source.split("."), target.split(".")
+        if len(parts) > 1 and len(target_parts) > 1 and parts[1] in LAYERS and target_parts[1] in LAYERS[parts[1]]:
+            bad.append(f"{source} imports {target}")
+    return bad
+
+
+def test_each_layer_imports_only_the_layers_below_it():
+    bad = layer_violations(import_graph())
+    assert not bad, bad
+
+
+def test_the_layer_check_has_power():
+    graph = import_graph()
+    graph.add_edge("motorsim_ppl.inference.smc", "motorsim_ppl.compiler.planning")
+    assert layer_violations(graph) == ["motorsim_ppl.inference.smc imports motorsim_ppl.compiler.planning"]
+
+
+def test_nothing_but_entry_points_sits_loose_at_the_package_root():
+    loose = {name for name in modules() if name.count(".") <= 1 and not (PACKAGE / name.split(".")[-1]).is_dir()}
+    assert loose <= ROOT_MODULES, f"move {sorted(loose - ROOT_MODULES)} into the package of its stage"
 
 
 # Private names of third-party objects with no public spelling (not ours to fix).

@@ -9,7 +9,7 @@ import torch
 
 import motorsim_ppl as msp
 from motorsim_ppl import cpd
-from motorsim_ppl.exact import imm_approximate
+from motorsim_ppl.compiler.exact import imm_approximate
 
 
 def rotation(angle, shrink=0.97):
@@ -288,7 +288,7 @@ def test_a_net_with_nothing_observed_is_refused_with_a_message_that_says_so():
 
 def test_imm_takes_a_control_input_and_mode_indexed_weights():
     """With no switching (Sticky(1.0)) the IMM filter is exact: it equals the Kalman bank, input included."""
-    from motorsim_ppl.exact import imm_approximate
+    from motorsim_ppl.compiler.exact import imm_approximate
 
     def net(stay):
         net = msp.DBN("imm-input")

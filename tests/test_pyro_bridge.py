@@ -21,9 +21,10 @@ import torch
 from pyro.infer import SMCFilter
 
 import motorsim_ppl as msp
-from motorsim_ppl import cpd, pyro_bridge
+from motorsim_ppl import cpd
+from motorsim_ppl.interop import pyro as pyro_bridge
+from motorsim_ppl.interop.pyro import posterior_marginal
 from motorsim_ppl.models import demonstrators, reaching
-from motorsim_ppl.pyro_bridge import posterior_marginal
 
 TARGETS = demonstrators.layout(5)
 TRANSITION = np.array([[0.8, 0.1, 0.1], [0.1, 0.7, 0.2], [0.2, 0.2, 0.6]])

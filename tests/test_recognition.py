@@ -6,8 +6,8 @@ import pytest
 import torch
 
 import motorsim_ppl as msp
-from motorsim_ppl import recognition
-from motorsim_ppl.recognition import active_models, leaders
+from motorsim_ppl.readout import recognition
+from motorsim_ppl.readout.recognition import active_models, leaders
 
 
 def rows(*spec):

@@ -9,7 +9,7 @@ import torch
 import motorsim_ppl as msp
 from motorsim_ppl.experiments import sweep
 from motorsim_ppl.models import reaching
-from motorsim_ppl.recognition import leaders
+from motorsim_ppl.readout.recognition import leaders
 
 # A small, fast grid: 2-target conditions with and without a switch, short clips.
 TINY = dict(conditions=["simple/no-switch", "simple/switch"], particles=[40], thresholds=[0.6, 0.8],

@@ -42,9 +42,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..compile import compile as compile_smc
+from ..compiler.compile import compile as compile_smc
+from ..compiler.exact import exact as exact_engine
 from ..errors import DegeneracyWarning, ModelError
-from ..exact import exact as exact_engine
 from ..graph.dbn import DBN
 from ..graph.spaces import Discrete
 from . import jsonio
@@ -248,7 +248,7 @@ def resolve_reference(net: DBN, observations: dict, reference, smooth: bool) -> 
     switching models), an engine with ``run`` (and ``smooth`` when ``smooth``) such as a long
     ``msp.compile(...)`` run or another library wrapped in a class, or a ``FilterResult`` already computed.
     """
-    from ..exact import imm_approximate
+    from ..compiler.exact import imm_approximate
     from ..inference.results import FilterResult
 
     if isinstance(reference, FilterResult):
@@ -486,7 +486,7 @@ def _with_missing(values: torch.Tensor, fraction: float, seed: int) -> torch.Ten
 
 def simulated_observations(net: DBN, frames: int, missing: float, seed: int) -> dict:
     """Observed nodes of one ancestral sample of ``net``, a fraction ``missing`` of frames blanked."""
-    from ..simulate import simulate
+    from ..graph.simulate import simulate
 
     sample = simulate(net, frames, seed=seed, dtype=torch.float64)
     return {n: _with_missing(sample[n], missing, seed) for n in net.validate().observed}

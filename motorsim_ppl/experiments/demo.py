@@ -35,7 +35,7 @@ import torch
 import motorsim_ppl as msp
 
 from ..models import demonstrators, inverse, reaching
-from ..recognition import recognize
+from ..readout.recognition import recognize
 from . import jsonio, output_folder
 from .plots import goal_colors, new_figure, plot_posterior, plot_reach
 

@@ -45,7 +45,7 @@ import torch
 
 from .. import __version__
 from ..models import reaching
-from ..recognition import recognize
+from ..readout.recognition import recognize
 from . import human_like, jsonio, output_folder, sweep
 from .plots import goal_colors, new_figure, plot_posterior, plot_reach
 from .sweep import ACTIVE_FRAME, FPS, HOLD, PAPER_CONDITIONS, THRESHOLDS, Task

@@ -56,7 +56,7 @@ import torch
 
 from ..errors import DegeneracyWarning, ModelError
 from ..models import demonstrators, intentions, reaching
-from ..recognition import leaders, recognize
+from ..readout.recognition import leaders, recognize
 from . import jsonio
 from .compare import add_particles_argument
 
@@ -152,7 +152,7 @@ def ideal_observer(cond: Condition, targets: np.ndarray, frames: int, inverse: s
     hazard with mean ``SWITCH_MEAN_S``) filtered by ``intentions.SwitchTimeBank``,
     one Kalman filter per ``(sequence, switch frame)``.
     """
-    from ..exact import KalmanBank, exact
+    from ..compiler.exact import KalmanBank, exact
 
     if not cond.switch:
         net = reaching.build(targets, inverse=inverse)
@@ -178,7 +178,7 @@ def ideal_observer(cond: Condition, targets: np.ndarray, frames: int, inverse: s
 def smc_filter(method: str, targets: np.ndarray, particles: int, seed: int, inverse: str = "potential"):
     """``msp.compile`` of the reaching model with ``method`` 's options (``METHODS``)."""
     from .. import inference
-    from ..compile import compile as compile_smc
+    from ..compiler.compile import compile as compile_smc
 
     spec = METHODS[method]
     novelty = inference.KLNovelty() if spec["novelty"] else None

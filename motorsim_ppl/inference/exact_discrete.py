@@ -3,7 +3,7 @@
 The two-slice template arrives as plain tensors: one ``Factor`` per node and
 slice kind (slice 0, slices ``t >= 1``), each a CPD table ``(*parent_cards,
 card)`` over named variables ``(node, lag)``. Nothing here knows about graphs;
-``motorsim_ppl.exact`` builds the factors from a declared ``DBN``.
+``motorsim_ppl.compiler.exact`` builds the factors from a declared ``DBN``.
 
 The forward recursion carries the *interface* (Murphy 2002, §3.4): the joint
 filtering distribution of the nodes of slice ``t`` that slice ``t + 1`` reads
@@ -166,7 +166,7 @@ class DiscreteForward:
 
     Parameters
     ----------
-    template : the two-slice factors (``motorsim_ppl.exact`` builds them from a ``DBN``).
+    template : the two-slice factors (``motorsim_ppl.compiler.exact`` builds them from a ``DBN``).
     check_observations : optional callable ``observations -> (values, present, B, squeeze, T)``
         (the compiled model's observation checker); without it, integer arrays
         ``(T,)`` or ``(B, T)`` with ``-1`` for missing frames are accepted as they are.

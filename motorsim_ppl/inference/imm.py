@@ -21,7 +21,7 @@ The per-mode Kalman step is the Rao-Blackwellised slice program run once per
 joint configuration of the discrete latents (as in the exact Kalman bank), so
 missing (``NaN``) frames predict without updating and covariances stay
 symmetric positive-definite. Nothing here imports ``motorsim_ppl.graph``;
-``motorsim_ppl.exact`` builds the program and the transition matrix.
+``motorsim_ppl.compiler.exact`` builds the program and the transition matrix.
 
 Shapes: ``B`` streams, ``K`` joint mode configurations, ``N`` carried real dims:
 weights ``(B, K)``, means ``(B, K, N)``, covariances ``(B, K, N, N)``,

@@ -35,7 +35,7 @@ Frame 0 has no previous slice: ``F_0 = 0`` and ``f_0, Q_0`` hold the slice-0 pri
 The same code runs on numpy (``backend="numpy"``: float64 on the CPU, the fastest
 for small problems, no gradients) and on torch (``backend="torch"``: any device,
 differentiable by autograd with respect to every input). Nothing here imports
-``motorsim_ppl.graph``; ``motorsim_ppl.exact`` plans the matrices from a declaration.
+``motorsim_ppl.graph``; ``motorsim_ppl.compiler.exact`` plans the matrices from a declaration.
 
 Shapes: ``T`` frames, ``B`` streams, ``K`` configurations, ``G`` covariance
 classes of configurations, ``U`` missing-pattern classes of streams, ``N`` block

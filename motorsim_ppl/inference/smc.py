@@ -1,7 +1,7 @@
 """The sequential Monte Carlo engine: propagate, reweight, summarise, resample.
 
 The engine knows nothing about graphs. It drives a *program* (built by
-``motorsim_ppl.compile``) that proposes the latents of one slice and returns the
+``motorsim_ppl.compiler.compile``) that proposes the latents of one slice and returns the
 incremental log-weights ``log p(...)/q(...)``; everything else -- weights, the
 float64 log-evidence, ESS, resampling, collapse handling, novelty hooks and
 summaries -- lives here, vectorised over ``B`` streams and ``P`` particles.

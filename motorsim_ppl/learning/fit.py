@@ -99,7 +99,7 @@ def learnable(net: DBN) -> dict:
 
 def resolve_engine(net: DBN, engine: str | None) -> str:
     """``"exact"`` where an exact engine applies (or was asked for), else ``"smc"``."""
-    from ..exact import exact
+    from ..compiler.exact import exact
 
     if engine not in (None, "exact", "smc"):
         raise ModelError(f"msp.fit: engine={engine!r}; use None (exact where it applies, else SMC), 'exact' or 'smc'")
@@ -148,10 +148,10 @@ class Objective:
 
     def _log_evidence(self, net: DBN, observations: dict) -> torch.Tensor:
         if self.engine == "exact":
-            from ..exact import exact
+            from ..compiler.exact import exact
 
             return torch.as_tensor(exact(net).run(observations).log_evidence).reshape(-1)
-        from ..compile import compile as compile_smc
+        from ..compiler.compile import compile as compile_smc
 
         smc = compile_smc(net, particles=self.particles, seed=self.seed, dtype=torch.float64)
         value = torch.as_tensor(smc.run(observations).log_evidence).reshape(-1)

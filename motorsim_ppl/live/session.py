@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from ..errors import ModelError
-from ..recognition import recognize
+from ..readout.recognition import recognize
 
 
 @dataclass

@@ -172,7 +172,7 @@ def clip_set(num_targets: int, count: int, switch: bool, seed, frames: int = 55)
 
 def model_reach(net, goal: int, frames: int = 38, seed=None) -> Clip:
     """A clip sampled from the reaching DBN itself with the goal clamped to ``goal``."""
-    from ..simulate import simulate
+    from ..graph.simulate import simulate
 
     sample = simulate(net, frames, seed=seed, clamp={"i": goal})
     z = sample["z"].float()

@@ -46,13 +46,13 @@ import numpy as np
 import torch
 
 from .. import cpd
+from ..compiler.exact import ExactEngine
+from ..compiler.planning import plan_slices
+from ..compiler.programs import Allocation
 from ..errors import ModelError
-from ..exact import ExactEngine
 from ..graph import Discrete
 from ..graph.layers import Hierarchy, Layer, stack
 from ..inference.smc import SMCEngine
-from ..planning import plan_slices
-from ..programs import Allocation
 from .inverse import Hand, MinimumJerk, inverse_model
 from .reaching import DEFAULTS
 

@@ -10,11 +10,11 @@ import math
 
 import torch
 
-from .errors import ModelError
-from .graph.cpd import Persist, RealCPD
-from .graph.cpd_real import static_real
-from .graph.dbn import DBN
-from .graph.spaces import Discrete, Real
+from ..errors import ModelError
+from ..graph.cpd import Persist, RealCPD
+from ..graph.cpd_real import static_real
+from ..graph.dbn import DBN
+from ..graph.spaces import Discrete, Real
 from .observations import ObservationChecker
 from .programs import Allocation, SlicePlan, SlicePrograms
 

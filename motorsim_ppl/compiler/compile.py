@@ -28,15 +28,15 @@ import time
 
 import torch
 
-from .errors import ModelError
+from ..errors import ModelError
+from ..graph.cpd import CPD, RealCPD
+from ..graph.dbn import DBN
+from ..graph.spaces import Discrete, Real
+from ..inference.fused import FusedEngine
+from ..inference.proposals import PyroGuide
+from ..inference.smc import SMCEngine
 from .exact import exact as exact_engine
 from .fused_plan import build_program
-from .graph.cpd import CPD, RealCPD
-from .graph.dbn import DBN
-from .graph.spaces import Discrete, Real
-from .inference.fused import FusedEngine
-from .inference.proposals import PyroGuide
-from .inference.smc import SMCEngine
 from .planning import (  # noqa: F401
     METHODS,
     best_method,
@@ -96,8 +96,8 @@ class CompiledSMC:
 
         ``lag=L`` gives fixed-lag smoothing ``p(n_t | obs_0:t+L)``. Same result type as ``run``.
         """
+        from ..inference.smoothing import genealogy_smooth
         from .calibrate import check_run
-        from .inference.smoothing import genealogy_smooth
 
         bank = getattr(self.engine, "bank", None)
         if bank is not None and lag is None and callable(getattr(bank, "smooth", None)):

@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import torch
 
-from .errors import ModelError
-from .graph.dbn import DBN
+from ..errors import ModelError
+from .dbn import DBN
 
 
 def simulate(net: DBN, frames: int, streams: int | None = None, seed: int = 0, clamp: dict | None = None,

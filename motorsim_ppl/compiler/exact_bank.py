@@ -15,11 +15,10 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from .bank_plan import BankPlan, BlockMaps
-from .bank_results import Readouts, normalise, package, rts
-from .errors import ModelError
-from .graph.dbn import DBN
-from .inference.kalman_bank import (
+from ..errors import ModelError
+from ..graph.dbn import DBN
+from ..inference.bank_results import Readouts, normalise, package, rts
+from ..inference.kalman_bank import (
     BankModel,
     backend_ops,
     bank_blocks,
@@ -29,9 +28,10 @@ from .inference.kalman_bank import (
     repeated_maps,
     with_offset,
 )
-from .inference.readout import SummaryReadout
-from .inference.results import FilterResult
-from .inference.smc import Particles
+from ..inference.readout import SummaryReadout
+from ..inference.results import FilterResult
+from ..inference.smc import Particles
+from .bank_plan import BankPlan, BlockMaps
 from .observations import ObservationChecker
 
 

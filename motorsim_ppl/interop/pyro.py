@@ -37,9 +37,9 @@ import pyro
 import torch
 from pyro.distributions.torch_distribution import TorchDistribution, TorchDistributionMixin
 
-from .errors import ModelError
-from .graph.dbn import DBN
-from .graph.spaces import Discrete
+from ..errors import ModelError
+from ..graph.dbn import DBN
+from ..graph.spaces import Discrete
 
 _NO_SAMPLE_SHAPE = torch.Size()
 

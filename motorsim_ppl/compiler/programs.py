@@ -13,10 +13,10 @@ from dataclasses import dataclass, field
 
 import torch
 
-from .inference.gaussian import block_factor, block_mean, condition_factor, psd_factor, sample_gaussian, shared
-from .inference.smc import Particles, Propagation
+from ..inference.gaussian import block_factor, block_mean, condition_factor, psd_factor, sample_gaussian, shared
+from ..inference.smc import Particles, Propagation
+from ..shapes import broadcast_shapes
 from .observations import ObservationChecker, frame_present, masked_log_prob
-from .shapes import broadcast_shapes
 
 PREVIOUS = "[t-1]"   # suffix of the previous-slice values a pending draw needs (never a node name)
 

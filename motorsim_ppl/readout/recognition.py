@@ -36,7 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .errors import ModelError
+from ..errors import ModelError
 
 NO_LEADER = -1
 

@@ -19,12 +19,12 @@ import math
 
 import torch
 
+from ..errors import ModelError
+from ..graph.cpd import Fn, Persist
+from ..graph.dbn import DBN
+from ..graph.spaces import Discrete
 from .bank_plan import deterministic_reason
-from .errors import ModelError
 from .exact_bank import KalmanBank
-from .graph.cpd import Fn, Persist
-from .graph.dbn import DBN
-from .graph.spaces import Discrete
 from .imm_bank_engine import IMMBank
 from .planning import plan_slices, rao_blackwell_reason, stratified_allocation
 
@@ -52,7 +52,7 @@ def exact_reason(net: DBN) -> str | None:
 
 def discrete_template(net: DBN, dtype=torch.float64):
     """The two-slice factors of an all-discrete DBN as plain tensors (``inference.exact_discrete.TwoSlice``)."""
-    from .inference.exact_discrete import Factor, TwoSlice
+    from ..inference.exact_discrete import Factor, TwoSlice
 
     structure = net.validate()
     cards = {n: node.space.card for n, node in net.nodes.items()}
@@ -73,7 +73,7 @@ def discrete_template(net: DBN, dtype=torch.float64):
 
 def discrete_forward(net: DBN, dtype=torch.float64, on_collapse: str = "raise"):
     """``DiscreteForward`` for an all-discrete ``net``, checking observations like ``msp.compile``."""
-    from .inference.exact_discrete import DiscreteForward
+    from ..inference.exact_discrete import DiscreteForward
     from .observations import ObservationChecker
 
     structure = net.validate()
@@ -115,7 +115,7 @@ def imm_approximate(net: DBN, dtype=torch.float64, batched: bool = True):
     discrete latent held at its configuration (``Persist``); the switching
     itself is the IMM's mixing step, with the transition built from the CPDs.
     """
-    from .inference.imm import IMMApproximate
+    from ..inference.imm import IMMApproximate
 
     structure = net.validate()
     reason = exact_reason(net) or rao_blackwell_reason(net, structure)

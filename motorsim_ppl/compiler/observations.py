@@ -29,8 +29,8 @@ from dataclasses import dataclass
 
 import torch
 
-from .errors import ModelError
-from .graph.spaces import Discrete
+from ..errors import ModelError
+from ..graph.spaces import Discrete
 
 
 @dataclass(frozen=True)

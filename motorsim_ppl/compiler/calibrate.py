@@ -28,8 +28,9 @@ import math
 
 import torch
 
-from .errors import ModelError
-from .inference.diagnostics import (
+from ..errors import ModelError
+from ..graph.simulate import simulate
+from ..inference.diagnostics import (
     Calibration,
     Diagnostics,
     calibration_from,
@@ -37,7 +38,6 @@ from .inference.diagnostics import (
     ess_floor_for,
     warn_if_degenerate,
 )
-from .simulate import simulate
 
 
 def _pattern(net, observations: dict) -> dict:
@@ -92,7 +92,7 @@ def diagnose(smc, observations: dict, replicates: int = 32, tolerance: float = 1
     """
     import warnings
 
-    from .errors import DegeneracyWarning
+    from ..errors import DegeneracyWarning
 
     if result is None:
         with warnings.catch_warnings():
@@ -127,7 +127,7 @@ def check_run(smc, observations: dict, result) -> bool:
     A model the calibration cannot simulate (e.g. input nodes without their inputs) keeps the
     weight-collapse verdict.
     """
-    from .errors import InferenceError
+    from ..errors import InferenceError
 
     diagnostics = result.diagnostics
     if result.method.startswith("smc") and bool(screened(diagnostics).any()):

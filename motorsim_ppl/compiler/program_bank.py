@@ -15,10 +15,10 @@ import math
 
 import torch
 
-from .errors import ModelError
-from .graph.dbn import DBN
-from .graph.spaces import Discrete
-from .inference.smc import SMCEngine
+from ..errors import ModelError
+from ..graph.dbn import DBN
+from ..graph.spaces import Discrete
+from ..inference.smc import SMCEngine
 from .planning import plan_slices, slice0_configurations, stratified_allocation
 
 

@@ -26,9 +26,9 @@ from collections.abc import Mapping
 import numpy as np
 import torch
 
-from .errors import InferenceError
-from .inference.kalman_bank import apply_classes, logsumexp
-from .inference.results import FilterResult
+from ..errors import InferenceError
+from .kalman_bank import apply_classes, logsumexp
+from .results import FilterResult
 
 
 def _tensor(array, bank) -> torch.Tensor:

@@ -18,12 +18,12 @@ import math
 import numpy as np
 import torch
 
-from .errors import ModelError
-from .graph import cpd as cpds
-from .graph.dbn import DBN
-from .graph.spaces import Discrete, Real
-from .inference.fused import FusedProgram, FusedSlice
-from .inference.fused_block import GaussianBlock
+from ..errors import ModelError
+from ..graph import cpd as cpds
+from ..graph.dbn import DBN
+from ..graph.spaces import Discrete, Real
+from ..inference.fused import FusedProgram, FusedSlice
+from ..inference.fused_block import GaussianBlock
 from .observations import ObservationChecker
 
 SUPPORTED = (cpds.Table, cpds.Persist, cpds.Sticky, cpds.Gaussian, cpds.LinearGaussian, cpds.Attractor,

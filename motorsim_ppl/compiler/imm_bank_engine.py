@@ -8,11 +8,11 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .bank_results import Readouts
-from .errors import ModelError
+from ..errors import ModelError
+from ..graph.dbn import DBN
+from ..inference.bank_results import Readouts
+from ..inference.results import FilterResult
 from .exact_bank import KalmanBank
-from .graph.dbn import DBN
-from .inference.results import FilterResult
 
 
 class IMMBank(KalmanBank):
@@ -32,7 +32,7 @@ class IMMBank(KalmanBank):
 
     def run(self, observations: dict, progress: bool = False) -> FilterResult:
         """Filter whole sequences ``{name: (T, ...) or (B, T, ...)}``; ``ess`` is NaN (no particles)."""
-        from .inference.imm_bank import imm_filter
+        from ..inference.imm_bank import imm_filter
 
         z, mask, _, _, streams, squeeze, frames = self._observations(observations)
         maps = [tuple(self.as_backend(m) for m in (s.transition, s.offset, s.noise_factor))

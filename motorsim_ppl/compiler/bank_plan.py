@@ -24,11 +24,11 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .errors import ModelError
-from .graph.cpd import Persist
-from .graph.cpd_real import static_real
-from .graph.dbn import DBN
-from .graph.spaces import Discrete, Real
+from ..errors import ModelError
+from ..graph.cpd import Persist
+from ..graph.cpd_real import static_real
+from ..graph.dbn import DBN
+from ..graph.spaces import Discrete, Real
 from .planning import plan_slices, slice0_configurations
 
 

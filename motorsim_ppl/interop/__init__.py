@@ -1,0 +1,1 @@
+"""Bridges to other libraries: ``interop.pyro`` turns a declared DBN into a Pyro model (``msp.to_pyro``)."""
