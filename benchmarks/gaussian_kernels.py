@@ -82,7 +82,7 @@ def baseline_block(self, plan, values, previous, frame, shape, generator):
     """``SlicePrograms._block`` with the baseline kernels (diagonal noise: the reaching model's)."""
     M, C, c, G = self._block_system(plan, values, previous, shape)
     noise_var = torch.diagonal(G, dim1=-2, dim2=-1) ** 2
-    carried = previous.gaussian if self.mode == "rao_blackwell" else None
+    carried = previous.gaussian if self.method == "rao_blackwell" else None
     carried = (carried[0], shared(carried[1], 2)) if carried is not None else (None, None)
     mean, cov = baseline_block_moments(M, C, c, noise_var, *carried)
     observed = [n for n in plan.block if n in plan.observed]

@@ -156,7 +156,7 @@ def plan_slices(net: DBN, method: str, dtype=torch.float32, allocation=None, pro
         plans.append(SlicePlan.build(order, cpds, observed & set(order), spaces, block))
     checker = ObservationChecker({n: spaces[n] for n in structure.observed}, dtype=dtype,
                                  inputs={n: spaces[n] for n in structure.inputs})
-    return SlicePrograms(plans[0], plans[1], spaces, checker, mode=method, dtype=dtype,
+    return SlicePrograms(plans[0], plans[1], spaces, checker, method=method, dtype=dtype,
                          allocation=allocation, proposal=proposal)
 
 

@@ -86,7 +86,7 @@ class Allocation:
 class SlicePrograms:
     """The compiled step: bootstrap, optimal-proposal or Rao-Blackwellised.
 
-    ``mode``: ``"bootstrap"`` samples every latent from its CPD; ``"optimal"``
+    ``method``: ``"bootstrap"`` samples every latent from its CPD; ``"optimal"``
     samples the block from ``p(block latents | sampled parents, obs_t)``;
     ``"rao_blackwell"`` carries the block's Gaussian per particle. With
     ``enumerate`` set (exact Kalman bank), the static discrete latents take every
@@ -94,10 +94,10 @@ class SlicePrograms:
     """
 
     def __init__(self, first: SlicePlan, step: SlicePlan, spaces: dict, checker: ObservationChecker,
-                 mode: str = "bootstrap", dtype=torch.float32, allocation: Allocation | None = None,
+                 method: str = "bootstrap", dtype=torch.float32, allocation: Allocation | None = None,
                  proposal=None):
         self.first, self.step_plan, self.spaces, self.checker = first, step, spaces, checker
-        self.mode, self.dtype, self.allocation, self.proposal = mode, dtype, allocation, proposal
+        self.method, self.dtype, self.allocation, self.proposal = method, dtype, allocation, proposal
         latent = [n for n in step.order if n not in step.observed]
         self.discrete_cards = {n: spaces[n].card for n in latent if hasattr(spaces[n], "card")}
         self.real_dims = {n: spaces[n].dim for n in latent if hasattr(spaces[n], "dim")}
@@ -204,7 +204,7 @@ class SlicePrograms:
         outside the carried Gaussian) are known: they enter the offset ``c``.
         """
         num = plan.block_dim
-        carried = previous.gaussian if self.mode == "rao_blackwell" else None
+        carried = previous.gaussian if self.method == "rao_blackwell" else None
         forms = {name: plan.cpds[name].linear_form(self._parents(plan.cpds[name], values, previous.values))
                  for name in plan.block}
         # Matrices only get the leading dims their weights have: shared ones are factored once.
@@ -234,7 +234,7 @@ class SlicePrograms:
 
     def _block(self, plan, values, previous, frame, shape, generator):
         """Assemble the block (``_block_system``) and condition it on its observations, in factor form."""
-        rao_blackwell = self.mode == "rao_blackwell"
+        rao_blackwell = self.method == "rao_blackwell"
         M, C, c, G = self._block_system(plan, values, previous, shape)
         carried = previous.gaussian if rao_blackwell else None
         if carried is not None:
@@ -248,7 +248,7 @@ class SlicePrograms:
         posterior = condition_factor(mean, factor, plan.latent_index, plan.observed_index, obs_value, obs_present)
         for name in observed:
             values[name] = frame[name][0].unsqueeze(1).expand(*shape, -1)
-        # Fully adapted (optimal mode): the block is drawn in ``finalize``, after resampling, so
+        # Fully adapted (optimal method): the block is drawn in ``finalize``, after resampling, so
         # resampled copies of a particle draw distinct u_t, x_t (Pitt & Shephard 1999); observed
         # block nodes missing in this frame are drawn there too, from their CPDs.
         pending = None if rao_blackwell else {
@@ -268,7 +268,7 @@ class SlicePrograms:
         fresh normals. Observed block nodes missing in this frame are then drawn from
         their CPDs.
         """
-        if self.mode != "optimal" or particles.gaussian is None:
+        if self.method != "optimal" or particles.gaussian is None:
             return particles
         noise = None if uniforms is None else torch.special.ndtri(uniforms.double())
         draw = sample_gaussian(*particles.gaussian, generator, noise=noise).to(self.dtype)
@@ -284,7 +284,7 @@ class SlicePrograms:
     # -- SQMC hooks (inference/qmc.py) ---------------------------------------------------
     def move_dim(self, particles: Particles) -> int:
         """How many quasi-random coordinates ``finalize`` turns into the move (0: it draws nothing)."""
-        if self.mode == "optimal" and particles.gaussian is not None:
+        if self.method == "optimal" and particles.gaussian is not None:
             return particles.gaussian[0].shape[-1]
         return 0
 
