@@ -27,8 +27,8 @@ import torch
 from speed_report import update_markdown  # noqa: E402  (one section writer for every benchmark)
 
 import motorsim_ppl as msp
-from motorsim_ppl import programs
-from motorsim_ppl.exact import imm_approximate
+from motorsim_ppl.compiler import programs
+from motorsim_ppl.compiler.exact import imm_approximate
 from motorsim_ppl.inference.gaussian import BlockPosterior, shared
 from motorsim_ppl.models import demonstrators, reaching
 
@@ -82,7 +82,7 @@ def baseline_block(self, plan, values, previous, frame, shape, generator):
     """``SlicePrograms._block`` with the baseline kernels (diagonal noise: the reaching model's)."""
     M, C, c, G = self._block_system(plan, values, previous, shape)
     noise_var = torch.diagonal(G, dim1=-2, dim2=-1) ** 2
-    carried = previous.gaussian if self.mode == "rao_blackwell" else None
+    carried = previous.gaussian if self.method == "rao_blackwell" else None
     carried = (carried[0], shared(carried[1], 2)) if carried is not None else (None, None)
     mean, cov = baseline_block_moments(M, C, c, noise_var, *carried)
     observed = [n for n in plan.block if n in plan.observed]
