@@ -211,11 +211,11 @@ class NoveltyDetector:
             raise ModelError(f"{name}: no threshold given and no calibrated defaults; pass {name}(threshold=...) or "
                              f"declare a class attribute calibrated = {{'bootstrap': ..., 'optimal': ..., "
                              f"'rao_blackwell': ...}} (docs/guides/novelty.md shows how to calibrate one)")
-        mode = getattr(program, "mode", "bootstrap")
-        if mode not in calibrated and "bootstrap" not in calibrated:
-            raise ModelError(f"{name}: calibrated has no threshold for method {mode!r} (keys {sorted(calibrated)}); "
-                             f"pass threshold= or add {mode!r} to calibrated")
-        return float(calibrated.get(mode, calibrated.get("bootstrap")))
+        method = getattr(program, "method", "bootstrap")   # SlicePrograms.method (it was .mode)
+        if method not in calibrated and "bootstrap" not in calibrated:
+            raise ModelError(f"{name}: calibrated has no threshold for method {method!r} (keys {sorted(calibrated)}); "
+                             f"pass threshold= or add {method!r} to calibrated")
+        return float(calibrated.get(method, calibrated.get("bootstrap")))
 
     def binding(self, program) -> Binding:
         if self._bound is None or self._bound[0] is not program:
