@@ -36,6 +36,10 @@ from .fused_block import GaussianBlock, apply_block, observed_block_values
 from .fused_state import Buffers, FrameData, FusedState, StepInfo, frame_data, summary_slabs
 from .results import FilterResult
 
+# Runs of up to this many particles in all keep their buffers for the next run (larger ones are bound by
+# arithmetic, not by setting buffers up, and would hold their memory).
+REUSED_BUFFERS_MAX = 1 << 16
+
 
 @dataclass
 class FusedSlice:
@@ -129,6 +133,7 @@ class FusedEngine:
     """
 
     novelty = None
+    spare_buffers = None   # (streams, Buffers) a small run leaves for the next one
 
     def __init__(self, program: FusedProgram, num_particles: int, ess_threshold: float = 0.5, seed: int = 0,
                  qmc: bool = False):
@@ -194,7 +199,7 @@ class FusedEngine:
         values = {n: v.to(program.device) for n, v in values.items()}
         present = {n: p.to(program.device) for n, p in present.items()}
         data = frame_data(program, values, present)
-        buffers = Buffers(program, streams, num)
+        buffers = self.take_buffers(streams)
         generator = torch.Generator(device=program.device).manual_seed(self.seed)
         log_weights = self.initial_log_weights(streams)
         slabs = summary_slabs(program, frames, streams)
@@ -216,7 +221,23 @@ class FusedEngine:
             record["resampled"].append(resample)
             if ancestors is not None:   # kept for the diagnostics' count of distinct parents
                 record["ancestors"][t] = lineage[t].copy_(ancestors)
+        if streams * num <= REUSED_BUFFERS_MAX:
+            self.spare_buffers = (streams, buffers)
         return self.result(record, data, slabs, streams, squeeze)
+
+    def take_buffers(self, streams: int) -> Buffers:
+        """The last run's buffers when it had ``streams`` streams and was small (reset), else new ones.
+
+        Small runs are dispatch-bound, and making the buffers' views costs as much as a few frames;
+        a run takes the spare set (so two runs at once never share one), and hands it back at the end.
+        """
+        spare, self.spare_buffers = self.spare_buffers, None
+        if spare is not None and spare[0] == streams:
+            return spare[1].reset()
+        return Buffers(self.program, streams, self.num_particles)
+
+    def __getstate__(self):
+        return {**self.__dict__, "spare_buffers": None}
 
     # -- one frame ------------------------------------------------------------------------
     def advance(self, buffers: Buffers, t: int, data: FrameData, log_weights, generator, slabs, row: int):
@@ -228,7 +249,7 @@ class FusedEngine:
         program, streams = self.program, log_weights.shape[0]
         part = program.first if t == 0 else program.step
         previous = buffers.current() if t else {}
-        previous_real = buffers.real[buffers.index[0], :-1] if t else None
+        previous_real = buffers.real[buffers.index[0], :-1] if t and part.block is not None else None
         if t:
             buffers.swap(part.swap_real, part.swap_discrete)
         current = buffers.current()
@@ -241,20 +262,22 @@ class FusedEngine:
             block_constant = self.block_step(buffers, part.block, data, current, previous, previous_real, log_weights,
                                              slabs, row)
         self.reweight(part, current, previous, log_weights, data)
-        log_normaliser = torch.logsumexp(log_weights, 1, keepdim=True)
-        log_weights.sub_(log_normaliser)
-        weights = torch.exp(log_weights)
+        sqmc = self.qmc and part.block is not None
+        defer = streams == 1 and not sqmc   # a resampled frame refills the log-weights: normalise only if kept
+        log_normaliser, weights = buffers.normalise(log_weights, defer=defer)
         buffers.summarise(slabs, row, current, weights)
-        square_sum = torch.linalg.vecdot(weights, weights)
+        square_sum = buffers.square_sum(weights)
         # A frame without evidence leaves the weights as they were: resampling would only add noise.
         if streams == 1:
             square_sum = float(square_sum)
             resample = resampled = square_sum > self.limit and data.observed_any
+            if defer and not resample:
+                log_weights.sub_(log_normaliser)
         else:
             resample = (square_sum > self.limit) & data.observed
             resampled = int(resample.sum())
         ancestors = None
-        if self.qmc and part.block is not None:
+        if sqmc:
             finite = math.isfinite(square_sum) if streams == 1 else bool(torch.isfinite(log_normaliser).all())
             if not finite:
                 raise Collapsed(log_normaliser)
@@ -331,23 +354,35 @@ class FusedEngine:
     def result(self, record, data, slabs, streams, squeeze) -> FilterResult:
         log_normaliser = torch.cat(record["log_normaliser"], 1)
         self.check_collapse(log_normaliser)
-        increments = log_normaliser + torch.stack([d.constant for d in data], 1)
-        # Accumulated frame by frame, as the online state does: the same bits as init/step.
-        total = torch.zeros(streams, dtype=torch.float64, device=increments.device)
-        for t in range(increments.shape[1]):
-            total = total + increments[:, t]
+        increments = log_normaliser + data.constants
+        total = accumulated(increments)
         marginals, active, means, covs = slabs.read(self.program)
         distinct = torch.full((streams, len(data)), self.num_particles, dtype=torch.long, device=increments.device)
         if record["ancestors"]:
             frames = list(record["ancestors"])
             distinct[:, frames] = distinct_parents(torch.stack([record["ancestors"][t] for t in frames], 1))
         extras = {"num_particles": self.num_particles, "distinct_ancestors": distinct,
-                  "observed": torch.stack([d.observed for d in data], 1)}
+                  "observed": data.observed}
         return FilterResult(extras=extras, marginals=marginals, means=means, covs=covs, active=active,
                             log_evidence_increments=increments,
                             ess_trace=1.0 / self._trace(record["square_sum"], torch.float64),
                             resampled_trace=self._trace(record["resampled"], torch.bool), squeeze=squeeze,
                             method="smc", log_evidence_total=total)
+
+
+def accumulated(increments: torch.Tensor) -> torch.Tensor:
+    """``(B,)`` sums of ``(B, T)`` increments added frame by frame from 0, as the online state adds them (the
+    same bits as ``init``/``step``); one stream adds Python floats, the same IEEE double additions."""
+    streams, frames = increments.shape
+    if streams == 1:
+        total = 0.0
+        for value in increments[0].tolist():
+            total += value
+        return torch.tensor([total], dtype=torch.float64, device=increments.device)
+    total = torch.zeros(streams, dtype=torch.float64, device=increments.device)
+    for t in range(frames):
+        total = total + increments[:, t]
+    return total
 
 
 def distinct_parents(ancestors: torch.Tensor) -> torch.Tensor:

@@ -59,43 +59,66 @@ class FrameData:
     observed_any: bool = True                      # some stream saw evidence (one stream: whether it did)
 
 
-def frame_data(program, values: dict, present: dict, start: int = 0) -> list[FrameData]:
+class Frames(list):
+    """``FrameData`` per frame, with the whole run's ``constants`` ``(B, T)`` float64 and ``observed`` ``(B, T)``
+    bool (what the result reports, without restacking the frames')."""
+
+    constants: torch.Tensor
+    observed: torch.Tensor
+
+
+def frame_data(program, values: dict, present: dict, start: int = 0) -> Frames:
     """Per-frame ``FrameData`` of checked sequences ``values[name]`` ``(B, T, *E)``, ``present`` ``(B, T[, D])``
-    whose first frame is frame ``start`` (slice 0 when ``start == 0``)."""
+    whose first frame is frame ``start`` (slice 0 when ``start == 0``).
+
+    A node every stream observed on every frame (the common case) skips the mask bookkeeping: its
+    fraction is 1, no stream is absent and no coordinate mask is needed.
+    """
     frames = next(iter(values.values())).shape[1] if values else 0
     streams = next(iter(values.values())).shape[0] if values else 0
+    device = program.device
+    blocks = program.first.block is not None or program.step.block is not None
     per_frame, seen, absent, masks, fractions, coordinates = {}, {}, {}, {}, {}, {}
+    any_seen = None
     for name, value in values.items():
-        mask = present[name]
-        if program.observed_real[name]:
-            per_frame[name] = value.permute(1, 2, 0).unsqueeze(-1).contiguous().unbind(0)
+        mask, real = present[name], program.observed_real[name]
+        per_frame[name] = (value.permute(1, 2, 0).unsqueeze(-1) if real else value.t().unsqueeze(-1)) \
+            .contiguous().unbind(0)
+        if real and blocks:
+            coordinates[name] = mask.cpu().numpy().transpose(1, 0, 2)           # (T, B, D), for the block's NumPy
+        if bool(mask.all()):
+            seen[name], fractions[name] = [streams] * frames, None
+            any_seen = torch.ones(streams, frames, dtype=torch.bool, device=device)
+            continue
+        if real:
             any_present, dim = mask.any(-1), mask.shape[-1]
             fractions[name] = mask.double().sum(-1) / dim
-            coordinates[name] = mask.cpu().numpy().transpose(1, 0, 2)           # (T, B, D), for the block's NumPy
             partial = (any_present & ~mask.all(-1)).any(0)
             for t in partial.nonzero().flatten().tolist():
                 masks[name, t] = mask[:, t].t().unsqueeze(-1).to(value.dtype).contiguous()
         else:
-            per_frame[name] = value.t().unsqueeze(-1).contiguous().unbind(0)
             any_present = mask
             fractions[name] = mask.double()
         seen[name] = any_present.sum(0).tolist()
         absent[name] = (~any_present).t().unsqueeze(-1).unbind(0)
-    device = program.device
-    any_seen = torch.zeros(streams, frames, dtype=torch.bool, device=device)
-    for name, mask in present.items():
-        any_seen |= mask.any(-1) if program.observed_real[name] else mask
+        any_seen = any_present.clone() if any_seen is None else any_seen.logical_or_(any_present)
+    if any_seen is None:
+        any_seen = torch.zeros(streams, frames, dtype=torch.bool, device=device)
     # The observation constants of every frame at once: slice 0's, then the step's.
     constants = torch.zeros(streams, frames, dtype=torch.float64, device=device)
     first = 1 if start == 0 else 0
     for part, span in ((program.first, slice(0, first)), (program.step, slice(first, None))):
         for name, _, constant in part.observations:
-            constants[:, span] += constant * fractions[name][:, span]
-    constants = constants.t().unbind(0) if frames else ()
-    return [FrameData({n: v[t] for n, v in per_frame.items()}, {n: s[t] for n, s in seen.items()},
-                      {n: a[t] for n, a in absent.items()}, {n: m for (n, s), m in masks.items() if s == t},
-                      constants[t], {n: c[t] for n, c in coordinates.items()}, any_seen[:, t],
-                      any(s[t] for s in seen.values())) for t in range(frames)]
+            fraction = fractions[name]
+            constants[:, span] += constant if fraction is None else constant * fraction[:, span]
+    by_frame = constants.t().unbind(0) if frames else ()
+    observed = any_seen.t().unbind(0) if frames else ()
+    out = Frames(FrameData({n: v[t] for n, v in per_frame.items()}, {n: s[t] for n, s in seen.items()},
+                           {n: a[t] for n, a in absent.items()}, {n: m for (n, s), m in masks.items() if s == t},
+                           by_frame[t], {n: c[t] for n, c in coordinates.items()}, observed[t],
+                           any(s[t] for s in seen.values())) for t in range(frames))
+    out.constants, out.observed = constants, any_seen
+    return out
 
 
 @dataclass
@@ -110,6 +133,13 @@ class Slabs:
     streams: int
     start: int = 0      # the frame of row 0 (a node absent from slice 0 reads NaN there)
     shared_cov: torch.Tensor | None = None   # (T, B, E, E) float64: a block's covariance shared by the particles
+    # Each frame's rows as views made once (indexing a tensor per frame costs a dispatch each time).
+    marginal_rows: dict = field(default_factory=dict)
+    moment_rows: tuple = ()
+
+    def __post_init__(self):
+        self.marginal_rows = {name: slab.unbind(0) for name, slab in self.marginal.items()}
+        self.moment_rows = self.moments.unbind(0) if self.moments is not None else ()
 
     def read(self, program):
         """``(marginals, active, means, covs)`` as ``{name: (B, T, ...)}`` (float64)."""
@@ -209,6 +239,7 @@ class Buffers:
         shape, device = (streams, num_particles), program.device
         self.real = torch.zeros(2, program.real_size + 1, *shape, dtype=program.dtype, device=device)
         self.real[:, -1] = 1.0     # the ones row: weighted means come out of the second-moment matmul
+        self.real_views = self.real.unbind(0)
         self.discrete = torch.zeros(2, len(program.discrete_slots), *shape, dtype=torch.long, device=device)
         self.index = [0, 0]        # which real / discrete buffer holds the current values
         self.cov = self.posterior = None   # a block's covariance (B, E, E) NumPy: carried (RB) / to draw (optimal)
@@ -229,6 +260,7 @@ class Buffers:
         # One stream: the first P - 1 CDF steps as a contiguous view (see ``ancestors_of``).
         self.cdf_head = self.cdf[:, :-1] if streams == 1 else self.cdf
         self.grid = torch.arange(num_particles, dtype=torch.float64, device=device) / num_particles
+        self.offsets = torch.empty(streams, 1, dtype=torch.float64, device=device)
         # Summaries: weights x values into one buffer, then (B, E + 1, P) @ (B, P, E + 1) with no copies.
         self.weighted = torch.empty_like(self.real[0])
         self.weighted_by_stream = self.weighted.transpose(0, 1)
@@ -290,6 +322,16 @@ class Buffers:
                           particles=ParticleView(values),
                           block_cov=None if self.cov is None else torch.from_numpy(self.cov.copy()))
 
+    def reset(self) -> Buffers:
+        """Back to the state of new buffers (zero values, the ones row, buffer 0, no block covariance)."""
+        self.real.zero_()
+        self.real[:, -1] = 1.0
+        self.discrete.zero_()
+        self.index = [0, 0]
+        self.cov = self.posterior = None
+        self.resampled = self.flipped = False
+        return self
+
     # -- one frame ------------------------------------------------------------------------
     def begin_frame(self) -> None:
         self.resampled = self.flipped = False
@@ -315,10 +357,38 @@ class Buffers:
             # are read back exactly enough (n_k = floor(s / 2); m_k to ~1e-13 absolute).
             if weights_plus_two is None:
                 weights_plus_two = torch.add(weights, 2.0, out=self.weights_plus_two)
-            slab[row].scatter_add_(1, current[name], weights_plus_two)
+            slabs.marginal_rows[name][row].scatter_add_(1, current[name], weights_plus_two)
         if slabs.moments is not None:
-            torch.mul(self.real[self.index[0]], weights.to(self.program.dtype), out=self.weighted)
-            torch.bmm(self.weighted_by_stream, self.real_by_stream[self.index[0]], out=slabs.moments[row])
+            # One stream: the float64 weights straight into the float32 product (one op fewer than a cast first).
+            low = weights if weights.shape[0] == 1 else weights.to(self.program.dtype)
+            torch.mul(self.real_views[self.index[0]], low, out=self.weighted)
+            torch.bmm(self.weighted_by_stream, self.real_by_stream[self.index[0]], out=slabs.moment_rows[row])
+
+    def normalise(self, log_weights: torch.Tensor, defer: bool = False):
+        """``log_w -= log sum_p exp log_w`` in place: ``(log normaliser (B, 1), weights exp log_w (B, P))``.
+
+        ``defer`` (one stream): leave ``log_w`` as it is; the caller subtracts the normaliser only if it
+        keeps the weights (a resampled frame overwrites them).
+
+        One stream, where each torch call costs more than its arithmetic: the weights come from one
+        ``softmax`` and ``log Z = m + log S`` from its largest weight, ``exp(0) / S`` (``m`` the peak
+        log-weight, ``S = sum_p exp(log_w_p - m)``): three reductions where ``logsumexp`` and ``exp``
+        take nine; the same value to ~1e-16 relative. (A collapsed stream gives NaN instead of ``-inf``:
+        both are caught as non-finite.)
+        """
+        if log_weights.shape[0] == 1:
+            peak = torch.amax(log_weights, 1, keepdim=True)
+            weights = torch.softmax(log_weights, 1)
+            log_normaliser = peak.sub_(weights.amax(1, keepdim=True).log_())
+            if not defer:
+                log_weights.sub_(log_normaliser)
+            return log_normaliser, weights
+        log_normaliser = torch.logsumexp(log_weights, 1, keepdim=True)
+        return log_normaliser, torch.exp(log_weights.sub_(log_normaliser))
+
+    def square_sum(self, weights: torch.Tensor) -> torch.Tensor:
+        """``sum_p w_p^2`` ``(B,)`` (``1 / ESS``)."""
+        return torch.linalg.vecdot(weights, weights)
 
     def ancestors_of(self, weights: torch.Tensor, generator) -> torch.Tensor:
         """Systematic ancestors ``(B, P)`` into ``self.ancestors``: grid ``v_j = (j + U) / P`` on the CDF.
@@ -329,7 +399,7 @@ class Buffers:
         O(P) counting: ``a_j = #{k : m_k <= j}`` with ``m_k = #{j : v_j < cdf_k} = ceil(P cdf_k - U)``.
         """
         streams, num = weights.shape
-        offsets = torch.rand(streams, 1, dtype=torch.float64, generator=generator, device=weights.device)
+        offsets = self.offsets.uniform_(generator=generator)   # torch.rand's own draw, into a kept buffer
         cdf = torch.cumsum(weights, 1, out=self.cdf)
         if streams * num < COUNTING_MIN_SIZE:
             grid = torch.add(self.grid, offsets, alpha=1.0 / num)
