@@ -352,12 +352,12 @@ class Buffers:
     def summarise(self, slabs: Slabs, row: int, current: dict, weights: torch.Tensor) -> None:
         """Marginals and value counts of discrete latents; weighted first and second moments of real ones."""
         weights_plus_two = None
-        for name, slab in slabs.marginal.items():
+        for name, rows in slabs.marginal_rows.items():
             # One scatter of w + 2 gives 2 n_k + m_k (n_k particles, mass m_k <= 1): both
             # are read back exactly enough (n_k = floor(s / 2); m_k to ~1e-13 absolute).
             if weights_plus_two is None:
                 weights_plus_two = torch.add(weights, 2.0, out=self.weights_plus_two)
-            slabs.marginal_rows[name][row].scatter_add_(1, current[name], weights_plus_two)
+            rows[row].scatter_add_(1, current[name], weights_plus_two)
         if slabs.moments is not None:
             # One stream: the float64 weights straight into the float32 product (one op fewer than a cast first).
             low = weights if weights.shape[0] == 1 else weights.to(self.program.dtype)
