@@ -133,3 +133,19 @@ def test_resampling_moves_the_goal_with_the_state_and_only_in_flagged_streams():
     assert torch.equal(discrete, ancestors.expand_as(discrete))
     assert torch.all(log_weights[flagged] == -math.log(num))
     assert torch.equal(log_weights[1], torch.log(weights[1]))
+
+
+def test_single_stream_normalisation_is_logsumexp_and_log_softmax_in_place_is_safe():
+    """The one-stream path (``log_softmax`` in place, ``log Z`` from its peak) against ``logsumexp`` on a copy."""
+    buffers = planned_buffers(1, 500)
+    generator = torch.Generator().manual_seed(4)
+    for spread in (0.0, 1.0, 30.0, 300.0):
+        log_weights = spread * torch.randn(1, 500, dtype=torch.float64, generator=generator) - 7.0
+        reference = log_weights.clone()
+        log_normaliser, weights = buffers.normalise(log_weights)
+        expected = torch.logsumexp(reference, 1)
+        assert abs(log_normaliser - float(expected)) <= 1e-13 * max(1.0, abs(float(expected)))
+        assert torch.equal(log_weights, torch.log_softmax(reference, 1))   # in place = out of place
+        assert torch.allclose(weights, torch.exp(reference - expected), rtol=1e-12, atol=0)
+    collapsed = torch.full((1, 500), -math.inf, dtype=torch.float64)
+    assert not math.isfinite(buffers.normalise(collapsed)[0])

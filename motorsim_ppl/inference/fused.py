@@ -118,7 +118,7 @@ class Collapsed(Exception):
 
     def __init__(self, log_normaliser):
         super().__init__("collapsed")
-        self.log_normaliser = log_normaliser
+        self.log_normaliser = as_column(log_normaliser)
 
 
 class FusedEngine:
@@ -174,6 +174,7 @@ class FusedEngine:
                                                                             generator, slabs, 0)
         except Collapsed as collapse:
             self.check_collapse(collapse.log_normaliser, first_frame=state.t)
+        log_normaliser = as_column(log_normaliser, device)
         increment = log_normaliser[:, 0] + data.constant
         if not bool(torch.isfinite(log_normaliser).all()):
             self.check_collapse(log_normaliser, first_frame=state.t)
@@ -215,7 +216,8 @@ class FusedEngine:
                 log_normaliser, square_sum, resample, ancestors = self.advance(buffers, t, data[t], log_weights,
                                                                                generator, slabs, t)
             except Collapsed as collapse:
-                self.check_collapse(torch.cat(record["log_normaliser"] + [collapse.log_normaliser], 1))
+                self.check_collapse(as_columns(record["log_normaliser"] + [collapse.log_normaliser], streams,
+                                               program.device))
             record["log_normaliser"].append(log_normaliser)
             record["square_sum"].append(square_sum)
             record["resampled"].append(resample)
@@ -244,7 +246,8 @@ class FusedEngine:
         """Propagate, reweight, summarise into ``slabs[row]`` and resample, in place on ``buffers``.
 
         Returns ``(log_normaliser (B, 1), sum of squared weights, resample flag(s), ancestors or None)``:
-        Python scalars for one stream (one host sync, no comparison op), ``(B,)`` tensors otherwise.
+        Python scalars for one stream (host syncs instead of tensor ops), ``(B,)`` tensors otherwise (the
+        normaliser ``(B, 1)``; also where a block adds its constant).
         """
         program, streams = self.program, log_weights.shape[0]
         part = program.first if t == 0 else program.step
@@ -263,16 +266,13 @@ class FusedEngine:
                                              slabs, row)
         self.reweight(part, current, previous, log_weights, data)
         sqmc = self.qmc and part.block is not None
-        defer = streams == 1 and not sqmc   # a resampled frame refills the log-weights: normalise only if kept
-        log_normaliser, weights = buffers.normalise(log_weights, defer=defer)
+        log_normaliser, weights = buffers.normalise(log_weights, evidence=data.observed_any)
         buffers.summarise(slabs, row, current, weights)
         square_sum = buffers.square_sum(weights)
         # A frame without evidence leaves the weights as they were: resampling would only add noise.
         if streams == 1:
             square_sum = float(square_sum)
             resample = resampled = square_sum > self.limit and data.observed_any
-            if defer and not resample:
-                log_weights.sub_(log_normaliser)
         else:
             resample = (square_sum > self.limit) & data.observed
             resampled = int(resample.sum())
@@ -352,7 +352,7 @@ class FusedEngine:
         return torch.tensor(values, dtype=dtype).unsqueeze(0)
 
     def result(self, record, data, slabs, streams, squeeze) -> FilterResult:
-        log_normaliser = torch.cat(record["log_normaliser"], 1)
+        log_normaliser = as_columns(record["log_normaliser"], streams, self.program.device)
         self.check_collapse(log_normaliser)
         increments = log_normaliser + data.constants
         total = accumulated(increments)
@@ -368,6 +368,22 @@ class FusedEngine:
                             ess_trace=1.0 / self._trace(record["square_sum"], torch.float64),
                             resampled_trace=self._trace(record["resampled"], torch.bool), squeeze=squeeze,
                             method="smc", log_evidence_total=total)
+
+
+def as_column(log_normaliser, device="cpu") -> torch.Tensor:
+    """A frame's log-normaliser ``(B, 1)`` float64 from a tensor, or from one stream's Python float."""
+    if isinstance(log_normaliser, torch.Tensor):
+        return log_normaliser
+    return torch.tensor([[log_normaliser]], dtype=torch.float64, device=device)
+
+
+def as_columns(values: list, streams: int, device) -> torch.Tensor:
+    """Per-frame log-normalisers (tensors ``(B, 1)`` or one stream's floats) as ``(B, T)`` float64."""
+    if not values:
+        return torch.zeros(streams, 0, dtype=torch.float64, device=device)
+    if all(isinstance(v, float) for v in values):
+        return torch.tensor(values, dtype=torch.float64, device=device).unsqueeze(0)
+    return torch.cat([as_column(v, device) for v in values], 1)
 
 
 def accumulated(increments: torch.Tensor) -> torch.Tensor:

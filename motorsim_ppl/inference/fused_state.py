@@ -359,30 +359,26 @@ class Buffers:
                 weights_plus_two = torch.add(weights, 2.0, out=self.weights_plus_two)
             rows[row].scatter_add_(1, current[name], weights_plus_two)
         if slabs.moments is not None:
-            # One stream: the float64 weights straight into the float32 product (one op fewer than a cast first).
-            low = weights if weights.shape[0] == 1 else weights.to(self.program.dtype)
-            torch.mul(self.real_views[self.index[0]], low, out=self.weighted)
+            torch.mul(self.real_views[self.index[0]], weights.to(self.program.dtype), out=self.weighted)
             torch.bmm(self.weighted_by_stream, self.real_by_stream[self.index[0]], out=slabs.moment_rows[row])
 
-    def normalise(self, log_weights: torch.Tensor, defer: bool = False):
+    def normalise(self, log_weights: torch.Tensor, evidence: bool = True):
         """``log_w -= log sum_p exp log_w`` in place: ``(log normaliser (B, 1), weights exp log_w (B, P))``.
 
-        ``defer`` (one stream): leave ``log_w`` as it is; the caller subtracts the normaliser only if it
-        keeps the weights (a resampled frame overwrites them).
-
-        One stream, where each torch call costs more than its arithmetic: the weights come from one
-        ``softmax`` and ``log Z = m + log S`` from its largest weight, ``exp(0) / S`` (``m`` the peak
-        log-weight, ``S = sum_p exp(log_w_p - m)``): three reductions where ``logsumexp`` and ``exp``
-        take nine; the same value to ~1e-16 relative. (A collapsed stream gives NaN instead of ``-inf``:
-        both are caught as non-finite.)
+        One stream on the CPU, where each torch call costs more than its arithmetic: ``log_softmax`` in
+        place gives ``log_w - m - log S`` (``m`` the peak log-weight, ``S = sum_p exp(log_w_p - m)``), whose
+        largest entry is exactly ``-log S``, so ``log Z = m + log S`` comes back with two host reads: four
+        calls where ``logsumexp``, the subtraction and ``exp`` make eleven, and ``logsumexp``'s formula
+        (its sum in another order: the same value to ~1e-16). The normaliser is then a Python float; a
+        collapsed stream's is NaN instead of ``-inf`` (both caught as non-finite). A frame without
+        ``evidence`` keeps ``logsumexp`` itself, which adds exactly 0 to normalised weights.
         """
-        if log_weights.shape[0] == 1:
-            peak = torch.amax(log_weights, 1, keepdim=True)
-            weights = torch.softmax(log_weights, 1)
-            log_normaliser = peak.sub_(weights.amax(1, keepdim=True).log_())
-            if not defer:
-                log_weights.sub_(log_normaliser)
-            return log_normaliser, weights
+        if evidence and log_weights.shape[0] == 1 and log_weights.device.type == "cpu":
+            peak = float(torch.amax(log_weights))
+            # In place: the kernel reduces each row before it writes it (checked against a copy in the tests).
+            torch.log_softmax(log_weights, 1, out=log_weights)
+            log_normaliser = peak - float(torch.amax(log_weights))
+            return log_normaliser, torch.exp(log_weights)
         log_normaliser = torch.logsumexp(log_weights, 1, keepdim=True)
         return log_normaliser, torch.exp(log_weights.sub_(log_normaliser))
 
