@@ -97,21 +97,26 @@ def learnable(net: DBN) -> dict:
     return found
 
 
+# None: exact where it applies, else SMC; "em": Baum-Welch (em.py); "svi": Pyro SVI (svi.py).
+ENGINES = (None, "exact", "em", "smc", "svi")
+
+
 def resolve_engine(net: DBN, engine: str | None) -> str:
-    """``"exact"`` where an exact engine applies (or was asked for), else ``"smc"``."""
+    """The engine asked for (checked), or ``"exact"`` where an exact engine applies, else ``"smc"``."""
     from ..exact import exact
 
-    if engine not in (None, "exact", "smc"):
-        raise ModelError(f"msp.fit: engine={engine!r}; use None (exact where it applies, else SMC), 'exact' or 'smc'")
-    if engine == "smc":
-        return "smc"
+    if engine not in ENGINES:
+        raise ModelError(f"msp.fit: engine={engine!r}; use None (exact where it applies, else SMC), "
+                         f"{', '.join(repr(e) for e in ENGINES[1:])}")
+    if engine in ("smc", "svi"):
+        return engine
     try:
         exact(net)
     except ModelError as error:
-        if engine == "exact":
-            raise ModelError(f"msp.fit(engine='exact'): {error}; use engine='smc'") from None
+        if engine in ("exact", "em"):
+            raise ModelError(f"msp.fit(engine={engine!r}): {error}; use engine='smc' or 'svi'") from None
         return "smc"
-    return "exact"
+    return engine or "exact"
 
 
 class Objective:
@@ -147,7 +152,7 @@ class Objective:
         return redeclare(self.net, lambda param: by_id.get(id(param), param), clamped)
 
     def _log_evidence(self, net: DBN, observations: dict) -> torch.Tensor:
-        if self.engine == "exact":
+        if self.engine in ("exact", "em"):
             from ..exact import exact
 
             return torch.as_tensor(exact(net).run(observations).log_evidence).reshape(-1)
@@ -187,7 +192,8 @@ def fit(net: DBN, data, *, labels=None, steps: int = 200, lr: float = 0.05, engi
     ----------
     data : ``{"z": (B, T, D)}`` NaN-padded, or a list of ``{"z": (T_k, D)}`` dicts.
     labels : ``{"i": (B,) ints}`` clamps a static discrete latent per demonstration.
-    engine : ``None`` (exact where it applies, else SMC), ``"exact"`` or ``"smc"``.
+    engine : ``None`` (exact where it applies, else SMC), ``"exact"``, ``"em"`` (Baum-Welch for
+        discrete tables), ``"smc"`` or ``"svi"`` (Pyro SVI with an autoguide, for ``Fn`` models).
     particles, seed : the SMC engine's particles and (common) random numbers.
     patience, tolerance : stop when the best log-evidence rose by less than
         ``tolerance`` nats per frame over ``patience`` steps.
@@ -201,17 +207,16 @@ def fit(net: DBN, data, *, labels=None, steps: int = 200, lr: float = 0.05, engi
                          f"msp.Param, e.g. cpd.Attractor(targets, gain=msp.Param(1.0, positive=True), ...)")
     if steps < 1:
         raise ModelError(f"msp.fit: steps={steps}; give at least 1 step")
+    frames = int(demos.frames.sum())
+    if objective.engine in ("em", "svi"):
+        return _fit_other(objective, steps, lr, seed, patience, tolerance, frames, progress)
     theta = {n: t.requires_grad_() for n, t in objective.initial().items()}
     optimizer = torch.optim.Adam(list(theta.values()), lr=lr)
-    frames = int(demos.frames.sum())
     history, best_trace = [], []
     best = (-math.inf, objective.initial(), 0)
 
     def result(stopped: str) -> Fit:
-        learned = objective.network(best[1])
-        values = {n: p.transform(best[1][n]).detach() for n, p in objective.params.items()}
-        return Fit(learned, values, torch.tensor(history, dtype=torch.float64), objective.engine, best[2],
-                   stopped, frames)
+        return _make_fit(objective, best[1], history, best[2], stopped, frames)
 
     bar = _progress(steps, progress)
     for step in range(steps):
@@ -233,6 +238,35 @@ def fit(net: DBN, data, *, labels=None, steps: int = 200, lr: float = 0.05, engi
     if bar is not None:
         bar.close()
     return result("plateau" if len(history) < steps else "steps")
+
+
+def _make_fit(objective: Objective, theta: dict, history: list, best_step: int, stopped: str, frames: int) -> Fit:
+    values = {n: p.transform(theta[n]).detach() for n, p in objective.params.items()}
+    return Fit(objective.network(theta), values, torch.tensor(history, dtype=torch.float64), objective.engine,
+               best_step, stopped, frames)
+
+
+def _fit_other(objective: Objective, steps: int, lr: float, seed: int, patience: int, tolerance: float,
+               frames: int, progress: bool) -> Fit:
+    """EM (``em.py``) or Pyro SVI (``svi.py``): their own loops, the same ``Fit`` and divergence handling."""
+    bar = _progress(steps, progress)
+    try:
+        if objective.engine == "em":
+            from .em import check_em, run_em
+
+            check_em(objective.net, objective.params)
+            history, theta, best_step, stopped = run_em(objective, steps, tolerance, frames, bar)
+        else:
+            from .svi import run_svi
+
+            history, theta, best_step, stopped = run_svi(objective, steps, lr, seed, patience, tolerance, frames,
+                                                         bar)
+    finally:
+        if bar is not None:
+            bar.close()
+    if stopped not in ("plateau", "steps"):
+        _diverged(stopped, lambda state: _make_fit(objective, theta, history, best_step, state, frames))
+    return _make_fit(objective, theta, history, best_step, stopped, frames)
 
 
 def _evaluate(objective: Objective, theta: dict, step: int, result) -> torch.Tensor:
