@@ -60,7 +60,7 @@ def check_em(net: DBN, params: dict) -> None:
 
 def _tilted_engine(net: DBN, names_by_tensor: dict, tilts: dict):
     """The network's forward filter with each learnable table multiplied by ``exp(phi)`` (``phi`` = 0, a leaf)."""
-    from ..exact import discrete_forward, discrete_template
+    from ..compiler.exact import discrete_forward, discrete_template
     from ..inference.exact_discrete import DiscreteForward, Factor, TwoSlice
 
     structure = net.validate()
@@ -68,7 +68,7 @@ def _tilted_engine(net: DBN, names_by_tensor: dict, tilts: dict):
     plain = discrete_forward(net)
 
     def tilt(factor, cpd):
-        param = cpd._arguments.get("probs") if isinstance(cpd, Table) else None
+        param = dict(cpd.params()).get("probs") if isinstance(cpd, Table) else None
         name = names_by_tensor.get(id(getattr(param, "unconstrained", None)))
         if name is None or factor.table is None:
             return factor
