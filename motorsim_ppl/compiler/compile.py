@@ -89,6 +89,13 @@ class CompiledSMC:
 
         result = self.engine.run(observations, progress=progress)
         check_run(self, observations, result)
+        if not result.log_evidence_by_value:
+            # The exact bank fills it exactly; a particle filter estimates it (inference/particle_evidence.py).
+            from ..inference.particle_evidence import ParticleEvidence
+            from .planning import static_log_priors
+
+            result.log_evidence_by_value = ParticleEvidence(result.marginals, result.log_evidence_increments,
+                                                            static_log_priors(self.net), bool(result.injections))
         return result
 
     def smooth(self, observations: dict, lag: int | None = None, progress: bool = False):

@@ -108,6 +108,29 @@ def slice0_configurations(net: DBN, limit: int = 1_000_000, positive_only: bool 
     return {name: value[keep] for name, value in values.items()}
 
 
+def static_log_priors(net: DBN, limit: int = 1_000_000) -> dict:
+    """``{name: (K,) float64}`` prior ``log p(name = v)`` of each static discrete latent covered in slice 0.
+
+    The other slice-0 discrete latents are summed out over their joint grid (at most
+    ``limit`` configurations); a value the prior rules out reads ``-inf``.
+    """
+    values = slice0_configurations(net, limit, positive_only=False)
+    if not values:
+        return {}
+    log_prior = torch.zeros(next(iter(values.values())).shape[0], dtype=torch.float64)
+    for name in values:
+        cpd = net.nodes[name].slice0_cpd()
+        log_prior = log_prior + cpd.log_prob(values[name], [values[r.name] for r in cpd.parents]).double()
+    priors = {}
+    for name, value in values.items():
+        if net.nodes[name].static:
+            card = net.nodes[name].space.card
+            grouped = torch.full((card, value.shape[0]), -math.inf, dtype=torch.float64)
+            grouped[value, torch.arange(value.shape[0])] = log_prior
+            priors[name] = torch.logsumexp(grouped, -1)
+    return priors
+
+
 def _grid(names, cards) -> dict:
     grid = torch.arange(math.prod(cards))
     values, stride = {}, math.prod(cards)

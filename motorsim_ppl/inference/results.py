@@ -104,9 +104,15 @@ class FilterResult:
         filtering), the evidence is conditional on the frame's own value, ``name_t = v``.
         A value the prior rules out reads ``-inf``. Bayes factors and
         leave-one-out need one run: ``log_evidence_by("i")[-1, a] - log_evidence_by("i")[-1, b]``.
+
+        A particle filter (``msp.compile(...).run``) gives an estimate for its static discrete
+        latents, ``log Z_hat_t + log pi_hat_t(v) - log p(name = v)`` from the weight
+        ``pi_hat_t(v)`` of the particles carrying ``v``: unbiased for ``p(obs_0:t | name = v)``,
+        biased downwards in the log by about ``Var / 2`` (``1 / N_v``); a value that lost every
+        particle reads ``-inf`` with a warning (``inference/particle_evidence.py``).
         """
-        return self._get(self.log_evidence_by_value, name, "per-value evidence (static discrete latents of exact "
-                                                           "engines)")
+        return self._get(self.log_evidence_by_value, name, "per-value evidence (static discrete latents: exact "
+                                                           "engines, or an estimate from a particle filter)")
 
     @property
     def log_evidence(self) -> torch.Tensor:
