@@ -198,8 +198,12 @@ class FusedEngine:
         generator = torch.Generator(device=program.device).manual_seed(self.seed)
         log_weights = self.initial_log_weights(streams)
         slabs = summary_slabs(program, frames, streams)
-        record = {"log_normaliser": [], "square_sum": [], "resampled": [], "ancestors": {}}
-        lineage = torch.empty(frames, streams, num, dtype=torch.long, device=program.device)
+        record = {"log_normaliser": [], "square_sum": [], "resampled": [], "ancestors": {},
+                  "distinct": torch.full((streams, frames), num, dtype=torch.long, device=program.device)}
+        # Large runs count each resampled frame's distinct parents as they go (systematic ancestors are
+        # sorted: one comparison pass) instead of keeping a (T, B, P) lineage for one scatter at the end.
+        lineage = None if buffers.large else torch.empty(frames, streams, num, dtype=torch.long,
+                                                         device=program.device)
         steps = range(frames)
         if progress:
             from tqdm.auto import tqdm
@@ -214,7 +218,10 @@ class FusedEngine:
             record["log_normaliser"].append(log_normaliser)
             record["square_sum"].append(square_sum)
             record["resampled"].append(resample)
-            if ancestors is not None:   # kept for the diagnostics' count of distinct parents
+            if ancestors is not None and lineage is None:
+                record["distinct"][:, t] = buffers.distinct_sorted(ancestors) if buffers.sorted_ancestors \
+                    else distinct_parents(ancestors)
+            elif ancestors is not None:   # kept for the diagnostics' count of distinct parents
                 record["ancestors"][t] = lineage[t].copy_(ancestors)
         return self.result(record, data, slabs, streams, squeeze)
 
@@ -241,11 +248,9 @@ class FusedEngine:
             block_constant = self.block_step(buffers, part.block, data, current, previous, previous_real, log_weights,
                                              slabs, row)
         self.reweight(part, current, previous, log_weights, data)
-        log_normaliser = torch.logsumexp(log_weights, 1, keepdim=True)
-        log_weights.sub_(log_normaliser)
-        weights = torch.exp(log_weights)
+        log_normaliser, weights = buffers.normalise(log_weights)
         buffers.summarise(slabs, row, current, weights)
-        square_sum = torch.linalg.vecdot(weights, weights)
+        square_sum = buffers.square_sum(weights)
         # A frame without evidence leaves the weights as they were: resampling would only add noise.
         if streams == 1:
             square_sum = float(square_sum)
@@ -337,7 +342,7 @@ class FusedEngine:
         for t in range(increments.shape[1]):
             total = total + increments[:, t]
         marginals, active, means, covs = slabs.read(self.program)
-        distinct = torch.full((streams, len(data)), self.num_particles, dtype=torch.long, device=increments.device)
+        distinct = record["distinct"]
         if record["ancestors"]:
             frames = list(record["ancestors"])
             distinct[:, frames] = distinct_parents(torch.stack([record["ancestors"][t] for t in frames], 1))

@@ -15,6 +15,9 @@ from . import qmc
 from .readout import SummaryReadout
 from .resampling import COUNTING_MIN_SIZE
 
+LARGE = 1 << 16         # values per (B, P) array from which the engine works in its workspaces
+DRAW_CHUNK = 1 << 16    # normals per call when drawing a large noise buffer (256 KiB of float32: in L2)
+
 
 @dataclass
 class StepInfo:
@@ -214,6 +217,7 @@ class Buffers:
         self.cov = self.posterior = None   # a block's covariance (B, E, E) NumPy: carried (RB) / to draw (optimal)
         self.move_noise = None
         self.resampled = self.flipped = False   # this frame: some stream resampled / the real buffer swapped
+        self.sorted_ancestors = False           # this frame's ancestors rise along each stream (systematic)
         constant = torch.zeros(shape, dtype=torch.long, device=device)
         # Ancestors are written into one buffer whose expansions over the rows are made once.
         self.ancestors = torch.empty(shape, dtype=torch.long, device=device)
@@ -229,6 +233,15 @@ class Buffers:
         # One stream: the first P - 1 CDF steps as a contiguous view (see ``ancestors_of``).
         self.cdf_head = self.cdf[:, :-1] if streams == 1 else self.cdf
         self.grid = torch.arange(num_particles, dtype=torch.float64, device=device) / num_particles
+        # Workspaces reused every frame: from ``LARGE`` values on, a run is bound by passes over the (B, P)
+        # arrays, and a fresh multi-megabyte tensor adds its page faults (as much again as the pass).
+        self.large = streams * num_particles >= LARGE
+        self.weights = torch.empty(shape, dtype=torch.float64, device=device)
+        self.scratch = torch.empty(shape, dtype=torch.float64, device=device)
+        self.first_child = torch.empty(shape, dtype=torch.long, device=device)
+        self.changes = torch.empty(streams, max(num_particles - 1, 0), dtype=torch.bool, device=device)
+        self.low_weights = torch.empty(shape, dtype=program.dtype, device=device) \
+            if program.dtype != torch.float64 else None
         # Summaries: weights x values into one buffer, then (B, E + 1, P) @ (B, P, E + 1) with no copies.
         self.weighted = torch.empty_like(self.real[0])
         self.weighted_by_stream = self.weighted.transpose(0, 1)
@@ -292,7 +305,7 @@ class Buffers:
 
     # -- one frame ------------------------------------------------------------------------
     def begin_frame(self) -> None:
-        self.resampled = self.flipped = False
+        self.resampled = self.flipped = self.sorted_ancestors = False
 
     def current(self) -> dict:
         return self.views[tuple(self.index)]
@@ -301,8 +314,15 @@ class Buffers:
         self.index = [self.index[0] ^ real, self.index[1] ^ discrete]
 
     def draw(self, key: str, generator) -> dict:
-        if self.noise[key] is not None:
-            self.noise[key].normal_(generator=generator)
+        noise = self.noise[key]
+        if noise is not None:
+            # torch draws the uniforms of a whole call, then maps them to normals in blocks of 16: chunks of a
+            # multiple of 16 give the same bits as one call, and from L2 instead of memory (1.4x).
+            if noise.numel() > DRAW_CHUNK and noise.numel() % 16 == 0:
+                for chunk in noise.view(-1).split(DRAW_CHUNK):
+                    chunk.normal_(generator=generator)
+            else:
+                noise.normal_(generator=generator)
         if self.uniform[key] is not None:
             self.uniform[key].uniform_(generator=generator)
         return self.noise_views[key]
@@ -317,8 +337,35 @@ class Buffers:
                 weights_plus_two = torch.add(weights, 2.0, out=self.weights_plus_two)
             slab[row].scatter_add_(1, current[name], weights_plus_two)
         if slabs.moments is not None:
-            torch.mul(self.real[self.index[0]], weights.to(self.program.dtype), out=self.weighted)
+            if self.low_weights is not None:
+                weights = self.low_weights.copy_(weights) if self.large else weights.to(self.program.dtype)
+            torch.mul(self.real[self.index[0]], weights, out=self.weighted)
             torch.bmm(self.weighted_by_stream, self.real_by_stream[self.index[0]], out=slabs.moments[row])
+
+    def normalise(self, log_weights: torch.Tensor):
+        """``log_w -= log sum_p exp log_w`` in place: ``(log normaliser (B, 1), weights exp log_w (B, P))``.
+
+        ``torch.logsumexp``'s own steps (so the same bits), written into the workspaces when large.
+        """
+        if not self.large:
+            log_normaliser = torch.logsumexp(log_weights, 1, keepdim=True)
+            return log_normaliser, torch.exp(log_weights.sub_(log_normaliser))
+        peak = log_weights.amax(1, keepdim=True)
+        peak.masked_fill_(peak.abs() == math.inf, 0.0)
+        log_normaliser = torch.sub(log_weights, peak, out=self.scratch).exp_().sum(1, keepdim=True)
+        log_normaliser.log_().add_(peak)
+        return log_normaliser, torch.exp(log_weights.sub_(log_normaliser), out=self.weights)
+
+    def square_sum(self, weights: torch.Tensor) -> torch.Tensor:
+        """``sum_p w_p^2`` ``(B,)`` (``1 / ESS``), the products in a workspace when large."""
+        if not self.large:
+            return torch.linalg.vecdot(weights, weights)
+        return torch.mul(weights, weights, out=self.scratch).sum(1)
+
+    def distinct_sorted(self, ancestors: torch.Tensor) -> torch.Tensor:
+        """How many different parents each stream's non-decreasing ancestors ``(B, P)`` name: ``(B,)``."""
+        changes = torch.ne(ancestors[:, 1:], ancestors[:, :-1], out=self.changes)
+        return changes.sum(1).add_(1)
 
     def ancestors_of(self, weights: torch.Tensor, generator) -> torch.Tensor:
         """Systematic ancestors ``(B, P)`` into ``self.ancestors``: grid ``v_j = (j + U) / P`` on the CDF.
@@ -337,7 +384,7 @@ class Buffers:
             return ancestors if streams == 1 else ancestors.clamp_max_(num - 1)
         # P cdf - U >= -U > -1, so m_k >= 0; round-off can give P + 1 at the top, which the
         # histogram's spare last bin absorbs (only bins 0..P-1 are summed).
-        first = torch.sub(cdf.mul_(num), offsets).ceil_().long()
+        first = self.first_child.copy_(cdf.mul_(num).sub_(offsets).ceil_())
         offspring = self.offspring.zero_().scatter_add_(1, first, self.ones)
         return torch.cumsum(offspring[:, :num], 1, out=self.ancestors).clamp_max_(num - 1)
 
@@ -349,6 +396,7 @@ class Buffers:
             keep = torch.arange(num, device=ancestors.device).expand_as(ancestors)
             torch.where(resample.unsqueeze(-1), ancestors, keep, out=ancestors)
         self.gather_carried()
+        self.sorted_ancestors = True   # systematic, or the identity where a stream kept its particles
         if every:
             log_weights.fill_(-math.log(num))
         else:
