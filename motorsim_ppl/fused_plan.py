@@ -24,25 +24,12 @@ from .graph.dbn import DBN
 from .graph.spaces import Discrete, Real
 from .inference.fused import FusedProgram, FusedSlice
 from .inference.fused_block import GaussianBlock
-from .inference.fused_state import LARGE
+from .inference.fused_state import Workspace, is_large
 from .observations import ObservationChecker
 
 SUPPORTED = (cpds.Table, cpds.Persist, cpds.Sticky, cpds.Gaussian, cpds.LinearGaussian, cpds.Attractor,
              cpds.Kinematic)
 MAX_TABLE = 1 << 22   # flat CDF entries (parent configurations x values) a discrete node may use
-
-
-class Workspace:
-    """A kernel's ``(D, B, P)`` difference and ``(B, P)`` result buffers, kept for the last shape asked for."""
-
-    def __init__(self):
-        self.key, self.buffers = None, None
-
-    def get(self, like: torch.Tensor):
-        if self.key != (like.shape, like.dtype, like.device):
-            self.key = (like.shape, like.dtype, like.device)
-            self.buffers = torch.empty_like(like), torch.empty_like(like[0])
-        return self.buffers
 
 
 def _lookup(ref):
@@ -245,13 +232,13 @@ def real_kernels(node, cpd, spaces, constants):
 
         def log_prob(current, previous, value, mask=None):
             predicted = mean(current, previous, None)
-            if predicted.numel() < LARGE:
+            if not is_large(predicted[0].numel()):
                 difference = predicted - value
                 if mask is not None:   # (D, B, 1): 1 where the coordinate was observed (per-dimension missing data)
                     difference.mul_(mask)
                 return torch.linalg.vecdot(difference, difference, dim=0), -0.5 / scale ** 2
             # The same products and sum as ``vecdot``, in buffers kept from frame to frame.
-            difference, squared_norm = work.get(predicted)
+            difference, squared_norm = work.get(predicted.shape, predicted.dtype, predicted.device)
             torch.sub(predicted, value, out=difference)
             if mask is not None:
                 difference.mul_(mask)

@@ -28,6 +28,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from .fused_state import Workspace, is_large
+
 
 @dataclass
 class GaussianBlock:
@@ -59,6 +61,11 @@ class GaussianBlock:
         self.carried_tensor = torch.tensor(self.carried_rows, dtype=torch.long)
         self.cache = {}
         self.A_l, self.A_o = self.A[self.latent], self.A[self.observed]
+        # Where the latent coordinates are the buffer's rows in some order, the block's latent rows are
+        # permuted into buffer order and written straight into the buffer (``apply_shared_block``).
+        self.covers_buffer = sorted(self.latent_rows) == list(range(self.size))
+        self.buffer_order = torch.tensor(np.argsort(self.latent_rows), dtype=torch.long)
+        self.workspace = Workspace()
         self.b_l, self.b_o = self.offsets[self.latent], self.offsets[self.observed]
 
     def matrices(self, previous_cov: np.ndarray | None, present: np.ndarray, device) -> BlockFrame:
@@ -165,6 +172,8 @@ def apply_block(block: GaussianBlock, frame: BlockFrame, z, current_real, previo
     rows = frame.G.shape[1]
     streams, num = current_real.shape[1:]
     latent = len(block.latent_rows)
+    if frame.G.shape[0] == 1 and block.covers_buffer and dtype == torch.float64 and is_large(streams * num):
+        return apply_shared_block(block, frame, z, current_real, previous_real, current, previous)
     if frame.G.shape[0] == 1:   # one set of matrices for every stream: component-major, no per-stream products
         if block.config is None:
             out = frame.H[0].expand(rows, streams * num).clone()
@@ -186,6 +195,32 @@ def apply_block(block: GaussianBlock, frame: BlockFrame, z, current_real, previo
         out = out.baddbmm_(frame.G, previous_real.transpose(0, 1))
     current_real.index_copy_(0, block.rows_tensor, out[:, :latent].transpose(0, 1).to(dtype))
     return out[:, latent:].square().sum(1)
+
+
+def apply_shared_block(block: GaussianBlock, frame: BlockFrame, z, current_real, previous_real, current,
+                       previous) -> torch.Tensor:
+    """``apply_block`` for matrices shared by every stream and a float64 buffer whose rows the block's latent
+    coordinates cover: the offsets ``H[k] + gains z`` as one ``(rows, B, C)`` table, gathered by configuration
+    straight into the buffer (latent rows, in buffer order) and a workspace (observed rows), then one in-place
+    ``addmm`` each; no ``(rows, B P)`` intermediate, no copy back."""
+    latent = len(block.latent_rows)
+    streams, num = current_real.shape[1:]
+    order = block.buffer_order.to(current_real.device)
+    table = frame.H[0].unsqueeze(1) + (frame.gains[0] @ z[..., 0].t()).unsqueeze(-1)     # (rows, B, C)
+    rows = table.shape[0]
+    residual, squared_norm = block.workspace.get((rows - latent, streams, num), current_real.dtype,
+                                                 current_real.device)
+    index = None if block.config is None else block.config(current, previous)
+    for offsets, out, weights in ((table[:latent].index_select(0, order), current_real,
+                                   frame.G[0, :latent].index_select(0, order)),
+                                  (table[latent:], residual, frame.G[0, latent:])):
+        if index is None:
+            out.copy_(offsets.expand_as(out))
+        else:
+            torch.gather(offsets, 2, index.expand(out.shape[0], streams, num), out=out)
+        if previous_real is not None:
+            out.view(out.shape[0], -1).addmm_(weights, previous_real.reshape(previous_real.shape[0], -1))
+    return torch.sum(residual.square_(), 0, out=squared_norm)
 
 
 def psd_factor(cov: np.ndarray) -> np.ndarray:

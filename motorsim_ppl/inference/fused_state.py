@@ -19,6 +19,25 @@ LARGE = 1 << 16         # values per (B, P) array from which the engine works in
 DRAW_CHUNK = 1 << 16    # normals per call when drawing a large noise buffer (256 KiB of float32: in L2)
 
 
+def is_large(values: int) -> bool:
+    """Whether a ``(B, P)`` array of ``values`` goes through the workspaces (read at call time: tests move it)."""
+    return values >= LARGE
+
+
+class Workspace:
+    """A kernel's ``(R, B, P)`` and ``(B, P)`` buffers, kept from frame to frame for the last shape asked for."""
+
+    def __init__(self):
+        self.key, self.buffers = None, None
+
+    def get(self, shape, dtype, device) -> tuple[torch.Tensor, torch.Tensor]:
+        if self.key != (tuple(shape), dtype, device):
+            self.key = (tuple(shape), dtype, device)
+            self.buffers = (torch.empty(shape, dtype=dtype, device=device),
+                            torch.empty(shape[1:], dtype=dtype, device=device))
+        return self.buffers
+
+
 @dataclass
 class StepInfo:
     """What one step did, per stream: ``ess`` ``(B,)``, ``resampled`` ``(B,)`` bool, ``ancestors`` ``(B, P)``
@@ -235,7 +254,7 @@ class Buffers:
         self.grid = torch.arange(num_particles, dtype=torch.float64, device=device) / num_particles
         # Workspaces reused every frame: from ``LARGE`` values on, a run is bound by passes over the (B, P)
         # arrays, and a fresh multi-megabyte tensor adds its page faults (as much again as the pass).
-        self.large = streams * num_particles >= LARGE
+        self.large = is_large(streams * num_particles)
         self.weights = torch.empty(shape, dtype=torch.float64, device=device)
         self.scratch = torch.empty(shape, dtype=torch.float64, device=device)
         self.first_child = torch.empty(shape, dtype=torch.long, device=device)

@@ -1,0 +1,86 @@
+"""The planned-kernel engine's large-batch paths (issue 13: 1,000 streams x 500 particles).
+
+From ``fused_state.LARGE`` values per ``(B, P)`` array on, the engine normalises, reweights,
+counts distinct parents and applies a shared Gaussian block in workspaces kept from frame to
+frame, and draws its normals in L2-sized chunks. These tests hold those paths to the plain
+ones they replace: the same bits for the bootstrap (the same ops in the same order), float64
+round-off for the Rao-Blackwellised block (its products regrouped), and ``run`` against
+pickled ``init``/``step`` bit for bit on each.
+"""
+from __future__ import annotations
+
+import math
+import pickle
+
+import pytest
+import torch
+
+import motorsim_ppl as msp
+from motorsim_ppl.inference import fused_state
+from motorsim_ppl.inference.fused import FusedEngine
+from motorsim_ppl.models import demonstrators, reaching
+
+STREAMS, PARTICLES, FRAMES = 2, 33_000, 12   # 66,000 values per (B, P) array: past LARGE
+METHODS = {"bootstrap": {"proposal": "bootstrap"}, "rao_blackwell": {"rao_blackwellize": True},
+           "optimal_iid": {"proposal": "optimal", "qmc": False}}
+
+
+def clips():
+    targets = demonstrators.layout(5)
+    z = torch.stack([demonstrators.human_reach(targets, g, frames=FRAMES, seed=g).z for g in (1, 3)])
+    z[:, 4] = math.nan           # a frame without evidence: predict, do not resample
+    z[1, 7, 0] = math.nan        # one coordinate missing in one stream
+    return reaching.build(targets), z
+
+
+def summary(result):
+    return {"marginal": result.marginal("i"), "mean": result.mean("x"), "cov": result.cov("x"),
+            "log_evidence": result.log_evidence, "ess": result.ess_trace,
+            "distinct": result.extras["distinct_ancestors"]}
+
+
+def plain_paths(monkeypatch):
+    monkeypatch.setattr(fused_state, "LARGE", 1 << 62)
+    monkeypatch.setattr(fused_state, "DRAW_CHUNK", 1 << 62)
+
+
+@pytest.mark.parametrize("method", sorted(METHODS))
+def test_large_paths_agree_with_the_plain_ones(method, monkeypatch):
+    net, z = clips()
+    smc = msp.compile(net, particles=PARTICLES, seed=3, **METHODS[method])
+    assert isinstance(smc.engine, FusedEngine) and fused_state.is_large(STREAMS * PARTICLES)
+    large = summary(smc.run({"z": z}))
+    plain_paths(monkeypatch)
+    plain = summary(smc.run({"z": z}))
+    assert int(plain["distinct"].min()) < PARTICLES        # some frame resampled: the counts were exercised
+    for name, value in large.items():
+        if method == "rao_blackwell" and value.is_floating_point():   # regrouped float64 products
+            torch.testing.assert_close(value.nan_to_num(), plain[name].nan_to_num(), rtol=1e-9, atol=1e-11,
+                                       msg=name)
+        else:
+            assert torch.equal(value.nan_to_num(), plain[name].nan_to_num()), name
+
+
+@pytest.mark.parametrize("method", sorted(METHODS))
+def test_large_steps_resume_from_pickles_with_the_bits_of_a_run(method):
+    net, z = clips()
+    z = z[:, :6]
+    smc = msp.compile(net, particles=PARTICLES, seed=4, **METHODS[method])
+    whole = smc.run({"z": z})
+    state = smc.init(STREAMS)
+    for t in range(z.shape[1]):
+        state = pickle.loads(pickle.dumps(smc.step(state, {"z": z[:, t]})))
+        assert torch.equal(state.marginal("i"), whole.marginal("i")[:, t]), t
+        assert torch.equal(state.mean("x").nan_to_num(), whole.mean("x")[:, t].nan_to_num()), t
+    assert torch.equal(state.log_evidence, whole.log_evidence)
+
+
+def test_chunked_normals_are_the_bits_of_one_call():
+    """``Buffers.draw`` splits a large noise buffer into calls of ``DRAW_CHUNK`` normals: the same values."""
+    one, chunked = torch.Generator().manual_seed(7), torch.Generator().manual_seed(7)
+    size = 4 * fused_state.DRAW_CHUNK + 48
+    whole = torch.empty(size).normal_(generator=one)
+    parts = torch.empty(size)
+    for chunk in parts.split(fused_state.DRAW_CHUNK):
+        chunk.normal_(generator=chunked)
+    assert torch.equal(whole, parts)
