@@ -9,7 +9,6 @@ import numpy as np
 import torch
 
 from .bank_results import Readouts
-from .errors import ModelError
 from .exact_bank import KalmanBank
 from .graph.dbn import DBN
 from .inference.results import FilterResult
@@ -30,8 +29,8 @@ class IMMBank(KalmanBank):
         self.log_transition = log_transition.to(torch.float64)
         self.num_modes = self.num_configs
 
-    def run(self, observations: dict, progress: bool = False) -> FilterResult:
-        """Filter whole sequences ``{name: (T, ...) or (B, T, ...)}``; ``ess`` is NaN (no particles)."""
+    def _filter(self, observations: dict):
+        """``(IMMFiltered, step maps, streams, squeeze, frames)`` of a run (``inference/imm_bank.imm_filter``)."""
         from .inference.imm_bank import imm_filter
 
         z, mask, _, _, streams, squeeze, frames = self._observations(observations)
@@ -40,21 +39,40 @@ class IMMBank(KalmanBank):
         filtered = imm_filter(maps[0], maps[1], self.as_backend(self.plan.log_prior),
                               self.log_transition.numpy(), z, mask.transpose(1, 0, 2), self.plan.num_observed,
                               self.plan.first_absent)
-        weights = np.exp(filtered.log_weights)
+        return filtered, maps[1], streams, squeeze, frames
+
+    def _package(self, modes, streams: int, frames: int, squeeze: bool, method: str) -> FilterResult:
+        """The shared ``FilterResult`` of per-mode weights and moments ``modes`` (an ``IMMFiltered``)."""
         values = {n: v.expand(frames, -1) for n, v in self.plan.configurations.items()}
         readouts = Readouts(self, np.arange(streams), np.arange(self.num_modes), values)
-        readouts.add(0, frames, weights, filtered.mean, filtered.cov)     # one covariance class per mode
+        readouts.add(0, frames, np.exp(modes.log_weights), modes.mean, modes.cov)   # one covariance class per mode
         marginals, means, covs, active, _ = readouts.finish()
-        increments = torch.from_numpy(np.ascontiguousarray(filtered.log_increments.T))
+        increments = torch.from_numpy(np.ascontiguousarray(modes.log_increments.T))
         nan = torch.full(increments.shape, float("nan"), dtype=torch.float64)
         return FilterResult(marginals=marginals, means=means, covs=covs, active=active,
                             log_evidence_increments=increments, ess_trace=nan,
                             resampled_trace=torch.zeros(increments.shape, dtype=torch.bool), squeeze=squeeze,
-                            method=self.method)
+                            method=method)
 
-    def smooth(self, observations: dict):
-        raise ModelError("the IMM filter has no smoother here; msp.compile(net).smooth(obs) smooths by "
-                         "particles")
+    def run(self, observations: dict, progress: bool = False) -> FilterResult:
+        """Filter whole sequences ``{name: (T, ...) or (B, T, ...)}``; ``ess`` is NaN (no particles)."""
+        filtered, _, streams, squeeze, frames = self._filter(observations)
+        return self._package(filtered, streams, frames, squeeze, self.method)
+
+    def smooth(self, observations: dict, progress: bool = False, backward: str = "expectation_correction"
+               ) -> FilterResult:
+        """Smoothed ``p(n_t | obs_0:T-1)`` and moments by a backward pass over the IMM's per-mode Gaussians
+        (APPROXIMATE, as the filter; ``inference/imm_bank.imm_smooth``): ``backward`` is
+        ``"expectation_correction"`` (Barber 2006, default) or ``"kim"`` (Kim 1994). The filter's
+        log-evidence; ``method == "imm_approximate_smoothed"``.
+
+        Where the IMM is exact (one mode, or modes that never switch) it equals the Kalman bank's RTS smoother.
+        """
+        from .inference.imm_bank import imm_smooth
+
+        filtered, step, streams, squeeze, frames = self._filter(observations)
+        smoothed = imm_smooth(filtered, step, self.log_transition.numpy(), self.plan.num_observed, backward)
+        return self._package(smoothed, streams, frames, squeeze, f"{self.method}_smoothed")
 
 
 __all__ = ["IMMBank"]

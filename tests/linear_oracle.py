@@ -114,3 +114,117 @@ def switching_posterior(y, modes, Q, m0, P0, H, R, prior, transition):
     weights = np.exp(log_joint - log_joint.max(-1, keepdims=True))
     marginal = np.array([[weights[t, paths[:, t] == k].sum() for k in range(count)] for t in range(frames)])
     return marginal / marginal.sum(-1, keepdims=True), np.logaddexp.reduce(log_joint[-1])
+
+
+def _path_filter(y, F, Q, m0, P0, H, R):
+    """Kalman filter of every path: filtered and predicted moments ``(C, T, n[, n])`` and increments ``(T, C)``.
+
+    ``F`` ``(C, T, n, n)`` (frame 0 unused); a frame with any ``NaN`` predicts without updating.
+    """
+    count, frames, n = F.shape[0], y.shape[0], m0.shape[-1]
+    mean, cov = np.broadcast_to(m0, (count, n)).copy(), np.broadcast_to(P0, (count, n, n)).copy()
+    filtered_mean, filtered_cov = np.zeros((count, frames, n)), np.zeros((count, frames, n, n))
+    predicted_mean, predicted_cov = np.zeros_like(filtered_mean), np.zeros_like(filtered_cov)
+    increments_ = np.zeros((frames, count))
+    for t in range(frames):
+        if t > 0:
+            mean = np.einsum("cij,cj->ci", F[:, t], mean)
+            cov = F[:, t] @ cov @ np.swapaxes(F[:, t], -1, -2) + Q
+        predicted_mean[:, t], predicted_cov[:, t] = mean, cov
+        if not np.isnan(y[t]).any():
+            S = H @ cov @ H.T + R
+            residual = y[t] - mean @ H.T
+            solved = np.linalg.solve(S, residual[..., None])[..., 0]
+            increments_[t] = -0.5 * ((residual * solved).sum(-1) + np.linalg.slogdet(S)[1]
+                                     + len(y[t]) * np.log(2 * np.pi))
+            gain = cov @ H.T @ np.linalg.inv(S)
+            mean = mean + np.einsum("cij,cj->ci", gain, residual)
+            cov = cov - gain @ H @ cov
+        filtered_mean[:, t], filtered_cov[:, t] = mean, cov
+    return filtered_mean, filtered_cov, predicted_mean, predicted_cov, increments_
+
+
+def switching_smoother(y, modes, Q, m0, P0, H, R, prior, transition):
+    """Exact smoothing of a switching linear-Gaussian model by enumerating every mode path (``M^T`` RTS smoothers).
+
+    Returns ``p(m_t | y_0:T-1)`` ``(T, M)`` and the smoothed mixture mean ``(T, n)`` and covariance
+    ``(T, n, n)`` of the state; step ``t`` uses ``modes[m_t]`` as in ``switching_posterior``.
+    """
+    import itertools
+
+    frames, count = y.shape[0], modes.shape[0]
+    paths = np.array(list(itertools.product(range(count), repeat=frames)))               # (C, T)
+    F = modes[paths]
+    mean, cov, ahead, spread, inc = _path_filter(y, F, Q, m0, P0, H, R)
+    smoothed_mean, smoothed_cov = mean.copy(), cov.copy()
+    for t in range(frames - 2, -1, -1):
+        gain = cov[:, t] @ np.swapaxes(F[:, t + 1], -1, -2) @ np.linalg.inv(spread[:, t + 1])
+        smoothed_mean[:, t] = mean[:, t] + np.einsum("cij,cj->ci", gain, smoothed_mean[:, t + 1] - ahead[:, t + 1])
+        smoothed_cov[:, t] = cov[:, t] + gain @ (smoothed_cov[:, t + 1] - spread[:, t + 1]) @ np.swapaxes(gain, -1, -2)
+    log_prior = np.log(prior[paths[:, 0]]) + np.log(transition[paths[:, :-1], paths[:, 1:]]).sum(-1)
+    log_joint = inc.sum(0) + log_prior
+    weights = np.exp(log_joint - log_joint.max())
+    weights /= weights.sum()
+    marginal = np.stack([np.bincount(paths[:, t], weights=weights, minlength=count) for t in range(frames)])
+    total = np.einsum("c,ctn->tn", weights, smoothed_mean)
+    centred = smoothed_mean - total
+    total_cov = np.einsum("c,ctnm->tnm", weights, smoothed_cov + centred[..., None] * centred[..., None, :])
+    return marginal, total, total_cov
+
+
+def imm_kim_reference(y, modes, Q, m0, P0, H, R, prior, transition, correct=True):
+    """The IMM filter (Blom & Bar-Shalom 1988) and its backward pass, written as plain loops: Kim's smoother
+    (Kim 1994) with Barber's expectation correction (2006, mean approximation) of the mode weights, or,
+    ``correct=False``, without it.
+
+    Returns ``(filtered weights (T, M), smoothed weights (T, M), smoothed per-mode means (T, M, n),
+    smoothed per-mode covariances (T, M, n, n))``; a frame with any ``NaN`` predicts only.
+    """
+    frames, count, n = y.shape[0], modes.shape[0], m0.shape[-1]
+    weights, means, covs = np.zeros((frames, count)), np.zeros((frames, count, n)), np.zeros((frames, count, n, n))
+    for t in range(frames):
+        for j in range(count):
+            if t == 0:
+                prior_weight, mean, cov = prior[j], m0.copy(), P0.copy()
+            else:
+                mixing = weights[t - 1] * transition[:, j]
+                prior_weight = mixing.sum()
+                mixing = mixing / prior_weight
+                mixed = sum(mixing[i] * means[t - 1, i] for i in range(count))
+                spread = [means[t - 1, i] - mixed for i in range(count)]
+                mixed_cov = sum(mixing[i] * (covs[t - 1, i] + np.outer(spread[i], spread[i])) for i in range(count))
+                mean, cov = modes[j] @ mixed, modes[j] @ mixed_cov @ modes[j].T + Q
+            likelihood = 1.0
+            if not np.isnan(y[t]).any():
+                S = H @ cov @ H.T + R
+                residual = y[t] - H @ mean
+                likelihood = np.exp(-0.5 * residual @ np.linalg.solve(S, residual)) / np.sqrt(
+                    np.linalg.det(2 * np.pi * S))
+                gain = cov @ H.T @ np.linalg.inv(S)
+                mean, cov = mean + gain @ residual, cov - gain @ H @ cov
+            weights[t, j], means[t, j], covs[t, j] = prior_weight * likelihood, mean, cov
+        weights[t] /= weights[t].sum()
+    smoothed, smoothed_mean, smoothed_cov = weights.copy(), means.copy(), covs.copy()
+    for t in range(frames - 2, -1, -1):
+        pair = np.zeros((count, count))
+        pair_mean, pair_cov = np.zeros((count, count, n)), np.zeros((count, count, n, n))
+        for k in range(count):
+            backward = weights[t] * transition[:, k]
+            for j in range(count):
+                ahead = modes[k] @ means[t, j]
+                spread = modes[k] @ covs[t, j] @ modes[k].T + Q
+                gain = covs[t, j] @ modes[k].T @ np.linalg.inv(spread)
+                pair_mean[j, k] = means[t, j] + gain @ (smoothed_mean[t + 1, k] - ahead)
+                pair_cov[j, k] = covs[t, j] + gain @ (smoothed_cov[t + 1, k] - spread) @ gain.T
+                if correct:
+                    residual = smoothed_mean[t + 1, k] - ahead
+                    backward[j] *= np.exp(-0.5 * residual @ np.linalg.solve(spread, residual)) / np.sqrt(
+                        np.linalg.det(spread))
+            pair[:, k] = backward / backward.sum() * smoothed[t + 1, k]
+        smoothed[t] = pair.sum(1)
+        for j in range(count):
+            given = pair[j] / smoothed[t, j]
+            smoothed_mean[t, j] = given @ pair_mean[j]
+            centred = pair_mean[j] - smoothed_mean[t, j]
+            smoothed_cov[t, j] = np.einsum("k,knm->nm", given, pair_cov[j] + centred[:, :, None] * centred[:, None, :])
+    return weights, smoothed, smoothed_mean, smoothed_cov

@@ -14,6 +14,27 @@ the covariances depend on the data, so nothing is shared across streams here (un
 exact bank); a frame is a handful of batched operations over ``(B, K)``. A mode no previous
 mode can reach (``c_j = 0``) keeps its own Gaussian.
 
+Smoothing (``imm_smooth``) is a backward pass over the filter's per-mode Gaussians, APPROXIMATE
+in the same way (it merges each mode's mixture into one Gaussian). With the filtered per-mode
+moments ``(m_t^j, P_t^j)``, weights ``w_t(j)`` and the smoothed ones of frame ``t + 1``
+(``M_{t+1}(k)``, ``m'^k``, ``P'^k``)::
+
+    a^jk  = F_k m_t^j + f_k,   S^jk = F_k P_t^j F_k^T + Q_k               predicted, latent rows
+    J^jk  = P_t^j F_k^T (S^jk)^{-1}                                      one RTS gain per mode pair
+    m^jk  = m_t^j + J^jk (m'^k - a^jk),   P^jk = P_t^j + J^jk (P'^k - S^jk) J^jk^T
+    p(j | k, z_0:T-1) ~= w_t(j) T_jk N(m'^k; a^jk, S^jk) / (sum over j of the same)
+    p(j, k | z_0:T-1) = M_{t+1}(k) p(j | k, z_0:T-1),   M_t(j) = sum_k p(j, k | z_0:T-1)
+    (m'^j, P'^j) = moments of sum_k p(k | j, z_0:T-1) N(m^jk, P^jk)
+
+The mode weights are Barber's expectation correction (2006, "mean" approximation: the smoothed
+``x_{t+1}`` given ``k`` is taken at its mean ``m'^k``). ``backward="kim"`` drops the Gaussian factor,
+Kim's (1994; Murphy 1998, "Switching Kalman filters", §4) assumption that ``k_t`` is independent of
+``z_{t+1:}`` given ``k_{t+1}``: wrong when the mode drives the dynamics, as a manoeuvre does. Against
+enumeration of every mode path (3 modes, 8 frames, 6 clips of ``models/manoeuvring``) the mean
+TV of the smoothed mode marginal is 0.002-0.154 with the correction and 0.026-0.28 with Kim's.
+
+Where the IMM is exact (one mode, or a mode that never switches) this is the bank's RTS smoother.
+
 Shapes: ``B`` streams, ``K`` modes, ``N`` block dims, ``d`` observed, ``n`` latent state dims.
 Nothing here imports ``motorsim_ppl.graph``.
 """
@@ -24,7 +45,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ..errors import InferenceError
+from ..errors import InferenceError, ModelError
 from .kalman_bank import lq_lower
 
 LOG_2PI = math.log(2 * math.pi)
@@ -121,4 +142,95 @@ def imm_filter(first, step, log_prior, log_transition, values, present, num_obse
     return IMMFiltered(*(np.stack([o[i] for o in out]) for i in range(4)))
 
 
-__all__ = ["IMMFiltered", "imm_filter"]
+def _log_normalised(log_values: np.ndarray, axis: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(log sum exp along axis (keepdims), log_values minus it)``; an all ``-inf`` slice stays ``-inf``."""
+    top = log_values.max(axis, keepdims=True)
+    safe = np.where(np.isfinite(top), top, 0.0)
+    with np.errstate(divide="ignore"):
+        total = np.log(np.exp(log_values - safe).sum(axis, keepdims=True)) + safe
+    return total, np.where(np.isfinite(total), log_values - np.where(np.isfinite(total), total, 0.0), -np.inf)
+
+
+def _pair_gains(mean, cov, transition, offset, noise):
+    """Per mode pair ``(j, k)``: ``(a^jk (B, j, k, n), S^jk (B, j, k, n, n), J^jk (B, j, k, n, n))``.
+
+    A singular ``S`` (a deterministic latent) takes the pseudo-inverse, as the bank's RTS does.
+    """
+    ahead = np.einsum("kac,bjc->bjka", transition, mean) + offset
+    spread = np.einsum("kac,bjcd->bjkad", transition, cov)                        # F_k P_t^j
+    predicted = np.einsum("bjkad,ked->bjkae", spread, transition) + noise
+    predicted = 0.5 * (predicted + predicted.swapaxes(-1, -2))
+    try:
+        gain = np.linalg.solve(predicted, spread).swapaxes(-1, -2)                # (S^-1 F P)^T = P F^T S^-1
+    except np.linalg.LinAlgError:
+        gain = (np.linalg.pinv(predicted, hermitian=True) @ spread).swapaxes(-1, -2)
+    return ahead, predicted, gain
+
+
+def _log_density(residual, cov):
+    """``log N(residual; 0, cov)`` up to a constant, ``(...)``; zero where ``cov`` is singular (a deterministic
+    latent has no density to weigh the modes by: those pairs keep Kim's weights)."""
+    sign, log_det = np.linalg.slogdet(cov)
+    regular = sign > 0
+    safe = np.where(regular[..., None, None], cov, np.eye(cov.shape[-1]))
+    solved = np.linalg.solve(safe, residual[..., None])[..., 0]
+    return np.where(regular, -0.5 * (residual * solved).sum(-1) - 0.5 * np.where(regular, log_det, 0.0), 0.0)
+
+
+def _backward_step(log_weights, mean, cov, later, step_maps, log_transition, correct: bool):
+    """One frame of the backward pass: ``(log M_t (B, K), m'_t (B, K, n), P'_t (B, K, n, n))``;
+    ``correct``: Barber's expectation correction of the mode weights, else Kim's."""
+    later_log_weights, later_mean, later_cov = later
+    ahead, predicted, gain = _pair_gains(mean, cov, *step_maps)
+    pair_mean = mean[:, :, None] + (gain @ (later_mean[:, None] - ahead)[..., None])[..., 0]
+    pair_cov = cov[:, :, None] + gain @ (later_cov[:, None] - predicted) @ gain.swapaxes(-1, -2)
+    # Kim: p(k_t = j | k_t+1 = k, z_0:t) = w_t(j) T_jk / c_k, then times M_t+1(k).
+    log_backward = log_weights[:, :, None] + log_transition[None]
+    if correct:
+        log_backward = log_backward + _log_density(later_mean[:, None] - ahead, predicted)
+    _, backward = _log_normalised(log_backward, 1)
+    log_pair = backward + later_log_weights[:, None, :]                            # (B, j, k)
+    log_smoothed, log_given = _log_normalised(log_pair, 2)                         # p(k | j, z_0:T-1)
+    given = np.exp(log_given)
+    # A mode with no smoothed mass gets its own pair's moments (any finite Gaussian serves: weight 0).
+    given = np.where(np.isfinite(log_smoothed), given, np.eye(given.shape[-1])[None])
+    smoothed_mean = np.einsum("bjk,bjkn->bjn", given, pair_mean)
+    centred = pair_mean - smoothed_mean[:, :, None]
+    smoothed_cov = np.einsum("bjk,bjknm->bjnm", given, pair_cov + centred[..., None] * centred[..., None, :])
+    return log_smoothed[..., 0], smoothed_mean, 0.5 * (smoothed_cov + smoothed_cov.swapaxes(-1, -2))
+
+
+BACKWARD_PASSES = ("expectation_correction", "kim")
+
+
+def imm_smooth(filtered: IMMFiltered, step, log_transition, num_observed: int,
+               backward: str = "expectation_correction") -> IMMFiltered:
+    """The backward pass over an ``imm_filter`` run (APPROXIMATE; see the module docstring).
+
+    Parameters
+    ----------
+    filtered : what ``imm_filter`` returned.
+    step : ``(F (K, N, n), f (K, N), H (K, N, N_h))`` the step maps per mode (observed rows first).
+    log_transition : ``(K, K)`` indexed ``[previous, current]``.
+    backward : ``"expectation_correction"`` (Barber 2006, the default) or ``"kim"`` (Kim 1994).
+
+    Returns an ``IMMFiltered`` whose ``log_weights`` are the smoothed ``log p(k_t | z_0:T-1)`` and
+    ``mean``/``cov`` the smoothed per-mode moments; ``log_increments`` are the filter's.
+    Shapes: as ``IMMFiltered``.
+    """
+    if backward not in BACKWARD_PASSES:
+        raise ModelError(f"backward must be one of {BACKWARD_PASSES}, got {backward!r}")
+    d = num_observed
+    noise = step[2] @ step[2].swapaxes(-1, -2)
+    step_maps = (step[0][:, d:], step[1][:, d:], noise[:, d:, d:][None, None])
+    later = (filtered.log_weights[-1], filtered.mean[-1], filtered.cov[-1])
+    out = [later]
+    for t in range(filtered.mean.shape[0] - 2, -1, -1):
+        later = _backward_step(filtered.log_weights[t], filtered.mean[t], filtered.cov[t], later, step_maps,
+                               log_transition, backward == "expectation_correction")
+        out.append(later)
+    log_weights, mean, cov = (np.stack([o[i] for o in out[::-1]]) for i in range(3))
+    return IMMFiltered(log_weights, filtered.log_increments, mean, cov)
+
+
+__all__ = ["BACKWARD_PASSES", "IMMFiltered", "imm_filter", "imm_smooth"]
