@@ -21,14 +21,13 @@ on the bank's device.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
 
 import numpy as np
 import torch
 
 from .errors import InferenceError
 from .inference.kalman_bank import apply_classes, logsumexp
-from .inference.results import FilterResult
+from .inference.results import FilterResult, LazyTable
 
 
 def _tensor(array, bank) -> torch.Tensor:
@@ -117,7 +116,7 @@ class Readouts:
         return marginals, means, covs, active, cat(self.weights).swapaxes(0, 1)
 
 
-class EvidenceByValue(Mapping):
+class EvidenceByValue(LazyTable):
     """``{name: (B, T, card)}`` cumulative ``log p(z_0:t | name = v)`` for static discrete latents, computed
     when first read (a run over many configurations need not pay for it).
 
@@ -128,21 +127,9 @@ class EvidenceByValue(Mapping):
     """
 
     def __init__(self, bank, log_joint):
-        self.bank, self.log_joint, self.cache = bank, log_joint, {}
-        self.names = [n for n in bank.plan.discrete if n not in bank.plan.deterministic]
-
-    def __iter__(self):
-        return iter(self.names)
-
-    def __len__(self):
-        return len(self.names)
-
-    def __getitem__(self, name):
-        if name not in self.names:
-            raise KeyError(name)
-        if name not in self.cache:
-            self.cache[name] = self._compute(name)
-        return self.cache[name]
+        super().__init__()
+        self.bank, self.log_joint = bank, log_joint
+        self.names = tuple(n for n in bank.plan.discrete if n not in bank.plan.deterministic)
 
     def _compute(self, name):
         bank, log_joint = self.bank, self.log_joint

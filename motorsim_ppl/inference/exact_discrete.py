@@ -42,13 +42,12 @@ log-evidence increments ``(B, T)``. Everything is differentiable torch code:
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import torch
 
 from ..errors import InferenceError, ModelError
-from .results import FilterResult
+from .results import FilterResult, LazyTable
 
 BATCH = 0  # variable id of the stream axis in every contraction
 
@@ -384,7 +383,7 @@ class DiscreteForward:
                             method=method or self.method)
 
 
-class ClampedEvidence(Mapping):
+class ClampedEvidence(LazyTable):
     """``{name: (B, T, card)}`` cumulative ``log p(obs_0:t | name_t = v)`` of discrete latents, computed when read.
 
     Static latents, per value ``v``: the forward pass with ``name`` clamped gives ``log p(obs_0:t, name = v)``,
@@ -396,22 +395,13 @@ class ClampedEvidence(Mapping):
     """
 
     def __init__(self, engine: DiscreteForward, values: dict, present: dict, frames: int):
+        super().__init__()
         self.engine, self.values, self.present, self.frames = engine, values, present, frames
-        self.static, self.cache = engine.static_latents(), {}
+        self.static = engine.static_latents()
         self.names = tuple(n for n in engine.latent if n in engine.template.cards)
 
-    def __iter__(self):
-        return iter(self.names)
-
-    def __len__(self):
-        return len(self.names)
-
-    def __getitem__(self, name):
-        if name not in self.names:
-            raise KeyError(name)
-        if name not in self.cache:
-            self.cache[name] = self._compute(name) if name in self.static else self._by_bayes_rule(name)
-        return self.cache[name]
+    def _compute(self, name):
+        return self._by_clamping(name) if name in self.static else self._by_bayes_rule(name)
 
     def _by_bayes_rule(self, name):
         observed = set(self.engine.template.observed)
@@ -424,7 +414,7 @@ class ClampedEvidence(Mapping):
         # A value the prior rules out has no conditional evidence: -inf, as for static latents.
         return torch.where(prior > 0, joint - torch.log(prior.clamp_min(1e-300)), torch.full_like(joint, -math.inf))
 
-    def _compute(self, name):
+    def _by_clamping(self, name):
         observed = set(self.engine.template.observed)
         first = {n: v[:, :1] for n, v in self.values.items()}
         blank = {n: (torch.zeros_like(p[:, :1]) if n in observed else p[:, :1]) for n, p in self.present.items()}

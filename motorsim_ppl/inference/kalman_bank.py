@@ -94,26 +94,36 @@ def _lower_mask(num: int) -> np.ndarray:
     return np.tril(np.ones((num, num)))
 
 
-class _Numpy:
+class _Backend:
+    """What both backends share, written once on their primitives."""
+
+    @classmethod
+    def cholesky(cls, x, strict: bool = False):
+        """Lower Cholesky factor; ``strict``: ``None`` when ``x`` is not positive-definite."""
+        lower = cls.cholesky_or_none(x)
+        if lower is not None or strict:
+            return lower
+        # Singular only when a noise scale is 0 in an observed direction: a jitter of
+        # 1e-12 of the scale keeps the factor finite (as inference.gaussian.condition does).
+        scale = max(cls.max_abs(cls.diagonal(x)), 1e-300)
+        lower = cls.cholesky_or_none(x + 1e-12 * scale * cls.asarray(np.eye(x.shape[-1]), x))
+        if lower is None:
+            raise np.linalg.LinAlgError("covariance not positive-definite even with a jitter of 1e-12 of its scale")
+        return lower
+
+
+class _Numpy(_Backend):
     """Array operations for the numpy backend (float64, CPU)."""
 
-    stack = staticmethod(np.stack)
-    einsum = staticmethod(np.einsum)
-    log = staticmethod(np.log)
-    abs = staticmethod(np.abs)
+    stack, einsum, log, abs = (staticmethod(f) for f in (np.stack, np.einsum, np.log, np.abs))
 
     @staticmethod
-    def cholesky(x, strict: bool = False):
-        """Lower Cholesky factor; ``strict``: ``None`` when ``x`` is not positive-definite."""
+    def cholesky_or_none(x):
+        """Lower Cholesky factor, or ``None`` when ``x`` is not positive-definite."""
         try:
             return np.linalg.cholesky(x)
         except np.linalg.LinAlgError:
-            if strict:
-                return None
-            # Singular only when a noise scale is 0 in an observed direction: a jitter of
-            # 1e-12 of the scale keeps the factor finite (as inference.gaussian.condition does).
-            scale = np.abs(np.diagonal(x, axis1=-2, axis2=-1)).max()
-            return np.linalg.cholesky(x + 1e-12 * max(scale, 1e-300) * np.eye(x.shape[-1]))
+            return None
 
     @staticmethod
     def solve_lower(lower, right):
@@ -165,24 +175,16 @@ class _Numpy:
         return np.asarray(x, dtype=np.float64)
 
 
-class _Torch:
+class _Torch(_Backend):
     """Array operations for the torch backend (autograd, any device)."""
 
-    stack = staticmethod(torch.stack)
-    einsum = staticmethod(torch.einsum)
-    log = staticmethod(torch.log)
-    abs = staticmethod(torch.abs)
+    stack, einsum, log, abs = (staticmethod(f) for f in (torch.stack, torch.einsum, torch.log, torch.abs))
 
     @staticmethod
-    def cholesky(x, strict: bool = False):
-        """Lower Cholesky factor; ``strict``: ``None`` when ``x`` is not positive-definite."""
+    def cholesky_or_none(x):
+        """Lower Cholesky factor, or ``None`` when ``x`` is not positive-definite."""
         lower, info = torch.linalg.cholesky_ex(x)
-        if bool((info > 0).any()):
-            if strict:
-                return None
-            scale = x.diagonal(dim1=-2, dim2=-1).abs().max().clamp_min(1e-300)
-            lower = torch.linalg.cholesky(x + 1e-12 * scale * torch.eye(x.shape[-1], dtype=x.dtype, device=x.device))
-        return lower
+        return None if bool((info > 0).any()) else lower
 
     @staticmethod
     def solve_lower(lower, right):

@@ -155,6 +155,35 @@ class FilterResult:
         return diagnostics
 
 
+class LazyTable(Mapping):
+    """A read-only ``{name: value}`` whose values are computed when first read, then kept.
+
+    Subclasses give ``names`` (the keys, in order) and ``_compute(name)``; exact engines use it for
+    per-value evidence tables, which a run over many configurations need not pay for unless read.
+    """
+
+    names: tuple = ()
+
+    def __init__(self):
+        self.cache: dict = {}
+
+    def __iter__(self):
+        return iter(self.names)
+
+    def __len__(self):
+        return len(self.names)
+
+    def __getitem__(self, name):
+        if name not in self.names:
+            raise KeyError(name)
+        if name not in self.cache:
+            self.cache[name] = self._compute(name)
+        return self.cache[name]
+
+    def _compute(self, name):
+        raise NotImplementedError
+
+
 def distinct(ancestors: torch.Tensor) -> torch.Tensor:
     """How many different indices each stream's ancestor vector holds: ``(B, P)`` -> ``(B,)``."""
     hit = torch.zeros(ancestors.shape, dtype=torch.bool).scatter_(1, ancestors.long(), True)
