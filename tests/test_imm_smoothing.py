@@ -16,7 +16,7 @@ import pytest
 import torch
 
 import motorsim_ppl as msp
-from motorsim_ppl.exact import imm_approximate
+from motorsim_ppl.compiler.exact import imm_approximate
 from motorsim_ppl.models import demonstrators, manoeuvring, reaching
 
 STAY = 0.9

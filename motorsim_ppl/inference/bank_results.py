@@ -25,9 +25,9 @@ import math
 import numpy as np
 import torch
 
-from .errors import InferenceError
-from .inference.kalman_bank import apply_classes, logsumexp
-from .inference.results import FilterResult, LazyTable
+from ..errors import InferenceError
+from .kalman_bank import apply_classes, logsumexp
+from .results import FilterResult, LazyTable
 
 
 def _tensor(array, bank) -> torch.Tensor:

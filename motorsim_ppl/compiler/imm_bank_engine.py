@@ -8,10 +8,10 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .bank_results import Readouts
+from ..graph.dbn import DBN
+from ..inference.bank_results import Readouts
+from ..inference.results import FilterResult
 from .exact_bank import KalmanBank
-from .graph.dbn import DBN
-from .inference.results import FilterResult
 
 
 class IMMBank(KalmanBank):
@@ -31,7 +31,7 @@ class IMMBank(KalmanBank):
 
     def _filter(self, observations: dict):
         """``(IMMFiltered, step maps, streams, squeeze, frames)`` of a run (``inference/imm_bank.imm_filter``)."""
-        from .inference.imm_bank import imm_filter
+        from ..inference.imm_bank import imm_filter
 
         z, mask, _, _, streams, squeeze, frames = self._observations(observations)
         maps = [tuple(self.as_backend(m) for m in (s.transition, s.offset, s.noise_factor))
@@ -68,7 +68,7 @@ class IMMBank(KalmanBank):
 
         Where the IMM is exact (one mode, or modes that never switch) it equals the Kalman bank's RTS smoother.
         """
-        from .inference.imm_bank import imm_smooth
+        from ..inference.imm_bank import imm_smooth
 
         filtered, step, streams, squeeze, frames = self._filter(observations)
         smoothed = imm_smooth(filtered, step, self.log_transition.numpy(), self.plan.num_observed, backward)
