@@ -24,6 +24,7 @@ from ..graph.dbn import DBN
 from ..graph.spaces import Discrete, Real
 from ..inference.fused import FusedProgram, FusedSlice
 from ..inference.fused_block import GaussianBlock
+from ..inference.fused_state import Workspace, is_large
 from .observations import ObservationChecker
 
 SUPPORTED = (cpds.Table, cpds.Persist, cpds.Sticky, cpds.Gaussian, cpds.LinearGaussian, cpds.Attractor,
@@ -227,12 +228,21 @@ def real_kernels(node, cpd, spaces, constants):
 
     if isinstance(scale, float):
         constant = -dim * (math.log(scale) + half_log_two_pi)
+        work = Workspace()
 
         def log_prob(current, previous, value, mask=None):
-            difference = mean(current, previous, None) - value
-            if mask is not None:   # (D, B, 1): 1 where the coordinate was observed (per-dimension missing data)
+            predicted = mean(current, previous, None)
+            if not is_large(predicted[0].numel()):
+                difference = predicted - value
+                if mask is not None:   # (D, B, 1): 1 where the coordinate was observed (per-dimension missing data)
+                    difference.mul_(mask)
+                return torch.linalg.vecdot(difference, difference, dim=0), -0.5 / scale ** 2
+            # The same products and sum as ``vecdot``, in buffers kept from frame to frame.
+            difference, squared_norm = work.get(predicted.shape, predicted.dtype, predicted.device)
+            torch.sub(predicted, value, out=difference)
+            if mask is not None:
                 difference.mul_(mask)
-            return torch.linalg.vecdot(difference, difference, dim=0), -0.5 / scale ** 2
+            return torch.sum(difference.square_(), 0, out=squared_norm), -0.5 / scale ** 2
     else:
         constant = -dim * half_log_two_pi
 

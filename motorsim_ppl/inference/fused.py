@@ -33,7 +33,7 @@ import torch
 
 from ..errors import InferenceError
 from .fused_block import GaussianBlock, apply_block, observed_block_values
-from .fused_state import Buffers, FrameData, FusedState, StepInfo, frame_data, summary_slabs
+from .fused_state import Buffers, FrameData, FusedState, StepInfo, frame_data, is_large, summary_slabs
 from .results import FilterResult
 
 # Runs of up to this many particles in all keep their buffers for the next run (larger ones are bound by
@@ -204,8 +204,12 @@ class FusedEngine:
         generator = torch.Generator(device=program.device).manual_seed(self.seed)
         log_weights = self.initial_log_weights(streams)
         slabs = summary_slabs(program, frames, streams)
-        record = {"log_normaliser": [], "square_sum": [], "resampled": [], "ancestors": {}}
-        lineage = torch.empty(frames, streams, num, dtype=torch.long, device=program.device)
+        record = {"log_normaliser": [], "square_sum": [], "resampled": [], "ancestors": {},
+                  "distinct": torch.full((streams, frames), num, dtype=torch.long, device=program.device)}
+        # Large runs count each resampled frame's distinct parents as they go (systematic ancestors are
+        # sorted: one comparison pass) instead of keeping a (T, B, P) lineage for one scatter at the end.
+        lineage = None if buffers.large else torch.empty(frames, streams, num, dtype=torch.long,
+                                                         device=program.device)
         steps = range(frames)
         if progress:
             from tqdm.auto import tqdm
@@ -221,7 +225,10 @@ class FusedEngine:
             record["log_normaliser"].append(log_normaliser)
             record["square_sum"].append(square_sum)
             record["resampled"].append(resample)
-            if ancestors is not None:   # kept for the diagnostics' count of distinct parents
+            if ancestors is not None and lineage is None:
+                record["distinct"][:, t] = buffers.distinct_sorted(ancestors) if buffers.sorted_ancestors \
+                    else distinct_parents(ancestors)
+            elif ancestors is not None:   # kept for the diagnostics' count of distinct parents
                 record["ancestors"][t] = lineage[t].copy_(ancestors)
         if streams * num <= REUSED_BUFFERS_MAX:
             self.spare_buffers = (streams, buffers)
@@ -234,7 +241,8 @@ class FusedEngine:
         a run takes the spare set (so two runs at once never share one), and hands it back at the end.
         """
         spare, self.spare_buffers = self.spare_buffers, None
-        if spare is not None and spare[0] == streams:
+        # (A test may move ``fused_state.LARGE`` between runs: kept buffers must still be on the right side.)
+        if spare is not None and spare[0] == streams and spare[1].large == is_large(streams * self.num_particles):
             return spare[1].reset()
         return Buffers(self.program, streams, self.num_particles)
 
@@ -357,7 +365,7 @@ class FusedEngine:
         increments = log_normaliser + data.constants
         total = accumulated(increments)
         marginals, active, means, covs = slabs.read(self.program)
-        distinct = torch.full((streams, len(data)), self.num_particles, dtype=torch.long, device=increments.device)
+        distinct = record["distinct"]
         if record["ancestors"]:
             frames = list(record["ancestors"])
             distinct[:, frames] = distinct_parents(torch.stack([record["ancestors"][t] for t in frames], 1))
