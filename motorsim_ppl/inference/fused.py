@@ -210,6 +210,7 @@ class FusedEngine:
         # sorted: one comparison pass) instead of keeping a (T, B, P) lineage for one scatter at the end.
         lineage = None if buffers.large else torch.empty(frames, streams, num, dtype=torch.long,
                                                          device=program.device)
+        lineage_rows = lineage.unbind(0) if lineage is not None else ()   # views made once, not per frame
         steps = range(frames)
         if progress:
             from tqdm.auto import tqdm
@@ -229,7 +230,7 @@ class FusedEngine:
                 record["distinct"][:, t] = buffers.distinct_sorted(ancestors) if buffers.sorted_ancestors \
                     else distinct_parents(ancestors)
             elif ancestors is not None:   # kept for the diagnostics' count of distinct parents
-                record["ancestors"][t] = lineage[t].copy_(ancestors)
+                record["ancestors"][t] = lineage_rows[t].copy_(ancestors)
         if streams * num <= REUSED_BUFFERS_MAX:
             self.spare_buffers = (streams, buffers)
         return self.result(record, data, slabs, streams, squeeze)

@@ -135,9 +135,15 @@ def frame_data(program, values: dict, present: dict, start: int = 0) -> Frames:
             constants[:, span] += constant if fraction is None else constant * fraction[:, span]
     by_frame = constants.t().unbind(0) if frames else ()
     observed = any_seen.t().unbind(0) if frames else ()
+    # Dicts empty on every frame are shared (none is written to after this).
+    none: dict = {}
+
+    def at(table: dict, t: int) -> dict:
+        return {n: v[t] for n, v in table.items()} if table else none
+
+    frame_masks = {t: {n: m for (n, s), m in masks.items() if s == t} for t in {s for _, s in masks}}
     out = Frames(FrameData({n: v[t] for n, v in per_frame.items()}, {n: s[t] for n, s in seen.items()},
-                           {n: a[t] for n, a in absent.items()}, {n: m for (n, s), m in masks.items() if s == t},
-                           by_frame[t], {n: c[t] for n, c in coordinates.items()}, observed[t],
+                           at(absent, t), frame_masks.get(t, none), by_frame[t], at(coordinates, t), observed[t],
                            any(s[t] for s in seen.values())) for t in range(frames))
     out.constants, out.observed = constants, any_seen
     return out
@@ -178,12 +184,13 @@ class Slabs:
                 active[name] = (counts > 0).sum(-1)
         if program.real_dims:
             moments = self.moments.transpose(0, 1).double()   # (B, T, E + 1, E + 1)
+            # Every node's mean and covariance at once (each node reads its own rows of them).
+            mean_all = moments[:, :, :-1, -1].clone()
+            cov_all = moments[:, :, :-1, :-1] - mean_all.unsqueeze(-1) * mean_all.unsqueeze(-2)
+            if self.shared_cov is not None:   # within-particle spread: the block's Gaussian
+                cov_all += self.shared_cov.transpose(0, 1)
             for name, (a, b) in program.real_slots.items():
-                mean = moments[:, :, a:b, -1]
-                covs[name] = moments[:, :, a:b, a:b] - mean.unsqueeze(-1) * mean.unsqueeze(-2)
-                if self.shared_cov is not None:   # within-particle spread: the block's Gaussian
-                    covs[name] = covs[name] + self.shared_cov.transpose(0, 1)[:, :, a:b, a:b]
-                means[name] = mean.clone()
+                means[name], covs[name] = mean_all[:, :, a:b], cov_all[:, :, a:b, a:b]
         if self.start == 0:
             for name in absent0 & set(marginals):
                 marginals[name][:, 0], active[name][:, 0] = math.nan, 0
