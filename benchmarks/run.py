@@ -12,7 +12,8 @@ figures it is compared with, so the ratios hold on a loaded or a quiet machine
     (the time torch takes to draw the 4 normals per particle-step: u and x
     noise in 2-D); medians of interleaved repeats.
 (b) 1,000 streams x 500 particles in one batched run: particle-steps per
-    second as a fraction of the RNG bound's rate.
+    second as a fraction of the RNG bound's rate (the fastest of: a large
+    buffer, the run's normals at its call sizes, and in L2-sized chunks).
 (c) repertoire size: 5 -> 1,000 (-> 10,000) targets at 500 particles.
 (d) scaling in particles (100 -> 100,000) and streams (1 -> 2,000), each in a
     fresh subprocess so its peak resident memory (``VmHWM``) is its own;
@@ -203,6 +204,20 @@ def rng_at_call_size_fn(streams, particles, frames=FRAMES):
     return run
 
 
+def rng_chunked_fn(streams, particles, frames=FRAMES, chunk=1 << 16):
+    """The normals of one run drawn into one reused ``(4, B, P)`` buffer, ``chunk`` at a time (``chunk``
+    float32 fit in L2; torch's draw of a multiple of 16 normals gives the bits of one call)."""
+    gen, buffer = torch.Generator().manual_seed(0), torch.empty(4, streams, particles)
+    parts = buffer.view(-1).split(chunk)
+
+    def run():
+        for _ in range(frames):
+            for part in parts:
+                part.normal_(generator=gen)
+
+    return run
+
+
 # -- timing ---------------------------------------------------------------------------
 def interleaved(fns: dict, repeats: int, cpu: dict | None = None) -> dict:
     """Median wall seconds per call of each function, the calls interleaved round-robin after one warm-up each.
@@ -330,14 +345,17 @@ def batched(streams: int, repeats: int) -> dict:
     z = clips(targets, streams, seed=1)
     fns = {"ours": ours_fn(targets, z, particles), "fused": ours_fn(targets, z, particles, backend="fused"),
            "rao_blackwell": ours_fn(targets, z, particles, "rao_blackwell", backend="fused"),
-           "naive_torch": naive_fn(targets, z, particles), "rng_call_size": rng_at_call_size_fn(streams, particles)}
+           "naive_torch": naive_fn(targets, z, particles), "rng_call_size": rng_at_call_size_fn(streams, particles),
+           "rng_chunked": rng_chunked_fn(streams, particles)}
     cpu: dict = {}
     seconds = interleaved(fns, repeats, cpu)
     steps = streams * particles * FRAMES
-    # ``rng_call_size`` draws the run's 4 normals per particle-step interleaved with the contenders: the
-    # bound is the faster of it and the large-buffer rate, so a quiet moment cannot flatter the ratio.
-    rate = max(rng_rate(), steps / seconds["rng_call_size"])
-    cpu_rate = max(rng_rate(cpu=True), steps / cpu["rng_call_size"])
+    # ``rng_call_size`` and ``rng_chunked`` draw the run's 4 normals per particle-step interleaved with the
+    # contenders: the bound is the fastest of them and the large-buffer rate, so neither a quiet moment nor
+    # a slow way of drawing can flatter the ratio (drawing in L2-sized chunks, as the planned kernels do,
+    # is ~1.3x faster than two (B, P, 2) calls at this size).
+    rate = max(rng_rate(), steps / seconds["rng_call_size"], steps / seconds["rng_chunked"])
+    cpu_rate = max(rng_rate(cpu=True), steps / cpu["rng_call_size"], steps / cpu["rng_chunked"])
     rates = {k: steps / v for k, v in seconds.items()}
     return {"streams": streams, "particles": particles, "frames": FRAMES, "seconds": seconds, "cpu_seconds": cpu,
             "particle_steps_per_s": rates, "rng_bound_particle_steps_per_s": rate,

@@ -259,8 +259,6 @@ class Buffers:
         self.scratch = torch.empty(shape, dtype=torch.float64, device=device)
         self.first_child = torch.empty(shape, dtype=torch.long, device=device)
         self.changes = torch.empty(streams, max(num_particles - 1, 0), dtype=torch.bool, device=device)
-        self.low_weights = torch.empty(shape, dtype=program.dtype, device=device) \
-            if program.dtype != torch.float64 else None
         # Summaries: weights x values into one buffer, then (B, E + 1, P) @ (B, P, E + 1) with no copies.
         self.weighted = torch.empty_like(self.real[0])
         self.weighted_by_stream = self.weighted.transpose(0, 1)
@@ -356,9 +354,11 @@ class Buffers:
                 weights_plus_two = torch.add(weights, 2.0, out=self.weights_plus_two)
             slab[row].scatter_add_(1, current[name], weights_plus_two)
         if slabs.moments is not None:
-            if self.low_weights is not None:
-                weights = self.low_weights.copy_(weights) if self.large else weights.to(self.program.dtype)
-            torch.mul(self.real[self.index[0]], weights, out=self.weighted)
+            if self.large:   # the ones row times w is w: convert the weights into that row, multiply the rest
+                weights = self.weighted[-1].copy_(weights)
+                torch.mul(self.real[self.index[0], :-1], weights, out=self.weighted[:-1])
+            else:
+                torch.mul(self.real[self.index[0]], weights.to(self.program.dtype), out=self.weighted)
             torch.bmm(self.weighted_by_stream, self.real_by_stream[self.index[0]], out=slabs.moments[row])
 
     def normalise(self, log_weights: torch.Tensor):
