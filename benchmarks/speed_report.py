@@ -59,7 +59,8 @@ def _md_batched(b: dict) -> list:
         rate, cpu = b["particle_steps_per_s"][name], b["cpu_seconds"][name]
         lines.append(f"| {name} | {_ms(seconds)} | {rate:.3g} | {rate / b['rng_bound_particle_steps_per_s']:.2f} | "
                      f"{_ms(cpu)} | {steps / cpu / b['cpu_rng_bound_particle_steps_per_s']:.2f} |")
-    lines += ["", f"RNG bound: {b['rng_bound_particle_steps_per_s']:.3g} particle-steps/s wall, "
+    lines += ["", f"RNG bound (the fastest of a large buffer, the run's normals at its call sizes and in L2-sized "
+              f"chunks): {b['rng_bound_particle_steps_per_s']:.3g} particle-steps/s wall, "
               f"{b['cpu_rng_bound_particle_steps_per_s']:.3g} per CPU second. **ours: "
               f"{b['ours_fraction_of_rng_bound']:.2f} of the bound (wall), {b['cpu_ours_fraction_of_rng_bound']:.2f} "
               f"(CPU)** (target >= 0.30, aim 0.5). **fused backend: {b['fused_fraction_of_rng_bound']:.2f} "
