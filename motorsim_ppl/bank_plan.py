@@ -139,6 +139,10 @@ class BankPlan:
                                  f"msp.exact(net, approximate=True) for the IMM filter (approximate) or "
                                  f"msp.compile for SMC")
         self.deterministic = [] if switching else [n for n in self.discrete if not net.nodes[n].static]
+        real = [n for n in structure.latent + structure.observed if isinstance(spaces[n], Real)]
+        read = {ref.name for n in real for cpd in (net.nodes[n].slice0_cpd(), net.nodes[n].step_cpd())
+                if cpd is not None for ref in cpd.parents}
+        self.read_by_real = [n for n in self.discrete if n in read]
         configs = slice0_configurations(net, positive_only=not switching)
         uncovered = sorted(set(self.discrete) - set(configs))
         if uncovered:
@@ -268,10 +272,13 @@ class BankPlan:
             out = (stacked, mode, self.configurations)
         else:
             stacked = {n: torch.stack(v) for n, v in values.items()}                # (T, K)
-            joint = torch.stack([stacked[n] for n in self.discrete], -1).reshape(-1, len(self.discrete))
+            # A mode is a joint value of the discrete nodes the real nodes read: counters that only drive
+            # other discrete nodes (a switch-time clock) would multiply the modes by T for identical maps.
+            keyed = self.read_by_real or self.discrete
+            joint = torch.stack([stacked[n] for n in keyed], -1).reshape(-1, len(keyed))
             unique, inverse = torch.unique(joint, dim=0, return_inverse=True)
             out = (stacked, inverse.reshape(frames, self.num_configs), {n: unique[:, i] for i, n in
-                                                                         enumerate(self.discrete)})
+                                                                         enumerate(keyed)})
         self._trajectories[frames] = out
         return out
 

@@ -38,9 +38,23 @@ def _tensor(array, bank) -> torch.Tensor:
     return array
 
 
-def _one_hot(values: torch.Tensor, card: int, bank):
-    table = torch.nn.functional.one_hot(values.long(), card).to(dtype=bank.dtype)
-    return table.cpu().double().numpy() if bank.backend == "numpy" else table.to(bank.device)
+def _grouped_sum(weights, labels, groups: int, bank):
+    """``out[..., g] = sum_k weights[..., k] [labels_k = g]`` ``(C, B, groups)``, for labels ``(K,)`` or ``(C, K)``.
+
+    A scatter-add rather than a product with a one-hot ``(K, groups)`` table: with thousands of
+    configurations and hundreds of groups (a switch-time bank) the table alone is hundreds of MB a frame.
+    """
+    labels = torch.as_tensor(labels).long()
+    if labels.dim() == 1:
+        labels = labels.expand(weights.shape[0], -1)
+    if bank.backend == "numpy":
+        chunks, batch, configs = weights.shape
+        labels = labels.cpu().numpy()[:, None, :] + groups * np.arange(chunks * batch).reshape(chunks, batch, 1)
+        flat = np.bincount(labels.ravel(), weights=weights.ravel(), minlength=chunks * batch * groups)
+        return flat.reshape(chunks, batch, groups)
+    labels = labels.to(weights.device)[:, None, :].expand(weights.shape)
+    return torch.zeros(*weights.shape[:-1], groups, dtype=weights.dtype, device=weights.device).scatter_add_(
+        -1, labels, weights)
 
 
 def _mixture(bank, weights, mean, cov, stream_class, class_of):
@@ -51,8 +65,7 @@ def _mixture(bank, weights, mean, cov, stream_class, class_of):
     if groups == 1:
         within = covs[:, :, 0] * weights.sum(-1)[..., None, None]                  # one class: P_t shared
     else:
-        membership = _one_hot(torch.as_tensor(class_of), groups, bank)              # (K, G)
-        within = ((weights @ membership)[..., None, None] * covs).sum(2)
+        within = (_grouped_sum(weights, class_of, groups, bank)[..., None, None] * covs).sum(2)
     centred = mean - total[:, :, None]
     spread = (centred * weights[..., None]).swapaxes(-1, -2) @ centred
     return total, within + spread
@@ -82,11 +95,11 @@ class Readouts:
         for name in plan.discrete:
             card = bank.net.nodes[name].space.card
             if name in plan.deterministic:
-                table = _one_hot(self.values[name][start:stop], card, bank)
-                self.marginals[name].append(bank.ops.einsum("tbk,tkc->tbc", weights, table))
+                self.marginals[name].append(_grouped_sum(weights, self.values[name][start:stop], card, bank))
             else:
-                table = bank.one_hot(name)
-                self.marginals[name].append(weights if table is None else weights @ table)
+                identity = bank.one_hot(name) is None
+                self.marginals[name].append(weights if identity else _grouped_sum(
+                    weights, plan.configurations[name], card, bank))
         if plan.num_latent:
             self.moments.append(_mixture(bank, weights, mean, cov, self.stream_class, self.class_of))
         self.weights.append((weights * weights).sum(-1))

@@ -94,18 +94,35 @@ def slice0_configurations(net: DBN, limit: int = 1_000_000, positive_only: bool 
         if all(ref.name in covered for ref in node.slice0_cpd().parents):
             covered.append(name)
     cards = [net.nodes[n].space.card for n in covered]
-    if not covered or math.prod(cards) > limit:
+    if not covered:
         return {}
     if not positive_only:
-        return _grid(covered, cards)
-    values = _grid(covered, cards)
-    log_prior = torch.zeros(math.prod(cards), dtype=torch.float64)
+        return _grid(covered, cards) if math.prod(cards) <= limit else {}
+    return _positive_grid(net, covered, limit)
+
+
+def _positive_grid(net: DBN, covered: list, limit: int) -> dict:
+    """The positive-prior rows of the grid over ``covered`` (row-major, first name slowest), built node by node.
+
+    Each node is crossed with the rows kept so far and its zero-probability values dropped at once, so
+    deterministic nodes (a clock, a switch-time counter: one-hot priors) add no factor to the work: the full
+    product would be the cards' product, often past ``limit``, although few rows have positive prior.
+    """
+    values: dict = {}
+    rows = 1
     for name in covered:
+        card = net.nodes[name].space.card
+        if rows * card > 32 * limit:        # the crossing itself would not fit in memory
+            return {}
+        values = {n: v.repeat_interleave(card) for n, v in values.items()}
+        values[name] = torch.arange(card).repeat(rows)
         cpd = net.nodes[name].slice0_cpd()
-        log_prior = log_prior + cpd.log_prob(values[name], [values[r.name] for r in cpd.parents]).double()
-    # Configurations the prior rules out (e.g. a progress counter fixed at 0) get no particles.
-    keep = torch.isfinite(log_prior)
-    return {name: value[keep] for name, value in values.items()}
+        keep = torch.isfinite(cpd.log_prob(values[name], [values[r.name] for r in cpd.parents]).double())
+        values = {n: v[keep] for n, v in values.items()}
+        rows = int(keep.sum())
+        if rows > limit:
+            return {}
+    return values
 
 
 def _grid(names, cards) -> dict:

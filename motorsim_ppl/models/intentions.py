@@ -403,20 +403,34 @@ class SwitchTimeBank(ExactEngine):
     ``i`` for clips of at most ``frames`` frames. Static unknowns of the reaching
     layer (a minimum-jerk duration and onset) multiply the configurations.
 
+    The filters run as one batched Kalman bank (``exact_bank.KalmanBank``: the
+    covariance half is shared by every configuration with the same
+    ``(tau, duration, onset)`` maps and every stream, only the means are per
+    configuration and clip) where the bank can plan the model;
+    ``kalman_bank=False`` (or a model it refuses) runs each configuration as a
+    never-resampled Rao-Blackwellised particle instead: the same numbers, an
+    independent implementation (the tests hold the two to 1e-10), and for the
+    minimum-jerk hierarchy (17,680 filters a 55-frame clip) about 35 times slower.
+
     Shapes: observations ``z`` ``(T, D)`` or ``(B, T, D)`` with ``T <= frames``.
     """
 
     method = "switch_time_bank"
 
-    def __init__(self, net: Hierarchy, frames: int, dtype=torch.float64):
+    def __init__(self, net: Hierarchy, frames: int, dtype=torch.float64, kalman_bank: bool = True):
         upper = next((i for i in net.layers if isinstance(i.layer, IntentionLayer)), None)
         if upper is None or len(net.layers) != 2:
             raise ModelError(f"SwitchTimeBank needs a two-layer hierarchy from intentions.build, got {net!r}")
         lower = net.layers[1]
         self.net = stack(SwitchTimeLayer(upper.layer, frames, name=upper.name), lower.layer,
                          name=f"{net.name}-switch-time", namespaces=[upper.namespace, lower.namespace])
+        self.frames = int(frames)
+        self.bank = self._kalman_bank(dtype) if kalman_bank else None
+        if self.bank is not None:
+            self.num_configs, self.engine = self.bank.num_configs, None
+            return
         qualify = (lambda n: f"{upper.namespace}.{n}") if upper.namespace else (lambda n: n)
-        num_intentions, self.frames = len(upper.layer.steps), int(frames)
+        num_intentions = len(upper.layer.steps)
         # The reaching layer's own static unknowns (a minimum-jerk duration and onset) are enumerated too.
         extra = static_latents(self.net, exclude={qualify("j"), qualify("tau")})
         cards = [num_intentions, frames + 1] + [self.net.nodes[n].space.card for n in extra]
@@ -430,12 +444,21 @@ class SwitchTimeBank(ExactEngine):
         program = plan_slices(self.net, "rao_blackwell", dtype=dtype, allocation=allocation)
         self.engine = SMCEngine(program, self.num_configs, ess_threshold=0.0, on_collapse="continue")
 
+    def _kalman_bank(self, dtype):
+        """The batched bank over the positive-prior ``(j, tau, ...)`` configurations, or ``None`` if it refuses."""
+        from ..exact_bank import KalmanBank
+
+        try:
+            return KalmanBank(self.net, dtype=dtype)
+        except ModelError:
+            return None
+
     def run(self, observations: dict, progress: bool = False):
         frames = next(iter(observations.values())).shape[-2]
         if frames > self.frames:
             raise ModelError(f"SwitchTimeBank was built for clips of at most {self.frames} frames, got {frames}; "
                              f"build it with frames >= {frames}")
-        result = self.engine.run(observations, progress=progress)
+        result = (self.bank or self.engine).run(observations, progress=progress)
         result.method = self.method
         return result
 
