@@ -6,7 +6,7 @@ import pytest
 import torch
 
 import motorsim_ppl as msp
-from motorsim_ppl import planning
+from motorsim_ppl.compiler import planning
 from motorsim_ppl.models import demonstrators, intentions, inverse
 
 LINE = np.array([[0.3], [-0.3], [0.0]])

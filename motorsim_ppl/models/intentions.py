@@ -403,7 +403,7 @@ class SwitchTimeBank(ExactEngine):
     ``i`` for clips of at most ``frames`` frames. Static unknowns of the reaching
     layer (a minimum-jerk duration and onset) multiply the configurations.
 
-    The filters run as one batched Kalman bank (``exact_bank.KalmanBank``: the
+    The filters run as one batched Kalman bank (``compiler.exact_bank.KalmanBank``: the
     covariance half is shared by every configuration with the same
     ``(tau, duration, onset)`` maps and every stream, only the means are per
     configuration and clip) where the bank can plan the model;
@@ -446,7 +446,7 @@ class SwitchTimeBank(ExactEngine):
 
     def _kalman_bank(self, dtype):
         """The batched bank over the positive-prior ``(j, tau, ...)`` configurations, or ``None`` if it refuses."""
-        from ..exact_bank import KalmanBank
+        from ..compiler.exact_bank import KalmanBank
 
         try:
             return KalmanBank(self.net, dtype=dtype)
