@@ -255,10 +255,11 @@ class Buffers:
         # Workspaces reused every frame: from ``LARGE`` values on, a run is bound by passes over the (B, P)
         # arrays, and a fresh multi-megabyte tensor adds its page faults (as much again as the pass).
         self.large = is_large(streams * num_particles)
-        self.weights = torch.empty(shape, dtype=torch.float64, device=device)
-        self.scratch = torch.empty(shape, dtype=torch.float64, device=device)
-        self.first_child = torch.empty(shape, dtype=torch.long, device=device)
-        self.changes = torch.empty(streams, max(num_particles - 1, 0), dtype=torch.bool, device=device)
+        if self.large:   # (one stream steps online with a fresh Buffers per frame: no allocations it never uses)
+            self.weights = torch.empty(shape, dtype=torch.float64, device=device)
+            self.scratch = torch.empty(shape, dtype=torch.float64, device=device)
+            self.first_child = torch.empty(shape, dtype=torch.long, device=device)
+            self.changes = torch.empty(streams, max(num_particles - 1, 0), dtype=torch.bool, device=device)
         # Summaries: weights x values into one buffer, then (B, E + 1, P) @ (B, P, E + 1) with no copies.
         self.weighted = torch.empty_like(self.real[0])
         self.weighted_by_stream = self.weighted.transpose(0, 1)
@@ -403,7 +404,8 @@ class Buffers:
             return ancestors if streams == 1 else ancestors.clamp_max_(num - 1)
         # P cdf - U >= -U > -1, so m_k >= 0; round-off can give P + 1 at the top, which the
         # histogram's spare last bin absorbs (only bins 0..P-1 are summed).
-        first = self.first_child.copy_(cdf.mul_(num).sub_(offsets).ceil_())
+        counts = cdf.mul_(num).sub_(offsets).ceil_()
+        first = self.first_child.copy_(counts) if self.large else counts.long()
         offspring = self.offspring.zero_().scatter_add_(1, first, self.ones)
         return torch.cumsum(offspring[:, :num], 1, out=self.ancestors).clamp_max_(num - 1)
 
