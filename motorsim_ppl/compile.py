@@ -37,6 +37,7 @@ from .graph.spaces import Discrete, Real
 from .inference.fused import FusedEngine
 from .inference.proposals import PyroGuide
 from .inference.smc import SMCEngine
+from .novelty_plan import novelty_refusal, plan_novelty
 from .planning import (  # noqa: F401
     METHODS,
     best_method,
@@ -297,9 +298,14 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
                          f"{sorted(program.discrete_cards)}")
     options = dict(novelty=novelty, preserve=preserve, resampling=resampling, qmc=qmc, on_collapse=on_collapse,
                    dtype=dtype, device=device)
-    kernels = None
+    kernels = novelty_kernels = None
+    if novelty is not None:
+        novelty.binding(program)   # bad node names are an error on either engine, named at compile time
     if backend != "generic" and kernel_refusal(net, method, options) is None:
         kernels = planned_kernels(net, particles, spread, dtype, method, device)
+        if kernels is not None and novelty is not None:
+            novelty_kernels = plan_novelty(net, novelty, program, kernels, device)
+            kernels = kernels if novelty_kernels is not None else None
     qmc = _use_qmc(qmc, method, resampling, preserve)
     if device != "cpu" and kernels is None:
         raise ModelError(f"device={device!r}: method {method!r} with these options runs on the CPU engine only")
@@ -308,7 +314,8 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
                           seed=seed, preserve=preserve, preserve_threshold=float(preserve_threshold), qmc=qmc)
     if kernels is None:
         return CompiledSMC(net, reference, method, device=device, planning_ms=_since(started))
-    engine = FusedEngine(kernels, particles, _ess_threshold(ess_threshold, qmc), seed, qmc=qmc)
+    engine = FusedEngine(kernels, particles, _ess_threshold(ess_threshold, qmc), seed, qmc=qmc,
+                         novelty=novelty_kernels)
     compiled = CompiledSMC(net, engine, method, device=device, planning_ms=_since(started))
     compiled.reference_engine = reference
     return compiled
@@ -323,7 +330,8 @@ def kernel_refusal(net: DBN, method: str, options: dict) -> str | None:
     """
     if method not in ("bootstrap", "optimal", "rao_blackwell"):
         return f"method {method!r}"
-    asked = {"novelty": options["novelty"] is not None, "preserve": options["preserve"] is not None,
+    asked = {"novelty": options["novelty"] is not None and novelty_refusal(options["novelty"], method) is not None,
+             "preserve": options["preserve"] is not None,
              "resampling": options["resampling"] not in (None, "systematic"),
              "qmc": method != "optimal" and bool(_use_qmc(options["qmc"], method, options["resampling"],
                                                           options["preserve"])),

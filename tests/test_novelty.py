@@ -18,6 +18,7 @@ import torch
 import motorsim_ppl as msp
 from motorsim_ppl import cpd
 from motorsim_ppl.inference import novelty
+from motorsim_ppl.inference.fused import FusedEngine
 from motorsim_ppl.inference.smc import Particles
 from motorsim_ppl.models import demonstrators, reaching
 
@@ -169,15 +170,21 @@ def test_a_silent_detector_changes_nothing(method):
     targets = demonstrators.layout(3)
     net = reaching.build(targets)
     clip = demonstrators.human_reach(targets, 1, switch_to=2, seed=5, frames=25)
-    # Detectors run on the per-node engine: compare with it (the planned kernels draw other bits).
-    plain = _compile(net, method, particles=64, seed=2, backend="generic").run({"z": clip.z})
+    # Compared with the plain filter on the same engine (the planned kernels draw other bits than the per-node
+    # engine; optimal with a detector runs on the per-node one).
+    engines = {}
     for name, detector in novelty.DETECTORS.items():
-        silent = _compile(net, method, particles=64, seed=2, novelty=detector(threshold=math.inf)).run({"z": clip.z})
+        smc = _compile(net, method, particles=64, seed=2, novelty=detector(threshold=math.inf))
+        backend = "fused" if isinstance(smc.engine, FusedEngine) else "generic"
+        engines[backend] = True
+        plain = _compile(net, method, particles=64, seed=2, backend=backend).run({"z": clip.z})
+        silent = smc.run({"z": clip.z})
         assert torch.equal(silent.marginal("i"), plain.marginal("i")), name
         assert float(silent.log_evidence) == float(plain.log_evidence)
         assert silent.injections == []
         assert silent.extras["novelty_score"].shape == (1, 25)
         assert bool(torch.isfinite(silent.extras["novelty_score"][0, 1:]).all()), name
+    assert list(engines) == (["generic"] if method == "optimal" else ["fused"])
 
 
 @pytest.mark.parametrize("method", METHODS)

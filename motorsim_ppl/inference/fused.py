@@ -33,6 +33,7 @@ import torch
 
 from ..errors import InferenceError
 from .fused_block import GaussianBlock, apply_block, observed_block_values
+from .fused_novelty import NoveltyPlan, NoveltyTrack, novelty_step
 from .fused_state import Buffers, FrameData, FusedState, StepInfo, frame_data, summary_slabs
 from .results import FilterResult
 
@@ -126,14 +127,19 @@ class FusedEngine:
     num_particles : ``P``.
     ess_threshold : resample a stream when ``ESS < ess_threshold * P``.
     seed : seed of the filter's ``torch.Generator`` (same seed, same bits).
+    qmc : SQMC resampling and block draws (the optimal proposal; ``inference/qmc.py``).
+    novelty : a ``NoveltyPlan`` (``inference/fused_novelty.py``): detection and rejuvenation after the
+        weights are normalised, before the summaries; ``self.novelty`` is then its detector.
     """
 
     novelty = None
 
     def __init__(self, program: FusedProgram, num_particles: int, ess_threshold: float = 0.5, seed: int = 0,
-                 qmc: bool = False):
+                 qmc: bool = False, novelty: NoveltyPlan | None = None):
         self.program, self.num_particles = program, num_particles
         self.ess_threshold, self.seed, self.qmc = ess_threshold, seed, qmc
+        self.novelty_plan = novelty
+        self.novelty = None if novelty is None else novelty.detector
         # 1 / sum w^2 < tau P  <=>  sum w^2 > 1 / (tau P); tau = 0 never resamples.
         self.limit = 1.0 / (ess_threshold * num_particles) if ess_threshold > 0 else math.inf
 
@@ -164,9 +170,12 @@ class FusedEngine:
         generator = torch.Generator(device=self.program.device)
         generator.set_state(state.generator_state)
         slabs = summary_slabs(self.program, 1, streams, start=state.t)
+        track = None
+        if self.novelty_plan is not None:
+            track = NoveltyTrack(memory=state.info.novelty_memory if state.info is not None else None)
         try:
             log_normaliser, square_sum, resample, ancestors = self.advance(buffers, state.t, data, log_weights,
-                                                                            generator, slabs, 0)
+                                                                            generator, slabs, 0, track)
         except Collapsed as collapse:
             self.check_collapse(collapse.log_normaliser, first_frame=state.t)
         increment = log_normaliser[:, 0] + data.constant
@@ -178,6 +187,11 @@ class FusedEngine:
         info = StepInfo(ess=1.0 / torch.as_tensor(square_sum, dtype=torch.float64).reshape(-1).expand(streams),
                         resampled=torch.as_tensor(resample).reshape(-1).expand(streams),
                         ancestors=ancestors.clone(), log_increment=increment, observed=observed)
+        if track is not None:
+            hosts = track.hosts if track.hosts is not None else torch.arange(
+                self.num_particles, device=device).expand(streams, -1)
+            info.novelty_score, info.novelty_fired, info.novelty_memory = track.scores[0], track.fired[0], track.memory
+            info.injections, info.novelty_ancestors = track.records, hosts
         return buffers.store(state, t=state.t + 1, streams=streams, squeeze=squeeze, log_weights=log_weights,
                              log_evidence=(state.log_evidence if state.real is not None else
                                            torch.zeros(streams, dtype=torch.float64, device=device)) + increment,
@@ -199,6 +213,7 @@ class FusedEngine:
         log_weights = self.initial_log_weights(streams)
         slabs = summary_slabs(program, frames, streams)
         record = {"log_normaliser": [], "square_sum": [], "resampled": [], "ancestors": {}}
+        track = NoveltyTrack() if self.novelty_plan is not None else None
         lineage = torch.empty(frames, streams, num, dtype=torch.long, device=program.device)
         steps = range(frames)
         if progress:
@@ -208,19 +223,28 @@ class FusedEngine:
         for t in steps:
             try:
                 log_normaliser, square_sum, resample, ancestors = self.advance(buffers, t, data[t], log_weights,
-                                                                               generator, slabs, t)
+                                                                               generator, slabs, t, track)
             except Collapsed as collapse:
                 self.check_collapse(torch.cat(record["log_normaliser"] + [collapse.log_normaliser], 1))
             record["log_normaliser"].append(log_normaliser)
             record["square_sum"].append(square_sum)
             record["resampled"].append(resample)
+            if track is not None and track.hosts is not None:   # the parents are the injection's hosts
+                ancestors = track.hosts if ancestors is None else torch.gather(track.hosts, 1, ancestors)
             if ancestors is not None:   # kept for the diagnostics' count of distinct parents
                 record["ancestors"][t] = lineage[t].copy_(ancestors)
-        return self.result(record, data, slabs, streams, squeeze)
+        result = self.result(record, data, slabs, streams, squeeze)
+        if track is not None:
+            result.injections = track.records
+            result.extras["novelty_score"] = torch.stack(track.scores, 1)
+            result.extras["novelty_fired"] = torch.stack(track.fired, 1)
+        return result
 
     # -- one frame ------------------------------------------------------------------------
-    def advance(self, buffers: Buffers, t: int, data: FrameData, log_weights, generator, slabs, row: int):
-        """Propagate, reweight, summarise into ``slabs[row]`` and resample, in place on ``buffers``.
+    def advance(self, buffers: Buffers, t: int, data: FrameData, log_weights, generator, slabs, row: int,
+                track: NoveltyTrack | None = None):
+        """Propagate, reweight, detect novelty (``track``), summarise into ``slabs[row]`` and resample, in place
+        on ``buffers``.
 
         Returns ``(log_normaliser (B, 1), sum of squared weights, resample flag(s), ancestors or None)``:
         Python scalars for one stream (one host sync, no comparison op), ``(B,)`` tensors otherwise.
@@ -240,10 +264,22 @@ class FusedEngine:
         if part.block is not None:
             block_constant = self.block_step(buffers, part.block, data, current, previous, previous_real, log_weights,
                                              slabs, row)
+        # What a detector's own score may read (KLNovelty's planned score reads neither).
+        scored = track is not None and not self.novelty_plan.fast
+        before = log_weights.clone() if scored else None
         self.reweight(part, current, previous, log_weights, data)
         log_normaliser = torch.logsumexp(log_weights, 1, keepdim=True)
         log_weights.sub_(log_normaliser)
         weights = torch.exp(log_weights)
+        if track is not None:
+            increment = None
+            if scored:
+                increment = log_normaliser[:, 0] + data.constant
+                if block_constant is not None:
+                    increment = increment + block_constant[:, 0]
+            if novelty_step(self.novelty_plan, buffers, t, data, log_weights, before, weights, increment, generator,
+                            track):
+                weights = torch.exp(log_weights)
         buffers.summarise(slabs, row, current, weights)
         square_sum = torch.linalg.vecdot(weights, weights)
         # A frame without evidence leaves the weights as they were: resampling would only add noise.

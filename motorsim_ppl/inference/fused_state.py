@@ -27,10 +27,18 @@ class StepInfo:
     ancestors: torch.Tensor
     log_increment: torch.Tensor
     observed: torch.Tensor
+    # With a novelty detector (``inference/fused_novelty.py``; ``None`` without one): the score and fired flag
+    # ``(B,)``, the detector's carried memory, the injection records, and each particle's host ``(B, P)``.
+    novelty_score: torch.Tensor | None = None
+    novelty_fired: torch.Tensor | None = None
+    novelty_memory: dict | None = None
+    injections: list | None = None
+    novelty_ancestors: torch.Tensor | None = None
 
     # The dict spelling of the per-node engine's ``state.info`` (``info["ess"]``, ``"ancestors" in info``).
     def get(self, key, default=None):
-        return getattr(self, key, default)
+        value = getattr(self, key, None)
+        return default if value is None else value
 
     def __getitem__(self, key):
         return getattr(self, key)

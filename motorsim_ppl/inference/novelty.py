@@ -50,6 +50,7 @@ import math
 from dataclasses import dataclass, replace
 from typing import ClassVar
 
+import numpy as np
 import torch
 
 from ..errors import ModelError
@@ -211,7 +212,7 @@ class NoveltyDetector:
             raise ModelError(f"{name}: no threshold given and no calibrated defaults; pass {name}(threshold=...) or "
                              f"declare a class attribute calibrated = {{'bootstrap': ..., 'optimal': ..., "
                              f"'rao_blackwell': ...}} (docs/guides/novelty.md shows how to calibrate one)")
-        mode = getattr(program, "mode", "bootstrap")
+        mode = getattr(program, "method", None) or getattr(program, "mode", "bootstrap")
         if mode not in calibrated and "bootstrap" not in calibrated:
             raise ModelError(f"{name}: calibrated has no threshold for method {mode!r} (keys {sorted(calibrated)}); "
                              f"pass threshold= or add {mode!r} to calibrated")
@@ -226,32 +227,65 @@ class NoveltyDetector:
         """Score the frame, inject where the detector fires; ``(particles, log_weights, info)``.
 
         ``info`` holds ``novelty_score`` and ``novelty_fired`` ``(B,)``, the carried
-        ``novelty_memory`` and ``injections``: one record per stream and injection.
+        ``novelty_memory`` and ``injections``: one record per stream and injection. The planned-kernel
+        engine (``inference/fused_novelty.py``) runs the same ``verdict`` and ``conclude`` on its buffers.
         """
         binding = self.binding(program)
         belief, state_mean, state_cov = self.belief(program, binding, particles, log_weights, frame, state,
                                                     log_increment)
         memory = state.info.get("novelty_memory")
-        score, memory = self._checked_score(self.score(belief, memory), log_weights.shape[0])
-        score = torch.where(belief.present, score, torch.full_like(score, math.nan))   # no evidence, no verdict
-        since = memory.get("since") if memory.get("since") is not None else torch.full_like(score, math.inf)
-        fire = (score > self.threshold_for(program)) & belief.present & (since >= self.refractory) & (state.t > 0)
-        count = min(max(1, round(self.fraction * log_weights.shape[1])), log_weights.shape[1] - 1)
-        records = []
+        score, memory = self.checked_score(self.score(belief, memory), log_weights.shape[0])
+        score, fire, since = self.verdict(score, belief.present, memory, state.t, self.threshold_for(program))
+        count = self.injected_count(log_weights.shape[1])
         hosts = torch.arange(log_weights.shape[1]).expand(log_weights.shape[0], -1)
-        if bool(fire.any()):
-            mass = float(self.fraction if self.mass is None else self.mass)
+        fired = bool(fire.any())
+        if fired:
+            mass = self.injected_mass()
             particles, log_weights, hosts = rejuvenate_with_ancestors(binding, particles, log_weights, fire, count,
                                                                       mass, state_mean, state_cov, generator)
-            memory = self.reset(memory, fire)
-            records = [{"frame": int(state.t), "stream": int(b), "score": float(score[b]), "particles": count,
-                        "detector": self.name} for b in fire.nonzero().flatten().tolist()]
-        memory["since"] = torch.where(fire, torch.zeros_like(score), since + 1)
+        memory, records = self.conclude(memory, score, fire, since, state.t, count, fired)
         info = {"novelty_score": score, "novelty_fired": fire, "novelty_memory": memory, "injections": records,
                 "novelty_ancestors": hosts}
         return particles, log_weights, info
 
-    def _checked_score(self, returned, streams: int):
+    # -- the firing rule, shared by both engines ------------------------------------------------
+    # Written once for torch tensors (the per-node engine) and NumPy arrays (the planned engine, whose
+    # one-stream frames are too small for torch's per-call cost): ``np.where`` / ``torch.where`` and
+    # ``full_like`` / ``zeros_like`` spell the same in both.
+    def verdict(self, score, present, memory: dict, t: int, threshold: float):
+        """``(score, fire, since)`` ``(B,)``: the score (NaN where the frame carried no evidence: no verdict),
+        whether the detector fires (above ``threshold``, evidence present, refractory period over, not
+        frame 0) and the frames since the last injection (``inf`` before the first)."""
+        array = np if isinstance(score, np.ndarray) else torch
+        score = array.where(present, score, math.nan)
+        since = memory.get("since")
+        since = array.full_like(score, math.inf) if since is None else (np.asarray(since) if array is np else since)
+        fire = (score > threshold) & present & (since >= self.refractory) & (t > 0)
+        return score, fire, since
+
+    def injected_count(self, num_particles: int) -> int:
+        """``M``: how many of the ``P`` particles an injection replaces (at least 1, at most ``P - 1``)."""
+        return min(max(1, round(self.fraction * num_particles)), num_particles - 1)
+
+    def injected_mass(self) -> float:
+        """``a``: the posterior mass of the injected component."""
+        return float(self.fraction if self.mass is None else self.mass)
+
+    def conclude(self, memory: dict, score, fire, since, t: int, count: int, fired: bool):
+        """``(memory, records)`` after the frame: ``reset`` where it fired, the refractory counter updated
+        (kept as a torch tensor), one record per stream and injection."""
+        records = []
+        numpy = isinstance(score, np.ndarray)
+        if fired:
+            memory = self.reset(memory, torch.from_numpy(fire) if numpy else fire)
+            streams = np.flatnonzero(fire) if numpy else fire.nonzero().flatten()
+            records = [{"frame": int(t), "stream": int(b), "score": float(score[b]), "particles": count,
+                        "detector": self.name} for b in streams.tolist()]
+        since = (np if numpy else torch).where(fire, 0.0, since + 1)
+        memory["since"] = torch.from_numpy(since) if numpy else since
+        return memory, records
+
+    def checked_score(self, returned, streams: int):
         """``score()``'s ``(score (B,), memory dict)``, or ``ModelError`` saying which part is wrong."""
         name = type(self).__name__
         if not (isinstance(returned, tuple) and len(returned) == 2):
@@ -266,6 +300,8 @@ class NoveltyDetector:
             raise ModelError(f"{name}.score returned a score of shape {shape}; expected a tensor of shape "
                              f"({streams},): one score per stream")
         return score.double(), memory
+
+    _checked_score = checked_score   # the former spelling
 
     def belief(self, program, binding, particles, log_weights, frame, state, log_increment):
         """The frame's ``Belief`` plus ``N_x`` in state space ``(B, D)``, ``(B, D, D)`` for injection."""

@@ -1,0 +1,332 @@
+"""Novelty detection and rejuvenation on the planned kernels (Dindo, Zambuto & Pezzulo 2011, §2.3, eqs. 4-6).
+
+The per-node engine calls ``NoveltyDetector.apply`` on ``Particles``. Here the compile stage
+(``novelty_plan.plan_novelty``) writes down once what a detector reads -- the buffer rows of the
+state nodes, the observation model ``z = H x + b + N(0, R)`` as matrices, each action's slice-0
+redraw ``p(i | c_t)`` as a flat-CDF kernel -- and the planned engine calls ``novelty_step`` on its
+buffers after the frame's weights are normalised, before the summaries and resampling (the
+per-node engine's order). One frame:
+
+* the belief in observation space: per particle ``H m + b`` ``(B, P, O)`` with ``m`` the state rows
+  of the buffer (sampled values, or the Rao-Blackwellised Kalman means) and covariance
+  ``V = H P H^T + R``, where ``P`` is the stream's shared block covariance (0 for sampled states);
+* the score: the detector's own ``score(belief, memory)`` (any subclass), or for ``KLNovelty``
+  itself eqs. 4-6 on the per-stream moments in float64 NumPy (``kl_score``, the same formulas as
+  ``weighted_gaussian``, ``observation_gaussian`` and ``gaussian_kl``; ``tests/test_fused_novelty.py``
+  holds the two to 1e-9);
+* ``NoveltyDetector.verdict`` and ``conclude``: the firing rule, ``reset`` and the refractory
+  memory, the same code as the per-node engine's;
+* where it fires, ``inject``: the defensive mixture ``(1 - a) pi_t + a p(i | c_t) N_x`` of
+  ``inference/novelty.py`` -- ``P - M`` survivors and ``M`` hosts thinned systematically, the hosts'
+  actions redrawn, their states drawn from ``N_x``, weights ``(1 - a) / (P - M)`` and ``a / M``.
+
+Rao-Blackwellised particles share one covariance ``P`` per stream, and an injected particle keeps
+it: its Kalman mean is drawn from ``N(mu, S)`` with ``S = sum w (m - mu)(m - mu)^T / (1 - sum w^2)``,
+the between-particle part of eq. 4, so that its state law ``N(m_j, P)`` averaged over the draw is
+``N(mu, S + P) = N_x`` -- the per-node engine carries ``N_x`` itself as the particle's Gaussian. Both
+are proper importance-sampling estimates of the same mixture; sampled states (bootstrap, ``P = 0``)
+draw from ``N_x`` exactly as the per-node engine does.
+
+Shapes: ``B`` streams, ``P`` particles, ``D`` state dims, ``O`` observation dims; buffers
+component-major ``(E + 1, B, P)``; log-weights ``(B, P)`` float64; scores ``(B,)``.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from .belief import Belief, gaussian_kl
+from .gaussian import sample_gaussian
+
+
+@dataclass(eq=False)
+class NoveltyPlan:
+    """What the compile stage hands the planned engine for a detector (no graph, only rows and matrices).
+
+    ``state_rows`` ``(D,)``: buffer rows of the state nodes; ``observation_matrix`` ``H`` ``(O, D)``,
+    ``observation_offset`` ``b`` ``(O,)``, ``observation_noise`` ``R`` ``(O, O)`` (float64 torch, with
+    NumPy twins); ``observations``: ``(name, dim)`` in the binding's order; ``redraws``: ``(slot, name, fn)``
+    per action, ``fn(current, previous, noise)`` writing ``current[name]`` ``(B, M)`` (a
+    ``fused_plan.discrete_kernels`` sampler, or a uniform draw); ``fast``: score with ``kl_score``.
+    """
+
+    detector: object
+    threshold: float
+    state_rows: torch.Tensor
+    observation_matrix: torch.Tensor
+    observation_offset: torch.Tensor
+    observation_noise: torch.Tensor
+    observations: list
+    redraws: list
+    fast: bool = False
+    rao_blackwell: bool = False
+
+    def __post_init__(self):
+        self.matrix_np = self.observation_matrix.cpu().numpy()
+        self.offset_np = self.observation_offset.cpu().numpy()
+        self.noise_np = self.observation_noise.cpu().numpy()
+        rows = self.state_rows.cpu().tolist()
+        self.state_rows_np = np.asarray(rows, dtype=np.int64)
+        # Contiguous rows are read as a view; z = x (reaching) skips the product.
+        self.state_span = (rows[0], rows[-1] + 1) if rows == list(range(rows[0], rows[-1] + 1)) else None
+        self.identity = (self.matrix_np.shape[0] == self.matrix_np.shape[1]
+                         and bool((self.matrix_np == np.eye(len(rows))).all()) and not self.offset_np.any())
+        self.covariances = {}   # id(block covariance) -> (that array, V): the block's matrices are memoised too
+        self.lists = {}         # id(V) -> (V, V[0] as lists), for ``kl_two``
+        self.buffer = None      # (B, 2 O + 2, P) float64: the rows of ``moments``
+
+
+@dataclass
+class NoveltyTrack:
+    """The detector's carried memory and what the frames recorded: scores and fired flags ``(B,)`` per
+    frame, injection records, and the frame's hosts ``(B, P)`` (``None`` when nothing fired)."""
+
+    memory: dict | None = None
+    scores: list = field(default_factory=list)
+    fired: list = field(default_factory=list)
+    records: list = field(default_factory=list)
+    hosts: torch.Tensor | None = None
+
+
+def novelty_step(plan: NoveltyPlan, buffers, t: int, data, log_weights, previous_log_weights, weights, increment,
+                 generator, track: NoveltyTrack) -> bool:
+    """Score frame ``t``, inject where the detector fires (in place on ``buffers`` and ``log_weights``);
+    whether any stream fired (the caller then recomputes the weights).
+
+    ``previous_log_weights`` and ``increment`` ``(B,)`` are read by detectors' ``score`` only (``None`` is
+    fine for ``KLNovelty``'s own).
+    """
+    detector, (streams, num) = plan.detector, log_weights.shape
+    real = buffers.real[buffers.index[0]]
+    span = plan.state_span
+    means = real[span[0]:span[1]] if span is not None else torch.index_select(real, 0, plan.state_rows)
+    observation, present = observed(plan, data)
+    V = shared_cov(plan, buffers)
+    if plan.fast and means.device.type == "cpu":
+        score = kl_score(plan, means.numpy(), weights.numpy(), observation, present, V)
+        memory = dict(track.memory or {})
+    else:
+        belief = frame_belief(plan, means.double(), log_weights, previous_log_weights, observation, present,
+                              increment, V)
+        score, memory = detector.checked_score(detector.score(belief, track.memory), streams)
+        score = score.cpu().numpy()
+    score, fire, since = detector.verdict(score, present, memory, t, plan.threshold)
+    fired = bool(fire.any())
+    count = detector.injected_count(num)
+    track.hosts = None
+    if fired:
+        track.hosts = inject(plan, buffers, means.double(), log_weights, weights,
+                             torch.from_numpy(fire).to(log_weights.device), count, detector.injected_mass(), generator)
+    memory, records = detector.conclude(memory, score, fire, since, t, count, fired)
+    track.memory = memory
+    track.scores.append(torch.from_numpy(score))
+    track.fired.append(torch.from_numpy(fire))
+    track.records.extend(records)
+    return fired
+
+
+def observed(plan: NoveltyPlan, data) -> tuple[np.ndarray, np.ndarray]:
+    """``(observation (O, B) float64, present (B,) bool)`` NumPy: the frame's observed values in the binding's
+    order; a stream with any coordinate missing gets no verdict (its values are replaced downstream)."""
+    values = [data.values[name].cpu().numpy()[:, :, 0] for name, _ in plan.observations]
+    masks = [data.present[name] for name, _ in plan.observations]
+    observation = values[0] if len(values) == 1 else np.concatenate(values, 0)
+    present = masks[0] if len(masks) == 1 else np.concatenate(masks, 1)
+    return observation.astype(np.float64), present.all(1)
+
+
+def shared_cov(plan: NoveltyPlan, buffers) -> np.ndarray:
+    """``V = H P H^T + R`` ``(B or 1, O, O)``: the particles' shared predictive covariance of the observation
+    (``P`` the block's carried covariance of the states; ``R`` alone for sampled states)."""
+    block_cov = buffers.cov
+    if not plan.rao_blackwell or block_cov is None:
+        return plan.noise_np[None]
+    cached = plan.covariances.get(id(block_cov))
+    if cached is not None and cached[0] is block_cov:
+        return cached[1]
+    rows = plan.state_rows_np
+    state_cov = block_cov[:, rows][:, :, rows]
+    V = plan.matrix_np @ state_cov @ plan.matrix_np.T + plan.noise_np
+    if len(plan.covariances) >= 4096:
+        plan.covariances.clear()
+    plan.covariances[id(block_cov)] = (block_cov, V)
+    return V
+
+
+def kl_score(plan: NoveltyPlan, means: np.ndarray, w: np.ndarray, observation, present, V) -> np.ndarray:
+    """``KLNovelty``'s score (eqs. 4-6) from per-stream moments: ``KL(N_x || N_z)`` ``(B,)`` float64.
+
+    With ``y = H m + b`` per particle, ``s = sum w``, ``mu = sum w y``:
+    ``N_x = (mu, (sum w y y^T - (2 - s) mu mu^T) / (1 - sum w^2) + s V)`` (eq. 4) and
+    ``N_z = (z, mean of (y - z)(y - z)^T + V)`` (eq. 5); a missing observation reads as the first
+    particle's ``y``, as ``NoveltyDetector.belief`` does (its score is dropped anyway). Every sum over
+    the particles comes out of one matrix product (``moments``); the rest is ``O x O`` algebra, in
+    Python floats for one stream of 2-D observations (the per-call cost of array code would dominate).
+    """
+    dim, streams, num = means.shape
+    M = moments(plan, means, w)                                                       # (B, 2 O + 2, O + 1)
+    size = M.shape[2] - 1
+    if streams == 1 and size == 2 and present.all():
+        score = kl_two(M[0].tolist(), cached_list(plan, V), observation[:, 0].tolist(), num)
+        if score is not None:
+            return np.array([score])
+    S2, U2 = M[:, :size, :size], M[:, size:2 * size, :size] / num
+    mu, total, square_sum = M[:, size:2 * size, size], M[:, -1, size], M[:, 2 * size, size]
+    first = plan.buffer[:, size:2 * size, 0]
+    mean_y = M[:, -1, :size] / num
+    normaliser = np.maximum(1.0 - square_sum, 1e-12)
+    cov_x = (S2 - (2.0 - total)[:, None, None] * mu[:, :, None] * mu[:, None, :]) / normaliser[:, None, None] \
+        + V * total[:, None, None]
+    z = np.where(present[:, None], observation.T, first)                              # (B, O)
+    cov_z = U2 - mean_y[:, :, None] * z[:, None, :] - z[:, :, None] * mean_y[:, None, :] \
+        + z[:, :, None] * z[:, None, :] + V
+    sign, log_det = np.linalg.slogdet(np.stack([cov_z, cov_x]))
+    if not (sign > 0).all():   # at the PD edge: the torch formula and its relative jitter
+        return gaussian_kl(*(torch.from_numpy(np.ascontiguousarray(a)) for a in (mu, cov_x, z, cov_z))).numpy()
+    gap = z - mu
+    solved = np.linalg.solve(cov_z, np.concatenate([cov_x, gap[:, :, None]], 2))
+    trace = np.trace(solved[:, :, :-1], axis1=1, axis2=2)
+    quadratic = (gap * solved[:, :, -1]).sum(1)
+    return 0.5 * (log_det[0] - log_det[1] + trace + quadratic - size)
+
+
+def moments(plan: NoveltyPlan, means: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """``M = K R^T`` ``(B, 2 O + 2, O + 1)`` with rows ``K = [y w; y; w; 1]`` and ``R = [y; w]`` over the particles:
+    ``sum w y y^T``, ``sum y y^T``, ``sum w y``, ``sum w^2``, ``sum y`` and ``sum w`` in one product (float64)."""
+    dim, streams, num = means.shape
+    size = plan.matrix_np.shape[0]
+    buffer = plan.buffer
+    if buffer is None or buffer.shape != (streams, 2 * size + 2, num):
+        buffer = plan.buffer = np.ones((streams, 2 * size + 2, num))
+    values = buffer[:, size:2 * size]
+    if plan.identity:
+        np.copyto(values, means.transpose(1, 0, 2))
+    else:
+        observed_values = plan.matrix_np @ means.reshape(dim, -1) + plan.offset_np[:, None]
+        np.copyto(values, observed_values.reshape(size, streams, num).transpose(1, 0, 2))
+    np.multiply(values, w[:, None, :], out=buffer[:, :size])
+    buffer[:, 2 * size] = w
+    return buffer @ buffer[:, size:2 * size + 1].transpose(0, 2, 1)
+
+
+def kl_two(M: list, V: list, z: list, num: int) -> float:
+    """``kl_score`` for one stream of 2-D observations in Python floats (``M`` as from ``moments``, ``V`` and
+    ``z`` as nested lists); ``None`` off the positive-definite cone (the array path then jitters)."""
+    (s00, s01, _), (_, s11, _), (u00, u01, m0), (_, u11, m1), (_, _, square_sum), (y0, y1, total) = M
+    (v00, v01), (_, v11) = V
+    normaliser = max(1.0 - square_sum, 1e-12)
+    factor = 2.0 - total
+    e = (s00 - factor * m0 * m0) / normaliser + v00 * total
+    f = (s01 - factor * m0 * m1) / normaliser + v01 * total
+    g = (s11 - factor * m1 * m1) / normaliser + v11 * total
+    z0, z1 = z
+    y0, y1 = y0 / num, y1 / num
+    a = u00 / num - 2 * y0 * z0 + z0 * z0 + v00
+    b = u01 / num - y0 * z1 - z0 * y1 + z0 * z1 + v01
+    c = u11 / num - 2 * y1 * z1 + z1 * z1 + v11
+    det_z, det_x = a * c - b * b, e * g - f * f
+    if not (a > 0 and det_z > 0 and e > 0 and det_x > 0):
+        return None
+    d0, d1 = z0 - m0, z1 - m1
+    trace = (c * e - 2 * b * f + a * g) / det_z
+    quadratic = (c * d0 * d0 - 2 * b * d0 * d1 + a * d1 * d1) / det_z
+    return 0.5 * (math.log(det_z) - math.log(det_x) + trace + quadratic - 2.0)
+
+
+def cached_list(plan: NoveltyPlan, V: np.ndarray) -> list:
+    """``V[0]`` as nested lists, memoised on the array (the block's covariance repeats frame after frame)."""
+    cached = plan.lists.get(id(V))
+    if cached is None or cached[0] is not V:
+        if len(plan.lists) >= 4096:
+            plan.lists.clear()
+        cached = plan.lists[id(V)] = (V, V[0].tolist())
+    return cached[1]
+
+
+def frame_belief(plan: NoveltyPlan, means, log_weights, previous_log_weights, observation, present, increment,
+                 V) -> Belief:
+    """The ``Belief`` a detector's ``score`` reads, from the buffers' state rows ``means`` ``(D, B, P)`` float64."""
+    dim, streams, num = means.shape
+    device = means.device
+    matrix = plan.observation_matrix.to(device)
+    predicted = (matrix @ means.reshape(dim, -1)).reshape(-1, streams, num) \
+        + plan.observation_offset.to(device)[:, None, None]
+    predicted = predicted.permute(1, 2, 0)                                           # (B, P, O)
+    V = torch.from_numpy(np.ascontiguousarray(V)).to(device)
+    present_tensor = torch.from_numpy(present).to(device)
+    z = torch.where(present_tensor.unsqueeze(-1), torch.from_numpy(observation).to(device).t(), predicted[:, 0])
+    return Belief(log_weights.double(), previous_log_weights.double(), predicted,
+                  V.unsqueeze(1).expand(streams, num, *V.shape[1:]), z, present_tensor, increment.double())
+
+
+def thinned(weights, count: int, generator) -> torch.Tensor:
+    """``count`` systematic ancestors ``(B, count)`` on normalised ``weights`` ``(B, P)``
+    (``novelty.thin``'s grid ``(j + U) / count``, on the engine's device)."""
+    streams, num = weights.shape
+    offset = torch.rand(streams, 1, dtype=torch.float64, generator=generator, device=weights.device)
+    grid = (torch.arange(count, dtype=torch.float64, device=weights.device) + offset) / count
+    cdf = weights.cumsum(1)
+    # Round-off can leave cdf[-1] slightly below 1: scale the grid onto [0, cdf[-1]).
+    return torch.searchsorted(cdf, grid * cdf[:, -1:], right=True).clamp_max_(num - 1)
+
+
+def inject(plan: NoveltyPlan, buffers, means, log_weights, weights, fire, count: int, mass: float,
+           generator) -> torch.Tensor:
+    """Replace ``count`` particles of the streams in ``fire`` by draws from ``p(i | c_t) N_x``, in place on
+    the current buffers and ``log_weights``; the host of every particle ``(B, P)``."""
+    streams, num = log_weights.shape
+    kept, device = num - count, log_weights.device
+    hosts = torch.cat([thinned(weights, kept, generator), thinned(weights, count, generator)], 1)
+    hosts = torch.where(fire.unsqueeze(-1), hosts, torch.arange(num, device=device).expand(streams, num))
+    state_mean, state_spread = between_moments(means, weights)                # (B, D), (B, D, D)
+    real, discrete = buffers.real[buffers.index[0]], buffers.discrete[buffers.index[1]]
+    real.copy_(torch.gather(real, 2, hosts.expand(real.shape[0], streams, num)))
+    if discrete.shape[0]:
+        discrete.copy_(torch.gather(discrete, 2, hosts.expand(discrete.shape[0], streams, num)))
+    redraw_actions(plan, buffers, fire, kept, generator)
+    draw = sample_gaussian(state_mean.unsqueeze(1).expand(streams, count, -1),
+                           state_spread.unsqueeze(1).expand(streams, count, *state_spread.shape[1:]), generator)
+    rows = real[:, :, kept:]
+    new = torch.where(fire[None, :, None], draw.permute(2, 0, 1).to(real.dtype), rows[plan.state_rows])
+    rows.index_copy_(0, plan.state_rows, new)
+    injected = torch.cat([torch.full((streams, kept), math.log((1 - mass) / kept), dtype=torch.float64,
+                                     device=device),
+                          torch.full((streams, count), math.log(mass / count), dtype=torch.float64, device=device)], 1)
+    log_weights.copy_(torch.where(fire.unsqueeze(-1), injected, log_weights))
+    return hosts
+
+
+def between_moments(means, weights) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(mu (B, D), S (B, D, D))``: the weighted mean of the states ``(D, B, P)`` and their spread with eq. 4's
+    ``1 - sum w^2`` normaliser (the whole ``N_x`` for sampled states; Rao-Blackwellised ones add ``P``)."""
+    values = means.permute(1, 2, 0)                                                   # (B, P, D)
+    mu = (weights.unsqueeze(-1) * values).sum(1)
+    centred = values - mu.unsqueeze(1)
+    normaliser = (1.0 - (weights * weights).sum(-1)).clamp_min(1e-12)
+    return mu, (weights.unsqueeze(-1) * centred).transpose(1, 2) @ centred / normaliser[:, None, None]
+
+
+def redraw_actions(plan: NoveltyPlan, buffers, fire, kept: int, generator) -> None:
+    """The injected particles' actions from their slice-0 CPDs given the host's (already redrawn) parents."""
+    current = {name: view[:, kept:] for name, view in buffers.current().items() if isinstance(name, str)}
+    for slot, name, fn in plan.redraws:
+        old = current[name]
+        noise = {name: torch.rand(old.shape, dtype=torch.float64, generator=generator, device=old.device)}
+        current[name] = torch.empty_like(old)
+        fn(current, {}, noise)
+        new = torch.where(fire.unsqueeze(-1), current[name], old)
+        buffers.discrete[buffers.index[1], slot, :, kept:] = new
+        current[name] = new
+
+
+def uniform_redraw(name: str, card: int) -> Callable:
+    """``fn(current, previous, noise)``: ``current[name] = floor(card u)`` (an action without a usable CPD)."""
+    def draw(current, previous, noise):
+        torch.floor(noise[name] * card, out=noise[name])
+        current[name].copy_(noise[name].long().clamp_max_(card - 1))
+
+    return draw

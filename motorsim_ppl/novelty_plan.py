@@ -1,0 +1,105 @@
+"""Plan a novelty detector for the planned-kernel engine (``inference/fused_novelty.py``).
+
+The detector's ``Binding`` (``inference/belief.bind``: which actions are redrawn, which real
+nodes are the state, which observed nodes measure it) is read off the per-node program, so
+names and errors are the same on both engines; this module turns it into buffer rows, the
+observation model's matrices ``z = H x + b + N(0, R)`` and one flat-CDF redraw kernel per
+action (``fused_plan.discrete_kernels`` on its slice-0 CPD). What it cannot write that way
+(an observation with a parent outside the state nodes, a non-linear observation model, a
+detector that overrides the engine hooks ``apply`` or ``belief``) is named by
+``novelty_refusal``, and the per-node engine runs it.
+
+Shapes: ``H`` ``(O, D)``, ``b`` ``(O,)``, ``R`` ``(O, O)`` float64.
+"""
+from __future__ import annotations
+
+import torch
+
+from .errors import ModelError
+from .fused_plan import discrete_kernels
+from .graph import cpd as cpds
+from .graph.dbn import DBN
+from .inference.fused_novelty import NoveltyPlan, uniform_redraw
+from .inference.novelty import KLNovelty, NoveltyDetector
+
+METHODS = ("bootstrap", "rao_blackwell")   # the planned engine's methods that take a detector
+
+
+def novelty_refusal(detector, method: str) -> str | None:
+    """Why ``detector`` cannot run on the planned kernels with ``method`` (``None`` when it can)."""
+    if method not in METHODS:
+        return f"novelty with method {method!r}"
+    if not isinstance(detector, NoveltyDetector):
+        return f"novelty={type(detector).__name__} is not a NoveltyDetector"
+    for hook in ("apply", "belief"):
+        if getattr(type(detector), hook) is not getattr(NoveltyDetector, hook):
+            return f"{type(detector).__name__} overrides the per-node engine hook {hook}()"
+    return None
+
+
+def plan_novelty(net: DBN, detector, program, kernels, device: str = "cpu") -> NoveltyPlan | None:
+    """The ``NoveltyPlan`` of ``detector`` on the ``FusedProgram`` ``kernels`` (``program``: the per-node
+    ``SlicePrograms``, read for the binding), or ``None`` when its observation model or redraws have no
+    planned form. Bad node names raise ``ModelError`` as on the per-node engine."""
+    binding = detector.binding(program)
+    threshold = detector.threshold_for(program)
+    offsets, start = {}, 0
+    for name in binding.states:
+        a, b = kernels.real_slots[name]
+        offsets[name], start = (start, start + b - a), start + b - a
+    rows = [row for name in binding.states for row in range(*kernels.real_slots[name])]
+    with torch.device(device):
+        observation = observation_model(net, binding, offsets, start)
+        redraws = action_redraws(net, binding, kernels)
+    if observation is None or redraws is None:
+        return None
+    matrix, offset, noise, observed = observation
+    fast = type(detector).score is KLNovelty.score
+    return NoveltyPlan(detector, threshold, torch.tensor(rows, dtype=torch.long, device=device), matrix, offset,
+                       noise, observed, redraws, fast=fast, rao_blackwell=kernels.method == "rao_blackwell")
+
+
+def observation_model(net: DBN, binding, offsets: dict, size: int):
+    """``(H, b, R, [(name, dim)])`` of the observed nodes that measure the states, or ``None`` when one of them
+    reads a parent other than the state nodes or has no linear form (``Fn``)."""
+    blocks, observed = [], []
+    for name, cpd in binding.observations:
+        if not hasattr(cpd, "linear_form") or any(ref.name not in offsets or ref.lag for ref in cpd.parents):
+            return None
+        dim = net.nodes[name].space.dim
+        parents = [torch.zeros(offsets[ref.name][1] - offsets[ref.name][0], dtype=torch.float64)
+                   for ref in cpd.parents]
+        form = cpd.cast(torch.float64).linear_form(parents)
+        matrix = torch.zeros(dim, size, dtype=torch.float64)
+        for index, weight in form.weights.items():
+            a, b = offsets[cpd.parents[index].name]
+            matrix[:, a:b] += weight.double().expand(dim, b - a)
+        # The per-node belief reads the noise as independent with these scales (belief._linear_observation).
+        blocks.append((matrix, form.bias.double().expand(dim), form.scale.double().expand(dim) ** 2))
+        observed.append((name, dim))
+    matrix = torch.cat([m for m, _, _ in blocks], 0)
+    offset = torch.cat([b for _, b, _ in blocks], 0)
+    noise = torch.diag(torch.cat([r for _, _, r in blocks], 0))
+    return matrix, offset, noise, observed
+
+
+def action_redraws(net: DBN, binding, kernels):
+    """``[(slot, name, fn)]``: each action's slice-0 redraw on the planned layout, or ``None`` when one has no
+    flat-CDF kernel."""
+    spaces = {n: node.space for n, node in net.nodes.items()}
+    redraws = []
+    for name in binding.actions:
+        if name in kernels.constants:
+            continue
+        cpd = binding.action_cpds[name]
+        if cpd is None:
+            fn = uniform_redraw(name, binding.cards[name])
+        elif isinstance(cpd, (cpds.Table, cpds.Sticky)):
+            try:
+                fn = discrete_kernels(name, cpd, spaces, kernels.constants)[0]
+            except ModelError:
+                return None
+        else:
+            return None
+        redraws.append((kernels.discrete_slots[name], name, fn))
+    return redraws
