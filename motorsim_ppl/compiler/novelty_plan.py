@@ -15,12 +15,12 @@ from __future__ import annotations
 
 import torch
 
-from .errors import ModelError
+from ..errors import ModelError
+from ..graph import cpd as cpds
+from ..graph.dbn import DBN
+from ..inference.fused_novelty import NoveltyPlan, uniform_redraw
+from ..inference.novelty import KLNovelty, NoveltyDetector
 from .fused_plan import discrete_kernels
-from .graph import cpd as cpds
-from .graph.dbn import DBN
-from .inference.fused_novelty import NoveltyPlan, uniform_redraw
-from .inference.novelty import KLNovelty, NoveltyDetector
 
 METHODS = ("bootstrap", "rao_blackwell")   # the planned engine's methods that take a detector
 
