@@ -49,10 +49,18 @@ class StepInfo:
     ancestors: torch.Tensor
     log_increment: torch.Tensor
     observed: torch.Tensor
+    # With a novelty detector (``inference/fused_novelty.py``; ``None`` without one): the score and fired flag
+    # ``(B,)``, the detector's carried memory, the injection records, and each particle's host ``(B, P)``.
+    novelty_score: torch.Tensor | None = None
+    novelty_fired: torch.Tensor | None = None
+    novelty_memory: dict | None = None
+    injections: list | None = None
+    novelty_ancestors: torch.Tensor | None = None
 
     # The dict spelling of the per-node engine's ``state.info`` (``info["ess"]``, ``"ancestors" in info``).
     def get(self, key, default=None):
-        return getattr(self, key, default)
+        value = getattr(self, key, None)
+        return default if value is None else value
 
     def __getitem__(self, key):
         return getattr(self, key)
@@ -99,15 +107,14 @@ def frame_data(program, values: dict, present: dict, start: int = 0) -> Frames:
     frames = next(iter(values.values())).shape[1] if values else 0
     streams = next(iter(values.values())).shape[0] if values else 0
     device = program.device
-    blocks = program.first.block is not None or program.step.block is not None
     per_frame, seen, absent, masks, fractions, coordinates = {}, {}, {}, {}, {}, {}
     any_seen = None
     for name, value in values.items():
         mask, real = present[name], program.observed_real[name]
         per_frame[name] = (value.permute(1, 2, 0).unsqueeze(-1) if real else value.t().unsqueeze(-1)) \
             .contiguous().unbind(0)
-        if real and blocks:
-            coordinates[name] = mask.cpu().numpy().transpose(1, 0, 2)           # (T, B, D), for the block's NumPy
+        if real:   # (T, B, D): the coordinates observed, for the block's and the novelty detector's NumPy
+            coordinates[name] = mask.cpu().numpy().transpose(1, 0, 2)
         if bool(mask.all()):
             seen[name], fractions[name] = [streams] * frames, None
             any_seen = torch.ones(streams, frames, dtype=torch.bool, device=device)
@@ -294,10 +301,11 @@ class Buffers:
         # Workspaces reused every frame: from ``LARGE`` values on, a run is bound by passes over the (B, P)
         # arrays, and a fresh multi-megabyte tensor adds its page faults (as much again as the pass).
         self.large = is_large(streams * num_particles)
-        self.weights = torch.empty(shape, dtype=torch.float64, device=device)
-        self.scratch = torch.empty(shape, dtype=torch.float64, device=device)
-        self.first_child = torch.empty(shape, dtype=torch.long, device=device)
-        self.changes = torch.empty(streams, max(num_particles - 1, 0), dtype=torch.bool, device=device)
+        if self.large:   # (one stream steps online with a fresh Buffers per frame: no allocations it never uses)
+            self.weights = torch.empty(shape, dtype=torch.float64, device=device)
+            self.scratch = torch.empty(shape, dtype=torch.float64, device=device)
+            self.first_child = torch.empty(shape, dtype=torch.long, device=device)
+            self.changes = torch.empty(streams, max(num_particles - 1, 0), dtype=torch.bool, device=device)
         # Summaries: weights x values into one buffer, then (B, E + 1, P) @ (B, P, E + 1) with no copies.
         self.weighted = torch.empty_like(self.real[0])
         self.weighted_by_stream = self.weighted.transpose(0, 1)
@@ -465,7 +473,8 @@ class Buffers:
             return ancestors if streams == 1 else ancestors.clamp_max_(num - 1)
         # P cdf - U >= -U > -1, so m_k >= 0; round-off can give P + 1 at the top, which the
         # histogram's spare last bin absorbs (only bins 0..P-1 are summed).
-        first = self.first_child.copy_(cdf.mul_(num).sub_(offsets).ceil_())
+        counts = cdf.mul_(num).sub_(offsets).ceil_()
+        first = self.first_child.copy_(counts) if self.large else counts.long()
         offspring = self.offspring.zero_().scatter_add_(1, first, self.ones)
         return torch.cumsum(offspring[:, :num], 1, out=self.ancestors).clamp_max_(num - 1)
 
