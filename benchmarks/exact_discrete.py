@@ -11,15 +11,21 @@ script reports the wall time per slice (median of ``--repeats`` interleaved
 runs), the speed-up, and how far the marginals are apart. pgmpy is a
 benchmark-only dependency: ``pip install -e ".[bench]"``.
 
-pgmpy 1.1.2's ``DBNInference.forward_inference`` is wrong from frame 2 on, even
-for a two-state HMM: ``BeliefPropagation.calibrate`` multiplies the junction
-tree's own factor objects in place (``clique_beliefs[c] *= ...``), and
-``_get_factor`` then multiplies those calibrated beliefs into the next
-interface message, counting the separators twice. ``PatchedDBNInference`` keeps
-a copy of the potentials before calibrating (two overridden methods, same
-algorithm, same cost); its marginals are the ones checked against ours, and
-both pgmpy variants are timed. A third, independent check: the forward
-recursion over the explicit 1,280-state joint in numpy.
+pgmpy 1.1.2's ``DBNInference.forward_inference`` answers single-slice queries right
+and goes wrong when one query holds a variable at an intermediate slice ``s >= 1``:
+every later slice of that query is then off (``benchmarks/pgmpy_queries.py`` measures
+the pattern on pgmpy's own test DBNs against brute force). The cause:
+``BeliefPropagation.calibrate`` multiplies the junction tree's own factor objects in
+place (``clique_beliefs[c] *= ...``) when a slice is queried, and ``_get_factor``
+then multiplies those calibrated beliefs into the next interface message, counting
+the separators twice. Three pgmpy timings: the shipped class asked for every frame in
+one query (wrong from frame 2 on: that pattern), ``PatchedDBNInference`` (a copy of the
+potentials kept before calibrating; two overridden methods, same algorithm, same cost)
+on the same query, and the shipped class on the queries it answers right: one
+single-slice query of the last frame (one forward pass over every slice), and one
+single-slice query per frame (every filtering marginal, ``T (T + 1) / 2`` slice steps).
+A further independent check: the forward recursion over the explicit 1,280-state
+joint in numpy.
 
 Shapes: observations ``(T,)`` ints with ``-1`` for a missing frame; marginals ``(T, K)``.
 """
@@ -165,6 +171,33 @@ def run_pgmpy(inference, obs: np.ndarray) -> tuple[dict, float]:
     return {n: np.stack([factors[(n, t)].values for t in range(frames)]) for n in ("i", "a", "s")}, elapsed
 
 
+def run_pgmpy_single_slice(inference, obs: np.ndarray, frame: int) -> tuple[dict, float]:
+    """One single-slice query ``{i, a, s}`` at ``frame`` with the evidence up to it (pgmpy gets these right)."""
+    evidence = {("o", t): int(v) for t, v in enumerate(obs[:frame + 1]) if v >= 0}
+    started = time.perf_counter()
+    factors = inference.forward_inference([(n, frame) for n in ("i", "a", "s")], evidence)
+    elapsed = time.perf_counter() - started
+    return {n: factors[(n, frame)].values for n in ("i", "a", "s")}, elapsed
+
+
+def measure_single_slice(tables: dict, obs: np.ndarray, marginals: dict, repeats: int) -> dict:
+    """The shipped pgmpy on single-slice queries: the last frame (timed, ``repeats``) and every frame (once)."""
+    frames = len(obs)
+    times, gap = [], 0.0
+    for _ in range(repeats):
+        last, seconds = run_pgmpy_single_slice(build_pgmpy(tables), obs, frames - 1)
+        times.append(seconds)
+        gap = max(gap, max(float(np.abs(last[n] - marginals[n][-1]).max()) for n in last))
+    started, every_gap = time.perf_counter(), 0.0
+    inference = build_pgmpy(tables)
+    for frame in range(frames):
+        answer, _ = run_pgmpy_single_slice(inference, obs, frame)
+        every_gap = max(every_gap, max(float(np.abs(answer[n] - marginals[n][frame]).max()) for n in answer))
+    return {"pgmpy_last_frame_ms_per_slice": 1e3 * statistics.median(times) / frames,
+            "difference_pgmpy_last_frame": gap, "pgmpy_every_frame_s": time.perf_counter() - started,
+            "difference_pgmpy_every_frame": every_gap}
+
+
 def measure(frames: int, repeats: int, seed: int) -> dict:
     tables = random_tables(seed)
     net = build_net(tables)
@@ -188,7 +221,10 @@ def measure(frames: int, repeats: int, seed: int) -> dict:
         return max(float(np.abs(marginals[n][frame_range] - other[n][frame_range]).max()) for n in marginals)
 
     first_wrong = next((t for t in range(frames) if gap(shipped_marginals, slice(t, t + 1)) > 1e-8), None)
-    return {"frames": frames, "repeats": repeats, "missing_frames": int((obs < 0).sum()),
+    single = measure_single_slice(tables, obs, marginals, repeats)
+    single["speedup_last_frame"] = single["pgmpy_last_frame_ms_per_slice"] / (1e3 * per_slice["ours"])
+    single["speedup_every_frame"] = single["pgmpy_every_frame_s"] / (frames * per_slice["ours"])
+    return {**single, "frames": frames, "repeats": repeats, "missing_frames": int((obs < 0).sum()),
             "ours_ms_per_slice": 1e3 * per_slice["ours"], "pgmpy_ms_per_slice": 1e3 * per_slice["pgmpy"],
             "pgmpy_patched_ms_per_slice": 1e3 * per_slice["pgmpy_patched"],
             "speedup": per_slice["pgmpy"] / per_slice["ours"],
@@ -201,31 +237,44 @@ def measure(frames: int, repeats: int, seed: int) -> dict:
             "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, torch {torch.__version__}"}
 
 
-def markdown_section(result: dict) -> str:
+def markdown_section(result: dict, queries_text: str) -> str:
     _quiet_pgmpy()
     import pgmpy
 
+    version = pgmpy.__version__
     return "\n".join([
         BEGIN, "## Exact discrete filtering vs pgmpy (`benchmarks/exact_discrete.py`, issue 3)", "",
         "intention(4) -> action(8) -> state(40) -> observation(20), each hidden node also reading its own "
         "`[t-1]` value (1,280 joint hidden states), random tables, "
         f"{result['frames']} frames with {result['missing_frames']} missing; every filtering marginal of "
-        "`i`, `a`, `s` at every frame. Median of "
-        f"{result['repeats']} interleaved runs in one process.", "",
-        "| engine | ms per slice | speed-up of `msp.exact` | largest marginal difference to `msp.exact` |",
+        "`i`, `a`, `s`. Median of "
+        f"{result['repeats']} interleaved runs in one process (the per-frame pgmpy row: one run).", "",
+        "| engine, query | ms per slice (wall time / T) | speed-up of `msp.exact` | largest marginal difference to "
+        "`msp.exact` |",
         "|---|---|---|---|",
-        f"| `msp.exact` (DiscreteForward, variable elimination) | {result['ours_ms_per_slice']:.2f} | | |",
-        f"| pgmpy {pgmpy.__version__} `DBNInference.forward_inference` | {result['pgmpy_ms_per_slice']:.1f} | "
-        f"**{result['speedup']:.0f}x** | {result['difference_to_shipped_pgmpy_frames_0_1']:.1e} at frames 0-1, "
+        f"| `msp.exact` (DiscreteForward, variable elimination), every frame | {result['ours_ms_per_slice']:.2f} | | |",
+        f"| pgmpy {version} `forward_inference`, one single-slice query of the last frame (one pass over every "
+        f"slice) | {result['pgmpy_last_frame_ms_per_slice']:.1f} | **{result['speedup_last_frame']:.0f}x** | "
+        f"{result['difference_pgmpy_last_frame']:.1e} |",
+        f"| pgmpy {version}, one single-slice query per frame (every frame, T (T + 1) / 2 slice steps) | "
+        f"{1e3 * result['pgmpy_every_frame_s'] / result['frames']:.1f} | **{result['speedup_every_frame']:.0f}x** | "
+        f"{result['difference_pgmpy_every_frame']:.1e} |",
+        f"| pgmpy {version}, every frame in one multi-slice query | {result['pgmpy_ms_per_slice']:.1f} | "
+        f"{result['speedup']:.0f}x | {result['difference_to_shipped_pgmpy_frames_0_1']:.1e} at frames 0-1, "
         f"{result['difference_to_shipped_pgmpy']:.2f} from frame {result['shipped_pgmpy_first_wrong_frame']} "
-        f"(pgmpy bug, below) |",
-        f"| same, calibration bug worked around (`PatchedDBNInference`) | {result['pgmpy_patched_ms_per_slice']:.1f} | "
-        f"**{result['speedup_patched']:.0f}x** | {result['difference_to_patched_pgmpy']:.1e} |", "",
-        f"Target: >= 10x. Independent check: the forward recursion over the explicit 1,280-state joint in numpy "
-        f"agrees with `msp.exact` to {result['difference_to_joint_forward']:.1e}. pgmpy's shipped "
-        "`DBNInference` is wrong from frame 2 on (even for a two-state HMM): `BeliefPropagation.calibrate` "
-        "multiplies the junction tree's factor objects in place, and the next interface message is then built "
-        "from calibrated beliefs, counting separators twice; the patched subclass keeps the potentials. "
+        "(wrong: the query pattern below) |",
+        f"| same query, calibration bug worked around (`PatchedDBNInference`) | "
+        f"{result['pgmpy_patched_ms_per_slice']:.1f} | {result['speedup_patched']:.0f}x | "
+        f"{result['difference_to_patched_pgmpy']:.1e} |", "",
+        "Target: >= 10x, met against pgmpy on the queries it answers right. Independent check: the forward "
+        "recursion over the explicit 1,280-state joint in numpy agrees with `msp.exact` to "
+        f"{result['difference_to_joint_forward']:.1e}.", "",
+        f"What is wrong in pgmpy {version}'s `DBNInference.forward_inference`, measured against brute-force "
+        "enumeration of the unrolled joint (`benchmarks/pgmpy_queries.py`): single-slice queries are right; a "
+        "marginal is wrong only when its query also holds a variable at an intermediate slice 1 <= s' < s. "
+        f"{queries_text} The cause we traced: `BeliefPropagation.calibrate` multiplies the junction tree's "
+        "factor objects in place, so the next interface message is built from calibrated beliefs (separators "
+        "counted twice); the patched subclass keeps the potentials. "
         f"Machine: {result['machine']}, {result['threads']} torch thread(s), load average "
         f"{result['load_average']:.1f}.", "", END])
 
@@ -239,17 +288,24 @@ def main(argv=None) -> int:
                         help="torch threads (default: 1, like pgmpy's numpy; more threads on a busy small "
                              "machine only contend)")
     parser.add_argument("--markdown", type=Path, default=None, help="update this file's section (BENCHMARKS.md)")
+    parser.add_argument("--queries", type=int, default=300,
+                        help="random queries for the pgmpy query-pattern check (benchmarks/pgmpy_queries.py)")
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
     result = measure(args.frames, args.repeats, args.seed)
     for key, value in result.items():
         print(f"{key:>26}: {value:.4g}" if isinstance(value, float) else f"{key:>26}: {value}")
-    if max(result["difference_to_patched_pgmpy"], result["difference_to_joint_forward"]) > 1e-8:
+    if max(result["difference_to_patched_pgmpy"], result["difference_to_joint_forward"],
+           result["difference_pgmpy_last_frame"], result["difference_pgmpy_every_frame"]) > 1e-8:
         print("marginals disagree with the references")
         return 1
+    from pgmpy_queries import check, summary
+
+    queries_text = summary(check(args.queries, args.seed))
+    print(queries_text)
     if args.markdown:
-        update_markdown(args.markdown, markdown_section(result), BEGIN, END)
+        update_markdown(args.markdown, markdown_section(result, queries_text), BEGIN, END)
         print(f"updated {args.markdown}")
     return 0
 
