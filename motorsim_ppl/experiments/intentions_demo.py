@@ -135,30 +135,76 @@ def evaluate(particles: int = 2000, clips_per_intention: int = 25, seed: int = 0
     return report
 
 
+def figure_colors(num_targets: int, num_intentions: int) -> tuple[list, list]:
+    """``(target colours, intention colours)``: one colour per thing, never shared between the two.
+
+    Target ``k`` keeps ``goal_colors``' colour ``k`` (as in every reaching figure); the intentions
+    take the palette's next colours, skipping tab10's grey (grey lines are the threshold and markers).
+    """
+    count = num_targets + num_intentions
+    colors = goal_colors(count) if count > 9 else [c for k, c in enumerate(goal_colors(10)) if k != 7]
+    return colors[:num_targets], colors[num_targets:count]
+
+
 def plot_intentions(ax_intention, ax_action, posteriors: dict, clip, names, *, exact: dict | None = None,
-                    title: str | None = None):
+                    title: str | None = None, legend: bool = True):
     """The intention posterior over time above the action posterior, for one clip.
 
-    ``posteriors`` (and ``exact``) hold ``"j"`` ``(T, J)`` and ``"i"`` ``(T, K)``;
-    the end of the first reach and the true switch of action are dotted lines.
+    ``posteriors`` (and ``exact``) hold ``"j"`` ``(T, J)`` and ``"i"`` ``(T, K)``; the end of the
+    first reach is a dashed grey line and the true switch of action a dotted one. Intentions and
+    reaches have colours of their own (``figure_colors``); ``legend=False`` leaves the legend to a
+    figure that shares one across its panels (``shared_legend``).
     """
-    colors = goal_colors(max(len(names), posteriors["i"].shape[-1]))
+    target_colors, intention_colors = figure_colors(posteriors["i"].shape[-1], len(names))
     recognition = msp.recognize(posteriors["j"], threshold=THRESHOLD, hold=HOLD)
     exact_recognition = msp.recognize(exact["j"], threshold=THRESHOLD, hold=HOLD) if exact is not None else None
     plot_posterior(ax_intention, posteriors["j"], exact=None if exact is None else exact["j"], labels=list(names),
-                   recognition=recognition, exact_recognition=exact_recognition, colors=colors[:len(names)])
+                   recognition=recognition, exact_recognition=exact_recognition, colors=intention_colors,
+                   legend=legend)
     ax_intention.set_ylabel("p(intention j | z)")
     ax_intention.set_xlabel("")
     switch = int(np.argmax(clip.goal != clip.goal[0])) if (clip.goal != clip.goal[0]).any() else None
     plot_posterior(ax_action, posteriors["i"], exact=None if exact is None else exact["i"],
                    labels=[f"reach {k}" for k in range(posteriors["i"].shape[-1])], switch_frame=switch,
-                   colors=colors[:posteriors["i"].shape[-1]])
+                   colors=target_colors, legend=legend)
     ax_action.set_ylabel("p(action i | z)")
     for ax in (ax_intention, ax_action):
         ax.axvline(clip.info["segment_ends"][0], color="0.3", lw=0.8, ls="--")
     if title:
         ax_intention.set_title(title, fontsize=10)
     return recognition
+
+
+def shared_legend(figure, names, num_targets: int, exact: bool) -> None:
+    """One legend for every panel: a colour per intention and per reach target, then the line styles."""
+    from matplotlib.lines import Line2D
+
+    target_colors, intention_colors = figure_colors(num_targets, len(names))
+
+    def line(label, color="k", **style):
+        return Line2D([], [], color=color, label=label, **{"lw": 1.2, **style})
+
+    handles = [line(f"intention {name}", color, lw=2.6, alpha=0.55) for name, color in zip(names, intention_colors)]
+    handles += [line(f"reach {k} (target {k})", color, lw=2.6, alpha=0.55) for k, color in enumerate(target_colors)]
+    handles += [line("SMC", lw=2.6, alpha=0.55)] + ([line("exact (switch-time bank)", ls=(0, (4, 2)))] if exact else [])
+    handles += [line(f"threshold {THRESHOLD:g}", "0.5", lw=0.8, ls=":"),
+                Line2D([], [], marker="v", ms=7, color="k", ls="none", label="decision (colour: what)"),
+                line("end of the first reach", "0.3", lw=0.8, ls="--"), line("switch of action", "k", lw=1.0, ls=":")]
+    figure.legend(handles=handles, loc="outside lower center", ncol=(len(handles) + 1) // 2, fontsize=8,
+                  frameon=False)
+
+
+def draw_figure(clips, posteriors, references, names) -> tuple:
+    """The demo figure: one column per clip, intentions above actions, one shared legend; ``(figure, recognitions)``."""
+    figure = new_figure(figsize=(5.2 * len(clips), 7.6))
+    axes = figure.subplots(2, len(clips), squeeze=False)
+    recognitions = []
+    for j, (clip, posterior, reference) in enumerate(zip(clips, posteriors, references)):
+        title = f"{names[j]}: reaches {SEQUENCES.get(names[j], '')}"
+        recognitions.append(plot_intentions(axes[0, j], axes[1, j], posterior, clip, names, exact=reference,
+                                            title=title, legend=False))
+    shared_legend(figure, names, posteriors[0]["i"].shape[-1], exact=references[0] is not None)
+    return figure, recognitions
 
 
 def run(out_dir, particles: int = 2000, seed: int = 0, exact: bool = True) -> int:
@@ -177,12 +223,9 @@ def run(out_dir, particles: int = 2000, seed: int = 0, exact: bool = True) -> in
     posteriors = filter_clips(smc, clips, batch=len(clips))
     references = filter_clips(intentions.SwitchTimeBank(net, FRAMES), clips, batch=len(clips)) if exact else \
         [None] * len(clips)
-    figure = new_figure(figsize=(5.2 * len(clips), 7.0))
-    axes = figure.subplots(2, len(clips), squeeze=False)
+    figure, recognitions = draw_figure(clips, posteriors, references, names)
     summary = {"sequences": SEQUENCES, "method": smc.method, "particles": particles, "seed": seed, "clips": []}
-    for j, (clip, posterior, reference) in enumerate(zip(clips, posteriors, references)):
-        title = f"{names[j]}: reaches {SEQUENCES[names[j]]}"
-        recognition = plot_intentions(axes[0, j], axes[1, j], posterior, clip, names, exact=reference, title=title)
+    for j, (clip, posterior, reference, recognition) in enumerate(zip(clips, posteriors, references, recognitions)):
         decisions = [(names[d.action], d.frame) for d in recognition.decisions]
         error = None if reference is None else float(np.abs(posterior["j"] - reference["j"]).max())
         summary["clips"].append({"intention": names[j], "first_reach_end": clip.info["segment_ends"][0],
@@ -200,5 +243,5 @@ def run_intentions_demo(args) -> int:
     return run(args.out, particles=args.particles, seed=args.seed)
 
 
-__all__ = ["SEQUENCES", "evaluate", "filter_clips", "make_clip", "plot_intentions", "run", "run_intentions_demo",
-           "score", "summarise", "unique_first_reaches"]
+__all__ = ["SEQUENCES", "draw_figure", "evaluate", "figure_colors", "filter_clips", "make_clip", "plot_intentions",
+           "run", "run_intentions_demo", "score", "shared_legend", "summarise", "unique_first_reaches"]

@@ -37,13 +37,14 @@ def goal_colors(num_goals: int) -> list:
 
 def plot_posterior(ax, posterior, *, exact=None, threshold: float | None = 0.7, recognition=None,
                    exact_recognition=None, switch_frame: int | None = None, fps: float = 25.0, labels=None,
-                   colors=None):
+                   colors=None, legend: bool = True):
     """The posterior of every goal over time: ``posterior`` solid, ``exact`` dashed.
 
     ``recognition`` / ``exact_recognition`` (``msp.Recognition``) add a mark at
     each decision (filled for ``posterior``, hollow for ``exact``); ``switch_frame``
     a dotted line where the demonstrator changed goal. The x axis is in frames,
-    with milliseconds on a secondary axis.
+    with milliseconds on a secondary axis. ``legend=False`` leaves the legend to the
+    caller (a figure whose panels share one).
     """
     posterior = to_numpy(posterior)
     num_frames, num_goals = posterior.shape
@@ -70,7 +71,8 @@ def plot_posterior(ax, posterior, *, exact=None, threshold: float | None = 0.7, 
     ax.set_ylabel("p(goal | observations)")
     seconds = ax.secondary_xaxis("top", functions=(lambda f: f * 1000.0 / fps, lambda ms: ms * fps / 1000.0))
     seconds.set_xlabel("ms")
-    ax.legend(loc="center left", fontsize=8, ncol=1, frameon=False, bbox_to_anchor=(1.0, 0.5))
+    if legend:
+        ax.legend(loc="center left", fontsize=8, ncol=1, frameon=False, bbox_to_anchor=(1.0, 0.5))
     return ax
 
 
