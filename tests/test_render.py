@@ -10,31 +10,12 @@ import numpy as np
 import pytest
 from matplotlib.colors import to_rgba
 from matplotlib.patches import Ellipse, Rectangle
+from test_layers import Chain  # a layer type written in a test: the stacked model to draw
 
 import motorsim_ppl as msp
-from motorsim_ppl import cpd
-from motorsim_ppl.graph.layers import Layer, stack
+from motorsim_ppl.graph.layers import stack
 from motorsim_ppl.graph.render import LATENT_FILL, OBSERVED_FILL, layout
 from motorsim_ppl.models import demonstrators, intentions, manoeuvring, reaching
-
-
-class Chain(Layer):
-    interface = "i"
-
-    def __init__(self, name, observed=False):
-        super().__init__(name)
-        self.observed = observed
-
-    def declare(self, scope):
-        given = ["context"] if scope.context else []
-        prior = np.array([[0.8, 0.2], [0.3, 0.7]]) if scope.context else np.array([0.6, 0.4])
-        transition = 0.8 * np.eye(2)[:, None, :] + 0.2 * prior[None] if scope.context else 0.8 * np.eye(2) + 0.2 * prior
-        scope.node("i", msp.Discrete(2), init=cpd.Table(prior, given=given),
-                   cpd=cpd.Table(transition, given=["i[t-1]", *given]))
-        if self.observed:
-            scope.node("observation", msp.Discrete(2), cpd=cpd.Table(np.eye(2) * 0.8 + 0.1, given=["i"]),
-                       observed=True)
-
 
 NETS = {
     "intentions": lambda: intentions.build(demonstrators.layout(3), {"pour": [0, 2], "drink": [0, 1]}),
