@@ -38,14 +38,14 @@ from __future__ import annotations
 
 import math
 import warnings
-from collections.abc import Mapping
 
 import torch
 
 from ..errors import ModelError
+from .results import LazyTable
 
 
-class ParticleEvidence(Mapping):
+class ParticleEvidence(LazyTable):
     """``{name: (B, T, K)}`` estimated cumulative ``log p(obs_0:t | name = v)``, computed when read.
 
     Parameters
@@ -57,28 +57,19 @@ class ParticleEvidence(Mapping):
     """
 
     def __init__(self, marginals: dict, increments: torch.Tensor, log_priors: dict, injected: bool = False):
+        super().__init__()
         self.marginals, self.increments, self.injected = marginals, increments, injected
         self.log_priors = {n: p for n, p in log_priors.items() if n in marginals}
-        self.cache: dict = {}
-
-    def __iter__(self):
-        return iter(self.log_priors)
-
-    def __len__(self):
-        return len(self.log_priors)
+        self.names = tuple(self.log_priors)
 
     def __getitem__(self, name):
-        if name not in self.log_priors:
-            raise KeyError(name)
-        if self.injected:
+        if self.injected and name in self.names:
             raise ModelError(f"log_evidence_by({name!r}): novelty re-injection drew particles from a new prior "
                              f"during this run, so the particle weights no longer estimate p(obs | {name}); run "
                              f"without novelty= for per-hypothesis evidence")
-        if name not in self.cache:
-            self.cache[name] = self._estimate(name)
-        return self.cache[name]
+        return super().__getitem__(name)
 
-    def _estimate(self, name: str) -> torch.Tensor:
+    def _compute(self, name: str) -> torch.Tensor:
         weight = self.marginals[name].double()                           # (B, T, K)
         prior = self.log_priors[name].to(weight.device)                  # (K,)
         total = torch.cumsum(self.increments.double(), -1).unsqueeze(-1)  # (B, T, 1)
@@ -88,7 +79,7 @@ class ParticleEvidence(Mapping):
             stream, frame, value = (int(i) for i in lost.nonzero()[0])
             warnings.warn(f"log_evidence_by({name!r}): no particle carries {name} = {value} from frame {frame} "
                           f"(stream {stream}) on; its evidence reads -inf there. Use more particles or compile "
-                          f"with preserve={name!r} to keep every hypothesis", RuntimeWarning, stacklevel=6)
+                          f"with preserve={name!r} to keep every hypothesis", RuntimeWarning, stacklevel=7)
         log_weight = torch.log(weight.clamp_min(0.0))
         estimate = total + log_weight - torch.where(possible, prior, torch.zeros_like(prior))
         keep = possible & (weight > 0) & ~torch.isnan(estimate)
