@@ -343,8 +343,9 @@ class Buffers:
         noise = self.noise[key]
         if noise is not None:
             # torch draws the uniforms of a whole call, then maps them to normals in blocks of 16: chunks of a
-            # multiple of 16 give the same bits as one call, and from L2 instead of memory (1.4x).
-            if noise.numel() > DRAW_CHUNK and noise.numel() % 16 == 0:
+            # multiple of 16 give the same bits as one call, and from L2 instead of memory (1.1-1.5x). (A GPU
+            # draws a whole buffer in one launch.)
+            if noise.numel() > DRAW_CHUNK and noise.numel() % 16 == 0 and noise.device.type == "cpu":
                 for chunk in noise.view(-1).split(DRAW_CHUNK):
                     chunk.normal_(generator=generator)
             else:
