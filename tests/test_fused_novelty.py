@@ -42,16 +42,19 @@ def _options(method):
 
 # -- the planned score is the detector's formula -----------------------------------------------------
 def _captured_frames(smc, observations, frames):
-    """``(plan, buffers, data, log_weights, weights)`` handed to ``novelty_step`` at ``frames``, copied."""
+    """``(real, block cov, data, log_weights, weights, moments, square_sum)`` at ``frames``, copied."""
     captured = {}
     original = fused_novelty.novelty_step
 
-    def spy(plan, buffers, t, data, log_weights, previous, weights, increment, generator, track):
+    def spy(plan, buffers, t, data, log_weights, previous, weights, increment, generator, track, moments=None,
+            square_sum=None):
         if t in frames:
             real = buffers.real[buffers.index[0]].clone()
             cov = None if buffers.cov is None else buffers.cov.copy()
-            captured[t] = (real, cov, data, log_weights.clone(), weights.clone())
-        return original(plan, buffers, t, data, log_weights, previous, weights, increment, generator, track)
+            captured[t] = (real, cov, data, log_weights.clone(), weights.clone(),
+                           None if moments is None else moments.clone(), square_sum)
+        return original(plan, buffers, t, data, log_weights, previous, weights, increment, generator, track,
+                        moments, square_sum)
 
     import motorsim_ppl.inference.fused as fused
 
@@ -66,8 +69,9 @@ def _captured_frames(smc, observations, frames):
 @pytest.mark.parametrize("method", ["bootstrap", "rao_blackwell"])
 @pytest.mark.parametrize("streams", [1, 3])
 def test_planned_kl_score_is_the_detectors_formula(method, streams):
-    """``kl_score`` (Python floats for one 2-D stream, arrays otherwise) against ``KLNovelty.score`` on the
-    ``Belief`` of the same buffers (``weighted_gaussian``, ``observation_gaussian``, ``gaussian_kl``)."""
+    """``kl_score`` (Python floats for one 2-D stream, arrays otherwise; from the engine's summary moments or its
+    own) against ``KLNovelty.score`` on the ``Belief`` of the same buffers (``weighted_gaussian``,
+    ``observation_gaussian``, ``gaussian_kl``)."""
     targets = demonstrators.layout(3)
     z = torch.stack([demonstrators.human_reach(targets, k % 3, switch_to=(k + 1) % 3, seed=k, frames=20).z
                      for k in range(streams)])
@@ -77,22 +81,24 @@ def test_planned_kl_score_is_the_detectors_formula(method, streams):
     plan = smc.engine.novelty_plan
     assert plan.fast and isinstance(smc.engine, FusedEngine)
     captured = _captured_frames(smc, {"z": z if streams > 1 else z[0]}, frames={1, 5, 7, 15})
-    for real, cov, data, log_weights, weights in captured.values():
-        means = real[plan.state_span[0]:plan.state_span[1]]
+    for real, cov, data, log_weights, weights, moments, square_sum in captured.values():
         observation, present = fused_novelty.observed(plan, data)
 
-        class Held:   # the buffers' fields the belief reads
+        class Held:   # the buffers' field the belief reads
             pass
 
         held = Held()
         held.cov = cov
         V = fused_novelty.shared_cov(plan, held)
-        planned = fused_novelty.kl_score(plan, means.numpy(), weights.numpy(), observation, present, V)
-        belief = fused_novelty.frame_belief(plan, means.double(), log_weights, log_weights, observation, present,
+        own = fused_novelty.kl_score(plan, real.numpy(), weights.numpy(), observation, present, V)
+        engines = fused_novelty.kl_score(plan, real.numpy(), weights.numpy(), observation, present, V, moments,
+                                         square_sum)
+        means = fused_novelty.state_means(plan, real).double()
+        belief = fused_novelty.frame_belief(plan, means, log_weights, log_weights, observation, present,
                                             torch.zeros(streams, dtype=torch.float64), V)
         reference, _ = novelty.KLNovelty().score(belief, None)
-        keep = present
-        np.testing.assert_allclose(planned[keep], reference.numpy()[keep], rtol=1e-9, atol=1e-12)
+        for planned in (np.atleast_1d(own), np.atleast_1d(engines)):
+            np.testing.assert_allclose(planned[present], reference.numpy()[present], rtol=1e-9, atol=1e-12)
 
 
 # -- the planned engine against the per-node engine -----------------------------------------------------

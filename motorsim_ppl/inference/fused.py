@@ -33,7 +33,7 @@ import torch
 
 from ..errors import InferenceError
 from .fused_block import GaussianBlock, apply_block, observed_block_values
-from .fused_novelty import NoveltyPlan, NoveltyTrack, novelty_step
+from .fused_novelty import NoveltyPlan, NoveltyTrack, novelty_step, sequence_observed
 from .fused_state import Buffers, FrameData, FusedState, StepInfo, frame_data, summary_slabs
 from .results import FilterResult
 
@@ -190,7 +190,8 @@ class FusedEngine:
         if track is not None:
             hosts = track.hosts if track.hosts is not None else torch.arange(
                 self.num_particles, device=device).expand(streams, -1)
-            info.novelty_score, info.novelty_fired, info.novelty_memory = track.scores[0], track.fired[0], track.memory
+            info.novelty_score, info.novelty_fired = (trace[:, 0] for trace in track.traces())
+            info.novelty_memory = track.memory
             info.injections, info.novelty_ancestors = track.records, hosts
         return buffers.store(state, t=state.t + 1, streams=streams, squeeze=squeeze, log_weights=log_weights,
                              log_evidence=(state.log_evidence if state.real is not None else
@@ -214,7 +215,9 @@ class FusedEngine:
         slabs = summary_slabs(program, frames, streams)
         record = {"log_normaliser": [], "square_sum": [], "resampled": [], "ancestors": {},
                   "distinct": torch.full((streams, frames), num, dtype=torch.long, device=program.device)}
-        track = NoveltyTrack() if self.novelty_plan is not None else None
+        track = None
+        if self.novelty_plan is not None:
+            track = NoveltyTrack(frames=sequence_observed(self.novelty_plan, values, present))
         # Large runs count each resampled frame's distinct parents as they go (systematic ancestors are
         # sorted: one comparison pass) instead of keeping a (T, B, P) lineage for one scatter at the end.
         lineage = None if buffers.large else torch.empty(frames, streams, num, dtype=torch.long,
@@ -245,8 +248,7 @@ class FusedEngine:
         result = self.result(record, data, slabs, streams, squeeze)
         if track is not None:
             result.injections = track.records
-            result.extras["novelty_score"] = torch.stack(track.scores, 1)
-            result.extras["novelty_fired"] = torch.stack(track.fired, 1)
+            result.extras["novelty_score"], result.extras["novelty_fired"] = track.traces()
         return result
 
     # -- one frame ------------------------------------------------------------------------
@@ -278,17 +280,15 @@ class FusedEngine:
         before = log_weights.clone() if scored else None
         self.reweight(part, current, previous, log_weights, data)
         log_normaliser, weights = buffers.normalise(log_weights)
+        buffers.summarise(slabs, row, current, weights)
+        square_sum = buffers.square_sum(weights)
         if track is not None:
             increment = None
             if scored:
-                increment = log_normaliser[:, 0] + data.constant
-                if block_constant is not None:
-                    increment = increment + block_constant[:, 0]
-            if novelty_step(self.novelty_plan, buffers, t, data, log_weights, before, weights, increment, generator,
-                            track):
-                weights = torch.exp(log_weights)
-        buffers.summarise(slabs, row, current, weights)
-        square_sum = buffers.square_sum(weights)
+                increment = log_normaliser[:, 0] + data.constant + (0.0 if block_constant is None else
+                                                                    block_constant[:, 0])
+            weights, square_sum = self.detect(buffers, t, data, log_weights, before, weights, square_sum, increment,
+                                              generator, slabs, row, current, track)
         # A frame without evidence leaves the weights as they were: resampling would only add noise.
         if streams == 1:
             square_sum = float(square_sum)
@@ -315,6 +315,22 @@ class FusedEngine:
         if block_constant is not None:
             log_normaliser = log_normaliser + block_constant
         return log_normaliser, square_sum, resample, ancestors
+
+    def detect(self, buffers, t, data, log_weights, before, weights, square_sum, increment, generator, slabs, row,
+               current, track):
+        """Novelty detection on the frame's summarised particles (``inference/fused_novelty.py``); after an
+        injection the summaries and the sum of squared weights are taken again. ``(weights, square_sum)``."""
+        moments = slabs.moments[row] if slabs.moments is not None else None
+        # One stream's sum of squares as a float: the host sync the engine makes anyway, made once.
+        squares = float(square_sum) if log_weights.shape[0] == 1 else square_sum
+        if not novelty_step(self.novelty_plan, buffers, t, data, log_weights, before, weights, increment, generator,
+                            track, moments, squares):
+            return weights, square_sum
+        weights = torch.exp(log_weights)
+        for slab in slabs.marginal.values():   # the scatter accumulates: start the frame's row afresh
+            slab[row].zero_()
+        buffers.summarise(slabs, row, current, weights)
+        return weights, buffers.square_sum(weights)
 
     def block_step(self, buffers, block, data, current, previous, previous_real, log_weights, slabs, row):
         """The linear-Gaussian block of this slice (``inference/fused_block.py``): latent means into the

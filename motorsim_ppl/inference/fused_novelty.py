@@ -77,7 +77,9 @@ class NoveltyPlan:
                          and bool((self.matrix_np == np.eye(len(rows))).all()) and not self.offset_np.any())
         self.covariances = {}   # id(block covariance) -> (that array, V): the block's matrices are memoised too
         self.lists = {}         # id(V) -> (V, V[0] as lists), for ``kl_two``
-        self.buffer = None      # (B, 2 O + 2, P) float64: the rows of ``moments``
+        # y = T [x; 1] with T = [[H, b], [0, 1]]: moments of the states map to moments of the observation.
+        self.transform = np.block([[self.matrix_np, self.offset_np[:, None]],
+                                   [np.zeros((1, len(rows))), np.ones((1, 1))]])
 
 
 @dataclass
@@ -86,47 +88,75 @@ class NoveltyTrack:
     frame, injection records, and the frame's hosts ``(B, P)`` (``None`` when nothing fired)."""
 
     memory: dict | None = None
-    scores: list = field(default_factory=list)
-    fired: list = field(default_factory=list)
+    scores: list = field(default_factory=list)     # (B,) float64 NumPy per frame
+    fired: list = field(default_factory=list)      # (B,) bool NumPy per frame
     records: list = field(default_factory=list)
     hosts: torch.Tensor | None = None
+    frames: tuple | None = None   # a whole run's (observation (T, O, B), present (T, B)), from ``sequence_observed``
+
+    def traces(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(novelty_score, novelty_fired)`` ``(B, T)`` (a frame's entries are ``(B,)`` arrays or, for one
+        stream, Python scalars)."""
+        scores = np.stack([np.atleast_1d(np.asarray(s, dtype=np.float64)) for s in self.scores], 1)
+        fired = np.stack([np.atleast_1d(np.asarray(f, dtype=bool)) for f in self.fired], 1)
+        return torch.from_numpy(scores), torch.from_numpy(fired)
 
 
 def novelty_step(plan: NoveltyPlan, buffers, t: int, data, log_weights, previous_log_weights, weights, increment,
-                 generator, track: NoveltyTrack) -> bool:
+                 generator, track: NoveltyTrack, weighted_moments=None, square_sum=None) -> bool:
     """Score frame ``t``, inject where the detector fires (in place on ``buffers`` and ``log_weights``);
-    whether any stream fired (the caller then recomputes the weights).
+    whether any stream fired (the caller then recomputes the weights and summaries).
 
     ``previous_log_weights`` and ``increment`` ``(B,)`` are read by detectors' ``score`` only (``None`` is
-    fine for ``KLNovelty``'s own).
+    fine for ``KLNovelty``'s own); ``weighted_moments`` ``(B, E + 1, E + 1)`` (the summaries' ``sum w v v^T``
+    over the buffer rows) and ``square_sum`` ``(B,)`` (``sum w^2``), where the engine has them, spare the
+    planned score its own sums over the particles.
     """
     detector, (streams, num) = plan.detector, log_weights.shape
     real = buffers.real[buffers.index[0]]
-    span = plan.state_span
-    means = real[span[0]:span[1]] if span is not None else torch.index_select(real, 0, plan.state_rows)
-    observation, present = observed(plan, data)
+    if track.frames is not None:
+        observation, present = track.frames[0][t], track.frames[1][t]
+    else:
+        observation, present = observed(plan, data)
     V = shared_cov(plan, buffers)
-    if plan.fast and means.device.type == "cpu":
-        score = kl_score(plan, means.numpy(), weights.numpy(), observation, present, V)
+    if plan.fast and real.device.type == "cpu":
+        score = kl_score(plan, real.numpy(), weights, observation, present, V, weighted_moments, square_sum)
         memory = dict(track.memory or {})
     else:
-        belief = frame_belief(plan, means.double(), log_weights, previous_log_weights, observation, present,
-                              increment, V)
+        belief = frame_belief(plan, state_means(plan, real).double(), log_weights, previous_log_weights,
+                              observation, present, increment, V)
         score, memory = detector.checked_score(detector.score(belief, track.memory), streams)
         score = score.cpu().numpy()
+    if isinstance(score, float):
+        present = bool(present[0])
     score, fire, since = detector.verdict(score, present, memory, t, plan.threshold)
-    fired = bool(fire.any())
+    fired = bool(fire) if isinstance(score, float) else bool(fire.any())
     count = detector.injected_count(num)
     track.hosts = None
     if fired:
-        track.hosts = inject(plan, buffers, means.double(), log_weights, weights,
-                             torch.from_numpy(fire).to(log_weights.device), count, detector.injected_mass(), generator)
-    memory, records = detector.conclude(memory, score, fire, since, t, count, fired)
-    track.memory = memory
-    track.scores.append(torch.from_numpy(score))
-    track.fired.append(torch.from_numpy(fire))
+        track.hosts = inject(plan, buffers, state_means(plan, real).double(), log_weights, weights,
+                             torch.as_tensor(fire).reshape(-1).to(log_weights.device), count,
+                             detector.injected_mass(), generator)
+    track.memory, records = detector.conclude(memory, score, fire, since, t, count, fired)
+    track.scores.append(score)
+    track.fired.append(fire)
     track.records.extend(records)
     return fired
+
+
+def state_means(plan: NoveltyPlan, real: torch.Tensor) -> torch.Tensor:
+    """The state rows ``(D, B, P)`` of the value buffer ``(E + 1, B, P)`` (a view where they are contiguous)."""
+    span = plan.state_span
+    return real[span[0]:span[1]] if span is not None else torch.index_select(real, 0, plan.state_rows.to(real.device))
+
+
+def sequence_observed(plan: NoveltyPlan, values: dict, present: dict) -> tuple[np.ndarray, np.ndarray]:
+    """``observed`` for every frame of a run at once: ``(observation (T, O, B) float64, present (T, B) bool)``
+    from the checked sequences ``values[name]`` ``(B, T, D)`` and their masks."""
+    observation = np.concatenate([values[name].cpu().numpy().transpose(1, 2, 0) for name, _ in plan.observations], 1)
+    masks = np.concatenate([present[name].cpu().numpy().reshape(*present[name].shape[:2], -1)
+                            for name, _ in plan.observations], 2)
+    return observation.astype(np.float64), masks.all(2).T.copy()
 
 
 def observed(plan: NoveltyPlan, data) -> tuple[np.ndarray, np.ndarray]:
@@ -157,32 +187,49 @@ def shared_cov(plan: NoveltyPlan, buffers) -> np.ndarray:
     return V
 
 
-def kl_score(plan: NoveltyPlan, means: np.ndarray, w: np.ndarray, observation, present, V) -> np.ndarray:
-    """``KLNovelty``'s score (eqs. 4-6) from per-stream moments: ``KL(N_x || N_z)`` ``(B,)`` float64.
+def kl_score(plan: NoveltyPlan, real: np.ndarray, w, observation, present, V, weighted=None,
+             square_sum=None) -> np.ndarray:
+    """``KLNovelty``'s score (eqs. 4-6) from per-stream moments: ``KL(N_x || N_z)`` ``(B,)`` float64 (a float
+    from the one-stream path).
 
     With ``y = H m + b`` per particle, ``s = sum w``, ``mu = sum w y``:
     ``N_x = (mu, (sum w y y^T - (2 - s) mu mu^T) / (1 - sum w^2) + s V)`` (eq. 4) and
     ``N_z = (z, mean of (y - z)(y - z)^T + V)`` (eq. 5); a missing observation reads as the first
-    particle's ``y``, as ``NoveltyDetector.belief`` does (its score is dropped anyway). Every sum over
-    the particles comes out of one matrix product (``moments``); the rest is ``O x O`` algebra, in
-    Python floats for one stream of 2-D observations (the per-call cost of array code would dominate).
+    particle's ``y``, as ``NoveltyDetector.belief`` does (its score is dropped anyway). The sums over the
+    particles are the moment matrices of the buffer rows ``[v; 1]`` (``moment_matrices``); the rest is
+    ``O x O`` algebra, in Python floats for one stream of 2-D observations seen through ``z = x`` (the
+    per-call cost of array code would dominate there). ``w`` ``(B, P)``, ``weighted`` (the engine's
+    ``sum w v v^T``) and ``square_sum``: tensors or arrays (one stream's ``square_sum`` may be a float).
     """
-    dim, streams, num = means.shape
-    M = moments(plan, means, w)                                                       # (B, 2 O + 2, O + 1)
-    size = M.shape[2] - 1
-    if streams == 1 and size == 2 and present.all():
-        score = kl_two(M[0].tolist(), cached_list(plan, V), observation[:, 0].tolist(), num)
+    rows, streams, num = real.shape
+    size = plan.matrix_np.shape[0]
+    if (streams == 1 and size == 2 and plan.identity and plan.state_span is not None and present[0]
+            and real.dtype == np.float64 and weighted is not None and square_sum is not None):
+        a, e = plan.state_span[0], rows - 1
+        state = real[a:a + 2, 0]                                                      # (2, P)
+        Wl, Ul = weighted[0].tolist(), (state @ state.T).tolist()
+        total_y = state.sum(1).tolist()
+        score = kl_two((Wl[a][a], Wl[a][a + 1], Wl[a + 1][a + 1], Wl[a][e], Wl[a + 1][e], Wl[e][e]),
+                       (Ul[0][0], Ul[0][1], Ul[1][1], total_y[0], total_y[1]), float(square_sum),
+                       cached_list(plan, V), observation[:, 0].tolist(), num)
         if score is not None:
-            return np.array([score])
-    S2, U2 = M[:, :size, :size], M[:, size:2 * size, :size] / num
-    mu, total, square_sum = M[:, size:2 * size, size], M[:, -1, size], M[:, 2 * size, size]
-    first = plan.buffer[:, size:2 * size, 0]
-    mean_y = M[:, -1, :size] / num
+            return score
+    w = numpy_of(w)
+    weighted = None if weighted is None else numpy_of(weighted)
+    weighted, unweighted, square_sum = moment_matrices(real, w, weighted, None if square_sum is None else
+                                                       numpy_of(square_sum))
+    index = np.append(plan.state_rows_np, rows - 1)
+    T = plan.transform
+    W = T @ weighted[:, index][:, :, index] @ T.T                                     # (B, O + 1, O + 1)
+    U = T @ unweighted[:, index][:, :, index] @ T.T / num
+    S2, mu, total = W[:, :size, :size], W[:, :size, size], W[:, size, size]
     normaliser = np.maximum(1.0 - square_sum, 1e-12)
     cov_x = (S2 - (2.0 - total)[:, None, None] * mu[:, :, None] * mu[:, None, :]) / normaliser[:, None, None] \
         + V * total[:, None, None]
-    z = np.where(present[:, None], observation.T, first)                              # (B, O)
-    cov_z = U2 - mean_y[:, :, None] * z[:, None, :] - z[:, :, None] * mean_y[:, None, :] \
+    first = (plan.matrix_np @ real[plan.state_rows_np, :, 0] + plan.offset_np[:, None]).T   # (B, O)
+    z = np.where(present[:, None], observation.T, first)
+    mean_y = U[:, :size, size]
+    cov_z = U[:, :size, :size] - mean_y[:, :, None] * z[:, None, :] - z[:, :, None] * mean_y[:, None, :] \
         + z[:, :, None] * z[:, None, :] + V
     sign, log_det = np.linalg.slogdet(np.stack([cov_z, cov_x]))
     if not (sign > 0).all():   # at the PD edge: the torch formula and its relative jitter
@@ -194,29 +241,30 @@ def kl_score(plan: NoveltyPlan, means: np.ndarray, w: np.ndarray, observation, p
     return 0.5 * (log_det[0] - log_det[1] + trace + quadratic - size)
 
 
-def moments(plan: NoveltyPlan, means: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """``M = K R^T`` ``(B, 2 O + 2, O + 1)`` with rows ``K = [y w; y; w; 1]`` and ``R = [y; w]`` over the particles:
-    ``sum w y y^T``, ``sum y y^T``, ``sum w y``, ``sum w^2``, ``sum y`` and ``sum w`` in one product (float64)."""
-    dim, streams, num = means.shape
-    size = plan.matrix_np.shape[0]
-    buffer = plan.buffer
-    if buffer is None or buffer.shape != (streams, 2 * size + 2, num):
-        buffer = plan.buffer = np.ones((streams, 2 * size + 2, num))
-    values = buffer[:, size:2 * size]
-    if plan.identity:
-        np.copyto(values, means.transpose(1, 0, 2))
-    else:
-        observed_values = plan.matrix_np @ means.reshape(dim, -1) + plan.offset_np[:, None]
-        np.copyto(values, observed_values.reshape(size, streams, num).transpose(1, 0, 2))
-    np.multiply(values, w[:, None, :], out=buffer[:, :size])
-    buffer[:, 2 * size] = w
-    return buffer @ buffer[:, size:2 * size + 1].transpose(0, 2, 1)
+def numpy_of(value) -> np.ndarray:
+    """A CPU tensor's NumPy view (arrays and floats as arrays)."""
+    return value.numpy() if isinstance(value, torch.Tensor) else np.asarray(value, dtype=np.float64)
 
 
-def kl_two(M: list, V: list, z: list, num: int) -> float:
-    """``kl_score`` for one stream of 2-D observations in Python floats (``M`` as from ``moments``, ``V`` and
-    ``z`` as nested lists); ``None`` off the positive-definite cone (the array path then jitters)."""
-    (s00, s01, _), (_, s11, _), (u00, u01, m0), (_, u11, m1), (_, _, square_sum), (y0, y1, total) = M
+def moment_matrices(real: np.ndarray, w: np.ndarray, weighted=None, square_sum=None):
+    """``(sum w v v^T, sum v v^T, sum w^2)`` over the particles of the buffer rows ``v`` ``(E + 1, B, P)``
+    (the last row ones, so the last column holds ``sum w v`` and ``sum v``), float64: ``(B, E + 1, E + 1)`` twice
+    and ``(B,)``. ``weighted`` / ``square_sum``: the engine's own, used where given (float64 buffers)."""
+    rows = real.transpose(1, 0, 2)                                                   # (B, E + 1, P)
+    if rows.dtype != np.float64:
+        rows = rows.astype(np.float64)
+    if weighted is None or weighted.dtype != np.float64:
+        weighted = (rows * w[:, None, :]) @ rows.transpose(0, 2, 1)
+    square_sum = (w * w).sum(1) if square_sum is None else np.asarray(square_sum, dtype=np.float64).reshape(-1)
+    return weighted, rows @ rows.transpose(0, 2, 1), square_sum
+
+
+def kl_two(weighted, unweighted, square_sum: float, V: list, z: list, num: int) -> float | None:
+    """``kl_score`` for one stream of 2-D observations in Python floats: ``weighted`` = ``(sum w y0^2,
+    sum w y0 y1, sum w y1^2, sum w y0, sum w y1, sum w)``, ``unweighted`` the same sums without ``w`` (but
+    ``sum 1``); ``None`` off the positive-definite cone (the array path then jitters)."""
+    s00, s01, s11, m0, m1, total = weighted
+    u00, u01, u11, y0, y1 = unweighted
     (v00, v01), (_, v11) = V
     normaliser = max(1.0 - square_sum, 1e-12)
     factor = 2.0 - total

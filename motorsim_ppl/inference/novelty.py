@@ -249,17 +249,22 @@ class NoveltyDetector:
         return particles, log_weights, info
 
     # -- the firing rule, shared by both engines ------------------------------------------------
-    # Written once for torch tensors (the per-node engine) and NumPy arrays (the planned engine, whose
-    # one-stream frames are too small for torch's per-call cost): ``np.where`` / ``torch.where`` and
-    # ``full_like`` / ``zeros_like`` spell the same in both.
+    # Written once for torch tensors (the per-node engine), NumPy arrays and, for one stream, Python floats
+    # (the planned engine, whose one-stream frames are too small for an array library's per-call cost):
+    # ``np.where`` / ``torch.where`` and ``full_like`` spell the same, and ``&`` / ``>`` work on all three.
     def verdict(self, score, present, memory: dict, t: int, threshold: float):
-        """``(score, fire, since)`` ``(B,)``: the score (NaN where the frame carried no evidence: no verdict),
-        whether the detector fires (above ``threshold``, evidence present, refractory period over, not
-        frame 0) and the frames since the last injection (``inf`` before the first)."""
-        array = np if isinstance(score, np.ndarray) else torch
-        score = array.where(present, score, math.nan)
+        """``(score, fire, since)`` ``(B,)`` (or floats): the score (NaN where the frame carried no evidence: no
+        verdict), whether the detector fires (above ``threshold``, evidence present, refractory period over,
+        not frame 0) and the frames since the last injection (``inf`` before the first)."""
         since = memory.get("since")
-        since = array.full_like(score, math.inf) if since is None else (np.asarray(since) if array is np else since)
+        if isinstance(score, float):
+            score = score if present else math.nan
+            since = math.inf if since is None else float(since)
+        else:
+            array = np if isinstance(score, np.ndarray) else torch
+            score = array.where(present, score, math.nan)
+            since = array.full_like(score, math.inf) if since is None else (
+                np.asarray(since) if array is np else since)
         fire = (score > threshold) & present & (since >= self.refractory) & (t > 0)
         return score, fire, since
 
@@ -273,16 +278,20 @@ class NoveltyDetector:
 
     def conclude(self, memory: dict, score, fire, since, t: int, count: int, fired: bool):
         """``(memory, records)`` after the frame: ``reset`` where it fired, the refractory counter updated
-        (kept as a torch tensor), one record per stream and injection."""
+        (a torch tensor, or a float for one stream in floats), one record per stream and injection."""
         records = []
-        numpy = isinstance(score, np.ndarray)
+        scalar, numpy = isinstance(score, float), isinstance(score, np.ndarray)
         if fired:
-            memory = self.reset(memory, torch.from_numpy(fire) if numpy else fire)
-            streams = np.flatnonzero(fire) if numpy else fire.nonzero().flatten()
-            records = [{"frame": int(t), "stream": int(b), "score": float(score[b]), "particles": count,
-                        "detector": self.name} for b in streams.tolist()]
-        since = (np if numpy else torch).where(fire, 0.0, since + 1)
-        memory["since"] = torch.from_numpy(since) if numpy else since
+            flags = torch.tensor([bool(fire)]) if scalar else (torch.from_numpy(fire) if numpy else fire)
+            memory = self.reset(memory, flags)
+            scores = [score] if scalar else score
+            records = [{"frame": int(t), "stream": int(b), "score": float(scores[b]), "particles": count,
+                        "detector": self.name} for b in flags.nonzero().flatten().tolist()]
+        if scalar:
+            memory["since"] = 0.0 if fire else since + 1
+        else:
+            since = (np if numpy else torch).where(fire, 0.0, since + 1)
+            memory["since"] = torch.from_numpy(since) if numpy else since
         return memory, records
 
     def checked_score(self, returned, streams: int):
