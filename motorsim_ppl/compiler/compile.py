@@ -122,7 +122,12 @@ class CompiledSMC:
             return (f"CompiledSMC({self.net.name!r}, method='exact_bank': exact Kalman bank over "
                     f"{self.num_particles} static configurations, no sampling)")
         device = "" if self.device == "cpu" else f", device={self.device!r}"
-        return f"CompiledSMC({self.net.name!r}, method={self.method!r}, particles={self.num_particles}{qmc}{device})"
+        detector = getattr(self.engine, "novelty", None)
+        novelty = "" if detector is None else f", novelty={type(detector).__name__}"
+        # Which engine runs it: the planned kernels, or the per-node engine for what they do not cover.
+        engine = ", per-node engine" if isinstance(self.engine, SMCEngine) else ""
+        return (f"CompiledSMC({self.net.name!r}, method={self.method!r}, particles={self.num_particles}{qmc}"
+                f"{novelty}{device}{engine})")
 
 
 class ExactBankEngine:

@@ -206,11 +206,10 @@ def kl_score(plan: NoveltyPlan, real: np.ndarray, w, observation, present, V, we
     if (streams == 1 and size == 2 and plan.identity and plan.state_span is not None and present[0]
             and real.dtype == np.float64 and weighted is not None and square_sum is not None):
         a, e = plan.state_span[0], rows - 1
-        state = real[a:a + 2, 0]                                                      # (2, P)
-        Wl, Ul = weighted[0].tolist(), (state @ state.T).tolist()
-        total_y = state.sum(1).tolist()
+        values = real[:, 0]                                                           # (E + 1, P), ones last
+        Wl, Ul = weighted[0].tolist(), np.dot(values, values.T).tolist()
         score = kl_two((Wl[a][a], Wl[a][a + 1], Wl[a + 1][a + 1], Wl[a][e], Wl[a + 1][e], Wl[e][e]),
-                       (Ul[0][0], Ul[0][1], Ul[1][1], total_y[0], total_y[1]), float(square_sum),
+                       (Ul[a][a], Ul[a][a + 1], Ul[a + 1][a + 1], Ul[a][e], Ul[a + 1][e]), float(square_sum),
                        cached_list(plan, V), observation[:, 0].tolist(), num)
         if score is not None:
             return score
@@ -218,6 +217,14 @@ def kl_score(plan: NoveltyPlan, real: np.ndarray, w, observation, present, V, we
     weighted = None if weighted is None else numpy_of(weighted)
     weighted, unweighted, square_sum = moment_matrices(real, w, weighted, None if square_sum is None else
                                                        numpy_of(square_sum))
+    return kl_arrays(plan, real, weighted, unweighted, square_sum, observation, present, V)
+
+
+def kl_arrays(plan: NoveltyPlan, real, weighted, unweighted, square_sum, observation, present, V) -> np.ndarray:
+    """``kl_score`` over ``B`` streams in NumPy: the moment matrices ``(B, E + 1, E + 1)`` mapped through
+    ``T = [[H, b], [0, 1]]``, then eqs. 4-6 with a batched ``slogdet`` and ``solve``."""
+    rows, streams, num = real.shape
+    size = plan.matrix_np.shape[0]
     index = np.append(plan.state_rows_np, rows - 1)
     T = plan.transform
     W = T @ weighted[:, index][:, :, index] @ T.T                                     # (B, O + 1, O + 1)
