@@ -72,6 +72,8 @@ def test_hilbert_order_sorts_labels_first_then_along_the_curve():
     same = sorted_labels[:, 1:] == sorted_labels[:, :-1]
     assert bool((curve[:, 1:] >= curve[:, :-1])[same].all())
     assert torch.equal(qmc.hilbert_order(None, None, 2, 5), torch.arange(5).expand(2, 5))
+    # A known bound on the labels (the planned engine's product of cardinalities) gives the same permutation.
+    assert torch.equal(qmc.hilbert_order(labels, coords, 2, 50, finite=True, label_bound=4), order)
 
 
 # -- the randomised point sets ----------------------------------------------------------------------

@@ -466,13 +466,19 @@ class Buffers:
         program, (streams, num) = self.program, log_weights.shape
         rows = block.carried_rows
         points = qmc.sorted_points(streams, num, 1 + len(rows), generator)
-        labels = None
+        labels, bound = None, 1
         for name, card in program.discrete_cards.items():
             if name in program.discrete_slots:
                 value = self.discrete[self.index[1], program.discrete_slots[name]]
                 labels = value if labels is None else labels * card + value
-        coords = self.real[self.index[0], rows].permute(1, 2, 0).double() if rows else None
-        order = qmc.hilbert_order(labels, coords, streams, num, finite=True)   # Gaussian means: finite
+                bound *= card
+        coords = None
+        if rows:   # consecutive rows (the usual layout) as a view: no advanced-indexing copy
+            consecutive = rows == list(range(rows[0], rows[-1] + 1))
+            values = self.real[self.index[0], rows[0]:rows[-1] + 1] if consecutive else self.real[self.index[0], rows]
+            coords = values.permute(1, 2, 0).double()
+        order = qmc.hilbert_order(labels, coords, streams, num, finite=True,   # Gaussian means: finite
+                                  label_bound=bound)
         # The inverse CDF on the weights at hand (normalised to ~1e-15): the sorted first coordinates
         # scaled onto [0, cdf[-1]); round-off at the top lands on the last particle.
         cdf = torch.cumsum(torch.gather(weights, 1, order), 1)

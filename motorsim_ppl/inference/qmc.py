@@ -53,7 +53,7 @@ def rqmc_uniforms(streams: int, num: int, dim: int, generator: torch.Generator |
     """
     base = _sobol_integers(num, dim)
     shift = torch.randint(0, 2 ** SOBOL_BITS, (streams, 1, dim), generator=generator, dtype=torch.int64)
-    return ((base ^ shift).double() + 0.5) / 2.0 ** SOBOL_BITS
+    return (base ^ shift).double().add_(0.5).div_(2.0 ** SOBOL_BITS)   # in place: the same bits, fewer buffers
 
 
 def hilbert_index(coords: torch.Tensor, bits: int | None = None, finite: bool = False) -> torch.Tensor:
@@ -70,11 +70,16 @@ def hilbert_index(coords: torch.Tensor, bits: int | None = None, finite: bool = 
     bits = bits or max(1, min(62 // dim, math.ceil(math.log2(max(num, 2)) / dim) + 4))
     coords = coords.double()
     low, high = torch.aminmax(coords, dim=-2, keepdim=True)
-    span = torch.where(high > low, high - low, torch.ones_like(high))
-    scaled = ((coords - low) / span * ((1 << bits) - 1)).round().long()
+    # For finite doubles high - low > 0 exactly when high > low: one comparison fewer, the same span.
+    span = torch.sub(high, low)
+    span = torch.where(span > 0, span, 1.0)
+    # (x - low) / span * (2^bits - 1), rounded: the same operations in place (the same bits).
+    scaled = torch.sub(coords, low).div_(span).mul_((1 << bits) - 1).round_().long()
     if not finite:
         scaled = torch.where(torch.isfinite(coords), scaled, torch.zeros_like(scaled))
     if dim * bits <= TABLE_BITS:   # small grids: one lookup in the whole curve, computed once
+        if dim == 2:   # the table as a (2^bits, 2^bits) grid: one two-index lookup
+            return _hilbert_table(dim, bits).view(1 << bits, 1 << bits)[scaled[..., 0], scaled[..., 1]]
         cell = scaled[..., 0]
         for i in range(1, dim):
             cell = (cell << bits) | scaled[..., i]
@@ -122,19 +127,21 @@ def _hilbert_from_grid(cells: torch.Tensor, bits: int) -> torch.Tensor:
 
 
 def hilbert_order(labels: torch.Tensor | None, coords: torch.Tensor | None, streams: int, num: int,
-                  finite: bool = False) -> torch.Tensor:
+                  finite: bool = False, label_bound: int | None = None) -> torch.Tensor:
     """A permutation ``(B, P)`` that sorts particles by label, then along the Hilbert curve of ``coords``.
 
     With neither, the particles keep their order; with a 1-d state the Hilbert
-    index is the state's own order.
+    index is the state's own order. ``label_bound``: a number the labels are known to stay below (the
+    product of their cardinalities), which spares reading their maximum.
     """
-    order = torch.arange(num).expand(streams, num)
+    order = torch.arange(num, device=coords.device if coords is not None else None).expand(streams, num)
     if coords is not None and coords.shape[-1] > 1 and labels is not None:
         # Label and curve position in one int64 key: one stable sort gives the same permutation as the
         # two below (by label, then curve position, then index) when both fit in 62 bits.
         dim = coords.shape[-1]
         bits = max(1, min(62 // dim, math.ceil(math.log2(max(num, 2)) / dim) + 4))
-        if int(labels.max()) < 1 << (62 - dim * bits):
+        largest = label_bound - 1 if label_bound is not None else int(labels.max())
+        if largest < 1 << (62 - dim * bits):
             key = (labels.long() << (dim * bits)) | hilbert_index(coords, bits, finite)
             return torch.argsort(key, dim=-1, stable=True)
     if coords is not None and coords.shape[-1] > 0:
