@@ -13,35 +13,44 @@ over its phase ``s`` in [0, 1] (learned by warped averaging of the action's
 recordings), followed by an inverse model that corrects the hand's deviation
 ``e`` from the template, coupled with a forward model::
 
-    w            ~ p(w)                                       time warp (rate, onset shift), static
+    w | j        ~ p(w | j)                                   time warp (rate, onset shift), static
     k_t          = min(k_{t-1} + 1, L - 1),  k_0 = 0            the clock (deterministic)
     s            = clip((k - shift_w) / (rate_w (L_i - 1)), 0, 1)
     u_t | e, i   ~ N(-gain_i e_{t-1}, sigma_u,i^2)             inverse model (Attractor to zero error)
     e_t | e, u   ~ N(e_{t-1} + dt u_t, sigma_f^2)              forward model (Kinematic)
     r            ~ p(r)                                       noise level of the recording, static
-    n_t | r      ~ N(0, sigma_o,r^2)                            sensor noise at the recording's level
-    z_t          ~ N(g_i(s_w(k_t)) + e_t + n_t, floor^2)         observation
+    o_t          ~ p(o)                                       outlier frame or not, afresh every frame (optional)
+    n_t | r, o   ~ N(0, sigma_o,r^2 lambda_o^2)                 sensor noise (lambda_0 = 1, lambda_1 = outlier_scale)
+    z_t          ~ N(g_j(s_w(k_t)) + e_t + n_t, floor^2 + c v_j(s_w(k_t)))   observation
 
-so the hand ``x_t = g_i(s) + e_t`` tracks the action's template with a
-first-order feedback gain, and ``z`` is its measurement. The warp lets a
-faster, slower, earlier or later demonstration be explained by the same
-template; the static noise level ``r`` (scales 1, 3, 9 times the base, prior
-0.8, 0.15, 0.05, all learnable) makes the observation noise a scale mixture across recordings, so a
-noisy recording does not sink its action's evidence (heavy-tailed in
-recordings; per-frame outliers need SMC with an ``Fn`` observation).
+so the hand ``x_t = g_j(s) + e_t`` tracks the template with a first-order
+feedback gain, and ``z`` is its measurement. The warp lets a faster, slower,
+earlier or later demonstration be explained by the same template; with
+``warp_prior_count`` its prior is learned (how often the template's recordings
+chose each warp). ``v_j(s)`` is the across-demonstration variance of the aligned
+recordings at each phase (``phase_variance``), weighted by ``c = variance``: the
+frames where demonstrations disagree (a movement's onset, its return) count
+less. The static noise level ``r`` (scales 1, 3, 9 times the base, prior 0.8,
+0.15, 0.05, all learnable) makes the observation noise a scale mixture across
+recordings, so a noisy recording does not sink its action's evidence; the
+per-frame outlier indicator ``o`` (``outliers=p``) makes it a two-component
+mixture per frame, so one wild frame does not either.
 
-Every discrete latent is static or deterministic, so the number of
-configurations stays ``K W R`` at every frame (exact engines that accept
-deterministic transitions filter it exactly; SMC everywhere). The gains,
-noise scales and the warp and noise-level priors are ``msp.Param``:
-``msp.fit`` refines them.
+Without ``o``, every discrete latent is static or deterministic, so the number of
+configurations stays ``J W R`` at every frame (exact: the Kalman bank). With
+``o`` the configurations branch every frame: Rao-Blackwellised SMC
+(``msp.compile``) or the IMM (``msp.exact(net, approximate=True)``). The gains,
+noise scales and the warp, noise-level and outlier priors are ``msp.Param``:
+``msp.fit`` refines them. ``cross_validate`` chooses the settings on the
+training recordings (``demo_selection.py``).
 
-Shapes: recordings ``(T_k, D)``; template ``(K, M, D)``; the observation bias ``(K, W, L, D)``.
+Shapes: recordings ``(T_k, D)``; templates and their variance ``(J, M, D)``; the observation bias ``(J, W, L, D)``.
 """
 from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -155,6 +164,25 @@ def learn_template(recordings: list, warps: np.ndarray, points: int, iterations:
     return template, length, best, float(np.sqrt(np.mean(residual**2)))
 
 
+def phase_variance(recordings: list, template: np.ndarray, length: float, warps: np.ndarray, best: np.ndarray):
+    """Residual variance ``(M, D)`` of the aligned recordings about ``template`` at each phase bin.
+
+    Each recording is read at the phases of its best warp (``learn_template``); the squared
+    deviations are averaged onto the template's ``M`` phase bins with the same linear weights as the
+    template itself, so ``template +- sqrt(variance)`` is the across-demonstration band.
+    """
+    filled = [_fill(r) for r in recordings]
+    phase_of = [phases(len(a), length, warps)[b] for a, b in zip(filled, best)]
+    squared = [(_at_phase(template, p) - a) ** 2 for a, p in zip(filled, phase_of)]
+    return _accumulate(squared, phase_of, template.shape[0], template.shape[1])
+
+
+def warp_prior(best: np.ndarray, num_warps: int, pseudo_count: float = 1.0) -> np.ndarray:
+    """``(W,)`` prior over warps: how often the training recordings chose each, plus ``pseudo_count`` each."""
+    counts = np.bincount(np.asarray(best, dtype=int), minlength=num_warps).astype(np.float64)
+    return (counts + pseudo_count) / (counts.sum() + pseudo_count * num_warps)
+
+
 def styles(recordings: list, count: int, points: int) -> np.ndarray:
     """Cluster an action's recordings into ``count`` styles (k-means on time-normalised copies)."""
     count = max(1, min(count, len(recordings)))
@@ -179,7 +207,8 @@ def _resample(array: np.ndarray, points: int) -> np.ndarray:
 
 def build(trajectories, labels, *, dt: float, inverse: str = "template", points: int = 32, speeds: int = 5,
           onsets: int = 3, spread: float = 1.25, shift: float = 0.15, horizon: float = 1.5, gain: float | None = None,
-          robust: bool = True, templates: int = 1, name: str = "demos") -> DBN:
+          robust: bool = True, templates: int = 1, variance: float = 0.0, warp_prior_count: float | None = None,
+          outliers: float = 0.0, outlier_scale: float = 10.0, name: str = "demos") -> DBN:
     """One internal model per label, learned from labelled recordings; see the module docstring.
 
     Parameters
@@ -193,6 +222,16 @@ def build(trajectories, labels, *, dt: float, inverse: str = "template", points:
     horizon : the clock runs to ``horizon`` times the longest recording, then holds (the template's end).
     gain : feedback gain of the inverse model (1/s); default ``0.2 / dt`` (a 5-frame time constant).
     robust : add the static noise-level latent ``r`` (a scale mixture); ``False``: one noise level.
+    variance : weight ``c >= 0`` of the learned per-phase variance ``v_j(s)`` of the aligned demonstrations
+        in the white observation noise, ``sd_z(j, w, k)^2 = floor^2 + c v_j(s_w(k))``: frames where the
+        demonstrations disagree (a movement's onset, its return) count less; 0: a fixed floor.
+    warp_prior_count : ``None``: a uniform prior over warps; a number ``a >= 0``: a learned prior
+        ``p(w | j)`` from how often the template's recordings chose each warp, plus ``a`` each.
+    outliers, outlier_scale : per-frame robust observation noise: with probability ``outliers`` in ``[0, 1)``
+        (learnable) a frame's sensor noise is ``outlier_scale`` (> 1) times wider, a two-component scale
+        mixture drawn afresh every frame (node ``o``). The configurations then branch every frame:
+        ``msp.compile`` (Rao-Blackwellised SMC) or ``msp.exact(net, approximate=True)`` (IMM) filter it,
+        ``msp.exact`` refuses. 0: no node ``o``.
 
     Returns a ``DBN`` with nodes ``i``, ``j`` (the action's template), ``w``, ``k``, ``r``, ``u``, ``e``, ``n``, ``z``;
     ``net.labels`` lists the actions, ``net.templates`` the templates ``(K, M, D)``.
@@ -201,6 +240,7 @@ def build(trajectories, labels, *, dt: float, inverse: str = "template", points:
         raise ModelError(f"demos.build: inverse={inverse!r}; the learned inverse model is 'template'")
     if not (isinstance(dt, (int, float)) and dt > 0):
         raise ModelError(f"demos.build: dt must be a positive number of seconds per frame, got {dt!r}")
+    _check_options(variance, warp_prior_count, outliers, outlier_scale)
     recordings, index, classes = check_recordings(trajectories, labels)
     warps = warp_grid(speeds, onsets, spread, shift)
     fitted, action_of = [], []
@@ -208,21 +248,65 @@ def build(trajectories, labels, *, dt: float, inverse: str = "template", points:
         members = [r for r, y in zip(recordings, index) if y == c]
         style = styles(members, templates, points)
         for s in np.unique(style):
-            fitted.append(learn_template([r for r, m in zip(members, style) if m == s], warps, points))
+            group = [r for r, m in zip(members, style) if m == s]
+            template, length, best, residual = learn_template(group, warps, points)
+            spread_j = phase_variance(group, template, length, warps, best)
+            fitted.append((template, length, best, residual, spread_j))
             action_of.append(c)
     clock = int(np.ceil(horizon * max(len(r) for r in recordings)))
     levels = NOISE_LEVELS if robust else (1.0,)
-    bias = np.stack([_at_phase(template, phases(clock, length, warps)) for template, length, _, _ in fitted])
+    grids = [phases(clock, f[1], warps) for f in fitted]
+    bias = np.stack([_at_phase(f[0], s) for f, s in zip(fitted, grids)])
     residual = max(float(np.mean([f[3] for f in fitted])), 1e-6)
-    net = _declare(name, bias, np.array(action_of), levels, residual, dt, gain if gain is not None else 0.2 / dt)
+    floor = 0.05 * residual / np.sqrt(2.0)
+    # (J, W, L): the white noise's std at each template, warp and clock value (mean over coordinates).
+    spread_at = np.stack([_at_phase(f[4], s).mean(-1) for f, s in zip(fitted, grids)])
+    observation_scale = np.sqrt(floor**2 + variance * spread_at) if variance > 0 else floor
+    warp_probs = None if warp_prior_count is None else \
+        np.stack([warp_prior(f[2], len(warps), warp_prior_count) for f in fitted])
+    noise = Noise(levels, observation_scale, outliers, outlier_scale)
+    net = _declare(name, bias, np.array(action_of), noise, residual, dt, gain if gain is not None else 0.2 / dt,
+                   warp_probs)
     net.labels = [v.item() if isinstance(v, np.generic) else v for v in classes]
     net.templates = np.stack([f[0] for f in fitted])
+    net.template_variance = np.stack([f[4] for f in fitted])
     net.warps = warps
     return net
 
 
-def _declare(name, bias, action_of, levels, residual, dt, gain) -> DBN:
-    """The DBN around the observation bias ``(J, W, L, D)`` of ``J`` templates (``action_of`` ``(J,)``)."""
+class Noise(NamedTuple):
+    """The observation noise of ``build``: static levels, the white floor (scalar or ``(J, W, L)``), outliers."""
+
+    levels: tuple
+    observation_scale: object
+    outliers: float
+    outlier_scale: float
+
+
+def _check_options(variance, warp_prior_count, outliers, outlier_scale) -> None:
+    """``ModelError`` naming the argument and the fix for a per-phase variance, warp or outlier option out of range."""
+    def number(value):
+        return not isinstance(value, bool) and isinstance(value, (int, float)) and bool(np.isfinite(value))
+
+    if not number(variance) or variance < 0:
+        raise ModelError(f"demos.build: variance={variance!r}; give a finite number >= 0 (0: no per-phase variance)")
+    if warp_prior_count is not None and (not number(warp_prior_count) or warp_prior_count < 0):
+        raise ModelError(f"demos.build: warp_prior_count={warp_prior_count!r}; give a finite number >= 0 (or None "
+                         f"for a uniform prior over warps)")
+    if not number(outliers) or not 0.0 <= outliers < 1.0:
+        raise ModelError(f"demos.build: outliers={outliers!r}; give the per-frame outlier probability in [0, 1) "
+                         f"(0: Gaussian sensor noise)")
+    if not number(outlier_scale) or outlier_scale <= 1.0:
+        raise ModelError(f"demos.build: outlier_scale={outlier_scale!r}; give how many times wider an outlier "
+                         f"frame's noise is, a number > 1")
+
+
+def _declare(name, bias, action_of, noise: Noise, residual, dt, gain, warp_probs) -> DBN:
+    """The DBN around the observation bias ``(J, W, L, D)`` of ``J`` templates (``action_of`` ``(J,)``).
+
+    ``noise``: the sensor's levels and outliers and the white noise std of ``z`` (``Noise``);
+    ``warp_probs``: ``None`` (uniform ``p(w)``) or ``(J, W)`` rows ``p(w | j)``.
+    """
     num_templates, num_warps, clock, dim = bias.shape
     num_actions = int(action_of.max()) + 1
     decay = 1.0 - dt * gain
@@ -239,9 +323,12 @@ def _declare(name, bias, action_of, levels, residual, dt, gain) -> DBN:
     member = np.eye(num_actions)[action_of].T                       # (K, J): template j belongs to action i
     net.node("j", Discrete(num_templates), init=cpd.Table(Param(member / member.sum(1, keepdims=True)), given=["i"]),
              cpd=cpd.Persist())
-    net.node("w", Discrete(num_warps), init=cpd.Table(Param(np.full(num_warps, 1.0 / num_warps))), cpd=cpd.Persist())
+    warp_init = cpd.Table(Param(np.full(num_warps, 1.0 / num_warps))) if warp_probs is None else \
+        cpd.Table(Param(warp_probs), given=["j"])
+    net.node("w", Discrete(num_warps), init=warp_init, cpd=cpd.Persist())
     shift_table = np.eye(clock)[np.minimum(np.arange(clock) + 1, clock - 1)]
     net.node("k", Discrete(clock), init=cpd.Table(np.eye(clock)[0]), cpd=cpd.Table(shift_table, given=["k[t-1]"]))
+    levels = noise.levels
     prior = np.array(NOISE_PRIOR[: len(levels)]) / sum(NOISE_PRIOR[: len(levels)])
     net.node("r", Discrete(len(levels)), init=cpd.Table(Param(prior) if len(levels) > 1 else prior), cpd=cpd.Persist())
     net.node("u", Real(dim), cpd=cpd.Attractor(np.zeros((num_actions, dim)),
@@ -252,11 +339,17 @@ def _declare(name, bias, action_of, levels, residual, dt, gain) -> DBN:
              cpd=cpd.Kinematic(dt, 0.1 * error_std, given=["e[t-1]", "u"]))
     # The sensor noise n_t has a learnable scale per noise level: indexed by r alone (a LinearGaussian's
     # scale is indexed by all its discrete parents, so z itself keeps a small fixed floor).
-    net.node("n", Real(dim), cpd=cpd.LinearGaussian([], bias=np.zeros(dim),
-                                                     scale=Param(error_std * np.asarray(levels), positive=True),
-                                                     given=["r"]))
+    sensor_scale, sensor_parents = error_std * np.asarray(levels), ["r"]
+    if noise.outliers > 0:
+        # One Param for slice 0 and later slices: the outlier probability is one (tied) parameter.
+        frequency = Param(np.array([1.0 - noise.outliers, noise.outliers]))
+        net.node("o", Discrete(2), init=cpd.Table(frequency), cpd=cpd.Table(frequency))
+        sensor_scale = sensor_scale[:, None] * np.array([1.0, noise.outlier_scale])
+        sensor_parents = ["r", "o"]
+    net.node("n", Real(dim), cpd=cpd.LinearGaussian([], bias=np.zeros(dim), scale=Param(sensor_scale, positive=True),
+                                                     given=sensor_parents))
     net.node("z", Real(dim), cpd=cpd.LinearGaussian([1.0, 1.0], bias=np.ascontiguousarray(bias),
-                                                     scale=0.05 * error_std, given=["e", "n", "j", "w", "k"]),
+                                                     scale=noise.observation_scale, given=["e", "n", "j", "w", "k"]),
              observed=True)
     return net
 
@@ -286,4 +379,8 @@ def load(path) -> DBN:
     return net
 
 
-__all__ = ["build", "load", "save", "with_metadata", "check_recordings", "learn_template", "phases", "warp_grid"]
+# Settings chosen on the training recordings (stratified k-fold); after the definitions it calls.
+from .demo_selection import CrossValidation, cross_validate  # noqa: E402
+
+__all__ = ["CrossValidation", "build", "check_recordings", "cross_validate", "learn_template", "load", "phase_variance",
+           "phases", "save", "warp_grid", "warp_prior", "with_metadata"]

@@ -1,0 +1,126 @@
+"""Choose ``demos.build``'s settings by cross-validation on the training recordings only.
+
+>>> import numpy as np
+>>> from motorsim_ppl.models import demos
+>>> rng = np.random.default_rng(0)
+>>> recordings = [np.cumsum(rng.normal(0, 0.01, (20, 1)), 0) + (k % 2) for k in range(8)]
+>>> chosen = demos.cross_validate(recordings, ["a", "b"] * 4, dt=1 / 30, grid={"templates": [1, 2]}, folds=2)
+>>> sorted(chosen.best)
+['templates']
+
+Stratified ``k``-fold: every fold holds out about ``1/k`` of each action's recordings, builds
+the model from the rest, and recognises each held-out recording online (exact filtering,
+``p(i | z_0:t)``) at the given shares of its length. A setting's score is its held-out accuracy
+averaged over the shares (ties: the higher accuracy at the middle share, then the earlier setting
+in the grid), so the test split is never looked at.
+
+Shapes: recordings ``(T_k, D)``; ``CrossValidation.accuracy`` ``(settings, shares)``.
+"""
+from __future__ import annotations
+
+import itertools
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+from ..errors import ModelError
+
+SHARES = (0.1, 0.2, 0.3, 0.5, 1.0)
+
+
+class CrossValidation(NamedTuple):
+    """``best``: the chosen keyword arguments; ``settings`` every candidate; ``accuracy`` ``(settings, shares)``."""
+
+    best: dict
+    settings: list
+    accuracy: np.ndarray
+    shares: tuple
+
+
+def candidates(grid) -> list:
+    """Keyword dicts from ``{"name": [values]}`` (their product) or a list of dicts."""
+    if isinstance(grid, dict):
+        if not grid or any(not isinstance(v, (list, tuple)) or not v for v in grid.values()):
+            raise ModelError("demos.cross_validate: grid must map each build argument to a non-empty list of values, "
+                             "e.g. {'templates': [1, 3, 5]}")
+        names = list(grid)
+        return [dict(zip(names, values)) for values in itertools.product(*(grid[n] for n in names))]
+    if isinstance(grid, (list, tuple)) and grid and all(isinstance(g, dict) for g in grid):
+        return [dict(g) for g in grid]
+    raise ModelError("demos.cross_validate: grid must be a dict of lists or a non-empty list of keyword dicts")
+
+
+def stratified_folds(index: np.ndarray, folds: int, seed: int) -> list:
+    """``folds`` arrays of held-out recording numbers, each action spread evenly over them."""
+    counts = np.bincount(index)
+    if isinstance(folds, bool) or not isinstance(folds, int) or folds < 2 or folds > counts.min():
+        raise ModelError(f"demos.cross_validate: folds={folds!r}; give an integer from 2 to {int(counts.min())} "
+                         f"(the fewest recordings of one action)")
+    rng = np.random.default_rng(seed)
+    held = [[] for _ in range(folds)]
+    for action in range(len(counts)):
+        members = rng.permutation(np.nonzero(index == action)[0])
+        for position, recording in enumerate(members):
+            held[position % folds].append(int(recording))
+    return [np.array(sorted(h)) for h in held]
+
+
+def held_out_accuracy(net, recordings: list, truth: np.ndarray, shares=SHARES) -> np.ndarray:
+    """Accuracy ``(shares,)`` of online exact recognition of ``recordings`` read at each share of their length."""
+    import motorsim_ppl as msp
+
+    frames = max(len(r) for r in recordings)
+    z = np.full((len(recordings), frames, recordings[0].shape[1]), np.nan)
+    for b, r in enumerate(recordings):
+        z[b, : len(r)] = r
+    marginal = msp.exact(net).run({"z": torch.as_tensor(z)}).marginal("i").numpy()
+    lengths = np.array([len(r) for r in recordings])
+    seen = [np.ceil(share * lengths).astype(int) - 1 for share in shares]
+    return np.array([(marginal[np.arange(len(lengths)), s].argmax(-1) == truth).mean() for s in seen])
+
+
+def cross_validate(trajectories, labels, *, dt: float, grid, folds: int = 5, shares=SHARES, seed: int = 0,
+                   progress: bool = False) -> CrossValidation:
+    """Pick ``demos.build`` keyword arguments by stratified ``folds``-fold cross-validation on these recordings.
+
+    Parameters
+    ----------
+    trajectories, labels, dt : as for ``demos.build`` (the *training* recordings only).
+    grid : ``{"argument": [values, ...]}`` (every combination) or a list of keyword dicts.
+    folds : number of folds (2 to the fewest recordings of one action).
+    shares : the shares ``(0, 1]`` of each held-out recording at which its online posterior is read.
+
+    Returns ``CrossValidation(best, settings, accuracy, shares)``; score = accuracy averaged over ``shares``.
+    """
+    from .demos import build, check_recordings
+
+    recordings, index, _ = check_recordings(trajectories, labels)
+    shares = tuple(float(s) for s in shares)
+    if not shares or any(not 0.0 < s <= 1.0 for s in shares):
+        raise ModelError(f"demos.cross_validate: shares={shares!r}; give shares of the recording in (0, 1]")
+    settings = candidates(grid)
+    held_sets = stratified_folds(index, folds, seed)
+    labels = np.asarray(list(labels), dtype=object)
+    accuracy = np.zeros((len(settings), len(shares)))
+    steps = [(s, h) for s in range(len(settings)) for h in range(len(held_sets))]
+    if progress:
+        from tqdm.auto import tqdm
+        steps = tqdm(steps, desc="cross-validation")
+    for s, h in steps:
+        held = held_sets[h]
+        keep = np.setdiff1d(np.arange(len(recordings)), held)
+        try:
+            net = build([recordings[k] for k in keep], list(labels[keep]), dt=dt, **settings[s])
+        except TypeError as error:
+            raise ModelError(f"demos.cross_validate: setting {settings[s]} is not a demos.build argument "
+                             f"({error})") from None
+        truth = np.array([net.labels.index(v) for v in labels[held]])
+        accuracy[s] += held_out_accuracy(net, [recordings[k] for k in held], truth, shares) * len(held)
+    accuracy /= len(recordings)
+    middle = accuracy[:, len(shares) // 2]
+    best = min(range(len(settings)), key=lambda s: (-round(accuracy[s].mean(), 12), -middle[s], s))
+    return CrossValidation(settings[best], settings, accuracy, shares)
+
+
+__all__ = ["CrossValidation", "SHARES", "candidates", "cross_validate", "held_out_accuracy", "stratified_folds"]
