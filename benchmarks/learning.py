@@ -90,49 +90,84 @@ def nearest_neighbour(train, train_labels, test, frames) -> np.ndarray:
     return train_labels[distance.argmin(1)]
 
 
+# The settings cross-validation chooses from (on the training split only; see gunpoint below). robust=True (the
+# static noise-level latent) triples the bank and per-frame outliers need SMC: both left out of the grid for time.
+GRID = {"templates": [5, 10, 25], "gain": [1.0, 3.0], "variance": [0.0, 0.3], "warp_prior_count": [None, 1.0],
+        "robust": [False]}
+SHARES = (0.1, 0.2, 0.3, 0.5, 1.0)
+
+
+def _settings_text(settings: dict) -> str:
+    return ", ".join(f"{k}={v}" for k, v in settings.items())
+
+
 def gunpoint(args) -> None:
     from motorsim_ppl.models import demos
 
     train, y_train, test, y_test = load_gunpoint()
     test, y_test = test[: args.test], y_test[: args.test]
     start = time.perf_counter()
-    # The user code: build, refine, recognise (see docs/learning.md).
-    net = demos.build(list(train), y_train, dt=1 / 30, templates=args.templates, points=args.points,
-                      gain=args.gain, robust=not args.plain)
-    if args.steps:
-        learned = msp.fit(net, [{"z": x} for x in train], labels={"i": [net.labels.index(v) for v in y_train]},
-                          steps=args.steps, particles=args.particles)
-        net = demos.with_metadata(learned.net, net)
-    engine = msp.exact(net) if _has_exact(net) else msp.compile(net, particles=args.particles, seed=0)
-    marginal = engine.run({"z": torch.tensor(test[:, :, None])}).marginal("i").numpy()
+    # The user code (docs/learning.md): choose settings on the training split, build, recognise online.
+    chosen = demos.cross_validate(list(train), y_train, dt=1 / 30, grid={"points": [args.points], **GRID},
+                                  folds=args.folds, shares=SHARES, progress=True)
+    if args.cross_validation_only:
+        _cross_validation_table(chosen, train, y_train, args.folds)
+        return
+    net = demos.build(list(train), y_train, dt=1 / 30, **chosen.best)
+    marginal = msp.exact(net).run({"z": torch.tensor(test[:, :, None])}).marginal("i").numpy()
     seconds = time.perf_counter() - start
+    _cross_validation_table(chosen, train, y_train, args.folds)
     truth = np.array([net.labels.index(v) for v in y_test])
     frames = test.shape[1]
-    print(f"engine {engine.method}; templates={args.templates}, points={args.points}, gain={args.gain}, "
-          f"robust={not args.plain}; {len(test)} test recordings; {seconds:.0f} s\n")
-    print("| share of the recording | 10% | 20% | 30% | 50% | 100% |\n|---|---|---|---|---|---|")
+    print(f"\nchosen: {_settings_text(chosen.best)}; test split ({len(test)} recordings) read once; "
+          f"{seconds:.0f} s in all\n")
+    print("| share of the recording | " + " | ".join(f"{s:.0%}" for s in SHARES) + " |\n|---|" + "---|" * len(SHARES))
     ours, neighbours = [], []
-    for share in (0.1, 0.2, 0.3, 0.5, 1.0):
+    for share in SHARES:
         seen = int(np.ceil(share * frames))
         ours.append(float((marginal[:, seen - 1].argmax(-1) == truth).mean()))
         neighbours.append(float((nearest_neighbour(train, y_train, test, seen) == y_test).mean()))
-    print("| demos.build" + (f" + msp.fit ({args.steps} steps)" if args.steps else "") + " | " +
-          " | ".join(f"{a:.3f}" for a in ours) + " |")
+    print(f"| demos.build({_settings_text(chosen.best)}), exact | " + " | ".join(f"{a:.3f}" for a in ours) + " |")
     print("| 1-nearest-neighbour on prefixes | " + " | ".join(f"{a:.3f}" for a in neighbours) + " |")
+    log_true = [float(np.log(np.maximum(marginal[np.arange(len(test)), int(np.ceil(s * frames)) - 1, truth], 1e-300))
+                      .mean()) for s in SHARES]
+    print("\nmean log p(true action) on the test split: " + ", ".join(f"{v:.2f}" for v in log_true))
     decisions = [msp.recognize(torch.as_tensor(marginal[b]), threshold=0.7, hold=5) for b in range(len(test))]
     decided = [(d, t) for d, t in zip(decisions, truth) if d.winner is not None]
     right = sum(int(d.winner == t) for d, t in decided)
-    frames_at = [d.frame / frames for d, _ in decided]
-    print(f"\n0.7-for-5 rule: {len(decided)}/{len(test)} decided, {right} correct, {len(decided) - right} wrong, "
-          f"median decision at {np.median(frames_at) if frames_at else float('nan'):.0%} of the recording")
+    shares_at = np.array([d.frame / frames for d, _ in decided])
+    quartiles = np.percentile(shares_at, [25, 50, 75]) if len(shares_at) else [float("nan")] * 3
+    print(f"\n0.7-for-5 rule: {len(decided)}/{len(test)} decided, {right} correct, {len(decided) - right} wrong; "
+          f"decision frame at {quartiles[0]:.0%} / {quartiles[1]:.0%} / {quartiles[2]:.0%} of the recording "
+          f"(quartiles); correct among those decided by 30%: "
+          f"{sum(int(d.winner == t) for d, t in decided if d.frame < 0.3 * frames)}/"
+          f"{sum(1 for d, _ in decided if d.frame < 0.3 * frames)}")
 
 
-def _has_exact(net) -> bool:
-    try:
-        msp.exact(net)
-    except msp.ModelError:
-        return False
-    return True
+def _cross_validation_table(chosen, train, y_train, folds: int) -> None:
+    """The best few settings' held-out accuracy on the training split, beside 1-NN on the same folds."""
+    from motorsim_ppl.models import demo_selection
+
+    index = np.array([sorted(set(y_train)).index(v) for v in y_train])
+    nn = np.zeros(len(SHARES))
+    for held in demo_selection.stratified_folds(index, folds, 0):
+        keep = np.setdiff1d(np.arange(len(train)), held)
+        nn += [float((nearest_neighbour(train[keep], y_train[keep], train[held], int(np.ceil(s * train.shape[1])))
+                      == y_train[held]).sum()) for s in SHARES]
+    # The selection's own order: mean accuracy, then mean log score (demo_selection.cross_validate).
+    order = sorted(range(len(chosen.settings)), key=lambda s: (-round(chosen.accuracy[s].mean(), 12),
+                                                               -chosen.log_score[s].mean(), s))
+    print(f"Cross-validation on the training split ({folds} stratified folds, {len(chosen.settings)} settings; "
+          f"score = accuracy averaged over the shares, ties by the log score); best 5 and 1-NN on the same folds:\n")
+    print("| setting | " + " | ".join(f"{s:.0%}" for s in SHARES) + " | mean | mean log p(true) |\n|---|" +
+          "---|" * (len(SHARES) + 2))
+    for s in order[:5]:
+        row = chosen.accuracy[s]
+        shown = {k: v for k, v in chosen.settings[s].items() if k != "points"}
+        print(f"| {_settings_text(shown)} | " + " | ".join(f"{a:.3f}" for a in row) +
+              f" | {row.mean():.3f} | {chosen.log_score[s].mean():.2f} |")
+    nn /= len(train)
+    print("| 1-NN on prefixes | " + " | ".join(f"{a:.3f}" for a in nn) + f" | {nn.mean():.3f} | |")
 
 
 def main(argv=None) -> None:
@@ -142,11 +177,10 @@ def main(argv=None) -> None:
     parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--train", type=int, default=40)
     parser.add_argument("--test", type=int, default=150)
-    parser.add_argument("--templates", type=int, default=5)
-    parser.add_argument("--particles", type=int, default=300)
-    parser.add_argument("--points", type=int, default=75)
-    parser.add_argument("--gain", type=float, default=1.0)
-    parser.add_argument("--plain", action="store_true", help="no noise-level latent (robust=False)")
+    parser.add_argument("--points", type=int, default=75, help="gunpoint: template resolution")
+    parser.add_argument("--folds", type=int, default=5, help="gunpoint: cross-validation folds on the training split")
+    parser.add_argument("--cross-validation-only", action="store_true",
+                        help="gunpoint: the training-split selection only; the test split is not read")
     args = parser.parse_args(argv)
     {"recovery": recovery, "human": human, "gunpoint": gunpoint}[args.which](args)
 

@@ -125,8 +125,9 @@ def test_cross_validation_picks_by_held_out_accuracy_on_the_training_recordings(
     chosen = demos.cross_validate(recordings, labels, dt=1 / 25, grid={"speeds": [1, 3], "onsets": [1]}, folds=2)
     assert chosen.accuracy.shape == (2, 5) and chosen.settings == [{"speeds": 1, "onsets": 1},
                                                                    {"speeds": 3, "onsets": 1}]
-    scores = chosen.accuracy.mean(1)
-    assert chosen.best == chosen.settings[int(np.argmax(scores))] and chosen.accuracy[:, -1].min() > 0.5
+    key = [(-round(a.mean(), 12), -score.mean()) for a, score in zip(chosen.accuracy, chosen.log_score)]
+    assert chosen.best == chosen.settings[key.index(min(key))] and chosen.accuracy[:, -1].min() > 0.5
+    assert chosen.log_score.shape == (2, 5) and (chosen.log_score <= 1e-12).all()
     folds = demo_selection.stratified_folds(np.array([0, 1] * 4), 2, 0)
     assert sorted(np.concatenate(folds).tolist()) == list(range(8))
     assert all(len(f) == 4 and np.bincount(np.array([0, 1] * 4)[f]).tolist() == [2, 2] for f in folds)
@@ -145,3 +146,12 @@ def test_bad_cross_validation_arguments_are_model_errors(options, words):
     recordings, labels = reaches(6)
     with pytest.raises(msp.ModelError, match=words):
         demos.cross_validate(recordings, labels, dt=1 / 25, **options)
+
+
+def test_a_one_recording_template_takes_its_noise_from_the_nearest_other_recording():
+    profile = demonstrators.minimum_jerk(np.linspace(0, 1, 40))[:, None]
+    warps = demos.warp_grid(1, 1, 1.0, 0.0)
+    fitted = demos.action_templates([profile, profile + 0.05], 2, warps, 40)
+    # Each template fits its own recording exactly; the other recording is 0.05 away at every frame.
+    assert [round(f[3], 12) for f in fitted] == [0.05, 0.05]
+    assert demos.learn_template([profile], warps, 40)[3] < 1e-12

@@ -11,8 +11,8 @@
 Stratified ``k``-fold: every fold holds out about ``1/k`` of each action's recordings, builds
 the model from the rest, and recognises each held-out recording online (exact filtering,
 ``p(i | z_0:t)``) at the given shares of its length. A setting's score is its held-out accuracy
-averaged over the shares (ties: the higher accuracy at the middle share, then the earlier setting
-in the grid), so the test split is never looked at.
+averaged over the shares (ties: the higher mean log posterior of the true action, then the earlier
+setting in the grid), so the test split is never looked at.
 
 Shapes: recordings ``(T_k, D)``; ``CrossValidation.accuracy`` ``(settings, shares)``.
 """
@@ -30,12 +30,17 @@ SHARES = (0.1, 0.2, 0.3, 0.5, 1.0)
 
 
 class CrossValidation(NamedTuple):
-    """``best``: the chosen keyword arguments; ``settings`` every candidate; ``accuracy`` ``(settings, shares)``."""
+    """``best``: the chosen keyword arguments; ``settings`` every candidate; ``accuracy`` ``(settings, shares)``.
+
+    ``log_score`` ``(settings, shares)``: the mean held-out ``log p(true action | z_0:t)`` (a proper
+    scoring rule: it also rewards calibrated, not only right, posteriors).
+    """
 
     best: dict
     settings: list
     accuracy: np.ndarray
     shares: tuple
+    log_score: np.ndarray
 
 
 def candidates(grid) -> list:
@@ -66,8 +71,8 @@ def stratified_folds(index: np.ndarray, folds: int, seed: int) -> list:
     return [np.array(sorted(h)) for h in held]
 
 
-def held_out_accuracy(net, recordings: list, truth: np.ndarray, shares=SHARES) -> np.ndarray:
-    """Accuracy ``(shares,)`` of online exact recognition of ``recordings`` read at each share of their length."""
+def held_out_scores(net, recordings: list, truth: np.ndarray, shares=SHARES) -> tuple[np.ndarray, np.ndarray]:
+    """Accuracy and mean log posterior of the truth ``(shares,)`` of online exact recognition at each share."""
     import motorsim_ppl as msp
 
     frames = max(len(r) for r in recordings)
@@ -76,8 +81,12 @@ def held_out_accuracy(net, recordings: list, truth: np.ndarray, shares=SHARES) -
         z[b, : len(r)] = r
     marginal = msp.exact(net).run({"z": torch.as_tensor(z)}).marginal("i").numpy()
     lengths = np.array([len(r) for r in recordings])
+    rows = np.arange(len(lengths))
     seen = [np.ceil(share * lengths).astype(int) - 1 for share in shares]
-    return np.array([(marginal[np.arange(len(lengths)), s].argmax(-1) == truth).mean() for s in seen])
+    accuracy = np.array([(marginal[rows, s].argmax(-1) == truth).mean() for s in seen])
+    # Clipped at 1e-300 so a posterior that rounds to zero scores -690 instead of -inf.
+    log_score = np.array([np.log(np.maximum(marginal[rows, s, truth], 1e-300)).mean() for s in seen])
+    return accuracy, log_score
 
 
 def cross_validate(trajectories, labels, *, dt: float, grid, folds: int = 5, shares=SHARES, seed: int = 0,
@@ -91,7 +100,8 @@ def cross_validate(trajectories, labels, *, dt: float, grid, folds: int = 5, sha
     folds : number of folds (2 to the fewest recordings of one action).
     shares : the shares ``(0, 1]`` of each held-out recording at which its online posterior is read.
 
-    Returns ``CrossValidation(best, settings, accuracy, shares)``; score = accuracy averaged over ``shares``.
+    Returns ``CrossValidation(best, settings, accuracy, shares, log_score)``; score = accuracy averaged over
+    ``shares``, ties broken by the mean log score.
     """
     from .demos import build, check_recordings
 
@@ -102,7 +112,7 @@ def cross_validate(trajectories, labels, *, dt: float, grid, folds: int = 5, sha
     settings = candidates(grid)
     held_sets = stratified_folds(index, folds, seed)
     labels = np.asarray(list(labels), dtype=object)
-    accuracy = np.zeros((len(settings), len(shares)))
+    accuracy, log_score = np.zeros((2, len(settings), len(shares)))
     steps = [(s, h) for s in range(len(settings)) for h in range(len(held_sets))]
     if progress:
         from tqdm.auto import tqdm
@@ -116,11 +126,13 @@ def cross_validate(trajectories, labels, *, dt: float, grid, folds: int = 5, sha
             raise ModelError(f"demos.cross_validate: setting {settings[s]} is not a demos.build argument "
                              f"({error})") from None
         truth = np.array([net.labels.index(v) for v in labels[held]])
-        accuracy[s] += held_out_accuracy(net, [recordings[k] for k in held], truth, shares) * len(held)
+        right, score = held_out_scores(net, [recordings[k] for k in held], truth, shares)
+        accuracy[s] += right * len(held)
+        log_score[s] += score * len(held)
     accuracy /= len(recordings)
-    middle = accuracy[:, len(shares) // 2]
-    best = min(range(len(settings)), key=lambda s: (-round(accuracy[s].mean(), 12), -middle[s], s))
-    return CrossValidation(settings[best], settings, accuracy, shares)
+    log_score /= len(recordings)
+    best = min(range(len(settings)), key=lambda s: (-round(accuracy[s].mean(), 12), -log_score[s].mean(), s))
+    return CrossValidation(settings[best], settings, accuracy, shares, log_score)
 
 
-__all__ = ["CrossValidation", "SHARES", "candidates", "cross_validate", "held_out_accuracy", "stratified_folds"]
+__all__ = ["CrossValidation", "SHARES", "candidates", "cross_validate", "held_out_scores", "stratified_folds"]

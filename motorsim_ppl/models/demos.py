@@ -164,6 +164,36 @@ def learn_template(recordings: list, warps: np.ndarray, points: int, iterations:
     return template, length, best, float(np.sqrt(np.mean(residual**2)))
 
 
+def aligned_residual(recording: np.ndarray, template: np.ndarray, length: float, warps: np.ndarray) -> float:
+    """RMS deviation of ``recording`` from ``template`` at the warp that fits it best."""
+    array = _fill(recording)
+    errors = ((_at_phase(template, phases(len(array), length, warps)) - array[None]) ** 2).mean((-1, -2))
+    return float(np.sqrt(errors.min()))
+
+
+def action_templates(members: list, count: int, warps: np.ndarray, points: int) -> list:
+    """One action's templates: ``(template, length, best warps, residual, phase variance)`` per style.
+
+    A style of one recording fits it almost exactly, so its own residual says nothing about how a
+    *new* demonstration deviates: its residual is instead the aligned deviation of its recording
+    from the nearest other template of the action (a leave-one-out estimate). Its phase variance
+    stays its own (the template's resolution error): the action's pooled variance, white noise added
+    to every frame, made GunPoint's cross-validated accuracy fall from 0.87 to 0.56 (the disagreement
+    between demonstrations is smooth in time, not white).
+    """
+    style = styles(members, count, points)
+    groups = [[r for r, m in zip(members, style) if m == s] for s in np.unique(style)]
+    fitted = []
+    for group in groups:
+        template, length, best, residual = learn_template(group, warps, points)
+        fitted.append([template, length, best, residual, phase_variance(group, template, length, warps, best)])
+    for j, group in enumerate(groups):
+        others = [f for k, f in enumerate(fitted) if k != j]
+        if len(group) == 1 and others:
+            fitted[j][3] = min(aligned_residual(group[0], f[0], f[1], warps) for f in others)
+    return [tuple(f) for f in fitted]
+
+
 def phase_variance(recordings: list, template: np.ndarray, length: float, warps: np.ndarray, best: np.ndarray):
     """Residual variance ``(M, D)`` of the aligned recordings about ``template`` at each phase bin.
 
@@ -245,14 +275,9 @@ def build(trajectories, labels, *, dt: float, inverse: str = "template", points:
     warps = warp_grid(speeds, onsets, spread, shift)
     fitted, action_of = [], []
     for c in range(len(classes)):
-        members = [r for r, y in zip(recordings, index) if y == c]
-        style = styles(members, templates, points)
-        for s in np.unique(style):
-            group = [r for r, m in zip(members, style) if m == s]
-            template, length, best, residual = learn_template(group, warps, points)
-            spread_j = phase_variance(group, template, length, warps, best)
-            fitted.append((template, length, best, residual, spread_j))
-            action_of.append(c)
+        learned = action_templates([r for r, y in zip(recordings, index) if y == c], templates, warps, points)
+        fitted.extend(learned)
+        action_of.extend([c] * len(learned))
     clock = int(np.ceil(horizon * max(len(r) for r in recordings)))
     levels = NOISE_LEVELS if robust else (1.0,)
     grids = [phases(clock, f[1], warps) for f in fitted]
