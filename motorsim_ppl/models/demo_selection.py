@@ -8,8 +8,9 @@
 >>> sorted(chosen.best)
 ['templates']
 
-Stratified ``k``-fold: every fold holds out about ``1/k`` of each action's recordings, builds
-the model from the rest, and recognises each held-out recording online (exact filtering,
+Stratified ``k``-fold (``demos.cross_validate`` calls ``select`` with ``demos.build``): every
+fold holds out about ``1/k`` of each action's recordings, builds the model from the rest, and
+recognises each held-out recording online (exact filtering,
 ``p(i | z_0:t)``) at the given shares of its length. A setting's score is its held-out accuracy
 averaged over the shares (ties: the higher mean log posterior of the true action, then the earlier
 setting in the grid), so the test split is never looked at.
@@ -24,6 +25,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
+from ..compiler.exact import exact
 from ..errors import ModelError
 
 SHARES = (0.1, 0.2, 0.3, 0.5, 1.0)
@@ -73,13 +75,11 @@ def stratified_folds(index: np.ndarray, folds: int, seed: int) -> list:
 
 def held_out_scores(net, recordings: list, truth: np.ndarray, shares=SHARES) -> tuple[np.ndarray, np.ndarray]:
     """Accuracy and mean log posterior of the truth ``(shares,)`` of online exact recognition at each share."""
-    import motorsim_ppl as msp
-
     frames = max(len(r) for r in recordings)
     z = np.full((len(recordings), frames, recordings[0].shape[1]), np.nan)
     for b, r in enumerate(recordings):
         z[b, : len(r)] = r
-    marginal = msp.exact(net).run({"z": torch.as_tensor(z)}).marginal("i").numpy()
+    marginal = exact(net).run({"z": torch.as_tensor(z)}).marginal("i").numpy()
     lengths = np.array([len(r) for r in recordings])
     rows = np.arange(len(lengths))
     seen = [np.ceil(share * lengths).astype(int) - 1 for share in shares]
@@ -89,23 +89,13 @@ def held_out_scores(net, recordings: list, truth: np.ndarray, shares=SHARES) -> 
     return accuracy, log_score
 
 
-def cross_validate(trajectories, labels, *, dt: float, grid, folds: int = 5, shares=SHARES, seed: int = 0,
-                   progress: bool = False) -> CrossValidation:
-    """Pick ``demos.build`` keyword arguments by stratified ``folds``-fold cross-validation on these recordings.
+def select(build_fn, recordings: list, index: np.ndarray, labels, *, dt: float, grid, folds: int = 5,
+           shares=SHARES, seed: int = 0, progress: bool = False) -> CrossValidation:
+    """``demos.cross_validate`` on checked recordings: ``build_fn(recordings, labels, dt=, **setting)`` per fold.
 
-    Parameters
-    ----------
-    trajectories, labels, dt : as for ``demos.build`` (the *training* recordings only).
-    grid : ``{"argument": [values, ...]}`` (every combination) or a list of keyword dicts.
-    folds : number of folds (2 to the fewest recordings of one action).
-    shares : the shares ``(0, 1]`` of each held-out recording at which its online posterior is read.
-
-    Returns ``CrossValidation(best, settings, accuracy, shares, log_score)``; score = accuracy averaged over
-    ``shares``, ties broken by the mean log score.
+    ``recordings`` and ``index`` (label indices) come from ``demos.check_recordings``; ``labels`` are the
+    user's labels, passed on to ``build_fn``.
     """
-    from .demos import build, check_recordings
-
-    recordings, index, _ = check_recordings(trajectories, labels)
     shares = tuple(float(s) for s in shares)
     if not shares or any(not 0.0 < s <= 1.0 for s in shares):
         raise ModelError(f"demos.cross_validate: shares={shares!r}; give shares of the recording in (0, 1]")
@@ -121,7 +111,7 @@ def cross_validate(trajectories, labels, *, dt: float, grid, folds: int = 5, sha
         held = held_sets[h]
         keep = np.setdiff1d(np.arange(len(recordings)), held)
         try:
-            net = build([recordings[k] for k in keep], list(labels[keep]), dt=dt, **settings[s])
+            net = build_fn([recordings[k] for k in keep], list(labels[keep]), dt=dt, **settings[s])
         except TypeError as error:
             raise ModelError(f"demos.cross_validate: setting {settings[s]} is not a demos.build argument "
                              f"({error})") from None
@@ -135,4 +125,4 @@ def cross_validate(trajectories, labels, *, dt: float, grid, folds: int = 5, sha
     return CrossValidation(settings[best], settings, accuracy, shares, log_score)
 
 
-__all__ = ["CrossValidation", "SHARES", "candidates", "cross_validate", "held_out_scores", "stratified_folds"]
+__all__ = ["CrossValidation", "SHARES", "candidates", "held_out_scores", "select", "stratified_folds"]

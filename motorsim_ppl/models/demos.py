@@ -57,6 +57,7 @@ import numpy as np
 from .. import cpd
 from ..errors import ModelError
 from ..graph import DBN, Discrete, Param, Real
+from .demo_selection import SHARES, CrossValidation, select
 
 NOISE_LEVELS = (1.0, 3.0, 9.0)
 NOISE_PRIOR = (0.8, 0.15, 0.05)
@@ -404,8 +405,25 @@ def load(path) -> DBN:
     return net
 
 
-# Settings chosen on the training recordings (stratified k-fold); after the definitions it calls.
-from .demo_selection import CrossValidation, cross_validate  # noqa: E402
+def cross_validate(trajectories, labels, *, dt: float, grid, folds: int = 5, shares=SHARES, seed: int = 0,
+                   progress: bool = False) -> CrossValidation:
+    """Pick ``build`` keyword arguments by stratified ``folds``-fold cross-validation on these recordings.
+
+    Parameters
+    ----------
+    trajectories, labels, dt : as for ``build`` (the *training* recordings only).
+    grid : ``{"argument": [values, ...]}`` (every combination) or a list of keyword dicts.
+    folds : number of folds (2 to the fewest recordings of one action).
+    shares : the shares ``(0, 1]`` of each held-out recording at which its online posterior is read.
+
+    Returns ``CrossValidation(best, settings, accuracy, shares, log_score)``: each fold builds from the
+    other folds and recognises its recordings online (exact filtering); score = held-out accuracy
+    averaged over ``shares``, ties broken by the mean ``log p(true action | z_0:t)`` (``demo_selection.py``).
+    """
+    recordings, index, _ = check_recordings(trajectories, labels)
+    return select(build, recordings, index, labels, dt=dt, grid=grid, folds=folds, shares=shares, seed=seed,
+                  progress=progress)
+
 
 __all__ = ["CrossValidation", "build", "check_recordings", "cross_validate", "learn_template", "load", "phase_variance",
            "phases", "save", "warp_grid", "warp_prior", "with_metadata"]
