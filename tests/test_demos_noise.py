@@ -155,3 +155,14 @@ def test_a_one_recording_template_takes_its_noise_from_the_nearest_other_recordi
     # Each template fits its own recording exactly; the other recording is 0.05 away at every frame.
     assert [round(f[3], 12) for f in fitted] == [0.05, 0.05]
     assert demos.learn_template([profile], warps, 40)[3] < 1e-12
+
+
+def test_new_options_round_trip_through_a_file(tmp_path):
+    recordings, labels = reaches(4)
+    net = demos.build(recordings, labels, dt=1 / 25, speeds=3, onsets=1, variance=0.3, warp_prior_count=1.0,
+                      outliers=0.05)
+    loaded = demos.load(demos.save(net, tmp_path / "model.json"))
+    assert sorted(loaded.nodes) == sorted(net.nodes) and "o" in loaded.nodes
+    z = {"z": torch.as_tensor(recordings[0])}
+    assert torch.allclose(msp.compile(net, particles=64, seed=0).run(z).marginal("i"),
+                          msp.compile(loaded, particles=64, seed=0).run(z).marginal("i"))
