@@ -166,3 +166,20 @@ def test_new_options_round_trip_through_a_file(tmp_path):
     z = {"z": torch.as_tensor(recordings[0])}
     assert torch.allclose(msp.compile(net, particles=64, seed=0).run(z).marginal("i"),
                           msp.compile(loaded, particles=64, seed=0).run(z).marginal("i"))
+
+
+def test_cli_fit_cross_validates_and_takes_the_noise_options(tmp_path, capsys):
+    from motorsim_ppl.cli import main as cli
+
+    recordings, labels = reaches(4)   # 2 per action: 2 folds, 24 settings
+    np.savez(tmp_path / "demos.npz", *recordings)
+    (tmp_path / "labels.txt").write_text("\n".join(map(str, labels)))
+    common = ["fit", str(tmp_path / "demos.npz"), "--labels", str(tmp_path / "labels.txt"), "--steps", "0",
+              "--fps", "25"]
+    assert cli(common + ["--out", str(tmp_path / "a.json"), "--cross-validate", "--points", "16"]) == 0
+    assert "cross-validation chose templates=" in capsys.readouterr().out
+    assert cli(common + ["--out", str(tmp_path / "b.json"), "--variance", "0.3", "--warp-prior-count", "1",
+                         "--outliers", "0.05"]) == 0
+    assert "o" in demos.load(tmp_path / "b.json").nodes
+    assert cli(common + ["--outliers", "2"]) == 1
+    assert "outliers=2.0; give the per-frame outlier probability" in capsys.readouterr().err

@@ -29,6 +29,8 @@ from ..compiler.exact import exact
 from ..errors import ModelError
 
 SHARES = (0.1, 0.2, 0.3, 0.5, 1.0)
+# The grid `motorsim fit --cross-validate` searches (the one benchmarks/learning.py gunpoint searched).
+DEFAULT_GRID = {"templates": [5, 10, 25], "gain": [1.0, 3.0], "variance": [0.0, 0.3], "warp_prior_count": [None, 1.0]}
 
 
 class CrossValidation(NamedTuple):
@@ -125,4 +127,4 @@ def select(build_fn, recordings: list, index: np.ndarray, labels, *, dt: float, 
     return CrossValidation(settings[best], settings, accuracy, shares, log_score)
 
 
-__all__ = ["CrossValidation", "SHARES", "candidates", "held_out_scores", "select", "stratified_folds"]
+__all__ = ["CrossValidation", "DEFAULT_GRID", "SHARES", "candidates", "held_out_scores", "select", "stratified_folds"]
