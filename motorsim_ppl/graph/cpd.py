@@ -279,22 +279,34 @@ class Fn(CPD):
 
     The distribution must be batched over the particle dims (``batch_shape == S``)
     with the child's event shape. SMC only: exact engines refuse ``Fn`` by name.
+    ``params={"a": msp.Param(0.5), "b": 2.0}`` passes named numbers to the callable as
+    keyword arguments (float64 tensors), ``fn(*parents, a=..., b=...)``; Params among
+    them are learnable (``msp.fit(..., engine="svi")``).
     """
 
     family = "Fn"
 
-    def __init__(self, fn, given=()):
+    def __init__(self, fn, given=(), params=None):
         super().__init__(given)
         if not callable(fn):
             raise ModelError(f"Fn needs a callable, got {fn!r}")
+        if params is not None and (not isinstance(params, dict) or not all(isinstance(k, str) for k in params)):
+            raise ModelError(f"Fn params must be a dict {{keyword name: number or msp.Param}}, got {params!r}; "
+                             f"the callable receives them as keyword arguments")
         self.fn = fn
+        self.fn_params = dict(params or {})
+
+    def keywords(self) -> dict:
+        """The named parameters' values (Params constrained, differentiable), as the callable receives them."""
+        return {k: v.value if isinstance(v, Param) else torch.as_tensor(v, dtype=torch.float64)
+                for k, v in self.fn_params.items()}
 
     def bind(self, node, space, init=None):
         self.child_space = type(space)
         return super().bind(node, space, init)
 
     def distribution(self, parents):
-        return self.fn(*parents)
+        return self.fn(*parents, **self.keywords())
 
     def _checked(self, dist, shape=()):
         """``dist`` batched as ``shape`` with the child's event shape, or ``ModelError`` saying what came back."""
@@ -321,7 +333,7 @@ class Fn(CPD):
         return dist
 
     def sample(self, parents, generator, shape=()):
-        dist = self._checked(self.fn(*parents), shape)
+        dist = self._checked(self.distribution(parents), shape)
         # torch distributions draw from the global RNG: seed it from our generator so
         # runs stay reproducible and resumable.
         seed = int(torch.randint(0, 2**62, (), generator=generator))
@@ -331,7 +343,7 @@ class Fn(CPD):
         return value.long() if isinstance(self.space, Discrete) else value
 
     def log_prob(self, value, parents):
-        dist = self.fn(*parents)
+        dist = self.distribution(parents)
         shape = tuple(value.shape[:value.dim() - len(getattr(self.space, "event_shape", ()))])
         return self._checked(dist, shape).log_prob(value)
 

@@ -109,6 +109,9 @@ def _walk_params(value, path: str):
     elif isinstance(value, (list, tuple)):
         for index, item in enumerate(value):
             yield from _walk_params(item, f"{path}.{index}")
+    elif isinstance(value, dict):   # Fn's named parameters
+        for key, item in value.items():
+            yield from _walk_params(item, f"{path}.{key}")
 
 
 def _replace_params(value, replace):
@@ -116,6 +119,8 @@ def _replace_params(value, replace):
         return replace(value)
     if isinstance(value, (list, tuple)) and any(True for _ in _walk_params(value, "")):
         return type(value)(_replace_params(item, replace) for item in value)
+    if isinstance(value, dict):
+        return {key: _replace_params(item, replace) for key, item in value.items()}
     return value
 
 
