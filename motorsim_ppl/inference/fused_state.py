@@ -89,43 +89,71 @@ class FrameData:
     observed_any: bool = True                      # some stream saw evidence (one stream: whether it did)
 
 
-def frame_data(program, values: dict, present: dict, start: int = 0) -> list[FrameData]:
+class Frames(list):
+    """``FrameData`` per frame, with the whole run's ``constants`` ``(B, T)`` float64 and ``observed`` ``(B, T)``
+    bool (what the result reports, without restacking the frames')."""
+
+    constants: torch.Tensor
+    observed: torch.Tensor
+
+
+def frame_data(program, values: dict, present: dict, start: int = 0) -> Frames:
     """Per-frame ``FrameData`` of checked sequences ``values[name]`` ``(B, T, *E)``, ``present`` ``(B, T[, D])``
-    whose first frame is frame ``start`` (slice 0 when ``start == 0``)."""
+    whose first frame is frame ``start`` (slice 0 when ``start == 0``).
+
+    A node every stream observed on every frame (the common case) skips the mask bookkeeping: its
+    fraction is 1, no stream is absent and no coordinate mask is needed.
+    """
     frames = next(iter(values.values())).shape[1] if values else 0
     streams = next(iter(values.values())).shape[0] if values else 0
+    device = program.device
     per_frame, seen, absent, masks, fractions, coordinates = {}, {}, {}, {}, {}, {}
+    any_seen = None
     for name, value in values.items():
-        mask = present[name]
-        if program.observed_real[name]:
-            per_frame[name] = value.permute(1, 2, 0).unsqueeze(-1).contiguous().unbind(0)
+        mask, real = present[name], program.observed_real[name]
+        per_frame[name] = (value.permute(1, 2, 0).unsqueeze(-1) if real else value.t().unsqueeze(-1)) \
+            .contiguous().unbind(0)
+        if real:   # (T, B, D): the coordinates observed, for the block's and the novelty detector's NumPy
+            coordinates[name] = mask.cpu().numpy().transpose(1, 0, 2)
+        if bool(mask.all()):
+            seen[name], fractions[name] = [streams] * frames, None
+            any_seen = torch.ones(streams, frames, dtype=torch.bool, device=device)
+            continue
+        if real:
             any_present, dim = mask.any(-1), mask.shape[-1]
             fractions[name] = mask.double().sum(-1) / dim
-            coordinates[name] = mask.cpu().numpy().transpose(1, 0, 2)           # (T, B, D), for the block's NumPy
             partial = (any_present & ~mask.all(-1)).any(0)
             for t in partial.nonzero().flatten().tolist():
                 masks[name, t] = mask[:, t].t().unsqueeze(-1).to(value.dtype).contiguous()
         else:
-            per_frame[name] = value.t().unsqueeze(-1).contiguous().unbind(0)
             any_present = mask
             fractions[name] = mask.double()
         seen[name] = any_present.sum(0).tolist()
         absent[name] = (~any_present).t().unsqueeze(-1).unbind(0)
-    device = program.device
-    any_seen = torch.zeros(streams, frames, dtype=torch.bool, device=device)
-    for name, mask in present.items():
-        any_seen |= mask.any(-1) if program.observed_real[name] else mask
+        any_seen = any_present.clone() if any_seen is None else any_seen.logical_or_(any_present)
+    if any_seen is None:
+        any_seen = torch.zeros(streams, frames, dtype=torch.bool, device=device)
     # The observation constants of every frame at once: slice 0's, then the step's.
     constants = torch.zeros(streams, frames, dtype=torch.float64, device=device)
     first = 1 if start == 0 else 0
     for part, span in ((program.first, slice(0, first)), (program.step, slice(first, None))):
         for name, _, constant in part.observations:
-            constants[:, span] += constant * fractions[name][:, span]
-    constants = constants.t().unbind(0) if frames else ()
-    return [FrameData({n: v[t] for n, v in per_frame.items()}, {n: s[t] for n, s in seen.items()},
-                      {n: a[t] for n, a in absent.items()}, {n: m for (n, s), m in masks.items() if s == t},
-                      constants[t], {n: c[t] for n, c in coordinates.items()}, any_seen[:, t],
-                      any(s[t] for s in seen.values())) for t in range(frames)]
+            fraction = fractions[name]
+            constants[:, span] += constant if fraction is None else constant * fraction[:, span]
+    by_frame = constants.t().unbind(0) if frames else ()
+    observed = any_seen.t().unbind(0) if frames else ()
+    # Dicts empty on every frame are shared (none is written to after this).
+    none: dict = {}
+
+    def at(table: dict, t: int) -> dict:
+        return {n: v[t] for n, v in table.items()} if table else none
+
+    frame_masks = {t: {n: m for (n, s), m in masks.items() if s == t} for t in {s for _, s in masks}}
+    out = Frames(FrameData({n: v[t] for n, v in per_frame.items()}, {n: s[t] for n, s in seen.items()},
+                           at(absent, t), frame_masks.get(t, none), by_frame[t], at(coordinates, t), observed[t],
+                           any(s[t] for s in seen.values())) for t in range(frames))
+    out.constants, out.observed = constants, any_seen
+    return out
 
 
 @dataclass
@@ -140,6 +168,13 @@ class Slabs:
     streams: int
     start: int = 0      # the frame of row 0 (a node absent from slice 0 reads NaN there)
     shared_cov: torch.Tensor | None = None   # (T, B, E, E) float64: a block's covariance shared by the particles
+    # Each frame's rows as views made once (indexing a tensor per frame costs a dispatch each time).
+    marginal_rows: dict = field(default_factory=dict)
+    moment_rows: tuple = ()
+
+    def __post_init__(self):
+        self.marginal_rows = {name: slab.unbind(0) for name, slab in self.marginal.items()}
+        self.moment_rows = self.moments.unbind(0) if self.moments is not None else ()
 
     def read(self, program):
         """``(marginals, active, means, covs)`` as ``{name: (B, T, ...)}`` (float64)."""
@@ -156,12 +191,13 @@ class Slabs:
                 active[name] = (counts > 0).sum(-1)
         if program.real_dims:
             moments = self.moments.transpose(0, 1).double()   # (B, T, E + 1, E + 1)
+            # Every node's mean and covariance at once (each node reads its own rows of them).
+            mean_all = moments[:, :, :-1, -1].clone()
+            cov_all = moments[:, :, :-1, :-1] - mean_all.unsqueeze(-1) * mean_all.unsqueeze(-2)
+            if self.shared_cov is not None:   # within-particle spread: the block's Gaussian
+                cov_all += self.shared_cov.transpose(0, 1)
             for name, (a, b) in program.real_slots.items():
-                mean = moments[:, :, a:b, -1]
-                covs[name] = moments[:, :, a:b, a:b] - mean.unsqueeze(-1) * mean.unsqueeze(-2)
-                if self.shared_cov is not None:   # within-particle spread: the block's Gaussian
-                    covs[name] = covs[name] + self.shared_cov.transpose(0, 1)[:, :, a:b, a:b]
-                means[name] = mean.clone()
+                means[name], covs[name] = mean_all[:, :, a:b], cov_all[:, :, a:b, a:b]
         if self.start == 0:
             for name in absent0 & set(marginals):
                 marginals[name][:, 0], active[name][:, 0] = math.nan, 0
@@ -239,6 +275,7 @@ class Buffers:
         shape, device = (streams, num_particles), program.device
         self.real = torch.zeros(2, program.real_size + 1, *shape, dtype=program.dtype, device=device)
         self.real[:, -1] = 1.0     # the ones row: weighted means come out of the second-moment matmul
+        self.real_views = self.real.unbind(0)
         self.discrete = torch.zeros(2, len(program.discrete_slots), *shape, dtype=torch.long, device=device)
         self.index = [0, 0]        # which real / discrete buffer holds the current values
         self.cov = self.posterior = None   # a block's covariance (B, E, E) NumPy: carried (RB) / to draw (optimal)
@@ -260,6 +297,7 @@ class Buffers:
         # One stream: the first P - 1 CDF steps as a contiguous view (see ``ancestors_of``).
         self.cdf_head = self.cdf[:, :-1] if streams == 1 else self.cdf
         self.grid = torch.arange(num_particles, dtype=torch.float64, device=device) / num_particles
+        self.offsets = torch.empty(streams, 1, dtype=torch.float64, device=device)
         # Workspaces reused every frame: from ``LARGE`` values on, a run is bound by passes over the (B, P)
         # arrays, and a fresh multi-megabyte tensor adds its page faults (as much again as the pass).
         self.large = is_large(streams * num_particles)
@@ -329,6 +367,16 @@ class Buffers:
                           particles=ParticleView(values),
                           block_cov=None if self.cov is None else torch.from_numpy(self.cov.copy()))
 
+    def reset(self) -> Buffers:
+        """Back to the state of new buffers (zero values, the ones row, buffer 0, no block covariance)."""
+        self.real.zero_()
+        self.real[:, -1] = 1.0
+        self.discrete.zero_()
+        self.index = [0, 0]
+        self.cov = self.posterior = None
+        self.resampled = self.flipped = False
+        return self
+
     # -- one frame ------------------------------------------------------------------------
     def begin_frame(self) -> None:
         self.resampled = self.flipped = self.sorted_ancestors = False
@@ -343,8 +391,9 @@ class Buffers:
         noise = self.noise[key]
         if noise is not None:
             # torch draws the uniforms of a whole call, then maps them to normals in blocks of 16: chunks of a
-            # multiple of 16 give the same bits as one call, and from L2 instead of memory (1.4x).
-            if noise.numel() > DRAW_CHUNK and noise.numel() % 16 == 0:
+            # multiple of 16 give the same bits as one call, and from L2 instead of memory (1.1-1.5x). (A GPU
+            # draws a whole buffer in one launch.)
+            if noise.numel() > DRAW_CHUNK and noise.numel() % 16 == 0 and noise.device.type == "cpu":
                 for chunk in noise.view(-1).split(DRAW_CHUNK):
                     chunk.normal_(generator=generator)
             else:
@@ -356,33 +405,46 @@ class Buffers:
     def summarise(self, slabs: Slabs, row: int, current: dict, weights: torch.Tensor) -> None:
         """Marginals and value counts of discrete latents; weighted first and second moments of real ones."""
         weights_plus_two = None
-        for name, slab in slabs.marginal.items():
+        for name, rows in slabs.marginal_rows.items():
             # One scatter of w + 2 gives 2 n_k + m_k (n_k particles, mass m_k <= 1): both
             # are read back exactly enough (n_k = floor(s / 2); m_k to ~1e-13 absolute).
             if weights_plus_two is None:
                 weights_plus_two = torch.add(weights, 2.0, out=self.weights_plus_two)
-            slab[row].scatter_add_(1, current[name], weights_plus_two)
+            rows[row].scatter_add_(1, current[name], weights_plus_two)
         if slabs.moments is not None:
             if self.large:   # the ones row times w is w: convert the weights into that row, multiply the rest
                 weights = self.weighted[-1].copy_(weights)
                 torch.mul(self.real[self.index[0], :-1], weights, out=self.weighted[:-1])
             else:
-                torch.mul(self.real[self.index[0]], weights.to(self.program.dtype), out=self.weighted)
-            torch.bmm(self.weighted_by_stream, self.real_by_stream[self.index[0]], out=slabs.moments[row])
+                torch.mul(self.real_views[self.index[0]], weights.to(self.program.dtype), out=self.weighted)
+            torch.bmm(self.weighted_by_stream, self.real_by_stream[self.index[0]], out=slabs.moment_rows[row])
 
-    def normalise(self, log_weights: torch.Tensor):
+    def normalise(self, log_weights: torch.Tensor, evidence: bool = True):
         """``log_w -= log sum_p exp log_w`` in place: ``(log normaliser (B, 1), weights exp log_w (B, P))``.
 
         ``torch.logsumexp``'s own steps (so the same bits), written into the workspaces when large.
+        One small stream on the CPU, where each torch call costs more than its arithmetic: ``log_softmax``
+        in place gives ``log_w - m - log S`` (``m`` the peak log-weight, ``S = sum_p exp(log_w_p - m)``),
+        whose largest entry is exactly ``-log S``, so ``log Z = m + log S`` comes back with two host reads:
+        four calls where ``logsumexp``, the subtraction and ``exp`` make eleven, and ``logsumexp``'s
+        formula (its sum in another order: the same value to ~1e-16). The normaliser is then a Python
+        float; a collapsed stream's is NaN instead of ``-inf`` (both caught as non-finite). A frame
+        without ``evidence`` keeps ``logsumexp`` itself, which adds exactly 0 to normalised weights.
         """
-        if not self.large:
-            log_normaliser = torch.logsumexp(log_weights, 1, keepdim=True)
-            return log_normaliser, torch.exp(log_weights.sub_(log_normaliser))
-        peak = log_weights.amax(1, keepdim=True)
-        peak.masked_fill_(peak.abs() == math.inf, 0.0)
-        log_normaliser = torch.sub(log_weights, peak, out=self.scratch).exp_().sum(1, keepdim=True)
-        log_normaliser.log_().add_(peak)
-        return log_normaliser, torch.exp(log_weights.sub_(log_normaliser), out=self.weights)
+        if self.large:
+            peak = log_weights.amax(1, keepdim=True)
+            peak.masked_fill_(peak.abs() == math.inf, 0.0)
+            log_normaliser = torch.sub(log_weights, peak, out=self.scratch).exp_().sum(1, keepdim=True)
+            log_normaliser.log_().add_(peak)
+            return log_normaliser, torch.exp(log_weights.sub_(log_normaliser), out=self.weights)
+        if evidence and log_weights.shape[0] == 1 and log_weights.device.type == "cpu":
+            peak = float(torch.amax(log_weights))
+            # In place: the kernel reduces each row before it writes it (checked against a copy in the tests).
+            torch.log_softmax(log_weights, 1, out=log_weights)
+            log_normaliser = peak - float(torch.amax(log_weights))
+            return log_normaliser, torch.exp(log_weights)
+        log_normaliser = torch.logsumexp(log_weights, 1, keepdim=True)
+        return log_normaliser, torch.exp(log_weights.sub_(log_normaliser))
 
     def square_sum(self, weights: torch.Tensor) -> torch.Tensor:
         """``sum_p w_p^2`` ``(B,)`` (``1 / ESS``), the products in a workspace when large."""
@@ -404,7 +466,7 @@ class Buffers:
         O(P) counting: ``a_j = #{k : m_k <= j}`` with ``m_k = #{j : v_j < cdf_k} = ceil(P cdf_k - U)``.
         """
         streams, num = weights.shape
-        offsets = torch.rand(streams, 1, dtype=torch.float64, generator=generator, device=weights.device)
+        offsets = self.offsets.uniform_(generator=generator)   # torch.rand's own draw, into a kept buffer
         cdf = torch.cumsum(weights, 1, out=self.cdf)
         if streams * num < COUNTING_MIN_SIZE:
             grid = torch.add(self.grid, offsets, alpha=1.0 / num)
