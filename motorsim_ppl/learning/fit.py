@@ -17,6 +17,12 @@ Engines and their gradients
   or Kalman filters with a log-sum-exp over configurations), so autograd gives
   the exact gradient ``dL/dtheta`` -- the tests hold it against finite
   differences at 1e-4 relative error in float64.
+* ``engine="em"``: Baum-Welch for ``Table`` Params of all-discrete networks
+  (``em.py``): no gradient estimate, a closed-form M-step on the exact smoothed
+  counts; ``L`` never decreases.
+* ``engine="svi"``: Pyro SVI with an ``AutoNormal`` guide (``svi.py``) for models
+  with ``Fn`` CPDs: the single-sample pathwise gradient of the ELBO, unbiased for
+  the ELBO, whose optimum carries the guide's variational bias.
 * ``engine="smc"``: ``L`` is replaced by the SMC estimate ``log Z_hat`` with the
   same random numbers at every step (``seed``), and the gradient is autograd
   through the reparameterised draws with the resampling indices held fixed.
@@ -194,7 +200,8 @@ def fit(net: DBN, data, *, labels=None, steps: int = 200, lr: float = 0.05, engi
     labels : ``{"i": (B,) ints}`` clamps a static discrete latent per demonstration.
     engine : ``None`` (exact where it applies, else SMC), ``"exact"``, ``"em"`` (Baum-Welch for
         discrete tables), ``"smc"`` or ``"svi"`` (Pyro SVI with an autoguide, for ``Fn`` models).
-    particles, seed : the SMC engine's particles and (common) random numbers.
+    particles, seed : the SMC engine's particles and (common) random numbers; for SVI, the particle
+        smoother that starts the guide, and Pyro's seed. ``lr`` is Adam's step (unused by EM).
     patience, tolerance : stop when the best log-evidence rose by less than
         ``tolerance`` nats per frame over ``patience`` steps.
 
