@@ -172,14 +172,8 @@ def switching_smoother(y, modes, Q, m0, P0, H, R, prior, transition):
     return marginal, total, total_cov
 
 
-def imm_kim_reference(y, modes, Q, m0, P0, H, R, prior, transition, correct=True):
-    """The IMM filter (Blom & Bar-Shalom 1988) and its backward pass, written as plain loops: Kim's smoother
-    (Kim 1994) with Barber's expectation correction (2006, mean approximation) of the mode weights, or,
-    ``correct=False``, without it.
-
-    Returns ``(filtered weights (T, M), smoothed weights (T, M), smoothed per-mode means (T, M, n),
-    smoothed per-mode covariances (T, M, n, n))``; a frame with any ``NaN`` predicts only.
-    """
+def imm_reference_filter(y, modes, Q, m0, P0, H, R, prior, transition):
+    """The IMM filter as plain loops: weights ``(T, M)``, per-mode means ``(T, M, n)`` and covariances."""
     frames, count, n = y.shape[0], modes.shape[0], m0.shape[-1]
     weights, means, covs = np.zeros((frames, count)), np.zeros((frames, count, n)), np.zeros((frames, count, n, n))
     for t in range(frames):
@@ -204,6 +198,20 @@ def imm_kim_reference(y, modes, Q, m0, P0, H, R, prior, transition, correct=True
                 mean, cov = mean + gain @ residual, cov - gain @ H @ cov
             weights[t, j], means[t, j], covs[t, j] = prior_weight * likelihood, mean, cov
         weights[t] /= weights[t].sum()
+    return weights, means, covs
+
+
+def imm_kim_reference(y, modes, Q, m0, P0, H, R, prior, transition, correct=True):
+    """The IMM filter (Blom & Bar-Shalom 1988) and its backward pass, written as plain loops: Kim's smoother
+    (Kim 1994) with Barber's expectation correction (2006, mean approximation) of the mode weights, or,
+    ``correct=False``, without it.
+
+    Returns ``(filtered weights (T, M), smoothed weights (T, M), smoothed per-mode means (T, M, n),
+    smoothed per-mode covariances (T, M, n, n))``; a frame with any ``NaN`` predicts only.
+    """
+    count, n = modes.shape[0], m0.shape[-1]
+    weights, means, covs = imm_reference_filter(y, modes, Q, m0, P0, H, R, prior, transition)
+    frames = y.shape[0]
     smoothed, smoothed_mean, smoothed_cov = weights.copy(), means.copy(), covs.copy()
     for t in range(frames - 2, -1, -1):
         pair = np.zeros((count, count))

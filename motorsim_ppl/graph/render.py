@@ -119,7 +119,7 @@ def draw(net, path=None, ax=None):
     nodes shaded, with a legend saying so; a ``Hierarchy``'s layers (or ``name.`` prefixes) are
     labelled bands. Each node patch has gid ``"node:<name>:<slice>"`` and its label ``"label:<name>:<slice>"``.
     """
-    from matplotlib.patches import FancyArrowPatch, Rectangle
+    from matplotlib.patches import Rectangle
 
     boxes = layout(net)
     layers = node_layers(net)
@@ -135,6 +135,27 @@ def draw(net, path=None, ax=None):
         figure = Figure(figsize=((xlim[1] - xlim[0]) * INCHES_PER_UNIT, (ylim[1] - ylim[0]) * INCHES_PER_UNIT))
         FigureCanvasAgg(figure)
         ax = figure.add_axes((0.0, 0.0, 1.0, 1.0))
+    _nodes_and_edges(ax, net, boxes)
+    if len(layers) > 1:
+        _layer_bands(ax, layers, boxes, xlim, Rectangle)
+    for column, label in enumerate(("slice 0", "slice t")):
+        xs = [x for (_, c), (x, _, _, _) in boxes.items() if c == column]
+        ax.text((min(xs) + max(xs)) / 2, 0.6, label, ha="center", va="center", fontsize=10, style="italic")
+    ax.set_xlim(*xlim)
+    ax.set_ylim(*ylim)
+    ax.set_aspect("equal")
+    ax.axis("off")
+    ax.set_title(net.name, fontsize=11)
+    _legend(ax, net)
+    if path is not None:
+        ax.figure.savefig(path, dpi=100, bbox_inches="tight")
+    return ax
+
+
+def _nodes_and_edges(ax, net, boxes) -> None:
+    """Node patches with their labels (gids ``node:``/``label:<name>:<slice>``), then the edges between them."""
+    from matplotlib.patches import FancyArrowPatch
+
     patches = {}
     for (name, column), box in boxes.items():
         patch = _node_patch(net, name, box)
@@ -150,20 +171,6 @@ def draw(net, path=None, ax=None):
         ax.add_patch(FancyArrowPatch(start[:2], end[:2], patchA=patches[(parent, s0)], patchB=patches[(child, s1)],
                                      arrowstyle="-|>", mutation_scale=11, color="#444", lw=1.0, zorder=1,
                                      connectionstyle="arc3,rad=0.3" if skips else "arc3"))
-    if len(layers) > 1:
-        _layer_bands(ax, layers, boxes, xlim, Rectangle)
-    for column, label in enumerate(("slice 0", "slice t")):
-        xs = [x for (_, c), (x, _, _, _) in boxes.items() if c == column]
-        ax.text((min(xs) + max(xs)) / 2, 0.6, label, ha="center", va="center", fontsize=10, style="italic")
-    ax.set_xlim(*xlim)
-    ax.set_ylim(*ylim)
-    ax.set_aspect("equal")
-    ax.axis("off")
-    ax.set_title(net.name, fontsize=11)
-    _legend(ax, net)
-    if path is not None:
-        ax.figure.savefig(path, dpi=100, bbox_inches="tight")
-    return ax
 
 
 def _layer_bands(ax, layers, boxes, xlim, Rectangle) -> None:
