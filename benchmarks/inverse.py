@@ -142,17 +142,19 @@ def recognition(count: int = 150) -> list:
 
 
 # -- sequences ---------------------------------------------------------------------------------------
-def sequences(clips_per_intention: int = 25) -> list:
+def sequences(models=MODELS, clips_per_intention: int = 25) -> list:
     from motorsim_ppl.experiments import intentions_demo
 
     rows = []
-    for name in MODELS:
+    for name in models:
         report = intentions_demo.evaluate(particles=PARTICLES, clips_per_intention=clips_per_intention, seed=11,
                                           exact=True, batch=25, inverse=name)
         rows.append({"inverse": name, "clips": report["smc"]["clips"], "method": report["method"],
                      "smc_last": report["smc"]["last_correct"], "smc_early": report["smc"]["early_correct"],
                      "exact_last": report["exact"]["last_correct"], "exact_early": report["exact"]["early_correct"],
-                     "max_abs_error": report["max_abs_error"]})
+                     "max_abs_error": report["max_abs_error"], "seconds": report["seconds"],
+                     **{f"{side}_{kind}_se": report[side][f"{kind}_correct_stderr"] for side in ("smc", "exact")
+                        for kind in ("last", "early")}})
         print(rows[-1], flush=True)
     return rows
 
@@ -174,11 +176,49 @@ def switch_aware_observer(targets, name: str, frames: int):
 
 
 def novelty_for(name: str):
-    """``KLNovelty`` re-diversifying the goal -- and, for minimum jerk, restarting the plan: the injected
-    particles redraw duration and onset from their priors and the clock from 0 (a new movement from here)."""
-    if name == "minimum_jerk":
-        return msp.inference.KLNovelty(actions=("i", "duration", "onset", "phase"))
-    return msp.inference.KLNovelty()
+    """The detector calibrated for inverse model ``name`` (``inverse.novelty_detector``; see ``novelty_choice``)."""
+    return inverse.novelty_detector(name)
+
+
+# -- novelty calibration per inverse model -----------------------------------------------------------
+CALIBRATION_SEEDS, TRAINING_FEINT_SEED, FALSE_ALARM_BUDGET = (9, 12), 1, 0.05
+
+
+def novelty_choice(name: str, calibration_clips: int = 50, training_clips: int = 50) -> dict:
+    """Choose the detector of inverse model ``name`` without the evaluation clips (seed 0).
+
+    1. Scores with injection off on reaches without a change (2 and 5 targets, seeds 9 and 12, as
+       ``docs/novelty.md``), for ``SurpriseNovelty`` and ``KLNovelty``; candidate thresholds at their
+       95th, 97th and 99th percentiles (false alarms 5%, 3%, 1% of frames).
+    2. Recovery of each candidate on training feints (5 targets, seed 1).
+    3. The best recovery among candidates within the 5% false-alarm budget; ties go to fewer false alarms.
+    """
+    from motorsim_ppl.inference import novelty
+
+    detector = inverse.novelty_detector(name)
+    actions = detector.actions
+    candidates = []
+    for family in ("surprise", "kl"):
+        pooled = []
+        for seed in CALIBRATION_SEEDS:
+            targets, statics = demonstrators.clip_set(seed - 7, calibration_clips, False, seed, 55)
+            probe = novelty.DETECTORS[family](threshold=float("inf"), actions=actions)
+            smc = msp.compile(reaching.build(targets, inverse=name), particles=PARTICLES, seed=7, novelty=probe)
+            trace = smc.run({"z": torch.stack([c.z for c in statics])}).extras["novelty_score"][:, 1:]
+            pooled.append(trace[torch.isfinite(trace)])
+        pooled = torch.cat(pooled).numpy()
+        candidates += [{"detector": family, "quantile": q, "threshold": float(np.quantile(pooled, q)),
+                        "false_alarms": 1 - q} for q in (0.95, 0.97, 0.99)]
+    targets, feints = demonstrators.clip_set(5, training_clips, True, TRAINING_FEINT_SEED, 55)
+    z = torch.stack([c.z for c in feints])
+    for row in candidates:
+        probe = novelty.DETECTORS[row["detector"]](threshold=row["threshold"], actions=actions)
+        smc = msp.compile(reaching.build(targets, inverse=name), particles=PARTICLES, seed=0, novelty=probe)
+        row["training_recovery"] = float(np.mean(last_right(smc.run({"z": z}).marginal("i"), feints)))
+        print(name, row, flush=True)
+    allowed = [r for r in candidates if r["false_alarms"] <= FALSE_ALARM_BUDGET + 1e-9]
+    best = max(allowed, key=lambda r: (r["training_recovery"], -r["false_alarms"]))
+    return {"inverse": name, "candidates": candidates, "chosen": best}
 
 
 def last_right(posterior, clips) -> list:
@@ -186,19 +226,42 @@ def last_right(posterior, clips) -> list:
     return [r.last is not None and r.last.action == c.final_goal for r, c in zip(decisions, clips)]
 
 
-def feints(count: int = 100, frames: int = 55) -> list:
+def recovery_row(recovered, reference) -> dict:
+    """Recovery rates with binomial standard errors, and the paired difference with its standard error."""
+    recovered, reference = np.asarray(recovered, float), np.asarray(reference, float)
+    count, difference = len(recovered), recovered - reference
+    return {"clips": count, "smc_recovery": float(recovered.mean()),
+            "smc_se": float(recovered.std(ddof=1) / math.sqrt(count)) if count > 1 else math.nan,
+            "switch_aware_recovery": float(reference.mean()),
+            "switch_aware_se": float(reference.std(ddof=1) / math.sqrt(count)) if count > 1 else math.nan,
+            "difference": float(difference.mean()),
+            "difference_se": float(difference.std(ddof=1) / math.sqrt(count)) if count > 1 else math.nan}
+
+
+def feints(count: int = 100, frames: int = 55, models=MODELS) -> list:
     targets, clips = demonstrators.clip_set(5, count, True, FEINT_SEED, frames)
     z = torch.stack([c.z for c in clips])
     rows = []
-    for name in MODELS:
-        smc = msp.compile(reaching.build(targets, inverse=name), particles=PARTICLES, seed=0,
-                          novelty=novelty_for(name))
-        recovered = last_right(smc.run({"z": z}).marginal("i"), clips)
+    for name in models:
         observer = switch_aware_observer(targets, name, frames)
+        started = time.perf_counter()
         reference = last_right(observer.run({"z": z}).marginal("i"), clips)
-        rows.append({"inverse": name, "clips": count, "smc_method": smc.method,
-                     "smc_recovery": float(np.mean(recovered)), "switch_aware_recovery": float(np.mean(reference))})
-        print(rows[-1], flush=True)
+        observer_seconds = time.perf_counter() - started
+        detectors = {"calibrated": novelty_for(name)}
+        if name != "potential":
+            # The paper's default KL detector, calibrated on the potential field: the figure before calibration.
+            detectors["paper default KL"] = msp.inference.KLNovelty(actions=novelty_for(name).actions)
+        for label, detector in detectors.items():
+            smc = msp.compile(reaching.build(targets, inverse=name), particles=PARTICLES, seed=0, novelty=detector)
+            result = smc.run({"z": z})
+            recovered = last_right(result.marginal("i"), clips)
+            threshold = detector.threshold if detector.threshold is not None else \
+                type(detector).calibrated.get(smc.method, type(detector).calibrated["bootstrap"])
+            rows.append({"inverse": name, "detector": f"{type(detector).__name__}({threshold:g})",
+                         "label": label, "smc_method": smc.method, "observer_filters": observer.num_configs,
+                         "observer_seconds": observer_seconds, "injections_per_clip": len(result.injections) / count,
+                         **recovery_row(recovered, reference)})
+            print(rows[-1], flush=True)
     return rows
 
 
@@ -230,15 +293,31 @@ def markdown(results: dict) -> str:
                  "SMC early right | exact last right | exact early right | max abs error p(j) |\n"
                  "|---|---|---|---|---|---|---|\n")
         for r in results["sequences"]:
-            text += (f"| {r['inverse']} | {r['clips']} | {r['smc_last']:.2f} | {r['smc_early']:.2f} | "
-                     f"{r['exact_last']:.2f} | {r['exact_early']:.2f} | {r['max_abs_error']:.3f} |\n")
+            text += (f"| {r['inverse']} | {r['clips']} | {r['smc_last']:.2f} ± {r['smc_last_se']:.2f} | "
+                     f"{r['smc_early']:.2f} ± {r['smc_early_se']:.2f} | "
+                     f"{r['exact_last']:.2f} ± {r['exact_last_se']:.2f} | "
+                     f"{r['exact_early']:.2f} ± {r['exact_early_se']:.2f} | {r['max_abs_error']:.3f} |\n")
+        text += "\n"
+    if "novelty" in results:
+        text += ("#### Novelty detector per inverse model (calibration seeds 9, 12; training feints seed 1)\n\n"
+                 "| inverse | detector | quantile | threshold | false alarms | training recovery |\n"
+                 "|---|---|---|---|---|---|\n")
+        for choice in results["novelty"]:
+            for r in choice["candidates"]:
+                mark = "**" if r is choice["chosen"] or r == choice["chosen"] else ""
+                text += (f"| {choice['inverse']} | {r['detector']} | {r['quantile']} | {r['threshold']:.3g} | "
+                         f"{r['false_alarms']:.0%} | {mark}{r['training_recovery']:.2f}{mark} |\n")
         text += "\n"
     if "feints" in results:
-        text += ("#### Feints (goal switch mid-reach), 5 targets\n\n| inverse | clips | SMC + KLNovelty recovery | "
-                 "exact switch-aware observer | difference |\n|---|---|---|---|---|\n")
+        text += ("#### Feints (goal switch mid-reach), 5 targets, seed 0 (± standard errors over clips)\n\n"
+                 "| inverse | detector | clips | SMC (500) recovery | exact switch-aware observer | difference "
+                 "(paired) | injections / clip | observer filters | observer s |\n"
+                 "|---|---|---|---|---|---|---|---|---|\n")
         for r in results["feints"]:
-            text += (f"| {r['inverse']} | {r['clips']} | {r['smc_recovery']:.2f} | {r['switch_aware_recovery']:.2f} "
-                     f"| {r['smc_recovery'] - r['switch_aware_recovery']:+.2f} |\n")
+            text += (f"| {r['inverse']} | {r['label']}: `{r['detector']}` | {r['clips']} | {r['smc_recovery']:.2f} ± "
+                     f"{r['smc_se']:.2f} | {r['switch_aware_recovery']:.2f} ± {r['switch_aware_se']:.2f} | "
+                     f"{r['difference']:+.2f} ± {r['difference_se']:.2f} | {r['injections_per_clip']:.1f} | "
+                     f"{r['observer_filters']} | {r['observer_seconds']:.0f} |\n")
         text += "\n"
     if "slds" in results:
         text += "#### Switching linear dynamics: 3-mode manoeuvring target\n\n"
@@ -258,7 +337,8 @@ def write_markdown(path: Path, text: str) -> None:
 
 
 STAGES = {"fit": lambda args: fit(), "recognition": lambda args: recognition(args.clips),
-          "sequences": lambda args: sequences(), "feints": lambda args: feints(),
+          "novelty": lambda args: [novelty_choice(name) for name in args.models],
+          "sequences": lambda args: sequences(args.models), "feints": lambda args: feints(models=args.models),
           "slds": lambda args: __import__("slds").benchmark()}
 
 
@@ -266,6 +346,8 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--only", nargs="+", choices=list(STAGES), default=list(STAGES))
     parser.add_argument("--clips", type=int, default=150)
+    parser.add_argument("--models", nargs="+", choices=MODELS, default=list(MODELS),
+                        help="inverse models for the novelty and feints stages")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--markdown", type=Path, default=None)
     parser.add_argument("--json", type=Path, default=None)

@@ -198,10 +198,39 @@ def inverse_model(inverse, gain: float = 1.0, sigma_i: float = 0.3):
                      f"got {inverse!r}")
 
 
+# Novelty detection calibrated per inverse model (docs/inverse.md, "Feints"): the detector family and threshold
+# chosen on training feints (seed 1) among thresholds at the 95th-99th percentile of the model's own scores on
+# reaches without a change (seeds 9, 12), the best recovery with at most 5% false alarms per frame.
+NOVELTY = {
+    "potential": ("kl", None),          # the paper's detector at its default (calibrated on this model)
+    "second_order": ("surprise", 4.0),  # KL on the filtered Gaussian is blind to it; 3.1% false alarms
+    "minimum_jerk": ("kl", None),
+}
+
+
+def novelty_detector(inverse, **options):
+    """A fresh novelty detector calibrated for the inverse model named by ``inverse`` (``NOVELTY``).
+
+    The minimum-jerk detector also restarts the plan where it injects: the injected particles
+    redraw ``duration`` and ``onset`` and start the ``phase`` clock at 0 (a new movement from
+    here). ``options`` (``fraction=``, ``refractory=`` ...) go to the detector.
+    """
+    from ..inference.novelty import DETECTORS
+
+    name = inverse if isinstance(inverse, str) else inverse_model(inverse).name
+    if name not in NOVELTY:
+        raise ModelError(f"novelty_detector: inverse must be one of {INVERSE_MODELS}, got {inverse!r}")
+    family, threshold = NOVELTY[name]
+    if name == "minimum_jerk":
+        options.setdefault("actions", ("i", "duration", "onset", "phase"))
+    return DETECTORS[family](threshold=threshold, **options)
+
+
 def _positive(family: str, **values):
     for name, value in values.items():
         if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
             raise ModelError(f"{family}: {name} must be a positive number, got {value!r}")
 
 
-__all__ = ["Hand", "INVERSE_MODELS", "MinimumJerk", "Potential", "SecondOrder", "inverse_model"]
+__all__ = ["Hand", "INVERSE_MODELS", "MinimumJerk", "NOVELTY", "Potential", "SecondOrder", "inverse_model",
+           "novelty_detector"]
