@@ -59,3 +59,39 @@ def test_second_order_feints_recover_within_five_points_of_the_switch_aware_obse
 
     assert recovered(inverse.novelty_detector("second_order")) >= reference - 5
     assert recovered(msp.inference.KLNovelty()) < reference - 5
+
+
+@pytest.mark.slow
+@pytest.mark.stat
+def test_minimum_jerk_two_reach_sequences_against_its_exact_switch_time_bank():
+    """Issue 14's sequence rules with ``inverse="minimum_jerk"`` on 5 fresh demonstrations per intention.
+
+    Measured on 100 clips (seed 11, benchmarks/inverse.py): SMC (500) and the exact bank 1.00 last and 1.00 early.
+    At a true rate of 0.95, P(<= 15 of 20) ~ 3e-4 and P(<= 6 of 10) ~ 1e-4: a failure is a regression.
+    """
+    from motorsim_ppl.experiments import intentions_demo
+
+    report = intentions_demo.evaluate(particles=500, clips_per_intention=5, seed=1, batch=10, exact=True,
+                                      inverse="minimum_jerk")
+    assert report["method"] == "rao_blackwell"
+    for side in ("smc", "exact"):
+        assert report[side]["last_correct"] >= 0.8, side
+        assert report[side]["early_correct"] >= 0.7, side
+
+
+@pytest.mark.slow
+def test_minimum_jerk_feints_recover_within_five_points_of_the_switch_aware_observer():
+    """The first 40 evaluation feints (seed 0): SMC with the KL detector calibrated for minimum jerk recovers at
+    least as many as the exact switch-aware observer (17,680 filters a clip) minus 2 (measured on all 100: 1.00 vs
+    1.00); the paper's KL default (0.43, calibrated on the potential field) recovers 37 of these 40 (0.89 on 100)."""
+    targets, clips = demonstrators.clip_set(5, 40, True, bench.FEINT_SEED, 55)
+    z = torch.stack([c.z for c in clips])
+    reference = sum(bench.last_right(bench.switch_aware_observer(targets, "minimum_jerk", 55).run({"z": z})
+                                     .marginal("i"), clips))
+
+    def recovered(detector):
+        smc = msp.compile(reaching.build(targets, inverse="minimum_jerk"), particles=500, seed=0, novelty=detector)
+        return sum(bench.last_right(smc.run({"z": z}).marginal("i"), clips))
+
+    assert recovered(inverse.novelty_detector("minimum_jerk")) >= reference - 2
+    assert recovered(msp.inference.KLNovelty(actions=("i", "duration", "onset", "phase"))) < reference - 2

@@ -199,12 +199,12 @@ def inverse_model(inverse, gain: float = 1.0, sigma_i: float = 0.3):
 
 
 # Novelty detection calibrated per inverse model (docs/inverse.md, "Feints"): the detector family and threshold
-# chosen on training feints (seed 1) among thresholds at the 95th-99th percentile of the model's own scores on
-# reaches without a change (seeds 9, 12), the best recovery with at most 5% false alarms per frame.
+# chosen on training feints (seed 1) among thresholds with known false-alarm rates on the model's own reaches
+# without a change (seeds 9, 12), the best recovery with at most 5% false alarms per frame.
 NOVELTY = {
     "potential": ("kl", None),          # the paper's detector at its default (calibrated on this model)
     "second_order": ("surprise", 4.0),  # KL on the filtered Gaussian is blind to it; 3.1% false alarms
-    "minimum_jerk": ("kl", None),
+    "minimum_jerk": ("kl", 0.844),      # KL at this model's own 99th percentile (the default 0.43 over-fires)
 }
 
 
