@@ -46,19 +46,24 @@ def test_novelty_detector_names_the_model_and_refuses_others():
 
 @pytest.mark.slow
 def test_second_order_feints_recover_within_five_points_of_the_switch_aware_observer():
-    """100 evaluation feints (seed 0): recovered by SMC with the calibrated detector in at least as many clips
-    as the exact switch-aware observer minus 5 (measured 95 vs 100); the paper's KL default misses it (93)."""
+    """100 evaluation feints (seed 0), 4 SMC seeds: recovery with the calibrated detector at least the exact
+    switch-aware observer's minus 0.05 (measured 0.9625 vs 1.00; 0.964 over 8 seeds, seed-to-seed sd 0.009);
+    the paper's KL default misses it (0.9325; 0.933 over 8 seeds, 3.5 seed sds below the bound)."""
     targets, clips = demonstrators.clip_set(5, 100, True, bench.FEINT_SEED, 55)
     z = torch.stack([c.z for c in clips])
-    reference = sum(bench.last_right(bench.switch_aware_observer(targets, "second_order", 55).run({"z": z})
-                                     .marginal("i"), clips))
+    reference = np.mean(bench.last_right(bench.switch_aware_observer(targets, "second_order", 55).run({"z": z})
+                                         .marginal("i"), clips))
 
-    def recovered(detector):
-        smc = msp.compile(reaching.build(targets, inverse="second_order"), particles=500, seed=0, novelty=detector)
-        return sum(bench.last_right(smc.run({"z": z}).marginal("i"), clips))
+    def recovery(make):
+        rates = []
+        for seed in range(4):
+            smc = msp.compile(reaching.build(targets, inverse="second_order"), particles=500, seed=seed,
+                              novelty=make())
+            rates.append(np.mean(bench.last_right(smc.run({"z": z}).marginal("i"), clips)))
+        return float(np.mean(rates))
 
-    assert recovered(inverse.novelty_detector("second_order")) >= reference - 5
-    assert recovered(msp.inference.KLNovelty()) < reference - 5
+    assert recovery(lambda: inverse.novelty_detector("second_order")) >= reference - 0.05
+    assert recovery(msp.inference.KLNovelty) < reference - 0.05
 
 
 @pytest.mark.slow
