@@ -1,6 +1,7 @@
 """Human-like inverse models (issue 14): fitting, early recognition, sequences, feints, switching dynamics.
 
-    python benchmarks/inverse.py [--only fit recognition sequences feints slds] [--clips 150]
+    python benchmarks/inverse.py [--only fit recognition novelty sequences feints slds] [--clips 150]
+                                 [--models potential second_order minimum_jerk]
                                  [--markdown BENCHMARKS.md] [--json inverse.json]
 
 Every figure is measured on the project's human-like demonstrators
@@ -22,10 +23,15 @@ paper's potential field is re-measured in the same run as the baseline.
   sharing their first reach (``experiments/intentions_demo.py``): last decision
   right, and first decision right before the first reach ends (unique first
   reaches), SMC at 500 particles and the exact switch-time bank.
+* ``novelty``: the novelty detector of each model, chosen without the evaluation
+  clips (``novelty_choice``): candidate thresholds at percentiles of the model's
+  own scores on reaches without a change, recovery on training feints (seed 1),
+  the best within a 5% false-alarm budget (``inverse.NOVELTY`` holds the choice).
 * ``feints``: 100 reaches that change goal mid-reach among 5 targets (seed 0):
-  recovery (last decision = the new goal) of Rao-Blackwellised SMC with
-  ``KLNovelty`` against the exact switch-aware observer (``SwitchTimeBank`` over
-  every ordered pair of goals with a constant switch hazard).
+  recovery (last decision = the new goal) of Rao-Blackwellised SMC with the
+  detector calibrated for the model (and the paper's KL default) against the
+  exact switch-aware observer (``SwitchTimeBank`` over every ordered pair of
+  goals with a constant switch hazard), with standard errors over the clips.
 * ``slds``: a 3-mode manoeuvring target (mode-indexed ``LinearGaussian``
   weights): exact static-mode bank vs a numpy Kalman bank, IMM vs its
   switching truth, RB SMC vs a 100,000-particle bootstrap reference.
