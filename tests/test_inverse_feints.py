@@ -86,10 +86,11 @@ def test_minimum_jerk_two_reach_sequences_against_its_exact_switch_time_bank():
 
 @pytest.mark.slow
 def test_minimum_jerk_feints_recover_within_five_points_of_the_switch_aware_observer():
-    """The first 40 evaluation feints (seed 0): SMC with the KL detector calibrated for minimum jerk recovers at
-    least as many as the exact switch-aware observer (17,680 filters a clip) minus 2 (measured on all 100: 1.00 vs
-    1.00); the paper's KL default (0.43, calibrated on the potential field) recovers 37 of these 40 (0.89 on 100)."""
-    targets, clips = demonstrators.clip_set(5, 40, True, bench.FEINT_SEED, 55)
+    """100 evaluation feints (seed 0): SMC with the KL detector calibrated for minimum jerk recovers at least as
+    many as the exact switch-aware observer (17,680 filters a clip) minus 5 (measured 100 vs 100); the paper's KL
+    default (0.43, calibrated on the potential field) misses it (89). Fewer clips do not separate the two: on the
+    first 40 the default recovers 38, the observer 40."""
+    targets, clips = demonstrators.clip_set(5, 100, True, bench.FEINT_SEED, 55)
     z = torch.stack([c.z for c in clips])
     reference = sum(bench.last_right(bench.switch_aware_observer(targets, "minimum_jerk", 55).run({"z": z})
                                      .marginal("i"), clips))
@@ -98,5 +99,5 @@ def test_minimum_jerk_feints_recover_within_five_points_of_the_switch_aware_obse
         smc = msp.compile(reaching.build(targets, inverse="minimum_jerk"), particles=500, seed=0, novelty=detector)
         return sum(bench.last_right(smc.run({"z": z}).marginal("i"), clips))
 
-    assert recovered(inverse.novelty_detector("minimum_jerk")) >= reference - 2
-    assert recovered(msp.inference.KLNovelty(actions=("i", "duration", "onset", "phase"))) < reference - 2
+    assert recovered(inverse.novelty_detector("minimum_jerk")) >= reference - 5
+    assert recovered(msp.inference.KLNovelty(actions=("i", "duration", "onset", "phase"))) < reference - 5
