@@ -34,8 +34,12 @@ import torch
 from ..errors import InferenceError
 from .fused_block import GaussianBlock, apply_block, observed_block_values
 from .fused_novelty import NoveltyPlan, NoveltyTrack, novelty_step
-from .fused_state import Buffers, FrameData, FusedState, StepInfo, frame_data, summary_slabs
+from .fused_state import Buffers, FrameData, FusedState, StepInfo, frame_data, is_large, summary_slabs
 from .results import FilterResult
+
+# Runs of up to this many particles in all keep their buffers for the next run (larger ones are bound by
+# arithmetic, not by setting buffers up, and would hold their memory).
+REUSED_BUFFERS_MAX = 1 << 16
 
 
 @dataclass
@@ -115,7 +119,7 @@ class Collapsed(Exception):
 
     def __init__(self, log_normaliser):
         super().__init__("collapsed")
-        self.log_normaliser = log_normaliser
+        self.log_normaliser = as_column(log_normaliser)
 
 
 class FusedEngine:
@@ -133,6 +137,7 @@ class FusedEngine:
     """
 
     novelty = None
+    spare_buffers = None   # (streams, Buffers) a small run leaves for the next one
 
     def __init__(self, program: FusedProgram, num_particles: int, ess_threshold: float = 0.5, seed: int = 0,
                  qmc: bool = False, novelty: NoveltyPlan | None = None):
@@ -178,6 +183,7 @@ class FusedEngine:
                                                                             generator, slabs, 0, track)
         except Collapsed as collapse:
             self.check_collapse(collapse.log_normaliser, first_frame=state.t)
+        log_normaliser = as_column(log_normaliser, device)
         increment = log_normaliser[:, 0] + data.constant
         if not bool(torch.isfinite(log_normaliser).all()):
             self.check_collapse(log_normaliser, first_frame=state.t)
@@ -208,7 +214,7 @@ class FusedEngine:
         values = {n: v.to(program.device) for n, v in values.items()}
         present = {n: p.to(program.device) for n, p in present.items()}
         data = frame_data(program, values, present)
-        buffers = Buffers(program, streams, num)
+        buffers = self.take_buffers(streams)
         generator = torch.Generator(device=program.device).manual_seed(self.seed)
         log_weights = self.initial_log_weights(streams)
         slabs = summary_slabs(program, frames, streams)
@@ -219,6 +225,7 @@ class FusedEngine:
         # sorted: one comparison pass) instead of keeping a (T, B, P) lineage for one scatter at the end.
         lineage = None if buffers.large else torch.empty(frames, streams, num, dtype=torch.long,
                                                          device=program.device)
+        lineage_rows = lineage.unbind(0) if lineage is not None else ()   # views made once, not per frame
         steps = range(frames)
         if progress:
             from tqdm.auto import tqdm
@@ -229,7 +236,8 @@ class FusedEngine:
                 log_normaliser, square_sum, resample, ancestors = self.advance(buffers, t, data[t], log_weights,
                                                                                generator, slabs, t, track)
             except Collapsed as collapse:
-                self.check_collapse(torch.cat(record["log_normaliser"] + [collapse.log_normaliser], 1))
+                self.check_collapse(as_columns(record["log_normaliser"] + [collapse.log_normaliser], streams,
+                                               program.device))
             record["log_normaliser"].append(log_normaliser)
             record["square_sum"].append(square_sum)
             record["resampled"].append(resample)
@@ -241,13 +249,30 @@ class FusedEngine:
                 record["distinct"][:, t] = buffers.distinct_sorted(ancestors) if sorted_ancestors \
                     else distinct_parents(ancestors)
             elif ancestors is not None:   # kept for the diagnostics' count of distinct parents
-                record["ancestors"][t] = lineage[t].copy_(ancestors)
+                record["ancestors"][t] = lineage_rows[t].copy_(ancestors)
+        if streams * num <= REUSED_BUFFERS_MAX:
+            self.spare_buffers = (streams, buffers)
         result = self.result(record, data, slabs, streams, squeeze)
         if track is not None:
             result.injections = track.records
             result.extras["novelty_score"] = torch.stack(track.scores, 1)
             result.extras["novelty_fired"] = torch.stack(track.fired, 1)
         return result
+
+    def take_buffers(self, streams: int) -> Buffers:
+        """The last run's buffers when it had ``streams`` streams and was small (reset), else new ones.
+
+        Small runs are dispatch-bound, and making the buffers' views costs as much as a few frames;
+        a run takes the spare set (so two runs at once never share one), and hands it back at the end.
+        """
+        spare, self.spare_buffers = self.spare_buffers, None
+        # (A test may move ``fused_state.LARGE`` between runs: kept buffers must still be on the right side.)
+        if spare is not None and spare[0] == streams and spare[1].large == is_large(streams * self.num_particles):
+            return spare[1].reset()
+        return Buffers(self.program, streams, self.num_particles)
+
+    def __getstate__(self):
+        return {**self.__dict__, "spare_buffers": None}
 
     # -- one frame ------------------------------------------------------------------------
     def advance(self, buffers: Buffers, t: int, data: FrameData, log_weights, generator, slabs, row: int,
@@ -256,12 +281,13 @@ class FusedEngine:
         on ``buffers``.
 
         Returns ``(log_normaliser (B, 1), sum of squared weights, resample flag(s), ancestors or None)``:
-        Python scalars for one stream (one host sync, no comparison op), ``(B,)`` tensors otherwise.
+        Python scalars for one stream (host syncs instead of tensor ops), ``(B,)`` tensors otherwise (the
+        normaliser ``(B, 1)``; also where a block adds its constant).
         """
         program, streams = self.program, log_weights.shape[0]
         part = program.first if t == 0 else program.step
         previous = buffers.current() if t else {}
-        previous_real = buffers.real[buffers.index[0], :-1] if t else None
+        previous_real = buffers.real[buffers.index[0], :-1] if t and part.block is not None else None
         if t:
             buffers.swap(part.swap_real, part.swap_discrete)
         current = buffers.current()
@@ -277,11 +303,12 @@ class FusedEngine:
         scored = track is not None and not self.novelty_plan.fast
         before = log_weights.clone() if scored else None
         self.reweight(part, current, previous, log_weights, data)
-        log_normaliser, weights = buffers.normalise(log_weights)
+        sqmc = self.qmc and part.block is not None
+        log_normaliser, weights = buffers.normalise(log_weights, evidence=data.observed_any)
         if track is not None:
             increment = None
             if scored:
-                increment = log_normaliser[:, 0] + data.constant
+                increment = as_column(log_normaliser, program.device)[:, 0] + data.constant
                 if block_constant is not None:
                     increment = increment + block_constant[:, 0]
             if novelty_step(self.novelty_plan, buffers, t, data, log_weights, before, weights, increment, generator,
@@ -297,7 +324,7 @@ class FusedEngine:
             resample = (square_sum > self.limit) & data.observed
             resampled = int(resample.sum())
         ancestors = None
-        if self.qmc and part.block is not None:
+        if sqmc:
             finite = math.isfinite(square_sum) if streams == 1 else bool(torch.isfinite(log_normaliser).all())
             if not finite:
                 raise Collapsed(log_normaliser)
@@ -372,25 +399,53 @@ class FusedEngine:
         return torch.tensor(values, dtype=dtype).unsqueeze(0)
 
     def result(self, record, data, slabs, streams, squeeze) -> FilterResult:
-        log_normaliser = torch.cat(record["log_normaliser"], 1)
+        log_normaliser = as_columns(record["log_normaliser"], streams, self.program.device)
         self.check_collapse(log_normaliser)
-        increments = log_normaliser + torch.stack([d.constant for d in data], 1)
-        # Accumulated frame by frame, as the online state does: the same bits as init/step.
-        total = torch.zeros(streams, dtype=torch.float64, device=increments.device)
-        for t in range(increments.shape[1]):
-            total = total + increments[:, t]
+        increments = log_normaliser + data.constants
+        total = accumulated(increments)
         marginals, active, means, covs = slabs.read(self.program)
         distinct = record["distinct"]
         if record["ancestors"]:
             frames = list(record["ancestors"])
             distinct[:, frames] = distinct_parents(torch.stack([record["ancestors"][t] for t in frames], 1))
         extras = {"num_particles": self.num_particles, "distinct_ancestors": distinct,
-                  "observed": torch.stack([d.observed for d in data], 1)}
+                  "observed": data.observed}
         return FilterResult(extras=extras, marginals=marginals, means=means, covs=covs, active=active,
                             log_evidence_increments=increments,
                             ess_trace=1.0 / self._trace(record["square_sum"], torch.float64),
                             resampled_trace=self._trace(record["resampled"], torch.bool), squeeze=squeeze,
                             method="smc", log_evidence_total=total)
+
+
+def as_column(log_normaliser, device="cpu") -> torch.Tensor:
+    """A frame's log-normaliser ``(B, 1)`` float64 from a tensor, or from one stream's Python float."""
+    if isinstance(log_normaliser, torch.Tensor):
+        return log_normaliser
+    return torch.tensor([[log_normaliser]], dtype=torch.float64, device=device)
+
+
+def as_columns(values: list, streams: int, device) -> torch.Tensor:
+    """Per-frame log-normalisers (tensors ``(B, 1)`` or one stream's floats) as ``(B, T)`` float64."""
+    if not values:
+        return torch.zeros(streams, 0, dtype=torch.float64, device=device)
+    if all(isinstance(v, float) for v in values):
+        return torch.tensor(values, dtype=torch.float64, device=device).unsqueeze(0)
+    return torch.cat([as_column(v, device) for v in values], 1)
+
+
+def accumulated(increments: torch.Tensor) -> torch.Tensor:
+    """``(B,)`` sums of ``(B, T)`` increments added frame by frame from 0, as the online state adds them (the
+    same bits as ``init``/``step``); one stream adds Python floats, the same IEEE double additions."""
+    streams, frames = increments.shape
+    if streams == 1:
+        total = 0.0
+        for value in increments[0].tolist():
+            total += value
+        return torch.tensor([total], dtype=torch.float64, device=increments.device)
+    total = torch.zeros(streams, dtype=torch.float64, device=increments.device)
+    for t in range(frames):
+        total = total + increments[:, t]
+    return total
 
 
 def distinct_parents(ancestors: torch.Tensor) -> torch.Tensor:
