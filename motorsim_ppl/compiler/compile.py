@@ -327,7 +327,7 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
     if kernels is None:
         return CompiledSMC(net, reference, method, device=device, planning_ms=_since(started))
     engine = FusedEngine(kernels, particles, _ess_threshold(ess_threshold, qmc), seed, qmc=qmc,
-                         novelty=novelty_kernels)
+                         novelty=novelty_kernels, resampling=resampling)
     compiled = CompiledSMC(net, engine, method, device=device, planning_ms=_since(started))
     compiled.reference_engine = reference
     return compiled
@@ -336,15 +336,15 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
 def kernel_refusal(net: DBN, method: str, options: dict) -> str | None:
     """Why ``method`` with ``options`` cannot run on planned kernels (``None`` when it can).
 
-    The kernels cover the bootstrap filter over Table/Persist/Sticky/Gaussian/LinearGaussian/
-    Attractor/Kinematic nodes with diagonal positive noise, systematic resampling, float32
-    values and collapse as an error; anything else runs on the per-node engine (``smc.py``).
+    The kernels cover the bootstrap, optimal and Rao-Blackwellised filters over Table/Persist/Sticky/
+    Gaussian/LinearGaussian/Attractor/Kinematic nodes with diagonal positive noise, any resampling scheme of
+    ``inference/resampling.py``, novelty detectors (``novelty_plan.novelty_refusal``), float32 values and
+    collapse as an error; anything else runs on the per-node engine (``smc.py``).
     """
     if method not in ("bootstrap", "optimal", "rao_blackwell"):
         return f"method {method!r}"
     asked = {"novelty": options["novelty"] is not None and novelty_refusal(options["novelty"], method) is not None,
              "preserve": options["preserve"] is not None,
-             "resampling": options["resampling"] not in (None, "systematic"),
              "qmc": method != "optimal" and bool(_use_qmc(options["qmc"], method, options["resampling"],
                                                           options["preserve"])),
              "on_collapse": options["on_collapse"] != "raise", "dtype": options["dtype"] != torch.float32}

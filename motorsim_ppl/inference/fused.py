@@ -35,6 +35,7 @@ from ..errors import InferenceError
 from .fused_block import GaussianBlock, apply_block, observed_block_values
 from .fused_novelty import NoveltyPlan, NoveltyTrack, novelty_step, sequence_observed
 from .fused_state import Buffers, FrameData, FusedState, StepInfo, frame_data, is_large, summary_slabs
+from .resampling import get_scheme
 from .results import FilterResult
 
 # Runs of up to this many particles in all keep their buffers for the next run (larger ones are bound by
@@ -132,6 +133,8 @@ class FusedEngine:
     ess_threshold : resample a stream when ``ESS < ess_threshold * P``.
     seed : seed of the filter's ``torch.Generator`` (same seed, same bits).
     qmc : SQMC resampling and block draws (the optimal proposal; ``inference/qmc.py``).
+    resampling : ``"systematic"`` (``None``), ``"multinomial"``, ``"stratified"``, ``"residual"`` or a callable
+        ``(log_weights, generator) -> ancestors`` (``inference/resampling.py``, as the per-node engine takes it).
     novelty : a ``NoveltyPlan`` (``inference/fused_novelty.py``): detection and rejuvenation after the
         weights are normalised, before the summaries; ``self.novelty`` is then its detector.
     """
@@ -140,8 +143,11 @@ class FusedEngine:
     spare_buffers = None   # (streams, Buffers) a small run leaves for the next one
 
     def __init__(self, program: FusedProgram, num_particles: int, ess_threshold: float = 0.5, seed: int = 0,
-                 qmc: bool = False, novelty: NoveltyPlan | None = None):
+                 qmc: bool = False, novelty: NoveltyPlan | None = None, resampling=None):
         self.program, self.num_particles = program, num_particles
+        # Systematic on the weights at hand (``Buffers.ancestors_of``), or a scheme of ``inference/resampling.py``.
+        self.resampling = resampling or "systematic"
+        self.resample_fn = None if self.resampling == "systematic" else get_scheme(self.resampling)
         self.ess_threshold, self.seed, self.qmc = ess_threshold, seed, qmc
         self.novelty_plan = novelty
         self.novelty = None if novelty is None else novelty.detector
@@ -337,7 +343,8 @@ class FusedEngine:
             # cannot get here collapsed: a NaN sum of squares never exceeds the limit.)
             if streams > 1 and not bool(torch.isfinite(log_normaliser).all()):
                 raise Collapsed(log_normaliser)
-            ancestors = buffers.resample(log_weights, weights, resample, resampled == streams, generator)
+            ancestors = buffers.resample(log_weights, weights, resample, resampled == streams, generator,
+                                         self.resample_fn)
         if part.block is not None and program.method == "optimal":
             buffers.draw_block(part.block, generator)   # after resampling: offspring draw distinct values
         if block_constant is not None:

@@ -479,15 +479,20 @@ class Buffers:
         offspring = self.offspring.zero_().scatter_add_(1, first, self.ones)
         return torch.cumsum(offspring[:, :num], 1, out=self.ancestors).clamp_max_(num - 1)
 
-    def resample(self, log_weights, weights, resample, every: bool, generator) -> torch.Tensor:
-        """Systematic resampling of the flagged streams, gathered into the spare buffers; the ancestors."""
+    def resample(self, log_weights, weights, resample, every: bool, generator, scheme=None) -> torch.Tensor:
+        """Resampling of the flagged streams, gathered into the spare buffers; the ancestors. Systematic, or
+        ``scheme(log_weights, generator) -> (B, P)`` ancestors (``resampling.get_scheme``: the per-node engine's
+        multinomial, stratified, residual or a user callable)."""
         num = log_weights.shape[1]
-        ancestors = self.ancestors_of(weights, generator)
+        if scheme is None:
+            ancestors = self.ancestors_of(weights, generator)
+        else:
+            ancestors = self.ancestors.copy_(scheme(log_weights, generator))
         if not every:
             keep = torch.arange(num, device=ancestors.device).expand_as(ancestors)
             torch.where(resample.unsqueeze(-1), ancestors, keep, out=ancestors)
         self.gather_carried()
-        self.sorted_ancestors = True   # systematic, or the identity where a stream kept its particles
+        self.sorted_ancestors = scheme is None   # systematic, or the identity where a stream kept its particles
         if every:
             log_weights.fill_(-math.log(num))
         else:
