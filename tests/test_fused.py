@@ -21,7 +21,7 @@ import torch
 
 import motorsim_ppl as msp
 from motorsim_ppl import cpd
-from motorsim_ppl.inference import fused_state
+from motorsim_ppl.inference import fused_buffers
 from motorsim_ppl.inference.fused import FusedEngine
 from motorsim_ppl.inference.smc import SMCEngine
 from motorsim_ppl.models import demonstrators, reaching
@@ -121,7 +121,7 @@ def forgets_the_goal(resample):
 def test_broken_variant_fails_the_same_check(monkeypatch):
     net, observations, node = reaching_case()
     generic = mean_tv(net, observations, node, 2000, backend="generic")
-    monkeypatch.setattr(fused_state.Buffers, "resample", forgets_the_goal(fused_state.Buffers.resample))
+    monkeypatch.setattr(fused_buffers.Buffers, "resample", forgets_the_goal(fused_buffers.Buffers.resample))
     broken = mean_tv(net, observations, node, 2000)
     ok, message = within_bound(broken, generic)
     assert not ok, message

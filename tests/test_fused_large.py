@@ -1,6 +1,6 @@
 """The planned-kernel engine's large-batch paths (issue 13: 1,000 streams x 500 particles).
 
-From ``fused_state.LARGE`` values per ``(B, P)`` array on, the engine normalises, reweights,
+From ``fused_buffers.LARGE`` values per ``(B, P)`` array on, the engine normalises, reweights,
 counts distinct parents and applies a shared Gaussian block in workspaces kept from frame to
 frame, and draws its normals in L2-sized chunks. These tests hold those paths to the plain
 ones they replace: the same bits for the bootstrap (the same ops in the same order), float64
@@ -16,7 +16,7 @@ import pytest
 import torch
 
 import motorsim_ppl as msp
-from motorsim_ppl.inference import fused_state
+from motorsim_ppl.inference import fused_buffers
 from motorsim_ppl.inference.fused import FusedEngine
 from motorsim_ppl.models import demonstrators, reaching
 
@@ -40,15 +40,15 @@ def summary(result):
 
 
 def plain_paths(monkeypatch):
-    monkeypatch.setattr(fused_state, "LARGE", 1 << 62)
-    monkeypatch.setattr(fused_state, "DRAW_CHUNK", 1 << 62)
+    monkeypatch.setattr(fused_buffers, "LARGE", 1 << 62)
+    monkeypatch.setattr(fused_buffers, "DRAW_CHUNK", 1 << 62)
 
 
 @pytest.mark.parametrize("method", sorted(METHODS))
 def test_large_paths_agree_with_the_plain_ones(method, monkeypatch):
     net, z = clips()
     smc = msp.compile(net, particles=PARTICLES, seed=3, **METHODS[method])
-    assert isinstance(smc.engine, FusedEngine) and fused_state.is_large(STREAMS * PARTICLES)
+    assert isinstance(smc.engine, FusedEngine) and fused_buffers.is_large(STREAMS * PARTICLES)
     large = summary(smc.run({"z": z}))
     plain_paths(monkeypatch)
     plain = summary(smc.run({"z": z}))
@@ -78,9 +78,9 @@ def test_large_steps_resume_from_pickles_with_the_bits_of_a_run(method):
 def test_chunked_normals_are_the_bits_of_one_call():
     """``Buffers.draw`` splits a large noise buffer into calls of ``DRAW_CHUNK`` normals: the same values."""
     one, chunked = torch.Generator().manual_seed(7), torch.Generator().manual_seed(7)
-    size = 4 * fused_state.DRAW_CHUNK + 48
+    size = 4 * fused_buffers.DRAW_CHUNK + 48
     whole = torch.empty(size).normal_(generator=one)
     parts = torch.empty(size)
-    for chunk in parts.split(fused_state.DRAW_CHUNK):
+    for chunk in parts.split(fused_buffers.DRAW_CHUNK):
         chunk.normal_(generator=chunked)
     assert torch.equal(whole, parts)

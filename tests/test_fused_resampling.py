@@ -1,4 +1,4 @@
-"""The planned engine's resampler (``fused_state.Buffers``) draws the systematic offspring law.
+"""The planned engine's resampler (``fused_resampling.Resampling`` of ``Buffers``) draws the systematic offspring law.
 
 Systematic resampling (grid ``v_j = (j + U) / P`` on the weights' CDF) gives particle ``k``
 either ``floor(P w_k)`` or ``floor(P w_k) + 1`` offspring, the second with probability
@@ -21,7 +21,7 @@ import pytest
 import torch
 
 import motorsim_ppl as msp
-from motorsim_ppl.inference.fused_state import Buffers
+from motorsim_ppl.inference.fused_buffers import Buffers
 from motorsim_ppl.inference.resampling import COUNTING_MIN_SIZE
 from motorsim_ppl.models import demonstrators, reaching
 

@@ -24,7 +24,7 @@ from ..graph.dbn import DBN
 from ..graph.spaces import Discrete, Real
 from ..inference.fused import FusedProgram, FusedSlice
 from ..inference.fused_block import GaussianBlock
-from ..inference.fused_state import Workspace, is_large
+from ..inference.fused_buffers import Workspace, is_large
 from .observations import ObservationChecker
 
 SUPPORTED = (cpds.Table, cpds.Persist, cpds.Sticky, cpds.Gaussian, cpds.LinearGaussian, cpds.Attractor,

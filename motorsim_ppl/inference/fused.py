@@ -33,8 +33,9 @@ import torch
 
 from ..errors import InferenceError
 from .fused_block import GaussianBlock, apply_block, observed_block_values
+from .fused_buffers import Buffers, is_large
 from .fused_novelty import NoveltyPlan, NoveltyTrack, novelty_step, sequence_observed
-from .fused_state import Buffers, FrameData, FusedState, StepInfo, frame_data, is_large, summary_slabs
+from .fused_state import FrameData, FusedState, StepInfo, frame_data, summary_slabs
 from .resampling import get_scheme
 from .results import FilterResult
 
@@ -274,7 +275,7 @@ class FusedEngine:
         a run takes the spare set (so two runs at once never share one), and hands it back at the end.
         """
         spare, self.spare_buffers = self.spare_buffers, None
-        # (A test may move ``fused_state.LARGE`` between runs: kept buffers must still be on the right side.)
+        # (A test may move ``fused_buffers.LARGE`` between runs: kept buffers must still be on the right side.)
         if spare is not None and spare[0] == streams and spare[1].large == is_large(streams * self.num_particles):
             return spare[1].reset()
         return Buffers(self.program, streams, self.num_particles)

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .fused_state import Workspace, is_large
+from .fused_buffers import Workspace, is_large
 
 
 @dataclass

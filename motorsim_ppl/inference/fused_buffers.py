@@ -1,0 +1,229 @@
+"""The planned-kernel engine's working memory: its double buffers and the workspaces of large runs.
+
+``Buffers`` holds a run's particle values (two of each buffer, swapped per frame, so a step and a
+resampling gather write into the spare one instead of allocating), their per-node views, the
+frame's noise, and the steps that read and write them in place: draw, summarise, normalise, and
+copy a ``FusedState`` in and out. Its resampling steps come from ``fused_resampling.Resampling``.
+From ``LARGE`` values per ``(B, P)`` array on a run is bound by passes over those arrays, so the
+engine (here, in ``fused_block.py`` and in ``compiler/fused_plan.py``) keeps its ``Workspace``
+buffers from frame to frame and draws a large noise buffer in L2-sized chunks of ``DRAW_CHUNK``.
+
+Shapes: real values ``(2, E + 1, B, P)`` (last row ones), discrete ``(2, N, B, P)`` int64,
+noise ``(R, B, P)``; log-weights and weights ``(B, P)`` float64.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+
+from .fused_resampling import Resampling
+from .fused_state import FusedState, ParticleView, Slabs
+
+LARGE = 1 << 16         # values per (B, P) array from which the engine works in its workspaces
+DRAW_CHUNK = 1 << 16    # normals per call when drawing a large noise buffer (256 KiB of float32: in L2)
+
+
+def is_large(values: int) -> bool:
+    """Whether a ``(B, P)`` array of ``values`` goes through the workspaces (read at call time: tests move it)."""
+    return values >= LARGE
+
+
+class Workspace:
+    """A kernel's ``(R, B, P)`` and ``(B, P)`` buffers, kept from frame to frame for the last shape asked for."""
+
+    def __init__(self):
+        self.key, self.buffers = None, None
+
+    def get(self, shape, dtype, device) -> tuple[torch.Tensor, torch.Tensor]:
+        if self.key != (tuple(shape), dtype, device):
+            self.key = (tuple(shape), dtype, device)
+            self.buffers = (torch.empty(shape, dtype=dtype, device=device),
+                            torch.empty(shape[1:], dtype=dtype, device=device))
+        return self.buffers
+
+
+class Buffers(Resampling):
+    """Double buffers of the particle values and their per-node views, for ``B`` streams x ``P`` particles."""
+
+    def __init__(self, program, streams: int, num_particles: int):
+        self.program = program
+        shape, device = (streams, num_particles), program.device
+        self.real = torch.zeros(2, program.real_size + 1, *shape, dtype=program.dtype, device=device)
+        self.real[:, -1] = 1.0     # the ones row: weighted means come out of the second-moment matmul
+        self.real_views = self.real.unbind(0)
+        self.discrete = torch.zeros(2, len(program.discrete_slots), *shape, dtype=torch.long, device=device)
+        self.index = [0, 0]        # which real / discrete buffer holds the current values
+        self.cov = self.posterior = None   # a block's covariance (B, E, E) NumPy: carried (RB) / to draw (optimal)
+        self.move_noise = None
+        self.resampled = self.flipped = False   # this frame: some stream resampled / the real buffer swapped
+        self.sorted_ancestors = False           # this frame's ancestors rise along each stream (systematic)
+        constant = torch.zeros(shape, dtype=torch.long, device=device)
+        # Ancestors are written into one buffer whose expansions over the rows are made once.
+        self.ancestors = torch.empty(shape, dtype=torch.long, device=device)
+        real_rows, discrete_rows = program.carried_rows
+        self.ancestors_real = self.ancestors.expand(real_rows, *shape)
+        self.ancestors_discrete = self.ancestors.expand(discrete_rows, *shape)
+        self.carried_real = [self.real[0, :real_rows], self.real[1, :real_rows]]
+        self.carried_discrete = [self.discrete[0, :discrete_rows], self.discrete[1, :discrete_rows]]
+        self.offspring = torch.empty(streams, num_particles + 2, dtype=torch.long, device=device)
+        self.ones = torch.ones(shape, dtype=torch.long, device=device)
+        self.weights_plus_two = torch.empty(shape, dtype=torch.float64, device=device)
+        self.cdf = torch.empty(shape, dtype=torch.float64, device=device)
+        # One stream: the first P - 1 CDF steps as a contiguous view (see ``ancestors_of``).
+        self.cdf_head = self.cdf[:, :-1] if streams == 1 else self.cdf
+        self.grid = torch.arange(num_particles, dtype=torch.float64, device=device) / num_particles
+        self.offsets = torch.empty(streams, 1, dtype=torch.float64, device=device)
+        # Workspaces reused every frame: from ``LARGE`` values on, a run is bound by passes over the (B, P)
+        # arrays, and a fresh multi-megabyte tensor adds its page faults (as much again as the pass).
+        self.large = is_large(streams * num_particles)
+        if self.large:   # (one stream steps online with a fresh Buffers per frame: no allocations it never uses)
+            self.weights = torch.empty(shape, dtype=torch.float64, device=device)
+            self.scratch = torch.empty(shape, dtype=torch.float64, device=device)
+            self.first_child = torch.empty(shape, dtype=torch.long, device=device)
+            self.changes = torch.empty(streams, max(num_particles - 1, 0), dtype=torch.bool, device=device)
+        # Summaries: weights x values into one buffer, then (B, E + 1, P) @ (B, P, E + 1) with no copies.
+        self.weighted = torch.empty_like(self.real[0])
+        self.weighted_by_stream = self.weighted.transpose(0, 1)
+        self.real_by_stream = [self.real[0].permute(1, 2, 0), self.real[1].permute(1, 2, 0)]
+        self.views = {}
+        for r in (0, 1):
+            for d in (0, 1):
+                views = {n: self.real[r, a:b] for n, (a, b) in program.real_slots.items()}
+                # (name, "flat"): the same rows as (D, B P), for kernels that write with index_select.
+                views.update({(n, "flat"): self.real[r, a:b].view(b - a, -1) for n, (a, b) in
+                              program.real_slots.items()})
+                views.update({n: self.discrete[d, j] for n, j in program.discrete_slots.items()})
+                views.update({(n, "flat"): self.discrete[d, j].view(-1) for n, j in program.discrete_slots.items()})
+                views.update({n: constant for n in program.constants})
+                views.update({(n, "flat"): constant.view(-1) for n in program.constants})
+                self.views[r, d] = views
+        self.noise, self.noise_views, self.uniform = {}, {}, {}
+        for key, part in (("first", program.first), ("step", program.step)):
+            rows = max((stop for _, stop in part.noise_rows.values()), default=0)
+            self.noise[key] = torch.empty(rows, *shape, dtype=program.dtype, device=device) if rows else None
+            views = {n: self.noise[key][a:b] for n, (a, b) in part.noise_rows.items()}
+            count = len(part.uniform_rows)
+            self.uniform[key] = torch.empty(count, *shape, dtype=torch.float64, device=device) if count else None
+            views.update({n: self.uniform[key][j] for n, j in part.uniform_rows.items()})
+            self.noise_views[key] = views
+
+    # -- state in and out ---------------------------------------------------------------
+    def load(self, state: FusedState) -> None:
+        """Start from ``state``'s particles (copied into buffer 0)."""
+        self.real[0].copy_(state.real)
+        self.discrete[0].copy_(state.discrete)
+        self.cov = None if state.block_cov is None else state.block_cov.numpy().copy()
+
+    def store(self, state: FusedState, *, summary: Slabs, **changes) -> FusedState:
+        """A new ``FusedState`` holding copies of the current particles and this frame's summaries.
+
+        Resampling gathers only the rows read at ``[t-1]``; the state gets every row resampled (from the
+        frame's values before resampling), so ``state.values`` are this frame's particles.
+        """
+        real, discrete = self.real[self.index[0]].clone(), self.discrete[self.index[1]].clone()
+        carried = self.program.carried_rows[0]
+        if self.resampled and carried < real.shape[0] - 1:
+            before = self.real[1 - self.index[0]] if self.flipped else self.real[self.index[0]]
+            full = torch.gather(before, 2, self.ancestors.expand(real.shape[0], *self.ancestors.shape))
+            full[:carried] = real[:carried]
+            real = full
+        marginals, active, means, covs = summary.read(self.program)
+        readout = {"marginal": {n: v[:, 0] for n, v in marginals.items()},
+                   "active": {n: v[:, 0] for n, v in active.items()},
+                   "mean": {n: v[:, 0] for n, v in means.items()}, "cov": {n: v[:, 0] for n, v in covs.items()}}
+        values = {n: discrete[j] for n, j in self.program.discrete_slots.items()}
+        values.update({n: torch.zeros_like(real[0], dtype=torch.long) for n in self.program.constants})
+        if self.program.method != "rao_blackwell":
+            values.update({n: real[a:b].permute(1, 2, 0) for n, (a, b) in self.program.real_slots.items()})
+        return FusedState(t=changes["t"], streams=changes["streams"], num_particles=state.num_particles,
+                          squeeze=changes["squeeze"], log_evidence=changes["log_evidence"],
+                          generator_state=changes["generator_state"], real=real, discrete=discrete,
+                          log_weights=changes["log_weights"], summary=readout, info=changes["info"],
+                          particles=ParticleView(values),
+                          block_cov=None if self.cov is None else torch.from_numpy(self.cov.copy()))
+
+    def reset(self) -> Buffers:
+        """Back to the state of new buffers (zero values, the ones row, buffer 0, no block covariance)."""
+        self.real.zero_()
+        self.real[:, -1] = 1.0
+        self.discrete.zero_()
+        self.index = [0, 0]
+        self.cov = self.posterior = None
+        self.resampled = self.flipped = False
+        return self
+
+    # -- one frame ------------------------------------------------------------------------
+    def begin_frame(self) -> None:
+        self.resampled = self.flipped = self.sorted_ancestors = False
+
+    def current(self) -> dict:
+        return self.views[tuple(self.index)]
+
+    def swap(self, real: bool, discrete: bool) -> None:
+        self.index = [self.index[0] ^ real, self.index[1] ^ discrete]
+
+    def draw(self, key: str, generator) -> dict:
+        noise = self.noise[key]
+        if noise is not None:
+            # torch draws the uniforms of a whole call, then maps them to normals in blocks of 16: chunks of a
+            # multiple of 16 give the same bits as one call, and from L2 instead of memory (1.1-1.5x). (A GPU
+            # draws a whole buffer in one launch.)
+            if noise.numel() > DRAW_CHUNK and noise.numel() % 16 == 0 and noise.device.type == "cpu":
+                for chunk in noise.view(-1).split(DRAW_CHUNK):
+                    chunk.normal_(generator=generator)
+            else:
+                noise.normal_(generator=generator)
+        if self.uniform[key] is not None:
+            self.uniform[key].uniform_(generator=generator)
+        return self.noise_views[key]
+
+    def summarise(self, slabs: Slabs, row: int, current: dict, weights: torch.Tensor) -> None:
+        """Marginals and value counts of discrete latents; weighted first and second moments of real ones."""
+        weights_plus_two = None
+        for name, rows in slabs.marginal_rows.items():
+            # One scatter of w + 2 gives 2 n_k + m_k (n_k particles, mass m_k <= 1): both
+            # are read back exactly enough (n_k = floor(s / 2); m_k to ~1e-13 absolute).
+            if weights_plus_two is None:
+                weights_plus_two = torch.add(weights, 2.0, out=self.weights_plus_two)
+            rows[row].scatter_add_(1, current[name], weights_plus_two)
+        if slabs.moments is not None:
+            if self.large:   # the ones row times w is w: convert the weights into that row, multiply the rest
+                weights = self.weighted[-1].copy_(weights)
+                torch.mul(self.real[self.index[0], :-1], weights, out=self.weighted[:-1])
+            else:
+                torch.mul(self.real_views[self.index[0]], weights.to(self.program.dtype), out=self.weighted)
+            torch.bmm(self.weighted_by_stream, self.real_by_stream[self.index[0]], out=slabs.moment_rows[row])
+
+    def normalise(self, log_weights: torch.Tensor, evidence: bool = True):
+        """``log_w -= log sum_p exp log_w`` in place: ``(log normaliser (B, 1), weights exp log_w (B, P))``.
+
+        ``torch.logsumexp``'s own steps (so the same bits), written into the workspaces when large.
+        One small stream on the CPU, where each torch call costs more than its arithmetic: ``log_softmax``
+        in place gives ``log_w - m - log S`` (``m`` the peak log-weight, ``S = sum_p exp(log_w_p - m)``),
+        whose largest entry is exactly ``-log S``, so ``log Z = m + log S`` comes back with two host reads:
+        four calls where ``logsumexp``, the subtraction and ``exp`` make eleven, and ``logsumexp``'s
+        formula (its sum in another order: the same value to ~1e-16). The normaliser is then a Python
+        float; a collapsed stream's is NaN instead of ``-inf`` (both caught as non-finite). A frame
+        without ``evidence`` keeps ``logsumexp`` itself, which adds exactly 0 to normalised weights.
+        """
+        if self.large:
+            peak = log_weights.amax(1, keepdim=True)
+            peak.masked_fill_(peak.abs() == math.inf, 0.0)
+            log_normaliser = torch.sub(log_weights, peak, out=self.scratch).exp_().sum(1, keepdim=True)
+            log_normaliser.log_().add_(peak)
+            return log_normaliser, torch.exp(log_weights.sub_(log_normaliser), out=self.weights)
+        if evidence and log_weights.shape[0] == 1 and log_weights.device.type == "cpu":
+            peak = float(torch.amax(log_weights))
+            # In place: the kernel reduces each row before it writes it (checked against a copy in the tests).
+            torch.log_softmax(log_weights, 1, out=log_weights)
+            log_normaliser = peak - float(torch.amax(log_weights))
+            return log_normaliser, torch.exp(log_weights)
+        log_normaliser = torch.logsumexp(log_weights, 1, keepdim=True)
+        return log_normaliser, torch.exp(log_weights.sub_(log_normaliser))
+
+    def square_sum(self, weights: torch.Tensor) -> torch.Tensor:
+        """``sum_p w_p^2`` ``(B,)`` (``1 / ESS``), the products in a workspace when large."""
+        if not self.large:
+            return torch.linalg.vecdot(weights, weights)
+        return torch.mul(weights, weights, out=self.scratch).sum(1)

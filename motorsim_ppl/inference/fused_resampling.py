@@ -1,0 +1,145 @@
+"""Resampling of the planned-kernel engine's buffers: ancestors, the gather of carried rows, the block's move.
+
+``Resampling`` is the part of ``fused_buffers.Buffers`` that picks ancestors and moves the
+particles by them: systematic ancestors on the weights at hand (``ancestors_of``; binary search
+on small runs, O(P) counting from ``resampling.COUNTING_MIN_SIZE`` on), any scheme of
+``inference/resampling.py`` (``resample``), SQMC in Hilbert order (``sqmc_resample``,
+``inference/qmc.py``), the gather of the rows read at ``[t-1]`` into the spare buffers
+(``gather_carried``), the count of distinct parents, and the optimal proposal's block draw
+after resampling (``draw_block``). It reads the buffers ``Buffers.__init__`` sets up.
+
+Shapes: weights and log-weights ``(B, P)`` float64, ancestors ``(B, P)`` int64.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+
+from . import qmc
+from .resampling import COUNTING_MIN_SIZE
+
+
+class Resampling:
+    """Ancestors and the moves by them, on the buffers of ``fused_buffers.Buffers`` (which inherits this)."""
+
+    def distinct_sorted(self, ancestors: torch.Tensor) -> torch.Tensor:
+        """How many different parents each stream's non-decreasing ancestors ``(B, P)`` name: ``(B,)``."""
+        changes = torch.ne(ancestors[:, 1:], ancestors[:, :-1], out=self.changes)
+        return changes.sum(1).add_(1)
+
+    def ancestors_of(self, weights: torch.Tensor, generator) -> torch.Tensor:
+        """Systematic ancestors ``(B, P)`` into ``self.ancestors``: grid ``v_j = (j + U) / P`` on the CDF.
+
+        The scheme of ``resampling.systematic`` on the weights already at hand (they sum to 1
+        within ~1e-15). Below ``COUNTING_MIN_SIZE`` particles in all: ``searchsorted`` over the
+        first ``P - 1`` CDF steps (round-off at the top lands on the last particle). From there,
+        O(P) counting: ``a_j = #{k : m_k <= j}`` with ``m_k = #{j : v_j < cdf_k} = ceil(P cdf_k - U)``.
+        """
+        streams, num = weights.shape
+        offsets = self.offsets.uniform_(generator=generator)   # torch.rand's own draw, into a kept buffer
+        cdf = torch.cumsum(weights, 1, out=self.cdf)
+        if streams * num < COUNTING_MIN_SIZE:
+            grid = torch.add(self.grid, offsets, alpha=1.0 / num)
+            ancestors = torch.searchsorted(self.cdf_head, grid, right=True, out=self.ancestors)
+            return ancestors if streams == 1 else ancestors.clamp_max_(num - 1)
+        # P cdf - U >= -U > -1, so m_k >= 0; round-off can give P + 1 at the top, which the
+        # histogram's spare last bin absorbs (only bins 0..P-1 are summed).
+        counts = cdf.mul_(num).sub_(offsets).ceil_()
+        first = self.first_child.copy_(counts) if self.large else counts.long()
+        offspring = self.offspring.zero_().scatter_add_(1, first, self.ones)
+        return torch.cumsum(offspring[:, :num], 1, out=self.ancestors).clamp_max_(num - 1)
+
+    def resample(self, log_weights, weights, resample, every: bool, generator, scheme=None) -> torch.Tensor:
+        """Resampling of the flagged streams, gathered into the spare buffers; the ancestors. Systematic, or
+        ``scheme(log_weights, generator) -> (B, P)`` ancestors (``resampling.get_scheme``: the per-node engine's
+        multinomial, stratified, residual or a user callable)."""
+        num = log_weights.shape[1]
+        if scheme is None:
+            ancestors = self.ancestors_of(weights, generator)
+        else:
+            ancestors = self.ancestors.copy_(scheme(log_weights, generator))
+        if not every:
+            keep = torch.arange(num, device=ancestors.device).expand_as(ancestors)
+            torch.where(resample.unsqueeze(-1), ancestors, keep, out=ancestors)
+        self.gather_carried()
+        self.sorted_ancestors = scheme is None   # systematic, or the identity where a stream kept its particles
+        if every:
+            log_weights.fill_(-math.log(num))
+        else:
+            log_weights.masked_fill_(resample.unsqueeze(-1), -math.log(num))
+        return ancestors
+
+    def gather_carried(self) -> None:
+        """Gather the rows read at ``[t-1]`` by ``self.ancestors`` into the spare buffers and swap to them."""
+        real, discrete, index = self.carried_real, self.carried_discrete, self.index
+        rows = real[0].shape[0], discrete[0].shape[0]
+        if rows[0]:
+            torch.gather(real[index[0]], 2, self.ancestors_real, out=real[1 - index[0]])
+        if rows[1]:
+            torch.gather(discrete[index[1]], 2, self.ancestors_discrete, out=discrete[1 - index[1]])
+        self.index = [1 - index[0] if rows[0] else index[0], 1 - index[1] if rows[1] else index[1]]
+        self.resampled, self.flipped = True, bool(rows[0])
+
+    def draw_block(self, block, generator) -> None:
+        """The optimal proposal's draw of the block latents read at ``[t-1]``: mean plus ``chol(P') eps``."""
+        factor = self.posterior.draw_factor
+        if factor is None:
+            return
+        streams, num = self.ones.shape
+        size = factor.shape[-1]
+        shape = (size, streams, num) if factor.shape[0] == 1 else (streams, size, num)
+        if self.move_noise is None or tuple(self.move_noise.shape) != shape:
+            self.move_noise = torch.empty(shape, dtype=torch.float64, device=factor.device)
+        noise = self.move_noise.normal_(generator=generator)
+        if factor.shape[0] == 1:   # shared by the streams: one product over (d, B P)
+            step = (factor[0] @ noise.view(size, -1)).view(shape)
+        else:
+            step = torch.bmm(factor, noise).transpose(0, 1)
+        self.real[self.index[0]].index_add_(0, block.carried_tensor, step.to(self.real.dtype))
+
+    def sqmc_resample(self, log_weights, weights, resample, block, generator) -> torch.Tensor:
+        """SQMC (``inference/qmc.py``): Hilbert-ordered resampling and the block's draw from one randomised
+        Sobol set per stream; streams not flagged keep their particles, in Hilbert order. The ancestors."""
+        program, (streams, num) = self.program, log_weights.shape
+        rows = block.carried_rows
+        points = qmc.sorted_points(streams, num, 1 + len(rows), generator)
+        labels, bound = None, 1
+        for name, card in program.discrete_cards.items():
+            if name in program.discrete_slots:
+                value = self.discrete[self.index[1], program.discrete_slots[name]]
+                labels = value if labels is None else labels * card + value
+                bound *= card
+        coords = None
+        if rows:   # consecutive rows (the usual layout) as a view: no advanced-indexing copy
+            consecutive = rows == list(range(rows[0], rows[-1] + 1))
+            values = self.real[self.index[0], rows[0]:rows[-1] + 1] if consecutive else self.real[self.index[0], rows]
+            coords = values.permute(1, 2, 0).double()
+        order = qmc.hilbert_order(labels, coords, streams, num, finite=True,   # Gaussian means: finite
+                                  label_bound=bound)
+        # The inverse CDF on the weights at hand (normalised to ~1e-15): the sorted first coordinates
+        # scaled onto [0, cdf[-1]); round-off at the top lands on the last particle.
+        cdf = torch.cumsum(torch.gather(weights, 1, order), 1)
+        picks = torch.searchsorted(cdf, points[..., 0].mul(cdf[:, -1:]), right=True).clamp_max_(num - 1)
+        ancestors = torch.gather(order, 1, picks)
+        if isinstance(resample, torch.Tensor):
+            flag = resample.unsqueeze(-1)
+            ancestors = torch.where(flag, ancestors, order)
+            log_weights.copy_(torch.where(flag, torch.full_like(log_weights, -math.log(num)),
+                                          torch.gather(log_weights, 1, order)))
+        elif resample:
+            log_weights.fill_(-math.log(num))
+        else:
+            ancestors = order
+            log_weights.copy_(torch.gather(log_weights, 1, order))
+        self.ancestors.copy_(ancestors)
+        self.gather_carried()
+        factor = self.posterior.draw_factor if self.posterior is not None else None
+        if factor is not None:
+            noise = torch.special.ndtri(points[..., 1:])                           # (B, P, d)
+            if factor.shape[0] == 1:
+                step = (factor[0] @ noise.reshape(-1, noise.shape[-1]).t()).view(-1, streams, num)
+            else:
+                step = torch.bmm(factor, noise.transpose(1, 2)).transpose(0, 1)
+            self.real[self.index[0]].index_add_(0, block.carried_tensor, step.to(self.real.dtype))
+        return self.ancestors
