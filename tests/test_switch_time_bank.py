@@ -7,6 +7,8 @@ import torch
 
 import motorsim_ppl as msp
 from motorsim_ppl.compiler import planning
+from motorsim_ppl.compiler.exact_bank import KalmanBank
+from motorsim_ppl.compiler.program_bank import ProgramBank
 from motorsim_ppl.models import demonstrators, intentions, inverse
 
 LINE = np.array([[0.3], [-0.3], [0.0]])
@@ -22,7 +24,7 @@ def test_batched_bank_equals_the_per_configuration_filters(controller):
     clip = msp.simulate(net, frames, seed=3, clamp={"j": 0})
     batched = intentions.SwitchTimeBank(net, frames)
     particles = intentions.SwitchTimeBank(net, frames, kalman_bank=False)
-    assert batched.bank is not None and particles.bank is None
+    assert isinstance(batched.bank, KalmanBank) and isinstance(particles.bank, ProgramBank)
     one, other = batched.run({"z": clip["z"]}), particles.run({"z": clip["z"]})
     assert one.method == other.method == "switch_time_bank"
     for name in ("j", "s", "i"):

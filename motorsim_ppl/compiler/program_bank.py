@@ -2,7 +2,9 @@
 
 ``msp.exact`` runs the batched bank (``exact_bank.py``) wherever it applies; this bank
 covers what that one does not plan: discrete *input* nodes that pick linear-Gaussian maps
-frame by frame (time-varying matrices ``F[k_t]``, a regime given with the data). Every
+frame by frame (time-varying matrices ``F[k_t]``, a regime given with the data). It is also
+the independent implementation the batched bank is tested against (``SwitchTimeBank(...,
+kalman_bank=False)``). Every
 joint configuration ``k`` of the static discrete latents runs one Kalman filter in the
 square-root kernels of ``inference/gaussian.py`` with prior weight ``p(k)``, never
 resampled, so ``marginal`` and ``log_evidence = log sum_k p(k) p(obs | k)`` are exact.
@@ -10,8 +12,6 @@ resampled, so ``marginal`` and ``log_evidence = log sum_k p(k) p(obs | k)`` are 
 Shapes: ``B`` streams, ``K`` configurations (the "particles" of ``SMCEngine``).
 """
 from __future__ import annotations
-
-import math
 
 import torch
 
@@ -34,15 +34,15 @@ class ProgramBank:
         if missing:
             raise ModelError(f"node {missing[0]!r} has no slice-0 value; the Kalman bank needs every discrete "
                              f"latent in slice 0")
-        if math.prod(net.nodes[n].space.card for n in discrete) > 200_000:
-            raise ModelError(f"the Kalman bank would need more than 200,000 filters (discrete latents "
-                             f"{discrete}); use SMC instead")
-        configs = slice0_configurations(net)
+        configs = slice0_configurations(net)      # positive-prior configurations only, node by node
+        num_configs = next(iter(configs.values())).shape[0] if configs else 1
+        if num_configs > 200_000:
+            raise ModelError(f"the Kalman bank would need {num_configs:,} filters (more than 200,000; discrete "
+                             f"latents {discrete}); use SMC instead")
         uncovered = sorted(set(discrete) - set(configs))
         if uncovered:
             raise ModelError(f"node {uncovered[0]!r} depends on an observed node in slice 0, so the Kalman bank "
                              f"cannot enumerate it; use SMC")
-        num_configs = next(iter(configs.values())).shape[0] if configs else 1
         program = plan_slices(net, "rao_blackwell", dtype=dtype, allocation=stratified_allocation(net, num_configs))
         self.net, self.num_configs = net, num_configs
         # One particle per configuration, never resampled: the weights are exact.

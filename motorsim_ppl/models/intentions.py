@@ -47,12 +47,11 @@ import torch
 
 from .. import cpd
 from ..compiler.exact import ExactEngine
-from ..compiler.planning import plan_slices
-from ..compiler.programs import Allocation
+from ..compiler.exact_bank import KalmanBank
+from ..compiler.program_bank import ProgramBank
 from ..errors import ModelError
 from ..graph import Discrete
 from ..graph.layers import Hierarchy, Layer, stack
-from ..inference.smc import SMCEngine
 from .inverse import Hand, MinimumJerk, inverse_model
 from .reaching import DEFAULTS
 
@@ -408,8 +407,8 @@ class SwitchTimeBank(ExactEngine):
     ``(tau, duration, onset)`` maps and every stream, only the means are per
     configuration and clip) where the bank can plan the model;
     ``kalman_bank=False`` (or a model it refuses) runs each configuration as a
-    never-resampled Rao-Blackwellised particle instead: the same numbers, an
-    independent implementation (the tests hold the two to 1e-10), and for the
+    never-resampled Rao-Blackwellised particle instead (``compiler.program_bank.ProgramBank``):
+    the same numbers, an independent implementation (the tests hold the two to 1e-10), and for the
     minimum-jerk hierarchy (17,680 filters a 55-frame clip) about 35 times slower.
 
     Shapes: observations ``z`` ``(T, D)`` or ``(B, T, D)`` with ``T <= frames``.
@@ -426,28 +425,12 @@ class SwitchTimeBank(ExactEngine):
                          name=f"{net.name}-switch-time", namespaces=[upper.namespace, lower.namespace])
         self.frames = int(frames)
         self.bank = self._kalman_bank(dtype) if kalman_bank else None
-        if self.bank is not None:
-            self.num_configs, self.engine = self.bank.num_configs, None
-            return
-        qualify = (lambda n: f"{upper.namespace}.{n}") if upper.namespace else (lambda n: n)
-        num_intentions = len(upper.layer.steps)
-        # The reaching layer's own static unknowns (a minimum-jerk duration and onset) are enumerated too.
-        extra = static_latents(self.net, exclude={qualify("j"), qualify("tau")})
-        cards = [num_intentions, frames + 1] + [self.net.nodes[n].space.card for n in extra]
-        self.num_configs = math.prod(cards)
-        config, values = torch.arange(self.num_configs), {}
-        for name, card, stride in zip([qualify("j"), qualify("tau"), *extra], cards,
-                                      [math.prod(cards[k + 1:]) for k in range(len(cards))]):
-            values[name] = (config // stride) % card
-        allocation = Allocation(values, torch.full((self.num_configs,), -math.log(self.num_configs),
-                                                   dtype=torch.float64))
-        program = plan_slices(self.net, "rao_blackwell", dtype=dtype, allocation=allocation)
-        self.engine = SMCEngine(program, self.num_configs, ess_threshold=0.0, on_collapse="continue")
+        if self.bank is None:
+            self.bank = ProgramBank(self.net, dtype=dtype)
+        self.num_configs = self.bank.num_configs
 
     def _kalman_bank(self, dtype):
         """The batched bank over the positive-prior ``(j, tau, ...)`` configurations, or ``None`` if it refuses."""
-        from ..compiler.exact_bank import KalmanBank
-
         try:
             return KalmanBank(self.net, dtype=dtype)
         except ModelError:
@@ -458,7 +441,7 @@ class SwitchTimeBank(ExactEngine):
         if frames > self.frames:
             raise ModelError(f"SwitchTimeBank was built for clips of at most {self.frames} frames, got {frames}; "
                              f"build it with frames >= {frames}")
-        result = (self.bank or self.engine).run(observations, progress=progress)
+        result = self.bank.run(observations, progress=progress)
         result.method = self.method
         return result
 
