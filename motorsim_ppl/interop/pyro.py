@@ -171,30 +171,32 @@ def _per_particle(value: torch.Tensor, state, space) -> torch.Tensor:
     return value.expand(state._num_particles, *event).contiguous()
 
 
-class PyroModel:
+class SliceRunner:
+    """Runs the DBN's slices inside Pyro's SMCFilter: ``record`` says whether sites are observed (model) or sampled
+    (guide)."""
+
+    record = True
+
+    def __init__(self, slices: PyroSlices):
+        self.slices = slices
+
+    def init(self, state, obs: dict) -> None:
+        self.slices.run_slice(state, obs, first=True, record=self.record)
+
+    def step(self, state, obs: dict) -> None:
+        self.slices.run_slice(state, obs, first=False, record=self.record)
+
+
+class PyroModel(SliceRunner):
     """The DBN as a Pyro model: CPD distributions, ``obs=`` for observed nodes."""
 
-    def __init__(self, slices: PyroSlices):
-        self.slices = slices
-
-    def init(self, state, obs: dict) -> None:
-        self.slices.run_slice(state, obs, first=True, record=True)
-
-    def step(self, state, obs: dict) -> None:
-        self.slices.run_slice(state, obs, first=False, record=True)
+    record = True
 
 
-class PyroGuide:
+class PyroGuide(SliceRunner):
     """The bootstrap proposal: every latent drawn from its CPD given the particles' parents."""
 
-    def __init__(self, slices: PyroSlices):
-        self.slices = slices
-
-    def init(self, state, obs: dict) -> None:
-        self.slices.run_slice(state, obs, first=True, record=False)
-
-    def step(self, state, obs: dict) -> None:
-        self.slices.run_slice(state, obs, first=False, record=False)
+    record = False
 
 
 def to_pyro(net: DBN, dtype=torch.float32) -> tuple[PyroModel, PyroGuide]:
