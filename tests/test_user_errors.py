@@ -17,26 +17,17 @@ from motorsim_ppl.models import reaching
 TARGETS = np.array([[0.3, 0.3], [-0.3, 0.3]])
 
 
-def toy():
-    net = msp.DBN("toy")
-    net.node("h", msp.Discrete(3), init=cpd.Table(np.full(3, 1 / 3)),
-             cpd=cpd.Table(np.full((3, 3), 0.1) + 0.7 * np.eye(3), given=["h[t-1]"]))
-    net.node("o", msp.Discrete(2), cpd=cpd.Table(np.array([[0.9, 0.1], [0.5, 0.5], [0.1, 0.9]]), given=["h"]),
-             observed=True)
-    return net
-
-
 @pytest.mark.parametrize("frames", [0, -3, 2.5, True])
-def test_simulate_needs_a_positive_frame_count(frames):
+def test_simulate_needs_a_positive_frame_count(frames, hmm):
     with pytest.raises(msp.ModelError, match="frames must be a positive integer"):
-        msp.simulate(toy(), frames=frames)
+        msp.simulate(hmm, frames=frames)
 
 
 @pytest.mark.parametrize("clamp, words", [({"h": 7}, r"outside node 'h''s values 0..2"),
                                           ({"h": -1}, "outside"), ({"h": 1.5}, "not an integer")])
-def test_simulate_clamp_outside_the_space(clamp, words):
+def test_simulate_clamp_outside_the_space(clamp, words, hmm):
     with pytest.raises(msp.ModelError, match=words):
-        msp.simulate(toy(), 3, clamp=clamp)
+        msp.simulate(hmm, 3, clamp=clamp)
 
 
 def test_simulate_clamp_of_a_real_node_needs_its_dimension():
@@ -45,34 +36,34 @@ def test_simulate_clamp_of_a_real_node_needs_its_dimension():
     assert msp.simulate(reaching.build(TARGETS), 3, clamp={"i": 1})["i"].tolist() == [1, 1, 1]
 
 
-def _spec_without(tmp_path, key):
-    spec = toy().to_spec()
+def _spec_without(tmp_path, net, key):
+    spec = net.to_spec()
     spec["nodes"][0].pop(key)
     path = tmp_path / "spec.json"
     path.write_text(json.dumps(spec))
     return path
 
 
-def test_load_a_spec_whose_node_lacks_space(tmp_path):
+def test_load_a_spec_whose_node_lacks_space(tmp_path, hmm):
     with pytest.raises(msp.ModelError, match=r"node 'h': no 'space'; give e.g."):
-        msp.DBN.load(_spec_without(tmp_path, "space"))
+        msp.DBN.load(_spec_without(tmp_path, hmm, "space"))
 
 
-def test_load_reports_missing_names_files_and_bad_json(tmp_path):
+def test_load_reports_missing_names_files_and_bad_json(tmp_path, hmm):
     with pytest.raises(msp.ModelError, match="node entry 0 has no 'name'"):
-        msp.DBN.load(_spec_without(tmp_path, "name"))
+        msp.DBN.load(_spec_without(tmp_path, hmm, "name"))
     with pytest.raises(msp.ModelError, match="no such file"):
         msp.DBN.load(tmp_path / "absent.json")
     broken = tmp_path / "broken.json"
     broken.write_text('{"nodes": [')
     with pytest.raises(msp.ModelError, match="not valid JSON"):
         msp.DBN.load(broken)
-    spec = toy().to_spec()
+    spec = hmm.to_spec()
     spec["nodes"][0]["space"] = {"type": "Discrete"}
     (tmp_path / "card.json").write_text(json.dumps(spec))
     with pytest.raises(msp.ModelError, match="a Discrete space needs 'card'"):
         msp.DBN.load(tmp_path / "card.json")
-    assert sorted(msp.DBN.load(toy().save(tmp_path / "fine.json")).nodes) == ["h", "o"]
+    assert sorted(msp.DBN.load(hmm.save(tmp_path / "fine.json")).nodes) == ["h", "o"]
 
 
 def _fn_net(fn):
@@ -142,21 +133,21 @@ def test_custom_detector_without_calibration_or_threshold():
     assert not bool(result.extras["novelty_fired"].any())
 
 
-def test_filter_state_prints_in_one_line():
-    smc = msp.compile(toy(), particles=5000, seed=0)
+def test_filter_state_prints_in_one_line(hmm):
+    smc = msp.compile(hmm, particles=5000, seed=0)
     state = smc.step(smc.init(), {"o": torch.tensor(1)})
     text = repr(state)
     assert len(text) < 200 and "\n" not in text and "particles=5000" in text and "t=1" in text
     assert "(t=0" in str(smc.init())
 
 
-def test_method_is_honest_for_discrete_optimal_and_user_proposals():
-    assert msp.compile(toy(), proposal="optimal").method == "bootstrap"   # no real block: nothing to be optimal on
-    optimal, bootstrap = (msp.compile(toy(), particles=200, proposal=p, seed=3).run({"o": torch.tensor([0, 1, 1])})
+def test_method_is_honest_for_discrete_optimal_and_user_proposals(hmm):
+    assert msp.compile(hmm, proposal="optimal").method == "bootstrap"   # no real block: nothing to be optimal on
+    optimal, bootstrap = (msp.compile(hmm, particles=200, proposal=p, seed=3).run({"o": torch.tensor([0, 1, 1])})
                           for p in ("optimal", "bootstrap"))
     assert torch.equal(optimal.marginal("h"), bootstrap.marginal("h"))  # and it runs as the bootstrap filter
 
     def proposal(t, previous, frame, generator):
         return {}
 
-    assert msp.compile(toy(), proposal=proposal).method != "bootstrap"
+    assert msp.compile(hmm, proposal=proposal).method != "bootstrap"
