@@ -51,6 +51,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from speed_report import update_markdown  # one section writer for every benchmark
 
 import motorsim_ppl as msp
 from motorsim_ppl.models import demonstrators, intentions, inverse, reaching
@@ -331,17 +332,6 @@ def markdown(results: dict) -> str:
     return text
 
 
-def write_markdown(path: Path, text: str) -> None:
-    """Replace this script's section of ``path`` (between its markers), leaving the rest alone."""
-    section = f"{BEGIN}\n{text}{END}\n"
-    old = path.read_text() if path.exists() else "# Benchmarks\n\n"
-    if BEGIN in old and END in old:
-        new = old[:old.index(BEGIN)] + section + old[old.index(END) + len(END) + 1:]
-    else:
-        new = old.rstrip("\n") + "\n\n" + section
-    path.write_text(new)
-
-
 STAGES = {"fit": lambda args: fit(), "recognition": lambda args: recognition(args.clips),
           "novelty": lambda args: [novelty_choice(name) for name in args.models],
           "sequences": lambda args: sequences(args.models), "feints": lambda args: feints(models=args.models),
@@ -366,7 +356,7 @@ def main(argv=None) -> int:
     text = markdown(results)
     print(text)
     if args.markdown:
-        write_markdown(args.markdown, text)
+        update_markdown(args.markdown, f"{BEGIN}\n{text}{END}\n", BEGIN, END)
     return 0
 
 

@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from speed_report import update_markdown  # one section writer for every benchmark
 
 import motorsim_ppl as msp
 from motorsim_ppl.experiments.compare import method_options
@@ -179,17 +180,6 @@ def table(rows: list) -> str:
     return head + "\n".join(lines) + "\n"
 
 
-def write_markdown(path: Path, text: str) -> None:
-    """Replace this script's section of ``path`` (between its markers), leaving the rest alone."""
-    section = f"{BEGIN}\n{text}{END}\n"
-    old = path.read_text() if path.exists() else "# Benchmarks\n\n"
-    if BEGIN in old and END in old:
-        new = old[:old.index(BEGIN)] + section + old[old.index(END) + len(END) + 1:]
-    else:
-        new = old.rstrip("\n") + "\n\n" + section
-    path.write_text(new)
-
-
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--clips", type=int, default=100)
@@ -251,7 +241,7 @@ def report(rows: list, args, header: str) -> int:
         text += f"#### {frames}-frame clips\n\n{table([r for r in rows if r.get('frames', 55) == frames])}\n"
     print(text)
     if args.markdown:
-        write_markdown(args.markdown, text)
+        update_markdown(args.markdown, f"{BEGIN}\n{text}{END}\n", BEGIN, END)
     return 0
 
 
