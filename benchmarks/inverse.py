@@ -54,7 +54,7 @@ import torch
 from speed_report import update_markdown  # one section writer for every benchmark
 
 import motorsim_ppl as msp
-from motorsim_ppl.models import demonstrators, intentions, inverse, reaching
+from motorsim_ppl.models import demonstrators, inverse, reaching
 
 BEGIN, END = "<!-- benchmarks/inverse.py: begin -->", "<!-- benchmarks/inverse.py: end -->"
 TRAINING_SEED, EVALUATION_SEED, FEINT_SEED = 2024, 7, 0
@@ -170,16 +170,9 @@ def sequences(models=MODELS, clips_per_intention: int = 25) -> list:
 def switch_aware_observer(targets, name: str, frames: int):
     """The exact observer of at most one goal switch (``sweep.ideal_observer``'s, with inverse model ``name``):
     a switch-time bank over sequences ``[a]`` and ``[a, b]``, ``p(switch) = 0.5``, constant hazard (mean 0.6 s)."""
-    from motorsim_ppl.experiments.sweep import SWITCH_MEAN_S, SWITCH_PROBABILITY
+    from motorsim_ppl.experiments.sweep import switch_observer
 
-    num = len(targets)
-    sequences = {str(a): [a] for a in range(num)}
-    sequences.update({f"{a}>{b}": [a, b] for a in range(num) for b in range(num) if a != b})
-    prior = np.array([(1 - SWITCH_PROBABILITY) / num] * num + [SWITCH_PROBABILITY / (num * (num - 1))]
-                     * (num * (num - 1)))
-    net = intentions.build(targets, sequences, prior=prior, progress="hazard", segment_duration=SWITCH_MEAN_S,
-                           inverse=name)
-    return intentions.SwitchTimeBank(net, frames)
+    return switch_observer(targets, frames, name)
 
 
 def novelty_for(name: str):

@@ -166,6 +166,14 @@ def ideal_observer(cond: Condition, targets: np.ndarray, frames: int, inverse: s
     if filters > MAX_BANK_FILTERS:
         raise ModelError(f"condition {cond.name!r}: the switch-time ideal observer would need {filters} Kalman "
                          f"filters for {num} targets; use an SMC method for this condition")
+    return switch_observer(targets, frames, inverse)
+
+
+def switch_observer(targets: np.ndarray, frames: int, inverse: str = "potential") -> intentions.SwitchTimeBank:
+    """The exact observer of at most one goal switch: a switch-time bank over sequences ``[a]`` and ``[a, b]``
+    (``p(switch) = SWITCH_PROBABILITY``, constant hazard with mean ``SWITCH_MEAN_S``) with inverse model
+    ``inverse``, for clips of at most ``frames`` frames."""
+    num = len(targets)
     sequences = {str(a): [a] for a in range(num)}
     sequences.update({f"{a}>{b}": [a, b] for a in range(num) for b in range(num) if a != b})
     prior = np.array([(1 - SWITCH_PROBABILITY) / num] * num + [SWITCH_PROBABILITY / (num * (num - 1))]
