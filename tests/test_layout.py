@@ -160,7 +160,7 @@ def test_the_private_name_check_has_power(tmp_path):
 def test_slice_programs_implement_the_whole_program_protocol():
     members = [name for name in dir(Program) if not name.startswith("_")] + list(Program.__annotations__)
     assert {"split_frames", "frame_streams", "checked_frame", "propagate", "summarise", "finalize", "move_dim",
-            "sort_keys", "discrete_cards", "real_dims"} <= set(members)
+            "sort_keys", "discrete_cards", "real_dims", "method"} <= set(members)
     missing = [name for name in members if not hasattr(SlicePrograms, name) and
                name not in inspect.signature(SlicePrograms.__init__).parameters and name not in
                ("discrete_cards", "real_dims")]

@@ -212,7 +212,7 @@ class NoveltyDetector:
             raise ModelError(f"{name}: no threshold given and no calibrated defaults; pass {name}(threshold=...) or "
                              f"declare a class attribute calibrated = {{'bootstrap': ..., 'optimal': ..., "
                              f"'rao_blackwell': ...}} (docs/guides/novelty.md shows how to calibrate one)")
-        method = getattr(program, "method", "bootstrap")   # SlicePrograms.method (it was .mode)
+        method = program.method   # part of the Program protocol: a missing one fails loudly, not as "bootstrap"
         if method not in calibrated and "bootstrap" not in calibrated:
             raise ModelError(f"{name}: calibrated has no threshold for method {method!r} (keys {sorted(calibrated)}); "
                              f"pass threshold= or add {method!r} to calibrated")

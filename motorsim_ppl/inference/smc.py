@@ -40,6 +40,7 @@ class Program(Protocol):
     these members (``tests/test_layout.py`` checks that the implementation has every one).
     """
 
+    method: str                        # "bootstrap" | "optimal" | "rao_blackwell": picks calibrated defaults
     discrete_cards: dict[str, int]     # latent discrete node -> cardinality (summarised as marginals)
     real_dims: dict[str, int]          # latent real node -> dimension (summarised as mean and covariance)
 
