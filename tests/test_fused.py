@@ -228,7 +228,8 @@ def test_collapse_of_one_stream_among_many_raises_naming_the_frame():
 
 # 40 bootstrap particles lose the track on some clips (rightly warned); the test is about bits, not accuracy.
 @pytest.mark.filterwarnings("ignore::motorsim_ppl.errors.DegeneracyWarning")
-@pytest.mark.parametrize("streams, particles", [(1, 200), (3, 40), (2, 3000)])   # 2 x 3000: the counting resampler
+# 2 x 3000: the counting resampler; 1 x 3000: one stream's block summaries at a contraction that goes to MKL
+@pytest.mark.parametrize("streams, particles", [(1, 200), (3, 40), (2, 3000), (1, 3000)])
 def test_online_steps_resume_from_pickles_with_the_bits_of_a_run(streams, particles):
     import pickle
 

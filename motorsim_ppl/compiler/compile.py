@@ -63,6 +63,7 @@ class CompiledSMC:
         self.net, self.engine, self.method, self.device = net, engine, method, device
         self.planning_ms = planning_ms     # wall time of the compile stage (analysis and kernel planning)
         self.reference_engine = None       # the per-node engine (``smc.py``) where the kernels run ``engine``
+        self.log_priors = None             # static_log_priors(net), computed at the first run (a fixed net)
 
     @property
     def num_particles(self) -> int:
@@ -95,8 +96,11 @@ class CompiledSMC:
             from ..inference.particle_evidence import ParticleEvidence
             from .planning import static_log_priors
 
+            # Planned once: the network is fixed at compile time, and the grid walk costs ~0.4 ms, 7% of a run.
+            if self.log_priors is None:
+                self.log_priors = static_log_priors(self.net)
             result.log_evidence_by_value = ParticleEvidence(result.marginals, result.log_evidence_increments,
-                                                            static_log_priors(self.net), bool(result.injections))
+                                                            self.log_priors, bool(result.injections))
         return result
 
     def smooth(self, observations: dict, lag: int | None = None, progress: bool = False):

@@ -33,7 +33,7 @@ import torch
 
 from ..errors import InferenceError
 from .fused_block import GaussianBlock, apply_block, observed_block_values
-from .fused_buffers import Buffers, is_large
+from .fused_buffers import Buffers, SummaryHistory, is_large
 from .fused_novelty import NoveltyPlan, NoveltyTrack, novelty_step, sequence_observed
 from .fused_state import FrameData, FusedState, StepInfo, frame_data, summary_slabs
 from .resampling import get_scheme
@@ -42,6 +42,9 @@ from .results import FilterResult
 # Runs of up to this many particles in all keep their buffers for the next run (larger ones are bound by
 # arithmetic, not by setting buffers up, and would hold their memory).
 REUSED_BUFFERS_MAX = 1 << 16
+# Small runs without a novelty detector summarise blocks of frames at once (``fused_buffers.SummaryHistory``),
+# keeping at most this many particle-frames of values.
+HISTORY_MAX = 1 << 20
 
 
 @dataclass
@@ -236,6 +239,10 @@ class FusedEngine:
         lineage = None if buffers.large else torch.empty(frames, streams, num, dtype=torch.long,
                                                          device=program.device)
         lineage_rows = lineage.unbind(0) if lineage is not None else ()   # views made once, not per frame
+        # One stream summarises blocks of frames (the same matrices to ``bmm``, laid out as a step lays them out;
+        # several streams would lay them out otherwise). A detector reads each frame's moments as they come.
+        buffers.history = SummaryHistory(buffers, frames, HISTORY_MAX) if streams == 1 and track is None \
+            and not buffers.large else None
         steps = range(frames)
         if progress:
             from tqdm.auto import tqdm
@@ -260,6 +267,9 @@ class FusedEngine:
                     else distinct_parents(ancestors)
             elif ancestors is not None:   # kept for the diagnostics' count of distinct parents
                 record["ancestors"][t] = lineage_rows[t].copy_(ancestors)
+        if buffers.history is not None:
+            buffers.history.flush(slabs)
+            buffers.history = None
         if streams * num <= REUSED_BUFFERS_MAX:
             self.spare_buffers = (streams, buffers)
         result = self.result(record, data, slabs, streams, squeeze)
@@ -313,7 +323,8 @@ class FusedEngine:
         before = log_weights.clone() if scored else None
         self.reweight(part, current, previous, log_weights, data)
         sqmc = self.qmc and part.block is not None
-        log_normaliser, weights = buffers.normalise(log_weights, evidence=data.observed_any)
+        log_normaliser, weights = buffers.normalise(log_weights, evidence=data.observed_any,
+                                                    out=buffers.weights_out(row))
         buffers.summarise(slabs, row, current, weights)
         square_sum = buffers.square_sum(weights)
         if track is not None:

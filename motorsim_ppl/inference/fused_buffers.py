@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 from .fused_resampling import Resampling
@@ -74,6 +75,14 @@ class Buffers(Resampling):
         self.cdf_head = self.cdf[:, :-1] if streams == 1 else self.cdf
         self.grid = torch.arange(num_particles, dtype=torch.float64, device=device) / num_particles
         self.offsets = torch.empty(streams, 1, dtype=torch.float64, device=device)
+        # One stream on the CPU: NumPy views for the systematic search (``Resampling.ancestors_of``).
+        self.search_numpy = self.ancestors_numpy = self.carried_numpy = None
+        if streams == 1 and self.cdf.device.type == "cpu" and num_particles > 1:
+            self.search_numpy = (self.cdf.numpy()[0, :-1], self.grid.numpy(), np.empty(num_particles))
+            self.ancestors_numpy = self.ancestors.numpy()[0]
+            if program.dtype != torch.bfloat16:   # (NumPy has no bfloat16) the gather of carried rows, by np.take
+                self.carried_numpy = ([v.numpy() for v in self.carried_real],
+                                      [v.numpy() for v in self.carried_discrete])
         # Workspaces reused every frame: from ``LARGE`` values on, a run is bound by passes over the (B, P)
         # arrays, and a fresh multi-megabyte tensor adds its page faults (as much again as the pass).
         self.large = is_large(streams * num_particles)
@@ -86,6 +95,7 @@ class Buffers(Resampling):
         self.weighted = torch.empty_like(self.real[0])
         self.weighted_by_stream = self.weighted.transpose(0, 1)
         self.real_by_stream = [self.real[0].permute(1, 2, 0), self.real[1].permute(1, 2, 0)]
+        self.history = None   # a SummaryHistory while a small run records its frames (``FusedEngine.run``)
         self.views = {}
         for r in (0, 1):
             for d in (0, 1):
@@ -179,7 +189,14 @@ class Buffers(Resampling):
         return self.noise_views[key]
 
     def summarise(self, slabs: Slabs, row: int, current: dict, weights: torch.Tensor) -> None:
-        """Marginals and value counts of discrete latents; weighted first and second moments of real ones."""
+        """Marginals and value counts of discrete latents; weighted first and second moments of real ones.
+
+        With a ``history`` (a small run), the frame's values are copied there and summarised with the frames
+        around them (``SummaryHistory.flush``); the weights are already in it (``weights_out``).
+        """
+        if self.history is not None:
+            self.history.record(self, slabs, row, weights)
+            return
         weights_plus_two = None
         for name, rows in slabs.marginal_rows.items():
             # One scatter of w + 2 gives 2 n_k + m_k (n_k particles, mass m_k <= 1): both
@@ -195,7 +212,14 @@ class Buffers(Resampling):
                 torch.mul(self.real_views[self.index[0]], weights.to(self.program.dtype), out=self.weighted)
             torch.bmm(self.weighted_by_stream, self.real_by_stream[self.index[0]], out=slabs.moment_rows[row])
 
-    def normalise(self, log_weights: torch.Tensor, evidence: bool = True):
+    def weights_out(self, row: int) -> torch.Tensor | None:
+        """Where this frame's weights go: the summary history's row on a small run (no copy later), else None."""
+        if self.history is None:
+            return None
+        self.history.last = row % self.history.size
+        return self.history.weights[self.history.last]
+
+    def normalise(self, log_weights: torch.Tensor, evidence: bool = True, out: torch.Tensor | None = None):
         """``log_w -= log sum_p exp log_w`` in place: ``(log normaliser (B, 1), weights exp log_w (B, P))``.
 
         ``torch.logsumexp``'s own steps (so the same bits), written into the workspaces when large.
@@ -218,12 +242,74 @@ class Buffers(Resampling):
             # In place: the kernel reduces each row before it writes it (checked against a copy in the tests).
             torch.log_softmax(log_weights, 1, out=log_weights)
             log_normaliser = peak - float(torch.amax(log_weights))
-            return log_normaliser, torch.exp(log_weights)
+            return log_normaliser, torch.exp(log_weights, out=out) if out is not None else torch.exp(log_weights)
         log_normaliser = torch.logsumexp(log_weights, 1, keepdim=True)
-        return log_normaliser, torch.exp(log_weights.sub_(log_normaliser))
+        log_weights.sub_(log_normaliser)
+        return log_normaliser, torch.exp(log_weights, out=out) if out is not None else torch.exp(log_weights)
 
     def square_sum(self, weights: torch.Tensor) -> torch.Tensor:
-        """``sum_p w_p^2`` ``(B,)`` (``1 / ESS``), the products in a workspace when large."""
+        """``sum_p w_p^2`` ``(B,)`` (``1 / ESS``), the products in a workspace when large; one stream on the CPU
+        recording its weights in a history reads them there with NumPy (a float, as that stream uses it)."""
+        if self.history is not None and self.history.weights_numpy is not None:
+            row = self.history.weights_numpy[self.history.last]
+            return float(row @ row)
         if not self.large:
             return torch.linalg.vecdot(weights, weights)
         return torch.mul(weights, weights, out=self.scratch).sum(1)
+
+
+class SummaryHistory:
+    """A small run's last ``size`` frames of values and weights, summarised a block of frames at a time.
+
+    At one stream and 500 particles a frame is bound by torch calls: recording its values is two
+    copies, where summarising it is five calls (``w + 2``, the marginal's scatter, the weights' cast,
+    the weighted values, the moments' ``bmm``); ``flush`` makes those five over ``size`` frames at
+    once. The scatter adds each frame's particles in the same order, and ``bmm`` multiplies the same
+    matrices, so the summaries are the bits of a frame-by-frame run (``init``/``step``).
+
+    Shapes: ``weights`` ``(S, B, P)`` float64, ``real`` ``(S, E + 1, B, P)``, ``discrete`` ``(S, N, B, P)``.
+    """
+
+    def __init__(self, buffers: Buffers, frames: int, limit: int):
+        streams, num = buffers.real.shape[-2:]
+        self.size = max(1, min(frames, limit // (streams * num)))
+        self.first = 0   # the slab row of history row 0
+        program, device = buffers.program, buffers.real.device
+        self.weights = torch.empty(self.size, streams, num, dtype=torch.float64, device=device)
+        self.real = torch.empty(self.size, *buffers.real.shape[1:], dtype=buffers.real.dtype, device=device) \
+            if program.real_dims else None
+        self.discrete = torch.empty(self.size, *buffers.discrete.shape[1:], dtype=torch.long, device=device) \
+            if len(program.discrete_slots) else None
+        self.slots = {name: program.discrete_slots[name] for name in program.discrete_slots}
+        self.count = self.last = 0
+        # One stream on the CPU: the rows as NumPy views, for the sum of squared weights.
+        self.weights_numpy = self.weights.numpy()[:, 0] if streams == 1 and device.type == "cpu" else None
+
+    def record(self, buffers: Buffers, slabs: Slabs, row: int, weights: torch.Tensor) -> None:
+        """Copy frame ``row``'s values (its weights are already in ``self.weights``); flush a full block."""
+        if self.count == 0:
+            self.first = row
+        if self.real is not None:
+            self.real[self.count].copy_(buffers.real[buffers.index[0]])
+        if self.discrete is not None and slabs.marginal:
+            self.discrete[self.count].copy_(buffers.discrete[buffers.index[1]])
+        self.count += 1
+        if self.count == self.size:
+            self.flush(slabs)
+
+    def flush(self, slabs: Slabs) -> None:
+        """Summarise the recorded frames into their slab rows (what ``Buffers.summarise`` writes per frame)."""
+        count, rows = self.count, slice(self.first, self.first + self.count)
+        if not count:
+            return
+        weights = self.weights[:count]
+        if slabs.marginal:
+            plus_two = weights + 2.0
+            for name, slab in slabs.marginal.items():
+                slab[rows].scatter_add_(2, self.discrete[:count, self.slots[name]], plus_two)
+        if slabs.moments is not None:
+            weighted = self.real[:count] * weights.to(self.real.dtype).unsqueeze(1)    # (S, E + 1, B, P)
+            left = weighted.permute(0, 2, 1, 3).reshape(-1, *weighted.shape[1:2], weighted.shape[-1])
+            right = self.real[:count].permute(0, 2, 3, 1).reshape(-1, weighted.shape[-1], weighted.shape[1])
+            torch.bmm(left, right, out=slabs.moments[rows].view(-1, *slabs.moments.shape[2:]))
+        self.count = 0

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 from . import qmc
@@ -33,12 +34,19 @@ class Resampling:
 
         The scheme of ``resampling.systematic`` on the weights already at hand (they sum to 1
         within ~1e-15). Below ``COUNTING_MIN_SIZE`` particles in all: ``searchsorted`` over the
-        first ``P - 1`` CDF steps (round-off at the top lands on the last particle). From there,
+        first ``P - 1`` CDF steps (round-off at the top lands on the last particle); one stream on the
+        CPU searches with NumPy (2-4x faster than ``torch.searchsorted`` at 500 particles: it narrows each
+        search from the last one, the grid being sorted). From there,
         O(P) counting: ``a_j = #{k : m_k <= j}`` with ``m_k = #{j : v_j < cdf_k} = ceil(P cdf_k - U)``.
         """
         streams, num = weights.shape
         offsets = self.offsets.uniform_(generator=generator)   # torch.rand's own draw, into a kept buffer
         cdf = torch.cumsum(weights, 1, out=self.cdf)
+        if self.search_numpy is not None:   # one stream on the CPU: NumPy's search, on views of the same buffers
+            head, grid, out = self.search_numpy
+            np.add(grid, float(offsets) / num, out=out)
+            self.ancestors_numpy[:] = np.searchsorted(head, out, side="right")
+            return self.ancestors
         if streams * num < COUNTING_MIN_SIZE:
             grid = torch.add(self.grid, offsets, alpha=1.0 / num)
             ancestors = torch.searchsorted(self.cdf_head, grid, right=True, out=self.ancestors)
@@ -74,10 +82,16 @@ class Resampling:
         """Gather the rows read at ``[t-1]`` by ``self.ancestors`` into the spare buffers and swap to them."""
         real, discrete, index = self.carried_real, self.carried_discrete, self.index
         rows = real[0].shape[0], discrete[0].shape[0]
-        if rows[0]:
-            torch.gather(real[index[0]], 2, self.ancestors_real, out=real[1 - index[0]])
-        if rows[1]:
-            torch.gather(discrete[index[1]], 2, self.ancestors_discrete, out=discrete[1 - index[1]])
+        if self.carried_numpy is not None:   # one stream on the CPU: np.take, on views of the same buffers
+            (real, discrete), ancestors = self.carried_numpy, self.ancestors_numpy
+            for kind, count, at in ((real, rows[0], index[0]), (discrete, rows[1], index[1])):
+                if count:   # ("clip": the ancestors are in range; NumPy then writes into out without a buffer)
+                    np.take(kind[at], ancestors, axis=2, out=kind[1 - at], mode="clip")
+        else:
+            if rows[0]:
+                torch.gather(real[index[0]], 2, self.ancestors_real, out=real[1 - index[0]])
+            if rows[1]:
+                torch.gather(discrete[index[1]], 2, self.ancestors_discrete, out=discrete[1 - index[1]])
         self.index = [1 - index[0] if rows[0] else index[0], 1 - index[1] if rows[1] else index[1]]
         self.resampled, self.flipped = True, bool(rows[0])
 
