@@ -327,7 +327,7 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
     if kernels is None:
         return CompiledSMC(net, reference, method, device=device, planning_ms=_since(started))
     engine = FusedEngine(kernels, particles, _ess_threshold(ess_threshold, qmc), seed, qmc=qmc,
-                         novelty=novelty_kernels, resampling=resampling)
+                         novelty=novelty_kernels, resampling=resampling, on_collapse=on_collapse)
     compiled = CompiledSMC(net, engine, method, device=device, planning_ms=_since(started))
     compiled.reference_engine = reference
     return compiled
@@ -337,9 +337,10 @@ def kernel_refusal(net: DBN, method: str, options: dict) -> str | None:
     """Why ``method`` with ``options`` cannot run on planned kernels (``None`` when it can).
 
     The kernels cover the bootstrap, optimal and Rao-Blackwellised filters over Table/Persist/Sticky/
-    Gaussian/LinearGaussian/Attractor/Kinematic nodes with diagonal positive noise, any resampling scheme of
-    ``inference/resampling.py``, novelty detectors (``novelty_plan.novelty_refusal``), float32 values and
-    collapse as an error; anything else runs on the per-node engine (``smc.py``).
+    Gaussian/LinearGaussian/Attractor/Kinematic nodes with diagonal positive noise, input nodes (bootstrap),
+    any resampling scheme of ``inference/resampling.py``, novelty detectors (``novelty_plan.novelty_refusal``),
+    float32 or float64 values and either ``on_collapse``; anything else runs on the per-node engine
+    (``smc.py``). docs/engine.md tabulates every condition that falls back, and where it is decided.
     """
     if method not in ("bootstrap", "optimal", "rao_blackwell"):
         return f"method {method!r}"
@@ -347,7 +348,7 @@ def kernel_refusal(net: DBN, method: str, options: dict) -> str | None:
              "preserve": options["preserve"] is not None,
              "qmc": method != "optimal" and bool(_use_qmc(options["qmc"], method, options["resampling"],
                                                           options["preserve"])),
-             "on_collapse": options["on_collapse"] != "raise", "dtype": options["dtype"] != torch.float32}
+             "dtype": options["dtype"] not in (torch.float32, torch.float64)}
     named = [k for k, v in asked.items() if v]
     if named:
         return f"options {named}"
@@ -377,8 +378,12 @@ def _refuse_for_fused(net: DBN, method: str = "bootstrap") -> None:
     per-node engine carries one as a noiseless identity (``planning._slice_cpds``).
     """
     for name, node in net.nodes.items():
-        if node.input:
-            raise ModelError(f"backend='fused' does not take input nodes ({name!r}); use backend='generic'")
+        if _needs_gradients(node):
+            raise ModelError(f"node {name!r} has parameters that require gradients (msp.fit(engine='smc')): the "
+                             f"planned kernels precompute detached tables, the per-node engine differentiates")
+        if node.input and method != "bootstrap":
+            raise ModelError(f"the planned Gaussian block has no exogenous term: input node {name!r} runs on the "
+                             f"per-node engine with method {method!r}")
         if method != "bootstrap" and isinstance(node.space, Real) and node.static:
             raise ModelError(f"the planned Gaussian block has no static real node ({name!r}); the per-node engine "
                              f"carries it")
@@ -390,6 +395,16 @@ def _refuse_for_fused(net: DBN, method: str = "bootstrap") -> None:
                 raise ModelError(f"backend='fused' needs positive independent noise and unindexed weights; node "
                                  f"{name!r} has a full covariance, zero noise or mode-indexed weights: use "
                                  f"backend='generic'")
+
+
+def _needs_gradients(node) -> bool:
+    """Whether a tensor of the node's CPDs (a learnable ``Param`` being fitted) requires gradients."""
+    for cpd in (node.init, node.cpd):
+        for value in vars(cpd).values() if cpd is not None else ():
+            values = value if isinstance(value, (list, tuple)) else (value,)
+            if any(isinstance(v, torch.Tensor) and v.requires_grad for v in values):
+                return True
+    return False
 
 
 def _ess_threshold(ess_threshold, qmc: bool) -> float:

@@ -103,7 +103,7 @@ def discrete_kernels(node, cpd, spaces, constants):
     return sample, log_prob
 
 
-def _scale_spec(node, cpd, spaces, constants):
+def _scale_spec(node, cpd, spaces, constants, dtype=torch.float32):
     """The noise scale: a float, a ``(D, 1, 1)`` tensor, or ``(row_fn, (D, C) table)`` per discrete row."""
     dim = spaces[node].dim
     if isinstance(cpd, cpds.Attractor):
@@ -119,9 +119,9 @@ def _scale_spec(node, cpd, spaces, constants):
         table, refs = cpd.scale.double().expand(dim).reshape(1, dim), []
     if table.shape[0] == 1 or bool((table == table[:1]).all()):
         first = table[0]
-        return float(first[0]) if bool((first == first[0]).all()) else first.reshape(dim, 1, 1).float()
+        return float(first[0]) if bool((first == first[0]).all()) else first.reshape(dim, 1, 1).to(dtype)
     row, _, _ = _rows(cpd, refs, spaces, constants)
-    return row, table.t().contiguous().float()
+    return row, table.t().contiguous().to(dtype)
 
 
 def _flat(ref, current, previous):
@@ -137,7 +137,7 @@ def _gathered(table, rows, out=None):
     return torch.index_select(table, 1, rows.reshape(-1)).reshape(table.shape[0], *rows.shape)
 
 
-def mean_kernel(node, cpd, spaces, constants):
+def mean_kernel(node, cpd, spaces, constants, dtype=torch.float32):
     """``fn(current, previous, out) -> mean`` (into ``out`` when given) of a real CPD's Gaussian."""
     if isinstance(cpd, cpds.Gaussian):
         parent = _lookup(cpd.parents[0])
@@ -148,20 +148,20 @@ def mean_kernel(node, cpd, spaces, constants):
         return lambda current, previous, out: torch.add(state(current, previous), control(current, previous),
                                                         alpha=dt, **({} if out is None else {"out": out}))
     if isinstance(cpd, cpds.Attractor):
-        return _attractor_mean(node, cpd)
+        return _attractor_mean(node, cpd, dtype)
     if isinstance(cpd, cpds.Persist):
         parent = _lookup(cpd.parents[0])
         return lambda current, previous, out: out.copy_(parent(current, previous))
-    return _linear_mean(node, cpd, spaces, constants)
+    return _linear_mean(node, cpd, spaces, constants, dtype)
 
 
-def _attractor_mean(node, cpd):
+def _attractor_mean(node, cpd, dtype=torch.float32):
     """``gain_i (targets_i - x)``; a shared gain is folded into the target rows."""
     state, action = _lookup(cpd.parents[0]), _lookup(cpd.parents[1])
     targets = cpd.targets.double()
     if cpd.gain.dim() == 0:
         gain = float(cpd.gain)
-        rows = (gain * targets).t().contiguous().float()
+        rows = (gain * targets).t().contiguous().to(dtype)
 
         def shared(current, previous, out):
             if out is None:
@@ -172,7 +172,7 @@ def _attractor_mean(node, cpd):
             return mean.add_(state(current, previous), alpha=-gain)
 
         return shared
-    rows, gains = targets.t().contiguous().float(), cpd.gain.float()
+    rows, gains = targets.t().contiguous().to(dtype), cpd.gain.to(dtype)
 
     def per_action(current, previous, out):
         index = action(current, previous)
@@ -183,13 +183,13 @@ def _attractor_mean(node, cpd):
     return per_action
 
 
-def _linear_mean(node, cpd, spaces, constants):
+def _linear_mean(node, cpd, spaces, constants, dtype=torch.float32):
     """``sum_p W_p parent_p + bias[discrete parents]`` as ``mm`` / ``addmm`` over ``(D, B P)``."""
     dim = spaces[node].dim
-    weights = [(w.float().contiguous(), _lookup(cpd.parents[i])) for w, i in zip(cpd.weights, cpd.real_index)]
+    weights = [(w.to(dtype).contiguous(), _lookup(cpd.parents[i])) for w, i in zip(cpd.weights, cpd.real_index)]
     refs = [cpd.parents[i] for i in cpd.discrete_index]
     row, configs, keep = _rows(cpd, refs, spaces, constants)
-    bias = _reduce(cpd.bias.double(), keep + [True]).reshape(configs, dim).t().contiguous().float()
+    bias = _reduce(cpd.bias.double(), keep + [True]).reshape(configs, dim).t().contiguous().to(dtype)
 
     def mean(current, previous, out):
         first = next(iter(current.values()))
@@ -206,14 +206,14 @@ def _linear_mean(node, cpd, spaces, constants):
     return mean
 
 
-def real_kernels(node, cpd, spaces, constants):
+def real_kernels(node, cpd, spaces, constants, dtype=torch.float32):
     """``(sample_fn, log_prob_fn, constant)`` of a real node: mean plus scaled noise, diagonal Gaussian density.
 
     ``log_prob_fn(current, previous, value, mask=None)``: ``mask`` ``(D, B, 1)`` (1 observed, 0 missing)
     restricts the density to the observed coordinates; ``constant`` is that of all ``D`` coordinates.
     """
-    mean = mean_kernel(node, cpd, spaces, constants)
-    scale = _scale_spec(node, cpd, spaces, constants)
+    mean = mean_kernel(node, cpd, spaces, constants, dtype)
+    scale = _scale_spec(node, cpd, spaces, constants, dtype)
     dim = spaces[node].dim
     half_log_two_pi = 0.5 * math.log(2 * math.pi)
 
@@ -258,17 +258,22 @@ def real_kernels(node, cpd, spaces, constants):
     return sample, log_prob, constant
 
 
-def build_slice(net, order, first, spaces, constants, allocated, block=None) -> FusedSlice:
+def build_slice(net, order, first, spaces, constants, allocated, block=None, dtype=torch.float32) -> FusedSlice:
     """The kernels of slice 0 (``first``) or of slices ``t >= 1``; with ``block`` (a ``GaussianBlock``) the
-    real nodes are left to it."""
+    real nodes are left to it; ``dtype``: that of the real values (float32, or float64)."""
     kernels, observations, noise_rows, uniform_rows = [], [], {}, {}
     kinds = {"real": block is not None and bool(block.latent_rows), "discrete": False}
-    pending_persist = []
+    pending_persist, inputs = [], []
     for name in order:
         node = net.nodes[name]
+        if node.input:   # the engine copies the frame's value in (``FusedSlice.inputs``); a new value each frame
+            if name not in constants:
+                inputs.append(name)
+                kinds["discrete" if isinstance(node.space, Discrete) else "real"] = True
+            continue
         if block is not None and isinstance(node.space, Real):
             continue
-        cpd = (node.slice0_cpd() if first else node.step_cpd()).cast(torch.float32, torch.get_default_device())
+        cpd = (node.slice0_cpd() if first else node.step_cpd()).cast(dtype, torch.get_default_device())
         if not isinstance(cpd, SUPPORTED):
             raise ModelError(f"node {name!r} has a {cpd.family} CPD, which the fused backend does not support "
                              f"(it runs Table, Persist, Sticky, Gaussian, LinearGaussian, Attractor, Kinematic); "
@@ -278,7 +283,7 @@ def build_slice(net, order, first, spaces, constants, allocated, block=None) -> 
             if discrete:
                 fn, constant = discrete_kernels(name, cpd, spaces, constants)[1], 0.0
             else:
-                _, fn, constant = real_kernels(name, cpd, spaces, constants)
+                _, fn, constant = real_kernels(name, cpd, spaces, constants, dtype)
             observations.append((name, fn, constant))
         elif name in constants:
             continue
@@ -291,7 +296,7 @@ def build_slice(net, order, first, spaces, constants, allocated, block=None) -> 
             kernels.append(discrete_kernels(name, cpd, spaces, constants)[0])
             uniform_rows[name], kinds["discrete"] = len(uniform_rows), True
         else:
-            kernels.append(real_kernels(name, cpd, spaces, constants)[0])
+            kernels.append(real_kernels(name, cpd, spaces, constants, dtype)[0])
             start = max((stop for _, stop in noise_rows.values()), default=0)
             noise_rows[name], kinds["real"] = (start, start + node.space.dim), True
     # A kind whose buffer is not swapped keeps its Persist values where they are: no copy.
@@ -299,7 +304,8 @@ def build_slice(net, order, first, spaces, constants, allocated, block=None) -> 
         if kinds["discrete" if discrete else "real"]:
             kernels.insert(0, lambda current, previous, noise, name=name, parent=parent:
                            current[name].copy_(parent(current, previous)))
-    return FusedSlice(kernels, observations, noise_rows, uniform_rows, kinds["real"], kinds["discrete"], block)
+    return FusedSlice(kernels, observations, noise_rows, uniform_rows, kinds["real"], kinds["discrete"], block,
+                      tuple(inputs))
 
 
 def _check_observed_parents(net: DBN, structure) -> None:
@@ -352,22 +358,24 @@ def plan_program(net: DBN, num_particles: int, allocation=None, dtype=torch.floa
             if name not in constants:
                 allocated[name] = values
         log_weights = log_weights - allocation.log_proposal.to(log_weights.device)
-    checker = ObservationChecker({n: spaces[n] for n in structure.observed}, dtype=dtype)
-    blocks = (None, None)
+    checker = ObservationChecker({n: spaces[n] for n in structure.observed}, dtype=dtype,
+                                 inputs={n: spaces[n] for n in structure.inputs})
+    inputs = frozenset(structure.inputs)
+    blocks, values_dtype = (None, None), dtype
     if method != "bootstrap":
         size = max((stop for _, stop in real_slots.values()), default=0)
         blocks = tuple(plan_block(net, order, first, spaces, real_slots, constants, size, carried_rows[0])
                        for order, first in ((structure.slice0, True), (structure.step_order, False)))
-        dtype = torch.float64 if method == "rao_blackwell" else dtype
+        values_dtype = torch.float64 if method == "rao_blackwell" else dtype
     return FusedProgram(
         real_slots=real_slots, discrete_slots={n: j for j, n in enumerate(discrete)}, constants=constants,
-        discrete_cards={n: spaces[n].card for n in latent if isinstance(spaces[n], Discrete)},
-        real_dims={n: spaces[n].dim for n in real_slots}, slice0_nodes=frozenset(structure.slice0),
-        observed_real={n: isinstance(spaces[n], Real) for n in structure.observed},
-        first=build_slice(net, structure.slice0, True, spaces, constants, allocated, blocks[0]),
-        step=build_slice(net, structure.step_order, False, spaces, constants, {}, blocks[1]),
-        sequence_fn=checker.sequence, initial_log_weights=log_weights, carried_rows=carried_rows, dtype=dtype,
-        frame_fn=checker.frame, method=method)
+        discrete_cards={n: spaces[n].card for n in latent if isinstance(spaces[n], Discrete) and n not in inputs},
+        real_dims={n: spaces[n].dim for n in real_slots if n not in inputs}, slice0_nodes=frozenset(structure.slice0),
+        observed_real={n: isinstance(spaces[n], Real) for n in structure.observed + structure.inputs},
+        first=build_slice(net, structure.slice0, True, spaces, constants, allocated, blocks[0], dtype),
+        step=build_slice(net, structure.step_order, False, spaces, constants, {}, blocks[1], dtype),
+        sequence_fn=checker.sequence, initial_log_weights=log_weights, carried_rows=carried_rows,
+        dtype=values_dtype, frame_fn=checker.frame, method=method, inputs=inputs)
 
 
 def plan_block(net: DBN, order, first: bool, spaces, real_slots, constants, size: int,

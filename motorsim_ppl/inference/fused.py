@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from ..errors import InferenceError
+from .collapse import raise_first_collapse, restore_collapsed
 from .fused_block import GaussianBlock, apply_block, observed_block_values
 from .fused_buffers import Buffers, is_large
 from .fused_novelty import NoveltyPlan, NoveltyTrack, novelty_step, sequence_observed
@@ -67,6 +67,7 @@ class FusedSlice:
     swap_real: bool = True
     swap_discrete: bool = True
     block: GaussianBlock | None = None   # the slice's real nodes, proposed optimally or integrated out
+    inputs: tuple = ()   # input nodes (``net.node(..., input=True)``): each frame's given value, copied in first
 
 
 @dataclass
@@ -97,6 +98,7 @@ class FusedProgram:
     frame_fn: Callable | None = None
     device: str = "cpu"
     method: str = "bootstrap"     # "bootstrap", "optimal" (block drawn after resampling) or "rao_blackwell"
+    inputs: frozenset = frozenset()   # input nodes: slots in the buffers, values from the frame, no likelihood
 
     @property
     def real_size(self) -> int:
@@ -138,14 +140,16 @@ class FusedEngine:
         ``(log_weights, generator) -> ancestors`` (``inference/resampling.py``, as the per-node engine takes it).
     novelty : a ``NoveltyPlan`` (``inference/fused_novelty.py``): detection and rejuvenation after the
         weights are normalised, before the summaries; ``self.novelty`` is then its detector.
+    on_collapse : ``"raise"`` or ``"continue"`` (``inference/collapse.py``, shared with the per-node engine).
     """
 
     novelty = None
     spare_buffers = None   # (streams, Buffers) a small run leaves for the next one
 
     def __init__(self, program: FusedProgram, num_particles: int, ess_threshold: float = 0.5, seed: int = 0,
-                 qmc: bool = False, novelty: NoveltyPlan | None = None, resampling=None):
+                 qmc: bool = False, novelty: NoveltyPlan | None = None, resampling=None, on_collapse: str = "raise"):
         self.program, self.num_particles = program, num_particles
+        self.on_collapse = on_collapse
         # Systematic on the weights at hand (``Buffers.ancestors_of``), or a scheme of ``inference/resampling.py``.
         self.resampling = resampling or "systematic"
         self.resample_fn = None if self.resampling == "systematic" else get_scheme(self.resampling)
@@ -192,8 +196,7 @@ class FusedEngine:
             self.check_collapse(collapse.log_normaliser, first_frame=state.t)
         log_normaliser = as_column(log_normaliser, device)
         increment = log_normaliser[:, 0] + data.constant
-        if not bool(torch.isfinite(log_normaliser).all()):
-            self.check_collapse(log_normaliser, first_frame=state.t)
+        self.check_collapse(log_normaliser, first_frame=state.t)
         if ancestors is None:
             ancestors = torch.arange(self.num_particles, device=log_weights.device).expand(streams, -1)
         observed = data.observed
@@ -302,6 +305,8 @@ class FusedEngine:
         current = buffers.current()
         noise = buffers.draw("first" if t == 0 else "step", generator)
         buffers.begin_frame()
+        for name in part.inputs:   # (D, B, 1) or (B, 1): one value per stream, the same for every particle
+            current[name].copy_(data.values[name])
         for kernel in part.kernels:
             kernel(current, previous, noise)
         block_constant = None
@@ -310,10 +315,15 @@ class FusedEngine:
                                              slabs, row)
         # What a detector's own score may read (KLNovelty's planned score reads neither).
         scored = track is not None and not self.novelty_plan.fast
-        before = log_weights.clone() if scored else None
+        keep = self.on_collapse == "continue"   # the weights before the frame, for a stream that collapses
+        before = log_weights.clone() if scored or keep else None
         self.reweight(part, current, previous, log_weights, data)
         sqmc = self.qmc and part.block is not None
         log_normaliser, weights = buffers.normalise(log_weights, evidence=data.observed_any)
+        if keep:
+            collapsed, log_normaliser = restore_collapsed(log_weights, before, log_normaliser)
+            if collapsed is not None:
+                weights = torch.exp(log_weights)
         buffers.summarise(slabs, row, current, weights)
         square_sum = buffers.square_sum(weights)
         if track is not None:
@@ -334,7 +344,7 @@ class FusedEngine:
         ancestors = None
         if sqmc:
             finite = math.isfinite(square_sum) if streams == 1 else bool(torch.isfinite(log_normaliser).all())
-            if not finite:
+            if not finite and not keep:
                 raise Collapsed(log_normaliser)
             ancestors = buffers.sqmc_resample(log_weights, weights, resample, part.block, generator)
             block_constant = block_constant if block_constant is not None else 0.0
@@ -342,7 +352,7 @@ class FusedEngine:
         if resampled:
             # A collapsed stream's weights are NaN: no resampler can take them, so judge now. (One stream
             # cannot get here collapsed: a NaN sum of squares never exceeds the limit.)
-            if streams > 1 and not bool(torch.isfinite(log_normaliser).all()):
+            if streams > 1 and not keep and not bool(torch.isfinite(log_normaliser).all()):
                 raise Collapsed(log_normaliser)
             ancestors = buffers.resample(log_weights, weights, resample, resampled == streams, generator,
                                          self.resample_fn)
@@ -403,18 +413,11 @@ class FusedEngine:
                 log_weights.add_(density.masked_fill_(data.absent[name], 0.0))
 
     # -- the result ---------------------------------------------------------------------
-    @staticmethod
-    def check_collapse(log_normaliser, first_frame: int = 0) -> None:
-        """``InferenceError`` naming the first frame at which a stream's every weight is zero."""
-        collapsed = ~torch.isfinite(log_normaliser)
-        if bool(collapsed.any()):
-            frame = int(collapsed.any(0).nonzero()[0])
-            stream = int(collapsed[:, frame].nonzero()[0])
-            frame += first_frame
-            raise InferenceError(
-                f"frame {frame}: no particle can explain the evidence of stream {stream} (every weight is "
-                f"zero); check the observation at frame {frame}, widen the observation noise, or compile "
-                f"with on_collapse='continue' to get -inf log-evidence instead")
+    def check_collapse(self, log_normaliser, first_frame: int = 0) -> None:
+        """``InferenceError`` naming the first frame at which a stream's every weight is zero (``collapse.py``);
+        nothing with ``on_collapse="continue"``, where such a stream's evidence is ``-inf``."""
+        if self.on_collapse == "raise":
+            raise_first_collapse(log_normaliser, first_frame)
 
     @staticmethod
     def _trace(values, dtype):

@@ -94,6 +94,8 @@ def frame_data(program, values: dict, present: dict, start: int = 0) -> Frames:
         mask, real = present[name], program.observed_real[name]
         per_frame[name] = (value.permute(1, 2, 0).unsqueeze(-1) if real else value.t().unsqueeze(-1)) \
             .contiguous().unbind(0)
+        if name in getattr(program, "inputs", ()):   # given every frame (checked), never evidence
+            continue
         if real:   # (T, B, D): the coordinates observed, for the block's and the novelty detector's NumPy
             coordinates[name] = mask.cpu().numpy().transpose(1, 0, 2)
         if bool(mask.all()):
@@ -178,7 +180,8 @@ class Slabs:
             if self.shared_cov is not None:   # within-particle spread: the block's Gaussian
                 cov_all += self.shared_cov.transpose(0, 1)
             for name, (a, b) in program.real_slots.items():
-                means[name], covs[name] = mean_all[:, :, a:b], cov_all[:, :, a:b, a:b]
+                if name in program.real_dims:   # (an input node has a slot, but no summary)
+                    means[name], covs[name] = mean_all[:, :, a:b], cov_all[:, :, a:b, a:b]
         if self.start == 0:
             for name in absent0 & set(marginals):
                 marginals[name][:, 0], active[name][:, 0] = math.nan, 0

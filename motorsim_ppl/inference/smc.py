@@ -26,8 +26,8 @@ from typing import Any, Protocol, runtime_checkable
 
 import torch
 
-from ..errors import InferenceError
 from . import qmc
+from .collapse import collapse_error, restore_collapsed
 from .readout import SummaryReadout
 from .resampling import effective_sample_size, get_scheme, inverse_cdf, preserving
 
@@ -302,14 +302,11 @@ class SMCEngine:
         return -math.log(self.num_particles)
 
     def _collapse(self, state, collapsed, log_weights, log_evidence):
-        stream = int(collapsed.nonzero()[0])
+        """``collapse.py``: raise naming the frame, or keep the previous weights with ``-inf`` evidence."""
         if self.on_collapse == "raise":
-            raise InferenceError(
-                f"frame {state.t}: no particle can explain the evidence of stream {stream} (every weight is "
-                f"zero); check the observation at frame {state.t}, widen the observation noise, or compile "
-                f"with on_collapse='continue' to get -inf log-evidence instead")
-        # Treat the frame as missing for the collapsed streams: keep the previous weights.
-        log_weights = torch.where(collapsed.unsqueeze(-1), state.log_weights, log_weights)
+            raise collapse_error(state.t, int(collapsed.nonzero()[0]))
+        log_normaliser = torch.where(collapsed, -math.inf, 0.0).double()
+        restore_collapsed(log_weights, state.log_weights, log_normaliser)
         log_evidence = torch.where(collapsed, torch.full_like(log_evidence, -math.inf), log_evidence)
         return log_weights, log_evidence
 

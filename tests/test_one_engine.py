@@ -1,0 +1,171 @@
+"""Options moved from the per-node engine (``smc.py``) onto the planned kernels (``fused.py``; issue 13, one engine).
+
+For each: the planned engine runs it (``smc.engine`` is a ``FusedEngine`` and ``repr`` names no per-node engine),
+and its answer agrees with the exact one within Monte Carlo error. The error is measured, not assumed: one run
+filters ``B`` copies of the same clip as independent streams, each stream gives one statistic ``d_b`` (its summed
+error against the exact filter), and ``|mean d| <= K_SIGMA * sd(d) / sqrt(B)`` (a t-test of "no bias", fixed seed).
+Breaking each feature once (inputs not copied in, collapsed weights not restored, float32 tables under float64
+values) fails these tests; see the report of issue 13.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import motorsim_ppl as msp
+from motorsim_ppl import cpd
+from motorsim_ppl.inference.fused import FusedEngine
+from motorsim_ppl.inference.smc import SMCEngine
+
+K_SIGMA = 4.0
+STREAMS = 16
+A = np.array([[1.0, 0.1], [0.0, 0.95]])
+B = np.array([[0.0], [0.5]])
+
+
+def control_net(observation_scale=0.3):
+    """x_t = A x_{t-1} + B u_t + N(0, 0.15^2 I), y_t = x_t + N(0, s^2 I), u an input (diagonal noise throughout)."""
+    net = msp.DBN("control")
+    net.node("u", msp.Real(1), input=True)
+    net.node("x", msp.Real(2), init=cpd.LinearGaussian([], np.zeros(2), 1.0),
+             cpd=cpd.LinearGaussian([A, B], np.zeros(2), 0.15, given=["x[t-1]", "u"]))
+    net.node("y", msp.Real(2), cpd=cpd.Gaussian(observation_scale, given=["x"]), observed=True)
+    return net
+
+
+def control_clip(frames=15):
+    rng = np.random.default_rng(2)
+    u = torch.tensor(rng.normal(size=(frames, 1)))
+    y = msp.simulate(control_net(), frames=frames, seed=3, dtype=torch.float64, inputs={"u": u})["y"]
+    return {"y": y, "u": u}
+
+
+def replicated(observations: dict, streams: int = STREAMS) -> dict:
+    return {n: v.expand(streams, *v.shape) for n, v in observations.items()}
+
+
+def bias_sigmas(per_stream: torch.Tensor) -> float:
+    """``|mean d| / (sd(d) / sqrt(B))`` of per-stream statistics ``d`` ``(B,)``."""
+    d = per_stream.double()
+    return float(d.mean().abs() / (d.std() / math.sqrt(d.numel())))
+
+
+def assert_planned(smc) -> None:
+    assert isinstance(smc.engine, FusedEngine), repr(smc)
+    assert "per-node" not in repr(smc)
+
+
+# -- input nodes ------------------------------------------------------------------------------------------------
+def test_input_nodes_run_on_the_planned_engine_and_match_the_kalman_filter():
+    observations = control_clip()
+    exact = msp.exact(control_net()).run(observations)
+    smc = msp.compile(control_net(), particles=1000, seed=0, proposal="bootstrap")
+    assert_planned(smc)
+    result = smc.run(replicated(observations))
+    error = (result.mean("x") - exact.mean("x")).sum((1, 2))             # (B,): summed over frames and dims
+    assert bias_sigmas(error) < K_SIGMA, error
+    evidence = result.log_evidence - float(exact.log_evidence)
+    assert bias_sigmas(evidence) < K_SIGMA, evidence
+    assert "u" not in result.means   # an input is given, not inferred: no summary (as on the per-node engine)
+    # Online, the input arrives with each frame: the same bits as the run.
+    state = smc.init()
+    for t in range(observations["y"].shape[0]):
+        state = smc.step(state, {"y": observations["y"][t], "u": observations["u"][t]})
+    single = smc.run(observations)
+    assert float(state.log_evidence) == float(single.log_evidence)
+
+
+def test_a_discrete_input_selects_the_planned_table_row():
+    """k_t chooses the emission table: with k given, the bootstrap HMM filter matches the forward algorithm."""
+    prior, move = np.array([0.6, 0.4]), np.array([[0.9, 0.1], [0.2, 0.8]])
+    emissions = np.array([[[0.9, 0.1], [0.3, 0.7]], [[0.5, 0.5], [0.1, 0.9]]])   # (k, h, o)
+    net = msp.DBN("hmm-input")
+    net.node("k", msp.Discrete(2), input=True)
+    net.node("h", msp.Discrete(2), init=cpd.Table(prior), cpd=cpd.Table(move, given=["h[t-1]"]))
+    net.node("o", msp.Discrete(2), cpd=cpd.Table(emissions, given=["k", "h"]), observed=True)
+    observations = {"o": torch.tensor([1, 1, 0, 1, 1, 0, 0, 1]), "k": torch.tensor([0, 1, 1, 0, 1, 0, 1, 1])}
+    exact = msp.exact(net).run(observations)
+    smc = msp.compile(net, particles=500, seed=1, proposal="bootstrap")
+    assert_planned(smc)
+    result = smc.run(replicated(observations))
+    assert bias_sigmas((result.marginal("h")[..., 0] - exact.marginal("h")[:, 0]).sum(1)) < K_SIGMA
+    assert bias_sigmas(result.log_evidence - float(exact.log_evidence)) < K_SIGMA
+
+
+def test_input_nodes_with_a_gaussian_block_stay_on_the_per_node_engine():
+    smc = msp.compile(control_net(), particles=50, proposal="optimal")
+    assert isinstance(smc.engine, SMCEngine) and "per-node engine" in repr(smc)
+
+
+# -- on_collapse="continue" ----------------------------------------------------------------------------------------
+def impossible_hmm():
+    net = msp.DBN("hmm")
+    net.node("h", msp.Discrete(3), init=cpd.Table([0.5, 0.3, 0.2]),
+             cpd=cpd.Table([[0.8, 0.1, 0.1], [0.15, 0.7, 0.15], [0.1, 0.2, 0.7]], given=["h[t-1]"]))
+    net.node("o", msp.Discrete(4), cpd=cpd.Table([[0.7, 0.2, 0.1, 0.0], [0.1, 0.6, 0.3, 0.0],
+                                                  [0.2, 0.1, 0.7, 0.0]], given=["h"]), observed=True)
+    return net
+
+
+@pytest.mark.parametrize("streams", [1, STREAMS])
+def test_on_collapse_continue_runs_planned_and_matches_the_forward_algorithm(streams):
+    """A stream whose frame 3 no state can emit: -inf evidence, the frame treated as missing, as the exact engine."""
+    clean, broken = [0, 1, 2, 0, 0, 1, 2], [0, 1, 2, 3, 0, 1, 2]
+    exact = msp.exact(impossible_hmm(), on_collapse="continue").run({"o": torch.tensor([clean, broken])})
+    smc = msp.compile(impossible_hmm(), particles=1000, seed=0, proposal="bootstrap", on_collapse="continue")
+    assert_planned(smc)
+    for row, clip in enumerate((clean, broken)):
+        result = smc.run({"o": torch.tensor([clip] * streams)})
+        marginal = result.marginal("h").reshape(streams, len(clip), 3)
+        assert not bool(torch.isnan(marginal).any())
+        torch.testing.assert_close(marginal.sum(-1), torch.ones(streams, len(clip), dtype=torch.float64))
+        evidence = result.log_evidence.reshape(streams)
+        if row:
+            assert bool((evidence == -math.inf).all())
+            assert bool((result.log_evidence_increments.reshape(streams, -1)[:, 3] == -math.inf).all())
+        else:
+            assert bool(torch.isfinite(evidence).all())
+        if streams > 1:
+            assert bias_sigmas((marginal[..., 0] - exact.marginal("h")[row, :, 0]).sum(1)) < K_SIGMA
+    with pytest.raises(msp.InferenceError, match="frame 3: .* stream 1"):
+        msp.compile(impossible_hmm(), particles=100, proposal="bootstrap").run({"o": torch.tensor([clean, broken])})
+
+
+def test_on_collapse_continue_keeps_the_collapsed_stream_online():
+    smc = msp.compile(impossible_hmm(), particles=200, seed=0, proposal="bootstrap", on_collapse="continue")
+    state = smc.init()
+    for value in [0, 3, 1]:
+        state = smc.step(state, {"o": torch.tensor(value)})
+    assert float(state.log_evidence) == -math.inf and not bool(torch.isnan(state.log_weights).any())
+    assert float(smc.run({"o": torch.tensor([0, 3, 1])}).log_evidence) == -math.inf
+
+
+# -- float64 --------------------------------------------------------------------------------------------------------
+def test_float64_runs_on_the_planned_engine_in_float64_and_matches_the_kalman_filter():
+    observations = control_clip()
+    exact = msp.exact(control_net()).run(observations)
+    smc = msp.compile(control_net(), particles=1000, seed=0, proposal="bootstrap", dtype=torch.float64)
+    assert_planned(smc)
+    assert smc.engine.program.dtype == torch.float64
+    state = smc.step(smc.init(), {"y": observations["y"][0], "u": observations["u"][0]})
+    assert state.values["x"].dtype == torch.float64
+    result = smc.run(replicated(observations))
+    assert bias_sigmas((result.mean("x") - exact.mean("x")).sum((1, 2))) < K_SIGMA
+    assert bias_sigmas(result.log_evidence - float(exact.log_evidence)) < K_SIGMA
+
+
+@pytest.mark.parametrize("method", [dict(proposal="optimal"), dict(rao_blackwellize=True)])
+def test_float64_gaussian_block_methods_run_planned(method):
+    from motorsim_ppl.models import demonstrators, reaching
+
+    targets = demonstrators.layout(3)
+    net = reaching.build(targets)
+    z = demonstrators.human_reach(targets, 1, frames=12, seed=0).z
+    exact = msp.exact(net).run({"z": z})
+    smc = msp.compile(net, particles=300, seed=0, dtype=torch.float64, **method)
+    assert_planned(smc)
+    result = smc.run({"z": z.double().expand(STREAMS, *z.shape)})
+    assert bias_sigmas((result.marginal("i")[..., 1] - exact.marginal("i")[:, 1]).sum(1)) < K_SIGMA
