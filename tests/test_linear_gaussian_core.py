@@ -178,14 +178,20 @@ def test_input_declarations_and_specs(tmp_path):
         net.node("v", msp.Real(1), input=True, init=cpd.LinearGaussian([], np.zeros(1), 1.0))
 
 
-def test_discrete_input_indexes_a_table_in_the_exact_discrete_engine():
-    """A time-varying emission chosen by an input k_t: the evidence is the HMM's with E[k_t]."""
+def input_hmm():
+    """An HMM whose emission table is chosen by an input k_t; ``(net, prior, move, emissions (k, h, o))``."""
     prior, move = np.array([0.6, 0.4]), np.array([[0.9, 0.1], [0.2, 0.8]])
     emissions = np.array([[[0.9, 0.1], [0.3, 0.7]], [[0.5, 0.5], [0.1, 0.9]]])   # (k, h, o)
     net = msp.DBN("hmm-input")
     net.node("k", msp.Discrete(2), input=True)
     net.node("h", msp.Discrete(2), init=cpd.Table(prior), cpd=cpd.Table(move, given=["h[t-1]"]))
     net.node("o", msp.Discrete(2), cpd=cpd.Table(emissions, given=["k", "h"]), observed=True)
+    return net, prior, move, emissions
+
+
+def test_discrete_input_indexes_a_table_in_the_exact_discrete_engine():
+    """A time-varying emission chosen by an input k_t: the evidence is the HMM's with E[k_t]."""
+    net, prior, move, emissions = input_hmm()
     k, o = np.array([0, 1, 1, 0, 1]), np.array([1, 1, 0, 1, 1])
     alpha, log_evidence = prior * emissions[k[0], :, o[0]], 0.0
     for t in range(len(o)):

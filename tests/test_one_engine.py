@@ -14,6 +14,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from test_linear_gaussian_core import input_hmm
 
 import motorsim_ppl as msp
 from motorsim_ppl import cpd
@@ -80,12 +81,7 @@ def test_input_nodes_run_on_the_planned_engine_and_match_the_kalman_filter():
 
 def test_a_discrete_input_selects_the_planned_table_row():
     """k_t chooses the emission table: with k given, the bootstrap HMM filter matches the forward algorithm."""
-    prior, move = np.array([0.6, 0.4]), np.array([[0.9, 0.1], [0.2, 0.8]])
-    emissions = np.array([[[0.9, 0.1], [0.3, 0.7]], [[0.5, 0.5], [0.1, 0.9]]])   # (k, h, o)
-    net = msp.DBN("hmm-input")
-    net.node("k", msp.Discrete(2), input=True)
-    net.node("h", msp.Discrete(2), init=cpd.Table(prior), cpd=cpd.Table(move, given=["h[t-1]"]))
-    net.node("o", msp.Discrete(2), cpd=cpd.Table(emissions, given=["k", "h"]), observed=True)
+    net = input_hmm()[0]
     observations = {"o": torch.tensor([1, 1, 0, 1, 1, 0, 0, 1]), "k": torch.tensor([0, 1, 1, 0, 1, 0, 1, 1])}
     exact = msp.exact(net).run(observations)
     smc = msp.compile(net, particles=500, seed=1, proposal="bootstrap")
