@@ -184,7 +184,7 @@ def test_bad_observations_and_unsupported_options_raise():
         smc.step(smc.init(), {"z": torch.zeros(3)})
     assert isinstance(smc.engine, FusedEngine)
     # Options the kernels lack run on the per-node engine, with the same method name.
-    other = msp.compile(net, particles=50, proposal="bootstrap", preserve="i")
+    other = msp.compile(net, particles=50, proposal="bootstrap", qmc=True)   # SQMC for the bootstrap
     assert isinstance(other.engine, SMCEngine) and other.method == "bootstrap"
     with pytest.raises(msp.ModelError, match="backend"):
         msp.compile(net, backend="turbo")

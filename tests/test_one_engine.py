@@ -165,3 +165,46 @@ def test_float64_gaussian_block_methods_run_planned(method):
     assert_planned(smc)
     result = smc.run({"z": z.double().expand(STREAMS, *z.shape)})
     assert bias_sigmas((result.marginal("i")[..., 1] - exact.marginal("i")[:, 1]).sum(1)) < K_SIGMA
+
+
+# -- preserve= --------------------------------------------------------------------------------------------------
+def hypotheses_net():
+    """A static hypothesis i (4 values) pulls x_t towards its level; y_t = x_t + noise (exact: a Kalman bank)."""
+    net = msp.DBN("levels")
+    net.node("i", msp.Discrete(4), init=cpd.Table([0.4, 0.3, 0.2, 0.1]), cpd=cpd.Persist())
+    net.node("x", msp.Real(1), init=cpd.LinearGaussian([], np.zeros(1), 1.0),
+             cpd=cpd.LinearGaussian([0.7 * np.ones((1, 1))], 0.3 * np.arange(4.0).reshape(4, 1), 0.3,
+                                    given=["x[t-1]", "i"]))
+    net.node("y", msp.Real(1), cpd=cpd.Gaussian(0.4, given=["x"]), observed=True)
+    return net
+
+
+def test_preserve_runs_on_the_planned_engine_keeps_every_hypothesis_and_matches_the_exact_bank():
+    y = msp.simulate(hypotheses_net(), frames=20, seed=5, dtype=torch.float64)["y"]
+    exact = msp.exact(hypotheses_net()).run({"y": y})
+    smc = msp.compile(hypotheses_net(), particles=200, seed=0, preserve="i", proposal="bootstrap")
+    assert_planned(smc)
+    result = smc.run({"y": y.expand(STREAMS, *y.shape)})
+    marginal = result.marginal("i")                                        # (B, T, 4)
+    # i is static: a value whose mass exceeded the threshold at frame t still has particles at t + 1.
+    assert bool(((marginal[:, 1:] > 0) | (marginal[:, :-1] <= 1e-4)).all())
+    for value in range(4):
+        assert bias_sigmas((marginal[..., value] - exact.marginal("i")[:, value]).sum(1)) < K_SIGMA, value
+    assert bias_sigmas(result.log_evidence - float(exact.log_evidence)) < K_SIGMA
+    # Both engines draw the same numbers in the same order here: the per-node engine's answer to round-off.
+    reference = msp.compile(hypotheses_net(), particles=200, seed=0, preserve="i", proposal="bootstrap",
+                            backend="generic").run({"y": y.expand(STREAMS, *y.shape)})
+    assert float((reference.marginal("i") - marginal).abs().max()) < 1e-5
+
+
+def test_preserve_with_rao_blackwellisation_is_the_per_node_engine_run_on_kernels():
+    """Static i, 50 Kalman filters per value: preserving resampling is all but deterministic here, so the planned
+    and the per-node engine agree to float32 round-off, and both to the exact bank within 1e-4 (9e-3 without)."""
+    y = msp.simulate(hypotheses_net(), frames=20, seed=5, dtype=torch.float64)["y"]
+    exact = msp.exact(hypotheses_net()).run({"y": y}).marginal("i")
+    planned, reference = (msp.compile(hypotheses_net(), particles=200, seed=0, preserve="i", rao_blackwellize=True,
+                                      backend=backend) for backend in ("fused", "generic"))
+    assert_planned(planned) and isinstance(reference.engine, SMCEngine)
+    ours, theirs = planned.run({"y": y}).marginal("i"), reference.run({"y": y}).marginal("i")
+    assert float((ours - theirs).abs().max()) < 1e-6
+    assert float((ours - exact).abs().max()) < 1e-4

@@ -72,3 +72,17 @@ def test_counting_systematic_equals_the_search_path():
         grid = (torch.arange(num, dtype=torch.float64) + offset) / num
         searched = resampling.inverse_cdf(logits, grid)
         assert counted is not None and torch.equal(counted, searched)
+
+
+def test_preserving_keeps_every_live_label_when_lifting_small_ones_overshoots():
+    """Masses 0.76, 0.2387, 8e-4, 1.06e-4 over 200 particles: floors 152 + 47 + 0 + 0, lifted to 201 > P. Every label
+    above the threshold keeps an offspring, and the offspring's weights still sum to each label's mass."""
+    masses = torch.tensor([0.76, 0.2387, 8e-4, 1.06e-4], dtype=torch.float64)
+    masses = masses / masses.sum()
+    labels = torch.arange(4).repeat_interleave(50).unsqueeze(0)                 # 50 particles per label
+    log_weights = torch.log(masses[labels] / 50)
+    ancestors, new = resampling.preserving(log_weights, labels, 4, 1e-4, torch.Generator().manual_seed(0))
+    kept = labels.gather(1, ancestors)
+    assert set(kept[0].tolist()) == {0, 1, 2, 3}
+    by_label = torch.zeros(1, 4, dtype=torch.float64).scatter_add_(1, kept, new.exp())
+    torch.testing.assert_close(by_label[0], masses, rtol=1e-12, atol=0)

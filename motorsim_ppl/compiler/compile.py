@@ -327,7 +327,8 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
     if kernels is None:
         return CompiledSMC(net, reference, method, device=device, planning_ms=_since(started))
     engine = FusedEngine(kernels, particles, _ess_threshold(ess_threshold, qmc), seed, qmc=qmc,
-                         novelty=novelty_kernels, resampling=resampling, on_collapse=on_collapse)
+                         novelty=novelty_kernels, resampling=resampling, on_collapse=on_collapse, preserve=preserve,
+                         preserve_threshold=float(preserve_threshold))
     compiled = CompiledSMC(net, engine, method, device=device, planning_ms=_since(started))
     compiled.reference_engine = reference
     return compiled
@@ -338,14 +339,13 @@ def kernel_refusal(net: DBN, method: str, options: dict) -> str | None:
 
     The kernels cover the bootstrap, optimal and Rao-Blackwellised filters over Table/Persist/Sticky/
     Gaussian/LinearGaussian/Attractor/Kinematic nodes with diagonal positive noise, input nodes (bootstrap),
-    any resampling scheme of ``inference/resampling.py``, novelty detectors (``novelty_plan.novelty_refusal``),
+    any resampling scheme of ``inference/resampling.py`` and ``preserve``, novelty detectors (``novelty_plan.novelty_refusal``),
     float32 or float64 values and either ``on_collapse``; anything else runs on the per-node engine
     (``smc.py``). docs/engine.md tabulates every condition that falls back, and where it is decided.
     """
     if method not in ("bootstrap", "optimal", "rao_blackwell"):
         return f"method {method!r}"
     asked = {"novelty": options["novelty"] is not None and novelty_refusal(options["novelty"], method) is not None,
-             "preserve": options["preserve"] is not None,
              "qmc": method != "optimal" and bool(_use_qmc(options["qmc"], method, options["resampling"],
                                                           options["preserve"])),
              "dtype": options["dtype"] not in (torch.float32, torch.float64)}

@@ -36,7 +36,7 @@ from .fused_block import GaussianBlock, apply_block, observed_block_values
 from .fused_buffers import Buffers, is_large
 from .fused_novelty import NoveltyPlan, NoveltyTrack, novelty_step, sequence_observed
 from .fused_state import FrameData, FusedState, StepInfo, frame_data, summary_slabs
-from .resampling import get_scheme
+from .resampling import get_scheme, preserving
 from .results import FilterResult
 
 # Runs of up to this many particles in all keep their buffers for the next run (larger ones are bound by
@@ -141,15 +141,19 @@ class FusedEngine:
     novelty : a ``NoveltyPlan`` (``inference/fused_novelty.py``): detection and rejuvenation after the
         weights are normalised, before the summaries; ``self.novelty`` is then its detector.
     on_collapse : ``"raise"`` or ``"continue"`` (``inference/collapse.py``, shared with the per-node engine).
+    preserve : a discrete latent whose values with mass above ``preserve_threshold`` keep a particle through
+        resampling (``resampling.preserving``, as on the per-node engine).
     """
 
     novelty = None
     spare_buffers = None   # (streams, Buffers) a small run leaves for the next one
 
     def __init__(self, program: FusedProgram, num_particles: int, ess_threshold: float = 0.5, seed: int = 0,
-                 qmc: bool = False, novelty: NoveltyPlan | None = None, resampling=None, on_collapse: str = "raise"):
+                 qmc: bool = False, novelty: NoveltyPlan | None = None, resampling=None, on_collapse: str = "raise",
+                 preserve: str | None = None, preserve_threshold: float = 1e-4, preserve_power: float = 1.0):
         self.program, self.num_particles = program, num_particles
         self.on_collapse = on_collapse
+        self.preserve, self.preserve_threshold, self.preserve_power = preserve, preserve_threshold, preserve_power
         # Systematic on the weights at hand (``Buffers.ancestors_of``), or a scheme of ``inference/resampling.py``.
         self.resampling = resampling or "systematic"
         self.resample_fn = None if self.resampling == "systematic" else get_scheme(self.resampling)
@@ -355,12 +359,21 @@ class FusedEngine:
             if streams > 1 and not keep and not bool(torch.isfinite(log_normaliser).all()):
                 raise Collapsed(log_normaliser)
             ancestors = buffers.resample(log_weights, weights, resample, resampled == streams, generator,
-                                         self.resample_fn)
+                                         self.scheme_for(current))
         if part.block is not None and program.method == "optimal":
             buffers.draw_block(part.block, generator)   # after resampling: offspring draw distinct values
         if block_constant is not None:
             log_normaliser = log_normaliser + block_constant
         return log_normaliser, square_sum, resample, ancestors
+
+    def scheme_for(self, current: dict):
+        """This frame's resampling scheme: the compiled one, or ``resampling.preserving`` on the preserved node's
+        values ``(B, P)`` (returning its own log-weights with the ancestors)."""
+        if self.preserve is None:
+            return self.resample_fn
+        labels, card = current[self.preserve], self.program.discrete_cards[self.preserve]
+        return lambda log_weights, generator: preserving(log_weights, labels, card, self.preserve_threshold,
+                                                         generator, self.preserve_power)
 
     def detect(self, buffers, t, data, log_weights, before, weights, square_sum, increment, generator, slabs, row,
                current, track):

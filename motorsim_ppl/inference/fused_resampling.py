@@ -53,18 +53,26 @@ class Resampling:
     def resample(self, log_weights, weights, resample, every: bool, generator, scheme=None) -> torch.Tensor:
         """Resampling of the flagged streams, gathered into the spare buffers; the ancestors. Systematic, or
         ``scheme(log_weights, generator) -> (B, P)`` ancestors (``resampling.get_scheme``: the per-node engine's
-        multinomial, stratified, residual or a user callable)."""
+        multinomial, stratified, residual or a user callable). A scheme may return ``(ancestors, log-weights)``
+        (``resampling.preserving``): the offspring then carry those weights instead of ``1 / P``."""
         num = log_weights.shape[1]
+        new_log_weights = None
         if scheme is None:
             ancestors = self.ancestors_of(weights, generator)
         else:
-            ancestors = self.ancestors.copy_(scheme(log_weights, generator))
+            chosen = scheme(log_weights, generator)
+            chosen, new_log_weights = chosen if isinstance(chosen, tuple) else (chosen, None)
+            ancestors = self.ancestors.copy_(chosen)
         if not every:
             keep = torch.arange(num, device=ancestors.device).expand_as(ancestors)
             torch.where(resample.unsqueeze(-1), ancestors, keep, out=ancestors)
         self.gather_carried()
         self.sorted_ancestors = scheme is None   # systematic, or the identity where a stream kept its particles
-        if every:
+        if new_log_weights is not None and every:
+            log_weights.copy_(new_log_weights)
+        elif new_log_weights is not None:
+            torch.where(resample.unsqueeze(-1), new_log_weights, log_weights, out=log_weights)
+        elif every:
             log_weights.fill_(-math.log(num))
         else:
             log_weights.masked_fill_(resample.unsqueeze(-1), -math.log(num))

@@ -161,6 +161,11 @@ def preserving(log_weights: torch.Tensor, labels: torch.Tensor, num_labels: int,
     mass = share / share.sum(-1, keepdim=True)
     floor = torch.floor(mass * num)
     counts = torch.where(alive, floor.clamp_min(1.0), floor)
+    # Lifting small labels to one particle can overshoot P (0.76, 0.24, 8e-4, 1e-4 of 200: 152 + 47 + 1 + 1):
+    # the largest counts give the excess back, one each, rather than every label losing its guarantee.
+    excess = (counts.sum(-1, keepdim=True) - num).clamp_min(0.0)
+    by_count = torch.argsort(torch.argsort(counts, dim=-1, descending=True), dim=-1)
+    counts = counts - ((by_count < excess) & (counts > 1)).double()
     remainder = num - counts.sum(-1, keepdim=True)
     fraction = torch.where(alive, mass * num - floor, torch.full_like(mass, -1.0))
     fraction = torch.where(counts > floor, torch.full_like(mass, -1.0), fraction)  # already topped up to 1
