@@ -341,7 +341,8 @@ def kernel_refusal(net: DBN, method: str, options: dict) -> str | None:
     Gaussian/LinearGaussian/Attractor/Kinematic nodes with diagonal positive noise, input nodes (bootstrap),
     any resampling scheme of ``inference/resampling.py`` and ``preserve``, novelty detectors
     (``novelty_plan.novelty_refusal``), float32 or float64 values and either ``on_collapse``; anything else runs
-    on the per-node engine (``smc.py``). docs/engine.md tabulates every condition that falls back, and where it is decided.
+    on the per-node engine (``smc.py``). docs/engine.md tabulates every condition that falls back, and where
+    it is decided.
     """
     if method not in ("bootstrap", "optimal", "rao_blackwell"):
         return f"method {method!r}"
