@@ -172,8 +172,9 @@ def apply_block(block: GaussianBlock, frame: BlockFrame, z, current_real, previo
     rows = frame.G.shape[1]
     streams, num = current_real.shape[1:]
     latent = len(block.latent_rows)
+    previous_real, G = carried_part(block, frame, previous_real)
     if frame.G.shape[0] == 1 and block.covers_buffer and dtype == torch.float64 and is_large(streams * num):
-        return apply_shared_block(block, frame, z, current_real, previous_real, current, previous)
+        return apply_shared_block(block, frame, G, z, current_real, previous_real, current, previous)
     if frame.G.shape[0] == 1:   # one set of matrices for every stream: component-major, no per-stream products
         if block.config is None:
             out = frame.H[0].expand(rows, streams * num).clone()
@@ -182,7 +183,7 @@ def apply_block(block: GaussianBlock, frame: BlockFrame, z, current_real, previo
         grid = out.view(rows, streams, num)
         grid.add_((frame.gains[0] @ z[..., 0].t()).unsqueeze(-1))
         if previous_real is not None:
-            out.addmm_(frame.G[0], previous_real.reshape(previous_real.shape[0], -1))
+            out.addmm_(G[0], previous_real.reshape(previous_real.shape[0], -1))
         current_real.index_copy_(0, block.rows_tensor, grid[:latent].to(dtype))
         return grid[latent:].square().sum(0)
     if block.config is None:
@@ -192,12 +193,39 @@ def apply_block(block: GaussianBlock, frame: BlockFrame, z, current_real, previo
         out = torch.gather(frame.H, 2, index.unsqueeze(1).expand(streams, rows, num))
     out = out.add_(torch.bmm(frame.gains, z))
     if previous_real is not None:
-        out = out.baddbmm_(frame.G, previous_real.transpose(0, 1))
+        out = out.baddbmm_(G, previous_real.transpose(0, 1))
     current_real.index_copy_(0, block.rows_tensor, out[:, :latent].transpose(0, 1).to(dtype))
     return out[:, latent:].square().sum(1)
 
 
-def apply_shared_block(block: GaussianBlock, frame: BlockFrame, z, current_real, previous_real, current,
+def carried_part(block: GaussianBlock, frame: BlockFrame, previous_real):
+    """``(previous_real[:carried], G[..., :carried])``, or ``(None, G)`` when the block reads nothing at ``[t-1]``.
+
+    Only the buffer's leading ``block.carried`` rows are read as ``[t-1]`` (``plan_block`` fills ``A``'s
+    columns from lagged parents alone), so ``G``'s other columns are exactly zero and dropping them from the
+    product is exact: for the reaching model the block reads ``x[t-1]`` (2 rows), not ``u[t-1]``, and the
+    ``(rows, 2) @ (2, B P)`` product reads half of what ``(rows, 4) @ (4, B P)`` did (and MKL's K = 2 kernel
+    is 3-4x faster than its K = 4 one at 1,000 x 500). The rows past ``carried`` are also not resampled.
+    """
+    if previous_real is None or block.carried >= previous_real.shape[0]:
+        return previous_real, frame.G
+    if block.carried == 0:
+        return None, frame.G
+    return previous_real[:block.carried], frame.G[..., :block.carried]
+
+
+def squared_norm(residual: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+    """``sum_r residual[r]^2`` ``(B, P)`` into ``out``: a multiply and one ``addcmul_`` per further row, no
+    squared copy and no reduction over a short leading dimension (2 passes for 2 rows instead of 3)."""
+    if residual.shape[0] == 0:
+        return out.zero_()
+    torch.mul(residual[0], residual[0], out=out)
+    for row in residual[1:]:
+        out.addcmul_(row, row)
+    return out
+
+
+def apply_shared_block(block: GaussianBlock, frame: BlockFrame, G, z, current_real, previous_real, current,
                        previous) -> torch.Tensor:
     """``apply_block`` for matrices shared by every stream and a float64 buffer whose rows the block's latent
     coordinates cover: the offsets ``H[k] + gains z`` as one ``(rows, B, C)`` table, gathered by configuration
@@ -208,19 +236,19 @@ def apply_shared_block(block: GaussianBlock, frame: BlockFrame, z, current_real,
     order = block.buffer_order.to(current_real.device)
     table = frame.H[0].unsqueeze(1) + (frame.gains[0] @ z[..., 0].t()).unsqueeze(-1)     # (rows, B, C)
     rows = table.shape[0]
-    residual, squared_norm = block.workspace.get((rows - latent, streams, num), current_real.dtype,
+    residual, quad = block.workspace.get((rows - latent, streams, num), current_real.dtype,
                                                  current_real.device)
     index = None if block.config is None else block.config(current, previous)
     for offsets, out, weights in ((table[:latent].index_select(0, order), current_real,
-                                   frame.G[0, :latent].index_select(0, order)),
-                                  (table[latent:], residual, frame.G[0, latent:])):
+                                   G[0, :latent].index_select(0, order)),
+                                  (table[latent:], residual, G[0, latent:])):
         if index is None:
             out.copy_(offsets.expand_as(out))
         else:
             torch.gather(offsets, 2, index.expand(out.shape[0], streams, num), out=out)
         if previous_real is not None:
             out.view(out.shape[0], -1).addmm_(weights, previous_real.reshape(previous_real.shape[0], -1))
-    return torch.sum(residual.square_(), 0, out=squared_norm)
+    return squared_norm(residual, quad)
 
 
 def psd_factor(cov: np.ndarray) -> np.ndarray:
