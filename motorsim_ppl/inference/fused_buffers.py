@@ -22,6 +22,7 @@ from .fused_state import FusedState, ParticleView, Slabs
 
 LARGE = 1 << 16         # values per (B, P) array from which the engine works in its workspaces
 DRAW_CHUNK = 1 << 16    # normals per call when drawing a large noise buffer (256 KiB of float32: in L2)
+MOMENT_CHUNK_BYTES = 1 << 19   # weighted values per block of streams when summarising a large run (in L2)
 
 
 def is_large(values: int) -> bool:
@@ -82,9 +83,18 @@ class Buffers(Resampling):
             self.scratch = torch.empty(shape, dtype=torch.float64, device=device)
             self.first_child = torch.empty(shape, dtype=torch.long, device=device)
             self.changes = torch.empty(streams, max(num_particles - 1, 0), dtype=torch.bool, device=device)
-        # Summaries: weights x values into one buffer, then (B, E + 1, P) @ (B, P, E + 1) with no copies.
-        self.weighted = torch.empty_like(self.real[0])
-        self.weighted_by_stream = self.weighted.transpose(0, 1)
+        # Summaries: weights x values into one buffer, then (B, E + 1, P) @ (B, P, E + 1) with no copies. A large
+        # run does it a block of streams at a time through an L2-sized stream-major workspace, so the bmm reads
+        # the weighted values while they are in cache instead of after a round trip through memory (the same
+        # products per stream, so the same bits; 1.3x at 1,000 x 500 in float64).
+        if self.large:
+            rows = program.real_size + 1
+            self.moment_streams = max(1, MOMENT_CHUNK_BYTES // (rows * num_particles * self.real.element_size()))
+            self.weighted = torch.empty(min(self.moment_streams, streams), rows, num_particles,
+                                        dtype=program.dtype, device=device)
+        else:
+            self.weighted = torch.empty_like(self.real[0])
+            self.weighted_by_stream = self.weighted.transpose(0, 1)
         self.real_by_stream = [self.real[0].permute(1, 2, 0), self.real[1].permute(1, 2, 0)]
         self.views = {}
         for r in (0, 1):
@@ -188,12 +198,24 @@ class Buffers(Resampling):
                 weights_plus_two = torch.add(weights, 2.0, out=self.weights_plus_two)
             rows[row].scatter_add_(1, current[name], weights_plus_two)
         if slabs.moments is not None:
-            if self.large:   # the ones row times w is w: convert the weights into that row, multiply the rest
-                weights = self.weighted[-1].copy_(weights)
-                torch.mul(self.real[self.index[0], :-1], weights, out=self.weighted[:-1])
+            if self.large:
+                self.moments_by_blocks(slabs.moment_rows[row], weights)
             else:
                 torch.mul(self.real_views[self.index[0]], weights.to(self.program.dtype), out=self.weighted)
-            torch.bmm(self.weighted_by_stream, self.real_by_stream[self.index[0]], out=slabs.moment_rows[row])
+                torch.bmm(self.weighted_by_stream, self.real_by_stream[self.index[0]], out=slabs.moment_rows[row])
+
+    def moments_by_blocks(self, out: torch.Tensor, weights: torch.Tensor) -> None:
+        """``out[b] = sum_p w_bp y_bp y_bp^T`` ``(B, E + 1, E + 1)`` (``y`` the values and the ones row), for
+        ``moment_streams`` streams at a time through the ``(b, E + 1, P)`` workspace. The ones row times ``w``
+        is ``w``: the weights are converted into that row and only the value rows are multiplied."""
+        values, by_stream = self.real[self.index[0]], self.real_by_stream[self.index[0]]
+        for start in range(0, weights.shape[0], self.moment_streams):
+            stop = min(start + self.moment_streams, weights.shape[0])
+            work = self.weighted[:stop - start]
+            rows = work.transpose(0, 1)
+            converted = rows[-1].copy_(weights[start:stop])
+            torch.mul(values[:-1, start:stop], converted, out=rows[:-1])
+            torch.bmm(work, by_stream[start:stop], out=out[start:stop])
 
     def normalise(self, log_weights: torch.Tensor, evidence: bool = True):
         """``log_w -= log sum_p exp log_w`` in place: ``(log normaliser (B, 1), weights exp log_w (B, P))``.
