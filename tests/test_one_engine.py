@@ -208,3 +208,54 @@ def test_preserve_with_rao_blackwellisation_is_the_per_node_engine_run_on_kernel
     ours, theirs = planned.run({"y": y}).marginal("i"), reference.run({"y": y}).marginal("i")
     assert float((ours - theirs).abs().max()) < 1e-6
     assert float((ours - exact).abs().max()) < 1e-4
+
+
+# -- full-covariance and zero noise -------------------------------------------------------------------------------
+Q_FULL = np.array([[0.02, 0.012], [0.012, 0.03]])
+R_FULL = np.array([[0.09, 0.05], [0.05, 0.12]])
+
+
+def full_noise_net(deterministic: bool = False):
+    """The control net with correlated noise (``cov=``) on x and y, or y read through a noiseless copy d = x."""
+    net = msp.DBN("full-noise")
+    net.node("u", msp.Real(1), input=True)
+    net.node("x", msp.Real(2), init=cpd.LinearGaussian([], np.zeros(2), cov=np.eye(2)),
+             cpd=cpd.LinearGaussian([A, B], np.zeros(2), cov=Q_FULL, given=["x[t-1]", "u"]))
+    if deterministic:
+        net.node("d", msp.Real(2), cpd=cpd.LinearGaussian([np.eye(2)], np.zeros(2), 0.0, given=["x"]))
+        net.node("y", msp.Real(2), cpd=cpd.Gaussian(0.3, given=["d"]), observed=True)
+    else:
+        net.node("y", msp.Real(2), cpd=cpd.Gaussian(cov=R_FULL, given=["x"]), observed=True)
+    return net
+
+
+@pytest.mark.parametrize("deterministic", [False, True])
+def test_full_covariance_and_zero_noise_run_planned_and_match_the_kalman_filter(deterministic):
+    u = torch.tensor(np.random.default_rng(2).normal(size=(15, 1)))
+    y = msp.simulate(full_noise_net(deterministic), frames=15, seed=3, dtype=torch.float64, inputs={"u": u})["y"]
+    y = y.clone()
+    y[4, 1] = math.nan   # one coordinate missing: the density of the other under the full covariance
+    y[7] = math.nan
+    observations = {"y": y, "u": u}
+    exact = msp.exact(full_noise_net(deterministic)).run(observations)
+    smc = msp.compile(full_noise_net(deterministic), particles=2000, seed=0, proposal="bootstrap")
+    assert_planned(smc)
+    result = smc.run(replicated(observations))
+    assert bias_sigmas(result.log_evidence - float(exact.log_evidence)) < K_SIGMA
+    for frame in (4, 14):   # the filtered mean at a partly observed frame and at the end, per coordinate
+        for coordinate in range(2):
+            error = result.mean("x")[:, frame, coordinate] - exact.mean("x")[frame, coordinate]
+            assert bias_sigmas(error) < K_SIGMA, (frame, coordinate)
+    if deterministic:
+        torch.testing.assert_close(result.mean("d"), result.mean("x"), rtol=0, atol=1e-6)
+
+
+def test_full_noise_with_a_gaussian_block_or_per_value_factors_stays_on_the_per_node_engine():
+    assert isinstance(msp.compile(full_noise_net(), particles=20, proposal="optimal").engine, SMCEngine)
+    net = msp.DBN("per-value-cov")
+    net.node("m", msp.Discrete(2), init=cpd.Table([0.5, 0.5]), cpd=cpd.Persist())
+    net.node("x", msp.Real(2), init=cpd.LinearGaussian([], np.zeros(2), 1.0),
+             cpd=cpd.LinearGaussian([np.eye(2)], np.zeros((2, 2)), cov=np.stack([Q_FULL, 2 * Q_FULL]),
+                                    given=["x[t-1]", "m"]))
+    net.node("y", msp.Real(2), cpd=cpd.Gaussian(0.3, given=["x"]), observed=True)
+    assert isinstance(msp.compile(net, particles=20, proposal="bootstrap").engine, SMCEngine)

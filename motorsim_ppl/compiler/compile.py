@@ -373,7 +373,8 @@ def _since(started: float) -> float:
 
 
 def _refuse_for_fused(net: DBN, method: str = "bootstrap") -> None:
-    """The fused kernels know diagonal, positive noise and unindexed weights only: name what they lack.
+    """What the planned kernels lack, named: gradients, input nodes in a block, static reals in a block, indexed
+    weights. (Full-covariance and zero noise: ``fused_noise.py`` for the bootstrap; ``plan_block`` refuses them.)
 
     Their Gaussian block (optimal, Rao-Blackwellised) has no static real node either: the
     per-node engine carries one as a noiseless identity (``planning._slice_cpds``).
@@ -391,11 +392,9 @@ def _refuse_for_fused(net: DBN, method: str = "bootstrap") -> None:
         for cpd in (node.init, node.cpd):
             if not isinstance(cpd, RealCPD):
                 continue
-            if cpd.noise_factor is not None or bool((cpd.scale == 0).any()) or any(
-                    getattr(cpd, "weight_indexed", ())):
-                raise ModelError(f"backend='fused' needs positive independent noise and unindexed weights; node "
-                                 f"{name!r} has a full covariance, zero noise or mode-indexed weights: use "
-                                 f"backend='generic'")
+            if any(getattr(cpd, "weight_indexed", ())):
+                raise ModelError(f"node {name!r} has mode-indexed weights, which the planned kernels do not "
+                                 f"take (the per-node engine runs them)")
 
 
 def _needs_gradients(node) -> bool:

@@ -25,6 +25,7 @@ from ..graph.spaces import Discrete, Real
 from ..inference.fused import FusedProgram, FusedSlice
 from ..inference.fused_block import GaussianBlock
 from ..inference.fused_buffers import Workspace, is_large
+from .fused_noise import full_noise_kernels, shared_factor
 from .observations import ObservationChecker
 
 SUPPORTED = (cpds.Table, cpds.Persist, cpds.Sticky, cpds.Gaussian, cpds.LinearGaussian, cpds.Attractor,
@@ -206,13 +207,16 @@ def _linear_mean(node, cpd, spaces, constants, dtype=torch.float32):
     return mean
 
 
-def real_kernels(node, cpd, spaces, constants, dtype=torch.float32):
+def real_kernels(node, cpd, spaces, constants, dtype=torch.float32, observed=True):
     """``(sample_fn, log_prob_fn, constant)`` of a real node: mean plus scaled noise, diagonal Gaussian density.
 
     ``log_prob_fn(current, previous, value, mask=None)``: ``mask`` ``(D, B, 1)`` (1 observed, 0 missing)
     restricts the density to the observed coordinates; ``constant`` is that of all ``D`` coordinates.
+    Full-covariance or zero noise: ``fused_noise.full_noise_kernels``.
     """
     mean = mean_kernel(node, cpd, spaces, constants, dtype)
+    if cpd.noise_factor is not None or bool((cpd.scale == 0).any()):
+        return full_noise_kernels(node, mean, shared_factor(node, cpd), dtype, observed)
     scale = _scale_spec(node, cpd, spaces, constants, dtype)
     dim = spaces[node].dim
     half_log_two_pi = 0.5 * math.log(2 * math.pi)
@@ -296,7 +300,7 @@ def build_slice(net, order, first, spaces, constants, allocated, block=None, dty
             kernels.append(discrete_kernels(name, cpd, spaces, constants)[0])
             uniform_rows[name], kinds["discrete"] = len(uniform_rows), True
         else:
-            kernels.append(real_kernels(name, cpd, spaces, constants, dtype)[0])
+            kernels.append(real_kernels(name, cpd, spaces, constants, dtype, observed=False)[0])
             start = max((stop for _, stop in noise_rows.values()), default=0)
             noise_rows[name], kinds["real"] = (start, start + node.space.dim), True
     # A kind whose buffer is not swapped keeps its Persist values where they are: no copy.
