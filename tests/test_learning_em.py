@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 import torch
-from test_learning import P0, A, E, hmm, learnable_reaching, reaching_clips
+from test_learning import P0, A, E, hmm
 
 import motorsim_ppl as msp
 from motorsim_ppl import cpd
@@ -103,12 +103,11 @@ def test_em_honours_labels_and_keeps_the_clamped_prior():
 
 
 @pytest.mark.parametrize("make, words", [
-    (lambda: learnable_reaching(), "Baum-Welch on all-discrete networks; node .* is real-valued; use engine='exact'"),
     (lambda: _sticky(), "'h.stay' is the 'stay' argument of a Sticky CPD; EM updates Table probabilities"),
 ])
 def test_em_on_a_model_it_cannot_update_names_the_fix(make, words):
     net = make()
-    data = {"z": reaching_clips(2, frames=5)[0]} if "z" in net.nodes else {"o": torch.zeros(2, 5, dtype=torch.long)}
+    data = {"o": torch.zeros(2, 5, dtype=torch.long)}   # real-valued networks: test_learning_em_gaussian.py
     with pytest.raises(msp.ModelError, match=words):
         msp.fit(net, data, engine="em", steps=2)
 

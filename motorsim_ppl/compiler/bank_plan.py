@@ -64,8 +64,8 @@ def deterministic_reason(net: DBN, name: str, discrete: list) -> str | None:
     return None
 
 
-def _linear_block(plan, cpds: dict, values: dict, num_modes: int, latent_layout: dict, num_latent: int, dtype,
-                  device, inputs: dict):
+def linear_block(plan, cpds: dict, values: dict, num_modes: int, latent_layout: dict, num_latent: int, dtype,
+                 device, inputs: dict):
     """``M (D, N, N)``, ``C (D, N, n)``, ``c (D, N)``, the noise factor ``G (D, N, N)`` and the input weights
     ``{(name, lag): (D, N, D_u)}`` of one slice's block.
 
@@ -191,7 +191,7 @@ class BankPlan:
         for name in absent:
             self.first_missing[self.observed_layout[name]] = True
 
-    def _cpds(self, plan, first: bool) -> dict:
+    def slice_cpds(self, plan, first: bool) -> dict:
         """The slice's CPDs on the bank's dtype and device, read afresh from the net (parameters may have
         changed); a static real node (``Persist``) is its noiseless identity ``LinearGaussian``, as in
         ``planning.plan_slices``, so the bank carries it by state augmentation."""
@@ -219,7 +219,7 @@ class BankPlan:
     def first_maps(self) -> BlockMaps:
         """Slice-0 maps per configuration: ``F = 0``; ``f``, ``Q`` embedded in the step layout."""
         plan = self.first_plan
-        M, C, c, G, weights_in = _linear_block(plan, self._cpds(plan, True), self.configurations, self.num_configs,
+        M, C, c, G, weights_in = linear_block(plan, self.slice_cpds(plan, True), self.configurations, self.num_configs,
                                                {}, 0, self.dtype, self.device, self.inputs)
         _, f, Q, weights_in = _solve_block(M, C, c, G, weights_in)
         E = self.first_embed
@@ -233,7 +233,7 @@ class BankPlan:
     def step_maps(self, modes: dict, num_modes: int) -> BlockMaps:
         """Step maps for ``num_modes`` joint discrete values ``modes[name]`` ``(D,)``."""
         plan = self.step_plan
-        M, C, c, G, weights_in = _linear_block(plan, self._cpds(plan, False), modes, num_modes, self.latent_layout,
+        M, C, c, G, weights_in = linear_block(plan, self.slice_cpds(plan, False), modes, num_modes, self.latent_layout,
                                                self.num_latent, self.dtype, self.device, self.inputs)
         F, f, Q, weights_in = _solve_block(M, C, c, G, weights_in)
         order = self.order
@@ -283,4 +283,4 @@ class BankPlan:
         return out
 
 
-__all__ = ["BankPlan", "BlockMaps", "deterministic_reason"]
+__all__ = ["BankPlan", "BlockMaps", "deterministic_reason", "linear_block"]

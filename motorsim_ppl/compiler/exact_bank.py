@@ -250,7 +250,7 @@ class KalmanBank:
                          first_absent=self.plan.first_absent), values
 
     # -- observations -------------------------------------------------------------------
-    def _observations(self, observations: dict):
+    def observation_arrays(self, observations: dict):
         """``(z (T, B, d), present (B, T, d) bool, discrete {name: (values, present)}, inputs {name: (B, T, D_u)},
         B, squeeze, T)``."""
         values, present, streams, squeeze, frames = self.checker.sequence(observations)
@@ -290,7 +290,7 @@ class KalmanBank:
     # -- filtering ------------------------------------------------------------------
     def _prepare(self, observations: dict):
         """``(model, values, z, patterns, stream_class, extra log-likelihood or None, squeeze)`` of a run."""
-        z, mask, discrete, inputs, streams, squeeze, frames = self._observations(observations)
+        z, mask, discrete, inputs, streams, squeeze, frames = self.observation_arrays(observations)
         model, values = self.model(frames)
         extra_offset = self._input_offset(inputs, frames)
         if extra_offset is not None:

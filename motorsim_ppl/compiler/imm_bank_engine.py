@@ -33,7 +33,7 @@ class IMMBank(KalmanBank):
         """``(IMMFiltered, step maps, streams, squeeze, frames)`` of a run (``inference/imm_bank.imm_filter``)."""
         from ..inference.imm_bank import imm_filter
 
-        z, mask, _, _, streams, squeeze, frames = self._observations(observations)
+        z, mask, _, _, streams, squeeze, frames = self.observation_arrays(observations)
         maps = [tuple(self.as_backend(m) for m in (s.transition, s.offset, s.noise_factor))
                 for s in (self.first, self.static_step)]
         filtered = imm_filter(maps[0], maps[1], self.as_backend(self.plan.log_prior),

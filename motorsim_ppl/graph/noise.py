@@ -90,8 +90,9 @@ def parse_noise(node: str, family: str, dim: int, scale=None, cov=None, scale_tr
 
 def covariance_factor(cov: torch.Tensor, node: str, family: str) -> torch.Tensor:
     """A square root of a symmetric PSD ``cov`` (Cholesky, or the eigen-factor when singular)."""
-    asymmetry = (cov - cov.transpose(-1, -2)).abs().max()
-    size = cov.abs().max().clamp_min(1e-300)
+    # Checks on the values only (a learnable cov carries gradients that the check must not read).
+    asymmetry = (cov - cov.transpose(-1, -2)).abs().max().detach()
+    size = cov.abs().max().clamp_min(1e-300).detach()
     if float(asymmetry) > 1e-10 * float(size):
         raise ModelError(f"node {node!r}: {family} cov is not symmetric (max |C - C^T| = {float(asymmetry):.3g}); "
                          f"give a symmetric positive semi-definite covariance")
@@ -100,7 +101,7 @@ def covariance_factor(cov: torch.Tensor, node: str, family: str) -> torch.Tensor
     if not bool((info > 0).any()):
         return chol
     values, vectors = torch.linalg.eigh(cov)
-    lowest = values.amin(-1)
+    lowest = values.amin(-1).detach()
     if bool((lowest < -1e-10 * values.abs().amax(-1).clamp_min(1e-300)).any()):
         raise ModelError(f"node {node!r}: {family} cov is not positive semi-definite (smallest eigenvalue "
                          f"{float(lowest.min()):.3g}); give a valid covariance")

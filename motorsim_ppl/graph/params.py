@@ -69,7 +69,7 @@ class Param:
         if self.lower is not None and self.upper is not None and not self.lower < self.upper:
             raise ModelError(f"Param bounds lower={self.lower} and upper={self.upper}: lower must be < upper")
         self._check_inside(value)
-        self.unconstrained = self._inverse(value)
+        self.unconstrained = self.inverse(value)
 
     # -- the transform ---------------------------------------------------------------------
     def _check_inside(self, value: torch.Tensor) -> None:
@@ -83,7 +83,8 @@ class Param:
             raise ModelError(f"Param value {value.tolist()} lies outside its bounds {bounds} (bounds are strict); "
                              f"start it strictly inside, or widen lower/upper")
 
-    def _inverse(self, value: torch.Tensor) -> torch.Tensor:
+    def inverse(self, value: torch.Tensor) -> torch.Tensor:
+        """The unconstrained tensor whose ``transform`` is ``value`` (strictly inside the bounds; not tables)."""
         low, high = self.lower, self.upper
         if low is not None and high is not None:
             unit = (value - low) / (high - low)

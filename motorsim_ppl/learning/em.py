@@ -38,6 +38,13 @@ from ..graph.cpd import Table
 from ..graph.dbn import DBN
 
 
+def all_discrete(net: DBN) -> bool:
+    """True when every node of a slice is discrete (Baum-Welch); else EM runs on the Kalman bank (em_gaussian.py)."""
+    from ..graph.spaces import Discrete
+
+    return all(isinstance(net.nodes[n].space, Discrete) for n in net.validate().step_order)
+
+
 def check_em(net: DBN, params: dict) -> None:
     """``ModelError`` unless every learnable Param is a ``Table``'s probabilities in an all-discrete network."""
     from ..graph.spaces import Discrete

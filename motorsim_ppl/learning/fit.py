@@ -17,9 +17,19 @@ Engines and their gradients
   or Kalman filters with a log-sum-exp over configurations), so autograd gives
   the exact gradient ``dL/dtheta`` -- the tests hold it against finite
   differences at 1e-4 relative error in float64.
-* ``engine="em"``: Baum-Welch for ``Table`` Params of all-discrete networks
-  (``em.py``): no gradient estimate, a closed-form M-step on the exact smoothed
-  counts; ``L`` never decreases.
+* ``engine="em"``: no gradient estimate, a closed-form M-step on exact smoothed
+  statistics, so ``L`` never decreases: Baum-Welch for ``Table`` Params of
+  all-discrete networks (``em.py``), and for linear-Gaussian networks on the
+  Kalman bank the RTS-smoothed two-slice moments with closed-form regression and
+  noise updates (``em_gaussian.py``: ``LinearGaussian`` weights and bias,
+  ``Attractor`` gain and targets, ``scale``/``cov``/``scale_tril`` noise, the
+  init tables of static discrete latents). A Param with no closed-form update is
+  a ``ModelError`` naming it and ``engine="exact"``. ``engine=None`` does not pick
+  EM: its convergence is linear at a rate set by the fraction of missing
+  information (hundreds of iterations where the latent state is poorly observed,
+  ``BENCHMARKS.md``), while the gradient fit handles every Param; choose EM for
+  full covariances (a gradient step can leave the PSD cone) and wherever a
+  learning rate is unwelcome.
 * ``engine="svi"``: Pyro SVI with an ``AutoNormal`` guide (``svi.py``) for models
   with ``Fn`` CPDs: the single-sample pathwise gradient of the ELBO, unbiased for
   the ELBO, whose optimum carries the guide's variational bias.
@@ -103,7 +113,8 @@ def learnable(net: DBN) -> dict:
     return found
 
 
-# None: exact where it applies, else SMC; "em": Baum-Welch (em.py); "svi": Pyro SVI (svi.py).
+# None: exact where it applies, else SMC; "em": Baum-Welch (em.py) or linear-Gaussian EM (em_gaussian.py);
+# "svi": Pyro SVI (svi.py).
 ENGINES = (None, "exact", "em", "smc", "svi")
 
 
@@ -199,7 +210,8 @@ def fit(net: DBN, data, *, labels=None, steps: int = 200, lr: float = 0.05, engi
     data : ``{"z": (B, T, D)}`` NaN-padded, or a list of ``{"z": (T_k, D)}`` dicts.
     labels : ``{"i": (B,) ints}`` clamps a static discrete latent per demonstration.
     engine : ``None`` (exact where it applies, else SMC), ``"exact"``, ``"em"`` (Baum-Welch for
-        discrete tables), ``"smc"`` or ``"svi"`` (Pyro SVI with an autoguide, for ``Fn`` models).
+        discrete tables; RTS-smoothed moments for linear-Gaussian Params), ``"smc"`` or ``"svi"``
+        (Pyro SVI with an autoguide, for ``Fn`` models).
     particles, seed : the SMC engine's particles and (common) random numbers; for SVI, the particle
         smoother that starts the guide, and Pyro's seed. ``lr`` is Adam's step (unused by EM).
     patience, tolerance : stop when the best log-evidence rose by less than
@@ -259,10 +271,14 @@ def _fit_other(objective: Objective, steps: int, lr: float, seed: int, patience:
     bar = _progress(steps, progress)
     try:
         if objective.engine == "em":
-            from .em import check_em, run_em
+            from .em import all_discrete, check_em, run_em
+            from .em_update import run_gaussian_em
 
-            check_em(objective.net, objective.params)
-            history, theta, best_step, stopped = run_em(objective, steps, tolerance, frames, bar)
+            if all_discrete(objective.net):
+                check_em(objective.net, objective.params)
+                history, theta, best_step, stopped = run_em(objective, steps, tolerance, frames, bar)
+            else:
+                history, theta, best_step, stopped = run_gaussian_em(objective, steps, tolerance, frames, bar)
         else:
             from .svi import run_svi
 
