@@ -187,22 +187,6 @@ def test_em_recovers_the_reaching_gain_and_noise_from_40_clips():
     assert never_decreases(fit.history)
 
 
-def _hessian(net, data, labels, values):
-    """``d^2 L / d value^2`` of the exact evidence at constrained ``values`` (flattened, float64)."""
-    objective = Objective(net, demonstrations(net, data, labels))
-    kinds = check_gaussian_em(net, objective.params)
-    names = list(values)
-    sizes = [values[n].numel() for n in names]
-
-    def evidence(flat):
-        parts = {n: p.reshape(values[n].shape) for n, p in zip(names, torch.split(flat, sizes))}
-        return sum(KalmanBank(network_at(objective, parts, kinds, c), backend="torch").run(
-            objective.demos.subset(i)).log_evidence.sum() for c, i in objective.groups)
-
-    flat = torch.cat([values[n].reshape(-1) for n in names])
-    return torch.autograd.functional.hessian(evidence, flat)
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("case", ["reaching", "lds"])
 def test_em_and_the_gradient_fit_reach_the_same_optimum(case):
@@ -217,7 +201,7 @@ def test_em_and_the_gradient_fit_reach_the_same_optimum(case):
     assert abs(em.log_evidence - gradient.log_evidence) <= gap
     # Within a log-evidence gap delta of the maximum, a parameter can sit at most sqrt(2 delta [(-H)^-1]_ii)
     # from it (the quadratic model of L there): the tolerance on each parameter.
-    hessian = _hessian(net, data, label_set, em.params)
+    hessian = em_update.evidence_hessian(Objective(em.net, demonstrations(em.net, data, label_set)))
     reach = torch.sqrt(2 * gap * torch.linalg.inv(-hessian).diagonal())
     difference = torch.cat([(em.params[n] - gradient.params[n]).reshape(-1) for n in em.params])
     assert bool((difference.abs() <= reach).all()), (difference, reach)

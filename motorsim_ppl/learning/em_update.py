@@ -198,6 +198,28 @@ def unconstrained(objective, values: dict) -> dict:
     return theta
 
 
+def evidence_at(objective, values: dict, kinds: dict) -> torch.Tensor:
+    """The exact total log-evidence at constrained ``values`` (the Kalman bank on torch: differentiable)."""
+    from ..compiler.exact_bank import KalmanBank
+
+    return sum(KalmanBank(network_at(objective, values, kinds, clamped), backend="torch").run(
+        objective.demos.subset(index)).log_evidence.sum() for clamped, index in objective.groups)
+
+
+def evidence_hessian(objective) -> torch.Tensor:
+    """``d^2 L / d value^2`` ``(P, P)`` of the exact log-evidence at the objective's Params (constrained values,
+    flattened in ``learnable`` order): the curvature that turns a log-evidence gap into a parameter tolerance."""
+    kinds = check_gaussian_em(objective.net, objective.params)
+    values = {n: p.value.detach() for n, p in objective.params.items()}
+    names, sizes = list(values), [v.numel() for v in values.values()]
+
+    def evidence(flat):
+        parts = {n: part.reshape(values[n].shape) for n, part in zip(names, torch.split(flat, sizes))}
+        return evidence_at(objective, parts, kinds)
+
+    return torch.autograd.functional.hessian(evidence, torch.cat([v.reshape(-1) for v in values.values()]))
+
+
 def run_gaussian_em(objective, steps: int, tolerance: float, frames: int, progress) -> tuple[list, dict, int, str]:
     """Iterate E and M steps; ``(history, best theta, best step, stopped)`` as ``em.run_em``."""
     kinds = check_gaussian_em(objective.net, objective.params)
@@ -224,4 +246,4 @@ def run_gaussian_em(objective, steps: int, tolerance: float, frames: int, progre
     return history, best[1], best[2], stopped
 
 
-__all__ = ["Surrogate", "maximise", "run_gaussian_em", "unconstrained"]
+__all__ = ["Surrogate", "evidence_at", "evidence_hessian", "maximise", "run_gaussian_em", "unconstrained"]
