@@ -401,8 +401,7 @@ class FusedEngine:
         if previous_real is not None and previous_real.dtype != torch.float64:
             previous_real = previous_real.double()
         current_real = buffers.real[buffers.index[0], :-1]
-        quad = apply_block(block, frame, z, current_real, previous_real, current, previous, program.dtype)
-        log_weights.add_(quad, alpha=-0.5)
+        apply_block(block, frame, z, current_real, previous_real, current, previous, program.dtype, log_weights)
         buffers.posterior = frame
         if program.method == "rao_blackwell":
             buffers.cov = frame.posterior

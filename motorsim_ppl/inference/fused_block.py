@@ -165,16 +165,17 @@ def observed_block_values(block: GaussianBlock, data) -> tuple[np.ndarray, torch
     return present, z
 
 
-def apply_block(block: GaussianBlock, frame: BlockFrame, z, current_real, previous_real, current, previous, dtype):
-    """Write the block's latent means into ``current_real`` and return ``|W (z - m_o)|^2`` ``(B, P)``
-    (``-2 log p(z | particle)`` up to the per-stream constant). ``previous_real`` ``(E, B, P)`` float64
+def apply_block(block: GaussianBlock, frame: BlockFrame, z, current_real, previous_real, current, previous, dtype,
+                log_weights) -> None:
+    """Write the block's latent means into ``current_real`` and add ``log p(z | particle)`` up to the per-stream
+    constant, ``-1/2 |W (z - m_o)|^2``, into ``log_weights`` ``(B, P)``. ``previous_real`` ``(E, B, P)`` float64
     (``None`` at frame 0)."""
     rows = frame.G.shape[1]
     streams, num = current_real.shape[1:]
     latent = len(block.latent_rows)
     previous_real, G = carried_part(block, frame, previous_real)
     if frame.G.shape[0] == 1 and block.covers_buffer and dtype == torch.float64 and is_large(streams * num):
-        return apply_shared_block(block, frame, G, z, current_real, previous_real, current, previous)
+        return apply_shared_block(block, frame, G, z, current_real, previous_real, current, previous, log_weights)
     if frame.G.shape[0] == 1:   # one set of matrices for every stream: component-major, no per-stream products
         if block.config is None:
             out = frame.H[0].expand(rows, streams * num).clone()
@@ -185,7 +186,8 @@ def apply_block(block: GaussianBlock, frame: BlockFrame, z, current_real, previo
         if previous_real is not None:
             out.addmm_(G[0], previous_real.reshape(previous_real.shape[0], -1))
         current_real.index_copy_(0, block.rows_tensor, grid[:latent].to(dtype))
-        return grid[latent:].square().sum(0)
+        log_weights.add_(grid[latent:].square().sum(0), alpha=-0.5)
+        return None
     if block.config is None:
         out = frame.H.expand(streams, rows, num).clone()
     else:
@@ -195,7 +197,8 @@ def apply_block(block: GaussianBlock, frame: BlockFrame, z, current_real, previo
     if previous_real is not None:
         out = out.baddbmm_(G, previous_real.transpose(0, 1))
     current_real.index_copy_(0, block.rows_tensor, out[:, :latent].transpose(0, 1).to(dtype))
-    return out[:, latent:].square().sum(1)
+    log_weights.add_(out[:, latent:].square().sum(1), alpha=-0.5)
+    return None
 
 
 def carried_part(block: GaussianBlock, frame: BlockFrame, previous_real):
@@ -214,30 +217,20 @@ def carried_part(block: GaussianBlock, frame: BlockFrame, previous_real):
     return previous_real[:block.carried], frame.G[..., :block.carried]
 
 
-def squared_norm(residual: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
-    """``sum_r residual[r]^2`` ``(B, P)`` into ``out``: a multiply and one ``addcmul_`` per further row, no
-    squared copy and no reduction over a short leading dimension (2 passes for 2 rows instead of 3)."""
-    if residual.shape[0] == 0:
-        return out.zero_()
-    torch.mul(residual[0], residual[0], out=out)
-    for row in residual[1:]:
-        out.addcmul_(row, row)
-    return out
-
-
 def apply_shared_block(block: GaussianBlock, frame: BlockFrame, G, z, current_real, previous_real, current,
-                       previous) -> torch.Tensor:
+                       previous, log_weights) -> None:
     """``apply_block`` for matrices shared by every stream and a float64 buffer whose rows the block's latent
     coordinates cover: the offsets ``H[k] + gains z`` as one ``(rows, B, C)`` table, gathered by configuration
     straight into the buffer (latent rows, in buffer order) and a workspace (observed rows), then one in-place
-    ``addmm`` each; no ``(rows, B P)`` intermediate, no copy back."""
+    ``addmm`` each; no ``(rows, B P)`` intermediate, no copy back. Each whitened residual row ``r`` goes
+    into the log-weights as ``log_w += -1/2 r^2`` (one ``addcmul_`` a row: no squared copy, no sum over a short
+    leading dimension, no ``|r|^2`` buffer to add afterwards)."""
     latent = len(block.latent_rows)
     streams, num = current_real.shape[1:]
     order = block.buffer_order.to(current_real.device)
     table = frame.H[0].unsqueeze(1) + (frame.gains[0] @ z[..., 0].t()).unsqueeze(-1)     # (rows, B, C)
     rows = table.shape[0]
-    residual, quad = block.workspace.get((rows - latent, streams, num), current_real.dtype,
-                                                 current_real.device)
+    residual, _ = block.workspace.get((rows - latent, streams, num), current_real.dtype, current_real.device)
     index = None if block.config is None else block.config(current, previous)
     for offsets, out, weights in ((table[:latent].index_select(0, order), current_real,
                                    G[0, :latent].index_select(0, order)),
@@ -248,7 +241,8 @@ def apply_shared_block(block: GaussianBlock, frame: BlockFrame, G, z, current_re
             torch.gather(offsets, 2, index.expand(out.shape[0], streams, num), out=out)
         if previous_real is not None:
             out.view(out.shape[0], -1).addmm_(weights, previous_real.reshape(previous_real.shape[0], -1))
-    return squared_norm(residual, quad)
+    for values in residual:
+        log_weights.addcmul_(values, values, value=-0.5)
 
 
 def psd_factor(cov: np.ndarray) -> np.ndarray:
