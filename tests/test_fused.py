@@ -248,6 +248,24 @@ def test_online_steps_resume_from_pickles_with_the_bits_of_a_run(streams, partic
     assert torch.equal(again.log_weights, smc.step(state, {"z": z[..., 0, :]}).log_weights)   # the input state is kept
 
 
+@pytest.mark.filterwarnings("ignore::motorsim_ppl.errors.DegeneracyWarning")
+@pytest.mark.parametrize("streams", [1, 3])
+def test_distinct_ancestor_counts_are_those_of_the_steps_ancestors(streams):
+    """``extras["distinct_ancestors"]`` of a run counts the different parents of each frame's ancestors, as read
+    from ``init``/``step`` (the same bits): one stream copies them with NumPy, several with torch."""
+    net, observations, _ = reaching_case(clips=streams)
+    z = torch.stack([o["z"] for o in observations]) if streams > 1 else observations[0]["z"]
+    smc = msp.compile(net, particles=200, proposal="bootstrap", seed=2)
+    counts = smc.run({"z": z}).extras["distinct_ancestors"]
+    state, expected = smc.init(), []
+    for t in range(z.shape[-2]):
+        state = smc.step(state, {"z": z[..., t, :]})
+        expected.append([len(torch.unique(row)) for row in state.info.ancestors])
+    expected = torch.tensor(expected).t()
+    assert int(expected.min()) < 200   # some frame resampled
+    assert torch.equal(counts, expected)
+
+
 BLOCK_METHODS = {"rao_blackwell": {"rao_blackwellize": True}, "optimal_iid": {"proposal": "optimal", "qmc": False},
                  "optimal_sqmc": {"proposal": "optimal"}}
 

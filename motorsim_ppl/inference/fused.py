@@ -29,13 +29,24 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 
 from .collapse import raise_first_collapse, restore_collapsed
 from .fused_block import GaussianBlock, apply_block, observed_block_values
 from .fused_buffers import Buffers, SummaryHistory, is_large
 from .fused_novelty import NoveltyPlan, NoveltyTrack, novelty_step, sequence_observed
-from .fused_state import FrameData, FusedState, StepInfo, frame_data, summary_slabs
+from .fused_state import (
+    FrameData,
+    FusedState,
+    StepInfo,
+    accumulated,
+    as_column,
+    as_columns,
+    distinct_parents,
+    frame_data,
+    summary_slabs,
+)
 from .resampling import get_scheme, preserving
 from .results import FilterResult
 
@@ -236,7 +247,7 @@ class FusedEngine:
         generator = torch.Generator(device=program.device).manual_seed(self.seed)
         log_weights = self.initial_log_weights(streams)
         slabs = summary_slabs(program, frames, streams)
-        record = {"log_normaliser": [], "square_sum": [], "resampled": [], "ancestors": {},
+        record = {"log_normaliser": [], "square_sum": [], "resampled": [], "ancestors": [],
                   "distinct": torch.full((streams, frames), num, dtype=torch.long, device=program.device)}
         track = None
         if self.novelty_plan is not None:
@@ -245,7 +256,9 @@ class FusedEngine:
         # sorted: one comparison pass) instead of keeping a (T, B, P) lineage for one scatter at the end.
         lineage = None if buffers.large else torch.empty(frames, streams, num, dtype=torch.long,
                                                          device=program.device)
-        lineage_rows = lineage.unbind(0) if lineage is not None else ()   # views made once, not per frame
+        record["lineage"] = lineage
+        # One stream on the CPU copies the systematic ancestors with NumPy (views of the same buffers).
+        lineage_numpy = lineage.numpy() if lineage is not None and buffers.ancestors_numpy is not None else None
         # One stream summarises blocks of frames (the same matrices to ``bmm``, laid out as a step lays them out;
         # several streams would lay them out otherwise). A detector reads each frame's moments as they come.
         buffers.history = SummaryHistory(buffers, frames, HISTORY_MAX) if streams == 1 and track is None \
@@ -273,7 +286,11 @@ class FusedEngine:
                 record["distinct"][:, t] = buffers.distinct_sorted(ancestors) if sorted_ancestors \
                     else distinct_parents(ancestors)
             elif ancestors is not None:   # kept for the diagnostics' count of distinct parents
-                record["ancestors"][t] = lineage_rows[t].copy_(ancestors)
+                if lineage_numpy is not None and ancestors is buffers.ancestors:
+                    np.copyto(lineage_numpy[t, 0], buffers.ancestors_numpy)
+                else:
+                    lineage[t].copy_(ancestors)
+                record["ancestors"].append(t)
         if buffers.history is not None:
             buffers.history.flush(slabs)
             buffers.history = None
@@ -457,8 +474,8 @@ class FusedEngine:
         marginals, active, means, covs = slabs.read(self.program)
         distinct = record["distinct"]
         if record["ancestors"]:
-            frames = list(record["ancestors"])
-            distinct[:, frames] = distinct_parents(torch.stack([record["ancestors"][t] for t in frames], 1))
+            frames = record["ancestors"]
+            distinct[:, frames] = distinct_parents(record["lineage"][frames].transpose(0, 1))
         extras = {"num_particles": self.num_particles, "distinct_ancestors": distinct,
                   "observed": data.observed}
         return FilterResult(extras=extras, marginals=marginals, means=means, covs=covs, active=active,
@@ -466,43 +483,6 @@ class FusedEngine:
                             ess_trace=1.0 / self._trace(record["square_sum"], torch.float64),
                             resampled_trace=self._trace(record["resampled"], torch.bool), squeeze=squeeze,
                             method="smc", log_evidence_total=total)
-
-
-def as_column(log_normaliser, device="cpu") -> torch.Tensor:
-    """A frame's log-normaliser ``(B, 1)`` float64 from a tensor, or from one stream's Python float."""
-    if isinstance(log_normaliser, torch.Tensor):
-        return log_normaliser
-    return torch.tensor([[log_normaliser]], dtype=torch.float64, device=device)
-
-
-def as_columns(values: list, streams: int, device) -> torch.Tensor:
-    """Per-frame log-normalisers (tensors ``(B, 1)`` or one stream's floats) as ``(B, T)`` float64."""
-    if not values:
-        return torch.zeros(streams, 0, dtype=torch.float64, device=device)
-    if all(isinstance(v, float) for v in values):
-        return torch.tensor(values, dtype=torch.float64, device=device).unsqueeze(0)
-    return torch.cat([as_column(v, device) for v in values], 1)
-
-
-def accumulated(increments: torch.Tensor) -> torch.Tensor:
-    """``(B,)`` sums of ``(B, T)`` increments added frame by frame from 0, as the online state adds them (the
-    same bits as ``init``/``step``); one stream adds Python floats, the same IEEE double additions."""
-    streams, frames = increments.shape
-    if streams == 1:
-        total = 0.0
-        for value in increments[0].tolist():
-            total += value
-        return torch.tensor([total], dtype=torch.float64, device=increments.device)
-    total = torch.zeros(streams, dtype=torch.float64, device=increments.device)
-    for t in range(frames):
-        total = total + increments[:, t]
-    return total
-
-
-def distinct_parents(ancestors: torch.Tensor) -> torch.Tensor:
-    """How many different parents each stream's ancestors ``(..., P)`` name: ``(...)``."""
-    return torch.zeros(ancestors.shape, dtype=torch.bool, device=ancestors.device).scatter_(-1, ancestors,
-                                                                                           True).sum(-1)
 
 
 FusedBootstrap = FusedEngine   # the former name (bootstrap was all it ran)

@@ -31,6 +31,42 @@ def is_large(values: int) -> bool:
     return values >= LARGE
 
 
+MARGINAL_LANES = 8   # partial sums per value in scatter_marginal
+
+
+def marginal_lanes(card: int, num_particles: int) -> int:
+    """How many partial sums per value ``scatter_marginal`` keeps: ``MARGINAL_LANES`` while they take no more
+    room than the particles, else 1 (a plain scatter)."""
+    return MARGINAL_LANES if card * MARGINAL_LANES <= num_particles else 1
+
+
+def scatter_marginal(out: torch.Tensor, values: torch.Tensor, mass: torch.Tensor, work: dict | None = None) -> None:
+    """``out[..., k] = sum_p [values_p = k] mass_p`` for ``(..., P)`` values and mass, ``out`` ``(..., K)`` zero.
+
+    Particles of a stream mostly share a value after a few frames, and a scatter whose consecutive
+    adds hit one address waits for each add to land before the next (3-4x slower than on varied
+    values). Particle ``p`` adds into lane ``p mod L`` of its value instead, and the ``L`` partial sums
+    are added at the end; ``work`` (a large run's dict) keeps the lane buffers from frame to frame.
+    """
+    card, num = out.shape[-1], values.shape[-1]
+    lanes = marginal_lanes(card, num)
+    if lanes == 1:
+        out.scatter_add_(-1, values, mass)
+        return
+    key = (tuple(values.shape), card)
+    if work is None or work.get("key") != key:
+        buffers = {"key": key, "offsets": torch.arange(num, device=values.device) % lanes,
+                   "index": torch.empty(values.shape, dtype=torch.long, device=values.device),
+                   "totals": torch.empty(*values.shape[:-1], card * lanes, dtype=mass.dtype, device=values.device)}
+        if work is None:
+            work = buffers
+        else:
+            work.update(buffers)
+    index = torch.add(work["offsets"], values, alpha=lanes, out=work["index"])   # lanes * value + p mod lanes
+    totals = work["totals"].zero_().scatter_add_(-1, index, mass)
+    torch.sum(totals.view(*totals.shape[:-1], card, lanes), -1, out=out)
+
+
 class Workspace:
     """A kernel's ``(R, B, P)`` and ``(B, P)`` buffers, kept from frame to frame for the last shape asked for."""
 
@@ -79,7 +115,8 @@ class Buffers(Resampling):
         # One stream on the CPU: NumPy views for the systematic search (``Resampling.ancestors_of``).
         self.search_numpy = self.ancestors_numpy = self.carried_numpy = None
         if streams == 1 and self.cdf.device.type == "cpu" and num_particles > 1:
-            self.search_numpy = (self.cdf.numpy()[0, :-1], self.grid.numpy(), np.empty(num_particles))
+            self.cdf_numpy = self.cdf.numpy()[0]
+            self.search_numpy = (self.cdf_numpy[:-1], self.grid.numpy(), np.empty(num_particles))
             self.ancestors_numpy = self.ancestors.numpy()[0]
             if program.dtype != torch.bfloat16:   # (NumPy has no bfloat16) the gather of carried rows, by np.take
                 self.carried_numpy = ([v.numpy() for v in self.carried_real],
@@ -106,6 +143,7 @@ class Buffers(Resampling):
             self.weighted_by_stream = self.weighted.transpose(0, 1)
         self.real_by_stream = [self.real[0].permute(1, 2, 0), self.real[1].permute(1, 2, 0)]
         self.history = None   # a SummaryHistory while a small run records its frames (``FusedEngine.run``)
+        self.lane_work = {}   # scatter_marginal's workspaces, kept from frame to frame
         self.views = {}
         for r in (0, 1):
             for d in (0, 1):
@@ -213,7 +251,7 @@ class Buffers(Resampling):
             # are read back exactly enough (n_k = floor(s / 2); m_k to ~1e-13 absolute).
             if weights_plus_two is None:
                 weights_plus_two = torch.add(weights, 2.0, out=self.weights_plus_two)
-            rows[row].scatter_add_(1, current[name], weights_plus_two)
+            scatter_marginal(rows[row], current[name], weights_plus_two, self.lane_work)
         if slabs.moments is not None:
             if self.large:
                 self.moments_by_blocks(slabs.moment_rows[row], weights)
@@ -260,10 +298,11 @@ class Buffers(Resampling):
             log_normaliser.log_().add_(peak)
             return log_normaliser, torch.exp(log_weights.sub_(log_normaliser), out=self.weights)
         if evidence and log_weights.shape[0] == 1 and log_weights.device.type == "cpu":
-            peak = float(torch.amax(log_weights))
+            values = log_weights.numpy()   # the peaks by NumPy, on a view (a max is exact: the same value)
+            peak = float(values.max())
             # In place: the kernel reduces each row before it writes it (checked against a copy in the tests).
             torch.log_softmax(log_weights, 1, out=log_weights)
-            log_normaliser = peak - float(torch.amax(log_weights))
+            log_normaliser = peak - float(values.max())
             return log_normaliser, torch.exp(log_weights, out=out) if out is not None else torch.exp(log_weights)
         log_normaliser = torch.logsumexp(log_weights, 1, keepdim=True)
         log_weights.sub_(log_normaliser)
@@ -305,16 +344,27 @@ class SummaryHistory:
         self.slots = {name: program.discrete_slots[name] for name in program.discrete_slots}
         self.count = self.last = 0
         # One stream on the CPU: the rows as NumPy views, for the sum of squared weights.
-        self.weights_numpy = self.weights.numpy()[:, 0] if streams == 1 and device.type == "cpu" else None
+        self.weights_numpy = self.numpy = None
+        if streams == 1 and device.type == "cpu" and buffers.real.dtype != torch.bfloat16:
+            self.weights_numpy = self.weights.numpy()[:, 0]
+            self.numpy = tuple(None if v is None else v.numpy() for v in (self.real, self.discrete, buffers.real,
+                                                                          buffers.discrete))
 
     def record(self, buffers: Buffers, slabs: Slabs, row: int, weights: torch.Tensor) -> None:
         """Copy frame ``row``'s values (its weights are already in ``self.weights``); flush a full block."""
         if self.count == 0:
             self.first = row
+        numpy = self.numpy
         if self.real is not None:
-            self.real[self.count].copy_(buffers.real[buffers.index[0]])
+            if numpy is None:
+                self.real[self.count].copy_(buffers.real[buffers.index[0]])
+            else:   # one stream on the CPU: a NumPy copy between views (a third of a torch call's time)
+                np.copyto(numpy[0][self.count], numpy[2][buffers.index[0]])
         if self.discrete is not None and slabs.marginal:
-            self.discrete[self.count].copy_(buffers.discrete[buffers.index[1]])
+            if numpy is None:
+                self.discrete[self.count].copy_(buffers.discrete[buffers.index[1]])
+            else:
+                np.copyto(numpy[1][self.count], numpy[3][buffers.index[1]])
         self.count += 1
         if self.count == self.size:
             self.flush(slabs)
@@ -328,7 +378,7 @@ class SummaryHistory:
         if slabs.marginal:
             plus_two = weights + 2.0
             for name, slab in slabs.marginal.items():
-                slab[rows].scatter_add_(2, self.discrete[:count, self.slots[name]], plus_two)
+                scatter_marginal(slab[rows], self.discrete[:count, self.slots[name]], plus_two)
         if slabs.moments is not None:
             weighted = self.real[:count] * weights.to(self.real.dtype).unsqueeze(1)    # (S, E + 1, B, P)
             left = weighted.permute(0, 2, 1, 3).reshape(-1, *weighted.shape[1:2], weighted.shape[-1])

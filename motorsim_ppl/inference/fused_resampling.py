@@ -35,25 +35,28 @@ class Resampling:
         The scheme of ``resampling.systematic`` on the weights already at hand (they sum to 1
         within ~1e-15). Below ``COUNTING_MIN_SIZE`` particles in all: ``searchsorted`` over the
         first ``P - 1`` CDF steps (round-off at the top lands on the last particle); one stream on the
-        CPU searches with NumPy (2-4x faster than ``torch.searchsorted`` at 500 particles: it narrows each
+        CPU sums and searches with NumPy (2-4x faster than ``torch.searchsorted`` at 500 particles: it narrows each
         search from the last one, the grid being sorted). From there,
         O(P) counting: ``a_j = #{k : m_k <= j}`` with ``m_k = #{j : v_j < cdf_k} = ceil(P cdf_k - U)``.
         """
         streams, num = weights.shape
         offsets = self.offsets.uniform_(generator=generator)   # torch.rand's own draw, into a kept buffer
-        cdf = torch.cumsum(weights, 1, out=self.cdf)
         if self.search_numpy is not None:   # one stream on the CPU: NumPy's search, on views of the same buffers
             head, grid, out = self.search_numpy
+            np.cumsum(weights.numpy()[0], out=self.cdf_numpy)
             np.add(grid, float(offsets) / num, out=out)
             self.ancestors_numpy[:] = np.searchsorted(head, out, side="right")
             return self.ancestors
+        cdf = torch.cumsum(weights, 1, out=self.cdf)
         if streams * num < COUNTING_MIN_SIZE:
             grid = torch.add(self.grid, offsets, alpha=1.0 / num)
             ancestors = torch.searchsorted(self.cdf_head, grid, right=True, out=self.ancestors)
             return ancestors if streams == 1 else ancestors.clamp_max_(num - 1)
-        # P cdf - U >= -U > -1, so m_k >= 0; round-off can give P + 1 at the top, which the
-        # histogram's spare last bin absorbs (only bins 0..P-1 are summed).
-        counts = cdf.mul_(num).sub_(offsets).ceil_()
+        # m_k = ceil(P cdf_k - U) = floor(P cdf_k + 1 - U) (they differ only where P cdf_k - U is an exact
+        # integer, a grid point on a CDF step), and P cdf_k + 1 - U >= 1 - U > 0, so the conversion to
+        # integers (which truncates) floors it: one pass and the conversion instead of four passes. Round-off
+        # can give P + 1 at the top, which the histogram's spare last bin absorbs (bins 0..P-1 are summed).
+        counts = torch.add(torch.sub(1.0, offsets), cdf, alpha=num, out=cdf)
         first = self.first_child.copy_(counts) if self.large else counts.long()
         offspring = self.offspring.zero_().scatter_add_(1, first, self.ones)
         return torch.cumsum(offspring[:, :num], 1, out=self.ancestors).clamp_max_(num - 1)

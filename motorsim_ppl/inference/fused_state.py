@@ -2,7 +2,8 @@
 
 What a frame reads (``FrameData``, ``frame_data``), what a run writes (``Slabs``, read back as
 marginals, means and covariances) and what a step carries (``FusedState`` with its ``StepInfo``
-and ``ParticleView``): plain data, so the state pickles and resumes bit-identically. The buffers
+and ``ParticleView``): plain data, so the state pickles and resumes bit-identically; and the per-frame
+records turned into a run's columns (``as_columns``, ``accumulated``, ``distinct_parents``). The buffers
 the engine computes in live in ``fused_buffers.py``, their resampling in ``fused_resampling.py``.
 
 Shapes: values component-major, real ``(E + 1, B, P)`` (last row ones), discrete
@@ -151,13 +152,25 @@ class Slabs:
     streams: int
     start: int = 0      # the frame of row 0 (a node absent from slice 0 reads NaN there)
     shared_cov: torch.Tensor | None = None   # (T, B, E, E) float64: a block's covariance shared by the particles
-    # Each frame's rows as views made once (indexing a tensor per frame costs a dispatch each time).
-    marginal_rows: dict = field(default_factory=dict)
-    moment_rows: tuple = ()
 
     def __post_init__(self):
-        self.marginal_rows = {name: slab.unbind(0) for name, slab in self.marginal.items()}
-        self.moment_rows = self.moments.unbind(0) if self.moments is not None else ()
+        self.rows = None
+
+    # Each frame's rows as views made once, at the first frame summarised by itself (indexing a tensor per
+    # frame costs a dispatch each time; a one-stream run, which summarises blocks of frames, never asks).
+    @property
+    def marginal_rows(self) -> dict:
+        return self.unbound()[0]
+
+    @property
+    def moment_rows(self) -> tuple:
+        return self.unbound()[1]
+
+    def unbound(self) -> tuple:
+        if self.rows is None:
+            self.rows = ({name: slab.unbind(0) for name, slab in self.marginal.items()},
+                         self.moments.unbind(0) if self.moments is not None else ())
+        return self.rows
 
     def read(self, program):
         """``(marginals, active, means, covs)`` as ``{name: (B, T, ...)}`` (float64)."""
@@ -250,3 +263,40 @@ class ParticleView:
 
     values: dict
 
+
+# -- the engine's per-frame records as run results ---------------------------------------
+def as_column(log_normaliser, device="cpu") -> torch.Tensor:
+    """A frame's log-normaliser ``(B, 1)`` float64 from a tensor, or from one stream's Python float."""
+    if isinstance(log_normaliser, torch.Tensor):
+        return log_normaliser
+    return torch.tensor([[log_normaliser]], dtype=torch.float64, device=device)
+
+
+def as_columns(values: list, streams: int, device) -> torch.Tensor:
+    """Per-frame log-normalisers (tensors ``(B, 1)`` or one stream's floats) as ``(B, T)`` float64."""
+    if not values:
+        return torch.zeros(streams, 0, dtype=torch.float64, device=device)
+    if all(isinstance(v, float) for v in values):
+        return torch.tensor(values, dtype=torch.float64, device=device).unsqueeze(0)
+    return torch.cat([as_column(v, device) for v in values], 1)
+
+
+def accumulated(increments: torch.Tensor) -> torch.Tensor:
+    """``(B,)`` sums of ``(B, T)`` increments added frame by frame from 0, as the online state adds them (the
+    same bits as ``init``/``step``); one stream adds Python floats, the same IEEE double additions."""
+    streams, frames = increments.shape
+    if streams == 1:
+        total = 0.0
+        for value in increments[0].tolist():
+            total += value
+        return torch.tensor([total], dtype=torch.float64, device=increments.device)
+    total = torch.zeros(streams, dtype=torch.float64, device=increments.device)
+    for t in range(frames):
+        total = total + increments[:, t]
+    return total
+
+
+def distinct_parents(ancestors: torch.Tensor) -> torch.Tensor:
+    """How many different parents each stream's ancestors ``(..., P)`` name: ``(...)``."""
+    return torch.zeros(ancestors.shape, dtype=torch.bool, device=ancestors.device).scatter_(-1, ancestors,
+                                                                                           True).sum(-1)
