@@ -207,27 +207,23 @@ def _linear_mean(node, cpd, spaces, constants, dtype=torch.float32):
     return mean
 
 
-NUMPY_DTYPES = (torch.float32, torch.float64)
+def one_stream_squared_norm(work: Workspace, predicted, value) -> torch.Tensor:
+    """``sum_d (predicted - value)_d^2`` ``(1, P)`` float64 for one float32 stream on the CPU, by NumPy on views.
 
-
-def one_stream_squared_norm(work: Workspace, predicted, value, mask=None) -> torch.Tensor:
-    """``sum_d (predicted - value)_d^2`` ``(1, P)`` float64 for one stream on the CPU, by NumPy on views.
-
-    At 500 particles the three torch calls cost ~10 us and NumPy's four ~3 us; the sum comes out in
-    float64, the dtype of the log-weights it is added to (a same-dtype add is 3x faster than a mixed one).
+    At 500 particles the three torch calls cost ~10 us and NumPy's four ~3 us. The differences are
+    taken in float64: finite float32 values then cannot overflow (NumPy would warn where torch gives
+    ``inf``), and the sum comes out in the dtype of the log-weights it is added to (a same-dtype add is
+    3x faster than a mixed one).
     """
-    key = ("numpy", tuple(predicted.shape), predicted.dtype)
+    key = ("numpy", tuple(predicted.shape))
     if work.key != key:
-        difference = np.empty(tuple(predicted.shape), dtype=np.float32 if predicted.dtype == torch.float32 else
-                              np.float64)
+        difference = np.empty(tuple(predicted.shape), dtype=np.float64)
         squared_norm = torch.empty(predicted.shape[1:], dtype=torch.float64)
         work.key, work.buffers = key, (difference, squared_norm, squared_norm.numpy())
     difference, squared_norm, out = work.buffers
-    np.subtract(predicted.numpy(), value.numpy(), out=difference)
-    if mask is not None:   # (D, B, 1): 1 where the coordinate was observed (per-dimension missing data)
-        np.multiply(difference, mask.numpy(), out=difference)
+    np.subtract(predicted.numpy(), value.numpy(), out=difference, dtype=np.float64)
     np.square(difference, out=difference)
-    np.sum(difference, axis=0, dtype=np.float64, out=out)
+    np.sum(difference, axis=0, out=out)
     return squared_norm
 
 
@@ -260,8 +256,9 @@ def real_kernels(node, cpd, spaces, constants, dtype=torch.float32, observed=Tru
 
         def log_prob(current, previous, value, mask=None):
             predicted = mean(current, previous, None)
-            if predicted.shape[1] == 1 and predicted.device.type == "cpu" and predicted.dtype in NUMPY_DTYPES:
-                return one_stream_squared_norm(work, predicted, value, mask), -0.5 / scale ** 2
+            if mask is None and predicted.shape[1] == 1 and predicted.dtype == torch.float32 \
+                    and predicted.device.type == "cpu":
+                return one_stream_squared_norm(work, predicted, value), -0.5 / scale ** 2
             if not is_large(predicted.numel() // dim):
                 difference = predicted - value
                 if mask is not None:   # (D, B, 1): 1 where the coordinate was observed (per-dimension missing data)
