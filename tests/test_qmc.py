@@ -76,6 +76,41 @@ def test_hilbert_order_sorts_labels_first_then_along_the_curve():
     assert torch.equal(qmc.hilbert_order(labels, coords, 2, 50, finite=True, label_bound=4), order)
 
 
+
+def _order_cases():
+    """Random label/coordinate cases for the two Hilbert orders: dims 1-4, ties, a constant stream, many labels."""
+    generator = torch.Generator().manual_seed(11)
+    for dim, streams, num, cards in [(1, 1, 500, 5), (2, 1, 500, 5), (2, 3, 64, 4), (2, 2, 50, None),
+                                     (3, 1, 500, 5), (3, 2, 40, 7), (4, 1, 300, 3), (2, 1, 2, 2), (2, 1, 1, 5),
+                                     (2, 2, 100, 1 << 50), (1, 2, 30, None)]:
+        coords = torch.randn(dim, streams, num, generator=generator).float()
+        coords[..., num // 2:] = coords[..., :num - num // 2].clone()   # duplicated particles: ties on the curve
+        if streams > 1:
+            coords[:, 1] = 0.25                                        # a stream with no spread at all
+        labels = None if cards is None else torch.randint(0, min(cards, 9), (streams, num), generator=generator)
+        yield labels, coords, cards
+
+
+def test_the_array_hilbert_order_is_the_tensor_one():
+    """``hilbert_order_array`` (NumPy, the planned engine's single stream) gives ``hilbert_order``'s permutation."""
+    for labels, coords, cards in _order_cases():
+        streams, num = coords.shape[1:]
+        expected = qmc.hilbert_order(labels, coords.permute(1, 2, 0), streams, num, finite=True, label_bound=cards)
+        array = qmc.hilbert_order_array(None if labels is None else labels.numpy(), coords.numpy(), cards)
+        assert torch.equal(torch.from_numpy(array), expected), (coords.shape, cards)
+        if labels is not None:
+            unbounded = qmc.hilbert_order_array(labels.numpy(), coords.numpy())   # the bound read from the labels
+            assert torch.equal(torch.from_numpy(unbounded), expected)
+
+
+def test_coordinate_points_are_the_rqmc_uniforms_coordinate_major():
+    for streams, num, dim in [(1, 500, 3), (4, 64, 2), (2, 7, 5)]:
+        expected = qmc.rqmc_uniforms(streams, num, dim, torch.Generator().manual_seed(num))
+        points = qmc.coordinate_points(streams, num, dim, torch.Generator().manual_seed(num))
+        assert points.shape == (dim, streams, num) and points.is_contiguous()
+        assert torch.equal(points.permute(1, 2, 0), expected)
+
+
 # -- the randomised point sets ----------------------------------------------------------------------
 
 def test_shifted_sobol_points_keep_the_net_property():
@@ -144,9 +179,24 @@ def _off_by_one(sorted_points):
     return broken
 
 
+def _coordinate_off_by_one(coordinate_points):
+    """The same bug in the planned engine's coordinate-major points: the first move row is the resampling row."""
+    def broken(streams, num, dim, generator=None):
+        points = coordinate_points(streams, num, dim, generator).clone()
+        points[1] = points[0]
+        return points
+    return broken
+
+
+def _break_points(monkeypatch):
+    """Both engines' points: the per-node engine sorts them (``sorted_points``), the planned one does not."""
+    monkeypatch.setattr(smc.qmc, "sorted_points", _off_by_one(qmc.sorted_points))
+    monkeypatch.setattr(smc.qmc, "coordinate_points", _coordinate_off_by_one(qmc.coordinate_points))
+
+
 @pytest.mark.stat
 def test_the_reaching_check_catches_a_move_tied_to_the_ancestor(monkeypatch):
-    monkeypatch.setattr(smc.qmc, "sorted_points", _off_by_one(qmc.sorted_points))
+    _break_points(monkeypatch)
     per_clip = optimal_tv(5, 500)
     assert float(per_clip.mean()) > three_sigma_bound(0.03, per_clip)
 
@@ -169,6 +219,26 @@ def test_sqmc_is_reproducible_and_resumes_from_a_pickled_state():
     assert torch.equal(state.marginal("i"), whole[-1])
     other = msp.compile(reaching.build(targets), particles=200, seed=8, proposal="optimal").run({"z": z})
     assert not torch.equal(other.marginal("i"), whole)
+
+
+
+@pytest.mark.parametrize("targets", [5, 1])
+def test_one_streams_array_path_gives_the_bits_of_the_tensor_path(monkeypatch, targets):
+    """The planned engine's single-stream SQMC in NumPy (``fused_resampling.ARRAY_PATH``) against the same
+    steps in torch: every marginal, mean and the evidence bit for bit, missing frames included (no resampling
+    there, the order alone)."""
+    from motorsim_ppl.inference import fused_resampling
+
+    net = reaching.build(demonstrators.layout(targets))
+    z = demonstrators.human_reach(demonstrators.layout(targets), 0, seed=3).z.clone()
+    z[6:9] = float("nan")
+    results = {}
+    for array in (True, False):
+        monkeypatch.setattr(fused_resampling, "ARRAY_PATH", array)
+        results[array] = msp.compile(net, particles=300, seed=4, proposal="optimal").run({"z": z})
+    assert torch.equal(results[True].marginal("i"), results[False].marginal("i"))
+    assert torch.equal(results[True].mean("x"), results[False].mean("x"))
+    assert torch.equal(results[True].log_evidence, results[False].log_evidence)
 
 
 def test_sqmc_survives_missing_frames_without_nan():
@@ -244,6 +314,6 @@ def test_sqmc_error_is_noise_not_bias():
 
 @pytest.mark.stat
 def test_the_bias_check_catches_a_move_tied_to_the_ancestor(monkeypatch):
-    monkeypatch.setattr(smc.qmc, "sorted_points", _off_by_one(qmc.sorted_points))
+    _break_points(monkeypatch)
     single, averaged = seed_averaging(seeds=4)
     assert averaged > 0.5 * single

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 from . import qmc
@@ -100,10 +101,36 @@ class Resampling:
 
     def sqmc_resample(self, log_weights, weights, resample, block, generator) -> torch.Tensor:
         """SQMC (``inference/qmc.py``): Hilbert-ordered resampling and the block's draw from one randomised
-        Sobol set per stream; streams not flagged keep their particles, in Hilbert order. The ancestors."""
-        program, (streams, num) = self.program, log_weights.shape
+        Sobol set per stream; streams not flagged keep their particles, in Hilbert order. The ancestors.
+
+        Offspring ``n`` takes the ancestor at ``U[n, 0]`` of the weights' CDF in Hilbert order and moves with
+        ``Phi^-1(U[n, 1:])``. The points stay in Sobol order (``qmc.coordinate_points``): the offspring are
+        ``sorted_points``' pairs numbered differently. One stream on the CPU orders and inverts in NumPy on
+        views of the buffers (``sqmc_ancestors_array``: the same bits, a third of the dispatch cost).
+        """
+        streams, num = log_weights.shape
         rows = block.carried_rows
-        points = qmc.sorted_points(streams, num, 1 + len(rows), generator)
+        points = qmc.coordinate_points(streams, num, 1 + len(rows), generator)   # (1 + d, B, P)
+        labels, coords, bound = self.sort_keys(rows)
+        if streams == 1 and ARRAY_PATH and log_weights.device.type == "cpu":
+            self.sqmc_ancestors_array(labels, coords, bound, weights, points[0], resample, log_weights)
+        else:
+            self.sqmc_ancestors(labels, coords, bound, weights, points[0], resample, log_weights)
+        self.gather_carried()
+        factor = self.posterior.draw_factor if self.posterior is not None else None
+        if factor is not None:
+            noise = torch.special.ndtri(points[1:]).view(len(rows), -1)              # (d, B P)
+            if factor.shape[0] == 1:
+                step = (factor[0] @ noise).view(-1, streams, num)
+            else:
+                step = torch.bmm(factor, noise.view(len(rows), streams, num).transpose(0, 1)).transpose(0, 1)
+            self.real[self.index[0]].index_add_(0, block.carried_tensor, step.to(self.real.dtype))
+        return self.ancestors
+
+    def sort_keys(self, rows):
+        """``(labels (B, P) or None, carried block rows (d, B, P) or None, bound on the labels)``: what the Hilbert
+        order sorts by (the discrete labels, one mixed-radix number, then the curve of the block's rows)."""
+        program = self.program
         labels, bound = None, 1
         for name, card in program.discrete_cards.items():
             if name in program.discrete_slots:
@@ -113,33 +140,46 @@ class Resampling:
         coords = None
         if rows:   # consecutive rows (the usual layout) as a view: no advanced-indexing copy
             consecutive = rows == list(range(rows[0], rows[-1] + 1))
-            values = self.real[self.index[0], rows[0]:rows[-1] + 1] if consecutive else self.real[self.index[0], rows]
-            coords = values.permute(1, 2, 0).double()
-        order = qmc.hilbert_order(labels, coords, streams, num, finite=True,   # Gaussian means: finite
-                                  label_bound=bound)
-        # The inverse CDF on the weights at hand (normalised to ~1e-15): the sorted first coordinates
-        # scaled onto [0, cdf[-1]); round-off at the top lands on the last particle.
+            coords = self.real[self.index[0], rows[0]:rows[-1] + 1] if consecutive else self.real[self.index[0], rows]
+        return labels, coords, bound
+
+    def sqmc_ancestors(self, labels, coords, bound, weights, first, resample, log_weights) -> None:
+        """Hilbert order, then the inverse CDF of the weights in that order at ``first`` ``(B, P)``, into
+        ``self.ancestors``; the log-weights of resampled streams set to ``-log P``, the others' permuted."""
+        streams, num = weights.shape
+        moved = None if coords is None else coords.permute(1, 2, 0)
+        order = qmc.hilbert_order(labels, moved, streams, num, finite=True, label_bound=bound)  # Gaussian means: finite
+        # The inverse CDF on the weights at hand (normalised to ~1e-15): the first coordinates scaled onto
+        # [0, cdf[-1]); round-off at the top lands on the last particle.
         cdf = torch.cumsum(torch.gather(weights, 1, order), 1)
-        picks = torch.searchsorted(cdf, points[..., 0].mul(cdf[:, -1:]), right=True).clamp_max_(num - 1)
-        ancestors = torch.gather(order, 1, picks)
+        picks = torch.searchsorted(cdf, first.mul(cdf[:, -1:]), right=True).clamp_max_(num - 1)
         if isinstance(resample, torch.Tensor):
             flag = resample.unsqueeze(-1)
-            ancestors = torch.where(flag, ancestors, order)
+            torch.where(flag, torch.gather(order, 1, picks), order, out=self.ancestors)
             log_weights.copy_(torch.where(flag, torch.full_like(log_weights, -math.log(num)),
                                           torch.gather(log_weights, 1, order)))
         elif resample:
+            torch.gather(order, 1, picks, out=self.ancestors)
             log_weights.fill_(-math.log(num))
         else:
-            ancestors = order
+            self.ancestors.copy_(order)
             log_weights.copy_(torch.gather(log_weights, 1, order))
-        self.ancestors.copy_(ancestors)
-        self.gather_carried()
-        factor = self.posterior.draw_factor if self.posterior is not None else None
-        if factor is not None:
-            noise = torch.special.ndtri(points[..., 1:])                           # (B, P, d)
-            if factor.shape[0] == 1:
-                step = (factor[0] @ noise.reshape(-1, noise.shape[-1]).t()).view(-1, streams, num)
-            else:
-                step = torch.bmm(factor, noise.transpose(1, 2)).transpose(0, 1)
-            self.real[self.index[0]].index_add_(0, block.carried_tensor, step.to(self.real.dtype))
-        return self.ancestors
+
+    def sqmc_ancestors_array(self, labels, coords, bound, weights, first, resample, log_weights) -> None:
+        """``sqmc_ancestors`` of one stream on the CPU, in NumPy on views of the same tensors: the same bits."""
+        num = weights.shape[1]
+        order = qmc.hilbert_order_array(None if labels is None else labels.numpy(),
+                                        None if coords is None else coords.numpy(), bound)[0]
+        ancestors = self.ancestors.numpy()[0]
+        log_weights_row = log_weights.numpy()[0]
+        if resample:
+            cdf = np.cumsum(weights.numpy()[0].take(order))
+            picks = np.searchsorted(cdf, first.numpy()[0] * cdf[-1], side="right")
+            order.take(np.minimum(picks, num - 1, out=picks), out=ancestors)
+            log_weights_row.fill(-math.log(num))
+        else:
+            ancestors[:] = order
+            log_weights_row[:] = log_weights_row.take(order)
+
+
+ARRAY_PATH = True   # one stream on the CPU: sqmc_ancestors_array (tests turn it off to compare the two)

@@ -31,12 +31,12 @@ from __future__ import annotations
 import functools
 import math
 
+import numpy as np
 import torch
 
 SOBOL_BITS = 30   # torch's SobolEngine works with 30-bit integers (its MAXBIT)
 
 
-@functools.lru_cache(maxsize=32)
 @functools.lru_cache(maxsize=32)
 def _sobol_integers(num: int, dim: int) -> torch.Tensor:
     """The first ``num`` points of the unscrambled ``dim``-d Sobol sequence as 30-bit integers ``(num, dim)``."""
@@ -67,7 +67,7 @@ def hilbert_index(coords: torch.Tensor, bits: int | None = None, finite: bool = 
     rare), within the 62 bits of an int64 index. ``finite=True`` promises finite coordinates (no check).
     """
     dim, num = coords.shape[-1], coords.shape[-2]
-    bits = bits or max(1, min(62 // dim, math.ceil(math.log2(max(num, 2)) / dim) + 4))
+    bits = bits or _default_bits(num, dim)
     coords = coords.double()
     low, high = torch.aminmax(coords, dim=-2, keepdim=True)
     # For finite doubles high - low > 0 exactly when high > low: one comparison fewer, the same span.
@@ -139,7 +139,7 @@ def hilbert_order(labels: torch.Tensor | None, coords: torch.Tensor | None, stre
         # Label and curve position in one int64 key: one stable sort gives the same permutation as the
         # two below (by label, then curve position, then index) when both fit in 62 bits.
         dim = coords.shape[-1]
-        bits = max(1, min(62 // dim, math.ceil(math.log2(max(num, 2)) / dim) + 4))
+        bits = _default_bits(num, dim)
         largest = label_bound - 1 if label_bound is not None else int(labels.max())
         if largest < 1 << (62 - dim * bits):
             key = (labels.long() << (dim * bits)) | hilbert_index(coords, bits, finite)
@@ -160,4 +160,86 @@ def sorted_points(streams: int, num: int, dim: int, generator: torch.Generator |
     return torch.gather(points, 1, rank.unsqueeze(-1).expand_as(points))
 
 
-__all__ = ["hilbert_index", "hilbert_order", "rqmc_uniforms", "sorted_points"]
+@functools.lru_cache(maxsize=32)
+def _sobol_columns(num: int, dim: int) -> np.ndarray:
+    """``_sobol_integers`` coordinate-major, ``(dim, 1, num)`` int64 (NumPy, read-only by convention)."""
+    return np.ascontiguousarray(_sobol_integers(num, dim).numpy().T)[:, None, :]
+
+
+def coordinate_points(streams: int, num: int, dim: int, generator: torch.Generator | None = None) -> torch.Tensor:
+    """``rqmc_uniforms`` coordinate-major, ``(dim, B, P)``, unsorted: the same draw from ``generator``, the same values.
+
+    ``coordinate_points(...)[j]`` equals ``rqmc_uniforms(...)[..., j]`` for the same generator state. The
+    planned engine takes its points this way: row 0 (the resampling coordinate) and rows ``1:`` (the move)
+    are then contiguous ``(B, P)`` and ``(D, B, P)`` blocks, and it skips ``sorted_points``' sort, since
+    offspring ``n`` takes the pair (ancestor at ``U[n, 0]``, noise ``U[n, 1:]``) in any order: the sort only
+    numbers the same offspring differently. On the CPU the shift and scaling run in NumPy (a few
+    microseconds less per call than torch's dispatch at these sizes; the same IEEE operations, the same bits).
+    """
+    device = generator.device if generator is not None else torch.device("cpu")
+    shift = torch.randint(0, 2 ** SOBOL_BITS, (streams, 1, dim), generator=generator, dtype=torch.int64,
+                          device=device).permute(2, 0, 1)
+    if device.type != "cpu":
+        base = torch.from_numpy(_sobol_columns(num, dim)).to(device)
+        return (base ^ shift).double().add_(0.5).div_(2.0 ** SOBOL_BITS)
+    points = np.bitwise_xor(_sobol_columns(num, dim), shift.numpy()).astype(np.float64, order="C")
+    points += 0.5
+    points /= 2.0 ** SOBOL_BITS
+    return torch.from_numpy(points)
+
+
+def hilbert_order_array(labels: np.ndarray | None, coords: np.ndarray | None, label_bound: int | None = None
+                        ) -> np.ndarray:
+    """``hilbert_order`` in NumPy, of finite coordinates laid out ``(d, B, P)`` (the planned engine's rows).
+
+    The same permutation as ``hilbert_order(labels, coords.transpose(1, 2, 0), B, P, finite=True,
+    label_bound=label_bound)`` on the same values: the same scaling, table and stable sorts. A single
+    stream's order is a dozen small array operations, which cost torch's dispatch (~3 us each) but
+    about 1 us in NumPy; the planned engine runs it on views of its buffers.
+
+    Shapes: ``labels`` ``(B, P)`` int64, ``coords`` ``(d, B, P)``, order ``(B, P)`` int64.
+    """
+    if coords is None or coords.shape[0] == 0:
+        if labels is None:
+            raise ValueError("hilbert_order_array needs labels or coordinates to sort")
+        return np.argsort(labels, axis=-1, kind="stable")
+    dim, num = coords.shape[0], coords.shape[-1]
+    if dim == 1:   # the state's own order, then the label: hilbert_order's two stable sorts in one
+        return np.lexsort((coords[0],) if labels is None else (coords[0], labels), axis=-1)
+    bits = _default_bits(num, dim)
+    curve = _grid_index(coords, bits)
+    if labels is None:
+        return np.argsort(curve, axis=-1, kind="stable")
+    largest = label_bound - 1 if label_bound is not None else int(labels.max())
+    if largest >= 1 << (62 - dim * bits):   # label and curve position do not fit one int64 key
+        return np.lexsort((curve, labels), axis=-1)
+    curve |= labels.astype(np.int64) << (dim * bits)
+    return np.argsort(curve, axis=-1, kind="stable")
+
+
+def _default_bits(num: int, dim: int) -> int:
+    """``hilbert_index``'s grid resolution: four bits more than ``log2(P) / d``, within an int64 index."""
+    return max(1, min(62 // dim, math.ceil(math.log2(max(num, 2)) / dim) + 4))
+
+
+def _grid_index(values: np.ndarray, bits: int) -> np.ndarray:
+    """``hilbert_index`` in NumPy on finite ``(d, B, P)`` values: ``(B, P)`` int64, the same bits."""
+    dim = values.shape[0]
+    values = values.astype(np.float64)
+    low, high = values.min(-1, keepdims=True), values.max(-1, keepdims=True)
+    span = high - low
+    span = np.where(span > 0, span, 1.0)
+    values -= low
+    values /= span
+    values *= (1 << bits) - 1
+    scaled = np.rint(values, out=values).astype(np.int64)   # rint: half to even, as torch.round
+    if dim * bits > TABLE_BITS:
+        return _hilbert_from_grid(torch.from_numpy(np.moveaxis(scaled, 0, -1)), bits).numpy()
+    cell = scaled[0]
+    for i in range(1, dim):
+        cell = (cell << bits) | scaled[i]
+    return _hilbert_table(dim, bits).numpy().take(cell)
+
+
+__all__ = ["coordinate_points", "hilbert_index", "hilbert_order", "hilbert_order_array", "rqmc_uniforms",
+           "sorted_points"]
