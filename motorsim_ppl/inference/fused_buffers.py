@@ -272,8 +272,10 @@ class Buffers(Resampling):
     def square_sum(self, weights: torch.Tensor) -> torch.Tensor:
         """``sum_p w_p^2`` ``(B,)`` (``1 / ESS``), the products in a workspace when large; one stream on the CPU
         recording its weights in a history reads them there with NumPy (a float, as that stream uses it)."""
-        if self.history is not None and self.history.weights_numpy is not None:
-            row = self.history.weights_numpy[self.history.last]
+        # One stream on the CPU sums with NumPy whether or not a history holds the weights: a run (history)
+        # and init/step (none) must round alike, since at equal weights the sum sits on SQMC's limit 1 / P.
+        if weights.shape[0] == 1 and weights.device.type == "cpu" and not self.large:
+            row = weights.numpy()[0]
             return float(row @ row)
         if not self.large:
             return torch.linalg.vecdot(weights, weights)
