@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 import motorsim_ppl as msp
+from motorsim_ppl.learning import FitDivergedError
 from motorsim_ppl.models import demonstrators, reaching
 
 
@@ -215,8 +216,8 @@ def _timed_fit(net, data, labels, **options):
     start = time.perf_counter()
     try:
         fit = msp.fit(net, data, labels=labels, **options)
-    except msp.ModelError as error:        # FitDivergedError included: the row says so
-        return None, time.perf_counter() - start, str(error).split(";")[0]
+    except (msp.ModelError, FitDivergedError) as error:        # the row says so
+        return None, time.perf_counter() - start, str(error).split(";")[0].split(" (")[0]
     return fit, time.perf_counter() - start, ""
 
 
@@ -286,8 +287,10 @@ def em(args) -> None:
                                                 tolerance=1e-10, patience=200)
         lines.append(f"| {label} | em | {len(em_fit.history)} ({em_fit.stopped}) | {em_seconds:.1f} | "
                      f"{em_fit.log_evidence:.4f} | | | {_values_text(em_fit, truth)} |")
+        print(lines[-1], flush=True)
         if gradient is None:
             lines.append(f"| {label} | exact (Adam) | | {seconds:.1f} | | | | fails: {failure} |")
+            print(lines[-1], flush=True)
             continue
         gap = abs(gradient.log_evidence - em_fit.log_evidence) / abs(em_fit.log_evidence)
         reach = _parameter_reach(em_fit, data, labels, 1e-6 * abs(em_fit.log_evidence))
@@ -295,6 +298,7 @@ def em(args) -> None:
         lines.append(f"| {label} | exact (Adam) | {len(gradient.history)} ({gradient.stopped}) | {seconds:.1f} | "
                      f"{gradient.log_evidence:.4f} | {gap:.1e} | {float((difference.abs() / reach).max()):.2f} | "
                      f"{_values_text(gradient, truth)} |")
+        print(lines[-1], flush=True)
     lines.append(EM_END)
     section = "\n".join(lines) + "\n"
     print(section)

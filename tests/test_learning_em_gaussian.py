@@ -239,3 +239,67 @@ def _tied_gain_and_scale():
     shared = msp.Param(0.5, positive=True)
     net = reaching.build(TARGETS, gain=shared, sigma_i=shared)
     return net, {"z": reaching_clips(2, frames=5)[0]}
+
+
+def _phase_regression(scale=0.5):
+    """A left-to-right phase (deterministic) and ``z_t = bias[phase_t] + N(0, scale^2)``: nothing latent is real."""
+    net = msp.DBN("phases")
+    net.node("h", msp.Discrete(3), init=cpd.Table([1.0, 0.0, 0.0]),
+             cpd=cpd.Table([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, 1.0]], given=["h[t-1]"]))
+    net.node("z", msp.Real(1), cpd=cpd.LinearGaussian([], bias=msp.Param([[0.0], [0.0], [0.0]]),
+                                                      scale=msp.Param(scale, positive=True), given=["h"]),
+             observed=True)
+    return net
+
+
+def test_em_on_a_fully_observed_regression_is_least_squares_in_one_step():
+    # With no real latent the E-step is exact data, so one M-step is the per-phase mean and the pooled residual
+    # variance -- through the deterministic phase's modes (the clock visits 0, 1, 2, 2, ...).
+    rng = np.random.default_rng(0)
+    z = torch.tensor(rng.normal(size=(5, 6, 1)) + np.array([1.0, -2.0, 3.0, 3.0, 3.0, 3.0])[None, :, None])
+    z[4, 4:] = float("nan")                                   # a shorter demonstration
+    fit = _em_fit(_phase_regression(), {"z": z}, steps=3)
+    phase = torch.tensor([0, 1, 2, 2, 2, 2])
+    means = torch.stack([torch.nanmean(z[:, phase == p, 0]) for p in range(3)]).unsqueeze(-1)
+    assert torch.allclose(fit.params["z.bias"], means, atol=1e-12)
+    residual = z[..., 0] - means[phase, 0]
+    variance = torch.nanmean(residual ** 2)
+    assert float(fit.params["z.scale"]) == pytest.approx(float(variance.sqrt()), rel=1e-10)
+
+
+def test_em_learns_mixture_weights_without_labels():
+    # Unsupervised: the goal is marginalised and the prior table is the mean posterior over configurations; the
+    # goals are far apart, so the posterior is nearly one-hot and the weights land on the clips' goal shares.
+    z, labels = reaching_clips(16, frames=15)
+    keep = torch.cat([torch.nonzero(labels == 0).squeeze(-1), torch.nonzero(labels == 1).squeeze(-1)[:3]])
+    net = attractor_net({"scale": msp.Param(0.3, positive=True)}, prior=msp.Param([0.5, 0.5]))
+    fit = _em_fit(net, {"z": z[keep]}, steps=30, tolerance=1e-9)
+    share = float((labels[keep] == 0).double().mean())
+    assert float(fit.params["i.init.probs"][0]) == pytest.approx(share, abs=1e-3)
+    assert never_decreases(fit.history)
+
+
+def test_em_learns_an_input_weight():
+    # x_t = a x_{t-1} + w u_t + noise with a known input u: Fisher's identity through the input columns of a_t.
+    net = msp.DBN("driven")
+    net.node("u", msp.Real(1), input=True)
+    net.node("x", msp.Real(1), init=cpd.LinearGaussian([], bias=[0.0], scale=0.3),
+             cpd=cpd.LinearGaussian([msp.Param([[0.5]]), msp.Param([[0.2]])], bias=0.0,
+                                    scale=msp.Param(0.4, positive=True), given=["x[t-1]", "u"]))
+    net.node("z", msp.Real(1), cpd=cpd.Gaussian(0.2, given=["x"]), observed=True)
+    rng = np.random.default_rng(1)
+    u = torch.tensor(rng.normal(size=(4, 12, 1)))
+    z = torch.tensor(rng.normal(size=(4, 12, 1))).cumsum(1) * 0.3
+    assert _fisher_gap(net, {"z": z, "u": u}) < 1e-7
+    fit = _em_fit(net, {"z": z, "u": u}, steps=10)
+    assert never_decreases(fit.history) and float(fit.history[-1]) > float(fit.history[0])
+    # The gradient fit takes inputs too (redeclare used to hand an input's marker CPDs back to DBN.node).
+    assert len(msp.fit(net, {"z": z, "u": u}, steps=2).history) == 2
+
+
+def test_an_em_fit_that_breaks_down_stops_with_the_best_parameters(monkeypatch):
+    monkeypatch.setattr(em_update, "noise_step", lambda surrogate, values, names: {
+        **values, **{n: values[n] * float("nan") for n in names}})
+    with pytest.raises(msp.learning.FitDivergedError, match="E-step at iteration 1 failed") as caught:
+        _em_fit(learnable_reaching(), {"z": reaching_clips(2, frames=6)[0]}, steps=5)
+    assert caught.value.fit.best_step == 0 and float(caught.value.fit.params["u.scale"]) == pytest.approx(0.3)

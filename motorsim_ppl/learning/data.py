@@ -188,6 +188,9 @@ def redeclare(net: DBN, replace=None, clamped: dict | None = None) -> DBN:
     clamped = clamped or {}
     copy = DBN(net.name)
     for name, node in net.nodes.items():
+        if getattr(node, "input", False):     # an input has no distribution to copy (its Input marker CPDs)
+            copy.node(name, node.space, input=True)
+            continue
         init = node.init.rebuild(replace) if node.init is not None else None
         cpd = node.cpd.rebuild(replace) if node.cpd is not None else None
         if name in clamped:
@@ -197,8 +200,7 @@ def redeclare(net: DBN, replace=None, clamped: dict | None = None) -> DBN:
             init = Table(point.expand(*parent_cards, node.space.card).clone(),
                          given=[str(p) for p in node.init.parents])
             cpd = Persist() if cpd is not None else None
-        extra = {"input": True} if getattr(node, "input", False) else {}
-        copy.node(name, node.space, cpd=cpd, init=init, observed=node.observed, **extra)
+        copy.node(name, node.space, cpd=cpd, init=init, observed=node.observed)
     return copy
 
 

@@ -8,6 +8,7 @@ import math
 
 import torch
 
+from ..errors import InferenceError, ModelError
 from .em_gaussian import check_gaussian_em, expectations, expected_log_likelihood, network_at
 
 # A conditional step is kept only if Q does not fall by more than this (relative): round-off only.
@@ -220,15 +221,28 @@ def evidence_hessian(objective) -> torch.Tensor:
     return torch.autograd.functional.hessian(evidence, torch.cat([v.reshape(-1) for v in values.values()]))
 
 
+def _statistics(objective, values: dict, kinds: dict) -> list:
+    return [expectations(network_at(objective, values, kinds, clamped), objective.demos.subset(index))
+            for clamped, index in objective.groups]
+
+
 def run_gaussian_em(objective, steps: int, tolerance: float, frames: int, progress) -> tuple[list, dict, int, str]:
-    """Iterate E and M steps; ``(history, best theta, best step, stopped)`` as ``em.run_em``."""
+    """Iterate E and M steps; ``(history, best theta, best step, stopped)`` as ``em.run_em``.
+
+    A failure after the first iteration (a covariance driven singular, a value out of range) ends the fit as
+    diverged with the best parameters seen; at the first one it is the model's fault and is raised.
+    """
     kinds = check_gaussian_em(objective.net, objective.params)
     theta = objective.initial()
     values = {n: p.transform(theta[n]).detach() for n, p in objective.params.items()}
     history, best, stopped = [], (-math.inf, theta, 0), "steps"
     for step in range(steps):
-        statistics = [expectations(network_at(objective, values, kinds, clamped), objective.demos.subset(index))
-                      for clamped, index in objective.groups]
+        try:
+            statistics = _statistics(objective, values, kinds)
+        except (ModelError, InferenceError, torch.linalg.LinAlgError) as error:
+            if step == 0:
+                raise
+            return history, best[1], best[2], f"the E-step at iteration {step} failed ({error})"
         value = sum(s.log_evidence for s in statistics)
         if not math.isfinite(value):
             return history, best[1], best[2], f"the log-evidence at step {step} is {value}"
