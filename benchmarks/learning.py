@@ -210,6 +210,13 @@ def outliers(args) -> None:
 
 # -- EM on the Kalman bank vs the gradient fit (engine="em", issue 15 item 2) ---------------------------------------
 EM_BEGIN, EM_END = "<!-- learning-em:begin -->", "<!-- learning-em:end -->"
+EM_NOTE = ("\n"
+           'Read: both engines land on the same optimum (dL far below 1e-6, every parameter well inside its '
+           'tolerance). EM needs no step size and fewer iterations; each costs about a gradient step (an RTS '
+           'pass and three evaluations of Q). It is fastest where the state is nearly observed (the reaching '
+           'clips: the missing information is small) and slow where it is not (the noisy LDS), so `engine=None` '
+           'keeps the gradient fit. With a learnable full covariance the Adam fit leaves the positive-definite '
+           "cone within a few steps (FitDivergedError); EM's update R / n stays positive-definite.")
 
 
 def _timed_fit(net, data, labels, **options):
@@ -299,6 +306,7 @@ def em(args) -> None:
                      f"{gradient.log_evidence:.4f} | {gap:.1e} | {float((difference.abs() / reach).max()):.2f} | "
                      f"{_values_text(gradient, truth)} |")
         print(lines[-1], flush=True)
+    lines.append(EM_NOTE)
     lines.append(EM_END)
     section = "\n".join(lines) + "\n"
     print(section)
