@@ -31,42 +31,6 @@ def is_large(values: int) -> bool:
     return values >= LARGE
 
 
-MARGINAL_LANES = 8   # partial sums per value in scatter_marginal
-
-
-def marginal_lanes(card: int, num_particles: int) -> int:
-    """How many partial sums per value ``scatter_marginal`` keeps: ``MARGINAL_LANES`` while they take no more
-    room than the particles, else 1 (a plain scatter)."""
-    return MARGINAL_LANES if card * MARGINAL_LANES <= num_particles else 1
-
-
-def scatter_marginal(out: torch.Tensor, values: torch.Tensor, mass: torch.Tensor, work: dict | None = None) -> None:
-    """``out[..., k] = sum_p [values_p = k] mass_p`` for ``(..., P)`` values and mass, ``out`` ``(..., K)`` zero.
-
-    Particles of a stream mostly share a value after a few frames, and a scatter whose consecutive
-    adds hit one address waits for each add to land before the next (3-4x slower than on varied
-    values). Particle ``p`` adds into lane ``p mod L`` of its value instead, and the ``L`` partial sums
-    are added at the end; ``work`` (a large run's dict) keeps the lane buffers from frame to frame.
-    """
-    card, num = out.shape[-1], values.shape[-1]
-    lanes = marginal_lanes(card, num)
-    if lanes == 1:
-        out.scatter_add_(-1, values, mass)
-        return
-    key = (tuple(values.shape), card)
-    if work is None or work.get("key") != key:
-        buffers = {"key": key, "offsets": torch.arange(num, device=values.device) % lanes,
-                   "index": torch.empty(values.shape, dtype=torch.long, device=values.device),
-                   "totals": torch.empty(*values.shape[:-1], card * lanes, dtype=mass.dtype, device=values.device)}
-        if work is None:
-            work = buffers
-        else:
-            work.update(buffers)
-    index = torch.add(work["offsets"], values, alpha=lanes, out=work["index"])   # lanes * value + p mod lanes
-    totals = work["totals"].zero_().scatter_add_(-1, index, mass)
-    torch.sum(totals.view(*totals.shape[:-1], card, lanes), -1, out=out)
-
-
 class Workspace:
     """A kernel's ``(R, B, P)`` and ``(B, P)`` buffers, kept from frame to frame for the last shape asked for."""
 
@@ -143,7 +107,6 @@ class Buffers(Resampling):
             self.weighted_by_stream = self.weighted.transpose(0, 1)
         self.real_by_stream = [self.real[0].permute(1, 2, 0), self.real[1].permute(1, 2, 0)]
         self.history = None   # a SummaryHistory while a small run records its frames (``FusedEngine.run``)
-        self.lane_work = {}   # scatter_marginal's workspaces, kept from frame to frame
         self.views = {}
         for r in (0, 1):
             for d in (0, 1):
@@ -251,7 +214,7 @@ class Buffers(Resampling):
             # are read back exactly enough (n_k = floor(s / 2); m_k to ~1e-13 absolute).
             if weights_plus_two is None:
                 weights_plus_two = torch.add(weights, 2.0, out=self.weights_plus_two)
-            scatter_marginal(rows[row], current[name], weights_plus_two, self.lane_work)
+            rows[row].scatter_add_(1, current[name], weights_plus_two)
         if slabs.moments is not None:
             if self.large:
                 self.moments_by_blocks(slabs.moment_rows[row], weights)
@@ -380,7 +343,7 @@ class SummaryHistory:
         if slabs.marginal:
             plus_two = weights + 2.0
             for name, slab in slabs.marginal.items():
-                scatter_marginal(slab[rows], self.discrete[:count, self.slots[name]], plus_two)
+                slab[rows].scatter_add_(2, self.discrete[:count, self.slots[name]], plus_two)
         if slabs.moments is not None:
             weighted = self.real[:count] * weights.to(self.real.dtype).unsqueeze(1)    # (S, E + 1, B, P)
             left = weighted.permute(0, 2, 1, 3).reshape(-1, *weighted.shape[1:2], weighted.shape[-1])
