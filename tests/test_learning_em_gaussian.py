@@ -303,3 +303,45 @@ def test_an_em_fit_that_breaks_down_stops_with_the_best_parameters(monkeypatch):
     with pytest.raises(msp.learning.FitDivergedError, match="E-step at iteration 1 failed") as caught:
         _em_fit(learnable_reaching(), {"z": reaching_clips(2, frames=6)[0]}, steps=5)
     assert caught.value.fit.best_step == 0 and float(caught.value.fit.params["u.scale"]) == pytest.approx(0.3)
+
+
+def _evidence_slope(net, data, labels=None) -> float:
+    """Largest |dL/dvalue| of the exact evidence over ``net``'s Params (0 at a stationary point)."""
+    objective = Objective(net, demonstrations(net, data, labels))
+    kinds = check_gaussian_em(net, objective.params)
+    leaves = {n: p.value.detach().clone().requires_grad_() for n, p in objective.params.items()}
+    grads = torch.autograd.grad(em_update.evidence_at(objective, leaves, kinds), list(leaves.values()))
+    return max(float(g.abs().max()) for g in grads)
+
+
+def _bilinear_attractor():
+    # Gain and targets both learnable: they multiply (bias = gain * target), so Q is not jointly quadratic.
+    net = msp.DBN("bilinear")
+    net.node("i", msp.Discrete(2), init=cpd.Table([0.5, 0.5]))
+    net.node("u", msp.Real(2), cpd=cpd.Attractor(msp.Param(np.asarray(TARGETS) * 0.8), gain=msp.Param(1.0),
+                                                 scale=msp.Param(0.3, positive=True), given=["x[t-1]", "i"]))
+    net.node("x", msp.Real(2), init=cpd.LinearGaussian([], bias=[0.0, 0.0], scale=0.02),
+             cpd=cpd.Kinematic(0.04, 0.005, given=["x[t-1]", "u"]))
+    net.node("z", msp.Real(2), cpd=cpd.Gaussian(0.01, given=["x"]), observed=True)
+    return net
+
+
+def _tied_noise():
+    # One scale Param shared by the process and the observation noise: EM pools both nodes' residuals.
+    shared = msp.Param(0.5, positive=True)
+    net = msp.DBN("tied")
+    net.node("x", msp.Real(2), init=cpd.LinearGaussian([], bias=[0.0, 0.0], scale=0.5),
+             cpd=cpd.LinearGaussian([msp.Param(0.5 * np.eye(2))], bias=0.0, scale=shared, given=["x[t-1]"]))
+    net.node("z", msp.Real(2), cpd=cpd.LinearGaussian([H], bias=0.0, scale=shared, given=["x"]), observed=True)
+    return net
+
+
+@pytest.mark.parametrize("case", ["bilinear_attractor", "tied_noise"])
+def test_em_converges_to_a_stationary_point_of_the_exact_evidence(case):
+    z, labels = reaching_clips(6, frames=12)
+    net, data, label_set = {"bilinear_attractor": (_bilinear_attractor(), {"z": z}, {"i": labels}),
+                            "tied_noise": (_tied_noise(), {"z": lds_data(6, 12)}, None)}[case]
+    fit = _em_fit(net, data, steps=400, labels=label_set, tolerance=1e-11)
+    assert fit.stopped == "plateau" and never_decreases(fit.history)
+    start, end = _evidence_slope(net, data, label_set), _evidence_slope(fit.net, data, label_set)
+    assert end < 1e-3 * start, (start, end)
