@@ -259,3 +259,30 @@ def test_full_noise_with_a_gaussian_block_or_per_value_factors_stays_on_the_per_
                                     given=["x[t-1]", "m"]))
     net.node("y", msp.Real(2), cpd=cpd.Gaussian(0.3, given=["x"]), observed=True)
     assert isinstance(msp.compile(net, particles=20, proposal="bootstrap").engine, SMCEngine)
+
+
+# -- mode-indexed weights ------------------------------------------------------------------------------------------
+MODE_DYNAMICS = np.array([[[0.95, 0.2], [-0.2, 0.95]], [[0.6, 0.0], [0.3, 0.9]]])   # (mode, D, D)
+
+
+def mode_weight_net():
+    """x_t = W[m] x_{t-1} + N(0, 0.2^2 I), a static mode m with mode-indexed dynamics (exact: a Kalman bank)."""
+    net = msp.DBN("modes")
+    net.node("m", msp.Discrete(2), init=cpd.Table([0.5, 0.5]), cpd=cpd.Persist())
+    net.node("x", msp.Real(2), init=cpd.LinearGaussian([], np.array([1.0, 0.0]), 0.5),
+             cpd=cpd.LinearGaussian([MODE_DYNAMICS], np.zeros((2, 2)), 0.2, given=["x[t-1]", "m"]))
+    net.node("y", msp.Real(2), cpd=cpd.Gaussian(0.3, given=["x"]), observed=True)
+    return net
+
+
+def test_mode_indexed_weights_run_planned_and_match_the_exact_bank():
+    y = msp.simulate(mode_weight_net(), frames=15, seed=4, dtype=torch.float64)["y"]
+    exact = msp.exact(mode_weight_net()).run({"y": y})
+    smc = msp.compile(mode_weight_net(), particles=1000, seed=0, proposal="bootstrap")
+    assert_planned(smc)
+    result = smc.run({"y": y.expand(STREAMS, *y.shape)})
+    assert bias_sigmas((result.marginal("m")[..., 0] - exact.marginal("m")[:, 0]).sum(1)) < K_SIGMA
+    assert bias_sigmas(result.log_evidence - float(exact.log_evidence)) < K_SIGMA
+    assert bias_sigmas((result.mean("x") - exact.mean("x")).sum((1, 2))) < K_SIGMA
+    # With a Gaussian block the weights must not depend on the mode: the per-node engine runs it.
+    assert isinstance(msp.compile(mode_weight_net(), particles=20, proposal="optimal").engine, SMCEngine)

@@ -29,7 +29,7 @@ import time
 import torch
 
 from ..errors import ModelError
-from ..graph.cpd import CPD, RealCPD
+from ..graph.cpd import CPD
 from ..graph.dbn import DBN
 from ..graph.spaces import Discrete, Real
 from ..inference.fused import FusedEngine
@@ -373,8 +373,8 @@ def _since(started: float) -> float:
 
 
 def _refuse_for_fused(net: DBN, method: str = "bootstrap") -> None:
-    """What the planned kernels lack, named: gradients, input nodes in a block, static reals in a block, indexed
-    weights. (Full-covariance and zero noise: ``fused_noise.py`` for the bootstrap; ``plan_block`` refuses them.)
+    """What the planned kernels lack, named: gradients, input nodes or static reals in a Gaussian block. (Full-
+    covariance and zero noise, mode-indexed weights: the bootstrap kernels take them; ``plan_block`` refuses them.)
 
     Their Gaussian block (optimal, Rao-Blackwellised) has no static real node either: the
     per-node engine carries one as a noiseless identity (``planning._slice_cpds``).
@@ -389,12 +389,6 @@ def _refuse_for_fused(net: DBN, method: str = "bootstrap") -> None:
         if method != "bootstrap" and isinstance(node.space, Real) and node.static:
             raise ModelError(f"the planned Gaussian block has no static real node ({name!r}); the per-node engine "
                              f"carries it")
-        for cpd in (node.init, node.cpd):
-            if not isinstance(cpd, RealCPD):
-                continue
-            if any(getattr(cpd, "weight_indexed", ())):
-                raise ModelError(f"node {name!r} has mode-indexed weights, which the planned kernels do not "
-                                 f"take (the per-node engine runs them)")
 
 
 def _needs_gradients(node) -> bool:

@@ -185,11 +185,19 @@ def _attractor_mean(node, cpd, dtype=torch.float32):
 
 
 def _linear_mean(node, cpd, spaces, constants, dtype=torch.float32):
-    """``sum_p W_p parent_p + bias[discrete parents]`` as ``mm`` / ``addmm`` over ``(D, B P)``."""
+    """``sum_p W_p parent_p + bias[discrete parents]`` as ``mm`` / ``addmm`` over ``(D, B P)``.
+
+    A mode-indexed weight ``W_p[k]`` (``(*cards, D, D_p)``) is applied as every mode's product at once,
+    ``(C D, D_p) @ (D_p, B P)``, then gathered by each particle's configuration ``k``: one ``mm`` and one
+    gather, as cheap as a per-particle ``bmm`` is not for the few modes a model has.
+    """
     dim = spaces[node].dim
-    weights = [(w.to(dtype).contiguous(), _lookup(cpd.parents[i])) for w, i in zip(cpd.weights, cpd.real_index)]
     refs = [cpd.parents[i] for i in cpd.discrete_index]
     row, configs, keep = _rows(cpd, refs, spaces, constants)
+    weights = []
+    for w, i, indexed in zip(cpd.weights, cpd.real_index, cpd.weight_indexed):
+        table = _reduce(w.double(), keep + [True, True]).reshape(configs * dim, -1) if indexed else w.double()
+        weights.append((table.to(dtype).contiguous(), _lookup(cpd.parents[i]), indexed))
     bias = _reduce(cpd.bias.double(), keep + [True]).reshape(configs, dim).t().contiguous().to(dtype)
 
     def mean(current, previous, out):
@@ -200,8 +208,17 @@ def _linear_mean(node, cpd, spaces, constants, dtype=torch.float32):
         else:
             value = bias.reshape(dim, 1, 1).expand(dim, *shape).clone()
         flat = value.reshape(dim, -1)
-        for weight, parent in weights:
-            flat.addmm_(weight, parent(current, previous).reshape(weight.shape[1], -1))
+        rows = None
+        for weight, parent, indexed in weights:
+            values = parent(current, previous).reshape(weight.shape[1], -1)
+            if not indexed:
+                flat.addmm_(weight, values)
+                continue
+            if rows is None:   # (1, D, B P): each particle's configuration, for the gather over modes
+                rows = (row(current, previous).reshape(1, 1, -1) if row is not None else
+                        torch.zeros(1, 1, flat.shape[1], dtype=torch.long, device=flat.device)).expand(1, dim, -1)
+            every = (weight @ values).view(configs, dim, -1)
+            flat.add_(torch.gather(every, 0, rows)[0])
         return out.copy_(value) if out is not None else value
 
     return mean
