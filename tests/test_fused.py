@@ -201,14 +201,14 @@ def test_sticky_goal_agrees_with_generic_bootstrap():
     assert float(0.5 * (fused - generic).abs().sum(-1).mean()) < 0.1
 
 
-def test_fn_cpd_runs_on_the_per_node_engine():
+def test_fn_cpd_runs_on_the_planned_engine():
     net = msp.DBN("fn")
     net.node("x", msp.Real(1), init=cpd.LinearGaussian([], 0.0, 1.0),
              cpd=cpd.Fn(lambda x: torch.distributions.Independent(torch.distributions.Normal(x, 1.0), 1),
                         given=["x[t-1]"]))
     net.node("y", msp.Real(1), cpd=cpd.Gaussian(0.5, given=["x"]), observed=True)
     smc = msp.compile(net, particles=50, proposal="bootstrap")
-    assert isinstance(smc.engine, SMCEngine) and smc.method == "bootstrap"
+    assert isinstance(smc.engine, FusedEngine) and smc.method == "bootstrap"   # called on the batched parents
     assert smc.run({"y": torch.zeros(4, 1)}).mean("x").shape == (4, 1)
 
 

@@ -286,3 +286,59 @@ def test_mode_indexed_weights_run_planned_and_match_the_exact_bank():
     assert bias_sigmas((result.mean("x") - exact.mean("x")).sum((1, 2))) < K_SIGMA
     # With a Gaussian block the weights must not depend on the mode: the per-node engine runs it.
     assert isinstance(msp.compile(mode_weight_net(), particles=20, proposal="optimal").engine, SMCEngine)
+
+
+# -- Fn CPDs ---------------------------------------------------------------------------------------------------------
+def ar_net(with_fn: bool):
+    """x_t = 0.9 x_{t-1} + N(0, 0.5^2), y_t = (x_t, x_t) + N(0, 0.4^2 I): as ``Fn`` callables or built-in families."""
+    def transition(x):
+        return torch.distributions.Independent(torch.distributions.Normal(0.9 * x, 0.5), 1)
+
+    def emission(x):
+        return torch.distributions.Independent(torch.distributions.Normal(x.expand(*x.shape[:-1], 2), 0.4), 1)
+
+    net = msp.DBN("ar")
+    net.node("x", msp.Real(1), init=cpd.LinearGaussian([], 0.0, 1.0),
+             cpd=cpd.Fn(transition, given=["x[t-1]"]) if with_fn else
+             cpd.LinearGaussian([0.9 * np.ones((1, 1))], 0.0, 0.5, given=["x[t-1]"]))
+    net.node("y", msp.Real(2), cpd=cpd.Fn(emission, given=["x"]) if with_fn else
+             cpd.LinearGaussian([np.ones((2, 1))], np.zeros(2), 0.4, given=["x"]), observed=True)
+    return net
+
+
+def test_fn_cpds_are_called_on_the_batched_parents_and_match_the_kalman_filter():
+    y = msp.simulate(ar_net(False), frames=12, seed=6, dtype=torch.float64)["y"].clone()
+    y[4, 1] = math.nan   # one coordinate missing: the Fn's Normal marginalised on the other
+    exact = msp.exact(ar_net(False)).run({"y": y})
+    smc = msp.compile(ar_net(True), particles=1000, seed=0)
+    assert_planned(smc) and smc.method == "bootstrap"
+    result = smc.run({"y": y.expand(STREAMS, *y.shape)})
+    assert bias_sigmas(result.log_evidence - float(exact.log_evidence)) < K_SIGMA
+    for frame in (4, 11):
+        assert bias_sigmas(result.mean("x")[:, frame, 0] - exact.mean("x")[frame, 0]) < K_SIGMA, frame
+    state = smc.init()   # the node's generator is seeded from the frame's uniforms: online gives the run's bits
+    for t in range(y.shape[0]):
+        state = smc.step(state, {"y": y[t]})
+    assert float(state.log_evidence) == float(smc.run({"y": y}).log_evidence)
+
+
+def test_a_discrete_fn_transition_matches_the_forward_algorithm():
+    move = torch.tensor([[0.8, 0.1, 0.1], [0.15, 0.7, 0.15], [0.1, 0.2, 0.7]])
+    emission = [[0.6, 0.2, 0.1, 0.1], [0.1, 0.5, 0.3, 0.1], [0.1, 0.1, 0.2, 0.6]]
+
+    def build(with_fn):
+        net = msp.DBN("hmm-fn")
+        net.node("h", msp.Discrete(3), init=cpd.Table([0.5, 0.3, 0.2]),
+                 cpd=cpd.Fn(lambda h: torch.distributions.Categorical(probs=move[h]), given=["h[t-1]"]) if with_fn
+                 else cpd.Table(move.numpy(), given=["h[t-1]"]))
+        net.node("o", msp.Discrete(4), cpd=cpd.Table(emission, given=["h"]), observed=True)
+        return net
+
+    o = torch.tensor([0, 3, 3, 1, 2, 3, 0, 0, 1])
+    exact = msp.exact(build(False)).run({"o": o})
+    smc = msp.compile(build(True), particles=500, seed=0, proposal="bootstrap")
+    assert_planned(smc)
+    result = smc.run({"o": o.expand(STREAMS, -1)})
+    for value in range(3):
+        assert bias_sigmas((result.marginal("h")[..., value] - exact.marginal("h")[:, value]).sum(1)) < K_SIGMA
+    assert bias_sigmas(result.log_evidence - float(exact.log_evidence)) < K_SIGMA

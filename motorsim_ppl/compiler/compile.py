@@ -395,6 +395,8 @@ def _needs_gradients(node) -> bool:
     """Whether a tensor of the node's CPDs (a learnable ``Param`` being fitted) requires gradients."""
     for cpd in (node.init, node.cpd):
         for value in vars(cpd).values() if cpd is not None else ():
+            if isinstance(value, dict):   # an Fn's named parameters
+                value = [getattr(v, "value", v) for v in value.values()]
             values = value if isinstance(value, (list, tuple)) else (value,)
             if any(isinstance(v, torch.Tensor) and v.requires_grad for v in values):
                 return True

@@ -4,9 +4,10 @@ Each node becomes one small closure with its constants precomputed here, once:
 discrete CPDs as one flat, row-offset CDF (a single ``searchsorted`` samples every
 parent configuration) and a flat log-table, ``Attractor`` as ``gain * targets``
 rows, noise scales as floats where they are shared. The engine
-(``inference/fused.py``) only runs them. Supported families: Table, Persist,
-Sticky, Gaussian, LinearGaussian, Attractor, Kinematic; anything else raises
-``ModelError`` naming the node.
+(``inference/fused.py``) only runs them. Planned forms: Table, Persist,
+Sticky, Gaussian, LinearGaussian, Attractor, Kinematic (full-covariance and
+zero noise: ``fused_noise.py``); any other CPD (``Fn``) is called on the batched
+parents (``fused_callable.py``).
 
 Shapes: values component-major, real ``(D, B, P)``, discrete ``(B, P)``; an
 observed real value ``(D, B, 1)``, a discrete one ``(B, 1)``.
@@ -25,6 +26,7 @@ from ..graph.spaces import Discrete, Real
 from ..inference.fused import FusedProgram, FusedSlice
 from ..inference.fused_block import GaussianBlock
 from ..inference.fused_buffers import Workspace, is_large
+from .fused_callable import callable_kernels
 from .fused_noise import full_noise_kernels, shared_factor
 from .observations import ObservationChecker
 
@@ -294,12 +296,18 @@ def build_slice(net, order, first, spaces, constants, allocated, block=None, dty
             continue
         if block is not None and isinstance(node.space, Real):
             continue
-        cpd = (node.slice0_cpd() if first else node.step_cpd()).cast(dtype, torch.get_default_device())
-        if not isinstance(cpd, SUPPORTED):
-            raise ModelError(f"node {name!r} has a {cpd.family} CPD, which the fused backend does not support "
-                             f"(it runs Table, Persist, Sticky, Gaussian, LinearGaussian, Attractor, Kinematic); "
-                             f"compile with backend='generic'")
+        cpd = node.slice0_cpd() if first else node.step_cpd()
+        cpd = cpd.cast(dtype, torch.get_default_device()) if isinstance(cpd, SUPPORTED) else cpd
         discrete = isinstance(node.space, Discrete)
+        if not isinstance(cpd, SUPPORTED) and (node.observed or name not in allocated):   # Fn, other families
+            sample, log_prob = callable_kernels(name, cpd, spaces)
+            if node.observed:
+                observations.append((name, log_prob, 0.0))
+            elif name not in constants:
+                kernels.append(sample)
+                uniform_rows[name] = len(uniform_rows)
+                kinds["discrete" if discrete else "real"] = True
+            continue
         if node.observed:
             if discrete:
                 fn, constant = discrete_kernels(name, cpd, spaces, constants)[1], 0.0
