@@ -272,8 +272,9 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
         Hilbert order, resampled and (optimal proposal) moved with one randomised Sobol point set
         per stream. ``None``: on for the optimal proposal when ``resampling`` and ``preserve`` are
         unset, off otherwise; ``True`` with an explicit ``resampling`` or ``preserve`` is an error.
-    backend : accepted for compatibility: ``"fused"`` (and ``"generic"``) change nothing, every method
-        runs on kernels planned at compile time where the model admits them.
+    backend : ``None`` or ``"fused"`` (accepted for compatibility; changes nothing): every method runs on
+        kernels planned at compile time where the model admits them (docs/engine.md lists where it does not);
+        ``"generic"`` asks for the per-node reference engine (``inference/smc.py``) the kernels are tested against.
     device : ``"cpu"`` (default) or ``"cuda"``: where the engine's tensors live.
     """
     started = time.perf_counter()
