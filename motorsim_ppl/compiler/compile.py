@@ -29,7 +29,7 @@ import time
 import torch
 
 from ..errors import ModelError
-from ..graph.cpd import CPD, RealCPD
+from ..graph.cpd import CPD
 from ..graph.dbn import DBN
 from ..graph.spaces import Discrete, Real
 from ..inference.fused import FusedEngine
@@ -272,8 +272,9 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
         Hilbert order, resampled and (optimal proposal) moved with one randomised Sobol point set
         per stream. ``None``: on for the optimal proposal when ``resampling`` and ``preserve`` are
         unset, off otherwise; ``True`` with an explicit ``resampling`` or ``preserve`` is an error.
-    backend : accepted for compatibility: ``"fused"`` (and ``"generic"``) change nothing, every method
-        runs on kernels planned at compile time where the model admits them.
+    backend : ``None`` or ``"fused"`` (accepted for compatibility; changes nothing): every method runs on
+        kernels planned at compile time where the model admits them (docs/engine.md lists where it does not);
+        ``"generic"`` asks for the per-node reference engine (``inference/smc.py``) the kernels are tested against.
     device : ``"cpu"`` (default) or ``"cuda"``: where the engine's tensors live.
     """
     started = time.perf_counter()
@@ -377,8 +378,8 @@ def _since(started: float) -> float:
 
 
 def _refuse_for_fused(net: DBN, method: str = "bootstrap") -> None:
-    """What the planned kernels lack, named: gradients, input nodes in a block, static reals in a block, indexed
-    weights. (Full-covariance and zero noise: ``fused_noise.py`` for the bootstrap; ``plan_block`` refuses them.)
+    """What the planned kernels lack, named: gradients, input nodes or static reals in a Gaussian block. (Full-
+    covariance and zero noise, mode-indexed weights: the bootstrap kernels take them; ``plan_block`` refuses them.)
 
     Their Gaussian block (optimal, Rao-Blackwellised) has no static real node either: the
     per-node engine carries one as a noiseless identity (``planning._slice_cpds``).
@@ -393,18 +394,14 @@ def _refuse_for_fused(net: DBN, method: str = "bootstrap") -> None:
         if method != "bootstrap" and isinstance(node.space, Real) and node.static:
             raise ModelError(f"the planned Gaussian block has no static real node ({name!r}); the per-node engine "
                              f"carries it")
-        for cpd in (node.init, node.cpd):
-            if not isinstance(cpd, RealCPD):
-                continue
-            if any(getattr(cpd, "weight_indexed", ())):
-                raise ModelError(f"node {name!r} has mode-indexed weights, which the planned kernels do not "
-                                 f"take (the per-node engine runs them)")
 
 
 def _needs_gradients(node) -> bool:
     """Whether a tensor of the node's CPDs (a learnable ``Param`` being fitted) requires gradients."""
     for cpd in (node.init, node.cpd):
         for value in vars(cpd).values() if cpd is not None else ():
+            if isinstance(value, dict):   # an Fn's named parameters
+                value = [getattr(v, "value", v) for v in value.values()]
             values = value if isinstance(value, (list, tuple)) else (value,)
             if any(isinstance(v, torch.Tensor) and v.requires_grad for v in values):
                 return True

@@ -4,9 +4,10 @@ Each node becomes one small closure with its constants precomputed here, once:
 discrete CPDs as one flat, row-offset CDF (a single ``searchsorted`` samples every
 parent configuration) and a flat log-table, ``Attractor`` as ``gain * targets``
 rows, noise scales as floats where they are shared. The engine
-(``inference/fused.py``) only runs them. Supported families: Table, Persist,
-Sticky, Gaussian, LinearGaussian, Attractor, Kinematic; anything else raises
-``ModelError`` naming the node.
+(``inference/fused.py``) only runs them. Planned forms: Table, Persist,
+Sticky, Gaussian, LinearGaussian, Attractor, Kinematic (full-covariance and
+zero noise: ``fused_noise.py``); any other CPD (``Fn``) is called on the batched
+parents (``fused_callable.py``).
 
 Shapes: values component-major, real ``(D, B, P)``, discrete ``(B, P)``; an
 observed real value ``(D, B, 1)``, a discrete one ``(B, 1)``.
@@ -25,6 +26,7 @@ from ..graph.spaces import Discrete, Real
 from ..inference.fused import FusedProgram, FusedSlice
 from ..inference.fused_block import GaussianBlock
 from ..inference.fused_buffers import Workspace, is_large
+from .fused_callable import callable_kernels
 from .fused_noise import full_noise_kernels, shared_factor
 from .observations import ObservationChecker
 
@@ -185,11 +187,19 @@ def _attractor_mean(node, cpd, dtype=torch.float32):
 
 
 def _linear_mean(node, cpd, spaces, constants, dtype=torch.float32):
-    """``sum_p W_p parent_p + bias[discrete parents]`` as ``mm`` / ``addmm`` over ``(D, B P)``."""
+    """``sum_p W_p parent_p + bias[discrete parents]`` as ``mm`` / ``addmm`` over ``(D, B P)``.
+
+    A mode-indexed weight ``W_p[k]`` (``(*cards, D, D_p)``) is applied as every mode's product at once,
+    ``(C D, D_p) @ (D_p, B P)``, then gathered by each particle's configuration ``k``: one ``mm`` and one
+    gather, as cheap as a per-particle ``bmm`` is not for the few modes a model has.
+    """
     dim = spaces[node].dim
-    weights = [(w.to(dtype).contiguous(), _lookup(cpd.parents[i])) for w, i in zip(cpd.weights, cpd.real_index)]
     refs = [cpd.parents[i] for i in cpd.discrete_index]
     row, configs, keep = _rows(cpd, refs, spaces, constants)
+    weights = []
+    for w, i, indexed in zip(cpd.weights, cpd.real_index, cpd.weight_indexed):
+        table = _reduce(w.double(), keep + [True, True]).reshape(configs * dim, -1) if indexed else w.double()
+        weights.append((table.to(dtype).contiguous(), _lookup(cpd.parents[i]), indexed))
     bias = _reduce(cpd.bias.double(), keep + [True]).reshape(configs, dim).t().contiguous().to(dtype)
 
     def mean(current, previous, out):
@@ -200,8 +210,17 @@ def _linear_mean(node, cpd, spaces, constants, dtype=torch.float32):
         else:
             value = bias.reshape(dim, 1, 1).expand(dim, *shape).clone()
         flat = value.reshape(dim, -1)
-        for weight, parent in weights:
-            flat.addmm_(weight, parent(current, previous).reshape(weight.shape[1], -1))
+        rows = None
+        for weight, parent, indexed in weights:
+            values = parent(current, previous).reshape(weight.shape[1], -1)
+            if not indexed:
+                flat.addmm_(weight, values)
+                continue
+            if rows is None:   # (1, D, B P): each particle's configuration, for the gather over modes
+                rows = (row(current, previous).reshape(1, 1, -1) if row is not None else
+                        torch.zeros(1, 1, flat.shape[1], dtype=torch.long, device=flat.device)).expand(1, dim, -1)
+            every = (weight @ values).view(configs, dim, -1)
+            flat.add_(torch.gather(every, 0, rows)[0])
         return out.copy_(value) if out is not None else value
 
     return mean
@@ -300,12 +319,18 @@ def build_slice(net, order, first, spaces, constants, allocated, block=None, dty
             continue
         if block is not None and isinstance(node.space, Real):
             continue
-        cpd = (node.slice0_cpd() if first else node.step_cpd()).cast(dtype, torch.get_default_device())
-        if not isinstance(cpd, SUPPORTED):
-            raise ModelError(f"node {name!r} has a {cpd.family} CPD, which the fused backend does not support "
-                             f"(it runs Table, Persist, Sticky, Gaussian, LinearGaussian, Attractor, Kinematic); "
-                             f"compile with backend='generic'")
+        cpd = node.slice0_cpd() if first else node.step_cpd()
+        cpd = cpd.cast(dtype, torch.get_default_device()) if isinstance(cpd, SUPPORTED) else cpd
         discrete = isinstance(node.space, Discrete)
+        if not isinstance(cpd, SUPPORTED) and (node.observed or name not in allocated):   # Fn, other families
+            sample, log_prob = callable_kernels(name, cpd, spaces)
+            if node.observed:
+                observations.append((name, log_prob, 0.0))
+            elif name not in constants:
+                kernels.append(sample)
+                uniform_rows[name] = len(uniform_rows)
+                kinds["discrete" if discrete else "real"] = True
+            continue
         if node.observed:
             if discrete:
                 fn, constant = discrete_kernels(name, cpd, spaces, constants)[1], 0.0
