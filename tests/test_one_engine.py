@@ -91,9 +91,32 @@ def test_a_discrete_input_selects_the_planned_table_row():
     assert bias_sigmas(result.log_evidence - float(exact.log_evidence)) < K_SIGMA
 
 
-def test_input_nodes_with_a_gaussian_block_stay_on_the_per_node_engine():
-    smc = msp.compile(control_net(), particles=50, proposal="optimal")
+def test_input_nodes_with_a_gaussian_block_run_planned():
+    """The block reads u_t as a column of A: Rao-Blackwellised (the default here; no discrete latent, so it is the
+    Kalman filter itself) to float32 round-off, the optimal proposal within Monte Carlo error."""
+    observations = control_clip()
+    exact = msp.exact(control_net()).run(observations)
+    smc = msp.compile(control_net(), particles=50, seed=0)
+    assert_planned(smc) and smc.method == "rao_blackwell"
+    result = smc.run(observations)
+    assert abs(float(result.log_evidence) - float(exact.log_evidence)) < 1e-5
+    assert float((result.mean("x") - exact.mean("x")).abs().max()) < 1e-5
+    optimal = msp.compile(control_net(), particles=300, seed=0, proposal="optimal")
+    assert_planned(optimal)
+    result = optimal.run(replicated(observations))
+    assert bias_sigmas(result.log_evidence - float(exact.log_evidence)) < K_SIGMA
+    assert bias_sigmas((result.mean("x") - exact.mean("x")).sum((1, 2))) < K_SIGMA
+
+
+def test_an_input_read_at_t_minus_1_by_a_gaussian_block_stays_on_the_per_node_engine():
+    net = msp.DBN("lagged-input")
+    net.node("u", msp.Real(1), input=True)
+    net.node("x", msp.Real(1), init=cpd.LinearGaussian([], np.zeros(1), 1.0),
+             cpd=cpd.LinearGaussian([np.ones((1, 1)), np.ones((1, 1))], np.zeros(1), 0.1, given=["x[t-1]", "u[t-1]"]))
+    net.node("y", msp.Real(1), cpd=cpd.Gaussian(0.3, given=["x"]), observed=True)
+    smc = msp.compile(net, particles=50)
     assert isinstance(smc.engine, SMCEngine) and "per-node engine" in repr(smc)
+    assert isinstance(msp.compile(net, particles=50, proposal="bootstrap").engine, FusedEngine)
 
 
 # -- on_collapse="continue" ----------------------------------------------------------------------------------------

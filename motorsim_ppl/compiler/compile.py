@@ -343,7 +343,7 @@ def kernel_refusal(net: DBN, method: str, options: dict) -> str | None:
     """Why ``method`` with ``options`` cannot run on planned kernels (``None`` when it can).
 
     The kernels cover the bootstrap, optimal and Rao-Blackwellised filters over Table/Persist/Sticky/
-    Gaussian/LinearGaussian/Attractor/Kinematic nodes with diagonal positive noise, input nodes (bootstrap),
+    Gaussian/LinearGaussian/Attractor/Kinematic nodes with diagonal positive noise, input nodes (read at [t] by a block),
     any resampling scheme of ``inference/resampling.py`` and ``preserve``, novelty detectors
     (``novelty_plan.novelty_refusal``), float32 or float64 values and either ``on_collapse``; anything else runs
     on the per-node engine (``smc.py``). docs/engine.md tabulates every condition that falls back, and where
@@ -388,9 +388,11 @@ def _refuse_for_fused(net: DBN, method: str = "bootstrap") -> None:
         if _needs_gradients(node):
             raise ModelError(f"node {name!r} has parameters that require gradients (msp.fit(engine='smc')): the "
                              f"planned kernels precompute detached tables, the per-node engine differentiates")
-        if node.input and method != "bootstrap":
-            raise ModelError(f"the planned Gaussian block has no exogenous term: input node {name!r} runs on the "
-                             f"per-node engine with method {method!r}")
+        lagged = [n for n, other in net.nodes.items() for cpd in (other.init, other.cpd) if cpd is not None
+                  for ref in cpd.parents if ref.name == name and ref.lag]
+        if node.input and method != "bootstrap" and lagged:
+            raise ModelError(f"the planned Gaussian block reads an input at [t] only: node {lagged[0]!r} reads "
+                             f"{name!r}[t-1], which runs on the per-node engine with method {method!r}")
         if method != "bootstrap" and isinstance(node.space, Real) and node.static:
             raise ModelError(f"the planned Gaussian block has no static real node ({name!r}); the per-node engine "
                              f"carries it")

@@ -370,6 +370,10 @@ def plan_program(net: DBN, num_particles: int, allocation=None, dtype=torch.floa
     constants = tuple(n for n in latent if isinstance(spaces[n], Discrete) and spaces[n].card == 1)
     # Values read as [t-1] come first: resampling gathers only those rows (reaching: x and i, not u).
     carried = {ref.name for n in structure.step_order for ref in net.nodes[n].step_cpd().parents if ref.lag}
+    # A Gaussian block reads a real input at [t] through its [t-1] columns (``FusedEngine.with_inputs``):
+    # those rows must lie among the carried ones the block's product reads.
+    block_inputs = _block_inputs(net, spaces, structure) if method != "bootstrap" else set()
+    carried |= block_inputs
     latent.sort(key=lambda n: n not in carried)
     discrete = [n for n in latent if isinstance(spaces[n], Discrete) and n not in constants]
     real_slots, start = {}, 0
@@ -404,7 +408,15 @@ def plan_program(net: DBN, num_particles: int, allocation=None, dtype=torch.floa
         first=build_slice(net, structure.slice0, True, spaces, constants, allocated, blocks[0], dtype),
         step=build_slice(net, structure.step_order, False, spaces, constants, {}, blocks[1], dtype),
         sequence_fn=checker.sequence, initial_log_weights=log_weights, carried_rows=carried_rows,
-        dtype=values_dtype, frame_fn=checker.frame, method=method, inputs=inputs)
+        dtype=values_dtype, frame_fn=checker.frame, method=method, inputs=inputs,
+        block_inputs=tuple((n, *real_slots[n]) for n in real_slots if n in block_inputs))
+
+
+def _block_inputs(net: DBN, spaces, structure) -> set:
+    """The real input nodes the real nodes read (at ``[t]``; ``compile._refuse_for_fused`` refuses ``[t-1]``)."""
+    inputs = {n for n in structure.inputs if isinstance(spaces[n], Real)}
+    return {ref.name for node in net.nodes.values() if isinstance(node.space, Real) and not node.input
+            for cpd in (node.init, node.cpd) if cpd is not None for ref in cpd.parents if ref.name in inputs}
 
 
 def plan_block(net: DBN, order, first: bool, spaces, real_slots, constants, size: int,
@@ -416,7 +428,7 @@ def plan_block(net: DBN, order, first: bool, spaces, real_slots, constants, size
     ``A = (I - M)^-1 C``, ``b = (I - M)^-1 c``, ``Q = (I - M)^-1 diag(noise) (I - M)^-T``. The
     weights and noise must not depend on ``k`` (then the covariance is shared by every particle).
     """
-    block = [n for n in order if isinstance(spaces[n], Real)]
+    block = [n for n in order if isinstance(spaces[n], Real) and not net.nodes[n].input]
     cpds_ = {n: (net.nodes[n].slice0_cpd() if first else net.nodes[n].step_cpd()).cast(torch.float64) for n in block}
     layout, start = {}, 0
     for name in block:
@@ -452,7 +464,7 @@ def plan_block(net: DBN, order, first: bool, spaces, real_slots, constants, size
             weight = weight.expand(count, dim, spaces[ref.name].dim)
             if not bool((weight == weight[:1]).all()):
                 raise ModelError(f"node {name!r}: its weight on {ref!s} depends on a discrete parent")
-            if ref.lag == 0:
+            if ref.lag == 0 and ref.name in layout:
                 M[rows, layout[ref.name]] = weight[0]
             elif ref.name in real_slots:
                 a, b = real_slots[ref.name]

@@ -102,6 +102,7 @@ class FusedProgram:
     device: str = "cpu"
     method: str = "bootstrap"     # "bootstrap", "optimal" (block drawn after resampling) or "rao_blackwell"
     inputs: frozenset = frozenset()   # input nodes: slots in the buffers, values from the frame, no likelihood
+    block_inputs: tuple = ()   # (name, start, stop): real inputs a Gaussian block reads at [t] (``with_inputs``)
 
     @property
     def real_size(self) -> int:
@@ -324,6 +325,8 @@ class FusedEngine:
         for kernel in part.kernels:
             kernel(current, previous, noise)
         block_constant = None
+        if part.block is not None and program.block_inputs:
+            previous_real = self.with_inputs(buffers, previous_real, data)
         if part.block is not None:
             block_constant = self.block_step(buffers, part.block, data, current, previous, previous_real, log_weights,
                                              slabs, row)
@@ -401,6 +404,16 @@ class FusedEngine:
             slab[row].zero_()
         buffers.summarise(slabs, row, current, weights)
         return weights, buffers.square_sum(weights)
+
+    def with_inputs(self, buffers, previous_real, data) -> torch.Tensor:
+        """The block's ``[t-1]`` values ``(E, B, P)`` float64 with this frame's real inputs in their rows: the block
+        plans an input ``u_t`` as a column of ``A`` (a copy; zeros but the inputs at frame 0)."""
+        streams, num = buffers.real.shape[2:]
+        out = previous_real.double().clone() if previous_real is not None else torch.zeros(
+            self.program.real_size, streams, num, dtype=torch.float64, device=buffers.real.device)
+        for name, start, stop in self.program.block_inputs:
+            out[start:stop] = data.values[name]   # (D, B, 1): the same value for every particle of a stream
+        return out
 
     def block_step(self, buffers, block, data, current, previous, previous_real, log_weights, slabs, row):
         """The linear-Gaussian block of this slice (``inference/fused_block.py``): latent means into the
