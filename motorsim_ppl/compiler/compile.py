@@ -343,8 +343,8 @@ def kernel_refusal(net: DBN, method: str, options: dict) -> str | None:
     """Why ``method`` with ``options`` cannot run on planned kernels (``None`` when it can).
 
     The kernels cover the bootstrap, optimal and Rao-Blackwellised filters over Table/Persist/Sticky/
-    Gaussian/LinearGaussian/Attractor/Kinematic nodes with diagonal positive noise, input nodes (read at [t] by a block),
-    any resampling scheme of ``inference/resampling.py`` and ``preserve``, novelty detectors
+    Gaussian/LinearGaussian/Attractor/Kinematic nodes with diagonal positive noise, input nodes
+    (read at [t] by a block), any resampling scheme of ``inference/resampling.py`` and ``preserve``, novelty detectors
     (``novelty_plan.novelty_refusal``), float32 or float64 values and either ``on_collapse``; anything else runs
     on the per-node engine (``smc.py``). docs/engine.md tabulates every condition that falls back, and where
     it is decided.
