@@ -92,6 +92,15 @@ class Buffers(Resampling):
             self.moment_streams = max(1, MOMENT_CHUNK_BYTES // (rows * num_particles * self.real.element_size()))
             self.weighted = torch.empty(min(self.moment_streams, streams), rows, num_particles,
                                         dtype=program.dtype, device=device)
+            # The blocks' views, made once (slicing them every frame cost ~1 ms a frame at 1,000 x 500): per
+            # block, the workspace (b, E + 1, P), its weights row and value rows, and each buffer's value rows
+            # (E, b, P) and stream-major values (b, P, E + 1).
+            sizes = [min(self.moment_streams, streams - start) for start in range(0, streams, self.moment_streams)]
+            work = [self.weighted[:size] for size in sizes]
+            self.moment_blocks = [
+                list(zip(work, [w.transpose(0, 1)[-1] for w in work], [w.transpose(0, 1)[:-1] for w in work],
+                         self.real[r, :-1].split(self.moment_streams, 1),
+                         self.real[r].permute(1, 2, 0).split(self.moment_streams, 0))) for r in (0, 1)]
         else:
             self.weighted = torch.empty_like(self.real[0])
             self.weighted_by_stream = self.weighted.transpose(0, 1)
@@ -208,14 +217,11 @@ class Buffers(Resampling):
         """``out[b] = sum_p w_bp y_bp y_bp^T`` ``(B, E + 1, E + 1)`` (``y`` the values and the ones row), for
         ``moment_streams`` streams at a time through the ``(b, E + 1, P)`` workspace. The ones row times ``w``
         is ``w``: the weights are converted into that row and only the value rows are multiplied."""
-        values, by_stream = self.real[self.index[0]], self.real_by_stream[self.index[0]]
-        for start in range(0, weights.shape[0], self.moment_streams):
-            stop = min(start + self.moment_streams, weights.shape[0])
-            work = self.weighted[:stop - start]
-            rows = work.transpose(0, 1)
-            converted = rows[-1].copy_(weights[start:stop])
-            torch.mul(values[:-1, start:stop], converted, out=rows[:-1])
-            torch.bmm(work, by_stream[start:stop], out=out[start:stop])
+        blocks = zip(self.moment_blocks[self.index[0]], weights.split(self.moment_streams, 0),
+                     out.split(self.moment_streams, 0))
+        for (work, weight_row, value_rows, values, by_stream), block_weights, block_out in blocks:
+            torch.mul(values, weight_row.copy_(block_weights), out=value_rows)
+            torch.bmm(work, by_stream, out=block_out)
 
     def normalise(self, log_weights: torch.Tensor, evidence: bool = True):
         """``log_w -= log sum_p exp log_w`` in place: ``(log normaliser (B, 1), weights exp log_w (B, P))``.
