@@ -91,10 +91,17 @@ def nearest_neighbour(train, train_labels, test, frames) -> np.ndarray:
     return train_labels[distance.argmin(1)]
 
 
-# The settings cross-validation chooses from (on the training split only; see gunpoint below). robust=True (the
-# static noise-level latent) triples the bank and per-frame outliers need SMC: both left out of the grid for time.
-GRID = {"templates": [5, 10, 25], "gain": [1.0, 3.0], "variance": [0.0, 0.3], "warp_prior_count": [None, 1.0],
-        "robust": [False]}
+# The settings cross-validation chooses from (on the training split only; see gunpoint below). An earlier run's grid
+# (templates 5/10/25, gain 1/3, variance 0/0.3, warp_prior_count None/1) put templates=25 (the exemplar bank) in
+# all its top five and moved by at most one recording with variance or the warp prior: those are fixed here. This
+# grid searches the warp (none, rates only, onset shifts only, both; tight: rates in [1/1.1, 1.1], shifts +-5% of
+# the length, since wider warps lost at 30% in exploratory cross-validation), the gain, the noise scale (the
+# temperature of the kernel classifier) and the tracking share. robust=True (the static noise-level latent) triples
+# the bank and per-frame outliers need SMC: both left out for time.
+GRID = {"templates": [25], "speeds": [1, 3], "onsets": [1, 3], "spread": [1.1], "shift": [0.05], "gain": [3.0, 10.0],
+        "noise_scale": [0.25, 0.5, 1.0], "tracking_share": [0.1, 0.5, 0.9], "variance": [0.0],
+        "warp_prior_count": [1.0], "robust": [False]}
+FIXED = ("points", "templates", "spread", "shift", "variance", "warp_prior_count", "robust")
 SHARES = (0.1, 0.2, 0.3, 0.5, 1.0)
 
 
@@ -164,11 +171,15 @@ def _cross_validation_table(chosen, train, y_train, folds: int) -> None:
           "---|" * (len(SHARES) + 2))
     for s in order[:5]:
         row = chosen.accuracy[s]
-        shown = {k: v for k, v in chosen.settings[s].items() if k != "points"}
+        shown = {k: v for k, v in chosen.settings[s].items() if k not in FIXED}
         print(f"| {_settings_text(shown)} | " + " | ".join(f"{a:.3f}" for a in row) +
               f" | {row.mean():.3f} | {chosen.log_score[s].mean():.2f} |")
     nn /= len(train)
     print("| 1-NN on prefixes | " + " | ".join(f"{a:.3f}" for a in nn) + f" | {nn.mean():.3f} | |")
+    at_30 = chosen.settings[demo_selection.best_setting(chosen.accuracy, chosen.log_score, SHARES.index(0.3))]
+    print(f"\nfixed: {_settings_text({k: v for k, v in chosen.best.items() if k in FIXED})}; scored by the accuracy at "
+          f"30% alone (score_share=0.3) the selection would choose "
+          f"{_settings_text({k: v for k, v in at_30.items() if k not in FIXED})}")
 
 
 def outliers(args) -> None:

@@ -13,7 +13,9 @@ fold holds out about ``1/k`` of each action's recordings, builds the model from 
 recognises each held-out recording online (exact filtering,
 ``p(i | z_0:t)``) at the given shares of its length. A setting's score is its held-out accuracy
 averaged over the shares (ties: the higher mean log posterior of the true action, then the earlier
-setting in the grid), so the test split is never looked at.
+setting in the grid), so the test split is never looked at. With ``score_share=s`` the score is the
+held-out accuracy at share ``s`` alone (ties: the mean over the shares, then the log score at ``s``):
+the choice for a goal stated at one share of the movement, still on the training recordings only.
 
 Shapes: recordings ``(T_k, D)``; ``CrossValidation.accuracy`` ``(settings, shares)``.
 """
@@ -92,7 +94,7 @@ def held_out_scores(net, recordings: list, truth: np.ndarray, shares=SHARES) -> 
 
 
 def select(build_fn, recordings: list, index: np.ndarray, labels, *, dt: float, grid, folds: int = 5,
-           shares=SHARES, seed: int = 0, progress: bool = False) -> CrossValidation:
+           shares=SHARES, seed: int = 0, progress: bool = False, score_share: float | None = None) -> CrossValidation:
     """``demos.cross_validate`` on checked recordings: ``build_fn(recordings, labels, dt=, **setting)`` per fold.
 
     ``recordings`` and ``index`` (label indices) come from ``demos.check_recordings``; ``labels`` are the
@@ -101,6 +103,7 @@ def select(build_fn, recordings: list, index: np.ndarray, labels, *, dt: float, 
     shares = tuple(float(s) for s in shares)
     if not shares or any(not 0.0 < s <= 1.0 for s in shares):
         raise ModelError(f"demos.cross_validate: shares={shares!r}; give shares of the recording in (0, 1]")
+    column = _score_column(score_share, shares)
     settings = candidates(grid)
     held_sets = stratified_folds(index, folds, seed)
     labels = np.asarray(list(labels), dtype=object)
@@ -123,8 +126,30 @@ def select(build_fn, recordings: list, index: np.ndarray, labels, *, dt: float, 
         log_score[s] += score * len(held)
     accuracy /= len(recordings)
     log_score /= len(recordings)
-    best = min(range(len(settings)), key=lambda s: (-round(accuracy[s].mean(), 12), -log_score[s].mean(), s))
-    return CrossValidation(settings[best], settings, accuracy, shares, log_score)
+    return CrossValidation(settings[best_setting(accuracy, log_score, column)], settings, accuracy, shares, log_score)
 
 
-__all__ = ["CrossValidation", "DEFAULT_GRID", "SHARES", "candidates", "held_out_scores", "select", "stratified_folds"]
+def _score_column(score_share, shares: tuple):
+    """The column of ``shares`` that ``score_share`` names (``None``: score by the mean over the shares)."""
+    if score_share is None:
+        return None
+    matches = [c for c, s in enumerate(shares) if isinstance(score_share, (int, float)) and
+               not isinstance(score_share, bool) and abs(s - score_share) < 1e-12]
+    if not matches:
+        raise ModelError(f"demos.cross_validate: score_share={score_share!r} is not one of shares={shares}; give one "
+                         f"of the shares (or None to score by the mean over them)")
+    return matches[0]
+
+
+def best_setting(accuracy: np.ndarray, log_score: np.ndarray, column=None) -> int:
+    """Index of the best row of ``accuracy`` ``(settings, shares)``: mean accuracy, ties by the mean log score;
+    with ``column``, the accuracy at that share first, then the mean, then the log score at that share."""
+    def key(s):
+        mean = (-round(accuracy[s].mean(), 12), -log_score[s].mean(), s)
+        return mean if column is None else (-round(accuracy[s, column], 12), mean[0], -log_score[s, column], s)
+
+    return min(range(len(accuracy)), key=key)
+
+
+__all__ = ["CrossValidation", "DEFAULT_GRID", "SHARES", "best_setting", "candidates", "held_out_scores", "select",
+           "stratified_folds"]

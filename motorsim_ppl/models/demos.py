@@ -34,7 +34,10 @@ less. The static noise level ``r`` (scales 1, 3, 9 times the base, prior 0.8,
 0.15, 0.05, all learnable) makes the observation noise a scale mixture across
 recordings, so a noisy recording does not sink its action's evidence; the
 per-frame outlier indicator ``o`` (``outliers=p``) makes it a two-component
-mixture per frame, so one wild frame does not either.
+mixture per frame, so one wild frame does not either. The residual variance
+``sigma^2`` (leave-one-out, times ``noise_scale^2``: the temperature of the
+posterior over templates as a kernel classifier) is split between the tracking
+error ``e`` (``tracking_share``) and the sensor ``n`` (the rest).
 
 Without ``o``, every discrete latent is static or deterministic, so the number of
 configurations stays ``J W R`` at every frame (exact: the Kalman bank). With
@@ -239,7 +242,8 @@ def _resample(array: np.ndarray, points: int) -> np.ndarray:
 def build(trajectories, labels, *, dt: float, inverse: str = "template", points: int = 32, speeds: int = 5,
           onsets: int = 3, spread: float = 1.25, shift: float = 0.15, horizon: float = 1.5, gain: float | None = None,
           robust: bool = True, templates: int = 1, variance: float = 0.0, warp_prior_count: float | None = None,
-          outliers: float = 0.0, outlier_scale: float = 10.0, name: str = "demos") -> DBN:
+          outliers: float = 0.0, outlier_scale: float = 10.0, noise_scale: float = 1.0, tracking_share: float = 0.5,
+          name: str = "demos") -> DBN:
     """One internal model per label, learned from labelled recordings; see the module docstring.
 
     Parameters
@@ -263,6 +267,14 @@ def build(trajectories, labels, *, dt: float, inverse: str = "template", points:
         mixture drawn afresh every frame (node ``o``). The configurations then branch every frame:
         ``msp.compile`` (Rao-Blackwellised SMC) or ``msp.exact(net, approximate=True)`` (IMM) filter it,
         ``msp.exact`` refuses. 0: no node ``o``.
+    noise_scale : ``c > 0`` multiplies the learned residual scale ``sigma`` (every noise std of the model). The
+        posterior over templates is a kernel classifier, ``p(j | z_0:t) ~ p(j) exp(-d_j^2 / (2 c^2 sigma^2))``
+        for white noise: ``c`` is its temperature (small: the nearest template takes all; large: a vote).
+    tracking_share : ``rho`` in ``(0, 1)``: the share of the residual variance ``sigma^2`` given to the smooth
+        tracking error ``e`` (stationary variance ``rho sigma^2``, correlated over ``1 / (gain dt)`` frames); the
+        rest, ``(1 - rho) sigma^2``, is white sensor noise ``n``. Small: a sustained deviation from a template
+        (a level offset, a plateau) costs as much as the same deviation in white noise (as in nearest-neighbour
+        distance); large: it is explained away as tracking error.
 
     Returns a ``DBN`` with nodes ``i``, ``j`` (the action's template), ``w``, ``k``, ``r``, ``u``, ``e``, ``n``, ``z``;
     ``net.labels`` lists the actions, ``net.templates`` the templates ``(K, M, D)``.
@@ -271,7 +283,7 @@ def build(trajectories, labels, *, dt: float, inverse: str = "template", points:
         raise ModelError(f"demos.build: inverse={inverse!r}; the learned inverse model is 'template'")
     if not (isinstance(dt, (int, float)) and dt > 0):
         raise ModelError(f"demos.build: dt must be a positive number of seconds per frame, got {dt!r}")
-    _check_options(variance, warp_prior_count, outliers, outlier_scale)
+    _check_options(variance, warp_prior_count, outliers, outlier_scale, noise_scale, tracking_share)
     recordings, index, classes = check_recordings(trajectories, labels)
     warps = warp_grid(speeds, onsets, spread, shift)
     fitted, action_of = [], []
@@ -283,14 +295,14 @@ def build(trajectories, labels, *, dt: float, inverse: str = "template", points:
     levels = NOISE_LEVELS if robust else (1.0,)
     grids = [phases(clock, f[1], warps) for f in fitted]
     bias = np.stack([_at_phase(f[0], s) for f, s in zip(fitted, grids)])
-    residual = max(float(np.mean([f[3] for f in fitted])), 1e-6)
+    residual = noise_scale * max(float(np.mean([f[3] for f in fitted])), 1e-6)
     floor = 0.05 * residual / np.sqrt(2.0)
     # (J, W, L): the white noise's std at each template, warp and clock value (mean over coordinates).
     spread_at = np.stack([_at_phase(f[4], s).mean(-1) for f, s in zip(fitted, grids)])
     observation_scale = np.sqrt(floor**2 + variance * spread_at) if variance > 0 else floor
     warp_probs = None if warp_prior_count is None else \
         np.stack([warp_prior(f[2], len(warps), warp_prior_count) for f in fitted])
-    noise = Noise(levels, observation_scale, outliers, outlier_scale)
+    noise = Noise(levels, observation_scale, outliers, outlier_scale, tracking_share)
     net = _declare(name, bias, np.array(action_of), noise, residual, dt, gain if gain is not None else 0.2 / dt,
                    warp_probs)
     net.labels = [v.item() if isinstance(v, np.generic) else v for v in classes]
@@ -301,16 +313,18 @@ def build(trajectories, labels, *, dt: float, inverse: str = "template", points:
 
 
 class Noise(NamedTuple):
-    """The observation noise of ``build``: static levels, the white floor (scalar or ``(J, W, L)``), outliers."""
+    """The observation noise of ``build``: static levels, the white floor (scalar or ``(J, W, L)``), outliers,
+    and the share of the residual variance given to the tracking error (the rest is sensor noise)."""
 
     levels: tuple
     observation_scale: object
     outliers: float
     outlier_scale: float
+    tracking_share: float = 0.5
 
 
-def _check_options(variance, warp_prior_count, outliers, outlier_scale) -> None:
-    """``ModelError`` naming the argument and the fix for a per-phase variance, warp or outlier option out of range."""
+def _check_options(variance, warp_prior_count, outliers, outlier_scale, noise_scale=1.0, tracking_share=0.5) -> None:
+    """``ModelError`` naming the argument and the fix for a noise, variance, warp or outlier option out of range."""
     def number(value):
         return not isinstance(value, bool) and isinstance(value, (int, float)) and bool(np.isfinite(value))
 
@@ -325,6 +339,12 @@ def _check_options(variance, warp_prior_count, outliers, outlier_scale) -> None:
     if not number(outlier_scale) or outlier_scale <= 1.0:
         raise ModelError(f"demos.build: outlier_scale={outlier_scale!r}; give how many times wider an outlier "
                          f"frame's noise is, a number > 1")
+    if not number(noise_scale) or noise_scale <= 0:
+        raise ModelError(f"demos.build: noise_scale={noise_scale!r}; give a finite number > 0 (the multiple of the "
+                         f"learned noise scale; 1: as learned)")
+    if not number(tracking_share) or not 0.0 < tracking_share < 1.0:
+        raise ModelError(f"demos.build: tracking_share={tracking_share!r}; give the share of the residual variance "
+                         f"in the tracking error, a number in (0, 1) (0.5: half tracking error, half sensor noise)")
 
 
 def _declare(name, bias, action_of, noise: Noise, residual, dt, gain, warp_probs) -> DBN:
@@ -339,8 +359,9 @@ def _declare(name, bias, action_of, noise: Noise, residual, dt, gain, warp_probs
     if not 0.0 < decay < 1.0:
         raise ModelError(f"demos.build: gain={gain} with dt={dt} is not a stable first-order tracker; give "
                          f"0 < gain < 1/dt")
-    # Half the residual variance to the tracking error (stationary std), half to the sensor.
-    error_std = residual / np.sqrt(2.0)
+    # A share of the residual variance to the tracking error (its stationary std), the rest to the sensor.
+    error_std = residual * np.sqrt(noise.tracking_share)
+    sensor_std = residual * np.sqrt(1.0 - noise.tracking_share)
     command_scale = error_std * np.sqrt(1.0 - decay**2) / dt
     net = DBN(name)
     # j depends on i (not i on j): clamping i to a label (msp.fit's labels) then restricts j to that
@@ -365,7 +386,7 @@ def _declare(name, bias, action_of, noise: Noise, residual, dt, gain, warp_probs
              cpd=cpd.Kinematic(dt, 0.1 * error_std, given=["e[t-1]", "u"]))
     # The sensor noise n_t has a learnable scale per noise level: indexed by r alone (a LinearGaussian's
     # scale is indexed by all its discrete parents, so z itself keeps a small fixed floor).
-    sensor_scale, sensor_parents = error_std * np.asarray(levels), ["r"]
+    sensor_scale, sensor_parents = sensor_std * np.asarray(levels), ["r"]
     if noise.outliers > 0:
         # One Param for slice 0 and later slices: the outlier probability is one (tied) parameter.
         frequency = Param(np.array([1.0 - noise.outliers, noise.outliers]))
@@ -406,7 +427,7 @@ def load(path) -> DBN:
 
 
 def cross_validate(trajectories, labels, *, dt: float, grid, folds: int = 5, shares=SHARES, seed: int = 0,
-                   progress: bool = False) -> CrossValidation:
+                   progress: bool = False, score_share: float | None = None) -> CrossValidation:
     """Pick ``build`` keyword arguments by stratified ``folds``-fold cross-validation on these recordings.
 
     Parameters
@@ -415,14 +436,17 @@ def cross_validate(trajectories, labels, *, dt: float, grid, folds: int = 5, sha
     grid : ``{"argument": [values, ...]}`` (every combination) or a list of keyword dicts.
     folds : number of folds (2 to the fewest recordings of one action).
     shares : the shares ``(0, 1]`` of each held-out recording at which its online posterior is read.
+    score_share : ``None``: score a setting by its accuracy averaged over ``shares``; one of ``shares``: by its
+        accuracy at that share (ties: the mean), for a goal stated at one share of the movement.
 
     Returns ``CrossValidation(best, settings, accuracy, shares, log_score)``: each fold builds from the
     other folds and recognises its recordings online (exact filtering); score = held-out accuracy
-    averaged over ``shares``, ties broken by the mean ``log p(true action | z_0:t)`` (``demo_selection.py``).
+    averaged over ``shares`` (or at ``score_share``), ties broken by the mean ``log p(true action | z_0:t)``
+    (``demo_selection.py``).
     """
     recordings, index, _ = check_recordings(trajectories, labels)
     return select(build, recordings, index, labels, dt=dt, grid=grid, folds=folds, shares=shares, seed=seed,
-                  progress=progress)
+                  progress=progress, score_share=score_share)
 
 
 __all__ = ["CrossValidation", "build", "check_recordings", "cross_validate", "learn_template", "load", "phase_variance",
