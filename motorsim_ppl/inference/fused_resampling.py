@@ -133,7 +133,8 @@ class Resampling:
         rows = block.carried_rows
         points = qmc.coordinate_points(streams, num, 1 + len(rows), generator)   # (1 + d, B, P)
         labels, coords, bound = self.sort_keys(rows)
-        if streams == 1 and ARRAY_PATH and log_weights.device.type == "cpu":
+        # (self.ancestors_numpy: one stream on the CPU; NumPy has no bfloat16 for the rows it sorts by)
+        if ARRAY_PATH and self.ancestors_numpy is not None and self.real.dtype != torch.bfloat16:
             self.sqmc_ancestors_array(labels, coords, bound, weights, points[0], resample, log_weights)
         else:
             self.sqmc_ancestors(labels, coords, bound, weights, points[0], resample, log_weights)
@@ -191,7 +192,7 @@ class Resampling:
         num = weights.shape[1]
         order = qmc.hilbert_order_array(None if labels is None else labels.numpy(),
                                         None if coords is None else coords.numpy(), bound)[0]
-        ancestors = self.ancestors.numpy()[0]
+        ancestors = self.ancestors_numpy
         log_weights_row = log_weights.numpy()[0]
         if resample:
             cdf = np.cumsum(weights.numpy()[0].take(order))

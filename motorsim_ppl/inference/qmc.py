@@ -213,13 +213,20 @@ def hilbert_order_array(labels: np.ndarray | None, coords: np.ndarray | None, la
     largest = label_bound - 1 if label_bound is not None else int(labels.max())
     if largest >= 1 << (62 - dim * bits):   # label and curve position do not fit one int64 key
         return np.lexsort((curve, labels), axis=-1)
-    curve |= labels.astype(np.int64) << (dim * bits)
+    curve |= np.left_shift(labels, dim * bits, dtype=np.int64)
     return np.argsort(curve, axis=-1, kind="stable")
 
 
+@functools.lru_cache(maxsize=64)
 def _default_bits(num: int, dim: int) -> int:
     """``hilbert_index``'s grid resolution: four bits more than ``log2(P) / d``, within an int64 index."""
     return max(1, min(62 // dim, math.ceil(math.log2(max(num, 2)) / dim) + 4))
+
+
+@functools.lru_cache(maxsize=8)
+def _hilbert_table_array(dim: int, bits: int) -> np.ndarray:
+    """``_hilbert_table`` as a NumPy view (made once: a tensor's ``numpy()`` is a call per frame otherwise)."""
+    return _hilbert_table(dim, bits).numpy()
 
 
 def _grid_index(values: np.ndarray, bits: int) -> np.ndarray:
@@ -228,7 +235,7 @@ def _grid_index(values: np.ndarray, bits: int) -> np.ndarray:
     values = values.astype(np.float64)
     low, high = values.min(-1, keepdims=True), values.max(-1, keepdims=True)
     span = high - low
-    span = np.where(span > 0, span, 1.0)
+    span += span == 0   # hilbert_index's where(span > 0, span, 1), for finite values (x + 0.0 is x)
     values -= low
     values /= span
     values *= (1 << bits) - 1
@@ -238,7 +245,7 @@ def _grid_index(values: np.ndarray, bits: int) -> np.ndarray:
     cell = scaled[0]
     for i in range(1, dim):
         cell = (cell << bits) | scaled[i]
-    return _hilbert_table(dim, bits).numpy().take(cell)
+    return _hilbert_table_array(dim, bits).take(cell)
 
 
 __all__ = ["coordinate_points", "hilbert_index", "hilbert_order", "hilbert_order_array", "rqmc_uniforms",
