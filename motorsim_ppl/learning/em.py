@@ -116,26 +116,43 @@ def maximise(objective, theta: dict, counts: dict) -> dict:
     return updated
 
 
-def run_em(objective, steps: int, tolerance: float, frames: int, progress) -> tuple[list, dict, int, str]:
-    """Iterate E and M steps; ``(history, best theta, best step, stopped)``."""
-    theta = objective.initial()
-    history, best = [], (-math.inf, theta, 0)
-    stopped = "steps"
+def iterate(e_step, m_step, state, steps: int, tolerance: float, frames: int, progress, *, theta_of=lambda s: s,
+            failures: tuple = ()) -> tuple[list, dict, int, str]:
+    """The EM loop both kinds of EM share; ``(history, best theta, best step, stopped)``.
+
+    ``e_step(state) -> (log-evidence, statistics)``; ``m_step(state, statistics) -> state``; ``theta_of(state)``:
+    the unconstrained parameters kept as the best seen. Stops on a plateau (a rise under ``tolerance`` nats per
+    frame), on a non-finite log-evidence, or when the E-step raises one of ``failures`` after the first
+    iteration (at the first, the error is the model's fault and is raised).
+    """
+    history, best, stopped = [], (-math.inf, theta_of(state), 0), "steps"
     for step in range(steps):
-        value, counts = expected_counts(objective, theta)
+        try:
+            value, statistics = e_step(state)
+        except failures as error:
+            if step == 0:
+                raise
+            return history, best[1], best[2], f"the E-step at iteration {step} failed ({error})"
         if not math.isfinite(value):
             return history, best[1], best[2], f"the log-evidence at step {step} is {value}"
         history.append(value)
         if value > best[0]:
-            best = (value, theta, step)
+            best = (value, theta_of(state), step)
         if progress is not None:
             progress.update(1)
             progress.set_postfix(log_evidence_per_frame=f"{value / frames:.4f}")
         if step > 0 and history[-1] - history[-2] < tolerance * frames:
             stopped = "plateau"
             break
-        theta = maximise(objective, theta, counts)
+        state = m_step(state, statistics)
     return history, best[1], best[2], stopped
 
 
-__all__ = ["check_em", "expected_counts", "maximise", "run_em"]
+def run_em(objective, steps: int, tolerance: float, frames: int, progress) -> tuple[list, dict, int, str]:
+    """Baum-Welch on the tables; ``(history, best theta, best step, stopped)`` (``iterate``)."""
+    return iterate(lambda theta: expected_counts(objective, theta),
+                   lambda theta, counts: maximise(objective, theta, counts),
+                   objective.initial(), steps, tolerance, frames, progress)
+
+
+__all__ = ["check_em", "expected_counts", "iterate", "maximise", "run_em"]

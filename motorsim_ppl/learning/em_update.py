@@ -4,11 +4,10 @@ Shapes: ``values`` ``{param name: constrained tensor}`` of each Param's shape.
 """
 from __future__ import annotations
 
-import math
-
 import torch
 
 from ..errors import InferenceError, ModelError
+from .em import iterate
 from .em_gaussian import check_gaussian_em, expectations, expected_log_likelihood, network_at
 
 # A conditional step is kept only if Q does not fall by more than this (relative): round-off only.
@@ -234,30 +233,19 @@ def run_gaussian_em(objective, steps: int, tolerance: float, frames: int, progre
     """
     kinds = check_gaussian_em(objective.net, objective.params)
     theta = objective.initial()
-    values = {n: p.transform(theta[n]).detach() for n, p in objective.params.items()}
-    history, best, stopped = [], (-math.inf, theta, 0), "steps"
-    for step in range(steps):
-        try:
-            statistics = _statistics(objective, values, kinds)
-        except (ModelError, InferenceError, torch.linalg.LinAlgError) as error:
-            if step == 0:
-                raise
-            return history, best[1], best[2], f"the E-step at iteration {step} failed ({error})"
-        value = sum(s.log_evidence for s in statistics)
-        if not math.isfinite(value):
-            return history, best[1], best[2], f"the log-evidence at step {step} is {value}"
-        history.append(value)
-        if value > best[0]:
-            best = (value, theta, step)
-        if progress is not None:
-            progress.update(1)
-            progress.set_postfix(log_evidence_per_frame=f"{value / frames:.4f}")
-        if step > 0 and history[-1] - history[-2] < tolerance * frames:
-            stopped = "plateau"
-            break
-        values = maximise(Surrogate(objective, kinds, statistics), values)
-        theta = unconstrained(objective, values)
-    return history, best[1], best[2], stopped
+
+    def e_step(state):
+        statistics = _statistics(objective, state[1], kinds)
+        return sum(s.log_evidence for s in statistics), statistics
+
+    def m_step(state, statistics):
+        values = maximise(Surrogate(objective, kinds, statistics), state[1])
+        return unconstrained(objective, values), values
+
+    # The state carries both forms: the M-step works on constrained values, the fit keeps unconstrained theta.
+    state = (theta, {n: p.transform(theta[n]).detach() for n, p in objective.params.items()})
+    return iterate(e_step, m_step, state, steps, tolerance, frames, progress, theta_of=lambda s: s[0],
+                   failures=(ModelError, InferenceError, torch.linalg.LinAlgError))
 
 
 __all__ = ["Surrogate", "evidence_at", "evidence_hessian", "maximise", "run_gaussian_em", "unconstrained"]
