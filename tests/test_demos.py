@@ -2,18 +2,11 @@
 import numpy as np
 import pytest
 import torch
+from demo_recordings import human_like_recordings as reaches
 
 import motorsim_ppl as msp
 from motorsim_ppl.cli import main as cli
 from motorsim_ppl.models import demonstrators, demos
-
-
-def reaches(count, seed=0, targets=2):
-    layout = demonstrators.layout(targets)
-    rng = np.random.default_rng(seed)
-    clips = [demonstrators.human_reach(layout, k % targets, frames=int(rng.integers(30, 40)), seed=rng)
-             for k in range(count)]
-    return layout, [c.z.numpy() for c in clips], [k % targets for k in range(count)]
 
 
 def test_build_learns_one_template_per_action_ending_at_its_target():

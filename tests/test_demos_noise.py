@@ -2,17 +2,15 @@
 import numpy as np
 import pytest
 import torch
+from demo_recordings import human_like_recordings
 
 import motorsim_ppl as msp
 from motorsim_ppl.models import demo_selection, demonstrators, demos
 
 
 def reaches(count, seed=0):
-    layout = demonstrators.layout(2)
-    rng = np.random.default_rng(seed)
-    clips = [demonstrators.human_reach(layout, k % 2, frames=int(rng.integers(30, 40)), seed=rng)
-             for k in range(count)]
-    return [c.z.numpy() for c in clips], [k % 2 for k in range(count)]
+    """Human-like reaches to 2 targets (``demo_recordings``): ``(recordings, labels)``."""
+    return human_like_recordings(count, seed)[1:]
 
 
 def first_frame_posterior(net, z0):
