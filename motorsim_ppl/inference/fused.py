@@ -353,7 +353,7 @@ class FusedEngine:
         before = log_weights.clone() if scored or keep else None
         self.reweight(part, current, previous, log_weights, data)
         sqmc = self.qmc and part.block is not None
-        out = buffers.weights_out(row)   # a one-stream run's history row (its summaries read them there)
+        out = buffers.weights_out()   # a one-stream run's history row (its summaries read them there)
         log_normaliser, weights = buffers.normalise(log_weights, evidence=data.observed_any, out=out)
         if keep:
             collapsed, log_normaliser = restore_collapsed(log_weights, before, log_normaliser)

@@ -241,12 +241,11 @@ class Buffers(Resampling):
             torch.mul(values, weight_row.copy_(block_weights), out=value_rows)
             torch.bmm(work, by_stream, out=block_out)
 
-    def weights_out(self, row: int) -> torch.Tensor | None:
+    def weights_out(self) -> torch.Tensor | None:
         """Where this frame's weights go: the summary history's row on a small run (no copy later), else None."""
         if self.history is None:
             return None
-        self.history.last = row % self.history.size
-        return self.history.weights[self.history.last]
+        return self.history.weights[self.history.count]   # the row ``record`` fills next, with this frame's values
 
     def normalise(self, log_weights: torch.Tensor, evidence: bool = True, out: torch.Tensor | None = None):
         """``log_w -= log sum_p exp log_w`` in place: ``(log normaliser (B, 1), weights exp log_w (B, P))``.
@@ -279,7 +278,7 @@ class Buffers(Resampling):
 
     def square_sum(self, weights: torch.Tensor) -> torch.Tensor:
         """``sum_p w_p^2`` ``(B,)`` (``1 / ESS``), the products in a workspace when large; one stream on the CPU
-        recording its weights in a history reads them there with NumPy (a float, as that stream uses it)."""
+        sums with NumPy (a float, as that stream uses it)."""
         # One stream on the CPU sums with NumPy whether or not a history holds the weights: a run (history)
         # and init/step (none) must round alike, since at equal weights the sum sits on SQMC's limit 1 / P.
         if weights.shape[0] == 1 and weights.device.type == "cpu" and not self.large:
@@ -313,11 +312,10 @@ class SummaryHistory:
         self.discrete = torch.empty(self.size, *buffers.discrete.shape[1:], dtype=torch.long, device=device) \
             if len(program.discrete_slots) else None
         self.slots = {name: program.discrete_slots[name] for name in program.discrete_slots}
-        self.count = self.last = 0
-        # One stream on the CPU: the rows as NumPy views, for the sum of squared weights.
-        self.weights_numpy = self.numpy = None
+        self.count = 0   # frames recorded since the last flush: the next row of every buffer
+        # One stream on the CPU: the value rows as NumPy views, for the copies in ``record``.
+        self.numpy = None
         if streams == 1 and device.type == "cpu" and buffers.real.dtype != torch.bfloat16:
-            self.weights_numpy = self.weights.numpy()[:, 0]
             self.numpy = tuple(None if v is None else v.numpy() for v in (self.real, self.discrete, buffers.real,
                                                                           buffers.discrete))
 
