@@ -36,7 +36,7 @@ def _toy():
 
 
 def _options(method):
-    return {"rao_blackwellize": True} if method == "rao_blackwell" else {"proposal": "bootstrap",
+    return {"rao_blackwellize": True} if method == "rao_blackwell" else {"proposal": method,
                                                                          "rao_blackwellize": False}
 
 
@@ -51,6 +51,8 @@ def _captured_frames(smc, observations, frames):
         if t in frames:
             real = buffers.real[buffers.index[0]].clone()
             cov = None if buffers.cov is None else buffers.cov.copy()
+            if buffers.posterior is not None and plan.optimal:   # the optimal proposal's posterior, to draw
+                cov = buffers.posterior.posterior.copy()
             captured[t] = (real, cov, data, log_weights.clone(), weights.clone(),
                            None if moments is None else moments.clone(), square_sum)
         return original(plan, buffers, t, data, log_weights, previous, weights, increment, generator, track,
@@ -66,7 +68,7 @@ def _captured_frames(smc, observations, frames):
     return captured
 
 
-@pytest.mark.parametrize("method", ["bootstrap", "rao_blackwell"])
+@pytest.mark.parametrize("method", ["bootstrap", "optimal", "rao_blackwell"])
 @pytest.mark.parametrize("streams", [1, 3])
 def test_planned_kl_score_is_the_detectors_formula(method, streams):
     """``kl_score`` (Python floats for one 2-D stream, arrays otherwise; from the engine's summary moments or its
@@ -89,6 +91,7 @@ def test_planned_kl_score_is_the_detectors_formula(method, streams):
 
         held = Held()
         held.cov = cov
+        held.posterior = type("Frame", (), {"posterior": cov})() if plan.optimal else None
         V = fused_novelty.shared_cov(plan, held)
         own = fused_novelty.kl_score(plan, real.numpy(), weights.numpy(), observation, present, V)
         engines = fused_novelty.kl_score(plan, real.numpy(), weights.numpy(), observation, present, V, moments,
@@ -144,10 +147,35 @@ def test_planned_rao_blackwellised_injections_match_the_per_node_engine():
     assert forced["injections"][:2] == (0.0, 0.0) and forced["injections"][2] == 9
 
 
+@pytest.mark.stat
+@pytest.mark.filterwarnings("ignore::motorsim_ppl.errors.DegeneracyWarning")
+def test_planned_novelty_with_the_optimal_proposal_fires_as_the_per_node_engine():
+    """KLNovelty at its calibrated threshold with the optimal proposal (SQMC, the default) on 48 feints: the
+    planned engine is chosen and fires as often as the per-node engine, with the same evidence and final goal
+    (at 4 standard errors; measured 0.15 +- 0.08 injections per clip apart, 2.8 per clip)."""
+    net = reaching.build(demonstrators.layout(3))
+    smc = msp.compile(net, particles=50, novelty=novelty.KLNovelty(), **_options("optimal"))
+    assert isinstance(smc.engine, FusedEngine) and smc.engine.novelty_plan.optimal
+    assert not repr(smc).endswith("per-node engine)") and "qmc=True" in repr(smc)
+    report = _engines_agree("optimal", novelty.KLNovelty())
+    assert report["injections"][2] > 0.5
+
+
+@pytest.mark.stat
+@pytest.mark.filterwarnings("ignore::motorsim_ppl.errors.DegeneracyWarning")
+def test_the_comparison_catches_an_optimal_score_without_the_posterior_covariance(monkeypatch):
+    """Power: scoring the optimal proposal's belief with ``V = R`` (forgetting the posterior covariance ``P'``
+    the particles are drawn from) fires twice as often: measured 5 standard errors off in log-evidence,
+    14 in the injections per clip."""
+    monkeypatch.setattr(fused_novelty, "shared_cov", lambda plan, buffers: plan.noise_np[None])
+    with pytest.raises(AssertionError, match="log_evidence|injections"):
+        _engines_agree("optimal", novelty.KLNovelty())
+
+
 @pytest.mark.slow
 @pytest.mark.stat
 @pytest.mark.filterwarnings("ignore::motorsim_ppl.errors.DegeneracyWarning")
-@pytest.mark.parametrize("method", ["bootstrap", "rao_blackwell"])
+@pytest.mark.parametrize("method", ["bootstrap", "optimal", "rao_blackwell"])
 def test_planned_novelty_matches_the_per_node_engine(method):
     """KLNovelty at its calibrated threshold, and the forced detector, on both methods."""
     report = _engines_agree(method, novelty.KLNovelty())
@@ -197,7 +225,7 @@ class StreakNovelty(novelty.NoveltyDetector):
 
 
 @pytest.mark.filterwarnings("ignore::motorsim_ppl.errors.DegeneracyWarning")   # bootstrap, before it fires
-@pytest.mark.parametrize("method", ["bootstrap", "rao_blackwell"])
+@pytest.mark.parametrize("method", ["bootstrap", "optimal", "rao_blackwell"])
 def test_custom_detectors_run_on_the_planned_kernels_with_their_memory(method):
     targets = demonstrators.layout(2)
     clip = demonstrators.human_reach(targets, 0, switch_to=1, frames=45, seed=8)
@@ -237,7 +265,7 @@ def test_detectors_that_override_the_engine_hooks_stay_on_the_per_node_engine():
 
 def test_redraws_on_the_planned_kernels_follow_the_context():
     """Injected goals from p(g | ctx) of the host: ctx 0 never gets goal 2, ctx 1 never goal 0 (toy DBN)."""
-    for method in ("bootstrap", "rao_blackwell"):
+    for method in ("bootstrap", "optimal", "rao_blackwell"):
         always = novelty.KLNovelty(threshold=-math.inf, fraction=0.5, actions=["g"], states=["pos"])
         smc = msp.compile(_toy(), particles=400, seed=0, novelty=always, **_options(method))
         assert isinstance(smc.engine, FusedEngine)
@@ -251,7 +279,7 @@ def test_redraws_on_the_planned_kernels_follow_the_context():
         assert set(goal.tolist()) == {0, 1, 2}
 
 
-@pytest.mark.parametrize("method", ["bootstrap", "rao_blackwell"])
+@pytest.mark.parametrize("method", ["bootstrap", "optimal", "rao_blackwell"])
 def test_run_and_step_agree_bit_for_bit_with_injections(method):
     targets = demonstrators.layout(3)
     z = torch.stack([demonstrators.human_reach(targets, k, switch_to=(k + 2) % 3, frames=24, seed=k).z

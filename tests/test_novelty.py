@@ -171,7 +171,7 @@ def test_a_silent_detector_changes_nothing(method):
     net = reaching.build(targets)
     clip = demonstrators.human_reach(targets, 1, switch_to=2, seed=5, frames=25)
     # Compared with the plain filter on the same engine (the planned kernels draw other bits than the per-node
-    # engine; optimal with a detector runs on the per-node one).
+    # engine; every method with a detector runs on the planned one).
     engines = {}
     for name, detector in novelty.DETECTORS.items():
         smc = _compile(net, method, particles=64, seed=2, novelty=detector(threshold=math.inf))
@@ -184,7 +184,7 @@ def test_a_silent_detector_changes_nothing(method):
         assert silent.injections == []
         assert silent.extras["novelty_score"].shape == (1, 25)
         assert bool(torch.isfinite(silent.extras["novelty_score"][0, 1:]).all()), name
-    assert list(engines) == (["generic"] if method == "optimal" else ["fused"])
+    assert list(engines) == ["fused"]
 
 
 @pytest.mark.parametrize("method", METHODS)

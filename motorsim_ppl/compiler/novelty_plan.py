@@ -22,7 +22,7 @@ from ..inference.fused_novelty import NoveltyPlan, uniform_redraw
 from ..inference.novelty import KLNovelty, NoveltyDetector
 from .fused_plan import discrete_kernels
 
-METHODS = ("bootstrap", "rao_blackwell")   # the planned engine's methods that take a detector
+METHODS = ("bootstrap", "optimal", "rao_blackwell")   # the planned engine's methods that take a detector
 
 
 def novelty_refusal(detector, method: str) -> str | None:
@@ -56,7 +56,8 @@ def plan_novelty(net: DBN, detector, program, kernels, device: str = "cpu") -> N
     matrix, offset, noise, observed = observation
     fast = type(detector).score is KLNovelty.score
     return NoveltyPlan(detector, threshold, torch.tensor(rows, dtype=torch.long, device=device), matrix, offset,
-                       noise, observed, redraws, fast=fast, rao_blackwell=kernels.method == "rao_blackwell")
+                       noise, observed, redraws, fast=fast, rao_blackwell=kernels.method == "rao_blackwell",
+                       optimal=kernels.method == "optimal")
 
 
 def observation_model(net: DBN, binding, offsets: dict, size: int):

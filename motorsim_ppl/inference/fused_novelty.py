@@ -25,7 +25,10 @@ it: its Kalman mean is drawn from ``N(mu, S)`` with ``S = sum w (m - mu)(m - mu)
 the between-particle part of eq. 4, so that its state law ``N(m_j, P)`` averaged over the draw is
 ``N(mu, S + P) = N_x`` -- the per-node engine carries ``N_x`` itself as the particle's Gaussian. Both
 are proper importance-sampling estimates of the same mixture; sampled states (bootstrap, ``P = 0``)
-draw from ``N_x`` exactly as the per-node engine does.
+draw from ``N_x`` exactly as the per-node engine does. The optimal proposal is scored and injected
+before its block draw, when the buffers hold the posterior means and every particle of a stream shares
+the posterior covariance ``P'``: it is treated as the Rao-Blackwellised case with ``P = P'``, and the
+draw after resampling (``fused_resampling.draw_block`` or SQMC's) adds the ``N(0, P')`` part.
 
 Shapes: ``B`` streams, ``P`` particles, ``D`` state dims, ``O`` observation dims; buffers
 component-major ``(E + 1, B, P)``; log-weights ``(B, P)`` float64; scores ``(B,)``.
@@ -64,6 +67,7 @@ class NoveltyPlan:
     redraws: list
     fast: bool = False
     rao_blackwell: bool = False
+    optimal: bool = False   # the optimal proposal: the states are the block's posterior means until its draw
 
     def __post_init__(self):
         self.matrix_np = self.observation_matrix.cpu().numpy()
@@ -171,9 +175,12 @@ def observed(plan: NoveltyPlan, data) -> tuple[np.ndarray, np.ndarray]:
 
 def shared_cov(plan: NoveltyPlan, buffers) -> np.ndarray:
     """``V = H P H^T + R`` ``(B or 1, O, O)``: the particles' shared predictive covariance of the observation
-    (``P`` the block's carried covariance of the states; ``R`` alone for sampled states)."""
-    block_cov = buffers.cov
-    if not plan.rao_blackwell or block_cov is None:
+    (``P`` the block's carried covariance of the states (Rao-Blackwellised), or this frame's posterior
+    covariance the optimal proposal draws from after resampling; ``R`` alone for sampled states)."""
+    block_cov = buffers.cov if plan.rao_blackwell else None
+    if plan.optimal and getattr(buffers, "posterior", None) is not None:
+        block_cov = buffers.posterior.posterior
+    if block_cov is None:
         return plan.noise_np[None]
     cached = plan.covariances.get(id(block_cov))
     if cached is not None and cached[0] is block_cov:
