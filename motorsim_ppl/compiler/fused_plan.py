@@ -238,11 +238,19 @@ def one_stream_squared_norm(work: Workspace, predicted, value) -> torch.Tensor:
     if work.key != key:
         difference = np.empty(tuple(predicted.shape), dtype=np.float64)
         squared_norm = torch.empty(predicted.shape[1:], dtype=torch.float64)
-        work.key, work.buffers = key, (difference, squared_norm, squared_norm.numpy())
-    difference, squared_norm, out = work.buffers
+        work.key, work.buffers = key, (difference, squared_norm, list(difference.reshape(difference.shape[0], -1)),
+                                       squared_norm.numpy().reshape(-1))
+    difference, squared_norm, rows, flat = work.buffers
     np.subtract(predicted.numpy(), value.numpy(), out=difference, dtype=np.float64)
     np.square(difference, out=difference)
-    np.sum(difference, axis=0, out=out)
+    # The sum over the D rows as D - 1 additions into ``flat`` (NumPy's axis reduction costs ~5 us in set-up
+    # alone; it adds the rows in the same order, so the same bits).
+    if len(rows) == 1:
+        np.copyto(flat, rows[0])
+    else:
+        np.add(rows[0], rows[1], out=flat)
+        for row in rows[2:]:
+            np.add(flat, row, out=flat)
     return squared_norm
 
 

@@ -260,6 +260,7 @@ class FusedEngine:
         record["lineage"] = lineage
         # One stream on the CPU copies the systematic ancestors with NumPy (views of the same buffers).
         lineage_numpy = lineage.numpy() if lineage is not None and buffers.ancestors_numpy is not None else None
+        record["sorted"] = lineage_numpy is not None   # every kept row non-decreasing (counted by NumPy at the end)
         # One stream summarises blocks of frames (the same matrices to ``bmm``, laid out as a step lays them out;
         # several streams would lay them out otherwise). A detector reads each frame's moments as they come.
         buffers.history = SummaryHistory(buffers, frames, HISTORY_MAX) if streams == 1 and track is None \
@@ -291,6 +292,7 @@ class FusedEngine:
                     np.copyto(lineage_numpy[t, 0], buffers.ancestors_numpy)
                 else:
                     lineage[t].copy_(ancestors)
+                record["sorted"] = record["sorted"] and sorted_ancestors and ancestors is buffers.ancestors
                 record["ancestors"].append(t)
         if buffers.history is not None:
             buffers.history.flush(slabs)
@@ -477,7 +479,8 @@ class FusedEngine:
         """Per-frame ``(B,)`` tensors, or Python scalars for one stream, as ``(B, T)``."""
         if isinstance(values[0], torch.Tensor):
             return torch.stack(values, 1)
-        return torch.tensor(values, dtype=dtype).unsqueeze(0)
+        # (by NumPy: a third of ``torch.tensor``'s time on a list of Python scalars; the same values)
+        return torch.from_numpy(np.array(values, dtype=np.float64 if dtype == torch.float64 else bool)).unsqueeze(0)
 
     def result(self, record, data, slabs, streams, squeeze) -> FilterResult:
         log_normaliser = as_columns(record["log_normaliser"], streams, self.program.device)
@@ -488,7 +491,12 @@ class FusedEngine:
         distinct = record["distinct"]
         if record["ancestors"]:
             frames = record["ancestors"]
-            distinct[:, frames] = distinct_parents(record["lineage"][frames].transpose(0, 1))
+            if record["sorted"]:   # one CPU stream, non-decreasing ancestors: a parent per change along the row
+                lineage = record["lineage"].numpy()[:, 0]
+                changes = np.count_nonzero(lineage[:, 1:] != lineage[:, :-1], axis=1)
+                distinct.numpy()[0, frames] = changes[frames] + 1
+            else:
+                distinct[:, frames] = distinct_parents(record["lineage"][frames].transpose(0, 1))
         extras = {"num_particles": self.num_particles, "distinct_ancestors": distinct,
                   "observed": data.observed}
         return FilterResult(extras=extras, marginals=marginals, means=means, covs=covs, active=active,

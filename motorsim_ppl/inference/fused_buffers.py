@@ -245,7 +245,7 @@ class Buffers(Resampling):
         """Where this frame's weights go: the summary history's row on a small run (no copy later), else None."""
         if self.history is None:
             return None
-        return self.history.weights[self.history.count]   # the row ``record`` fills next, with this frame's values
+        return self.history.weight_rows[self.history.count]   # the row ``record`` fills next, with this frame's values
 
     def normalise(self, log_weights: torch.Tensor, evidence: bool = True, out: torch.Tensor | None = None):
         """``log_w -= log sum_p exp log_w`` in place: ``(log normaliser (B, 1), weights exp log_w (B, P))``.
@@ -307,6 +307,7 @@ class SummaryHistory:
         self.first = 0   # the slab row of history row 0
         program, device = buffers.program, buffers.real.device
         self.weights = torch.empty(self.size, streams, num, dtype=torch.float64, device=device)
+        self.weight_rows = self.weights.unbind(0)   # each frame's row as a view made once
         self.real = torch.empty(self.size, *buffers.real.shape[1:], dtype=buffers.real.dtype, device=device) \
             if program.real_dims else None
         self.discrete = torch.empty(self.size, *buffers.discrete.shape[1:], dtype=torch.long, device=device) \

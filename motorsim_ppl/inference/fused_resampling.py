@@ -34,18 +34,23 @@ class Resampling:
 
         The scheme of ``resampling.systematic`` on the weights already at hand (they sum to 1
         within ~1e-15). Below ``COUNTING_MIN_SIZE`` particles in all: ``searchsorted`` over the
-        first ``P - 1`` CDF steps (round-off at the top lands on the last particle); one stream on the
-        CPU sums and searches with NumPy (2-4x faster than ``torch.searchsorted`` at 500 particles: it narrows each
-        search from the last one, the grid being sorted). From there,
-        O(P) counting: ``a_j = #{k : m_k <= j}`` with ``m_k = #{j : v_j < cdf_k} = ceil(P cdf_k - U)``.
+        first ``P - 1`` CDF steps (round-off at the top lands on the last particle); from there, and for
+        one stream on the CPU at any size (in NumPy, on views of the same buffers),
+        O(P) counting: ``a_j = #{k : m_k <= j}`` with ``m_k = #{j : v_j < cdf_k} = ceil(P cdf_k - U)``
+        (the same ancestors but where a grid point falls exactly on a CDF step).
         """
         streams, num = weights.shape
         offsets = self.offsets.uniform_(generator=generator)   # torch.rand's own draw, into a kept buffer
-        if self.search_numpy is not None:   # one stream on the CPU: NumPy's search, on views of the same buffers
-            head, grid, out = self.search_numpy
+        if self.search_numpy is not None:   # one stream on the CPU: NumPy's O(P) counting, on views of the buffers
+            counts, ancestors = self.search_numpy[2], self.ancestors_numpy
             np.cumsum(weights.numpy()[0], out=self.cdf_numpy)
-            np.add(grid, float(offsets) / num, out=out)
-            self.ancestors_numpy[:] = np.searchsorted(head, out, side="right")
+            np.multiply(self.cdf_numpy, num, out=counts)
+            np.add(counts, 1.0 - float(offsets), out=counts)
+            # m_k = floor(P cdf_k + 1 - U) (see below); its histogram's running sum is the ancestors. Branch-free,
+            # where a binary search mispredicts about half its branches on fresh weights (1.3x slower here).
+            offspring = np.bincount(counts.astype(np.int64), minlength=num + 2)
+            np.cumsum(offspring[:num], out=ancestors)
+            np.minimum(ancestors, num - 1, out=ancestors)
             return self.ancestors
         cdf = torch.cumsum(weights, 1, out=self.cdf)
         if streams * num < COUNTING_MIN_SIZE:

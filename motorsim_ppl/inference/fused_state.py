@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 
 from .readout import SummaryReadout
@@ -51,24 +52,32 @@ class StepInfo:
         return getattr(self, key, None) is not None
 
 
-@dataclass
 class FrameData:
     """One frame's observations in the engine's layout.
 
     ``values[name]``: real ``(D, B, 1)``, discrete ``(B, 1)``; ``seen[name]``: how many streams
     observed it; ``absent[name]``: ``(B, 1)`` bool; ``masks[name]``: ``(D, B, 1)`` coordinate mask
-    where some stream observed some coordinates but not all; ``constant``: ``(B,)`` float64, the
-    observation densities' particle-free constants (they enter the evidence only).
+    where some stream observed some coordinates but not all; ``present[name]``: real node ``(B, D)`` bool
+    NumPy, the coordinates observed; ``observed_any``: some stream saw evidence (one stream: whether it did).
+    ``constant`` ``(B,)`` float64 (the observation densities' particle-free constants: they enter the evidence
+    only) and ``observed`` ``(B,)`` bool (the frame carried evidence for the stream) are column ``t`` of the
+    run's ``Frames.constants`` / ``Frames.observed``, read when asked for (a one-stream run never asks).
     """
 
-    values: dict
-    seen: dict
-    absent: dict
-    masks: dict
-    constant: torch.Tensor
-    present: dict = field(default_factory=dict)   # real node -> (B, D) bool NumPy: coordinates observed
-    observed: torch.Tensor | None = None           # (B,) bool: the frame carried evidence for the stream
-    observed_any: bool = True                      # some stream saw evidence (one stream: whether it did)
+    __slots__ = ("values", "seen", "absent", "masks", "present", "observed_any", "frames", "t")
+
+    def __init__(self, values: dict, seen: dict, absent: dict, masks: dict, present: dict, observed_any: bool,
+                 frames: Frames, t: int):
+        self.values, self.seen, self.absent, self.masks, self.present = values, seen, absent, masks, present
+        self.observed_any, self.frames, self.t = observed_any, frames, t
+
+    @property
+    def constant(self) -> torch.Tensor:
+        return self.frames.constants[:, self.t]
+
+    @property
+    def observed(self) -> torch.Tensor:
+        return self.frames.observed[:, self.t]
 
 
 class Frames(list):
@@ -124,19 +133,23 @@ def frame_data(program, values: dict, present: dict, start: int = 0) -> Frames:
         for name, _, constant in part.observations:
             fraction = fractions[name]
             constants[:, span] += constant if fraction is None else constant * fraction[:, span]
-    by_frame = constants.t().unbind(0) if frames else ()
-    observed = any_seen.t().unbind(0) if frames else ()
-    # Dicts empty on every frame are shared (none is written to after this).
+    # Dicts empty on every frame are shared (none is written to after this), as is ``seen`` where every stream
+    # observed every node on every frame.
     none: dict = {}
 
     def at(table: dict, t: int) -> dict:
         return {n: v[t] for n, v in table.items()} if table else none
 
     frame_masks = {t: {n: m for (n, s), m in masks.items() if s == t} for t in {s for _, s in masks}}
-    out = Frames(FrameData({n: v[t] for n, v in per_frame.items()}, {n: s[t] for n, s in seen.items()},
-                           at(absent, t), frame_masks.get(t, none), by_frame[t], at(coordinates, t), observed[t],
-                           any(s[t] for s in seen.values())) for t in range(frames))
+    everywhere = all(f is None for f in fractions.values())
+    shared_seen = {n: streams for n in seen} if everywhere else None
+    out = Frames()
     out.constants, out.observed = constants, any_seen
+    for t in range(frames):
+        out.append(FrameData({n: v[t] for n, v in per_frame.items()},
+                             shared_seen if everywhere else {n: s[t] for n, s in seen.items()},
+                             at(absent, t), frame_masks.get(t, none), at(coordinates, t),
+                             bool(seen) and streams > 0 if everywhere else any(s[t] for s in seen.values()), out, t))
     return out
 
 
@@ -173,34 +186,53 @@ class Slabs:
         return self.rows
 
     def read(self, program):
-        """``(marginals, active, means, covs)`` as ``{name: (B, T, ...)}`` (float64)."""
-        absent0 = {n for n in list(program.discrete_cards) + list(program.real_dims) if n not in program.slice0_nodes}
+        """``(marginals, active, means, covs)`` as ``{name: (B, T, ...)}`` (float64).
+
+        On the CPU the arithmetic runs in NumPy on views of the slabs (a dozen small operations, each a
+        fraction of a torch call's dispatch; the same IEEE operations, so the same values).
+        """
+        # Nodes absent from slice 0 read NaN (marginals, means, covariances) and 0 (active) at frame 0.
+        absent0 = () if self.start else {n for n in list(program.discrete_cards) + list(program.real_dims)
+                                          if n not in program.slice0_nodes}
+        numeric = np if self.on_numpy() else torch
         marginals, active, means, covs = {}, {}, {}, {}
         for name in program.discrete_cards:
             if name in program.constants:
                 marginals[name] = torch.ones(self.streams, self.frames, 1, dtype=torch.float64)
                 active[name] = torch.ones(self.streams, self.frames, dtype=torch.long)
-            else:
-                total = self.marginal[name].transpose(0, 1)
-                counts = torch.floor(total / 2)
-                marginals[name] = (total - 2 * counts).clamp_(0.0, 1.0)
-                active[name] = (counts > 0).sum(-1)
+                continue
+            total = self.marginal[name].transpose(0, 1)
+            total = total.numpy() if numeric is np else total
+            counts = numeric.floor(total / 2)
+            marginal = numeric.clip(total - 2 * counts, 0.0, 1.0)
+            present = (counts > 0).sum(-1)
+            if name in absent0:
+                marginal[:, 0], present[:, 0] = math.nan, 0
+            marginals[name], active[name] = (torch.from_numpy(marginal), torch.from_numpy(present)) \
+                if numeric is np else (marginal, present)
         if program.real_dims:
-            moments = self.moments.transpose(0, 1).double()   # (B, T, E + 1, E + 1)
+            moments = self.moments.transpose(0, 1)   # (B, T, E + 1, E + 1)
+            moments = moments.numpy().astype(np.float64) if numeric is np else moments.double()
             # Every node's mean and covariance at once (each node reads its own rows of them).
-            mean_all = moments[:, :, :-1, -1].clone()
-            cov_all = moments[:, :, :-1, :-1] - mean_all.unsqueeze(-1) * mean_all.unsqueeze(-2)
+            mean_all = moments[:, :, :-1, -1].copy() if numeric is np else moments[:, :, :-1, -1].clone()
+            cov_all = moments[:, :, :-1, :-1] - mean_all[..., :, None] * mean_all[..., None, :]
             if self.shared_cov is not None:   # within-particle spread: the block's Gaussian
-                cov_all += self.shared_cov.transpose(0, 1)
+                shared = self.shared_cov.transpose(0, 1)
+                cov_all += shared.numpy() if numeric is np else shared
+            for name, (a, b) in program.real_slots.items():
+                if name in absent0:
+                    mean_all[:, 0, a:b], cov_all[:, 0, a:b, a:b] = math.nan, math.nan
+            if numeric is np:
+                mean_all, cov_all = torch.from_numpy(mean_all), torch.from_numpy(cov_all)
             for name, (a, b) in program.real_slots.items():
                 if name in program.real_dims:   # (an input node has a slot, but no summary)
                     means[name], covs[name] = mean_all[:, :, a:b], cov_all[:, :, a:b, a:b]
-        if self.start == 0:
-            for name in absent0 & set(marginals):
-                marginals[name][:, 0], active[name][:, 0] = math.nan, 0
-            for name in absent0 & set(means):
-                means[name][:, 0], covs[name][:, 0] = math.nan, math.nan
         return marginals, active, means, covs
+
+    def on_numpy(self) -> bool:
+        """Whether ``read`` runs in NumPy: slabs on the CPU in a dtype NumPy has."""
+        slab = self.moments if self.moments is not None else next(iter(self.marginal.values()), None)
+        return slab is None or (slab.device.type == "cpu" and slab.dtype in (torch.float32, torch.float64))
 
 
 def summary_slabs(program, frames: int, streams: int, start: int = 0) -> Slabs:
