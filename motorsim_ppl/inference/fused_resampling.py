@@ -204,8 +204,15 @@ class Resampling:
         log_weights_row = log_weights.numpy()[0]
         if resample:
             cdf = np.cumsum(weights.numpy()[0].take(order))
-            picks = np.searchsorted(cdf, first.numpy()[0] * cdf[-1], side="right")
-            order.take(np.minimum(picks, num - 1, out=picks), out=ancestors)
+            # The search in the order of the points' first coordinates, where each search starts from the last
+            # one and its branches are predictable: 2x faster than searching the points in Sobol order, the
+            # same pick for every offspring. The points are (k + 1/2) / 2^30 with distinct k: their order is
+            # that of the packed integers k << b | n, one vectorised sort (``qmc.stable_argsort``'s trick).
+            first_row = first.numpy()[0]
+            rank = qmc.stable_argsort(np.multiply(first_row, 2.0 ** qmc.SOBOL_BITS).astype(np.int64)[None],
+                                      qmc.SOBOL_BITS)[0]
+            picks = np.searchsorted(cdf, first_row.take(rank) * cdf[-1], side="right")
+            ancestors[rank] = order.take(np.minimum(picks, num - 1, out=picks))
             log_weights_row.fill(-math.log(num))
         else:
             ancestors[:] = order
