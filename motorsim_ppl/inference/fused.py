@@ -33,9 +33,16 @@ import numpy as np
 import torch
 
 from .collapse import raise_first_collapse, restore_collapsed
-from .fused_block import GaussianBlock, apply_block, observed_block_values
+from .fused_block import (
+    GaussianBlock,
+    apply_block,
+    apply_block_array,
+    observed_block_array,
+    observed_block_values,
+)
 from .fused_buffers import Buffers, SummaryHistory, is_large
 from .fused_novelty import NoveltyPlan, NoveltyTrack, novelty_step, sequence_observed
+from .fused_resampling import on_arrays
 from .fused_state import (
     FrameData,
     FusedState,
@@ -261,6 +268,7 @@ class FusedEngine:
         # One stream on the CPU copies the systematic ancestors with NumPy (views of the same buffers).
         lineage_numpy = lineage.numpy() if lineage is not None and buffers.ancestors_numpy is not None else None
         record["sorted"] = lineage_numpy is not None   # every kept row non-decreasing (counted by NumPy at the end)
+        distinct_numpy = record["distinct"].numpy()[0] if lineage_numpy is not None else None
         # One stream summarises blocks of frames (the same matrices to ``bmm``, laid out as a step lays them out;
         # several streams would lay them out otherwise). A detector reads each frame's moments as they come.
         buffers.history = SummaryHistory(buffers, frames, HISTORY_MAX) if streams == 1 and track is None \
@@ -287,6 +295,8 @@ class FusedEngine:
             if ancestors is not None and lineage is None:
                 record["distinct"][:, t] = buffers.distinct_sorted(ancestors) if sorted_ancestors \
                     else distinct_parents(ancestors)
+            elif ancestors is not None and buffers.distinct is not None and ancestors is buffers.ancestors:
+                distinct_numpy[t] = buffers.distinct   # one CPU stream: counted as the ancestors were drawn
             elif ancestors is not None:   # kept for the diagnostics' count of distinct parents
                 if lineage_numpy is not None and ancestors is buffers.ancestors:
                     np.copyto(lineage_numpy[t, 0], buffers.ancestors_numpy)
@@ -368,7 +378,7 @@ class FusedEngine:
             if scored:
                 increment = as_column(log_normaliser, program.device)[:, 0] + data.constant
                 if block_constant is not None:
-                    increment = increment + block_constant[:, 0]
+                    increment = increment + as_column(block_constant, program.device)[:, 0]
             weights, square_sum = self.detect(buffers, t, data, log_weights, before, weights, square_sum, increment,
                                               generator, slabs, row, current, track)
         # A frame without evidence leaves the weights as they were: resampling would only add noise.
@@ -437,17 +447,24 @@ class FusedEngine:
     def block_step(self, buffers, block, data, current, previous, previous_real, log_weights, slabs, row):
         """The linear-Gaussian block of this slice (``inference/fused_block.py``): latent means into the
         buffer, ``log p(z | particle)`` into the weights; returns the per-stream constant ``(B, 1)``."""
-        program = self.program
-        present, z = observed_block_values(block, data)
+        program, arrays = self.program, on_arrays(buffers)
+        present, z = observed_block_array(block, data) if arrays else observed_block_values(block, data)
         carried = buffers.cov if program.method == "rao_blackwell" and previous_real is not None else None
         frame = block.matrices(carried, present, program.device)
+        buffers.posterior = frame
+        if program.method == "rao_blackwell":
+            buffers.cov = frame.posterior
+        if arrays:   # one stream on the CPU: NumPy on views of the buffers; the constant a float
+            apply_block_array(block, frame.arrays, z, buffers.real_numpy[buffers.index[0], :-1],
+                              None if previous_real is None else previous_real.numpy()[:, 0],
+                              None if block.config is None else block.config(current, previous).numpy()[0],
+                              log_weights.numpy()[0])
+            np.copyto(slabs.shared_cov.numpy()[row], frame.posterior)
+            return frame.arrays.constant
         if previous_real is not None and previous_real.dtype != torch.float64:
             previous_real = previous_real.double()
         current_real = buffers.real[buffers.index[0], :-1]
         apply_block(block, frame, z, current_real, previous_real, current, previous, program.dtype, log_weights)
-        buffers.posterior = frame
-        if program.method == "rao_blackwell":
-            buffers.cov = frame.posterior
         slabs.shared_cov[row].copy_(frame.posterior_tensor)
         return frame.constant
 

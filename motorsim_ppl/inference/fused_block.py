@@ -132,8 +132,14 @@ class GaussianBlock:
                 draw = np.linalg.cholesky(carried + jitter)
         def tensor(array):
             return None if array is None else to_torch(array, torch.float64, device)
+        arrays = None
+        if streams == 1:   # one stream's matrices for ``apply_block_array``: the latent rows in buffer order first
+            order = np.concatenate([np.argsort(self.latent_rows), np.arange(len(lat), len(lat) + n_obs)])
+            arrays = BlockArrays(np.ascontiguousarray(G[0, order]), np.ascontiguousarray(H[0, order]),
+                                 np.ascontiguousarray(gains[0, order]), float(constant[0]),
+                                 None if draw is None else draw[0])
         return BlockFrame(tensor(G), tensor(H), tensor(gains), full, tensor(full), tensor(constant).unsqueeze(-1),
-                          tensor(draw))
+                          tensor(draw), arrays)
 
 
 @dataclass
@@ -150,9 +156,31 @@ class BlockFrame:
     posterior_tensor: torch.Tensor
     constant: torch.Tensor
     draw_factor: torch.Tensor | None
+    arrays: BlockArrays | None = None   # one stream's matrices as NumPy (``apply_block_array``)
+
+
+@dataclass
+class BlockArrays:
+    """One stream's ``BlockFrame`` in NumPy float64: ``G`` ``(n, E)``, ``H`` ``(n, C)``, ``gains`` ``(n, n_o)`` with
+    the latent rows in buffer order (then the observed ones), the log-evidence ``constant`` and the draw's factor."""
+
+    G: np.ndarray
+    H: np.ndarray
+    gains: np.ndarray
+    constant: float
+    draw_factor: np.ndarray | None
 
 
 CACHE_SIZE = 4096
+
+
+def observed_block_array(block: GaussianBlock, data) -> tuple[np.ndarray, np.ndarray]:
+    """``observed_block_values`` of one stream in NumPy: ``(present (1, n_o) bool, z (n_o,))``."""
+    if len(block.observations) == 1:
+        name = block.observations[0][0]
+        return data.present[name], data.values[name].numpy()[:, 0, 0]
+    present = np.concatenate([data.present[n] for n, _ in block.observations], 1)
+    return present, np.concatenate([data.values[n].numpy()[:, 0, 0] for n, _ in block.observations])
 
 
 def observed_block_values(block: GaussianBlock, data) -> tuple[np.ndarray, torch.Tensor]:
@@ -199,6 +227,34 @@ def apply_block(block: GaussianBlock, frame: BlockFrame, z, current_real, previo
     current_real.index_copy_(0, block.rows_tensor, out[:, :latent].transpose(0, 1).to(dtype))
     log_weights.add_(out[:, latent:].square().sum(1), alpha=-0.5)
     return None
+
+
+def apply_block_array(block: GaussianBlock, arrays: BlockArrays, z: np.ndarray, current_real: np.ndarray,
+                      previous_real: np.ndarray | None, config: np.ndarray | None, log_weights: np.ndarray) -> None:
+    """``apply_block`` for one stream on the CPU, in NumPy on views of the buffers: the offsets ``H[k] + gains z``
+    as one ``(n, C)`` table, taken by configuration, plus ``G x_prev``; the latent rows written into
+    ``current_real`` ``(E, P)`` (its dtype), ``-1/2 |W (z - m_o)|^2`` added to ``log_weights`` ``(P,)``. Seven
+    array operations where the tensor path makes some twenty torch calls (the same products, rounded apart
+    by a few ulps: another order of float64 sums).
+
+    Shapes: ``z`` ``(n_o,)`` float64, ``previous_real`` ``(E, P)`` or ``None``, ``config`` ``(P,)`` int64 or ``None``.
+    """
+    num = current_real.shape[-1]
+    table = arrays.gains @ z
+    table = arrays.H + table[:, None]                                          # (n, C)
+    out = table.take(config, axis=1) if config is not None else np.repeat(table, num, axis=1)
+    carried = block.carried if previous_real is not None else 0
+    if carried:
+        out += arrays.G[:, :carried] @ previous_real[:carried]
+    latent = len(block.latent_rows)
+    if block.covers_buffer:
+        np.copyto(current_real, out[:latent], casting="same_kind")
+    else:
+        current_real[np.sort(block.latent_rows)] = out[:latent]
+    residual = out[latent:]
+    squares = np.einsum("ij,ij->j", residual, residual)
+    squares *= -0.5
+    log_weights += squares
 
 
 def carried_part(block: GaussianBlock, frame: BlockFrame, previous_real):

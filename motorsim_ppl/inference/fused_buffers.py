@@ -60,6 +60,7 @@ class Buffers(Resampling):
         self.move_noise = None
         self.resampled = self.flipped = False   # this frame: some stream resampled / the real buffer swapped
         self.sorted_ancestors = False           # this frame's ancestors rise along each stream (systematic)
+        self.distinct = None
         constant = torch.zeros(shape, dtype=torch.long, device=device)
         # Ancestors are written into one buffer whose expansions over the rows are made once.
         self.ancestors = torch.empty(shape, dtype=torch.long, device=device)
@@ -77,7 +78,7 @@ class Buffers(Resampling):
         self.grid = torch.arange(num_particles, dtype=torch.float64, device=device) / num_particles
         self.offsets = torch.empty(streams, 1, dtype=torch.float64, device=device)
         # One stream on the CPU: NumPy views for the systematic search (``Resampling.ancestors_of``).
-        self.search_numpy = self.ancestors_numpy = self.carried_numpy = None
+        self.search_numpy = self.ancestors_numpy = self.carried_numpy = self.real_numpy = None
         if streams == 1 and self.cdf.device.type == "cpu" and num_particles > 1:
             self.cdf_numpy = self.cdf.numpy()[0]
             self.search_numpy = (self.cdf_numpy[:-1], self.grid.numpy(), np.empty(num_particles))
@@ -85,6 +86,8 @@ class Buffers(Resampling):
             if program.dtype != torch.bfloat16:   # (NumPy has no bfloat16) the gather of carried rows, by np.take
                 self.carried_numpy = ([v.numpy() for v in self.carried_real],
                                       [v.numpy() for v in self.carried_discrete])
+            if program.dtype in (torch.float32, torch.float64):   # the values (2, E + 1, P), for the block's NumPy
+                self.real_numpy = self.real.numpy()[:, :, 0]
         # Workspaces reused every frame: from ``LARGE`` values on, a run is bound by passes over the (B, P)
         # arrays, and a fresh multi-megabyte tensor adds its page faults (as much again as the pass).
         self.large = is_large(streams * num_particles)
@@ -186,6 +189,7 @@ class Buffers(Resampling):
     # -- one frame ------------------------------------------------------------------------
     def begin_frame(self) -> None:
         self.resampled = self.flipped = self.sorted_ancestors = False
+        self.distinct = None   # one CPU stream: the frame's count of distinct parents, where resampling made it
 
     def current(self) -> dict:
         return self.views[tuple(self.index)]

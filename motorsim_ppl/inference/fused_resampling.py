@@ -51,6 +51,7 @@ class Resampling:
             offspring = np.bincount(counts.astype(np.int64), minlength=num + 2)
             np.cumsum(offspring[:num], out=ancestors)
             np.minimum(ancestors, num - 1, out=ancestors)
+            self.distinct = count_distinct(ancestors)
             return self.ancestors
         cdf = torch.cumsum(weights, 1, out=self.cdf)
         if streams * num < COUNTING_MIN_SIZE:
@@ -122,11 +123,24 @@ class Resampling:
         if self.move_noise is None or tuple(self.move_noise.shape) != shape:
             self.move_noise = torch.empty(shape, dtype=torch.float64, device=factor.device)
         noise = self.move_noise.normal_(generator=generator)
+        if self.posterior.arrays is not None and on_arrays(self):
+            self.move_array(block, noise.numpy()[:, 0])
+            return
         if factor.shape[0] == 1:   # shared by the streams: one product over (d, B P)
             step = (factor[0] @ noise.view(size, -1)).view(shape)
         else:
             step = torch.bmm(factor, noise).transpose(0, 1)
         self.real[self.index[0]].index_add_(0, block.carried_tensor, step.to(self.real.dtype))
+
+    def move_array(self, block, noise: np.ndarray) -> None:
+        """One CPU stream's block draw in NumPy: the carried rows ``+= chol(P') eps`` for ``eps`` ``(d, P)``."""
+        step = self.posterior.arrays.draw_factor @ noise
+        rows, values = block.carried_rows, self.real_numpy[self.index[0]]
+        if rows == list(range(rows[0], rows[-1] + 1)):   # consecutive rows (the usual layout): a view
+            target = values[rows[0]:rows[-1] + 1]
+            np.add(target, step, out=target, casting="same_kind")
+        else:
+            values[rows] += step
 
     def sqmc_resample(self, log_weights, weights, resample, block, generator) -> torch.Tensor:
         """SQMC (``inference/qmc.py``): Hilbert-ordered resampling and the block's draw from one randomised
@@ -148,7 +162,9 @@ class Resampling:
             self.sqmc_ancestors(labels, coords, bound, weights, points[0], resample, log_weights)
         self.gather_carried()
         factor = self.posterior.draw_factor if self.posterior is not None else None
-        if factor is not None:
+        if factor is not None and self.posterior.arrays is not None and on_arrays(self):
+            self.move_array(block, torch.special.ndtri(points[1:]).numpy()[:, 0])
+        elif factor is not None:
             noise = torch.special.ndtri(points[1:]).view(len(rows), -1)              # (d, B P)
             if factor.shape[0] == 1:
                 step = (factor[0] @ noise).view(-1, streams, num)
@@ -213,10 +229,25 @@ class Resampling:
                                       qmc.SOBOL_BITS)[0]
             picks = np.searchsorted(cdf, first_row.take(rank) * cdf[-1], side="right")
             ancestors[rank] = order.take(np.minimum(picks, num - 1, out=picks))
+            self.distinct = count_distinct(picks)   # (``order`` is one-to-one: as many parents as picks)
             log_weights_row.fill(-math.log(num))
         else:
+            self.distinct = num
             ancestors[:] = order
             log_weights_row[:] = log_weights_row.take(order)
 
 
 ARRAY_PATH = True   # one stream on the CPU: sqmc_ancestors_array (tests turn it off to compare the two)
+# One stream on the CPU applies the Gaussian block and its draw in NumPy (``fused_block.apply_block_array``,
+# ``Resampling.move_array``); tests turn it off to compare with the tensor path.
+ARRAY_BLOCK = True
+
+
+def count_distinct(values: np.ndarray) -> int:
+    """How many different values a non-decreasing ``(P,)`` array holds (one more than its steps)."""
+    return int(np.count_nonzero(values[1:] != values[:-1])) + 1
+
+
+def on_arrays(buffers) -> bool:
+    """Whether the block runs in NumPy: one stream on the CPU in a dtype NumPy has (``Buffers.real_numpy``)."""
+    return ARRAY_BLOCK and buffers.real_numpy is not None
