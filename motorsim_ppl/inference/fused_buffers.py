@@ -78,7 +78,7 @@ class Buffers(Resampling):
         self.grid = torch.arange(num_particles, dtype=torch.float64, device=device) / num_particles
         self.offsets = torch.empty(streams, 1, dtype=torch.float64, device=device)
         # One stream on the CPU: NumPy views for the systematic search (``Resampling.ancestors_of``).
-        self.search_numpy = self.ancestors_numpy = self.carried_numpy = self.real_numpy = None
+        self.search_numpy = self.ancestors_numpy = self.carried_numpy = self.real_numpy = self.discrete_numpy = None
         if streams == 1 and self.cdf.device.type == "cpu" and num_particles > 1:
             self.cdf_numpy = self.cdf.numpy()[0]
             self.search_numpy = (self.cdf_numpy[:-1], self.grid.numpy(), np.empty(num_particles))
@@ -88,6 +88,7 @@ class Buffers(Resampling):
                                       [v.numpy() for v in self.carried_discrete])
             if program.dtype in (torch.float32, torch.float64):   # the values (2, E + 1, P), for the block's NumPy
                 self.real_numpy = self.real.numpy()[:, :, 0]
+                self.discrete_numpy = self.discrete.numpy()[:, :, 0]   # (2, N, P)
         # Workspaces reused every frame: from ``LARGE`` values on, a run is bound by passes over the (B, P)
         # arrays, and a fresh multi-megabyte tensor adds its page faults (as much again as the pass).
         self.large = is_large(streams * num_particles)

@@ -154,11 +154,17 @@ class Resampling:
         streams, num = log_weights.shape
         rows = block.carried_rows
         points = qmc.coordinate_points(streams, num, 1 + len(rows), generator)   # (1 + d, B, P)
-        labels, coords, bound = self.sort_keys(rows)
         # (self.ancestors_numpy: one stream on the CPU; NumPy has no bfloat16 for the rows it sorts by)
-        if ARRAY_PATH and self.ancestors_numpy is not None and self.real.dtype != torch.bfloat16:
+        if ARRAY_PATH and self.real_numpy is not None:   # the keys as NumPy views of the buffers
+            labels, coords, bound = self.sort_keys(rows, self.real_numpy[:, :, None], self.discrete_numpy[:, :, None])
             self.sqmc_ancestors_array(labels, coords, bound, weights, points[0], resample, log_weights)
+        elif ARRAY_PATH and self.ancestors_numpy is not None and self.real.dtype != torch.bfloat16:
+            labels, coords, bound = self.sort_keys(rows)
+            self.sqmc_ancestors_array(None if labels is None else labels.numpy(),
+                                      None if coords is None else coords.numpy(), bound, weights, points[0], resample,
+                                      log_weights)
         else:
+            labels, coords, bound = self.sort_keys(rows)
             self.sqmc_ancestors(labels, coords, bound, weights, points[0], resample, log_weights)
         self.gather_carried()
         factor = self.posterior.draw_factor if self.posterior is not None else None
@@ -173,20 +179,22 @@ class Resampling:
             self.real[self.index[0]].index_add_(0, block.carried_tensor, step.to(self.real.dtype))
         return self.ancestors
 
-    def sort_keys(self, rows):
+    def sort_keys(self, rows, real=None, discrete=None):
         """``(labels (B, P) or None, carried block rows (d, B, P) or None, bound on the labels)``: what the Hilbert
-        order sorts by (the discrete labels, one mixed-radix number, then the curve of the block's rows)."""
+        order sorts by (the discrete labels, one mixed-radix number, then the curve of the block's rows); read
+        from the buffers, or from ``real`` / ``discrete``, their NumPy views ``(2, E + 1, B, P)`` / ``(2, N, B, P)``."""
         program = self.program
+        real, discrete = (self.real, self.discrete) if real is None else (real, discrete)
         labels, bound = None, 1
         for name, card in program.discrete_cards.items():
             if name in program.discrete_slots:
-                value = self.discrete[self.index[1], program.discrete_slots[name]]
+                value = discrete[self.index[1], program.discrete_slots[name]]
                 labels = value if labels is None else labels * card + value
                 bound *= card
         coords = None
         if rows:   # consecutive rows (the usual layout) as a view: no advanced-indexing copy
             consecutive = rows == list(range(rows[0], rows[-1] + 1))
-            coords = self.real[self.index[0], rows[0]:rows[-1] + 1] if consecutive else self.real[self.index[0], rows]
+            coords = real[self.index[0], rows[0]:rows[-1] + 1] if consecutive else real[self.index[0], rows]
         return labels, coords, bound
 
     def sqmc_ancestors(self, labels, coords, bound, weights, first, resample, log_weights) -> None:
@@ -212,10 +220,10 @@ class Resampling:
             log_weights.copy_(torch.gather(log_weights, 1, order))
 
     def sqmc_ancestors_array(self, labels, coords, bound, weights, first, resample, log_weights) -> None:
-        """``sqmc_ancestors`` of one stream on the CPU, in NumPy on views of the same tensors: the same bits."""
+        """``sqmc_ancestors`` of one stream on the CPU, in NumPy on views of the same tensors: the same bits.
+        ``labels`` ``(1, P)`` and ``coords`` ``(d, 1, P)`` are NumPy arrays (or ``None``)."""
         num = weights.shape[1]
-        order = qmc.hilbert_order_array(None if labels is None else labels.numpy(),
-                                        None if coords is None else coords.numpy(), bound)[0]
+        order = qmc.hilbert_order_array(labels, coords, bound)[0]
         ancestors = self.ancestors_numpy
         log_weights_row = log_weights.numpy()[0]
         if resample:

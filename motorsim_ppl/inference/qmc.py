@@ -182,9 +182,9 @@ def coordinate_points(streams: int, num: int, dim: int, generator: torch.Generat
     if device.type != "cpu":
         base = torch.from_numpy(_sobol_columns(num, dim)).to(device)
         return (base ^ shift).double().add_(0.5).div_(2.0 ** SOBOL_BITS)
-    points = np.bitwise_xor(_sobol_columns(num, dim), shift.numpy()).astype(np.float64, order="C")
-    points += 0.5
-    points /= 2.0 ** SOBOL_BITS
+    # (k + 1/2) / 2^30 as k 2^-30 + 2^-31: both exact in float64 (k < 2^30), so the same bits in one pass fewer.
+    points = np.multiply(np.bitwise_xor(_sobol_columns(num, dim), shift.numpy()), 2.0 ** -SOBOL_BITS, order="C")
+    points += 2.0 ** -(SOBOL_BITS + 1)
     return torch.from_numpy(points)
 
 
