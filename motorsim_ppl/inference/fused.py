@@ -40,7 +40,7 @@ from .fused_block import (
     observed_block_array,
     observed_block_values,
 )
-from .fused_buffers import Buffers, SummaryHistory, is_large
+from .fused_buffers import Buffers, is_large
 from .fused_novelty import NoveltyPlan, NoveltyTrack, novelty_step, sequence_observed
 from .fused_resampling import on_arrays
 from .fused_state import (
@@ -271,7 +271,7 @@ class FusedEngine:
         distinct_numpy = record["distinct"].numpy()[0] if lineage_numpy is not None else None
         # One stream summarises blocks of frames (the same matrices to ``bmm``, laid out as a step lays them out;
         # several streams would lay them out otherwise). A detector reads each frame's moments as they come.
-        buffers.history = SummaryHistory(buffers, frames, HISTORY_MAX) if streams == 1 and track is None \
+        buffers.history = buffers.summary_history(frames, HISTORY_MAX) if streams == 1 and track is None \
             and not buffers.large else None
         steps = range(frames)
         if progress:

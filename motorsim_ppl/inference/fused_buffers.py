@@ -120,6 +120,7 @@ class Buffers(Resampling):
             self.weighted_by_stream = self.weighted.transpose(0, 1)
         self.real_by_stream = [self.real[0].permute(1, 2, 0), self.real[1].permute(1, 2, 0)]
         self.history = None   # a SummaryHistory while a small run records its frames (``FusedEngine.run``)
+        self.kept_history = None   # the last one, for the next run of as many frames (``summary_history``)
         self.views = {}
         for r in (0, 1):
             for d in (0, 1):
@@ -186,6 +187,16 @@ class Buffers(Resampling):
         self.cov = self.posterior = None
         self.resampled = self.flipped = False
         return self
+
+    def summary_history(self, frames: int, limit: int) -> SummaryHistory:
+        """A ``SummaryHistory`` for a run of ``frames``: the last run's (reset) when it had as many, else a new one
+        (kept with these buffers: a run overwrites every row it reads, and runs never share buffers)."""
+        kept = self.kept_history
+        if kept is None or kept.key != (frames, limit):
+            kept = self.kept_history = SummaryHistory(self, frames, limit)
+            kept.key = (frames, limit)
+        kept.count = kept.first = 0
+        return kept
 
     # -- one frame ------------------------------------------------------------------------
     def begin_frame(self) -> None:
