@@ -184,8 +184,10 @@ def test_bad_observations_and_unsupported_options_raise():
         smc.step(smc.init(), {"z": torch.zeros(3)})
     assert isinstance(smc.engine, FusedEngine)
     # Options the kernels lack run on the per-node engine, with the same method name.
-    other = msp.compile(net, particles=50, proposal="bootstrap", qmc=True)   # SQMC for the bootstrap
+    other = msp.compile(net, particles=50, proposal="bootstrap", dtype=torch.float16)   # half-precision values
     assert isinstance(other.engine, SMCEngine) and other.method == "bootstrap"
+    sqmc = msp.compile(net, particles=50, proposal="bootstrap", qmc=True)   # SQMC for the bootstrap: planned
+    assert isinstance(sqmc.engine, FusedEngine) and sqmc.engine.sqmc_moves and sqmc.method == "bootstrap"
     with pytest.raises(msp.ModelError, match="backend"):
         msp.compile(net, backend="turbo")
 

@@ -344,16 +344,14 @@ def kernel_refusal(net: DBN, method: str, options: dict) -> str | None:
 
     The kernels cover the bootstrap, optimal and Rao-Blackwellised filters over Table/Persist/Sticky/
     Gaussian/LinearGaussian/Attractor/Kinematic nodes with diagonal positive noise, input nodes
-    (read at [t] by a block), any resampling scheme of ``inference/resampling.py`` and ``preserve``, novelty detectors
-    (``novelty_plan.novelty_refusal``), float32 or float64 values and either ``on_collapse``; anything else runs
-    on the per-node engine (``smc.py``). docs/engine.md tabulates every condition that falls back, and where
-    it is decided.
+    (read at [t] by a block), any resampling scheme of ``inference/resampling.py``, ``preserve``, SQMC, novelty
+    detectors (``novelty_plan.novelty_refusal``), float32 or float64 values and either ``on_collapse``; anything
+    else runs on the per-node engine (``smc.py``). docs/engine.md tabulates every condition that falls back, and
+    where it is decided.
     """
     if method not in ("bootstrap", "optimal", "rao_blackwell"):
         return f"method {method!r}"
     asked = {"novelty": options["novelty"] is not None and novelty_refusal(options["novelty"], method) is not None,
-             "qmc": method != "optimal" and bool(_use_qmc(options["qmc"], method, options["resampling"],
-                                                          options["preserve"])),
              "dtype": options["dtype"] not in (torch.float32, torch.float64)}
     named = [k for k, v in asked.items() if v]
     if named:

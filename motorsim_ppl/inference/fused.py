@@ -150,7 +150,9 @@ class FusedEngine:
     num_particles : ``P``.
     ess_threshold : resample a stream when ``ESS < ess_threshold * P``.
     seed : seed of the filter's ``torch.Generator`` (same seed, same bits).
-    qmc : SQMC resampling and block draws (the optimal proposal; ``inference/qmc.py``).
+    qmc : SQMC (``inference/qmc.py``): Hilbert-ordered resampling and moves from one randomised Sobol set per
+        stream and frame -- the optimal proposal's block draw, or the bootstrap / Rao-Blackwellised kernels'
+        uniforms (inverted flat CDFs) and normals (``Phi^-1``).
     resampling : ``"systematic"`` (``None``), ``"multinomial"``, ``"stratified"``, ``"residual"`` or a callable
         ``(log_weights, generator) -> ancestors`` (``inference/resampling.py``, as the per-node engine takes it).
     novelty : a ``NoveltyPlan`` (``inference/fused_novelty.py``): detection and rejuvenation after the
@@ -173,6 +175,9 @@ class FusedEngine:
         self.resampling = resampling or "systematic"
         self.resample_fn = None if self.resampling == "systematic" else get_scheme(self.resampling)
         self.ess_threshold, self.seed, self.qmc = ess_threshold, seed, qmc
+        # SQMC for the bootstrap and Rao-Blackwellised filters: the kernels' own uniforms and normals come from the
+        # quasi-random points (the optimal proposal's SQMC moves its block draw instead: ``sqmc_resample``).
+        self.sqmc_moves = bool(qmc) and program.method != "optimal"
         self.novelty_plan = novelty
         self.novelty = None if novelty is None else novelty.detector
         # 1 / sum w^2 < tau P  <=>  sum w^2 > 1 / (tau P); tau = 0 never resamples.
@@ -335,7 +340,8 @@ class FusedEngine:
         if t:
             buffers.swap(part.swap_real, part.swap_discrete)
         current = buffers.current()
-        noise = buffers.draw("first" if t == 0 else "step", generator)
+        key = "first" if t == 0 else "step"
+        noise = buffers.draw_points(key, generator) if self.sqmc_moves else buffers.draw(key, generator)
         buffers.begin_frame()
         for name in part.inputs:   # (D, B, 1) or (B, 1): one value per stream, the same for every particle
             current[name].copy_(data.values[name])
@@ -352,7 +358,7 @@ class FusedEngine:
         keep = self.on_collapse == "continue"   # the weights before the frame, for a stream that collapses
         before = log_weights.clone() if scored or keep else None
         self.reweight(part, current, previous, log_weights, data)
-        sqmc = self.qmc and part.block is not None
+        sqmc = self.qmc and part.block is not None and program.method == "optimal"
         out = buffers.weights_out()   # a one-stream run's history row (its summaries read them there)
         log_normaliser, weights = buffers.normalise(log_weights, evidence=data.observed_any, out=out)
         if keep:
@@ -377,11 +383,14 @@ class FusedEngine:
             resample = (square_sum > self.limit) & data.observed
             resampled = int(resample.sum())
         ancestors = None
-        if sqmc:
+        if sqmc or self.sqmc_moves:
             finite = math.isfinite(square_sum) if streams == 1 else bool(torch.isfinite(log_normaliser).all())
             if not finite and not keep:
                 raise Collapsed(log_normaliser)
-            ancestors = buffers.sqmc_resample(log_weights, weights, resample, part.block, generator)
+            if sqmc:
+                ancestors = buffers.sqmc_resample(log_weights, weights, resample, part.block, generator)
+            else:
+                ancestors = buffers.sqmc_move_resample(log_weights, weights, resample, part.block, generator)
             block_constant = block_constant if block_constant is not None else 0.0
             return log_normaliser + block_constant, square_sum, resample, ancestors
         if resampled:

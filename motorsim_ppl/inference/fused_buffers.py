@@ -18,6 +18,7 @@ import math
 import numpy as np
 import torch
 
+from . import qmc
 from .fused_resampling import Resampling
 from .fused_state import FusedState, ParticleView, Slabs
 
@@ -58,6 +59,7 @@ class Buffers(Resampling):
         self.index = [0, 0]        # which real / discrete buffer holds the current values
         self.cov = self.posterior = None   # a block's covariance (B, E, E) NumPy: carried (RB) / to draw (optimal)
         self.move_noise = None
+        self.qmc_shift = None      # bootstrap / RB SQMC: the point set whose coordinates 1: move the next frame
         self.resampled = self.flipped = False   # this frame: some stream resampled / the real buffer swapped
         self.sorted_ancestors = False           # this frame's ancestors rise along each stream (systematic)
         constant = torch.zeros(shape, dtype=torch.long, device=device)
@@ -144,6 +146,7 @@ class Buffers(Resampling):
         self.real[0].copy_(state.real)
         self.discrete[0].copy_(state.discrete)
         self.cov = None if state.block_cov is None else state.block_cov.numpy().copy()
+        self.qmc_shift = state.qmc_shift
 
     def store(self, state: FusedState, *, summary: Slabs, **changes) -> FusedState:
         """A new ``FusedState`` holding copies of the current particles and this frame's summaries.
@@ -171,7 +174,8 @@ class Buffers(Resampling):
                           generator_state=changes["generator_state"], real=real, discrete=discrete,
                           log_weights=changes["log_weights"], summary=readout, info=changes["info"],
                           particles=ParticleView(values),
-                          block_cov=None if self.cov is None else torch.from_numpy(self.cov.copy()))
+                          block_cov=None if self.cov is None else torch.from_numpy(self.cov.copy()),
+                          qmc_shift=None if self.qmc_shift is None else self.qmc_shift.clone())
 
     def reset(self) -> Buffers:
         """Back to the state of new buffers (zero values, the ones row, buffer 0, no block covariance)."""
@@ -179,7 +183,7 @@ class Buffers(Resampling):
         self.real[:, -1] = 1.0
         self.discrete.zero_()
         self.index = [0, 0]
-        self.cov = self.posterior = None
+        self.cov = self.posterior = self.qmc_shift = None
         self.resampled = self.flipped = False
         return self
 
@@ -207,6 +211,31 @@ class Buffers(Resampling):
         if self.uniform[key] is not None:
             self.uniform[key].uniform_(generator=generator)
         return self.noise_views[key]
+
+    def draw_points(self, key: str, generator) -> dict:
+        """The frame's uniforms and normals from quasi-random points (bootstrap / Rao-Blackwellised SQMC): the
+        uniforms are the points' first coordinates (discrete kernels invert their flat CDFs there), the
+        normals ``Phi^-1`` of the rest. Frame 0 draws a fresh set; later frames take coordinates ``1:`` of the
+        set the previous frame resampled with (``Resampling.sqmc_move_resample``), so offspring ``n`` moves
+        with the point whose coordinate 0 picked its ancestor."""
+        noise, uniform = self.noise[key], self.uniform[key]
+        counts = (0 if uniform is None else uniform.shape[0], 0 if noise is None else noise.shape[0])
+        if not sum(counts):
+            return self.noise_views[key]
+        num = self.ones.shape[1]
+        if key == "first" or self.qmc_shift is None:
+            points = qmc.shifted_points(qmc.digital_shift(self.ones.shape[0], sum(counts), generator), num)
+        else:
+            points = qmc.shifted_points(self.qmc_shift, num, start=1)
+        if counts[0]:
+            uniform.copy_(points[:counts[0]])
+        if counts[1]:
+            noise.copy_(torch.special.ndtri(points[counts[0]:]))
+        return self.noise_views[key]
+
+    def move_dim(self, key: str = "step") -> int:
+        """How many quasi-random coordinates the slice's kernels take (uniform rows and normal rows)."""
+        return sum(0 if part is None else part.shape[0] for part in (self.uniform[key], self.noise[key]))
 
     def summarise(self, slabs: Slabs, row: int, current: dict, weights: torch.Tensor) -> None:
         """Marginals and value counts of discrete latents; weighted first and second moments of real ones.

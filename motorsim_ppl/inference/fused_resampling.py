@@ -152,6 +152,26 @@ class Resampling:
             self.real[self.index[0]].index_add_(0, block.carried_tensor, step.to(self.real.dtype))
         return self.ancestors
 
+    def sqmc_move_resample(self, log_weights, weights, resample, block, generator) -> torch.Tensor:
+        """Bootstrap / Rao-Blackwellised SQMC: Hilbert-ordered resampling (labels, then the real rows read at
+        ``[t-1]``: sampled values, or the Kalman means of the ``block``) at coordinate 0 of a fresh randomised
+        Sobol set of dimension ``1 + D``, ``D`` the next frame's uniforms and normals; its digital shift is kept
+        (``self.qmc_shift``) for that frame's move (``Buffers.draw_points``). Streams not flagged keep their
+        particles, in Hilbert order. The ancestors."""
+        streams, num = log_weights.shape
+        rows = block.carried_rows if block is not None else list(range(self.program.carried_rows[0]))
+        shift = qmc.digital_shift(streams, 1 + self.move_dim("step"), generator)
+        first = qmc.shifted_points(shift, num, stop=1)[0]                           # (B, P)
+        labels, coords, bound = self.sort_keys(rows)
+        keyed = labels is not None or coords is not None   # (nothing to order by: the torch path keeps the order)
+        if ARRAY_PATH and keyed and self.ancestors_numpy is not None and self.real.dtype != torch.bfloat16:
+            self.sqmc_ancestors_array(labels, coords, bound, weights, first, resample, log_weights)
+        else:
+            self.sqmc_ancestors(labels, coords, bound, weights, first, resample, log_weights)
+        self.gather_carried()
+        self.qmc_shift = shift
+        return self.ancestors
+
     def sort_keys(self, rows):
         """``(labels (B, P) or None, carried block rows (d, B, P) or None, bound on the labels)``: what the Hilbert
         order sorts by (the discrete labels, one mixed-radix number, then the curve of the block's rows)."""

@@ -238,6 +238,8 @@ class FusedState(SummaryReadout):
     info: StepInfo | None = None
     particles: ParticleView | None = None         # the particles by node, as ``smc.Particles.values``
     block_cov: torch.Tensor | None = None   # (B, E, E) float64: the Rao-Blackwellised block covariance per stream
+    # (1 + D, B, 1) int64: bootstrap / Rao-Blackwellised SQMC's digital shift, whose coordinates 1: move the next frame
+    qmc_shift: torch.Tensor | None = None
 
     def __repr__(self) -> str:
         """One line: frame, streams, particles, log-evidence and ESS (never the particles; issue 17)."""

@@ -176,13 +176,29 @@ def coordinate_points(streams: int, num: int, dim: int, generator: torch.Generat
     numbers the same offspring differently. On the CPU the shift and scaling run in NumPy (a few
     microseconds less per call than torch's dispatch at these sizes; the same IEEE operations, the same bits).
     """
+    return shifted_points(digital_shift(streams, dim, generator), num)
+
+
+def digital_shift(streams: int, dim: int, generator: torch.Generator | None = None) -> torch.Tensor:
+    """``(dim, B, 1)`` int64: one uniform 30-bit integer per coordinate and stream (``coordinate_points``' draw).
+
+    The bootstrap and Rao-Blackwellised SQMC carry it from a frame's resampling (coordinate 0) to the next
+    frame's move (coordinates ``1:``), so a pickled state holds ``dim x B`` integers, not the points.
+    """
     device = generator.device if generator is not None else torch.device("cpu")
-    shift = torch.randint(0, 2 ** SOBOL_BITS, (streams, 1, dim), generator=generator, dtype=torch.int64,
-                          device=device).permute(2, 0, 1)
-    if device.type != "cpu":
-        base = torch.from_numpy(_sobol_columns(num, dim)).to(device)
-        return (base ^ shift).double().add_(0.5).div_(2.0 ** SOBOL_BITS)
-    points = np.bitwise_xor(_sobol_columns(num, dim), shift.numpy()).astype(np.float64, order="C")
+    return torch.randint(0, 2 ** SOBOL_BITS, (streams, 1, dim), generator=generator, dtype=torch.int64,
+                         device=device).permute(2, 0, 1)
+
+
+def shifted_points(shift: torch.Tensor, num: int, start: int = 0, stop: int | None = None) -> torch.Tensor:
+    """Coordinates ``start:stop`` of the ``num`` Sobol points under ``shift`` (``digital_shift``):
+    ``(stop - start, B, P)`` float64 in ``(0, 1)``, the values ``coordinate_points`` gives for the same shift."""
+    dim = shift.shape[0]
+    shift = shift[start:stop]
+    base = _sobol_columns(num, dim)[start:stop]
+    if shift.device.type != "cpu":
+        return (torch.from_numpy(base).to(shift.device) ^ shift).double().add_(0.5).div_(2.0 ** SOBOL_BITS)
+    points = np.bitwise_xor(base, shift.numpy()).astype(np.float64, order="C")
     points += 0.5
     points /= 2.0 ** SOBOL_BITS
     return torch.from_numpy(points)
@@ -248,5 +264,5 @@ def _grid_index(values: np.ndarray, bits: int) -> np.ndarray:
     return _hilbert_table_array(dim, bits).take(cell)
 
 
-__all__ = ["coordinate_points", "hilbert_index", "hilbert_order", "hilbert_order_array", "rqmc_uniforms",
-           "sorted_points"]
+__all__ = ["coordinate_points", "digital_shift", "hilbert_index", "hilbert_order", "hilbert_order_array",
+           "rqmc_uniforms", "shifted_points", "sorted_points"]
