@@ -37,6 +37,7 @@ from ..inference.proposals import PyroGuide
 from ..inference.smc import SMCEngine
 from .exact import exact as exact_engine
 from .fused_plan import build_program
+from .fused_proposal import attach_proposal
 from .novelty_plan import novelty_refusal, plan_novelty
 from .planning import (  # noqa: F401
     METHODS,
@@ -318,8 +319,11 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
     kernels = novelty_kernels = None
     if novelty is not None:
         novelty.binding(program)   # bad node names are an error on either engine, named at compile time
+    if method == "proposal" and device != "cpu":
+        raise ModelError(f"device={device!r}: a user proposal draws from the filter's generator as a CPU tensor "
+                         f"(torch.randn(..., generator=generator)); compile it with device='cpu'")
     if backend != "generic" and kernel_refusal(net, method, options) is None:
-        kernels = planned_kernels(net, particles, spread, dtype, method, device)
+        kernels = planned_kernels(net, particles, spread, dtype, method, device, user_proposal)
         if kernels is not None and novelty is not None:
             novelty_kernels = plan_novelty(net, novelty, program, kernels, device)
             kernels = kernels if novelty_kernels is not None else None
@@ -349,8 +353,10 @@ def kernel_refusal(net: DBN, method: str, options: dict) -> str | None:
     on the per-node engine (``smc.py``). docs/engine.md tabulates every condition that falls back, and where
     it is decided.
     """
-    if method not in ("bootstrap", "optimal", "rao_blackwell"):
+    if method not in ("bootstrap", "optimal", "rao_blackwell", "proposal"):
         return f"method {method!r}"
+    if method == "proposal" and options["novelty"] is not None:
+        return "novelty with a user proposal"
     asked = {"novelty": options["novelty"] is not None and novelty_refusal(options["novelty"], method) is not None,
              "qmc": method != "optimal" and bool(_use_qmc(options["qmc"], method, options["resampling"],
                                                           options["preserve"])),
@@ -359,16 +365,24 @@ def kernel_refusal(net: DBN, method: str, options: dict) -> str | None:
     if named:
         return f"options {named}"
     try:
-        _refuse_for_fused(net, method)
+        _refuse_for_fused(net, "bootstrap" if method == "proposal" else method)   # a proposal: the bootstrap kernels
     except ModelError as error:
         return str(error)
     return None
 
 
-def planned_kernels(net: DBN, particles: int, spread, dtype, method: str, device: str = "cpu"):
-    """The ``FusedProgram`` of ``net`` on ``device``, or ``None`` when a node's family or wiring has no kernel."""
+def planned_kernels(net: DBN, particles: int, spread, dtype, method: str, device: str = "cpu", proposal=None):
+    """The ``FusedProgram`` of ``net`` on ``device``, or ``None`` when a node's family or wiring has no kernel.
+
+    ``method="proposal"``: the bootstrap kernels with ``proposal`` (a callable, or a ``PyroGuide``) planned in
+    (``fused_proposal.attach_proposal``).
+    """
     try:
-        return build_program(net, particles, spread, dtype, method=method, device=device)
+        if method != "proposal":
+            return build_program(net, particles, spread, dtype, method=method, device=device)
+        program = build_program(net, particles, spread, dtype, method="bootstrap", device=device, propose=True)
+        with torch.device(device):
+            return attach_proposal(net, program, proposal, () if spread is None else tuple(spread.values))
     except ModelError:
         return None
 

@@ -304,11 +304,13 @@ def real_kernels(node, cpd, spaces, constants, dtype=torch.float32, observed=Tru
     return sample, log_prob, constant
 
 
-def build_slice(net, order, first, spaces, constants, allocated, block=None, dtype=torch.float32) -> FusedSlice:
+def build_slice(net, order, first, spaces, constants, allocated, block=None, dtype=torch.float32,
+                propose: bool = False) -> FusedSlice:
     """The kernels of slice 0 (``first``) or of slices ``t >= 1``; with ``block`` (a ``GaussianBlock``) the
-    real nodes are left to it; ``dtype``: that of the real values (float32, or float64)."""
-    kernels, observations, noise_rows, uniform_rows = [], [], {}, {}
-    kinds = {"real": block is not None and bool(block.latent_rows), "discrete": False}
+    real nodes are left to it; ``dtype``: that of the real values (float32, or float64). ``propose``: a user
+    proposal may write any latent (``compiler/fused_proposal.py``), so every kind of buffer is written anew."""
+    kernels, names, observations, noise_rows, uniform_rows = [], [], [], {}, {}
+    kinds = {"real": block is not None and bool(block.latent_rows) or propose, "discrete": propose}
     pending_persist, inputs = [], []
     for name in order:
         node = net.nodes[name]
@@ -328,6 +330,7 @@ def build_slice(net, order, first, spaces, constants, allocated, block=None, dty
                 observations.append((name, log_prob, 0.0))
             elif name not in constants:
                 kernels.append(sample)
+                names.append(name)
                 uniform_rows[name] = len(uniform_rows)
                 kinds["discrete" if discrete else "real"] = True
             continue
@@ -342,13 +345,16 @@ def build_slice(net, order, first, spaces, constants, allocated, block=None, dty
         elif name in allocated:
             values = allocated[name].to(torch.get_default_device())
             kernels.append(lambda current, previous, noise, name=name, values=values: current[name].copy_(values))
+            names.append(name)
         elif isinstance(cpd, cpds.Persist):
             pending_persist.append((name, discrete, _lookup(cpd.parents[0])))
         elif discrete:
             kernels.append(discrete_kernels(name, cpd, spaces, constants)[0])
+            names.append(name)
             uniform_rows[name], kinds["discrete"] = len(uniform_rows), True
         else:
             kernels.append(real_kernels(name, cpd, spaces, constants, dtype, observed=False)[0])
+            names.append(name)
             start = max((stop for _, stop in noise_rows.values()), default=0)
             noise_rows[name], kinds["real"] = (start, start + node.space.dim), True
     # A kind whose buffer is not swapped keeps its Persist values where they are: no copy.
@@ -356,8 +362,9 @@ def build_slice(net, order, first, spaces, constants, allocated, block=None, dty
         if kinds["discrete" if discrete else "real"]:
             kernels.insert(0, lambda current, previous, noise, name=name, parent=parent:
                            current[name].copy_(parent(current, previous)))
+            names.insert(0, name)
     return FusedSlice(kernels, observations, noise_rows, uniform_rows, kinds["real"], kinds["discrete"], block,
-                      tuple(inputs))
+                      tuple(inputs), tuple(names))
 
 
 def _check_observed_parents(net: DBN, structure) -> None:
@@ -371,20 +378,22 @@ def _check_observed_parents(net: DBN, structure) -> None:
 
 
 def build_program(net: DBN, num_particles: int, allocation=None, dtype=torch.float32,
-                  method: str = "bootstrap", device: str = "cpu") -> FusedProgram:
+                  method: str = "bootstrap", device: str = "cpu", propose: bool = False) -> FusedProgram:
     """``plan_program`` with every tensor it makes on ``device`` (tables cast there, factories made there)."""
     with torch.device(device):
-        program = plan_program(net, num_particles, allocation, dtype, method)
+        program = plan_program(net, num_particles, allocation, dtype, method, propose)
     program.device = device
     return program
 
 
 def plan_program(net: DBN, num_particles: int, allocation=None, dtype=torch.float32,
-                 method: str = "bootstrap") -> FusedProgram:
+                 method: str = "bootstrap", propose: bool = False) -> FusedProgram:
     """The ``FusedProgram`` of ``net`` for ``num_particles`` (``allocation``: ``programs.Allocation`` or None).
 
     ``method``: ``"bootstrap"`` (every latent drawn from its CPD), ``"optimal"`` or ``"rao_blackwell"`` (the
     real nodes of each slice as one ``GaussianBlock``; Rao-Blackwellised values are Kalman means, float64).
+    ``propose``: the bootstrap kernels of a user proposal (``fused_proposal.attach_proposal`` adds it), which
+    reads every latent at ``[t-1]``, so resampling gathers every row.
     """
     structure = net.validate()
     _check_observed_parents(net, structure)
@@ -393,6 +402,7 @@ def plan_program(net: DBN, num_particles: int, allocation=None, dtype=torch.floa
     constants = tuple(n for n in latent if isinstance(spaces[n], Discrete) and spaces[n].card == 1)
     # Values read as [t-1] come first: resampling gathers only those rows (reaching: x and i, not u).
     carried = {ref.name for n in structure.step_order for ref in net.nodes[n].step_cpd().parents if ref.lag}
+    carried |= set(latent) if propose else set()
     # A Gaussian block reads a real input at [t] through its [t-1] columns (``FusedEngine.with_inputs``):
     # those rows must lie among the carried ones the block's product reads.
     block_inputs = _block_inputs(net, spaces, structure) if method != "bootstrap" else set()
@@ -428,8 +438,8 @@ def plan_program(net: DBN, num_particles: int, allocation=None, dtype=torch.floa
         discrete_cards={n: spaces[n].card for n in latent if isinstance(spaces[n], Discrete) and n not in inputs},
         real_dims={n: spaces[n].dim for n in real_slots if n not in inputs}, slice0_nodes=frozenset(structure.slice0),
         observed_real={n: isinstance(spaces[n], Real) for n in structure.observed + structure.inputs},
-        first=build_slice(net, structure.slice0, True, spaces, constants, allocated, blocks[0], dtype),
-        step=build_slice(net, structure.step_order, False, spaces, constants, {}, blocks[1], dtype),
+        first=build_slice(net, structure.slice0, True, spaces, constants, allocated, blocks[0], dtype, propose),
+        step=build_slice(net, structure.step_order, False, spaces, constants, {}, blocks[1], dtype, propose),
         sequence_fn=checker.sequence, initial_log_weights=log_weights, carried_rows=carried_rows,
         dtype=values_dtype, frame_fn=checker.frame, method=method, inputs=inputs,
         block_inputs=tuple((n, *real_slots[n]) for n in real_slots if n in block_inputs))

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import torch
 
 from ..inference.gaussian import block_factor, block_mean, condition_factor, psd_factor, sample_gaussian, shared
+from ..inference.proposals import ProposalTarget, checked_proposal
 from ..inference.smc import Particles, Propagation
 from ..shapes import broadcast_shapes
 from .observations import ObservationChecker, frame_present, masked_log_prob
@@ -139,7 +140,8 @@ class SlicePrograms:
         block = set(plan.block)
         if first and self.allocation is not None:
             log_increment = log_increment - self.allocation.log_proposal
-        proposed = {} if self.proposal is None else self.proposal(state.t, previous.values, frame, generator)
+        proposed = {} if self.proposal is None else self._proposed(plan, state.t, previous.values, frame, generator,
+                                                                   (batch, num))
         for name in plan.order:
             if name not in block:
                 values[name], increment = self._node(plan, name, values, previous.values, frame, (batch, num),
@@ -156,6 +158,15 @@ class SlicePrograms:
                 observed_any = observed_any | frame_present(frame[name][1], name in self.discrete_observed)
         layout = plan.latent_layout if gaussian is not None else None
         return Propagation(Particles(values, gaussian, layout, pending), log_increment, observed_any)
+
+    def _proposed(self, plan, t, previous, frame, generator, shape) -> dict:
+        """The user proposal's ``{name: (value, log_q)}`` for this slice, checked (``proposals.checked_proposal``)."""
+        latent = frozenset(n for n in self.step_plan.order if n not in self.step_plan.observed)
+        fixed = frozenset(self.allocation.values) if t == 0 and self.allocation is not None else frozenset()
+        targets = {n: ProposalTarget(n, (self.real_dims[n],) if n in self.real_dims else (), self.discrete_cards.get(n))
+                   for n in plan.order if n in latent and n not in plan.block and n not in fixed}
+        return checked_proposal(self.proposal, self.proposal(t, previous, frame, generator), t, targets, latent,
+                                fixed, shape)
 
     def _parents(self, cpd, values, previous):
         return [values.get(ref.name) if ref.lag == 0 else previous.get(ref.name) for ref in cpd.parents]

@@ -28,6 +28,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import torch
@@ -82,6 +83,7 @@ class FusedSlice:
     swap_discrete: bool = True
     block: GaussianBlock | None = None   # the slice's real nodes, proposed optimally or integrated out
     inputs: tuple = ()   # input nodes (``net.node(..., input=True)``): each frame's given value, copied in first
+    kernel_nodes: tuple = ()   # the node each kernel writes (a user proposal writes some in their stead)
 
 
 @dataclass
@@ -114,6 +116,7 @@ class FusedProgram:
     method: str = "bootstrap"     # "bootstrap", "optimal" (block drawn after resampling) or "rao_blackwell"
     inputs: frozenset = frozenset()   # input nodes: slots in the buffers, values from the frame, no likelihood
     block_inputs: tuple = ()   # (name, start, stop): real inputs a Gaussian block reads at [t] (``with_inputs``)
+    proposal: Any = None   # a ``fused_proposal.ProposalPlan``: a user proposal or Pyro guide in the kernels' stead
 
     @property
     def real_size(self) -> int:
@@ -196,6 +199,9 @@ class FusedEngine:
         values = {n: v.expand(streams, *v.shape[1:]).unsqueeze(1).to(device) for n, (v, _) in checked.items()}
         present = {n: p.expand(streams, *p.shape[1:]).unsqueeze(1).to(device) for n, (_, p) in checked.items()}
         data = frame_data(self.program, values, present, start=state.t)[0]
+        if self.program.proposal is not None:   # what the per-node engine hands a proposal: the checked frame
+            data.proposal_frame = {n: (v.expand(streams, *v.shape[1:]).to(device), p.expand(streams, *p.shape[1:])
+                                       .to(device)) for n, (v, p) in checked.items()}
         buffers = Buffers(self.program, streams, self.num_particles)
         if state.real is not None:
             buffers.load(state)
@@ -244,6 +250,9 @@ class FusedEngine:
         values = {n: v.to(program.device) for n, v in values.items()}
         present = {n: p.to(program.device) for n, p in present.items()}
         data = frame_data(program, values, present)
+        if program.proposal is not None:   # what the per-node engine hands a proposal: the checked frame
+            for t, frame in enumerate(data):
+                frame.proposal_frame = {n: (v[:, t], present[n][:, t]) for n, v in values.items()}
         buffers = self.take_buffers(streams)
         generator = torch.Generator(device=program.device).manual_seed(self.seed)
         log_weights = self.initial_log_weights(streams)
@@ -339,8 +348,13 @@ class FusedEngine:
         buffers.begin_frame()
         for name in part.inputs:   # (D, B, 1) or (B, 1): one value per stream, the same for every particle
             current[name].copy_(data.values[name])
-        for kernel in part.kernels:
-            kernel(current, previous, noise)
+        proposal = program.proposal
+        if proposal is None:
+            for kernel in part.kernels:
+                kernel(current, previous, noise)
+        else:   # a user proposal writes the nodes it proposes in their kernels' stead (``fused_proposal.py``)
+            proposed = proposal.propose(t, previous, data.proposal_frame, generator, tuple(log_weights.shape))
+            proposal.run_kernels(part, proposed, current, previous, noise)
         block_constant = None
         if part.block is not None and program.block_inputs:
             previous_real = self.with_inputs(buffers, previous_real, data)
@@ -352,6 +366,8 @@ class FusedEngine:
         keep = self.on_collapse == "continue"   # the weights before the frame, for a stream that collapses
         before = log_weights.clone() if scored or keep else None
         self.reweight(part, current, previous, log_weights, data)
+        if proposal is not None:
+            proposal.weigh(t, proposed, current, previous, log_weights)
         sqmc = self.qmc and part.block is not None
         out = buffers.weights_out()   # a one-stream run's history row (its summaries read them there)
         log_normaliser, weights = buffers.normalise(log_weights, evidence=data.observed_any, out=out)

@@ -69,6 +69,7 @@ class FrameData:
     present: dict = field(default_factory=dict)   # real node -> (B, D) bool NumPy: coordinates observed
     observed: torch.Tensor | None = None           # (B,) bool: the frame carried evidence for the stream
     observed_any: bool = True                      # some stream saw evidence (one stream: whether it did)
+    proposal_frame: dict | None = None   # a user proposal's ``frame``: {name: (value (B, *E), present)} (checked)
 
 
 class Frames(list):
