@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 from .collapse import raise_first_collapse, restore_collapsed
-from .fused_block import GaussianBlock, apply_block, observed_block_values
+from .fused_block import GaussianBlock, apply_block, mixture_covariance, observed_block_values
 from .fused_buffers import Buffers, SummaryHistory, is_large
 from .fused_novelty import NoveltyPlan, NoveltyTrack, novelty_step, sequence_observed
 from .fused_state import (
@@ -360,6 +360,8 @@ class FusedEngine:
             if collapsed is not None:
                 weights = torch.exp(log_weights, out=out) if out is not None else torch.exp(log_weights)
         buffers.summarise(slabs, row, current, weights)
+        if part.block is not None and part.block.varies:
+            mixture_covariance(buffers.posterior, buffers.block_configs, weights, slabs.shared_cov[row])
         square_sum = buffers.square_sum(weights)
         if track is not None:
             increment = None
@@ -442,10 +444,14 @@ class FusedEngine:
         if previous_real is not None and previous_real.dtype != torch.float64:
             previous_real = previous_real.double()
         current_real = buffers.real[buffers.index[0], :-1]
-        apply_block(block, frame, z, current_real, previous_real, current, previous, program.dtype, log_weights)
+        # (A varying block adds its per-configuration constant to the weights and returns the configurations.)
+        buffers.block_configs = apply_block(block, frame, z, current_real, previous_real, current, previous,
+                                            program.dtype, log_weights)
         buffers.posterior = frame
         if program.method == "rao_blackwell":
             buffers.cov = frame.posterior
+        if block.varies:   # the spread is the weights' mixture of the configurations': written once they are known
+            return None
         slabs.shared_cov[row].copy_(frame.posterior_tensor)
         return frame.constant
 

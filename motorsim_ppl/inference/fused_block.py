@@ -16,6 +16,17 @@ per stream per frame in float64 NumPy (a few 6 x 6 matrices); the particles see 
 matrix products. Missing observed coordinates get an identity row in ``S`` and zero rows
 elsewhere, so they neither weigh nor update.
 
+Where ``A`` or ``Q`` differ across the configurations (mode-indexed weights, noise per discrete
+value: the block "varies"), the same algebra runs on ``(B, C)`` stacks, one set of matrices per
+stream and configuration, and each particle gathers its configuration's (``apply_varying_block``):
+every configuration's product ``(C, rows, E) @ (E, P)`` at once, then one gather, as the bootstrap
+kernels apply mode-indexed weights. The covariance is then per configuration, so it stays a few
+small matrices only where a particle's configuration is known from the stream and ``k`` alone:
+with the optimal proposal (``P = 0``), or with Rao-Blackwellisation over static discrete parents
+(``compiler/fused_plan.plan_blocks`` keys both slices' blocks by them: the carried covariance is
+``(B, C, E, E)``). The summaries' within-particle spread is then the mixture
+``sum_k W_k P'_k`` (``W_k`` the weight of the particles in configuration ``k``).
+
 Shapes: ``B`` streams, ``P`` particles, ``E`` latent real rows of the value buffer, block
 latent rows ``n_l``, observed rows ``n_o``, ``C`` configurations of the discrete parents.
 """
@@ -33,7 +44,8 @@ from .fused_buffers import Workspace, is_large
 
 @dataclass
 class GaussianBlock:
-    """One slice's block: ``A`` ``(n, E)``, ``offsets`` ``(n, C)``, ``Q`` ``(n, n)`` float64 NumPy, in block order.
+    """One slice's block: ``A`` ``(n, E)``, ``offsets`` ``(n, C)``, ``Q`` ``(n, n)`` float64 NumPy, in block order
+    (``A`` ``(C, n, E)`` and ``Q`` ``(C, n, n)`` where they differ across the configurations: ``varies``).
 
     ``latent`` / ``observed``: block positions of the latent and the observed coordinates;
     ``latent_rows``: the value-buffer row of each latent coordinate; ``observations``: ``(name, dim)``
@@ -54,19 +66,27 @@ class GaussianBlock:
     noise_factor: np.ndarray | None = None   # (n, n) with noise_factor @ noise_factor.T = Q (derived when absent)
 
     def __post_init__(self):
+        # Matrices that differ across the configurations ``k`` (mode-indexed weights, per-value noise) come as
+        # ``A`` ``(C, n, E)``, ``Q`` and ``noise_factor`` ``(C, n, n)``: the block then "varies", and every
+        # per-stream matrix below gains a configuration axis, ``(B, C, ...)``.
+        self.varies = self.A.ndim == 3
         if self.noise_factor is None:
-            self.noise_factor = psd_factor(self.Q[None])[0]
+            self.noise_factor = psd_factor(self.Q if self.varies else self.Q[None])
+            self.noise_factor = self.noise_factor if self.varies else self.noise_factor[0]
         self.rows_tensor = torch.tensor(self.latent_rows, dtype=torch.long)
         self.carried_rows = [r for r in self.latent_rows if r < self.carried]
         self.carried_tensor = torch.tensor(self.carried_rows, dtype=torch.long)
         self.cache = {}
-        self.A_l, self.A_o = self.A[self.latent], self.A[self.observed]
+        self.A_l, self.A_o = self.A[..., self.latent, :], self.A[..., self.observed, :]
         # Where the latent coordinates are the buffer's rows in some order, the block's latent rows are
         # permuted into buffer order and written straight into the buffer (``apply_shared_block``).
         self.covers_buffer = sorted(self.latent_rows) == list(range(self.size))
         self.buffer_order = torch.tensor(np.argsort(self.latent_rows), dtype=torch.long)
         self.workspace = Workspace()
-        self.b_l, self.b_o = self.offsets[self.latent], self.offsets[self.observed]
+        # Shared matrices take every configuration's offset as a column, (n_., C); varying ones take
+        # configuration k's offset under its own matrices, (C, n_., 1).
+        offsets = self.offsets.T[:, :, None] if self.varies else self.offsets
+        self.b_l, self.b_o = offsets[..., self.latent, :], offsets[..., self.observed, :]
 
     def matrices(self, previous_cov: np.ndarray | None, present: np.ndarray, device) -> BlockFrame:
         """This frame's ``BlockFrame``, memoised on its exact inputs (the carried covariance's bytes and the
@@ -90,50 +110,60 @@ class GaussianBlock:
         ``Sigma = A P A^T + Q`` is never formed: its factor ``F = [A P^1/2, Q^1/2]`` (observed rows first) is
         triangularised, ``F = L U`` with ``U`` orthogonal, so ``L_oo = chol(S)``, ``K = L_lo L_oo^-1`` and the
         posterior factor is ``L_ll`` -- no subtraction ``Sigma_ll - K Sigma_ol`` to cancel when the prior is
-        broad (the algorithm of ``inference/gaussian.condition_factor``, issue 18).
+        broad (the algorithm of ``inference/gaussian.condition_factor``, issue 18). A varying block runs the
+        same algebra on ``(B, C)`` stacks: configuration ``k``'s matrices, carried covariance and offset.
         """
         streams = present.shape[0]
         lat, obs = self.latent, self.observed
         n_obs = len(obs)
         mask = present.astype(np.float64)                                   # (B, n_o)
-        parts = [np.broadcast_to(self.noise_factor, (streams, *self.noise_factor.shape))]
+        mask = mask[:, None] if self.varies else mask                       # (B, [1,] n_o)
+        lead = (streams, self.A.shape[0]) if self.varies else (streams,)
+        parts = [np.broadcast_to(self.noise_factor, (*lead, *self.noise_factor.shape[-2:]))]
         if previous_cov is not None:
-            carried = self.A @ psd_factor(previous_cov)                     # (B or 1, n, E)
-            parts.append(np.broadcast_to(carried, (streams, *carried.shape[1:])))
-        factor = np.concatenate(parts, -1)[:, np.concatenate([obs, lat])]   # (B, n_o + n_l, K)
-        factor[:, :n_obs] *= mask[:, :, None]
+            carried = self.A @ psd_factor(previous_cov)                     # (B or 1, [C,] n, E)
+            parts.append(np.broadcast_to(carried, (*lead, *carried.shape[-2:])))
+        factor = np.concatenate(parts, -1)[..., np.concatenate([obs, lat]), :]   # (B, [C,] n_o + n_l, K)
+        factor[..., :n_obs, :] *= mask[..., :, None]
         # A missing coordinate gets a unit column of its own: unit variance, uncorrelated, so it neither
         # weighs nor updates.
-        unit = np.zeros((streams, len(obs) + len(lat), n_obs))
-        unit[:, :n_obs] = (1 - mask)[:, :, None] * np.eye(n_obs)
-        lower = lower_triangular(np.concatenate([factor, unit], -1))        # (B, n, n)
-        chol, lower_lo, lower_ll = lower[:, :n_obs, :n_obs], lower[:, n_obs:, :n_obs], lower[:, n_obs:, n_obs:]
+        unit = np.zeros((*lead, len(obs) + len(lat), n_obs))
+        unit[..., :n_obs, :] = (1 - mask)[..., :, None] * np.eye(n_obs)
+        lower = lower_triangular(np.concatenate([factor, unit], -1))        # (B, [C,] n, n)
+        chol, lower_lo = lower[..., :n_obs, :n_obs], lower[..., n_obs:, :n_obs]
+        lower_ll = lower[..., n_obs:, n_obs:]
         W = (np.linalg.solve(chol, np.broadcast_to(np.eye(n_obs), chol.shape)) if n_obs   # L_oo^-1, lower
              else np.zeros_like(chol))
-        gain = lower_lo @ W                                                 # K (B, n_l, n_o)
-        posterior = lower_ll @ np.swapaxes(lower_ll, 1, 2)
-        posterior = 0.5 * (posterior + np.swapaxes(posterior, 1, 2))
-        masked_A_o = self.A_o * mask[:, :, None]
-        masked_b_o = self.b_o * mask[:, :, None]
-        G = np.concatenate([self.A_l - gain @ masked_A_o, -(W @ masked_A_o)], 1)
-        H = np.concatenate([self.b_l - gain @ masked_b_o, -(W @ masked_b_o)], 1)
-        gains = np.concatenate([gain * mask[:, None, :], W * mask[:, None, :]], 1)   # missing z rows read as 0
-        full = np.zeros((streams, self.size, self.size))
+        gain = lower_lo @ W                                                 # K (B, [C,] n_l, n_o)
+        posterior = lower_ll @ np.swapaxes(lower_ll, -1, -2)
+        posterior = 0.5 * (posterior + np.swapaxes(posterior, -1, -2))
+        masked_A_o = self.A_o * mask[..., :, None]
+        masked_b_o = self.b_o * mask[..., :, None]
+        G = np.concatenate([self.A_l - gain @ masked_A_o, -(W @ masked_A_o)], -2)
+        H = np.concatenate([self.b_l - gain @ masked_b_o, -(W @ masked_b_o)], -2)
+        gains = np.concatenate([gain * mask[..., None, :], W * mask[..., None, :]], -2)   # missing z rows read as 0
+        full = np.zeros((*lead, self.size, self.size))
         rows = np.asarray(self.latent_rows)
-        full[:, rows[:, None], rows[None, :]] = posterior
-        constant = -np.log(np.diagonal(chol, axis1=1, axis2=2)).sum(-1) - 0.5 * math.log(2 * math.pi) * mask.sum(-1)
-        draw = None
-        if self.carried_rows:
-            carried = full[:, self.carried_rows][:, :, self.carried_rows]
-            try:
-                draw = np.linalg.cholesky(carried)
-            except np.linalg.LinAlgError:   # at the PD edge: a relative jitter, as gaussian.sample_gaussian does
-                jitter = 1e-12 * np.trace(carried, axis1=1, axis2=2)[:, None, None] * np.eye(len(self.carried_rows))
-                draw = np.linalg.cholesky(carried + jitter)
+        full[..., rows[:, None], rows[None, :]] = posterior
+        constant = -np.log(np.diagonal(chol, axis1=-2, axis2=-1)).sum(-1) - \
+            0.5 * math.log(2 * math.pi) * mask.sum(-1)
+        draw = self.draw_factor(full)
         def tensor(array):
             return None if array is None else to_torch(array, torch.float64, device)
-        return BlockFrame(tensor(G), tensor(H), tensor(gains), full, tensor(full), tensor(constant).unsqueeze(-1),
-                          tensor(draw))
+        constant = tensor(constant) if self.varies else tensor(constant).unsqueeze(-1)
+        return BlockFrame(tensor(G), tensor(H), tensor(gains), full, tensor(full), constant, tensor(draw))
+
+    def draw_factor(self, full: np.ndarray) -> np.ndarray | None:
+        """The Cholesky factor of the carried rows' posterior covariance ``(..., d, d)`` (the optimal proposal's
+        draw), ``None`` when the block carries no row."""
+        if not self.carried_rows:
+            return None
+        carried = full[..., self.carried_rows, :][..., self.carried_rows]
+        try:
+            return np.linalg.cholesky(carried)
+        except np.linalg.LinAlgError:   # at the PD edge: a relative jitter, as gaussian.sample_gaussian does
+            trace = np.trace(carried, axis1=-2, axis2=-1)[..., None, None]
+            return np.linalg.cholesky(carried + 1e-12 * trace * np.eye(len(self.carried_rows)))
 
 
 @dataclass
@@ -170,6 +200,9 @@ def apply_block(block: GaussianBlock, frame: BlockFrame, z, current_real, previo
     """Write the block's latent means into ``current_real`` and add ``log p(z | particle)`` up to the per-stream
     constant, ``-1/2 |W (z - m_o)|^2``, into ``log_weights`` ``(B, P)``. ``previous_real`` ``(E, B, P)`` float64
     (``None`` at frame 0)."""
+    if block.varies:
+        return apply_varying_block(block, frame, z, current_real, previous_real, current, previous, dtype,
+                                   log_weights)
     rows = frame.G.shape[1]
     streams, num = current_real.shape[1:]
     latent = len(block.latent_rows)
@@ -199,6 +232,39 @@ def apply_block(block: GaussianBlock, frame: BlockFrame, z, current_real, previo
     current_real.index_copy_(0, block.rows_tensor, out[:, :latent].transpose(0, 1).to(dtype))
     log_weights.add_(out[:, latent:].square().sum(1), alpha=-0.5)
     return None
+
+
+def apply_varying_block(block: GaussianBlock, frame: BlockFrame, z, current_real, previous_real, current, previous,
+                        dtype, log_weights) -> torch.Tensor:
+    """``apply_block`` for a block whose matrices differ across the configurations: every configuration's
+    ``H_k + gains_k z + G_k x_prev`` ``(B, C, rows, P)`` at once, each particle's gathered by its configuration
+    ``k``; its log-evidence constant ``(B, C)`` is gathered into the log-weights too (it differs across the
+    particles of a stream). Returns the configurations ``(B, P)`` (the draw and the summary gather by them)."""
+    streams, num = current_real.shape[1:]
+    configs, rows = frame.G.shape[1:3]
+    latent = len(block.latent_rows)
+    previous_real, G = carried_part(block, frame, previous_real)
+    index = block.config(current, previous)                                      # (B, P)
+    every = frame.H + frame.gains @ z.unsqueeze(1)                               # (B, C, rows, 1)
+    if previous_real is not None:
+        every = every + G @ previous_real.transpose(0, 1).unsqueeze(1)           # (B, C, rows, P)
+    every = every.expand(streams, configs, rows, num)
+    out = torch.gather(every, 1, index[:, None, None, :].expand(streams, 1, rows, num))[:, 0]   # (B, rows, P)
+    current_real.index_copy_(0, block.rows_tensor, out[:, :latent].transpose(0, 1).to(dtype))
+    log_weights.add_(out[:, latent:].square().sum(1), alpha=-0.5)
+    log_weights.add_(torch.gather(frame.constant.expand(streams, configs), 1, index))
+    return index
+
+
+def mixture_covariance(frame: BlockFrame, configs: torch.Tensor, weights: torch.Tensor, out: torch.Tensor) -> None:
+    """The within-particle spread of a varying block, ``sum_k W_k P'_k`` ``(B, E, E)`` into ``out``: ``W_k`` the
+    normalised weight ``(B, C)`` of the particles in configuration ``k`` (``configs`` ``(B, P)``)."""
+    posterior = frame.posterior_tensor                                           # (B or 1, C, E, E)
+    mass = torch.zeros(weights.shape[0], posterior.shape[1], dtype=torch.float64, device=weights.device)
+    mass.scatter_add_(1, configs, weights.double())
+    streams, configs_count, size = out.shape[0], posterior.shape[1], posterior.shape[-1]
+    flat = posterior.reshape(posterior.shape[0], configs_count, size * size).expand(streams, -1, -1)
+    out.copy_(torch.bmm(mass.unsqueeze(1), flat).view(streams, size, size))
 
 
 def carried_part(block: GaussianBlock, frame: BlockFrame, previous_real):
@@ -246,21 +312,21 @@ def apply_shared_block(block: GaussianBlock, frame: BlockFrame, G, z, current_re
 
 
 def psd_factor(cov: np.ndarray) -> np.ndarray:
-    """A square root ``F`` of PSD matrices ``(B, n, n)``, ``F F^T = cov``: Cholesky, or an eigen-factor (zero
+    """A square root ``F`` of PSD matrices ``(..., n, n)``, ``F F^T = cov``: Cholesky, or an eigen-factor (zero
     eigenvalues clipped) where the matrix is singular (unused buffer rows, deterministic nodes)."""
     try:
         return np.linalg.cholesky(cov)
     except np.linalg.LinAlgError:
-        values, vectors = np.linalg.eigh(0.5 * (cov + np.swapaxes(cov, 1, 2)))
-        return vectors * np.sqrt(np.clip(values, 0.0, None))[:, None, :]
+        values, vectors = np.linalg.eigh(0.5 * (cov + np.swapaxes(cov, -1, -2)))
+        return vectors * np.sqrt(np.clip(values, 0.0, None))[..., None, :]
 
 
 def lower_triangular(factor: np.ndarray) -> np.ndarray:
-    """``L`` ``(B, n, n)`` lower-triangular with a non-negative diagonal and ``L L^T = factor factor^T``, from a
-    QR of ``factor^T`` (``factor`` ``(B, n, K)``, ``K >= n``): backward stable, no normal equations."""
-    upper = np.linalg.qr(np.swapaxes(factor, 1, 2), mode="r")             # (B, n, n)
-    sign = np.where(np.diagonal(upper, axis1=1, axis2=2) < 0, -1.0, 1.0)
-    return np.swapaxes(upper * sign[:, :, None], 1, 2)
+    """``L`` ``(..., n, n)`` lower-triangular with a non-negative diagonal and ``L L^T = factor factor^T``, from a
+    QR of ``factor^T`` (``factor`` ``(..., n, K)``, ``K >= n``): backward stable, no normal equations."""
+    upper = np.linalg.qr(np.swapaxes(factor, -1, -2), mode="r")           # (B, n, n)
+    sign = np.where(np.diagonal(upper, axis1=-2, axis2=-1) < 0, -1.0, 1.0)
+    return np.swapaxes(upper * sign[..., :, None], -1, -2)
 
 
 def to_torch(array: np.ndarray, dtype, device) -> torch.Tensor:

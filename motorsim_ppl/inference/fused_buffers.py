@@ -56,7 +56,8 @@ class Buffers(Resampling):
         self.real_views = self.real.unbind(0)
         self.discrete = torch.zeros(2, len(program.discrete_slots), *shape, dtype=torch.long, device=device)
         self.index = [0, 0]        # which real / discrete buffer holds the current values
-        self.cov = self.posterior = None   # a block's covariance (B, E, E) NumPy: carried (RB) / to draw (optimal)
+        self.cov = self.posterior = None   # a block's covariance (B, [C,] E, E) NumPy: carried (RB) / to draw
+        self.block_configs = None          # a varying block's configuration per particle (B, P), this frame
         self.move_noise = None
         self.resampled = self.flipped = False   # this frame: some stream resampled / the real buffer swapped
         self.sorted_ancestors = False           # this frame's ancestors rise along each stream (systematic)
@@ -179,7 +180,7 @@ class Buffers(Resampling):
         self.real[:, -1] = 1.0
         self.discrete.zero_()
         self.index = [0, 0]
-        self.cov = self.posterior = None
+        self.cov = self.posterior = self.block_configs = None
         self.resampled = self.flipped = False
         return self
 

@@ -113,15 +113,21 @@ class Resampling:
             return
         streams, num = self.ones.shape
         size = factor.shape[-1]
-        shape = (size, streams, num) if factor.shape[0] == 1 else (streams, size, num)
+        shape = (size, streams, num) if factor.shape[0] == 1 or block.varies else (streams, size, num)
         if self.move_noise is None or tuple(self.move_noise.shape) != shape:
             self.move_noise = torch.empty(shape, dtype=torch.float64, device=factor.device)
         noise = self.move_noise.normal_(generator=generator)
-        if factor.shape[0] == 1:   # shared by the streams: one product over (d, B P)
+        if block.varies:   # each particle's configuration's factor (its ancestor's configuration)
+            step = varying_step(factor, self.configs_after(self.resampled), noise)
+        elif factor.shape[0] == 1:   # shared by the streams: one product over (d, B P)
             step = (factor[0] @ noise.view(size, -1)).view(shape)
         else:
             step = torch.bmm(factor, noise).transpose(0, 1)
         self.real[self.index[0]].index_add_(0, block.carried_tensor, step.to(self.real.dtype))
+
+    def configs_after(self, moved: bool) -> torch.Tensor:
+        """A varying block's configurations ``(B, P)`` after this frame's resampling (``moved``): the ancestors'."""
+        return torch.gather(self.block_configs, 1, self.ancestors) if moved else self.block_configs
 
     def sqmc_resample(self, log_weights, weights, resample, block, generator) -> torch.Tensor:
         """SQMC (``inference/qmc.py``): Hilbert-ordered resampling and the block's draw from one randomised
@@ -145,7 +151,9 @@ class Resampling:
         factor = self.posterior.draw_factor if self.posterior is not None else None
         if factor is not None:
             noise = torch.special.ndtri(points[1:]).view(len(rows), -1)              # (d, B P)
-            if factor.shape[0] == 1:
+            if block.varies:   # (SQMC reorders every stream, resampled or not)
+                step = varying_step(factor, self.configs_after(True), noise.view(len(rows), streams, num))
+            elif factor.shape[0] == 1:
                 step = (factor[0] @ noise).view(-1, streams, num)
             else:
                 step = torch.bmm(factor, noise.view(len(rows), streams, num).transpose(0, 1)).transpose(0, 1)
@@ -208,3 +216,12 @@ class Resampling:
 
 
 ARRAY_PATH = True   # one stream on the CPU: sqmc_ancestors_array (tests turn it off to compare the two)
+
+
+def varying_step(factor: torch.Tensor, configs: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+    """The optimal proposal's move ``chol(P'_k) eps`` ``(d, B, P)`` of a varying block: every configuration's
+    factor ``(B or 1, C, d, d)`` on the noise ``(d, B, P)``, gathered by each particle's configuration ``k``."""
+    size, streams, num = noise.shape
+    every = factor @ noise.transpose(0, 1).unsqueeze(1)                          # (B, C, d, P)
+    index = configs[:, None, None, :].expand(streams, 1, size, num)
+    return torch.gather(every.expand(streams, -1, size, num), 1, index)[:, 0].transpose(0, 1)

@@ -1,0 +1,183 @@
+"""The Gaussian block when its matrices differ across discrete configurations, and with full or zero noise (issue 13).
+
+Mode-indexed weights and noise per discrete value used to send the optimal proposal and Rao-Blackwellisation to the
+per-node engine; the planned block now keeps one set of matrices per (stream, configuration) and each particle
+gathers its configuration's (``inference/fused_block.apply_varying_block``). Each condition: the planned engine
+runs it, and its answer agrees with the exact one within Monte Carlo error (``B`` streams of one clip, one
+statistic per stream, ``|mean| <= 4 sd / sqrt(B)`` at a fixed seed, as in ``test_one_engine.py``), or, where the
+per-node engine draws the same numbers (Rao-Blackwellisation over a static mode in float64), with that reference
+to round-off. Breaking the gather of the configurations, the mixture of their covariances, the memo's key or the
+gather of the configurations by the ancestors fails these tests (see the report of issue 13).
+"""
+from __future__ import annotations
+
+import math
+
+import linear_oracle
+import numpy as np
+import pytest
+import torch
+from test_one_engine import (MODE_DYNAMICS, STREAMS, assert_planned, bias_sigmas, control_clip, full_noise_net,
+                             mode_weight_net)
+
+import motorsim_ppl as msp
+from motorsim_ppl import cpd
+from motorsim_ppl.compiler.fused_plan import plan_program
+from motorsim_ppl.inference.smc import SMCEngine
+from motorsim_ppl.models import demonstrators, reaching
+
+K_SIGMA = 4.0
+
+
+def per_action_reaching():
+    """The reaching model with a gain and a noise scale per goal: the block's weights and noise depend on ``i``."""
+    return reaching.build(demonstrators.layout(3), gain=np.array([0.8, 1.0, 1.4]),
+                          sigma_i=np.array([0.2, 0.3, 0.45]))
+
+
+def assert_within_monte_carlo_error(result, exact, discrete: str, real: str) -> None:
+    assert bias_sigmas(result.log_evidence - float(exact.log_evidence)) < K_SIGMA
+    for k in range(exact.marginal(discrete).shape[-1]):
+        error = (result.marginal(discrete)[..., k] - exact.marginal(discrete)[:, k]).sum(1)
+        assert bias_sigmas(error) < K_SIGMA, k
+    assert bias_sigmas((result.mean(real) - exact.mean(real)).sum((1, 2))) < K_SIGMA
+    assert bias_sigmas((result.cov(real) - exact.cov(real)).sum((1, 2, 3))) < K_SIGMA
+
+
+# -- mode-indexed weights, noise per goal ----------------------------------------------------------------------------
+@pytest.mark.parametrize("qmc", [True, False])
+def test_mode_indexed_weights_with_the_optimal_proposal_run_planned_and_match_the_exact_bank(qmc):
+    y = msp.simulate(mode_weight_net(), frames=15, seed=4, dtype=torch.float64)["y"]
+    exact = msp.exact(mode_weight_net()).run({"y": y})
+    smc = msp.compile(mode_weight_net(), particles=500, seed=0, proposal="optimal", qmc=qmc)
+    assert_planned(smc)
+    assert_within_monte_carlo_error(smc.run({"y": y.expand(STREAMS, *y.shape)}), exact, "m", "x")
+
+
+@pytest.mark.parametrize("qmc", [True, False])
+def test_noise_and_gain_per_goal_with_the_optimal_proposal_run_planned_and_match_the_exact_bank(qmc):
+    z = msp.simulate(per_action_reaching(), frames=20, seed=2, dtype=torch.float64)["z"]
+    exact = msp.exact(per_action_reaching()).run({"z": z})
+    smc = msp.compile(per_action_reaching(), particles=300, seed=0, proposal="optimal", qmc=qmc)
+    assert_planned(smc)
+    assert_within_monte_carlo_error(smc.run({"z": z.expand(STREAMS, *z.shape)}), exact, "i", "x")
+
+
+@pytest.mark.parametrize("build,observed,discrete", [(mode_weight_net, "y", "m"), (per_action_reaching, "z", "i")])
+def test_rao_blackwellisation_over_a_static_mode_runs_planned_as_the_per_node_engine_does(build, observed, discrete):
+    """One covariance per (stream, configuration), carried from frame to frame: in float64 the planned engine and
+    the per-node engine (one covariance per particle) draw the same numbers and agree to round-off."""
+    clip = msp.simulate(build(), frames=15, seed=4, dtype=torch.float64)[observed].clone()
+    clip[3] = math.nan
+    clip[6, 0] = math.nan
+    smc = msp.compile(build(), particles=200, seed=0, rao_blackwellize=True, dtype=torch.float64)
+    assert_planned(smc) and smc.method == "rao_blackwell"
+    reference = msp.compile(build(), particles=200, seed=0, rao_blackwellize=True, dtype=torch.float64,
+                            backend="generic")
+    result, expected = smc.run({observed: clip}), reference.run({observed: clip})
+    assert abs(float(result.log_evidence) - float(expected.log_evidence)) < 1e-9
+    torch.testing.assert_close(result.marginal(discrete), expected.marginal(discrete), rtol=0, atol=1e-9)
+    torch.testing.assert_close(result.mean("x"), expected.mean("x"), rtol=0, atol=1e-9)
+    torch.testing.assert_close(result.cov("x"), expected.cov("x"), rtol=0, atol=1e-9)
+
+
+def test_rao_blackwellisation_over_a_static_mode_matches_the_exact_bank_within_monte_carlo_error():
+    """Particles drawn from the prior (no stratified allocation): the mode's marginal is a Monte Carlo estimate."""
+    y = msp.simulate(mode_weight_net(), frames=15, seed=4, dtype=torch.float64)["y"]
+    exact = msp.exact(mode_weight_net()).run({"y": y})
+    smc = msp.compile(mode_weight_net(), particles=100, seed=0, rao_blackwellize=True, allocation="prior")
+    assert_planned(smc)
+    assert_within_monte_carlo_error(smc.run({"y": y.expand(STREAMS, *y.shape)}), exact, "m", "x")
+
+
+def test_the_block_memo_keeps_streams_with_different_missing_patterns_apart():
+    """Three clips, each with its own missing frames and coordinates, filtered as three streams of one run: each
+    stream equals its clip filtered alone by the per-node engine (a memo keyed on the wrong inputs would hand
+    one stream another's matrices)."""
+    clips = torch.stack([msp.simulate(per_action_reaching(), frames=12, seed=s, dtype=torch.float64)["z"]
+                         for s in (1, 2, 3)])
+    clips[0, 2] = math.nan
+    clips[1, 5, 1] = math.nan
+    clips[2, 5, 0] = math.nan
+    clips[2, 8] = math.nan
+    smc = msp.compile(per_action_reaching(), particles=150, seed=0, rao_blackwellize=True, dtype=torch.float64)
+    assert_planned(smc)
+    result = smc.run({"z": clips})
+    for stream in range(3):
+        exact = msp.exact(per_action_reaching()).run({"z": clips[stream]})
+        alone = msp.compile(per_action_reaching(), particles=150, seed=0, rao_blackwellize=True,
+                            dtype=torch.float64, backend="generic").run({"z": clips[stream]})
+        # Stratified allocation over three goals: what remains is the resampling of the goals, the same in both.
+        assert abs(float(result.log_evidence[stream]) - float(alone.log_evidence)) < 1e-9, stream
+        torch.testing.assert_close(result.cov("x")[stream], alone.cov("x"), rtol=0, atol=1e-9)
+        assert abs(float(result.log_evidence[stream]) - float(exact.log_evidence)) < 1e-2, stream
+
+
+# -- switching modes: the optimal proposal plans them, Rao-Blackwellisation needs a covariance per particle -----------
+STAY = 0.85
+
+
+def switching_net():
+    net = msp.DBN("switching")
+    net.node("m", msp.Discrete(2), init=cpd.Table([0.5, 0.5]), cpd=cpd.Sticky(STAY))
+    net.node("x", msp.Real(2), init=cpd.LinearGaussian([], np.array([1.0, 0.0]), 0.5),
+             cpd=cpd.LinearGaussian([MODE_DYNAMICS], np.zeros((2, 2)), 0.2, given=["x[t-1]", "m"]))
+    net.node("y", msp.Real(2), cpd=cpd.Gaussian(0.3, given=["x"]), observed=True)
+    return net
+
+
+def test_switching_modes_with_the_optimal_proposal_run_planned_and_match_the_enumerated_filter():
+    """``m`` redrawn each frame (``Sticky``): the exact filter enumerates all ``2^10`` mode paths
+    (``tests/linear_oracle.py``); the planned optimal proposal is held to it within Monte Carlo error."""
+    y = msp.simulate(switching_net(), frames=10, seed=5, dtype=torch.float64)["y"]
+    transition = STAY * np.eye(2) + (1 - STAY) / 2
+    marginal, evidence = linear_oracle.switching_posterior(
+        y.numpy(), MODE_DYNAMICS, 0.04 * np.eye(2), np.array([1.0, 0.0]), 0.25 * np.eye(2), np.eye(2),
+        0.09 * np.eye(2), np.full(2, 0.5), transition)
+    smc = msp.compile(switching_net(), particles=500, seed=0, proposal="optimal")
+    assert_planned(smc)
+    result = smc.run({"y": y.expand(STREAMS, *y.shape)})
+    assert bias_sigmas(result.log_evidence - evidence) < K_SIGMA
+    assert bias_sigmas((result.marginal("m")[..., 0] - torch.as_tensor(marginal[:, 0])).sum(1)) < K_SIGMA
+    rao_blackwellised = msp.compile(switching_net(), particles=50, rao_blackwellize=True)
+    assert isinstance(rao_blackwellised.engine, SMCEngine) and "per-node engine" in repr(rao_blackwellised)
+    with pytest.raises(msp.ModelError, match="node 'm'.*changes over time.*proposal='optimal'"):
+        plan_program(switching_net(), 50, method="rao_blackwell")
+
+
+# -- full-covariance and zero noise ----------------------------------------------------------------------------------
+@pytest.mark.parametrize("deterministic", [False, True])
+def test_full_covariance_and_zero_noise_in_the_block_run_planned_and_match_the_kalman_filter(deterministic):
+    observations = control_clip()
+    observations["y"] = msp.simulate(full_noise_net(deterministic), frames=15, seed=3, dtype=torch.float64,
+                                     inputs={"u": observations["u"]})["y"].clone()
+    observations["y"][4, 1] = math.nan
+    observations["y"][7] = math.nan
+    exact = msp.exact(full_noise_net(deterministic)).run(observations)
+    rao_blackwellised = msp.compile(full_noise_net(deterministic), particles=50, seed=0, rao_blackwellize=True)
+    assert_planned(rao_blackwellised)
+    result = rao_blackwellised.run(observations)   # no discrete latent: the Kalman filter itself
+    assert abs(float(result.log_evidence) - float(exact.log_evidence)) < 1e-5
+    assert float((result.mean("x") - exact.mean("x")).abs().max()) < 1e-5
+    assert float((result.cov("x") - exact.cov("x")).abs().max()) < 1e-5
+    optimal = msp.compile(full_noise_net(deterministic), particles=300, seed=0, proposal="optimal")
+    assert_planned(optimal)
+    replicated = {n: v.expand(STREAMS, *v.shape) for n, v in observations.items()}
+    result = optimal.run(replicated)
+    assert bias_sigmas(result.log_evidence - float(exact.log_evidence)) < K_SIGMA
+    for frame in (4, 14):
+        for coordinate in range(2):
+            error = result.mean("x")[:, frame, coordinate] - exact.mean("x")[frame, coordinate]
+            assert bias_sigmas(error) < K_SIGMA, (frame, coordinate)
+
+
+def test_an_observation_with_a_singular_covariance_given_the_previous_slice_stays_on_the_per_node_engine():
+    """``y = x[t-1]`` with no noise: ``S`` would be singular (a delta density); the block refuses it by name."""
+    net = msp.DBN("delta")
+    net.node("x", msp.Real(1), init=cpd.LinearGaussian([], np.zeros(1), 1.0),
+             cpd=cpd.LinearGaussian([np.ones((1, 1))], np.zeros(1), 0.1, given=["x[t-1]"]))
+    net.node("y", msp.Real(1), init=cpd.Gaussian(0.2, given=["x"]),
+             cpd=cpd.LinearGaussian([np.ones((1, 1))], np.zeros(1), 0.0, given=["x[t-1]"]), observed=True)
+    with pytest.raises(msp.ModelError, match="node 'y'.*singular covariance"):
+        plan_program(net, 20, method="optimal")
+    assert isinstance(msp.compile(net, particles=20, proposal="optimal").engine, SMCEngine)
