@@ -23,6 +23,7 @@ from test_one_engine import (MODE_DYNAMICS, STREAMS, assert_planned, bias_sigmas
 import motorsim_ppl as msp
 from motorsim_ppl import cpd
 from motorsim_ppl.compiler.fused_plan import plan_program
+from motorsim_ppl.inference.novelty import KLNovelty
 from motorsim_ppl.inference.smc import SMCEngine
 from motorsim_ppl.models import demonstrators, reaching
 
@@ -33,6 +34,18 @@ def per_action_reaching():
     """The reaching model with a gain and a noise scale per goal: the block's weights and noise depend on ``i``."""
     return reaching.build(demonstrators.layout(3), gain=np.array([0.8, 1.0, 1.4]),
                           sigma_i=np.array([0.2, 0.3, 0.45]))
+
+
+def per_value_covariance_net():
+    """A static mode choosing between two full process covariances (``cov=`` per value of ``m``)."""
+    q = np.array([[0.02, 0.012], [0.012, 0.03]])
+    net = msp.DBN("per-value-cov")
+    net.node("m", msp.Discrete(2), init=cpd.Table([0.5, 0.5]), cpd=cpd.Persist())
+    net.node("x", msp.Real(2), init=cpd.LinearGaussian([], np.zeros(2), 1.0),
+             cpd=cpd.LinearGaussian([0.9 * np.eye(2)], np.zeros((2, 2)), cov=np.stack([q, 8 * q]),
+                                    given=["x[t-1]", "m"]))
+    net.node("y", msp.Real(2), cpd=cpd.Gaussian(0.3, given=["x"]), observed=True)
+    return net
 
 
 def assert_within_monte_carlo_error(result, exact, discrete: str, real: str) -> None:
@@ -63,7 +76,8 @@ def test_noise_and_gain_per_goal_with_the_optimal_proposal_run_planned_and_match
     assert_within_monte_carlo_error(smc.run({"z": z.expand(STREAMS, *z.shape)}), exact, "i", "x")
 
 
-@pytest.mark.parametrize("build,observed,discrete", [(mode_weight_net, "y", "m"), (per_action_reaching, "z", "i")])
+@pytest.mark.parametrize("build,observed,discrete", [(mode_weight_net, "y", "m"), (per_action_reaching, "z", "i"),
+                                                     (per_value_covariance_net, "y", "m")])
 def test_rao_blackwellisation_over_a_static_mode_runs_planned_as_the_per_node_engine_does(build, observed, discrete):
     """One covariance per (stream, configuration), carried from frame to frame: in float64 the planned engine and
     the per-node engine (one covariance per particle) draw the same numbers and agree to round-off."""
@@ -111,6 +125,17 @@ def test_the_block_memo_keeps_streams_with_different_missing_patterns_apart():
         assert abs(float(result.log_evidence[stream]) - float(alone.log_evidence)) < 1e-9, stream
         torch.testing.assert_close(result.cov("x")[stream], alone.cov("x"), rtol=0, atol=1e-9)
         assert abs(float(result.log_evidence[stream]) - float(exact.log_evidence)) < 1e-2, stream
+    # The optimal proposal memoises on the presence mask alone (no carried covariance): copies of each clip,
+    # each clip's streams held to its exact filter within Monte Carlo error.
+    copies = 8
+    optimal = msp.compile(per_action_reaching(), particles=150, seed=0, proposal="optimal")
+    assert_planned(optimal)
+    result = optimal.run({"z": clips.repeat_interleave(copies, 0)})
+    for stream in range(3):
+        exact = msp.exact(per_action_reaching()).run({"z": clips[stream]})
+        rows = slice(stream * copies, (stream + 1) * copies)
+        assert bias_sigmas(result.log_evidence[rows] - float(exact.log_evidence)) < K_SIGMA, stream
+        assert bias_sigmas((result.mean("x")[rows] - exact.mean("x")).sum((1, 2))) < K_SIGMA, stream
 
 
 # -- switching modes: the optimal proposal plans them, Rao-Blackwellisation needs a covariance per particle -----------
@@ -181,3 +206,13 @@ def test_an_observation_with_a_singular_covariance_given_the_previous_slice_stay
     with pytest.raises(msp.ModelError, match="node 'y'.*singular covariance"):
         plan_program(net, 20, method="optimal")
     assert isinstance(msp.compile(net, particles=20, proposal="optimal").engine, SMCEngine)
+
+
+def test_novelty_with_a_varying_rao_blackwellised_block_stays_on_the_per_node_engine():
+    """The planned belief reads one block covariance per stream; with one per goal the per-node engine runs it."""
+    smc = msp.compile(per_action_reaching(), particles=50, rao_blackwellize=True, novelty=KLNovelty())
+    assert isinstance(smc.engine, SMCEngine) and "per-node engine" in repr(smc)
+    z = msp.simulate(per_action_reaching(), frames=8, seed=2, dtype=torch.float64)["z"]
+    assert torch.isfinite(smc.run({"z": z}).log_evidence).all()
+    assert_planned(msp.compile(reaching.build(demonstrators.layout(3)), particles=50, rao_blackwellize=True,
+                               novelty=KLNovelty()))

@@ -273,8 +273,8 @@ def test_full_covariance_and_zero_noise_run_planned_and_match_the_kalman_filter(
         torch.testing.assert_close(result.mean("d"), result.mean("x"), rtol=0, atol=1e-6)
 
 
-def test_full_noise_with_a_gaussian_block_or_per_value_factors_stays_on_the_per_node_engine():
-    assert isinstance(msp.compile(full_noise_net(), particles=20, proposal="optimal").engine, SMCEngine)
+def test_per_value_noise_factors_with_the_bootstrap_stay_on_the_per_node_engine():
+    # (With a Gaussian block, full-covariance noise and per-value factors run planned: test_block_configurations.py.)
     net = msp.DBN("per-value-cov")
     net.node("m", msp.Discrete(2), init=cpd.Table([0.5, 0.5]), cpd=cpd.Persist())
     net.node("x", msp.Real(2), init=cpd.LinearGaussian([], np.zeros(2), 1.0),
@@ -307,8 +307,9 @@ def test_mode_indexed_weights_run_planned_and_match_the_exact_bank():
     assert bias_sigmas((result.marginal("m")[..., 0] - exact.marginal("m")[:, 0]).sum(1)) < K_SIGMA
     assert bias_sigmas(result.log_evidence - float(exact.log_evidence)) < K_SIGMA
     assert bias_sigmas((result.mean("x") - exact.mean("x")).sum((1, 2))) < K_SIGMA
-    # With a Gaussian block the weights must not depend on the mode: the per-node engine runs it.
-    assert isinstance(msp.compile(mode_weight_net(), particles=20, proposal="optimal").engine, SMCEngine)
+    # With a Gaussian block (the optimal proposal, Rao-Blackwellisation) it runs planned as well: one set of block
+    # matrices per mode (test_block_configurations.py).
+    assert_planned(msp.compile(mode_weight_net(), particles=20, proposal="optimal"))
 
 
 # -- Fn CPDs ---------------------------------------------------------------------------------------------------------

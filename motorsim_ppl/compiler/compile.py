@@ -343,7 +343,7 @@ def kernel_refusal(net: DBN, method: str, options: dict) -> str | None:
     """Why ``method`` with ``options`` cannot run on planned kernels (``None`` when it can).
 
     The kernels cover the bootstrap, optimal and Rao-Blackwellised filters over Table/Persist/Sticky/
-    Gaussian/LinearGaussian/Attractor/Kinematic nodes with diagonal positive noise, input nodes
+    Gaussian/LinearGaussian/Attractor/Kinematic nodes with any noise (diagonal, full, zero), input nodes
     (read at [t] by a block), any resampling scheme of ``inference/resampling.py`` and ``preserve``, novelty detectors
     (``novelty_plan.novelty_refusal``), float32 or float64 values and either ``on_collapse``; anything else runs
     on the per-node engine (``smc.py``). docs/engine.md tabulates every condition that falls back, and where
@@ -379,7 +379,8 @@ def _since(started: float) -> float:
 
 def _refuse_for_fused(net: DBN, method: str = "bootstrap") -> None:
     """What the planned kernels lack, named: gradients, input nodes or static reals in a Gaussian block. (Full-
-    covariance and zero noise, mode-indexed weights: the bootstrap kernels take them; ``plan_block`` refuses them.)
+    covariance and zero noise, mode-indexed weights: the kernels take them; ``fused_plan.plan_block`` refuses a
+    singular observation and ``plan_blocks`` a Rao-Blackwellised block varying with a switching mode.)
 
     Their Gaussian block (optimal, Rao-Blackwellised) has no static real node either: the
     per-node engine carries one as a noiseless identity (``planning._slice_cpds``).

@@ -7,7 +7,8 @@ observation model's matrices ``z = H x + b + N(0, R)`` and one flat-CDF redraw k
 action (``fused_plan.discrete_kernels`` on its slice-0 CPD). What it cannot write that way
 (an observation with a parent outside the state nodes, a non-linear observation model, a
 detector that overrides the engine hooks ``apply`` or ``belief``) is named by
-``novelty_refusal``, and the per-node engine runs it.
+``novelty_refusal``, and the per-node engine runs it; so does a Gaussian block whose covariance differs across
+discrete configurations (``GaussianBlock.varies``: the planned belief reads one covariance per stream).
 
 Shapes: ``H`` ``(O, D)``, ``b`` ``(O,)``, ``R`` ``(O, O)`` float64.
 """
@@ -43,6 +44,8 @@ def plan_novelty(net: DBN, detector, program, kernels, device: str = "cpu") -> N
     planned form. Bad node names raise ``ModelError`` as on the per-node engine."""
     binding = detector.binding(program)
     threshold = detector.threshold_for(program)
+    if any(part.block is not None and part.block.varies for part in (kernels.first, kernels.step)):
+        return None   # the belief reads one block covariance per stream; a varying block has one per configuration
     offsets, start = {}, 0
     for name in binding.states:
         a, b = kernels.real_slots[name]
