@@ -17,8 +17,15 @@ import linear_oracle
 import numpy as np
 import pytest
 import torch
-from test_one_engine import (MODE_DYNAMICS, STREAMS, assert_planned, bias_sigmas, control_clip, full_noise_net,
-                             mode_weight_net)
+from test_one_engine import (
+    MODE_DYNAMICS,
+    STREAMS,
+    assert_planned,
+    bias_sigmas,
+    control_clip,
+    full_noise_net,
+    mode_weight_net,
+)
 
 import motorsim_ppl as msp
 from motorsim_ppl import cpd
@@ -208,11 +215,11 @@ def test_an_observation_with_a_singular_covariance_given_the_previous_slice_stay
     assert isinstance(msp.compile(net, particles=20, proposal="optimal").engine, SMCEngine)
 
 
-def test_novelty_with_a_varying_rao_blackwellised_block_stays_on_the_per_node_engine():
+@pytest.mark.parametrize("options", [dict(rao_blackwellize=True), dict(proposal="optimal")])
+def test_novelty_with_a_varying_block_stays_on_the_per_node_engine(options):
     """The planned belief reads one block covariance per stream; with one per goal the per-node engine runs it."""
-    smc = msp.compile(per_action_reaching(), particles=50, rao_blackwellize=True, novelty=KLNovelty())
+    smc = msp.compile(per_action_reaching(), particles=50, novelty=KLNovelty(), **options)
     assert isinstance(smc.engine, SMCEngine) and "per-node engine" in repr(smc)
     z = msp.simulate(per_action_reaching(), frames=8, seed=2, dtype=torch.float64)["z"]
     assert torch.isfinite(smc.run({"z": z}).log_evidence).all()
-    assert_planned(msp.compile(reaching.build(demonstrators.layout(3)), particles=50, rao_blackwellize=True,
-                               novelty=KLNovelty()))
+    assert_planned(msp.compile(reaching.build(demonstrators.layout(3)), particles=50, novelty=KLNovelty(), **options))
