@@ -379,7 +379,7 @@ def _since(started: float) -> float:
 
 def _refuse_for_fused(net: DBN, method: str = "bootstrap") -> None:
     """What the planned kernels lack, named: gradients, input nodes or static reals in a Gaussian block. (Full-
-    covariance and zero noise, mode-indexed weights: the kernels take them; ``fused_plan.plan_block`` refuses a
+    covariance and zero noise, mode-indexed weights: the kernels take them; ``block_plan.plan_block`` refuses a
     singular observation and ``plan_blocks`` a Rao-Blackwellised block varying with a switching mode.)
 
     Their Gaussian block (optimal, Rao-Blackwellised) has no static real node either: the

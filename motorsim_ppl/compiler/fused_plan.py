@@ -7,7 +7,8 @@ rows, noise scales as floats where they are shared. The engine
 (``inference/fused.py``) only runs them. Planned forms: Table, Persist,
 Sticky, Gaussian, LinearGaussian, Attractor, Kinematic (full-covariance and
 zero noise: ``fused_noise.py``); any other CPD (``Fn``) is called on the batched
-parents (``fused_callable.py``).
+parents (``fused_callable.py``). The optimal proposal's and the Rao-Blackwellised filter's Gaussian
+block is planned by ``block_plan.py``.
 
 Shapes: values component-major, real ``(D, B, P)``, discrete ``(B, P)``; an
 observed real value ``(D, B, 1)``, a discrete one ``(B, 1)``.
@@ -21,12 +22,11 @@ import torch
 
 from ..errors import ModelError
 from ..graph import cpd as cpds
-from ..graph.cpd_base import ParentRef
 from ..graph.dbn import DBN
 from ..graph.spaces import Discrete, Real
 from ..inference.fused import FusedProgram, FusedSlice
-from ..inference.fused_block import GaussianBlock
 from ..inference.fused_buffers import Workspace, is_large
+from .block_plan import plan_blocks
 from .fused_callable import callable_kernels
 from .fused_noise import full_noise_kernels, shared_factor
 from .observations import ObservationChecker
@@ -440,156 +440,3 @@ def _block_inputs(net: DBN, spaces, structure) -> set:
     inputs = {n for n in structure.inputs if isinstance(spaces[n], Real)}
     return {ref.name for node in net.nodes.values() if isinstance(node.space, Real) and not node.input
             for cpd in (node.init, node.cpd) if cpd is not None for ref in cpd.parents if ref.name in inputs}
-
-
-def plan_blocks(net: DBN, structure, spaces, real_slots, constants, size: int, carried: int, method: str):
-    """Both slices' ``GaussianBlock`` (slice 0, then ``t >= 1``), or ``ModelError`` naming why not.
-
-    Rao-Blackwellisation carries the covariance from frame to frame, so a block whose matrices differ across
-    the configurations of its discrete parents needs each particle's configuration to stay put: those parents
-    must be static (``Persist``). Both blocks are then keyed by the same static nodes (read at ``[t]``), so
-    the carried covariance ``(B, C, E, E)`` means the same configuration in every frame.
-    """
-    orders = ((structure.slice0, True), (structure.step_order, False))
-    blocks = tuple(plan_block(net, order, first, spaces, real_slots, constants, size, carried)
-                   for order, first in orders)
-    if method != "rao_blackwell" or not any(block.varies for block in blocks):
-        return blocks
-    names = []
-    for order, first in orders:
-        for ref in _discrete_parents(net, _block_nodes(net, order, spaces), first, spaces, constants):
-            if ref.name not in names:
-                names.append(ref.name)
-    for name in names:
-        if not net.nodes[name].static:
-            raise ModelError(f"node {name!r}: the Rao-Blackwellised block's weights or noise depend on it, and it "
-                             f"changes over time, so each particle would need a covariance of its own: the "
-                             f"per-node engine runs it (or make {name!r} static, or use proposal='optimal')")
-    key = [ParentRef(name) for name in names]
-    return tuple(plan_block(net, order, first, spaces, real_slots, constants, size, carried, key)
-                 for order, first in orders)
-
-
-def _block_nodes(net: DBN, order, spaces) -> list:
-    return [n for n in order if isinstance(spaces[n], Real) and not net.nodes[n].input]
-
-
-def _discrete_parents(net: DBN, block, first: bool, spaces, constants) -> list:
-    """The block's discrete parent references (constant nodes dropped), in order of first appearance."""
-    refs = []
-    for name in block:
-        cpd = net.nodes[name].slice0_cpd() if first else net.nodes[name].step_cpd()
-        for ref in cpd.parents:
-            if isinstance(spaces[ref.name], Discrete) and ref.name not in constants and ref not in refs:
-                refs.append(ref)
-    return refs
-
-
-def plan_block(net: DBN, order, first: bool, spaces, real_slots, constants, size: int,
-               carried: int = 0, key=None) -> GaussianBlock:
-    """The slice's real nodes as ``y = A x_prev + b[k] + e`` (``GaussianBlock``), or ``ModelError`` naming why not.
-
-    ``y = M y + C x_prev + c[k] + e`` from every node's ``linear_form`` at each configuration ``k``
-    of the block's discrete parents (``key``: static nodes to index by instead, read at ``[t]``);
-    ``(I - M)`` is unit lower-triangular in topological order, so ``A = (I - M)^-1 C``,
-    ``b = (I - M)^-1 c``, ``Q = (I - M)^-1 N N^T (I - M)^-T`` with ``N`` the nodes' noise factors
-    (diagonal scales, full-covariance factors, zeros). Where ``M``, ``C`` or ``N`` differ across
-    ``k``, ``A`` and ``Q`` are kept per configuration (the block "varies").
-    """
-    block = _block_nodes(net, order, spaces)
-    cpds_ = {n: (net.nodes[n].slice0_cpd() if first else net.nodes[n].step_cpd()).cast(torch.float64) for n in block}
-    layout, start = {}, 0
-    for name in block:
-        layout[name], start = slice(start, start + spaces[name].dim), start + spaces[name].dim
-    refs = key if key is not None else _discrete_parents(net, block, first, spaces, constants)
-    cards = [spaces[r.name].card for r in refs]
-    count = math.prod(cards)
-    values = _configuration_values(refs, cards, count, by_name=key is not None)
-    M, C = torch.zeros(count, start, start, dtype=torch.float64), torch.zeros(count, start, size, dtype=torch.float64)
-    offsets, noise = torch.zeros(count, start, dtype=torch.float64), torch.zeros(count, start, start,
-                                                                                 dtype=torch.float64)
-    for name in block:
-        cpd, rows = cpds_[name], layout[name]
-        parents = [values(ref, count) if isinstance(spaces[ref.name], Discrete)
-                   else torch.zeros(count, spaces[ref.name].dim, dtype=torch.float64) for ref in cpd.parents]
-        form = cpd.linear_form(parents)
-        dim = spaces[name].dim
-        noise[:, rows, rows] = _noise_factor(form, count, dim)
-        offsets[:, rows] = form.bias.expand(count, dim)
-        for index, weight in form.weights.items():
-            ref = cpd.parents[index]
-            weight = weight.expand(count, dim, spaces[ref.name].dim)
-            if ref.lag == 0 and ref.name in layout:
-                M[:, rows, layout[ref.name]] = weight
-            elif ref.name in real_slots:
-                a, b = real_slots[ref.name]
-                C[:, rows, a:b] = weight
-            else:
-                raise ModelError(f"node {name!r} reads {ref!s}, which is not a latent real node")
-    varies = not all(bool((m == m[:1]).all()) for m in (M, C, noise))
-    if not varies:
-        M, C, noise = M[:1], C[:1], noise[:1]
-    eye = torch.eye(start, dtype=torch.float64)
-    inverse = torch.linalg.solve_triangular(eye - M, eye.expand_as(M), upper=False, unitriangular=True)
-    factor = inverse @ noise
-    Q = inverse @ (noise @ noise.transpose(-1, -2)) @ inverse.transpose(-1, -2)
-    observed = [n for n in block if net.nodes[n].observed]
-    _check_observation_noise(observed, layout, Q)
-    latent_positions = [i for n in block if n not in observed for i in range(layout[n].start, layout[n].stop)]
-    observed_positions = [i for n in observed for i in range(layout[n].start, layout[n].stop)]
-    latent_rows = [row for n in block if n not in observed for row in range(*real_slots[n])]
-    # Offsets (n, count): configuration k's under its own (I - M)^-1 where the block varies.
-    offsets = (inverse @ offsets.unsqueeze(-1))[..., 0].T if varies else inverse[0] @ offsets.T
-    shared = slice(None) if varies else 0
-    return GaussianBlock(A=(inverse @ C)[shared].numpy(), offsets=offsets.numpy(), Q=Q[shared].numpy(),
-                         noise_factor=factor[shared].numpy(),
-                         latent=np.asarray(latent_positions, dtype=np.int64),
-                         observed=np.asarray(observed_positions, dtype=np.int64),
-                         latent_rows=latent_rows, observations=[(n, spaces[n].dim) for n in observed],
-                         config=_block_rows(refs, cards), size=size, carried=carried)
-
-
-def _configuration_values(refs, cards, count: int, by_name: bool):
-    """``fn(ref, count) -> (count,)`` value of a discrete parent at every configuration of ``refs`` (0 for a
-    parent outside them: a constant node); ``by_name``: match a lagged reference to the same (static) node."""
-    grid, values, stride = torch.arange(count), {}, count
-    for ref, card in zip(refs, cards):
-        stride //= card
-        values[ref.name if by_name else ref] = (grid // stride) % card
-    return lambda ref, count: values.get(ref.name if by_name else ref, torch.zeros(count, dtype=torch.long))
-
-
-def _noise_factor(form, count: int, dim: int) -> torch.Tensor:
-    """A node's noise factor ``(count, D, D)``: ``diag(scale)``, or its full-covariance factor."""
-    if form.noise_factor is not None:
-        return form.noise_factor.expand(count, dim, dim)
-    return torch.diag_embed(form.scale.expand(count, dim))
-
-
-def _check_observation_noise(observed, layout, Q) -> None:
-    """``ModelError`` where an observed node of the block has a singular covariance given ``x_prev`` (zero noise on
-    a value the slice's latent noise does not reach): ``S`` would be singular, and the density a delta."""
-    for name in observed:
-        block = Q[:, layout[name], layout[name]]
-        values = torch.linalg.eigvalsh(block)
-        if not bool((values > 1e-12 * values.abs().amax(-1, keepdim=True).clamp_min(1e-300)).all()):
-            raise ModelError(f"node {name!r}: an observed node of the Gaussian block has a singular covariance given "
-                             f"the previous slice (zero noise, and no latent noise of this slice reaches it): the "
-                             f"per-node engine runs it (or give {name!r} a positive noise scale)")
-
-
-def _block_rows(refs, cards):
-    """``fn(current, previous) -> (B, P)`` joint index of the discrete parents ``refs`` (``None`` for none)."""
-    if not refs:
-        return None
-    lookups = [_lookup(ref) for ref in refs]
-    strides = [math.prod(cards[i + 1:]) for i in range(len(refs))]
-
-    def row(current, previous):
-        value = lookups[0](current, previous)
-        value = value * strides[0] if strides[0] != 1 else value
-        for fn, stride in zip(lookups[1:], strides[1:]):
-            value = torch.add(value, fn(current, previous), alpha=stride)
-        return value
-
-    return row

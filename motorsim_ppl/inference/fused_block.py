@@ -1,7 +1,7 @@
 """A linear-Gaussian block on planned kernels: the optimal proposal and Rao-Blackwellisation with one
 covariance per stream.
 
-The compile stage (``fused_plan.plan_block``) writes a slice's real nodes as one block
+The compile stage (``compiler/block_plan.plan_block``) writes a slice's real nodes as one block
 ``y = A x_prev + b[k] + e``, ``e ~ N(0, Q)`` (``A``, ``Q`` shared by every discrete
 configuration ``k`` of the block's discrete parents; only the offset ``b`` depends on ``k``).
 Given ``x_prev ~ N(m, P)`` per particle with ``P`` the same for every particle of a stream
@@ -23,7 +23,7 @@ every configuration's product ``(C, rows, E) @ (E, P)`` at once, then one gather
 kernels apply mode-indexed weights. The covariance is then per configuration, so it stays a few
 small matrices only where a particle's configuration is known from the stream and ``k`` alone:
 with the optimal proposal (``P = 0``), or with Rao-Blackwellisation over static discrete parents
-(``compiler/fused_plan.plan_blocks`` keys both slices' blocks by them: the carried covariance is
+(``compiler/block_plan.plan_blocks`` keys both slices' blocks by them: the carried covariance is
 ``(B, C, E, E)``). The summaries' within-particle spread is then the mixture
 ``sum_k W_k P'_k`` (``W_k`` the weight of the particles in configuration ``k``).
 
