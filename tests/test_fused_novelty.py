@@ -263,6 +263,73 @@ def test_detectors_that_override_the_engine_hooks_stay_on_the_per_node_engine():
         smc.run({"z": torch.zeros(4, 2)})
 
 
+@dataclass
+class Wary(novelty.KLNovelty):
+    """Overrides the per-node hook ``belief()``: scores with twice the predicted covariance (fires less)."""
+
+    def belief(self, *args):
+        belief, mean, cov = super().belief(*args)
+        return belief._replace(predicted_cov=belief.predicted_cov * 2.0), mean, cov
+
+
+@dataclass
+class Counted(novelty.KLNovelty):
+    """Overrides the per-node hook ``apply()`` (here: counts its calls, then does the default)."""
+
+    calls: int = 0
+
+    def apply(self, *args, **kwargs):
+        self.calls += 1
+        return super().apply(*args, **kwargs)
+
+
+@pytest.mark.filterwarnings("ignore::motorsim_ppl.errors.DegeneracyWarning")
+def test_detectors_overriding_the_hooks_run_on_the_planned_bootstrap_kernels():
+    """``apply`` / ``belief`` overrides run on the buffers viewed as particles (``fused_hooks.py``) for the bootstrap
+    filter, every frame, run and pickled steps alike; the optimal and Rao-Blackwellised filters, whose hooks carry a
+    Gaussian per particle, keep them on the per-node engine."""
+    targets = demonstrators.layout(3)
+    net = reaching.build(targets)
+    z = torch.stack([demonstrators.human_reach(targets, k, switch_to=(k + 1) % 3, frames=30, seed=k).z
+                     for k in range(2)])
+    for detector in (Wary(), Counted(threshold=0.3, refractory=3)):
+        smc = msp.compile(net, particles=100, seed=2, novelty=detector, **_options("bootstrap"))
+        assert isinstance(smc.engine, FusedEngine) and smc.engine.novelty_plan.hooks
+        assert not repr(smc).endswith("per-node engine)")
+        result = smc.run({"z": z})
+        state = smc.init()
+        for t in range(z.shape[1]):
+            state = smc.step(state, {"z": z[:, t]})
+            if t == 9:
+                state = pickle.loads(pickle.dumps(state))
+            assert torch.equal(state.marginal("i"), result.marginal("i")[:, t])
+        assert torch.equal(state.info["novelty_fired"], result.extras["novelty_fired"][:, -1])
+        for method in ("optimal", "rao_blackwell"):
+            assert isinstance(msp.compile(net, particles=50, novelty=detector, **_options(method)).engine, SMCEngine)
+    assert len(result.injections) >= 2 and detector.calls == 2 * z.shape[1]   # every frame of the run and the steps
+
+
+@pytest.mark.stat
+@pytest.mark.filterwarnings("ignore::motorsim_ppl.errors.DegeneracyWarning")
+def test_a_detector_with_its_own_belief_fires_on_the_planned_kernels_as_on_the_per_node_engine():
+    """48 feints, bootstrap: ``Wary``'s own belief honoured on both engines (measured 0.04 +- 0.24 injections per
+    clip apart, 3.1 per clip)."""
+    report = _engines_agree("bootstrap", Wary())
+    assert report["injections"][2] > 0.5
+
+
+@pytest.mark.stat
+@pytest.mark.filterwarnings("ignore::motorsim_ppl.errors.DegeneracyWarning")
+def test_the_comparison_catches_a_planned_engine_that_ignores_the_hooks(monkeypatch):
+    """Power: the planned kernels scoring with their own belief instead of ``Wary``'s fire 1.7 +- 0.28 more times
+    per clip than the per-node engine (6 standard errors)."""
+    from motorsim_ppl.compiler import novelty_plan
+
+    monkeypatch.setattr(novelty_plan, "overridden_hooks", lambda detector: [])
+    with pytest.raises(AssertionError, match="log_evidence|injections"):
+        _engines_agree("bootstrap", Wary())
+
+
 def test_redraws_on_the_planned_kernels_follow_the_context():
     """Injected goals from p(g | ctx) of the host: ctx 0 never gets goal 2, ctx 1 never goal 0 (toy DBN)."""
     for method in ("bootstrap", "optimal", "rao_blackwell"):

@@ -6,9 +6,9 @@ names and errors are the same on both engines; this module turns it into buffer 
 observation model's matrices ``z = H x + b + N(0, R)`` and one flat-CDF redraw kernel per
 action (``fused_plan.discrete_kernels`` on its slice-0 CPD). What it cannot write that way
 (an observation with a parent outside the state nodes, a non-linear observation model, a
-detector that overrides the engine hooks ``apply`` or ``belief``) is named by
-``novelty_refusal``, and the per-node engine runs it; so does a Gaussian block whose covariance differs across
-discrete configurations (``GaussianBlock.varies``: the planned belief reads one covariance per stream).
+detector that overrides the engine hooks ``apply`` or ``belief`` outside the bootstrap filter) is named
+by ``novelty_refusal``, and the per-node engine runs it; so does a Gaussian block whose covariance differs
+across discrete configurations (``GaussianBlock.varies``: the planned belief reads one covariance per stream).
 
 Shapes: ``H`` ``(O, D)``, ``b`` ``(O,)``, ``R`` ``(O, O)`` float64.
 """
@@ -32,10 +32,16 @@ def novelty_refusal(detector, method: str) -> str | None:
         return f"novelty with method {method!r}"
     if not isinstance(detector, NoveltyDetector):
         return f"novelty={type(detector).__name__} is not a NoveltyDetector"
-    for hook in ("apply", "belief"):
-        if getattr(type(detector), hook) is not getattr(NoveltyDetector, hook):
-            return f"{type(detector).__name__} overrides the per-node engine hook {hook}()"
+    hooks = overridden_hooks(detector)
+    if hooks and method != "bootstrap":   # a Gaussian per particle, which the planned block does not carry
+        return (f"{type(detector).__name__} overrides the per-node engine hook {hooks[0]}(), which the planned "
+                f"kernels honour for the bootstrap filter only (inference/fused_hooks.py says why)")
     return None
+
+
+def overridden_hooks(detector) -> list:
+    """The per-node engine hooks (``apply``, ``belief``) ``detector``'s class overrides."""
+    return [hook for hook in ("apply", "belief") if getattr(type(detector), hook) is not getattr(NoveltyDetector, hook)]
 
 
 def plan_novelty(net: DBN, detector, program, kernels, device: str = "cpu") -> NoveltyPlan | None:
@@ -57,10 +63,16 @@ def plan_novelty(net: DBN, detector, program, kernels, device: str = "cpu") -> N
     if observation is None or redraws is None:
         return None
     matrix, offset, noise, observed = observation
-    fast = type(detector).score is KLNovelty.score
-    return NoveltyPlan(detector, threshold, torch.tensor(rows, dtype=torch.long, device=device), matrix, offset,
+    hooks = bool(overridden_hooks(detector))
+    if hooks and device != "cpu":   # the hooks run the per-node CPDs, on the CPU
+        return None
+    fast = type(detector).score is KLNovelty.score and not hooks
+    plan = NoveltyPlan(detector, threshold, torch.tensor(rows, dtype=torch.long, device=device), matrix, offset,
                        noise, observed, redraws, fast=fast, rao_blackwell=kernels.method == "rao_blackwell",
                        optimal=kernels.method == "optimal")
+    if hooks:   # (inference/fused_hooks.py) the detector's own apply/belief, on the buffers viewed as particles
+        plan.hooks, plan.program, plan.kernels = True, program, kernels
+    return plan
 
 
 def observation_model(net: DBN, binding, offsets: dict, size: int):

@@ -36,6 +36,7 @@ import torch
 from .collapse import raise_first_collapse, restore_collapsed
 from .fused_block import GaussianBlock, apply_block, mixture_covariance, observed_block_values
 from .fused_buffers import Buffers, SummaryHistory, is_large
+from .fused_hooks import hooked_step
 from .fused_novelty import NoveltyPlan, NoveltyTrack, novelty_step, sequence_observed
 from .fused_state import (
     FrameData,
@@ -440,8 +441,9 @@ class FusedEngine:
         moments = slabs.moments[row] if slabs.moments is not None else None
         # One stream's sum of squares as a float: the host sync the engine makes anyway, made once.
         squares = float(square_sum) if log_weights.shape[0] == 1 else square_sum
-        if not novelty_step(self.novelty_plan, buffers, t, data, log_weights, before, weights, increment, generator,
-                            track, moments, squares):
+        step = hooked_step if self.novelty_plan.hooks else novelty_step   # a detector's own apply / belief
+        if not step(self.novelty_plan, buffers, t, data, log_weights, before, weights, increment, generator, track,
+                    moments, squares):
             return weights, square_sum
         weights = torch.exp(log_weights)
         for slab in slabs.marginal.values():   # the scatter accumulates: start the frame's row afresh

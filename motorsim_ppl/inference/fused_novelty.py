@@ -68,6 +68,11 @@ class NoveltyPlan:
     fast: bool = False
     rao_blackwell: bool = False
     optimal: bool = False   # the optimal proposal: the states are the block's posterior means until its draw
+    # A detector overriding ``apply`` / ``belief`` (bootstrap; ``fused_hooks.py``): the per-node program it reads
+    # and the ``FusedProgram`` whose slots view the buffers as its particles.
+    hooks: bool = False
+    program: object = None
+    kernels: object = None
 
     def __post_init__(self):
         self.matrix_np = self.observation_matrix.cpu().numpy()

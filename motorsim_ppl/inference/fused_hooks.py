@@ -1,0 +1,85 @@
+"""Detectors that override the per-node engine hooks ``apply()`` / ``belief()``, run on the planned buffers.
+
+A ``NoveltyDetector`` subclass may replace ``apply(program, particles, log_weights, frame, generator, state,
+log_increment=)`` (the whole detect-and-rejuvenate step) or ``belief(...)`` (what its score reads), both written
+against the per-node engine's ``smc.Particles``. For the bootstrap filter every particle is a point, so the
+buffers say everything those hooks can read or write: ``hooked_step`` views the buffers as ``Particles``
+(``{name: (B, P, *E)}``), hands the detector the per-node program it was bound to (``NoveltyPlan.program``,
+for ``binding`` and ``checked_frame``), the frame's observations and a ``FilterState`` carrying the previous
+weights and the detector's memory, and writes the particles and weights it returns back into the buffers.
+
+The Rao-Blackwellised filter and the optimal proposal cannot do this: their hooks read and return a Gaussian
+per particle (``Particles.gaussian``, ``(B, P, E, E)``), and the default rejuvenation itself gives injected
+particles ``N_x`` as their own covariance, while the planned block carries one covariance per stream
+(``Buffers.cov``, ``Buffers.posterior``). A hook may return any per-particle covariances; the planned
+engine's own injection (``fused_novelty.inject``) keeps the shared one by drawing the injected means from the
+between-particle part of ``N_x``, a rewrite of the estimator that exists for the default rule only. Those
+compiles stay on the per-node engine (``novelty_plan.novelty_refusal``).
+
+Shapes: buffers ``(E + 1, B, P)`` real and ``(N, B, P)`` discrete; particle values ``(B, P, *E)``;
+log-weights ``(B, P)`` float64.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from .smc import FilterState, Particles
+
+
+def buffer_particles(program, buffers) -> Particles:
+    """The current buffers as the per-node engine's ``Particles``: views ``(B, P, *E)`` by node."""
+    real, discrete = buffers.real[buffers.index[0]], buffers.discrete[buffers.index[1]]
+    values = {name: real[a:b].permute(1, 2, 0) for name, (a, b) in program.real_slots.items()}
+    values.update({name: discrete[j] for name, j in program.discrete_slots.items()})
+    values.update({name: torch.zeros_like(discrete[0] if discrete.shape[0] else real[0], dtype=torch.long)
+                   for name in program.constants})
+    return Particles(values)
+
+
+def write_back(program, buffers, particles: Particles) -> None:
+    """Copy the values a hook returned into the current buffers (constants stay 0)."""
+    real, discrete = buffers.real[buffers.index[0]], buffers.discrete[buffers.index[1]]
+    for name, (a, b) in program.real_slots.items():
+        real[a:b].copy_(particles.values[name].permute(2, 0, 1))
+    for name, j in program.discrete_slots.items():
+        discrete[j].copy_(particles.values[name])
+
+
+def frame_of(plan, data) -> dict:
+    """The frame's observed values the binding reads, ``{name: (B, D)}`` with NaN where missing."""
+    frame = {}
+    for name, _ in plan.observations:
+        value = data.values[name][..., 0].t()                                       # (B, D)
+        present = data.present.get(name)
+        if present is not None:
+            value = value.masked_fill(~torch.as_tensor(present, device=value.device), math.nan)
+        frame[name] = value
+    return frame
+
+
+def hooked_step(plan, buffers, t: int, data, log_weights, previous_log_weights, weights, increment, generator,
+                track, weighted_moments=None, square_sum=None) -> bool:
+    """``novelty_step`` for a detector with its own ``apply`` / ``belief``: the hook runs on the buffers viewed
+    as ``Particles``; what it returns goes back into them. Whether any stream fired."""
+    detector, kernels, (streams, num) = plan.detector, plan.kernels, log_weights.shape
+    state = FilterState(t=t, streams=streams, num_particles=num, particles=None,
+                        log_weights=previous_log_weights.clone(), log_evidence=torch.zeros(streams),
+                        generator_state=None, info={} if track.memory is None else {"novelty_memory": track.memory})
+    particles, new_log_weights, info = detector.apply(plan.program, buffer_particles(kernels, buffers),
+                                                      log_weights.clone(), frame_of(plan, data), generator, state,
+                                                      log_increment=increment)
+    fire = torch.as_tensor(info["novelty_fired"]).reshape(-1).expand(streams)
+    fired = bool(fire.any())
+    track.hosts = None
+    if fired:
+        write_back(kernels, buffers, particles)
+        log_weights.copy_(new_log_weights)
+        track.hosts = info["novelty_ancestors"].to(log_weights.device)
+    track.memory = info["novelty_memory"]
+    track.scores.append(np.asarray(torch.as_tensor(info["novelty_score"]).double().reshape(-1).cpu()))
+    track.fired.append(np.asarray(fire.cpu()))
+    track.records.extend(info["injections"])
+    return fired
