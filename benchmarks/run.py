@@ -381,15 +381,70 @@ def repertoire(sizes: list, repeats: int) -> dict:
             "cpu_seconds": cpu, "cpu_ratio_to_smallest": {k: v / cpu_base for k, v in cpu.items()}}
 
 
+class TowardTheObservation:
+    """A user proposal (``docs/guides/proposal.md``): ``u_t ~ N((z_t - x_{t-1}) / dt, scale^2)`` per particle."""
+
+    num_particles = None   # set by msp.compile
+
+    def __init__(self, dt: float = 0.04, scale: float = 0.4):
+        self.dt, self.scale = dt, scale
+
+    def __call__(self, t, previous, frame, generator):
+        if t == 0:
+            return {}
+        z, present = frame["z"]
+        x = previous["x"]
+        target = (z.unsqueeze(1).to(x.dtype) - x) / self.dt
+        target = torch.where(present.all(-1).reshape(-1, 1, 1), target, torch.zeros_like(target))
+        u = target + self.scale * torch.randn(x.shape, generator=generator, dtype=x.dtype)
+        log_q = torch.distributions.Normal(target, self.scale).log_prob(u).sum(-1).double()
+        return {"u": (u, log_q)}
+
+
+class ControlGuide:
+    """The same proposal as a Pyro guide (``docs/guides/pyro_guide.md``'s protocol, ``SMCFilter``'s)."""
+
+    def __init__(self, dt: float = 0.04, scale: float = 0.4):
+        self.dt, self.scale = dt, scale
+
+    def init(self, state, obs):
+        pass
+
+    def step(self, state, obs):
+        import pyro
+        import pyro.distributions as dist
+
+        pyro.sample("u", dist.Normal((obs["z"] - state["x"]) / self.dt, self.scale).to_event(1))
+
+
+def proposal_fn(targets, z, particles, proposal, backend=None):
+    """A ``run`` with a user proposal or Pyro guide (the planned kernels, or ``backend="generic"``)."""
+    smc = msp.compile(reaching.build(targets, **PARAMS), particles=particles, seed=0, proposal=proposal,
+                      backend=backend)
+    obs = observations(z)
+    return lambda: smc.run(obs)
+
+
+PROPOSALS = ("proposal", "proposal_per_node", "pyro_guide", "pyro_guide_per_node")
+
+
 def methods(repeats: int) -> dict:
-    """Bootstrap, optimal (SQMC and i.i.d.) and Rao-Blackwellised runs, one stream, 5 targets, 500 particles."""
+    """Bootstrap, optimal (SQMC and i.i.d.), Rao-Blackwellised runs and a user proposal (a callable, a Pyro guide;
+    planned and per-node), one stream, 5 targets, 500 particles, with Pyro's SMCFilter on the same model."""
     targets = demonstrators.layout(5)
     z = clips(targets, 1)
     fns = {m: ours_fn(targets, z, 500, m) for m in ("bootstrap", "optimal", "optimal_iid", "rao_blackwell")}
+    fns["bootstrap_planned"] = ours_fn(targets, z, 500, "bootstrap", backend="fused")
+    fns["proposal"] = proposal_fn(targets, z, 500, TowardTheObservation())
+    fns["proposal_per_node"] = proposal_fn(targets, z, 500, TowardTheObservation(), backend="generic")
+    fns["pyro_guide"] = proposal_fn(targets, z, 500, ControlGuide())
+    fns["pyro_guide_per_node"] = proposal_fn(targets, z, 500, ControlGuide(), backend="generic")
+    fns["pyro"] = pyro_fn(targets, z, 500)
     cpu: dict = {}
     seconds = interleaved(fns, repeats, cpu)
     return {"seconds": seconds, "ratio_to_bootstrap": {k: v / seconds["bootstrap"] for k, v in seconds.items()},
-            "cpu_seconds": cpu}
+            "cpu_seconds": cpu, "speedup_vs_pyro": {k: seconds["pyro"] / v for k, v in seconds.items()},
+            "cpu_speedup_vs_pyro": {k: cpu["pyro"] / v for k, v in cpu.items()}}
 
 
 def breakdown(streams: int, repeats: int) -> dict:

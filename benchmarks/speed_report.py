@@ -91,6 +91,10 @@ def _md_scaling(rows: dict, methods_stage: dict) -> list:
     lines += ["", "Methods (one stream, 500 particles): " + ", ".join(
         f"{k}: {_ms(v)} wall, {_ms(methods_stage['cpu_seconds'][k])} CPU "
         f"({methods_stage['ratio_to_bootstrap'][k]:.1f}x bootstrap)" for k, v in methods_stage["seconds"].items()), ""]
+    if "cpu_speedup_vs_pyro" in methods_stage:
+        lines += ["User proposals vs Pyro's SMCFilter, same run (CPU time; wall in brackets): " + ", ".join(
+            f"{k}: {methods_stage['cpu_speedup_vs_pyro'][k]:.1f}x ({methods_stage['speedup_vs_pyro'][k]:.1f}x)"
+            for k in methods_stage["seconds"] if k.startswith(("proposal", "pyro_guide", "bootstrap"))), ""]
     return lines
 
 
