@@ -259,3 +259,46 @@ def test_proposing_a_persistent_node_reads_it_at_t_minus_1():
     result = smc.run(replicated(clip.observations))
     assert bias_sigmas((result.marginal("i")[..., 1] - exact.marginal("i")[:, 1]).sum(1)) < K_SIGMA
     assert bias_sigmas(result.log_evidence - float(exact.log_evidence)) < K_SIGMA
+
+
+# -- densities the kernels plan otherwise: an ``Fn`` node, full-covariance noise ------------------------------
+def test_a_proposed_fn_node_is_weighed_by_its_own_log_prob():
+    """x declared as an ``Fn`` (no planned form): the same model as ``tracking_net``, so the same Kalman answer."""
+    net = msp.DBN("tracking-fn")
+    net.node("x", msp.Real(2), init=cpd.LinearGaussian([], np.zeros(2), 1.0),
+             cpd=cpd.Fn(lambda x: torch.distributions.Independent(torch.distributions.Normal(
+                 x @ torch.as_tensor(A, dtype=x.dtype).T, PROCESS), 1), given=["x[t-1]"]))
+    net.node("y", msp.Real(2), cpd=cpd.Gaussian(OBSERVATION, given=["x"]), observed=True)
+    observations = tracking_clip()
+    exact = msp.exact(tracking_net()).run(observations)
+    smc = msp.compile(net, particles=400, seed=3, proposal=OptimalProposal())
+    assert_planned(smc)
+    result = smc.run(replicated(observations))
+    assert bias_sigmas((result.mean("x") - exact.mean("x")).sum((1, 2))) < K_SIGMA
+    assert bias_sigmas(result.log_evidence - float(exact.log_evidence)) < K_SIGMA
+
+
+def test_a_full_covariance_node_drawn_from_its_prior_by_the_proposal_keeps_the_exact_evidence():
+    """u_t drawn by the proposal from its own CPD, N(gain (target_i - x_{t-1}), Q): ``log p - log q`` must vanish,
+    so the planned full-covariance density (``fused_noise``, with its constant) is checked against the evidence."""
+    from test_noise_forms import GAIN, INVERSE_COV, reaching_with_covariances
+    from test_noise_forms import TARGETS as COV_TARGETS
+
+    def inverse_model(t, previous, frame, generator):
+        if t == 0:
+            return {}
+        x, goal = previous["x"].double(), previous["i"]
+        mean = GAIN * (torch.as_tensor(COV_TARGETS)[goal] - x)
+        factor = torch.linalg.cholesky(torch.as_tensor(INVERSE_COV))
+        u = mean + torch.randn(mean.shape, generator=generator, dtype=torch.float64) @ factor.T
+        log_q = torch.distributions.MultivariateNormal(mean, scale_tril=factor).log_prob(u)
+        return {"u": (u, log_q)}
+
+    z = demonstrators.human_reach(COV_TARGETS, goal=1, frames=10, seed=0).z.double()
+    exact = msp.exact(reaching_with_covariances()).run({"z": z})
+    smc = msp.compile(reaching_with_covariances(), particles=1000, seed=0, proposal=inverse_model,
+                      dtype=torch.float64)
+    assert_planned(smc)
+    result = smc.run(replicated({"z": z}))
+    assert bias_sigmas(result.log_evidence - float(exact.log_evidence)) < K_SIGMA, result.log_evidence
+    assert bias_sigmas((result.marginal("i")[..., 1] - exact.marginal("i")[:, 1]).sum(1)) < K_SIGMA
