@@ -7,7 +7,8 @@ rows, noise scales as floats where they are shared. The engine
 (``inference/fused.py``) only runs them. Planned forms: Table, Persist,
 Sticky, Gaussian, LinearGaussian, Attractor, Kinematic (full-covariance and
 zero noise: ``fused_noise.py``); any other CPD (``Fn``) is called on the batched
-parents (``fused_callable.py``).
+parents (``fused_callable.py``). The optimal proposal's and the Rao-Blackwellised filter's Gaussian
+block is planned by ``block_plan.py``.
 
 Shapes: values component-major, real ``(D, B, P)``, discrete ``(B, P)``; an
 observed real value ``(D, B, 1)``, a discrete one ``(B, 1)``.
@@ -24,8 +25,8 @@ from ..graph import cpd as cpds
 from ..graph.dbn import DBN
 from ..graph.spaces import Discrete, Real
 from ..inference.fused import FusedProgram, FusedSlice
-from ..inference.fused_block import GaussianBlock
 from ..inference.fused_buffers import Workspace, is_large
+from .block_plan import plan_blocks
 from .fused_callable import callable_kernels
 from .fused_noise import full_noise_kernels, shared_factor
 from .observations import ObservationChecker
@@ -312,11 +313,13 @@ def real_kernels(node, cpd, spaces, constants, dtype=torch.float32, observed=Tru
     return sample, log_prob, constant
 
 
-def build_slice(net, order, first, spaces, constants, allocated, block=None, dtype=torch.float32) -> FusedSlice:
+def build_slice(net, order, first, spaces, constants, allocated, block=None, dtype=torch.float32,
+                propose: bool = False) -> FusedSlice:
     """The kernels of slice 0 (``first``) or of slices ``t >= 1``; with ``block`` (a ``GaussianBlock``) the
-    real nodes are left to it; ``dtype``: that of the real values (float32, or float64)."""
-    kernels, observations, noise_rows, uniform_rows = [], [], {}, {}
-    kinds = {"real": block is not None and bool(block.latent_rows), "discrete": False}
+    real nodes are left to it; ``dtype``: that of the real values (float32, or float64). ``propose``: a user
+    proposal may write any latent (``compiler/fused_proposal.py``), so every kind of buffer is written anew."""
+    kernels, names, observations, noise_rows, uniform_rows = [], [], [], {}, {}
+    kinds = {"real": block is not None and bool(block.latent_rows) or propose, "discrete": propose}
     pending_persist, inputs = [], []
     for name in order:
         node = net.nodes[name]
@@ -336,6 +339,7 @@ def build_slice(net, order, first, spaces, constants, allocated, block=None, dty
                 observations.append((name, log_prob, 0.0))
             elif name not in constants:
                 kernels.append(sample)
+                names.append(name)
                 uniform_rows[name] = len(uniform_rows)
                 kinds["discrete" if discrete else "real"] = True
             continue
@@ -350,13 +354,16 @@ def build_slice(net, order, first, spaces, constants, allocated, block=None, dty
         elif name in allocated:
             values = allocated[name].to(torch.get_default_device())
             kernels.append(lambda current, previous, noise, name=name, values=values: current[name].copy_(values))
+            names.append(name)
         elif isinstance(cpd, cpds.Persist):
             pending_persist.append((name, discrete, _lookup(cpd.parents[0])))
         elif discrete:
             kernels.append(discrete_kernels(name, cpd, spaces, constants)[0])
+            names.append(name)
             uniform_rows[name], kinds["discrete"] = len(uniform_rows), True
         else:
             kernels.append(real_kernels(name, cpd, spaces, constants, dtype, observed=False)[0])
+            names.append(name)
             start = max((stop for _, stop in noise_rows.values()), default=0)
             noise_rows[name], kinds["real"] = (start, start + node.space.dim), True
     # A kind whose buffer is not swapped keeps its Persist values where they are: no copy.
@@ -364,8 +371,9 @@ def build_slice(net, order, first, spaces, constants, allocated, block=None, dty
         if kinds["discrete" if discrete else "real"]:
             kernels.insert(0, lambda current, previous, noise, name=name, parent=parent:
                            current[name].copy_(parent(current, previous)))
+            names.insert(0, name)
     return FusedSlice(kernels, observations, noise_rows, uniform_rows, kinds["real"], kinds["discrete"], block,
-                      tuple(inputs))
+                      tuple(inputs), tuple(names))
 
 
 def _check_observed_parents(net: DBN, structure) -> None:
@@ -379,20 +387,22 @@ def _check_observed_parents(net: DBN, structure) -> None:
 
 
 def build_program(net: DBN, num_particles: int, allocation=None, dtype=torch.float32,
-                  method: str = "bootstrap", device: str = "cpu") -> FusedProgram:
+                  method: str = "bootstrap", device: str = "cpu", propose: bool = False) -> FusedProgram:
     """``plan_program`` with every tensor it makes on ``device`` (tables cast there, factories made there)."""
     with torch.device(device):
-        program = plan_program(net, num_particles, allocation, dtype, method)
+        program = plan_program(net, num_particles, allocation, dtype, method, propose)
     program.device = device
     return program
 
 
 def plan_program(net: DBN, num_particles: int, allocation=None, dtype=torch.float32,
-                 method: str = "bootstrap") -> FusedProgram:
+                 method: str = "bootstrap", propose: bool = False) -> FusedProgram:
     """The ``FusedProgram`` of ``net`` for ``num_particles`` (``allocation``: ``programs.Allocation`` or None).
 
     ``method``: ``"bootstrap"`` (every latent drawn from its CPD), ``"optimal"`` or ``"rao_blackwell"`` (the
     real nodes of each slice as one ``GaussianBlock``; Rao-Blackwellised values are Kalman means, float64).
+    ``propose``: the bootstrap kernels of a user proposal (``fused_proposal.attach_proposal`` adds it), which
+    reads every latent at ``[t-1]``, so resampling gathers every row.
     """
     structure = net.validate()
     _check_observed_parents(net, structure)
@@ -401,6 +411,7 @@ def plan_program(net: DBN, num_particles: int, allocation=None, dtype=torch.floa
     constants = tuple(n for n in latent if isinstance(spaces[n], Discrete) and spaces[n].card == 1)
     # Values read as [t-1] come first: resampling gathers only those rows (reaching: x and i, not u).
     carried = {ref.name for n in structure.step_order for ref in net.nodes[n].step_cpd().parents if ref.lag}
+    carried |= set(latent) if propose else set()
     # A Gaussian block reads a real input at [t] through its [t-1] columns (``FusedEngine.with_inputs``):
     # those rows must lie among the carried ones the block's product reads.
     block_inputs = _block_inputs(net, spaces, structure) if method != "bootstrap" else set()
@@ -428,16 +439,15 @@ def plan_program(net: DBN, num_particles: int, allocation=None, dtype=torch.floa
     blocks, values_dtype = (None, None), dtype
     if method != "bootstrap":
         size = max((stop for _, stop in real_slots.values()), default=0)
-        blocks = tuple(plan_block(net, order, first, spaces, real_slots, constants, size, carried_rows[0])
-                       for order, first in ((structure.slice0, True), (structure.step_order, False)))
+        blocks = plan_blocks(net, structure, spaces, real_slots, constants, size, carried_rows[0], method)
         values_dtype = torch.float64 if method == "rao_blackwell" else dtype
     return FusedProgram(
         real_slots=real_slots, discrete_slots={n: j for j, n in enumerate(discrete)}, constants=constants,
         discrete_cards={n: spaces[n].card for n in latent if isinstance(spaces[n], Discrete) and n not in inputs},
         real_dims={n: spaces[n].dim for n in real_slots if n not in inputs}, slice0_nodes=frozenset(structure.slice0),
         observed_real={n: isinstance(spaces[n], Real) for n in structure.observed + structure.inputs},
-        first=build_slice(net, structure.slice0, True, spaces, constants, allocated, blocks[0], dtype),
-        step=build_slice(net, structure.step_order, False, spaces, constants, {}, blocks[1], dtype),
+        first=build_slice(net, structure.slice0, True, spaces, constants, allocated, blocks[0], dtype, propose),
+        step=build_slice(net, structure.step_order, False, spaces, constants, {}, blocks[1], dtype, propose),
         sequence_fn=checker.sequence, initial_log_weights=log_weights, carried_rows=carried_rows,
         dtype=values_dtype, frame_fn=checker.frame, method=method, inputs=inputs,
         block_inputs=tuple((n, *real_slots[n]) for n in real_slots if n in block_inputs))
@@ -448,87 +458,3 @@ def _block_inputs(net: DBN, spaces, structure) -> set:
     inputs = {n for n in structure.inputs if isinstance(spaces[n], Real)}
     return {ref.name for node in net.nodes.values() if isinstance(node.space, Real) and not node.input
             for cpd in (node.init, node.cpd) if cpd is not None for ref in cpd.parents if ref.name in inputs}
-
-
-def plan_block(net: DBN, order, first: bool, spaces, real_slots, constants, size: int,
-               carried: int = 0) -> GaussianBlock:
-    """The slice's real nodes as ``y = A x_prev + b[k] + e`` (``GaussianBlock``), or ``ModelError`` naming why not.
-
-    ``y = M y + C x_prev + c[k] + e`` from every node's ``linear_form`` at each configuration ``k``
-    of the block's discrete parents; ``(I - M)`` is unit lower-triangular in topological order, so
-    ``A = (I - M)^-1 C``, ``b = (I - M)^-1 c``, ``Q = (I - M)^-1 diag(noise) (I - M)^-T``. The
-    weights and noise must not depend on ``k`` (then the covariance is shared by every particle).
-    """
-    block = [n for n in order if isinstance(spaces[n], Real) and not net.nodes[n].input]
-    cpds_ = {n: (net.nodes[n].slice0_cpd() if first else net.nodes[n].step_cpd()).cast(torch.float64) for n in block}
-    layout, start = {}, 0
-    for name in block:
-        layout[name], start = slice(start, start + spaces[name].dim), start + spaces[name].dim
-    refs = []
-    for name in block:
-        for ref in cpds_[name].parents:
-            if isinstance(spaces[ref.name], Discrete) and ref.name not in constants and ref not in refs:
-                refs.append(ref)
-    cards = [spaces[r.name].card for r in refs]
-    count = math.prod(cards)
-    grid = torch.arange(count)
-    values, stride = {}, count
-    for ref, card in zip(refs, cards):
-        stride //= card
-        values[ref] = (grid // stride) % card
-    M, C = torch.zeros(start, start, dtype=torch.float64), torch.zeros(start, size, dtype=torch.float64)
-    offsets, noise = torch.zeros(count, start, dtype=torch.float64), torch.zeros(start, dtype=torch.float64)
-    for name in block:
-        cpd, rows = cpds_[name], layout[name]
-        parents = [values.get(ref, torch.zeros(count, dtype=torch.long)) if isinstance(spaces[ref.name], Discrete)
-                   else torch.zeros(count, spaces[ref.name].dim, dtype=torch.float64) for ref in cpd.parents]
-        form = cpd.linear_form(parents)
-        dim = spaces[name].dim
-        scale = form.scale.expand(count, dim)
-        if form.noise_factor is not None or not bool((scale > 0).all()) or not bool((scale == scale[:1]).all()):
-            raise ModelError(f"node {name!r}: the block kernels need positive independent noise shared by every "
-                             f"configuration")
-        noise[rows] = scale[0] ** 2
-        offsets[:, rows] = form.bias.expand(count, dim)
-        for index, weight in form.weights.items():
-            ref = cpd.parents[index]
-            weight = weight.expand(count, dim, spaces[ref.name].dim)
-            if not bool((weight == weight[:1]).all()):
-                raise ModelError(f"node {name!r}: its weight on {ref!s} depends on a discrete parent")
-            if ref.lag == 0 and ref.name in layout:
-                M[rows, layout[ref.name]] = weight[0]
-            elif ref.name in real_slots:
-                a, b = real_slots[ref.name]
-                C[rows, a:b] = weight[0]
-            else:
-                raise ModelError(f"node {name!r} reads {ref!s}, which is not a latent real node")
-    eye = torch.eye(start, dtype=torch.float64)
-    inverse = torch.linalg.solve_triangular(eye - M, eye, upper=False, unitriangular=True)
-    observed = [n for n in block if net.nodes[n].observed]
-    latent_positions = [i for n in block if n not in observed for i in range(layout[n].start, layout[n].stop)]
-    observed_positions = [i for n in observed for i in range(layout[n].start, layout[n].stop)]
-    latent_rows = [row for n in block if n not in observed for row in range(*real_slots[n])]
-    config = _block_rows(refs, cards)
-    return GaussianBlock(A=(inverse @ C).numpy(), offsets=(inverse @ offsets.T).numpy(),
-                         Q=(inverse @ torch.diag(noise) @ inverse.T).numpy(),
-                         noise_factor=(inverse * noise.sqrt()).numpy(), latent=np.asarray(latent_positions,
-                         dtype=np.int64), observed=np.asarray(observed_positions, dtype=np.int64),
-                         latent_rows=latent_rows, observations=[(n, spaces[n].dim) for n in observed],
-                         config=config, size=size, carried=carried)
-
-
-def _block_rows(refs, cards):
-    """``fn(current, previous) -> (B, P)`` joint index of the discrete parents ``refs`` (``None`` for none)."""
-    if not refs:
-        return None
-    lookups = [_lookup(ref) for ref in refs]
-    strides = [math.prod(cards[i + 1:]) for i in range(len(refs))]
-
-    def row(current, previous):
-        value = lookups[0](current, previous)
-        value = value * strides[0] if strides[0] != 1 else value
-        for fn, stride in zip(lookups[1:], strides[1:]):
-            value = torch.add(value, fn(current, previous), alpha=stride)
-        return value
-
-    return row

@@ -28,6 +28,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import torch
@@ -37,10 +38,12 @@ from .fused_block import (
     GaussianBlock,
     apply_block,
     apply_block_array,
+    mixture_covariance,
     observed_block_array,
     observed_block_values,
 )
 from .fused_buffers import Buffers, is_large
+from .fused_hooks import hooked_step
 from .fused_novelty import NoveltyPlan, NoveltyTrack, novelty_step, sequence_observed
 from .fused_resampling import on_arrays
 from .fused_state import (
@@ -89,6 +92,7 @@ class FusedSlice:
     swap_discrete: bool = True
     block: GaussianBlock | None = None   # the slice's real nodes, proposed optimally or integrated out
     inputs: tuple = ()   # input nodes (``net.node(..., input=True)``): each frame's given value, copied in first
+    kernel_nodes: tuple = ()   # the node each kernel writes (a user proposal writes some in their stead)
 
 
 @dataclass
@@ -121,6 +125,7 @@ class FusedProgram:
     method: str = "bootstrap"     # "bootstrap", "optimal" (block drawn after resampling) or "rao_blackwell"
     inputs: frozenset = frozenset()   # input nodes: slots in the buffers, values from the frame, no likelihood
     block_inputs: tuple = ()   # (name, start, stop): real inputs a Gaussian block reads at [t] (``with_inputs``)
+    proposal: Any = None   # a ``fused_proposal.ProposalPlan``: a user proposal or Pyro guide in the kernels' stead
 
     @property
     def real_size(self) -> int:
@@ -157,7 +162,9 @@ class FusedEngine:
     num_particles : ``P``.
     ess_threshold : resample a stream when ``ESS < ess_threshold * P``.
     seed : seed of the filter's ``torch.Generator`` (same seed, same bits).
-    qmc : SQMC resampling and block draws (the optimal proposal; ``inference/qmc.py``).
+    qmc : SQMC (``inference/qmc.py``): Hilbert-ordered resampling and moves from one randomised Sobol set per
+        stream and frame -- the optimal proposal's block draw, or the bootstrap / Rao-Blackwellised kernels'
+        uniforms (inverted flat CDFs) and normals (``Phi^-1``).
     resampling : ``"systematic"`` (``None``), ``"multinomial"``, ``"stratified"``, ``"residual"`` or a callable
         ``(log_weights, generator) -> ancestors`` (``inference/resampling.py``, as the per-node engine takes it).
     novelty : a ``NoveltyPlan`` (``inference/fused_novelty.py``): detection and rejuvenation after the
@@ -180,6 +187,9 @@ class FusedEngine:
         self.resampling = resampling or "systematic"
         self.resample_fn = None if self.resampling == "systematic" else get_scheme(self.resampling)
         self.ess_threshold, self.seed, self.qmc = ess_threshold, seed, qmc
+        # SQMC for the bootstrap and Rao-Blackwellised filters: the kernels' own uniforms and normals come from the
+        # quasi-random points (the optimal proposal's SQMC moves its block draw instead: ``sqmc_resample``).
+        self.sqmc_moves = bool(qmc) and program.method != "optimal"
         self.novelty_plan = novelty
         self.novelty = None if novelty is None else novelty.detector
         # 1 / sum w^2 < tau P  <=>  sum w^2 > 1 / (tau P); tau = 0 never resamples.
@@ -203,6 +213,9 @@ class FusedEngine:
         values = {n: v.expand(streams, *v.shape[1:]).unsqueeze(1).to(device) for n, (v, _) in checked.items()}
         present = {n: p.expand(streams, *p.shape[1:]).unsqueeze(1).to(device) for n, (_, p) in checked.items()}
         data = frame_data(self.program, values, present, start=state.t)[0]
+        if self.program.proposal is not None:   # what the per-node engine hands a proposal: the checked frame
+            data.proposal_frame = {n: (v.expand(streams, *v.shape[1:]).to(device), p.expand(streams, *p.shape[1:])
+                                       .to(device)) for n, (v, p) in checked.items()}
         buffers = Buffers(self.program, streams, self.num_particles)
         if state.real is not None:
             buffers.load(state)
@@ -251,6 +264,9 @@ class FusedEngine:
         values = {n: v.to(program.device) for n, v in values.items()}
         present = {n: p.to(program.device) for n, p in present.items()}
         data = frame_data(program, values, present)
+        if program.proposal is not None:   # what the per-node engine hands a proposal: the checked frame
+            for t, frame in enumerate(data):
+                frame.proposal_frame = {n: (v[:, t], present[n][:, t]) for n, v in values.items()}
         buffers = self.take_buffers(streams)
         generator = torch.Generator(device=program.device).manual_seed(self.seed)
         log_weights = self.initial_log_weights(streams)
@@ -347,12 +363,18 @@ class FusedEngine:
         if t:
             buffers.swap(part.swap_real, part.swap_discrete)
         current = buffers.current()
-        noise = buffers.draw("first" if t == 0 else "step", generator)
+        key = "first" if t == 0 else "step"
+        noise = buffers.draw_points(key, generator) if self.sqmc_moves else buffers.draw(key, generator)
         buffers.begin_frame()
         for name in part.inputs:   # (D, B, 1) or (B, 1): one value per stream, the same for every particle
             current[name].copy_(data.values[name])
-        for kernel in part.kernels:
-            kernel(current, previous, noise)
+        proposal = program.proposal
+        if proposal is None:
+            for kernel in part.kernels:
+                kernel(current, previous, noise)
+        else:   # a user proposal writes the nodes it proposes in their kernels' stead (``fused_proposal.py``)
+            proposed = proposal.propose(t, previous, data.proposal_frame, generator, tuple(log_weights.shape))
+            proposal.run_kernels(part, proposed, current, previous, noise)
         block_constant = None
         if part.block is not None and program.block_inputs:
             previous_real = self.with_inputs(buffers, previous_real, data)
@@ -364,7 +386,9 @@ class FusedEngine:
         keep = self.on_collapse == "continue"   # the weights before the frame, for a stream that collapses
         before = log_weights.clone() if scored or keep else None
         self.reweight(part, current, previous, log_weights, data)
-        sqmc = self.qmc and part.block is not None
+        if proposal is not None:
+            proposal.weigh(t, proposed, current, previous, log_weights)
+        sqmc = self.qmc and part.block is not None and program.method == "optimal"
         out = buffers.weights_out()   # a one-stream run's history row (its summaries read them there)
         log_normaliser, weights = buffers.normalise(log_weights, evidence=data.observed_any, out=out)
         if keep:
@@ -372,6 +396,8 @@ class FusedEngine:
             if collapsed is not None:
                 weights = torch.exp(log_weights, out=out) if out is not None else torch.exp(log_weights)
         buffers.summarise(slabs, row, current, weights)
+        if part.block is not None and part.block.varies:
+            mixture_covariance(buffers.posterior, buffers.block_configs, weights, slabs.shared_cov[row])
         square_sum = buffers.square_sum(weights)
         if track is not None:
             increment = None
@@ -389,11 +415,14 @@ class FusedEngine:
             resample = (square_sum > self.limit) & data.observed
             resampled = int(resample.sum())
         ancestors = None
-        if sqmc:
+        if sqmc or self.sqmc_moves:
             finite = math.isfinite(square_sum) if streams == 1 else bool(torch.isfinite(log_normaliser).all())
             if not finite and not keep:
                 raise Collapsed(log_normaliser)
-            ancestors = buffers.sqmc_resample(log_weights, weights, resample, part.block, generator)
+            if sqmc:
+                ancestors = buffers.sqmc_resample(log_weights, weights, resample, part.block, generator)
+            else:
+                ancestors = buffers.sqmc_move_resample(log_weights, weights, resample, part.block, generator)
             block_constant = block_constant if block_constant is not None else 0.0
             return log_normaliser + block_constant, square_sum, resample, ancestors
         if resampled:
@@ -425,8 +454,9 @@ class FusedEngine:
         moments = slabs.moments[row] if slabs.moments is not None else None
         # One stream's sum of squares as a float: the host sync the engine makes anyway, made once.
         squares = float(square_sum) if log_weights.shape[0] == 1 else square_sum
-        if not novelty_step(self.novelty_plan, buffers, t, data, log_weights, before, weights, increment, generator,
-                            track, moments, squares):
+        step = hooked_step if self.novelty_plan.hooks else novelty_step   # a detector's own apply / belief
+        if not step(self.novelty_plan, buffers, t, data, log_weights, before, weights, increment, generator, track,
+                    moments, squares):
             return weights, square_sum
         weights = torch.exp(log_weights)
         for slab in slabs.marginal.values():   # the scatter accumulates: start the frame's row afresh
@@ -447,7 +477,7 @@ class FusedEngine:
     def block_step(self, buffers, block, data, current, previous, previous_real, log_weights, slabs, row):
         """The linear-Gaussian block of this slice (``inference/fused_block.py``): latent means into the
         buffer, ``log p(z | particle)`` into the weights; returns the per-stream constant ``(B, 1)``."""
-        program, arrays = self.program, on_arrays(buffers)
+        program, arrays = self.program, on_arrays(buffers) and not block.varies
         present, z = observed_block_array(block, data) if arrays else observed_block_values(block, data)
         carried = buffers.cov if program.method == "rao_blackwell" and previous_real is not None else None
         frame = block.matrices(carried, present, program.device)
@@ -460,11 +490,16 @@ class FusedEngine:
                               None if block.config is None else block.config(current, previous).numpy()[0],
                               log_weights.numpy()[0])
             np.copyto(slabs.shared_cov.numpy()[row], frame.posterior)
+            buffers.block_configs = None
             return frame.arrays.constant
         if previous_real is not None and previous_real.dtype != torch.float64:
             previous_real = previous_real.double()
         current_real = buffers.real[buffers.index[0], :-1]
-        apply_block(block, frame, z, current_real, previous_real, current, previous, program.dtype, log_weights)
+        # (A varying block adds its per-configuration constant to the weights and returns the configurations.)
+        buffers.block_configs = apply_block(block, frame, z, current_real, previous_real, current, previous,
+                                            program.dtype, log_weights)
+        if block.varies:   # the spread is the weights' mixture of the configurations': written once they are known
+            return None
         slabs.shared_cov[row].copy_(frame.posterior_tensor)
         return frame.constant
 

@@ -119,14 +119,16 @@ class Resampling:
             return
         streams, num = self.ones.shape
         size = factor.shape[-1]
-        shape = (size, streams, num) if factor.shape[0] == 1 else (streams, size, num)
+        shape = (size, streams, num) if factor.shape[0] == 1 or block.varies else (streams, size, num)
         if self.move_noise is None or tuple(self.move_noise.shape) != shape:
             self.move_noise = torch.empty(shape, dtype=torch.float64, device=factor.device)
         noise = self.move_noise.normal_(generator=generator)
-        if self.posterior.arrays is not None and on_arrays(self):
+        if self.posterior.arrays is not None and on_arrays(self):   # (never a varying block: it has no arrays)
             self.move_array(block, noise.numpy()[:, 0])
             return
-        if factor.shape[0] == 1:   # shared by the streams: one product over (d, B P)
+        if block.varies:   # each particle's configuration's factor (its ancestor's configuration)
+            step = varying_step(factor, self.configs_after(self.resampled), noise)
+        elif factor.shape[0] == 1:   # shared by the streams: one product over (d, B P)
             step = (factor[0] @ noise.view(size, -1)).view(shape)
         else:
             step = torch.bmm(factor, noise).transpose(0, 1)
@@ -141,6 +143,10 @@ class Resampling:
             np.add(target, step, out=target, casting="same_kind")
         else:
             values[rows] += step
+
+    def configs_after(self, moved: bool) -> torch.Tensor:
+        """A varying block's configurations ``(B, P)`` after this frame's resampling (``moved``): the ancestors'."""
+        return torch.gather(self.block_configs, 1, self.ancestors) if moved else self.block_configs
 
     def sqmc_resample(self, log_weights, weights, resample, block, generator) -> torch.Tensor:
         """SQMC (``inference/qmc.py``): Hilbert-ordered resampling and the block's draw from one randomised
@@ -172,11 +178,35 @@ class Resampling:
             self.move_array(block, torch.special.ndtri(points[1:]).numpy()[:, 0])
         elif factor is not None:
             noise = torch.special.ndtri(points[1:]).view(len(rows), -1)              # (d, B P)
-            if factor.shape[0] == 1:
+            if block.varies:   # (SQMC reorders every stream, resampled or not)
+                step = varying_step(factor, self.configs_after(True), noise.view(len(rows), streams, num))
+            elif factor.shape[0] == 1:
                 step = (factor[0] @ noise).view(-1, streams, num)
             else:
                 step = torch.bmm(factor, noise.view(len(rows), streams, num).transpose(0, 1)).transpose(0, 1)
             self.real[self.index[0]].index_add_(0, block.carried_tensor, step.to(self.real.dtype))
+        return self.ancestors
+
+    def sqmc_move_resample(self, log_weights, weights, resample, block, generator) -> torch.Tensor:
+        """Bootstrap / Rao-Blackwellised SQMC: Hilbert-ordered resampling (labels, then the real rows read at
+        ``[t-1]``: sampled values, or the Kalman means of the ``block``) at coordinate 0 of a fresh randomised
+        Sobol set of dimension ``1 + D``, ``D`` the next frame's uniforms and normals; its digital shift is kept
+        (``self.qmc_shift``) for that frame's move (``Buffers.draw_points``). Streams not flagged keep their
+        particles, in Hilbert order. The ancestors."""
+        streams, num = log_weights.shape
+        rows = block.carried_rows if block is not None else list(range(self.program.carried_rows[0]))
+        shift = qmc.digital_shift(streams, 1 + self.move_dim("step"), generator)
+        first = qmc.shifted_points(shift, num, stop=1)[0]                           # (B, P)
+        labels, coords, bound = self.sort_keys(rows)
+        keyed = labels is not None or coords is not None   # (nothing to order by: the torch path keeps the order)
+        if ARRAY_PATH and keyed and self.ancestors_numpy is not None and self.real.dtype != torch.bfloat16:
+            self.sqmc_ancestors_array(None if labels is None else labels.numpy(),
+                                      None if coords is None else coords.numpy(), bound, weights, first, resample,
+                                      log_weights)
+        else:
+            self.sqmc_ancestors(labels, coords, bound, weights, first, resample, log_weights)
+        self.gather_carried()
+        self.qmc_shift = shift
         return self.ancestors
 
     def sort_keys(self, rows, real=None, discrete=None):
@@ -259,3 +289,12 @@ def count_distinct(values: np.ndarray) -> int:
 def on_arrays(buffers) -> bool:
     """Whether the block runs in NumPy: one stream on the CPU in a dtype NumPy has (``Buffers.real_numpy``)."""
     return ARRAY_BLOCK and buffers.real_numpy is not None
+
+
+def varying_step(factor: torch.Tensor, configs: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+    """The optimal proposal's move ``chol(P'_k) eps`` ``(d, B, P)`` of a varying block: every configuration's
+    factor ``(B or 1, C, d, d)`` on the noise ``(d, B, P)``, gathered by each particle's configuration ``k``."""
+    size, streams, num = noise.shape
+    every = factor @ noise.transpose(0, 1).unsqueeze(1)                          # (B, C, d, P)
+    index = configs[:, None, None, :].expand(streams, 1, size, num)
+    return torch.gather(every.expand(streams, -1, size, num), 1, index)[:, 0].transpose(0, 1)

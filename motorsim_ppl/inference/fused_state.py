@@ -64,12 +64,13 @@ class FrameData:
     run's ``Frames.constants`` / ``Frames.observed``, read when asked for (a one-stream run never asks).
     """
 
-    __slots__ = ("values", "seen", "absent", "masks", "present", "observed_any", "frames", "t")
+    __slots__ = ("values", "seen", "absent", "masks", "present", "observed_any", "frames", "t", "proposal_frame")
 
     def __init__(self, values: dict, seen: dict, absent: dict, masks: dict, present: dict, observed_any: bool,
                  frames: Frames, t: int):
         self.values, self.seen, self.absent, self.masks, self.present = values, seen, absent, masks, present
         self.observed_any, self.frames, self.t = observed_any, frames, t
+        self.proposal_frame = None   # a user proposal's ``frame``: {name: (value (B, *E), present)} (checked)
 
     @property
     def constant(self) -> torch.Tensor:
@@ -270,6 +271,8 @@ class FusedState(SummaryReadout):
     info: StepInfo | None = None
     particles: ParticleView | None = None         # the particles by node, as ``smc.Particles.values``
     block_cov: torch.Tensor | None = None   # (B, E, E) float64: the Rao-Blackwellised block covariance per stream
+    # (1 + D, B, 1) int64: bootstrap / Rao-Blackwellised SQMC's digital shift, whose coordinates 1: move the next frame
+    qmc_shift: torch.Tensor | None = None
 
     def __repr__(self) -> str:
         """One line: frame, streams, particles, log-evidence and ESS (never the particles; issue 17)."""
