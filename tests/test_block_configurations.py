@@ -223,3 +223,61 @@ def test_novelty_with_a_varying_block_stays_on_the_per_node_engine(options):
     z = msp.simulate(per_action_reaching(), frames=8, seed=2, dtype=torch.float64)["z"]
     assert torch.isfinite(smc.run({"z": z}).log_evidence).all()
     assert_planned(msp.compile(reaching.build(demonstrators.layout(3)), particles=50, novelty=KLNovelty(), **options))
+
+
+# -- inputs read at [t-1], static real latents -----------------------------------------------------------------------
+def lagged_input_net():
+    """x_t = A x_{t-1} + B u_{t-1} + N(0, 0.15^2 I), y_t = x_t + N(0, 0.3^2 I): the input acts one frame late."""
+    net = msp.DBN("lagged-input")
+    net.node("u", msp.Real(1), input=True)
+    net.node("x", msp.Real(2), init=cpd.LinearGaussian([], np.zeros(2), 1.0),
+             cpd=cpd.LinearGaussian([np.array([[0.9, 0.1], [0.0, 0.95]]), np.array([[0.0], [0.5]])], np.zeros(2),
+                                    0.15, given=["x[t-1]", "u[t-1]"]))
+    net.node("y", msp.Real(2), cpd=cpd.Gaussian(0.3, given=["x"]), observed=True)
+    return net
+
+
+def offset_net():
+    """An unknown sensor offset ``b`` (static: init only) beside a moving ``x``: z_t = b + x_t + N(0, 0.5^2)."""
+    net = msp.DBN("offset")
+    net.node("b", msp.Real(1), init=cpd.LinearGaussian([], np.zeros(1), 2.0))
+    net.node("x", msp.Real(1), init=cpd.LinearGaussian([], np.zeros(1), 1.0),
+             cpd=cpd.LinearGaussian([0.9 * np.ones((1, 1))], np.zeros(1), 0.3, given=["x[t-1]"]))
+    net.node("z", msp.Real(1), cpd=cpd.LinearGaussian([np.ones((1, 1)), np.ones((1, 1))], np.zeros(1), 0.5,
+                                                      given=["b", "x"]), observed=True)
+    return net
+
+
+def lagged_input_clip() -> dict:
+    u = torch.tensor(np.random.default_rng(2).normal(size=(15, 1)))
+    y = msp.simulate(lagged_input_net(), frames=15, seed=3, dtype=torch.float64, inputs={"u": u})["y"].clone()
+    y[6, 0] = math.nan
+    return {"y": y, "u": u}
+
+
+def offset_clip() -> dict:
+    return {"z": msp.simulate(offset_net(), frames=15, seed=3, dtype=torch.float64)["z"]}
+
+
+@pytest.mark.parametrize("build,clip,real", [(lagged_input_net, lagged_input_clip, ["x"]),
+                                             (offset_net, offset_clip, ["b", "x"])])
+def test_lagged_inputs_and_static_reals_in_the_block_run_planned_and_match_the_kalman_filter(build, clip, real):
+    """No discrete latent: Rao-Blackwellised, the planned engine is the Kalman filter itself (float32 round-off);
+    the optimal proposal (SQMC and i.i.d.) is held to it within Monte Carlo error."""
+    observations = clip()
+    exact = msp.exact(build()).run(observations)
+    rao_blackwellised = msp.compile(build(), particles=50, seed=0, rao_blackwellize=True)
+    assert_planned(rao_blackwellised)
+    result = rao_blackwellised.run(observations)
+    assert abs(float(result.log_evidence) - float(exact.log_evidence)) < 1e-5
+    for name in real:
+        assert float((result.mean(name) - exact.mean(name)).abs().max()) < 1e-5, name
+        assert float((result.cov(name) - exact.cov(name)).abs().max()) < 1e-5, name
+    replicated = {n: v.expand(STREAMS, *v.shape) for n, v in observations.items()}
+    for qmc in (True, False):
+        optimal = msp.compile(build(), particles=300, seed=0, proposal="optimal", qmc=qmc)
+        assert_planned(optimal)
+        result = optimal.run(replicated)
+        assert bias_sigmas(result.log_evidence - float(exact.log_evidence)) < K_SIGMA, qmc
+        for name in real:
+            assert bias_sigmas((result.mean(name) - exact.mean(name)).sum((1, 2))) < K_SIGMA, (name, qmc)

@@ -263,7 +263,7 @@ def test_a_static_real_parameter_is_carried_by_the_exact_bank():
 
 
 def test_a_static_real_parameter_compiles_with_the_default_options():
-    """float32 defaults pick the planned kernels where they can; a static real node goes to the per-node engine."""
+    """float32 defaults: the planned kernels, the static real node part of the Gaussian block's state."""
     z = torch.tensor([[0.7], [1.1], [0.4]])
     exact = float(msp.exact(offset_net()).run({"z": z}).log_evidence)
     smc = msp.compile(offset_net(), particles=20, seed=0)

@@ -108,11 +108,13 @@ def test_input_nodes_with_a_gaussian_block_run_planned():
     assert bias_sigmas((result.mean("x") - exact.mean("x")).sum((1, 2))) < K_SIGMA
 
 
-def test_an_input_read_at_t_minus_1_by_a_gaussian_block_stays_on_the_per_node_engine():
+def test_an_input_read_at_t_and_at_t_minus_1_by_a_gaussian_block_stays_on_the_per_node_engine():
+    # (Read at [t-1] alone it runs planned: test_block_configurations.py.)
     net = msp.DBN("lagged-input")
     net.node("u", msp.Real(1), input=True)
     net.node("x", msp.Real(1), init=cpd.LinearGaussian([], np.zeros(1), 1.0),
-             cpd=cpd.LinearGaussian([np.ones((1, 1)), np.ones((1, 1))], np.zeros(1), 0.1, given=["x[t-1]", "u[t-1]"]))
+             cpd=cpd.LinearGaussian([np.ones((1, 1)), np.ones((1, 1)), np.ones((1, 1))], np.zeros(1), 0.1,
+                                    given=["x[t-1]", "u[t-1]", "u"]))
     net.node("y", msp.Real(1), cpd=cpd.Gaussian(0.3, given=["x"]), observed=True)
     smc = msp.compile(net, particles=50)
     assert isinstance(smc.engine, SMCEngine) and "per-node engine" in repr(smc)

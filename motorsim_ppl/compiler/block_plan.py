@@ -19,7 +19,9 @@ import numpy as np
 import torch
 
 from ..errors import ModelError
+from ..graph.cpd import Persist
 from ..graph.cpd_base import ParentRef
+from ..graph.cpd_real import static_real
 from ..graph.dbn import DBN
 from ..graph.spaces import Discrete, Real
 from ..inference.fused_block import GaussianBlock
@@ -80,7 +82,7 @@ def plan_block(net: DBN, order, first: bool, spaces, real_slots, constants, size
     ``k``, ``A`` and ``Q`` are kept per configuration (the block "varies").
     """
     block = _block_nodes(net, order, spaces)
-    cpds_ = {n: (net.nodes[n].slice0_cpd() if first else net.nodes[n].step_cpd()).cast(torch.float64) for n in block}
+    cpds_ = {n: _block_cpd(net, n, first) for n in block}
     layout, start = {}, 0
     for name in block:
         layout[name], start = slice(start, start + spaces[name].dim), start + spaces[name].dim
@@ -114,6 +116,16 @@ def _positions(block, observed, layout, real_slots, spaces) -> dict:
                                     dtype=np.int64),
                 latent_rows=[row for n in block if n not in observed for row in range(*real_slots[n])],
                 observations=[(n, spaces[n].dim) for n in observed])
+
+
+def _block_cpd(net: DBN, name: str, first: bool):
+    """A block node's CPD in float64; a static real node (``Persist``) as its noiseless identity ``x_t = x_{t-1}``
+    (``cpd_real.static_real``, as the exact engines read it): part of the block's state, with zero noise."""
+    node = net.nodes[name]
+    cpd = node.slice0_cpd() if first else node.step_cpd()
+    if isinstance(cpd, Persist):
+        cpd = static_real(name, node.space)
+    return cpd.cast(torch.float64)
 
 
 def _linear_system(block, cpds_, layout, spaces, real_slots, values, count: int, size: int):

@@ -392,25 +392,15 @@ def _since(started: float) -> float:
 
 
 def _refuse_for_fused(net: DBN, method: str = "bootstrap") -> None:
-    """What the planned kernels lack, named: gradients, input nodes or static reals in a Gaussian block. (Full-
-    covariance and zero noise, mode-indexed weights: the kernels take them; ``block_plan.plan_block`` refuses a
-    singular observation and ``plan_blocks`` a Rao-Blackwellised block varying with a switching mode.)
-
-    Their Gaussian block (optimal, Rao-Blackwellised) has no static real node either: the
-    per-node engine carries one as a noiseless identity (``planning._slice_cpds``).
+    """What the planned kernels lack, named: gradients. (Full-covariance and zero noise, mode-indexed weights,
+    inputs read at ``[t-1]`` and static real nodes: the kernels take them; in a Gaussian block,
+    ``block_plan.plan_block`` refuses a singular observation, ``plan_blocks`` a Rao-Blackwellised block varying
+    with a switching mode, and ``fused_plan._block_inputs`` an input read at both ``[t]`` and ``[t-1]``.)
     """
     for name, node in net.nodes.items():
         if _needs_gradients(node):
             raise ModelError(f"node {name!r} has parameters that require gradients (msp.fit(engine='smc')): the "
                              f"planned kernels precompute detached tables, the per-node engine differentiates")
-        lagged = [n for n, other in net.nodes.items() for cpd in (other.init, other.cpd) if cpd is not None
-                  for ref in cpd.parents if ref.name == name and ref.lag]
-        if node.input and method != "bootstrap" and lagged:
-            raise ModelError(f"the planned Gaussian block reads an input at [t] only: node {lagged[0]!r} reads "
-                             f"{name!r}[t-1], which runs on the per-node engine with method {method!r}")
-        if method != "bootstrap" and isinstance(node.space, Real) and node.static:
-            raise ModelError(f"the planned Gaussian block has no static real node ({name!r}); the per-node engine "
-                             f"carries it")
 
 
 def _needs_gradients(node) -> bool:

@@ -446,7 +446,13 @@ def plan_program(net: DBN, num_particles: int, allocation=None, dtype=torch.floa
 
 
 def _block_inputs(net: DBN, spaces, structure) -> set:
-    """The real input nodes the real nodes read (at ``[t]``; ``compile._refuse_for_fused`` refuses ``[t-1]``)."""
+    """The real input nodes the real nodes read at ``[t]`` (``FusedEngine.with_inputs`` writes this frame's value
+    into their ``[t-1]`` rows). One read at ``[t-1]`` needs nothing: the buffer carries the value copied in at
+    the previous frame. ``ModelError`` for an input read at both lags (its rows can hold one value)."""
     inputs = {n for n in structure.inputs if isinstance(spaces[n], Real)}
-    return {ref.name for node in net.nodes.values() if isinstance(node.space, Real) and not node.input
-            for cpd in (node.init, node.cpd) if cpd is not None for ref in cpd.parents if ref.name in inputs}
+    reads = {(ref.name, ref.lag) for node in net.nodes.values() if isinstance(node.space, Real) and not node.input
+             for cpd in (node.init, node.cpd) if cpd is not None for ref in cpd.parents if ref.name in inputs}
+    for name in {name for name, lag in reads if lag} & {name for name, lag in reads if not lag}:
+        raise ModelError(f"input {name!r} is read at [t] and at [t-1] by the Gaussian block, whose buffer rows hold "
+                         f"one value of it: the per-node engine runs it (or declare a second input for u[t-1])")
+    return {name for name, lag in reads if not lag}
