@@ -102,11 +102,13 @@ def test_rao_blackwellisation_over_a_static_mode_runs_planned_as_the_per_node_en
     torch.testing.assert_close(result.cov("x"), expected.cov("x"), rtol=0, atol=1e-9)
 
 
-def test_rao_blackwellisation_over_a_static_mode_matches_the_exact_bank_within_monte_carlo_error():
-    """Particles drawn from the prior (no stratified allocation): the mode's marginal is a Monte Carlo estimate."""
+@pytest.mark.parametrize("qmc", [False, True])
+def test_rao_blackwellisation_over_a_static_mode_matches_the_exact_bank_within_monte_carlo_error(qmc):
+    """Particles drawn from the prior (no stratified allocation): the mode's marginal is a Monte Carlo estimate;
+    SQMC reorders the particles every frame, and each keeps its configuration's carried covariance."""
     y = msp.simulate(mode_weight_net(), frames=15, seed=4, dtype=torch.float64)["y"]
     exact = msp.exact(mode_weight_net()).run({"y": y})
-    smc = msp.compile(mode_weight_net(), particles=100, seed=0, rao_blackwellize=True, allocation="prior")
+    smc = msp.compile(mode_weight_net(), particles=100, seed=0, rao_blackwellize=True, allocation="prior", qmc=qmc)
     assert_planned(smc)
     assert_within_monte_carlo_error(smc.run({"y": y.expand(STREAMS, *y.shape)}), exact, "m", "x")
 
