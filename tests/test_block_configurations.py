@@ -12,6 +12,7 @@ gather of the configurations by the ancestors fails these tests (see the report 
 from __future__ import annotations
 
 import math
+import pickle
 
 import linear_oracle
 import numpy as np
@@ -160,23 +161,62 @@ def switching_net():
     return net
 
 
-def test_switching_modes_with_the_optimal_proposal_run_planned_and_match_the_enumerated_filter():
-    """``m`` redrawn each frame (``Sticky``): the exact filter enumerates all ``2^10`` mode paths
-    (``tests/linear_oracle.py``); the planned optimal proposal is held to it within Monte Carlo error."""
-    y = msp.simulate(switching_net(), frames=10, seed=5, dtype=torch.float64)["y"]
+def switching_truth(y):
+    """The exact filter of ``switching_net`` on ``y``: every one of the ``2^T`` mode paths (``linear_oracle``)."""
     transition = STAY * np.eye(2) + (1 - STAY) / 2
-    marginal, evidence = linear_oracle.switching_posterior(
-        y.numpy(), MODE_DYNAMICS, 0.04 * np.eye(2), np.array([1.0, 0.0]), 0.25 * np.eye(2), np.eye(2),
-        0.09 * np.eye(2), np.full(2, 0.5), transition)
-    smc = msp.compile(switching_net(), particles=500, seed=0, proposal="optimal")
+    return linear_oracle.switching_posterior(y.numpy(), MODE_DYNAMICS, 0.04 * np.eye(2), np.array([1.0, 0.0]),
+                                             0.25 * np.eye(2), np.eye(2), 0.09 * np.eye(2), np.full(2, 0.5),
+                                             transition)
+
+
+@pytest.mark.parametrize("options", [dict(proposal="optimal"), dict(rao_blackwellize=True)])
+def test_switching_modes_run_planned_and_match_the_enumerated_filter(options):
+    """``m`` redrawn each frame (``Sticky``): the exact filter enumerates all ``2^10`` mode paths; the planned
+    optimal proposal and Rao-Blackwellised filter (its covariance carried per particle) are held to it within
+    Monte Carlo error."""
+    y = msp.simulate(switching_net(), frames=10, seed=5, dtype=torch.float64)["y"]
+    marginal, evidence = switching_truth(y)
+    smc = msp.compile(switching_net(), particles=500, seed=0, **options)
     assert_planned(smc)
     result = smc.run({"y": y.expand(STREAMS, *y.shape)})
     assert bias_sigmas(result.log_evidence - evidence) < K_SIGMA
     assert bias_sigmas((result.marginal("m")[..., 0] - torch.as_tensor(marginal[:, 0])).sum(1)) < K_SIGMA
-    rao_blackwellised = msp.compile(switching_net(), particles=50, rao_blackwellize=True)
-    assert isinstance(rao_blackwellised.engine, SMCEngine) and "per-node engine" in repr(rao_blackwellised)
-    with pytest.raises(msp.ModelError, match="node 'm'.*changes over time.*proposal='optimal'"):
-        plan_program(switching_net(), 50, method="rao_blackwell")
+
+
+def test_switching_modes_rao_blackwellised_carry_a_covariance_per_particle_as_the_per_node_engine_does():
+    """In float64 both engines draw the same numbers: the planned per-particle covariances (resampled with their
+    particles) give the per-node engine's answer to round-off, online (``init``/``step``) as in a run."""
+    y = msp.simulate(switching_net(), frames=10, seed=5, dtype=torch.float64)["y"].clone()
+    y[3] = math.nan
+    y[6, 1] = math.nan
+    smc = msp.compile(switching_net(), particles=200, seed=0, rao_blackwellize=True, dtype=torch.float64)
+    assert_planned(smc)
+    assert smc.engine.program.step.block.per_particle
+    reference = msp.compile(switching_net(), particles=200, seed=0, rao_blackwellize=True, dtype=torch.float64,
+                            backend="generic")
+    result, expected = smc.run({"y": y}), reference.run({"y": y})
+    assert abs(float(result.log_evidence) - float(expected.log_evidence)) < 1e-9
+    torch.testing.assert_close(result.marginal("m"), expected.marginal("m"), rtol=0, atol=1e-9)
+    torch.testing.assert_close(result.mean("x"), expected.mean("x"), rtol=0, atol=1e-9)
+    torch.testing.assert_close(result.cov("x"), expected.cov("x"), rtol=0, atol=1e-9)
+    state = smc.init()
+    for t in range(y.shape[0]):
+        state = pickle.loads(pickle.dumps(smc.step(state, {"y": y[t]})))
+    assert float(state.log_evidence) == float(result.log_evidence)
+    assert tuple(state.block_cov.shape) == (1, 200, 2, 2)
+
+
+def test_a_mode_read_by_the_first_block_alone_stays_on_the_per_node_engine_rao_blackwellised():
+    net = msp.DBN("first-only")
+    net.node("m", msp.Discrete(2), init=cpd.Table([0.5, 0.5]), cpd=cpd.Sticky(STAY))
+    net.node("x", msp.Real(1), init=cpd.LinearGaussian([], np.array([[0.0], [1.0]]), np.array([[0.5], [2.0]]),
+                                                         given=["m"]),
+             cpd=cpd.LinearGaussian([np.ones((1, 1))], np.zeros(1), 0.2, given=["x[t-1]"]))
+    net.node("y", msp.Real(1), cpd=cpd.Gaussian(0.3, given=["x"]), observed=True)
+    with pytest.raises(msp.ModelError, match="node 'm'.*slice-0 block depends on it"):
+        plan_program(net, 50, method="rao_blackwell")
+    assert isinstance(msp.compile(net, particles=20, rao_blackwellize=True).engine, SMCEngine)
+    assert_planned(msp.compile(net, particles=20, proposal="optimal"))
 
 
 # -- full-covariance and zero noise ----------------------------------------------------------------------------------

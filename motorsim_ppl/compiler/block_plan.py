@@ -33,7 +33,8 @@ def plan_blocks(net: DBN, structure, spaces, real_slots, constants, size: int, c
     Rao-Blackwellisation carries the covariance from frame to frame, so a block whose matrices differ across
     the configurations of its discrete parents needs each particle's configuration to stay put: those parents
     must be static (``Persist``). Both blocks are then keyed by the same static nodes (read at ``[t]``), so
-    the carried covariance ``(B, C, E, E)`` means the same configuration in every frame.
+    the carried covariance ``(B, C, E, E)`` means the same configuration in every frame. Where one changes over
+    time (``Sticky``, a ``Table`` transition), the covariance is carried per particle (``per_particle``).
     """
     orders = ((structure.slice0, True), (structure.step_order, False))
     blocks = tuple(plan_block(net, order, first, spaces, real_slots, constants, size, carried)
@@ -45,11 +46,15 @@ def plan_blocks(net: DBN, structure, spaces, real_slots, constants, size: int, c
         for ref in _discrete_parents(net, _block_nodes(net, order, spaces), first, spaces, constants):
             if ref.name not in names:
                 names.append(ref.name)
-    for name in names:
-        if not net.nodes[name].static:
-            raise ModelError(f"node {name!r}: the Rao-Blackwellised block's weights or noise depend on it, and it "
-                             f"changes over time, so each particle would need a covariance of its own: the "
-                             f"per-node engine runs it (or make {name!r} static, or use proposal='optimal')")
+    if not all(net.nodes[name].static for name in names):
+        # A configuration that changes along a particle's path: the covariance is the particle's own.
+        if not blocks[1].varies:
+            raise ModelError(f"node {names[0]!r}: the Rao-Blackwellised slice-0 block depends on it and the later "
+                             f"one does not, so each particle would carry a covariance it never indexes again: "
+                             f"the per-node engine runs it (or use proposal='optimal')")
+        for block in blocks:
+            block.per_particle = True
+        return blocks
     key = [ParentRef(name) for name in names]
     return tuple(plan_block(net, order, first, spaces, real_slots, constants, size, carried, key)
                  for order, first in orders)

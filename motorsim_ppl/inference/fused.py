@@ -34,7 +34,8 @@ import numpy as np
 import torch
 
 from .collapse import raise_first_collapse, restore_collapsed
-from .fused_block import GaussianBlock, apply_block, mixture_covariance, observed_block_values
+from .fused_block import (GaussianBlock, apply_block, block_frame, carried_covariance, mixture_covariance,
+                          observed_block_values)
 from .fused_buffers import Buffers, SummaryHistory, is_large
 from .fused_hooks import hooked_step
 from .fused_novelty import NoveltyPlan, NoveltyTrack, novelty_step, sequence_observed
@@ -467,7 +468,7 @@ class FusedEngine:
         program = self.program
         present, z = observed_block_values(block, data)
         carried = buffers.cov if program.method == "rao_blackwell" and previous_real is not None else None
-        frame = block.matrices(carried, present, program.device)
+        frame = block_frame(block, carried, present, program.device, current, previous)
         if previous_real is not None and previous_real.dtype != torch.float64:
             previous_real = previous_real.double()
         current_real = buffers.real[buffers.index[0], :-1]
@@ -476,7 +477,7 @@ class FusedEngine:
                                             program.dtype, log_weights)
         buffers.posterior = frame
         if program.method == "rao_blackwell":
-            buffers.cov = frame.posterior
+            buffers.cov = carried_covariance(block, frame, buffers.block_configs, current_real.shape[1:])
         if block.varies:   # the spread is the weights' mixture of the configurations': written once they are known
             return None
         slabs.shared_cov[row].copy_(frame.posterior_tensor)

@@ -64,6 +64,9 @@ class GaussianBlock:
     size: int                     # E: latent real rows of the buffer
     carried: int = 0              # rows below this are read as [t-1]: the optimal proposal draws those
     noise_factor: np.ndarray | None = None   # (n, n) with noise_factor @ noise_factor.T = Q (derived when absent)
+    # Rao-Blackwellised over a discrete parent that changes over time: the carried covariance depends on each
+    # particle's path of configurations, so it is carried per particle, (B, P, E, E).
+    per_particle: bool = False
 
     def __post_init__(self):
         # Matrices that differ across the configurations ``k`` (mode-indexed weights, per-value noise) come as
@@ -104,24 +107,36 @@ class GaussianBlock:
             frame = self.cache[key] = self.moments(previous_cov, present, device)
         return frame
 
-    def moments(self, previous_cov: np.ndarray | None, present: np.ndarray, device) -> BlockFrame:
+    def operands(self, configs: np.ndarray | None = None) -> tuple:
+        """``(A, noise factor, A_l, A_o, b_l, b_o)`` of the algebra: the block's own, or each particle's
+        configuration's, ``(B, P, ...)``, for ``configs`` ``(B, P)`` (a varying block, one covariance per particle)."""
+        if configs is None:
+            return self.A, self.noise_factor, self.A_l, self.A_o, self.b_l, self.b_o
+        A, offsets = self.A[configs], self.offsets.T[configs][..., None]            # (B, P, n, E), (B, P, n, 1)
+        return (A, self.noise_factor[configs], A[..., self.latent, :], A[..., self.observed, :],
+                offsets[..., self.latent, :], offsets[..., self.observed, :])
+
+    def moments(self, previous_cov: np.ndarray | None, present: np.ndarray, device, configs=None) -> BlockFrame:
         """The per-stream matrices of one frame (``present`` ``(B, n_o)`` bool), in square-root form.
 
         ``Sigma = A P A^T + Q`` is never formed: its factor ``F = [A P^1/2, Q^1/2]`` (observed rows first) is
         triangularised, ``F = L U`` with ``U`` orthogonal, so ``L_oo = chol(S)``, ``K = L_lo L_oo^-1`` and the
         posterior factor is ``L_ll`` -- no subtraction ``Sigma_ll - K Sigma_ol`` to cancel when the prior is
         broad (the algorithm of ``inference/gaussian.condition_factor``, issue 18). A varying block runs the
-        same algebra on ``(B, C)`` stacks: configuration ``k``'s matrices, carried covariance and offset.
+        same algebra on ``(B, C)`` stacks: configuration ``k``'s matrices, carried covariance and offset; with
+        ``configs`` ``(B, P)``, on ``(B, P)`` stacks: each particle's configuration and carried covariance.
         """
         streams = present.shape[0]
         lat, obs = self.latent, self.observed
         n_obs = len(obs)
+        A, noise_factor, A_l, A_o, b_l, b_o = self.operands(configs)
         mask = present.astype(np.float64)                                   # (B, n_o)
         mask = mask[:, None] if self.varies else mask                       # (B, [1,] n_o)
-        lead = (streams, self.A.shape[0]) if self.varies else (streams,)
-        parts = [np.broadcast_to(self.noise_factor, (*lead, *self.noise_factor.shape[-2:]))]
+        lead = tuple(configs.shape) if configs is not None else (
+            (streams, self.A.shape[0]) if self.varies else (streams,))
+        parts = [np.broadcast_to(noise_factor, (*lead, *noise_factor.shape[-2:]))]
         if previous_cov is not None:
-            carried = self.A @ psd_factor(previous_cov)                     # (B or 1, [C,] n, E)
+            carried = A @ psd_factor(previous_cov)                          # (B or 1, [C or P,] n, E)
             parts.append(np.broadcast_to(carried, (*lead, *carried.shape[-2:])))
         factor = np.concatenate(parts, -1)[..., np.concatenate([obs, lat]), :]   # (B, [C,] n_o + n_l, K)
         factor[..., :n_obs, :] *= mask[..., :, None]
@@ -137,21 +152,22 @@ class GaussianBlock:
         gain = lower_lo @ W                                                 # K (B, [C,] n_l, n_o)
         posterior = lower_ll @ np.swapaxes(lower_ll, -1, -2)
         posterior = 0.5 * (posterior + np.swapaxes(posterior, -1, -2))
-        masked_A_o = self.A_o * mask[..., :, None]
-        masked_b_o = self.b_o * mask[..., :, None]
-        G = np.concatenate([self.A_l - gain @ masked_A_o, -(W @ masked_A_o)], -2)
-        H = np.concatenate([self.b_l - gain @ masked_b_o, -(W @ masked_b_o)], -2)
+        masked_A_o = A_o * mask[..., :, None]
+        masked_b_o = b_o * mask[..., :, None]
+        G = np.concatenate([A_l - gain @ masked_A_o, -(W @ masked_A_o)], -2)
+        H = np.concatenate([b_l - gain @ masked_b_o, -(W @ masked_b_o)], -2)
         gains = np.concatenate([gain * mask[..., None, :], W * mask[..., None, :]], -2)   # missing z rows read as 0
         full = np.zeros((*lead, self.size, self.size))
         rows = np.asarray(self.latent_rows)
         full[..., rows[:, None], rows[None, :]] = posterior
         constant = -np.log(np.diagonal(chol, axis1=-2, axis2=-1)).sum(-1) - \
             0.5 * math.log(2 * math.pi) * mask.sum(-1)
-        draw = self.draw_factor(full)
+        draw = None if configs is not None else self.draw_factor(full)   # (per particle: Rao-Blackwellised, no draw)
         def tensor(array):
             return None if array is None else to_torch(array, torch.float64, device)
         constant = tensor(constant) if self.varies else tensor(constant).unsqueeze(-1)
-        return BlockFrame(tensor(G), tensor(H), tensor(gains), full, tensor(full), constant, tensor(draw))
+        return BlockFrame(tensor(G), tensor(H), tensor(gains), full, tensor(full), constant, tensor(draw),
+                          per_particle=configs is not None)
 
     def draw_factor(self, full: np.ndarray) -> np.ndarray | None:
         """The Cholesky factor of the carried rows' posterior covariance ``(..., d, d)`` (the optimal proposal's
@@ -180,9 +196,31 @@ class BlockFrame:
     posterior_tensor: torch.Tensor
     constant: torch.Tensor
     draw_factor: torch.Tensor | None
+    per_particle: bool = False   # every matrix ``(B, P, ...)``: each particle's configuration and covariance
 
 
 CACHE_SIZE = 4096
+
+
+def block_frame(block: GaussianBlock, carried, present: np.ndarray, device, current, previous) -> BlockFrame:
+    """This frame's matrices: per particle where the block carries a covariance per particle (``per_particle``,
+    from the second frame on; never memoised, each particle's covariance is its own), else ``block.matrices``."""
+    if block.per_particle and carried is not None:
+        return block.moments(carried, present, device, configs=block.config(current, previous).cpu().numpy())
+    return block.matrices(carried, present, device)
+
+
+def carried_covariance(block: GaussianBlock, frame: BlockFrame, configs, shape) -> np.ndarray:
+    """The covariance Rao-Blackwellisation carries to the next frame: ``frame.posterior``, or for a per-particle
+    block at its first frame each particle's (its configuration's, for a varying block), ``(B, P, E, E)`` for
+    ``shape`` ``(B, P)``."""
+    if not block.per_particle or frame.per_particle:
+        return frame.posterior
+    posterior = frame.posterior
+    if configs is None:   # one covariance per stream: every particle starts from it
+        return np.ascontiguousarray(np.broadcast_to(posterior[:, None], (*shape, *posterior.shape[-2:])))
+    posterior = np.broadcast_to(posterior, (shape[0], *posterior.shape[1:]))
+    return np.take_along_axis(posterior, configs.cpu().numpy()[:, :, None, None], 1)
 
 
 def observed_block_values(block: GaussianBlock, data) -> tuple[np.ndarray, torch.Tensor]:
@@ -200,6 +238,8 @@ def apply_block(block: GaussianBlock, frame: BlockFrame, z, current_real, previo
     """Write the block's latent means into ``current_real`` and add ``log p(z | particle)`` up to the per-stream
     constant, ``-1/2 |W (z - m_o)|^2``, into ``log_weights`` ``(B, P)``. ``previous_real`` ``(E, B, P)`` float64
     (``None`` at frame 0)."""
+    if frame.per_particle:
+        return apply_particle_block(block, frame, z, current_real, previous_real, dtype, log_weights)
     if block.varies:
         return apply_varying_block(block, frame, z, current_real, previous_real, current, previous, dtype,
                                    log_weights)
@@ -256,10 +296,27 @@ def apply_varying_block(block: GaussianBlock, frame: BlockFrame, z, current_real
     return index
 
 
+def apply_particle_block(block: GaussianBlock, frame: BlockFrame, z, current_real, previous_real, dtype,
+                         log_weights) -> None:
+    """``apply_block`` with matrices per particle ``(B, P, ...)``: ``H_p + gains_p z + G_p x_prev,p`` by one
+    batched product, the constant ``(B, P)`` into the log-weights."""
+    latent = len(block.latent_rows)
+    previous_real, G = carried_part(block, frame, previous_real)
+    out = (frame.H + frame.gains @ z.unsqueeze(1))[..., 0]                      # (B, P, rows)
+    if previous_real is not None:
+        out = out + (G @ previous_real.permute(1, 2, 0).unsqueeze(-1))[..., 0]
+    current_real.index_copy_(0, block.rows_tensor, out[..., :latent].permute(2, 0, 1).to(dtype))
+    log_weights.add_(out[..., latent:].square().sum(-1), alpha=-0.5)
+    log_weights.add_(frame.constant)
+
+
 def mixture_covariance(frame: BlockFrame, configs: torch.Tensor, weights: torch.Tensor, out: torch.Tensor) -> None:
     """The within-particle spread of a varying block, ``sum_k W_k P'_k`` ``(B, E, E)`` into ``out``: ``W_k`` the
     normalised weight ``(B, C)`` of the particles in configuration ``k`` (``configs`` ``(B, P)``)."""
     posterior = frame.posterior_tensor                                           # (B or 1, C, E, E)
+    if frame.per_particle:                                                       # (B, P, E, E): sum_p w_p P_p
+        out.copy_(torch.einsum("bp,bpij->bij", weights.double(), posterior))
+        return
     mass = torch.zeros(weights.shape[0], posterior.shape[1], dtype=torch.float64, device=weights.device)
     mass.scatter_add_(1, configs, weights.double())
     streams, configs_count, size = out.shape[0], posterior.shape[1], posterior.shape[-1]

@@ -59,6 +59,8 @@ class Buffers(Resampling):
         self.index = [0, 0]        # which real / discrete buffer holds the current values
         self.cov = self.posterior = None   # a block's covariance (B, [C,] E, E) NumPy: carried (RB) / to draw
         self.block_configs = None          # a varying block's configuration per particle (B, P), this frame
+        step_block = program.step.block
+        self.particle_cov = step_block is not None and step_block.per_particle   # cov (B, P, E, E), resampled
         self.move_noise = None
         self.qmc_shift = None      # bootstrap / RB SQMC: the point set whose coordinates 1: move the next frame
         self.resampled = self.flipped = False   # this frame: some stream resampled / the real buffer swapped

@@ -105,6 +105,8 @@ class Resampling:
                 torch.gather(discrete[index[1]], 2, self.ancestors_discrete, out=discrete[1 - index[1]])
         self.index = [1 - index[0] if rows[0] else index[0], 1 - index[1] if rows[1] else index[1]]
         self.resampled, self.flipped = True, bool(rows[0])
+        if self.cov is not None and self.cov.ndim == 4 and self.particle_cov:   # each offspring takes its ancestor's
+            self.cov = np.take_along_axis(self.cov, self.ancestors.cpu().numpy()[:, :, None, None], 1)
 
     def draw_block(self, block, generator) -> None:
         """The optimal proposal's draw of the block latents read at ``[t-1]``: mean plus ``chol(P') eps``."""
