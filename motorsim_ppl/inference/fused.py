@@ -34,8 +34,14 @@ import numpy as np
 import torch
 
 from .collapse import raise_first_collapse, restore_collapsed
-from .fused_block import (GaussianBlock, apply_block, block_frame, carried_covariance, mixture_covariance,
-                          observed_block_values)
+from .fused_block import (
+    GaussianBlock,
+    apply_block,
+    block_frame,
+    carried_covariance,
+    mixture_covariance,
+    observed_block_values,
+)
 from .fused_buffers import Buffers, SummaryHistory, is_large
 from .fused_hooks import hooked_step
 from .fused_novelty import NoveltyPlan, NoveltyTrack, novelty_step, sequence_observed

@@ -25,7 +25,10 @@ small matrices only where a particle's configuration is known from the stream an
 with the optimal proposal (``P = 0``), or with Rao-Blackwellisation over static discrete parents
 (``compiler/block_plan.plan_blocks`` keys both slices' blocks by them: the carried covariance is
 ``(B, C, E, E)``). The summaries' within-particle spread is then the mixture
-``sum_k W_k P'_k`` (``W_k`` the weight of the particles in configuration ``k``).
+``sum_k W_k P'_k`` (``W_k`` the weight of the particles in configuration ``k``). Rao-Blackwellised over
+a parent that switches, a particle's covariance depends on its path of configurations: the block is
+``per_particle``, and from the second frame the algebra runs on ``(B, P)`` stacks (``block_frame``;
+the covariance ``(B, P, E, E)`` travels with the particles through resampling).
 
 Shapes: ``B`` streams, ``P`` particles, ``E`` latent real rows of the value buffer, block
 latent rows ``n_l``, observed rows ``n_o``, ``C`` configurations of the discrete parents.
