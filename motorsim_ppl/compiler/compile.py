@@ -33,10 +33,12 @@ from ..graph.cpd import CPD
 from ..graph.dbn import DBN
 from ..graph.spaces import Discrete, Real
 from ..inference.fused import FusedEngine
+from ..inference.jit import check_kernels, engine_class, method_refusal
 from ..inference.proposals import PyroGuide
 from ..inference.smc import SMCEngine
 from .exact import exact as exact_engine
 from .fused_plan import build_program
+from .jit_plan import build_jit_program
 from .novelty_plan import novelty_refusal, plan_novelty
 from .planning import (  # noqa: F401
     METHODS,
@@ -130,8 +132,10 @@ class CompiledSMC:
         novelty = "" if detector is None else f", novelty={type(detector).__name__}"
         # Which engine runs it: the planned kernels, or the per-node engine for what they do not cover.
         engine = ", per-node engine" if isinstance(self.engine, SMCEngine) else ""
+        kernels = getattr(self.engine, "kernels", "torch")
+        kernels = "" if kernels == "torch" else f", kernels={kernels!r}"
         return (f"CompiledSMC({self.net.name!r}, method={self.method!r}, particles={self.num_particles}{qmc}"
-                f"{novelty}{device}{engine})")
+                f"{novelty}{device}{kernels}{engine})")
 
 
 class ExactBankEngine:
@@ -240,7 +244,7 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
             resampling=None, ess_threshold: float | None = None, novelty=None,
             rao_blackwellize: bool | None = None, on_collapse: str = "raise", allocation: str = "stratified",
             preserve: str | None = None, preserve_threshold: float = 1e-4, dtype=torch.float32,
-            backend: str | None = None, qmc: bool | None = None, device="cpu") -> CompiledSMC:
+            backend: str | None = None, qmc: bool | None = None, device="cpu", kernels: str = "torch") -> CompiledSMC:
     """Compile ``net`` into a vectorised filter.
 
     Parameters
@@ -276,6 +280,9 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
         kernels planned at compile time where the model admits them (docs/engine.md lists where it does not);
         ``"generic"`` asks for the per-node reference engine (``inference/smc.py``) the kernels are tested against.
     device : ``"cpu"`` (default) or ``"cuda"``: where the engine's tensors live.
+    kernels : ``"torch"`` (default) or ``"numba"``: the bootstrap filter's frames as compiled numba passes
+        (``inference/jit/``; opt-in, ``pip install motorsim-ppl[jit]``; the first compile ever takes seconds,
+        later processes load the cache); what they do not cover is a ``ModelError`` naming the fix.
     """
     started = time.perf_counter()
     if not isinstance(net, DBN):
@@ -290,7 +297,12 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
     if allocation not in ("stratified", "prior"):
         raise ModelError(f"allocation must be 'stratified' or 'prior', got {allocation!r}")
     device = resolve_device(device)
+    check_kernels(kernels)
     net.validate()
+    if kernels == "numba":
+        return compile_jit(net, particles, seed, proposal, rao_blackwellize, dict(
+            resampling=resampling, ess_threshold=ess_threshold, novelty=novelty, on_collapse=on_collapse,
+            allocation=allocation, preserve=preserve, dtype=dtype, backend=backend, qmc=qmc, device=device), started)
     defaults = (proposal is None and novelty is None and rao_blackwellize is None and resampling is None
                 and preserve is None and qmc is None and ess_threshold is None and allocation == "stratified")
     if defaults:
@@ -337,6 +349,48 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
     compiled = CompiledSMC(net, engine, method, device=device, planning_ms=_since(started))
     compiled.reference_engine = reference
     return compiled
+
+
+def compile_jit(net: DBN, particles: int, seed: int, proposal, rao_blackwellize, options: dict,
+                started: float) -> CompiledSMC:
+    """``compile(..., kernels="numba")``: the planned program and its numeric plan (``jit_plan.py``) on the numba
+    engine of the method (``inference/jit/``), or ``ModelError`` naming what the numba kernels do not cover."""
+    method = choose_method(net, proposal, rao_blackwellize)
+    refusal = method_refusal(method) or jit_option_refusal(options)
+    if refusal is not None:
+        raise ModelError(refusal)
+    engine_type = engine_class(method)   # imports numba (or says how to install it)
+    try:
+        _refuse_for_fused(net, method)
+    except ModelError as error:
+        raise ModelError(f"kernels='numba': {error}; compile with kernels='torch'") from None
+    spread = stratified_allocation(net, particles) if options["allocation"] == "stratified" else None
+    try:
+        program = build_program(net, particles, spread, options["dtype"], method=method)
+    except ModelError as error:
+        raise ModelError(f"kernels='numba': {error}") from None
+    jit = build_jit_program(net, program, particles, spread)
+    engine = engine_type(jit, particles, _ess_threshold(options["ess_threshold"], False), seed,
+                         on_collapse=options["on_collapse"])
+    return CompiledSMC(net, engine, method, planning_ms=_since(started))
+
+
+def jit_option_refusal(options: dict) -> str | None:
+    """Why these ``compile`` options cannot run on the numba kernels (``None`` when they can)."""
+    unset = {"novelty": None, "preserve": None, "qmc": None, "backend": None}
+    asked = [name for name, default in unset.items() if options[name] not in (default, False)
+             and not (name == "backend" and options[name] == "fused")]
+    if options["resampling"] not in (None, "systematic"):
+        asked.append(f"resampling={options['resampling']!r}")
+    if asked:
+        return (f"kernels='numba' runs the bootstrap filter with systematic resampling; it does not cover "
+                f"{', '.join(asked)}: compile with kernels='torch'")
+    if options["dtype"] not in (torch.float32, torch.float64):
+        return f"kernels='numba' runs float32 or float64 particles, not dtype={options['dtype']}"
+    if options["device"] != "cpu":
+        return (f"kernels='numba' runs on the CPU; device={options['device']!r} runs with kernels='torch' (the "
+                f"planned torch kernels run there)")
+    return None
 
 
 def kernel_refusal(net: DBN, method: str, options: dict) -> str | None:

@@ -162,6 +162,7 @@ class FusedEngine:
 
     novelty = None
     spare_buffers = None   # (streams, Buffers) a small run leaves for the next one
+    records_history = True   # a one-stream run summarises blocks of frames (``SummaryHistory``); compiled kernels not
 
     def __init__(self, program: FusedProgram, num_particles: int, ess_threshold: float = 0.5, seed: int = 0,
                  qmc: bool = False, novelty: NoveltyPlan | None = None, resampling=None, on_collapse: str = "raise",
@@ -204,7 +205,7 @@ class FusedEngine:
             log_weights = self.initial_log_weights(streams)
         generator = torch.Generator(device=self.program.device)
         generator.set_state(state.generator_state)
-        slabs = summary_slabs(self.program, 1, streams, start=state.t)
+        slabs = self.make_slabs(1, streams, start=state.t)
         track = None
         if self.novelty_plan is not None:
             track = NoveltyTrack(memory=state.info.novelty_memory if state.info is not None else None)
@@ -233,6 +234,10 @@ class FusedEngine:
                                            torch.zeros(streams, dtype=torch.float64, device=device)) + increment,
                              generator_state=generator.get_state(), summary=slabs, info=info)
 
+    def make_slabs(self, frames: int, streams: int, start: int = 0):
+        """Where a run (``frames``) or a step (1) writes its summaries (``fused_state.summary_slabs``)."""
+        return summary_slabs(self.program, frames, streams, start=start)
+
     def initial_log_weights(self, streams: int) -> torch.Tensor:
         return self.program.initial_log_weights.expand(streams, self.num_particles).clone()
 
@@ -247,7 +252,7 @@ class FusedEngine:
         buffers = self.take_buffers(streams)
         generator = torch.Generator(device=program.device).manual_seed(self.seed)
         log_weights = self.initial_log_weights(streams)
-        slabs = summary_slabs(program, frames, streams)
+        slabs = self.make_slabs(frames, streams)
         record = {"log_normaliser": [], "square_sum": [], "resampled": [], "ancestors": [],
                   "distinct": torch.full((streams, frames), num, dtype=torch.long, device=program.device)}
         track = None
@@ -263,7 +268,7 @@ class FusedEngine:
         # One stream summarises blocks of frames (the same matrices to ``bmm``, laid out as a step lays them out;
         # several streams would lay them out otherwise). A detector reads each frame's moments as they come.
         buffers.history = SummaryHistory(buffers, frames, HISTORY_MAX) if streams == 1 and track is None \
-            and not buffers.large else None
+            and not buffers.large and self.records_history else None
         steps = range(frames)
         if progress:
             from tqdm.auto import tqdm

@@ -1,0 +1,307 @@
+"""The bootstrap particle filter as one numba pass per frame (``msp.compile(..., kernels="numba")``).
+
+``JitBootstrap`` is the planned engine (``inference/fused.py``'s ``FusedEngine``: ``run``, ``init``/``step``,
+results, state and collapse handling are its own) with its ``advance`` replaced: the engine's torch
+generator draws the frame's normals and uniforms into the buffers (``Buffers.draw``, the same draws as
+``kernels="torch"``) and the resampling offsets, then ``frame`` runs, stream by stream while the stream's
+particles are in cache: every node's kernel in topological order (``plan.py``'s op rows), the
+observation log-densities (NaN / ``-1`` missing), normalisation in float64, the summaries (discrete
+marginals, weighted real moments), ``sum w^2`` and, where ``ESS < tau P`` on a frame with evidence,
+systematic resampling; every stream's carried rows are copied (by its ancestors, or the identity) into the
+other buffer, which the next frame reads as ``[t-1]``.
+
+Math per particle: ``x = b[k] + sum_p W_p[k] x_p + s[k] eps`` (real), ``i = min{v : C_k(v) > u}``
+(discrete), ``log w += sum_d (-(z_d - m_d)^2 / (2 s_d^2) - log s_d) + c`` over the observed coordinates.
+
+Shapes: real values ``(2, E + 1, B, P)``, discrete ``(2, N, B, P)`` int64, noise ``(R, B, P)``, uniforms
+``(U, B, P)`` float64, log-weights ``(B, P)`` float64, a frame's packed observations ``(V, B)`` float64.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from numba import njit
+
+from ..fused import Collapsed, FusedEngine
+from ..fused_state import Slabs
+from . import common
+from .plan import (
+    ALLOCATED,
+    BIAS_INDEXED,
+    CONFIGS,
+    COPY_DISCRETE,
+    COPY_REAL,
+    INPUT_DISCRETE,
+    INPUT_REAL,
+    KIND,
+    LAG,
+    LOG_TABLE,
+    OBSERVE_DISCRETE,
+    OBSERVE_REAL,
+    PARENT_COUNT,
+    PARENTS,
+    REF_COUNT,
+    REFS,
+    SAMPLE_DISCRETE,
+    SAMPLE_REAL,
+    SCALE,
+    SCALE_INDEXED,
+    SIZE,
+    SOURCE,
+    TABLE,
+    TARGET,
+    JitProgram,
+)
+
+
+@njit(cache=True)
+def configuration(refs, start, count, discrete, cur, prev, b, p) -> int:
+    """The joint index ``k = sum stride * value`` of a node's discrete parents at particle ``p``."""
+    k = 0
+    for i in range(start, start + count):
+        k += refs[i, 2] * discrete[prev if refs[i, 0] else cur, refs[i, 1], b, p]
+    return k
+
+
+@njit(cache=True)
+def real_mean(op, parents, floats, real, cur, prev, b, p, d, k) -> float:
+    """Coordinate ``d`` of ``b[k] + sum_p W_p[k] x_p`` at particle ``p``."""
+    dim = op[SIZE]
+    mean = floats[op[TABLE] + (k if op[BIAS_INDEXED] else 0) * dim + d]
+    for q in range(op[PARENTS], op[PARENTS] + op[PARENT_COUNT]):
+        source = prev if parents[q, 0] else cur
+        start, width = parents[q, 1], parents[q, 2]
+        base = parents[q, 3] + (k if parents[q, 4] else 0) * dim * width + d * width
+        for e in range(width):
+            mean += floats[base + e] * real[source, start + e, b, p]
+    return mean
+
+
+@njit(cache=True)
+def propagate(ops, refs, parents, floats, allocated, real, discrete, cur, prev, noise, uniform, packed,
+              log_weights, b) -> bool:
+    """Every op of the slice on stream ``b``; whether the stream saw evidence this frame."""
+    num = log_weights.shape[1]
+    seen = False
+    for n in range(ops.shape[0]):
+        op = ops[n]
+        kind, target, size, source = op[KIND], op[TARGET], op[SIZE], op[SOURCE]
+        if kind == SAMPLE_DISCRETE:
+            for p in range(num):
+                k = configuration(refs, op[REFS], op[REF_COUNT], discrete, cur, prev, b, p)
+                discrete[cur, target, b, p] = common.discrete_value(floats, op[TABLE], size, k, uniform[source, b, p])
+        elif kind == COPY_DISCRETE:
+            at = prev if op[LAG] else cur
+            for p in range(num):
+                discrete[cur, target, b, p] = discrete[at, source, b, p]
+        elif kind == ALLOCATED:
+            for p in range(num):
+                discrete[cur, target, b, p] = allocated[source + p]
+        elif kind == SAMPLE_REAL:
+            scales = op[SCALE]
+            for p in range(num):
+                k = configuration(refs, op[REFS], op[REF_COUNT], discrete, cur, prev, b, p)
+                row = scales + (k * size if op[SCALE_INDEXED] else 0)
+                for d in range(size):
+                    mean = real_mean(op, parents, floats, real, cur, prev, b, p, d, k)
+                    real[cur, target + d, b, p] = mean + floats[row + d] * noise[source + d, b, p]
+        elif kind == COPY_REAL:
+            at = prev if op[LAG] else cur
+            for d in range(size):
+                for p in range(num):
+                    real[cur, target + d, b, p] = real[at, source + d, b, p]
+        elif kind == INPUT_REAL:
+            for d in range(size):
+                for p in range(num):
+                    real[cur, target + d, b, p] = packed[source + d, b]
+        elif kind == INPUT_DISCRETE:
+            for p in range(num):
+                discrete[cur, target, b, p] = int(packed[source, b])
+        elif kind == OBSERVE_REAL:
+            seen |= observe_real(op, refs, parents, floats, real, discrete, cur, prev, packed, log_weights, b)
+        elif kind == OBSERVE_DISCRETE:
+            value = packed[source, b]
+            if value >= 0:
+                seen = True
+                for p in range(num):
+                    k = configuration(refs, op[REFS], op[REF_COUNT], discrete, cur, prev, b, p)
+                    log_weights[b, p] += floats[op[LOG_TABLE] + k * size + int(value)]
+    return seen
+
+
+@njit(cache=True)
+def observe_real(op, refs, parents, floats, real, discrete, cur, prev, packed, log_weights, b) -> bool:
+    """``log w += log N(z; mean, s^2)`` over the observed coordinates (less the run's constant); whether any."""
+    size, source = op[SIZE], op[SOURCE]
+    present = 0
+    for d in range(size):
+        if packed[source + d, b] == packed[source + d, b]:
+            present += 1
+    if present == 0:
+        return False
+    constant = floats[op[LOG_TABLE]]
+    count = 0 if op[SCALE_INDEXED] else 1
+    shared = 0.0
+    if count:   # a scale shared by every configuration: its logs summed once
+        for d in range(size):
+            if packed[source + d, b] == packed[source + d, b]:
+                shared += constant - floats[op[SCALE] + size + d]
+    for p in range(log_weights.shape[1]):
+        k = configuration(refs, op[REFS], op[REF_COUNT], discrete, cur, prev, b, p)
+        row = op[SCALE] + (0 if count else k * size)
+        total = shared
+        block = size if count else size * op[CONFIGS]
+        for d in range(size):
+            z = packed[source + d, b]
+            if z != z:
+                continue
+            difference = (z - real_mean(op, parents, floats, real, cur, prev, b, p, d, k)) * floats[row + 2 * block + d]
+            total += -0.5 * difference * difference
+            if not count:
+                total += constant - floats[row + block + d]
+        log_weights[b, p] += total
+    return True
+
+
+@njit(cache=True)
+def frame(ops, refs, parents, floats, allocated, real, discrete, cur, prev, noise, uniform, packed, offsets,
+          log_weights, weights, before, limit, keep, marginal_plan, marginal, moments, row, accumulator,
+          carried_real, ancestors, out_normaliser, out_square_sum, out_resampled) -> None:
+    """One frame of the bootstrap filter on every stream (see the module docstring); outputs per stream."""
+    streams, num = log_weights.shape
+    for b in range(streams):
+        if keep:
+            for p in range(num):
+                before[p] = log_weights[b, p]
+        seen = propagate(ops, refs, parents, floats, allocated, real, discrete, cur, prev, noise, uniform, packed,
+                         log_weights, b)
+        log_normaliser = common.normalise(log_weights, weights, b)
+        if not math.isfinite(log_normaliser):
+            if not keep:   # the engine raises (on_collapse="raise"): leave the stream as it is
+                out_normaliser[b], out_square_sum[b], out_resampled[b] = log_normaliser, math.nan, False
+                common.identity(ancestors, b)
+                continue
+            log_normaliser = -math.inf   # on_collapse="continue": the weights from before the frame
+            for p in range(num):
+                log_weights[b, p] = before[p]
+                weights[b, p] = math.exp(before[p])
+        for j in range(marginal_plan.shape[0]):
+            common.add_marginal(marginal[row], b, marginal_plan[j, 0], discrete[cur], marginal_plan[j, 1], weights)
+        if moments.shape[0]:
+            common.add_moments(real[cur], b, weights, moments[row], accumulator)
+        squares = common.square_sum(weights, b)
+        resample = seen and squares > limit
+        if resample:
+            common.resample_stream(weights, log_weights, b, offsets[b, 0], ancestors)
+        else:
+            common.identity(ancestors, b)
+        common.gather_rows(real[cur], real[prev], carried_real, b, ancestors)
+        common.gather_rows(discrete[cur], discrete[prev], discrete.shape[1], b, ancestors)
+        out_normaliser[b], out_square_sum[b], out_resampled[b] = log_normaliser, squares, resample
+
+
+class JitViews:
+    """NumPy views of a ``Buffers``' arrays and the kernel's scratch, made once per buffers."""
+
+    def __init__(self, buffers, jit: JitProgram):
+        streams, num = buffers.ancestors.shape
+        program = jit.fused
+        self.real, self.discrete = buffers.real.numpy(), buffers.discrete.numpy()
+        empty = np.zeros((0, streams, num), dtype=self.real.dtype)
+        self.noise = {k: empty if v is None else v.numpy() for k, v in buffers.noise.items()}
+        self.uniform = {k: np.zeros((0, streams, num)) if v is None else v.numpy() for k, v in buffers.uniform.items()}
+        self.offsets, self.ancestors = buffers.offsets.numpy(), buffers.ancestors.numpy()
+        self.weights = np.empty((streams, num))
+        self.before = np.empty(num)
+        self.accumulator = common.scratch_moments(program.real_size + 1)
+        self.packed = np.empty((jit.packed_size, streams))
+
+
+class JitBootstrap(FusedEngine):
+    """The planned engine's bootstrap filter on numba kernels (``kernels="numba"``); its ``run`` / ``init`` /
+    ``step`` and results are ``FusedEngine``'s. ``jit``: the ``JitProgram`` (``compiler/jit_plan.py``)."""
+
+    records_history = False   # the kernel summarises every frame as it goes
+    kernels = "numba"
+
+    def __init__(self, jit: JitProgram, num_particles: int, ess_threshold: float = 0.5, seed: int = 0,
+                 on_collapse: str = "raise"):
+        super().__init__(jit.fused, num_particles, ess_threshold, seed, on_collapse=on_collapse)
+        self.jit = jit
+        self.marginal_plan = np.asarray([[offset, row] for _, offset, _, row in jit.marginals],
+                                        dtype=np.int64).reshape(-1, 2)
+        size = self.program.real_size + 1
+        self.no_moments = np.zeros((0, 0, 0, 0), dtype=np.float32 if self.program.dtype == torch.float32
+                                   else np.float64)
+        self.no_marginal = np.zeros((0, 0, 0))
+        self.moment_rows = size
+
+    def make_slabs(self, frames: int, streams: int, start: int = 0) -> Slabs:
+        """The summaries' slabs with every discrete marginal a view of one ``(T, B, K)`` array (the kernel's)."""
+        program = self.program
+        packed = torch.zeros(frames, streams, self.jit.marginal_size, dtype=torch.float64)
+        marginal = {name: packed[:, :, offset:offset + card] for name, offset, card, _ in self.jit.marginals}
+        size = program.real_size + 1
+        moments = torch.zeros(frames, streams, size, size, dtype=program.dtype) if program.real_dims else None
+        slabs = Slabs(marginal, moments, frames, streams, start, None)
+        slabs.packed_marginal = packed.numpy()
+        slabs.moments_numpy = moments.numpy() if moments is not None else self.no_moments
+        return slabs
+
+    def advance(self, buffers, t, data, log_weights, generator, slabs, row, track=None):
+        """One frame on every stream by ``frame`` (one numba call); returns what ``FusedEngine.advance`` does."""
+        views = getattr(buffers, "jit_views", None)
+        if views is None:
+            views = buffers.jit_views = JitViews(buffers, self.jit)
+        key = "first" if t == 0 else "step"
+        part = self.jit.first if t == 0 else self.jit.step
+        prev = buffers.index[0] if t else 1
+        buffers.draw(key, generator)
+        buffers.offsets.uniform_(generator=generator)
+        packed = self.pack(views.packed, data)
+        streams = log_weights.shape[0]
+        normaliser = np.empty(streams)
+        squares = np.empty(streams)
+        resampled = np.empty(streams, dtype=np.bool_)
+        frame(part.ops, part.refs, part.parents, part.floats, part.allocated.reshape(-1), views.real, views.discrete,
+              1 - prev, prev, views.noise[key], views.uniform[key], packed, views.offsets, log_weights.numpy(),
+              views.weights, views.before, self.limit, self.on_collapse == "continue", self.marginal_plan,
+              getattr(slabs, "packed_marginal", self.no_marginal), slabs.moments_numpy, row, views.accumulator,
+              self.program.carried_rows[0], views.ancestors, normaliser, squares, resampled)
+        buffers.index = [prev, prev]
+        buffers.resampled = buffers.flipped = buffers.sorted_ancestors = True
+        if not np.isfinite(normaliser).all() and self.on_collapse == "raise":
+            raise Collapsed(torch.from_numpy(normaliser).unsqueeze(1))
+        any_resampled = bool(resampled.any())
+        ancestors = buffers.ancestors if any_resampled else None
+        if streams == 1:
+            return float(normaliser[0]), float(squares[0]), bool(resampled[0]), ancestors
+        return (torch.from_numpy(normaliser).unsqueeze(1), torch.from_numpy(squares), torch.from_numpy(resampled),
+                ancestors)
+
+    def pack(self, packed: np.ndarray, data) -> np.ndarray:
+        """The frame's observed and input values ``(V, B)`` float64: NaN (real) or ``-1`` (discrete) where missing."""
+        streams = packed.shape[1]
+        for name, offset, size, real in self.jit.packed:
+            value = data.values.get(name)
+            rows = packed[offset:offset + size]
+            if value is None:
+                rows.fill(math.nan if real else -1.0)
+                continue
+            rows[:] = value.numpy().reshape(size, streams)
+            if real:
+                present = data.present.get(name)
+                if present is not None and not present.all():
+                    rows[~present.T] = math.nan
+            else:
+                absent = data.absent.get(name)
+                if absent is not None:
+                    rows[0, absent.numpy()[:, 0]] = -1.0
+        return packed
+
+
+ENGINE = JitBootstrap
+
+__all__ = ["ENGINE", "JitBootstrap", "frame"]

@@ -1,0 +1,181 @@
+"""The bootstrap filter on compiled numba kernels (``kernels="numba"``, ``inference/jit/``) against exact answers.
+
+Each statistical check filters ``B`` copies of one clip as independent streams (one run, fixed seed); each
+stream gives one statistic ``d_b`` (its error against the exact filter summed over frames) and the check is
+``|mean d| <= K_SIGMA * sd(d) / sqrt(B)`` (a t-test of "no bias", as ``tests/test_one_engine.py``). The same
+checks against ``kernels="torch"`` compare the two engines in law. Breaking the kernel once (the goal left
+out of resampling) fails the reaching check; see the report of issue 13.
+"""
+from __future__ import annotations
+
+import math
+import pickle
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+from test_one_engine import ar_net, control_clip, control_net, impossible_hmm
+
+import motorsim_ppl as msp
+from motorsim_ppl import cpd
+from motorsim_ppl.inference.fused import FusedEngine
+from motorsim_ppl.models import demonstrators, reaching
+
+pytest.importorskip("numba")
+
+K_SIGMA = 4.0
+STREAMS = 16
+
+
+def replicated(observations: dict, streams: int = STREAMS) -> dict:
+    return {n: v.expand(streams, *v.shape) for n, v in observations.items()}
+
+
+def bias_sigmas(per_stream: torch.Tensor) -> float:
+    """``|mean d| / (sd(d) / sqrt(B))`` of per-stream statistics ``d`` ``(B,)``."""
+    d = per_stream.double()
+    return float(d.mean().abs() / (d.std() / math.sqrt(d.numel())))
+
+
+def compiled(net, particles=500, seed=0, **options):
+    smc = msp.compile(net, particles=particles, seed=seed, proposal="bootstrap", kernels="numba", **options)
+    assert isinstance(smc.engine, FusedEngine), repr(smc)
+    assert repr(smc).endswith("kernels='numba')"), repr(smc)
+    return smc
+
+
+def reaching_clip(frames=25):
+    targets = demonstrators.layout(5)
+    z = demonstrators.human_reach(targets, 2, frames=frames, seed=4).z.clone()
+    z[[6, 7]] = math.nan          # missing frames: predicted, not reweighted
+    z[9, 1] = math.nan            # one missing coordinate
+    return reaching.build(targets), {"z": z}
+
+
+def hmm_net():
+    net = msp.DBN("hmm")
+    net.node("h", msp.Discrete(3), init=cpd.Table([0.5, 0.3, 0.2]),
+             cpd=cpd.Table([[0.8, 0.1, 0.1], [0.15, 0.7, 0.15], [0.1, 0.2, 0.7]], given=["h[t-1]"]))
+    net.node("o", msp.Discrete(4), cpd=cpd.Table([[0.6, 0.2, 0.1, 0.1], [0.1, 0.5, 0.3, 0.1],
+                                                  [0.1, 0.1, 0.2, 0.6]], given=["h"]), observed=True)
+    return net
+
+
+def test_importing_the_package_does_not_import_numba():
+    code = "import sys, motorsim_ppl as msp; msp.compile; print('numba' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "False"
+
+
+@pytest.mark.stat
+def test_reaching_goal_marginals_and_evidence_match_the_exact_bank():
+    net, observations = reaching_clip()
+    exact = msp.exact(net).run(observations)
+    result = compiled(net, particles=500).run(replicated(observations))
+    for goal in (1, 2, 3):
+        error = (result.marginal("i")[..., goal] - exact.marginal("i")[:, goal]).sum(1)   # (B,)
+        assert bias_sigmas(error) < K_SIGMA, (goal, error)
+    evidence = result.log_evidence - float(exact.log_evidence)
+    assert bias_sigmas(evidence) < K_SIGMA, evidence
+    assert float((result.marginal("i").sum(-1) - 1).abs().max()) < 1e-9
+
+
+@pytest.mark.stat
+def test_a_discrete_hmm_matches_the_forward_algorithm():
+    net = hmm_net()
+    o = msp.simulate(net, 20, seed=5)["o"].clone()
+    o[[3, 9]] = -1
+    exact = msp.exact(net).run({"o": o})
+    result = compiled(net, particles=300).run(replicated({"o": o}))
+    for state in range(3):
+        error = (result.marginal("h")[..., state] - exact.marginal("h")[:, state]).sum(1)
+        assert bias_sigmas(error) < K_SIGMA, (state, error)
+    assert bias_sigmas(result.log_evidence - float(exact.log_evidence)) < K_SIGMA
+
+
+@pytest.mark.stat
+def test_an_input_node_and_a_linear_gaussian_state_match_the_kalman_filter():
+    observations = control_clip()
+    exact = msp.exact(control_net()).run(observations)
+    result = compiled(control_net(), particles=1000).run(replicated(observations))
+    error = (result.mean("x") - exact.mean("x")).sum((1, 2))
+    assert bias_sigmas(error) < K_SIGMA, error
+    assert bias_sigmas(result.log_evidence - float(exact.log_evidence)) < K_SIGMA
+
+
+def test_the_numba_and_torch_kernels_agree_in_law():
+    """Stream by stream the two engines' goal marginals and evidence differ by Monte Carlo error only."""
+    net, observations = reaching_clip()
+    ours = compiled(net, particles=500, seed=1).run(replicated(observations))
+    torch_result = msp.compile(net, particles=500, seed=2, proposal="bootstrap").run(replicated(observations))
+    error = (ours.marginal("i")[..., 2] - torch_result.marginal("i")[..., 2]).sum(1)
+    assert bias_sigmas(error) < K_SIGMA, error
+    assert bias_sigmas(ours.log_evidence - torch_result.log_evidence) < K_SIGMA
+
+
+def test_online_steps_resume_from_pickles_with_the_bits_of_a_run():
+    net, observations = reaching_clip(frames=12)
+    smc = compiled(net, particles=200)
+    batch = replicated(observations, 3)
+    run = smc.run(batch)
+    state = smc.init()
+    for t in range(12):
+        state = pickle.loads(pickle.dumps(smc.step(state, {"z": batch["z"][:, t]})))
+        torch.testing.assert_close(state.summary["marginal"]["i"], run.marginal("i")[:, t], rtol=0, atol=0)
+    torch.testing.assert_close(state.log_evidence, run.log_evidence, rtol=0, atol=0)
+
+
+def test_same_seed_same_bits_and_batched_streams_are_independent():
+    net, observations = reaching_clip(frames=10)
+    first = compiled(net, particles=200, seed=3).run(replicated(observations, 4))
+    again = compiled(net, particles=200, seed=3).run(replicated(observations, 4))
+    assert torch.equal(first.marginal("i"), again.marginal("i"))
+    assert not torch.equal(first.marginal("i")[0], first.marginal("i")[1])
+    assert first.marginal("i").shape == (4, 10, 5) and first.mean("x").shape == (4, 10, 2)
+
+
+def test_collapse_raises_naming_the_frame_or_continues_with_minus_infinity():
+    clean, broken = [0, 1, 2, 0, 0, 1, 2], [0, 1, 2, 3, 0, 1, 2]
+    with pytest.raises(msp.InferenceError, match="frame 3: .* stream 1"):
+        compiled(impossible_hmm(), particles=100).run({"o": torch.tensor([clean, broken])})
+    result = compiled(impossible_hmm(), particles=100, on_collapse="continue").run({"o": torch.tensor([clean, broken])})
+    assert math.isfinite(float(result.log_evidence[0])) and float(result.log_evidence[1]) == -math.inf
+    assert not bool(torch.isnan(result.marginal("h")).any())
+
+
+def full_noise_net():
+    net = msp.DBN("full")
+    net.node("x", msp.Real(2), init=cpd.LinearGaussian([], np.zeros(2), 1.0),
+             cpd=cpd.LinearGaussian([np.eye(2)], np.zeros(2), cov=[[0.1, 0.05], [0.05, 0.1]], given=["x[t-1]"]))
+    net.node("y", msp.Real(2), cpd=cpd.Gaussian(0.5, given=["x"]), observed=True)
+    return net
+
+
+def test_what_the_numba_kernels_do_not_cover_is_a_model_error_naming_the_fix():
+    net, _ = reaching_clip()
+    with pytest.raises(msp.ModelError, match="kernels='torch'"):
+        msp.compile(net, kernels="numba")   # the best method here is Rao-Blackwellised, not bootstrap
+    with pytest.raises(msp.ModelError, match="not an option"):
+        msp.compile(net, proposal="bootstrap", kernels="jax")
+    for options, named in (({"novelty": msp.inference.KLNovelty()}, "novelty"), ({"resampling": "multinomial"},
+                           "multinomial"), ({"preserve": "i"}, "preserve"), ({"qmc": True}, "qmc"),
+                           ({"device": "cuda"}, "device")):
+        with pytest.raises(msp.ModelError, match=named):
+            try:
+                msp.compile(net, proposal="bootstrap", kernels="numba", **options)
+            except msp.ModelError as error:
+                assert "kernels='torch'" in str(error) or "not a torch device" in str(error) or "cuda" in str(error)
+                raise
+    with pytest.raises(msp.ModelError, match="node 'x'.*covariance.*kernels='torch'"):
+        msp.compile(full_noise_net(), proposal="bootstrap", kernels="numba")
+    with pytest.raises(msp.ModelError, match="node '[xy]'.*Fn.*kernels='torch'"):
+        msp.compile(ar_net(with_fn=True), proposal="bootstrap", kernels="numba")
+
+
+def test_a_missing_numba_is_a_model_error_saying_what_to_install(monkeypatch):
+    monkeypatch.setitem(sys.modules, "numba", None)   # import numba now raises ImportError
+    net, _ = reaching_clip()
+    with pytest.raises(msp.ModelError, match=r"pip install motorsim-ppl\[jit\]"):
+        msp.compile(net, proposal="bootstrap", kernels="numba")
