@@ -57,118 +57,122 @@ from .plan import (
 
 
 @njit(cache=True)
-def configuration(refs, start, count, discrete, cur, prev, b, p) -> int:
-    """The joint index ``k = sum stride * value`` of a node's discrete parents at particle ``p``."""
-    k = 0
-    for i in range(start, start + count):
-        k += refs[i, 2] * discrete[prev if refs[i, 0] else cur, refs[i, 1], b, p]
-    return k
+def configurations(ops, n, refs, discrete, cur, prev, b, out) -> None:
+    """``out[p] = k``, the joint index ``sum stride * value`` of op ``n``'s discrete parents at each particle."""
+    out[:] = 0
+    for i in range(ops[n, REFS], ops[n, REFS] + ops[n, REF_COUNT]):
+        values, stride = discrete[prev if refs[i, 0] else cur, refs[i, 1], b], refs[i, 2]
+        for p in range(out.shape[0]):
+            out[p] += stride * values[p]
 
 
 @njit(cache=True)
-def real_mean(op, parents, floats, real, cur, prev, b, p, d, k) -> float:
-    """Coordinate ``d`` of ``b[k] + sum_p W_p[k] x_p`` at particle ``p``."""
-    dim = op[SIZE]
-    mean = floats[op[TABLE] + (k if op[BIAS_INDEXED] else 0) * dim + d]
-    for q in range(op[PARENTS], op[PARENTS] + op[PARENT_COUNT]):
-        source = prev if parents[q, 0] else cur
-        start, width = parents[q, 1], parents[q, 2]
-        base = parents[q, 3] + (k if parents[q, 4] else 0) * dim * width + d * width
+def linear_mean(ops, n, parents, floats, real, cur, prev, b, d, config, mean) -> None:
+    """``mean[p]``: coordinate ``d`` of ``b[k] + sum_q W_q[k] x_q`` at each particle (zero weights skipped)."""
+    dim, num = ops[n, SIZE], mean.shape[0]
+    base = ops[n, TABLE] + d
+    if ops[n, BIAS_INDEXED]:
+        for p in range(num):
+            mean[p] = floats[base + config[p] * dim]
+    else:
+        mean[:] = floats[base]
+    for q in range(ops[n, PARENTS], ops[n, PARENTS] + ops[n, PARENT_COUNT]):
+        source, start, width, offset = prev if parents[q, 0] else cur, parents[q, 1], parents[q, 2], parents[q, 3]
         for e in range(width):
-            mean += floats[base + e] * real[source, start + e, b, p]
-    return mean
+            values = real[source, start + e, b]
+            if parents[q, 4]:   # mode-indexed weights: each particle's configuration's row
+                for p in range(num):
+                    mean[p] += floats[offset + config[p] * dim * width + d * width + e] * values[p]
+                continue
+            weight = floats[offset + d * width + e]
+            if weight != 0.0:
+                for p in range(num):
+                    mean[p] += weight * values[p]
 
 
 @njit(cache=True)
 def propagate(ops, refs, parents, floats, allocated, real, discrete, cur, prev, noise, uniform, packed,
-              log_weights, b) -> bool:
+              log_weights, b, config, mean) -> bool:
     """Every op of the slice on stream ``b``; whether the stream saw evidence this frame."""
     num = log_weights.shape[1]
     seen = False
     for n in range(ops.shape[0]):
-        op = ops[n]
-        kind, target, size, source = op[KIND], op[TARGET], op[SIZE], op[SOURCE]
+        kind, target, size, source = ops[n, KIND], ops[n, TARGET], ops[n, SIZE], ops[n, SOURCE]
         if kind == SAMPLE_DISCRETE:
+            configurations(ops, n, refs, discrete, cur, prev, b, config)
+            out, draws, table = discrete[cur, target, b], uniform[source, b], ops[n, TABLE]
             for p in range(num):
-                k = configuration(refs, op[REFS], op[REF_COUNT], discrete, cur, prev, b, p)
-                discrete[cur, target, b, p] = common.discrete_value(floats, op[TABLE], size, k, uniform[source, b, p])
+                out[p] = common.discrete_value(floats, table, size, config[p], draws[p])
         elif kind == COPY_DISCRETE:
-            at = prev if op[LAG] else cur
-            for p in range(num):
-                discrete[cur, target, b, p] = discrete[at, source, b, p]
+            discrete[cur, target, b] = discrete[prev if ops[n, LAG] else cur, source, b]
         elif kind == ALLOCATED:
-            for p in range(num):
-                discrete[cur, target, b, p] = allocated[source + p]
+            discrete[cur, target, b] = allocated[source:source + num]
         elif kind == SAMPLE_REAL:
-            scales = op[SCALE]
-            for p in range(num):
-                k = configuration(refs, op[REFS], op[REF_COUNT], discrete, cur, prev, b, p)
-                row = scales + (k * size if op[SCALE_INDEXED] else 0)
-                for d in range(size):
-                    mean = real_mean(op, parents, floats, real, cur, prev, b, p, d, k)
-                    real[cur, target + d, b, p] = mean + floats[row + d] * noise[source + d, b, p]
-        elif kind == COPY_REAL:
-            at = prev if op[LAG] else cur
+            configurations(ops, n, refs, discrete, cur, prev, b, config)
             for d in range(size):
-                for p in range(num):
-                    real[cur, target + d, b, p] = real[at, source + d, b, p]
+                linear_mean(ops, n, parents, floats, real, cur, prev, b, d, config, mean)
+                out, draws = real[cur, target + d, b], noise[source + d, b]
+                if ops[n, SCALE_INDEXED]:
+                    for p in range(num):
+                        out[p] = mean[p] + floats[ops[n, SCALE] + config[p] * size + d] * draws[p]
+                else:
+                    scale = floats[ops[n, SCALE] + d]
+                    for p in range(num):
+                        out[p] = mean[p] + scale * draws[p]
+        elif kind == COPY_REAL:
+            real[cur, target:target + size, b] = real[prev if ops[n, LAG] else cur, source:source + size, b]
         elif kind == INPUT_REAL:
             for d in range(size):
-                for p in range(num):
-                    real[cur, target + d, b, p] = packed[source + d, b]
+                real[cur, target + d, b] = packed[source + d, b]
         elif kind == INPUT_DISCRETE:
-            for p in range(num):
-                discrete[cur, target, b, p] = int(packed[source, b])
+            discrete[cur, target, b] = int(packed[source, b])
         elif kind == OBSERVE_REAL:
-            seen |= observe_real(op, refs, parents, floats, real, discrete, cur, prev, packed, log_weights, b)
+            seen |= observe_real(ops, n, refs, parents, floats, real, discrete, cur, prev, packed, log_weights, b,
+                                 config, mean)
         elif kind == OBSERVE_DISCRETE:
             value = packed[source, b]
             if value >= 0:
                 seen = True
+                configurations(ops, n, refs, discrete, cur, prev, b, config)
+                start = ops[n, LOG_TABLE] + int(value)
                 for p in range(num):
-                    k = configuration(refs, op[REFS], op[REF_COUNT], discrete, cur, prev, b, p)
-                    log_weights[b, p] += floats[op[LOG_TABLE] + k * size + int(value)]
+                    log_weights[b, p] += floats[start + config[p] * size]
     return seen
 
 
 @njit(cache=True)
-def observe_real(op, refs, parents, floats, real, discrete, cur, prev, packed, log_weights, b) -> bool:
+def observe_real(ops, n, refs, parents, floats, real, discrete, cur, prev, packed, log_weights, b, config,
+                 mean) -> bool:
     """``log w += log N(z; mean, s^2)`` over the observed coordinates (less the run's constant); whether any."""
-    size, source = op[SIZE], op[SOURCE]
-    present = 0
+    size, source, num = ops[n, SIZE], ops[n, SOURCE], log_weights.shape[1]
+    indexed, scales, configs = ops[n, SCALE_INDEXED], ops[n, SCALE], ops[n, CONFIGS]
+    block = size * (configs if indexed else 1)   # the pool holds the scales, then their logs, then inverses
+    constant, seen = floats[ops[n, LOG_TABLE]], False
+    configurations(ops, n, refs, discrete, cur, prev, b, config)
+    weights = log_weights[b]
     for d in range(size):
-        if packed[source + d, b] == packed[source + d, b]:
-            present += 1
-    if present == 0:
-        return False
-    constant = floats[op[LOG_TABLE]]
-    count = 0 if op[SCALE_INDEXED] else 1
-    shared = 0.0
-    if count:   # a scale shared by every configuration: its logs summed once
-        for d in range(size):
-            if packed[source + d, b] == packed[source + d, b]:
-                shared += constant - floats[op[SCALE] + size + d]
-    for p in range(log_weights.shape[1]):
-        k = configuration(refs, op[REFS], op[REF_COUNT], discrete, cur, prev, b, p)
-        row = op[SCALE] + (0 if count else k * size)
-        total = shared
-        block = size if count else size * op[CONFIGS]
-        for d in range(size):
-            z = packed[source + d, b]
-            if z != z:
-                continue
-            difference = (z - real_mean(op, parents, floats, real, cur, prev, b, p, d, k)) * floats[row + 2 * block + d]
-            total += -0.5 * difference * difference
-            if not count:
-                total += constant - floats[row + block + d]
-        log_weights[b, p] += total
-    return True
+        z = packed[source + d, b]
+        if z != z:   # NaN: this coordinate is missing
+            continue
+        seen = True
+        linear_mean(ops, n, parents, floats, real, cur, prev, b, d, config, mean)
+        if indexed:
+            for p in range(num):
+                row = scales + config[p] * size + d
+                difference = (z - mean[p]) * floats[row + 2 * block]
+                weights[p] += constant - floats[row + block] - 0.5 * difference * difference
+        else:
+            shift, inverse = constant - floats[scales + block + d], floats[scales + 2 * block + d]
+            for p in range(num):
+                difference = (z - mean[p]) * inverse
+                weights[p] += shift - 0.5 * difference * difference
+    return seen
 
 
 @njit(cache=True)
 def frame(ops, refs, parents, floats, allocated, real, discrete, cur, prev, noise, uniform, packed, offsets,
           log_weights, weights, before, limit, keep, marginal_plan, marginal, moments, row, accumulator,
-          carried_real, ancestors, out_normaliser, out_square_sum, out_resampled) -> None:
+          carried_real, ancestors, out_normaliser, out_square_sum, out_resampled, config, mean) -> None:
     """One frame of the bootstrap filter on every stream (see the module docstring); outputs per stream."""
     streams, num = log_weights.shape
     for b in range(streams):
@@ -176,7 +180,7 @@ def frame(ops, refs, parents, floats, allocated, real, discrete, cur, prev, nois
             for p in range(num):
                 before[p] = log_weights[b, p]
         seen = propagate(ops, refs, parents, floats, allocated, real, discrete, cur, prev, noise, uniform, packed,
-                         log_weights, b)
+                         log_weights, b, config, mean)
         log_normaliser = common.normalise(log_weights, weights, b)
         if not math.isfinite(log_normaliser):
             if not keep:   # the engine raises (on_collapse="raise"): leave the stream as it is
@@ -214,7 +218,7 @@ class JitViews:
         self.uniform = {k: np.zeros((0, streams, num)) if v is None else v.numpy() for k, v in buffers.uniform.items()}
         self.offsets, self.ancestors = buffers.offsets.numpy(), buffers.ancestors.numpy()
         self.weights = np.empty((streams, num))
-        self.before = np.empty(num)
+        self.before, self.config, self.mean = np.empty(num), np.empty(num, dtype=np.int64), np.empty(num)
         self.accumulator = common.scratch_moments(program.real_size + 1)
         self.packed = np.empty((jit.packed_size, streams))
 
@@ -269,7 +273,8 @@ class JitBootstrap(FusedEngine):
               1 - prev, prev, views.noise[key], views.uniform[key], packed, views.offsets, log_weights.numpy(),
               views.weights, views.before, self.limit, self.on_collapse == "continue", self.marginal_plan,
               getattr(slabs, "packed_marginal", self.no_marginal), slabs.moments_numpy, row, views.accumulator,
-              self.program.carried_rows[0], views.ancestors, normaliser, squares, resampled)
+              self.program.carried_rows[0], views.ancestors, normaliser, squares, resampled, views.config,
+              views.mean)
         buffers.index = [prev, prev]
         buffers.resampled = buffers.flipped = buffers.sorted_ancestors = True
         if not np.isfinite(normaliser).all() and self.on_collapse == "raise":

@@ -28,29 +28,34 @@ import math
 import numpy as np
 from numba import njit
 
+# Sums may be reassociated (so LLVM vectorises them): the same bits from run to run, not those of a serial sum.
+# No "nnan"/"ninf": a collapsed stream's NaN and infinities must survive.
+REASSOCIATE = {"reassoc", "contract", "nsz", "arcp"}
+
 
 @njit(cache=True)
 def normalise(log_weights, weights, b) -> float:
     """``log Z`` of stream ``b``; its log-weights normalised in place and their exponentials into ``weights[b]``."""
     num = log_weights.shape[1]
+    row, out = log_weights[b], weights[b]
     peak = -math.inf
     for p in range(num):
-        if log_weights[b, p] > peak:
-            peak = log_weights[b, p]
+        peak = max(peak, row[p])
     if not (peak > -math.inf) or peak == math.inf:   # every weight zero (or NaN, or an infinite one)
         return -math.inf if peak == -math.inf else math.nan
     total = 0.0
     for p in range(num):
-        total += math.exp(log_weights[b, p] - peak)
-    log_normaliser = peak + math.log(total)
+        out[p] = math.exp(row[p] - peak)
+        total += out[p]
+    log_total = math.log(total)
+    inverse = 1.0 / total
     for p in range(num):
-        value = log_weights[b, p] - log_normaliser
-        log_weights[b, p] = value
-        weights[b, p] = math.exp(value)
-    return log_normaliser
+        row[p] -= peak + log_total
+        out[p] *= inverse
+    return peak + log_total
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=REASSOCIATE)
 def square_sum(weights, b) -> float:
     """``sum_p w_p^2`` of stream ``b`` (``1 / ESS``)."""
     total = 0.0
@@ -108,20 +113,31 @@ def add_marginal(marginal, b, offset, values, row, weights) -> None:
         marginal[b, offset + values[row, b, p]] += 2.0 + weights[b, p]
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=REASSOCIATE)
 def add_moments(real, b, weights, out, accumulator) -> None:
     """``out[b] = sum_p w_p y_p y_p^T`` with ``y_p = real[:, b, p]`` (the ones row last gives the means).
 
-    ``accumulator``: an ``(E + 1, E + 1)`` float64 scratch (the upper triangle is summed, then mirrored).
+    ``accumulator``: an ``(E + 1, E + 1)`` float64 scratch. Each entry of the upper triangle is one dot
+    product over the stream's contiguous rows (the ones row's products are the weighted sums).
     """
-    rows = real.shape[0]
-    accumulator[:] = 0.0
-    for p in range(weights.shape[1]):
-        w = weights[b, p]
-        for i in range(rows):
-            weighted = w * real[i, b, p]
-            for j in range(i, rows):
-                accumulator[i, j] += weighted * real[j, b, p]
+    rows, num = real.shape[0], weights.shape[1]
+    w = weights[b]
+    for i in range(rows - 1):
+        left = real[i, b]
+        for j in range(i, rows - 1):
+            right = real[j, b]
+            total = 0.0
+            for p in range(num):
+                total += w[p] * left[p] * right[p]
+            accumulator[i, j] = total
+        total = 0.0
+        for p in range(num):
+            total += w[p] * left[p]
+        accumulator[i, rows - 1] = total
+    total = 0.0
+    for p in range(num):
+        total += w[p]
+    accumulator[rows - 1, rows - 1] = total
     for i in range(rows):
         for j in range(i, rows):
             out[b, i, j] = accumulator[i, j]
