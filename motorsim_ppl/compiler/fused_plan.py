@@ -7,7 +7,8 @@ rows, noise scales as floats where they are shared. The engine
 (``inference/fused.py``) only runs them. Planned forms: Table, Persist,
 Sticky, Gaussian, LinearGaussian, Attractor, Kinematic (full-covariance and
 zero noise: ``fused_noise.py``); any other CPD (``Fn``) is called on the batched
-parents (``fused_callable.py``).
+parents (``fused_callable.py``). The optimal proposal's and the Rao-Blackwellised filter's Gaussian
+block is planned by ``block_plan.py``.
 
 Shapes: values component-major, real ``(D, B, P)``, discrete ``(B, P)``; an
 observed real value ``(D, B, 1)``, a discrete one ``(B, 1)``.
@@ -24,8 +25,8 @@ from ..graph import cpd as cpds
 from ..graph.dbn import DBN
 from ..graph.spaces import Discrete, Real
 from ..inference.fused import FusedProgram, FusedSlice
-from ..inference.fused_block import GaussianBlock
 from ..inference.fused_buffers import Workspace, is_large
+from .block_plan import plan_blocks
 from .fused_callable import callable_kernels
 from .fused_noise import full_noise_kernels, shared_factor
 from .observations import ObservationChecker
@@ -430,8 +431,7 @@ def plan_program(net: DBN, num_particles: int, allocation=None, dtype=torch.floa
     blocks, values_dtype = (None, None), dtype
     if method != "bootstrap":
         size = max((stop for _, stop in real_slots.values()), default=0)
-        blocks = tuple(plan_block(net, order, first, spaces, real_slots, constants, size, carried_rows[0])
-                       for order, first in ((structure.slice0, True), (structure.step_order, False)))
+        blocks = plan_blocks(net, structure, spaces, real_slots, constants, size, carried_rows[0], method)
         values_dtype = torch.float64 if method == "rao_blackwell" else dtype
     return FusedProgram(
         real_slots=real_slots, discrete_slots={n: j for j, n in enumerate(discrete)}, constants=constants,
@@ -450,87 +450,3 @@ def _block_inputs(net: DBN, spaces, structure) -> set:
     inputs = {n for n in structure.inputs if isinstance(spaces[n], Real)}
     return {ref.name for node in net.nodes.values() if isinstance(node.space, Real) and not node.input
             for cpd in (node.init, node.cpd) if cpd is not None for ref in cpd.parents if ref.name in inputs}
-
-
-def plan_block(net: DBN, order, first: bool, spaces, real_slots, constants, size: int,
-               carried: int = 0) -> GaussianBlock:
-    """The slice's real nodes as ``y = A x_prev + b[k] + e`` (``GaussianBlock``), or ``ModelError`` naming why not.
-
-    ``y = M y + C x_prev + c[k] + e`` from every node's ``linear_form`` at each configuration ``k``
-    of the block's discrete parents; ``(I - M)`` is unit lower-triangular in topological order, so
-    ``A = (I - M)^-1 C``, ``b = (I - M)^-1 c``, ``Q = (I - M)^-1 diag(noise) (I - M)^-T``. The
-    weights and noise must not depend on ``k`` (then the covariance is shared by every particle).
-    """
-    block = [n for n in order if isinstance(spaces[n], Real) and not net.nodes[n].input]
-    cpds_ = {n: (net.nodes[n].slice0_cpd() if first else net.nodes[n].step_cpd()).cast(torch.float64) for n in block}
-    layout, start = {}, 0
-    for name in block:
-        layout[name], start = slice(start, start + spaces[name].dim), start + spaces[name].dim
-    refs = []
-    for name in block:
-        for ref in cpds_[name].parents:
-            if isinstance(spaces[ref.name], Discrete) and ref.name not in constants and ref not in refs:
-                refs.append(ref)
-    cards = [spaces[r.name].card for r in refs]
-    count = math.prod(cards)
-    grid = torch.arange(count)
-    values, stride = {}, count
-    for ref, card in zip(refs, cards):
-        stride //= card
-        values[ref] = (grid // stride) % card
-    M, C = torch.zeros(start, start, dtype=torch.float64), torch.zeros(start, size, dtype=torch.float64)
-    offsets, noise = torch.zeros(count, start, dtype=torch.float64), torch.zeros(start, dtype=torch.float64)
-    for name in block:
-        cpd, rows = cpds_[name], layout[name]
-        parents = [values.get(ref, torch.zeros(count, dtype=torch.long)) if isinstance(spaces[ref.name], Discrete)
-                   else torch.zeros(count, spaces[ref.name].dim, dtype=torch.float64) for ref in cpd.parents]
-        form = cpd.linear_form(parents)
-        dim = spaces[name].dim
-        scale = form.scale.expand(count, dim)
-        if form.noise_factor is not None or not bool((scale > 0).all()) or not bool((scale == scale[:1]).all()):
-            raise ModelError(f"node {name!r}: the block kernels need positive independent noise shared by every "
-                             f"configuration")
-        noise[rows] = scale[0] ** 2
-        offsets[:, rows] = form.bias.expand(count, dim)
-        for index, weight in form.weights.items():
-            ref = cpd.parents[index]
-            weight = weight.expand(count, dim, spaces[ref.name].dim)
-            if not bool((weight == weight[:1]).all()):
-                raise ModelError(f"node {name!r}: its weight on {ref!s} depends on a discrete parent")
-            if ref.lag == 0 and ref.name in layout:
-                M[rows, layout[ref.name]] = weight[0]
-            elif ref.name in real_slots:
-                a, b = real_slots[ref.name]
-                C[rows, a:b] = weight[0]
-            else:
-                raise ModelError(f"node {name!r} reads {ref!s}, which is not a latent real node")
-    eye = torch.eye(start, dtype=torch.float64)
-    inverse = torch.linalg.solve_triangular(eye - M, eye, upper=False, unitriangular=True)
-    observed = [n for n in block if net.nodes[n].observed]
-    latent_positions = [i for n in block if n not in observed for i in range(layout[n].start, layout[n].stop)]
-    observed_positions = [i for n in observed for i in range(layout[n].start, layout[n].stop)]
-    latent_rows = [row for n in block if n not in observed for row in range(*real_slots[n])]
-    config = _block_rows(refs, cards)
-    return GaussianBlock(A=(inverse @ C).numpy(), offsets=(inverse @ offsets.T).numpy(),
-                         Q=(inverse @ torch.diag(noise) @ inverse.T).numpy(),
-                         noise_factor=(inverse * noise.sqrt()).numpy(), latent=np.asarray(latent_positions,
-                         dtype=np.int64), observed=np.asarray(observed_positions, dtype=np.int64),
-                         latent_rows=latent_rows, observations=[(n, spaces[n].dim) for n in observed],
-                         config=config, size=size, carried=carried)
-
-
-def _block_rows(refs, cards):
-    """``fn(current, previous) -> (B, P)`` joint index of the discrete parents ``refs`` (``None`` for none)."""
-    if not refs:
-        return None
-    lookups = [_lookup(ref) for ref in refs]
-    strides = [math.prod(cards[i + 1:]) for i in range(len(refs))]
-
-    def row(current, previous):
-        value = lookups[0](current, previous)
-        value = value * strides[0] if strides[0] != 1 else value
-        for fn, stride in zip(lookups[1:], strides[1:]):
-            value = torch.add(value, fn(current, previous), alpha=stride)
-        return value
-
-    return row
