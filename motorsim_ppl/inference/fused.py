@@ -245,6 +245,11 @@ class FusedEngine:
                                            torch.zeros(streams, dtype=torch.float64, device=device)) + increment,
                              generator_state=generator.get_state(), summary=slabs, info=info)
 
+    @staticmethod
+    def distinct_of(buffers, ancestors, sorted_ancestors: bool) -> torch.Tensor:
+        """How many different parents each stream's ancestors ``(B, P)`` name this frame: ``(B,)``."""
+        return buffers.distinct_sorted(ancestors) if sorted_ancestors else distinct_parents(ancestors)
+
     def make_slabs(self, frames: int, streams: int, start: int = 0):
         """Where a run (``frames``) or a step (1) writes its summaries (``fused_state.summary_slabs``)."""
         return summary_slabs(self.program, frames, streams, start=start)
@@ -303,8 +308,7 @@ class FusedEngine:
                 ancestors = track.hosts if ancestors is None else torch.gather(track.hosts, 1, ancestors)
                 sorted_ancestors = False
             if ancestors is not None and lineage is None:
-                record["distinct"][:, t] = buffers.distinct_sorted(ancestors) if sorted_ancestors \
-                    else distinct_parents(ancestors)
+                record["distinct"][:, t] = self.distinct_of(buffers, ancestors, sorted_ancestors)
             elif ancestors is not None:   # kept for the diagnostics' count of distinct parents
                 if lineage_numpy is not None and ancestors is buffers.ancestors:
                     np.copyto(lineage_numpy[t, 0], buffers.ancestors_numpy)

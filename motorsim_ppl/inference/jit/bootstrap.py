@@ -58,36 +58,59 @@ from .plan import (
 
 @njit(cache=True)
 def configurations(ops, n, refs, discrete, cur, prev, b, out) -> None:
-    """``out[p] = k``, the joint index ``sum stride * value`` of op ``n``'s discrete parents at each particle."""
-    out[:] = 0
+    """``out[p] = k``, the joint index ``sum stride * value`` of op ``n``'s discrete parents at each particle. A real
+    op without discrete parents leaves it as it is (its tables have one row, read without ``k``); a discrete one
+    gets row 0."""
+    if ops[n, REF_COUNT] == 0 and (ops[n, KIND] == SAMPLE_DISCRETE or ops[n, KIND] == OBSERVE_DISCRETE):
+        out[:] = 0
+        return
+    first = True
     for i in range(ops[n, REFS], ops[n, REFS] + ops[n, REF_COUNT]):
         values, stride = discrete[prev if refs[i, 0] else cur, refs[i, 1], b], refs[i, 2]
-        for p in range(out.shape[0]):
-            out[p] += stride * values[p]
+        if first:
+            for p in range(out.shape[0]):
+                out[p] = stride * values[p]
+            first = False
+        else:
+            for p in range(out.shape[0]):
+                out[p] += stride * values[p]
 
 
 @njit(cache=True)
 def linear_mean(ops, n, parents, floats, real, cur, prev, b, d, config, mean) -> None:
-    """``mean[p]``: coordinate ``d`` of ``b[k] + sum_q W_q[k] x_q`` at each particle (zero weights skipped)."""
+    """``mean[p]``: coordinate ``d`` of ``b[k] + sum_q W_q[k] x_q`` at each particle (zero weights skipped; a shared
+    bias is folded into the first product's pass)."""
     dim, num = ops[n, SIZE], mean.shape[0]
     base = ops[n, TABLE] + d
+    pending = math.nan   # a shared bias not yet written
     if ops[n, BIAS_INDEXED]:
         for p in range(num):
             mean[p] = floats[base + config[p] * dim]
     else:
-        mean[:] = floats[base]
+        pending = floats[base]
     for q in range(ops[n, PARENTS], ops[n, PARENTS] + ops[n, PARENT_COUNT]):
         source, start, width, offset = prev if parents[q, 0] else cur, parents[q, 1], parents[q, 2], parents[q, 3]
         for e in range(width):
             values = real[source, start + e, b]
             if parents[q, 4]:   # mode-indexed weights: each particle's configuration's row
+                if pending == pending:
+                    mean[:] = pending
+                    pending = math.nan
                 for p in range(num):
                     mean[p] += floats[offset + config[p] * dim * width + d * width + e] * values[p]
                 continue
             weight = floats[offset + d * width + e]
-            if weight != 0.0:
+            if weight == 0.0:
+                continue
+            if pending == pending:
+                for p in range(num):
+                    mean[p] = pending + weight * values[p]
+                pending = math.nan
+            else:
                 for p in range(num):
                     mean[p] += weight * values[p]
+    if pending == pending:
+        mean[:] = pending
 
 
 @njit(cache=True)
@@ -171,39 +194,48 @@ def observe_real(ops, n, refs, parents, floats, real, discrete, cur, prev, packe
 
 @njit(cache=True)
 def frame(ops, refs, parents, floats, allocated, real, discrete, cur, prev, noise, uniform, packed, offsets,
-          log_weights, weights, before, limit, keep, marginal_plan, marginal, moments, row, accumulator,
-          carried_real, ancestors, out_normaliser, out_square_sum, out_resampled, config, mean) -> None:
-    """One frame of the bootstrap filter on every stream (see the module docstring); outputs per stream."""
+          log_weights, weights, before, limit, keep, marginal_plan, marginal, moments, carried_real, ancestors,
+          out_normaliser, out_square_sum, out_resampled, out_distinct, config, mean, bits, lanes) -> None:
+    """One frame of the bootstrap filter on every stream (see the module docstring); outputs per stream.
+
+    ``weights``, ``before``, ``config``, ``mean``, ``bits``: ``(P,)`` scratch, ``lanes`` ``(4, K)``; ``marginal``
+    ``(B, K)`` and ``moments`` ``(B, E + 1, E + 1)``: this frame's rows of the summaries (``moments`` empty
+    without real latents).
+    """
     streams, num = log_weights.shape
     for b in range(streams):
+        row = log_weights[b]
         if keep:
-            for p in range(num):
-                before[p] = log_weights[b, p]
+            before[:] = row
         seen = propagate(ops, refs, parents, floats, allocated, real, discrete, cur, prev, noise, uniform, packed,
                          log_weights, b, config, mean)
-        log_normaliser = common.normalise(log_weights, weights, b)
+        log_normaliser, squares = common.normalise(row, weights, bits)
         if not math.isfinite(log_normaliser):
             if not keep:   # the engine raises (on_collapse="raise"): leave the stream as it is
-                out_normaliser[b], out_square_sum[b], out_resampled[b] = log_normaliser, math.nan, False
-                common.identity(ancestors, b)
+                out_normaliser[b], out_square_sum[b], out_resampled[b], out_distinct[b] = log_normaliser, \
+                    math.nan, False, num
+                common.identity(ancestors[b])
                 continue
-            log_normaliser = -math.inf   # on_collapse="continue": the weights from before the frame
+            log_normaliser, squares = -math.inf, 0.0   # on_collapse="continue": the weights from before the frame
+            row[:] = before
             for p in range(num):
-                log_weights[b, p] = before[p]
-                weights[b, p] = math.exp(before[p])
+                weights[p] = math.exp(before[p])
+                squares += weights[p] * weights[p]
         for j in range(marginal_plan.shape[0]):
-            common.add_marginal(marginal[row], b, marginal_plan[j, 0], discrete[cur], marginal_plan[j, 1], weights)
+            common.add_marginal(marginal[b], marginal_plan[j, 0], discrete[cur, marginal_plan[j, 1], b], weights,
+                                lanes[:, :marginal_plan[j, 2]])
         if moments.shape[0]:
-            common.add_moments(real[cur], b, weights, moments[row], accumulator)
-        squares = common.square_sum(weights, b)
+            common.add_moments(real[cur], b, weights, moments[b])
         resample = seen and squares > limit
+        distinct = num
         if resample:
-            common.resample_stream(weights, log_weights, b, offsets[b, 0], ancestors)
+            distinct = common.resample_stream(weights, row, offsets[b, 0], ancestors[b])
         else:
-            common.identity(ancestors, b)
-        common.gather_rows(real[cur], real[prev], carried_real, b, ancestors)
-        common.gather_rows(discrete[cur], discrete[prev], discrete.shape[1], b, ancestors)
-        out_normaliser[b], out_square_sum[b], out_resampled[b] = log_normaliser, squares, resample
+            common.identity(ancestors[b])
+        common.gather_rows(real[cur], real[prev], carried_real, b, ancestors[b])
+        common.gather_rows(discrete[cur], discrete[prev], discrete.shape[1], b, ancestors[b])
+        out_normaliser[b], out_square_sum[b], out_resampled[b], out_distinct[b] = log_normaliser, squares, \
+            resample, distinct
 
 
 class JitViews:
@@ -217,9 +249,13 @@ class JitViews:
         self.noise = {k: empty if v is None else v.numpy() for k, v in buffers.noise.items()}
         self.uniform = {k: np.zeros((0, streams, num)) if v is None else v.numpy() for k, v in buffers.uniform.items()}
         self.offsets, self.ancestors = buffers.offsets.numpy(), buffers.ancestors.numpy()
-        self.weights = np.empty((streams, num))
-        self.before, self.config, self.mean = np.empty(num), np.empty(num, dtype=np.int64), np.empty(num)
-        self.accumulator = common.scratch_moments(program.real_size + 1)
+        self.weights, self.before, self.mean = np.empty(num), np.empty(num), np.empty(num)
+        self.config, self.bits = np.empty(num, dtype=np.int64), np.empty(num, dtype=np.int64)
+        self.distinct = torch.empty(streams, dtype=torch.long)   # this frame's distinct parents per stream
+        size = program.real_size + 1
+        self.no_moments = np.zeros((0, size, size), dtype=self.real.dtype)
+        self.no_marginal = np.zeros((streams, 0))
+        self.lanes = np.zeros((4, max((card for _, _, card, _ in jit.marginals), default=1)))
         self.packed = np.empty((jit.packed_size, streams))
 
 
@@ -234,13 +270,8 @@ class JitBootstrap(FusedEngine):
                  on_collapse: str = "raise"):
         super().__init__(jit.fused, num_particles, ess_threshold, seed, on_collapse=on_collapse)
         self.jit = jit
-        self.marginal_plan = np.asarray([[offset, row] for _, offset, _, row in jit.marginals],
-                                        dtype=np.int64).reshape(-1, 2)
-        size = self.program.real_size + 1
-        self.no_moments = np.zeros((0, 0, 0, 0), dtype=np.float32 if self.program.dtype == torch.float32
-                                   else np.float64)
-        self.no_marginal = np.zeros((0, 0, 0))
-        self.moment_rows = size
+        self.marginal_plan = np.asarray([[offset, row, card] for _, offset, card, row in jit.marginals],
+                                        dtype=np.int64).reshape(-1, 3)
 
     def make_slabs(self, frames: int, streams: int, start: int = 0) -> Slabs:
         """The summaries' slabs with every discrete marginal a view of one ``(T, B, K)`` array (the kernel's)."""
@@ -251,8 +282,12 @@ class JitBootstrap(FusedEngine):
         moments = torch.zeros(frames, streams, size, size, dtype=program.dtype) if program.real_dims else None
         slabs = Slabs(marginal, moments, frames, streams, start, None)
         slabs.packed_marginal = packed.numpy()
-        slabs.moments_numpy = moments.numpy() if moments is not None else self.no_moments
+        slabs.moments_numpy = moments.numpy() if moments is not None else None
         return slabs
+
+    def distinct_of(self, buffers, ancestors, sorted_ancestors: bool) -> torch.Tensor:
+        """The kernel counted each stream's distinct parents as it drew them (``common.systematic``)."""
+        return buffers.jit_views.distinct
 
     def advance(self, buffers, t, data, log_weights, generator, slabs, row, track=None):
         """One frame on every stream by ``frame`` (one numba call); returns what ``FusedEngine.advance`` does."""
@@ -266,15 +301,15 @@ class JitBootstrap(FusedEngine):
         buffers.offsets.uniform_(generator=generator)
         packed = self.pack(views.packed, data)
         streams = log_weights.shape[0]
-        normaliser = np.empty(streams)
-        squares = np.empty(streams)
+        normaliser, squares = np.empty(streams), np.empty(streams)
         resampled = np.empty(streams, dtype=np.bool_)
+        moments = slabs.moments_numpy[row] if slabs.moments_numpy is not None else views.no_moments
+        marginal = slabs.packed_marginal[row] if self.jit.marginals else views.no_marginal
         frame(part.ops, part.refs, part.parents, part.floats, part.allocated.reshape(-1), views.real, views.discrete,
               1 - prev, prev, views.noise[key], views.uniform[key], packed, views.offsets, log_weights.numpy(),
-              views.weights, views.before, self.limit, self.on_collapse == "continue", self.marginal_plan,
-              getattr(slabs, "packed_marginal", self.no_marginal), slabs.moments_numpy, row, views.accumulator,
-              self.program.carried_rows[0], views.ancestors, normaliser, squares, resampled, views.config,
-              views.mean)
+              views.weights, views.before, self.limit, self.on_collapse == "continue", self.marginal_plan, marginal,
+              moments, self.program.carried_rows[0], views.ancestors, normaliser, squares, resampled,
+              views.distinct.numpy(), views.config, views.mean, views.bits, views.lanes)
         buffers.index = [prev, prev]
         buffers.resampled = buffers.flipped = buffers.sorted_ancestors = True
         if not np.isfinite(normaliser).all() and self.on_collapse == "raise":

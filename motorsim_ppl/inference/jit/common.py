@@ -1,25 +1,28 @@
 """What every method's compiled kernels share, per stream: normalisation, resampling, CDF sampling, summaries.
 
-Each function works on one stream ``b`` of the planned engine's buffers (``fused_buffers.Buffers``'
-layout: values component-major, real ``(E + 1, B, P)`` with the ones row last, discrete ``(N, B, P)``
-int64; log-weights ``(B, P)`` float64), so a method's frame kernel runs a stream from propagation to
-resampling while its particles are in cache. All are ``@njit(cache=True)``: the first call ever compiles
-them (seconds), later processes load them from ``__pycache__``. They are single-threaded: the engine's
-torch generator draws the frame's normals and uniforms, these only read them.
+A method's frame kernel runs one stream ``b`` at a time from propagation to resampling while its
+particles are in cache, on the planned engine's buffers (``fused_buffers.Buffers``' layout: values
+component-major, real ``(E + 1, B, P)`` with the ones row last, discrete ``(N, B, P)`` int64), so these
+take a stream's rows as 1-D views (``log_weights[b]``, a ``(P,)`` weights scratch) or the 3-D values
+with ``b``. All are ``@njit(cache=True)``: the first call ever compiles them (seconds), later processes
+load them from ``__pycache__``. They are single-threaded: the engine's torch generator draws the
+frame's normals and uniforms, these only read them.
 
 The math, per stream with log-weights ``l_p``:
 
-* ``normalise``: ``m = max_p l_p``, ``log Z = m + log sum_p exp(l_p - m)``, ``l_p -= log Z``, ``w_p = exp l_p``;
-  a collapsed stream (``m = -inf``, or NaN) returns ``log Z`` non-finite and leaves its weights alone.
+* ``normalise``: ``m = max_p l_p``, ``log Z = m + log sum_p exp(l_p - m)``, ``l_p -= log Z``, ``w_p = exp l_p``,
+  and ``sum_p w_p^2`` (``1 / ESS``); a collapsed stream (``m = -inf``, or NaN) returns ``log Z`` non-finite
+  and leaves its weights alone.
 * ``systematic``: ancestors ``a_j = #{k < P - 1 : C_k <= (j + U) / P}`` with ``C`` the CDF of ``w`` (the
-  grid of ``resampling.systematic``; round-off at the top lands on the last particle), one merge pass.
+  grid of ``resampling.systematic``; round-off at the top lands on the last particle), one merge pass;
+  it returns how many distinct parents were drawn.
 * ``discrete_value``: a row-offset flat CDF (``compiler/fused_plan.discrete_kernels``' layout: row ``r``
   spans ``[2 r, 2 r + 1.5]``, entries from the last value with mass on set to ``2 r + 1.5``) searched for
   the first entry above ``u + 2 r``: the value ``k`` with ``C_{r, k-1} <= u < C_{r, k}``.
 * ``add_marginal``: ``2 n_k + m_k`` per value (``n_k`` particles, mass ``m_k``: ``fused_state.Slabs``).
 * ``add_moments``: ``sum_p w_p y_p y_p^T`` over the real rows and the ones row, accumulated in float64.
 
-Shapes: ``B`` streams, ``P`` particles, ``E`` real rows; ``weights`` ``(B, P)`` float64.
+Shapes: ``B`` streams, ``P`` particles, ``E`` real rows; weights ``(P,)`` float64 per stream.
 """
 from __future__ import annotations
 
@@ -33,62 +36,97 @@ from numba import njit
 REASSOCIATE = {"reassoc", "contract", "nsz", "arcp"}
 
 
-@njit(cache=True)
-def normalise(log_weights, weights, b) -> float:
-    """``log Z`` of stream ``b``; its log-weights normalised in place and their exponentials into ``weights[b]``."""
-    num = log_weights.shape[1]
-    row, out = log_weights[b], weights[b]
-    peak = -math.inf
-    for p in range(num):
-        peak = max(peak, row[p])
-    if not (peak > -math.inf) or peak == math.inf:   # every weight zero (or NaN, or an infinite one)
-        return -math.inf if peak == -math.inf else math.nan
-    total = 0.0
-    for p in range(num):
-        out[p] = math.exp(row[p] - peak)
-        total += out[p]
-    log_total = math.log(total)
-    inverse = 1.0 / total
-    for p in range(num):
-        row[p] -= peak + log_total
-        out[p] *= inverse
-    return peak + log_total
+# exp(y) = 2^k e^r, k = round(y / log 2), r = y - k log 2 (Cody-Waite: log 2 in two parts), |r| <= log(2) / 2,
+# e^r by its Taylor polynomial of degree 12 (remainder < 2e-16 relative): within ~2e-15 of math.exp, and a loop
+# LLVM vectorises (math.exp is a libm call per particle: 3.4x slower at 500 particles).
+LOG2E, LN2_HIGH, LN2_LOW = 1.4426950408889634, 0.6931471803691238, 1.9082149292705877e-10
+EXP_FLOOR = -700.0   # exp(y) below it is taken as 0 (the weights are relative to the peak's 1)
+TAYLOR = tuple(1.0 / math.factorial(i) for i in range(13))
 
 
 @njit(cache=True, fastmath=REASSOCIATE)
-def square_sum(weights, b) -> float:
-    """``sum_p w_p^2`` of stream ``b`` (``1 / ESS``)."""
+def exp_below_peak(log_weights, peak, weights, bits) -> float:
+    """``weights[p] = exp(log_weights[p] - peak)`` for log-weights at most ``peak``; returns their sum.
+
+    ``bits``: an int64 ``(P,)`` scratch holding ``2^k`` as IEEE bits (0, the float 0, below ``EXP_FLOOR``).
+    """
+    c = TAYLOR
+    for p in range(log_weights.shape[0]):
+        y = log_weights[p] - peak
+        keep = y > EXP_FLOOR
+        y = max(y, EXP_FLOOR)
+        k = math.floor(y * LOG2E + 0.5)
+        r = (y - k * LN2_HIGH) - k * LN2_LOW
+        q = c[12]
+        for i in range(11, -1, -1):
+            q = q * r + c[i]
+        weights[p] = q
+        bits[p] = (np.int64(k) + 1023) << 52 if keep else 0
+    scale = bits.view(np.float64)
     total = 0.0
-    for p in range(weights.shape[1]):
-        total += weights[b, p] * weights[b, p]
+    for p in range(log_weights.shape[0]):
+        weights[p] *= scale[p]
+        total += weights[p]
     return total
 
 
+@njit(cache=True, fastmath=REASSOCIATE)
+def normalise(log_weights, weights, bits):
+    """``(log Z, sum w^2)`` of one stream; its log-weights ``(P,)`` normalised in place, ``w`` into ``weights``
+    (``bits``: an int64 ``(P,)`` scratch for ``exp_below_peak``)."""
+    num = log_weights.shape[0]
+    peak = -math.inf
+    for p in range(num):
+        peak = max(peak, log_weights[p])
+    if not (peak > -math.inf) or peak == math.inf:   # every weight zero (or NaN, or an infinite one)
+        return (-math.inf if peak == -math.inf else math.nan), math.nan
+    total = exp_below_peak(log_weights, peak, weights, bits)
+    shift, inverse, squares = peak + math.log(total), 1.0 / total, 0.0
+    for p in range(num):
+        log_weights[p] -= shift
+        weights[p] *= inverse
+        squares += weights[p] * weights[p]
+    return shift, squares
+
+
 @njit(cache=True)
-def systematic(weights, b, offset, ancestors) -> None:
-    """Systematic ancestors of stream ``b`` into ``ancestors[b]``, for the uniform ``offset`` in ``[0, 1)``."""
-    num = weights.shape[1]
-    k, cdf = 0, weights[b, 0]
+def systematic(weights, offset, ancestors) -> int:
+    """Systematic ancestors ``(P,)`` for the uniform ``offset`` in ``[0, 1)``; how many distinct parents."""
+    num = weights.shape[0]
+    k, cdf, distinct, last = 0, weights[0], 0, -1
     for j in range(num):
         point = (j + offset) / num
         while k < num - 1 and cdf <= point:
             k += 1
-            cdf += weights[b, k]
-        ancestors[b, j] = k
+            cdf += weights[k]
+        ancestors[j] = k
+        if k != last:
+            distinct += 1
+            last = k
+    return distinct
 
 
 @njit(cache=True)
-def identity(ancestors, b) -> None:
-    for j in range(ancestors.shape[1]):
-        ancestors[b, j] = j
+def resample_stream(weights, log_weights, offset, ancestors) -> int:
+    """Systematic resampling of one stream: ancestors, log-weights ``-log P``; how many distinct parents."""
+    distinct = systematic(weights, offset, ancestors)
+    log_weights[:] = -math.log(log_weights.shape[0])
+    return distinct
+
+
+@njit(cache=True)
+def identity(ancestors) -> None:
+    for j in range(ancestors.shape[0]):
+        ancestors[j] = j
 
 
 @njit(cache=True)
 def gather_rows(source, target, rows, b, ancestors) -> None:
-    """``target[r, b, j] = source[r, b, ancestors[b, j]]`` for the first ``rows`` rows."""
+    """``target[r, b, j] = source[r, b, ancestors[j]]`` for the first ``rows`` rows of stream ``b``."""
     for r in range(rows):
-        for j in range(ancestors.shape[1]):
-            target[r, b, j] = source[r, b, ancestors[b, j]]
+        values, out = source[r, b], target[r, b]
+        for j in range(ancestors.shape[0]):
+            out[j] = values[ancestors[j]]
 
 
 @njit(cache=True)
@@ -107,56 +145,42 @@ def discrete_value(flat, start, card, row, u) -> int:
 
 
 @njit(cache=True)
-def add_marginal(marginal, b, offset, values, row, weights) -> None:
-    """``marginal[b, offset + k] += 2 + w_p`` for each particle ``p`` of stream ``b`` with value ``k``."""
-    for p in range(weights.shape[1]):
-        marginal[b, offset + values[row, b, p]] += 2.0 + weights[b, p]
+def add_marginal(marginal, offset, values, weights, lanes) -> None:
+    """``marginal[offset + k] += 2 + w_p`` for each particle ``p`` with value ``k`` (one stream's rows).
+
+    ``lanes``: a ``(4, K)`` float64 scratch: four interleaved partial sums, so consecutive particles with the
+    same value do not wait on each other's add (a few values, many particles).
+    """
+    num, card = weights.shape[0], lanes.shape[1]
+    lanes[:] = 0.0
+    for p in range(num):
+        lanes[p & 3, values[p]] += 2.0 + weights[p]
+    for k in range(card):
+        marginal[offset + k] += (lanes[0, k] + lanes[1, k]) + (lanes[2, k] + lanes[3, k])
 
 
 @njit(cache=True, fastmath=REASSOCIATE)
-def add_moments(real, b, weights, out, accumulator) -> None:
-    """``out[b] = sum_p w_p y_p y_p^T`` with ``y_p = real[:, b, p]`` (the ones row last gives the means).
-
-    ``accumulator``: an ``(E + 1, E + 1)`` float64 scratch. Each entry of the upper triangle is one dot
-    product over the stream's contiguous rows (the ones row's products are the weighted sums).
-    """
-    rows, num = real.shape[0], weights.shape[1]
-    w = weights[b]
+def add_moments(real, b, weights, out) -> None:
+    """``out = sum_p w_p y_p y_p^T`` ``(E + 1, E + 1)`` with ``y_p = real[:, b, p]`` (the ones row last gives the
+    means): each entry of the upper triangle one dot product over the stream's contiguous rows."""
+    rows, num = real.shape[0], weights.shape[0]
     for i in range(rows - 1):
         left = real[i, b]
         for j in range(i, rows - 1):
             right = real[j, b]
             total = 0.0
             for p in range(num):
-                total += w[p] * left[p] * right[p]
-            accumulator[i, j] = total
+                total += weights[p] * left[p] * right[p]
+            out[i, j] = out[j, i] = total
         total = 0.0
         for p in range(num):
-            total += w[p] * left[p]
-        accumulator[i, rows - 1] = total
+            total += weights[p] * left[p]
+        out[i, rows - 1] = out[rows - 1, i] = total
     total = 0.0
     for p in range(num):
-        total += w[p]
-    accumulator[rows - 1, rows - 1] = total
-    for i in range(rows):
-        for j in range(i, rows):
-            out[b, i, j] = accumulator[i, j]
-            out[b, j, i] = accumulator[i, j]
+        total += weights[p]
+    out[rows - 1, rows - 1] = total
 
 
-@njit(cache=True)
-def resample_stream(weights, log_weights, b, offset, ancestors) -> None:
-    """Systematic resampling of stream ``b``: ancestors, and log-weights ``-log P``."""
-    systematic(weights, b, offset, ancestors)
-    level = -math.log(log_weights.shape[1])
-    for p in range(log_weights.shape[1]):
-        log_weights[b, p] = level
-
-
-def scratch_moments(rows: int) -> np.ndarray:
-    """The ``(E + 1, E + 1)`` float64 accumulator ``add_moments`` sums into."""
-    return np.zeros((rows, rows), dtype=np.float64)
-
-
-__all__ = ["add_marginal", "add_moments", "discrete_value", "gather_rows", "identity", "normalise",
-           "resample_stream", "scratch_moments", "square_sum", "systematic"]
+__all__ = ["exp_below_peak", "add_marginal", "add_moments", "discrete_value", "gather_rows", "identity", "normalise",
+           "resample_stream", "systematic"]
