@@ -267,7 +267,8 @@ def single_stream(repeats: int) -> dict:
     return out
 
 
-ACCEPTANCE = ("default", "bootstrap", "optimal", "optimal_iid", "rao_blackwell", "rao_blackwell_novelty")
+ACCEPTANCE = ("default", "bootstrap", "bootstrap_numba", "optimal", "optimal_iid", "rao_blackwell",
+              "rao_blackwell_novelty")
 
 
 def contender_options(name: str) -> dict:
@@ -276,6 +277,8 @@ def contender_options(name: str) -> dict:
         return {}
     if name == "rao_blackwell_novelty":
         return {"rao_blackwellize": True, "novelty": msp.inference.KLNovelty()}
+    if name.endswith("_numba"):   # the opt-in compiled kernels (inference/jit/), their compile time in jit_compile()
+        return {**method_options(name[:-len("_numba")]), "kernels": "numba"}
     return method_options(name)
 
 
@@ -302,16 +305,28 @@ def acceptance(repeats: int) -> dict:
             "planning_ms": {name: planning_ms(targets, particles, contender_options(name)) for name in ACCEPTANCE},
             "speedup_vs_pyro": {name: seconds["pyro"] / seconds[name] for name in ACCEPTANCE},
             "cpu_speedup_vs_pyro": {name: cpu["pyro"] / cpu[name] for name in ACCEPTANCE},
-            "cold_start": in_subprocess({"cold_start": True}, 1)}
+            "cold_start": in_subprocess({"cold_start": True}, 1), "jit_compile": jit_compile()}
 
 
-def cold_start() -> dict:
+def jit_compile() -> dict:
+    """``kernels="numba"``'s one-time cost, each in a fresh process: the first compile ever (an empty numba cache:
+    numba compiles the kernels) and a warm start (the cache that run left: numba loads them), as ``cold_start``."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as cache:
+        environment = {**os.environ, "NUMBA_CACHE_DIR": cache}
+        return {label: in_subprocess({"cold_start": True, "kernels": "numba"}, 1, environment)
+                for label in ("first_ever", "cached")}
+
+
+def cold_start(kernels: str = "torch") -> dict:
     """In a fresh process (torch and the package imported): ``msp.compile`` of the reaching model plus its first
     ``run``, the one-time costs included."""
     targets = demonstrators.layout(5)
     z = clips(targets, 1, seed=5)
     start = time.perf_counter()
-    smc = msp.compile(reaching.build(targets, **PARAMS), particles=500, seed=0)
+    options = {} if kernels == "torch" else {"proposal": "bootstrap", "kernels": kernels}
+    smc = msp.compile(reaching.build(targets, **PARAMS), particles=500, seed=0, **options)
     compiled = time.perf_counter()
     smc.run(observations(z))
     done = time.perf_counter()
@@ -343,7 +358,10 @@ def batched(streams: int, repeats: int) -> dict:
     """(b): ``streams`` x 500 particles in one run; particle-steps per second over the RNG bound's rate."""
     targets, particles = demonstrators.layout(5), 500
     z = clips(targets, streams, seed=1)
+    numba = msp.compile(reaching.build(targets, **PARAMS), particles=particles, seed=0, proposal="bootstrap",
+                        kernels="numba")
     fns = {"ours": ours_fn(targets, z, particles), "fused": ours_fn(targets, z, particles, backend="fused"),
+           "fused_numba": lambda: numba.run(observations(z)),
            "rao_blackwell": ours_fn(targets, z, particles, "rao_blackwell", backend="fused"),
            "naive_torch": naive_fn(targets, z, particles), "rng_call_size": rng_at_call_size_fn(streams, particles),
            "rng_chunked": rng_chunked_fn(streams, particles)}
@@ -362,6 +380,8 @@ def batched(streams: int, repeats: int) -> dict:
             "ours_fraction_of_rng_bound": rates["ours"] / rate,
             "naive_fraction_of_rng_bound": rates["naive_torch"] / rate,
             "fused_fraction_of_rng_bound": rates["fused"] / rate,
+            "fused_numba_fraction_of_rng_bound": rates["fused_numba"] / rate,
+            "cpu_fused_numba_fraction_of_rng_bound": steps / cpu["fused_numba"] / cpu_rate,
             "rao_blackwell_fraction_of_rng_bound": rates["rao_blackwell"] / rate,
             "cpu_rao_blackwell_fraction_of_rng_bound": steps / cpu["rao_blackwell"] / cpu_rate,
             "cpu_fused_fraction_of_rng_bound": steps / cpu["fused"] / cpu_rate,
@@ -520,9 +540,9 @@ def worker(config: dict) -> dict:
             "peak_rss_mib": peak, "run_rss_increase_mib": peak - before}
 
 
-def in_subprocess(config: dict, threads_count: int) -> dict:
+def in_subprocess(config: dict, threads_count: int, environment: dict | None = None) -> dict:
     command = [sys.executable, __file__, "--worker", json.dumps(config), "--threads", str(threads_count)]
-    done = subprocess.run(command, capture_output=True, text=True, check=True)
+    done = subprocess.run(command, capture_output=True, text=True, check=True, env=environment)
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
@@ -575,7 +595,7 @@ def main(argv=None) -> int:
         torch.set_num_threads(args.threads)
     if args.worker:
         config = json.loads(args.worker)
-        print(json.dumps(cold_start() if config.get("cold_start") else worker(config)))
+        print(json.dumps(cold_start(config.get("kernels", "torch")) if config.get("cold_start") else worker(config)))
         return 0
     repeats = 5 if args.quick else 15
     results = {"machine": machine(), "quick": args.quick}

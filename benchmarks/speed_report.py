@@ -47,6 +47,13 @@ def _md_acceptance(a: dict) -> list:
               f"exact bank. Cold start in a fresh process: compile {_ms(cold['compile_s'])} + first run "
               f"{_ms(cold['first_run_s'])} = **{_ms(cold['compile_and_first_run_s'])}** ({cold['method']}; "
               "target <= 1 s).", ""]
+    jit = a.get("jit_compile")
+    if jit:
+        lines += [f"`bootstrap_numba` is `proposal=\"bootstrap\", kernels=\"numba\"` (opt-in, `inference/jit/`). Its "
+                  f"one-time cost, each in a fresh process (compile + first run): the first compile ever (empty numba "
+                  f"cache) {_ms(jit['first_ever']['compile_and_first_run_s'])}, a warm start from the cache "
+                  f"{_ms(jit['cached']['compile_and_first_run_s'])}; importing numba alone costs ~1 s, so the default "
+                  f"`kernels=\"torch\"` never imports it.", ""]
     return lines
 
 
@@ -64,7 +71,10 @@ def _md_batched(b: dict) -> list:
               f"{b['cpu_rng_bound_particle_steps_per_s']:.3g} per CPU second. **ours: "
               f"{b['ours_fraction_of_rng_bound']:.2f} of the bound (wall), {b['cpu_ours_fraction_of_rng_bound']:.2f} "
               f"(CPU)** (target >= 0.30, aim 0.5). **fused backend: {b['fused_fraction_of_rng_bound']:.2f} "
-              f"(wall), {b['cpu_fused_fraction_of_rng_bound']:.2f} (CPU)**. **Rao-Blackwellised (planned kernels): "
+              f"(wall), {b['cpu_fused_fraction_of_rng_bound']:.2f} (CPU)**. **bootstrap on numba kernels "
+              f"(`kernels=\"numba\"`): {b.get('fused_numba_fraction_of_rng_bound', float('nan')):.2f} (wall), "
+              f"{b.get('cpu_fused_numba_fraction_of_rng_bound', float('nan')):.2f} (CPU)**. "
+              f"**Rao-Blackwellised (planned kernels): "
               f"{b.get('rao_blackwell_fraction_of_rng_bound', float('nan')):.2f} (wall), "
               f"{b.get('cpu_rao_blackwell_fraction_of_rng_bound', float('nan')):.2f} (CPU)**. Issue 13's targets: "
               f"bootstrap >= 0.40, Rao-Blackwellised >= 0.30. (`ours` is the per-node engine, `fused` the "
