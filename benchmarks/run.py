@@ -64,14 +64,17 @@ def observations(z: torch.Tensor) -> dict:
 
 
 # -- the contenders -------------------------------------------------------------------
-def ours_fn(targets, z, particles, method="bootstrap", backend="generic"):
+def ours_fn(targets, z, particles, method="bootstrap", backend="generic", kernels="torch"):
     """A full ``run`` (marginals, means and covariances per frame included); compiled once, outside the timing.
 
     ``backend="generic"``: the per-node reference engine (``inference/smc.py``); ``"fused"``: whatever
     ``msp.compile`` runs by default for ``method`` (planned kernels where the model admits them).
+    ``kernels="numba"``: the compiled kernels (``inference/jit/``); their one-time JIT compile happens in
+    the warm-up call, outside the timing (``jit_compile`` reports it).
     """
+    options = {} if kernels == "torch" else {"kernels": kernels}
     smc = msp.compile(reaching.build(targets, **PARAMS), particles=particles, seed=0, backend=backend,
-                      **method_options(method))
+                      **method_options(method), **options)
     obs = observations(z)
     return lambda: smc.run(obs)
 
@@ -267,13 +270,17 @@ def single_stream(repeats: int) -> dict:
     return out
 
 
-ACCEPTANCE = ("default", "bootstrap", "optimal", "optimal_iid", "rao_blackwell", "rao_blackwell_novelty")
+ACCEPTANCE = ("default", "bootstrap", "optimal", "optimal_iid", "rao_blackwell", "rao_blackwell_novelty",
+              "rao_blackwell_numba")
 
 
 def contender_options(name: str) -> dict:
-    """``msp.compile`` options of an acceptance contender (``default``: none at all)."""
+    """``msp.compile`` options of an acceptance contender (``default``: none at all; ``*_numba``: the method on
+    the compiled kernels, ``kernels="numba"``)."""
     if name == "default":
         return {}
+    if name.endswith("_numba"):
+        return {**contender_options(name[:-len("_numba")]), "kernels": "numba"}
     if name == "rao_blackwell_novelty":
         return {"rao_blackwellize": True, "novelty": msp.inference.KLNovelty()}
     return method_options(name)
@@ -319,6 +326,35 @@ def cold_start() -> dict:
             "compile_and_first_run_s": done - start}
 
 
+def jit_start(method: str) -> dict:
+    """In this (fresh) process: ``msp.compile(..., kernels="numba")`` of ``method`` on the reaching model and its
+    first run of one clip, which JIT-compiles the kernels or loads them from the cache (``NUMBA_CACHE_DIR``)."""
+    targets = demonstrators.layout(5)
+    z = clips(targets, 1, seed=5)
+    start = time.perf_counter()
+    smc = msp.compile(reaching.build(targets, **PARAMS), particles=500, seed=0, kernels="numba",
+                      **method_options(method))
+    compiled = time.perf_counter()
+    smc.run(observations(z))
+    done = time.perf_counter()
+    smc.run(observations(z))
+    return {"method": method, "compile_s": compiled - start, "first_run_s": done - compiled,
+            "second_run_s": time.perf_counter() - done}
+
+
+def jit_compile(methods=("rao_blackwell",)) -> dict:
+    """The numba kernels' one-time costs, each in fresh processes sharing an empty cache directory: the first
+    process compiles (``cold``), the second loads what the first cached (``cached``). Not in any ratio."""
+    import tempfile
+
+    out = {}
+    for method in methods:
+        with tempfile.TemporaryDirectory() as cache:
+            environment = {**os.environ, "NUMBA_CACHE_DIR": cache}
+            out[method] = {state: in_subprocess({"jit_start": method}, 1, environment) for state in ("cold", "cached")}
+    return out
+
+
 def threads(repeats: int) -> dict:
     """The single-stream run under 1 thread and under the default count, interleaved."""
     targets, default = demonstrators.layout(5), torch.get_num_threads()
@@ -345,6 +381,7 @@ def batched(streams: int, repeats: int) -> dict:
     z = clips(targets, streams, seed=1)
     fns = {"ours": ours_fn(targets, z, particles), "fused": ours_fn(targets, z, particles, backend="fused"),
            "rao_blackwell": ours_fn(targets, z, particles, "rao_blackwell", backend="fused"),
+           "rao_blackwell_numba": ours_fn(targets, z, particles, "rao_blackwell", backend="fused", kernels="numba"),
            "naive_torch": naive_fn(targets, z, particles), "rng_call_size": rng_at_call_size_fn(streams, particles),
            "rng_chunked": rng_chunked_fn(streams, particles)}
     cpu: dict = {}
@@ -364,6 +401,8 @@ def batched(streams: int, repeats: int) -> dict:
             "fused_fraction_of_rng_bound": rates["fused"] / rate,
             "rao_blackwell_fraction_of_rng_bound": rates["rao_blackwell"] / rate,
             "cpu_rao_blackwell_fraction_of_rng_bound": steps / cpu["rao_blackwell"] / cpu_rate,
+            "rao_blackwell_numba_fraction_of_rng_bound": rates["rao_blackwell_numba"] / rate,
+            "cpu_rao_blackwell_numba_fraction_of_rng_bound": steps / cpu["rao_blackwell_numba"] / cpu_rate,
             "cpu_fused_fraction_of_rng_bound": steps / cpu["fused"] / cpu_rate,
             "cpu_rng_bound_particle_steps_per_s": cpu_rate,
             "cpu_ours_fraction_of_rng_bound": steps / cpu["ours"] / cpu_rate,
@@ -465,9 +504,9 @@ def worker(config: dict) -> dict:
             "peak_rss_mib": peak, "run_rss_increase_mib": peak - before}
 
 
-def in_subprocess(config: dict, threads_count: int) -> dict:
+def in_subprocess(config: dict, threads_count: int, environment: dict | None = None) -> dict:
     command = [sys.executable, __file__, "--worker", json.dumps(config), "--threads", str(threads_count)]
-    done = subprocess.run(command, capture_output=True, text=True, check=True)
+    done = subprocess.run(command, capture_output=True, text=True, check=True, env=environment)
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
@@ -520,13 +559,15 @@ def main(argv=None) -> int:
         torch.set_num_threads(args.threads)
     if args.worker:
         config = json.loads(args.worker)
-        print(json.dumps(cold_start() if config.get("cold_start") else worker(config)))
+        print(json.dumps(cold_start() if config.get("cold_start") else
+                         jit_start(config["jit_start"]) if config.get("jit_start") else worker(config)))
         return 0
     repeats = 5 if args.quick else 15
     results = {"machine": machine(), "quick": args.quick}
     stages = [("acceptance", lambda: acceptance(repeats)), ("single_stream", lambda: single_stream(repeats)),
               ("threads", lambda: threads(3 if args.quick else 7)),
               ("batched", lambda: batched(1000, 2 if args.quick else 5)),
+              ("jit_compile", jit_compile),
               ("breakdown", lambda: {"single": breakdown(1, repeats), "batched": breakdown(1000, 1)}),
               ("repertoire", lambda: repertoire([5, 1000] if args.quick else [5, 100, 1000, 10_000], repeats)),
               ("methods", lambda: methods(3 if args.quick else repeats)),

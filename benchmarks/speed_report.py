@@ -69,6 +69,24 @@ def _md_batched(b: dict) -> list:
               f"{b.get('cpu_rao_blackwell_fraction_of_rng_bound', float('nan')):.2f} (CPU)**. Issue 13's targets: "
               f"bootstrap >= 0.40, Rao-Blackwellised >= 0.30. (`ours` is the per-node engine, `fused` the "
               f"bootstrap on planned kernels, what `proposal=\"bootstrap\"` runs.)", ""]
+    if "rao_blackwell_numba_fraction_of_rng_bound" in b:
+        lines += [f"**Rao-Blackwellised on compiled kernels (`kernels=\"numba\"`): "
+                  f"{b['rao_blackwell_numba_fraction_of_rng_bound']:.2f} (wall), "
+                  f"{b['cpu_rao_blackwell_numba_fraction_of_rng_bound']:.2f} (CPU)** of the same bound, "
+                  f"{b['cpu_seconds']['rao_blackwell'] / b['cpu_seconds']['rao_blackwell_numba']:.1f}x the torch "
+                  f"kernels' rate (CPU).", ""]
+    return lines
+
+
+def _md_jit(stage: dict) -> list:
+    lines = ["### One-time cost of the compiled kernels (`kernels=\"numba\"`, fresh processes, reaching model)", "",
+             "| method | cache | compile | first run (JIT or cache load) | second run |", "|---|---|---|---|---|"]
+    for method, states in stage.items():
+        for state, row in states.items():
+            lines.append(f"| {method} | {state} | {_ms(row['compile_s'])} | {_ms(row['first_run_s'])} | "
+                         f"{_ms(row['second_run_s'])} |")
+    lines += ["", "`cold`: an empty numba cache (the first process ever); `cached`: a second process loading what "
+              "the first wrote (`@njit(cache=True)`, kept in `__pycache__`). Not counted in any ratio above.", ""]
     return lines
 
 
@@ -116,6 +134,8 @@ def markdown_section(results: dict) -> str:
     if "acceptance" in results:
         lines += _md_acceptance(results["acceptance"])
     lines += _md_single(results["single_stream"], results["threads"]) + _md_batched(results["batched"])
+    if "jit_compile" in results:
+        lines += _md_jit(results["jit_compile"])
     lines += _md_repertoire(results["repertoire"]) + _md_scaling(results["scaling"], results["methods"])
     if "breakdown" in results:
         lines += _md_breakdown(results["breakdown"])

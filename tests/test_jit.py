@@ -156,7 +156,7 @@ def full_noise_net():
 def test_what_the_numba_kernels_do_not_cover_is_a_model_error_naming_the_fix():
     net, _ = reaching_clip()
     with pytest.raises(msp.ModelError, match="kernels='torch'"):
-        msp.compile(net, kernels="numba")   # the best method here is Rao-Blackwellised, not bootstrap
+        msp.compile(net, proposal="optimal", kernels="numba")   # no compiled kernels for the optimal proposal
     with pytest.raises(msp.ModelError, match="not an option"):
         msp.compile(net, proposal="bootstrap", kernels="jax")
     for options, named in (({"novelty": msp.inference.KLNovelty()}, "novelty"), ({"resampling": "multinomial"},

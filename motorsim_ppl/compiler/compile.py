@@ -368,8 +368,9 @@ def compile_jit(net: DBN, particles: int, seed: int, proposal, rao_blackwellize,
     try:
         program = build_program(net, particles, spread, options["dtype"], method=method)
     except ModelError as error:
-        raise ModelError(f"kernels='numba': {error}") from None
-    jit = build_jit_program(net, program, particles, spread)
+        raise ModelError(f"kernels='numba': {error}; compile with kernels='torch'") from None
+    # The Rao-Blackwellised kernel reads the planned program itself (its block, flat CDFs and strides).
+    jit = program if method == "rao_blackwell" else build_jit_program(net, program, particles, spread)
     engine = engine_type(jit, particles, _ess_threshold(options["ess_threshold"], False), seed,
                          on_collapse=options["on_collapse"])
     return CompiledSMC(net, engine, method, planning_ms=_since(started))
@@ -383,7 +384,7 @@ def jit_option_refusal(options: dict) -> str | None:
     if options["resampling"] not in (None, "systematic"):
         asked.append(f"resampling={options['resampling']!r}")
     if asked:
-        return (f"kernels='numba' runs the bootstrap filter with systematic resampling; it does not cover "
+        return (f"kernels='numba' runs its filters with systematic resampling; it does not cover "
                 f"{', '.join(asked)}: compile with kernels='torch'")
     if options["dtype"] not in (torch.float32, torch.float64):
         return f"kernels='numba' runs float32 or float64 particles, not dtype={options['dtype']}"

@@ -26,6 +26,7 @@ from ..graph.spaces import Discrete, Real
 from ..inference.fused import FusedProgram, FusedSlice
 from ..inference.fused_block import GaussianBlock
 from ..inference.fused_buffers import Workspace, is_large
+from ..inference.fused_state import DiscreteDraw
 from .fused_callable import callable_kernels
 from .fused_noise import full_noise_kernels, shared_factor
 from .observations import ObservationChecker
@@ -103,7 +104,17 @@ def discrete_kernels(node, cpd, spaces, constants):
         index = value if row is None else torch.add(value, row(current, previous), alpha=card)
         return torch.take(log_flat, index), 1.0
 
+    # What compiled kernels (``inference/jit``) read instead of calling the closure: the same flat CDF.
+    sample.draw = DiscreteDraw(node, flat.cpu().numpy(), card, parent_strides(cpd.parents, spaces, constants))
     return sample, log_prob
+
+
+def parent_strides(refs, spaces, constants) -> tuple:
+    """``((name, lag, stride), ...)`` of the discrete parents ``refs`` (constant nodes dropped): the row of a
+    flat table is ``sum stride * value``, as ``_rows`` computes it."""
+    kept = [ref for ref in refs if ref.name not in constants]
+    cards = [spaces[ref.name].card for ref in kept]
+    return tuple((ref.name, ref.lag, math.prod(cards[i + 1:])) for i, ref in enumerate(kept))
 
 
 def _scale_spec(node, cpd, spaces, constants, dtype=torch.float32):
@@ -343,7 +354,7 @@ def build_slice(net, order, first, spaces, constants, allocated, block=None, dty
             values = allocated[name].to(torch.get_default_device())
             kernels.append(lambda current, previous, noise, name=name, values=values: current[name].copy_(values))
         elif isinstance(cpd, cpds.Persist):
-            pending_persist.append((name, discrete, _lookup(cpd.parents[0])))
+            pending_persist.append((name, discrete, _lookup(cpd.parents[0]), cpd.parents[0]))
         elif discrete:
             kernels.append(discrete_kernels(name, cpd, spaces, constants)[0])
             uniform_rows[name], kinds["discrete"] = len(uniform_rows), True
@@ -352,10 +363,13 @@ def build_slice(net, order, first, spaces, constants, allocated, block=None, dty
             start = max((stop for _, stop in noise_rows.values()), default=0)
             noise_rows[name], kinds["real"] = (start, start + node.space.dim), True
     # A kind whose buffer is not swapped keeps its Persist values where they are: no copy.
-    for name, discrete, parent in pending_persist:
+    for name, discrete, parent, ref in pending_persist:
         if kinds["discrete" if discrete else "real"]:
-            kernels.insert(0, lambda current, previous, noise, name=name, parent=parent:
-                           current[name].copy_(parent(current, previous)))
+            def copy(current, previous, noise, name=name, parent=parent):
+                current[name].copy_(parent(current, previous))
+
+            copy.persist = (name, ref.name, ref.lag)   # what compiled kernels (``inference/jit``) read
+            kernels.insert(0, copy)
     return FusedSlice(kernels, observations, noise_rows, uniform_rows, kinds["real"], kinds["discrete"], block,
                       tuple(inputs))
 
@@ -523,4 +537,5 @@ def _block_rows(refs, cards):
             value = torch.add(value, fn(current, previous), alpha=stride)
         return value
 
+    row.parts = tuple((ref.name, ref.lag, stride) for ref, stride in zip(refs, strides))   # for ``inference/jit``
     return row

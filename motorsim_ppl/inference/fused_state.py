@@ -14,7 +14,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
+import numpy as np
 import torch
 
 from .readout import SummaryReadout
@@ -49,6 +51,20 @@ class StepInfo:
 
     def __contains__(self, key) -> bool:
         return getattr(self, key, None) is not None
+
+
+class DiscreteDraw(NamedTuple):
+    """A planned discrete kernel as data, for compiled kernels (``inference/jit``) to run without its closure.
+
+    ``flat``: the row-offset CDF ``(C K,)`` float64 of ``fused_plan.discrete_kernels`` (row ``r`` spans
+    ``[2 r, 2 r + 1.5]``); a particle with uniform ``u`` and parent row ``r = sum stride * value`` takes the
+    number of row-``r`` entries ``<= u + 2 r``. ``parents``: ``((name, lag, stride), ...)``.
+    """
+
+    node: str
+    flat: np.ndarray
+    card: int
+    parents: tuple
 
 
 @dataclass

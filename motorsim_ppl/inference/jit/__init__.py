@@ -15,7 +15,7 @@ from ...errors import ModelError
 
 KERNELS = ("torch", "numba")
 # method -> module of this package whose ``ENGINE`` runs it
-MODULES = {"bootstrap": "bootstrap"}
+MODULES = {"bootstrap": "bootstrap", "rao_blackwell": "rao_blackwell"}
 
 
 def check_kernels(kernels) -> str:

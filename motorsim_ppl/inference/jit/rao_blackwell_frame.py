@@ -1,0 +1,136 @@
+"""One frame of the Rao-Blackwellised particle filter as one compiled pass per stream (``kernels="numba"``).
+
+What the torch kernels do in ~25 passes over ``(B, P)`` arrays (``fused_block.apply_block``,
+``Buffers.normalise``, ``summarise``, ``square_sum``, ``resample``) runs here stream by stream,
+with the stream's 500 particles in cache from the first step to the last:
+
+1. per particle: the Persist copies and the discrete draws from the plan's flat CDFs, in the
+   slice's order (``u + 2 r`` counted against row ``r``), the configuration ``k`` of the block's
+   discrete parents, the block rows ``y = H[k] + gains z + G m_prev`` (``H``, ``G``, ``gains``
+   the stream's ``BlockFrame`` matrices), the latent rows into the value buffer and
+   ``log w += -1/2 |r|^2`` from the whitened residual rows;
+2. ``log Z = m + log sum_p exp(log w_p - m)``, ``w = exp(log w - log Z)`` (``common.normalise``; a
+   stream whose every weight is zero collapses: ``log Z = -inf`` under ``keep``, as the torch kernels
+   give it, else the caller raises);
+3. the summaries: ``2 n_k + m_k`` per discrete value (the slab's encoding), the weighted second
+   moments of the value rows and the ones row, ``sum w^2``;
+4. systematic resampling where ``sum w^2 > limit`` and the stream observed something (the grid
+   ``(j + U_b) / P``, ``#{k < P - 1 : cdf_k <= v}`` as ``Buffers.ancestors_of``), gathering the
+   rows read at ``[t-1]`` into the spare buffers (the identity for a stream that keeps its
+   particles), and ``log w = -log P`` for the resampled streams (``common``'s per-stream steps).
+
+Every random number comes from the engine's torch generator (uniforms drawn into buffers before
+the call), so the kernel is deterministic given them.
+
+Shapes: values ``(E + 1, B, P)`` float64 (last row ones), discrete ``(N, B, P)`` int64, log-weights
+``(B, P)``, block matrices ``(S, rows, .)`` with ``S`` 1 (shared) or ``B``; ``rows = n_l + n_o``.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from . import common
+
+
+@njit(cache=True)
+def draw_discrete(prev_disc, cur_disc, uniforms, b, p, persist, draws, draw_parents, flat) -> None:
+    """The slice's Persist copies, then its discrete draws (``common.discrete_value`` on the flat CDFs), for
+    particle ``p`` of stream ``b``, in the slice's order."""
+    for q in range(persist.shape[0]):
+        source = prev_disc if persist[q, 2] else cur_disc
+        cur_disc[persist[q, 0], b, p] = source[persist[q, 1], b, p]
+    for j in range(draws.shape[0]):
+        row = 0
+        for i in range(draws[j, 4]):
+            source = prev_disc if draw_parents[j, i, 1] else cur_disc
+            row += draw_parents[j, i, 2] * source[draw_parents[j, i, 0], b, p]
+        cur_disc[draws[j, 0], b, p] = common.discrete_value(flat, draws[j, 2], draws[j, 3], row,
+                                                            uniforms[draws[j, 1], b, p])
+
+
+@njit(cache=True)
+def block_rows(prev_real, cur_real, log_w, b, s, table, configs, G, latent_rows, scratch) -> None:
+    """Stream ``b``'s block rows ``H[k] + gains z + G m_prev`` (``table`` holds ``H + gains z`` per configuration),
+    a row at a time over the particles: the latent rows into ``cur_real``, each whitened residual row ``r``
+    (through ``scratch`` ``(P,)``) into the log-weights as ``-1/2 r^2``."""
+    num, n_latent = configs.shape[0], latent_rows.shape[0]
+    weights = log_w[b]
+    for r in range(table.shape[0]):
+        out = cur_real[latent_rows[r], b] if r < n_latent else scratch
+        for p in range(num):
+            out[p] = table[r, configs[p]]
+        for c in range(G.shape[2]):
+            weight, values = G[s, r, c], prev_real[c, b]
+            for p in range(num):
+                out[p] += weight * values[p]
+        if r >= n_latent:
+            for p in range(num):
+                weights[p] -= 0.5 * out[p] * out[p]
+
+
+@njit(cache=True)
+def stream_offsets(table, H, gains, z, s, b) -> None:
+    """``table[r, k] = H[s, r, k] + sum_o gains[s, r, o] z[b, o]``: the block's offsets of every configuration."""
+    for r in range(table.shape[0]):
+        shift = 0.0
+        for o in range(gains.shape[2]):
+            shift += gains[s, r, o] * z[b, o]
+        for c in range(table.shape[1]):
+            table[r, c] = H[s, r, c] + shift
+
+
+@njit(cache=True)
+def stream_configs(prev_disc, cur_disc, config_parts, b, configs) -> None:
+    """Each particle's configuration ``k = sum stride * value`` of the block's discrete parents ``(P,)``."""
+    configs[:] = 0
+    for i in range(config_parts.shape[0]):
+        source = prev_disc if config_parts[i, 1] else cur_disc
+        values, stride = source[config_parts[i, 0], b], config_parts[i, 2]
+        for p in range(configs.shape[0]):
+            configs[p] += stride * values[p]
+
+
+@njit(cache=True)
+def rao_blackwell_frame(prev_real, cur_real, spare_real, prev_disc, cur_disc, spare_disc, uniforms, persist, draws,
+                        draw_parents, flat, config_parts, latent_rows, G, H, gains, z, log_w, weights, observed,
+                        offsets, limit, keep, moments, marginal_slots, marginals, carried_real, carried_disc,
+                        ancestors, log_normaliser, square_sum, flags):
+    """One frame for every stream (module docstring); returns how many streams resampled (``-1``: one collapsed
+    and ``keep`` is off: the caller raises, nothing after the normalisation was done for it)."""
+    streams, num = log_w.shape
+    table = np.empty((H.shape[1], H.shape[2]))
+    configs, scratch = np.zeros(num, dtype=np.int64), np.empty(num)
+    accumulator = np.zeros((moments.shape[1], moments.shape[1]))
+    resampled = 0
+    for b in range(streams):
+        s = b if G.shape[0] > 1 else 0
+        stream_offsets(table, H, gains, z, s, b)
+        if persist.shape[0] or draws.shape[0]:
+            for p in range(num):
+                draw_discrete(prev_disc, cur_disc, uniforms, b, p, persist, draws, draw_parents, flat)
+        stream_configs(prev_disc, cur_disc, config_parts, b, configs)
+        block_rows(prev_real, cur_real, log_w, b, s, table, configs, G, latent_rows, scratch)
+        log_normaliser[b] = common.normalise(log_w, weights, b)
+        if not math.isfinite(log_normaliser[b]):   # every weight zero: the caller raises, or it stays at -inf
+            if not keep:
+                return -1
+            log_normaliser[b] = -np.inf
+            for p in range(num):
+                weights[b, p] = math.exp(log_w[b, p])
+        common.add_moments(cur_real, b, weights, moments, accumulator)
+        marginals[b] = 0.0
+        for m in range(marginal_slots.shape[0]):
+            common.add_marginal(marginals, b, marginal_slots[m, 1], cur_disc, marginal_slots[m, 0], weights)
+        square_sum[b] = common.square_sum(weights, b)
+        flags[b] = square_sum[b] > limit and observed[b]
+        resampled += flags[b]
+        if flags[b]:
+            common.resample_stream(weights, log_w, b, offsets[b], ancestors)
+        else:
+            common.identity(ancestors, b)
+        common.gather_rows(cur_real, spare_real, carried_real, b, ancestors)
+        common.gather_rows(cur_disc, spare_disc, carried_disc, b, ancestors)
+    return resampled
