@@ -165,3 +165,19 @@ def test_what_the_numba_kernels_do_not_cover_is_an_error_naming_the_fix():
     observed_goal.node("o", msp.Discrete(2), cpd=cpd.Table([[0.9, 0.1], [0.1, 0.9]], given=["i"]), observed=True)
     with pytest.raises(msp.ModelError, match="'o'.*kernels='torch'"):
         compiled(observed_goal)
+
+
+def test_a_collapsed_stream_raises_naming_its_frame_or_continues_at_minus_infinity():
+    """A float64 observation no particle can explain (residual^2 overflows) in stream 1 at frame 3: the torch
+    kernels' error and their ``on_collapse="continue"`` answer, the other streams untouched."""
+    net, z = reaching_clips(3, frames=8)
+    z = z.double()
+    z[1, 3] = 1e200
+    with pytest.raises(msp.InferenceError, match="frame 3.*stream 1"):
+        compiled(net, dtype=torch.float64).run({"z": z})
+    results = [msp.compile(net, particles=PARTICLES, seed=0, rao_blackwellize=True, dtype=torch.float64,
+                           on_collapse="continue", kernels=kernels).run({"z": z}) for kernels in ("numba", "torch")]
+    evidence = [result.log_evidence for result in results]
+    assert evidence[0][1] == -math.inf and torch.isfinite(evidence[0][[0, 2]]).all()
+    assert torch.equal(*(torch.isinf(result.log_evidence_increments) for result in results))   # frames 3 on, stream 1
+    assert not torch.isnan(results[0].marginal("i")).any()
