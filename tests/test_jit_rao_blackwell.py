@@ -165,6 +165,14 @@ def test_what_the_numba_kernels_do_not_cover_is_an_error_naming_the_fix():
     observed_goal.node("o", msp.Discrete(2), cpd=cpd.Table([[0.9, 0.1], [0.1, 0.9]], given=["i"]), observed=True)
     with pytest.raises(msp.ModelError, match="'o'.*kernels='torch'"):
         compiled(observed_goal)
+    modes = msp.DBN("per-mode noise")   # the planned torch kernels carry one covariance per mode; these do not
+    modes.node("m", msp.Discrete(2), init=cpd.Table([0.5, 0.5]), cpd=cpd.Persist())
+    modes.node("x", msp.Real(1), init=cpd.LinearGaussian([], 0.0, 1.0),
+               cpd=cpd.LinearGaussian([0.9], bias=[[0.3], [-0.3]], scale=[0.3, 0.6], given=["x[t-1]", "m"]))
+    modes.node("y", msp.Real(1), cpd=cpd.Gaussian(0.5, given=["x"]), observed=True)
+    assert msp.compile(modes, rao_blackwellize=True).engine.program.step.block.varies
+    with pytest.raises(msp.ModelError, match="per-value noise.*kernels='torch'"):
+        compiled(modes)
 
 
 def test_a_collapsed_stream_raises_naming_its_frame_or_continues_at_minus_infinity():

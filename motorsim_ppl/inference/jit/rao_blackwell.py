@@ -68,6 +68,10 @@ def plan_frame(program) -> FramePlan:
     if program.device != "cpu":
         raise ModelError(f"kernels='numba' runs on the CPU, not device={program.device!r}; {FIX}")
     block = step.block
+    if any(getattr(part.block, "varies", False) for part in (program.first, step)):
+        raise ModelError("kernels='numba' runs a Gaussian block whose weights and noise are shared by every "
+                         "configuration of its discrete parents (only its offset depends on them); mode-indexed "
+                         f"weights or per-value noise: {FIX}")
     parts = getattr(block.config, "parts", ()) if block.config is not None else ()
     if block.config is not None and not parts:
         raise ModelError(f"kernels='numba' needs the block's discrete parents as strides; {FIX}")
