@@ -130,7 +130,8 @@ def test_a_broken_goal_lookup_fails_the_same_check():
     """Power: every particle reading goal 0's offset (strides zeroed) is many standard errors off."""
     net, z = reaching_clips(STREAMS)
     smc = compiled(net)
-    smc.engine.frame_plan.config_parts[:, 2] = 0
+    plan = smc.engine.frame_plan
+    plan.refs[plan.config[0]:, 2] = 0
     result = smc.run({"z": z})
     exact = msp.exact(net).run({"z": z})
     assert bias_sigmas(true_goal_error(result, exact)) > K_SIGMA

@@ -59,11 +59,7 @@ from .plan import (
 @njit(cache=True)
 def configurations(ops, n, refs, discrete, cur, prev, b, out) -> None:
     """``out[p] = k``, the joint index ``sum stride * value`` of op ``n``'s discrete parents at each particle."""
-    out[:] = 0
-    for i in range(ops[n, REFS], ops[n, REFS] + ops[n, REF_COUNT]):
-        values, stride = discrete[prev if refs[i, 0] else cur, refs[i, 1], b], refs[i, 2]
-        for p in range(out.shape[0]):
-            out[p] += stride * values[p]
+    common.joint_index(refs, ops[n, REFS], ops[n, REF_COUNT], discrete, cur, prev, b, out)
 
 
 @njit(cache=True)

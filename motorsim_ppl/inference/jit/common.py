@@ -92,6 +92,18 @@ def gather_rows(source, target, rows, b, ancestors) -> None:
 
 
 @njit(cache=True)
+def joint_index(refs, start, count, discrete, cur, prev, b, out) -> None:
+    """``out[p] = sum stride * value`` at each particle of stream ``b``: the joint index (a flat table's row) of
+    the discrete parents in rows ``start:start + count`` of ``refs`` (``(lagged, slot, stride)`` each), read from
+    ``discrete`` ``(2, N, B, P)``'s buffer ``prev`` where lagged, ``cur`` otherwise."""
+    out[:] = 0
+    for i in range(start, start + count):
+        values, stride = discrete[prev if refs[i, 0] else cur, refs[i, 1], b], refs[i, 2]
+        for p in range(out.shape[0]):
+            out[p] += stride * values[p]
+
+
+@njit(cache=True)
 def discrete_value(flat, start, card, row, u) -> int:
     """The value drawn by uniform ``u`` from row ``row`` of the flat CDF at ``flat[start:]`` (``card`` values)."""
     low = start + row * card
@@ -158,5 +170,5 @@ def scratch_moments(rows: int) -> np.ndarray:
     return np.zeros((rows, rows), dtype=np.float64)
 
 
-__all__ = ["add_marginal", "add_moments", "discrete_value", "gather_rows", "identity", "normalise",
+__all__ = ["add_marginal", "add_moments", "discrete_value", "gather_rows", "identity", "joint_index", "normalise",
            "resample_stream", "scratch_moments", "square_sum", "systematic"]

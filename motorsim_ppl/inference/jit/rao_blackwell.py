@@ -35,17 +35,18 @@ FIX = "compile with kernels='torch' (the default)"
 
 @dataclass
 class FramePlan:
-    """A step slice as arrays: ``persist`` ``(Q, 3)`` (slot, parent slot, lagged), ``draws`` ``(K, 5)`` (slot,
-    uniform row, flat offset, cardinality, parent count), ``draw_parents`` ``(K, m, 3)`` and ``config_parts``
-    ``(n, 3)`` (slot, lagged, stride), ``flat`` the CDFs end to end, ``latent_rows`` the block's value rows,
-    ``marginals`` ``(name, start, stop)`` columns of the summarised discrete nodes, ``marginal_slots`` ``(M, 2)``
-    (slot, first column)."""
+    """A step slice as arrays: ``persist`` ``(Q, 3)`` (slot, parent slot, lagged), ``draws`` ``(K, 6)`` (slot,
+    uniform row, flat offset, cardinality, first parent row, parent count), ``refs`` ``(R, 3)`` the parent rows
+    (lagged, slot, stride; ``common.joint_index``), ``config`` ``(2,)`` the block configuration's rows of
+    ``refs`` (first, count), ``flat`` the CDFs end to end, ``latent_rows`` the block's value rows, ``marginals``
+    ``(name, start, stop)`` columns of the summarised discrete nodes, ``marginal_slots`` ``(M, 2)`` (slot, first
+    column)."""
 
     persist: np.ndarray
     draws: np.ndarray
-    draw_parents: np.ndarray
+    refs: np.ndarray
     flat: np.ndarray
-    config_parts: np.ndarray
+    config: np.ndarray
     latent_rows: np.ndarray
     marginals: list
     marginal_slots: np.ndarray
@@ -75,17 +76,19 @@ def plan_frame(program) -> FramePlan:
     parts = getattr(block.config, "parts", ()) if block.config is not None else ()
     if block.config is not None and not parts:
         raise ModelError(f"kernels='numba' needs the block's discrete parents as strides; {FIX}")
-    config_parts = np.array([(slots[n], int(bool(lag)), stride) for n, lag, stride in parts],
-                            dtype=np.int64).reshape(-1, 3)
+    persist, draws, refs, flat = discrete_arrays(step, slots)
+    config = np.array([len(refs), len(parts)], dtype=np.int64)
+    refs = np.array(refs + [(int(bool(lag)), slots[n], stride) for n, lag, stride in parts],
+                    dtype=np.int64).reshape(-1, 3)
     marginals, marginal_slots, columns = marginal_columns(program)
-    return FramePlan(*discrete_arrays(step, slots), config_parts, np.asarray(block.latent_rows, dtype=np.int64),
-                     marginals, marginal_slots, columns)
+    return FramePlan(persist, draws, refs, flat, config, np.asarray(block.latent_rows, dtype=np.int64), marginals,
+                     marginal_slots, columns)
 
 
 def discrete_arrays(step, slots) -> tuple:
-    """``(persist, draws, draw_parents, flat)`` of the step slice's kernels (``FramePlan``), read from what the
-    compile stage attached to them (``kernel.persist``; ``kernel.draw``, a ``DiscreteDraw``)."""
-    persist, draws, parents, flats, offset = [], [], [], [], 0
+    """``(persist, draws, refs, flat)`` of the step slice's kernels (``FramePlan``; ``refs`` a list of rows), read
+    from what the compile stage attached to them (``kernel.persist``; ``kernel.draw``, a ``DiscreteDraw``)."""
+    persist, draws, refs, flats, offset = [], [], [], [], 0
     for kernel in step.kernels:
         if getattr(kernel, "persist", None) is not None:
             name, parent, lag = kernel.persist
@@ -95,16 +98,13 @@ def discrete_arrays(step, slots) -> tuple:
         if draw is None:
             raise ModelError(f"kernels='numba' samples discrete nodes from flat tables (Table, Sticky, Persist); "
                              f"a step kernel of this model has none (an Fn CPD?); {FIX}")
-        draws.append((slots[draw.node], step.uniform_rows[draw.node], offset, draw.card, len(draw.parents)))
-        parents.append([(slots[n], int(bool(lag)), stride) for n, lag, stride in draw.parents])
+        draws.append((slots[draw.node], step.uniform_rows[draw.node], offset, draw.card, len(refs),
+                      len(draw.parents)))
+        refs += [(int(bool(lag)), slots[n], stride) for n, lag, stride in draw.parents]
         flats.append(np.asarray(draw.flat, dtype=np.float64))
         offset += len(draw.flat)
-    draw_parents = np.zeros((len(draws), max(1, *(len(rows) for rows in parents), 1), 3), dtype=np.int64)
-    for j, rows in enumerate(parents):
-        if rows:
-            draw_parents[j, :len(rows)] = rows
-    return (np.array(persist, dtype=np.int64).reshape(-1, 3), np.array(draws, dtype=np.int64).reshape(-1, 5),
-            draw_parents, np.concatenate(flats) if flats else np.zeros(1))
+    return (np.array(persist, dtype=np.int64).reshape(-1, 3), np.array(draws, dtype=np.int64).reshape(-1, 6), refs,
+            np.concatenate(flats) if flats else np.zeros(1))
 
 
 def marginal_columns(program) -> tuple:
@@ -174,12 +174,11 @@ class CompiledRaoBlackwell(FusedEngine):
         real, discrete = views.real, views.discrete
         carried_real, carried_disc = program.carried_rows
         resampled = rao_blackwell_frame(
-            real[previous[0]], real[current[0]], real[1 - current[0]], discrete[previous[1]], discrete[current[1]],
-            discrete[1 - current[1]], views.uniforms, plan.persist, plan.draws, plan.draw_parents, plan.flat,
-            plan.config_parts, plan.latent_rows, *matrices, z,
-            log_weights.numpy(), views.weights, data.observed.numpy(), views.offsets, self.limit,
-            self.on_collapse == "continue", moments[row], plan.marginal_slots, views.marginals, carried_real,
-            carried_disc, views.ancestors, views.log_normaliser, views.square_sum, views.flags)
+            real[previous[0]], real[current[0]], real[1 - current[0]], discrete, previous[1], current[1],
+            1 - current[1], views.uniforms, plan.persist, plan.draws, plan.refs, plan.flat, plan.config,
+            plan.latent_rows, *matrices, z, log_weights.numpy(), views.weights, data.observed.numpy(), views.offsets,
+            self.limit, self.on_collapse == "continue", moments[row], plan.marginal_slots, views.marginals,
+            carried_real, carried_disc, views.ancestors, views.log_normaliser, views.square_sum, views.flags)
         if resampled < 0:
             raise Collapsed(torch.from_numpy(views.log_normaliser.copy()).unsqueeze(-1))
         for name, start, stop in plan.marginals:

@@ -36,19 +36,18 @@ from . import common
 
 
 @njit(cache=True)
-def draw_discrete(prev_disc, cur_disc, uniforms, b, p, persist, draws, draw_parents, flat) -> None:
-    """The slice's Persist copies, then its discrete draws (``common.discrete_value`` on the flat CDFs), for
-    particle ``p`` of stream ``b``, in the slice's order."""
+def draw_discrete(discrete, cur, prev, uniforms, b, persist, draws, refs, flat, rows) -> None:
+    """Stream ``b``'s Persist copies, then its discrete draws from the flat CDFs (``common.discrete_value`` at the
+    parents' joint index), a node at a time over the particles in the slice's order (``rows`` ``(P,)`` scratch)."""
     for q in range(persist.shape[0]):
-        source = prev_disc if persist[q, 2] else cur_disc
-        cur_disc[persist[q, 0], b, p] = source[persist[q, 1], b, p]
+        source, target = discrete[prev if persist[q, 2] else cur, persist[q, 1], b], discrete[cur, persist[q, 0], b]
+        for p in range(rows.shape[0]):
+            target[p] = source[p]
     for j in range(draws.shape[0]):
-        row = 0
-        for i in range(draws[j, 4]):
-            source = prev_disc if draw_parents[j, i, 1] else cur_disc
-            row += draw_parents[j, i, 2] * source[draw_parents[j, i, 0], b, p]
-        cur_disc[draws[j, 0], b, p] = common.discrete_value(flat, draws[j, 2], draws[j, 3], row,
-                                                            uniforms[draws[j, 1], b, p])
+        common.joint_index(refs, draws[j, 4], draws[j, 5], discrete, cur, prev, b, rows)
+        target, uniform = discrete[cur, draws[j, 0], b], uniforms[draws[j, 1], b]
+        for p in range(rows.shape[0]):
+            target[p] = common.discrete_value(flat, draws[j, 2], draws[j, 3], rows[p], uniform[p])
 
 
 @njit(cache=True)
@@ -83,23 +82,13 @@ def stream_offsets(table, H, gains, z, s, b) -> None:
 
 
 @njit(cache=True)
-def stream_configs(prev_disc, cur_disc, config_parts, b, configs) -> None:
-    """Each particle's configuration ``k = sum stride * value`` of the block's discrete parents ``(P,)``."""
-    configs[:] = 0
-    for i in range(config_parts.shape[0]):
-        source = prev_disc if config_parts[i, 1] else cur_disc
-        values, stride = source[config_parts[i, 0], b], config_parts[i, 2]
-        for p in range(configs.shape[0]):
-            configs[p] += stride * values[p]
-
-
-@njit(cache=True)
-def rao_blackwell_frame(prev_real, cur_real, spare_real, prev_disc, cur_disc, spare_disc, uniforms, persist, draws,
-                        draw_parents, flat, config_parts, latent_rows, G, H, gains, z, log_w, weights, observed,
-                        offsets, limit, keep, moments, marginal_slots, marginals, carried_real, carried_disc,
-                        ancestors, log_normaliser, square_sum, flags):
+def rao_blackwell_frame(prev_real, cur_real, spare_real, discrete, prev, cur, spare, uniforms, persist, draws, refs,
+                        flat, config, latent_rows, G, H, gains, z, log_w, weights, observed, offsets, limit, keep,
+                        moments, marginal_slots, marginals, carried_real, carried_disc, ancestors, log_normaliser,
+                        square_sum, flags):
     """One frame for every stream (module docstring); returns how many streams resampled (``-1``: one collapsed
-    and ``keep`` is off: the caller raises, nothing after the normalisation was done for it)."""
+    and ``keep`` is off: the caller raises, nothing after the normalisation was done for it). ``discrete``
+    ``(2, N, B, P)`` with buffers ``prev``, ``cur`` and ``spare`` (the one resampling gathers into)."""
     streams, num = log_w.shape
     table = np.empty((H.shape[1], H.shape[2]))
     configs, scratch = np.zeros(num, dtype=np.int64), np.empty(num)
@@ -108,10 +97,8 @@ def rao_blackwell_frame(prev_real, cur_real, spare_real, prev_disc, cur_disc, sp
     for b in range(streams):
         s = b if G.shape[0] > 1 else 0
         stream_offsets(table, H, gains, z, s, b)
-        if persist.shape[0] or draws.shape[0]:
-            for p in range(num):
-                draw_discrete(prev_disc, cur_disc, uniforms, b, p, persist, draws, draw_parents, flat)
-        stream_configs(prev_disc, cur_disc, config_parts, b, configs)
+        draw_discrete(discrete, cur, prev, uniforms, b, persist, draws, refs, flat, configs)
+        common.joint_index(refs, config[0], config[1], discrete, cur, prev, b, configs)
         block_rows(prev_real, cur_real, log_w, b, s, table, configs, G, latent_rows, scratch)
         log_normaliser[b] = common.normalise(log_w, weights, b)
         if not math.isfinite(log_normaliser[b]):   # every weight zero: the caller raises, or it stays at -inf
@@ -123,7 +110,7 @@ def rao_blackwell_frame(prev_real, cur_real, spare_real, prev_disc, cur_disc, sp
         common.add_moments(cur_real, b, weights, moments, accumulator)
         marginals[b] = 0.0
         for m in range(marginal_slots.shape[0]):
-            common.add_marginal(marginals, b, marginal_slots[m, 1], cur_disc, marginal_slots[m, 0], weights)
+            common.add_marginal(marginals, b, marginal_slots[m, 1], discrete[cur], marginal_slots[m, 0], weights)
         square_sum[b] = common.square_sum(weights, b)
         flags[b] = square_sum[b] > limit and observed[b]
         resampled += flags[b]
@@ -132,5 +119,5 @@ def rao_blackwell_frame(prev_real, cur_real, spare_real, prev_disc, cur_disc, sp
         else:
             common.identity(ancestors, b)
         common.gather_rows(cur_real, spare_real, carried_real, b, ancestors)
-        common.gather_rows(cur_disc, spare_disc, carried_disc, b, ancestors)
+        common.gather_rows(discrete[cur], discrete[spare], carried_disc, b, ancestors)
     return resampled
