@@ -69,8 +69,8 @@ def ours_fn(targets, z, particles, method="bootstrap", backend="generic", kernel
 
     ``backend="generic"``: the per-node reference engine (``inference/smc.py``); ``"fused"``: whatever
     ``msp.compile`` runs by default for ``method`` (planned kernels where the model admits them).
-    ``kernels="numba"``: the compiled kernels (``inference/jit/``); their one-time JIT compile happens in
-    the warm-up call, outside the timing (``jit_compile`` reports it).
+    ``kernels="numba"``: the compiled kernels (``inference/jit/``), JIT-compiled in the warm-up call, outside
+    the timing (``jit_compile`` reports that cost).
     """
     options = {} if kernels == "torch" else {"kernels": kernels}
     smc = msp.compile(reaching.build(targets, **PARAMS), particles=particles, seed=0, backend=backend,
@@ -270,19 +270,18 @@ def single_stream(repeats: int) -> dict:
     return out
 
 
-ACCEPTANCE = ("default", "bootstrap", "optimal", "optimal_iid", "rao_blackwell", "rao_blackwell_novelty",
-              "rao_blackwell_numba")
+ACCEPTANCE = ("default", "bootstrap", "bootstrap_numba", "optimal", "optimal_iid", "rao_blackwell",
+              "rao_blackwell_novelty", "rao_blackwell_numba")
 
 
 def contender_options(name: str) -> dict:
-    """``msp.compile`` options of an acceptance contender (``default``: none at all; ``*_numba``: the method on
-    the compiled kernels, ``kernels="numba"``)."""
+    """``msp.compile`` options of an acceptance contender (``default``: none at all)."""
     if name == "default":
         return {}
-    if name.endswith("_numba"):
-        return {**contender_options(name[:-len("_numba")]), "kernels": "numba"}
     if name == "rao_blackwell_novelty":
         return {"rao_blackwellize": True, "novelty": msp.inference.KLNovelty()}
+    if name.endswith("_numba"):   # the opt-in compiled kernels (inference/jit/), their compile time in jit_compile()
+        return {**method_options(name[:-len("_numba")]), "kernels": "numba"}
     return method_options(name)
 
 
@@ -309,50 +308,35 @@ def acceptance(repeats: int) -> dict:
             "planning_ms": {name: planning_ms(targets, particles, contender_options(name)) for name in ACCEPTANCE},
             "speedup_vs_pyro": {name: seconds["pyro"] / seconds[name] for name in ACCEPTANCE},
             "cpu_speedup_vs_pyro": {name: cpu["pyro"] / cpu[name] for name in ACCEPTANCE},
-            "cold_start": in_subprocess({"cold_start": True}, 1)}
+            "cold_start": in_subprocess({"cold_start": True}, 1), "jit_compile": jit_compile(),
+            "jit_compile_rao_blackwell": jit_compile("rao_blackwell")}
 
 
-def cold_start() -> dict:
+def jit_compile(method: str = "bootstrap") -> dict:
+    """``kernels="numba"``'s one-time cost for ``method``, each in a fresh process: the first compile ever (an empty
+    numba cache: numba compiles the kernels) and a warm start (the cache that run left: numba loads them), as
+    ``cold_start``."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as cache:
+        environment = {**os.environ, "NUMBA_CACHE_DIR": cache}
+        return {label: in_subprocess({"cold_start": True, "kernels": "numba", "method": method}, 1, environment)
+                for label in ("first_ever", "cached")}
+
+
+def cold_start(kernels: str = "torch", method: str = "bootstrap") -> dict:
     """In a fresh process (torch and the package imported): ``msp.compile`` of the reaching model plus its first
     ``run``, the one-time costs included."""
     targets = demonstrators.layout(5)
     z = clips(targets, 1, seed=5)
     start = time.perf_counter()
-    smc = msp.compile(reaching.build(targets, **PARAMS), particles=500, seed=0)
+    options = {} if kernels == "torch" else {**method_options(method), "kernels": kernels}
+    smc = msp.compile(reaching.build(targets, **PARAMS), particles=500, seed=0, **options)
     compiled = time.perf_counter()
     smc.run(observations(z))
     done = time.perf_counter()
     return {"method": smc.method, "compile_s": compiled - start, "first_run_s": done - compiled,
             "compile_and_first_run_s": done - start}
-
-
-def jit_start(method: str) -> dict:
-    """In this (fresh) process: ``msp.compile(..., kernels="numba")`` of ``method`` on the reaching model and its
-    first run of one clip, which JIT-compiles the kernels or loads them from the cache (``NUMBA_CACHE_DIR``)."""
-    targets = demonstrators.layout(5)
-    z = clips(targets, 1, seed=5)
-    start = time.perf_counter()
-    smc = msp.compile(reaching.build(targets, **PARAMS), particles=500, seed=0, kernels="numba",
-                      **method_options(method))
-    compiled = time.perf_counter()
-    smc.run(observations(z))
-    done = time.perf_counter()
-    smc.run(observations(z))
-    return {"method": method, "compile_s": compiled - start, "first_run_s": done - compiled,
-            "second_run_s": time.perf_counter() - done}
-
-
-def jit_compile(methods=("rao_blackwell",)) -> dict:
-    """The numba kernels' one-time costs, each in fresh processes sharing an empty cache directory: the first
-    process compiles (``cold``), the second loads what the first cached (``cached``). Not in any ratio."""
-    import tempfile
-
-    out = {}
-    for method in methods:
-        with tempfile.TemporaryDirectory() as cache:
-            environment = {**os.environ, "NUMBA_CACHE_DIR": cache}
-            out[method] = {state: in_subprocess({"jit_start": method}, 1, environment) for state in ("cold", "cached")}
-    return out
 
 
 def threads(repeats: int) -> dict:
@@ -379,7 +363,10 @@ def batched(streams: int, repeats: int) -> dict:
     """(b): ``streams`` x 500 particles in one run; particle-steps per second over the RNG bound's rate."""
     targets, particles = demonstrators.layout(5), 500
     z = clips(targets, streams, seed=1)
+    numba = msp.compile(reaching.build(targets, **PARAMS), particles=particles, seed=0, proposal="bootstrap",
+                        kernels="numba")
     fns = {"ours": ours_fn(targets, z, particles), "fused": ours_fn(targets, z, particles, backend="fused"),
+           "fused_numba": lambda: numba.run(observations(z)),
            "rao_blackwell": ours_fn(targets, z, particles, "rao_blackwell", backend="fused"),
            "rao_blackwell_numba": ours_fn(targets, z, particles, "rao_blackwell", backend="fused", kernels="numba"),
            "naive_torch": naive_fn(targets, z, particles), "rng_call_size": rng_at_call_size_fn(streams, particles),
@@ -399,6 +386,8 @@ def batched(streams: int, repeats: int) -> dict:
             "ours_fraction_of_rng_bound": rates["ours"] / rate,
             "naive_fraction_of_rng_bound": rates["naive_torch"] / rate,
             "fused_fraction_of_rng_bound": rates["fused"] / rate,
+            "fused_numba_fraction_of_rng_bound": rates["fused_numba"] / rate,
+            "cpu_fused_numba_fraction_of_rng_bound": steps / cpu["fused_numba"] / cpu_rate,
             "rao_blackwell_fraction_of_rng_bound": rates["rao_blackwell"] / rate,
             "cpu_rao_blackwell_fraction_of_rng_bound": steps / cpu["rao_blackwell"] / cpu_rate,
             "rao_blackwell_numba_fraction_of_rng_bound": rates["rao_blackwell_numba"] / rate,
@@ -614,15 +603,14 @@ def main(argv=None) -> int:
         torch.set_num_threads(args.threads)
     if args.worker:
         config = json.loads(args.worker)
-        print(json.dumps(cold_start() if config.get("cold_start") else
-                         jit_start(config["jit_start"]) if config.get("jit_start") else worker(config)))
+        print(json.dumps(cold_start(config.get("kernels", "torch"), config.get("method", "bootstrap"))
+                         if config.get("cold_start") else worker(config)))
         return 0
     repeats = 5 if args.quick else 15
     results = {"machine": machine(), "quick": args.quick}
     stages = [("acceptance", lambda: acceptance(repeats)), ("single_stream", lambda: single_stream(repeats)),
               ("threads", lambda: threads(3 if args.quick else 7)),
               ("batched", lambda: batched(1000, 2 if args.quick else 5)),
-              ("jit_compile", jit_compile),
               ("breakdown", lambda: {"single": breakdown(1, repeats), "batched": breakdown(1000, 1)}),
               ("repertoire", lambda: repertoire([5, 1000] if args.quick else [5, 100, 1000, 10_000], repeats)),
               ("methods", lambda: methods(3 if args.quick else repeats)),

@@ -47,6 +47,18 @@ def _md_acceptance(a: dict) -> list:
               f"exact bank. Cold start in a fresh process: compile {_ms(cold['compile_s'])} + first run "
               f"{_ms(cold['first_run_s'])} = **{_ms(cold['compile_and_first_run_s'])}** ({cold['method']}; "
               "target <= 1 s).", ""]
+    jit = a.get("jit_compile")
+    if jit:
+        lines += [f"`bootstrap_numba` is `proposal=\"bootstrap\", kernels=\"numba\"` (opt-in, `inference/jit/`). Its "
+                  f"one-time cost, each in a fresh process (compile + first run): the first compile ever (empty numba "
+                  f"cache) {_ms(jit['first_ever']['compile_and_first_run_s'])}, a warm start from the cache "
+                  f"{_ms(jit['cached']['compile_and_first_run_s'])}; importing numba alone costs ~1 s, so the default "
+                  f"`kernels=\"torch\"` never imports it.", ""]
+    jit = a.get("jit_compile_rao_blackwell")
+    if jit:
+        lines += [f"`rao_blackwell_numba` is `rao_blackwellize=True, kernels=\"numba\"`; the same one-time cost: the "
+                  f"first compile ever {_ms(jit['first_ever']['compile_and_first_run_s'])}, a warm start from the "
+                  f"cache {_ms(jit['cached']['compile_and_first_run_s'])} (neither counted in the ratios above).", ""]
     return lines
 
 
@@ -64,29 +76,18 @@ def _md_batched(b: dict) -> list:
               f"{b['cpu_rng_bound_particle_steps_per_s']:.3g} per CPU second. **ours: "
               f"{b['ours_fraction_of_rng_bound']:.2f} of the bound (wall), {b['cpu_ours_fraction_of_rng_bound']:.2f} "
               f"(CPU)** (target >= 0.30, aim 0.5). **fused backend: {b['fused_fraction_of_rng_bound']:.2f} "
-              f"(wall), {b['cpu_fused_fraction_of_rng_bound']:.2f} (CPU)**. **Rao-Blackwellised (planned kernels): "
+              f"(wall), {b['cpu_fused_fraction_of_rng_bound']:.2f} (CPU)**. **bootstrap on numba kernels "
+              f"(`kernels=\"numba\"`): {b.get('fused_numba_fraction_of_rng_bound', float('nan')):.2f} (wall), "
+              f"{b.get('cpu_fused_numba_fraction_of_rng_bound', float('nan')):.2f} (CPU)**. "
+              f"**Rao-Blackwellised (planned kernels): "
               f"{b.get('rao_blackwell_fraction_of_rng_bound', float('nan')):.2f} (wall), "
-              f"{b.get('cpu_rao_blackwell_fraction_of_rng_bound', float('nan')):.2f} (CPU)**. Issue 13's targets: "
+              f"{b.get('cpu_rao_blackwell_fraction_of_rng_bound', float('nan')):.2f} (CPU)**. **Rao-Blackwellised on "
+              f"numba kernels (`kernels=\"numba\"`): "
+              f"{b.get('rao_blackwell_numba_fraction_of_rng_bound', float('nan')):.2f} (wall), "
+              f"{b.get('cpu_rao_blackwell_numba_fraction_of_rng_bound', float('nan')):.2f} (CPU)**. Issue 13's "
+              f"targets: "
               f"bootstrap >= 0.40, Rao-Blackwellised >= 0.30. (`ours` is the per-node engine, `fused` the "
               f"bootstrap on planned kernels, what `proposal=\"bootstrap\"` runs.)", ""]
-    if "rao_blackwell_numba_fraction_of_rng_bound" in b:
-        lines += [f"**Rao-Blackwellised on compiled kernels (`kernels=\"numba\"`): "
-                  f"{b['rao_blackwell_numba_fraction_of_rng_bound']:.2f} (wall), "
-                  f"{b['cpu_rao_blackwell_numba_fraction_of_rng_bound']:.2f} (CPU)** of the same bound, "
-                  f"{b['cpu_seconds']['rao_blackwell'] / b['cpu_seconds']['rao_blackwell_numba']:.1f}x the torch "
-                  f"kernels' rate (CPU).", ""]
-    return lines
-
-
-def _md_jit(stage: dict) -> list:
-    lines = ["### One-time cost of the compiled kernels (`kernels=\"numba\"`, fresh processes, reaching model)", "",
-             "| method | cache | compile | first run (JIT or cache load) | second run |", "|---|---|---|---|---|"]
-    for method, states in stage.items():
-        for state, row in states.items():
-            lines.append(f"| {method} | {state} | {_ms(row['compile_s'])} | {_ms(row['first_run_s'])} | "
-                         f"{_ms(row['second_run_s'])} |")
-    lines += ["", "`cold`: an empty numba cache (the first process ever); `cached`: a second process loading what "
-              "the first wrote (`@njit(cache=True)`, kept in `__pycache__`). Not counted in any ratio above.", ""]
     return lines
 
 
@@ -138,8 +139,6 @@ def markdown_section(results: dict) -> str:
     if "acceptance" in results:
         lines += _md_acceptance(results["acceptance"])
     lines += _md_single(results["single_stream"], results["threads"]) + _md_batched(results["batched"])
-    if "jit_compile" in results:
-        lines += _md_jit(results["jit_compile"])
     lines += _md_repertoire(results["repertoire"]) + _md_scaling(results["scaling"], results["methods"])
     if "breakdown" in results:
         lines += _md_breakdown(results["breakdown"])

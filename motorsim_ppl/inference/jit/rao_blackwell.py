@@ -39,8 +39,8 @@ class FramePlan:
     uniform row, flat offset, cardinality, first parent row, parent count), ``refs`` ``(R, 3)`` the parent rows
     (lagged, slot, stride; ``common.joint_index``), ``config`` ``(2,)`` the block configuration's rows of
     ``refs`` (first, count), ``flat`` the CDFs end to end, ``latent_rows`` the block's value rows, ``marginals``
-    ``(name, start, stop)`` columns of the summarised discrete nodes, ``marginal_slots`` ``(M, 2)`` (slot, first
-    column)."""
+    ``(name, start, stop)`` columns of the summarised discrete nodes, ``marginal_slots`` ``(M, 3)`` (slot, first
+    column, cardinality)."""
 
     persist: np.ndarray
     draws: np.ndarray
@@ -115,9 +115,9 @@ def marginal_columns(program) -> tuple:
         if name in program.constants:
             continue
         marginals.append((name, start, start + card))
-        slots.append((program.discrete_slots[name], start))
+        slots.append((program.discrete_slots[name], start, card))
         start += card
-    return marginals, np.array(slots, dtype=np.int64).reshape(-1, 2), start
+    return marginals, np.array(slots, dtype=np.int64).reshape(-1, 3), start
 
 
 class FrameViews:
@@ -130,7 +130,6 @@ class FrameViews:
         self.uniforms = uniform.numpy() if uniform is not None else np.zeros((0, streams, num))
         self.offsets = buffers.offsets.numpy()[:, 0]
         self.ancestors = buffers.ancestors.numpy()
-        self.weights = np.empty((streams, num))
         self.marginals = np.empty((streams, plan.columns))
         self.log_normaliser, self.square_sum = np.empty(streams), np.empty(streams)
         self.flags = np.empty(streams, dtype=np.bool_)
@@ -176,7 +175,7 @@ class CompiledRaoBlackwell(FusedEngine):
         resampled = rao_blackwell_frame(
             real[previous[0]], real[current[0]], real[1 - current[0]], discrete, previous[1], current[1],
             1 - current[1], views.uniforms, plan.persist, plan.draws, plan.refs, plan.flat, plan.config,
-            plan.latent_rows, *matrices, z, log_weights.numpy(), views.weights, data.observed.numpy(), views.offsets,
+            plan.latent_rows, *matrices, z, log_weights.numpy(), data.observed.numpy(), views.offsets,
             self.limit, self.on_collapse == "continue", moments[row], plan.marginal_slots, views.marginals,
             carried_real, carried_disc, views.ancestors, views.log_normaliser, views.square_sum, views.flags)
         if resampled < 0:

@@ -83,16 +83,18 @@ def stream_offsets(table, H, gains, z, s, b) -> None:
 
 @njit(cache=True)
 def rao_blackwell_frame(prev_real, cur_real, spare_real, discrete, prev, cur, spare, uniforms, persist, draws, refs,
-                        flat, config, latent_rows, G, H, gains, z, log_w, weights, observed, offsets, limit, keep,
-                        moments, marginal_slots, marginals, carried_real, carried_disc, ancestors, log_normaliser,
-                        square_sum, flags):
+                        flat, config, latent_rows, G, H, gains, z, log_w, observed, offsets, limit, keep, moments,
+                        marginal_slots, marginals, carried_real, carried_disc, ancestors, log_normaliser, square_sum,
+                        flags):
     """One frame for every stream (module docstring); returns how many streams resampled (``-1``: one collapsed
     and ``keep`` is off: the caller raises, nothing after the normalisation was done for it). ``discrete``
-    ``(2, N, B, P)`` with buffers ``prev``, ``cur`` and ``spare`` (the one resampling gathers into)."""
+    ``(2, N, B, P)`` with buffers ``prev``, ``cur`` and ``spare`` (the one resampling gathers into);
+    ``marginal_slots`` ``(M, 3)``: each summarised node's slot, first column in ``marginals`` and cardinality."""
     streams, num = log_w.shape
     table = np.empty((H.shape[1], H.shape[2]))
-    configs, scratch = np.zeros(num, dtype=np.int64), np.empty(num)
-    accumulator = np.zeros((moments.shape[1], moments.shape[1]))
+    configs, scratch, weights = np.zeros(num, dtype=np.int64), np.empty(num), np.empty(num)
+    bits = np.empty(num, dtype=np.int64)
+    lanes = np.zeros((4, max(1, marginal_slots[:, 2].max() if marginal_slots.shape[0] else 1)))
     resampled = 0
     for b in range(streams):
         s = b if G.shape[0] > 1 else 0
@@ -100,24 +102,25 @@ def rao_blackwell_frame(prev_real, cur_real, spare_real, discrete, prev, cur, sp
         draw_discrete(discrete, cur, prev, uniforms, b, persist, draws, refs, flat, configs)
         common.joint_index(refs, config[0], config[1], discrete, cur, prev, b, configs)
         block_rows(prev_real, cur_real, log_w, b, s, table, configs, G, latent_rows, scratch)
-        log_normaliser[b] = common.normalise(log_w, weights, b)
+        log_normaliser[b], square_sum[b] = common.normalise(log_w[b], weights, bits)
         if not math.isfinite(log_normaliser[b]):   # every weight zero: the caller raises, or it stays at -inf
             if not keep:
                 return -1
-            log_normaliser[b] = -np.inf
+            log_normaliser[b], square_sum[b] = -np.inf, 0.0
             for p in range(num):
-                weights[b, p] = math.exp(log_w[b, p])
-        common.add_moments(cur_real, b, weights, moments, accumulator)
+                weights[p] = math.exp(log_w[b, p])
+                square_sum[b] += weights[p] * weights[p]
+        common.add_moments(cur_real, b, weights, moments[b])
         marginals[b] = 0.0
         for m in range(marginal_slots.shape[0]):
-            common.add_marginal(marginals, b, marginal_slots[m, 1], discrete[cur], marginal_slots[m, 0], weights)
-        square_sum[b] = common.square_sum(weights, b)
+            common.add_marginal(marginals[b], marginal_slots[m, 1], discrete[cur, marginal_slots[m, 0], b], weights,
+                                lanes[:, :marginal_slots[m, 2]])
         flags[b] = square_sum[b] > limit and observed[b]
         resampled += flags[b]
         if flags[b]:
-            common.resample_stream(weights, log_w, b, offsets[b], ancestors)
+            common.resample_stream(weights, log_w[b], offsets[b], ancestors[b])
         else:
-            common.identity(ancestors, b)
-        common.gather_rows(cur_real, spare_real, carried_real, b, ancestors)
-        common.gather_rows(discrete[cur], discrete[spare], carried_disc, b, ancestors)
+            common.identity(ancestors[b])
+        common.gather_rows(cur_real, spare_real, carried_real, b, ancestors[b])
+        common.gather_rows(discrete[cur], discrete[spare], carried_disc, b, ancestors[b])
     return resampled
