@@ -12,9 +12,10 @@ discrete draws' flat CDFs (``DiscreteDraw``), the Persist copies, the block conf
 strides.
 
 What it does not take is refused at compile time with the fix (``kernels="torch"``): novelty
-detectors, resampling schemes other than systematic, ``preserve``, input nodes, observed nodes
-outside the block (discrete observations), CPD families without a flat table (``Fn``), a device
-other than the CPU.
+detectors, resampling schemes other than systematic, ``preserve``, ``qmc``, input nodes, observed
+nodes outside the block (discrete observations), CPD families without a flat table (``Fn``), a
+block whose weights or noise differ across its discrete configurations (one covariance each), a
+device other than the CPU.
 
 Shapes: as ``FusedEngine``: values ``(E + 1, B, P)``, discrete ``(N, B, P)``, log-weights ``(B, P)``.
 """
