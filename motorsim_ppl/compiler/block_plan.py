@@ -204,6 +204,7 @@ def _block_rows(refs, cards):
             value = torch.add(value, fn(current, previous), alpha=stride)
         return value
 
+    row.parts = tuple((ref.name, ref.lag, stride) for ref, stride in zip(refs, strides))   # for ``inference/jit``
     return row
 
 

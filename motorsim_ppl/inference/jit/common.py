@@ -16,6 +16,7 @@ The math, per stream with log-weights ``l_p``:
 * ``systematic``: ancestors ``a_j = #{k < P - 1 : C_k <= (j + U) / P}`` with ``C`` the CDF of ``w`` (the
   grid of ``resampling.systematic``; round-off at the top lands on the last particle), one merge pass;
   it returns how many distinct parents were drawn.
+* ``joint_index``: a node's discrete parents as one row index ``sum stride * value`` per particle.
 * ``discrete_value``: a row-offset flat CDF (``compiler/fused_plan.discrete_kernels``' layout: row ``r``
   spans ``[2 r, 2 r + 1.5]``, entries from the last value with mass on set to ``2 r + 1.5``) searched for
   the first entry above ``u + 2 r``: the value ``k`` with ``C_{r, k-1} <= u < C_{r, k}``.
@@ -130,6 +131,18 @@ def gather_rows(source, target, rows, b, ancestors) -> None:
 
 
 @njit(cache=True)
+def joint_index(refs, start, count, discrete, cur, prev, b, out) -> None:
+    """``out[p] = sum stride * value`` at each particle of stream ``b``: the joint index (a flat table's row) of
+    the discrete parents in rows ``start:start + count`` of ``refs`` (``(lagged, slot, stride)`` each), read from
+    ``discrete`` ``(2, N, B, P)``'s buffer ``prev`` where lagged, ``cur`` otherwise."""
+    out[:] = 0
+    for i in range(start, start + count):
+        values, stride = discrete[prev if refs[i, 0] else cur, refs[i, 1], b], refs[i, 2]
+        for p in range(out.shape[0]):
+            out[p] += stride * values[p]
+
+
+@njit(cache=True)
 def discrete_value(flat, start, card, row, u) -> int:
     """The value drawn by uniform ``u`` from row ``row`` of the flat CDF at ``flat[start:]`` (``card`` values)."""
     low = start + row * card
@@ -182,5 +195,5 @@ def add_moments(real, b, weights, out) -> None:
     out[rows - 1, rows - 1] = total
 
 
-__all__ = ["exp_below_peak", "add_marginal", "add_moments", "discrete_value", "gather_rows", "identity", "normalise",
-           "resample_stream", "systematic"]
+__all__ = ["exp_below_peak", "add_marginal", "add_moments", "discrete_value", "gather_rows", "identity", "joint_index",
+           "normalise", "resample_stream", "systematic"]
