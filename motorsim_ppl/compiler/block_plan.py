@@ -19,7 +19,9 @@ import numpy as np
 import torch
 
 from ..errors import ModelError
+from ..graph.cpd import Persist
 from ..graph.cpd_base import ParentRef
+from ..graph.cpd_real import static_real
 from ..graph.dbn import DBN
 from ..graph.spaces import Discrete, Real
 from ..inference.fused_block import GaussianBlock
@@ -31,7 +33,8 @@ def plan_blocks(net: DBN, structure, spaces, real_slots, constants, size: int, c
     Rao-Blackwellisation carries the covariance from frame to frame, so a block whose matrices differ across
     the configurations of its discrete parents needs each particle's configuration to stay put: those parents
     must be static (``Persist``). Both blocks are then keyed by the same static nodes (read at ``[t]``), so
-    the carried covariance ``(B, C, E, E)`` means the same configuration in every frame.
+    the carried covariance ``(B, C, E, E)`` means the same configuration in every frame. Where one changes over
+    time (``Sticky``, a ``Table`` transition), the covariance is carried per particle (``per_particle``).
     """
     orders = ((structure.slice0, True), (structure.step_order, False))
     blocks = tuple(plan_block(net, order, first, spaces, real_slots, constants, size, carried)
@@ -43,11 +46,15 @@ def plan_blocks(net: DBN, structure, spaces, real_slots, constants, size: int, c
         for ref in _discrete_parents(net, _block_nodes(net, order, spaces), first, spaces, constants):
             if ref.name not in names:
                 names.append(ref.name)
-    for name in names:
-        if not net.nodes[name].static:
-            raise ModelError(f"node {name!r}: the Rao-Blackwellised block's weights or noise depend on it, and it "
-                             f"changes over time, so each particle would need a covariance of its own: the "
-                             f"per-node engine runs it (or make {name!r} static, or use proposal='optimal')")
+    if not all(net.nodes[name].static for name in names):
+        # A configuration that changes along a particle's path: the covariance is the particle's own.
+        if not blocks[1].varies:
+            raise ModelError(f"node {names[0]!r}: the Rao-Blackwellised slice-0 block depends on it and the later "
+                             f"one does not, so each particle would carry a covariance it never indexes again: "
+                             f"the per-node engine runs it (or use proposal='optimal')")
+        for block in blocks:
+            block.per_particle = True
+        return blocks
     key = [ParentRef(name) for name in names]
     return tuple(plan_block(net, order, first, spaces, real_slots, constants, size, carried, key)
                  for order, first in orders)
@@ -80,7 +87,7 @@ def plan_block(net: DBN, order, first: bool, spaces, real_slots, constants, size
     ``k``, ``A`` and ``Q`` are kept per configuration (the block "varies").
     """
     block = _block_nodes(net, order, spaces)
-    cpds_ = {n: (net.nodes[n].slice0_cpd() if first else net.nodes[n].step_cpd()).cast(torch.float64) for n in block}
+    cpds_ = {n: _block_cpd(net, n, first) for n in block}
     layout, start = {}, 0
     for name in block:
         layout[name], start = slice(start, start + spaces[name].dim), start + spaces[name].dim
@@ -114,6 +121,16 @@ def _positions(block, observed, layout, real_slots, spaces) -> dict:
                                     dtype=np.int64),
                 latent_rows=[row for n in block if n not in observed for row in range(*real_slots[n])],
                 observations=[(n, spaces[n].dim) for n in observed])
+
+
+def _block_cpd(net: DBN, name: str, first: bool):
+    """A block node's CPD in float64; a static real node (``Persist``) as its noiseless identity ``x_t = x_{t-1}``
+    (``cpd_real.static_real``, as the exact engines read it): part of the block's state, with zero noise."""
+    node = net.nodes[name]
+    cpd = node.slice0_cpd() if first else node.step_cpd()
+    if isinstance(cpd, Persist):
+        cpd = static_real(name, node.space)
+    return cpd.cast(torch.float64)
 
 
 def _linear_system(block, cpds_, layout, spaces, real_slots, values, count: int, size: int):
@@ -187,6 +204,7 @@ def _block_rows(refs, cards):
             value = torch.add(value, fn(current, previous), alpha=stride)
         return value
 
+    row.parts = tuple((ref.name, ref.lag, stride) for ref, stride in zip(refs, strides))   # for ``inference/jit``
     return row
 
 
