@@ -98,6 +98,17 @@ def test_sqmc_runs_on_the_planned_kernels(method):
     assert not plain.engine.qmc and not plain.engine.sqmc_moves   # off unless asked for (optimal: on)
 
 
+def test_sqmc_with_a_user_proposal_stays_on_the_per_node_engine():
+    """A user's draws come from its own code, not from the points: docs/engine.md keeps that per-node."""
+    from motorsim_ppl.inference.smc import SMCEngine
+
+    def prior_draw(t, previous, frame, generator):
+        return {}
+
+    smc = msp.compile(hybrid_net(), particles=32, proposal=prior_draw, qmc=True)
+    assert isinstance(smc.engine, SMCEngine) and smc.method == "proposal"
+
+
 def _tie_move_to_ancestor(monkeypatch):
     """The bug: the next frame's move reads the set's coordinates from 0, not 1 -- the first move coordinate is
     the one that picked the ancestor."""
@@ -163,6 +174,29 @@ def test_run_and_pickled_steps_agree_bit_for_bit(method):
     assert torch.equal(state.log_evidence, whole.log_evidence)
     other = msp.compile(net, particles=128, seed=6, qmc=True, **OPTIONS[method]).run({"z": batch})
     assert not torch.equal(other.marginal("i"), whole.marginal("i"))
+
+
+@pytest.mark.parametrize("method", ["bootstrap", "rao_blackwell"])
+@pytest.mark.filterwarnings("ignore::motorsim_ppl.errors.DegeneracyWarning")
+def test_sqmc_with_a_novelty_detector_runs_planned_and_resumes_bit_for_bit(method):
+    """Injections between the frame's resampling points (the detector draws from the filter's generator)."""
+    from motorsim_ppl.inference import novelty
+
+    targets = demonstrators.layout(3)
+    z = torch.stack([demonstrators.human_reach(targets, k, switch_to=(k + 2) % 3, frames=24, seed=k).z
+                     for k in range(2)])
+    detector = novelty.KLNovelty(threshold=0.1, refractory=3)
+    smc = msp.compile(reaching.build(targets), particles=100, seed=3, qmc=True, novelty=detector, **OPTIONS[method])
+    assert isinstance(smc.engine, FusedEngine) and smc.engine.sqmc_moves
+    whole = smc.run({"z": z})
+    assert len(whole.injections) >= 2
+    state = smc.init()
+    for t in range(z.shape[1]):
+        state = smc.step(state, {"z": z[:, t]})
+        if t == 11:
+            state = pickle.loads(pickle.dumps(state))
+        assert torch.equal(state.marginal("i"), whole.marginal("i")[:, t])
+    assert torch.equal(state.log_evidence, whole.log_evidence)
 
 
 def _slope(net, observed, exact: torch.Tensor, particles, seeds, **options) -> tuple[float, list]:

@@ -270,8 +270,9 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
         resampling while their posterior mass exceeds ``preserve_threshold``
         (``inference.resampling.preserving``); ``None`` resamples with ``resampling`` alone.
     qmc : sequential quasi-Monte Carlo (Gerber & Chopin 2015; ``inference/qmc.py``): particles in
-        Hilbert order, resampled and (optimal proposal) moved with one randomised Sobol point set
-        per stream. ``None``: on for the optimal proposal when ``resampling`` and ``preserve`` are
+        Hilbert order, resampled and moved with one randomised Sobol point set per stream and frame (the
+        optimal proposal's block draw; the bootstrap and Rao-Blackwellised kernels' uniforms and normals).
+        ``None``: on for the optimal proposal when ``resampling`` and ``preserve`` are
         unset, off otherwise; ``True`` with an explicit ``resampling`` or ``preserve`` is an error.
     backend : ``None`` or ``"fused"`` (accepted for compatibility; changes nothing): every method runs on
         kernels planned at compile time where the model admits them (docs/engine.md lists where it does not);
@@ -357,6 +358,8 @@ def kernel_refusal(net: DBN, method: str, options: dict) -> str | None:
         return f"method {method!r}"
     if method == "proposal" and options["novelty"] is not None:
         return "novelty with a user proposal"
+    if method == "proposal" and _use_qmc(options["qmc"], method, options["resampling"], options["preserve"]):
+        return "qmc=True with a user proposal"   # (docs/engine.md: no planned SQMC move for a user's draw)
     asked = {"novelty": options["novelty"] is not None and novelty_refusal(options["novelty"], method) is not None,
              "dtype": options["dtype"] not in (torch.float32, torch.float64)}
     named = [k for k, v in asked.items() if v]
