@@ -64,14 +64,17 @@ def observations(z: torch.Tensor) -> dict:
 
 
 # -- the contenders -------------------------------------------------------------------
-def ours_fn(targets, z, particles, method="bootstrap", backend="generic"):
+def ours_fn(targets, z, particles, method="bootstrap", backend="generic", kernels="torch"):
     """A full ``run`` (marginals, means and covariances per frame included); compiled once, outside the timing.
 
     ``backend="generic"``: the per-node reference engine (``inference/smc.py``); ``"fused"``: whatever
     ``msp.compile`` runs by default for ``method`` (planned kernels where the model admits them).
+    ``kernels="numba"``: the compiled kernels (``inference/jit/``), JIT-compiled in the warm-up call, outside
+    the timing (``jit_compile`` reports that cost).
     """
+    options = {} if kernels == "torch" else {"kernels": kernels}
     smc = msp.compile(reaching.build(targets, **PARAMS), particles=particles, seed=0, backend=backend,
-                      **method_options(method))
+                      **method_options(method), **options)
     obs = observations(z)
     return lambda: smc.run(obs)
 
@@ -268,7 +271,7 @@ def single_stream(repeats: int) -> dict:
 
 
 ACCEPTANCE = ("default", "bootstrap", "bootstrap_numba", "optimal", "optimal_iid", "rao_blackwell",
-              "rao_blackwell_novelty")
+              "rao_blackwell_novelty", "rao_blackwell_numba")
 
 
 def contender_options(name: str) -> dict:
@@ -305,27 +308,29 @@ def acceptance(repeats: int) -> dict:
             "planning_ms": {name: planning_ms(targets, particles, contender_options(name)) for name in ACCEPTANCE},
             "speedup_vs_pyro": {name: seconds["pyro"] / seconds[name] for name in ACCEPTANCE},
             "cpu_speedup_vs_pyro": {name: cpu["pyro"] / cpu[name] for name in ACCEPTANCE},
-            "cold_start": in_subprocess({"cold_start": True}, 1), "jit_compile": jit_compile()}
+            "cold_start": in_subprocess({"cold_start": True}, 1), "jit_compile": jit_compile(),
+            "jit_compile_rao_blackwell": jit_compile("rao_blackwell")}
 
 
-def jit_compile() -> dict:
-    """``kernels="numba"``'s one-time cost, each in a fresh process: the first compile ever (an empty numba cache:
-    numba compiles the kernels) and a warm start (the cache that run left: numba loads them), as ``cold_start``."""
+def jit_compile(method: str = "bootstrap") -> dict:
+    """``kernels="numba"``'s one-time cost for ``method``, each in a fresh process: the first compile ever (an empty
+    numba cache: numba compiles the kernels) and a warm start (the cache that run left: numba loads them), as
+    ``cold_start``."""
     import tempfile
 
     with tempfile.TemporaryDirectory() as cache:
         environment = {**os.environ, "NUMBA_CACHE_DIR": cache}
-        return {label: in_subprocess({"cold_start": True, "kernels": "numba"}, 1, environment)
+        return {label: in_subprocess({"cold_start": True, "kernels": "numba", "method": method}, 1, environment)
                 for label in ("first_ever", "cached")}
 
 
-def cold_start(kernels: str = "torch") -> dict:
+def cold_start(kernels: str = "torch", method: str = "bootstrap") -> dict:
     """In a fresh process (torch and the package imported): ``msp.compile`` of the reaching model plus its first
     ``run``, the one-time costs included."""
     targets = demonstrators.layout(5)
     z = clips(targets, 1, seed=5)
     start = time.perf_counter()
-    options = {} if kernels == "torch" else {"proposal": "bootstrap", "kernels": kernels}
+    options = {} if kernels == "torch" else {**method_options(method), "kernels": kernels}
     smc = msp.compile(reaching.build(targets, **PARAMS), particles=500, seed=0, **options)
     compiled = time.perf_counter()
     smc.run(observations(z))
@@ -363,6 +368,7 @@ def batched(streams: int, repeats: int) -> dict:
     fns = {"ours": ours_fn(targets, z, particles), "fused": ours_fn(targets, z, particles, backend="fused"),
            "fused_numba": lambda: numba.run(observations(z)),
            "rao_blackwell": ours_fn(targets, z, particles, "rao_blackwell", backend="fused"),
+           "rao_blackwell_numba": ours_fn(targets, z, particles, "rao_blackwell", backend="fused", kernels="numba"),
            "naive_torch": naive_fn(targets, z, particles), "rng_call_size": rng_at_call_size_fn(streams, particles),
            "rng_chunked": rng_chunked_fn(streams, particles)}
     cpu: dict = {}
@@ -384,6 +390,8 @@ def batched(streams: int, repeats: int) -> dict:
             "cpu_fused_numba_fraction_of_rng_bound": steps / cpu["fused_numba"] / cpu_rate,
             "rao_blackwell_fraction_of_rng_bound": rates["rao_blackwell"] / rate,
             "cpu_rao_blackwell_fraction_of_rng_bound": steps / cpu["rao_blackwell"] / cpu_rate,
+            "rao_blackwell_numba_fraction_of_rng_bound": rates["rao_blackwell_numba"] / rate,
+            "cpu_rao_blackwell_numba_fraction_of_rng_bound": steps / cpu["rao_blackwell_numba"] / cpu_rate,
             "cpu_fused_fraction_of_rng_bound": steps / cpu["fused"] / cpu_rate,
             "cpu_rng_bound_particle_steps_per_s": cpu_rate,
             "cpu_ours_fraction_of_rng_bound": steps / cpu["ours"] / cpu_rate,
@@ -595,7 +603,8 @@ def main(argv=None) -> int:
         torch.set_num_threads(args.threads)
     if args.worker:
         config = json.loads(args.worker)
-        print(json.dumps(cold_start(config.get("kernels", "torch")) if config.get("cold_start") else worker(config)))
+        print(json.dumps(cold_start(config.get("kernels", "torch"), config.get("method", "bootstrap"))
+                         if config.get("cold_start") else worker(config)))
         return 0
     repeats = 5 if args.quick else 15
     results = {"machine": machine(), "quick": args.quick}

@@ -54,6 +54,11 @@ def _md_acceptance(a: dict) -> list:
                   f"cache) {_ms(jit['first_ever']['compile_and_first_run_s'])}, a warm start from the cache "
                   f"{_ms(jit['cached']['compile_and_first_run_s'])}; importing numba alone costs ~1 s, so the default "
                   f"`kernels=\"torch\"` never imports it.", ""]
+    jit = a.get("jit_compile_rao_blackwell")
+    if jit:
+        lines += [f"`rao_blackwell_numba` is `rao_blackwellize=True, kernels=\"numba\"`; the same one-time cost: the "
+                  f"first compile ever {_ms(jit['first_ever']['compile_and_first_run_s'])}, a warm start from the "
+                  f"cache {_ms(jit['cached']['compile_and_first_run_s'])} (neither counted in the ratios above).", ""]
     return lines
 
 
@@ -76,7 +81,11 @@ def _md_batched(b: dict) -> list:
               f"{b.get('cpu_fused_numba_fraction_of_rng_bound', float('nan')):.2f} (CPU)**. "
               f"**Rao-Blackwellised (planned kernels): "
               f"{b.get('rao_blackwell_fraction_of_rng_bound', float('nan')):.2f} (wall), "
-              f"{b.get('cpu_rao_blackwell_fraction_of_rng_bound', float('nan')):.2f} (CPU)**. Issue 13's targets: "
+              f"{b.get('cpu_rao_blackwell_fraction_of_rng_bound', float('nan')):.2f} (CPU)**. **Rao-Blackwellised on "
+              f"numba kernels (`kernels=\"numba\"`): "
+              f"{b.get('rao_blackwell_numba_fraction_of_rng_bound', float('nan')):.2f} (wall), "
+              f"{b.get('cpu_rao_blackwell_numba_fraction_of_rng_bound', float('nan')):.2f} (CPU)**. Issue 13's "
+              f"targets: "
               f"bootstrap >= 0.40, Rao-Blackwellised >= 0.30. (`ours` is the per-node engine, `fused` the "
               f"bootstrap on planned kernels, what `proposal=\"bootstrap\"` runs.)", ""]
     return lines
