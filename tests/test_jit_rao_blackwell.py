@@ -74,6 +74,44 @@ def test_distinct_streams_agree_with_the_kalman_bank():
     assert float(tv.max()) < 0.05, float(tv.max())   # the RB filter at 200 particles, 3 static goals
 
 
+def test_streams_missing_different_frames_use_their_own_block_matrices():
+    """Each stream its own missing frames and coordinates, so every frame's block matrices differ by stream (the
+    kernel reads ``G``, ``H`` and the gains of stream ``b``): still per-stream agreement with the Kalman bank, and
+    no larger an error than the torch kernels'. (Every stream reading stream 0's matrices fails the last check by
+    4.8 sigma: summed TV 0.62 against 0.003.)"""
+    net, z = reaching_clips(STREAMS)
+    z[:, 4] = torch.stack([demonstrators.human_reach(demonstrators.layout(3), b % 3, frames=14, seed=b).z[4]
+                           for b in range(STREAMS)])
+    for b in range(STREAMS):
+        z[b, 2 + b % 5] = math.nan
+        z[b, 9 + b % 3, b % 2] = math.nan
+    smc = compiled(net)
+    block, sizes = smc.engine.program.step.block, []
+    matrices = block.matrices
+
+    def recorded(*args):
+        frame = matrices(*args)
+        sizes.append(frame.G.shape[0])
+        return frame
+
+    block.matrices = recorded
+    result = smc.run({"z": z})
+    exact = msp.exact(net).run({"z": z})
+    assert STREAMS in sizes   # frames whose matrices differ by stream
+    assert bias_sigmas(true_goal_error(result, exact)) < K_SIGMA
+    assert bias_sigmas(result.log_evidence - exact.log_evidence) < K_SIGMA
+    assert bias_sigmas((result.mean("x") - exact.mean("x")).sum((1, 2))) < K_SIGMA
+    # No worse than the torch kernels per stream (one-sided, as test_fused.within_bound): summed TV to exact.
+    torch_kernels = msp.compile(net, particles=PARTICLES, seed=0, rao_blackwellize=True).run({"z": z})
+    excess = total_variation(result, exact) - total_variation(torch_kernels, exact)
+    assert float(excess.mean() / (excess.std() / math.sqrt(STREAMS))) < K_SIGMA, excess
+
+
+def total_variation(result, exact) -> torch.Tensor:
+    """Per stream, the goal marginals' TV to the exact ones summed over frames ``(B,)``."""
+    return 0.5 * (result.marginal("i") - exact.marginal("i")).abs().sum(-1).sum(1)
+
+
 def test_copies_of_one_clip_agree_with_the_kalman_bank_as_the_torch_kernels_do():
     net, z = reaching_clips(1)
     copies = {"z": z.expand(STREAMS, *z.shape[1:])}
