@@ -7,6 +7,9 @@
   IMM's total-variation error; RB SMC (500 particles, 8 seeds) vs exact in standard errors;
 * switching mode, 30 frames: RB SMC (500 particles, 8 seeds) vs a bootstrap reference of 100,000 particles
   (4 seeds, so its own Monte Carlo error is measured too), the largest difference in combined standard errors.
+* switching mode, 38 frames, one stream, 500 particles: RB SMC's CPU time per clip on the planned kernels (the
+  block's covariance carried per particle) against the per-node engine (``backend="generic"``), same run.
+  ``python benchmarks/slds.py --speed`` runs this line alone.
 """
 from __future__ import annotations
 
@@ -30,8 +33,28 @@ def runs(net, y, particles: int, seeds, **options) -> np.ndarray:
                      .double().numpy() for s in seeds])
 
 
+def speed(repeats: int = 7) -> dict:
+    """Median CPU time (``time.process_time``) per 38-frame clip, Rao-Blackwellised, planned vs per-node."""
+    y = model.observations(38, seed=3)
+    switching = manoeuvring.build(stay=model.STAY, **model.PARAMS)
+    medians = {}
+    for backend in (None, "generic"):
+        smc = msp.compile(switching, particles=500, seed=0, backend=backend)
+        smc.run({"y": y})
+        times = []
+        for _ in range(repeats):
+            started = time.process_time()
+            smc.run({"y": y})
+            times.append(time.process_time() - started)
+        medians[backend] = 1e3 * float(np.median(times))
+    key = "RB SMC 500 particles x 38 frames, one stream: planned / per-node CPU ms per clip"
+    out = {key: f"{medians[None]:.1f} / {medians['generic']:.1f} (ratio {medians['generic'] / medians[None]:.2f})"}
+    print(f"{key}: {out[key]}", flush=True)
+    return out
+
+
 def benchmark() -> dict:
-    out = {}
+    out = speed()
     y = model.observations(40, seed=1)
     modes, Q, m0, P0, H, R = model.numpy_model()
     F = np.broadcast_to(modes[:, None], (3, 40, 4, 4)).copy()
@@ -66,5 +89,12 @@ def benchmark() -> dict:
 
 
 if __name__ == "__main__":
+    import argparse
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--speed", action="store_true", help="only the RB timing, planned vs per-node")
     torch.set_num_threads(1)
-    benchmark()
+    if parser.parse_args().speed:
+        speed()
+    else:
+        benchmark()

@@ -1,5 +1,5 @@
 """A linear-Gaussian block on planned kernels: the optimal proposal and Rao-Blackwellisation with one
-covariance per stream.
+covariance per stream (or per stream and configuration, or per particle: below).
 
 The compile stage (``compiler/block_plan.plan_block``) writes a slice's real nodes as one block
 ``y = A x_prev + b[k] + e``, ``e ~ N(0, Q)`` (``A``, ``Q`` shared by every discrete
