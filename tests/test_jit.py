@@ -179,3 +179,29 @@ def test_a_missing_numba_is_a_model_error_saying_what_to_install(monkeypatch):
     net, _ = reaching_clip()
     with pytest.raises(msp.ModelError, match=r"pip install motorsim-ppl\[jit\]"):
         msp.compile(net, proposal="bootstrap", kernels="numba")
+
+
+@pytest.mark.parametrize("case", ["reaching", "hmm", "control"])
+def test_the_generated_kernels_agree_with_the_interpreted_op_rows(monkeypatch, tmp_path, case):
+    """``codegen.py`` writes each slice's op rows out as source; interpreting the same rows (``bootstrap.frame``)
+    on the same draws gives the same filter to round-off."""
+    from motorsim_ppl.inference.jit import bootstrap
+
+    monkeypatch.setenv("MOTORSIM_JIT_CACHE", str(tmp_path))
+    if case == "reaching":
+        net, observations = reaching_clip(frames=15)
+    elif case == "hmm":
+        net, observations = hmm_net(), {"o": msp.simulate(hmm_net(), 15, seed=2)["o"]}
+    else:
+        net, observations = control_net(), control_clip()
+    batch = replicated(observations, 3)
+    smc = compiled(net, particles=300, seed=4)
+    generated = smc.run(batch)
+    assert smc.engine.generated is not None   # (the module is written once per source, then imported)
+    monkeypatch.setattr(bootstrap, "GENERATED", False)
+    interpreted = compiled(net, particles=300, seed=4).run(batch)
+    for name in interpreted.marginals:
+        torch.testing.assert_close(generated.marginal(name), interpreted.marginal(name), rtol=0, atol=1e-9)
+    for name in interpreted.means:
+        torch.testing.assert_close(generated.mean(name), interpreted.mean(name), rtol=1e-5, atol=1e-6, equal_nan=True)
+    torch.testing.assert_close(generated.log_evidence, interpreted.log_evidence, rtol=0, atol=1e-6)

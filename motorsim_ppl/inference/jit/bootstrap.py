@@ -26,7 +26,7 @@ from numba import njit
 
 from ..fused import Collapsed, FusedEngine
 from ..fused_state import Slabs
-from . import common
+from . import codegen, common
 from .plan import (
     ALLOCATED,
     BIAS_INDEXED,
@@ -196,46 +196,60 @@ def observe_real(ops, n, refs, parents, floats, real, discrete, cur, prev, packe
 def frame(ops, refs, parents, floats, allocated, real, discrete, cur, prev, noise, uniform, packed, offsets,
           log_weights, weights, before, limit, keep, marginal_plan, marginal, moments, carried_real, ancestors,
           out_normaliser, out_square_sum, out_resampled, out_distinct, config, mean, bits, lanes) -> None:
-    """One frame of the bootstrap filter on every stream (see the module docstring); outputs per stream.
+    """One frame of the bootstrap filter on every stream, the ops interpreted (``codegen.py`` writes them out).
 
     ``weights``, ``before``, ``config``, ``mean``, ``bits``: ``(P,)`` scratch, ``lanes`` ``(4, K)``; ``marginal``
     ``(B, K)`` and ``moments`` ``(B, E + 1, E + 1)``: this frame's rows of the summaries (``moments`` empty
     without real latents).
     """
-    streams, num = log_weights.shape
-    for b in range(streams):
-        row = log_weights[b]
+    for b in range(log_weights.shape[0]):
         if keep:
-            before[:] = row
+            before[:] = log_weights[b]
         seen = propagate(ops, refs, parents, floats, allocated, real, discrete, cur, prev, noise, uniform, packed,
                          log_weights, b, config, mean)
-        log_normaliser, squares = common.normalise(row, weights, bits)
-        if not math.isfinite(log_normaliser):
-            if not keep:   # the engine raises (on_collapse="raise"): leave the stream as it is
-                out_normaliser[b], out_square_sum[b], out_resampled[b], out_distinct[b] = log_normaliser, \
-                    math.nan, False, num
-                common.identity(ancestors[b])
-                continue
-            log_normaliser, squares = -math.inf, 0.0   # on_collapse="continue": the weights from before the frame
-            row[:] = before
-            for p in range(num):
-                weights[p] = math.exp(before[p])
-                squares += weights[p] * weights[p]
-        for j in range(marginal_plan.shape[0]):
-            common.add_marginal(marginal[b], marginal_plan[j, 0], discrete[cur, marginal_plan[j, 1], b], weights,
-                                lanes[:, :marginal_plan[j, 2]])
-        if moments.shape[0]:
-            common.add_moments(real[cur], b, weights, moments[b])
-        resample = seen and squares > limit
-        distinct = num
-        if resample:
-            distinct = common.resample_stream(weights, row, offsets[b, 0], ancestors[b])
-        else:
+        finish_stream(b, seen, real, discrete, cur, prev, offsets, log_weights, weights, before, limit, keep,
+                      marginal_plan, marginal, moments, carried_real, ancestors, out_normaliser, out_square_sum,
+                      out_resampled, out_distinct, bits, lanes)
+
+
+@njit(cache=True)
+def finish_stream(b, seen, real, discrete, cur, prev, offsets, log_weights, weights, before, limit, keep,
+                  marginal_plan, marginal, moments, carried_real, ancestors, out_normaliser, out_square_sum,
+                  out_resampled, out_distinct, bits, lanes) -> None:
+    """Stream ``b`` after its nodes: normalise, summarise, resample where ``ESS < tau P`` on a frame with
+    evidence, and copy the carried rows by the ancestors (or the identity) into the other buffer."""
+    num = log_weights.shape[1]
+    row = log_weights[b]
+    log_normaliser, squares = common.normalise(row, weights, bits)
+    if not math.isfinite(log_normaliser):
+        if not keep:   # the engine raises (on_collapse="raise"): leave the stream as it is
+            out_normaliser[b], out_square_sum[b], out_resampled[b], out_distinct[b] = log_normaliser, math.nan, \
+                False, num
             common.identity(ancestors[b])
-        common.gather_rows(real[cur], real[prev], carried_real, b, ancestors[b])
-        common.gather_rows(discrete[cur], discrete[prev], discrete.shape[1], b, ancestors[b])
-        out_normaliser[b], out_square_sum[b], out_resampled[b], out_distinct[b] = log_normaliser, squares, \
-            resample, distinct
+            return
+        log_normaliser, squares = -math.inf, 0.0   # on_collapse="continue": the weights from before the frame
+        row[:] = before
+        for p in range(num):
+            weights[p] = math.exp(before[p])
+            squares += weights[p] * weights[p]
+    for j in range(marginal_plan.shape[0]):
+        common.add_marginal(marginal[b], marginal_plan[j, 0], discrete[cur, marginal_plan[j, 1], b], weights,
+                            lanes[:, :marginal_plan[j, 2]])
+    if moments.shape[0]:
+        common.add_moments(real[cur], b, weights, moments[b])
+    resample = seen and squares > limit
+    distinct = num
+    if resample:
+        distinct = common.resample_stream(weights, row, offsets[b, 0], ancestors[b])
+    else:
+        common.identity(ancestors[b])
+    common.gather_rows(real[cur], real[prev], carried_real, b, ancestors[b])
+    common.gather_rows(discrete[cur], discrete[prev], discrete.shape[1], b, ancestors[b])
+    out_normaliser[b], out_square_sum[b], out_resampled[b], out_distinct[b] = log_normaliser, squares, resample, \
+        distinct
+
+
+GENERATED = True   # run the generated kernels (codegen.py); False: interpret the op rows (``frame``)
 
 
 class JitViews:
@@ -270,8 +284,12 @@ class JitBootstrap(FusedEngine):
                  on_collapse: str = "raise"):
         super().__init__(jit.fused, num_particles, ess_threshold, seed, on_collapse=on_collapse)
         self.jit = jit
+        self.generated = None   # (frame_first, frame_step) of ``codegen.kernels``, loaded at the first frame
         self.marginal_plan = np.asarray([[offset, row, card] for _, offset, card, row in jit.marginals],
                                         dtype=np.int64).reshape(-1, 3)
+
+    def __getstate__(self):
+        return {**super().__getstate__(), "generated": None}   # (functions of a generated module: loaded again)
 
     def make_slabs(self, frames: int, streams: int, start: int = 0) -> Slabs:
         """The summaries' slabs with every discrete marginal a view of one ``(T, B, K)`` array (the kernel's)."""
@@ -305,11 +323,17 @@ class JitBootstrap(FusedEngine):
         resampled = np.empty(streams, dtype=np.bool_)
         moments = slabs.moments_numpy[row] if slabs.moments_numpy is not None else views.no_moments
         marginal = slabs.packed_marginal[row] if self.jit.marginals else views.no_marginal
-        frame(part.ops, part.refs, part.parents, part.floats, part.allocated.reshape(-1), views.real, views.discrete,
-              1 - prev, prev, views.noise[key], views.uniform[key], packed, views.offsets, log_weights.numpy(),
-              views.weights, views.before, self.limit, self.on_collapse == "continue", self.marginal_plan, marginal,
-              moments, self.program.carried_rows[0], views.ancestors, normaliser, squares, resampled,
-              views.distinct.numpy(), views.config, views.mean, views.bits, views.lanes)
+        arrays = (views.real, views.discrete, 1 - prev, prev, views.noise[key], views.uniform[key], packed,
+                  views.offsets, log_weights.numpy(), views.weights, views.before, self.limit,
+                  self.on_collapse == "continue", self.marginal_plan, marginal, moments, self.program.carried_rows[0],
+                  views.ancestors, normaliser, squares, resampled, views.distinct.numpy())
+        if GENERATED:   # the slice's nodes written out as one pass per particle (codegen.py)
+            if self.generated is None:
+                self.generated = codegen.kernels(self.jit.first, self.jit.step, self.program.real_size)
+            self.generated[t != 0](part.floats, part.allocated.reshape(-1), *arrays, views.bits, views.lanes)
+        else:
+            frame(part.ops, part.refs, part.parents, part.floats, part.allocated.reshape(-1), *arrays, views.config,
+                  views.mean, views.bits, views.lanes)
         buffers.index = [prev, prev]
         buffers.resampled = buffers.flipped = buffers.sorted_ancestors = True
         if not np.isfinite(normaliser).all() and self.on_collapse == "raise":
