@@ -61,19 +61,8 @@ def configurations(ops, n, refs, discrete, cur, prev, b, out) -> None:
     """``out[p] = k``, the joint index ``sum stride * value`` of op ``n``'s discrete parents at each particle. A real
     op without discrete parents leaves it as it is (its tables have one row, read without ``k``); a discrete one
     gets row 0."""
-    if ops[n, REF_COUNT] == 0 and (ops[n, KIND] == SAMPLE_DISCRETE or ops[n, KIND] == OBSERVE_DISCRETE):
-        out[:] = 0
-        return
-    first = True
-    for i in range(ops[n, REFS], ops[n, REFS] + ops[n, REF_COUNT]):
-        values, stride = discrete[prev if refs[i, 0] else cur, refs[i, 1], b], refs[i, 2]
-        if first:
-            for p in range(out.shape[0]):
-                out[p] = stride * values[p]
-            first = False
-        else:
-            for p in range(out.shape[0]):
-                out[p] += stride * values[p]
+    if ops[n, REF_COUNT] or ops[n, KIND] == SAMPLE_DISCRETE or ops[n, KIND] == OBSERVE_DISCRETE:
+        common.joint_index(refs, ops[n, REFS], ops[n, REF_COUNT], discrete, cur, prev, b, out)
 
 
 @njit(cache=True)
