@@ -141,6 +141,28 @@ def test_rao_blackwellised_sqmc_agrees_with_the_enumerated_switching_filter():
 
 
 @pytest.mark.stat
+def test_rao_blackwellised_sqmc_with_a_covariance_per_particle_agrees_with_the_exact_switching_filter():
+    """The manoeuvring model (a switching mode with mode-dependent dynamics: one Kalman covariance per particle,
+    gathered with its ancestor) against ``linear_oracle.switching_posterior``, 16 streams x 300 particles; measured
+    max |t| 1.4 over the cells, 0.9 in evidence (TV 0.007 against the i.i.d. filter's 0.019)."""
+    try:
+        from . import linear_oracle, test_slds
+    except ImportError:   # tests/ is not a package
+        import linear_oracle
+        import test_slds
+    from motorsim_ppl.models import manoeuvring
+
+    y = test_slds.observations(8, seed=3)
+    modes, Q, m0, P0, H, R = test_slds.numpy_model()
+    marginal, log_evidence = linear_oracle.switching_posterior(y.numpy(), modes, Q, m0, P0, H, R, np.full(3, 1 / 3),
+                                                               test_slds.sticky_transition())
+    net = manoeuvring.build(stay=test_slds.STAY, **test_slds.PARAMS)
+    assert msp.compile(net, particles=8, rao_blackwellize=True, qmc=True).engine.program.step.block.per_particle
+    worst, evidence_t = replicate_errors(net, {"y": y}, {"m": marginal}, log_evidence, 300, **OPTIONS["rao_blackwell"])
+    assert worst < T_BOUND and evidence_t < T_BOUND, (worst, evidence_t)
+
+
+@pytest.mark.stat
 @pytest.mark.filterwarnings("ignore::motorsim_ppl.errors.DegeneracyWarning")
 @pytest.mark.parametrize("method", ["bootstrap", "rao_blackwell"])
 def test_the_exact_checks_catch_a_move_tied_to_the_ancestor(monkeypatch, method):

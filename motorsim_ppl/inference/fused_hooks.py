@@ -11,9 +11,10 @@ weights and the detector's memory, and writes the particles and weights it retur
 The Rao-Blackwellised filter and the optimal proposal cannot do this: their hooks read and return a Gaussian
 per particle (``Particles.gaussian``, ``(B, P, E, E)``), and the default rejuvenation itself gives injected
 particles ``N_x`` as their own covariance, while the planned block carries one covariance per stream
-(``Buffers.cov``, ``Buffers.posterior``). A hook may return any per-particle covariances; the planned
-engine's own injection (``fused_novelty.inject``) keeps the shared one by drawing the injected means from the
-between-particle part of ``N_x``, a rewrite of the estimator that exists for the default rule only. Those
+(``Buffers.cov``, ``Buffers.posterior``; a block varying with the configuration takes no planned detector). A
+hook may return any per-particle covariances; the planned engine's own injection (``fused_novelty.inject``)
+keeps the shared one by drawing the injected means from the between-particle part of ``N_x``, a rewrite of the
+estimator that exists for the default rule only. Those
 compiles stay on the per-node engine (``novelty_plan.novelty_refusal``).
 
 Shapes: buffers ``(E + 1, B, P)`` real and ``(N, B, P)`` discrete; particle values ``(B, P, *E)``;
