@@ -302,3 +302,76 @@ def test_a_full_covariance_node_drawn_from_its_prior_by_the_proposal_keeps_the_e
     result = smc.run(replicated({"z": z}))
     assert bias_sigmas(result.log_evidence - float(exact.log_evidence)) < K_SIGMA, result.log_evidence
     assert bias_sigmas((result.marginal("i")[..., 1] - exact.marginal("i")[:, 1]).sum(1)) < K_SIGMA
+
+
+# -- with SQMC resampling, and with a novelty detector ---------------------------------------------------------
+def test_a_proposal_with_sqmc_resampling_runs_planned_and_matches_the_kalman_filter():
+    """``qmc=True``: Hilbert-ordered resampling from the Sobol set (the kernels' own draws from it too); the
+    proposal's draws stay its own. Still the Kalman answer, and init/step (pickled) gives the run's bits."""
+    observations = tracking_clip()
+    exact = msp.exact(tracking_net()).run(observations)
+    smc = msp.compile(tracking_net(), particles=400, seed=0, proposal=OptimalProposal(), qmc=True)
+    assert_planned(smc)
+    assert smc.engine.qmc
+    result = smc.run(replicated(observations))
+    assert bias_sigmas((result.mean("x") - exact.mean("x")).sum((1, 2))) < K_SIGMA
+    assert bias_sigmas(result.log_evidence - float(exact.log_evidence)) < K_SIGMA
+    whole, state = smc.run(observations), smc.init()
+    for t in range(observations["y"].shape[0]):
+        state = pickle.loads(pickle.dumps(smc.step(state, {"y": observations["y"][t]})))
+    assert torch.equal(state.log_evidence[0], whole.log_evidence)
+
+
+class TowardTheObservation:
+    """Reaching: ``u_t ~ N((z_t - x_{t-1}) / dt, 0.4^2)`` (``docs/guides/proposal.md``), the prior where z is missing."""
+
+    def __call__(self, t, previous, frame, generator):
+        if t == 0:
+            return {}
+        z, present = frame["z"]
+        x = previous["x"]
+        mean = torch.where(present.all(-1).reshape(-1, 1, 1), (z.unsqueeze(1).to(x.dtype) - x) / 0.04,
+                           torch.zeros_like(x))
+        u = mean + 0.4 * torch.randn(x.shape, generator=generator, dtype=x.dtype)
+        return {"u": (u, torch.distributions.Normal(mean, 0.4).log_prob(u).sum(-1).double())}
+
+
+def per_stream(result, clips) -> dict:
+    """``(B,)`` statistics: log-evidence, mean p(final goal) over the last 10 frames, injections."""
+    final = torch.tensor([c.final_goal for c in clips])
+    last = result.marginal("i")[:, -10:].gather(2, final.view(-1, 1, 1).expand(-1, 10, 1))[..., 0].mean(1)
+    return {"log_evidence": result.log_evidence.double(), "final_goal": last.double(),
+            "injections": result.diagnostics.injected.double().sum(-1)}
+
+
+FORCED = dict(threshold=-math.inf, fraction=0.3, refractory=4, mass=0.05)   # injects at frames 1, 6, 11, ...
+
+
+def engines_with_novelty(detector, count=48, frames=45):
+    """Per-stream statistics of the planned and the per-node engine, same user proposal and detector, same feints."""
+    targets, clips = demonstrators.clip_set(3, count, True, seed=31, frames=frames)
+    z = torch.stack([c.z for c in clips])
+    net = reaching.build(targets)
+    planned = msp.compile(net, particles=200, seed=0, proposal=TowardTheObservation(), novelty=detector)
+    assert_planned(planned)
+    reference = msp.compile(net, particles=200, seed=1, proposal=TowardTheObservation(), novelty=detector,
+                            backend="generic")
+    assert isinstance(reference.engine, SMCEngine)
+    return per_stream(planned.run({"z": z}), clips), per_stream(reference.run({"z": z}), clips)
+
+
+@pytest.mark.stat
+@pytest.mark.filterwarnings("ignore::motorsim_ppl.errors.DegeneracyWarning")
+def test_a_proposal_with_novelty_runs_planned_and_injects_as_the_per_node_engine():
+    """A user proposal with a detector forced to inject every 5th frame (the injected component given mass 0.05,
+    so the injection law weighs in every statistic) on 48 three-target feints: per stream, the planned engine's
+    log-evidence and final-goal probability agree with the per-node engine's (paired differences within 4
+    standard errors of their spread over the streams); both inject on the same schedule."""
+    from motorsim_ppl.inference import novelty
+
+    ours, theirs = engines_with_novelty(novelty.KLNovelty(**FORCED))
+    assert torch.equal(ours["injections"], theirs["injections"]) and float(ours["injections"].mean()) == 9
+    for name in ("log_evidence", "final_goal"):
+        difference = ours[name] - theirs[name]
+        assert bias_sigmas(difference) < K_SIGMA, (name, float(difference.mean()), float(difference.std()))
+    assert float(ours["final_goal"].mean()) > 0.7   # rejuvenated after the feint's switch

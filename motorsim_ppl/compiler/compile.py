@@ -355,15 +355,14 @@ def kernel_refusal(net: DBN, method: str, options: dict) -> str | None:
     """
     if method not in ("bootstrap", "optimal", "rao_blackwell", "proposal"):
         return f"method {method!r}"
-    if method == "proposal" and options["novelty"] is not None:
-        return "novelty with a user proposal"
-    asked = {"novelty": options["novelty"] is not None and novelty_refusal(options["novelty"], method) is not None,
+    kernels = "bootstrap" if method == "proposal" else method   # a user proposal runs on the bootstrap kernels
+    asked = {"novelty": options["novelty"] is not None and novelty_refusal(options["novelty"], kernels) is not None,
              "dtype": options["dtype"] not in (torch.float32, torch.float64)}
     named = [k for k, v in asked.items() if v]
     if named:
         return f"options {named}"
     try:
-        _refuse_for_fused(net, "bootstrap" if method == "proposal" else method)   # a proposal: the bootstrap kernels
+        _refuse_for_fused(net, kernels)
     except ModelError as error:
         return str(error)
     return None
