@@ -323,7 +323,7 @@ def test_a_proposal_with_sqmc_resampling_runs_planned_and_matches_the_kalman_fil
 
 
 class TowardTheObservation:
-    """Reaching: ``u_t ~ N((z_t - x_{t-1}) / dt, 0.4^2)`` (``docs/guides/proposal.md``), the prior where z is missing."""
+    """Reaching: ``u_t ~ N((z_t - x_{t-1}) / dt, 0.4^2)`` (``docs/guides/proposal.md``), around 0 where z is missing."""
 
     def __call__(self, t, previous, frame, generator):
         if t == 0:
