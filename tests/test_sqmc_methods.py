@@ -98,15 +98,16 @@ def test_sqmc_runs_on_the_planned_kernels(method):
     assert not plain.engine.qmc and not plain.engine.sqmc_moves   # off unless asked for (optimal: on)
 
 
-def test_sqmc_with_a_user_proposal_stays_on_the_per_node_engine():
-    """A user's draws come from its own code, not from the points: docs/engine.md keeps that per-node."""
-    from motorsim_ppl.inference.smc import SMCEngine
+def test_sqmc_with_a_user_proposal_runs_on_the_planned_engine():
+    """A user's draws come from its own code, not from the points; the nodes it leaves to the kernels, and the
+    resampling, take theirs (docs/engine.md; tests/test_fused_proposals.py holds it to the Kalman filter)."""
+    from motorsim_ppl.inference.fused import FusedEngine
 
     def prior_draw(t, previous, frame, generator):
         return {}
 
     smc = msp.compile(hybrid_net(), particles=32, proposal=prior_draw, qmc=True)
-    assert isinstance(smc.engine, SMCEngine) and smc.method == "proposal"
+    assert isinstance(smc.engine, FusedEngine) and smc.method == "proposal" and smc.engine.sqmc_moves
 
 
 def _tie_move_to_ancestor(monkeypatch):
