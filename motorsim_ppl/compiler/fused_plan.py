@@ -28,6 +28,7 @@ from ..inference.fused_block import GaussianBlock
 from ..inference.fused_buffers import Workspace, is_large
 from .fused_callable import callable_kernels
 from .fused_noise import full_noise_kernels, shared_factor
+from .fused_tables import sticky_kernels, table_kernels
 from .observations import ObservationChecker
 
 SUPPORTED = (cpds.Table, cpds.Persist, cpds.Sticky, cpds.Gaussian, cpds.LinearGaussian, cpds.Attractor,
@@ -77,10 +78,9 @@ def discrete_kernels(node, cpd, spaces, constants):
     """``(sample_fn, log_prob_fn)`` of a Table/Sticky node via a flat CDF and a flat log-table."""
     card = spaces[node].card
     row, configs, keep = _rows(cpd, cpd.parents, spaces, constants)
-    probs = _reduce(_discrete_table(node, cpd, spaces), keep).reshape(configs, card)
     if configs * card > MAX_TABLE:
-        raise ModelError(f"node {node!r}: the fused backend tabulates {configs} x {card} probabilities, over "
-                         f"its limit of {MAX_TABLE}; compile with backend='generic'")
+        return large_discrete_kernels(node, cpd, spaces, constants)
+    probs = _reduce(_discrete_table(node, cpd, spaces), keep).reshape(configs, card)
     cdf = probs.cumsum(-1) / probs.sum(-1, keepdim=True)
     # From the last value with mass on, every entry is 1.5: round-off in u + 2 r can
     # then neither pass the row's end nor select a trailing zero-probability value.
@@ -104,6 +104,22 @@ def discrete_kernels(node, cpd, spaces, constants):
         return torch.take(log_flat, index), 1.0
 
     return sample, log_prob
+
+
+def large_discrete_kernels(node, cpd, spaces, constants):
+    """``(sample_fn, log_prob_fn)`` of a Table/Sticky node over more than ``MAX_TABLE`` entries, without the flat
+    CDF (``fused_tables.py``): each particle's row gathered and searched; a Sticky node as keep-or-redraw."""
+    card = spaces[node].card
+    if isinstance(cpd, cpds.Sticky):
+        refs = cpd.parents[1:]   # the redraw's parents: those of the init CPD (parent 0 is node[t-1])
+        redraw_row, configs, keep = _rows(cpd, refs, spaces, constants)
+        cards = [spaces[ref.name].card for ref in refs]
+        redraw = torch.full((1, card), 1.0 / card, dtype=torch.float64) if cpd.redraw is None else \
+            _reduce(cpd.redraw.full_table(cards).double().expand(*cards, card), keep).reshape(configs, card)
+        return sticky_kernels(node, float(cpd.stay), redraw, redraw_row, MAX_TABLE)
+    row, configs, keep = _rows(cpd, cpd.parents, spaces, constants)
+    return table_kernels(node, _reduce(_discrete_table(node, cpd, spaces), keep).reshape(configs, card), row,
+                         MAX_TABLE)
 
 
 def _scale_spec(node, cpd, spaces, constants, dtype=torch.float32):
