@@ -28,6 +28,7 @@ from ..inference.fused_block import GaussianBlock
 from ..inference.fused_buffers import Workspace, is_large
 from .fused_callable import callable_kernels
 from .fused_noise import full_noise_kernels, shared_factor
+from .fused_observed import fed_back_nodes, observed_value_kernel
 from .fused_tables import sticky_kernels, table_kernels
 from .observations import ObservationChecker
 
@@ -320,9 +321,11 @@ def real_kernels(node, cpd, spaces, constants, dtype=torch.float32, observed=Tru
     return sample, log_prob, constant
 
 
-def build_slice(net, order, first, spaces, constants, allocated, block=None, dtype=torch.float32) -> FusedSlice:
+def build_slice(net, order, first, spaces, constants, allocated, block=None, dtype=torch.float32,
+                fed_back=frozenset()) -> FusedSlice:
     """The kernels of slice 0 (``first``) or of slices ``t >= 1``; with ``block`` (a ``GaussianBlock``) the
-    real nodes are left to it; ``dtype``: that of the real values (float32, or float64)."""
+    real nodes are left to it; ``dtype``: that of the real values (float32, or float64); ``fed_back``: observed
+    nodes other nodes read, whose slots hold their values (``fused_observed.py``)."""
     kernels, observations, noise_rows, uniform_rows = [], [], {}, {}
     kinds = {"real": block is not None and bool(block.latent_rows), "discrete": False}
     pending_persist, inputs = [], []
@@ -342,17 +345,28 @@ def build_slice(net, order, first, spaces, constants, allocated, block=None, dty
             sample, log_prob = callable_kernels(name, cpd, spaces)
             if node.observed:
                 observations.append((name, log_prob, 0.0))
-            elif name not in constants:
+            if name in fed_back:
+                kernels.append(observed_value_kernel(name, sample, discrete))
+                uniform_rows[name] = len(uniform_rows)
+                kinds["discrete" if discrete else "real"] = True
+            elif not node.observed and name not in constants:
                 kernels.append(sample)
                 uniform_rows[name] = len(uniform_rows)
                 kinds["discrete" if discrete else "real"] = True
             continue
         if node.observed:
             if discrete:
-                fn, constant = discrete_kernels(name, cpd, spaces, constants)[1], 0.0
+                (sample, fn), constant = discrete_kernels(name, cpd, spaces, constants), 0.0
             else:
-                _, fn, constant = real_kernels(name, cpd, spaces, constants, dtype)
+                sample, fn, constant = real_kernels(name, cpd, spaces, constants, dtype)
             observations.append((name, fn, constant))
+            if name in fed_back:   # its slot: the value, or a draw where missing
+                kernels.append(observed_value_kernel(name, sample, discrete))
+                if discrete:
+                    uniform_rows[name], kinds["discrete"] = len(uniform_rows), True
+                else:
+                    start = max((stop for _, stop in noise_rows.values()), default=0)
+                    noise_rows[name], kinds["real"] = (start, start + node.space.dim), True
         elif name in constants:
             continue
         elif name in allocated:
@@ -373,17 +387,7 @@ def build_slice(net, order, first, spaces, constants, allocated, block=None, dty
             kernels.insert(0, lambda current, previous, noise, name=name, parent=parent:
                            current[name].copy_(parent(current, previous)))
     return FusedSlice(kernels, observations, noise_rows, uniform_rows, kinds["real"], kinds["discrete"], block,
-                      tuple(inputs))
-
-
-def _check_observed_parents(net: DBN, structure) -> None:
-    observed = set(structure.observed)
-    for name, node in net.nodes.items():
-        for cpd in (node.init, node.cpd):
-            for ref in (cpd.parents if cpd is not None else ()):
-                if ref.name in observed:
-                    raise ModelError(f"node {name!r} depends on observed node {str(ref)!r}; the fused backend "
-                                     f"needs observed nodes without children: compile with backend='generic'")
+                      tuple(inputs), tuple(n for n in order if n in fed_back))
 
 
 def build_program(net: DBN, num_particles: int, allocation=None, dtype=torch.float32,
@@ -403,10 +407,12 @@ def plan_program(net: DBN, num_particles: int, allocation=None, dtype=torch.floa
     real nodes of each slice as one ``GaussianBlock``; Rao-Blackwellised values are Kalman means, float64).
     """
     structure = net.validate()
-    _check_observed_parents(net, structure)
+    fed_back = fed_back_nodes(net, structure, method)
     spaces = {n: node.space for n, node in net.nodes.items()}
-    latent = [n for n in structure.step_order if not net.nodes[n].observed]
-    constants = tuple(n for n in latent if isinstance(spaces[n], Discrete) and spaces[n].card == 1)
+    # Observed nodes other nodes read get slots as latents do (``fused_observed.py``), but no summaries.
+    latent = [n for n in structure.step_order if not net.nodes[n].observed or n in fed_back]
+    constants = tuple(n for n in latent if isinstance(spaces[n], Discrete) and spaces[n].card == 1
+                      and n not in fed_back)
     # Values read as [t-1] come first: resampling gathers only those rows (reaching: x and i, not u).
     carried = {ref.name for n in structure.step_order for ref in net.nodes[n].step_cpd().parents if ref.lag}
     # A Gaussian block reads a real input at [t] through its [t-1] columns (``FusedEngine.with_inputs``):
@@ -441,11 +447,13 @@ def plan_program(net: DBN, num_particles: int, allocation=None, dtype=torch.floa
         values_dtype = torch.float64 if method == "rao_blackwell" else dtype
     return FusedProgram(
         real_slots=real_slots, discrete_slots={n: j for j, n in enumerate(discrete)}, constants=constants,
-        discrete_cards={n: spaces[n].card for n in latent if isinstance(spaces[n], Discrete) and n not in inputs},
-        real_dims={n: spaces[n].dim for n in real_slots if n not in inputs}, slice0_nodes=frozenset(structure.slice0),
+        discrete_cards={n: spaces[n].card for n in latent if isinstance(spaces[n], Discrete) and n not in inputs
+                        and n not in fed_back},
+        real_dims={n: spaces[n].dim for n in real_slots if n not in inputs and n not in fed_back},
+        slice0_nodes=frozenset(structure.slice0),
         observed_real={n: isinstance(spaces[n], Real) for n in structure.observed + structure.inputs},
-        first=build_slice(net, structure.slice0, True, spaces, constants, allocated, blocks[0], dtype),
-        step=build_slice(net, structure.step_order, False, spaces, constants, {}, blocks[1], dtype),
+        first=build_slice(net, structure.slice0, True, spaces, constants, allocated, blocks[0], dtype, fed_back),
+        step=build_slice(net, structure.step_order, False, spaces, constants, {}, blocks[1], dtype, fed_back),
         sequence_fn=checker.sequence, initial_log_weights=log_weights, carried_rows=carried_rows,
         dtype=values_dtype, frame_fn=checker.frame, method=method, inputs=inputs,
         block_inputs=tuple((n, *real_slots[n]) for n in real_slots if n in block_inputs))

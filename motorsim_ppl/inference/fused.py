@@ -82,6 +82,7 @@ class FusedSlice:
     swap_discrete: bool = True
     block: GaussianBlock | None = None   # the slice's real nodes, proposed optimally or integrated out
     inputs: tuple = ()   # input nodes (``net.node(..., input=True)``): each frame's given value, copied in first
+    fed_back: tuple = ()   # observed nodes other nodes read: their kernels fill their slots from the frame's value
 
 
 @dataclass
@@ -339,6 +340,8 @@ class FusedEngine:
         buffers.begin_frame()
         for name in part.inputs:   # (D, B, 1) or (B, 1): one value per stream, the same for every particle
             current[name].copy_(data.values[name])
+        for name in part.fed_back:   # read by the node's kernel (``compiler/fused_observed.py``); NaN / -1: missing
+            current[name, "observed"] = self.observed_value(data, name)
         for kernel in part.kernels:
             kernel(current, previous, noise)
         block_constant = None
@@ -396,6 +399,21 @@ class FusedEngine:
         if block_constant is not None:
             log_normaliser = log_normaliser + block_constant
         return log_normaliser, square_sum, resample, ancestors
+
+    @staticmethod
+    def observed_value(data: FrameData, name: str):
+        """The frame's value of an observed node that others read, NaN (real ``(D, B, 1)``) or -1 (discrete
+        ``(B, 1)``) where a stream or a coordinate is missing; ``None`` when the frame has none."""
+        value = data.values.get(name)
+        absent, mask = data.absent.get(name), data.masks.get(name)
+        if value is None or (absent is None and mask is None):
+            return value
+        missing = torch.zeros(value.shape, dtype=torch.bool, device=value.device)
+        if absent is not None:   # (B, 1): the whole frame of a stream
+            missing |= absent
+        if mask is not None:     # (D, B, 1): 0 where a coordinate is missing
+            missing |= mask == 0
+        return value.masked_fill(missing, math.nan if value.is_floating_point() else -1)
 
     def scheme_for(self, current: dict):
         """This frame's resampling scheme: the compiled one, or ``resampling.preserving`` on the preserved node's
