@@ -12,6 +12,7 @@ gather of the configurations by the ancestors fails these tests (see the report 
 from __future__ import annotations
 
 import math
+import pickle
 
 import linear_oracle
 import numpy as np
@@ -102,11 +103,13 @@ def test_rao_blackwellisation_over_a_static_mode_runs_planned_as_the_per_node_en
     torch.testing.assert_close(result.cov("x"), expected.cov("x"), rtol=0, atol=1e-9)
 
 
-def test_rao_blackwellisation_over_a_static_mode_matches_the_exact_bank_within_monte_carlo_error():
-    """Particles drawn from the prior (no stratified allocation): the mode's marginal is a Monte Carlo estimate."""
+@pytest.mark.parametrize("qmc", [False, True])
+def test_rao_blackwellisation_over_a_static_mode_matches_the_exact_bank_within_monte_carlo_error(qmc):
+    """Particles drawn from the prior (no stratified allocation): the mode's marginal is a Monte Carlo estimate;
+    SQMC reorders the particles every frame, and each keeps its configuration's carried covariance."""
     y = msp.simulate(mode_weight_net(), frames=15, seed=4, dtype=torch.float64)["y"]
     exact = msp.exact(mode_weight_net()).run({"y": y})
-    smc = msp.compile(mode_weight_net(), particles=100, seed=0, rao_blackwellize=True, allocation="prior")
+    smc = msp.compile(mode_weight_net(), particles=100, seed=0, rao_blackwellize=True, allocation="prior", qmc=qmc)
     assert_planned(smc)
     assert_within_monte_carlo_error(smc.run({"y": y.expand(STREAMS, *y.shape)}), exact, "m", "x")
 
@@ -158,23 +161,62 @@ def switching_net():
     return net
 
 
-def test_switching_modes_with_the_optimal_proposal_run_planned_and_match_the_enumerated_filter():
-    """``m`` redrawn each frame (``Sticky``): the exact filter enumerates all ``2^10`` mode paths
-    (``tests/linear_oracle.py``); the planned optimal proposal is held to it within Monte Carlo error."""
-    y = msp.simulate(switching_net(), frames=10, seed=5, dtype=torch.float64)["y"]
+def switching_truth(y):
+    """The exact filter of ``switching_net`` on ``y``: every one of the ``2^T`` mode paths (``linear_oracle``)."""
     transition = STAY * np.eye(2) + (1 - STAY) / 2
-    marginal, evidence = linear_oracle.switching_posterior(
-        y.numpy(), MODE_DYNAMICS, 0.04 * np.eye(2), np.array([1.0, 0.0]), 0.25 * np.eye(2), np.eye(2),
-        0.09 * np.eye(2), np.full(2, 0.5), transition)
-    smc = msp.compile(switching_net(), particles=500, seed=0, proposal="optimal")
+    return linear_oracle.switching_posterior(y.numpy(), MODE_DYNAMICS, 0.04 * np.eye(2), np.array([1.0, 0.0]),
+                                             0.25 * np.eye(2), np.eye(2), 0.09 * np.eye(2), np.full(2, 0.5),
+                                             transition)
+
+
+@pytest.mark.parametrize("options", [dict(proposal="optimal"), dict(rao_blackwellize=True)])
+def test_switching_modes_run_planned_and_match_the_enumerated_filter(options):
+    """``m`` redrawn each frame (``Sticky``): the exact filter enumerates all ``2^10`` mode paths; the planned
+    optimal proposal and Rao-Blackwellised filter (its covariance carried per particle) are held to it within
+    Monte Carlo error."""
+    y = msp.simulate(switching_net(), frames=10, seed=5, dtype=torch.float64)["y"]
+    marginal, evidence = switching_truth(y)
+    smc = msp.compile(switching_net(), particles=500, seed=0, **options)
     assert_planned(smc)
     result = smc.run({"y": y.expand(STREAMS, *y.shape)})
     assert bias_sigmas(result.log_evidence - evidence) < K_SIGMA
     assert bias_sigmas((result.marginal("m")[..., 0] - torch.as_tensor(marginal[:, 0])).sum(1)) < K_SIGMA
-    rao_blackwellised = msp.compile(switching_net(), particles=50, rao_blackwellize=True)
-    assert isinstance(rao_blackwellised.engine, SMCEngine) and "per-node engine" in repr(rao_blackwellised)
-    with pytest.raises(msp.ModelError, match="node 'm'.*changes over time.*proposal='optimal'"):
-        plan_program(switching_net(), 50, method="rao_blackwell")
+
+
+def test_switching_modes_rao_blackwellised_carry_a_covariance_per_particle_as_the_per_node_engine_does():
+    """In float64 both engines draw the same numbers: the planned per-particle covariances (resampled with their
+    particles) give the per-node engine's answer to round-off, online (``init``/``step``) as in a run."""
+    y = msp.simulate(switching_net(), frames=10, seed=5, dtype=torch.float64)["y"].clone()
+    y[3] = math.nan
+    y[6, 1] = math.nan
+    smc = msp.compile(switching_net(), particles=200, seed=0, rao_blackwellize=True, dtype=torch.float64)
+    assert_planned(smc)
+    assert smc.engine.program.step.block.per_particle
+    reference = msp.compile(switching_net(), particles=200, seed=0, rao_blackwellize=True, dtype=torch.float64,
+                            backend="generic")
+    result, expected = smc.run({"y": y}), reference.run({"y": y})
+    assert abs(float(result.log_evidence) - float(expected.log_evidence)) < 1e-9
+    torch.testing.assert_close(result.marginal("m"), expected.marginal("m"), rtol=0, atol=1e-9)
+    torch.testing.assert_close(result.mean("x"), expected.mean("x"), rtol=0, atol=1e-9)
+    torch.testing.assert_close(result.cov("x"), expected.cov("x"), rtol=0, atol=1e-9)
+    state = smc.init()
+    for t in range(y.shape[0]):
+        state = pickle.loads(pickle.dumps(smc.step(state, {"y": y[t]})))
+    assert float(state.log_evidence) == float(result.log_evidence)
+    assert tuple(state.block_cov.shape) == (1, 200, 2, 2)
+
+
+def test_a_mode_read_by_the_first_block_alone_stays_on_the_per_node_engine_rao_blackwellised():
+    net = msp.DBN("first-only")
+    net.node("m", msp.Discrete(2), init=cpd.Table([0.5, 0.5]), cpd=cpd.Sticky(STAY))
+    net.node("x", msp.Real(1), init=cpd.LinearGaussian([], np.array([[0.0], [1.0]]), np.array([[0.5], [2.0]]),
+                                                         given=["m"]),
+             cpd=cpd.LinearGaussian([np.ones((1, 1))], np.zeros(1), 0.2, given=["x[t-1]"]))
+    net.node("y", msp.Real(1), cpd=cpd.Gaussian(0.3, given=["x"]), observed=True)
+    with pytest.raises(msp.ModelError, match="node 'm'.*slice-0 block depends on it"):
+        plan_program(net, 50, method="rao_blackwell")
+    assert isinstance(msp.compile(net, particles=20, rao_blackwellize=True).engine, SMCEngine)
+    assert_planned(msp.compile(net, particles=20, proposal="optimal"))
 
 
 # -- full-covariance and zero noise ----------------------------------------------------------------------------------
@@ -223,3 +265,61 @@ def test_novelty_with_a_varying_block_stays_on_the_per_node_engine(options):
     z = msp.simulate(per_action_reaching(), frames=8, seed=2, dtype=torch.float64)["z"]
     assert torch.isfinite(smc.run({"z": z}).log_evidence).all()
     assert_planned(msp.compile(reaching.build(demonstrators.layout(3)), particles=50, novelty=KLNovelty(), **options))
+
+
+# -- inputs read at [t-1], static real latents -----------------------------------------------------------------------
+def lagged_input_net():
+    """x_t = A x_{t-1} + B u_{t-1} + N(0, 0.15^2 I), y_t = x_t + N(0, 0.3^2 I): the input acts one frame late."""
+    net = msp.DBN("lagged-input")
+    net.node("u", msp.Real(1), input=True)
+    net.node("x", msp.Real(2), init=cpd.LinearGaussian([], np.zeros(2), 1.0),
+             cpd=cpd.LinearGaussian([np.array([[0.9, 0.1], [0.0, 0.95]]), np.array([[0.0], [0.5]])], np.zeros(2),
+                                    0.15, given=["x[t-1]", "u[t-1]"]))
+    net.node("y", msp.Real(2), cpd=cpd.Gaussian(0.3, given=["x"]), observed=True)
+    return net
+
+
+def offset_net():
+    """An unknown sensor offset ``b`` (static: init only) beside a moving ``x``: z_t = b + x_t + N(0, 0.5^2)."""
+    net = msp.DBN("offset")
+    net.node("b", msp.Real(1), init=cpd.LinearGaussian([], np.zeros(1), 2.0))
+    net.node("x", msp.Real(1), init=cpd.LinearGaussian([], np.zeros(1), 1.0),
+             cpd=cpd.LinearGaussian([0.9 * np.ones((1, 1))], np.zeros(1), 0.3, given=["x[t-1]"]))
+    net.node("z", msp.Real(1), cpd=cpd.LinearGaussian([np.ones((1, 1)), np.ones((1, 1))], np.zeros(1), 0.5,
+                                                      given=["b", "x"]), observed=True)
+    return net
+
+
+def lagged_input_clip() -> dict:
+    u = torch.tensor(np.random.default_rng(2).normal(size=(15, 1)))
+    y = msp.simulate(lagged_input_net(), frames=15, seed=3, dtype=torch.float64, inputs={"u": u})["y"].clone()
+    y[6, 0] = math.nan
+    return {"y": y, "u": u}
+
+
+def offset_clip() -> dict:
+    return {"z": msp.simulate(offset_net(), frames=15, seed=3, dtype=torch.float64)["z"]}
+
+
+@pytest.mark.parametrize("build,clip,real", [(lagged_input_net, lagged_input_clip, ["x"]),
+                                             (offset_net, offset_clip, ["b", "x"])])
+def test_lagged_inputs_and_static_reals_in_the_block_run_planned_and_match_the_kalman_filter(build, clip, real):
+    """No discrete latent: Rao-Blackwellised, the planned engine is the Kalman filter itself (float32 round-off);
+    the optimal proposal (SQMC and i.i.d.) is held to it within Monte Carlo error."""
+    observations = clip()
+    exact = msp.exact(build()).run(observations)
+    rao_blackwellised = msp.compile(build(), particles=50, seed=0, rao_blackwellize=True)
+    assert_planned(rao_blackwellised)
+    result = rao_blackwellised.run(observations)
+    assert abs(float(result.log_evidence) - float(exact.log_evidence)) < 1e-5
+    for name in real:
+        assert float((result.mean(name) - exact.mean(name)).abs().max()) < 1e-5, name
+        assert float((result.cov(name) - exact.cov(name)).abs().max()) < 1e-5, name
+    replicated = {n: v.expand(STREAMS, *v.shape) for n, v in observations.items()}
+    for qmc in (True, False):
+        optimal = msp.compile(build(), particles=300, seed=0, proposal="optimal", qmc=qmc)
+        assert_planned(optimal)
+        result = optimal.run(replicated)
+        assert bias_sigmas(result.log_evidence - float(exact.log_evidence)) < K_SIGMA, qmc
+        for name in real:
+            assert bias_sigmas((result.mean(name) - exact.mean(name)).sum((1, 2))) < K_SIGMA, (name, qmc)
