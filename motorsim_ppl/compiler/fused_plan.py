@@ -20,6 +20,7 @@ import math
 import numpy as np
 import torch
 
+from ..errors import ModelError
 from ..graph import cpd as cpds
 from ..graph.dbn import DBN
 from ..graph.spaces import Discrete, Real
