@@ -1,4 +1,4 @@
-"""Discrete CPDs over ``fused_plan.MAX_TABLE`` (2^22) entries run on the planned engine (``compiler/fused_tables.py``).
+"""Discrete CPDs over ``discrete_plan.MAX_TABLE`` (2^22) entries on the planned engine (``compiler/fused_tables.py``).
 
 A 2,100-state hidden chain (2100 x 2100 = 4.41 M transition entries) observed through a 2,100-value emission
 table (as many again): the Table transition gathers each particle's row and searches it, the Sticky one keeps
@@ -17,7 +17,7 @@ import torch
 
 import motorsim_ppl as msp
 from motorsim_ppl import cpd
-from motorsim_ppl.compiler import fused_plan
+from motorsim_ppl.compiler import discrete_plan
 from motorsim_ppl.inference.fused import FusedEngine
 
 K_SIGMA = 4.0
@@ -90,11 +90,11 @@ def test_the_flat_limit_is_where_the_kernels_switch(monkeypatch):
     """Below the limit the flat CDF runs; the row search gives the same law (checked above) on a small table."""
     net = big_chain("table")
     calls = []
-    original = fused_plan.large_discrete_kernels
-    monkeypatch.setattr(fused_plan, "large_discrete_kernels", lambda *a: calls.append(a[0]) or original(*a))
+    original = discrete_plan.large_discrete_kernels
+    monkeypatch.setattr(discrete_plan, "large_discrete_kernels", lambda *a: calls.append(a[0]) or original(*a))
     msp.compile(net, particles=10, proposal="bootstrap")
     assert sorted(set(calls)) == ["h", "o"]
     calls.clear()
-    monkeypatch.setattr(fused_plan, "MAX_TABLE", STATES * STATES)
+    monkeypatch.setattr(discrete_plan, "MAX_TABLE", STATES * STATES)
     msp.compile(net, particles=10, proposal="bootstrap")
     assert calls == []

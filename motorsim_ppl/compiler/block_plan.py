@@ -107,9 +107,17 @@ def plan_block(net: DBN, order, first: bool, spaces, real_slots, constants, size
     # Offsets (n, count): configuration k's under its own (I - M)^-1 where the block varies.
     offsets = (inverse @ offsets.unsqueeze(-1))[..., 0].T if varies else inverse[0] @ offsets.T
     shared = slice(None) if varies else 0
-    return GaussianBlock(A=(inverse @ C)[shared].numpy(), offsets=offsets.numpy(), Q=Q[shared].numpy(),
-                         noise_factor=(inverse @ noise)[shared].numpy(), config=_block_rows(refs, cards), size=size,
-                         carried=carried, **_positions(block, observed, layout, real_slots, spaces))
+    A, Q, factor = (inverse @ C)[shared], Q[shared], (inverse @ noise)[shared]
+    # Params being fitted (msp.fit(engine="smc")): the matrices stay attached for the replay's gradient
+    # (``inference/fused_gradient.py``, shared blocks only); the run itself reads detached NumPy copies.
+    attached = (A, offsets, Q) if any(m.requires_grad for m in (A, offsets, Q)) else None
+    if attached is not None and varies:
+        raise ModelError("parameters that require gradients in a Gaussian block whose matrices differ across "
+                         "discrete configurations: the per-node engine differentiates it")
+    return GaussianBlock(A=A.detach().numpy(), offsets=offsets.detach().numpy(), Q=Q.detach().numpy(),
+                         noise_factor=factor.detach().numpy(), config=_block_rows(refs, cards), size=size,
+                         carried=carried, torch_form=attached, **_positions(block, observed, layout, real_slots,
+                                                                            spaces))
 
 
 def _positions(block, observed, layout, real_slots, spaces) -> dict:

@@ -375,6 +375,9 @@ def compile_jit(net: DBN, particles: int, seed: int, proposal, rao_blackwellize,
         program = build_program(net, particles, spread, options["dtype"], method=method)
     except ModelError as error:
         raise ModelError(f"kernels='numba': {error}; compile with kernels='torch'") from None
+    if program.gradient:
+        raise ModelError("kernels='numba' does not differentiate the evidence (Params being fitted): compile with "
+                         "kernels='torch', whose Rao-Blackwellised filter replays a run with gradients")
     # The Rao-Blackwellised kernel reads the planned program itself (its block, flat CDFs and strides).
     jit = program if method == "rao_blackwell" else build_jit_program(net, program, particles, spread)
     engine = engine_type(jit, particles, _ess_threshold(options["ess_threshold"], False), seed,
@@ -417,7 +420,10 @@ def kernel_refusal(net: DBN, method: str, options: dict) -> str | None:
     if method == "proposal" and _use_qmc(options["qmc"], method, options["resampling"], options["preserve"]):
         return "qmc=True with a user proposal"   # (docs/engine.md: no planned SQMC move for a user's draw)
     asked = {"novelty": options["novelty"] is not None and novelty_refusal(options["novelty"], method) is not None,
-             "dtype": options["dtype"] not in (torch.float32, torch.float64)}
+             "dtype": options["dtype"] not in (torch.float32, torch.float64),
+             # The replay of a differentiated run (inference/fused_gradient.py) knows ancestors and 1 / P weights.
+             "gradients": (options["novelty"] is not None or options["preserve"] is not None
+                           or options["on_collapse"] != "raise") and any(map(_needs_gradients, net.nodes.values()))}
     named = [k for k, v in asked.items() if v]
     if named:
         return f"options {named}"
@@ -449,15 +455,17 @@ def _since(started: float) -> float:
 
 
 def _refuse_for_fused(net: DBN, method: str = "bootstrap") -> None:
-    """What the planned kernels lack, named: gradients. (Full-covariance and zero noise, mode-indexed weights,
-    inputs read at ``[t-1]`` and static real nodes: the kernels take them; in a Gaussian block,
-    ``block_plan.plan_block`` refuses a singular observation, ``plan_blocks`` a Rao-Blackwellised block varying
-    with a switching mode, and ``fused_plan._block_inputs`` an input read at both ``[t]`` and ``[t-1]``.)
+    """What the planned kernels lack, named: gradients but with Rao-Blackwellisation (``inference/fused_gradient.py``
+    replays that run). (Full-covariance and zero noise, mode-indexed weights, inputs read at ``[t-1]`` and static
+    real nodes: the kernels take them; in a Gaussian block, ``block_plan.plan_block`` refuses a singular
+    observation, ``plan_blocks`` a Rao-Blackwellised block varying with a switching mode, and
+    ``fused_plan._block_inputs`` an input read at both ``[t]`` and ``[t-1]``.)
     """
     for name, node in net.nodes.items():
-        if _needs_gradients(node):
+        if _needs_gradients(node) and method != "rao_blackwell":
             raise ModelError(f"node {name!r} has parameters that require gradients (msp.fit(engine='smc')): the "
-                             f"planned kernels precompute detached tables, the per-node engine differentiates")
+                             f"planned kernels differentiate the Rao-Blackwellised filter (a replay of the run); "
+                             f"the per-node engine differentiates {method!r}")
 
 
 def _needs_gradients(node) -> bool:

@@ -26,115 +26,24 @@ from ..graph.dbn import DBN
 from ..graph.spaces import Discrete, Real
 from ..inference.fused import FusedProgram, FusedSlice
 from ..inference.fused_buffers import Workspace, is_large
-from ..inference.fused_state import DiscreteDraw
 from .block_plan import plan_blocks
+from .discrete_plan import (  # noqa: F401 (importable here, as before)
+    MAX_TABLE,
+    discrete_kernels,
+    discrete_table,
+    large_discrete_kernels,
+    lookup,
+    parent_rows,
+    parent_strides,
+    reduce_constant_axes,
+)
 from .fused_callable import callable_kernels
 from .fused_noise import full_noise_kernels, shared_factor
 from .fused_observed import fed_back_nodes, observed_value_kernel
-from .fused_tables import sticky_kernels, table_kernels
 from .observations import ObservationChecker
 
 SUPPORTED = (cpds.Table, cpds.Persist, cpds.Sticky, cpds.Gaussian, cpds.LinearGaussian, cpds.Attractor,
              cpds.Kinematic)
-MAX_TABLE = 1 << 22   # flat CDF entries (parent configurations x values) a discrete node may use
-
-
-def _lookup(ref):
-    """``fn(current, previous) -> value`` of a parent reference."""
-    name = ref.name
-    if ref.lag:
-        return lambda current, previous: previous[name]
-    return lambda current, previous: current[name]
-
-
-def _rows(cpd, refs, spaces, constants):
-    """Row index of the discrete parents ``refs`` (constant nodes dropped): ``(fn, cards kept, keep mask)``."""
-    kept = [(ref, spaces[ref.name].card) for ref in refs if ref.name not in constants]
-    lookups = [(_lookup(ref), card) for ref, card in kept]
-    strides = [math.prod(card for _, card in kept[i + 1:]) for i in range(len(kept))]
-
-    def row(current, previous):
-        value = None
-        for (fn, _), stride in zip(lookups, strides):
-            part = fn(current, previous)
-            value = part * stride if value is None and stride != 1 else (
-                part if value is None else torch.add(value, part, alpha=stride))
-        return value
-
-    keep = [ref.name not in constants for ref in refs]
-    return (row if kept else None), math.prod(card for _, card in kept), keep
-
-
-def _reduce(table, keep):
-    """Drop the axes of constant (cardinality-1) parents from ``(*parent_cards, ...)``."""
-    index = tuple(slice(None) if k else 0 for k in keep)
-    return table[index] if index else table
-
-
-def _discrete_table(node, cpd, spaces):
-    """``(*parent_cards, K)`` float64 probabilities of a discrete CPD over its declared parents."""
-    cards = [spaces[ref.name].card for ref in cpd.parents]
-    return cpd.full_table(cards).double().expand(*cards, spaces[node].card)
-
-
-def discrete_kernels(node, cpd, spaces, constants):
-    """``(sample_fn, log_prob_fn)`` of a Table/Sticky node via a flat CDF and a flat log-table."""
-    card = spaces[node].card
-    row, configs, keep = _rows(cpd, cpd.parents, spaces, constants)
-    if configs * card > MAX_TABLE:
-        return large_discrete_kernels(node, cpd, spaces, constants)
-    probs = _reduce(_discrete_table(node, cpd, spaces), keep).reshape(configs, card)
-    cdf = probs.cumsum(-1) / probs.sum(-1, keepdim=True)
-    # From the last value with mass on, every entry is 1.5: round-off in u + 2 r can
-    # then neither pass the row's end nor select a trailing zero-probability value.
-    last = (probs > 0).long().mul(torch.arange(card)).amax(-1, keepdim=True)
-    cdf = torch.where(torch.arange(card) >= last, 1.5, cdf)
-    # Row r spans [2 r, 2 r + 1.5]: one sorted sequence for every parent configuration.
-    flat = (cdf + 2.0 * torch.arange(configs, dtype=torch.float64).unsqueeze(-1)).reshape(-1).contiguous()
-    log_flat = torch.log(probs).reshape(-1).contiguous()
-
-    def sample(current, previous, noise):
-        out = current[node]
-        if row is None:
-            torch.searchsorted(flat, noise[node], right=True, out=out)
-            return
-        rows = row(current, previous)
-        torch.searchsorted(flat, torch.add(noise[node], rows, alpha=2.0), right=True, out=out)
-        out.sub_(rows, alpha=card)
-
-    def log_prob(current, previous, value):
-        index = value if row is None else torch.add(value, row(current, previous), alpha=card)
-        return torch.take(log_flat, index), 1.0
-
-    # What compiled kernels (``inference/jit``) read instead of calling the closure: the same flat CDF.
-    sample.draw = DiscreteDraw(node, flat.cpu().numpy(), card, parent_strides(cpd.parents, spaces, constants))
-    return sample, log_prob
-
-
-def large_discrete_kernels(node, cpd, spaces, constants):
-    """``(sample_fn, log_prob_fn)`` of a Table/Sticky node over more than ``MAX_TABLE`` entries, without the flat
-    CDF (``fused_tables.py``): each particle's row gathered and searched; a Sticky node as keep-or-redraw."""
-    card = spaces[node].card
-    if isinstance(cpd, cpds.Sticky):
-        refs = cpd.parents[1:]   # the redraw's parents: those of the init CPD (parent 0 is node[t-1])
-        redraw_row, configs, keep = _rows(cpd, refs, spaces, constants)
-        cards = [spaces[ref.name].card for ref in refs]
-        redraw = torch.full((1, card), 1.0 / card, dtype=torch.float64) if cpd.redraw is None else \
-            _reduce(cpd.redraw.full_table(cards).double().expand(*cards, card), keep).reshape(configs, card)
-        return sticky_kernels(node, float(cpd.stay), redraw, redraw_row, MAX_TABLE)
-    row, configs, keep = _rows(cpd, cpd.parents, spaces, constants)
-    return table_kernels(node, _reduce(_discrete_table(node, cpd, spaces), keep).reshape(configs, card), row,
-                         MAX_TABLE)
-
-
-def parent_strides(refs, spaces, constants) -> tuple:
-    """``((name, lag, stride), ...)`` of the discrete parents ``refs`` (constant nodes dropped): the row of a
-    flat table is ``sum stride * value``, as ``_rows`` computes it."""
-    kept = [ref for ref in refs if ref.name not in constants]
-    cards = [spaces[ref.name].card for ref in kept]
-    return tuple((ref.name, ref.lag, math.prod(cards[i + 1:])) for i, ref in enumerate(kept))
-
-
 def _scale_spec(node, cpd, spaces, constants, dtype=torch.float32):
     """The noise scale: a float, a ``(D, 1, 1)`` tensor, or ``(row_fn, (D, C) table)`` per discrete row."""
     dim = spaces[node].dim
@@ -145,14 +54,14 @@ def _scale_spec(node, cpd, spaces, constants, dtype=torch.float32):
         refs = [cpd.parents[1]] if table.shape[0] > 1 else []
     elif isinstance(cpd, cpds.LinearGaussian):
         refs = [cpd.parents[i] for i in cpd.discrete_index]
-        row, configs, keep = _rows(cpd, refs, spaces, constants)
-        table = _reduce(cpd.scale.double(), keep + [True]).reshape(configs, dim)
+        row, configs, keep = parent_rows(cpd, refs, spaces, constants)
+        table = reduce_constant_axes(cpd.scale.double(), keep + [True]).reshape(configs, dim)
     else:
         table, refs = cpd.scale.double().expand(dim).reshape(1, dim), []
     if table.shape[0] == 1 or bool((table == table[:1]).all()):
         first = table[0]
         return float(first[0]) if bool((first == first[0]).all()) else first.reshape(dim, 1, 1).to(dtype)
-    row, _, _ = _rows(cpd, refs, spaces, constants)
+    row, _, _ = parent_rows(cpd, refs, spaces, constants)
     return row, table.t().contiguous().to(dtype)
 
 
@@ -172,24 +81,24 @@ def _gathered(table, rows, out=None):
 def mean_kernel(node, cpd, spaces, constants, dtype=torch.float32):
     """``fn(current, previous, out) -> mean`` (into ``out`` when given) of a real CPD's Gaussian."""
     if isinstance(cpd, cpds.Gaussian):
-        parent = _lookup(cpd.parents[0])
+        parent = lookup(cpd.parents[0])
         return lambda current, previous, out: out.copy_(parent(current, previous)) if out is not None else \
             parent(current, previous)
     if isinstance(cpd, cpds.Kinematic):
-        state, control, dt = _lookup(cpd.parents[0]), _lookup(cpd.parents[1]), cpd.dt
+        state, control, dt = lookup(cpd.parents[0]), lookup(cpd.parents[1]), cpd.dt
         return lambda current, previous, out: torch.add(state(current, previous), control(current, previous),
                                                         alpha=dt, **({} if out is None else {"out": out}))
     if isinstance(cpd, cpds.Attractor):
         return _attractor_mean(node, cpd, dtype)
     if isinstance(cpd, cpds.Persist):
-        parent = _lookup(cpd.parents[0])
+        parent = lookup(cpd.parents[0])
         return lambda current, previous, out: out.copy_(parent(current, previous))
     return _linear_mean(node, cpd, spaces, constants, dtype)
 
 
 def _attractor_mean(node, cpd, dtype=torch.float32):
     """``gain_i (targets_i - x)``; a shared gain is folded into the target rows."""
-    state, action = _lookup(cpd.parents[0]), _lookup(cpd.parents[1])
+    state, action = lookup(cpd.parents[0]), lookup(cpd.parents[1])
     targets = cpd.targets.double()
     if cpd.gain.dim() == 0:
         gain = float(cpd.gain)
@@ -224,12 +133,13 @@ def _linear_mean(node, cpd, spaces, constants, dtype=torch.float32):
     """
     dim = spaces[node].dim
     refs = [cpd.parents[i] for i in cpd.discrete_index]
-    row, configs, keep = _rows(cpd, refs, spaces, constants)
+    row, configs, keep = parent_rows(cpd, refs, spaces, constants)
     weights = []
     for w, i, indexed in zip(cpd.weights, cpd.real_index, cpd.weight_indexed):
-        table = _reduce(w.double(), keep + [True, True]).reshape(configs * dim, -1) if indexed else w.double()
-        weights.append((table.to(dtype).contiguous(), _lookup(cpd.parents[i]), indexed))
-    bias = _reduce(cpd.bias.double(), keep + [True]).reshape(configs, dim).t().contiguous().to(dtype)
+        table = reduce_constant_axes(w.double(), keep + [True, True]).reshape(configs * dim, -1) if indexed \
+            else w.double()
+        weights.append((table.to(dtype).contiguous(), lookup(cpd.parents[i]), indexed))
+    bias = reduce_constant_axes(cpd.bias.double(), keep + [True]).reshape(configs, dim).t().contiguous().to(dtype)
 
     def mean(current, previous, out):
         first = next(iter(current.values()))
@@ -390,7 +300,7 @@ def build_slice(net, order, first, spaces, constants, allocated, block=None, dty
             kernels.append(lambda current, previous, noise, name=name, values=values: current[name].copy_(values))
             names.append(name)
         elif isinstance(cpd, cpds.Persist):
-            pending_persist.append((name, discrete, _lookup(cpd.parents[0]), cpd.parents[0]))
+            pending_persist.append((name, discrete, lookup(cpd.parents[0]), cpd.parents[0]))
         elif discrete:
             kernels.append(discrete_kernels(name, cpd, spaces, constants)[0])
             names.append(name)
@@ -470,6 +380,12 @@ def plan_program(net: DBN, num_particles: int, allocation=None, dtype=torch.floa
         size = max((stop for _, stop in real_slots.values()), default=0)
         blocks = plan_blocks(net, structure, spaces, real_slots, constants, size, carried_rows[0], method)
         values_dtype = torch.float64 if method == "rao_blackwell" else dtype
+    gradient = any(b is not None and b.torch_form is not None for b in blocks) or log_weights.requires_grad
+    if gradient and (method != "rao_blackwell" or block_inputs or any(
+            net.nodes[n].observed and not isinstance(spaces[n], Real) for n in net.nodes)):
+        raise ModelError("parameters that require gradients run on the planned kernels with the Rao-Blackwellised "
+                         "method, every observation in its Gaussian block and no input node; the per-node engine "
+                         "differentiates the others")
     return FusedProgram(
         real_slots=real_slots, discrete_slots={n: j for j, n in enumerate(discrete)}, constants=constants,
         discrete_cards={n: spaces[n].card for n in latent if isinstance(spaces[n], Discrete) and n not in inputs
@@ -483,7 +399,7 @@ def plan_program(net: DBN, num_particles: int, allocation=None, dtype=torch.floa
                          propose),
         sequence_fn=checker.sequence, initial_log_weights=log_weights, carried_rows=carried_rows,
         dtype=values_dtype, frame_fn=checker.frame, method=method, inputs=inputs,
-        block_inputs=tuple((n, *real_slots[n]) for n in real_slots if n in block_inputs))
+        block_inputs=tuple((n, *real_slots[n]) for n in real_slots if n in block_inputs), gradient=gradient)
 
 
 def _block_inputs(net: DBN, spaces, structure) -> set:

@@ -1,6 +1,6 @@
-"""Planned kernels for discrete CPDs too large for one flat CDF (over ``fused_plan.MAX_TABLE`` entries).
+"""Planned kernels for discrete CPDs too large for one flat CDF (over ``discrete_plan.MAX_TABLE`` entries).
 
-``fused_plan.discrete_kernels`` samples a Table or Sticky node by one ``searchsorted`` over a flat,
+``discrete_plan.discrete_kernels`` samples a Table or Sticky node by one ``searchsorted`` over a flat,
 row-offset CDF of every parent configuration: a copy of the whole table, cumulated, made at compile time.
 Past ``MAX_TABLE`` entries (parent configurations x values) that copy costs more than it saves, so these
 kernels keep the probabilities as they are, ``(C, K)``, and per frame:

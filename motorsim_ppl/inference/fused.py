@@ -26,16 +26,13 @@ log-weights ``(B, P)`` float64; a run returns a ``FilterResult``.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
-from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 import torch
 
+from ..errors import ModelError
 from .collapse import raise_first_collapse, restore_collapsed
 from .fused_block import (
-    GaussianBlock,
     apply_block,
     block_frame,
     carried_covariance,
@@ -45,6 +42,7 @@ from .fused_block import (
 from .fused_buffers import Buffers, SummaryHistory, is_large
 from .fused_hooks import hooked_step
 from .fused_novelty import NoveltyPlan, NoveltyTrack, novelty_step, sequence_observed
+from .fused_program import FusedProgram, FusedSlice, observed_value  # noqa: F401 (importable here)
 from .fused_state import (
     FrameData,
     FusedState,
@@ -65,84 +63,6 @@ REUSED_BUFFERS_MAX = 1 << 16
 # Small runs without a novelty detector summarise blocks of frames at once (``fused_buffers.SummaryHistory``),
 # keeping at most this many particle-frames of values.
 HISTORY_MAX = 1 << 20
-
-
-@dataclass
-class FusedSlice:
-    """The kernels of one slice, in topological order.
-
-    ``kernels``: ``fn(current, previous, noise) -> None``, each writing one latent's
-    values into ``current[name]`` (views into the buffers; ``previous`` holds the
-    ``[t-1]`` values, ``noise`` the frame's normals / uniforms by node name).
-    ``observations``: ``(name, fn, constant)`` with ``fn(current, previous, value[, mask]) ->
-    (log_density, scale)``: the particles' log-density of the observed ``value`` is
-    ``scale * log_density + constant``; ``constant``, shared by every particle, cancels
-    in the weights and only enters the evidence.
-    ``noise_rows``: real node -> ``(start, stop)`` rows of the normal buffer;
-    ``uniform_rows``: discrete node -> its row of the uniform buffer.
-    ``swap_real`` / ``swap_discrete``: whether the slice writes new values of that kind.
-    """
-
-    kernels: list
-    observations: list
-    noise_rows: dict = field(default_factory=dict)
-    uniform_rows: dict = field(default_factory=dict)
-    swap_real: bool = True
-    swap_discrete: bool = True
-    block: GaussianBlock | None = None   # the slice's real nodes, proposed optimally or integrated out
-    inputs: tuple = ()   # input nodes (``net.node(..., input=True)``): each frame's given value, copied in first
-    fed_back: tuple = ()   # observed nodes other nodes read: their kernels fill their slots from the frame's value
-    kernel_nodes: tuple = ()   # the node each kernel writes (a user proposal writes some in their stead)
-
-
-@dataclass
-class FusedProgram:
-    """What ``fused_plan.build_program`` hands to the engine: no graph, only slots, kernels and tensors.
-
-    ``real_slots``: latent real node -> ``(start, stop)`` rows; ``discrete_slots``: latent
-    discrete node -> row; ``constants``: discrete latents of cardinality 1 (always 0).
-    ``discrete_cards`` / ``real_dims``: the nodes summarised per frame; ``slice0_nodes``:
-    latents that exist at frame 0 (others read NaN there). ``observed_real``: observed
-    node -> True for real, False for discrete. ``sequence_fn`` / ``frame_fn``:
-    ``ObservationChecker.sequence`` / ``.frame``. ``initial_log_weights``: ``(P,)`` float64.
-    """
-
-    real_slots: dict
-    discrete_slots: dict
-    constants: tuple
-    discrete_cards: dict
-    real_dims: dict
-    slice0_nodes: frozenset
-    observed_real: dict
-    first: FusedSlice
-    step: FusedSlice
-    sequence_fn: Callable
-    initial_log_weights: torch.Tensor
-    carried_rows: tuple = (0, 0)   # leading real / discrete rows read as [t-1]: the ones resampling gathers
-    dtype: torch.dtype = torch.float32
-    frame_fn: Callable | None = None
-    device: str = "cpu"
-    method: str = "bootstrap"     # "bootstrap", "optimal" (block drawn after resampling) or "rao_blackwell"
-    inputs: frozenset = frozenset()   # input nodes: slots in the buffers, values from the frame, no likelihood
-    block_inputs: tuple = ()   # (name, start, stop): real inputs a Gaussian block reads at [t] (``with_inputs``)
-    proposal: Any = None   # a ``fused_proposal.ProposalPlan``: a user proposal or Pyro guide in the kernels' stead
-
-    @property
-    def real_size(self) -> int:
-        return max((stop for _, stop in self.real_slots.values()), default=0)
-
-    def split_frames(self, observations: dict):
-        """``(frame(t) -> {name: (B, *E)} with NaN / -1 where missing, streams, squeeze, frames)``."""
-        values, present, streams, squeeze, frames = self.sequence_fn(observations)
-
-        def frame(t):
-            out = {}
-            for name, value in values.items():
-                missing = ~present[name][:, t]
-                out[name] = value[:, t].masked_fill(missing, math.nan if self.observed_real[name] else -1)
-            return out
-
-        return frame, streams, squeeze, frames
 
 
 class Collapsed(Exception):
@@ -177,6 +97,7 @@ class FusedEngine:
     novelty = None
     spare_buffers = None   # (streams, Buffers) a small run leaves for the next one
     records_history = True   # a one-stream run summarises blocks of frames (``SummaryHistory``); compiled kernels not
+    recorder = None        # a ``fused_gradient.Recorder`` while a run records its decisions for the replay
 
     def __init__(self, program: FusedProgram, num_particles: int, ess_threshold: float = 0.5, seed: int = 0,
                  qmc: bool = False, novelty: NoveltyPlan | None = None, resampling=None, on_collapse: str = "raise",
@@ -207,6 +128,10 @@ class FusedEngine:
 
     def step(self, state: FusedState, frame: dict) -> FusedState:
         """Filter one frame ``{name: value}``; returns a new state (the input state is not modified)."""
+        if self.program.gradient:
+            raise ModelError("init/step of a filter whose parameters require gradients: the planned kernels "
+                             "differentiate whole runs (run(), as msp.fit(engine='smc') calls it); detach the "
+                             "parameters to filter online, or compile with backend='generic'")
         checked, batch, unbatched = self.program.frame_fn(frame, state.streams or None)
         streams = state.streams or batch
         squeeze = state.squeeze and unbatched if not state.streams else state.squeeze
@@ -269,6 +194,10 @@ class FusedEngine:
     # -- whole sequences ------------------------------------------------------------------
     def run(self, observations: dict, progress: bool = False) -> FilterResult:
         """Filter whole sequences ``{name: (T, ...) or (B, T, ...)}``; returns a ``FilterResult``."""
+        if self.program.gradient and self.recorder is None:   # Params being fitted: run, then replay with gradients
+            from .fused_gradient import run_with_gradient
+
+            return run_with_gradient(self, observations, progress)
         program, num = self.program, self.num_particles
         values, present, streams, squeeze, frames = program.sequence_fn(observations)
         values = {n: v.to(program.device) for n, v in values.items()}
@@ -309,6 +238,8 @@ class FusedEngine:
             except Collapsed as collapse:
                 self.check_collapse(as_columns(record["log_normaliser"] + [collapse.log_normaliser], streams,
                                                program.device))
+            if self.recorder is not None:
+                self.recorder.frame(resample, ancestors, streams, program.device)
             record["log_normaliser"].append(log_normaliser)
             record["square_sum"].append(square_sum)
             record["resampled"].append(resample)
@@ -373,7 +304,7 @@ class FusedEngine:
         for name in part.inputs:   # (D, B, 1) or (B, 1): one value per stream, the same for every particle
             current[name].copy_(data.values[name])
         for name in part.fed_back:   # read by the node's kernel (``compiler/fused_observed.py``); NaN / -1: missing
-            current[name, "observed"] = self.observed_value(data, name)
+            current[name, "observed"] = observed_value(data, name)
         proposal = program.proposal
         if proposal is None:
             for kernel in part.kernels:
@@ -391,7 +322,7 @@ class FusedEngine:
         scored = track is not None and not self.novelty_plan.fast
         keep = self.on_collapse == "continue"   # the weights before the frame, for a stream that collapses
         before = log_weights.clone() if scored or keep else None
-        self.reweight(part, current, previous, log_weights, data)
+        part.reweight(current, previous, log_weights, data)
         if proposal is not None:
             proposal.weigh(t, proposed, current, previous, log_weights)
         sqmc = self.qmc and part.block is not None and program.method == "optimal"
@@ -444,21 +375,6 @@ class FusedEngine:
             log_normaliser = log_normaliser + block_constant
         return log_normaliser, square_sum, resample, ancestors
 
-    @staticmethod
-    def observed_value(data: FrameData, name: str):
-        """The frame's value of an observed node that others read, NaN (real ``(D, B, 1)``) or -1 (discrete
-        ``(B, 1)``) where a stream or a coordinate is missing; ``None`` when the frame has none."""
-        value = data.values.get(name)
-        absent, mask = data.absent.get(name), data.masks.get(name)
-        if value is None or (absent is None and mask is None):
-            return value
-        missing = torch.zeros(value.shape, dtype=torch.bool, device=value.device)
-        if absent is not None:   # (B, 1): the whole frame of a stream
-            missing |= absent
-        if mask is not None:     # (D, B, 1): 0 where a coordinate is missing
-            missing |= mask == 0
-        return value.masked_fill(missing, math.nan if value.is_floating_point() else -1)
-
     def scheme_for(self, current: dict):
         """This frame's resampling scheme: the compiled one, or ``resampling.preserving`` on the preserved node's
         values ``(B, P)`` (returning its own log-weights with the ancestors)."""
@@ -499,6 +415,8 @@ class FusedEngine:
         """The linear-Gaussian block of this slice (``inference/fused_block.py``): latent means into the
         buffer, ``log p(z | particle)`` into the weights; returns the per-stream constant ``(B, 1)``."""
         program = self.program
+        if self.recorder is not None:   # each particle's configuration, for the replay
+            self.recorder.configs.append(None if block.config is None else block.config(current, previous).clone())
         present, z = observed_block_values(block, data)
         carried = buffers.cov if program.method == "rao_blackwell" and previous_real is not None else None
         frame = block_frame(block, carried, present, program.device, current, previous)
@@ -515,22 +433,6 @@ class FusedEngine:
             return None
         slabs.shared_cov[row].copy_(frame.posterior_tensor)
         return frame.constant
-
-    @staticmethod
-    def reweight(part, current, previous, log_weights, data: FrameData):
-        """``log_w += log p(obs_t | particles)`` for the streams that observed the node; missing ones predict."""
-        for name, fn, _ in part.observations:
-            seen = data.seen[name]
-            if not seen:
-                continue
-            mask = data.masks.get(name)
-            value = data.values[name]
-            density, scale = fn(current, previous, value) if mask is None else fn(current, previous, value, mask)
-            if seen == log_weights.shape[0]:
-                log_weights.add_(density, alpha=scale)
-            else:
-                density = (density * scale).expand_as(log_weights).clone()
-                log_weights.add_(density.masked_fill_(data.absent[name], 0.0))
 
     # -- the result ---------------------------------------------------------------------
     def check_collapse(self, log_normaliser, first_frame: int = 0) -> None:

@@ -70,6 +70,7 @@ class GaussianBlock:
     # Rao-Blackwellised over a discrete parent that changes over time: the carried covariance depends on each
     # particle's path of configurations, so it is carried per particle, (B, P, E, E).
     per_particle: bool = False
+    torch_form: tuple | None = None   # (A, offsets, Q) as torch tensors attached to Params being fitted
 
     def __post_init__(self):
         # Matrices that differ across the configurations ``k`` (mode-indexed weights, per-value noise) come as

@@ -35,7 +35,8 @@ Frame 0 has no previous slice: ``F_0 = 0`` and ``f_0, Q_0`` hold the slice-0 pri
 The same code runs on numpy (``backend="numpy"``: float64 on the CPU, the fastest
 for small problems, no gradients) and on torch (``backend="torch"``: any device,
 differentiable by autograd with respect to every input). Nothing here imports
-``motorsim_ppl.graph``; ``motorsim_ppl.compiler.exact`` plans the matrices from a declaration.
+``motorsim_ppl.graph``; ``motorsim_ppl.compiler.exact`` plans the matrices from a declaration. The primitives
+of each backend are in ``bank_ops.py``.
 
 Shapes: ``T`` frames, ``B`` streams, ``K`` configurations, ``G`` covariance
 classes of configurations, ``U`` missing-pattern classes of streams, ``N`` block
@@ -44,12 +45,13 @@ state dims.
 """
 from __future__ import annotations
 
-import functools
 import math
 from typing import NamedTuple
 
 import numpy as np
 import torch
+
+from .bank_ops import NumpyOps, TorchOps, backend_ops, lq_lower  # noqa: F401 (importable here)
 
 LOG_2PI = math.log(2 * math.pi)
 # Floor on |diag L_t| (as inference/gaussian.py): a zero-variance observed component gets a vanishing width.
@@ -87,154 +89,6 @@ class BankFiltered(NamedTuple):
     cov: object
     predicted_cov: object
     stream_class: np.ndarray
-
-
-@functools.lru_cache(maxsize=32)
-def _lower_mask(num: int) -> np.ndarray:
-    return np.tril(np.ones((num, num)))
-
-
-class _Backend:
-    """What both backends share, written once on their primitives."""
-
-    @classmethod
-    def cholesky(cls, x, strict: bool = False):
-        """Lower Cholesky factor; ``strict``: ``None`` when ``x`` is not positive-definite."""
-        lower = cls.cholesky_or_none(x)
-        if lower is not None or strict:
-            return lower
-        # Singular only when a noise scale is 0 in an observed direction: a jitter of
-        # 1e-12 of the scale keeps the factor finite (as inference.gaussian.condition does).
-        scale = max(cls.max_abs(cls.diagonal(x)), 1e-300)
-        lower = cls.cholesky_or_none(x + 1e-12 * scale * cls.asarray(np.eye(x.shape[-1]), x))
-        if lower is None:
-            raise np.linalg.LinAlgError("covariance not positive-definite even with a jitter of 1e-12 of its scale")
-        return lower
-
-
-class _Numpy(_Backend):
-    """Array operations for the numpy backend (float64, CPU)."""
-
-    stack, einsum, log, abs = (staticmethod(f) for f in (np.stack, np.einsum, np.log, np.abs))
-
-    @staticmethod
-    def cholesky_or_none(x):
-        """Lower Cholesky factor, or ``None`` when ``x`` is not positive-definite."""
-        try:
-            return np.linalg.cholesky(x)
-        except np.linalg.LinAlgError:
-            return None
-
-    @staticmethod
-    def solve_lower(lower, right):
-        return np.linalg.solve(lower, right)
-
-    @staticmethod
-    def diagonal(x):
-        return np.diagonal(x, axis1=-2, axis2=-1)
-
-    @staticmethod
-    def max_abs(x):
-        return float(np.abs(x).max()) if x.size else 0.0
-
-    @staticmethod
-    def zeros(shape, like):
-        return np.zeros(shape)
-
-    @staticmethod
-    def sum_squares(x):
-        """``sum(x^2)`` over the last axis in one pass."""
-        return np.einsum("...i,...i->...", x, x)
-
-    @staticmethod
-    def lower_factor(pieces):
-        """Lower-triangular ``T`` of the LQ factorisation of ``[pieces...]`` (``T T^T = A A^T``), by QR of ``A^T``.
-
-        ``mode="raw"`` leaves ``R^T`` in the lower triangle of LAPACK's output (the Householder
-        vectors above it): one mask product instead of ``mode="r"``'s ``triu``.
-        """
-        matrix = np.concatenate(pieces, -1)
-        raw, _ = np.linalg.qr(matrix.swapaxes(-1, -2), mode="raw")
-        num = matrix.shape[-2]
-        return raw[..., :num] * _lower_mask(num)
-
-    @staticmethod
-    def diag_embed(x):
-        return x[..., None] * np.eye(x.shape[-1])
-
-    @staticmethod
-    def repeat_cat(pieces):
-        """Stack ``[(array, count)]`` along a new leading axis, each array repeated ``count`` times."""
-        stacked = np.stack([a for a, _ in pieces])
-        if all(count == 1 for _, count in pieces):
-            return stacked
-        return np.repeat(stacked, [count for _, count in pieces], axis=0)
-
-    @staticmethod
-    def asarray(x, like):
-        return np.asarray(x, dtype=np.float64)
-
-
-class _Torch(_Backend):
-    """Array operations for the torch backend (autograd, any device)."""
-
-    stack, einsum, log, abs = (staticmethod(f) for f in (torch.stack, torch.einsum, torch.log, torch.abs))
-
-    @staticmethod
-    def cholesky_or_none(x):
-        """Lower Cholesky factor, or ``None`` when ``x`` is not positive-definite."""
-        lower, info = torch.linalg.cholesky_ex(x)
-        return None if bool((info > 0).any()) else lower
-
-    @staticmethod
-    def solve_lower(lower, right):
-        return torch.linalg.solve_triangular(lower, right, upper=False)
-
-    @staticmethod
-    def diagonal(x):
-        return x.diagonal(dim1=-2, dim2=-1)
-
-    @staticmethod
-    def max_abs(x):
-        return float(x.detach().abs().max()) if x.numel() else 0.0
-
-    @staticmethod
-    def zeros(shape, like):
-        return torch.zeros(shape, dtype=like.dtype, device=like.device)
-
-    @staticmethod
-    def sum_squares(x):
-        """``sum(x^2)`` over the last axis."""
-        return (x * x).sum(-1)
-
-    @staticmethod
-    def lower_factor(pieces):
-        """Lower-triangular ``T`` of the LQ factorisation of ``[pieces...]``; Q only when gradients need it."""
-        matrix = torch.cat(pieces, -1).transpose(-1, -2)
-        return torch.linalg.qr(matrix, mode="reduced" if matrix.requires_grad else "r").R.transpose(-1, -2)
-
-    @staticmethod
-    def diag_embed(x):
-        return torch.diag_embed(x.to(torch.float64))
-
-    @staticmethod
-    def repeat_cat(pieces):
-        """Stack ``[(tensor, count)]`` along a new leading axis, each tensor repeated ``count`` times."""
-        return torch.cat([a.unsqueeze(0).expand(count, *a.shape) for a, count in pieces])
-
-    @staticmethod
-    def asarray(x, like):
-        return torch.as_tensor(x, dtype=like.dtype, device=like.device)
-
-
-def lq_lower(pieces):
-    """Lower-triangular ``T`` with ``T T^T = A A^T`` for ``A = [pieces...]`` (numpy; LQ by QR of ``A^T``)."""
-    return _Numpy.lower_factor(pieces)
-
-
-def backend_ops(name: str):
-    """The operations of backend ``"numpy"`` or ``"torch"``."""
-    return _Numpy if name == "numpy" else _Torch
 
 
 def pattern_classes(present: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -329,12 +183,12 @@ def covariance_recursion(model: BankModel, patterns: np.ndarray, ops, steady_tol
         if any_missing[t]:
             rows = present[t][:, None, :, None]
             shape = (*spread.shape[:-1], private.shape[-1])
-            unit = (private[t][:, None].expand(shape) if ops is _Torch else
+            unit = (private[t][:, None].expand(shape) if ops is TorchOps else
                     np.broadcast_to(private[t][:, None], shape))
             pieces = [spread * rows, noise * rows, unit]
         else:
             if noise.shape[0] != spread.shape[0]:               # several missing-pattern classes
-                noise = (noise.expand(*spread.shape[:-1], noise.shape[-1]) if ops is _Torch else
+                noise = (noise.expand(*spread.shape[:-1], noise.shape[-1]) if ops is TorchOps else
                          np.broadcast_to(noise, (*spread.shape[:-1], noise.shape[-1])))
             pieces = [spread, noise]
         lower = ops.lower_factor(pieces)
@@ -411,7 +265,7 @@ def bank_gains(model: BankModel, patterns: np.ndarray, ops, steady_tolerance: fl
     d = model.num_observed
     lower, gain, cov, predicted, factor = covariance_recursion(model, patterns, ops, steady_tolerance, initial)
     eye = ops.asarray(np.eye(d), lower)
-    whiten = ops.solve_lower(lower, eye.expand(lower.shape) if ops is _Torch else eye)
+    whiten = ops.solve_lower(lower, eye.expand(lower.shape) if ops is TorchOps else eye)
     kalman = gain.swapaxes(-1, -2) @ whiten
     transition = model.transition[:, None]                                            # (T, 1, G, N, n)
     return BankGains(lower, cov, predicted, whiten, kalman, transition[..., d:, :] - kalman @ transition[..., :d, :],
@@ -472,7 +326,7 @@ def bank_filter(model: BankModel, values, patterns: np.ndarray, stream_class: np
     ops = backend_ops(backend)
     gains = bank_gains(model, patterns, ops, steady_tolerance)
     blocks = list(bank_blocks(model, gains, values, patterns, stream_class, ops, block_elements))
-    cat = np.concatenate if ops is _Numpy else torch.cat
+    cat = np.concatenate if ops is NumpyOps else torch.cat
     log_likelihood = cat([b.log_likelihood for b in blocks]) if len(blocks) > 1 else blocks[0].log_likelihood
     mean = cat([b.mean for b in blocks]) if len(blocks) > 1 else blocks[0].mean
     return BankFiltered(log_likelihood, mean, gains.cov, gains.predicted, stream_class)
@@ -496,7 +350,7 @@ def _mean_scan(mean_map, drive, last, stream_class, class_of, ops):
             return previous @ maps[t] + drive[t]
         return apply_classes(mean_map[t:t + 1], previous[None], stream_class, class_of)[0] + drive[t]
 
-    if ops is _Numpy:
+    if ops is NumpyOps:
         buffer = np.empty((frames + 1, *drive.shape[1:]))
         buffer[0] = 0.0 if last is None else last
         for t in range(frames):
@@ -522,7 +376,7 @@ def _mean_scan(mean_map, drive, last, stream_class, class_of, ops):
 
 def logsumexp(x, axis: int, ops):
     """``log sum exp`` along ``axis`` for either backend, ``-inf`` rows kept."""
-    if ops is _Torch:
+    if ops is TorchOps:
         return torch.logsumexp(x, axis)
     top = np.max(x, axis=axis, keepdims=True)
     safe = np.where(np.isfinite(top), top, 0.0)

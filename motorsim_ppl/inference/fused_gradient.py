@@ -1,0 +1,133 @@
+"""The gradient of the planned Rao-Blackwellised filter's log-evidence, by replaying a run on its records.
+
+``msp.fit(engine="smc")`` maximises ``log Z_hat(theta)`` with the engine's random numbers held fixed
+(common random numbers) and the resampling indices held fixed (``learning/fit.py`` says what that gradient
+is). On the planned kernels the run itself stays as it is -- in place on fixed buffers, its few-row
+covariance algebra in NumPy -- and goes under ``torch.no_grad()``, recording per frame the discrete
+configuration ``k`` of every particle's block and the ancestors of the streams that resampled
+(``Recorder``). ``log Z_hat`` is then a smooth function of the block's matrices (``A``, ``b[k]``, ``Q``
+from ``block_plan.plan_block``, still attached to the fitted Params) and of the initial log-weights, and
+``replay`` computes it again in torch, frame by frame, for all particles at once:
+
+    Sigma = A P A^T + Q,  S = Sigma_oo,  K = Sigma_lo S^-1,  P' = Sigma_ll - K Sigma_ol        (per stream)
+    mu = A m + b[k],  r = z - mu_o,  m' = mu_l + K r,  log p(z | k, m) = -1/2 r^T S^-1 r - 1/2 log|2 pi S|
+    log_w += log p;  increment = logsumexp_p log_w;  log_w -= increment;  resampled: m <- m[a], log_w = -log P
+
+with missing coordinates given a unit row in ``S`` and a zero residual (the engine's rule). The discrete
+draws are held fixed (they have no reparameterisation, as on the per-node engine), so the replay is the
+per-node engine's autograd graph in law; its value is the run's evidence to round-off (checked).
+
+Shapes: ``B`` streams, ``P`` particles, ``E`` real rows of the value buffer, ``n`` block coordinates
+(``n_l`` latent, ``n_o`` observed); means ``(B, P, E)``, covariances ``(B, E, E)``, all float64.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from .fused_block import GaussianBlock, observed_block_values
+from .fused_state import frame_data
+
+
+@dataclass
+class Recorder:
+    """What a run decided, per frame: ``configs[t]`` ``(B, P)`` (``None``: the block has one configuration),
+    ``ancestors[t]`` ``(B, P)`` or ``None`` (no stream resampled) and ``resampled[t]`` ``(B,)`` bool."""
+
+    configs: list = field(default_factory=list)
+    ancestors: list = field(default_factory=list)
+    resampled: list = field(default_factory=list)
+
+    def frame(self, resample, ancestors, streams: int, device) -> None:
+        flags = torch.as_tensor(resample, device=device).reshape(-1).expand(streams).clone()
+        self.resampled.append(flags)
+        self.ancestors.append(None if ancestors is None else ancestors.clone())
+
+
+def frame_moments(block: GaussianBlock, previous_cov: torch.Tensor | None, present: np.ndarray):
+    """``(A_l, A_o, b_l, b_o, gain K (B, n_l, n_o), S^-1 (B, n_o, n_o), log|2 pi S| (B,), P' (B, E, E))`` of one
+    frame, differentiable in the block's matrices and ``previous_cov`` ``(B, E, E)`` (``None`` at frame 0)."""
+    # A slice whose block reads no fitted Param (slice 0 of the reaching model: the gain acts from frame 1) has none.
+    A, offsets, Q = block.torch_form or tuple(torch.from_numpy(m) for m in (block.A, block.offsets, block.Q))
+    streams = present.shape[0]
+    latent, observed = torch.as_tensor(block.latent), torch.as_tensor(block.observed)
+    mask = torch.as_tensor(present, dtype=torch.float64)                          # (B, n_o)
+    sigma = Q.expand(streams, *Q.shape) if previous_cov is None else A @ previous_cov @ A.T + Q
+    both = mask.unsqueeze(-1) * mask.unsqueeze(-2)
+    S = sigma[:, observed][:, :, observed] * both + torch.diag_embed(1.0 - mask)   # missing: a unit row
+    lo = sigma[:, latent][:, :, observed] * mask.unsqueeze(-2)
+    chol = torch.linalg.cholesky(S)
+    inverse = torch.cholesky_inverse(chol)
+    gain = lo @ inverse
+    posterior = sigma[:, latent][:, :, latent] - gain @ lo.transpose(1, 2)
+    posterior = 0.5 * (posterior + posterior.transpose(1, 2))
+    full = _placed(posterior, torch.as_tensor(block.latent_rows), block.size)
+    log_det = 2.0 * torch.log(torch.diagonal(chol, dim1=1, dim2=2)).sum(-1) + math.log(2 * math.pi) * mask.sum(-1)
+    return A[latent], A[observed], offsets[latent], offsets[observed], gain, inverse, log_det, full
+
+
+def _placed(posterior: torch.Tensor, rows: torch.Tensor, size: int) -> torch.Tensor:
+    """``(B, n_l, n_l)`` into the latent rows of a zero ``(B, E, E)`` (out of place: it stays differentiable)."""
+    streams = posterior.shape[0]
+    scatter = torch.zeros(size, len(rows), dtype=torch.float64)
+    scatter[rows, torch.arange(len(rows))] = 1.0
+    return scatter.expand(streams, -1, -1) @ posterior @ scatter.T
+
+
+def replay(program, recorder: Recorder, frames, streams: int, num_particles: int) -> torch.Tensor:
+    """The run's log-evidence increments ``(B, T)`` float64, differentiable in the planned block's matrices and
+    the initial log-weights (``program.initial_log_weights``)."""
+    log_weights = program.initial_log_weights.expand(streams, num_particles)
+    means, cov, increments = None, None, []
+    for t, data in enumerate(frames):
+        block = (program.first if t == 0 else program.step).block
+        present, z = observed_block_values(block, data)                            # (B, n_o), (B, n_o, 1)
+        z = torch.where(torch.as_tensor(present).unsqueeze(-1), z, torch.zeros((), dtype=torch.float64))
+        A_l, A_o, b_l, b_o, gain, inverse, log_det, cov = frame_moments(block, cov, present)
+        config = recorder.configs[t]
+        index = torch.zeros(streams, num_particles, dtype=torch.long) if config is None else config
+        mu_l, mu_o = b_l.T[index], b_o.T[index]                                    # (B, P, n_l), (B, P, n_o)
+        if means is not None:
+            mu_l, mu_o = mu_l + means @ A_l.T, mu_o + means @ A_o.T
+        residual = (z.transpose(1, 2) - mu_o) * torch.as_tensor(present, dtype=torch.float64).unsqueeze(1)
+        latent_means = mu_l + residual @ gain.transpose(1, 2)
+        log_likelihood = -0.5 * ((residual @ inverse) * residual).sum(-1) - 0.5 * log_det.unsqueeze(-1)
+        means = _placed_means(latent_means, block, streams, num_particles)
+        log_weights = log_weights + log_likelihood
+        normaliser = torch.logsumexp(log_weights, 1, keepdim=True)
+        log_weights = log_weights - normaliser
+        increments.append(normaliser[:, 0] + data.constant)
+        flags, ancestors = recorder.resampled[t], recorder.ancestors[t]
+        if ancestors is not None and bool(flags.any()):
+            gathered = torch.gather(means, 1, ancestors.unsqueeze(-1).expand_as(means))
+            means = torch.where(flags.reshape(-1, 1, 1), gathered, means)
+            log_weights = torch.where(flags.unsqueeze(-1), torch.full_like(log_weights, -math.log(num_particles)),
+                                      log_weights)
+    return torch.stack(increments, 1)
+
+
+def _placed_means(latent_means: torch.Tensor, block: GaussianBlock, streams: int, num: int) -> torch.Tensor:
+    """``(B, P, n_l)`` block-order latent means into the ``(B, P, E)`` buffer rows (zeros elsewhere)."""
+    scatter = torch.zeros(len(block.latent_rows), block.size, dtype=torch.float64)
+    scatter[torch.arange(len(block.latent_rows)), torch.as_tensor(block.latent_rows)] = 1.0
+    return latent_means @ scatter
+
+
+def run_with_gradient(engine, observations: dict, progress: bool = False):
+    """``engine.run`` under ``torch.no_grad()``, recording its decisions, then its log-evidence replayed with the
+    gradient of the fitted Params (``replay``); the rest of the ``FilterResult`` (marginals, means, ESS) as run."""
+    engine.recorder = Recorder()
+    try:
+        with torch.no_grad():
+            result = engine.run(observations, progress)
+        recorder = engine.recorder
+    finally:
+        engine.recorder = None
+    values, present, streams, _, _ = engine.program.sequence_fn(observations)
+    increments = replay(engine.program, recorder, frame_data(engine.program, values, present), streams,
+                        engine.num_particles)
+    result.log_evidence_increments, result.log_evidence_total = increments, increments.sum(1)
+    return result
