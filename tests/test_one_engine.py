@@ -9,6 +9,7 @@ values) fails these tests; see the report of issue 13.
 """
 from __future__ import annotations
 
+import importlib.util
 import math
 
 import numpy as np
@@ -20,6 +21,7 @@ import motorsim_ppl as msp
 from motorsim_ppl import cpd
 from motorsim_ppl.inference.fused import FusedEngine
 from motorsim_ppl.inference.smc import SMCEngine
+from motorsim_ppl.models import demonstrators, reaching
 
 K_SIGMA = 4.0
 STREAMS = 16
@@ -162,6 +164,31 @@ def test_on_collapse_continue_keeps_the_collapsed_stream_online():
         state = smc.step(state, {"o": torch.tensor(value)})
     assert float(state.log_evidence) == -math.inf and not bool(torch.isnan(state.log_weights).any())
     assert float(smc.run({"o": torch.tensor([0, 3, 1])}).log_evidence) == -math.inf
+
+
+
+KERNELS = [("torch", {"rao_blackwellize": True}), ("torch", {"proposal": "optimal"}),
+           pytest.param("numba", {"rao_blackwellize": True}, marks=pytest.mark.skipif(
+               importlib.util.find_spec("numba") is None, reason="kernels='numba' needs numba (the jit extra)"))]
+
+
+@pytest.mark.parametrize("kernels, method", KERNELS)
+def test_a_stream_collapsing_in_the_gaussian_block_keeps_its_weights_from_before_the_frame(kernels, method):
+    """An observation whose residual overflows in the block (``1e200``): the stream's log-evidence is ``-inf`` and
+    its weights are those from before the frame, so every later marginal is still a distribution (the weights
+    once snapshotted after the block's residuals came back all zero, and so did the marginals); the other
+    streams are the run without the outlier, bit for bit."""
+    targets = demonstrators.layout(3)
+    net = reaching.build(targets)
+    z = torch.stack([demonstrators.human_reach(targets, goal, frames=8, seed=goal).z for goal in range(3)]).double()
+    options = dict(particles=200, seed=0, dtype=torch.float64, on_collapse="continue", kernels=kernels, **method)
+    clean = msp.compile(net, **options).run({"z": z})
+    z[1, 3] = 1e200
+    result = msp.compile(net, **options).run({"z": z})
+    assert result.log_evidence[1] == -math.inf and bool(torch.isfinite(result.log_evidence[[0, 2]]).all())
+    marginal = result.marginal("i")
+    torch.testing.assert_close(marginal[1].sum(-1), torch.ones(8, dtype=torch.float64))
+    assert torch.equal(marginal[[0, 2]], clean.marginal("i")[[0, 2]])
 
 
 # -- float64 --------------------------------------------------------------------------------------------------------

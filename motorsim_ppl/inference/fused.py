@@ -378,16 +378,18 @@ class FusedEngine:
         else:   # a user proposal writes the nodes it proposes in their kernels' stead (``fused_proposal.py``)
             proposed = proposal.propose(t, previous, data.proposal_frame, generator, tuple(log_weights.shape))
             proposal.run_kernels(part, proposed, current, previous, noise)
+        # The weights before the frame's evidence (the block's residuals included) for a stream that collapses,
+        # and for a detector's own score: a snapshot after ``block_step`` would restore weights the collapsing
+        # observation has already zeroed, and the stream's marginals would read zero from then on.
+        scored = track is not None and not self.novelty_plan.fast
+        keep = self.on_collapse == "continue"
+        before = log_weights.clone() if scored or keep else None
         block_constant = None
         if part.block is not None and program.block_inputs:
             previous_real = self.with_inputs(buffers, previous_real, data)
         if part.block is not None:
             block_constant = self.block_step(buffers, part.block, data, current, previous, previous_real, log_weights,
                                              slabs, row)
-        # What a detector's own score may read (KLNovelty's planned score reads neither).
-        scored = track is not None and not self.novelty_plan.fast
-        keep = self.on_collapse == "continue"   # the weights before the frame, for a stream that collapses
-        before = log_weights.clone() if scored or keep else None
         self.reweight(part, current, previous, log_weights, data)
         if proposal is not None:
             proposal.weigh(t, proposed, current, previous, log_weights)

@@ -10,8 +10,8 @@ with the stream's 500 particles in cache from the first step to the last:
    the stream's ``BlockFrame`` matrices), the latent rows into the value buffer and
    ``log w += -1/2 |r|^2`` from the whitened residual rows;
 2. ``log Z = m + log sum_p exp(log w_p - m)``, ``w = exp(log w - log Z)`` (``common.normalise``; a
-   stream whose every weight is zero collapses: ``log Z = -inf`` under ``keep``, as the torch kernels
-   give it, else the caller raises);
+   stream whose every weight is zero collapses: ``log Z = -inf`` under ``keep``, its weights those from
+   before the frame, as the torch kernels give it, else the caller raises);
 3. the summaries: ``2 n_k + m_k`` per discrete value (the slab's encoding), the weighted second
    moments of the value rows and the ones row, ``sum w^2``;
 4. systematic resampling where ``sum w^2 > limit`` and the stream observed something (the grid
@@ -93,7 +93,7 @@ def rao_blackwell_frame(prev_real, cur_real, spare_real, discrete, prev, cur, sp
     streams, num = log_w.shape
     table = np.empty((H.shape[1], H.shape[2]))
     configs, scratch, weights = np.zeros(num, dtype=np.int64), np.empty(num), np.empty(num)
-    bits = np.empty(num, dtype=np.int64)
+    bits, saved = np.empty(num, dtype=np.int64), np.empty(num)
     lanes = np.zeros((4, max(1, marginal_slots[:, 2].max() if marginal_slots.shape[0] else 1)))
     resampled = 0
     for b in range(streams):
@@ -101,12 +101,15 @@ def rao_blackwell_frame(prev_real, cur_real, spare_real, discrete, prev, cur, sp
         stream_offsets(table, H, gains, z, s, b)
         draw_discrete(discrete, cur, prev, uniforms, b, persist, draws, refs, flat, configs)
         common.joint_index(refs, config[0], config[1], discrete, cur, prev, b, configs)
+        if keep:   # the weights before the frame's residuals, restored if they zero every weight
+            saved[:] = log_w[b]
         block_rows(prev_real, cur_real, log_w, b, s, table, configs, G, latent_rows, scratch)
         log_normaliser[b], square_sum[b] = common.normalise(log_w[b], weights, bits)
         if not math.isfinite(log_normaliser[b]):   # every weight zero: the caller raises, or it stays at -inf
             if not keep:
                 return -1
             log_normaliser[b], square_sum[b] = -np.inf, 0.0
+            log_w[b] = saved
             for p in range(num):
                 weights[p] = math.exp(log_w[b, p])
                 square_sum[b] += weights[p] * weights[p]
