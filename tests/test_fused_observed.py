@@ -122,3 +122,9 @@ def test_a_gaussian_block_with_an_observed_parent_stays_on_the_per_node_engine()
     smc = msp.compile(autoregressive_emission(), particles=50)
     assert isinstance(smc.engine, SMCEngine) and "per-node engine" in repr(smc)
     assert smc.method == "optimal"   # what best_method picks here
+
+
+def test_the_numba_kernels_refuse_an_observed_parent_by_name():
+    """They have no slot for an observed value (they ran it wrong: |t| 28 on the evidence); the torch kernels do."""
+    with pytest.raises(msp.ModelError, match="'o' is observed and read by another node.*kernels='torch'"):
+        msp.compile(feedback_hmm(), particles=50, proposal="bootstrap", kernels="numba")

@@ -375,6 +375,10 @@ def compile_jit(net: DBN, particles: int, seed: int, proposal, rao_blackwellize,
         program = build_program(net, particles, spread, options["dtype"], method=method)
     except ModelError as error:
         raise ModelError(f"kernels='numba': {error}; compile with kernels='torch'") from None
+    fed_back = program.first.fed_back + program.step.fed_back
+    if fed_back:
+        raise ModelError(f"kernels='numba': node {fed_back[0]!r} is observed and read by another node, which only the "
+                         f"torch kernels plan (compiler/fused_observed.py); compile with kernels='torch'")
     if program.gradient:
         raise ModelError("kernels='numba' does not differentiate the evidence (Params being fitted): compile with "
                          "kernels='torch', whose Rao-Blackwellised filter replays a run with gradients")
