@@ -316,6 +316,11 @@ def apply_block_array(block: GaussianBlock, arrays: BlockArrays, z: np.ndarray, 
 
     Shapes: ``z`` ``(n_o,)`` float64, ``previous_real`` ``(E, P)`` or ``None``, ``config`` ``(P,)`` int64 or ``None``.
     """
+    with np.errstate(over="ignore", invalid="ignore"):   # (as the tensor path: inf / NaN without a warning)
+        _apply_arrays(block, arrays, z, current_real, previous_real, config, log_weights)
+
+
+def _apply_arrays(block, arrays, z, current_real, previous_real, config, log_weights) -> None:
     num = current_real.shape[-1]
     table = arrays.gains @ z
     table = arrays.H + table[:, None]                                          # (n, C)

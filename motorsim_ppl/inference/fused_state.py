@@ -207,6 +207,12 @@ class Slabs:
         On the CPU the arithmetic runs in NumPy on views of the slabs (a dozen small operations, each a
         fraction of a torch call's dispatch; the same IEEE operations, so the same values).
         """
+        # (NumPy as torch: a collapsed stream's overflowing moments read inf / NaN, without a warning)
+        with np.errstate(over="ignore", invalid="ignore"):
+            return self.read_values(program)
+
+    def read_values(self, program):
+        """``read``'s arithmetic (NumPy on the CPU, torch elsewhere)."""
         # Nodes absent from slice 0 read NaN (marginals, means, covariances) and 0 (active) at frame 0.
         absent0 = () if self.start else {n for n in list(program.discrete_cards) + list(program.real_dims)
                                           if n not in program.slice0_nodes}
