@@ -11,12 +11,12 @@ bias), and errors are compared at equal wall time by interpolation.
 from __future__ import annotations
 
 import argparse
-import re
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
+from speed_report import update_markdown  # one section writer for every benchmark (this script's folder)
 
 import motorsim_ppl as msp
 from motorsim_ppl.experiments.compare import method_options
@@ -98,14 +98,6 @@ def markdown(all_rows, particles):
     return "\n".join(lines) + "\n"
 
 
-def write_section(path, text):
-    path = Path(path)
-    current = path.read_text() if path.exists() else "# Benchmarks\n"
-    pattern = re.compile(r"<!-- accuracy:start -->.*?<!-- accuracy:end -->\n?", re.S)
-    current = pattern.sub(text, current) if pattern.search(current) else current.rstrip() + "\n\n" + text
-    path.write_text(current)
-
-
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="fewer clips, seeds and particle counts")
@@ -121,7 +113,7 @@ def main(argv=None):
     text = markdown(rows, particles)
     print(text)
     if args.markdown:
-        write_section(args.markdown, text)
+        update_markdown(Path(args.markdown), text, "<!-- accuracy:start -->", "<!-- accuracy:end -->")
 
 
 if __name__ == "__main__":

@@ -18,7 +18,6 @@ CPU time per clip (``time.process_time``), one torch thread.
 from __future__ import annotations
 
 import argparse
-import re
 import sys
 import time
 from pathlib import Path
@@ -32,6 +31,7 @@ from motorsim_ppl.models import demonstrators, reaching
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 from accuracy import at_time, clips  # noqa: E402
+from speed_report import update_markdown  # noqa: E402  (one section writer for every benchmark)
 from test_imm import enumerated_switching_filter  # noqa: E402
 
 VARIANTS = {"bootstrap": {"proposal": "bootstrap"}, "rao_blackwell": {"rao_blackwellize": True}}
@@ -105,14 +105,6 @@ def markdown(rows, particles, setup: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_section(path, text: str) -> None:
-    path = Path(path)
-    current = path.read_text() if path.exists() else "# Benchmarks\n"
-    pattern = re.compile(r"<!-- sqmc-methods:start -->.*?<!-- sqmc-methods:end -->\n?", re.S)
-    current = pattern.sub(text, current) if pattern.search(current) else current.rstrip() + "\n\n" + text
-    path.write_text(current)
-
-
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="fewer clips, seeds and particle counts")
@@ -127,7 +119,7 @@ def main(argv=None) -> int:
     text = markdown(rows, particles, setup)
     print(text)
     if args.markdown:
-        write_section(args.markdown, text)
+        update_markdown(Path(args.markdown), text, "<!-- sqmc-methods:start -->", "<!-- sqmc-methods:end -->")
     return 0
 
 
