@@ -138,8 +138,15 @@ def markdown_section(results: dict) -> str:
              f"time (this process's) is the fairer figure when the load exceeds the cores.", ""]
     if "acceptance" in results:
         lines += _md_acceptance(results["acceptance"])
-    lines += _md_single(results["single_stream"], results["threads"]) + _md_batched(results["batched"])
-    lines += _md_repertoire(results["repertoire"]) + _md_scaling(results["scaling"], results["methods"])
+    # `run.py --only ... --markdown FILE` writes the stages it ran; the full run writes them all.
+    if "single_stream" in results and "threads" in results:
+        lines += _md_single(results["single_stream"], results["threads"])
+    if "batched" in results:
+        lines += _md_batched(results["batched"])
+    if "repertoire" in results:
+        lines += _md_repertoire(results["repertoire"])
+    if "scaling" in results and "methods" in results:
+        lines += _md_scaling(results["scaling"], results["methods"])
     if "breakdown" in results:
         lines += _md_breakdown(results["breakdown"])
     return "\n".join(lines + [END]) + "\n"
