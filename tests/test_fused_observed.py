@@ -18,7 +18,6 @@ import torch
 import motorsim_ppl as msp
 from motorsim_ppl import cpd
 from motorsim_ppl.inference.fused import FusedEngine
-from motorsim_ppl.inference.smc import SMCEngine
 
 K_SIGMA = 4.0
 STREAMS = 16
@@ -118,13 +117,23 @@ def test_online_steps_give_the_bits_of_a_run(net):
     assert float(state.log_evidence) == float(smc.run({name: clip}).log_evidence)
 
 
-def test_a_gaussian_block_with_an_observed_parent_stays_on_the_per_node_engine():
+def test_a_gaussian_block_with_an_observed_parent_runs_planned():
+    """(Was: stays on the per-node engine.) The block pins ``y``'s slot (``tests/test_block_observed.py``)."""
     smc = msp.compile(autoregressive_emission(), particles=50)
-    assert isinstance(smc.engine, SMCEngine) and "per-node engine" in repr(smc)
+    assert_planned(smc)
     assert smc.method == "optimal"   # what best_method picks here
 
 
-def test_the_numba_kernels_refuse_an_observed_parent_by_name():
-    """They have no slot for an observed value (they ran it wrong: |t| 28 on the evidence); the torch kernels do."""
-    with pytest.raises(msp.ModelError, match="'o' is observed and read by another node.*kernels='torch'"):
-        msp.compile(feedback_hmm(), particles=50, proposal="bootstrap", kernels="numba")
+def test_the_optimal_proposal_with_an_autoregressive_emission_matches_the_kalman_filter():
+    net = autoregressive_emission()
+    y = msp.simulate(net, 15, seed=4, dtype=torch.float64)["y"].clone()
+    y[6] = math.nan   # y_6 missing: the block draws it with x_6, and y_7 reads the draw
+    means, log_evidence = kalman_on_x_and_y(y[:, 0].numpy())
+    smc = msp.compile(net, particles=1000, seed=0, proposal="optimal")
+    assert_planned(smc)
+    result = smc.run({"y": y.expand(STREAMS, *y.shape)})
+    error = (result.mean("x")[..., 0] - torch.as_tensor(means)).sum(1)
+    assert bias_sigmas(error) < K_SIGMA, error
+    assert bias_sigmas(result.log_evidence - log_evidence) < K_SIGMA, result.log_evidence - log_evidence
+    for frame in (6, 7):   # the missing frame and the one that reads it
+        assert bias_sigmas(result.mean("x")[:, frame, 0] - float(means[frame])) < K_SIGMA, frame

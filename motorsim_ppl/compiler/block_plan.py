@@ -27,8 +27,12 @@ from ..graph.spaces import Discrete, Real
 from ..inference.fused_block import GaussianBlock
 
 
-def plan_blocks(net: DBN, structure, spaces, real_slots, constants, size: int, carried: int, method: str):
+def plan_blocks(net: DBN, structure, spaces, real_slots, constants, size: int, carried: int, method: str,
+                pinned=frozenset()):
     """Both slices' ``GaussianBlock`` (slice 0, then ``t >= 1``), or ``ModelError`` naming why not.
+
+    ``pinned``: observed real nodes read at ``[t-1]`` (``fused_observed.py``): their slots are written by the
+    block as latent rows too, the value where it is observed, the posterior (mean, or draw) where it is missing.
 
     Rao-Blackwellisation carries the covariance from frame to frame, so a block whose matrices differ across
     the configurations of its discrete parents needs each particle's configuration to stay put: those parents
@@ -37,7 +41,7 @@ def plan_blocks(net: DBN, structure, spaces, real_slots, constants, size: int, c
     time (``Sticky``, a ``Table`` transition), the covariance is carried per particle (``per_particle``).
     """
     orders = ((structure.slice0, True), (structure.step_order, False))
-    blocks = tuple(plan_block(net, order, first, spaces, real_slots, constants, size, carried)
+    blocks = tuple(plan_block(net, order, first, spaces, real_slots, constants, size, carried, pinned=pinned)
                    for order, first in orders)
     if method != "rao_blackwell" or not any(block.varies for block in blocks):
         return blocks
@@ -56,7 +60,7 @@ def plan_blocks(net: DBN, structure, spaces, real_slots, constants, size: int, c
             block.per_particle = True
         return blocks
     key = [ParentRef(name) for name in names]
-    return tuple(plan_block(net, order, first, spaces, real_slots, constants, size, carried, key)
+    return tuple(plan_block(net, order, first, spaces, real_slots, constants, size, carried, key, pinned)
                  for order, first in orders)
 
 
@@ -76,7 +80,7 @@ def _discrete_parents(net: DBN, block, first: bool, spaces, constants) -> list:
 
 
 def plan_block(net: DBN, order, first: bool, spaces, real_slots, constants, size: int,
-               carried: int = 0, key=None) -> GaussianBlock:
+               carried: int = 0, key=None, pinned=frozenset()) -> GaussianBlock:
     """The slice's real nodes as ``y = A x_prev + b[k] + e`` (``GaussianBlock``), or ``ModelError`` naming why not.
 
     ``y = M y + C x_prev + c[k] + e`` from every node's ``linear_form`` at each configuration ``k``
@@ -84,7 +88,8 @@ def plan_block(net: DBN, order, first: bool, spaces, real_slots, constants, size
     ``(I - M)`` is unit lower-triangular in topological order, so ``A = (I - M)^-1 C``,
     ``b = (I - M)^-1 c``, ``Q = (I - M)^-1 N N^T (I - M)^-T`` with ``N`` the nodes' noise factors
     (diagonal scales, full-covariance factors, zeros). Where ``M``, ``C`` or ``N`` differ across
-    ``k``, ``A`` and ``Q`` are kept per configuration (the block "varies").
+    ``k``, ``A`` and ``Q`` are kept per configuration (the block "varies"). ``pinned``: observed nodes whose
+    slots the block writes (``_positions``).
     """
     block = _block_nodes(net, order, spaces)
     cpds_ = {n: _block_cpd(net, n, first) for n in block}
@@ -117,18 +122,24 @@ def plan_block(net: DBN, order, first: bool, spaces, real_slots, constants, size
     return GaussianBlock(A=A.detach().numpy(), offsets=offsets.detach().numpy(), Q=Q.detach().numpy(),
                          noise_factor=factor.detach().numpy(), config=_block_rows(refs, cards), size=size,
                          carried=carried, torch_form=attached, **_positions(block, observed, layout, real_slots,
-                                                                            spaces))
+                                                                            spaces, pinned))
 
 
-def _positions(block, observed, layout, real_slots, spaces) -> dict:
-    """The block's latent and observed positions, the latent coordinates' buffer rows, the observed nodes."""
-    return dict(latent=np.asarray([i for n in block if n not in observed for i in range(layout[n].start,
-                                                                                        layout[n].stop)],
-                                  dtype=np.int64),
-                observed=np.asarray([i for n in observed for i in range(layout[n].start, layout[n].stop)],
-                                    dtype=np.int64),
-                latent_rows=[row for n in block if n not in observed for row in range(*real_slots[n])],
-                observations=[(n, spaces[n].dim) for n in observed])
+def _positions(block, observed, layout, real_slots, spaces, pinned=frozenset()) -> dict:
+    """The block's latent and observed positions, the latent coordinates' buffer rows, the observed nodes.
+
+    A ``pinned`` observed node (read at ``[t-1]``: ``fused_observed.py``) is both: its coordinates are observed
+    positions, and latent ones written into its slot; ``pinned`` pairs each such latent index with its
+    observed index (``GaussianBlock.pin`` makes the slot the value where it is present)."""
+    written = [n for n in block if n not in observed or n in pinned]
+    latent = [i for n in written for i in range(layout[n].start, layout[n].stop)]
+    seen = [i for n in observed for i in range(layout[n].start, layout[n].stop)]
+    pairs = [(latent.index(i), seen.index(i)) for n in block if n in pinned and n in observed
+             for i in range(layout[n].start, layout[n].stop)]
+    return dict(latent=np.asarray(latent, dtype=np.int64), observed=np.asarray(seen, dtype=np.int64),
+                latent_rows=[row for n in written for row in range(*real_slots[n])],
+                observations=[(n, spaces[n].dim) for n in observed],
+                pinned=np.asarray(pairs, dtype=np.int64).reshape(-1, 2))
 
 
 def _block_cpd(net: DBN, name: str, first: bool):

@@ -8,9 +8,17 @@ with NaN where missing, or ``(B, 1)`` with -1) and the node's kernel fills the s
 draws it (``programs.SlicePrograms._observed``), so children always see a full value. The weight is the
 node's density of the present coordinates, as for any observed node.
 
-The Gaussian block (optimal proposal, Rao-Blackwellisation) conditions on an observation inside the
-block and has no column for one read as a parent: those methods refuse such a node
-(``fed_back_nodes``) and run on the per-node engine.
+With the optimal proposal or Rao-Blackwellisation the Gaussian block holds the real observed nodes. One read at
+``[t]`` by another block node is conditioned on in the block (its weight in the intra-slice system), exact
+whether present or missing. One read at ``[t-1]`` is "pinned" (``block_plan._positions``,
+``fused_block.GaussianBlock.pin``): the block writes its slot as a latent row, the observed value exactly where
+it is present (zero posterior covariance), and where it is missing the block's posterior of it given the
+present coordinates: the optimal proposal draws it jointly with the latents, which is the optimal proposal on
+the state augmented by the missing value, exact as the per-node engine's draw from the node's CPD is.
+(Rao-Blackwellisation would carry the missing value in the Kalman state; the per-node planning refuses a
+real observed node read at ``[t-1]`` for it, ``planning.rao_blackwell_reason``, so the compile does too.) A
+discrete observed node gets its value, or a draw from its CPD where missing, as on the bootstrap kernels:
+its parents are discrete or sampled, so that draw is exact for every method.
 
 Shapes: a real slot ``(D, B, P)``, its observed value ``(D, B, 1)``; a discrete slot ``(B, P)``, its value ``(B, 1)``.
 """
@@ -18,11 +26,11 @@ from __future__ import annotations
 
 import torch
 
-from ..errors import ModelError
+from ..graph.spaces import Real
 
 
 def fed_back_nodes(net, structure, method: str) -> frozenset:
-    """The observed nodes some node's CPD reads; ``ModelError`` naming one when ``method`` has a Gaussian block."""
+    """The observed nodes some node's CPD reads (any method: see the module's note on the Gaussian block)."""
     observed = set(structure.observed)
     found = {}
     for name, node in net.nodes.items():
@@ -30,12 +38,13 @@ def fed_back_nodes(net, structure, method: str) -> frozenset:
             for ref in (cpd.parents if cpd is not None else ()):
                 if ref.name in observed:
                     found.setdefault(ref.name, (name, ref))
-    if found and method != "bootstrap":
-        parent, (child, ref) = next(iter(found.items()))
-        raise ModelError(f"node {child!r} depends on observed node {str(ref)!r}: the planned Gaussian block "
-                         f"({method}) conditions on observations it does not read as parents; the per-node engine "
-                         f"runs it, or pass proposal='bootstrap' for the planned kernels")
     return frozenset(found)
+
+
+def pinned_nodes(net, structure, fed_back) -> frozenset:
+    """The real observed nodes read at ``[t-1]``, whose slots the Gaussian block writes (``GaussianBlock.pin``)."""
+    lagged = {ref.name for n in structure.step_order for ref in net.nodes[n].step_cpd().parents if ref.lag}
+    return frozenset(n for n in fed_back if n in lagged and isinstance(net.nodes[n].space, Real))
 
 
 def observed_value_kernel(name: str, sample, discrete: bool):

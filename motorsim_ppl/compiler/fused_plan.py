@@ -39,7 +39,7 @@ from .discrete_plan import (  # noqa: F401 (importable here, as before)
 )
 from .fused_callable import callable_kernels
 from .fused_noise import full_noise_kernels, shared_factor
-from .fused_observed import fed_back_nodes, observed_value_kernel
+from .fused_observed import fed_back_nodes, observed_value_kernel, pinned_nodes
 from .observations import ObservationChecker
 
 SUPPORTED = (cpds.Table, cpds.Persist, cpds.Sticky, cpds.Gaussian, cpds.LinearGaussian, cpds.Attractor,
@@ -384,9 +384,12 @@ def plan_program(net: DBN, num_particles: int, allocation=None, dtype=torch.floa
                                  inputs={n: spaces[n] for n in structure.inputs})
     inputs = frozenset(structure.inputs)
     blocks, values_dtype = (None, None), dtype
-    if method != "bootstrap":
+    # Without a real node to integrate or propose (a discrete chain), the method's kernels are the bootstrap's:
+    # an empty block would have nothing to condition on.
+    if method != "bootstrap" and any(isinstance(spaces[n], Real) and not net.nodes[n].input for n in net.nodes):
         size = max((stop for _, stop in real_slots.values()), default=0)
-        blocks = plan_blocks(net, structure, spaces, real_slots, constants, size, carried_rows[0], method)
+        blocks = plan_blocks(net, structure, spaces, real_slots, constants, size, carried_rows[0], method,
+                             pinned_nodes(net, structure, fed_back))
         values_dtype = torch.float64 if method == "rao_blackwell" else dtype
     gradient = any(b is not None and b.torch_form is not None for b in blocks) or log_weights.requires_grad
     if gradient and (method != "rao_blackwell" or block_inputs or any(

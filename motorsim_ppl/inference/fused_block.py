@@ -71,6 +71,9 @@ class GaussianBlock:
     # particle's path of configurations, so it is carried per particle, (B, P, E, E).
     per_particle: bool = False
     torch_form: tuple | None = None   # (A, offsets, Q) as torch tensors attached to Params being fitted
+    # (latent index, observed index) pairs of an observed node's coordinates that the block also writes into the
+    # node's slot (read at [t-1]: ``compiler/fused_observed.py``): the value where present (``pin``).
+    pinned: np.ndarray | None = None
 
     def __post_init__(self):
         # Matrices that differ across the configurations ``k`` (mode-indexed weights, per-value noise) come as
@@ -161,12 +164,15 @@ class GaussianBlock:
         G = np.concatenate([A_l - gain @ masked_A_o, -(W @ masked_A_o)], -2)
         H = np.concatenate([b_l - gain @ masked_b_o, -(W @ masked_b_o)], -2)
         gains = np.concatenate([gain * mask[..., None, :], W * mask[..., None, :]], -2)   # missing z rows read as 0
+        pinned = None
+        if self.pinned is not None and len(self.pinned):
+            pinned = self.pin(G, H, gains, posterior, mask, lead)
         full = np.zeros((*lead, self.size, self.size))
         rows = np.asarray(self.latent_rows)
         full[..., rows[:, None], rows[None, :]] = posterior
         constant = -np.log(np.diagonal(chol, axis1=-2, axis2=-1)).sum(-1) - \
             0.5 * math.log(2 * math.pi) * mask.sum(-1)
-        draw = None if configs is not None else self.draw_factor(full)   # (per particle: Rao-Blackwellised, no draw)
+        draw = None if configs is not None else self.draw_factor(full, pinned)   # (per particle: no draw)
         def tensor(array):
             return None if array is None else to_torch(array, torch.float64, device)
         arrays = None
@@ -179,12 +185,42 @@ class GaussianBlock:
         return BlockFrame(tensor(G), tensor(H), tensor(gains), full, tensor(full), constant, tensor(draw),
                           per_particle=configs is not None, arrays=arrays)
 
-    def draw_factor(self, full: np.ndarray) -> np.ndarray | None:
+    def pin(self, G, H, gains, posterior, mask, lead) -> np.ndarray:
+        """Make each pinned latent coordinate the observed value where it is present, in place: its row of ``G``
+        and ``H`` zero, of ``gains`` the unit row that reads ``z_i`` (so the slot gets ``z_i`` exactly), its row
+        and column of the posterior covariance zero (a known value). Where it is missing the rows are the
+        block's posterior of the coordinate, as of any latent one. Returns the pinned-and-present mask of the
+        buffer rows ``(*lead, E)`` (``draw_factor`` draws nothing there)."""
+        rows = np.zeros((*lead, self.size), dtype=bool)
+        for latent, observed in self.pinned:
+            here = np.broadcast_to(mask[..., observed] > 0, lead)               # (*lead,)
+            G[..., latent, :] = np.where(here[..., None], 0.0, G[..., latent, :])
+            H[..., latent, :] = np.where(here[..., None], 0.0, H[..., latent, :])
+            unit = np.zeros(gains.shape[-1])
+            unit[observed] = 1.0
+            gains[..., latent, :] = np.where(here[..., None], unit, gains[..., latent, :])
+            posterior[..., latent, :] = np.where(here[..., None], 0.0, posterior[..., latent, :])
+            posterior[..., :, latent] = np.where(here[..., None], 0.0, posterior[..., :, latent])
+            rows[..., self.latent_rows[latent]] |= here
+        return rows
+
+    def draw_factor(self, full: np.ndarray, pinned: np.ndarray | None = None) -> np.ndarray | None:
         """The Cholesky factor of the carried rows' posterior covariance ``(..., d, d)`` (the optimal proposal's
-        draw), ``None`` when the block carries no row."""
+        draw), ``None`` when the block carries no row. ``pinned`` ``(..., E)``: rows holding an observed value
+        (zero row and column): the factor is the Cholesky factor of the others, with zero rows there."""
         if not self.carried_rows:
             return None
         carried = full[..., self.carried_rows, :][..., self.carried_rows]
+        if pinned is not None:
+            # A zero row and column with a unit diagonal factor into a unit row and column exactly (the others'
+            # factor unchanged); the unit is then zeroed, so the draw adds nothing to a known value.
+            known = pinned[..., self.carried_rows].astype(np.float64)
+            carried = carried + known[..., None] * np.eye(len(self.carried_rows))
+            return self.carried_factor(carried) * (1.0 - known)[..., None, :]
+        return self.carried_factor(carried)
+
+    def carried_factor(self, carried: np.ndarray) -> np.ndarray:
+        """``chol(carried)``, with a relative jitter at the PD edge."""
         try:
             return np.linalg.cholesky(carried)
         except np.linalg.LinAlgError:   # at the PD edge: a relative jitter, as gaussian.sample_gaussian does
