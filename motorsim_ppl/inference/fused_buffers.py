@@ -302,10 +302,11 @@ class Buffers(Resampling):
         One small stream on the CPU, where each torch call costs more than its arithmetic: ``log_softmax``
         in place gives ``log_w - m - log S`` (``m`` the peak log-weight, ``S = sum_p exp(log_w_p - m)``),
         whose largest entry is exactly ``-log S``, so ``log Z = m + log S`` comes back with two host reads:
-        four calls where ``logsumexp``, the subtraction and ``exp`` make eleven, and ``logsumexp``'s
-        formula (its sum in another order: the same value to ~1e-16). The normaliser is then a Python
-        float; a collapsed stream's is NaN instead of ``-inf`` (both caught as non-finite). A frame
-        without ``evidence`` keeps ``logsumexp`` itself, which adds exactly 0 to normalised weights.
+        three calls (``argmax``, ``log_softmax``, ``exp``) where ``logsumexp``, the subtraction and ``exp``
+        make eleven, and ``logsumexp``'s formula (its sum in another order: the same value to ~1e-16). The
+        normaliser is then a Python float; a collapsed stream's is NaN instead of ``-inf`` (both caught as
+        non-finite). A frame without ``evidence`` keeps ``logsumexp`` itself,
+        which adds exactly 0 to normalised weights.
         """
         if self.large:
             peak = log_weights.amax(1, keepdim=True)
@@ -314,11 +315,14 @@ class Buffers(Resampling):
             log_normaliser.log_().add_(peak)
             return log_normaliser, torch.exp(log_weights.sub_(log_normaliser), out=self.weights)
         if evidence and log_weights.shape[0] == 1 and log_weights.device.type == "cpu":
-            values = log_weights.numpy()   # the peaks by NumPy, on a view (a max is exact: the same value)
-            peak = float(values.max())
+            row = log_weights.numpy()[0]   # the peak by NumPy, on a view (a max is exact: the same value)
+            # ``log_softmax`` is non-decreasing in each entry, so the peak's entry is the output's largest: one
+            # ``argmax`` (a C method, where ``max`` goes through Python) reads both maxima at the same index.
+            top = int(row.argmax())
+            peak = float(row[top])
             # In place: the kernel reduces each row before it writes it (checked against a copy in the tests).
             torch.log_softmax(log_weights, 1, out=log_weights)
-            log_normaliser = peak - float(values.max())
+            log_normaliser = peak - float(row[top])
             return log_normaliser, torch.exp(log_weights, out=out) if out is not None else torch.exp(log_weights)
         log_normaliser = torch.logsumexp(log_weights, 1, keepdim=True)
         log_weights.sub_(log_normaliser)

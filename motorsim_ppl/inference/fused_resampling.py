@@ -43,13 +43,15 @@ class Resampling:
         offsets = self.offsets.uniform_(generator=generator)   # torch.rand's own draw, into a kept buffer
         if self.search_numpy is not None:   # one stream on the CPU: NumPy's O(P) counting, on views of the buffers
             counts, ancestors = self.search_numpy[2], self.ancestors_numpy
-            np.cumsum(weights.numpy()[0], out=self.cdf_numpy)
+            # (torch's running sum of 500 doubles takes half NumPy's, in the same order: the same bits; the
+            # integer one is NumPy's ``add.accumulate``, without ``np.cumsum``'s Python wrapper)
+            torch.cumsum(weights, 1, out=self.cdf)
             np.multiply(self.cdf_numpy, num, out=counts)
             np.add(counts, 1.0 - float(offsets), out=counts)
             # m_k = floor(P cdf_k + 1 - U) (see below); its histogram's running sum is the ancestors. Branch-free,
             # where a binary search mispredicts about half its branches on fresh weights (1.3x slower here).
             offspring = np.bincount(counts.astype(np.int64), minlength=num + 2)
-            np.cumsum(offspring[:num], out=ancestors)
+            np.add.accumulate(offspring[:num], out=ancestors)
             np.minimum(ancestors, num - 1, out=ancestors)
             self.distinct = count_distinct(ancestors)
             return self.ancestors
@@ -102,8 +104,9 @@ class Resampling:
         if self.carried_numpy is not None:   # one stream on the CPU: np.take, on views of the same buffers
             (real, discrete), ancestors = self.carried_numpy, self.ancestors_numpy
             for kind, count, at in ((real, rows[0], index[0]), (discrete, rows[1], index[1])):
-                if count:   # ("clip": the ancestors are in range; NumPy then writes into out without a buffer)
-                    np.take(kind[at], ancestors, axis=2, out=kind[1 - at], mode="clip")
+                if count:   # ("clip": the ancestors are in range; NumPy then writes into out without a buffer.
+                    # The method, not ``np.take``: its Python wrapper costs as much as the gather.)
+                    kind[at].take(ancestors, axis=2, out=kind[1 - at], mode="clip")
         else:
             if rows[0]:
                 torch.gather(real[index[0]], 2, self.ancestors_real, out=real[1 - index[0]])
