@@ -173,14 +173,19 @@ def one_stream_squared_norm(work: Workspace, predicted, value) -> torch.Tensor:
     ``inf``), and the sum comes out in the dtype of the log-weights it is added to (a same-dtype add is
     3x faster than a mixed one).
     """
-    key = ("numpy", tuple(predicted.shape))
+    return squared_norm_of_arrays(work, predicted.numpy(), value.numpy())
+
+
+def squared_norm_of_arrays(work: Workspace, predicted: np.ndarray, value: np.ndarray) -> torch.Tensor:
+    """``one_stream_squared_norm`` on NumPy views: ``predicted`` ``(D, 1, P)`` float32, ``value`` ``(D, 1, 1)``."""
+    key = ("numpy", predicted.shape)
     if work.key != key:
-        difference = np.empty(tuple(predicted.shape), dtype=np.float64)
+        difference = np.empty(predicted.shape, dtype=np.float64)
         squared_norm = torch.empty(predicted.shape[1:], dtype=torch.float64)
         work.key, work.buffers = key, (difference, squared_norm, list(difference.reshape(difference.shape[0], -1)),
                                        squared_norm.numpy().reshape(-1))
     difference, squared_norm, rows, flat = work.buffers
-    np.subtract(predicted.numpy(), value.numpy(), out=difference, dtype=np.float64)
+    np.subtract(predicted, value, out=difference, dtype=np.float64)
     np.square(difference, out=difference)
     # The sum over the D rows as D - 1 additions into ``flat`` (NumPy's axis reduction costs ~5 us in set-up
     # alone; it adds the rows in the same order, so the same bits).
@@ -219,8 +224,14 @@ def real_kernels(node, cpd, spaces, constants, dtype=torch.float32, observed=Tru
     if isinstance(scale, float):
         constant = -dim * (math.log(scale) + half_log_two_pi)
         work = Workspace()
+        # A Gaussian's mean is its parent's value: one float32 CPU stream reads it from the buffers' NumPy view.
+        direct = ((cpd.parents[0].name, "numpy"), cpd.parents[0].lag) if isinstance(cpd, cpds.Gaussian) else None
 
         def log_prob(current, previous, value, mask=None):
+            if direct is not None and mask is None:
+                array = (previous if direct[1] else current).get(direct[0])
+                if array is not None:
+                    return squared_norm_of_arrays(work, array, value.numpy()), -0.5 / scale ** 2
             predicted = mean(current, previous, None)
             if mask is None and predicted.shape[1] == 1 and predicted.dtype == torch.float32 \
                     and predicted.device.type == "cpu":

@@ -125,6 +125,7 @@ class Buffers(Resampling):
             self.weighted_by_stream = self.weighted.transpose(0, 1)
         self.real_by_stream = [self.real[0].permute(1, 2, 0), self.real[1].permute(1, 2, 0)]
         self.history = None   # a SummaryHistory while a small run records its frames (``FusedEngine.run``)
+        self.weights_numpy = self.log_weights_numpy = None   # (tensor, its NumPy row): views kept for one stream
         self.kept_history = None   # the last one, for the next run of as many frames (``summary_history``)
         self.views = {}
         for r in (0, 1):
@@ -137,6 +138,9 @@ class Buffers(Resampling):
                 views.update({(n, "flat"): self.discrete[d, j].view(-1) for n, j in program.discrete_slots.items()})
                 views.update({n: constant for n in program.constants})
                 views.update({(n, "flat"): constant.view(-1) for n in program.constants})
+                if streams == 1 and device == "cpu" and program.dtype == torch.float32:   # (name, "numpy"): the
+                    # same rows as NumPy views, for kernels that take one float32 stream's arithmetic to NumPy
+                    views.update({(n, "numpy"): self.real[r, a:b].numpy() for n, (a, b) in program.real_slots.items()})
                 self.views[r, d] = views
         self.noise, self.noise_views, self.uniform = {}, {}, {}
         for key, part in (("first", program.first), ("step", program.step)):
@@ -293,7 +297,19 @@ class Buffers(Resampling):
         """Where this frame's weights go: the summary history's row on a small run (no copy later), else None."""
         if self.history is None:
             return None
-        return self.history.weight_rows[self.history.count]   # the row ``record`` fills next, with this frame's values
+        history = self.history
+        row = history.weight_rows[history.count]   # the row ``record`` fills next, with this frame's values
+        if history.weight_rows_numpy is not None:   # its NumPy view, for ``square_sum`` (made once per run)
+            self.weights_numpy = (row, history.weight_rows_numpy[history.count])
+        return row
+
+    def row_numpy(self, log_weights: torch.Tensor) -> np.ndarray:
+        """One stream's log-weights ``(1, P)`` as a NumPy row, the view kept while the run passes the same tensor
+        (``.numpy()`` and the indexing cost as much as the ``argmax`` that reads it)."""
+        kept = self.log_weights_numpy
+        if kept is None or kept[0] is not log_weights:
+            kept = self.log_weights_numpy = (log_weights, log_weights.numpy()[0])
+        return kept[1]
 
     def normalise(self, log_weights: torch.Tensor, evidence: bool = True, out: torch.Tensor | None = None):
         """``log_w -= log sum_p exp log_w`` in place: ``(log normaliser (B, 1), weights exp log_w (B, P))``.
@@ -315,7 +331,7 @@ class Buffers(Resampling):
             log_normaliser.log_().add_(peak)
             return log_normaliser, torch.exp(log_weights.sub_(log_normaliser), out=self.weights)
         if evidence and log_weights.shape[0] == 1 and log_weights.device.type == "cpu":
-            row = log_weights.numpy()[0]   # the peak by NumPy, on a view (a max is exact: the same value)
+            row = self.row_numpy(log_weights)   # the peak by NumPy, on a view (a max is exact: the same value)
             # ``log_softmax`` is non-decreasing in each entry, so the peak's entry is the output's largest: one
             # ``argmax`` (a C method, where ``max`` goes through Python) reads both maxima at the same index.
             top = int(row.argmax())
@@ -334,7 +350,8 @@ class Buffers(Resampling):
         # One stream on the CPU sums with NumPy whether or not a history holds the weights: a run (history)
         # and init/step (none) must round alike, since at equal weights the sum sits on SQMC's limit 1 / P.
         if weights.shape[0] == 1 and weights.device.type == "cpu" and not self.large:
-            row = weights.numpy()[0]
+            kept = self.weights_numpy   # the history row's view when ``weights`` is that row (``weights_out``)
+            row = kept[1] if kept is not None and kept[0] is weights else weights.numpy()[0]
             return float(row @ row)
         if not self.large:
             return torch.linalg.vecdot(weights, weights)
@@ -360,6 +377,7 @@ class SummaryHistory:
         program, device = buffers.program, buffers.real.device
         self.weights = torch.empty(self.size, streams, num, dtype=torch.float64, device=device)
         self.weight_rows = self.weights.unbind(0)   # each frame's row as a view made once
+        self.weight_rows_numpy = list(self.weights.numpy()[:, 0]) if streams == 1 and device.type == "cpu" else None
         self.real = torch.empty(self.size, *buffers.real.shape[1:], dtype=buffers.real.dtype, device=device) \
             if program.real_dims else None
         self.discrete = torch.empty(self.size, *buffers.discrete.shape[1:], dtype=torch.long, device=device) \
