@@ -110,8 +110,8 @@ def test_input_nodes_with_a_gaussian_block_run_planned():
     assert bias_sigmas((result.mean("x") - exact.mean("x")).sum((1, 2))) < K_SIGMA
 
 
-def test_an_input_read_at_t_and_at_t_minus_1_by_a_gaussian_block_stays_on_the_per_node_engine():
-    # (Read at [t-1] alone it runs planned: test_block_configurations.py.)
+def test_an_input_read_at_t_and_at_t_minus_1_by_a_gaussian_block_runs_planned():
+    # (Was: stays on the per-node engine. Its second slot holds u_t: tests/test_block_inputs.py.)
     net = msp.DBN("lagged-input")
     net.node("u", msp.Real(1), input=True)
     net.node("x", msp.Real(1), init=cpd.LinearGaussian([], np.zeros(1), 1.0),
@@ -119,7 +119,7 @@ def test_an_input_read_at_t_and_at_t_minus_1_by_a_gaussian_block_stays_on_the_pe
                                     given=["x[t-1]", "u[t-1]", "u"]))
     net.node("y", msp.Real(1), cpd=cpd.Gaussian(0.3, given=["x"]), observed=True)
     smc = msp.compile(net, particles=50)
-    assert isinstance(smc.engine, SMCEngine) and "per-node engine" in repr(smc)
+    assert isinstance(smc.engine, FusedEngine) and "per-node engine" not in repr(smc)
     assert isinstance(msp.compile(net, particles=50, proposal="bootstrap").engine, FusedEngine)
 
 

@@ -172,8 +172,8 @@ def _linear_system(block, cpds_, layout, spaces, real_slots, values, count: int,
             weight = weight.expand(count, dim, spaces[ref.name].dim)
             if ref.lag == 0 and ref.name in layout:
                 M[:, rows, layout[ref.name]] = weight
-            elif ref.name in real_slots:
-                a, b = real_slots[ref.name]
+            elif ref.name in real_slots:   # an input read at both lags has its [t] value in a slot of its own
+                a, b = real_slots.get((ref.name, "[t]"), real_slots[ref.name]) if ref.lag == 0 else real_slots[ref.name]
                 C[:, rows, a:b] = weight
             else:
                 raise ModelError(f"node {name!r} reads {ref!s}, which is not a latent real node")

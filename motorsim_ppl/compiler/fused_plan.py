@@ -372,7 +372,7 @@ def plan_program(net: DBN, num_particles: int, allocation=None, dtype=torch.floa
     carried |= set(latent) if propose else set()
     # A Gaussian block reads a real input at [t] through its [t-1] columns (``FusedEngine.with_inputs``):
     # those rows must lie among the carried ones the block's product reads.
-    block_inputs = _block_inputs(net, spaces, structure) if method != "bootstrap" else set()
+    block_inputs, both_lags = _block_inputs(net, spaces, structure) if method != "bootstrap" else (set(), set())
     carried |= block_inputs
     latent.sort(key=lambda n: n not in carried)
     discrete = [n for n in latent if isinstance(spaces[n], Discrete) and n not in constants]
@@ -380,6 +380,9 @@ def plan_program(net: DBN, num_particles: int, allocation=None, dtype=torch.floa
     for name in latent:
         if isinstance(spaces[name], Real):
             real_slots[name], start = (start, start + spaces[name].dim), start + spaces[name].dim
+        if name in both_lags:   # its [t] value beside the [t-1] one the slot carries (``_block_inputs``)
+            real_slots[name, "[t]"], start = (start, start + spaces[name].dim), start + spaces[name].dim
+            carried.add((name, "[t]"))
     carried_rows = (max((real_slots[n][1] for n in real_slots if n in carried), default=0),
                     sum(n in carried for n in discrete))
     allocated, log_weights = {}, torch.full((num_particles,), -math.log(num_particles), dtype=torch.float64)
@@ -412,7 +415,8 @@ def plan_program(net: DBN, num_particles: int, allocation=None, dtype=torch.floa
         real_slots=real_slots, discrete_slots={n: j for j, n in enumerate(discrete)}, constants=constants,
         discrete_cards={n: spaces[n].card for n in latent if isinstance(spaces[n], Discrete) and n not in inputs
                         and n not in fed_back},
-        real_dims={n: spaces[n].dim for n in real_slots if n not in inputs and n not in fed_back},
+        real_dims={n: spaces[n].dim for n in real_slots
+                   if isinstance(n, str) and n not in inputs and n not in fed_back},
         slice0_nodes=frozenset(structure.slice0),
         observed_real={n: isinstance(spaces[n], Real) for n in structure.observed + structure.inputs},
         first=build_slice(net, structure.slice0, True, spaces, constants, allocated, blocks[0], dtype, fed_back,
@@ -421,17 +425,19 @@ def plan_program(net: DBN, num_particles: int, allocation=None, dtype=torch.floa
                          propose),
         sequence_fn=checker.sequence, initial_log_weights=log_weights, carried_rows=carried_rows,
         dtype=values_dtype, frame_fn=checker.frame, method=method, inputs=inputs,
-        block_inputs=tuple((n, *real_slots[n]) for n in real_slots if n in block_inputs), gradient=gradient)
+        block_inputs=tuple((n, *real_slots.get((n, "[t]"), real_slots[n])) for n in real_slots if n in block_inputs),
+        gradient=gradient)
 
 
-def _block_inputs(net: DBN, spaces, structure) -> set:
-    """The real input nodes the real nodes read at ``[t]`` (``FusedEngine.with_inputs`` writes this frame's value
-    into their ``[t-1]`` rows). One read at ``[t-1]`` needs nothing: the buffer carries the value copied in at
-    the previous frame. ``ModelError`` for an input read at both lags (its rows can hold one value)."""
+def _block_inputs(net: DBN, spaces, structure) -> tuple[set, set]:
+    """``(read at [t], read at both lags)``: the real input nodes the real nodes read at ``[t]``
+    (``FusedEngine.with_inputs`` writes this frame's value into their ``[t-1]`` rows), and those of them also read
+    at ``[t-1]``. One read at ``[t-1]`` alone needs nothing: the buffer carries the value copied in at the previous
+    frame. One read at both gets a second slot, ``real_slots[name, "[t]"]`` (carried rows no kernel writes), into
+    which ``with_inputs`` writes this frame's value, while its own slot keeps carrying the previous one; the block
+    reads ``[t]`` from the second (``block_plan._linear_system``)."""
     inputs = {n for n in structure.inputs if isinstance(spaces[n], Real)}
     reads = {(ref.name, ref.lag) for node in net.nodes.values() if isinstance(node.space, Real) and not node.input
              for cpd in (node.init, node.cpd) if cpd is not None for ref in cpd.parents if ref.name in inputs}
-    for name in {name for name, lag in reads if lag} & {name for name, lag in reads if not lag}:
-        raise ModelError(f"input {name!r} is read at [t] and at [t-1] by the Gaussian block, whose buffer rows hold "
-                         f"one value of it: the per-node engine runs it (or declare a second input for u[t-1])")
-    return {name for name, lag in reads if not lag}
+    now = {name for name, lag in reads if not lag}
+    return now, now & {name for name, lag in reads if lag}

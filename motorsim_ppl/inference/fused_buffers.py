@@ -180,7 +180,8 @@ class Buffers(Resampling):
         values = {n: discrete[j] for n, j in self.program.discrete_slots.items()}
         values.update({n: torch.zeros_like(real[0], dtype=torch.long) for n in self.program.constants})
         if self.program.method != "rao_blackwell":
-            values.update({n: real[a:b].permute(1, 2, 0) for n, (a, b) in self.program.real_slots.items()})
+            values.update({n: real[a:b].permute(1, 2, 0) for n, (a, b) in self.program.real_slots.items()
+                           if isinstance(n, str)})   # (not an input's second slot, (name, "[t]"))
         return FusedState(t=changes["t"], streams=changes["streams"], num_particles=state.num_particles,
                           squeeze=changes["squeeze"], log_evidence=changes["log_evidence"],
                           generator_state=changes["generator_state"], real=real, discrete=discrete,
