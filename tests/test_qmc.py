@@ -103,6 +103,54 @@ def test_the_array_hilbert_order_is_the_tensor_one():
             assert torch.equal(torch.from_numpy(unbounded), expected)
 
 
+
+def test_the_packed_array_order_rounds_and_ties_as_the_tensor_one():
+    """Edges of ``qmc.PackedOrder``'s grid: coordinates spanning [0, 1] whose x (2^b - 1) is exactly a half
+    (rounded to even by both), the extremes, duplicates, and a stream with no spread."""
+    generator = torch.Generator().manual_seed(12)
+    for num, cards in [(500, 5), (64, None), (1000, 3), (3, 2)]:
+        top = (1 << qmc._default_bits(num, 2)) - 1
+        halves = (torch.arange(top, dtype=torch.float64) + 0.5) / top
+        halves = halves[halves * top == torch.arange(top) + 0.5]                  # those that land on the half
+        lattice = halves[torch.randint(0, len(halves), (2, 3, num), generator=generator)]
+        lattice[:, :, :2] = torch.tensor([0.0, 1.0])                              # the extremes: span exactly 1
+        lattice[:, 1] = lattice[:, 0].flip(-1)
+        lattice[:, 2] = -3.5                                                      # no spread
+        labels = None if cards is None else torch.randint(0, cards, (3, num), generator=generator)
+        expected = qmc.hilbert_order(labels, lattice.permute(1, 2, 0), 3, num, finite=True, label_bound=cards)
+        array = qmc.hilbert_order_array(None if labels is None else labels.numpy(), lattice.numpy(), cards)
+        assert len(halves) > top // 4 and qmc._packed_order(num, 2, 3) is not None
+        assert torch.equal(torch.from_numpy(array), expected), (num, cards)
+
+
+@pytest.mark.parametrize("num", [1, 2, 7, 64, 500, 1000])
+def test_the_first_coordinates_order_read_off_the_shift_is_their_sort(num):
+    """``first_coordinate_order`` (no sort) lists ``shifted_points``' row 0 in rising order, with its values."""
+    generator = torch.Generator().manual_seed(num)
+    shift = qmc.digital_shift(6, 3, generator)                                # (3, 6, 1): six streams' shifts
+    rows = qmc.shifted_points(shift, num)[0].numpy()                          # (6, P)
+    rank, scaled, bits = qmc.first_coordinate_order(shift[0, :, 0].numpy(), num, 3)
+    for stream in range(6):
+        assert np.array_equal(rank[stream], np.argsort(rows[stream], kind="stable"))
+        assert np.array_equal(scaled[stream] * 2.0 ** -bits, rows[stream, rank[stream]])
+        assert qmc.row_shift(rows[stream])[0] == int(shift[0, stream, 0])
+
+
+def test_stream_points_drawn_ahead_are_the_frames_own_draws():
+    """``StreamPoints`` drawing 5 frames at once gives the bits of one ``coordinate_points`` per frame and leaves
+    the generator where those five draws leave it; a frame's needles are its sorted first coordinates."""
+    one, ahead = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
+    points = qmc.StreamPoints(500, 3)
+    for frame in range(7):   # frames 0-4 from one draw of five, then 5 and 6 one at a time
+        points.draw(ahead, 5 - frame if frame < 5 else 1)
+        expected = qmc.coordinate_points(1, 500, 3, one)
+        assert np.array_equal(points.normal_rows, torch.special.ndtri(expected[1:, 0]).numpy()), frame
+        first = expected[0, 0].numpy()
+        assert np.array_equal(points.rank, np.argsort(first)), frame
+        assert np.array_equal(points.scaled * 2.0 ** -points.bits, first[points.rank]), frame
+    assert torch.equal(one.get_state(), ahead.get_state())
+
+
 def test_coordinate_points_are_the_rqmc_uniforms_coordinate_major():
     for streams, num, dim in [(1, 500, 3), (4, 64, 2), (2, 7, 5)]:
         expected = qmc.rqmc_uniforms(streams, num, dim, torch.Generator().manual_seed(num))

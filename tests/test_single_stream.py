@@ -87,6 +87,33 @@ def test_one_stream_runs_match_the_exact_posterior(method):
         assert float(per_clip.mean()) <= three_sigma_bound(TV_TARGETS[method], per_clip)
 
 
+
+def _move_tied_to_the_ancestor(fill):
+    """The bug of ``test_qmc._off_by_one`` in ``qmc.StreamPoints``: each point's first move normal is
+    ``Phi^-1`` of its own resampling coordinate (the one that picked its ancestor)."""
+    def broken(self, generator, frames):
+        fill(self, generator, frames)
+        first = np.empty((frames, self.num))
+        np.put_along_axis(first, self.ranks, self.all_scaled * 2.0 ** -self.bits, axis=1)
+        self.all_normals[:, 0] = torch.special.ndtri(torch.from_numpy(first)).numpy()
+    return broken
+
+
+@pytest.mark.stat
+def test_the_one_stream_check_catches_a_move_tied_to_the_ancestor(monkeypatch):
+    """The power of ``test_one_stream_runs_match_the_exact_posterior["optimal"]`` on the one-stream SQMC points
+    (``qmc.StreamPoints``, drawn frames ahead): with the move tied to the ancestor its bounds fail."""
+    from motorsim_ppl.inference import qmc
+
+    monkeypatch.setattr(qmc.StreamPoints, "fill", _move_tied_to_the_ancestor(qmc.StreamPoints.fill))
+    posterior, goals = single_runs("optimal")
+    errors = goal_errors(posterior, goals)
+    per_clip = total_variation(posterior, exact_posterior(5, FAST_CLIPS))
+    print(f"optimal one stream, move tied to the ancestor: t {t_statistic(errors):.2f}, "
+          f"mean TV {float(per_clip.mean()):.4f}")
+    assert abs(t_statistic(errors)) >= T_BOUND or float(per_clip.mean()) > three_sigma_bound(0.03, per_clip)
+
+
 @pytest.mark.stat
 @pytest.mark.parametrize("method", ["optimal", "rao_blackwell"])
 def test_the_numpy_block_agrees_with_the_tensor_block(monkeypatch, method):

@@ -231,6 +231,7 @@ class FusedEngine:
         # several streams would lay them out otherwise). A detector reads each frame's moments as they come.
         buffers.history = buffers.summary_history(frames, HISTORY_MAX) if streams == 1 and track is None \
             and not buffers.large and self.records_history else None
+        buffers.points_ahead = frames if self.draws_points_only(buffers, track) else 1
         steps = range(frames)
         if progress:
             from tqdm.auto import tqdm
@@ -273,6 +274,16 @@ class FusedEngine:
             result.injections = track.records
             result.extras["novelty_score"], result.extras["novelty_fired"] = track.traces()
         return result
+
+    def draws_points_only(self, buffers: Buffers, track) -> bool:
+        """Whether a run's frames draw nothing from the generator but the optimal proposal's SQMC points, all of
+        one dimension (no kernel noise, user proposal or detector): one CPU stream may then draw many frames'
+        points at once (``qmc.StreamPoints``), the numbers its frames would draw one by one, in the same order."""
+        program = self.program
+        first, step = program.first.block, program.step.block
+        return (bool(self.qmc) and program.method == "optimal" and program.proposal is None and track is None
+                and first is not None and step is not None and len(first.carried_rows) == len(step.carried_rows)
+                and all(buffers.noise[key] is None and buffers.uniform[key] is None for key in ("first", "step")))
 
     def take_buffers(self, streams: int) -> Buffers:
         """The last run's buffers when it had ``streams`` streams and was small (reset), else new ones.

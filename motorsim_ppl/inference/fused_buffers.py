@@ -63,6 +63,8 @@ class Buffers(Resampling):
         self.particle_cov = step_block is not None and step_block.per_particle   # cov (B, P, E, E), resampled
         self.move_noise = None
         self.qmc_shift = None      # bootstrap / RB SQMC: the point set whose coordinates 1: move the next frame
+        self.stream_points = None  # one CPU stream's optimal-proposal SQMC: its points (qmc.StreamPoints)
+        self.points_ahead = 1      # how many frames from this one draw nothing but those points (FusedEngine.run)
         self.resampled = self.flipped = False   # this frame: some stream resampled / the real buffer swapped
         self.sorted_ancestors = False           # this frame's ancestors rise along each stream (systematic)
         self.distinct = None
@@ -198,6 +200,9 @@ class Buffers(Resampling):
         self.index = [0, 0]
         self.cov = self.posterior = self.qmc_shift = self.block_configs = None
         self.resampled = self.flipped = False
+        self.points_ahead = 1
+        if self.stream_points is not None:
+            self.stream_points.discard()
         return self
 
     def summary_history(self, frames: int, limit: int) -> SummaryHistory:

@@ -160,37 +160,61 @@ class Resampling:
         Offspring ``n`` takes the ancestor at ``U[n, 0]`` of the weights' CDF in Hilbert order and moves with
         ``Phi^-1(U[n, 1:])``. The points stay in Sobol order (``qmc.coordinate_points``): the offspring are
         ``sorted_points``' pairs numbered differently. One stream on the CPU orders and inverts in NumPy on
-        views of the buffers (``sqmc_ancestors_array``: the same bits, a third of the dispatch cost).
+        views of the buffers (``sqmc_resample_array``: the same bits, a fraction of the dispatch cost).
         """
+        if ARRAY_PATH and self.real_numpy is not None:
+            return self.sqmc_resample_array(log_weights, weights, resample, block, generator)
         streams, num = log_weights.shape
         rows = block.carried_rows
         points = qmc.coordinate_points(streams, num, 1 + len(rows), generator)   # (1 + d, B, P)
         # (self.ancestors_numpy: one stream on the CPU; NumPy has no bfloat16 for the rows it sorts by)
-        if ARRAY_PATH and self.real_numpy is not None:   # the keys as NumPy views of the buffers
-            labels, coords, bound = self.sort_keys(rows, self.real_numpy[:, :, None], self.discrete_numpy[:, :, None])
-            self.sqmc_ancestors_array(labels, coords, bound, weights, points[0], resample, log_weights)
-        elif ARRAY_PATH and self.ancestors_numpy is not None and self.real.dtype != torch.bfloat16:
-            labels, coords, bound = self.sort_keys(rows)
+        labels, coords, bound = self.sort_keys(rows)
+        if ARRAY_PATH and self.ancestors_numpy is not None and self.real.dtype != torch.bfloat16:
             self.sqmc_ancestors_array(None if labels is None else labels.numpy(),
-                                      None if coords is None else coords.numpy(), bound, weights, points[0], resample,
-                                      log_weights)
+                                      None if coords is None else coords.numpy(), bound, weights,
+                                      qmc.first_coordinate_order(qmc.row_shift(points[0].numpy()[0]), num,
+                                                                 len(points)), resample, log_weights)
         else:
-            labels, coords, bound = self.sort_keys(rows)
             self.sqmc_ancestors(labels, coords, bound, weights, points[0], resample, log_weights)
         self.gather_carried()
         factor = self.posterior.draw_factor if self.posterior is not None else None
         if factor is not None and self.posterior.arrays is not None and on_arrays(self):
             self.move_array(block, torch.special.ndtri(points[1:]).numpy()[:, 0])
         elif factor is not None:
-            noise = torch.special.ndtri(points[1:]).view(len(rows), -1)              # (d, B P)
-            if block.varies:   # (SQMC reorders every stream, resampled or not)
-                step = varying_step(factor, self.configs_after(True), noise.view(len(rows), streams, num))
-            elif factor.shape[0] == 1:
-                step = (factor[0] @ noise).view(-1, streams, num)
-            else:
-                step = torch.bmm(factor, noise.view(len(rows), streams, num).transpose(0, 1)).transpose(0, 1)
-            self.real[self.index[0]].index_add_(0, block.carried_tensor, step.to(self.real.dtype))
+            self.move_by(block, factor, torch.special.ndtri(points[1:]))
         return self.ancestors
+
+    def sqmc_resample_array(self, log_weights, weights, resample, block, generator) -> torch.Tensor:
+        """``sqmc_resample`` of one CPU stream whose values have NumPy views: the points drawn into kept buffers
+        (``qmc.StreamPoints``), the order and the inverse CDF in NumPy. The bits of the tensor path."""
+        rows = block.carried_rows
+        points = self.stream_points
+        if points is None or points.dim != 1 + len(rows):
+            points = self.stream_points = qmc.StreamPoints(log_weights.shape[1], 1 + len(rows))
+        points.draw(generator, self.points_ahead)
+        self.points_ahead = max(1, self.points_ahead - 1)
+        labels, coords, bound = self.sort_keys(rows, self.real_numpy[:, :, None], self.discrete_numpy[:, :, None])
+        self.sqmc_ancestors_array(labels, coords, bound, weights, (points.rank, points.scaled, points.bits),
+                                  resample, log_weights)
+        self.gather_carried()
+        factor = self.posterior.draw_factor if self.posterior is not None else None
+        if factor is not None and self.posterior.arrays is not None and on_arrays(self):
+            self.move_array(block, points.normal_rows)
+        elif factor is not None:
+            self.move_by(block, factor, points.normals())
+        return self.ancestors
+
+    def move_by(self, block, factor, normals) -> None:
+        """The SQMC block move of the carried rows: ``chol(P') eps`` for the normals ``eps`` ``(d, B, P)``."""
+        size, streams, num = normals.shape
+        noise = normals.reshape(size, -1)                                         # (d, B P)
+        if block.varies:   # (SQMC reorders every stream, resampled or not)
+            step = varying_step(factor, self.configs_after(True), noise.view(size, streams, num))
+        elif factor.shape[0] == 1:
+            step = (factor[0] @ noise).view(-1, streams, num)
+        else:
+            step = torch.bmm(factor, noise.view(size, streams, num).transpose(0, 1)).transpose(0, 1)
+        self.real[self.index[0]].index_add_(0, block.carried_tensor, step.to(self.real.dtype))
 
     def sqmc_move_resample(self, log_weights, weights, resample, block, generator) -> torch.Tensor:
         """Bootstrap / Rao-Blackwellised SQMC: Hilbert-ordered resampling (labels, then the real rows read at
@@ -206,8 +230,9 @@ class Resampling:
         keyed = labels is not None or coords is not None   # (nothing to order by: the torch path keeps the order)
         if ARRAY_PATH and keyed and self.ancestors_numpy is not None and self.real.dtype != torch.bfloat16:
             self.sqmc_ancestors_array(None if labels is None else labels.numpy(),
-                                      None if coords is None else coords.numpy(), bound, weights, first, resample,
-                                      log_weights)
+                                      None if coords is None else coords.numpy(), bound, weights,
+                                      qmc.first_coordinate_order(qmc.row_shift(first.numpy()[0]), num,
+                                                                 shift.shape[0]), resample, log_weights)
         else:
             self.sqmc_ancestors(labels, coords, bound, weights, first, resample, log_weights)
         self.gather_carried()
@@ -254,24 +279,27 @@ class Resampling:
             self.ancestors.copy_(order)
             log_weights.copy_(torch.gather(log_weights, 1, order))
 
-    def sqmc_ancestors_array(self, labels, coords, bound, weights, first, resample, log_weights) -> None:
+    def sqmc_ancestors_array(self, labels, coords, bound, weights, rising, resample, log_weights) -> None:
         """``sqmc_ancestors`` of one stream on the CPU, in NumPy on views of the same tensors: the same bits.
-        ``labels`` ``(1, P)`` and ``coords`` ``(d, 1, P)`` are NumPy arrays (or ``None``)."""
+        ``labels`` ``(1, P)`` and ``coords`` ``(d, 1, P)`` are NumPy arrays (or ``None``); ``rising`` the points'
+        first coordinates in rising order, ``(rank, scaled, m)`` (``qmc.first_coordinate_order``)."""
         num = weights.shape[1]
         order = qmc.hilbert_order_array(labels, coords, bound)[0]
         ancestors = self.ancestors_numpy
         log_weights_row = log_weights.numpy()[0]
         if resample:
-            cdf = np.cumsum(weights.numpy()[0].take(order))
+            cdf = np.add.accumulate(weights.numpy()[0].take(order))   # (np.cumsum's sum, one wrapper fewer)
             # The search in the order of the points' first coordinates, where each search starts from the last
             # one and its branches are predictable: 2x faster than searching the points in Sobol order, the
-            # same pick for every offspring. The points are (k + 1/2) / 2^30 with distinct k: their order is
-            # that of the packed integers k << b | n, one vectorised sort (``qmc.stable_argsort``'s trick).
-            first_row = first.numpy()[0]
-            rank = qmc.stable_argsort(np.multiply(first_row, 2.0 ** qmc.SOBOL_BITS).astype(np.int64)[None],
-                                      qmc.SOBOL_BITS)[0]
-            picks = np.searchsorted(cdf, first_row.take(rank) * cdf[-1], side="right")
-            ancestors[rank] = order.take(np.minimum(picks, num - 1, out=picks))
+            # same pick for every offspring. That order is read off the shift (``qmc.first_coordinate_order``),
+            # and the needles U[rank, 0] cdf[-1] are scaled (2^-m cdf[-1]): the same product, rounded once
+            # (2^-m is exact).
+            rank, scaled, bits = rising
+            needles = np.multiply(scaled.reshape(-1), 2.0 ** -bits * cdf[-1])
+            # Every needle is below cdf[-1] (the points are below 1 - 2^-31), so each pick is a particle; take's
+            # "clip" is the tensor path's clamp at no extra pass, should round-off ever reach the top.
+            picks = np.searchsorted(cdf, needles, side="right")
+            ancestors[rank.reshape(-1)] = order.take(picks, mode="clip")
             self.distinct = count_distinct(picks)   # (``order`` is one-to-one: as many parents as picks)
             log_weights_row.fill(-math.log(num))
         else:

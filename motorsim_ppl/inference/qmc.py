@@ -222,11 +222,14 @@ def hilbert_order_array(labels: np.ndarray | None, coords: np.ndarray | None, la
     dim, num = coords.shape[0], coords.shape[-1]
     if dim == 1:   # the state's own order, then the label: hilbert_order's two stable sorts in one
         return np.lexsort((coords[0],) if labels is None else (coords[0], labels), axis=-1)
+    largest = 0 if labels is None else label_bound - 1 if label_bound is not None else int(labels.max())
+    plan = _packed_order(num, dim, max(int(largest), 1).bit_length())
+    if plan is not None:
+        return plan(labels, coords)
     bits = _default_bits(num, dim)
     curve = _grid_index(coords, bits)
     key_bits = dim * bits
     if labels is not None:
-        largest = label_bound - 1 if label_bound is not None else int(labels.max())
         if largest >= 1 << (62 - dim * bits):   # label and curve position do not fit one int64 key
             return np.lexsort((curve, labels), axis=-1)
         curve |= np.left_shift(labels, dim * bits, dtype=np.int64)
@@ -282,5 +285,165 @@ def _grid_index(values: np.ndarray, bits: int) -> np.ndarray:
     return _hilbert_table_array(dim, bits).take(cell)
 
 
+
+# The smallest positive double: a span of 0 (a stream with no spread) becomes it, so (x - low) / span is 0 / tiny = 0,
+# where ``hilbert_index`` divides 0 by 1 (the same 0); a positive span is left as it is.
+_TINY = np.nextafter(0.0, 1.0)
+
+
+def _grid_cells(values: np.ndarray, bits: int) -> np.ndarray:
+    """The row-major grid cell ``(B, P)`` int64 of finite ``(d, B, P)`` values on ``hilbert_index``'s grid: the
+    same scaling, the same bits (``_grid_index`` before its lookup), in fewer passes. ``d * bits <= TABLE_BITS``.
+
+    The coordinates are rounded in place in float64 and combined there (integers below ``2^20``: exact), and the
+    last addition writes int64: eleven array operations where the per-step version takes fifteen.
+    """
+    low, high = values.min(-1, keepdims=True), values.max(-1, keepdims=True)
+    span = np.subtract(high, low, dtype=np.float64)
+    np.maximum(span, _TINY, out=span)
+    scaled = np.subtract(values, low, dtype=np.float64)
+    scaled /= span
+    scaled *= (1 << bits) - 1
+    np.rint(scaled, out=scaled)   # half to even, as torch.round
+    for i in range(values.shape[0] - 2):   # Horner's rule on the rows: (s_0 2^b + s_1) 2^b + ...
+        scaled[i] *= 1 << bits
+        scaled[i + 1] += scaled[i]
+    scaled[-2] *= 1 << bits
+    return np.add(scaled[-2], scaled[-1], dtype=np.int64, casting="unsafe")
+
+
+class PackedOrder:
+    """``hilbert_order_array`` on a tabulated grid whose key fits one int64: ``(label, curve, index)`` packed.
+
+    The key ``label << (d b + n) | curve << n | index`` (``n`` bits of particle index) is unique, so NumPy's
+    unstable vectorised sort orders it as the stable sorts do, ties by index (``stable_argsort``'s trick),
+    and the order is its low bits. The table holds the curve positions already shifted past the index bits,
+    and the constants are made once: a frame's order is the grid cells (``_grid_cells``) and five operations.
+    """
+
+    def __init__(self, num: int, dim: int):
+        bits = _default_bits(num, dim)
+        self.bits, self.index_bits = bits, max(num - 1, 1).bit_length()
+        self.label_shift = dim * bits + self.index_bits
+        self.table = np.left_shift(_hilbert_table_array(dim, bits), self.index_bits)
+        self.numbers = np.arange(num, dtype=np.int64)
+
+    def __call__(self, labels: np.ndarray | None, coords: np.ndarray) -> np.ndarray:
+        key = self.table.take(_grid_cells(coords, self.bits))
+        key |= self.numbers if labels is None else np.left_shift(labels, self.label_shift, dtype=np.int64) | \
+            self.numbers
+        key.sort(axis=-1)
+        return np.bitwise_and(key, (1 << self.index_bits) - 1, out=key)
+
+
+@functools.lru_cache(maxsize=32)
+def _packed_order(num: int, dim: int, label_bits: int) -> PackedOrder | None:
+    """The ``PackedOrder`` of ``P`` particles, ``d`` coordinates, labels of ``label_bits``; None if it does not fit."""
+    bits = _default_bits(num, dim)
+    if dim * bits > TABLE_BITS or dim * bits + max(num - 1, 1).bit_length() + label_bits > 62:
+        return None
+    return PackedOrder(num, dim)
+
+
+@functools.lru_cache(maxsize=32)
+def _first_coordinate_cells(num: int, dim: int) -> tuple[int, np.ndarray]:
+    """``(m, inverse)``: the first ``P`` Sobol points' first coordinates hold only their top ``m = ceil(log2 P)``
+    bits, each a different ``m``-bit cell (the first ``2^m`` points are a net); ``inverse[c]`` is the point in
+    cell ``c``, -1 for the ``2^m - P`` empty cells."""
+    base = _sobol_columns(num, dim)[0, 0]
+    m = max(num - 1, 1).bit_length()
+    cells = base >> (SOBOL_BITS - m)
+    if base[0] != 0 or np.any(base & ((1 << (SOBOL_BITS - m)) - 1)) or np.unique(cells).size != num:
+        raise ValueError(f"the first {num} Sobol points are not a net in their first coordinate")   # (never)
+    inverse = np.full(1 << m, -1, dtype=np.int64)
+    inverse[cells] = np.arange(num)
+    return m, inverse
+
+
+def first_coordinate_order(shifts: np.ndarray, num: int, dim: int) -> tuple[np.ndarray, np.ndarray, int]:
+    """The ``P`` points of ``shifted_points`` row 0 under each 30-bit shift of coordinate 0 ``(K,)`` int64, in
+    rising order, without a sort.
+
+    Point ``k``'s first coordinate is ``((c_k XOR s_hi) 2^(30 - m) + s_lo + 1/2) / 2^30``: its Sobol cell ``c_k``
+    (``_first_coordinate_cells``) under the high ``m`` bits of the shift, then the low bits, the same for every
+    point. So the points rise with ``c' = c_k XOR s_hi``: walking ``c' = 0, 1, ...`` and reading which point sits
+    in cell ``c' XOR s_hi`` lists them in order (O(P), no comparisons).
+
+    Returns ``(rank, scaled, m)``, ``(K, P)`` each: ``rank`` the points in rising order (the argsort of the row;
+    its values are distinct) and ``scaled = c' + (s_lo + 1/2) 2^-(30 - m)``, the rising values times ``2^m``
+    (exact in float64: 31 significant bits, so ``row[rank] = scaled 2^-m`` exactly).
+    """
+    m, inverse = _first_coordinate_cells(num, dim)
+    low_bits = SOBOL_BITS - m
+    cells = _cell_numbers(m)
+    points = inverse.take(np.bitwise_xor(cells, (shifts >> low_bits)[:, None]))     # (K, 2^m)
+    fraction = np.bitwise_and(shifts, (1 << low_bits) - 1) + 0.5
+    fraction *= 2.0 ** -low_bits
+    if points.shape[1] == num:   # P a power of two: every cell holds a point
+        return points, np.add(cells, fraction[:, None]), m
+    present = points >= 0
+    rising = np.nonzero(present)[1].reshape(-1, num)
+    return points[present].reshape(-1, num), np.add(rising, fraction[:, None]), m
+
+
+def row_shift(first: np.ndarray) -> np.ndarray:
+    """The 30-bit shift ``(1,)`` of a ``shifted_points`` row 0 ``(P,)``: point 0 of the Sobol sequence is the
+    origin, so ``first[0] = (s + 1/2) 2^-30``, and ``first[0] 2^30 = s + 1/2`` exactly (the cast drops the half)."""
+    return np.array([first[0] * 2.0 ** SOBOL_BITS], dtype=np.int64)
+
+
+AHEAD_MAX = 32   # frames of points a one-stream run draws at once (2 x 32 x 500 normals: 256 KiB)
+
+
+class StreamPoints:
+    """One CPU stream's point sets of dimension ``1 + D``: ``coordinate_points``' draw, for up to ``AHEAD_MAX``
+    frames at a time.
+
+    ``draw(generator, ahead)`` gives the next frame's points: the normals ``Phi^-1(U[1:])`` (``normal_rows``
+    ``(D, P)``) and coordinate 0 in rising order (``rank``, ``scaled``: ``first_coordinate_order``). Where the
+    caller knows that the next ``ahead`` frames draw nothing else from the generator (``FusedEngine.run``), it
+    draws their shifts in one ``randint`` -- the numbers as many one-frame draws give, in the same order (the CPU
+    generator fills a tensor element by element) -- and turns them into points in one pass each: the bits of
+    one ``coordinate_points`` per frame, with a few array operations per ``ahead`` frames instead of per frame.
+    """
+
+    def __init__(self, num: int, dim: int):
+        self.num, self.dim = num, dim
+        self.base = _sobol_columns(num, dim)[1:, 0]                          # (D, P)
+        self.next = self.frames = 0
+
+    def discard(self) -> None:
+        """Forget the frames drawn ahead (a new run draws its own)."""
+        self.next = self.frames = 0
+
+    def draw(self, generator: torch.Generator, ahead: int = 1) -> None:
+        if self.next == self.frames:
+            self.fill(generator, max(1, min(ahead, AHEAD_MAX)))
+        k, self.next = self.next, self.next + 1
+        self.normal_rows, self.rank, self.scaled = self.all_normals[k], self.ranks[k], self.all_scaled[k]
+
+    def fill(self, generator: torch.Generator, frames: int) -> None:
+        shifts = torch.randint(0, 2 ** SOBOL_BITS, (frames, 1, self.dim), generator=generator,
+                               dtype=torch.int64).numpy()[:, 0]               # (K, 1 + D): digital_shift's draws
+        uniforms = np.bitwise_xor(self.base, shifts[:, 1:, None])            # (K, D, P), as shifted_points
+        uniforms = np.multiply(uniforms, 2.0 ** -SOBOL_BITS)
+        uniforms += 2.0 ** -(SOBOL_BITS + 1)
+        self.all_normals = torch.special.ndtri(torch.from_numpy(uniforms)).numpy()
+        self.ranks, self.all_scaled, self.bits = first_coordinate_order(shifts[:, 0], self.num, self.dim)
+        self.next, self.frames = 0, frames
+
+    def normals(self) -> torch.Tensor:
+        """This frame's normals as a tensor ``(D, 1, P)`` (the tensor move's)."""
+        return torch.from_numpy(self.normal_rows).unsqueeze(1)
+
+
+@functools.lru_cache(maxsize=32)
+def _cell_numbers(m: int) -> np.ndarray:
+    numbers = np.arange(1 << m, dtype=np.int64)
+    numbers.flags.writeable = False
+    return numbers
+
+
 __all__ = ["coordinate_points", "digital_shift", "hilbert_index", "hilbert_order", "hilbert_order_array",
-           "rqmc_uniforms", "shifted_points", "sorted_points", "stable_argsort"]
+           "first_coordinate_order", "row_shift", "rqmc_uniforms", "shifted_points", "sorted_points",
+           "stable_argsort", "StreamPoints"]
