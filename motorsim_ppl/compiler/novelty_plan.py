@@ -7,8 +7,10 @@ observation model's matrices ``z = H x + b + N(0, R)`` and one flat-CDF redraw k
 action (``fused_plan.discrete_kernels`` on its slice-0 CPD). What it cannot write that way
 (an observation with a parent outside the state nodes, a non-linear observation model, a
 detector that overrides the engine hooks ``apply`` or ``belief`` outside the bootstrap filter) is named
-by ``novelty_refusal``, and the per-node engine runs it; so does a Gaussian block whose covariance differs
-across discrete configurations (``GaussianBlock.varies``: the planned belief reads one covariance per stream).
+by ``novelty_refusal``, and the per-node engine runs it; so does the optimal proposal with a Gaussian block whose
+covariance differs across discrete configurations (``GaussianBlock.varies``). Rao-Blackwellised, such a block
+is planned ``per_particle`` under a detector: an injected particle's Gaussian is ``N_x``, its own, as on the
+per-node engine (``fused_novelty.place_gaussians``).
 
 Shapes: ``H`` ``(O, D)``, ``b`` ``(O,)``, ``R`` ``(O, O)`` float64.
 """
@@ -50,8 +52,13 @@ def plan_novelty(net: DBN, detector, program, kernels, device: str = "cpu") -> N
     planned form. Bad node names raise ``ModelError`` as on the per-node engine."""
     binding = detector.binding(program)
     threshold = detector.threshold_for(program)
-    if any(part.block is not None and part.block.varies for part in (kernels.first, kernels.step)):
-        return None   # the belief reads one block covariance per stream; a varying block has one per configuration
+    blocks = [part.block for part in (kernels.first, kernels.step) if part.block is not None]
+    per_particle = any(block.varies for block in blocks)
+    if per_particle and (kernels.method != "rao_blackwell" or not kernels.step.block.varies):
+        return None   # the optimal proposal's varying block draws one covariance per configuration
+    if per_particle:   # an injected particle's Gaussian is N_x, its own: each particle carries its covariance
+        for block in blocks:
+            block.per_particle = True
     offsets, start = {}, 0
     for name in binding.states:
         a, b = kernels.real_slots[name]
@@ -66,10 +73,10 @@ def plan_novelty(net: DBN, detector, program, kernels, device: str = "cpu") -> N
     hooks = bool(overridden_hooks(detector))
     if hooks and device != "cpu":   # the hooks run the per-node CPDs, on the CPU
         return None
-    fast = type(detector).score is KLNovelty.score and not hooks
+    fast = type(detector).score is KLNovelty.score and not hooks and not per_particle
     plan = NoveltyPlan(detector, threshold, torch.tensor(rows, dtype=torch.long, device=device), matrix, offset,
                        noise, observed, redraws, fast=fast, rao_blackwell=kernels.method == "rao_blackwell",
-                       optimal=kernels.method == "optimal")
+                       optimal=kernels.method == "optimal", per_particle=per_particle)
     if hooks:   # (inference/fused_hooks.py) the detector's own apply/belief, on the buffers viewed as particles
         plan.hooks, plan.program, plan.kernels = True, program, kernels
     return plan

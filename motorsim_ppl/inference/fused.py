@@ -43,7 +43,7 @@ from .fused_block import (
 )
 from .fused_buffers import Buffers, is_large
 from .fused_hooks import hooked_step
-from .fused_novelty import NoveltyPlan, NoveltyTrack, novelty_step, sequence_observed
+from .fused_novelty import NoveltyPlan, NoveltyTrack, novelty_step, particle_spread, sequence_observed
 from .fused_program import FusedProgram, FusedSlice, observed_value  # noqa: F401 (importable here)
 from .fused_resampling import on_arrays
 from .fused_state import (
@@ -420,6 +420,8 @@ class FusedEngine:
         for slab in slabs.marginal.values():   # the scatter accumulates: start the frame's row afresh
             slab[row].zero_()
         buffers.summarise(slabs, row, current, weights)
+        if self.novelty_plan.per_particle:   # the injected particles' covariances changed (``place_gaussians``)
+            particle_spread(buffers, weights, slabs.shared_cov[row])
         return weights, buffers.square_sum(weights)
 
     def with_inputs(self, buffers, previous_real, data) -> torch.Tensor:

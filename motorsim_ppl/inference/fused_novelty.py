@@ -68,6 +68,10 @@ class NoveltyPlan:
     fast: bool = False
     rao_blackwell: bool = False
     optimal: bool = False   # the optimal proposal: the states are the block's posterior means until its draw
+    # Rao-Blackwellised over a block whose matrices differ across configurations: each particle carries its own
+    # covariance ``(B, P, E, E)`` (``GaussianBlock.per_particle``), the belief reads it per particle, and an
+    # injected particle's Gaussian becomes ``N_x`` itself, as on the per-node engine (``place_gaussians``).
+    per_particle: bool = False
     # A detector overriding ``apply`` / ``belief`` (bootstrap; ``fused_hooks.py``): the per-node program it reads
     # and the ``FusedProgram`` whose slots view the buffers as its particles.
     hooks: bool = False
@@ -191,7 +195,7 @@ def shared_cov(plan: NoveltyPlan, buffers) -> np.ndarray:
     if cached is not None and cached[0] is block_cov:
         return cached[1]
     rows = plan.state_rows_np
-    state_cov = block_cov[:, rows][:, :, rows]
+    state_cov = block_cov[..., rows, :][..., rows]                 # (B or 1, [P,] D, D): per particle, or shared
     V = plan.matrix_np @ state_cov @ plan.matrix_np.T + plan.noise_np
     if len(plan.covariances) >= 4096:
         plan.covariances.clear()
@@ -326,8 +330,9 @@ def frame_belief(plan: NoveltyPlan, means, log_weights, previous_log_weights, ob
     V = torch.from_numpy(np.ascontiguousarray(V)).to(device)
     present_tensor = torch.from_numpy(present).to(device)
     z = torch.where(present_tensor.unsqueeze(-1), torch.from_numpy(observation).to(device).t(), predicted[:, 0])
-    return Belief(log_weights.double(), previous_log_weights.double(), predicted,
-                  V.unsqueeze(1).expand(streams, num, *V.shape[1:]), z, present_tensor, increment.double())
+    V = V if V.dim() == 4 else V.unsqueeze(1).expand(streams, num, *V.shape[1:])   # (per particle, or shared)
+    return Belief(log_weights.double(), previous_log_weights.double(), predicted, V, z, present_tensor,
+                  increment.double())
 
 
 def thinned(weights, count: int, generator) -> torch.Tensor:
@@ -355,16 +360,55 @@ def inject(plan: NoveltyPlan, buffers, means, log_weights, weights, fire, count:
     if discrete.shape[0]:
         discrete.copy_(torch.gather(discrete, 2, hosts.expand(discrete.shape[0], streams, num)))
     redraw_actions(plan, buffers, fire, kept, generator)
-    draw = sample_gaussian(state_mean.unsqueeze(1).expand(streams, count, -1),
-                           state_spread.unsqueeze(1).expand(streams, count, *state_spread.shape[1:]), generator)
-    rows = real[:, :, kept:]
-    new = torch.where(fire[None, :, None], draw.permute(2, 0, 1).to(real.dtype), rows[plan.state_rows])
-    rows.index_copy_(0, plan.state_rows, new)
+    if plan.per_particle:
+        place_gaussians(plan, buffers, real, hosts, fire, kept, weights, state_mean, state_spread)
+    else:
+        draw_states(plan, real, fire, kept, count, state_mean, state_spread, generator)
     injected = torch.cat([torch.full((streams, kept), math.log((1 - mass) / kept), dtype=torch.float64,
                                      device=device),
                           torch.full((streams, count), math.log(mass / count), dtype=torch.float64, device=device)], 1)
     log_weights.copy_(torch.where(fire.unsqueeze(-1), injected, log_weights))
     return hosts
+
+
+def draw_states(plan: NoveltyPlan, real, fire, kept: int, count: int, state_mean, state_spread, generator) -> None:
+    """The injected particles' states (rows ``kept:``) drawn from ``N(mu, S)``: ``N_x`` for sampled states; the
+    between-particle part of it for Rao-Blackwellised ones, whose shared covariance adds the rest."""
+    streams = real.shape[1]
+    draw = sample_gaussian(state_mean.unsqueeze(1).expand(streams, count, -1),
+                           state_spread.unsqueeze(1).expand(streams, count, *state_spread.shape[1:]), generator)
+    rows = real[:, :, kept:]
+    new = torch.where(fire[None, :, None], draw.permute(2, 0, 1).to(real.dtype), rows[plan.state_rows])
+    rows.index_copy_(0, plan.state_rows, new)
+
+
+def place_gaussians(plan: NoveltyPlan, buffers, real, hosts, fire, kept: int, weights, state_mean,
+                    state_spread) -> None:
+    """Per-particle covariances (``plan.per_particle``): every particle takes its host's ``(B, P, E, E)``, and an
+    injected one's Gaussian over the states becomes ``N_x = (mu, S + sum w P_states)`` (eq. 4 in state space,
+    with the weights and covariances before the injection), uncorrelated with the other rows it keeps from its
+    host: ``novelty._place_states``, the per-node engine's rule."""
+    rows = plan.state_rows_np
+    cov = buffers.cov                                                            # (B, P, E, E) NumPy
+    within = np.einsum("bp,bpij->bij", weights.double().cpu().numpy(), cov[:, :, rows][:, :, :, rows])
+    state_cov = state_spread.cpu().numpy() + within                              # (B, D, D)
+    cov = np.take_along_axis(cov, hosts.cpu().numpy()[:, :, None, None], 1)
+    for stream in np.flatnonzero(fire.cpu().numpy()):
+        block = cov[stream, kept:]
+        block[:, rows, :] = 0.0
+        block[:, :, rows] = 0.0
+        block[:, rows[:, None], rows[None, :]] = state_cov[stream]
+    buffers.cov = cov
+    means = real[:, :, kept:]
+    new = torch.where(fire[None, :, None], state_mean.t().unsqueeze(-1).to(real.dtype), means[plan.state_rows])
+    means.index_copy_(0, plan.state_rows, new)
+
+
+def particle_spread(buffers, weights, out: torch.Tensor) -> None:
+    """The within-particle spread ``sum_p w_p P_p`` ``(B, E, E)`` into ``out``, from the per-particle covariances
+    (after an injection changed them and the weights)."""
+    cov = torch.from_numpy(buffers.cov).to(out.device)
+    out.copy_(torch.einsum("bp,bpij->bij", weights.double(), cov))
 
 
 def between_moments(means, weights) -> tuple[torch.Tensor, torch.Tensor]:
