@@ -484,11 +484,30 @@ class FusedEngine:
         # (by NumPy: a third of ``torch.tensor``'s time on a list of Python scalars; the same values)
         return torch.from_numpy(np.array(values, dtype=np.float64 if dtype == torch.float64 else bool)).unsqueeze(0)
 
+    def _reciprocal_trace(self, values) -> torch.Tensor:
+        """``1 / sum w^2`` per frame ``(B, T)`` float64 (the ESS); one stream's floats by NumPy (a correctly rounded
+        division either way: the same bits as torch's reciprocal)."""
+        if isinstance(values[0], torch.Tensor):
+            return 1.0 / self._trace(values, torch.float64)
+        return torch.from_numpy(1.0 / np.array(values, dtype=np.float64)).unsqueeze(0)
+
     def result(self, record, data, slabs, streams, squeeze) -> FilterResult:
-        log_normaliser = as_columns(record["log_normaliser"], streams, self.program.device)
-        self.check_collapse(log_normaliser)
-        increments = log_normaliser + data.constants
-        total = accumulated(increments)
+        normalisers = record["log_normaliser"]
+        if streams == 1 and data.constants.device.type == "cpu" and all(type(v) is float for v in normalisers):
+            # One CPU stream's Python floats, in NumPy and Python: the same IEEE additions as the tensor path
+            # below (and ``accumulated``), a few microseconds where its tensor calls on (1, T) cost ~50.
+            if self.on_collapse == "raise" and not all(map(math.isfinite, normalisers)):
+                self.check_collapse(as_columns(normalisers, streams, self.program.device))   # names the frame
+            row = np.array(normalisers, dtype=np.float64) + data.constants.numpy()[0]
+            total = 0.0
+            for value in row.tolist():
+                total += value
+            increments, total = torch.from_numpy(row).unsqueeze(0), torch.tensor([total], dtype=torch.float64)
+        else:
+            log_normaliser = as_columns(normalisers, streams, self.program.device)
+            self.check_collapse(log_normaliser)
+            increments = log_normaliser + data.constants
+            total = accumulated(increments)
         marginals, active, means, covs = slabs.read(self.program)
         distinct = record["distinct"]
         if record["ancestors"]:
@@ -503,7 +522,7 @@ class FusedEngine:
                   "observed": data.observed}
         return FilterResult(extras=extras, marginals=marginals, means=means, covs=covs, active=active,
                             log_evidence_increments=increments,
-                            ess_trace=1.0 / self._trace(record["square_sum"], torch.float64),
+                            ess_trace=self._reciprocal_trace(record["square_sum"]),
                             resampled_trace=self._trace(record["resampled"], torch.bool), squeeze=squeeze,
                             method="smc", log_evidence_total=total)
 

@@ -86,6 +86,8 @@ class Buffers(Resampling):
         self.offsets = torch.empty(streams, 1, dtype=torch.float64, device=device)
         # One stream on the CPU: NumPy views for the systematic search (``Resampling.ancestors_of``).
         self.search_numpy = self.ancestors_numpy = self.carried_numpy = self.real_numpy = self.discrete_numpy = None
+        # (read per frame: a tensor's ``shape`` and ``device`` each build a Python object, ~0.3 us a look)
+        self.one_cpu_stream = streams == 1 and self.cdf.device.type == "cpu"
         if streams == 1 and self.cdf.device.type == "cpu" and num_particles > 1:
             self.cdf_numpy = self.cdf.numpy()[0]
             self.search_numpy = (self.cdf_numpy[:-1], self.grid.numpy(), np.empty(num_particles))
@@ -336,7 +338,7 @@ class Buffers(Resampling):
             log_normaliser = torch.sub(log_weights, peak, out=self.scratch).exp_().sum(1, keepdim=True)
             log_normaliser.log_().add_(peak)
             return log_normaliser, torch.exp(log_weights.sub_(log_normaliser), out=self.weights)
-        if evidence and log_weights.shape[0] == 1 and log_weights.device.type == "cpu":
+        if evidence and self.one_cpu_stream:
             row = self.row_numpy(log_weights)   # the peak by NumPy, on a view (a max is exact: the same value)
             # ``log_softmax`` is non-decreasing in each entry, so the peak's entry is the output's largest: one
             # ``argmax`` (a C method, where ``max`` goes through Python) reads both maxima at the same index.
@@ -355,7 +357,7 @@ class Buffers(Resampling):
         sums with NumPy (a float, as that stream uses it)."""
         # One stream on the CPU sums with NumPy whether or not a history holds the weights: a run (history)
         # and init/step (none) must round alike, since at equal weights the sum sits on SQMC's limit 1 / P.
-        if weights.shape[0] == 1 and weights.device.type == "cpu" and not self.large:
+        if self.one_cpu_stream and not self.large:
             kept = self.weights_numpy   # the history row's view when ``weights`` is that row (``weights_out``)
             row = kept[1] if kept is not None and kept[0] is weights else weights.numpy()[0]
             return float(row @ row)
