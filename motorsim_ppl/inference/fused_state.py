@@ -152,21 +152,31 @@ def frame_data(program, values: dict, present: dict, start: int = 0) -> Frames:
     # Dicts empty on every frame are shared (none is written to after this), as is ``seen`` where every stream
     # observed every node on every frame.
     none: dict = {}
-
-    def at(table: dict, t: int) -> dict:
-        return {n: v[t] for n, v in table.items()} if table else none
-
     frame_masks = {t: {n: m for (n, s), m in masks.items() if s == t} for t in {s for _, s in masks}}
     everywhere = all(f is None for f in fractions.values())
-    shared_seen = {n: streams for n in seen} if everywhere else None
     out = Frames()
     out.constants, out.observed = constants, any_seen
-    for t in range(frames):
-        out.append(FrameData({n: v[t] for n, v in per_frame.items()},
-                             shared_seen if everywhere else {n: s[t] for n, s in seen.items()},
-                             at(absent, t), frame_masks.get(t, none), at(coordinates, t),
-                             bool(seen) and streams > 0 if everywhere else any(s[t] for s in seen.values()), out, t))
+    # Each table's per-frame dicts made a table at a time (a dict per frame and table is the whole cost of a
+    # short clip's frames: a comprehension each, a third of that for a one-name dict display).
+    if everywhere:
+        seen_at, observed_at = [{n: streams for n in seen}] * frames, [bool(seen) and streams > 0] * frames
+    else:
+        seen_at = by_frame(seen, frames, none)
+        observed_at = [any(s[t] for s in seen.values()) for t in range(frames)]
+    masks_at = [frame_masks.get(t, none) for t in range(frames)] if frame_masks else [none] * frames
+    out.extend(map(FrameData, by_frame(per_frame, frames, none), seen_at, by_frame(absent, frames, none), masks_at,
+                   by_frame(coordinates, frames, none), observed_at, [out] * frames, range(frames)))
     return out
+
+
+def by_frame(table: dict, frames: int, empty: dict) -> list:
+    """``[{name: table[name][t]} for t in range(frames)]``; ``empty`` (shared) for every frame of an empty table."""
+    if not table:
+        return [empty] * frames
+    if len(table) == 1:
+        ((name, values),) = table.items()
+        return [{name: values[t]} for t in range(frames)]
+    return [{n: v[t] for n, v in table.items()} for t in range(frames)]
 
 
 @dataclass
