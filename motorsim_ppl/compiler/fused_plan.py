@@ -221,11 +221,17 @@ def real_kernels(node, cpd, spaces, constants, dtype=torch.float32, observed=Tru
         else:
             out.addcmul_(_gathered(scale[1], scale[0](current, previous)), noise[node])
 
+    direct = None
     if isinstance(scale, float):
         constant = -dim * (math.log(scale) + half_log_two_pi)
         work = Workspace()
         # A Gaussian's mean is its parent's value: one float32 CPU stream reads it from the buffers' NumPy view.
         direct = ((cpd.parents[0].name, "numpy"), cpd.parents[0].lag) if isinstance(cpd, cpds.Gaussian) else None
+
+        def of_array(current, previous, value):
+            """``log_prob`` of a NumPy ``value`` ``(D, 1, 1)`` where the parent has a NumPy view, else None."""
+            array = (previous if direct[1] else current).get(direct[0])
+            return None if array is None else (squared_norm_of_arrays(work, array, value), -0.5 / scale ** 2)
 
         def log_prob(current, previous, value, mask=None):
             if direct is not None and mask is None:
@@ -259,6 +265,8 @@ def real_kernels(node, cpd, spaces, constants, dtype=torch.float32, observed=Tru
                 log_scales = log_scales * mask
             return -0.5 * z.square_().sum(0) - log_scales.sum(0), 1.0
 
+    if isinstance(scale, float) and direct is not None:
+        log_prob.of_array = of_array   # (``FusedSlice.reweight`` calls it on a frame's NumPy value)
     return sample, log_prob, constant
 
 

@@ -265,9 +265,9 @@ def observed_block_array(block: GaussianBlock, data) -> tuple[np.ndarray, np.nda
     """``observed_block_values`` of one stream in NumPy: ``(present (1, n_o) bool, z (n_o,))``."""
     if len(block.observations) == 1:
         name = block.observations[0][0]
-        return data.present[name], data.values[name].numpy()[:, 0, 0]
+        return data.present[name], data.array(name)[:, 0, 0]
     present = np.concatenate([data.present[n] for n, _ in block.observations], 1)
-    return present, np.concatenate([data.values[n].numpy()[:, 0, 0] for n, _ in block.observations])
+    return present, np.concatenate([data.array(n)[:, 0, 0] for n, _ in block.observations])
 
 
 def block_frame(block: GaussianBlock, carried, present: np.ndarray, device, current, previous) -> BlockFrame:

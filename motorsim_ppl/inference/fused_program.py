@@ -54,8 +54,17 @@ class FusedSlice:
             if not seen:
                 continue
             mask = data.masks.get(name)
-            value = data.values[name]
-            density, scale = fn(current, previous, value) if mask is None else fn(current, previous, value, mask)
+            # A density that reads the frame in NumPy (``fn.of_array``; None where it does not apply) skips the
+            # frame's tensor views (``FrameData.values``) altogether.
+            of_array, array = getattr(fn, "of_array", None), data.arrays.get(name)
+            found = of_array(current, previous, array) if of_array is not None and array is not None \
+                and mask is None else None
+            if found is not None:
+                density, scale = found
+            else:
+                value = data.values[name]
+                density, scale = fn(current, previous, value) if mask is None else \
+                    fn(current, previous, value, mask)
             if seen == log_weights.shape[0]:
                 log_weights.add_(density, alpha=scale)
             else:

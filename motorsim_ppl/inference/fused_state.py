@@ -77,15 +77,30 @@ class FrameData:
     ``constant`` ``(B,)`` float64 (the observation densities' particle-free constants: they enter the evidence
     only) and ``observed`` ``(B,)`` bool (the frame carried evidence for the stream) are column ``t`` of the
     run's ``Frames.constants`` / ``Frames.observed``, read when asked for (a one-stream run never asks).
+    ``arrays[name]``: one CPU stream's values as NumPy views (the same layout); ``values`` is then made the
+    first time a frame asks for it (``Frames.values_at``): kernels that read ``arrays`` never pay for the views.
     """
 
-    __slots__ = ("values", "seen", "absent", "masks", "present", "observed_any", "frames", "t", "proposal_frame")
+    __slots__ = ("_values", "seen", "absent", "masks", "present", "observed_any", "frames", "t", "proposal_frame",
+                 "arrays")
 
-    def __init__(self, values: dict, seen: dict, absent: dict, masks: dict, present: dict, observed_any: bool,
-                 frames: Frames, t: int):
-        self.values, self.seen, self.absent, self.masks, self.present = values, seen, absent, masks, present
+    def __init__(self, values: dict | None, seen: dict, absent: dict, masks: dict, present: dict, observed_any: bool,
+                 frames: Frames, t: int, arrays: dict | None = None):
+        self._values, self.seen, self.absent, self.masks, self.present = values, seen, absent, masks, present
         self.observed_any, self.frames, self.t = observed_any, frames, t
+        self.arrays = {} if arrays is None else arrays
         self.proposal_frame = None   # a user proposal's ``frame``: {name: (value (B, *E), present)} (checked)
+
+    @property
+    def values(self) -> dict:
+        if self._values is None:
+            self._values = self.frames.values_at(self.t)
+        return self._values
+
+    def array(self, name: str) -> np.ndarray:
+        """The frame's value of ``name`` as NumPy (a CPU frame): the kept view, else the tensor's."""
+        value = self.arrays.get(name)
+        return value if value is not None else self.values[name].numpy()
 
     @property
     def constant(self) -> torch.Tensor:
@@ -102,6 +117,17 @@ class Frames(list):
 
     constants: torch.Tensor
     observed: torch.Tensor
+    tables: dict          # name -> the run's values (T, ...) in the frames' layout, unbound when first asked for
+    unbound: list | None = None
+
+    def values_at(self, t: int) -> dict:
+        """Frame ``t``'s ``{name: value}`` views (every frame's at once, the first time: one ``unbind`` each)."""
+        if self.unbound is None:
+            self.unbound = by_frame({n: v.unbind(0) for n, v in self.tables.items()}, len(self), {})
+        return self.unbound[t]
+
+
+NUMPY_DTYPES = (torch.float32, torch.float64, torch.int64, torch.bool)
 
 
 def frame_data(program, values: dict, present: dict, start: int = 0) -> Frames:
@@ -118,8 +144,7 @@ def frame_data(program, values: dict, present: dict, start: int = 0) -> Frames:
     any_seen = None
     for name, value in values.items():
         mask, real = present[name], program.observed_real[name]
-        per_frame[name] = (value.permute(1, 2, 0).unsqueeze(-1) if real else value.t().unsqueeze(-1)) \
-            .contiguous().unbind(0)
+        per_frame[name] = (value.permute(1, 2, 0).unsqueeze(-1) if real else value.t().unsqueeze(-1)).contiguous()
         if name in getattr(program, "inputs", ()):   # given every frame (checked), never evidence
             continue
         if real:   # (T, B, D): the coordinates observed, for the block's and the novelty detector's NumPy
@@ -155,7 +180,11 @@ def frame_data(program, values: dict, present: dict, start: int = 0) -> Frames:
     frame_masks = {t: {n: m for (n, s), m in masks.items() if s == t} for t in {s for _, s in masks}}
     everywhere = all(f is None for f in fractions.values())
     out = Frames()
-    out.constants, out.observed = constants, any_seen
+    out.constants, out.observed, out.tables = constants, any_seen, per_frame
+    # One CPU stream: NumPy views of every frame's values (a list of a NumPy array's rows costs a tenth of the
+    # tensor views' unbind), for the kernels that read the frame in NumPy (``FrameData.array``).
+    arrays = {n: list(v.numpy()) for n, v in per_frame.items() if v.device.type == "cpu" and v.dtype in NUMPY_DTYPES} \
+        if streams == 1 else {}
     # Each table's per-frame dicts made a table at a time (a dict per frame and table is the whole cost of a
     # short clip's frames: a comprehension each, a third of that for a one-name dict display).
     if everywhere:
@@ -164,8 +193,9 @@ def frame_data(program, values: dict, present: dict, start: int = 0) -> Frames:
         seen_at = by_frame(seen, frames, none)
         observed_at = [any(s[t] for s in seen.values()) for t in range(frames)]
     masks_at = [frame_masks.get(t, none) for t in range(frames)] if frame_masks else [none] * frames
-    out.extend(map(FrameData, by_frame(per_frame, frames, none), seen_at, by_frame(absent, frames, none), masks_at,
-                   by_frame(coordinates, frames, none), observed_at, [out] * frames, range(frames)))
+    out.extend(map(FrameData, [None] * frames, seen_at, by_frame(absent, frames, none), masks_at,
+                   by_frame(coordinates, frames, none), observed_at, [out] * frames, range(frames),
+                   by_frame(arrays, frames, none)))
     return out
 
 
