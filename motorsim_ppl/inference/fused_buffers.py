@@ -65,6 +65,7 @@ class Buffers(Resampling):
         self.qmc_shift = None      # bootstrap / RB SQMC: the point set whose coordinates 1: move the next frame
         self.stream_points = None  # one CPU stream's optimal-proposal SQMC: its points (qmc.StreamPoints)
         self.points_ahead = 1      # how many frames from this one draw nothing but those points (FusedEngine.run)
+        self.key_views = {}        # its Hilbert sort keys' NumPy views per (block, buffer pair): array_sort_keys
         self.resampled = self.flipped = False   # this frame: some stream resampled / the real buffer swapped
         self.sorted_ancestors = False           # this frame's ancestors rise along each stream (systematic)
         self.distinct = None

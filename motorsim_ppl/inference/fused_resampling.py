@@ -193,7 +193,7 @@ class Resampling:
             points = self.stream_points = qmc.StreamPoints(log_weights.shape[1], 1 + len(rows))
         points.draw(generator, self.points_ahead)
         self.points_ahead = max(1, self.points_ahead - 1)
-        labels, coords, bound = self.sort_keys(rows, self.real_numpy[:, :, None], self.discrete_numpy[:, :, None])
+        labels, coords, bound = self.array_sort_keys(block)
         self.sqmc_ancestors_array(labels, coords, bound, weights, (points.rank, points.scaled, points.bits),
                                   resample, log_weights)
         self.gather_carried()
@@ -238,6 +238,20 @@ class Resampling:
         self.gather_carried()
         self.qmc_shift = shift
         return self.ancestors
+
+    def array_sort_keys(self, block):
+        """``sort_keys`` of the block's rows as NumPy views of the buffers, made once per buffer pair where they
+        are views (at most one label, consecutive rows; the usual case), else read each frame."""
+        key = (id(block), self.index[0], self.index[1])
+        keys = self.key_views.get(key)
+        if keys is None:
+            rows = block.carried_rows
+            keys = self.sort_keys(rows, self.real_numpy[:, :, None], self.discrete_numpy[:, :, None])
+            program = self.program
+            labels = sum(name in program.discrete_slots for name in program.discrete_cards)
+            if labels <= 1 and (not rows or rows == list(range(rows[0], rows[-1] + 1))):
+                self.key_views[key] = keys
+        return keys
 
     def sort_keys(self, rows, real=None, discrete=None):
         """``(labels (B, P) or None, carried block rows (d, B, P) or None, bound on the labels)``: what the Hilbert
@@ -286,9 +300,11 @@ class Resampling:
         num = weights.shape[1]
         order = qmc.hilbert_order_array(labels, coords, bound)[0]
         ancestors = self.ancestors_numpy
-        log_weights_row = log_weights.numpy()[0]
+        log_weights_row = self.row_numpy(log_weights)   # (the rows' views kept by the buffers)
         if resample:
-            cdf = np.add.accumulate(weights.numpy()[0].take(order))   # (np.cumsum's sum, one wrapper fewer)
+            kept = self.weights_numpy
+            weights_row = kept[1] if kept is not None and kept[0] is weights else weights.numpy()[0]
+            cdf = np.add.accumulate(weights_row.take(order))   # (np.cumsum's sum, one wrapper fewer)
             # The search in the order of the points' first coordinates, where each search starts from the last
             # one and its branches are predictable: 2x faster than searching the points in Sobol order, the
             # same pick for every offspring. That order is read off the shift (``qmc.first_coordinate_order``),
