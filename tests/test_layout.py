@@ -114,7 +114,10 @@ def test_nothing_but_entry_points_sits_loose_at_the_package_root():
 
 
 # Private names of third-party objects with no public spelling (not ours to fix).
-THIRD_PARTY = {"_num_particles": "pyro.infer.smcfilter.SMCState keeps its particle count only there"}
+THIRD_PARTY = {"_num_particles": "pyro.infer.smcfilter.SMCState keeps its particle count only there",
+               "_locator_classes": "numba's cache implementation lists its locators only there (inference/jit/caching)",
+               "_CacheLocator": "numba's cache locator base class has no public name",
+               "_CacheImpl": "numba's cache implementation before it was named CacheImpl"}
 
 
 def private_reads(path: Path) -> list:

@@ -26,7 +26,7 @@ from numba import njit
 
 from ..fused import Collapsed, FusedEngine
 from ..fused_state import Slabs
-from . import codegen, common
+from . import caching, codegen, common  # noqa: F401 (caching: before the kernels below)
 from .plan import (
     ALLOCATED,
     BIAS_INDEXED,

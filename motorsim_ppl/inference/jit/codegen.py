@@ -7,8 +7,8 @@ loop over the particles: each node's value is a local the nodes after it read, s
 scales are literals (zero weights dropped), and only the tables indexed by a discrete configuration are
 read from the plan's float pool. ``kernels`` writes the module (slice 0's and the step's ``propagate`` and
 a ``frame`` around each, the per-stream rest being ``bootstrap.finish_stream``) into a file named by the
-hash of its source under the cache directory and imports it, so numba's ``cache=True`` keeps its machine
-code for the next process.
+hash of its source and of this package's (``caching.py``) under the cache directory and imports it, so
+numba's ``cache=True`` keeps its machine code for the next process.
 
 Shapes: as ``bootstrap.py``; one generated ``propagate`` runs stream ``b``.
 """
@@ -236,12 +236,19 @@ def written(directory: Path, name: str, source: str) -> Path:
     return path
 
 
+def module_name(source: str) -> str:
+    """The generated module's name: the hash of its source and of this package's (its functions hold what they
+    call of ``common`` and ``bootstrap``, so an edit there must not find the old module's cached machine code)."""
+    from . import caching  # (imports numba, as the kernels do)
+
+    return "motorsim_ppl_jit_" + hashlib.sha1((source + caching.sources_digest()).encode()).hexdigest()[:16]
+
+
 def kernels(first: JitSlice, step: JitSlice, rows: int):
     """``(frame_first, frame_step)``: the generated module for these plans (``rows`` real rows), written once
     and imported."""
     source = module_source(first, step, rows)
-    digest = hashlib.sha1(source.encode()).hexdigest()[:16]
-    name = f"motorsim_ppl_jit_{digest}"
+    name = module_name(source)
     module = sys.modules.get(name)
     if module is None:
         try:
@@ -255,4 +262,4 @@ def kernels(first: JitSlice, step: JitSlice, rows: int):
     return module.frame_first, module.frame_step
 
 
-__all__ = ["cache_directory", "kernels", "module_source"]
+__all__ = ["cache_directory", "kernels", "module_name", "module_source"]

@@ -32,6 +32,8 @@ import math
 import numpy as np
 from numba import njit
 
+from . import caching  # noqa: F401 (first: the cache of every kernel below is keyed by the package's sources)
+
 # Sums may be reassociated (so LLVM vectorises them): the same bits from run to run, not those of a serial sum.
 # No "nnan"/"ninf": a collapsed stream's NaN and infinities must survive.
 REASSOCIATE = {"reassoc", "contract", "nsz", "arcp"}

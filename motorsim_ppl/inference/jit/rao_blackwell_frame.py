@@ -32,7 +32,7 @@ import math
 import numpy as np
 from numba import njit
 
-from . import common
+from . import caching, common  # noqa: F401 (caching: before the kernels below)
 
 
 @njit(cache=True)
