@@ -1,15 +1,95 @@
-"""The compiled kernels' cache (``inference/jit/caching.py``): keyed by the package's sources, not one file's.
+"""The compiled kernels (``inference/jit/``): the systematic resampler, tables written as selects, the cache key.
 
-Power: without ``caching.install`` the edited callee's cached caller returns the old value (``[1.5, 1.5]``).
+``systematic`` counts ``n_k = #{j : (j + U) / P < C_k}`` per particle instead of merging the grid with the
+CDF; it must give the merge's ancestors ``a_j = #{k < P - 1 : C_k <= (j + U) / P}`` exactly (``C`` the serial
+running sum of the weights), so the exact-answer tests of ``test_jit.py`` keep their meaning, and the
+systematic offspring law (``test_fused_resampling.systematic_law_violations``, same bounds).
+
+Power: ``systematic`` without its correction against the grid (the count from ``ceil(P C_k - U)`` alone)
+differs from the merge on 13 of the 371 cases below; selects off by one configuration change the goal
+marginal; without ``caching.install`` the edited callee's cached caller returns the old value.
 """
 from __future__ import annotations
 
 import subprocess
 import sys
 
+import numpy as np
 import pytest
+import torch
 
 pytest.importorskip("numba")
+
+from test_fused_resampling import REPEATS, systematic_law_violations, test_weights  # noqa: E402
+
+from motorsim_ppl.inference.jit import common  # noqa: E402
+
+
+def merged(weights: np.ndarray, offset: float) -> tuple[np.ndarray, int]:
+    """The merge of the grid with the CDF, particle by particle (the definition)."""
+    num = weights.shape[0]
+    ancestors, k, cdf = np.empty(num, dtype=np.int64), 0, weights[0]
+    for j in range(num):
+        point = (j + offset) / num
+        while k < num - 1 and cdf <= point:
+            k += 1
+            cdf += weights[k]
+        ancestors[j] = k
+    return ancestors, len(set(ancestors.tolist()))
+
+
+def counted(weights: np.ndarray, offset: float) -> tuple[np.ndarray, int]:
+    num = weights.shape[0]
+    ancestors = np.empty(num, dtype=np.int64)
+    distinct = common.systematic(weights, offset, ancestors, np.empty(num + 1, dtype=np.int64), np.empty(num))
+    return ancestors, distinct
+
+
+def cases():
+    """Weights and offsets where a count from ``ceil(P C_k - U)`` can land on the wrong side of a grid point:
+    equal weights (every ``C_k`` a grid point at ``U = 0``), a few particles holding everything, zeros, one
+    particle, and random ones."""
+    rng = np.random.default_rng(5)
+    for num in (1, 2, 3, 10, 500):
+        yield np.full(num, 1.0 / num), 0.0
+        yield np.full(num, 1.0 / num), 0.5
+        for _ in range(40):
+            weights = rng.random(num) * (rng.random(num) < 0.3)
+            if weights.sum() == 0:
+                weights[rng.integers(num)] = 1.0
+            weights /= weights.sum()
+            offset = float(rng.choice([0.0, 1.0 - 2 ** -53, rng.random()]))
+            yield weights, offset
+            if num > 1:   # a CDF stepping onto grid points: weights the gaps between a few of them, zeros between
+                points = np.unique(rng.choice(num, size=min(num - 1, 6)))
+                steps = np.diff(np.concatenate([[0.0], (points + offset) / num, [1.0]]))
+                weights = np.zeros(num)
+                weights[np.sort(rng.choice(num, size=steps.shape[0], replace=False))] = steps
+                yield weights, offset
+    exp = np.exp(rng.normal(0.0, 30.0, 500))
+    yield exp / exp.sum(), 0.3
+
+
+def test_counting_gives_the_merge_ancestors_and_distinct_parents():
+    mismatches = 0
+    for weights, offset in cases():
+        ancestors, distinct = counted(weights, offset)
+        expected, expected_distinct = merged(weights, offset)
+        mismatches += not (np.array_equal(ancestors, expected) and distinct == expected_distinct)
+    assert mismatches == 0
+
+
+@pytest.mark.stat
+def test_counting_has_the_systematic_offspring_law():
+    weights = test_weights(1, 500)
+    generator = torch.Generator().manual_seed(0)
+    counts = torch.zeros(REPEATS, 1, 500, dtype=torch.float64)
+    for r in range(REPEATS):
+        offset = float(torch.rand((), dtype=torch.float64, generator=generator))
+        ancestors, _ = counted(weights[0].numpy(), offset)
+        counts[r, 0].scatter_add_(0, torch.from_numpy(ancestors), torch.ones(500, dtype=torch.float64))
+    assert systematic_law_violations(counts, weights) == []
+    assert torch.all(counts[:, weights == 0] == 0), "a zero-weight particle was resampled"
 
 
 KERNEL = '''
@@ -58,3 +138,20 @@ def test_the_generated_module_is_named_by_the_package_sources_too(monkeypatch):
     assert codegen.module_name("source") == name != codegen.module_name("other source")
     monkeypatch.setitem(caching.WATCHED, caching.PACKAGE, "the digest of an edited package")
     assert codegen.module_name("source") != name
+
+
+def test_tables_written_as_selects_give_the_bits_of_the_table_lookups(monkeypatch, tmp_path):
+    """``codegen`` writes a table of up to ``SELECT_MAX`` configurations (reaching's goal-indexed bias) as selects
+    between its literals; the same run with every table looked up in the float pool gives the same bits."""
+    import test_jit
+
+    from motorsim_ppl.inference.jit import codegen
+
+    monkeypatch.setenv("MOTORSIM_JIT_CACHE", str(tmp_path))
+    net, observations = test_jit.reaching_clip(frames=15)
+    batch = test_jit.replicated(observations, 3)
+    selects = test_jit.compiled(net, particles=300, seed=4).run(batch)
+    monkeypatch.setattr(codegen, "SELECT_MAX", 0)
+    lookups = test_jit.compiled(net, particles=300, seed=4).run(batch)
+    assert torch.equal(selects.marginal("i"), lookups.marginal("i"))
+    assert torch.equal(selects.mean("x"), lookups.mean("x")) and torch.equal(selects.log_evidence, lookups.log_evidence)

@@ -187,9 +187,9 @@ def frame(ops, refs, parents, floats, allocated, real, discrete, cur, prev, nois
           out_normaliser, out_square_sum, out_resampled, out_distinct, config, mean, bits, lanes) -> None:
     """One frame of the bootstrap filter on every stream, the ops interpreted (``codegen.py`` writes them out).
 
-    ``weights``, ``before``, ``config``, ``mean``, ``bits``: ``(P,)`` scratch, ``lanes`` ``(4, K)``; ``marginal``
-    ``(B, K)`` and ``moments`` ``(B, E + 1, E + 1)``: this frame's rows of the summaries (``moments`` empty
-    without real latents).
+    ``weights``, ``before``, ``config``, ``mean``: ``(P,)`` scratch, ``bits`` ``(P + 1,)``, ``lanes`` ``(4, K)``;
+    ``marginal`` ``(B, K)`` and ``moments`` ``(B, E + 1, E + 1)``: this frame's rows of the summaries
+    (``moments`` empty without real latents).
     """
     for b in range(log_weights.shape[0]):
         if keep:
@@ -229,7 +229,7 @@ def finish_stream(b, seen, real, discrete, cur, prev, offsets, log_weights, weig
     resample = seen and squares > limit
     distinct = num
     if resample:
-        distinct = common.resample_stream(weights, row, offsets[b, 0], ancestors[b])
+        distinct = common.resample_stream(weights, row, offsets[b, 0], ancestors[b], bits, before)
     else:
         common.identity(ancestors[b])
     common.gather_rows(real[cur], real[prev], carried_real, b, ancestors[b])
@@ -253,7 +253,7 @@ class JitViews:
         self.uniform = {k: np.zeros((0, streams, num)) if v is None else v.numpy() for k, v in buffers.uniform.items()}
         self.offsets, self.ancestors = buffers.offsets.numpy(), buffers.ancestors.numpy()
         self.weights, self.before, self.mean = np.empty(num), np.empty(num), np.empty(num)
-        self.config, self.bits = np.empty(num, dtype=np.int64), np.empty(num, dtype=np.int64)
+        self.config, self.bits = np.empty(num, dtype=np.int64), np.empty(num + 1, dtype=np.int64)
         self.distinct = torch.empty(streams, dtype=torch.long)   # this frame's distinct parents per stream
         size = program.real_size + 1
         self.no_moments = np.zeros((0, size, size), dtype=self.real.dtype)

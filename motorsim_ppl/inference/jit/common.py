@@ -14,7 +14,7 @@ The math, per stream with log-weights ``l_p``:
   and ``sum_p w_p^2`` (``1 / ESS``); a collapsed stream (``m = -inf``, or NaN) returns ``log Z`` non-finite
   and leaves its weights alone.
 * ``systematic``: ancestors ``a_j = #{k < P - 1 : C_k <= (j + U) / P}`` with ``C`` the CDF of ``w`` (the
-  grid of ``resampling.systematic``; round-off at the top lands on the last particle), one merge pass;
+  grid of ``resampling.systematic``; round-off at the top lands on the last particle), by counting;
   it returns how many distinct parents were drawn.
 * ``joint_index``: a node's discrete parents as one row index ``sum stride * value`` per particle.
 * ``discrete_value``: a row-offset flat CDF (``compiler/fused_plan.discrete_kernels``' layout: row ``r``
@@ -93,26 +93,44 @@ def normalise(log_weights, weights, bits):
 
 
 @njit(cache=True)
-def systematic(weights, offset, ancestors) -> int:
-    """Systematic ancestors ``(P,)`` for the uniform ``offset`` in ``[0, 1)``; how many distinct parents."""
+def systematic(weights, offset, ancestors, marks, grid) -> int:
+    """Systematic ancestors ``(P,)`` for the uniform ``offset`` in ``[0, 1)``; how many distinct parents.
+
+    ``a_j = #{k < P - 1 : C_k <= g_j}`` on the grid ``g_j = (j + offset) / P``, without a merge's branch per step
+    (that mispredicts on peaked weights: 9.4 -> 4 ms per 1,000 x 500 frame): ``n_k = #{j : g_j < C_k}`` from
+    ``ceil(P C_k - offset)``, corrected against the grid itself so round-off cannot move it; ``marks[n_k] = k + 1``
+    keeps the last ``k`` per grid point and ``a_j`` is the last mark at or before ``j`` (the ``n_k`` do not
+    decrease, so a later mark is a larger ``k``). ``marks``: an int64 ``(P + 1,)`` scratch, ``grid`` a float64
+    ``(P,)`` one; the same ancestors as the merge ``while C_k <= g_j: k += 1``.
+    """
     num = weights.shape[0]
-    k, cdf, distinct, last = 0, weights[0], 0, -1
     for j in range(num):
-        point = (j + offset) / num
-        while k < num - 1 and cdf <= point:
-            k += 1
-            cdf += weights[k]
-        ancestors[j] = k
-        if k != last:
-            distinct += 1
-            last = k
+        marks[j] = 0
+        grid[j] = (j + offset) / num
+    marks[num] = 0
+    cdf = 0.0
+    for k in range(num - 1):
+        cdf += weights[k]
+        n = min(max(math.ceil(cdf * num - offset), 0), num)
+        while n > 0 and grid[n - 1] >= cdf:
+            n -= 1
+        while n < num and grid[n] < cdf:
+            n += 1
+        marks[n] = k + 1
+    ancestor, distinct = 0, 1 if marks[0] == 0 else 0
+    for j in range(num):
+        mark = marks[j]
+        distinct += mark != 0
+        ancestor = mark if mark != 0 else ancestor
+        ancestors[j] = ancestor
     return distinct
 
 
 @njit(cache=True)
-def resample_stream(weights, log_weights, offset, ancestors) -> int:
-    """Systematic resampling of one stream: ancestors, log-weights ``-log P``; how many distinct parents."""
-    distinct = systematic(weights, offset, ancestors)
+def resample_stream(weights, log_weights, offset, ancestors, marks, grid) -> int:
+    """Systematic resampling of one stream: ancestors, log-weights ``-log P``; how many distinct parents
+    (``marks``, ``grid``: ``systematic``'s scratch)."""
+    distinct = systematic(weights, offset, ancestors, marks, grid)
     log_weights[:] = -math.log(log_weights.shape[0])
     return distinct
 

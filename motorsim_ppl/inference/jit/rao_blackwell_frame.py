@@ -93,7 +93,7 @@ def rao_blackwell_frame(prev_real, cur_real, spare_real, discrete, prev, cur, sp
     streams, num = log_w.shape
     table = np.empty((H.shape[1], H.shape[2]))
     configs, scratch, weights = np.zeros(num, dtype=np.int64), np.empty(num), np.empty(num)
-    bits, saved = np.empty(num, dtype=np.int64), np.empty(num)
+    bits, saved = np.empty(num + 1, dtype=np.int64), np.empty(num)
     lanes = np.zeros((4, max(1, marginal_slots[:, 2].max() if marginal_slots.shape[0] else 1)))
     resampled = 0
     for b in range(streams):
@@ -121,7 +121,7 @@ def rao_blackwell_frame(prev_real, cur_real, spare_real, discrete, prev, cur, sp
         flags[b] = square_sum[b] > limit and observed[b]
         resampled += flags[b]
         if flags[b]:
-            common.resample_stream(weights, log_w[b], offsets[b], ancestors[b])
+            common.resample_stream(weights, log_w[b], offsets[b], ancestors[b], bits, saved)
         else:
             common.identity(ancestors[b])
         common.gather_rows(cur_real, spare_real, carried_real, b, ancestors[b])
