@@ -6,21 +6,24 @@ names and errors are the same on both engines; this module turns it into buffer 
 observation model's matrices ``z = H x + b + N(0, R)`` and one flat-CDF redraw kernel per
 action (``fused_plan.discrete_kernels`` on its slice-0 CPD). What it cannot write that way
 (an observation with a parent outside the state nodes, a non-linear observation model, a
-detector that overrides the engine hooks ``apply`` or ``belief`` outside the bootstrap filter) is named
-by ``novelty_refusal``, and the per-node engine runs it; so does the optimal proposal with a Gaussian block whose
-covariance differs across discrete configurations (``GaussianBlock.varies``). Rao-Blackwellised, such a block
-is planned ``per_particle`` under a detector: an injected particle's Gaussian is ``N_x``, its own, as on the
-per-node engine (``fused_novelty.place_gaussians``).
+detector that overrides the engine hooks ``apply`` or ``belief`` with the optimal proposal) is named by
+``novelty_refusal``, and the per-node engine runs it; so does the optimal proposal with a Gaussian block whose
+covariance differs across discrete configurations (``GaussianBlock.varies``). Rao-Blackwellised, such a block,
+and any block under a hooked detector, is planned ``per_particle`` (``carries_per_particle``): an injected
+particle's Gaussian is ``N_x``, its own, or what a hook returns, as on the per-node engine
+(``fused_novelty.place_gaussians``, ``fused_hooks.write_back``).
 
 Shapes: ``H`` ``(O, D)``, ``b`` ``(O,)``, ``R`` ``(O, O)`` float64.
 """
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from ..errors import ModelError
 from ..graph import cpd as cpds
 from ..graph.dbn import DBN
+from ..inference.fused_block import GaussianBlock
 from ..inference.fused_novelty import NoveltyPlan, uniform_redraw
 from ..inference.novelty import KLNovelty, NoveltyDetector
 from .fused_plan import discrete_kernels
@@ -35,10 +38,47 @@ def novelty_refusal(detector, method: str) -> str | None:
     if not isinstance(detector, NoveltyDetector):
         return f"novelty={type(detector).__name__} is not a NoveltyDetector"
     hooks = overridden_hooks(detector)
-    if hooks and method != "bootstrap":   # a Gaussian per particle, which the planned block does not carry
+    if hooks and method == "optimal":   # a Gaussian per particle, which the optimal proposal's draw does not take
         return (f"{type(detector).__name__} overrides the per-node engine hook {hooks[0]}(), which the planned "
-                f"kernels honour for the bootstrap filter only (inference/fused_hooks.py says why)")
+                f"kernels honour for the bootstrap and Rao-Blackwellised filters only (inference/fused_hooks.py "
+                f"says why)")
     return None
+
+
+def carries_per_particle(kernels) -> bool:
+    """Plan the Rao-Blackwellised blocks ``per_particle`` (``fused_block``: the covariance ``(B, P, E, E)``, carried
+    and resampled with the particles), so that an injected particle's Gaussian can be ``N_x`` itself, or whatever
+    a hook returns; ``False`` where the later slice has no block that reads the configuration. A block shared by
+    the configurations gets its matrices stacked per configuration (``GaussianBlock.A`` ``(C, n, E)``)."""
+    step = kernels.step.block
+    if step is None or (not step.varies and step.config is None):
+        return False
+    for part in (kernels.first, kernels.step):
+        if part.block is not None:
+            part.block = per_configuration(part.block) if not part.block.varies else part.block
+            part.block.per_particle = True
+    return True
+
+
+def per_configuration(block: GaussianBlock) -> GaussianBlock:
+    """``block`` with its shared ``A``, ``Q`` and noise factor repeated for each of its ``C`` configurations."""
+    configs = block.offsets.shape[1]
+    def stacked(matrix):
+        return np.ascontiguousarray(np.broadcast_to(matrix, (configs, *matrix.shape)))
+    config = block.config if block.config is not None else zero_configuration(block)
+    return GaussianBlock(A=stacked(block.A), offsets=block.offsets, Q=stacked(block.Q), latent=block.latent,
+                         observed=block.observed, latent_rows=block.latent_rows, observations=block.observations,
+                         config=config, size=block.size, carried=block.carried,
+                         noise_factor=stacked(block.noise_factor), pinned=block.pinned)
+
+
+def zero_configuration(block: GaussianBlock):
+    """``fn(current, previous) -> (B, P)`` zeros: the one configuration of a slice-0 block without discrete parents
+    (read off the log-weights' shape the real buffer views carry: ``(D, B, P)``)."""
+    def config(current, previous):
+        view = next(v for k, v in current.items() if isinstance(k, str) and v.dim() == 3)
+        return torch.zeros(view.shape[1:], dtype=torch.long, device=view.device)
+    return config
 
 
 def overridden_hooks(detector) -> list:
@@ -52,13 +92,11 @@ def plan_novelty(net: DBN, detector, program, kernels, device: str = "cpu") -> N
     planned form. Bad node names raise ``ModelError`` as on the per-node engine."""
     binding = detector.binding(program)
     threshold = detector.threshold_for(program)
+    hooks = bool(overridden_hooks(detector))
     blocks = [part.block for part in (kernels.first, kernels.step) if part.block is not None]
-    per_particle = any(block.varies for block in blocks)
-    if per_particle and (kernels.method != "rao_blackwell" or not kernels.step.block.varies):
+    per_particle = any(block.varies for block in blocks) or (hooks and bool(blocks))
+    if per_particle and (kernels.method != "rao_blackwell" or not carries_per_particle(kernels)):
         return None   # the optimal proposal's varying block draws one covariance per configuration
-    if per_particle:   # an injected particle's Gaussian is N_x, its own: each particle carries its covariance
-        for block in blocks:
-            block.per_particle = True
     offsets, start = {}, 0
     for name in binding.states:
         a, b = kernels.real_slots[name]
@@ -70,7 +108,6 @@ def plan_novelty(net: DBN, detector, program, kernels, device: str = "cpu") -> N
     if observation is None or redraws is None:
         return None
     matrix, offset, noise, observed = observation
-    hooks = bool(overridden_hooks(detector))
     if hooks and device != "cpu":   # the hooks run the per-node CPDs, on the CPU
         return None
     fast = type(detector).score is KLNovelty.score and not hooks and not per_particle

@@ -8,14 +8,15 @@ buffers say everything those hooks can read or write: ``hooked_step`` views the 
 for ``binding`` and ``checked_frame``), the frame's observations and a ``FilterState`` carrying the previous
 weights and the detector's memory, and writes the particles and weights it returns back into the buffers.
 
-The Rao-Blackwellised filter and the optimal proposal cannot do this: their hooks read and return a Gaussian
-per particle (``Particles.gaussian``, ``(B, P, E, E)``), and the default rejuvenation itself gives injected
-particles ``N_x`` as their own covariance, while the planned block carries one covariance per stream
-(``Buffers.cov``, ``Buffers.posterior``; a block varying with the configuration takes no planned detector). A
-hook may return any per-particle covariances; the planned engine's own injection (``fused_novelty.inject``)
-keeps the shared one by drawing the injected means from the between-particle part of ``N_x``, a rewrite of the
-estimator that exists for the default rule only. Those
-compiles stay on the per-node engine (``novelty_plan.novelty_refusal``).
+The Rao-Blackwellised filter's hooks read and return a Gaussian per particle (``Particles.gaussian``, mean
+``(B, P, N)`` and covariance ``(B, P, N, N)`` over its latent real nodes, ``Particles.layout``), and the default
+rejuvenation gives an injected particle ``N_x`` as its own covariance. Under such a detector the compile stage
+plans its blocks ``per_particle`` (``novelty_plan.carries_per_particle``: the covariance ``(B, P, E, E)`` is
+carried and resampled with the particles), so the buffers hold a Gaussian per particle too: the view's Gaussian
+is the latent real rows of the value buffer and of ``Buffers.cov``, and what the hook returns is written back
+into both. The optimal proposal keeps such detectors on the per-node engine (``novelty_plan.novelty_refusal``):
+its block is drawn after resampling with one covariance per stream or configuration, where a hook may return
+any covariance per particle.
 
 Shapes: buffers ``(E + 1, B, P)`` real and ``(N, B, P)`` discrete; particle values ``(B, P, *E)``;
 log-weights ``(B, P)`` float64.
@@ -31,20 +32,45 @@ from .smc import FilterState, Particles
 
 
 def buffer_particles(program, buffers) -> Particles:
-    """The current buffers as the per-node engine's ``Particles``: views ``(B, P, *E)`` by node."""
+    """The current buffers as the per-node engine's ``Particles``: views ``(B, P, *E)`` by node; Rao-Blackwellised,
+    the latent real nodes as the carried Gaussian instead (``gaussian_rows``), copies."""
     real, discrete = buffers.real[buffers.index[0]], buffers.discrete[buffers.index[1]]
     values = {name: real[a:b].permute(1, 2, 0) for name, (a, b) in program.real_slots.items()}
     values.update({name: discrete[j] for name, j in program.discrete_slots.items()})
     values.update({name: torch.zeros_like(discrete[0] if discrete.shape[0] else real[0], dtype=torch.long)
                    for name in program.constants})
-    return Particles(values)
+    if program.method != "rao_blackwell":
+        return Particles(values)
+    layout, rows = gaussian_rows(program)
+    mean = real[rows].permute(1, 2, 0).double().clone()                              # (B, P, N)
+    cov = torch.from_numpy(np.ascontiguousarray(buffers.cov[:, :, rows][:, :, :, rows])).to(mean.device)
+    values = {name: value for name, value in values.items() if name not in layout}
+    return Particles(values, (mean, cov), layout)
+
+
+def gaussian_rows(program) -> tuple[dict, list]:
+    """``(layout {node: slice of the Gaussian's vector}, buffer rows)`` of the latent real nodes (not inputs,
+    not observed nodes' slots): those a Rao-Blackwellised particle carries as its Gaussian."""
+    layout, rows = {}, []
+    for name, (a, b) in program.real_slots.items():
+        if name in program.real_dims:
+            layout[name] = slice(len(rows), len(rows) + b - a)
+            rows.extend(range(a, b))
+    return layout, rows
 
 
 def write_back(program, buffers, particles: Particles) -> None:
-    """Copy the values a hook returned into the current buffers (constants stay 0)."""
+    """Copy the values (and, Rao-Blackwellised, the Gaussians) a hook returned into the current buffers
+    (constants stay 0)."""
     real, discrete = buffers.real[buffers.index[0]], buffers.discrete[buffers.index[1]]
+    if program.method == "rao_blackwell":
+        _, rows = gaussian_rows(program)
+        mean, cov = particles.gaussian
+        real[rows] = mean.permute(2, 0, 1).to(real.dtype)
+        buffers.cov[:, :, np.asarray(rows)[:, None], np.asarray(rows)[None, :]] = cov.double().cpu().numpy()
     for name, (a, b) in program.real_slots.items():
-        real[a:b].copy_(particles.values[name].permute(2, 0, 1))
+        if name in particles.values:
+            real[a:b].copy_(particles.values[name].permute(2, 0, 1))
     for name, j in program.discrete_slots.items():
         discrete[j].copy_(particles.values[name])
 
