@@ -295,21 +295,23 @@ def _grid_cells(values: np.ndarray, bits: int) -> np.ndarray:
     """The row-major grid cell ``(B, P)`` int64 of finite ``(d, B, P)`` values on ``hilbert_index``'s grid: the
     same scaling, the same bits (``_grid_index`` before its lookup), in fewer passes. ``d * bits <= TABLE_BITS``.
 
-    The coordinates are rounded in place in float64 and combined there (integers below ``2^20``: exact), and the
-    last addition writes int64: eleven array operations where the per-step version takes fifteen.
+    One float64 copy first (the engine's rows are often float32, and a ufunc that casts as it goes runs NumPy's
+    buffered loop, ~4 us on these sizes instead of ~1), then everything in place on it: the coordinates are
+    rounded and combined there by Horner's rule (integers below ``2^20``: exact) and the cell cast at the end.
     """
-    low, high = values.min(-1, keepdims=True), values.max(-1, keepdims=True)
-    span = np.subtract(high, low, dtype=np.float64)
+    scaled = values.astype(np.float64)
+    low = np.minimum.reduce(scaled, axis=-1, keepdims=True)
+    span = np.maximum.reduce(scaled, axis=-1, keepdims=True)
+    span -= low
     np.maximum(span, _TINY, out=span)
-    scaled = np.subtract(values, low, dtype=np.float64)
+    scaled -= low
     scaled /= span
     scaled *= (1 << bits) - 1
     np.rint(scaled, out=scaled)   # half to even, as torch.round
-    for i in range(values.shape[0] - 2):   # Horner's rule on the rows: (s_0 2^b + s_1) 2^b + ...
+    for i in range(values.shape[0] - 1):   # (s_0 2^b + s_1) 2^b + ...
         scaled[i] *= 1 << bits
         scaled[i + 1] += scaled[i]
-    scaled[-2] *= 1 << bits
-    return np.add(scaled[-2], scaled[-1], dtype=np.int64, casting="unsafe")
+    return scaled[-1].astype(np.int64)
 
 
 class PackedOrder:
