@@ -142,7 +142,45 @@ def test_the_generated_module_is_named_by_the_package_sources_too(monkeypatch):
 
 def test_tables_written_as_selects_give_the_bits_of_the_table_lookups(monkeypatch, tmp_path):
     """``codegen`` writes a table of up to ``SELECT_MAX`` configurations (reaching's goal-indexed bias) as selects
-    between its literals; the same run with every table looked up in the float pool gives the same bits."""
+    between its literals; the generated nodes with every table looked up in the float pool instead write the
+    same bits (values and log-weights, every goal value, random draws)."""
+    import test_jit
+
+    from motorsim_ppl.inference.fused_buffers import Buffers
+    from motorsim_ppl.inference.jit import codegen
+    from motorsim_ppl.inference.jit.bootstrap import JitViews
+
+    monkeypatch.setenv("MOTORSIM_JIT_CACHE", str(tmp_path))
+    net, _ = test_jit.reaching_clip(frames=15)
+    engine = test_jit.compiled(net, particles=300).engine
+    views = JitViews(Buffers(engine.program, 3, 300), engine.jit)
+    rng = np.random.default_rng(0)
+    views.real[:] = rng.normal(0.0, 0.3, views.real.shape)
+    views.discrete[:] = rng.integers(0, 5, views.discrete.shape)
+    views.noise["step"][:] = rng.normal(size=views.noise["step"].shape)
+    views.packed[:] = rng.normal(0.0, 0.3, views.packed.shape)
+    step, outputs, chains = engine.jit.step, [], []
+    for select_max in (codegen.SELECT_MAX, 0):
+        monkeypatch.setattr(codegen, "SELECT_MAX", select_max)
+        source = codegen.module_source(engine.jit.first, step, engine.program.real_size)
+        chains.append(" == 1 else " in source)
+        codegen.kernels(engine.jit.first, step, engine.program.real_size)
+        module = sys.modules[codegen.module_name(source)]
+        real, discrete, log_weights = views.real.copy(), views.discrete.copy(), np.zeros((3, 300))
+        for b in range(3):
+            module.propagate_step(step.floats, step.allocated.reshape(-1), real, discrete, 0, 1, views.noise["step"],
+                                  views.uniform["step"], views.packed, log_weights, b)
+        outputs.append((real, discrete, log_weights))
+    assert chains == [True, False]
+    for selects, lookups in zip(*outputs):
+        assert np.array_equal(selects, lookups)
+    assert not np.array_equal(outputs[0][0], views.real)   # (it did write the values)
+
+
+def test_the_summaries_pass_agrees_with_the_per_stream_summaries(monkeypatch, tmp_path):
+    """``codegen.summaries`` sums every moment and the goal marginal (selects per value) in one pass; with
+    ``SELECT_MAX = 0`` the marginal goes through ``common.add_marginal`` (four lanes) instead: the same filter
+    to round-off, on the same draws."""
     import test_jit
 
     from motorsim_ppl.inference.jit import codegen
@@ -150,8 +188,9 @@ def test_tables_written_as_selects_give_the_bits_of_the_table_lookups(monkeypatc
     monkeypatch.setenv("MOTORSIM_JIT_CACHE", str(tmp_path))
     net, observations = test_jit.reaching_clip(frames=15)
     batch = test_jit.replicated(observations, 3)
-    selects = test_jit.compiled(net, particles=300, seed=4).run(batch)
+    fused = test_jit.compiled(net, particles=300, seed=4).run(batch)
     monkeypatch.setattr(codegen, "SELECT_MAX", 0)
-    lookups = test_jit.compiled(net, particles=300, seed=4).run(batch)
-    assert torch.equal(selects.marginal("i"), lookups.marginal("i"))
-    assert torch.equal(selects.mean("x"), lookups.mean("x")) and torch.equal(selects.log_evidence, lookups.log_evidence)
+    lanes = test_jit.compiled(net, particles=300, seed=4).run(batch)
+    torch.testing.assert_close(fused.marginal("i"), lanes.marginal("i"), rtol=0, atol=1e-9)
+    torch.testing.assert_close(fused.mean("x"), lanes.mean("x"), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(fused.marginal("i").sum(-1), torch.ones(3, 15, dtype=torch.float64))

@@ -318,7 +318,8 @@ class JitBootstrap(FusedEngine):
                   views.ancestors, normaliser, squares, resampled, views.distinct.numpy())
         if GENERATED:   # the slice's nodes written out as one pass per particle (codegen.py)
             if self.generated is None:
-                self.generated = codegen.kernels(self.jit.first, self.jit.step, self.program.real_size)
+                marginals = [(offset, card, row) for _, offset, card, row in self.jit.marginals]
+                self.generated = codegen.kernels(self.jit.first, self.jit.step, self.program.real_size, marginals)
             self.generated[t != 0](part.floats, part.allocated.reshape(-1), *arrays, views.bits, views.lanes)
         else:
             frame(part.ops, part.refs, part.parents, part.floats, part.allocated.reshape(-1), *arrays, views.config,

@@ -8,9 +8,10 @@ literals (zero weights dropped), tables indexed by a discrete configuration are 
 (up to ``SELECT_MAX`` configurations; read from the plan's float pool beyond), and every buffer row is a 1-D
 view taken before the loop: LLVM then vectorises the loop (a pool lookup per particle is a gather, which it
 would not; reaching's nodes 3.3 -> 1.2 ms per 1,000 x 500 frame). ``kernels`` writes the module (slice 0's and
-the step's ``propagate`` and a ``frame`` around each, the per-stream rest being ``bootstrap.finish_stream``)
-into a file named by the hash of its source and of this package's (``caching.py``) under the cache directory
-and imports it, so numba's ``cache=True`` keeps its machine code for the next process.
+the step's ``propagate`` and a ``frame`` around each: the stream's normalisation and resampling are
+``bootstrap.finish_stream``, its summaries one generated pass, ``summaries``) into a file named by the hash of
+its source and of this package's (``caching.py``) under the cache directory and imports it, so numba's
+``cache=True`` keeps its machine code for the next process.
 
 Shapes: as ``bootstrap.py``; one generated ``propagate`` runs stream ``b``.
 """
@@ -73,26 +74,49 @@ def frame_{name}(floats, allocated, real, discrete, cur, prev, noise, uniform, p
             before[:] = log_weights[b]
         seen = propagate_{name}(floats, allocated, real, discrete, cur, prev, noise, uniform, packed, log_weights, b)
         finish_stream(b, seen, real, discrete, cur, prev, offsets, log_weights, weights, before, limit, keep,
-                      marginal_plan, marginal, moments[:0], carried_real, ancestors, out_normaliser, out_square_sum,
-                      out_resampled, out_distinct, bits, lanes)
-        if moments.shape[0] and (keep or math.isfinite(out_normaliser[b])):
-            moments_all(real, cur, b, weights, moments[b])
+                      marginal_plan[:0], marginal, moments[:0], carried_real, ancestors, out_normaliser,
+                      out_square_sum, out_resampled, out_distinct, bits, lanes)
+        if keep or math.isfinite(out_normaliser[b]):
+            summaries(real, discrete, cur, b, weights, moments, marginal[b], lanes)
 '''
 
 
-def moments_source(rows: int) -> str:
-    """``moments_all``: ``out = sum_p w_p y_p y_p^T`` over ``rows`` real rows and the ones row, in one pass with
-    every entry of the upper triangle a local accumulator (what ``common.add_moments`` sums in one pass per entry)."""
+def summaries_source(rows: int, marginals) -> str:
+    """``summaries``: one pass over a stream's particles for every summary of the frame, each entry a local
+    accumulator: the moments ``out = sum_p w_p y_p y_p^T`` over ``rows`` real rows and the ones row (the upper
+    triangle), and for each marginal ``(offset, card, row)`` of up to ``SELECT_MAX`` values ``2 n_k + m_k`` as
+    ``sum_p (2 + w_p) [i_p = k]`` (a select per value, so the pass vectorises; each partial sum of terms ``>= 2``
+    rounds to at least twice its count, as ``floor(s / 2)`` reads it); a larger one by ``common.add_marginal``."""
     pairs = [(i, j) for i in range(rows) for j in range(i, rows)]
-    lines = ["", "", "@njit(cache=True, fastmath=common.REASSOCIATE)", "def moments_all(real, cur, b, weights, out):"]
+    small = [(offset, card, row) for offset, card, row in marginals if card <= SELECT_MAX]
+    lines = ["", "", "@njit(cache=True, fastmath=common.REASSOCIATE)",
+             "def summaries(real, discrete, cur, b, weights, moments, marginal, lanes):"]
     lines += [f"    a{i}_{j} = 0.0" for i, j in pairs] + [f"    m{i} = 0.0" for i in range(rows)] + ["    s = 0.0"]
+    lines += [f"    n{j}_{v} = 0.0" for j, (_, card, _) in enumerate(small) for v in range(card)]
+    lines += [f"    y{i}_row = real[cur, {i}, b]" for i in range(rows)]
+    lines += [f"    i{j}_row = discrete[cur, {row}, b]" for j, (_, _, row) in enumerate(small)]
     lines += ["    for p in range(weights.shape[0]):", "        w = weights[p]", "        s += w"]
-    lines += [f"        y{i} = real[cur, {i}, b, p]" for i in range(rows)]
+    lines += [f"        y{i} = y{i}_row[p]" for i in range(rows)]
     lines += [f"        w{i} = w * y{i}" for i in range(rows)] + [f"        m{i} += w{i}" for i in range(rows)]
     lines += [f"        a{i}_{j} += w{i} * y{j}" for i, j in pairs]
-    lines += [f"    out[{i}, {j}] = a{i}_{j}" + (f"\n    out[{j}, {i}] = a{i}_{j}" if i != j else "") for i, j in pairs]
-    lines += [f"    out[{i}, {rows}] = m{i}\n    out[{rows}, {i}] = m{i}" for i in range(rows)]
-    return "\n".join(lines + [f"    out[{rows}, {rows}] = s", ""])
+    if small:
+        lines += ["        t = 2.0 + w"]
+        for j, (_, card, _) in enumerate(small):
+            lines += [f"        v{j} = i{j}_row[p]"] + [f"        n{j}_{v} += t if v{j} == {v} else 0.0"
+                                                      for v in range(card)]
+    if rows:
+        lines += ["    out = moments[b]"]
+        lines += [f"    out[{i}, {j}] = a{i}_{j}" + (f"\n    out[{j}, {i}] = a{i}_{j}" if i != j else "")
+                  for i, j in pairs]
+        lines += [f"    out[{i}, {rows}] = m{i}\n    out[{rows}, {i}] = m{i}" for i in range(rows)]
+        lines += [f"    out[{rows}, {rows}] = s"]
+    for j, (offset, card, _) in enumerate(small):
+        lines += [f"    marginal[{offset + v}] += n{j}_{v}" for v in range(card)]
+    for offset, card, row in marginals:
+        if card > SELECT_MAX:
+            lines += [f"    common.add_marginal(marginal, {offset}, discrete[cur, {row}, b], weights, "
+                      f"lanes[:, :{card}])"]
+    return "\n".join(lines + [""])
 
 
 def literal(value) -> str:
@@ -241,10 +265,10 @@ class Writer:
                 f"uniform, packed, log_weights, b):\n" + "\n".join(body + ["    return seen"]) + "\n")
 
 
-def module_source(first: JitSlice, step: JitSlice, rows: int) -> str:
+def module_source(first: JitSlice, step: JitSlice, rows: int, marginals=()) -> str:
     """The generated module: ``propagate_first``/``frame_first``, ``propagate_step``/``frame_step`` and
-    ``moments_all`` for ``rows`` real rows."""
-    return HEADER + moments_source(rows) + "".join(Writer(plan).source(name) + FRAME.format(name=name)
+    ``summaries`` for ``rows`` real rows and the ``(offset, card, row)`` discrete marginals."""
+    return HEADER + summaries_source(rows, marginals) + "".join(Writer(plan).source(name) + FRAME.format(name=name)
                             for name, plan in (("first", first), ("step", step)))
 
 
@@ -274,10 +298,10 @@ def module_name(source: str) -> str:
     return "motorsim_ppl_jit_" + hashlib.sha1((source + caching.sources_digest()).encode()).hexdigest()[:16]
 
 
-def kernels(first: JitSlice, step: JitSlice, rows: int):
-    """``(frame_first, frame_step)``: the generated module for these plans (``rows`` real rows), written once
-    and imported."""
-    source = module_source(first, step, rows)
+def kernels(first: JitSlice, step: JitSlice, rows: int, marginals=()):
+    """``(frame_first, frame_step)``: the generated module for these plans (``rows`` real rows, ``marginals``
+    as ``module_source``), written once and imported."""
+    source = module_source(first, step, rows, marginals)
     name = module_name(source)
     module = sys.modules.get(name)
     if module is None:
