@@ -227,6 +227,9 @@ class FusedEngine:
         lineage_numpy = lineage.numpy() if lineage is not None and buffers.ancestors_numpy is not None else None
         record["sorted"] = lineage_numpy is not None   # every kept row non-decreasing (counted by NumPy at the end)
         distinct_numpy = record["distinct"].numpy()[0] if lineage_numpy is not None else None
+        # One CPU stream's systematic ancestors go into the lineage (a copy) and are counted for every frame at
+        # once in ``result`` (a copy costs a third of a count per frame).
+        buffers.defer_distinct = lineage_numpy is not None
         # One stream summarises blocks of frames (the same matrices to ``bmm``, laid out as a step lays them out;
         # several streams would lay them out otherwise). A detector reads each frame's moments as they come.
         buffers.history = buffers.summary_history(frames, HISTORY_MAX) if streams == 1 and track is None \
@@ -264,6 +267,7 @@ class FusedEngine:
                     lineage[t].copy_(ancestors)
                 record["sorted"] = record["sorted"] and sorted_ancestors and ancestors is buffers.ancestors
                 record["ancestors"].append(t)
+        buffers.defer_distinct = False
         if buffers.history is not None:
             buffers.history.flush(slabs)
             buffers.history = None

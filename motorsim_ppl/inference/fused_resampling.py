@@ -24,6 +24,8 @@ from .resampling import COUNTING_MIN_SIZE
 class Resampling:
     """Ancestors and the moves by them, on the buffers of ``fused_buffers.Buffers`` (which inherits this)."""
 
+    defer_distinct = False   # one CPU stream's systematic ancestors: leave the count of parents to the caller
+
     def distinct_sorted(self, ancestors: torch.Tensor) -> torch.Tensor:
         """How many different parents each stream's non-decreasing ancestors ``(B, P)`` name: ``(B,)``."""
         changes = torch.ne(ancestors[:, 1:], ancestors[:, :-1], out=self.changes)
@@ -53,7 +55,8 @@ class Resampling:
             offspring = np.bincount(counts.astype(np.int64), minlength=num + 2)
             np.add.accumulate(offspring[:num], out=ancestors)
             np.minimum(ancestors, num - 1, out=ancestors)
-            self.distinct = count_distinct(ancestors)
+            if not self.defer_distinct:   # (a run copies the ancestors and counts every frame's at the end)
+                self.distinct = count_distinct(ancestors)
             return self.ancestors
         cdf = torch.cumsum(weights, 1, out=self.cdf)
         if streams * num < COUNTING_MIN_SIZE:

@@ -266,8 +266,12 @@ class Slabs:
             total = self.marginal[name].transpose(0, 1)
             total = total.numpy() if numeric is np else total
             counts = numeric.floor(total / 2)
-            marginal = numeric.clip(total - 2 * counts, 0.0, 1.0)
-            present = (counts > 0).sum(-1)
+            if numeric is np:   # (the ufuncs ``np.clip`` and ``sum`` call, without their Python wrappers)
+                marginal = np.minimum(np.maximum(total - 2 * counts, 0.0), 1.0)
+                present = np.add.reduce(counts > 0, -1)
+            else:
+                marginal = torch.clip(total - 2 * counts, 0.0, 1.0)
+                present = (counts > 0).sum(-1)
             if name in absent0:
                 marginal[:, 0], present[:, 0] = math.nan, 0
             marginals[name], active[name] = (torch.from_numpy(marginal), torch.from_numpy(present)) \
