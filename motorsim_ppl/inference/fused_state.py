@@ -81,20 +81,20 @@ class FrameData:
     first time a frame asks for it (``Frames.values_at``): kernels that read ``arrays`` never pay for the views.
     """
 
-    __slots__ = ("_values", "seen", "absent", "masks", "present", "observed_any", "frames", "t", "proposal_frame",
+    __slots__ = ("_values", "seen", "absent", "masks", "present", "observed_any", "columns", "t", "proposal_frame",
                  "arrays")
 
     def __init__(self, values: dict | None, seen: dict, absent: dict, masks: dict, present: dict, observed_any: bool,
-                 frames: Frames, t: int, arrays: dict | None = None):
+                 columns: FrameColumns, t: int, arrays: dict | None = None):
         self._values, self.seen, self.absent, self.masks, self.present = values, seen, absent, masks, present
-        self.observed_any, self.frames, self.t = observed_any, frames, t
+        self.observed_any, self.columns, self.t = observed_any, columns, t
         self.arrays = {} if arrays is None else arrays
         self.proposal_frame = None   # a user proposal's ``frame``: {name: (value (B, *E), present)} (checked)
 
     @property
     def values(self) -> dict:
         if self._values is None:
-            self._values = self.frames.values_at(self.t)
+            self._values = self.columns.values_at(self.t)
         return self._values
 
     def array(self, name: str) -> np.ndarray:
@@ -104,27 +104,44 @@ class FrameData:
 
     @property
     def constant(self) -> torch.Tensor:
-        return self.frames.constants[:, self.t]
+        return self.columns.constants[:, self.t]
 
     @property
     def observed(self) -> torch.Tensor:
-        return self.frames.observed[:, self.t]
+        return self.columns.observed[:, self.t]
 
 
-class Frames(list):
-    """``FrameData`` per frame, with the whole run's ``constants`` ``(B, T)`` float64 and ``observed`` ``(B, T)``
-    bool (what the result reports, without restacking the frames')."""
+class FrameColumns:
+    """What every ``FrameData`` of a run reads: ``constants`` ``(B, T)`` float64, ``observed`` ``(B, T)`` bool and
+    ``tables`` (name -> the run's values ``(T, ...)`` in the frames' layout, unbound when first asked for). The
+    frames point here, not at their ``Frames`` list: no reference cycle, so a run's frames are freed as it ends
+    instead of waiting for the garbage collector."""
 
-    constants: torch.Tensor
-    observed: torch.Tensor
-    tables: dict          # name -> the run's values (T, ...) in the frames' layout, unbound when first asked for
-    unbound: list | None = None
+    __slots__ = ("constants", "observed", "tables", "count", "unbound")
+
+    def __init__(self, constants: torch.Tensor, observed: torch.Tensor, tables: dict, count: int):
+        self.constants, self.observed, self.tables, self.count, self.unbound = constants, observed, tables, count, None
 
     def values_at(self, t: int) -> dict:
         """Frame ``t``'s ``{name: value}`` views (every frame's at once, the first time: one ``unbind`` each)."""
         if self.unbound is None:
-            self.unbound = by_frame({n: v.unbind(0) for n, v in self.tables.items()}, len(self), {})
+            self.unbound = by_frame({n: v.unbind(0) for n, v in self.tables.items()}, self.count, {})
         return self.unbound[t]
+
+
+class Frames(list):
+    """``FrameData`` per frame, with the whole run's ``constants`` ``(B, T)`` float64 and ``observed`` ``(B, T)``
+    bool (what the result reports, without restacking the frames'), held in ``columns``."""
+
+    columns: FrameColumns
+
+    @property
+    def constants(self) -> torch.Tensor:
+        return self.columns.constants
+
+    @property
+    def observed(self) -> torch.Tensor:
+        return self.columns.observed
 
 
 NUMPY_DTYPES = (torch.float32, torch.float64, torch.int64, torch.bool)
@@ -180,7 +197,7 @@ def frame_data(program, values: dict, present: dict, start: int = 0) -> Frames:
     frame_masks = {t: {n: m for (n, s), m in masks.items() if s == t} for t in {s for _, s in masks}}
     everywhere = all(f is None for f in fractions.values())
     out = Frames()
-    out.constants, out.observed, out.tables = constants, any_seen, per_frame
+    out.columns = columns = FrameColumns(constants, any_seen, per_frame, frames)
     # One CPU stream: NumPy views of every frame's values (a list of a NumPy array's rows costs a tenth of the
     # tensor views' unbind), for the kernels that read the frame in NumPy (``FrameData.array``).
     arrays = {n: list(v.numpy()) for n, v in per_frame.items() if v.device.type == "cpu" and v.dtype in NUMPY_DTYPES} \
@@ -194,7 +211,7 @@ def frame_data(program, values: dict, present: dict, start: int = 0) -> Frames:
         observed_at = [any(s[t] for s in seen.values()) for t in range(frames)]
     masks_at = [frame_masks.get(t, none) for t in range(frames)] if frame_masks else [none] * frames
     out.extend(map(FrameData, [None] * frames, seen_at, by_frame(absent, frames, none), masks_at,
-                   by_frame(coordinates, frames, none), observed_at, [out] * frames, range(frames),
+                   by_frame(coordinates, frames, none), observed_at, [columns] * frames, range(frames),
                    by_frame(arrays, frames, none)))
     return out
 
