@@ -152,3 +152,25 @@ def test_one_stream_counts_distinct_parents_as_the_steps_ancestors_show(method):
         expected.append(int(torch.unique(state.info["ancestors"][0]).numel()))
     assert counts.tolist() == expected
     assert min(expected) < 200   # some frame resampled
+
+
+@pytest.mark.parametrize("method", list(METHODS))
+def test_one_stream_reads_its_frames_as_arrays_with_the_bits_of_the_tensor_views(monkeypatch, method):
+    """A one-stream run reads each frame's observations as NumPy views (``FrameData.arrays``: the Gaussian density's
+    ``of_array``, the NumPy block) and never makes the tensor views; without the arrays (every kernel on the
+    tensor views) the run gives the same bits."""
+    from motorsim_ppl.inference import fused_state
+
+    targets, z, _ = clip_set(5, 1)
+    smc = msp.compile(reaching.build(targets), particles=200, seed=3, **METHODS[method])
+    made = []
+    original = fused_state.FrameColumns.values_at
+    monkeypatch.setattr(fused_state.FrameColumns, "values_at", lambda self, t: made.append(t) or original(self, t))
+    with_arrays = smc.run({"z": z[0]})
+    assert not made, method   # no frame asked for the tensor views
+    monkeypatch.setattr(fused_state, "NUMPY_DTYPES", ())   # no arrays: the tensor views, frame by frame
+    with_views = smc.run({"z": z[0]})
+    assert len(made) == z.shape[1]
+    assert torch.equal(with_arrays.marginal("i"), with_views.marginal("i")), method
+    assert torch.equal(with_arrays.mean("x"), with_views.mean("x")), method
+    assert torch.equal(with_arrays.log_evidence, with_views.log_evidence), method
