@@ -206,17 +206,65 @@ def test_switching_modes_rao_blackwellised_carry_a_covariance_per_particle_as_th
     assert tuple(state.block_cov.shape) == (1, 200, 2, 2)
 
 
-def test_a_mode_read_by_the_first_block_alone_stays_on_the_per_node_engine_rao_blackwellised():
+def first_only_net():
     net = msp.DBN("first-only")
     net.node("m", msp.Discrete(2), init=cpd.Table([0.5, 0.5]), cpd=cpd.Sticky(STAY))
     net.node("x", msp.Real(1), init=cpd.LinearGaussian([], np.array([[0.0], [1.0]]), np.array([[0.5], [2.0]]),
                                                          given=["m"]),
              cpd=cpd.LinearGaussian([np.ones((1, 1))], np.zeros(1), 0.2, given=["x[t-1]"]))
     net.node("y", msp.Real(1), cpd=cpd.Gaussian(0.3, given=["x"]), observed=True)
-    with pytest.raises(msp.ModelError, match="node 'm'.*slice-0 block depends on it"):
-        plan_program(net, 50, method="rao_blackwell")
-    assert isinstance(msp.compile(net, particles=20, rao_blackwellize=True).engine, SMCEngine)
+    return net
+
+
+def test_a_mode_read_by_the_first_block_alone_runs_planned_rao_blackwellised():
+    """(Was: ..._stays_on_the_per_node_engine_rao_blackwellised.) Each particle keeps the covariance its slice-0
+    mode gave it: the later block, shared, is stacked per configuration (``block_plan.per_configuration``) and both
+    carry the covariance per particle; in float64 it is the per-node engine's filter to round-off."""
+    net = first_only_net()
+    smc = msp.compile(net, particles=200, seed=0, rao_blackwellize=True, dtype=torch.float64)
+    assert_planned(smc)
+    assert all(part.block.per_particle for part in (smc.engine.program.first, smc.engine.program.step))
+    reference = msp.compile(net, particles=200, seed=0, rao_blackwellize=True, dtype=torch.float64,
+                            backend="generic")
+    y = msp.simulate(net, frames=12, seed=6, dtype=torch.float64)["y"].clone()
+    y[4] = math.nan
+    result, expected = smc.run({"y": y}), reference.run({"y": y})
+    assert abs(float(result.log_evidence) - float(expected.log_evidence)) < 1e-9
+    torch.testing.assert_close(result.marginal("m"), expected.marginal("m"), rtol=0, atol=1e-9)
+    torch.testing.assert_close(result.mean("x"), expected.mean("x"), rtol=0, atol=1e-9)
+    torch.testing.assert_close(result.cov("x"), expected.cov("x"), rtol=0, atol=1e-9)
     assert_planned(msp.compile(net, particles=20, proposal="optimal"))
+
+
+def test_a_mode_read_by_the_first_block_alone_matches_its_two_kalman_filters():
+    """The exact answer: ``m_0`` picks one of two Kalman filters for ``x``, later modes only follow the chain, so
+    ``p(x_t | y)`` is their mixture by ``p(m_0 | y_{0:t})``. 16 streams, per-stream errors, ``|t| < K_SIGMA``."""
+    net = first_only_net()
+    y = msp.simulate(net, frames=12, seed=11, dtype=torch.float64)["y"].clone()   # y_0 = 0.27: both modes plausible
+    y[4] = math.nan
+    values = y[:, 0].numpy()
+    means, log_w = np.zeros((2, len(values))), np.full((2, len(values)), math.log(0.5))   # per frame
+    for mode, (mean, var) in enumerate([(0.0, 0.25), (1.0, 4.0)]):
+        evidence = math.log(0.5)
+        for t, value in enumerate(values):
+            if t:
+                var += 0.04
+            if not math.isnan(value):
+                total = var + 0.09
+                evidence += -0.5 * (math.log(2 * math.pi * total) + (value - mean) ** 2 / total)
+                gain = var / total
+                mean, var = mean + gain * (value - mean), var * (1 - gain)
+            means[mode, t], log_w[mode, t] = mean, evidence
+    smc = msp.compile(net, particles=300, seed=0, rao_blackwellize=True, allocation="prior", dtype=torch.float64)
+    assert_planned(smc)
+    result = smc.run({"y": y.expand(STREAMS, *y.shape)})
+    top = log_w[:, -1].max()
+    evidence = top + math.log(np.exp(log_w[:, -1] - top).sum())
+    assert bias_sigmas(result.log_evidence - evidence) < K_SIGMA
+    weight = np.exp(log_w - log_w.max(0))
+    weight = weight / weight.sum(0)                                  # p(m_0 | y_{0:t}) (2, T)
+    error = (result.mean("x")[..., 0] - torch.as_tensor((weight * means).sum(0))).sum(1)
+    assert bias_sigmas(error) < K_SIGMA, error
 
 
 # -- full-covariance and zero noise ----------------------------------------------------------------------------------

@@ -52,16 +52,35 @@ def plan_blocks(net: DBN, structure, spaces, real_slots, constants, size: int, c
                 names.append(ref.name)
     if not all(net.nodes[name].static for name in names):
         # A configuration that changes along a particle's path: the covariance is the particle's own.
-        if not blocks[1].varies:
-            raise ModelError(f"node {names[0]!r}: the Rao-Blackwellised slice-0 block depends on it and the later "
-                             f"one does not, so each particle would carry a covariance it never indexes again: "
-                             f"the per-node engine runs it (or use proposal='optimal')")
+        if not blocks[1].varies:   # each particle keeps the covariance its slice-0 configuration gave it
+            blocks = (blocks[0], per_configuration(blocks[1]))
         for block in blocks:
             block.per_particle = True
         return blocks
     key = [ParentRef(name) for name in names]
     return tuple(plan_block(net, order, first, spaces, real_slots, constants, size, carried, key, pinned)
                  for order, first in orders)
+
+
+def per_configuration(block: GaussianBlock) -> GaussianBlock:
+    """``block`` with its shared ``A``, ``Q`` and noise factor repeated for each of its ``C`` configurations."""
+    configs = block.offsets.shape[1]
+    def stacked(matrix):
+        return np.ascontiguousarray(np.broadcast_to(matrix, (configs, *matrix.shape)))
+    config = block.config if block.config is not None else zero_configuration(block)
+    return GaussianBlock(A=stacked(block.A), offsets=block.offsets, Q=stacked(block.Q), latent=block.latent,
+                         observed=block.observed, latent_rows=block.latent_rows, observations=block.observations,
+                         config=config, size=block.size, carried=block.carried,
+                         noise_factor=stacked(block.noise_factor), pinned=block.pinned)
+
+
+def zero_configuration(block: GaussianBlock):
+    """``fn(current, previous) -> (B, P)`` zeros: the one configuration of a slice-0 block without discrete parents
+    (read off the log-weights' shape the real buffer views carry: ``(D, B, P)``)."""
+    def config(current, previous):
+        view = next(v for k, v in current.items() if isinstance(k, str) and v.dim() == 3)
+        return torch.zeros(view.shape[1:], dtype=torch.long, device=view.device)
+    return config
 
 
 def _block_nodes(net: DBN, order, spaces) -> list:

@@ -459,7 +459,7 @@ def _refuse_for_fused(net: DBN, method: str = "bootstrap") -> None:
     """What the planned kernels lack, named: gradients but with Rao-Blackwellisation (``inference/fused_gradient.py``
     replays that run). (Full-covariance and zero noise, mode-indexed weights, inputs read at ``[t-1]`` and static
     real nodes: the kernels take them; in a Gaussian block, ``block_plan.plan_block`` refuses a singular
-    observation, and ``plan_blocks`` a Rao-Blackwellised block whose slice-0 block alone reads a switching mode.)
+    observation.)
     """
     for name, node in net.nodes.items():
         if _needs_gradients(node) and method != "rao_blackwell":

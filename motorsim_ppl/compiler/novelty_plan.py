@@ -17,15 +17,14 @@ Shapes: ``H`` ``(O, D)``, ``b`` ``(O,)``, ``R`` ``(O, O)`` float64.
 """
 from __future__ import annotations
 
-import numpy as np
 import torch
 
 from ..errors import ModelError
 from ..graph import cpd as cpds
 from ..graph.dbn import DBN
-from ..inference.fused_block import GaussianBlock
 from ..inference.fused_novelty import NoveltyPlan, uniform_redraw
 from ..inference.novelty import KLNovelty, NoveltyDetector
+from .block_plan import per_configuration
 from .fused_plan import discrete_kernels
 
 METHODS = ("bootstrap", "optimal", "rao_blackwell")   # the planned engine's methods that take a detector
@@ -58,27 +57,6 @@ def carries_per_particle(kernels) -> bool:
             part.block = per_configuration(part.block) if not part.block.varies else part.block
             part.block.per_particle = True
     return True
-
-
-def per_configuration(block: GaussianBlock) -> GaussianBlock:
-    """``block`` with its shared ``A``, ``Q`` and noise factor repeated for each of its ``C`` configurations."""
-    configs = block.offsets.shape[1]
-    def stacked(matrix):
-        return np.ascontiguousarray(np.broadcast_to(matrix, (configs, *matrix.shape)))
-    config = block.config if block.config is not None else zero_configuration(block)
-    return GaussianBlock(A=stacked(block.A), offsets=block.offsets, Q=stacked(block.Q), latent=block.latent,
-                         observed=block.observed, latent_rows=block.latent_rows, observations=block.observations,
-                         config=config, size=block.size, carried=block.carried,
-                         noise_factor=stacked(block.noise_factor), pinned=block.pinned)
-
-
-def zero_configuration(block: GaussianBlock):
-    """``fn(current, previous) -> (B, P)`` zeros: the one configuration of a slice-0 block without discrete parents
-    (read off the log-weights' shape the real buffer views carry: ``(D, B, P)``)."""
-    def config(current, previous):
-        view = next(v for k, v in current.items() if isinstance(k, str) and v.dim() == 3)
-        return torch.zeros(view.shape[1:], dtype=torch.long, device=view.device)
-    return config
 
 
 def overridden_hooks(detector) -> list:
