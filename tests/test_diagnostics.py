@@ -81,6 +81,39 @@ def test_long_runs_skip_frames_without_evidence():
     assert diagnostics.long_runs(mask, observed, 3) == [[]]   # 3, (4 unobserved), 5 is a run of two
 
 
+def looped_long_runs(mask, observed, run_length):
+    """``long_runs`` frame by frame (the definition; it was the implementation until array passes replaced it)."""
+    out = []
+    for flags, seen in zip(mask.tolist(), observed.tolist()):
+        frames, current = [], []
+        for t, (flag, present) in enumerate(zip(flags, seen)):
+            if not present:
+                continue
+            if flag:
+                current.append(t)
+                continue
+            if len(current) >= run_length:
+                frames += current
+            current = []
+        if len(current) >= run_length:
+            frames += current
+        out.append(frames)
+    return out
+
+
+def test_long_runs_by_array_passes_find_the_frames_of_the_loop():
+    """Power: counting a run's frames with ``>`` instead of ``>=`` differs on 241 of these 300 cases."""
+    generator, differ = torch.Generator().manual_seed(0), 0
+    for _ in range(300):
+        streams, frames = (int(v) for v in torch.randint(1, 40, (2,), generator=generator))
+        mask = torch.rand(streams, frames, generator=generator) < float(torch.rand((), generator=generator))
+        present = 0.5 + 0.5 * float(torch.rand((), generator=generator))
+        observed = torch.rand(streams, frames, generator=generator) < present
+        run_length = int(torch.randint(1, 5, (), generator=generator))
+        differ += diagnostics.long_runs(mask, observed, run_length) != looped_long_runs(mask, observed, run_length)
+    assert differ == 0
+
+
 @pytest.mark.stat
 def test_degeneracy_warning_rates_small_version_of_the_benchmark():
     """20 + 20 runs (benchmarks/degeneracy.py runs 100 + 100): fires on misspecified data, quiet on the model's own."""

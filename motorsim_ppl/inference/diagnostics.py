@@ -42,6 +42,7 @@ import math
 import warnings
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 
 from ..errors import DegeneracyWarning
@@ -142,23 +143,19 @@ def _ranges(frames: list) -> str:
 def long_runs(mask: torch.Tensor, observed: torch.Tensor, run_length: int) -> list:
     """Frames inside runs of at least ``run_length`` flagged frames, counting only observed frames.
 
-    Frames without evidence neither extend nor break a run. ``mask``, ``observed``: ``(B, T)`` bool.
+    Frames without evidence neither extend nor break a run. ``mask``, ``observed``: ``(B, T)`` bool. A run is
+    the frames between two observed unflagged ones: its key is the count of those before it (made unique per
+    stream), and a flagged observed frame is kept when its run holds at least ``run_length`` of them (array
+    passes: a loop over 1,000 streams' frames in Python took ~5 ms a run).
     """
-    out = []
-    for flags, seen in zip(mask.tolist(), observed.tolist()):
-        frames, current = [], []
-        for t, (flag, present) in enumerate(zip(flags, seen)):
-            if not present:
-                continue
-            if flag:
-                current.append(t)
-                continue
-            if len(current) >= run_length:
-                frames += current
-            current = []
-        if len(current) >= run_length:
-            frames += current
-        out.append(frames)
+    flagged, breaks = (mask & observed).numpy(), (observed & ~mask).numpy()
+    streams, frames = flagged.shape
+    runs = np.cumsum(breaks, axis=1) + (frames + 1) * np.arange(streams)[:, None]
+    counts = np.bincount(runs[flagged], minlength=streams * (frames + 1))
+    keep = flagged & (counts[runs] >= run_length)
+    out = [[] for _ in range(streams)]
+    for stream in np.flatnonzero(keep.any(1)).tolist():
+        out[stream] = np.flatnonzero(keep[stream]).tolist()
     return out
 
 
@@ -185,6 +182,10 @@ def diagnose_traces(ess, increments, resampled, injected, ancestors, observed, n
         surprising = [row.nonzero().flatten().tolist() if int(row.sum()) >= run_length else [] for row in low]
     flagged, reasons = [], []
     for low_ess, low_evidence in zip(collapsed, surprising):
+        if not low_ess and not low_evidence:   # (most streams: nothing to sort or say)
+            flagged.append([])
+            reasons.append("")
+            continue
         frames = sorted(set(low_ess) | set(low_evidence))
         flagged.append(frames)
         words = []
