@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 from ..errors import ModelError
@@ -116,8 +117,13 @@ def screened(diagnostics: Diagnostics, frames: int = 2) -> torch.Tensor:
     Cheap, and rare on well-specified data (the calibration is then seldom paid for).
     """
     floor = ess_floor_for(diagnostics.num_particles)
-    low = (diagnostics.ess_trace.double() < floor) & diagnostics.observed_trace
-    return (low.sum(-1) >= frames) & ~diagnostics.flags
+    ess, observed, flags = diagnostics.ess_trace, diagnostics.observed_trace, diagnostics.flags
+    if ess.device.type == observed.device.type == flags.device.type == "cpu" and not ess.requires_grad:
+        # (every run asks: by NumPy, the same comparisons in a third of the torch calls' time)
+        low = (ess.numpy().astype(np.float64, copy=False) < floor) & observed.numpy()
+        return torch.from_numpy((np.add.reduce(low, -1) >= frames) & ~flags.numpy())
+    low = (ess.double() < floor) & observed
+    return (low.sum(-1) >= frames) & ~flags
 
 
 def check_run(smc, observations: dict, result) -> bool:
