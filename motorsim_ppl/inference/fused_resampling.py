@@ -317,7 +317,7 @@ class Resampling:
             needles = np.multiply(scaled.reshape(-1), 2.0 ** -bits * cdf[-1])
             # Every needle is below cdf[-1] (the points are below 1 - 2^-31), so each pick is a particle; take's
             # "clip" is the tensor path's clamp at no extra pass, should round-off ever reach the top.
-            picks = np.searchsorted(cdf, needles, side="right")
+            picks = cdf.searchsorted(needles, side="right")   # (the method: np.searchsorted's wrapper is ~1 us)
             ancestors[rank.reshape(-1)] = order.take(picks, mode="clip")
             self.distinct = count_distinct(picks)   # (``order`` is one-to-one: as many parents as picks)
             log_weights_row.fill(-math.log(num))

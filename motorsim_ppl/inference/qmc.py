@@ -309,8 +309,9 @@ def _grid_cells(values: np.ndarray, bits: int) -> np.ndarray:
     scaled *= (1 << bits) - 1
     np.rint(scaled, out=scaled)   # half to even, as torch.round
     for i in range(values.shape[0] - 1):   # (s_0 2^b + s_1) 2^b + ...
-        scaled[i] *= 1 << bits
-        scaled[i + 1] += scaled[i]
+        row = scaled[i]
+        np.multiply(row, float(1 << bits), out=row)   # (a float: an int scalar takes a slower conversion)
+        np.add(scaled[i + 1], row, out=scaled[i + 1])
     return scaled[-1].astype(np.int64)
 
 
