@@ -198,6 +198,39 @@ def squared_norm_of_arrays(work: Workspace, predicted: np.ndarray, value: np.nda
     return squared_norm
 
 
+def _inlined_sample(node, cpd, scale, dtype):
+    """``sample`` of a Kinematic or shared-gain Attractor node with one noise scale, its mean's torch calls written
+    out in one closure (the same calls in the same order, so the same bits: at one stream and 500 particles the
+    closures, lambdas and look-ups around them cost as much as the calls); ``None`` for any other CPD."""
+    if not isinstance(scale, float):
+        return None
+    if isinstance(cpd, cpds.Kinematic):
+        (state, state_lag), (control, control_lag) = ((r.name, r.lag) for r in cpd.parents[:2])
+        dt = cpd.dt
+
+        def kinematic(current, previous, noise):
+            out = current[node]
+            torch.add((previous if state_lag else current)[state], (previous if control_lag else current)[control],
+                      alpha=dt, out=out)
+            out.add_(noise[node], alpha=scale)
+
+        return kinematic
+    if isinstance(cpd, cpds.Attractor) and cpd.gain.dim() == 0:
+        (state, state_lag), (action, action_lag) = ((r.name, r.lag) for r in cpd.parents[:2])
+        gain = float(cpd.gain)
+        rows = (gain * cpd.targets.double()).t().contiguous().to(dtype)   # as ``_attractor_mean``'s
+        flat_action, flat_node = (action, "flat"), (node, "flat")
+
+        def attractor(current, previous, noise):
+            torch.index_select(rows, 1, (previous if action_lag else current)[flat_action], out=current[flat_node])
+            out = current[node]
+            out.add_((previous if state_lag else current)[state], alpha=-gain)
+            out.add_(noise[node], alpha=scale)
+
+        return attractor
+    return None
+
+
 def real_kernels(node, cpd, spaces, constants, dtype=torch.float32, observed=True):
     """``(sample_fn, log_prob_fn, constant)`` of a real node: mean plus scaled noise, diagonal Gaussian density.
 
@@ -221,6 +254,7 @@ def real_kernels(node, cpd, spaces, constants, dtype=torch.float32, observed=Tru
         else:
             out.addcmul_(_gathered(scale[1], scale[0](current, previous)), noise[node])
 
+    sample = _inlined_sample(node, cpd, scale, dtype) or sample
     direct = None
     if isinstance(scale, float):
         constant = -dim * (math.log(scale) + half_log_two_pi)
