@@ -306,14 +306,11 @@ def test_an_observation_with_a_singular_covariance_given_the_previous_slice_stay
 
 
 @pytest.mark.parametrize("options", [dict(rao_blackwellize=True), dict(proposal="optimal")])
-def test_novelty_with_a_varying_block_runs_planned_rao_blackwellised_only(options):
-    """(Was: stays on the per-node engine, both methods.) Rao-Blackwellised, a detector plans the block per particle
-    (tests/test_novelty_varying.py); the optimal proposal's varying block still runs on the per-node engine."""
+def test_novelty_with_a_varying_block_runs_planned(options):
+    """(Was: stays on the per-node engine.) Rao-Blackwellised, a detector plans the block per particle; with the
+    optimal proposal an injected particle is drawn at once (tests/test_novelty_varying.py)."""
     smc = msp.compile(per_action_reaching(), particles=50, novelty=KLNovelty(), **options)
-    if options.get("rao_blackwellize"):
-        assert_planned(smc)
-    else:
-        assert isinstance(smc.engine, SMCEngine) and "per-node engine" in repr(smc)
+    assert_planned(smc)
     z = msp.simulate(per_action_reaching(), frames=8, seed=2, dtype=torch.float64)["z"]
     assert torch.isfinite(smc.run({"z": z}).log_evidence).all()
     assert_planned(msp.compile(reaching.build(demonstrators.layout(3)), particles=50, novelty=KLNovelty(), **options))

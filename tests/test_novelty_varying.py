@@ -7,7 +7,9 @@ Gaussian over the states becomes ``N_x`` itself (``fused_novelty.place_gaussians
 (``novelty._place_states``). Neither engine draws a number to place a Gaussian, and both thin and redraw alike,
 so in float64 at one seed they give the same filter, injections included: held to 1e-9, the per-node engine
 being the reference. The commit that planned it records the figure of injected particles that keep their
-host's covariance instead of ``N_x``'s.
+host's covariance instead of ``N_x``'s. With the optimal proposal (``fused_novelty.draw_injected``) an injected
+particle is drawn from its Gaussian at once and the draw after resampling leaves it alone: the same law, other
+numbers, so it is held to the per-node engine within Monte Carlo error.
 """
 from __future__ import annotations
 
@@ -85,6 +87,48 @@ def test_online_steps_give_the_bits_of_a_run():
     assert torch.equal(state.log_evidence, planned.run({"z": z}).log_evidence)
 
 
-def test_the_optimal_proposal_with_a_varying_block_and_a_detector_stays_on_the_per_node_engine():
-    smc = msp.compile(per_goal_reaching(), particles=50, novelty=novelty.KLNovelty(), proposal="optimal")
-    assert isinstance(smc.engine, SMCEngine) and "per-node engine" in repr(smc)
+# -- the optimal proposal: injected particles drawn at once, in law the per-node engine's ---------------------------
+def per_stream(result, clips):
+    """Per-stream statistics ``(B,)``: log-evidence, mean p(final goal) over the last 10 frames, injections."""
+    final = torch.tensor([c.final_goal for c in clips])
+    marginal = result.marginal("i")
+    last = marginal[:, -10:].gather(2, final.view(-1, 1, 1).expand(-1, 10, 1))[..., 0].mean(1)
+    return {"log_evidence": result.log_evidence.double(), "final_goal": last.double(),
+            "injections": result.diagnostics.injected.double().sum(-1),
+            "mean_x": result.mean("x").double().sum((1, 2))}
+
+
+def optimal_engines_agree(detector, qmc: bool, count=48, sigmas=4.0) -> dict:
+    """Planned and per-node engines on the same feints; per statistic, the paired difference across streams within
+    ``sigmas`` standard errors of its own spread (Monte Carlo and clip variability)."""
+    targets, clips = demonstrators.clip_set(3, count, True, seed=31, frames=40)
+    z = torch.stack([c.z for c in clips])
+    net = per_goal_reaching(targets)
+    options = dict(particles=200, proposal="optimal", qmc=qmc, novelty=detector)
+    planned = msp.compile(net, seed=0, **options)
+    reference = msp.compile(net, seed=1, backend="generic", **options)
+    assert isinstance(planned.engine, FusedEngine) and "per-node" not in repr(planned), repr(planned)
+    assert planned.engine.novelty_plan.blocks is not None and isinstance(reference.engine, SMCEngine)
+    ours, theirs = per_stream(planned.run({"z": z}), clips), per_stream(reference.run({"z": z}), clips)
+    report = {}
+    for name in ours:
+        difference = ours[name] - theirs[name]
+        error = float(difference.std()) / math.sqrt(count)
+        report[name] = (float(difference.mean()), error, float(ours[name].mean()))
+        assert abs(float(difference.mean())) <= sigmas * max(error, 1e-12), (name, report)
+    return report
+
+
+@pytest.mark.stat
+@pytest.mark.filterwarnings("ignore::motorsim_ppl.errors.DegeneracyWarning")
+@pytest.mark.parametrize("qmc", [True, False])
+def test_the_optimal_proposal_injects_in_law_as_the_per_node_engine(qmc):
+    """A detector forced to replace half the particles every other frame with mass 0.5 (so the injection law
+    weighs in every statistic: at mass 0.05 neither deliberate break below was seen), and the calibrated
+    KLNovelty, on 48 feints. Power: dropping ``sum w P'`` from the injected ``N_x`` puts the log-evidence 6.4
+    standard errors off (SQMC and i.i.d.); leaving the injected particles in their configuration, so the draw
+    after resampling adds ``N(0, P')`` a second time, 4.9 (SQMC) and 4.7 (i.i.d., the mean of ``x``)."""
+    heavy = optimal_engines_agree(novelty.KLNovelty(threshold=-math.inf, fraction=0.5, refractory=1, mass=0.5), qmc)
+    assert heavy["injections"][2] == 20
+    calibrated = optimal_engines_agree(novelty.KLNovelty(), qmc)
+    assert calibrated["injections"][2] > 0.5

@@ -72,9 +72,11 @@ def plan_novelty(net: DBN, detector, program, kernels, device: str = "cpu") -> N
     threshold = detector.threshold_for(program)
     hooks = bool(overridden_hooks(detector))
     blocks = [part.block for part in (kernels.first, kernels.step) if part.block is not None]
-    per_particle = any(block.varies for block in blocks) or (hooks and bool(blocks))
+    varies = any(block.varies for block in blocks)
+    optimal_varying = varies and kernels.method == "optimal" and not hooks   # (``fused_novelty.draw_injected``)
+    per_particle = (varies or (hooks and bool(blocks))) and not optimal_varying
     if per_particle and (kernels.method != "rao_blackwell" or not carries_per_particle(kernels)):
-        return None   # the optimal proposal's varying block draws one covariance per configuration
+        return None   # the optimal proposal's draw takes no Gaussian a hook returns
     offsets, start = {}, 0
     for name in binding.states:
         a, b = kernels.real_slots[name]
@@ -88,10 +90,12 @@ def plan_novelty(net: DBN, detector, program, kernels, device: str = "cpu") -> N
     matrix, offset, noise, observed = observation
     if hooks and device != "cpu":   # the hooks run the per-node CPDs, on the CPU
         return None
-    fast = type(detector).score is KLNovelty.score and not hooks and not per_particle
+    fast = type(detector).score is KLNovelty.score and not hooks and not per_particle and not optimal_varying
     plan = NoveltyPlan(detector, threshold, torch.tensor(rows, dtype=torch.long, device=device), matrix, offset,
                        noise, observed, redraws, fast=fast, rao_blackwell=kernels.method == "rao_blackwell",
                        optimal=kernels.method == "optimal", per_particle=per_particle)
+    if optimal_varying:
+        plan.blocks = (kernels.first.block, kernels.step.block)
     if hooks:   # (inference/fused_hooks.py) the detector's own apply/belief, on the buffers viewed as particles
         plan.hooks, plan.program, plan.kernels = True, program, kernels
     return plan

@@ -426,6 +426,8 @@ class FusedEngine:
         buffers.summarise(slabs, row, current, weights)
         if self.novelty_plan.per_particle:   # the injected particles' covariances changed (``place_gaussians``)
             particle_spread(buffers, weights, slabs.shared_cov[row])
+        elif self.novelty_plan.blocks is not None:   # (the optimal proposal's varying block: ``draw_injected``)
+            mixture_covariance(buffers.posterior, buffers.block_configs, weights, slabs.shared_cov[row])
         return weights, buffers.square_sum(weights)
 
     def with_inputs(self, buffers, previous_real, data) -> torch.Tensor:

@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -72,6 +72,9 @@ class NoveltyPlan:
     # covariance ``(B, P, E, E)`` (``GaussianBlock.per_particle``), the belief reads it per particle, and an
     # injected particle's Gaussian becomes ``N_x`` itself, as on the per-node engine (``place_gaussians``).
     per_particle: bool = False
+    # The optimal proposal with a varying block: each particle's posterior is its configuration's, and an injected
+    # particle is drawn from its Gaussian at once (``draw_injected``); the two slices' blocks, else ``None``.
+    blocks: tuple | None = None
     # A detector overriding ``apply`` / ``belief`` (bootstrap; ``fused_hooks.py``): the per-node program it reads
     # and the ``FusedProgram`` whose slots view the buffers as its particles.
     hooks: bool = False
@@ -147,9 +150,12 @@ def novelty_step(plan: NoveltyPlan, buffers, t: int, data, log_weights, previous
     count = detector.injected_count(num)
     track.hosts = None
     if fired:
+        block = None if plan.blocks is None else plan.blocks[0 if t == 0 else 1]
+        # (the optimal proposal's varying block, keyword-only: a shared block takes ``draw_states``)
+        varying = {"block": block} if block is not None and block.varies else {}
         track.hosts = inject(plan, buffers, state_means(plan, real).double(), log_weights, weights,
                              torch.as_tensor(fire).reshape(-1).to(log_weights.device), count,
-                             detector.injected_mass(), generator)
+                             detector.injected_mass(), generator, **varying)
     track.memory, records = detector.conclude(memory, score, fire, since, t, count, fired)
     track.scores.append(score)
     track.fired.append(fire)
@@ -189,6 +195,8 @@ def shared_cov(plan: NoveltyPlan, buffers) -> np.ndarray:
     block_cov = buffers.cov if plan.rao_blackwell else None
     if plan.optimal and getattr(buffers, "posterior", None) is not None:
         block_cov = buffers.posterior.posterior
+        if plan.blocks is not None and buffers.block_configs is not None:   # each particle's configuration's
+            block_cov = configuration_posterior(buffers)
     if block_cov is None:
         return plan.noise_np[None]
     cached = plan.covariances.get(id(block_cov))
@@ -197,6 +205,8 @@ def shared_cov(plan: NoveltyPlan, buffers) -> np.ndarray:
     rows = plan.state_rows_np
     state_cov = block_cov[..., rows, :][..., rows]                 # (B or 1, [P,] D, D): per particle, or shared
     V = plan.matrix_np @ state_cov @ plan.matrix_np.T + plan.noise_np
+    if block_cov.ndim == 4:   # per particle: a new array every frame, never repeated (and large): no memo
+        return V
     if len(plan.covariances) >= 4096:
         plan.covariances.clear()
     plan.covariances[id(block_cov)] = (block_cov, V)
@@ -347,7 +357,7 @@ def thinned(weights, count: int, generator) -> torch.Tensor:
 
 
 def inject(plan: NoveltyPlan, buffers, means, log_weights, weights, fire, count: int, mass: float,
-           generator) -> torch.Tensor:
+           generator, *, block=None) -> torch.Tensor:
     """Replace ``count`` particles of the streams in ``fire`` by draws from ``p(i | c_t) N_x``, in place on
     the current buffers and ``log_weights``; the host of every particle ``(B, P)``."""
     streams, num = log_weights.shape
@@ -355,6 +365,7 @@ def inject(plan: NoveltyPlan, buffers, means, log_weights, weights, fire, count:
     hosts = torch.cat([thinned(weights, kept, generator), thinned(weights, count, generator)], 1)
     hosts = torch.where(fire.unsqueeze(-1), hosts, torch.arange(num, device=device).expand(streams, num))
     state_mean, state_spread = between_moments(means, weights)                # (B, D), (B, D, D)
+    posterior = configuration_posterior(buffers) if block is not None else None   # before the gather
     real, discrete = buffers.real[buffers.index[0]], buffers.discrete[buffers.index[1]]
     real.copy_(torch.gather(real, 2, hosts.expand(real.shape[0], streams, num)))
     if discrete.shape[0]:
@@ -362,6 +373,9 @@ def inject(plan: NoveltyPlan, buffers, means, log_weights, weights, fire, count:
     redraw_actions(plan, buffers, fire, kept, generator)
     if plan.per_particle:
         place_gaussians(plan, buffers, real, hosts, fire, kept, weights, state_mean, state_spread)
+    elif block is not None:
+        draw_injected(plan, buffers, block, posterior, real, hosts, fire, kept, weights, state_mean, state_spread,
+                      generator)
     else:
         draw_states(plan, real, fire, kept, count, state_mean, state_spread, generator)
     injected = torch.cat([torch.full((streams, kept), math.log((1 - mass) / kept), dtype=torch.float64,
@@ -402,6 +416,65 @@ def place_gaussians(plan: NoveltyPlan, buffers, real, hosts, fire, kept: int, we
     means = real[:, :, kept:]
     new = torch.where(fire[None, :, None], state_mean.t().unsqueeze(-1).to(real.dtype), means[plan.state_rows])
     means.index_copy_(0, plan.state_rows, new)
+
+
+def configuration_posterior(buffers) -> np.ndarray:
+    """Each particle's posterior covariance ``(B, P, E, E)``: its configuration's (``buffers.block_configs``) of the
+    varying block's ``(B or 1, C, E, E)``."""
+    posterior, configs = buffers.posterior.posterior, buffers.block_configs.cpu().numpy()
+    posterior = np.broadcast_to(posterior, (configs.shape[0], *posterior.shape[1:]))
+    return np.take_along_axis(posterior, configs[:, :, None, None], 1)
+
+
+def draw_injected(plan: NoveltyPlan, buffers, block, posterior, real, hosts, fire, kept: int, weights, state_mean,
+                  state_spread, generator) -> None:
+    """The optimal proposal with a varying block: an injected particle's Gaussian is the per-node engine's
+    (``novelty._place_states``): over the states ``N_x = (mu, S + sum w P'_states)``, over the block's other rows
+    its host's posterior, uncorrelated with the states. It is drawn at once, every latent row of the block, and
+    given a configuration ``C`` past the block's, whose posterior and draw factor are zero (``BlockFrame`` copied
+    with them appended): the draw after resampling then adds nothing to it or its offspring, whose state law is
+    ``N_x`` as on the per-node engine (where offspring draw apart; here they share the point).
+    ``posterior`` ``(B, P, E, E)``: each particle's before the injection."""
+    rows = plan.state_rows_np
+    within = np.einsum("bp,bpij->bij", weights.double().cpu().numpy(), posterior[:, :, rows][:, :, :, rows])
+    state_cov = state_spread.cpu().numpy() + within
+    hosts_np, fired_np = hosts.cpu().numpy(), np.flatnonzero(fire.cpu().numpy())
+    fired = torch.as_tensor(fired_np, device=real.device)
+    cov = np.take_along_axis(posterior, hosts_np[:, :, None, None], 1)[fired_np, kept:]  # (F, M, E, E)
+    cov[:, :, rows, :] = 0.0
+    cov[:, :, :, rows] = 0.0
+    cov[:, :, rows[:, None], rows[None, :]] = state_cov[fired_np, None]
+    latent = np.asarray(block.latent_rows)
+    mean = real[latent][:, fired, kept:].double().permute(1, 2, 0).clone()             # (F, M, n_l)
+    mean[..., _positions(latent, rows)] = \
+        state_mean[fired].unsqueeze(1).to(mean.dtype)
+    draw = sample_gaussian(mean, torch.from_numpy(np.ascontiguousarray(cov[:, :, latent][:, :, :, latent])),
+                           generator)
+    target = real[:, fired]
+    target[latent, :, kept:] = draw.permute(2, 0, 1).to(real.dtype)
+    real[:, fired] = target
+    configs = torch.gather(buffers.block_configs, 1, hosts)
+    extra = buffers.posterior.posterior.shape[1]
+    configs[fired, kept:] = extra
+    buffers.block_configs = configs
+    buffers.posterior = with_zero_configuration(buffers.posterior)
+
+
+def _positions(latent: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """The positions in ``latent`` (buffer rows) of the buffer rows ``rows``."""
+    where = {int(row): i for i, row in enumerate(latent)}
+    return np.asarray([where[int(row)] for row in rows], dtype=np.int64)
+
+
+def with_zero_configuration(frame):
+    """``frame`` (a varying block's ``BlockFrame``) with one configuration appended whose posterior and draw factor
+    are zero: a particle in it is a point the draw leaves alone."""
+    def appended(array, module):
+        zeros = module.zeros_like(array[:, :1])
+        return module.concatenate([array, zeros], 1) if module is np else torch.cat([array, zeros], 1)
+    return replace(frame, posterior=appended(frame.posterior, np),
+                   posterior_tensor=appended(frame.posterior_tensor, torch),
+                   draw_factor=None if frame.draw_factor is None else appended(frame.draw_factor, torch))
 
 
 def particle_spread(buffers, weights, out: torch.Tensor) -> None:
