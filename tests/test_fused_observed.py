@@ -88,12 +88,15 @@ def test_a_transition_that_reads_the_last_observation_runs_planned_and_matches_t
     assert "o" not in result.marginals   # observed: given, not summarised
 
 
-def test_an_autoregressive_emission_runs_planned_and_matches_the_kalman_filter():
+@pytest.mark.parametrize("proposal", ["bootstrap", "optimal"])
+def test_an_autoregressive_emission_runs_planned_and_matches_the_kalman_filter(proposal):
+    """y_6 missing: the bootstrap draws it from its CPD, the optimal proposal's block draws it with x_6; y_7 reads
+    the draw either way."""
     net = autoregressive_emission()
     y = msp.simulate(net, 15, seed=4, dtype=torch.float64)["y"].clone()
-    y[6] = math.nan   # y_6 missing: y_7 reads a draw of it
+    y[6] = math.nan
     means, log_evidence = kalman_on_x_and_y(y[:, 0].numpy())
-    smc = msp.compile(net, particles=1000, seed=0, proposal="bootstrap")
+    smc = msp.compile(net, particles=1000, seed=0, proposal=proposal)
     assert_planned(smc)
     result = smc.run({"y": y.expand(STREAMS, *y.shape)})
     error = (result.mean("x")[..., 0] - torch.as_tensor(means)).sum(1)
@@ -122,18 +125,3 @@ def test_a_gaussian_block_with_an_observed_parent_runs_planned():
     smc = msp.compile(autoregressive_emission(), particles=50)
     assert_planned(smc)
     assert smc.method == "optimal"   # what best_method picks here
-
-
-def test_the_optimal_proposal_with_an_autoregressive_emission_matches_the_kalman_filter():
-    net = autoregressive_emission()
-    y = msp.simulate(net, 15, seed=4, dtype=torch.float64)["y"].clone()
-    y[6] = math.nan   # y_6 missing: the block draws it with x_6, and y_7 reads the draw
-    means, log_evidence = kalman_on_x_and_y(y[:, 0].numpy())
-    smc = msp.compile(net, particles=1000, seed=0, proposal="optimal")
-    assert_planned(smc)
-    result = smc.run({"y": y.expand(STREAMS, *y.shape)})
-    error = (result.mean("x")[..., 0] - torch.as_tensor(means)).sum(1)
-    assert bias_sigmas(error) < K_SIGMA, error
-    assert bias_sigmas(result.log_evidence - log_evidence) < K_SIGMA, result.log_evidence - log_evidence
-    for frame in (6, 7):   # the missing frame and the one that reads it
-        assert bias_sigmas(result.mean("x")[:, frame, 0] - float(means[frame])) < K_SIGMA, frame
