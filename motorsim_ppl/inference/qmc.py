@@ -269,21 +269,10 @@ def _hilbert_table_array(dim: int, bits: int) -> np.ndarray:
 def _grid_index(values: np.ndarray, bits: int) -> np.ndarray:
     """``hilbert_index`` in NumPy on finite ``(d, B, P)`` values: ``(B, P)`` int64, the same bits."""
     dim = values.shape[0]
-    values = values.astype(np.float64)
-    low, high = values.min(-1, keepdims=True), values.max(-1, keepdims=True)
-    span = high - low
-    span += span == 0   # hilbert_index's where(span > 0, span, 1), for finite values (x + 0.0 is x)
-    values -= low
-    values /= span
-    values *= (1 << bits) - 1
-    scaled = np.rint(values, out=values).astype(np.int64)   # rint: half to even, as torch.round
     if dim * bits > TABLE_BITS:
+        scaled = _grid_coordinates(values, bits).astype(np.int64)
         return _hilbert_from_grid(torch.from_numpy(np.moveaxis(scaled, 0, -1)), bits).numpy()
-    cell = scaled[0]
-    for i in range(1, dim):
-        cell = (cell << bits) | scaled[i]
-    return _hilbert_table_array(dim, bits).take(cell)
-
+    return _hilbert_table_array(dim, bits).take(_grid_cells(values, bits))
 
 
 # The smallest positive double: a span of 0 (a stream with no spread) becomes it, so (x - low) / span is 0 / tiny = 0,
@@ -291,13 +280,12 @@ def _grid_index(values: np.ndarray, bits: int) -> np.ndarray:
 _TINY = np.nextafter(0.0, 1.0)
 
 
-def _grid_cells(values: np.ndarray, bits: int) -> np.ndarray:
-    """The row-major grid cell ``(B, P)`` int64 of finite ``(d, B, P)`` values on ``hilbert_index``'s grid: the
-    same scaling, the same bits (``_grid_index`` before its lookup), in fewer passes. ``d * bits <= TABLE_BITS``.
+def _grid_coordinates(values: np.ndarray, bits: int) -> np.ndarray:
+    """``hilbert_index``'s grid coordinates of finite ``(d, B, P)`` values: a float64 copy ``(d, B, P)``, each
+    coordinate scaled to its stream's range and rounded to an integer in ``[0, 2^bits)``.
 
     One float64 copy first (the engine's rows are often float32, and a ufunc that casts as it goes runs NumPy's
-    buffered loop, ~4 us on these sizes instead of ~1), then everything in place on it: the coordinates are
-    rounded and combined there by Horner's rule (integers below ``2^20``: exact) and the cell cast at the end.
+    buffered loop, ~4 us on these sizes instead of ~1), then everything in place on it.
     """
     scaled = values.astype(np.float64)
     low = np.minimum.reduce(scaled, axis=-1, keepdims=True)
@@ -307,7 +295,14 @@ def _grid_cells(values: np.ndarray, bits: int) -> np.ndarray:
     scaled -= low
     scaled /= span
     scaled *= (1 << bits) - 1
-    np.rint(scaled, out=scaled)   # half to even, as torch.round
+    return np.rint(scaled, out=scaled)   # half to even, as torch.round
+
+
+def _grid_cells(values: np.ndarray, bits: int) -> np.ndarray:
+    """The row-major grid cell ``(B, P)`` int64 of finite ``(d, B, P)`` values on ``hilbert_index``'s grid
+    (``_grid_coordinates``), combined in place by Horner's rule (integers below ``2^TABLE_BITS``: exact in
+    float64) and cast at the end. ``d * bits <= TABLE_BITS``."""
+    scaled = _grid_coordinates(values, bits)
     for i in range(values.shape[0] - 1):   # (s_0 2^b + s_1) 2^b + ...
         row = scaled[i]
         np.multiply(row, float(1 << bits), out=row)   # (a float: an int scalar takes a slower conversion)
