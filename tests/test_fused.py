@@ -23,7 +23,6 @@ import motorsim_ppl as msp
 from motorsim_ppl import cpd
 from motorsim_ppl.inference import fused_buffers
 from motorsim_ppl.inference.fused import FusedEngine
-from motorsim_ppl.inference.smc import SMCEngine
 from motorsim_ppl.models import demonstrators, reaching
 
 K_SIGMA = 4.0   # one-sided, on the mean of 12 paired differences
@@ -183,9 +182,11 @@ def test_bad_observations_and_unsupported_options_raise():
     with pytest.raises(msp.ModelError, match="'z'"):
         smc.step(smc.init(), {"z": torch.zeros(3)})
     assert isinstance(smc.engine, FusedEngine)
-    # Options the kernels lack run on the per-node engine, with the same method name.
-    other = msp.compile(net, particles=50, proposal="bootstrap", dtype=torch.float16)   # half-precision values
-    assert isinstance(other.engine, SMCEngine) and other.method == "bootstrap"
+    # Half precision is refused on both engines, naming the fix (it used to run on the per-node engine).
+    for dtype in (torch.float16, torch.bfloat16):
+        for backend in (None, "generic"):
+            with pytest.raises(msp.ModelError, match=r"half precision.*use dtype=torch.float32"):
+                msp.compile(net, particles=50, proposal="bootstrap", dtype=dtype, backend=backend)
     sqmc = msp.compile(net, particles=50, proposal="bootstrap", qmc=True)   # SQMC for the bootstrap: planned
     assert isinstance(sqmc.engine, FusedEngine) and sqmc.engine.sqmc_moves and sqmc.method == "bootstrap"
     with pytest.raises(msp.ModelError, match="backend"):

@@ -195,6 +195,19 @@ def resolve_device(device) -> str:
     return f"cuda:{index}"
 
 
+def check_dtype(dtype) -> None:
+    """``ModelError`` unless ``dtype`` is float32 or float64, on every engine.
+
+    Half precision (float16, bfloat16) rounds a state's small increments away: a random walk at 100 with steps
+    of 0.01 moves in float16 by 0 or 0.0625 (its spacing there), so the filter tracks another model and its
+    evidence is off by nats, not Monte Carlo error. No kernel is written for it, and none should be.
+    """
+    if dtype not in (torch.float32, torch.float64):
+        raise ModelError(f"dtype={dtype}: particles are float32 (the default) or float64; half precision "
+                         f"(float16, bfloat16) rounds a state's small increments away (x + dt u), so the filter "
+                         f"would be silently wrong; use dtype=torch.float32 (the evidence is float64 either way)")
+
+
 def exact_bank_choice(net: DBN, particles: int):
     """The exact Kalman bank when it fits the default compile, else ``(None, reason)``.
 
@@ -300,6 +313,7 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
     if allocation not in ("stratified", "prior"):
         raise ModelError(f"allocation must be 'stratified' or 'prior', got {allocation!r}")
     device = resolve_device(device)
+    check_dtype(dtype)
     check_kernels(kernels)
     net.validate()
     if kernels == "numba":
@@ -399,8 +413,6 @@ def jit_option_refusal(options: dict) -> str | None:
     if asked:
         return (f"kernels='numba' runs its filters with systematic resampling; it does not cover "
                 f"{', '.join(asked)}: compile with kernels='torch'")
-    if options["dtype"] not in (torch.float32, torch.float64):
-        return f"kernels='numba' runs float32 or float64 particles, not dtype={options['dtype']}"
     if options["device"] != "cpu":
         return (f"kernels='numba' runs on the CPU; device={options['device']!r} runs with kernels='torch' (the "
                 f"planned torch kernels run there)")
@@ -413,7 +425,8 @@ def kernel_refusal(net: DBN, method: str, options: dict) -> str | None:
     The kernels cover the bootstrap, optimal and Rao-Blackwellised filters over Table/Persist/Sticky/
     Gaussian/LinearGaussian/Attractor/Kinematic nodes with any noise (diagonal, full, zero), input nodes
     (read at [t] by a block), any resampling scheme of ``inference/resampling.py``, ``preserve``, SQMC, novelty
-    detectors (``novelty_plan.novelty_refusal``), float32 or float64 values and either ``on_collapse``; anything
+    detectors (``novelty_plan.novelty_refusal``), float32 or float64 values (``check_dtype`` refuses any other, on
+    both engines) and either ``on_collapse``; anything
     else runs on the per-node engine (``smc.py``). docs/engine.md tabulates every condition that falls back, and
     where it is decided.
     """
@@ -421,7 +434,6 @@ def kernel_refusal(net: DBN, method: str, options: dict) -> str | None:
         return f"method {method!r}"
     kernels = "bootstrap" if method == "proposal" else method   # a user proposal runs on the bootstrap kernels
     asked = {"novelty": options["novelty"] is not None and novelty_refusal(options["novelty"], kernels) is not None,
-             "dtype": options["dtype"] not in (torch.float32, torch.float64),
              # The replay of a differentiated run (inference/fused_gradient.py) knows ancestors and 1 / P weights.
              "gradients": (options["novelty"] is not None or options["preserve"] is not None
                            or options["on_collapse"] != "raise") and any(map(_needs_gradients, net.nodes.values()))}
