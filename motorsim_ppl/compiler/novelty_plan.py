@@ -4,11 +4,12 @@ The detector's ``Binding`` (``inference/belief.bind``: which actions are redrawn
 nodes are the state, which observed nodes measure it) is read off the per-node program, so
 names and errors are the same on both engines; this module turns it into buffer rows, the
 observation model's matrices ``z = H x + b + N(0, R)`` and one flat-CDF redraw kernel per
-action (``fused_plan.discrete_kernels`` on its slice-0 CPD). What it cannot write that way
-(an observation with a parent outside the state nodes, a non-linear observation model, a
-detector that overrides the engine hooks ``apply`` or ``belief`` with the optimal proposal) is named by
-``novelty_refusal``, and the per-node engine runs it; so does the optimal proposal with a Gaussian block whose
-covariance differs across discrete configurations (``GaussianBlock.varies``). Rao-Blackwellised, such a block,
+action (``fused_plan.discrete_kernels`` on its slice-0 CPD). What it cannot write that way (an observation
+with a parent outside the state nodes or a lagged one, a non-linear observation model, a redraw CPD other than
+``Table``/``Sticky``) runs the detector's own ``apply`` on the buffers viewed as particles, as a detector that
+overrides the engine hooks ``apply`` or ``belief`` does (``inference/fused_hooks.py``); with the optimal proposal
+both are refused (``novelty_refusal``, ``plan_novelty``) and the per-node engine runs them. Rao-Blackwellised, a
+Gaussian block whose covariance differs across discrete configurations (``GaussianBlock.varies``),
 and any block under a hooked detector, is planned ``per_particle`` (``carries_per_particle``): an injected
 particle's Gaussian is ``N_x``, its own, or what a hook returns, as on the per-node engine
 (``fused_novelty.place_gaussians``, ``fused_hooks.write_back``).
@@ -66,17 +67,17 @@ def overridden_hooks(detector) -> list:
 
 def plan_novelty(net: DBN, detector, program, kernels, device: str = "cpu") -> NoveltyPlan | None:
     """The ``NoveltyPlan`` of ``detector`` on the ``FusedProgram`` ``kernels`` (``program``: the per-node
-    ``SlicePrograms``, read for the binding), or ``None`` when its observation model or redraws have no
-    planned form. Bad node names raise ``ModelError`` as on the per-node engine."""
+    ``SlicePrograms``, read for the binding), or ``None`` when it cannot run on them. Bad node names raise
+    ``ModelError`` as on the per-node engine.
+
+    What the planned detector cannot write as matrices and flat CDFs -- an observation of the state that reads
+    another parent, a lagged one or has no ``linear_form`` (``Fn``), an action whose redraw CPD is not
+    ``Table``/``Sticky`` -- runs the detector's own ``apply`` on the buffers viewed as particles, as a detector
+    with its own hooks does (``inference/fused_hooks.py``): the per-node engine's code on the planned state."""
     binding = detector.binding(program)
     threshold = detector.threshold_for(program)
     hooks = bool(overridden_hooks(detector))
     blocks = [part.block for part in (kernels.first, kernels.step) if part.block is not None]
-    varies = any(block.varies for block in blocks)
-    optimal_varying = varies and kernels.method == "optimal" and not hooks   # (``fused_novelty.draw_injected``)
-    per_particle = (varies or (hooks and bool(blocks))) and not optimal_varying
-    if per_particle and (kernels.method != "rao_blackwell" or not carries_per_particle(kernels)):
-        return None   # the optimal proposal's draw takes no Gaussian a hook returns
     offsets, start = {}, 0
     for name in binding.states:
         a, b = kernels.real_slots[name]
@@ -85,20 +86,39 @@ def plan_novelty(net: DBN, detector, program, kernels, device: str = "cpu") -> N
     with torch.device(device):
         observation = observation_model(net, binding, offsets, start)
         redraws = action_redraws(net, binding, kernels)
-    if observation is None or redraws is None:
-        return None
-    matrix, offset, noise, observed = observation
+    unplanned = observation is None or redraws is None   # (then the hooks path runs the per-node code)
+    if unplanned and blocks and any(ref.lag for _, cpd in binding.observations for ref in cpd.parents):
+        return None   # a block's observed node reading a [t-1] parent: the planned block does not give the
+        # per-node engine's filter there even without a detector (docs/engine.md), so the per-node engine runs it
+    hooks = hooks or unplanned
+    varies = any(block.varies for block in blocks)
+    optimal_varying = varies and kernels.method == "optimal" and not hooks   # (``fused_novelty.draw_injected``)
+    per_particle = (varies or (hooks and bool(blocks))) and not optimal_varying
+    if per_particle and (kernels.method != "rao_blackwell" or not carries_per_particle(kernels)):
+        return None   # the optimal proposal's draw takes no Gaussian a hook returns
     if hooks and device != "cpu":   # the hooks run the per-node CPDs, on the CPU
         return None
+    if unplanned:
+        observation = unplanned_observations(net, binding, start)
+    matrix, offset, noise, observed = observation
     fast = type(detector).score is KLNovelty.score and not hooks and not per_particle and not optimal_varying
     plan = NoveltyPlan(detector, threshold, torch.tensor(rows, dtype=torch.long, device=device), matrix, offset,
-                       noise, observed, redraws, fast=fast, rao_blackwell=kernels.method == "rao_blackwell",
+                       noise, observed, redraws or [], fast=fast, rao_blackwell=kernels.method == "rao_blackwell",
                        optimal=kernels.method == "optimal", per_particle=per_particle)
     if optimal_varying:
         plan.blocks = (kernels.first.block, kernels.step.block)
     if hooks:   # (inference/fused_hooks.py) the detector's own apply/belief, on the buffers viewed as particles
         plan.hooks, plan.program, plan.kernels = True, program, kernels
     return plan
+
+
+def unplanned_observations(net: DBN, binding, size: int):
+    """``(H, b, R, [(name, dim)])`` placeholders (zeros) for an observation model without a planned form: the hooks
+    path reads only the names and dimensions (``fused_hooks.frame_of``)."""
+    observed = [(name, net.nodes[name].space.dim) for name, _ in binding.observations]
+    dim = sum(d for _, d in observed)
+    zeros = torch.zeros(dim, size, dtype=torch.float64), torch.zeros(dim, dtype=torch.float64)
+    return zeros[0], zeros[1], torch.zeros(dim, dim, dtype=torch.float64), observed
 
 
 def observation_model(net: DBN, binding, offsets: dict, size: int):
