@@ -39,6 +39,7 @@ from ..inference.smc import SMCEngine
 from .exact import exact as exact_engine
 from .fused_plan import build_program
 from .fused_proposal import attach_proposal
+from .fused_replay import needs_gradients
 from .jit_plan import build_jit_program
 from .novelty_plan import novelty_refusal, plan_novelty
 from .planning import (  # noqa: F401
@@ -468,28 +469,19 @@ def _since(started: float) -> float:
 
 
 def _refuse_for_fused(net: DBN, method: str = "bootstrap") -> None:
-    """What the planned kernels lack, named: gradients but with Rao-Blackwellisation (``inference/fused_gradient.py``
-    replays that run). (Full-covariance and zero noise, mode-indexed weights, inputs read at ``[t-1]`` and static
-    real nodes: the kernels take them; in a Gaussian block, ``block_plan.plan_block`` refuses a singular
-    observation.)
+    """What the planned kernels lack, named: gradients but with the bootstrap or Rao-Blackwellised kernels
+    (``inference/fused_gradient.py`` replays those runs). (Full-covariance and zero noise, mode-indexed weights,
+    inputs read at ``[t-1]`` and static real nodes: the kernels take them; in a Gaussian block,
+    ``block_plan.plan_block`` refuses a singular observation.)
     """
     for name, node in net.nodes.items():
-        if _needs_gradients(node) and method != "rao_blackwell":
+        if _needs_gradients(node) and method not in ("bootstrap", "rao_blackwell"):
             raise ModelError(f"node {name!r} has parameters that require gradients (msp.fit(engine='smc')): the "
-                             f"planned kernels differentiate the Rao-Blackwellised filter (a replay of the run); "
-                             f"the per-node engine differentiates {method!r}")
+                             f"planned kernels differentiate the bootstrap and Rao-Blackwellised filters (a replay "
+                             f"of the run); the per-node engine differentiates {method!r}")
 
 
-def _needs_gradients(node) -> bool:
-    """Whether a tensor of the node's CPDs (a learnable ``Param`` being fitted) requires gradients."""
-    for cpd in (node.init, node.cpd):
-        for value in vars(cpd).values() if cpd is not None else ():
-            if isinstance(value, dict):   # an Fn's named parameters
-                value = [getattr(v, "value", v) for v in value.values()]
-            values = value if isinstance(value, (list, tuple)) else (value,)
-            if any(isinstance(v, torch.Tensor) and v.requires_grad for v in values):
-                return True
-    return False
+_needs_gradients = needs_gradients   # (compiler/fused_replay.py; the name this module used)
 
 
 def _ess_threshold(ess_threshold, qmc: bool) -> float:

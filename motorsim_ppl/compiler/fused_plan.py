@@ -40,6 +40,7 @@ from .discrete_plan import (  # noqa: F401 (importable here, as before)
 from .fused_callable import callable_kernels
 from .fused_noise import full_noise_kernels, shared_factor
 from .fused_observed import fed_back_nodes, observed_value_kernel, pinned_nodes
+from .fused_replay import BootstrapReplay, detached, needs_gradients
 from .observations import ObservationChecker
 
 SUPPORTED = (cpds.Table, cpds.Persist, cpds.Sticky, cpds.Gaussian, cpds.LinearGaussian, cpds.Attractor,
@@ -323,7 +324,7 @@ def build_slice(net, order, first, spaces, constants, allocated, block=None, dty
         if block is not None and isinstance(node.space, Real):
             continue
         cpd = node.slice0_cpd() if first else node.step_cpd()
-        cpd = cpd.cast(dtype, torch.get_default_device()) if isinstance(cpd, SUPPORTED) else cpd
+        cpd = detached(cpd.cast(dtype, torch.get_default_device())) if isinstance(cpd, SUPPORTED) else cpd
         discrete = isinstance(node.space, Discrete)
         if not isinstance(cpd, SUPPORTED) and (node.observed or name not in allocated):   # Fn, other families
             sample, log_prob = callable_kernels(name, cpd, spaces)
@@ -448,11 +449,17 @@ def plan_program(net: DBN, num_particles: int, allocation=None, dtype=torch.floa
                              pinned_nodes(net, structure, fed_back))
         values_dtype = torch.float64 if method == "rao_blackwell" else dtype
     gradient = any(b is not None and b.torch_form is not None for b in blocks) or log_weights.requires_grad
-    if gradient and (method != "rao_blackwell" or block_inputs or any(
+    replay = None
+    if method == "bootstrap" and any(needs_gradients(node) for node in net.nodes.values()):
+        if propose or fed_back:
+            raise ModelError("parameters that require gradients with a user proposal, or with an observed node "
+                             "another node reads: the per-node engine differentiates them")
+        gradient, replay = True, BootstrapReplay(net, dtype, constants)
+    elif gradient and (method != "rao_blackwell" or block_inputs or any(
             net.nodes[n].observed and not isinstance(spaces[n], Real) for n in net.nodes)):
-        raise ModelError("parameters that require gradients run on the planned kernels with the Rao-Blackwellised "
-                         "method, every observation in its Gaussian block and no input node; the per-node engine "
-                         "differentiates the others")
+        raise ModelError("parameters that require gradients run on the planned kernels with the bootstrap or the "
+                         "Rao-Blackwellised method (the latter with every observation in its Gaussian block and no "
+                         "input node); the per-node engine differentiates the others")
     return FusedProgram(
         real_slots=real_slots, discrete_slots={n: j for j, n in enumerate(discrete)}, constants=constants,
         discrete_cards={n: spaces[n].card for n in latent if isinstance(spaces[n], Discrete) and n not in inputs
@@ -468,7 +475,7 @@ def plan_program(net: DBN, num_particles: int, allocation=None, dtype=torch.floa
         sequence_fn=checker.sequence, initial_log_weights=log_weights, carried_rows=carried_rows,
         dtype=values_dtype, frame_fn=checker.frame, method=method, inputs=inputs,
         block_inputs=tuple((n, *real_slots.get((n, "[t]"), real_slots[n])) for n in real_slots if n in block_inputs),
-        gradient=gradient)
+        gradient=gradient, replay=replay)
 
 
 def _block_inputs(net: DBN, spaces, structure) -> tuple[set, set]:

@@ -335,6 +335,8 @@ class FusedEngine:
         else:   # a user proposal writes the nodes it proposes in their kernels' stead (``fused_proposal.py``)
             proposed = proposal.propose(t, previous, data.proposal_frame, generator, tuple(log_weights.shape))
             proposal.run_kernels(part, proposed, current, previous, noise)
+        if self.recorder is not None and program.replay is not None:   # the draws the bootstrap replay reads again
+            self.recorder.draws(part, noise, current, program)
         # The weights before the frame's evidence (the block's residuals included) for a stream that collapses,
         # and for a detector's own score: a snapshot after ``block_step`` would restore weights the collapsing
         # observation has already zeroed, and the stream's marginals would read zero from then on.

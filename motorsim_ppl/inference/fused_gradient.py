@@ -40,6 +40,13 @@ class Recorder:
     configs: list = field(default_factory=list)
     ancestors: list = field(default_factory=list)
     resampled: list = field(default_factory=list)
+    noise: list = field(default_factory=list)     # bootstrap: each real latent's normals {name: (D, B, P)}
+    drawn: list = field(default_factory=list)     # bootstrap: each discrete latent's values {name: (B, P)}
+
+    def draws(self, part, noise: dict, current: dict, program) -> None:
+        """The bootstrap kernels' draws of one frame: copies, since the buffers are written again next frame."""
+        self.noise.append({name: noise[name].clone() for name in part.noise_rows})
+        self.drawn.append({name: current[name].clone() for name in program.discrete_slots})
 
     def frame(self, resample, ancestors, streams: int, device) -> None:
         flags = torch.as_tensor(resample, device=device).reshape(-1).expand(streams).clone()
@@ -116,6 +123,40 @@ def _placed_means(latent_means: torch.Tensor, block: GaussianBlock, streams: int
     return latent_means @ scatter
 
 
+def replay_slices(slices, initial_log_weights, recorder: Recorder, values: dict, present: dict, streams: int,
+                  num_particles: int) -> torch.Tensor:
+    """The bootstrap run's log-evidence increments ``(B, T)`` float64 replayed from its records, differentiable in
+    the CPDs' Params: ``slices.frame`` (``compiler/fused_replay.BootstrapReplay``) rebuilds each frame's values
+    from the recorded normals and discrete values and gives ``log p(z_t | particle)``; the weights are normalised
+    and, where a stream resampled, the values gathered by the recorded ancestors and the weights reset to
+    ``1 / P`` (the per-node engine's estimator: no gradient through the ancestors). A stream that did not
+    resample takes its (identity, or SQMC's Hilbert-ordered) ancestors with its weights."""
+    log_weights = initial_log_weights.expand(streams, num_particles)
+    shape, previous, increments = (streams, num_particles), {}, []
+    for t in range(len(recorder.resampled)):
+        frame = {name: (value[:, t], present[name][:, t]) for name, value in values.items()}
+        current, log_likelihood = slices.frame(t, previous, recorder.drawn[t], recorder.noise[t], frame, shape)
+        log_weights = log_weights + log_likelihood
+        normaliser = torch.logsumexp(log_weights, 1, keepdim=True)
+        log_weights = log_weights - normaliser
+        increments.append(normaliser[:, 0])
+        flags, ancestors = recorder.resampled[t], recorder.ancestors[t]
+        if ancestors is not None:
+            current = {name: _gathered(value, ancestors) for name, value in current.items()}
+            log_weights = torch.where(flags.unsqueeze(-1), torch.full_like(log_weights, -math.log(num_particles)),
+                                      torch.gather(log_weights, 1, ancestors))
+        previous = current
+    return torch.stack(increments, 1)
+
+
+def _gathered(value: torch.Tensor, ancestors: torch.Tensor) -> torch.Tensor:
+    """``value[b, ancestors[b, p]]`` for ``(B, P, *E)`` values; one shared by the particles (an input) as it is."""
+    if value.stride(1) == 0:
+        return value
+    index = ancestors.reshape(*ancestors.shape, *([1] * (value.dim() - 2))).expand(*ancestors.shape, *value.shape[2:])
+    return torch.gather(value, 1, index)
+
+
 def run_with_gradient(engine, observations: dict, progress: bool = False):
     """``engine.run`` under ``torch.no_grad()``, recording its decisions, then its log-evidence replayed with the
     gradient of the fitted Params (``replay``); the rest of the ``FilterResult`` (marginals, means, ESS) as run."""
@@ -127,7 +168,11 @@ def run_with_gradient(engine, observations: dict, progress: bool = False):
     finally:
         engine.recorder = None
     values, present, streams, _, _ = engine.program.sequence_fn(observations)
-    increments = replay(engine.program, recorder, frame_data(engine.program, values, present), streams,
-                        engine.num_particles)
+    if engine.program.replay is not None:
+        increments = replay_slices(engine.program.replay, engine.program.initial_log_weights, recorder, values,
+                                   present, streams, engine.num_particles)
+    else:
+        increments = replay(engine.program, recorder, frame_data(engine.program, values, present), streams,
+                            engine.num_particles)
     result.log_evidence_increments, result.log_evidence_total = increments, increments.sum(1)
     return result

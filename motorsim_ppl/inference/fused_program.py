@@ -104,6 +104,9 @@ class FusedProgram:
     block_inputs: tuple = ()   # (name, start, stop): real inputs a Gaussian block reads at [t] (``with_inputs``)
     proposal: Any = None   # a ``fused_proposal.ProposalPlan``: a user proposal or Pyro guide in the kernels' stead
     gradient: bool = False     # planned tensors require gradients: ``run`` replays (``fused_gradient.py``)
+    # The bootstrap slices as differentiable torch functions (``compiler/fused_replay.BootstrapReplay``), where the
+    # bootstrap kernels' Params require gradients: ``fused_gradient.replay_slices`` calls them on a run's records.
+    replay: Any = None
 
     @property
     def real_size(self) -> int:

@@ -1,0 +1,150 @@
+"""The bootstrap kernels' slices written out again in torch, from the CPDs, for the replay of a differentiated run.
+
+``msp.fit(engine="smc")`` differentiates ``log Z_hat`` with the random numbers and the resampling indices held
+fixed (``learning/fit.py``). The per-node engine gets that gradient by autograd through its own run: each real
+latent is drawn as ``x = mean(parents) + scale * eps`` (or ``+ N eps``, full noise: ``graph/noise.sample_noise``),
+a pathwise (reparameterised) draw; a discrete draw is an integer, with no gradient; an observed node adds
+``log p(z | parents)``; resampling gathers the values by its ancestors and resets the weights to ``1 / P``
+(no score terms). The planned kernels run detached, on float constants, so ``inference/fused_gradient.py``
+records what a run drew (each real latent's normals ``eps``, each discrete latent's values) and which ancestors
+it took, and replays the evidence with the functions planned here: the same formulas on the CPDs' attached
+tensors (``mean_scale``, ``factor_at``, ``log_prob``), frame by frame for all particles at once. The replayed
+particles are the run's to round-off (its evidence is checked against the run's), so the replay is the
+per-node engine's autograd graph in law.
+
+Shapes: ``B`` streams, ``P`` particles; values ``(B, P, *E)`` (the per-node engine's layout), log-weights
+``(B, P)`` float64; recorded normals ``(D, B, P)`` (the kernels' component-major rows).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from ..errors import ModelError
+from ..graph import cpd as cpds
+from ..graph.cpd_base import copy_with
+from ..graph.cpd_real import RealCPD
+from ..graph.dbn import DBN
+from ..graph.spaces import Discrete
+from .observations import frame_present, masked_log_prob
+
+
+def needs_gradients(node) -> bool:
+    """Whether a tensor of the node's CPDs (a learnable ``Param`` being fitted) requires gradients."""
+    for cpd in (node.init, node.cpd):
+        for value in vars(cpd).values() if cpd is not None else ():
+            if isinstance(value, dict):   # an Fn's named parameters
+                value = [getattr(v, "value", v) for v in value.values()]
+            values = value if isinstance(value, (list, tuple)) else (value,)
+            if any(isinstance(v, torch.Tensor) and v.requires_grad for v in values):
+                return True
+    return False
+
+
+def detached(cpd):
+    """``cpd`` itself, or a copy whose tensors are detached where some require gradients: the kernels are planned
+    on float constants (``fused_plan``), and the replay reads the attached CPD."""
+    def plain(value):
+        if isinstance(value, torch.Tensor):
+            return value.detach()
+        if isinstance(value, (list, tuple)) and any(isinstance(v, torch.Tensor) for v in value):
+            return type(value)(plain(v) for v in value)
+        return value
+
+    attached = {k: plain(v) for k, v in vars(cpd).items() if plain(v) is not v}
+    return copy_with(cpd, **attached) if attached else cpd
+
+
+@dataclass(frozen=True)
+class ReplayNode:
+    """One node of a replayed slice: ``kind`` ``"input" | "observed" | "drawn" | "persist" | "real" | "constant"``
+    (``"drawn"``: a discrete latent, its recorded values; ``"real"``: ``mean + scale eps`` from recorded normals)."""
+
+    name: str
+    kind: str
+    cpd: object
+    discrete: bool
+
+
+class BootstrapReplay:
+    """The bootstrap filter's slices as differentiable torch functions (``frame``), planned once per compile.
+
+    ``frame(t, previous, drawn, noise, observation, shape)`` returns ``(values, log_increment)``: ``previous``
+    the last frame's values (``{}`` at frame 0), ``drawn`` ``{name: (B, P)}`` the run's discrete values,
+    ``noise`` ``{name: (D, B, P)}`` the run's normals, ``observation`` ``{name: (value (B, *E), present)}``.
+    """
+
+    def __init__(self, net: DBN, dtype: torch.dtype, constants: tuple):
+        structure = net.validate()
+        self.dtype = dtype
+        self.slices = (self._plan(net, structure.slice0, True, constants),
+                       self._plan(net, structure.step_order, False, constants))
+
+    @staticmethod
+    def _plan(net: DBN, order, first: bool, constants: tuple) -> tuple[ReplayNode, ...]:
+        nodes = []
+        for name in order:
+            node = net.nodes[name]
+            cpd = node.slice0_cpd() if first else node.step_cpd()
+            discrete = isinstance(node.space, Discrete)
+            if node.input:
+                kind = "input"
+            elif node.observed:
+                kind = "observed"
+            elif name in constants:
+                kind = "constant"
+            elif isinstance(cpd, cpds.Persist) and not discrete:
+                kind = "persist"
+            elif discrete:
+                kind = "drawn"
+            elif isinstance(cpd, RealCPD) and not isinstance(cpd, cpds.Fn):
+                kind = "real"
+            else:
+                raise ModelError(f"node {name!r} ({cpd.family}) has no reparameterised draw the replay can write "
+                                 f"again; the per-node engine differentiates it")
+            nodes.append(ReplayNode(name, kind, cpd, discrete))
+        return tuple(nodes)
+
+    def frame(self, t: int, previous: dict, drawn: dict, noise: dict, observation: dict, shape: tuple):
+        values, log_increment = {}, torch.zeros(shape, dtype=torch.float64)
+        for node in self.slices[0 if t == 0 else 1]:
+            cpd = node.cpd
+            parents = [] if node.kind in ("input", "constant", "drawn") else [
+                values.get(ref.name) if ref.lag == 0 else previous.get(ref.name) for ref in cpd.parents]
+            if node.kind == "input":
+                value = observation[node.name][0]
+                values[node.name] = value.unsqueeze(1).expand(*shape, *value.shape[1:])
+            elif node.kind == "constant":
+                values[node.name] = torch.zeros(shape, dtype=torch.long)
+            elif node.kind == "drawn":
+                values[node.name] = drawn[node.name]
+            elif node.kind == "persist":
+                values[node.name] = parents[0]
+            elif node.kind == "real":
+                mean, scale = cpd.mean_scale(parents)
+                mean = mean.expand(*shape, mean.shape[-1])
+                eps = noise[node.name].permute(1, 2, 0).to(mean.dtype)
+                factor = cpd.factor_at(parents)
+                value = mean + scale * eps if factor is None else \
+                    mean + (factor.to(mean.dtype) @ eps.unsqueeze(-1)).squeeze(-1)
+                values[node.name] = value.to(self.dtype)
+            else:
+                values[node.name], increment = self._observed(node, parents, observation[node.name], shape)
+                log_increment = log_increment + increment
+        return values, log_increment
+
+    @staticmethod
+    def _observed(node: ReplayNode, parents, entry, shape):
+        """``programs.SlicePrograms._observed``'s density: the present coordinates' ``log p(z | parents)``."""
+        observation, present = entry
+        value = observation.unsqueeze(1).expand(*shape, *observation.shape[1:])
+        if bool(present.all()):
+            return value, node.cpd.log_prob(value, parents).double().expand(shape)
+        seen = frame_present(present, node.discrete)
+        if node.discrete or bool((present == seen.unsqueeze(-1)).all()):
+            increment = node.cpd.log_prob(value, parents).double().expand(shape)   # (missing values read 0)
+        else:
+            increment = masked_log_prob(node.cpd.distribution(parents), value, present.unsqueeze(1),
+                                        node.name).double()
+        return value, torch.where(seen.unsqueeze(-1), increment.expand(shape), torch.zeros((), dtype=torch.float64))
