@@ -302,15 +302,8 @@ def test_full_covariance_and_zero_noise_run_planned_and_match_the_kalman_filter(
         torch.testing.assert_close(result.mean("d"), result.mean("x"), rtol=0, atol=1e-6)
 
 
-def test_per_value_noise_factors_with_the_bootstrap_stay_on_the_per_node_engine():
-    # (With a Gaussian block, full-covariance noise and per-value factors run planned: test_block_configurations.py.)
-    net = msp.DBN("per-value-cov")
-    net.node("m", msp.Discrete(2), init=cpd.Table([0.5, 0.5]), cpd=cpd.Persist())
-    net.node("x", msp.Real(2), init=cpd.LinearGaussian([], np.zeros(2), 1.0),
-             cpd=cpd.LinearGaussian([np.eye(2)], np.zeros((2, 2)), cov=np.stack([Q_FULL, 2 * Q_FULL]),
-                                    given=["x[t-1]", "m"]))
-    net.node("y", msp.Real(2), cpd=cpd.Gaussian(0.3, given=["x"]), observed=True)
-    assert isinstance(msp.compile(net, particles=20, proposal="bootstrap").engine, SMCEngine)
+# (test_per_value_noise_factors_with_the_bootstrap_stay_on_the_per_node_engine: they run planned now,
+# tests/test_fused_noise.py.)
 
 
 # -- mode-indexed weights ------------------------------------------------------------------------------------------

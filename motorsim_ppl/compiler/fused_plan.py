@@ -38,7 +38,7 @@ from .discrete_plan import (  # noqa: F401 (importable here, as before)
     reduce_constant_axes,
 )
 from .fused_callable import callable_kernels
-from .fused_noise import full_noise_kernels, shared_factor
+from .fused_noise import factor_table, full_noise_kernels
 from .fused_observed import fed_back_nodes, observed_value_kernel, pinned_nodes
 from .fused_replay import BootstrapReplay, detached, needs_gradients
 from .observations import ObservationChecker
@@ -241,7 +241,7 @@ def real_kernels(node, cpd, spaces, constants, dtype=torch.float32, observed=Tru
     """
     mean = mean_kernel(node, cpd, spaces, constants, dtype)
     if cpd.noise_factor is not None or bool((cpd.scale == 0).any()):
-        return full_noise_kernels(node, mean, shared_factor(node, cpd), dtype, observed)
+        return full_noise_kernels(node, mean, *factor_table(node, cpd, spaces, constants), dtype, observed)
     scale = _scale_spec(node, cpd, spaces, constants, dtype)
     dim = spaces[node].dim
     half_log_two_pi = 0.5 * math.log(2 * math.pi)
