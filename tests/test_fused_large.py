@@ -18,6 +18,7 @@ import torch
 import motorsim_ppl as msp
 from motorsim_ppl.inference import fused_buffers
 from motorsim_ppl.inference.fused import FusedEngine
+from motorsim_ppl.inference.fused_state import distinct_parents
 from motorsim_ppl.models import demonstrators, reaching
 
 STREAMS, PARTICLES, FRAMES = 2, 33_000, 12   # 66,000 values per (B, P) array: past LARGE
@@ -84,3 +85,38 @@ def test_chunked_normals_are_the_bits_of_one_call():
     for chunk in parts.split(fused_buffers.DRAW_CHUNK):
         chunk.normal_(generator=chunked)
     assert torch.equal(whole, parts)
+
+
+def resampled(buffers, weights, flagged, seed):
+    """One resampling of ``buffers`` on ``weights``: (ancestors, log-weights after it, count of parents)."""
+    log_weights = torch.log(weights)
+    every = bool(flagged.all())
+    ancestors = buffers.resample(log_weights, weights, flagged, every, torch.Generator().manual_seed(seed))
+    count = buffers.distinct_sorted(ancestors) if buffers.large else distinct_parents(ancestors)
+    return ancestors.clone(), log_weights, count.clone()
+
+
+@pytest.mark.parametrize("deficit", [0.0, 1e-3])
+@pytest.mark.parametrize("flags", [(True, True, True), (True, False, True)])
+def test_large_resampler_agrees_with_the_plain_one(deficit, flags, monkeypatch):
+    """The large resampler's shortcuts (streams that keep their particles written row by row, the clamp at the top
+    skipped where no ancestor reaches ``P``, the count of parents read off the offspring histogram) give the plain
+    path's ancestors, log-weights and counts. Weights summing to ``1 - deficit`` < 1 put ancestors past ``P - 1``
+    (the clamp's case) in every stream; a stream flagged False keeps its particles."""
+    streams, num = 3, 30_000
+    generator = torch.Generator().manual_seed(5)
+    weights = torch.softmax(2.0 * torch.randn(streams, num, dtype=torch.float64, generator=generator), -1)
+    weights[1, ::7] = 0.0   # particles without offspring in a row, as resampled weights often have
+    weights = weights / weights.sum(-1, keepdim=True) * (1.0 - deficit)
+    flagged = torch.tensor(flags)
+    smc = msp.compile(reaching.build(demonstrators.layout(5)), particles=num, proposal="bootstrap")
+    large = fused_buffers.Buffers(smc.engine.program, streams, num)
+    assert large.large
+    fast = resampled(large, weights, flagged, seed=2)
+    plain_paths(monkeypatch)
+    plain = resampled(fused_buffers.Buffers(smc.engine.program, streams, num), weights, flagged, seed=2)
+    assert (large.counted is None) == (deficit > 0)   # each way of counting parents is exercised
+    for name, a, b in zip(("ancestors", "log_weights", "distinct"), fast, plain):
+        assert torch.equal(a, b), name
+    if deficit:
+        assert int(fast[0].max()) == num - 1 and bool((fast[0] == num - 1).sum() > 1)   # the clamp did act

@@ -287,7 +287,17 @@ def real_kernels(node, cpd, spaces, constants, dtype=torch.float32, observed=Tru
             torch.sub(predicted, value, out=difference)
             if mask is not None:
                 difference.mul_(mask)
-            return torch.sum(difference.square_(), 0, out=squared_norm), -0.5 / scale ** 2
+            difference.square_()
+            if dim == 2:   # the sum over two rows is one addition (the same bits; a third of the reduction's time)
+                torch.add(difference[0], difference[1], out=squared_norm)
+            else:
+                torch.sum(difference, 0, out=squared_norm)
+            if squared_norm.dtype == torch.float64:
+                return squared_norm, -0.5 / scale ** 2
+            # Widened into a kept float64 buffer: the log-weights' add of a float32 operand would first convert
+            # it into a fresh 4 MB tensor at 1,000 x 500 (its page faults cost more than the add); the same
+            # conversion and the same float64 add, so the same bits.
+            return work.float64().copy_(squared_norm), -0.5 / scale ** 2
     else:
         constant = -dim * half_log_two_pi
 

@@ -36,14 +36,21 @@ class Workspace:
     """A kernel's ``(R, B, P)`` and ``(B, P)`` buffers, kept from frame to frame for the last shape asked for."""
 
     def __init__(self):
-        self.key, self.buffers = None, None
+        self.key, self.buffers, self.wide = None, None, None
 
     def get(self, shape, dtype, device) -> tuple[torch.Tensor, torch.Tensor]:
         if self.key != (tuple(shape), dtype, device):
             self.key = (tuple(shape), dtype, device)
             self.buffers = (torch.empty(shape, dtype=dtype, device=device),
                             torch.empty(shape[1:], dtype=dtype, device=device))
+            self.wide = None
         return self.buffers
+
+    def float64(self) -> torch.Tensor:
+        """A float64 buffer shaped as ``get``'s ``(B, P)`` one (asked for after ``get``), kept with it."""
+        if self.wide is None:
+            self.wide = torch.empty(self.key[0][1:], dtype=torch.float64, device=self.key[2])
+        return self.wide
 
 
 class Buffers(Resampling):
@@ -84,6 +91,7 @@ class Buffers(Resampling):
         # One stream: the first P - 1 CDF steps as a contiguous view (see ``ancestors_of``).
         self.cdf_head = self.cdf[:, :-1] if streams == 1 else self.cdf
         self.grid = torch.arange(num_particles, dtype=torch.float64, device=device) / num_particles
+        self.identity = torch.arange(num_particles, device=device).unsqueeze(0)   # (1, P): a stream's own ancestors
         self.offsets = torch.empty(streams, 1, dtype=torch.float64, device=device)
         # One stream on the CPU: NumPy views for the systematic search (``Resampling.ancestors_of``).
         self.search_numpy = self.ancestors_numpy = self.carried_numpy = self.real_numpy = self.discrete_numpy = None
@@ -221,6 +229,7 @@ class Buffers(Resampling):
     # -- one frame ------------------------------------------------------------------------
     def begin_frame(self) -> None:
         self.resampled = self.flipped = self.sorted_ancestors = False
+        self.counted = None
         self.distinct = None   # one CPU stream: the frame's count of distinct parents, where resampling made it
 
     def current(self) -> dict:

@@ -25,9 +25,12 @@ class Resampling:
     """Ancestors and the moves by them, on the buffers of ``fused_buffers.Buffers`` (which inherits this)."""
 
     defer_distinct = False   # one CPU stream's systematic ancestors: leave the count of parents to the caller
+    counted = None   # a large frame's count of parents (B,), made from the offspring histogram (``ancestors_of``)
 
     def distinct_sorted(self, ancestors: torch.Tensor) -> torch.Tensor:
         """How many different parents each stream's non-decreasing ancestors ``(B, P)`` name: ``(B,)``."""
+        if self.counted is not None and ancestors is self.ancestors:
+            return self.counted
         changes = torch.ne(ancestors[:, 1:], ancestors[:, :-1], out=self.changes)
         return changes.sum(1).add_(1)
 
@@ -70,7 +73,15 @@ class Resampling:
         counts = torch.add(torch.sub(1.0, offsets), cdf, alpha=num, out=cdf)
         first = self.first_child.copy_(counts) if self.large else counts.long()
         offspring = self.offspring.zero_().scatter_add_(1, first, self.ones)
-        return torch.cumsum(offspring[:, :num], 1, out=self.ancestors).clamp_max_(num - 1)
+        ancestors = torch.cumsum(offspring[:, :num], 1, out=self.ancestors)
+        # a_j = P only where every m_k <= j < P, i.e. where the last particle's m_{P-1} < P (round-off at the top);
+        # a large run looks at that column (a thousand values) before a pass over all of them. Without that clamp,
+        # a_j > a_{j-1} exactly where the histogram's bin j is not empty: the count of parents is read there, one
+        # pass over integers instead of a comparison of the ancestors with their shift and a sum of booleans.
+        if self.large and not bool((first[:, -1] < num).any()):
+            self.counted = offspring[:, 1:num].clamp_max_(1).sum(1).add_(1)
+            return ancestors
+        return ancestors.clamp_max_(num - 1)
 
     def resample(self, log_weights, weights, resample, every: bool, generator, scheme=None) -> torch.Tensor:
         """Resampling of the flagged streams, gathered into the spare buffers; the ancestors. Systematic, or
@@ -79,13 +90,20 @@ class Resampling:
         (``resampling.preserving``): the offspring then carry those weights instead of ``1 / P``."""
         num = log_weights.shape[1]
         new_log_weights = None
+        self.counted = None
         if scheme is None:
             ancestors = self.ancestors_of(weights, generator)
         else:
             chosen = scheme(log_weights, generator)
             chosen, new_log_weights = chosen if isinstance(chosen, tuple) else (chosen, None)
             ancestors = self.ancestors.copy_(chosen)
-        if not every:
+        kept = None
+        if not every and self.large:   # the few streams that keep their particles, row by row (a fifth of a pass)
+            kept = torch.logical_not(resample).nonzero().squeeze(1)
+            ancestors.index_copy_(0, kept, self.identity.expand(len(kept), num))
+            if self.counted is not None:   # (every particle its own parent)
+                self.counted.index_fill_(0, kept, num)
+        elif not every:
             keep = torch.arange(num, device=ancestors.device).expand_as(ancestors)
             torch.where(resample.unsqueeze(-1), ancestors, keep, out=ancestors)
         self.gather_carried()
@@ -96,6 +114,9 @@ class Resampling:
             torch.where(resample.unsqueeze(-1), new_log_weights, log_weights, out=log_weights)
         elif every:
             log_weights.fill_(-math.log(num))
+        elif kept is not None:   # fill every row, then put back those of the streams that kept their particles
+            held = log_weights.index_select(0, kept)
+            log_weights.fill_(-math.log(num)).index_copy_(0, kept, held)
         else:
             log_weights.masked_fill_(resample.unsqueeze(-1), -math.log(num))
         return ancestors
