@@ -18,6 +18,8 @@ Shapes: ``H`` ``(O, D)``, ``b`` ``(O,)``, ``R`` ``(O, O)`` float64.
 """
 from __future__ import annotations
 
+import math
+
 import torch
 
 from ..errors import ModelError
@@ -35,8 +37,9 @@ def novelty_refusal(detector, method: str) -> str | None:
     """Why ``detector`` cannot run on the planned kernels with ``method`` (``None`` when it can)."""
     if method not in METHODS:
         return f"novelty with method {method!r}"
-    if not isinstance(detector, NoveltyDetector):
-        return f"novelty={type(detector).__name__} is not a NoveltyDetector"
+    if not isinstance(detector, NoveltyDetector) and method == "optimal":
+        return (f"novelty={type(detector).__name__} is not a NoveltyDetector: its apply() runs on the planned "
+                f"kernels for the bootstrap and Rao-Blackwellised filters only (inference/fused_hooks.py says why)")
     hooks = overridden_hooks(detector)
     if hooks and method == "optimal":   # a Gaussian per particle, which the optimal proposal's draw does not take
         return (f"{type(detector).__name__} overrides the per-node engine hook {hooks[0]}(), which the planned "
@@ -61,7 +64,10 @@ def carries_per_particle(kernels) -> bool:
 
 
 def overridden_hooks(detector) -> list:
-    """The per-node engine hooks (``apply``, ``belief``) ``detector``'s class overrides."""
+    """The per-node engine hooks (``apply``, ``belief``) ``detector``'s class overrides (``apply`` for an object that
+    is not a ``NoveltyDetector``: its ``apply`` is all the engine knows of it)."""
+    if not isinstance(detector, NoveltyDetector):
+        return ["apply"]
     return [hook for hook in ("apply", "belief") if getattr(type(detector), hook) is not getattr(NoveltyDetector, hook)]
 
 
@@ -74,6 +80,8 @@ def plan_novelty(net: DBN, detector, program, kernels, device: str = "cpu") -> N
     another parent, a lagged one or has no ``linear_form`` (``Fn``), an action whose redraw CPD is not
     ``Table``/``Sticky`` -- runs the detector's own ``apply`` on the buffers viewed as particles, as a detector
     with its own hooks does (``inference/fused_hooks.py``): the per-node engine's code on the planned state."""
+    if not isinstance(detector, NoveltyDetector):
+        return duck_plan(net, detector, program, kernels, device)
     binding = detector.binding(program)
     threshold = detector.threshold_for(program)
     hooks = bool(overridden_hooks(detector))
@@ -109,6 +117,27 @@ def plan_novelty(net: DBN, detector, program, kernels, device: str = "cpu") -> N
         plan.blocks = (kernels.first.block, kernels.step.block)
     if hooks:   # (inference/fused_hooks.py) the detector's own apply/belief, on the buffers viewed as particles
         plan.hooks, plan.program, plan.kernels = True, program, kernels
+    return plan
+
+
+def duck_plan(net: DBN, detector, program, kernels, device: str = "cpu") -> NoveltyPlan | None:
+    """The ``NoveltyPlan`` of a ``novelty=`` that is not a ``NoveltyDetector`` (any object with the per-node engine's
+    ``binding(program)`` and ``apply(program, particles, log_weights, frame, generator, state, log_increment=)``):
+    its ``apply`` on the buffers viewed as particles every frame, handed every observed and input node of the
+    frame, what it returns always written back, and its whole ``info`` carried as the next frame's
+    ``state.info`` (``fused_hooks.hooked_step``); ``None`` where the hooks cannot run (the optimal proposal, a
+    device, Rao-Blackwellised blocks that cannot be planned per particle)."""
+    if kernels.method == "optimal" or device != "cpu":
+        return None
+    blocks = any(part.block is not None for part in (kernels.first, kernels.step))
+    if blocks and not carries_per_particle(kernels):
+        return None
+    observed = [(name, getattr(net.nodes[name].space, "dim", 1)) for name in kernels.observed_real]
+    empty = torch.zeros(0, dtype=torch.long)
+    zeros = torch.zeros(0, 0, dtype=torch.float64)
+    plan = NoveltyPlan(detector, math.nan, empty, zeros, torch.zeros(0, dtype=torch.float64), zeros, observed, [],
+                       rao_blackwell=kernels.method == "rao_blackwell", per_particle=blocks, duck=True)
+    plan.hooks, plan.program, plan.kernels = True, program, kernels
     return plan
 
 

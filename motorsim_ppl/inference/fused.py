@@ -217,7 +217,8 @@ class FusedEngine:
                   "distinct": torch.full((streams, frames), num, dtype=torch.long, device=program.device)}
         track = None
         if self.novelty_plan is not None:
-            track = NoveltyTrack(frames=sequence_observed(self.novelty_plan, values, present))
+            hooked = self.novelty_plan.hooks   # (the hooks read each frame's values: ``fused_hooks.frame_of``)
+            track = NoveltyTrack(frames=None if hooked else sequence_observed(self.novelty_plan, values, present))
         # Large runs count each resampled frame's distinct parents as they go (systematic ancestors are
         # sorted: one comparison pass) instead of keeping a (T, B, P) lineage for one scatter at the end.
         lineage = None if buffers.large else torch.empty(frames, streams, num, dtype=torch.long,
@@ -276,7 +277,9 @@ class FusedEngine:
         result = self.result(record, data, slabs, streams, squeeze)
         if track is not None:
             result.injections = track.records
-            result.extras["novelty_score"], result.extras["novelty_fired"] = track.traces()
+            for key, trace in zip(("novelty_score", "novelty_fired"), track.traces()):
+                if track.given is None or key in track.given:   # (a duck-typed novelty=: the traces it gave)
+                    result.extras[key] = trace
         return result
 
     def draws_points_only(self, buffers: Buffers, track) -> bool:

@@ -18,6 +18,11 @@ into both. The optimal proposal keeps such detectors on the per-node engine (``n
 its block is drawn after resampling with one covariance per stream or configuration, where a hook may return
 any covariance per particle.
 
+A ``novelty=`` that is not a ``NoveltyDetector`` (any object with ``binding`` and ``apply``: ``novelty_plan.duck_plan``)
+runs the same way, taken as the per-node engine takes it (``duck_step``): it is handed every observed and input node
+of the frame, its particles and weights are always written back, and its whole ``info`` is carried to the next
+frame's ``state.info`` (the per-node engine hands a step the previous step's info).
+
 Shapes: buffers ``(E + 1, B, P)`` real and ``(N, B, P)`` discrete; particle values ``(B, P, *E)``;
 log-weights ``(B, P)`` float64.
 """
@@ -76,9 +81,14 @@ def write_back(program, buffers, particles: Particles) -> None:
 
 
 def frame_of(plan, data) -> dict:
-    """The frame's observed values the binding reads, ``{name: (B, D)}`` with NaN where missing."""
+    """The frame's observed values the binding reads (a detector that is not a ``NoveltyDetector``: every observed
+    and input node), ``{name: (B, D)}`` with NaN where missing, discrete ``(B,)`` with -1."""
     frame = {}
     for name, _ in plan.observations:
+        if plan.duck and not plan.kernels.observed_real[name]:
+            value, absent = data.values[name][:, 0], data.absent.get(name)              # (B,)
+            frame[name] = value if absent is None else value.masked_fill(absent.reshape(-1), -1)
+            continue
         value = data.values[name][..., 0].t()                                       # (B, D)
         present = data.present.get(name)
         if present is not None:
@@ -92,12 +102,15 @@ def hooked_step(plan, buffers, t: int, data, log_weights, previous_log_weights, 
     """``novelty_step`` for a detector with its own ``apply`` / ``belief``: the hook runs on the buffers viewed
     as ``Particles``; what it returns goes back into them. Whether any stream fired."""
     detector, kernels, (streams, num) = plan.detector, plan.kernels, log_weights.shape
+    carried = {} if track.memory is None else dict(track.memory) if plan.duck else {"novelty_memory": track.memory}
     state = FilterState(t=t, streams=streams, num_particles=num, particles=None,
                         log_weights=previous_log_weights.clone(), log_evidence=torch.zeros(streams),
-                        generator_state=None, info={} if track.memory is None else {"novelty_memory": track.memory})
+                        generator_state=None, info=carried)
     particles, new_log_weights, info = detector.apply(plan.program, buffer_particles(kernels, buffers),
                                                       log_weights.clone(), frame_of(plan, data), generator, state,
                                                       log_increment=increment)
+    if plan.duck:
+        return duck_step(plan, buffers, log_weights, particles, new_log_weights, info, track)
     fire = torch.as_tensor(info["novelty_fired"]).reshape(-1).expand(streams)
     fired = bool(fire.any())
     track.hosts = None
@@ -110,3 +123,22 @@ def hooked_step(plan, buffers, t: int, data, log_weights, previous_log_weights, 
     track.fired.append(np.asarray(fire.cpu()))
     track.records.extend(info["injections"])
     return fired
+
+
+def duck_step(plan, buffers, log_weights, particles, new_log_weights, info: dict, track) -> bool:
+    """What a ``novelty=`` that is not a ``NoveltyDetector`` returned, taken as the per-node engine takes it: the
+    particles and weights always, its ``info`` carried whole to the next frame's ``state.info`` (a key it does not
+    give reads as the per-node results fill it: no score, not fired, no injections, no hosts). ``True``: the
+    caller summarises again."""
+    streams = log_weights.shape[0]
+    write_back(plan.kernels, buffers, particles)
+    log_weights.copy_(new_log_weights)
+    hosts = info.get("novelty_ancestors")
+    track.hosts = None if hosts is None else torch.as_tensor(hosts).to(log_weights.device)
+    track.memory = dict(info)
+    score = info.get("novelty_score", math.nan)
+    track.scores.append(np.asarray(torch.as_tensor(score).double().reshape(-1).expand(streams).cpu()))
+    track.fired.append(np.asarray(torch.as_tensor(info.get("novelty_fired", False)).reshape(-1).expand(streams).cpu()))
+    track.records.extend(info.get("injections", []))
+    track.given = (track.given or set()) | {key for key in ("novelty_score", "novelty_fired") if key in info}
+    return True

@@ -80,6 +80,8 @@ class NoveltyPlan:
     hooks: bool = False
     program: object = None
     kernels: object = None
+    # ``novelty=`` not a ``NoveltyDetector``: only its ``apply`` (``fused_hooks.hooked_step``); no rows, no matrices.
+    duck: bool = False
 
     def __post_init__(self):
         self.matrix_np = self.observation_matrix.cpu().numpy()
@@ -88,7 +90,7 @@ class NoveltyPlan:
         rows = self.state_rows.cpu().tolist()
         self.state_rows_np = np.asarray(rows, dtype=np.int64)
         # Contiguous rows are read as a view; z = x (reaching) skips the product.
-        self.state_span = (rows[0], rows[-1] + 1) if rows == list(range(rows[0], rows[-1] + 1)) else None
+        self.state_span = (rows[0], rows[-1] + 1) if rows and rows == list(range(rows[0], rows[-1] + 1)) else None
         self.identity = (self.matrix_np.shape[0] == self.matrix_np.shape[1]
                          and bool((self.matrix_np == np.eye(len(rows))).all()) and not self.offset_np.any())
         self.covariances = {}   # id(block covariance) -> (that array, V): the block's matrices are memoised too
@@ -109,6 +111,9 @@ class NoveltyTrack:
     records: list = field(default_factory=list)
     hosts: torch.Tensor | None = None
     frames: tuple | None = None   # a whole run's (observation (T, O, B), present (T, B)), from ``sequence_observed``
+    # Which of ``novelty_score`` / ``novelty_fired`` a ``novelty=`` that is not a ``NoveltyDetector`` gave on some
+    # frame (``fused_hooks.duck_step``; a result has the traces given, as on the per-node engine); ``None``: both.
+    given: set | None = None
 
     def traces(self) -> tuple[torch.Tensor, torch.Tensor]:
         """``(novelty_score, novelty_fired)`` ``(B, T)`` (a frame's entries are ``(B,)`` arrays or, for one
