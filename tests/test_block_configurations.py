@@ -30,9 +30,7 @@ from test_one_engine import (
 
 import motorsim_ppl as msp
 from motorsim_ppl import cpd
-from motorsim_ppl.compiler.fused_plan import plan_program
 from motorsim_ppl.inference.novelty import KLNovelty
-from motorsim_ppl.inference.smc import SMCEngine
 from motorsim_ppl.models import demonstrators, reaching
 
 K_SIGMA = 4.0
@@ -293,16 +291,8 @@ def test_full_covariance_and_zero_noise_in_the_block_run_planned_and_match_the_k
             assert bias_sigmas(error) < K_SIGMA, (frame, coordinate)
 
 
-def test_an_observation_with_a_singular_covariance_given_the_previous_slice_stays_on_the_per_node_engine():
-    """``y = x[t-1]`` with no noise: ``S`` would be singular (a delta density); the block refuses it by name."""
-    net = msp.DBN("delta")
-    net.node("x", msp.Real(1), init=cpd.LinearGaussian([], np.zeros(1), 1.0),
-             cpd=cpd.LinearGaussian([np.ones((1, 1))], np.zeros(1), 0.1, given=["x[t-1]"]))
-    net.node("y", msp.Real(1), init=cpd.Gaussian(0.2, given=["x"]),
-             cpd=cpd.LinearGaussian([np.ones((1, 1))], np.zeros(1), 0.0, given=["x[t-1]"]), observed=True)
-    with pytest.raises(msp.ModelError, match="node 'y'.*singular covariance"):
-        plan_program(net, 20, method="optimal")
-    assert isinstance(msp.compile(net, particles=20, proposal="optimal").engine, SMCEngine)
+# (test_an_observation_with_a_singular_covariance_given_the_previous_slice_stays_on_the_per_node_engine: an error
+# on both engines with the optimal proposal, planned Rao-Blackwellised, tests/test_block_singular.py.)
 
 
 @pytest.mark.parametrize("options", [dict(rao_blackwellize=True), dict(proposal="optimal")])

@@ -41,8 +41,8 @@ def plan_blocks(net: DBN, structure, spaces, real_slots, constants, size: int, c
     time (``Sticky``, a ``Table`` transition), the covariance is carried per particle (``per_particle``).
     """
     orders = ((structure.slice0, True), (structure.step_order, False))
-    blocks = tuple(plan_block(net, order, first, spaces, real_slots, constants, size, carried, pinned=pinned)
-                   for order, first in orders)
+    blocks = tuple(plan_block(net, order, first, spaces, real_slots, constants, size, carried, pinned=pinned,
+                              method=method) for order, first in orders)
     if method != "rao_blackwell" or not any(block.varies for block in blocks):
         return blocks
     names = []
@@ -58,7 +58,7 @@ def plan_blocks(net: DBN, structure, spaces, real_slots, constants, size: int, c
             block.per_particle = True
         return blocks
     key = [ParentRef(name) for name in names]
-    return tuple(plan_block(net, order, first, spaces, real_slots, constants, size, carried, key, pinned)
+    return tuple(plan_block(net, order, first, spaces, real_slots, constants, size, carried, key, pinned, method)
                  for order, first in orders)
 
 
@@ -99,7 +99,7 @@ def _discrete_parents(net: DBN, block, first: bool, spaces, constants) -> list:
 
 
 def plan_block(net: DBN, order, first: bool, spaces, real_slots, constants, size: int,
-               carried: int = 0, key=None, pinned=frozenset()) -> GaussianBlock:
+               carried: int = 0, key=None, pinned=frozenset(), method: str = "optimal") -> GaussianBlock:
     """The slice's real nodes as ``y = A x_prev + b[k] + e`` (``GaussianBlock``), or ``ModelError`` naming why not.
 
     ``y = M y + C x_prev + c[k] + e`` from every node's ``linear_form`` at each configuration ``k``
@@ -108,7 +108,9 @@ def plan_block(net: DBN, order, first: bool, spaces, real_slots, constants, size
     ``b = (I - M)^-1 c``, ``Q = (I - M)^-1 N N^T (I - M)^-T`` with ``N`` the nodes' noise factors
     (diagonal scales, full-covariance factors, zeros). Where ``M``, ``C`` or ``N`` differ across
     ``k``, ``A`` and ``Q`` are kept per configuration (the block "varies"). ``pinned``: observed nodes whose
-    slots the block writes (``_positions``).
+    slots the block writes (``_positions``). ``method="optimal"`` refuses an observed node whose covariance
+    given ``x_prev`` is singular (``SingularObservation``); Rao-Blackwellisation adds the carried covariance,
+    ``S = A P A^T + Q``, which may make it regular (where it does not, ``fused_block.floored``).
     """
     block = _block_nodes(net, order, spaces)
     cpds_ = {n: _block_cpd(net, n, first) for n in block}
@@ -127,7 +129,8 @@ def plan_block(net: DBN, order, first: bool, spaces, real_slots, constants, size
     inverse = torch.linalg.solve_triangular(eye - M, eye.expand_as(M), upper=False, unitriangular=True)
     Q = inverse @ (noise @ noise.transpose(-1, -2)) @ inverse.transpose(-1, -2)
     observed = [n for n in block if net.nodes[n].observed]
-    _check_observation_noise(observed, layout, Q)
+    if method != "rao_blackwell":
+        _check_observation_noise(observed, layout, Q)
     # Offsets (n, count): configuration k's under its own (I - M)^-1 where the block varies.
     offsets = (inverse @ offsets.unsqueeze(-1))[..., 0].T if varies else inverse[0] @ offsets.T
     shared = slice(None) if varies else 0
@@ -216,16 +219,24 @@ def _noise_factor(form, count: int, dim: int) -> torch.Tensor:
     return torch.diag_embed(form.scale.expand(count, dim))
 
 
+class SingularObservation(ModelError):
+    """The optimal proposal's predictive density of an observed node is a delta: an error on both engines."""
+
+
 def _check_observation_noise(observed, layout, Q) -> None:
-    """``ModelError`` where an observed node of the block has a singular covariance given ``x_prev`` (zero noise on
-    a value the slice's latent noise does not reach): ``S`` would be singular, and the density a delta."""
+    """``SingularObservation`` where an observed node of the block has a singular covariance given ``x_prev`` (zero
+    noise on a value the slice's latent noise does not reach): with the previous slice sampled, ``S`` is
+    singular and the weight a delta that almost no particle meets (the per-node engine collapses)."""
     for name in observed:
         block = Q[:, layout[name], layout[name]]
         values = torch.linalg.eigvalsh(block)
         if not bool((values > 1e-12 * values.abs().amax(-1, keepdim=True).clamp_min(1e-300)).all()):
-            raise ModelError(f"node {name!r}: an observed node of the Gaussian block has a singular covariance given "
-                             f"the previous slice (zero noise, and no latent noise of this slice reaches it): the "
-                             f"per-node engine runs it (or give {name!r} a positive noise scale)")
+            raise SingularObservation(
+                f"node {name!r}: an observed node of the Gaussian block has a singular covariance given the previous "
+                f"slice (zero noise, and no latent noise of this slice reaches it), so the optimal proposal, which "
+                f"samples the previous slice, weighs its particles by a delta; compile with rao_blackwellize=True "
+                f"(the carried covariance makes the density regular), use msp.exact, or give {name!r} a positive "
+                f"noise scale")
 
 
 def _block_rows(refs, cards):

@@ -36,6 +36,7 @@ from ..inference.fused import FusedEngine
 from ..inference.jit import check_kernels, engine_class, method_refusal
 from ..inference.proposals import PyroGuide
 from ..inference.smc import SMCEngine
+from .block_plan import SingularObservation
 from .exact import exact as exact_engine
 from .fused_plan import build_program
 from .fused_proposal import attach_proposal
@@ -356,6 +357,8 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
         if kernels is not None and novelty is not None:
             novelty_kernels = plan_novelty(net, novelty, program, kernels, device)
             kernels = kernels if novelty_kernels is not None else None
+    elif method == "optimal":   # the planned block's checks that hold for both engines (``SingularObservation``)
+        planned_kernels(net, 1, None, dtype, method)
     qmc = _use_qmc(qmc, method, resampling, preserve)
     if device != "cpu" and kernels is None:
         raise ModelError(f"device={device!r}: method {method!r} with these options runs on the CPU engine only")
@@ -460,6 +463,8 @@ def planned_kernels(net: DBN, particles: int, spread, dtype, method: str, device
         program = build_program(net, particles, spread, dtype, method="bootstrap", device=device, propose=True)
         with torch.device(device):
             return attach_proposal(net, program, proposal, () if spread is None else tuple(spread.values))
+    except SingularObservation:
+        raise   # an error on both engines (the per-node engine's optimal proposal weighs by the same delta)
     except ModelError:
         return None
 
@@ -471,8 +476,8 @@ def _since(started: float) -> float:
 def _refuse_for_fused(net: DBN, method: str = "bootstrap") -> None:
     """What the planned kernels lack, named: gradients but with the bootstrap or Rao-Blackwellised kernels
     (``inference/fused_gradient.py`` replays those runs). (Full-covariance and zero noise, mode-indexed weights,
-    inputs read at ``[t-1]`` and static real nodes: the kernels take them; in a Gaussian block,
-    ``block_plan.plan_block`` refuses a singular observation.)
+    inputs read at ``[t-1]`` and static real nodes: the kernels take them; with the optimal proposal,
+    ``block_plan.plan_block`` refuses a singular observation on both engines.)
     """
     for name, node in net.nodes.items():
         if _needs_gradients(node) and method not in ("bootstrap", "rao_blackwell"):

@@ -152,7 +152,7 @@ class GaussianBlock:
         unit = np.zeros((*lead, len(obs) + len(lat), n_obs))
         unit[..., :n_obs, :] = (1 - mask)[..., :, None] * np.eye(n_obs)
         lower = lower_triangular(np.concatenate([factor, unit], -1))        # (B, [C,] n, n)
-        chol, lower_lo = lower[..., :n_obs, :n_obs], lower[..., n_obs:, :n_obs]
+        chol, lower_lo = floored(lower[..., :n_obs, :n_obs]), lower[..., n_obs:, :n_obs]
         lower_ll = lower[..., n_obs:, n_obs:]
         W = (np.linalg.solve(chol, np.broadcast_to(np.eye(n_obs), chol.shape)) if n_obs   # L_oo^-1, lower
              else np.zeros_like(chol))
@@ -477,6 +477,21 @@ def psd_factor(cov: np.ndarray) -> np.ndarray:
     except np.linalg.LinAlgError:
         values, vectors = np.linalg.eigh(0.5 * (cov + np.swapaxes(cov, -1, -2)))
         return vectors * np.sqrt(np.clip(values, 0.0, None))[..., None, :]
+
+
+# The floor on |diag chol(S)| of ``inference/gaussian.py`` (``_DIAGONAL_FLOOR``): an observed coordinate that nothing
+# random reaches (zero noise, and a carried covariance that is zero in that direction) gets a finite, vanishing
+# width, as on the per-node engine, instead of a singular solve.
+DIAGONAL_FLOOR = 1e-150
+
+
+def floored(chol: np.ndarray) -> np.ndarray:
+    """``chol`` ``(..., n, n)`` with its diagonal raised to at least ``DIAGONAL_FLOOR`` (a copy only where needed)."""
+    diagonal = np.diagonal(chol, axis1=-2, axis2=-1)
+    if not (diagonal < DIAGONAL_FLOOR).any():
+        return chol
+    raised = np.maximum(diagonal, DIAGONAL_FLOOR) - diagonal
+    return chol + raised[..., :, None] * np.eye(chol.shape[-1])
 
 
 def lower_triangular(factor: np.ndarray) -> np.ndarray:
