@@ -474,16 +474,16 @@ def _since(started: float) -> float:
 
 
 def _refuse_for_fused(net: DBN, method: str = "bootstrap") -> None:
-    """What the planned kernels lack, named: gradients but with the bootstrap or Rao-Blackwellised kernels
-    (``inference/fused_gradient.py`` replays those runs). (Full-covariance and zero noise, mode-indexed weights,
-    inputs read at ``[t-1]`` and static real nodes: the kernels take them; with the optimal proposal,
+    """What the planned kernels lack, named: gradients but with the bootstrap, optimal or Rao-Blackwellised
+    kernels (``inference/fused_gradient.py`` replays those runs). (Full-covariance and zero noise, mode-indexed
+    weights, inputs read at ``[t-1]`` and static real nodes: the kernels take them; with the optimal proposal,
     ``block_plan.plan_block`` refuses a singular observation on both engines.)
     """
     for name, node in net.nodes.items():
-        if _needs_gradients(node) and method not in ("bootstrap", "rao_blackwell"):
+        if _needs_gradients(node) and method not in ("bootstrap", "optimal", "rao_blackwell"):
             raise ModelError(f"node {name!r} has parameters that require gradients (msp.fit(engine='smc')): the "
-                             f"planned kernels differentiate the bootstrap and Rao-Blackwellised filters (a replay "
-                             f"of the run); the per-node engine differentiates {method!r}")
+                             f"planned kernels differentiate the bootstrap, optimal and Rao-Blackwellised filters (a "
+                             f"replay of the run); the per-node engine differentiates {method!r}")
 
 
 _needs_gradients = needs_gradients   # (compiler/fused_replay.py; the name this module used)

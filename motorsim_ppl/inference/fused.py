@@ -250,6 +250,8 @@ class FusedEngine:
                                                program.device))
             if self.recorder is not None:
                 self.recorder.frame(resample, ancestors, streams, program.device)
+                if program.method == "optimal":   # the block's draw, which the replay writes again pathwise
+                    self.recorder.moved.append(buffers.real[buffers.index[0], :-1].clone())
             record["log_normaliser"].append(log_normaliser)
             record["square_sum"].append(square_sum)
             record["resampled"].append(resample)

@@ -41,6 +41,7 @@ class Recorder:
     ancestors: list = field(default_factory=list)
     resampled: list = field(default_factory=list)
     noise: list = field(default_factory=list)     # bootstrap: each real latent's normals {name: (D, B, P)}
+    moved: list = field(default_factory=list)     # optimal: the rows read at [t-1] after the frame's draw (E, B, P)
     drawn: list = field(default_factory=list)     # bootstrap: each discrete latent's values {name: (B, P)}
 
     def draws(self, part, noise: dict, current: dict, program) -> None:
@@ -123,6 +124,53 @@ def _placed_means(latent_means: torch.Tensor, block: GaussianBlock, streams: int
     return latent_means @ scatter
 
 
+def replay_optimal(program, recorder: Recorder, frames, streams: int, num_particles: int) -> torch.Tensor:
+    """The optimal proposal's log-evidence increments ``(B, T)`` float64 replayed from a run, differentiable in the
+    planned block's matrices and the initial log-weights.
+
+    Per frame, with the previous values sampled (``P = 0``, so ``Sigma = Q``: ``frame_moments``), each particle's
+    predictive ``log p(z | k, x_prev)`` weighs it and its posterior mean ``m'`` is gathered by the ancestors; then
+    the block's draw ``x = m'[a] + chol(P'_cc) eps`` of the rows read at ``[t-1]`` is written again pathwise, its
+    normals ``eps = chol(P'_cc)^-1 (x_run - m'[a])`` recovered from the run's values (``Recorder.moved``; the
+    same for the i.i.d. draw and SQMC's ``Phi^-1`` points). The per-node engine draws the block from the factor of
+    its whole posterior, whose leading rows (those read at ``[t-1]``, the buffer's first) are this factor.
+    """
+    log_weights = program.initial_log_weights.expand(streams, num_particles)
+    means, increments = None, []
+    for t, data in enumerate(frames):
+        block = (program.first if t == 0 else program.step).block
+        present, z = observed_block_values(block, data)                            # (B, n_o), (B, n_o, 1)
+        z = torch.where(torch.as_tensor(present).unsqueeze(-1), z, torch.zeros((), dtype=torch.float64))
+        A_l, A_o, b_l, b_o, gain, inverse, log_det, posterior = frame_moments(block, None, present)
+        config = recorder.configs[t]
+        index = torch.zeros(streams, num_particles, dtype=torch.long) if config is None else config
+        mu_l, mu_o = b_l.T[index], b_o.T[index]
+        if means is not None:
+            mu_l, mu_o = mu_l + means @ A_l.T, mu_o + means @ A_o.T
+        residual = (z.transpose(1, 2) - mu_o) * torch.as_tensor(present, dtype=torch.float64).unsqueeze(1)
+        log_likelihood = -0.5 * ((residual @ inverse) * residual).sum(-1) - 0.5 * log_det.unsqueeze(-1)
+        means = _placed_means(mu_l + residual @ gain.transpose(1, 2), block, streams, num_particles)
+        log_weights = log_weights + log_likelihood
+        normaliser = torch.logsumexp(log_weights, 1, keepdim=True)
+        log_weights = log_weights - normaliser
+        increments.append(normaliser[:, 0] + data.constant)
+        flags, ancestors = recorder.resampled[t], recorder.ancestors[t]
+        if ancestors is not None:
+            means = _gathered(means, ancestors)
+            log_weights = torch.where(flags.unsqueeze(-1), torch.full_like(log_weights, -math.log(num_particles)),
+                                      torch.gather(log_weights, 1, ancestors))
+        rows = block.carried_rows
+        if rows:
+            factor = torch.linalg.cholesky(posterior[:, rows][:, :, rows]).unsqueeze(1)    # (B, 1, d, d)
+            centre = means[..., rows]
+            run = recorder.moved[t][rows].permute(1, 2, 0).double()                     # (B, P, d)
+            eps = torch.linalg.solve_triangular(factor.detach(), (run - centre.detach()).unsqueeze(-1), upper=False)
+            drawn = centre + (factor @ eps).squeeze(-1)
+            means = torch.cat([drawn, means[..., len(rows):]], -1) if rows == list(range(len(rows))) else \
+                means.index_put((..., torch.as_tensor(rows)), drawn)
+    return torch.stack(increments, 1)
+
+
 def replay_slices(slices, initial_log_weights, recorder: Recorder, values: dict, present: dict, streams: int,
                   num_particles: int) -> torch.Tensor:
     """The bootstrap run's log-evidence increments ``(B, T)`` float64 replayed from its records, differentiable in
@@ -168,7 +216,10 @@ def run_with_gradient(engine, observations: dict, progress: bool = False):
     finally:
         engine.recorder = None
     values, present, streams, _, _ = engine.program.sequence_fn(observations)
-    if engine.program.replay is not None:
+    if engine.program.method == "optimal":
+        increments = replay_optimal(engine.program, recorder, frame_data(engine.program, values, present), streams,
+                                    engine.num_particles)
+    elif engine.program.replay is not None:
         increments = replay_slices(engine.program.replay, engine.program.initial_log_weights, recorder, values,
                                    present, streams, engine.num_particles)
     else:

@@ -41,10 +41,10 @@ Engines and their gradients
   gradient further (Maddison et al. 2017, Naesseth et al. 2018, Le et al. 2018);
   the bias shrinks as ``particles`` grows. Use it for models without an exact
   engine and check the result against a larger ``particles``.
-  The Rao-Blackwellised filter (what a switching model compiles to) and the
-  bootstrap filter run on the planned kernels and are differentiated by a replay
-  of their run (``inference/fused_gradient.py``, ``compiler/fused_replay.py``);
-  other methods on the per-node engine.
+  The Rao-Blackwellised filter (what a switching model compiles to), the
+  optimal proposal and the bootstrap filter run on the planned kernels and are
+  differentiated by a replay of their run (``inference/fused_gradient.py``,
+  ``compiler/fused_replay.py``); user proposals on the per-node engine.
 
 A step whose evidence or gradient is not finite stops the fit with
 ``FitDivergedError``, whose ``fit`` holds the best parameters seen. The fit
