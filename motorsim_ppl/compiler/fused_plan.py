@@ -71,10 +71,22 @@ def _flat(ref, current, previous):
     return (previous if ref.lag else current)[ref.name, "flat"]
 
 
+def select_columns(table: torch.Tensor, index: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+    """``out[:, n] = table[:, index[n]]`` for a ``(D, C)`` table, a ``(N,)`` index and ``out`` ``(D, N)``.
+
+    A large CPU index goes row by row: a 1-d ``index_select`` takes a faster path than one along dim 1 (two rows
+    at 500,000: 0.36 vs 0.62 ms). The same values either way (a copy)."""
+    if table.shape[0] > 1 and index.device.type == "cpu" and is_large(index.shape[0]):
+        for row, target in zip(table, out):
+            torch.index_select(row, 0, index, out=target)
+        return out
+    return torch.index_select(table, 1, index, out=out)
+
+
 def _gathered(table, rows, out=None):
     """``table[:, rows]`` for a ``(D, C)`` table and ``(B, P)`` rows: ``(D, B, P)`` (into ``out`` if given)."""
     if out is not None:
-        torch.index_select(table, 1, rows.view(-1), out=out.view(table.shape[0], -1))
+        select_columns(table, rows.view(-1), out.view(table.shape[0], -1))
         return out
     return torch.index_select(table, 1, rows.reshape(-1)).reshape(table.shape[0], *rows.shape)
 
@@ -110,7 +122,7 @@ def _attractor_mean(node, cpd, dtype=torch.float32):
                 mean = _gathered(rows, action(current, previous))
             else:
                 mean = out
-                torch.index_select(rows, 1, _flat(cpd.parents[1], current, previous), out=current[node, "flat"])
+                select_columns(rows, _flat(cpd.parents[1], current, previous), current[node, "flat"])
             return mean.add_(state(current, previous), alpha=-gain)
 
         return shared
@@ -223,7 +235,7 @@ def _inlined_sample(node, cpd, scale, dtype):
         flat_action, flat_node = (action, "flat"), (node, "flat")
 
         def attractor(current, previous, noise):
-            torch.index_select(rows, 1, (previous if action_lag else current)[flat_action], out=current[flat_node])
+            select_columns(rows, (previous if action_lag else current)[flat_action], current[flat_node])
             out = current[node]
             out.add_((previous if state_lag else current)[state], alpha=-gain)
             out.add_(noise[node], alpha=scale)
