@@ -6,6 +6,7 @@ delta (``S = Q_yy = 0``), which almost no particle meets: both engines refuse it
 carries ``x_{t-1}``'s covariance, so ``S = A P A^T + Q`` is regular: the planned block runs it (it used to fall
 back to the per-node engine), held to the Kalman bank (over a static mode every particle's filter is exact: to
 float32 round-off) and, in float64 where both engines draw the same numbers, to the per-node engine at 1e-9.
+Where the carried covariance misses the coordinate too, both engines floor ``chol(S)``'s diagonal alike.
 """
 from __future__ import annotations
 
@@ -64,3 +65,33 @@ def test_rao_blackwellisation_of_a_delayed_noiseless_sensor_runs_planned_and_mat
     assert abs(float(ours.log_evidence) - float(theirs.log_evidence)) < 1e-9
     for name, read in (("m", lambda r: r.marginal("m")), ("x", lambda r: r.mean("x")), ("P", lambda r: r.cov("x"))):
         assert float((read(ours) - read(theirs)).abs().max()) < 1e-9, name
+
+
+def known_offset_net():
+    """``y_t = k_{t-1}`` where ``k`` is known exactly (zero noise from a zero start): the carried covariance does not
+    reach ``y`` either, so ``S`` is singular Rao-Blackwellised too."""
+    net = msp.DBN("known-offset")
+    net.node("m", msp.Discrete(2), init=cpd.Table([0.5, 0.5]), cpd=cpd.Persist())
+    net.node("k", msp.Real(1), init=cpd.LinearGaussian([], np.zeros(1), 0.0),
+             cpd=cpd.LinearGaussian([np.ones((1, 1))], np.zeros(1), 0.0, given=["k[t-1]"]))
+    net.node("x", msp.Real(1), init=cpd.LinearGaussian([], np.zeros(1), 1.0),
+             cpd=cpd.LinearGaussian([np.ones((1, 1))], np.array([[0.1], [-0.1]]), 0.1, given=["x[t-1]", "m"]))
+    net.node("y", msp.Real(1), init=cpd.Gaussian(0.2, given=["x"]),
+             cpd=cpd.LinearGaussian([np.ones((1, 1))], np.zeros(1), 0.0, given=["k[t-1]"]), observed=True)
+    net.node("w", msp.Real(1), cpd=cpd.Gaussian(0.3, given=["x"]), observed=True)
+    return net
+
+
+def test_a_singular_observation_that_the_carried_covariance_misses_is_floored_as_on_the_per_node_engine():
+    """``chol(S)``'s diagonal floored at 1e-150 (``fused_block.floored``, the per-node engine's
+    ``gaussian._DIAGONAL_FLOOR``): the same filter on both engines in float64, where an unfloored solve fails."""
+    observations = msp.simulate(known_offset_net(), frames=8, seed=3, dtype=torch.float64)
+    observations = {name: observations[name] for name in ("y", "w")}
+    options = dict(particles=50, seed=0, rao_blackwellize=True, dtype=torch.float64)
+    planned = msp.compile(known_offset_net(), **options)
+    reference = msp.compile(known_offset_net(), backend="generic", **options)
+    assert_planned(planned)
+    ours, theirs = planned.run(observations), reference.run(observations)
+    assert abs(float(ours.log_evidence) - float(theirs.log_evidence)) < 1e-9 * abs(float(theirs.log_evidence))
+    assert float((ours.marginal("m") - theirs.marginal("m")).abs().max()) < 1e-9
+    assert float((ours.mean("x") - theirs.mean("x")).abs().max()) < 1e-9
