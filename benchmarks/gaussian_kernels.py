@@ -9,7 +9,7 @@ subtraction), copied below verbatim and run on the same assembled block
 timed in the same process, interleaved, on the paper's reaching model (5
 targets, human-like minimum-jerk reaches, 38 frames): the Rao-Blackwellised
 filter, the optimal proposal (SQMC) and the IMM filter's per-mode Kalman step
-(all on the per-node engine, ``backend="generic"``). Medians of
+(all on the per-node engine, ``msp.compile_reference``). Medians of
 ``--repeats`` runs; ratio = new / baseline (<= 1.1 is the target).
 """
 from __future__ import annotations
@@ -98,11 +98,11 @@ def baseline_block(self, plan, values, previous, frame, shape, generator):
 # -- timing ---------------------------------------------------------------------------------
 def engines(particles: int):
     net = reaching.build(demonstrators.layout(5), **reaching.DEFAULTS)
-    # backend="generic": the per-node engine (programs.py), which runs these kernels; the planned-kernel
+    # msp.compile_reference: the per-node engine (programs.py), which runs these kernels; the planned-kernel
     # engine that msp.compile picks by default for float32 runs its own block algebra (fused_block.py).
     return {
-        "rao_blackwell": msp.compile(net, particles=particles, seed=0, rao_blackwellize=True, backend="generic"),
-        "optimal (SQMC)": msp.compile(net, particles=particles, seed=0, proposal="optimal", backend="generic"),
+        "rao_blackwell": msp.compile_reference(net, particles=particles, seed=0, rao_blackwellize=True),
+        "optimal (SQMC)": msp.compile_reference(net, particles=particles, seed=0, proposal="optimal"),
         # msp.exact's batched bank (exact_bank.py, issue 13) mirrors this algorithm in its own module and has its
         # own benchmark (benchmarks/exact_bank.py); the IMM filter's per-mode step runs these kernels.
         "IMM (per-mode Kalman step)": imm_approximate(net),

@@ -64,17 +64,17 @@ def observations(z: torch.Tensor) -> dict:
 
 
 # -- the contenders -------------------------------------------------------------------
-def ours_fn(targets, z, particles, method="bootstrap", backend="generic", kernels="torch"):
+def ours_fn(targets, z, particles, method="bootstrap", reference=True, kernels="torch"):
     """A full ``run`` (marginals, means and covariances per frame included); compiled once, outside the timing.
 
-    ``backend="generic"``: the per-node reference engine (``inference/smc.py``); ``"fused"``: whatever
-    ``msp.compile`` runs by default for ``method`` (planned kernels where the model admits them).
+    ``reference=True``: the per-node reference engine (``msp.compile_reference``, ``inference/smc.py``);
+    ``False``: whatever ``msp.compile`` runs for ``method`` (planned kernels where the model admits them).
     ``kernels="numba"``: the compiled kernels (``inference/jit/``), JIT-compiled in the warm-up call, outside
     the timing (``jit_compile`` reports that cost).
     """
     options = {} if kernels == "torch" else {"kernels": kernels}
-    smc = msp.compile(reaching.build(targets, **PARAMS), particles=particles, seed=0, backend=backend,
-                      **method_options(method), **options)
+    build = msp.compile_reference if reference else msp.compile
+    smc = build(reaching.build(targets, **PARAMS), particles=particles, seed=0, **method_options(method), **options)
     obs = observations(z)
     return lambda: smc.run(obs)
 
@@ -247,7 +247,7 @@ def single_stream(repeats: int) -> dict:
     """(a): ours (the per-node bootstrap) and fused (bootstrap on planned kernels) vs Pyro vs naive vs RNG."""
     targets, particles = demonstrators.layout(5), 500
     z = clips(targets, 1)
-    fns = {"ours": ours_fn(targets, z, particles), "fused": ours_fn(targets, z, particles, backend="fused"),
+    fns = {"ours": ours_fn(targets, z, particles), "fused": ours_fn(targets, z, particles, reference=False),
            "pyro": pyro_fn(targets, z, particles),
            "pyro_native": pyro_native_fn(targets, z, particles), "naive_torch": naive_fn(targets, z, particles),
            "rng_call_size": rng_at_call_size_fn(1, particles)}
@@ -365,10 +365,10 @@ def batched(streams: int, repeats: int) -> dict:
     z = clips(targets, streams, seed=1)
     numba = msp.compile(reaching.build(targets, **PARAMS), particles=particles, seed=0, proposal="bootstrap",
                         kernels="numba")
-    fns = {"ours": ours_fn(targets, z, particles), "fused": ours_fn(targets, z, particles, backend="fused"),
+    fns = {"ours": ours_fn(targets, z, particles), "fused": ours_fn(targets, z, particles, reference=False),
            "fused_numba": lambda: numba.run(observations(z)),
-           "rao_blackwell": ours_fn(targets, z, particles, "rao_blackwell", backend="fused"),
-           "rao_blackwell_numba": ours_fn(targets, z, particles, "rao_blackwell", backend="fused", kernels="numba"),
+           "rao_blackwell": ours_fn(targets, z, particles, "rao_blackwell", reference=False),
+           "rao_blackwell_numba": ours_fn(targets, z, particles, "rao_blackwell", reference=False, kernels="numba"),
            "naive_torch": naive_fn(targets, z, particles), "rng_call_size": rng_at_call_size_fn(streams, particles),
            "rng_chunked": rng_chunked_fn(streams, particles)}
     cpu: dict = {}
@@ -445,10 +445,10 @@ class ControlGuide:
         pyro.sample("u", dist.Normal((obs["z"] - state["x"]) / self.dt, self.scale).to_event(1))
 
 
-def proposal_fn(targets, z, particles, proposal, backend=None):
-    """A ``run`` with a user proposal or Pyro guide (the planned kernels, or ``backend="generic"``)."""
-    smc = msp.compile(reaching.build(targets, **PARAMS), particles=particles, seed=0, proposal=proposal,
-                      backend=backend)
+def proposal_fn(targets, z, particles, proposal, reference=False):
+    """A ``run`` with a user proposal or Pyro guide (the planned kernels, or ``msp.compile_reference``)."""
+    build = msp.compile_reference if reference else msp.compile
+    smc = build(reaching.build(targets, **PARAMS), particles=particles, seed=0, proposal=proposal)
     obs = observations(z)
     return lambda: smc.run(obs)
 
@@ -462,11 +462,11 @@ def methods(repeats: int) -> dict:
     targets = demonstrators.layout(5)
     z = clips(targets, 1)
     fns = {m: ours_fn(targets, z, 500, m) for m in ("bootstrap", "optimal", "optimal_iid", "rao_blackwell")}
-    fns["bootstrap_planned"] = ours_fn(targets, z, 500, "bootstrap", backend="fused")
+    fns["bootstrap_planned"] = ours_fn(targets, z, 500, "bootstrap", reference=False)
     fns["proposal"] = proposal_fn(targets, z, 500, TowardTheObservation())
-    fns["proposal_per_node"] = proposal_fn(targets, z, 500, TowardTheObservation(), backend="generic")
+    fns["proposal_per_node"] = proposal_fn(targets, z, 500, TowardTheObservation(), reference=True)
     fns["pyro_guide"] = proposal_fn(targets, z, 500, ControlGuide())
-    fns["pyro_guide_per_node"] = proposal_fn(targets, z, 500, ControlGuide(), backend="generic")
+    fns["pyro_guide_per_node"] = proposal_fn(targets, z, 500, ControlGuide(), reference=True)
     fns["pyro"] = pyro_fn(targets, z, 500)
     cpu: dict = {}
     seconds = interleaved(fns, repeats, cpu)
@@ -482,8 +482,8 @@ def breakdown(streams: int, repeats: int) -> dict:
     resampled particles, the generator state, the state records) and the result's assembly.
     """
     targets = demonstrators.layout(5)
-    smc = msp.compile(reaching.build(targets, **PARAMS), particles=500, seed=0, proposal="bootstrap",
-                      backend="generic")   # the per-node engine: the one with parts to time
+    # the per-node engine: the one with parts to time
+    smc = msp.compile_reference(reaching.build(targets, **PARAMS), particles=500, seed=0, proposal="bootstrap")
     obs, spent = observations(clips(targets, streams, seed=4)), {}
 
     def timed(label, fn):

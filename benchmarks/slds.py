@@ -8,7 +8,7 @@
 * switching mode, 30 frames: RB SMC (500 particles, 8 seeds) vs a bootstrap reference of 100,000 particles
   (4 seeds, so its own Monte Carlo error is measured too), the largest difference in combined standard errors.
 * switching mode, 38 frames, one stream, 500 particles: RB SMC's CPU time per clip on the planned kernels (the
-  block's covariance carried per particle) against the per-node engine (``backend="generic"``), same run.
+  block's covariance carried per particle) against the per-node engine (``msp.compile_reference``), same run.
   ``python benchmarks/slds.py --speed`` runs this line alone.
 """
 from __future__ import annotations
@@ -38,8 +38,8 @@ def speed(repeats: int = 7) -> dict:
     y = model.observations(38, seed=3)
     switching = manoeuvring.build(stay=model.STAY, **model.PARAMS)
     medians = {}
-    for backend in (None, "generic"):
-        smc = msp.compile(switching, particles=500, seed=0, backend=backend)
+    for backend, build in ((None, msp.compile), ("generic", msp.compile_reference)):
+        smc = build(switching, particles=500, seed=0)
         smc.run({"y": y})
         times = []
         for _ in range(repeats):

@@ -7,7 +7,7 @@ IJCAI 2011).
 """
 from . import cpd, inference, io
 from .compiler.calibrate import diagnose
-from .compiler.compile import CompiledSMC, compile
+from .compiler.compile import CompiledSMC, compile, compile_reference
 from .compiler.exact import exact
 from .errors import DegeneracyWarning, InferenceError, ModelError
 from .experiments.compare import compare
@@ -20,5 +20,5 @@ from .readout.recognition import Recognition, recognize
 __version__ = "0.1.0"
 
 __all__ = ["DBN", "CompiledSMC", "DegeneracyWarning", "Discrete", "Fit", "InferenceError", "ModelError", "Param",
-           "Real", "compile", "cpd", "exact", "compare", "diagnose", "fit", "inference", "io", "Recognition",
-           "recognize", "simulate", "to_pyro", "__version__"]
+           "Real", "compile", "compile_reference", "cpd", "exact", "compare", "diagnose", "fit", "inference", "io",
+           "Recognition", "recognize", "simulate", "to_pyro", "__version__"]

@@ -92,8 +92,7 @@ def test_rao_blackwellisation_over_a_static_mode_runs_planned_as_the_per_node_en
     clip[6, 0] = math.nan
     smc = msp.compile(build(), particles=200, seed=0, rao_blackwellize=True, dtype=torch.float64)
     assert_planned(smc) and smc.method == "rao_blackwell"
-    reference = msp.compile(build(), particles=200, seed=0, rao_blackwellize=True, dtype=torch.float64,
-                            backend="generic")
+    reference = msp.compile_reference(build(), particles=200, seed=0, rao_blackwellize=True, dtype=torch.float64)
     result, expected = smc.run({observed: clip}), reference.run({observed: clip})
     assert abs(float(result.log_evidence) - float(expected.log_evidence)) < 1e-9
     torch.testing.assert_close(result.marginal(discrete), expected.marginal(discrete), rtol=0, atol=1e-9)
@@ -127,8 +126,8 @@ def test_the_block_memo_keeps_streams_with_different_missing_patterns_apart():
     result = smc.run({"z": clips})
     for stream in range(3):
         exact = msp.exact(per_action_reaching()).run({"z": clips[stream]})
-        alone = msp.compile(per_action_reaching(), particles=150, seed=0, rao_blackwellize=True,
-                            dtype=torch.float64, backend="generic").run({"z": clips[stream]})
+        alone = msp.compile_reference(per_action_reaching(), particles=150, seed=0, rao_blackwellize=True,
+                            dtype=torch.float64).run({"z": clips[stream]})
         # Stratified allocation over three goals: what remains is the resampling of the goals, the same in both.
         assert abs(float(result.log_evidence[stream]) - float(alone.log_evidence)) < 1e-9, stream
         torch.testing.assert_close(result.cov("x")[stream], alone.cov("x"), rtol=0, atol=1e-9)
@@ -190,8 +189,8 @@ def test_switching_modes_rao_blackwellised_carry_a_covariance_per_particle_as_th
     smc = msp.compile(switching_net(), particles=200, seed=0, rao_blackwellize=True, dtype=torch.float64)
     assert_planned(smc)
     assert smc.engine.program.step.block.per_particle
-    reference = msp.compile(switching_net(), particles=200, seed=0, rao_blackwellize=True, dtype=torch.float64,
-                            backend="generic")
+    reference = msp.compile_reference(switching_net(), particles=200, seed=0, rao_blackwellize=True,
+                                      dtype=torch.float64)
     result, expected = smc.run({"y": y}), reference.run({"y": y})
     assert abs(float(result.log_evidence) - float(expected.log_evidence)) < 1e-9
     torch.testing.assert_close(result.marginal("m"), expected.marginal("m"), rtol=0, atol=1e-9)
@@ -222,8 +221,7 @@ def test_a_mode_read_by_the_first_block_alone_runs_planned_rao_blackwellised():
     smc = msp.compile(net, particles=200, seed=0, rao_blackwellize=True, dtype=torch.float64)
     assert_planned(smc)
     assert all(part.block.per_particle for part in (smc.engine.program.first, smc.engine.program.step))
-    reference = msp.compile(net, particles=200, seed=0, rao_blackwellize=True, dtype=torch.float64,
-                            backend="generic")
+    reference = msp.compile_reference(net, particles=200, seed=0, rao_blackwellize=True, dtype=torch.float64)
     y = msp.simulate(net, frames=12, seed=6, dtype=torch.float64)["y"].clone()
     y[4] = math.nan
     result, expected = smc.run({"y": y}), reference.run({"y": y})

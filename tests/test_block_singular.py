@@ -40,8 +40,9 @@ def test_the_optimal_proposal_refuses_a_delta_density_on_both_engines():
     with pytest.raises(msp.ModelError, match="node 'y'.*singular covariance"):
         plan_program(net, 20, method="optimal")
     for backend in (None, "generic"):
+        build = msp.compile_reference if backend == "generic" else msp.compile
         with pytest.raises(msp.ModelError, match="node 'y'.*rao_blackwellize=True"):
-            msp.compile(net, particles=20, proposal="optimal", backend=backend)
+            build(net, particles=20, proposal="optimal")
 
 
 def test_rao_blackwellisation_of_a_delayed_noiseless_sensor_runs_planned_and_matches_the_kalman_bank():
@@ -58,8 +59,8 @@ def test_rao_blackwellisation_of_a_delayed_noiseless_sensor_runs_planned_and_mat
                                  (result.cov("x"), exact.cov("x"))):
         assert float((statistic - reference).abs().max()) < 1e-5
     planned = msp.compile(delayed_sensor_net(), particles=100, seed=0, rao_blackwellize=True, dtype=torch.float64)
-    reference = msp.compile(delayed_sensor_net(), particles=100, seed=0, rao_blackwellize=True, dtype=torch.float64,
-                            backend="generic")
+    reference = msp.compile_reference(delayed_sensor_net(), particles=100, seed=0, rao_blackwellize=True,
+                                      dtype=torch.float64)
     assert_planned(planned) and isinstance(reference.engine, SMCEngine)
     ours, theirs = planned.run(observations), reference.run(observations)
     assert abs(float(ours.log_evidence) - float(theirs.log_evidence)) < 1e-9

@@ -1,6 +1,6 @@
 """The bootstrap filter on planned kernels (``inference/fused.py``) against exact filters and the per-node engine.
 
-``proposal="bootstrap"`` runs on kernels planned at compile time; ``backend="generic"`` keeps the
+``proposal="bootstrap"`` runs on kernels planned at compile time; ``msp.compile_reference`` keeps the
 per-node reference engine (``smc.py``) for these cross-checks.
 
 Accuracy is judged relative to the generic bootstrap at the same particle count:
@@ -76,14 +76,15 @@ def switching_case(frames=15, clips=6):
     return net, observations, "m"
 
 
-def mean_tv(net, observations, node, particles, **options):
+def mean_tv(net, observations, node, particles, reference=False, **options):
     """Mean TV of the filtering marginals to the exact ones, per (clip, seed): a list."""
     engine = msp.exact(net)
     values = []
     for obs in observations:
         exact = engine.run(obs).marginal(node)
         for seed in SEEDS:
-            smc = msp.compile(net, particles=particles, seed=seed, proposal="bootstrap", **options)
+            build = msp.compile_reference if reference else msp.compile
+            smc = build(net, particles=particles, seed=seed, proposal="bootstrap", **options)
             values.append(float(0.5 * (smc.run(obs).marginal(node) - exact).abs().sum(-1).mean()))
     return values
 
@@ -100,7 +101,7 @@ def within_bound(fused, generic) -> tuple[bool, str]:
 def test_accuracy_matches_generic_bootstrap(case, particles):
     net, observations, node = case()
     fused = mean_tv(net, observations, node, particles)
-    generic = mean_tv(net, observations, node, particles, backend="generic")
+    generic = mean_tv(net, observations, node, particles, reference=True)
     ok, message = within_bound(fused, generic)
     assert ok, message
 
@@ -119,7 +120,7 @@ def forgets_the_goal(resample):
 
 def test_broken_variant_fails_the_same_check(monkeypatch):
     net, observations, node = reaching_case()
-    generic = mean_tv(net, observations, node, 2000, backend="generic")
+    generic = mean_tv(net, observations, node, 2000, reference=True)
     monkeypatch.setattr(fused_buffers.Buffers, "resample", forgets_the_goal(fused_buffers.Buffers.resample))
     broken = mean_tv(net, observations, node, 2000)
     ok, message = within_bound(broken, generic)
@@ -140,7 +141,7 @@ def test_result_fields_and_missing_frames():
     net, observations, _ = reaching_case(clips=1)
     obs = observations[0]
     fused = msp.compile(net, particles=300, proposal="bootstrap").run(obs)
-    generic = msp.compile(net, particles=300, proposal="bootstrap", backend="generic").run(obs)
+    generic = msp.compile_reference(net, particles=300, proposal="bootstrap").run(obs)
     for name in ("marginal", "mean", "cov", "active_models"):
         for node in (("c", "i") if name in ("marginal", "active_models") else ("u", "x")):
             assert getattr(fused, name)(node).shape == getattr(generic, name)(node).shape, (name, node)
@@ -185,8 +186,9 @@ def test_bad_observations_and_unsupported_options_raise():
     # Half precision is refused on both engines, naming the fix (it used to run on the per-node engine).
     for dtype in (torch.float16, torch.bfloat16):
         for backend in (None, "generic"):
+            build = msp.compile_reference if backend == "generic" else msp.compile
             with pytest.raises(msp.ModelError, match=r"half precision.*use dtype=torch.float32"):
-                msp.compile(net, particles=50, proposal="bootstrap", dtype=dtype, backend=backend)
+                build(net, particles=50, proposal="bootstrap", dtype=dtype)
     sqmc = msp.compile(net, particles=50, proposal="bootstrap", qmc=True)   # SQMC for the bootstrap: planned
     assert isinstance(sqmc.engine, FusedEngine) and sqmc.engine.sqmc_moves and sqmc.method == "bootstrap"
     with pytest.raises(msp.ModelError, match="backend"):
@@ -199,7 +201,7 @@ def test_sticky_goal_agrees_with_generic_bootstrap():
     net = reaching.build(targets, stay=0.9)
     clip = demonstrators.human_reach(targets, 0, frames=15, seed=2, switch_to=2)
     fused = msp.compile(net, particles=4000, proposal="bootstrap").run({"z": clip.z}).marginal("i")
-    generic = msp.compile(net, particles=4000, proposal="bootstrap", backend="generic").run({"z": clip.z})
+    generic = msp.compile_reference(net, particles=4000, proposal="bootstrap").run({"z": clip.z})
     generic = generic.marginal("i")
     assert float(0.5 * (fused - generic).abs().sum(-1).mean()) < 0.1
 
@@ -273,13 +275,13 @@ BLOCK_METHODS = {"rao_blackwell": {"rao_blackwellize": True}, "optimal_iid": {"p
                  "optimal_sqmc": {"proposal": "optimal"}}
 
 
-def block_tv(net, observations, node, particles, options, **extra):
+def block_tv(net, observations, node, particles, options, reference=False):
     engine = msp.exact(net)
     values = []
     for obs in observations:
         exact = engine.run(obs).marginal(node)
         for seed in SEEDS:
-            smc = msp.compile(net, particles=particles, seed=seed, **options, **extra)
+            smc = (msp.compile_reference if reference else msp.compile)(net, particles=particles, seed=seed, **options)
             values.append(float(0.5 * (smc.run(obs).marginal(node) - exact).abs().sum(-1).mean()))
     return values
 
@@ -290,7 +292,7 @@ def test_block_kernels_match_the_per_node_engine(method):
     net, observations, node = reaching_case()
     assert isinstance(msp.compile(net, **BLOCK_METHODS[method]).engine, FusedEngine)
     planned = block_tv(net, observations, node, 300, BLOCK_METHODS[method])
-    per_node = block_tv(net, observations, node, 300, BLOCK_METHODS[method], backend="generic")
+    per_node = block_tv(net, observations, node, 300, BLOCK_METHODS[method], reference=True)
     ok, message = within_bound(planned, per_node)
     assert ok, message
 
@@ -300,7 +302,7 @@ def test_a_block_that_forgets_its_covariance_fails_the_same_check(monkeypatch):
     from motorsim_ppl.inference.fused_block import GaussianBlock
 
     net, observations, node = reaching_case()
-    per_node = block_tv(net, observations, node, 300, BLOCK_METHODS["rao_blackwell"], backend="generic")
+    per_node = block_tv(net, observations, node, 300, BLOCK_METHODS["rao_blackwell"], reference=True)
     matrices = GaussianBlock.matrices
     monkeypatch.setattr(GaussianBlock, "matrices", lambda self, cov, present, device: matrices(self, None, present,
                                                                                                  device))
@@ -332,6 +334,6 @@ def test_sqmc_optimal_runs_on_kernels_as_accurately_as_the_per_node_engine():
     smc = msp.compile(net, proposal="optimal")
     assert isinstance(smc.engine, FusedEngine) and smc.engine.qmc and smc.engine.ess_threshold == 1.0
     planned = block_tv(net, observations, node, 300, {"proposal": "optimal"})
-    per_node = block_tv(net, observations, node, 300, {"proposal": "optimal"}, backend="generic")
+    per_node = block_tv(net, observations, node, 300, {"proposal": "optimal"}, reference=True)
     ok, message = within_bound(planned, per_node)
     assert ok, message

@@ -89,7 +89,8 @@ def test_bootstrap_gradients_agree_in_law_with_the_per_node_engine():
     gradients = {}
     for backend, seed in ((None, 0), ("generic", 1)):
         net, leaves = attached(switching(), z.unsqueeze(0))
-        smc = msp.compile(net, particles=64, seed=seed, dtype=torch.float64, backend=backend, proposal="bootstrap")
+        build = msp.compile_reference if backend == "generic" else msp.compile
+        smc = build(net, particles=64, seed=seed, dtype=torch.float64, proposal="bootstrap")
         assert isinstance(smc.engine, SMCEngine if backend else FusedEngine)
         gradients[backend] = per_stream_gradients(smc.run({"z": z.expand(LAW_STREAMS, *z.shape)}).log_evidence,
                                                   leaves)

@@ -66,7 +66,8 @@ def test_optimal_gradients_agree_in_law_with_the_per_node_engine():
     gradients = {}
     for backend, seed in ((None, 0), ("generic", 1)):
         net, leaves = attached(switching(), z.unsqueeze(0))
-        smc = msp.compile(net, particles=64, seed=seed, dtype=torch.float64, backend=backend, proposal="optimal")
+        build = msp.compile_reference if backend == "generic" else msp.compile
+        smc = build(net, particles=64, seed=seed, dtype=torch.float64, proposal="optimal")
         assert isinstance(smc.engine, SMCEngine if backend else FusedEngine)
         gradients[backend] = per_stream_gradients(smc.run({"z": z.expand(STREAMS, *z.shape)}).log_evidence, leaves)
     sigmas = two_sample_sigmas(gradients[None], gradients["generic"])

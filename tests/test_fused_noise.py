@@ -114,7 +114,7 @@ def test_a_zero_scale_observed_coordinate_weighs_as_a_point_mass_on_the_planned_
             # (A mode the point masses rule out on every frame: zero in every stream, as exactly.)
             assert float(error.abs().max()) < 1e-12 or bias_sigmas(error) < K_SIGMA, k
     with pytest.raises(msp.ModelError, match="no torch distribution"):
-        msp.compile(point_mass_net(), particles=50, proposal="bootstrap", backend="generic").run({"z": z})
+        msp.compile_reference(point_mass_net(), particles=50, proposal="bootstrap").run({"z": z})
 
 
 @pytest.mark.parametrize("per_value", [False, True])
@@ -130,7 +130,8 @@ def test_a_singular_declared_observation_covariance_raises_on_both_engines(per_v
              observed=True)
     z = torch.zeros(3, 2, dtype=torch.float64)
     for backend in (None, "generic"):
-        smc = msp.compile(net, particles=50, proposal="bootstrap", backend=backend)
+        build = msp.compile_reference if backend == "generic" else msp.compile
+        smc = build(net, particles=50, proposal="bootstrap")
         if backend is None:
             assert_planned(smc)
         with pytest.raises(msp.ModelError, match="'z': its noise covariance is singular"):

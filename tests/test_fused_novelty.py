@@ -121,7 +121,7 @@ def _engines_agree(method, detector, count=48, frames=45, particles=200, sigmas=
     z = torch.stack([c.z for c in clips])
     net = reaching.build(targets)
     planned = msp.compile(net, particles=particles, seed=0, novelty=detector, **_options(method))
-    reference = msp.compile(net, particles=particles, seed=1, novelty=detector, backend="generic", **_options(method))
+    reference = msp.compile_reference(net, particles=particles, seed=1, novelty=detector, **_options(method))
     assert isinstance(planned.engine, FusedEngine) and isinstance(reference.engine, SMCEngine)
     with_planned = _per_stream(planned.run({"z": z}), clips)
     with_reference = _per_stream(reference.run({"z": z}), clips)

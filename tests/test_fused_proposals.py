@@ -180,7 +180,7 @@ def test_reaching_with_a_proposal_agrees_in_law_with_the_per_node_engine():
     exact = msp.exact(net).run(clip.observations)
     planned = msp.compile(net, particles=300, seed=0, proposal=control_proposal)
     assert_planned(planned)
-    generic = msp.compile(net, particles=300, seed=0, proposal=control_proposal, backend="generic")
+    generic = msp.compile_reference(net, particles=300, seed=0, proposal=control_proposal)
     assert isinstance(generic.engine, SMCEngine)
     ours, theirs = planned.run(observations), generic.run(observations)
     for result in (ours, theirs):   # each also against the exact bank
@@ -224,7 +224,8 @@ def broken(fault):
 @pytest.mark.parametrize(("fault", "words"), [("shape", "shape (1, 50, 1); expected"), ("nan", "NaN"),
                                               ("log_q", "not finite"), ("name", "not a latent node")])
 def test_a_faulty_proposal_is_a_model_error_naming_the_node_and_frame(fault, words, backend):
-    smc = msp.compile(tracking_net(), particles=50, seed=0, proposal=broken(fault), backend=backend)
+    build = msp.compile_reference if backend == "generic" else msp.compile
+    smc = build(tracking_net(), particles=50, seed=0, proposal=broken(fault))
     node = "'y'" if fault == "name" else "'x'"
     words = re.escape(words)
     with pytest.raises(msp.ModelError, match=f"node {node} at frame 2.*{words}|{words}.*node {node} at frame 2"):
@@ -354,8 +355,7 @@ def engines_with_novelty(detector, count=48, frames=45):
     net = reaching.build(targets)
     planned = msp.compile(net, particles=200, seed=0, proposal=TowardTheObservation(), novelty=detector)
     assert_planned(planned)
-    reference = msp.compile(net, particles=200, seed=1, proposal=TowardTheObservation(), novelty=detector,
-                            backend="generic")
+    reference = msp.compile_reference(net, particles=200, seed=1, proposal=TowardTheObservation(), novelty=detector)
     assert isinstance(reference.engine, SMCEngine)
     return per_stream(planned.run({"z": z}), clips), per_stream(reference.run({"z": z}), clips)
 

@@ -30,8 +30,8 @@ def _engines_agree(scheme, planned_scheme=None, count=32, particles=300, sigmas=
     exact = msp.exact(net).run({"z": z})
     planned = msp.compile(net, particles=particles, seed=0, proposal="bootstrap", rao_blackwellize=False,
                           resampling=planned_scheme or scheme)
-    reference = msp.compile(net, particles=particles, seed=1, proposal="bootstrap", rao_blackwellize=False,
-                            resampling=scheme, backend="generic")
+    reference = msp.compile_reference(net, particles=particles, seed=1, proposal="bootstrap", rao_blackwellize=False,
+                            resampling=scheme)
     assert isinstance(planned.engine, FusedEngine) and isinstance(reference.engine, SMCEngine)
     ours, theirs = _per_stream(planned.run({"z": z}), exact), _per_stream(reference.run({"z": z}), exact)
     report = {}

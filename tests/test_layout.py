@@ -170,7 +170,7 @@ def test_slice_programs_implement_the_whole_program_protocol():
     assert not missing, f"SlicePrograms lacks {missing}"
     from motorsim_ppl.models import demonstrators, reaching
     net = reaching.build(demonstrators.layout(3))
-    program = motorsim_ppl.compile(net, proposal="optimal", backend="generic").program
+    program = motorsim_ppl.compile_reference(net, proposal="optimal").program
     assert isinstance(program, Program)
     for name in members:
         assert hasattr(program, name), name

@@ -5,6 +5,8 @@ import torch
 
 import motorsim_ppl as msp
 from motorsim_ppl import cpd
+from motorsim_ppl.inference.fused import FusedEngine
+from motorsim_ppl.inference.smc import SMCEngine
 from motorsim_ppl.models import demonstrators, reaching
 
 
@@ -75,6 +77,21 @@ def test_device_argument():
 
 def test_backend_is_a_compatibility_alias():
     net = reaching.build(goals(3))
-    assert msp.compile(net, backend="generic").method == msp.compile(net).method
+    assert msp.compile(net, backend="fused").method == msp.compile(net).method == "exact_bank"
     with pytest.raises(msp.ModelError, match="backend"):
         msp.compile(net, backend="turbo")
+
+
+def test_the_reference_engine_has_its_own_name():
+    """``backend="generic"`` is deprecated for ``msp.compile_reference``: the per-node engine, never the bank."""
+    net = reaching.build(goals(3))
+    reference = msp.compile_reference(net, particles=50)
+    assert isinstance(reference.engine, SMCEngine) and reference.method == "rao_blackwell"
+    assert isinstance(msp.compile(net, particles=50, rao_blackwellize=True).engine, FusedEngine)
+    assert not isinstance(msp.compile(net, particles=50).engine, SMCEngine)   # the context is reset
+    with pytest.deprecated_call(match="compile_reference"):
+        deprecated = msp.compile(net, particles=50, backend="generic")
+    assert isinstance(deprecated.engine, SMCEngine) and deprecated.method == reference.method
+    for option in ("backend", "kernels"):
+        with pytest.raises(msp.ModelError, match=option):
+            msp.compile_reference(net, **{option: "fused" if option == "backend" else "torch"})

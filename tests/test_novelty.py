@@ -25,9 +25,9 @@ from motorsim_ppl.models import demonstrators, reaching
 METHODS = ["bootstrap", "optimal", "rao_blackwell"]
 
 
-def _compile(net, method, **options):
+def _compile(net, method, reference=False, **options):
     choice = {"rao_blackwellize": True} if method == "rao_blackwell" else {"proposal": method}
-    return msp.compile(net, **choice, **options)
+    return (msp.compile_reference if reference else msp.compile)(net, **choice, **options)
 
 
 def _toy(context_rules=True):
@@ -85,7 +85,7 @@ def test_observation_space_goes_through_the_observation_model():
     H, b = torch.tensor([[2.0, -1.0]]), torch.tensor([0.5])
     net.node("z", msp.Real(1), cpd=cpd.LinearGaussian([H], bias=b, scale=0.2, given=["x"]), observed=True)
     for method in ("bootstrap", "rao_blackwell"):
-        smc = _compile(net, method, particles=50, seed=0, backend="generic")   # the binding reads its program
+        smc = _compile(net, method, particles=50, seed=0, reference=True)   # the binding reads its program
         state = smc.step(smc.step(smc.init(), {"z": torch.tensor([0.3])}), {"z": torch.tensor([0.1])})
         binding = novelty.bind(smc.program)
         mean, cov = novelty.state_moments(state.particles, binding.states)
@@ -177,7 +177,7 @@ def test_a_silent_detector_changes_nothing(method):
         smc = _compile(net, method, particles=64, seed=2, novelty=detector(threshold=math.inf))
         backend = "fused" if isinstance(smc.engine, FusedEngine) else "generic"
         engines[backend] = True
-        plain = _compile(net, method, particles=64, seed=2, backend=backend).run({"z": clip.z})
+        plain = _compile(net, method, particles=64, seed=2, reference=backend == "generic").run({"z": clip.z})
         silent = smc.run({"z": clip.z})
         assert torch.equal(silent.marginal("i"), plain.marginal("i")), name
         assert float(silent.log_evidence) == float(plain.log_evidence)

@@ -32,7 +32,7 @@ def test_hooks_give_the_per_node_engines_filter(build, detector):
     targets, z = feints(4)
     options = dict(particles=200, seed=0, rao_blackwellize=True, dtype=torch.float64)
     planned = msp.compile(build(targets), novelty=DETECTORS[detector](), **options)
-    reference = msp.compile(build(targets), novelty=DETECTORS[detector](), backend="generic", **options)
+    reference = msp.compile_reference(build(targets), novelty=DETECTORS[detector](), **options)
     assert isinstance(planned.engine, FusedEngine) and "per-node" not in repr(planned), repr(planned)
     assert planned.engine.novelty_plan.hooks and planned.engine.novelty_plan.per_particle
     assert isinstance(reference.engine, SMCEngine)

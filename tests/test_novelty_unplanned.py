@@ -95,7 +95,7 @@ def test_rao_blackwellised_observation_reading_another_parent_gives_the_per_node
     z = feints("other", 6, torch.float64)
     settings = dict(particles=200, seed=0, rao_blackwellize=True, dtype=torch.float64, novelty=detector(**options))
     planned = msp.compile(toy("other", redraw), **settings)
-    reference = msp.compile(toy("other", redraw), backend="generic", **settings)
+    reference = msp.compile_reference(toy("other", redraw), **settings)
     assert_planned_hooks(planned)
     assert planned.engine.novelty_plan.per_particle and isinstance(reference.engine, SMCEngine)
     result, expected = planned.run({"obs": z}), reference.run({"obs": z})
@@ -113,7 +113,7 @@ def bootstrap_engines_agree(observation: str, redraw: str, options: dict, count=
     z = feints(observation, count)
     settings = dict(particles=200, proposal="bootstrap", rao_blackwellize=False)
     planned = msp.compile(toy(observation, redraw), seed=0, novelty=detector(**options), **settings)
-    reference = msp.compile(toy(observation, redraw), seed=1, novelty=detector(**options), backend="generic",
+    reference = msp.compile_reference(toy(observation, redraw), seed=1, novelty=detector(**options),
                             **settings)
     assert_planned_hooks(planned)
     assert isinstance(reference.engine, SMCEngine)

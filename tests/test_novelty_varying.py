@@ -40,7 +40,7 @@ def feints(count: int):
 
 def both_engines(net, detector, particles=200):
     options = dict(particles=particles, seed=0, rao_blackwellize=True, dtype=torch.float64, novelty=detector)
-    planned, reference = msp.compile(net, **options), msp.compile(net, backend="generic", **options)
+    planned, reference = msp.compile(net, **options), msp.compile_reference(net, **options)
     assert isinstance(planned.engine, FusedEngine) and "per-node" not in repr(planned), repr(planned)
     assert isinstance(reference.engine, SMCEngine)
     assert planned.engine.novelty_plan.per_particle
@@ -106,7 +106,7 @@ def optimal_engines_agree(detector, qmc: bool, count=48, sigmas=4.0) -> dict:
     net = per_goal_reaching(targets)
     options = dict(particles=200, proposal="optimal", qmc=qmc, novelty=detector)
     planned = msp.compile(net, seed=0, **options)
-    reference = msp.compile(net, seed=1, backend="generic", **options)
+    reference = msp.compile_reference(net, seed=1, **options)
     assert isinstance(planned.engine, FusedEngine) and "per-node" not in repr(planned), repr(planned)
     assert planned.engine.novelty_plan.blocks is not None and isinstance(reference.engine, SMCEngine)
     ours, theirs = per_stream(planned.run({"z": z}), clips), per_stream(reference.run({"z": z}), clips)

@@ -33,7 +33,7 @@ def test_rao_blackwell_covariances_stay_positive_definite(frames):
         if t % 500 == 499:
             check_covariances(state.block_cov)    # the block's covariance, one per stream (shared by particles)
     check_covariances(state.block_cov)
-    per_node = msp.compile(net, particles=16, seed=0, rao_blackwellize=True, backend="generic")
+    per_node = msp.compile_reference(net, particles=16, seed=0, rao_blackwellize=True)
     state = per_node.init()
     for t in range(200):
         state = per_node.step(state, {"z": z[t]})

@@ -244,8 +244,8 @@ def test_preserve_runs_on_the_planned_engine_keeps_every_hypothesis_and_matches_
         assert bias_sigmas((marginal[..., value] - exact.marginal("i")[:, value]).sum(1)) < K_SIGMA, value
     assert bias_sigmas(result.log_evidence - float(exact.log_evidence)) < K_SIGMA
     # Both engines draw the same numbers in the same order here: the per-node engine's answer to round-off.
-    reference = msp.compile(hypotheses_net(), particles=200, seed=0, preserve="i", proposal="bootstrap",
-                            backend="generic").run({"y": y.expand(STREAMS, *y.shape)})
+    reference = msp.compile_reference(hypotheses_net(), particles=200, seed=0, preserve="i",
+                                      proposal="bootstrap").run({"y": y.expand(STREAMS, *y.shape)})
     assert float((reference.marginal("i") - marginal).abs().max()) < 1e-5
 
 
@@ -254,8 +254,8 @@ def test_preserve_with_rao_blackwellisation_is_the_per_node_engine_run_on_kernel
     and the per-node engine agree to float32 round-off, and both to the exact bank within 1e-4 (9e-3 without)."""
     y = msp.simulate(hypotheses_net(), frames=20, seed=5, dtype=torch.float64)["y"]
     exact = msp.exact(hypotheses_net()).run({"y": y}).marginal("i")
-    planned, reference = (msp.compile(hypotheses_net(), particles=200, seed=0, preserve="i", rao_blackwellize=True,
-                                      backend=backend) for backend in ("fused", "generic"))
+    planned, reference = (build(hypotheses_net(), particles=200, seed=0, preserve="i", rao_blackwellize=True)
+                          for build in (msp.compile, msp.compile_reference))
     assert_planned(planned) and isinstance(reference.engine, SMCEngine)
     ours, theirs = planned.run({"y": y}).marginal("i"), reference.run({"y": y}).marginal("i")
     assert float((ours - theirs).abs().max()) < 1e-6

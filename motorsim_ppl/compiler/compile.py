@@ -23,8 +23,10 @@ randomised Sobol point set per stream, and it resamples every step.
 """
 from __future__ import annotations
 
+import contextvars
 import math
 import time
+import warnings
 
 import torch
 
@@ -294,8 +296,8 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
         ``None``: on for the optimal proposal when ``resampling`` and ``preserve`` are
         unset, off otherwise; ``True`` with an explicit ``resampling`` or ``preserve`` is an error.
     backend : ``None`` or ``"fused"`` (accepted for compatibility; changes nothing): every method runs on
-        kernels planned at compile time where the model admits them (docs/engine.md lists where it does not);
-        ``"generic"`` asks for the per-node reference engine (``inference/smc.py``) the kernels are tested against.
+        kernels planned at compile time where the model admits them (docs/engine.md lists where it does not).
+        ``"generic"`` is deprecated (a ``DeprecationWarning``): it runs ``compile_reference``.
     device : ``"cpu"`` (default) or ``"cuda"``: where the engine's tensors live.
     kernels : ``"torch"`` (default) or ``"numba"``: the bootstrap or Rao-Blackwellised filter's frames as compiled
         numba passes
@@ -311,20 +313,25 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
         raise ModelError(f"on_collapse must be 'raise' or 'continue', got {on_collapse!r}")
     if backend not in (None, "generic", "fused"):
         raise ModelError(f"backend={backend!r} is not an option: every method runs on one engine; drop the "
-                         f"argument ('fused' and 'generic' are accepted and change nothing)")
+                         f"argument ('fused' is accepted and changes nothing)")
+    if backend == "generic":
+        warnings.warn("compile(backend='generic') is deprecated: every method runs on the planned kernels; the "
+                      "per-node reference engine they are tested against is msp.compile_reference(net, ...)",
+                      DeprecationWarning, stacklevel=2)
+    per_node = backend == "generic" or _PER_NODE.get()
     if allocation not in ("stratified", "prior"):
         raise ModelError(f"allocation must be 'stratified' or 'prior', got {allocation!r}")
     device = resolve_device(device)
     check_dtype(dtype)
     check_kernels(kernels)
     net.validate()
-    if kernels == "numba":
+    if kernels == "numba" and not per_node:
         return compile_jit(net, particles, seed, proposal, rao_blackwellize, dict(
             resampling=resampling, ess_threshold=ess_threshold, novelty=novelty, on_collapse=on_collapse,
             allocation=allocation, preserve=preserve, dtype=dtype, backend=backend, qmc=qmc, device=device), started)
     defaults = (proposal is None and novelty is None and rao_blackwellize is None and resampling is None
                 and preserve is None and qmc is None and ess_threshold is None and allocation == "stratified")
-    if defaults:
+    if defaults and not per_node:
         bank, _ = exact_bank_choice(net, particles)
         if bank is not None:
             if device != "cpu":
@@ -352,7 +359,7 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
     if method == "proposal" and device != "cpu":
         raise ModelError(f"device={device!r}: a user proposal draws from the filter's generator as a CPU tensor "
                          f"(torch.randn(..., generator=generator)); compile it with device='cpu'")
-    if backend != "generic" and kernel_refusal(net, method, options) is None:
+    if not per_node and kernel_refusal(net, method, options) is None:
         kernels = planned_kernels(net, particles, spread, dtype, method, device, user_proposal)
         if kernels is not None and novelty is not None:
             novelty_kernels = plan_novelty(net, novelty, program, kernels, device)
@@ -373,6 +380,28 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
     compiled = CompiledSMC(net, engine, method, device=device, planning_ms=_since(started))
     compiled.reference_engine = reference
     return compiled
+
+
+_PER_NODE = contextvars.ContextVar("per_node", default=False)   # set by compile_reference for its compile
+
+
+def compile_reference(net: DBN, **options) -> CompiledSMC:
+    """``net`` on the per-node reference engine: what ``compile(net, **options)`` computes, another way.
+
+    ``inference/smc.py`` drives ``programs.SlicePrograms``: each node's CPD samples and scores on ``(B, P, *E)``
+    particles, node by node, with ``inference/resampling.py``'s schemes. It is slower than the planned kernels and
+    written independently of them, so tests hold the kernels to it where no exact answer exists; the method is
+    chosen as ``compile`` chooses it, but a particle filter always runs (never the exact bank). Same options as
+    ``compile`` but ``backend`` and ``kernels``; same result types.
+    """
+    refused = sorted({"backend", "kernels"} & set(options))
+    if refused:
+        raise ModelError(f"compile_reference() takes compile()'s options but {refused}: it is the per-node engine")
+    token = _PER_NODE.set(True)
+    try:
+        return compile(net, **options)
+    finally:
+        _PER_NODE.reset(token)
 
 
 def compile_jit(net: DBN, particles: int, seed: int, proposal, rao_blackwellize, options: dict,

@@ -40,7 +40,7 @@ def attach_proposal(net: DBN, program: FusedProgram, proposal, allocated=()) -> 
     for part, order, first in ((program.first, structure.slice0, True), (program.step, structure.step_order, False)):
         if len(part.kernel_nodes) != len(part.kernels):
             raise ModelError(f"DBN {net.name!r}: a slice's kernels do not each name their node, so a proposal "
-                             f"cannot take their place (compile with backend='generic')")
+                             f"cannot take their place (msp.compile_reference(net, ...) runs it per node)")
         slices.append(_plan_slice(net, order, first, program, fixed if first else frozenset()))
     latent = frozenset(structure.latent)
     program.proposal = ProposalPlan(proposal, slices[0], slices[1], latent, fixed)

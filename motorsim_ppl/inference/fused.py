@@ -134,7 +134,7 @@ class FusedEngine:
         if self.program.gradient:
             raise ModelError("init/step of a filter whose parameters require gradients: the planned kernels "
                              "differentiate whole runs (run(), as msp.fit(engine='smc') calls it); detach the "
-                             "parameters to filter online, or compile with backend='generic'")
+                             "parameters to filter online, or use msp.compile_reference(net, ...)")
         checked, batch, unbatched = self.program.frame_fn(frame, state.streams or None)
         streams = state.streams or batch
         squeeze = state.squeeze and unbatched if not state.streams else state.squeeze

@@ -101,7 +101,7 @@ def genealogy_smooth(engine, observations: dict, lag: int | None = None, progres
         state = engine.step(state, frames(t))
         if "ancestors" not in state.info:
             raise ModelError("this engine does not report ancestors (info['ancestors']), which genealogy "
-                             "smoothing follows; use the generic SMC engine (backend='generic')")
+                             "smoothing follows; use the per-node engine (msp.compile_reference(net, ...))")
         hosts = state.info.get("novelty_ancestors")
         step_ancestors = state.info["ancestors"]
         ancestors.append(step_ancestors if hosts is None else torch.gather(hosts, 1, step_ancestors))
