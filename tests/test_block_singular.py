@@ -90,7 +90,7 @@ def test_a_singular_observation_that_the_carried_covariance_misses_is_floored_as
     observations = {name: observations[name] for name in ("y", "w")}
     options = dict(particles=50, seed=0, rao_blackwellize=True, dtype=torch.float64)
     planned = msp.compile(known_offset_net(), **options)
-    reference = msp.compile(known_offset_net(), backend="generic", **options)
+    reference = msp.compile_reference(known_offset_net(), **options)
     assert_planned(planned)
     ours, theirs = planned.run(observations), reference.run(observations)
     assert abs(float(ours.log_evidence) - float(theirs.log_evidence)) < 1e-9 * abs(float(theirs.log_evidence))

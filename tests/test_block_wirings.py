@@ -96,7 +96,7 @@ RAO_BLACKWELLISABLE = [hidden_lag, cross_lag, static_lag, input_lag]
 @pytest.mark.parametrize("build", RAO_BLACKWELLISABLE, ids=lambda b: b.__name__)
 def test_lagged_real_parents_run_planned_rao_blackwellised_as_the_per_node_engine(build):
     options = dict(particles=200, seed=0, rao_blackwellize=True, dtype=torch.float64)
-    planned, reference = msp.compile(build(), **options), msp.compile(build(), backend="generic", **options)
+    planned, reference = msp.compile(build(), **options), msp.compile_reference(build(), **options)
     assert_planned(planned) and isinstance(reference.engine, SMCEngine)
     ours, theirs = planned.run(clip(build())), reference.run(clip(build()))
     assert abs(float(ours.log_evidence) - float(theirs.log_evidence)) < 1e-9
