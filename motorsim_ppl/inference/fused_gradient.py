@@ -1,4 +1,4 @@
-"""The gradient of the planned Rao-Blackwellised filter's log-evidence, by replaying a run on its records.
+"""The gradient of the planned filters' log-evidence (Rao-Blackwellised, optimal, bootstrap), by replaying a run.
 
 ``msp.fit(engine="smc")`` maximises ``log Z_hat(theta)`` with the engine's random numbers held fixed
 (common random numbers) and the resampling indices held fixed (``learning/fit.py`` says what that gradient
@@ -16,6 +16,11 @@ from ``block_plan.plan_block``, still attached to the fitted Params) and of the 
 with missing coordinates given a unit row in ``S`` and a zero residual (the engine's rule). The discrete
 draws are held fixed (they have no reparameterisation, as on the per-node engine), so the replay is the
 per-node engine's autograd graph in law; its value is the run's evidence to round-off (checked).
+
+The optimal proposal replays the same algebra with ``P = 0`` and writes each block draw again pathwise (``replay``);
+real inputs go where the engine has them (``previous_values``, ``with_input_slots``). The bootstrap filter has no
+block: ``replay_slices`` rebuilds its values from the recorded normals and discrete draws on the CPDs themselves
+(``compiler/fused_replay.py``).
 
 Shapes: ``B`` streams, ``P`` particles, ``E`` real rows of the value buffer, ``n`` block coordinates
 (``n_l`` latent, ``n_o`` observed); means ``(B, P, E)``, covariances ``(B, E, E)``, all float64.
@@ -85,38 +90,6 @@ def _placed(posterior: torch.Tensor, rows: torch.Tensor, size: int) -> torch.Ten
     return scatter.expand(streams, -1, -1) @ posterior @ scatter.T
 
 
-def replay(program, recorder: Recorder, frames, streams: int, num_particles: int) -> torch.Tensor:
-    """The run's log-evidence increments ``(B, T)`` float64, differentiable in the planned block's matrices and
-    the initial log-weights (``program.initial_log_weights``)."""
-    log_weights = program.initial_log_weights.expand(streams, num_particles)
-    means, cov, increments = None, None, []
-    for t, data in enumerate(frames):
-        block = (program.first if t == 0 else program.step).block
-        present, z = observed_block_values(block, data)                            # (B, n_o), (B, n_o, 1)
-        z = torch.where(torch.as_tensor(present).unsqueeze(-1), z, torch.zeros((), dtype=torch.float64))
-        A_l, A_o, b_l, b_o, gain, inverse, log_det, cov = frame_moments(block, cov, present)
-        config = recorder.configs[t]
-        index = torch.zeros(streams, num_particles, dtype=torch.long) if config is None else config
-        mu_l, mu_o = b_l.T[index], b_o.T[index]                                    # (B, P, n_l), (B, P, n_o)
-        if means is not None:
-            mu_l, mu_o = mu_l + means @ A_l.T, mu_o + means @ A_o.T
-        residual = (z.transpose(1, 2) - mu_o) * torch.as_tensor(present, dtype=torch.float64).unsqueeze(1)
-        latent_means = mu_l + residual @ gain.transpose(1, 2)
-        log_likelihood = -0.5 * ((residual @ inverse) * residual).sum(-1) - 0.5 * log_det.unsqueeze(-1)
-        means = _placed_means(latent_means, block, streams, num_particles)
-        log_weights = log_weights + log_likelihood
-        normaliser = torch.logsumexp(log_weights, 1, keepdim=True)
-        log_weights = log_weights - normaliser
-        increments.append(normaliser[:, 0] + data.constant)
-        flags, ancestors = recorder.resampled[t], recorder.ancestors[t]
-        if ancestors is not None and bool(flags.any()):
-            gathered = torch.gather(means, 1, ancestors.unsqueeze(-1).expand_as(means))
-            means = torch.where(flags.reshape(-1, 1, 1), gathered, means)
-            log_weights = torch.where(flags.unsqueeze(-1), torch.full_like(log_weights, -math.log(num_particles)),
-                                      log_weights)
-    return torch.stack(increments, 1)
-
-
 def _placed_means(latent_means: torch.Tensor, block: GaussianBlock, streams: int, num: int) -> torch.Tensor:
     """``(B, P, n_l)`` block-order latent means into the ``(B, P, E)`` buffer rows (zeros elsewhere)."""
     scatter = torch.zeros(len(block.latent_rows), block.size, dtype=torch.float64)
@@ -124,51 +97,89 @@ def _placed_means(latent_means: torch.Tensor, block: GaussianBlock, streams: int
     return latent_means @ scatter
 
 
-def replay_optimal(program, recorder: Recorder, frames, streams: int, num_particles: int) -> torch.Tensor:
-    """The optimal proposal's log-evidence increments ``(B, T)`` float64 replayed from a run, differentiable in the
-    planned block's matrices and the initial log-weights.
+def replay(program, recorder: Recorder, frames, streams: int, num_particles: int) -> torch.Tensor:
+    """The run's log-evidence increments ``(B, T)`` float64, differentiable in the planned block's matrices and
+    the initial log-weights (``program.initial_log_weights``): the Rao-Blackwellised filter, or the optimal
+    proposal (``program.method``).
 
-    Per frame, with the previous values sampled (``P = 0``, so ``Sigma = Q``: ``frame_moments``), each particle's
-    predictive ``log p(z | k, x_prev)`` weighs it and its posterior mean ``m'`` is gathered by the ancestors; then
-    the block's draw ``x = m'[a] + chol(P'_cc) eps`` of the rows read at ``[t-1]`` is written again pathwise, its
-    normals ``eps = chol(P'_cc)^-1 (x_run - m'[a])`` recovered from the run's values (``Recorder.moved``; the
-    same for the i.i.d. draw and SQMC's ``Phi^-1`` points). The per-node engine draws the block from the factor of
-    its whole posterior, whose leading rows (those read at ``[t-1]``, the buffer's first) are this factor.
+    The optimal proposal's previous values are sampled (``P = 0``, so ``Sigma = Q``): each particle's predictive
+    ``log p(z | k, x_prev)`` weighs it and its posterior mean ``m'`` is gathered by the ancestors; then the block's
+    draw ``x = m'[a] + chol(P'_cc) eps`` of the rows read at ``[t-1]`` is written again pathwise, its normals
+    ``eps = chol(P'_cc)^-1 (x_run - m'[a])`` recovered from the run's values (``Recorder.moved``; the same for the
+    i.i.d. draw and SQMC's ``Phi^-1`` points). The per-node engine draws the block from the factor of its whole
+    posterior, whose leading rows (those read at ``[t-1]``, the buffer's first) are this factor. Real inputs enter
+    as the engine has them (``previous_values``).
     """
+    optimal = program.method == "optimal"
     log_weights = program.initial_log_weights.expand(streams, num_particles)
-    means, increments = None, []
+    means, cov, increments = None, None, []
     for t, data in enumerate(frames):
         block = (program.first if t == 0 else program.step).block
         present, z = observed_block_values(block, data)                            # (B, n_o), (B, n_o, 1)
         z = torch.where(torch.as_tensor(present).unsqueeze(-1), z, torch.zeros((), dtype=torch.float64))
-        A_l, A_o, b_l, b_o, gain, inverse, log_det, posterior = frame_moments(block, None, present)
+        A_l, A_o, b_l, b_o, gain, inverse, log_det, cov = frame_moments(block, None if optimal else cov, present)
         config = recorder.configs[t]
         index = torch.zeros(streams, num_particles, dtype=torch.long) if config is None else config
-        mu_l, mu_o = b_l.T[index], b_o.T[index]
-        if means is not None:
-            mu_l, mu_o = mu_l + means @ A_l.T, mu_o + means @ A_o.T
+        mu_l, mu_o = b_l.T[index], b_o.T[index]                                    # (B, P, n_l), (B, P, n_o)
+        previous = previous_values(program, means, data, streams, num_particles)
+        if previous is not None:
+            mu_l, mu_o = mu_l + previous @ A_l.T, mu_o + previous @ A_o.T
         residual = (z.transpose(1, 2) - mu_o) * torch.as_tensor(present, dtype=torch.float64).unsqueeze(1)
+        latent_means = mu_l + residual @ gain.transpose(1, 2)
         log_likelihood = -0.5 * ((residual @ inverse) * residual).sum(-1) - 0.5 * log_det.unsqueeze(-1)
-        means = _placed_means(mu_l + residual @ gain.transpose(1, 2), block, streams, num_particles)
+        means = with_input_slots(program, _placed_means(latent_means, block, streams, num_particles), data)
         log_weights = log_weights + log_likelihood
         normaliser = torch.logsumexp(log_weights, 1, keepdim=True)
         log_weights = log_weights - normaliser
         increments.append(normaliser[:, 0] + data.constant)
         flags, ancestors = recorder.resampled[t], recorder.ancestors[t]
-        if ancestors is not None:
+        if ancestors is not None:   # (the identity where a stream kept its particles, or SQMC's Hilbert order)
             means = _gathered(means, ancestors)
             log_weights = torch.where(flags.unsqueeze(-1), torch.full_like(log_weights, -math.log(num_particles)),
                                       torch.gather(log_weights, 1, ancestors))
-        rows = block.carried_rows
-        if rows:
-            factor = torch.linalg.cholesky(posterior[:, rows][:, :, rows]).unsqueeze(1)    # (B, 1, d, d)
-            centre = means[..., rows]
-            run = recorder.moved[t][rows].permute(1, 2, 0).double()                     # (B, P, d)
-            eps = torch.linalg.solve_triangular(factor.detach(), (run - centre.detach()).unsqueeze(-1), upper=False)
-            drawn = centre + (factor @ eps).squeeze(-1)
-            means = torch.cat([drawn, means[..., len(rows):]], -1) if rows == list(range(len(rows))) else \
-                means.index_put((..., torch.as_tensor(rows)), drawn)
+        if optimal and block.carried_rows:
+            means = _drawn(block, means, cov, recorder.moved[t])
     return torch.stack(increments, 1)
+
+
+def _drawn(block: GaussianBlock, means: torch.Tensor, cov: torch.Tensor, run: torch.Tensor) -> torch.Tensor:
+    """The optimal proposal's draw ``m'[a] + chol(P'_cc) eps`` of the carried rows, ``eps`` from the run's values
+    ``run`` ``(E, B, P)``: the run's draw to round-off, attached to the block's matrices."""
+    rows = block.carried_rows
+    factor = torch.linalg.cholesky(cov[:, rows][:, :, rows]).unsqueeze(1)              # (B, 1, d, d)
+    centre = means[..., rows]
+    drawn = run[rows].permute(1, 2, 0).double()                                         # (B, P, d)
+    eps = torch.linalg.solve_triangular(factor.detach(), (drawn - centre.detach()).unsqueeze(-1), upper=False)
+    drawn = centre + (factor @ eps).squeeze(-1)
+    if rows == list(range(len(rows))):   # (the usual layout: the carried rows lead the buffer)
+        return torch.cat([drawn, means[..., len(rows):]], -1)
+    means = means.clone()
+    means[..., rows] = drawn
+    return means
+
+
+def previous_values(program, means: torch.Tensor | None, data, streams: int, num: int) -> torch.Tensor | None:
+    """The ``[t-1]`` values the block reads ``(B, P, E)``: the carried means (``None`` at frame 0), with this
+    frame's real inputs in the rows ``FusedEngine.with_inputs`` writes them into (zeros elsewhere at frame 0)."""
+    if not program.block_inputs:
+        return means
+    values = torch.zeros(streams, num, program.real_size, dtype=torch.float64) if means is None else means.clone()
+    for name, start, stop in program.block_inputs:
+        values[..., start:stop] = data.values[name].permute(1, 2, 0).double()    # (D, B, 1) -> (B, 1, D)
+    return values
+
+
+def with_input_slots(program, means: torch.Tensor, data) -> torch.Tensor:
+    """``means`` with each real input's slot holding this frame's value, as the engine's buffer does (a block that
+    reads the input at ``[t-1]`` reads it there next frame)."""
+    slots = [(program.real_slots[n], n) for n in program.inputs
+             if program.observed_real.get(n) and n in program.real_slots]
+    if not slots:
+        return means
+    means = means.clone()
+    for (start, stop), name in slots:
+        means[..., start:stop] = data.values[name].permute(1, 2, 0).double()
+    return means
 
 
 def replay_slices(slices, initial_log_weights, recorder: Recorder, values: dict, present: dict, streams: int,
@@ -216,10 +227,7 @@ def run_with_gradient(engine, observations: dict, progress: bool = False):
     finally:
         engine.recorder = None
     values, present, streams, _, _ = engine.program.sequence_fn(observations)
-    if engine.program.method == "optimal":
-        increments = replay_optimal(engine.program, recorder, frame_data(engine.program, values, present), streams,
-                                    engine.num_particles)
-    elif engine.program.replay is not None:
+    if engine.program.replay is not None:
         increments = replay_slices(engine.program.replay, engine.program.initial_log_weights, recorder, values,
                                    present, streams, engine.num_particles)
     else:
