@@ -477,11 +477,12 @@ def plan_program(net: DBN, num_particles: int, allocation=None, dtype=torch.floa
             raise ModelError("parameters that require gradients with a user proposal, or with an observed node "
                              "another node reads: the per-node engine differentiates them")
         gradient, replay = True, BootstrapReplay(net, dtype, constants)
-    elif gradient and (method not in ("optimal", "rao_blackwell") or fed_back or any(
-            net.nodes[n].observed and not isinstance(spaces[n], Real) for n in net.nodes)):
-        raise ModelError("parameters that require gradients run on the planned kernels with the bootstrap method, or "
-                         "with the optimal or Rao-Blackwellised one where every observation is in the Gaussian "
-                         "block; the per-node engine differentiates the others")
+    elif gradient and (method not in ("optimal", "rao_blackwell") or fed_back):
+        raise ModelError("parameters that require gradients run on the planned kernels with the bootstrap, optimal "
+                         "or Rao-Blackwellised method, no observed node read by another; the per-node engine "
+                         "differentiates the others")
+    elif gradient and any(net.nodes[n].observed and not isinstance(spaces[n], Real) for n in net.nodes):
+        replay = BootstrapReplay(net, dtype, constants, discrete_only=True)   # observed discrete nodes' densities
     return FusedProgram(
         real_slots=real_slots, discrete_slots={n: j for j, n in enumerate(discrete)}, constants=constants,
         discrete_cards={n: spaces[n].card for n in latent if isinstance(spaces[n], Discrete) and n not in inputs

@@ -75,19 +75,26 @@ class BootstrapReplay:
     ``noise`` ``{name: (D, B, P)}`` the run's normals, ``observation`` ``{name: (value (B, *E), present)}``.
     """
 
-    def __init__(self, net: DBN, dtype: torch.dtype, constants: tuple):
+    def __init__(self, net: DBN, dtype: torch.dtype, constants: tuple, discrete_only: bool = False):
         structure = net.validate()
         self.dtype = dtype
-        self.slices = (self._plan(net, structure.slice0, True, constants),
-                       self._plan(net, structure.step_order, False, constants))
+        self.slices = (self._plan(net, structure.slice0, True, constants, discrete_only),
+                       self._plan(net, structure.step_order, False, constants, discrete_only))
 
     @staticmethod
-    def _plan(net: DBN, order, first: bool, constants: tuple) -> tuple[ReplayNode, ...]:
+    def _plan(net: DBN, order, first: bool, constants: tuple, discrete_only: bool) -> tuple[ReplayNode, ...]:
+        """``discrete_only``: the discrete nodes alone (a Gaussian block replays the real ones: ``fused_gradient``),
+        for the densities of observed discrete nodes outside it; one that reads a real node is refused."""
         nodes = []
         for name in order:
             node = net.nodes[name]
             cpd = node.slice0_cpd() if first else node.step_cpd()
             discrete = isinstance(node.space, Discrete)
+            if discrete_only and not discrete:
+                continue
+            if discrete_only and any(not isinstance(net.nodes[ref.name].space, Discrete) for ref in cpd.parents):
+                raise ModelError(f"node {name!r} is discrete and reads a real node: the Gaussian block's replay "
+                                 f"cannot weigh it; the per-node engine differentiates it")
             if node.input:
                 kind = "input"
             elif node.observed:

@@ -97,7 +97,7 @@ def _placed_means(latent_means: torch.Tensor, block: GaussianBlock, streams: int
     return latent_means @ scatter
 
 
-def replay(program, recorder: Recorder, frames, streams: int, num_particles: int) -> torch.Tensor:
+def replay(program, recorder: Recorder, frames, streams: int, num_particles: int, sequence=None) -> torch.Tensor:
     """The run's log-evidence increments ``(B, T)`` float64, differentiable in the planned block's matrices and
     the initial log-weights (``program.initial_log_weights``): the Rao-Blackwellised filter, or the optimal
     proposal (``program.method``).
@@ -108,11 +108,13 @@ def replay(program, recorder: Recorder, frames, streams: int, num_particles: int
     ``eps = chol(P'_cc)^-1 (x_run - m'[a])`` recovered from the run's values (``Recorder.moved``; the same for the
     i.i.d. draw and SQMC's ``Phi^-1`` points). The per-node engine draws the block from the factor of its whole
     posterior, whose leading rows (those read at ``[t-1]``, the buffer's first) are this factor. Real inputs enter
-    as the engine has them (``previous_values``).
+    as the engine has them (``previous_values``). Observed discrete nodes outside the block add their densities
+    at the run's discrete values (``program.replay``, ``compiler/fused_replay.py``; ``sequence``: the checked
+    ``(values, present)`` they read).
     """
     optimal = program.method == "optimal"
     log_weights = program.initial_log_weights.expand(streams, num_particles)
-    means, cov, increments = None, None, []
+    means, cov, increments, discrete = None, None, [], {}
     for t, data in enumerate(frames):
         block = (program.first if t == 0 else program.step).block
         present, z = observed_block_values(block, data)                            # (B, n_o), (B, n_o, 1)
@@ -128,6 +130,11 @@ def replay(program, recorder: Recorder, frames, streams: int, num_particles: int
         latent_means = mu_l + residual @ gain.transpose(1, 2)
         log_likelihood = -0.5 * ((residual @ inverse) * residual).sum(-1) - 0.5 * log_det.unsqueeze(-1)
         means = with_input_slots(program, _placed_means(latent_means, block, streams, num_particles), data)
+        if program.replay is not None:   # observed discrete nodes: log p(value | discrete parents)
+            observation = {n: (v[:, t], sequence[1][n][:, t]) for n, v in sequence[0].items()}
+            discrete, densities = program.replay.frame(t, discrete, recorder.drawn[t], {}, observation,
+                                                       (streams, num_particles))
+            log_likelihood = log_likelihood + densities
         log_weights = log_weights + log_likelihood
         normaliser = torch.logsumexp(log_weights, 1, keepdim=True)
         log_weights = log_weights - normaliser
@@ -135,6 +142,7 @@ def replay(program, recorder: Recorder, frames, streams: int, num_particles: int
         flags, ancestors = recorder.resampled[t], recorder.ancestors[t]
         if ancestors is not None:   # (the identity where a stream kept its particles, or SQMC's Hilbert order)
             means = _gathered(means, ancestors)
+            discrete = {name: _gathered(value, ancestors) for name, value in discrete.items()}
             log_weights = torch.where(flags.unsqueeze(-1), torch.full_like(log_weights, -math.log(num_particles)),
                                       torch.gather(log_weights, 1, ancestors))
         if optimal and block.carried_rows:
@@ -227,11 +235,11 @@ def run_with_gradient(engine, observations: dict, progress: bool = False):
     finally:
         engine.recorder = None
     values, present, streams, _, _ = engine.program.sequence_fn(observations)
-    if engine.program.replay is not None:
+    if engine.program.method == "bootstrap":
         increments = replay_slices(engine.program.replay, engine.program.initial_log_weights, recorder, values,
                                    present, streams, engine.num_particles)
     else:
         increments = replay(engine.program, recorder, frame_data(engine.program, values, present), streams,
-                            engine.num_particles)
+                            engine.num_particles, (values, present))
     result.log_evidence_increments, result.log_evidence_total = increments, increments.sum(1)
     return result
