@@ -245,8 +245,9 @@ def test_custom_detectors_run_on_the_planned_kernels_with_their_memory(method):
     assert int(result.marginal("i")[-1].argmax()) == clip.final_goal
 
 
-def test_detectors_that_override_the_engine_hooks_run_planned_rao_blackwellised_and_per_node_optimal():
-    # (Was: ..._stay_on_the_per_node_engine, Rao-Blackwellised: tests/test_novelty_hooks_planned.py plans it.)
+def test_detectors_that_override_the_engine_hooks_run_planned_rao_blackwellised_and_optimal():
+    # (Was: ..._stay_on_the_per_node_engine, then ..._and_per_node_optimal: tests/test_novelty_hooks_planned.py plans
+    # the Rao-Blackwellised filter, tests/test_novelty_hooks_optimal.py the optimal proposal.)
     class Shifted(novelty.KLNovelty):
         def belief(self, *args):
             belief, mean, cov = super().belief(*args)
@@ -255,7 +256,7 @@ def test_detectors_that_override_the_engine_hooks_run_planned_rao_blackwellised_
     net = reaching.build(demonstrators.layout(2))
     smc = msp.compile(net, particles=50, rao_blackwellize=True, novelty=Shifted())
     assert isinstance(smc.engine, FusedEngine) and smc.engine.novelty_plan.hooks
-    assert isinstance(msp.compile(net, particles=50, proposal="optimal", novelty=Shifted()).engine, SMCEngine)
+    assert isinstance(msp.compile(net, particles=50, proposal="optimal", novelty=Shifted()).engine, FusedEngine)
     uncalibrated = type("Plain", (novelty.NoveltyDetector,), {"score": lambda self, belief, memory: (None, {})})
     with pytest.raises(msp.ModelError, match="no threshold given"):
         msp.compile(net, particles=50, rao_blackwellize=True, novelty=uncalibrated())
@@ -288,8 +289,9 @@ class Counted(novelty.KLNovelty):
 @pytest.mark.filterwarnings("ignore::motorsim_ppl.errors.DegeneracyWarning")
 def test_detectors_overriding_the_hooks_run_on_the_planned_bootstrap_kernels():
     """``apply`` / ``belief`` overrides run on the buffers viewed as particles (``fused_hooks.py``) for the bootstrap
-    filter, every frame, run and pickled steps alike; the optimal proposal, whose hooks carry a Gaussian per
-    particle that its draw does not take, keeps them on the per-node engine."""
+    filter, every frame, run and pickled steps alike (the Rao-Blackwellised filter and the optimal proposal, whose
+    hooks carry a Gaussian per particle, are planned too: tests/test_novelty_hooks_planned.py,
+    tests/test_novelty_hooks_optimal.py)."""
     targets = demonstrators.layout(3)
     net = reaching.build(targets)
     z = torch.stack([demonstrators.human_reach(targets, k, switch_to=(k + 1) % 3, frames=30, seed=k).z
@@ -307,8 +309,9 @@ def test_detectors_overriding_the_hooks_run_on_the_planned_bootstrap_kernels():
             assert torch.equal(state.marginal("i"), result.marginal("i")[:, t])
         assert torch.equal(state.info["novelty_fired"], result.extras["novelty_fired"][:, -1])
         # (Was: both stay per-node.) Rao-Blackwellised, the hooks run on per-particle covariances
-        # (tests/test_novelty_hooks_planned.py); the optimal proposal keeps them on the per-node engine.
-        assert isinstance(msp.compile(net, particles=50, novelty=detector, **_options("optimal")).engine, SMCEngine)
+        # (tests/test_novelty_hooks_planned.py); the optimal proposal on its posteriors by configuration
+        # (tests/test_novelty_hooks_optimal.py).
+        assert isinstance(msp.compile(net, particles=50, novelty=detector, **_options("optimal")).engine, FusedEngine)
         assert isinstance(msp.compile(net, particles=50, novelty=detector, **_options("rao_blackwell")).engine,
                           FusedEngine)
     assert len(result.injections) >= 2 and detector.calls == 2 * z.shape[1]   # every frame of the run and the steps

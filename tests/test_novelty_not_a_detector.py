@@ -124,8 +124,8 @@ def test_the_comparison_catches_an_engine_that_forgets_the_info(monkeypatch):
     schedule is deterministic: no spread), the log-evidence 2.3 standard errors off."""
     original = fused_hooks.duck_step
 
-    def forgetful(plan, buffers, log_weights, particles, new_log_weights, info, track):
-        fired = original(plan, buffers, log_weights, particles, new_log_weights, info, track)
+    def forgetful(plan, buffers, log_weights, particles, new_log_weights, info, track, generator=None):
+        fired = original(plan, buffers, log_weights, particles, new_log_weights, info, track, generator)
         track.memory = None
         return fired
 

@@ -75,14 +75,12 @@ def test_unplanned_observations_and_redraws_choose_the_planned_kernels(observati
     # The planned detector itself where both have a planned form (the default rule, no hooks).
     assert not msp.compile(toy("plain"), particles=50, proposal="bootstrap", rao_blackwellize=False,
                            novelty=detector()).engine.novelty_plan.hooks
-    # The optimal proposal's draw takes no Gaussian per particle: per-node (a ``Fn`` observation has no block at all).
+    # Optimal and Rao-Blackwellised (a ``Fn`` observation has no block at all): planned, but for an observed node
+    # of the block reading pos[t-1] (the planned block fails there even without a detector: docs/engine.md).
     if observation != "fn":
-        optimal = msp.compile(net, particles=50, proposal="optimal", rao_blackwellize=False, novelty=detector())
-        assert isinstance(optimal.engine, SMCEngine)
-        # Rao-Blackwellised: planned per particle, but for an observed node of the block reading pos[t-1] (the
-        # planned block does not give the per-node filter there even without a detector: docs/engine.md).
-        rao_blackwellised = msp.compile(net, particles=50, rao_blackwellize=True, novelty=detector())
-        assert isinstance(rao_blackwellised.engine, SMCEngine if observation == "lag" else FusedEngine)
+        for options in (dict(proposal="optimal", rao_blackwellize=False), dict(rao_blackwellize=True)):
+            smc = msp.compile(net, particles=50, novelty=detector(), **options)
+            assert isinstance(smc.engine, SMCEngine if observation == "lag" else FusedEngine)
 
 
 @pytest.mark.filterwarnings("ignore::motorsim_ppl.errors.DegeneracyWarning")
@@ -107,14 +105,15 @@ def test_rao_blackwellised_observation_reading_another_parent_gives_the_per_node
     assert torch.equal(result.diagnostics.injected, expected.diagnostics.injected)
 
 
-def bootstrap_engines_agree(observation: str, redraw: str, options: dict, count=48, sigmas=4.0) -> dict:
-    """Both engines, bootstrap, on the same 48 feints; per statistic (log-evidence, p(goal 2) over the last 10
-    frames, injections) the paired difference across streams within ``sigmas`` standard errors of its spread."""
+def bootstrap_engines_agree(observation: str, redraw: str, options: dict, count=48, sigmas=4.0,
+                            proposal="bootstrap") -> dict:
+    """Both engines, bootstrap (or ``proposal``), on the same 48 feints; per statistic (log-evidence, p(goal 2) over
+    the last 10 frames, injections) the paired difference across streams within ``sigmas`` standard errors of its
+    spread."""
     z = feints(observation, count)
-    settings = dict(particles=200, proposal="bootstrap", rao_blackwellize=False)
+    settings = dict(particles=200, proposal=proposal, rao_blackwellize=False)
     planned = msp.compile(toy(observation, redraw), seed=0, novelty=detector(**options), **settings)
-    reference = msp.compile_reference(toy(observation, redraw), seed=1, novelty=detector(**options),
-                            **settings)
+    reference = msp.compile_reference(toy(observation, redraw), seed=1, novelty=detector(**options), **settings)
     assert_planned_hooks(planned)
     assert isinstance(reference.engine, SMCEngine)
     report = {}
@@ -134,6 +133,18 @@ CASES = [("other", "table"), ("lag", "table"), ("fn", "fn")]
 
 @pytest.mark.stat
 @pytest.mark.filterwarnings("ignore::motorsim_ppl.errors.DegeneracyWarning")
+@pytest.mark.parametrize("redraw", ["table", "fn"])
+def test_optimal_unplanned_detectors_match_the_per_node_engine(redraw):
+    """The optimal proposal (SQMC), the observation reading the goal: the hooks path with the blocks stacked per
+    configuration (``fused_hooks.write_back_optimal``), forced and at a threshold. Measured (Table, Fn redraw):
+    log-evidence 0.64 +- 0.57, 0.28 +- 0.84 apart (forced), 0.20 +- 0.25, 0.38 +- 0.45 (threshold 0.44)."""
+    forced = bootstrap_engines_agree("other", redraw, FORCED, proposal="optimal")
+    assert forced["injections"][2] == 8
+    assert bootstrap_engines_agree("other", redraw, dict(threshold=0.44), proposal="optimal")["injections"][2] > 1
+
+
+@pytest.mark.stat
+@pytest.mark.filterwarnings("ignore::motorsim_ppl.errors.DegeneracyWarning")
 @pytest.mark.parametrize("observation,redraw", CASES, ids=["other-parent", "lagged", "fn-and-fn-redraw"])
 def test_bootstrap_unplanned_detectors_match_the_per_node_engine(observation, redraw):
     """A detector forced to inject every 5th frame with mass 0.05 (the injection law in every statistic, the same
@@ -148,6 +159,6 @@ def test_bootstrap_unplanned_detectors_match_the_per_node_engine(observation, re
 def test_the_comparison_catches_a_hooks_path_that_drops_the_injected_particles(monkeypatch):
     """Power: a write-back that keeps the particles as they were (the injection's weights on the wrong
     particles): measured 5.6, 6.7 and 5.4 standard errors off in log-evidence (the three cases above)."""
-    monkeypatch.setattr(fused_hooks, "write_back", lambda program, buffers, particles: None)
+    monkeypatch.setattr(fused_hooks, "write_back", lambda program, buffers, particles, *rest: None)
     with pytest.raises(AssertionError, match="log_evidence|goal"):
         bootstrap_engines_agree("other", "table", FORCED)

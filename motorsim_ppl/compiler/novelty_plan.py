@@ -7,8 +7,8 @@ observation model's matrices ``z = H x + b + N(0, R)`` and one flat-CDF redraw k
 action (``fused_plan.discrete_kernels`` on its slice-0 CPD). What it cannot write that way (an observation
 with a parent outside the state nodes or a lagged one, a non-linear observation model, a redraw CPD other than
 ``Table``/``Sticky``) runs the detector's own ``apply`` on the buffers viewed as particles, as a detector that
-overrides the engine hooks ``apply`` or ``belief`` does (``inference/fused_hooks.py``); with the optimal proposal
-both are refused (``novelty_refusal``, ``plan_novelty``) and the per-node engine runs them. Rao-Blackwellised, a
+overrides the engine hooks ``apply`` or ``belief`` does (``inference/fused_hooks.py``; with the optimal proposal
+the blocks stacked per configuration, ``fused_hooks.write_back_optimal``). Rao-Blackwellised, a
 Gaussian block whose covariance differs across discrete configurations (``GaussianBlock.varies``),
 and any block under a hooked detector, is planned ``per_particle`` (``carries_per_particle``): an injected
 particle's Gaussian is ``N_x``, its own, or what a hook returns, as on the per-node engine
@@ -40,11 +40,6 @@ def novelty_refusal(detector, method: str) -> str | None:
     if not isinstance(detector, NoveltyDetector) and method == "optimal":
         return (f"novelty={type(detector).__name__} is not a NoveltyDetector: its apply() runs on the planned "
                 f"kernels for the bootstrap and Rao-Blackwellised filters only (inference/fused_hooks.py says why)")
-    hooks = overridden_hooks(detector)
-    if hooks and method == "optimal":   # a Gaussian per particle, which the optimal proposal's draw does not take
-        return (f"{type(detector).__name__} overrides the per-node engine hook {hooks[0]}(), which the planned "
-                f"kernels honour for the bootstrap and Rao-Blackwellised filters only (inference/fused_hooks.py "
-                f"says why)")
     return None
 
 
@@ -101,11 +96,18 @@ def plan_novelty(net: DBN, detector, program, kernels, device: str = "cpu") -> N
     hooks = hooks or unplanned
     varies = any(block.varies for block in blocks)
     optimal_varying = varies and kernels.method == "optimal" and not hooks   # (``fused_novelty.draw_injected``)
-    per_particle = (varies or (hooks and bool(blocks))) and not optimal_varying
+    # The optimal proposal under hooks: the blocks stacked per configuration, so that a particle whose Gaussian a
+    # hook changed can be drawn at once and put in a zero configuration (``fused_hooks.write_back_optimal``).
+    optimal_hooks = hooks and kernels.method == "optimal" and bool(blocks)
+    per_particle = (varies or (hooks and bool(blocks))) and not optimal_varying and not optimal_hooks
     if per_particle and (kernels.method != "rao_blackwell" or not carries_per_particle(kernels)):
-        return None   # the optimal proposal's draw takes no Gaussian a hook returns
+        return None
     if hooks and device != "cpu":   # the hooks run the per-node CPDs, on the CPU
         return None
+    if optimal_hooks:
+        for part in (kernels.first, kernels.step):
+            if part.block is not None and not part.block.varies:
+                part.block = per_configuration(part.block)
     if unplanned:
         observation = unplanned_observations(net, binding, start)
     matrix, offset, noise, observed = observation
@@ -113,7 +115,7 @@ def plan_novelty(net: DBN, detector, program, kernels, device: str = "cpu") -> N
     plan = NoveltyPlan(detector, threshold, torch.tensor(rows, dtype=torch.long, device=device), matrix, offset,
                        noise, observed, redraws or [], fast=fast, rao_blackwell=kernels.method == "rao_blackwell",
                        optimal=kernels.method == "optimal", per_particle=per_particle)
-    if optimal_varying:
+    if optimal_varying or optimal_hooks:
         plan.blocks = (kernels.first.block, kernels.step.block)
     if hooks:   # (inference/fused_hooks.py) the detector's own apply/belief, on the buffers viewed as particles
         plan.hooks, plan.program, plan.kernels = True, program, kernels

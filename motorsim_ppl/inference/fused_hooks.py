@@ -14,9 +14,10 @@ rejuvenation gives an injected particle ``N_x`` as its own covariance. Under suc
 plans its blocks ``per_particle`` (``novelty_plan.carries_per_particle``: the covariance ``(B, P, E, E)`` is
 carried and resampled with the particles), so the buffers hold a Gaussian per particle too: the view's Gaussian
 is the latent real rows of the value buffer and of ``Buffers.cov``, and what the hook returns is written back
-into both. The optimal proposal keeps such detectors on the per-node engine (``novelty_plan.novelty_refusal``):
-its block is drawn after resampling with one covariance per stream or configuration, where a hook may return
-any covariance per particle.
+into both. With the optimal proposal the hooks see the posterior means and each particle's configuration's
+``P'`` (the blocks stacked per configuration); its block is drawn after resampling with one covariance per
+configuration, so a particle whose returned covariance is not its configuration's is drawn at once into a zero
+configuration that draw leaves alone (``write_back_optimal``).
 
 A ``novelty=`` that is not a ``NoveltyDetector`` (any object with ``binding`` and ``apply``: ``novelty_plan.duck_plan``)
 runs the same way, taken as the per-node engine takes it (``duck_step``): it is handed every observed and input node
@@ -33,6 +34,8 @@ import math
 import numpy as np
 import torch
 
+from .fused_novelty import configuration_posterior, with_zero_configuration
+from .gaussian import sample_gaussian
 from .smc import FilterState, Particles
 
 
@@ -44,11 +47,13 @@ def buffer_particles(program, buffers) -> Particles:
     values.update({name: discrete[j] for name, j in program.discrete_slots.items()})
     values.update({name: torch.zeros_like(discrete[0] if discrete.shape[0] else real[0], dtype=torch.long)
                    for name in program.constants})
-    if program.method != "rao_blackwell":
+    optimal = program.method == "optimal" and buffers.block_configs is not None
+    if program.method != "rao_blackwell" and not optimal:
         return Particles(values)
     layout, rows = gaussian_rows(program)
     mean = real[rows].permute(1, 2, 0).double().clone()                              # (B, P, N)
-    cov = torch.from_numpy(np.ascontiguousarray(buffers.cov[:, :, rows][:, :, :, rows])).to(mean.device)
+    carried = configuration_posterior(buffers) if optimal else buffers.cov   # (the optimal proposal: P' by config)
+    cov = torch.from_numpy(np.ascontiguousarray(carried[:, :, rows][:, :, :, rows])).to(mean.device)
     values = {name: value for name, value in values.items() if name not in layout}
     return Particles(values, (mean, cov), layout)
 
@@ -64,10 +69,12 @@ def gaussian_rows(program) -> tuple[dict, list]:
     return layout, rows
 
 
-def write_back(program, buffers, particles: Particles) -> None:
+def write_back(program, buffers, particles: Particles, hosts=None, generator=None) -> None:
     """Copy the values (and, Rao-Blackwellised, the Gaussians) a hook returned into the current buffers
-    (constants stay 0)."""
+    (constants stay 0); with the optimal proposal, ``write_back_optimal``."""
     real, discrete = buffers.real[buffers.index[0]], buffers.discrete[buffers.index[1]]
+    if program.method == "optimal" and particles.gaussian is not None:
+        write_back_optimal(program, buffers, particles, hosts, generator)
     if program.method == "rao_blackwell":
         _, rows = gaussian_rows(program)
         mean, cov = particles.gaussian
@@ -78,6 +85,31 @@ def write_back(program, buffers, particles: Particles) -> None:
             real[a:b].copy_(particles.values[name].permute(2, 0, 1))
     for name, j in program.discrete_slots.items():
         discrete[j].copy_(particles.values[name])
+
+
+def write_back_optimal(program, buffers, particles: Particles, hosts, generator) -> None:
+    """The optimal proposal's Gaussians a hook returned, before the block's draw after resampling: every particle's
+    mean goes into its latent rows and it takes its host's configuration (``hosts`` ``(B, P)``, the hook's
+    ``novelty_ancestors``; ``None``: its own). A particle whose covariance is not that configuration's ``P'`` (an
+    injected one: ``N_x``, or whatever the hook returned) is drawn from its Gaussian at once and given a
+    configuration past the block's whose posterior and draw factor are zero, so the draw after resampling leaves
+    it and its offspring alone (``fused_novelty.draw_injected``, the default rule's own path): each particle's law
+    is the per-node engine's, which draws it after resampling."""
+    real = buffers.real[buffers.index[0]]
+    _, rows = gaussian_rows(program)
+    configs = buffers.block_configs if hosts is None else torch.gather(buffers.block_configs, 1, hosts)
+    posterior = buffers.posterior.posterior
+    posterior = np.broadcast_to(posterior, (configs.shape[0], *posterior.shape[1:]))
+    own = np.take_along_axis(posterior, configs.cpu().numpy()[:, :, None, None], 1)[:, :, rows][:, :, :, rows]
+    mean, cov = particles.gaussian
+    moved = ~(cov.double().cpu() == torch.from_numpy(np.ascontiguousarray(own))).flatten(2).all(-1)   # (B, P)
+    if bool(moved.any()):
+        mean = mean.double().clone()
+        mean[moved] = sample_gaussian(mean[moved], cov.double()[moved].to(mean.device), generator)
+        configs = torch.where(moved.to(configs.device), posterior.shape[1], configs)
+        buffers.posterior = with_zero_configuration(buffers.posterior)
+    real[rows] = mean.permute(2, 0, 1).to(real.dtype)
+    buffers.block_configs = configs
 
 
 def frame_of(plan, data) -> dict:
@@ -110,14 +142,14 @@ def hooked_step(plan, buffers, t: int, data, log_weights, previous_log_weights, 
                                                       log_weights.clone(), frame_of(plan, data), generator, state,
                                                       log_increment=increment)
     if plan.duck:
-        return duck_step(plan, buffers, log_weights, particles, new_log_weights, info, track)
+        return duck_step(plan, buffers, log_weights, particles, new_log_weights, info, track, generator)
     fire = torch.as_tensor(info["novelty_fired"]).reshape(-1).expand(streams)
     fired = bool(fire.any())
     track.hosts = None
     if fired:
-        write_back(kernels, buffers, particles)
-        log_weights.copy_(new_log_weights)
         track.hosts = info["novelty_ancestors"].to(log_weights.device)
+        write_back(kernels, buffers, particles, track.hosts, generator)
+        log_weights.copy_(new_log_weights)
     track.memory = info["novelty_memory"]
     track.scores.append(np.asarray(torch.as_tensor(info["novelty_score"]).double().reshape(-1).cpu()))
     track.fired.append(np.asarray(fire.cpu()))
@@ -125,16 +157,16 @@ def hooked_step(plan, buffers, t: int, data, log_weights, previous_log_weights, 
     return fired
 
 
-def duck_step(plan, buffers, log_weights, particles, new_log_weights, info: dict, track) -> bool:
+def duck_step(plan, buffers, log_weights, particles, new_log_weights, info: dict, track, generator=None) -> bool:
     """What a ``novelty=`` that is not a ``NoveltyDetector`` returned, taken as the per-node engine takes it: the
     particles and weights always, its ``info`` carried whole to the next frame's ``state.info`` (a key it does not
     give reads as the per-node results fill it: no score, not fired, no injections, no hosts). ``True``: the
     caller summarises again."""
     streams = log_weights.shape[0]
-    write_back(plan.kernels, buffers, particles)
-    log_weights.copy_(new_log_weights)
     hosts = info.get("novelty_ancestors")
     track.hosts = None if hosts is None else torch.as_tensor(hosts).to(log_weights.device)
+    write_back(plan.kernels, buffers, particles, track.hosts, generator)
+    log_weights.copy_(new_log_weights)
     track.memory = dict(info)
     score = info.get("novelty_score", math.nan)
     track.scores.append(np.asarray(torch.as_tensor(score).double().reshape(-1).expand(streams).cpu()))
