@@ -91,7 +91,6 @@ class Buffers(Resampling):
         # One stream: the first P - 1 CDF steps as a contiguous view (see ``ancestors_of``).
         self.cdf_head = self.cdf[:, :-1] if streams == 1 else self.cdf
         self.grid = torch.arange(num_particles, dtype=torch.float64, device=device) / num_particles
-        self.identity = torch.arange(num_particles, device=device).unsqueeze(0)   # (1, P): a stream's own ancestors
         self.offsets = torch.empty(streams, 1, dtype=torch.float64, device=device)
         # One stream on the CPU: NumPy views for the systematic search (``Resampling.ancestors_of``).
         self.search_numpy = self.ancestors_numpy = self.carried_numpy = self.real_numpy = self.discrete_numpy = None
@@ -115,6 +114,7 @@ class Buffers(Resampling):
             self.scratch = torch.empty(shape, dtype=torch.float64, device=device)
             self.first_child = torch.empty(shape, dtype=torch.long, device=device)
             self.changes = torch.empty(streams, max(num_particles - 1, 0), dtype=torch.bool, device=device)
+            self.identity = torch.arange(num_particles, device=device).unsqueeze(0)   # (1, P): own ancestors
         # Summaries: weights x values into one buffer, then (B, E + 1, P) @ (B, P, E + 1) with no copies. A large
         # run does it a block of streams at a time through an L2-sized stream-major workspace, so the bmm reads
         # the weighted values while they are in cache instead of after a round trip through memory (the same
