@@ -14,6 +14,7 @@ import pickle
 import pytest
 import torch
 from test_fused_novelty import FORCED, _engines_agree
+from test_novelty_hooks_optimal import HEAVY, hooked_engines_agree
 from test_novelty_varying import assert_same_filter, feints, per_goal_reaching
 
 import motorsim_ppl as msp
@@ -62,12 +63,13 @@ def assert_planned(smc) -> None:
 
 def test_objects_that_are_not_detectors_choose_the_planned_kernels():
     net = reaching.build(feints(1)[0])
-    for options in (dict(proposal="bootstrap", rao_blackwellize=False), dict(rao_blackwellize=True)):
+    for options in (dict(proposal="bootstrap", rao_blackwellize=False), dict(rao_blackwellize=True),
+                    dict(proposal="optimal", rao_blackwellize=False)):
         for make in OBJECTS.values():
             assert_planned(msp.compile(net, particles=50, novelty=make(), **options))
-    # The optimal proposal's draw takes no Gaussian per particle that such an apply may return: per-node.
+    # (Was: the optimal proposal per-node.) Its blocks stacked per configuration, as under a hooked detector.
     optimal = msp.compile(net, particles=50, proposal="optimal", rao_blackwellize=False, novelty=Tempering())
-    assert isinstance(optimal.engine, SMCEngine) and repr(optimal).endswith("per-node engine)")
+    assert optimal.engine.novelty_plan.optimal and optimal.engine.novelty_plan.blocks[1].varies
 
 
 @pytest.mark.filterwarnings("ignore::motorsim_ppl.errors.DegeneracyWarning")
@@ -132,3 +134,14 @@ def test_the_comparison_catches_an_engine_that_forgets_the_info(monkeypatch):
     monkeypatch.setattr(fused_hooks, "duck_step", forgetful)
     with pytest.raises(AssertionError, match="log_evidence|final_goal|injections"):
         _engines_agree("bootstrap", Delegating(**FORCED))
+
+
+@pytest.mark.stat
+@pytest.mark.filterwarnings("ignore::motorsim_ppl.errors.DegeneracyWarning")
+def test_optimal_objects_match_the_per_node_engine():
+    """The optimal proposal (SQMC, shared block): ``Delegating`` forced to replace half the particles every other frame
+    with mass 0.5, and ``Tempering`` (its weights flattened every third frame, nothing drawn), on 48 feints within
+    4 standard errors (``test_novelty_hooks_optimal.hooked_engines_agree``)."""
+    heavy = hooked_engines_agree(reaching.build, lambda: Delegating(**HEAVY), True)
+    assert heavy["injections"][2] == 20
+    hooked_engines_agree(reaching.build, Tempering, True)

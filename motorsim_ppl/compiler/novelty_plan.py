@@ -37,9 +37,6 @@ def novelty_refusal(detector, method: str) -> str | None:
     """Why ``detector`` cannot run on the planned kernels with ``method`` (``None`` when it can)."""
     if method not in METHODS:
         return f"novelty with method {method!r}"
-    if not isinstance(detector, NoveltyDetector) and method == "optimal":
-        return (f"novelty={type(detector).__name__} is not a NoveltyDetector: its apply() runs on the planned "
-                f"kernels for the bootstrap and Rao-Blackwellised filters only (inference/fused_hooks.py says why)")
     return None
 
 
@@ -127,19 +124,28 @@ def duck_plan(net: DBN, detector, program, kernels, device: str = "cpu") -> Nove
     ``binding(program)`` and ``apply(program, particles, log_weights, frame, generator, state, log_increment=)``):
     its ``apply`` on the buffers viewed as particles every frame, handed every observed and input node of the
     frame, what it returns always written back, and its whole ``info`` carried as the next frame's
-    ``state.info`` (``fused_hooks.hooked_step``); ``None`` where the hooks cannot run (the optimal proposal, a
-    device, Rao-Blackwellised blocks that cannot be planned per particle)."""
-    if kernels.method == "optimal" or device != "cpu":
+    ``state.info`` (``fused_hooks.hooked_step``); the optimal proposal's blocks stacked per configuration, as for
+    a hooked detector (``fused_hooks.write_back_optimal``). ``None`` where the hooks cannot run (a device,
+    Rao-Blackwellised blocks that cannot be planned per particle)."""
+    if device != "cpu":
         return None
     blocks = any(part.block is not None for part in (kernels.first, kernels.step))
-    if blocks and not carries_per_particle(kernels):
+    optimal = kernels.method == "optimal" and blocks
+    if optimal:
+        for part in (kernels.first, kernels.step):
+            if part.block is not None and not part.block.varies:
+                part.block = per_configuration(part.block)
+    elif blocks and not carries_per_particle(kernels):
         return None
     observed = [(name, getattr(net.nodes[name].space, "dim", 1)) for name in kernels.observed_real]
     empty = torch.zeros(0, dtype=torch.long)
     zeros = torch.zeros(0, 0, dtype=torch.float64)
     plan = NoveltyPlan(detector, math.nan, empty, zeros, torch.zeros(0, dtype=torch.float64), zeros, observed, [],
-                       rao_blackwell=kernels.method == "rao_blackwell", per_particle=blocks, duck=True)
+                       rao_blackwell=kernels.method == "rao_blackwell", optimal=optimal,
+                       per_particle=blocks and not optimal, duck=True)
     plan.hooks, plan.program, plan.kernels = True, program, kernels
+    if optimal:
+        plan.blocks = (kernels.first.block, kernels.step.block)
     return plan
 
 
