@@ -71,7 +71,7 @@ def per_configuration(block: GaussianBlock) -> GaussianBlock:
     return GaussianBlock(A=stacked(block.A), offsets=block.offsets, Q=stacked(block.Q), latent=block.latent,
                          observed=block.observed, latent_rows=block.latent_rows, observations=block.observations,
                          config=config, size=block.size, carried=block.carried,
-                         noise_factor=stacked(block.noise_factor), pinned=block.pinned)
+                         noise_factor=stacked(block.noise_factor), pinned=block.pinned, torch_form=block.torch_form)
 
 
 def zero_configuration(block: GaussianBlock):
@@ -136,11 +136,9 @@ def plan_block(net: DBN, order, first: bool, spaces, real_slots, constants, size
     shared = slice(None) if varies else 0
     A, Q, factor = (inverse @ C)[shared], Q[shared], (inverse @ noise)[shared]
     # Params being fitted (msp.fit(engine="smc")): the matrices stay attached for the replay's gradient
-    # (``inference/fused_gradient.py``, shared blocks only); the run itself reads detached NumPy copies.
+    # (``inference/fused_gradient.py``; per configuration where the block varies); the run itself reads detached
+    # NumPy copies.
     attached = (A, offsets, Q) if any(m.requires_grad for m in (A, offsets, Q)) else None
-    if attached is not None and varies:
-        raise ModelError("parameters that require gradients in a Gaussian block whose matrices differ across "
-                         "discrete configurations: the per-node engine differentiates it")
     return GaussianBlock(A=A.detach().numpy(), offsets=offsets.detach().numpy(), Q=Q.detach().numpy(),
                          noise_factor=factor.detach().numpy(), config=_block_rows(refs, cards), size=size,
                          carried=carried, torch_form=attached, **_positions(block, observed, layout, real_slots,

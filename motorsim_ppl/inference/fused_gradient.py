@@ -18,9 +18,10 @@ draws are held fixed (they have no reparameterisation, as on the per-node engine
 per-node engine's autograd graph in law; its value is the run's evidence to round-off (checked).
 
 The optimal proposal replays the same algebra with ``P = 0`` and writes each block draw again pathwise (``replay``);
-real inputs go where the engine has them (``previous_values``, ``with_input_slots``). The bootstrap filter has no
-block: ``replay_slices`` rebuilds its values from the recorded normals and discrete draws on the CPDs themselves
-(``compiler/fused_replay.py``).
+real inputs go where the engine has them (``previous_values``, ``with_input_slots``); a block whose matrices differ
+across configurations, or whose covariance is carried per particle, runs per particle (``particle_moments``). The
+bootstrap filter has no block: ``replay_slices`` rebuilds its values from the recorded normals and discrete draws on
+the CPDs themselves (``compiler/fused_replay.py``).
 
 Shapes: ``B`` streams, ``P`` particles, ``E`` real rows of the value buffer, ``n`` block coordinates
 (``n_l`` latent, ``n_o`` observed); means ``(B, P, E)``, covariances ``(B, E, E)``, all float64.
@@ -82,6 +83,37 @@ def frame_moments(block: GaussianBlock, previous_cov: torch.Tensor | None, prese
     return A[latent], A[observed], offsets[latent], offsets[observed], gain, inverse, log_det, full
 
 
+def particle_moments(block: GaussianBlock, configs, previous_cov: torch.Tensor | None, present: np.ndarray,
+                     shape: tuple):
+    """``frame_moments`` per particle, for a block whose matrices differ across configurations (``varies``) or whose
+    covariance is carried per particle: each particle's configuration's ``A``, ``b``, ``Q`` (``configs`` ``(B, P)``,
+    ``None``: one) on its own carried covariance ``previous_cov`` ``(B, P, E, E)`` (``None``: ``P = 0``). The
+    engine runs the same algebra per stream, per configuration or per particle; per particle it is the same
+    numbers. Returns ``(A_l, A_o, b_l, b_o, K, S^-1, log|2 pi S|, P')`` with leading ``(B, P)``."""
+    A, offsets, Q = block.torch_form or tuple(torch.from_numpy(m) for m in (block.A, block.offsets, block.Q))
+    index = torch.zeros(shape, dtype=torch.long) if configs is None else configs
+    A = A[index] if A.dim() == 3 else A.expand(*shape, *A.shape)                      # (B, P, n, E)
+    Q = Q[index] if Q.dim() == 3 else Q.expand(*shape, *Q.shape)                      # (B, P, n, n)
+    b = offsets.T[index]                                                               # (B, P, n)
+    latent, observed = torch.as_tensor(block.latent), torch.as_tensor(block.observed)
+    mask = torch.as_tensor(present, dtype=torch.float64).unsqueeze(1)                 # (B, 1, n_o)
+    sigma = Q if previous_cov is None else A @ previous_cov @ A.transpose(-1, -2) + Q
+    both = mask.unsqueeze(-1) * mask.unsqueeze(-2)
+    S = sigma[..., observed, :][..., observed] * both + torch.diag_embed(1.0 - mask)
+    lo = sigma[..., latent, :][..., observed] * mask.unsqueeze(-2)
+    chol = torch.linalg.cholesky(S)
+    inverse = torch.cholesky_inverse(chol)
+    gain = lo @ inverse
+    posterior = sigma[..., latent, :][..., latent] - gain @ lo.transpose(-1, -2)
+    posterior = 0.5 * (posterior + posterior.transpose(-1, -2))
+    rows = torch.as_tensor(block.latent_rows)
+    scatter = torch.zeros(block.size, len(rows), dtype=torch.float64)
+    scatter[rows, torch.arange(len(rows))] = 1.0
+    full = scatter @ posterior @ scatter.T                                             # (B, P, E, E)
+    log_det = 2.0 * torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1) + math.log(2 * math.pi) * mask.sum(-1)
+    return A[..., latent, :], A[..., observed, :], b[..., latent], b[..., observed], gain, inverse, log_det, full
+
+
 def _placed(posterior: torch.Tensor, rows: torch.Tensor, size: int) -> torch.Tensor:
     """``(B, n_l, n_l)`` into the latent rows of a zero ``(B, E, E)`` (out of place: it stays differentiable)."""
     streams = posterior.shape[0]
@@ -113,22 +145,37 @@ def replay(program, recorder: Recorder, frames, streams: int, num_particles: int
     ``(values, present)`` they read).
     """
     optimal = program.method == "optimal"
+    # A varying block (or one carried per particle): each particle's matrices and covariance (``particle_moments``).
+    particle = any(part.block is not None and (part.block.varies or part.block.per_particle)
+                   for part in (program.first, program.step))
     log_weights = program.initial_log_weights.expand(streams, num_particles)
     means, cov, increments, discrete = None, None, [], {}
     for t, data in enumerate(frames):
         block = (program.first if t == 0 else program.step).block
         present, z = observed_block_values(block, data)                            # (B, n_o), (B, n_o, 1)
         z = torch.where(torch.as_tensor(present).unsqueeze(-1), z, torch.zeros((), dtype=torch.float64))
-        A_l, A_o, b_l, b_o, gain, inverse, log_det, cov = frame_moments(block, None if optimal else cov, present)
-        config = recorder.configs[t]
-        index = torch.zeros(streams, num_particles, dtype=torch.long) if config is None else config
-        mu_l, mu_o = b_l.T[index], b_o.T[index]                                    # (B, P, n_l), (B, P, n_o)
-        previous = previous_values(program, means, data, streams, num_particles)
-        if previous is not None:
-            mu_l, mu_o = mu_l + previous @ A_l.T, mu_o + previous @ A_o.T
-        residual = (z.transpose(1, 2) - mu_o) * torch.as_tensor(present, dtype=torch.float64).unsqueeze(1)
-        latent_means = mu_l + residual @ gain.transpose(1, 2)
-        log_likelihood = -0.5 * ((residual @ inverse) * residual).sum(-1) - 0.5 * log_det.unsqueeze(-1)
+        config, previous = recorder.configs[t], previous_values(program, means, data, streams, num_particles)
+        residual_mask = torch.as_tensor(present, dtype=torch.float64).unsqueeze(1)
+        if particle:   # every particle its own matrices: (B, P, ...) stacks
+            A_l, A_o, b_l, b_o, gain, inverse, log_det, cov = particle_moments(
+                block, config, None if optimal or cov is None else cov, present, (streams, num_particles))
+            mu_l, mu_o = b_l, b_o
+            if previous is not None:
+                mu_l = mu_l + (A_l @ previous.unsqueeze(-1)).squeeze(-1)
+                mu_o = mu_o + (A_o @ previous.unsqueeze(-1)).squeeze(-1)
+            residual = (z.transpose(1, 2) - mu_o) * residual_mask
+            latent_means = mu_l + (gain @ residual.unsqueeze(-1)).squeeze(-1)
+            log_likelihood = -0.5 * ((inverse @ residual.unsqueeze(-1)).squeeze(-1) * residual).sum(-1) \
+                - 0.5 * log_det
+        else:
+            A_l, A_o, b_l, b_o, gain, inverse, log_det, cov = frame_moments(block, None if optimal else cov, present)
+            index = torch.zeros(streams, num_particles, dtype=torch.long) if config is None else config
+            mu_l, mu_o = b_l.T[index], b_o.T[index]                                # (B, P, n_l), (B, P, n_o)
+            if previous is not None:
+                mu_l, mu_o = mu_l + previous @ A_l.T, mu_o + previous @ A_o.T
+            residual = (z.transpose(1, 2) - mu_o) * residual_mask
+            latent_means = mu_l + residual @ gain.transpose(1, 2)
+            log_likelihood = -0.5 * ((residual @ inverse) * residual).sum(-1) - 0.5 * log_det.unsqueeze(-1)
         means = with_input_slots(program, _placed_means(latent_means, block, streams, num_particles), data)
         if program.replay is not None:   # observed discrete nodes: log p(value | discrete parents)
             observation = {n: (v[:, t], sequence[1][n][:, t]) for n, v in sequence[0].items()}
@@ -143,6 +190,7 @@ def replay(program, recorder: Recorder, frames, streams: int, num_particles: int
         if ancestors is not None:   # (the identity where a stream kept its particles, or SQMC's Hilbert order)
             means = _gathered(means, ancestors)
             discrete = {name: _gathered(value, ancestors) for name, value in discrete.items()}
+            cov = _gathered(cov, ancestors) if particle else cov
             log_weights = torch.where(flags.unsqueeze(-1), torch.full_like(log_weights, -math.log(num_particles)),
                                       torch.gather(log_weights, 1, ancestors))
         if optimal and block.carried_rows:
@@ -154,7 +202,8 @@ def _drawn(block: GaussianBlock, means: torch.Tensor, cov: torch.Tensor, run: to
     """The optimal proposal's draw ``m'[a] + chol(P'_cc) eps`` of the carried rows, ``eps`` from the run's values
     ``run`` ``(E, B, P)``: the run's draw to round-off, attached to the block's matrices."""
     rows = block.carried_rows
-    factor = torch.linalg.cholesky(cov[:, rows][:, :, rows]).unsqueeze(1)              # (B, 1, d, d)
+    factor = torch.linalg.cholesky(cov[..., rows, :][..., rows])                        # (B, [P,] d, d)
+    factor = factor.unsqueeze(1) if factor.dim() == 3 else factor
     centre = means[..., rows]
     drawn = run[rows].permute(1, 2, 0).double()                                         # (B, P, d)
     eps = torch.linalg.solve_triangular(factor.detach(), (drawn - centre.detach()).unsqueeze(-1), upper=False)
