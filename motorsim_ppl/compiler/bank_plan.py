@@ -152,12 +152,16 @@ class BankPlan:
         self.configurations = {n: v.to(self.device) for n, v in configs.items()}
         self.observed_discrete = [n for n in structure.observed if isinstance(spaces[n], Discrete)]
         inputs = getattr(structure, "inputs", ())
-        discrete_inputs = [n for n in inputs if isinstance(spaces[n], Discrete)]
-        if discrete_inputs:
-            raise ModelError(f"input node {discrete_inputs[0]!r} is discrete: it would choose each stream's "
-                             f"linear-Gaussian maps frame by frame, which the Kalman bank does not plan; use "
-                             f"msp.compile (rao_blackwellize=True)")
-        self.inputs = {n: spaces[n].dim for n in inputs}
+        # Discrete inputs pick each stream's maps frame by frame: the maps are planned for every
+        # (mode, joint input value) pair, index ``mode * V + v`` (``input_index`` gives ``v``).
+        # (A discrete input no real node reads changes no map: it is checked with the data and ignored.)
+        self.discrete_inputs = [n for n in inputs if isinstance(spaces[n], Discrete) and n in read]
+        self.input_cards = [spaces[n].card for n in self.discrete_inputs]
+        self.num_input_values = int(np.prod(self.input_cards)) if self.input_cards else 1
+        if self.discrete_inputs and switching:
+            raise ModelError(f"input node {self.discrete_inputs[0]!r} is discrete; the batched IMM filter does not "
+                             f"plan inputs")
+        self.inputs = {n: spaces[n].dim for n in inputs if not isinstance(spaces[n], Discrete)}
         programs = plan_slices(net, "rao_blackwell", dtype=dtype)
         self.first_plan, self.step_plan = programs.first, programs.step_plan
         self._layouts(spaces)
@@ -216,14 +220,33 @@ class BankPlan:
         return log_prior
 
     # -- maps -----------------------------------------------------------------------
+    def with_input_values(self, modes: dict, num_modes: int) -> tuple[dict, int]:
+        """``modes`` ``{name: (D,)}`` crossed with every joint value of the discrete inputs: ``(D V,)`` each,
+        row ``mode * V + v`` (``V = 1``, no discrete input: ``modes`` itself)."""
+        if not self.discrete_inputs:
+            return modes, num_modes
+        count = self.num_input_values
+        crossed = {n: v.repeat_interleave(count) for n, v in modes.items()}
+        joint = torch.arange(count, device=self.device)
+        for name, value in zip(self.discrete_inputs, torch.unravel_index(joint, tuple(self.input_cards))):
+            crossed[name] = value.repeat(num_modes)
+        return crossed, num_modes * count
+
+    def input_index(self, values: dict) -> np.ndarray:
+        """The joint input value ``v`` ``(B, C)`` of each stream and frame from ``{input: (B, C)}`` values."""
+        parts = [np.asarray(values[n]).astype(np.int64) for n in self.discrete_inputs]
+        return np.ravel_multi_index(parts, tuple(self.input_cards)) if parts else None
+
     def first_maps(self) -> BlockMaps:
-        """Slice-0 maps per configuration: ``F = 0``; ``f``, ``Q`` embedded in the step layout."""
+        """Slice-0 maps per configuration (and joint input value, row ``k V + v``): ``F = 0``; ``f``, ``Q``
+        embedded in the step layout."""
         plan = self.first_plan
-        M, C, c, G, weights_in = linear_block(plan, self.slice_cpds(plan, True), self.configurations, self.num_configs,
+        values, count = self.with_input_values(self.configurations, self.num_configs)
+        M, C, c, G, weights_in = linear_block(plan, self.slice_cpds(plan, True), values, count,
                                                {}, 0, self.dtype, self.device, self.inputs)
         _, f, Q, weights_in = _solve_block(M, C, c, G, weights_in)
         E = self.first_embed
-        transition = torch.zeros(self.num_configs, len(self.order), self.num_latent, dtype=self.dtype,
+        transition = torch.zeros(count, len(self.order), self.num_latent, dtype=self.dtype,
                                  device=self.device)
         factor = E @ Q                                       # (K, N, N_0): zero columns pad it to the step's width
         factor = torch.cat([factor, factor.new_zeros(*factor.shape[:-1], E.shape[0] - E.shape[1])], -1)
@@ -231,8 +254,10 @@ class BankPlan:
                          {k: E @ w for k, w in weights_in.items()})
 
     def step_maps(self, modes: dict, num_modes: int) -> BlockMaps:
-        """Step maps for ``num_modes`` joint discrete values ``modes[name]`` ``(D,)``."""
+        """Step maps for ``num_modes`` joint discrete values ``modes[name]`` ``(D,)`` (and joint input value:
+        ``D V`` rows, ``mode * V + v``)."""
         plan = self.step_plan
+        modes, num_modes = self.with_input_values(modes, num_modes)
         M, C, c, G, weights_in = linear_block(plan, self.slice_cpds(plan, False), modes, num_modes, self.latent_layout,
                                                self.num_latent, self.dtype, self.device, self.inputs)
         F, f, Q, weights_in = _solve_block(M, C, c, G, weights_in)

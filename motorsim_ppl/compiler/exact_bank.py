@@ -53,12 +53,23 @@ def _requires_grad(maps: BlockMaps, *more) -> bool:
     return any(t.requires_grad for t in tensors)
 
 
-def _class_of(first: BlockMaps, step: BlockMaps, mode: np.ndarray, merge: bool) -> np.ndarray:
+class InputTemplate(NamedTuple):
+    """The data-independent part of a run with discrete inputs: ``mode`` ``(T, K)``, ``class_of`` ``(K,)``,
+    ``representative`` ``(G,)`` one configuration per class, and the planned step maps (rows ``mode V + v``)."""
+
+    mode: np.ndarray
+    class_of: np.ndarray
+    representative: np.ndarray
+    step: BlockMaps
+
+
+def _class_of(first: BlockMaps, step: BlockMaps, mode: np.ndarray, merge: bool, input_values: int = 1) -> np.ndarray:
     """Covariance class of each configuration ``(K,)``: same ``Q_0`` and same ``(F_t, Q_t)`` sequence.
 
     ``merge=False`` (parameters that need gradients): one class per distinct mode
     sequence, so no configuration borrows another's covariance (equal values may be
-    different parameters).
+    different parameters). ``input_values`` ``V``: the maps have rows ``mode V + v`` (discrete
+    inputs), and two modes are the same class only when their maps agree for every ``v``.
     """
     configs = mode.shape[1]
     if merge:
@@ -66,6 +77,8 @@ def _class_of(first: BlockMaps, step: BlockMaps, mode: np.ndarray, merge: bool) 
         step_rows = torch.cat([step.transition.detach().cpu().flatten(1), step.noise_factor.detach().cpu().flatten(1)],
                               1).numpy()
         _, step_id = np.unique(step_rows, axis=0, return_inverse=True)
+        if input_values > 1:
+            _, step_id = np.unique(step_id.reshape(-1, input_values), axis=0, return_inverse=True)
         _, first_id = np.unique(rows0, axis=0, return_inverse=True)
         sequence = np.concatenate([first_id.reshape(1, -1), step_id.reshape(-1)[mode[1:]]], 0)
     else:
@@ -190,11 +203,13 @@ class KalmanBank:
             self.step_cache[frames] = self.plan.step_maps(mode_values, count)
         return self.step_cache[frames]
 
-    def _input_offset(self, inputs: dict, frames: int, start: int = 0, previous: dict | None = None):
+    def _input_offset(self, inputs: dict, frames: int, start: int = 0, previous: dict | None = None,
+                      chosen: np.ndarray | None = None):
         """``sum_u A W_u u`` ``(C, B, K, N)`` for frames ``start .. start + C - 1`` (``None``: no inputs).
 
         ``inputs[name]`` ``(B, C, D_u)`` holds those frames' values; ``previous`` the frame before
-        ``start`` (what a ``[t-1]`` input reads).
+        ``start`` (what a ``[t-1]`` input reads); ``chosen`` ``(B, C)`` the joint discrete input value
+        of each stream and frame (``None``: no discrete input), which picks the weights' rows.
         """
         if not self.plan.inputs:
             return None
@@ -202,20 +217,30 @@ class KalmanBank:
         mode = mode.cpu().numpy()
         step = self._step_maps(start + frames)
         einsum = np.einsum if self.backend == "numpy" else torch.einsum
-        total = 0.0
+        per_frame = []
         for index in range(frames):
+            total = 0.0
             t = start + index
             maps = self.first if t == 0 else step
             rows = mode[t] if t else slice(None)
+            subscripts = "kij,bj->bki"
+            if chosen is not None:           # rows mode * V + v: (B, K)
+                base = mode[t] if t else np.arange(self.num_configs)
+                rows = base[None, :] * self.plan.num_input_values + chosen[:, index, None]
+                subscripts = "bkij,bj->bki"
             for (name, lag), weight in maps.inputs.items():
                 if lag == 0:
                     value = inputs[name][:, index]
                 else:
                     value = inputs[name][:, index - 1] if index else previous[name]
-                term = einsum("kij,bj->bki", self.as_backend(weight)[rows], value)[None]
-                pad = [term * 0] * index + [term] + [term * 0] * (frames - index - 1)
-                total = total + (np.concatenate(pad) if self.backend == "numpy" else torch.cat(pad))
-        return None if isinstance(total, float) else total
+                total = total + einsum(subscripts, self.as_backend(weight)[self._index(rows)], value)
+            per_frame.append(total)
+        # One frame at a time, stacked (a frame no input reaches is zeros): O(T), not a padded copy per frame.
+        like = next((x for x in per_frame if not isinstance(x, float)), None)
+        if like is None:
+            return None
+        per_frame = [like * 0 if isinstance(x, float) else x for x in per_frame]
+        return np.stack(per_frame) if self.backend == "numpy" else torch.stack(per_frame)
 
     def _build_model(self, frames: int) -> tuple[BankModel, dict]:
         if not self.merge:
@@ -229,8 +254,10 @@ class KalmanBank:
         values, mode, _ = self.plan.trajectories(frames)
         step = self._step_maps(frames)
         mode_np = mode.cpu().numpy()
-        class_of = _class_of(self.first, step, mode_np, self.merge)
+        class_of = _class_of(self.first, step, mode_np, self.merge, self.plan.num_input_values)
         representative = np.unique(class_of, return_index=True)[1]
+        if self.plan.discrete_inputs:     # the maps depend on each stream's inputs: built per run (_input_model)
+            return InputTemplate(mode_np, class_of, representative, step), values
         F, f, Q = self.as_backend(step.transition), self.as_backend(step.offset), self.as_backend(step.noise_factor)
         f0, Q0 = self.as_backend(self.first.offset), self.as_backend(self.first.noise_factor)
         rep_mode = mode_np[:, representative]                                        # (T, G)
@@ -249,6 +276,55 @@ class KalmanBank:
         return BankModel(transition, noise, offset, class_of, self.plan.num_observed, repeats=repeats,
                          first_absent=self.plan.first_absent), values
 
+    def _index(self, index):
+        """An index array for the backend's arrays (numpy as is; a tensor on the bank's device for torch)."""
+        if self.backend == "numpy" or not isinstance(index, np.ndarray):
+            return index
+        return torch.as_tensor(index, device=self.device)
+
+    def _input_model(self, template: InputTemplate, chosen: np.ndarray, stream_class: np.ndarray,
+                     streams_of_class: np.ndarray, first: bool) -> BankModel:
+        """The ``BankModel`` of frames whose discrete inputs are ``chosen`` ``(B, C)`` (joint values ``v``).
+
+        ``template.mode`` holds those ``C`` frames' modes (``first``: the first is frame 0). The
+        stream classes ``U`` are (input sequence, missing pattern) classes, ``streams_of_class`` one
+        stream of each: the covariance half runs per ``(U, G)`` with the maps ``(T, U, G, ...)`` of
+        that stream's inputs; the offsets are per stream and configuration ``(T, B, K, N)``.
+        """
+        mode, class_of, representative, step = template
+        count, configs = self.plan.num_input_values, self.num_configs
+        frames = chosen.shape[1]
+        ix, cat = self._index, (np.concatenate if self.backend == "numpy" else torch.cat)
+        F, f, Q = (self.as_backend(x) for x in (step.transition, step.offset, step.noise_factor))
+        chosen_u = chosen[streams_of_class]                                                  # (U, C)
+        later = slice(1 if first else 0, frames)
+        rows = mode[later][:, None, representative] * count + chosen_u.T[later][:, :, None]     # (C', U, G)
+        offset_rows = mode[later][:, None, :] * count + chosen.T[later][:, :, None]            # (C', B, K)
+        transition, noise, offset = [F[ix(rows)]], [Q[ix(rows)]], [f[ix(offset_rows)]]
+        if first:
+            f0, Q0 = self.as_backend(self.first.offset), self.as_backend(self.first.noise_factor)
+            rows0 = representative[None, :] * count + chosen_u[:, :1]                          # (U, G)
+            zeros = self.ops.zeros((1, *rows0.shape, *F.shape[1:]), F)
+            transition.insert(0, zeros)
+            noise.insert(0, Q0[ix(rows0)][None])
+            offset.insert(0, f0[ix(np.arange(configs)[None, :] * count + chosen[:, :1])][None])
+        transition, noise, offset = (x[0] if len(x) == 1 else cat(x) for x in (transition, noise, offset))
+        first_absent = self.plan.first_absent if first else None
+        repeats = repeated_maps(BankModel(transition, noise, offset, class_of, self.plan.num_observed))
+        return BankModel(transition, noise, offset, class_of, self.plan.num_observed, repeats=repeats,
+                         first_absent=first_absent)
+
+    def _stream_classes(self, mask: np.ndarray, chosen: np.ndarray | None):
+        """``(patterns (U, T, d), stream_class (B,), one stream per class (U,))``: classes of missing pattern,
+        and of discrete input sequence when there is one (the maps differ with it)."""
+        if chosen is None:
+            patterns, stream_class = pattern_classes(mask)
+            return patterns, stream_class, None
+        streams = mask.shape[0]
+        key = np.concatenate([mask.reshape(streams, -1).astype(np.int64), chosen], 1)
+        _, first, stream_class = np.unique(key, axis=0, return_index=True, return_inverse=True)
+        return mask[first], stream_class.reshape(-1), first
+
     # -- observations -------------------------------------------------------------------
     def observation_arrays(self, observations: dict):
         """``(z (T, B, d), present (B, T, d) bool, discrete {name: (values, present)}, inputs {name: (B, T, D_u)},
@@ -266,6 +342,7 @@ class KalmanBank:
         discrete = {n: (values[n], present[n]) for n in self.plan.observed_discrete}
         inputs = {n: (values[n].cpu().double().numpy() if self.backend == "numpy" else
                       values[n].to(device=self.device, dtype=self.dtype)) for n in self.plan.inputs}
+        inputs.update({n: values[n].cpu().numpy() for n in self.plan.discrete_inputs})   # (B, T) int
         return z, mask, discrete, inputs, streams, squeeze, frames
 
     def _discrete_log_likelihood(self, discrete: dict, values: dict, frames: int, first: bool = True):
@@ -292,10 +369,13 @@ class KalmanBank:
         """``(model, values, z, patterns, stream_class, extra log-likelihood or None, squeeze)`` of a run."""
         z, mask, discrete, inputs, streams, squeeze, frames = self.observation_arrays(observations)
         model, values = self.model(frames)
-        extra_offset = self._input_offset(inputs, frames)
+        chosen = self.plan.input_index(inputs)                        # (B, T) joint discrete input, or None
+        patterns, stream_class, streams_of_class = self._stream_classes(mask, chosen)
+        if chosen is not None:
+            model = self._input_model(model, chosen, stream_class, streams_of_class, first=True)
+        extra_offset = self._input_offset(inputs, frames, chosen=chosen)
         if extra_offset is not None:
             model = with_offset(model, model.offset + extra_offset)
-        patterns, stream_class = pattern_classes(mask)
         extra = self._discrete_log_likelihood(discrete, values, frames)
         return model, values, z, patterns, stream_class, extra, squeeze
 
@@ -369,6 +449,9 @@ class KalmanBank:
             model, values = self.model(2)
             index = min(t, 1)
         part = slice(index, index + 1)
+        if isinstance(model, InputTemplate):
+            one = InputTemplate(model.mode[part], model.class_of, model.representative, model.step)
+            return one, {n: v[part] for n, v in values.items()}
         one = BankModel(model.transition[part], model.noise_factor[part], model.offset[part], model.class_of,
                         model.num_observed, first_absent=model.first_absent)
         return one, {n: v[part] for n, v in values.items()}
@@ -393,11 +476,15 @@ class KalmanBank:
         inputs = {n: (checked[n][0].reshape(streams, 1, -1).cpu().double().numpy() if self.backend == "numpy" else
                       checked[n][0].reshape(streams, 1, -1).to(device=self.device, dtype=self.dtype))
                   for n in self.plan.inputs}
-        extra_offset = self._input_offset(inputs, 1, start=t, previous=state.previous_inputs)
+        inputs.update({n: checked[n][0].reshape(streams, 1).cpu().numpy() for n in self.plan.discrete_inputs})
+        chosen = self.plan.input_index(inputs)
+        classes = np.arange(streams)
+        if chosen is not None:                       # each stream its own class: its inputs pick its maps
+            model = self._input_model(model, chosen, classes, classes, first=(t == 0))
+        extra_offset = self._input_offset(inputs, 1, start=t, previous=state.previous_inputs, chosen=chosen)
         if extra_offset is not None:
             model = with_offset(model, model.offset + extra_offset)
-        classes = np.arange(streams)
-        steady = state.steady and t >= 2 and bool((mask == state.previous_mask).all()) and (
+        steady = chosen is None and state.steady and t >= 2 and bool((mask == state.previous_mask).all()) and (
             not self.plan.deterministic or bool(model.repeats is not None and model.repeats[0]))
         if steady:
             gains = state.gains                        # at the fixed point, as run() reuses it

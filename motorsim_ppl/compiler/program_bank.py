@@ -1,10 +1,10 @@
 """The Kalman bank on slice programs: the Rao-Blackwellised program run once per configuration.
 
-``msp.exact`` runs the batched bank (``exact_bank.py``) wherever it applies; this bank
-covers what that one does not plan: discrete *input* nodes that pick linear-Gaussian maps
-frame by frame (time-varying matrices ``F[k_t]``, a regime given with the data). It is also
-the independent implementation the batched bank is tested against (``SwitchTimeBank(...,
-kalman_bank=False)``). Every
+``msp.exact`` runs the batched bank (``exact_bank.py``) wherever it applies, discrete *input*
+nodes that pick the linear-Gaussian maps frame by frame (``F[k_t]``) included; this bank covers
+the corners that one does not plan (``needs_program_bank``: a discrete input read by a discrete
+node, or at a lag). It is the independent implementation the batched bank is tested against
+(``SwitchTimeBank(..., kalman_bank=False)``, ``tests/test_bank_discrete_inputs.py``). Every
 joint configuration ``k`` of the static discrete latents runs one Kalman filter in the
 square-root kernels of ``inference/gaussian.py`` with prior weight ``p(k)``, never
 resampled, so ``marginal`` and ``log_evidence = log sum_k p(k) p(obs | k)`` are exact.
@@ -55,6 +55,14 @@ class ProgramBank:
 
 
 def needs_program_bank(net: DBN) -> bool:
-    """True when a discrete input node picks the linear-Gaussian maps (the batched bank does not plan it)."""
+    """True when a discrete input does what the batched bank does not plan: a discrete node reads it (an
+    observed discrete node's table, a discrete latent's init), or a real node reads it at a lag
+    (``k[t-1]``). A real node reading it in its own slice is planned (``bank_plan.BankPlan``)."""
     structure = net.validate()
-    return any(isinstance(net.nodes[n].space, Discrete) for n in structure.inputs)
+    chosen = {n for n in structure.inputs if isinstance(net.nodes[n].space, Discrete)}
+    for node in net.nodes.values():
+        for cpd in (node.slice0_cpd(), node.step_cpd()):
+            for ref in (cpd.parents if cpd is not None else ()):
+                if ref.name in chosen and (isinstance(node.space, Discrete) or ref.lag):
+                    return True
+    return False

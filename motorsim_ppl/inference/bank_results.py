@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from ..errors import InferenceError
-from .kalman_bank import apply_classes, logsumexp
+from .kalman_bank import apply_classes, logsumexp, per_stream
 from .results import FilterResult, LazyTable
 
 
@@ -220,7 +220,7 @@ def rts(bank, filtered, model):
     frames = mean.shape[0]
     if frames == 1:
         return mean, cov
-    transition = model.transition[1:, None, :, d:, :]                                  # (T-1, 1, G, n, n)
+    transition = per_stream(model.transition)[1:][..., d:, :]                          # (T-1, U|1, G, n, n)
     # J_t^T = Sigma_ss,t+1^{-1} F_s P_t; a singular Sigma (a deterministic node) takes the pseudo-inverse.
     right = transition @ cov[:-1]
     if bank.backend == "numpy":

@@ -61,7 +61,9 @@ DIAGONAL_FLOOR = 1e-150
 class BankModel(NamedTuple):
     """Per-frame linear-Gaussian maps of a bank (see the module docstring).
 
-    ``transition`` ``(T, G, N, n)`` and ``noise_factor`` ``(T, G, N, N)`` per covariance class;
+    ``transition`` ``(T, G, N, n)`` and ``noise_factor`` ``(T, G, N, N)`` per covariance class, or
+    ``(T, U, G, N, n)``, ``(T, U, G, N, N)`` per stream class too (a discrete input picks the maps
+    stream by stream: the classes ``U`` are then (input sequence, missing pattern) pairs);
     ``offset`` ``(T, B|1, K, N)`` per configuration (and stream, with inputs); ``class_of`` ``(K,)`` int,
     the class of each configuration; ``num_observed`` ``d``.
     """
@@ -89,6 +91,11 @@ class BankFiltered(NamedTuple):
     cov: object
     predicted_cov: object
     stream_class: np.ndarray
+
+
+def per_stream(maps):
+    """``(T, U|1, G, ...)``: a ``BankModel``'s ``transition`` or ``noise_factor`` with its stream-class axis."""
+    return maps if maps.ndim == 5 else maps[:, None]
 
 
 def pattern_classes(present: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -167,9 +174,9 @@ def covariance_recursion(model: BankModel, patterns: np.ndarray, ops, steady_tol
         present[0] = present[0] * ops.asarray((~absent).astype(float), like)
         any_missing[0] = True
     same = _same_inputs(model, patterns)
-    noise_all = model.noise_factor[:, None]                                          # (T, 1, G, N, K)
+    noise_all = per_stream(model.noise_factor)                                       # (T, U|1, G, N, K)
     factor = initial if initial is not None else ops.zeros(
-        (patterns.shape[0], model.transition.shape[1], num_latent, num_latent), like)
+        (patterns.shape[0], model.transition.shape[-3], num_latent, num_latent), like)
     out, steady, t = [], False, 0
     changes = np.append(np.flatnonzero(~same), frames)                            # frames with new inputs
     while t < frames:
@@ -267,7 +274,7 @@ def bank_gains(model: BankModel, patterns: np.ndarray, ops, steady_tolerance: fl
     eye = ops.asarray(np.eye(d), lower)
     whiten = ops.solve_lower(lower, eye.expand(lower.shape) if ops is TorchOps else eye)
     kalman = gain.swapaxes(-1, -2) @ whiten
-    transition = model.transition[:, None]                                            # (T, 1, G, N, n)
+    transition = per_stream(model.transition)                                         # (T, U|1, G, N, n)
     return BankGains(lower, cov, predicted, whiten, kalman, transition[..., d:, :] - kalman @ transition[..., :d, :],
                      factor)
 
@@ -303,7 +310,8 @@ def bank_blocks(model: BankModel, gains: BankGains, values, patterns: np.ndarray
                                                                  class_of)
         previous, mean = _mean_scan(gains.mean_map[frame], drive, last, stream_class, class_of, ops)
         # r_t = z_t - F_z m_{t-1} - f_z, whitened by L_t^-1 (frame 0: F_z = 0, no previous mean).
-        predicted = apply_classes(model.transition[frame, None, :, :d, :], previous, stream_class, class_of)
+        predicted = apply_classes(per_stream(model.transition)[frame][..., :d, :], previous, stream_class,
+                                  class_of)
         residual = innovation - (predicted if complete else predicted * present)
         whitened = apply_classes(gains.whiten[frame], residual, stream_class, class_of)
         log_likelihood = constant[frame] - 0.5 * ops.sum_squares(whitened)
@@ -386,4 +394,4 @@ def logsumexp(x, axis: int, ops):
 
 __all__ = ["BankBlock", "BankFiltered", "BankGains", "BankModel", "apply_classes", "backend_ops", "bank_blocks",
            "bank_filter", "bank_gains", "covariance_recursion", "logsumexp",
-           "lq_lower", "pattern_classes", "repeated_maps", "with_offset"]
+           "lq_lower", "pattern_classes", "per_stream", "repeated_maps", "with_offset"]

@@ -119,6 +119,10 @@ def expectations(net, observations: dict) -> SmoothedStatistics:
     from ..compiler.exact_bank import KalmanBank
 
     bank = KalmanBank(net, backend="torch")
+    if bank.plan.discrete_inputs:
+        raise ModelError(f"msp.fit(engine='em'): input node {bank.plan.discrete_inputs[0]!r} is discrete (it picks "
+                         f"the maps frame by frame); the closed-form M-step does not pool over it -- use "
+                         f"engine='exact' (gradients)")
     with torch.no_grad():
         _, log_joint, _, model, _ = bank.filter(observations)
         z, mask, _, inputs, _, _, frames = bank.observation_arrays(observations)

@@ -1,0 +1,154 @@
+"""Discrete inputs in the batched Kalman bank: the maps (noise, offsets) of each frame chosen by each stream's
+input value, the covariance half per (input sequence, missing pattern) class -- against ``ProgramBank`` (the
+never-resampled Rao-Blackwellised particles, an independent implementation) and, for smoothing, against the
+same maps chosen by a deterministic clock (a path the bank plans without inputs)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import motorsim_ppl as msp
+from motorsim_ppl import cpd
+from motorsim_ppl.compiler.exact_bank import KalmanBank
+from motorsim_ppl.compiler.program_bank import ProgramBank, needs_program_bank
+
+TOL = 1e-10   # two exact filters in float64: they agree to ~1e-15 (round-off); 1e-10 leaves margin
+
+
+def regime_net(lagged: bool = False):
+    """A static goal ``g`` (2) and a regime ``k`` (3, an input) that picks the dynamics, the noise and the offset of
+    ``x`` frame by frame (and its slice-0 prior); a real control ``u`` is read too."""
+    rng = np.random.default_rng(0)
+    A = 0.6 + 0.4 * rng.random((2, 3, 2, 2)) * np.array([[1.0, 0.2], [-0.2, 1.0]])     # (g, k, 2, 2)
+    bias = rng.normal(size=(2, 3, 2))
+    scale = np.array([[0.2, 0.5, 1.0], [0.3, 0.1, 0.7]])[..., None] * np.ones(2)      # (g, k, 2)
+    net = msp.DBN("regimes")
+    net.node("k", msp.Discrete(3), input=True)
+    net.node("u", msp.Real(1), input=True)
+    net.node("g", msp.Discrete(2), init=cpd.Table([0.4, 0.6]))
+    net.node("x", msp.Real(2), init=cpd.LinearGaussian([], bias=rng.normal(size=(3, 2)), scale=[1.0, 0.5, 2.0],
+                                                        given=["k"]),
+             cpd=cpd.LinearGaussian([A, np.array([[0.5], [-0.3]])], bias=bias, scale=scale,
+                                    given=["x[t-1]", "u", "g", "k[t-1]" if lagged else "k"]))
+    net.node("z", msp.Real(2), cpd=cpd.Gaussian(0.4, given=["x"]), observed=True)
+    return net
+
+
+def regime_data(streams: int = 5, frames: int = 14, seed: int = 1):
+    rng = np.random.default_rng(seed)
+    k = torch.tensor(rng.integers(0, 3, size=(streams, frames)))
+    k[3] = k[2]                                            # two streams share an input sequence (one class) ...
+    z = torch.tensor(rng.normal(size=(streams, frames, 2)) * 2.0)
+    z[1, 0] = float("nan")                                 # ... and differ in it by missing frames
+    z[1, 6] = float("nan")
+    z[4, 3, 1] = float("nan")                              # a partial frame
+    u = torch.tensor(rng.normal(size=(streams, frames, 1)))
+    return {"z": z, "k": k, "u": u}
+
+
+def assert_same(one, other, nodes=("g",), real=("x",)):
+    torch.testing.assert_close(one.log_evidence, other.log_evidence, rtol=0, atol=TOL)
+    for name in nodes:
+        torch.testing.assert_close(one.marginal(name), other.marginal(name), rtol=0, atol=TOL)
+    for name in real:
+        torch.testing.assert_close(one.mean(name), other.mean(name), rtol=0, atol=TOL)
+        torch.testing.assert_close(one.cov(name), other.cov(name), rtol=0, atol=TOL)
+
+
+def test_msp_exact_runs_the_batched_bank_for_a_discrete_input():
+    net = regime_net()
+    assert not needs_program_bank(net)
+    assert isinstance(msp.exact(net), KalmanBank)
+
+
+@pytest.mark.parametrize("backend", ["numpy", "torch"])
+def test_batched_bank_equals_the_program_bank(backend):
+    """Streams with their own input sequences, missing frames and a partial frame."""
+    net, obs = regime_net(), regime_data()
+    batched = KalmanBank(net, backend=backend).run(obs)
+    reference = ProgramBank(net).run(obs)
+    assert_same(batched, reference)
+    # One stream at a time gives the same numbers as the batch (the classes do not mix streams up).
+    alone = KalmanBank(net, backend=backend).run({n: v[2] for n, v in obs.items()})
+    torch.testing.assert_close(alone.mean("x"), batched.mean("x")[2], rtol=0, atol=TOL)
+
+
+def test_power_the_inputs_of_each_frame_matter():
+    """Frame 0's input for every frame (the bug a bank that plans one input per stream would have) is far off."""
+    net, obs = regime_net(), regime_data()
+    reference = ProgramBank(net).run(obs)
+    frozen = dict(obs, k=obs["k"][:, :1].expand_as(obs["k"]))
+    wrong = KalmanBank(net).run(frozen)
+    assert float((wrong.log_evidence - reference.log_evidence).abs().max()) > 1.0
+
+
+def test_online_steps_equal_the_run():
+    net, obs = regime_net(), regime_data()
+    bank = KalmanBank(net)
+    result, state = bank.run(obs), bank.init()
+    for t in range(obs["z"].shape[1]):
+        state = bank.step(state, {n: v[:, t] for n, v in obs.items()})
+        torch.testing.assert_close(state.mean("x"), result.mean("x")[:, t], rtol=0, atol=1e-12)
+        torch.testing.assert_close(state.cov("x"), result.cov("x")[:, t], rtol=0, atol=1e-12)
+        torch.testing.assert_close(state.marginal("g"), result.marginal("g")[:, t], rtol=0, atol=1e-12)
+    torch.testing.assert_close(state.log_evidence, result.log_evidence, rtol=0, atol=1e-10)
+
+
+def test_a_lagged_or_discrete_reader_keeps_the_program_bank():
+    net = regime_net(lagged=True)
+    assert needs_program_bank(net) and isinstance(msp.exact(net), ProgramBank)
+
+
+def clocked(frames: int, by_input: bool):
+    """A goal ``i`` (2) and a drift read through the frame index: an input ``k_t = t`` or a deterministic
+    clock ``p`` (one-hot shift), the same maps either way."""
+    rng = np.random.default_rng(2)
+    bias = rng.normal(size=(2, frames, 1)) * 0.3
+    scale = 0.05 + rng.random((2, frames, 1))
+    gains = 0.5 + 0.5 * rng.random((2, frames, 1, 1))
+    net = msp.DBN("clocked")
+    net.node("i", msp.Discrete(2), init=cpd.Table([0.5, 0.5]))
+    if by_input:
+        net.node("p", msp.Discrete(frames), input=True)
+    else:
+        shift = np.eye(frames)[np.minimum(np.arange(frames) + 1, frames - 1)]
+        net.node("p", msp.Discrete(frames), init=cpd.Table(np.eye(frames)[0]), cpd=cpd.Table(shift, given=["p[t-1]"]))
+    net.node("x", msp.Real(1), init=cpd.LinearGaussian([], bias=[0.0], scale=1.0),
+             cpd=cpd.LinearGaussian([gains], bias=bias, scale=scale, given=["x[t-1]", "i", "p"]))
+    net.node("z", msp.Real(1), cpd=cpd.Gaussian(0.2, given=["x"]), observed=True)
+    return net
+
+
+def test_input_clock_equals_the_deterministic_clock_filtered_and_smoothed():
+    frames = 12
+    z = torch.tensor(np.random.default_rng(5).normal(size=(3, frames, 1)))
+    z[0, 4] = float("nan")
+    by_input = msp.exact(clocked(frames, True))
+    by_clock = msp.exact(clocked(frames, False))
+    assert isinstance(by_input, KalmanBank) and isinstance(by_clock, KalmanBank)
+    obs = {"z": z, "p": torch.arange(frames).expand(3, frames)}
+    assert_same(by_input.run(obs), by_clock.run({"z": z}), nodes=("i",))
+    assert_same(by_input.smooth(obs), by_clock.smooth({"z": z}), nodes=("i",))
+    assert_same(by_input.run(obs), ProgramBank(clocked(frames, True)).run(obs), nodes=("i",))
+
+
+def test_gradients_equal_the_program_bank():
+    """A learnable offset indexed by (goal, input): the torch bank's gradient of the evidence is the particles'."""
+    obs = regime_data()
+    obs.pop("u")
+    grads = []
+    for make in (KalmanBank, ProgramBank):
+        bias = msp.Param(np.random.default_rng(3).normal(size=(2, 3, 2)))
+        bias.unconstrained.requires_grad_()
+        net = msp.DBN("regimes-learned")
+        net.node("k", msp.Discrete(3), input=True)
+        net.node("g", msp.Discrete(2), init=cpd.Table([0.4, 0.6]))
+        net.node("x", msp.Real(2), init=cpd.LinearGaussian([], bias=np.zeros(2), scale=1.0),
+                 cpd=cpd.LinearGaussian([np.array([[0.9, 0.1], [-0.1, 0.8]])], bias=bias, scale=0.5,
+                                        given=["x[t-1]", "g", "k"]))
+        net.node("z", msp.Real(2), cpd=cpd.Gaussian(0.4, given=["x"]), observed=True)
+        make(net).run(obs).log_evidence.sum().backward()
+        grads.append(bias.unconstrained.grad)
+    assert float(grads[0].abs().max()) > 1.0
+    torch.testing.assert_close(grads[0], grads[1], rtol=0, atol=1e-10)
