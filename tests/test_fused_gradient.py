@@ -76,8 +76,7 @@ def test_fitted_params_run_planned_and_the_replay_is_the_run():
 
 def test_options_the_replay_does_not_know_stay_on_the_per_node_engine():
     z = clip()
-    for options in ({"preserve": "i"},
-                    {"on_collapse": "continue"}):
+    for options in ({"on_collapse": "continue"},):
         net, _ = attached(switching(), z.unsqueeze(0))
         smc = msp.compile(net, particles=16, dtype=torch.float64, **options)
         assert isinstance(smc.engine, SMCEngine), options

@@ -252,6 +252,8 @@ class FusedEngine:
                 self.recorder.frame(resample, ancestors, streams, program.device)
                 if program.method == "optimal":   # the block's draw, which the replay writes again pathwise
                     self.recorder.moved.append(buffers.real[buffers.index[0], :-1].clone())
+                if self.preserve is not None:   # preserving's weights, which the replay differentiates
+                    self.recorder.log_weights.append(log_weights.clone())
             record["log_normaliser"].append(log_normaliser)
             record["square_sum"].append(square_sum)
             record["resampled"].append(resample)
@@ -340,7 +342,7 @@ class FusedEngine:
         else:   # a user proposal writes the nodes it proposes in their kernels' stead (``fused_proposal.py``)
             proposed = proposal.propose(t, previous, data.proposal_frame, generator, tuple(log_weights.shape))
             proposal.run_kernels(part, proposed, current, previous, noise)
-        if self.recorder is not None and program.replay is not None:   # the draws the bootstrap replay reads again
+        if self.recorder is not None:   # the draws the replay reads again (``fused_gradient.py``)
             self.recorder.draws(part, noise, current, program)
         # The weights before the frame's evidence (the block's residuals included) for a stream that collapses,
         # and for a detector's own score: a snapshot after ``block_step`` would restore weights the collapsing

@@ -50,6 +50,9 @@ class Recorder:
     moved: list = field(default_factory=list)     # optimal: the rows read at [t-1] after the frame's draw (E, B, P)
     drawn: list = field(default_factory=list)     # bootstrap: each discrete latent's values {name: (B, P)}
 
+    preserve: str | None = None                   # the preserved node (``resampling.preserving``), if any
+    log_weights: list = field(default_factory=list)   # with ``preserve``: the log-weights after each frame (B, P)
+
     def draws(self, part, noise: dict, current: dict, program) -> None:
         """The bootstrap kernels' draws of one frame: copies, since the buffers are written again next frame."""
         self.noise.append({name: noise[name].clone() for name in part.noise_rows})
@@ -191,8 +194,7 @@ def replay(program, recorder: Recorder, frames, streams: int, num_particles: int
             means = _gathered(means, ancestors)
             discrete = {name: _gathered(value, ancestors) for name, value in discrete.items()}
             cov = _gathered(cov, ancestors) if particle else cov
-            log_weights = torch.where(flags.unsqueeze(-1), torch.full_like(log_weights, -math.log(num_particles)),
-                                      torch.gather(log_weights, 1, ancestors))
+            log_weights = after_resampling(log_weights, ancestors, flags, recorder, t)
         if optimal and block.carried_rows:
             means = _drawn(block, means, cov, recorder.moved[t])
     return torch.stack(increments, 1)
@@ -259,10 +261,43 @@ def replay_slices(slices, initial_log_weights, recorder: Recorder, values: dict,
         flags, ancestors = recorder.resampled[t], recorder.ancestors[t]
         if ancestors is not None:
             current = {name: _gathered(value, ancestors) for name, value in current.items()}
-            log_weights = torch.where(flags.unsqueeze(-1), torch.full_like(log_weights, -math.log(num_particles)),
-                                      torch.gather(log_weights, 1, ancestors))
+            log_weights = after_resampling(log_weights, ancestors, flags, recorder, t)
         previous = current
     return torch.stack(increments, 1)
+
+
+def after_resampling(log_weights: torch.Tensor, ancestors: torch.Tensor, flags: torch.Tensor, recorder: Recorder,
+                     t: int) -> torch.Tensor:
+    """The log-weights after frame ``t``'s resampling ``(B, P)``: ``-log P`` where a stream resampled (or, with
+    ``preserve``, ``preserved_log_weights``), a stream's own weights taken by its ancestors elsewhere (the identity,
+    or SQMC's Hilbert order)."""
+    num = log_weights.shape[1]
+    fresh = torch.full_like(log_weights, -math.log(num))
+    if recorder.preserve is not None:
+        fresh = preserved_log_weights(log_weights, ancestors, recorder.drawn[t][recorder.preserve],
+                                      recorder.log_weights[t])
+    return torch.where(flags.unsqueeze(-1), fresh, torch.gather(log_weights, 1, ancestors))
+
+
+def preserved_log_weights(log_weights: torch.Tensor, ancestors: torch.Tensor, labels: torch.Tensor,
+                          run: torch.Tensor) -> torch.Tensor:
+    """``resampling.preserving``'s offspring weights, ``m_k / c_k`` of each offspring's label ``k`` normalised, as the
+    per-node engine differentiates them: through the label masses ``m_k`` (the counts ``c_k``, integers, have no
+    gradient). ``c_k`` is the number of offspring of label ``k`` (systematic within labels gives each its count);
+    a stream where that is not the run's weights (``run`` ``(B, P)``: preserving's uniform fallback, when the live
+    labels outnumber the particles) takes the run's, without gradient."""
+    labels = labels.long()
+    cards = int(labels.max()) + 1
+    streams = labels.shape[0]
+    mass = torch.zeros(streams, cards, dtype=torch.float64).scatter_add(1, labels, torch.softmax(log_weights, -1))
+    offspring = torch.gather(labels, 1, ancestors)
+    counts = torch.zeros(streams, cards, dtype=torch.float64).scatter_add_(
+        1, offspring, torch.ones(offspring.shape, dtype=torch.float64))
+    log_new = torch.log(torch.gather(mass, 1, offspring)) - torch.log(torch.gather(counts, 1, offspring))
+    log_new = log_new - torch.logsumexp(log_new, -1, keepdim=True)
+    run = run.double()
+    same = ((log_new.detach() - run).abs() <= 1e-9 * (1.0 + run.abs())).all(-1, keepdim=True)
+    return torch.where(same, log_new, run)
 
 
 def _gathered(value: torch.Tensor, ancestors: torch.Tensor) -> torch.Tensor:
@@ -276,7 +311,7 @@ def _gathered(value: torch.Tensor, ancestors: torch.Tensor) -> torch.Tensor:
 def run_with_gradient(engine, observations: dict, progress: bool = False):
     """``engine.run`` under ``torch.no_grad()``, recording its decisions, then its log-evidence replayed with the
     gradient of the fitted Params (``replay``); the rest of the ``FilterResult`` (marginals, means, ESS) as run."""
-    engine.recorder = Recorder()
+    engine.recorder = Recorder(preserve=engine.preserve)
     try:
         with torch.no_grad():
             result = engine.run(observations, progress)
