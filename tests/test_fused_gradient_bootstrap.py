@@ -70,8 +70,7 @@ def test_bootstrap_replay_follows_missing_frames_and_sqmc():
 
 def test_bootstrap_options_the_replay_does_not_know_stay_off_the_planned_kernels():
     z = clip()
-    for options in ({"on_collapse": "continue"},
-                    {"proposal": lambda t, previous, frame, generator: {}}):
+    for options in ({"on_collapse": "continue"},):
         net, _ = attached(switching(), z.unsqueeze(0))
         smc = msp.compile(net, particles=16, dtype=torch.float64, **{"proposal": "bootstrap", **options})
         assert isinstance(smc.engine, SMCEngine), options

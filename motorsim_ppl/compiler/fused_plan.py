@@ -473,9 +473,9 @@ def plan_program(net: DBN, num_particles: int, allocation=None, dtype=torch.floa
     gradient = any(b is not None and b.torch_form is not None for b in blocks) or log_weights.requires_grad
     replay = None
     if method == "bootstrap" and any(needs_gradients(node) for node in net.nodes.values()):
-        if propose or fed_back:
-            raise ModelError("parameters that require gradients with a user proposal, or with an observed node "
-                             "another node reads: the per-node engine differentiates them")
+        if fed_back:
+            raise ModelError("parameters that require gradients with an observed node another node reads: the "
+                             "per-node engine differentiates them")
         gradient, replay = True, BootstrapReplay(net, dtype, constants)
     elif gradient and (method not in ("optimal", "rao_blackwell") or fed_back):
         raise ModelError("parameters that require gradients run on the planned kernels with the bootstrap, optimal "

@@ -27,6 +27,7 @@ from ..inference.fused_proposal import ProposalPlan, ProposalSlice
 from ..inference.proposals import ProposalTarget
 from .fused_callable import callable_kernels
 from .fused_plan import SUPPORTED, discrete_kernels, real_kernels
+from .fused_replay import detached
 
 
 def attach_proposal(net: DBN, program: FusedProgram, proposal, allocated=()) -> FusedProgram:
@@ -71,7 +72,7 @@ def _plan_slice(net: DBN, order, first: bool, program: FusedProgram, fixed: froz
 def node_density(name: str, cpd, spaces, constants, dtype=torch.float32) -> tuple:
     """``(fn(current, previous, value) -> (density, scale), constant)``: ``log p = scale * density + constant``."""
     if isinstance(cpd, SUPPORTED) and not isinstance(cpd, cpds.Persist):
-        cpd = cpd.cast(dtype, torch.get_default_device())
+        cpd = detached(cpd.cast(dtype, torch.get_default_device()))   # (float constants; the replay reads the CPD)
         if isinstance(spaces[name], Discrete):
             return discrete_kernels(name, cpd, spaces, constants)[1], 0.0
         try:

@@ -113,13 +113,22 @@ class BootstrapReplay:
             nodes.append(ReplayNode(name, kind, cpd, discrete))
         return tuple(nodes)
 
-    def frame(self, t: int, previous: dict, drawn: dict, noise: dict, observation: dict, shape: tuple):
+    def frame(self, t: int, previous: dict, drawn: dict, noise: dict, observation: dict, shape: tuple,
+              proposed: dict | None = None):
+        """``proposed``: a user proposal's ``{name: (value, log_q)}`` this frame (``proposals.py``): those nodes
+        take its values and weigh ``log p(value | parents) - log q``, as the per-node engine does."""
         values, log_increment = {}, torch.zeros(shape, dtype=torch.float64)
         for node in self.slices[0 if t == 0 else 1]:
             cpd = node.cpd
-            parents = [] if node.kind in ("input", "constant", "drawn") else [
+            entry = None if proposed is None else proposed.get(node.name)
+            parents = [] if node.kind in ("input", "constant") or (node.kind == "drawn" and entry is None) else [
                 values.get(ref.name) if ref.lag == 0 else previous.get(ref.name) for ref in cpd.parents]
-            if node.kind == "input":
+            if entry is not None:
+                value, log_q = entry
+                value = value.to(self.dtype) if value.is_floating_point() else value
+                log_p = cpd.log_prob(value, parents).double().expand(shape)
+                values[node.name], log_increment = value, log_increment + log_p - log_q.double().expand(shape)
+            elif node.kind == "input":
                 value = observation[node.name][0]
                 values[node.name] = value.unsqueeze(1).expand(*shape, *value.shape[1:])
             elif node.kind == "constant":

@@ -343,7 +343,7 @@ class FusedEngine:
             proposed = proposal.propose(t, previous, data.proposal_frame, generator, tuple(log_weights.shape))
             proposal.run_kernels(part, proposed, current, previous, noise)
         if self.recorder is not None:   # the draws the replay reads again (``fused_gradient.py``)
-            self.recorder.draws(part, noise, current, program)
+            self.recorder.draws(part, noise, current, program, None if proposal is None else proposed)
         # The weights before the frame's evidence (the block's residuals included) for a stream that collapses,
         # and for a detector's own score: a snapshot after ``block_step`` would restore weights the collapsing
         # observation has already zeroed, and the stream's marginals would read zero from then on.

@@ -53,10 +53,14 @@ class Recorder:
     preserve: str | None = None                   # the preserved node (``resampling.preserving``), if any
     log_weights: list = field(default_factory=list)   # with ``preserve``: the log-weights after each frame (B, P)
 
-    def draws(self, part, noise: dict, current: dict, program) -> None:
-        """The bootstrap kernels' draws of one frame: copies, since the buffers are written again next frame."""
+    proposed: list = field(default_factory=list)  # a user proposal's {name: (value, log_q)} per frame
+
+    def draws(self, part, noise: dict, current: dict, program, proposed: dict | None = None) -> None:
+        """The kernels' draws of one frame: copies, since the buffers are written again next frame."""
         self.noise.append({name: noise[name].clone() for name in part.noise_rows})
         self.drawn.append({name: current[name].clone() for name in program.discrete_slots})
+        if proposed is not None:
+            self.proposed.append({name: (v.clone(), q.clone()) for name, (v, q) in proposed.items()})
 
     def frame(self, resample, ancestors, streams: int, device) -> None:
         flags = torch.as_tensor(resample, device=device).reshape(-1).expand(streams).clone()
@@ -253,7 +257,8 @@ def replay_slices(slices, initial_log_weights, recorder: Recorder, values: dict,
     shape, previous, increments = (streams, num_particles), {}, []
     for t in range(len(recorder.resampled)):
         frame = {name: (value[:, t], present[name][:, t]) for name, value in values.items()}
-        current, log_likelihood = slices.frame(t, previous, recorder.drawn[t], recorder.noise[t], frame, shape)
+        current, log_likelihood = slices.frame(t, previous, recorder.drawn[t], recorder.noise[t], frame, shape,
+                                               recorder.proposed[t] if recorder.proposed else None)
         log_weights = log_weights + log_likelihood
         normaliser = torch.logsumexp(log_weights, 1, keepdim=True)
         log_weights = log_weights - normaliser

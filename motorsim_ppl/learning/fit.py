@@ -44,7 +44,7 @@ Engines and their gradients
   The Rao-Blackwellised filter (what a switching model compiles to), the
   optimal proposal and the bootstrap filter run on the planned kernels and are
   differentiated by a replay of their run (``inference/fused_gradient.py``,
-  ``compiler/fused_replay.py``); user proposals on the per-node engine.
+  ``compiler/fused_replay.py``), user proposals too.
 
 A step whose evidence or gradient is not finite stops the fit with
 ``FitDivergedError``, whose ``fit`` holds the best parameters seen. The fit
