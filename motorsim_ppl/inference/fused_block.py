@@ -263,6 +263,8 @@ CACHE_SIZE = 4096
 
 def observed_block_array(block: GaussianBlock, data) -> tuple[np.ndarray, np.ndarray]:
     """``observed_block_values`` of one stream in NumPy: ``(present (1, n_o) bool, z (n_o,))``."""
+    if not block.observations:   # (slice 0's block of a node observed from slice 1: ``observed_block_values``)
+        return np.zeros((1, 0), dtype=bool), np.zeros(0)
     if len(block.observations) == 1:
         name = block.observations[0][0]
         return data.present[name], data.array(name)[:, 0, 0]
@@ -293,6 +295,10 @@ def carried_covariance(block: GaussianBlock, frame: BlockFrame, configs, shape) 
 
 def observed_block_values(block: GaussianBlock, data) -> tuple[np.ndarray, torch.Tensor]:
     """``(present (B, n_o) bool NumPy, z (B, n_o, 1) float64)`` of the block's observed nodes in this frame."""
+    if not block.observations:   # an observed node with no slice-0 CPD (it reads a [t-1] parent): slice 0's block
+        streams = data.columns.constants.shape[0]
+        return np.zeros((streams, 0), dtype=bool), torch.zeros(streams, 0, 1, dtype=torch.float64,
+                                                                device=data.columns.constants.device)
     if len(block.observations) == 1:
         name = block.observations[0][0]
         return data.present[name], data.values[name].permute(1, 0, 2).double()   # on the engine's device
