@@ -8,7 +8,8 @@ particle's drawn ``pos_{t-1}`` enters the mean (optimal proposal). Checked: Rao-
 planned filter is ``msp.exact``'s (a static mode: evidence, marginals, means and covariances to round-off, missing
 frames too) and the per-node engine's at the same seed (a static or a switching mode, noise per mode); the
 optimal proposal within Monte Carlo error of the exact answer (16 streams of one clip, ``|t| < 4``); a node with
-an observed slice-0 CPD and the lagged parent later; a fitted weight's gradient by the replay.
+an observed slice-0 CPD and the lagged parent later; a fitted weight's gradient by the replay; a detector whose
+observation reads ``pos[t-1]``, planned against the per-node engine.
 
 Shapes: ``B`` streams, ``T`` frames; observations ``(B, T, 1)``.
 """
@@ -18,6 +19,7 @@ import math
 
 import pytest
 import torch
+from test_novelty_unplanned import FORCED, assert_planned_hooks, bootstrap_engines_agree, detector, feints, toy
 from test_one_engine import assert_planned, bias_sigmas
 
 import motorsim_ppl as msp
@@ -123,3 +125,36 @@ def test_a_fitted_weight_on_the_lagged_parent_differentiates_as_the_exact_eviden
         ends = [float(msp.exact(at(s)).run({"obs": y}).log_evidence) for s in (step, -step)]
         torch.testing.assert_close(float(gradient[name]), (ends[0] - ends[1]) / (2 * step), rtol=1e-5, atol=1e-6)
 
+
+@pytest.mark.filterwarnings("ignore::motorsim_ppl.errors.DegeneracyWarning")
+@pytest.mark.parametrize("redraw", ["table", "fn"])
+@pytest.mark.parametrize("options", [FORCED, dict(threshold=0.43)], ids=["forced", "threshold"])
+def test_a_detector_reading_the_lagged_parent_runs_planned_as_the_per_node_filter(redraw, options):
+    """``novelty_plan.plan_novelty`` sent a detector whose observation reads ``pos[t-1]`` to the per-node engine only
+    because the planned block crashed there. Rao-Blackwellised in float64 at one seed: the per-node engine's filter,
+    injections included. (``ess_threshold=0.6``: at 0.5 one clip's ESS sits at exactly half the particles once two
+    goals have died, 100 +- 1e-13, and round-off decides whether a stream resamples.)"""
+    z = feints("lag", 6, torch.float64)
+    settings = dict(RAO_BLACKWELL, novelty=detector(**options), ess_threshold=0.6)
+    planned, reference = msp.compile(toy("lag", redraw), **settings), msp.compile_reference(toy("lag", redraw),
+                                                                                            **settings)
+    assert_planned_hooks(planned)
+    assert planned.engine.novelty_plan.per_particle and isinstance(reference.engine, SMCEngine)
+    result, expected = planned.run({"obs": z}), reference.run({"obs": z})
+    assert int(result.diagnostics.injected.sum()) > 0
+    torch.testing.assert_close(result.log_evidence, expected.log_evidence, rtol=0, atol=1e-9)
+    torch.testing.assert_close(result.marginal("g"), expected.marginal("g"), rtol=0, atol=1e-9)
+    torch.testing.assert_close(result.mean("pos"), expected.mean("pos"), rtol=0, atol=1e-9)
+    torch.testing.assert_close(result.cov("pos"), expected.cov("pos"), rtol=0, atol=1e-9)
+    assert torch.equal(result.diagnostics.injected, expected.diagnostics.injected)
+
+
+@pytest.mark.stat
+@pytest.mark.filterwarnings("ignore::motorsim_ppl.errors.DegeneracyWarning")
+@pytest.mark.parametrize("options", [FORCED, dict(threshold=0.44)], ids=["forced", "threshold"])
+def test_optimal_detector_reading_the_lagged_parent_matches_the_per_node_engine(options):
+    """The optimal proposal (SQMC) with the same detector: the hooks path with the blocks stacked per
+    configuration; the paired differences over 48 feints within 4 standard errors (``bootstrap_engines_agree``).
+    Measured: log-evidence 0.68 +- 0.87 (forced), 0.18 +- 0.08 (threshold 0.44) apart."""
+    report = bootstrap_engines_agree("lag", "table", options, proposal="optimal")
+    assert report["injections"][2] > 1

@@ -75,12 +75,12 @@ def test_unplanned_observations_and_redraws_choose_the_planned_kernels(observati
     # The planned detector itself where both have a planned form (the default rule, no hooks).
     assert not msp.compile(toy("plain"), particles=50, proposal="bootstrap", rao_blackwellize=False,
                            novelty=detector()).engine.novelty_plan.hooks
-    # Optimal and Rao-Blackwellised (a ``Fn`` observation has no block at all): planned, but for an observed node
-    # of the block reading pos[t-1] (the planned block fails there even without a detector: docs/engine.md).
+    # Optimal and Rao-Blackwellised (a ``Fn`` observation has no block at all): planned, an observed node of the
+    # block reading pos[t-1] too (``test_block_lagged_observation.py`` checks it against the per-node engine).
     if observation != "fn":
         for options in (dict(proposal="optimal", rao_blackwellize=False), dict(rao_blackwellize=True)):
             smc = msp.compile(net, particles=50, novelty=detector(), **options)
-            assert isinstance(smc.engine, SMCEngine if observation == "lag" else FusedEngine)
+            assert isinstance(smc.engine, FusedEngine)
 
 
 @pytest.mark.filterwarnings("ignore::motorsim_ppl.errors.DegeneracyWarning")

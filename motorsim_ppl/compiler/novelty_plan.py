@@ -87,9 +87,6 @@ def plan_novelty(net: DBN, detector, program, kernels, device: str = "cpu") -> N
         observation = observation_model(net, binding, offsets, start)
         redraws = action_redraws(net, binding, kernels)
     unplanned = observation is None or redraws is None   # (then the hooks path runs the per-node code)
-    if unplanned and blocks and any(ref.lag for _, cpd in binding.observations for ref in cpd.parents):
-        return None   # a block's observed node reading a [t-1] parent: the planned block does not give the
-        # per-node engine's filter there even without a detector (docs/engine.md), so the per-node engine runs it
     hooks = hooks or unplanned
     varies = any(block.varies for block in blocks)
     optimal_varying = varies and kernels.method == "optimal" and not hooks   # (``fused_novelty.draw_injected``)
