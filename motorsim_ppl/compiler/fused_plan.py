@@ -473,10 +473,7 @@ def plan_program(net: DBN, num_particles: int, allocation=None, dtype=torch.floa
     gradient = any(b is not None and b.torch_form is not None for b in blocks) or log_weights.requires_grad
     replay = None
     if method == "bootstrap" and any(needs_gradients(node) for node in net.nodes.values()):
-        if fed_back:
-            raise ModelError("parameters that require gradients with an observed node another node reads: the "
-                             "per-node engine differentiates them")
-        gradient, replay = True, BootstrapReplay(net, dtype, constants)
+        gradient, replay = True, BootstrapReplay(net, dtype, constants, fed_back=frozenset(fed_back))
     elif gradient and (method not in ("optimal", "rao_blackwell") or fed_back):
         raise ModelError("parameters that require gradients run on the planned kernels with the bootstrap, optimal "
                          "or Rao-Blackwellised method, no observed node read by another; the per-node engine "

@@ -56,6 +56,16 @@ def detached(cpd):
     return copy_with(cpd, **attached) if attached else cpd
 
 
+def reparameterised(cpd, parents, noise: torch.Tensor, shape: tuple) -> torch.Tensor:
+    """``graph/noise.sample_noise``'s draw ``mean + scale eps`` (``+ N eps``, full noise) with the run's normals
+    ``noise`` ``(D, B, P)``: ``(B, P, D)``, attached to the CPD's tensors and the parents' values."""
+    mean, scale = cpd.mean_scale(parents)
+    mean = mean.expand(*shape, mean.shape[-1])
+    eps = noise.permute(1, 2, 0).to(mean.dtype)
+    factor = cpd.factor_at(parents)
+    return mean + scale * eps if factor is None else mean + (factor.to(mean.dtype) @ eps.unsqueeze(-1)).squeeze(-1)
+
+
 @dataclass(frozen=True)
 class ReplayNode:
     """One node of a replayed slice: ``kind`` ``"input" | "observed" | "drawn" | "persist" | "real" | "constant"``
@@ -65,6 +75,7 @@ class ReplayNode:
     kind: str
     cpd: object
     discrete: bool
+    fed_back: bool = False   # an observed node another node reads: its value, or a draw where missing
 
 
 class BootstrapReplay:
@@ -75,14 +86,16 @@ class BootstrapReplay:
     ``noise`` ``{name: (D, B, P)}`` the run's normals, ``observation`` ``{name: (value (B, *E), present)}``.
     """
 
-    def __init__(self, net: DBN, dtype: torch.dtype, constants: tuple, discrete_only: bool = False):
+    def __init__(self, net: DBN, dtype: torch.dtype, constants: tuple, discrete_only: bool = False,
+                 fed_back=frozenset()):
         structure = net.validate()
         self.dtype = dtype
-        self.slices = (self._plan(net, structure.slice0, True, constants, discrete_only),
-                       self._plan(net, structure.step_order, False, constants, discrete_only))
+        self.slices = (self._plan(net, structure.slice0, True, constants, discrete_only, fed_back),
+                       self._plan(net, structure.step_order, False, constants, discrete_only, fed_back))
 
     @staticmethod
-    def _plan(net: DBN, order, first: bool, constants: tuple, discrete_only: bool) -> tuple[ReplayNode, ...]:
+    def _plan(net: DBN, order, first: bool, constants: tuple, discrete_only: bool,
+              fed_back=frozenset()) -> tuple[ReplayNode, ...]:
         """``discrete_only``: the discrete nodes alone (a Gaussian block replays the real ones: ``fused_gradient``),
         for the densities of observed discrete nodes outside it; one that reads a real node is refused."""
         nodes = []
@@ -110,7 +123,11 @@ class BootstrapReplay:
             else:
                 raise ModelError(f"node {name!r} ({cpd.family}) has no reparameterised draw the replay can write "
                                  f"again; the per-node engine differentiates it")
-            nodes.append(ReplayNode(name, kind, cpd, discrete))
+            if kind == "observed" and name in fed_back and not discrete and not (
+                    isinstance(cpd, RealCPD) and not isinstance(cpd, cpds.Fn)):
+                raise ModelError(f"node {name!r} ({cpd.family}) is observed and read by another node, and has no "
+                                 f"reparameterised draw for its missing values; the per-node engine differentiates it")
+            nodes.append(ReplayNode(name, kind, cpd, discrete, name in fed_back))
         return tuple(nodes)
 
     def frame(self, t: int, previous: dict, drawn: dict, noise: dict, observation: dict, shape: tuple,
@@ -138,17 +155,24 @@ class BootstrapReplay:
             elif node.kind == "persist":
                 values[node.name] = parents[0]
             elif node.kind == "real":
-                mean, scale = cpd.mean_scale(parents)
-                mean = mean.expand(*shape, mean.shape[-1])
-                eps = noise[node.name].permute(1, 2, 0).to(mean.dtype)
-                factor = cpd.factor_at(parents)
-                value = mean + scale * eps if factor is None else \
-                    mean + (factor.to(mean.dtype) @ eps.unsqueeze(-1)).squeeze(-1)
-                values[node.name] = value.to(self.dtype)
+                values[node.name] = reparameterised(cpd, parents, noise[node.name], shape).to(self.dtype)
             else:
                 values[node.name], increment = self._observed(node, parents, observation[node.name], shape)
                 log_increment = log_increment + increment
+                if node.fed_back:   # its value where observed, the kernel's draw where missing
+                    values[node.name] = self._fed_back(node, parents, values[node.name], observation[node.name][1],
+                                                       drawn, noise, shape)
         return values, log_increment
+
+    def _fed_back(self, node: ReplayNode, parents, value, present, drawn: dict, noise: dict, shape):
+        """``programs.SlicePrograms._observed``'s value of an observed node others read: the observation where
+        present, the node's draw from its CPD (the run's discrete value, or ``mean + scale eps``) where missing."""
+        if bool(present.all()):
+            return value.to(self.dtype) if value.is_floating_point() else value
+        if node.discrete:
+            return torch.where(present.unsqueeze(1), value, drawn[node.name])
+        sampled = reparameterised(node.cpd, parents, noise[node.name], shape)
+        return torch.where(present.unsqueeze(1), value.to(sampled.dtype), sampled).to(self.dtype)
 
     @staticmethod
     def _observed(node: ReplayNode, parents, entry, shape):
