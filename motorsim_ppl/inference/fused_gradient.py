@@ -15,7 +15,7 @@ from ``block_plan.plan_block``, still attached to the fitted Params) and of the 
 
 with missing coordinates given a unit row in ``S`` and a zero residual (the engine's rule). The discrete
 draws are held fixed (they have no reparameterisation, as on the per-node engine), so the replay is the
-per-node engine's autograd graph in law; its value is the run's evidence to round-off (checked).
+per-node engine's autograd graph in law; its value is the run's evidence to round-off (the tests check it).
 
 The optimal proposal replays the same algebra with ``P = 0`` and writes each block draw again pathwise (``replay``);
 real inputs go where the engine has them (``previous_values``, ``with_input_slots``); a block whose matrices differ
@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from .fused_block import GaussianBlock, observed_block_values
+from .fused_block import DIAGONAL_FLOOR, GaussianBlock, observed_block_values
 from .fused_state import frame_data
 
 
@@ -80,7 +80,7 @@ def frame_moments(block: GaussianBlock, previous_cov: torch.Tensor | None, prese
     both = mask.unsqueeze(-1) * mask.unsqueeze(-2)
     S = sigma[:, observed][:, :, observed] * both + torch.diag_embed(1.0 - mask)   # missing: a unit row
     lo = sigma[:, latent][:, :, observed] * mask.unsqueeze(-2)
-    chol = torch.linalg.cholesky(S)
+    chol = _observation_factor(S)
     inverse = torch.cholesky_inverse(chol)
     gain = lo @ inverse
     posterior = sigma[:, latent][:, :, latent] - gain @ lo.transpose(1, 2)
@@ -108,7 +108,7 @@ def particle_moments(block: GaussianBlock, configs, previous_cov: torch.Tensor |
     both = mask.unsqueeze(-1) * mask.unsqueeze(-2)
     S = sigma[..., observed, :][..., observed] * both + torch.diag_embed(1.0 - mask)
     lo = sigma[..., latent, :][..., observed] * mask.unsqueeze(-2)
-    chol = torch.linalg.cholesky(S)
+    chol = _observation_factor(S)
     inverse = torch.cholesky_inverse(chol)
     gain = lo @ inverse
     posterior = sigma[..., latent, :][..., latent] - gain @ lo.transpose(-1, -2)
@@ -119,6 +119,16 @@ def particle_moments(block: GaussianBlock, configs, previous_cov: torch.Tensor |
     full = scatter @ posterior @ scatter.T                                             # (B, P, E, E)
     log_det = 2.0 * torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1) + math.log(2 * math.pi) * mask.sum(-1)
     return A[..., latent, :], A[..., observed, :], b[..., latent], b[..., observed], gain, inverse, log_det, full
+
+
+def _observation_factor(S: torch.Tensor) -> torch.Tensor:
+    """``chol(S)`` as the run factors it: an observed coordinate that nothing random reaches (a zero row and column
+    of ``S``) gets the width ``fused_block.DIAGONAL_FLOOR`` instead of a singular factorisation."""
+    floor = DIAGONAL_FLOOR ** 2
+    diagonal = torch.diagonal(S, dim1=-2, dim2=-1)
+    if bool((diagonal < floor).any()):
+        S = S + torch.diag_embed(torch.clamp(floor - diagonal.detach(), min=0.0))
+    return torch.linalg.cholesky(S)
 
 
 def _placed(posterior: torch.Tensor, rows: torch.Tensor, size: int) -> torch.Tensor:
@@ -208,7 +218,11 @@ def _drawn(block: GaussianBlock, means: torch.Tensor, cov: torch.Tensor, run: to
     """The optimal proposal's draw ``m'[a] + chol(P'_cc) eps`` of the carried rows, ``eps`` from the run's values
     ``run`` ``(E, B, P)``: the run's draw to round-off, attached to the block's matrices."""
     rows = block.carried_rows
-    factor = torch.linalg.cholesky(cov[..., rows, :][..., rows])                        # (B, [P,] d, d)
+    carried = cov[..., rows, :][..., rows]
+    factor, info = torch.linalg.cholesky_ex(carried)                                    # (B, [P,] d, d)
+    if bool((info != 0).any()):   # at the PD edge (a zero-noise row): the run's relative jitter (carried_factor)
+        trace = torch.diagonal(carried, dim1=-2, dim2=-1).sum(-1)[..., None, None]
+        factor = torch.linalg.cholesky(carried + 1e-12 * trace * torch.eye(len(rows), dtype=carried.dtype))
     factor = factor.unsqueeze(1) if factor.dim() == 3 else factor
     centre = means[..., rows]
     drawn = run[rows].permute(1, 2, 0).double()                                         # (B, P, d)

@@ -1,0 +1,87 @@
+"""The gradient replay at the edges the run already handles (``inference/fused_gradient.py``).
+
+* A Rao-Blackwellised block whose observation nothing random reaches (``y_t = k_{t-1}``, ``k`` known exactly): the
+  run floors ``chol(S)``'s diagonal at ``fused_block.DIAGONAL_FLOOR``; the replay factors ``S`` with the same
+  width (it raised ``LinAlgError``). Its gradient is held to central finite differences of ``msp.exact``.
+* The optimal proposal's draw of a zero-noise carried row (``p_t = p_{t-1} + 0.1 v_{t-1}``): the run factors the
+  carried posterior with a relative jitter at the PD edge (``GaussianBlock.carried_factor``); so does the replay
+  (it raised ``LinAlgError``).
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import motorsim_ppl as msp
+from motorsim_ppl import cpd
+from motorsim_ppl.inference.fused import FusedEngine
+
+
+def known_offset_net(scale, singular=True):
+    """``y_t = k_{t-1}`` with ``k`` known (zero start, zero noise; ``singular=False``: ``y`` has noise 0.1),
+    ``w_t = x_t + N(0, scale^2)``, ``x`` drifting by a static mode."""
+    net = msp.DBN("known-offset")
+    net.node("m", msp.Discrete(2), init=cpd.Table([0.5, 0.5]), cpd=cpd.Persist())
+    net.node("k", msp.Real(1), init=cpd.LinearGaussian([], np.zeros(1), 0.0),
+             cpd=cpd.LinearGaussian([np.ones((1, 1))], np.zeros(1), 0.0, given=["k[t-1]"]))
+    net.node("x", msp.Real(1), init=cpd.LinearGaussian([], np.zeros(1), 1.0),
+             cpd=cpd.LinearGaussian([np.ones((1, 1))], np.array([[0.1], [-0.1]]), 0.1, given=["x[t-1]", "m"]))
+    net.node("y", msp.Real(1), init=cpd.Gaussian(0.2, given=["x"]),
+             cpd=cpd.LinearGaussian([np.ones((1, 1))], np.zeros(1), 0.0 if singular else 0.1, given=["k[t-1]"]),
+             observed=True)
+    net.node("w", msp.Real(1), cpd=cpd.Gaussian(scale, given=["x"]), observed=True)
+    return net
+
+
+def integrator_net(scale):
+    """A mode-driven velocity ``v`` and a position ``p_t = p_{t-1} + 0.1 v_{t-1}`` with zero noise, seen as ``z``."""
+    net = msp.DBN("zero-noise-position")
+    net.node("m", msp.Discrete(2), init=cpd.Table([0.5, 0.5]), cpd=cpd.Persist())
+    net.node("v", msp.Real(1), init=cpd.LinearGaussian([], np.zeros(1), 1.0),
+             cpd=cpd.LinearGaussian([0.9 * np.ones((1, 1))], np.array([[0.1], [-0.1]]), 0.2, given=["v[t-1]", "m"]))
+    net.node("p", msp.Real(1), init=cpd.LinearGaussian([], np.zeros(1), 1.0),
+             cpd=cpd.LinearGaussian([np.ones((1, 1)), 0.1 * np.ones((1, 1))], np.zeros(1), 0.0,
+                                    given=["p[t-1]", "v[t-1]"]))
+    net.node("z", msp.Real(1), init=cpd.Gaussian(scale, given=["p"]), cpd=cpd.Gaussian(scale, given=["p"]),
+             observed=True)
+    return net
+
+
+def fitted(value=0.3):
+    return torch.tensor(value, dtype=torch.float64, requires_grad=True)
+
+
+@pytest.mark.parametrize("singular", [True, False])
+def test_a_singular_block_observation_differentiates_as_the_exact_evidence(singular):
+    simulated = msp.simulate(known_offset_net(0.3), frames=8, seed=1, dtype=torch.float64)
+    observations = {name: simulated[name] for name in ("y", "w")}
+    scale = fitted()
+    smc = msp.compile(known_offset_net(scale, singular), particles=50, seed=0, rao_blackwellize=True,
+                      dtype=torch.float64)
+    assert isinstance(smc.engine, FusedEngine)
+    result = smc.run(observations)
+    (gradient,) = torch.autograd.grad(result.log_evidence, scale)
+
+    def exact(value):
+        return float(msp.exact(known_offset_net(value, singular)).run(observations).log_evidence)
+
+    step = 1e-5
+    difference = (exact(0.3 + step) - exact(0.3 - step)) / (2 * step)
+    # static mode, 25 particles per value, never resampled: the filter is the Kalman bank
+    assert abs(float(result.log_evidence.detach()) - exact(0.3)) < 1e-9 * abs(exact(0.3))
+    assert abs(float(gradient) - difference) < 1e-6 * abs(difference)
+
+
+@pytest.mark.parametrize("qmc", [None, False])
+def test_the_optimal_replay_draws_a_zero_noise_carried_row_as_the_run(qmc):
+    z = msp.simulate(integrator_net(0.3), frames=10, seed=1, dtype=torch.float64)["z"]
+    scale = fitted()
+    result = msp.compile(integrator_net(scale), particles=50, seed=0, proposal="optimal", dtype=torch.float64,
+                         qmc=qmc).run({"z": z})
+    run = msp.compile(integrator_net(0.3), particles=50, seed=0, proposal="optimal", dtype=torch.float64,
+                      qmc=qmc).run({"z": z})
+    torch.testing.assert_close(result.log_evidence_increments.detach(), run.log_evidence_increments, rtol=0,
+                               atol=1e-9)
+    (gradient,) = torch.autograd.grad(result.log_evidence, scale)
+    assert bool(torch.isfinite(gradient)) and float(gradient.abs()) > 0
