@@ -95,3 +95,6 @@ def test_the_reference_engine_has_its_own_name():
     for option in ("backend", "kernels"):
         with pytest.raises(msp.ModelError, match=option):
             msp.compile_reference(net, **{option: "fused" if option == "backend" else "torch"})
+    with pytest.raises(msp.ModelError, match="torch kernels only"):   # not silently the per-node torch engine
+        msp.compile(net, backend="generic", kernels="numba")
+    assert msp.compile_reference(net, 40, 3).num_particles == 40   # particles, seed: positional as in compile

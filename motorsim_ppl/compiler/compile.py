@@ -319,6 +319,9 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
                       "per-node reference engine they are tested against is msp.compile_reference(net, ...)",
                       DeprecationWarning, stacklevel=2)
     per_node = backend == "generic" or _PER_NODE.get()
+    if per_node and kernels != "torch":
+        raise ModelError(f"kernels={kernels!r} runs the planned engine; the per-node reference engine "
+                         f"(msp.compile_reference, backend='generic') has torch kernels only: drop kernels=")
     if allocation not in ("stratified", "prior"):
         raise ModelError(f"allocation must be 'stratified' or 'prior', got {allocation!r}")
     device = resolve_device(device)
@@ -385,7 +388,7 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
 _PER_NODE = contextvars.ContextVar("per_node", default=False)   # set by compile_reference for its compile
 
 
-def compile_reference(net: DBN, **options) -> CompiledSMC:
+def compile_reference(net: DBN, particles: int = 500, seed: int = 0, **options) -> CompiledSMC:
     """``net`` on the per-node reference engine: what ``compile(net, **options)`` computes, another way.
 
     ``inference/smc.py`` drives ``programs.SlicePrograms``: each node's CPD samples and scores on ``(B, P, *E)``
@@ -399,7 +402,7 @@ def compile_reference(net: DBN, **options) -> CompiledSMC:
         raise ModelError(f"compile_reference() takes compile()'s options but {refused}: it is the per-node engine")
     token = _PER_NODE.set(True)
     try:
-        return compile(net, **options)
+        return compile(net, particles, seed, **options)
     finally:
         _PER_NODE.reset(token)
 
@@ -428,7 +431,8 @@ def compile_jit(net: DBN, particles: int, seed: int, proposal, rao_blackwellize,
                          f"torch kernels plan (compiler/fused_observed.py); compile with kernels='torch'")
     if program.gradient:
         raise ModelError("kernels='numba' does not differentiate the evidence (Params being fitted): compile with "
-                         "kernels='torch', whose Rao-Blackwellised filter replays a run with gradients")
+                         "kernels='torch', whose bootstrap, optimal and Rao-Blackwellised filters replay a run with "
+                         "gradients")
     # The Rao-Blackwellised kernel reads the planned program itself (its block, flat CDFs and strides).
     jit = program if method == "rao_blackwell" else build_jit_program(net, program, particles, spread)
     engine = engine_type(jit, particles, _ess_threshold(options["ess_threshold"], False), seed,

@@ -475,9 +475,12 @@ def plan_program(net: DBN, num_particles: int, allocation=None, dtype=torch.floa
     if method == "bootstrap" and any(needs_gradients(node) for node in net.nodes.values()):
         gradient, replay = True, BootstrapReplay(net, dtype, constants, fed_back=frozenset(fed_back))
     elif gradient and (method not in ("optimal", "rao_blackwell") or fed_back):
-        raise ModelError("parameters that require gradients run on the planned kernels with the bootstrap, optimal "
-                         "or Rao-Blackwellised method, no observed node read by another; the per-node engine "
-                         "differentiates the others")
+        raise ModelError(f"parameters that require gradients: the optimal and Rao-Blackwellised replays do not "
+                         f"differentiate through an observed node another node reads ({sorted(fed_back)}); the "
+                         f"bootstrap's replay does (proposal='bootstrap'), and so does msp.compile_reference"
+                         if fed_back else
+                         f"parameters that require gradients run on the planned kernels with the bootstrap, optimal "
+                         f"or Rao-Blackwellised method (got {method!r}); msp.compile_reference differentiates others")
     elif gradient and any(net.nodes[n].observed and not isinstance(spaces[n], Real) for n in net.nodes):
         replay = BootstrapReplay(net, dtype, constants, discrete_only=True)   # observed discrete nodes' densities
     return FusedProgram(

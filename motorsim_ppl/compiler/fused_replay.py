@@ -9,7 +9,7 @@ a pathwise (reparameterised) draw; a discrete draw is an integer, with no gradie
 records what a run drew (each real latent's normals ``eps``, each discrete latent's values) and which ancestors
 it took, and replays the evidence with the functions planned here: the same formulas on the CPDs' attached
 tensors (``mean_scale``, ``factor_at``, ``log_prob``), frame by frame for all particles at once. The replayed
-particles are the run's to round-off (its evidence is checked against the run's), so the replay is the
+particles are the run's to round-off (the tests hold its evidence to the run's), so the replay is the
 per-node engine's autograd graph in law.
 
 Shapes: ``B`` streams, ``P`` particles; values ``(B, P, *E)`` (the per-node engine's layout), log-weights
