@@ -85,3 +85,28 @@ def test_the_optimal_replay_draws_a_zero_noise_carried_row_as_the_run(qmc):
                                atol=1e-9)
     (gradient,) = torch.autograd.grad(result.log_evidence, scale)
     assert bool(torch.isfinite(gradient)) and float(gradient.abs()) > 0
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_preserved_weights_keep_their_gradient_when_the_run_is_float32(dtype):
+    """``preserved_log_weights`` takes the run's weights (without gradient) only where they are not ``m_k / c_k``
+    (preserving's uniform fallback); a float32 run's ``m_k / c_k`` rounds at ~1e-7, and is still ``m_k / c_k``."""
+    from motorsim_ppl.inference.fused_gradient import preserved_log_weights
+
+    generator = torch.Generator().manual_seed(0)
+    log_weights = torch.randn(3, 8, dtype=torch.float64, generator=generator).requires_grad_()
+    labels = torch.randint(0, 3, (3, 8), generator=generator)
+    ancestors = torch.sort(torch.randint(0, 8, (3, 8), generator=generator), -1).values
+    offspring = torch.gather(labels, 1, ancestors)   # m_k / c_k of each offspring's label, normalised
+    mass = torch.stack([(torch.softmax(log_weights.detach(), -1) * (labels == k)).sum(-1) for k in range(3)], -1)
+    counts = torch.stack([(offspring == k).sum(-1) for k in range(3)], -1).double()
+    log_new = torch.log(torch.gather(mass, 1, offspring) / torch.gather(counts, 1, offspring))
+    run = (log_new - torch.logsumexp(log_new, -1, keepdim=True)).to(dtype)
+    weights = preserved_log_weights(log_weights, ancestors, labels, run)
+    assert weights.requires_grad
+    (gradient,) = torch.autograd.grad(weights[:, 0].sum(), log_weights)
+    assert float(gradient.abs().sum()) > 0
+    fallback = torch.full((3, 8), -float(np.log(8)), dtype=dtype)   # a uniform run: taken as it is, no gradient
+    taken = preserved_log_weights(log_weights, ancestors, labels, fallback)
+    assert torch.equal(taken.detach(), fallback.double())
+    assert float(torch.autograd.grad(taken[:, 0].sum(), log_weights)[0].abs().sum()) == 0.0

@@ -314,8 +314,9 @@ def preserved_log_weights(log_weights: torch.Tensor, ancestors: torch.Tensor, la
         1, offspring, torch.ones(offspring.shape, dtype=torch.float64))
     log_new = torch.log(torch.gather(mass, 1, offspring)) - torch.log(torch.gather(counts, 1, offspring))
     log_new = log_new - torch.logsumexp(log_new, -1, keepdim=True)
+    tolerance = 1e-9 if run.dtype == torch.float64 else 1e-5   # a float32 run's weights round at ~1e-7
     run = run.double()
-    same = ((log_new.detach() - run).abs() <= 1e-9 * (1.0 + run.abs())).all(-1, keepdim=True)
+    same = ((log_new.detach() - run).abs() <= tolerance * (1.0 + run.abs())).all(-1, keepdim=True)
     return torch.where(same, log_new, run)
 
 
