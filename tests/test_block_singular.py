@@ -68,9 +68,10 @@ def test_rao_blackwellisation_of_a_delayed_noiseless_sensor_runs_planned_and_mat
         assert float((read(ours) - read(theirs)).abs().max()) < 1e-9, name
 
 
-def known_offset_net():
+def known_offset_net(scale=0.3, singular=True):
     """``y_t = k_{t-1}`` where ``k`` is known exactly (zero noise from a zero start): the carried covariance does not
-    reach ``y`` either, so ``S`` is singular Rao-Blackwellised too."""
+    reach ``y`` either, so ``S`` is singular Rao-Blackwellised too (``singular=False``: ``y`` has noise 0.1).
+    ``w_t = x_t + N(0, scale^2)``."""
     net = msp.DBN("known-offset")
     net.node("m", msp.Discrete(2), init=cpd.Table([0.5, 0.5]), cpd=cpd.Persist())
     net.node("k", msp.Real(1), init=cpd.LinearGaussian([], np.zeros(1), 0.0),
@@ -78,8 +79,9 @@ def known_offset_net():
     net.node("x", msp.Real(1), init=cpd.LinearGaussian([], np.zeros(1), 1.0),
              cpd=cpd.LinearGaussian([np.ones((1, 1))], np.array([[0.1], [-0.1]]), 0.1, given=["x[t-1]", "m"]))
     net.node("y", msp.Real(1), init=cpd.Gaussian(0.2, given=["x"]),
-             cpd=cpd.LinearGaussian([np.ones((1, 1))], np.zeros(1), 0.0, given=["k[t-1]"]), observed=True)
-    net.node("w", msp.Real(1), cpd=cpd.Gaussian(0.3, given=["x"]), observed=True)
+             cpd=cpd.LinearGaussian([np.ones((1, 1))], np.zeros(1), 0.0 if singular else 0.1, given=["k[t-1]"]),
+             observed=True)
+    net.node("w", msp.Real(1), cpd=cpd.Gaussian(scale, given=["x"]), observed=True)
     return net
 
 

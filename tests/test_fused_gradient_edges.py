@@ -12,26 +12,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from test_block_singular import known_offset_net
 
 import motorsim_ppl as msp
 from motorsim_ppl import cpd
 from motorsim_ppl.inference.fused import FusedEngine
-
-
-def known_offset_net(scale, singular=True):
-    """``y_t = k_{t-1}`` with ``k`` known (zero start, zero noise; ``singular=False``: ``y`` has noise 0.1),
-    ``w_t = x_t + N(0, scale^2)``, ``x`` drifting by a static mode."""
-    net = msp.DBN("known-offset")
-    net.node("m", msp.Discrete(2), init=cpd.Table([0.5, 0.5]), cpd=cpd.Persist())
-    net.node("k", msp.Real(1), init=cpd.LinearGaussian([], np.zeros(1), 0.0),
-             cpd=cpd.LinearGaussian([np.ones((1, 1))], np.zeros(1), 0.0, given=["k[t-1]"]))
-    net.node("x", msp.Real(1), init=cpd.LinearGaussian([], np.zeros(1), 1.0),
-             cpd=cpd.LinearGaussian([np.ones((1, 1))], np.array([[0.1], [-0.1]]), 0.1, given=["x[t-1]", "m"]))
-    net.node("y", msp.Real(1), init=cpd.Gaussian(0.2, given=["x"]),
-             cpd=cpd.LinearGaussian([np.ones((1, 1))], np.zeros(1), 0.0 if singular else 0.1, given=["k[t-1]"]),
-             observed=True)
-    net.node("w", msp.Real(1), cpd=cpd.Gaussian(scale, given=["x"]), observed=True)
-    return net
 
 
 def integrator_net(scale):
