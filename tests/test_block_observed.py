@@ -36,17 +36,22 @@ SHARED, PER_MODE = np.array([0.9, 0.9, 0.9]), np.array([0.9, 0.4, -0.6])
 STATE_SCALE, OBSERVATION_SCALE = 0.3, 0.5
 
 
-def steered_chain(feedback: bool, per_mode: bool) -> msp.DBN:
+def steered_chain(feedback: bool, per_mode: bool, fitted: bool = False) -> msp.DBN:
     """``h`` steered by the last ``o``; ``x_t = a[h] x_{t-1} + c[h] + N(0, 0.3^2)``;
-    ``y_t = x_t (+ 0.5 y_{t-1}) + N(0, 0.5^2)`` (``feedback``)."""
+    ``y_t = x_t (+ 0.5 y_{t-1}) + N(0, 0.5^2)`` (``feedback``). ``fitted``: the emission table, the state noise
+    and the feedback weight are ``msp.Param`` at the same values (``test_fused_gradient_observed_parents.py``)."""
+    def param(value, **options):
+        return msp.Param(value, **options) if fitted else value
+
     gains = PER_MODE if per_mode else SHARED
     net = msp.DBN("steered-chain")
     net.node("h", msp.Discrete(3), init=cpd.Table(INITIAL), cpd=cpd.Table(AFTER, given=["h[t-1]", "o[t-1]"]))
-    net.node("o", msp.Discrete(2), cpd=cpd.Table(EMISSION, given=["h"]), observed=True)
+    net.node("o", msp.Discrete(2), cpd=cpd.Table(param(EMISSION), given=["h"]), observed=True)
     net.node("x", msp.Real(1), init=cpd.LinearGaussian([], OFFSET[:, None], 1.0, given=["h"]),
-             cpd=cpd.LinearGaussian([gains[:, None, None]], OFFSET[:, None], STATE_SCALE, given=["x[t-1]", "h"]))
-    step = (cpd.LinearGaussian([[[1.0]], [[0.5]]], [0.0], OBSERVATION_SCALE, given=["x", "y[t-1]"]) if feedback
-            else cpd.Gaussian(OBSERVATION_SCALE, given=["x"]))
+             cpd=cpd.LinearGaussian([gains[:, None, None]], OFFSET[:, None], param(STATE_SCALE, positive=True),
+                                    given=["x[t-1]", "h"]))
+    step = (cpd.LinearGaussian([[[1.0]], param(np.array([[0.5]]))], [0.0], OBSERVATION_SCALE, given=["x", "y[t-1]"])
+            if feedback else cpd.Gaussian(OBSERVATION_SCALE, given=["x"]))
     net.node("y", msp.Real(1), init=cpd.Gaussian(OBSERVATION_SCALE, given=["x"]), cpd=step, observed=True)
     return net
 
@@ -165,15 +170,18 @@ A_X, B_W, C_Y = 0.9, 0.8, 0.6
 SCALES = np.array([0.4, 0.5, 0.3, 0.5])   # x, y, w, v
 
 
-def read_in_slice() -> msp.DBN:
+def read_in_slice(fitted: bool = False) -> msp.DBN:
     """``x_t = 0.9 x_{t-1} + e``, ``y_t = x_t + e`` (observed), ``w_t = 0.8 w_{t-1} + 0.6 y_t + e`` (reads the
-    observation in its own slice), ``v_t = w_t + e`` (observed)."""
+    observation in its own slice), ``v_t = w_t + e`` (observed). ``fitted``: ``w``'s weight on ``y`` (in both
+    slices), its noise and ``y``'s are ``msp.Param`` (at the same values)."""
+    weight = msp.Param(np.array([[C_Y]])) if fitted else np.array([[C_Y]])
+    w_scale, y_scale = (msp.Param(float(SCALES[i]), positive=True) if fitted else SCALES[i] for i in (2, 1))
     net = msp.DBN("read-in-slice")
     net.node("x", msp.Real(1), init=cpd.LinearGaussian([], [0.0], 1.0),
              cpd=cpd.LinearGaussian([[[A_X]]], [0.0], SCALES[0], given=["x[t-1]"]))
-    net.node("y", msp.Real(1), cpd=cpd.Gaussian(SCALES[1], given=["x"]), observed=True)
-    net.node("w", msp.Real(1), init=cpd.LinearGaussian([[[C_Y]]], [0.0], 1.0, given=["y"]),
-             cpd=cpd.LinearGaussian([[[B_W]], [[C_Y]]], [0.0], SCALES[2], given=["w[t-1]", "y"]))
+    net.node("y", msp.Real(1), cpd=cpd.Gaussian(y_scale, given=["x"]), observed=True)
+    net.node("w", msp.Real(1), init=cpd.LinearGaussian([weight], [0.0], 1.0, given=["y"]),
+             cpd=cpd.LinearGaussian([[[B_W]], weight], [0.0], w_scale, given=["w[t-1]", "y"]))
     net.node("v", msp.Real(1), cpd=cpd.Gaussian(SCALES[3], given=["w"]), observed=True)
     return net
 

@@ -474,15 +474,12 @@ def plan_program(net: DBN, num_particles: int, allocation=None, dtype=torch.floa
     replay = None
     if method == "bootstrap" and any(needs_gradients(node) for node in net.nodes.values()):
         gradient, replay = True, BootstrapReplay(net, dtype, constants, fed_back=frozenset(fed_back))
-    elif gradient and (method not in ("optimal", "rao_blackwell") or fed_back):
-        raise ModelError(f"parameters that require gradients: the optimal and Rao-Blackwellised replays do not "
-                         f"differentiate through an observed node another node reads ({sorted(fed_back)}); the "
-                         f"bootstrap's replay does (proposal='bootstrap'), and so does msp.compile_reference"
-                         if fed_back else
-                         f"parameters that require gradients run on the planned kernels with the bootstrap, optimal "
+    elif gradient and method not in ("optimal", "rao_blackwell"):
+        raise ModelError(f"parameters that require gradients run on the planned kernels with the bootstrap, optimal "
                          f"or Rao-Blackwellised method (got {method!r}); msp.compile_reference differentiates others")
     elif gradient and any(net.nodes[n].observed and not isinstance(spaces[n], Real) for n in net.nodes):
-        replay = BootstrapReplay(net, dtype, constants, discrete_only=True)   # observed discrete nodes' densities
+        # Observed discrete nodes' densities (and the values of those another node reads).
+        replay = BootstrapReplay(net, dtype, constants, discrete_only=True, fed_back=frozenset(fed_back))
     return FusedProgram(
         real_slots=real_slots, discrete_slots={n: j for j, n in enumerate(discrete)}, constants=constants,
         discrete_cards={n: spaces[n].card for n in latent if isinstance(spaces[n], Discrete) and n not in inputs

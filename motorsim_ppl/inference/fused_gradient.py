@@ -18,7 +18,8 @@ draws are held fixed (they have no reparameterisation, as on the per-node engine
 per-node engine's autograd graph in law; its value is the run's evidence to round-off (the tests check it).
 
 The optimal proposal replays the same algebra with ``P = 0`` and writes each block draw again pathwise (``replay``);
-real inputs go where the engine has them (``previous_values``, ``with_input_slots``); a block whose matrices differ
+real inputs go where the engine has them (``previous_values``, ``with_input_slots``), and so does a real observed node
+read at ``[t-1]``, whose slot the block pins (``pinned``); a block whose matrices differ
 across configurations, or whose covariance is carried per particle, runs per particle (``particle_moments``). The
 bootstrap filter has no block: ``replay_slices`` rebuilds its values from the recorded normals and discrete draws on
 the CPDs themselves (``compiler/fused_replay.py``).
@@ -193,6 +194,7 @@ def replay(program, recorder: Recorder, frames, streams: int, num_particles: int
             residual = (z.transpose(1, 2) - mu_o) * residual_mask
             latent_means = mu_l + residual @ gain.transpose(1, 2)
             log_likelihood = -0.5 * ((residual @ inverse) * residual).sum(-1) - 0.5 * log_det.unsqueeze(-1)
+        latent_means, cov, known = pinned(block, present, z, latent_means, cov)
         means = with_input_slots(program, _placed_means(latent_means, block, streams, num_particles), data)
         if program.replay is not None:   # observed discrete nodes: log p(value | discrete parents)
             observation = {n: (v[:, t], sequence[1][n][:, t]) for n, v in sequence[0].items()}
@@ -210,15 +212,43 @@ def replay(program, recorder: Recorder, frames, streams: int, num_particles: int
             cov = _gathered(cov, ancestors) if particle else cov
             log_weights = after_resampling(log_weights, ancestors, flags, recorder, t)
         if optimal and block.carried_rows:
-            means = _drawn(block, means, cov, recorder.moved[t])
+            means = _drawn(block, means, cov, recorder.moved[t], known)
     return torch.stack(increments, 1)
 
 
-def _drawn(block: GaussianBlock, means: torch.Tensor, cov: torch.Tensor, run: torch.Tensor) -> torch.Tensor:
+def pinned(block: GaussianBlock, present: np.ndarray, z: torch.Tensor, latent_means: torch.Tensor,
+           cov: torch.Tensor):
+    """``GaussianBlock.pin`` in the replay: a pinned coordinate (an observed node read at ``[t-1]``, whose slot the
+    block writes: ``compiler/fused_observed.py``) present this frame takes its observed value ``z`` ``(B, n_o, 1)``
+    (data: no gradient) and a zero row and column of the posterior covariance ``cov`` ``(B, [P,] E, E)``; where
+    it is missing it stays the block's posterior, as a latent coordinate. Returns ``(latent_means (B, P, n_l), cov,
+    known)``, ``known`` the pinned-and-present buffer rows ``(B, E)`` bool (``None``: the block pins nothing)."""
+    if block.pinned is None or not len(block.pinned):
+        return latent_means, cov, None
+    streams = present.shape[0]
+    here = torch.zeros(streams, len(block.latent_rows), dtype=torch.bool)
+    values = torch.zeros(streams, len(block.latent_rows), dtype=torch.float64)
+    known = torch.zeros(streams, block.size, dtype=torch.bool)
+    for latent, observed in block.pinned:
+        here[:, latent] = torch.as_tensor(present[:, observed])
+        values[:, latent] = z[:, observed, 0]
+        known[:, block.latent_rows[latent]] = here[:, latent]
+    latent_means = torch.where(here.unsqueeze(1), values.unsqueeze(1), latent_means)
+    keep = (~known).double().reshape(streams, *([1] * (cov.dim() - 3)), block.size)      # (B, [1,] E)
+    return latent_means, cov * keep.unsqueeze(-1) * keep.unsqueeze(-2), known
+
+
+def _drawn(block: GaussianBlock, means: torch.Tensor, cov: torch.Tensor, run: torch.Tensor,
+           known: torch.Tensor | None = None) -> torch.Tensor:
     """The optimal proposal's draw ``m'[a] + chol(P'_cc) eps`` of the carried rows, ``eps`` from the run's values
-    ``run`` ``(E, B, P)``: the run's draw to round-off, attached to the block's matrices."""
+    ``run`` ``(E, B, P)``: the run's draw to round-off, attached to the block's matrices. ``known`` ``(B, E)``:
+    pinned rows holding an observed value (zero row and column of ``cov``), factored as
+    ``GaussianBlock.draw_factor`` factors them (a unit there, then its column zeroed: the draw adds nothing)."""
     rows = block.carried_rows
     carried = cov[..., rows, :][..., rows]
+    fixed = None if known is None else known[:, rows].double()                            # (B, d)
+    if fixed is not None:
+        carried = carried + torch.diag_embed(fixed.unsqueeze(1) if carried.dim() == 4 else fixed)
     factor, info = torch.linalg.cholesky_ex(carried)                                    # (B, [P,] d, d)
     if bool((info != 0).any()):   # at the PD edge (a zero-noise row): the run's relative jitter (carried_factor)
         trace = torch.diagonal(carried, dim1=-2, dim2=-1).sum(-1)[..., None, None]
@@ -227,6 +257,8 @@ def _drawn(block: GaussianBlock, means: torch.Tensor, cov: torch.Tensor, run: to
     centre = means[..., rows]
     drawn = run[rows].permute(1, 2, 0).double()                                         # (B, P, d)
     eps = torch.linalg.solve_triangular(factor.detach(), (drawn - centre.detach()).unsqueeze(-1), upper=False)
+    if fixed is not None:
+        factor = factor * (1.0 - fixed)[:, None, None, :]
     drawn = centre + (factor @ eps).squeeze(-1)
     if rows == list(range(len(rows))):   # (the usual layout: the carried rows lead the buffer)
         return torch.cat([drawn, means[..., len(rows):]], -1)
