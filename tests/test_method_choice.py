@@ -1,4 +1,6 @@
 """What ``msp.compile`` runs: the exact bank by default where it is exact and no dearer; ``method``; ``device=``."""
+import importlib
+
 import numpy as np
 import pytest
 import torch
@@ -73,6 +75,30 @@ def test_device_argument():
     if not torch.cuda.is_available():
         with pytest.raises(msp.ModelError, match="no CUDA device"):
             msp.compile(net, device="cuda")
+
+
+def test_params_being_fitted_are_refused_off_the_cpu_by_name(monkeypatch):
+    """The gradient replay builds CPU tensors: on a GPU it would fail inside torch, so the compile stage refuses it,
+    naming the node and device='cpu' (decided by ``gradient_device_refusal``, checked here without a GPU)."""
+    from motorsim_ppl.compiler.compile import gradient_device_refusal
+    from motorsim_ppl.learning import Objective, demonstrations
+
+    fitted = reaching.build(goals(3), gain=msp.Param(1.0), sigma_i=msp.Param(0.3, positive=True))
+    z = demonstrators.human_reach(goals(3), 1, frames=5, seed=0).z
+    objective = Objective(fitted, demonstrations(fitted, {"z": z}), "smc")
+    theta = {n: t.clone().requires_grad_() for n, t in objective.initial().items()}
+    attached = objective.network(theta)
+    refusal = gradient_device_refusal(attached, "cuda:0")
+    assert "device='cuda:0'" in refusal and "require gradients" in refusal and "device='cpu'" in refusal
+    assert gradient_device_refusal(attached, "cpu") is None
+    assert gradient_device_refusal(reaching.build(goals(3)), "cuda:0") is None   # nothing fitted: the kernels run there
+    # compile() asks it before planning anything on the device (a CUDA device faked: without the guard the planned
+    # kernels are built on it, a RuntimeError here).
+    compile_module = importlib.import_module("motorsim_ppl.compiler.compile")   # (the package exports the function)
+    monkeypatch.setattr(compile_module, "resolve_device", lambda device: "cuda:0")
+    for proposal in ("bootstrap", "optimal", None):
+        with pytest.raises(msp.ModelError, match="node 'u' has parameters that require gradients.*device='cpu'"):
+            msp.compile(attached, particles=20, proposal=proposal, device="cuda")
 
 
 def test_backend_is_a_compatibility_alias():

@@ -199,6 +199,22 @@ def resolve_device(device) -> str:
     return f"cuda:{index}"
 
 
+def gradient_device_refusal(net: DBN, device: str) -> str | None:
+    """Why ``net`` cannot be compiled on ``device`` (a resolved name) with Params being fitted, or ``None``.
+
+    A run whose parameters require gradients is replayed with them (``compiler/fused_replay.py``,
+    ``inference/fused_gradient.py``), and the replay builds its tensors on the CPU: on a GPU it would fail inside
+    torch (tensors on two devices), so the compile stage refuses it by name.
+    """
+    if device == "cpu":
+        return None
+    fitted = [name for name, node in net.nodes.items() if needs_gradients(node)]
+    if not fitted:
+        return None
+    return (f"device={device!r}: node {fitted[0]!r} has parameters that require gradients (msp.fit(engine='smc')), "
+            f"and the replay that differentiates a run builds its tensors on the CPU; compile with device='cpu'")
+
+
 def check_dtype(dtype) -> None:
     """``ModelError`` unless ``dtype`` is float32 or float64, on every engine.
 
@@ -328,6 +344,9 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
     check_dtype(dtype)
     check_kernels(kernels)
     net.validate()
+    refusal = gradient_device_refusal(net, device)
+    if refusal is not None:
+        raise ModelError(refusal)
     if kernels == "numba" and not per_node:
         return compile_jit(net, particles, seed, proposal, rao_blackwellize, dict(
             resampling=resampling, ess_threshold=ess_threshold, novelty=novelty, on_collapse=on_collapse,
