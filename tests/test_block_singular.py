@@ -10,6 +10,8 @@ Where the carried covariance misses the coordinate too, both engines floor ``cho
 """
 from __future__ import annotations
 
+import importlib
+
 import numpy as np
 import pytest
 import torch
@@ -17,8 +19,11 @@ from test_one_engine import STREAMS, assert_planned
 
 import motorsim_ppl as msp
 from motorsim_ppl import cpd
+from motorsim_ppl.compiler.block_plan import SingularObservation
 from motorsim_ppl.compiler.fused_plan import plan_program
 from motorsim_ppl.inference.smc import SMCEngine
+from motorsim_ppl.models import reaching
+from motorsim_ppl.models.demonstrators import layout
 
 
 def delayed_sensor_net():
@@ -43,6 +48,33 @@ def test_the_optimal_proposal_refuses_a_delta_density_on_both_engines():
         build = msp.compile_reference if backend == "generic" else msp.compile
         with pytest.raises(msp.ModelError, match="node 'y'.*rao_blackwellize=True"):
             build(net, particles=20, proposal="optimal")
+
+
+def test_the_reference_engine_checks_the_observation_noise_without_planning_the_block(monkeypatch):
+    """``compile_reference(proposal="optimal")`` asks ``block_plan.check_observation_noise`` (the block's ``Q`` at
+    each configuration), which agrees with the planner's refusal: same error, same message, no kernels planned."""
+    compile_module = importlib.import_module("motorsim_ppl.compiler.compile")
+    planned_errors = {}
+    nets = {"delayed": delayed_sensor_net, "known": known_offset_net,
+            "regular": lambda: known_offset_net(singular=False), "reaching": lambda: reaching.build(layout(3))}
+    for name, build in nets.items():
+        try:
+            plan_program(build(), 20, method="optimal")
+        except SingularObservation as error:
+            planned_errors[name] = str(error)
+    assert sorted(planned_errors) == ["delayed", "known"]
+
+    def no_planning(*args, **kwargs):
+        raise AssertionError("the reference engine planned the kernels")
+
+    monkeypatch.setattr(compile_module, "build_program", no_planning)
+    for name, build in nets.items():
+        if name in planned_errors:
+            with pytest.raises(SingularObservation) as caught:
+                msp.compile_reference(build(), particles=20, proposal="optimal")
+            assert str(caught.value) == planned_errors[name]
+        else:
+            assert isinstance(msp.compile_reference(build(), particles=20, proposal="optimal").engine, SMCEngine)
 
 
 def test_rao_blackwellisation_of_a_delayed_noiseless_sensor_runs_planned_and_matches_the_kalman_bank():

@@ -192,6 +192,8 @@ def _linear_system(block, cpds_, layout, spaces, real_slots, values, count: int,
             weight = weight.expand(count, dim, spaces[ref.name].dim)
             if ref.lag == 0 and ref.name in layout:
                 M[:, rows, layout[ref.name]] = weight
+            elif real_slots is None:   # ``check_observation_noise``: the weights on x_prev are not needed
+                continue
             elif ref.name in real_slots:   # an input read at both lags has its [t] value in a slot of its own
                 a, b = real_slots.get((ref.name, "[t]"), real_slots[ref.name]) if ref.lag == 0 else real_slots[ref.name]
                 C[:, rows, a:b] = weight
@@ -219,6 +221,37 @@ def _noise_factor(form, count: int, dim: int) -> torch.Tensor:
 
 class SingularObservation(ModelError):
     """The optimal proposal's predictive density of an observed node is a delta: an error on both engines."""
+
+
+def check_observation_noise(net: DBN, structure=None) -> None:
+    """``SingularObservation`` where ``plan_block(method="optimal")`` would raise it, without planning the blocks.
+
+    The check reads only ``Q = (I - M)^-1 N N^T (I - M)^-T`` at each configuration of the block's discrete
+    parents: the intra-slice weights ``M`` and the noise factors ``N``, not the weights on ``x_prev``, the offsets'
+    solve, the buffer layout or the kernels. (The per-node engine's optimal proposal weighs by the same delta, so
+    ``compile_reference`` asks it too.) Any other fault is left to whoever plans or runs the model.
+    """
+    structure = structure if structure is not None else net.validate()
+    spaces = {n: node.space for n, node in net.nodes.items()}
+    for order, first in ((structure.slice0, True), (structure.step_order, False)):
+        block = _block_nodes(net, order, spaces)
+        observed = [n for n in block if net.nodes[n].observed]
+        if not observed:
+            continue
+        layout, start = {}, 0
+        for name in block:
+            layout[name], start = slice(start, start + spaces[name].dim), start + spaces[name].dim
+        try:
+            refs = _discrete_parents(net, block, first, spaces, ())
+            cards = [spaces[r.name].card for r in refs]
+            count = math.prod(cards)
+            M, _, _, noise = _linear_system(block, {n: _block_cpd(net, n, first) for n in block}, layout, spaces,
+                                            None, _configuration_values(refs, cards, count, False), count, 0)
+        except ModelError:
+            return   # not a linear-Gaussian block: the planner or the per-node engine names it
+        eye = torch.eye(start, dtype=torch.float64)
+        inverse = torch.linalg.solve_triangular(eye - M, eye.expand_as(M), upper=False, unitriangular=True)
+        _check_observation_noise(observed, layout, inverse @ (noise @ noise.transpose(-1, -2)) @ inverse.mT)
 
 
 def _check_observation_noise(observed, layout, Q) -> None:

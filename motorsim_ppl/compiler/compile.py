@@ -38,7 +38,7 @@ from ..inference.fused import FusedEngine
 from ..inference.jit import check_kernels, engine_class, method_refusal
 from ..inference.proposals import PyroGuide
 from ..inference.smc import SMCEngine
-from .block_plan import SingularObservation
+from .block_plan import SingularObservation, check_observation_noise
 from .exact import exact as exact_engine
 from .fused_plan import build_program
 from .fused_proposal import attach_proposal
@@ -386,8 +386,8 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
         if kernels is not None and novelty is not None:
             novelty_kernels = plan_novelty(net, novelty, program, kernels, device)
             kernels = kernels if novelty_kernels is not None else None
-    elif method == "optimal":   # the planned block's checks that hold for both engines (``SingularObservation``)
-        planned_kernels(net, 1, None, dtype, method)
+    elif method == "optimal":   # the planned block's check that holds for both engines, without planning the block
+        check_observation_noise(net)
     qmc = _use_qmc(qmc, method, resampling, preserve)
     if device != "cpu" and kernels is None:
         raise ModelError(f"device={device!r}: method {method!r} with these options runs on the CPU engine only")
