@@ -102,7 +102,7 @@ def write_back_optimal(program, buffers, particles: Particles, hosts, generator)
     posterior = np.broadcast_to(posterior, (configs.shape[0], *posterior.shape[1:]))
     own = np.take_along_axis(posterior, configs.cpu().numpy()[:, :, None, None], 1)[:, :, rows][:, :, :, rows]
     mean, cov = particles.gaussian
-    moved = ~(cov.double().cpu() == torch.from_numpy(np.ascontiguousarray(own))).flatten(2).all(-1)   # (B, P)
+    moved = moved_particles(cov, torch.from_numpy(np.ascontiguousarray(own)))   # (B, P)
     if bool(moved.any()):
         mean = mean.double().clone()
         mean[moved] = sample_gaussian(mean[moved], cov.double()[moved].to(mean.device), generator)
@@ -110,6 +110,18 @@ def write_back_optimal(program, buffers, particles: Particles, hosts, generator)
         buffers.posterior = with_zero_configuration(buffers.posterior)
     real[rows] = mean.permute(2, 0, 1).to(real.dtype)
     buffers.block_configs = configs
+
+
+def moved_particles(cov: torch.Tensor, own: torch.Tensor) -> torch.Tensor:
+    """``(B, P)``: the particles whose returned covariance is not their configuration's ``P'`` (``own``, float64).
+
+    Equal up to the round-off of the dtype the hook returned it in (a float32 copy of ``P'`` is ``P'``): exact
+    equality took every particle of a hook that hands back float32 covariances for moved, drawing it before
+    resampling, so that its offspring shared one draw.
+    """
+    cov = cov.cpu()
+    tolerance = 4 * torch.finfo(cov.dtype).eps * own.abs().flatten(2).amax(-1)
+    return ~((cov.double() - own).abs().flatten(2).amax(-1) <= tolerance)   # (NaN: moved)
 
 
 def frame_of(plan, data) -> dict:
