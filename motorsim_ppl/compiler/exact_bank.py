@@ -32,7 +32,7 @@ from ..inference.readout import SummaryReadout
 from ..inference.results import FilterResult
 from ..inference.smc import Particles
 from .bank_plan import BankPlan, BlockMaps
-from .observations import ObservationChecker
+from .observations import ObservationChecker, seen_log_prob
 
 
 def _device(device) -> torch.device:
@@ -355,9 +355,10 @@ class KalmanBank:
             for t in range(frames):
                 cpd = (node.slice0_cpd() if t == 0 and first else node.step_cpd()).cast(self.dtype, self.device)
                 parents = [values[r.name][t] for r in cpd.parents]
-                log_p = cpd.log_prob(observed[:, t].to(self.device).unsqueeze(-1), [p.unsqueeze(0) for p in parents])
-                terms.append(torch.where(present[:, t].to(self.device).unsqueeze(-1), log_p.to(self.dtype),
-                                         torch.zeros((), dtype=self.dtype, device=self.device)))
+                value, parents = observed[:, t].to(self.device).unsqueeze(-1), [p.unsqueeze(0) for p in parents]
+                shape = torch.broadcast_shapes(value.shape, *(p.shape for p in parents))        # (B, K)
+                # (a missing value is skipped: log p at its zero-fill may be -inf, whose masked gradient is NaN)
+                terms.append(seen_log_prob(cpd, value, parents, present[:, t].to(self.device), shape).to(self.dtype))
             term = torch.stack(terms)
             total = term if total is None else total + term
         if total is not None and self.backend == "numpy":

@@ -27,7 +27,7 @@ from ..graph.cpd_base import copy_with
 from ..graph.cpd_real import RealCPD
 from ..graph.dbn import DBN
 from ..graph.spaces import Discrete
-from .observations import frame_present, masked_log_prob
+from .observations import frame_present, masked_log_prob, seen_log_prob
 
 
 def needs_gradients(node) -> bool:
@@ -183,7 +183,7 @@ class BootstrapReplay:
             return value, node.cpd.log_prob(value, parents).double().expand(shape)
         seen = frame_present(present, node.discrete)
         if node.discrete or bool((present == seen.unsqueeze(-1)).all()):
-            increment = node.cpd.log_prob(value, parents).double().expand(shape)   # (missing values read 0)
+            return value, seen_log_prob(node.cpd, value, parents, seen, shape)   # (never at a missing value)
         else:
             increment = masked_log_prob(node.cpd.distribution(parents), value, present.unsqueeze(1),
                                         node.name).double()

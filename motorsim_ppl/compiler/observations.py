@@ -101,6 +101,28 @@ def frame_present(present: torch.Tensor, discrete: bool) -> torch.Tensor:
     return present if discrete else present.any(-1)
 
 
+def seen_log_prob(cpd, value: torch.Tensor, parents: list, seen: torch.Tensor, shape) -> torch.Tensor:
+    """``log p(value | parents)`` float64 ``shape`` for the streams that ``seen`` ``(B,)`` marks, exactly 0 for the
+    others, and the CPD never evaluated at their (zero-filled) values: a missing value is skipped, never weighed.
+
+    ``torch.where(seen, cpd.log_prob(value, parents), 0)`` is right in value but not in gradient: where the
+    zero-fill has probability 0 (a table entry of 0) its log is ``-inf``, and the gradient through the unselected
+    branch is ``0 * inf = NaN``. Tensors whose first axis is the ``B`` streams (``value``, per-stream parents) are
+    taken at the seen rows; the others (broadcast) as they are.
+    """
+    streams = seen.shape[0]
+    zeros = torch.zeros(shape, dtype=torch.float64, device=value.device)
+    if not bool(seen.any()):
+        return zeros
+    rows = seen.nonzero()[:, 0]
+
+    def rows_of(tensor):
+        return tensor.index_select(0, rows) if tensor.dim() and tensor.shape[0] == streams else tensor
+
+    log_p = cpd.log_prob(rows_of(value), [rows_of(parent) for parent in parents]).double()
+    return zeros.index_put((rows,), log_p.expand(rows.shape[0], *zeros.shape[1:]))
+
+
 def masked_log_prob(distribution, value: torch.Tensor, present: torch.Tensor, node: str = "?") -> torch.Tensor:
     """Log-density of the present coordinates of ``value`` under ``distribution`` (the marginal on them).
 

@@ -17,7 +17,7 @@ from ..inference.gaussian import block_factor, block_mean, condition_factor, psd
 from ..inference.proposals import ProposalTarget, checked_proposal
 from ..inference.smc import Particles, Propagation
 from ..shapes import broadcast_shapes
-from .observations import ObservationChecker, frame_present, masked_log_prob
+from .observations import ObservationChecker, frame_present, masked_log_prob, seen_log_prob
 
 PREVIOUS = "[t-1]"   # suffix of the previous-slice values a pending draw needs (never a node name)
 
@@ -200,10 +200,10 @@ class SlicePrograms:
             return value, cpd.log_prob(value, parents).double().expand(shape)
         seen = frame_present(present, name in self.discrete_observed)                      # (B,)
         if name in self.discrete_observed or bool((present == seen.unsqueeze(-1)).all()):
-            increment = cpd.log_prob(value, parents).double().expand(shape)                 # whole frames missing
+            increment = seen_log_prob(cpd, value, parents, seen, shape)                      # whole frames missing
         else:
             increment = masked_log_prob(cpd.distribution(parents), value, present.unsqueeze(1), name).double()
-        increment = torch.where(seen.unsqueeze(-1), increment.expand(shape), torch.zeros((), dtype=torch.float64))
+            increment = torch.where(seen.unsqueeze(-1), increment.expand(shape), torch.zeros((), dtype=torch.float64))
         sampled = cpd.sample(parents, generator, shape)
         mask = present.unsqueeze(1) if present.dim() == 2 else present.reshape(-1, *([1] * (value.dim() - 1)))
         return torch.where(mask, value.to(sampled.dtype), sampled), increment
