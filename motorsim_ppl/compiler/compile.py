@@ -35,15 +35,23 @@ from ..graph.cpd import CPD
 from ..graph.dbn import DBN
 from ..graph.spaces import Discrete, Real
 from ..inference.fused import FusedEngine
-from ..inference.jit import check_kernels, engine_class, method_refusal
+from ..inference.jit import check_kernels
 from ..inference.proposals import PyroGuide
 from ..inference.smc import SMCEngine
 from .block_plan import SingularObservation, check_observation_noise
+from .compile_checks import (  # noqa: F401 (importable here, as before)
+    check_dtype,
+    elapsed_ms,
+    gradient_device_refusal,
+    refuse_for_fused,
+    resolve_device,
+    resolve_ess_threshold,
+)
+from .compile_jit import compile_jit, jit_option_refusal  # noqa: F401 (importable here, as before)
 from .exact import exact as exact_engine
 from .fused_plan import build_program
 from .fused_proposal import attach_proposal
 from .fused_replay import needs_gradients
-from .jit_plan import build_jit_program
 from .novelty_plan import novelty_refusal, plan_novelty
 from .planning import (  # noqa: F401
     METHODS,
@@ -180,54 +188,6 @@ class ExactBankEngine:
         return result
 
 
-def resolve_device(device) -> str:
-    """``"cpu"``, or a CUDA device torch can see; ``ModelError`` naming what is available otherwise."""
-    try:
-        resolved = torch.device(device)
-    except (RuntimeError, TypeError) as error:
-        raise ModelError(f"device={device!r} is not a torch device name; use 'cpu' or 'cuda'") from error
-    if resolved.type == "cpu":
-        return "cpu"
-    if resolved.type != "cuda":
-        raise ModelError(f"device={device!r}: only 'cpu' and 'cuda' are supported")
-    if not torch.cuda.is_available():
-        raise ModelError(f"device={device!r}: torch sees no CUDA device on this machine (torch "
-                         f"{torch.__version__}, CUDA build: {torch.version.cuda}); use device='cpu'")
-    index = 0 if resolved.index is None else resolved.index
-    if index >= torch.cuda.device_count():
-        raise ModelError(f"device={device!r}: torch sees {torch.cuda.device_count()} CUDA device(s)")
-    return f"cuda:{index}"
-
-
-def gradient_device_refusal(net: DBN, device: str) -> str | None:
-    """Why ``net`` cannot be compiled on ``device`` (a resolved name) with Params being fitted, or ``None``.
-
-    A run whose parameters require gradients is replayed with them (``compiler/fused_replay.py``,
-    ``inference/fused_gradient.py``), and the replay builds its tensors on the CPU: on a GPU it would fail inside
-    torch (tensors on two devices), so the compile stage refuses it by name.
-    """
-    if device == "cpu":
-        return None
-    fitted = [name for name, node in net.nodes.items() if needs_gradients(node)]
-    if not fitted:
-        return None
-    return (f"device={device!r}: node {fitted[0]!r} has parameters that require gradients (msp.fit(engine='smc')), "
-            f"and the replay that differentiates a run builds its tensors on the CPU; compile with device='cpu'")
-
-
-def check_dtype(dtype) -> None:
-    """``ModelError`` unless ``dtype`` is float32 or float64, on every engine.
-
-    Half precision (float16, bfloat16) rounds a state's small increments away: a random walk at 100 with steps
-    of 0.01 moves in float16 by 0 or 0.0625 (its spacing there), so the filter tracks another model and its
-    evidence is off by nats, not Monte Carlo error. No kernel is written for it, and none should be.
-    """
-    if dtype not in (torch.float32, torch.float64):
-        raise ModelError(f"dtype={dtype}: particles are float32 (the default) or float64; half precision "
-                         f"(float16, bfloat16) rounds a state's small increments away (x + dt u), so the filter "
-                         f"would be silently wrong; use dtype=torch.float32 (the evidence is float64 either way)")
-
-
 def exact_bank_choice(net: DBN, particles: int):
     """The exact Kalman bank when it fits the default compile, else ``(None, reason)``.
 
@@ -348,9 +308,11 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
     if refusal is not None:
         raise ModelError(refusal)
     if kernels == "numba" and not per_node:
-        return compile_jit(net, particles, seed, proposal, rao_blackwellize, dict(
+        method = choose_method(net, proposal, rao_blackwellize)
+        engine = compile_jit(net, particles, seed, method, dict(
             resampling=resampling, ess_threshold=ess_threshold, novelty=novelty, on_collapse=on_collapse,
-            allocation=allocation, preserve=preserve, dtype=dtype, backend=backend, qmc=qmc, device=device), started)
+            allocation=allocation, preserve=preserve, dtype=dtype, backend=backend, qmc=qmc, device=device))
+        return CompiledSMC(net, engine, method, planning_ms=elapsed_ms(started))
     defaults = (proposal is None and novelty is None and rao_blackwellize is None and resampling is None
                 and preserve is None and qmc is None and ess_threshold is None and allocation == "stratified")
     if defaults and not per_node:
@@ -359,7 +321,7 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
             if device != "cpu":
                 raise ModelError(f"device={device!r}: the exact bank runs on the CPU; pass rao_blackwellize=True "
                                  f"for the Rao-Blackwellised particle filter on {device}")
-            return CompiledSMC(net, ExactBankEngine(bank), "exact_bank", planning_ms=_since(started))
+            return CompiledSMC(net, ExactBankEngine(bank), "exact_bank", planning_ms=elapsed_ms(started))
     method = choose_method(net, proposal, rao_blackwellize)
     spread = stratified_allocation(net, particles) if allocation == "stratified" else None
     user_proposal = None
@@ -392,14 +354,15 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
     if device != "cpu" and kernels is None:
         raise ModelError(f"device={device!r}: method {method!r} with these options runs on the CPU engine only")
     reference = SMCEngine(program, particles, resampling=resampling or "systematic",
-                          ess_threshold=_ess_threshold(ess_threshold, qmc), on_collapse=on_collapse, novelty=novelty,
-                          seed=seed, preserve=preserve, preserve_threshold=float(preserve_threshold), qmc=qmc)
+                          ess_threshold=resolve_ess_threshold(ess_threshold, qmc), on_collapse=on_collapse,
+                          novelty=novelty, seed=seed, preserve=preserve, preserve_threshold=float(preserve_threshold),
+                          qmc=qmc)
     if kernels is None:
-        return CompiledSMC(net, reference, method, device=device, planning_ms=_since(started))
-    engine = FusedEngine(kernels, particles, _ess_threshold(ess_threshold, qmc), seed, qmc=qmc,
+        return CompiledSMC(net, reference, method, device=device, planning_ms=elapsed_ms(started))
+    engine = FusedEngine(kernels, particles, resolve_ess_threshold(ess_threshold, qmc), seed, qmc=qmc,
                          novelty=novelty_kernels, resampling=resampling, on_collapse=on_collapse, preserve=preserve,
                          preserve_threshold=float(preserve_threshold))
-    compiled = CompiledSMC(net, engine, method, device=device, planning_ms=_since(started))
+    compiled = CompiledSMC(net, engine, method, device=device, planning_ms=elapsed_ms(started))
     compiled.reference_engine = reference
     return compiled
 
@@ -426,55 +389,6 @@ def compile_reference(net: DBN, particles: int = 500, seed: int = 0, **options) 
         _PER_NODE.reset(token)
 
 
-def compile_jit(net: DBN, particles: int, seed: int, proposal, rao_blackwellize, options: dict,
-                started: float) -> CompiledSMC:
-    """``compile(..., kernels="numba")``: the planned program and its numeric plan (``jit_plan.py``) on the numba
-    engine of the method (``inference/jit/``), or ``ModelError`` naming what the numba kernels do not cover."""
-    method = choose_method(net, proposal, rao_blackwellize)
-    refusal = method_refusal(method) or jit_option_refusal(options)
-    if refusal is not None:
-        raise ModelError(refusal)
-    engine_type = engine_class(method)   # imports numba (or says how to install it)
-    try:
-        _refuse_for_fused(net, method)
-    except ModelError as error:
-        raise ModelError(f"kernels='numba': {error}; compile with kernels='torch'") from None
-    spread = stratified_allocation(net, particles) if options["allocation"] == "stratified" else None
-    try:
-        program = build_program(net, particles, spread, options["dtype"], method=method)
-    except ModelError as error:
-        raise ModelError(f"kernels='numba': {error}; compile with kernels='torch'") from None
-    fed_back = program.first.fed_back + program.step.fed_back
-    if fed_back:
-        raise ModelError(f"kernels='numba': node {fed_back[0]!r} is observed and read by another node, which only the "
-                         f"torch kernels plan (compiler/fused_observed.py); compile with kernels='torch'")
-    if program.gradient:
-        raise ModelError("kernels='numba' does not differentiate the evidence (Params being fitted): compile with "
-                         "kernels='torch', whose bootstrap, optimal and Rao-Blackwellised filters replay a run with "
-                         "gradients")
-    # The Rao-Blackwellised kernel reads the planned program itself (its block, flat CDFs and strides).
-    jit = program if method == "rao_blackwell" else build_jit_program(net, program, particles, spread)
-    engine = engine_type(jit, particles, _ess_threshold(options["ess_threshold"], False), seed,
-                         on_collapse=options["on_collapse"])
-    return CompiledSMC(net, engine, method, planning_ms=_since(started))
-
-
-def jit_option_refusal(options: dict) -> str | None:
-    """Why these ``compile`` options cannot run on the numba kernels (``None`` when they can)."""
-    unset = {"novelty": None, "preserve": None, "qmc": None, "backend": None}
-    asked = [name for name, default in unset.items() if options[name] not in (default, False)
-             and not (name == "backend" and options[name] == "fused")]
-    if options["resampling"] not in (None, "systematic"):
-        asked.append(f"resampling={options['resampling']!r}")
-    if asked:
-        return (f"kernels='numba' runs its filters with systematic resampling; it does not cover "
-                f"{', '.join(asked)}: compile with kernels='torch'")
-    if options["device"] != "cpu":
-        return (f"kernels='numba' runs on the CPU; device={options['device']!r} runs with kernels='torch' (the "
-                f"planned torch kernels run there)")
-    return None
-
-
 def kernel_refusal(net: DBN, method: str, options: dict) -> str | None:
     """Why ``method`` with ``options`` cannot run on planned kernels (``None`` when it can).
 
@@ -493,12 +407,12 @@ def kernel_refusal(net: DBN, method: str, options: dict) -> str | None:
              # The replay of a differentiated run (inference/fused_gradient.py) knows ancestors, 1 / P and preserving's
              # weights.
              "gradients": (options["novelty"] is not None or options["on_collapse"] != "raise")
-             and any(map(_needs_gradients, net.nodes.values()))}
+             and any(map(needs_gradients, net.nodes.values()))}
     named = [k for k, v in asked.items() if v]
     if named:
         return f"options {named}"
     try:
-        _refuse_for_fused(net, kernels)
+        refuse_for_fused(net, kernels)
     except ModelError as error:
         return str(error)
     return None
@@ -520,34 +434,6 @@ def planned_kernels(net: DBN, particles: int, spread, dtype, method: str, device
         raise   # an error on both engines (the per-node engine's optimal proposal weighs by the same delta)
     except ModelError:
         return None
-
-
-def _since(started: float) -> float:
-    return 1e3 * (time.perf_counter() - started)
-
-
-def _refuse_for_fused(net: DBN, method: str = "bootstrap") -> None:
-    """What the planned kernels lack, named: gradients but with the bootstrap, optimal or Rao-Blackwellised
-    kernels (``inference/fused_gradient.py`` replays those runs). (Full-covariance and zero noise, mode-indexed
-    weights, inputs read at ``[t-1]`` and static real nodes: the kernels take them; with the optimal proposal,
-    ``block_plan.plan_block`` refuses a singular observation on both engines.)
-    """
-    for name, node in net.nodes.items():
-        if _needs_gradients(node) and method not in ("bootstrap", "optimal", "rao_blackwell"):
-            raise ModelError(f"node {name!r} has parameters that require gradients (msp.fit(engine='smc')): the "
-                             f"planned kernels differentiate the bootstrap, optimal and Rao-Blackwellised filters (a "
-                             f"replay of the run); the per-node engine differentiates {method!r}")
-
-
-_needs_gradients = needs_gradients   # (compiler/fused_replay.py; the name this module used)
-
-
-def _ess_threshold(ess_threshold, qmc: bool) -> float:
-    if ess_threshold is None:
-        return 1.0 if qmc else 0.5
-    if not 0.0 <= float(ess_threshold) <= 1.0:
-        raise ModelError(f"ess_threshold must lie in [0, 1], got {ess_threshold!r}")
-    return float(ess_threshold)
 
 
 def _use_qmc(qmc, method: str, resampling, preserve) -> bool:
