@@ -25,6 +25,7 @@ from ..graph.cpd_real import static_real
 from ..graph.dbn import DBN
 from ..graph.spaces import Discrete, Real
 from ..inference.fused_block import GaussianBlock
+from .discrete_plan import lookup
 
 
 def plan_blocks(net: DBN, structure, spaces, real_slots, constants, size: int, carried: int, method: str,
@@ -274,7 +275,7 @@ def _block_rows(refs, cards):
     """``fn(current, previous) -> (B, P)`` joint index of the discrete parents ``refs`` (``None`` for none)."""
     if not refs:
         return None
-    lookups = [_lookup(ref) for ref in refs]
+    lookups = [lookup(ref) for ref in refs]
     strides = [math.prod(cards[i + 1:]) for i in range(len(refs))]
 
     def row(current, previous):
@@ -286,11 +287,3 @@ def _block_rows(refs, cards):
 
     row.parts = tuple((ref.name, ref.lag, stride) for ref, stride in zip(refs, strides))   # for ``inference/jit``
     return row
-
-
-def _lookup(ref):
-    """``fn(current, previous) -> value`` of a parent reference."""
-    name = ref.name
-    if ref.lag:
-        return lambda current, previous: previous[name]
-    return lambda current, previous: current[name]

@@ -32,20 +32,8 @@ from ..inference.readout import SummaryReadout
 from ..inference.results import FilterResult
 from ..inference.smc import Particles
 from .bank_plan import BankPlan, BlockMaps
+from .compile_checks import resolve_device
 from .observations import ObservationChecker, seen_log_prob
-
-
-def _device(device) -> torch.device:
-    """``device`` as a ``torch.device`` torch can use, or ``ModelError`` saying what is available."""
-    try:
-        resolved = torch.device(device)
-    except (RuntimeError, TypeError) as error:
-        raise ModelError(f"device={device!r} is not a torch device name; use 'cpu' or 'cuda'") from error
-    if resolved.type == "cuda" and not torch.cuda.is_available():
-        raise ModelError(f"device={device!r}: torch sees no CUDA device on this machine; use device='cpu'")
-    if resolved.type not in ("cpu", "cuda"):
-        raise ModelError(f"device={device!r}: only 'cpu' and 'cuda' are supported")
-    return resolved
 
 
 def _requires_grad(maps: BlockMaps, *more) -> bool:
@@ -111,7 +99,7 @@ class KalmanBank:
         if on_collapse not in ("raise", "continue"):
             raise ModelError(f"on_collapse must be 'raise' or 'continue', got {on_collapse!r}")
         self.net, self.dtype, self.on_collapse = net, dtype, on_collapse
-        self.device = _device(device)
+        self.device = torch.device(resolve_device(device))   # (compile's check: one message for both)
         self.plan = BankPlan(net, dtype=dtype, device=self.device, switching=switching)
         self.num_configs = self.plan.num_configs
         self.first = self.plan.first_maps()
