@@ -150,7 +150,51 @@ def measure_imm(repeats: int, seed: int) -> dict:
     return {"imm_batched_ms": median["batched"], "imm_program_ms": median["program"], "imm_difference": difference}
 
 
-def markdown_section(rows: list, machine: str, imm: dict | None = None) -> str:
+def cued_regime_net(cue: bool = True):
+    """A static goal ``g`` (2) and a regime input ``k`` (3) that picks the dynamics, noise and offset of ``x`` frame by
+    frame, and an observed cue ``c ~ p(c | g, k)``: a discrete node reading the input, which ``msp.exact`` ran on
+    ``ProgramBank`` (one Rao-Blackwellised particle per goal) before the batched bank weighed it per stream."""
+    from motorsim_ppl import cpd
+
+    rng = np.random.default_rng(0)
+    net = msp.DBN("cued-regimes")
+    net.node("k", msp.Discrete(3), input=True)
+    net.node("g", msp.Discrete(2), init=cpd.Table([0.4, 0.6]))
+    A = 0.6 + 0.4 * rng.random((2, 3, 2, 2)) * np.array([[1.0, 0.2], [-0.2, 1.0]])
+    scale = np.array([[0.2, 0.5, 1.0], [0.3, 0.1, 0.7]])[..., None] * np.ones(2)
+    net.node("x", msp.Real(2), init=cpd.LinearGaussian([], bias=np.zeros(2), scale=1.0),
+             cpd=cpd.LinearGaussian([A], bias=rng.normal(size=(2, 3, 2)), scale=scale, given=["x[t-1]", "g", "k"]))
+    net.node("z", msp.Real(2), cpd=cpd.Gaussian(0.4, given=["x"]), observed=True)
+    if cue:
+        net.node("c", msp.Discrete(3), cpd=cpd.Table(rng.dirichlet(np.ones(3), size=(2, 3)), given=["g", "k"]),
+                 observed=True)
+    return net
+
+
+def measure_discrete_reader(repeats: int, seed: int, streams: int = 100, frames: int = 200) -> dict:
+    """``msp.exact`` on ``cued_regime_net`` (the batched bank) against ``ProgramBank``, each stream its own input
+    sequence; both exact, so they must agree."""
+    from motorsim_ppl.compiler.program_bank import ProgramBank
+
+    rng = np.random.default_rng(seed)
+    observations = {"k": torch.tensor(rng.integers(0, 3, size=(streams, frames))),
+                    "z": torch.tensor(rng.normal(size=(streams, frames, 2)) * 2.0),
+                    "c": torch.tensor(rng.integers(0, 3, size=(streams, frames)))}
+    fast, slow = msp.exact(cued_regime_net()), ProgramBank(cued_regime_net())
+    assert isinstance(fast, KalmanBank)
+    ours, theirs = fast.run(observations), slow.run(observations)
+    difference = float((ours.log_evidence - theirs.log_evidence).abs().max())
+    times = {"batched": [], "program": []}
+    for repeat in range(repeats):
+        for name, engine in ((("batched", fast), ("program", slow)) if repeat % 2 == 0 else
+                             (("program", slow), ("batched", fast))):
+            times[name] += _time(lambda engine=engine: engine.run(observations), 1)
+    median = {name: 1e3 * float(np.median(values)) for name, values in times.items()}
+    return {"reader_batched_ms": median["batched"], "reader_program_ms": median["program"],
+            "reader_difference": difference, "reader_streams": streams, "reader_frames": frames}
+
+
+def markdown_section(rows: list, machine: str, imm: dict | None = None, reader: dict | None = None) -> str:
     lines = [BEGIN, "## Exact Kalman bank at numpy speed (`benchmarks/exact_bank.py`, issue 13)", "",
              "`msp.exact(net).run(obs)` on the reaching model against a plain numpy Kalman bank written in the "
              "benchmark (batched over goals and streams), measured in the same run; median of alternating repeats, "
@@ -174,6 +218,13 @@ def markdown_section(rows: list, machine: str, imm: dict | None = None) -> str:
                   f"{imm['imm_program_ms']:.1f} ms for the previous torch-program IMM "
                   f"(**{imm['imm_program_ms'] / imm['imm_batched_ms']:.1f}x** faster), same marginals to "
                   f"{imm['imm_difference']:.1e}.", ""]
+    if reader is not None:
+        lines += [f"A discrete input read by an observed discrete node (a cue `p(c | g, k)` beside the regime's maps; "
+                  f"{reader['reader_streams']} streams with their own input sequences, {reader['reader_frames']} "
+                  f"frames): the batched bank takes {reader['reader_batched_ms']:.1f} ms against "
+                  f"{reader['reader_program_ms']:.1f} ms for `ProgramBank`, which ran it before "
+                  f"(**{reader['reader_program_ms'] / reader['reader_batched_ms']:.1f}x**), log-evidence to "
+                  f"{reader['reader_difference']:.1e}.", ""]
     lines += [END]
     return "\n".join(lines)
 
@@ -188,14 +239,16 @@ def main(argv=None) -> int:
     rows = [measure_workload(5, 1, 38, args.repeats, args.seed, previous=True),
             measure_workload(150, 150, 38, max(3, args.repeats // 6), args.seed, previous=True)]
     imm = measure_imm(max(5, args.repeats // 4), args.seed)
-    for row in [*rows, imm]:
+    reader = measure_discrete_reader(max(3, args.repeats // 6), args.seed)
+    for row in [*rows, imm, reader]:
         print({k: float(f"{v:.4g}") if isinstance(v, float) else v for k, v in row.items()})
     machine = f"{platform.machine()}, {os.cpu_count()} CPUs, torch {torch.__version__}, numpy {np.__version__}"
-    if any(row["difference"] > 1e-9 or row["evidence_difference"] > 1e-7 for row in rows):
+    if any(row["difference"] > 1e-9 or row["evidence_difference"] > 1e-7 for row in rows) or (
+            reader["reader_difference"] > 1e-9):
         print("msp.exact disagrees with the numpy bank")
         return 1
     if args.markdown:
-        update_markdown(args.markdown, markdown_section(rows, machine, imm), BEGIN, END)
+        update_markdown(args.markdown, markdown_section(rows, machine, imm, reader), BEGIN, END)
         print(f"updated {args.markdown}")
     return 0
 

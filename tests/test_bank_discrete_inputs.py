@@ -98,6 +98,14 @@ def test_online_steps_equal_the_run():
 def test_a_lagged_or_discrete_reader_keeps_the_program_bank():
     net = regime_net(lagged=True)
     assert needs_program_bank(net) and isinstance(msp.exact(net), ProgramBank)
+    latent_reader = msp.DBN("latent-reader")     # a discrete latent's init reads the input
+    latent_reader.node("k", msp.Discrete(2), input=True)
+    latent_reader.node("g", msp.Discrete(2), init=cpd.Table([[0.9, 0.1], [0.2, 0.8]], given=["k"]))
+    latent_reader.node("x", msp.Real(1), init=cpd.LinearGaussian([], bias=np.zeros(1), scale=1.0),
+                       cpd=cpd.LinearGaussian([np.eye(1)], bias=np.array([[0.1], [-0.1]]), scale=0.3,
+                                              given=["x[t-1]", "g"]))
+    latent_reader.node("z", msp.Real(1), cpd=cpd.Gaussian(0.2, given=["x"]), observed=True)
+    assert needs_program_bank(latent_reader)
 
 
 def clocked(frames: int, by_input: bool):
@@ -152,3 +160,49 @@ def test_gradients_equal_the_program_bank():
         grads.append(bias.unconstrained.grad)
     assert float(grads[0].abs().max()) > 1.0
     torch.testing.assert_close(grads[0], grads[1], rtol=0, atol=1e-10)
+
+
+def cued_regime_net(maps: bool = True):
+    """``regime_net`` with an observed cue ``c ~ p(c | g, k)``: a discrete node that reads the input in its slice
+    (``maps=False``: only the cue reads it; ``x`` given ``x[t-1], u, g``)."""
+    net = regime_net()
+    if not maps:
+        net = msp.DBN("cue-only")
+        net.node("k", msp.Discrete(3), input=True)
+        net.node("u", msp.Real(1), input=True)
+        net.node("g", msp.Discrete(2), init=cpd.Table([0.4, 0.6]))
+        net.node("x", msp.Real(2), init=cpd.LinearGaussian([], bias=np.zeros(2), scale=1.0),
+                 cpd=cpd.LinearGaussian([np.array([[0.9, 0.1], [-0.1, 0.8]]), np.array([[0.5], [-0.3]])],
+                                        bias=np.array([[0.3, -0.2], [-0.1, 0.4]]), scale=0.5,
+                                        given=["x[t-1]", "u", "g"]))
+        net.node("z", msp.Real(2), cpd=cpd.Gaussian(0.4, given=["x"]), observed=True)
+    probs = np.random.default_rng(4).dirichlet(np.ones(3), size=(2, 3))               # (g, k, c)
+    probs[0, 1] = [0.0, 0.3, 0.7]                                                      # a zero entry too
+    net.node("c", msp.Discrete(3), cpd=cpd.Table(probs, given=["g", "k"]), observed=True)
+    return net
+
+
+def cued_data(streams: int = 5, frames: int = 14):
+    obs = regime_data(streams, frames)
+    cue = torch.tensor(np.random.default_rng(6).integers(0, 3, size=(streams, frames)))
+    cue = torch.where((obs["k"] == 1) & (cue == 0), 1, cue)   # (never the zero entry's value under g = 0, k = 1)
+    cue[0, 2] = cue[2, 0] = -1                                 # missing cue frames
+    return dict(obs, c=cue)
+
+
+@pytest.mark.parametrize("maps", [True, False])
+@pytest.mark.parametrize("backend", ["numpy", "torch"])
+def test_an_observed_discrete_reader_of_the_input_runs_the_batched_bank(backend, maps):
+    """Measured: log-evidence within 5.7e-14 of ``ProgramBank`` (2e-15 relative), goal marginals 8.9e-15, means of
+    x 2.4e-15, covariances 2.2e-16. Power: the cue weighed at k = 0 in every stream is 11.2 nats off."""
+    net, obs = cued_regime_net(maps), cued_data()
+    assert not needs_program_bank(net) and isinstance(msp.exact(net), KalmanBank)
+    batched = KalmanBank(net, backend=backend)
+    reference = ProgramBank(net).run(obs)
+    result = batched.run(obs)
+    assert_same(result, reference)
+    state = batched.init()
+    for t in range(obs["z"].shape[1]):
+        state = batched.step(state, {n: v[:, t] for n, v in obs.items()})
+        torch.testing.assert_close(state.marginal("g"), result.marginal("g")[:, t], rtol=0, atol=1e-12)
+    torch.testing.assert_close(state.log_evidence, result.log_evidence, rtol=0, atol=1e-10)

@@ -162,6 +162,11 @@ class BankPlan:
             raise ModelError(f"input node {self.discrete_inputs[0]!r} is discrete; the batched IMM filter does not "
                              f"plan inputs")
         self.inputs = {n: spaces[n].dim for n in inputs if not isinstance(spaces[n], Discrete)}
+        # Discrete inputs an observed discrete node reads (a cue given the regime): each stream's value weighs
+        # ``log p(o_t | configuration, k_t)`` (``exact_bank._discrete_log_likelihood``; a real node may read it too).
+        read_by_observed = {ref.name for n in self.observed_discrete for cpd in (net.nodes[n].slice0_cpd(),
+                            net.nodes[n].step_cpd()) if cpd is not None for ref in cpd.parents}
+        self.observed_reads = [n for n in inputs if isinstance(spaces[n], Discrete) and n in read_by_observed]
         programs = plan_slices(net, "rao_blackwell", dtype=dtype)
         self.first_plan, self.step_plan = programs.first, programs.step_plan
         self._layouts(spaces)

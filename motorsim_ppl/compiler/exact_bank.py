@@ -330,20 +330,24 @@ class KalmanBank:
         discrete = {n: (values[n], present[n]) for n in self.plan.observed_discrete}
         inputs = {n: (values[n].cpu().double().numpy() if self.backend == "numpy" else
                       values[n].to(device=self.device, dtype=self.dtype)) for n in self.plan.inputs}
-        inputs.update({n: values[n].cpu().numpy() for n in self.plan.discrete_inputs})   # (B, T) int
+        inputs.update({n: values[n].cpu().numpy() for n in self.plan.discrete_inputs + self.plan.observed_reads})
         return z, mask, discrete, inputs, streams, squeeze, frames
 
-    def _discrete_log_likelihood(self, discrete: dict, values: dict, frames: int, first: bool = True):
+    def _discrete_log_likelihood(self, discrete: dict, values: dict, frames: int, first: bool = True,
+                                 inputs: dict | None = None):
         """``log p(o_t | configuration)`` ``(T, B, K)`` of observed discrete nodes (``None`` when there are none);
-        ``first=False``: the frames are slices ``t >= 1`` (an online step)."""
+        ``first=False``: the frames are slices ``t >= 1`` (an online step). A discrete input parent reads each
+        stream's value, ``inputs[name]`` ``(B, T)``."""
         total = None
         for name, (observed, present) in discrete.items():
             node = self.net.nodes[name]
             terms = []
             for t in range(frames):
                 cpd = (node.slice0_cpd() if t == 0 and first else node.step_cpd()).cast(self.dtype, self.device)
-                parents = [values[r.name][t] for r in cpd.parents]
-                value, parents = observed[:, t].to(self.device).unsqueeze(-1), [p.unsqueeze(0) for p in parents]
+                parents = [torch.as_tensor(inputs[r.name][:, t], device=self.device).unsqueeze(-1)   # (B, 1)
+                           if r.name in self.plan.observed_reads else values[r.name][t].unsqueeze(0)  # (1, K)
+                           for r in cpd.parents]
+                value = observed[:, t].to(self.device).unsqueeze(-1)
                 shape = torch.broadcast_shapes(value.shape, *(p.shape for p in parents))        # (B, K)
                 # (a missing value is skipped: log p at its zero-fill may be -inf, whose masked gradient is NaN)
                 terms.append(seen_log_prob(cpd, value, parents, present[:, t].to(self.device), shape).to(self.dtype))
@@ -365,7 +369,7 @@ class KalmanBank:
         extra_offset = self._input_offset(inputs, frames, chosen=chosen)
         if extra_offset is not None:
             model = with_offset(model, model.offset + extra_offset)
-        extra = self._discrete_log_likelihood(discrete, values, frames)
+        extra = self._discrete_log_likelihood(discrete, values, frames, inputs=inputs)
         return model, values, z, patterns, stream_class, extra, squeeze
 
     def _cumulate(self, log_likelihood, running):
@@ -465,7 +469,8 @@ class KalmanBank:
         inputs = {n: (checked[n][0].reshape(streams, 1, -1).cpu().double().numpy() if self.backend == "numpy" else
                       checked[n][0].reshape(streams, 1, -1).to(device=self.device, dtype=self.dtype))
                   for n in self.plan.inputs}
-        inputs.update({n: checked[n][0].reshape(streams, 1).cpu().numpy() for n in self.plan.discrete_inputs})
+        inputs.update({n: checked[n][0].reshape(streams, 1).cpu().numpy()
+                       for n in self.plan.discrete_inputs + self.plan.observed_reads})
         chosen = self.plan.input_index(inputs)
         classes = np.arange(streams)
         if chosen is not None:                       # each stream its own class: its inputs pick its maps
@@ -485,7 +490,7 @@ class KalmanBank:
         block = next(bank_blocks(model, gains, z, mask, classes, self.ops, last=state.means))
         log_likelihood = block.log_likelihood[0]
         discrete = {n: (checked[n][0].unsqueeze(1), checked[n][1].unsqueeze(1)) for n in self.plan.observed_discrete}
-        extra = self._discrete_log_likelihood(discrete, values, 1, first=(t == 0))
+        extra = self._discrete_log_likelihood(discrete, values, 1, first=(t == 0), inputs=inputs)
         if extra is not None:
             log_likelihood = log_likelihood + extra[0]
         before = self.as_backend(self.plan.log_prior) if state.log_joint is None else state.log_joint

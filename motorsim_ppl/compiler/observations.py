@@ -110,6 +110,8 @@ def seen_log_prob(cpd, value: torch.Tensor, parents: list, seen: torch.Tensor, s
     branch is ``0 * inf = NaN``. Tensors whose first axis is the ``B`` streams (``value``, per-stream parents) are
     taken at the seen rows; the others (broadcast) as they are.
     """
+    if bool(seen.all()):
+        return cpd.log_prob(value, parents).double().expand(shape)
     streams = seen.shape[0]
     zeros = torch.zeros(shape, dtype=torch.float64, device=value.device)
     if not bool(seen.any()):

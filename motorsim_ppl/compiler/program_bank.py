@@ -3,7 +3,7 @@
 ``msp.exact`` runs the batched bank (``exact_bank.py``) wherever it applies, discrete *input*
 nodes that pick the linear-Gaussian maps frame by frame (``F[k_t]``) included; this bank covers
 the corners that one does not plan (``needs_program_bank``: a discrete input read by a discrete
-node, or at a lag). It is the independent implementation the batched bank is tested against
+latent, or at a lag). It is the independent implementation the batched bank is tested against
 (``SwitchTimeBank(..., kalman_bank=False)``, ``tests/test_bank_discrete_inputs.py``). Every
 joint configuration ``k`` of the static discrete latents runs one Kalman filter in the
 square-root kernels of ``inference/gaussian.py`` with prior weight ``p(k)``, never
@@ -55,14 +55,15 @@ class ProgramBank:
 
 
 def needs_program_bank(net: DBN) -> bool:
-    """True when a discrete input does what the batched bank does not plan: a discrete node reads it (an
-    observed discrete node's table, a discrete latent's init), or a real node reads it at a lag
-    (``k[t-1]``). A real node reading it in its own slice is planned (``bank_plan.BankPlan``)."""
+    """True when a discrete input does what the batched bank does not plan: a discrete latent reads it (its
+    init), or any node reads it at a lag (``k[t-1]``). A real node reading it in its own slice is planned
+    (``bank_plan.BankPlan``: the maps per input value), and so is an observed discrete node (its table read at
+    each stream's value, ``exact_bank._discrete_log_likelihood``)."""
     structure = net.validate()
     chosen = {n for n in structure.inputs if isinstance(net.nodes[n].space, Discrete)}
     for node in net.nodes.values():
         for cpd in (node.slice0_cpd(), node.step_cpd()):
             for ref in (cpd.parents if cpd is not None else ()):
-                if ref.name in chosen and (isinstance(node.space, Discrete) or ref.lag):
+                if ref.name in chosen and ((isinstance(node.space, Discrete) and not node.observed) or ref.lag):
                     return True
     return False
