@@ -125,11 +125,12 @@ def moved_particles(cov: torch.Tensor, own: torch.Tensor) -> torch.Tensor:
 
 
 def frame_of(plan, data) -> dict:
-    """The frame's observed values the binding reads (a detector that is not a ``NoveltyDetector``: every observed
-    and input node), ``{name: (B, D)}`` with NaN where missing, discrete ``(B,)`` with -1."""
+    """The frame as the per-node engine hands it to a detector's ``apply``: every observed and input node (the
+    program's ``checked_frame`` asks for all of them, those that do not measure the states too), ``{name: (B, D)}``
+    with NaN where missing, discrete ``(B,)`` with -1."""
     frame = {}
-    for name, _ in plan.observations:
-        if plan.duck and not plan.kernels.observed_real[name]:
+    for name, real in plan.kernels.observed_real.items():
+        if not real:
             value, absent = data.values[name][:, 0], data.absent.get(name)              # (B,)
             frame[name] = value if absent is None else value.masked_fill(absent.reshape(-1), -1)
             continue
