@@ -43,10 +43,11 @@ def novelty_refusal(detector, method: str) -> str | None:
 def carries_per_particle(kernels) -> bool:
     """Plan the Rao-Blackwellised blocks ``per_particle`` (``fused_block``: the covariance ``(B, P, E, E)``, carried
     and resampled with the particles), so that an injected particle's Gaussian can be ``N_x`` itself, or whatever
-    a hook returns; ``False`` where the later slice has no block that reads the configuration. A block shared by
-    the configurations gets its matrices stacked per configuration (``GaussianBlock.A`` ``(C, n, E)``)."""
+    a hook returns; ``False`` where the later slice has no block. A block shared by the configurations gets its
+    matrices stacked per configuration (``GaussianBlock.A`` ``(C, n, E)``); one that reads no discrete node is
+    one configuration (``C = 1``, every particle's configuration 0: ``block_plan.zero_configuration``)."""
     step = kernels.step.block
-    if step is None or (not step.varies and step.config is None):
+    if step is None:
         return False
     for part in (kernels.first, kernels.step):
         if part.block is not None:
