@@ -24,6 +24,7 @@ from test_novelty_not_a_detector import Delegating, Tempering
 
 import motorsim_ppl as msp
 from motorsim_ppl import cpd
+from motorsim_ppl.compiler import novelty_plan
 from motorsim_ppl.inference import fused_hooks, novelty
 from motorsim_ppl.inference.fused import FusedEngine
 from motorsim_ppl.inference.smc import SMCEngine
@@ -184,6 +185,21 @@ def test_a_hook_is_handed_every_observed_node_as_on_the_per_node_engine(method):
         for name, (value, present) in checked.items():   # (the per-node engine hands the checked frame)
             want = value.masked_fill(~present, -1 if name == "cue" else math.nan)
             assert torch.equal(frame[name].nan_to_num(7.0), want.nan_to_num(7.0)), name
+
+
+@pytest.mark.parametrize("observation,name,why", [
+    ("plain", "wary", r"novelty=Wary overrides belief\(\)"),
+    ("plain", "counted", r"novelty=Counted overrides apply\(\)"),
+    ("plain", "delegating", "novelty=Delegating is not a NoveltyDetector"),
+    ("lag", "kl", r"novelty=KLNovelty observes the states through 'obs', which also reads pos\[t-1\]")])
+def test_a_detector_running_its_own_code_says_why_it_needs_the_cpu(observation, name, why):
+    """On a device other than the CPU such a detector is a ``ModelError`` saying why (it was the per-node fallback,
+    then ``compile``'s bare "method 'rao_blackwell' with these options runs on the CPU engine only"). No CUDA here:
+    the planner is called as ``compile`` calls it on one."""
+    smc = msp.compile(free(observation), particles=50, rao_blackwellize=True, novelty=detector(name))
+    plan = smc.engine.novelty_plan
+    with pytest.raises(msp.ModelError, match=f"device='cuda:0': {why}.*on the CPU only; compile with device='cpu'"):
+        novelty_plan.plan_novelty(free(observation), plan.detector, plan.program, smc.engine.program, "cuda:0")
 
 
 def forced_against_exact(make, streams: int = 48) -> dict:

@@ -10,9 +10,11 @@ with a parent outside the state nodes or a lagged one, a non-linear observation 
 overrides the engine hooks ``apply`` or ``belief`` does (``inference/fused_hooks.py``; with the optimal proposal
 the blocks stacked per configuration, ``fused_hooks.write_back_optimal``). Rao-Blackwellised, a
 Gaussian block whose covariance differs across discrete configurations (``GaussianBlock.varies``),
-and any block under a hooked detector, is planned ``per_particle`` (``carries_per_particle``): an injected
-particle's Gaussian is ``N_x``, its own, or what a hook returns, as on the per-node engine
-(``fused_novelty.place_gaussians``, ``fused_hooks.write_back``).
+and any block under a hooked detector (one that reads no discrete node too, as a single configuration), is planned
+``per_particle`` (``carries_per_particle``, ``block_layout``): an injected particle's Gaussian is ``N_x``, its own,
+or what a hook returns, as on the per-node engine (``fused_novelty.place_gaussians``, ``fused_hooks.write_back``).
+A detector running its own code (hooks, unplanned forms, not a ``NoveltyDetector``) does so on the CPU only: a
+``ModelError`` on another device says why (``refuse_device``).
 
 Shapes: ``H`` ``(O, D)``, ``b`` ``(O,)``, ``R`` ``(O, O)`` float64.
 """
@@ -46,14 +48,23 @@ def carries_per_particle(kernels) -> bool:
     a hook returns; ``False`` where the later slice has no block. A block shared by the configurations gets its
     matrices stacked per configuration (``GaussianBlock.A`` ``(C, n, E)``); one that reads no discrete node is
     one configuration (``C = 1``, every particle's configuration 0: ``block_plan.zero_configuration``)."""
-    step = kernels.step.block
-    if step is None:
+    if kernels.step.block is None:
         return False
-    for part in (kernels.first, kernels.step):
-        if part.block is not None:
-            part.block = per_configuration(part.block) if not part.block.varies else part.block
-            part.block.per_particle = True
+    for block in stacked_per_configuration(kernels):
+        if block is not None:
+            block.per_particle = True
     return True
+
+
+def stacked_per_configuration(kernels) -> tuple:
+    """Both slices' blocks ``(first, step)``, a shared block's ``A``, ``Q`` and noise factor repeated for each
+    configuration (``block_plan.per_configuration``; a varying block as it is), written back into ``kernels``:
+    what a covariance per particle (``carries_per_particle``) and the optimal proposal's posteriors by configuration
+    under hooks (``fused_hooks.write_back_optimal``) index by each particle's configuration."""
+    for part in (kernels.first, kernels.step):
+        if part.block is not None and not part.block.varies:
+            part.block = per_configuration(part.block)
+    return kernels.first.block, kernels.step.block
 
 
 def overridden_hooks(detector) -> list:
@@ -64,57 +75,110 @@ def overridden_hooks(detector) -> list:
     return [hook for hook in ("apply", "belief") if getattr(type(detector), hook) is not getattr(NoveltyDetector, hook)]
 
 
+def block_layout(kernels, hooks: bool) -> str | None:
+    """How the blocks run under the detector (``hooks``: its own ``apply`` on the buffers viewed as particles):
+
+    - ``"shared"``: as planned without it (one covariance per stream, or per stream and configuration of static
+      parents): no block, or a shared block under the planned detector (the fast ``KLNovelty`` path);
+    - ``"per_particle"``: Rao-Blackwellised, a covariance per particle (``carries_per_particle``), where the block
+      varies across configurations or a hook reads and returns each particle's Gaussian;
+    - ``"by_configuration"``: the optimal proposal with a varying block or under hooks, each particle's
+      configuration's posterior, and a particle whose Gaussian changed drawn at once
+      (``fused_novelty.draw_injected``, ``fused_hooks.write_back_optimal``; under hooks the blocks stacked);
+    - ``None``: Rao-Blackwellised blocks that cannot be carried per particle (the later slice has no block).
+    """
+    blocks = [part.block for part in (kernels.first, kernels.step) if part.block is not None]
+    if not blocks or not (hooks or any(block.varies for block in blocks)):
+        return "shared"
+    if kernels.method == "optimal":
+        if hooks:
+            stacked_per_configuration(kernels)
+        return "by_configuration"
+    if kernels.method == "rao_blackwell" and carries_per_particle(kernels):
+        return "per_particle"
+    return None
+
+
 def plan_novelty(net: DBN, detector, program, kernels, device: str = "cpu") -> NoveltyPlan | None:
     """The ``NoveltyPlan`` of ``detector`` on the ``FusedProgram`` ``kernels`` (``program``: the per-node
     ``SlicePrograms``, read for the binding), or ``None`` when it cannot run on them. Bad node names raise
-    ``ModelError`` as on the per-node engine.
+    ``ModelError`` as on the per-node engine, and so does a detector that runs its own code on a device other
+    than the CPU (``refuse_device``).
 
     What the planned detector cannot write as matrices and flat CDFs -- an observation of the state that reads
     another parent, a lagged one or has no ``linear_form`` (``Fn``), an action whose redraw CPD is not
-    ``Table``/``Sticky`` -- runs the detector's own ``apply`` on the buffers viewed as particles, as a detector
-    with its own hooks does (``inference/fused_hooks.py``): the per-node engine's code on the planned state."""
+    ``Table``/``Sticky`` (``unplanned_form``) -- runs the detector's own ``apply`` on the buffers viewed as
+    particles, as a detector with its own hooks does (``inference/fused_hooks.py``): the per-node engine's code on
+    the planned state."""
     if not isinstance(detector, NoveltyDetector):
         return duck_plan(net, detector, program, kernels, device)
     binding = detector.binding(program)
     threshold = detector.threshold_for(program)
-    hooks = bool(overridden_hooks(detector))
-    blocks = [part.block for part in (kernels.first, kernels.step) if part.block is not None]
+    offsets, size, rows = state_layout(binding, kernels)
+    hooks = [f"overrides {name}()" for name in overridden_hooks(detector)]
+    unplanned = unplanned_form(binding, kernels)
+    refuse_device(detector, hooks + ([unplanned] if unplanned else []), device)
+    if unplanned is None:
+        with torch.device(device):
+            observation = observation_model(net, binding, offsets, size)
+            redraws = action_redraws(net, binding, kernels)
+        if redraws is None:
+            unplanned = "redraws an action with no flat-CDF kernel"
+            refuse_device(detector, [unplanned], device)
+    if unplanned is not None:   # the hooks path runs the per-node code: it reads only the names and dimensions
+        observation, redraws = unplanned_observations(net, binding, size), []
+    hooked = bool(hooks) or unplanned is not None
+    layout = block_layout(kernels, hooked)
+    if layout is None:
+        return None
+    matrix, offset, noise, observed = observation
+    fast = type(detector).score is KLNovelty.score and not hooked and layout == "shared"
+    plan = NoveltyPlan(detector, threshold, torch.tensor(rows, dtype=torch.long, device=device), matrix, offset,
+                       noise, observed, redraws, fast=fast, rao_blackwell=kernels.method == "rao_blackwell",
+                       optimal=kernels.method == "optimal", per_particle=layout == "per_particle")
+    if layout == "by_configuration":
+        plan.blocks = (kernels.first.block, kernels.step.block)
+    if hooked:   # (inference/fused_hooks.py) the detector's own apply/belief, on the buffers viewed as particles
+        plan.hooks, plan.program, plan.kernels = True, program, kernels
+    return plan
+
+
+def state_layout(binding, kernels) -> tuple[dict, int, list]:
+    """``({state: (start, stop)} in the detector's state vector, its size, the buffer rows of its coordinates)``."""
     offsets, start = {}, 0
     for name in binding.states:
         a, b = kernels.real_slots[name]
         offsets[name], start = (start, start + b - a), start + b - a
-    rows = [row for name in binding.states for row in range(*kernels.real_slots[name])]
-    with torch.device(device):
-        observation = observation_model(net, binding, offsets, start)
-        redraws = action_redraws(net, binding, kernels)
-    unplanned = observation is None or redraws is None   # (then the hooks path runs the per-node code)
-    hooks = hooks or unplanned
-    varies = any(block.varies for block in blocks)
-    optimal_varying = varies and kernels.method == "optimal" and not hooks   # (``fused_novelty.draw_injected``)
-    # The optimal proposal under hooks: the blocks stacked per configuration, so that a particle whose Gaussian a
-    # hook changed can be drawn at once and put in a zero configuration (``fused_hooks.write_back_optimal``).
-    optimal_hooks = hooks and kernels.method == "optimal" and bool(blocks)
-    per_particle = (varies or (hooks and bool(blocks))) and not optimal_varying and not optimal_hooks
-    if per_particle and (kernels.method != "rao_blackwell" or not carries_per_particle(kernels)):
-        return None
-    if hooks and device != "cpu":   # the hooks run the per-node CPDs, on the CPU
-        return None
-    if optimal_hooks:
-        for part in (kernels.first, kernels.step):
-            if part.block is not None and not part.block.varies:
-                part.block = per_configuration(part.block)
-    if unplanned:
-        observation = unplanned_observations(net, binding, start)
-    matrix, offset, noise, observed = observation
-    fast = type(detector).score is KLNovelty.score and not hooks and not per_particle and not optimal_varying
-    plan = NoveltyPlan(detector, threshold, torch.tensor(rows, dtype=torch.long, device=device), matrix, offset,
-                       noise, observed, redraws or [], fast=fast, rao_blackwell=kernels.method == "rao_blackwell",
-                       optimal=kernels.method == "optimal", per_particle=per_particle)
-    if optimal_varying or optimal_hooks:
-        plan.blocks = (kernels.first.block, kernels.step.block)
-    if hooks:   # (inference/fused_hooks.py) the detector's own apply/belief, on the buffers viewed as particles
-        plan.hooks, plan.program, plan.kernels = True, program, kernels
-    return plan
+    return offsets, start, [row for name in binding.states for row in range(*kernels.real_slots[name])]
+
+
+def unplanned_form(binding, kernels) -> str | None:
+    """What of the detector has no planned form (its own ``apply`` then runs on the buffers viewed as particles), in
+    words: an observation of the states that reads another parent or a lagged one or has no ``linear_form``, an
+    action whose redraw CPD is not ``Table``/``Sticky``; ``None`` where both are planned."""
+    for name, cpd in binding.observations:
+        if not hasattr(cpd, "linear_form"):
+            return f"observes the states through {name!r}, a {type(cpd).__name__} CPD without a linear form"
+        for ref in cpd.parents:
+            if ref.lag or ref.name not in binding.states:
+                return f"observes the states through {name!r}, which also reads {ref!s} (not a state node at [t])"
+    for name in binding.actions:
+        cpd = binding.action_cpds[name]
+        if name not in kernels.constants and cpd is not None and not isinstance(cpd, (cpds.Table, cpds.Sticky)):
+            return f"redraws {name!r} from its {type(cpd).__name__} CPD (not Table/Sticky)"
+    return None
+
+
+def refuse_device(detector, reasons: list, device: str) -> None:
+    """``ModelError`` where the detector runs its own code (``reasons``: why, in words) and ``device`` is not the
+    CPU: its ``apply`` / ``belief`` are the per-node engine's code, run on the buffers viewed as the per-node
+    engine's particles with the per-node program's CPDs, which the planned engine does on the CPU only."""
+    if not reasons or device == "cpu":
+        return
+    raise ModelError(
+        f"device={device!r}: novelty={type(detector).__name__} {' and '.join(reasons)}, so its own apply() runs "
+        f"(the per-node engine's code, on the buffers viewed as particles, with the per-node program's CPDs), "
+        f"which the planned engine does on the CPU only; compile with device='cpu'")
 
 
 def duck_plan(net: DBN, detector, program, kernels, device: str = "cpu") -> NoveltyPlan | None:
@@ -122,25 +186,20 @@ def duck_plan(net: DBN, detector, program, kernels, device: str = "cpu") -> Nove
     ``binding(program)`` and ``apply(program, particles, log_weights, frame, generator, state, log_increment=)``):
     its ``apply`` on the buffers viewed as particles every frame, handed every observed and input node of the
     frame, what it returns always written back, and its whole ``info`` carried as the next frame's
-    ``state.info`` (``fused_hooks.hooked_step``); the optimal proposal's blocks stacked per configuration, as for
-    a hooked detector (``fused_hooks.write_back_optimal``). ``None`` where the hooks cannot run (a device,
-    Rao-Blackwellised blocks that cannot be planned per particle)."""
-    if device != "cpu":
-        return None
-    blocks = any(part.block is not None for part in (kernels.first, kernels.step))
-    optimal = kernels.method == "optimal" and blocks
-    if optimal:
-        for part in (kernels.first, kernels.step):
-            if part.block is not None and not part.block.varies:
-                part.block = per_configuration(part.block)
-    elif blocks and not carries_per_particle(kernels):
+    ``state.info`` (``fused_hooks.duck_step``); the blocks laid out as under a hooked detector (``block_layout``).
+    ``ModelError`` on a device other than the CPU (``refuse_device``); ``None`` where Rao-Blackwellised blocks
+    cannot be planned per particle."""
+    refuse_device(detector, ["is not a NoveltyDetector (its apply() is all the engine knows of it)"], device)
+    layout = block_layout(kernels, hooks=True)
+    if layout is None:
         return None
     observed = [(name, getattr(net.nodes[name].space, "dim", 1)) for name in kernels.observed_real]
     empty = torch.zeros(0, dtype=torch.long)
     zeros = torch.zeros(0, 0, dtype=torch.float64)
+    optimal = layout == "by_configuration"
     plan = NoveltyPlan(detector, math.nan, empty, zeros, torch.zeros(0, dtype=torch.float64), zeros, observed, [],
                        rao_blackwell=kernels.method == "rao_blackwell", optimal=optimal,
-                       per_particle=blocks and not optimal, duck=True)
+                       per_particle=layout == "per_particle", duck=True)
     plan.hooks, plan.program, plan.kernels = True, program, kernels
     if optimal:
         plan.blocks = (kernels.first.block, kernels.step.block)
@@ -157,12 +216,10 @@ def unplanned_observations(net: DBN, binding, size: int):
 
 
 def observation_model(net: DBN, binding, offsets: dict, size: int):
-    """``(H, b, R, [(name, dim)])`` of the observed nodes that measure the states, or ``None`` when one of them
-    reads a parent other than the state nodes or has no linear form (``Fn``)."""
+    """``(H, b, R, [(name, dim)])`` of the observed nodes that measure the states (each a ``linear_form`` of the
+    state nodes at ``[t]``: ``unplanned_form`` says where not)."""
     blocks, observed = [], []
     for name, cpd in binding.observations:
-        if not hasattr(cpd, "linear_form") or any(ref.name not in offsets or ref.lag for ref in cpd.parents):
-            return None
         dim = net.nodes[name].space.dim
         parents = [torch.zeros(offsets[ref.name][1] - offsets[ref.name][0], dtype=torch.float64)
                    for ref in cpd.parents]
@@ -181,8 +238,8 @@ def observation_model(net: DBN, binding, offsets: dict, size: int):
 
 
 def action_redraws(net: DBN, binding, kernels):
-    """``[(slot, name, fn)]``: each action's slice-0 redraw on the planned layout, or ``None`` when one has no
-    flat-CDF kernel."""
+    """``[(slot, name, fn)]``: each action's slice-0 redraw on the planned layout (a ``Table``/``Sticky``: the others
+    are ``unplanned_form``), or ``None`` when one has no flat-CDF kernel."""
     spaces = {n: node.space for n, node in net.nodes.items()}
     redraws = []
     for name in binding.actions:
@@ -191,12 +248,10 @@ def action_redraws(net: DBN, binding, kernels):
         cpd = binding.action_cpds[name]
         if cpd is None:
             fn = uniform_redraw(name, binding.cards[name])
-        elif isinstance(cpd, (cpds.Table, cpds.Sticky)):
+        else:
             try:
                 fn = discrete_kernels(name, cpd, spaces, kernels.constants)[0]
             except ModelError:
                 return None
-        else:
-            return None
         redraws.append((kernels.discrete_slots[name], name, fn))
     return redraws
