@@ -96,18 +96,17 @@ class BootstrapReplay:
     @staticmethod
     def _plan(net: DBN, order, first: bool, constants: tuple, discrete_only: bool,
               fed_back=frozenset()) -> tuple[ReplayNode, ...]:
-        """``discrete_only``: the discrete nodes alone (a Gaussian block replays the real ones: ``fused_gradient``),
-        for the densities of observed discrete nodes outside it; one that reads a real node is refused."""
+        """``discrete_only``: the discrete nodes and the real inputs alone (a Gaussian block replays the real nodes:
+        ``fused_gradient``), for the densities of observed discrete nodes outside it; ``frame``'s ``previous`` then
+        also holds the real nodes' ``[t-1]`` values (the planning refuses a discrete node reading a real latent at
+        ``[t]`` for the optimal proposal and any real parent for Rao-Blackwellisation, on both engines)."""
         nodes = []
         for name in order:
             node = net.nodes[name]
             cpd = node.slice0_cpd() if first else node.step_cpd()
             discrete = isinstance(node.space, Discrete)
-            if discrete_only and not discrete:
+            if discrete_only and not discrete and not node.input:
                 continue
-            if discrete_only and any(not isinstance(net.nodes[ref.name].space, Discrete) for ref in cpd.parents):
-                raise ModelError(f"node {name!r} is discrete and reads a real node: the Gaussian block's replay "
-                                 f"cannot weigh it; the per-node engine differentiates it")
             if node.input:
                 kind = "input"
             elif node.observed:

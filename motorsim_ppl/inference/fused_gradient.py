@@ -173,6 +173,7 @@ def replay(program, recorder: Recorder, frames, streams: int, num_particles: int
         present, z = observed_block_values(block, data)                            # (B, n_o), (B, n_o, 1)
         z = torch.where(torch.as_tensor(present).unsqueeze(-1), z, torch.zeros((), dtype=torch.float64))
         config, previous = recorder.configs[t], previous_values(program, means, data, streams, num_particles)
+        before = means   # the buffer's values at [t-1]: the carried draws, the inputs' slots
         residual_mask = torch.as_tensor(present, dtype=torch.float64).unsqueeze(1)
         if particle:   # every particle its own matrices: (B, P, ...) stacks
             A_l, A_o, b_l, b_o, gain, inverse, log_det, cov = particle_moments(
@@ -196,10 +197,10 @@ def replay(program, recorder: Recorder, frames, streams: int, num_particles: int
             log_likelihood = -0.5 * ((residual @ inverse) * residual).sum(-1) - 0.5 * log_det.unsqueeze(-1)
         latent_means, cov, known = pinned(block, present, z, latent_means, cov)
         means = with_input_slots(program, _placed_means(latent_means, block, streams, num_particles), data)
-        if program.replay is not None:   # observed discrete nodes: log p(value | discrete parents)
+        if program.replay is not None:   # observed discrete nodes: log p(value | parents)
             observation = {n: (v[:, t], sequence[1][n][:, t]) for n, v in sequence[0].items()}
-            discrete, densities = program.replay.frame(t, discrete, recorder.drawn[t], {}, observation,
-                                                       (streams, num_particles))
+            discrete, densities = program.replay.frame(t, {**discrete, **real_values(program, before)},
+                                                       recorder.drawn[t], {}, observation, (streams, num_particles))
             log_likelihood = log_likelihood + densities
         log_weights = log_weights + log_likelihood
         normaliser = torch.logsumexp(log_weights, 1, keepdim=True)
@@ -276,6 +277,15 @@ def previous_values(program, means: torch.Tensor | None, data, streams: int, num
     for name, start, stop in program.block_inputs:
         values[..., start:stop] = data.values[name].permute(1, 2, 0).double()    # (D, B, 1) -> (B, 1, D)
     return values
+
+
+def real_values(program, means: torch.Tensor | None) -> dict:
+    """``{name: (B, P, D)}``: each real slot's rows of ``means`` ``(B, P, E)`` (``{}`` before frame 0), the values an
+    observed discrete node reads at ``[t-1]`` (``compiler/fused_replay.BootstrapReplay``): with the optimal
+    proposal the block's draws, written again pathwise, as the engine's buffer holds them."""
+    if means is None:
+        return {}
+    return {name: means[..., start:stop] for name, (start, stop) in program.real_slots.items() if isinstance(name, str)}
 
 
 def with_input_slots(program, means: torch.Tensor, data) -> torch.Tensor:
