@@ -3,9 +3,9 @@
 From ``fused_buffers.LARGE`` values per ``(B, P)`` array on, the engine normalises, reweights,
 counts distinct parents and applies a shared Gaussian block in workspaces kept from frame to
 frame, and draws its normals in L2-sized chunks. These tests hold those paths to the plain
-ones they replace: the same bits for the bootstrap (the same ops in the same order), float64
-round-off for the Rao-Blackwellised block (its products regrouped), and ``run`` against
-pickled ``init``/``step`` bit for bit on each.
+ones they replace: the same bits for the bootstrap but where the large path rounds its own way
+(``ROUNDED``), float64 round-off for the Rao-Blackwellised block (its products regrouped), and
+``run`` against pickled ``init``/``step`` bit for bit on each.
 """
 from __future__ import annotations
 
@@ -24,6 +24,14 @@ from motorsim_ppl.models import demonstrators, reaching
 STREAMS, PARTICLES, FRAMES = 2, 33_000, 12   # 66,000 values per (B, P) array: past LARGE
 METHODS = {"bootstrap": {"proposal": "bootstrap"}, "rao_blackwell": {"rao_blackwellize": True},
            "optimal_iid": {"proposal": "optimal", "qmc": False}}
+
+
+# Summaries the large path rounds its own way: the weights are exp(log_w - m) / S (one exp, where the plain path
+# takes exp(log_w - m - log S)), the marginals' sums of w + 2 are added in 8 partial sums per label, and the sum of
+# squares is a squared 2-norm. Measured at 2 x 33,000 (seed 3): marginal 1.3e-9 absolute (the rounding of 33,000
+# additions at ~2 n_k; 5.7e-9 Rao-Blackwellised), ESS 1.1e-13 relative (2.7e-13); the moments, the evidence and the
+# counts of parents are the same bits (float32 moments absorb the weights' last bits; the evidence is log S + m).
+ROUNDED = {"marginal": dict(rtol=0.0, atol=1e-8), "ess": dict(rtol=1e-12, atol=0.0)}
 
 
 def clips():
@@ -55,7 +63,9 @@ def test_large_paths_agree_with_the_plain_ones(method, monkeypatch):
     plain = summary(smc.run({"z": z}))
     assert int(plain["distinct"].min()) < PARTICLES        # some frame resampled: the counts were exercised
     for name, value in large.items():
-        if method == "rao_blackwell" and value.is_floating_point():   # regrouped float64 products
+        if name in ROUNDED:
+            torch.testing.assert_close(value.nan_to_num(), plain[name].nan_to_num(), **ROUNDED[name], msg=name)
+        elif method == "rao_blackwell" and value.is_floating_point():   # regrouped float64 products
             torch.testing.assert_close(value.nan_to_num(), plain[name].nan_to_num(), rtol=1e-9, atol=1e-11,
                                        msg=name)
         else:

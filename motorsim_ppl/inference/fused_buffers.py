@@ -25,6 +25,7 @@ from .fused_state import FusedState, ParticleView, Slabs
 LARGE = 1 << 16         # values per (B, P) array from which the engine works in its workspaces
 DRAW_CHUNK = 1 << 16    # normals per call when drawing a large noise buffer (256 KiB of float32: in L2)
 MOMENT_CHUNK_BYTES = 1 << 19   # weighted values per block of streams when summarising a large run (in L2)
+SPREAD = 8              # partial sums per label when a large run adds up its marginals (``spread_marginal``)
 
 
 def is_large(values: int) -> bool:
@@ -111,7 +112,6 @@ class Buffers(Resampling):
         self.large = is_large(streams * num_particles)
         if self.large:   # (one stream steps online with a fresh Buffers per frame: no allocations it never uses)
             self.weights = torch.empty(shape, dtype=torch.float64, device=device)
-            self.scratch = torch.empty(shape, dtype=torch.float64, device=device)
             self.first_child = torch.empty(shape, dtype=torch.long, device=device)
             self.changes = torch.empty(streams, max(num_particles - 1, 0), dtype=torch.bool, device=device)
             self.identity = torch.arange(num_particles, device=device).unsqueeze(0)   # (1, P): own ancestors
@@ -137,6 +137,7 @@ class Buffers(Resampling):
             self.weighted = torch.empty_like(self.real[0])
             self.weighted_by_stream = self.weighted.transpose(0, 1)
         self.real_by_stream = [self.real[0].permute(1, 2, 0), self.real[1].permute(1, 2, 0)]
+        self.spread_key = None   # (K, P) of the workspaces of ``spread_marginal``, made at the first large frame
         self.history = None   # a SummaryHistory while a small run records its frames (``FusedEngine.run``)
         self.weights_numpy = self.log_weights_numpy = None   # (tensor, its NumPy row): views kept for one stream
         self.kept_history = None   # the last one, for the next run of as many frames (``summary_history``)
@@ -293,13 +294,35 @@ class Buffers(Resampling):
             # are read back exactly enough (n_k = floor(s / 2); m_k to ~1e-13 absolute).
             if weights_plus_two is None:
                 weights_plus_two = torch.add(weights, 2.0, out=self.weights_plus_two)
-            rows[row].scatter_add_(1, current[name], weights_plus_two)
+            if self.large:
+                self.spread_marginal(rows[row], current[name], weights_plus_two)
+            else:
+                rows[row].scatter_add_(1, current[name], weights_plus_two)
         if slabs.moments is not None:
             if self.large:
                 self.moments_by_blocks(slabs.moment_rows[row], weights)
             else:
                 torch.mul(self.real_views[self.index[0]], weights.to(self.program.dtype), out=self.weighted)
                 torch.bmm(self.weighted_by_stream, self.real_by_stream[self.index[0]], out=slabs.moment_rows[row])
+
+    def spread_marginal(self, out: torch.Tensor, labels: torch.Tensor, weights_plus_two: torch.Tensor) -> None:
+        """``out[b, k] += sum_p [labels_bp = k] (w_bp + 2)`` ``(B, K)`` for a large run, over ``SPREAD`` partial sums.
+
+        A stream's particles mostly share one label, and one scatter into ``K`` bins then adds each value to the
+        same bin as the last: a chain of dependent additions (4x slower than scattering distinct bins). Particle
+        ``p`` goes to bin ``k + K (p mod SPREAD)`` of a ``(B, SPREAD K)`` workspace instead, whose ``SPREAD``
+        groups are summed into ``out``: the same sums in another order (~1e-13 absolute at 500 particles)."""
+        streams, num = labels.shape
+        card = out.shape[1]
+        key = (card, num)
+        if self.spread_key != key:
+            self.spread_key = key
+            self.spread_offsets = (torch.arange(num, device=labels.device) % SPREAD * card).unsqueeze(0)
+            self.spread_index = torch.empty(streams, num, dtype=torch.long, device=labels.device)
+            self.spread_bins = torch.empty(streams, SPREAD * card, dtype=torch.float64, device=labels.device)
+        index = torch.add(labels, self.spread_offsets, out=self.spread_index)
+        bins = self.spread_bins.zero_().scatter_add_(1, index, weights_plus_two)
+        out.add_(bins.view(streams, SPREAD, card).sum(1))
 
     def moments_by_blocks(self, out: torch.Tensor, weights: torch.Tensor) -> None:
         """``out[b] = sum_p w_bp y_bp y_bp^T`` ``(B, E + 1, E + 1)`` (``y`` the values and the ones row), for
@@ -332,7 +355,10 @@ class Buffers(Resampling):
     def normalise(self, log_weights: torch.Tensor, evidence: bool = True, out: torch.Tensor | None = None):
         """``log_w -= log sum_p exp log_w`` in place: ``(log normaliser (B, 1), weights exp log_w (B, P))``.
 
-        ``torch.logsumexp``'s own steps (so the same bits), written into the workspaces when large.
+        ``torch.logsumexp``'s own steps (so the same bits). A large run takes one exp instead of two: the
+        weights are ``exp(log_w - m) / S`` from the terms of ``S`` (``m`` the peak), the normaliser
+        ``m + log S`` the same bits as ``logsumexp``'s, the weights within an ulp or two of ``exp(log_w - m -
+        log S)``.
         One small stream on the CPU, where each torch call costs more than its arithmetic: ``log_softmax``
         in place gives ``log_w - m - log S`` (``m`` the peak log-weight, ``S = sum_p exp(log_w_p - m)``),
         whose largest entry is exactly ``-log S``, so ``log Z = m + log S`` comes back with two host reads:
@@ -342,12 +368,15 @@ class Buffers(Resampling):
         non-finite). A frame without ``evidence`` keeps ``logsumexp`` itself,
         which adds exactly 0 to normalised weights.
         """
-        if self.large:
+        if self.large:   # one exp: w = exp(log_w - m) / S, and log_w -= m + log S
             peak = log_weights.amax(1, keepdim=True)
             peak.masked_fill_(peak.abs() == math.inf, 0.0)
-            log_normaliser = torch.sub(log_weights, peak, out=self.scratch).exp_().sum(1, keepdim=True)
-            log_normaliser.log_().add_(peak)
-            return log_normaliser, torch.exp(log_weights.sub_(log_normaliser), out=self.weights)
+            weights = torch.sub(log_weights, peak, out=self.weights).exp_()
+            total = weights.sum(1, keepdim=True)
+            weights.div_(total)
+            log_normaliser = total.log_().add_(peak)
+            log_weights.sub_(log_normaliser)
+            return log_normaliser, weights
         if evidence and self.one_cpu_stream:
             row = self.row_numpy(log_weights)   # the peak by NumPy, on a view (a max is exact: the same value)
             # ``log_softmax`` is non-decreasing in each entry, so the peak's entry is the output's largest: one
@@ -363,8 +392,8 @@ class Buffers(Resampling):
         return log_normaliser, torch.exp(log_weights, out=out) if out is not None else torch.exp(log_weights)
 
     def square_sum(self, weights: torch.Tensor) -> torch.Tensor:
-        """``sum_p w_p^2`` ``(B,)`` (``1 / ESS``), the products in a workspace when large; one stream on the CPU
-        sums with NumPy (a float, as that stream uses it)."""
+        """``sum_p w_p^2`` ``(B,)`` (``1 / ESS``), as a squared norm when large; one stream on the CPU sums with
+        NumPy (a float, as that stream uses it)."""
         # One stream on the CPU sums with NumPy whether or not a history holds the weights: a run (history)
         # and init/step (none) must round alike, since at equal weights the sum sits on SQMC's limit 1 / P.
         if self.one_cpu_stream and not self.large:
@@ -373,7 +402,9 @@ class Buffers(Resampling):
             return float(row @ row)
         if not self.large:
             return torch.linalg.vecdot(weights, weights)
-        return torch.mul(weights, weights, out=self.scratch).sum(1)
+        # The 2-norm squared: one pass over the weights where ``vecdot`` (or a product and a sum) makes two at this
+        # size; the same sum of squares to its last bit or two (the root and its square round once each).
+        return torch.linalg.vector_norm(weights, dim=1).square_()
 
 
 class SummaryHistory:
