@@ -150,10 +150,11 @@ def measure_imm(repeats: int, seed: int) -> dict:
     return {"imm_batched_ms": median["batched"], "imm_program_ms": median["program"], "imm_difference": difference}
 
 
-def cued_regime_net(cue: bool = True):
+def cued_regime_net(cue: bool = True, lagged: bool = False):
     """A static goal ``g`` (2) and a regime input ``k`` (3) that picks the dynamics, noise and offset of ``x`` frame by
-    frame, and an observed cue ``c ~ p(c | g, k)``: a discrete node reading the input, which ``msp.exact`` ran on
-    ``ProgramBank`` (one Rao-Blackwellised particle per goal) before the batched bank weighed it per stream."""
+    frame (``lagged``: ``x_t`` reads ``k[t-1]``), and an observed cue ``c ~ p(c | g, k)``: a discrete node reading
+    the input. ``msp.exact`` ran both on ``ProgramBank`` (one Rao-Blackwellised particle per goal) before the
+    batched bank planned them."""
     from motorsim_ppl import cpd
 
     rng = np.random.default_rng(0)
@@ -163,7 +164,8 @@ def cued_regime_net(cue: bool = True):
     A = 0.6 + 0.4 * rng.random((2, 3, 2, 2)) * np.array([[1.0, 0.2], [-0.2, 1.0]])
     scale = np.array([[0.2, 0.5, 1.0], [0.3, 0.1, 0.7]])[..., None] * np.ones(2)
     net.node("x", msp.Real(2), init=cpd.LinearGaussian([], bias=np.zeros(2), scale=1.0),
-             cpd=cpd.LinearGaussian([A], bias=rng.normal(size=(2, 3, 2)), scale=scale, given=["x[t-1]", "g", "k"]))
+             cpd=cpd.LinearGaussian([A], bias=rng.normal(size=(2, 3, 2)), scale=scale,
+                                    given=["x[t-1]", "g", "k[t-1]" if lagged else "k"]))
     net.node("z", msp.Real(2), cpd=cpd.Gaussian(0.4, given=["x"]), observed=True)
     if cue:
         net.node("c", msp.Discrete(3), cpd=cpd.Table(rng.dirichlet(np.ones(3), size=(2, 3)), given=["g", "k"]),
@@ -171,7 +173,8 @@ def cued_regime_net(cue: bool = True):
     return net
 
 
-def measure_discrete_reader(repeats: int, seed: int, streams: int = 100, frames: int = 200) -> dict:
+def measure_discrete_reader(repeats: int, seed: int, streams: int = 100, frames: int = 200,
+                            lagged: bool = False) -> dict:
     """``msp.exact`` on ``cued_regime_net`` (the batched bank) against ``ProgramBank``, each stream its own input
     sequence; both exact, so they must agree."""
     from motorsim_ppl.compiler.program_bank import ProgramBank
@@ -180,7 +183,7 @@ def measure_discrete_reader(repeats: int, seed: int, streams: int = 100, frames:
     observations = {"k": torch.tensor(rng.integers(0, 3, size=(streams, frames))),
                     "z": torch.tensor(rng.normal(size=(streams, frames, 2)) * 2.0),
                     "c": torch.tensor(rng.integers(0, 3, size=(streams, frames)))}
-    fast, slow = msp.exact(cued_regime_net()), ProgramBank(cued_regime_net())
+    fast, slow = msp.exact(cued_regime_net(lagged=lagged)), ProgramBank(cued_regime_net(lagged=lagged))
     assert isinstance(fast, KalmanBank)
     ours, theirs = fast.run(observations), slow.run(observations)
     difference = float((ours.log_evidence - theirs.log_evidence).abs().max())
@@ -191,10 +194,10 @@ def measure_discrete_reader(repeats: int, seed: int, streams: int = 100, frames:
             times[name] += _time(lambda engine=engine: engine.run(observations), 1)
     median = {name: 1e3 * float(np.median(values)) for name, values in times.items()}
     return {"reader_batched_ms": median["batched"], "reader_program_ms": median["program"],
-            "reader_difference": difference, "reader_streams": streams, "reader_frames": frames}
+            "reader_difference": difference, "reader_streams": streams, "reader_frames": frames, "lagged": lagged}
 
 
-def markdown_section(rows: list, machine: str, imm: dict | None = None, reader: dict | None = None) -> str:
+def markdown_section(rows: list, machine: str, imm: dict | None = None, readers: tuple = ()) -> str:
     lines = [BEGIN, "## Exact Kalman bank at numpy speed (`benchmarks/exact_bank.py`, issue 13)", "",
              "`msp.exact(net).run(obs)` on the reaching model against a plain numpy Kalman bank written in the "
              "benchmark (batched over goals and streams), measured in the same run; median of alternating repeats, "
@@ -218,8 +221,10 @@ def markdown_section(rows: list, machine: str, imm: dict | None = None, reader: 
                   f"{imm['imm_program_ms']:.1f} ms for the previous torch-program IMM "
                   f"(**{imm['imm_program_ms'] / imm['imm_batched_ms']:.1f}x** faster), same marginals to "
                   f"{imm['imm_difference']:.1e}.", ""]
-    if reader is not None:
-        lines += [f"A discrete input read by an observed discrete node (a cue `p(c | g, k)` beside the regime's maps; "
+    for reader in readers:
+        read = "`x_t` reading `k[t-1]` and " if reader["lagged"] else ""
+        lines += [f"A discrete input read by an observed discrete node ({read}a cue `p(c | g, k)` beside the "
+                  f"regime's maps; "
                   f"{reader['reader_streams']} streams with their own input sequences, {reader['reader_frames']} "
                   f"frames): the batched bank takes {reader['reader_batched_ms']:.1f} ms against "
                   f"{reader['reader_program_ms']:.1f} ms for `ProgramBank`, which ran it before "
@@ -239,16 +244,17 @@ def main(argv=None) -> int:
     rows = [measure_workload(5, 1, 38, args.repeats, args.seed, previous=True),
             measure_workload(150, 150, 38, max(3, args.repeats // 6), args.seed, previous=True)]
     imm = measure_imm(max(5, args.repeats // 4), args.seed)
-    reader = measure_discrete_reader(max(3, args.repeats // 6), args.seed)
-    for row in [*rows, imm, reader]:
+    readers = tuple(measure_discrete_reader(max(3, args.repeats // 6), args.seed, lagged=lagged)
+                    for lagged in (False, True))
+    for row in [*rows, imm, *readers]:
         print({k: float(f"{v:.4g}") if isinstance(v, float) else v for k, v in row.items()})
     machine = f"{platform.machine()}, {os.cpu_count()} CPUs, torch {torch.__version__}, numpy {np.__version__}"
-    if any(row["difference"] > 1e-9 or row["evidence_difference"] > 1e-7 for row in rows) or (
-            reader["reader_difference"] > 1e-9):
+    if any(row["difference"] > 1e-9 or row["evidence_difference"] > 1e-7 for row in rows) or any(
+            reader["reader_difference"] > 1e-9 for reader in readers):
         print("msp.exact disagrees with the numpy bank")
         return 1
     if args.markdown:
-        update_markdown(args.markdown, markdown_section(rows, machine, imm, reader), BEGIN, END)
+        update_markdown(args.markdown, markdown_section(rows, machine, imm, readers), BEGIN, END)
         print(f"updated {args.markdown}")
     return 0
 

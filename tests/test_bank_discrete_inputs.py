@@ -95,9 +95,32 @@ def test_online_steps_equal_the_run():
     torch.testing.assert_close(state.log_evidence, result.log_evidence, rtol=0, atol=1e-10)
 
 
-def test_a_lagged_or_discrete_reader_keeps_the_program_bank():
-    net = regime_net(lagged=True)
-    assert needs_program_bank(net) and isinstance(msp.exact(net), ProgramBank)
+@pytest.mark.parametrize("backend", ["numpy", "torch"])
+def test_an_input_read_at_a_lag_runs_the_batched_bank(backend):
+    """``x_t`` given ``k[t-1]`` (slice 0 given ``k_0``): each frame's maps picked by the previous input
+    (``BankPlan.lagged_inputs``). Measured: log-evidence within 2.8e-14 of ``ProgramBank``, marginals 4.0e-15,
+    moments 4.8e-15. Power: the maps picked by ``k_t`` instead are 25 nats off."""
+    net, obs = regime_net(lagged=True), regime_data()
+    assert not needs_program_bank(net) and isinstance(msp.exact(net), KalmanBank)
+    bank = KalmanBank(net, backend=backend)
+    reference = ProgramBank(net).run(obs)
+    result = bank.run(obs)
+    assert_same(result, reference)
+    state = bank.init()
+    for t in range(obs["z"].shape[1]):
+        state = bank.step(state, {n: v[:, t] for n, v in obs.items()})
+        torch.testing.assert_close(state.mean("x"), result.mean("x")[:, t], rtol=0, atol=1e-12)
+    torch.testing.assert_close(state.log_evidence, result.log_evidence, rtol=0, atol=1e-10)
+    unshifted = KalmanBank(regime_net(lagged=True), backend=backend)
+    unshifted.plan.lagged_inputs = frozenset()
+    assert float((unshifted.run(obs).log_evidence - reference.log_evidence).abs().max()) > 1.0
+
+
+def test_a_discrete_latent_reader_or_both_lags_keep_the_program_bank():
+    both = regime_net()                            # x reads k, w reads k[t-1]
+    both.node("w", msp.Real(1), cpd=cpd.LinearGaussian([np.ones((1, 2))], bias=np.zeros((3, 1)), scale=0.3,
+                                                       given=["x", "k[t-1]"]), observed=True)
+    assert needs_program_bank(both) and isinstance(msp.exact(both), ProgramBank)
     latent_reader = msp.DBN("latent-reader")     # a discrete latent's init reads the input
     latent_reader.node("k", msp.Discrete(2), input=True)
     latent_reader.node("g", msp.Discrete(2), init=cpd.Table([[0.9, 0.1], [0.2, 0.8]], given=["k"]))

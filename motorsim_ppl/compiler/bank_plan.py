@@ -107,6 +107,12 @@ def linear_block(plan, cpds: dict, values: dict, num_modes: int, latent_layout: 
     return M, C, c, G, weights_in
 
 
+def step_read_lags(net: DBN, name: str) -> set:
+    """The lags at which real nodes' step CPDs read ``name``."""
+    return {ref.lag for node in net.nodes.values() if isinstance(node.space, Real) and node.step_cpd() is not None
+            for ref in node.step_cpd().parents if ref.name == name}
+
+
 def _solve_block(M, C, c, G, weights_in):
     """``F = A C``, ``f = A c``, the noise factor ``A G`` (``Q = (A G)(A G)^T``) and ``A W_u``, ``A = (I - M)^{-1}``."""
     eye = torch.eye(M.shape[-1], dtype=M.dtype, device=M.device)
@@ -157,6 +163,9 @@ class BankPlan:
         # (A discrete input no real node reads changes no map: it is checked with the data and ignored.)
         self.discrete_inputs = [n for n in inputs if isinstance(spaces[n], Discrete) and n in read]
         self.input_cards = [spaces[n].card for n in self.discrete_inputs]
+        # One the step slice's real nodes read at [t-1] (``x_t`` given ``k[t-1]``) picks frame t's maps by its
+        # previous value: ``input_index`` shifts it a frame (slice 0 reads it at [t], if at all).
+        self.lagged_inputs = frozenset(n for n in self.discrete_inputs if step_read_lags(net, n) == {1})
         self.num_input_values = int(np.prod(self.input_cards)) if self.input_cards else 1
         if self.discrete_inputs and switching:
             raise ModelError(f"input node {self.discrete_inputs[0]!r} is discrete; the batched IMM filter does not "
@@ -237,9 +246,19 @@ class BankPlan:
             crossed[name] = value.repeat(num_modes)
         return crossed, num_modes * count
 
-    def input_index(self, values: dict) -> np.ndarray:
-        """The joint input value ``v`` ``(B, C)`` of each stream and frame from ``{input: (B, C)}`` values."""
-        parts = [np.asarray(values[n]).astype(np.int64) for n in self.discrete_inputs]
+    def input_index(self, values: dict, previous: dict | None = None) -> np.ndarray:
+        """The joint input value ``v`` ``(B, C)`` of each stream and frame from ``{input: (B, C)}`` values.
+
+        A lagged input (``lagged_inputs``) gives each frame the value of the frame before: ``previous``
+        ``{input: (B,)}`` is the one before the first of these frames (``None``: they start at frame 0, whose
+        slice-0 maps read it at [t])."""
+        parts = []
+        for name in self.discrete_inputs:
+            part = np.asarray(values[name]).astype(np.int64)
+            if name in self.lagged_inputs:
+                before = part[:, :1] if previous is None else np.asarray(previous[name]).astype(np.int64).reshape(-1, 1)
+                part = np.concatenate([before, part[:, :-1]], axis=1)
+            parts.append(part)
         return np.ravel_multi_index(parts, tuple(self.input_cards)) if parts else None
 
     def first_maps(self) -> BlockMaps:

@@ -471,7 +471,7 @@ class KalmanBank:
                   for n in self.plan.inputs}
         inputs.update({n: checked[n][0].reshape(streams, 1).cpu().numpy()
                        for n in self.plan.discrete_inputs + self.plan.observed_reads})
-        chosen = self.plan.input_index(inputs)
+        chosen = self.plan.input_index(inputs, previous=None if t == 0 else state.previous_inputs)
         classes = np.arange(streams)
         if chosen is not None:                       # each stream its own class: its inputs pick its maps
             model = self._input_model(model, chosen, classes, classes, first=(t == 0))

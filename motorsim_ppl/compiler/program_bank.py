@@ -3,8 +3,9 @@
 ``msp.exact`` runs the batched bank (``exact_bank.py``) wherever it applies, discrete *input*
 nodes that pick the linear-Gaussian maps frame by frame (``F[k_t]``) included; this bank covers
 the corners that one does not plan (``needs_program_bank``: a discrete input read by a discrete
-latent, or at a lag). It is the independent implementation the batched bank is tested against
-(``SwitchTimeBank(..., kalman_bank=False)``, ``tests/test_bank_discrete_inputs.py``). Every
+latent, by a discrete node at a lag, or at both lags). It is the independent implementation the
+batched bank is tested against (``SwitchTimeBank(..., kalman_bank=False)``,
+``tests/test_bank_discrete_inputs.py``). Every
 joint configuration ``k`` of the static discrete latents runs one Kalman filter in the
 square-root kernels of ``inference/gaussian.py`` with prior weight ``p(k)``, never
 resampled, so ``marginal`` and ``log_evidence = log sum_k p(k) p(obs | k)`` are exact.
@@ -19,6 +20,7 @@ from ..errors import ModelError
 from ..graph.dbn import DBN
 from ..graph.spaces import Discrete
 from ..inference.smc import SMCEngine
+from .bank_plan import step_read_lags
 from .planning import plan_slices, slice0_configurations, stratified_allocation
 
 
@@ -56,14 +58,15 @@ class ProgramBank:
 
 def needs_program_bank(net: DBN) -> bool:
     """True when a discrete input does what the batched bank does not plan: a discrete latent reads it (its
-    init), or any node reads it at a lag (``k[t-1]``). A real node reading it in its own slice is planned
-    (``bank_plan.BankPlan``: the maps per input value), and so is an observed discrete node (its table read at
+    init), a discrete node reads it at a lag, or the step slice's real nodes read it at both ``[t]`` and
+    ``[t-1]``. Real nodes reading it at one lag are planned (``bank_plan.BankPlan``: the maps per input value,
+    picked by ``k_t`` or ``k_{t-1}``), and so is an observed discrete node reading it in its slice (its table at
     each stream's value, ``exact_bank._discrete_log_likelihood``)."""
     structure = net.validate()
     chosen = {n for n in structure.inputs if isinstance(net.nodes[n].space, Discrete)}
     for node in net.nodes.values():
         for cpd in (node.slice0_cpd(), node.step_cpd()):
             for ref in (cpd.parents if cpd is not None else ()):
-                if ref.name in chosen and ((isinstance(node.space, Discrete) and not node.observed) or ref.lag):
+                if ref.name in chosen and isinstance(node.space, Discrete) and (not node.observed or ref.lag):
                     return True
-    return False
+    return any(len(step_read_lags(net, name)) > 1 for name in chosen)
