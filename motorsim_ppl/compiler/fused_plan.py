@@ -473,7 +473,8 @@ def plan_program(net: DBN, num_particles: int, allocation=None, dtype=torch.floa
     gradient = any(b is not None and b.torch_form is not None for b in blocks) or log_weights.requires_grad
     replay = None
     if method == "bootstrap" and any(needs_gradients(node) for node in net.nodes.values()):
-        gradient, replay = True, BootstrapReplay(net, dtype, constants, fed_back=frozenset(fed_back))
+        gradient, replay = True, BootstrapReplay(net, dtype, constants, fed_back=frozenset(fed_back),
+                                                   built_in=SUPPORTED)
     elif gradient and method not in ("optimal", "rao_blackwell"):
         raise ModelError(f"parameters that require gradients run on the planned kernels with the bootstrap, optimal "
                          f"or Rao-Blackwellised method (got {method!r}); msp.compile_reference differentiates others")

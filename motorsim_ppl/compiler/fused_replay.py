@@ -8,7 +8,9 @@ a pathwise (reparameterised) draw; a discrete draw is an integer, with no gradie
 (no score terms). The planned kernels run detached, on float constants, so ``inference/fused_gradient.py``
 records what a run drew (each real latent's normals ``eps``, each discrete latent's values) and which ancestors
 it took, and replays the evidence with the functions planned here: the same formulas on the CPDs' attached
-tensors (``mean_scale``, ``factor_at``, ``log_prob``), frame by frame for all particles at once. The replayed
+tensors (``mean_scale``, ``factor_at``, ``log_prob``), frame by frame for all particles at once; a real node
+without a planned form (``Fn``, a user's family), which the kernels draw with its own ``sample``, has that called
+again with the run's generator seed (``called_again``). The replayed
 particles are the run's to round-off (the tests hold its evidence to the run's), so the replay is the
 per-node engine's autograd graph in law.
 
@@ -27,6 +29,7 @@ from ..graph.cpd_base import copy_with
 from ..graph.cpd_real import RealCPD
 from ..graph.dbn import DBN
 from ..graph.spaces import Discrete
+from .fused_callable import SEED_SCALE
 from .observations import frame_present, masked_log_prob, seen_log_prob
 
 
@@ -66,16 +69,42 @@ def reparameterised(cpd, parents, noise: torch.Tensor, shape: tuple) -> torch.Te
     return mean + scale * eps if factor is None else mean + (factor.to(mean.dtype) @ eps.unsqueeze(-1)).squeeze(-1)
 
 
+def called_again(name: str, cpd, parents, seed: float, run: torch.Tensor, shape: tuple, t: int,
+                 compared: torch.Tensor | None = None) -> torch.Tensor:
+    """The draw of a CPD without a planned form (``Fn``, a user's family) written again: ``cpd.sample`` on the
+    replayed (attached) parents with a generator seeded as ``fused_callable.callable_kernels`` seeded the run's
+    (``seed``: the first uniform of the node's row). That is the per-node engine's autograd graph of the draw,
+    whatever it is: none for an ``Fn`` (a torch distribution's ``sample`` is detached), the pathwise one for a
+    family whose ``sample`` is attached. ``run`` ``(D, B, P)``: the run's values, which the draw must give again
+    to round-off (where ``compared`` ``(B, P, D)``, if given: an observed node's missing coordinates); ``(B, P, D)``."""
+    generator = torch.Generator(device=run.device)
+    generator.manual_seed(int(seed * SEED_SCALE))
+    value = cpd.sample(parents, generator, shape)
+    expected = run.permute(1, 2, 0).to(value.dtype)
+    tolerance = 1e-9 if run.dtype == torch.float64 else 1e-4   # a float32 run's values round at ~1e-7
+    gap = (value.detach() - expected).abs() - tolerance * (1.0 + expected.abs())
+    if compared is not None:
+        gap = torch.where(compared, gap, torch.zeros((), dtype=gap.dtype))
+    if not bool((gap <= 0).all()):
+        raise ModelError(f"node {name!r} ({cpd.family}) at frame {t}: its sample, called again on the replayed "
+                         f"parents with the run's generator seed, is {float((gap + tolerance).max()):.3g} off the "
+                         f"run's values, so the replay cannot differentiate the run (does the CPD draw from another "
+                         f"generator than the one it is handed?); msp.compile_reference differentiates it")
+    return value
+
+
 @dataclass(frozen=True)
 class ReplayNode:
-    """One node of a replayed slice: ``kind`` ``"input" | "observed" | "drawn" | "persist" | "real" | "constant"``
-    (``"drawn"``: a discrete latent, its recorded values; ``"real"``: ``mean + scale eps`` from recorded normals)."""
+    """One node of a replayed slice: ``kind`` ``"input" | "observed" | "drawn" | "persist" | "real" | "callable" |
+    "constant"`` (``"drawn"``: a discrete latent, its recorded values; ``"real"``: ``mean + scale eps`` from recorded
+    normals; ``"callable"``: a real latent without a planned form, ``called_again``)."""
 
     name: str
     kind: str
     cpd: object
     discrete: bool
     fed_back: bool = False   # an observed node another node reads: its value, or a draw where missing
+    called: bool = False     # a real node without a planned form: its draw is its CPD's ``sample`` called again
 
 
 class BootstrapReplay:
@@ -87,19 +116,21 @@ class BootstrapReplay:
     """
 
     def __init__(self, net: DBN, dtype: torch.dtype, constants: tuple, discrete_only: bool = False,
-                 fed_back=frozenset()):
+                 fed_back=frozenset(), built_in: tuple = ()):
         structure = net.validate()
         self.dtype = dtype
-        self.slices = (self._plan(net, structure.slice0, True, constants, discrete_only, fed_back),
-                       self._plan(net, structure.step_order, False, constants, discrete_only, fed_back))
+        self.slices = (self._plan(net, structure.slice0, True, constants, discrete_only, fed_back, built_in),
+                       self._plan(net, structure.step_order, False, constants, discrete_only, fed_back, built_in))
 
     @staticmethod
     def _plan(net: DBN, order, first: bool, constants: tuple, discrete_only: bool,
-              fed_back=frozenset()) -> tuple[ReplayNode, ...]:
+              fed_back=frozenset(), built_in: tuple = ()) -> tuple[ReplayNode, ...]:
         """``discrete_only``: the discrete nodes and the real inputs alone (a Gaussian block replays the real nodes:
         ``fused_gradient``), for the densities of observed discrete nodes outside it; ``frame``'s ``previous`` then
         also holds the real nodes' ``[t-1]`` values (the planning refuses a discrete node reading a real latent at
-        ``[t]`` for the optimal proposal and any real parent for Rao-Blackwellisation, on both engines)."""
+        ``[t]`` for the optimal proposal and any real parent for Rao-Blackwellisation, on both engines).
+        ``built_in``: the CPD families the kernels plan (``fused_plan.SUPPORTED``); a real node of another family
+        is drawn by its own ``sample`` (``fused_callable.py``), and so replayed (``called_again``)."""
         nodes = []
         for name in order:
             node = net.nodes[name]
@@ -117,20 +148,16 @@ class BootstrapReplay:
                 kind = "persist"
             elif discrete:
                 kind = "drawn"
-            elif isinstance(cpd, RealCPD) and not isinstance(cpd, cpds.Fn):
+            elif isinstance(cpd, built_in) and isinstance(cpd, RealCPD):
                 kind = "real"
             else:
-                raise ModelError(f"node {name!r} ({cpd.family}) has no reparameterised draw the replay can write "
-                                 f"again; the per-node engine differentiates it")
-            if kind == "observed" and name in fed_back and not discrete and not (
-                    isinstance(cpd, RealCPD) and not isinstance(cpd, cpds.Fn)):
-                raise ModelError(f"node {name!r} ({cpd.family}) is observed and read by another node, and has no "
-                                 f"reparameterised draw for its missing values; the per-node engine differentiates it")
-            nodes.append(ReplayNode(name, kind, cpd, discrete, name in fed_back))
+                kind = "callable"
+            called = not (discrete or node.input or isinstance(cpd, built_in))   # (its draws: ``called_again``)
+            nodes.append(ReplayNode(name, kind, cpd, discrete, name in fed_back, called))
         return tuple(nodes)
 
     def frame(self, t: int, previous: dict, drawn: dict, noise: dict, observation: dict, shape: tuple,
-              proposed: dict | None = None):
+              proposed: dict | None = None, called: dict | None = None):
         """``proposed``: a user proposal's ``{name: (value, log_q)}`` this frame (``proposals.py``): those nodes
         take its values and weigh ``log p(value | parents) - log q``, as the per-node engine does."""
         values, log_increment = {}, torch.zeros(shape, dtype=torch.float64)
@@ -155,22 +182,32 @@ class BootstrapReplay:
                 values[node.name] = parents[0]
             elif node.kind == "real":
                 values[node.name] = reparameterised(cpd, parents, noise[node.name], shape).to(self.dtype)
+            elif node.kind == "callable":
+                seed, run = called[node.name]
+                values[node.name] = called_again(node.name, cpd, parents, seed, run, shape, t).to(self.dtype)
             else:
                 values[node.name], increment = self._observed(node, parents, observation[node.name], shape)
                 log_increment = log_increment + increment
                 if node.fed_back:   # its value where observed, the kernel's draw where missing
                     values[node.name] = self._fed_back(node, parents, values[node.name], observation[node.name][1],
-                                                       drawn, noise, shape)
+                                                       drawn, noise, shape, called, t)
         return values, log_increment
 
-    def _fed_back(self, node: ReplayNode, parents, value, present, drawn: dict, noise: dict, shape):
+    def _fed_back(self, node: ReplayNode, parents, value, present, drawn: dict, noise: dict, shape, called=None,
+                  t: int = 0):
         """``programs.SlicePrograms._observed``'s value of an observed node others read: the observation where
-        present, the node's draw from its CPD (the run's discrete value, or ``mean + scale eps``) where missing."""
+        present, the node's draw from its CPD (the run's discrete value, ``mean + scale eps``, or its own ``sample``
+        called again) where missing."""
         if bool(present.all()):
             return value.to(self.dtype) if value.is_floating_point() else value
         if node.discrete:
             return torch.where(present.unsqueeze(1), value, drawn[node.name])
-        sampled = reparameterised(node.cpd, parents, noise[node.name], shape)
+        if node.called:
+            seed, run = called[node.name]
+            sampled = called_again(node.name, node.cpd, parents, seed, run, shape, t,
+                                   compared=~present.unsqueeze(1).expand(*shape, *present.shape[1:]))
+        else:
+            sampled = reparameterised(node.cpd, parents, noise[node.name], shape)
         return torch.where(present.unsqueeze(1), value.to(sampled.dtype), sampled).to(self.dtype)
 
     @staticmethod

@@ -55,11 +55,16 @@ class Recorder:
     log_weights: list = field(default_factory=list)   # with ``preserve``: the log-weights after each frame (B, P)
 
     proposed: list = field(default_factory=list)  # a user proposal's {name: (value, log_q)} per frame
+    # bootstrap: each real node drawn by its own CPD's ``sample`` (``fused_callable.py``: ``Fn``, a user's family),
+    # {name: (the seed's uniform, the values (D, B, P))}
+    called: list = field(default_factory=list)
 
     def draws(self, part, noise: dict, current: dict, program, proposed: dict | None = None) -> None:
         """The kernels' draws of one frame: copies, since the buffers are written again next frame."""
         self.noise.append({name: noise[name].clone() for name in part.noise_rows})
         self.drawn.append({name: current[name].clone() for name in program.discrete_slots})
+        self.called.append({name: (float(noise[name].reshape(-1)[0]), current[name].clone())
+                            for name in part.uniform_rows if name in program.real_slots})
         if proposed is not None:
             self.proposed.append({name: (v.clone(), q.clone()) for name, (v, q) in proposed.items()})
 
@@ -314,7 +319,8 @@ def replay_slices(slices, initial_log_weights, recorder: Recorder, values: dict,
     for t in range(len(recorder.resampled)):
         frame = {name: (value[:, t], present[name][:, t]) for name, value in values.items()}
         current, log_likelihood = slices.frame(t, previous, recorder.drawn[t], recorder.noise[t], frame, shape,
-                                               recorder.proposed[t] if recorder.proposed else None)
+                                               recorder.proposed[t] if recorder.proposed else None,
+                                               recorder.called[t])
         log_weights = log_weights + log_likelihood
         normaliser = torch.logsumexp(log_weights, 1, keepdim=True)
         log_weights = log_weights - normaliser
