@@ -74,12 +74,12 @@ def test_fitted_params_run_planned_and_the_replay_is_the_run():
         smc.step(smc.init(), {"z": z[0]})
 
 
-def test_options_the_replay_does_not_know_stay_on_the_per_node_engine():
+def test_on_collapse_continue_runs_planned():
+    # (Was: stays on the per-node engine. A collapsed stream's replay: tests/test_fused_gradient_collapse.py.)
     z = clip()
-    for options in ({"on_collapse": "continue"},):
-        net, _ = attached(switching(), z.unsqueeze(0))
-        smc = msp.compile(net, particles=16, dtype=torch.float64, **options)
-        assert isinstance(smc.engine, SMCEngine), options
+    net, _ = attached(switching(), z.unsqueeze(0))
+    smc = msp.compile(net, particles=16, dtype=torch.float64, on_collapse="continue")
+    assert isinstance(smc.engine, FusedEngine) and smc.method == "rao_blackwell"
 
 
 def test_gradients_agree_in_law_with_the_per_node_engine():

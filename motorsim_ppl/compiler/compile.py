@@ -404,9 +404,9 @@ def kernel_refusal(net: DBN, method: str, options: dict) -> str | None:
         return f"method {method!r}"
     kernels = "bootstrap" if method == "proposal" else method   # a user proposal runs on the bootstrap kernels
     asked = {"novelty": options["novelty"] is not None and novelty_refusal(options["novelty"], kernels) is not None,
-             # The replay of a differentiated run (inference/fused_gradient.py) knows ancestors, 1 / P and preserving's
-             # weights.
-             "gradients": (options["novelty"] is not None or options["on_collapse"] != "raise")
+             # The replay of a differentiated run (inference/fused_gradient.py) knows ancestors, 1 / P, preserving's
+             # weights and collapsed frames.
+             "gradients": options["novelty"] is not None
              and any(map(needs_gradients, net.nodes.values()))}
     named = [k for k, v in asked.items() if v]
     if named:

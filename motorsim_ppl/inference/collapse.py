@@ -8,7 +8,8 @@ A stream *collapses* at frame ``t`` when every particle's weight is zero after r
   before the frame (``restore_collapsed``) -- and its log-evidence becomes ``-inf`` for good
   (``p(obs_0:T) = 0``); the other streams are untouched.
 
-The planned-kernel engine (``fused.py``) and the per-node engine (``smc.py``) both call these.
+The planned-kernel engine (``fused.py``) and the per-node engine (``smc.py``) both call these; the replay of a
+differentiated planned run (``fused_gradient.py``) treats a collapsed frame as the run did (``replayed_normalisation``).
 
 Shapes: log-weights ``(B, P)`` float64; log-normalisers ``(B,)``, ``(B, 1)`` or ``(B, T)``.
 """
@@ -58,3 +59,32 @@ def restore_collapsed(log_weights: torch.Tensor, before: torch.Tensor, log_norma
     torch.where(rows, before, log_weights, out=log_weights)
     shape = log_normaliser.shape
     return collapsed, log_normaliser.reshape(-1).masked_fill(collapsed, -math.inf).reshape(shape)
+
+
+def replayed_normalisation(log_weights: torch.Tensor, log_likelihood: torch.Tensor, collapsed: torch.Tensor | None):
+    """One replayed frame's normalisation (``fused_gradient.py``): ``(log-weights after (B, P), log-normaliser (B,))``.
+
+    Where the run's stream collapsed (``collapsed`` ``(B,)`` bool; ``None``: on_collapse="raise", the run had none)
+    the weights are those from before the frame and the normaliser is ``-inf`` with a zero gradient, as
+    ``restore_collapsed`` left the run; a stream whose replayed normaliser is not finite is taken the same way. The
+    frame's densities of those streams are swapped out before the log-sum-exp: over all ``-inf`` it would be
+    ``-inf``, the normalised weights ``-inf - -inf = NaN``, and its backward NaN too.
+    """
+    combined = log_weights + log_likelihood
+    if collapsed is not None:
+        collapsed = collapsed | ~torch.isfinite(torch.logsumexp(combined.detach(), 1))
+    if collapsed is None or not bool(collapsed.any()):
+        normaliser = torch.logsumexp(combined, 1, keepdim=True)
+        return combined - normaliser, normaliser[:, 0]
+    rows = collapsed.unsqueeze(-1)
+    kept = torch.where(rows, log_weights, combined)
+    normaliser = torch.logsumexp(kept, 1, keepdim=True)
+    after = torch.where(rows, log_weights, kept - normaliser)
+    return after, normaliser[:, 0].masked_fill(collapsed, -math.inf)
+
+
+def replayed_total(increments: torch.Tensor) -> torch.Tensor:
+    """A replayed run's log-evidence ``(B,)`` from its increments ``(B, T)``: a stream that collapsed is ``-inf``
+    for every value of the parameters near these, so its gradient is zero (the increments after the collapse keep
+    theirs: the filter goes on from the weights before the frame)."""
+    return increments.sum(1).masked_fill(torch.isneginf(increments.detach()).any(1), -math.inf)

@@ -250,6 +250,8 @@ class FusedEngine:
                                                program.device))
             if self.recorder is not None:
                 self.recorder.frame(resample, ancestors, streams, program.device)
+                if self.on_collapse == "continue":   # a collapsed frame, which the replay takes as the run did
+                    self.recorder.collapsed.append(~torch.isfinite(as_column(log_normaliser, program.device)[:, 0]))
                 if program.method == "optimal":   # the block's draw, which the replay writes again pathwise
                     self.recorder.moved.append(buffers.real[buffers.index[0], :-1].clone())
                 if self.preserve is not None:   # preserving's weights, which the replay differentiates

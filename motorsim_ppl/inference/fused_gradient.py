@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from .collapse import replayed_normalisation, replayed_total
 from .fused_block import DIAGONAL_FLOOR, GaussianBlock, observed_block_values
 from .fused_state import frame_data
 
@@ -58,6 +59,7 @@ class Recorder:
     # bootstrap: each real node drawn by its own CPD's ``sample`` (``fused_callable.py``: ``Fn``, a user's family),
     # {name: (the seed's uniform, the values (D, B, P))}
     called: list = field(default_factory=list)
+    collapsed: list = field(default_factory=list)   # on_collapse="continue": the streams that collapsed (B,) bool
 
     def draws(self, part, noise: dict, current: dict, program, proposed: dict | None = None) -> None:
         """The kernels' draws of one frame: copies, since the buffers are written again next frame."""
@@ -207,10 +209,9 @@ def replay(program, recorder: Recorder, frames, streams: int, num_particles: int
             discrete, densities = program.replay.frame(t, {**discrete, **real_values(program, before)},
                                                        recorder.drawn[t], {}, observation, (streams, num_particles))
             log_likelihood = log_likelihood + densities
-        log_weights = log_weights + log_likelihood
-        normaliser = torch.logsumexp(log_weights, 1, keepdim=True)
-        log_weights = log_weights - normaliser
-        increments.append(normaliser[:, 0] + data.constant)
+        log_weights, normaliser = replayed_normalisation(log_weights, log_likelihood,
+                                                         recorder.collapsed[t] if recorder.collapsed else None)
+        increments.append(normaliser + data.constant)
         flags, ancestors = recorder.resampled[t], recorder.ancestors[t]
         if ancestors is not None:   # (the identity where a stream kept its particles, or SQMC's Hilbert order)
             means = _gathered(means, ancestors)
@@ -321,10 +322,9 @@ def replay_slices(slices, initial_log_weights, recorder: Recorder, values: dict,
         current, log_likelihood = slices.frame(t, previous, recorder.drawn[t], recorder.noise[t], frame, shape,
                                                recorder.proposed[t] if recorder.proposed else None,
                                                recorder.called[t])
-        log_weights = log_weights + log_likelihood
-        normaliser = torch.logsumexp(log_weights, 1, keepdim=True)
-        log_weights = log_weights - normaliser
-        increments.append(normaliser[:, 0])
+        log_weights, normaliser = replayed_normalisation(log_weights, log_likelihood,
+                                                         recorder.collapsed[t] if recorder.collapsed else None)
+        increments.append(normaliser)
         flags, ancestors = recorder.resampled[t], recorder.ancestors[t]
         if ancestors is not None:
             current = {name: _gathered(value, ancestors) for name, value in current.items()}
@@ -393,5 +393,5 @@ def run_with_gradient(engine, observations: dict, progress: bool = False):
     else:
         increments = replay(engine.program, recorder, frame_data(engine.program, values, present), streams,
                             engine.num_particles, (values, present))
-    result.log_evidence_increments, result.log_evidence_total = increments, increments.sum(1)
+    result.log_evidence_increments, result.log_evidence_total = increments, replayed_total(increments)
     return result
