@@ -347,6 +347,9 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
         kernels = planned_kernels(net, particles, spread, dtype, method, device, user_proposal)
         if kernels is not None and novelty is not None:
             novelty_kernels = plan_novelty(net, novelty, program, kernels, device)
+            if novelty_kernels is not None and kernels.gradient and (
+                    novelty_kernels.hooks or novelty_kernels.per_particle or novelty_kernels.blocks is not None):
+                novelty_kernels = None   # the replay writes the planned injection again, not a detector's own hooks
             kernels = kernels if novelty_kernels is not None else None
     elif method == "optimal":   # the planned block's check that holds for both engines, without planning the block
         check_observation_noise(net)
@@ -405,8 +408,8 @@ def kernel_refusal(net: DBN, method: str, options: dict) -> str | None:
     kernels = "bootstrap" if method == "proposal" else method   # a user proposal runs on the bootstrap kernels
     asked = {"novelty": options["novelty"] is not None and novelty_refusal(options["novelty"], kernels) is not None,
              # The replay of a differentiated run (inference/fused_gradient.py) knows ancestors, 1 / P, preserving's
-             # weights and collapsed frames.
-             "gradients": options["novelty"] is not None
+             # weights, collapsed frames and the bootstrap detector's injections (fused_novelty_replay.py).
+             "gradients": options["novelty"] is not None and method != "bootstrap"
              and any(map(needs_gradients, net.nodes.values()))}
     named = [k for k, v in asked.items() if v]
     if named:

@@ -44,6 +44,7 @@ from .fused_block import (
 from .fused_buffers import Buffers, is_large
 from .fused_hooks import hooked_step
 from .fused_novelty import NoveltyPlan, NoveltyTrack, novelty_step, particle_spread, sequence_observed
+from .fused_novelty_replay import record as record_injection
 from .fused_program import FusedProgram, FusedSlice, observed_value  # noqa: F401 (importable here)
 from .fused_resampling import on_arrays
 from .fused_state import (
@@ -431,6 +432,8 @@ class FusedEngine:
         if not step(self.novelty_plan, buffers, t, data, log_weights, before, weights, increment, generator, track,
                     moments, squares):
             return weights, square_sum
+        if self.recorder is not None:   # a differentiated run: what the replay writes again (bootstrap)
+            self.recorder.injected[t] = record_injection(self.novelty_plan, self.program, track, log_weights, current)
         weights = torch.exp(log_weights)
         for slab in slabs.marginal.values():   # the scatter accumulates: start the frame's row afresh
             slab[row].zero_()

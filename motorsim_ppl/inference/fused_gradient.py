@@ -37,6 +37,7 @@ import torch
 
 from .collapse import replayed_normalisation, replayed_total
 from .fused_block import DIAGONAL_FLOOR, GaussianBlock, observed_block_values
+from .fused_novelty_replay import replay as replay_injection
 from .fused_state import frame_data
 
 
@@ -60,6 +61,7 @@ class Recorder:
     # {name: (the seed's uniform, the values (D, B, P))}
     called: list = field(default_factory=list)
     collapsed: list = field(default_factory=list)   # on_collapse="continue": the streams that collapsed (B,) bool
+    injected: dict = field(default_factory=dict)    # bootstrap, novelty=: frame -> ``fused_novelty_replay.Injection``
 
     def draws(self, part, noise: dict, current: dict, program, proposed: dict | None = None) -> None:
         """The kernels' draws of one frame: copies, since the buffers are written again next frame."""
@@ -325,6 +327,8 @@ def replay_slices(slices, initial_log_weights, recorder: Recorder, values: dict,
         log_weights, normaliser = replayed_normalisation(log_weights, log_likelihood,
                                                          recorder.collapsed[t] if recorder.collapsed else None)
         increments.append(normaliser)
+        if t in recorder.injected:   # the detector fired: its injection written again (``fused_novelty_replay``)
+            current, log_weights = replay_injection(current, log_weights, recorder.injected[t], _gathered)
         flags, ancestors = recorder.resampled[t], recorder.ancestors[t]
         if ancestors is not None:
             current = {name: _gathered(value, ancestors) for name, value in current.items()}

@@ -284,7 +284,7 @@ class NoveltyDetector:
         if fired:
             flags = torch.tensor([bool(fire)]) if scalar else (torch.from_numpy(fire) if numpy else fire)
             memory = self.reset(memory, flags)
-            scores = [score] if scalar else score
+            scores = [score] if scalar else (score.detach() if isinstance(score, torch.Tensor) else score)
             records = [{"frame": int(t), "stream": int(b), "score": float(scores[b]), "particles": count,
                         "detector": self.name} for b in flags.nonzero().flatten().tolist()]
         if scalar:
