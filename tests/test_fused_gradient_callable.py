@@ -9,12 +9,13 @@ so a Param inside a latent ``Fn`` gets no gradient on either engine), the pathwi
 is attached. Checked on a random walk ``x_t = x_{t-1} + N(0, q^2)`` seen through ``y_t = x_t + N(0, r^2)``, ``q`` and
 ``r`` fitted: the replay is the run (1e-9); the per-stream gradients agree in law with the per-node engine's
 (two-sample t, independent seeds); never resampled, they sit within Monte Carlo error of the exact gradient (the
-Kalman filter of the same walk, autograd through ``msp.exact``). A CPD that draws from another generator than the
-one it is handed is a ``ModelError`` naming it. A replay that detaches the re-drawn values (the run's values
-without their graph) gives ``q`` no gradient: off the per-node engine's law at |t| = 39 and off the exact gradient at
-|t| = inf (``PathwiseNormal``). An observed node of such a family that another node reads takes its value, or where
-missing its ``sample`` called again; a replay that zeroes that draw is caught by the check (a ``ModelError`` at the
-next missing frame, 0.12 off the run).
+Kalman filter of the same walk, autograd through ``msp.exact``); where the draw is attached they are the central
+finite difference of the run itself at the same seed (the same draws: 2.1e-9). A CPD that draws from another
+generator than the one it is handed is a ``ModelError`` naming it. A replay that detaches the re-drawn values (the
+run's values without their graph) gives ``q`` no gradient: off the per-node engine's law at |t| = 39, off the exact
+gradient at |t| = inf and 2.59 off the finite differences (``PathwiseNormal``). An observed node of such a family
+that another node reads takes its value, or where missing its ``sample`` called again; a replay that zeroes that
+draw is caught by the check (a ``ModelError`` at the next missing frame, 0.12 off the run).
 """
 from __future__ import annotations
 
@@ -209,3 +210,25 @@ def test_never_resampled_the_pathwise_gradients_match_the_exact_gradient():
         per_stream = gradients(smc.run({"y": y.expand(24, *y.shape)}).log_evidence, leaves)[:, coordinates]
         sigmas = (per_stream.mean(0) - exact[coordinates]).abs() / (per_stream.std(0) / math.sqrt(24))
         assert bool((sigmas < K_SIGMA).all()), (family.family, sigmas, per_stream.mean(0), exact)
+
+
+def test_the_replayed_gradient_is_the_finite_difference_of_the_run_where_the_draw_is_attached():
+    """The same seed at theta +- h draws the same numbers (the family's generator is seeded by the node's uniform):
+    where no resampling index moves, the run's log-evidence is smooth in theta and its central difference is the
+    pathwise gradient, which the replay gives for ``PathwiseNormal``. For an ``Fn`` the run's values still move with
+    ``q`` (its ``sample`` is ``loc + q eps`` in value), but neither engine differentiates through it: only ``r``
+    matches there."""
+    y = clip()
+    options = dict(particles=64, seed=0, dtype=torch.float64, proposal="bootstrap")
+    for family, coordinates in ((PathwiseNormal, [0, 1]), (cpd.Fn, [1])):
+        net, leaves = attached(walk_net(family), y)
+        replayed = gradients(msp.compile(net, **options).run({"y": y.expand(8, *y.shape)}).log_evidence, leaves)
+        objective = Objective(walk_net(family), demonstrations(walk_net(family), {"y": y.unsqueeze(0)}), "smc")
+        theta = objective.initial()
+        columns = []
+        for name in theta:
+            ends = [msp.compile(objective.network({**theta, name: theta[name] + h}), **options).run(
+                {"y": y.expand(8, *y.shape)}).log_evidence for h in (1e-6, -1e-6)]
+            columns.append((ends[0] - ends[1]) / 2e-6)
+        differences = torch.stack(columns, 1)
+        torch.testing.assert_close(replayed[:, coordinates], differences[:, coordinates], rtol=0, atol=1e-6)
