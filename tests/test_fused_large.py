@@ -26,12 +26,14 @@ METHODS = {"bootstrap": {"proposal": "bootstrap"}, "rao_blackwell": {"rao_blackw
            "optimal_iid": {"proposal": "optimal", "qmc": False}}
 
 
-# Summaries the large path rounds its own way: the weights are exp(log_w - m) / S (one exp, where the plain path
-# takes exp(log_w - m - log S)), the marginals' sums of w + 2 are added in 8 partial sums per label, and the sum of
-# squares is a squared 2-norm. Measured at 2 x 33,000 (seed 3): marginal 1.3e-9 absolute (the rounding of 33,000
-# additions at ~2 n_k; 5.7e-9 Rao-Blackwellised), ESS 1.1e-13 relative (2.7e-13); the moments, the evidence and the
-# counts of parents are the same bits (float32 moments absorb the weights' last bits; the evidence is log S + m).
-ROUNDED = {"marginal": dict(rtol=0.0, atol=1e-8), "ess": dict(rtol=1e-12, atol=0.0)}
+# Summaries the large path rounds its own way: the weights are 2^((log_w - m) log2 e) / S (one exponential, as exp2,
+# where the plain path takes exp(log_w - m) for S and exp(log_w - m - log S) for the weights), the marginals' sums
+# of w + 2 are added in 8 partial sums per label, and the sum of squares is a squared 2-norm. Measured at
+# 2 x 33,000 (seed 3): marginal 1.3e-9 absolute (the rounding of 33,000 additions at ~2 n_k; 5.7e-9
+# Rao-Blackwellised), ESS 1.1e-13 relative (2.7e-13), log-evidence 1.2e-16 relative; the moments and the counts of
+# parents are the same bits (float32 moments absorb the weights' last bits).
+ROUNDED = {"marginal": dict(rtol=0.0, atol=1e-8), "ess": dict(rtol=1e-12, atol=0.0),
+           "log_evidence": dict(rtol=1e-14, atol=0.0)}
 
 
 def clips():

@@ -25,6 +25,7 @@ from .fused_state import FusedState, ParticleView, Slabs
 LARGE = 1 << 16         # values per (B, P) array from which the engine works in its workspaces
 DRAW_CHUNK = 1 << 16    # normals per call when drawing a large noise buffer (256 KiB of float32: in L2)
 MOMENT_CHUNK_BYTES = 1 << 19   # weighted values per block of streams when summarising a large run (in L2)
+LOG2_E = math.log2(math.e)
 SPREAD = 8              # partial sums per label when a large run adds up its marginals (``spread_marginal``)
 
 
@@ -355,10 +356,9 @@ class Buffers(Resampling):
     def normalise(self, log_weights: torch.Tensor, evidence: bool = True, out: torch.Tensor | None = None):
         """``log_w -= log sum_p exp log_w`` in place: ``(log normaliser (B, 1), weights exp log_w (B, P))``.
 
-        ``torch.logsumexp``'s own steps (so the same bits). A large run takes one exp instead of two: the
-        weights are ``exp(log_w - m) / S`` from the terms of ``S`` (``m`` the peak), the normaliser
-        ``m + log S`` the same bits as ``logsumexp``'s, the weights within an ulp or two of ``exp(log_w - m -
-        log S)``.
+        ``torch.logsumexp``'s own steps (so the same bits). A large run takes one exponential instead of two,
+        and as ``exp2``: the weights are ``2^((log_w - m) log2 e) / S`` from the terms of ``S`` (``m`` the
+        peak), ``m + log S`` the normaliser, both within a few ulps of ``logsumexp``'s steps.
         One small stream on the CPU, where each torch call costs more than its arithmetic: ``log_softmax``
         in place gives ``log_w - m - log S`` (``m`` the peak log-weight, ``S = sum_p exp(log_w_p - m)``),
         whose largest entry is exactly ``-log S``, so ``log Z = m + log S`` comes back with two host reads:
@@ -371,7 +371,10 @@ class Buffers(Resampling):
         if self.large:   # one exp: w = exp(log_w - m) / S, and log_w -= m + log S
             peak = log_weights.amax(1, keepdim=True)
             peak.masked_fill_(peak.abs() == math.inf, 0.0)
-            weights = torch.sub(log_weights, peak, out=self.weights).exp_()
+            # exp(d) as 2^(d log2 e): torch's float64 exp2 is vectorised where its exp is not (0.25 vs 0.86 ms at
+            # 500,000 values); d = log_w - m is exact near the peak, so the product rounds once (~1e-16 relative
+            # where the weights matter, 6e-15 at d = -60).
+            weights = torch.sub(log_weights, peak, out=self.weights).mul_(LOG2_E).exp2_()
             total = weights.sum(1, keepdim=True)
             weights.div_(total)
             log_normaliser = total.log_().add_(peak)
