@@ -179,7 +179,10 @@ def diagnose_traces(ess, increments, resampled, injected, ancestors, observed, n
         standard = (increments.double() - median) / spread
         # -inf (a collapse the engine was told to continue through) is the most surprising of all.
         low = (standard < -tolerance) & observed
-        surprising = [row.nonzero().flatten().tolist() if int(row.sum()) >= run_length else [] for row in low]
+        # The frames of the streams with enough of them (one count for every stream: a loop over 1,000 streams'
+        # rows cost ~5 ms a run).
+        for stream in torch.nonzero(low.sum(-1) >= run_length).flatten().tolist():
+            surprising[stream] = low[stream].nonzero().flatten().tolist()
     flagged, reasons = [], []
     for low_ess, low_evidence in zip(collapsed, surprising):
         if not low_ess and not low_evidence:   # (most streams: nothing to sort or say)
