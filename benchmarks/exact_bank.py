@@ -132,6 +132,16 @@ def measure_workload(num_targets: int, streams: int, frames: int, repeats: int, 
             "ratio": median["exact"] / median["numpy"]}
 
 
+def _alternating(fast, slow, observations: dict, repeats: int) -> dict:
+    """Median ms of ``run(observations)`` for ``{"batched": fast, "program": slow}``, the two alternating."""
+    times = {"batched": [], "program": []}
+    for repeat in range(repeats):
+        for name, engine in ((("batched", fast), ("program", slow)) if repeat % 2 == 0 else
+                             (("program", slow), ("batched", fast))):
+            times[name] += _time(lambda engine=engine: engine.run(observations), 1)
+    return {name: 1e3 * float(np.median(values)) for name, values in times.items()}
+
+
 def measure_imm(repeats: int, seed: int) -> dict:
     """The IMM filter on a Sticky 5-target model: batched numpy (IMMBank) against the torch program IMM."""
     from motorsim_ppl.compiler.exact import imm_approximate
@@ -141,12 +151,7 @@ def measure_imm(repeats: int, seed: int) -> dict:
     fast, slow = imm_approximate(net), imm_approximate(net, batched=False)
     observations = {"z": z[0]}
     difference = float((fast.run(observations).marginal("i") - slow.run(observations).marginal("i")).abs().max())
-    times = {"batched": [], "program": []}
-    for repeat in range(repeats):
-        for name, engine in ((("batched", fast), ("program", slow)) if repeat % 2 == 0 else
-                             (("program", slow), ("batched", fast))):
-            times[name] += _time(lambda engine=engine: engine.run(observations), 1)
-    median = {name: 1e3 * float(np.median(values)) for name, values in times.items()}
+    median = _alternating(fast, slow, observations, repeats)
     return {"imm_batched_ms": median["batched"], "imm_program_ms": median["program"], "imm_difference": difference}
 
 
@@ -187,12 +192,7 @@ def measure_discrete_reader(repeats: int, seed: int, streams: int = 100, frames:
     assert isinstance(fast, KalmanBank)
     ours, theirs = fast.run(observations), slow.run(observations)
     difference = float((ours.log_evidence - theirs.log_evidence).abs().max())
-    times = {"batched": [], "program": []}
-    for repeat in range(repeats):
-        for name, engine in ((("batched", fast), ("program", slow)) if repeat % 2 == 0 else
-                             (("program", slow), ("batched", fast))):
-            times[name] += _time(lambda engine=engine: engine.run(observations), 1)
-    median = {name: 1e3 * float(np.median(values)) for name, values in times.items()}
+    median = _alternating(fast, slow, observations, repeats)
     return {"reader_batched_ms": median["batched"], "reader_program_ms": median["program"],
             "reader_difference": difference, "reader_streams": streams, "reader_frames": frames, "lagged": lagged}
 
