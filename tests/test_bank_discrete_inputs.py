@@ -185,9 +185,10 @@ def test_gradients_equal_the_program_bank():
     torch.testing.assert_close(grads[0], grads[1], rtol=0, atol=1e-10)
 
 
-def cued_regime_net(maps: bool = True):
+def cued_regime_net(maps: bool = True, cue_lag: bool = False):
     """``regime_net`` with an observed cue ``c ~ p(c | g, k)``: a discrete node that reads the input in its slice
-    (``maps=False``: only the cue reads it; ``x`` given ``x[t-1], u, g``)."""
+    (``maps=False``: only the cue reads it; ``x`` given ``x[t-1], u, g``; ``cue_lag``: ``c_t`` given ``k[t-1]``,
+    ``c_0`` given ``k_0``)."""
     net = regime_net()
     if not maps:
         net = msp.DBN("cue-only")
@@ -201,7 +202,9 @@ def cued_regime_net(maps: bool = True):
         net.node("z", msp.Real(2), cpd=cpd.Gaussian(0.4, given=["x"]), observed=True)
     probs = np.random.default_rng(4).dirichlet(np.ones(3), size=(2, 3))               # (g, k, c)
     probs[0, 1] = [0.0, 0.3, 0.7]                                                      # a zero entry too
-    net.node("c", msp.Discrete(3), cpd=cpd.Table(probs, given=["g", "k"]), observed=True)
+    lagged = cpd.Table(probs[:, ::-1].copy(), given=["g", "k[t-1]"]) if cue_lag else None
+    net.node("c", msp.Discrete(3), init=cpd.Table(probs, given=["g", "k"]) if cue_lag else None,
+             cpd=lagged or cpd.Table(probs, given=["g", "k"]), observed=True)
     return net
 
 
@@ -213,12 +216,13 @@ def cued_data(streams: int = 5, frames: int = 14):
     return dict(obs, c=cue)
 
 
-@pytest.mark.parametrize("maps", [True, False])
+@pytest.mark.parametrize("maps,cue_lag", [(True, False), (False, False), (True, True)])
 @pytest.mark.parametrize("backend", ["numpy", "torch"])
-def test_an_observed_discrete_reader_of_the_input_runs_the_batched_bank(backend, maps):
-    """Measured: log-evidence within 5.7e-14 of ``ProgramBank`` (2e-15 relative), goal marginals 8.9e-15, means of
-    x 2.4e-15, covariances 2.2e-16. Power: the cue weighed at k = 0 in every stream is 11.2 nats off."""
-    net, obs = cued_regime_net(maps), cued_data()
+def test_an_observed_discrete_reader_of_the_input_runs_the_batched_bank(backend, maps, cue_lag):
+    """Measured: log-evidence within 5.7e-14 of ``ProgramBank`` (2.3e-13 with the cue read at ``k[t-1]``), goal
+    marginals 8.9e-15, means of x 2.4e-15, covariances 2.2e-16. Power: the cue weighed at k = 0 in every stream is
+    11.2 nats off; the lagged cue read a frame late, 79 nats."""
+    net, obs = cued_regime_net(maps, cue_lag), cued_data()
     assert not needs_program_bank(net) and isinstance(msp.exact(net), KalmanBank)
     batched = KalmanBank(net, backend=backend)
     reference = ProgramBank(net).run(obs)

@@ -334,19 +334,26 @@ class KalmanBank:
         return z, mask, discrete, inputs, streams, squeeze, frames
 
     def _discrete_log_likelihood(self, discrete: dict, values: dict, frames: int, first: bool = True,
-                                 inputs: dict | None = None):
+                                 inputs: dict | None = None, previous: dict | None = None):
         """``log p(o_t | configuration)`` ``(T, B, K)`` of observed discrete nodes (``None`` when there are none);
         ``first=False``: the frames are slices ``t >= 1`` (an online step). A discrete input parent reads each
-        stream's value, ``inputs[name]`` ``(B, T)``."""
+        stream's value, ``inputs[name]`` ``(B, T)``; read at ``[t-1]``, the frame before (``previous[name]``
+        ``(B,)`` before the first of these frames)."""
+        def input_value(ref, t):
+            if not ref.lag:
+                value = inputs[ref.name][:, t]
+            else:
+                value = inputs[ref.name][:, t - 1] if t else previous[ref.name]
+            return torch.as_tensor(value, device=self.device).unsqueeze(-1)
+
         total = None
         for name, (observed, present) in discrete.items():
             node = self.net.nodes[name]
             terms = []
             for t in range(frames):
                 cpd = (node.slice0_cpd() if t == 0 and first else node.step_cpd()).cast(self.dtype, self.device)
-                parents = [torch.as_tensor(inputs[r.name][:, t], device=self.device).unsqueeze(-1)   # (B, 1)
-                           if r.name in self.plan.observed_reads else values[r.name][t].unsqueeze(0)  # (1, K)
-                           for r in cpd.parents]
+                parents = [input_value(r, t) if r.name in self.plan.observed_reads       # (B, 1)
+                           else values[r.name][t].unsqueeze(0) for r in cpd.parents]      # (1, K)
                 value = observed[:, t].to(self.device).unsqueeze(-1)
                 shape = torch.broadcast_shapes(value.shape, *(p.shape for p in parents))        # (B, K)
                 # (a missing value is skipped: log p at its zero-fill may be -inf, whose masked gradient is NaN)
@@ -490,7 +497,8 @@ class KalmanBank:
         block = next(bank_blocks(model, gains, z, mask, classes, self.ops, last=state.means))
         log_likelihood = block.log_likelihood[0]
         discrete = {n: (checked[n][0].unsqueeze(1), checked[n][1].unsqueeze(1)) for n in self.plan.observed_discrete}
-        extra = self._discrete_log_likelihood(discrete, values, 1, first=(t == 0), inputs=inputs)
+        extra = self._discrete_log_likelihood(discrete, values, 1, first=(t == 0), inputs=inputs,
+                                              previous=state.previous_inputs)
         if extra is not None:
             log_likelihood = log_likelihood + extra[0]
         before = self.as_backend(self.plan.log_prior) if state.log_joint is None else state.log_joint

@@ -3,7 +3,7 @@
 ``msp.exact`` runs the batched bank (``exact_bank.py``) wherever it applies, discrete *input*
 nodes that pick the linear-Gaussian maps frame by frame (``F[k_t]``) included; this bank covers
 the corners that one does not plan (``needs_program_bank``: a discrete input read by a discrete
-latent, by a discrete node at a lag, or at both lags). It is the independent implementation the
+latent, or by real nodes at both lags). It is the independent implementation the
 batched bank is tested against (``SwitchTimeBank(..., kalman_bank=False)``,
 ``tests/test_bank_discrete_inputs.py``). Every
 joint configuration ``k`` of the static discrete latents runs one Kalman filter in the
@@ -58,15 +58,15 @@ class ProgramBank:
 
 def needs_program_bank(net: DBN) -> bool:
     """True when a discrete input does what the batched bank does not plan: a discrete latent reads it (its
-    init), a discrete node reads it at a lag, or the step slice's real nodes read it at both ``[t]`` and
-    ``[t-1]``. Real nodes reading it at one lag are planned (``bank_plan.BankPlan``: the maps per input value,
-    picked by ``k_t`` or ``k_{t-1}``), and so is an observed discrete node reading it in its slice (its table at
-    each stream's value, ``exact_bank._discrete_log_likelihood``)."""
+    init), or the step slice's real nodes read it at both ``[t]`` and ``[t-1]``. Real nodes reading it at one lag
+    are planned (``bank_plan.BankPlan``: the maps per input value, picked by ``k_t`` or ``k_{t-1}``), and so is an
+    observed discrete node reading it at either lag (its table at each stream's value,
+    ``exact_bank._discrete_log_likelihood``)."""
     structure = net.validate()
     chosen = {n for n in structure.inputs if isinstance(net.nodes[n].space, Discrete)}
     for node in net.nodes.values():
         for cpd in (node.slice0_cpd(), node.step_cpd()):
             for ref in (cpd.parents if cpd is not None else ()):
-                if ref.name in chosen and isinstance(node.space, Discrete) and (not node.observed or ref.lag):
+                if ref.name in chosen and isinstance(node.space, Discrete) and not node.observed:
                     return True
     return any(len(step_read_lags(net, name)) > 1 for name in chosen)
