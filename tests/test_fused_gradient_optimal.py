@@ -1,4 +1,4 @@
-"""Parameters that require gradients on the planned optimal-proposal kernels (``fused_gradient.replay_optimal``).
+"""Parameters that require gradients on the planned optimal-proposal kernels (``fused_gradient.replay``).
 
 The per-node engine differentiates the optimal proposal pathwise: a particle is weighed by its predictive
 ``log p(z_t | k, x_{t-1})``, resampled by indices held fixed (weights reset to ``1 / P``), and its block drawn as

@@ -3,7 +3,7 @@
 The reaching model with one controller gain per goal (``Attractor`` gain ``(K,)``, a Param): the block varies.
 Rao-Blackwellised over a static goal the engine carries one covariance per configuration, over a switching goal one
 per particle; the optimal proposal draws each particle from its configuration's posterior. The replay
-(``fused_gradient.particle_moments``) runs every particle's configuration's algebra on its own carried covariance,
+(``fused_gradient.moments``) runs every particle's configuration's algebra on its own carried covariance,
 the same numbers. Checked: the replay is the run (1e-9); per-stream gradients agree in law with the per-node
 engine's (two-sample t, independent seeds); with a static goal, particles from the prior and never resampled, the
 Rao-Blackwellised gradient matches central finite differences of the exact evidence (the Kalman bank). A replay

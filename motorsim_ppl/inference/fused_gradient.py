@@ -20,17 +20,19 @@ per-node engine's autograd graph in law; its value is the run's evidence to roun
 The optimal proposal replays the same algebra with ``P = 0`` and writes each block draw again pathwise (``replay``);
 real inputs go where the engine has them (``previous_values``, ``with_input_slots``), and so does a real observed node
 read at ``[t-1]``, whose slot the block pins (``pinned``); a block whose matrices differ
-across configurations, or whose covariance is carried per particle, runs per particle (``particle_moments``). The
+across configurations, or whose covariance is carried per particle, runs per particle (``moments``). The
 bootstrap filter has no block: ``replay_slices`` rebuilds its values from the recorded normals and discrete draws on
 the CPDs themselves (``compiler/fused_replay.py``).
 
 Shapes: ``B`` streams, ``P`` particles, ``E`` real rows of the value buffer, ``n`` block coordinates
-(``n_l`` latent, ``n_o`` observed); means ``(B, P, E)``, covariances ``(B, E, E)``, all float64.
+(``n_l`` latent, ``n_o`` observed); means ``(B, P, E)``, covariances ``(B, 1, E, E)`` (one per stream) or
+``(B, P, E, E)`` (one per particle), all float64.
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -78,57 +80,52 @@ class Recorder:
         self.ancestors.append(None if ancestors is None else ancestors.clone())
 
 
-def frame_moments(block: GaussianBlock, previous_cov: torch.Tensor | None, present: np.ndarray):
-    """``(A_l, A_o, b_l, b_o, gain K (B, n_l, n_o), S^-1 (B, n_o, n_o), log|2 pi S| (B,), P' (B, E, E))`` of one
-    frame, differentiable in the block's matrices and ``previous_cov`` ``(B, E, E)`` (``None`` at frame 0)."""
+class Moments(NamedTuple):
+    """One frame's block algebra, differentiable in the block's matrices and the carried covariance.
+
+    Leading dimensions ``(B, 1)`` where a stream's particles share the matrices and the covariance, ``(B, P)`` where
+    each particle has its own (a block varying across configurations, or a covariance carried per particle). ``A_l``
+    / ``A_o`` are the block's own ``(n_., E)`` where they are shared by every particle."""
+
+    A_l: torch.Tensor       # (n_l, E) or (B, P, n_l, E): the latent rows' weights on the [t-1] values
+    A_o: torch.Tensor       # (n_o, E) or (B, P, n_o, E): the observed rows'
+    b_l: torch.Tensor       # (B, P, n_l): each particle's configuration's offset
+    b_o: torch.Tensor       # (B, P, n_o)
+    gain: torch.Tensor      # K (B, 1 | P, n_l, n_o)
+    inverse: torch.Tensor   # S^-1 (B, 1 | P, n_o, n_o)
+    log_det: torch.Tensor   # log|2 pi S| of the present coordinates (B, 1 | P)
+    cov: torch.Tensor       # P' in buffer rows (B, 1 | P, E, E)
+
+
+def moments(block: GaussianBlock, configs, previous_cov: torch.Tensor | None, present: np.ndarray,
+            shape: tuple) -> Moments:
+    """``Sigma = A P A^T + Q`` conditioned on the present observed coordinates (``present`` ``(B, n_o)``): the
+    engine's algebra (``GaussianBlock.moments``, there in square-root form) per stream, configuration or particle.
+    ``configs`` ``(B, P)`` each particle's configuration (``None``: one); ``previous_cov`` the carried covariance
+    ``(B, 1 | P, E, E)`` (``None``: ``P = 0``, the optimal proposal's sampled previous slice, or frame 0). Where the
+    block varies, each particle takes its configuration's ``A`` and ``Q``; the engine computes those per
+    configuration, and per particle they are the same numbers."""
     # A slice whose block reads no fitted Param (slice 0 of the reaching model: the gain acts from frame 1) has none.
     A, offsets, Q = block.torch_form or tuple(torch.from_numpy(m) for m in (block.A, block.offsets, block.Q))
-    streams = present.shape[0]
-    latent, observed = torch.as_tensor(block.latent), torch.as_tensor(block.observed)
-    mask = torch.as_tensor(present, dtype=torch.float64)                          # (B, n_o)
-    sigma = Q.expand(streams, *Q.shape) if previous_cov is None else A @ previous_cov @ A.T + Q
-    both = mask.unsqueeze(-1) * mask.unsqueeze(-2)
-    S = sigma[:, observed][:, :, observed] * both + torch.diag_embed(1.0 - mask)   # missing: a unit row
-    lo = sigma[:, latent][:, :, observed] * mask.unsqueeze(-2)
-    chol = _observation_factor(S)
-    inverse = torch.cholesky_inverse(chol)
-    gain = lo @ inverse
-    posterior = sigma[:, latent][:, :, latent] - gain @ lo.transpose(1, 2)
-    posterior = 0.5 * (posterior + posterior.transpose(1, 2))
-    full = _placed(posterior, torch.as_tensor(block.latent_rows), block.size)
-    log_det = 2.0 * torch.log(torch.diagonal(chol, dim1=1, dim2=2)).sum(-1) + math.log(2 * math.pi) * mask.sum(-1)
-    return A[latent], A[observed], offsets[latent], offsets[observed], gain, inverse, log_det, full
-
-
-def particle_moments(block: GaussianBlock, configs, previous_cov: torch.Tensor | None, present: np.ndarray,
-                     shape: tuple):
-    """``frame_moments`` per particle, for a block whose matrices differ across configurations (``varies``) or whose
-    covariance is carried per particle: each particle's configuration's ``A``, ``b``, ``Q`` (``configs`` ``(B, P)``,
-    ``None``: one) on its own carried covariance ``previous_cov`` ``(B, P, E, E)`` (``None``: ``P = 0``). The
-    engine runs the same algebra per stream, per configuration or per particle; per particle it is the same
-    numbers. Returns ``(A_l, A_o, b_l, b_o, K, S^-1, log|2 pi S|, P')`` with leading ``(B, P)``."""
-    A, offsets, Q = block.torch_form or tuple(torch.from_numpy(m) for m in (block.A, block.offsets, block.Q))
     index = torch.zeros(shape, dtype=torch.long) if configs is None else configs
-    A = A[index] if A.dim() == 3 else A.expand(*shape, *A.shape)                      # (B, P, n, E)
-    Q = Q[index] if Q.dim() == 3 else Q.expand(*shape, *Q.shape)                      # (B, P, n, n)
-    b = offsets.T[index]                                                               # (B, P, n)
+    if A.dim() == 3:   # varying: (C, n, E), (C, n, n) -> each particle's (B, P, n, E), (B, P, n, n)
+        A, Q = A[index], Q[index]
+    sigma = Q if previous_cov is None else A @ previous_cov @ A.transpose(-1, -2) + Q
+    sigma = sigma.expand(shape[0], 1, *sigma.shape) if sigma.dim() == 2 else sigma
     latent, observed = torch.as_tensor(block.latent), torch.as_tensor(block.observed)
     mask = torch.as_tensor(present, dtype=torch.float64).unsqueeze(1)                 # (B, 1, n_o)
-    sigma = Q if previous_cov is None else A @ previous_cov @ A.transpose(-1, -2) + Q
     both = mask.unsqueeze(-1) * mask.unsqueeze(-2)
-    S = sigma[..., observed, :][..., observed] * both + torch.diag_embed(1.0 - mask)
+    S = sigma[..., observed, :][..., observed] * both + torch.diag_embed(1.0 - mask)   # missing: a unit row
     lo = sigma[..., latent, :][..., observed] * mask.unsqueeze(-2)
     chol = _observation_factor(S)
     inverse = torch.cholesky_inverse(chol)
     gain = lo @ inverse
     posterior = sigma[..., latent, :][..., latent] - gain @ lo.transpose(-1, -2)
     posterior = 0.5 * (posterior + posterior.transpose(-1, -2))
-    rows = torch.as_tensor(block.latent_rows)
-    scatter = torch.zeros(block.size, len(rows), dtype=torch.float64)
-    scatter[rows, torch.arange(len(rows))] = 1.0
-    full = scatter @ posterior @ scatter.T                                             # (B, P, E, E)
     log_det = 2.0 * torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1) + math.log(2 * math.pi) * mask.sum(-1)
-    return A[..., latent, :], A[..., observed, :], b[..., latent], b[..., observed], gain, inverse, log_det, full
+    # Each particle's configuration's offsets (B, P, n_.), taken from the small (n_., C) tables.
+    b_l, b_o = offsets[latent].T[index], offsets[observed].T[index]
+    return Moments(A[..., latent, :], A[..., observed, :], b_l, b_o, gain, inverse, log_det, _placed(posterior, block))
 
 
 def _observation_factor(S: torch.Tensor) -> torch.Tensor:
@@ -141,95 +138,123 @@ def _observation_factor(S: torch.Tensor) -> torch.Tensor:
     return torch.linalg.cholesky(S)
 
 
-def _placed(posterior: torch.Tensor, rows: torch.Tensor, size: int) -> torch.Tensor:
-    """``(B, n_l, n_l)`` into the latent rows of a zero ``(B, E, E)`` (out of place: it stays differentiable)."""
-    streams = posterior.shape[0]
-    scatter = torch.zeros(size, len(rows), dtype=torch.float64)
+def _scatter(block: GaussianBlock) -> torch.Tensor:
+    """``(E, n_l)``: column ``j`` the unit vector of block latent coordinate ``j``'s buffer row."""
+    rows = torch.as_tensor(block.latent_rows)
+    scatter = torch.zeros(block.size, len(rows), dtype=torch.float64)
     scatter[rows, torch.arange(len(rows))] = 1.0
-    return scatter.expand(streams, -1, -1) @ posterior @ scatter.T
+    return scatter
 
 
-def _placed_means(latent_means: torch.Tensor, block: GaussianBlock, streams: int, num: int) -> torch.Tensor:
-    """``(B, P, n_l)`` block-order latent means into the ``(B, P, E)`` buffer rows (zeros elsewhere)."""
-    scatter = torch.zeros(len(block.latent_rows), block.size, dtype=torch.float64)
-    scatter[torch.arange(len(block.latent_rows)), torch.as_tensor(block.latent_rows)] = 1.0
-    return latent_means @ scatter
+def _placed(posterior: torch.Tensor, block: GaussianBlock) -> torch.Tensor:
+    """``(..., n_l, n_l)`` into the latent rows of a zero ``(..., E, E)`` (out of place: it stays differentiable)."""
+    scatter = _scatter(block)
+    return scatter @ posterior @ scatter.T
+
+
+def _times(matrix: torch.Tensor, vectors: torch.Tensor) -> torch.Tensor:
+    """``matrix @ v`` for every particle's ``v`` in ``vectors`` ``(B, P, m)``: ``matrix`` ``(k, m)`` shared by all,
+    ``(B, 1, k, m)`` one per stream (one batched product each) or ``(B, P, k, m)`` one per particle."""
+    if matrix.dim() == 2:
+        return vectors @ matrix.T
+    if matrix.shape[1] == 1:   # (squeeze, not [:, 0]: its backward is a view, a select's fills a zero tensor)
+        return vectors @ matrix.squeeze(1).transpose(-1, -2)
+    return (matrix @ vectors.unsqueeze(-1)).squeeze(-1)
+
+
+@dataclass
+class Replayed:
+    """The replayed particles between frames, as the engine's buffers hold them: ``log_weights`` ``(B, P)``, the
+    real values ``means`` ``(B, P, E)`` (``None`` before frame 0: Kalman means, or the optimal proposal's draws),
+    the covariance ``cov`` ``(B, 1 | P, E, E)`` (Rao-Blackwellisation carries it), the values ``discrete``
+    ``{name: (B, P)}`` of the discrete nodes the observed ones read."""
+
+    log_weights: torch.Tensor
+    means: torch.Tensor | None = None
+    cov: torch.Tensor | None = None
+    discrete: dict = field(default_factory=dict)
 
 
 def replay(program, recorder: Recorder, frames, streams: int, num_particles: int, sequence=None) -> torch.Tensor:
     """The run's log-evidence increments ``(B, T)`` float64, differentiable in the planned block's matrices and
     the initial log-weights (``program.initial_log_weights``): the Rao-Blackwellised filter, or the optimal
-    proposal (``program.method``).
-
-    The optimal proposal's previous values are sampled (``P = 0``, so ``Sigma = Q``): each particle's predictive
-    ``log p(z | k, x_prev)`` weighs it and its posterior mean ``m'`` is gathered by the ancestors; then the block's
-    draw ``x = m'[a] + chol(P'_cc) eps`` of the rows read at ``[t-1]`` is written again pathwise, its normals
-    ``eps = chol(P'_cc)^-1 (x_run - m'[a])`` recovered from the run's values (``Recorder.moved``; the same for the
-    i.i.d. draw and SQMC's ``Phi^-1`` points). The per-node engine draws the block from the factor of its whole
-    posterior, whose leading rows (those read at ``[t-1]``, the buffer's first) are this factor. Real inputs enter
-    as the engine has them (``previous_values``). Observed discrete nodes outside the block add their densities
-    at the run's discrete values (``program.replay``, ``compiler/fused_replay.py``; ``sequence``: the checked
-    ``(values, present)`` they read).
-    """
+    proposal (``program.method``). Each frame as the engine runs it: the block weighs and updates the particles
+    (``weigh_block``), the observed discrete nodes outside it add their densities (``discrete_densities``), the
+    weights are normalised, the particles follow the run's ancestors (``follow_ancestors``), and the optimal proposal
+    draws the block's rows read at ``[t-1]`` (``_drawn``). ``sequence``: the checked ``(values, present)``."""
     optimal = program.method == "optimal"
-    # A varying block (or one carried per particle): each particle's matrices and covariance (``particle_moments``).
-    particle = any(part.block is not None and (part.block.varies or part.block.per_particle)
-                   for part in (program.first, program.step))
-    log_weights = program.initial_log_weights.expand(streams, num_particles)
-    means, cov, increments, discrete = None, None, [], {}
+    shape = (streams, num_particles)
+    particles = Replayed(program.initial_log_weights.expand(*shape))
+    increments = []
     for t, data in enumerate(frames):
         block = (program.first if t == 0 else program.step).block
-        present, z = observed_block_values(block, data)                            # (B, n_o), (B, n_o, 1)
-        z = torch.where(torch.as_tensor(present).unsqueeze(-1), z, torch.zeros((), dtype=torch.float64))
-        config, previous = recorder.configs[t], previous_values(program, means, data, streams, num_particles)
-        before = means   # the buffer's values at [t-1]: the carried draws, the inputs' slots
-        residual_mask = torch.as_tensor(present, dtype=torch.float64).unsqueeze(1)
-        if particle:   # every particle its own matrices: (B, P, ...) stacks
-            A_l, A_o, b_l, b_o, gain, inverse, log_det, cov = particle_moments(
-                block, config, None if optimal or cov is None else cov, present, (streams, num_particles))
-            mu_l, mu_o = b_l, b_o
-            if previous is not None:
-                mu_l = mu_l + (A_l @ previous.unsqueeze(-1)).squeeze(-1)
-                mu_o = mu_o + (A_o @ previous.unsqueeze(-1)).squeeze(-1)
-            residual = (z.transpose(1, 2) - mu_o) * residual_mask
-            latent_means = mu_l + (gain @ residual.unsqueeze(-1)).squeeze(-1)
-            log_likelihood = -0.5 * ((inverse @ residual.unsqueeze(-1)).squeeze(-1) * residual).sum(-1) \
-                - 0.5 * log_det
-        else:
-            A_l, A_o, b_l, b_o, gain, inverse, log_det, cov = frame_moments(block, None if optimal else cov, present)
-            index = torch.zeros(streams, num_particles, dtype=torch.long) if config is None else config
-            mu_l, mu_o = b_l.T[index], b_o.T[index]                                # (B, P, n_l), (B, P, n_o)
-            if previous is not None:
-                mu_l, mu_o = mu_l + previous @ A_l.T, mu_o + previous @ A_o.T
-            residual = (z.transpose(1, 2) - mu_o) * residual_mask
-            latent_means = mu_l + residual @ gain.transpose(1, 2)
-            log_likelihood = -0.5 * ((residual @ inverse) * residual).sum(-1) - 0.5 * log_det.unsqueeze(-1)
-        latent_means, cov, known = pinned(block, present, z, latent_means, cov)
-        means = with_input_slots(program, _placed_means(latent_means, block, streams, num_particles), data)
-        if program.replay is not None:   # observed discrete nodes: log p(value | parents)
-            observation = {n: (v[:, t], sequence[1][n][:, t]) for n, v in sequence[0].items()}
-            discrete, densities = program.replay.frame(t, {**discrete, **real_values(program, before)},
-                                                       recorder.drawn[t], {}, observation, (streams, num_particles))
+        before = particles.means   # the buffer's values at [t-1]: the carried draws, the inputs' slots
+        means, cov, log_likelihood, known = weigh_block(program, block, data, recorder.configs[t], particles,
+                                                        shape)
+        if program.replay is not None:
+            particles.discrete, densities = discrete_densities(program, t, recorder, sequence, particles.discrete,
+                                                               before, shape)
             log_likelihood = log_likelihood + densities
-        log_weights, normaliser = replayed_normalisation(log_weights, log_likelihood,
+        log_weights, normaliser = replayed_normalisation(particles.log_weights, log_likelihood,
                                                          recorder.collapsed[t] if recorder.collapsed else None)
         increments.append(normaliser + data.constant)
-        flags, ancestors = recorder.resampled[t], recorder.ancestors[t]
-        if ancestors is not None:   # (the identity where a stream kept its particles, or SQMC's Hilbert order)
-            means = _gathered(means, ancestors)
-            discrete = {name: _gathered(value, ancestors) for name, value in discrete.items()}
-            cov = _gathered(cov, ancestors) if particle else cov
-            log_weights = after_resampling(log_weights, ancestors, flags, recorder, t)
+        particles.log_weights, particles.means, particles.cov = log_weights, means, cov
+        follow_ancestors(particles, recorder, t)
         if optimal and block.carried_rows:
-            means = _drawn(block, means, cov, recorder.moved[t], known)
+            particles.means = _drawn(block, particles.means, particles.cov, recorder.moved[t], known)
     return torch.stack(increments, 1)
+
+
+def weigh_block(program, block: GaussianBlock, data, configs, particles: Replayed, shape: tuple):
+    """One frame of the block for every particle: ``(means (B, P, E), cov, log p(z | particle) (B, P), known)``.
+
+    Given the ``[t-1]`` values ``x`` (``previous_values``: the carried rows, this frame's real inputs), each
+    particle's configuration ``k``: ``mu = A x + b[k]``, ``r = z - mu_o`` (zero where missing), ``m' = mu_l + K r``,
+    ``log p = -1/2 r^T S^-1 r - 1/2 log|2 pi S|``. The optimal proposal's previous values are sampled (``P = 0``);
+    Rao-Blackwellisation carries the covariance. A pinned observed node takes its value (``pinned``: ``known``, its
+    rows), and the inputs their slots (``with_input_slots``), as in the engine's buffer."""
+    present, z = observed_block_values(block, data)                                # (B, n_o), (B, n_o, 1)
+    z = torch.where(torch.as_tensor(present).unsqueeze(-1), z, torch.zeros((), dtype=torch.float64))
+    carried = particles.cov if program.method == "rao_blackwell" else None
+    algebra = moments(block, configs, carried, present, shape)
+    mu_l, mu_o = algebra.b_l, algebra.b_o                                          # (B, P, n_l), (B, P, n_o)
+    previous = previous_values(program, particles.means, data, *shape)
+    if previous is not None:
+        mu_l, mu_o = mu_l + _times(algebra.A_l, previous), mu_o + _times(algebra.A_o, previous)
+    residual = (z.transpose(1, 2) - mu_o) * torch.as_tensor(present, dtype=torch.float64).unsqueeze(1)
+    latent_means = mu_l + _times(algebra.gain, residual)
+    log_likelihood = -0.5 * (_times(algebra.inverse, residual) * residual).sum(-1) - 0.5 * algebra.log_det
+    latent_means, cov, known = pinned(block, present, z, latent_means, algebra.cov)
+    means = with_input_slots(program, latent_means @ _scatter(block).T, data)
+    return means, cov, log_likelihood, known
+
+
+def discrete_densities(program, t: int, recorder: Recorder, sequence, discrete: dict, before, shape: tuple):
+    """``(discrete values {name: (B, P)}, log p (B, P))`` of the observed discrete nodes outside the block at frame
+    ``t`` (``program.replay``, ``compiler/fused_replay.BootstrapReplay(discrete_only=True)``): at the run's discrete
+    values, and at the real values the engine's buffer held at ``[t-1]`` (``real_values``: ``before``)."""
+    observation = {n: (v[:, t], sequence[1][n][:, t]) for n, v in sequence[0].items()}
+    return program.replay.frame(t, {**discrete, **real_values(program, before)}, recorder.drawn[t], {}, observation,
+                                shape)
+
+
+def follow_ancestors(particles: Replayed, recorder: Recorder, t: int) -> None:
+    """Frame ``t``'s resampling as the run took it, in place: each stream's values, covariances and discrete values
+    gathered by the recorded ancestors (the identity where a stream kept its particles, or SQMC's Hilbert order), the
+    weights reset (``after_resampling``). Nothing where no stream resampled."""
+    flags, ancestors = recorder.resampled[t], recorder.ancestors[t]
+    if ancestors is None:
+        return
+    particles.means, particles.cov = _gathered(particles.means, ancestors), _gathered(particles.cov, ancestors)
+    particles.discrete = {name: _gathered(value, ancestors) for name, value in particles.discrete.items()}
+    particles.log_weights = after_resampling(particles.log_weights, ancestors, flags, recorder, t)
 
 
 def pinned(block: GaussianBlock, present: np.ndarray, z: torch.Tensor, latent_means: torch.Tensor,
            cov: torch.Tensor):
     """``GaussianBlock.pin`` in the replay: a pinned coordinate (an observed node read at ``[t-1]``, whose slot the
     block writes: ``compiler/fused_observed.py``) present this frame takes its observed value ``z`` ``(B, n_o, 1)``
-    (data: no gradient) and a zero row and column of the posterior covariance ``cov`` ``(B, [P,] E, E)``; where
+    (data: no gradient) and a zero row and column of the posterior covariance ``cov`` ``(B, 1 | P, E, E)``; where
     it is missing it stays the block's posterior, as a latent coordinate. Returns ``(latent_means (B, P, n_l), cov,
     known)``, ``known`` the pinned-and-present buffer rows ``(B, E)`` bool (``None``: the block pins nothing)."""
     if block.pinned is None or not len(block.pinned):
@@ -243,26 +268,28 @@ def pinned(block: GaussianBlock, present: np.ndarray, z: torch.Tensor, latent_me
         values[:, latent] = z[:, observed, 0]
         known[:, block.latent_rows[latent]] = here[:, latent]
     latent_means = torch.where(here.unsqueeze(1), values.unsqueeze(1), latent_means)
-    keep = (~known).double().reshape(streams, *([1] * (cov.dim() - 3)), block.size)      # (B, [1,] E)
+    keep = (~known).double()[:, None, :]                                                # (B, 1, E)
     return latent_means, cov * keep.unsqueeze(-1) * keep.unsqueeze(-2), known
 
 
 def _drawn(block: GaussianBlock, means: torch.Tensor, cov: torch.Tensor, run: torch.Tensor,
            known: torch.Tensor | None = None) -> torch.Tensor:
-    """The optimal proposal's draw ``m'[a] + chol(P'_cc) eps`` of the carried rows, ``eps`` from the run's values
-    ``run`` ``(E, B, P)``: the run's draw to round-off, attached to the block's matrices. ``known`` ``(B, E)``:
-    pinned rows holding an observed value (zero row and column of ``cov``), factored as
-    ``GaussianBlock.draw_factor`` factors them (a unit there, then its column zeroed: the draw adds nothing)."""
+    """The optimal proposal's draw ``m'[a] + chol(P'_cc) eps`` of the carried rows (those read at ``[t-1]``), ``eps``
+    recovered from the run's values ``run`` ``(E, B, P)`` as ``chol(P'_cc)^-1 (x_run - m'[a])`` (the same for the
+    i.i.d. draw and SQMC's ``Phi^-1`` points): the run's draw to round-off, attached to the block's matrices. The
+    per-node engine draws the block from the factor of its whole posterior, whose leading rows (the buffer's first)
+    are this factor. ``known`` ``(B, E)``: pinned rows holding an observed value (zero row and column of ``cov``),
+    factored as ``GaussianBlock.draw_factor`` factors them (a unit there, then its column zeroed: the draw adds
+    nothing)."""
     rows = block.carried_rows
-    carried = cov[..., rows, :][..., rows]
+    carried = cov[..., rows, :][..., rows]                                              # (B, 1 | P, d, d)
     fixed = None if known is None else known[:, rows].double()                            # (B, d)
     if fixed is not None:
-        carried = carried + torch.diag_embed(fixed.unsqueeze(1) if carried.dim() == 4 else fixed)
-    factor, info = torch.linalg.cholesky_ex(carried)                                    # (B, [P,] d, d)
+        carried = carried + torch.diag_embed(fixed.unsqueeze(1))
+    factor, info = torch.linalg.cholesky_ex(carried)
     if bool((info != 0).any()):   # at the PD edge (a zero-noise row): the run's relative jitter (carried_factor)
         trace = torch.diagonal(carried, dim1=-2, dim2=-1).sum(-1)[..., None, None]
         factor = torch.linalg.cholesky(carried + 1e-12 * trace * torch.eye(len(rows), dtype=carried.dtype))
-    factor = factor.unsqueeze(1) if factor.dim() == 3 else factor
     centre = means[..., rows]
     drawn = run[rows].permute(1, 2, 0).double()                                         # (B, P, d)
     eps = torch.linalg.solve_triangular(factor.detach(), (drawn - centre.detach()).unsqueeze(-1), upper=False)
@@ -373,8 +400,9 @@ def preserved_log_weights(log_weights: torch.Tensor, ancestors: torch.Tensor, la
 
 
 def _gathered(value: torch.Tensor, ancestors: torch.Tensor) -> torch.Tensor:
-    """``value[b, ancestors[b, p]]`` for ``(B, P, *E)`` values; one shared by the particles (an input) as it is."""
-    if value.stride(1) == 0:
+    """``value[b, ancestors[b, p]]`` for ``(B, P, *E)`` values; one shared by the particles (an input, a stream's
+    covariance ``(B, 1, E, E)``) as it is."""
+    if value.shape[1] == 1 or value.stride(1) == 0:
         return value
     index = ancestors.reshape(*ancestors.shape, *([1] * (value.dim() - 2))).expand(*ancestors.shape, *value.shape[2:])
     return torch.gather(value, 1, index)
