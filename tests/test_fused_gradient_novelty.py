@@ -9,17 +9,20 @@ switching reaching model (gain and control noise fitted), ``KLNovelty``: the rep
 calibrated threshold and with a forced schedule (every 5th frame); under the forced schedule (the same frames fire
 whatever the parameters) the replayed gradient is the central finite difference of the run itself at the same seed
 (the same draws: 1.7e-8 of gradients up to 71), and it agrees in law with the per-node engine's (two-sample t,
-independent seeds). A detector with its own hooks stays on the per-node engine. A replay that skips the injections
-is 49 nats (calibrated threshold) / 17 nats (forced) off the run; one that gives the injected states the run's values
-without their graph (no path through ``N_x``) is 13.3 off the finite differences (the law test, |t| = 0.95, cannot
-see that term next to the gradient's spread over streams).
+independent seeds); so too with a user proposal (``test_fused_gradient_proposal.control_proposal``: replay = run
+2.8e-14, law |t| = 0.75 / 0.49). A detector with its own hooks stays on the per-node engine. A replay that skips
+the injections is 49 nats (calibrated threshold) / 17 nats (forced) off the run; one that gives the injected states
+the run's values without their graph (no path through ``N_x``) is 13.3 off the finite differences (the law test,
+|t| = 0.95, cannot see that term next to the gradient's spread over streams).
 """
 from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 from test_fused_gradient import K_SIGMA, attached, per_stream_gradients, switching, two_sample_sigmas
+from test_fused_gradient_proposal import control_proposal
 
 import motorsim_ppl as msp
 from motorsim_ppl.inference import novelty
@@ -39,15 +42,19 @@ def feint() -> torch.Tensor:
     return demonstrators.human_reach(TARGETS, 0, switch_to=1, seed=1, frames=20).z.double()
 
 
-def test_injections_replay_as_the_run_drew_them():
+PROPOSALS = {"bootstrap": "bootstrap", "user": control_proposal}
+
+
+@pytest.mark.parametrize("proposal", PROPOSALS)
+def test_injections_replay_as_the_run_drew_them(proposal):
     z = feint()
     for options in ({"threshold": 0.5}, FORCED):
         net, leaves = attached(switching(), z.unsqueeze(0))
-        smc = msp.compile(net, particles=64, seed=0, dtype=torch.float64, proposal="bootstrap",
+        smc = msp.compile(net, particles=64, seed=0, dtype=torch.float64, proposal=PROPOSALS[proposal],
                           novelty=novelty.KLNovelty(**options))
         assert isinstance(smc.engine, FusedEngine) and "per-node" not in repr(smc), options
         result = smc.run({"z": z.expand(8, *z.shape)})
-        detached = msp.compile(switching(), particles=64, seed=0, dtype=torch.float64, proposal="bootstrap",
+        detached = msp.compile(switching(), particles=64, seed=0, dtype=torch.float64, proposal=PROPOSALS[proposal],
                                novelty=novelty.KLNovelty(**options)).run({"z": z.expand(8, *z.shape)})
         assert len(detached.injections) >= 8 and len(result.injections) == len(detached.injections), options
         torch.testing.assert_close(result.log_evidence.detach(), detached.log_evidence, rtol=0, atol=1e-9)
@@ -65,12 +72,13 @@ def test_a_detector_with_its_own_hooks_keeps_gradients_on_the_per_node_engine():
     assert isinstance(smc.engine, SMCEngine)
 
 
-def test_gradients_with_injections_agree_in_law_with_the_per_node_engine():
+@pytest.mark.parametrize("proposal", PROPOSALS)
+def test_gradients_with_injections_agree_in_law_with_the_per_node_engine(proposal):
     z = feint()
     gradients = {}
     for build, seed in ((msp.compile, 0), (msp.compile_reference, 1)):
         net, leaves = attached(switching(), z.unsqueeze(0))
-        smc = build(net, particles=64, seed=seed, dtype=torch.float64, proposal="bootstrap",
+        smc = build(net, particles=64, seed=seed, dtype=torch.float64, proposal=PROPOSALS[proposal],
                     novelty=novelty.KLNovelty(**FORCED))
         assert isinstance(smc.engine, SMCEngine if build is msp.compile_reference else FusedEngine)
         result = smc.run({"z": z.expand(STREAMS, *z.shape)})

@@ -409,7 +409,7 @@ def kernel_refusal(net: DBN, method: str, options: dict) -> str | None:
     asked = {"novelty": options["novelty"] is not None and novelty_refusal(options["novelty"], kernels) is not None,
              # The replay of a differentiated run (inference/fused_gradient.py) knows ancestors, 1 / P, preserving's
              # weights, collapsed frames and the bootstrap detector's injections (fused_novelty_replay.py).
-             "gradients": options["novelty"] is not None and method != "bootstrap"
+             "gradients": options["novelty"] is not None and kernels != "bootstrap"
              and any(map(needs_gradients, net.nodes.values()))}
     named = [k for k, v in asked.items() if v]
     if named:
