@@ -10,11 +10,15 @@ covariance where present, the block's posterior draw written again pathwise wher
 (two-sample t over streams, independent seeds: the engines draw other numbers); without a discrete latent the
 Rao-Blackwellised filter is the Kalman filter, so its evidence and gradient are ``msp.exact``'s and the per-node
 engine's to round-off, and the optimal proposal's, never resampled, is the exact gradient within Monte Carlo error.
+With a second observed discrete node reading ``o`` (``q_t | o_t``, its table fitted) the replay must give ``q`` the
+run's draw of ``o`` where ``o`` is missing: a discrete replay planned without ``fed_back`` reads the zero-filled
+observation there and is 0.68 nats (Rao-Blackwellised) / 0.79 (optimal) off the run.
 """
 from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 from test_block_observed import CASES, clip, read_in_slice, steered_chain
@@ -22,6 +26,7 @@ from test_fused_gradient import K_SIGMA, two_sample_sigmas
 from test_fused_gradient_inputs import batched, flat_gradient, per_stream_gradients
 
 import motorsim_ppl as msp
+from motorsim_ppl import cpd
 from motorsim_ppl.inference.fused import FusedEngine
 from motorsim_ppl.inference.smc import SMCEngine
 from motorsim_ppl.learning import Objective, demonstrations
@@ -107,3 +112,41 @@ def test_optimal_gradients_read_in_slice_never_resampled_match_the_exact_gradien
     exact = flat_gradient(msp.exact(exact_net).run(data).log_evidence.sum(), exact_leaves)
     sigmas = (gradients.mean(0) - exact).abs() / (gradients.std(0) / math.sqrt(STREAMS))
     assert bool((sigmas < K_SIGMA).all()), (sigmas, gradients.mean(0), exact)
+
+
+def read_observation(fitted: bool = False) -> msp.DBN:
+    """The steered chain (no feedback of ``y``) with ``q_t ~ Table(p(q | o_t))`` observed: ``o`` is read by ``h`` at
+    ``[t-1]`` and by ``q`` at ``[t]``."""
+    net = steered_chain(False, False, fitted=fitted)
+    table = np.array([[0.7, 0.3], [0.2, 0.8]])
+    net.node("q", msp.Discrete(2), cpd=cpd.Table(msp.Param(table) if fitted else table, given=["o"]), observed=True)
+    return net
+
+
+def read_observation_data() -> dict:
+    values = msp.simulate(read_observation(), 8, seed=11, dtype=torch.float64)
+    data = {name: values[name].clone() for name in ("o", "y", "q")}
+    data["o"][[2, 4]] = -1   # q reads the run's draw of o there
+    data["y"][[1, 3]] = math.nan
+    return data
+
+
+@pytest.mark.parametrize("options", [dict(rao_blackwellize=True), dict(proposal="optimal", qmc=False)])
+def test_an_observed_discrete_node_reading_a_missing_one_replays_the_run_and_agrees_in_law(options):
+    data = read_observation_data()
+    net, leaves = attached(read_observation(fitted=True), data)
+    result = msp.compile(net, particles=64, seed=0, dtype=torch.float64, **options).run(batched(data, 4))
+    detached = msp.compile(read_observation(), particles=64, seed=0, dtype=torch.float64, **options).run(
+        batched(data, 4))
+    torch.testing.assert_close(result.log_evidence_increments.detach(), detached.log_evidence_increments, rtol=0,
+                               atol=1e-9)
+    gradients = {}
+    for backend, seed in ((None, 0), ("generic", 1)):
+        net, leaves = attached(read_observation(fitted=True), data)
+        build = msp.compile_reference if backend == "generic" else msp.compile
+        smc = build(net, particles=64, seed=seed, dtype=torch.float64, **options)
+        assert isinstance(smc.engine, SMCEngine if backend else FusedEngine)
+        gradients[backend] = per_stream_gradients(smc.run(batched(data, STREAMS)).log_evidence, leaves)
+    sigmas = two_sample_sigmas(gradients[None], gradients["generic"])
+    sigmas = sigmas[torch.isfinite(sigmas)]   # (a table's structural entries: zero gradient on both engines)
+    assert bool((sigmas < K_SIGMA).all()), (sigmas, gradients[None].mean(0), gradients["generic"].mean(0))
