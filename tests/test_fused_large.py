@@ -132,3 +132,21 @@ def test_large_resampler_agrees_with_the_plain_one(deficit, flags, monkeypatch):
         assert torch.equal(a, b), name
     if deficit:
         assert int(fast[0].max()) == num - 1 and bool((fast[0] == num - 1).sum() > 1)   # the clamp did act
+
+
+@pytest.mark.parametrize("method", sorted(METHODS) + ["optimal_sqmc", "novelty"])
+def test_a_large_run_on_kept_buffers_has_the_bits_of_a_fresh_one(method):
+    """Runs up to ``REUSED_BUFFERS_MAX`` particles hand their buffers to the next run (``take_buffers``): a second run,
+    on the reset buffers of the first, gives the bits of a first run on new ones."""
+    net, z = clips()
+    extra = {"optimal_sqmc": {"proposal": "optimal"},
+             "novelty": {"rao_blackwellize": True, "novelty": msp.inference.KLNovelty()}}
+    options = extra.get(method) or METHODS[method]
+    smc = msp.compile(net, particles=PARTICLES, seed=5, **options)
+    first = summary(smc.run({"z": z}))
+    kept = smc.engine.spare_buffers
+    assert kept is not None and kept[1].large   # the run left its (large) buffers for the next one
+    again = summary(smc.run({"z": z}))
+    assert smc.engine.spare_buffers[1] is kept[1]
+    for name, value in first.items():
+        assert torch.equal(value.nan_to_num(), again[name].nan_to_num()), name

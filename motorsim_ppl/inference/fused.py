@@ -61,9 +61,10 @@ from .fused_state import (
 from .resampling import get_scheme, preserving
 from .results import FilterResult
 
-# Runs of up to this many particles in all keep their buffers for the next run (larger ones are bound by
-# arithmetic, not by setting buffers up, and would hold their memory).
-REUSED_BUFFERS_MAX = 1 << 16
+# Runs of up to this many particles in all keep their buffers for the next run of as many streams. A small run
+# saves making the buffers' views; a large one the first touch of its fresh pages, ~150 bytes a particle (at 1,000 x
+# 500, 74 MB: ~50 ms of page faults, ~6% of a run). Larger runs would hold more memory than that between runs.
+REUSED_BUFFERS_MAX = 1 << 20
 # Small runs without a novelty detector summarise blocks of frames at once (``fused_buffers.SummaryHistory``),
 # keeping at most this many particle-frames of values.
 HISTORY_MAX = 1 << 20
@@ -99,7 +100,7 @@ class FusedEngine:
     """
 
     novelty = None
-    spare_buffers = None   # (streams, Buffers) a small run leaves for the next one
+    spare_buffers = None   # (streams, Buffers) a run of up to REUSED_BUFFERS_MAX particles leaves for the next
     records_history = True   # a one-stream run summarises blocks of frames (``SummaryHistory``); compiled kernels not
     recorder = None        # a ``fused_gradient.Recorder`` while a run records its decisions for the replay
 
@@ -300,10 +301,11 @@ class FusedEngine:
                 and all(buffers.noise[key] is None and buffers.uniform[key] is None for key in ("first", "step")))
 
     def take_buffers(self, streams: int) -> Buffers:
-        """The last run's buffers when it had ``streams`` streams and was small (reset), else new ones.
+        """The last run's buffers when it had ``streams`` streams (reset), else new ones.
 
-        Small runs are dispatch-bound, and making the buffers' views costs as much as a few frames;
-        a run takes the spare set (so two runs at once never share one), and hands it back at the end.
+        Small runs are dispatch-bound, and making the buffers' views costs as much as a few frames; large
+        ones would fault in their fresh pages again. A run takes the spare set (so two runs at once never
+        share one), and hands it back at the end when it had at most ``REUSED_BUFFERS_MAX`` particles.
         """
         spare, self.spare_buffers = self.spare_buffers, None
         # (A test may move ``fused_buffers.LARGE`` between runs: kept buffers must still be on the right side.)
