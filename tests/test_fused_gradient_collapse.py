@@ -9,10 +9,10 @@ before it and a ``-inf`` increment with a zero gradient; the stream's log-eviden
 (``-inf - -inf`` in its normalised weights). Checked, bootstrap, optimal and Rao-Blackwellised, on the reaching
 model (gain and control noise fitted) and a random walk whose observation noise is fitted: the replay is the run,
 ``-inf`` included; no gradient is NaN; the collapsed stream's gradient is zero; the other streams' evidence and
-gradients, and (bootstrap) the collapsed stream's increments at the other frames, are those of the run in which
-that observation is missing instead (1e-12: the same draws), whose gradients ``test_fused_gradient*.py`` hold to the
-per-node engine's and to the exact gradient. (The optimal and Rao-Blackwellised runs' blocks take the outlier into
-the stream's means, so it stays collapsed from that frame on, and the replay with it.) A replay that normalises the
+gradients, and the collapsed stream's increments at the other frames, are those of the run in which that
+observation is missing instead (1e-12: the same draws; the optimal and Rao-Blackwellised blocks take the frame as
+missing too, in the run and in the replay), whose gradients ``test_fused_gradient*.py`` hold to the per-node
+engine's and to the exact gradient. A replay that normalises the
 collapsed frame as any other (no swap before the log-sum-exp) gives every stream NaN gradients (all 6 cases fail);
 one whose total is the plain sum of the increments gives the collapsed stream a gradient (all 6 fail).
 """
@@ -74,11 +74,8 @@ def test_a_collapsed_stream_has_minus_infinite_evidence_with_zero_gradient_and_t
     others = [0, 2]
     torch.testing.assert_close(evidence[others], missing.log_evidence.detach()[others], rtol=0, atol=1e-12)
     torch.testing.assert_close(gradients[others], missing_gradients[others], rtol=0, atol=1e-12)
-    if method == "bootstrap":   # (the Gaussian block's run has the outlier in its means: it stays collapsed)
-        kept = [t for t in range(increments.shape[1]) if t != frame]
-        torch.testing.assert_close(increments[stream, kept], expected[stream, kept], rtol=0, atol=1e-12)
-    else:
-        assert bool(torch.isinf(increments[stream, frame:]).all())
+    kept = [t for t in range(increments.shape[1]) if t != frame]   # (the block's state too: the frame is missing)
+    torch.testing.assert_close(increments[stream, kept], expected[stream, kept], rtol=0, atol=1e-12)
     assert bool((missing_gradients.abs() > 0).all())
 
 

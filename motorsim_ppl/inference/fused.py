@@ -40,6 +40,7 @@ from .fused_block import (
     mixture_covariance,
     observed_block_array,
     observed_block_values,
+    without_streams,
 )
 from .fused_buffers import Buffers, is_large
 from .fused_hooks import hooked_step
@@ -355,9 +356,11 @@ class FusedEngine:
         scored = track is not None and not self.novelty_plan.fast
         keep = self.on_collapse == "continue"
         before = log_weights.clone() if scored or keep else None
+        collapsed = None
         block_constant = None
         if part.block is not None and program.block_inputs:
             previous_real = self.with_inputs(buffers, previous_real, data)
+        carried_before = buffers.cov   # (a collapsed stream's block runs again from it, as if the frame were missing)
         if part.block is not None:
             block_constant = self.block_step(buffers, part.block, data, current, previous, previous_real, log_weights,
                                              slabs, row)
@@ -369,6 +372,14 @@ class FusedEngine:
         log_normaliser, weights = buffers.normalise(log_weights, evidence=data.observed_any, out=out)
         if keep:
             collapsed, log_normaliser = restore_collapsed(log_weights, before, log_normaliser)
+            if collapsed is not None and part.block is not None:
+                # The frame counts as missing for a collapsed stream: its block state too (the latent means, the
+                # carried covariance, the posterior the optimal proposal draws from), else the outlier stays in
+                # them and the stream's evidence stays -inf from here on. The block runs again without the
+                # stream's observation; its densities go to a scratch row (the weights are those from before).
+                buffers.cov = carried_before
+                self.block_step(buffers, part.block, data, current, previous, previous_real,
+                                torch.zeros_like(log_weights), slabs, row, missing=collapsed)
             if collapsed is not None:
                 weights = torch.exp(log_weights, out=out) if out is not None else torch.exp(log_weights)
         buffers.summarise(slabs, row, current, weights)
@@ -383,12 +394,15 @@ class FusedEngine:
                     increment = increment + as_column(block_constant, program.device)[:, 0]
             weights, square_sum = self.detect(buffers, t, data, log_weights, before, weights, square_sum, increment,
                                               generator, slabs, row, current, track)
-        # A frame without evidence leaves the weights as they were: resampling would only add noise.
+        # A frame without evidence leaves the weights as they were: resampling would only add noise. (A collapsed
+        # frame counts as missing for its stream: no resampling either.)
         if streams == 1:
             square_sum = float(square_sum)
-            resample = resampled = square_sum > self.limit and data.observed_any
+            resample = resampled = square_sum > self.limit and data.observed_any and collapsed is None
         else:
             resample = (square_sum > self.limit) & data.observed
+            if collapsed is not None:
+                resample = resample & ~collapsed
             resampled = int(resample.sum())
         ancestors = None
         if sqmc or self.sqmc_moves:
@@ -456,14 +470,18 @@ class FusedEngine:
             out[start:stop] = data.values[name]   # (D, B, 1): the same value for every particle of a stream
         return out
 
-    def block_step(self, buffers, block, data, current, previous, previous_real, log_weights, slabs, row):
+    def block_step(self, buffers, block, data, current, previous, previous_real, log_weights, slabs, row,
+                   missing: torch.Tensor | None = None):
         """The linear-Gaussian block of this slice (``inference/fused_block.py``): latent means into the
-        buffer, ``log p(z | particle)`` into the weights; returns the per-stream constant ``(B, 1)``."""
+        buffer, ``log p(z | particle)`` into the weights; returns the per-stream constant ``(B, 1)``. ``missing``
+        ``(B,)`` bool: streams whose observations the block takes as missing (a collapsed frame's)."""
         # (the NumPy block: one CPU stream, one set of matrices for its particles)
         program, arrays = self.program, on_arrays(buffers) and not block.varies and not block.per_particle
-        if self.recorder is not None:   # each particle's configuration, for the replay
+        if self.recorder is not None and missing is None:   # each particle's configuration, for the replay
             self.recorder.configs.append(None if block.config is None else block.config(current, previous).clone())
         present, z = observed_block_array(block, data) if arrays else observed_block_values(block, data)
+        if missing is not None:
+            present, z = without_streams(present, z, missing)
         carried = buffers.cov if program.method == "rao_blackwell" and previous_real is not None else None
         frame = block_frame(block, carried, present, program.device, current, previous)
         if arrays:   # one stream on the CPU: NumPy on views of the buffers; the constant a float

@@ -272,6 +272,16 @@ def observed_block_array(block: GaussianBlock, data) -> tuple[np.ndarray, np.nda
     return present, np.concatenate([data.array(n)[:, 0, 0] for n, _ in block.observations])
 
 
+def without_streams(present: np.ndarray, z, missing: torch.Tensor):
+    """``(present, z)`` of ``observed_block_values`` / ``observed_block_array`` with the streams ``missing``
+    ``(B,)`` bool observing nothing (their ``z`` zero: a missing row reads as 0)."""
+    absent = missing.cpu().numpy().reshape(-1)
+    present = present & ~absent[:, None]
+    if isinstance(z, np.ndarray):   # one stream's (n_o,)
+        return present, np.zeros_like(z) if absent[0] else z
+    return present, torch.where(missing.reshape(-1, 1, 1).to(z.device), torch.zeros((), dtype=z.dtype), z)
+
+
 def block_frame(block: GaussianBlock, carried, present: np.ndarray, device, current, previous) -> BlockFrame:
     """This frame's matrices: per particle where the block carries a covariance per particle (``per_particle``,
     from the second frame on; never memoised, each particle's covariance is its own), else ``block.matrices``."""

@@ -189,14 +189,14 @@ def replay(program, recorder: Recorder, frames, streams: int, num_particles: int
     for t, data in enumerate(frames):
         block = (program.first if t == 0 else program.step).block
         before = particles.means   # the buffer's values at [t-1]: the carried draws, the inputs' slots
+        collapsed = recorder.collapsed[t] if recorder.collapsed else None
         means, cov, log_likelihood, known = weigh_block(program, block, data, recorder.configs[t], particles,
-                                                        shape)
+                                                        shape, collapsed)
         if program.replay is not None:
             particles.discrete, densities = discrete_densities(program, t, recorder, sequence, particles.discrete,
                                                                before, shape)
             log_likelihood = log_likelihood + densities
-        log_weights, normaliser = replayed_normalisation(particles.log_weights, log_likelihood,
-                                                         recorder.collapsed[t] if recorder.collapsed else None)
+        log_weights, normaliser = replayed_normalisation(particles.log_weights, log_likelihood, collapsed)
         increments.append(normaliser + data.constant)
         particles.log_weights, particles.means, particles.cov = log_weights, means, cov
         follow_ancestors(particles, recorder, t)
@@ -205,15 +205,19 @@ def replay(program, recorder: Recorder, frames, streams: int, num_particles: int
     return torch.stack(increments, 1)
 
 
-def weigh_block(program, block: GaussianBlock, data, configs, particles: Replayed, shape: tuple):
+def weigh_block(program, block: GaussianBlock, data, configs, particles: Replayed, shape: tuple,
+                collapsed: torch.Tensor | None = None):
     """One frame of the block for every particle: ``(means (B, P, E), cov, log p(z | particle) (B, P), known)``.
 
     Given the ``[t-1]`` values ``x`` (``previous_values``: the carried rows, this frame's real inputs), each
     particle's configuration ``k``: ``mu = A x + b[k]``, ``r = z - mu_o`` (zero where missing), ``m' = mu_l + K r``,
     ``log p = -1/2 r^T S^-1 r - 1/2 log|2 pi S|``. The optimal proposal's previous values are sampled (``P = 0``);
     Rao-Blackwellisation carries the covariance. A pinned observed node takes its value (``pinned``: ``known``, its
-    rows), and the inputs their slots (``with_input_slots``), as in the engine's buffer."""
+    rows), and the inputs their slots (``with_input_slots``), as in the engine's buffer. A stream that ``collapsed``
+    ``(B,)`` in the run observes nothing here, as the run's block took it (the frame counts as missing)."""
     present, z = observed_block_values(block, data)                                # (B, n_o), (B, n_o, 1)
+    if collapsed is not None:
+        present = present & ~collapsed.cpu().numpy()[:, None]
     z = torch.where(torch.as_tensor(present).unsqueeze(-1), z, torch.zeros((), dtype=torch.float64))
     carried = particles.cov if program.method == "rao_blackwell" else None
     algebra = moments(block, configs, carried, present, shape)

@@ -167,6 +167,7 @@ class CompiledRaoBlackwell(FusedEngine):
         if buffers.uniform["step"] is not None:
             buffers.uniform["step"].uniform_(generator=generator)
         buffers.offsets.uniform_(generator=generator)
+        carried_before = buffers.cov
         frame, matrices, z = self.block_frame(buffers, block, data, slabs, row)
         moments = getattr(slabs, "jit_moments", None)
         if moments is None:
@@ -178,9 +179,13 @@ class CompiledRaoBlackwell(FusedEngine):
             1 - current[1], views.uniforms, plan.persist, plan.draws, plan.refs, plan.flat, plan.config,
             plan.latent_rows, *matrices, z, log_weights.numpy(), data.observed.numpy(), views.offsets,
             self.limit, self.on_collapse == "continue", moments[row], plan.marginal_slots, views.marginals,
-            carried_real, carried_disc, views.ancestors, views.log_normaliser, views.square_sum, views.flags)
+            carried_real, carried_disc, views.ancestors, views.log_normaliser, views.square_sum, views.flags,
+            *self.missing_matrices(block), np.zeros_like(z))
         if resampled < 0:
             raise Collapsed(torch.from_numpy(views.log_normaliser.copy()).unsqueeze(-1))
+        collapsed = ~np.isfinite(views.log_normaliser)
+        if collapsed.any():   # (on_collapse="continue") the frame counts as missing: the carried covariance too
+            self.restore_covariance(buffers, block, data, carried_before, collapsed, slabs, row)
         for name, start, stop in plan.marginals:
             slabs.marginal[name][row].copy_(torch.from_numpy(views.marginals[:, start:stop]))
         ancestors = None
@@ -203,6 +208,25 @@ class CompiledRaoBlackwell(FusedEngine):
         buffers.posterior, buffers.cov = frame, frame.posterior
         slabs.shared_cov[row].copy_(frame.posterior_tensor)
         return frame, matrices, np.ascontiguousarray(z.numpy()[..., 0])
+
+    def missing_matrices(self, block) -> tuple:
+        """``(G, H, gains)`` NumPy ``(1, rows, .)`` of the block with nothing observed (independent of the carried
+        covariance: no gain), for a stream that collapses (``rao_blackwell_frame``)."""
+        frame = block.matrices(None, np.zeros((1, len(block.observed)), dtype=bool), self.program.device)
+        matrices = getattr(frame, "jit", None)
+        if matrices is None:
+            matrices = frame.jit = (np.ascontiguousarray(frame.G.numpy()[..., :block.carried]),
+                                    np.ascontiguousarray(frame.H.numpy()), np.ascontiguousarray(frame.gains.numpy()))
+        return matrices
+
+    def restore_covariance(self, buffers, block, data, carried_before, collapsed: np.ndarray, slabs, row) -> None:
+        """The collapsed streams' carried covariance (and summarised spread) that of the frame without their
+        observations; the other streams' keep their bits."""
+        present, _ = observed_block_values(block, data)
+        missing = block.matrices(carried_before, present & ~collapsed[:, None], self.program.device)
+        rows = collapsed.reshape(-1, *([1] * (buffers.cov.ndim - 1)))
+        buffers.cov = np.where(rows, missing.posterior, buffers.cov)
+        slabs.shared_cov[row].copy_(torch.from_numpy(buffers.cov))
 
     @staticmethod
     def returns(views: FrameViews, frame, streams: int, ancestors) -> tuple:

@@ -10,8 +10,8 @@ with the stream's 500 particles in cache from the first step to the last:
    the stream's ``BlockFrame`` matrices), the latent rows into the value buffer and
    ``log w += -1/2 |r|^2`` from the whitened residual rows;
 2. ``log Z = m + log sum_p exp(log w_p - m)``, ``w = exp(log w - log Z)`` (``common.normalise``; a
-   stream whose every weight is zero collapses: ``log Z = -inf`` under ``keep``, its weights those from
-   before the frame, as the torch kernels give it, else the caller raises);
+   stream whose every weight is zero collapses: ``log Z = -inf`` under ``keep``, its weights and latent rows
+   those of the frame missing, as the torch kernels give it, else the caller raises);
 3. the summaries: ``2 n_k + m_k`` per discrete value (the slab's encoding), the weighted second
    moments of the value rows and the ones row, ``sum w^2``;
 4. systematic resampling where ``sum w^2 > limit`` and the stream observed something (the grid
@@ -85,11 +85,13 @@ def stream_offsets(table, H, gains, z, s, b) -> None:
 def rao_blackwell_frame(prev_real, cur_real, spare_real, discrete, prev, cur, spare, uniforms, persist, draws, refs,
                         flat, config, latent_rows, G, H, gains, z, log_w, observed, offsets, limit, keep, moments,
                         marginal_slots, marginals, carried_real, carried_disc, ancestors, log_normaliser, square_sum,
-                        flags):
+                        flags, missing_G, missing_H, missing_gains, no_z):
     """One frame for every stream (module docstring); returns how many streams resampled (``-1``: one collapsed
     and ``keep`` is off: the caller raises, nothing after the normalisation was done for it). ``discrete``
     ``(2, N, B, P)`` with buffers ``prev``, ``cur`` and ``spare`` (the one resampling gathers into);
-    ``marginal_slots`` ``(M, 3)``: each summarised node's slot, first column in ``marginals`` and cardinality."""
+    ``marginal_slots`` ``(M, 3)``: each summarised node's slot, first column in ``marginals`` and cardinality.
+    ``missing_G``, ``missing_H``, ``missing_gains`` ``(1, rows, .)``: the block's matrices with nothing observed,
+    ``no_z`` ``(B, n_o)`` zeros: a collapsed stream's latent rows are those of the frame missing (its weights too)."""
     streams, num = log_w.shape
     table = np.empty((H.shape[1], H.shape[2]))
     configs, scratch, weights = np.zeros(num, dtype=np.int64), np.empty(num), np.empty(num)
@@ -110,6 +112,10 @@ def rao_blackwell_frame(prev_real, cur_real, spare_real, discrete, prev, cur, sp
                 return -1
             log_normaliser[b], square_sum[b] = -np.inf, 0.0
             log_w[b] = saved
+            # The frame counts as missing for the stream: its latent rows too (else the outlier stays in its
+            # means). With nothing observed the residual rows are zero: the weights keep their bits.
+            stream_offsets(table, missing_H, missing_gains, no_z, 0, b)
+            block_rows(prev_real, cur_real, log_w, b, 0, table, configs, missing_G, latent_rows, scratch)
             for p in range(num):
                 weights[p] = math.exp(log_w[b, p])
                 square_sum[b] += weights[p] * weights[p]
@@ -118,7 +124,7 @@ def rao_blackwell_frame(prev_real, cur_real, spare_real, discrete, prev, cur, sp
         for m in range(marginal_slots.shape[0]):
             common.add_marginal(marginals[b], marginal_slots[m, 1], discrete[cur, marginal_slots[m, 0], b], weights,
                                 lanes[:, :marginal_slots[m, 2]])
-        flags[b] = square_sum[b] > limit and observed[b]
+        flags[b] = square_sum[b] > limit and observed[b] and math.isfinite(log_normaliser[b])   # (collapsed: missing)
         resampled += flags[b]
         if flags[b]:
             common.resample_stream(weights, log_w[b], offsets[b], ancestors[b], bits, saved)
