@@ -4,11 +4,12 @@ A stream collapses at a frame when no particle explains its evidence (an observa
 counts as missing for it (``inference/collapse.py``): its weights are those from before the frame, and on the planned
 kernels (``inference/fused.py advance``) so is its block's update -- the latent means, the covariance the
 Rao-Blackwellised filter carries, the posterior the optimal proposal draws from are those of the frame without the
-observation. So the stream recovers: its increments after the frame are those of ``msp.exact`` with the frame
-missing (NaN), to 1e-9 Rao-Blackwellised (no discrete latent: the filter is a Kalman filter) and within the Monte
-Carlo error for the optimal proposal and the bootstrap. The other stream's numbers are bit-identical to a run
-without the outlier; a run without a collapse keeps the bits of ``on_collapse="raise"``; no NaN anywhere; ``init``/
-``step`` online is the run.
+observation -- and the stream does not resample there. So the stream recovers: its increments after the frame are
+those of ``msp.exact`` with the frame missing (NaN), to 1e-9 Rao-Blackwellised (no discrete latent: the filter is a
+Kalman filter) and within 5 sd of the Monte Carlo error for the optimal proposal and the bootstrap; and the run is
+bit for bit the run with the frame missing, but for that frame's ``-inf`` (the other stream untouched). The same on
+the per-node engine (``msp.compile_reference``, ``SMC._as_missing``). A run without a collapse keeps the bits of
+``on_collapse="raise"``; no NaN anywhere; ``init``/``step`` online is the run.
 """
 from __future__ import annotations
 
@@ -97,3 +98,27 @@ def test_without_a_collapse_continue_keeps_the_bits_of_raise(method):
                          **METHODS[method]).run({"y": observed})
     assert torch.equal(continued.log_evidence_increments, raised.log_evidence_increments)
     assert torch.equal(continued.means["x"], raised.means["x"])
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_the_per_node_engine_recovers_as_if_the_frame_were_missing(method):
+    """``msp.compile_reference``: the same answer (its collapsed frame's increment reads 0, its evidence ``-inf``)."""
+    def reference(observed):
+        return msp.compile_reference(walk(), particles=PARTICLES, seed=0, dtype=torch.float64,
+                                     on_collapse="continue", **METHODS[method]).run({"y": observed})
+
+    result, missing = reference(streams(1e200)), reference(streams(math.nan))
+    increments = result.log_evidence_increments
+    assert float(result.log_evidence[1]) == -math.inf and not bool(torch.isnan(increments).any())
+    for values in (result.means["x"], result.covs["x"]):
+        assert not bool(torch.isnan(values).any())
+    exact = msp.exact(walk(), dtype=torch.float64).run({"y": streams(math.nan)}).log_evidence_increments
+    later = increments[1, FRAME + 1:] - exact[1, FRAME + 1:]
+    if method == "rao_blackwell":
+        torch.testing.assert_close(increments[1, FRAME + 1:], exact[1, FRAME + 1:], rtol=0, atol=1e-9)
+    else:
+        bound = 5 * torch.sqrt(1 / result.ess_trace[1, FRAME + 1:] - 1 / PARTICLES)
+        assert bool((later.abs() < bound).all()), (later, bound)
+    kept = [t for t in range(increments.shape[1]) if t != FRAME]
+    assert torch.equal(increments[:, kept], missing.log_evidence_increments[:, kept])
+    assert torch.equal(increments[0], missing.log_evidence_increments[0])

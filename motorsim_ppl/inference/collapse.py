@@ -5,8 +5,9 @@ A stream *collapses* at frame ``t`` when every particle's weight is zero after r
 
 * ``"raise"``: ``InferenceError`` naming the first frame and stream (``collapse_error``);
 * ``"continue"``: the frame counts as missing for that stream -- its weights are the ones
-  before the frame (``restore_collapsed``) -- and its log-evidence becomes ``-inf`` for good
-  (``p(obs_0:T) = 0``); the other streams are untouched.
+  before the frame (``restore_collapsed``), its Gaussian block's state and draws those of the frame
+  without its observation (the engines run the frame's block again for it) -- and its log-evidence
+  becomes ``-inf`` for good (``p(obs_0:T) = 0``); the other streams are untouched.
 
 The planned-kernel engine (``fused.py``) and the per-node engine (``smc.py``) both call these; the replay of a
 differentiated planned run (``fused_gradient.py``) treats a collapsed frame as the run did (``replayed_normalisation``).

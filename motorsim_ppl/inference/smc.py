@@ -223,6 +223,7 @@ class SMCEngine:
             state = replace(state, streams=streams, log_evidence=torch.zeros(streams, dtype=torch.float64),
                             log_weights=torch.full((streams, self.num_particles), self._initial_log_weight(),
                                                    dtype=torch.float64))
+        before = generator.get_state() if self.on_collapse == "continue" else None
         propagation = self.program.propagate(state, frame, generator)
         log_increment = propagation.log_increment.double()
         # A NaN density (e.g. inf - inf) means "cannot explain": -inf, never NaN. (nan_to_num
@@ -233,6 +234,7 @@ class SMCEngine:
         log_evidence = state.log_evidence + log_normaliser
         if bool(collapsed.any()):
             log_weights, log_evidence = self._collapse(state, collapsed, log_weights, log_evidence)
+            propagation = self._as_missing(state, frame, collapsed, propagation, generator, before)
         particles = propagation.particles
         info = {"collapsed": collapsed, "log_increment": torch.where(collapsed, 0.0, log_normaliser)}
         if self.novelty is not None:
@@ -309,6 +311,25 @@ class SMCEngine:
         restore_collapsed(log_weights, state.log_weights, log_normaliser)
         log_evidence = torch.where(collapsed, torch.full_like(log_evidence, -math.inf), log_evidence)
         return log_weights, log_evidence
+
+    def _as_missing(self, state, frame, collapsed, propagation, generator, before) -> Propagation:
+        """``on_collapse="continue"``: the frame counts as missing for the ``collapsed`` streams ``(B,)``, their
+        particles too (a Gaussian block's means and covariance, the posterior the optimal proposal draws from,
+        else the observation stays in them): the frame propagated again from the same random numbers without
+        their observations (the generator left as the missing frame leaves it: a missing observed node may be
+        drawn); the other streams keep their particles."""
+        generator.set_state(before)
+        checked = self.program.checked_frame(frame, state.streams)
+        masked = {}
+        for name, (value, present) in checked.items():
+            rows = collapsed.reshape(-1, *([1] * (present.dim() - 1)))
+            keep = present & ~rows
+            masked[name] = (torch.where(keep.reshape(*keep.shape, *([1] * (value.dim() - keep.dim()))), value,
+                                        torch.zeros((), dtype=value.dtype)), keep)
+        missing = self.program.propagate(state, type(checked)(masked), generator)
+        particles = propagation.particles.where(collapsed, missing.particles)
+        particles.pending = missing.particles.pending   # (the optimal proposal's missing observed nodes: drawn)
+        return Propagation(particles, propagation.log_increment, propagation.observed_any & ~collapsed)
 
     def run(self, observations: dict, progress: bool = False):
         """Filter a whole sequence; returns a ``FilterResult`` (``B = 1`` squeezed)."""
