@@ -109,6 +109,22 @@ def exact_gradient(z: torch.Tensor, step: float = 1e-5) -> torch.Tensor:
     return torch.tensor(out, dtype=torch.float64)
 
 
+def finite_difference_gradient(objective, clip: dict, step: float = 1e-5) -> torch.Tensor:
+    """Central finite differences of ``msp.exact``'s log-evidence on ``clip`` in every entry of every unconstrained
+    parameter of ``objective`` (``msp.fit``'s), flattened in the order ``objective.initial()`` gives them."""
+    theta, out = objective.initial(), []
+    for name in theta:
+        for index in range(theta[name].numel()):
+            values = []
+            for h in (step, -step):
+                moved = theta[name].clone().reshape(-1)
+                moved[index] += h
+                network = objective.network({**theta, name: moved.reshape(theta[name].shape)})
+                values.append(float(msp.exact(network).run(clip).log_evidence))
+            out.append((values[0] - values[1]) / (2 * step))
+    return torch.tensor(out, dtype=torch.float64)
+
+
 def test_gradients_match_finite_differences_of_the_exact_evidence():
     """A static goal: the Kalman bank is exact. Particles drawn from the goal prior (``allocation="prior"``) make
     the estimate random (5 frames: the goal still uncertain); never resampled (``ess_threshold=0``), the pathwise

@@ -17,7 +17,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from test_fused_gradient import K_SIGMA, STREAMS, two_sample_sigmas
+from test_fused_gradient import K_SIGMA, STREAMS, finite_difference_gradient, two_sample_sigmas
 from test_learning import TARGETS, reaching_clips
 
 import motorsim_ppl as msp
@@ -101,17 +101,7 @@ def test_rao_blackwellised_gradients_match_finite_differences_of_the_exact_evide
                       ess_threshold=0.0)
     assert isinstance(smc.engine, FusedEngine)
     gradients = per_stream(smc.run(batched(data, STREAMS)).log_evidence, leaves)
-    theta, exact, step = objective.initial(), [], 1e-5
-    for name in theta:
-        for index in range(theta[name].numel()):
-            values = []
-            for h in (step, -step):
-                moved = theta[name].clone().reshape(-1)
-                moved[index] += h
-                network = objective.network({**theta, name: moved.reshape(theta[name].shape)})
-                values.append(float(msp.exact(network).run(data).log_evidence))
-            exact.append((values[0] - values[1]) / (2 * step))
-    exact = torch.tensor(exact, dtype=torch.float64)
+    exact = finite_difference_gradient(objective, data)
     spread = gradients.std(0) / math.sqrt(STREAMS)
     assert bool((spread > 0).all()), spread   # (the cue's table among them: a gradient, random)
     sigmas = (gradients.mean(0) - exact).abs() / spread

@@ -16,7 +16,7 @@ import math
 
 import pytest
 import torch
-from test_fused_gradient import K_SIGMA, STREAMS, clip, two_sample_sigmas
+from test_fused_gradient import K_SIGMA, STREAMS, clip, finite_difference_gradient, two_sample_sigmas
 from test_learning import TARGETS
 
 import motorsim_ppl as msp
@@ -84,16 +84,6 @@ def test_rao_blackwellised_static_goal_matches_finite_differences_of_the_exact_e
                       ess_threshold=0.0)
     assert isinstance(smc.engine, FusedEngine) and smc.engine.program.step.block.varies
     gradients = per_stream(smc.run({"z": z.expand(STREAMS, *z.shape)}).log_evidence, leaves)
-    theta, exact, step = objective.initial(), [], 1e-5
-    for name in theta:
-        for index in range(theta[name].numel()):
-            values = []
-            for h in (step, -step):
-                moved = theta[name].clone().reshape(-1)
-                moved[index] += h
-                network = objective.network({**theta, name: moved.reshape(theta[name].shape)})
-                values.append(float(msp.exact(network).run({"z": z}).log_evidence))
-            exact.append((values[0] - values[1]) / (2 * step))
-    exact = torch.tensor(exact, dtype=torch.float64)
+    exact = finite_difference_gradient(objective, {"z": z})
     sigmas = (gradients.mean(0) - exact).abs() / (gradients.std(0) / math.sqrt(STREAMS))
     assert bool((sigmas < K_SIGMA).all()), (sigmas, gradients.mean(0), exact)

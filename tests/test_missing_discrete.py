@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from test_fused_gradient import finite_difference_gradient
 from test_fused_gradient_discrete_observed import attached, flat_gradient, observations
 from test_learning import TARGETS
 
@@ -54,21 +55,6 @@ def test_every_method_has_a_finite_gradient_with_a_missing_cue(build, stay):
         assert bool(torch.isfinite(gradient).all()), (options, gradient)
 
 
-def exact_gradient(objective, clip, step=1e-5) -> torch.Tensor:
-    """Central finite differences of ``msp.exact``'s log-evidence in every parameter (0 at a ``-inf`` one)."""
-    theta, exact = objective.initial(), []
-    for name in theta:
-        for index in range(theta[name].numel()):
-            values = []
-            for h in (step, -step):
-                moved = theta[name].clone().reshape(-1)
-                moved[index] += h
-                network = objective.network({**theta, name: moved.reshape(theta[name].shape)})
-                values.append(float(msp.exact(network).run(clip).log_evidence))
-            exact.append((values[0] - values[1]) / (2 * step))
-    return torch.tensor(exact, dtype=torch.float64)
-
-
 def rao_blackwellised_gradients(clip) -> dict:
     gradients = {}
     for name, build in BUILDS.items():
@@ -78,7 +64,7 @@ def rao_blackwellised_gradients(clip) -> dict:
         exact = float(msp.exact(cued()).run(clip).log_evidence)
         assert abs(float(run.log_evidence.detach()) - exact) < 1e-9, name
         gradients[name] = flat_gradient(run.log_evidence, leaves)
-    return gradients, exact_gradient(objective, clip)
+    return gradients, finite_difference_gradient(objective, clip)
 
 
 def test_the_rao_blackwellised_gradient_is_the_exact_one_on_both_engines():
