@@ -356,9 +356,9 @@ class Buffers(Resampling):
     def normalise(self, log_weights: torch.Tensor, evidence: bool = True, out: torch.Tensor | None = None):
         """``log_w -= log sum_p exp log_w`` in place: ``(log normaliser (B, 1), weights exp log_w (B, P))``.
 
-        ``torch.logsumexp``'s own steps (so the same bits). A large run takes one exponential instead of two,
-        and as ``exp2``: the weights are ``2^((log_w - m) log2 e) / S`` from the terms of ``S`` (``m`` the
-        peak), ``m + log S`` the normaliser, both within a few ulps of ``logsumexp``'s steps.
+        Below ``LARGE``, ``torch.logsumexp``'s own steps (so the same bits). A large run takes one exponential
+        instead of two, and as ``exp2``: the weights are ``2^((log_w - m) log2 e) / S`` from the terms of ``S``
+        (``m`` the peak), ``m + log S`` the normaliser, both within a few ulps of ``logsumexp``'s steps.
         One small stream on the CPU, where each torch call costs more than its arithmetic: ``log_softmax``
         in place gives ``log_w - m - log S`` (``m`` the peak log-weight, ``S = sum_p exp(log_w_p - m)``),
         whose largest entry is exactly ``-log S``, so ``log Z = m + log S`` comes back with two host reads:
