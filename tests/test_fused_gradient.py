@@ -59,6 +59,36 @@ def clip(frames=12):
     return z[0]
 
 
+def flat_per_stream_gradients(log_evidence: torch.Tensor, leaves: list) -> torch.Tensor:
+    """``(B, entries)``: the gradient of each stream's log-evidence, every leaf flattened (leaves of any shape)."""
+    return torch.stack([torch.cat([g.reshape(-1) for g in torch.autograd.grad(log_evidence[b], leaves,
+                                                                              retain_graph=True)])
+                        for b in range(log_evidence.shape[0])])
+
+
+def gradients_on_both_engines(attach, observations: dict, **options) -> tuple:
+    """Per-stream gradients ``(B, parameters)`` of the log-evidence on the planned kernels (seed 0) and on the per-node
+    engine (``msp.compile_reference``, seed 1), 64 particles, float64, each engine checked to be the one that ran.
+    ``attach()`` -> ``(net, leaves, ...)``: a fresh network per engine, its Params' leaves."""
+    found = []
+    for build, engine, seed in ((msp.compile, FusedEngine, 0), (msp.compile_reference, SMCEngine, 1)):
+        net, leaves = attach()[:2]
+        smc = build(net, particles=64, seed=seed, dtype=torch.float64, **options)
+        assert isinstance(smc.engine, engine)
+        found.append(flat_per_stream_gradients(smc.run(observations).log_evidence, leaves))
+    return tuple(found)
+
+
+def assert_same_law(planned: torch.Tensor, reference: torch.Tensor, finite_only: bool = False) -> None:
+    """The two engines' mean gradients within ``K_SIGMA`` two-sample standard errors in every parameter
+    (``finite_only``: over the parameters where the error is finite; a table's structural entries have zero
+    gradient on both engines)."""
+    sigmas = two_sample_sigmas(planned, reference)
+    if finite_only:
+        sigmas = sigmas[torch.isfinite(sigmas)]
+    assert bool((sigmas < K_SIGMA).all()), (sigmas, planned.mean(0), reference.mean(0))
+
+
 def test_fitted_params_run_planned_and_the_replay_is_the_run():
     z = clip()
     net, leaves = attached(switching(), z.unsqueeze(0))
@@ -84,15 +114,9 @@ def test_on_collapse_continue_runs_planned():
 
 def test_gradients_agree_in_law_with_the_per_node_engine():
     z = clip()
-    gradients = {}
-    for backend, seed in ((None, 0), ("generic", 1)):
-        net, leaves = attached(switching(), z.unsqueeze(0))
-        build = msp.compile_reference if backend == "generic" else msp.compile
-        smc = build(net, particles=64, seed=seed, dtype=torch.float64)
-        assert isinstance(smc.engine, SMCEngine if backend else FusedEngine)
-        gradients[backend] = per_stream_gradients(smc.run({"z": z.expand(STREAMS, *z.shape)}).log_evidence, leaves)
-    sigmas = two_sample_sigmas(gradients[None], gradients["generic"])
-    assert bool((sigmas < K_SIGMA).all()), (sigmas, gradients[None].mean(0), gradients["generic"].mean(0))
+    planned, reference = gradients_on_both_engines(
+        lambda: attached(switching(), z.unsqueeze(0)), {"z": z.expand(STREAMS, *z.shape)})
+    assert_same_law(planned, reference)
 
 
 def exact_gradient(z: torch.Tensor, step: float = 1e-5) -> torch.Tensor:

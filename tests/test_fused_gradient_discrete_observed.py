@@ -17,13 +17,19 @@ import math
 import numpy as np
 import pytest
 import torch
-from test_fused_gradient import K_SIGMA, STREAMS, finite_difference_gradient, two_sample_sigmas
+from test_fused_gradient import (
+    K_SIGMA,
+    STREAMS,
+    assert_same_law,
+    finite_difference_gradient,
+    flat_per_stream_gradients,
+    gradients_on_both_engines,
+)
 from test_learning import TARGETS, reaching_clips
 
 import motorsim_ppl as msp
 from motorsim_ppl import cpd
 from motorsim_ppl.inference.fused import FusedEngine
-from motorsim_ppl.inference.smc import SMCEngine
 from motorsim_ppl.learning import Objective, demonstrations
 from motorsim_ppl.models import reaching
 
@@ -57,9 +63,6 @@ def flat_gradient(value, leaves):
     return torch.cat([g.reshape(-1) for g in torch.autograd.grad(value, leaves, retain_graph=True)])
 
 
-def per_stream(evidence, leaves):
-    return torch.stack([flat_gradient(evidence[b], leaves) for b in range(evidence.shape[0])])
-
 
 def batched(data: dict, streams: int) -> dict:
     return {n: v.expand(streams, *v.shape) for n, v in data.items()}
@@ -82,16 +85,8 @@ def test_the_replay_is_the_run(options):
 @pytest.mark.parametrize("options", [{}, {"proposal": "optimal"}])
 def test_gradients_agree_in_law_with_the_per_node_engine(options):
     data = observations()
-    gradients = {}
-    for backend, seed in ((None, 0), ("generic", 1)):
-        net, leaves, _ = attached(cued(), data)
-        build = msp.compile_reference if backend == "generic" else msp.compile
-        smc = build(net, particles=64, seed=seed, dtype=torch.float64, **options)
-        assert isinstance(smc.engine, SMCEngine if backend else FusedEngine)
-        gradients[backend] = per_stream(smc.run(batched(data, STREAMS)).log_evidence, leaves)
-    sigmas = two_sample_sigmas(gradients[None], gradients["generic"])
-    sigmas = sigmas[torch.isfinite(sigmas)]   # (a table's structural entries: zero gradient on both engines)
-    assert bool((sigmas < K_SIGMA).all()), (sigmas, gradients[None].mean(0), gradients["generic"].mean(0))
+    planned, reference = gradients_on_both_engines(lambda: attached(cued(), data), batched(data, STREAMS), **options)
+    assert_same_law(planned, reference, finite_only=True)
 
 
 def test_rao_blackwellised_gradients_match_finite_differences_of_the_exact_evidence():
@@ -100,7 +95,7 @@ def test_rao_blackwellised_gradients_match_finite_differences_of_the_exact_evide
     smc = msp.compile(net, particles=200, seed=0, dtype=torch.float64, rao_blackwellize=True, allocation="prior",
                       ess_threshold=0.0)
     assert isinstance(smc.engine, FusedEngine)
-    gradients = per_stream(smc.run(batched(data, STREAMS)).log_evidence, leaves)
+    gradients = flat_per_stream_gradients(smc.run(batched(data, STREAMS)).log_evidence, leaves)
     exact = finite_difference_gradient(objective, data)
     spread = gradients.std(0) / math.sqrt(STREAMS)
     assert bool((spread > 0).all()), spread   # (the cue's table among them: a gradient, random)

@@ -20,14 +20,13 @@ import math
 
 import pytest
 import torch
-from test_fused_gradient import K_SIGMA, two_sample_sigmas
+from test_fused_gradient import K_SIGMA, assert_same_law, gradients_on_both_engines
 from test_fused_gradient_inputs import batched, flat_gradient, per_stream_gradients
 from test_fused_gradient_observed_parents import attached
 
 import motorsim_ppl as msp
 from motorsim_ppl import cpd
 from motorsim_ppl.inference.fused import FusedEngine
-from motorsim_ppl.inference.smc import SMCEngine
 
 STREAMS = 32
 AR = 0.9
@@ -133,15 +132,9 @@ def test_the_replay_is_the_run(model, qmc):
 def test_gradients_agree_in_law_with_the_per_node_engine(model):
     declare, read = MODELS[model]
     data = read()
-    gradients = {}
-    for backend, seed in ((None, 0), ("generic", 1)):
-        net, leaves = attached(declare(fitted=True), data)
-        build = msp.compile_reference if backend == "generic" else msp.compile
-        smc = build(net, particles=64, seed=seed, dtype=torch.float64, proposal="optimal")
-        assert isinstance(smc.engine, SMCEngine if backend else FusedEngine)
-        gradients[backend] = per_stream_gradients(smc.run(batched(data, STREAMS)).log_evidence, leaves)
-    sigmas = two_sample_sigmas(gradients[None], gradients["generic"])
-    assert bool((sigmas < K_SIGMA).all()), (sigmas, gradients[None].mean(0), gradients["generic"].mean(0))
+    planned, reference = gradients_on_both_engines(
+        lambda: attached(declare(fitted=True), data), batched(data, STREAMS), proposal="optimal")
+    assert_same_law(planned, reference)
 
 
 def test_gradients_never_resampled_match_the_exact_gradient():

@@ -16,12 +16,11 @@ import math
 import numpy as np
 import pytest
 import torch
-from test_fused_gradient import K_SIGMA, two_sample_sigmas
+from test_fused_gradient import assert_same_law, flat_per_stream_gradients, gradients_on_both_engines
 
 import motorsim_ppl as msp
 from motorsim_ppl import cpd
 from motorsim_ppl.inference.fused import FusedEngine
-from motorsim_ppl.inference.smc import SMCEngine
 from motorsim_ppl.learning import Objective, demonstrations
 
 STREAMS = 64
@@ -68,10 +67,6 @@ def attached(name: str, data: dict):
     return objective.network(theta), list(theta.values())
 
 
-def per_stream(evidence, leaves):
-    return torch.stack([torch.cat([g.reshape(-1) for g in torch.autograd.grad(evidence[b], leaves, retain_graph=True)])
-                        for b in range(evidence.shape[0])])
-
 
 def batched(data: dict, streams: int) -> dict:
     return {n: v.expand(streams, *v.shape) for n, v in data.items()}
@@ -88,19 +83,13 @@ def test_the_replay_is_the_run(name):
         batched(data, 4))
     torch.testing.assert_close(result.log_evidence_increments.detach(), detached.log_evidence_increments, rtol=0,
                                atol=1e-9)
-    gradient = per_stream(result.log_evidence.sum().reshape(1), leaves)
+    gradient = flat_per_stream_gradients(result.log_evidence.sum().reshape(1), leaves)
     assert bool(torch.isfinite(gradient).all()) and float(gradient.abs().max()) > 0
 
 
 @pytest.mark.parametrize("name", MODELS)
 def test_gradients_agree_in_law_with_the_per_node_engine(name):
     data = observations(name)
-    gradients = {}
-    for backend, seed in ((None, 0), ("generic", 1)):
-        net, leaves = attached(name, data)
-        build = msp.compile_reference if backend == "generic" else msp.compile
-        smc = build(net, particles=64, seed=seed, dtype=torch.float64, proposal="bootstrap")
-        assert isinstance(smc.engine, SMCEngine if backend else FusedEngine)
-        gradients[backend] = per_stream(smc.run(batched(data, STREAMS)).log_evidence, leaves)
-    sigmas = two_sample_sigmas(gradients[None], gradients["generic"])
-    assert bool((sigmas < K_SIGMA).all()), (sigmas, gradients[None].mean(0), gradients["generic"].mean(0))
+    planned, reference = gradients_on_both_engines(
+        lambda: attached(name, data), batched(data, STREAMS), proposal="bootstrap")
+    assert_same_law(planned, reference)

@@ -16,12 +16,11 @@ import math
 
 import numpy as np
 import torch
-from test_fused_gradient import K_SIGMA, two_sample_sigmas
+from test_fused_gradient import K_SIGMA, assert_same_law, gradients_on_both_engines
 
 import motorsim_ppl as msp
 from motorsim_ppl import cpd
 from motorsim_ppl.inference.fused import FusedEngine
-from motorsim_ppl.inference.smc import SMCEngine
 from motorsim_ppl.learning import Objective, demonstrations
 
 STREAMS = 24
@@ -84,16 +83,9 @@ def test_rao_blackwellised_evidence_and_gradient_are_the_kalman_filters():
 
 def test_optimal_gradients_agree_in_law_with_the_per_node_engine():
     observations = clip()
-    gradients = {}
-    for backend, seed in ((None, 0), ("generic", 1)):
-        net, leaves = attached(observations)
-        build = msp.compile_reference if backend == "generic" else msp.compile
-        smc = build(net, particles=64, seed=seed, dtype=torch.float64, proposal="optimal")
-        assert isinstance(smc.engine, SMCEngine if backend else FusedEngine)
-        evidence = smc.run(batched(observations, STREAMS)).log_evidence
-        gradients[backend] = per_stream_gradients(evidence, leaves)
-    sigmas = two_sample_sigmas(gradients[None], gradients["generic"])
-    assert bool((sigmas < K_SIGMA).all()), (sigmas, gradients[None].mean(0), gradients["generic"].mean(0))
+    planned, reference = gradients_on_both_engines(
+        lambda: attached(observations), batched(observations, STREAMS), proposal="optimal")
+    assert_same_law(planned, reference)
 
 
 def test_optimal_gradients_never_resampled_match_the_exact_gradient():

@@ -22,13 +22,12 @@ import numpy as np
 import pytest
 import torch
 from test_block_observed import CASES, clip, read_in_slice, steered_chain
-from test_fused_gradient import K_SIGMA, two_sample_sigmas
+from test_fused_gradient import K_SIGMA, assert_same_law, gradients_on_both_engines
 from test_fused_gradient_inputs import batched, flat_gradient, per_stream_gradients
 
 import motorsim_ppl as msp
 from motorsim_ppl import cpd
 from motorsim_ppl.inference.fused import FusedEngine
-from motorsim_ppl.inference.smc import SMCEngine
 from motorsim_ppl.learning import Objective, demonstrations
 
 STREAMS = 32
@@ -71,16 +70,9 @@ def test_the_replay_is_the_run(feedback, per_mode, options):
 @pytest.mark.parametrize("feedback, per_mode, options", [CASES[0], CASES[2], CASES[3]])
 def test_gradients_agree_in_law_with_the_per_node_engine(feedback, per_mode, options):
     data = steered_data(feedback, per_mode)
-    gradients = {}
-    for backend, seed in ((None, 0), ("generic", 1)):
-        net, leaves = attached(steered_chain(feedback, per_mode, fitted=True), data)
-        build = msp.compile_reference if backend == "generic" else msp.compile
-        smc = build(net, particles=64, seed=seed, dtype=torch.float64, **options)
-        assert isinstance(smc.engine, SMCEngine if backend else FusedEngine)
-        gradients[backend] = per_stream_gradients(smc.run(batched(data, STREAMS)).log_evidence, leaves)
-    sigmas = two_sample_sigmas(gradients[None], gradients["generic"])
-    sigmas = sigmas[torch.isfinite(sigmas)]   # (a table's structural entries: zero gradient on both engines)
-    assert bool((sigmas < K_SIGMA).all()), (sigmas, gradients[None].mean(0), gradients["generic"].mean(0))
+    planned, reference = gradients_on_both_engines(
+        lambda: attached(steered_chain(feedback, per_mode, fitted=True), data), batched(data, STREAMS), **options)
+    assert_same_law(planned, reference, finite_only=True)
 
 
 def test_rao_blackwellised_evidence_and_gradient_read_in_slice_are_the_kalman_filters():
@@ -140,13 +132,6 @@ def test_an_observed_discrete_node_reading_a_missing_one_replays_the_run_and_agr
         batched(data, 4))
     torch.testing.assert_close(result.log_evidence_increments.detach(), detached.log_evidence_increments, rtol=0,
                                atol=1e-9)
-    gradients = {}
-    for backend, seed in ((None, 0), ("generic", 1)):
-        net, leaves = attached(read_observation(fitted=True), data)
-        build = msp.compile_reference if backend == "generic" else msp.compile
-        smc = build(net, particles=64, seed=seed, dtype=torch.float64, **options)
-        assert isinstance(smc.engine, SMCEngine if backend else FusedEngine)
-        gradients[backend] = per_stream_gradients(smc.run(batched(data, STREAMS)).log_evidence, leaves)
-    sigmas = two_sample_sigmas(gradients[None], gradients["generic"])
-    sigmas = sigmas[torch.isfinite(sigmas)]   # (a table's structural entries: zero gradient on both engines)
-    assert bool((sigmas < K_SIGMA).all()), (sigmas, gradients[None].mean(0), gradients["generic"].mean(0))
+    planned, reference = gradients_on_both_engines(
+        lambda: attached(read_observation(fitted=True), data), batched(data, STREAMS), **options)
+    assert_same_law(planned, reference, finite_only=True)

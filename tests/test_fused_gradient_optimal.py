@@ -19,18 +19,18 @@ import torch
 from test_fused_gradient import (
     K_SIGMA,
     STREAMS,
+    assert_same_law,
     attached,
     clip,
     exact_gradient,
+    gradients_on_both_engines,
     per_stream_gradients,
     static,
     switching,
-    two_sample_sigmas,
 )
 
 import motorsim_ppl as msp
 from motorsim_ppl.inference.fused import FusedEngine
-from motorsim_ppl.inference.smc import SMCEngine
 
 
 @pytest.mark.parametrize("qmc", [None, False])
@@ -63,15 +63,9 @@ def test_optimal_with_on_collapse_continue_runs_planned():
 
 def test_optimal_gradients_agree_in_law_with_the_per_node_engine():
     z = clip()
-    gradients = {}
-    for backend, seed in ((None, 0), ("generic", 1)):
-        net, leaves = attached(switching(), z.unsqueeze(0))
-        build = msp.compile_reference if backend == "generic" else msp.compile
-        smc = build(net, particles=64, seed=seed, dtype=torch.float64, proposal="optimal")
-        assert isinstance(smc.engine, SMCEngine if backend else FusedEngine)
-        gradients[backend] = per_stream_gradients(smc.run({"z": z.expand(STREAMS, *z.shape)}).log_evidence, leaves)
-    sigmas = two_sample_sigmas(gradients[None], gradients["generic"])
-    assert bool((sigmas < K_SIGMA).all()), (sigmas, gradients[None].mean(0), gradients["generic"].mean(0))
+    planned, reference = gradients_on_both_engines(
+        lambda: attached(switching(), z.unsqueeze(0)), {"z": z.expand(STREAMS, *z.shape)}, proposal="optimal")
+    assert_same_law(planned, reference)
 
 
 def test_optimal_gradients_match_finite_differences_of_the_exact_evidence():

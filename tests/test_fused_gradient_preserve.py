@@ -13,11 +13,16 @@ from __future__ import annotations
 
 import pytest
 import torch
-from test_fused_gradient import K_SIGMA, attached, clip, per_stream_gradients, switching, two_sample_sigmas
+from test_fused_gradient import (
+    assert_same_law,
+    attached,
+    clip,
+    gradients_on_both_engines,
+    switching,
+)
 
 import motorsim_ppl as msp
 from motorsim_ppl.inference.fused import FusedEngine
-from motorsim_ppl.inference.smc import SMCEngine
 
 METHODS = [{"proposal": "bootstrap"}, {"proposal": "optimal", "qmc": False}, {"rao_blackwellize": True}]
 
@@ -41,12 +46,6 @@ def test_the_replay_is_the_run(options):
 @pytest.mark.parametrize("options, streams", [(METHODS[0], 64), (METHODS[1], 24), (METHODS[2], 24)])
 def test_gradients_agree_in_law_with_the_per_node_engine(options, streams):
     z = clip()
-    gradients = {}
-    for backend, seed in ((None, 0), ("generic", 1)):
-        net, leaves = attached(switching(), z.unsqueeze(0))
-        build = msp.compile_reference if backend == "generic" else msp.compile
-        smc = build(net, particles=64, seed=seed, dtype=torch.float64, preserve="i", **options)
-        assert isinstance(smc.engine, SMCEngine if backend else FusedEngine)
-        gradients[backend] = per_stream_gradients(smc.run({"z": z.expand(streams, *z.shape)}).log_evidence, leaves)
-    sigmas = two_sample_sigmas(gradients[None], gradients["generic"])
-    assert bool((sigmas < K_SIGMA).all()), (sigmas, gradients[None].mean(0), gradients["generic"].mean(0))
+    planned, reference = gradients_on_both_engines(
+        lambda: attached(switching(), z.unsqueeze(0)), {"z": z.expand(streams, *z.shape)}, preserve="i", **options)
+    assert_same_law(planned, reference)

@@ -12,11 +12,16 @@ from __future__ import annotations
 import math
 
 import torch
-from test_fused_gradient import K_SIGMA, attached, clip, per_stream_gradients, switching, two_sample_sigmas
+from test_fused_gradient import (
+    assert_same_law,
+    attached,
+    clip,
+    gradients_on_both_engines,
+    switching,
+)
 
 import motorsim_ppl as msp
 from motorsim_ppl.inference.fused import FusedEngine
-from motorsim_ppl.inference.smc import SMCEngine
 
 STREAMS = 64
 SCALE = 0.6
@@ -48,12 +53,6 @@ def test_the_replay_is_the_run():
 
 def test_gradients_agree_in_law_with_the_per_node_engine():
     z = clip()
-    gradients = {}
-    for backend, seed in ((None, 0), ("generic", 1)):
-        net, leaves = attached(switching(), z.unsqueeze(0))
-        build = msp.compile_reference if backend == "generic" else msp.compile
-        smc = build(net, particles=64, seed=seed, dtype=torch.float64, proposal=control_proposal)
-        assert isinstance(smc.engine, SMCEngine if backend else FusedEngine)
-        gradients[backend] = per_stream_gradients(smc.run({"z": z.expand(STREAMS, *z.shape)}).log_evidence, leaves)
-    sigmas = two_sample_sigmas(gradients[None], gradients["generic"])
-    assert bool((sigmas < K_SIGMA).all()), (sigmas, gradients[None].mean(0), gradients["generic"].mean(0))
+    planned, reference = gradients_on_both_engines(
+        lambda: attached(switching(), z.unsqueeze(0)), {"z": z.expand(STREAMS, *z.shape)}, proposal=control_proposal)
+    assert_same_law(planned, reference)

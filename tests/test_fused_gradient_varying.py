@@ -16,12 +16,19 @@ import math
 
 import pytest
 import torch
-from test_fused_gradient import K_SIGMA, STREAMS, clip, finite_difference_gradient, two_sample_sigmas
+from test_fused_gradient import (
+    K_SIGMA,
+    STREAMS,
+    assert_same_law,
+    clip,
+    finite_difference_gradient,
+    flat_per_stream_gradients,
+    gradients_on_both_engines,
+)
 from test_learning import TARGETS
 
 import motorsim_ppl as msp
 from motorsim_ppl.inference.fused import FusedEngine
-from motorsim_ppl.inference.smc import SMCEngine
 from motorsim_ppl.learning import Objective, demonstrations
 from motorsim_ppl.models import reaching
 
@@ -41,9 +48,6 @@ def attached(net, z):
 def flat_gradient(value, leaves):
     return torch.cat([g.reshape(-1) for g in torch.autograd.grad(value, leaves, retain_graph=True)])
 
-
-def per_stream(evidence, leaves):
-    return torch.stack([flat_gradient(evidence[b], leaves) for b in range(evidence.shape[0])])
 
 
 @pytest.mark.parametrize("options, stay", CASES)
@@ -66,15 +70,9 @@ def test_the_replay_is_the_run(options, stay):
 @pytest.mark.parametrize("options, stay", CASES[1:])
 def test_gradients_agree_in_law_with_the_per_node_engine(options, stay):
     z = clip()
-    gradients = {}
-    for backend, seed in ((None, 0), ("generic", 1)):
-        net, leaves, _ = attached(per_goal(stay), z)
-        build = msp.compile_reference if backend == "generic" else msp.compile
-        smc = build(net, particles=64, seed=seed, dtype=torch.float64, **options)
-        assert isinstance(smc.engine, SMCEngine if backend else FusedEngine)
-        gradients[backend] = per_stream(smc.run({"z": z.expand(STREAMS, *z.shape)}).log_evidence, leaves)
-    sigmas = two_sample_sigmas(gradients[None], gradients["generic"])
-    assert bool((sigmas < K_SIGMA).all()), (sigmas, gradients[None].mean(0), gradients["generic"].mean(0))
+    planned, reference = gradients_on_both_engines(
+        lambda: attached(per_goal(stay), z), {"z": z.expand(STREAMS, *z.shape)}, **options)
+    assert_same_law(planned, reference)
 
 
 def test_rao_blackwellised_static_goal_matches_finite_differences_of_the_exact_evidence():
@@ -83,7 +81,7 @@ def test_rao_blackwellised_static_goal_matches_finite_differences_of_the_exact_e
     smc = msp.compile(net, particles=200, seed=0, dtype=torch.float64, rao_blackwellize=True, allocation="prior",
                       ess_threshold=0.0)
     assert isinstance(smc.engine, FusedEngine) and smc.engine.program.step.block.varies
-    gradients = per_stream(smc.run({"z": z.expand(STREAMS, *z.shape)}).log_evidence, leaves)
+    gradients = flat_per_stream_gradients(smc.run({"z": z.expand(STREAMS, *z.shape)}).log_evidence, leaves)
     exact = finite_difference_gradient(objective, {"z": z})
     sigmas = (gradients.mean(0) - exact).abs() / (gradients.std(0) / math.sqrt(STREAMS))
     assert bool((sigmas < K_SIGMA).all()), (sigmas, gradients.mean(0), exact)
