@@ -116,11 +116,64 @@ def test_an_input_read_at_a_lag_runs_the_batched_bank(backend):
     assert float((unshifted.run(obs).log_evidence - reference.log_evidence).abs().max()) > 1.0
 
 
-def test_a_discrete_latent_reader_or_both_lags_keep_the_program_bank():
-    both = regime_net()                            # x reads k, w reads k[t-1]
-    both.node("w", msp.Real(1), cpd=cpd.LinearGaussian([np.ones((1, 2))], bias=np.zeros((3, 1)), scale=0.3,
-                                                       given=["x", "k[t-1]"]), observed=True)
-    assert needs_program_bank(both) and isinstance(msp.exact(both), ProgramBank)
+def both_lags_net(one_cpd: bool = False):
+    """``regime_net`` with the input read at both lags: an observed ``w_t`` given ``x_t, k[t-1]`` (its offset and
+    noise per previous regime) beside ``x_t`` given ``k``; ``one_cpd``: ``x_t`` itself given ``k`` and ``k[t-1]``
+    (its offset per pair), no ``w``."""
+    if one_cpd:
+        rng = np.random.default_rng(7)
+        net = msp.DBN("regime-pairs")
+        net.node("k", msp.Discrete(3), input=True)
+        net.node("u", msp.Real(1), input=True)
+        net.node("g", msp.Discrete(2), init=cpd.Table([0.4, 0.6]))
+        net.node("x", msp.Real(2), init=cpd.LinearGaussian([], bias=rng.normal(size=(3, 2)), scale=1.0, given=["k"]),
+                 cpd=cpd.LinearGaussian([np.array([[0.9, 0.1], [-0.1, 0.8]]), np.array([[0.5], [-0.3]])],
+                                        bias=rng.normal(size=(2, 3, 3, 2)),
+                                        scale=0.2 + rng.random((1, 3, 3, 1)) * np.ones((2, 1, 1, 2)),
+                                        given=["x[t-1]", "u", "g", "k", "k[t-1]"]))
+        net.node("z", msp.Real(2), cpd=cpd.Gaussian(0.4, given=["x"]), observed=True)
+        return net
+    net = regime_net()
+    net.node("w", msp.Real(1), cpd=cpd.LinearGaussian([np.ones((1, 2))], bias=np.array([[0.5], [-0.4], [1.1]]),
+                                                       scale=[0.3, 0.6, 0.2], given=["x", "k[t-1]"]), observed=True)
+    return net
+
+
+def both_lags_data(one_cpd: bool):
+    obs = regime_data()
+    if not one_cpd:
+        obs["w"] = torch.tensor(np.random.default_rng(9).normal(size=(5, 14, 1)))
+        obs["w"][2, 5] = float("nan")
+        obs["w"][1, 0] = float("nan")
+    return obs
+
+
+@pytest.mark.parametrize("one_cpd", [False, True])
+@pytest.mark.parametrize("backend", ["numpy", "torch"])
+def test_an_input_read_at_both_lags_runs_the_batched_bank(backend, one_cpd):
+    """``w_t`` given ``k[t-1]`` beside ``x_t`` given ``k`` (or ``x_t`` given both): each frame's maps picked by the
+    pair ``(k_t, k_{t-1})`` (``BankPlan.both_lags``: two slots of the joint input value). Measured: log-evidence
+    within 1.1e-13 of ``ProgramBank``, marginals 6.6e-15, moments 6.6e-15. Power: the pair read as
+    ``(k_t, k_t)`` is 31 nats off (``w``), 60 nats (one CPD)."""
+    net, obs = both_lags_net(one_cpd), both_lags_data(one_cpd)
+    assert not needs_program_bank(net) and isinstance(msp.exact(net), KalmanBank)
+    bank = KalmanBank(net, backend=backend)
+    reference = ProgramBank(net).run(obs)
+    result = bank.run(obs)
+    assert_same(result, reference)
+    state = bank.init()
+    for t in range(obs["z"].shape[1]):
+        state = bank.step(state, {n: v[:, t] for n, v in obs.items()})
+        torch.testing.assert_close(state.mean("x"), result.mean("x")[:, t], rtol=0, atol=1e-12)
+        torch.testing.assert_close(state.marginal("g"), result.marginal("g")[:, t], rtol=0, atol=1e-12)
+    torch.testing.assert_close(state.log_evidence, result.log_evidence, rtol=0, atol=1e-10)
+    unshifted = KalmanBank(both_lags_net(one_cpd), backend=backend)
+    index = unshifted.plan.input_index           # joint value 3 k_t + k_{t-1}: read as 3 k_t + k_t instead
+    unshifted.plan.input_index = lambda values, previous=None: index(values, previous=previous) // 3 * 4
+    assert float((unshifted.run(obs).log_evidence - reference.log_evidence).abs().max()) > 1.0
+
+
+def test_a_discrete_latent_reader_keeps_the_program_bank():
     latent_reader = msp.DBN("latent-reader")     # a discrete latent's init reads the input
     latent_reader.node("k", msp.Discrete(2), input=True)
     latent_reader.node("g", msp.Discrete(2), init=cpd.Table([[0.9, 0.1], [0.2, 0.8]], given=["k"]))
@@ -233,3 +286,31 @@ def test_an_observed_discrete_reader_of_the_input_runs_the_batched_bank(backend,
         state = batched.step(state, {n: v[:, t] for n, v in obs.items()})
         torch.testing.assert_close(state.marginal("g"), result.marginal("g")[:, t], rtol=0, atol=1e-12)
     torch.testing.assert_close(state.log_evidence, result.log_evidence, rtol=0, atol=1e-10)
+
+
+def test_gradients_at_both_lags_equal_the_program_bank():
+    """Learnable offsets of ``x`` per (goal, input) and of ``w`` per previous input: the torch bank's gradient of the
+    evidence is the particles' (``msp.exact`` picks the torch backend for parameters that require grad)."""
+    obs = both_lags_data(False)
+    obs.pop("u")
+    grads = []
+    for make in (msp.exact, ProgramBank):
+        rng = np.random.default_rng(3)
+        bias, lagged = msp.Param(rng.normal(size=(2, 3, 2))), msp.Param(rng.normal(size=(3, 1)))
+        for param in (bias, lagged):
+            param.unconstrained.requires_grad_()
+        net = msp.DBN("pairs-learned")
+        net.node("k", msp.Discrete(3), input=True)
+        net.node("g", msp.Discrete(2), init=cpd.Table([0.4, 0.6]))
+        net.node("x", msp.Real(2), init=cpd.LinearGaussian([], bias=np.zeros(2), scale=1.0),
+                 cpd=cpd.LinearGaussian([np.array([[0.9, 0.1], [-0.1, 0.8]])], bias=bias, scale=0.5,
+                                        given=["x[t-1]", "g", "k"]))
+        net.node("z", msp.Real(2), cpd=cpd.Gaussian(0.4, given=["x"]), observed=True)
+        net.node("w", msp.Real(1), cpd=cpd.LinearGaussian([np.ones((1, 2))], bias=lagged, scale=0.3,
+                                                           given=["x", "k[t-1]"]), observed=True)
+        engine = make(net)
+        assert isinstance(engine, KalmanBank if make is msp.exact else ProgramBank)
+        engine.run(obs).log_evidence.sum().backward()
+        grads.append(torch.cat([bias.unconstrained.grad.flatten(), lagged.unconstrained.grad.flatten()]))
+    assert float(grads[0].abs().max()) > 1.0
+    torch.testing.assert_close(grads[0], grads[1], rtol=0, atol=1e-10)

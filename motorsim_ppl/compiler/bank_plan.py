@@ -81,7 +81,7 @@ def linear_block(plan, cpds: dict, values: dict, num_modes: int, latent_layout: 
     weights_in: dict = {}
     for name in plan.block:
         cpd, rows = cpds[name], plan.layout[name]
-        parents = [values.get(ref.name) if ref.name in values else None for ref in cpd.parents]
+        parents = [values.get(_value_key(ref, values)) for ref in cpd.parents]
         form = cpd.linear_form(parents)
         c[:, rows] = c[:, rows] + form.bias.to(dtype).expand(num_modes, -1)
         if form.noise_factor is None:
@@ -105,6 +105,13 @@ def linear_block(plan, cpds: dict, values: dict, num_modes: int, latent_layout: 
                                  f"block, a carried latent nor a real input; the Kalman bank cannot integrate it "
                                  f"-- use msp.compile for this model")
     return M, C, c, G, weights_in
+
+
+def _value_key(ref, values: dict) -> str:
+    """The key of ``values`` a parent reads: ``"k[t-1]"`` for an input read at both lags (``BankPlan.both_lags``:
+    its previous value has its own entry beside ``"k"``), else the node's name."""
+    lagged = f"{ref.name}[t-1]"
+    return lagged if ref.lag and lagged in values else ref.name
 
 
 def step_read_lags(net: DBN, name: str) -> set:
@@ -166,6 +173,11 @@ class BankPlan:
         # One the step slice's real nodes read at [t-1] (``x_t`` given ``k[t-1]``) picks frame t's maps by its
         # previous value: ``input_index`` shifts it a frame (slice 0 reads it at [t], if at all).
         self.lagged_inputs = frozenset(n for n in self.discrete_inputs if step_read_lags(net, n) == {1})
+        # One they read at both [t] and [t-1] (``x_t`` given ``k``, ``w_t`` given ``k[t-1]``) picks frame t's maps
+        # by the pair: two index slots, the value and the previous value (``"k[t-1]"`` in ``with_input_values``).
+        self.both_lags = frozenset(n for n in self.discrete_inputs if step_read_lags(net, n) == {0, 1})
+        self.input_cards = [card for n, card in zip(self.discrete_inputs, self.input_cards)
+                            for _ in range(2 if n in self.both_lags else 1)]
         self.num_input_values = int(np.prod(self.input_cards)) if self.input_cards else 1
         if self.discrete_inputs and switching:
             raise ModelError(f"input node {self.discrete_inputs[0]!r} is discrete; the batched IMM filter does not "
@@ -242,23 +254,30 @@ class BankPlan:
         count = self.num_input_values
         crossed = {n: v.repeat_interleave(count) for n, v in modes.items()}
         joint = torch.arange(count, device=self.device)
-        for name, value in zip(self.discrete_inputs, torch.unravel_index(joint, tuple(self.input_cards))):
+        for name, value in zip(self.input_slots(), torch.unravel_index(joint, tuple(self.input_cards))):
             crossed[name] = value.repeat(num_modes)
         return crossed, num_modes * count
+
+    def input_slots(self) -> list:
+        """The names of the joint input value's slots, in ``input_cards``' order: each discrete input, and
+        ``"k[t-1]"`` after ``k`` for one read at both lags."""
+        return [slot for n in self.discrete_inputs for slot in ((n, f"{n}[t-1]") if n in self.both_lags else (n,))]
 
     def input_index(self, values: dict, previous: dict | None = None) -> np.ndarray:
         """The joint input value ``v`` ``(B, C)`` of each stream and frame from ``{input: (B, C)}`` values.
 
-        A lagged input (``lagged_inputs``) gives each frame the value of the frame before: ``previous``
-        ``{input: (B,)}`` is the one before the first of these frames (``None``: they start at frame 0, whose
-        slice-0 maps read it at [t])."""
+        A lagged input (``lagged_inputs``) gives each frame the value of the frame before, one read at both lags
+        (``both_lags``) the value and the one before (two slots): ``previous`` ``{input: (B,)}`` is the one before
+        the first of these frames (``None``: they start at frame 0, whose slice-0 maps read it at [t])."""
         parts = []
         for name in self.discrete_inputs:
             part = np.asarray(values[name]).astype(np.int64)
-            if name in self.lagged_inputs:
+            if name in self.lagged_inputs or name in self.both_lags:
                 before = part[:, :1] if previous is None else np.asarray(previous[name]).astype(np.int64).reshape(-1, 1)
-                part = np.concatenate([before, part[:, :-1]], axis=1)
-            parts.append(part)
+                shifted = np.concatenate([before, part[:, :-1]], axis=1)
+                parts += [part, shifted] if name in self.both_lags else [shifted]
+            else:
+                parts.append(part)
         return np.ravel_multi_index(parts, tuple(self.input_cards)) if parts else None
 
     def first_maps(self) -> BlockMaps:

@@ -186,7 +186,7 @@ def exact(net: DBN, dtype=torch.float64, approximate: bool = False, on_collapse:
                 f"msp.compile for SMC")
     from .program_bank import ProgramBank, needs_program_bank
 
-    if needs_program_bank(net):   # a discrete input read by a discrete node or at a lag: the slice-program bank
+    if needs_program_bank(net):   # a discrete input read by a discrete latent: the slice-program bank
         return ProgramBank(net, dtype=dtype)
     return KalmanBank(net, dtype=dtype, device=device, on_collapse=on_collapse)
 

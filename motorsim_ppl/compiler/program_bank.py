@@ -2,8 +2,8 @@
 
 ``msp.exact`` runs the batched bank (``exact_bank.py``) wherever it applies, discrete *input*
 nodes that pick the linear-Gaussian maps frame by frame (``F[k_t]``) included; this bank covers
-the corners that one does not plan (``needs_program_bank``: a discrete input read by a discrete
-latent, or by real nodes at both lags). It is the independent implementation the
+the corner that one does not plan (``needs_program_bank``: a discrete input read by a discrete
+latent). It is the independent implementation the
 batched bank is tested against (``SwitchTimeBank(..., kalman_bank=False)``,
 ``tests/test_bank_discrete_inputs.py``). Every
 joint configuration ``k`` of the static discrete latents runs one Kalman filter in the
@@ -20,7 +20,6 @@ from ..errors import ModelError
 from ..graph.dbn import DBN
 from ..graph.spaces import Discrete
 from ..inference.smc import SMCEngine
-from .bank_plan import step_read_lags
 from .planning import plan_slices, slice0_configurations, stratified_allocation
 
 
@@ -58,8 +57,8 @@ class ProgramBank:
 
 def needs_program_bank(net: DBN) -> bool:
     """True when a discrete input does what the batched bank does not plan: a discrete latent reads it (its
-    init), or the step slice's real nodes read it at both ``[t]`` and ``[t-1]``. Real nodes reading it at one lag
-    are planned (``bank_plan.BankPlan``: the maps per input value, picked by ``k_t`` or ``k_{t-1}``), and so is an
+    init). Real nodes reading it are planned (``bank_plan.BankPlan``: the maps per input value, picked by ``k_t``,
+    ``k_{t-1}`` or the pair of both, ``BankPlan.both_lags``), and so is an
     observed discrete node reading it at either lag (its table at each stream's value,
     ``exact_bank._discrete_log_likelihood``)."""
     structure = net.validate()
@@ -69,4 +68,4 @@ def needs_program_bank(net: DBN) -> bool:
             for ref in (cpd.parents if cpd is not None else ()):
                 if ref.name in chosen and isinstance(node.space, Discrete) and not node.observed:
                     return True
-    return any(len(step_read_lags(net, name)) > 1 for name in chosen)
+    return False
