@@ -68,16 +68,14 @@ def test_bootstrap_replay_follows_missing_frames_and_sqmc():
         assert all(bool(torch.isfinite(g).all()) for g in torch.autograd.grad(result.log_evidence.sum(), leaves))
 
 
-def test_bootstrap_with_on_collapse_continue_runs_planned_and_numba_refuses_gradients():
+def test_bootstrap_with_on_collapse_continue_runs_planned():
     # (on_collapse="continue" was: stays on the per-node engine. A collapsed stream's replay:
-    # tests/test_fused_gradient_collapse.py.)
+    # tests/test_fused_gradient_collapse.py. kernels="numba" was refused here; it runs the torch kernels now:
+    # tests/test_jit_gradient.py.)
     z = clip()
     net, _ = attached(switching(), z.unsqueeze(0))
     smc = msp.compile(net, particles=16, dtype=torch.float64, proposal="bootstrap", on_collapse="continue")
     assert isinstance(smc.engine, FusedEngine) and smc.method == "bootstrap"
-    net, _ = attached(switching(), z.unsqueeze(0))
-    with pytest.raises(msp.ModelError, match="does not differentiate"):
-        msp.compile(net, particles=16, dtype=torch.float64, proposal="bootstrap", kernels="numba")
 
 
 LAW_STREAMS = 64   # (the bootstrap's gradients are noisier than the Rao-Blackwellised filter's: 24 streams see a

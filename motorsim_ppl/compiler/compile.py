@@ -147,6 +147,8 @@ class CompiledSMC:
         engine = ", per-node engine" if isinstance(self.engine, SMCEngine) else ""
         kernels = getattr(self.engine, "kernels", "torch")
         kernels = "" if kernels == "torch" else f", kernels={kernels!r}"
+        runs = getattr(self.engine, "runs", None)   # kernels="numba" with Params being fitted: the torch kernels
+        kernels += "" if runs is None else f" ({runs})"
         return (f"CompiledSMC({self.net.name!r}, method={self.method!r}, particles={self.num_particles}{qmc}"
                 f"{novelty}{device}{kernels}{engine})")
 
@@ -278,7 +280,9 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
     kernels : ``"torch"`` (default) or ``"numba"``: the bootstrap or Rao-Blackwellised filter's frames as compiled
         numba passes
         (``inference/jit/``; opt-in, ``pip install motorsim-ppl[jit]``; the first compile ever takes seconds,
-        later processes load the cache); what they do not cover is a ``ModelError`` naming the fix.
+        later processes load the cache); what they do not cover is a ``ModelError`` naming the fix. With CPD
+        parameters that require gradients the torch kernels run instead (the gradient replay reads their records;
+        ``repr`` says so), the bits of ``kernels="torch"``.
     """
     started = time.perf_counter()
     if not isinstance(net, DBN):

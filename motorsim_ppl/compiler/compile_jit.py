@@ -3,12 +3,20 @@
 The same planned program as the torch kernels (``fused_plan.build_program``) with its numeric plan
 (``jit_plan.build_jit_program``; the Rao-Blackwellised kernel reads the program itself). What the numba kernels do
 not cover -- options (``jit_option_refusal``), methods (``inference/jit.method_refusal``), observed nodes read by
-another node, Params being fitted -- is a ``ModelError`` that says to compile with ``kernels="torch"``.
+another node -- is a ``ModelError`` that says to compile with ``kernels="torch"``.
+
+Params being fitted (``program.gradient``): every run of such a compile is differentiated, and the replay that
+differentiates it (``inference/fused_gradient.py``, ``compiler/fused_replay.py``) reads records -- each frame's
+normals, discrete draws before resampling, block configurations, ancestors -- that the torch kernels make and a numba
+pass, which resamples inside the same call, does not keep. So such a compile runs the torch planned kernels on the
+same plan (``TorchForGradients``, a ``FusedEngine``; ``repr`` says so): the same estimator, the same bits, as
+``kernels="torch"`` at that seed. numba's kernels run compiles whose Params do not require gradients.
 """
 from __future__ import annotations
 
 from ..errors import ModelError
 from ..graph.dbn import DBN
+from ..inference.fused import FusedEngine
 from ..inference.jit import engine_class, method_refusal
 from .compile_checks import refuse_for_fused, resolve_ess_threshold
 from .fused_plan import build_program
@@ -33,19 +41,25 @@ def compile_jit(net: DBN, particles: int, seed: int, method: str, options: dict)
         program = build_program(net, particles, spread, options["dtype"], method=method)
     except ModelError as error:
         raise ModelError(f"kernels='numba': {error}; compile with kernels='torch'") from None
+    ess_threshold = resolve_ess_threshold(options["ess_threshold"], False)
+    if program.gradient:   # the replay reads the torch kernels' records (module docstring)
+        return TorchForGradients(program, particles, ess_threshold, seed, on_collapse=options["on_collapse"])
     fed_back = program.first.fed_back + program.step.fed_back
     if fed_back:
         raise ModelError(f"kernels='numba': node {fed_back[0]!r} is observed and read by another node, which only the "
                          f"torch kernels plan (compiler/fused_observed.py); compile with kernels='torch'")
-    if program.gradient:
-        raise ModelError("kernels='numba' does not differentiate the evidence (Params being fitted): compile with "
-                         "kernels='torch', whose bootstrap, optimal and Rao-Blackwellised filters replay a run with "
-                         "gradients")
     # The Rao-Blackwellised kernel reads the planned program itself (its block, flat CDFs and strides).
     jit = program if method == "rao_blackwell" else build_jit_program(net, program, particles, spread)
-    engine = engine_type(jit, particles, resolve_ess_threshold(options["ess_threshold"], False), seed,
-                         on_collapse=options["on_collapse"])
-    return engine
+    return engine_type(jit, particles, ess_threshold, seed, on_collapse=options["on_collapse"])
+
+
+class TorchForGradients(FusedEngine):
+    """``kernels="numba"`` with Params being fitted: the torch planned kernels on the same plan, since the replay
+    that differentiates every run of this compile reads the records they make (module docstring). Its runs are
+    those of ``kernels="torch"`` at the same seed, bit for bit."""
+
+    kernels = "numba"   # what was asked (``repr``); ``runs`` says what runs
+    runs = "torch kernels: Params being fitted, the differentiated run replays the torch kernels' records"
 
 
 def jit_option_refusal(options: dict) -> str | None:
@@ -64,4 +78,4 @@ def jit_option_refusal(options: dict) -> str | None:
     return None
 
 
-__all__ = ["compile_jit", "jit_option_refusal"]
+__all__ = ["TorchForGradients", "compile_jit", "jit_option_refusal"]
