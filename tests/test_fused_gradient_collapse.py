@@ -27,6 +27,7 @@ from test_fused_gradient_callable import linear_walk_net
 
 import motorsim_ppl as msp
 from motorsim_ppl.inference.fused import FusedEngine
+from motorsim_ppl.inference.smc import SMCEngine
 from motorsim_ppl.learning import Objective, demonstrations
 
 METHODS = {"bootstrap": {"proposal": "bootstrap"}, "optimal": {"proposal": "optimal"},
@@ -44,14 +45,17 @@ def data(model: str, value: float) -> torch.Tensor:
     return batch
 
 
-def differentiated(model: str, observed: torch.Tensor, method: dict, on_collapse: str = "continue"):
-    """``(result, per-stream gradients (B, parameters))`` of a run with the Params attached."""
+def differentiated(model: str, observed: torch.Tensor, method: dict, on_collapse: str = "continue",
+                   build_engine=msp.compile):
+    """``(result, per-stream gradients (B, parameters))`` of a run with the Params attached (``build_engine``:
+    ``msp.compile``, the planned kernels, or ``msp.compile_reference``, the per-node engine)."""
     build, name = MODELS[model]
     objective = Objective(build(), demonstrations(build(), {name: observed[:1]}), "smc")
     theta = {n: t.clone().requires_grad_() for n, t in objective.initial().items()}
-    smc = msp.compile(objective.network(theta), particles=64, seed=0, dtype=torch.float64, on_collapse=on_collapse,
-                      **method)
-    assert isinstance(smc.engine, FusedEngine) and "per-node" not in repr(smc), method
+    smc = build_engine(objective.network(theta), particles=64, seed=0, dtype=torch.float64, on_collapse=on_collapse,
+                       **method)
+    expected = FusedEngine if build_engine is msp.compile else SMCEngine
+    assert isinstance(smc.engine, expected) and ("per-node" in repr(smc)) == (expected is SMCEngine), method
     result = smc.run({name: observed})
     return result, per_stream_gradients(result.log_evidence, list(theta.values()))
 
@@ -86,3 +90,27 @@ def test_without_a_collapse_continue_gives_the_gradients_of_raise(method):
     raised, raised_gradients = differentiated("reaching", observed, METHODS[method], on_collapse="raise")
     assert torch.equal(continued.log_evidence.detach(), raised.log_evidence.detach())
     assert torch.equal(gradients, raised_gradients)
+
+
+@pytest.mark.parametrize("model", MODELS)
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("engine", ["planned", "per-node"])
+def test_both_engines_give_a_collapsed_stream_zero_gradient_and_the_others_those_of_the_frame_missing(engine, method,
+                                                                                                      model):
+    """The per-node engine (``SMC._continued``) as the planned kernels' replay: the collapsed densities out of the
+    graph, so no NaN reaches the shared parameters (it raised inside autograd, ``where(..., out=)``, before; with
+    that alone fixed and the densities that collapsed left in the graph, every gradient is NaN, 6 of 6 entries in
+    each of the 6 per-node cases). Each engine against its own run with the observation missing instead (the same
+    draws)."""
+    build_engine = msp.compile if engine == "planned" else msp.compile_reference
+    result, gradients = differentiated(model, data(model, 1e200), METHODS[method], build_engine=build_engine)
+    missing, missing_gradients = differentiated(model, data(model, math.nan), METHODS[method],
+                                                build_engine=build_engine)
+    stream, others = OUTLIER[0], [0, 2]
+    assert float(result.log_evidence.detach()[stream]) == -math.inf
+    assert not bool(torch.isnan(gradients).any()), gradients
+    assert bool((gradients[stream] == 0).all())
+    torch.testing.assert_close(result.log_evidence.detach()[others], missing.log_evidence.detach()[others], rtol=0,
+                               atol=1e-12)
+    torch.testing.assert_close(gradients[others], missing_gradients[others], rtol=0, atol=1e-12)
+    assert bool((missing_gradients.abs() > 0).all())

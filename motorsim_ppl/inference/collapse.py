@@ -9,8 +9,11 @@ A stream *collapses* at frame ``t`` when every particle's weight is zero after r
   without its observation (the engines run the frame's block again for it) -- and its log-evidence
   becomes ``-inf`` for good (``p(obs_0:T) = 0``); the other streams are untouched.
 
-The planned-kernel engine (``fused.py``) and the per-node engine (``smc.py``) both call these; the replay of a
-differentiated planned run (``fused_gradient.py``) treats a collapsed frame as the run did (``replayed_normalisation``).
+The planned-kernel engine (``fused.py``) and the per-node engine (``smc.py``) both raise ``collapse_error``; the
+planned engine restores the weights in place (``restore_collapsed``), and the replay of a differentiated planned run
+(``fused_gradient.py``) treats a collapsed frame as the run did (``replayed_normalisation``). The per-node engine,
+whose run is its own autograd graph, takes the weights from before the frame with ``torch.where`` and its densities
+from the frame propagated without the collapsed streams' observations (``SMC._continued``), as the replay does.
 
 Shapes: log-weights ``(B, P)`` float64; log-normalisers ``(B,)``, ``(B, 1)`` or ``(B, T)``.
 """

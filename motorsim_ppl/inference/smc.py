@@ -27,7 +27,7 @@ from typing import Any, Protocol, runtime_checkable
 import torch
 
 from . import qmc
-from .collapse import collapse_error, restore_collapsed
+from .collapse import collapse_error
 from .readout import SummaryReadout
 from .resampling import effective_sample_size, get_scheme, inverse_cdf, preserving
 
@@ -231,10 +231,14 @@ class SMCEngine:
         log_increment = torch.where(torch.isnan(log_increment), -math.inf, log_increment)
         log_weights, log_normaliser = normalise(state.log_weights + log_increment)
         collapsed = ~torch.isfinite(log_normaliser)
-        log_evidence = state.log_evidence + log_normaliser
         if bool(collapsed.any()):
-            log_weights, log_evidence = self._collapse(state, collapsed, log_weights, log_evidence)
+            if self.on_collapse == "raise":
+                raise collapse_error(state.t, int(collapsed.nonzero()[0]))
             propagation = self._as_missing(state, frame, collapsed, propagation, generator, before)
+            log_weights, log_normaliser = self._continued(state, collapsed, propagation)
+        log_evidence = state.log_evidence + log_normaliser
+        # A stream at -inf is -inf near these parameters too: its gradient is zero (``collapse.replayed_total``).
+        log_evidence = log_evidence.masked_fill(torch.isneginf(log_evidence.detach()), -math.inf)
         particles = propagation.particles
         info = {"collapsed": collapsed, "log_increment": torch.where(collapsed, 0.0, log_normaliser)}
         if self.novelty is not None:
@@ -303,21 +307,26 @@ class SMCEngine:
             return self.initial_log_weight
         return -math.log(self.num_particles)
 
-    def _collapse(self, state, collapsed, log_weights, log_evidence):
-        """``collapse.py``: raise naming the frame, or keep the previous weights with ``-inf`` evidence."""
-        if self.on_collapse == "raise":
-            raise collapse_error(state.t, int(collapsed.nonzero()[0]))
-        log_normaliser = torch.where(collapsed, -math.inf, 0.0).double()
-        restore_collapsed(log_weights, state.log_weights, log_normaliser)
-        log_evidence = torch.where(collapsed, torch.full_like(log_evidence, -math.inf), log_evidence)
-        return log_weights, log_evidence
+    def _continued(self, state, collapsed, propagation):
+        """``on_collapse="continue"``: the frame's weights and normaliser from ``propagation``, the frame without the
+        ``collapsed`` streams' observations (``_as_missing``). Those streams keep their weights from before the
+        frame and a ``-inf`` normaliser (``collapse.py``). The densities that collapsed stay out of the autograd
+        graph: their backward is NaN (``0 * inf``, or ``-inf - -inf`` in the normalised weights) and a NaN reaches
+        every stream's gradient through the batched operations; so the other streams' gradients are those of the
+        run with the frame missing, and the collapsed stream's zero (``collapse.replayed_normalisation``)."""
+        rows = collapsed.unsqueeze(-1)
+        increment = propagation.log_increment.double()
+        increment = torch.where(rows | torch.isnan(increment), torch.zeros((), dtype=torch.float64), increment)
+        log_weights, log_normaliser = normalise(state.log_weights + increment)
+        return torch.where(rows, state.log_weights, log_weights), log_normaliser.masked_fill(collapsed, -math.inf)
 
     def _as_missing(self, state, frame, collapsed, propagation, generator, before) -> Propagation:
         """``on_collapse="continue"``: the frame counts as missing for the ``collapsed`` streams ``(B,)``, their
         particles too (a Gaussian block's means and covariance, the posterior the optimal proposal draws from,
         else the observation stays in them): the frame propagated again from the same random numbers without
         their observations (the generator left as the missing frame leaves it: a missing observed node may be
-        drawn); the other streams keep their particles."""
+        drawn). The other streams' particles and densities are the same numbers as in ``propagation``; they are
+        taken from the propagation again too, so that nothing of the collapsed densities is in their graph."""
         generator.set_state(before)
         checked = self.program.checked_frame(frame, state.streams)
         masked = {}
@@ -327,9 +336,7 @@ class SMCEngine:
             masked[name] = (torch.where(keep.reshape(*keep.shape, *([1] * (value.dim() - keep.dim()))), value,
                                         torch.zeros((), dtype=value.dtype)), keep)
         missing = self.program.propagate(state, type(checked)(masked), generator)
-        particles = propagation.particles.where(collapsed, missing.particles)
-        particles.pending = missing.particles.pending   # (the optimal proposal's missing observed nodes: drawn)
-        return Propagation(particles, propagation.log_increment, propagation.observed_any & ~collapsed)
+        return Propagation(missing.particles, missing.log_increment, propagation.observed_any & ~collapsed)
 
     def run(self, observations: dict, progress: bool = False):
         """Filter a whole sequence; returns a ``FilterResult`` (``B = 1`` squeezed)."""
