@@ -11,7 +11,7 @@ import torch
 import motorsim_ppl as msp
 from motorsim_ppl import cpd
 from motorsim_ppl.compiler.exact_bank import KalmanBank
-from motorsim_ppl.compiler.program_bank import ProgramBank, needs_program_bank
+from motorsim_ppl.compiler.program_bank import ProgramBank
 
 TOL = 1e-10   # two exact filters in float64: they agree to ~1e-15 (round-off); 1e-10 leaves margin
 
@@ -58,7 +58,6 @@ def assert_same(one, other, nodes=("g",), real=("x",)):
 
 def test_msp_exact_runs_the_batched_bank_for_a_discrete_input():
     net = regime_net()
-    assert not needs_program_bank(net)
     assert isinstance(msp.exact(net), KalmanBank)
 
 
@@ -101,7 +100,7 @@ def test_an_input_read_at_a_lag_runs_the_batched_bank(backend):
     (``BankPlan.lagged_inputs``). Measured: log-evidence within 2.8e-14 of ``ProgramBank``, marginals 4.0e-15,
     moments 4.8e-15. Power: the maps picked by ``k_t`` instead are 25 nats off."""
     net, obs = regime_net(lagged=True), regime_data()
-    assert not needs_program_bank(net) and isinstance(msp.exact(net), KalmanBank)
+    assert isinstance(msp.exact(net), KalmanBank)
     bank = KalmanBank(net, backend=backend)
     reference = ProgramBank(net).run(obs)
     result = bank.run(obs)
@@ -156,7 +155,7 @@ def test_an_input_read_at_both_lags_runs_the_batched_bank(backend, one_cpd):
     within 1.1e-13 of ``ProgramBank``, marginals 6.6e-15, moments 6.6e-15. Power: the pair read as
     ``(k_t, k_t)`` is 31 nats off (``w``), 60 nats (one CPD)."""
     net, obs = both_lags_net(one_cpd), both_lags_data(one_cpd)
-    assert not needs_program_bank(net) and isinstance(msp.exact(net), KalmanBank)
+    assert isinstance(msp.exact(net), KalmanBank)
     bank = KalmanBank(net, backend=backend)
     reference = ProgramBank(net).run(obs)
     result = bank.run(obs)
@@ -173,15 +172,95 @@ def test_an_input_read_at_both_lags_runs_the_batched_bank(backend, one_cpd):
     assert float((unshifted.run(obs).log_evidence - reference.log_evidence).abs().max()) > 1.0
 
 
-def test_a_discrete_latent_reader_keeps_the_program_bank():
-    latent_reader = msp.DBN("latent-reader")     # a discrete latent's init reads the input
-    latent_reader.node("k", msp.Discrete(2), input=True)
-    latent_reader.node("g", msp.Discrete(2), init=cpd.Table([[0.9, 0.1], [0.2, 0.8]], given=["k"]))
-    latent_reader.node("x", msp.Real(1), init=cpd.LinearGaussian([], bias=np.zeros(1), scale=1.0),
-                       cpd=cpd.LinearGaussian([np.eye(1)], bias=np.array([[0.1], [-0.1]]), scale=0.3,
-                                              given=["x[t-1]", "g"]))
-    latent_reader.node("z", msp.Real(1), cpd=cpd.Gaussian(0.2, given=["x"]), observed=True)
-    assert needs_program_bank(latent_reader)
+def latent_reader_net(prior=None):
+    """A static goal ``g`` (3) whose prior reads the input ``k_0`` (``k = 1`` rules ``g = 0`` out), a static ``h``
+    (2) given ``g`` and ``k_0``, and ``x`` whose maps read ``g``, ``h`` and ``k_t``: the configurations' prior
+    differs stream by stream. ``prior``: ``g``'s table (a ``Param`` for gradients)."""
+    rng = np.random.default_rng(8)
+    table = np.array([[0.5, 0.3, 0.2], [0.0, 0.4, 0.6], [0.7, 0.2, 0.1]]) if prior is None else prior
+    net = msp.DBN("latent-reader")
+    net.node("k", msp.Discrete(3), input=True)
+    net.node("g", msp.Discrete(3), init=cpd.Table(table, given=["k"]))
+    net.node("h", msp.Discrete(2), init=cpd.Table(rng.dirichlet(np.ones(2), size=(3, 3)), given=["g", "k"]))
+    net.node("x", msp.Real(2), init=cpd.LinearGaussian([], bias=rng.normal(size=(3, 2)), scale=1.0, given=["g"]),
+             cpd=cpd.LinearGaussian([np.array([[0.9, 0.1], [-0.1, 0.8]])], bias=rng.normal(size=(3, 2, 3, 2)),
+                                    scale=0.4, given=["x[t-1]", "g", "h", "k"]))
+    net.node("z", msp.Real(2), cpd=cpd.Gaussian(0.4, given=["x"]), observed=True)
+    return net
+
+
+def latent_reader_data():
+    obs = regime_data()
+    obs.pop("u")
+    obs["k"][0, 0], obs["k"][1, 0] = 1, 0                  # a stream whose k_0 rules g = 0 out, one where it does not
+    return obs
+
+
+@pytest.mark.parametrize("backend", ["numpy", "torch"])
+def test_a_discrete_latent_reading_an_input_runs_the_batched_bank(backend):
+    """``g_0`` given ``k_0``: the prior is planned per input value (``BankPlan.prior_inputs``, ``log_prior``
+    ``(V_0, K)``) and each stream weighs the configurations by its own row. ``ProgramBank`` enumerates the same
+    configurations (``slice0_configurations(inputs=True)``) and weighs them in the per-node engine. Measured:
+    log-evidence within 8.5e-14 of it, marginals 5.1e-15, moments 3.8e-15. Power: every stream weighed by the
+    prior at ``k = 0`` is 3.0 nats off; the prior read at the last frame's input instead of frame 0's, 67 nats."""
+    net, obs = latent_reader_net(), latent_reader_data()
+    assert isinstance(msp.exact(net), KalmanBank)
+    bank = KalmanBank(net, backend=backend)
+    reference = ProgramBank(net).run(obs)
+    result = bank.run(obs)
+    assert_same(result, reference, nodes=("g", "h"))
+    assert float(result.marginal("g")[0, :, 0].abs().max()) == 0.0          # ruled out by stream 0's k_0 = 1
+    state = bank.init()
+    for t in range(obs["z"].shape[1]):
+        state = bank.step(state, {n: v[:, t] for n, v in obs.items()})
+        torch.testing.assert_close(state.mean("x"), result.mean("x")[:, t], rtol=0, atol=1e-12)
+        torch.testing.assert_close(state.marginal("h"), result.marginal("h")[:, t], rtol=0, atol=1e-12)
+    torch.testing.assert_close(state.log_evidence, result.log_evidence, rtol=0, atol=1e-10)
+    # log p(z | g = v) under each stream's prior: ruled-out values read -inf; mixed by p(g | k_0) it is the evidence.
+    by_value = result.log_evidence_by_value["g"][:, -1]                      # (B, 3)
+    assert float(by_value[0, 0]) == -np.inf and bool(torch.isfinite(by_value[1:]).all())
+    prior_g = torch.log(torch.tensor([[0.5, 0.3, 0.2], [0.0, 0.4, 0.6], [0.7, 0.2, 0.1]], dtype=torch.float64))
+    mixed = torch.logsumexp(prior_g[obs["k"][:, 0]] + by_value, -1)
+    torch.testing.assert_close(mixed, result.log_evidence, rtol=0, atol=TOL)
+    smoothed = bank.smooth(obs)
+    torch.testing.assert_close(smoothed.log_evidence, result.log_evidence, rtol=0, atol=TOL)
+    torch.testing.assert_close(smoothed.marginal("g")[:, -1], result.marginal("g")[:, -1], rtol=0, atol=TOL)
+    broken = KalmanBank(latent_reader_net(), backend=backend)
+    broken.plan.prior_index = lambda values: np.zeros(len(next(iter(values.values()))), dtype=np.int64)
+    assert float((broken.run(obs).log_evidence - reference.log_evidence).abs().max()) > 1.0
+
+
+@pytest.mark.parametrize("zero", [False, True])
+def test_gradients_through_an_input_read_prior(zero):
+    """``g``'s table given ``k`` learnable (its softmax logits): the torch bank's gradient of the evidence is the
+    particles'. With a zero entry (``k = 1`` rules ``g = 0`` out) the bank's gradient stays finite, since the prior is
+    evaluated at the pairs it allows (``BankPlan._prior_given_inputs``); ``ProgramBank``'s row ``k = 1`` is NaN
+    there (``log 0`` in the per-node engine's weight), so that row is held to central finite differences instead."""
+    obs = latent_reader_data()
+    probs = np.array([[0.5, 0.3, 0.2], [0.0 if zero else 0.1, 0.4, 0.5 if zero else 0.5], [0.7, 0.2, 0.1]])
+    probs[1] /= probs[1].sum()
+
+    def evidence(make, logits):
+        table = msp.Param(probs).as_simplex().with_unconstrained(logits)
+        return make(latent_reader_net(table)).run(obs).log_evidence.sum()
+
+    grads = []
+    for make in (msp.exact, ProgramBank):
+        logits = torch.log(torch.tensor(probs)).requires_grad_()
+        evidence(make, logits).backward()
+        grads.append(logits.grad)
+    assert bool(torch.isfinite(grads[0]).all()) and float(grads[0].abs().max()) > 0.1
+    rows = [0, 2] if zero else [0, 1, 2]
+    torch.testing.assert_close(grads[0][rows], grads[1][rows], rtol=0, atol=1e-10)
+    if zero:
+        assert float(grads[0][1, 0]) == 0.0
+        for j in (1, 2):
+            moved = []
+            for h in (1e-5, -1e-5):
+                logits = torch.log(torch.tensor(probs))
+                logits[1, j] += h
+                moved.append(float(evidence(msp.exact, logits)))
+            assert abs((moved[0] - moved[1]) / 2e-5 - float(grads[0][1, j])) < 1e-6
 
 
 def clocked(frames: int, by_input: bool):
@@ -276,7 +355,7 @@ def test_an_observed_discrete_reader_of_the_input_runs_the_batched_bank(backend,
     marginals 8.9e-15, means of x 2.4e-15, covariances 2.2e-16. Power: the cue weighed at k = 0 in every stream is
     11.2 nats off; the lagged cue read a frame late, 79 nats."""
     net, obs = cued_regime_net(maps, cue_lag), cued_data()
-    assert not needs_program_bank(net) and isinstance(msp.exact(net), KalmanBank)
+    assert isinstance(msp.exact(net), KalmanBank)
     batched = KalmanBank(net, backend=backend)
     reference = ProgramBank(net).run(obs)
     result = batched.run(obs)

@@ -19,6 +19,7 @@ every joint value a trajectory visits (``modes``).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -132,7 +133,8 @@ def _solve_block(M, C, c, G, weights_in):
 class BankPlan:
     """Everything ``msp.exact``'s Kalman bank needs, planned once from ``net``.
 
-    Attributes: ``configurations`` ``{name: (K,)}`` slice-0 values, ``log_prior`` ``(K,)``,
+    Attributes: ``configurations`` ``{name: (K,)}`` slice-0 values, ``log_prior`` ``(K,)`` (``(V_0, K)`` with
+    ``prior_inputs``),
     ``latent_layout`` (node -> slice of the state ``s``), ``observed_layout`` (node -> slice of
     the observed components), ``first_nodes`` (real latents present in slice 0),
     ``deterministic`` (discrete latents that change deterministically).
@@ -156,7 +158,7 @@ class BankPlan:
         read = {ref.name for n in real for cpd in (net.nodes[n].slice0_cpd(), net.nodes[n].step_cpd())
                 if cpd is not None for ref in cpd.parents}
         self.read_by_real = [n for n in self.discrete if n in read]
-        configs = slice0_configurations(net, positive_only=not switching)
+        configs = slice0_configurations(net, positive_only=not switching, inputs=not switching)
         uncovered = sorted(set(self.discrete) - set(configs))
         if uncovered:
             raise ModelError(f"node {uncovered[0]!r} has no slice-0 value or depends on an observed node in "
@@ -188,6 +190,12 @@ class BankPlan:
         read_by_observed = {ref.name for n in self.observed_discrete for cpd in (net.nodes[n].slice0_cpd(),
                             net.nodes[n].step_cpd()) if cpd is not None for ref in cpd.parents}
         self.observed_reads = [n for n in inputs if isinstance(spaces[n], Discrete) and n in read_by_observed]
+        # Discrete inputs a slice-0 discrete latent reads (a goal's prior given the scene, ``g_0`` given ``k_0``):
+        # the prior is planned per joint value of theirs, ``log_prior`` ``(V_0, K)``, and each stream weighs the
+        # configurations by its own row (``prior_index``, its frame-0 value).
+        read_by_latent = {ref.name for n in self.discrete for ref in net.nodes[n].slice0_cpd().parents}
+        self.prior_inputs = [n for n in inputs if isinstance(spaces[n], Discrete) and n in read_by_latent]
+        self.prior_cards = [spaces[n].card for n in self.prior_inputs]
         programs = plan_slices(net, "rao_blackwell", dtype=dtype)
         self.first_plan, self.step_plan = programs.first, programs.step_plan
         self._layouts(spaces)
@@ -235,7 +243,11 @@ class BankPlan:
         return out
 
     def prior(self, structure) -> torch.Tensor:
-        """``log p(k)`` ``(K,)`` of each configuration under the slice-0 CPDs (recomputed for gradients)."""
+        """``log p(k)`` ``(K,)`` of each configuration under the slice-0 CPDs (recomputed for gradients); with
+        ``prior_inputs``, ``log p(k | v)`` ``(V_0, K)``, a row per joint value ``v`` of those inputs (``-inf``
+        where that value rules the configuration out)."""
+        if self.prior_inputs:
+            return self._prior_given_inputs(structure)
         values = self.configurations
         log_prior = torch.zeros(self.num_configs, dtype=self.dtype, device=self.device)
         for name in structure.slice0:
@@ -244,6 +256,34 @@ class BankPlan:
                 log_prior = log_prior + cpd.log_prob(values[name], [values[r.name] for r in cpd.parents]).to(
                     self.dtype)
         return log_prior
+
+    def _prior_given_inputs(self, structure) -> torch.Tensor:
+        """``log p(k | v)`` ``(V_0, K)``. The CPDs are evaluated at the positive (value, configuration) pairs only
+        (found in a first pass without gradients): at a pair a zero entry rules out, ``log 0``'s gradient would be
+        ``0 * inf = NaN`` although its weight is 0."""
+        joint = torch.arange(int(np.prod(self.prior_cards)), device=self.device)
+        grid = dict(zip(self.prior_inputs, torch.unravel_index(joint, tuple(self.prior_cards))))
+        shape = (len(joint), self.num_configs)
+        pairs = {n: v.unsqueeze(-1).expand(shape) for n, v in grid.items()}               # (V_0, K) each
+        pairs.update({n: v.unsqueeze(0).expand(shape) for n, v in self.configurations.items()})
+        names = [n for n in structure.slice0 if n in self.configurations]
+        cpds = {n: self.net.nodes[n].slice0_cpd().cast(self.dtype, self.device) for n in names}
+
+        def total(at):
+            out = 0.0
+            for name, cpd in cpds.items():
+                out = out + cpd.log_prob(at[name], [at[r.name] for r in cpd.parents]).to(self.dtype)
+            return out
+
+        with torch.no_grad():
+            positive = torch.isfinite(total(pairs))
+        log_prior = torch.full(shape, -math.inf, dtype=self.dtype, device=self.device)
+        return log_prior.index_put(positive.nonzero(as_tuple=True), total({n: v[positive] for n, v in pairs.items()}))
+
+    def prior_index(self, values: dict) -> np.ndarray:
+        """Each stream's row ``v`` ``(B,)`` of ``log_prior`` from ``{input: (B, C)}`` values (frame 0 first)."""
+        parts = [np.asarray(values[n])[:, 0].astype(np.int64) for n in self.prior_inputs]
+        return np.ravel_multi_index(parts, tuple(self.prior_cards))
 
     # -- maps -----------------------------------------------------------------------
     def with_input_values(self, modes: dict, num_modes: int) -> tuple[dict, int]:

@@ -184,10 +184,6 @@ def exact(net: DBN, dtype=torch.float64, approximate: bool = False, on_collapse:
                 f"no exact engine for DBN {net.name!r}: {why}; use "
                 f"msp.exact(net, approximate=True) for the IMM filter (IMMApproximate, approximate) or "
                 f"msp.compile for SMC")
-    from .program_bank import ProgramBank, needs_program_bank
-
-    if needs_program_bank(net):   # a discrete input read by a discrete latent: the slice-program bank
-        return ProgramBank(net, dtype=dtype)
     return KalmanBank(net, dtype=dtype, device=device, on_collapse=on_collapse)
 
 

@@ -330,8 +330,17 @@ class KalmanBank:
         discrete = {n: (values[n], present[n]) for n in self.plan.observed_discrete}
         inputs = {n: (values[n].cpu().double().numpy() if self.backend == "numpy" else
                       values[n].to(device=self.device, dtype=self.dtype)) for n in self.plan.inputs}
-        inputs.update({n: values[n].cpu().numpy() for n in self.plan.discrete_inputs + self.plan.observed_reads})
+        inputs.update({n: values[n].cpu().numpy() for n in self.plan.discrete_inputs + self.plan.observed_reads +
+                       self.plan.prior_inputs})
         return z, mask, discrete, inputs, streams, squeeze, frames
+
+    def _log_prior(self, inputs: dict):
+        """``log p(k)`` ``(K,)``, or each stream's ``(B, K)`` where a slice-0 discrete latent reads an input
+        (``BankPlan.prior_inputs``: its row picked by the stream's frame-0 value)."""
+        log_prior = self.as_backend(self.plan.log_prior)
+        if not self.plan.prior_inputs:
+            return log_prior
+        return log_prior[self._index(self.plan.prior_index(inputs))]
 
     def _discrete_log_likelihood(self, discrete: dict, values: dict, frames: int, first: bool = True,
                                  inputs: dict | None = None, previous: dict | None = None):
@@ -366,7 +375,8 @@ class KalmanBank:
 
     # -- filtering ------------------------------------------------------------------
     def _prepare(self, observations: dict):
-        """``(model, values, z, patterns, stream_class, extra log-likelihood or None, squeeze)`` of a run."""
+        """``(model, values, z, patterns, stream_class, extra log-likelihood or None, squeeze, log prior)`` of a
+        run."""
         z, mask, discrete, inputs, streams, squeeze, frames = self.observation_arrays(observations)
         model, values = self.model(frames)
         chosen = self.plan.input_index(inputs)                        # (B, T) joint discrete input, or None
@@ -377,7 +387,7 @@ class KalmanBank:
         if extra_offset is not None:
             model = with_offset(model, model.offset + extra_offset)
         extra = self._discrete_log_likelihood(discrete, values, frames, inputs=inputs)
-        return model, values, z, patterns, stream_class, extra, squeeze
+        return model, values, z, patterns, stream_class, extra, squeeze, self._log_prior(inputs)
 
     def _cumulate(self, log_likelihood, running):
         """``log p(k, obs_0:t)`` ``(C, B, K)``: added frame by frame to ``running``, as ``step`` does (same bits)."""
@@ -391,11 +401,15 @@ class KalmanBank:
 
     def filter(self, observations: dict):
         """The raw bank with every frame's means: ``(BankFiltered, log_joint (T, B, K), values, model, squeeze)``."""
-        model, values, z, patterns, stream_class, extra, squeeze = self._prepare(observations)
+        return self._filtered(observations)[:5]
+
+    def _filtered(self, observations: dict):
+        """``filter``'s tuple and the run's log prior (``(K,)``, or ``(B, K)`` with ``BankPlan.prior_inputs``)."""
+        model, values, z, patterns, stream_class, extra, squeeze, log_prior = self._prepare(observations)
         filtered = bank_filter(model, z, patterns, stream_class, backend=self.backend)
         log_likelihood = filtered.log_likelihood if extra is None else filtered.log_likelihood + extra
-        log_joint = self._cumulate(log_likelihood, self.as_backend(self.plan.log_prior))
-        return filtered, log_joint, values, model, squeeze
+        log_joint = self._cumulate(log_likelihood, log_prior)
+        return filtered, log_joint, values, model, squeeze, log_prior
 
     def run(self, observations: dict, progress: bool = False) -> FilterResult:
         """Filtering marginals ``p(n_t | obs_0:t)``, moments and the exact log-evidence.
@@ -403,10 +417,10 @@ class KalmanBank:
         Shapes: ``observations[name]`` ``(T, D)`` or ``(B, T, D)`` (``NaN`` components missing);
         the result as ``FilterResult``. Runs a block of frames at a time (``bank_blocks``).
         """
-        model, values, z, patterns, stream_class, extra, squeeze = self._prepare(observations)
+        model, values, z, patterns, stream_class, extra, squeeze, log_prior = self._prepare(observations)
         gains = bank_gains(model, patterns, self.ops)
         readouts = Readouts(self, stream_class, model.class_of, values)
-        running, joints, cumulatives = self.as_backend(self.plan.log_prior), [], []
+        running, joints, cumulatives = log_prior, [], []
         for block in bank_blocks(model, gains, z, patterns, stream_class, self.ops):
             log_likelihood = block.log_likelihood
             if extra is not None:
@@ -420,19 +434,19 @@ class KalmanBank:
         cat = np.concatenate if self.backend == "numpy" else torch.cat
         log_joint = joints[0] if len(joints) == 1 else cat(joints)
         cumulative = cumulatives[0] if len(cumulatives) == 1 else cat(cumulatives)
-        return package(self, readouts, log_joint, cumulative, squeeze, self.method)
+        return package(self, readouts, log_joint, cumulative, squeeze, self.method, log_prior)
 
     def smooth(self, observations: dict) -> FilterResult:
         """Smoothing marginals ``p(n_t | obs_0:T-1)`` and moments (RTS per configuration, mixed by the final
         posterior ``p(k | obs_0:T-1)``, the same at every frame); the same log-evidence as ``run``."""
-        filtered, log_joint, values, model, squeeze = self.filter(observations)
+        filtered, log_joint, values, model, squeeze, log_prior = self._filtered(observations)
         weights, cumulative = normalise(self, log_joint)
         final = weights[-1:]
         final = np.broadcast_to(final, weights.shape) if self.backend == "numpy" else final.expand_as(weights)
         mean, cov = rts(self, filtered, model)
         readouts = Readouts(self, filtered.stream_class, model.class_of, values)
         readouts.add(0, weights.shape[0], final, mean, cov)
-        return package(self, readouts, log_joint, cumulative, squeeze, f"{self.method}_smoothed")
+        return package(self, readouts, log_joint, cumulative, squeeze, f"{self.method}_smoothed", log_prior)
 
     # -- online ---------------------------------------------------------------------
     def init(self, streams: int | None = None, seed: int | None = None) -> BankState:
@@ -477,7 +491,7 @@ class KalmanBank:
                       checked[n][0].reshape(streams, 1, -1).to(device=self.device, dtype=self.dtype))
                   for n in self.plan.inputs}
         inputs.update({n: checked[n][0].reshape(streams, 1).cpu().numpy()
-                       for n in self.plan.discrete_inputs + self.plan.observed_reads})
+                       for n in self.plan.discrete_inputs + self.plan.observed_reads + self.plan.prior_inputs})
         chosen = self.plan.input_index(inputs, previous=None if t == 0 else state.previous_inputs)
         classes = np.arange(streams)
         if chosen is not None:                       # each stream its own class: its inputs pick its maps
@@ -501,7 +515,7 @@ class KalmanBank:
                                               previous=state.previous_inputs)
         if extra is not None:
             log_likelihood = log_likelihood + extra[0]
-        before = self.as_backend(self.plan.log_prior) if state.log_joint is None else state.log_joint
+        before = self._log_prior(inputs) if state.log_joint is None else state.log_joint
         log_joint = before + log_likelihood
         weights, cumulative = normalise(self, log_joint[None])
         readouts = Readouts(self, classes, model.class_of, values)

@@ -77,37 +77,43 @@ def rao_blackwell_reason(net: DBN, structure) -> str | None:
     return None
 
 
-def slice0_configurations(net: DBN, limit: int = 1_000_000, positive_only: bool = True):
+def slice0_configurations(net: DBN, limit: int = 1_000_000, positive_only: bool = True, inputs: bool = False):
     """Joint values of the slice-0 discrete latents that have positive prior probability.
 
     Covers the discrete latents whose slice-0 parents are themselves covered (a
     discrete node below a real or observed node is sampled as usual). Returns
     ``{name: (K,) long}`` (empty when nothing is covered or the grid exceeds ``limit``);
     ``positive_only=False`` keeps the whole grid (modes a switching model can reach later).
+    ``inputs=True`` (the exact banks): a discrete input parent counts as covered, and a row is kept when its
+    prior is positive for some value of the inputs (each stream weighs it at its own, ``BankPlan.prior``).
     """
     structure = net.validate()
+    discrete_inputs = [n for n in structure.inputs if isinstance(net.nodes[n].space, Discrete)] if inputs else []
     covered: list[str] = []
     for name in structure.slice0:
         node = net.nodes[name]
         if node.observed or node.input or not isinstance(node.space, Discrete):
             continue
-        if all(ref.name in covered for ref in node.slice0_cpd().parents):
+        if all(ref.name in covered or ref.name in discrete_inputs for ref in node.slice0_cpd().parents):
             covered.append(name)
     cards = [net.nodes[n].space.card for n in covered]
     if not covered:
         return {}
     if not positive_only:
         return _grid(covered, cards) if math.prod(cards) <= limit else {}
-    return _positive_grid(net, covered, limit)
+    return _positive_grid(net, covered, limit, discrete_inputs)
 
 
-def _positive_grid(net: DBN, covered: list, limit: int) -> dict:
+def _positive_grid(net: DBN, covered: list, limit: int, inputs: list = ()) -> dict:
     """The positive-prior rows of the grid over ``covered`` (row-major, first name slowest), built node by node.
 
     Each node is crossed with the rows kept so far and its zero-probability values dropped at once, so
     deterministic nodes (a clock, a switch-time counter: one-hot priors) add no factor to the work: the full
     product would be the cards' product, often past ``limit``, although few rows have positive prior.
+    A node reading discrete ``inputs`` keeps a row positive under some joint value of theirs.
     """
+    cards = [net.nodes[n].space.card for n in inputs]
+    input_grid = {n: v.unsqueeze(-1) for n, v in _grid(inputs, cards).items()}      # (V, 1) each
     values: dict = {}
     rows = 1
     for name in covered:
@@ -117,7 +123,10 @@ def _positive_grid(net: DBN, covered: list, limit: int) -> dict:
         values = {n: v.repeat_interleave(card) for n, v in values.items()}
         values[name] = torch.arange(card).repeat(rows)
         cpd = net.nodes[name].slice0_cpd()
-        keep = torch.isfinite(cpd.log_prob(values[name], [values[r.name] for r in cpd.parents]).double())
+        parents = [input_grid[r.name] if r.name in input_grid else values[r.name] for r in cpd.parents]
+        keep = torch.isfinite(cpd.log_prob(values[name], parents).double())         # (R,) or (V, R)
+        if keep.dim() > 1:
+            keep = keep.any(0)
         values = {n: v[keep] for n, v in values.items()}
         rows = int(keep.sum())
         if rows > limit:
@@ -157,13 +166,14 @@ def _grid(names, cards) -> dict:
     return values
 
 
-def stratified_allocation(net: DBN, num_particles: int, positive_only: bool = True) -> Allocation | None:
+def stratified_allocation(net: DBN, num_particles: int, positive_only: bool = True,
+                          inputs: bool = False) -> Allocation | None:
     """Spread ``num_particles`` over the positive-prior joint values of the slice-0 discrete latents.
 
     Returns ``None`` when there is nothing to allocate or more configurations than
     particles (then some hypotheses would get none and sampling is as good).
     """
-    configs = slice0_configurations(net, positive_only=positive_only)
+    configs = slice0_configurations(net, positive_only=positive_only, inputs=inputs)
     if not configs:
         return None
     num_configs = next(iter(configs.values())).shape[0]

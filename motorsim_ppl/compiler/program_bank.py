@@ -1,10 +1,9 @@
 """The Kalman bank on slice programs: the Rao-Blackwellised program run once per configuration.
 
-``msp.exact`` runs the batched bank (``exact_bank.py``) wherever it applies, discrete *input*
-nodes that pick the linear-Gaussian maps frame by frame (``F[k_t]``) included; this bank covers
-the corner that one does not plan (``needs_program_bank``: a discrete input read by a discrete
-latent). It is the independent implementation the
-batched bank is tested against (``SwitchTimeBank(..., kalman_bank=False)``,
+``msp.exact`` runs the batched bank (``exact_bank.py``) for every model this bank covers, discrete
+*input* nodes included (the maps picked frame by frame, ``F[k_t]``, ``F[k_t, k_{t-1}]``; an observed
+discrete node's table or a discrete latent's prior read at each stream's value). This bank is the
+independent implementation the batched bank is tested against (``SwitchTimeBank(..., kalman_bank=False)``,
 ``tests/test_bank_discrete_inputs.py``). Every
 joint configuration ``k`` of the static discrete latents runs one Kalman filter in the
 square-root kernels of ``inference/gaussian.py`` with prior weight ``p(k)``, never
@@ -35,7 +34,9 @@ class ProgramBank:
         if missing:
             raise ModelError(f"node {missing[0]!r} has no slice-0 value; the Kalman bank needs every discrete "
                              f"latent in slice 0")
-        configs = slice0_configurations(net)      # positive-prior configurations only, node by node
+        # Positive-prior configurations only, node by node; a prior that reads a discrete input keeps those
+        # positive under some value of it (the per-node engine weighs each stream's at its own).
+        configs = slice0_configurations(net, inputs=True)
         num_configs = next(iter(configs.values())).shape[0] if configs else 1
         if num_configs > 200_000:
             raise ModelError(f"the Kalman bank would need {num_configs:,} filters (more than 200,000; discrete "
@@ -44,7 +45,8 @@ class ProgramBank:
         if uncovered:
             raise ModelError(f"node {uncovered[0]!r} depends on an observed node in slice 0, so the Kalman bank "
                              f"cannot enumerate it; use SMC")
-        program = plan_slices(net, "rao_blackwell", dtype=dtype, allocation=stratified_allocation(net, num_configs))
+        allocation = stratified_allocation(net, num_configs, inputs=True)
+        program = plan_slices(net, "rao_blackwell", dtype=dtype, allocation=allocation)
         self.net, self.num_configs = net, num_configs
         # One particle per configuration, never resampled: the weights are exact.
         self.engine = SMCEngine(program, num_configs, ess_threshold=0.0, on_collapse="continue")
@@ -54,18 +56,3 @@ class ProgramBank:
         result.method = self.method
         return result
 
-
-def needs_program_bank(net: DBN) -> bool:
-    """True when a discrete input does what the batched bank does not plan: a discrete latent reads it (its
-    init). Real nodes reading it are planned (``bank_plan.BankPlan``: the maps per input value, picked by ``k_t``,
-    ``k_{t-1}`` or the pair of both, ``BankPlan.both_lags``), and so is an
-    observed discrete node reading it at either lag (its table at each stream's value,
-    ``exact_bank._discrete_log_likelihood``)."""
-    structure = net.validate()
-    chosen = {n for n in structure.inputs if isinstance(net.nodes[n].space, Discrete)}
-    for node in net.nodes.values():
-        for cpd in (node.slice0_cpd(), node.step_cpd()):
-            for ref in (cpd.parents if cpd is not None else ()):
-                if ref.name in chosen and isinstance(node.space, Discrete) and not node.observed:
-                    return True
-    return False

@@ -139,27 +139,41 @@ class EvidenceByValue(LazyTable):
     best one still gets its finite evidence).
     """
 
-    def __init__(self, bank, log_joint):
+    def __init__(self, bank, log_joint, log_prior=None):
         super().__init__()
-        self.bank, self.log_joint = bank, log_joint
+        self.bank, self.log_joint, self.log_prior = bank, log_joint, log_prior
         self.names = tuple(n for n in bank.plan.discrete if n not in bank.plan.deterministic)
 
     def _compute(self, name):
         bank, log_joint = self.bank, self.log_joint
-        log_prior = bank.as_backend(bank.plan.log_prior)
+        # (K,), or each stream's (B, K) where the prior reads an input (``BankPlan.prior_inputs``)
+        log_prior = bank.as_backend(bank.plan.log_prior) if self.log_prior is None else self.log_prior
         groups, index = bank.value_groups(name)
-        if index is not None:                         # one configuration per value: a permutation
-            value = log_joint[..., index] - log_prior[index]
-        else:
-            columns = []
-            for group in groups:
-                if len(group) == 0:
-                    columns.append(log_joint[..., 0] * 0 - math.inf)
-                    continue
-                columns.append(logsumexp(log_joint[..., group], -1, bank.ops) - logsumexp(log_prior[group], 0,
-                                                                                          bank.ops))
-            value = bank.ops.stack(columns, -1)
+        # (-inf - -inf where a stream's prior rules a value out: NaN, replaced by -inf below)
+        with np.errstate(invalid="ignore"):
+            if index is not None:                         # one configuration per value: a permutation
+                prior = log_prior[..., index]
+                value = log_joint[..., index] - prior
+            else:
+                columns, priors = [], []
+                for group in groups:
+                    if len(group) == 0:
+                        columns.append(log_joint[..., 0] * 0 - math.inf)
+                        priors.append(log_prior[..., 0] * 0 - math.inf)
+                        continue
+                    priors.append(logsumexp(log_prior[..., group], -1, bank.ops))
+                    columns.append(logsumexp(log_joint[..., group], -1, bank.ops) - priors[-1])
+                value, prior = bank.ops.stack(columns, -1), bank.ops.stack(priors, -1)
+        if log_prior.ndim > 1:                        # a value a stream's prior rules out: -inf, not -inf - -inf
+            value = _ruled_out(value, prior, bank)
         return _tensor(value, bank).transpose(0, 1)
+
+
+def _ruled_out(value, prior, bank):
+    """``value`` with ``-inf`` where ``prior`` is ``-inf`` (broadcast over the leading frames)."""
+    if bank.backend == "numpy":
+        return np.where(np.isfinite(prior), value, -np.inf)
+    return torch.where(torch.isfinite(prior), value, torch.full_like(value, -math.inf))
 
 
 def check_collapse(log_evidence):
@@ -198,8 +212,10 @@ def normalise(bank, log_joint):
     return weights, cumulative
 
 
-def package(bank, readouts: Readouts, log_joint, cumulative, squeeze: bool, method: str) -> FilterResult:
-    """The ``FilterResult`` of a run: ``log_joint`` ``(T, B, K)``, ``cumulative`` log-evidence ``(T, B)``."""
+def package(bank, readouts: Readouts, log_joint, cumulative, squeeze: bool, method: str,
+            log_prior=None) -> FilterResult:
+    """The ``FilterResult`` of a run: ``log_joint`` ``(T, B, K)``, ``cumulative`` log-evidence ``(T, B)``,
+    ``log_prior`` the run's ``(K,)`` or ``(B, K)`` (``None``: ``bank.plan.log_prior``)."""
     marginals, means, covs, active, squares = readouts.finish()
     cumulative = cumulative.swapaxes(0, 1)                                              # (B, T)
     increments = cumulative * 1.0
@@ -210,7 +226,7 @@ def package(bank, readouts: Readouts, log_joint, cumulative, squeeze: bool, meth
                         log_evidence_increments=increments, ess_trace=ess,
                         resampled_trace=torch.zeros(cumulative.shape, dtype=torch.bool, device=bank.device),
                         squeeze=squeeze, method=method, log_evidence_total=cumulative[:, -1].clone(),
-                        log_evidence_by_value=EvidenceByValue(bank, log_joint))
+                        log_evidence_by_value=EvidenceByValue(bank, log_joint, log_prior))
 
 
 def rts(bank, filtered, model):
