@@ -67,7 +67,7 @@ def per_configuration(block: GaussianBlock) -> GaussianBlock:
     """``block`` with its shared ``A``, ``Q`` and noise factor repeated for each of its ``C`` configurations."""
     configs = block.offsets.shape[1]
     def stacked(matrix):
-        return np.ascontiguousarray(np.broadcast_to(matrix, (configs, *matrix.shape)))
+        return np.array(np.broadcast_to(matrix, (configs, *matrix.shape)))   # (a copy: writable)
     config = block.config if block.config is not None else zero_configuration(block)
     return GaussianBlock(A=stacked(block.A), offsets=block.offsets, Q=stacked(block.Q), latent=block.latent,
                          observed=block.observed, latent_rows=block.latent_rows, observations=block.observations,

@@ -51,8 +51,7 @@ from .compile_jit import compile_jit, jit_option_refusal  # noqa: F401 (importab
 from .exact import exact as exact_engine
 from .fused_plan import build_program
 from .fused_proposal import attach_proposal
-from .fused_replay import needs_gradients
-from .novelty_plan import novelty_refusal, plan_novelty
+from .novelty_plan import differentiated, novelty_refusal, plan_novelty
 from .planning import (  # noqa: F401
     METHODS,
     best_method,
@@ -351,9 +350,9 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
         kernels = planned_kernels(net, particles, spread, dtype, method, device, user_proposal)
         if kernels is not None and novelty is not None:
             novelty_kernels = plan_novelty(net, novelty, program, kernels, device)
-            if novelty_kernels is not None and kernels.gradient and (
-                    novelty_kernels.hooks or novelty_kernels.per_particle or novelty_kernels.blocks is not None):
-                novelty_kernels = None   # the replay writes the planned injection again, not a detector's own hooks
+            if novelty_kernels is not None and kernels.gradient:
+                # the replay writes the planned injection again, not a detector's own hooks
+                novelty_kernels = differentiated(novelty_kernels, kernels)
             kernels = kernels if novelty_kernels is not None else None
     elif method == "optimal":   # the planned block's check that holds for both engines, without planning the block
         check_observation_noise(net)
@@ -410,14 +409,10 @@ def kernel_refusal(net: DBN, method: str, options: dict) -> str | None:
     if method not in ("bootstrap", "optimal", "rao_blackwell", "proposal"):
         return f"method {method!r}"
     kernels = "bootstrap" if method == "proposal" else method   # a user proposal runs on the bootstrap kernels
-    asked = {"novelty": options["novelty"] is not None and novelty_refusal(options["novelty"], kernels) is not None,
-             # The replay of a differentiated run (inference/fused_gradient.py) knows ancestors, 1 / P, preserving's
-             # weights, collapsed frames and the bootstrap detector's injections (fused_novelty_replay.py).
-             "gradients": options["novelty"] is not None and kernels != "bootstrap"
-             and any(map(needs_gradients, net.nodes.values()))}
-    named = [k for k, v in asked.items() if v]
-    if named:
-        return f"options {named}"
+    # (Params that require gradients with a detector: ``compile`` asks ``novelty_plan.differentiated`` whether the
+    # replay of a differentiated run, ``inference/fused_gradient.py``, writes its injections again.)
+    if options["novelty"] is not None and novelty_refusal(options["novelty"], kernels) is not None:
+        return "options ['novelty']"
     try:
         refuse_for_fused(net, kernels)
     except ModelError as error:

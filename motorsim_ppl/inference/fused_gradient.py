@@ -20,8 +20,9 @@ per-node engine's autograd graph in law; its value is the run's evidence to roun
 The optimal proposal replays the same algebra with ``P = 0`` and writes each block draw again pathwise (``replay``);
 real inputs go where the engine has them (``previous_values``, ``with_input_slots``), and so does a real observed node
 read at ``[t-1]``, whose slot the block pins (``pinned``); a block whose matrices differ
-across configurations, or whose covariance is carried per particle, runs per particle (``moments``). The
-bootstrap filter has no block: ``replay_slices`` rebuilds its values from the recorded normals and discrete draws on
+across configurations, or whose covariance is carried per particle, runs per particle (``moments``); the
+planned detector's injections are written again on the replayed block (``replay_injected``). The bootstrap filter
+has no block: ``replay_slices`` rebuilds its values from the recorded normals and discrete draws on
 the CPDs themselves (``compiler/fused_replay.py``).
 
 Shapes: ``B`` streams, ``P`` particles, ``E`` real rows of the value buffer, ``n`` block coordinates
@@ -40,6 +41,8 @@ import torch
 from .collapse import replayed_normalisation, replayed_total
 from .fused_block import DIAGONAL_FLOOR, GaussianBlock, observed_block_values
 from .fused_novelty_replay import replay as replay_injection
+from .fused_novelty_replay import replay_block as replay_block_injection
+from .fused_novelty_replay import replay_gaussians
 from .fused_state import frame_data
 
 
@@ -199,10 +202,24 @@ def replay(program, recorder: Recorder, frames, streams: int, num_particles: int
         log_weights, normaliser = replayed_normalisation(particles.log_weights, log_likelihood, collapsed)
         increments.append(normaliser + data.constant)
         particles.log_weights, particles.means, particles.cov = log_weights, means, cov
+        if t in recorder.injected:   # the detector fired: its injection written again (``fused_novelty_replay``)
+            replay_injected(program, particles, recorder.injected[t])
         follow_ancestors(particles, recorder, t)
         if optimal and block.carried_rows:
             particles.means = _drawn(block, particles.means, particles.cov, recorder.moved[t], known)
     return torch.stack(increments, 1)
+
+
+def replay_injected(program, particles: Replayed, injection) -> None:
+    """The planned detector's injection at this frame, in place on the replayed particles: Rao-Blackwellised the
+    injected particles' Gaussians become ``N_x`` (``replay_gaussians``, the blocks carried per particle), with the
+    optimal proposal their posterior means are drawn from ``N_x``'s between-particle part (``replay_block``)."""
+    if program.method == "rao_blackwell":
+        particles.means, particles.cov, particles.discrete, particles.log_weights = replay_gaussians(
+            particles.means, particles.cov, particles.discrete, particles.log_weights, injection, _gathered)
+    else:
+        particles.means, particles.discrete, particles.log_weights = replay_block_injection(
+            particles.means, particles.discrete, particles.log_weights, injection, program.real_slots, _gathered)
 
 
 def weigh_block(program, block: GaussianBlock, data, configs, particles: Replayed, shape: tuple,

@@ -12,6 +12,12 @@ the run decided (the streams that fired, the hosts, the weights after it, the ac
 ``mu``, ``S`` from the replayed values and weights and ``eps`` recovered from the run's draw (as
 ``fused_gradient._drawn`` recovers the optimal proposal's).
 
+On a Gaussian block (``fused_gradient.replay_injected``) the injection is written on the replayed means instead:
+Rao-Blackwellised, the blocks carried per particle under gradients (``novelty_plan.differentiated``), an injected
+particle's Gaussian becomes ``N_x`` itself (``replay_gaussians``, the per-node engine's ``novelty._place_states``);
+with the optimal proposal its posterior mean is drawn from ``N_x``'s between-particle part as the run drew it
+(``replay_block``), the block's draw after resampling adding ``P'`` (``fused_gradient._drawn``).
+
 Shapes: values ``(B, P, *E)`` (the replay's layout), buffers ``(D, B, P)`` real, ``(B, P)`` discrete.
 """
 from __future__ import annotations
@@ -36,6 +42,7 @@ class Injection:
     log_weights: torch.Tensor
     states: dict
     actions: dict
+    rows: tuple = ()   # the buffer rows of the states, in the detector's order (``NoveltyPlan.state_rows``)
 
 
 def record(plan, program, track, log_weights, current: dict) -> Injection:
@@ -47,7 +54,7 @@ def record(plan, program, track, log_weights, current: dict) -> Injection:
     actions = {name: current[name].clone() for _, name, _ in plan.redraws}
     fire = torch.as_tensor(track.fired[-1]).reshape(-1).to(log_weights.device)
     return Injection(fire, track.hosts.clone(), num - plan.detector.injected_count(num), log_weights.clone(), states,
-                     actions)
+                     actions, tuple(plan.state_rows.tolist()))
 
 
 def replay(values: dict, log_weights: torch.Tensor, injection: Injection, gathered) -> tuple[dict, torch.Tensor]:
@@ -71,3 +78,82 @@ def replay(values: dict, log_weights: torch.Tensor, injection: Injection, gather
         out[name] = torch.where(fire.reshape(-1, 1, 1), injected, out[name])
         start = stop
     return out, torch.where(fire.unsqueeze(-1), injection.log_weights, log_weights)
+
+
+def replay_block(means: torch.Tensor, discrete: dict, log_weights: torch.Tensor, injection: Injection, slots: dict,
+                 gathered) -> tuple[torch.Tensor, dict, torch.Tensor]:
+    """The recorded injection on a Gaussian block's replayed particles (Rao-Blackwellised, or the optimal proposal
+    before its draw): ``(means (B, P, E), discrete {name: (B, P)}, log_weights (B, P))`` after it, attached.
+
+    The run (``fused_novelty.draw_states``) draws an injected particle's Kalman (or posterior) mean of the states
+    from ``N(mu, S)``, the weighted mean and between-particle spread of the means before the injection; the
+    stream's shared covariance (``P``, or the optimal proposal's ``P'``) stays as it is and adds the rest of
+    ``N_x``. So here: every particle's means gathered by its host, the recorded actions, and the injected states
+    ``mu + R eps`` with ``R`` the run's factor of ``S`` (``gaussian.psd_factor``: Cholesky) on the replayed means
+    and weights, ``eps`` recovered from the run's draw. Where ``S`` is singular (every particle at one mean: no
+    discrete latent tells them apart) the run's draw is ``mu`` plus round-off, and the factor is taken without its
+    gradient there (the eigen-factor's derivative is undefined at repeated eigenvalues): the gradient is ``mu``'s.
+    ``slots``: the program's ``real_slots`` (which buffer rows hold each recorded state)."""
+    fire, kept, rows = injection.fire, injection.kept, list(injection.rows)
+    mu, spread = between_moments(means[..., rows].permute(2, 0, 1), torch.exp(log_weights))   # (B, D), (B, D, D)
+    means = gathered(means, injection.hosts)
+    discrete = {name: gathered(value, injection.hosts) for name, value in discrete.items()}
+    for name, value in injection.actions.items():
+        if name in discrete:
+            discrete[name] = torch.where(fire.unsqueeze(-1), value.to(discrete[name].dtype), discrete[name])
+    where = {row: (name, row - start) for name, (start, stop) in slots.items() if name in injection.states
+             for row in range(start, stop)}
+    run = torch.stack([injection.states[where[row][0]][where[row][1]] for row in rows], -1).double()[:, kept:]
+    factor = _factor(spread).unsqueeze(1)                                                     # (B, 1, D, D)
+    eps = torch.linalg.pinv(factor.detach()) @ (run - mu.detach().unsqueeze(1)).unsqueeze(-1)
+    drawn = mu.unsqueeze(1) + (factor @ eps).squeeze(-1)                                      # (B, M, D)
+    injected = means.clone()
+    injected[:, kept:, rows] = drawn.to(means.dtype)
+    means = torch.where(fire.reshape(-1, 1, 1), injected, means)
+    return means, discrete, torch.where(fire.unsqueeze(-1), injection.log_weights, log_weights)
+
+
+def _factor(spread: torch.Tensor) -> torch.Tensor:
+    """``psd_factor(spread)`` ``(B, D, D)``, attached where Cholesky succeeds; the eigen-factor, detached, elsewhere
+    (a singular spread, whose eigen-factor has no derivative at repeated eigenvalues)."""
+    _, info = torch.linalg.cholesky_ex(spread.detach())
+    regular = (info == 0)[:, None, None]
+    if bool(regular.all()):
+        return torch.linalg.cholesky(spread)
+    eye = torch.eye(spread.shape[-1], dtype=spread.dtype).expand_as(spread)
+    chol = torch.linalg.cholesky(torch.where(regular, spread, eye))
+    return torch.where(regular, chol, psd_factor(spread.detach()))
+
+
+def replay_gaussians(means: torch.Tensor, cov: torch.Tensor, discrete: dict, log_weights: torch.Tensor,
+                     injection: Injection, gathered) -> tuple[torch.Tensor, torch.Tensor, dict, torch.Tensor]:
+    """The recorded injection on Rao-Blackwellised particles that carry their own covariances (``per_particle``):
+    ``(means (B, P, E), cov (B, P, E, E), discrete, log_weights)`` after it, attached.
+
+    As the run (``fused_novelty.place_gaussians``) and the per-node engine (``novelty._place_states``) write it:
+    every particle takes its host's mean and covariance, and an injected one's Gaussian over the states becomes
+    ``N_x = (mu, S + sum w P_states)`` -- the weighted mean and between-particle spread of the means, plus the
+    weighted covariances, all before the injection -- uncorrelated with the other rows it keeps from its host. No
+    draw: the gradient reaches ``N_x`` through the replayed means, covariances and weights."""
+    fire, kept, rows = injection.fire, injection.kept, list(injection.rows)
+    streams, num, size = means.shape
+    cov = cov.expand(streams, num, size, size)
+    weights = torch.exp(log_weights)
+    mu, spread = between_moments(means[..., rows].permute(2, 0, 1), weights)                 # (B, D), (B, D, D)
+    states = cov[:, :, rows][:, :, :, rows]
+    state_cov = spread + torch.einsum("bp,bpij->bij", weights, states)
+    means, cov = gathered(means, injection.hosts), gathered(cov, injection.hosts)
+    discrete = {name: gathered(value, injection.hosts) for name, value in discrete.items()}
+    for name, value in injection.actions.items():
+        if name in discrete:
+            discrete[name] = torch.where(fire.unsqueeze(-1), value.to(discrete[name].dtype), discrete[name])
+    scatter = torch.zeros(size, len(rows), dtype=cov.dtype)
+    scatter[rows, torch.arange(len(rows))] = 1.0
+    keep = 1.0 - scatter.sum(-1)                                                              # (E,)
+    placed = cov * keep[:, None] * keep[None, :] + (scatter @ state_cov @ scatter.T).unsqueeze(1)
+    centred = means * keep + (mu @ scatter.T).unsqueeze(1).to(means.dtype)
+    injected = torch.arange(num) >= kept                                                      # (P,)
+    chosen = fire.unsqueeze(-1) & injected                                                    # (B, P)
+    means = torch.where(chosen.unsqueeze(-1), centred, means)
+    cov = torch.where(chosen[..., None, None], placed, cov)
+    return means, cov, discrete, torch.where(fire.unsqueeze(-1), injection.log_weights, log_weights)
