@@ -155,23 +155,30 @@ def measure_imm(repeats: int, seed: int) -> dict:
     return {"imm_batched_ms": median["batched"], "imm_program_ms": median["program"], "imm_difference": difference}
 
 
-def cued_regime_net(cue: bool = True, lagged: bool = False):
+def cued_regime_net(cue: bool = True, lagged: bool = False, variant: str = ""):
     """A static goal ``g`` (2) and a regime input ``k`` (3) that picks the dynamics, noise and offset of ``x`` frame by
     frame (``lagged``: ``x_t`` reads ``k[t-1]``), and an observed cue ``c ~ p(c | g, k)``: a discrete node reading
-    the input. ``msp.exact`` ran both on ``ProgramBank`` (one Rao-Blackwellised particle per goal) before the
-    batched bank planned them."""
+    the input. ``variant="both_lags"``: an observed ``w_t`` given ``x_t, k[t-1]`` beside ``x_t`` given ``k``;
+    ``"prior"``: ``g_0`` given ``k_0``. ``msp.exact`` ran the first three on ``ProgramBank`` (one
+    Rao-Blackwellised particle per goal) and refused the prior before the batched bank planned them."""
     from motorsim_ppl import cpd
 
     rng = np.random.default_rng(0)
     net = msp.DBN("cued-regimes")
     net.node("k", msp.Discrete(3), input=True)
-    net.node("g", msp.Discrete(2), init=cpd.Table([0.4, 0.6]))
+    prior = cpd.Table([0.4, 0.6])
+    if variant == "prior":
+        prior = cpd.Table([[0.4, 0.6], [0.9, 0.1], [0.2, 0.8]], given=["k"])
+    net.node("g", msp.Discrete(2), init=prior)
     A = 0.6 + 0.4 * rng.random((2, 3, 2, 2)) * np.array([[1.0, 0.2], [-0.2, 1.0]])
     scale = np.array([[0.2, 0.5, 1.0], [0.3, 0.1, 0.7]])[..., None] * np.ones(2)
     net.node("x", msp.Real(2), init=cpd.LinearGaussian([], bias=np.zeros(2), scale=1.0),
              cpd=cpd.LinearGaussian([A], bias=rng.normal(size=(2, 3, 2)), scale=scale,
                                     given=["x[t-1]", "g", "k[t-1]" if lagged else "k"]))
     net.node("z", msp.Real(2), cpd=cpd.Gaussian(0.4, given=["x"]), observed=True)
+    if variant == "both_lags":
+        net.node("w", msp.Real(1), cpd=cpd.LinearGaussian([np.ones((1, 2))], bias=np.array([[0.5], [-0.4], [1.1]]),
+                                                           scale=[0.3, 0.6, 0.2], given=["x", "k[t-1]"]), observed=True)
     if cue:
         net.node("c", msp.Discrete(3), cpd=cpd.Table(rng.dirichlet(np.ones(3), size=(2, 3)), given=["g", "k"]),
                  observed=True)
@@ -179,7 +186,7 @@ def cued_regime_net(cue: bool = True, lagged: bool = False):
 
 
 def measure_discrete_reader(repeats: int, seed: int, streams: int = 100, frames: int = 200,
-                            lagged: bool = False) -> dict:
+                            lagged: bool = False, variant: str = "") -> dict:
     """``msp.exact`` on ``cued_regime_net`` (the batched bank) against ``ProgramBank``, each stream its own input
     sequence; both exact, so they must agree."""
     from motorsim_ppl.compiler.program_bank import ProgramBank
@@ -188,13 +195,16 @@ def measure_discrete_reader(repeats: int, seed: int, streams: int = 100, frames:
     observations = {"k": torch.tensor(rng.integers(0, 3, size=(streams, frames))),
                     "z": torch.tensor(rng.normal(size=(streams, frames, 2)) * 2.0),
                     "c": torch.tensor(rng.integers(0, 3, size=(streams, frames)))}
-    fast, slow = msp.exact(cued_regime_net(lagged=lagged)), ProgramBank(cued_regime_net(lagged=lagged))
+    if variant == "both_lags":
+        observations["w"] = torch.tensor(rng.normal(size=(streams, frames, 1)))
+    fast, slow = (make(cued_regime_net(lagged=lagged, variant=variant)) for make in (msp.exact, ProgramBank))
     assert isinstance(fast, KalmanBank)
     ours, theirs = fast.run(observations), slow.run(observations)
     difference = float((ours.log_evidence - theirs.log_evidence).abs().max())
     median = _alternating(fast, slow, observations, repeats)
     return {"reader_batched_ms": median["batched"], "reader_program_ms": median["program"],
-            "reader_difference": difference, "reader_streams": streams, "reader_frames": frames, "lagged": lagged}
+            "reader_difference": difference, "reader_streams": streams, "reader_frames": frames, "lagged": lagged,
+            "variant": variant}
 
 
 def markdown_section(rows: list, machine: str, imm: dict | None = None, readers: tuple = ()) -> str:
@@ -222,12 +232,15 @@ def markdown_section(rows: list, machine: str, imm: dict | None = None, readers:
                   f"(**{imm['imm_program_ms'] / imm['imm_batched_ms']:.1f}x** faster), same marginals to "
                   f"{imm['imm_difference']:.1e}.", ""]
     for reader in readers:
-        read = "`x_t` reading `k[t-1]` and " if reader["lagged"] else ""
+        read = {"both_lags": "`w_t` reading `k[t-1]` beside `x_t` reading `k`, and ",
+                "prior": "`g_0` given `k_0`, "}.get(reader["variant"], "`x_t` reading `k[t-1]` and " if reader["lagged"]
+                                                    else "")
+        before = "which could not enumerate it before" if reader["variant"] == "prior" else "which ran it before"
         lines += [f"A discrete input read by an observed discrete node ({read}a cue `p(c | g, k)` beside the "
                   f"regime's maps; "
                   f"{reader['reader_streams']} streams with their own input sequences, {reader['reader_frames']} "
                   f"frames): the batched bank takes {reader['reader_batched_ms']:.1f} ms against "
-                  f"{reader['reader_program_ms']:.1f} ms for `ProgramBank`, which ran it before "
+                  f"{reader['reader_program_ms']:.1f} ms for `ProgramBank`, {before} "
                   f"(**{reader['reader_program_ms'] / reader['reader_batched_ms']:.1f}x**), log-evidence to "
                   f"{reader['reader_difference']:.1e}.", ""]
     lines += [END]
@@ -244,8 +257,8 @@ def main(argv=None) -> int:
     rows = [measure_workload(5, 1, 38, args.repeats, args.seed, previous=True),
             measure_workload(150, 150, 38, max(3, args.repeats // 6), args.seed, previous=True)]
     imm = measure_imm(max(5, args.repeats // 4), args.seed)
-    readers = tuple(measure_discrete_reader(max(3, args.repeats // 6), args.seed, lagged=lagged)
-                    for lagged in (False, True))
+    readers = tuple(measure_discrete_reader(max(3, args.repeats // 6), args.seed, lagged=lagged, variant=variant)
+                    for lagged, variant in ((False, ""), (True, ""), (False, "both_lags"), (False, "prior")))
     for row in [*rows, imm, *readers]:
         print({k: float(f"{v:.4g}") if isinstance(v, float) else v for k, v in row.items()})
     machine = f"{platform.machine()}, {os.cpu_count()} CPUs, torch {torch.__version__}, numpy {np.__version__}"
