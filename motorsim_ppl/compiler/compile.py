@@ -117,6 +117,13 @@ class CompiledSMC:
                                                             self.log_priors, bool(result.injections))
         return result
 
+    def release_buffers(self) -> int:
+        """Free the memory the engine keeps between runs (the planned kernels' buffers of the last run, up to
+        ``fused.REUSED_BUFFERS_MAX`` particles: 74-150 MB at 1,000 x 500); returns the bytes freed (0 where none is
+        kept: the per-node engine, the exact bank). The next run makes its buffers again, same bits."""
+        release = getattr(self.engine, "release_buffers", None)
+        return 0 if release is None else release()
+
     def smooth(self, observations: dict, lag: int | None = None, progress: bool = False):
         """Smoothing marginals ``p(n_t | obs_0:T-1)`` by genealogy tracking (``inference/smoothing.py``).
 

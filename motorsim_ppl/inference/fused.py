@@ -65,10 +65,43 @@ from .results import FilterResult
 # Runs of up to this many particles in all keep their buffers for the next run of as many streams. A small run
 # saves making the buffers' views; a large one the first touch of its fresh pages, ~150 bytes a particle (at 1,000 x
 # 500, 74 MB: ~50 ms of page faults, ~6% of a run). Larger runs would hold more memory than that between runs.
+# ``FusedEngine.release_buffers`` (``smc.release_buffers()``) frees them.
 REUSED_BUFFERS_MAX = 1 << 20
 # Small runs without a novelty detector summarise blocks of frames at once (``fused_buffers.SummaryHistory``),
 # keeping at most this many particle-frames of values.
 HISTORY_MAX = 1 << 20
+
+
+def held_bytes(buffers: Buffers) -> int:
+    """The bytes of the distinct arrays a ``Buffers`` holds: its tensors (views counted once, by storage), the NumPy
+    arrays it owns, and those of the engine objects it keeps (``SummaryHistory``, a numba engine's views); not the
+    planned program's tables, which the engine keeps anyway."""
+    storages = {}
+
+    def walk(value, depth: int) -> None:
+        if isinstance(value, torch.Tensor):
+            storage = value.untyped_storage()
+            storages[storage.data_ptr()] = storage.nbytes()
+        elif isinstance(value, np.ndarray):
+            while isinstance(value.base, np.ndarray):
+                value = value.base
+            if value.base is None:   # (a NumPy view of a tensor is counted as the tensor)
+                storages[value.ctypes.data] = value.nbytes
+        elif depth == 0:
+            return
+        elif isinstance(value, (list, tuple)):
+            for item in value:
+                walk(item, depth - 1)
+        elif isinstance(value, dict):
+            for item in value.values():
+                walk(item, depth - 1)
+        elif type(value).__module__.startswith("motorsim_ppl.inference") and hasattr(value, "__dict__"):
+            for name, item in vars(value).items():
+                if name != "program":
+                    walk(item, depth - 1)
+
+    walk(buffers, 4)
+    return sum(storages.values())
 
 
 class Collapsed(Exception):
@@ -313,6 +346,17 @@ class FusedEngine:
         if spare is not None and spare[0] == streams and spare[1].large == is_large(streams * self.num_particles):
             return spare[1].reset()
         return Buffers(self.program, streams, self.num_particles)
+
+    def release_buffers(self) -> int:
+        """Free the buffers the last run kept for the next one (``take_buffers``); returns the bytes they held.
+
+        A run of up to ``REUSED_BUFFERS_MAX`` particles in all keeps its buffers: ~150 bytes a particle, 74-150 MB
+        at 1,000 streams x 500 particles, held by the engine until the next run of as many streams takes them
+        (sparing that run the first touch of fresh pages, ~6% of its time). Call this when the engine will sit
+        idle, or before runs of another size; the next run makes new buffers and gives the same bits as it would
+        have on the kept ones. 0 when nothing is kept (no run yet, a run since, or a larger run)."""
+        spare, self.spare_buffers = self.spare_buffers, None
+        return 0 if spare is None else held_bytes(spare[1])
 
     def __getstate__(self):
         return {**self.__dict__, "spare_buffers": None}
