@@ -431,6 +431,7 @@ class FusedEngine:
             mixture_covariance(buffers.posterior, buffers.block_configs, weights, slabs.shared_cov[row])
         square_sum = buffers.square_sum(weights)
         if track is not None:
+            track.missing = collapsed   # a collapsed frame counts as missing for the detector too: no verdict
             increment = None
             if scored:
                 increment = as_column(log_normaliser, program.device)[:, 0] + data.constant

@@ -124,10 +124,11 @@ def moved_particles(cov: torch.Tensor, own: torch.Tensor) -> torch.Tensor:
     return ~((cov.double() - own).abs().flatten(2).amax(-1) <= tolerance)   # (NaN: moved)
 
 
-def frame_of(plan, data) -> dict:
+def frame_of(plan, data, missing: torch.Tensor | None = None) -> dict:
     """The frame as the per-node engine hands it to a detector's ``apply``: every observed and input node (the
     program's ``checked_frame`` asks for all of them, those that do not measure the states too), ``{name: (B, D)}``
-    with NaN where missing, discrete ``(B,)`` with -1."""
+    with NaN where missing, discrete ``(B,)`` with -1; the ``missing`` streams ``(B,)`` (a collapsed frame's) have
+    every observed node missing, as on the per-node engine."""
     frame = {}
     for name, real in plan.kernels.observed_real.items():
         if not real:
@@ -139,6 +140,11 @@ def frame_of(plan, data) -> dict:
         if present is not None:
             value = value.masked_fill(~torch.as_tensor(present, device=value.device), math.nan)
         frame[name] = value
+    if missing is not None:
+        rows = missing.to(next(iter(frame.values())).device) if frame else missing
+        for name, value in frame.items():   # (every node of the frame, as ``SMC._as_missing`` masks them)
+            fill = math.nan if value.is_floating_point() else -1
+            frame[name] = value.masked_fill(rows.reshape(-1, *([1] * (value.dim() - 1))), fill)
     return frame
 
 
@@ -152,8 +158,8 @@ def hooked_step(plan, buffers, t: int, data, log_weights, previous_log_weights, 
                         log_weights=previous_log_weights.clone(), log_evidence=torch.zeros(streams),
                         generator_state=None, info=carried)
     particles, new_log_weights, info = detector.apply(plan.program, buffer_particles(kernels, buffers),
-                                                      log_weights.clone(), frame_of(plan, data), generator, state,
-                                                      log_increment=increment)
+                                                      log_weights.clone(), frame_of(plan, data, track.missing),
+                                                      generator, state, log_increment=increment)
     if plan.duck:
         return duck_step(plan, buffers, log_weights, particles, new_log_weights, info, track, generator)
     fire = torch.as_tensor(info["novelty_fired"]).reshape(-1).expand(streams)

@@ -114,6 +114,9 @@ class NoveltyTrack:
     # Which of ``novelty_score`` / ``novelty_fired`` a ``novelty=`` that is not a ``NoveltyDetector`` gave on some
     # frame (``fused_hooks.duck_step``; a result has the traces given, as on the per-node engine); ``None``: both.
     given: set | None = None
+    # This frame's streams that collapsed (``on_collapse="continue"``; ``None``: none): their observation, which no
+    # particle explains, reads as missing, as it does for the filter (``inference/collapse.py``).
+    missing: torch.Tensor | None = None
 
     def traces(self) -> tuple[torch.Tensor, torch.Tensor]:
         """``(novelty_score, novelty_fired)`` ``(B, T)`` (a frame's entries are ``(B,)`` arrays or, for one
@@ -139,6 +142,8 @@ def novelty_step(plan: NoveltyPlan, buffers, t: int, data, log_weights, previous
         observation, present = track.frames[0][t], track.frames[1][t]
     else:
         observation, present = observed(plan, data)
+    if track.missing is not None:   # (at 1e200 the score's z z^T overflowed: RuntimeWarnings, then a NaN score)
+        present = present & ~track.missing.cpu().numpy()
     V = shared_cov(plan, buffers)
     if plan.fast and real.device.type == "cpu":
         score = kl_score(plan, real.numpy(), weights, observation, present, V, weighted_moments, square_sum)

@@ -234,7 +234,7 @@ class SMCEngine:
         if bool(collapsed.any()):
             if self.on_collapse == "raise":
                 raise collapse_error(state.t, int(collapsed.nonzero()[0]))
-            propagation = self._as_missing(state, frame, collapsed, propagation, generator, before)
+            propagation, frame = self._as_missing(state, frame, collapsed, propagation, generator, before)
             log_weights, log_normaliser = self._continued(state, collapsed, propagation)
         log_evidence = state.log_evidence + log_normaliser
         # A stream at -inf is -inf near these parameters too: its gradient is zero (``collapse.replayed_total``).
@@ -320,13 +320,15 @@ class SMCEngine:
         log_weights, log_normaliser = normalise(state.log_weights + increment)
         return torch.where(rows, state.log_weights, log_weights), log_normaliser.masked_fill(collapsed, -math.inf)
 
-    def _as_missing(self, state, frame, collapsed, propagation, generator, before) -> Propagation:
+    def _as_missing(self, state, frame, collapsed, propagation, generator, before) -> tuple:
         """``on_collapse="continue"``: the frame counts as missing for the ``collapsed`` streams ``(B,)``, their
         particles too (a Gaussian block's means and covariance, the posterior the optimal proposal draws from,
         else the observation stays in them): the frame propagated again from the same random numbers without
         their observations (the generator left as the missing frame leaves it: a missing observed node may be
         drawn). The other streams' particles and densities are the same numbers as in ``propagation``; they are
-        taken from the propagation again too, so that nothing of the collapsed densities is in their graph."""
+        taken from the propagation again too, so that nothing of the collapsed densities is in their graph.
+        ``(propagation, frame)``: the frame returned is the masked one, which a novelty detector then reads (an
+        observation no particle explains has no verdict: its KL score overflowed, its belief's Cholesky failed)."""
         generator.set_state(before)
         checked = self.program.checked_frame(frame, state.streams)
         masked = {}
@@ -335,8 +337,9 @@ class SMCEngine:
             keep = present & ~rows
             masked[name] = (torch.where(keep.reshape(*keep.shape, *([1] * (value.dim() - keep.dim()))), value,
                                         torch.zeros((), dtype=value.dtype)), keep)
-        missing = self.program.propagate(state, type(checked)(masked), generator)
-        return Propagation(missing.particles, missing.log_increment, propagation.observed_any & ~collapsed)
+        masked = type(checked)(masked)
+        missing = self.program.propagate(state, masked, generator)
+        return Propagation(missing.particles, missing.log_increment, propagation.observed_any & ~collapsed), masked
 
     def run(self, observations: dict, progress: bool = False):
         """Filter a whole sequence; returns a ``FilterResult`` (``B = 1`` squeezed)."""
