@@ -10,7 +10,7 @@ calibrated threshold and with a forced schedule (every 5th frame); under the for
 whatever the parameters) the replayed gradient is the central finite difference of the run itself at the same seed
 (the same draws: 1.7e-8 of gradients up to 71), and it agrees in law with the per-node engine's (two-sample t,
 independent seeds); so too with a user proposal (``test_fused_gradient_proposal.control_proposal``: replay = run
-2.8e-14, law |t| = 0.75 / 0.49). A detector with its own hooks stays on the per-node engine. A replay that skips
+2.8e-14, law |t| = 0.75 / 0.49). A detector with its own hooks: tests/test_fused_gradient_hooks.py. A replay that skips
 the injections is 49 nats (calibrated threshold) / 17 nats (forced) off the run; one that gives the injected states
 the run's values without their graph (no path through ``N_x``) is 13.3 off the finite differences (the law test,
 |t| = 0.95, cannot see that term next to the gradient's spread over streams).
@@ -62,14 +62,15 @@ def test_injections_replay_as_the_run_drew_them(proposal):
         assert bool(torch.isfinite(gradients).all() and (gradients.abs() > 0).all())
 
 
-def test_a_detector_with_its_own_hooks_keeps_gradients_on_the_per_node_engine():
+def test_a_detector_with_its_own_hooks_runs_its_gradients_planned():
+    # (Was: on the per-node engine. Its replay calls the hooks again: tests/test_fused_gradient_hooks.py.)
     class Hooked(novelty.KLNovelty):
         def apply(self, program, particles, log_weights, frame, generator, state, log_increment=None):
             return super().apply(program, particles, log_weights, frame, generator, state, log_increment)
 
     net, _ = attached(switching(), feint().unsqueeze(0))
     smc = msp.compile(net, particles=16, dtype=torch.float64, proposal="bootstrap", novelty=Hooked())
-    assert isinstance(smc.engine, SMCEngine)
+    assert isinstance(smc.engine, FusedEngine) and smc.engine.novelty_plan.hooks
 
 
 @pytest.mark.parametrize("proposal", PROPOSALS)

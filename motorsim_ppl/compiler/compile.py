@@ -358,7 +358,7 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
         if kernels is not None and novelty is not None:
             novelty_kernels = plan_novelty(net, novelty, program, kernels, device)
             if novelty_kernels is not None and kernels.gradient:
-                # the replay writes the planned injection again, not a detector's own hooks
+                # the replay writes the planned injection again, or calls a detector's own hooks again
                 novelty_kernels = differentiated(novelty_kernels, kernels)
             kernels = kernels if novelty_kernels is not None else None
     elif method == "optimal":   # the planned block's check that holds for both engines, without planning the block

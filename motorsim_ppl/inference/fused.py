@@ -490,10 +490,15 @@ class FusedEngine:
         # One stream's sum of squares as a float: the host sync the engine makes anyway, made once.
         squares = float(square_sum) if log_weights.shape[0] == 1 else square_sum
         step = hooked_step if self.novelty_plan.hooks else novelty_step   # a detector's own apply / belief
-        if not step(self.novelty_plan, buffers, t, data, log_weights, before, weights, increment, generator, track,
-                    moments, squares):
+        hooks = None if self.recorder is None else self.recorder.hooks   # (its calls, for the replay)
+        handed = None if hooks is None else hooks.before(generator, buffers, log_weights, before, increment)
+        fired = step(self.novelty_plan, buffers, t, data, log_weights, before, weights, increment, generator, track,
+                     moments, squares)
+        if hooks is not None:
+            hooks.record(t, handed, data, buffers, log_weights, track)
+        if not fired:
             return weights, square_sum
-        if self.recorder is not None:   # a differentiated run: what the replay writes again (bootstrap)
+        if self.recorder is not None and hooks is None:   # a differentiated run: what the replay writes again
             self.recorder.injected[t] = record_injection(self.novelty_plan, self.program, track, log_weights, current)
         weights = torch.exp(log_weights)
         for slab in slabs.marginal.values():   # the scatter accumulates: start the frame's row afresh

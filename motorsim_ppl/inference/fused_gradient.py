@@ -40,6 +40,7 @@ import torch
 
 from .collapse import replayed_normalisation, replayed_total
 from .fused_block import DIAGONAL_FLOOR, GaussianBlock, observed_block_values
+from .fused_hooks_replay import hook_record
 from .fused_novelty_replay import replay as replay_injection
 from .fused_novelty_replay import replay_block as replay_block_injection
 from .fused_novelty_replay import replay_gaussians
@@ -67,6 +68,7 @@ class Recorder:
     called: list = field(default_factory=list)
     collapsed: list = field(default_factory=list)   # on_collapse="continue": the streams that collapsed (B,) bool
     injected: dict = field(default_factory=dict)    # bootstrap, novelty=: frame -> ``fused_novelty_replay.Injection``
+    hooks: object = None   # bootstrap, a detector's own code: its calls (``fused_hooks_replay.HookRecord``)
 
     def draws(self, part, noise: dict, current: dict, program, proposed: dict | None = None) -> None:
         """The kernels' draws of one frame: copies, since the buffers are written again next frame."""
@@ -372,11 +374,14 @@ def replay_slices(slices, initial_log_weights, recorder: Recorder, values: dict,
         current, log_likelihood = slices.frame(t, previous, recorder.drawn[t], recorder.noise[t], frame, shape,
                                                recorder.proposed[t] if recorder.proposed else None,
                                                recorder.called[t])
+        before = log_weights
         log_weights, normaliser = replayed_normalisation(log_weights, log_likelihood,
                                                          recorder.collapsed[t] if recorder.collapsed else None)
         increments.append(normaliser)
         if t in recorder.injected:   # the detector fired: its injection written again (``fused_novelty_replay``)
             current, log_weights = replay_injection(current, log_weights, recorder.injected[t], _gathered)
+        if recorder.hooks is not None:   # the detector's own apply, called again (``fused_hooks_replay``)
+            current, log_weights = recorder.hooks.replay(t, current, log_weights, before, normaliser)
         flags, ancestors = recorder.resampled[t], recorder.ancestors[t]
         if ancestors is not None:
             current = {name: _gathered(value, ancestors) for name, value in current.items()}
@@ -432,7 +437,7 @@ def _gathered(value: torch.Tensor, ancestors: torch.Tensor) -> torch.Tensor:
 def run_with_gradient(engine, observations: dict, progress: bool = False):
     """``engine.run`` under ``torch.no_grad()``, recording its decisions, then its log-evidence replayed with the
     gradient of the fitted Params (``replay``); the rest of the ``FilterResult`` (marginals, means, ESS) as run."""
-    engine.recorder = Recorder(preserve=engine.preserve)
+    engine.recorder = Recorder(preserve=engine.preserve, hooks=hook_record(engine))
     try:
         with torch.no_grad():
             result = engine.run(observations, progress)
@@ -441,6 +446,8 @@ def run_with_gradient(engine, observations: dict, progress: bool = False):
         engine.recorder = None
     values, present, streams, _, _ = engine.program.sequence_fn(observations)
     if engine.program.method == "bootstrap":
+        if recorder.hooks is not None:
+            recorder.hooks.start()
         increments = replay_slices(engine.program.replay, engine.program.initial_log_weights, recorder, values,
                                    present, streams, engine.num_particles)
     else:

@@ -1,0 +1,263 @@
+"""Parameters that require gradients with a detector that runs its own code, bootstrap, on the planned kernels.
+
+A detector overriding ``apply()`` / ``belief()``, one whose observation of the state has no planned form (here: it
+reads the goal too), or a ``novelty=`` that is not a ``NoveltyDetector`` runs its own ``apply`` every frame on the
+buffers viewed as ``Particles`` (``fused_hooks.hooked_step``); the per-node engine differentiates that code with
+autograd. The differentiated run records the generator's state before each call and what the hook left in the
+buffers; the replay (``inference/fused_hooks_replay.py``) calls ``apply`` again on the replayed, attached particles
+with a generator so set, checks that it gives the run's particles and weights again, and takes them: the gradient
+is what the per-node engine's autograd sees through the hook.
+
+Checked, float64, 64 particles: the replay is the run (1e-9) for every kind of detector, bootstrap and a user
+proposal; under a forced schedule (and a detector whose own rule ignores the parameters) the replayed gradient is
+the central finite difference of the run itself at the same seed; it agrees in law with the per-node engine's
+(two-sample |t| < K_SIGMA over 64 streams, independent seeds); a detector drawing from a generator it was not
+handed is a ``ModelError`` naming it and the frame.
+"""
+from __future__ import annotations
+
+import pytest
+import torch
+from test_fused_gradient import (
+    assert_same_law,
+    attached,
+    flat_per_stream_gradients,
+    gradients_on_both_engines,
+    switching,
+)
+from test_fused_gradient_novelty import FORCED, feint
+from test_fused_gradient_proposal import control_proposal
+from test_fused_novelty import Counted, Wary
+from test_novelty_not_a_detector import Delegating, Tempering
+from test_novelty_unplanned import TABLE
+
+import motorsim_ppl as msp
+from motorsim_ppl import cpd
+from motorsim_ppl.inference import novelty
+from motorsim_ppl.inference.fused import FusedEngine
+from motorsim_ppl.inference.smc import SMCEngine
+from motorsim_ppl.learning import Objective, demonstrations
+
+# Central differences of the run: its round-off (1e-14 nats) over the step, 1e-7, below the test's 1e-6. (At 1e-6 one
+# stream's systematic ancestor moves between theta + h and theta - h under ``Tempering``: a jump, 67 off the replay
+# at 1e-6 and 174 at 1e-5, 1.9e-7 at 1e-7, the other streams within 2e-8 at every step.)
+STEP = 1e-7
+STREAMS = 64
+
+DETECTORS = {"apply-forced": lambda: Counted(**FORCED), "apply": lambda: Counted(threshold=0.5),
+             "belief": lambda: Wary(threshold=0.5), "not-a-detector": lambda: Delegating(**FORCED),
+             "not-a-detector-tempering": Tempering}
+PROPOSALS = {"bootstrap": "bootstrap", "user": control_proposal}
+
+
+def unplanned(**values):
+    """``tests/test_novelty_unplanned.toy("other")`` with its two noise scales fitted: the goal ``g`` (``Sticky``),
+    1-D ``pos`` drifting to the goal's side, observed as ``obs`` reading ``pos`` and ``g`` (a bias per goal), which
+    ``KLNovelty``'s planned observation model cannot write (``z = H x + b``, ``b`` one vector)."""
+    net = msp.DBN("toy-unplanned-fitted")
+    net.node("ctx", msp.Discrete(2), init=cpd.Table([0.5, 0.5]), cpd=cpd.Persist())
+    net.node("g", msp.Discrete(3), init=cpd.Table(TABLE, given=["ctx"]), cpd=cpd.Sticky(0.93))
+    net.node("pos", msp.Real(1), init=cpd.LinearGaussian([], bias=[0.0], scale=0.1),
+             cpd=cpd.LinearGaussian([0.9], bias=[[-0.2], [0.0], [0.2]],
+                                    scale=msp.Param(values.get("drift", 0.05), positive=True),
+                                    given=["pos[t-1]", "g"]))
+    net.node("obs", msp.Real(1), observed=True,
+             cpd=cpd.LinearGaussian([1.0], bias=[[0.0], [0.1], [-0.1]],
+                                    scale=msp.Param(values.get("noise", 0.15), positive=True), given=["pos", "g"]))
+    return net
+
+
+def attached_to(net, clip: dict):
+    """``test_fused_gradient.attached`` for any observed nodes: ``(network at theta, theta leaves)``."""
+    objective = Objective(net, demonstrations(net, clip), "smc")
+    theta = {n: t.clone().requires_grad_() for n, t in objective.initial().items()}
+    return objective.network(theta), list(theta.values())
+
+
+def unplanned_detector(**options):
+    return novelty.KLNovelty(actions="g", states="pos", **options)
+
+
+def unplanned_clip() -> torch.Tensor:
+    return msp.simulate(unplanned(), 30, streams=1, seed=5)["obs"][0].double()
+
+
+def assert_hooks_planned(smc) -> None:
+    assert isinstance(smc.engine, FusedEngine) and "per-node" not in repr(smc), repr(smc)
+    assert smc.engine.novelty_plan.hooks and smc.engine.program.gradient
+
+
+@pytest.mark.filterwarnings("ignore::motorsim_ppl.errors.DegeneracyWarning")
+@pytest.mark.parametrize("proposal", PROPOSALS)
+@pytest.mark.parametrize("detector", DETECTORS)
+def test_the_replay_calls_the_hooks_again_and_is_the_run(detector, proposal):
+    z = feint()
+    observations = {"z": z.expand(8, *z.shape)}
+    net, leaves = attached(switching(), z.unsqueeze(0))
+    options = dict(particles=64, seed=0, dtype=torch.float64, proposal=PROPOSALS[proposal])
+    smc = msp.compile(net, novelty=DETECTORS[detector](), **options)
+    assert_hooks_planned(smc)
+    result = smc.run(observations)
+    detached = msp.compile(switching(), novelty=DETECTORS[detector](), **options).run(observations)
+    torch.testing.assert_close(result.log_evidence_increments.detach(), detached.log_evidence_increments, rtol=0,
+                               atol=1e-9)
+    assert len(result.injections) == len(detached.injections)
+    if detector != "not-a-detector-tempering":
+        assert len(result.injections) >= 8
+    gradients = flat_per_stream_gradients(result.log_evidence, leaves)
+    assert bool(torch.isfinite(gradients).all() and (gradients.abs() > 0).all())
+
+
+@pytest.mark.filterwarnings("ignore::motorsim_ppl.errors.DegeneracyWarning")
+def test_an_unplanned_observation_model_is_replayed_as_the_run():
+    z = unplanned_clip()
+    observations = {"obs": z.expand(8, *z.shape)}
+    net, leaves = attached_to(unplanned(), {"obs": z.unsqueeze(0)})
+    for options in (FORCED, dict(threshold=0.44)):
+        smc = msp.compile(net, particles=64, seed=0, dtype=torch.float64, proposal="bootstrap",
+                          novelty=unplanned_detector(**options))
+        assert_hooks_planned(smc)
+        result = smc.run(observations)
+        detached = msp.compile(unplanned(), particles=64, seed=0, dtype=torch.float64, proposal="bootstrap",
+                               novelty=unplanned_detector(**options)).run(observations)
+        torch.testing.assert_close(result.log_evidence.detach(), detached.log_evidence, rtol=0, atol=1e-9)
+        assert len(result.injections) == len(detached.injections) >= 8, options
+        assert bool(torch.isfinite(flat_per_stream_gradients(result.log_evidence, leaves)).all())
+
+
+@pytest.mark.filterwarnings("ignore::motorsim_ppl.errors.DegeneracyWarning")
+@pytest.mark.parametrize("detector", ["apply-forced", "belief", "not-a-detector-tempering"])
+def test_a_collapsed_stream_is_replayed_as_the_run(detector):
+    """``on_collapse="continue"``: stream 0's frame 10 (1e200) is explained by no particle; the hook is handed it as
+    missing (``frame_of``'s ``missing``), as in the run. The replay is the run (its -inf, with a zero gradient)."""
+    z = feint()
+    data = z.expand(4, *z.shape).clone()
+    data[0, 10] = 1e200
+    net, leaves = attached(switching(), z.unsqueeze(0))
+    options = dict(particles=64, seed=0, dtype=torch.float64, proposal="bootstrap", on_collapse="continue")
+    result = msp.compile(net, novelty=DETECTORS[detector](), **options).run({"z": data})
+    detached = msp.compile(switching(), novelty=DETECTORS[detector](), **options).run({"z": data})
+    assert torch.equal(torch.isinf(result.log_evidence.detach()), torch.tensor([True, False, False, False]))
+    torch.testing.assert_close(result.log_evidence.detach(), detached.log_evidence, rtol=0, atol=1e-9)
+    gradients = flat_per_stream_gradients(result.log_evidence, leaves)
+    assert bool((gradients[0] == 0).all() and torch.isfinite(gradients).all() and (gradients[1:] != 0).all())
+
+
+def run_gradient_and_finite_difference(build, make, observations: dict, **options) -> tuple:
+    """``(replayed, finite difference)`` ``(B, parameters)``: the replay's per-stream gradient at the initial values and
+    the central difference of the run itself at the same seed (``STEP`` in each unconstrained parameter)."""
+    clip = {name: value[:1] for name, value in observations.items()}
+    net, leaves = attached_to(build(), clip)
+    result = msp.compile(net, novelty=make(), **options).run(observations)
+    replayed = flat_per_stream_gradients(result.log_evidence, leaves)
+    objective = Objective(build(), demonstrations(build(), clip), "smc")
+    theta = objective.initial()
+    columns = []
+    for name in theta:
+        ends = [msp.compile(objective.network({**theta, name: theta[name] + h}), novelty=make(),
+                            **options).run(observations).log_evidence for h in (STEP, -STEP)]
+        columns.append((ends[0] - ends[1]) / (2 * STEP))
+    return replayed, torch.stack(columns, 1)
+
+
+@pytest.mark.filterwarnings("ignore::motorsim_ppl.errors.DegeneracyWarning")
+@pytest.mark.parametrize("detector", ["apply-forced", "not-a-detector", "not-a-detector-tempering"])
+def test_under_a_forced_schedule_the_gradient_is_the_finite_difference_of_the_run(detector):
+    """The same seed at theta +- h draws the same numbers (the kernels', and the hook's from the generator it is
+    handed) and, with a rule that ignores the score (forced; ``Tempering``'s every third frame), changes the same
+    frames: the run's log-evidence is smooth in theta where no resampling index moves, its central difference the
+    replay's gradient."""
+    z = feint()
+    replayed, finite = run_gradient_and_finite_difference(
+        switching, DETECTORS[detector], {"z": z.expand(8, *z.shape)}, particles=64, seed=0, dtype=torch.float64,
+        proposal="bootstrap")
+    torch.testing.assert_close(replayed, finite, rtol=0, atol=1e-6)
+
+
+@pytest.mark.filterwarnings("ignore::motorsim_ppl.errors.DegeneracyWarning")
+def test_an_unplanned_observation_models_gradient_is_the_finite_difference_of_the_run():
+    """Its belief reads the fitted observation noise (the per-node program's CPD, attached): under the forced
+    schedule that enters no decision, and the run's central difference is the replay's gradient."""
+    z = unplanned_clip()
+    replayed, finite = run_gradient_and_finite_difference(
+        unplanned, lambda: unplanned_detector(**FORCED), {"obs": z.expand(8, *z.shape)}, particles=64, seed=0,
+        dtype=torch.float64, proposal="bootstrap")
+    torch.testing.assert_close(replayed, finite, rtol=0, atol=1e-6)
+
+
+@pytest.mark.stat
+@pytest.mark.filterwarnings("ignore::motorsim_ppl.errors.DegeneracyWarning")
+@pytest.mark.parametrize("proposal", PROPOSALS)
+@pytest.mark.parametrize("detector", ["apply-forced", "not-a-detector-tempering"])
+def test_gradients_agree_in_law_with_the_per_node_engine(detector, proposal):
+    z = feint()
+    planned, reference = gradients_on_both_engines(lambda: attached(switching(), z.unsqueeze(0)),
+                                                   {"z": z.expand(STREAMS, *z.shape)}, proposal=PROPOSALS[proposal],
+                                                   novelty=DETECTORS[detector]())
+    assert_same_law(planned, reference)
+
+
+@pytest.mark.stat
+@pytest.mark.filterwarnings("ignore::motorsim_ppl.errors.DegeneracyWarning")
+def test_an_unplanned_observation_models_gradient_agrees_in_law_with_the_per_node_engine():
+    z = unplanned_clip()
+    planned, reference = gradients_on_both_engines(lambda: attached_to(unplanned(), {"obs": z.unsqueeze(0)}),
+                                                   {"obs": z.expand(STREAMS, *z.shape)}, proposal="bootstrap",
+                                                   novelty=unplanned_detector(**FORCED))
+    assert_same_law(planned, reference)
+
+
+class Unhanded(novelty.KLNovelty):
+    """Overrides ``apply()``: jitters the weights with numbers from torch's global generator, not the one handed."""
+
+    def apply(self, program, particles, log_weights, frame, generator, state, log_increment=None):
+        jitter = 1e-3 * torch.rand(log_weights.shape, dtype=torch.float64)
+        return super().apply(program, particles, torch.log_softmax(log_weights + jitter, -1), frame, generator, state,
+                             log_increment)
+
+
+def test_a_hook_drawing_from_another_generator_is_an_error_naming_it_and_the_frame():
+    z = feint()
+    net, _ = attached(switching(), z.unsqueeze(0))
+    smc = msp.compile(net, particles=16, seed=0, dtype=torch.float64, proposal="bootstrap",
+                      novelty=Unhanded(**FORCED))
+    assert_hooks_planned(smc)
+    with pytest.raises(msp.ModelError,
+                       match=r"novelty=Unhanded at frame 1: .*node 'x' .*off the run's values.*compile_reference"):
+        smc.run({"z": z.expand(2, *z.shape)})
+
+
+def test_rao_blackwellised_and_optimal_hooks_keep_gradients_on_the_per_node_engine():
+    """(What remains: a hook's Gaussian per particle is not replayed.)"""
+    net, _ = attached(switching(), feint().unsqueeze(0))
+    for options in (dict(rao_blackwellize=True), dict(proposal="optimal")):
+        smc = msp.compile(net, particles=16, dtype=torch.float64, novelty=Counted(**FORCED), **options)
+        assert isinstance(smc.engine, SMCEngine), options
+
+
+
+@pytest.mark.stat
+@pytest.mark.filterwarnings("ignore::motorsim_ppl.errors.DegeneracyWarning")
+@pytest.mark.parametrize("detector", ["apply-forced", "apply"])
+def test_a_float32_run_replays_its_evidence_and_differentiates_the_same_estimator(detector):
+    """The default dtype: the replayed particles are the run's to float32's round-off, not bit for bit, so the hook
+    is handed the run's values with the replay's gradient (``HookRecord.snapped``): the hosts its thinning picks from
+    the weights are the run's (handed the replay's own values, one stream's host moved at frame 16 and left ``u``
+    0.59 off the run's). The value is the detached run's to float32's relative round-off; the gradients agree in law
+    with the per-node engine's float64 ones."""
+    z = feint().float()
+    data = {"z": z.expand(STREAMS, *z.shape)}
+    net, leaves = attached(switching(), z.unsqueeze(0))
+    smc = msp.compile(net, particles=64, seed=0, proposal="bootstrap", novelty=DETECTORS[detector]())
+    assert_hooks_planned(smc)
+    assert smc.engine.program.dtype == torch.float32
+    result = smc.run(data)
+    detached = msp.compile(switching(), particles=64, seed=0, proposal="bootstrap",
+                           novelty=DETECTORS[detector]()).run(data)
+    torch.testing.assert_close(result.log_evidence.detach(), detached.log_evidence, rtol=1e-6, atol=0)
+    assert len(result.injections) == len(detached.injections) >= STREAMS
+    planned = flat_per_stream_gradients(result.log_evidence, leaves)
+    net, leaves = attached(switching(), z.unsqueeze(0).double())
+    reference = msp.compile_reference(net, particles=64, seed=1, dtype=torch.float64, proposal="bootstrap",
+                                      novelty=DETECTORS[detector]()).run({"z": data["z"].double()})
+    assert_same_law(planned, flat_per_stream_gradients(reference.log_evidence, leaves))
