@@ -102,7 +102,8 @@ def test_without_a_collapse_continue_keeps_the_bits_of_raise(method):
 
 @pytest.mark.parametrize("method", METHODS)
 def test_the_per_node_engine_recovers_as_if_the_frame_were_missing(method):
-    """``msp.compile_reference``: the same answer (its collapsed frame's increment reads 0, its evidence ``-inf``)."""
+    """``msp.compile_reference``: the same answer (its collapsed frame's increment ``-inf`` as the planned kernels'
+    and ``msp.exact``'s, where it read 0 before; its evidence ``-inf``)."""
     def reference(observed):
         return msp.compile_reference(walk(), particles=PARTICLES, seed=0, dtype=torch.float64,
                                      on_collapse="continue", **METHODS[method]).run({"y": observed})
@@ -110,6 +111,7 @@ def test_the_per_node_engine_recovers_as_if_the_frame_were_missing(method):
     result, missing = reference(streams(1e200)), reference(streams(math.nan))
     increments = result.log_evidence_increments
     assert float(result.log_evidence[1]) == -math.inf and not bool(torch.isnan(increments).any())
+    assert float(increments[1, FRAME]) == -math.inf
     for values in (result.means["x"], result.covs["x"]):
         assert not bool(torch.isnan(values).any())
     exact = msp.exact(walk(), dtype=torch.float64).run({"y": streams(math.nan)}).log_evidence_increments

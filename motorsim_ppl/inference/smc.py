@@ -240,10 +240,13 @@ class SMCEngine:
         # A stream at -inf is -inf near these parameters too: its gradient is zero (``collapse.replayed_total``).
         log_evidence = log_evidence.masked_fill(torch.isneginf(log_evidence.detach()), -math.inf)
         particles = propagation.particles
-        info = {"collapsed": collapsed, "log_increment": torch.where(collapsed, 0.0, log_normaliser)}
+        # The result's increment is the frame's log-normaliser: ``-inf`` where a stream collapsed, as on the planned
+        # kernels and in ``msp.exact``. The detector sees that frame as missing (``_as_missing``): increment 0.
+        info = {"collapsed": collapsed, "log_increment": log_normaliser}
         if self.novelty is not None:
             particles, log_weights, novelty_info = self.novelty.apply(
-                self.program, particles, log_weights, frame, generator, state, log_increment=info["log_increment"])
+                self.program, particles, log_weights, frame, generator, state,
+                log_increment=torch.where(collapsed, 0.0, log_normaliser))
             info.update(novelty_info)
         summary = self.program.summarise(particles, log_weights)
         ess = effective_sample_size(log_weights)
