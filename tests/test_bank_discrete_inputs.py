@@ -230,6 +230,31 @@ def test_a_discrete_latent_reading_an_input_runs_the_batched_bank(backend):
     assert float((broken.run(obs).log_evidence - reference.log_evidence).abs().max()) > 1.0
 
 
+def test_compile_runs_the_exact_bank_where_the_prior_reads_an_input():
+    """``msp.compile``'s default picks the exact bank for ``g_0`` given ``k_0`` too (issue 13): the configurations it
+    counts against the particles are those positive under some input value, the ones ``msp.exact``'s bank runs
+    (6 here; a ``g`` that every ``k`` rules out leaves 4). The run and the smoother are ``msp.exact``'s bits, the
+    online steps its evidence; with fewer particles than configurations a filter runs and ``repr`` names it."""
+    net, obs = latent_reader_net(), latent_reader_data()
+    smc, exact = msp.compile(net, particles=6), msp.exact(net)
+    assert smc.method == "exact_bank" and "exact Kalman bank over 6 static configurations" in repr(smc)
+    result, reference = smc.run(obs), exact.run(obs)
+    assert result.method == "exact_bank"
+    assert torch.equal(result.log_evidence, reference.log_evidence)
+    for name in ("g", "h"):
+        assert torch.equal(result.marginal(name), reference.marginal(name))
+        assert torch.equal(result.log_evidence_by(name), reference.log_evidence_by(name))
+    assert torch.equal(result.mean("x"), reference.mean("x")) and torch.equal(result.cov("x"), reference.cov("x"))
+    assert torch.equal(smc.smooth(obs).marginal("g"), exact.smooth(obs).marginal("g"))
+    state = smc.init()
+    for t in range(obs["z"].shape[1]):
+        state = smc.step(state, {n: v[:, t] for n, v in obs.items()})
+    torch.testing.assert_close(state.log_evidence, reference.log_evidence, rtol=0, atol=1e-10)
+    fewer = msp.compile(net, particles=5)                      # 6 configurations > 5 particles: a filter
+    assert fewer.method == "rao_blackwell" and "method='rao_blackwell', particles=5" in repr(fewer)
+    ruled_out = np.array([[0.0, 0.6, 0.4], [0.0, 0.4, 0.6], [0.0, 0.2, 0.8]])     # g = 0 under no k: 4 left
+    assert msp.compile(latent_reader_net(ruled_out), particles=4).method == "exact_bank"
+
 @pytest.mark.parametrize("zero", [False, True])
 def test_gradients_through_an_input_read_prior(zero):
     """``g``'s table given ``k`` learnable (its softmax logits): the torch bank's gradient of the evidence is the

@@ -202,7 +202,9 @@ def exact_bank_choice(net: DBN, particles: int):
     It fits when the discrete latents are static (``Persist`` or deterministic transitions),
     the real nodes are linear-Gaussian given them, and their positive-prior joint
     configurations number no more than ``particles``: the bank is then exact and runs
-    no more filters than the particle filter has particles.
+    no more filters than the particle filter has particles. A prior that reads a discrete input
+    (``g_0`` given ``k_0``) counts the configurations positive under some value of it, the ones
+    ``msp.exact``'s bank runs (``slice0_configurations(inputs=True)``).
     """
     structure = net.validate()
     discrete = [n for n in structure.latent if isinstance(net.nodes[n].space, Discrete)]
@@ -211,7 +213,7 @@ def exact_bank_choice(net: DBN, particles: int):
     moving = [n for n in discrete if not net.nodes[n].static]
     if moving:
         return None, f"discrete node {moving[0]!r} changes over time ({net.nodes[moving[0]].cpd.family})"
-    configs = slice0_configurations(net)
+    configs = slice0_configurations(net, inputs=True)
     count = next(iter(configs.values())).shape[0] if configs else 0
     if not configs or set(configs) != set(discrete):
         return None, "some discrete latent cannot be enumerated in slice 0"
