@@ -259,8 +259,8 @@ def test_compile_runs_the_exact_bank_where_the_prior_reads_an_input():
 def test_gradients_through_an_input_read_prior(zero):
     """``g``'s table given ``k`` learnable (its softmax logits): the torch bank's gradient of the evidence is the
     particles'. With a zero entry (``k = 1`` rules ``g = 0`` out) the bank's gradient stays finite, since the prior is
-    evaluated at the pairs it allows (``BankPlan._prior_given_inputs``); ``ProgramBank``'s row ``k = 1`` is NaN
-    there (``log 0`` in the per-node engine's weight), so that row is held to central finite differences instead."""
+    evaluated at the pairs it allows (``BankPlan._prior_given_inputs``), that row held to central finite differences
+    here (``ProgramBank``'s, NaN there before ``programs.allowed_log_prob``, by the next test)."""
     obs = latent_reader_data()
     probs = np.array([[0.5, 0.3, 0.2], [0.0 if zero else 0.1, 0.4, 0.5 if zero else 0.5], [0.7, 0.2, 0.1]])
     probs[1] /= probs[1].sum()
@@ -287,6 +287,39 @@ def test_gradients_through_an_input_read_prior(zero):
                 moved.append(float(evidence(msp.exact, logits)))
             assert abs((moved[0] - moved[1]) / 2e-5 - float(grads[0][1, j])) < 1e-6
 
+
+
+def test_per_node_gradients_where_a_zero_prior_entry_rules_a_configuration_out():
+    """``ProgramBank`` (the per-node engine) with ``k = 1`` ruling ``g = 0`` out: the allocated prior is evaluated at
+    the (stream, configuration) pairs it allows (``programs.allowed_log_prob``), so the gradient of the evidence over
+    the table's logits is finite, equal to ``msp.exact``'s (1e-10) and to central finite differences of
+    ``ProgramBank``'s own evidence at the finite logits of that row (step 1e-5: agreement to ~1e-9; bound 1e-6).
+    Measured: max |gradient - finite difference| 1.5e-9 over the table's 8 finite logits; ``cpd.log_prob`` at every
+    pair instead (the old weight) makes row ``k = 1`` NaN."""
+    obs = latent_reader_data()
+    probs = np.array([[0.5, 0.3, 0.2], [0.0, 0.4, 0.6], [0.7, 0.2, 0.1]])
+
+    def evidence(make, logits):
+        table = msp.Param(probs).as_simplex().with_unconstrained(logits)
+        return make(latent_reader_net(table)).run(obs).log_evidence.sum()
+
+    grads = []
+    for make in (ProgramBank, msp.exact):
+        logits = torch.log(torch.tensor(probs)).requires_grad_()
+        evidence(make, logits).backward()
+        grads.append(logits.grad)
+    assert bool(torch.isfinite(grads[0]).all()) and float(grads[0][1].abs().max()) > 0.1
+    torch.testing.assert_close(grads[0], grads[1], rtol=0, atol=1e-10)
+    assert float(grads[0][1, 0]) == 0.0                       # the ruled-out entry: nothing moves it
+    worst = 0.0
+    for i, j in ((1, 1), (1, 2)):
+        moved = []
+        for h in (1e-5, -1e-5):
+            logits = torch.log(torch.tensor(probs))
+            logits[i, j] += h
+            moved.append(float(evidence(ProgramBank, logits)))
+        worst = max(worst, abs((moved[0] - moved[1]) / 2e-5 - float(grads[0][i, j])))
+    assert worst < 1e-6
 
 def clocked(frames: int, by_input: bool):
     """A goal ``i`` (2) and a drift read through the frame index: an input ``k_t = t`` or a deterministic
@@ -418,3 +451,4 @@ def test_gradients_at_both_lags_equal_the_program_bank():
         grads.append(torch.cat([bias.unconstrained.grad.flatten(), lagged.unconstrained.grad.flatten()]))
     assert float(grads[0].abs().max()) > 1.0
     torch.testing.assert_close(grads[0], grads[1], rtol=0, atol=1e-10)
+

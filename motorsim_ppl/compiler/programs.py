@@ -9,6 +9,7 @@ at once. The SMC engine (``inference/smc.py``) calls ``propagate`` and
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import torch
@@ -82,6 +83,31 @@ class Allocation:
 
     values: dict
     log_proposal: torch.Tensor
+
+
+def allowed_log_prob(cpd, value: torch.Tensor, parents: list, shape) -> torch.Tensor:
+    """``log p(value | parents)`` float64 ``shape`` of an allocated configuration, the CPD evaluated only at the
+    ``(stream, particle)`` pairs it allows and ``-inf`` at the others.
+
+    A prior that reads a discrete input (``g_0`` given ``k_0``, ``ProgramBank``'s configurations positive under
+    some input value) rules a configuration out for some streams: ``log 0`` there is right in value, but its
+    gradient is ``0 * inf = NaN`` although the weight is 0, as in ``bank_plan.BankPlan._prior_given_inputs``.
+    Where every pair is allowed it is the plain ``cpd.log_prob`` (the same bits).
+    """
+    log_p = cpd.log_prob(value, parents).double().expand(shape)
+    if not log_p.requires_grad:
+        return log_p
+    allowed = torch.isfinite(log_p.detach())
+    if bool(allowed.all()):
+        return log_p
+    at = allowed.nonzero(as_tuple=True)
+
+    def pairs(tensor):                               # (N, *E): the allowed pairs of a (B, P, *E)-broadcast tensor
+        extra = tuple(tensor.shape[len(shape):]) if tensor.dim() > len(shape) else ()
+        return tensor.expand(*shape, *extra)[at]
+
+    allowed_log_p = cpd.log_prob(pairs(value), [pairs(parent) for parent in parents]).double()
+    return torch.full(shape, -math.inf, dtype=torch.float64, device=log_p.device).index_put(at, allowed_log_p)
 
 
 class SlicePrograms:
@@ -182,7 +208,7 @@ class SlicePrograms:
             return (value.to(self.dtype) if value.is_floating_point() else value), log_p - log_q.expand(shape)
         if first and self.allocation is not None and name in self.allocation.values:
             value = self.allocation.values[name].expand(shape)
-            return value, cpd.log_prob(value, parents).double().expand(shape)
+            return value, allowed_log_prob(cpd, value, parents, shape)
         value = cpd.sample(parents, generator, shape)
         if value.is_floating_point():
             value = value.to(self.dtype)
