@@ -452,3 +452,40 @@ def test_gradients_at_both_lags_equal_the_program_bank():
     assert float(grads[0].abs().max()) > 1.0
     torch.testing.assert_close(grads[0], grads[1], rtol=0, atol=1e-10)
 
+
+@pytest.mark.parametrize("make", ["bank", "smoothed", "compiled", "particles", "forward"])
+def test_a_single_stream_reads_evidence_by_value_as_it_reads_marginals(make):
+    """The contract's shapes (../shared/DESIGN.md): a single stream is ``B = 1`` inside and squeezed in what the API
+    returns. ``log_evidence_by_value`` is a raw field like ``marginals``, ``(B, T, K)``, ``(1, T, K)`` for one
+    stream; ``log_evidence_by(name)`` squeezes it to ``(T, K)`` as ``marginal(name)`` does. An unbatched
+    observation's per-value evidence is the exact engines' batched row (the input-read prior's ``(1, K)``
+    included). Engines: the bank (the input-read prior), its smoother, ``msp.compile``'s exact bank, a particle
+    filter's estimate (the reaching model; shapes only) and discrete forward filtering."""
+    if make == "forward":
+        net = msp.DBN("cued-chain")
+        net.node("g", msp.Discrete(3), init=cpd.Table([0.5, 0.3, 0.2]))
+        net.node("o", msp.Discrete(2), cpd=cpd.Table([[0.8, 0.2], [0.3, 0.7], [0.5, 0.5]], given=["g"]), observed=True)
+        obs = {"o": torch.tensor(np.random.default_rng(4).integers(0, 2, size=(3, 9)))}
+    elif make == "particles":                      # reaches a human made: no hypothesis is lost (finite estimates)
+        from motorsim_ppl.models import demonstrators, reaching
+
+        targets = demonstrators.layout(3, jitter=0.002, seed=0)
+        net = reaching.build(targets)
+        obs = {"z": torch.stack([demonstrators.human_reach(targets, g, frames=5, seed=g).z for g in range(3)])}
+    else:
+        net, obs = latent_reader_net(), latent_reader_data()
+    run = {"bank": lambda o: msp.exact(net).run(o), "smoothed": lambda o: msp.exact(net).smooth(o),
+           "compiled": lambda o: msp.compile(net, particles=6).run(o), "forward": lambda o: msp.exact(net).run(o),
+           "particles": lambda o: msp.compile(net, particles=200, rao_blackwellize=True).run(o)}[make]
+    batched, single = run(obs), run({n: v[0] for n, v in obs.items()})
+    frames = next(iter(obs.values())).shape[1]
+    for name in single.log_evidence_by_value:
+        card = single.marginals[name].shape[-1]
+        assert tuple(single.log_evidence_by_value[name].shape) == tuple(single.marginals[name].shape) == (1, frames,
+                                                                                                           card)
+        assert tuple(single.log_evidence_by(name).shape) == tuple(single.marginal(name).shape) == (frames, card)
+        assert tuple(batched.log_evidence_by(name).shape) == (len(batched.log_evidence), frames, card)
+        if make != "particles":                    # (its draws for one stream are not the batch's first)
+            torch.testing.assert_close(single.log_evidence_by(name), batched.log_evidence_by(name)[0], rtol=0,
+                                       atol=TOL)
+    assert len(single.log_evidence_by_value) >= 1
