@@ -132,3 +132,34 @@ def test_the_optimal_proposal_injects_in_law_as_the_per_node_engine(qmc):
     assert heavy["injections"][2] == 20
     calibrated = optimal_engines_agree(novelty.KLNovelty(), qmc)
     assert calibrated["injections"][2] > 0.5
+
+
+@pytest.mark.parametrize("qmc", [True, False])
+def test_an_injection_keeps_each_particles_hosts_configuration(qmc, monkeypatch):
+    """The optimal proposal with a varying block: after ``fused_novelty.inject`` a kept particle is in its host's
+    configuration, an injected one in the zero-covariance configuration past the block's. (``block_configs`` may view
+    the discrete buffer the injection gathers by the hosts: gathering it again gave a kept particle its host's host's
+    configuration, so the draw after resampling used another goal's ``P'``; the replay's finite differences,
+    ``tests/test_fused_gradient_novelty_block.py``, were 0.08 off through the noise scales.)"""
+    from motorsim_ppl.inference import fused_novelty
+
+    seen = []
+    inject = fused_novelty.inject
+
+    def recording(plan, buffers, means, log_weights, weights, fire, count, mass, generator, **options):
+        before = buffers.block_configs.clone()
+        hosts = inject(plan, buffers, means, log_weights, weights, fire, count, mass, generator, **options)
+        seen.append((before, hosts, buffers.block_configs.clone(), fire.clone(), count,
+                     buffers.posterior.posterior.shape[1] - 1))
+        return hosts
+
+    monkeypatch.setattr(fused_novelty, "inject", recording)
+    targets, clips = demonstrators.clip_set(3, 4, True, seed=31, frames=20)
+    smc = msp.compile(per_goal_reaching(targets), particles=64, seed=0, proposal="optimal", qmc=qmc,
+                      novelty=novelty.KLNovelty(**FORCED))
+    smc.run({"z": torch.stack([c.z for c in clips])})
+    assert len(seen) >= 3
+    for before, hosts, after, fire, count, zero in seen:
+        kept = hosts.shape[1] - count
+        assert torch.equal(after[:, :kept], torch.gather(before, 1, hosts)[:, :kept])
+        assert bool((after[fire, kept:] == zero).all())

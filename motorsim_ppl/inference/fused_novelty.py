@@ -376,6 +376,9 @@ def inject(plan: NoveltyPlan, buffers, means, log_weights, weights, fire, count:
     hosts = torch.where(fire.unsqueeze(-1), hosts, torch.arange(num, device=device).expand(streams, num))
     state_mean, state_spread = between_moments(means, weights)                # (B, D), (B, D, D)
     posterior = configuration_posterior(buffers) if block is not None else None   # before the gather
+    # (and each particle's configuration before it: ``block_configs`` may view the discrete buffer, which the gather
+    # below overwrites, and ``draw_injected`` gathers it by the hosts itself)
+    configs = buffers.block_configs.clone() if block is not None else None
     real, discrete = buffers.real[buffers.index[0]], buffers.discrete[buffers.index[1]]
     real.copy_(torch.gather(real, 2, hosts.expand(real.shape[0], streams, num)))
     if discrete.shape[0]:
@@ -385,7 +388,7 @@ def inject(plan: NoveltyPlan, buffers, means, log_weights, weights, fire, count:
         place_gaussians(plan, buffers, real, hosts, fire, kept, weights, state_mean, state_spread)
     elif block is not None:
         draw_injected(plan, buffers, block, posterior, real, hosts, fire, kept, weights, state_mean, state_spread,
-                      generator)
+                      generator, configs)
     else:
         draw_states(plan, real, fire, kept, count, state_mean, state_spread, generator)
     injected = torch.cat([torch.full((streams, kept), math.log((1 - mass) / kept), dtype=torch.float64,
@@ -437,14 +440,15 @@ def configuration_posterior(buffers) -> np.ndarray:
 
 
 def draw_injected(plan: NoveltyPlan, buffers, block, posterior, real, hosts, fire, kept: int, weights, state_mean,
-                  state_spread, generator) -> None:
+                  state_spread, generator, configs=None) -> None:
     """The optimal proposal with a varying block: an injected particle's Gaussian is the per-node engine's
     (``novelty._place_states``): over the states ``N_x = (mu, S + sum w P'_states)``, over the block's other rows
     its host's posterior, uncorrelated with the states. It is drawn at once, every latent row of the block, and
     given a configuration ``C`` past the block's, whose posterior and draw factor are zero (``BlockFrame`` copied
     with them appended): the draw after resampling then adds nothing to it or its offspring, whose state law is
     ``N_x`` as on the per-node engine (where offspring draw apart; here they share the point).
-    ``posterior`` ``(B, P, E, E)``: each particle's before the injection."""
+    ``posterior`` ``(B, P, E, E)``: each particle's before the injection; ``configs`` ``(B, P)``: each particle's
+    configuration before it (``buffers.block_configs`` where not given)."""
     rows = plan.state_rows_np
     within = np.einsum("bp,bpij->bij", weights.double().cpu().numpy(), posterior[:, :, rows][:, :, :, rows])
     state_cov = state_spread.cpu().numpy() + within
@@ -463,7 +467,7 @@ def draw_injected(plan: NoveltyPlan, buffers, block, posterior, real, hosts, fir
     target = real[:, fired]
     target[latent, :, kept:] = draw.permute(2, 0, 1).to(real.dtype)
     real[:, fired] = target
-    configs = torch.gather(buffers.block_configs, 1, hosts)
+    configs = torch.gather(buffers.block_configs if configs is None else configs, 1, hosts)
     extra = buffers.posterior.posterior.shape[1]
     configs[fired, kept:] = extra
     buffers.block_configs = configs
