@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 from test_fused_gradient import (
@@ -40,22 +41,36 @@ from motorsim_ppl.inference import novelty
 from motorsim_ppl.inference.fused import FusedEngine
 from motorsim_ppl.inference.fused_gradient import Recorder, run_with_gradient
 from motorsim_ppl.learning import Objective, demonstrations
+from motorsim_ppl.models import demonstrators, reaching
 
 METHODS = {"optimal-sqmc": dict(proposal="optimal"), "optimal-iid": dict(proposal="optimal", qmc=False),
            "rao_blackwell": dict(rao_blackwellize=True)}
 FIRING = dict(threshold=0.2)   # the switching model's scores reach 0.3 on the feint: it fires on its own
 
 
-def the_run(smc, observations: dict) -> torch.Tensor:
+def the_run(smc, observations: dict, recorded: bool = False):
     """The planned engine's run itself, as ``fused_gradient.run_with_gradient`` makes it (under ``no_grad``,
-    recording), without the replay: its log-evidence increments ``(B, T)``."""
+    recording), without the replay: its log-evidence increments ``(B, T)`` (``recorded``: and its ``Recorder``)."""
     engine = smc.engine
     engine.recorder = Recorder(preserve=engine.preserve)
     try:
         with torch.no_grad():
-            return engine.run(observations).log_evidence_increments
+            increments = engine.run(observations).log_evidence_increments
+        return (increments, engine.recorder) if recorded else increments
     finally:
         engine.recorder = None
+
+
+def lineage(recorder: Recorder) -> torch.Tensor:
+    """``(B, frames * P)``: every frame's resampling ancestors and injection hosts, stream by stream (the run's
+    discrete decisions: where they match at theta +- h the log-evidence is smooth between them)."""
+    parts = []
+    for t, ancestors in enumerate(recorder.ancestors):
+        if ancestors is not None:
+            parts.append(ancestors)
+        if t in recorder.injected:
+            parts.append(recorder.injected[t].hosts)
+    return torch.cat(parts, 1)
 
 
 def run_and_replay(smc, observations: dict) -> tuple:
@@ -131,6 +146,78 @@ def test_under_a_forced_schedule_the_gradient_is_the_finite_difference_of_the_ru
             ends.append(the_run(smc, observations).sum(1))
         columns.append((ends[0] - ends[1]) / (2 * STEP))
     torch.testing.assert_close(gradients, torch.stack(columns, 1), rtol=0, atol=1e-6)
+
+
+def per_goal() -> tuple:
+    """``(network, feint (T, 2))``: the reaching model with a gain and a noise scale per goal (a block varying across
+    the configurations), both fitted."""
+    targets, clips = demonstrators.clip_set(3, 1, True, seed=31, frames=20)
+    net = reaching.build(targets, gain=msp.Param(np.array([0.8, 1.0, 1.4])),
+                         sigma_i=msp.Param(np.array([0.2, 0.3, 0.45]), positive=True))
+    return net, clips[0].z.double()
+
+
+def attached_per_goal():
+    net, z = per_goal()
+    return attached(net, z.unsqueeze(0))
+
+
+@pytest.mark.parametrize("qmc", [None, False])
+def test_optimal_with_a_varying_block_runs_planned_and_the_replay_is_the_run(qmc):
+    """``fused_novelty.draw_injected``: an injected particle drawn at once from its Gaussian into a zero-covariance
+    configuration (``fused_novelty_replay.replay_configurations``)."""
+    _, z = per_goal()
+    for options in (FIRING, FORCED):
+        net, leaves = attached_per_goal()
+        smc = msp.compile(net, particles=64, seed=0, dtype=torch.float64, proposal="optimal", qmc=qmc,
+                          novelty=novelty.KLNovelty(**options))
+        assert isinstance(smc.engine, FusedEngine) and smc.engine.novelty_plan.blocks is not None, options
+        run, result = run_and_replay(smc, {"z": z.expand(8, *z.shape)})
+        assert len(result.injections) >= 8, options
+        torch.testing.assert_close(result.log_evidence_increments.detach(), run, rtol=0, atol=1e-9)
+        gradients = flat_per_stream_gradients(result.log_evidence, leaves)
+        assert bool(torch.isfinite(gradients).all() and (gradients.abs() > 0).all())
+
+
+@pytest.mark.parametrize("qmc", [None, False])
+def test_optimal_with_a_varying_block_the_gradient_is_the_finite_difference_of_the_run(qmc):
+    """As above, every entry of the per-goal gain and noise scale: the injected particles' covariance (host's
+    posterior, ``N_x`` over the states) and the kept ones' host's configuration reach the noise scales."""
+    _, z = per_goal()
+    observations = {"z": z.expand(8, *z.shape)}
+    options = dict(particles=64, seed=0, dtype=torch.float64, proposal="optimal", qmc=qmc)
+    net, leaves = attached_per_goal()
+    smc = msp.compile(net, novelty=novelty.KLNovelty(**FORCED), **options)
+    decisions = lineage(the_run(smc, observations, recorded=True)[1])
+    gradients = flat_per_stream_gradients(smc.run(observations).log_evidence, leaves)
+    objective = Objective(per_goal()[0], demonstrations(per_goal()[0], {"z": z.unsqueeze(0)}), "smc")
+    theta = objective.initial()
+    columns, smooth = [], torch.ones(len(decisions), dtype=torch.bool)
+    for name in theta:
+        for index in range(theta[name].numel()):
+            ends = []
+            for h in (STEP, -STEP):
+                moved = {n: t.clone() for n, t in theta.items()}
+                moved[name].view(-1)[index] += h
+                moved = {n: t.requires_grad_() for n, t in moved.items()}
+                smc = msp.compile(objective.network(moved), novelty=novelty.KLNovelty(**FORCED), **options)
+                increments, recorder = the_run(smc, observations, recorded=True)
+                smooth &= (lineage(recorder) == decisions).all(1)
+                ends.append(increments.sum(1))
+            columns.append((ends[0] - ends[1]) / (2 * STEP))
+    # A stream whose ancestors or hosts moved within the step (SQMC's Hilbert order of near-tied particles) has no
+    # derivative there: the others are held to it.
+    assert int(smooth.sum()) >= 6, smooth
+    torch.testing.assert_close(gradients[smooth], torch.stack(columns, 1)[smooth], rtol=0, atol=1e-6)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("qmc", [None, False])
+def test_optimal_with_a_varying_block_agrees_in_law_with_the_per_node_engine(qmc):
+    _, z = per_goal()
+    planned, reference = gradients_on_both_engines(attached_per_goal, {"z": z.expand(STREAMS, *z.shape)},
+                                                   novelty=novelty.KLNovelty(**FORCED), proposal="optimal", qmc=qmc)
+    assert_same_law(planned, reference)
 
 
 def walk(**values) -> msp.DBN:

@@ -43,7 +43,7 @@ from .fused_block import DIAGONAL_FLOOR, GaussianBlock, observed_block_values
 from .fused_hooks_replay import hook_record
 from .fused_novelty_replay import replay as replay_injection
 from .fused_novelty_replay import replay_block as replay_block_injection
-from .fused_novelty_replay import replay_gaussians
+from .fused_novelty_replay import replay_configurations, replay_gaussians
 from .fused_state import frame_data
 
 
@@ -219,6 +219,10 @@ def replay_injected(program, particles: Replayed, injection) -> None:
     if program.method == "rao_blackwell":
         particles.means, particles.cov, particles.discrete, particles.log_weights = replay_gaussians(
             particles.means, particles.cov, particles.discrete, particles.log_weights, injection, _gathered)
+    elif injection.values is not None:   # a varying block: drawn at once into a zero configuration
+        particles.means, particles.cov, particles.discrete, particles.log_weights = replay_configurations(
+            particles.means, particles.cov, particles.discrete, particles.log_weights, injection, program.real_slots,
+            _gathered)
     else:
         particles.means, particles.discrete, particles.log_weights = replay_block_injection(
             particles.means, particles.discrete, particles.log_weights, injection, program.real_slots, _gathered)
@@ -309,6 +313,12 @@ def _drawn(block: GaussianBlock, means: torch.Tensor, cov: torch.Tensor, run: to
     fixed = None if known is None else known[:, rows].double()                            # (B, d)
     if fixed is not None:
         carried = carried + torch.diag_embed(fixed.unsqueeze(1))
+    # A particle in the injection's zero configuration (``fused_novelty.draw_injected``): a point the draw leaves alone.
+    point = (carried.detach() == 0).flatten(-2).all(-1)                                  # (B, 1 | P)
+    if bool(point.any()):
+        carried = carried + torch.diag_embed(point.double().unsqueeze(-1).expand(*point.shape, len(rows)))
+    else:
+        point = None
     factor, info = torch.linalg.cholesky_ex(carried)
     if bool((info != 0).any()):   # at the PD edge (a zero-noise row): the run's relative jitter (carried_factor)
         trace = torch.diagonal(carried, dim1=-2, dim2=-1).sum(-1)[..., None, None]
@@ -318,6 +328,8 @@ def _drawn(block: GaussianBlock, means: torch.Tensor, cov: torch.Tensor, run: to
     eps = torch.linalg.solve_triangular(factor.detach(), (drawn - centre.detach()).unsqueeze(-1), upper=False)
     if fixed is not None:
         factor = factor * (1.0 - fixed)[:, None, None, :]
+    if point is not None:
+        factor = factor * (~point).double()[..., None, None]
     drawn = centre + (factor @ eps).squeeze(-1)
     if rows == list(range(len(rows))):   # (the usual layout: the carried rows lead the buffer)
         return torch.cat([drawn, means[..., len(rows):]], -1)

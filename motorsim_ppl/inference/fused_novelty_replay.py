@@ -16,7 +16,9 @@ On a Gaussian block (``fused_gradient.replay_injected``) the injection is writte
 Rao-Blackwellised, the blocks carried per particle under gradients (``novelty_plan.differentiated``), an injected
 particle's Gaussian becomes ``N_x`` itself (``replay_gaussians``, the per-node engine's ``novelty._place_states``);
 with the optimal proposal its posterior mean is drawn from ``N_x``'s between-particle part as the run drew it
-(``replay_block``), the block's draw after resampling adding ``P'`` (``fused_gradient._drawn``).
+(``replay_block``), the block's draw after resampling adding ``P'`` (``fused_gradient._drawn``); with a block varying
+across configurations it is drawn at once from its whole Gaussian into a zero-covariance configuration
+(``replay_configurations``, ``fused_novelty.draw_injected``).
 
 Shapes: values ``(B, P, *E)`` (the replay's layout), buffers ``(D, B, P)`` real, ``(B, P)`` discrete.
 """
@@ -43,6 +45,10 @@ class Injection:
     states: dict
     actions: dict
     rows: tuple = ()   # the buffer rows of the states, in the detector's order (``NoveltyPlan.state_rows``)
+    # The optimal proposal with a varying block (``fused_novelty.draw_injected``): every real slot's values after
+    # the injection ``{name: (D, B, P)}`` (the injected particles' whole block was drawn) and the block's latent rows.
+    values: dict | None = None
+    latent: tuple = ()
 
 
 def record(plan, program, track, log_weights, current: dict) -> Injection:
@@ -53,8 +59,13 @@ def record(plan, program, track, log_weights, current: dict) -> Injection:
               if isinstance(name, str) and set(range(start, stop)) <= rows}
     actions = {name: current[name].clone() for _, name, _ in plan.redraws}
     fire = torch.as_tensor(track.fired[-1]).reshape(-1).to(log_weights.device)
+    values, latent = None, ()
+    if plan.blocks is not None and not plan.hooks:   # (drawn at once, every latent row of the block)
+        values = {name: current[name].clone() for name in program.real_slots if isinstance(name, str)}
+        block = plan.blocks[0 if len(track.fired) == 1 else 1]
+        latent = tuple(int(row) for row in block.latent_rows)
     return Injection(fire, track.hosts.clone(), num - plan.detector.injected_count(num), log_weights.clone(), states,
-                     actions, tuple(plan.state_rows.tolist()))
+                     actions, tuple(plan.state_rows.tolist()), values, latent)
 
 
 def replay(values: dict, log_weights: torch.Tensor, injection: Injection, gathered) -> tuple[dict, torch.Tensor]:
@@ -114,15 +125,61 @@ def replay_block(means: torch.Tensor, discrete: dict, log_weights: torch.Tensor,
 
 
 def _factor(spread: torch.Tensor) -> torch.Tensor:
-    """``psd_factor(spread)`` ``(B, D, D)``, attached where Cholesky succeeds; the eigen-factor, detached, elsewhere
-    (a singular spread, whose eigen-factor has no derivative at repeated eigenvalues)."""
+    """``psd_factor(spread)`` ``(..., D, D)``, attached where Cholesky succeeds; the eigen-factor, detached,
+    elsewhere (a singular spread, whose eigen-factor has no derivative at repeated eigenvalues)."""
     _, info = torch.linalg.cholesky_ex(spread.detach())
-    regular = (info == 0)[:, None, None]
+    regular = (info == 0)[..., None, None]
     if bool(regular.all()):
         return torch.linalg.cholesky(spread)
     eye = torch.eye(spread.shape[-1], dtype=spread.dtype).expand_as(spread)
     chol = torch.linalg.cholesky(torch.where(regular, spread, eye))
     return torch.where(regular, chol, psd_factor(spread.detach()))
+
+
+def _rows_of(values: dict, slots: dict, rows: list) -> torch.Tensor:
+    """``(B, P, len(rows))``: the buffer rows ``rows`` of the recorded slot values ``{name: (D, B, P)}``."""
+    where = {row: (name, row - start) for name, (start, stop) in slots.items() if name in values
+             for row in range(start, stop)}
+    return torch.stack([values[where[row][0]][where[row][1]] for row in rows], -1).double()
+
+
+def replay_configurations(means: torch.Tensor, cov: torch.Tensor, discrete: dict, log_weights: torch.Tensor,
+                          injection: Injection, slots: dict, gathered) -> tuple:
+    """The optimal proposal's injection with a block varying across configurations (``fused_novelty.draw_injected``):
+    ``(means (B, P, E), cov (B, P, E, E), discrete, log_weights)`` after it, attached. ``cov``: each particle's
+    configuration's posterior ``P'`` (``fused_gradient.moments``).
+
+    An injected particle's Gaussian is the per-node engine's, ``N_x = (mu, S + sum w P'_states)`` over the states
+    (the weights and posteriors before the injection), its host's posterior over the block's other latent rows,
+    uncorrelated; the run draws it at once, every latent row, and gives the particle a zero-covariance
+    configuration, so the draw after resampling adds nothing to it or its offspring. Here the draw is written again
+    as ``m + R eps`` (``R`` the run's factor of that covariance, ``eps`` recovered from the run's values) and the
+    particle's ``P'`` set to zero (``fused_gradient._drawn`` leaves it alone)."""
+    fire, kept, rows, latent = injection.fire, injection.kept, list(injection.rows), list(injection.latent)
+    streams, num, size = means.shape
+    cov = cov.expand(streams, num, size, size)
+    weights = torch.exp(log_weights)
+    mu, spread = between_moments(means[..., rows].permute(2, 0, 1), weights)                 # (B, D), (B, D, D)
+    state_cov = spread + torch.einsum("bp,bpij->bij", weights, cov[:, :, rows][:, :, :, rows])
+    means, cov = gathered(means, injection.hosts), gathered(cov, injection.hosts)
+    discrete = {name: gathered(value, injection.hosts) for name, value in discrete.items()}
+    for name, value in injection.actions.items():
+        if name in discrete:
+            discrete[name] = torch.where(fire.unsqueeze(-1), value.to(discrete[name].dtype), discrete[name])
+    scatter = torch.zeros(size, len(rows), dtype=cov.dtype)
+    scatter[rows, torch.arange(len(rows))] = 1.0
+    keep = 1.0 - scatter.sum(-1)                                                              # (E,)
+    placed = cov * keep[:, None] * keep[None, :] + (scatter @ state_cov @ scatter.T).unsqueeze(1)
+    centre = (means * keep + (mu @ scatter.T).unsqueeze(1).to(means.dtype))[:, kept:, latent]   # (B, M, n_l)
+    factor = _factor(placed[:, kept:][..., latent, :][..., latent])                           # (B, M, n_l, n_l)
+    run = _rows_of(injection.values, slots, latent)[:, kept:]
+    eps = torch.linalg.pinv(factor.detach()) @ (run - centre.detach()).unsqueeze(-1)
+    injected = means.clone()
+    injected[:, kept:, latent] = (centre + (factor @ eps).squeeze(-1)).to(means.dtype)
+    chosen = fire.unsqueeze(-1) & (torch.arange(num) >= kept)                                 # (B, P)
+    means = torch.where(chosen.unsqueeze(-1), injected, means)
+    cov = torch.where(chosen[..., None, None], torch.zeros((), dtype=cov.dtype), cov)
+    return means, cov, discrete, torch.where(fire.unsqueeze(-1), injection.log_weights, log_weights)
 
 
 def replay_gaussians(means: torch.Tensor, cov: torch.Tensor, discrete: dict, log_weights: torch.Tensor,
