@@ -8,8 +8,12 @@ buffers; the replay (``inference/fused_hooks_replay.py``) calls ``apply`` again 
 with a generator so set, checks that it gives the run's particles and weights again, and takes them: the gradient
 is what the per-node engine's autograd sees through the hook.
 
+Rao-Blackwellised, the hooks read and return each particle's Gaussian (the blocks carried per particle); the replay
+hands them the replayed means and covariances and takes what they return.
+
 Checked, float64, 64 particles: the replay is the run (1e-9) for every kind of detector, bootstrap and a user
-proposal; under a forced schedule (and a detector whose own rule ignores the parameters) the replayed gradient is
+proposal; Rao-Blackwellised, the planned run is the per-node engine's filter at the same seed, and the gradient its
+gradient (1e-9); under a forced schedule (and a detector whose own rule ignores the parameters) the replayed gradient is
 the central finite difference of the run itself at the same seed; it agrees in law with the per-node engine's
 (two-sample |t| < K_SIGMA over 64 streams, independent seeds); a detector drawing from a generator it was not
 handed is a ``ModelError`` naming it and the frame.
@@ -227,13 +231,60 @@ def test_a_hook_drawing_from_another_generator_is_an_error_naming_it_and_the_fra
         smc.run({"z": z.expand(2, *z.shape)})
 
 
-def test_rao_blackwellised_and_optimal_hooks_keep_gradients_on_the_per_node_engine():
-    """(What remains: a hook's Gaussian per particle is not replayed.)"""
-    net, _ = attached(switching(), feint().unsqueeze(0))
-    for options in (dict(rao_blackwellize=True), dict(proposal="optimal")):
-        smc = msp.compile(net, particles=16, dtype=torch.float64, novelty=Counted(**FORCED), **options)
-        assert isinstance(smc.engine, SMCEngine), options
+RAO_BLACKWELLISED = {"apply-forced": DETECTORS["apply-forced"], "apply": lambda: Counted(threshold=0.1),
+                     "belief": lambda: Wary(threshold=0.1), "not-a-detector": DETECTORS["not-a-detector"],
+                     "not-a-detector-tempering": Tempering}
 
+
+@pytest.mark.filterwarnings("ignore::motorsim_ppl.errors.DegeneracyWarning")
+@pytest.mark.parametrize("detector", RAO_BLACKWELLISED)
+def test_rao_blackwellised_the_gradient_is_the_per_node_engines_at_the_same_seed(detector):
+    """The hooks read and return a Gaussian per particle; the blocks carried per particle, the planned run is the
+    per-node engine's filter at the same seed (``tests/test_novelty_hooks_planned.py``), and the replay hands the
+    hook the replayed means and covariances (``HookRecord.replay_gaussians``): the per-node engine's gradient.
+    Measured: evidence 1.4e-14 to 2.8e-14, gradients 5.1e-15 to 1.1e-14 apart (up to 3.4)."""
+    z = feint()
+    found = {}
+    for build in (msp.compile, msp.compile_reference):
+        net, leaves = attached(switching(), z.unsqueeze(0))
+        smc = build(net, particles=64, seed=0, dtype=torch.float64, rao_blackwellize=True,
+                    novelty=RAO_BLACKWELLISED[detector]())
+        if build is msp.compile:
+            assert_hooks_planned(smc)
+            assert smc.engine.novelty_plan.per_particle
+        result = smc.run({"z": z.expand(8, *z.shape)})
+        found[build] = result, flat_per_stream_gradients(result.log_evidence, leaves)
+    assert isinstance(smc.engine, SMCEngine)
+    (planned, planned_gradients), (reference, reference_gradients) = found.values()
+    assert len(planned.injections) == len(reference.injections)
+    if detector != "not-a-detector-tempering":
+        assert len(planned.injections) >= 8
+    torch.testing.assert_close(planned.log_evidence.detach(), reference.log_evidence.detach(), rtol=0, atol=1e-9)
+    torch.testing.assert_close(planned_gradients, reference_gradients, rtol=0, atol=1e-9)
+
+
+@pytest.mark.filterwarnings("ignore::motorsim_ppl.errors.DegeneracyWarning")
+def test_rao_blackwellised_an_unplanned_observation_models_gradient_is_the_per_node_engines():
+    z = unplanned_clip()
+    found = []
+    for build in (msp.compile, msp.compile_reference):
+        net, leaves = attached_to(unplanned(), {"obs": z.unsqueeze(0)})
+        smc = build(net, particles=64, seed=0, dtype=torch.float64, rao_blackwellize=True,
+                    novelty=unplanned_detector(**FORCED))
+        result = smc.run({"obs": z.expand(8, *z.shape)})
+        found.append((result.log_evidence.detach(), flat_per_stream_gradients(result.log_evidence, leaves)))
+    assert isinstance(smc.engine, SMCEngine)
+    torch.testing.assert_close(found[0][0], found[1][0], rtol=0, atol=1e-9)
+    torch.testing.assert_close(found[0][1], found[1][1], rtol=0, atol=1e-9)
+
+
+def test_optimal_hooks_keep_gradients_on_the_per_node_engine():
+    """(What remains: ``fused_hooks.write_back_optimal`` draws a moved particle into a zero configuration, which
+    the replay does not write again.)"""
+    net, _ = attached(switching(), feint().unsqueeze(0))
+    for detector in (Counted(**FORCED), Tempering()):
+        smc = msp.compile(net, particles=16, dtype=torch.float64, proposal="optimal", novelty=detector)
+        assert isinstance(smc.engine, SMCEngine), detector
 
 
 @pytest.mark.stat

@@ -201,9 +201,12 @@ def replay(program, recorder: Recorder, frames, streams: int, num_particles: int
             particles.discrete, densities = discrete_densities(program, t, recorder, sequence, particles.discrete,
                                                                before, shape)
             log_likelihood = log_likelihood + densities
+        previous_log_weights = particles.log_weights
         log_weights, normaliser = replayed_normalisation(particles.log_weights, log_likelihood, collapsed)
         increments.append(normaliser + data.constant)
         particles.log_weights, particles.means, particles.cov = log_weights, means, cov
+        if recorder.hooks is not None:   # the detector's own apply, called again (``fused_hooks_replay``)
+            recorder.hooks.replay_gaussians(t, particles, previous_log_weights, increments[-1])
         if t in recorder.injected:   # the detector fired: its injection written again (``fused_novelty_replay``)
             replay_injected(program, particles, recorder.injected[t])
         follow_ancestors(particles, recorder, t)
@@ -457,9 +460,9 @@ def run_with_gradient(engine, observations: dict, progress: bool = False):
     finally:
         engine.recorder = None
     values, present, streams, _, _ = engine.program.sequence_fn(observations)
+    if recorder.hooks is not None:
+        recorder.hooks.start()
     if engine.program.method == "bootstrap":
-        if recorder.hooks is not None:
-            recorder.hooks.start()
         increments = replay_slices(engine.program.replay, engine.program.initial_log_weights, recorder, values,
                                    present, streams, engine.num_particles)
     else:

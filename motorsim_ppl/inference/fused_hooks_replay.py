@@ -14,7 +14,16 @@ back where it fired; ``duck_step``: always) and checks it against the run's (1e-
 a ``ModelError`` naming the detector and the frame). So the gradient is the one the per-node engine's autograd sees
 through the hook, as ``compiler/fused_replay.called_again`` does for a CPD's own ``sample``.
 
-Shapes: values ``(B, P, *E)`` (the replay's layout), log-weights ``(B, P)`` float64.
+The bootstrap's replay (``fused_gradient.replay_slices``) hands the hook the replayed values (``replay``). The
+Rao-Blackwellised filter's hooks read and return a Gaussian per particle: under a detector with its own code the
+blocks are carried per particle (``novelty_plan.carries_per_particle``), so the replay (``fused_gradient.replay``)
+hands the hook its replayed means and covariances over the latent real rows, and the run's discrete values and
+inputs (no gradient), and writes what it returns into them (``replay_gaussians``). With the optimal proposal
+``fused_hooks.write_back_optimal`` draws a particle whose covariance the hook changed at once, into a zero
+configuration: not replayed, so those runs stay on the per-node engine (``novelty_plan.differentiated``).
+
+Shapes: values ``(B, P, *E)`` (the replay's layout), log-weights ``(B, P)`` float64; Gaussians ``(mean (B, P, N),
+cov (B, P, N, N))`` over the ``N`` latent real rows (``fused_hooks.gaussian_rows``).
 """
 from __future__ import annotations
 
@@ -23,7 +32,7 @@ from dataclasses import dataclass, field
 import torch
 
 from ..errors import ModelError
-from .fused_hooks import buffer_particles, frame_of
+from .fused_hooks import buffer_particles, frame_of, gaussian_rows
 from .smc import FilterState, Particles
 
 
@@ -39,16 +48,19 @@ class HookCall:
     values ``handed`` ``{name: (B, P, *E)}``, ``handed_log_weights`` ``(B, P)``, the weights before the frame's
     evidence ``previous_log_weights`` ``(B, P)``, the log-normaliser ``increment`` ``(B,)`` and the ``frame``;
     ``fired`` ``(B,)`` (``None``: a duck-typed ``novelty=``, always written back), and the particles' ``values`` and
-    ``log_weights`` after it."""
+    ``log_weights`` after it. Rao-Blackwellised, ``handed_gaussian`` and ``gaussian``: the particles' Gaussians over
+    the latent real nodes, ``(mean (B, P, N), cov (B, P, N, N))``, before and after (else ``None``)."""
 
     generator_state: torch.Tensor
     handed: dict
+    handed_gaussian: tuple | None
     handed_log_weights: torch.Tensor
     previous_log_weights: torch.Tensor
     increment: torch.Tensor
     frame: dict
     fired: torch.Tensor | None
     values: dict
+    gaussian: tuple | None
     log_weights: torch.Tensor
 
 
@@ -62,27 +74,31 @@ class HookRecord:
     calls: dict = field(default_factory=dict)
 
     def names(self) -> list:
-        """The nodes the hook sees (``buffer_particles``, bootstrap): the latent slots, the constants."""
+        """The nodes the hook sees as values (``buffer_particles``): the latent slots, the constants; Rao-Blackwellised
+        not the latent real nodes, which it sees as each particle's Gaussian."""
         program = self.program
-        return [n for n in program.real_slots if isinstance(n, str)] + list(program.discrete_slots) + list(
-            program.constants)
+        layout = gaussian_rows(program)[0] if program.method == "rao_blackwell" else {}
+        return [n for n in program.real_slots if isinstance(n, str) and n not in layout] + list(
+            program.discrete_slots) + list(program.constants)
 
     def tolerance(self) -> float:
-        return 1e-9 if self.program.replay.dtype == torch.float64 else 1e-4   # a float32 run's values round at ~1e-7
+        return 1e-9 if self.program.dtype == torch.float64 else 1e-4   # a float32 run's values round at ~1e-7
 
     def before(self, generator, buffers, log_weights, previous_log_weights, increment) -> tuple:
         """What the run's hook is handed at a frame (before ``hooked_step``), copied."""
-        values = buffer_particles(self.program, buffers).values
-        return (generator.get_state(), {n: values[n].clone() for n in self.names()}, log_weights.clone(),
-                previous_log_weights.clone(), torch.as_tensor(increment, dtype=torch.float64).reshape(-1).clone())
+        particles = buffer_particles(self.program, buffers)
+        return (generator.get_state(), {n: particles.values[n].clone() for n in self.names()},
+                _copied(particles.gaussian), log_weights.clone(), previous_log_weights.clone(),
+                torch.as_tensor(increment, dtype=torch.float64).reshape(-1).clone())
 
     def record(self, t: int, before: tuple, data, buffers, log_weights, track) -> None:
         """What the run's hook did at frame ``t`` (after ``hooked_step``), copied from the buffers; ``before``:
         ``self.before``'s."""
         fired = None if self.plan.duck else torch.as_tensor(track.fired[-1]).reshape(-1).clone()
-        values = {n: v.clone() for n, v in buffer_particles(self.program, buffers).values.items()}
+        particles = buffer_particles(self.program, buffers)
+        values = {n: v.clone() for n, v in particles.values.items()}
         self.calls[t] = HookCall(*before, frame_of(self.plan, data, track.missing), fired, values,
-                                 log_weights.clone())
+                                 _copied(particles.gaussian), log_weights.clone())
 
     def start(self) -> None:
         """Before a replay: the memory is the run's from before its first frame."""
@@ -108,13 +124,56 @@ class HookRecord:
 
     def replay(self, t: int, values: dict, log_weights: torch.Tensor, previous_log_weights: torch.Tensor,
                increment: torch.Tensor) -> tuple[dict, torch.Tensor]:
-        """``(values, log_weights)`` after the detector's ``apply`` called again on the replayed particles, as the
-        run took them; ``previous_log_weights`` ``(B, P)`` before the frame's evidence, ``increment`` ``(B,)`` the
-        frame's log-normaliser (what ``hooked_step`` hands it)."""
+        """The bootstrap's ``(values, log_weights)`` after the detector's ``apply`` called again on the replayed
+        particles, as the run took them; ``previous_log_weights`` ``(B, P)`` before the frame's evidence,
+        ``increment`` ``(B,)`` the frame's log-normaliser (what ``hooked_step`` hands it)."""
+        call, names = self.calls[t], self.names()
+        handed = {n: self.snapped(t, f"node {n!r}", values.get(n), call.handed[n]) for n in names}
+        particles, log_weights, written = self.called(t, Particles(dict(handed)), log_weights, previous_log_weights,
+                                                      increment)
+        out = {**values, **handed}
+        if written:
+            for name in names:
+                if name in particles.values:
+                    value = particles.values[name]
+                    out[name] = value.to(out[name].dtype) if value.is_floating_point() else value
+        self.check(t, out, None, log_weights)
+        return out, log_weights
+
+    def replay_gaussians(self, t: int, replayed, previous_log_weights: torch.Tensor, increment: torch.Tensor) -> None:
+        """The Rao-Blackwellised filter's: in place on ``replayed`` (``fused_gradient.Replayed``: ``means``
+        ``(B, P, E)``, ``cov`` ``(B, 1 | P, E, E)``, ``log_weights``, the ``discrete`` values the replay carries),
+        the hook handed each particle's Gaussian over the latent real rows and, as values, the run's (the discrete
+        nodes and the inputs: no gradient); what it returns written back as ``fused_hooks.write_back`` writes it."""
+        call, names = self.calls[t], self.names()
+        layout, rows = gaussian_rows(self.program)
+        index = torch.tensor(rows)
+        streams, num = replayed.log_weights.shape
+        cov = replayed.cov.expand(streams, num, *replayed.cov.shape[2:])
+        mean = self.snapped(t, "Gaussian means", replayed.means[..., index], call.handed_gaussian[0])
+        block = self.snapped(t, "Gaussian covariances", cov[:, :, index][:, :, :, index], call.handed_gaussian[1])
+        handed = Particles({n: call.handed[n] for n in names}, (mean, block), layout)
+        particles, log_weights, written = self.called(t, handed, replayed.log_weights, previous_log_weights,
+                                                      increment)
+        values = dict(handed.values)
+        if written:
+            mean, block = particles.gaussian
+            mean, block = mean.double(), block.double()
+            values.update({n: v for n, v in particles.values.items() if n in values})
+            replayed.means = replayed.means.index_copy(-1, index, mean.to(replayed.means.dtype))
+            cov = cov.clone()
+            cov[:, :, index[:, None], index[None, :]] = block.to(cov.dtype)
+            replayed.cov = cov
+            replayed.discrete = {n: values.get(n, v) for n, v in replayed.discrete.items()}
+            replayed.log_weights = log_weights
+        self.check(t, values, (mean, block), log_weights)
+
+    def called(self, t: int, handed: Particles, log_weights, previous_log_weights, increment):
+        """``(particles, log_weights, written)``: the detector's ``apply`` on ``handed`` with the run's generator state
+        and the replay's memory; ``written``: whether the run took what it returned (a duck-typed ``novelty=``
+        always, a detector where it fired, which must be where the run's fired)."""
         plan, call = self.plan, self.calls[t]
         streams, num = log_weights.shape
-        names = self.names()
-        handed = {n: self.snapped(t, f"node {n!r}", values.get(n), call.handed[n]) for n in names}
         log_weights = self.snapped(t, "log-weights", log_weights, call.handed_log_weights)
         previous_log_weights = self.snapped(t, "previous log-weights", previous_log_weights,
                                             call.previous_log_weights)
@@ -125,8 +184,8 @@ class HookRecord:
                             log_evidence=torch.zeros(streams), generator_state=None, info=carried)
         generator = torch.Generator(device="cpu")
         generator.set_state(call.generator_state)
-        particles, new_log_weights, info = plan.detector.apply(plan.program, Particles(dict(handed)), log_weights,
-                                                               call.frame, generator, state, log_increment=increment)
+        particles, new_log_weights, info = plan.detector.apply(plan.program, handed, log_weights, call.frame,
+                                                               generator, state, log_increment=increment)
         if plan.duck:
             written, self.replayed_memory = True, dict(info)
         else:
@@ -135,21 +194,23 @@ class HookRecord:
                 self._refuse(t, f"fires on streams {fired.nonzero().flatten().tolist()} where the run's fired on "
                                 f"{call.fired.expand(streams).nonzero().flatten().tolist()}")
             written, self.replayed_memory = bool(fired.any()), info["novelty_memory"]
-        out = {**values, **handed}
-        if written:
-            for name in names:
-                if name in particles.values:
-                    value = particles.values[name]
-                    out[name] = value.to(out[name].dtype) if value.is_floating_point() else value
-            log_weights = new_log_weights.double()
-        for name in names:
-            gap = _gap(out[name], call.values[name], self.tolerance())
+        return particles, new_log_weights.double() if written else log_weights, written
+
+    def check(self, t: int, values: dict, gaussian: tuple | None, log_weights: torch.Tensor) -> None:
+        """What the replay took from the hook is what the run left in the buffers (``tolerance``), else a
+        ``ModelError`` naming the detector and the frame."""
+        call, tolerance = self.calls[t], self.tolerance()
+        for name in self.names():
+            gap = _gap(values[name], call.values[name], tolerance)
             if gap > 0:
                 self._refuse(t, f"leaves node {name!r} {gap:.3g} off the run's values")
-        gap = _gap(log_weights, call.log_weights, self.tolerance())
+        for what, value, run in zip(("Gaussian means", "Gaussian covariances"), gaussian or (), call.gaussian or ()):
+            gap = _gap(value, run, tolerance)
+            if gap > 0:
+                self._refuse(t, f"leaves the particles' {what} {gap:.3g} off the run's")
+        gap = _gap(log_weights, call.log_weights, tolerance)
         if gap > 0:
             self._refuse(t, f"leaves the log-weights {gap:.3g} off the run's")
-        return out, log_weights
 
     def _refuse(self, t: int, what: str, called: bool = True):
         name = type(self.plan.detector).__name__
@@ -170,3 +231,7 @@ def _gap(value: torch.Tensor, expected: torch.Tensor, tolerance: float) -> float
     difference = torch.nan_to_num(difference, nan=torch.inf)
     beyond = difference > tolerance * (1.0 + expected.abs().nan_to_num(posinf=0.0))
     return float(difference[beyond].max()) if bool(beyond.any()) else 0.0
+
+
+def _copied(gaussian: tuple | None) -> tuple | None:
+    return None if gaussian is None else tuple(g.clone() for g in gaussian)
