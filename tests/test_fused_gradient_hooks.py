@@ -9,14 +9,16 @@ with a generator so set, checks that it gives the run's particles and weights ag
 is what the per-node engine's autograd sees through the hook.
 
 Rao-Blackwellised, the hooks read and return each particle's Gaussian (the blocks carried per particle); the replay
-hands them the replayed means and covariances and takes what they return.
+hands them the replayed means and covariances and takes what they return. With the optimal proposal they read the
+posterior means and each configuration's ``P'``; a particle whose covariance they change is drawn at once, and the
+replay writes that draw again pathwise.
 
 Checked, float64, 64 particles: the replay is the run (1e-9) for every kind of detector, bootstrap and a user
 proposal; Rao-Blackwellised, the planned run is the per-node engine's filter at the same seed, and the gradient its
-gradient (1e-9); under a forced schedule (and a detector whose own rule ignores the parameters) the replayed gradient is
-the central finite difference of the run itself at the same seed; it agrees in law with the per-node engine's
-(two-sample |t| < K_SIGMA over 64 streams, independent seeds); a detector drawing from a generator it was not
-handed is a ``ModelError`` naming it and the frame.
+gradient (1e-9); under a forced schedule (and a detector whose own rule ignores the parameters) the replayed
+gradient is the central finite difference of the run itself at the same seed, bootstrap and optimal (SQMC, i.i.d.);
+it agrees in law with the per-node engine's (two-sample |t| < K_SIGMA over 64 streams, independent seeds); a
+detector drawing from a generator it was not handed is a ``ModelError`` naming it and the frame.
 """
 from __future__ import annotations
 
@@ -278,13 +280,50 @@ def test_rao_blackwellised_an_unplanned_observation_models_gradient_is_the_per_n
     torch.testing.assert_close(found[0][1], found[1][1], rtol=0, atol=1e-9)
 
 
-def test_optimal_hooks_keep_gradients_on_the_per_node_engine():
-    """(What remains: ``fused_hooks.write_back_optimal`` draws a moved particle into a zero configuration, which
-    the replay does not write again.)"""
-    net, _ = attached(switching(), feint().unsqueeze(0))
-    for detector in (Counted(**FORCED), Tempering()):
-        smc = msp.compile(net, particles=16, dtype=torch.float64, proposal="optimal", novelty=detector)
-        assert isinstance(smc.engine, SMCEngine), detector
+@pytest.mark.filterwarnings("ignore::motorsim_ppl.errors.DegeneracyWarning")
+@pytest.mark.parametrize("qmc", [True, False], ids=["sqmc", "iid"])
+@pytest.mark.parametrize("detector", ["apply-forced", "belief", "not-a-detector-tempering"])
+def test_optimal_the_replay_is_the_run(detector, qmc):
+    z = feint()
+    observations = {"z": z.expand(8, *z.shape)}
+    net, leaves = attached(switching(), z.unsqueeze(0))
+    options = dict(particles=64, seed=0, dtype=torch.float64, proposal="optimal", qmc=qmc)
+    smc = msp.compile(net, novelty=DETECTORS[detector](), **options)
+    assert_hooks_planned(smc)
+    result = smc.run(observations)
+    detached = msp.compile(switching(), novelty=DETECTORS[detector](), **options).run(observations)
+    torch.testing.assert_close(result.log_evidence_increments.detach(), detached.log_evidence_increments, rtol=0,
+                               atol=1e-9)
+    assert len(result.injections) == len(detached.injections)
+    assert bool(torch.isfinite(flat_per_stream_gradients(result.log_evidence, leaves)).all())
+
+
+@pytest.mark.filterwarnings("ignore::motorsim_ppl.errors.DegeneracyWarning")
+@pytest.mark.parametrize("qmc", [True, False], ids=["sqmc", "iid"])
+def test_optimal_under_a_forced_schedule_the_gradient_is_the_finite_difference_of_the_run(qmc):
+    """The hooks see the posterior means and each configuration's ``P'``; an injected particle (its covariance
+    ``N_x``) is drawn by ``write_back_optimal`` at once, into a zero configuration, and the replay writes that draw
+    again pathwise (``HookRecord.drawn_at_once``; 608 such particles over 8 streams). Measured: 2.8e-7 (SQMC), 3.0e-7
+    (i.i.d.) of gradients up to 3.6; that draw detached, 1.3 and 1.4 off."""
+    z = feint()
+    replayed, finite = run_gradient_and_finite_difference(
+        switching, DETECTORS["apply-forced"], {"z": z.expand(8, *z.shape)}, particles=64, seed=0, dtype=torch.float64,
+        proposal="optimal", qmc=qmc)
+    torch.testing.assert_close(replayed, finite, rtol=0, atol=1e-6)
+
+
+@pytest.mark.stat
+@pytest.mark.filterwarnings("ignore::motorsim_ppl.errors.DegeneracyWarning")
+@pytest.mark.parametrize("qmc", [True, False], ids=["sqmc", "iid"])
+def test_optimal_gradients_agree_in_law_with_the_per_node_engine(qmc):
+    """The per-node engine sets an injected particle's Gaussian to ``N_x`` and draws it after resampling; the planned
+    run draws it at once: the same law. Measured |t| 0.17 / 0.82 (SQMC), 0.43 / 0.82 (i.i.d.); the draw at once
+    detached, 6.5 / 18.5 and 3.3 / 8.2."""
+    z = feint()
+    planned, reference = gradients_on_both_engines(lambda: attached(switching(), z.unsqueeze(0)),
+                                                   {"z": z.expand(STREAMS, *z.shape)}, proposal="optimal", qmc=qmc,
+                                                   novelty=DETECTORS["apply-forced"]())
+    assert_same_law(planned, reference)
 
 
 @pytest.mark.stat

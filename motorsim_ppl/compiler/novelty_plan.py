@@ -145,10 +145,9 @@ def plan_novelty(net: DBN, detector, program, kernels, device: str = "cpu") -> N
 
 def differentiated(plan: NoveltyPlan, kernels) -> NoveltyPlan | None:
     """``plan`` for a run whose Params require gradients (``kernels.gradient``), or ``None`` where the replay
-    (``inference/fused_gradient.py``) cannot write its injections again: a detector running its own code (``hooks``)
-    with the optimal proposal (``fused_hooks_replay.py`` calls its ``apply`` again on the bootstrap's points and on
-    the Rao-Blackwellised particles' Gaussians; not where ``write_back_optimal`` draws), or Rao-Blackwellised blocks
-    that cannot be carried per particle (the later slice has none).
+    (``inference/fused_gradient.py``) cannot write its injections again: Rao-Blackwellised blocks that cannot be
+    carried per particle (the later slice has none). (A detector running its own code is called again by the
+    replay, ``fused_hooks_replay.py``.)
 
     Rao-Blackwellised, the blocks are planned ``per_particle`` (``carries_per_particle``) so that an injected
     particle's Gaussian is ``N_x`` itself, the per-node engine's estimator (``novelty._place_states``), smooth in the
@@ -158,8 +157,6 @@ def differentiated(plan: NoveltyPlan, kernels) -> NoveltyPlan | None:
     its layout: shared, its posterior means spread with the sampled previous slice and its injected means are drawn
     as the run drew them (``fused_novelty_replay.replay_block``); by configuration (a varying block), an injected
     particle drawn at once into a zero-covariance configuration (``replay_configurations``)."""
-    if plan.hooks and kernels.method == "optimal":
-        return None
     if plan.rao_blackwell and not plan.per_particle:
         if not carries_per_particle(kernels):
             return None

@@ -18,9 +18,10 @@ The bootstrap's replay (``fused_gradient.replay_slices``) hands the hook the rep
 Rao-Blackwellised filter's hooks read and return a Gaussian per particle: under a detector with its own code the
 blocks are carried per particle (``novelty_plan.carries_per_particle``), so the replay (``fused_gradient.replay``)
 hands the hook its replayed means and covariances over the latent real rows, and the run's discrete values and
-inputs (no gradient), and writes what it returns into them (``replay_gaussians``). With the optimal proposal
-``fused_hooks.write_back_optimal`` draws a particle whose covariance the hook changed at once, into a zero
-configuration: not replayed, so those runs stay on the per-node engine (``novelty_plan.differentiated``).
+inputs (no gradient), and writes what it returns into them (``replay_gaussians``). With the optimal proposal the
+hooks see the posterior means and each particle's configuration's ``P'``; ``fused_hooks.write_back_optimal`` draws
+a particle whose covariance the hook changed at once, into a zero configuration: the replay writes that draw again
+as ``m + R eps``, ``eps`` recovered from the run, with a zero ``P'`` (``drawn_at_once``).
 
 Shapes: values ``(B, P, *E)`` (the replay's layout), log-weights ``(B, P)`` float64; Gaussians ``(mean (B, P, N),
 cov (B, P, N, N))`` over the ``N`` latent real rows (``fused_hooks.gaussian_rows``).
@@ -32,7 +33,8 @@ from dataclasses import dataclass, field
 import torch
 
 from ..errors import ModelError
-from .fused_hooks import buffer_particles, frame_of, gaussian_rows
+from .fused_hooks import buffer_particles, frame_of, gaussian_rows, moved_particles
+from .gaussian import psd_factor
 from .smc import FilterState, Particles
 
 
@@ -77,7 +79,7 @@ class HookRecord:
         """The nodes the hook sees as values (``buffer_particles``): the latent slots, the constants; Rao-Blackwellised
         not the latent real nodes, which it sees as each particle's Gaussian."""
         program = self.program
-        layout = gaussian_rows(program)[0] if program.method == "rao_blackwell" else {}
+        layout = gaussian_rows(program)[0] if program.method in ("rao_blackwell", "optimal") else {}
         return [n for n in program.real_slots if isinstance(n, str) and n not in layout] + list(
             program.discrete_slots) + list(program.constants)
 
@@ -129,8 +131,8 @@ class HookRecord:
         ``increment`` ``(B,)`` the frame's log-normaliser (what ``hooked_step`` hands it)."""
         call, names = self.calls[t], self.names()
         handed = {n: self.snapped(t, f"node {n!r}", values.get(n), call.handed[n]) for n in names}
-        particles, log_weights, written = self.called(t, Particles(dict(handed)), log_weights, previous_log_weights,
-                                                      increment)
+        particles, log_weights, written, _ = self.called(t, Particles(dict(handed)), log_weights,
+                                                         previous_log_weights, increment)
         out = {**values, **handed}
         if written:
             for name in names:
@@ -153,24 +155,49 @@ class HookRecord:
         mean = self.snapped(t, "Gaussian means", replayed.means[..., index], call.handed_gaussian[0])
         block = self.snapped(t, "Gaussian covariances", cov[:, :, index][:, :, :, index], call.handed_gaussian[1])
         handed = Particles({n: call.handed[n] for n in names}, (mean, block), layout)
-        particles, log_weights, written = self.called(t, handed, replayed.log_weights, previous_log_weights,
-                                                      increment)
+        particles, log_weights, written, info = self.called(t, handed, replayed.log_weights, previous_log_weights,
+                                                            increment)
         values = dict(handed.values)
         if written:
             mean, block = particles.gaussian
             mean, block = mean.double(), block.double()
             values.update({n: v for n, v in particles.values.items() if n in values})
+            if self.program.method == "optimal":
+                mean, cov = self.drawn_at_once(t, mean, block, cov, index, info.get("novelty_ancestors"))
+                block = cov[:, :, index][:, :, :, index]
+            else:
+                cov = cov.clone()
+                cov[:, :, index[:, None], index[None, :]] = block.to(cov.dtype)
             replayed.means = replayed.means.index_copy(-1, index, mean.to(replayed.means.dtype))
-            cov = cov.clone()
-            cov[:, :, index[:, None], index[None, :]] = block.to(cov.dtype)
             replayed.cov = cov
             replayed.discrete = {n: values.get(n, v) for n, v in replayed.discrete.items()}
             replayed.log_weights = log_weights
         self.check(t, values, (mean, block), log_weights)
 
+    def drawn_at_once(self, t: int, mean, block, cov, index, hosts) -> tuple[torch.Tensor, torch.Tensor]:
+        """The optimal proposal's write-back (``fused_hooks.write_back_optimal``), attached: ``(means (B, P, N), the
+        posteriors (B, P, E, E))``. Every particle takes its host's configuration's ``P'`` (``cov`` ``(B, P, E, E)``,
+        gathered by ``hosts``); one whose returned covariance ``block`` is not that ``P'`` was drawn by the run at
+        once, into a zero configuration: written again as ``m + R eps`` (``R`` the factor of ``block``, ``eps``
+        recovered from the run's draw) with a zero ``P'``, so the block's draw after resampling leaves it alone."""
+        if hosts is not None:
+            hosts = torch.as_tensor(hosts)
+            cov = torch.gather(cov, 1, hosts[:, :, None, None].expand(*hosts.shape, *cov.shape[2:]))
+        own = cov[:, :, index][:, :, :, index]
+        moved = moved_particles(block.detach(), own.detach())                      # (B, P)
+        if not bool(moved.any()):
+            return mean, cov
+        factor = _factor(block[moved])                                              # (M, N, N)
+        run = self.calls[t].gaussian[0].double()[moved]
+        eps = torch.linalg.pinv(factor.detach()) @ (run - mean.detach()[moved]).unsqueeze(-1)
+        mean = mean.clone()
+        mean[moved] = mean[moved] + (factor @ eps).squeeze(-1)
+        cov = torch.where(moved[..., None, None], torch.zeros((), dtype=cov.dtype), cov)
+        return mean, cov
+
     def called(self, t: int, handed: Particles, log_weights, previous_log_weights, increment):
-        """``(particles, log_weights, written)``: the detector's ``apply`` on ``handed`` with the run's generator state
-        and the replay's memory; ``written``: whether the run took what it returned (a duck-typed ``novelty=``
+        """``(particles, log_weights, written, info)``: the detector's ``apply`` on ``handed`` with the run's generator
+        state and the replay's memory; ``written``: whether the run took what it returned (a duck-typed ``novelty=``
         always, a detector where it fired, which must be where the run's fired)."""
         plan, call = self.plan, self.calls[t]
         streams, num = log_weights.shape
@@ -194,7 +221,7 @@ class HookRecord:
                 self._refuse(t, f"fires on streams {fired.nonzero().flatten().tolist()} where the run's fired on "
                                 f"{call.fired.expand(streams).nonzero().flatten().tolist()}")
             written, self.replayed_memory = bool(fired.any()), info["novelty_memory"]
-        return particles, new_log_weights.double() if written else log_weights, written
+        return particles, new_log_weights.double() if written else log_weights, written, info
 
     def check(self, t: int, values: dict, gaussian: tuple | None, log_weights: torch.Tensor) -> None:
         """What the replay took from the hook is what the run left in the buffers (``tolerance``), else a
@@ -235,3 +262,12 @@ def _gap(value: torch.Tensor, expected: torch.Tensor, tolerance: float) -> float
 
 def _copied(gaussian: tuple | None) -> tuple | None:
     return None if gaussian is None else tuple(g.clone() for g in gaussian)
+
+
+def _factor(cov: torch.Tensor) -> torch.Tensor:
+    """A factor ``R R^T = cov`` ``(..., N, N)``: Cholesky, attached, where it succeeds; the eigen-factor, detached,
+    elsewhere (``sample_gaussian``'s, whose derivative does not exist at repeated eigenvalues)."""
+    _, info = torch.linalg.cholesky_ex(cov.detach())
+    regular = (info == 0)[..., None, None]
+    eye = torch.eye(cov.shape[-1], dtype=cov.dtype).expand_as(cov)
+    return torch.where(regular, torch.linalg.cholesky(torch.where(regular, cov, eye)), psd_factor(cov.detach()))
