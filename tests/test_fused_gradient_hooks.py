@@ -93,14 +93,14 @@ def assert_hooks_planned(smc) -> None:
     assert smc.engine.novelty_plan.hooks and smc.engine.program.gradient
 
 
-@pytest.mark.filterwarnings("ignore::motorsim_ppl.errors.DegeneracyWarning")
-@pytest.mark.parametrize("proposal", PROPOSALS)
-@pytest.mark.parametrize("detector", DETECTORS)
-def test_the_replay_calls_the_hooks_again_and_is_the_run(detector, proposal):
+def replayed_and_detached(detector: str, **options) -> tuple:
+    """``(result, detached, leaves)``: 8 streams of the feint, 64 particles, float64, seed 0, run with the Params
+    attached (the hooks planned) and without; the replay's increments are the run's to 1e-9 and the injections
+    as many."""
     z = feint()
     observations = {"z": z.expand(8, *z.shape)}
     net, leaves = attached(switching(), z.unsqueeze(0))
-    options = dict(particles=64, seed=0, dtype=torch.float64, proposal=PROPOSALS[proposal])
+    options = dict(particles=64, seed=0, dtype=torch.float64, **options)
     smc = msp.compile(net, novelty=DETECTORS[detector](), **options)
     assert_hooks_planned(smc)
     result = smc.run(observations)
@@ -108,6 +108,14 @@ def test_the_replay_calls_the_hooks_again_and_is_the_run(detector, proposal):
     torch.testing.assert_close(result.log_evidence_increments.detach(), detached.log_evidence_increments, rtol=0,
                                atol=1e-9)
     assert len(result.injections) == len(detached.injections)
+    return result, detached, leaves
+
+
+@pytest.mark.filterwarnings("ignore::motorsim_ppl.errors.DegeneracyWarning")
+@pytest.mark.parametrize("proposal", PROPOSALS)
+@pytest.mark.parametrize("detector", DETECTORS)
+def test_the_replay_calls_the_hooks_again_and_is_the_run(detector, proposal):
+    result, _, leaves = replayed_and_detached(detector, proposal=PROPOSALS[proposal])
     if detector != "not-a-detector-tempering":
         assert len(result.injections) >= 8
     gradients = flat_per_stream_gradients(result.log_evidence, leaves)
@@ -284,17 +292,7 @@ def test_rao_blackwellised_an_unplanned_observation_models_gradient_is_the_per_n
 @pytest.mark.parametrize("qmc", [True, False], ids=["sqmc", "iid"])
 @pytest.mark.parametrize("detector", ["apply-forced", "belief", "not-a-detector-tempering"])
 def test_optimal_the_replay_is_the_run(detector, qmc):
-    z = feint()
-    observations = {"z": z.expand(8, *z.shape)}
-    net, leaves = attached(switching(), z.unsqueeze(0))
-    options = dict(particles=64, seed=0, dtype=torch.float64, proposal="optimal", qmc=qmc)
-    smc = msp.compile(net, novelty=DETECTORS[detector](), **options)
-    assert_hooks_planned(smc)
-    result = smc.run(observations)
-    detached = msp.compile(switching(), novelty=DETECTORS[detector](), **options).run(observations)
-    torch.testing.assert_close(result.log_evidence_increments.detach(), detached.log_evidence_increments, rtol=0,
-                               atol=1e-9)
-    assert len(result.injections) == len(detached.injections)
+    result, _, leaves = replayed_and_detached(detector, proposal="optimal", qmc=qmc)
     assert bool(torch.isfinite(flat_per_stream_gradients(result.log_evidence, leaves)).all())
 
 

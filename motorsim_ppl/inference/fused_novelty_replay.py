@@ -143,19 +143,13 @@ def _rows_of(values: dict, slots: dict, rows: list) -> torch.Tensor:
     return torch.stack([values[where[row][0]][where[row][1]] for row in rows], -1).double()
 
 
-def replay_configurations(means: torch.Tensor, cov: torch.Tensor, discrete: dict, log_weights: torch.Tensor,
-                          injection: Injection, slots: dict, gathered) -> tuple:
-    """The optimal proposal's injection with a block varying across configurations (``fused_novelty.draw_injected``):
-    ``(means (B, P, E), cov (B, P, E, E), discrete, log_weights)`` after it, attached. ``cov``: each particle's
-    configuration's posterior ``P'`` (``fused_gradient.moments``).
-
-    An injected particle's Gaussian is the per-node engine's, ``N_x = (mu, S + sum w P'_states)`` over the states
-    (the weights and posteriors before the injection), its host's posterior over the block's other latent rows,
-    uncorrelated; the run draws it at once, every latent row, and gives the particle a zero-covariance
-    configuration, so the draw after resampling adds nothing to it or its offspring. Here the draw is written again
-    as ``m + R eps`` (``R`` the run's factor of that covariance, ``eps`` recovered from the run's values) and the
-    particle's ``P'`` set to zero (``fused_gradient._drawn`` leaves it alone)."""
-    fire, kept, rows, latent = injection.fire, injection.kept, list(injection.rows), list(injection.latent)
+def _hosts_and_n_x(means: torch.Tensor, cov: torch.Tensor, discrete: dict, log_weights: torch.Tensor,
+                   injection: Injection, gathered) -> tuple:
+    """What both block replays of an injection share: ``(means, cov, discrete)`` gathered by the injection's hosts
+    (the recorded actions written where it fired) and the injected Gaussian ``N_x = (mu, S + sum w P_states)`` placed
+    on the states' rows, the other rows the host's, uncorrelated: ``centred (B, P, E)``, ``placed (B, P, E, E)``
+    (the weights, means and covariances before the injection), attached."""
+    fire, rows = injection.fire, list(injection.rows)
     streams, num, size = means.shape
     cov = cov.expand(streams, num, size, size)
     weights = torch.exp(log_weights)
@@ -170,7 +164,25 @@ def replay_configurations(means: torch.Tensor, cov: torch.Tensor, discrete: dict
     scatter[rows, torch.arange(len(rows))] = 1.0
     keep = 1.0 - scatter.sum(-1)                                                              # (E,)
     placed = cov * keep[:, None] * keep[None, :] + (scatter @ state_cov @ scatter.T).unsqueeze(1)
-    centre = (means * keep + (mu @ scatter.T).unsqueeze(1).to(means.dtype))[:, kept:, latent]   # (B, M, n_l)
+    centred = means * keep + (mu @ scatter.T).unsqueeze(1).to(means.dtype)
+    return means, cov, discrete, centred, placed
+
+
+def replay_configurations(means: torch.Tensor, cov: torch.Tensor, discrete: dict, log_weights: torch.Tensor,
+                          injection: Injection, slots: dict, gathered) -> tuple:
+    """The optimal proposal's injection with a block varying across configurations (``fused_novelty.draw_injected``):
+    ``(means (B, P, E), cov (B, P, E, E), discrete, log_weights)`` after it, attached. ``cov``: each particle's
+    configuration's posterior ``P'`` (``fused_gradient.moments``).
+
+    An injected particle's Gaussian is the per-node engine's, ``N_x = (mu, S + sum w P'_states)`` over the states
+    (the weights and posteriors before the injection), its host's posterior over the block's other latent rows,
+    uncorrelated; the run draws it at once, every latent row, and gives the particle a zero-covariance
+    configuration, so the draw after resampling adds nothing to it or its offspring. Here the draw is written again
+    as ``m + R eps`` (``R`` the run's factor of that covariance, ``eps`` recovered from the run's values) and the
+    particle's ``P'`` set to zero (``fused_gradient._drawn`` leaves it alone)."""
+    fire, kept, latent, num = injection.fire, injection.kept, list(injection.latent), means.shape[1]
+    means, cov, discrete, centred, placed = _hosts_and_n_x(means, cov, discrete, log_weights, injection, gathered)
+    centre = centred[:, kept:, latent]                                                        # (B, M, n_l)
     factor = _factor(placed[:, kept:][..., latent, :][..., latent])                           # (B, M, n_l, n_l)
     run = _rows_of(injection.values, slots, latent)[:, kept:]
     eps = torch.linalg.pinv(factor.detach()) @ (run - centre.detach()).unsqueeze(-1)
@@ -192,23 +204,8 @@ def replay_gaussians(means: torch.Tensor, cov: torch.Tensor, discrete: dict, log
     ``N_x = (mu, S + sum w P_states)`` -- the weighted mean and between-particle spread of the means, plus the
     weighted covariances, all before the injection -- uncorrelated with the other rows it keeps from its host. No
     draw: the gradient reaches ``N_x`` through the replayed means, covariances and weights."""
-    fire, kept, rows = injection.fire, injection.kept, list(injection.rows)
-    streams, num, size = means.shape
-    cov = cov.expand(streams, num, size, size)
-    weights = torch.exp(log_weights)
-    mu, spread = between_moments(means[..., rows].permute(2, 0, 1), weights)                 # (B, D), (B, D, D)
-    states = cov[:, :, rows][:, :, :, rows]
-    state_cov = spread + torch.einsum("bp,bpij->bij", weights, states)
-    means, cov = gathered(means, injection.hosts), gathered(cov, injection.hosts)
-    discrete = {name: gathered(value, injection.hosts) for name, value in discrete.items()}
-    for name, value in injection.actions.items():
-        if name in discrete:
-            discrete[name] = torch.where(fire.unsqueeze(-1), value.to(discrete[name].dtype), discrete[name])
-    scatter = torch.zeros(size, len(rows), dtype=cov.dtype)
-    scatter[rows, torch.arange(len(rows))] = 1.0
-    keep = 1.0 - scatter.sum(-1)                                                              # (E,)
-    placed = cov * keep[:, None] * keep[None, :] + (scatter @ state_cov @ scatter.T).unsqueeze(1)
-    centred = means * keep + (mu @ scatter.T).unsqueeze(1).to(means.dtype)
+    fire, kept, num = injection.fire, injection.kept, means.shape[1]
+    means, cov, discrete, centred, placed = _hosts_and_n_x(means, cov, discrete, log_weights, injection, gathered)
     injected = torch.arange(num) >= kept                                                      # (P,)
     chosen = fire.unsqueeze(-1) & injected                                                    # (B, P)
     means = torch.where(chosen.unsqueeze(-1), centred, means)
