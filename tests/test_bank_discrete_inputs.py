@@ -56,6 +56,25 @@ def assert_same(one, other, nodes=("g",), real=("x",)):
         torch.testing.assert_close(one.cov(name), other.cov(name), rtol=0, atol=TOL)
 
 
+def batched_against_program_bank(net, obs, backend, nodes=("g",), online=()):
+    """``(bank, result, reference)``: ``msp.exact`` runs the batched bank; its run equals ``ProgramBank``'s
+    (``assert_same``), and its online steps equal the run: ``x``'s means (and the marginals of ``online``) to 1e-12
+    each frame, the log-evidence to 1e-10."""
+    assert isinstance(msp.exact(net), KalmanBank)
+    bank = KalmanBank(net, backend=backend)
+    reference = ProgramBank(net).run(obs)
+    result = bank.run(obs)
+    assert_same(result, reference, nodes=nodes)
+    state = bank.init()
+    for t in range(obs["z"].shape[1]):
+        state = bank.step(state, {n: v[:, t] for n, v in obs.items()})
+        torch.testing.assert_close(state.mean("x"), result.mean("x")[:, t], rtol=0, atol=1e-12)
+        for name in online:
+            torch.testing.assert_close(state.marginal(name), result.marginal(name)[:, t], rtol=0, atol=1e-12)
+    torch.testing.assert_close(state.log_evidence, result.log_evidence, rtol=0, atol=1e-10)
+    return bank, result, reference
+
+
 def test_msp_exact_runs_the_batched_bank_for_a_discrete_input():
     net = regime_net()
     assert isinstance(msp.exact(net), KalmanBank)
@@ -100,16 +119,7 @@ def test_an_input_read_at_a_lag_runs_the_batched_bank(backend):
     (``BankPlan.lagged_inputs``). Measured: log-evidence within 2.8e-14 of ``ProgramBank``, marginals 4.0e-15,
     moments 4.8e-15. Power: the maps picked by ``k_t`` instead are 25 nats off."""
     net, obs = regime_net(lagged=True), regime_data()
-    assert isinstance(msp.exact(net), KalmanBank)
-    bank = KalmanBank(net, backend=backend)
-    reference = ProgramBank(net).run(obs)
-    result = bank.run(obs)
-    assert_same(result, reference)
-    state = bank.init()
-    for t in range(obs["z"].shape[1]):
-        state = bank.step(state, {n: v[:, t] for n, v in obs.items()})
-        torch.testing.assert_close(state.mean("x"), result.mean("x")[:, t], rtol=0, atol=1e-12)
-    torch.testing.assert_close(state.log_evidence, result.log_evidence, rtol=0, atol=1e-10)
+    bank, result, reference = batched_against_program_bank(net, obs, backend)
     unshifted = KalmanBank(regime_net(lagged=True), backend=backend)
     unshifted.plan.lagged_inputs = frozenset()
     assert float((unshifted.run(obs).log_evidence - reference.log_evidence).abs().max()) > 1.0
@@ -155,17 +165,7 @@ def test_an_input_read_at_both_lags_runs_the_batched_bank(backend, one_cpd):
     within 1.1e-13 of ``ProgramBank``, marginals 6.6e-15, moments 6.6e-15. Power: the pair read as
     ``(k_t, k_t)`` is 31 nats off (``w``), 60 nats (one CPD)."""
     net, obs = both_lags_net(one_cpd), both_lags_data(one_cpd)
-    assert isinstance(msp.exact(net), KalmanBank)
-    bank = KalmanBank(net, backend=backend)
-    reference = ProgramBank(net).run(obs)
-    result = bank.run(obs)
-    assert_same(result, reference)
-    state = bank.init()
-    for t in range(obs["z"].shape[1]):
-        state = bank.step(state, {n: v[:, t] for n, v in obs.items()})
-        torch.testing.assert_close(state.mean("x"), result.mean("x")[:, t], rtol=0, atol=1e-12)
-        torch.testing.assert_close(state.marginal("g"), result.marginal("g")[:, t], rtol=0, atol=1e-12)
-    torch.testing.assert_close(state.log_evidence, result.log_evidence, rtol=0, atol=1e-10)
+    bank, result, reference = batched_against_program_bank(net, obs, backend, online=("g",))
     unshifted = KalmanBank(both_lags_net(one_cpd), backend=backend)
     index = unshifted.plan.input_index           # joint value 3 k_t + k_{t-1}: read as 3 k_t + k_t instead
     unshifted.plan.input_index = lambda values, previous=None: index(values, previous=previous) // 3 * 4
@@ -204,18 +204,8 @@ def test_a_discrete_latent_reading_an_input_runs_the_batched_bank(backend):
     log-evidence within 8.5e-14 of it, marginals 5.1e-15, moments 3.8e-15. Power: every stream weighed by the
     prior at ``k = 0`` is 3.0 nats off; the prior read at the last frame's input instead of frame 0's, 67 nats."""
     net, obs = latent_reader_net(), latent_reader_data()
-    assert isinstance(msp.exact(net), KalmanBank)
-    bank = KalmanBank(net, backend=backend)
-    reference = ProgramBank(net).run(obs)
-    result = bank.run(obs)
-    assert_same(result, reference, nodes=("g", "h"))
+    bank, result, reference = batched_against_program_bank(net, obs, backend, nodes=("g", "h"), online=("h",))
     assert float(result.marginal("g")[0, :, 0].abs().max()) == 0.0          # ruled out by stream 0's k_0 = 1
-    state = bank.init()
-    for t in range(obs["z"].shape[1]):
-        state = bank.step(state, {n: v[:, t] for n, v in obs.items()})
-        torch.testing.assert_close(state.mean("x"), result.mean("x")[:, t], rtol=0, atol=1e-12)
-        torch.testing.assert_close(state.marginal("h"), result.marginal("h")[:, t], rtol=0, atol=1e-12)
-    torch.testing.assert_close(state.log_evidence, result.log_evidence, rtol=0, atol=1e-10)
     # log p(z | g = v) under each stream's prior: ruled-out values read -inf; mixed by p(g | k_0) it is the evidence.
     by_value = result.log_evidence_by_value["g"][:, -1]                      # (B, 3)
     assert float(by_value[0, 0]) == -np.inf and bool(torch.isfinite(by_value[1:]).all())
