@@ -344,6 +344,18 @@ def test_input_clock_equals_the_deterministic_clock_filtered_and_smoothed():
     assert_same(by_input.run(obs), ProgramBank(clocked(frames, True)).run(obs), nodes=("i",))
 
 
+def learned_regimes(name: str, bias) -> msp.DBN:
+    """A goal ``g`` and an input ``k`` indexing ``x``'s learnable offset ``bias`` ``(2, 3, 2)``; ``z`` sees ``x``."""
+    net = msp.DBN(name)
+    net.node("k", msp.Discrete(3), input=True)
+    net.node("g", msp.Discrete(2), init=cpd.Table([0.4, 0.6]))
+    net.node("x", msp.Real(2), init=cpd.LinearGaussian([], bias=np.zeros(2), scale=1.0),
+             cpd=cpd.LinearGaussian([np.array([[0.9, 0.1], [-0.1, 0.8]])], bias=bias, scale=0.5,
+                                    given=["x[t-1]", "g", "k"]))
+    net.node("z", msp.Real(2), cpd=cpd.Gaussian(0.4, given=["x"]), observed=True)
+    return net
+
+
 def test_gradients_equal_the_program_bank():
     """A learnable offset indexed by (goal, input): the torch bank's gradient of the evidence is the particles'."""
     obs = regime_data()
@@ -352,13 +364,7 @@ def test_gradients_equal_the_program_bank():
     for make in (KalmanBank, ProgramBank):
         bias = msp.Param(np.random.default_rng(3).normal(size=(2, 3, 2)))
         bias.unconstrained.requires_grad_()
-        net = msp.DBN("regimes-learned")
-        net.node("k", msp.Discrete(3), input=True)
-        net.node("g", msp.Discrete(2), init=cpd.Table([0.4, 0.6]))
-        net.node("x", msp.Real(2), init=cpd.LinearGaussian([], bias=np.zeros(2), scale=1.0),
-                 cpd=cpd.LinearGaussian([np.array([[0.9, 0.1], [-0.1, 0.8]])], bias=bias, scale=0.5,
-                                        given=["x[t-1]", "g", "k"]))
-        net.node("z", msp.Real(2), cpd=cpd.Gaussian(0.4, given=["x"]), observed=True)
+        net = learned_regimes("regimes-learned", bias)
         make(net).run(obs).log_evidence.sum().backward()
         grads.append(bias.unconstrained.grad)
     assert float(grads[0].abs().max()) > 1.0
@@ -426,13 +432,7 @@ def test_gradients_at_both_lags_equal_the_program_bank():
         bias, lagged = msp.Param(rng.normal(size=(2, 3, 2))), msp.Param(rng.normal(size=(3, 1)))
         for param in (bias, lagged):
             param.unconstrained.requires_grad_()
-        net = msp.DBN("pairs-learned")
-        net.node("k", msp.Discrete(3), input=True)
-        net.node("g", msp.Discrete(2), init=cpd.Table([0.4, 0.6]))
-        net.node("x", msp.Real(2), init=cpd.LinearGaussian([], bias=np.zeros(2), scale=1.0),
-                 cpd=cpd.LinearGaussian([np.array([[0.9, 0.1], [-0.1, 0.8]])], bias=bias, scale=0.5,
-                                        given=["x[t-1]", "g", "k"]))
-        net.node("z", msp.Real(2), cpd=cpd.Gaussian(0.4, given=["x"]), observed=True)
+        net = learned_regimes("pairs-learned", bias)
         net.node("w", msp.Real(1), cpd=cpd.LinearGaussian([np.ones((1, 2))], bias=lagged, scale=0.3,
                                                            given=["x", "k[t-1]"]), observed=True)
         engine = make(net)
