@@ -139,17 +139,25 @@ def test_an_unplanned_observation_model_is_replayed_as_the_run():
         assert bool(torch.isfinite(flat_per_stream_gradients(result.log_evidence, leaves)).all())
 
 
+COLLAPSE_METHODS = {"bootstrap": {"proposal": "bootstrap"}, "optimal": {"proposal": "optimal"},
+                    "rao_blackwell": {"rao_blackwellize": True}}
+
+
 @pytest.mark.filterwarnings("ignore::motorsim_ppl.errors.DegeneracyWarning")
+@pytest.mark.parametrize("method", sorted(COLLAPSE_METHODS))
 @pytest.mark.parametrize("detector", ["apply-forced", "belief", "not-a-detector-tempering"])
-def test_a_collapsed_stream_is_replayed_as_the_run(detector):
+def test_a_collapsed_stream_is_replayed_as_the_run(detector, method):
     """``on_collapse="continue"``: stream 0's frame 10 (1e200) is explained by no particle; the hook is handed it as
-    missing (``frame_of``'s ``missing``), as in the run. The replay is the run (its -inf, with a zero gradient)."""
+    missing (``frame_of``'s ``missing``), as in the run. The replay is the run (its -inf, with a zero gradient), with
+    the bootstrap, the optimal proposal and Rao-Blackwellisation."""
     z = feint()
     data = z.expand(4, *z.shape).clone()
     data[0, 10] = 1e200
     net, leaves = attached(switching(), z.unsqueeze(0))
-    options = dict(particles=64, seed=0, dtype=torch.float64, proposal="bootstrap", on_collapse="continue")
-    result = msp.compile(net, novelty=DETECTORS[detector](), **options).run({"z": data})
+    options = dict(particles=64, seed=0, dtype=torch.float64, on_collapse="continue", **COLLAPSE_METHODS[method])
+    smc = msp.compile(net, novelty=DETECTORS[detector](), **options)
+    assert_hooks_planned(smc)
+    result = smc.run({"z": data})
     detached = msp.compile(switching(), novelty=DETECTORS[detector](), **options).run({"z": data})
     assert torch.equal(torch.isinf(result.log_evidence.detach()), torch.tensor([True, False, False, False]))
     torch.testing.assert_close(result.log_evidence.detach(), detached.log_evidence, rtol=0, atol=1e-9)
