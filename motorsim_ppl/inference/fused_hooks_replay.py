@@ -1,4 +1,4 @@
-"""A detector's own code in the replay of a differentiated bootstrap run: its hooks called again.
+"""A detector's own code in the replay of a differentiated run (every method): its hooks called again.
 
 A detector that runs its own code on the planned kernels (one overriding ``apply()`` / ``belief()``, one whose
 observation or redraw has no planned form, a ``novelty=`` that is not a ``NoveltyDetector``) is called every frame
