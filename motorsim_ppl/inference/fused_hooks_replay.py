@@ -34,7 +34,7 @@ import torch
 
 from ..errors import ModelError
 from .fused_hooks import buffer_particles, frame_of, gaussian_rows, moved_particles
-from .gaussian import psd_factor
+from .fused_novelty_replay import attached_factor
 from .smc import FilterState, Particles
 
 
@@ -72,8 +72,8 @@ class HookRecord:
 
     plan: object                  # the ``NoveltyPlan`` (``hooks``): its detector, the per-node program it binds
     program: object               # the ``FusedProgram``: the slots the view holds
-    memory: dict | None = None    # the detector's memory before the run's first frame
     calls: dict = field(default_factory=dict)
+    replayed_memory: dict | None = None   # the detector's memory in the replay, frame by frame
 
     def names(self) -> list:
         """The nodes the hook sees as values (``buffer_particles``): the latent slots, the constants; Rao-Blackwellised
@@ -103,8 +103,9 @@ class HookRecord:
                                  _copied(particles.gaussian), log_weights.clone())
 
     def start(self) -> None:
-        """Before a replay: the memory is the run's from before its first frame."""
-        self.replayed_memory = self.memory
+        """Before a replay: no memory, as before a whole run's first frame (``run_with_gradient`` differentiates whole
+        runs only)."""
+        self.replayed_memory = None
 
     def snapped(self, t: int, what: str, replayed: torch.Tensor | None, run: torch.Tensor) -> torch.Tensor:
         """The run's value with the replayed one's gradient: ``replayed + (run - replayed)``, the difference
@@ -187,7 +188,7 @@ class HookRecord:
         moved = moved_particles(block.detach(), own.detach())                      # (B, P)
         if not bool(moved.any()):
             return mean, cov
-        factor = _factor(block[moved])                                              # (M, N, N)
+        factor = attached_factor(block[moved])                                      # (M, N, N)
         run = self.calls[t].gaussian[0].double()[moved]
         eps = torch.linalg.pinv(factor.detach()) @ (run - mean.detach()[moved]).unsqueeze(-1)
         mean = mean.clone()
@@ -262,12 +263,3 @@ def _gap(value: torch.Tensor, expected: torch.Tensor, tolerance: float) -> float
 
 def _copied(gaussian: tuple | None) -> tuple | None:
     return None if gaussian is None else tuple(g.clone() for g in gaussian)
-
-
-def _factor(cov: torch.Tensor) -> torch.Tensor:
-    """A factor ``R R^T = cov`` ``(..., N, N)``: Cholesky, attached, where it succeeds; the eigen-factor, detached,
-    elsewhere (``sample_gaussian``'s, whose derivative does not exist at repeated eigenvalues)."""
-    _, info = torch.linalg.cholesky_ex(cov.detach())
-    regular = (info == 0)[..., None, None]
-    eye = torch.eye(cov.shape[-1], dtype=cov.dtype).expand_as(cov)
-    return torch.where(regular, torch.linalg.cholesky(torch.where(regular, cov, eye)), psd_factor(cov.detach()))

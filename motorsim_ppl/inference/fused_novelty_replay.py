@@ -107,15 +107,9 @@ def replay_block(means: torch.Tensor, discrete: dict, log_weights: torch.Tensor,
     ``slots``: the program's ``real_slots`` (which buffer rows hold each recorded state)."""
     fire, kept, rows = injection.fire, injection.kept, list(injection.rows)
     mu, spread = between_moments(means[..., rows].permute(2, 0, 1), torch.exp(log_weights))   # (B, D), (B, D, D)
-    means = gathered(means, injection.hosts)
-    discrete = {name: gathered(value, injection.hosts) for name, value in discrete.items()}
-    for name, value in injection.actions.items():
-        if name in discrete:
-            discrete[name] = torch.where(fire.unsqueeze(-1), value.to(discrete[name].dtype), discrete[name])
-    where = {row: (name, row - start) for name, (start, stop) in slots.items() if name in injection.states
-             for row in range(start, stop)}
-    run = torch.stack([injection.states[where[row][0]][where[row][1]] for row in rows], -1).double()[:, kept:]
-    factor = _factor(spread).unsqueeze(1)                                                     # (B, 1, D, D)
+    means, discrete = gathered(means, injection.hosts), _discrete_after(discrete, injection, gathered)
+    run = _rows_of(injection.states, slots, rows)[:, kept:]
+    factor = attached_factor(spread).unsqueeze(1)                                             # (B, 1, D, D)
     eps = torch.linalg.pinv(factor.detach()) @ (run - mu.detach().unsqueeze(1)).unsqueeze(-1)
     drawn = mu.unsqueeze(1) + (factor @ eps).squeeze(-1)                                      # (B, M, D)
     injected = means.clone()
@@ -124,9 +118,10 @@ def replay_block(means: torch.Tensor, discrete: dict, log_weights: torch.Tensor,
     return means, discrete, torch.where(fire.unsqueeze(-1), injection.log_weights, log_weights)
 
 
-def _factor(spread: torch.Tensor) -> torch.Tensor:
+def attached_factor(spread: torch.Tensor) -> torch.Tensor:
     """``psd_factor(spread)`` ``(..., D, D)``, attached where Cholesky succeeds; the eigen-factor, detached,
-    elsewhere (a singular spread, whose eigen-factor has no derivative at repeated eigenvalues)."""
+    elsewhere (a singular spread, whose eigen-factor has no derivative at repeated eigenvalues). Also the factor
+    ``fused_hooks_replay`` writes a hook's draws again with."""
     _, info = torch.linalg.cholesky_ex(spread.detach())
     regular = (info == 0)[..., None, None]
     if bool(regular.all()):
@@ -134,6 +129,15 @@ def _factor(spread: torch.Tensor) -> torch.Tensor:
     eye = torch.eye(spread.shape[-1], dtype=spread.dtype).expand_as(spread)
     chol = torch.linalg.cholesky(torch.where(regular, spread, eye))
     return torch.where(regular, chol, psd_factor(spread.detach()))
+
+
+def _discrete_after(discrete: dict, injection: Injection, gathered) -> dict:
+    """The discrete values ``{name: (B, P)}`` gathered by the injection's hosts, the recorded actions where it fired."""
+    discrete = {name: gathered(value, injection.hosts) for name, value in discrete.items()}
+    for name, value in injection.actions.items():
+        if name in discrete:
+            discrete[name] = torch.where(injection.fire.unsqueeze(-1), value.to(discrete[name].dtype), discrete[name])
+    return discrete
 
 
 def _rows_of(values: dict, slots: dict, rows: list) -> torch.Tensor:
@@ -149,17 +153,14 @@ def _hosts_and_n_x(means: torch.Tensor, cov: torch.Tensor, discrete: dict, log_w
     (the recorded actions written where it fired) and the injected Gaussian ``N_x = (mu, S + sum w P_states)`` placed
     on the states' rows, the other rows the host's, uncorrelated: ``centred (B, P, E)``, ``placed (B, P, E, E)``
     (the weights, means and covariances before the injection), attached."""
-    fire, rows = injection.fire, list(injection.rows)
+    rows = list(injection.rows)
     streams, num, size = means.shape
     cov = cov.expand(streams, num, size, size)
     weights = torch.exp(log_weights)
     mu, spread = between_moments(means[..., rows].permute(2, 0, 1), weights)                 # (B, D), (B, D, D)
     state_cov = spread + torch.einsum("bp,bpij->bij", weights, cov[:, :, rows][:, :, :, rows])
     means, cov = gathered(means, injection.hosts), gathered(cov, injection.hosts)
-    discrete = {name: gathered(value, injection.hosts) for name, value in discrete.items()}
-    for name, value in injection.actions.items():
-        if name in discrete:
-            discrete[name] = torch.where(fire.unsqueeze(-1), value.to(discrete[name].dtype), discrete[name])
+    discrete = _discrete_after(discrete, injection, gathered)
     scatter = torch.zeros(size, len(rows), dtype=cov.dtype)
     scatter[rows, torch.arange(len(rows))] = 1.0
     keep = 1.0 - scatter.sum(-1)                                                              # (E,)
@@ -183,7 +184,7 @@ def replay_configurations(means: torch.Tensor, cov: torch.Tensor, discrete: dict
     fire, kept, latent, num = injection.fire, injection.kept, list(injection.latent), means.shape[1]
     means, cov, discrete, centred, placed = _hosts_and_n_x(means, cov, discrete, log_weights, injection, gathered)
     centre = centred[:, kept:, latent]                                                        # (B, M, n_l)
-    factor = _factor(placed[:, kept:][..., latent, :][..., latent])                           # (B, M, n_l, n_l)
+    factor = attached_factor(placed[:, kept:][..., latent, :][..., latent])                   # (B, M, n_l, n_l)
     run = _rows_of(injection.values, slots, latent)[:, kept:]
     eps = torch.linalg.pinv(factor.detach()) @ (run - centre.detach()).unsqueeze(-1)
     injected = means.clone()
