@@ -159,10 +159,10 @@ def test_what_the_numba_kernels_do_not_cover_is_a_model_error_naming_the_fix():
         msp.compile(net, proposal="optimal", kernels="numba")   # no compiled kernels for the optimal proposal
     with pytest.raises(msp.ModelError, match="not an option"):
         msp.compile(net, proposal="bootstrap", kernels="jax")
-    for options, named in (({"novelty": msp.inference.KLNovelty()}, "novelty"), ({"resampling": "multinomial"},
-                           "multinomial"), ({"preserve": "i"}, "preserve"), ({"qmc": True}, "qmc"),
-                           ({"device": "cuda"}, "device")):
-        with pytest.raises(msp.ModelError, match=named):
+    with pytest.raises(msp.ModelError, match="not 'optimal'.*kernels='torch'"):   # the method, detector or not
+        msp.compile(net, proposal="optimal", kernels="numba", novelty=msp.inference.KLNovelty())
+    for options in ({"device": "cuda"}, {"device": "cuda", "novelty": msp.inference.KLNovelty()}):
+        with pytest.raises(msp.ModelError, match="device"):
             try:
                 msp.compile(net, proposal="bootstrap", kernels="numba", **options)
             except msp.ModelError as error:
@@ -174,11 +174,61 @@ def test_what_the_numba_kernels_do_not_cover_is_a_model_error_naming_the_fix():
         msp.compile(ar_net(with_fn=True), proposal="bootstrap", kernels="numba")
 
 
+TORCH_ONLY = [({"novelty": msp.inference.KLNovelty()}, "novelty=KLNovelty"), ({"preserve": "i"}, "preserve='i'"),
+              ({"qmc": True}, "qmc=True"), ({"resampling": "multinomial"}, "resampling='multinomial'"),
+              ({"resampling": "stratified", "preserve": "i"}, "preserve='i', resampling='stratified'")]
+
+
+@pytest.mark.parametrize("method", [{"proposal": "bootstrap"}, {"rao_blackwellize": True}], ids=["bootstrap", "rb"])
+@pytest.mark.parametrize("options, named", TORCH_ONLY, ids=[named for _, named in TORCH_ONLY])
+def test_options_the_numba_passes_lack_run_on_the_torch_kernels_with_their_bits(method, options, named):
+    """``novelty=``, ``preserve=``, ``qmc=True`` and another resampling scheme (once refused): the torch planned
+    kernels with those options (``compile_jit.TorchForOptions``), ``repr`` naming them; the run of
+    ``kernels="torch"`` at the same seed, bit for bit (its statistical tests are the torch kernels' own). The
+    numba-kind engine seeded ``seed + 1`` fails every case's comparison (10 of 10). Goals switch (``stay=0.95``), so
+    that the Rao-Blackwellised filter draws them with ``preserve=`` too (with static goals it draws nothing there)."""
+    _, observations = reaching_clip()
+    net = reaching.build(demonstrators.layout(5), stay=0.95)
+    found = {}
+    for kernels in ("torch", "numba"):
+        smc = msp.compile(net, particles=100, seed=3, kernels=kernels, **method, **options)
+        assert isinstance(smc.engine, FusedEngine) and "per-node" not in repr(smc), repr(smc)
+        found[kernels] = smc.run(replicated(observations, 4))
+    assert type(smc.engine).__name__ == "TorchForOptions" and smc.engine.kernels == "numba"
+    assert f"kernels='numba' (torch kernels: the numba passes do not run {named})" in repr(smc), repr(smc)
+    torch_run, numba_run = found["torch"], found["numba"]
+    assert torch.equal(numba_run.log_evidence, torch_run.log_evidence)
+    assert torch.equal(numba_run.ess, torch_run.ess)
+    for name, marginal in torch_run.marginals.items():
+        assert torch.equal(numba_run.marginals[name], marginal), name
+    assert torch.equal(numba_run.mean("x"), torch_run.mean("x"))
+    if "novelty" in options:
+        assert len(torch_run.injections) > 0   # the detector fired: the comparison covers its rejuvenation
+        assert len(numba_run.injections) == len(torch_run.injections)
+
+
+def test_online_steps_with_a_detector_on_numba_give_the_torch_kernels_bits():
+    """``init``/``step`` of ``kernels="numba"`` with ``novelty=``: the torch kernels' steps, pickled between frames."""
+    net, observations = reaching_clip()
+    frames = replicated(observations, 3)["z"]
+    evidence = {}
+    for kernels in ("torch", "numba"):
+        smc = msp.compile(net, particles=100, seed=3, proposal="bootstrap", kernels=kernels,
+                          novelty=msp.inference.KLNovelty())
+        state = smc.init(streams=3)
+        for t in range(frames.shape[1]):
+            state = pickle.loads(pickle.dumps(smc.step(state, {"z": frames[:, t]})))
+        evidence[kernels] = state.log_evidence
+    assert torch.equal(evidence["numba"], evidence["torch"])
+
+
 def test_a_missing_numba_is_a_model_error_saying_what_to_install(monkeypatch):
     monkeypatch.setitem(sys.modules, "numba", None)   # import numba now raises ImportError
     net, _ = reaching_clip()
     with pytest.raises(msp.ModelError, match=r"pip install motorsim-ppl\[jit\]"):
         msp.compile(net, proposal="bootstrap", kernels="numba")
+    with pytest.raises(msp.ModelError, match=r"pip install motorsim-ppl\[jit\]"):   # the torch-kernel fallback too
+        msp.compile(net, proposal="bootstrap", kernels="numba", preserve="i")
 
 
 @pytest.mark.parametrize("case", ["reaching", "hmm", "control"])

@@ -191,10 +191,8 @@ def test_online_steps_resume_from_pickles_with_the_bits_of_a_run(streams):
 
 
 def test_what_the_numba_kernels_do_not_cover_is_an_error_naming_the_fix():
-    net, _ = reaching_clips(1)
-    for options in (dict(novelty=msp.inference.KLNovelty()), dict(resampling="multinomial"), dict(preserve="i")):
-        with pytest.raises(msp.ModelError, match="kernels='torch'"):
-            compiled(net, **options)
+    # (novelty=, preserve= and other resampling schemes run on the torch kernels: tests/test_jit.py, the bits of
+    # kernels="torch".)
     observed_goal = msp.DBN("observed goal")
     observed_goal.node("i", msp.Discrete(2), init=cpd.Table([0.5, 0.5]), cpd=cpd.Persist())
     observed_goal.node("x", msp.Real(1), init=cpd.LinearGaussian([], np.zeros(1), 1.0),

@@ -27,6 +27,7 @@ import contextvars
 import math
 import time
 import warnings
+from functools import partial
 
 import torch
 
@@ -35,7 +36,7 @@ from ..graph.cpd import CPD
 from ..graph.dbn import DBN
 from ..graph.spaces import Discrete, Real
 from ..inference.fused import FusedEngine
-from ..inference.jit import check_kernels
+from ..inference.jit import check_kernels, method_refusal, require_numba
 from ..inference.proposals import PyroGuide
 from ..inference.smc import SMCEngine
 from .block_plan import SingularObservation, check_observation_noise
@@ -47,7 +48,13 @@ from .compile_checks import (  # noqa: F401 (importable here, as before)
     resolve_device,
     resolve_ess_threshold,
 )
-from .compile_jit import compile_jit, jit_option_refusal  # noqa: F401 (importable here, as before)
+from .compile_jit import (  # noqa: F401 (jit_option_refusal: importable here, as before)
+    TorchForOptions,
+    compile_jit,
+    jit_option_refusal,
+    jit_torch_options,
+    per_node_refusal,
+)
 from .exact import exact as exact_engine
 from .fused_plan import build_program
 from .fused_proposal import attach_proposal
@@ -289,8 +296,10 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
         numba passes
         (``inference/jit/``; opt-in, ``pip install motorsim-ppl[jit]``; the first compile ever takes seconds,
         later processes load the cache); what they do not cover is a ``ModelError`` naming the fix. With CPD
-        parameters that require gradients the torch kernels run instead (the gradient replay reads their records;
-        ``repr`` says so), the bits of ``kernels="torch"``.
+        parameters that require gradients (the gradient replay reads their records), or with ``novelty``,
+        ``preserve``, ``qmc=True`` or a ``resampling`` other than systematic (which a numba pass has no place
+        for), the torch planned kernels run instead, ``repr`` says so and why, with the bits of
+        ``kernels="torch"``.
     """
     started = time.perf_counter()
     if not isinstance(net, DBN):
@@ -319,12 +328,20 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
     refusal = gradient_device_refusal(net, device)
     if refusal is not None:
         raise ModelError(refusal)
+    torch_for = ()   # kernels="numba" with options only the torch kernels run (``compile_jit.TorchForOptions``)
     if kernels == "numba" and not per_node:
         method = choose_method(net, proposal, rao_blackwellize)
-        engine = compile_jit(net, particles, seed, method, dict(
-            resampling=resampling, ess_threshold=ess_threshold, novelty=novelty, on_collapse=on_collapse,
-            allocation=allocation, preserve=preserve, dtype=dtype, backend=backend, qmc=qmc, device=device))
-        return CompiledSMC(net, engine, method, planning_ms=elapsed_ms(started))
+        jit_options = dict(resampling=resampling, ess_threshold=ess_threshold, novelty=novelty,
+                           on_collapse=on_collapse, allocation=allocation, preserve=preserve, dtype=dtype,
+                           backend=backend, qmc=qmc, device=device)
+        torch_for = jit_torch_options(jit_options)
+        if not torch_for:
+            engine = compile_jit(net, particles, seed, method, jit_options)
+            return CompiledSMC(net, engine, method, planning_ms=elapsed_ms(started))
+        refusal = method_refusal(method) or jit_option_refusal(jit_options)   # with these options too
+        if refusal is not None:
+            raise ModelError(refusal)
+        require_numba()   # what was asked needs it, as the fallback for fitted Params does (or says how to install)
     defaults = (proposal is None and novelty is None and rao_blackwellize is None and resampling is None
                 and preserve is None and qmc is None and ess_threshold is None and allocation == "stratified")
     if defaults and not per_node:
@@ -373,8 +390,12 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
                           novelty=novelty, seed=seed, preserve=preserve, preserve_threshold=float(preserve_threshold),
                           qmc=qmc)
     if kernels is None:
+        if torch_for:
+            raise ModelError(per_node_refusal(torch_for))
         return CompiledSMC(net, reference, method, device=device, planning_ms=elapsed_ms(started))
-    engine = FusedEngine(kernels, particles, resolve_ess_threshold(ess_threshold, qmc), seed, qmc=qmc,
+    # (kernels="numba" with torch-only options: the same engine, named for what was asked and why it runs here)
+    engine_type = partial(TorchForOptions, asked=torch_for) if torch_for else FusedEngine
+    engine = engine_type(kernels, particles, resolve_ess_threshold(ess_threshold, qmc), seed, qmc=qmc,
                          novelty=novelty_kernels, resampling=resampling, on_collapse=on_collapse, preserve=preserve,
                          preserve_threshold=float(preserve_threshold))
     compiled = CompiledSMC(net, engine, method, device=device, planning_ms=elapsed_ms(started))

@@ -2,8 +2,8 @@
 
 The same planned program as the torch kernels (``fused_plan.build_program``) with its numeric plan
 (``jit_plan.build_jit_program``; the Rao-Blackwellised kernel reads the program itself). What the numba kernels do
-not cover -- options (``jit_option_refusal``), methods (``inference/jit.method_refusal``), observed nodes read by
-another node -- is a ``ModelError`` that says to compile with ``kernels="torch"``.
+not cover -- a device other than the CPU (``jit_option_refusal``), methods (``inference/jit.method_refusal``),
+observed nodes read by another node -- is a ``ModelError`` that says to compile with ``kernels="torch"``.
 
 Params being fitted (``program.gradient``): every run of such a compile is differentiated, and the replay that
 differentiates it (``inference/fused_gradient.py``, ``compiler/fused_replay.py``) reads records -- each frame's
@@ -11,6 +11,14 @@ normals, discrete draws before resampling, block configurations, ancestors -- th
 pass, which resamples inside the same call, does not keep. So such a compile runs the torch planned kernels on the
 same plan (``TorchForGradients``, a ``FusedEngine``; ``repr`` says so): the same estimator, the same bits, as
 ``kernels="torch"`` at that seed. numba's kernels run compiles whose Params do not require gradients.
+
+Options the numba passes do not run (``jit_torch_options``: ``novelty=``, ``preserve=``, ``qmc=True``, resampling other
+than systematic): a numba pass runs a stream's frame from propagation through systematic resampling in one call,
+with no place for a detector's injection before resampling, another scheme, preserving offspring or Sobol points.
+``compile`` then plans those options on the torch kernels as ``kernels="torch"`` would (``TorchForOptions``, a
+``FusedEngine``; ``repr`` names the options): the same bits at that seed. Neither fallback warns: each runs the
+estimator asked for, at the torch kernels' speed, and ``repr`` says which kernels run (a warning would fire in
+every fit or sweep that compiles in a loop).
 """
 from __future__ import annotations
 
@@ -62,20 +70,51 @@ class TorchForGradients(FusedEngine):
     runs = "torch kernels: Params being fitted, the differentiated run replays the torch kernels' records"
 
 
-def jit_option_refusal(options: dict) -> str | None:
-    """Why these ``compile`` options cannot run on the numba kernels (``None`` when they can)."""
-    unset = {"novelty": None, "preserve": None, "qmc": None, "backend": None}
-    asked = [name for name, default in unset.items() if options[name] not in (default, False)
-             and not (name == "backend" and options[name] == "fused")]
+class TorchForOptions(FusedEngine):
+    """``kernels="numba"`` with options the numba passes do not run (``jit_torch_options``): the torch planned
+    kernels with those options, planned by ``compile`` as for ``kernels="torch"`` (module docstring). Its runs are
+    those of ``kernels="torch"`` at the same seed, bit for bit."""
+
+    kernels = "numba"   # what was asked (``repr``); ``runs`` says what runs and which options sent it there
+
+    def __init__(self, *args, asked: tuple[str, ...], **kwargs):
+        super().__init__(*args, **kwargs)
+        self.asked = tuple(asked)
+        self.runs = f"torch kernels: the numba passes do not run {', '.join(self.asked)}"
+
+
+def jit_torch_options(options: dict) -> tuple[str, ...]:
+    """The ``compile`` options that the numba passes do not run, as ``repr`` names them (``()`` when none):
+    ``compile`` plans them on the torch kernels (``TorchForOptions``)."""
+    asked = []
+    if options["novelty"] is not None:
+        asked.append(f"novelty={type(options['novelty']).__name__}")
+    if options["preserve"] is not None:
+        asked.append(f"preserve={options['preserve']!r}")
+    if options["qmc"]:
+        asked.append("qmc=True")
     if options["resampling"] not in (None, "systematic"):
-        asked.append(f"resampling={options['resampling']!r}")
-    if asked:
-        return (f"kernels='numba' runs its filters with systematic resampling; it does not cover "
-                f"{', '.join(asked)}: compile with kernels='torch'")
+        scheme = options["resampling"]
+        asked.append(f"resampling={scheme if isinstance(scheme, str) else getattr(scheme, '__name__', 'callable')!r}")
+    return tuple(asked)
+
+
+def jit_option_refusal(options: dict) -> str | None:
+    """Why these ``compile`` options cannot run with ``kernels="numba"`` at all (``None`` when they can): the
+    options the numba passes lack run on the torch kernels (``jit_torch_options``); a device other than the CPU
+    does not."""
     if options["device"] != "cpu":
         return (f"kernels='numba' runs on the CPU; device={options['device']!r} runs with kernels='torch' (the "
                 f"planned torch kernels run there)")
     return None
 
 
-__all__ = ["TorchForGradients", "compile_jit", "jit_option_refusal"]
+def per_node_refusal(asked: tuple[str, ...]) -> str:
+    """``kernels="numba"`` with the torch-only options ``asked`` where the torch kernels do not plan them either:
+    the per-node engine would run, which is not what ``kernels=`` asks for, so the compile says so."""
+    return (f"kernels='numba' with {', '.join(asked)}: the planned kernels do not run this model with these options "
+            f"(only the per-node engine does, docs/engine.md); compile with kernels='torch'")
+
+
+__all__ = ["TorchForGradients", "TorchForOptions", "compile_jit", "jit_option_refusal", "jit_torch_options",
+           "per_node_refusal"]
