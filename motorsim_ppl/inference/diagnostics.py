@@ -148,8 +148,11 @@ def long_runs(mask: torch.Tensor, observed: torch.Tensor, run_length: int) -> li
     stream), and a flagged observed frame is kept when its run holds at least ``run_length`` of them (array
     passes: a loop over 1,000 streams' frames in Python took ~5 ms a run).
     """
-    flagged, breaks = (mask & observed).numpy(), (observed & ~mask).numpy()
+    flagged = (mask & observed).numpy()
     streams, frames = flagged.shape
+    if not flagged.any():   # (a healthy run, nearly every run: no frame to place in a run, no passes to make)
+        return [[] for _ in range(streams)]
+    breaks = (observed & ~mask).numpy()
     runs = np.cumsum(breaks, axis=1) + (frames + 1) * np.arange(streams)[:, None]
     counts = np.bincount(runs[flagged], minlength=streams * (frames + 1))
     keep = flagged & (counts[runs] >= run_length)
