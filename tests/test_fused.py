@@ -21,7 +21,7 @@ import torch
 
 import motorsim_ppl as msp
 from motorsim_ppl import cpd
-from motorsim_ppl.inference import fused_buffers
+from motorsim_ppl.inference import fused_buffers, fused_one_stream
 from motorsim_ppl.inference.fused import FusedEngine
 from motorsim_ppl.models import demonstrators, reaching
 
@@ -118,10 +118,23 @@ def forgets_the_goal(resample):
     return broken
 
 
+def forgets_the_goal_on_one_stream(resample):
+    """``forgets_the_goal`` on one CPU stream's frames (``fused_one_stream``), which resample by themselves."""
+
+    def broken(self, weights, index):
+        goals = index[1]
+        resample(self, weights, index)
+        index[1] = goals
+
+    return broken
+
+
 def test_broken_variant_fails_the_same_check(monkeypatch):
     net, observations, node = reaching_case()
     generic = mean_tv(net, observations, node, 2000, reference=True)
     monkeypatch.setattr(fused_buffers.Buffers, "resample", forgets_the_goal(fused_buffers.Buffers.resample))
+    frames = fused_one_stream.OneStreamFrames
+    monkeypatch.setattr(frames, "resample", forgets_the_goal_on_one_stream(frames.resample))
     broken = mean_tv(net, observations, node, 2000)
     ok, message = within_bound(broken, generic)
     assert not ok, message

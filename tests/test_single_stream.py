@@ -174,3 +174,39 @@ def test_one_stream_reads_its_frames_as_arrays_with_the_bits_of_the_tensor_views
     assert torch.equal(with_arrays.marginal("i"), with_views.marginal("i")), method
     assert torch.equal(with_arrays.mean("x"), with_views.mean("x")), method
     assert torch.equal(with_arrays.log_evidence, with_views.log_evidence), method
+
+
+@pytest.mark.parametrize("stay", [None, 0.9])
+def test_one_stream_frames_give_the_bits_of_advance(monkeypatch, stay):
+    """A one-stream bootstrap run takes ``fused_one_stream.OneStreamFrames`` (its decisions made once per run) and
+    gives the bits of the same run through ``FusedEngine.advance``: every field, on a full clip, one with missing
+    frames and coordinates, and one longer than the summary history (flushed on the way). ``stay``: the goal
+    redrawn each frame (``Sticky``: the discrete buffer swaps too)."""
+    from motorsim_ppl.inference import fused_one_stream
+
+    targets, z, _ = clip_set(5, 1)
+    holed = z[0].clone()
+    holed[5:9] = math.nan
+    holed[12, 0] = math.nan
+    smc = msp.compile(reaching.build(targets, stay=stay), particles=200, seed=3, proposal="bootstrap")
+    taken = []
+    original = fused_one_stream.OneStreamFrames.run
+    monkeypatch.setattr(fused_one_stream.OneStreamFrames, "run", lambda *a: taken.append(1) or original(*a))
+
+    def runs(history_max):
+        monkeypatch.setattr(fused, "HISTORY_MAX", history_max)
+        return [smc.run({"z": clip}) for clip in (z[0], holed)]
+
+    planned = runs(fused.HISTORY_MAX) + runs(7 * 200)
+    assert len(taken) == 4
+    monkeypatch.setattr(fused_one_stream, "applies", lambda *args: False)
+    by_advance = runs(fused.HISTORY_MAX) + runs(7 * 200)
+    assert len(taken) == 4
+    for one, other in zip(planned, by_advance):
+        for field in ("marginals", "means", "covs", "active"):
+            for name, value in getattr(one, field).items():
+                assert torch.equal(value.nan_to_num(), getattr(other, field)[name].nan_to_num()), (field, name)
+        for field in ("log_evidence_increments", "ess_trace", "resampled_trace"):
+            assert torch.equal(getattr(one, field), getattr(other, field)), field
+        assert torch.equal(one.extras["distinct_ancestors"], other.extras["distinct_ancestors"])
+        assert bool(one.resampled_trace.any())

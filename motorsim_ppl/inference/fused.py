@@ -31,6 +31,7 @@ import numpy as np
 import torch
 
 from ..errors import ModelError
+from . import fused_one_stream
 from .collapse import raise_first_collapse, restore_collapsed
 from .fused_block import (
     apply_block,
@@ -263,7 +264,6 @@ class FusedEngine:
         # One stream on the CPU copies the systematic ancestors with NumPy (views of the same buffers).
         lineage_numpy = lineage.numpy() if lineage is not None and buffers.ancestors_numpy is not None else None
         record["sorted"] = lineage_numpy is not None   # every kept row non-decreasing (counted by NumPy at the end)
-        distinct_numpy = record["distinct"].numpy()[0] if lineage_numpy is not None else None
         # One CPU stream's systematic ancestors go into the lineage (a copy) and are counted for every frame at
         # once in ``result`` (a copy costs a third of a count per frame).
         buffers.defer_distinct = lineage_numpy is not None
@@ -272,7 +272,34 @@ class FusedEngine:
         buffers.history = buffers.summary_history(frames, HISTORY_MAX) if streams == 1 and track is None \
             and not buffers.large and self.records_history else None
         buffers.points_ahead = frames if self.draws_points_only(buffers, track) else 1
-        steps = range(frames)
+        # One CPU stream takes its frames' decisions once (an engine with frames of its own, ``inference/jit``, keeps
+        # its ``advance``).
+        if type(self).advance is FusedEngine.advance and fused_one_stream.applies(self, buffers, track, progress):
+            fused_one_stream.OneStreamFrames(self, buffers, log_weights, generator).run(data, slabs, record,
+                                                                                       lineage_numpy)
+        else:
+            self.frames(buffers, data, log_weights, generator, slabs, record, track, progress)
+        buffers.defer_distinct = False
+        if buffers.history is not None:
+            buffers.history.flush(slabs)
+            buffers.history = None
+        if streams * num <= REUSED_BUFFERS_MAX:
+            self.spare_buffers = (streams, buffers)
+        result = self.result(record, data, slabs, streams, squeeze)
+        if track is not None:
+            result.injections = track.records
+            for key, trace in zip(("novelty_score", "novelty_fired"), track.traces()):
+                if track.given is None or key in track.given:   # (a duck-typed novelty=: the traces it gave)
+                    result.extras[key] = trace
+        return result
+
+    def frames(self, buffers, data, log_weights, generator, slabs, record, track, progress: bool) -> None:
+        """A run's frames by ``advance``, appended to ``record`` (``run``'s set-up: its lineage, its counts)."""
+        program, streams = self.program, log_weights.shape[0]
+        lineage = record["lineage"]
+        lineage_numpy = lineage.numpy() if lineage is not None and buffers.ancestors_numpy is not None else None
+        distinct_numpy = record["distinct"].numpy()[0] if lineage_numpy is not None else None
+        steps = range(len(data))
         if progress:
             from tqdm.auto import tqdm
 
@@ -310,19 +337,6 @@ class FusedEngine:
                     lineage[t].copy_(ancestors)
                 record["sorted"] = record["sorted"] and sorted_ancestors and ancestors is buffers.ancestors
                 record["ancestors"].append(t)
-        buffers.defer_distinct = False
-        if buffers.history is not None:
-            buffers.history.flush(slabs)
-            buffers.history = None
-        if streams * num <= REUSED_BUFFERS_MAX:
-            self.spare_buffers = (streams, buffers)
-        result = self.result(record, data, slabs, streams, squeeze)
-        if track is not None:
-            result.injections = track.records
-            for key, trace in zip(("novelty_score", "novelty_fired"), track.traces()):
-                if track.given is None or key in track.given:   # (a duck-typed novelty=: the traces it gave)
-                    result.extras[key] = trace
-        return result
 
     def draws_points_only(self, buffers: Buffers, track) -> bool:
         """Whether a run's frames draw nothing from the generator but the optimal proposal's SQMC points, all of
@@ -604,7 +618,7 @@ class FusedEngine:
             frames = record["ancestors"]
             if record["sorted"]:   # one CPU stream, non-decreasing ancestors: a parent per change along the row
                 lineage = record["lineage"].numpy()[:, 0]
-                changes = np.count_nonzero(lineage[:, 1:] != lineage[:, :-1], axis=1)
+                changes = np.add.reduce(lineage[:, 1:] != lineage[:, :-1], axis=1)   # (count_nonzero's ufunc)
                 distinct.numpy()[0, frames] = changes[frames] + 1
             else:
                 distinct[:, frames] = distinct_parents(record["lineage"][frames].transpose(0, 1))
