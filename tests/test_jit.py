@@ -16,6 +16,7 @@ import sys
 import numpy as np
 import pytest
 import torch
+from test_fused_novelty import FORCED, _per_stream
 from test_one_engine import ar_net, control_clip, control_net, impossible_hmm
 
 import motorsim_ppl as msp
@@ -174,19 +175,32 @@ def test_what_the_numba_kernels_do_not_cover_is_a_model_error_naming_the_fix():
         msp.compile(ar_net(with_fn=True), proposal="bootstrap", kernels="numba")
 
 
-TORCH_ONLY = [({"novelty": msp.inference.KLNovelty()}, "novelty=KLNovelty"), ({"preserve": "i"}, "preserve='i'"),
-              ({"qmc": True}, "qmc=True"), ({"resampling": "multinomial"}, "resampling='multinomial'"),
-              ({"resampling": "stratified", "preserve": "i"}, "preserve='i', resampling='stratified'")]
+class OwnScore(msp.inference.KLNovelty):
+    """KLNovelty's score through a subclass: not the planned score (``NoveltyPlan.fast``), so never between numba
+    frames."""
+
+    def score(self, belief, memory):
+        return super().score(belief, memory)
 
 
-@pytest.mark.parametrize("method", [{"proposal": "bootstrap"}, {"rao_blackwellize": True}], ids=["bootstrap", "rb"])
-@pytest.mark.parametrize("options, named", TORCH_ONLY, ids=[named for _, named in TORCH_ONLY])
+BOOTSTRAP, RAO_BLACKWELL = {"proposal": "bootstrap"}, {"rao_blackwellize": True}
+TORCH_ONLY = [(RAO_BLACKWELL, {"novelty": msp.inference.KLNovelty()}, "novelty=KLNovelty"),
+              (BOOTSTRAP, {"novelty": OwnScore()}, "novelty=OwnScore")]
+TORCH_ONLY += [(method, options, named) for method in (BOOTSTRAP, RAO_BLACKWELL) for options, named in (
+    ({"preserve": "i"}, "preserve='i'"), ({"qmc": True}, "qmc=True"), ({"resampling": "multinomial"},
+                                                                        "resampling='multinomial'"),
+    ({"resampling": "stratified", "preserve": "i"}, "preserve='i', resampling='stratified'"))]
+
+
+@pytest.mark.parametrize("method, options, named", TORCH_ONLY,
+                         ids=[f"{'rb' if m is RAO_BLACKWELL else 'bootstrap'}-{n}" for m, _, n in TORCH_ONLY])
 def test_options_the_numba_passes_lack_run_on_the_torch_kernels_with_their_bits(method, options, named):
-    """``novelty=``, ``preserve=``, ``qmc=True`` and another resampling scheme (once refused): the torch planned
-    kernels with those options (``compile_jit.TorchForOptions``), ``repr`` naming them; the run of
-    ``kernels="torch"`` at the same seed, bit for bit (its statistical tests are the torch kernels' own). The
-    numba-kind engine seeded ``seed + 1`` fails every case's comparison (10 of 10). Goals switch (``stay=0.95``), so
-    that the Rao-Blackwellised filter draws them with ``preserve=`` too (with static goals it draws nothing there)."""
+    """``novelty=`` (but the planned ``KLNovelty`` on the bootstrap, below), ``preserve=``, ``qmc=True`` and another
+    resampling scheme (once refused): the torch planned kernels with those options (``compile_jit.TorchForOptions``),
+    ``repr`` naming them; the run of ``kernels="torch"`` at the same seed, bit for bit (its statistical tests are
+    the torch kernels' own). The numba-kind engine seeded ``seed + 1`` fails every case's comparison (10 of 10).
+    Goals switch (``stay=0.95``), so that the Rao-Blackwellised filter draws them with ``preserve=`` too (with
+    static goals it draws nothing there)."""
     _, observations = reaching_clip()
     net = reaching.build(demonstrators.layout(5), stay=0.95)
     found = {}
@@ -207,19 +221,21 @@ def test_options_the_numba_passes_lack_run_on_the_torch_kernels_with_their_bits(
         assert len(numba_run.injections) == len(torch_run.injections)
 
 
-def test_online_steps_with_a_detector_on_numba_give_the_torch_kernels_bits():
-    """``init``/``step`` of ``kernels="numba"`` with ``novelty=``: the torch kernels' steps, pickled between frames."""
+@pytest.mark.parametrize("kernels, detector", [("torch", OwnScore), ("numba", OwnScore),
+                                              ("numba", msp.inference.KLNovelty)])
+def test_online_steps_with_a_detector_on_numba_give_the_bits_of_a_run(kernels, detector):
+    """``init``/``step`` of ``kernels="numba"`` with ``novelty=``, pickled between frames: the run's bits, on the
+    torch kernels (``OwnScore``; the same as ``kernels="torch"``) and between numba frames (``KLNovelty``)."""
     net, observations = reaching_clip()
     frames = replicated(observations, 3)["z"]
-    evidence = {}
-    for kernels in ("torch", "numba"):
-        smc = msp.compile(net, particles=100, seed=3, proposal="bootstrap", kernels=kernels,
-                          novelty=msp.inference.KLNovelty())
-        state = smc.init(streams=3)
-        for t in range(frames.shape[1]):
-            state = pickle.loads(pickle.dumps(smc.step(state, {"z": frames[:, t]})))
-        evidence[kernels] = state.log_evidence
-    assert torch.equal(evidence["numba"], evidence["torch"])
+    smc = msp.compile(net, particles=100, seed=3, proposal="bootstrap", kernels=kernels, novelty=detector())
+    state = smc.init(streams=3)
+    for t in range(frames.shape[1]):
+        state = pickle.loads(pickle.dumps(smc.step(state, {"z": frames[:, t]})))
+    run = msp.compile(net, particles=100, seed=3, proposal="bootstrap", kernels="torch", novelty=detector())
+    whole = (run if detector is OwnScore else smc).run({"z": frames})
+    assert len(whole.injections) > 0
+    assert torch.equal(state.log_evidence, whole.log_evidence)
 
 
 def test_a_missing_numba_is_a_model_error_saying_what_to_install(monkeypatch):
@@ -255,3 +271,70 @@ def test_the_generated_kernels_agree_with_the_interpreted_op_rows(monkeypatch, t
     for name in interpreted.means:
         torch.testing.assert_close(generated.mean(name), interpreted.mean(name), rtol=1e-5, atol=1e-6, equal_nan=True)
     torch.testing.assert_close(generated.log_evidence, interpreted.log_evidence, rtol=0, atol=1e-6)
+
+
+# -- the planned KLNovelty between numba frames ---------------------------------------------------------------------
+def numba_and_torch_agree(detector, count=48, frames=45, particles=200, sigmas=4.0):
+    """The numba bootstrap with ``detector`` between its frames and the torch kernels (another seed) on the same 48
+    three-target feints: per statistic (log-evidence, p(final goal) over the last 10 frames, injections), the paired
+    difference across streams within ``sigmas`` standard errors, as ``test_fused_novelty._engines_agree``."""
+    targets, clips = demonstrators.clip_set(3, count, True, seed=31, frames=frames)
+    z = torch.stack([c.z for c in clips])
+    net = reaching.build(targets)
+    found = {}
+    for kernels, seed in (("numba", 0), ("torch", 1)):
+        smc = msp.compile(net, particles=particles, seed=seed, proposal="bootstrap", novelty=detector,
+                          kernels=kernels)
+        found[kernels] = _per_stream(smc.run({"z": z}), clips)
+    assert type(smc.engine).__name__ == "FusedEngine"
+    report = {}
+    for name in found["numba"]:
+        difference = found["numba"][name] - found["torch"][name]
+        error = float(difference.std()) / math.sqrt(count)
+        report[name] = (float(difference.mean()), error, float(found["numba"][name].mean()))
+        assert abs(float(difference.mean())) <= sigmas * max(error, 1e-12), (name, report)
+    return report
+
+
+def test_kl_novelty_runs_between_the_numba_frames():
+    net, observations = reaching_clip()
+    smc = compiled(net, novelty=msp.inference.KLNovelty())
+    assert type(smc.engine).__name__ == "JitBootstrap" and "torch kernels" not in repr(smc), repr(smc)
+
+
+@pytest.mark.filterwarnings("ignore::motorsim_ppl.errors.DegeneracyWarning")
+def test_kl_novelty_on_the_numba_bootstrap_agrees_with_the_torch_kernels():
+    """KLNovelty at its calibrated threshold, and forced to inject every 5th frame with mass 0.05."""
+    report = numba_and_torch_agree(msp.inference.KLNovelty())
+    assert report["injections"][2] > 0.5        # the calibrated detector fires on feints
+    forced = numba_and_torch_agree(msp.inference.KLNovelty(**FORCED))
+    assert forced["injections"][:2] == (0.0, 0.0)
+
+
+def test_a_detector_that_never_fires_leaves_the_numba_bootstrap_bits():
+    """Where the detector never fires, the numba pass with it draws what the pass without it draws, in the same
+    order: the same bits (its resampling after the score, from the same offsets)."""
+    net, observations = reaching_clip()
+    silent = compiled(net, seed=2, novelty=msp.inference.KLNovelty(threshold=math.inf)).run(replicated(observations))
+    plain = compiled(net, seed=2).run(replicated(observations))
+    assert len(silent.injections) == 0
+    assert torch.equal(silent.log_evidence, plain.log_evidence)
+    assert torch.equal(silent.marginal("i"), plain.marginal("i")) and torch.equal(silent.mean("x"), plain.mean("x"))
+
+
+def test_the_summaries_after_an_injection_are_the_injected_particles():
+    """Forced to inject at frame 1 and never resampling (``ess_threshold=0``): each frame's marginals and means are
+    the weighted sums over the particles the step leaves, the injected ones included (the summaries the frame's pass
+    took before the detector, taken again). Left as the pass took them, frame 1's marginals are 0.017 off."""
+    net, observations = reaching_clip()
+    smc = compiled(net, particles=100, ess_threshold=0.0, novelty=msp.inference.KLNovelty(**FORCED))
+    z = replicated(observations, 3)["z"]
+    state = smc.init(streams=3)
+    for t in range(3):
+        state = smc.step(state, {"z": z[:, t]})
+        weights, values = torch.exp(state.log_weights), state.particles.values
+        assert bool(state.info.novelty_fired.all()) == (t == 1) and not state.info.resampled.any()
+        marginal = torch.zeros(3, 5, dtype=torch.float64).scatter_add_(1, values["i"].long(), weights)
+        torch.testing.assert_close(state.summary["marginal"]["i"], marginal, rtol=0, atol=1e-12)
+        torch.testing.assert_close(state.summary["mean"]["x"], (weights.unsqueeze(-1) * values["x"]).sum(1),
+                                   rtol=1e-5, atol=1e-5)

@@ -296,10 +296,10 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
         numba passes
         (``inference/jit/``; opt-in, ``pip install motorsim-ppl[jit]``; the first compile ever takes seconds,
         later processes load the cache); what they do not cover is a ``ModelError`` naming the fix. With CPD
-        parameters that require gradients (the gradient replay reads their records), or with ``novelty``,
-        ``preserve``, ``qmc=True`` or a ``resampling`` other than systematic (which a numba pass has no place
-        for), the torch planned kernels run instead, ``repr`` says so and why, with the bits of
-        ``kernels="torch"``.
+        parameters that require gradients (the gradient replay reads their records), or with ``novelty`` (but
+        the bootstrap's ``KLNovelty()``, which runs between numba frames), ``preserve``, ``qmc=True`` or a
+        ``resampling`` other than systematic (which a numba pass has no place for), the torch planned kernels run
+        instead, ``repr`` says so and why, with the bits of ``kernels="torch"``.
     """
     started = time.perf_counter()
     if not isinstance(net, DBN):
@@ -338,6 +338,13 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
         if not torch_for:
             engine = compile_jit(net, particles, seed, method, jit_options)
             return CompiledSMC(net, engine, method, planning_ms=elapsed_ms(started))
+        if len(torch_for) == 1 and novelty is not None and method == "bootstrap":   # the planned KLNovelty runs there
+            spread = stratified_allocation(net, particles) if allocation == "stratified" else None
+            slices = plan_slices(net, method, dtype=dtype, allocation=spread)
+            novelty.binding(slices)   # bad node names: an error, as on the torch kernels
+            engine = compile_jit(net, particles, seed, method, jit_options, slices=slices)
+            if engine is not None:
+                return CompiledSMC(net, engine, method, planning_ms=elapsed_ms(started))
         refusal = method_refusal(method) or jit_option_refusal(jit_options)   # with these options too
         if refusal is not None:
             raise ModelError(refusal)

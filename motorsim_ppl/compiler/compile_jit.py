@@ -12,9 +12,11 @@ pass, which resamples inside the same call, does not keep. So such a compile run
 same plan (``TorchForGradients``, a ``FusedEngine``; ``repr`` says so): the same estimator, the same bits, as
 ``kernels="torch"`` at that seed. numba's kernels run compiles whose Params do not require gradients.
 
-Options the numba passes do not run (``jit_torch_options``: ``novelty=``, ``preserve=``, ``qmc=True``, resampling other
-than systematic): a numba pass runs a stream's frame from propagation through systematic resampling in one call,
-with no place for a detector's injection before resampling, another scheme, preserving offspring or Sobol points.
+The planned ``KLNovelty`` score on the bootstrap runs between numba frames (``JitBootstrap.detect_then_resample``).
+Options the numba passes do not run (``jit_torch_options``: ``novelty=`` otherwise, ``preserve=``, ``qmc=True``,
+resampling other than systematic): a numba pass runs a stream's frame from propagation through systematic
+resampling in one call, with no place for another scheme, preserving offspring or Sobol points (nor, written as the
+torch kernels' hooks or under Rao-Blackwellisation, for a detector's injection before resampling).
 ``compile`` then plans those options on the torch kernels as ``kernels="torch"`` would (``TorchForOptions``, a
 ``FusedEngine``; ``repr`` names the options): the same bits at that seed. Neither fallback warns: each runs the
 estimator asked for, at the torch kernels' speed, and ``repr`` says which kernels run (a warning would fire in
@@ -29,13 +31,29 @@ from ..inference.jit import engine_class, method_refusal
 from .compile_checks import refuse_for_fused, resolve_ess_threshold
 from .fused_plan import build_program
 from .jit_plan import build_jit_program
+from .novelty_plan import plan_novelty
 from .planning import stratified_allocation
 
 
-def compile_jit(net: DBN, particles: int, seed: int, method: str, options: dict):
+def compile_jit(net: DBN, particles: int, seed: int, method: str, options: dict, slices=None):
     """``compile(..., kernels="numba")``'s engine: the planned program and its numeric plan (``jit_plan.py``) on the
     numba engine of ``method`` (``inference/jit/``), or ``ModelError`` naming what the numba kernels do not cover.
-    ``options``: ``compile``'s (``jit_option_refusal`` names those the kernels lack)."""
+    ``options``: ``compile``'s (``jit_option_refusal`` names those the kernels lack).
+
+    With ``options["novelty"]`` (the bootstrap; ``slices``, the per-node programs its binding read): the planned
+    ``KLNovelty`` score between the numba bootstrap's frames (``JitBootstrap.detect_then_resample``), or ``None``
+    where the numba kernels do not run that compile (a detector with its own score or hooks, Params being fitted,
+    whatever they refuse): ``compile`` then runs the torch kernels (``TorchForOptions``)."""
+    detector = options["novelty"]
+    try:
+        return _numba_engine(net, particles, seed, method, options, detector, slices)
+    except ModelError:
+        if detector is None:
+            raise
+        return None
+
+
+def _numba_engine(net: DBN, particles: int, seed: int, method: str, options: dict, detector, slices):
     refusal = method_refusal(method) or jit_option_refusal(options)
     if refusal is not None:
         raise ModelError(refusal)
@@ -50,14 +68,23 @@ def compile_jit(net: DBN, particles: int, seed: int, method: str, options: dict)
     except ModelError as error:
         raise ModelError(f"kernels='numba': {error}; compile with kernels='torch'") from None
     ess_threshold = resolve_ess_threshold(options["ess_threshold"], False)
+    if program.gradient and detector is not None:
+        return None   # the torch kernels' replay of a detector's injections
     if program.gradient:   # the replay reads the torch kernels' records (module docstring)
         return TorchForGradients(program, particles, ess_threshold, seed, on_collapse=options["on_collapse"])
     fed_back = program.first.fed_back + program.step.fed_back
     if fed_back:
         raise ModelError(f"kernels='numba': node {fed_back[0]!r} is observed and read by another node, which only the "
                          f"torch kernels plan (compiler/fused_observed.py); compile with kernels='torch'")
+    novelty = None
+    if detector is not None:
+        novelty = plan_novelty(net, detector, slices, program)
+        if method != "bootstrap" or novelty is None or not novelty.fast or novelty.hooks:
+            return None
     # The Rao-Blackwellised kernel reads the planned program itself (its block, flat CDFs and strides).
     jit = program if method == "rao_blackwell" else build_jit_program(net, program, particles, spread)
+    if novelty is not None:
+        return engine_type(jit, particles, ess_threshold, seed, on_collapse=options["on_collapse"], novelty=novelty)
     return engine_type(jit, particles, ess_threshold, seed, on_collapse=options["on_collapse"])
 
 

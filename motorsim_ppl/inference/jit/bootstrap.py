@@ -25,6 +25,7 @@ import torch
 from numba import njit
 
 from ..fused import Collapsed, FusedEngine
+from ..fused_novelty import NoveltyPlan, novelty_step
 from ..fused_state import Slabs
 from . import caching, codegen, common  # noqa: F401 (caching: before the kernels below)
 from .plan import (
@@ -238,6 +239,42 @@ def finish_stream(b, seen, real, discrete, cur, prev, offsets, log_weights, weig
         distinct
 
 
+@njit(cache=True)
+def resample_after_detection(real, discrete, cur, prev, log_weights, weights, fired, seen, limit, offsets, ancestors,
+                             carried_real, marginal_plan, marginal, moments, out_square_sum, out_resampled,
+                             out_distinct, bits, grid, lanes) -> None:
+    """``finish_stream``'s resampling, run after a detector (``JitBootstrap.detect_then_resample``): the frame's
+    pass ran with no resampling (its limit infinite) and left the values in buffer ``cur``; a stream the detector
+    ``fired`` on is summarised again (its marginals and moments from zero, ``sum w^2`` anew) from its log-weights,
+    normalised by the injection; then every stream resamples where ``ESS < tau P`` on a frame with evidence
+    (``seen``), and its carried rows are copied by the ancestors (or the identity) into buffer ``prev``."""
+    streams, num = log_weights.shape
+    for b in range(streams):
+        row = log_weights[b]
+        squares = 0.0
+        for p in range(num):
+            weights[p] = math.exp(row[p])
+            squares += weights[p] * weights[p]
+        if fired[b]:
+            marginal[b, :] = 0.0
+            for j in range(marginal_plan.shape[0]):
+                common.add_marginal(marginal[b], marginal_plan[j, 0], discrete[cur, marginal_plan[j, 1], b], weights,
+                                    lanes[:, :marginal_plan[j, 2]])
+            if moments.shape[0]:
+                moments[b] = 0.0
+                common.add_moments(real[cur], b, weights, moments[b])
+            out_square_sum[b] = squares
+        resample = seen[b] and out_square_sum[b] > limit
+        distinct = num
+        if resample:
+            distinct = common.resample_stream(weights, row, offsets[b, 0], ancestors[b], bits, grid)
+        else:
+            common.identity(ancestors[b])
+        common.gather_rows(real[cur], real[prev], carried_real, b, ancestors[b])
+        common.gather_rows(discrete[cur], discrete[prev], discrete.shape[1], b, ancestors[b])
+        out_resampled[b], out_distinct[b] = resample, distinct
+
+
 GENERATED = True   # run the generated kernels (codegen.py); False: interpret the op rows (``frame``)
 
 
@@ -270,8 +307,10 @@ class JitBootstrap(FusedEngine):
     kernels = "numba"
 
     def __init__(self, jit: JitProgram, num_particles: int, ess_threshold: float = 0.5, seed: int = 0,
-                 on_collapse: str = "raise"):
-        super().__init__(jit.fused, num_particles, ess_threshold, seed, on_collapse=on_collapse)
+                 on_collapse: str = "raise", novelty: NoveltyPlan | None = None):
+        super().__init__(jit.fused, num_particles, ess_threshold, seed, on_collapse=on_collapse, novelty=novelty)
+        if novelty is not None and not (novelty.fast and novelty.blocks is None and not novelty.hooks):
+            raise ValueError("the numba bootstrap runs the planned KLNovelty score only (NoveltyPlan.fast)")
         self.jit = jit
         self.generated = None   # (frame_first, frame_step) of ``codegen.kernels``, loaded at the first frame
         self.marginal_plan = np.asarray([[offset, row, card] for _, offset, card, row in jit.marginals],
@@ -293,7 +332,10 @@ class JitBootstrap(FusedEngine):
         return slabs
 
     def distinct_of(self, buffers, ancestors, sorted_ancestors: bool) -> torch.Tensor:
-        """The kernel counted each stream's distinct parents as it drew them (``common.systematic``)."""
+        """The kernel counted each stream's distinct parents as it drew them (``common.systematic``); after an
+        injection the parents are the hosts composed with them, counted as the torch kernels count them."""
+        if not sorted_ancestors:
+            return FusedEngine.distinct_of(buffers, ancestors, sorted_ancestors)
         return buffers.jit_views.distinct
 
     def advance(self, buffers, t, data, log_weights, generator, slabs, row, track=None):
@@ -313,7 +355,8 @@ class JitBootstrap(FusedEngine):
         moments = slabs.moments_numpy[row] if slabs.moments_numpy is not None else views.no_moments
         marginal = slabs.packed_marginal[row] if self.jit.marginals else views.no_marginal
         arrays = (views.real, views.discrete, 1 - prev, prev, views.noise[key], views.uniform[key], packed,
-                  views.offsets, log_weights.numpy(), views.weights, views.before, self.limit,
+                  views.offsets, log_weights.numpy(), views.weights, views.before,
+                  self.limit if track is None else math.inf,   # a detector comes before resampling
                   self.on_collapse == "continue", self.marginal_plan, marginal, moments, self.program.carried_rows[0],
                   views.ancestors, normaliser, squares, resampled, views.distinct.numpy())
         if GENERATED:   # the slice's nodes written out as one pass per particle (codegen.py)
@@ -328,12 +371,41 @@ class JitBootstrap(FusedEngine):
         buffers.resampled = buffers.flipped = buffers.sorted_ancestors = True
         if not np.isfinite(normaliser).all() and self.on_collapse == "raise":
             raise Collapsed(torch.from_numpy(normaliser).unsqueeze(1))
+        if track is not None:
+            self.detect_then_resample(buffers, t, data, log_weights, generator, slabs, row, track, views,
+                                      normaliser, squares, resampled, 1 - prev, prev)
         any_resampled = bool(resampled.any())
         ancestors = buffers.ancestors if any_resampled else None
         if streams == 1:
             return float(normaliser[0]), float(squares[0]), bool(resampled[0]), ancestors
         return (torch.from_numpy(normaliser).unsqueeze(1), torch.from_numpy(squares), torch.from_numpy(resampled),
                 ancestors)
+
+    def detect_then_resample(self, buffers, t, data, log_weights, generator, slabs, row, track, views, normaliser,
+                             squares, resampled, cur, prev) -> None:
+        """The planned ``KLNovelty`` between the frame's pass, which ran without resampling (buffer ``cur`` holds the
+        frame's values, its summaries in ``slabs[row]``), and ``resample_after_detection``: the torch kernels'
+        ``novelty_step`` on the same buffers (its score from the pass's moments and ``sum w^2``; where it fires, the
+        injection's draws from the engine's generator, after the frame's own), then resampling in place of the
+        pass's. ``squares``, ``resampled``: the pass's, rewritten."""
+        buffers.index = [cur, cur]   # the frame's values, for the detector (the pass copied them to ``prev`` too)
+        collapsed = ~torch.from_numpy(np.isfinite(normaliser))
+        track.missing = collapsed if bool(collapsed.any()) else None   # a collapsed frame: no verdict
+        weights = torch.exp(log_weights)
+        moments = slabs.moments[row] if slabs.moments is not None else None
+        square_sum = float(squares[0]) if log_weights.shape[0] == 1 else torch.from_numpy(squares)
+        novelty_step(self.novelty_plan, buffers, t, data, log_weights, None, weights, None, generator, track,
+                     moments, square_sum)
+        fired = np.asarray(track.fired[-1], dtype=np.bool_).reshape(-1) & np.isfinite(normaliser)
+        seen = data.observed.numpy() if log_weights.shape[0] > 1 else np.array([data.observed_any])
+        seen = seen & np.isfinite(normaliser)
+        moments = slabs.moments_numpy[row] if slabs.moments_numpy is not None else views.no_moments
+        marginal = slabs.packed_marginal[row] if self.jit.marginals else views.no_marginal
+        resample_after_detection(views.real, views.discrete, cur, prev, log_weights.numpy(), views.weights,
+                                 np.broadcast_to(fired, normaliser.shape).copy(), seen, self.limit, views.offsets,
+                                 views.ancestors, self.program.carried_rows[0], self.marginal_plan, marginal, moments,
+                                 squares, resampled, views.distinct.numpy(), views.bits, views.before, views.lanes)
+        buffers.index = [prev, prev]
 
     def pack(self, packed: np.ndarray, data) -> np.ndarray:
         """The frame's observed and input values ``(V, B)`` float64: NaN (real) or ``-1`` (discrete) where missing."""
