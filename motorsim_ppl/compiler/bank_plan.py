@@ -15,7 +15,10 @@ Discrete latents may be static (``Persist``) or *deterministic* (a ``Table`` who
 rows are one-hot given discrete-latent parents: a clock, a phase counter, a
 left-to-right progression). Each configuration then follows one trajectory, so
 the bank keeps exactly ``K`` filters at every frame; the maps are planned for
-every joint value a trajectory visits (``modes``).
+every joint value a trajectory visits (``modes``). A one-hot table may read discrete
+*inputs* too (a switch driven by a cue given per frame and stream): each configuration's
+path is then fixed by the stream's inputs, and the successor table of every reachable
+joint value is planned here (``bank_switches.py``, ``BankPlan.switches``).
 """
 from __future__ import annotations
 
@@ -30,6 +33,7 @@ from ..graph.cpd import Persist
 from ..graph.cpd_real import static_real
 from ..graph.dbn import DBN
 from ..graph.spaces import Discrete, Real
+from .bank_switches import is_switching_input, plan_switches, switch_index, switch_paths, switching_inputs
 from .planning import plan_slices, slice0_configurations
 
 
@@ -51,17 +55,19 @@ def deterministic_reason(net: DBN, name: str, discrete: list) -> str | None:
     if node.static:
         return None
     cpd = node.step_cpd()
-    outside = [str(r) for r in cpd.parents if r.name not in discrete]
+    outside = [str(r) for r in cpd.parents if r.name not in discrete and not is_switching_input(net, r.name)]
     if outside:
-        return (f"discrete node {name!r} reads {outside}, which are not discrete latents, so its path is not "
-                f"fixed by the configuration")
+        return (f"discrete node {name!r} reads {outside}, which are neither discrete latents nor discrete inputs, "
+                f"so its path is not fixed by the configuration and the inputs")
     cards = [net.nodes[r.name].space.card for r in cpd.parents]
     table = cpd.full_table(cards).detach().double().expand(*cards, node.space.card)
     one_hot = bool(((table == 0) | (table == 1)).all()) and bool((table.sum(-1) == 1).all())
     if not one_hot:
+        given = [str(r) for r in cpd.parents if is_switching_input(net, r.name)]
         return (f"discrete node {name!r} changes over time at random ({cpd.family} with rows that are not "
-                f"one-hot), so the configurations branch every frame and exact inference over the real nodes is "
-                f"exponential in T (a deterministic one-hot table, e.g. a clock, would be exact)")
+                f"one-hot{' given the inputs ' + str(given) if given else ''}), so the configurations branch every "
+                f"frame and exact inference over the real nodes is exponential in T (a deterministic one-hot table, "
+                f"e.g. a clock or a switch driven by a discrete input, would be exact)")
     return None
 
 
@@ -165,6 +171,13 @@ class BankPlan:
                              f"slice 0, so the Kalman bank cannot enumerate it; use SMC")
         self.num_configs = next(iter(configs.values())).shape[0] if configs else 1
         self.configurations = {n: v.to(self.device) for n, v in configs.items()}
+        # Discrete latents switched by a discrete input (``g_t ~ Table(g[t-1], k)``, one-hot given ``k``): each
+        # configuration's path is fixed by the stream's inputs, gathered per run from a successor table
+        # planned here for every reachable joint value (``bank_switches``).
+        self.switch_slots = [] if switching else switching_inputs(net, self.discrete)
+        self.switch_inputs = sorted({n for n, _ in self.switch_slots})
+        self.switches = plan_switches(net, self.discrete, configs, self.read_by_real or self.discrete) if (
+            self.switch_slots) else None
         self.observed_discrete = [n for n in structure.observed if isinstance(spaces[n], Discrete)]
         inputs = getattr(structure, "inputs", ())
         # Discrete inputs pick each stream's maps frame by frame: the maps are planned for every
@@ -349,6 +362,17 @@ class BankPlan:
                          {k: w[:, order] for k, w in weights_in.items()})
 
     # -- trajectories ---------------------------------------------------------------
+    def switch_paths(self, values: dict) -> tuple[np.ndarray, np.ndarray]:
+        """Input-switched paths from ``{input: (B, T)}`` values: each stream's and configuration's state
+        ``(T, B, K)`` and the switching inputs' joint value ``(B, T)`` (``bank_switches``)."""
+        switch = switch_index(self.switches, values)
+        return switch_paths(self.switches, switch, switch.shape[0]), switch
+
+    def path_values(self, states: np.ndarray) -> dict:
+        """``{name: (..., K)}`` the discrete latents' values at ``states`` (state indices, any shape)."""
+        index = torch.as_tensor(states, device=self.device)
+        return {n: v.to(self.device)[index] for n, v in self.switches.states.items()}
+
     def trajectories(self, frames: int) -> tuple[dict, torch.Tensor, dict]:
         """Each configuration's discrete values per frame: ``({name: (T, K)}, mode (T, K), {name: (D,)})``.
 
@@ -356,6 +380,9 @@ class BankPlan:
         dict holds. Static latents keep their slice-0 value; deterministic ones follow their
         one-hot table (one successor per configuration, so ``K`` filters at every frame).
         """
+        if self.switches is not None:
+            raise ModelError(f"the discrete latents of DBN {self.net.name!r} are switched by the input(s) "
+                             f"{self.switch_inputs}, so their paths differ stream by stream: see switch_paths")
         if frames in self._trajectories:
             return self._trajectories[frames]
         values = {n: [v] for n, v in self.configurations.items()}

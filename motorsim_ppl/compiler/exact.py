@@ -4,7 +4,9 @@
   two-slice structure (``inference/exact_discrete.py``);
 * real nodes linear-Gaussian given discrete latents that are static (the
   reaching model: the goal persists) or deterministic (a clock, a phase counter,
-  a left-to-right progression: one successor per configuration): a bank of
+  a left-to-right progression: one successor per configuration; or a switch driven
+  by a discrete input, one successor per configuration and input value,
+  ``bank_switches.py``): a bank of
   Kalman filters, one per slice-0 configuration, run as one batched recursion
   (``exact_bank.KalmanBank``, ``inference/kalman_bank.py``); ``smooth`` gives RTS;
 * switching linear-Gaussian models (``Sticky`` discrete nodes), where exact

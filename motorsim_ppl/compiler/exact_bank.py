@@ -6,7 +6,9 @@ its weight is ``p(k) p(obs_0:t | k)``, so ``marginal`` is exact and
 are planned once (``bank_plan.BankPlan``); a run is one batched recursion over
 all configurations and streams (``inference/kalman_bank.py``): numpy on the CPU
 when no parameter asks for gradients (the fastest), torch otherwise (autograd, and
-any ``device``).
+any ``device``). Discrete latents switched by a discrete input (``bank_switches.py``) give each
+stream its own paths: a run gathers them from the planned successor table, and the maps of
+each (stream class, configuration class) from the planned modes (``_input_model``).
 """
 from __future__ import annotations
 
@@ -32,6 +34,7 @@ from ..inference.readout import SummaryReadout
 from ..inference.results import FilterResult
 from ..inference.smc import Particles
 from .bank_plan import BankPlan, BlockMaps
+from .bank_switches import step_path, switch_index
 from .compile_checks import resolve_device
 from .observations import ObservationChecker, seen_log_prob
 
@@ -185,6 +188,11 @@ class KalmanBank:
         """The step maps of every mode a ``frames``-long run visits."""
         if self.static_step is not None:
             return self.static_step
+        if self.plan.switches is not None:          # every reachable mode, whatever the inputs and the length
+            if "switches" not in self.step_cache:
+                modes = self.plan.switches.modes
+                self.step_cache["switches"] = self.plan.step_maps(modes, next(iter(modes.values())).shape[0])
+            return self.step_cache["switches"]
         if frames not in self.step_cache:
             _, _, mode_values = self.plan.trajectories(frames)
             count = next(iter(mode_values.values())).shape[0]
@@ -192,17 +200,18 @@ class KalmanBank:
         return self.step_cache[frames]
 
     def _input_offset(self, inputs: dict, frames: int, start: int = 0, previous: dict | None = None,
-                      chosen: np.ndarray | None = None):
+                      chosen: np.ndarray | None = None, mode: np.ndarray | None = None):
         """``sum_u A W_u u`` ``(C, B, K, N)`` for frames ``start .. start + C - 1`` (``None``: no inputs).
 
         ``inputs[name]`` ``(B, C, D_u)`` holds those frames' values; ``previous`` the frame before
         ``start`` (what a ``[t-1]`` input reads); ``chosen`` ``(B, C)`` the joint discrete input value
-        of each stream and frame (``None``: no discrete input), which picks the weights' rows.
+        of each stream and frame (``None``: no discrete input), which picks the weights' rows; ``mode``
+        ``(C, B, K)`` each stream's modes there (input-switched latents; ``None``: the planned path's).
         """
         if not self.plan.inputs:
             return None
-        _, mode, _ = self.plan.trajectories(start + frames)
-        mode = mode.cpu().numpy()
+        if mode is None:
+            mode = self.plan.trajectories(start + frames)[1].cpu().numpy()[start:]
         step = self._step_maps(start + frames)
         einsum = np.einsum if self.backend == "numpy" else torch.einsum
         per_frame = []
@@ -210,10 +219,10 @@ class KalmanBank:
             total = 0.0
             t = start + index
             maps = self.first if t == 0 else step
-            rows = mode[t] if t else slice(None)
+            rows = mode[index] if t else slice(None)
             subscripts = "kij,bj->bki"
             if chosen is not None:           # rows mode * V + v: (B, K)
-                base = mode[t] if t else np.arange(self.num_configs)
+                base = mode[index] if t else np.arange(self.num_configs)
                 rows = base[None, :] * self.plan.num_input_values + chosen[:, index, None]
                 subscripts = "bkij,bj->bki"
             for (name, lag), weight in maps.inputs.items():
@@ -239,6 +248,8 @@ class KalmanBank:
             if not self.plan.deterministic:
                 self.static_step = self.plan.step_maps(self.plan.configurations, self.num_configs)
             self.step_cache.clear()
+        if self.plan.switches is not None:    # each stream's paths, and so its classes, come with its inputs
+            return InputTemplate(None, None, None, self._step_maps(frames)), None
         values, mode, _ = self.plan.trajectories(frames)
         step = self._step_maps(frames)
         mode_np = mode.cpu().numpy()
@@ -271,23 +282,31 @@ class KalmanBank:
         return torch.as_tensor(index, device=self.device)
 
     def _input_model(self, template: InputTemplate, chosen: np.ndarray, stream_class: np.ndarray,
-                     streams_of_class: np.ndarray, first: bool) -> BankModel:
+                     streams_of_class: np.ndarray, first: bool, mode: np.ndarray | None = None) -> BankModel:
         """The ``BankModel`` of frames whose discrete inputs are ``chosen`` ``(B, C)`` (joint values ``v``).
 
         ``template.mode`` holds those ``C`` frames' modes (``first``: the first is frame 0). The
         stream classes ``U`` are (input sequence, missing pattern) classes, ``streams_of_class`` one
         stream of each: the covariance half runs per ``(U, G)`` with the maps ``(T, U, G, ...)`` of
-        that stream's inputs; the offsets are per stream and configuration ``(T, B, K, N)``.
+        that stream's inputs; the offsets are per stream and configuration ``(T, B, K, N)``. ``mode``
+        ``(C, B, K)``: each stream's own modes (input-switched latents), whose classes are found here.
         """
-        mode, class_of, representative, step = template
+        template_mode, class_of, representative, step = template
         count, configs = self.plan.num_input_values, self.num_configs
         frames = chosen.shape[1]
         ix, cat = self._index, (np.concatenate if self.backend == "numpy" else torch.cat)
         F, f, Q = (self.as_backend(x) for x in (step.transition, step.offset, step.noise_factor))
         chosen_u = chosen[streams_of_class]                                                  # (U, C)
         later = slice(1 if first else 0, frames)
-        rows = mode[later][:, None, representative] * count + chosen_u.T[later][:, :, None]     # (C', U, G)
-        offset_rows = mode[later][:, None, :] * count + chosen.T[later][:, :, None]            # (C', B, K)
+        if mode is None:
+            mode_u, mode = template_mode[:, None], template_mode[:, None]                     # (C, 1, K) each
+        else:
+            mode_u = mode[:, streams_of_class]                                                # (C, U, K)
+        step_rows = mode_u[later] * count + chosen_u.T[later][:, :, None]                      # (C', U, K)
+        if class_of is None:
+            class_of, representative = self._path_classes(step_rows, chosen_u, first)
+        rows = step_rows[:, :, representative]                                                 # (C', U, G)
+        offset_rows = mode[later] * count + chosen.T[later][:, :, None]                        # (C', B, K)
         transition, noise, offset = [F[ix(rows)]], [Q[ix(rows)]], [f[ix(offset_rows)]]
         if first:
             f0, Q0 = self.as_backend(self.first.offset), self.as_backend(self.first.noise_factor)
@@ -301,6 +320,23 @@ class KalmanBank:
         repeats = repeated_maps(BankModel(transition, noise, offset, class_of, self.plan.num_observed))
         return BankModel(transition, noise, offset, class_of, self.plan.num_observed, repeats=repeats,
                          first_absent=first_absent)
+
+    def _path_classes(self, step_rows: np.ndarray, chosen_u: np.ndarray, first: bool) -> tuple:
+        """``(class_of (K,), representative (G,))`` of input-switched paths: configurations whose map rows agree
+        at every frame for every stream class (and, from frame 0, whose slice-0 noise agrees for the classes'
+        first inputs -- by value with ``merge``, else each its own)."""
+        configs = self.num_configs
+        keys = [step_rows.reshape(-1, configs)]
+        if first:
+            if self.merge:
+                rows0 = np.arange(configs)[:, None] * self.plan.num_input_values + chosen_u[:, 0][None, :]
+                noise0 = self.first.noise_factor.detach().cpu()[torch.as_tensor(rows0)].flatten(1).numpy()
+                keys.append(np.unique(noise0, axis=0, return_inverse=True)[1].reshape(1, -1))
+            else:
+                keys.append(np.arange(configs).reshape(1, -1))
+        _, representative, class_of = np.unique(np.concatenate(keys, 0).T, axis=0, return_index=True,
+                                                return_inverse=True)
+        return class_of.reshape(-1), representative
 
     def _stream_classes(self, mask: np.ndarray, chosen: np.ndarray | None):
         """``(patterns (U, T, d), stream_class (B,), one stream per class (U,))``: classes of missing pattern,
@@ -331,7 +367,7 @@ class KalmanBank:
         inputs = {n: (values[n].cpu().double().numpy() if self.backend == "numpy" else
                       values[n].to(device=self.device, dtype=self.dtype)) for n in self.plan.inputs}
         inputs.update({n: values[n].cpu().numpy() for n in self.plan.discrete_inputs + self.plan.observed_reads +
-                       self.plan.prior_inputs})
+                       self.plan.prior_inputs + self.plan.switch_inputs})
         return z, mask, discrete, inputs, streams, squeeze, frames
 
     def _log_prior(self, inputs: dict):
@@ -362,7 +398,7 @@ class KalmanBank:
             for t in range(frames):
                 cpd = (node.slice0_cpd() if t == 0 and first else node.step_cpd()).cast(self.dtype, self.device)
                 parents = [input_value(r, t) if r.name in self.plan.observed_reads       # (B, 1)
-                           else values[r.name][t].unsqueeze(0) for r in cpd.parents]      # (1, K)
+                           else _per_stream(values[r.name][t]) for r in cpd.parents]      # (1|B, K)
                 value = observed[:, t].to(self.device).unsqueeze(-1)
                 shape = torch.broadcast_shapes(value.shape, *(p.shape for p in parents))        # (B, K)
                 # (a missing value is skipped: log p at its zero-fill may be -inf, whose masked gradient is NaN)
@@ -380,10 +416,16 @@ class KalmanBank:
         z, mask, discrete, inputs, streams, squeeze, frames = self.observation_arrays(observations)
         model, values = self.model(frames)
         chosen = self.plan.input_index(inputs)                        # (B, T) joint discrete input, or None
-        patterns, stream_class, streams_of_class = self._stream_classes(mask, chosen)
+        key, mode = chosen, None
+        if self.plan.switches is not None:      # each stream's paths: (T, B, K) states, by its switching inputs
+            path, switch = self.plan.switch_paths(inputs)
+            mode, values = self.plan.switches.mode_of_state[path], self.plan.path_values(path)
+            chosen = np.zeros((streams, frames), dtype=np.int64) if chosen is None else chosen
+            key = np.concatenate([chosen, switch], 1)
+        patterns, stream_class, streams_of_class = self._stream_classes(mask, key)
         if chosen is not None:
-            model = self._input_model(model, chosen, stream_class, streams_of_class, first=True)
-        extra_offset = self._input_offset(inputs, frames, chosen=chosen)
+            model = self._input_model(model, chosen, stream_class, streams_of_class, first=True, mode=mode)
+        extra_offset = self._input_offset(inputs, frames, chosen=chosen, mode=mode)
         if extra_offset is not None:
             model = with_offset(model, model.offset + extra_offset)
         extra = self._discrete_log_likelihood(discrete, values, frames, inputs=inputs)
@@ -463,6 +505,8 @@ class KalmanBank:
             model, values = self.model(2)
             index = min(t, 1)
         part = slice(index, index + 1)
+        if self.plan.switches is not None:       # the paths come with each stream's inputs (``step``)
+            return model, values
         if isinstance(model, InputTemplate):
             one = InputTemplate(model.mode[part], model.class_of, model.representative, model.step)
             return one, {n: v[part] for n, v in values.items()}
@@ -490,13 +534,26 @@ class KalmanBank:
         inputs = {n: (checked[n][0].reshape(streams, 1, -1).cpu().double().numpy() if self.backend == "numpy" else
                       checked[n][0].reshape(streams, 1, -1).to(device=self.device, dtype=self.dtype))
                   for n in self.plan.inputs}
-        inputs.update({n: checked[n][0].reshape(streams, 1).cpu().numpy()
-                       for n in self.plan.discrete_inputs + self.plan.observed_reads + self.plan.prior_inputs})
+        inputs.update({n: checked[n][0].reshape(streams, 1).cpu().numpy() for n in
+                       self.plan.discrete_inputs + self.plan.observed_reads + self.plan.prior_inputs +
+                       self.plan.switch_inputs})
         chosen = self.plan.input_index(inputs, previous=None if t == 0 else state.previous_inputs)
         classes = np.arange(streams)
+        path = mode = None
+        if self.plan.switches is not None:           # each configuration's successor under this frame's inputs
+            switches = self.plan.switches
+            switch = switch_index(switches, inputs, previous=state.previous_inputs)
+            path = step_path(switches, None if t == 0 else state.path, switch, streams)         # (B, K)
+            mode = switches.mode_of_state[path][None]                                         # (1, B, K)
+            values = {n: v[None] for n, v in self.plan.path_values(path).items()}
+            chosen = np.zeros((streams, 1), dtype=np.int64) if chosen is None else chosen
+            # One covariance class per configuration: the carried factors stay aligned from frame to frame.
+            each = np.arange(self.num_configs)
+            model = InputTemplate(None, each, each, model.step)
         if chosen is not None:                       # each stream its own class: its inputs pick its maps
-            model = self._input_model(model, chosen, classes, classes, first=(t == 0))
-        extra_offset = self._input_offset(inputs, 1, start=t, previous=state.previous_inputs, chosen=chosen)
+            model = self._input_model(model, chosen, classes, classes, first=(t == 0), mode=mode)
+        extra_offset = self._input_offset(inputs, 1, start=t, previous=state.previous_inputs, chosen=chosen,
+                                          mode=mode)
         if extra_offset is not None:
             model = with_offset(model, model.offset + extra_offset)
         steady = chosen is None and state.steady and t >= 2 and bool((mask == state.previous_mask).all()) and (
@@ -529,11 +586,16 @@ class KalmanBank:
                          summary=summary, steady=bool(steady), previous_mask=mask, gains=gains,
                          previous_inputs={n: v[:, 0] for n, v in inputs.items()},
                          values={n: v[0] for n, v in values.items()}, layout=self.plan.latent_layout,
-                         class_of=model.class_of)
+                         class_of=model.class_of, path=path)
 
     def __repr__(self) -> str:
         return (f"{type(self).__name__}({self.net.name!r}, configurations={self.num_configs}, "
                 f"backend={self.backend!r}, device={str(self.device)!r})")
+
+
+def _per_stream(values: torch.Tensor) -> torch.Tensor:
+    """A frame's configuration values as ``(1|B, K)``: ``(K,)`` (one path for all streams) gets a stream axis."""
+    return values if values.dim() == 2 else values.unsqueeze(0)
 
 
 class BankState(NamedTuple):
@@ -559,6 +621,7 @@ class BankState(NamedTuple):
     values: dict | None = None    # {discrete latent: (K,)} each configuration's value at the last frame
     layout: dict | None = None    # {real latent: slice of the state vector}
     class_of: object = None       # (K,) each configuration's covariance class
+    path: object = None           # (B, K) each configuration's state (input-switched latents, bank_switches)
 
     # The readouts every online state shares (inference/readout.py); a NamedTuple cannot take a mixin.
     _squeezed = SummaryReadout._squeezed

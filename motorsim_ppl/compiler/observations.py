@@ -74,6 +74,11 @@ def check_discrete(tensor: torch.Tensor, node: ObservedNode) -> tuple[torch.Tens
     bad = (tensor < -1) | (tensor >= node.space.card)
     if bool(bad.any()):
         where = tuple(int(i) for i in bad.nonzero()[0])
+        if node.input and int(tensor[where]) != -1:
+            # (B, T) in a sequence, (B,) in an online frame: say which frame and stream, as a missing input does
+            at = f"frame {where[1]} (stream {where[0]})" if len(where) > 1 else f"stream {where[0]} of this frame"
+            raise ModelError(f"input node {node.name!r} is {int(tensor[where])} at {at}, outside its values "
+                             f"0..{node.space.card - 1}; give each frame one of the {node.space.card} values")
         raise ModelError(f"observation of discrete node {node.name!r} at index {where} is {int(tensor[where])}, "
                          f"outside 0..{node.space.card - 1} (use -1 for a missing frame)")
     present = tensor >= 0

@@ -11,7 +11,7 @@ Smoothing (Rauch, Tung & Striebel 1965), per configuration::
     P'_t = P_t + J_t (P'_t+1 - Sigma_ss,t+1) J_t^T
 
 then mixed by the *final* posterior ``p(k | z_0:T-1)``: a configuration is a whole
-discrete path (static, or deterministic from its slice-0 value), so its smoothed
+discrete path (static, or deterministic from its slice-0 value and the stream's inputs), so its smoothed
 probability is the same at every frame -- for a static goal, ``p(i_t | z_0:T-1)``
 equals the last filtering posterior at every ``t``.
 
@@ -38,7 +38,8 @@ def _tensor(array, bank) -> torch.Tensor:
 
 
 def _grouped_sum(weights, labels, groups: int, bank):
-    """``out[..., g] = sum_k weights[..., k] [labels_k = g]`` ``(C, B, groups)``, for labels ``(K,)`` or ``(C, K)``.
+    """``out[..., g] = sum_k weights[..., k] [labels_k = g]`` ``(C, B, groups)``, for labels ``(K,)``, ``(C, K)`` or
+    ``(C, B, K)`` (each stream's own: input-switched paths).
 
     A scatter-add rather than a product with a one-hot ``(K, groups)`` table: with thousands of
     configurations and hundreds of groups (a switch-time bank) the table alone is hundreds of MB a frame.
@@ -46,12 +47,14 @@ def _grouped_sum(weights, labels, groups: int, bank):
     labels = torch.as_tensor(labels).long()
     if labels.dim() == 1:
         labels = labels.expand(weights.shape[0], -1)
+    if labels.dim() == 2:
+        labels = labels[:, None, :]
     if bank.backend == "numpy":
         chunks, batch, configs = weights.shape
-        labels = labels.cpu().numpy()[:, None, :] + groups * np.arange(chunks * batch).reshape(chunks, batch, 1)
+        labels = labels.cpu().numpy() + groups * np.arange(chunks * batch).reshape(chunks, batch, 1)
         flat = np.bincount(labels.ravel(), weights=weights.ravel(), minlength=chunks * batch * groups)
         return flat.reshape(chunks, batch, groups)
-    labels = labels.to(weights.device)[:, None, :].expand(weights.shape)
+    labels = labels.to(weights.device).expand(weights.shape)
     return torch.zeros(*weights.shape[:-1], groups, dtype=weights.dtype, device=weights.device).scatter_add_(
         -1, labels, weights)
 
@@ -112,7 +115,10 @@ class Readouts:
         marginals, active = {}, {}
         for name, parts in self.marginals.items():
             marginals[name] = _tensor(cat(parts).swapaxes(0, 1), bank)
-            if name in plan.deterministic:
+            if name in plan.deterministic and self.values[name].dim() == 3:      # (T, B, K): per stream
+                ordered = torch.sort(self.values[name], -1).values
+                count = (ordered[..., 1:] != ordered[..., :-1]).sum(-1).T + 1                 # (B, T)
+            elif name in plan.deterministic:
                 count = torch.tensor([len(torch.unique(self.values[name][t])) for t in range(frames)])
             else:
                 count = torch.full((frames,), bank.value_count(name))
