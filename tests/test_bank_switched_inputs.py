@@ -202,6 +202,19 @@ def test_power_a_broken_successor_is_far_off():
         assert float(np.abs(result.log_evidence.numpy() - wrong["log_evidence"]).max()) > 1.0
 
 
+def test_gradients_equal_the_program_bank():
+    """A learnable offset per (goal, phase): the torch bank's gradient of the evidence along the switched paths is
+    the never-resampled particles'."""
+    obs, grads = switched_data(), []
+    for make in (KalmanBank, ProgramBank):
+        bias = msp.Param(np.random.default_rng(3).normal(size=(2, PHASES, 1)))
+        bias.unconstrained.requires_grad_()
+        make(switched_net(bias=bias)).run(obs).log_evidence.sum().backward()
+        grads.append(bias.unconstrained.grad)
+    assert float(grads[0].abs().max()) > 1.0
+    torch.testing.assert_close(grads[0], grads[1], rtol=0, atol=1e-10)
+
+
 # -- errors --------------------------------------------------------------------------------------------------
 def test_a_cue_outside_its_values_names_the_input_and_the_frame():
     net, obs = switched_net(), switched_data()
@@ -343,3 +356,25 @@ def test_forward_filtering_takes_the_cue_in_the_transition():
         late = enumerated_chain(move, emit, o[b], np.concatenate([k[b, :1], k[b, :-1]]))[0]
         assert np.abs(late - marginals).max() > 0.1
 
+
+def test_a_clocks_learnable_offsets_get_their_gradient():
+    """A deterministic clock with its offsets per (goal, frame) a ``Param``: only the step maps hold it, which the
+    bank's choice of backend did not look at (numpy, no gradient: ``backward`` raised). Measured: the
+    particles' gradient to 3.6e-15."""
+    frames, grads = 8, []
+    z = torch.tensor(np.random.default_rng(5).normal(size=(3, frames, 1)))
+    shift = np.eye(frames)[np.minimum(np.arange(frames) + 1, frames - 1)]
+    for make in (KalmanBank, ProgramBank):
+        bias = msp.Param(np.random.default_rng(2).normal(size=(2, frames, 1)) * 0.3)
+        bias.unconstrained.requires_grad_()
+        net = msp.DBN("clock")
+        net.node("i", msp.Discrete(2), init=cpd.Table([0.5, 0.5]))
+        net.node("p", msp.Discrete(frames), init=cpd.Table(np.eye(frames)[0]), cpd=cpd.Table(shift, given=["p[t-1]"]))
+        net.node("x", msp.Real(1), init=cpd.LinearGaussian([], bias=[0.0], scale=1.0),
+                 cpd=cpd.LinearGaussian([np.full((2, frames, 1, 1), 0.8)], bias=bias, scale=0.5,
+                                        given=["x[t-1]", "i", "p"]))
+        net.node("z", msp.Real(1), cpd=cpd.Gaussian(0.2, given=["x"]), observed=True)
+        make(net).run({"z": z}).log_evidence.sum().backward()
+        grads.append(bias.unconstrained.grad)
+    assert float(grads[0].abs().max()) > 1.0
+    torch.testing.assert_close(grads[0], grads[1], rtol=0, atol=1e-10)

@@ -112,8 +112,9 @@ class KalmanBank:
                                           inputs={n: net.nodes[n].space for n in structure.inputs})
         self.static_step = None if self.plan.deterministic else self.plan.step_maps(self.plan.configurations,
                                                                                     self.num_configs)
-        needs_grad = _requires_grad(self.first, self.plan.log_prior) or (
-            self.static_step is not None and _requires_grad(self.static_step))
+        # (moving latents: the step maps of a short run show whether a parameter of theirs needs gradients)
+        needs_grad = _requires_grad(self.first, self.plan.log_prior) or _requires_grad(
+            self.static_step if self.static_step is not None else self._step_maps(2))
         if backend is None:
             backend = "numpy" if self.device.type == "cpu" and not needs_grad else "torch"
         if backend not in ("numpy", "torch"):
