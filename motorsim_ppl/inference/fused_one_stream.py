@@ -25,12 +25,28 @@ float64.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 import torch
 
 from . import fused_buffers
 from .fused_program import observed_value
+
+
+class PlannedSlice(NamedTuple):
+    """What a frame of one slice runs: ``FusedSlice``'s kernels, its swaps, inputs and fed-back nodes, with
+    the draws as bound ``normal_`` / ``uniform_`` calls on the frame's noise buffers (``noise``: their views by
+    node) and each observed node's ``(name, log_prob, of_array or None)`` (``densities``)."""
+
+    kernels: list
+    draws: tuple
+    noise: dict
+    swap_real: bool
+    swap_discrete: bool
+    inputs: tuple
+    fed_back: tuple
+    densities: tuple
 
 
 def applies(engine, buffers, track, progress: bool) -> bool:
@@ -69,21 +85,21 @@ class OneStreamFrames:
         self.carried = [(views, kind) for kind, (views, rows) in
                         enumerate(zip(buffers.carried_numpy, engine.program.carried_rows)) if rows]
 
-    def planned(self, part, key: str) -> tuple:
-        """A slice's frame as data: its kernels, its draws (``Buffers.draw``: a large noise buffer in chunks, read
-        now, as tests move ``DRAW_CHUNK``), noise views, swaps, inputs, observed nodes read back and densities."""
+    def planned(self, part, key: str) -> PlannedSlice:
+        """A slice's frame as data (``PlannedSlice``); a large noise buffer is drawn in chunks (``Buffers.draw``:
+        ``DRAW_CHUNK`` read now, as tests move it)."""
         buffers = self.buffers
         noise, uniform = buffers.noise[key], buffers.uniform[key]
         draws = []
         if noise is not None:
             chunked = noise.numel() > fused_buffers.DRAW_CHUNK and noise.numel() % 16 == 0
-            draws += list(noise.view(-1).split(fused_buffers.DRAW_CHUNK)) if chunked else [noise]
+            draws += [chunk.normal_ for chunk in (noise.view(-1).split(fused_buffers.DRAW_CHUNK) if chunked
+                                                  else [noise])]
         if uniform is not None:
-            draws.append(uniform)
-        normals = len(draws) - (uniform is not None)
+            draws.append(uniform.uniform_)
         densities = tuple((name, fn, getattr(fn, "of_array", None)) for name, fn, _ in part.observations)
-        return (part.kernels, draws, normals, buffers.noise_views[key], part.swap_real, part.swap_discrete,
-                part.inputs, part.fed_back, densities)
+        return PlannedSlice(part.kernels, tuple(draws), buffers.noise_views[key], part.swap_real, part.swap_discrete,
+                            part.inputs, part.fed_back, densities)
 
     def run(self, data, slabs, record: dict, lineage_numpy: np.ndarray) -> None:
         """Filter every frame of ``data`` (``fused_state.Frames``) into ``slabs`` (through the history), appending
@@ -98,11 +114,11 @@ class OneStreamFrames:
             part = self.slices[t > 0]
             if t:
                 previous = views[index[0], index[1]]
-                index[0] ^= part[4]
-                index[1] ^= part[5]
+                index[0] ^= part.swap_real
+                index[1] ^= part.swap_discrete
             current = views[index[0], index[1]]
             self.propagate(part, current, previous, frame)
-            self.reweight(part[8], current, previous, frame)
+            self.reweight(part.densities, current, previous, frame)
             if count == 0:
                 first = t
             log_normaliser, square_sum, weights = self.normalise(count, frame.observed_any, index)
@@ -122,20 +138,17 @@ class OneStreamFrames:
         buffers.index = index
         history.count, history.first = count, first
 
-    def propagate(self, part, current: dict, previous: dict, frame) -> None:
+    def propagate(self, part: PlannedSlice, current: dict, previous: dict, frame) -> None:
         """The frame's draws (normals, then uniforms: ``Buffers.draw``), its inputs and fed-back nodes, its kernels."""
-        kernels, draws, normals, noise, _, _, inputs, fed_back, _ = part
         generator = self.generator
-        for position, buffer in enumerate(draws):
-            if position < normals:
-                buffer.normal_(generator=generator)
-            else:
-                buffer.uniform_(generator=generator)
-        for name in inputs:   # (D, 1, 1) or (1, 1): the stream's value, the same for every particle
+        for draw in part.draws:
+            draw(generator=generator)
+        for name in part.inputs:   # (D, 1, 1) or (1, 1): the stream's value, the same for every particle
             current[name].copy_(frame.values[name])
-        for name in fed_back:   # read by the node's kernel (``compiler/fused_observed.py``); NaN / -1: missing
+        for name in part.fed_back:   # read by the node's kernel (``compiler/fused_observed.py``); NaN / -1: missing
             current[name, "observed"] = observed_value(frame, name)
-        for kernel in kernels:
+        noise = part.noise
+        for kernel in part.kernels:
             kernel(current, previous, noise)
 
     def reweight(self, densities: tuple, current: dict, previous: dict, frame) -> None:
