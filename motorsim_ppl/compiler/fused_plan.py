@@ -232,10 +232,16 @@ def _inlined_sample(node, cpd, scale, dtype):
         (state, state_lag), (action, action_lag) = ((r.name, r.lag) for r in cpd.parents[:2])
         gain = float(cpd.gain)
         rows = (gain * cpd.targets.double()).t().contiguous().to(dtype)   # as ``_attractor_mean``'s
+        rows_numpy = rows.numpy() if rows.device.type == "cpu" and dtype in (torch.float32, torch.float64) else None
         flat_action, flat_node = (action, "flat"), (node, "flat")
+        numpy_action, numpy_node = (action, "numpy"), (node, "numpy")
 
         def attractor(current, previous, noise):
-            select_columns(rows, (previous if action_lag else current)[flat_action], current[flat_node])
+            target = current.get(numpy_node)
+            if target is not None:   # one float32 CPU stream: the gather as NumPy's take on views (the same copy)
+                rows_numpy.take((previous if action_lag else current)[numpy_action], axis=1, out=target, mode="clip")
+            else:
+                select_columns(rows, (previous if action_lag else current)[flat_action], current[flat_node])
             out = current[node]
             out.add_((previous if state_lag else current)[state], alpha=-gain)
             out.add_(noise[node], alpha=scale)

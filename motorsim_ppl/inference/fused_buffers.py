@@ -154,8 +154,11 @@ class Buffers(Resampling):
                 views.update({n: constant for n in program.constants})
                 views.update({(n, "flat"): constant.view(-1) for n in program.constants})
                 if streams == 1 and device == "cpu" and program.dtype == torch.float32:   # (name, "numpy"): the
-                    # same rows as NumPy views, for kernels that take one float32 stream's arithmetic to NumPy
+                    # same rows as NumPy views, for kernels that take one float32 stream's arithmetic (or copies) to
+                    # NumPy: real (D, 1, P), discrete (1, P)
                     views.update({(n, "numpy"): self.real[r, a:b].numpy() for n, (a, b) in program.real_slots.items()})
+                    views.update({(n, "numpy"): self.discrete[d, j].numpy() for n, j in program.discrete_slots.items()})
+                    views.update({(n, "numpy"): constant.numpy() for n in program.constants})
                 self.views[r, d] = views
         self.noise, self.noise_views, self.uniform = {}, {}, {}
         for key, part in (("first", program.first), ("step", program.step)):
