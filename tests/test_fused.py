@@ -123,8 +123,9 @@ def forgets_the_goal_on_one_stream(resample):
 
     def broken(self, weights, index):
         goals = index[1]
-        resample(self, weights, index)
+        parents = resample(self, weights, index)
         index[1] = goals
+        return parents
 
     return broken
 

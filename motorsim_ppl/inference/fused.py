@@ -275,8 +275,7 @@ class FusedEngine:
         # One CPU stream takes its frames' decisions once (an engine with frames of its own, ``inference/jit``, keeps
         # its ``advance``).
         if type(self).advance is FusedEngine.advance and fused_one_stream.applies(self, buffers, track, progress):
-            fused_one_stream.OneStreamFrames(self, buffers, log_weights, generator).run(data, slabs, record,
-                                                                                       lineage_numpy)
+            fused_one_stream.OneStreamFrames(self, buffers, log_weights, generator).run(data, slabs, record)
         else:
             self.frames(buffers, data, log_weights, generator, slabs, record, track, progress)
         buffers.defer_distinct = False

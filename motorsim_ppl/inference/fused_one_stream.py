@@ -10,7 +10,8 @@ frame as four named steps::
     propagate   draw the frame's normals and uniforms, run the slice's kernels
     reweight    log_w += log p(z_t | particles) (each observed node's density)
     normalise   log_w -= log Z_t, w = exp(log_w) into the history's row; record the values
-    resample    systematic, where 1 / sum w^2 < tau P: ancestors, gather of the [t-1] rows, log_w = -log P
+    resample    systematic, where 1 / sum w^2 < tau P: ancestors, gather of the [t-1] rows, log_w = -log P,
+                and the count of distinct parents, read off the offspring histogram the ancestors came from
 
 They are the same torch and NumPy calls, on the same buffers and in the same order, as ``advance`` makes
 for such a run (``Buffers.draw``, ``FusedSlice.reweight``, ``Buffers.normalise``, ``SummaryHistory.record``,
@@ -32,6 +33,7 @@ import torch
 
 from . import fused_buffers
 from .fused_program import observed_value
+from .fused_resampling import count_distinct
 
 
 class PlannedSlice(NamedTuple):
@@ -101,10 +103,11 @@ class OneStreamFrames:
         return PlannedSlice(part.kernels, tuple(draws), buffers.noise_views[key], part.swap_real, part.swap_discrete,
                             part.inputs, part.fed_back, densities)
 
-    def run(self, data, slabs, record: dict, lineage_numpy: np.ndarray) -> None:
+    def run(self, data, slabs, record: dict) -> None:
         """Filter every frame of ``data`` (``fused_state.Frames``) into ``slabs`` (through the history), appending
-        to ``record`` as ``FusedEngine.run``'s loop does; the ancestors of resampled frames go to ``lineage_numpy``
-        ``(T, 1, P)``, counted at the end (``FusedEngine.result``)."""
+        to ``record`` as ``FusedEngine.run``'s loop does; a resampled frame's count of distinct parents goes
+        straight into ``record["distinct"]`` (no lineage to count at the end)."""
+        distinct = record["distinct"].numpy()[0]
         buffers, history = self.buffers, self.history
         normalisers, square_sums, flags = record["log_normaliser"], record["square_sum"], record["resampled"]
         views, index = buffers.views, list(buffers.index)
@@ -129,9 +132,7 @@ class OneStreamFrames:
                 count = 0
             resample = square_sum > self.limit and frame.observed_any
             if resample:
-                self.resample(weights, index)
-                np.copyto(lineage_numpy[t, 0], self.ancestors_numpy)
-                record["ancestors"].append(t)
+                distinct[t] = self.resample(weights, index)
             normalisers.append(log_normaliser)
             square_sums.append(square_sum)
             flags.append(resample)
@@ -184,9 +185,9 @@ class OneStreamFrames:
         weights = history.weight_rows_numpy[count]
         return log_normaliser, float(weights @ weights), out
 
-    def resample(self, weights: torch.Tensor, index: list) -> None:
+    def resample(self, weights: torch.Tensor, index: list) -> int:
         """Systematic ancestors by O(P) counting (``Resampling.ancestors_of``), the [t-1] rows gathered into the
-        spare buffers (``gather_carried``), then equal weights."""
+        spare buffers (``gather_carried``), then equal weights; returns how many distinct parents they name."""
         buffers, num, counts, ancestors = self.buffers, self.num, self.counts, self.ancestors_numpy
         buffers.offsets.uniform_(generator=self.generator)
         torch.cumsum(weights, 1, out=buffers.cdf)
@@ -196,8 +197,12 @@ class OneStreamFrames:
         np.add.accumulate(offspring[:num], out=ancestors)
         if ancestors[-1] >= num:   # (round-off at the top; the ancestors rise, so the last is the largest)
             np.minimum(ancestors, num - 1, out=ancestors)
+            parents = count_distinct(ancestors)
+        else:   # a_j = a_{j-1} + (children of bin j): a new parent wherever bin j (j >= 1) is not empty
+            parents = np.count_nonzero(offspring[1:num]) + 1
         for views, kind in self.carried:
             at = index[kind]
             views[at].take(ancestors, axis=2, out=views[1 - at], mode="clip")
             index[kind] = 1 - at
         self.log_weights_row.fill(self.log_uniform)   # (on the NumPy view: the same constant, a tenth of fill_)
+        return parents
