@@ -76,13 +76,15 @@ def _numba_engine(net: DBN, particles: int, seed: int, method: str, options: dic
     if fed_back:
         raise ModelError(f"kernels='numba': node {fed_back[0]!r} is observed and read by another node, which only the "
                          f"torch kernels plan (compiler/fused_observed.py); compile with kernels='torch'")
+    if program.method != method:   # a discrete chain: nothing to integrate, the bootstrap's kernels (plan_program)
+        engine_type = engine_class(program.method)
     novelty = None
     if detector is not None:
         novelty = plan_novelty(net, detector, slices, program)
-        if method != "bootstrap" or novelty is None or not novelty.fast or novelty.hooks:
+        if program.method != "bootstrap" or novelty is None or not novelty.fast or novelty.hooks:
             return None
     # The Rao-Blackwellised kernel reads the planned program itself (its block, flat CDFs and strides).
-    jit = program if method == "rao_blackwell" else build_jit_program(net, program, particles, spread)
+    jit = program if program.method == "rao_blackwell" else build_jit_program(net, program, particles, spread)
     if novelty is not None:
         return engine_type(jit, particles, ess_threshold, seed, on_collapse=options["on_collapse"], novelty=novelty)
     return engine_type(jit, particles, ess_threshold, seed, on_collapse=options["on_collapse"])

@@ -432,8 +432,14 @@ def plan_program(net: DBN, num_particles: int, allocation=None, dtype=torch.floa
     reads every latent at ``[t-1]``, so resampling gathers every row.
     """
     structure = net.validate()
-    fed_back = fed_back_nodes(net, structure, method)
     spaces = {n: node.space for n, node in net.nodes.items()}
+    if not any(isinstance(spaces[n], Real) and not net.nodes[n].input for n in net.nodes):
+        # Without a real node to integrate or propose (a discrete chain) every method's kernels are the bootstrap's:
+        # an empty block would have nothing to condition on. So are a detector's view of the particles (values, no
+        # Gaussian), its injections and the gradient's replay (``BootstrapReplay``), as on the per-node engine, whose
+        # Rao-Blackwellised filter of such a model is its bootstrap filter, bit for bit.
+        method = "bootstrap"
+    fed_back = fed_back_nodes(net, structure, method)
     # Observed nodes other nodes read get slots as latents do (``fused_observed.py``), but no summaries.
     latent = [n for n in structure.step_order if not net.nodes[n].observed or n in fed_back]
     constants = tuple(n for n in latent if isinstance(spaces[n], Discrete) and spaces[n].card == 1
@@ -469,9 +475,7 @@ def plan_program(net: DBN, num_particles: int, allocation=None, dtype=torch.floa
                                  inputs={n: spaces[n] for n in structure.inputs})
     inputs = frozenset(structure.inputs)
     blocks, values_dtype = (None, None), dtype
-    # Without a real node to integrate or propose (a discrete chain), the method's kernels are the bootstrap's:
-    # an empty block would have nothing to condition on.
-    if method != "bootstrap" and any(isinstance(spaces[n], Real) and not net.nodes[n].input for n in net.nodes):
+    if method != "bootstrap":
         size = max((stop for _, stop in real_slots.values()), default=0)
         blocks = plan_blocks(net, structure, spaces, real_slots, constants, size, carried_rows[0], method,
                              pinned_nodes(net, structure, fed_back))
