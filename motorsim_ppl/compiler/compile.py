@@ -383,10 +383,8 @@ def compile(net: DBN, particles: int = 500, seed: int = 0, proposal: str | None 
         kernels = planned_kernels(net, particles, spread, dtype, method, device, user_proposal)
         if kernels is not None and novelty is not None:
             novelty_kernels = plan_novelty(net, novelty, program, kernels, device)
-            if novelty_kernels is not None and kernels.gradient:
-                # the replay writes the planned injection again, or calls a detector's own hooks again
+            if kernels.gradient:   # the replay writes the planned injection again, or calls a detector's hooks again
                 novelty_kernels = differentiated(novelty_kernels, kernels)
-            kernels = kernels if novelty_kernels is not None else None
     elif method == "optimal":   # the planned block's check that holds for both engines, without planning the block
         check_observation_noise(net)
     qmc = _use_qmc(qmc, method, resampling, preserve)
@@ -446,8 +444,9 @@ def kernel_refusal(net: DBN, method: str, options: dict) -> str | None:
     if method not in ("bootstrap", "optimal", "rao_blackwell", "proposal"):
         return f"method {method!r}"
     kernels = "bootstrap" if method == "proposal" else method   # a user proposal runs on the bootstrap kernels
-    # (Params that require gradients with a detector: ``compile`` asks ``novelty_plan.differentiated`` whether the
-    # replay of a differentiated run, ``inference/fused_gradient.py``, writes its injections again.)
+    # (Params that require gradients with a detector run planned too: ``novelty_plan.differentiated`` lays the
+    # blocks out so that the replay of a differentiated run, ``inference/fused_gradient.py``, writes its injections
+    # again.)
     if options["novelty"] is not None and novelty_refusal(options["novelty"], kernels) is not None:
         return "options ['novelty']"
     try:

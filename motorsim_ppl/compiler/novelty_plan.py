@@ -42,18 +42,16 @@ def novelty_refusal(detector, method: str) -> str | None:
     return None
 
 
-def carries_per_particle(kernels) -> bool:
+def carries_per_particle(kernels) -> None:
     """Plan the Rao-Blackwellised blocks ``per_particle`` (``fused_block``: the covariance ``(B, P, E, E)``, carried
     and resampled with the particles), so that an injected particle's Gaussian can be ``N_x`` itself, or whatever
-    a hook returns; ``False`` where the later slice has no block. A block shared by the configurations gets its
-    matrices stacked per configuration (``GaussianBlock.A`` ``(C, n, E)``); one that reads no discrete node is
-    one configuration (``C = 1``, every particle's configuration 0: ``block_plan.zero_configuration``)."""
-    if kernels.step.block is None:
-        return False
+    a hook returns. A block shared by the configurations gets its matrices stacked per configuration
+    (``GaussianBlock.A`` ``(C, n, E)``); one that reads no discrete node is one configuration (``C = 1``, every
+    particle's configuration 0: ``block_plan.zero_configuration``). A Rao-Blackwellised program has both slices'
+    blocks: a model with no real node to integrate is planned with the bootstrap's kernels
+    (``fused_plan.plan_program``), its detector and its gradient's replay too."""
     for block in stacked_per_configuration(kernels):
-        if block is not None:
-            block.per_particle = True
-    return True
+        block.per_particle = True
 
 
 def stacked_per_configuration(kernels) -> tuple:
@@ -75,7 +73,7 @@ def overridden_hooks(detector) -> list:
     return [hook for hook in ("apply", "belief") if getattr(type(detector), hook) is not getattr(NoveltyDetector, hook)]
 
 
-def block_layout(kernels, hooks: bool) -> str | None:
+def block_layout(kernels, hooks: bool) -> str:
     """How the blocks run under the detector (``hooks``: its own ``apply`` on the buffers viewed as particles):
 
     - ``"shared"``: as planned without it (one covariance per stream, or per stream and configuration of static
@@ -84,8 +82,7 @@ def block_layout(kernels, hooks: bool) -> str | None:
       varies across configurations or a hook reads and returns each particle's Gaussian;
     - ``"by_configuration"``: the optimal proposal with a varying block or under hooks, each particle's
       configuration's posterior, and a particle whose Gaussian changed drawn at once
-      (``fused_novelty.draw_injected``, ``fused_hooks.write_back_optimal``; under hooks the blocks stacked);
-    - ``None``: Rao-Blackwellised blocks that cannot be carried per particle (the later slice has no block).
+      (``fused_novelty.draw_injected``, ``fused_hooks.write_back_optimal``; under hooks the blocks stacked).
     """
     blocks = [part.block for part in (kernels.first, kernels.step) if part.block is not None]
     if not blocks or not (hooks or any(block.varies for block in blocks)):
@@ -94,14 +91,13 @@ def block_layout(kernels, hooks: bool) -> str | None:
         if hooks:
             stacked_per_configuration(kernels)
         return "by_configuration"
-    if kernels.method == "rao_blackwell" and carries_per_particle(kernels):
-        return "per_particle"
-    return None
+    carries_per_particle(kernels)   # Rao-Blackwellised: both slices have a block (``carries_per_particle``)
+    return "per_particle"
 
 
-def plan_novelty(net: DBN, detector, program, kernels, device: str = "cpu") -> NoveltyPlan | None:
+def plan_novelty(net: DBN, detector, program, kernels, device: str = "cpu") -> NoveltyPlan:
     """The ``NoveltyPlan`` of ``detector`` on the ``FusedProgram`` ``kernels`` (``program``: the per-node
-    ``SlicePrograms``, read for the binding), or ``None`` when it cannot run on them. Bad node names raise
+    ``SlicePrograms``, read for the binding). Bad node names raise
     ``ModelError`` as on the per-node engine, and so does a detector that runs its own code on a device other
     than the CPU (``refuse_device``).
 
@@ -129,8 +125,6 @@ def plan_novelty(net: DBN, detector, program, kernels, device: str = "cpu") -> N
         observation, redraws = unplanned_observations(net, binding, size), []
     hooked = bool(hooks) or unplanned is not None
     layout = block_layout(kernels, hooked)
-    if layout is None:
-        return None
     matrix, offset, noise, observed = observation
     fast = type(detector).score is KLNovelty.score and not hooked and layout == "shared"
     plan = NoveltyPlan(detector, threshold, torch.tensor(rows, dtype=torch.long, device=device), matrix, offset,
@@ -143,11 +137,10 @@ def plan_novelty(net: DBN, detector, program, kernels, device: str = "cpu") -> N
     return plan
 
 
-def differentiated(plan: NoveltyPlan, kernels) -> NoveltyPlan | None:
-    """``plan`` for a run whose Params require gradients (``kernels.gradient``), or ``None`` where the replay
-    (``inference/fused_gradient.py``) cannot write its injections again: Rao-Blackwellised blocks that cannot be
-    carried per particle (the later slice has none). (A detector running its own code is called again by the
-    replay, ``fused_hooks_replay.py``.)
+def differentiated(plan: NoveltyPlan, kernels) -> NoveltyPlan:
+    """``plan`` for a run whose Params require gradients (``kernels.gradient``), as the replay
+    (``inference/fused_gradient.py``) writes its injections again. (A detector running its own code is called
+    again by the replay, ``fused_hooks_replay.py``.)
 
     Rao-Blackwellised, the blocks are planned ``per_particle`` (``carries_per_particle``) so that an injected
     particle's Gaussian is ``N_x`` itself, the per-node engine's estimator (``novelty._place_states``), smooth in the
@@ -158,8 +151,7 @@ def differentiated(plan: NoveltyPlan, kernels) -> NoveltyPlan | None:
     as the run drew them (``fused_novelty_replay.replay_block``); by configuration (a varying block), an injected
     particle drawn at once into a zero-covariance configuration (``replay_configurations``)."""
     if plan.rao_blackwell and not plan.per_particle:
-        if not carries_per_particle(kernels):
-            return None
+        carries_per_particle(kernels)
         plan.per_particle, plan.fast = True, False
     return plan
 
@@ -202,18 +194,15 @@ def refuse_device(detector, reasons: list, device: str) -> None:
         f"which the planned engine does on the CPU only; compile with device='cpu'")
 
 
-def duck_plan(net: DBN, detector, program, kernels, device: str = "cpu") -> NoveltyPlan | None:
+def duck_plan(net: DBN, detector, program, kernels, device: str = "cpu") -> NoveltyPlan:
     """The ``NoveltyPlan`` of a ``novelty=`` that is not a ``NoveltyDetector`` (any object with the per-node engine's
     ``binding(program)`` and ``apply(program, particles, log_weights, frame, generator, state, log_increment=)``):
     its ``apply`` on the buffers viewed as particles every frame, handed every observed and input node of the
     frame, what it returns always written back, and its whole ``info`` carried as the next frame's
     ``state.info`` (``fused_hooks.duck_step``); the blocks laid out as under a hooked detector (``block_layout``).
-    ``ModelError`` on a device other than the CPU (``refuse_device``); ``None`` where Rao-Blackwellised blocks
-    cannot be planned per particle."""
+    ``ModelError`` on a device other than the CPU (``refuse_device``)."""
     refuse_device(detector, ["is not a NoveltyDetector (its apply() is all the engine knows of it)"], device)
     layout = block_layout(kernels, hooks=True)
-    if layout is None:
-        return None
     observed = [(name, getattr(net.nodes[name].space, "dim", 1)) for name in kernels.observed_real]
     empty = torch.zeros(0, dtype=torch.long)
     zeros = torch.zeros(0, 0, dtype=torch.float64)
