@@ -81,7 +81,7 @@ def _numba_engine(net: DBN, particles: int, seed: int, method: str, options: dic
     novelty = None
     if detector is not None:
         novelty = plan_novelty(net, detector, slices, program)
-        if program.method != "bootstrap" or novelty is None or not novelty.fast or novelty.hooks:
+        if program.method != "bootstrap" or not novelty.fast or novelty.hooks:
             return None
     # The Rao-Blackwellised kernel reads the planned program itself (its block, flat CDFs and strides).
     jit = program if program.method == "rao_blackwell" else build_jit_program(net, program, particles, spread)
