@@ -215,6 +215,34 @@ def test_gradients_equal_the_program_bank():
     torch.testing.assert_close(grads[0], grads[1], rtol=0, atol=1e-10)
 
 
+# -- msp.compile's choice ------------------------------------------------------------------------------------
+def test_compile_runs_the_exact_bank_for_a_switch_within_the_particles():
+    """Six configurations (goal x first phase), no more than the particles: the default compile runs the bank,
+    says so, and gives ``msp.exact``'s numbers (run and online); fewer particles than configurations, or
+    ``rao_blackwellize=True``, keep the filter."""
+    net, obs = switched_net(), switched_data()
+    smc = msp.compile(net, particles=6)
+    assert smc.method == "exact_bank" and "6 configurations on deterministic paths" in repr(smc)
+    result, exact = smc.run(obs), msp.exact(net).run(obs)
+    torch.testing.assert_close(result.log_evidence, exact.log_evidence, rtol=0, atol=0)
+    torch.testing.assert_close(result.marginal("h"), exact.marginal("h"), rtol=0, atol=0)
+    state = smc.init()
+    for t in range(obs["z"].shape[1]):
+        state = smc.step(state, {n: v[:, t] for n, v in obs.items()})
+    torch.testing.assert_close(state.log_evidence, exact.log_evidence, rtol=0, atol=1e-10)
+    assert msp.compile(net, particles=5).method == "rao_blackwell"
+    assert msp.compile(net, rao_blackwellize=True).method == "rao_blackwell"
+
+
+def test_compile_keeps_the_filter_for_a_random_switch():
+    table = np.zeros((PHASES, 2, PHASES))
+    for h in range(PHASES):
+        table[h, 0, h] = table[h, 1, (h + 1) % PHASES] = 1.0
+    table[0, 1] = [0.0, 0.5, 0.5]
+    smc = msp.compile(line_net("noisy", cpd.Table(table, given=["h[t-1]", "k"])))
+    assert smc.method != "exact_bank"
+
+
 # -- errors --------------------------------------------------------------------------------------------------
 def test_a_cue_outside_its_values_names_the_input_and_the_frame():
     net, obs = switched_net(), switched_data()

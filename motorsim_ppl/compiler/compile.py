@@ -39,6 +39,7 @@ from ..inference.fused import FusedEngine
 from ..inference.jit import check_kernels, method_refusal, require_numba
 from ..inference.proposals import PyroGuide
 from ..inference.smc import SMCEngine
+from .bank_plan import deterministic_reason
 from .block_plan import SingularObservation, check_observation_noise
 from .compile_checks import (  # noqa: F401 (importable here, as before)
     check_dtype,
@@ -151,8 +152,11 @@ class CompiledSMC:
     def __repr__(self) -> str:
         qmc = ", qmc=True" if getattr(self.engine, "qmc", False) else ""
         if self.method == "exact_bank":
+            plan = getattr(getattr(self.engine, "bank", None), "plan", None)
+            kind = "configurations on deterministic paths" if plan is not None and plan.deterministic else (
+                "static configurations")
             return (f"CompiledSMC({self.net.name!r}, method='exact_bank': exact Kalman bank over "
-                    f"{self.num_particles} static configurations, no sampling)")
+                    f"{self.num_particles} {kind}, no sampling)")
         device = "" if self.device == "cpu" else f", device={self.device!r}"
         detector = getattr(self.engine, "novelty", None)
         novelty = "" if detector is None else f", novelty={type(detector).__name__}"
@@ -169,7 +173,7 @@ class CompiledSMC:
 class ExactBankEngine:
     """``msp.exact``'s Kalman bank behind the filter's interface (``run``, ``init``, ``step``).
 
-    One "particle" per positive-prior configuration of the static discrete latents,
+    One "particle" per positive-prior configuration of the static (or deterministic) discrete latents,
     weighted by its exact posterior; nothing is sampled, so ``seed`` changes nothing.
     """
 
@@ -206,7 +210,8 @@ class ExactBankEngine:
 def exact_bank_choice(net: DBN, particles: int):
     """The exact Kalman bank when it fits the default compile, else ``(None, reason)``.
 
-    It fits when the discrete latents are static (``Persist`` or deterministic transitions),
+    It fits when the discrete latents are static (``Persist``) or deterministic (one-hot transitions given
+    discrete latents and discrete inputs: a clock, a switch a known input drives, ``bank_plan.deterministic_reason``),
     the real nodes are linear-Gaussian given them, and their positive-prior joint
     configurations number no more than ``particles``: the bank is then exact and runs
     no more filters than the particle filter has particles. A prior that reads a discrete input
@@ -217,7 +222,7 @@ def exact_bank_choice(net: DBN, particles: int):
     discrete = [n for n in structure.latent if isinstance(net.nodes[n].space, Discrete)]
     if not discrete or not any(isinstance(net.nodes[n].space, Real) for n in structure.latent):
         return None, "no real latents to integrate (the bank is a bank of Kalman filters)"
-    moving = [n for n in discrete if not net.nodes[n].static]
+    moving = [n for n in discrete if not net.nodes[n].static and deterministic_reason(net, n, discrete) is not None]
     if moving:
         return None, f"discrete node {moving[0]!r} changes over time ({net.nodes[moving[0]].cpd.family})"
     configs = slice0_configurations(net, inputs=True)
