@@ -134,6 +134,7 @@ class Buffers(Resampling):
                 list(zip(work, [w.transpose(0, 1)[-1] for w in work], [w.transpose(0, 1)[:-1] for w in work],
                          self.real[r, :-1].split(self.moment_streams, 1),
                          self.real[r].permute(1, 2, 0).split(self.moment_streams, 0))) for r in (0, 1)]
+            self.weight_blocks = self.weights.split(self.moment_streams, 0)   # (the normalised weights' blocks)
         else:
             self.weighted = torch.empty_like(self.real[0])
             self.weighted_by_stream = self.weighted.transpose(0, 1)
@@ -332,7 +333,8 @@ class Buffers(Resampling):
         """``out[b] = sum_p w_bp y_bp y_bp^T`` ``(B, E + 1, E + 1)`` (``y`` the values and the ones row), for
         ``moment_streams`` streams at a time through the ``(b, E + 1, P)`` workspace. The ones row times ``w``
         is ``w``: the weights are converted into that row and only the value rows are multiplied."""
-        blocks = zip(self.moment_blocks[self.index[0]], weights.split(self.moment_streams, 0),
+        blocks = zip(self.moment_blocks[self.index[0]],
+                     self.weight_blocks if weights is self.weights else weights.split(self.moment_streams, 0),
                      out.split(self.moment_streams, 0))
         for (work, weight_row, value_rows, values, by_stream), block_weights, block_out in blocks:
             torch.mul(values, weight_row.copy_(block_weights), out=value_rows)
@@ -373,13 +375,15 @@ class Buffers(Resampling):
         """
         if self.large:   # one exp: w = exp(log_w - m) / S, and log_w -= m + log S
             peak = log_weights.amax(1, keepdim=True)
-            peak.masked_fill_(peak.abs() == math.inf, 0.0)
+            peak.nan_to_num_(nan=math.nan, posinf=0.0, neginf=0.0)   # (an infinite peak: 0, as logsumexp takes it)
             # exp(d) as 2^(d log2 e): torch's float64 exp2 is vectorised where its exp is not (0.25 vs 0.86 ms at
             # 500,000 values); d = log_w - m is exact near the peak, so the product rounds once (~1e-16 relative
             # where the weights matter, 6e-15 at d = -60).
             weights = torch.sub(log_weights, peak, out=self.weights).mul_(LOG2_E).exp2_()
             total = weights.sum(1, keepdim=True)
-            weights.div_(total)
+            # times 1 / S rather than divided by S: a vectorised multiply where a divide is 2-3x slower (within an
+            # ulp of the quotient)
+            weights.mul_(torch.reciprocal(total))
             log_normaliser = total.log_().add_(peak)
             log_weights.sub_(log_normaliser)
             return log_normaliser, weights
