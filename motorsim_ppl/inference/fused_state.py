@@ -305,11 +305,11 @@ class Slabs:
             for name, (a, b) in program.real_slots.items():
                 if name in absent0:
                     mean_all[:, 0, a:b], cov_all[:, 0, a:b, a:b] = math.nan, math.nan
-            if numeric is np:
-                mean_all, cov_all = torch.from_numpy(mean_all), torch.from_numpy(cov_all)
+            # (NumPy's slices made tensors: the same views, where a torch slice costs a few times NumPy's)
+            tensor = torch.from_numpy if numeric is np else (lambda value: value)
             for name, (a, b) in program.real_slots.items():
                 if name in program.real_dims:   # (an input node has a slot, but no summary)
-                    means[name], covs[name] = mean_all[:, :, a:b], cov_all[:, :, a:b, a:b]
+                    means[name], covs[name] = tensor(mean_all[:, :, a:b]), tensor(cov_all[:, :, a:b, a:b])
         return marginals, active, means, covs
 
     def on_numpy(self) -> bool:

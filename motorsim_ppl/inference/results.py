@@ -148,7 +148,9 @@ class FilterResult:
         observed = self.extras.get("observed")
         if observed is None:
             observed = torch.ones(streams, frames, dtype=torch.bool)
-        injected = self.extras.get("novelty_fired", torch.zeros(streams, frames, dtype=torch.bool))
+        injected = self.extras.get("novelty_fired")
+        if injected is None:   # (made only where no detector ran: every run reads its diagnostics)
+            injected = torch.zeros(streams, frames, dtype=torch.bool)
         num_particles = int(self.extras.get("num_particles", 0))
         diagnostics = diagnose_traces(self.ess_trace, self.log_evidence_increments, self.resampled_trace, injected,
                                       self.extras.get("distinct_ancestors"), observed, num_particles,
