@@ -133,7 +133,8 @@ class CompiledSMC:
         return 0 if release is None else release()
 
     def smooth(self, observations: dict, lag: int | None = None, progress: bool = False):
-        """Smoothing marginals ``p(n_t | obs_0:T-1)`` by genealogy tracking (``inference/smoothing.py``).
+        """Smoothing marginals ``p(n_t | obs_0:T-1)`` by genealogy tracking (``inference/smoothing.py``); the
+        exact bank (``method == "exact_bank"``) smooths exactly, by its Kalman/RTS smoother.
 
         ``lag=L`` gives fixed-lag smoothing ``p(n_t | obs_0:t+L)``. Same result type as ``run``.
         """
@@ -141,11 +142,9 @@ class CompiledSMC:
         from .calibrate import check_run
 
         bank = getattr(self.engine, "bank", None)
-        if bank is not None and lag is None and callable(getattr(bank, "smooth", None)):
-            return bank.smooth(observations)   # the exact bank's own (Kalman/RTS) smoother
-        # The exact bank never resamples: following its configurations back is exact for static latents.
-        label = "smc" if bank is None else "exact_bank"
-        result = genealogy_smooth(self.engine, observations, lag=lag, progress=progress, method=label)
+        if bank is not None:   # the exact bank's own (Kalman/RTS) smoother; with a lag, on masked copies
+            return bank.smooth(observations, lag=lag)
+        result = genealogy_smooth(self.engine, observations, lag=lag, progress=progress, method="smc")
         check_run(self, observations, result)
         return result
 

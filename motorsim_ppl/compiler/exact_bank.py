@@ -33,6 +33,7 @@ from ..inference.kalman_bank import (
 from ..inference.readout import SummaryReadout
 from ..inference.results import FilterResult
 from ..inference.smc import Particles
+from ..inference.smoothing import fixed_lag_by_masking
 from .bank_plan import BankPlan, BlockMaps
 from .bank_switches import step_path, switch_index
 from .compile_checks import resolve_device
@@ -479,9 +480,17 @@ class KalmanBank:
         cumulative = cumulatives[0] if len(cumulatives) == 1 else cat(cumulatives)
         return package(self, readouts, log_joint, cumulative, squeeze, self.method, log_prior)
 
-    def smooth(self, observations: dict) -> FilterResult:
+    def smooth(self, observations: dict, lag: int | None = None) -> FilterResult:
         """Smoothing marginals ``p(n_t | obs_0:T-1)`` and moments (RTS per configuration, mixed by the final
-        posterior ``p(k | obs_0:T-1)``, the same at every frame); the same log-evidence as ``run``."""
+        posterior ``p(k | obs_0:T-1)``, the same at every frame); the same log-evidence as ``run``.
+
+        ``lag=L``: fixed-lag smoothing ``p(n_t | obs_0:t+L)``, exact (``smoothing.fixed_lag_by_masking``: frame
+        ``t`` smoothed with the observations after ``t + L`` missing, every frame's window one more stream).
+        """
+        if lag is not None:
+            inputs = {n for n, node in self.checker.nodes.items() if node.input}
+            return fixed_lag_by_masking(self.smooth, observations, self.checker.sequence(observations), inputs, lag,
+                                        self.method)
         filtered, log_joint, values, model, squeeze, log_prior = self._filtered(observations)
         weights, cumulative = normalise(self, log_joint)
         final = weights[-1:]

@@ -48,6 +48,7 @@ import torch
 
 from ..errors import InferenceError, ModelError
 from .results import FilterResult, LazyTable
+from .smoothing import fixed_lag_by_masking
 
 BATCH = 0  # variable id of the stream axis in every contraction
 
@@ -340,8 +341,17 @@ class DiscreteForward:
                             self.template.step, tuple(self.template.observed))
         return DiscreteForward(template, self.check_observations, on_collapse="continue", dtype=self.dtype)
 
-    def smooth(self, observations: dict) -> FilterResult:
-        """Smoothing marginals ``p(n_t | obs_0:T-1)`` by forward-backward; same log-evidence as ``run``."""
+    def smooth(self, observations: dict, lag: int | None = None) -> FilterResult:
+        """Smoothing marginals ``p(n_t | obs_0:T-1)`` by forward-backward; same log-evidence as ``run``.
+
+        ``lag=L``: fixed-lag smoothing ``p(n_t | obs_0:t+L)``, exact (``smoothing.fixed_lag_by_masking``).
+        """
+        if lag is not None:
+            values, present, squeeze, frames = self._observations(observations)
+            streams = next(iter(values.values())).shape[0]
+            inputs = {n for n in values if n not in self.template.observed}
+            return fixed_lag_by_masking(self.smooth, observations, (values, present, streams, squeeze, frames),
+                                        inputs, lag, self.method)
         values, present, squeeze, frames = self._observations(observations)
         alphas, _, log_increments = self.forward(values, present, frames)
         streams = log_increments.shape[0]

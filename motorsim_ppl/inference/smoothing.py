@@ -145,4 +145,66 @@ def _stacked(frames: list, sizes: dict, lead: tuple, event) -> dict:
     return out
 
 
-__all__ = ["genealogy_smooth", "line_indices"]
+def fixed_lag_by_masking(smooth, observations: dict, checked: tuple, inputs, lag: int | None,
+                         method: str, stream_budget: int = 1 << 18) -> FilterResult:
+    """An exact engine's fixed-lag smoothing ``p(n_t | obs_0:t+L)`` from its own whole-sequence smoother.
+
+    ``smooth(observations) -> FilterResult`` gives ``p(n_t | obs_0:T-1)`` exactly (forward-backward, RTS). A
+    frame without observations carries no evidence, so frame ``t``'s fixed-lag marginal is the whole-sequence
+    smoother's at ``t`` with every observation after ``t + L`` made missing. Those masked copies, one per frame
+    whose window ends before the last frame, run as extra streams of one batched ``smooth`` call (in chunks of at
+    most ``stream_budget`` stream-frames), so the cost is that of smoothing ``T - 1 - L`` more streams: exact, with
+    none of genealogy smoothing's path degeneracy.
+
+    ``checked``: the engine's checked sequence ``(values (B, T, *E), present, streams, squeeze, frames)``;
+    ``inputs``: the input nodes' names (never masked: an input is known at every frame). The result keeps the
+    filter's log-evidence, ESS and per-value evidence; ``method`` gains ``"_fixed_lag_{L}_smoothed"``
+    (``"_smoothed"`` with ``lag=None``, the whole-sequence smoother itself).
+    """
+    if lag is not None and (not isinstance(lag, int) or isinstance(lag, bool) or lag < 0):
+        raise ModelError(f"lag must be None (the whole sequence) or a non-negative integer, got {lag!r}")
+    result = smooth(observations)
+    if lag is None:
+        return result
+    values, present, streams, _, frames = checked
+    result.method = f"{method}_fixed_lag_{lag}_smoothed"
+    ends = torch.arange(lag, frames - 1)               # windows that end before the last frame: t = end - lag
+    if ends.numel() == 0:
+        return result                                  # every window reaches the last frame: the smoother's answer
+    # The observations as an engine reads them: NaN / -1 where missing (a discrete node's values are integers).
+    full = {}
+    for name, value in values.items():
+        if name in inputs:
+            full[name] = value
+        elif value.is_floating_point():
+            full[name] = torch.where(present[name], value, torch.full_like(value, math.nan))
+        else:
+            full[name] = torch.where(present[name], value, torch.full_like(value, -1))
+    for kind in ("marginals", "means", "covs"):        # written frame by frame below: own their memory
+        setattr(result, kind, {n: v.clone() for n, v in getattr(result, kind).items()})
+    chunk = max(1, stream_budget // (streams * frames))
+    frame_index = torch.arange(frames)
+    for part in ends.split(chunk):
+        count = part.numel()
+        hidden = frame_index.unsqueeze(0) > part.unsqueeze(1)            # (n, T): frames after each window
+        batch = {}
+        for name, value in full.items():
+            tiled = value.unsqueeze(0).expand(count, *value.shape)       # (n, B, T, *E)
+            if name not in inputs:
+                mask = hidden.reshape(count, 1, frames, *([1] * (value.dim() - 2)))
+                fill = torch.full((), math.nan if value.is_floating_point() else -1, dtype=value.dtype)
+                tiled = torch.where(mask, fill, tiled)
+            batch[name] = tiled.reshape(count * streams, *value.shape[1:])
+        masked = smooth(batch)
+        frames_of = part - lag                                            # the frame each window answers for
+        for kind in ("marginals", "means", "covs"):
+            target = getattr(result, kind)
+            for name, value in getattr(masked, kind).items():
+                value = value.reshape(count, streams, *value.shape[1:])
+                for i, t in enumerate(frames_of.tolist()):
+                    target[name][:, t] = value[i, :, t]
+    result.active = {n: (m > 0).sum(-1) for n, m in result.marginals.items()}
+    return result
+
+
+__all__ = ["fixed_lag_by_masking", "genealogy_smooth", "line_indices"]
