@@ -110,18 +110,9 @@ def test_an_input_switched_bank_keeps_its_inputs_in_every_window():
     assert_is_the_cut_smoother(bank, obs, 2, 14, ["g", "h"], ["x"])
 
 
-def sticky_hmm():
-    net = msp.DBN("sticky-hmm")
-    net.node("h", msp.Discrete(3), init=cpd.Table(np.full(3, 1 / 3)),
-             cpd=cpd.Table(np.full((3, 3), 0.1) + 0.7 * np.eye(3), given=["h[t-1]"]))
-    net.node("o", msp.Discrete(2), cpd=cpd.Table(np.array([[0.9, 0.1], [0.5, 0.5], [0.1, 0.9]]), given=["h"]),
-             observed=True)
-    return net
-
-
-def test_discrete_forward_fixed_lag_is_the_smoother_of_the_cut_sequence():
+def test_discrete_forward_fixed_lag_is_the_smoother_of_the_cut_sequence(hmm):
     obs = {"o": torch.tensor([[0, 0, 1, 1, -1, 1, 0, 0, 1, 0], [1, 1, 1, 0, 0, -1, -1, 1, 0, 0]])}
-    engine = msp.exact(sticky_hmm())
+    engine = msp.exact(hmm)   # conftest's sticky 3-state HMM
     result = assert_is_the_cut_smoother(engine, obs, 2, 10, ["h"], [])
     smoothed, filtered = engine.smooth(obs).marginals["h"], engine.run(obs).marginals["h"]
     assert float((result.marginals["h"] - smoothed).abs().max()) > 0.01

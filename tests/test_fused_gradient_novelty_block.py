@@ -40,6 +40,7 @@ from motorsim_ppl import cpd
 from motorsim_ppl.inference import novelty
 from motorsim_ppl.inference.fused import FusedEngine
 from motorsim_ppl.inference.fused_gradient import Recorder, run_with_gradient
+from motorsim_ppl.inference.fused_hooks_replay import hook_record
 from motorsim_ppl.learning import Objective, demonstrations
 from motorsim_ppl.models import demonstrators, reaching
 
@@ -50,9 +51,10 @@ FIRING = dict(threshold=0.2)   # the switching model's scores reach 0.3 on the f
 
 def the_run(smc, observations: dict, recorded: bool = False):
     """The planned engine's run itself, as ``fused_gradient.run_with_gradient`` makes it (under ``no_grad``,
-    recording), without the replay: its log-evidence increments ``(B, T)`` (``recorded``: and its ``Recorder``)."""
+    recording, the hook's calls too where the detector runs its own code), without the replay: its log-evidence
+    increments ``(B, T)`` (``recorded``: and its ``Recorder``)."""
     engine = smc.engine
-    engine.recorder = Recorder(preserve=engine.preserve)
+    engine.recorder = Recorder(preserve=engine.preserve, hooks=hook_record(engine))
     try:
         with torch.no_grad():
             increments = engine.run(observations).log_evidence_increments

@@ -28,15 +28,14 @@ import torch
 from test_fused_gradient import flat_per_stream_gradients
 from test_fused_gradient_discrete_observed import attached
 from test_fused_gradient_novelty import STEP
-from test_fused_gradient_novelty_block import lineage
+from test_fused_gradient_novelty_block import lineage, the_run
 from test_novelty_not_a_detector import Tempering
 
 import motorsim_ppl as msp
 from motorsim_ppl import cpd
 from motorsim_ppl.inference import fused_hooks_replay
 from motorsim_ppl.inference.fused import FusedEngine
-from motorsim_ppl.inference.fused_gradient import Recorder, run_with_gradient
-from motorsim_ppl.inference.fused_hooks_replay import hook_record
+from motorsim_ppl.inference.fused_gradient import run_with_gradient
 from motorsim_ppl.inference.smc import Particles, SMCEngine
 
 REGIMES = 3
@@ -97,20 +96,6 @@ class Rejuvenating:
 FORCED = dict(every=5)   # fires at frames 0, 5, 10, ... whatever the parameters
 DETECTORS = {"forced": lambda: Rejuvenating(**FORCED), "ess": lambda: Rejuvenating(ess=0.6), "tempering": Tempering,
              "none": lambda: None}
-
-
-def the_run(smc, observations: dict, recorded: bool = False):
-    """The planned engine's run itself, as ``fused_gradient.run_with_gradient`` makes it (under ``no_grad``,
-    recording the hook's calls), without the replay: its log-evidence increments ``(B, T)`` (``recorded``: and its
-    ``Recorder``)."""
-    engine = smc.engine
-    engine.recorder = Recorder(preserve=engine.preserve, hooks=hook_record(engine))
-    try:
-        with torch.no_grad():
-            increments = engine.run(observations).log_evidence_increments
-        return (increments, engine.recorder) if recorded else increments
-    finally:
-        engine.recorder = None
 
 
 def compiled(build, detector: str, theta=None):

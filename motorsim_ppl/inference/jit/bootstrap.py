@@ -228,13 +228,8 @@ def finish_stream(b, seen, real, discrete, cur, prev, offsets, log_weights, weig
     if moments.shape[0]:
         common.add_moments(real[cur], b, weights, moments[b])
     resample = seen and squares > limit
-    distinct = num
-    if resample:
-        distinct = common.resample_stream(weights, row, offsets[b, 0], ancestors[b], bits, before)
-    else:
-        common.identity(ancestors[b])
-    common.gather_rows(real[cur], real[prev], carried_real, b, ancestors[b])
-    common.gather_rows(discrete[cur], discrete[prev], discrete.shape[1], b, ancestors[b])
+    distinct = common.resample_and_carry(resample, weights, row, offsets[b, 0], ancestors[b], bits, before, real,
+                                         discrete, cur, prev, carried_real, b)
     out_normaliser[b], out_square_sum[b], out_resampled[b], out_distinct[b] = log_normaliser, squares, resample, \
         distinct
 
@@ -265,13 +260,8 @@ def resample_after_detection(real, discrete, cur, prev, log_weights, weights, fi
                 common.add_moments(real[cur], b, weights, moments[b])
             out_square_sum[b] = squares
         resample = seen[b] and out_square_sum[b] > limit
-        distinct = num
-        if resample:
-            distinct = common.resample_stream(weights, row, offsets[b, 0], ancestors[b], bits, grid)
-        else:
-            common.identity(ancestors[b])
-        common.gather_rows(real[cur], real[prev], carried_real, b, ancestors[b])
-        common.gather_rows(discrete[cur], discrete[prev], discrete.shape[1], b, ancestors[b])
+        distinct = common.resample_and_carry(resample, weights, row, offsets[b, 0], ancestors[b], bits, grid, real,
+                                             discrete, cur, prev, carried_real, b)
         out_resampled[b], out_distinct[b] = resample, distinct
 
 

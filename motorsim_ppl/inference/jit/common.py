@@ -151,6 +151,22 @@ def gather_rows(source, target, rows, b, ancestors) -> None:
 
 
 @njit(cache=True)
+def resample_and_carry(resample, weights, log_weights, offset, ancestors, marks, grid, real, discrete, cur, prev,
+                       carried_real, b) -> int:
+    """Stream ``b``'s end of frame: systematic resampling where ``resample`` (else the identity ancestors), then its
+    carried real rows and every discrete row copied by the ancestors from buffer ``cur`` into buffer ``prev``;
+    returns how many distinct parents (all ``P`` without resampling)."""
+    distinct = ancestors.shape[0]
+    if resample:
+        distinct = resample_stream(weights, log_weights, offset, ancestors, marks, grid)
+    else:
+        identity(ancestors)
+    gather_rows(real[cur], real[prev], carried_real, b, ancestors)
+    gather_rows(discrete[cur], discrete[prev], discrete.shape[1], b, ancestors)
+    return distinct
+
+
+@njit(cache=True)
 def joint_index(refs, start, count, discrete, cur, prev, b, out) -> None:
     """``out[p] = sum stride * value`` at each particle of stream ``b``: the joint index (a flat table's row) of
     the discrete parents in rows ``start:start + count`` of ``refs`` (``(lagged, slot, stride)`` each), read from
@@ -216,4 +232,4 @@ def add_moments(real, b, weights, out) -> None:
 
 
 __all__ = ["exp_below_peak", "add_marginal", "add_moments", "discrete_value", "gather_rows", "identity", "joint_index",
-           "normalise", "resample_stream", "systematic"]
+           "normalise", "resample_and_carry", "resample_stream", "systematic"]
