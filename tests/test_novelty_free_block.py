@@ -3,7 +3,7 @@
 A detector overriding ``apply()`` / ``belief()``, one whose observation or redraw has no planned form, and a
 ``novelty=`` that is not a ``NoveltyDetector`` run their own ``apply`` on the buffers viewed as particles
 (``inference/fused_hooks.py``), reading and returning a Gaussian per particle. The compile stage then plans the
-Rao-Blackwellised blocks per particle (``novelty_plan.carries_per_particle``); a block that reads no discrete node
+Rao-Blackwellised blocks per particle (``novelty_plan.carry_per_particle``); a block that reads no discrete node
 is one configuration (``C = 1``, every particle's configuration 0), its covariance ``(B, P, E, E)`` carried and
 resampled with the particles. (It used to stay on the per-node engine.)
 

@@ -1,7 +1,7 @@
 """Detectors that override the per-node hooks ``apply()`` / ``belief()``, Rao-Blackwellised on the planned kernels.
 
 Such hooks read and return a Gaussian per particle (``smc.Particles.gaussian``). Under such a detector the
-compile stage plans the Rao-Blackwellised blocks ``per_particle`` (``novelty_plan.carries_per_particle``; a
+compile stage plans the Rao-Blackwellised blocks ``per_particle`` (``novelty_plan.carry_per_particle``; a
 block shared by the configurations gets its matrices stacked per configuration), and ``fused_hooks.py`` views
 the buffers' latent real rows and per-particle covariances as the particles' Gaussians and writes back what the
 hook returns. The hooks then run the per-node engine's own code on the same numbers, so in float64 at one seed

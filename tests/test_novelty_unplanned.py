@@ -88,7 +88,7 @@ def test_unplanned_observations_and_redraws_choose_the_planned_kernels(observati
 @pytest.mark.parametrize("options", [FORCED, dict(threshold=0.43)], ids=["forced", "threshold"])
 def test_rao_blackwellised_observation_reading_another_parent_gives_the_per_node_filter(redraw, options):
     """The observation reads the goal (a bias per goal), Rao-Blackwellised in float64 at one seed: the blocks are
-    planned per particle (``carries_per_particle``) and the hooks run the per-node code on them, so both engines
+    planned per particle (``carry_per_particle``) and the hooks run the per-node code on them, so both engines
     give the same filter, injections included."""
     z = feints("other", 6, torch.float64)
     settings = dict(particles=200, seed=0, rao_blackwellize=True, dtype=torch.float64, novelty=detector(**options))

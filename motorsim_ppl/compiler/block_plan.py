@@ -77,7 +77,7 @@ def per_configuration(block: GaussianBlock) -> GaussianBlock:
 
 def zero_configuration(block: GaussianBlock):
     """``fn(current, previous) -> (B, P)`` zeros: the one configuration of a block without discrete parents (a slice-0
-    block, or either block carried per particle under a detector: ``novelty_plan.carries_per_particle``), read off
+    block, or either block carried per particle under a detector: ``novelty_plan.carry_per_particle``), read off
     the shape the real buffer views carry, ``(D, B, P)``."""
     def config(current, previous):
         view = next(v for k, v in current.items() if isinstance(k, str) and v.dim() == 3)

@@ -11,7 +11,7 @@ overrides the engine hooks ``apply`` or ``belief`` does (``inference/fused_hooks
 the blocks stacked per configuration, ``fused_hooks.write_back_optimal``). Rao-Blackwellised, a
 Gaussian block whose covariance differs across discrete configurations (``GaussianBlock.varies``),
 and any block under a hooked detector (one that reads no discrete node too, as a single configuration), is planned
-``per_particle`` (``carries_per_particle``, ``block_layout``): an injected particle's Gaussian is ``N_x``, its own,
+``per_particle`` (``carry_per_particle``, ``block_layout``): an injected particle's Gaussian is ``N_x``, its own,
 or what a hook returns, as on the per-node engine (``fused_novelty.place_gaussians``, ``fused_hooks.write_back``).
 A detector running its own code (hooks, unplanned forms, not a ``NoveltyDetector``) does so on the CPU only: a
 ``ModelError`` on another device says why (``refuse_device``).
@@ -42,7 +42,7 @@ def novelty_refusal(detector, method: str) -> str | None:
     return None
 
 
-def carries_per_particle(kernels) -> None:
+def carry_per_particle(kernels) -> None:
     """Plan the Rao-Blackwellised blocks ``per_particle`` (``fused_block``: the covariance ``(B, P, E, E)``, carried
     and resampled with the particles), so that an injected particle's Gaussian can be ``N_x`` itself, or whatever
     a hook returns. A block shared by the configurations gets its matrices stacked per configuration
@@ -57,7 +57,7 @@ def carries_per_particle(kernels) -> None:
 def stacked_per_configuration(kernels) -> tuple:
     """Both slices' blocks ``(first, step)``, a shared block's ``A``, ``Q`` and noise factor repeated for each
     configuration (``block_plan.per_configuration``; a varying block as it is), written back into ``kernels``:
-    what a covariance per particle (``carries_per_particle``) and the optimal proposal's posteriors by configuration
+    what a covariance per particle (``carry_per_particle``) and the optimal proposal's posteriors by configuration
     under hooks (``fused_hooks.write_back_optimal``) index by each particle's configuration."""
     for part in (kernels.first, kernels.step):
         if part.block is not None and not part.block.varies:
@@ -78,7 +78,7 @@ def block_layout(kernels, hooks: bool) -> str:
 
     - ``"shared"``: as planned without it (one covariance per stream, or per stream and configuration of static
       parents): no block, or a shared block under the planned detector (the fast ``KLNovelty`` path);
-    - ``"per_particle"``: Rao-Blackwellised, a covariance per particle (``carries_per_particle``), where the block
+    - ``"per_particle"``: Rao-Blackwellised, a covariance per particle (``carry_per_particle``), where the block
       varies across configurations or a hook reads and returns each particle's Gaussian;
     - ``"by_configuration"``: the optimal proposal with a varying block or under hooks, each particle's
       configuration's posterior, and a particle whose Gaussian changed drawn at once
@@ -91,7 +91,7 @@ def block_layout(kernels, hooks: bool) -> str:
         if hooks:
             stacked_per_configuration(kernels)
         return "by_configuration"
-    carries_per_particle(kernels)   # Rao-Blackwellised: both slices have a block (``carries_per_particle``)
+    carry_per_particle(kernels)   # Rao-Blackwellised: both slices have a block (``carry_per_particle``)
     return "per_particle"
 
 
@@ -142,7 +142,7 @@ def differentiated(plan: NoveltyPlan, kernels) -> NoveltyPlan:
     (``inference/fused_gradient.py``) writes its injections again. (A detector running its own code is called
     again by the replay, ``fused_hooks_replay.py``.)
 
-    Rao-Blackwellised, the blocks are planned ``per_particle`` (``carries_per_particle``) so that an injected
+    Rao-Blackwellised, the blocks are planned ``per_particle`` (``carry_per_particle``) so that an injected
     particle's Gaussian is ``N_x`` itself, the per-node engine's estimator (``novelty._place_states``), smooth in the
     Params. The shared layout would draw its Kalman mean from the between-particle part of ``N_x``
     (``fused_novelty.draw_states``): a draw whose factor jumps where that spread is singular (fewer distinct goals
@@ -151,7 +151,7 @@ def differentiated(plan: NoveltyPlan, kernels) -> NoveltyPlan:
     as the run drew them (``fused_novelty_replay.replay_block``); by configuration (a varying block), an injected
     particle drawn at once into a zero-covariance configuration (``replay_configurations``)."""
     if plan.rao_blackwell and not plan.per_particle:
-        carries_per_particle(kernels)
+        carry_per_particle(kernels)
         plan.per_particle, plan.fast = True, False
     return plan
 

@@ -11,7 +11,7 @@ weights and the detector's memory, and writes the particles and weights it retur
 The Rao-Blackwellised filter's hooks read and return a Gaussian per particle (``Particles.gaussian``, mean
 ``(B, P, N)`` and covariance ``(B, P, N, N)`` over its latent real nodes, ``Particles.layout``), and the default
 rejuvenation gives an injected particle ``N_x`` as its own covariance. Under such a detector the compile stage
-plans its blocks ``per_particle`` (``novelty_plan.carries_per_particle``: the covariance ``(B, P, E, E)`` is
+plans its blocks ``per_particle`` (``novelty_plan.carry_per_particle``: the covariance ``(B, P, E, E)`` is
 carried and resampled with the particles), so the buffers hold a Gaussian per particle too: the view's Gaussian
 is the latent real rows of the value buffer and of ``Buffers.cov``, and what the hook returns is written back
 into both. With the optimal proposal the hooks see the posterior means and each particle's configuration's

@@ -16,7 +16,7 @@ through the hook, as ``compiler/fused_replay.called_again`` does for a CPD's own
 
 The bootstrap's replay (``fused_gradient.replay_slices``) hands the hook the replayed values (``replay``). The
 Rao-Blackwellised filter's hooks read and return a Gaussian per particle: under a detector with its own code the
-blocks are carried per particle (``novelty_plan.carries_per_particle``), so the replay (``fused_gradient.replay``)
+blocks are carried per particle (``novelty_plan.carry_per_particle``), so the replay (``fused_gradient.replay``)
 hands the hook its replayed means and covariances over the latent real rows, and the run's discrete values and
 inputs (no gradient), and writes what it returns into them (``replay_gaussians``). With the optimal proposal the
 hooks see the posterior means and each particle's configuration's ``P'``; ``fused_hooks.write_back_optimal`` draws
