@@ -47,7 +47,7 @@ from .fused_buffers import Buffers, is_large
 from .fused_hooks import hooked_step
 from .fused_novelty import NoveltyPlan, NoveltyTrack, novelty_step, particle_spread, sequence_observed
 from .fused_novelty_replay import record as record_injection
-from .fused_program import FusedProgram, FusedSlice, observed_value, write_pending  # noqa: F401 (importable here)
+from .fused_program import FusedProgram, FusedSlice, observed_value  # noqa: F401 (importable here)
 from .fused_resampling import on_arrays
 from .fused_state import (
     FrameData,
@@ -298,7 +298,6 @@ class FusedEngine:
         lineage = record["lineage"]
         lineage_numpy = lineage.numpy() if lineage is not None and buffers.ancestors_numpy is not None else None
         distinct_numpy = record["distinct"].numpy()[0] if lineage_numpy is not None else None
-        buffers.deferring = self.defers_normalising(buffers, track)
         steps = range(len(data))
         if progress:
             from tqdm.auto import tqdm
@@ -337,10 +336,6 @@ class FusedEngine:
                     lineage[t].copy_(ancestors)
                 record["sorted"] = record["sorted"] and sorted_ancestors and ancestors is buffers.ancestors
                 record["ancestors"].append(t)
-        pending = buffers.pending(-math.log(self.num_particles))
-        if pending is not None:   # (the run's log-weights go no further; written for whoever reads them next)
-            write_pending(log_weights, pending)
-        buffers.deferring = False
 
     def draws_points_only(self, buffers: Buffers, track) -> bool:
         """Whether a run's frames draw nothing from the generator but the optimal proposal's SQMC points, all of
@@ -351,33 +346,6 @@ class FusedEngine:
         return (bool(self.qmc) and program.method == "optimal" and program.proposal is None and track is None
                 and first is not None and step is not None and len(first.carried_rows) == len(step.carried_rows)
                 and all(buffers.noise[key] is None and buffers.uniform[key] is None for key in ("first", "step")))
-
-    def defers_normalising(self, buffers: Buffers, track) -> bool:
-        """Whether a run may leave each frame's ``log_w -= log Z`` and resampling's ``-log P`` to the next frame
-        (``Buffers.deferring``): a large bootstrap run on these kernels (not an engine's own ``advance``) with
-        systematic resampling, where nothing reads the log-weights between the normalisation and the next frame's
-        densities (no detector, user proposal, scheme, preserved node, SQMC, collapse recovery or recorded replay)."""
-        return (buffers.large and type(self).advance is FusedEngine.advance and self.program.method == "bootstrap"
-                and self.program.proposal is None and self.resample_fn is None and self.preserve is None
-                and track is None and not self.qmc and self.on_collapse == "raise" and self.recorder is None)
-
-    @staticmethod
-    def settle_log_weights(buffers, log_weights, log_normaliser, flat, resample, resampled, streams) -> None:
-        """A deferring run's ``log_w -= log Z`` (``Buffers.deferring``): resampled streams' log-weights are left
-        pending (-log P, written with the next frame's density), those of streams that keep their particles put
-        aside for it (``Buffers.pending_rows``); where none resamples they are written now. ``flat``: the
-        log-weights are ``fill + scale * density``, not written yet (``FusedSlice.reweight``)."""
-        if resampled and resampled == streams:
-            return
-        if not resampled:
-            if flat is not None:   # (the bits of the fill and the add)
-                torch.add(flat[2], flat[0], alpha=flat[1], out=log_weights)
-            log_weights.sub_(log_normaliser)
-            return
-        kept = buffers.kept_streams = torch.logical_not(resample).nonzero().squeeze(1)   # (resampling reads it)
-        held = log_weights.index_select(0, kept) if flat is None else \
-            torch.add(flat[2], flat[0].index_select(0, kept), alpha=flat[1])
-        buffers.pending_rows = (kept, held.sub_(log_normaliser.index_select(0, kept)))
 
     def take_buffers(self, streams: int) -> Buffers:
         """The last run's buffers when it had ``streams`` streams (reset), else new ones.
@@ -453,15 +421,12 @@ class FusedEngine:
         if part.block is not None:
             block_constant = self.block_step(buffers, part.block, data, current, previous, previous_real, log_weights,
                                              slabs, row)
-        pending = buffers.pending(-math.log(self.num_particles))
-        flat = part.reweight(current, previous, log_weights, data, pending=pending, flat=buffers.deferring)
-        flat = None if flat is None else (*flat, pending[1])   # log_w = fill + scale * density, not written
+        part.reweight(current, previous, log_weights, data)
         if proposal is not None:
             proposal.weigh(t, proposed, current, previous, log_weights)
         sqmc = self.qmc and part.block is not None and program.method == "optimal"
         out = buffers.weights_out()   # a one-stream run's history row (its summaries read them there)
-        log_normaliser, weights = buffers.normalise(log_weights, evidence=data.observed_any, out=out,
-                                                    subtract=not buffers.deferring, flat=flat)
+        log_normaliser, weights = buffers.normalise(log_weights, evidence=data.observed_any, out=out)
         if keep:
             collapsed, log_normaliser = restore_collapsed(log_weights, before, log_normaliser)
             if collapsed is not None and part.block is not None:
@@ -497,8 +462,6 @@ class FusedEngine:
             if collapsed is not None:
                 resample = resample & ~collapsed
             resampled = int(resample.sum())
-        if buffers.deferring:
-            self.settle_log_weights(buffers, log_weights, log_normaliser, flat, resample, resampled, streams)
         ancestors = None
         if sqmc or self.sqmc_moves:
             finite = math.isfinite(square_sum) if streams == 1 else bool(torch.isfinite(log_normaliser).all())

@@ -144,7 +144,6 @@ class Buffers(Resampling):
         self.weights_numpy = self.log_weights_numpy = None   # (tensor, its NumPy row): views kept for one stream
         self.kept_history = None   # the last one, for the next run of as many frames (``summary_history``)
         self.views = {}
-        self.constants = {}   # (``constant``)
         for r in (0, 1):
             for d in (0, 1):
                 views = {n: self.real[r, a:b] for n, (a, b) in program.real_slots.items()}
@@ -218,8 +217,6 @@ class Buffers(Resampling):
         self.index = [0, 0]
         self.cov = self.posterior = self.qmc_shift = self.block_configs = None
         self.resampled = self.flipped = False
-        self.deferring = self.pending_fill = False
-        self.pending_rows = None
         self.points_ahead = 1
         if self.stream_points is not None:
             self.stream_points.discard()
@@ -236,32 +233,8 @@ class Buffers(Resampling):
         return kept
 
     # -- one frame ------------------------------------------------------------------------
-    # A large bootstrap run (``FusedEngine.run``) leaves a frame's ``log_w -= log Z`` and the ``-log P`` that
-    # resampling writes to the next frame's first density, which adds itself to ``-log P`` (and to the rows of
-    # the streams that kept their particles) into the log-weights: one pass where there were three
-    # (``FusedSlice.reweight``'s ``pending``).
-    deferring = False       # this run defers them
-    pending_fill = False    # the log-weights are -log P everywhere but in ``pending_rows``, not written yet
-    pending_rows = None     # (kept (k,) int64, their log-weights (k, P)): the streams that kept their particles
-
-    def pending(self, fill: float):
-        """``(fill, fill as a (1, 1) float64 tensor, pending_rows)`` for ``FusedSlice.reweight`` when the
-        log-weights are pending (then no longer pending: the caller writes them), else None."""
-        if not self.pending_fill:
-            return None
-        rows, self.pending_fill, self.pending_rows = self.pending_rows, False, None
-        return fill, self.constant(fill), rows
-
-    def constant(self, value: float) -> torch.Tensor:
-        """``value`` as a ``(1, 1)`` float64 tensor, kept (a fresh one costs ~20 us a frame)."""
-        kept = self.constants.get(value)
-        if kept is None:
-            kept = self.constants[value] = torch.full((1, 1), value, dtype=torch.float64, device=self.cdf.device)
-        return kept
-
     def begin_frame(self) -> None:
         self.resampled = self.flipped = self.sorted_ancestors = False
-        self.kept_streams = None
         self.counted = None
         self.distinct = None   # one CPU stream: the frame's count of distinct parents, where resampling made it
 
@@ -385,8 +358,7 @@ class Buffers(Resampling):
             kept = self.log_weights_numpy = (log_weights, log_weights.numpy()[0])
         return kept[1]
 
-    def normalise(self, log_weights: torch.Tensor, evidence: bool = True, out: torch.Tensor | None = None,
-                  subtract: bool = True, flat: tuple | None = None):
+    def normalise(self, log_weights: torch.Tensor, evidence: bool = True, out: torch.Tensor | None = None):
         """``log_w -= log sum_p exp log_w`` in place: ``(log normaliser (B, 1), weights exp log_w (B, P))``.
 
         Below ``LARGE``, ``torch.logsumexp``'s own steps (so the same bits). A large run takes one exponential
@@ -399,34 +371,21 @@ class Buffers(Resampling):
         make eleven, and ``logsumexp``'s formula (its sum in another order: the same value to ~1e-16). The
         normaliser is then a Python float; a collapsed stream's is NaN instead of ``-inf`` (both caught as
         non-finite). A frame without ``evidence`` keeps ``logsumexp`` itself,
-        which adds exactly 0 to normalised weights. ``subtract=False`` (a large run that defers it:
-        ``FusedEngine.settle_log_weights``) leaves ``log_w -= log Z`` to the caller. ``flat = (density, scale, c)``
-        (large runs, ``c`` a ``(1, 1)`` tensor; ``FusedSlice.reweight``): the log-weights are ``c + scale *
-        density`` ``(B, P)`` but not written, and are not read here: the weights come from the density itself.
+        which adds exactly 0 to normalised weights.
         """
-        if self.large and flat is not None:   # log_w = c + a d: w = exp(a (d - d*)) / S, d* the peak's density
-            density, scale, constant = flat   # (``constant``: c as a (1, 1) tensor)
-            least = density.amin(1, keepdim=True) if scale < 0 else density.amax(1, keepdim=True)
-            least.nan_to_num_(nan=math.nan, posinf=0.0, neginf=0.0)   # (as an infinite peak below)
-            # The log-weights' peak, as the kernel that adds ``a d`` to ``c`` would round it (rounding is monotone).
-            peak = torch.add(constant, least, alpha=scale)
-            # d - d* is exact near the peak and the product rounds once (``c`` does not enter the exponent at all)
-            weights = torch.sub(density, least, out=self.weights).mul_(scale * LOG2_E).exp2_()
-        elif self.large:   # one exp: w = exp(log_w - m) / S, and log_w -= m + log S
+        if self.large:   # one exp: w = exp(log_w - m) / S, and log_w -= m + log S
             peak = log_weights.amax(1, keepdim=True)
             peak.nan_to_num_(nan=math.nan, posinf=0.0, neginf=0.0)   # (an infinite peak: 0, as logsumexp takes it)
             # exp(d) as 2^(d log2 e): torch's float64 exp2 is vectorised where its exp is not (0.25 vs 0.86 ms at
             # 500,000 values); d = log_w - m is exact near the peak, so the product rounds once (~1e-16 relative
             # where the weights matter, 6e-15 at d = -60).
             weights = torch.sub(log_weights, peak, out=self.weights).mul_(LOG2_E).exp2_()
-        if self.large:
             total = weights.sum(1, keepdim=True)
             # times 1 / S rather than divided by S: a vectorised multiply where a divide is 2-3x slower (within an
             # ulp of the quotient)
             weights.mul_(torch.reciprocal(total))
             log_normaliser = total.log_().add_(peak)
-            if subtract:
-                log_weights.sub_(log_normaliser)
+            log_weights.sub_(log_normaliser)
             return log_normaliser, weights
         if evidence and self.one_cpu_stream:
             row = self.row_numpy(log_weights)   # the peak by NumPy, on a view (a max is exact: the same value)

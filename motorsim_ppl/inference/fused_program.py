@@ -47,19 +47,8 @@ class FusedSlice:
     fed_back: tuple = ()   # observed nodes other nodes read: their kernels fill their slots from the frame's value
     kernel_nodes: tuple = ()   # the node each kernel writes (a user proposal writes some in their stead)
 
-    def reweight(self, current, previous, log_weights, data: FrameData, pending: tuple | None = None,
-                 flat: bool = False):
-        """``log_w += log p(obs_t | particles)`` for the streams that observed the node; missing ones predict.
-
-        ``pending = (fill, fill as a (1, 1) tensor, rows)``: the log-weights are not written yet (a large run's
-        resampling, ``Buffers.pending``): ``fill`` everywhere but in ``rows = (kept (k,), their values (k, P))``
-        (or None), the streams that kept their particles. The first density every stream observed is added to
-        ``fill`` into them and to the kept rows' values into theirs: the bits of writing them and adding, in one
-        pass. With ``flat`` as well, no kept rows and the slice's one observation seen by every stream, the
-        log-weights stay unwritten and ``(density, scale)`` is returned: they are ``fill + scale * density``
-        (``Buffers.normalise``'s ``flat``). None otherwise.
-        """
-        flat = flat and pending is not None and pending[2] is None and len(self.observations) == 1
+    def reweight(self, current, previous, log_weights, data: FrameData) -> None:
+        """``log_w += log p(obs_t | particles)`` for the streams that observed the node; missing ones predict."""
         for name, fn, _ in self.observations:
             seen = data.seen[name]
             if not seen:
@@ -76,35 +65,11 @@ class FusedSlice:
                 value = data.values[name]
                 density, scale = fn(current, previous, value) if mask is None else \
                     fn(current, previous, value, mask)
-            if pending is not None and (seen != log_weights.shape[0] or density.shape != log_weights.shape
-                                        or density.dtype != log_weights.dtype):
-                write_pending(log_weights, pending)
-                pending = None
-            if pending is not None and flat:
-                return density, scale
-            if pending is not None:
-                _, fill, rows = pending
-                torch.add(fill, density, alpha=scale, out=log_weights)
-                if rows is not None:
-                    kept, held = rows
-                    log_weights.index_copy_(0, kept, torch.add(held, density.index_select(0, kept), alpha=scale))
-                pending = None
-            elif seen == log_weights.shape[0]:
+            if seen == log_weights.shape[0]:
                 log_weights.add_(density, alpha=scale)
             else:
                 density = (density * scale).expand_as(log_weights).clone()
                 log_weights.add_(density.masked_fill_(data.absent[name], 0.0))
-        if pending is not None:   # no stream observed anything
-            write_pending(log_weights, pending)
-        return None
-
-
-def write_pending(log_weights: torch.Tensor, pending: tuple) -> None:
-    """Write log-weights left pending (``FusedSlice.reweight``): ``fill`` everywhere, then the kept rows'."""
-    fill, _, rows = pending
-    log_weights.fill_(fill)
-    if rows is not None:
-        log_weights.index_copy_(0, *rows)
 
 
 @dataclass

@@ -25,7 +25,6 @@ class Resampling:
     """Ancestors and the moves by them, on the buffers of ``fused_buffers.Buffers`` (which inherits this)."""
 
     defer_distinct = False   # one CPU stream's systematic ancestors: leave the count of parents to the caller
-    kept_streams = None   # (k,) int64: this frame's streams that keep their particles, where the caller found them
     counted = None   # a large frame's count of parents (B,), made from the offspring histogram (``ancestors_of``)
 
     def distinct_sorted(self, ancestors: torch.Tensor) -> torch.Tensor:
@@ -100,8 +99,7 @@ class Resampling:
             ancestors = self.ancestors.copy_(chosen)
         kept = None
         if not every and self.large:   # the few streams that keep their particles, row by row (a fifth of a pass)
-            kept = self.kept_streams if self.kept_streams is not None else \
-                torch.logical_not(resample).nonzero().squeeze(1)
+            kept = torch.logical_not(resample).nonzero().squeeze(1)
             ancestors.index_copy_(0, kept, self.identity.expand(len(kept), num))
             if self.counted is not None:   # (every particle its own parent)
                 self.counted.index_fill_(0, kept, num)
@@ -114,8 +112,6 @@ class Resampling:
             log_weights.copy_(new_log_weights)
         elif new_log_weights is not None:
             torch.where(resample.unsqueeze(-1), new_log_weights, log_weights, out=log_weights)
-        elif self.deferring and (every or kept is not None):   # written by the next frame's first density
-            self.pending_fill = True   # (``FusedSlice.reweight``; the kept rows' values: ``FusedEngine.advance``)
         elif every:
             log_weights.fill_(-math.log(num))
         elif kept is not None:   # fill every row, then put back those of the streams that kept their particles
